@@ -1,0 +1,14 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>pam_common</name>
+  <version>0.1.0</version>
+  <description>ROS-free pieces shared by every pam_ws package: element-wise maths over one or many lanes, the valve map (1).</description>
+  <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>python3-numpy</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,67 @@
+"""Element-wise maths over one lane (Python floats) or many lanes (numpy arrays).
+
+The plant, the error trajectories and the controllers are written once, against a tiny
+namespace ``xp`` that is either :data:`SCALAR` (``math`` functions on Python floats: the
+fastest path for the 1 kHz nodes and a single offline trial) or :data:`VECTOR` (numpy
+ufuncs on arrays of shape ``(lanes,)``: many seeds advanced in lockstep by the batch
+runner).  Arithmetic operators, ``abs`` and comparisons work on both unchanged, so the laws
+themselves carry no branch on the mode.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class _Scalar:
+    name = "scalar"
+    exp = staticmethod(math.exp)
+    tanh = staticmethod(math.tanh)
+    sin = staticmethod(math.sin)
+    cos = staticmethod(math.cos)
+    sqrt = staticmethod(math.sqrt)
+
+    @staticmethod
+    def sign(v):
+        return (v > 0.0) - (v < 0.0)
+
+    @staticmethod
+    def clip(v, lo, hi):
+        return lo if v < lo else (hi if v > hi else v)
+
+    @staticmethod
+    def any(mask) -> bool:
+        return bool(mask)
+
+    @staticmethod
+    def where(mask, a, b):
+        return a if mask else b
+
+    @staticmethod
+    def isfinite_all(*vals) -> bool:
+        return all(math.isfinite(v) for v in vals)
+
+
+class _Vector:
+    name = "vector"
+    exp = staticmethod(np.exp)
+    tanh = staticmethod(np.tanh)
+    sin = staticmethod(np.sin)
+    cos = staticmethod(np.cos)
+    sqrt = staticmethod(np.sqrt)
+    sign = staticmethod(np.sign)
+    clip = staticmethod(np.clip)
+    where = staticmethod(np.where)
+
+    @staticmethod
+    def any(mask) -> bool:
+        return bool(np.any(mask))
+
+    @staticmethod
+    def isfinite_all(*vals) -> bool:
+        return all(bool(np.all(np.isfinite(v))) for v in vals)
+
+
+SCALAR = _Scalar()
+VECTOR = _Vector()

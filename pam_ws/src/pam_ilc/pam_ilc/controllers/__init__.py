@@ -1,0 +1,26 @@
+"""Controllers behind one interface (:class:`pam_ilc.controllers.base.Controller`), by name."""
+from __future__ import annotations
+
+from pam_ilc.controllers.barrier import BarrierController
+from pam_ilc.controllers.base import Controller, ParamSpec, TrialSpec, resolve_params
+from pam_ilc.controllers.pd_ilc import PdIlcController, PdIlcFeedbackController
+from pam_ilc.controllers.pid import PidController
+
+REGISTRY = {cls.name: cls for cls in (BarrierController, PdIlcController, PdIlcFeedbackController,
+                                      PidController)}
+
+
+def controller_names() -> list[str]:
+    return sorted(REGISTRY)
+
+
+def make_controller(name: str, params: dict | None = None, spec: TrialSpec | None = None,
+                    lanes: int | None = None) -> Controller:
+    """The controller called ``name`` with ``params`` over the trial ``spec``."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown controller {name!r}; known: {controller_names()}")
+    return REGISTRY[name](params, spec or TrialSpec(), lanes)
+
+
+__all__ = ["Controller", "ParamSpec", "TrialSpec", "REGISTRY", "controller_names", "make_controller",
+           "resolve_params"]

@@ -1,0 +1,172 @@
+"""The small interface every controller implements, and the parameter table they declare.
+
+A trial of N + 1 control samples t_i = i dt (i = 0..N, N dt = T) runs as
+
+    ctrl.begin_trial(k, reference, x1_0)      # k: trial index, x1_0: measured x1(0)
+    u = ctrl.step(i, x1, x2)                  # once per sample, returns the control input u
+    ctrl.end_trial(learn)                     # learn=False: nothing of this trial is kept
+
+The same object serves one lane (floats; the ILC node, one offline trial) or many lanes
+(arrays of shape (lanes,); the batch runner), through :mod:`pam_common.mathops`.
+``memory()`` / ``load_memory()`` expose what is learned, for the weight store.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pam_common.mathops import SCALAR, VECTOR
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One tunable value: what the nodes declare as a ROS parameter (with its range)."""
+
+    name: str
+    default: object
+    description: str
+    low: float | None = None
+    high: float | None = None
+    choices: tuple = ()
+    learning: bool = True   # part of what the learned memory depends on
+
+    def check(self, value):
+        if self.choices:
+            if value not in self.choices:
+                raise ValueError(f"{self.name}={value!r}: must be one of {list(self.choices)}")
+            return value
+        if isinstance(self.default, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"{self.name}={value!r}: must be true or false")
+            return value
+        if isinstance(self.default, int) and not isinstance(self.default, bool):
+            if isinstance(value, bool) or not float(value).is_integer():
+                raise ValueError(f"{self.name}={value!r}: must be an integer")
+            value = int(value)
+        else:
+            value = float(value)
+        if not np.isfinite(value):
+            raise ValueError(f"{self.name}={value!r}: must be finite")
+        if self.low is not None and value < self.low:
+            raise ValueError(f"{self.name}={value}: below the allowed range [{self.low}, {self.high}]")
+        if self.high is not None and value > self.high:
+            raise ValueError(f"{self.name}={value}: above the allowed range [{self.low}, {self.high}]")
+        return value
+
+
+def resolve_params(specs, given: dict | None, owner: str) -> dict:
+    """Defaults overlaid with ``given``; unknown names and out-of-range values are refused."""
+    given = dict(given or {})
+    table = {s.name: s for s in specs}
+    unknown = set(given) - set(table)
+    if unknown:
+        raise ValueError(f"{owner}: unknown parameter(s) {sorted(unknown)}; known: {sorted(table)}")
+    return {name: spec.check(given.get(name, spec.default)) for name, spec in table.items()}
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """What every trial shares: horizon T, period dt, t_delta of (29)-(30), bound b_eps of (35)."""
+
+    T: float = 7.0
+    dt: float = 1e-3
+    t_delta: float = 1.0
+    b_eps: float = 0.15
+    t: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        from pam_reference.trajectories import time_grid
+
+        if not 0.0 < self.t_delta < self.T:
+            raise ValueError(f"t_delta must lie in (0, T), got {self.t_delta} with T={self.T}")
+        if not self.b_eps > 0.0:
+            raise ValueError(f"b_eps must be > 0, got {self.b_eps}")
+        object.__setattr__(self, "t", time_grid(self.T, self.dt))
+
+    @property
+    def samples(self) -> int:
+        """N + 1: control samples per trial, t = 0 and t = T included."""
+        return len(self.t)
+
+    def as_dict(self) -> dict:
+        return {"T": self.T, "dt": self.dt, "t_delta": self.t_delta, "b_eps": self.b_eps}
+
+
+class Controller:
+    """Base class: bookkeeping shared by all controllers (lanes, recording, faults)."""
+
+    name = "controller"
+    PARAMS: tuple = ()
+    SIGNALS: tuple = ("u",)
+    # True for a law that, as published, learns from whatever part of a trial ran, even one
+    # stopped because the state left its limits (the PD-ILC baseline (76)).  Faults (a stale
+    # sensor, a barrier-margin abort, a bad message) never teach anything, whatever this says.
+    learns_from_diverged: bool = False
+
+    def __init__(self, params: dict | None, spec: TrialSpec, lanes: int | None = None):
+        self.params = resolve_params(self.PARAMS, params, self.name)
+        self.spec = spec
+        self.lanes = lanes
+        self.vector = lanes is not None
+        self.xp = VECTOR if self.vector else SCALAR
+        self.k = -1
+        self.trials_learned = 0
+        self._rec = {name: [] for name in self.SIGNALS}
+        self.fault = None          # None, or the reason the trial must stop (first one)
+        self.faulted = False       # bool, or per-lane bool array in vector mode
+
+    # -- helpers for subclasses --------------------------------------------------------------
+    def _zeros_profile(self, *lead) -> np.ndarray:
+        n = self.spec.samples
+        shape = tuple(lead) + ((n, self.lanes) if self.vector else (n,))
+        return np.zeros(shape)
+
+    def _as_loop(self, arr: np.ndarray):
+        """A profile in the form the per-sample loop indexes fastest: lists of floats for one
+        lane, the array itself (rows of shape (lanes,)) for many."""
+        return arr if self.vector else arr.tolist()
+
+    def _start_recording(self) -> None:
+        self._rec = {name: [] for name in self.SIGNALS}
+        self.fault = None
+        self.faulted = np.zeros(self.lanes, dtype=bool) if self.vector else False
+
+    def _flag(self, mask, reason: str) -> None:
+        if self.fault is None:
+            self.fault = reason
+        self.faulted = self.faulted | mask
+
+    # -- interface --------------------------------------------------------------------------
+    def begin_trial(self, k: int, reference, x1_0) -> None:
+        raise NotImplementedError
+
+    def step(self, i: int, x1, x2):
+        raise NotImplementedError
+
+    def end_trial(self, learn=True) -> None:
+        """Finish the trial; ``learn`` (bool, or per-lane mask) says whether to keep its learning."""
+        self.trials_learned += 1 if np.any(learn) else 0
+
+    def signals(self) -> dict:
+        """What the controller computed at each sample of the current trial, as arrays."""
+        return {name: np.asarray(v) for name, v in self._rec.items()}
+
+    def last(self) -> dict:
+        return {name: (v[-1] if v else float("nan")) for name, v in self._rec.items()}
+
+    def memory(self) -> dict:
+        """The learned profiles (name -> array); empty for a controller that does not learn."""
+        return {}
+
+    def load_memory(self, arrays: dict, last_trial: int) -> None:
+        if arrays:
+            raise ValueError(f"{self.name} learns nothing, got {sorted(arrays)}")
+        self.k = last_trial
+
+    def learning_params(self) -> dict:
+        """The parameters the learned memory depends on (stored with it, checked on load)."""
+        specs = {s.name: s for s in self.PARAMS}
+        out = {n: v for n, v in self.params.items() if specs[n].learning}
+        out.update(self.spec.as_dict())
+        return out

@@ -1,0 +1,253 @@
+"""Trials of plant + reference + controller, no ROS: the same core objects the nodes run.
+
+Sample convention (shared with the nodes): at t_i the state (x1, x2) is measured, the
+controller returns u, (1) with the valve limits gives u_l, u_r, and the plant integrates
+[t_i, t_{i+1}] with those voltages held.  A trial has N + 1 samples (t_0 = 0 ... t_N = T); the
+plant steps N times.  A trial stops early when the controller flags a fault (status
+``aborted``) or the state leaves its limits or stops being finite (``diverged``); the valves go
+to the preload voltage, nothing of that trial is learned, and the next trial runs normally.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from pam_common.actuation import ValveStage
+from pam_ilc.controllers import make_controller
+from pam_ilc.error_tracking import shapes
+from pam_ilc.metrics import trial_metrics
+from pam_offline.config import ExperimentConfig
+from pam_plant.simulator import PlantSimulator
+
+TRACE_FIELDS = ("t", "x1", "x2", "x1d", "x2d", "e1", "e2", "e1s", "e2s", "eps1", "eps2", "u", "u_l", "u_r")
+
+
+@dataclass
+class TrialResult:
+    k: int
+    x1_0: float
+    status: str
+    reason: str
+    metrics: dict
+    trace: dict
+    saturated: int
+    reference: str
+
+    def summary_entry(self) -> dict:
+        return {"k": self.k, "x1_0": self.x1_0, **self.metrics, "status": self.status,
+                "reason": self.reason, "saturated": self.saturated, "reference": self.reference}
+
+
+def build(cfg: ExperimentConfig, seeds=None):
+    """The plant, controller and valve stage of an experiment (many lanes when ``seeds``)."""
+    plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=cfg.spec.dt, substeps=cfg.substeps,
+                           seed=cfg.seed, seeds=seeds, x1_0_base=cfg.x1_0_base, x1_0_spread=cfg.x1_0_spread)
+    ctrl = make_controller(cfg.controller, cfg.controller_params, cfg.spec,
+                           lanes=None if seeds is None else len(seeds))
+    valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, cfg.spec.dt)
+    return plant, ctrl, valves
+
+
+def make_trace(spec, ref, x1_0, x1, x2, u, u_l, u_r) -> dict:
+    """The per-sample record of a trial; e1*, e2*, eps1, eps2 are computed the same way for
+    every controller (from the trial's own e1(0)), so that J is comparable across them."""
+    n = len(x1)
+    h1, h2, _ = shapes(spec.t[:n], spec.t_delta)
+    x1 = np.asarray(x1, dtype=float)
+    x2 = np.asarray(x2, dtype=float)
+    x1d, x2d = ref.x1d[:n], ref.x2d[:n]
+    if x1.ndim == 2:
+        x1d, x2d, h1, h2 = x1d[:, None], x2d[:, None], h1[:, None], h2[:, None]
+    e1_0 = np.asarray(x1_0) - ref.x1d[0]
+    e1, e2 = x1 - x1d, x2 - x2d
+    e1s, e2s = e1_0 * h1, e1_0 * h2
+    return {"t": spec.t[:n], "x1": x1, "x2": x2, "x1d": ref.x1d[:n], "x2d": ref.x2d[:n], "e1": e1, "e2": e2,
+            "e1s": e1s, "e2s": e2s, "eps1": e1 - e1s, "eps2": e2 - e2s, "u": np.asarray(u, dtype=float),
+            "u_l": np.asarray(u_l, dtype=float), "u_r": np.asarray(u_r, dtype=float)}
+
+
+def learns_from(ctrl, status):
+    """Whether a trial with this status (str, or per-lane array) may teach the controller."""
+    ok = np.asarray(status == "ok") if not isinstance(status, str) else status == "ok"
+    if ctrl.learns_from_diverged:
+        ok = ok | (np.asarray(status == "diverged") if not isinstance(status, str) else status == "diverged")
+    return ok
+
+
+def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult:
+    """One trial on one lane."""
+    spec = cfg.spec
+    ref = cfg.trajectories.samples(k, spec.T, spec.dt)
+    x1_0 = plant.reset()
+    x1, x2 = x1_0, 0.0
+    valves.reset()
+    ctrl.begin_trial(k, ref, x1_0)
+    limits = cfg.limits
+    xp = plant.xp
+    n = spec.samples
+    X1, X2, U, UL, UR = [], [], [], [], []
+    status, reason, saturated = "ok", "", 0
+    apply, step, plant_step = valves.apply, ctrl.step, plant.step
+    for i in range(n):
+        X1.append(x1)
+        X2.append(x2)
+        u = step(i, x1, x2)
+        if ctrl.fault is not None:
+            status, reason = "aborted", ctrl.fault
+            U.append(0.0), UL.append(valves.u_o), UR.append(valves.u_o)
+            break
+        u_l, u_r, clipped = apply(u, xp)
+        saturated += clipped
+        U.append(u), UL.append(u_l), UR.append(u_r)
+        if i == n - 1:
+            break
+        x1, x2 = plant_step(u_l, u_r)
+        bad = limits.violation(x1, x2)
+        if bad is not None:
+            status, reason = "diverged", bad
+            break
+    valves.reset()
+    ctrl.end_trial(learn=learns_from(ctrl, status))
+    trace = make_trace(spec, ref, x1_0, X1, X2, U, UL, UR)
+    metrics = trial_metrics(trace["t"], trace["e1"], trace["e2"], trace["eps1"], trace["u"],
+                            spec.t_delta, spec.b_eps)
+    if status != "ok":
+        metrics["constraint_ok"] = False if status == "aborted" else metrics["constraint_ok"]
+    return TrialResult(k, float(x1_0), status, reason, metrics, trace, int(saturated),
+                       cfg.trajectories.for_trial(k).name)
+
+
+def summary_header(cfg: ExperimentConfig) -> dict:
+    s = cfg.spec
+    return {"controller": cfg.controller, "seed": cfg.seed, "dt": s.dt, "T": s.T, "t_delta": s.t_delta,
+            "b_eps": s.b_eps, "config": cfg.describe(), "trials": []}
+
+
+def write_trace(out_dir: str, k: int, trace: dict, fmt: str = "npz") -> str:
+    os.makedirs(os.path.join(out_dir, "traces"), exist_ok=True)
+    if fmt == "csv":
+        path = os.path.join(out_dir, "traces", f"trial_{k:03d}.csv")
+        cols = np.column_stack([trace[f] for f in TRACE_FIELDS])
+        np.savetxt(path, cols, delimiter=",", header=",".join(TRACE_FIELDS), comments="", fmt="%.10g")
+    else:
+        path = os.path.join(out_dir, "traces", f"trial_{k:03d}.npz")
+        np.savez_compressed(path, **{f: trace[f] for f in TRACE_FIELDS})
+    return path
+
+
+def load_trace(path: str) -> dict:
+    """A trace written by :func:`write_trace` (npz, no pickle; or csv)."""
+    if path.endswith(".csv"):
+        data = np.genfromtxt(path, delimiter=",", names=True)
+        return {f: data[f] for f in data.dtype.names}
+    with np.load(path, allow_pickle=False) as z:
+        return {f: z[f] for f in z.files}
+
+
+def run_experiment(cfg: ExperimentConfig, out_dir: str | None = None, trace_format: str = "npz",
+                   progress=None, keep_traces: bool = False):
+    """N trials on one lane.  Writes ``out_dir/summary.json`` and traces when ``out_dir``."""
+    plant, ctrl, valves = build(cfg)
+    summary = summary_header(cfg)
+    results = []
+    t0 = time.perf_counter()
+    for k in range(cfg.trials):
+        res = run_trial(cfg, plant, ctrl, valves, k)
+        summary["trials"].append(res.summary_entry())
+        if out_dir:
+            write_trace(out_dir, k, res.trace, trace_format)
+        if progress:
+            progress(k, cfg.trials, res, time.perf_counter() - t0)
+        if not keep_traces:
+            res.trace = None
+        results.append(res)
+    summary["wall_s"] = time.perf_counter() - t0
+    if out_dir:
+        write_summary(out_dir, summary)
+    return summary, results, ctrl
+
+
+def write_summary(out_dir: str, summary: dict) -> str:
+    os.makedirs(out_dir, exist_ok=True)
+    path = os.path.join(out_dir, "summary.json")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(summary, fh, indent=1, allow_nan=True)
+    os.replace(tmp, path)
+    return path
+
+
+# -- many seeds at once ---------------------------------------------------------------------
+
+def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
+    """The experiment for every seed in ``seeds`` at once, vectorised over seeds.
+
+    Returns one summary per seed, with the same per-trial entries as :func:`run_experiment`
+    (lane s is the experiment with ``seed = seeds[s]``).
+    """
+    seeds = list(seeds)
+    lanes = len(seeds)
+    trials = cfg.trials if trials is None else trials
+    plant, ctrl, valves = build(cfg, seeds=seeds)
+    spec = cfg.spec
+    limits = cfg.limits
+    xp = plant.xp
+    summaries = []
+    for s in seeds:
+        h = summary_header(cfg)
+        h["seed"] = s
+        summaries.append(h)
+    n = spec.samples
+    for k in range(trials):
+        ref = cfg.trajectories.samples(k, spec.T, spec.dt)
+        x1_0 = plant.reset().copy()
+        x1, x2 = x1_0, np.zeros(lanes)
+        valves.reset()
+        ctrl.begin_trial(k, ref, x1_0)
+        stopped = np.zeros(lanes, dtype=bool)
+        stop_at = np.full(lanes, n)
+        status = np.array(["ok"] * lanes, dtype=object)
+        reason = np.array([""] * lanes, dtype=object)
+        saturated = np.zeros(lanes, dtype=int)
+        X1, X2, U, UL, UR = [], [], [], [], []
+        for i in range(n):
+            X1.append(x1)
+            X2.append(x2)
+            u = ctrl.step(i, x1, x2)
+            newly = ctrl.faulted & ~stopped
+            if newly.any():
+                status[newly], reason[newly] = "aborted", ctrl.fault
+                stop_at[newly] = i + 1
+                stopped |= newly
+            u = np.where(stopped, 0.0, u)
+            u_l, u_r, clipped = valves.apply(u, xp)
+            saturated += clipped & ~stopped
+            U.append(u), UL.append(u_l), UR.append(u_r)
+            if i == n - 1 or stopped.all():
+                break
+            x1, x2 = plant.step(u_l, u_r)
+            bad = limits.violations(x1, x2) & ~stopped
+            if bad.any():
+                status[bad], reason[bad] = "diverged", "state beyond its limits or non-finite"
+                stop_at[bad] = i + 1
+                stopped |= bad
+                x1 = np.where(stopped, np.nan_to_num(x1), x1)
+                x2 = np.where(stopped, np.nan_to_num(x2), x2)
+        ctrl.end_trial(learn=learns_from(ctrl, status))
+        trace = make_trace(spec, ref, x1_0, np.array(X1), np.array(X2), np.array(U), np.array(UL), np.array(UR))
+        for lane in range(lanes):
+            m = int(min(stop_at[lane], len(X1)))
+            lane_trace = {f: (v[:m, lane] if v.ndim == 2 else v[:m]) for f, v in trace.items()}
+            metrics = trial_metrics(lane_trace["t"], lane_trace["e1"], lane_trace["e2"], lane_trace["eps1"],
+                                    lane_trace["u"], spec.t_delta, spec.b_eps)
+            if status[lane] == "aborted":
+                metrics["constraint_ok"] = False
+            summaries[lane]["trials"].append({"k": k, "x1_0": float(x1_0[lane]), **metrics,
+                                              "status": str(status[lane]), "reason": str(reason[lane]),
+                                              "saturated": int(saturated[lane]),
+                                              "reference": cfg.trajectories.for_trial(k).name})
+    return summaries

@@ -1,0 +1,15 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>pam_plant</name>
+  <version>0.1.0</version>
+  <description>PAM joint model (1)-(6), RK4/ZOH simulator and the plant-simulator node (stand-in for the angle sensor and the two valves).</description>
+  <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>pam_common</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

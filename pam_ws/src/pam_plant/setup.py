@@ -1,0 +1,21 @@
+from setuptools import find_packages, setup
+
+package_name = "pam_plant"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="pam_ws maintainers",
+    maintainer_email="maintainers@pam-ws.invalid",
+    description="PAM joint model (1)-(6), RK4/ZOH simulator and the plant-simulator node (stand-in for the angle sensor and the two valves).",
+    license="Apache-2.0",
+    entry_points={"console_scripts": [
+    ]},
+)

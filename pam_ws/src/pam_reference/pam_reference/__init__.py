@@ -1,0 +1,1 @@
+"""pam_reference: iteration-dependent reference trajectories and the trial-lifecycle node."""

@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# Idempotent set-up on a fresh machine: a venv inside the repo (.venv) with ROS 2 Jazzy from
+# PyPI and the other requirements, then `colcon build` of pam_ws with the venv's python.
+# A second run installs nothing that is already there (it compares a hash of requirements.txt)
+# and only rebuilds the workspace (a few seconds).
+# Source it (`. scripts/setup.sh`) to get the environment: venv + install/setup.bash.
+set -eo pipefail
+PAM_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+VENV="$PAM_ROOT/.venv"
+PYTHON="${PAM_PYTHON:-python3.11}"
+command -v "$PYTHON" >/dev/null 2>&1 || PYTHON=python3
+if [ ! -x "$VENV/bin/python" ]; then
+  echo "[setup] creating $VENV with $($PYTHON --version)"
+  "$PYTHON" -m venv "$VENV"
+fi
+want="$(sha256sum "$PAM_ROOT/requirements.txt" | cut -d' ' -f1)"
+have="$(cat "$VENV/.requirements.sha256" 2>/dev/null || true)"
+if [ "$want" != "$have" ]; then
+  echo "[setup] installing requirements into $VENV"
+  "$VENV/bin/pip" install --disable-pip-version-check --no-cache-dir -q -r "$PAM_ROOT/requirements.txt"
+  echo "$want" > "$VENV/.requirements.sha256"
+else
+  echo "[setup] requirements already installed in $VENV"
+fi
+export PATH="$VENV/bin:$PATH"
+echo "[setup] colcon build of pam_ws"
+( cd "$PAM_ROOT/pam_ws" && "$VENV/bin/colcon" --log-base log build --event-handlers console_cohesion- summary- \
+    >"$PAM_ROOT/pam_ws/colcon-build.log" 2>&1 ) || { cat "$PAM_ROOT/pam_ws/colcon-build.log"; exit 1; }
+set +u
+# shellcheck disable=SC1091
+source "$PAM_ROOT/pam_ws/install/setup.bash"
+export AMENT_PREFIX_PATH="$AMENT_PREFIX_PATH:$VENV"
+export PAM_ROOT
+# `ros2 run PKG EXE` is not installable here: put every package's lib/PKG on PATH instead, so
+# `EXE` runs the very file `ros2 run PKG EXE` would (see scripts/ros2run for the same by name).
+for d in "$PAM_ROOT"/pam_ws/install/*/lib/*/; do
+  case ":$PATH:" in *":${d%/}:"*) ;; *) PATH="${d%/}:$PATH" ;; esac
+done
+export PATH
