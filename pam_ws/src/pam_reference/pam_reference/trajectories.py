@@ -180,6 +180,9 @@ class TrajectorySet:
         self.trajectories = list(trajectories)
         if not self.trajectories:
             raise ValueError("a trajectory set needs at least one trajectory")
+        names = [t.name for t in self.trajectories]
+        if len(set(names)) != len(names):
+            raise ValueError(f"trajectory names must be unique within a set (they key learned memory): {names}")
         self.schedule = list(range(len(self.trajectories))) if schedule is None else [int(i) for i in schedule]
         if not self.schedule or any(not 0 <= i < len(self.trajectories) for i in self.schedule):
             raise ValueError(f"schedule {self.schedule} must index the {len(self.trajectories)} trajectories")
