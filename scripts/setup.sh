@@ -24,8 +24,11 @@ else
 fi
 export PATH="$VENV/bin:$PATH"
 echo "[setup] colcon build of pam_ws"
-( cd "$PAM_ROOT/pam_ws" && "$VENV/bin/colcon" --log-base log build --event-handlers console_cohesion- summary- \
-    >"$PAM_ROOT/pam_ws/colcon-build.log" 2>&1 ) || { cat "$PAM_ROOT/pam_ws/colcon-build.log"; exit 1; }
+# one build at a time in this checkout (two shells sourcing this at once must not interleave)
+( flock 9
+  cd "$PAM_ROOT/pam_ws" && "$VENV/bin/colcon" --log-base log build --event-handlers console_cohesion- summary- \
+    >"$PAM_ROOT/pam_ws/colcon-build.log" 2>&1 ) 9>"$PAM_ROOT/pam_ws/.build.lock" \
+  || { cat "$PAM_ROOT/pam_ws/colcon-build.log"; exit 1; }
 set +u
 # shellcheck disable=SC1091
 source "$PAM_ROOT/pam_ws/install/setup.bash"
