@@ -59,10 +59,10 @@ def test_barrier_law_at_one_sample_matches_a_hand_evaluation_of_40_to_45():
     k, i, x1_0 = 3, 1200, 0.76
     x1, x2 = ref.x1d[i] + 0.05, ref.x2d[i] - 0.4   # inside the barrier: |eps1| = 0.05 < b_eps
     rng = np.random.default_rng(2)
-    ctrl.load_memory({"eta": rng.normal(size=ctrl.eta.shape) * 30, "varpi": rng.normal(size=ctrl.varpi.shape),
+    ctrl.load_memory({"eta": rng.normal(size=ctrl.eta.shape) * 30, "varpi": rng.normal(size=ctrl.varpi.shape) * 15,
                       "epsN": np.abs(rng.normal(size=ctrl.epsN.shape)) * 3}, last_trial=k - 1)
     prev_eta = np.clip(ctrl.eta[:, i], -20, 20)
-    prev_varpi = np.clip(ctrl.varpi[i], -1, 1)
+    prev_varpi = np.clip(ctrl.varpi[i], -10, 10)
     prev_epsN = np.clip(ctrl.epsN[i], -2, 2)
     ctrl.begin_trial(k, ref, x1_0)
     u = ctrl.step(i, x1, x2)

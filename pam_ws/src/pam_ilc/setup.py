@@ -1,3 +1,5 @@
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = "pam_ilc"
@@ -9,6 +11,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -17,5 +20,6 @@ setup(
     description="Error-tracking barrier neuro-adaptive ILC (29)-(46), the PD-ILC (76) and PID (77) baselines, the weight store and the 1 kHz ILC node.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
+        "ilc_node = pam_ilc.ilc_node:main",
     ]},
 )

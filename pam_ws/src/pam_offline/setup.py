@@ -20,5 +20,6 @@ setup(
         "pam_offline = pam_offline.cli:main",
         "pam_section3 = pam_offline.section3:main",
         "pam_bench = pam_offline.bench:main",
+        "pam_bench_law = pam_offline.bench_law:main",
     ]},
 )

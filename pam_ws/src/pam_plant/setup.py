@@ -1,3 +1,5 @@
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = "pam_plant"
@@ -9,6 +11,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -17,5 +20,6 @@ setup(
     description="PAM joint model (1)-(6), RK4/ZOH simulator and the plant-simulator node (stand-in for the angle sensor and the two valves).",
     license="Apache-2.0",
     entry_points={"console_scripts": [
+        "plant_node = pam_plant.plant_node:main",
     ]},
 )

@@ -1,3 +1,5 @@
+from glob import glob
+
 from setuptools import find_packages, setup
 
 package_name = "pam_reference"
@@ -9,6 +11,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -17,5 +20,6 @@ setup(
     description="Iteration-dependent reference trajectories (74)-(75) and user sets, and the trial-lifecycle node.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
+        "reference_node = pam_reference.reference_node:main",
     ]},
 )

@@ -67,6 +67,9 @@ class RbfLayer:
         self.cx2 = c[:, 1].tolist()
         self.cc = np.sum(c * c, axis=1).tolist()
         self.inv2b2 = (1.0 / (2.0 * self.widths ** 2)).tolist()
+        # the same as (m, 1) columns, for many lanes at once
+        self.cx1_col, self.cx2_col, self.cc_col, self.inv2b2_col = (
+            np.asarray(v)[:, None] for v in (self.cx1, self.cx2, self.cc, self.inv2b2))
 
     def reference_terms(self, x1d, x2d, dx2d):
         """R(t) (shape (N,)) and D_j(t) (shape (m, N)) for one trial's reference."""

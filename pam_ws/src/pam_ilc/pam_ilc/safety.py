@@ -32,5 +32,6 @@ class StateLimits:
 
     def violations(self, x1, x2):
         """Per-lane mask of unsafe states (many lanes)."""
+        # a NaN compares false, so "not within" also catches non-finite states
         with np.errstate(invalid="ignore"):
-            return ~(np.isfinite(x1) & np.isfinite(x2) & (np.abs(x1) <= self.angle) & (np.abs(x2) <= self.velocity))
+            return ~((np.abs(x1) <= self.angle) & (np.abs(x2) <= self.velocity))

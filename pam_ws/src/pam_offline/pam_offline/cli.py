@@ -79,7 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=None, help="experiment YAML (see docs/offline.md)")
     ap.add_argument("--trajectories", default=None, help="'paper' or a trajectory-set YAML")
     ap.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter")
-    ap.add_argument("--compare", action="store_true", help="also run pid and pd_ilc on the same seed")
+    ap.add_argument("--compare", action="store_true",
+                    help="also run pid and pd_ilc (and, for a variant of the barrier law, barrier) on the same seed")
     ap.add_argument("--trace-format", choices=("npz", "csv"), default="npz")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
@@ -89,7 +90,10 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"pam_offline: {exc}", file=sys.stderr)
         return 2
-    runs = [cfg.controller] + ([c for c in ("pid", "pd_ilc") if c != cfg.controller] if args.compare else [])
+    # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant of it
+    baselines = ("barrier", "pid", "pd_ilc") if cfg.controller != "barrier" and cfg.controller.startswith("barrier") \
+        else ("pid", "pd_ilc")
+    runs = [cfg.controller] + ([c for c in baselines if c != cfg.controller] if args.compare else [])
     glances = {}
     for name in runs:
         run_cfg = cfg if name == cfg.controller else load_config(

@@ -18,12 +18,10 @@ import numpy as np
 
 from pam_common.actuation import ValveStage
 from pam_ilc.controllers import make_controller
-from pam_ilc.error_tracking import shapes
 from pam_ilc.metrics import trial_metrics
+from pam_ilc.trial import TRACE_FIELDS, learns_from, make_trace, single_trial_metrics  # noqa: F401 (re-exported)
 from pam_offline.config import ExperimentConfig
 from pam_plant.simulator import PlantSimulator
-
-TRACE_FIELDS = ("t", "x1", "x2", "x1d", "x2d", "e1", "e2", "e1s", "e2s", "eps1", "eps2", "u", "u_l", "u_r")
 
 
 @dataclass
@@ -50,32 +48,6 @@ def build(cfg: ExperimentConfig, seeds=None):
                            lanes=None if seeds is None else len(seeds))
     valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, cfg.spec.dt)
     return plant, ctrl, valves
-
-
-def make_trace(spec, ref, x1_0, x1, x2, u, u_l, u_r) -> dict:
-    """The per-sample record of a trial; e1*, e2*, eps1, eps2 are computed the same way for
-    every controller (from the trial's own e1(0)), so that J is comparable across them."""
-    n = len(x1)
-    h1, h2, _ = shapes(spec.t[:n], spec.t_delta)
-    x1 = np.asarray(x1, dtype=float)
-    x2 = np.asarray(x2, dtype=float)
-    x1d, x2d = ref.x1d[:n], ref.x2d[:n]
-    if x1.ndim == 2:
-        x1d, x2d, h1, h2 = x1d[:, None], x2d[:, None], h1[:, None], h2[:, None]
-    e1_0 = np.asarray(x1_0) - ref.x1d[0]
-    e1, e2 = x1 - x1d, x2 - x2d
-    e1s, e2s = e1_0 * h1, e1_0 * h2
-    return {"t": spec.t[:n], "x1": x1, "x2": x2, "x1d": ref.x1d[:n], "x2d": ref.x2d[:n], "e1": e1, "e2": e2,
-            "e1s": e1s, "e2s": e2s, "eps1": e1 - e1s, "eps2": e2 - e2s, "u": np.asarray(u, dtype=float),
-            "u_l": np.asarray(u_l, dtype=float), "u_r": np.asarray(u_r, dtype=float)}
-
-
-def learns_from(ctrl, status):
-    """Whether a trial with this status (str, or per-lane array) may teach the controller."""
-    ok = np.asarray(status == "ok") if not isinstance(status, str) else status == "ok"
-    if ctrl.learns_from_diverged:
-        ok = ok | (np.asarray(status == "diverged") if not isinstance(status, str) else status == "diverged")
-    return ok
 
 
 def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult:
@@ -113,10 +85,7 @@ def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult
     valves.reset()
     ctrl.end_trial(learn=learns_from(ctrl, status))
     trace = make_trace(spec, ref, x1_0, X1, X2, U, UL, UR)
-    metrics = trial_metrics(trace["t"], trace["e1"], trace["e2"], trace["eps1"], trace["u"],
-                            spec.t_delta, spec.b_eps)
-    if status != "ok":
-        metrics["constraint_ok"] = False if status == "aborted" else metrics["constraint_ok"]
+    metrics = single_trial_metrics(spec, trace, status)
     return TrialResult(k, float(x1_0), status, reason, metrics, trace, int(saturated),
                        cfg.trajectories.for_trial(k).name)
 
@@ -209,6 +178,7 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
         valves.reset()
         ctrl.begin_trial(k, ref, x1_0)
         stopped = np.zeros(lanes, dtype=bool)
+        any_stopped = False
         stop_at = np.full(lanes, n)
         status = np.array(["ok"] * lanes, dtype=object)
         reason = np.array([""] * lanes, dtype=object)
@@ -218,23 +188,28 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
             X1.append(x1)
             X2.append(x2)
             u = ctrl.step(i, x1, x2)
-            newly = ctrl.faulted & ~stopped
-            if newly.any():
-                status[newly], reason[newly] = "aborted", ctrl.fault
-                stop_at[newly] = i + 1
-                stopped |= newly
-            u = np.where(stopped, 0.0, u)
+            if ctrl.fault is not None:
+                newly = ctrl.faulted & ~stopped
+                if newly.any():
+                    status[newly], reason[newly] = "aborted", ctrl.fault
+                    stop_at[newly] = i + 1
+                    stopped |= newly
+                    any_stopped = True
+            if any_stopped:
+                u = np.where(stopped, 0.0, u)   # stopped lanes: valves at the preload voltage
             u_l, u_r, clipped = valves.apply(u, xp)
-            saturated += clipped & ~stopped
+            saturated += clipped
             U.append(u), UL.append(u_l), UR.append(u_r)
-            if i == n - 1 or stopped.all():
+            if i == n - 1 or (any_stopped and stopped.all()):
                 break
             x1, x2 = plant.step(u_l, u_r)
-            bad = limits.violations(x1, x2) & ~stopped
+            bad = limits.violations(x1, x2)
             if bad.any():
+                bad &= ~stopped
                 status[bad], reason[bad] = "diverged", "state beyond its limits or non-finite"
                 stop_at[bad] = i + 1
                 stopped |= bad
+                any_stopped = True
                 x1 = np.where(stopped, np.nan_to_num(x1), x1)
                 x2 = np.where(stopped, np.nan_to_num(x2), x2)
         ctrl.end_trial(learn=learns_from(ctrl, status))
@@ -251,3 +226,27 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
                                               "saturated": int(saturated[lane]),
                                               "reference": cfg.trajectories.for_trial(k).name})
     return summaries
+
+
+def _batch_worker(args):
+    cfg, seeds, trials = args
+    return run_batch(cfg, seeds, trials)
+
+
+def run_batch_parallel(cfg: ExperimentConfig, seeds, trials: int | None = None, workers: int | None = None):
+    """:func:`run_batch` with the seeds split over ``workers`` processes (default: one per core);
+    same results, in the order of ``seeds``."""
+    import concurrent.futures
+    import multiprocessing
+
+    seeds = list(seeds)
+    workers = max(1, min(workers or os.cpu_count() or 1, len(seeds)))
+    if workers == 1:
+        return run_batch(cfg, seeds, trials)
+    chunks = [seeds[w::workers] for w in range(workers)]
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        parts = list(pool.map(_batch_worker, [(cfg, c, trials) for c in chunks]))
+    by_seed = {}
+    for chunk, part in zip(chunks, parts):
+        by_seed.update({s: summ for s, summ in zip(chunk, part)})
+    return [by_seed[s] for s in seeds]

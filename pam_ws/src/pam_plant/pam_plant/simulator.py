@@ -109,20 +109,22 @@ class PlantSimulator:
         kF, q0, q1, q2, damp = self._kF, self._q0, self._q1, self._q2, self._damp
         A = kF * (u_l - u_r)
         B = kF * (u_l + u_r) * q1
-        D = a_rand * rand_1
+        C = A * q0 + a_rand * rand_1              # the parts of theta'' that are constant over dt
+        Aq2 = A * q2
         h = self.dt / self.substeps
         h2 = 0.5 * h
         h6 = h / 6.0
         th, om = self.x1, self.x2
         for _ in range(self.substeps):
-            # RK4, stages inlined: f(th, om) = (om, A (q0 + q2 th^2) + B th + damp om + d_s)
-            a1 = A * (q0 + q2 * th * th) + B * th + damp * om + a_sin * sin(th) * om + a_sgn * sign(th * om) + D
+            # RK4, stages inlined: theta'' = A (q0 + q2 th^2) + B th + (damp + a_sin sin th) om
+            #                               + a_sgn sgn(th om) + a_rand rand_1
+            a1 = C + th * (B + Aq2 * th) + om * (damp + a_sin * sin(th)) + a_sgn * sign(th * om)
             t2, o2 = th + h2 * om, om + h2 * a1
-            a2 = A * (q0 + q2 * t2 * t2) + B * t2 + damp * o2 + a_sin * sin(t2) * o2 + a_sgn * sign(t2 * o2) + D
+            a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * sin(t2)) + a_sgn * sign(t2 * o2)
             t3, o3 = th + h2 * o2, om + h2 * a2
-            a3 = A * (q0 + q2 * t3 * t3) + B * t3 + damp * o3 + a_sin * sin(t3) * o3 + a_sgn * sign(t3 * o3) + D
+            a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * sin(t3)) + a_sgn * sign(t3 * o3)
             t4, o4 = th + h * o3, om + h * a3
-            a4 = A * (q0 + q2 * t4 * t4) + B * t4 + damp * o4 + a_sin * sin(t4) * o4 + a_sgn * sign(t4 * o4) + D
+            a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * sin(t4)) + a_sgn * sign(t4 * o4)
             th = th + h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
             om = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
         self.x1, self.x2 = th, om

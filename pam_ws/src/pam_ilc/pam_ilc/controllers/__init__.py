@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 from pam_ilc.controllers.barrier import BarrierController
+from pam_ilc.controllers.barrier_rim import ReferenceIndexedBarrierController
 from pam_ilc.controllers.base import Controller, ParamSpec, TrialSpec, resolve_params
 from pam_ilc.controllers.pd_ilc import PdIlcController, PdIlcFeedbackController
 from pam_ilc.controllers.pid import PidController
 
-REGISTRY = {cls.name: cls for cls in (BarrierController, PdIlcController, PdIlcFeedbackController,
-                                      PidController)}
+REGISTRY = {cls.name: cls for cls in (BarrierController, ReferenceIndexedBarrierController, PdIlcController,
+                                      PdIlcFeedbackController, PidController)}
 
 
 def controller_names() -> list[str]:

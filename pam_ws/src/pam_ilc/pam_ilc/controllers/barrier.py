@@ -43,7 +43,7 @@ class BarrierController(Controller):
         ParamSpec("gamma_2", 1.0, "(44) learning rate of varpi", 0.0, 1e4),
         ParamSpec("gamma_3", 0.05, "(45) learning rate of epsN", 0.0, 1e4),
         ParamSpec("eta_bar", 20.0, "(46) saturation bound of each eta_j; open in the paper", 0.0, 1e6),
-        ParamSpec("varpi_bar", 1.0, "(46) saturation bound of varpi; open in the paper", 0.0, 1e6),
+        ParamSpec("varpi_bar", 10.0, "(46) saturation bound of varpi; open in the paper", 0.0, 1e6),
         ParamSpec("epsN_bar", 2.0, "(46) saturation bound of epsN; open in the paper", 0.0, 1e6),
         ParamSpec("rbf_m", 5, "(38) number of RBF centres", 1, 1000),
         ParamSpec("rbf_layout", "diagonal", "(38) centre layout for the 5-D input; open in the paper",
@@ -90,10 +90,17 @@ class BarrierController(Controller):
         self._eta_new = self._zeros_profile(self.rbf.m)
         self._varpi_new = self._zeros_profile()
         self._epsN_new = self._zeros_profile()
-        if not self.vector:
+        if self.vector:
+            # many lanes: all m centres at once, time-major so that sample i is one (m, lanes) block
+            self._eta_prev = np.ascontiguousarray(np.stack(self._eta_prev, axis=0).transpose(1, 0, 2))
+            self._eta_new = np.zeros_like(self._eta_prev)
+            self._D = np.ascontiguousarray(D.T)[:, :, None]           # (N, m, 1)
+            self._rbf_term = self._rbf_term_lanes
+        else:
             self._eta_new = [row.tolist() for row in self._eta_new]
             self._varpi_new = self._varpi_new.tolist()
             self._epsN_new = self._epsN_new.tolist()
+            self._rbf_term = self._rbf_term_scalar
         self._last_i = -1
         self._start_recording()
 
@@ -121,18 +128,8 @@ class BarrierController(Controller):
             eps1 = xp.clip(eps1, -limit, limit)       # faulted lanes get u = 0 below
         b2 = b * b
         den = b2 - eps1 * eps1
-        # RBF (38), expanded with the precomputed reference terms (see pam_ilc.rbf)
-        rbf = self.rbf
-        base = x1 * x1 + x2 * x2 + self._R[i]
-        g1s = p["gamma_1"] * s
-        exp = xp.exp
-        eta_psi = 0.0
-        for j in range(rbf.m):
-            d2 = base - 2.0 * (rbf.cx1[j] * x1 + rbf.cx2[j] * x2 + self._D[j][i]) + rbf.cc[j]
-            psi = exp(-d2 * rbf.inv2b2[j])
-            eta = self._eta_prev[j][i] + g1s * psi                           # (43)
-            self._eta_new[j][i] = eta
-            eta_psi = eta_psi + eta * psi
+        eta_psi = self._rbf_term(i, x1, x2, p["gamma_1"] * s)              # eta_k^T psi, (38) (43)
+        eta_psi = eta_psi + self._extra_terms(i, s)                          # none in the paper's law
         u_i = -b2 * eps1 / (den * den) - p["lambda_s"] * s - eta_psi        # (41)
         w = x1 * x1 * u_i
         varpi = self._varpi_prev[i] + p["gamma_2"] * s * w                   # (44)
@@ -150,6 +147,35 @@ class BarrierController(Controller):
             rec[name].append(v)
         return u
 
+    def _rbf_term_scalar(self, i, x1, x2, g1s):
+        """(38) and (43) at sample i on one lane: psi_j, eta_k,j = sat(eta_{k-1,j}) + gamma_1 s psi_j
+        (stored), and the returned eta_k^T psi; ||X - c_j||^2 expanded as in pam_ilc.rbf."""
+        rbf = self.rbf
+        exp = self.xp.exp
+        base = x1 * x1 + x2 * x2 + self._R[i]
+        eta_psi = 0.0
+        for j in range(rbf.m):
+            d2 = base - 2.0 * (rbf.cx1[j] * x1 + rbf.cx2[j] * x2 + self._D[j][i]) + rbf.cc[j]
+            psi = exp(-d2 * rbf.inv2b2[j])
+            eta = self._eta_prev[j][i] + g1s * psi                           # (43)
+            self._eta_new[j][i] = eta
+            eta_psi += eta * psi
+        return eta_psi
+
+    def _rbf_term_lanes(self, i, x1, x2, g1s):
+        """The same as :meth:`_rbf_term_scalar` for many lanes, all centres in one (m, lanes) block."""
+        rbf = self.rbf
+        d2 = (x1 * x1 + x2 * x2 + self._R[i]) - 2.0 * (rbf.cx1_col * x1 + rbf.cx2_col * x2 + self._D[i]) + rbf.cc_col
+        psi = np.exp(-d2 * rbf.inv2b2_col)
+        eta = self._eta_prev[i] + g1s * psi                                  # (43)
+        self._eta_new[i] = eta
+        return np.einsum("ml,ml->l", eta, psi)
+
+    def _extra_terms(self, i, s):
+        """Further learned terms of the approximator (37), added to eta_k^T psi in (41) by a
+        variant of the law (see barrier_rim); the paper's law has none."""
+        return 0.0
+
     def end_trial(self, learn=True) -> None:
         """Keep eta_k, varpi_k, epsN_k as the next trial's eta_{k-1}, ... when ``learn``.
 
@@ -160,6 +186,8 @@ class BarrierController(Controller):
         if n <= 0:
             return
         eta_new = np.asarray(self._eta_new)
+        if self.vector:
+            eta_new = eta_new.transpose(1, 0, 2)              # back to (m, N, lanes)
         varpi_new = np.asarray(self._varpi_new)
         epsN_new = np.asarray(self._epsN_new)
         if self.vector:

@@ -17,42 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pam_common.mathops import SCALAR, VECTOR
-
-
-@dataclass(frozen=True)
-class ParamSpec:
-    """One tunable value: what the nodes declare as a ROS parameter (with its range)."""
-
-    name: str
-    default: object
-    description: str
-    low: float | None = None
-    high: float | None = None
-    choices: tuple = ()
-    learning: bool = True   # part of what the learned memory depends on
-
-    def check(self, value):
-        if self.choices:
-            if value not in self.choices:
-                raise ValueError(f"{self.name}={value!r}: must be one of {list(self.choices)}")
-            return value
-        if isinstance(self.default, bool):
-            if not isinstance(value, bool):
-                raise ValueError(f"{self.name}={value!r}: must be true or false")
-            return value
-        if isinstance(self.default, int) and not isinstance(self.default, bool):
-            if isinstance(value, bool) or not float(value).is_integer():
-                raise ValueError(f"{self.name}={value!r}: must be an integer")
-            value = int(value)
-        else:
-            value = float(value)
-        if not np.isfinite(value):
-            raise ValueError(f"{self.name}={value!r}: must be finite")
-        if self.low is not None and value < self.low:
-            raise ValueError(f"{self.name}={value}: below the allowed range [{self.low}, {self.high}]")
-        if self.high is not None and value > self.high:
-            raise ValueError(f"{self.name}={value}: above the allowed range [{self.low}, {self.high}]")
-        return value
+from pam_common.params import ParamSpec  # noqa: F401 (the controllers' tables are written in it)
 
 
 def resolve_params(specs, given: dict | None, owner: str) -> dict:

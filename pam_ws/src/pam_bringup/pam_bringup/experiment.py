@@ -1,0 +1,350 @@
+"""pam_experiment: the whole experiment over three node processes and real DDS.
+
+    pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
+                   [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
+                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume]
+
+Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
+ROS_DOMAIN_ID is set), requests the first trial (the ILC node advances the others,
+``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
+(pam_offline.runner's header, entries and writer; realtime entries also carry the loop
+figures), DIR/traces/trial_KKK.npz (pam_offline's trace writer) and the learned weights in
+DIR/weights (one file per trial, pam_ilc.weights_store).  Every process is stopped at the end
+(SIGINT, then SIGTERM, then SIGKILL); their logs are in DIR/logs.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import signal
+import sys
+import time
+
+import yaml
+
+from pam_common.isolation import claim_domain, isolated_env
+from pam_bringup.processes import NodeProcess, ros_args, stop_all
+
+MODES = ("realtime", "lockstep")
+
+
+# -- node parameters from one ExperimentConfig (the offline runner's settings) ----------------------
+def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: int, fresh: bool,
+                    priority: int = 0) -> dict:
+    """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
+    s = cfg.spec
+    plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "substeps": cfg.substeps,
+             "x1_0_base": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
+             "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max, "realtime_priority": priority}
+    plant.update(cfg.plant.as_dict())
+    plant.update(dataclasses.asdict(cfg.disturbance))
+    traj = cfg.trajectory_spec
+    if not isinstance(traj, str):            # an inline spec from the config: hand it over as a file
+        path = os.path.join(out_dir, "trajectories.yaml")
+        with open(path, "w") as fh:
+            yaml.safe_dump(traj, fh)
+        traj = path
+    elif traj != "paper":
+        traj = os.path.abspath(traj)
+    reference = {"rate_hz": rate_hz, "T": s.T, "trajectories": traj, "first_trial": first_trial}
+    ilc = {"controller": cfg.controller, "rate_hz": rate_hz, "T": s.T, "t_delta": s.t_delta, "b_eps": s.b_eps,
+           "u_o": cfg.plant.u_o, "delta_u": cfg.plant.delta_u, "valve_v_min": cfg.valves.v_min,
+           "valve_v_max": cfg.valves.v_max, "valve_rate_limit": cfg.valves.rate_limit,
+           "angle_limit": cfg.limits.angle, "velocity_limit": cfg.limits.velocity,
+           "weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
+           "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
+           "sensor_timeout_s": 2.0, "realtime_priority": priority}
+    from pam_ilc.controllers import make_controller
+    gains = make_controller(cfg.controller, cfg.controller_params, cfg.spec).params
+    ilc[cfg.controller] = dict(gains)
+    return {"plant_node": plant, "reference_node": reference, "ilc_node": ilc}
+
+
+def write_params_file(path: str, params: dict, sim_time: bool) -> str:
+    doc = {}
+    for node, values in params.items():
+        values = dict(values)
+        if sim_time and node != "plant_node":
+            values["use_sim_time"] = True
+        doc[node] = {"ros__parameters": values}
+    with open(path, "w") as fh:
+        yaml.safe_dump(doc, fh, sort_keys=False)
+    return path
+
+
+NODES = (("pam_plant", "plant_node"), ("pam_reference", "reference_node"), ("pam_ilc", "ilc_node"))
+
+
+def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=()) -> list[NodeProcess]:
+    os.makedirs(log_dir, exist_ok=True)
+    procs = []
+    try:
+        for pkg, exe in NODES:
+            procs.append(NodeProcess(pkg, exe, ros_args(params_file) + list(extra_args), env=env,
+                                     log_path=os.path.join(log_dir, f"{exe}.log")))
+    except BaseException:
+        stop_all(procs)
+        raise
+    return procs
+
+
+# -- the driver (a small rclpy node inside this process) --------------------------------------------
+class Driver:
+    """Watches the contract topics of one experiment and asks for trials."""
+
+    def __init__(self, node_name: str = "pam_experiment"):
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+        from std_msgs.msg import Float64MultiArray, String
+        from std_srvs.srv import Trigger
+
+        from pam_contract import contract as C
+
+        self.C = C
+        self.rclpy = rclpy
+        from rclpy.signals import SignalHandlerOptions
+
+        self.context = rclpy.Context()
+        # signals are this process's own business (see interrupt_on_signals): it must stop its nodes
+        rclpy.init(context=self.context, args=["--ros-args", "-p", "use_sim_time:=false"],
+                   signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(node_name, context=self.context)
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.summaries, self.traces, self.loops, self.statuses = {}, {}, {}, []
+        self.node.create_subscription(String, C.TRIAL_SUMMARY, self._on_summary, C.RECORD_QOS)
+        self.node.create_subscription(String, C.PLANT_LOOP, self._on_loop, C.RECORD_QOS)
+        self.node.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
+        self.node.create_subscription(Float64MultiArray, C.TRIAL_TRACE, self._on_trace, C.TRACE_QOS)
+        self.trial_reset = self.node.create_client(Trigger, C.TRIAL_RESET)
+        self.Trigger = Trigger
+
+    def _on_summary(self, msg):
+        s = self.C.json_from(msg)
+        self.summaries[s["k"]] = s
+
+    def _on_loop(self, msg):
+        s = self.C.json_from(msg)
+        self.loops[s["k"]] = s
+
+    def _on_status(self, msg):
+        self.statuses.append(self.C.json_from(msg))
+
+    def _on_trace(self, msg):
+        k, cols = self.C.trace_from(msg)
+        self.traces[k] = cols
+
+    def spin_until(self, predicate, timeout: float, procs=()) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            for p in procs:
+                if not p.alive():
+                    raise RuntimeError(f"{p.name} exited with status {p.proc.returncode}:\n{p.log_text()[-3000:]}")
+            self.executor.spin_once(timeout_sec=0.05)
+        return True
+
+    def wait_for_graph(self, timeout: float, procs=()) -> None:
+        """Every node up and matched: trial reset service, the loop topics' both ends, records."""
+        C, n = self.C, self.node
+
+        def ready():
+            return (self.trial_reset.service_is_ready() and n.count_publishers(C.JOINT_STATE) >= 1
+                    and n.count_subscribers(C.JOINT_STATE) >= 1
+                    and n.count_subscribers(C.ILC_STATE) >= 1 and n.count_publishers(C.VALVE_COMMAND) >= 1
+                    and n.count_subscribers(C.VALVE_COMMAND) >= 1 and n.count_publishers(C.TRIAL_SUMMARY) >= 1
+                    and n.count_subscribers(C.TRIAL_STATUS) >= 3 and n.count_subscribers(C.REFERENCE) >= 1
+                    and n.count_publishers(C.PLANT_LOOP) >= 1)
+        if not self.spin_until(ready, timeout, procs):
+            raise RuntimeError("the three nodes did not come up and match within "
+                               f"{timeout} s (see the logs)")
+
+    def request_trial(self, timeout: float = 10.0) -> dict:
+        deadline = time.monotonic() + timeout
+        while True:
+            fut = self.trial_reset.call_async(self.Trigger.Request())
+            self.spin_until(fut.done, max(0.1, deadline - time.monotonic()))
+            if fut.done() and fut.result().success:
+                return self.C.json_from(fut.result().message)
+            if time.monotonic() > deadline:
+                why = fut.result().message if fut.done() else "no answer"
+                raise RuntimeError(f"trial reset refused: {why}")
+            self.spin_until(lambda: False, 0.2)      # the reference may not see the plant yet
+
+    def close(self) -> None:
+        try:
+            self.node.destroy_node()
+        finally:
+            self.rclpy.try_shutdown(context=self.context)
+
+
+# -- the experiment --------------------------------------------------------------------------------
+def interrupt_on_signals() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt here, so that ``run`` stops every node it started
+    (its ``finally``), whether the signal comes from a terminal, a background job (where SIGINT
+    starts ignored) or a supervisor's SIGTERM."""
+    def interrupt(signum, frame):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)      # the clean-up runs to its end (bounded:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)     # SIGINT, SIGTERM, SIGKILL with timeouts)
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+
+
+def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict | None) -> str:
+    remaining = elapsed / k_done * (n - k_done)
+    extra = ""
+    if loop:
+        extra = (f"  on-time {loop['on_time'] * 100:6.2f}%  lat p99 {loop['latency_p99_ms']:.3f} ms"
+                 f"  overruns {loop['overruns']}")
+    flag = "" if entry["status"] == "ok" else f"  [{entry['status']}: {entry['reason']}]"
+    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={entry['J'] * 1e3:8.3f} mrad  "
+            f"max|e1|[t_d,T]={entry['max_e1'] * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
+            f"remaining {remaining:7.1f}s{flag}")
+
+
+def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
+        quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0) -> dict:
+    """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir)."""
+    from pam_ilc.trial import make_trace
+    from pam_offline.runner import summary_header, write_summary, write_trace
+
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}")
+    if abs(1.0 / rate_hz - cfg.spec.dt) > 1e-15:
+        raise ValueError(f"rate_hz={rate_hz} does not match the trial period dt={cfg.spec.dt}")
+    os.makedirs(out_dir, exist_ok=True)
+    claim = None
+    env = dict(os.environ)
+    if "ROS_DOMAIN_ID" not in env:
+        claim = claim_domain()
+        env = isolated_env(claim.domain_id, env)
+    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
+    params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority)
+    params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
+    summary = summary_header(cfg)
+    summary["mode"] = mode
+    summary["domain_id"] = int(env["ROS_DOMAIN_ID"])
+    procs, driver = [], None
+    t_start = time.monotonic()
+    try:
+        procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"))
+        driver = Driver()
+        driver.wait_for_graph(graph_timeout, procs)
+        t0 = time.monotonic()
+        cpu0 = {p.name: p.cpu_seconds() for p in procs}
+        driver.request_trial()
+        ks = list(range(first_trial, first_trial + cfg.trials))
+        per_trial = cfg.spec.T * (1.5 if mode == "realtime" else 20.0) + 30.0
+        for done, k in enumerate(ks, start=1):
+            def have(k=k):
+                return k in driver.summaries and k in driver.traces
+            if not driver.spin_until(have, per_trial, procs):
+                raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
+            if mode == "realtime":
+                driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
+            entry = dict(driver.summaries[k])
+            cols = driver.traces[k]
+            ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
+            trace = make_trace(cfg.spec, ref, entry["x1_0"], cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
+            write_trace(out_dir, k, trace)
+            entry.pop("weights", None)
+            loop = driver.loops.get(k) if mode == "realtime" else None
+            if mode == "realtime":
+                entry["loop"] = ({key: loop[key] for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
+                                                              "overruns", "period_jitter_p99_ms", "samples")}
+                                 if loop else None)
+            summary["trials"].append(entry)
+            if not quiet:
+                print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)
+        wall = time.monotonic() - t0
+        summary["wall_s"] = wall
+        summary["speed_vs_realtime"] = cfg.trials * cfg.spec.T / wall
+        summary["cpu"] = {p.name: (p.cpu_seconds() - cpu0[p.name]) / wall for p in procs}
+    except BaseException as exc:
+        summary["stopped_early"] = f"{type(exc).__name__}: {exc}"    # the trials so far are kept
+        raise
+    finally:
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+        if claim is not None:
+            claim.release()
+        summary["processes"] = {p.name: {"exit": p.proc.returncode, "stopped_by": p.stopped_by} for p in procs}
+        summary["weights_dir"] = params["ilc_node"]["weights_dir"]
+        write_summary(out_dir, summary)
+    summary["setup_s"] = t0 - t_start
+    return summary
+
+
+def main(argv=None) -> int:
+    from pam_offline.cli import final_summary, parse_sets, print_final
+    from pam_offline.config import load_config
+    from pam_ilc.controllers import controller_names
+
+    ap = argparse.ArgumentParser(prog="pam_experiment", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trials", type=int, default=None)
+    ap.add_argument("--controller", choices=controller_names(), default=None)
+    ap.add_argument("--mode", choices=MODES, default="realtime")
+    ap.add_argument("--seed", type=int, default=None)
+    ap.add_argument("--out", required=True, help="output folder (summary.json, traces/, weights/, logs/)")
+    ap.add_argument("--config", default=None, help="experiment YAML (the pam_offline format)")
+    ap.add_argument("--trajectories", default=None, help="'paper' or a trajectory-set YAML")
+    ap.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter")
+    ap.add_argument("--T", type=float, default=None, help="trial length (s), overrides the config")
+    ap.add_argument("--rate-hz", type=float, default=None, help="control rate (default 1 / dt of the config)")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from the newest weights in OUT/weights (default: fresh start)")
+    ap.add_argument("--first-trial", type=int, default=None,
+                    help="k of the first trial (default 0; with --resume the trial after the newest weights)")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="SCHED_FIFO priority 1-98 for the plant and ILC nodes (0: normal scheduling)")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
+                          controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        if args.T is not None or args.rate_hz is not None:
+            from pam_ilc.controllers import TrialSpec
+            dt = 1.0 / args.rate_hz if args.rate_hz else cfg.spec.dt
+            cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
+                                 t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
+            cfg.validate()
+    except (ValueError, OSError) as exc:
+        print(f"pam_experiment: {exc}", file=sys.stderr)
+        return 2
+    first = args.first_trial
+    if first is None:
+        first = 0
+        if args.resume:
+            from pam_ilc.weights_store import FILE_RE
+            wdir = os.path.join(args.out, "weights")
+            ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(wdir) if os.path.isdir(wdir) else [])
+                  if m]
+            first = max(ks) + 1 if ks else 0
+    rate = 1.0 / cfg.spec.dt
+    interrupt_on_signals()
+    print(f"[pam_experiment] {cfg.controller}, {cfg.trials} trials of T={cfg.spec.T} s at {rate:g} Hz, "
+          f"mode {args.mode}, seed {cfg.seed} -> {args.out}", flush=True)
+    try:
+        summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
+                      fresh=not args.resume, priority=args.rt_priority)
+    except (RuntimeError, ValueError) as exc:
+        print(f"pam_experiment: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("pam_experiment: interrupted; every node stopped", file=sys.stderr)
+        return 130
+    print_final(final_summary(summary), cfg.spec.b_eps)
+    print(f"[pam_experiment] {summary['wall_s']:.1f} s wall for {cfg.trials * cfg.spec.T:.1f} s of trials "
+          f"({summary['speed_vs_realtime']:.2f}x real time); CPU per node: "
+          + ", ".join(f"{n} {c * 100:.0f}%" for n, c in summary["cpu"].items()), flush=True)
+    print(f"summary: {os.path.join(args.out, 'summary.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

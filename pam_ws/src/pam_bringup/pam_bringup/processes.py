@@ -1,0 +1,177 @@
+"""Starting and stopping node processes without ``launch`` (not installable here): each node in a
+process group of its own, stopped by SIGINT, then SIGTERM, then SIGKILL, so nothing is orphaned.
+
+No rclpy import: tests and the experiment use this before (or without) a ROS context.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import time
+
+
+def executable(package: str, name: str) -> str:
+    """The console script ``name`` of ``package`` as ``ros2 run`` would find it (install/PKG/lib/PKG)."""
+    for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+        path = os.path.join(prefix, "lib", package, name)
+        if prefix and os.access(path, os.X_OK):
+            return path
+    found = shutil.which(name)
+    if found:
+        return found
+    raise FileNotFoundError(f"no executable {name} of package {package} (source scripts/setup.sh)")
+
+
+def ros_args(params_file: str | None = None, params: dict | None = None, remaps=()) -> list[str]:
+    """``--ros-args`` for a node: a params file, single parameters (-p), remappings (-r)."""
+    out = ["--ros-args"]
+    if params_file:
+        out += ["--params-file", params_file]
+    for name, value in (params or {}).items():
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        out += ["-p", f"{name}:={value}"]
+    for remap in remaps:
+        out += ["-r", remap]
+    return out
+
+
+class NodeProcess:
+    """One node process.  ``stop()`` is idempotent and always leaves no process behind."""
+
+    def __init__(self, package: str, name: str, args=(), env: dict | None = None, log_path: str | None = None):
+        self.package, self.name = package, name
+        self.cmd = [executable(package, name), *args]
+        self.log_path = log_path
+        self._log = open(log_path, "w") if log_path else subprocess.DEVNULL
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(self.cmd, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+        self.pid = self.proc.pid
+        self.killed = False
+        self.stopped_by = None
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def cpu_seconds(self) -> float:
+        """User + system CPU time of the process so far (from /proc)."""
+        try:
+            with open(f"/proc/{self.pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, IndexError, ValueError):
+            return float("nan")
+
+    def log_text(self) -> str:
+        if not self.log_path:
+            return ""
+        try:
+            with open(self.log_path) as fh:
+                return fh.read()
+        except OSError:
+            return ""
+
+    def _signal_group(self, sig) -> None:
+        try:
+            os.killpg(self.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    def stop(self, timeouts=(5.0, 3.0, 2.0)) -> int | None:
+        """SIGINT, then SIGTERM, then SIGKILL (each after its timeout); returns the exit code."""
+        if self.alive():
+            for sig, timeout in zip((signal.SIGINT, signal.SIGTERM, signal.SIGKILL), timeouts):
+                self._signal_group(sig)
+                try:
+                    self.proc.wait(timeout=timeout)
+                    self.stopped_by = sig.name
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
+            if sig == signal.SIGKILL:
+                self.killed = True
+        # the group may hold children of the node; none must outlive it
+        self._signal_group(signal.SIGKILL)
+        if self._log is not subprocess.DEVNULL:
+            self._log.close()
+            self._log = subprocess.DEVNULL
+        return self.proc.returncode
+
+
+def stop_all(processes) -> None:
+    """Stop every process (SIGINT to all first, so they shut down in parallel)."""
+    for p in processes:
+        if p.alive():
+            p._signal_group(signal.SIGINT)
+    deadline = time.monotonic() + 5.0
+    for p in processes:
+        try:
+            p.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            p.stopped_by = p.stopped_by or "SIGINT"
+        except subprocess.TimeoutExpired:
+            pass
+    for p in processes:
+        p.stop()
+    if any(p.killed for p in processes):
+        clean_shared_memory()
+
+
+def clean_shared_memory(directory: str = "/dev/shm") -> list[str]:
+    """Remove Fast DDS shared-memory segments whose owner is gone (left by a SIGKILL).
+
+    A segment ``fastrtps_X`` is in use while some process holds the lock of ``fastrtps_X_el``;
+    Fast DDS itself treats a segment whose lock can be taken as abandoned.  Only those go."""
+    import fcntl
+
+    removed = []
+    try:
+        entries = os.listdir(directory)
+    except OSError:
+        return removed
+    for entry in entries:
+        if not (entry.startswith("fastrtps_") and entry.endswith("_el")):
+            continue
+        lock = os.path.join(directory, entry)
+        try:
+            fh = open(lock, "rb")
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue          # held: its owner is alive
+        base = entry[:-3]
+        for name in (base, entry, "sem." + base + "_mutex"):
+            try:
+                os.unlink(os.path.join(directory, name))
+                removed.append(name)
+            except OSError:
+                pass
+        fh.close()
+    return removed
+
+
+NODE_EXECUTABLES = ("plant_node", "reference_node", "ilc_node")
+
+
+def leftover_nodes(domain_id: int, names=NODE_EXECUTABLES) -> list[int]:
+    """PIDs of PAM node processes still running on ROS domain ``domain_id`` (should be none)."""
+    found = []
+    want = f"ROS_DOMAIN_ID={int(domain_id)}".encode()
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as fh:
+                cmd = fh.read().split(b"\0")
+            with open(f"/proc/{entry}/environ", "rb") as fh:
+                env = fh.read().split(b"\0")
+        except OSError:
+            continue
+        if want in env and any(os.path.basename(part.decode(errors="replace")) in names for part in cmd[:3]):
+            found.append(int(entry))
+    return found

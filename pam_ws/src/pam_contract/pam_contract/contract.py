@@ -1,0 +1,244 @@
+"""The topic contract between the plant (or a rig's sensor/valve drivers), the reference node and
+the ILC node: names, standard message types, QoS, and message <-> number conversion.
+
+Every node builds its messages and reads them through these functions only, so the contract
+lives in one place (documented in docs/interfaces.md).  Names are relative: in the root
+namespace they resolve to ``/pam/...``; ``--ros-args -r __ns:=/rig1`` moves a whole stack and
+``-r pam/joint_state:=/other`` remaps one name.  Stamps are integers in nanoseconds of the
+node clock (system time in realtime mode, ``/clock`` in lockstep mode).
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from builtin_interfaces.msg import Duration, Time
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+# -- names ---------------------------------------------------------------------------------
+JOINT_STATE = "pam/joint_state"          # sensor_msgs/JointState, plant -> ILC, reference
+VALVE_COMMAND = "pam/valve_command"      # sensor_msgs/JointState, ILC -> plant
+PLANT_RESET = "pam/plant/reset"          # std_srvs/Trigger, on the plant
+TRIAL_RESET = "pam/trial/reset"          # std_srvs/Trigger, on the reference node
+REFERENCE = "pam/reference"              # trajectory_msgs/JointTrajectory, latched
+SETPOINT = "pam/reference/setpoint"      # sensor_msgs/JointState, per period
+TRIAL_STATUS = "pam/trial/status"        # std_msgs/String (JSON), latched
+ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, per period, named fields
+TRIAL_SUMMARY = "pam/trial/summary"      # std_msgs/String (JSON), one per trial
+TRIAL_TRACE = "pam/ilc/trace"            # std_msgs/Float64MultiArray, one per trial
+PLANT_LOOP = "pam/plant/loop"            # std_msgs/String (JSON), loop figures per trial
+CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (from the plant)
+
+JOINT_NAME = "pam_joint"
+VALVE_NAMES = ("valve_left", "valve_right")
+SETPOINT_NAME = "pam_joint_desired"
+TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r")
+PHASES = ("idle", "running", "ended", "aborted")
+
+TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
+         SETPOINT: JointState, TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
+         TRIAL_TRACE: Float64MultiArray, PLANT_LOOP: String, CLOCK: Clock}
+SERVICES = {PLANT_RESET: Trigger, TRIAL_RESET: Trigger}
+
+# -- QoS -----------------------------------------------------------------------------------
+# The loop: newest sample only, never a retransmission that arrives after the next one.
+LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+# State of the experiment (reference of trial k, trial status): late joiners get the last one.
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Per-trial records (summary, loop figures): none lost, the last 100 kept for late joiners.
+RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# Per-trial traces (hundreds of kB each): reliable, not kept.
+TRACE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+
+# -- stamps --------------------------------------------------------------------------------
+def to_time(ns: int) -> Time:
+    ns = int(ns)
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def from_time(t) -> int:
+    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+
+
+def sample_index(stamp_ns: int, start_ns: int, dt_ns: int) -> int:
+    """Which control sample i of the trial started at ``start_ns`` a stamp belongs to."""
+    return int(round((stamp_ns - start_ns) / dt_ns))
+
+
+def period_ns(dt: float) -> int:
+    return int(round(dt * 1e9))
+
+
+# -- joint state and valve command ---------------------------------------------------------
+def joint_state_msg(stamp_ns: int, x1: float, x2: float) -> JointState:
+    """x1 = angle (rad) in position, x2 = angular velocity (rad/s) in velocity; effort is
+    filled (0) because Fast DDS pads empty float64 arrays (platform notes, bags)."""
+    msg = JointState()
+    msg.header.stamp = to_time(stamp_ns)
+    msg.name = [JOINT_NAME]
+    msg.position = [float(x1)]
+    msg.velocity = [float(x2)]
+    msg.effort = [0.0]
+    return msg
+
+
+def joint_state_from(msg: JointState):
+    """(stamp_ns, x1, x2); ValueError for a message that is not the pam joint's state."""
+    if len(msg.position) < 1 or len(msg.velocity) < 1:
+        raise ValueError("joint state without position or velocity")
+    return from_time(msg.header.stamp), float(msg.position[0]), float(msg.velocity[0])
+
+
+def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
+    """The valve voltages of (1), volts, in effort; stamped with the state sample it answers."""
+    msg = JointState()
+    msg.header.stamp = to_time(stamp_ns)
+    msg.name = list(VALVE_NAMES)
+    msg.position = [0.0, 0.0]
+    msg.velocity = [0.0, 0.0]
+    msg.effort = [float(u_l), float(u_r)]
+    return msg
+
+
+def valve_command_from(msg: JointState):
+    """(stamp_ns, u_l, u_r), channels found by name."""
+    try:
+        il, ir = list(msg.name).index(VALVE_NAMES[0]), list(msg.name).index(VALVE_NAMES[1])
+        return from_time(msg.header.stamp), float(msg.effort[il]), float(msg.effort[ir])
+    except (ValueError, IndexError) as exc:
+        raise ValueError(f"valve command without efforts for {VALVE_NAMES}") from exc
+
+
+# -- reference -----------------------------------------------------------------------------
+def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -> JointTrajectory:
+    """The whole reference of trial k: x1d, x2d, dx2d of every sample i at time_from_start = i dt.
+
+    header.frame_id carries JSON {"k": k, "reference": name, "dt": dt}; header.stamp is the time
+    the trial's sample 0 is due (0 while not known)."""
+    msg = JointTrajectory()
+    msg.header.stamp = to_time(start_ns)
+    msg.header.frame_id = json.dumps({"k": int(k), "reference": name, "dt": float(dt)})
+    msg.joint_names = [JOINT_NAME]
+    dt_ns = period_ns(dt)
+    points = []
+    for i, (p, v, a) in enumerate(zip(np.asarray(x1d, float).tolist(), np.asarray(x2d, float).tolist(),
+                                      np.asarray(dx2d, float).tolist())):
+        ns = i * dt_ns
+        points.append(JointTrajectoryPoint(positions=[p], velocities=[v], accelerations=[a],
+                                           time_from_start=Duration(sec=ns // 1_000_000_000,
+                                                                    nanosec=ns % 1_000_000_000)))
+    msg.points = points
+    return msg
+
+
+def reference_from(msg: JointTrajectory) -> dict:
+    """{"k", "reference", "dt", "t", "x1d", "x2d", "dx2d"} (arrays) from a reference message."""
+    info = json.loads(msg.header.frame_id)
+    pts = msg.points
+    n = len(pts)
+    x1d, x2d, dx2d, t = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for i, p in enumerate(pts):
+        x1d[i] = p.positions[0]
+        x2d[i] = p.velocities[0]
+        dx2d[i] = p.accelerations[0]
+        t[i] = p.time_from_start.sec + p.time_from_start.nanosec * 1e-9
+    return {"k": int(info["k"]), "reference": info.get("reference", ""), "dt": float(info["dt"]),
+            "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
+
+
+def setpoint_msg(stamp_ns: int, x1d: float, x2d: float, dx2d: float) -> JointState:
+    msg = JointState()
+    msg.header.stamp = to_time(stamp_ns)
+    msg.name = [SETPOINT_NAME]
+    msg.position = [float(x1d)]
+    msg.velocity = [float(x2d)]
+    msg.effort = [float(dx2d)]
+    return msg
+
+
+# -- named per-period values (controller state) ----------------------------------------------
+def named_values_msg(stamp_ns: int, names, values) -> JointState:
+    """Self-describing record: name[j] is the field, position[j] its value."""
+    msg = JointState()
+    msg.header.stamp = to_time(stamp_ns)
+    msg.name = list(names)
+    msg.position = [float(v) for v in values]
+    msg.velocity = [0.0] * len(msg.name)
+    msg.effort = [0.0] * len(msg.name)
+    return msg
+
+
+def named_values_from(msg: JointState) -> dict:
+    return dict(zip(msg.name, (float(v) for v in msg.position)))
+
+
+# -- JSON records (status, summary, loop figures, service answers) ---------------------------
+def json_msg(record: dict) -> String:
+    return String(data=json.dumps(record, allow_nan=True))
+
+
+def json_from(msg_or_text) -> dict:
+    text = msg_or_text.data if hasattr(msg_or_text, "data") else msg_or_text
+    return json.loads(text)
+
+
+def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
+                  dt: float = 0.0, reference: str = "", x1_0: float | None = None) -> dict:
+    if phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+    return {"k": int(k), "phase": phase, "reason": reason, "start_ns": int(start_ns), "T": float(T),
+            "dt": float(dt), "reference": reference, "x1_0": x1_0}
+
+
+# -- the per-trial trace ---------------------------------------------------------------------
+def trace_msg(k: int, columns: dict) -> Float64MultiArray:
+    """The measured and commanded samples of trial k: rows TRACE_SIGNALS, one column per sample.
+
+    layout.dim[0].label = "fields:x1,x2,u,u_l,u_r", layout.dim[1].label = "trial:<k>"."""
+    rows = [np.asarray(columns[f], dtype=float) for f in TRACE_SIGNALS]
+    n = len(rows[0])
+    msg = Float64MultiArray()
+    msg.layout.dim = [
+        MultiArrayDimension(label="fields:" + ",".join(TRACE_SIGNALS), size=len(rows), stride=len(rows) * n),
+        MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n),
+    ]
+    msg.data = np.concatenate(rows).tolist() if n else []
+    return msg
+
+
+def trace_from(msg: Float64MultiArray):
+    """(k, {field: array}) from a trace message."""
+    d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
+    names = d0.label.split(":", 1)[1].split(",")
+    k = int(d1.label.split(":", 1)[1])
+    data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    return k, {name: data[j] for j, name in enumerate(names)}
+
+
+# -- publishing while the process may be stopping ---------------------------------------------
+def publish(node, publisher, msg) -> bool:
+    """Publish unless the node's context is shutting down (a signal arrived mid-callback: the
+    platform notes' "publisher's context is invalid"); returns whether it was sent."""
+    import rclpy
+
+    if not rclpy.ok(context=node.context):
+        return False
+    try:
+        publisher.publish(msg)
+        return True
+    except Exception:
+        if rclpy.ok(context=node.context):
+            raise
+        return False

@@ -1,0 +1,305 @@
+"""ilc_node: the learning controller closing the loop over the topic contract.
+
+Each joint-state sample of a running trial is one control period: the node maps its stamp to
+the sample index i (stamp - trial start) / dt, runs ``controller.step(i, x1, x2)``, converts u
+to the valve voltages by (1) with the valve limits (ValveStage), and publishes the command with
+the state's stamp.  The calls are those of pam_offline.runner.run_trial, in the same order:
+state-limit check (from sample 1), step, fault check, ValveStage.apply; at the end
+``valves.reset()``, ``end_trial(learn=learns_from(ctrl, status))``, make_trace and the metrics.
+
+A sample whose state never arrived (realtime: a dropped message, a late tick) is computed with
+the next state that does arrive, before it, so that the controller sees every index in order;
+the summary counts them (``filled_samples``).
+
+At trial end: valves to the preload voltage (the answer to the last sample), learning
+finalised, the learned memory of trial k written to ``weights_dir`` (pam_ilc.weights_store),
+the summary and the trace published, and with ``auto_advance`` the next trial requested.  On
+start the node loads the newest weights in ``weights_dir`` and resumes at the next trial;
+``fresh_start: true`` ignores them (explicitly).  A corrupt or mismatched file stops the start.
+"""
+from __future__ import annotations
+
+import gc
+import time
+from dataclasses import replace
+
+import numpy as np
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from pam_common.actuation import ValveLimits, ValveStage
+from pam_common.mathops import SCALAR
+from pam_contract import contract as C
+from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
+from pam_ilc.safety import StateLimits
+from pam_ilc.trial import learns_from, make_trace, single_trial_metrics
+from pam_ilc.weights_store import WeightsError, WeightStore, expected_shapes
+from pam_reference.trajectories import ReferenceSamples
+
+NODE_PARAMS = (
+    Param("controller", "barrier", "control law", choices=tuple(controller_names()), read_only=True),
+    Param("rate_hz", 1000.0, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
+    Param("T", 7.0, "trial length (s)", 1e-3, 1e5, read_only=True),
+    Param("t_delta", 1.0, "(29)-(30) time by which e1* reaches 0 (s)", 1e-6, 1e5, read_only=True),
+    Param("b_eps", 0.15, "(35) bound of |eps1| (rad)", 1e-9, 10.0, read_only=True),
+    Param("u_o", 2.5, "(1) preload voltage (V)", -1e3, 1e3, read_only=True),
+    Param("delta_u", 1.0, "(1) voltage distribution", 1e-9, 1e3, read_only=True),
+    Param("valve_v_min", ValveLimits.v_min, "lowest valve voltage commanded (V)", -1e3, 1e3, read_only=True),
+    Param("valve_v_max", ValveLimits.v_max, "highest valve voltage commanded (V)", -1e3, 1e3, read_only=True),
+    Param("valve_rate_limit", 0.0, "valve slew limit (V/s); 0 disables it", 0.0, 1e9, read_only=True),
+    Param("angle_limit", StateLimits.angle, "trial stops (diverged) beyond this |x1| (rad)", 1e-6, 1e3,
+          read_only=True),
+    Param("velocity_limit", StateLimits.velocity, "trial stops (diverged) beyond this |x2| (rad/s)", 1e-6, 1e6,
+          read_only=True),
+    Param("weights_dir", "", "directory of the learned weights ('' = not persisted)", read_only=True),
+    Param("fresh_start", False, "ignore the weights in weights_dir and start learning from zero",
+          read_only=True),
+    Param("auto_advance", False, "request the next trial at the end of each trial"),
+    Param("last_trial", -1, "with auto_advance: no request after this trial (-1: never stop)", -1, 10**9),
+    Param("sensor_timeout_s", 0.5, "abort a running trial after this long without a joint state (s)",
+          1e-3, 600.0),
+    REALTIME_PRIORITY,
+)
+
+
+def controller_param_table(name: str):
+    """The controller's ParamSpec table as node parameters ``<controller>.<name>`` (read-only:
+    the learned memory depends on them)."""
+    return tuple(replace(s, name=f"{name}.{s.name}", read_only=True) for s in REGISTRY[name].PARAMS)
+
+
+class IlcNode(Node):
+    def __init__(self):
+        super().__init__("ilc_node")
+        choice = self.declare_parameter("controller", "barrier").value
+        if choice not in REGISTRY:
+            raise ValueError(f"controller={choice!r}: must be one of {controller_names()}")
+        self.undeclare_parameter("controller")
+        self.params = ParameterTable(self, NODE_PARAMS + controller_param_table(choice),
+                                     cross_check=self._cross_check)
+        p = self.params
+        self.name_ = p["controller"]
+        self.dt = 1.0 / p["rate_hz"]
+        self.dt_ns = C.period_ns(self.dt)
+        self.spec = TrialSpec(T=p["T"], dt=self.dt, t_delta=p["t_delta"], b_eps=p["b_eps"])
+        self.N = self.spec.samples - 1
+        gains = {s.name: p[f"{self.name_}.{s.name}"] for s in REGISTRY[self.name_].PARAMS}
+        self.ctrl = make_controller(self.name_, gains, self.spec)
+        self.valves = ValveStage(p["u_o"], p["delta_u"], ValveLimits(p["valve_v_min"], p["valve_v_max"],
+                                                                     p["valve_rate_limit"]), self.dt)
+        self.limits = StateLimits(p["angle_limit"], p["velocity_limit"])
+        self.next_k = 0
+        self.resumed_from = None
+        self.store = WeightStore(p["weights_dir"]) if p["weights_dir"] else None
+        if self.store is not None and not p["fresh_start"]:
+            try:
+                rec = self.store.load_latest(controller=self.name_, params=self.ctrl.learning_params(),
+                                             shapes=expected_shapes(self.ctrl))
+            except WeightsError as exc:
+                raise ValueError(f"weights_dir={p['weights_dir']!r}: {exc}") from exc
+            if rec is not None:
+                self.ctrl.load_memory(rec.memory, rec.k)
+                self.next_k = rec.k + 1
+                self.resumed_from = rec.path
+        self.status = None
+        self.references = {}            # k -> ReferenceSamples
+        self.trial = None               # the running trial's record (see _maybe_arm)
+        self._done = set()              # trials already finished here
+        self._closing = False
+        self.cmd_pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
+        self.state_pub = self.create_publisher(JointState, C.ILC_STATE, C.LOOP_QOS)
+        self.summary_pub = self.create_publisher(String, C.TRIAL_SUMMARY, C.RECORD_QOS)
+        self.trace_pub = self.create_publisher(Float64MultiArray, C.TRIAL_TRACE, C.TRACE_QOS)
+        self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
+        self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
+        self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
+        self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
+        self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.field_names = ("i",) + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
+        apply_realtime_priority(self, p["realtime_priority"])
+        how = (f"resumed from {self.resumed_from} (next trial {self.next_k})" if self.resumed_from else
+               "fresh start" + (" (explicit)" if p["fresh_start"] else ""))
+        self.get_logger().info(f"ilc up: {self.name_}, T={self.spec.T} s, dt={self.dt} s; {how}")
+
+    @staticmethod
+    def _cross_check(v):
+        if not v["valve_v_min"] < v["valve_v_max"]:
+            raise ValueError(f"valve_v_min={v['valve_v_min']} must be below valve_v_max={v['valve_v_max']}")
+        if not v["valve_v_min"] <= v["u_o"] <= v["valve_v_max"]:
+            raise ValueError(f"u_o={v['u_o']} outside the valve range [{v['valve_v_min']}, {v['valve_v_max']}]")
+        if not 0.0 < v["t_delta"] < v["T"]:
+            raise ValueError(f"t_delta={v['t_delta']} must lie in (0, T={v['T']})")
+
+    # -- trial set-up ---------------------------------------------------------------------------
+    def _on_reference(self, msg: JointTrajectory) -> None:
+        try:
+            r = C.reference_from(msg)
+        except (ValueError, KeyError) as exc:
+            self.get_logger().error(f"reference ignored: {exc}")
+            return
+        self.references = {r["k"]: ReferenceSamples(r["t"], r["x1d"], r["x2d"], r["dx2d"], r["reference"])}
+        self._maybe_arm()
+
+    def _on_status(self, msg: String) -> None:
+        try:
+            self.status = C.json_from(msg)
+        except ValueError:
+            return
+        if self.trial is not None and self.status["k"] != self.trial["k"] and self.status["phase"] == "running":
+            self._finish("aborted", f"superseded by trial {self.status['k']}")
+        self._maybe_arm()
+
+    def _maybe_arm(self) -> None:
+        s = self.status
+        if s is None or s["phase"] != "running" or s["k"] not in self.references:
+            return
+        if self.trial is not None and self.trial["k"] == s["k"]:
+            return
+        if self.trial is None and (s["k"] in self._done or s["k"] < self.next_k):
+            return      # finished here, or already learned (a restart while its status is latched)
+        k = s["k"]
+        ref = self.references[k]
+        mismatch = None
+        if abs(s["dt"] - self.dt) > 1e-12 or abs(s["T"] - self.spec.T) > 1e-9 or len(ref) != self.spec.samples:
+            mismatch = (f"trial k={k} has T={s['T']} s, dt={s['dt']} s, {len(ref)} samples; this controller "
+                        f"runs T={self.spec.T} s, dt={self.dt} s, {self.spec.samples} samples")
+        if k != self.next_k:
+            self.get_logger().warning(f"trial {k} starts; the learned memory expects trial {self.next_k}")
+        self.trial = {"k": k, "ref": ref, "start": int(s["start_ns"]), "next_i": 0, "begun": False,
+                      "X1": [], "X2": [], "U": [], "UL": [], "UR": [], "saturated": 0, "filled": 0,
+                      "x1_0": None, "last_stamp": None, "last_cmd": None, "seen": time.monotonic()}
+        self.valves.reset()
+        if mismatch:
+            self._finish("aborted", mismatch)
+            return
+        # begin_trial now, with the x1(0) the plant reported, so that sample 0 is answered at once
+        # (it is done again at sample 0 should the measured angle differ, e.g. a sensor offset)
+        if s.get("x1_0") is not None:
+            self.ctrl.begin_trial(k, ref, float(s["x1_0"]))
+            self.trial["prepared_x1_0"] = float(s["x1_0"])
+        gc.disable()       # no collector pause inside the trial; collected at its end
+
+    # -- per period -------------------------------------------------------------------------------
+    def _on_state(self, msg: JointState) -> None:
+        tr = self.trial
+        if tr is None:
+            return
+        try:
+            stamp, x1, x2 = C.joint_state_from(msg)
+        except ValueError:
+            return
+        if not tr["begun"] and stamp >= tr["start"]:
+            tr["start"] = stamp   # sample 0: the first state at or after the reset (the plant holds it)
+        i = C.sample_index(stamp, tr["start"], self.dt_ns)
+        if i < 0:
+            return
+        tr["seen"] = time.monotonic()
+        if i < tr["next_i"]:
+            if stamp == tr["last_stamp"] and tr["last_cmd"] is not None:
+                C.publish(self, self.cmd_pub, tr["last_cmd"])   # a re-sent state: the same answer again
+            return
+        if not tr["begun"]:
+            tr["x1_0"] = x1
+            if tr.get("prepared_x1_0") != x1:
+                self.ctrl.begin_trial(tr["k"], tr["ref"], x1)
+            tr["begun"] = True
+        last = min(i, self.N)
+        tr["filled"] += last - tr["next_i"]
+        outcome = None
+        for j in range(tr["next_i"], last + 1):
+            outcome = self._sample(tr, j, x1, x2)
+            if outcome is not None:
+                break
+        tr["next_i"] = last + 1
+        if outcome is None:
+            u_l, u_r = tr["UL"][-1], tr["UR"][-1]
+        else:
+            u_l = u_r = self.valves.u_o           # trial over: valves to the preload voltage
+        cmd = C.valve_command_msg(stamp, u_l, u_r)
+        tr["last_stamp"], tr["last_cmd"] = stamp, cmd
+        if not self._closing:
+            C.publish(self, self.cmd_pub, cmd)
+            sig = self.ctrl.last()
+            C.publish(self, self.state_pub, C.named_values_msg(
+                stamp, self.field_names, [last] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]))
+        if outcome is not None:
+            self._finish(*outcome)
+
+    def _sample(self, tr, i, x1, x2):
+        """Sample i of run_trial: returns None, or (status, reason) when the trial is over."""
+        if i > 0:
+            bad = self.limits.violation(x1, x2)
+            if bad is not None:
+                return "diverged", bad
+        tr["X1"].append(x1)
+        tr["X2"].append(x2)
+        u = self.ctrl.step(i, x1, x2)
+        if self.ctrl.fault is not None:
+            tr["U"].append(0.0), tr["UL"].append(self.valves.u_o), tr["UR"].append(self.valves.u_o)
+            return "aborted", self.ctrl.fault
+        u_l, u_r, clipped = self.valves.apply(u, SCALAR)
+        tr["saturated"] += clipped
+        tr["U"].append(u), tr["UL"].append(u_l), tr["UR"].append(u_r)
+        if i == self.N:
+            return "ok", ""
+        return None
+
+    def _watchdog(self) -> None:
+        tr = self.trial
+        if tr is not None and time.monotonic() - tr["seen"] > self.params["sensor_timeout_s"]:
+            self._finish("aborted", f"stale sensor: no joint state for {self.params['sensor_timeout_s']} s")
+
+    # -- trial end --------------------------------------------------------------------------------
+    def _finish(self, status: str, reason: str) -> None:
+        tr = self.trial
+        self.trial = None
+        k = tr["k"]
+        self._done.add(k)
+        self.valves.reset()
+        x1_0 = tr["x1_0"] if tr["x1_0"] is not None else float("nan")
+        if tr["begun"]:
+            self.ctrl.end_trial(learn=learns_from(self.ctrl, status))
+        trace = make_trace(self.spec, tr["ref"], x1_0, tr["X1"], tr["X2"], tr["U"], tr["UL"], tr["UR"])
+        metrics = single_trial_metrics(self.spec, trace, status)
+        entry = {"k": k, "x1_0": x1_0, **metrics, "status": status, "reason": reason,
+                 "saturated": int(tr["saturated"]), "reference": tr["ref"].name,
+                 "filled_samples": int(tr["filled"])}
+        if self.store is not None and tr["begun"]:
+            memory = self.ctrl.memory()
+            if memory:
+                try:
+                    entry["weights"] = self.store.save(k=k, controller=self.name_, params=self.ctrl.learning_params(),
+                                                       memory=memory, meta={"status": status, "J": metrics["J"]})
+                except (WeightsError, OSError) as exc:
+                    self.get_logger().error(f"trial {k}: weights not stored: {exc}")
+        self.next_k = k + 1
+        gc.enable()
+        gc.collect()
+        if self._closing:
+            return
+        C.publish(self, self.trace_pub, C.trace_msg(k, {"x1": tr["X1"], "x2": tr["X2"], "u": tr["U"], "u_l": tr["UL"],
+                                               "u_r": tr["UR"]}))
+        C.publish(self, self.summary_pub, C.json_msg(entry))
+        self.get_logger().info(f"trial {k} {status}{': ' + reason if reason else ''}; J = {metrics['J']:.6f} rad")
+        last = self.params["last_trial"]
+        if self.params["auto_advance"] and (last < 0 or k < last):
+            if self.trial_reset.service_is_ready():
+                self.trial_reset.call_async(Trigger.Request())
+            else:
+                self.get_logger().error("auto_advance: trial reset service not available")
+
+    def shutdown(self) -> None:
+        self._closing = True
+
+
+def main(args=None):
+    return run_node(IlcNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

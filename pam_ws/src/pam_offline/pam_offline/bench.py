@@ -1,0 +1,66 @@
+"""pam_bench: offline speed of the core (prints figures; the targets are checked by reading them).
+
+    pam_bench [--repeat 5] [--lanes 1000] [--trials 2] [--controller barrier]
+
+Figures: wall time of one 7 s trial at 1 kHz on one lane (target: under 70 ms, i.e. >= 100x real
+time) and the aggregate trials per second of the batch runner vectorised over seeds (target:
+>= 500 trials/s).  The machine is shared: the best of --repeat runs is the figure, the median
+is printed beside it.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+from pam_offline.config import load_config
+from pam_offline.runner import build, run_batch_parallel, run_trial
+
+
+def single_trial_seconds(controller: str, repeat: int) -> list[float]:
+    cfg = load_config(controller=controller, trials=repeat + 1)
+    plant, ctrl, valves = build(cfg)
+    run_trial(cfg, plant, ctrl, valves, 0)        # warm-up (imports, caches)
+    out = []
+    for k in range(1, repeat + 1):
+        t0 = time.perf_counter()
+        run_trial(cfg, plant, ctrl, valves, k)
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def batch_rate(controller: str, lanes: int, trials: int, workers: int) -> tuple[float, float]:
+    cfg = load_config(controller=controller, trials=trials)
+    t0 = time.perf_counter()
+    run_batch_parallel(cfg, seeds=range(lanes), trials=trials, workers=workers)
+    wall = time.perf_counter() - t0
+    return lanes * trials / wall, wall
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="pam_bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--controller", default="barrier")
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--lanes", type=int, default=1000)
+    ap.add_argument("--trials", type=int, default=2)
+    ap.add_argument("--workers", type=int, default=0, help="processes for the batch (0: one per core)")
+    args = ap.parse_args(argv)
+    cfg = load_config(controller=args.controller, trials=1)
+    T = cfg.spec.T
+    walls = single_trial_seconds(args.controller, args.repeat)
+    best, med = min(walls), statistics.median(walls)
+    print(f"one {T:g} s trial at {1 / cfg.spec.dt:g} Hz, {args.controller}, one lane: best {best * 1e3:.1f} ms "
+          f"(median {med * 1e3:.1f} ms) = {T / best:.0f}x real time (target >= 100x: "
+          f"{'met' if T / best >= 100 else 'NOT met'})")
+    import os
+    workers = args.workers or os.cpu_count() or 1
+    rate, wall = batch_rate(args.controller, args.lanes, args.trials, workers)
+    print(f"batch vectorised over {args.lanes} seeds x {args.trials} trials on {workers} process(es): "
+          f"{rate:.0f} trials/s "
+          f"({wall:.1f} s wall; target >= 500: {'met' if rate >= 500 else 'NOT met'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

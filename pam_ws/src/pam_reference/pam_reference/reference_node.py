@@ -1,0 +1,168 @@
+"""reference_node: owns the trial lifecycle and the iteration-dependent reference.
+
+On a trial reset (service pam/trial/reset) it ends the current trial, advances k (the first
+reset starts trial ``first_trial``), publishes the whole reference of trial k (latched), resets
+the plant through pam/plant/reset and, once the plant answers with x1(0) and the stamp of the
+trial's sample 0, publishes the trial status ``running`` (latched).  The answer to the trial
+reset says k at once; the trial starts when the status says so.  While a trial runs it
+publishes the setpoint of every joint-state sample it sees (same stamp) and marks the trial
+``ended`` / ``aborted`` when the ILC node's summary of trial k arrives.
+"""
+from __future__ import annotations
+
+import time
+
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+
+from pam_contract import contract as C
+from pam_contract.params import Param, ParameterTable, run_node
+from pam_reference.trajectories import load_set
+
+REFERENCE_PARAMS = (
+    Param("rate_hz", 1000.0, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
+    Param("T", 7.0, "trial length (s); a whole number of periods", 1e-3, 1e5, read_only=True),
+    Param("trajectories", "paper", "'paper' for (74)-(75), or the path of a trajectory-set YAML file",
+          read_only=True),
+    Param("first_trial", 0, "trial index k of the first trial reset", 0, 10**9, read_only=True),
+    Param("plant_reset_timeout_s", 5.0, "how long to wait for the plant reset answer (s)", 0.01, 600.0),
+)
+
+
+class ReferenceNode(Node):
+    def __init__(self):
+        super().__init__("reference_node")
+        self.params = ParameterTable(self, REFERENCE_PARAMS)
+        p = self.params
+        self.dt = 1.0 / p["rate_hz"]
+        self.dt_ns = C.period_ns(self.dt)
+        self.T = p["T"]
+        self.N = int(round(self.T / self.dt))
+        try:
+            self.trajectories = load_set(p["trajectories"])
+            self.trajectories.samples(p["first_trial"], self.T, self.dt)   # refuses a bad set now
+        except (OSError, KeyError, TypeError) as exc:
+            raise ValueError(f"trajectories={p['trajectories']!r}: {exc}") from exc
+        self.k = p["first_trial"] - 1
+        self.status = C.status_record(self.k, "idle", T=self.T, dt=self.dt)
+        self.ref = None
+        self.last_i = -1
+        self._pending = None            # (k, reference message, request time) while the plant resets
+        self._closing = False
+        self.ref_pub = self.create_publisher(JointTrajectory, C.REFERENCE, C.LATCHED_QOS)
+        self.status_pub = self.create_publisher(String, C.TRIAL_STATUS, C.LATCHED_QOS)
+        self.setpoint_pub = self.create_publisher(JointState, C.SETPOINT, C.LOOP_QOS)
+        self.create_subscription(JointState, C.ILC_STATE, self._on_controller_state, C.LOOP_QOS)
+        self.create_subscription(String, C.TRIAL_SUMMARY, self._on_summary, C.RECORD_QOS)
+        self.plant_reset = self.create_client(Trigger, C.PLANT_RESET)
+        self.create_service(Trigger, C.TRIAL_RESET, self._on_trial_reset)
+        self.create_timer(0.1, self._check_pending)
+        self._publish_status()
+        self.get_logger().info(f"reference up: {p['trajectories']} T={self.T} s dt={self.dt} s, "
+                               f"first trial {p['first_trial']}")
+
+    def _publish_status(self) -> None:
+        if not self._closing:
+            C.publish(self, self.status_pub, C.json_msg(self.status))
+
+    def _set_status(self, phase: str, reason: str = "") -> None:
+        self.status = {**self.status, "phase": phase, "reason": reason}
+        self._publish_status()
+
+    # -- trial lifecycle ----------------------------------------------------------------------
+    def _on_trial_reset(self, request, response):
+        if self._pending is not None:
+            response.success = False
+            response.message = f"trial {self._pending[0]} is still being reset; try again"
+            return response
+        if not self.plant_reset.service_is_ready():
+            response.success = False
+            response.message = f"plant reset service {self.plant_reset.srv_name} is not available"
+            return response
+        if self.status["phase"] == "running":
+            if self.last_i >= self.N:
+                self._set_status("ended", "trial reset after the last sample")
+            else:
+                self._set_status("aborted", f"superseded by a trial reset at sample {self.last_i}/{self.N}")
+        k = self.k + 1
+        ref = self.trajectories.samples(k, self.T, self.dt)
+        msg = C.reference_msg(k, ref.name, 0, self.dt, ref.x1d, ref.x2d, ref.dx2d)
+        self._pending = (k, msg, ref, time.monotonic())
+        future = self.plant_reset.call_async(Trigger.Request())
+        future.add_done_callback(lambda fut, k=k: self._on_plant_reset(k, fut))
+        response.success = True
+        response.message = C.json_msg({"k": k, "reference": ref.name}).data
+        return response
+
+    def _on_plant_reset(self, k: int, future) -> None:
+        if self._pending is None or self._pending[0] != k:
+            return      # timed out meanwhile
+        _, msg, ref, _ = self._pending
+        self._pending = None
+        self.k = k
+        try:
+            answer = future.result()
+            if not answer.success:
+                raise RuntimeError(answer.message)
+            info = C.json_from(answer.message)
+            start_ns, x1_0 = int(info["start_ns"]), float(info["x1_0"])
+        except Exception as exc:  # the plant's answer is outside this process: report, don't crash
+            self.status = C.status_record(k, "aborted", f"plant reset failed: {exc}", T=self.T, dt=self.dt,
+                                          reference=ref.name)
+            self._publish_status()
+            return
+        self.ref = ref
+        self.last_i = -1
+        msg.header.stamp = C.to_time(start_ns)
+        if not self._closing:
+            C.publish(self, self.ref_pub, msg)
+        self.status = C.status_record(k, "running", start_ns=start_ns, T=self.T, dt=self.dt,
+                                      reference=ref.name, x1_0=x1_0)
+        self._publish_status()
+        self.get_logger().info(f"trial {k} running: {ref.name}, x1(0) = {x1_0:.6f} rad")
+
+    def _check_pending(self) -> None:
+        if self._pending is not None and time.monotonic() - self._pending[3] > self.params["plant_reset_timeout_s"]:
+            k = self._pending[0]
+            self._pending = None
+            self.k = k
+            self.status = C.status_record(k, "aborted", "plant reset timed out", T=self.T, dt=self.dt)
+            self._publish_status()
+
+    # -- per period -----------------------------------------------------------------------------
+    def _on_controller_state(self, msg: JointState) -> None:
+        """The setpoint of the sample the controller just computed (field ``i``), same stamp."""
+        if self.status["phase"] != "running" or self.ref is None or not msg.position or msg.name[0] != "i":
+            return
+        i = int(msg.position[0])
+        if 0 <= i <= self.N:
+            self.last_i = max(self.last_i, i)
+            r = self.ref
+            C.publish(self, self.setpoint_pub, C.setpoint_msg(C.from_time(msg.header.stamp), r.x1d[i], r.x2d[i],
+                                                              r.dx2d[i]))
+
+    def _on_summary(self, msg: String) -> None:
+        try:
+            s = C.json_from(msg)
+        except ValueError:
+            return
+        if s.get("k") != self.k or self.status["phase"] != "running":
+            return
+        if s.get("status") == "ok":
+            self._set_status("ended")
+        else:
+            self._set_status("aborted", f"{s.get('status')}: {s.get('reason', '')}")
+
+    def shutdown(self) -> None:
+        self._closing = True
+
+
+def main(args=None):
+    return run_node(ReferenceNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

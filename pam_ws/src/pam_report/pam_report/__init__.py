@@ -1,0 +1,1 @@
+"""pam_report: figures, HTML report, rosbag2 recording and reading."""

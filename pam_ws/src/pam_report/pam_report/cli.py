@@ -1,0 +1,70 @@
+"""pam_report: the paper's figures and an HTML report from an experiment's results.
+
+    pam_report RESULTS_DIR [--trials 28,29 | --trials last2 | --trials 0-4 | --trials all] [--out DIR]
+
+RESULTS_DIR holds summary.json and traces/ (pam_offline, the three-node experiment) and, when run
+with ``pam_offline --compare``, the PID and PD-ILC baselines in pid/ and pd_ilc/.  Writes
+DIR/index.html and DIR/*.png (DIR defaults to RESULTS_DIR/report).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from pam_report.figures import plan
+from pam_report.html_report import render_index
+from pam_report.results import load_results, select_trials
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="pam_report", description=__doc__.split("\n\n")[0])
+    ap.add_argument("results_dir", help="folder with summary.json and traces/")
+    ap.add_argument("--trials", default="last2", help="28,29 | 0-4 | last2 | first3 | all (default last2)")
+    ap.add_argument("--out", default=None, help="report folder (default RESULTS_DIR/report)")
+    ap.add_argument("--quiet", action="store_true", help="no per-figure progress")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    try:
+        main_run, baselines = load_results(args.results_dir)
+        ks = select_trials(args.trials, main_run.ks)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"pam_report: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or os.path.join(args.results_dir, "report")
+    os.makedirs(out, exist_ok=True)
+    jobs = plan(main_run, baselines, ks)
+    missing = [k for k in ks if main_run.trace(k) is None]
+    for k in missing:
+        print(f"[report] trial k={k}: no trace in {os.path.join(args.results_dir, 'traces')}, skipped",
+              file=sys.stderr)
+    base = ", ".join(baselines) if baselines else "none"
+    print(f"[report] {main_run.controller}: {len(main_run.trials)} trials, chosen {ks}, baselines: {base}; "
+          f"{len(jobs)} figures -> {out}", flush=True)
+    current = None
+    for i, job in enumerate(jobs):
+        if not args.quiet and job.section != current:
+            current = job.section
+            print(f"[report] {current}", flush=True)
+        job.render(out)
+        if not args.quiet:
+            elapsed = time.perf_counter() - t0
+            remaining = elapsed / (i + 1) * (len(jobs) - i - 1)
+            print(f"[report]   figure {i + 1:3d}/{len(jobs)}  {job.filename:<40s} {job.paper:<16s}"
+                  f" elapsed {elapsed:5.1f}s  remaining {remaining:5.1f}s", flush=True)
+    index = os.path.join(out, "index.html")
+    tmp = index + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as fh:
+        fh.write(render_index(main_run, baselines, ks, jobs, os.path.abspath(args.results_dir)))
+    os.replace(tmp, index)
+    g = main_run.glance()
+    print(f"== report: {len(jobs)} figures, trials {ks}; constraint held in every trial: "
+          f"{'yes' if g['constraint_held_every_trial'] else 'NO'}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
+          f"(k={g['best_k']}), last = {g['last_max_e1'] * 1e3:.3f} mrad; "
+          f"{time.perf_counter() - t0:.1f}s\nindex: {index}", flush=True)
+    return 0 if not missing else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""pam_tools: tools for a running stack (pam_topic)."""

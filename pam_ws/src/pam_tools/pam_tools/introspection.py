@@ -1,0 +1,216 @@
+"""Messages as data, without ROS: the pieces `pam_topic` is made of.
+
+* :func:`import_message_type` turns ``pkg/msg/Type`` (what the graph reports) into the class;
+* :func:`message_to_dict` walks any generated message through ``get_fields_and_field_types()``
+  (fields in .msg order) into plain Python values, which :func:`to_yaml` prints the way
+  ``ros2 topic echo`` does; :func:`select_field` is ``--field a.b``;
+* :func:`fill_message` does the reverse for ``pam_topic pub`` (values from YAML);
+* :func:`period_statistics` is what ``pam_topic hz`` reports from arrival times.
+
+``rosidl_runtime_py`` (what ros2cli uses) is not installable here; this is the same idea, small.
+"""
+from __future__ import annotations
+
+import array
+import importlib
+import re
+
+import numpy as np
+import yaml
+
+TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(?:(msg)/)?([A-Z][A-Za-z0-9_]*)$")
+FLOAT_TYPES = {"float", "double", "long double", "float32", "float64"}
+INT_TYPES = {"char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
+             "short", "unsigned short", "long", "unsigned long", "long long", "unsigned long long"}
+DEFAULT_TRUNCATE_LENGTH = 128
+
+
+def import_message_type(type_name: str):
+    """The message class of ``pkg/msg/Type`` (or ``pkg/Type``)."""
+    m = TYPE_RE.match(type_name.strip())
+    if not m:
+        raise ValueError(f"{type_name!r} is not a message type (expected pkg/msg/Type)")
+    pkg, _, name = m.groups()
+    try:
+        module = importlib.import_module(f"{pkg}.msg")
+    except ImportError as exc:
+        raise ValueError(f"message package {pkg!r} is not installed ({exc})") from exc
+    cls = getattr(module, name, None)
+    if cls is None or not is_message_class(cls):
+        raise ValueError(f"{pkg}/msg has no message {name!r}")
+    return cls
+
+
+def is_message_class(cls) -> bool:
+    return isinstance(cls, type) and hasattr(cls, "get_fields_and_field_types")
+
+
+def is_message(value) -> bool:
+    return is_message_class(type(value))
+
+
+def type_name_of(msg_or_cls) -> str:
+    """``pkg/msg/Type`` of a message or message class."""
+    cls = msg_or_cls if isinstance(msg_or_cls, type) else type(msg_or_cls)
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def message_to_dict(msg, truncate_length: int | None = DEFAULT_TRUNCATE_LENGTH, no_arr: bool = False,
+                    no_str: bool = False) -> dict:
+    """Field name -> plain value (dict for a nested message, list for arrays), in .msg order."""
+    return {name: to_plain(getattr(msg, name), truncate_length, no_arr, no_str)
+            for name in type(msg).get_fields_and_field_types()}
+
+
+def to_plain(value, truncate_length: int | None = DEFAULT_TRUNCATE_LENGTH, no_arr: bool = False,
+             no_str: bool = False):
+    """A field value as plain Python: messages -> dict, arrays -> list, numpy scalars -> numbers.
+
+    ``truncate_length`` cuts longer strings and arrays (with a trailing ``'...'``, as ros2 topic
+    echo does); ``no_arr`` / ``no_str`` replace arrays / strings by a placeholder."""
+    if is_message(value):
+        return message_to_dict(value, truncate_length, no_arr, no_str)
+    if isinstance(value, str):
+        if no_str:
+            return "<string length: <%d>>" % len(value)
+        if truncate_length is not None and len(value) > truncate_length:
+            return value[:truncate_length] + "..."
+        return value
+    if isinstance(value, (bytes, bytearray, array.array, np.ndarray, list, tuple)):
+        seq = list(value) if not isinstance(value, np.ndarray) else value.tolist()
+        if no_arr:
+            return "<sequence type: %s, length: %d>" % (_element_kind(value), len(seq))
+        cut = truncate_length is not None and len(seq) > truncate_length
+        out = [to_plain(v, truncate_length, no_arr, no_str) for v in (seq[:truncate_length] if cut else seq)]
+        return out + ["..."] if cut else out
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _element_kind(value) -> str:
+    if isinstance(value, array.array):
+        return {"d": "double", "f": "float", "b": "int8", "B": "uint8", "h": "int16", "H": "uint16",
+                "i": "int32", "I": "uint32", "l": "int64", "L": "uint64", "q": "int64",
+                "Q": "uint64"}.get(value.typecode, value.typecode)
+    if isinstance(value, np.ndarray):
+        return str(value.dtype)
+    if isinstance(value, (bytes, bytearray)):
+        return "octet"
+    if not len(value):
+        return "unknown"
+    return {"str": "string", "float": "double", "int": "int64", "bool": "boolean"}.get(
+        type(value[0]).__name__, type(value[0]).__name__)
+
+
+def select_field(msg, path: str | None):
+    """``msg.a.b`` for ``path = "a.b"`` (None or "" = the message itself); list indices allowed."""
+    if not path:
+        return msg
+    value = msg
+    for part in path.split("."):
+        if is_message(value):
+            fields = type(value).get_fields_and_field_types()
+            if part not in fields:
+                raise KeyError(f"field {part!r} of {path!r} is not in {type_name_of(value)} "
+                               f"(fields: {', '.join(fields)})")
+            value = getattr(value, part)
+        elif part.isdigit() and hasattr(value, "__getitem__"):
+            try:
+                value = value[int(part)]
+            except IndexError as exc:
+                raise KeyError(f"index {part} of {path!r} out of range (length {len(value)})") from exc
+        else:
+            raise KeyError(f"{path!r}: {part!r} selects into a {type(value).__name__}, not a message")
+    return value
+
+
+def to_yaml(value, flow_style: bool = False) -> str:
+    """One message (or field value) as YAML text, without a document end marker."""
+    text = yaml.safe_dump(value, default_flow_style=flow_style, sort_keys=False, allow_unicode=True,
+                          width=2 ** 31 - 1)
+    if text.endswith("\n...\n"):
+        text = text[:-4]
+    return text
+
+
+# -- YAML -> message (pam_topic pub) ------------------------------------------------------------
+
+def _split_type(type_str: str):
+    """('sequence'|'array'|None, base type) of a field type string such as 'sequence<double>',
+    'double[9]', 'sequence<geometry_msgs/Point, 5>', 'string<=10'."""
+    m = re.match(r"^sequence<(.+?)(?:,\s*\d+)?>$", type_str)
+    if m:
+        return "sequence", m.group(1)
+    m = re.match(r"^(.+)\[\d+\]$", type_str)
+    if m:
+        return "array", m.group(1)
+    return None, type_str
+
+
+def _convert(base: str, value, where: str):
+    base = re.sub(r"<=\d+$", "", base)
+    if "/" in base:
+        pkg, name = base.split("/")[0], base.split("/")[-1]
+        return fill_message(import_message_type(f"{pkg}/msg/{name}"), value, where)
+    try:
+        if base in FLOAT_TYPES:
+            return float(value)
+        if base in INT_TYPES:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(f"{value} is not an integer")
+            return int(value)
+        if base == "boolean":
+            if not isinstance(value, bool):
+                raise ValueError(f"{value!r} is not true/false")
+            return value
+        if base in ("string", "wstring"):
+            return str(value)
+        if base == "octet":
+            return bytes([int(value)])
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: {exc} (field type {base})") from exc
+    raise ValueError(f"{where}: unsupported field type {base!r}")
+
+
+def fill_message(cls, values, where: str | None = None):
+    """A ``cls`` message with the fields given in the mapping ``values`` (others at default)."""
+    where = where or type_name_of(cls)
+    msg = cls()
+    if values is None:
+        return msg
+    if not isinstance(values, dict):
+        raise ValueError(f"{where}: expected a mapping of fields, got {values!r}")
+    fields = cls.get_fields_and_field_types()
+    for name, value in values.items():
+        if name not in fields:
+            raise ValueError(f"{where}: no field {name!r} (fields: {', '.join(fields)})")
+        kind, base = _split_type(fields[name])
+        at = f"{where}.{name}"
+        try:
+            if kind is None:
+                setattr(msg, name, _convert(base, value, at))
+            else:
+                if not isinstance(value, (list, tuple)):
+                    raise ValueError(f"{at}: expected a list, got {value!r}")
+                setattr(msg, name, [_convert(base, v, f"{at}[{i}]") for i, v in enumerate(value)])
+        except (AssertionError, TypeError) as exc:
+            raise ValueError(f"{at}: {value!r} refused ({exc})") from exc
+    return msg
+
+
+# -- rate ----------------------------------------------------------------------------------
+
+def period_statistics(arrivals_ns) -> dict | None:
+    """Rate and timing of a stream from its arrival times (ns, increasing).
+
+    rate = 1 / mean period; min, max, std of the periods (s); jitter p99 = 99th percentile of
+    |period - mean period| (s). None with fewer than two arrivals."""
+    t = np.asarray(arrivals_ns, dtype=np.int64)
+    if t.size < 2:
+        return None
+    periods = np.diff(t) * 1e-9
+    mean = float(periods.mean())
+    return {"rate": 1.0 / mean if mean > 0 else float("inf"), "mean": mean, "min": float(periods.min()),
+            "max": float(periods.max()), "std": float(periods.std()),
+            "jitter_p99": float(np.percentile(np.abs(periods - mean), 99)), "window": int(t.size)}

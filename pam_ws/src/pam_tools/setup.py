@@ -1,0 +1,22 @@
+from setuptools import find_packages, setup
+
+package_name = "pam_tools"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="pam_ws maintainers",
+    maintainer_email="maintainers@pam-ws.invalid",
+    description="Tools for a running stack: pam_topic (list, echo, hz, info, pub), modelled on ros2 topic.",
+    license="Apache-2.0",
+    entry_points={"console_scripts": [
+        "pam_topic = pam_tools.topic:main",
+    ]},
+)
