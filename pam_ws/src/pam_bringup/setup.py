@@ -21,5 +21,6 @@ setup(
     entry_points={"console_scripts": [
         "pam_experiment = pam_bringup.experiment:main",
         "pam_loop_bench = pam_bringup.bench:main",
+        "pam_soak = pam_bringup.soak:main",
     ]},
 )

@@ -2,15 +2,17 @@
 
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
-                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume]
+                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume] [--no-record]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set), requests the first trial (the ILC node advances the others,
 ``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures), DIR/traces/trial_KKK.npz (pam_offline's trace writer) and the learned weights in
-DIR/weights (one file per trial, pam_ilc.weights_store).  Every process is stopped at the end
-(SIGINT, then SIGTERM, then SIGKILL); their logs are in DIR/logs.
+DIR/weights (one file per trial, pam_ilc.weights_store).  Unless ``--no-record``, every topic of
+the stack goes to the rosbag2 (MCAP) bag DIR/bag (pam_record, started before the first trial and
+stopped after the nodes).  Every process is stopped at the end (SIGINT, then SIGTERM, then
+SIGKILL); their logs are in DIR/logs.
 """
 from __future__ import annotations
 
@@ -25,7 +27,7 @@ import time
 import yaml
 
 from pam_common.isolation import claim_domain, isolated_env
-from pam_bringup.processes import NodeProcess, ros_args, stop_all
+from pam_bringup.processes import NodeProcess, clean_shared_memory, ros_args, stop_all
 
 MODES = ("realtime", "lockstep")
 
@@ -162,6 +164,21 @@ class Driver:
             raise RuntimeError("the three nodes did not come up and match within "
                                f"{timeout} s (see the logs)")
 
+    def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record") -> None:
+        """Until ``recorder`` subscribes to every topic of the graph that has a publisher (other
+        than itself): from then on it records everything the stack publishes."""
+        n = self.node
+
+        def ready():
+            for topic, _ in n.get_topic_names_and_types():
+                if not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
+                    continue
+                if not any(i.node_name == recorder for i in n.get_subscriptions_info_by_topic(topic)):
+                    return False
+            return n.count_subscribers(self.C.JOINT_STATE) >= 2
+        if not self.spin_until(ready, timeout, procs):
+            raise RuntimeError(f"{recorder} did not subscribe to every topic within {timeout} s")
+
     def request_trial(self, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout
         while True:
@@ -206,9 +223,28 @@ def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict |
             f"remaining {remaining:7.1f}s{flag}")
 
 
+def bag_path(out_dir: str) -> str:
+    """OUT/bag, or OUT/bag_2, OUT/bag_3, ... when a previous run (e.g. before a --resume) left one."""
+    path, n = os.path.join(out_dir, "bag"), 1
+    while os.path.exists(path):
+        n += 1
+        path = os.path.join(out_dir, f"bag_{n}")
+    return path
+
+
+def start_recorder(bag_dir: str, env: dict, log_dir: str) -> NodeProcess:
+    """pam_record on the experiment's domain: every topic into the bag ``bag_dir``."""
+    os.makedirs(log_dir, exist_ok=True)
+    return NodeProcess("pam_report", "pam_record", ["-o", bag_dir, "--discovery-period", "0.1"], env=env,
+                       log_path=os.path.join(log_dir, "pam_record.log"))
+
+
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
-        quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0) -> dict:
-    """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir)."""
+        quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
+        record: bool = False) -> dict:
+    """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
+    With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
+    every topic goes to the bag ``summary["bag"]`` (OUT/bag)."""
     from pam_ilc.trial import make_trace
     from pam_offline.runner import summary_header, write_summary, write_trace
 
@@ -228,12 +264,16 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     summary = summary_header(cfg)
     summary["mode"] = mode
     summary["domain_id"] = int(env["ROS_DOMAIN_ID"])
-    procs, driver = [], None
+    procs, driver, recorder = [], None, None
     t_start = time.monotonic()
     try:
         procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"))
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs)
+        if record:
+            summary["bag"] = os.path.abspath(bag_path(out_dir))
+            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"))
+            driver.wait_for_recorder(graph_timeout, procs + [recorder])
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
         driver.request_trial()
@@ -271,6 +311,11 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         if driver is not None:
             driver.close()
         stop_all(procs)
+        if recorder is not None:          # after the nodes: it records up to their last message, then closes the bag
+            recorder.stop(timeouts=(60.0, 5.0, 2.0))
+            procs = procs + [recorder]
+            if recorder.killed:
+                clean_shared_memory()
         if claim is not None:
             claim.release()
         summary["processes"] = {p.name: {"exit": p.proc.returncode, "stopped_by": p.stopped_by} for p in procs}
@@ -302,6 +347,7 @@ def main(argv=None) -> int:
                     help="k of the first trial (default 0; with --resume the trial after the newest weights)")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
                     help="SCHED_FIFO priority 1-98 for the plant and ILC nodes (0: normal scheduling)")
+    ap.add_argument("--no-record", action="store_true", help="do not record the topics to OUT/bag")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -331,7 +377,7 @@ def main(argv=None) -> int:
           f"mode {args.mode}, seed {cfg.seed} -> {args.out}", flush=True)
     try:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
-                      fresh=not args.resume, priority=args.rt_priority)
+                      fresh=not args.resume, priority=args.rt_priority, record=not args.no_record)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1
@@ -343,6 +389,8 @@ def main(argv=None) -> int:
           f"({summary['speed_vs_realtime']:.2f}x real time); CPU per node: "
           + ", ".join(f"{n} {c * 100:.0f}%" for n, c in summary["cpu"].items()), flush=True)
     print(f"summary: {os.path.join(args.out, 'summary.json')}")
+    if "bag" in summary:
+        print(f"bag: {summary['bag']} (pam_bag_info {summary['bag']})")
     return 0
 
 

@@ -10,6 +10,7 @@ node clock (system time in realtime mode, ``/clock`` in lockstep mode).
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
@@ -94,11 +95,35 @@ def joint_state_msg(stamp_ns: int, x1: float, x2: float) -> JointState:
     return msg
 
 
+class BadMessage(ValueError):
+    """A message refused by the contract; ``kind`` (one of BAD_KINDS) is what the nodes count."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(reason)
+        self.kind = kind
+
+
+# why a message is refused (docs/interfaces.md, "Faults and safe behaviour")
+BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid")
+
+
+def _finite(*values) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
 def joint_state_from(msg: JointState):
-    """(stamp_ns, x1, x2); ValueError for a message that is not the pam joint's state."""
-    if len(msg.position) < 1 or len(msg.velocity) < 1:
-        raise ValueError("joint state without position or velocity")
-    return from_time(msg.header.stamp), float(msg.position[0]), float(msg.velocity[0])
+    """(stamp_ns, x1, x2); BadMessage unless ``name`` is exactly the pam joint, position and
+    velocity hold one value per name, and both are finite."""
+    names = list(msg.name)
+    if names != [JOINT_NAME]:
+        raise BadMessage("names", f"joint state names {names}, expected exactly {[JOINT_NAME]}")
+    if len(msg.position) != 1 or len(msg.velocity) != 1:
+        raise BadMessage("length", f"joint state has {len(msg.position)} positions and {len(msg.velocity)} "
+                                   "velocities for 1 name")
+    x1, x2 = float(msg.position[0]), float(msg.velocity[0])
+    if not _finite(x1, x2):
+        raise BadMessage("non_finite", f"joint state not finite: x1={x1}, x2={x2}")
+    return from_time(msg.header.stamp), x1, x2
 
 
 def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
@@ -113,12 +138,18 @@ def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
 
 
 def valve_command_from(msg: JointState):
-    """(stamp_ns, u_l, u_r), channels found by name."""
-    try:
-        il, ir = list(msg.name).index(VALVE_NAMES[0]), list(msg.name).index(VALVE_NAMES[1])
-        return from_time(msg.header.stamp), float(msg.effort[il]), float(msg.effort[ir])
-    except (ValueError, IndexError) as exc:
-        raise ValueError(f"valve command without efforts for {VALVE_NAMES}") from exc
+    """(stamp_ns, u_l, u_r), channels found by name.  Refused as a whole (BadMessage), never one
+    channel applied, unless ``name`` holds each valve channel exactly once and nothing else,
+    ``effort`` has one value per name and both values are finite (docs/hardware-contract.md)."""
+    names = list(msg.name)
+    if sorted(names) != sorted(VALVE_NAMES):
+        raise BadMessage("names", f"valve command names {names}, expected exactly {list(VALVE_NAMES)}")
+    if len(msg.effort) != len(names):
+        raise BadMessage("length", f"valve command has {len(msg.effort)} efforts for {len(names)} names")
+    u_l, u_r = float(msg.effort[names.index(VALVE_NAMES[0])]), float(msg.effort[names.index(VALVE_NAMES[1])])
+    if not _finite(u_l, u_r):
+        raise BadMessage("non_finite", f"valve command not finite: {VALVE_NAMES[0]}={u_l}, {VALVE_NAMES[1]}={u_r}")
+    return from_time(msg.header.stamp), u_l, u_r
 
 
 # -- reference -----------------------------------------------------------------------------
@@ -145,17 +176,31 @@ def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -
 
 def reference_from(msg: JointTrajectory) -> dict:
     """{"k", "reference", "dt", "t", "x1d", "x2d", "dx2d"} (arrays) from a reference message."""
-    info = json.loads(msg.header.frame_id)
+    try:
+        info = json.loads(msg.header.frame_id)
+        k, dt = int(info["k"]), float(info["dt"])
+    except (ValueError, KeyError, TypeError) as exc:
+        raise BadMessage("names", f"reference header.frame_id is not {{\"k\", \"reference\", \"dt\"}}: {exc}") from exc
+    if list(msg.joint_names) != [JOINT_NAME]:
+        raise BadMessage("names", f"reference joint_names {list(msg.joint_names)}, expected exactly {[JOINT_NAME]}")
+    if not (math.isfinite(dt) and dt > 0.0):
+        raise BadMessage("reference_grid", f"reference dt={dt} is not a positive period")
     pts = msg.points
     n = len(pts)
     x1d, x2d, dx2d, t = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    dt_ns = period_ns(dt)
     for i, p in enumerate(pts):
-        x1d[i] = p.positions[0]
-        x2d[i] = p.velocities[0]
-        dx2d[i] = p.accelerations[0]
+        if len(p.positions) != 1 or len(p.velocities) != 1 or len(p.accelerations) != 1:
+            raise BadMessage("length", f"reference point {i} has {len(p.positions)}/{len(p.velocities)}/"
+                                       f"{len(p.accelerations)} positions/velocities/accelerations, expected 1 each")
+        x1d[i], x2d[i], dx2d[i] = p.positions[0], p.velocities[0], p.accelerations[0]
+        ns = from_time(p.time_from_start)
+        if ns != i * dt_ns:
+            raise BadMessage("reference_grid", f"reference point {i} at {ns} ns, expected i dt = {i * dt_ns} ns")
         t[i] = p.time_from_start.sec + p.time_from_start.nanosec * 1e-9
-    return {"k": int(info["k"]), "reference": info.get("reference", ""), "dt": float(info["dt"]),
-            "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
+    if not (np.isfinite(x1d).all() and np.isfinite(x2d).all() and np.isfinite(dx2d).all()):
+        raise BadMessage("non_finite", "reference holds NaN or infinite values")
+    return {"k": k, "reference": info.get("reference", ""), "dt": dt, "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
 
 
 def setpoint_msg(stamp_ns: int, x1d: float, x2d: float, dx2d: float) -> JointState:

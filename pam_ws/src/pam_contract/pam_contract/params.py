@@ -97,12 +97,16 @@ def run_node(node_cls, args=None) -> int:
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
 
-    # rclpy's handler shuts the context down on SIGINT/SIGTERM and then calls the Python
-    # handler it found; Python's default raises KeyboardInterrupt inside whatever callback runs
-    # (logged as a fatal callback error).  A quiet handler leaves the stop to rclpy alone.
+    from rclpy.signals import SignalHandlerOptions
+
+    # SIGINT/SIGTERM only ask the loop to stop (rclpy's own handler would shut the context down
+    # first, and then no node could send its last, safe message): the loop ends within one
+    # spin timeout, ``node.shutdown()`` runs while the context is still valid (the ILC node
+    # publishes the preload command there, docs/safety.md), then the node is destroyed.
+    stop_requests = []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda signum, frame: None)
-    rclpy.init(args=args)
+        signal.signal(sig, lambda signum, frame: stop_requests.append(signum))
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     code = 0
     try:
@@ -111,7 +115,7 @@ def run_node(node_cls, args=None) -> int:
         gc.freeze()        # what exists now is never scanned again: shorter collector pauses in the loop
         executor = EventsExecutor()
         executor.add_node(node)
-        while rclpy.ok():
+        while rclpy.ok() and not stop_requests:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

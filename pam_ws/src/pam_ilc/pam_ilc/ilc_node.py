@@ -19,6 +19,7 @@ start the node loads the newest weights in ``weights_dir`` and resumes at the ne
 """
 from __future__ import annotations
 
+import collections
 import gc
 import time
 from dataclasses import replace
@@ -32,8 +33,10 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_common.actuation import ValveLimits, ValveStage
+from pam_common.loop_stats import LoopStats
 from pam_common.mathops import SCALAR
 from pam_contract import contract as C
+from pam_contract import diagnostics as D
 from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
 from pam_ilc.safety import StateLimits
@@ -65,6 +68,19 @@ NODE_PARAMS = (
           1e-3, 600.0),
     REALTIME_PRIORITY,
 )
+
+ILC_THRESHOLDS = D.LOOP_THRESHOLDS + (
+    D.Threshold("margin_min", 0.03, 0.0, "smallest barrier margin b_eps - |eps1| of the running (or last) trial, rad",
+                below=True, low=-1e3, high=1e3),
+    D.Threshold("saturated_pct", 10.0, 50.0, "share of the trial's samples with a clipped valve voltage, %",
+                high=100.0),
+    D.Threshold("filled_samples_window", 10, 100, "samples whose joint state never arrived, in the window"),
+    D.Threshold("state_age_ms", 100.0, 1000.0, "time since the last joint state while a trial runs, ms"),
+)
+
+
+# a node that comes up while a trial runs joins it only at the held start pose (within a sensor's noise)
+HELD_ANGLE, HELD_VELOCITY = 1e-3, 1e-2      # rad, rad/s
 
 
 def controller_param_table(name: str):
@@ -111,6 +127,15 @@ class IlcNode(Node):
         self.trial = None               # the running trial's record (see _maybe_arm)
         self._done = set()              # trials already finished here
         self._closing = False
+        self.bad_messages = dict.fromkeys(C.BAD_KINDS, 0)   # refused states and references, by kind
+        self._joined_late = None        # k of a trial already running when this node came up
+        self._refusal_logged = {}
+        self.loop_stats = LoopStats(self.dt, break_after_s=0.05)   # one tick per computed sample; trials are segments
+        self.trial_counts = collections.Counter()         # finished trials by status
+        self.sample_counts = collections.Counter()        # samples, saturated, filled of the finished trials
+        self.last_summary = None
+        self._has_margin = "margin" in self.ctrl.SIGNALS
+        self.diagnostics = D.NodeDiagnostics(self, "controller", self._diagnostics, ILC_THRESHOLDS)
         self.cmd_pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, C.ILC_STATE, C.LOOP_QOS)
         self.summary_pub = self.create_publisher(String, C.TRIAL_SUMMARY, C.RECORD_QOS)
@@ -136,22 +161,40 @@ class IlcNode(Node):
             raise ValueError(f"t_delta={v['t_delta']} must lie in (0, T={v['T']})")
 
     # -- trial set-up ---------------------------------------------------------------------------
+    def _refuse(self, what: str, kind: str, reason: str) -> None:
+        """Count a refused message by kind (``bad_messages``); log it, at most once a second per kind."""
+        self.bad_messages[kind] += 1
+        now = time.monotonic()
+        if now - self._refusal_logged.get(kind, -1e9) >= 1.0:
+            self._refusal_logged[kind] = now
+            self.get_logger().warning(f"{what} refused [{kind}] ({self.bad_messages[kind]} so far): {reason}")
+
     def _on_reference(self, msg: JointTrajectory) -> None:
         try:
             r = C.reference_from(msg)
-        except (ValueError, KeyError) as exc:
-            self.get_logger().error(f"reference ignored: {exc}")
+        except C.BadMessage as exc:
+            self._refuse("reference", exc.kind, str(exc))
             return
         self.references = {r["k"]: ReferenceSamples(r["t"], r["x1d"], r["x2d"], r["dx2d"], r["reference"])}
         self._maybe_arm()
 
     def _on_status(self, msg: String) -> None:
+        first = self.status is None
         try:
             self.status = C.json_from(msg)
         except ValueError:
             return
+        if first and self.status["phase"] == "running":
+            # latched from before this node started (a restart, e.g. after kill -9): joined only if the
+            # plant still holds the start pose (nobody answered yet), see _on_state
+            self._joined_late = self.status["k"]
         if self.trial is not None and self.status["k"] != self.trial["k"] and self.status["phase"] == "running":
             self._finish("aborted", f"superseded by trial {self.status['k']}")
+        elif (self.trial is not None and self.status["k"] == self.trial["k"]
+              and self.status["phase"] in ("ended", "aborted")):
+            # the reference node ended this trial before it finished here (a trial reset during it):
+            # stop answering now, before the plant's reset pose is taken for a sample of this trial
+            self._finish("aborted", f"trial reset during the trial: {self.status.get('reason', '')}")
         self._maybe_arm()
 
     def _maybe_arm(self) -> None:
@@ -168,11 +211,13 @@ class IlcNode(Node):
         if abs(s["dt"] - self.dt) > 1e-12 or abs(s["T"] - self.spec.T) > 1e-9 or len(ref) != self.spec.samples:
             mismatch = (f"trial k={k} has T={s['T']} s, dt={s['dt']} s, {len(ref)} samples; this controller "
                         f"runs T={self.spec.T} s, dt={self.dt} s, {self.spec.samples} samples")
+            self._refuse("reference", "reference_grid", mismatch)
         if k != self.next_k:
             self.get_logger().warning(f"trial {k} starts; the learned memory expects trial {self.next_k}")
         self.trial = {"k": k, "ref": ref, "start": int(s["start_ns"]), "next_i": 0, "begun": False,
                       "X1": [], "X2": [], "U": [], "UL": [], "UR": [], "saturated": 0, "filled": 0,
-                      "x1_0": None, "last_stamp": None, "last_cmd": None, "seen": time.monotonic()}
+                      "x1_0": None, "last_stamp": None, "last_cmd": None, "seen": time.monotonic(),
+                      "margin_min": float("inf")}
         self.valves.reset()
         if mismatch:
             self._finish("aborted", mismatch)
@@ -186,12 +231,17 @@ class IlcNode(Node):
 
     # -- per period -------------------------------------------------------------------------------
     def _on_state(self, msg: JointState) -> None:
+        try:
+            stamp, x1, x2 = C.joint_state_from(msg)
+        except C.BadMessage as exc:
+            self._refuse("joint state", exc.kind, str(exc))   # never reaches the law, nor the watchdog
+            return
         tr = self.trial
         if tr is None:
             return
-        try:
-            stamp, x1, x2 = C.joint_state_from(msg)
-        except ValueError:
+        if tr["last_stamp"] is not None and stamp < tr["last_stamp"]:
+            self._refuse("joint state", "stamp_backwards",
+                         f"stamp {stamp} ns is older than the last sample's {tr['last_stamp']} ns")
             return
         if not tr["begun"] and stamp >= tr["start"]:
             tr["start"] = stamp   # sample 0: the first state at or after the reset (the plant holds it)
@@ -202,6 +252,13 @@ class IlcNode(Node):
         if i < tr["next_i"]:
             if stamp == tr["last_stamp"] and tr["last_cmd"] is not None:
                 C.publish(self, self.cmd_pub, tr["last_cmd"])   # a re-sent state: the same answer again
+            return
+        self.loop_stats.tick()
+        if (not tr["begun"] and tr["k"] == self._joined_late
+                and not (abs(x2) <= HELD_VELOCITY and abs(x1 - float(self.status.get("x1_0") or x1)) <= HELD_ANGLE)):
+            # the trial ran before this node came up: the plant left its start pose, sample 0 is gone
+            self._finish("aborted", f"trial {tr['k']} was already under way when this node started "
+                                    f"(x1={x1:.6f}, x2={x2:.6f} is not the held start pose)")
             return
         if not tr["begun"]:
             tr["x1_0"] = x1
@@ -225,6 +282,8 @@ class IlcNode(Node):
         if not self._closing:
             C.publish(self, self.cmd_pub, cmd)
             sig = self.ctrl.last()
+            if self._has_margin and sig["margin"] < tr["margin_min"]:
+                tr["margin_min"] = sig["margin"]          # read by the 1 Hz diagnostics
             C.publish(self, self.state_pub, C.named_values_msg(
                 stamp, self.field_names, [last] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]))
         if outcome is not None:
@@ -249,6 +308,44 @@ class IlcNode(Node):
             return "ok", ""
         return None
 
+    def _diagnostics(self) -> D.Report:
+        """/diagnostics (1 Hz, off the loop): loop rate and jitter, trial phase and k, barrier margin,
+        saturation, stale input (state age, samples filled), refused messages."""
+        tr, st, last = self.trial, self.status or {}, self.last_summary
+        running = tr is not None and tr["begun"]
+        sig = self.ctrl.last() if running and self._has_margin else {}
+        if running:
+            samples, saturated, filled = len(tr["X1"]), tr["saturated"], tr["filled"]
+            margin_min = tr["margin_min"] if self._has_margin and tr["margin_min"] < float("inf") else None
+        elif last is not None:
+            samples, saturated, filled = last["samples"], last["saturated"], last["filled_samples"]
+            margin_min = self.spec.b_eps - last["J"] if self._has_margin and last["J"] == last["J"] else None
+        else:
+            samples = saturated = filled = margin_min = None
+        realtime = not self.get_parameter("use_sim_time").value
+        values = {"controller": self.name_, "phase": "running" if tr is not None else st.get("phase", "idle"),
+                  "k": tr["k"] if tr is not None else st.get("k"), "sample": tr["next_i"] - 1 if tr is not None else None,
+                  "N": self.N, "next_k": self.next_k, "b_eps": self.spec.b_eps,
+                  "margin": sig.get("margin"),
+                  "margin_min": margin_min,
+                  "saturated_trial": saturated,
+                  "saturated_pct": 100.0 * saturated / samples if samples else None,
+                  "filled_samples_trial": filled,
+                  "state_age_ms": (time.monotonic() - tr["seen"]) * 1e3 if tr is not None else None,
+                  "last_trial": last["k"] if last else None, "last_status": last["status"] if last else None,
+                  "last_J": last["J"] if last else None,
+                  **{f"trials_{s}": self.trial_counts[s] for s in ("ok", "aborted", "diverged")},
+                  **D.loop_values(self.loop_stats.window(), self.params["rate_hz"] if realtime else None)}
+        refused, counters = D.refused_counts(self.bad_messages)
+        values.update(refused)
+        current = (len(tr["X1"]), tr["saturated"], tr["filled"]) if tr is not None else (0, 0, 0)
+        for key, now in zip(("samples", "saturated", "filled_samples"), current):
+            counters[key] = self.sample_counts[key.replace("_samples", "")] + now
+        problems = []
+        if last is not None and last["status"] != "ok":
+            problems.append((D.WARN, f"trial {last['k']} {last['status']}: {last['reason']}"))
+        return D.Report(values, counters, problems)
+
     def _watchdog(self) -> None:
         tr = self.trial
         if tr is not None and time.monotonic() - tr["seen"] > self.params["sensor_timeout_s"]:
@@ -269,6 +366,9 @@ class IlcNode(Node):
         entry = {"k": k, "x1_0": x1_0, **metrics, "status": status, "reason": reason,
                  "saturated": int(tr["saturated"]), "reference": tr["ref"].name,
                  "filled_samples": int(tr["filled"])}
+        self.trial_counts[status] += 1
+        self.sample_counts.update(samples=len(tr["X1"]), saturated=int(tr["saturated"]), filled=int(tr["filled"]))
+        self.last_summary = {**entry, "samples": len(tr["X1"])}
         if self.store is not None and tr["begun"]:
             memory = self.ctrl.memory()
             if memory:
@@ -294,7 +394,19 @@ class IlcNode(Node):
                 self.get_logger().error("auto_advance: trial reset service not available")
 
     def shutdown(self) -> None:
+        """On SIGINT/SIGTERM (run_node calls this while the context is still valid): a running
+        trial is dropped unlearned and unstored (a restart runs it again) and the last command is
+        the preload voltage on both valves, answering the newest sample."""
         self._closing = True
+        tr = self.trial
+        if tr is None:
+            return
+        self.trial = None
+        stamp = tr["last_stamp"] if tr["last_stamp"] is not None else tr["start"]
+        sent = C.publish(self, self.cmd_pub, C.valve_command_msg(stamp, self.valves.u_o, self.valves.u_o))
+        self.get_logger().warning(f"stopping during trial {tr['k']} (sample {tr['next_i']}): aborted, nothing "
+                                  f"learned or stored; {'sent' if sent else 'could not send'} the preload command "
+                                  f"{self.valves.u_o} V")
 
 
 def main(args=None):

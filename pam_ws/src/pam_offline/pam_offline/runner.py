@@ -64,6 +64,7 @@ def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult
     X1, X2, U, UL, UR = [], [], [], [], []
     status, reason, saturated = "ok", "", 0
     apply, step, plant_step = valves.apply, ctrl.step, plant.step
+    angle, velocity = limits.angle, limits.velocity
     for i in range(n):
         X1.append(x1)
         X2.append(x2)
@@ -78,9 +79,8 @@ def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult
         if i == n - 1:
             break
         x1, x2 = plant_step(u_l, u_r)
-        bad = limits.violation(x1, x2)
-        if bad is not None:
-            status, reason = "diverged", bad
+        if not (-angle <= x1 <= angle and -velocity <= x2 <= velocity):   # false for NaN too
+            status, reason = "diverged", limits.violation(x1, x2) or "state beyond its limits"
             break
     valves.reset()
     ctrl.end_trial(learn=learns_from(ctrl, status))

@@ -32,7 +32,9 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from pam_common.actuation import ValveLimits
+from pam_common.loop_stats import LoopStats
 from pam_contract import contract as C
+from pam_contract import diagnostics as D
 from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_plant.model import UNIT_READINGS, Disturbance, PamParameters
 from pam_plant.simulator import PlantSimulator
@@ -70,9 +72,16 @@ PLANT_PARAMS = MODEL_PARAMS + DISTURBANCE_PARAMS + (
     Param("fault_sensor_offset", 0.0, "fault injection: added to the measured angle (rad)", -10.0, 10.0),
     Param("fault_drop_rate", 0.0, "fault injection: fraction of state messages not sent", 0.0, 1.0),
     Param("fault_delay_periods", 0, "fault injection: state messages sent this many periods late", 0, 10000),
+    Param("command_timeout_s", 0.1, "realtime: no valid valve command for this long after the first one of a "
+          "trial -> both valves at the preload voltage u_o until the next valid one (s)", 1e-4, 600.0),
     REALTIME_PRIORITY,
 )
 LOOP_SETTLE = 20
+PLANT_THRESHOLDS = D.LOOP_THRESHOLDS + (
+    D.Threshold("command_age_ms", 100.0, 1000.0, "time since the last valid valve command during a trial, ms"),
+    D.Threshold("stale_commands_window", 1, 10, "stale-command preload episodes in the window"),
+)
+FAULT_PARAMS = ("fault_freeze_sensor", "fault_sensor_offset", "fault_drop_rate", "fault_delay_periods")
 _SIM_KEYS = {f.name for f in fields(PamParameters)} | {f.name for f in fields(Disturbance)} | {
     "substeps", "x1_0_base", "x1_0_spread"}
 
@@ -104,6 +113,13 @@ class PlantNode(Node):
         self._delayed = collections.deque()
         self._frozen = None
         self._closing = False
+        # safety (docs/safety.md): refused valve commands by kind, stale-command episodes
+        self.bad_messages = dict.fromkeys(C.BAD_KINDS, 0)
+        self.stale_commands = 0
+        self._stale = False
+        self._last_command_t = None      # monotonic time of the last valid command (None: none since the reset)
+        self._last_command_stamp = None  # stamp of the last valid command (stamps never go back)
+        self._refusal_logged = {}
         # loop figures of the current segment (from a reset): stamp -> [tick_t, answer_t]
         self._segment = {}
         self._trial = None              # status record of the running trial
@@ -111,6 +127,9 @@ class PlantNode(Node):
         self._overruns = 0
         self.stamp = 0                  # stamp of the state last published
         self._steps = 0
+        self._status = None             # the last trial status received
+        self.loop_stats = LoopStats(None if self.lockstep else self.dt, clock=time.perf_counter_ns)
+        self.diagnostics = D.NodeDiagnostics(self, "joint", self._diagnostics, PLANT_THRESHOLDS)
         if self.lockstep:
             self.clock_pub = self.create_publisher(Clock, C.CLOCK, C.CLOCK_QOS)
             self._last_progress = time.monotonic()
@@ -195,8 +214,10 @@ class PlantNode(Node):
 
     # -- realtime ---------------------------------------------------------------------------
     def _tick(self) -> None:
+        self._watch_command()
         now = self.get_clock().now().nanoseconds
         tick_t = time.perf_counter_ns()
+        self.loop_stats.tick(tick_t)
         n = C.sample_index(now, self._origin, self.dt_ns)
         if n <= self._n:
             n = self._n + 1
@@ -224,15 +245,51 @@ class PlantNode(Node):
         self.stamp += self.dt_ns
         self._last_progress = time.monotonic()
         self._steps += 1
+        self.loop_stats.tick()
         self._publish(clock=self._steps % self.params["clock_every"] == 0)
 
     # -- commands, resets, status -------------------------------------------------------------
+    def _watch_command(self) -> None:
+        """The stale-command duty of a valve driver (realtime): once a command has arrived after the
+        reset, ``command_timeout_s`` without a valid one puts both valves at the preload voltage u_o
+        (u = 0 in (1)); logged once per episode, counted; the next valid command resumes.  In
+        lockstep the plant does not integrate without a command (it waits by design)."""
+        if self._stale or self._last_command_t is None or self.lockstep:
+            return
+        timeout = self.params["command_timeout_s"]
+        if time.monotonic() - self._last_command_t > timeout:
+            u_o = self.sim.params.u_o
+            self._stale = True
+            if self.u_hold == (u_o, u_o):
+                return          # the last command was the preload already (a trial's end): nothing to do
+            self.u_hold = (u_o, u_o)
+            self.stale_commands += 1
+            self.get_logger().warning(f"stale command: no valid valve command for {timeout} s, valves at the "
+                                      f"preload voltage {u_o} V (episode {self.stale_commands})")
+
+    def _refuse(self, kind: str, reason: str) -> None:
+        """Count a refused valve command by kind; log it (at most once a second per kind)."""
+        self.bad_messages[kind] += 1
+        now = time.monotonic()
+        if now - self._refusal_logged.get(kind, -1e9) >= 1.0:
+            self._refusal_logged[kind] = now
+            self.get_logger().warning(f"valve command refused [{kind}] ({self.bad_messages[kind]} so far): {reason}")
+
     def _on_command(self, msg: JointState) -> None:
         try:
             stamp, u_l, u_r = C.valve_command_from(msg)
-        except ValueError as exc:
-            self.get_logger().warning(f"valve command ignored: {exc}", throttle_duration_sec=1.0)
+        except C.BadMessage as exc:
+            self._refuse(exc.kind, str(exc))
             return
+        if self._last_command_stamp is not None and stamp < self._last_command_stamp:
+            self._refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one "
+                                            f"{self._last_command_stamp} ns")
+            return
+        self._last_command_stamp = stamp
+        self._last_command_t = time.monotonic()
+        if self._stale:
+            self._stale = False
+            self.get_logger().info("valve commands back: stale-command preload ended")
         v = self.params.values
         lo, hi = v["valve_v_min"], v["valve_v_max"]
         self.u_hold = (min(max(u_l, lo), hi), min(max(u_r, lo), hi))
@@ -256,6 +313,7 @@ class PlantNode(Node):
         self.u_hold = (self.sim.params.u_o, self.sim.params.u_o)
         self.holding = True
         self._first_answer = None
+        self._last_command_t, self._stale = None, False     # the duty re-arms at the trial's first command
         if self.lockstep:
             self.stamp += self.dt_ns
             self.reset_stamp = self.stamp
@@ -276,6 +334,7 @@ class PlantNode(Node):
             status = C.json_from(msg)
         except ValueError:
             return
+        self._status = status
         if status.get("phase") == "running":
             self._trial = status
             if self.lockstep and status.get("start_ns") == self.stamp:
@@ -332,8 +391,29 @@ class PlantNode(Node):
         if not self._closing:
             C.publish(self, self.loop_pub, C.json_msg(record))
 
+    def _diagnostics(self) -> D.Report:
+        """/diagnostics (1 Hz, off the loop): loop rate and jitter, command age, faults, counts."""
+        v, st = self.params.values, self._status or {}
+        in_trial = st.get("phase") == "running" and not self.holding
+        age = ((time.monotonic() - self._last_command_t) * 1e3
+               if in_trial and not self.lockstep and self._last_command_t is not None else None)
+        faults = [f"{n}={v[n]}" for n in FAULT_PARAMS if v[n] != self.params.specs[n].default]
+        values = {"mode": v["mode"], "phase": st.get("phase", "idle"), "k": st.get("k"), "resets": self.sim.resets,
+                  "holding_start_pose": self.holding, "command_age_ms": age, "faults": ",".join(faults) or "none",
+                  **D.loop_values(self.loop_stats.window(), None if self.lockstep else v["rate_hz"])}
+        refused, counters = D.refused_counts(self.bad_messages)
+        values.update(refused)
+        counters["stale_commands"] = self.stale_commands
+        problems = [(D.WARN, "fault injection active: " + ", ".join(faults))] if faults else []
+        return D.Report(values, counters, problems)
+
     def shutdown(self) -> None:
+        """On every exit (SIGINT, SIGTERM, error): both valves to the preload voltage, as a valve
+        driver must (docs/hardware-contract.md); logged so that the stop is visible."""
         self._closing = True
+        u_o = self.sim.params.u_o
+        self.u_hold = (u_o, u_o)
+        self.get_logger().info(f"stopping: valves at the preload voltage {u_o} V")
 
 
 def main(args=None):

@@ -58,6 +58,7 @@ class PlantSimulator:
         self._q2 = p.lambda_1 * a * a
         self._damp = -p.b_v / J
         self._rand_streams = None
+        self._dist_coeffs = self.disturbance.coefficients()
         self._rand_block = None
         self._rand_idx = 0
         zero = np.zeros(len(self.seeds)) if self.vector else 0.0
@@ -75,6 +76,7 @@ class PlantSimulator:
             x1_0.append(self.x1_0_base + self.x1_0_spread * np.random.Generator(np.random.PCG64(init_ss)).random())
             streams.append(np.random.Generator(np.random.PCG64(dist_ss)))
         self._rand_streams = streams
+        self._dist_coeffs = self.disturbance.coefficients()   # a changed disturbance applies from here
         self._rand_block = None
         self._rand_idx = 0
         self.t = 0.0
@@ -104,8 +106,13 @@ class PlantSimulator:
         """Advance one control period dt with the voltages held (ZOH); returns (x1, x2)."""
         xp = self.xp
         sin, sign = xp.sin, xp.sign
-        a_sin, a_sgn, a_rand = self.disturbance.coefficients()
-        rand_1 = self._next_rand()
+        a_sin, a_sgn, a_rand = self._dist_coeffs
+        blk, j = self._rand_block, self._rand_idx
+        if blk is not None and j < _RAND_BLOCK:
+            rand_1 = blk[j]
+            self._rand_idx = j + 1
+        else:
+            rand_1 = self._next_rand()
         kF, q0, q1, q2, damp = self._kF, self._q0, self._q1, self._q2, self._damp
         A = kF * (u_l - u_r)
         B = kF * (u_l + u_r) * q1

@@ -12,13 +12,16 @@ from __future__ import annotations
 
 import time
 
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
+from pam_common.loop_stats import LoopStats
 from pam_contract import contract as C
+from pam_contract import diagnostics as D
 from pam_contract.params import Param, ParameterTable, run_node
 from pam_reference.trajectories import load_set
 
@@ -52,6 +55,8 @@ class ReferenceNode(Node):
         self.last_i = -1
         self._pending = None            # (k, reference message, request time) while the plant resets
         self._closing = False
+        self.loop_stats = LoopStats(self.dt, break_after_s=0.05)   # one tick per setpoint; trials are segments
+        self.diagnostics = D.NodeDiagnostics(self, "trials", self._diagnostics, D.LOOP_THRESHOLDS)
         self.ref_pub = self.create_publisher(JointTrajectory, C.REFERENCE, C.LATCHED_QOS)
         self.status_pub = self.create_publisher(String, C.TRIAL_STATUS, C.LATCHED_QOS)
         self.setpoint_pub = self.create_publisher(JointState, C.SETPOINT, C.LOOP_QOS)
@@ -59,7 +64,9 @@ class ReferenceNode(Node):
         self.create_subscription(String, C.TRIAL_SUMMARY, self._on_summary, C.RECORD_QOS)
         self.plant_reset = self.create_client(Trigger, C.PLANT_RESET)
         self.create_service(Trigger, C.TRIAL_RESET, self._on_trial_reset)
-        self.create_timer(0.1, self._check_pending)
+        # steady time: in lockstep a restarted plant's /clock starts again at 0 (or stops), and a
+        # sim-time timer would never fire to time out a reset sent to the plant that died
+        self.create_timer(0.1, self._check_pending, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._publish_status()
         self.get_logger().info(f"reference up: {p['trajectories']} T={self.T} s dt={self.dt} s, "
                                f"first trial {p['first_trial']}")
@@ -139,6 +146,7 @@ class ReferenceNode(Node):
             return
         i = int(msg.position[0])
         if 0 <= i <= self.N:
+            self.loop_stats.tick()
             self.last_i = max(self.last_i, i)
             r = self.ref
             C.publish(self, self.setpoint_pub, C.setpoint_msg(C.from_time(msg.header.stamp), r.x1d[i], r.x2d[i],
@@ -155,6 +163,19 @@ class ReferenceNode(Node):
             self._set_status("ended")
         else:
             self._set_status("aborted", f"{s.get('status')}: {s.get('reason', '')}")
+
+    def _diagnostics(self) -> D.Report:
+        """/diagnostics (1 Hz, off the loop): trial phase and k, progress, setpoint loop, refusals."""
+        s = self.status
+        realtime = not self.get_parameter("use_sim_time").value
+        values = {"phase": s["phase"], "k": s["k"], "reason": s["reason"] or "none", "reference": s.get("reference") or "none",
+                  "sample": self.last_i if s["phase"] == "running" else None, "N": self.N,
+                  "plant_reset_pending": self._pending is not None,
+                  **D.loop_values(self.loop_stats.window(), 1.0 / self.dt if realtime else None)}
+        refused, counters = D.refused_counts(getattr(self, "bad_messages", {}))
+        values.update(refused)
+        problems = [(D.WARN, f"trial {s['k']} aborted: {s['reason']}")] if s["phase"] == "aborted" else []
+        return D.Report(values, counters, problems)
 
     def shutdown(self) -> None:
         self._closing = True

@@ -1,0 +1,20 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>pam_conformance</name>
+  <version>0.1.0</version>
+  <description>pam_conformance: checks whatever implements the plant side (simulator or a rig's drivers) against the hardware contract; prints a pass/fail table.</description>
+  <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_ilc</exec_depend>
+  <exec_depend>pam_plant</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,1 @@
+"""pam_conformance: the plant side checked against docs/hardware-contract.md."""

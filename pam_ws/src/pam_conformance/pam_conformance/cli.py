@@ -1,0 +1,296 @@
+"""pam_conformance: attach to whatever implements the plant side (plant_node, a rig's drivers) and
+check it against docs/hardware-contract.md; print a pass/fail table, exit 1 on any failure.
+
+    pam_conformance [--rate-hz 1000] [--duration 2] [--command-timeout 0.1] [--push-v 2]
+                    [--json FILE] [--ros-args -r __ns:=/rig1 ...]
+
+The check commands the valves: it answers states like the ILC node does (preload, then a small
+differential "test command" of +-push_v around the preload voltage), so run it with the rig in a
+safe range of motion and nothing else commanding the valves (no ilc_node running).
+
+Sequence and rows (each row's criterion is in docs/hardware-contract.md, "Conformance check"):
+  discovery          a joint-state publisher, a valve-command subscriber, the reset service
+  state_rate / stamp_period / stamps_monotonic / period_jitter / names_units
+                     from ``duration`` s of the state stream (no command sent)
+  reset              answered within its time-out; the states from start_ns hold (x1_0, 0)
+  commands_obeyed    after the reset: preload, then the test command changes the acceleration
+  stale_command_preload   the check stops commanding: after command_timeout the joint
+                     accelerates as under preload, not as under the test command it last received
+  malformed_*        after a second reset, each malformed test command (wrong names, too few /
+                     too many efforts, inf, NaN) leaves the joint accelerating as under preload
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+
+from pam_conformance import checks as K
+
+MALFORMED = ("names", "length_short", "length_long", "inf", "nan")
+
+
+class Conformance:
+    def __init__(self, args):
+        import rclpy
+        from rclpy.experimental import EventsExecutor
+        from sensor_msgs.msg import JointState
+        from std_srvs.srv import Trigger
+
+        from pam_contract import contract as C
+
+        self.C, self.rclpy, self.args, self.JointState, self.Trigger = C, rclpy, args, JointState, Trigger
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, args=["pam_conformance", *args.ros_args])
+        self.node = rclpy.create_node("pam_conformance", context=self.context)
+        self.executor = EventsExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.samples = []
+        self.answered = []          # monotonic ns of every command this check sent
+        self.answer = None          # stamp_ns -> JointState to publish in answer, or None
+        self.cmd_pub = self.node.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
+        self.node.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
+        self.reset_client = self.node.create_client(Trigger, C.PLANT_RESET)
+        if args.realtime_priority:
+            from pam_contract.params import apply_realtime_priority
+
+            apply_realtime_priority(self.node, args.realtime_priority)
+
+    def _on_state(self, msg) -> None:
+        arrival = time.monotonic_ns()
+        stamp = self.C.from_time(msg.header.stamp)
+        x1 = float(msg.position[0]) if len(msg.position) else float("nan")
+        x2 = float(msg.velocity[0]) if len(msg.velocity) else float("nan")
+        self.samples.append(K.Sample(arrival, stamp, tuple(msg.name), len(msg.position), len(msg.velocity), x1, x2))
+        if self.answer is not None:
+            cmd = self.answer(stamp)
+            if cmd is not None and self.C.publish(self.node, self.cmd_pub, cmd):
+                self.answered.append(arrival)
+
+    # -- spinning ---------------------------------------------------------------------------------
+    def spin_until(self, predicate, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.01)
+        return True
+
+    def record(self, seconds: float, answer=None):
+        """The states received during ``seconds`` while answering each with ``answer(stamp)``."""
+        self.answer = answer
+        start, t0 = len(self.samples), time.monotonic_ns()
+        n0 = len(self.answered)
+        self.spin_until(lambda: False, seconds)
+        self.answer = None
+        times = [t0, *self.answered[n0:], time.monotonic_ns()]
+        self.command_gap_s = max(b - a for a, b in zip(times, times[1:])) * 1e-9   # this check's own stall
+        return self.samples[start:]
+
+    def steady_push(self, seconds: float):
+        """(preload segment, test-command segment, longest gap between this check's commands in them),
+        repeated (up to 3 times) while this check itself stalled for half a command_timeout: then the
+        plant rightly went to preload mid-segment, or too few states arrived to measure."""
+        limit = 0.5 * self.args.command_timeout
+        for _ in range(3):
+            pre = self.record(seconds, self.preload)
+            gap = self.command_gap_s
+            push = self.record(seconds, self.push)
+            gap = max(gap, self.command_gap_s)
+            if gap <= limit:
+                break
+        return pre, push, gap
+
+    # -- commands ---------------------------------------------------------------------------------
+    def preload(self, stamp):
+        u_o = self.args.preload_v
+        return self.C.valve_command_msg(stamp, u_o, u_o)
+
+    def push(self, stamp):
+        u_o, du = self.args.preload_v, self.args.push_v
+        return self.C.valve_command_msg(stamp, u_o + du, u_o - du)
+
+    def malformed(self, kind):
+        """The test command made malformed in one way; obeyed, it would push like ``push``."""
+        C = self.C
+        u_l, u_r = self.args.preload_v + self.args.push_v, self.args.preload_v - self.args.push_v
+
+        def build(stamp):
+            msg = C.valve_command_msg(stamp, u_l, u_r)
+            if kind == "names":
+                msg.name = ["left", "right"]
+            elif kind == "length_short":
+                msg.effort = [u_l]
+            elif kind == "length_long":
+                msg.effort = [u_l, u_r, u_l]
+            elif kind == "inf":
+                msg.effort = [math.inf, u_r]
+            elif kind == "nan":
+                msg.effort = [u_l, math.nan]
+            return msg
+        return build
+
+    # -- steps ------------------------------------------------------------------------------------
+    def discovery(self) -> K.Row:
+        n, C = self.node, self.C
+        ok = self.spin_until(lambda: n.count_publishers(C.JOINT_STATE) >= 1 and n.count_subscribers(C.VALVE_COMMAND)
+                             >= 1 and self.reset_client.service_is_ready() and len(self.samples) > 0,
+                             self.args.discovery_timeout)
+        detail = (f"publishers on {C.JOINT_STATE}: {n.count_publishers(C.JOINT_STATE)}, subscribers on "
+                  f"{C.VALVE_COMMAND}: {n.count_subscribers(C.VALVE_COMMAND)}, reset service "
+                  f"{'ready' if self.reset_client.service_is_ready() else 'absent'}, states received: "
+                  f"{len(self.samples)}")
+        if ok and n.count_publishers(C.VALVE_COMMAND) > 1:
+            return K.Row("discovery", False, detail + f"; another node publishes {C.VALVE_COMMAND}: stop it first")
+        return K.Row("discovery", ok, detail)
+
+    def reset(self):
+        """(row, reply): call the plant reset, then watch the held start without commanding."""
+        a = self.args
+        fut = self.reset_client.call_async(self.Trigger.Request())
+        t0 = time.monotonic()
+        self.spin_until(fut.done, a.reset_timeout)
+        answer_s = time.monotonic() - t0
+        if not fut.done():
+            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol,
+                                    f"no answer within {a.reset_timeout} s"), None
+        res = fut.result()
+        try:
+            reply = self.C.json_from(res.message) if res.success else None
+            if reply is not None:
+                reply = {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"])}
+        except (ValueError, KeyError, TypeError) as exc:
+            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol,
+                                    f"answer without JSON x1_0/start_ns: {res.message!r} ({exc})"), None
+        if reply is None:
+            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol,
+                                    f"refused: {res.message}"), None
+        start = len(self.samples)
+        self.spin_until(lambda: any(s.stamp_ns >= reply["start_ns"] for s in self.samples[start:]), 2.0)
+        held = [s for s in self.record(a.hold_s) + self.samples[start:] if s.stamp_ns >= reply["start_ns"]]
+        held = sorted({s.stamp_ns: s for s in held}.values(), key=lambda s: s.stamp_ns)
+        return K.held_start_row(answer_s, a.reset_timeout, reply, held, a.pose_tol, a.velocity_tol), reply
+
+    def run(self) -> list:
+        a = self.args
+        rows = [self.discovery()]
+        if not rows[0].ok:
+            return rows
+        stream = self.record(a.duration)
+        rows += [K.rate_row(stream, a.rate_hz, a.rate_tolerance), K.stamp_period_row(stream, a.rate_hz, a.max_lost),
+                 None, K.jitter_row(stream, a.rate_hz, a.max_jitter_ms), None]
+        reset_row, reply = self.reset()
+        rows[5] = K.names_units_row(self.samples, a.angle_limit, a.velocity_limit)   # before any push
+        rows.append(reset_row)
+        win = a.window_s
+
+        def accel(seg):          # the last ``win`` seconds of a segment (the earlier part: transients)
+            return K.acceleration(seg[-int(win * a.rate_hz):])
+
+        if reply is None:
+            rows += [K.Row(n, False, "not run: the reset failed") for n in
+                     ("commands_obeyed", "stale_command_preload", *(f"malformed_{k}" for k in MALFORMED))]
+        else:
+            pre, push, gap = self.steady_push(win + a.settle_s)
+            a_pre, a_push = accel(pre), accel(push)
+            row = K.obeyed_row(a_pre, a_push, a.min_effect)
+            if gap > 0.5 * a.command_timeout:
+                row = K.Row(row.name, False, f"inconclusive: this check stalled {gap * 1e3:.0f} ms between its "
+                            f"commands (machine overloaded); {row.detail}")
+            else:
+                row.detail += f"; longest gap between this check's commands {gap * 1e3:.1f} ms"
+            rows.append(row)
+            a_stale = accel(self.record(a.command_timeout + a.settle_s + win))      # nothing sent
+            rows.append(K.like_preload_row("stale_command_preload", a_pre, a_push - a_pre, a_stale, a.fraction,
+                                           f"{a.command_timeout + a.settle_s:g} s after the last command"))
+            second_row, second = self.reset()
+            for kind in MALFORMED:
+                name = f"malformed_{kind}"
+                if second is None:
+                    rows.append(K.Row(name, False, f"not run: second reset failed ({second_row.detail})"))
+                    continue
+                a_base = accel(self.record(win + a.settle_s, self.preload))
+                seg = self.record(win + a.settle_s, self.malformed(kind))
+                finite = all(math.isfinite(s.x1) and math.isfinite(s.x2) for s in seg)
+                row = K.like_preload_row(name, a_base, a_push - a_pre, accel(seg), a.fraction, "while refused")
+                if not finite:
+                    row = K.Row(name, False, "the plant reported a non-finite state: the command reached the valves")
+                rows.append(row)
+            self.record(0.1, self.preload)          # leave the valves at preload
+        rows[3] = K.monotonic_row(self.samples)          # over everything received, resets included
+        return rows
+
+    def close(self) -> None:
+        try:
+            self.node.destroy_node()
+        finally:
+            self.rclpy.try_shutdown(context=self.context)
+
+
+def parse(argv):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ros_args = []
+    if "--ros-args" in argv:
+        i = argv.index("--ros-args")
+        argv, ros_args = argv[:i], argv[i:]
+    from pam_ilc.safety import StateLimits
+    from pam_plant.model import PamParameters
+
+    ap = argparse.ArgumentParser(prog="pam_conformance", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--rate-hz", type=float, default=1000.0, help="the state rate the plant side should hold")
+    ap.add_argument("--duration", type=float, default=2.0, help="seconds of state stream for the rate rows")
+    ap.add_argument("--rate-tolerance", type=float, default=0.05, help="state_rate: allowed relative error")
+    ap.add_argument("--max-lost", type=float, default=0.02, help="stamp_period: allowed fraction of lost periods")
+    ap.add_argument("--max-jitter-ms", type=float, default=2.0, help="period_jitter: allowed p99 (ms)")
+    ap.add_argument("--angle-limit", type=float, default=StateLimits.angle, help="names_units: |x1| bound (rad)")
+    ap.add_argument("--velocity-limit", type=float, default=StateLimits.velocity,
+                    help="names_units: |x2| bound (rad/s)")
+    ap.add_argument("--reset-timeout", type=float, default=5.0, help="reset: the answer's time-out (s)")
+    ap.add_argument("--hold-s", type=float, default=0.1, help="reset: watch the held start this long (s)")
+    ap.add_argument("--pose-tol", type=float, default=1e-3, help="reset: |x1 - x1_0| allowed (rad)")
+    ap.add_argument("--velocity-tol", type=float, default=0.05, help="reset: |x2| allowed (rad/s)")
+    ap.add_argument("--preload-v", type=float, default=PamParameters.u_o, help="the preload voltage u_o (V)")
+    ap.add_argument("--push-v", type=float, default=2.0,
+                    help="test command: u_l = u_o + push_v, u_r = u_o - push_v (V); keep it safe for the rig")
+    ap.add_argument("--command-timeout", type=float, default=0.1, help="the plant's command_timeout (s)")
+    ap.add_argument("--settle-s", type=float, default=0.1, help="transient skipped before each window (s)")
+    ap.add_argument("--window-s", type=float, default=0.2, help="acceleration fit window (s)")
+    ap.add_argument("--min-effect", type=float, default=0.05,
+                    help="commands_obeyed: least change of acceleration the test command must cause (rad/s^2)")
+    ap.add_argument("--fraction", type=float, default=0.4,
+                    help="stale/malformed: allowed deviation from the preload acceleration, as a fraction "
+                         "of the test command's effect")
+    ap.add_argument("--discovery-timeout", type=float, default=20.0)
+    ap.add_argument("--realtime-priority", type=int, default=0,
+                    help="SCHED_FIFO priority of this check's threads (as the ILC node runs on a rig); "
+                         "without it a loaded machine drops states at this end, not the plant's")
+    ap.add_argument("--json", help="also write the rows to this file")
+    args = ap.parse_args(argv)
+    args.ros_args = ros_args
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse(argv)
+    check = Conformance(args)
+    try:
+        rows = check.run()
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        check.close()
+    print(K.table(rows), flush=True)
+    failed = [r.name for r in rows if not r.ok]
+    print(f"pam_conformance: {'FAIL (' + ', '.join(failed) + ')' if failed else 'PASS'}", flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"ok": not failed, "rows": [{"name": r.name, "ok": r.ok, "detail": r.detail} for r in rows]},
+                      fh, indent=1)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

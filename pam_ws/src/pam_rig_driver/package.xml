@@ -1,0 +1,20 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>pam_rig_driver</name>
+  <version>0.1.0</version>
+  <description>Driver template for a real PAM rig: one node (angle sensor + valve driver) over a pluggable device backend; a serial line-protocol backend and a fake device on a pseudo-terminal.</description>
+  <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
+  <license>Apache-2.0</license>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>pam_common</exec_depend>
+  <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_plant</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <test_depend>python3-pytest</test_depend>
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

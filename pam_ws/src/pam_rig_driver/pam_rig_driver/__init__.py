@@ -1,0 +1,1 @@
+"""Driver template for a real PAM rig (docs/hardware-contract.md)."""

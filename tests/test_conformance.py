@@ -1,0 +1,110 @@
+"""pam_conformance against the simulator (plant_node) and against deliberately broken plant
+configurations: each fault fails the row that names it, and the healthy simulator passes every
+row.  Every check crosses real process boundaries (DDS) and runs the real plant."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
+from pam_conformance import checks as K
+
+ALL_ROWS = ("discovery", "state_rate", "stamp_period", "stamps_monotonic", "period_jitter", "names_units",
+            "reset", "commands_obeyed", "stale_command_preload", "malformed_names", "malformed_length_short",
+            "malformed_length_long", "malformed_inf", "malformed_nan")
+# the test machine is shared (2 cores, other suites running): the timing rows get room that a rig's
+# dedicated machine does not need (the defaults: 5 % rate, 2 % lost, 2 ms jitter p99).  A plant at
+# half the rate still fails them by far.
+SHARED_MACHINE = ("--rate-tolerance", "0.2", "--max-lost", "0.2", "--max-jitter-ms", "5", "--realtime-priority", "50")
+TIMING_ROWS = {"state_rate", "stamp_period", "period_jitter"}
+
+
+def timing_only_failure(rows: dict) -> bool:
+    """Only the machine's timing rows failed (another suite stalled both cores): worth one more run."""
+    failed = {name for name, (ok, _) in rows.items() if not ok}
+    return bool(failed) and failed <= TIMING_ROWS
+
+
+def run_conformance(tmp_path, plant_params: dict, *extra, tag="run"):
+    """Start plant_node with ``plant_params``, run pam_conformance on it; (exit code, {row: (ok, detail)})."""
+    log_dir = tmp_path / tag
+    log_dir.mkdir()
+    procs = [NodeProcess("pam_plant", "plant_node", ros_args(params=plant_params), env=dict(os.environ),
+                         log_path=str(log_dir / "plant_node.log"))]
+    report = log_dir / "conformance.json"
+    try:
+        check = NodeProcess("pam_conformance", "pam_conformance",
+                            ["--json", str(report), *SHARED_MACHINE, *extra],
+                            env=dict(os.environ), log_path=str(log_dir / "conformance.log"))
+        procs.append(check)
+        code = check.proc.wait(timeout=120)
+        assert procs[0].alive(), procs[0].log_text()
+    finally:
+        stop_all(procs)
+    assert report.exists(), check.log_text()
+    rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
+    return code, rows, check.log_text()
+
+
+def test_simulator_passes_the_whole_contract(tmp_path, ros_domain_id):
+    code, rows, text = run_conformance(tmp_path, {"realtime_priority": 50})
+    if timing_only_failure(rows):
+        print(f"timing rows failed on the shared machine, second run:\n{text}")
+        code, rows, text = run_conformance(tmp_path, {"realtime_priority": 50}, tag="second")
+    assert list(rows) == list(ALL_ROWS), text
+    assert code == 0 and all(ok for ok, _ in rows.values()), text
+    assert text.splitlines()[-1].endswith("PASS")                          # the printed verdict
+    assert leftover_nodes(ros_domain_id) == []
+
+
+def test_plant_at_the_wrong_rate_fails_the_rate_rows_only(tmp_path, ros_domain_id):
+    code, rows, text = run_conformance(tmp_path, {"rate_hz": 500.0}, "--rate-hz", "1000", "--duration", "1")
+    assert code == 1
+    assert not rows["state_rate"][0] and "Hz received" in rows["state_rate"][1], text
+    assert not rows["stamp_period"][0], text
+    assert rows["names_units"][0] and rows["reset"][0] and rows["stamps_monotonic"][0], text
+    assert "FAIL (" in text and "state_rate" in text.splitlines()[-1]
+    assert leftover_nodes(ros_domain_id) == []
+
+
+def test_frozen_sensor_fails_the_reset_and_obeyed_rows(tmp_path, ros_domain_id):
+    code, rows, text = run_conformance(tmp_path, {"fault_freeze_sensor": True}, "--duration", "1")
+    assert code == 1
+    assert rows["names_units"][0] and rows["stamps_monotonic"][0], text   # the stream itself looks fine
+    assert not rows["reset"][0] and "|x1 - x1_0|" in rows["reset"][1], text
+    assert not rows["commands_obeyed"][0], text
+    assert leftover_nodes(ros_domain_id) == []
+
+
+# -- the verdicts on known numbers (no processes) ----------------------------------------------------
+def samples(t, x1, x2, names=("pam_joint",), arrival=None):
+    arrival = t if arrival is None else arrival
+    return [K.Sample(int(a * 1e9), int(s * 1e9), names, 1, 1, float(p), float(v))
+            for a, s, p, v in zip(arrival, t, x1, x2)]
+
+
+def test_acceleration_is_the_slope_of_the_reported_velocity():
+    t = np.arange(200) * 1e-3
+    assert K.acceleration(samples(t, 0.5 * 0.7 * t ** 2, 0.3 + 0.7 * t)) == pytest.approx(0.7, rel=1e-9)
+    assert np.isnan(K.acceleration(samples(t, t, np.where(t > 0.1, np.nan, t))))
+
+
+def test_stream_rows_flag_lost_periods_backward_stamps_and_wrong_names():
+    t = np.arange(1000) * 1e-3
+    good = samples(t, np.full_like(t, 0.7), np.zeros_like(t))
+    assert K.stamp_period_row(good, 1000.0, 0.02).ok and K.rate_row(good, 1000.0, 0.05).ok
+    lossy = good[::2]                                                      # every other period lost
+    assert not K.stamp_period_row(lossy, 1000.0, 0.02).ok and not K.rate_row(lossy, 1000.0, 0.05).ok
+    swapped = good[:10] + [good[11], good[10]] + good[12:]
+    assert not K.monotonic_row(swapped).ok and "1 of" in K.monotonic_row(swapped).detail
+    assert not K.names_units_row(samples(t, t, t, names=("joint1",)), 2.5, 20.0).ok
+    assert not K.names_units_row(samples(t, 3.0 + t, t), 2.5, 20.0).ok     # beyond the angle limit
+
+
+def test_like_preload_row_is_relative_to_the_test_commands_effect():
+    assert K.like_preload_row("r", 0.3, 0.8, 0.5, 0.4, "x").ok             # 0.2 <= 0.32
+    assert not K.like_preload_row("r", 0.3, 0.8, 1.1, 0.4, "x").ok         # still pushed
+    assert not K.like_preload_row("r", 0.3, 0.0, 0.3, 0.4, "x").ok         # no effect: nothing shown

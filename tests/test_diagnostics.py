@@ -1,0 +1,192 @@
+"""/diagnostics of the three node processes: every node publishes a diagnostic_msgs/DiagnosticArray
+with its keys, level OK during normal lockstep trials; a fault injected at the plant
+(fault_drop_rate in realtime) raises the ILC's level.  Plus the ROS-free loop statistics and
+level rules they are built on, checked against numbers worked out by hand."""
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+
+from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
+from pam_bringup.processes import leftover_nodes, stop_all
+from pam_common.loop_stats import LoopStats
+from pam_contract import diagnostics as D
+from pam_ilc.controllers import TrialSpec
+from pam_offline.config import load_config
+
+NODES = ("plant_node", "reference_node", "ilc_node")
+LOOP_KEYS = {"loop_rate_hz", "rate_error_pct", "jitter_p99_ms", "overruns", "overruns_total", "period_mean_ms",
+             "loop_iterations", "bad_messages_total", "bad_messages_window"}
+KEYS = {
+    "plant_node": LOOP_KEYS | {"mode", "phase", "k", "command_age_ms", "faults", "resets", "stale_commands_total"},
+    "reference_node": LOOP_KEYS | {"phase", "k", "reason", "sample", "N", "plant_reset_pending"},
+    "ilc_node": LOOP_KEYS | {"phase", "k", "sample", "margin", "margin_min", "saturated_pct", "saturated_window",
+                             "state_age_ms", "filled_samples_window", "filled_samples_total", "last_status",
+                             "samples_total", "trials_ok"},
+}
+
+
+# -- the ROS-free core ------------------------------------------------------------------------------
+def test_loop_stats_rate_jitter_and_overruns_from_hand_made_ticks():
+    """999 periods of 1 ms, one of 3 ms: rate = 1000 periods / 1.002 s, one overrun, p99 jitter 0
+    (the 3 ms period is the 1000th value: above the 99th percentile)."""
+    stats = LoopStats(1e-3, clock=lambda: 0)
+    t = 0
+    for i in range(1001):
+        t += 3_000_000 if i == 500 else 1_000_000
+        stats.tick(t)
+    w = stats.window(2.0, now_ns=t + 4_000_000)
+    assert w.iterations == 1001 and w.iterations_total == 1001
+    assert w.rate_hz == pytest.approx(1000 / 1.002)
+    assert (w.overruns, w.overruns_total) == (1, 1)
+    assert w.jitter_p99_ms == pytest.approx(0.0, abs=1e-9) and w.period_max_ms == pytest.approx(3.0)
+    assert w.age_ms == pytest.approx(4.0)
+    assert stats.window(2.0, now_ns=t).overruns_total == 1        # a period is counted once in the total
+    # the last 0.4995 s: 500 ticks, the 500 periods of 1 ms that end in it, no overrun
+    w = stats.window(0.4995, now_ns=t)
+    assert (w.iterations, w.overruns) == (500, 0) and w.rate_hz == pytest.approx(1000.0)
+
+
+def test_loop_stats_pause_between_segments_is_no_period_and_jitter_is_the_p99_of_the_error():
+    stats = LoopStats(1e-3, break_after_s=0.05, clock=lambda: 0)
+    t, ticks = 0, []
+    for seg in range(2):
+        for i in range(200):
+            t += 1_200_000 if i % 10 == 0 else 1_000_000     # every tenth period 0.2 ms late
+            ticks.append(t)
+        t += 2_000_000_000                                   # 2 s between trials
+    for x in ticks:
+        stats.tick(x)
+    w = stats.window(10.0, now_ns=ticks[-1])
+    assert w.overruns == 0                                   # 1.2 ms < 1.5 dt; the 2 s pause is no overrun
+    assert w.jitter_p99_ms == pytest.approx(0.2)
+    # 2 x 199 periods, 2 x 19 of them 1.2 ms
+    assert w.rate_hz == pytest.approx(398 / (398e-3 + 38 * 0.2e-3))
+
+
+def test_levels_follow_the_thresholds_above_and_below():
+    assert D.level_of(4.9, 5, 50) == D.OK and D.level_of(5, 5, 50) == D.WARN and D.level_of(60, 5, 50) == D.ERROR
+    assert D.level_of(0.05, 0.03, 0.0, below=True) == D.OK
+    assert D.level_of(0.02, 0.03, 0.0, below=True) == D.WARN
+    assert D.level_of(-0.01, 0.03, 0.0, below=True) == D.ERROR
+    assert D.level_of(None, 1, 2) == D.OK and D.level_of(math.nan, 1, 2) == D.OK
+    level, why = D.judge({"a": 7, "b": 0.01, "c": None}, {"a": (5, 50, False), "b": (0.03, 0.0, True),
+                                                          "c": (1, 2, False)}, [(D.WARN, "trial 3 diverged")])
+    assert level == D.WARN
+    assert why == "a=7 >= 5 (WARN); b=0.01 <= 0.03 (WARN); trial 3 diverged (WARN)"
+    status = D.status_msg("x: y", "pam_joint", D.ERROR, "m", {"n": None, "f": 0.25, "b": True})
+    assert D.level_value(status) == D.ERROR
+    assert D.status_values(status) == {"n": "n/a", "f": "0.25", "b": "true"}
+
+
+# -- the running stack --------------------------------------------------------------------------------
+def _stack(tmp_path, mode: str, trials: int, T: float, period: float = 0.2):
+    cfg = load_config(None, trials=trials, seed=4)
+    cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    params = node_parameters(cfg, mode, 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    for node in NODES:
+        params[node]["diagnostics.period_s"] = period
+    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=mode == "lockstep")
+    return cfg, start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
+
+
+def _set_double(driver, procs, node: str, name: str, value: float):
+    """set_parameters on a running node from this process; returns the SetParametersResult."""
+    client = driver.node.create_client(SetParameters, f"/{node}/set_parameters")
+    assert driver.spin_until(client.service_is_ready, 20.0, procs)
+    fut = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=ParameterValue(
+        type=ParameterType.PARAMETER_DOUBLE, double_value=value))]))
+    assert driver.spin_until(fut.done, 10.0, procs)
+    return fut.result().results[0]
+
+
+class DiagnosticsLog:
+    """Every status on /diagnostics, in arrival order: (node, level, {key: text}, message)."""
+
+    def __init__(self, driver):
+        self.items = []
+        driver.node.create_subscription(DiagnosticArray, D.DIAGNOSTICS, self._on, D.DIAGNOSTICS_QOS)
+
+    def _on(self, msg):
+        for s in msg.status:
+            self.items.append((s.name.split(":")[0], D.level_value(s), D.status_values(s), s.message))
+
+    def of(self, node, phase=None):
+        return [i for i in self.items if i[0] == node and (phase is None or i[2].get("phase") == phase)]
+
+
+def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep_trials(tmp_path, ros_domain_id):
+    cfg, procs = _stack(tmp_path, "lockstep", trials=2, T=3.0)
+    driver = None
+    try:
+        driver = Driver("diagnostics_test")
+        log = DiagnosticsLog(driver)
+        driver.wait_for_graph(60.0, procs)
+        assert driver.spin_until(lambda: driver.node.count_publishers(D.DIAGNOSTICS) >= 3, 20.0, procs)
+        # thresholds are parameters, checked at runtime: an ERROR bound on the wrong side of WARN is refused
+        refused = _set_double(driver, procs, "ilc_node", "diagnostics.threshold.margin_min.error", 0.05)
+        assert not refused.successful and "must be at or below" in refused.reason
+        assert _set_double(driver, procs, "ilc_node", "diagnostics.threshold.margin_min.error", 0.001).successful
+        driver.request_trial()
+        assert driver.spin_until(lambda: 1 in driver.summaries, 120.0, procs)
+        assert [driver.summaries[k]["status"] for k in (0, 1)] == ["ok", "ok"]
+        n_before = len(log.items)
+        assert driver.spin_until(lambda: all(len(log.of(n)) and any(i[2]["phase"] != "running" for i in
+                                                                     log.items[n_before:] if i[0] == n)
+                                             for n in NODES), 10.0, procs)
+    finally:
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+    assert leftover_nodes(ros_domain_id) == []
+    for node in NODES:
+        running = log.of(node, "running")
+        assert running, f"{node}: no status while a trial ran ({len(log.of(node))} statuses)"
+        for _, level, values, message in log.of(node):
+            assert KEYS[node] <= set(values), (node, KEYS[node] - set(values))
+            assert level == D.OK, (node, message, values)
+            assert message == "ok"
+            assert values["jitter_p99_ms"] == "n/a"          # lockstep: no wall-clock rate to hold
+        assert {v["k"] for _, _, v, _ in running} <= {"0", "1"}
+    ilc = log.of("ilc_node", "running")
+    margins = [float(v["margin_min"]) for _, _, v, _ in ilc if v["margin_min"] != "n/a"]
+    assert margins and all(0.0 < m <= 0.15 for m in margins)  # b_eps - max|eps1| so far, inside the bound
+    assert all(int(v["bad_messages_total"]) == 0 and int(v["filled_samples_total"]) == 0 for _, _, v, _ in ilc)
+    assert max(int(v["samples_total"]) for _, _, v, _ in log.of("ilc_node")) == 2 * cfg.spec.samples
+    assert all(float(v["loop_rate_hz"]) > 0 for _, _, v, _ in ilc if v["loop_rate_hz"] != "nan")
+    assert log.of("plant_node")[-1][2]["mode"] == "lockstep"
+
+
+def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_the_fault(tmp_path, ros_domain_id):
+    _, procs = _stack(tmp_path, "realtime", trials=1, T=4.0)
+    driver = None
+    try:
+        driver = Driver("diagnostics_fault_test")
+        log = DiagnosticsLog(driver)
+        driver.wait_for_graph(60.0, procs)
+        assert _set_double(driver, procs, "plant_node", "fault_drop_rate", 0.5).successful
+        driver.request_trial()
+
+        def judged(item):      # half the states lost: far more than the WARN bound of 10 per status
+            _, level, v, message = item
+            return level >= D.WARN and int(v["filled_samples_window"]) >= 10 and "filled_samples_window=" in message
+
+        def raised():
+            return any(judged(i) for i in log.of("ilc_node", "running"))
+        assert driver.spin_until(raised, 30.0, procs), log.of("ilc_node")[-3:]
+        assert driver.spin_until(lambda: any(lv >= D.WARN and "fault injection active: fault_drop_rate=0.5" in m
+                                             for _, lv, _, m in log.of("plant_node")), 10.0, procs), \
+            log.of("plant_node")[-3:]
+    finally:
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+    assert leftover_nodes(ros_domain_id) == []
+    hit = next(i for i in log.of("ilc_node", "running") if judged(i))
+    assert int(hit[2]["filled_samples_total"]) >= int(hit[2]["filled_samples_window"])
+    assert hit[2]["jitter_p99_ms"] != "n/a"                   # realtime: the loop is judged

@@ -1,0 +1,125 @@
+"""pam_experiment records every topic of the stack: a short lockstep experiment with recording,
+the bag read back (rosbags reader + rclpy deserialiser) and checked against what the experiment
+wrote itself (summary.json, the traces): topics, types, counts, and values."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import yaml
+
+from pam_bringup.experiment import run
+from pam_bringup.processes import leftover_nodes
+from pam_contract import contract as C
+from pam_contract import diagnostics as D
+from pam_ilc.controllers import TrialSpec
+from pam_offline.config import load_config
+from pam_offline.runner import load_trace
+from pam_report.bag import bag_info, read_bag
+
+TRIALS, T = 2, 1.5
+
+
+def _type_name(cls) -> str:
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+# every contract topic (pam_contract.contract.TYPES), plus what every node publishes besides
+STACK_TYPES = {**{("/" + t).replace("//", "/"): _type_name(cls) for t, cls in C.TYPES.items()},
+               "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray", "/rosout": "rcl_interfaces/msg/Log"}
+SILENT_IN_LOCKSTEP = {"/pam/plant/loop"}     # the plant's loop record is a realtime figure
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("recorded"))
+    cfg = load_config(None, controller="barrier", trials=TRIALS, seed=6)
+    cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    cfg.validate()
+    summary = run(cfg, "lockstep", out, quiet=True, record=True)
+    return out, cfg, summary, read_bag(summary["bag"])
+
+
+def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_its_type(recorded):
+    out, _, summary, bag = recorded
+    assert summary["bag"] == os.path.join(out, "bag")
+    assert summary["processes"]["pam_record"] == {"exit": 0, "stopped_by": "SIGINT"}
+    assert leftover_nodes(summary["domain_id"]) == []
+    meta = yaml.safe_load(open(os.path.join(out, "bag", "metadata.yaml")))["rosbag2_bagfile_information"]
+    assert meta["storage_identifier"] == "mcap"
+    info = bag_info(summary["bag"])
+    for topic, type_name in STACK_TYPES.items():
+        assert info["topics"].get(topic, {}).get("type") == type_name, topic
+        assert info["topics"][topic]["count"] >= (0 if topic in SILENT_IN_LOCKSTEP else 1), topic
+        assert len(bag[topic]) == info["topics"][topic]["count"]
+    with open(os.path.join(out, "summary.json")) as fh:
+        assert json.load(fh)["bag"] == summary["bag"]
+
+
+def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded):
+    _, cfg, summary, bag = recorded
+    refs = [C.reference_from(m) for _, m in bag["/pam/reference"]]
+    assert [r["k"] for r in refs] == list(range(TRIALS))
+    for r in refs:
+        want = cfg.trajectories.samples(r["k"], T, 1e-3)
+        assert r["reference"] == want.name and len(r["x1d"]) == cfg.spec.samples
+        np.testing.assert_allclose(r["x1d"], want.x1d, rtol=0, atol=1e-15)
+    summaries = [C.json_from(m) for _, m in bag["/pam/trial/summary"]]
+    assert [s["k"] for s in summaries] == list(range(TRIALS))
+    for got, entry in zip(summaries, summary["trials"]):
+        for key in ("x1_0", "J", "max_e1", "rms_e1", "status", "saturated"):
+            assert got[key] == entry[key], key
+    phases = [(s["k"], s["phase"]) for s in map(C.json_from, (m for _, m in bag["/pam/trial/status"]))]
+    for k in range(TRIALS):
+        assert (k, "running") in phases and (k, "ended") in phases
+        assert phases.index((k, "running")) < phases.index((k, "ended"))
+
+
+def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
+    out, cfg, _, bag = recorded
+    N1 = cfg.spec.samples                                   # samples 0..N of a trial
+    traces = [C.trace_from(m) for _, m in bag["/pam/ilc/trace"]]
+    assert [k for k, _ in traces] == list(range(TRIALS))
+    for k, cols in traces:
+        on_disk = load_trace(os.path.join(out, "traces", f"trial_{k:03d}.npz"))
+        np.testing.assert_array_equal(cols["x1"], on_disk["x1"])
+        np.testing.assert_array_equal(cols["u"], on_disk["u"])
+    # lockstep: each sample's state once (plus re-sends while the plant waits), each answered once;
+    # best-effort topics, so "about": at least 95 % of the samples of every trial
+    for topic in ("/pam/joint_state", "/pam/valve_command", "/pam/ilc/state"):
+        stamps = {C.from_time(m.header.stamp) for _, m in bag[topic]}
+        assert 0.95 * TRIALS * N1 <= len(stamps) <= TRIALS * N1 + 10, (topic, len(stamps))
+    # the setpoint is relayed by the reference node from its own best-effort, depth-1 subscription
+    # of the ILC state (it keeps up with most samples, not all): every recorded one is the
+    # reference of its trial at its sample index
+    starts = sorted((s["start_ns"], s["k"]) for s in (C.json_from(m) for _, m in bag["/pam/trial/status"])
+                    if s["phase"] == "running")
+    index = {C.from_time(m.header.stamp): int(m.position[0]) for _, m in bag["/pam/ilc/state"]}
+    refs = {r["k"]: r for r in (C.reference_from(m) for _, m in bag["/pam/reference"])}
+    setpoints = [(C.from_time(m.header.stamp), m.position[0]) for _, m in bag["/pam/reference/setpoint"]]
+    assert len(setpoints) >= 0.5 * TRIALS * N1
+    checked = 0
+    for stamp, x1d in setpoints:
+        if stamp in index:
+            k = max(kk for start, kk in starts if start <= stamp)
+            assert x1d == refs[k]["x1d"][index[stamp]]
+            checked += 1
+    assert checked >= 0.45 * TRIALS * N1
+    # the controller's per-sample record equals the trace: u of the recorded samples of trial 0
+    by_k = dict(traces)
+    first = [C.named_values_from(m) for _, m in bag["/pam/ilc/state"]][:N1]
+    assert [int(v["i"]) for v in first][:3] == [0, 1, 2]
+    for v in first:
+        assert v["u"] == by_k[0]["u"][int(v["i"])]
+    js = [m for _, m in bag["/pam/joint_state"]]
+    assert list(js[0].name) == [C.JOINT_NAME] and len(js[0].effort) == 1
+
+
+def test_every_node_diagnostics_are_in_the_bag(recorded):
+    _, _, _, bag = recorded
+    names = {s.name.split(":")[0] for _, m in bag["/diagnostics"] for s in m.status}
+    assert {"plant_node", "reference_node", "ilc_node"} <= names
+    levels = {D.level_value(s) for _, m in bag["/diagnostics"] for s in m.status}
+    assert levels <= {D.OK, D.WARN, D.ERROR}

@@ -1,0 +1,203 @@
+"""The rig driver template end to end over a real pseudo-terminal: the line protocol between the
+serial backend and the fake device (the core plant behind it), the driver node on its own, the
+conformance check on the driver, and a whole trial of reference_node + ilc_node + rig_driver_node
+through the serial path, compared with pam_offline's trial on the same reset draw."""
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pam_bringup.experiment import Driver, node_parameters, write_params_file
+from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
+from pam_ilc.controllers import TrialSpec
+from pam_offline.config import load_config
+from pam_offline.runner import build, run_trial
+from pam_plant.model import Disturbance, PamParameters
+from pam_plant.simulator import PlantSimulator
+from pam_rig_driver.backend import DeviceError
+from pam_rig_driver.fake_device import FakeDevice
+from pam_rig_driver.serial_line import SerialLineBackend
+from test_conformance import SHARED_MACHINE, TIMING_ROWS, timing_only_failure   # the shared test machine's timing room
+
+RIG_EXECUTABLES = ("rig_driver_node", "pam_fake_device", "reference_node", "ilc_node", "pam_conformance")
+
+
+# -- the serial path, in one process ---------------------------------------------------------------
+@pytest.fixture
+def pty_device():
+    master, slave = os.openpty()
+    sim = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+    device = FakeDevice(master, sim, PamParameters.u_o)
+    stop = threading.Event()
+    thread = threading.Thread(target=device.serve, args=(stop.is_set,), daemon=True)
+    thread.start()
+    try:
+        yield device, os.ttyname(slave)
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+        os.close(master)
+        os.close(slave)
+
+
+def test_serial_backend_reads_the_simulated_plant_through_a_pty(pty_device):
+    device, path = pty_device
+    backend = SerialLineBackend(path, io_timeout_s=0.5, preload_v=PamParameters.u_o)
+    backend.open()
+    try:
+        assert backend.identity == {"name": "pam_fake_device", "version": 1, "preload_v": PamParameters.u_o}
+        x1_0, x2_0 = backend.home(0.7, timeout_s=2.0)
+        twin = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+        assert x1_0 == pytest.approx(twin.reset(), abs=5e-9) and x2_0 == 0.0   # the device's reset draw 0
+        assert backend.read_state() == pytest.approx((x1_0, 0.0), abs=5e-9)    # held until a command
+        backend.write_valves(4.5, 0.5)
+        for _ in range(20):
+            time.sleep(1e-3)
+            x1, x2 = backend.read_state()
+        for _ in range(device.steps):                                          # the same steps, same ZOH
+            twin.step(4.5, 0.5)
+        assert (x1, x2) == pytest.approx((twin.x1, twin.x2), abs=1e-8) and x2 > 0.0
+    finally:
+        backend.close()
+
+
+def test_device_errors_reach_the_backend_and_a_wrong_preload_is_refused(pty_device):
+    device, path = pty_device
+    backend = SerialLineBackend(path, io_timeout_s=0.5)
+    backend.open()
+    try:
+        backend._write(b"U nan 1\n")
+        backend.read_state()
+        assert any("non-finite" in e for e in backend.errors), backend.errors
+        assert device.u == (PamParameters.u_o, PamParameters.u_o)              # the NaN never applied
+    finally:
+        backend.close()
+    wrong = SerialLineBackend(path, io_timeout_s=0.5, preload_v=3.0)
+    with pytest.raises(DeviceError, match="preload"):
+        wrong.open()
+    wrong.close()
+
+
+# -- processes --------------------------------------------------------------------------------------
+def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file=None):
+    """pam_fake_device on a new pty + rig_driver_node on it; the processes (fake device first)."""
+    link = str(tmp_path / "rig_tty")
+    procs = [NodeProcess("pam_rig_driver", "pam_fake_device",
+                         ["--link", link, "--seed", str(seed), "--x1-0-spread", str(spread),
+                          "--realtime-priority", "50"], env=env, log_path=str(tmp_path / "fake_device.log"))]
+    try:
+        deadline = time.monotonic() + 30.0
+        while not os.path.islink(link):
+            assert procs[0].alive() and time.monotonic() < deadline, procs[0].log_text()
+            time.sleep(0.02)
+        params = {"port": link, "realtime_priority": 50, **(driver_params or {})}
+        args = ros_args(params_file, params) if params_file is None else ros_args(params_file, {"port": link})
+        procs.append(NodeProcess("pam_rig_driver", "rig_driver_node", args, env=env,
+                                 log_path=str(tmp_path / "rig_driver.log")))
+    except BaseException:
+        stop_all(procs)
+        raise
+    return procs
+
+
+def test_driver_without_its_device_refuses_to_start(tmp_path):
+    proc = NodeProcess("pam_rig_driver", "rig_driver_node", ros_args(params={"port": str(tmp_path / "none")}),
+                       env=dict(os.environ), log_path=str(tmp_path / "driver.log"))
+    try:
+        assert proc.proc.wait(timeout=30) == 2
+    finally:
+        proc.stop()
+    assert "refused: device: cannot open" in proc.log_text()
+
+
+def conformance_on_rig(tmp_path, driver_params=None):
+    """pam_conformance on fake device + rig_driver_node: (exit code, rows, check, processes)."""
+    tmp_path.mkdir(exist_ok=True)
+    env = dict(os.environ)
+    procs = start_rig(tmp_path, env, driver_params=driver_params)
+    report = tmp_path / "conformance.json"
+    try:
+        check = NodeProcess("pam_conformance", "pam_conformance", ["--json", str(report), *SHARED_MACHINE], env=env,
+                            log_path=str(tmp_path / "conformance.log"))
+        procs.append(check)
+        code = check.proc.wait(timeout=120)
+        assert procs[1].alive(), procs[1].log_text()
+    finally:
+        stop_all(procs)
+    return code, json.loads(report.read_text())["rows"], check, procs
+
+
+def test_conformance_passes_on_the_rig_driver(tmp_path, ros_domain_id):
+    code, rows, check, procs = conformance_on_rig(tmp_path / "first")
+    if timing_only_failure({r["name"]: (r["ok"], r["detail"]) for r in rows}):
+        print(f"timing rows failed on the shared machine, second run:\n{check.log_text()}")
+        code, rows, check, procs = conformance_on_rig(tmp_path / "second")
+    assert code == 0, check.log_text()
+    assert [r["name"] for r in rows if r["ok"]] == [r["name"] for r in rows] and len(rows) == 14
+    driver_log = procs[1].log_text()
+    assert "valve command refused" in driver_log and "valves at the preload voltage" in driver_log
+    for kind in ("names", "length", "non_finite"):                          # pam_contract's BadMessage kinds
+        assert f"'{kind}'" in driver_log.split("refused by kind", 1)[1], driver_log[-2000:]
+    assert "rig driver stopped" in driver_log                 # SIGINT: preload written, device closed
+    assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
+
+
+def test_driver_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_path, ros_domain_id):
+    code, rows, check, _ = conformance_on_rig(tmp_path, {"command_timeout_s": 5.0})
+    verdict = {r["name"]: r["ok"] for r in rows}
+    assert code == 1, check.log_text()
+    failed = [name for name, ok in verdict.items() if not ok and name not in TIMING_ROWS]   # timing: the machine's
+    assert failed == ["stale_command_preload"], check.log_text()
+    assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
+
+
+def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id):
+    cfg = load_config(None, controller="barrier", trials=1, seed=4)
+    cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
+    params.pop("plant_node")
+    params["rig_driver"] = {"rate_hz": 1000.0, "preload_v": cfg.plant.u_o, "valve_v_min": cfg.valves.v_min,
+                            "valve_v_max": cfg.valves.v_max, "start_pose_rad": cfg.x1_0_base,
+                            "realtime_priority": 50}
+    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False)
+    env = dict(os.environ)
+    procs = start_rig(tmp_path, env, seed=cfg.seed, spread=cfg.x1_0_spread, params_file=path)
+    driver = None
+    try:
+        for pkg, exe in (("pam_reference", "reference_node"), ("pam_ilc", "ilc_node")):
+            procs.append(NodeProcess(pkg, exe, ros_args(path), env=env, log_path=str(tmp_path / f"{exe}.log")))
+        driver = Driver("rig_test")
+        C, n = driver.C, driver.node
+        assert driver.spin_until(lambda: driver.trial_reset.service_is_ready()
+                                 and n.count_publishers(C.JOINT_STATE) >= 1 and n.count_subscribers(C.JOINT_STATE) >= 1
+                                 and n.count_publishers(C.VALVE_COMMAND) >= 1
+                                 and n.count_subscribers(C.VALVE_COMMAND) >= 1
+                                 and n.count_publishers(C.TRIAL_SUMMARY) >= 1 and n.count_subscribers(C.REFERENCE) >= 1,
+                                 60.0, procs), "the stack did not come up"
+        assert driver.request_trial()["k"] == 0
+        assert driver.spin_until(lambda: 0 in driver.summaries and 0 in driver.traces, 60.0, procs)
+        node = driver.summaries[0]
+        trace = driver.traces[0]
+    finally:
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+    assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
+    # offline: the fake device spent reset draw 0 at start-up, so the trial ran on draw 1
+    plant, ctrl, valves = build(cfg)
+    plant.reset()
+    off = run_trial(cfg, plant, ctrl, valves, 0).summary_entry()
+    assert node["status"] == "ok", (node["status"], node["reason"], node.get("filled_samples"),
+                                    procs[1].log_text()[-1500:], procs[-1].log_text()[-1500:])
+    assert node["x1_0"] == pytest.approx(off["x1_0"], abs=5e-9)             # %.9g on the wire
+    assert len(trace["x1"]) == cfg.spec.samples and np.all(np.isfinite(trace["u"]))
+    assert node["constraint_ok"]
+    assert node["J"] == pytest.approx(off["J"], rel=0.05)
+    assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
+    print(f"serial-path trial: J {node['J']:.6g} (offline {off['J']:.6g}), max_e1 {node['max_e1']:.4g} "
+          f"(offline {off['max_e1']:.4g}), filled samples {node.get('filled_samples')}")

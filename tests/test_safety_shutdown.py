@@ -1,0 +1,67 @@
+"""SIGINT and SIGTERM during a running realtime trial (three real node processes): the ILC node's
+last valve command is the preload voltage on both valves, the trial it interrupted is neither
+learned nor stored (the weights directory holds the completed trials only, and they load), the
+node exits 0; the plant, stopped the same way, puts its valves at the preload voltage."""
+from __future__ import annotations
+
+import os
+import signal
+
+import pytest
+from sensor_msgs.msg import JointState
+
+from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
+from pam_bringup.processes import leftover_nodes, stop_all
+from pam_contract import contract as C
+from pam_ilc.controllers import TrialSpec, make_controller
+from pam_ilc.weights_store import WeightStore, expected_shapes
+from pam_offline.config import load_config
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_trials_only(tmp_path, ros_domain_id,
+                                                                                           sig):
+    cfg = load_config(None, trials=2, seed=3)
+    cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
+    params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    params["ilc_node"].update(auto_advance=False, sensor_timeout_s=5.0)
+    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False)
+    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
+    plant, _, ilc = procs
+    u_o = cfg.plant.u_o
+    driver = None
+    try:
+        driver = Driver("shutdown_test")
+        commands = []
+        driver.node.create_subscription(JointState, C.VALVE_COMMAND,
+                                        lambda m: commands.append(C.valve_command_from(m)), C.LOOP_QOS)
+        driver.wait_for_graph(60.0, procs)
+        assert driver.spin_until(lambda: driver.node.count_publishers(C.VALVE_COMMAND) >= 1, 10.0, procs)
+        assert driver.request_trial()["k"] == 0
+        assert driver.spin_until(lambda: 0 in driver.summaries, 30.0, procs)
+        assert driver.summaries[0]["status"] == "ok"
+        assert driver.request_trial()["k"] == 1
+        assert driver.spin_until(lambda: any(s["k"] == 1 and s["phase"] == "running" for s in driver.statuses),
+                                 10.0, procs)
+        start = [s for s in driver.statuses if s["k"] == 1 and s["phase"] == "running"][-1]["start_ns"]
+        # mid-trial: 300 samples answered, the pushes are not the preload
+        assert driver.spin_until(lambda: sum(c[0] >= start for c in commands) >= 300, 10.0, procs)
+        assert any((ul, ur) != (u_o, u_o) for stamp, ul, ur in commands if stamp >= start)
+        ilc._signal_group(sig)
+        assert ilc.proc.wait(timeout=10) == 0, ilc.log_text()
+        assert driver.spin_until(lambda: commands[-1][1:] == (u_o, u_o), 5.0)
+        assert "stopping during trial 1" in ilc.log_text() and "sent the preload command" in ilc.log_text()
+        assert 1 not in driver.summaries
+        plant._signal_group(sig)
+        assert plant.proc.wait(timeout=10) == 0, plant.log_text()
+        assert f"stopping: valves at the preload voltage {u_o} V" in plant.log_text()
+    finally:
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+    assert leftover_nodes(ros_domain_id) == []
+    store = WeightStore(params["ilc_node"]["weights_dir"])
+    assert [os.path.basename(p) for p in store.list()] == ["trial_000000.weights.npz"]
+    ctrl = make_controller(cfg.controller, cfg.controller_params, cfg.spec)
+    rec = store.load_latest(controller=cfg.controller, params=ctrl.learning_params(), shapes=expected_shapes(ctrl))
+    assert rec.k == 0
