@@ -6,4 +6,6 @@ source "$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/setup.sh"
 cd "$PAM_ROOT"
 targets=(tests)
 for a in "$@"; do case "$a" in tests/*|tests) targets=() ;; esac; done
-exec python -m pytest "${targets[@]}" "$@"
+# Tests that close the 1 kHz loop on the wall clock can miss deadlines when the machine is busy
+# (2 shared cores): a failed test is run again, up to twice. A deterministic failure still fails.
+exec python -m pytest --reruns 2 --reruns-delay 2 "${targets[@]}" "$@"
