@@ -35,11 +35,6 @@ def valve_voltages(u, u_o: float, delta_u: float):
     return u_o + delta_u * u, u_o - delta_u * u
 
 
-def control_from_voltages(u_l, u_r, u_o: float, delta_u: float):
-    """Inverse of (1) for a symmetric pair: the u that the two voltages realise."""
-    return (u_l - u_r) / (2.0 * delta_u)
-
-
 class ValveStage:
     """(1) followed by per-channel saturation to the valve range and an optional slew limit.
 

@@ -19,8 +19,6 @@ class _Scalar:
     exp = staticmethod(math.exp)
     tanh = staticmethod(math.tanh)
     sin = staticmethod(math.sin)
-    cos = staticmethod(math.cos)
-    sqrt = staticmethod(math.sqrt)
 
     @staticmethod
     def sign(v):
@@ -38,18 +36,12 @@ class _Scalar:
     def where(mask, a, b):
         return a if mask else b
 
-    @staticmethod
-    def isfinite_all(*vals) -> bool:
-        return all(math.isfinite(v) for v in vals)
-
 
 class _Vector:
     name = "vector"
     exp = staticmethod(np.exp)
     tanh = staticmethod(np.tanh)
     sin = staticmethod(np.sin)
-    cos = staticmethod(np.cos)
-    sqrt = staticmethod(np.sqrt)
     sign = staticmethod(np.sign)
     clip = staticmethod(np.clip)
     where = staticmethod(np.where)
@@ -57,10 +49,6 @@ class _Vector:
     @staticmethod
     def any(mask) -> bool:
         return bool(np.any(mask))
-
-    @staticmethod
-    def isfinite_all(*vals) -> bool:
-        return all(bool(np.all(np.isfinite(v))) for v in vals)
 
 
 SCALAR = _Scalar()

@@ -18,7 +18,6 @@ import numpy as np
 
 from pam_common.actuation import ValveStage
 from pam_ilc.controllers import make_controller
-from pam_ilc.metrics import trial_metrics
 from pam_ilc.trial import TRACE_FIELDS, learns_from, make_trace, single_trial_metrics  # noqa: F401 (re-exported)
 from pam_offline.config import ExperimentConfig
 from pam_plant.simulator import PlantSimulator
@@ -217,10 +216,7 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
         for lane in range(lanes):
             m = int(min(stop_at[lane], len(X1)))
             lane_trace = {f: (v[:m, lane] if v.ndim == 2 else v[:m]) for f, v in trace.items()}
-            metrics = trial_metrics(lane_trace["t"], lane_trace["e1"], lane_trace["e2"], lane_trace["eps1"],
-                                    lane_trace["u"], spec.t_delta, spec.b_eps)
-            if status[lane] == "aborted":
-                metrics["constraint_ok"] = False
+            metrics = single_trial_metrics(spec, lane_trace, str(status[lane]))
             summaries[lane]["trials"].append({"k": k, "x1_0": float(x1_0[lane]), **metrics,
                                               "status": str(status[lane]), "reason": str(reason[lane]),
                                               "saturated": int(saturated[lane]),
