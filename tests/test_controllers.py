@@ -18,17 +18,16 @@ def test_saturation_46_clips_each_component_to_its_bound():
 
 
 def test_rbf_expansion_used_in_the_loop_equals_38_evaluated_directly():
-    layer = RbfLayer(centres_for("diagonal"), 3.0)
+    layer = RbfLayer(centres_for("diagonal"), [3.0, 2.0, 1.5, 2.5, 4.0])   # unequal widths too
     rng = np.random.default_rng(0)
     x1d, x2d, dx2d = rng.normal(size=(3, 50))
-    R, D = layer.reference_terms(x1d, x2d, dx2d)
+    K = layer.exponent_offsets(x1d, x2d, dx2d)
     for i in range(50):
         x1, x2 = rng.normal(size=2)
         X = np.array([x1, x2, x1d[i], x2d[i], dx2d[i]])
         direct = activations(X, layer.centres, layer.widths)
-        base = x1 * x1 + x2 * x2 + R[i]
-        looped = [math.exp(-(base - 2 * (layer.cx1[j] * x1 + layer.cx2[j] * x2 + D[j][i]) + layer.cc[j])
-                           * layer.inv2b2[j]) for j in range(layer.m)]
+        q = x1 * x1 + x2 * x2
+        looped = [math.exp(layer.a[j] * q + layer.b1[j] * x1 + layer.b2[j] * x2 + K[j][i]) for j in range(layer.m)]
         assert looped == pytest.approx(direct, rel=1e-12)
 
 

@@ -88,3 +88,42 @@ def test_batch_runner_vectorised_over_seeds_equals_one_run_per_seed():
         for a, b in zip(batch[lane]["trials"], single["trials"]):
             for key in ("x1_0", "J", "max_e1", "rms_e1", "max_e2", "max_u"):
                 assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), (seed, a["k"], key)
+
+
+def test_batch_runner_equals_one_run_per_seed_when_lanes_stop_at_different_samples():
+    # the as-printed PD-ILC (76) drives each seed out of its limits at its own sample: the batch
+    # must stop each lane there, compute its metrics over the samples it ran only, and learn (76
+    # learns from a diverged trial) exactly as the one-lane runner does
+    seeds = [3, 4, 5]
+    cfg = load_config(controller="pd_ilc", trials=3)
+    batch = run_batch(cfg, seeds=seeds, trials=3)
+    stops = set()
+    for lane, seed in enumerate(seeds):
+        single, results, _ = run_experiment(load_config(controller="pd_ilc", trials=3, seed=seed), keep_traces=True)
+        for a, b, res in zip(batch[lane]["trials"], single["trials"], results):
+            assert (a["status"], a["reason"] != "") == (b["status"], b["reason"] != "")
+            for key in ("x1_0", "J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u"):
+                assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12, nan_ok=True), (seed, a["k"], key)
+            stops.add(len(res.trace["t"]))
+    assert len(stops) > 1, "the seeds should stop at different samples"
+
+
+def test_metrics_of_many_lanes_at_once_equal_each_lane_over_the_samples_it_reached():
+    from pam_ilc.metrics import trial_metrics
+
+    t = np.arange(0.0, 2.0005, 1e-3)
+    rng = np.random.default_rng(7)
+    e1, e2, eps1, u = rng.normal(size=(4, len(t), 4))
+    e1[1700, 2] = np.nan                      # a lane whose state went non-finite late
+    reached = [len(t), 1500, 1800, 0]         # all, stopped after t_delta, NaN inside, nothing
+    many = trial_metrics(t, e1, e2, eps1, u, 1.0, 0.15, reached=reached)
+    for lane, n in enumerate(reached):
+        one = trial_metrics(t[:n], e1[:n, lane], e2[:n, lane], eps1[:n, lane], u[:n, lane], 1.0, 0.15)
+        for key, value in one.items():
+            assert many[lane][key] == pytest.approx(value, rel=1e-12, nan_ok=True), (lane, key)
+    assert math.isnan(many[2]["max_e1"]) and math.isnan(many[3]["J"]) and many[3]["constraint_ok"] is False
+    # and by the definitions of the module doc, for the first lane
+    late = t >= 1.0
+    assert many[0]["J"] == pytest.approx(np.max(np.abs(eps1[:, 0])))
+    assert many[0]["rms_e1"] == pytest.approx(np.sqrt(np.mean(e1[late, 0] ** 2)))
+    assert many[0]["tv_u"] == pytest.approx(np.sum(np.abs(np.diff(u[:, 0]))))

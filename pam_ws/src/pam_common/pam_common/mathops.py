@@ -43,12 +43,16 @@ class _Vector:
     tanh = staticmethod(np.tanh)
     sin = staticmethod(np.sin)
     sign = staticmethod(np.sign)
-    clip = staticmethod(np.clip)
     where = staticmethod(np.where)
 
     @staticmethod
+    def clip(v, lo, hi):
+        # np.clip's Python wrapper costs several times the two ufuncs on arrays of a few thousand
+        return np.minimum(np.maximum(v, lo), hi)
+
+    @staticmethod
     def any(mask) -> bool:
-        return bool(np.any(mask))
+        return bool(mask.any()) if isinstance(mask, np.ndarray) else bool(np.any(mask))
 
 
 SCALAR = _Scalar()

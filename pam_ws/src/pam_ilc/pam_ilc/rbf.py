@@ -9,7 +9,11 @@ Any (m, 5) array of centres can be given instead.
 
 Because x1d, x2d, dx2d are known for the whole trial before it starts, the 1 kHz loop uses
     ||X - c_j||^2 = x1^2 + x2^2 - 2 (c_j1 x1 + c_j2 x2) + R(t) - 2 D_j(t) + ||c_j||^2
-where R = x1d^2 + x2d^2 + dx2d^2 and D_j = c_j3 x1d + c_j4 x2d + c_j5 dx2d are precomputed.
+where R = x1d^2 + x2d^2 + dx2d^2 and D_j = c_j3 x1d + c_j4 x2d + c_j5 dx2d are precomputed,
+and, folding the width in, evaluates
+    psi_j = exp(a_j (x1^2 + x2^2) + b1_j x1 + b2_j x2 + K_j(t))
+    a_j = -1 / (2 b_j^2),  b1_j = c_j1 / b_j^2,  b2_j = c_j2 / b_j^2,
+    K_j(t) = -(R(t) - 2 D_j(t) + ||c_j||^2) / (2 b_j^2)        (K precomputed per trial).
 """
 from __future__ import annotations
 
@@ -62,14 +66,15 @@ class RbfLayer:
             raise ValueError("RBF widths must be > 0")
         self.m = m
         c = self.centres
-        # per-centre constants of the expansion, as Python floats for the scalar loop
-        self.cx1 = c[:, 0].tolist()
-        self.cx2 = c[:, 1].tolist()
-        self.cc = np.sum(c * c, axis=1).tolist()
-        self.inv2b2 = (1.0 / (2.0 * self.widths ** 2)).tolist()
+        # per-centre constants of the expansion (module doc), as Python floats for the scalar loop
+        inv2b2 = 1.0 / (2.0 * self.widths ** 2)
+        self._inv2b2 = inv2b2
+        self._cc = np.sum(c * c, axis=1)
+        self.a = (-inv2b2).tolist()
+        self.b1 = (2.0 * inv2b2 * c[:, 0]).tolist()
+        self.b2 = (2.0 * inv2b2 * c[:, 1]).tolist()
         # the same as (m, 1) columns, for many lanes at once
-        self.cx1_col, self.cx2_col, self.cc_col, self.inv2b2_col = (
-            np.asarray(v)[:, None] for v in (self.cx1, self.cx2, self.cc, self.inv2b2))
+        self.a_col, self.b1_col, self.b2_col = (np.asarray(v)[:, None] for v in (self.a, self.b1, self.b2))
 
     def reference_terms(self, x1d, x2d, dx2d):
         """R(t) (shape (N,)) and D_j(t) (shape (m, N)) for one trial's reference."""
@@ -77,3 +82,9 @@ class RbfLayer:
         c = self.centres
         D = c[:, 2:3] * x1d[None, :] + c[:, 3:4] * x2d[None, :] + c[:, 4:5] * dx2d[None, :]
         return R, D
+
+    def exponent_offsets(self, x1d, x2d, dx2d) -> np.ndarray:
+        """K_j(t) of the module doc (shape (m, N)): the part of -||X - c_j||^2 / (2 b_j^2) that
+        depends on the reference only."""
+        R, D = self.reference_terms(x1d, x2d, dx2d)
+        return -self._inv2b2[:, None] * (R[None, :] - 2.0 * D + self._cc[:, None])

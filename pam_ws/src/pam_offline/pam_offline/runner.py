@@ -18,7 +18,8 @@ import numpy as np
 
 from pam_common.actuation import ValveStage
 from pam_ilc.controllers import make_controller
-from pam_ilc.trial import TRACE_FIELDS, learns_from, make_trace, single_trial_metrics  # noqa: F401 (re-exported)
+from pam_ilc.trial import (TRACE_FIELDS, METRIC_FIELDS, learns_from, make_trace,  # noqa: F401 (re-exported)
+                           single_trial_metrics)
 from pam_offline.config import ExperimentConfig
 from pam_plant.simulator import PlantSimulator
 
@@ -151,6 +152,11 @@ def write_summary(out_dir: str, summary: dict) -> str:
 
 # -- many seeds at once ---------------------------------------------------------------------
 
+# lanes per block of the end-of-trial metrics: a block's temporaries (samples x lanes floats, about
+# 14 MB at 7001 x 256) stay below glibc's largest mmap threshold, so that they reuse heap memory
+# instead of page-faulting fresh memory for each of them
+_METRICS_CHUNK = 256
+
 def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
     """The experiment for every seed in ``seeds`` at once, vectorised over seeds.
 
@@ -170,6 +176,7 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
         h["seed"] = s
         summaries.append(h)
     n = spec.samples
+    X1, X2, U, UL, UR = (np.empty((n, lanes)) for _ in range(5))   # one row per sample, reused
     for k in range(trials):
         ref = cfg.trajectories.samples(k, spec.T, spec.dt)
         x1_0 = plant.reset().copy()
@@ -182,10 +189,8 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
         status = np.array(["ok"] * lanes, dtype=object)
         reason = np.array([""] * lanes, dtype=object)
         saturated = np.zeros(lanes, dtype=int)
-        X1, X2, U, UL, UR = [], [], [], [], []
         for i in range(n):
-            X1.append(x1)
-            X2.append(x2)
+            X1[i], X2[i] = x1, x2
             u = ctrl.step(i, x1, x2)
             if ctrl.fault is not None:
                 newly = ctrl.faulted & ~stopped
@@ -198,7 +203,7 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
                 u = np.where(stopped, 0.0, u)   # stopped lanes: valves at the preload voltage
             u_l, u_r, clipped = valves.apply(u, xp)
             saturated += clipped
-            U.append(u), UL.append(u_l), UR.append(u_r)
+            U[i], UL[i], UR[i] = u, u_l, u_r
             if i == n - 1 or (any_stopped and stopped.all()):
                 break
             x1, x2 = plant.step(u_l, u_r)
@@ -211,16 +216,19 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
                 any_stopped = True
                 x1 = np.where(stopped, np.nan_to_num(x1), x1)
                 x2 = np.where(stopped, np.nan_to_num(x2), x2)
-        ctrl.end_trial(learn=learns_from(ctrl, status))
-        trace = make_trace(spec, ref, x1_0, np.array(X1), np.array(X2), np.array(U), np.array(UL), np.array(UR))
+        ctrl.end_trial(learn=learns_from(ctrl, status), reached=stop_at)
+        ran = i + 1
+        metrics = []
+        for lo in range(0, lanes, _METRICS_CHUNK):
+            hi = lo + _METRICS_CHUNK
+            trace = make_trace(spec, ref, x1_0[lo:hi], X1[:ran, lo:hi], X2[:ran, lo:hi], U[:ran, lo:hi],
+                               UL[:ran, lo:hi], UR[:ran, lo:hi], METRIC_FIELDS)
+            metrics += single_trial_metrics(spec, trace, list(status[lo:hi]), reached=stop_at[lo:hi])
+        name = cfg.trajectories.for_trial(k).name
         for lane in range(lanes):
-            m = int(min(stop_at[lane], len(X1)))
-            lane_trace = {f: (v[:m, lane] if v.ndim == 2 else v[:m]) for f, v in trace.items()}
-            metrics = single_trial_metrics(spec, lane_trace, str(status[lane]))
-            summaries[lane]["trials"].append({"k": k, "x1_0": float(x1_0[lane]), **metrics,
+            summaries[lane]["trials"].append({"k": k, "x1_0": float(x1_0[lane]), **metrics[lane],
                                               "status": str(status[lane]), "reason": str(reason[lane]),
-                                              "saturated": int(saturated[lane]),
-                                              "reference": cfg.trajectories.for_trial(k).name})
+                                              "saturated": int(saturated[lane]), "reference": name})
     return summaries
 
 

@@ -64,9 +64,13 @@ class BarrierController(Controller):
         self.rbf = RbfLayer(centres_for(p["rbf_layout"], p["rbf_m"], p["rbf_low"], p["rbf_high"]),
                             p["rbf_width"])
         self._h1, self._h2, _ = (h.tolist() for h in shapes(spec.t, spec.t_delta))
-        self.eta = self._zeros_profile(self.rbf.m)       # eta_{k-1}(t), eta_{-1} = 0
+        # (29)-(30) vanish from this sample on (t_i > t_delta)
+        self._i_delta = int(np.searchsorted(spec.t, spec.t_delta, side="right"))
+        self._zero = np.zeros(lanes) if self.vector else 0.0
+        self.eta = self._zeros_profile(self.rbf.m, time_major=True)   # eta_{k-1}(t), eta_{-1} = 0
         self.varpi = self._zeros_profile()               # varpi_{k-1}(t)
         self.epsN = self._zeros_profile()                # epsN_{k-1}(t)
+        self._lane_buffers = {}                          # many lanes: per-trial arrays, reused
         self.clips = 0
 
     # -- trial lifecycle --------------------------------------------------------------------
@@ -78,28 +82,30 @@ class BarrierController(Controller):
         self.upsilon = p["mu"] * (k + 1) * (k + 2)                           # (42)
         self._x1d = reference.x1d.tolist()
         self._x2d = reference.x2d.tolist()
-        R, D = self.rbf.reference_terms(reference.x1d, reference.x2d, reference.dx2d)
-        self._R = R.tolist()
-        self._D = [row.tolist() for row in D]
+        K = self.rbf.exponent_offsets(reference.x1d, reference.x2d, reference.dx2d)    # (38)
         e1_0 = np.asarray(x1_0, dtype=float) - reference.x1d[0]              # e1(0), (28)
         self.e1_0 = e1_0 if self.vector else float(e1_0)
         # sat() of (46) on what trial k-1 learned, once for the whole profile, (43)-(45)
-        self._eta_prev = [self._as_loop(sat(row, p["eta_bar"])) for row in self.eta]
-        self._varpi_prev = self._as_loop(sat(self.varpi, p["varpi_bar"]))
-        self._epsN_prev = self._as_loop(sat(self.epsN, p["epsN_bar"]))
-        self._eta_new = self._zeros_profile(self.rbf.m)
-        self._varpi_new = self._zeros_profile()
-        self._epsN_new = self._zeros_profile()
         if self.vector:
-            # many lanes: all m centres at once, time-major so that sample i is one (m, lanes) block
-            self._eta_prev = np.ascontiguousarray(np.stack(self._eta_prev, axis=0).transpose(1, 0, 2))
-            self._eta_new = np.zeros_like(self._eta_prev)
-            self._D = np.ascontiguousarray(D.T)[:, :, None]           # (N, m, 1)
+            # many lanes, time-major: sample i of eta is one (m, lanes) block, all centres at once
+            eta_prev = self._lane_buffer("eta_prev", (self.spec.samples, self.rbf.m, self.lanes))
+            np.clip(self.eta.transpose(1, 0, 2), -p["eta_bar"], p["eta_bar"], out=eta_prev)
+            self._eta_prev = eta_prev
+            self._eta_new = self._lane_buffer("eta_new", eta_prev.shape)
+            self._K = np.ascontiguousarray(K.T)[:, :, None]                 # (N, m, 1)
+            self._varpi_prev = sat(self.varpi, p["varpi_bar"])
+            self._epsN_prev = sat(self.epsN, p["epsN_bar"])
+            self._varpi_new = self._lane_buffer("varpi_new", self.varpi.shape)
+            self._epsN_new = self._lane_buffer("epsN_new", self.epsN.shape)
             self._rbf_term = self._rbf_term_lanes
         else:
-            self._eta_new = [row.tolist() for row in self._eta_new]
-            self._varpi_new = self._varpi_new.tolist()
-            self._epsN_new = self._epsN_new.tolist()
+            self._K = K.tolist()
+            self._eta_prev = [sat(row, p["eta_bar"]).tolist() for row in self.eta]
+            self._varpi_prev = sat(self.varpi, p["varpi_bar"]).tolist()
+            self._epsN_prev = sat(self.epsN, p["epsN_bar"]).tolist()
+            self._eta_new = self._zeros_profile(self.rbf.m).tolist()
+            self._varpi_new = self._zeros_profile().tolist()
+            self._epsN_new = self._zeros_profile().tolist()
             self._rbf_term = self._rbf_term_scalar
         self._last_i = -1
         self._start_recording()
@@ -109,10 +115,15 @@ class BarrierController(Controller):
         xp = self.xp
         rec = self._rec
         b = self.spec.b_eps
-        e1s = self.e1_0 * self._h1[i]                                        # (29)
-        e2s = self.e1_0 * self._h2[i]                                        # (30)
-        eps1 = x1 - self._x1d[i] - e1s
-        eps2 = x2 - self._x2d[i] - e2s
+        if i < self._i_delta:
+            e1s = self.e1_0 * self._h1[i]                                    # (29)
+            e2s = self.e1_0 * self._h2[i]                                    # (30)
+            eps1 = x1 - self._x1d[i] - e1s
+            eps2 = x2 - self._x2d[i] - e2s
+        else:                                # e1* = e2* = 0 for t > t_delta: eps = e
+            e1s = e2s = self._zero
+            eps1 = x1 - self._x1d[i]
+            eps2 = x2 - self._x2d[i]
         s = p["c"] * eps1 + eps2                                             # (34)
         a = abs(eps1)
         limit = (1.0 - p["guard_margin"]) * b
@@ -122,14 +133,17 @@ class BarrierController(Controller):
             self._flag(over, f"barrier margin: |eps1|={float(np.max(a)):.4f} >= "
                              f"{limit:.4f} = (1 - guard_margin) b_eps")
             if not self.vector:
-                for name, v in zip(self.SIGNALS, (eps1, eps2, e1s, e2s, s, 0.0, 0.0, 0.0, b - a)):
-                    rec[name].append(v)
+                if self.keep_signals:
+                    for name, v in zip(self.SIGNALS, (eps1, eps2, e1s, e2s, s, 0.0, 0.0, 0.0, b - a)):
+                        rec[name].append(v)
                 return 0.0
             eps1 = xp.clip(eps1, -limit, limit)       # faulted lanes get u = 0 below
         b2 = b * b
         den = b2 - eps1 * eps1
         eta_psi = self._rbf_term(i, x1, x2, p["gamma_1"] * s)              # eta_k^T psi, (38) (43)
-        eta_psi = eta_psi + self._extra_terms(i, s)                          # none in the paper's law
+        extra = self._extra_terms(i, s)                                      # none in the paper's law
+        if extra is not None:
+            eta_psi = eta_psi + extra
         u_i = -b2 * eps1 / (den * den) - p["lambda_s"] * s - eta_psi        # (41)
         w = x1 * x1 * u_i
         varpi = self._varpi_prev[i] + p["gamma_2"] * s * w                   # (44)
@@ -138,25 +152,26 @@ class BarrierController(Controller):
         self._epsN_new[i] = epsN
         ups = self.upsilon
         tanh = xp.tanh
-        u_r = -varpi * w * tanh(s * varpi * w * ups) - epsN * tanh(s * epsN * ups)   # (42)
+        vw, s_ups = varpi * w, s * ups
+        u_r = -vw * tanh(s_ups * vw) - epsN * tanh(s_ups * epsN)                     # (42)
         u = u_i + u_r                                                        # (40)
         if self.vector and xp.any(self.faulted):
             u = xp.where(self.faulted, 0.0, u)
         self._last_i = i
-        for name, v in zip(self.SIGNALS, (eps1, eps2, e1s, e2s, s, u_i, u_r, u, b - a)):
-            rec[name].append(v)
+        if self.keep_signals:
+            for name, v in zip(self.SIGNALS, (eps1, eps2, e1s, e2s, s, u_i, u_r, u, b - a)):
+                rec[name].append(v)
         return u
 
     def _rbf_term_scalar(self, i, x1, x2, g1s):
         """(38) and (43) at sample i on one lane: psi_j, eta_k,j = sat(eta_{k-1,j}) + gamma_1 s psi_j
-        (stored), and the returned eta_k^T psi; ||X - c_j||^2 expanded as in pam_ilc.rbf."""
+        (stored), and the returned eta_k^T psi; the exponent of psi_j expanded as in pam_ilc.rbf."""
         rbf = self.rbf
         exp = self.xp.exp
-        base = x1 * x1 + x2 * x2 + self._R[i]
+        q = x1 * x1 + x2 * x2
         eta_psi = 0.0
         for j in range(rbf.m):
-            d2 = base - 2.0 * (rbf.cx1[j] * x1 + rbf.cx2[j] * x2 + self._D[j][i]) + rbf.cc[j]
-            psi = exp(-d2 * rbf.inv2b2[j])
+            psi = exp(rbf.a[j] * q + rbf.b1[j] * x1 + rbf.b2[j] * x2 + self._K[j][i])   # (38)
             eta = self._eta_prev[j][i] + g1s * psi                           # (43)
             self._eta_new[j][i] = eta
             eta_psi += eta * psi
@@ -165,40 +180,49 @@ class BarrierController(Controller):
     def _rbf_term_lanes(self, i, x1, x2, g1s):
         """The same as :meth:`_rbf_term_scalar` for many lanes, all centres in one (m, lanes) block."""
         rbf = self.rbf
-        d2 = (x1 * x1 + x2 * x2 + self._R[i]) - 2.0 * (rbf.cx1_col * x1 + rbf.cx2_col * x2 + self._D[i]) + rbf.cc_col
-        psi = np.exp(-d2 * rbf.inv2b2_col)
-        eta = self._eta_prev[i] + g1s * psi                                  # (43)
-        self._eta_new[i] = eta
-        return np.einsum("ml,ml->l", eta, psi)
+        psi = np.exp(rbf.a_col * (x1 * x1 + x2 * x2) + rbf.b1_col * x1 + rbf.b2_col * x2 + self._K[i])  # (38)
+        eta = self._eta_new[i]                       # written in place: no per-sample copy
+        np.multiply(g1s, psi, out=eta)
+        eta += self._eta_prev[i]                                             # (43)
+        psi *= eta
+        return psi.sum(axis=0)                                               # eta_k^T psi
 
     def _extra_terms(self, i, s):
         """Further learned terms of the approximator (37), added to eta_k^T psi in (41) by a
-        variant of the law (see barrier_rim); the paper's law has none."""
-        return 0.0
+        variant of the law (see barrier_rim); the paper's law has none (None)."""
+        return None
 
-    def end_trial(self, learn=True) -> None:
+    def end_trial(self, learn=True, reached=None) -> None:
         """Keep eta_k, varpi_k, epsN_k as the next trial's eta_{k-1}, ... when ``learn``.
 
-        Samples the trial did not reach (an early stop) keep the previous trial's values.
+        Samples the trial did not reach (an early stop) keep the previous trial's values.  Only
+        a trial that ran whole ("ok") teaches this law, so ``reached`` changes nothing here.
         """
-        super().end_trial(learn)
+        super().end_trial(learn, reached)
         n = self._last_i + 1
         if n <= 0:
             return
-        eta_new = np.asarray(self._eta_new)
-        if self.vector:
-            eta_new = eta_new.transpose(1, 0, 2)              # back to (m, N, lanes)
-        varpi_new = np.asarray(self._varpi_new)
-        epsN_new = np.asarray(self._epsN_new)
         if self.vector:
             keep = np.broadcast_to(np.asarray(learn, dtype=bool) & ~self.faulted, (self.lanes,))
-            self.eta[:, :n] = np.where(keep, eta_new[:, :n], self.eta[:, :n])
-            self.varpi[:n] = np.where(keep, varpi_new[:n], self.varpi[:n])
-            self.epsN[:n] = np.where(keep, epsN_new[:n], self.epsN[:n])
+            # in place (barrier_rim's memories are these very arrays); eta is time-major on both sides
+            every = bool(keep.all())
+            for mem, new in ((self.eta, self._eta_new.transpose(1, 0, 2)), (self.varpi, self._varpi_new),
+                             (self.epsN, self._epsN_new)):
+                if every:
+                    mem[..., :n, :] = new[..., :n, :]
+                elif keep.any():
+                    np.copyto(mem[..., :n, :], new[..., :n, :], where=keep)
         elif learn and not self.faulted:
-            self.eta[:, :n] = eta_new[:, :n]
-            self.varpi[:n] = varpi_new[:n]
-            self.epsN[:n] = epsN_new[:n]
+            self.eta[:, :n] = np.asarray(self._eta_new)[:, :n]
+            self.varpi[:n] = self._varpi_new[:n]
+            self.epsN[:n] = self._epsN_new[:n]
+
+    def _lane_buffer(self, name: str, shape) -> np.ndarray:
+        """A per-trial array of the many-lane loop, allocated once and reused by every trial."""
+        buf = self._lane_buffers.get(name)
+        if buf is None or buf.shape != tuple(shape):
+            buf = self._lane_buffers[name] = np.zeros(shape)
+        return buf
 
     def memory(self) -> dict:
         return {"eta": self.eta.copy(), "varpi": self.varpi.copy(), "epsN": self.epsN.copy()}

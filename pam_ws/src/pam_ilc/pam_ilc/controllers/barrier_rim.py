@@ -117,7 +117,7 @@ class ReferenceIndexedBarrierController(BarrierController):
         super().__init__(params, spec, lanes)
         h1, h2, h3 = shapes(spec.t, spec.t_delta)
         self._z_shapes = np.stack([h1, h2, h3])                   # z = e1(0) [h1, h2, h3]
-        self._i_delta = int(np.searchsorted(spec.t, spec.t_delta, side="right"))   # z = 0 from here
+        # z = 0 from sample self._i_delta on (set by BarrierController: (29)-(30) vanish there too)
         self._kernel = (gaussian_kernel(self.params["q_cutoff_hz"], spec.dt)
                         if self.params["q_cutoff_hz"] > 0.0 else None)
         self._time_axis = -2 if self.vector else -1
@@ -126,7 +126,7 @@ class ReferenceIndexedBarrierController(BarrierController):
 
     # -- the memory of one reference ---------------------------------------------------------
     def _blank(self) -> dict:
-        return {"eta": self._zeros_profile(self.rbf.m), "varpi": self._zeros_profile(),
+        return {"eta": self._zeros_profile(self.rbf.m, time_major=True), "varpi": self._zeros_profile(),
                 "epsN": self._zeros_profile(), "theta": self._zeros_profile(3)}
 
     def _memory_for(self, reference_name: str) -> dict:
@@ -158,7 +158,7 @@ class ReferenceIndexedBarrierController(BarrierController):
     def _extra_terms(self, i, s):
         """theta_k^T z at sample i, updating theta_k(t_i) = sat(theta_{k'}(t_i)) + gamma_4 s z."""
         if i >= self._i_delta:
-            return 0.0
+            return None
         g4s = self.params["gamma_4"] * s
         total = 0.0
         for j in range(3):
@@ -168,12 +168,12 @@ class ReferenceIndexedBarrierController(BarrierController):
             total = total + theta * z
         return total
 
-    def end_trial(self, learn=True) -> None:
+    def end_trial(self, learn=True, reached=None) -> None:
         """The paper's update of eta, varpi, epsN (in this reference's memory), theta the same
         way, then theta's time-invariant part (``constant``) and the Q-filter of every profile
         of the lanes that learned."""
         n = self._last_i + 1
-        super().end_trial(learn)
+        super().end_trial(learn, reached)
         if n <= 0:
             return
         theta_new = np.asarray(self._theta_new)

@@ -74,6 +74,11 @@ class Controller:
         self.spec = spec
         self.lanes = lanes
         self.vector = lanes is not None
+        # the per-sample SIGNALS of a trial (signals(), last()): kept by default on one lane (the
+        # node publishes them); many lanes keep none unless asked (the batch runner needs none,
+        # and 9 signals x N samples x lanes is hundreds of MB; set the attribute to keep them).
+        # A law that learns from its own record (pd_ilc) keeps what it needs whatever this says.
+        self.keep_signals = not self.vector
         self.xp = VECTOR if self.vector else SCALAR
         self.k = -1
         self.trials_learned = 0
@@ -82,8 +87,16 @@ class Controller:
         self.faulted = False       # bool, or per-lane bool array in vector mode
 
     # -- helpers for subclasses --------------------------------------------------------------
-    def _zeros_profile(self, *lead) -> np.ndarray:
+    def _zeros_profile(self, *lead, time_major: bool = False) -> np.ndarray:
+        """A learned profile of shape ``lead + (N + 1,)`` (one lane) or ``lead + (N + 1, lanes)``.
+
+        ``time_major`` (many lanes): the same shape, stored so that sample i of every lead index
+        is one contiguous ``lead + (lanes,)`` block: the layout the per-sample loop reads and
+        writes, so that no trial start or end has to transpose the profile.
+        """
         n = self.spec.samples
+        if self.vector and time_major and lead:
+            return np.moveaxis(np.zeros((n,) + tuple(lead) + (self.lanes,)), 0, len(lead))
         shape = tuple(lead) + ((n, self.lanes) if self.vector else (n,))
         return np.zeros(shape)
 
@@ -109,8 +122,13 @@ class Controller:
     def step(self, i: int, x1, x2):
         raise NotImplementedError
 
-    def end_trial(self, learn=True) -> None:
-        """Finish the trial; ``learn`` (bool, or per-lane mask) says whether to keep its learning."""
+    def end_trial(self, learn=True, reached=None) -> None:
+        """Finish the trial; ``learn`` (bool, or per-lane mask) says whether to keep its learning.
+
+        ``reached`` (many lanes): the samples each lane ran before it stopped; the batch runner
+        steps a stopped lane on (its output ignored), and a law that learns from a stopped trial
+        must learn from that lane's first ``reached`` samples only, as one lane would.
+        """
         self.trials_learned += 1 if np.any(learn) else 0
 
     def signals(self) -> dict:

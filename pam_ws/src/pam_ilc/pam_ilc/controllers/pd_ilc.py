@@ -57,8 +57,8 @@ class PdIlcController(Controller):
         self._rec["u_ff"].append(u_ff)
         return u
 
-    def end_trial(self, learn=True) -> None:
-        super().end_trial(learn)
+    def end_trial(self, learn=True, reached=None) -> None:
+        super().end_trial(learn, reached)
         n = len(self._x1_rec)
         if n == 0:
             return
@@ -75,8 +75,10 @@ class PdIlcController(Controller):
         # (76) on the samples the trial reached; past an early stop the profile keeps its value
         new[:n] = lam_f * p["u_k0"] + (1.0 - lam_f) * u_k + p["l_p"] * (x1d - x1) + p["l_d"] * (x2d - x2)
         if self.vector:
-            keep = np.broadcast_to(np.asarray(learn, dtype=bool), (self.lanes,))
-            self._u_ff = np.where(keep[None, :], new, self._u_ff)
+            keep = np.broadcast_to(np.asarray(learn, dtype=bool), (self.lanes,))[None, :]
+            if reached is not None:   # each lane: the samples it ran before it stopped
+                keep = keep & (np.arange(len(new))[:, None] < np.asarray(reached)[None, :])
+            self._u_ff = np.where(keep, new, self._u_ff)
         elif learn:
             self._u_ff = new
 
