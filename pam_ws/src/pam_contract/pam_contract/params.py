@@ -15,6 +15,7 @@ import sys
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
+from pam_common.actuation import ValveLimits
 from pam_common.params import ParamSpec
 
 
@@ -135,6 +136,15 @@ REALTIME_PRIORITY = Param("realtime_priority", 0,
                           "SCHED_FIFO priority of every thread of this process (1-98), 0 = normal scheduling; "
                           "what a rig uses to keep the 1 kHz loop on a loaded machine (needs CAP_SYS_NICE)",
                           0, 98, read_only=True)
+
+
+# the valve range of the hardware contract, declared the same by every node that drives valves
+VALVE_RANGE = (
+    Param("valve_v_min", ValveLimits.v_min, "lowest voltage a valve is given (V); commands are clipped",
+          -1e3, 1e3),
+    Param("valve_v_max", ValveLimits.v_max, "highest voltage a valve is given (V); commands are clipped",
+          -1e3, 1e3),
+)
 
 
 def apply_realtime_priority(node, priority: int) -> bool:

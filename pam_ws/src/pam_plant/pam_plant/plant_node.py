@@ -31,11 +31,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from pam_common.actuation import ValveLimits
 from pam_common.loop_stats import LoopStats
 from pam_contract import contract as C
 from pam_contract import diagnostics as D
-from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_contract.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_plant.model import UNIT_READINGS, Disturbance, PamParameters
 from pam_plant.simulator import PlantSimulator
 
@@ -60,10 +59,7 @@ PLANT_PARAMS = MODEL_PARAMS + DISTURBANCE_PARAMS + (
     Param("substeps", 1, "RK4 steps per control period", 1, 1000),
     Param("x1_0_base", 0.7, "x1(0) = x1_0_base + x1_0_spread rand (rad)", -10.0, 10.0),
     Param("x1_0_spread", 0.1, "x1(0) = x1_0_base + x1_0_spread rand (rad)", 0.0, 10.0),
-    Param("valve_v_min", ValveLimits.v_min, "lowest voltage a valve accepts (V); commands are clipped",
-          -1e3, 1e3),
-    Param("valve_v_max", ValveLimits.v_max, "highest voltage a valve accepts (V); commands are clipped",
-          -1e3, 1e3),
+    *VALVE_RANGE,
     Param("lockstep_resend_s", 0.02, "lockstep: re-publish the state after this long without a command (s)",
           1e-3, 10.0),
     Param("clock_every", 10, "lockstep: publish /clock every this many periods (and at every reset); "

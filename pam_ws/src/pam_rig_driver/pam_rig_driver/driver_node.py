@@ -19,9 +19,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
-from pam_common.actuation import ValveLimits
 from pam_contract import contract as C
-from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_contract.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_plant.model import PamParameters
 from pam_rig_driver.backend import BACKEND_KINDS, DeviceError, make_backend
 
@@ -35,10 +34,7 @@ DRIVER_PARAMS = (
     Param("rate_hz", 1000.0, "state rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
     Param("preload_v", PamParameters.u_o, "preload voltage u_o of (1) (V): the safe output on both valves; "
           "must equal the device's", -1e3, 1e3, read_only=True),
-    Param("valve_v_min", ValveLimits.v_min, "lowest voltage a valve is given (V); commands are clipped",
-          -1e3, 1e3),
-    Param("valve_v_max", ValveLimits.v_max, "highest voltage a valve is given (V); commands are clipped",
-          -1e3, 1e3),
+    *VALVE_RANGE,
     Param("command_timeout_s", 0.1, "no valid valve command for this long -> both valves to preload_v (s)",
           1e-3, 10.0),
     Param("start_pose_rad", 0.7, "pam/plant/reset homes the joint to this angle (rad)", -10.0, 10.0),

@@ -1,0 +1,61 @@
+"""Every ament_python package is real: it declares what it imports, installs its scripts where
+`ros2 run` looks for them, and carries its ament index marker."""
+import ast
+import configparser
+import os
+import xml.etree.ElementTree as ET
+
+import pytest
+
+SRC = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src")
+INSTALL = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "install")
+PACKAGES = sorted(d for d in os.listdir(SRC) if os.path.isfile(os.path.join(SRC, d, "package.xml")))
+ROS_MODULES = {"rclpy", "rcl_interfaces", "builtin_interfaces", "ament_index_python"}
+PYTHON_KEYS = {"numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml",
+               "matplotlib": "python3-matplotlib"}
+
+
+def imported_top_levels(pkg: str) -> set:
+    names = set()
+    for root, _, files in os.walk(os.path.join(SRC, pkg, pkg)):
+        for f in files:
+            if f.endswith(".py"):
+                tree = ast.parse(open(os.path.join(root, f)).read())
+                for node in ast.walk(tree):
+                    if isinstance(node, ast.Import):
+                        names.update(a.name.split(".")[0] for a in node.names)
+                    elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                        names.add(node.module.split(".")[0])
+    return names
+
+
+def rosdep_key(module: str):
+    """The package.xml key a module needs, or None for the standard library and the package itself."""
+    if module in PACKAGES or module in ROS_MODULES or module.endswith(("_msgs", "_srvs")):
+        return module
+    return PYTHON_KEYS.get(module)
+
+
+def test_the_workspace_has_the_three_required_packages():
+    assert {"pam_plant", "pam_reference", "pam_ilc"} <= set(PACKAGES)
+
+
+@pytest.mark.parametrize("pkg", PACKAGES)
+def test_package_xml_declares_every_ros_and_python_package_its_code_imports(pkg):
+    xml = ET.parse(os.path.join(SRC, pkg, "package.xml")).getroot()
+    assert xml.get("format") == "3" and xml.findtext("name") == pkg
+    assert xml.find("export/build_type").text == "ament_python"
+    declared = {e.text for e in xml if e.tag in ("depend", "exec_depend")}
+    needed = {rosdep_key(m) for m in imported_top_levels(pkg)} - {None, pkg}
+    assert needed <= declared, f"{pkg}/package.xml lacks {sorted(needed - declared)}"
+
+
+@pytest.mark.parametrize("pkg", PACKAGES)
+def test_setup_cfg_installs_scripts_under_lib_pkg_and_the_ament_marker_is_there(pkg):
+    cfg = configparser.ConfigParser()
+    cfg.read(os.path.join(SRC, pkg, "setup.cfg"))
+    assert cfg["install"]["install_scripts"] == f"$base/lib/{pkg}"
+    assert cfg["develop"]["script_dir"] == f"$base/lib/{pkg}"
+    assert os.path.isfile(os.path.join(SRC, pkg, "resource", pkg))
+    # and the colcon build the tests run against put it in the ament index
+    assert os.path.isfile(os.path.join(INSTALL, pkg, "share", "ament_index", "resource_index", "packages", pkg))
