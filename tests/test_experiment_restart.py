@@ -3,12 +3,14 @@ stopped (SIGINT) and started again on the same weights directory, and the next t
 equals that trial of an experiment that never restarted; a fresh start would differ."""
 from __future__ import annotations
 
+import json
 import os
+import subprocess
 
 import pytest
 
 from pam_bringup.experiment import Driver, node_parameters, write_params_file
-from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
+from pam_bringup.processes import NodeProcess, executable, leftover_nodes, ros_args, stop_all
 from pam_ilc.controllers import TrialSpec, make_controller
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_experiment, run_trial
@@ -90,3 +92,21 @@ def test_ilc_node_refuses_to_start_on_weights_of_another_controller(tmp_path, ro
         node.stop()
     assert node.proc.returncode == 2
     assert "learned with other parameters" in node.log_text() and "c: file 4.0, now 5.0" in node.log_text()
+
+
+def test_whole_stack_resume_runs_trial_k_with_the_plant_draws_and_weights_of_trial_k(tmp_path, ros_domain_id):
+    # pam_experiment twice on one folder: trials 0-1, then --resume (trial 2, every node new);
+    # trial 2 must equal offline trial 2 of one uninterrupted run: same weights, same x1(0) draw
+    out = str(tmp_path / "exp")
+    common = ["--mode", "lockstep", "--T", "2.0", "--seed", "11", "--no-record", "--quiet", "--out", out]
+    exe = executable("pam_bringup", "pam_experiment")
+    first = subprocess.run([exe, "--trials", "2", *common], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    second = subprocess.run([exe, "--trials", "1", "--resume", *common], capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr[-2000:]
+    with open(os.path.join(out, "summary.json")) as fh:
+        resumed = {t["k"]: t for t in json.load(fh)["trials"]}[2]
+    offline, _, _ = run_experiment(config())
+    for m in METRICS:
+        assert resumed[m] == pytest.approx(offline["trials"][2][m], rel=1e-9, abs=1e-12), m
+    assert leftover_nodes(ros_domain_id) == []

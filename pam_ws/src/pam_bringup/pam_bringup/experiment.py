@@ -37,7 +37,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
                     priority: int = 0) -> dict:
     """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
     s = cfg.spec
-    plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "substeps": cfg.substeps,
+    plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "first_reset": first_trial, "substeps": cfg.substeps,
              "x1_0_base": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
              "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max, "realtime_priority": priority}
     plant.update(cfg.plant.as_dict())

@@ -56,6 +56,8 @@ PLANT_PARAMS = MODEL_PARAMS + DISTURBANCE_PARAMS + (
     Param("rate_hz", 1000.0, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
     Param("seed", 0, "seed of x1(0) and the disturbance draws (reset n uses SeedSequence([seed, n]))",
           0, 2**31 - 1, read_only=True),
+    Param("first_reset", 0, "index n of the first reset's draws (SeedSequence([seed, n])): a resumed "
+          "experiment starts at its first trial's draws", 0, 2**31 - 1, read_only=True),
     Param("substeps", 1, "RK4 steps per control period", 1, 1000),
     Param("x1_0_base", 0.7, "x1(0) = x1_0_base + x1_0_spread rand (rad)", -10.0, 10.0),
     Param("x1_0_spread", 0.1, "x1(0) = x1_0_base + x1_0_spread rand (rad)", 0.0, 10.0),
@@ -94,7 +96,7 @@ class PlantNode(Node):
         self.lockstep = p["mode"] == "lockstep"
         self.dt = 1.0 / p["rate_hz"]
         self.dt_ns = C.period_ns(self.dt)
-        self.sim = self._make_simulator()
+        self.sim = self._make_simulator(p["first_reset"])
         self._rebuild = False
         self.u_hold = (self.sim.params.u_o, self.sim.params.u_o)
         self.holding = True             # start pose held (no integration) until the first answer
