@@ -38,7 +38,7 @@ CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (f
 JOINT_NAME = "pam_joint"
 VALVE_NAMES = ("valve_left", "valve_right")
 SETPOINT_NAME = "pam_joint_desired"
-TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r")
+TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r", "x1d", "x2d", "dx2d")
 PHASES = ("idle", "running", "ended", "aborted")
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
@@ -249,9 +249,11 @@ def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: fl
 
 # -- the per-trial trace ---------------------------------------------------------------------
 def trace_msg(k: int, columns: dict) -> Float64MultiArray:
-    """The measured and commanded samples of trial k: rows TRACE_SIGNALS, one column per sample.
+    """The samples of trial k as the controller computed them: rows TRACE_SIGNALS, one column per
+    sample: the measured x1, x2 it was given, its u and valve voltages, and the reference x1d, x2d,
+    dx2d of those samples (with the summary's x1_0, all a replay needs: pam_ilc.replay).
 
-    layout.dim[0].label = "fields:x1,x2,u,u_l,u_r", layout.dim[1].label = "trial:<k>"."""
+    layout.dim[0].label = "fields:x1,x2,u,u_l,u_r,x1d,x2d,dx2d", layout.dim[1].label = "trial:<k>"."""
     rows = [np.asarray(columns[f], dtype=float) for f in TRACE_SIGNALS]
     n = len(rows[0])
     msg = Float64MultiArray()

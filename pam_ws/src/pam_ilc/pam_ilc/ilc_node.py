@@ -13,7 +13,9 @@ the summary counts them (``filled_samples``).
 
 At trial end: valves to the preload voltage (the answer to the last sample), learning
 finalised, the learned memory of trial k written to ``weights_dir`` (pam_ilc.weights_store),
-the summary and the trace published, and with ``auto_advance`` the next trial requested.  On
+the trace (the x1, x2 each computed sample was given, u, the valve voltages and the reference of
+those samples: what pam_ilc.replay needs) and then the summary published, and with
+``auto_advance`` the next trial requested.  On
 start the node loads the newest weights in ``weights_dir`` and resumes at the next trial;
 ``fresh_start: true`` ignores them (explicitly).  A corrupt or mismatched file stops the start.
 """
@@ -382,8 +384,10 @@ class IlcNode(Node):
         gc.collect()
         if self._closing:
             return
+        n, ref = len(tr["X1"]), tr["ref"]
         C.publish(self, self.trace_pub, C.trace_msg(k, {"x1": tr["X1"], "x2": tr["X2"], "u": tr["U"], "u_l": tr["UL"],
-                                               "u_r": tr["UR"]}))
+                                               "u_r": tr["UR"], "x1d": ref.x1d[:n], "x2d": ref.x2d[:n],
+                                               "dx2d": ref.dx2d[:n]}))
         C.publish(self, self.summary_pub, C.json_msg(entry))
         self.get_logger().info(f"trial {k} {status}{': ' + reason if reason else ''}; J = {metrics['J']:.6f} rad")
         last = self.params["last_trial"]

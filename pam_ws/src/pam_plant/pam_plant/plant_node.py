@@ -305,6 +305,10 @@ class PlantNode(Node):
             rec[1] = time.perf_counter_ns()
 
     def _on_reset(self, request, response):
+        if not self.lockstep:
+            # the loop figures of the trial that ran, if not out yet (a reset within LOOP_SETTLE periods
+            # of its end): before its first answer's stamp is forgotten below
+            self._emit_loop(final=True)
         if self._rebuild:
             self.sim = self._make_simulator(self.sim.resets)
             self._rebuild = False
@@ -320,7 +324,6 @@ class PlantNode(Node):
             self._last_progress = time.monotonic()
             self._publish()
         else:
-            self._emit_loop(final=True)
             self._segment = {}
             self._overruns = 0
             self.reset_stamp = self._next_stamp()
