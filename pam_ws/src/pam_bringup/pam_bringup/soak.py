@@ -1,7 +1,7 @@
 """pam_soak: a long run of the three-process stack, figures printed (a script, not a CI test).
 
     pam_soak [--lockstep-trials 200] [--realtime-trials 30] [--T 2.0] [--seed 0] [--fault-rate 0.5]
-             [--tolerance 0] [--out DIR]
+             [--tolerance 0] [--rt-priority P] [--out DIR]
 
 1. ``--lockstep-trials`` lockstep trials in a row (the ILC node advancing them): the resident
    memory (VmRSS) of every node process after the first trial and at the end, and the wall
@@ -249,8 +249,9 @@ def lockstep_phase(cfg, trials: int, out: str, env: dict, tolerance: float) -> l
 
 
 def realtime_phase(cfg, trials: int, out: str, env: dict, fault_rate: float, rng: random.Random,
-                   tolerance: float) -> list[str]:
-    params = node_parameters(cfg, "realtime", 1.0 / cfg.spec.dt, out, first_trial=0, fresh=False)
+                   tolerance: float, priority: int = 0) -> list[str]:
+    params = node_parameters(cfg, "realtime", 1.0 / cfg.spec.dt, out, first_trial=0, fresh=False,
+                             priority=priority)
     params["ilc_node"].update(auto_advance=False, sensor_timeout_s=0.5)
     wdir = fresh_weights_dir(params)
     stack = Stack(out, params, False, env)
@@ -318,6 +319,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fault-rate", type=float, default=0.5)
     ap.add_argument("--tolerance", type=float, default=0.0,
                     help="largest |stored - replayed| weight accepted (default 0: bit for bit)")
+    ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
+                    help="realtime phase: SCHED_FIFO priority 1-98 for the plant and ILC nodes, as the main job "
+                         "(0: normal scheduling)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     cfg = load_config(None, trials=max(args.lockstep_trials, args.realtime_trials), seed=args.seed)
@@ -336,7 +340,7 @@ def main(argv=None) -> int:
             sys.stdout.flush()
         if args.realtime_trials:
             problems += realtime_phase(cfg, args.realtime_trials, os.path.join(out, "realtime"), env, args.fault_rate,
-                                       random.Random(args.seed), args.tolerance)
+                                       random.Random(args.seed), args.tolerance, args.rt_priority)
     except KeyboardInterrupt:
         print("pam_soak: interrupted; every node stopped", file=sys.stderr)
         return 130
