@@ -112,6 +112,22 @@ def test_stale_command_puts_the_valves_at_preload_once_and_a_command_resumes(pla
     assert plant.spin_until(lambda: plant.log_count(r"episode (\d+)\)") == 2)
 
 
+def test_injected_command_loss_drops_every_valve_command_before_it_reaches_the_valves(tmp_path, ros_domain_id):
+    # fault_command_drop_rate = 1: the soak's "dropped commands" at its extreme; the pushes never
+    # arrive, so the joint stays held at its start pose as it does before a trial's first command
+    h = PlantHarness(tmp_path, command_timeout_s=0.05, fault_command_drop_rate=1.0)
+    try:
+        start = h.reset()
+        stamp = h.states[-1][0]
+        for _ in range(20):
+            h.send(C.valve_command_msg(stamp, 10.0, 0.0))
+        assert held(h.after(stamp, 300), start["x1_0"])
+        assert "stale command" not in h.proc.log_text()        # nothing arrived: no duty to arm
+    finally:
+        h.close()
+    assert leftover_nodes(ros_domain_id) == []
+
+
 BAD_COMMANDS = {
     "names": lambda s: _cmd(s, ["valve_left", "valve_up"], [10.0, 0.0]),
     "names_missing": lambda s: _cmd(s, ["valve_left"], [10.0]),

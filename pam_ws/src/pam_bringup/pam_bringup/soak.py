@@ -8,8 +8,9 @@
    time per trial over the first and the last tenth (drift in loop timing).
 2. ``--realtime-trials`` realtime trials with a fault injected at random into a fraction
    ``--fault-rate`` of them, mid-trial: a stale sensor (the plant drops every state for 1 s),
-   dropped states (30 % for the rest of the trial), or a restart of the ILC node (SIGINT, then a
-   new process on the same weights).  Printed: the count per outcome and per fault, and the
+   dropped states (30 % for the rest of the trial), dropped valve commands (30 % lost on the way
+   into the plant for the rest of the trial), a restart of the ILC node (SIGINT, then a new
+   process on the same weights) or of the plant node (SIGINT, a new process).  Printed: the count per outcome and per fault, and the
    plant's loop figure per trial (share of commands before its next tick), fault-free trials
    and all.
 
@@ -41,7 +42,7 @@ from pam_bringup.experiment import Driver, interrupt_on_signals, node_parameters
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
 from pam_common.isolation import claim_domain, isolated_env
 
-FAULTS = ("stale_sensor", "dropped_states", "ilc_restart")
+FAULTS = ("stale_sensor", "dropped_states", "dropped_commands", "ilc_restart", "plant_restart")
 
 
 def rss_mb(pid: int) -> float:
@@ -85,7 +86,9 @@ class Stack:
 
         if not hasattr(self, "_set"):
             self._set = self.driver.node.create_client(SetParameters, "/plant_node/set_parameters")
-            self.driver.spin_until(self._set.service_is_ready, 20.0, self.alive())
+        # (each time: after a plant restart the service is a new process's)
+        if not self.driver.spin_until(self._set.service_is_ready, 20.0, self.alive()):
+            raise RuntimeError("plant_node's set_parameters service is not there")
         params = [Parameter(name=k, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
                   for k, v in values.items()]
         fut = self._set.call_async(SetParameters.Request(parameters=params))
@@ -272,15 +275,21 @@ def realtime_phase(cfg, trials: int, out: str, env: dict, fault_rate: float, rng
                     stack.set_plant(fault_drop_rate=0.0)
                 elif fault == "dropped_states":
                     stack.set_plant(fault_drop_rate=0.3)
-                else:
-                    stack.procs["ilc_node"].stop()
-                    stack.start("pam_ilc", "ilc_node")
-                    d.spin_until(lambda: "ilc up" in stack.procs["ilc_node"].log_text(), 30.0, stack.alive())
+                elif fault == "dropped_commands":
+                    stack.set_plant(fault_command_drop_rate=0.3)
+                else:                      # ilc_restart, plant_restart: SIGINT, then a new process
+                    exe, pkg, banner = {"ilc_restart": ("ilc_node", "pam_ilc", "ilc up"),
+                                        "plant_restart": ("plant_node", "pam_plant", "plant up")}[fault]
+                    stack.procs[exe].stop()
+                    stack.start(pkg, exe)
+                    d.spin_until(lambda: banner in stack.procs[exe].log_text(), 30.0, stack.alive())
                     d.wait_for_graph(60.0, stack.alive())
             d.spin_until(lambda k=k: outcome(k, d)[0], cfg.spec.T * 3 + 10, stack.alive())
             d.spin_until(lambda k=k: k in d.summaries, 1.0, stack.alive())   # its own word, when it sent one
             if fault == "dropped_states":
                 stack.set_plant(fault_drop_rate=0.0)
+            elif fault == "dropped_commands":
+                stack.set_plant(fault_command_drop_rate=0.0)
             good, how = outcome(k, d)
             if how == "ok":       # its loop figures follow LOOP_SETTLE periods after its last sample
                 d.spin_until(lambda k=k: k in d.loops, 1.0, stack.alive())

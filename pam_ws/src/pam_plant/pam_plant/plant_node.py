@@ -70,6 +70,8 @@ PLANT_PARAMS = MODEL_PARAMS + DISTURBANCE_PARAMS + (
     Param("fault_sensor_offset", 0.0, "fault injection: added to the measured angle (rad)", -10.0, 10.0),
     Param("fault_drop_rate", 0.0, "fault injection: fraction of state messages not sent", 0.0, 1.0),
     Param("fault_delay_periods", 0, "fault injection: state messages sent this many periods late", 0, 10000),
+    Param("fault_command_drop_rate", 0.0, "fault injection: fraction of valve commands lost on the way in "
+          "(ignored on arrival, as if never sent)", 0.0, 1.0),
     Param("command_timeout_s", 0.1, "realtime: no valid valve command for this long after the first one of a "
           "trial -> both valves at the preload voltage u_o until the next valid one (s)", 1e-4, 600.0),
     REALTIME_PRIORITY,
@@ -79,7 +81,8 @@ PLANT_THRESHOLDS = D.LOOP_THRESHOLDS + (
     D.Threshold("command_age_ms", 100.0, 1000.0, "time since the last valid valve command during a trial, ms"),
     D.Threshold("stale_commands_window", 1, 10, "stale-command preload episodes in the window"),
 )
-FAULT_PARAMS = ("fault_freeze_sensor", "fault_sensor_offset", "fault_drop_rate", "fault_delay_periods")
+FAULT_PARAMS = ("fault_freeze_sensor", "fault_sensor_offset", "fault_drop_rate", "fault_delay_periods",
+                "fault_command_drop_rate")
 _SIM_KEYS = {f.name for f in fields(PamParameters)} | {f.name for f in fields(Disturbance)} | {
     "substeps", "x1_0_base", "x1_0_spread"}
 
@@ -114,6 +117,7 @@ class PlantNode(Node):
         # safety (docs/safety.md): refused valve commands by kind, stale-command episodes
         self.bad_messages = dict.fromkeys(C.BAD_KINDS, 0)
         self.stale_commands = 0
+        self.commands_lost = 0            # fault_command_drop_rate: commands dropped on purpose
         self._stale = False
         self._last_command_t = None      # monotonic time of the last valid command (None: none since the reset)
         self._last_command_stamp = None  # stamp of the last valid command (stamps never go back)
@@ -274,6 +278,10 @@ class PlantNode(Node):
             self.get_logger().warning(f"valve command refused [{kind}] ({self.bad_messages[kind]} so far): {reason}")
 
     def _on_command(self, msg: JointState) -> None:
+        drop = self.params.values["fault_command_drop_rate"]
+        if drop > 0.0 and self._rng.random() < drop:
+            self.commands_lost += 1          # fault injection: this command never arrived
+            return
         try:
             stamp, u_l, u_r = C.valve_command_from(msg)
         except C.BadMessage as exc:
@@ -405,6 +413,7 @@ class PlantNode(Node):
         refused, counters = D.refused_counts(self.bad_messages)
         values.update(refused)
         counters["stale_commands"] = self.stale_commands
+        counters["commands_lost_injected"] = self.commands_lost
         problems = [(D.WARN, "fault injection active: " + ", ".join(faults))] if faults else []
         return D.Report(values, counters, problems)
 
