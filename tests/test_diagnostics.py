@@ -160,6 +160,9 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
     assert max(int(v["samples_total"]) for _, _, v, _ in log.of("ilc_node")) == 2 * cfg.spec.samples
     assert all(float(v["loop_rate_hz"]) > 0 for _, _, v, _ in ilc if v["loop_rate_hz"] != "nan")
     assert log.of("plant_node")[-1][2]["mode"] == "lockstep"
+    # while trials ran each end of the loop heard exactly one peer, by its own matched count
+    assert {v["joint_state_publishers"] for _, _, v, _ in ilc} == {"1"}
+    assert {v["valve_command_publishers"] for _, _, v, _ in log.of("plant_node", "running")} == {"1"}
 
 
 def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_the_fault(tmp_path, ros_domain_id):

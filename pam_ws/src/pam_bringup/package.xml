@@ -13,6 +13,7 @@
   <exec_depend>pam_ilc</exec_depend>
   <exec_depend>pam_offline</exec_depend>
   <exec_depend>pam_report</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>

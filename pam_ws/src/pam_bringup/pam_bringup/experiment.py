@@ -164,6 +164,32 @@ class Driver:
             raise RuntimeError("the three nodes did not come up and match within "
                                f"{timeout} s (see the logs)")
 
+    def wait_for_peers(self, timeout: float, procs=()) -> None:
+        """Until the ILC node hears a joint-state publisher and the plant a valve-command publisher,
+        by their own count (their /diagnostics, about 1 Hz): after a node restarts, this process's
+        view of the graph (wait_for_graph) can be ahead of theirs, and a trial started then aborts
+        on a stale sensor."""
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from pam_contract import diagnostics as D
+
+        heard = {}
+
+        def on_diagnostics(msg):
+            for st in msg.status:
+                values = {kv.key: kv.value for kv in st.values}
+                for node, key in (("ilc_node", "joint_state_publishers"), ("plant_node", "valve_command_publishers")):
+                    if st.name.startswith(f"{node}:") and key in values:
+                        heard[node] = values[key] not in ("0", D.NOT_APPLICABLE)
+
+        sub = self.node.create_subscription(DiagnosticArray, D.DIAGNOSTICS, on_diagnostics, D.DIAGNOSTICS_QOS)
+        try:
+            if not self.spin_until(lambda: heard.get("ilc_node") and heard.get("plant_node"), timeout, procs):
+                raise RuntimeError(f"the ILC and plant nodes did not hear each other within {timeout} s "
+                                   f"(by their /diagnostics: {heard})")
+        finally:
+            self.node.destroy_subscription(sub)
+
     def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record") -> None:
         """Until ``recorder`` subscribes to every topic of the graph that has a publisher (other
         than itself): from then on it records everything the stack publishes."""

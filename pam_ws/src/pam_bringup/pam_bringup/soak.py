@@ -284,6 +284,7 @@ def realtime_phase(cfg, trials: int, out: str, env: dict, fault_rate: float, rng
                     stack.start(pkg, exe)
                     d.spin_until(lambda: banner in stack.procs[exe].log_text(), 30.0, stack.alive())
                     d.wait_for_graph(60.0, stack.alive())
+                    d.wait_for_peers(30.0, stack.alive())     # the next trial must not start deaf
             d.spin_until(lambda k=k: outcome(k, d)[0], cfg.spec.T * 3 + 10, stack.alive())
             d.spin_until(lambda k=k: k in d.summaries, 1.0, stack.alive())   # its own word, when it sent one
             if fault == "dropped_states":

@@ -144,7 +144,7 @@ class IlcNode(Node):
         self.trace_pub = self.create_publisher(Float64MultiArray, C.TRIAL_TRACE, C.TRACE_QOS)
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
-        self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
+        self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
         self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
         self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.field_names = ("i",) + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
@@ -334,6 +334,8 @@ class IlcNode(Node):
                   "saturated_pct": 100.0 * saturated / samples if samples else None,
                   "filled_samples_trial": filled,
                   "state_age_ms": (time.monotonic() - tr["seen"]) * 1e3 if tr is not None else None,
+                  # matched joint-state publishers (the plant or a rig's driver): 0 = this node hears no sensor
+                  "joint_state_publishers": self._state_sub.get_publisher_count(),
                   "last_trial": last["k"] if last else None, "last_status": last["status"] if last else None,
                   "last_J": last["J"] if last else None,
                   **{f"trials_{s}": self.trial_counts[s] for s in ("ok", "aborted", "diverged")},

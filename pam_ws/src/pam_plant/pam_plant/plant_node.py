@@ -107,7 +107,7 @@ class PlantNode(Node):
         self._first_answer = None
         self.state_pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
         self.loop_pub = self.create_publisher(String, C.PLANT_LOOP, C.RECORD_QOS)
-        self.create_subscription(JointState, C.VALVE_COMMAND, self._on_command, C.LOOP_QOS)
+        self._command_sub = self.create_subscription(JointState, C.VALVE_COMMAND, self._on_command, C.LOOP_QOS)
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_service(Trigger, C.PLANT_RESET, self._on_reset)
         self._rng = np.random.default_rng([p["seed"], 0xFA17])
@@ -409,6 +409,8 @@ class PlantNode(Node):
         faults = [f"{n}={v[n]}" for n in FAULT_PARAMS if v[n] != self.params.specs[n].default]
         values = {"mode": v["mode"], "phase": st.get("phase", "idle"), "k": st.get("k"), "resets": self.sim.resets,
                   "holding_start_pose": self.holding, "command_age_ms": age, "faults": ",".join(faults) or "none",
+                  # matched valve-command publishers (the ILC node): 0 = no controller is heard
+                  "valve_command_publishers": self._command_sub.get_publisher_count(),
                   **D.loop_values(self.loop_stats.window(), None if self.lockstep else v["rate_hz"])}
         refused, counters = D.refused_counts(self.bad_messages)
         values.update(refused)
