@@ -87,11 +87,10 @@ class BarrierController(Controller):
         self.e1_0 = e1_0 if self.vector else float(e1_0)
         # sat() of (46) on what trial k-1 learned, once for the whole profile, (43)-(45)
         if self.vector:
-            # many lanes, time-major: sample i of eta is one (m, lanes) block, all centres at once
-            eta_prev = self._lane_buffer("eta_prev", (self.spec.samples, self.rbf.m, self.lanes))
-            np.clip(self.eta.transpose(1, 0, 2), -p["eta_bar"], p["eta_bar"], out=eta_prev)
-            self._eta_prev = eta_prev
-            self._eta_new = self._lane_buffer("eta_new", eta_prev.shape)
+            # many lanes, time-major: sample i of eta is one (m, lanes) block, all centres at once;
+            # sat() of (46) is applied block by block in the loop (no pass over the whole profile)
+            self._eta_prev = np.ascontiguousarray(self.eta.transpose(1, 0, 2))   # a view when time-major
+            self._eta_new = self._lane_buffer("eta_new", self._eta_prev.shape)
             self._K = np.ascontiguousarray(K.T)[:, :, None]                 # (N, m, 1)
             self._varpi_prev = sat(self.varpi, p["varpi_bar"])
             self._epsN_prev = sat(self.epsN, p["epsN_bar"])
@@ -182,8 +181,9 @@ class BarrierController(Controller):
         rbf = self.rbf
         psi = np.exp(rbf.a_col * (x1 * x1 + x2 * x2) + rbf.b1_col * x1 + rbf.b2_col * x2 + self._K[i])  # (38)
         eta = self._eta_new[i]                       # written in place: no per-sample copy
-        np.multiply(g1s, psi, out=eta)
-        eta += self._eta_prev[i]                                             # (43)
+        bar = self.params["eta_bar"]
+        np.minimum(np.maximum(self._eta_prev[i], -bar, out=eta), bar, out=eta)  # sat(eta_{k-1}), (46)
+        eta += g1s * psi                                                     # (43)
         psi *= eta
         return psi.sum(axis=0)                                               # eta_k^T psi
 
