@@ -14,7 +14,8 @@ Per sample t_i of trial k (x = measured state, reference x1d, x2d, dx2d):
     u       = u_i + u_r                                                                 (40)
 eta, varpi, epsN are functions of trial time: one value per sample, carried from the last
 trial that completed to the next one (eta_{-1} = varpi_{-1} = epsN_{-1} = 0).  sat(.) of (46)
-is applied to the carried profile once, at trial start.
+is applied to the carried profile, at trial start (eta on many lanes: block by block, as the
+loop reaches each sample; the same values).
 
 The barrier term is never evaluated at |eps1| >= b_eps: when |eps1| reaches
 (1 - guard_margin) b_eps the controller flags a fault and returns the safe output u = 0.
