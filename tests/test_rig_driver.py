@@ -201,3 +201,37 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
     print(f"serial-path trial: J {node['J']:.6g} (offline {off['J']:.6g}), max_e1 {node['max_e1']:.4g} "
           f"(offline {off['max_e1']:.4g}), filled samples {node.get('filled_samples')}")
+
+
+def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig(tmp_path, ros_domain_id):
+    # a rig already running (fake device + driver template); pam_experiment --plant external starts
+    # reference_node and ilc_node only, on this domain, and runs the experiment through the serial path
+    import subprocess
+
+    from pam_bringup.processes import executable
+
+    cfg = load_config(None, controller="barrier", trials=2, seed=4)
+    procs = start_rig(tmp_path, dict(os.environ), seed=cfg.seed, spread=cfg.x1_0_spread,
+                      driver_params={"preload_v": cfg.plant.u_o, "start_pose_rad": cfg.x1_0_base})
+    out = tmp_path / "exp"
+    try:
+        run = subprocess.run([executable("pam_bringup", "pam_experiment"), "--plant", "external", "--trials", "2",
+                              "--T", "2.0", "--seed", str(cfg.seed), "--rt-priority", "50", "--no-record", "--quiet",
+                              "--out", str(out)], capture_output=True, text=True, timeout=300)
+        assert procs[0].alive() and procs[1].alive(), procs[1].log_text()[-2000:]
+    finally:
+        stop_all(procs)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["plant"] == "external" and set(summary["processes"]) == {"reference_node", "ilc_node"}
+    assert summary["domain_id"] == ros_domain_id
+    trials = summary["trials"]
+    assert [t["k"] for t in trials] == [0, 1] and [t["status"] for t in trials] == ["ok", "ok"]
+    assert all(t["constraint_ok"] and t["loop"] is None for t in trials)     # a rig publishes no loop figures
+    # the fake device spent its reset draw 0 at start-up: the trials ran on its draws 1 and 2
+    cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    plant, _, _ = build(cfg)
+    draws = [plant.reset() for _ in range(3)]
+    assert [t["x1_0"] for t in trials] == pytest.approx(draws[1:], abs=5e-9)
+    assert sorted(os.listdir(out / "weights")) == ["trial_000000.weights.npz", "trial_000001.weights.npz"]
+    assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []

@@ -2,10 +2,11 @@
 
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
-                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume] [--no-record]
+                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume] [--no-record] [--plant {sim,external}]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
-ROS_DOMAIN_ID is set), requests the first trial (the ILC node advances the others,
+ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
+environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), requests the first trial (the ILC node advances the others,
 ``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures), DIR/traces/trial_KKK.npz (pam_offline's trace writer) and the learned weights in
@@ -79,11 +80,14 @@ def write_params_file(path: str, params: dict, sim_time: bool) -> str:
 NODES = (("pam_plant", "plant_node"), ("pam_reference", "reference_node"), ("pam_ilc", "ilc_node"))
 
 
-def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=()) -> list[NodeProcess]:
+PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers already on the graph
+
+
+def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES) -> list[NodeProcess]:
     os.makedirs(log_dir, exist_ok=True)
     procs = []
     try:
-        for pkg, exe in NODES:
+        for pkg, exe in nodes:
             procs.append(NodeProcess(pkg, exe, ros_args(params_file) + list(extra_args), env=env,
                                      log_path=os.path.join(log_dir, f"{exe}.log")))
     except BaseException:
@@ -149,8 +153,10 @@ class Driver:
             self.executor.spin_once(timeout_sec=0.05)
         return True
 
-    def wait_for_graph(self, timeout: float, procs=()) -> None:
-        """Every node up and matched: trial reset service, the loop topics' both ends, records."""
+    def wait_for_graph(self, timeout: float, procs=(), sim_plant: bool = True) -> None:
+        """Every node up and matched: trial reset service, the loop topics' both ends, records.
+        ``sim_plant=False``: the plant side is a rig's driver, which need not publish the plant's
+        loop figures nor follow the trial status."""
         C, n = self.C, self.node
 
         def ready():
@@ -158,8 +164,9 @@ class Driver:
                     and n.count_subscribers(C.JOINT_STATE) >= 1
                     and n.count_subscribers(C.ILC_STATE) >= 1 and n.count_publishers(C.VALVE_COMMAND) >= 1
                     and n.count_subscribers(C.VALVE_COMMAND) >= 1 and n.count_publishers(C.TRIAL_SUMMARY) >= 1
-                    and n.count_subscribers(C.TRIAL_STATUS) >= 3 and n.count_subscribers(C.REFERENCE) >= 1
-                    and n.count_publishers(C.PLANT_LOOP) >= 1)
+                    and n.count_subscribers(C.TRIAL_STATUS) >= (3 if sim_plant else 2)
+                    and n.count_subscribers(C.REFERENCE) >= 1
+                    and (n.count_publishers(C.PLANT_LOOP) >= 1 or not sim_plant))
         if not self.spin_until(ready, timeout, procs):
             raise RuntimeError("the three nodes did not come up and match within "
                                f"{timeout} s (see the logs)")
@@ -267,10 +274,11 @@ def start_recorder(bag_dir: str, env: dict, log_dir: str) -> NodeProcess:
 
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
-        record: bool = False) -> dict:
+        record: bool = False, plant: str = "sim") -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
-    every topic goes to the bag ``summary["bag"]`` (OUT/bag)."""
+    every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
+    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
     from pam_ilc.trial import make_trace
     from pam_offline.runner import summary_header, write_summary, write_trace
 
@@ -278,24 +286,33 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         raise ValueError(f"mode must be one of {MODES}")
     if abs(1.0 / rate_hz - cfg.spec.dt) > 1e-15:
         raise ValueError(f"rate_hz={rate_hz} does not match the trial period dt={cfg.spec.dt}")
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {PLANTS}")
+    sim_plant = plant == "sim"
+    if not sim_plant and mode != "realtime":
+        raise ValueError("an external plant (a rig) runs in realtime only: lockstep needs plant_node's clock")
     os.makedirs(out_dir, exist_ok=True)
     claim = None
     env = dict(os.environ)
-    if "ROS_DOMAIN_ID" not in env:
+    if "ROS_DOMAIN_ID" not in env and sim_plant:     # a rig is found on the environment's domain
         claim = claim_domain()
         env = isolated_env(claim.domain_id, env)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
     params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority)
+    if not sim_plant:
+        params.pop("plant_node")        # the rig's drivers have their own parameters
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
     summary = summary_header(cfg)
     summary["mode"] = mode
-    summary["domain_id"] = int(env["ROS_DOMAIN_ID"])
+    summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
+    summary["plant"] = plant
     procs, driver, recorder = [], None, None
     t_start = time.monotonic()
     try:
-        procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"))
+        procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"),
+                            nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"])
         driver = Driver()
-        driver.wait_for_graph(graph_timeout, procs)
+        driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
             recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"))
@@ -310,7 +327,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 return k in driver.summaries and k in driver.traces
             if not driver.spin_until(have, per_trial, procs):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
-            if mode == "realtime":
+            if mode == "realtime" and sim_plant:      # a rig's driver publishes no loop figures
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]
@@ -374,6 +391,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
                     help="SCHED_FIFO priority 1-98 for the plant and ILC nodes (0: normal scheduling)")
     ap.add_argument("--no-record", action="store_true", help="do not record the topics to OUT/bag")
+    ap.add_argument("--plant", choices=PLANTS, default="sim",
+                    help="sim: start plant_node (default); external: a rig's drivers already running on "
+                         "this ROS_DOMAIN_ID are the plant (realtime only; docs/hardware-contract.md)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -403,7 +423,8 @@ def main(argv=None) -> int:
           f"mode {args.mode}, seed {cfg.seed} -> {args.out}", flush=True)
     try:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
-                      fresh=not args.resume, priority=args.rt_priority, record=not args.no_record)
+                      fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
+                      plant=args.plant)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1
