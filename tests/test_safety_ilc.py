@@ -216,3 +216,17 @@ def test_learning_parameters_cannot_change_during_a_trial_and_the_refusal_names_
     expected = offline_commands(ref, [(0, X1_0, 0.0), (1, X1_0 + 1e-5, 0.01)])
     assert first == pytest.approx(expected[0], abs=1e-12)
     assert ilc.answer(START + DT_NS, X1_0 + 1e-5, 0.01) == pytest.approx(expected[1], abs=1e-12)
+
+
+def test_frozen_sensor_rule_counts_identical_new_samples_and_resets_on_any_change():
+    from pam_ilc.safety import FrozenSensor
+
+    f = FrozenSensor(5)
+    assert not f.update(0.7, 0.0)                       # the held start pose, sample 0
+    assert not f.update(0.7, 0.0, samples=3)            # one state standing for 3 samples: run 4
+    assert f.update(0.7, 0.0)                           # the 5th identical sample
+    assert not f.update(0.7, 1e-12)                     # any change, even in the velocity, restarts the run
+    assert f.run == 1
+    assert not FrozenSensor(0).update(0.7, 0.0, samples=10 ** 6)    # 0 disables it
+    with pytest.raises(ValueError):
+        FrozenSensor(-1)

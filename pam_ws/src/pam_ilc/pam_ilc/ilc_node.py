@@ -41,7 +41,7 @@ from pam_contract import contract as C
 from pam_contract import diagnostics as D
 from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
-from pam_ilc.safety import StateLimits
+from pam_ilc.safety import FrozenSensor, StateLimits
 from pam_ilc.trial import learns_from, make_trace, single_trial_metrics
 from pam_ilc.weights_store import WeightsError, WeightStore, expected_shapes
 from pam_reference.trajectories import ReferenceSamples
@@ -68,6 +68,8 @@ NODE_PARAMS = (
     Param("last_trial", -1, "with auto_advance: no request after this trial (-1: never stop)", -1, 10**9),
     Param("sensor_timeout_s", 0.5, "abort a running trial after this long without a joint state (s)",
           1e-3, 600.0),
+    Param("frozen_sensor_s", 0.25, "abort a running trial when the joint state (angle and velocity) stays "
+          "exactly the same for this long (s); 0 disables the check", 0.0, 600.0),
     REALTIME_PRIORITY,
 )
 
@@ -219,6 +221,7 @@ class IlcNode(Node):
         self.trial = {"k": k, "ref": ref, "start": int(s["start_ns"]), "next_i": 0, "begun": False,
                       "X1": [], "X2": [], "U": [], "UL": [], "UR": [], "saturated": 0, "filled": 0,
                       "x1_0": None, "last_stamp": None, "last_cmd": None, "seen": time.monotonic(),
+                      "frozen": FrozenSensor(round(self.params["frozen_sensor_s"] / self.dt)),
                       "margin_min": float("inf")}
         self.valves.reset()
         if mismatch:
@@ -270,7 +273,11 @@ class IlcNode(Node):
         last = min(i, self.N)
         tr["filled"] += last - tr["next_i"]
         outcome = None
-        for j in range(tr["next_i"], last + 1):
+        if tr["frozen"].update(x1, x2, last + 1 - tr["next_i"]):
+            # never computed: a law fed one repeated reading would learn from a sensor that is not there
+            outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
+                                  f"{tr['frozen'].run} samples (frozen_sensor_s = {self.params['frozen_sensor_s']} s)")
+        for j in range(tr["next_i"], last + 1 if outcome is None else tr["next_i"]):
             outcome = self._sample(tr, j, x1, x2)
             if outcome is not None:
                 break

@@ -35,3 +35,30 @@ class StateLimits:
         # a NaN compares false, so "not within" also catches non-finite states
         with np.errstate(invalid="ignore"):
             return ~((np.abs(x1) <= self.angle) & (np.abs(x2) <= self.velocity))
+
+
+class FrozenSensor:
+    """A sensor that keeps publishing one value: ``limit`` new samples in a row with the very same
+    (x1, x2) (bit for bit) while a trial runs.  A joint driven through a trial never holds both its
+    angle and its velocity exactly for long, even with a quantised encoder at a reversal (tens of
+    milliseconds at the paper's references); a driver that lost its encoder and repeats its last
+    reading does.  ``limit = 0`` disables the check."""
+
+    def __init__(self, limit: int):
+        if limit < 0:
+            raise ValueError(f"frozen-sensor limit must be >= 0 samples, got {limit}")
+        self.limit = int(limit)
+        self.reset()
+
+    def reset(self) -> None:
+        self.value = None
+        self.run = 0            # new samples so far with self.value
+
+    def update(self, x1: float, x2: float, samples: int = 1) -> bool:
+        """``samples`` new samples (a state that stands for several missed ones counts for each)
+        carrying (x1, x2); True when the run of identical values reaches the limit."""
+        if (x1, x2) == self.value:
+            self.run += samples
+        else:
+            self.value, self.run = (x1, x2), samples
+        return self.limit > 0 and self.run >= self.limit
