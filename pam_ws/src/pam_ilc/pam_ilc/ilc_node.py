@@ -83,6 +83,9 @@ ILC_THRESHOLDS = D.LOOP_THRESHOLDS + (
 )
 
 
+# on SIGINT/SIGTERM mid-trial: the preload command this many times over this long (s)
+SHUTDOWN_RESENDS, SHUTDOWN_RESEND_S = 5, 0.05
+
 # a node that comes up while a trial runs joins it only at the held start pose (within a sensor's noise)
 HELD_ANGLE, HELD_VELOCITY = 1e-3, 1e-2      # rad, rad/s
 
@@ -416,10 +419,19 @@ class IlcNode(Node):
             return
         self.trial = None
         stamp = tr["last_stamp"] if tr["last_stamp"] is not None else tr["start"]
-        sent = C.publish(self, self.cmd_pub, C.valve_command_msg(stamp, self.valves.u_o, self.valves.u_o))
+        msg = C.valve_command_msg(stamp, self.valves.u_o, self.valves.u_o)
+        # best effort, and this process is about to go: the preload command is sent a few times over
+        # SHUTDOWN_RESEND_S, so that one lost message, or a reader that takes it only after this
+        # process (and its shared-memory segment) is gone, does not leave the valves pushed until
+        # the plant's stale-command duty acts
+        sent = False
+        for n in range(SHUTDOWN_RESENDS):
+            if n:
+                time.sleep(SHUTDOWN_RESEND_S / (SHUTDOWN_RESENDS - 1))
+            sent = C.publish(self, self.cmd_pub, msg) or sent
         self.get_logger().warning(f"stopping during trial {tr['k']} (sample {tr['next_i']}): aborted, nothing "
                                   f"learned or stored; {'sent' if sent else 'could not send'} the preload command "
-                                  f"{self.valves.u_o} V")
+                                  f"{self.valves.u_o} V ({SHUTDOWN_RESENDS} times over {SHUTDOWN_RESEND_S * 1e3:.0f} ms)")
 
 
 def main(args=None):
