@@ -1,4 +1,5 @@
-"""Helpers of the ``kill -9`` tests (tests/test_safety_kill*.py): the three node processes in
+"""Helpers of the node-process tests (the ``kill -9`` tests tests/test_safety_kill*.py, and the
+offline run with cut-off trials for the fault tests): the three node processes in
 lockstep, restartable one by one; a trial request that survives an answer lost to a peer's kill;
 the offline run the restarted stack must equal; a watch on a directory (inotify) to kill a node at
 the moment it creates a file."""

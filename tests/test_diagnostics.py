@@ -9,8 +9,6 @@ import os
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import SetParameters
 
 from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
 from pam_bringup.processes import leftover_nodes, stop_all
@@ -97,12 +95,7 @@ def _stack(tmp_path, mode: str, trials: int, T: float, period: float = 0.2):
 
 def _set_double(driver, procs, node: str, name: str, value: float):
     """set_parameters on a running node from this process; returns the SetParametersResult."""
-    client = driver.node.create_client(SetParameters, f"/{node}/set_parameters")
-    assert driver.spin_until(client.service_is_ready, 20.0, procs)
-    fut = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=ParameterValue(
-        type=ParameterType.PARAMETER_DOUBLE, double_value=value))]))
-    assert driver.spin_until(fut.done, 10.0, procs)
-    return fut.result().results[0]
+    return driver.set_parameters(f"/{node}", {name: float(value)}, procs)[0]
 
 
 class DiagnosticsLog:

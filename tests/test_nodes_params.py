@@ -6,8 +6,7 @@ from __future__ import annotations
 import os
 
 import pytest
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-from rcl_interfaces.srv import DescribeParameters, SetParameters
+from rcl_interfaces.srv import DescribeParameters
 
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args
@@ -37,14 +36,6 @@ def test_out_of_range_parameter_at_start_is_refused_with_a_reason(tmp_path, pkg,
     assert "refused" in log and reason in log, log
 
 
-def _value(v):
-    if isinstance(v, bool):
-        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
-    if isinstance(v, int):
-        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=v)
-    return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
-
-
 @pytest.fixture
 def running_plant(tmp_path, ros_domain_id):
     node = NodeProcess("pam_plant", "plant_node",
@@ -61,13 +52,8 @@ def running_plant(tmp_path, ros_domain_id):
 
 def test_runtime_set_out_of_range_is_refused_in_range_accepted_read_only_refused(running_plant):
     driver, node = running_plant
-    client = driver.node.create_client(SetParameters, "/rig_plant/set_parameters")   # remapped node name
-    assert driver.spin_until(client.service_is_ready, 30.0, [node])
-
     def set_one(name, value):
-        fut = client.call_async(SetParameters.Request(parameters=[Parameter(name=name, value=_value(value))]))
-        assert driver.spin_until(fut.done, 10.0, [node])
-        return fut.result().results[0]
+        return driver.set_parameters("/rig_plant", {name: value}, [node], timeout=30.0)[0]   # remapped node name
 
     bad = set_one("fault_drop_rate", 2.0)
     assert not bad.successful and "fault_drop_rate" in bad.reason and "range" in bad.reason

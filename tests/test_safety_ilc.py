@@ -191,21 +191,12 @@ def test_learning_parameters_cannot_change_during_a_trial_and_the_refusal_names_
     """Every learning-relevant parameter (gains, grid, T, dt, b_eps, valve stage, weights) is
     read-only: a set during a running trial is refused with a reason naming the parameter, the
     trial goes on with the old value; an operational one (sensor_timeout_s) is accepted."""
-    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-    from rcl_interfaces.srv import SetParameters
-
     ref = paper_pair().samples(0, T, DT)
     ilc.start_trial(0, ref, X1_0)
     first = ilc.answer(START, X1_0, 0.0)
-    client = ilc.driver.node.create_client(SetParameters, f"{ilc.ns}/ilc_node/set_parameters")
-    assert ilc.spin_until(client.service_is_ready)
 
     def set_double(name, value):
-        req = SetParameters.Request(parameters=[Parameter(name=name, value=ParameterValue(
-            type=ParameterType.PARAMETER_DOUBLE, double_value=value))])
-        fut = client.call_async(req)
-        assert ilc.spin_until(fut.done)
-        return fut.result().results[0]
+        return ilc.driver.set_parameters(f"{ilc.ns}/ilc_node", {name: float(value)}, ilc.procs)[0]
 
     for name, value in (("barrier.c", 50.0), ("barrier.gamma_1", 1.0), ("b_eps", 0.3), ("T", 2.0),
                         ("u_o", 3.0), ("valve_rate_limit", 10.0)):

@@ -125,6 +125,7 @@ class Driver:
         self.node.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.node.create_subscription(Float64MultiArray, C.TRIAL_TRACE, self._on_trace, C.TRACE_QOS)
         self.trial_reset = self.node.create_client(Trigger, C.TRIAL_RESET)
+        self._param_clients = {}
         self.Trigger = Trigger
 
     def _on_summary(self, msg):
@@ -170,6 +171,35 @@ class Driver:
         if not self.spin_until(ready, timeout, procs):
             raise RuntimeError("the three nodes did not come up and match within "
                                f"{timeout} s (see the logs)")
+
+    def set_parameters(self, node: str, values: dict, procs=(), timeout: float = 20.0) -> list:
+        """``set_parameters`` on the running node ``node`` (its full name: ``/plant_node``, or a
+        remapped one); each value's Python type (bool, int, float, str) is its parameter type.
+        Returns the SetParametersResult of each value, in order."""
+        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+        from rcl_interfaces.srv import SetParameters
+
+        client = self._param_clients.get(node)
+        if client is None:
+            client = self._param_clients[node] = self.node.create_client(SetParameters, f"{node}/set_parameters")
+        # (each time: after a restart the service is a new process's)
+        if not self.spin_until(client.service_is_ready, timeout, procs):
+            raise RuntimeError(f"{node}/set_parameters is not there after {timeout} s")
+
+        def value(v):
+            if isinstance(v, bool):
+                return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=v)
+            if isinstance(v, int):
+                return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=v)
+            if isinstance(v, str):
+                return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
+            return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
+
+        fut = client.call_async(SetParameters.Request(
+            parameters=[Parameter(name=k, value=value(v)) for k, v in values.items()]))
+        if not self.spin_until(fut.done, timeout, procs):
+            raise RuntimeError(f"{node}/set_parameters did not answer within {timeout} s")
+        return list(fut.result().results)
 
     def wait_for_peers(self, timeout: float, procs=()) -> None:
         """Until the ILC node hears a joint-state publisher and the plant a valve-command publisher,

@@ -81,18 +81,10 @@ class Stack:
         return list(self.procs.values())
 
     def set_plant(self, **values) -> None:
-        from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
-        from rcl_interfaces.srv import SetParameters
-
-        if not hasattr(self, "_set"):
-            self._set = self.driver.node.create_client(SetParameters, "/plant_node/set_parameters")
-        # (each time: after a plant restart the service is a new process's)
-        if not self.driver.spin_until(self._set.service_is_ready, 20.0, self.alive()):
-            raise RuntimeError("plant_node's set_parameters service is not there")
-        params = [Parameter(name=k, value=ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v)))
-                  for k, v in values.items()]
-        fut = self._set.call_async(SetParameters.Request(parameters=params))
-        self.driver.spin_until(fut.done, 10.0, self.alive())
+        results = self.driver.set_parameters("/plant_node", {k: float(v) for k, v in values.items()}, self.alive())
+        failed = [r.reason for r in results if not r.successful]
+        if failed:
+            raise RuntimeError(f"plant_node refused {sorted(values)}: {failed}")
 
     def close(self) -> None:
         self.driver.close()

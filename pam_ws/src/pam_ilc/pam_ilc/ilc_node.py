@@ -280,10 +280,11 @@ class IlcNode(Node):
             # never computed: a law fed one repeated reading would learn from a sensor that is not there
             outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
                                   f"{tr['frozen'].run} samples (frozen_sensor_s = {self.params['frozen_sensor_s']} s)")
-        for j in range(tr["next_i"], last + 1 if outcome is None else tr["next_i"]):
-            outcome = self._sample(tr, j, x1, x2)
-            if outcome is not None:
-                break
+        else:
+            for j in range(tr["next_i"], last + 1):
+                outcome = self._sample(tr, j, x1, x2)
+                if outcome is not None:
+                    break
         tr["next_i"] = last + 1
         if outcome is None:
             u_l, u_r = tr["UL"][-1], tr["UR"][-1]

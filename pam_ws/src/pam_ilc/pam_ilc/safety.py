@@ -48,9 +48,6 @@ class FrozenSensor:
         if limit < 0:
             raise ValueError(f"frozen-sensor limit must be >= 0 samples, got {limit}")
         self.limit = int(limit)
-        self.reset()
-
-    def reset(self) -> None:
         self.value = None
         self.run = 0            # new samples so far with self.value
 
