@@ -29,7 +29,7 @@ class PlantHarness:
 
     def __init__(self, tmp_path, **params):
         PlantHarness.runs += 1
-        ns = f"/safety_plant_{os.getpid()}_{PlantHarness.runs}"       # no other test's messages reach it
+        ns = self.ns = f"/safety_plant_{os.getpid()}_{PlantHarness.runs}"   # no other test's messages reach it
         self.proc = NodeProcess("pam_plant", "plant_node",
                                 ros_args(params={"mode": "realtime", "realtime_priority": 0, **params},
                                          remaps=[f"__ns:={ns}"]),
@@ -123,6 +123,12 @@ def test_injected_command_loss_drops_every_valve_command_before_it_reaches_the_v
             h.send(C.valve_command_msg(stamp, 10.0, 0.0))
         assert held(h.after(stamp, 300), start["x1_0"])
         assert "stale command" not in h.proc.log_text()        # nothing arrived: no duty to arm
+        # the same pushes with the loss off do arrive and move the joint
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault_command_drop_rate": 0.0}, h.procs)[0].successful
+        stamp = h.states[-1][0]
+        for _ in range(3):
+            h.send(C.valve_command_msg(stamp, 10.0, 0.0))
+        assert h.moves_after(stamp, start["x1_0"])
     finally:
         h.close()
     assert leftover_nodes(ros_domain_id) == []
