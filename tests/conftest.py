@@ -10,7 +10,7 @@ import os
 
 import pytest
 
-from pam_common.isolation import claim_domain, isolated_env
+from pam_ros.isolation import claim_domain, isolated_env
 
 _session_claim = claim_domain()
 os.environ.update(isolated_env(_session_claim.domain_id))

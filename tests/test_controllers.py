@@ -4,10 +4,10 @@ import math
 import numpy as np
 import pytest
 
-from pam_ilc.controllers import TrialSpec, make_controller
-from pam_ilc.controllers.barrier import sat
-from pam_ilc.rbf import RbfLayer, activations, centres_for
-from pam_reference.trajectories import paper_pair
+from pam_core.ilc.controllers import TrialSpec, make_controller
+from pam_core.ilc.controllers.barrier import sat
+from pam_core.ilc.rbf import RbfLayer, activations, centres_for
+from pam_core.reference.trajectories import paper_pair
 
 SPEC = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
 

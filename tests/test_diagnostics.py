@@ -12,9 +12,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 
 from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
 from pam_bringup.processes import leftover_nodes, stop_all
-from pam_common.loop_stats import LoopStats
-from pam_contract import diagnostics as D
-from pam_ilc.controllers import TrialSpec
+from pam_core.loop_stats import LoopStats
+from pam_ros import diagnostics as D
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
 NODES = ("plant_node", "reference_node", "ilc_node")

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from pam_ilc.error_tracking import desired_errors, shapes
+from pam_core.ilc.error_tracking import desired_errors, shapes
 
 
 def test_e1_star_starts_at_e1_0_and_e2_star_at_zero():

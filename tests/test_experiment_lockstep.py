@@ -10,8 +10,8 @@ import pytest
 
 from pam_bringup.experiment import run
 from pam_bringup.processes import leftover_nodes
-from pam_ilc.controllers import TrialSpec
-from pam_ilc.weights_store import WeightStore
+from pam_core.ilc.controllers import TrialSpec
+from pam_core.ilc.weights_store import WeightStore
 from pam_offline.config import load_config
 from pam_offline.runner import load_trace, run_experiment
 

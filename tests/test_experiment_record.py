@@ -13,8 +13,8 @@ import yaml
 from pam_bringup.experiment import run
 from pam_bringup.processes import leftover_nodes
 from pam_contract import contract as C
-from pam_contract import diagnostics as D
-from pam_ilc.controllers import TrialSpec
+from pam_ros import diagnostics as D
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import load_trace
 from pam_report.bag import bag_info, read_bag

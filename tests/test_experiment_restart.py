@@ -11,7 +11,7 @@ import pytest
 
 from pam_bringup.experiment import Driver, node_parameters, write_params_file
 from pam_bringup.processes import NodeProcess, executable, leftover_nodes, ros_args, stop_all
-from pam_ilc.controllers import TrialSpec, make_controller
+from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_experiment, run_trial
 
@@ -77,7 +77,7 @@ def test_ilc_restart_resumes_from_stored_weights_and_trial_k_plus_1_equals_no_re
 
 
 def test_ilc_node_refuses_to_start_on_weights_of_another_controller(tmp_path, ros_domain_id):
-    from pam_ilc.weights_store import WeightStore
+    from pam_core.ilc.weights_store import WeightStore
 
     cfg = config()
     ctrl = make_controller("barrier", {"c": 4.0}, cfg.spec)      # other gains than the node's

@@ -11,13 +11,13 @@ import re
 import numpy as np
 import pytest
 
-from pam_ilc.controllers import TrialSpec, make_controller
-from pam_ilc.controllers.barrier_rim import (FIELDS, ReferenceIndexedBarrierController, gaussian_kernel,
+from pam_core.ilc.controllers import TrialSpec, make_controller
+from pam_core.ilc.controllers.barrier_rim import (FIELDS, ReferenceIndexedBarrierController, gaussian_kernel,
                                              memory_key, zero_phase_filter)
 from pam_offline.bench_law import per_trial
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_batch, run_trial
-from pam_reference.trajectories import paper_pair
+from pam_core.reference.trajectories import paper_pair
 
 SHORT = TrialSpec(T=3.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
 STORE_NAME = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")      # what the weights store accepts

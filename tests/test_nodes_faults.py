@@ -10,8 +10,8 @@ import pytest
 from kill_stack import METRICS, offline_without
 from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
 from pam_bringup.processes import leftover_nodes, stop_all
-from pam_ilc.controllers import TrialSpec
-from pam_ilc.weights_store import WeightStore
+from pam_core.ilc.controllers import TrialSpec
+from pam_core.ilc.weights_store import WeightStore
 from pam_offline.config import load_config
 
 

@@ -109,7 +109,7 @@ def test_batch_runner_equals_one_run_per_seed_when_lanes_stop_at_different_sampl
 
 
 def test_metrics_of_many_lanes_at_once_equal_each_lane_over_the_samples_it_reached():
-    from pam_ilc.metrics import trial_metrics
+    from pam_core.ilc.metrics import trial_metrics
 
     t = np.arange(0.0, 2.0005, 1e-3)
     rng = np.random.default_rng(7)

@@ -59,3 +59,20 @@ def test_setup_cfg_installs_scripts_under_lib_pkg_and_the_ament_marker_is_there(
     assert os.path.isfile(os.path.join(SRC, pkg, "resource", pkg))
     # and the colcon build the tests run against put it in the ament index
     assert os.path.isfile(os.path.join(INSTALL, pkg, "share", "ament_index", "resource_index", "packages", pkg))
+
+
+def test_importing_every_module_of_the_ros_free_core_loads_no_rclpy():
+    """pam_core and pam_hardware are the ROS-free floors: importing all of their modules, in a
+    fresh interpreter, leaves rclpy (and every rcl* module) unloaded."""
+    import subprocess
+    import sys
+    code = ("import importlib, pkgutil, sys\n"
+            "for top in ('pam_core', 'pam_hardware'):\n"
+            "    pkg = importlib.import_module(top)\n"
+            "    for m in pkgutil.walk_packages(pkg.__path__, top + '.'):\n"
+            "        importlib.import_module(m.name)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0].startswith(('rcl', 'rosidl'))))\n"
+            "print(len([m for m in sys.modules if m.startswith(('pam_core.', 'pam_hardware.'))]))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split("\n")
+    assert out[0] == "[]", f"the ROS-free core loaded {out[0]}"
+    assert int(out[1]) >= 20      # it did import the whole core

@@ -4,11 +4,11 @@ import math
 import numpy as np
 import pytest
 
-from pam_common.actuation import ValveLimits, ValveStage, valve_voltages
-from pam_common.mathops import SCALAR
-from pam_plant.model import (Disturbance, PamParameters, acceleration_lumped, acceleration_physical,
+from pam_core.actuation import ValveLimits, ValveStage, valve_voltages
+from pam_core.mathops import SCALAR
+from pam_core.plant.model import (Disturbance, PamParameters, acceleration_lumped, acceleration_physical,
                              disturbance_value, lumped)
-from pam_plant.simulator import PlantSimulator, rk4_step
+from pam_core.plant.simulator import PlantSimulator, rk4_step
 
 
 def test_section_vi_parameters_give_the_documented_lumped_coefficients():

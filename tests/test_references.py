@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from pam_reference.trajectories import Sinusoids, Table, TrajectorySet, from_spec, paper_pair
+from pam_core.reference.trajectories import Sinusoids, Table, TrajectorySet, from_spec, paper_pair
 
 
 def test_paper_pair_alternates_74_75_with_exact_derivatives():

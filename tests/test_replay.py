@@ -1,4 +1,4 @@
-"""pam_ilc.replay: the recorded samples of the trials that taught, fed to a fresh controller,
+"""pam_core.ilc.replay: the recorded samples of the trials that taught, fed to a fresh controller,
 give exactly the memory the run learned (offline runs here; the ILC node's records in
 tests/test_safety_kill_during_write.py and in pam_soak)."""
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pam_ilc.controllers import TrialSpec, controller_names, make_controller
-from pam_ilc.replay import RecordedTrial, ReplayError, memory_difference, replay, replay_memory
+from pam_core.ilc.controllers import TrialSpec, controller_names, make_controller
+from pam_core.ilc.replay import RecordedTrial, ReplayError, memory_difference, replay, replay_memory
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_experiment, run_trial
 

@@ -14,14 +14,14 @@ import pytest
 
 from pam_bringup.experiment import Driver, node_parameters, write_params_file
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
-from pam_ilc.controllers import TrialSpec
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
-from pam_plant.model import Disturbance, PamParameters
-from pam_plant.simulator import PlantSimulator
-from pam_rig_driver.backend import DeviceError
-from pam_rig_driver.fake_device import FakeDevice
-from pam_rig_driver.serial_line import SerialLineBackend
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
+from pam_hardware.backend import DeviceError
+from pam_hardware.fake_device import FakeDevice
+from pam_hardware.serial_line import SerialLineBackend
 from test_conformance import SHARED_MACHINE, TIMING_ROWS, timing_only_failure   # the shared test machine's timing room
 
 RIG_EXECUTABLES = ("rig_driver_node", "pam_fake_device", "reference_node", "ilc_node", "pam_conformance")

@@ -19,11 +19,11 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
-from pam_common.actuation import ValveLimits, ValveStage
-from pam_common.mathops import SCALAR
+from pam_core.actuation import ValveLimits, ValveStage
+from pam_core.mathops import SCALAR
 from pam_contract import contract as C
-from pam_ilc.controllers import TrialSpec, make_controller
-from pam_reference.trajectories import paper_pair
+from pam_core.ilc.controllers import TrialSpec, make_controller
+from pam_core.reference.trajectories import paper_pair
 
 T, DT, T_DELTA, B_EPS = 1.0, 1e-3, 0.5, 0.15
 DT_NS = C.period_ns(DT)
@@ -210,7 +210,7 @@ def test_learning_parameters_cannot_change_during_a_trial_and_the_refusal_names_
 
 
 def test_frozen_sensor_rule_counts_identical_new_samples_and_resets_on_any_change():
-    from pam_ilc.safety import FrozenSensor
+    from pam_core.ilc.safety import FrozenSensor
 
     f = FrozenSensor(5)
     assert not f.update(0.7, 0.0)                       # the held start pose, sample 0

@@ -14,7 +14,7 @@ import pytest
 from kill_stack import METRICS, LockstepStack, offline_without, request_after_kill
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
-from pam_ilc.controllers import TrialSpec
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
 

@@ -28,9 +28,9 @@ import pytest
 from kill_stack import METRICS, DirectoryWatch, LockstepStack, offline_without, request_after_kill
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
-from pam_ilc.controllers import TrialSpec
-from pam_ilc.replay import recorded_trial, replay_memory
-from pam_ilc.weights_store import FILE_RE, TEMP_RE, WeightsError, WeightStore, expected_shapes, file_name
+from pam_core.ilc.controllers import TrialSpec
+from pam_core.ilc.replay import recorded_trial, replay_memory
+from pam_core.ilc.weights_store import FILE_RE, TEMP_RE, WeightsError, WeightStore, expected_shapes, file_name
 from pam_offline.config import load_config
 from pam_offline.runner import build
 

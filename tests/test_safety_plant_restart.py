@@ -10,7 +10,7 @@ from test_safety_kill import METRICS, LockstepStack
 
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
-from pam_ilc.controllers import TrialSpec
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
 

@@ -12,7 +12,7 @@ from sensor_msgs.msg import JointState
 from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
 from pam_bringup.processes import leftover_nodes, stop_all
 from pam_contract import contract as C
-from pam_ilc.controllers import TrialSpec
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
 

@@ -1,4 +1,4 @@
-"""The weight store (pam_ilc.weights_store): round trip of real learned memory, atomicity under
+"""The weight store (pam_core.ilc.weights_store): round trip of real learned memory, atomicity under
 crashes (simulated and SIGKILL of a real writer), refusal of truncated / corrupt / mismatched /
 escaping / pickled files."""
 from __future__ import annotations
@@ -14,8 +14,8 @@ import zipfile
 import numpy as np
 import pytest
 
-from pam_ilc.controllers import TrialSpec, make_controller
-from pam_ilc.weights_store import WeightsError, WeightStore, expected_shapes, file_name
+from pam_core.ilc.controllers import TrialSpec, make_controller
+from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes, file_name
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
 
@@ -131,7 +131,7 @@ def test_temp_file_written_but_never_renamed_is_ignored_and_cleaned(tmp_path, ba
 WRITER = textwrap.dedent("""
     import sys
     import numpy as np
-    from pam_ilc.weights_store import WeightStore
+    from pam_core.ilc.weights_store import WeightStore
     store = WeightStore(sys.argv[1])
     params = {"gamma_1": 5.0, "T": 7.0}
     shapes = {"eta": (5, 100001), "varpi": (100001,)}

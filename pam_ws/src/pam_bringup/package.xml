@@ -6,19 +6,16 @@
   <description>Bring-up without launch: start/stop of the three PAM nodes, the pam_experiment command (realtime and lockstep), and the loop benchmark.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
-  <exec_depend>pam_common</exec_depend>
-  <exec_depend>pam_contract</exec_depend>
-  <exec_depend>pam_plant</exec_depend>
-  <exec_depend>pam_reference</exec_depend>
-  <exec_depend>pam_ilc</exec_depend>
-  <exec_depend>pam_offline</exec_depend>
-  <exec_depend>pam_report</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_core</exec_depend>
+  <exec_depend>pam_offline</exec_depend>
+  <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

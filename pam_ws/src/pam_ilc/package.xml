@@ -6,15 +6,15 @@
   <description>Error-tracking barrier neuro-adaptive ILC (29)-(46), the PD-ILC (76) and PID (77) baselines, the weight store and the 1 kHz ILC node.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
-  <exec_depend>pam_common</exec_depend>
-  <exec_depend>pam_reference</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <exec_depend>pam_contract</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>trajectory_msgs</exec_depend>
+  <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_core</exec_depend>
+  <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

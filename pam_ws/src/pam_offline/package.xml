@@ -6,12 +6,9 @@
   <description>Offline runner (no ROS): N trials of plant + reference + controller on the nodes' core code; Section III example; benchmarks.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
-  <exec_depend>pam_common</exec_depend>
-  <exec_depend>pam_plant</exec_depend>
-  <exec_depend>pam_reference</exec_depend>
-  <exec_depend>pam_ilc</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>pam_core</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

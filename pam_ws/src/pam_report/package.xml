@@ -6,14 +6,14 @@
   <description>Seeing what the stack does: the paper's figures and an HTML report from an experiment's summary.json and traces; recording every topic to a rosbag2 MCAP bag and reading it back.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
-  <exec_depend>pam_offline</exec_depend>
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>pam_contract</exec_depend>
-  <exec_depend>pam_tools</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>pam_offline</exec_depend>
+  <exec_depend>pam_ros</exec_depend>
+  <exec_depend>pam_tools</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>sensor_msgs</test_depend>
   <test_depend>std_msgs</test_depend>

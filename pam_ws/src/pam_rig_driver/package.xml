@@ -9,10 +9,11 @@
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
-  <exec_depend>pam_common</exec_depend>
-  <exec_depend>pam_contract</exec_depend>
-  <exec_depend>pam_plant</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_core</exec_depend>
+  <exec_depend>pam_hardware</exec_depend>
+  <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

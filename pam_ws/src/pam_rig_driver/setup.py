@@ -19,6 +19,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "rig_driver_node = pam_rig_driver.driver_node:main",
-        "pam_fake_device = pam_rig_driver.fake_device:main",
+        "pam_fake_device = pam_hardware.fake_device:main",
     ]},
 )

@@ -21,7 +21,7 @@ import tempfile
 import time
 
 from pam_bringup.experiment import interrupt_on_signals, run
-from pam_ilc.controllers import TrialSpec
+from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
 TARGET_ON_TIME = 0.999

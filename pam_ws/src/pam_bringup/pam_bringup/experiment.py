@@ -10,7 +10,7 @@ environment's domain, against a rig's drivers already running there: docs/hardwa
 ``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures), DIR/traces/trial_KKK.npz (pam_offline's trace writer) and the learned weights in
-DIR/weights (one file per trial, pam_ilc.weights_store).  Unless ``--no-record``, every topic of
+DIR/weights (one file per trial, pam_core.ilc.weights_store).  Unless ``--no-record``, every topic of
 the stack goes to the rosbag2 (MCAP) bag DIR/bag (pam_record, started before the first trial and
 stopped after the nodes).  Every process is stopped at the end (SIGINT, then SIGTERM, then
 SIGKILL); their logs are in DIR/logs.
@@ -27,7 +27,7 @@ import time
 
 import yaml
 
-from pam_common.isolation import claim_domain, isolated_env
+from pam_ros.isolation import claim_domain, isolated_env
 from pam_bringup.processes import NodeProcess, clean_shared_memory, ros_args, stop_all
 
 MODES = ("realtime", "lockstep")
@@ -59,7 +59,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
            "weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
            "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
            "sensor_timeout_s": 2.0, "realtime_priority": priority}
-    from pam_ilc.controllers import make_controller
+    from pam_core.ilc.controllers import make_controller
     gains = make_controller(cfg.controller, cfg.controller_params, cfg.spec).params
     ilc[cfg.controller] = dict(gains)
     return {"plant_node": plant, "reference_node": reference, "ilc_node": ilc}
@@ -208,7 +208,7 @@ class Driver:
         on a stale sensor."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from pam_contract import diagnostics as D
+        from pam_ros import diagnostics as D
 
         heard = {}
 
@@ -309,7 +309,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
-    from pam_ilc.trial import make_trace
+    from pam_core.ilc.trial import make_trace
     from pam_offline.runner import summary_header, write_summary, write_trace
 
     if mode not in MODES:
@@ -401,7 +401,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
 def main(argv=None) -> int:
     from pam_offline.cli import final_summary, parse_sets, print_final
     from pam_offline.config import load_config
-    from pam_ilc.controllers import controller_names
+    from pam_core.ilc.controllers import controller_names
 
     ap = argparse.ArgumentParser(prog="pam_experiment", description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=None)
@@ -430,7 +430,7 @@ def main(argv=None) -> int:
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if args.T is not None or args.rate_hz is not None:
-            from pam_ilc.controllers import TrialSpec
+            from pam_core.ilc.controllers import TrialSpec
             dt = 1.0 / args.rate_hz if args.rate_hz else cfg.spec.dt
             cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
                                  t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
@@ -442,7 +442,7 @@ def main(argv=None) -> int:
     if first is None:
         first = 0
         if args.resume:
-            from pam_ilc.weights_store import FILE_RE
+            from pam_core.ilc.weights_store import FILE_RE
             wdir = os.path.join(args.out, "weights")
             ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(wdir) if os.path.isdir(wdir) else [])
                   if m]

@@ -15,7 +15,7 @@
    and all.
 
 After each phase, the weights on disk are checked against an offline replay
-(:mod:`pam_ilc.replay`): a fresh controller (the same core class, no ROS) is fed exactly the
+(:mod:`pam_core.ilc.replay`): a fresh controller (the same core class, no ROS) is fed exactly the
 samples the ILC node recorded (its trace: the measured x1, x2 of every sample it computed, the
 reference of the trial; its summary: k, x1(0), the status) of the trials that taught, in order;
 aborted and interrupted trials are not fed.  Printed: the largest absolute difference per learned
@@ -40,7 +40,7 @@ import time
 
 from pam_bringup.experiment import Driver, interrupt_on_signals, node_parameters, write_params_file
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
-from pam_common.isolation import claim_domain, isolated_env
+from pam_ros.isolation import claim_domain, isolated_env
 
 FAULTS = ("stale_sensor", "dropped_states", "dropped_commands", "ilc_restart", "plant_restart")
 
@@ -107,10 +107,10 @@ def _fmt(x: float) -> str:
 def check_weights(cfg, wdir: str, summaries: dict, traces: dict, tolerance: float) -> list[str]:
     """Every weights file in ``wdir`` against the replay of the trials that taught (printed);
     returns the problems found (none: the weights are those of the completed trials alone)."""
-    from pam_ilc.controllers import make_controller
-    from pam_ilc.replay import ReplayError, memory_difference, recorded_trial, replay
-    from pam_ilc.trial import learns_from
-    from pam_ilc.weights_store import FILE_RE, WeightsError, WeightStore, expected_shapes
+    from pam_core.ilc.controllers import make_controller
+    from pam_core.ilc.replay import ReplayError, memory_difference, recorded_trial, replay
+    from pam_core.ilc.trial import learns_from
+    from pam_core.ilc.weights_store import FILE_RE, WeightsError, WeightStore, expected_shapes
 
     spec, name = cfg.spec, cfg.controller
     fresh = make_controller(name, cfg.controller_params, spec)
@@ -310,7 +310,7 @@ def realtime_phase(cfg, trials: int, out: str, env: dict, fault_rate: float, rng
 
 
 def main(argv=None) -> int:
-    from pam_ilc.controllers import TrialSpec
+    from pam_core.ilc.controllers import TrialSpec
     from pam_offline.config import load_config
 
     ap = argparse.ArgumentParser(prog="pam_soak", description=__doc__.split("\n\n")[0])

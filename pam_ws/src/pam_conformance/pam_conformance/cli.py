@@ -54,7 +54,7 @@ class Conformance:
         self.node.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
         self.reset_client = self.node.create_client(Trigger, C.PLANT_RESET)
         if args.realtime_priority:
-            from pam_contract.params import apply_realtime_priority
+            from pam_ros.params import apply_realtime_priority
 
             apply_realtime_priority(self.node, args.realtime_priority)
 
@@ -235,8 +235,8 @@ def parse(argv):
     if "--ros-args" in argv:
         i = argv.index("--ros-args")
         argv, ros_args = argv[:i], argv[i:]
-    from pam_ilc.safety import StateLimits
-    from pam_plant.model import PamParameters
+    from pam_core.ilc.safety import StateLimits
+    from pam_core.plant.model import PamParameters
 
     ap = argparse.ArgumentParser(prog="pam_conformance", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -251,7 +251,7 @@ def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: fl
 def trace_msg(k: int, columns: dict) -> Float64MultiArray:
     """The samples of trial k as the controller computed them: rows TRACE_SIGNALS, one column per
     sample: the measured x1, x2 it was given, its u and valve voltages, and the reference x1d, x2d,
-    dx2d of those samples (with the summary's x1_0, all a replay needs: pam_ilc.replay).
+    dx2d of those samples (with the summary's x1_0, all a replay needs: pam_core.ilc.replay).
 
     layout.dim[0].label = "fields:x1,x2,u,u_l,u_r,x1d,x2d,dx2d", layout.dim[1].label = "trial:<k>"."""
     rows = [np.asarray(columns[f], dtype=float) for f in TRACE_SIGNALS]

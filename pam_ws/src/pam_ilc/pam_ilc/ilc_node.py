@@ -12,9 +12,9 @@ the next state that does arrive, before it, so that the controller sees every in
 the summary counts them (``filled_samples``).
 
 At trial end: valves to the preload voltage (the answer to the last sample), learning
-finalised, the learned memory of trial k written to ``weights_dir`` (pam_ilc.weights_store),
+finalised, the learned memory of trial k written to ``weights_dir`` (pam_core.ilc.weights_store),
 the trace (the x1, x2 each computed sample was given, u, the valve voltages and the reference of
-those samples: what pam_ilc.replay needs) and then the summary published, and with
+those samples: what pam_core.ilc.replay needs) and then the summary published, and with
 ``auto_advance`` the next trial requested.  On
 start the node loads the newest weights in ``weights_dir`` and resumes at the next trial;
 ``fresh_start: true`` ignores them (explicitly).  A corrupt or mismatched file stops the start.
@@ -34,17 +34,17 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from pam_common.actuation import ValveLimits, ValveStage
-from pam_common.loop_stats import LoopStats
-from pam_common.mathops import SCALAR
+from pam_core.actuation import ValveLimits, ValveStage
+from pam_core.loop_stats import LoopStats
+from pam_core.mathops import SCALAR
 from pam_contract import contract as C
-from pam_contract import diagnostics as D
-from pam_contract.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
-from pam_ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
-from pam_ilc.safety import FrozenSensor, StateLimits
-from pam_ilc.trial import learns_from, make_trace, single_trial_metrics
-from pam_ilc.weights_store import WeightsError, WeightStore, expected_shapes
-from pam_reference.trajectories import ReferenceSamples
+from pam_ros import diagnostics as D
+from pam_ros.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_core.ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
+from pam_core.ilc.safety import FrozenSensor, StateLimits
+from pam_core.ilc.trial import learns_from, make_trace, single_trial_metrics
+from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes
+from pam_core.reference.trajectories import ReferenceSamples
 
 NODE_PARAMS = (
     Param("controller", "barrier", "control law", choices=tuple(controller_names()), read_only=True),

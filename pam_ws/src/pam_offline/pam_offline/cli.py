@@ -17,7 +17,7 @@ import sys
 
 import yaml
 
-from pam_ilc.controllers import controller_names
+from pam_core.ilc.controllers import controller_names
 from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
 

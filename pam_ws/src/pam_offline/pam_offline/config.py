@@ -3,13 +3,13 @@
 YAML layout (every key optional)::
 
     trial:        {T: 7.0, dt: 0.001, t_delta: 1.0, b_eps: 0.15}
-    plant:        {units: paper, r: 4.0, ...}          # pam_plant.model.PamParameters
-    disturbance:  {use_rand: true, a_sin: 0.5, ...}    # pam_plant.model.Disturbance
+    plant:        {units: paper, r: 4.0, ...}          # pam_core.plant.model.PamParameters
+    disturbance:  {use_rand: true, a_sin: 0.5, ...}    # pam_core.plant.model.Disturbance
     simulation:   {substeps: 1, x1_0_base: 0.7, x1_0_spread: 0.1}
     valves:       {v_min: 0.0, v_max: 10.0, rate_limit: 0.0}
     limits:       {angle: 2.5, velocity: 20.0}
     controller:   {name: barrier, params: {c: 5.0, ...}}
-    trajectories: paper                                # or a spec, see pam_reference.trajectories
+    trajectories: paper                                # or a spec, see pam_core.reference.trajectories
 """
 from __future__ import annotations
 
@@ -18,11 +18,11 @@ from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
-from pam_common.actuation import ValveLimits
-from pam_ilc.controllers import TrialSpec, make_controller
-from pam_ilc.safety import StateLimits
-from pam_plant.model import Disturbance, PamParameters
-from pam_reference.trajectories import TrajectorySet, from_spec, paper_pair
+from pam_core.actuation import ValveLimits
+from pam_core.ilc.controllers import TrialSpec, make_controller
+from pam_core.ilc.safety import StateLimits
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.reference.trajectories import TrajectorySet, from_spec, paper_pair
 
 
 def _overlay(cls, base, values: dict | None, section: str):
@@ -124,5 +124,5 @@ def load_config(path: str | None = None, **overrides) -> ExperimentConfig:
 
 
 def _load_traj(path: str) -> TrajectorySet:
-    from pam_reference.trajectories import load_set
+    from pam_core.reference.trajectories import load_set
     return load_set(path)

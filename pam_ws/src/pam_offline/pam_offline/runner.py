@@ -16,12 +16,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pam_common.actuation import ValveStage
-from pam_ilc.controllers import make_controller
-from pam_ilc.trial import (TRACE_FIELDS, METRIC_FIELDS, learns_from, make_trace,  # noqa: F401 (re-exported)
+from pam_core.actuation import ValveStage
+from pam_core.ilc.controllers import make_controller
+from pam_core.ilc.trial import (TRACE_FIELDS, METRIC_FIELDS, learns_from, make_trace,  # noqa: F401 (re-exported)
                            single_trial_metrics)
 from pam_offline.config import ExperimentConfig
-from pam_plant.simulator import PlantSimulator
+from pam_core.plant.simulator import PlantSimulator
 
 
 @dataclass

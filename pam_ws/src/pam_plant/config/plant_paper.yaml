@@ -1,4 +1,4 @@
-# plant_node for the paper's Section VI set-up (pam_plant.model defaults, printed units).
+# plant_node for the paper's Section VI set-up (pam_core.plant.model defaults, printed units).
 # plant_node --ros-args --params-file share/pam_plant/config/plant_paper.yaml
 plant_node:
   ros__parameters:

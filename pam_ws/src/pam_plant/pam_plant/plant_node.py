@@ -2,7 +2,7 @@
 
 Publishes the joint state (x1, x2) every control period, holds the latest valve command (ZOH)
 over the next period, and offers the plant-reset service.  It stands where a rig's angle
-sensor and valve drivers stand; the physics is pam_plant.simulator.PlantSimulator, the very
+sensor and valve drivers stand; the physics is pam_core.plant.simulator.PlantSimulator, the very
 object pam_offline steps.
 
 Time modes (parameter ``mode``):
@@ -31,19 +31,19 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from pam_common.loop_stats import LoopStats
+from pam_core.loop_stats import LoopStats
 from pam_contract import contract as C
-from pam_contract import diagnostics as D
-from pam_contract.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
-from pam_plant.model import UNIT_READINGS, Disturbance, PamParameters
-from pam_plant.simulator import PlantSimulator
+from pam_ros import diagnostics as D
+from pam_ros.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_core.plant.model import UNIT_READINGS, Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
 
 _MODEL_RANGES = {"delta_0": (1e-9, 1e3), "lambda_1": (-1e3, 1e3), "lambda_2": (-1e3, 1e3),
                  "lambda_3": (-1e3, 1e3), "lambda_4": (-1e3, 1e3), "delta_u": (1e-9, 1e3),
                  "eps_0": (1e-6, 1.0 - 1e-6), "b_v": (0.0, 1e6), "r": (1e-9, 1e6), "l0": (1e-9, 1e6),
                  "u_o": (-1e3, 1e3), "J": (1e-12, 1e9)}
 MODEL_PARAMS = tuple(
-    Param(f.name, f.default, f"(1)-(4) plant parameter {f.name} (see pam_plant.model; applied at the next reset)",
+    Param(f.name, f.default, f"(1)-(4) plant parameter {f.name} (see pam_core.plant.model; applied at the next reset)",
           *_MODEL_RANGES.get(f.name, (None, None)), choices=UNIT_READINGS if f.name == "units" else ())
     for f in fields(PamParameters))
 DISTURBANCE_PARAMS = tuple(

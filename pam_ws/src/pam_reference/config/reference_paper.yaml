@@ -3,5 +3,5 @@ reference_node:
   ros__parameters:
     rate_hz: 1000.0
     T: 7.0
-    trajectories: paper       # or the path of a trajectory-set YAML (see pam_reference.trajectories)
+    trajectories: paper       # or the path of a trajectory-set YAML (see pam_core.reference.trajectories)
     first_trial: 0

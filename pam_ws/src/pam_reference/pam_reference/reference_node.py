@@ -19,11 +19,11 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from pam_common.loop_stats import LoopStats
+from pam_core.loop_stats import LoopStats
 from pam_contract import contract as C
-from pam_contract import diagnostics as D
-from pam_contract.params import Param, ParameterTable, run_node
-from pam_reference.trajectories import load_set
+from pam_ros import diagnostics as D
+from pam_ros.params import Param, ParameterTable, run_node
+from pam_core.reference.trajectories import load_set
 
 REFERENCE_PARAMS = (
     Param("rate_hz", 1000.0, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),

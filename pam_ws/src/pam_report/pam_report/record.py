@@ -22,7 +22,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
-from pam_contract.params import Param, ParameterTable, run_node
+from pam_ros.params import Param, ParameterTable, run_node
 from pam_report.bag import BagWriter
 from pam_tools.introspection import import_message_type
 from pam_tools.qos import subscription_qos

@@ -3,7 +3,7 @@
 One node stands where plant_node stands: an angle-sensor driver (publishes pam/joint_state every
 period on a fixed stamp grid) and a valve driver (pam/valve_command -> the two voltages) in one
 process, so that the stale-command duty and the reset see one consistent device.  The device is
-reached through pam_rig_driver.backend (``backend: serial_line`` = the line protocol over a tty).
+reached through pam_hardware.backend (``backend: serial_line`` = the line protocol over a tty).
 
 Duties (the contract): refuse a malformed command as a whole (pam_contract.contract.valve_command_from;
 a stamp older than the last command's too; counted by kind, logged, never written),
@@ -20,12 +20,12 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from pam_contract import contract as C
-from pam_contract.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
-from pam_plant.model import PamParameters
-from pam_rig_driver.backend import BACKEND_KINDS, DeviceError, make_backend
+from pam_ros.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_core.plant.model import PamParameters
+from pam_hardware.backend import BACKEND_KINDS, DeviceError, make_backend
 
 DRIVER_PARAMS = (
-    Param("backend", "serial_line", "device backend (pam_rig_driver.backend)", choices=BACKEND_KINDS,
+    Param("backend", "serial_line", "device backend (pam_hardware.backend)", choices=BACKEND_KINDS,
           read_only=True),
     Param("port", "/dev/ttyACM0", "serial_line: the device's tty", read_only=True),
     Param("baud", 1000000, "serial_line: baud rate (8N1, raw)", 50, 4000000, read_only=True),

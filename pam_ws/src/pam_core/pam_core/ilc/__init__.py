@@ -1,0 +1,1 @@
+"""The learning controller, ROS-free: error tracking, RBF, controllers, trial record, safety, weights."""

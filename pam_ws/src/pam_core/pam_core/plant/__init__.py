@@ -1,0 +1,1 @@
+"""The PAM joint: the model (1)-(6) and its simulator."""

@@ -1,0 +1,1 @@
+"""Reference trajectories: (74)-(75) and user sets (no ROS)."""

@@ -1,0 +1,21 @@
+from setuptools import find_packages, setup
+
+package_name = "pam_hardware"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="pam_ws maintainers",
+    maintainer_email="maintainers@pam-ws.invalid",
+    description="The plant's device side, ROS-free: the device backend interface, the serial line protocol and backend, the fake device on a pty.",
+    license="Apache-2.0",
+    entry_points={"console_scripts": [
+    ]},
+)

@@ -1,0 +1,218 @@
+"""/diagnostics of the PAM nodes: diagnostic_msgs/DiagnosticArray at about 1 Hz, OK/WARN/ERROR by
+thresholds that are node parameters (as ros2_control's controller manager names them:
+``diagnostics.threshold.<key>.warn`` / ``.error``).
+
+A node builds one :class:`NodeDiagnostics` with a ``collect()`` method returning what it
+already counts; a timer on the steady clock (wall time even under ``use_sim_time``) reads it,
+so nothing runs on the 1 kHz path but :meth:`pam_core.loop_stats.LoopStats.tick`.
+
+What ``collect()`` returns (a :class:`Report`):
+* ``values``: key -> number or text, published as they are; ``None`` = not applicable now
+  (published as ``n/a`` and never judged);
+* ``counters``: key -> a count since the node started; published as ``<key>_total`` and
+  ``<key>_window`` (the increase since the previous publication), thresholds apply to the latter;
+* ``problems``: (level, text) the node judges itself (e.g. a trial that diverged).
+
+Adding a value is one entry in the node's ``collect()``; judging it is one :class:`Threshold`.
+Documented in docs/observability.md ("Diagnostics").
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from pam_contract import contract as C
+from pam_ros.params import Param, ParameterTable
+
+DIAGNOSTICS = "/diagnostics"       # the standard, absolute topic (diagnostic_aggregator, rqt_robot_monitor)
+DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.VOLATILE)
+OK, WARN, ERROR, STALE = 0, 1, 2, 3
+LEVEL_NAMES = {OK: "OK", WARN: "WARN", ERROR: "ERROR", STALE: "STALE"}
+NOT_APPLICABLE = "n/a"
+
+
+@dataclass(frozen=True)
+class Threshold:
+    """WARN when the value reaches ``warn``, ERROR when it reaches ``error`` (``below=True``:
+    when it falls to them, e.g. a margin).  Its parameters: ``diagnostics.threshold.<key>.warn``
+    and ``.error``."""
+    key: str
+    warn: float
+    error: float
+    description: str
+    below: bool = False
+    low: float = 0.0
+    high: float = 1e9
+
+    def param_names(self):
+        return f"diagnostics.threshold.{self.key}.warn", f"diagnostics.threshold.{self.key}.error"
+
+    def params(self):
+        w, e = self.param_names()
+        side = "at or below" if self.below else "at or above"
+        return (Param(w, float(self.warn), f"/diagnostics WARN when {self.key} ({self.description}) is {side} this",
+                      self.low, self.high),
+                Param(e, float(self.error), f"/diagnostics ERROR when {self.key} ({self.description}) is {side} this",
+                      self.low, self.high))
+
+
+def level_of(value, warn: float, error: float, below: bool = False) -> int:
+    """OK / WARN / ERROR of one value; a value that is not a finite number is not judged (OK)."""
+    if value is None or isinstance(value, (str, bool)):
+        return OK
+    v = float(value)
+    if not math.isfinite(v):
+        return OK
+    if below:
+        return ERROR if v <= error else WARN if v <= warn else OK
+    return ERROR if v >= error else WARN if v >= warn else OK
+
+
+def judge(values: dict, limits: dict, problems=()) -> tuple[int, str]:
+    """(level, message): the worst level over the thresholds ``limits`` (key -> (warn, error,
+    below)) and the node's own ``problems``; the message names every value that is not OK."""
+    level, why = OK, []
+    for key, (warn, error, below) in limits.items():
+        lv = level_of(values.get(key), warn, error, below)
+        if lv != OK:
+            bound = error if lv == ERROR else warn
+            why.append(f"{key}={_text(values[key])} {'<=' if below else '>='} {bound:g} ({LEVEL_NAMES[lv]})")
+            level = max(level, lv)
+    for lv, text in problems:
+        why.append(f"{text} ({LEVEL_NAMES[lv]})")
+        level = max(level, lv)
+    return level, "; ".join(why) if why else "ok"
+
+
+def _text(value) -> str:
+    if value is None:
+        return NOT_APPLICABLE
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return str(value)
+
+
+def status_msg(name: str, hardware_id: str, level: int, message: str, values: dict) -> DiagnosticStatus:
+    return DiagnosticStatus(level=bytes([level]), name=name, message=message, hardware_id=hardware_id,
+                            values=[KeyValue(key=k, value=_text(v)) for k, v in values.items()])
+
+
+def array_msg(stamp_ns: int, statuses) -> DiagnosticArray:
+    msg = DiagnosticArray(status=list(statuses))
+    msg.header.stamp = C.to_time(stamp_ns)
+    return msg
+
+
+def level_value(status: DiagnosticStatus) -> int:
+    """The level as an int (rclpy gives the byte field as bytes)."""
+    lv = status.level
+    return lv[0] if isinstance(lv, (bytes, bytearray)) else int(lv)
+
+
+def status_values(status: DiagnosticStatus) -> dict:
+    """{key: value text} of a status (for readers and tests)."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+@dataclass
+class Report:
+    values: dict = field(default_factory=dict)
+    counters: dict = field(default_factory=dict)
+    problems: list = field(default_factory=list)
+
+
+def loop_values(window, nominal_hz: float | None) -> dict:
+    """The published loop keys of a :class:`pam_core.loop_stats.LoopWindow`; ``nominal_hz``
+    None (lockstep: no wall-clock rate to hold) leaves the rate error, jitter and overruns
+    unjudged (n/a)."""
+    realtime = nominal_hz is not None
+    rate_err = (abs(window.rate_hz - nominal_hz) / nominal_hz * 100.0
+                if realtime and window.iterations > 1 else None)
+    return {"loop_rate_hz": window.rate_hz, "rate_error_pct": rate_err,
+            "period_mean_ms": window.period_mean_ms, "period_max_ms": window.period_max_ms,
+            "jitter_p99_ms": window.jitter_p99_ms if realtime else None,
+            "overruns": window.overruns if realtime else None,
+            "overruns_total": window.overruns_total if realtime else None,
+            "loop_iterations": window.iterations, "loop_iterations_total": window.iterations_total}
+
+
+# thresholds every loop has (judged in realtime only, see loop_values)
+LOOP_THRESHOLDS = (
+    Threshold("rate_error_pct", 5.0, 20.0, "|loop rate - rate_hz| / rate_hz in %, over the window", high=1e6),
+    Threshold("jitter_p99_ms", 0.5, 2.0, "99th percentile of |period - dt| over the window, ms"),
+    Threshold("overruns", 5, 50, "periods longer than 1.5 dt in the window"),
+    Threshold("bad_messages_window", 1, 100, "messages refused in the window"),
+)
+
+
+class NodeDiagnostics:
+    """Publishes ``collect()`` as one DiagnosticStatus named ``"<node>: <task>"`` every
+    ``diagnostics.period_s`` (steady clock), levels by ``thresholds`` (node parameters)."""
+
+    def __init__(self, node, task: str, collect, thresholds=(), hardware_id: str = C.JOINT_NAME,
+                 period_s: float = 1.0):
+        self.node, self.collect, self.hardware_id = node, collect, hardware_id
+        self.name = f"{node.get_name()}: {task}"
+        self.thresholds = {t.key: t for t in thresholds}
+        specs = [Param("diagnostics.period_s", float(period_s), "period of the /diagnostics status (s)", 0.05, 60.0)]
+        for t in self.thresholds.values():
+            specs += t.params()
+        self.params = ParameterTable(node, specs, on_change=self._on_change, cross_check=self._cross_check)
+        self._previous = {}
+        self.published = 0
+        self.last = None
+        self.cost_ms = float("nan")
+        self.pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
+        self.timer = node.create_timer(self.params["diagnostics.period_s"], self.publish,
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _cross_check(self, values: dict) -> None:
+        for t in self.thresholds.values():
+            w, e = (values.get(n) for n in t.param_names())
+            if w is None or e is None:
+                continue
+            if (t.below and e > w) or (not t.below and e < w):
+                raise ValueError(f"{t.param_names()[1]}={e} must be {'at or below' if t.below else 'at or above'} "
+                                 f"{t.param_names()[0]}={w}")
+
+    def _on_change(self, changed: dict) -> None:
+        if "diagnostics.period_s" in changed:
+            self.timer.timer_period_ns = int(changed["diagnostics.period_s"] * 1e9)
+
+    def limits(self) -> dict:
+        v = self.params.values
+        return {t.key: (v[t.param_names()[0]], v[t.param_names()[1]], t.below) for t in self.thresholds.values()}
+
+    def status(self) -> DiagnosticStatus:
+        t0 = time.perf_counter()
+        report = self.collect()
+        values = dict(report.values)
+        for key, total in report.counters.items():
+            values[f"{key}_total"] = int(total)
+            values[f"{key}_window"] = int(total) - self._previous.get(key, 0)
+            self._previous[key] = int(total)
+        level, message = judge(values, self.limits(), report.problems)
+        values["diagnostics_ms"] = self.cost_ms       # what the previous status took (it shares the loop's thread)
+        msg = status_msg(self.name, self.hardware_id, level, message, values)
+        self.cost_ms = (time.perf_counter() - t0) * 1e3
+        return msg
+
+    def publish(self) -> None:
+        self.last = self.status()
+        if C.publish(self.node, self.pub, array_msg(self.node.get_clock().now().nanoseconds, [self.last])):
+            self.published += 1
+
+
+def refused_counts(by_kind: dict) -> tuple[dict, dict]:
+    """(values, counters) of a node's refused-message counts by kind (``{kind: count}``):
+    ``bad_messages.<kind>`` each, and the counter ``bad_messages`` (their sum)."""
+    return ({f"bad_messages.{kind}": int(n) for kind, n in sorted(by_kind.items())},
+            {"bad_messages": int(sum(by_kind.values()))})
