@@ -3,8 +3,9 @@
     pam_bench [--repeat 5] [--lanes 1000] [--trials 2] [--controller barrier]
 
 Figures: wall time of one 7 s trial at 1 kHz on one lane (target: under 70 ms, i.e. >= 100x real
-time) and the aggregate trials per second of the batch runner vectorised over seeds (target:
->= 500 trials/s).  The machine is shared: the best of --repeat runs is the figure, the median
+time), the aggregate trials per second of the batch runner vectorised over seeds (target:
+>= 500 trials/s), and of the compiled kernel (pam_offline.kernel) over the same seeds on the same
+processes, measured in the same run, with its ratio to the numpy batch (target: >= 4x).  The machine is shared: the best of --repeat runs is the figure, the median
 is printed beside it.
 """
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import time
 
 from pam_offline.config import load_config
+from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_parallel, warm_up
 from pam_offline.runner import build, run_batch_parallel, run_trial
 
 
@@ -30,10 +32,10 @@ def single_trial_seconds(controller: str, repeat: int) -> list[float]:
     return out
 
 
-def batch_rate(controller: str, lanes: int, trials: int, workers: int) -> tuple[float, float]:
+def batch_rate(controller: str, lanes: int, trials: int, workers: int, runner=run_batch_parallel) -> tuple[float, float]:
     cfg = load_config(controller=controller, trials=trials)
     t0 = time.perf_counter()
-    run_batch_parallel(cfg, seeds=range(lanes), trials=trials, workers=workers)
+    runner(cfg, seeds=range(lanes), trials=trials, workers=workers)
     wall = time.perf_counter() - t0
     return lanes * trials / wall, wall
 
@@ -59,6 +61,12 @@ def main(argv=None) -> int:
     print(f"batch vectorised over {args.lanes} seeds x {args.trials} trials on {workers} process(es): "
           f"{rate:.0f} trials/s "
           f"({wall:.1f} s wall; target >= 500: {'met' if rate >= 500 else 'NOT met'})")
+    if args.controller in KERNEL_CONTROLLERS:
+        compile_s = warm_up()
+        krate, kwall = batch_rate(args.controller, args.lanes, args.trials, workers, run_kernel_parallel)
+        print(f"kernel over the same {args.lanes} seeds x {args.trials} trials on {workers} process(es): "
+              f"{krate:.0f} trials/s ({kwall:.1f} s wall; kernel load/compile before it {compile_s:.2f} s); "
+              f"{krate / rate:.1f}x the numpy batch (target >= 4x: {'met' if krate >= 4 * rate else 'NOT met'})")
     return 0
 
 

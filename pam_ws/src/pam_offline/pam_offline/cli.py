@@ -19,7 +19,8 @@ import yaml
 
 from pam_core.ilc.controllers import controller_names
 from pam_offline.config import load_config
-from pam_offline.runner import run_experiment
+from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_experiment
+from pam_offline.runner import run_experiment, write_summary
 
 
 def _fmt(v: float, scale: float = 1e3) -> str:
@@ -70,6 +71,18 @@ def parse_sets(items) -> dict:
     return out
 
 
+def _run(cfg, out, args, progress) -> dict:
+    """One run on the engine asked for (auto: the kernel where it covers the controller); the
+    summary says which one ran ("engine")."""
+    if args.engine != "exact" and cfg.controller in KERNEL_CONTROLLERS:
+        return run_kernel_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)
+    summary, _, _ = run_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)
+    summary["engine"] = "exact"
+    if out:
+        write_summary(out, summary)
+    return summary
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pam_offline", description=__doc__.split("\n\n")[0])
     ap.add_argument("--controller", choices=controller_names(), default=None)
@@ -83,12 +96,19 @@ def main(argv=None) -> int:
                     help="also run pid and pd_ilc (and, for a variant of the barrier law, barrier) on the same seed")
     ap.add_argument("--trace-format", choices=("npz", "csv"), default="npz")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--engine", choices=("auto", "kernel", "exact"), default="auto",
+                    help="kernel: the compiled kernel (pam_offline.kernel; barrier, barrier_rim, pid); exact: "
+                         "the core objects the nodes run; auto (default): kernel where it covers the controller")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
     except (ValueError, OSError) as exc:
         print(f"pam_offline: {exc}", file=sys.stderr)
+        return 2
+    if args.engine == "kernel" and cfg.controller not in KERNEL_CONTROLLERS:
+        print(f"pam_offline: --engine kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r} "
+              f"(use --engine exact or auto)", file=sys.stderr)
         return 2
     # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant of it
     baselines = ("barrier", "pid", "pd_ilc") if cfg.controller != "barrier" and cfg.controller.startswith("barrier") \
@@ -99,8 +119,7 @@ def main(argv=None) -> int:
         run_cfg = cfg if name == cfg.controller else load_config(
             args.config, controller=name, trials=cfg.trials, seed=cfg.seed, trajectories=args.trajectories)
         out = args.out if name == cfg.controller else (os.path.join(args.out, name) if args.out else None)
-        summary, _, _ = run_experiment(run_cfg, out_dir=out, trace_format=args.trace_format,
-                                       progress=None if args.quiet else progress_printer(name))
+        summary = _run(run_cfg, out, args, progress=None if args.quiet else progress_printer(name))
         glance = final_summary(summary)
         glances[name] = glance
         print_final(glance, run_cfg.spec.b_eps)

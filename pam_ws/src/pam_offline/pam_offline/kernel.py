@@ -1,0 +1,280 @@
+"""A compiled kernel (numba) of whole trials: plant + valve stage + law, many lanes, one call per trial.
+
+It computes what :func:`pam_offline.runner.run_trial` computes with the core objects, in the same
+order of floating-point operations, so that it equals the scalar path to 1e-9 (tests/test_kernel.py;
+in practice to the last bit or a few ulps):
+
+- plant: :meth:`pam_core.plant.simulator.PlantSimulator.step`, RK4 with the voltages held (ZOH),
+  ``substeps`` stages per period, the Section VI disturbance with rand_1 drawn once per period.
+  The draws come from the simulator itself: x1(0) and the rand_1 streams of ``reset()``
+  (``SeedSequence([seed, reset index])``), so a lane here is the experiment with that seed;
+- valves: :class:`pam_core.actuation.ValveStage` (1), clipping to [v_min, v_max], slew limit;
+- laws: ``barrier`` (29)-(46), ``barrier_rim`` (the same per sample plus the initial-error weights
+  theta; its between-trial steps, theta's mean and the Q-filter, run in numpy with the functions of
+  :mod:`pam_core.ilc.controllers.barrier_rim`) and ``pid`` (77).  ``pd_ilc`` is not compiled;
+- metrics: :func:`pam_core.ilc.metrics.trial_metrics` of the trial's record (J, max_e1, rms_e1,
+  max_e2, max_u, tv_u, constraint_ok), computed on the fly.
+
+Parameters, RBF constants, error-shape tables and the reference come from the very core objects
+(make_controller, PlantSimulator, ValveStage), so the kernel holds only the per-sample arithmetic.
+Compiled functions are cached on disk (``cache=True``) in ``NUMBA_CACHE_DIR`` or, when unset,
+in ``~/.cache/pam_offline/numba`` (the install tree may be read-only).
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+
+import numpy as np
+
+from pam_core.actuation import ValveStage
+from pam_core.ilc.controllers import make_controller
+from pam_core.ilc.controllers.barrier_rim import FIELDS as RIM_FIELDS, memory_key, zero_phase_filter
+from pam_core.ilc.error_tracking import shapes
+from pam_core.plant.simulator import PlantSimulator
+
+KERNEL_CONTROLLERS = ("barrier", "barrier_rim", "pid")
+_LAW = {"barrier": 0, "barrier_rim": 1, "pid": 2}
+STATUS = ("ok", "aborted", "diverged")
+
+
+def _finite(v: float) -> float:
+    v = float(v)
+    return v if math.isfinite(v) else float("nan")
+
+
+class KernelLanes:
+    """An experiment on many lanes (one per seed) through the compiled kernel: ``trial(k)`` runs
+    trial k on every lane and returns the per-lane summary entries of :func:`run_experiment`."""
+
+    def __init__(self, cfg, seeds):
+        if cfg.controller not in KERNEL_CONTROLLERS:
+            raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
+        self.cfg = cfg
+        self.seeds = [int(s) for s in seeds]
+        lanes = len(self.seeds)
+        spec = cfg.spec
+        n = spec.samples
+        # the core objects give every constant: parameters, RBF, (29)-(30) shapes, plant, valves
+        self.ctrl = make_controller(cfg.controller, cfg.controller_params, spec)
+        self.plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=spec.dt, substeps=cfg.substeps,
+                                    seeds=self.seeds, x1_0_base=cfg.x1_0_base, x1_0_spread=cfg.x1_0_spread)
+        self.valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt)
+        self.law = _LAW[cfg.controller]
+        p = self.ctrl.params
+        barrier = self.law != 2
+        m = self.ctrl.rbf.m if barrier else 1
+        # (29)-(30) shapes: the law's e1*, e2* (and barrier_rim's z), and make_trace's eps1 for J
+        self.h1, self.h2, self.h3 = (np.ascontiguousarray(h) for h in shapes(spec.t, spec.t_delta))
+        self.i_delta = self.ctrl._i_delta if barrier else 0
+        self.rbf_abc = (tuple(np.array(v, dtype=float) for v in (self.ctrl.rbf.a, self.ctrl.rbf.b1, self.ctrl.rbf.b2))
+                        if barrier else (np.zeros(1),) * 3)
+        self.late = spec.t >= spec.t_delta - 1e-12
+        self.fp = self._float_params(p)
+        self.m, self.n, self.lanes = m, n, lanes
+        self._memories: dict[str, dict] = {}
+        self.eta_new, self.varpi_new, self.epsN_new = np.zeros((m, n)), np.zeros(n), np.zeros(n)
+        self.theta_new = np.zeros((3, n))
+        self.trials_done = 0
+
+    def _float_params(self, p) -> np.ndarray:
+        cfg, pl = self.cfg, self.plant
+        a_sin, a_sgn, a_rand = cfg.disturbance.coefficients()
+        g = lambda name, d=0.0: float(p.get(name, d))  # noqa: E731
+        return np.array([
+            cfg.spec.dt, cfg.spec.t_delta, cfg.spec.b_eps, pl._kF, pl._q0, pl._q1, pl._q2, pl._damp,
+            a_sin, a_sgn, a_rand, float(cfg.substeps),
+            self.valves.u_o, self.valves.delta_u, cfg.valves.v_min, cfg.valves.v_max, self.valves.max_step,
+            cfg.limits.angle, cfg.limits.velocity,
+            g("c"), g("lambda_s"), g("mu"), g("gamma_1"), g("gamma_2"), g("gamma_3"),
+            g("eta_bar"), g("varpi_bar"), g("epsN_bar"), g("guard_margin"), g("gamma_4"), g("theta_bar"),
+            g("lambda_p"), g("lambda_i"), g("lambda_d")])
+
+    def _memory(self, name: str) -> dict:
+        key = memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
+        if key not in self._memories:
+            L, m, n = self.lanes, self.m, self.n
+            self._memories[key] = {"eta": np.zeros((L, m, n)), "varpi": np.zeros((L, n)),
+                                   "epsN": np.zeros((L, n)), "theta": np.zeros((L, 3, n))}
+        return self._memories[key]
+
+    def trial(self, k: int, record: bool = False):
+        """Trial k on every lane: (entries, record) with ``record`` the trace arrays of lane 0
+        (x1, x2, u, u_l, u_r, cut to the samples it ran) when asked."""
+        cfg, spec, n, L = self.cfg, self.cfg.spec, self.n, self.lanes
+        ref = cfg.trajectories.samples(k, spec.T, spec.dt)
+        x1_0 = np.array(self.plant.reset(), dtype=float)
+        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream
+        rand = np.stack([g.random(n - 1) for g in self.plant._rand_streams]) if n > 1 else np.zeros((L, 1))
+        mem = self._memory(ref.name)
+        K = (self.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d) if self.law != 2 else np.zeros((1, n)))
+        out = np.empty((L, 9))
+        status = np.empty(L, dtype=np.int64)
+        saturated = np.empty(L, dtype=np.int64)
+        ran = np.empty(L, dtype=np.int64)
+        rec = np.empty((5, n if record else 0))
+        a, b1, b2 = self.rbf_abc
+        load_kernel()(self.law, k, self.fp, x1_0, rand, ref.x1d, ref.x2d, self.late, np.ascontiguousarray(K),
+                      self.h1, self.h2, self.h3, self.i_delta, a, b1, b2,
+                      mem["eta"], mem["varpi"], mem["epsN"], mem["theta"],
+                      self.eta_new, self.varpi_new, self.epsN_new, self.theta_new,
+                      out, status, saturated, ran, rec)
+        if self.law == 1:
+            self._rim_between_trials(mem, status == 0)
+        self.trials_done += 1
+        return self._entries(k, ref, x1_0, out, status, saturated), \
+            (rec[:, :ran[0]] if record else None)
+
+    def _rim_between_trials(self, mem: dict, keep: np.ndarray) -> None:
+        """barrier_rim's end_trial on the lanes that learned: theta's mean over [0, t_delta]
+        (``constant``) and the zero-phase Q-filter of the stored profiles."""
+        if not keep.any():
+            return
+        ctrl = self.ctrl
+        if ctrl.params["theta_mode"] == "constant":
+            th = mem["theta"][keep]
+            mem["theta"][keep] = np.broadcast_to(th[:, :, :self.i_delta].mean(axis=2, keepdims=True), th.shape)
+        if ctrl._kernel is not None:
+            for f in RIM_FIELDS:
+                if f == "theta" and ctrl.params["theta_mode"] == "constant":
+                    continue
+                mem[f][keep] = zero_phase_filter(mem[f][keep], ctrl._kernel, -1)
+
+    def _entries(self, k, ref, x1_0, out, status, saturated) -> list[dict]:
+        b_eps = self.cfg.spec.b_eps
+        limit = (1.0 - self.ctrl.params.get("guard_margin", 0.0)) * b_eps
+        name = self.cfg.trajectories.for_trial(k).name
+        entries = []
+        for lane in range(self.lanes):
+            o = out[lane]
+            st = STATUS[status[lane]]
+            J = _finite(o[0])
+            if st == "aborted":
+                reason = (f"barrier margin: |eps1|={o[6]:.4f} >= {limit:.4f} = (1 - guard_margin) b_eps")
+            elif st == "diverged":
+                reason = self.cfg.limits.violation(float(o[7]), float(o[8])) or "state beyond its limits"
+            else:
+                reason = ""
+            entries.append({"k": k, "x1_0": float(x1_0[lane]), "J": J, "max_e1": _finite(o[1]),
+                            "rms_e1": _finite(o[2]), "max_e2": _finite(o[3]), "max_u": _finite(o[4]),
+                            "tv_u": _finite(o[5]),
+                            "constraint_ok": bool(st != "aborted" and math.isfinite(J) and J < b_eps),
+                            "status": st, "reason": reason, "saturated": int(saturated[lane]),
+                            "reference": name})
+        return entries
+
+
+# lanes per kernel call: the per-trial draws (lanes x N doubles) and memories stay a few MB
+KERNEL_CHUNK = 64
+
+
+def run_kernel_batch(cfg, seeds, trials: int | None = None):
+    """:func:`pam_offline.runner.run_batch` through the kernel: one summary per seed, the same
+    per-trial entries as :func:`pam_offline.runner.run_experiment` on that seed."""
+    from pam_offline.runner import summary_header
+
+    seeds = [int(s) for s in seeds]
+    trials = cfg.trials if trials is None else trials
+    summaries = []
+    for lo in range(0, len(seeds), KERNEL_CHUNK):
+        chunk = seeds[lo:lo + KERNEL_CHUNK]
+        lanes = KernelLanes(cfg, chunk)
+        heads = []
+        for s in chunk:
+            h = summary_header(cfg)
+            h["seed"] = s
+            h["engine"] = "kernel"
+            heads.append(h)
+        for k in range(trials):
+            entries, _ = lanes.trial(k)
+            for h, e in zip(heads, entries):
+                h["trials"].append(e)
+        summaries += heads
+    return summaries
+
+
+def _kernel_worker(args):
+    cfg, seeds, trials = args
+    return run_kernel_batch(cfg, seeds, trials)
+
+
+def run_kernel_parallel(cfg, seeds, trials: int | None = None, workers: int | None = None):
+    """:func:`run_kernel_batch` with the seeds split over ``workers`` processes (default one per
+    core; compiled once here, before the fork, so the workers load nothing); same results in the
+    order of ``seeds``."""
+    import concurrent.futures
+    import multiprocessing
+
+    seeds = [int(s) for s in seeds]
+    workers = max(1, min(workers or os.cpu_count() or 1, len(seeds)))
+    warm_up()
+    if workers == 1:
+        return run_kernel_batch(cfg, seeds, trials)
+    chunks = [seeds[w::workers] for w in range(workers)]
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
+        parts = list(pool.map(_kernel_worker, [(cfg, c, trials) for c in chunks]))
+    by_seed = {}
+    for chunk, part in zip(chunks, parts):
+        by_seed.update({s: summ for s, summ in zip(chunk, part)})
+    return [by_seed[s] for s in seeds]
+
+
+_KERNEL = None
+
+
+def load_kernel():
+    """The compiled trial kernel (compiled, or loaded from the on-disk cache, on first use)."""
+    global _KERNEL
+    if _KERNEL is None:
+        import sys
+        from pam_offline import kernel_jit
+        L, n = 1, 2
+        z = np.zeros
+        fp = z(34)
+        fp[11] = 1.0                                # substeps
+        kernel_jit.trial_kernel(0, 0, fp, z(L), z((L, 1)), z(n), z(n), z(n, dtype=bool), z((1, n)), z(n), z(n),
+                                z(n), 0, z(1), z(1), z(1), z((L, 1, n)), z((L, n)), z((L, n)), z((L, 3, n)),
+                                z((1, n)), z(n), z(n), z((3, n)), z((L, 9)), z(L, dtype=np.int64),
+                                z(L, dtype=np.int64), z(L, dtype=np.int64), z((5, 0)))
+        if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
+            del sys.modules[kernel_jit._BLAS]
+        _KERNEL = kernel_jit.trial_kernel
+    return _KERNEL
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) the kernel; returns the seconds it took."""
+    t0 = time.perf_counter()
+    load_kernel()
+    return time.perf_counter() - t0
+
+
+def run_kernel_experiment(cfg, out_dir: str | None = None, trace_format: str = "npz", progress=None):
+    """:func:`pam_offline.runner.run_experiment` (one lane, seed ``cfg.seed``) through the kernel:
+    the same summary.json (with ``"engine": "kernel"``) and traces."""
+    from pam_core.ilc.trial import make_trace
+    from pam_offline.runner import TrialResult, summary_header, write_summary, write_trace
+
+    lanes = KernelLanes(cfg, [cfg.seed])
+    summary = summary_header(cfg)
+    summary["engine"] = "kernel"
+    spec = cfg.spec
+    t0 = time.perf_counter()
+    for k in range(cfg.trials):
+        (entry,), rec = lanes.trial(k, record=out_dir is not None)
+        summary["trials"].append(entry)
+        trace = None
+        if out_dir:
+            ref = cfg.trajectories.samples(k, spec.T, spec.dt)
+            trace = make_trace(spec, ref, entry["x1_0"], *rec)
+            write_trace(out_dir, k, trace, trace_format)
+        if progress:
+            metrics = {f: entry[f] for f in ("J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u", "constraint_ok")}
+            progress(k, cfg.trials, TrialResult(k, entry["x1_0"], entry["status"], entry["reason"], metrics,
+                                                trace, entry["saturated"], entry["reference"]),
+                     time.perf_counter() - t0)
+    summary["wall_s"] = time.perf_counter() - t0
+    if out_dir:
+        write_summary(out_dir, summary)
+    return summary

@@ -1,0 +1,111 @@
+"""The compiled kernel (pam_offline.kernel) computes what the scalar path (run_experiment on the core
+objects) computes: every per-trial entry of summary.json to 1e-9, on the same seeds, for each law it
+covers, with learning, valve saturation and slew, aborted and diverged trials; and pam_offline says
+which engine ran."""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import pytest
+
+from pam_core.actuation import ValveLimits
+from pam_core.ilc.controllers import TrialSpec
+from pam_core.ilc.safety import StateLimits
+from pam_offline import cli
+from pam_offline.config import load_config
+from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_batch, run_kernel_experiment, run_kernel_parallel
+from pam_offline.runner import load_trace, run_experiment
+
+
+def short(controller, trials=4, seed=3, **changes):
+    cfg = load_config(None, controller=controller, trials=trials, seed=seed)
+    cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=changes.pop("b_eps", 0.15))
+    for key, value in changes.items():
+        setattr(cfg, key, value)
+    cfg.validate()
+    return cfg
+
+
+def assert_same_trials(kernel_trials, exact_trials):
+    assert len(kernel_trials) == len(exact_trials)
+    for a, b in zip(kernel_trials, exact_trials):
+        assert set(a) == set(b)
+        for key, want in b.items():
+            got = a[key]
+            if isinstance(want, float):
+                if math.isnan(want):
+                    assert math.isnan(got), (b["k"], key)
+                else:
+                    assert got == pytest.approx(want, rel=1e-9, abs=1e-12), (b["k"], key, got, want)
+            else:
+                assert got == want, (b["k"], key)
+
+
+@pytest.mark.parametrize("controller", KERNEL_CONTROLLERS)
+def test_kernel_equals_scalar_path_to_1e9_on_the_same_seed(controller):
+    cfg = short(controller, trials=5)
+    exact, _, _ = run_experiment(cfg)
+    kernel = run_kernel_experiment(short(controller, trials=5))
+    assert kernel["engine"] == "kernel"
+    assert_same_trials(kernel["trials"], exact["trials"])
+    assert all(t["status"] == "ok" for t in exact["trials"])
+    # learning changed the trials (equality is not that of identical trials)
+    assert len({round(t["max_e1"], 9) for t in exact["trials"]}) == 5
+
+
+def test_kernel_equals_scalar_path_with_saturated_slew_limited_valves_and_substeps():
+    changes = dict(valves=ValveLimits(v_min=0.0, v_max=4.0, rate_limit=200.0), substeps=3)
+    exact, _, _ = run_experiment(short("barrier", **changes))
+    kernel = run_kernel_experiment(short("barrier", **changes))
+    assert sum(t["saturated"] for t in exact["trials"]) > 100
+    assert_same_trials(kernel["trials"], exact["trials"])
+
+
+def test_kernel_equals_scalar_path_on_aborted_and_diverged_trials():
+    # a wide guard margin: the barrier guard aborts; a tight angle limit: PID diverges
+    guard = dict(controller_params={"guard_margin": 0.97})
+    exact, _, _ = run_experiment(short("barrier", **guard))
+    kernel = run_kernel_experiment(short("barrier", **guard))
+    assert "aborted" in {t["status"] for t in exact["trials"]}
+    assert_same_trials(kernel["trials"], exact["trials"])
+    lim = dict(limits=StateLimits(angle=0.75, velocity=20.0))
+    exact, _, _ = run_experiment(short("pid", **lim))
+    kernel = run_kernel_experiment(short("pid", **lim))
+    assert "diverged" in {t["status"] for t in exact["trials"]}
+    assert_same_trials(kernel["trials"], exact["trials"])
+
+
+def test_kernel_batch_lanes_equal_one_scalar_run_per_seed():
+    seeds = [0, 5, 11]
+    cfg = short("barrier_rim", trials=3)
+    lanes = run_kernel_batch(cfg, seeds)
+    par = run_kernel_parallel(cfg, seeds, workers=2)
+    for seed, lane, p in zip(seeds, lanes, par):
+        exact, _, _ = run_experiment(short("barrier_rim", trials=3, seed=seed))
+        assert lane["seed"] == seed
+        assert_same_trials(lane["trials"], exact["trials"])
+        assert p["trials"] == lane["trials"]
+
+
+def test_kernel_traces_equal_the_scalar_traces(tmp_path):
+    run_experiment(short("barrier", trials=2), out_dir=str(tmp_path / "exact"))
+    run_kernel_experiment(short("barrier", trials=2), out_dir=str(tmp_path / "kernel"))
+    for k in range(2):
+        a = load_trace(str(tmp_path / "kernel" / "traces" / f"trial_{k:03d}.npz"))
+        b = load_trace(str(tmp_path / "exact" / "traces" / f"trial_{k:03d}.npz"))
+        assert set(a) == set(b)
+        for f in b:
+            assert a[f] == pytest.approx(b[f], rel=1e-9, abs=1e-12), f
+
+
+def test_pam_offline_engine_is_in_summary_json_and_kernel_refuses_pd_ilc(tmp_path, capsys):
+    for engine, want in (("kernel", "kernel"), ("exact", "exact"), ("auto", "kernel")):
+        out = str(tmp_path / engine)
+        assert cli.main(["--controller", "pid", "--trials", "2", "--engine", engine, "--out", out, "--quiet"]) == 0
+        with open(os.path.join(out, "summary.json")) as fh:
+            assert json.load(fh)["engine"] == want
+    assert cli.main(["--controller", "pd_ilc", "--trials", "1", "--engine", "kernel"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pd_ilc" in err[0]
