@@ -1,0 +1,47 @@
+"""pam_study: a study over seeds and parameters, on the batch/kernel path (docs/study.md).
+
+    pam_study STUDY.yaml --out DIR [--workers N] [--scheduler tcp://HOST:8786] [--quiet]
+
+Writes DIR/results.csv (one row per controller, point, seed, trial), DIR/index.html with its
+figures, DIR/aggregate.json; DIR/chunks/ holds the finished chunks: the same command again resumes.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pam_study.spec import StudyError, load_study
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="pam_study", description=__doc__.split("\n\n")[0])
+    ap.add_argument("study", help="study YAML (format in docs/study.md)")
+    ap.add_argument("--out", required=True, help="output folder (resumable)")
+    ap.add_argument("--workers", type=int, default=0, help="local processes (0: one per core)")
+    ap.add_argument("--scheduler", default=None, help="a Dask distributed scheduler, e.g. tcp://HOST:8786")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    client = None
+    try:
+        if args.workers < 0:
+            raise StudyError(f"--workers must be >= 0, got {args.workers}")
+        study = load_study(args.study)
+        if args.scheduler:
+            from pam_study.run import connect
+            client = connect(args.scheduler)
+        from pam_study.report import write_report
+        from pam_study.run import run_study
+        table = run_study(study, args.out, workers=args.workers or None, client=client, quiet=args.quiet)
+    except StudyError as exc:
+        print(f"pam_study: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if client is not None:
+            client.close()
+    index = write_report(study, args.out, table)
+    print(f"table: {table}\nreport: {index}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
