@@ -121,7 +121,7 @@ def connect(address: str):
     """A Dask client for ``address``; a StudyError (one line) when it cannot be reached."""
     try:
         from distributed import Client
-        return Client(address, timeout="5s", set_as_default=False)
+        return Client(address, timeout="5s")
     except (OSError, TimeoutError, ValueError) as exc:
         raise StudyError(f"--scheduler {address}: cannot reach the scheduler ({type(exc).__name__}: "
                          f"{str(exc).splitlines()[0] if str(exc) else 'timed out'})") from None
@@ -139,6 +139,9 @@ def run_study(study: Study, out: str, workers: int | None = None, client=None, q
     else:
         _write_atomic(meta_path, json.dumps({"digest": digest, "study": os.path.abspath(study.path),
                                              "columns": columns(study)}, indent=1))
+    for name in os.listdir(os.path.join(out, "chunks")):    # half-written chunks of a killed run
+        if ".csv.tmp" in name:
+            os.remove(os.path.join(out, "chunks", name))
     all_tasks = tasks(study)
     chunk_path = {t[0]: os.path.join(out, "chunks", t[0] + ".csv") for t in all_tasks}
     todo = [t for t in all_tasks if not os.path.exists(chunk_path[t[0]])]
@@ -186,12 +189,15 @@ def _run_dask(client, jobs, done) -> None:
     pending = list(reversed(jobs))
     limit = max(2, 2 * sum(client.nthreads().values()))
     by_key = {}
-    ac = as_completed()
+    first = []
     while pending and len(by_key) < limit:
         job = pending.pop()
         f = client.submit(run_chunk, job, pure=False)
         by_key[f.key] = job
-        ac.add(f)
+        first.append(f)
+    if not first:
+        return
+    ac = as_completed(first)
     for f in ac:
         job = by_key.pop(f.key)
         done(job["id"], f.result(), len(job["seeds"]))
