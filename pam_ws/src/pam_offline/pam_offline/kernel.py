@@ -48,7 +48,9 @@ class KernelLanes:
     """An experiment on many lanes (one per seed) through the compiled kernel: ``trial(k)`` runs
     trial k on every lane and returns the per-lane summary entries of :func:`run_experiment`."""
 
-    def __init__(self, cfg, seeds):
+    def __init__(self, cfg, seeds, references: dict | None = None):
+        """``references``: a dict shared by runs of the same trajectory set (e.g. one run per seed
+        of a study with per-seed parameters), so that each reference is sampled once."""
         if cfg.controller not in KERNEL_CONTROLLERS:
             raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
         self.cfg = cfg
@@ -77,6 +79,7 @@ class KernelLanes:
         self.eta_new, self.varpi_new, self.epsN_new = np.zeros((m, n)), np.zeros(n), np.zeros(n)
         self.theta_new = np.zeros((3, n))
         self.trials_done = 0
+        self._refs = {} if references is None else references
 
     def _float_params(self, p) -> np.ndarray:
         cfg, pl = self.cfg, self.plant
@@ -103,7 +106,10 @@ class KernelLanes:
         """Trial k on every lane: (entries, record) with ``record`` the trace arrays of lane 0
         (x1, x2, u, u_l, u_r, cut to the samples it ran) when asked."""
         cfg, spec, n, L = self.cfg, self.cfg.spec, self.n, self.lanes
-        ref = cfg.trajectories.samples(k, spec.T, spec.dt)
+        key = (cfg.trajectories.for_trial(k).name, spec.T, spec.dt)
+        ref = self._refs.get(key)
+        if ref is None:
+            ref = self._refs[key] = cfg.trajectories.samples(k, spec.T, spec.dt)
         x1_0 = np.array(self.plant.reset(), dtype=float)
         # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream
         rand = np.stack([g.random(n - 1) for g in self.plant._rand_streams]) if n > 1 else np.zeros((L, 1))
@@ -169,7 +175,7 @@ class KernelLanes:
 KERNEL_CHUNK = 64
 
 
-def run_kernel_batch(cfg, seeds, trials: int | None = None):
+def run_kernel_batch(cfg, seeds, trials: int | None = None, references: dict | None = None):
     """:func:`pam_offline.runner.run_batch` through the kernel: one summary per seed, the same
     per-trial entries as :func:`pam_offline.runner.run_experiment` on that seed."""
     from pam_offline.runner import summary_header
@@ -177,9 +183,10 @@ def run_kernel_batch(cfg, seeds, trials: int | None = None):
     seeds = [int(s) for s in seeds]
     trials = cfg.trials if trials is None else trials
     summaries = []
+    references = {} if references is None else references
     for lo in range(0, len(seeds), KERNEL_CHUNK):
         chunk = seeds[lo:lo + KERNEL_CHUNK]
-        lanes = KernelLanes(cfg, chunk)
+        lanes = KernelLanes(cfg, chunk, references)
         heads = []
         for s in chunk:
             h = summary_header(cfg)

@@ -1,4 +1,4 @@
-# The study the paper did not do: 1000 seeds, x1(0) spread wider than Section VI's and the disturbance
+# The study the paper did not do: 1000 seeds, x1(0) spread three times Section VI's (x1(0) in [0.7, 1.0]) and the disturbance
 # amplitudes drawn per seed around Section VI's (+-50 %), barrier, barrier_rim and PID on the same seeds.
 name: robustness_section6
 base: section6.yaml
@@ -6,7 +6,7 @@ controllers: [barrier, barrier_rim, pid]
 trials: 30
 seeds: 1000
 grid:
-  simulation.x1_0_spread: [0.1, 0.3]
+  simulation.x1_0_spread: [0.3]
 spread:
   disturbance.a_sin: 0.5
   disturbance.a_sgn: 0.5

@@ -46,11 +46,14 @@ def run_chunk(job: dict) -> str:
     cfg = configure(job["base"], job["controller"], job["point"])
     run = run_kernel_batch if job["controller"] in KERNEL_CONTROLLERS else run_batch
     summaries = []
-    if job["spread"]:
+    if job["spread"]:                  # one run per seed (its own parameters), the references sampled once
+        refs = {}
         for seed in job["seeds"]:
             values = spread_values(job["spread"], job["spread_seed"], cfg, seed)
-            summaries.append((values, run(configure(job["base"], job["controller"], {**job["point"], **values}),
-                                          [seed], job["trials"])[0]))
+            seed_cfg = configure(job["base"], job["controller"], {**job["point"], **values})
+            one = (run_kernel_batch(seed_cfg, [seed], job["trials"], refs) if run is run_kernel_batch
+                   else run(seed_cfg, [seed], job["trials"]))
+            summaries.append((values, one[0]))
     else:
         summaries = [({}, s) for s in run(cfg, job["seeds"], job["trials"])]
     buf = io.StringIO()

@@ -276,6 +276,8 @@ def load_study(path: str) -> Study:
             _fail(path, f"spread of {name!r} must be a relative spread in (0, 1], got {s!r}")
         if name in params:
             _fail(path, f"{name!r} is both varied and spread")
+        if name.startswith("trial.") or name in ("simulation.substeps", "controller.rbf_m"):
+            _fail(path, f"{name!r} cannot be spread (it is not a continuous amount); vary it in grid or random")
     chunk = raw.get("chunk", 50)
     if not isinstance(chunk, int) or chunk < 1:
         _fail(path, f"chunk must be an integer >= 1, got {chunk!r}")
