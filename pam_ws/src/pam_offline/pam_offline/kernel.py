@@ -207,9 +207,9 @@ def _kernel_worker(args):
 
 
 def run_kernel_parallel(cfg, seeds, trials: int | None = None, workers: int | None = None):
-    """:func:`run_kernel_batch` with the seeds split over ``workers`` processes (default one per
-    core; compiled once here, before the fork, so the workers load nothing); same results in the
-    order of ``seeds``."""
+    """:func:`run_kernel_batch` with the seeds cut into one contiguous part per process (default one
+    per core; the kernel is loaded here, before the fork, so the workers load nothing); the same
+    summaries, in the order of ``seeds``."""
     import concurrent.futures
     import multiprocessing
 
@@ -218,13 +218,10 @@ def run_kernel_parallel(cfg, seeds, trials: int | None = None, workers: int | No
     warm_up()
     if workers == 1:
         return run_kernel_batch(cfg, seeds, trials)
-    chunks = [seeds[w::workers] for w in range(workers)]
+    step = -(-len(seeds) // workers)
+    parts = [(cfg, seeds[lo:lo + step], trials) for lo in range(0, len(seeds), step)]
     with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
-        parts = list(pool.map(_kernel_worker, [(cfg, c, trials) for c in chunks]))
-    by_seed = {}
-    for chunk, part in zip(chunks, parts):
-        by_seed.update({s: summ for s, summ in zip(chunk, part)})
-    return [by_seed[s] for s in seeds]
+        return [summary for part in pool.map(_kernel_worker, parts) for summary in part]
 
 
 _KERNEL = None
