@@ -9,7 +9,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", ["config/robustness.yaml", "config/gain_sweep.yaml",
+        ("share/" + package_name + "/config", ["config/robustness.yaml", "config/gain_sweep_c_lambda.yaml", "config/gain_sweep_valves.yaml",
                                                "config/section6.yaml"]),
     ],
     install_requires=["setuptools"],

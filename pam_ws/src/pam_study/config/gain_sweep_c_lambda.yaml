@@ -1,5 +1,5 @@
-# Where the paper's law stops holding the constraint: c x lambda_s around the defaults (5, 5), the
-# guard at its default, 100 seeds with the x1(0) spread tripled.
+# Sensitivity of the late error to c and lambda_s around the paper's defaults (5, 5), with its unlimited valves; the
+# guard at its default, 100 seeds, the random disturbance amplitude spread +-50 % per seed.
 name: gain_sweep_barrier
 base: section6.yaml
 controllers: [barrier]
