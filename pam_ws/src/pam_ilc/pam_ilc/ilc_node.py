@@ -62,8 +62,10 @@ NODE_PARAMS = (
     Param("velocity_limit", StateLimits.velocity, "trial stops (diverged) beyond this |x2| (rad/s)", 1e-6, 1e6,
           read_only=True),
     Param("weights_dir", "", "directory of the learned weights ('' = not persisted)", read_only=True),
-    Param("fresh_start", False, "ignore the weights in weights_dir and start learning from zero",
-          read_only=True),
+    Param("fresh_start", False, "start learning from zero; refused when weights_dir holds weights, "
+          "unless archive_weights", read_only=True),
+    Param("archive_weights", False, "with fresh_start: first move the weights files in weights_dir to "
+          "weights_dir/archive-<run>/ (never deleted)", read_only=True),
     Param("auto_advance", False, "request the next trial at the end of each trial"),
     Param("last_trial", -1, "with auto_advance: no request after this trial (-1: never stop)", -1, 10**9),
     Param("sensor_timeout_s", 0.5, "abort a running trial after this long without a joint state (s)",
@@ -118,17 +120,23 @@ class IlcNode(Node):
         self.limits = StateLimits(p["angle_limit"], p["velocity_limit"])
         self.next_k = 0
         self.resumed_from = None
-        self.store = WeightStore(p["weights_dir"]) if p["weights_dir"] else None
-        if self.store is not None and not p["fresh_start"]:
-            try:
+        self.archived_to = None
+        try:                            # a folder that takes no file, or holds another run, stops the start
+            self.store = WeightStore(p["weights_dir"]) if p["weights_dir"] else None
+            if self.store is not None and p["fresh_start"]:
+                self.archived_to = self.store.start_fresh(archive=p["archive_weights"])
+                if self.archived_to:
+                    self.get_logger().warning(f"fresh start: the earlier weights moved to {self.archived_to}")
+            elif self.store is not None:
                 rec = self.store.load_latest(controller=self.name_, params=self.ctrl.learning_params(),
                                              shapes=expected_shapes(self.ctrl))
-            except WeightsError as exc:
-                raise ValueError(f"weights_dir={p['weights_dir']!r}: {exc}") from exc
-            if rec is not None:
-                self.ctrl.load_memory(rec.memory, rec.k)
-                self.next_k = rec.k + 1
-                self.resumed_from = rec.path
+                if rec is not None:
+                    self.ctrl.load_memory(rec.memory, rec.k)
+                    self.next_k = rec.k + 1
+                    self.resumed_from = rec.path
+        except WeightsError as exc:
+            hint = " (fresh_start with archive_weights:=true moves them aside)" if p["fresh_start"] else ""
+            raise ValueError(f"weights_dir={p['weights_dir']!r}: {exc}{hint}") from exc
         self.status = None
         self.references = {}            # k -> ReferenceSamples
         self.trial = None               # the running trial's record (see _maybe_arm)

@@ -5,10 +5,14 @@ the entry the controllers' tables use).  :class:`ParameterTable`
 declares each with a descriptor (description, range, read-only), validates every value at
 start and at runtime in an on-set callback, and refuses a bad one with a reason: at start
 the node does not come up (the process exits with status 2 and the reason), at runtime the
-``set_parameters`` answer is ``successful=False`` with the reason.
+``set_parameters`` answer is ``successful=False`` with the reason.  A parameter given on the
+command line (``-p name:=value``) or in a params file that the node does not declare is refused
+with the closest declared name (a typo is never ignored); an integer given for a float
+parameter (``-p rate_hz:=1000``) is taken as that float.
 """
 from __future__ import annotations
 
+import difflib
 import gc
 import signal
 import sys
@@ -40,6 +44,37 @@ def descriptor(spec, read_only: bool = False) -> ParameterDescriptor:
     return d
 
 
+# given to every node by rclpy or the ROS tooling, never declared by a PAM table
+_FOREIGN_PREFIXES = ("qos_overrides.",)
+# declared by a table made after the node's own (pam_ros.diagnostics): checked once the node is up
+_LATER_PREFIXES = ("diagnostics.",)
+
+
+def undeclared_overrides(node, candidates=None) -> list[str]:
+    """One line per parameter given to ``node`` (command line, params file) that it has not
+    declared, with the closest declared name (or of ``candidates`` when given)."""
+    declared = set(node._parameters)
+    names = sorted(declared | set(candidates or ()))
+    lines = []
+    for name in sorted(node._parameter_overrides):
+        if name in declared or name in (candidates or ()) or name.startswith(_FOREIGN_PREFIXES):
+            continue
+        if candidates and name.startswith(_LATER_PREFIXES):
+            continue
+        close = difflib.get_close_matches(name, list(candidates) if candidates else names, n=1, cutoff=0.6)
+        if candidates and not close:
+            continue        # not a typo of this table's names: left to the check after start
+        hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(names)}"
+        lines.append(f"unknown parameter {name!r} ({hint})")
+    return lines
+
+
+def refuse_undeclared(node, candidates=None) -> None:
+    lines = undeclared_overrides(node, candidates)
+    if lines:
+        raise ValueError("; ".join(lines))
+
+
 class ParameterTable:
     """The node's parameters: declared once, validated on every set, current values in ``values``.
 
@@ -55,6 +90,8 @@ class ParameterTable:
         self.values = {}
         self._declaring = True
         node.add_on_set_parameters_callback(self._on_set)
+        refuse_undeclared(node, candidates=self.specs)      # a typo of one of these names, now
+        self._coerce_overrides()
         for s in self.specs.values():
             p = node.declare_parameter(s.name, s.default, descriptor(s, s.name in self.read_only
                                                                      or getattr(s, "read_only", False)))
@@ -65,6 +102,22 @@ class ParameterTable:
 
     def __getitem__(self, name):
         return self.values[name]
+
+    def _coerce_overrides(self) -> None:
+        """Check each given value against its entry before rclpy sees it: a value of the wrong
+        kind is refused with the entry's reason (one line), an integer for a float entry
+        becomes that float (rclpy itself would refuse ``rate_hz:=1000`` by type)."""
+        from rclpy.parameter import Parameter
+
+        overrides = self.node._parameter_overrides
+        for name, spec in self.specs.items():
+            given = overrides.get(name)
+            if given is None:
+                continue
+            value = spec.check(given.value)
+            if not isinstance(spec.default, (bool, str, int)) and not spec.choices:
+                value = float(value)
+            overrides[name] = Parameter(name, value=value)
 
     def _on_set(self, params) -> SetParametersResult:
         changed = {}
@@ -107,11 +160,19 @@ def run_node(node_cls, args=None) -> int:
     stop_requests = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop_requests.append(signum))
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    from rclpy._rclpy_pybind11 import RCLError
+    from rclpy.exceptions import InvalidParameterTypeException
+
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as exc:         # e.g. a params file that is not valid YAML
+        print(f"{node_cls.__name__}: refused: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
+        return 2
     node = None
     code = 0
     try:
         node = node_cls()
+        refuse_undeclared(node)
         gc.collect()
         gc.freeze()        # what exists now is never scanned again: shorter collector pauses in the loop
         executor = EventsExecutor()
@@ -120,8 +181,8 @@ def run_node(node_cls, args=None) -> int:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (InvalidParameterValueException, ValueError) as exc:
-        print(f"{node_cls.__name__}: refused: {exc}", file=sys.stderr, flush=True)
+    except (InvalidParameterValueException, InvalidParameterTypeException, ValueError) as exc:
+        print(f"{node_cls.__name__}: refused: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
         code = 2
     finally:
         if node is not None:

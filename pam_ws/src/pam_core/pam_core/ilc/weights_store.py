@@ -20,7 +20,17 @@ other gains) teaches nonsense.  So:
 * paths are resolved and confined to the directory; memory and controller names are limited
   to ``[A-Za-z0-9_.-]``;
 * temporary files left by a crashed writer are ignored by readers and removed by the next store
-  opened on the directory.  One writing process per directory is expected (the ILC node).
+  opened on the directory.  One writing process per directory is expected (the ILC node);
+* every file records the run it belongs to (``run``: a learning history, from a fresh start on
+  through every resume).  ``load_latest`` never crosses runs (a directory holding files of two
+  runs is refused), ``save`` never writes into another run's directory, and a fresh start on a
+  directory holding weights is refused unless asked for with ``archive=True``: the old files
+  are then moved to ``archive-<run>/`` inside the directory, never deleted;
+* the directory is checked writable when the store opens (a probe file written, fsync'ed,
+  removed); a file is read only when it is a regular file (a FIFO never blocks the reader),
+  no larger than ``max_bytes``, with a zip directory of the expected entries whose sizes fit
+  the budget, and ``.npy`` headers whose dtypes and shapes match the JSON header (and the
+  controller's, when given) before any array is allocated.
 """
 from __future__ import annotations
 
@@ -29,6 +39,8 @@ import json
 import os
 import re
 import secrets
+import stat
+import struct
 import time
 import zipfile
 import zlib
@@ -37,12 +49,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 FORMAT = "pam_ilc.weights"
-VERSION = 1
+VERSION = 2                   # 2: the header records the run; version 1 files (no run) still load
+READ_VERSIONS = (1, 2)
 HEADER_KEY = "header"
 ARRAY_PREFIX = "memory."
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 FILE_RE = re.compile(r"^trial_(\d{6,})\.weights\.npz$")
-TEMP_RE = re.compile(r"^\.trial_\d{6,}\.weights\.npz\.tmp-(\d+)-[0-9a-f]+$")
+TEMP_RE = re.compile(r"^\.(?:trial_\d{6,}\.weights\.npz\.tmp|probe)-(\d+)-[0-9a-f]+$")
+RUN_RE = re.compile(r"^[0-9A-Za-z_.-]{1,64}$")
+MAX_BYTES = 1 << 30           # default budget of one file: on disk and unpacked (1 GiB)
+MAX_HEADER_BYTES = 1 << 24    # the JSON header entry (16 MiB)
+MAX_ENTRIES = 1001            # header + up to 1000 arrays
 ARRAY_KINDS = "fiub"          # float, signed/unsigned integer, bool: nothing needing pickle
 
 # temporary files this process is writing right now (never cleaned from under a running save)
@@ -65,6 +82,12 @@ class WeightsRecord:
     grid: int | None = None
     version: int = VERSION
     shapes: dict = field(default_factory=dict)
+    run: str | None = None        # None: a version 1 file (written before runs were recorded)
+
+
+def new_run_id() -> str:
+    """A run's name: UTC start time and a random tag, e.g. ``20261215T021500Z-3f9a1c``."""
+    return time.strftime("%Y%m%dT%H%M%SZ", time.gmtime()) + "-" + secrets.token_hex(3)
 
 
 def file_name(k: int) -> str:
@@ -116,22 +139,58 @@ def _fsync_dir(directory: str) -> None:
 
 
 class WeightStore:
-    """The weights files of one directory (see the module doc for format and guarantees)."""
+    """The weights files of one directory (see the module doc for format and guarantees).
 
-    def __init__(self, directory: str, keep: int | None = None):
+    ``run``: the run this store writes; set by :meth:`load_latest` (the run of the file it
+    resumes from) or :meth:`start_fresh`, else a new one at the first save into an empty
+    directory.  ``writable=False`` opens a directory only to read it (no probe, no cleaning)."""
+
+    def __init__(self, directory: str, keep: int | None = None, max_bytes: int = MAX_BYTES,
+                 writable: bool = True):
         if keep is not None and (isinstance(keep, bool) or int(keep) != keep or keep < 1):
             raise ValueError(f"keep must be a positive integer or None (keep all), got {keep!r}")
         self.keep = None if keep is None else int(keep)
-        os.makedirs(directory, exist_ok=True)
-        self.directory = os.path.realpath(directory)
+        self.max_bytes = int(max_bytes)
+        self.run = None
+        try:
+            if os.path.lexists(directory) and not os.path.isdir(directory):
+                raise WeightsError(f"{directory}: exists and is not a directory; refused as the weights directory")
+            if writable:
+                os.makedirs(directory, exist_ok=True)
+            self.directory = os.path.realpath(directory)
+        except (OSError, ValueError) as exc:
+            raise WeightsError(f"{directory}: cannot be the weights directory ({exc.strerror or exc})") from None
         if not os.path.isdir(self.directory):
             raise WeightsError(f"{self.directory}: not a directory")
-        self.removed_temps = self.clean_temporaries()
+        self.removed_temps = []
+        if writable:
+            self._probe()
+            self.removed_temps = self.clean_temporaries()
+
+    def _probe(self) -> None:
+        """Write, fsync and remove a probe file: a directory that takes no file is refused now,
+        not after the first trial's learning."""
+        probe = os.path.join(self.directory, f".probe-{os.getpid()}-{secrets.token_hex(4)}")
+        try:
+            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            try:
+                os.write(fd, b"pam_ilc weights store probe\n")
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.unlink(probe)
+            _fsync_dir(self.directory)
+        except OSError as exc:
+            raise WeightsError(f"{self.directory}: not writable ({exc.strerror or exc}); "
+                               f"the learned weights could not be stored") from None
 
     # -- paths ------------------------------------------------------------------------------
     def resolve(self, path: str) -> str:
         """``path`` (a name in the directory, or a path) resolved, refused if outside it."""
-        full = os.path.realpath(os.path.join(self.directory, os.fspath(path)))
+        try:
+            full = os.path.realpath(os.path.join(self.directory, os.fspath(path)))
+        except (TypeError, ValueError) as exc:
+            raise WeightsError(f"{path!r}: not a path ({exc})") from None
         if os.path.dirname(full) != self.directory:
             raise WeightsError(f"{path}: outside the weights directory {self.directory}; refused")
         return full
@@ -163,10 +222,56 @@ class WeightStore:
                     pass
         return removed
 
+    # -- runs -------------------------------------------------------------------------------
+    def runs(self) -> dict:
+        """{run: [k, ...]} of the files whose header reads (a version 1 file's run is None)."""
+        out = {}
+        for path in self.list():
+            try:
+                header, _ = self._inspect(path)
+            except WeightsError:
+                continue
+            out.setdefault(header.get("run"), []).append(int(header["k"]))
+        return out
+
+    def start_fresh(self, archive: bool = False) -> str | None:
+        """Begin a new run.  A directory holding weights files is refused (``WeightsError``
+        with what it holds) unless ``archive``: then every weights file is moved, not copied,
+        to ``archive-<run>/`` in the directory (returned; None when there was nothing)."""
+        paths = self.list()
+        if paths:
+            runs = self.runs()
+            held = "; ".join(f"run {r or '(unrecorded)'}: trials {min(ks)}-{max(ks)}"
+                             for r, ks in sorted(runs.items(), key=lambda kv: str(kv[0])))
+            if not archive:
+                raise WeightsError(f"{self.directory}: holds {len(paths)} weights file(s) ({held or 'unreadable'}); "
+                                   f"a fresh start would write over them. Resume from them, choose another "
+                                   f"weights directory, or ask for a fresh start that archives them")
+            named = sorted(str(r) for r in runs if r) or ["unrecorded"]
+            base = os.path.join(self.directory, "archive-" + "+".join(named)[:80])
+            target, n = base, 1
+            while os.path.lexists(target):
+                n += 1
+                target = f"{base}.{n}"
+            os.mkdir(target)
+            for path in paths:
+                os.rename(path, os.path.join(target, os.path.basename(path)))
+            _fsync_dir(target)
+            _fsync_dir(self.directory)
+        else:
+            target = None
+        self.run = new_run_id()
+        return target
+
     # -- writing ----------------------------------------------------------------------------
     def save(self, k: int, controller: str, params: dict, memory: dict, meta: dict | None = None) -> str:
         """Store what was learned in trial ``k``; returns the file's path."""
         final = os.path.join(self.directory, file_name(self._check_k(k)))
+        if self.run is None:
+            if self.runs():
+                raise WeightsError(f"{self.directory}: holds weights of an earlier run; resume from them "
+                                   f"(load_latest) or start a new run (start_fresh) before saving")
+            self.run = new_run_id()
         tmp = self._temp_name(final)
         _IN_FLIGHT.add(tmp)
         try:
@@ -205,6 +310,7 @@ class WeightStore:
             arrays[name] = a
         header = {
             "format": FORMAT, "version": VERSION, "k": int(k), "controller": controller,
+            "run": self.run or new_run_id(),
             "params": dict(params), "grid": _grid_size(arrays),
             "arrays": {n: {"shape": list(a.shape), "dtype": a.dtype.str} for n, a in sorted(arrays.items())},
             "sha256": memory_checksum(arrays),
@@ -240,62 +346,156 @@ class WeightStore:
         return int(k)
 
     # -- reading ----------------------------------------------------------------------------
-    def load(self, path: str) -> WeightsRecord:
-        """Read and verify one file (format, integrity); no compatibility check."""
+    def _open_regular(self, full: str):
+        """The file opened for reading, only when it is a regular file within the size budget
+        (O_NONBLOCK: opening a FIFO or a device never waits for a writer)."""
+        try:
+            fd = os.open(full, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
+        except FileNotFoundError:
+            raise WeightsError(f"{full}: no such weights file") from None
+        except OSError as exc:
+            raise WeightsError(f"{full}: cannot be opened ({exc.strerror or exc})") from None
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            os.close(fd)
+            raise WeightsError(f"{full}: not a regular file (a FIFO, device or directory named like a "
+                               f"weights file); refused")
+        if st.st_size > self.max_bytes:
+            os.close(fd)
+            raise WeightsError(f"{full}: {st.st_size} bytes, more than the {self.max_bytes} a weights file may "
+                               f"have; refused")
+        return os.fdopen(fd, "rb")
+
+    def _inspect(self, path: str):
+        """(header, {array name: (zip entry, dtype, shape)}) of a file, from its zip directory,
+        its JSON header and its ``.npy`` headers only: no array is read or allocated."""
         full = self.resolve(path)
         if not FILE_RE.match(os.path.basename(full)):
             raise WeightsError(f"{full}: not a weights file name (trial_<k>.weights.npz)")
-        try:
-            with np.load(full, allow_pickle=False) as z:
-                entries = {name: z[name] for name in z.files}
-        except FileNotFoundError as exc:
-            raise WeightsError(f"{full}: no such weights file") from exc
-        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError) as exc:
-            raise WeightsError(f"{full}: unreadable, truncated or corrupt ({type(exc).__name__}: {exc})") from exc
-        if HEADER_KEY not in entries:
-            raise WeightsError(f"{full}: no header entry; not a {FORMAT} file")
-        try:
-            header = json.loads(entries.pop(HEADER_KEY).tobytes().decode())
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise WeightsError(f"{full}: header is not valid JSON ({exc})") from exc
-        if not isinstance(header, dict) or header.get("format") != FORMAT:
-            raise WeightsError(f"{full}: not a {FORMAT} file")
-        if header.get("version") != VERSION:
-            raise WeightsError(f"{full}: format version {header.get('version')!r}, this store reads {VERSION}")
-        try:
-            k = int(header["k"])
-            controller = header["controller"]
-            declared = header["arrays"]
-            checksum = header["sha256"]
-            params = header["params"]
-        except (KeyError, TypeError, ValueError) as exc:
-            raise WeightsError(f"{full}: header lacks {exc}") from exc
-        expected_k = int(FILE_RE.match(os.path.basename(full)).group(1))
-        if k != expected_k:
-            raise WeightsError(f"{full}: header says trial {k}, the file name says {expected_k}")
+        with self._open_regular(full) as fh:
+            try:
+                return self._inspect_zip(full, fh)
+            except WeightsError:
+                raise
+            except _READ_ERRORS as exc:
+                raise WeightsError(f"{full}: unreadable, truncated or corrupt ({type(exc).__name__}: {exc})") from None
+
+    def _inspect_zip(self, full: str, fh):
+        with zipfile.ZipFile(fh) as z:
+            infos = z.infolist()
+            if len(infos) > MAX_ENTRIES:
+                raise WeightsError(f"{full}: {len(infos)} zip entries, at most {MAX_ENTRIES} allowed")
+            names = [i.filename for i in infos]
+            if len(set(names)) != len(names):
+                raise WeightsError(f"{full}: duplicate zip entries")
+            unpacked = sum(i.file_size for i in infos)
+            if unpacked > self.max_bytes:
+                raise WeightsError(f"{full}: unpacks to {unpacked} bytes, more than the budget of "
+                                   f"{self.max_bytes}; refused without reading it")
+            by_name = {}
+            for info in infos:
+                if not info.filename.endswith(".npy"):
+                    raise WeightsError(f"{full}: unexpected entry {info.filename!r}")
+                by_name[info.filename[:-4]] = info
+            if HEADER_KEY not in by_name:
+                raise WeightsError(f"{full}: no header entry; not a {FORMAT} file")
+            hinfo = by_name.pop(HEADER_KEY)
+            if hinfo.file_size > MAX_HEADER_BYTES:
+                raise WeightsError(f"{full}: header entry of {hinfo.file_size} bytes; refused")
+            dtype, shape = _npy_header(z, hinfo)
+            if dtype != np.dtype(np.uint8) or len(shape) != 1:
+                raise WeightsError(f"{full}: header entry is {dtype}{list(shape)}, not uint8 bytes")
+            with z.open(hinfo) as f:
+                blob = np.lib.format.read_array(f, allow_pickle=False).tobytes()
+            try:
+                header = json.loads(blob.decode())
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise WeightsError(f"{full}: header is not valid JSON ({exc})") from None
+            if not isinstance(header, dict) or header.get("format") != FORMAT:
+                raise WeightsError(f"{full}: not a {FORMAT} file")
+            if header.get("version") not in READ_VERSIONS:
+                raise WeightsError(f"{full}: format version {header.get('version')!r}, this store reads "
+                                   f"{list(READ_VERSIONS)}")
+            try:
+                k = header["k"]
+                declared = header["arrays"]
+                for key in ("controller", "sha256", "params"):
+                    header[key]
+            except (KeyError, TypeError) as exc:
+                raise WeightsError(f"{full}: header lacks {exc}") from None
+            if isinstance(k, bool) or not isinstance(k, int):
+                raise WeightsError(f"{full}: header's k is {k!r}, not an integer")
+            if not isinstance(header["controller"], str) or not isinstance(header["params"], dict):
+                raise WeightsError(f"{full}: header's controller or params of the wrong type")
+            run = header.get("run")
+            if header["version"] >= 2 and not (isinstance(run, str) and RUN_RE.match(run)):
+                raise WeightsError(f"{full}: header's run {run!r} is not a run name")
+            expected_k = int(FILE_RE.match(os.path.basename(full)).group(1))
+            if k != expected_k:
+                raise WeightsError(f"{full}: header says trial {k}, the file name says {expected_k}")
+            if not isinstance(declared, dict):
+                raise WeightsError(f"{full}: header's arrays is not a mapping")
+            arrays = {}
+            for entry, info in by_name.items():
+                if not entry.startswith(ARRAY_PREFIX):
+                    raise WeightsError(f"{full}: unexpected entry {entry!r}")
+                arrays[entry[len(ARRAY_PREFIX):]] = info
+            if set(arrays) != set(declared):
+                raise WeightsError(f"{full}: arrays {sorted(arrays)} do not match the header's {sorted(declared)}")
+            out = {}
+            for name, info in sorted(arrays.items()):
+                dtype, shape = _npy_header(z, info)
+                if dtype.kind not in ARRAY_KINDS:
+                    raise WeightsError(f"{full}: array {name!r} of dtype {dtype} (object arrays need pickle: "
+                                       f"refused, allow_pickle=False)")
+                d = declared[name]
+                if not isinstance(d, dict) or list(shape) != d.get("shape") or dtype.str != d.get("dtype"):
+                    raise WeightsError(f"{full}: array {name!r} is {dtype.str}{list(shape)}, the header says "
+                                       f"{d.get('dtype') if isinstance(d, dict) else d}"
+                                       f"{d.get('shape') if isinstance(d, dict) else ''}")
+                nbytes = int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if nbytes > info.file_size:
+                    raise WeightsError(f"{full}: array {name!r} claims {nbytes} bytes, its entry holds "
+                                       f"{info.file_size}: corrupt")
+                out[name] = (info, dtype, tuple(shape))
+            return header, out
+
+    def load(self, path: str, controller: str | None = None, params: dict | None = None,
+             shapes=None) -> WeightsRecord:
+        """Read and verify one file (format, integrity).  With ``controller`` (and ``params``,
+        ``shapes`` as for :meth:`mismatch`) the compatibility is checked from the headers,
+        before any array is read."""
+        header, layout = self._inspect(path)
+        full = self.resolve(path)
+        stub = WeightsRecord(k=header["k"], controller=header["controller"], params=header["params"],
+                             memory={}, meta=header.get("meta") or {}, path=full,
+                             created=header.get("created", ""), grid=header.get("grid"),
+                             version=header["version"], shapes={n: s for n, (_, _, s) in layout.items()},
+                             run=header.get("run"))
+        if controller is not None:
+            self.check(stub, controller, params or {}, shapes if shapes is not None else {})
         memory = {}
-        for entry, a in entries.items():
-            if not entry.startswith(ARRAY_PREFIX):
-                raise WeightsError(f"{full}: unexpected entry {entry!r}")
-            memory[entry[len(ARRAY_PREFIX):]] = a
-        if set(memory) != set(declared):
-            raise WeightsError(f"{full}: arrays {sorted(memory)} do not match the header's {sorted(declared)}")
+        try:
+            with self._open_regular(full) as fh, zipfile.ZipFile(fh) as z:
+                for name, (info, _, _) in layout.items():
+                    with z.open(info) as f:
+                        memory[name] = np.lib.format.read_array(f, allow_pickle=False)
+        except WeightsError:
+            raise
+        except _READ_ERRORS as exc:
+            raise WeightsError(f"{full}: unreadable, truncated or corrupt ({type(exc).__name__}: {exc})") from None
         for name, a in memory.items():
-            d = declared[name]
-            if list(a.shape) != list(d["shape"]) or a.dtype.str != d["dtype"]:
-                raise WeightsError(f"{full}: array {name!r} is {a.dtype.str}{list(a.shape)}, "
-                                   f"the header says {d['dtype']}{d['shape']}")
+            if a.shape != layout[name][2] or a.dtype != layout[name][1]:
+                raise WeightsError(f"{full}: array {name!r} changed while it was read")
         actual = memory_checksum(memory)
-        if actual != checksum:
+        if actual != header["sha256"]:
             raise WeightsError(f"{full}: checksum mismatch (sha256 of the arrays {actual[:16]}..., "
-                               f"header {str(checksum)[:16]}...): the file is corrupt")
+                               f"header {str(header['sha256'])[:16]}...): the file is corrupt")
         for name, a in memory.items():
             if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
                 raise WeightsError(f"{full}: memory {name!r} holds non-finite values")
-        return WeightsRecord(k=k, controller=controller, params=params, memory=memory,
-                             meta=header.get("meta") or {}, path=full, created=header.get("created", ""),
-                             grid=header.get("grid"), version=header["version"],
-                             shapes={n: tuple(a.shape) for n, a in memory.items()})
+        stub.memory = memory
+        return stub
 
     @staticmethod
     def mismatch(rec: WeightsRecord, controller: str, params: dict, shapes) -> str | None:
@@ -339,21 +539,28 @@ class WeightStore:
 
     def load_latest(self, controller: str, params: dict, shapes) -> WeightsRecord | None:
         """The newest file, checked against this controller (``shapes``: see :meth:`mismatch`);
-        None when the directory has none.
+        None when the directory has none.  The store then writes that file's run.
 
-        A newest file that is corrupt or mismatched raises, naming the newest older file that
-        would load (it is never skipped silently: the operator decides)."""
+        A newest file that is corrupt or mismatched raises, naming the newest older file of the
+        same run that would load (it is never skipped silently: the operator decides).  A
+        directory holding files of more than one run is refused: it never resumes across runs."""
         paths = self.list()
         if not paths:
             return None
+        runs = self.runs()
+        if len(runs) > 1:
+            held = "; ".join(f"run {r or '(unrecorded)'}: trials {min(ks)}-{max(ks)}"
+                             for r, ks in sorted(runs.items(), key=lambda kv: str(kv[0])))
+            raise WeightsError(f"{self.directory}: holds the weights of {len(runs)} runs ({held}); resuming "
+                               f"would mix them. Move one run's files to another directory")
         newest = paths[-1]
         try:
-            return self.check(self.load(newest), controller, params, shapes)
+            rec = self.load(newest, controller, params, shapes)
         except WeightsError as exc:
             fallback = None
             for older in reversed(paths[:-1]):
                 try:
-                    fallback = self.check(self.load(older), controller, params, shapes)
+                    fallback = self.load(older, controller, params, shapes)
                     break
                 except WeightsError:
                     continue
@@ -361,6 +568,33 @@ class WeightStore:
                     f"{os.path.basename(newest)} aside to resume from it" if fallback else
                     "no older file in the directory would load either")
             raise WeightsError(f"{exc}. {hint}") from exc
+        self.run = rec.run or new_run_id()
+        return rec
+
+
+def _npy_header(z: zipfile.ZipFile, info: zipfile.ZipInfo):
+    """(dtype, shape) from the ``.npy`` header of one zip entry: a few hundred bytes read."""
+    with z.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"npy format version {version}")
+    if fortran and len(shape) > 1:
+        raise WeightsError(f"{info.filename}: Fortran-ordered array; not written by this store")
+    if dtype.hasobject or dtype.kind not in ARRAY_KINDS:
+        return dtype, shape
+    if any(not isinstance(d, int) or d < 0 for d in shape) or len(shape) > 32:
+        raise ValueError(f"bad shape {shape!r}")
+    return dtype, shape
+
+
+# what reading a file written by anyone may raise: each is "unreadable, truncated or corrupt"
+_READ_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, ValueError, OSError, KeyError,
+                NotImplementedError, RuntimeError, struct.error, OverflowError, TypeError, IndexError,
+                UnicodeDecodeError, SyntaxError)
 
 
 def expected_shapes(ctrl):
