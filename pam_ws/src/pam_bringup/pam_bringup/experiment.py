@@ -2,7 +2,7 @@
 
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
-                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume] [--no-record] [--plant {sim,external}]
+                   [--T SECONDS] [--rate-hz HZ] [--resume | --force] [--no-record] [--plant {sim,external}]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
@@ -57,6 +57,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
            "valve_v_max": cfg.valves.v_max, "valve_rate_limit": cfg.valves.rate_limit,
            "angle_limit": cfg.limits.angle, "velocity_limit": cfg.limits.velocity,
            "weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
+           "archive_weights": bool(fresh),   # main() refuses a used OUT unless --force: then weights go aside
            "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
            "sensor_timeout_s": 2.0, "realtime_priority": priority}
     from pam_core.ilc.controllers import make_controller
@@ -399,7 +400,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
 
 
 def main(argv=None) -> int:
-    from pam_offline.cli import final_summary, parse_sets, print_final
+    from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
     from pam_offline.config import load_config
     from pam_core.ilc.controllers import controller_names
 
@@ -425,6 +426,8 @@ def main(argv=None) -> int:
                     help="sim: start plant_node (default); external: a rig's drivers already running on "
                          "this ROS_DOMAIN_ID are the plant (realtime only; docs/hardware-contract.md)")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true",
+                    help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
@@ -435,6 +438,8 @@ def main(argv=None) -> int:
             cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
                                  t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
             cfg.validate()
+        if not args.resume:             # learned weights are never deleted: the ILC node archives them
+            prepare_out(args.out, args.force, keep=("weights",))
     except (ValueError, OSError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2

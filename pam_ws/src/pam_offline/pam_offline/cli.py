@@ -2,24 +2,32 @@
 
     pam_offline --controller {barrier,pd_ilc,pd_ilc_fb,pid} --trials N --seed S --out DIR
                 [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
-                [--compare] [--trace-format npz|csv]
+                [--compare] [--trace-format npz|csv] [--force]
 
 Writes DIR/summary.json (format in docs/offline.md) and DIR/traces/trial_KKK.npz; with
-``--compare`` also the PID and PD-ILC baselines on the same seed, in DIR/<controller>/.
+``--compare`` also the PID and PD-ILC baselines (each with its own default gains) on the same
+seed, in DIR/<controller>/.  A DIR that already holds results is refused unless ``--force``,
+which replaces it whole.  Every bad input is one line on stderr and exit status 2, before
+trial 0.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
+import secrets
+import shutil
 import sys
 
-import yaml
-
 from pam_core.ilc.controllers import controller_names
-from pam_offline.config import load_config
+from pam_core.reference.trajectories import yaml_load
+from pam_offline.config import ConfigError, load_config
 from pam_offline.runner import run_experiment
+
+# what marks a folder as results a command wrote (only such a folder is replaced by --force)
+RESULT_MARKS = ("summary.json", "traces", "weights", "node_params.yaml", "comparison.json")
 
 
 def _fmt(v: float, scale: float = 1e3) -> str:
@@ -38,24 +46,41 @@ def progress_printer(label: str, stream=sys.stdout):
 
 
 def final_summary(summary: dict) -> dict:
-    """Learning at a glance: constraint in every trial, best and last error over [t_delta, T]."""
+    """Learning at a glance: constraint in every trial, best and last error over [t_delta, T].
+    The constraint counts as held in every trial only when every trial also completed: a
+    diverged or aborted trial never reads as a kept constraint."""
     trials = summary["trials"]
     ok = [t for t in trials if t["status"] == "ok"]
     finite = [t for t in trials if math.isfinite(t["max_e1"])]
     best = min(finite, key=lambda t: t["max_e1"]) if finite else None
+    stopped = {}
+    for t in trials:
+        if t["status"] != "ok":
+            stopped[t["status"]] = stopped.get(t["status"], 0) + 1
     return {
         "controller": summary["controller"], "trials": len(trials), "completed": len(ok),
-        "constraint_held_every_trial": all(t["constraint_ok"] for t in trials),
+        "constraint_held_every_trial": bool(trials) and len(ok) == len(trials)
+        and all(t["constraint_ok"] for t in trials),
+        "stopped": stopped,
         "J_max": max((t["J"] for t in trials), default=float("nan")),
         "best_max_e1": best["max_e1"] if best else float("nan"), "best_k": best["k"] if best else None,
-        "last_max_e1": trials[-1]["max_e1"], "last_rms_e1": trials[-1]["rms_e1"],
+        "last_max_e1": trials[-1]["max_e1"] if trials else float("nan"),
+        "last_rms_e1": trials[-1]["rms_e1"] if trials else float("nan"),
     }
+
+
+def verdict(glance: dict) -> str:
+    """'yes', or 'NO' with the trials that did not complete (diverged, aborted)."""
+    if glance["constraint_held_every_trial"]:
+        return "yes"
+    stopped = ", ".join(f"{n} {s}" for s, n in sorted(glance.get("stopped", {}).items()))
+    return f"NO ({stopped} of {glance['trials']} trials)" if stopped else "NO"
 
 
 def print_final(glance: dict, b_eps: float) -> None:
     print(f"== {glance['controller']}: {glance['completed']}/{glance['trials']} trials completed; "
           f"constraint |eps1| < b_eps = {b_eps} held in every trial: "
-          f"{'yes' if glance['constraint_held_every_trial'] else 'NO'} (max J = {glance['J_max']:.4f} rad); "
+          f"{verdict(glance)} (max J = {glance['J_max']:.4f} rad); "
           f"best max|e1| over [t_delta, T] = {_fmt(glance['best_max_e1']).strip()} mrad (trial {glance['best_k']}), "
           f"last = {_fmt(glance['last_max_e1']).strip()} mrad", flush=True)
 
@@ -64,10 +89,46 @@ def parse_sets(items) -> dict:
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise SystemExit(f"--set expects NAME=VALUE, got {item!r}")
+            raise ConfigError(f"--set expects NAME=VALUE, got {item!r}")
         name, value = item.split("=", 1)
-        out[name] = yaml.safe_load(value)
+        out[name.strip()] = yaml_load(value, where=f"--set {item!r}")
     return out
+
+
+def prepare_out(path: str, force: bool, keep=(), option: str = "--out") -> None:
+    """Make ``path`` a writable, empty results folder before any work (ConfigError otherwise).
+    A folder that already holds entries is refused, unless ``force``: then a folder holding
+    results (see RESULT_MARKS) is emptied whole, except the entries named in ``keep``; any
+    other non-empty folder is never emptied.  Writability is probed (write, fsync, remove)."""
+    if os.path.lexists(path) and not os.path.isdir(path):
+        raise ConfigError(f"{option} {path}: exists and is not a folder")
+    if os.path.isdir(path):
+        entries = sorted(e for e in os.listdir(path) if e not in keep)
+        if entries and not force:
+            shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
+            raise ConfigError(f"{option} {path}: already holds results ({shown}); choose another folder, "
+                              f"or --force to replace it whole")
+        if entries and not any(e in RESULT_MARKS for e in entries):
+            raise ConfigError(f"{option} {path}: not a results folder (none of {', '.join(RESULT_MARKS)}); "
+                              f"not replaced even with --force")
+        for e in entries:
+            full = os.path.join(path, e)
+            if os.path.isdir(full) and not os.path.islink(full):
+                shutil.rmtree(full)
+            else:
+                os.unlink(full)
+    probe = os.path.join(path, f".probe-{os.getpid()}-{secrets.token_hex(4)}")
+    try:
+        os.makedirs(path, exist_ok=True)
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        try:
+            os.write(fd, b"probe\n")
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"{option} {path}: not writable ({exc.strerror or exc})") from None
 
 
 def main(argv=None) -> int:
@@ -83,22 +144,28 @@ def main(argv=None) -> int:
                     help="also run pid and pd_ilc (and, for a variant of the barrier law, barrier) on the same seed")
     ap.add_argument("--trace-format", choices=("npz", "csv"), default="npz")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true", help="replace an --out folder that holds results, whole")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant
+        # of it; each with its own default gains (the config's controller.params are the main law's)
+        baselines = (("barrier", "pid", "pd_ilc") if cfg.controller != "barrier" and cfg.controller.startswith("barrier")
+                     else ("pid", "pd_ilc"))
+        runs = [(cfg.controller, cfg, args.out)]
+        for name in (baselines if args.compare else ()):
+            if name != cfg.controller:
+                other = dataclasses.replace(cfg, controller=name, controller_params={})
+                other.validate()
+                runs.append((name, other, os.path.join(args.out, name) if args.out else None))
+        if args.out:
+            prepare_out(args.out, args.force)
     except (ValueError, OSError) as exc:
         print(f"pam_offline: {exc}", file=sys.stderr)
         return 2
-    # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant of it
-    baselines = ("barrier", "pid", "pd_ilc") if cfg.controller != "barrier" and cfg.controller.startswith("barrier") \
-        else ("pid", "pd_ilc")
-    runs = [cfg.controller] + ([c for c in baselines if c != cfg.controller] if args.compare else [])
     glances = {}
-    for name in runs:
-        run_cfg = cfg if name == cfg.controller else load_config(
-            args.config, controller=name, trials=cfg.trials, seed=cfg.seed, trajectories=args.trajectories)
-        out = args.out if name == cfg.controller else (os.path.join(args.out, name) if args.out else None)
+    for name, run_cfg, out in runs:
         summary, _, _ = run_experiment(run_cfg, out_dir=out, trace_format=args.trace_format,
                                        progress=None if args.quiet else progress_printer(name))
         glance = final_summary(summary)

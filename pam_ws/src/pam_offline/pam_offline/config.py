@@ -10,28 +10,108 @@ YAML layout (every key optional)::
     limits:       {angle: 2.5, velocity: 20.0}
     controller:   {name: barrier, params: {c: 5.0, ...}}
     trajectories: paper                                # or a spec, see pam_core.reference.trajectories
+
+Every value is checked against the kind of its default before anything is built (a number,
+finite; true/false; a string); floats written ``1e-3`` (a string to YAML 1.1) are read as
+floats.  A trial's size is bounded: T / dt samples times the learned profiles (RBF centres)
+must fit :data:`MEMORY_BUDGET`, and every trajectory of the set is sampled once at load time,
+so that a table too short for T or an inconsistent reference is refused before trial 0.
+Errors are :class:`ConfigError` (a ValueError), one line each.
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field, fields, replace
-
-import yaml
 
 from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
 from pam_core.plant.model import Disturbance, PamParameters
-from pam_core.reference.trajectories import TrajectorySet, from_spec, paper_pair
+from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
+
+# bytes one trial may take: samples x (trace fields + learned rows) x 8 (float64)
+MEMORY_BUDGET = 2 << 30
+TRACE_ROWS = 16            # the trace's fields and the reference's, rounded up
+MAX_TRIALS = 1_000_000
+MAX_SUBSTEPS = 1000
+MAX_SEED = 2 ** 63 - 1
+
+
+class ConfigError(ValueError):
+    """An experiment setting that cannot be used: what, where, the allowed values."""
+
+
+def typed(where: str, value, default):
+    """``value`` of the kind of ``default``: bool, int, float (finite; a YAML 1.1 string such as
+    '1e-3' read as the float) or str; ConfigError otherwise."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}={value!r}: must be true or false")
+        return value
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}={value!r}: must be a string")
+        return value
+    if isinstance(default, (int, float)):
+        if isinstance(value, str):
+            try:
+                value = float(value.strip())
+            except ValueError:
+                raise ConfigError(f"{where}={value!r}: must be a number") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}={value!r}: must be a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}={value!r}: must be finite")
+        if isinstance(default, int):
+            if float(value) != int(value):
+                raise ConfigError(f"{where}={value!r}: must be an integer")
+            return int(value)
+        return float(value)
+    return value
+
+
+def _section(data: dict, name: str) -> dict:
+    value = data.get(name)
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ConfigError(f"section {name!r}: must be a mapping, got {type(value).__name__}")
+    if not all(isinstance(k, str) for k in value):
+        raise ConfigError(f"section {name!r}: keys must be names")
+    return dict(value)
 
 
 def _overlay(cls, base, values: dict | None, section: str):
     values = dict(values or {})
-    known = {f.name for f in fields(cls) if f.init}
-    unknown = set(values) - known
+    known = {f.name: f for f in fields(cls) if f.init}
+    unknown = set(values) - set(known)
     if unknown:
-        raise ValueError(f"section {section!r}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+        raise ConfigError(f"section {section!r}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
+    values = {k: typed(f"{section}.{k}", v, getattr(base, k)) for k, v in values.items()}
     return replace(base, **values) if values else base
+
+
+def trial_bytes(T: float, dt: float, rows: int) -> tuple[int, int]:
+    """(samples, bytes) of one trial of T s at dt with ``rows`` float64 profiles per sample."""
+    samples = int(round(T / dt)) + 1
+    return samples, samples * rows * 8
+
+
+def check_trial_size(T: float, dt: float, controller: str, params: dict, budget: int = MEMORY_BUDGET) -> None:
+    """Refuse a trial whose arrays (trace + learned profiles) would not fit ``budget``."""
+    from pam_core.ilc.controllers import REGISTRY
+
+    if not (T > 0.0 and dt > 0.0):
+        raise ConfigError(f"trial: need T > 0 and dt > 0, got T={T}, dt={dt}")
+    table = {s.name: s.default for s in getattr(REGISTRY.get(controller), "PARAMS", ())}
+    m = params.get("rbf_m", table.get("rbf_m", 0))
+    m = int(m) if isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) else 0
+    samples, need = trial_bytes(T, dt, TRACE_ROWS + m)
+    if need > budget:
+        raise ConfigError(f"trial: T={T} s at dt={dt} s is {samples} samples; with {m} RBF centres a trial needs "
+                          f"about {need / 2**30:.1f} GiB, over the budget of {budget / 2**30:.1f} GiB "
+                          f"(shorten T, raise dt or lower rbf_m)")
 
 
 @dataclass
@@ -52,14 +132,33 @@ class ExperimentConfig:
     trajectory_spec: object = "paper"
 
     def validate(self) -> None:
-        self.plant.validate()
-        self.valves.validate()
-        self.limits.validate()
-        if self.trials < 1:
-            raise ValueError(f"trials must be >= 1, got {self.trials}")
-        if self.substeps < 1:
-            raise ValueError(f"substeps must be >= 1, got {self.substeps}")
-        make_controller(self.controller, self.controller_params, self.spec)  # refuses bad params
+        """Everything checkable before trial 0 (ConfigError, one line); trajectories sampled once."""
+        try:
+            self.plant.validate()
+            self.valves.validate()
+            self.limits.validate()
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(str(exc)) from None
+        for name, value, low, high in (("trials", self.trials, 1, MAX_TRIALS), ("seed", self.seed, 0, MAX_SEED),
+                                       ("substeps", self.substeps, 1, MAX_SUBSTEPS)):
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+                raise ConfigError(f"{name}={value!r}: must be an integer in [{low}, {high}]")
+        for name in ("x1_0_base", "x1_0_spread"):
+            typed(f"simulation.{name}", getattr(self, name), 0.0)
+        if not isinstance(self.controller_params, dict):
+            raise ConfigError(f"controller.params: must be a mapping, got {type(self.controller_params).__name__}")
+        check_trial_size(self.spec.T, self.spec.dt, self.controller, self.controller_params)
+        try:
+            make_controller(self.controller, self.controller_params, self.spec)  # refuses bad params
+        except (TypeError, KeyError) as exc:
+            raise ConfigError(f"controller {self.controller!r}: {exc}") from None
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        for i, traj in enumerate(self.trajectories.trajectories):   # a table too short for T, now
+            try:
+                traj.sample(self.spec.T, self.spec.dt)
+            except ValueError as exc:
+                raise ConfigError(f"trajectory {i} ({traj.name!r}): {exc}") from None
 
     def describe(self) -> dict:
         from dataclasses import asdict
@@ -73,42 +172,67 @@ class ExperimentConfig:
 
 
 def load_config(path: str | None = None, **overrides) -> ExperimentConfig:
-    """Defaults, then the YAML file at ``path``, then keyword overrides (from a command line)."""
+    """Defaults, then the YAML file at ``path``, then keyword overrides (from a command line).
+    Raises ConfigError (or TrajectoryError for the trajectories), one line, before any trial."""
+    try:
+        return _load_config(path, **overrides)
+    except (ConfigError, TrajectoryError):
+        raise
+    except OSError as exc:
+        raise ConfigError(f"{exc.filename or path}: {exc.strerror or exc}") from None
+
+
+def _load_config(path, **overrides) -> ExperimentConfig:
     data = {}
     base_dir = "."
     if path:
-        with open(path) as fh:
-            data = yaml.safe_load(fh) or {}
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            data = yaml_load(fh, where=path)
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: must hold a mapping of sections, got {type(data).__name__}")
         base_dir = os.path.dirname(os.path.abspath(path))
         unknown = set(data) - {"trial", "plant", "disturbance", "simulation", "valves", "limits",
                                "controller", "trajectories", "trials", "seed"}
         if unknown:
-            raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}")
+            raise ConfigError(f"{path}: unknown section(s) {sorted(unknown, key=str)}")
     cfg = ExperimentConfig()
-    trial = dict(data.get("trial") or {})
+    trial = _section(data, "trial")
     unknown = set(trial) - {"T", "dt", "t_delta", "b_eps"}
     if unknown:
-        raise ValueError(f"section 'trial': unknown key(s) {sorted(unknown)}")
-    cfg.spec = TrialSpec(**{**cfg.spec.as_dict(), **trial})
-    cfg.plant = _overlay(PamParameters, cfg.plant, data.get("plant"), "plant")
-    cfg.disturbance = _overlay(Disturbance, cfg.disturbance, data.get("disturbance"), "disturbance")
-    cfg.valves = _overlay(ValveLimits, cfg.valves, data.get("valves"), "valves")
-    cfg.limits = _overlay(StateLimits, cfg.limits, data.get("limits"), "limits")
-    sim = dict(data.get("simulation") or {})
+        raise ConfigError(f"section 'trial': unknown key(s) {sorted(unknown)}")
+    trial = {**cfg.spec.as_dict(), **{k: typed(f"trial.{k}", v, 0.0) for k, v in trial.items()}}
+    ctrl = _section(data, "controller")
+    unknown = set(ctrl) - {"name", "params"}
+    if unknown:
+        raise ConfigError(f"section 'controller': unknown key(s) {sorted(unknown)}")
+    cfg.controller = typed("controller.name", ctrl.get("name", cfg.controller), "")
+    cfg.controller_params = _section(ctrl, "params")
+    if overrides.get("controller") is not None:
+        cfg.controller = overrides["controller"]
+    check_trial_size(trial["T"], trial["dt"], cfg.controller,
+                     {**cfg.controller_params, **(overrides.get("controller_params") or {})})
+    try:
+        cfg.spec = TrialSpec(**trial)
+    except ValueError as exc:
+        raise ConfigError(f"section 'trial': {exc}") from None
+    cfg.plant = _overlay(PamParameters, cfg.plant, _section(data, "plant"), "plant")
+    cfg.disturbance = _overlay(Disturbance, cfg.disturbance, _section(data, "disturbance"), "disturbance")
+    cfg.valves = _overlay(ValveLimits, cfg.valves, _section(data, "valves"), "valves")
+    cfg.limits = _overlay(StateLimits, cfg.limits, _section(data, "limits"), "limits")
+    sim = _section(data, "simulation")
     unknown = set(sim) - {"substeps", "x1_0_base", "x1_0_spread"}
     if unknown:
-        raise ValueError(f"section 'simulation': unknown key(s) {sorted(unknown)}")
-    cfg.substeps = int(sim.get("substeps", cfg.substeps))
-    cfg.x1_0_base = float(sim.get("x1_0_base", cfg.x1_0_base))
-    cfg.x1_0_spread = float(sim.get("x1_0_spread", cfg.x1_0_spread))
-    ctrl = data.get("controller") or {}
-    cfg.controller = ctrl.get("name", cfg.controller)
-    cfg.controller_params = dict(ctrl.get("params") or {})
+        raise ConfigError(f"section 'simulation': unknown key(s) {sorted(unknown)}")
+    cfg.substeps = typed("simulation.substeps", sim.get("substeps", cfg.substeps), 1)
+    cfg.x1_0_base = typed("simulation.x1_0_base", sim.get("x1_0_base", cfg.x1_0_base), 0.0)
+    cfg.x1_0_spread = typed("simulation.x1_0_spread", sim.get("x1_0_spread", cfg.x1_0_spread), 0.0)
     if "trajectories" in data:
         cfg.trajectory_spec = data["trajectories"]
         cfg.trajectories = from_spec(data["trajectories"], base_dir=base_dir)
-    cfg.trials = int(data.get("trials", cfg.trials))
-    cfg.seed = int(data.get("seed", cfg.seed))
+    cfg.trials = typed("trials", data.get("trials", cfg.trials), 1)
+    cfg.seed = typed("seed", data.get("seed", cfg.seed), 1)
     for key, value in overrides.items():
         if value is None:
             continue

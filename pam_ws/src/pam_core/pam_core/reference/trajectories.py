@@ -10,9 +10,66 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
+import stat
 from dataclasses import dataclass
 
 import numpy as np
+
+MAX_TABLE_ROWS = 1_000_000          # rows of one CSV table
+MAX_FILE_BYTES = 64 << 20           # bytes of one trajectory file (YAML or CSV)
+
+
+class TrajectoryError(ValueError):
+    """A trajectory file or spec that cannot be used: what, where, the allowed values."""
+
+
+# YAML 1.1 (PyYAML) reads 1e-3 (no dot) as a string; the loader below reads it as a float
+def _loader():
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(
+        r"^[-+]?(?:[0-9][0-9_]*)\.?[0-9_]*[eE][-+]?[0-9]+$"), list("-+0123456789"))
+    return Loader
+
+
+def yaml_load(stream, where: str = "YAML"):
+    """Safe YAML (no tags, no objects) with ``1e-3`` read as a float; TrajectoryError (a
+    ValueError) naming ``where`` and the line for a syntax error."""
+    import yaml
+
+    try:
+        return yaml.load(stream, Loader=_loader())   # noqa: S506 (a SafeLoader subclass)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" line {mark.line + 1}" if mark is not None else ""
+        raise TrajectoryError(f"{where}:{at} not valid YAML ({getattr(exc, 'problem', None) or exc})") from None
+    except (UnicodeDecodeError, RecursionError) as exc:
+        raise TrajectoryError(f"{where}: not readable as YAML ({type(exc).__name__})") from None
+
+
+def open_input(path: str, max_bytes: int = MAX_FILE_BYTES):
+    """A user's input file opened for text reading: a regular file no larger than ``max_bytes``
+    (a FIFO or a device is refused without blocking)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise TrajectoryError(f"{path}: {exc.strerror or exc}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_size > max_bytes:
+        os.close(fd)
+        why = "not a regular file" if not stat.S_ISREG(st.st_mode) else f"{st.st_size} bytes, over {max_bytes}"
+        raise TrajectoryError(f"{path}: {why}; refused")
+    return os.fdopen(fd, "r", encoding="utf-8", errors="replace", newline="")
+
+
+def _number(where: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise TrajectoryError(f"{where}={value!r}: must be a finite number")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -142,14 +199,35 @@ class Table(Trajectory):
 
     @classmethod
     def from_csv(cls, path: str, name: str | None = None) -> "Table":
-        """CSV with a header naming columns t, x1d and optionally x2d, dx2d."""
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
-        if not rows or "t" not in rows[0] or "x1d" not in rows[0]:
-            raise ValueError(f"{path}: need a header with columns t and x1d (optional x2d, dx2d)")
-        cols = {k: [float(r[k]) for r in rows] for k in rows[0] if k in ("t", "x1d", "x2d", "dx2d")}
-        return cls(cols["t"], cols["x1d"], cols.get("x2d"), cols.get("dx2d"),
-                   name=name or os.path.splitext(os.path.basename(path))[0])
+        """CSV with a header naming columns t, x1d and optionally x2d, dx2d (at most
+        MAX_TABLE_ROWS rows, every cell a number)."""
+        with open_input(path) as fh:
+            reader = csv.reader(fh)
+            try:
+                head = [h.strip() for h in next(reader, [])]
+                if "t" not in head or "x1d" not in head:
+                    raise TrajectoryError(f"{path}: need a header with columns t and x1d (optional x2d, dx2d)")
+                wanted = {c: head.index(c) for c in ("t", "x1d", "x2d", "dx2d") if c in head}
+                cols = {c: [] for c in wanted}
+                for line, row in enumerate(reader, start=2):
+                    if not row:
+                        continue
+                    if len(cols["t"]) >= MAX_TABLE_ROWS:
+                        raise TrajectoryError(f"{path}: more than {MAX_TABLE_ROWS} rows; refused")
+                    if len(row) != len(head):
+                        raise TrajectoryError(f"{path} line {line}: {len(row)} cells, the header has {len(head)}")
+                    for c, i in wanted.items():
+                        try:
+                            cols[c].append(float(row[i]))
+                        except ValueError:
+                            raise TrajectoryError(f"{path} line {line}: {c}={row[i]!r} is not a number") from None
+            except csv.Error as exc:
+                raise TrajectoryError(f"{path}: not a CSV table ({exc})") from None
+        try:
+            return cls(cols["t"], cols["x1d"], cols.get("x2d"), cols.get("dx2d"),
+                       name=name or os.path.splitext(os.path.basename(path))[0])
+        except ValueError as exc:
+            raise TrajectoryError(f"{path}: {exc}") from None
 
     def describe(self) -> dict:
         return {"type": "table", "name": self.name, "rows": int(len(self.t_table)),
@@ -230,36 +308,59 @@ def from_spec(spec: dict, base_dir: str = ".") -> TrajectorySet:
     """
     if spec in ("paper", None) or (isinstance(spec, dict) and spec.get("type") == "paper"):
         return paper_pair()
-    if not isinstance(spec, dict) or "trajectories" not in spec:
-        raise ValueError("a trajectory spec is 'paper' or a mapping with a 'trajectories' list")
+    if not isinstance(spec, dict) or not isinstance(spec.get("trajectories"), list):
+        raise TrajectoryError("a trajectory spec is 'paper' or a mapping with a 'trajectories' list")
+    unknown = set(spec) - {"trajectories", "schedule", "type"}
+    if unknown:
+        raise TrajectoryError(f"trajectory spec: unknown key(s) {sorted(map(str, unknown))}")
     out = []
     for i, item in enumerate(spec["trajectories"]):
+        if not isinstance(item, dict):
+            raise TrajectoryError(f"trajectory {i}: must be a mapping with a type (sinusoids, table)")
         kind = item.get("type")
         name = item.get("name", f"{kind}_{i}")
+        if not isinstance(name, str) or not name:
+            raise TrajectoryError(f"trajectory {i}: name={name!r} must be a non-empty string")
         if kind == "sinusoids":
             terms = []
+            if not isinstance(item.get("terms", []), list):
+                raise TrajectoryError(f"trajectory {name!r}: terms must be a list")
             for term in item.get("terms", []):
+                if not isinstance(term, dict):
+                    raise TrajectoryError(f"trajectory {name!r}: each term is a mapping")
                 if ("omega" in term) == ("frequency_hz" in term):
-                    raise ValueError(f"trajectory {name!r}: each term gives exactly one of omega, frequency_hz")
-                w = term["omega"] if "omega" in term else 2.0 * math.pi * term["frequency_hz"]
-                terms.append((term.get("amplitude", 1.0), w, term.get("phase", 0.0)))
-            out.append(Sinusoids(terms, offset=item.get("offset", 0.0), name=name))
+                    raise TrajectoryError(f"trajectory {name!r}: each term gives exactly one of omega, frequency_hz")
+                w = (_number(f"{name}.omega", term["omega"]) if "omega" in term else
+                     2.0 * math.pi * _number(f"{name}.frequency_hz", term["frequency_hz"]))
+                terms.append((_number(f"{name}.amplitude", term.get("amplitude", 1.0)), w,
+                              _number(f"{name}.phase", term.get("phase", 0.0))))
+            out.append(Sinusoids(terms, offset=_number(f"{name}.offset", item.get("offset", 0.0)), name=name))
         elif kind == "table":
-            path = item["file"]
+            path = item.get("file")
+            if not isinstance(path, str) or not path:
+                raise TrajectoryError(f"trajectory {name!r}: a table needs file: <path of a CSV>")
             if not os.path.isabs(path):
                 path = os.path.join(base_dir, path)
             out.append(Table.from_csv(path, name=item.get("name")))
         else:
-            raise ValueError(f"trajectory {i}: unknown type {kind!r} (sinusoids, table, paper)")
-    return TrajectorySet(out, spec.get("schedule"))
+            raise TrajectoryError(f"trajectory {i}: unknown type {kind!r} (sinusoids, table, paper)")
+    schedule = spec.get("schedule")
+    if schedule is not None and (not isinstance(schedule, list)
+                                 or any(isinstance(j, bool) or not isinstance(j, int) for j in schedule)):
+        raise TrajectoryError(f"schedule {schedule!r}: must be a list of trajectory indices")
+    try:
+        return TrajectorySet(out, schedule)
+    except ValueError as exc:
+        raise TrajectoryError(str(exc)) from None
 
 
 def load_set(path_or_name: str) -> TrajectorySet:
-    """'paper' or the path of a YAML file holding a spec for :func:`from_spec`."""
+    """'paper' or the path of a YAML file holding a spec for :func:`from_spec`; an empty file
+    is refused (it never silently means the paper's references)."""
     if path_or_name == "paper":
         return paper_pair()
-    import yaml
-
-    with open(path_or_name) as fh:
-        spec = yaml.safe_load(fh)
+    with open_input(path_or_name) as fh:
+        spec = yaml_load(fh, where=path_or_name)
+    if spec is None:
+        raise TrajectoryError(f"{path_or_name}: empty; give a trajectory spec, or 'paper' for (74)-(75)")
     return from_spec(spec, base_dir=os.path.dirname(os.path.abspath(path_or_name)))
