@@ -13,7 +13,8 @@ import os
 import sys
 import time
 
-from pam_report.figures import plan
+from pam_offline.cli import verdict
+from pam_report.figures import inside, plan
 from pam_report.html_report import render_index
 from pam_report.results import load_results, select_trials
 
@@ -29,12 +30,19 @@ def main(argv=None) -> int:
     try:
         main_run, baselines = load_results(args.results_dir)
         ks = select_trials(args.trials, main_run.ks)
+        for run in [main_run, *baselines.values()]:     # every input read and checked before a file is written
+            for k in ks:
+                run.trace(k)
+        out = args.out or os.path.join(args.results_dir, "report")
+        if os.path.lexists(out) and not os.path.isdir(out):
+            raise ValueError(f"--out {out}: exists and is not a folder")
+        jobs = plan(main_run, baselines, ks)
+        for job in jobs:
+            inside(out, job.filename)                   # names from the results stay in the report folder
+        os.makedirs(out, exist_ok=True)
     except (OSError, ValueError, KeyError) as exc:
-        print(f"pam_report: {exc}", file=sys.stderr)
+        print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
-    out = args.out or os.path.join(args.results_dir, "report")
-    os.makedirs(out, exist_ok=True)
-    jobs = plan(main_run, baselines, ks)
     missing = [k for k in ks if main_run.trace(k) is None]
     for k in missing:
         print(f"[report] trial k={k}: no trace in {os.path.join(args.results_dir, 'traces')}, skipped",
@@ -60,7 +68,7 @@ def main(argv=None) -> int:
     os.replace(tmp, index)
     g = main_run.glance()
     print(f"== report: {len(jobs)} figures, trials {ks}; constraint held in every trial: "
-          f"{'yes' if g['constraint_held_every_trial'] else 'NO'}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
+          f"{verdict(g)}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
           f"(k={g['best_k']}), last = {g['last_max_e1'] * 1e3:.3f} mrad; "
           f"{time.perf_counter() - t0:.1f}s\nindex: {index}", flush=True)
     return 0 if not missing else 1

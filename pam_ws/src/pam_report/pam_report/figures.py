@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass
 from typing import Callable
 
@@ -44,11 +45,26 @@ class FigureJob:
     draw: Callable[[Figure], None]
 
     def render(self, out_dir: str) -> str:
+        path = inside(out_dir, self.filename)
         fig = Figure(figsize=SIZE, dpi=DPI, layout="constrained")
         self.draw(fig)
-        path = os.path.join(out_dir, self.filename)
         fig.savefig(path, format="png")
         return path
+
+
+def safe_name(name: str) -> str:
+    """``name`` reduced to a file name: [A-Za-z0-9_.-] only, no leading dot, at most 80 chars."""
+    out = re.sub(r"[^A-Za-z0-9_.-]", "_", str(name)).lstrip(".")[:80]
+    return out or "_"
+
+
+def inside(folder: str, filename: str) -> str:
+    """The path of ``filename`` in ``folder``, refused (ValueError) unless it resolves inside it."""
+    root = os.path.realpath(folder)
+    path = os.path.realpath(os.path.join(root, filename))
+    if os.path.dirname(path) != root:
+        raise ValueError(f"{filename!r}: resolves outside the report folder {root}; refused")
+    return path
 
 
 # -- helpers ----------------------------------------------------------------------------------
@@ -292,7 +308,7 @@ BASELINE_KINDS = {"pd_ilc": ("x1", "x2"),                           # Figs. 17-2
 def trial_jobs(run: Run, k: int, ks: list, kinds=MAIN_KINDS) -> list:
     """The figures of trial k of one controller."""
     table = _kinds(run, k)
-    return [FigureJob(f"{run.controller}_trial_{k:03d}_{kind}.png", f"trial k={k}",
+    return [FigureJob(f"{safe_name(run.controller)}_trial_{k:03d}_{kind}.png", f"trial k={k}",
                       f"{table[kind][0]} during trial k={k} ({label(run.controller)})",
                       _paper(run.controller, kind, ks, k), table[kind][1]) for kind in kinds]
 
@@ -303,14 +319,14 @@ def plan(main: Run, baselines: dict, ks: list) -> list:
     jobs = [
         FigureJob("learning_curve.png", "learning", "Learning curve: max |e1| and RMS of e1 over "
                   "[t_δ, T] per trial, every controller (log scale)", "", _learning_curve(runs)),
-        FigureJob(f"{main.controller}_J_history.png", "learning",
+        FigureJob(f"{safe_name(main.controller)}_J_history.png", "learning",
                   f"History of J_k = max over [0, T] of |ε1| against b_ε ({label(main.controller)})",
                   _paper(main.controller, "J_history"),
                   _history(main, "J", r"$J_k = \max_{[0,T]}|\varepsilon_1|$", r"History of $J_k$", "$J_k$ (rad)")),
     ]
     for run in runs:
         if run.controller.startswith("pd_ilc"):
-            jobs.append(FigureJob(f"{run.controller}_Je_history.png", "learning",
+            jobs.append(FigureJob(f"{safe_name(run.controller)}_Je_history.png", "learning",
                                   f"History of J_ek = max over [t_δ, T] of |e1| against b_ε "
                                   f"({label(run.controller)})", _paper(run.controller, "Je_history"),
                                   _history(run, "max_e1", r"$J_{ek} = \max_{[t_\delta,T]}|e_1|$",

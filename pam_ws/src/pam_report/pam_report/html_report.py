@@ -116,17 +116,17 @@ def glance_table(main: Run, baselines: dict) -> str:
 def glance_sentence(main: Run, baselines: dict) -> str:
     g = main.glance()
     b = main.summary["b_eps"]
-    parts = [f"{label(main.controller)}: the constraint |ε1| &lt; b_ε = {b:g} rad "
+    parts = [f"{html.escape(label(main.controller))}: the constraint |ε1| &lt; b_ε = {b:g} rad "
              f"<b>{'held in every trial' if g['constraint_held_every_trial'] else 'was NOT held in every trial'}</b> "
              f"(max J = {_mrad(g['J_max'])}); best max|e1| over [t_δ, T] = {_mrad(g['best_max_e1'])} "
              f"(trial {g['best_k']}), last = {_mrad(g['last_max_e1'])}."]
     for run in baselines.values():
         o = run.glance()
         if finite(o["last_max_e1"]) and finite(g["last_max_e1"]) and g["last_max_e1"] > 0:
-            cmp = f"{o['last_max_e1'] / g['last_max_e1']:.1f}× that of {label(main.controller)}"
+            cmp = f"{o['last_max_e1'] / g['last_max_e1']:.1f}× that of {html.escape(label(main.controller))}"
         else:
             cmp = "no finite error to compare"
-        parts.append(f"{label(run.controller)} on the same seed: last max|e1| = {_mrad(o['last_max_e1'])} "
+        parts.append(f"{html.escape(label(run.controller))} on the same seed: last max|e1| = {_mrad(o['last_max_e1'])} "
                      f"({cmp}); constraint held in every trial: "
                      f"{'yes' if o['constraint_held_every_trial'] else 'no'}; "
                      f"{o['completed']}/{o['trials']} trials ok.")
@@ -149,11 +149,11 @@ def render_index(main: Run, baselines: dict, ks: list, jobs: list, results_dir: 
     out = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>pam_ws report — {html.escape(label(main.controller))}, seed {s.get('seed')}</title>",
+        f"<title>pam_ws report — {html.escape(label(main.controller))}, seed {html.escape(str(s.get('seed')))}</title>",
         f"<style>{CSS}</style></head><body>",
-        f"<h1>{html.escape(label(main.controller))} — {len(main.trials)} trials, seed {s.get('seed')}</h1>",
-        f"<p>Results: <code>{html.escape(results_dir)}</code>; dt = {s.get('dt')} s, T = {s.get('T')} s, "
-        f"t_δ = {s['t_delta']} s, b_ε = {s['b_eps']} rad; report made {now}. "
+        f"<h1>{html.escape(label(main.controller))} — {len(main.trials)} trials, seed {html.escape(str(s.get('seed')))}</h1>",
+        f"<p>Results: <code>{html.escape(results_dir)}</code>; dt = {html.escape(str(s.get('dt')))} s, T = {html.escape(str(s.get('T')))} s, "
+        f"t_δ = {html.escape(str(s['t_delta']))} s, b_ε = {html.escape(str(s['b_eps']))} rad; report made {now}. "
         f"Trial k counts from 0 (the paper's 29th and 30th iterations are k = 28 and 29).</p>",
         "<h2>Learning at a glance</h2>",
         glance_sentence(main, baselines),

@@ -1,6 +1,9 @@
 """An experiment's results as written by ``pam_offline`` (and the three-node experiment): a folder
 with ``summary.json`` and ``traces/trial_KKK.npz`` (or ``.csv``), optionally with the baselines of
 ``pam_offline --compare`` in ``pid/`` and ``pd_ilc/`` next to it.  No rclpy, no matplotlib.
+
+A summary.json of another schema and a trace that is not a pam trace raise :class:`ReportError`
+(a ValueError, one line) when read; ``pam_report`` reads everything before it writes a file.
 """
 from __future__ import annotations
 
@@ -14,6 +17,49 @@ from pam_offline.cli import final_summary
 from pam_offline.runner import TRACE_FIELDS, load_trace
 
 BASELINES = ("barrier", "pd_ilc", "pid")   # barrier: the paper's law beside an improved one
+MAX_SUMMARY_BYTES = 256 << 20
+MAX_TRIALS = 1_000_000
+
+
+class ReportError(ValueError):
+    """Results that cannot be reported: not a pam summary.json, or a corrupt trace."""
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def check_summary(p: str, summary) -> dict:
+    """``summary`` as a pam summary.json, or ReportError saying what differs."""
+    if not isinstance(summary, dict):
+        raise ReportError(f"{p}: not a JSON object (not a pam summary.json)")
+    for key in ("controller", "b_eps", "t_delta", "trials"):
+        if key not in summary:
+            raise ReportError(f"{p}: no '{key}' (not a pam summary.json)")
+    if not isinstance(summary["controller"], str) or not summary["controller"]:
+        raise ReportError(f"{p}: controller must be a non-empty string")
+    for key in ("b_eps", "t_delta"):
+        if not _is_number(summary[key]) or not math.isfinite(summary[key]) or summary[key] <= 0:
+            raise ReportError(f"{p}: {key}={summary[key]!r} must be a positive number")
+    trials = summary["trials"]
+    if not isinstance(trials, list) or len(trials) > MAX_TRIALS:
+        raise ReportError(f"{p}: trials must be a list (at most {MAX_TRIALS})")
+    seen = set()
+    for i, t in enumerate(trials):
+        if not isinstance(t, dict):
+            raise ReportError(f"{p}: trials[{i}] is not an object")
+        k = t.get("k")
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0 or k in seen:
+            raise ReportError(f"{p}: trials[{i}].k={k!r} must be a new integer >= 0")
+        seen.add(k)
+        if not isinstance(t.get("status"), str):
+            raise ReportError(f"{p}: trials[{i}].status must be a string")
+        for key in ("J", "max_e1", "rms_e1"):
+            if not _is_number(t.get(key)):
+                raise ReportError(f"{p}: trials[{i}].{key}={t.get(key)!r} must be a number")
+        if not isinstance(t.get("constraint_ok"), bool):
+            raise ReportError(f"{p}: trials[{i}].constraint_ok must be true or false")
+    return summary
 
 
 @dataclass
@@ -45,19 +91,31 @@ class Run:
     def trace_path(self, k: int) -> str | None:
         for ext in ("npz", "csv"):
             p = os.path.join(self.path, "traces", f"trial_{k:03d}.{ext}")
-            if os.path.isfile(p):
+            if os.path.isfile(p):            # regular files only (a FIFO is never opened)
                 return p
         return None
 
     def trace(self, k: int) -> dict | None:
-        """The trace of trial k (every field of TRACE_FIELDS), None when it was not written."""
+        """The trace of trial k (every field of TRACE_FIELDS, 1-D numbers of one length), None
+        when it was not written; ReportError when it is not a pam trace."""
         if k not in self._traces:
             p = self.trace_path(k)
-            tr = load_trace(p) if p else None
-            if tr is not None:
+            tr = None
+            if p:
+                if os.path.getsize(p) > MAX_SUMMARY_BYTES:
+                    raise ReportError(f"{p}: {os.path.getsize(p)} bytes, over {MAX_SUMMARY_BYTES}; refused")
+                try:
+                    tr = load_trace(p)
+                except Exception as exc:       # noqa: BLE001 - whatever a corrupt file raises in numpy
+                    raise ReportError(f"{p}: not a readable trace ({type(exc).__name__}: "
+                                      f"{' '.join(str(exc).split())[:200]})") from None
                 missing = [f for f in TRACE_FIELDS if f not in tr]
                 if missing:
-                    raise ValueError(f"{p}: trace lacks {', '.join(missing)}")
+                    raise ReportError(f"{p}: trace lacks {', '.join(missing)}")
+                lengths = {getattr(tr[f], "shape", None) for f in TRACE_FIELDS}
+                if len(lengths) != 1 or any(getattr(tr[f], "ndim", 0) != 1 or tr[f].dtype.kind not in "fiu"
+                                            for f in TRACE_FIELDS):
+                    raise ReportError(f"{p}: trace fields are not 1-D numbers of one length")
             self._traces[k] = tr
         return self._traces[k]
 
@@ -68,12 +126,16 @@ class Run:
 
 def load_run(path: str) -> Run:
     p = os.path.join(path, "summary.json")
-    with open(p) as fh:
-        summary = json.load(fh)
-    for key in ("controller", "b_eps", "t_delta", "trials"):
-        if key not in summary:
-            raise ValueError(f"{p}: no '{key}' (not a pam summary.json)")
-    return Run(path, summary)
+    if not os.path.isfile(p):
+        raise ReportError(f"{p}: no such file (not a results folder)")
+    if os.path.getsize(p) > MAX_SUMMARY_BYTES:
+        raise ReportError(f"{p}: over {MAX_SUMMARY_BYTES} bytes; refused")
+    try:
+        with open(p, encoding="utf-8") as fh:
+            summary = json.load(fh)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ReportError(f"{p}: not valid JSON ({type(exc).__name__})") from None
+    return Run(path, check_summary(p, summary))
 
 
 def load_results(results_dir: str) -> tuple[Run, dict]:
