@@ -35,7 +35,7 @@ MODES = ("realtime", "lockstep")
 
 # -- node parameters from one ExperimentConfig (the offline runner's settings) ----------------------
 def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: int, fresh: bool,
-                    priority: int = 0) -> dict:
+                    priority: int = 0, archive_weights: bool = False) -> dict:
     """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
     s = cfg.spec
     plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "first_reset": first_trial, "substeps": cfg.substeps,
@@ -57,7 +57,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
            "valve_v_max": cfg.valves.v_max, "valve_rate_limit": cfg.valves.rate_limit,
            "angle_limit": cfg.limits.angle, "velocity_limit": cfg.limits.velocity,
            "weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
-           "archive_weights": bool(fresh),   # main() refuses a used OUT unless --force: then weights go aside
+           "archive_weights": bool(archive_weights),   # --force: the weights already in OUT go aside
            "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
            "sensor_timeout_s": 2.0, "realtime_priority": priority}
     from pam_core.ilc.controllers import make_controller
@@ -305,7 +305,7 @@ def start_recorder(bag_dir: str, env: dict, log_dir: str) -> NodeProcess:
 
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
-        record: bool = False, plant: str = "sim") -> dict:
+        record: bool = False, plant: str = "sim", archive_weights: bool = False) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
@@ -329,7 +329,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         claim = claim_domain()
         env = isolated_env(claim.domain_id, env)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
-    params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority)
+    params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
     if not sim_plant:
         params.pop("plant_node")        # the rig's drivers have their own parameters
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
@@ -459,7 +459,7 @@ def main(argv=None) -> int:
     try:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
-                      plant=args.plant)
+                      plant=args.plant, archive_weights=args.force and not args.resume)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1

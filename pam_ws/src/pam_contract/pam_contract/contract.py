@@ -179,7 +179,7 @@ def reference_from(msg: JointTrajectory) -> dict:
     try:
         info = json.loads(msg.header.frame_id)
         k, dt = int(info["k"]), float(info["dt"])
-    except (ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError, OverflowError) as exc:
         raise BadMessage("names", f"reference header.frame_id is not {{\"k\", \"reference\", \"dt\"}}: {exc}") from exc
     if list(msg.joint_names) != [JOINT_NAME]:
         raise BadMessage("names", f"reference joint_names {list(msg.joint_names)}, expected exactly {[JOINT_NAME]}")
@@ -235,8 +235,15 @@ def json_msg(record: dict) -> String:
 
 
 def json_from(msg_or_text) -> dict:
+    """The JSON object of a record; BadMessage (a ValueError) for anything else."""
     text = msg_or_text.data if hasattr(msg_or_text, "data") else msg_or_text
-    return json.loads(text)
+    try:
+        record = json.loads(text)
+    except (ValueError, TypeError, RecursionError) as exc:
+        raise BadMessage("names", f"record is not JSON: {type(exc).__name__}") from None
+    if not isinstance(record, dict):
+        raise BadMessage("names", f"record is a JSON {type(record).__name__}, not an object")
+    return record
 
 
 def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
@@ -267,10 +274,15 @@ def trace_msg(k: int, columns: dict) -> Float64MultiArray:
 
 def trace_from(msg: Float64MultiArray):
     """(k, {field: array}) from a trace message."""
-    d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
-    names = d0.label.split(":", 1)[1].split(",")
-    k = int(d1.label.split(":", 1)[1])
-    data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    try:
+        d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
+        names = d0.label.split(":", 1)[1].split(",")
+        k = int(d1.label.split(":", 1)[1])
+        data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    except (IndexError, ValueError) as exc:
+        raise BadMessage("length", f"trace layout does not describe its data: {exc}") from None
+    if len(names) != d0.size or len(set(names)) != len(names):
+        raise BadMessage("names", f"trace names {names} do not match its {d0.size} rows")
     return k, {name: data[j] for j, name in enumerate(names)}
 
 

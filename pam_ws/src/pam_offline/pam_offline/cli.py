@@ -17,11 +17,11 @@ import dataclasses
 import json
 import math
 import os
-import secrets
 import shutil
 import sys
 
 from pam_core.ilc.controllers import controller_names
+from pam_core.ilc.weights_store import probe_writable
 from pam_core.reference.trajectories import yaml_load
 from pam_offline.config import ConfigError, load_config
 from pam_offline.runner import run_experiment
@@ -103,7 +103,7 @@ def prepare_out(path: str, force: bool, keep=(), option: str = "--out") -> None:
     if os.path.lexists(path) and not os.path.isdir(path):
         raise ConfigError(f"{option} {path}: exists and is not a folder")
     if os.path.isdir(path):
-        entries = sorted(e for e in os.listdir(path) if e not in keep)
+        entries = sorted(os.listdir(path))
         if entries and not force:
             shown = ", ".join(entries[:5]) + (", ..." if len(entries) > 5 else "")
             raise ConfigError(f"{option} {path}: already holds results ({shown}); choose another folder, "
@@ -111,22 +111,15 @@ def prepare_out(path: str, force: bool, keep=(), option: str = "--out") -> None:
         if entries and not any(e in RESULT_MARKS for e in entries):
             raise ConfigError(f"{option} {path}: not a results folder (none of {', '.join(RESULT_MARKS)}); "
                               f"not replaced even with --force")
-        for e in entries:
+        for e in (e for e in entries if e not in keep):
             full = os.path.join(path, e)
             if os.path.isdir(full) and not os.path.islink(full):
                 shutil.rmtree(full)
             else:
                 os.unlink(full)
-    probe = os.path.join(path, f".probe-{os.getpid()}-{secrets.token_hex(4)}")
     try:
         os.makedirs(path, exist_ok=True)
-        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        try:
-            os.write(fd, b"probe\n")
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.unlink(probe)
+        probe_writable(path)
     except OSError as exc:
         raise ConfigError(f"{option} {path}: not writable ({exc.strerror or exc})") from None
 

@@ -138,6 +138,19 @@ def _fsync_dir(directory: str) -> None:
         os.close(fd)
 
 
+def probe_writable(directory: str) -> None:
+    """Write, fsync and remove a probe file in ``directory`` (OSError when it takes none)."""
+    probe = os.path.join(directory, f".probe-{os.getpid()}-{secrets.token_hex(4)}")
+    fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        os.write(fd, b"pam probe\n")
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.unlink(probe)
+    _fsync_dir(directory)
+
+
 class WeightStore:
     """The weights files of one directory (see the module doc for format and guarantees).
 
@@ -168,18 +181,9 @@ class WeightStore:
             self.removed_temps = self.clean_temporaries()
 
     def _probe(self) -> None:
-        """Write, fsync and remove a probe file: a directory that takes no file is refused now,
-        not after the first trial's learning."""
-        probe = os.path.join(self.directory, f".probe-{os.getpid()}-{secrets.token_hex(4)}")
+        """A directory that takes no file is refused now, not after the first trial's learning."""
         try:
-            fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            try:
-                os.write(fd, b"pam_ilc weights store probe\n")
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-            os.unlink(probe)
-            _fsync_dir(self.directory)
+            probe_writable(self.directory)
         except OSError as exc:
             raise WeightsError(f"{self.directory}: not writable ({exc.strerror or exc}); "
                                f"the learned weights could not be stored") from None

@@ -334,7 +334,10 @@ def from_spec(spec: dict, base_dir: str = ".") -> TrajectorySet:
                      2.0 * math.pi * _number(f"{name}.frequency_hz", term["frequency_hz"]))
                 terms.append((_number(f"{name}.amplitude", term.get("amplitude", 1.0)), w,
                               _number(f"{name}.phase", term.get("phase", 0.0))))
-            out.append(Sinusoids(terms, offset=_number(f"{name}.offset", item.get("offset", 0.0)), name=name))
+            try:
+                out.append(Sinusoids(terms, offset=_number(f"{name}.offset", item.get("offset", 0.0)), name=name))
+            except ValueError as exc:
+                raise TrajectoryError(f"trajectory {name!r}: {exc}") from None
         elif kind == "table":
             path = item.get("file")
             if not isinstance(path, str) or not path:

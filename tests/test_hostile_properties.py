@@ -1,0 +1,241 @@
+"""Issue 14, property-based: thousands of generated inputs to the message codec, the config and
+trajectory loaders, the weights loader and the report's input.  Each is accepted or refused with
+the module's own error type (BadMessage, ConfigError/TrajectoryError, WeightsError,
+ReportError), never another exception, and nothing is written outside its folder."""
+from __future__ import annotations
+
+import io
+import json
+import os
+import zipfile
+
+import numpy as np
+import yaml
+from builtin_interfaces.msg import Duration, Time
+from hypothesis import HealthCheck, given, settings, strategies as st
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+from pam_contract import contract as C
+from pam_core.ilc.weights_store import WeightsError, WeightStore, file_name
+from pam_core.reference.trajectories import TrajectoryError, from_spec, load_set
+from pam_offline.config import ConfigError, load_config
+from pam_report.results import ReportError, load_run
+
+FAST = settings(max_examples=1500, deadline=None, suppress_health_check=list(HealthCheck))
+SLOW = settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+
+floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
+names = st.one_of(st.sampled_from([C.JOINT_NAME, *C.VALVE_NAMES, ""]), st.text(max_size=8))
+json_scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**20, 10**20), floats, st.text(max_size=10))
+json_values = st.recursive(json_scalars, lambda inner: st.one_of(st.lists(inner, max_size=4),
+                                                                 st.dictionaries(st.text(max_size=8), inner, max_size=4)),
+                           max_leaves=12)
+
+
+def stamp(draw_ns):
+    return Time(sec=draw_ns // 10**9, nanosec=draw_ns % 10**9)
+
+
+# -- the message codec -------------------------------------------------------------------------
+@FAST
+@given(st.lists(names, max_size=3), st.lists(floats, max_size=3), st.lists(floats, max_size=3),
+       st.lists(floats, max_size=3), st.integers(0, 2**31 * 10**9 - 1))
+def test_joint_state_and_valve_command_decoders_accept_or_raise_bad_message(nm, pos, vel, eff, ns):
+    msg = JointState(name=nm, position=pos, velocity=vel, effort=eff)
+    msg.header.stamp = stamp(ns)
+    for decode in (C.joint_state_from, C.valve_command_from):
+        try:
+            out = decode(msg)
+        except C.BadMessage as exc:
+            assert exc.kind in C.BAD_KINDS
+        else:
+            assert all(np.isfinite(out[1:]))
+
+
+@FAST
+@given(st.one_of(st.text(max_size=40), json_values.map(json.dumps)), st.lists(names, max_size=2),
+       st.lists(st.tuples(st.lists(floats, max_size=2), st.lists(floats, max_size=2), st.lists(floats, max_size=2),
+                          st.integers(0, 2**31 - 1), st.integers(0, 10**9 - 1)), max_size=5))
+def test_reference_decoder_accepts_or_raises_bad_message(frame_id, joints, points):
+    msg = JointTrajectory(joint_names=joints)
+    msg.header.frame_id = frame_id
+    msg.points = [JointTrajectoryPoint(positions=p, velocities=v, accelerations=a,
+                                       time_from_start=Duration(sec=s, nanosec=n)) for p, v, a, s, n in points]
+    try:
+        r = C.reference_from(msg)
+    except C.BadMessage as exc:
+        assert exc.kind in C.BAD_KINDS
+    else:
+        assert len(r["t"]) == len(points) and np.isfinite(r["x1d"]).all()
+
+
+@FAST
+@given(st.one_of(st.text(max_size=30), json_values.map(json.dumps)))
+def test_json_decoder_gives_an_object_or_raises_bad_message(text):
+    try:
+        assert isinstance(C.json_from(text), dict)
+    except C.BadMessage:
+        pass
+
+
+@FAST
+@given(st.text(max_size=20), st.integers(0, 5), st.text(max_size=12), st.integers(0, 5),
+       st.lists(floats, max_size=12))
+def test_trace_decoder_accepts_or_raises_bad_message(label0, size0, label1, size1, data):
+    msg = Float64MultiArray(data=data)
+    msg.layout.dim = [MultiArrayDimension(label=label0, size=size0), MultiArrayDimension(label=label1, size=size1)]
+    try:
+        k, cols = C.trace_from(msg)
+    except C.BadMessage:
+        return
+    assert len(cols) == size0 and all(len(v) == size1 for v in cols.values())
+
+
+# -- the config and trajectory loaders ---------------------------------------------------------
+SECTION_KEYS = {"trial": ["T", "dt", "t_delta", "b_eps"], "simulation": ["substeps", "x1_0_base", "x1_0_spread"],
+                "disturbance": ["a_sin", "a_rand", "use_rand", "a_sgn"], "valves": ["v_min", "v_max", "rate_limit"],
+                "limits": ["angle", "velocity"], "plant": ["r", "units"], "controller": ["name", "params"]}
+values = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12), floats,
+                   st.sampled_from(["1e-3", "abc", "7", ".inf", "paper", "barrier", "pid", ""]),
+                   st.lists(st.integers(0, 3), max_size=3), st.dictionaries(st.sampled_from(["c", "rbf_m", "x"]),
+                                                                           st.one_of(floats, st.integers(-5, 2000)),
+                                                                           max_size=2))
+sections = st.fixed_dictionaries({}, optional={
+    name: st.one_of(values, st.dictionaries(st.sampled_from(keys + ["bogus"]), values, max_size=3))
+    for name, keys in SECTION_KEYS.items()} | {"trials": values, "seed": values})
+
+
+@SLOW
+@given(sections)
+def test_config_loader_accepts_or_raises_config_error(tmp_path_factory, data):
+    d = tmp_path_factory.mktemp("cfg")
+    path = d / "c.yaml"
+    path.write_text(yaml.safe_dump(data) if not isinstance(data, str) else data)
+    try:
+        cfg = load_config(str(path))
+    except (ConfigError, TrajectoryError):
+        return
+    assert cfg.spec.samples * 8 < 2 << 30 and cfg.trials >= 1
+
+
+@FAST
+@given(st.text(max_size=80))
+def test_config_loader_on_arbitrary_text_accepts_or_raises_config_error(tmp_path_factory, text):
+    path = tmp_path_factory.getbasetemp() / "arbitrary.yaml"
+    path.write_bytes(text.encode("utf-8", "surrogatepass"))
+    try:
+        load_config(str(path))
+    except (ConfigError, TrajectoryError):
+        pass
+
+
+term = st.dictionaries(st.sampled_from(["amplitude", "omega", "frequency_hz", "phase", "x"]), values, max_size=3)
+item = st.one_of(values, st.fixed_dictionaries({"type": st.sampled_from(["sinusoids", "table", "paper", "x"])}, optional={
+    "name": values, "terms": st.one_of(values, st.lists(term, max_size=3)), "offset": values,
+    "file": st.sampled_from(["t.csv", "../t.csv", "none.csv", "/dev/null", ""])}))
+spec = st.one_of(values, st.fixed_dictionaries({}, optional={"trajectories": st.one_of(values, st.lists(item, max_size=3)),
+                                                            "schedule": values, "type": values}))
+csv_text = st.lists(st.lists(st.one_of(st.sampled_from(["0", "0.5", "1", "nan", "", "x"]),
+                                       st.floats(-10, 10).map(str)), max_size=4), max_size=8).map(
+    lambda rows: "\n".join(",".join(r) for r in [["t", "x1d"]] + rows))
+
+
+@SLOW
+@given(spec, csv_text)
+def test_trajectory_loader_accepts_or_raises_trajectory_error(tmp_path_factory, s, table):
+    d = tmp_path_factory.mktemp("traj")
+    (d / "t.csv").write_text(table)
+    (d / "spec.yaml").write_text(yaml.safe_dump(s))
+    for load in (lambda: from_spec(s, base_dir=str(d)), lambda: load_set(str(d / "spec.yaml"))):
+        try:
+            ts = load()
+        except TrajectoryError:
+            continue
+        assert ts.trajectories
+
+
+# -- the weights loader ------------------------------------------------------------------------
+def _valid_file(store, k=0):
+    return store.save(k, "pid", {"g": 1.0}, {"eta": np.arange(6.0).reshape(2, 3), "n": np.arange(3)})
+
+
+@SLOW
+@given(st.data())
+def test_weights_loader_on_mutated_files_accepts_or_raises_weights_error(tmp_path_factory, data):
+    d = tmp_path_factory.mktemp("w")
+    store = WeightStore(d)
+    path = _valid_file(store)
+    raw = bytearray(open(path, "rb").read())
+    how = data.draw(st.sampled_from(["flip", "truncate", "splice", "entries"]))
+    if how == "flip":
+        for i in data.draw(st.lists(st.integers(0, 10**6), min_size=1, max_size=8)):   # the file's length
+            raw[i % len(raw)] ^= data.draw(st.integers(1, 255))                        # varies (time, run id)
+    elif how == "truncate":
+        raw = raw[:data.draw(st.integers(0, 10**6)) % len(raw)]
+    elif how == "splice":
+        at = data.draw(st.integers(0, 10**6)) % (len(raw) + 1)
+        raw[at:at] = data.draw(st.binary(max_size=64))
+    else:                                                  # a valid zip of generated entries
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w") as z:
+            for name in data.draw(st.lists(st.sampled_from(["header.npy", "memory.eta.npy", "memory.n.npy",
+                                                            "other.npy", "header"]), max_size=4, unique=True)):
+                arr = data.draw(st.sampled_from([np.zeros(3), np.arange(6.0).reshape(2, 3), np.array([1], "u1"),
+                                                 np.frombuffer(json.dumps(data.draw(json_values)).encode(), "u1")]))
+                b = io.BytesIO()
+                np.save(b, arr)
+                z.writestr(name, b.getvalue())
+        raw = bytearray(buf.getvalue())
+    with open(path, "wb") as fh:
+        fh.write(raw)
+    before = sorted(os.listdir(d))
+    try:
+        rec = WeightStore(d).load_latest("pid", {"g": 1.0}, {"eta": (2, 3), "n": (3,)})
+    except WeightsError:
+        pass
+    else:
+        np.testing.assert_array_equal(rec.memory["eta"], np.arange(6.0).reshape(2, 3))
+    assert sorted(os.listdir(d)) == before                 # reading never adds, moves or removes a file
+
+
+@FAST
+@given(st.text(max_size=40))
+def test_weights_paths_are_confined_to_the_folder(tmp_path_factory, name):
+    d = tmp_path_factory.getbasetemp() / "confined"
+    store = WeightStore(d)
+    try:
+        rec = store.load(name)
+    except WeightsError:
+        return
+    assert os.path.dirname(rec.path) == store.directory and rec.path.endswith(".weights.npz")
+
+
+# -- the report's input ------------------------------------------------------------------------
+trial = st.fixed_dictionaries({}, optional={k: values for k in ("k", "status", "J", "max_e1", "rms_e1",
+                                                                 "constraint_ok", "reason")})
+summaries = st.one_of(json_values, st.fixed_dictionaries({}, optional={
+    "controller": st.one_of(values, st.sampled_from(["../../x/pwned", "<b>", "barrier"])),
+    "b_eps": values, "t_delta": values, "seed": values,
+    "trials": st.one_of(values, st.lists(trial, max_size=4))}))
+
+
+@FAST
+@given(summaries)
+def test_report_input_accepts_or_raises_report_error(tmp_path_factory, summary):
+    d = tmp_path_factory.getbasetemp() / "report_in"
+    d.mkdir(exist_ok=True)
+    (d / "summary.json").write_text(json.dumps(summary))
+    try:
+        run = load_run(str(d))
+    except ReportError:
+        return
+    from pam_report.figures import inside, plan, safe_name
+    from pam_report.html_report import render_index
+
+    for job in plan(run, {}, []):
+        assert os.path.dirname(inside(str(d / "report"), job.filename)) == os.path.realpath(d / "report")
+    assert "/" not in safe_name(run.controller)
+    page = render_index(run, {}, [], plan(run, {}, []), str(d))
+    assert page.count("<b>") == 1                           # the verdict's own; a controller "<b>" is escaped
