@@ -21,7 +21,7 @@ ilc_node:
       gamma_2: 1.0
       gamma_3: 0.05
       eta_bar: 20.0
-      varpi_bar: 1.0
+      varpi_bar: 10.0
       epsN_bar: 2.0
       rbf_m: 5
       rbf_layout: diagonal

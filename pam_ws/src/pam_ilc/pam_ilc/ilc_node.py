@@ -1,22 +1,19 @@
-"""ilc_node: the learning controller closing the loop over the topic contract.
+"""ilc_node: the learning controller closing the loop over the topic contract (a thin shell).
 
-Each joint-state sample of a running trial is one control period: the node maps its stamp to
-the sample index i (stamp - trial start) / dt, runs ``controller.step(i, x1, x2)``, converts u
-to the valve voltages by (1) with the valve limits (ValveStage), and publishes the command with
-the state's stamp.  The calls are those of pam_offline.runner.run_trial, in the same order:
-state-limit check (from sample 1), step, fault check, ValveStage.apply; at the end
-``valves.reset()``, ``end_trial(learn=learns_from(ctrl, status))``, make_trace and the metrics.
+Everything between a measured state and the valve command is pam_core.ilc.trial_runner.TrialRunner,
+the very object pam_offline.runner.run_trial drives: state limits, the frozen-sensor rule, the law,
+guard faults, the valve stage (1), the record, the summary entry and what is learned.  This node
+decodes the contract's messages, maps a state's stamp to its sample index i = (stamp - trial
+start) / dt, applies the node-level rules of pam_core.ilc.safety (late join, stale sensor, the
+trial's shared facts), publishes the command with the state's stamp, and at the trial's end stores
+the learned memory (pam_core.ilc.weights_store), then publishes the trace and the summary.
 
-A sample whose state never arrived (realtime: a dropped message, a late tick) is computed with
-the next state that does arrive, before it, so that the controller sees every index in order;
-the summary counts them (``filled_samples``).
+A sample whose state never arrived (realtime: a dropped message, a late tick) is computed with the
+next state that does arrive, before it, so that the controller sees every index in order; the
+summary counts them (``filled_samples``) with the controller side's loop figures
+(pam_core.ilc.controller_loop).
 
-At trial end: valves to the preload voltage (the answer to the last sample), learning
-finalised, the learned memory of trial k written to ``weights_dir`` (pam_core.ilc.weights_store),
-the trace (the x1, x2 each computed sample was given, u, the valve voltages and the reference of
-those samples: what pam_core.ilc.replay needs) and then the summary published, and with
-``auto_advance`` the next trial requested.  On
-start the node loads the newest weights in ``weights_dir`` and resumes at the next trial;
+On start the node loads the newest weights in ``weights_dir`` and resumes at the next trial;
 ``fresh_start: true`` ignores them (explicitly).  A corrupt or mismatched file stops the start.
 """
 from __future__ import annotations
@@ -26,7 +23,6 @@ import gc
 import time
 from dataclasses import replace
 
-import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -35,28 +31,32 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_core.actuation import ValveLimits, ValveStage
+from pam_core.ilc.controller_loop import ControllerLoopFigures
 from pam_core.loop_stats import LoopStats
-from pam_core.mathops import SCALAR
+from pam_core.plant.model import PamParameters
 from pam_contract import contract as C
 from pam_ros import diagnostics as D
 from pam_ros.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_core.ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
-from pam_core.ilc.safety import FrozenSensor, StateLimits
-from pam_core.ilc.trial import learns_from, make_trace, single_trial_metrics
+from pam_core.ilc.safety import SensorWatchdog, StateLimits, late_join_refusal, trial_facts_mismatch
+from pam_core.ilc.trial_runner import TrialRunner
 from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes
 from pam_core.reference.trajectories import ReferenceSamples
 
+# defaults, ranges and meanings of the trial, plant and valve facts come from the core objects that
+# own them (TrialSpec, PamParameters, ValveLimits, StateLimits): one source for every parameter
+_SPEC = TrialSpec()
 NODE_PARAMS = (
     Param("controller", "barrier", "control law", choices=tuple(controller_names()), read_only=True),
-    Param("rate_hz", 1000.0, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
-    Param("T", 7.0, "trial length (s)", 1e-3, 1e5, read_only=True),
-    Param("t_delta", 1.0, "(29)-(30) time by which e1* reaches 0 (s)", 1e-6, 1e5, read_only=True),
-    Param("b_eps", 0.15, "(35) bound of |eps1| (rad)", 1e-9, 10.0, read_only=True),
-    Param("u_o", 2.5, "(1) preload voltage (V)", -1e3, 1e3, read_only=True),
-    Param("delta_u", 1.0, "(1) voltage distribution", 1e-9, 1e3, read_only=True),
+    Param("rate_hz", 1.0 / _SPEC.dt, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
+    Param("T", _SPEC.T, "trial length (s)", 1e-3, 1e5, read_only=True),
+    Param("t_delta", _SPEC.t_delta, "(29)-(30) time by which e1* reaches 0 (s)", 1e-6, 1e5, read_only=True),
+    Param("b_eps", _SPEC.b_eps, "(35) bound of |eps1| (rad)", 1e-9, 10.0, read_only=True),
+    Param("u_o", PamParameters.u_o, "(1) preload voltage (V)", -1e3, 1e3, read_only=True),
+    Param("delta_u", PamParameters.delta_u, "(1) voltage distribution", 1e-9, 1e3, read_only=True),
     Param("valve_v_min", ValveLimits.v_min, "lowest valve voltage commanded (V)", -1e3, 1e3, read_only=True),
     Param("valve_v_max", ValveLimits.v_max, "highest valve voltage commanded (V)", -1e3, 1e3, read_only=True),
-    Param("valve_rate_limit", 0.0, "valve slew limit (V/s); 0 disables it", 0.0, 1e9, read_only=True),
+    Param("valve_rate_limit", ValveLimits.rate_limit, "valve slew limit (V/s); 0 disables it", 0.0, 1e9, read_only=True),
     Param("angle_limit", StateLimits.angle, "trial stops (diverged) beyond this |x1| (rad)", 1e-6, 1e3,
           read_only=True),
     Param("velocity_limit", StateLimits.velocity, "trial stops (diverged) beyond this |x2| (rad/s)", 1e-6, 1e6,
@@ -86,14 +86,25 @@ ILC_THRESHOLDS = D.LOOP_THRESHOLDS + (
 # on SIGINT/SIGTERM mid-trial: the preload command this many times over this long (s)
 SHUTDOWN_RESENDS, SHUTDOWN_RESEND_S = 5, 0.05
 
-# a node that comes up while a trial runs joins it only at the held start pose (within a sensor's noise)
-HELD_ANGLE, HELD_VELOCITY = 1e-3, 1e-2      # rad, rad/s
-
 
 def controller_param_table(name: str):
     """The controller's ParamSpec table as node parameters ``<controller>.<name>`` (read-only:
     the learned memory depends on them)."""
     return tuple(replace(s, name=f"{name}.{s.name}", read_only=True) for s in REGISTRY[name].PARAMS)
+
+
+class _LiveTrial:
+    """What the node itself keeps of the running trial (the rest is the TrialRunner's)."""
+
+    __slots__ = ("k", "start", "last_stamp", "last_cmd", "watchdog", "margin_min", "joined_late", "x1_0_announced")
+
+    def __init__(self, k, start, sensor_timeout_s, joined_late, x1_0_announced):
+        self.k, self.start = k, start
+        self.last_stamp = self.last_cmd = None
+        self.watchdog = SensorWatchdog(sensor_timeout_s)
+        self.watchdog.seen(time.monotonic())
+        self.margin_min = float("inf")
+        self.joined_late, self.x1_0_announced = joined_late, x1_0_announced
 
 
 class IlcNode(Node):
@@ -131,7 +142,10 @@ class IlcNode(Node):
                 self.resumed_from = rec.path
         self.status = None
         self.references = {}            # k -> ReferenceSamples
-        self.trial = None               # the running trial's record (see _maybe_arm)
+        self.trial = None               # the running trial's node-side record (_LiveTrial, see _maybe_arm)
+        self.runner = TrialRunner(self.ctrl, self.valves, self.spec, self.limits,
+                                  frozen_limit=round(p["frozen_sensor_s"] / self.dt))
+        self.loop_figures = ControllerLoopFigures(self.dt)
         self._done = set()              # trials already finished here
         self._closing = False
         self.bad_messages = dict.fromkeys(C.BAD_KINDS, 0)   # refused states and references, by kind
@@ -208,37 +222,32 @@ class IlcNode(Node):
         s = self.status
         if s is None or s["phase"] != "running" or s["k"] not in self.references:
             return
-        if self.trial is not None and self.trial["k"] == s["k"]:
+        if self.trial is not None and self.trial.k == s["k"]:
             return
         if self.trial is None and (s["k"] in self._done or s["k"] < self.next_k):
             return      # finished here, or already learned (a restart while its status is latched)
         k = s["k"]
         ref = self.references[k]
-        mismatch = None
-        if abs(s["dt"] - self.dt) > 1e-12 or abs(s["T"] - self.spec.T) > 1e-9 or len(ref) != self.spec.samples:
-            mismatch = (f"trial k={k} has T={s['T']} s, dt={s['dt']} s, {len(ref)} samples; this controller "
-                        f"runs T={self.spec.T} s, dt={self.dt} s, {self.spec.samples} samples")
+        p = self.params
+        mismatch = trial_facts_mismatch(s, self.dt, self.spec.T, self.spec.samples, len(ref), p["u_o"],
+                                        p["valve_v_min"], p["valve_v_max"])
+        if mismatch:
             self._refuse("reference", "reference_grid", mismatch)
         if k != self.next_k:
             self.get_logger().warning(f"trial {k} starts; the learned memory expects trial {self.next_k}")
-        self.trial = {"k": k, "ref": ref, "start": int(s["start_ns"]), "next_i": 0, "begun": False,
-                      "X1": [], "X2": [], "U": [], "UL": [], "UR": [], "saturated": 0, "filled": 0,
-                      "x1_0": None, "last_stamp": None, "last_cmd": None, "seen": time.monotonic(),
-                      "frozen": FrozenSensor(round(self.params["frozen_sensor_s"] / self.dt)),
-                      "margin_min": float("inf")}
-        self.valves.reset()
+        x1_0 = None if s.get("x1_0") is None else float(s["x1_0"])
+        self.trial = _LiveTrial(k, int(s["start_ns"]), p["sensor_timeout_s"], k == self._joined_late, x1_0)
+        # with the x1(0) the plant reported, the controller's trial begins now: sample 0 is answered at once
+        self.runner.prepare(k, ref, None if mismatch else x1_0)
+        self.loop_figures.begin()
         if mismatch:
             self._finish("aborted", mismatch)
             return
-        # begin_trial now, with the x1(0) the plant reported, so that sample 0 is answered at once
-        # (it is done again at sample 0 should the measured angle differ, e.g. a sensor offset)
-        if s.get("x1_0") is not None:
-            self.ctrl.begin_trial(k, ref, float(s["x1_0"]))
-            self.trial["prepared_x1_0"] = float(s["x1_0"])
         gc.disable()       # no collector pause inside the trial; collected at its end
 
     # -- per period -------------------------------------------------------------------------------
     def _on_state(self, msg: JointState) -> None:
+        arrived = time.perf_counter_ns()
         try:
             stamp, x1, x2 = C.joint_state_from(msg)
         except C.BadMessage as exc:
@@ -247,104 +256,67 @@ class IlcNode(Node):
         tr = self.trial
         if tr is None:
             return
-        if tr["last_stamp"] is not None and stamp < tr["last_stamp"]:
+        if tr.last_stamp is not None and stamp < tr.last_stamp:
             self._refuse("joint state", "stamp_backwards",
-                         f"stamp {stamp} ns is older than the last sample's {tr['last_stamp']} ns")
+                         f"stamp {stamp} ns is older than the last sample's {tr.last_stamp} ns")
             return
-        if not tr["begun"] and stamp >= tr["start"]:
-            tr["start"] = stamp   # sample 0: the first state at or after the reset (the plant holds it)
-        i = C.sample_index(stamp, tr["start"], self.dt_ns)
+        runner = self.runner
+        if not runner.begun and stamp >= tr.start:
+            tr.start = stamp      # sample 0: the first state at or after the reset (the plant holds it)
+        i = C.sample_index(stamp, tr.start, self.dt_ns)
         if i < 0:
             return
-        tr["seen"] = time.monotonic()
-        if i < tr["next_i"]:
-            if stamp == tr["last_stamp"] and tr["last_cmd"] is not None:
-                C.publish(self, self.cmd_pub, tr["last_cmd"])   # a re-sent state: the same answer again
+        tr.watchdog.seen(time.monotonic())
+        if i < runner.next_i:
+            if stamp == tr.last_stamp and tr.last_cmd is not None:
+                C.publish(self, self.cmd_pub, tr.last_cmd)     # a re-sent state: the same answer again
             return
         self.loop_stats.tick()
-        if (not tr["begun"] and tr["k"] == self._joined_late
-                and not (abs(x2) <= HELD_VELOCITY and abs(x1 - float(self.status.get("x1_0") or x1)) <= HELD_ANGLE)):
-            # the trial ran before this node came up: the plant left its start pose, sample 0 is gone
-            self._finish("aborted", f"trial {tr['k']} was already under way when this node started "
-                                    f"(x1={x1:.6f}, x2={x2:.6f} is not the held start pose)")
-            return
-        if not tr["begun"]:
-            tr["x1_0"] = x1
-            if tr.get("prepared_x1_0") != x1:
-                self.ctrl.begin_trial(tr["k"], tr["ref"], x1)
-            tr["begun"] = True
-        last = min(i, self.N)
-        tr["filled"] += last - tr["next_i"]
-        outcome = None
-        if tr["frozen"].update(x1, x2, last + 1 - tr["next_i"]):
-            # never computed: a law fed one repeated reading would learn from a sensor that is not there
-            outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
-                                  f"{tr['frozen'].run} samples (frozen_sensor_s = {self.params['frozen_sensor_s']} s)")
-        else:
-            for j in range(tr["next_i"], last + 1):
-                outcome = self._sample(tr, j, x1, x2)
-                if outcome is not None:
-                    break
-        tr["next_i"] = last + 1
-        if outcome is None:
-            u_l, u_r = tr["UL"][-1], tr["UR"][-1]
-        else:
-            u_l = u_r = self.valves.u_o           # trial over: valves to the preload voltage
+        if not runner.begun and tr.joined_late:
+            refusal = late_join_refusal(x1, x2, tr.x1_0_announced)
+            if refusal is not None:       # the trial ran before this node came up: sample 0 is gone
+                self._finish("aborted", f"trial {tr.k} was {refusal}")
+                return
+        u_l, u_r = runner.sample(i, x1, x2)
         cmd = C.valve_command_msg(stamp, u_l, u_r)
-        tr["last_stamp"], tr["last_cmd"] = stamp, cmd
+        tr.last_stamp, tr.last_cmd = stamp, cmd
         if not self._closing:
             C.publish(self, self.cmd_pub, cmd)
+            self.loop_figures.record(arrived, time.perf_counter_ns())
             sig = self.ctrl.last()
-            if self._has_margin and sig["margin"] < tr["margin_min"]:
-                tr["margin_min"] = sig["margin"]          # read by the 1 Hz diagnostics
+            if self._has_margin and sig["margin"] < tr.margin_min:
+                tr.margin_min = sig["margin"]          # read by the 1 Hz diagnostics
             C.publish(self, self.state_pub, C.named_values_msg(
-                stamp, self.field_names, [last] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]))
-        if outcome is not None:
-            self._finish(*outcome)
-
-    def _sample(self, tr, i, x1, x2):
-        """Sample i of run_trial: returns None, or (status, reason) when the trial is over."""
-        if i > 0:
-            bad = self.limits.violation(x1, x2)
-            if bad is not None:
-                return "diverged", bad
-        tr["X1"].append(x1)
-        tr["X2"].append(x2)
-        u = self.ctrl.step(i, x1, x2)
-        if self.ctrl.fault is not None:
-            tr["U"].append(0.0), tr["UL"].append(self.valves.u_o), tr["UR"].append(self.valves.u_o)
-            return "aborted", self.ctrl.fault
-        u_l, u_r, clipped = self.valves.apply(u, SCALAR)
-        tr["saturated"] += clipped
-        tr["U"].append(u), tr["UL"].append(u_l), tr["UR"].append(u_r)
-        if i == self.N:
-            return "ok", ""
-        return None
+                stamp, self.field_names, [runner.next_i - 1] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]))
+        if runner.outcome is not None:
+            self._finish(*runner.outcome)
 
     def _diagnostics(self) -> D.Report:
         """/diagnostics (1 Hz, off the loop): loop rate and jitter, trial phase and k, barrier margin,
         saturation, stale input (state age, samples filled), refused messages."""
         tr, st, last = self.trial, self.status or {}, self.last_summary
-        running = tr is not None and tr["begun"]
+        run = self.runner
+        running = tr is not None and run.begun
         sig = self.ctrl.last() if running and self._has_margin else {}
         if running:
-            samples, saturated, filled = len(tr["X1"]), tr["saturated"], tr["filled"]
-            margin_min = tr["margin_min"] if self._has_margin and tr["margin_min"] < float("inf") else None
+            samples, saturated, filled = len(run.X1), run.saturated, run.filled
+            margin_min = tr.margin_min if self._has_margin and tr.margin_min < float("inf") else None
         elif last is not None:
             samples, saturated, filled = last["samples"], last["saturated"], last["filled_samples"]
-            margin_min = self.spec.b_eps - last["J"] if self._has_margin and last["J"] == last["J"] else None
+            margin_min = (self.spec.b_eps - last["J"] if self._has_margin and last["J"] is not None
+                          and last["J"] == last["J"] else None)
         else:
             samples = saturated = filled = margin_min = None
         realtime = not self.get_parameter("use_sim_time").value
         values = {"controller": self.name_, "phase": "running" if tr is not None else st.get("phase", "idle"),
-                  "k": tr["k"] if tr is not None else st.get("k"), "sample": tr["next_i"] - 1 if tr is not None else None,
+                  "k": tr.k if tr is not None else st.get("k"), "sample": run.next_i - 1 if tr is not None else None,
                   "N": self.N, "next_k": self.next_k, "b_eps": self.spec.b_eps,
                   "margin": sig.get("margin"),
                   "margin_min": margin_min,
                   "saturated_trial": saturated,
                   "saturated_pct": 100.0 * saturated / samples if samples else None,
                   "filled_samples_trial": filled,
-                  "state_age_ms": (time.monotonic() - tr["seen"]) * 1e3 if tr is not None else None,
+                  "state_age_ms": tr.watchdog.age(time.monotonic()) * 1e3 if tr is not None else None,
                   # matched joint-state publishers (the plant or a rig's driver): 0 = this node hears no sensor
                   "joint_state_publishers": self._state_sub.get_publisher_count(),
                   "last_trial": last["k"] if last else None, "last_status": last["status"] if last else None,
@@ -353,7 +325,7 @@ class IlcNode(Node):
                   **D.loop_values(self.loop_stats.window(), self.params["rate_hz"] if realtime else None)}
         refused, counters = D.refused_counts(self.bad_messages)
         values.update(refused)
-        current = (len(tr["X1"]), tr["saturated"], tr["filled"]) if tr is not None else (0, 0, 0)
+        current = (len(run.X1), run.saturated, run.filled) if tr is not None else (0, 0, 0)
         for key, now in zip(("samples", "saturated", "filled_samples"), current):
             counters[key] = self.sample_counts[key.replace("_samples", "")] + now
         problems = []
@@ -363,33 +335,32 @@ class IlcNode(Node):
 
     def _watchdog(self) -> None:
         tr = self.trial
-        if tr is not None and time.monotonic() - tr["seen"] > self.params["sensor_timeout_s"]:
-            self._finish("aborted", f"stale sensor: no joint state for {self.params['sensor_timeout_s']} s")
+        if tr is not None:
+            reason = tr.watchdog.expired(time.monotonic())
+            if reason is not None:
+                self._finish("aborted", reason)
 
     # -- trial end --------------------------------------------------------------------------------
     def _finish(self, status: str, reason: str) -> None:
+        """End the running trial (its own outcome, or an outside reason), store what it taught,
+        publish its trace and summary, and with auto_advance request the next trial."""
         tr = self.trial
         self.trial = None
-        k = tr["k"]
+        k = tr.k
         self._done.add(k)
-        self.valves.reset()
-        x1_0 = tr["x1_0"] if tr["x1_0"] is not None else float("nan")
-        if tr["begun"]:
-            self.ctrl.end_trial(learn=learns_from(self.ctrl, status))
-        trace = make_trace(self.spec, tr["ref"], x1_0, tr["X1"], tr["X2"], tr["U"], tr["UL"], tr["UR"])
-        metrics = single_trial_metrics(self.spec, trace, status)
-        entry = {"k": k, "x1_0": x1_0, **metrics, "status": status, "reason": reason,
-                 "saturated": int(tr["saturated"]), "reference": tr["ref"].name,
-                 "filled_samples": int(tr["filled"])}
+        rec = self.runner.finish(status, reason)
+        status, reason = rec.status, rec.reason
+        run = self.runner
+        entry = {**rec.entry, **self.loop_figures.figures(run.filled, run.longest_gap)}
         self.trial_counts[status] += 1
-        self.sample_counts.update(samples=len(tr["X1"]), saturated=int(tr["saturated"]), filled=int(tr["filled"]))
-        self.last_summary = {**entry, "samples": len(tr["X1"])}
-        if self.store is not None and tr["begun"]:
+        self.sample_counts.update(samples=rec.samples, saturated=run.saturated, filled=run.filled)
+        self.last_summary = {**entry, "samples": rec.samples}
+        if self.store is not None and rec.begun:
             memory = self.ctrl.memory()
             if memory:
                 try:
                     entry["weights"] = self.store.save(k=k, controller=self.name_, params=self.ctrl.learning_params(),
-                                                       memory=memory, meta={"status": status, "J": metrics["J"]})
+                                                       memory=memory, meta={"status": status, "J": rec.metrics["J"]})
                 except (WeightsError, OSError) as exc:
                     self.get_logger().error(f"trial {k}: weights not stored: {exc}")
         self.next_k = k + 1
@@ -397,12 +368,9 @@ class IlcNode(Node):
         gc.collect()
         if self._closing:
             return
-        n, ref = len(tr["X1"]), tr["ref"]
-        C.publish(self, self.trace_pub, C.trace_msg(k, {"x1": tr["X1"], "x2": tr["X2"], "u": tr["U"], "u_l": tr["UL"],
-                                               "u_r": tr["UR"], "x1d": ref.x1d[:n], "x2d": ref.x2d[:n],
-                                               "dx2d": ref.dx2d[:n]}))
+        C.publish(self, self.trace_pub, C.trace_msg(k, rec.columns))
         C.publish(self, self.summary_pub, C.json_msg(entry))
-        self.get_logger().info(f"trial {k} {status}{': ' + reason if reason else ''}; J = {metrics['J']:.6f} rad")
+        self.get_logger().info(f"trial {k} {status}{': ' + reason if reason else ''}; J = {rec.metrics['J']:.6f} rad")
         last = self.params["last_trial"]
         if self.params["auto_advance"] and (last < 0 or k < last):
             if self.trial_reset.service_is_ready():
@@ -419,7 +387,7 @@ class IlcNode(Node):
         if tr is None:
             return
         self.trial = None
-        stamp = tr["last_stamp"] if tr["last_stamp"] is not None else tr["start"]
+        stamp = tr.last_stamp if tr.last_stamp is not None else tr.start
         msg = C.valve_command_msg(stamp, self.valves.u_o, self.valves.u_o)
         # best effort, and this process is about to go: the preload command is sent a few times over
         # SHUTDOWN_RESEND_S, so that one lost message, or a reader that takes it only after this
@@ -430,7 +398,7 @@ class IlcNode(Node):
             if n:
                 time.sleep(SHUTDOWN_RESEND_S / (SHUTDOWN_RESENDS - 1))
             sent = C.publish(self, self.cmd_pub, msg) or sent
-        self.get_logger().warning(f"stopping during trial {tr['k']} (sample {tr['next_i']}): aborted, nothing "
+        self.get_logger().warning(f"stopping during trial {tr.k} (sample {self.runner.next_i}): aborted, nothing "
                                   f"learned or stored; {'sent' if sent else 'could not send'} the preload command "
                                   f"{self.valves.u_o} V ({SHUTDOWN_RESENDS} times over {SHUTDOWN_RESEND_S * 1e3:.0f} ms)")
 

@@ -20,6 +20,7 @@ from pam_core.actuation import ValveStage
 from pam_core.ilc.controllers import make_controller
 from pam_core.ilc.trial import (TRACE_FIELDS, METRIC_FIELDS, learns_from, make_trace,  # noqa: F401 (re-exported)
                            single_trial_metrics)
+from pam_core.ilc.trial_runner import TrialRunner
 from pam_offline.config import ExperimentConfig
 from pam_core.plant.simulator import PlantSimulator
 
@@ -51,43 +52,22 @@ def build(cfg: ExperimentConfig, seeds=None):
 
 
 def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult:
-    """One trial on one lane."""
+    """One trial on one lane: the plant simulator stepped between the samples of a
+    :class:`~pam_core.ilc.trial_runner.TrialRunner` (the object the ILC node drives too)."""
     spec = cfg.spec
-    ref = cfg.trajectories.samples(k, spec.T, spec.dt)
+    runner = TrialRunner(ctrl, valves, spec, cfg.limits)
     x1_0 = plant.reset()
+    runner.begin(k, cfg.trajectories.samples(k, spec.T, spec.dt), x1_0)
     x1, x2 = x1_0, 0.0
-    valves.reset()
-    ctrl.begin_trial(k, ref, x1_0)
-    limits = cfg.limits
-    xp = plant.xp
-    n = spec.samples
-    X1, X2, U, UL, UR = [], [], [], [], []
-    status, reason, saturated = "ok", "", 0
-    apply, step, plant_step = valves.apply, ctrl.step, plant.step
-    angle, velocity = limits.angle, limits.velocity
-    for i in range(n):
-        X1.append(x1)
-        X2.append(x2)
-        u = step(i, x1, x2)
-        if ctrl.fault is not None:
-            status, reason = "aborted", ctrl.fault
-            U.append(0.0), UL.append(valves.u_o), UR.append(valves.u_o)
-            break
-        u_l, u_r, clipped = apply(u, xp)
-        saturated += clipped
-        U.append(u), UL.append(u_l), UR.append(u_r)
-        if i == n - 1:
+    sample, plant_step, last = runner.sample, plant.step, spec.samples - 1
+    for i in range(spec.samples):
+        u_l, u_r = sample(i, x1, x2)
+        if runner.outcome is not None or i == last:
             break
         x1, x2 = plant_step(u_l, u_r)
-        if not (-angle <= x1 <= angle and -velocity <= x2 <= velocity):   # false for NaN too
-            status, reason = "diverged", limits.violation(x1, x2) or "state beyond its limits"
-            break
-    valves.reset()
-    ctrl.end_trial(learn=learns_from(ctrl, status))
-    trace = make_trace(spec, ref, x1_0, X1, X2, U, UL, UR)
-    metrics = single_trial_metrics(spec, trace, status)
-    return TrialResult(k, float(x1_0), status, reason, metrics, trace, int(saturated),
-                       cfg.trajectories.for_trial(k).name)
+    rec = runner.finish()
+    return TrialResult(k, float(x1_0), rec.status, rec.reason, rec.metrics, rec.trace,
+                       rec.entry["saturated"], rec.entry["reference"])
 
 
 def summary_header(cfg: ExperimentConfig) -> dict:

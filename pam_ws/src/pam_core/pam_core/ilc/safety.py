@@ -59,3 +59,61 @@ class FrozenSensor:
         else:
             self.value, self.run = (x1, x2), samples
         return self.limit > 0 and self.run >= self.limit
+
+
+# a controller that comes up while a trial runs joins it only at the held start pose (a sensor's noise)
+HELD_ANGLE, HELD_VELOCITY = 1e-3, 1e-2      # rad, rad/s
+
+
+def late_join_refusal(x1: float, x2: float, x1_0_announced: float | None) -> str | None:
+    """The late-join rule.  A controller that starts while trial k is already running (its status was
+    latched before this process came up, e.g. a restart after kill -9) may take it over only while
+    the plant still holds the start pose, i.e. nobody answered sample 0 yet: the first state must be
+    at rest and at the announced x1(0) (when one was announced).  The reason to refuse, or None."""
+    at_rest = abs(x2) <= HELD_VELOCITY
+    at_start = x1_0_announced is None or abs(x1 - x1_0_announced) <= HELD_ANGLE
+    if at_rest and at_start:
+        return None
+    return f"already under way when this controller started (x1={x1:.6f}, x2={x2:.6f} is not the held start pose)"
+
+
+class SensorWatchdog:
+    """The stale-sensor rule: a running trial with no joint state for ``timeout_s`` is aborted.
+    Times are seconds of one monotonic clock, given by the caller."""
+
+    def __init__(self, timeout_s: float):
+        if not timeout_s > 0.0:
+            raise ValueError(f"sensor timeout must be > 0 s, got {timeout_s}")
+        self.timeout_s = float(timeout_s)
+        self.last_seen = None
+
+    def seen(self, t: float) -> None:
+        self.last_seen = t
+
+    def age(self, t: float) -> float | None:
+        return None if self.last_seen is None else t - self.last_seen
+
+    def expired(self, t: float) -> str | None:
+        """The reason to abort at time t, or None (also None before the first arm with seen())."""
+        age = self.age(t)
+        if age is not None and age > self.timeout_s:
+            return f"stale sensor: no joint state for {self.timeout_s} s"
+        return None
+
+
+def trial_facts_mismatch(status: dict, dt: float, T: float, samples: int, reference_samples: int,
+                         u_o: float, valve_v_min: float, valve_v_max: float) -> str | None:
+    """The shared facts of a trial, checked by the controller before it runs it.  dt and T are the
+    reference node's (it owns the trial), u_o and the valve range the plant side's (it reports them
+    at the reset; the status carries them when it did): a controller that disagrees on any of them
+    runs a different experiment, so the trial is refused with the reason.  None when they agree."""
+    k = status.get("k")
+    if (abs(status["dt"] - dt) > 1e-12 or abs(status["T"] - T) > 1e-9 or reference_samples != samples):
+        return (f"trial k={k} has T={status['T']} s, dt={status['dt']} s, {reference_samples} samples; this "
+                f"controller runs T={T} s, dt={dt} s, {samples} samples")
+    plant = {"u_o": u_o, "valve_v_min": valve_v_min, "valve_v_max": valve_v_max}
+    differ = [f"{name}={status[name]} (plant) vs {mine} (controller)" for name, mine in plant.items()
+              if status.get(name) is not None and abs(float(status[name]) - mine) > 1e-9]
+    if differ:
+        return f"trial k={k}: the plant side and this controller disagree: " + ", ".join(differ)
+    return None

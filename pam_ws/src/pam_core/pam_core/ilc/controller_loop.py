@@ -1,0 +1,44 @@
+"""The loop as the controller side sees it, per trial (no ROS): what a rig's controller can measure
+when the plant side reports no loop figures of its own (``pam_experiment --plant external``).
+
+For every computed state: when it arrived and when its command was sent.  From these, at the
+trial's end (:meth:`ControllerLoopFigures.figures`):
+
+* ``ilc_state_period_jitter_p99_ms``: p99 (nearest rank) of |arrival period - dt|: the jitter
+  definition of :mod:`pam_core.loop_stats` (|period - nominal period|), applied to state arrivals;
+* ``ilc_state_period_max_ms``: the longest time between two states;
+* ``ilc_compute_p50_ms`` / ``_p99_ms`` / ``_max_ms``: state arrival -> command sent;
+* ``ilc_states_missed``: samples whose state never arrived (computed with the next state, see
+  pam_core.ilc.trial_runner), ``ilc_longest_gap``: the most in a row.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from pam_core.loop_stats import p99
+
+
+class ControllerLoopFigures:
+    def __init__(self, dt: float):
+        self.dt_ns = dt * 1e9
+        self.begin()
+
+    def begin(self) -> None:
+        self._arrived, self._sent = [], []
+
+    def record(self, arrived_ns: int, sent_ns: int) -> None:
+        self._arrived.append(arrived_ns)
+        self._sent.append(sent_ns)
+
+    def figures(self, missed: int = 0, longest_gap: int = 0) -> dict:
+        nan = float("nan")
+        a = np.asarray(self._arrived, dtype=float)
+        compute = (np.asarray(self._sent, dtype=float) - a) * 1e-6
+        periods = np.diff(a)
+        out = {"ilc_states": int(len(a)), "ilc_states_missed": int(missed), "ilc_longest_gap": int(longest_gap),
+               "ilc_state_period_jitter_p99_ms": p99(np.abs(periods - self.dt_ns)) * 1e-6 if len(periods) else nan,
+               "ilc_state_period_max_ms": float(periods.max()) * 1e-6 if len(periods) else nan,
+               "ilc_compute_p50_ms": float(np.median(compute)) if len(compute) else nan,
+               "ilc_compute_p99_ms": p99(compute) if len(compute) else nan,
+               "ilc_compute_max_ms": float(compute.max()) if len(compute) else nan}
+        return out

@@ -1,0 +1,172 @@
+"""One trial, sample by sample, ROS-free: the object both the offline runner and the ILC node drive.
+
+Sample convention (docs/interfaces.md): at t_i the state (x1, x2) is measured, the controller
+returns u, (1) with the valve limits gives (u_l, u_r), and the plant holds them over [t_i, t_{i+1}].
+A trial has N + 1 samples (t_0 = 0 ... t_N = T).  :class:`TrialRunner` owns everything between a
+measured state and the valve voltages, and the record of the trial:
+
+    runner = TrialRunner(ctrl, valves, spec, limits, frozen_limit)
+    runner.begin(k, reference, x1_0)             # or prepare() before sample 0 arrives, see below
+    u_l, u_r = runner.sample(i, x1, x2)          # i >= next_i; the samples i0 .. i-1 never measured
+                                                 # are computed with this state (gap filling)
+    ... until runner.outcome is not None          # ("ok", ""), ("diverged", why) or ("aborted", why)
+    record = runner.finish()                      # or finish("aborted", why) for an outside reason
+
+Rules it applies, in this order, at each sample (the same for one lane offline and for the node):
+1. the state limits (from sample 1): beyond them, or not finite -> ``diverged`` (the state is not
+   recorded, nothing is computed);
+2. the frozen-sensor rule (pam_core.ilc.safety.FrozenSensor): ``frozen_limit`` samples in a row with
+   the very same (x1, x2) -> ``aborted``, never computed (a law fed one repeated reading would learn
+   from a sensor that is not there);
+3. the controller's step; a guard fault it raises (e.g. the barrier margin) -> ``aborted``, the
+   valves at the preload voltage u_o;
+4. the valve stage (1) with the valve limits; a clipped voltage is counted (``saturated``).
+Sample N ends the trial ``ok``.  Once a trial is over, the command is the preload voltage on both
+valves.  :meth:`finish` resets the valve stage, ends the controller's trial (learning only from a
+trial that may teach: pam_core.ilc.trial.learns_from), and gives the summary entry, the trace and
+whether anything was learned.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pam_core.ilc.safety import FrozenSensor
+from pam_core.ilc.trial import learns_from, make_trace, single_trial_metrics
+from pam_core.mathops import SCALAR
+
+NAN = float("nan")
+
+
+@dataclass
+class TrialRecord:
+    """A finished trial: its summary entry (the summary.json format), the per-sample trace, the
+    arrays the node publishes and pam_core.ilc.replay needs (``columns``), and what it taught."""
+
+    k: int
+    status: str
+    reason: str
+    entry: dict          # k, x1_0, metrics, status, reason, saturated, reference, filled_samples
+    metrics: dict        # pam_core.ilc.metrics.trial_metrics of the trial
+    trace: dict          # make_trace(...) of the computed samples
+    columns: dict        # x1, x2, u, u_l, u_r, x1d, x2d, dx2d of the computed samples
+    begun: bool          # sample 0 was computed: the controller's trial began
+    taught: bool         # the controller kept this trial's learning
+    samples: int         # computed samples
+
+
+class TrialRunner:
+    """One lane's trial: limits, frozen-sensor rule, controller, guard faults, valve stage, record."""
+
+    def __init__(self, ctrl, valves, spec, limits, frozen_limit: int = 0):
+        self.ctrl, self.valves, self.spec, self.limits = ctrl, valves, spec, limits
+        self.frozen_limit = int(frozen_limit)
+        self.N = spec.samples - 1
+        self.k = None
+        self.outcome = None
+        self._prepared = None
+
+    # -- trial start ------------------------------------------------------------------------------
+    def prepare(self, k: int, reference, x1_0_hint: float | None = None) -> None:
+        """Set up trial k before its first state arrives.  With the x1(0) the plant announced,
+        the controller's trial begins now, so that sample 0 is answered at once; :meth:`sample`
+        begins it again at sample 0 should the measured angle differ (e.g. a sensor offset)."""
+        self.k, self.reference = int(k), reference
+        self.outcome = None
+        self.begun = False
+        self.x1_0 = None
+        self.next_i = 0
+        self.saturated = 0
+        self.filled = 0
+        self.longest_gap = 0         # most samples filled at once
+        self.X1, self.X2, self.U, self.UL, self.UR = [], [], [], [], []
+        self.frozen = FrozenSensor(self.frozen_limit)
+        self.valves.reset()
+        self._prepared = None
+        if x1_0_hint is not None:
+            self.ctrl.begin_trial(self.k, reference, float(x1_0_hint))
+            self._prepared = float(x1_0_hint)
+
+    def begin(self, k: int, reference, x1_0: float) -> None:
+        """Trial k with the measured x1(0) known (the offline runner)."""
+        self.prepare(k, reference, x1_0)
+
+    # -- one sample -------------------------------------------------------------------------------
+    def sample(self, i: int, x1: float, x2: float):
+        """Sample i with the measured state (x1, x2): the valve voltages (u_l, u_r) to hold until the
+        next sample.  Samples next_i .. i-1 that were never measured are computed first with the same
+        state (``filled``), so that the controller sees every index in order; i beyond N counts as N.
+        Once the trial is over (``outcome`` set) the answer is the preload voltage on both valves."""
+        if self.outcome is not None:
+            u_o = self.valves.u_o
+            return u_o, u_o
+        if not self.begun:
+            self.x1_0 = x1
+            if self._prepared != x1:
+                self.ctrl.begin_trial(self.k, self.reference, x1)
+            self.begun = True
+        last = i if i < self.N else self.N
+        start = self.next_i
+        if last > start:
+            self.filled += last - start
+            self.longest_gap = max(self.longest_gap, last - start)
+        if self.frozen_limit and self.frozen.update(x1, x2, last + 1 - start):
+            self.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
+                                       f"{self.frozen.run} samples (limit {self.frozen_limit} samples)")
+        else:
+            for j in range(start, last + 1):
+                if self._compute(j, x1, x2):
+                    break
+        self.next_i = last + 1
+        if self.outcome is not None:
+            u_o = self.valves.u_o
+            return u_o, u_o
+        return self.UL[-1], self.UR[-1]
+
+    def _compute(self, i: int, x1: float, x2: float) -> bool:
+        """Rules 1, 3, 4 of the module docstring at sample i; True when the trial is over."""
+        if i > 0:
+            bad = self.limits.violation(x1, x2)
+            if bad is not None:
+                self.outcome = ("diverged", bad)
+                return True
+        self.X1.append(x1)
+        self.X2.append(x2)
+        ctrl = self.ctrl
+        u = ctrl.step(i, x1, x2)
+        if ctrl.fault is not None:
+            u_o = self.valves.u_o
+            self.U.append(0.0), self.UL.append(u_o), self.UR.append(u_o)
+            self.outcome = ("aborted", ctrl.fault)
+            return True
+        u_l, u_r, clipped = self.valves.apply(u, SCALAR)
+        self.saturated += clipped
+        self.U.append(u), self.UL.append(u_l), self.UR.append(u_r)
+        if i == self.N:
+            self.outcome = ("ok", "")
+            return True
+        return False
+
+    # -- trial end ----------------------------------------------------------------------------------
+    def finish(self, status: str | None = None, reason: str = "") -> TrialRecord:
+        """End the trial: with its own outcome, or with ``status``/``reason`` from outside (a stale
+        sensor, a superseded trial, a shutdown) when it has none yet."""
+        if self.outcome is None:
+            if status is None:
+                raise ValueError(f"trial {self.k} is not over: finish it with a status and a reason")
+            self.outcome = (status, reason)
+        status, reason = self.outcome
+        self.valves.reset()
+        taught = False
+        if self.begun:
+            taught = bool(learns_from(self.ctrl, status))
+            self.ctrl.end_trial(learn=taught)
+        x1_0 = self.x1_0 if self.x1_0 is not None else NAN
+        ref = self.reference
+        trace = make_trace(self.spec, ref, x1_0, self.X1, self.X2, self.U, self.UL, self.UR)
+        metrics = single_trial_metrics(self.spec, trace, status)
+        n = len(self.X1)
+        entry = {"k": self.k, "x1_0": float(x1_0), **metrics, "status": status, "reason": reason,
+                 "saturated": int(self.saturated), "reference": ref.name, "filled_samples": int(self.filled)}
+        columns = {"x1": self.X1, "x2": self.X2, "u": self.U, "u_l": self.UL, "u_r": self.UR,
+                   "x1d": ref.x1d[:n], "x2d": ref.x2d[:n], "dx2d": ref.dx2d[:n]}
+        return TrialRecord(self.k, status, reason, entry, metrics, trace, columns, self.begun, taught, n)
