@@ -6,6 +6,8 @@ source "$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)/setup.sh"
 cd "$PAM_ROOT"
 targets=(tests)
 for a in "$@"; do case "$a" in tests/*|tests) targets=() ;; esac; done
-# Tests that close the 1 kHz loop on the wall clock can miss deadlines when the machine is busy
-# (2 shared cores): a failed test is run again, up to three times. A deterministic failure still fails.
-exec python -m pytest --reruns 3 --reruns-delay 2 "${targets[@]}" "$@"
+# Re-runs are off: a test that needs one to pass is a failing test that got lucky. PAM_RERUNS=N turns
+# them on for a local investigation (pytest-rerunfailures stays installed).
+reruns=(-p no:rerunfailures)
+[ -n "${PAM_RERUNS:-}" ] && reruns=(--reruns "$PAM_RERUNS" --reruns-delay 2)
+exec python -m pytest "${reruns[@]}" "${targets[@]}" "$@"

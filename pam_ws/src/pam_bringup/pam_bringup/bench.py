@@ -1,16 +1,23 @@
-"""pam_loop_bench: the loop figures of the three-process stack, printed (no pass/fail).
+"""pam_loop_bench: the loop figures of the three-process stack beside the floor of this host.
 
-    pam_loop_bench [--trials 30] [--T 7] [--rt-priority 50] [--lockstep-trials 3]
-                   [--rates 1000,2000,3000,4000] [--sweep-trials 2] [--sweep-T 2] [--out DIR]
+    pam_loop_bench [--trials 30] [--T 7] [--controller barrier] [--rt-priority 50]
+                   [--placements one-core,split,spread] [--no-record] [--floor-s 30]
+                   [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
+                   [--out DIR] [--log docs/results-log.md | -]
 
-1. A realtime experiment at 1 kHz (the paper's setup, ``--trials`` trials): fraction of periods
-   whose command reached the plant before its next tick (target >= 99.9 %), state-to-command
-   latency p50/p99 (target p99 < 1 ms), period jitter p99, overruns, CPU per node.
-2. A lockstep experiment: speed against real time (target >= 2x).
-3. A rate sweep in realtime: the on-time fraction at each rate, and the first rate at which it
-   falls below 99.9 %.
-The machine's load average is printed with every phase: figures from a shared machine are
-noisy, ratios are the signal.
+Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
+every phase first measures the floor (pam_bringup.floor: two bare rclpy processes, a timer
+publishing the plant's JointState and a node answering it with the ILC's command, same executor,
+QoS, priority and placement as the stack, no law, no recording) and prints the stack beside it:
+
+1. per placement, a realtime experiment at 1 kHz (``--trials``, recording on unless ``--no-record``):
+   missed deadlines (periods whose command did not reach the plant before its next tick), latency
+   p50/p99, CPU of plant + ILC + reference per simulated second; and their ratios to the floor
+   (targets: misses <= 1.5x the floor's, CPU <= 1.5x the floor's);
+2. a lockstep experiment: speed against real time including start-up (target >= 2x);
+3. a rate sweep (``--rates``): floor and stack at each rate, and the stack's results against
+   pam_offline at the same dt (target at 2 kHz: misses <= 2x the floor's, late max|e1| within 5 %).
+Every figure goes to the results log (docs/results-log.md) with the host, date and load.
 """
 from __future__ import annotations
 
@@ -20,11 +27,15 @@ import statistics
 import tempfile
 import time
 
-from pam_bringup.experiment import interrupt_on_signals, run
+from pam_bringup import results_log
+from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
+from pam_bringup.floor import run_floor
+from pam_bringup.processes import PLACEMENTS
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
 TARGET_ON_TIME = 0.999
+MISS_RATIO, CPU_RATIO, MISS_RATIO_2KHZ = 1.5, 1.5, 2.0
 
 
 def load() -> str:
@@ -32,8 +43,8 @@ def load() -> str:
     return f"load average {a:.2f} {b:.2f} {c:.2f} on {os.cpu_count()} cores"
 
 
-def config(trials: int, T: float, rate: float, seed: int = 0):
-    cfg = load_config(None, controller="barrier", trials=trials, seed=seed)
+def config(trials: int, T: float, rate: float, seed: int = 0, controller: str = "barrier"):
+    cfg = load_config(None, controller=controller, trials=trials, seed=seed)
     cfg.spec = TrialSpec(T=T, dt=1.0 / rate, t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
     cfg.validate()
     return cfg
@@ -42,73 +53,121 @@ def config(trials: int, T: float, rate: float, seed: int = 0):
 def loop_figures(summary: dict) -> dict:
     loops = [t["loop"] for t in summary["trials"] if t.get("loop")]
     samples = sum(lp["samples"] for lp in loops)
+    nan = float("nan")
+    on_time = sum(lp["on_time"] * lp["samples"] for lp in loops) / samples if samples else nan
+    sim_s = len(summary["trials"]) * summary["T"]
     return {
         "trials": len(loops),
-        "on_time": sum(lp["on_time"] * lp["samples"] for lp in loops) / samples if samples else float("nan"),
-        "on_time_worst_trial": min((lp["on_time"] for lp in loops), default=float("nan")),
-        "latency_p50_ms": statistics.median(lp["latency_p50_ms"] for lp in loops) if loops else float("nan"),
-        "latency_p99_ms_median": statistics.median(lp["latency_p99_ms"] for lp in loops) if loops else float("nan"),
-        "latency_p99_ms_worst": max((lp["latency_p99_ms"] for lp in loops), default=float("nan")),
-        "period_jitter_p99_ms_worst": max((lp["period_jitter_p99_ms"] for lp in loops), default=float("nan")),
+        "samples": samples,
+        "on_time": on_time,
+        "missed_fraction": 1.0 - on_time,
+        "on_time_worst_trial": min((lp["on_time"] for lp in loops), default=nan),
+        "latency_p50_ms": statistics.median(lp["latency_p50_ms"] for lp in loops) if loops else nan,
+        "latency_p99_ms_median": statistics.median(lp["latency_p99_ms"] for lp in loops) if loops else nan,
+        "latency_p99_ms_worst": max((lp["latency_p99_ms"] for lp in loops), default=nan),
+        "period_jitter_p99_ms_worst": max((lp["period_jitter_p99_ms"] for lp in loops), default=nan),
         "overruns": sum(lp["overruns"] for lp in loops),
         "filled_samples": sum(t.get("filled_samples", 0) for t in summary["trials"]),
         "cpu": summary["cpu"],
+        "cpu_s_per_sim_s": sum(summary["cpu"].values()) * summary["wall_s"] / sim_s if sim_s else nan,
     }
 
 
-def show_loop(label: str, f: dict) -> None:
+def ratio(stack: float, floor: float) -> float:
+    if floor > 0:
+        return stack / floor
+    return 0.0 if stack == 0 else float("inf")
+
+
+def compare_lines(label: str, floor: dict, f: dict, miss_target: float) -> list[str]:
     cpu = ", ".join(f"{n} {c * 100:.0f}%" for n, c in f["cpu"].items())
-    print(f"[{label}] on-time {f['on_time'] * 100:.3f}% (worst trial {f['on_time_worst_trial'] * 100:.2f}%, "
-          f"target >= 99.9%); latency p50 {f['latency_p50_ms']:.3f} ms, p99 {f['latency_p99_ms_median']:.3f} ms "
-          f"(worst trial {f['latency_p99_ms_worst']:.3f} ms, target < 1 ms); period jitter p99 "
-          f"{f['period_jitter_p99_ms_worst']:.3f} ms (worst trial); overruns {f['overruns']}; "
-          f"samples computed without their own state {f['filled_samples']}; CPU per node: {cpu}", flush=True)
+    miss_r = ratio(f["missed_fraction"], 1.0 - floor["on_time"])
+    cpu_r = ratio(f["cpu_s_per_sim_s"], floor["cpu_s_per_sim_s"])
+    return [
+        f"[{label}] floor: on time {floor['on_time'] * 100:.3f}% ({floor['missed']} of {floor['samples']} missed), "
+        f"latency p50 {floor['latency_p50_ms']:.3f} ms p99 {floor['latency_p99_ms']:.3f} ms, "
+        f"CPU {floor['cpu_s_per_sim_s']:.3f} core-s per simulated s",
+        f"[{label}] stack: on time {f['on_time'] * 100:.3f}% (worst trial {f['on_time_worst_trial'] * 100:.2f}%, "
+        f"{f['trials']} trials), latency p50 {f['latency_p50_ms']:.3f} ms p99 {f['latency_p99_ms_median']:.3f} ms "
+        f"(worst trial {f['latency_p99_ms_worst']:.3f}), overruns {f['overruns']}, CPU {f['cpu_s_per_sim_s']:.3f} "
+        f"core-s per simulated s ({cpu})",
+        f"[{label}] stack / floor: misses {miss_r:.2f}x (target <= {miss_target}x: "
+        f"{'met' if miss_r <= miss_target else 'NOT met'}), CPU {cpu_r:.2f}x (target <= {CPU_RATIO}x: "
+        f"{'met' if cpu_r <= CPU_RATIO else 'NOT met'})",
+    ]
+
+
+def say(lines, sink: list) -> None:
+    for line in lines if isinstance(lines, list) else [lines]:
+        print(line, flush=True)
+        sink.append(line)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pam_loop_bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--T", type=float, default=7.0)
+    ap.add_argument("--controller", default="barrier")
     ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of plant and ILC (0: none)")
+    ap.add_argument("--placements", default=DEFAULT_PLACEMENT, help=f"comma-separated, of {PLACEMENTS}")
+    ap.add_argument("--no-record", action="store_true", help="run the stack without recording the topics")
+    ap.add_argument("--floor-s", type=float, default=30.0, help="length of each floor run (s)")
     ap.add_argument("--lockstep-trials", type=int, default=3)
-    ap.add_argument("--rates", default="1000,2000,3000,4000")
-    ap.add_argument("--sweep-trials", type=int, default=2)
-    ap.add_argument("--sweep-T", type=float, default=2.0)
+    ap.add_argument("--rates", default="", help="comma-separated rates of the sweep, e.g. 2000")
+    ap.add_argument("--sweep-trials", type=int, default=3)
+    ap.add_argument("--sweep-T", type=float, default=7.0)
     ap.add_argument("--out", default=None, help="keep the experiments' folders here (default: a temp dir)")
+    ap.add_argument("--log", default=None, help="results log (default docs/results-log.md of the checkout; - = none)")
     args = ap.parse_args(argv)
+    placements = [p.strip() for p in args.placements.split(",") if p.strip()]
+    bad = [p for p in placements if p not in PLACEMENTS]
+    if bad:
+        ap.error(f"--placements: {bad} not of {PLACEMENTS}")
     interrupt_on_signals()
     out = args.out or tempfile.mkdtemp(prefix="pam_loop_bench_")
-    print(f"[bench] {load()}; outputs in {out}", flush=True)
-    results = {}
+    lines: list[str] = []
+    start_load = load()
+    say(f"[bench] {start_load}; host {results_log.host()}; outputs in {out}", lines)
+    record = not args.no_record
     if args.trials > 0:
-        t0 = time.monotonic()
-        s = run(config(args.trials, args.T, 1000.0), "realtime", os.path.join(out, "realtime_1kHz"),
-                quiet=False, priority=args.rt_priority)
-        f = loop_figures(s)
-        results["realtime"] = f
-        print(f"[bench] realtime, {args.trials} trials of {args.T} s at 1 kHz, rt-priority {args.rt_priority}: "
-              f"{time.monotonic() - t0:.0f} s; {load()}")
-        show_loop("realtime 1 kHz", f)
+        for placement in placements:
+            floor = run_floor(1000.0, args.floor_s, args.rt_priority, placement, log_dir=os.path.join(out, f"floor_{placement}"))
+            t0 = time.monotonic()
+            s = run(config(args.trials, args.T, 1000.0, controller=args.controller), "realtime",
+                    os.path.join(out, f"realtime_{placement}"), quiet=True, priority=args.rt_priority,
+                    record=record, placement=placement)
+            f = loop_figures(s)
+            say(f"[bench] realtime {args.controller}, {args.trials} trials of {args.T} s at 1 kHz, placement "
+                f"{placement}, rt-priority {args.rt_priority}, recording {'on' if record else 'off'}: "
+                f"{time.monotonic() - t0:.0f} s; {load()}", lines)
+            say(compare_lines(f"1 kHz {placement}", floor, f, MISS_RATIO), lines)
+            late = [t["max_e1"] for t in s["trials"]]
+            say(f"[1 kHz {placement}] late max|e1| (mrad) trial 0 {late[0] * 1e3:.3f}, last {late[-1] * 1e3:.3f}", lines)
     if args.lockstep_trials > 0:
-        s = run(config(args.lockstep_trials, args.T, 1000.0), "lockstep", os.path.join(out, "lockstep"), quiet=True,
-                priority=args.rt_priority)
-        cpu = ", ".join(f"{n} {c * 100:.0f}%" for n, c in s["cpu"].items())
-        print(f"[lockstep] {args.lockstep_trials} trials of {args.T} s, rt-priority {args.rt_priority}: "
-              f"{s['wall_s']:.2f} s wall = "
-              f"{s['speed_vs_realtime']:.2f}x real time (target >= 2x); CPU per node: {cpu}; {load()}", flush=True)
-        results["lockstep_speed"] = s["speed_vs_realtime"]
-    first_below = None
+        s = run(config(args.lockstep_trials, args.T, 1000.0, controller=args.controller), "lockstep",
+                os.path.join(out, "lockstep"), quiet=True, priority=args.rt_priority, record=False)
+        sim = args.lockstep_trials * args.T
+        with_setup = sim / (s["wall_s"] + s["setup_s"])
+        say(f"[lockstep] {args.lockstep_trials} trials of {args.T} s: {s['wall_s']:.2f} s of trials + "
+            f"{s['setup_s']:.2f} s start-up = {with_setup:.2f}x real time including start-up (target >= 2x), "
+            f"{s['speed_vs_realtime']:.2f}x without; {load()}", lines)
     for rate in [float(r) for r in args.rates.split(",") if r.strip()]:
-        s = run(config(args.sweep_trials, args.sweep_T, rate), "realtime", os.path.join(out, f"sweep_{rate:g}Hz"),
-                quiet=True, rate_hz=rate, priority=args.rt_priority)
+        placement = placements[0]
+        floor = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=os.path.join(out, f"floor_{rate:g}"))
+        cfg = config(args.sweep_trials, args.sweep_T, rate, controller=args.controller)
+        s = run(cfg, "realtime", os.path.join(out, f"sweep_{rate:g}Hz"), quiet=True, rate_hz=rate,
+                priority=args.rt_priority, record=record, placement=placement)
         f = loop_figures(s)
-        show_loop(f"sweep {rate:g} Hz", f)
-        if first_below is None and not f["on_time"] >= TARGET_ON_TIME:
-            first_below = rate
-    if args.rates:
-        print(f"[sweep] first rate below 99.9% on time: "
-              f"{'none up to ' + args.rates.split(',')[-1] + ' Hz' if first_below is None else f'{first_below:g} Hz'}"
-              f"; {load()}", flush=True)
+        say(compare_lines(f"{rate:g} Hz {placement}", floor, f, MISS_RATIO_2KHZ), lines)
+        from pam_offline.runner import run_experiment
+        offline, _, _ = run_experiment(cfg)
+        worst = max(abs(a["max_e1"] - b["max_e1"]) / b["max_e1"] for a, b in zip(s["trials"], offline["trials"]))
+        say(f"[{rate:g} Hz {placement}] late max|e1| realtime vs pam_offline at dt = {1e3 / rate:g} ms: "
+            + ", ".join(f"{a['max_e1'] * 1e3:.3f}/{b['max_e1'] * 1e3:.3f}" for a, b in zip(s["trials"], offline["trials"]))
+            + f" mrad; worst difference {worst * 100:.2f}% (target <= 5%)", lines)
+    written = results_log.append("pam_loop_bench", lines, args.log, start_load)
+    if written:
+        print(f"[bench] logged to {written}")
     return 0
 
 

@@ -28,7 +28,7 @@ import time
 import yaml
 
 from pam_ros.isolation import claim_domain, isolated_env
-from pam_bringup.processes import NodeProcess, clean_shared_memory, ros_args, stop_all
+from pam_bringup.processes import PLACEMENTS, NodeProcess, clean_shared_memory, placement_cpus, ros_args, stop_all
 
 MODES = ("realtime", "lockstep")
 
@@ -83,13 +83,20 @@ NODES = (("pam_plant", "plant_node"), ("pam_reference", "reference_node"), ("pam
 PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers already on the graph
 
 
-def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES) -> list[NodeProcess]:
+# the placement the main job and pam_experiment use unless told otherwise: the one measured best
+# (README, "Loop headroom": pam_loop_bench --placements one-core,split,spread)
+DEFAULT_PLACEMENT = "one-core"
+
+
+def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES,
+                placement: str = "spread") -> list[NodeProcess]:
     os.makedirs(log_dir, exist_ok=True)
+    cpus = placement_cpus(placement)
     procs = []
     try:
         for pkg, exe in nodes:
             procs.append(NodeProcess(pkg, exe, ros_args(params_file) + list(extra_args), env=env,
-                                     log_path=os.path.join(log_dir, f"{exe}.log")))
+                                     log_path=os.path.join(log_dir, f"{exe}.log"), cpus=cpus[exe]))
     except BaseException:
         stop_all(procs)
         raise
@@ -295,19 +302,20 @@ def bag_path(out_dir: str) -> str:
     return path
 
 
-def start_recorder(bag_dir: str, env: dict, log_dir: str) -> NodeProcess:
+def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spread") -> NodeProcess:
     """pam_record on the experiment's domain: every topic into the bag ``bag_dir``."""
     os.makedirs(log_dir, exist_ok=True)
     return NodeProcess("pam_report", "pam_record", ["-o", bag_dir, "--discovery-period", "0.1"], env=env,
-                       log_path=os.path.join(log_dir, "pam_record.log"))
+                       log_path=os.path.join(log_dir, "pam_record.log"), cpus=placement_cpus(placement)["pam_record"])
 
 
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
-        record: bool = False, plant: str = "sim") -> dict:
+        record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
-    every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
+    every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``placement``: where the processes sit
+    (pam_bringup.processes.PLACEMENTS).  ``plant="external"``: no plant_node
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
     from pam_core.ilc.trial import make_trace
     from pam_offline.runner import summary_header, write_summary, write_trace
@@ -336,16 +344,18 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     summary["mode"] = mode
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
+    summary["placement"] = placement
     procs, driver, recorder = [], None, None
     t_start = time.monotonic()
     try:
         procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"),
-                            nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"])
+                            nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"],
+                            placement=placement)
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
-            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"))
+            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"), placement)
             driver.wait_for_recorder(graph_timeout, procs + [recorder])
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
@@ -424,6 +434,9 @@ def main(argv=None) -> int:
     ap.add_argument("--plant", choices=PLANTS, default="sim",
                     help="sim: start plant_node (default); external: a rig's drivers already running on "
                          "this ROS_DOMAIN_ID are the plant (realtime only; docs/hardware-contract.md)")
+    ap.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
+                    help="CPU placement: one-core (every process on one CPU), split (plant and ILC on one, the "
+                         "rest on the other), spread (the kernel decides); default %(default)s, the measured best")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -454,7 +467,7 @@ def main(argv=None) -> int:
     try:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
-                      plant=args.plant)
+                      plant=args.plant, placement=args.placement)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1

@@ -41,14 +41,18 @@ def ros_args(params_file: str | None = None, params: dict | None = None, remaps=
 class NodeProcess:
     """One node process.  ``stop()`` is idempotent and always leaves no process behind."""
 
-    def __init__(self, package: str, name: str, args=(), env: dict | None = None, log_path: str | None = None):
+    def __init__(self, package: str, name: str, args=(), env: dict | None = None, log_path: str | None = None,
+                 cpus=None):
+        """``cpus``: the CPUs the process (and every thread it starts) may run on; None = any."""
         self.package, self.name = package, name
         self.cmd = [executable(package, name), *args]
         self.log_path = log_path
         self._log = open(log_path, "w") if log_path else subprocess.DEVNULL
         self.started = time.monotonic()
+        self.cpus = None if cpus is None else sorted(cpus)
+        pin = None if cpus is None else (lambda: os.sched_setaffinity(0, self.cpus))   # in the child, before exec
         self.proc = subprocess.Popen(self.cmd, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)
+                                     stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=pin)
         self.pid = self.proc.pid
         self.killed = False
         self.stopped_by = None
@@ -99,6 +103,37 @@ class NodeProcess:
             self._log.close()
             self._log = subprocess.DEVNULL
         return self.proc.returncode
+
+
+# Where the processes of a running stack sit (pam_experiment --placement; measured in the README):
+#   one-core  every process (plant, ILC, reference, recorder, live view) on the first allowed CPU
+#   split     the loop (plant, ILC) on the first CPU, everything else (reference, recorder, ...) on the second
+#   spread    no pinning: the kernel places them
+PLACEMENTS = ("one-core", "split", "spread")
+LOOP_PROCESSES = ("plant_node", "ilc_node")
+
+
+def placement_cpus(placement: str) -> dict:
+    """{process name: CPU set or None} for a placement; unknown names get the ``other`` entry."""
+    if placement not in PLACEMENTS:
+        raise ValueError(f"placement must be one of {PLACEMENTS}, got {placement!r}")
+    allowed = sorted(os.sched_getaffinity(0))
+    first, second = allowed[0], allowed[1] if len(allowed) > 1 else allowed[0]
+    loop = other = None
+    if placement == "one-core":
+        loop = other = {first}
+    elif placement == "split":
+        loop, other = {first}, {second}
+    return _Placement(loop, other)
+
+
+class _Placement(dict):
+    def __init__(self, loop, other):
+        super().__init__({name: loop for name in LOOP_PROCESSES})
+        self.other = other
+
+    def __missing__(self, name):
+        return self.other
 
 
 def stop_all(processes) -> None:

@@ -1,0 +1,53 @@
+"""The results log: every benchmark appends what it measured, dated, with the host it ran on.
+
+Figures of a shared 2-core machine are figures of its host: each entry names the host (CPU model,
+cores, kernel), the load average at the start, the exact command, and the benchmark's lines, so
+that a figure quoted in the README can be traced to the run that gave it.  The file is
+``docs/results-log.md`` of the checkout (``$PAM_ROOT``), or ``--log FILE``; ``--log -`` writes none.
+"""
+from __future__ import annotations
+
+import datetime
+import os
+import platform
+import shlex
+import sys
+
+
+def host() -> str:
+    model = "unknown CPU"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    model = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores, Linux {platform.release()}, Python {platform.python_version()}"
+
+
+def default_path() -> str | None:
+    root = os.environ.get("PAM_ROOT")
+    return os.path.join(root, "docs", "results-log.md") if root else None
+
+
+def append(title: str, lines, path: str | None = None, load: str = "") -> str | None:
+    """Append one dated entry; returns the path written (None when logging is off)."""
+    path = default_path() if path is None else path
+    if not path or path == "-":
+        return None
+    new = not os.path.exists(path)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "a") as fh:
+        if new:
+            fh.write("# Results log\n\nWritten by the benchmark commands (newest last); each entry names its host, "
+                     "the load at its start and the command that gave it. The README quotes from here.\n")
+        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+        fh.write(f"\n## {stamp}: {title}\n\n")
+        fh.write(f"- host: {host()}\n")
+        if load:
+            fh.write(f"- {load}\n")
+        fh.write(f"- command: `{' '.join(shlex.quote(a) for a in [os.path.basename(sys.argv[0])] + sys.argv[1:])}`\n\n")
+        fh.write("```\n" + "\n".join(lines) + "\n```\n")
+    return path
