@@ -88,30 +88,43 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
         np.testing.assert_array_equal(cols["u"], on_disk["u"])
     # lockstep: each sample's state once (plus re-sends while the plant waits), each answered once;
     # best-effort topics, so "about": at least 95 % of the samples of every trial
-    for topic in ("/pam/joint_state", "/pam/valve_command", "/pam/ilc/state"):
+    for topic in ("/pam/joint_state", "/pam/valve_command"):
         stamps = {C.from_time(m.header.stamp) for _, m in bag[topic]}
         assert 0.95 * TRIALS * N1 <= len(stamps) <= TRIALS * N1 + 10, (topic, len(stamps))
-    # the setpoint is relayed by the reference node from its own best-effort, depth-1 subscription
-    # of the ILC state (it keeps up with most samples, not all): every recorded one is the
-    # reference of its trial at its sample index
+    # the live view of the controller's signals is decimated (state_every = 10): every 10th sample
+    live = [C.named_values_from(m) for _, m in bag["/pam/ilc/state"]]
+    assert 0.95 * TRIALS * N1 / 10 <= len(live) <= TRIALS * (N1 // 10 + 1) + 10
+    assert all(int(v["i"]) % 10 == 0 for v in live)
+    # the complete record: every sample's signals in reliable blocks, equal to the trace
+    by_k = dict(traces)
+    blocks = {}
+    for _, m in bag["/pam/ilc/signals"]:
+        k, cols = C.signals_block_from(m)
+        blocks.setdefault(k, []).append(cols)
+    assert sorted(blocks) == list(range(TRIALS))
+    for k, parts in blocks.items():
+        i = np.concatenate([p["i"] for p in parts])
+        np.testing.assert_array_equal(i, np.arange(N1))
+        np.testing.assert_array_equal(np.concatenate([p["u"] for p in parts]), by_k[k]["u"])
+        left = np.concatenate([p["valve_left"] for p in parts])      # the voltages commanded: at sample N,
+        np.testing.assert_array_equal(left[:-1], by_k[k]["u_l"][:-1])  # the trial is over, the valves preload
+        assert left[-1] == cfg.plant.u_o
+    # the setpoint is relayed by the reference node from the (decimated) ILC state: every recorded
+    # one is the reference of its trial at its sample index
     starts = sorted((s["start_ns"], s["k"]) for s in (C.json_from(m) for _, m in bag["/pam/trial/status"])
                     if s["phase"] == "running")
     index = {C.from_time(m.header.stamp): int(m.position[0]) for _, m in bag["/pam/ilc/state"]}
     refs = {r["k"]: r for r in (C.reference_from(m) for _, m in bag["/pam/reference"])}
     setpoints = [(C.from_time(m.header.stamp), m.position[0]) for _, m in bag["/pam/reference/setpoint"]]
-    assert len(setpoints) >= 0.5 * TRIALS * N1
+    assert len(setpoints) >= 0.5 * TRIALS * N1 / 10
     checked = 0
     for stamp, x1d in setpoints:
         if stamp in index:
             k = max(kk for start, kk in starts if start <= stamp)
             assert x1d == refs[k]["x1d"][index[stamp]]
             checked += 1
-    assert checked >= 0.45 * TRIALS * N1
-    # the controller's per-sample record equals the trace: u of the recorded samples of trial 0
-    by_k = dict(traces)
-    first = [C.named_values_from(m) for _, m in bag["/pam/ilc/state"]][:N1]
-    assert [int(v["i"]) for v in first][:3] == [0, 1, 2]
-    for v in first:
+    assert checked >= 0.45 * TRIALS * N1 / 10
+    for v in live[:N1 // 10]:
         assert v["u"] == by_k[0]["u"][int(v["i"])]
     js = [m for _, m in bag["/pam/joint_state"]]
     assert list(js[0].name) == [C.JOINT_NAME] and len(js[0].effort) == 1

@@ -23,6 +23,7 @@ EXPECTED_TOPICS = {
     "/pam/ilc/state": "sensor_msgs/msg/JointState",
     "/pam/trial/summary": "std_msgs/msg/String",
     "/pam/ilc/trace": "std_msgs/msg/Float64MultiArray",
+    "/pam/ilc/signals": "std_msgs/msg/Float64MultiArray",
     "/pam/plant/loop": "std_msgs/msg/String",
     "/clock": "rosgraph_msgs/msg/Clock",
 }

@@ -32,6 +32,7 @@ TRIAL_STATUS = "pam/trial/status"        # std_msgs/String (JSON), latched
 ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, per period, named fields
 TRIAL_SUMMARY = "pam/trial/summary"      # std_msgs/String (JSON), one per trial
 TRIAL_TRACE = "pam/ilc/trace"            # std_msgs/Float64MultiArray, one per trial
+ILC_SIGNALS = "pam/ilc/signals"          # std_msgs/Float64MultiArray, every sample's signals in blocks
 PLANT_LOOP = "pam/plant/loop"            # std_msgs/String (JSON), loop figures per trial
 CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (from the plant)
 
@@ -43,6 +44,7 @@ PHASES = ("idle", "running", "ended", "aborted")
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
          SETPOINT: JointState, TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
+         ILC_SIGNALS: Float64MultiArray,
          TRIAL_TRACE: Float64MultiArray, PLANT_LOOP: String, CLOCK: Clock}
 SERVICES = {PLANT_RESET: Trigger, TRIAL_RESET: Trigger}
 
@@ -272,6 +274,32 @@ def trace_from(msg: Float64MultiArray):
     k = int(d1.label.split(":", 1)[1])
     data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
     return k, {name: data[j] for j, name in enumerate(names)}
+
+
+# -- the controller's signals of every sample, in blocks ------------------------------------------
+def signals_block_msg(k: int, names, rows) -> Float64MultiArray:
+    """Consecutive samples of trial k as the controller computed them: one row per sample, one
+    column per field (``names``: "i" first, then the controller's SIGNALS and the valve voltages).
+    Published every few dozen samples, after the commands went out: the complete per-sample record
+    leaves the per-period path (a live view reads the decimated pam/ilc/state).
+
+    layout.dim[0].label = "trial:<k>" (size: samples), layout.dim[1].label = "fields:i,..." ."""
+    names = list(names)
+    msg = Float64MultiArray()
+    n = len(rows)
+    msg.layout.dim = [MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n * len(names)),
+                      MultiArrayDimension(label="fields:" + ",".join(names), size=len(names), stride=len(names))]
+    msg.data = [float(v) for row in rows for v in row]
+    return msg
+
+
+def signals_block_from(msg: Float64MultiArray):
+    """(k, {field: array over the block's samples}) from a signals block."""
+    d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
+    k = int(d0.label.split(":", 1)[1])
+    names = d1.label.split(":", 1)[1].split(",")
+    data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    return k, {name: data[:, j] for j, name in enumerate(names)}
 
 
 # -- publishing while the process may be stopping ---------------------------------------------

@@ -64,6 +64,10 @@ NODE_PARAMS = (
     Param("weights_dir", "", "directory of the learned weights ('' = not persisted)", read_only=True),
     Param("fresh_start", False, "ignore the weights in weights_dir and start learning from zero",
           read_only=True),
+    Param("state_every", 10, "publish pam/ilc/state (the controller's signals, for a live view) every this many "
+          "samples; 1 = every sample (costs loop time)", 1, 100000, read_only=True),
+    Param("signals_block", 100, "samples per pam/ilc/signals message: every sample's signals, sent in blocks "
+          "after the commands (the complete record, off the per-period path)", 1, 100000, read_only=True),
     Param("auto_advance", False, "request the next trial at the end of each trial"),
     Param("last_trial", -1, "with auto_advance: no request after this trial (-1: never stop)", -1, 10**9),
     Param("sensor_timeout_s", 0.5, "abort a running trial after this long without a joint state (s)",
@@ -161,12 +165,15 @@ class IlcNode(Node):
         self.state_pub = self.create_publisher(JointState, C.ILC_STATE, C.LOOP_QOS)
         self.summary_pub = self.create_publisher(String, C.TRIAL_SUMMARY, C.RECORD_QOS)
         self.trace_pub = self.create_publisher(Float64MultiArray, C.TRIAL_TRACE, C.TRACE_QOS)
+        self.signals_pub = self.create_publisher(Float64MultiArray, C.ILC_SIGNALS, C.RECORD_QOS)
+        self._block = []                # rows of the signals block being filled
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
         self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
         self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
         self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.field_names = ("i",) + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
+        self._state_every, self._block_size = p["state_every"], p["signals_block"]
         apply_realtime_priority(self, p["realtime_priority"])
         how = (f"resumed from {self.resumed_from} (next trial {self.next_k})" if self.resumed_from else
                "fresh start" + (" (explicit)" if p["fresh_start"] else ""))
@@ -209,9 +216,9 @@ class IlcNode(Node):
             # latched from before this node started (a restart, e.g. after kill -9): joined only if the
             # plant still holds the start pose (nobody answered yet), see _on_state
             self._joined_late = self.status["k"]
-        if self.trial is not None and self.status["k"] != self.trial["k"] and self.status["phase"] == "running":
+        if self.trial is not None and self.status["k"] != self.trial.k and self.status["phase"] == "running":
             self._finish("aborted", f"superseded by trial {self.status['k']}")
-        elif (self.trial is not None and self.status["k"] == self.trial["k"]
+        elif (self.trial is not None and self.status["k"] == self.trial.k
               and self.status["phase"] in ("ended", "aborted")):
             # the reference node ended this trial before it finished here (a trial reset during it):
             # stop answering now, before the plant's reset pose is taken for a sample of this trial
@@ -283,11 +290,19 @@ class IlcNode(Node):
         if not self._closing:
             C.publish(self, self.cmd_pub, cmd)
             self.loop_figures.record(arrived, time.perf_counter_ns())
+            # observability after the command, and off the per-period path: every sample's signals go
+            # out in blocks (pam/ilc/signals), a decimated live view on pam/ilc/state
             sig = self.ctrl.last()
             if self._has_margin and sig["margin"] < tr.margin_min:
                 tr.margin_min = sig["margin"]          # read by the 1 Hz diagnostics
-            C.publish(self, self.state_pub, C.named_values_msg(
-                stamp, self.field_names, [runner.next_i - 1] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]))
+            i = runner.next_i - 1
+            row = [i] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
+            block = self._block
+            block.append(row)
+            if len(block) >= self._block_size:
+                self._flush_signals(tr.k)
+            if i % self._state_every == 0:
+                C.publish(self, self.state_pub, C.named_values_msg(stamp, self.field_names, row))
         if runner.outcome is not None:
             self._finish(*runner.outcome)
 
@@ -333,6 +348,11 @@ class IlcNode(Node):
             problems.append((D.WARN, f"trial {last['k']} {last['status']}: {last['reason']}"))
         return D.Report(values, counters, problems)
 
+    def _flush_signals(self, k: int) -> None:
+        if self._block and not self._closing:
+            C.publish(self, self.signals_pub, C.signals_block_msg(k, self.field_names, self._block))
+        self._block = []
+
     def _watchdog(self) -> None:
         tr = self.trial
         if tr is not None:
@@ -348,6 +368,7 @@ class IlcNode(Node):
         self.trial = None
         k = tr.k
         self._done.add(k)
+        self._flush_signals(k)
         rec = self.runner.finish(status, reason)
         status, reason = rec.status, rec.reason
         run = self.runner
