@@ -61,6 +61,7 @@ def plant_main(args=None) -> int:
             self.out = self.declare_parameter("out", "").value
             self.dt_ns = C.period_ns(1.0 / self.rate)
             self.pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
+            self.state = C.PeriodMessage.joint_state()
             self.create_subscription(JointState, C.VALVE_COMMAND, self.on_answer, C.LOOP_QOS)
             n = int(self.duration * self.rate) + 1
             self.ticks = np.zeros(n, dtype=np.int64)
@@ -83,7 +84,7 @@ def plant_main(args=None) -> int:
                     self.finish()
                     return
                 self.ticks[i] = t
-            C.publish(self, self.pub, C.joint_state_msg(self.origin + n * self.dt_ns, 0.7, 0.0))
+            C.publish(self, self.pub, self.state.fill(self.origin + n * self.dt_ns, 0.7, 0.0))
 
         def on_answer(self, msg):
             t = time.perf_counter_ns()
@@ -138,12 +139,13 @@ def controller_main(args=None) -> int:
         def __init__(self):
             super().__init__("pam_floor_controller")
             self.pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
+            self.cmd = C.PeriodMessage.valve_command()
             self.create_subscription(JointState, C.JOINT_STATE, self.on_state, C.LOOP_QOS)
             apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
 
         def on_state(self, msg):
             stamp, _, _ = C.joint_state_from(msg)
-            C.publish(self, self.pub, C.valve_command_msg(stamp, 2.5, 2.5))
+            C.publish(self, self.pub, self.cmd.fill(stamp, 2.5, 2.5))
 
     node = FloorController()
     executor = EventsExecutor()

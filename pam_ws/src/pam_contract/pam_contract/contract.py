@@ -97,6 +97,38 @@ def joint_state_msg(stamp_ns: int, x1: float, x2: float) -> JointState:
     return msg
 
 
+class PeriodMessage:
+    """One preallocated message of a per-period topic, filled again each period: building a
+    JointState costs several times more than filling one, and ``publish()`` serializes the message
+    at once, so the same object can be filled and published again right after.  The content is
+    what :func:`joint_state_msg` / :func:`valve_command_msg` build; only stamp and values change.
+
+        state = PeriodMessage.joint_state();   pub.publish(state.fill(stamp_ns, x1, x2))
+        cmd = PeriodMessage.valve_command();   pub.publish(cmd.fill(stamp_ns, u_l, u_r))
+    """
+
+    __slots__ = ("msg", "_stamp", "_a", "_b", "_ia", "_ib")
+
+    def __init__(self, msg: JointState, a: str, ia: int, b: str, ib: int):
+        self.msg, self._stamp = msg, msg.header.stamp
+        self._a, self._b, self._ia, self._ib = getattr(msg, a), getattr(msg, b), ia, ib
+
+    @classmethod
+    def joint_state(cls) -> "PeriodMessage":
+        return cls(joint_state_msg(0, 0.0, 0.0), "position", 0, "velocity", 0)
+
+    @classmethod
+    def valve_command(cls) -> "PeriodMessage":
+        return cls(valve_command_msg(0, 0.0, 0.0), "effort", 0, "effort", 1)
+
+    def fill(self, stamp_ns: int, a: float, b: float) -> JointState:
+        st = self._stamp
+        st.sec, st.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        self._a[self._ia] = a
+        self._b[self._ib] = b
+        return self.msg
+
+
 class BadMessage(ValueError):
     """A message refused by the contract; ``kind`` (one of BAD_KINDS) is what the nodes count."""
 
@@ -116,16 +148,16 @@ def _finite(*values) -> bool:
 def joint_state_from(msg: JointState):
     """(stamp_ns, x1, x2); BadMessage unless ``name`` is exactly the pam joint, position and
     velocity hold one value per name, and both are finite."""
-    names = list(msg.name)
-    if names != [JOINT_NAME]:
-        raise BadMessage("names", f"joint state names {names}, expected exactly {[JOINT_NAME]}")
-    if len(msg.position) != 1 or len(msg.velocity) != 1:
-        raise BadMessage("length", f"joint state has {len(msg.position)} positions and {len(msg.velocity)} "
-                                   "velocities for 1 name")
-    x1, x2 = float(msg.position[0]), float(msg.velocity[0])
-    if not _finite(x1, x2):
+    names, pos, vel = msg.name, msg.position, msg.velocity
+    if len(names) != 1 or names[0] != JOINT_NAME:
+        raise BadMessage("names", f"joint state names {list(names)}, expected exactly {[JOINT_NAME]}")
+    if len(pos) != 1 or len(vel) != 1:
+        raise BadMessage("length", f"joint state has {len(pos)} positions and {len(vel)} velocities for 1 name")
+    x1, x2 = float(pos[0]), float(vel[0])
+    if not (math.isfinite(x1) and math.isfinite(x2)):
         raise BadMessage("non_finite", f"joint state not finite: x1={x1}, x2={x2}")
-    return from_time(msg.header.stamp), x1, x2
+    st = msg.header.stamp
+    return st.sec * 1_000_000_000 + st.nanosec, x1, x2
 
 
 def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:

@@ -166,6 +166,7 @@ class IlcNode(Node):
         self.summary_pub = self.create_publisher(String, C.TRIAL_SUMMARY, C.RECORD_QOS)
         self.trace_pub = self.create_publisher(Float64MultiArray, C.TRIAL_TRACE, C.TRACE_QOS)
         self.signals_pub = self.create_publisher(Float64MultiArray, C.ILC_SIGNALS, C.RECORD_QOS)
+        self._command = C.PeriodMessage.valve_command()    # filled again every period
         self._block = []                # rows of the signals block being filled
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
@@ -285,7 +286,7 @@ class IlcNode(Node):
                 self._finish("aborted", f"trial {tr.k} was {refusal}")
                 return
         u_l, u_r = runner.sample(i, x1, x2)
-        cmd = C.valve_command_msg(stamp, u_l, u_r)
+        cmd = self._command.fill(stamp, u_l, u_r)
         tr.last_stamp, tr.last_cmd = stamp, cmd
         if not self._closing:
             C.publish(self, self.cmd_pub, cmd)
