@@ -6,7 +6,10 @@
 # of the source tree (every file's path, size and mtime, hashed) equals the one the last
 # successful build wrote to pam_ws/install/.src-stamp. So sourcing it again is cheap; a fresh
 # clone (no install/) or any edit, added or removed file builds. PAM_REBUILD=1 forces a build.
-# Source it (`. scripts/setup.sh`) to get the environment: venv + install/setup.bash.
+# Source it (`. scripts/setup.sh`) to get the environment: venv + install/setup.bash; the
+# calling shell's options are restored at the end (no `set -e` left in an interactive shell).
+case $- in *e*) _pam_shell_opts="set -e" ;; *) _pam_shell_opts="set +e" ;; esac
+_pam_shell_opts="$(shopt -po pipefail || true); $_pam_shell_opts"
 set -eo pipefail
 PAM_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$PAM_ROOT/.venv"
@@ -42,7 +45,7 @@ export PATH="$VENV/bin:$PATH"
       >"$PAM_ROOT/pam_ws/colcon-build.log" 2>&1 || exit 1
     echo "$stamp" > "$stamp_file"
   fi ) 9>"$PAM_ROOT/pam_ws/.build.lock" \
-  || { cat "$PAM_ROOT/pam_ws/colcon-build.log"; exit 1; }
+  || { cat "$PAM_ROOT/pam_ws/colcon-build.log"; eval "$_pam_shell_opts"; return 1 2>/dev/null || exit 1; }
 set +u
 # shellcheck disable=SC1091
 source "$PAM_ROOT/pam_ws/install/setup.bash"
@@ -54,3 +57,5 @@ for d in "$PAM_ROOT"/pam_ws/install/*/lib/*/; do
   case ":$PATH:" in *":${d%/}:"*) ;; *) PATH="${d%/}:$PATH" ;; esac
 done
 export PATH
+eval "$_pam_shell_opts"
+unset _pam_shell_opts
