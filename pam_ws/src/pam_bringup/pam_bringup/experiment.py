@@ -244,6 +244,10 @@ class Driver:
 
     def request_trial(self, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout
+        # a request sent before the client has discovered the service is lost (it would wait for
+        # an answer until the deadline): wait for the service first, within the same deadline
+        if not self.spin_until(self.trial_reset.service_is_ready, timeout):
+            raise RuntimeError(f"trial reset refused: {self.C.TRIAL_RESET} not available within {timeout:g} s")
         while True:
             fut = self.trial_reset.call_async(self.Trigger.Request())
             self.spin_until(fut.done, max(0.1, deadline - time.monotonic()))
