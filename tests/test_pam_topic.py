@@ -206,7 +206,7 @@ def test_echo_field_filter_prints_only_that_field(graph):
     vel = pam_topic("echo", f"{graph.ns}/joint_states", "--once", "--field", "velocity.0", "--timeout", "60")
     assert documents(vel.stdout) == [-0.5]
     bad = pam_topic("echo", f"{graph.ns}/joint_states", "--once", "--field", "header.nope", "--timeout", "60")
-    assert bad.returncode == 1 and bad.stdout == ""
+    assert bad.returncode == 2 and bad.stdout == ""
     assert "'nope'" in bad.stderr and "fields: stamp, frame_id" in bad.stderr
 
 
@@ -247,7 +247,7 @@ def test_pub_once_reaches_a_subscriber_in_another_process(graph):
 
 def test_pub_refuses_an_unknown_field(graph):
     out = pam_topic("pub", f"{graph.ns}/command", "std_msgs/msg/String", "{text: hi}", "--once")
-    assert out.returncode == 1 and "no field 'text'" in out.stderr
+    assert out.returncode == 2 and "no field 'text'" in out.stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

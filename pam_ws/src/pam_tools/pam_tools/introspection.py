@@ -1,6 +1,7 @@
 """Messages as data, without ROS: the pieces `pam_topic` is made of.
 
-* :func:`import_message_type` turns ``pkg/msg/Type`` (what the graph reports) into the class;
+* :func:`import_message_type` turns ``pkg/msg/Type`` (what the graph reports) into the class,
+  :func:`import_service_type` ``pkg/srv/Type``;
 * :func:`message_to_dict` walks any generated message through ``get_fields_and_field_types()``
   (fields in .msg order) into plain Python values, which :func:`to_yaml` prints the way
   ``ros2 topic echo`` does; :func:`select_field` is ``--field a.b``;
@@ -18,7 +19,7 @@ import re
 import numpy as np
 import yaml
 
-TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(?:(msg)/)?([A-Z][A-Za-z0-9_]*)$")
+TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(?:(msg|srv)/)?([A-Z][A-Za-z0-9_]*)$")
 FLOAT_TYPES = {"float", "double", "long double", "float32", "float64"}
 INT_TYPES = {"char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
              "short", "unsigned short", "long", "unsigned long", "long long", "unsigned long long"}
@@ -27,17 +28,28 @@ DEFAULT_TRUNCATE_LENGTH = 128
 
 def import_message_type(type_name: str):
     """The message class of ``pkg/msg/Type`` (or ``pkg/Type``)."""
+    return _import_interface(type_name, "msg")
+
+
+def import_service_type(type_name: str):
+    """The service class of ``pkg/srv/Type`` (or ``pkg/Type``): ``.Request``, ``.Response``."""
+    return _import_interface(type_name, "srv")
+
+
+def _import_interface(type_name: str, kind: str):
+    what = {"msg": "message", "srv": "service"}[kind]
     m = TYPE_RE.match(type_name.strip())
-    if not m:
-        raise ValueError(f"{type_name!r} is not a message type (expected pkg/msg/Type)")
+    if not m or m.group(2) not in (None, kind):
+        raise ValueError(f"{type_name!r} is not a {what} type (expected pkg/{kind}/Type)")
     pkg, _, name = m.groups()
     try:
-        module = importlib.import_module(f"{pkg}.msg")
+        module = importlib.import_module(f"{pkg}.{kind}")
     except ImportError as exc:
-        raise ValueError(f"message package {pkg!r} is not installed ({exc})") from exc
+        raise ValueError(f"{what} package {pkg!r} is not installed ({exc})") from exc
     cls = getattr(module, name, None)
-    if cls is None or not is_message_class(cls):
-        raise ValueError(f"{pkg}/msg has no message {name!r}")
+    ok = is_message_class(cls) if kind == "msg" else is_message_class(getattr(cls, "Request", None))
+    if cls is None or not ok:
+        raise ValueError(f"{pkg}/{kind} has no {what} {name!r}")
     return cls
 
 

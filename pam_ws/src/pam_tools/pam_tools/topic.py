@@ -14,77 +14,30 @@ imported from it (``pkg/msg/Type`` -> ``pkg.msg.Type``), and the subscription's 
 match the publishers (``get_publishers_info_by_topic``): reliable only if every publisher is,
 transient-local only if every publisher is, as ros2cli does.  One node (hidden name
 ``_pam_topic_<pid>``) on an EventsExecutor, always spun with a timeout; SIGINT and SIGTERM end
-it cleanly (exit status 0), an error ends it with status 1 and the reason on stderr.
+it cleanly (exit status 0); an error ends it with one line on stderr and status 1 (the graph:
+unknown topic, timeout) or 2 (the input: bad YAML, unknown type or field).  The same verbs are
+`pam_ros2 topic` (pam_tools.ros2).
 """
 from __future__ import annotations
 
 import argparse
 import collections
-import os
 import sys
 import time
 
 import rclpy
 import yaml
-from rclpy.executors import ExternalShutdownException
-from rclpy.experimental import EventsExecutor
-from rclpy.expand_topic_name import expand_topic_name
-from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from pam_tools.introspection import (DEFAULT_TRUNCATE_LENGTH, fill_message, import_message_type, is_message,
                                      message_to_dict, period_statistics, select_field, to_plain, to_yaml)
 from pam_tools.qos import subscription_qos
-
-SPIN_SLICE = 0.05   # s: longest single wait of the executor, so signals and deadlines are seen
-
-
-class ToolError(Exception):
-    """What the user did wrong or what the graph lacks; printed, exit status 1."""
+from pam_tools.tool import GraphTool, ToolError, UsageError, positive, run
 
 
-class TopicTool(Node):
-    """The one node of a `pam_topic` run; each command is a method."""
-
-    def __init__(self):
-        super().__init__(f"_pam_topic_{os.getpid()}", start_parameter_services=False)
-        self.executor_ = EventsExecutor()
-        self.executor_.add_node(self)
-        self.out = sys.stdout
-        self.broken_pipe = False                     # the reader of stdout went away (| head)
-
-    # -- plumbing -------------------------------------------------------------------------------
-    def spin_for(self, seconds: float | None, until=None) -> bool:
-        """Run callbacks for ``seconds`` (None: forever) or until ``until()``; True if it held."""
-        deadline = None if seconds is None else time.monotonic() + seconds
-        while rclpy.ok(context=self.context):
-            if self.broken_pipe:
-                raise BrokenPipeError
-            if until is not None and until():
-                return True
-            left = SPIN_SLICE if deadline is None else min(SPIN_SLICE, deadline - time.monotonic())
-            if left <= 0:
-                break
-            self.executor_.spin_once(timeout_sec=left)
-        return until is not None and until()
-
-    def emit(self, text: str) -> None:
-        if self.broken_pipe:
-            return
-        try:
-            self.out.write(text)
-            self.out.flush()
-        except BrokenPipeError:
-            # also called from callbacks: note it, stop at the next spin; nothing more to flush
-            self.broken_pipe = True
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self.out.fileno())
-
-    def full_name(self, topic: str) -> str:
-        try:
-            return expand_topic_name(topic, self.get_name(), self.get_namespace())
-        except Exception as exc:   # rclpy raises several kinds for a malformed name
-            raise ToolError(f"invalid topic name {topic!r}: {exc}") from exc
+class TopicTool(GraphTool):
+    """The one node of a `pam_topic` (or `pam_ros2 topic`) run; each verb is a method."""
 
     def topic_types(self, include_hidden: bool = True) -> dict:
         return {name: types for name, types in self.get_topic_names_and_types()
@@ -133,7 +86,7 @@ class TopicTool(Node):
         graph_type = self.wait_for_topic(name, args.timeout, with_publisher=True)
         if args.message_type and import_message_type_or_error(args.message_type) is not \
                 import_message_type_or_error(graph_type):
-            raise ToolError(f"{name} carries {graph_type}, not {args.message_type}")
+            raise UsageError(f"{name} carries {graph_type}, not {args.message_type}")
         type_name = args.message_type or graph_type
         msg_type = import_message_type_or_error(type_name)
         wanted = 1 if args.once else args.count
@@ -156,7 +109,7 @@ class TopicTool(Node):
         self.create_subscription(msg_type, name, on_message, self.subscription_qos(name, args))
         done = self.spin_for(args.timeout, until=lambda: state["error"] or (wanted and state["n"] >= wanted))
         if state["error"]:
-            raise ToolError(state["error"])
+            raise UsageError(state["error"])
         if not done and args.timeout is not None and rclpy.ok(context=self.context):
             raise ToolError(f"{state['n']} of {wanted or 'any'} message(s) on {name} within {args.timeout:g} s")
         return 0
@@ -218,7 +171,7 @@ class TopicTool(Node):
             values = yaml.safe_load(args.values) if args.values else None
             msg = fill_message(msg_type, values)
         except (ValueError, yaml.YAMLError) as exc:
-            raise ToolError(str(exc)) from exc
+            raise UsageError(str(exc)) from exc
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.qos_depth or 10,
                          reliability=ReliabilityPolicy[(args.qos_reliability or "reliable").upper()],
                          durability=DurabilityPolicy[(args.qos_durability or "volatile").upper()])
@@ -247,16 +200,11 @@ class TopicTool(Node):
         self.spin_for(args.keep_alive)                   # let reliable delivery finish
         return 0
 
-    def close(self) -> None:
-        self.executor_.shutdown(timeout_sec=1.0)
-        self.destroy_node()
-
-
 def import_message_type_or_error(type_name: str):
     try:
         return import_message_type(type_name)
     except ValueError as exc:
-        raise ToolError(str(exc)) from exc
+        raise UsageError(str(exc)) from exc
 
 
 def format_hz(stats: dict) -> str:
@@ -268,15 +216,6 @@ def format_hz(stats: dict) -> str:
 
 # -- command line ------------------------------------------------------------------------------
 
-def _positive(kind):
-    def parse(text):
-        value = kind(text)
-        if value <= 0:
-            raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-        return value
-    return parse
-
-
 def _add_qos(p, subscribe: bool) -> None:
     who = "subscribe" if subscribe else "publish"
     p.add_argument("--qos-reliability", choices=("reliable", "best_effort"),
@@ -285,27 +224,32 @@ def _add_qos(p, subscribe: bool) -> None:
     p.add_argument("--qos-durability", choices=("volatile", "transient_local"),
                    help=f"durability to {who} with" + (" (default: transient_local if every publisher is)"
                                                       if subscribe else " (default: volatile)"))
-    p.add_argument("--qos-depth", type=_positive(int), help="history depth (default 10)")
+    p.add_argument("--qos-depth", type=positive(int), help="history depth (default 10)")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pam_topic", description="Inspect the topics of a running ROS 2 graph "
                                      "(the ros2 topic verbs list, echo, hz, info, pub).")
-    sub = parser.add_subparsers(dest="command", required=True)
+    add_verbs(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def add_verbs(sub) -> None:
+    """The verbs list, echo, hz, info, pub as sub-parsers of ``sub`` (also `pam_ros2 topic`'s)."""
 
     p = sub.add_parser("list", help="topic names (and types)")
     p.add_argument("-t", "--show-types", action="store_true", help="also show each topic's type")
     p.add_argument("-c", "--count-topics", action="store_true", help="only the number of topics")
     p.add_argument("--include-hidden-topics", action="store_true", help="also topics with a hidden name part")
-    p.add_argument("--spin-time", type=_positive(float), default=1.0, help="discovery window in s (default 1)")
+    p.add_argument("--spin-time", type=positive(float), default=1.0, help="discovery window in s (default 1)")
 
     p = sub.add_parser("echo", help="print messages as YAML")
     p.add_argument("topic")
     p.add_argument("message_type", nargs="?", help="pkg/msg/Type (default: from the graph)")
     p.add_argument("--once", action="store_true", help="print one message and exit")
-    p.add_argument("--count", type=_positive(int), help="print N messages and exit")
+    p.add_argument("--count", type=positive(int), help="print N messages and exit")
     p.add_argument("--field", help="print only this field (a.b.c; list indices allowed)")
-    p.add_argument("--timeout", type=_positive(float), help="give up (status 1) after S s without the messages")
+    p.add_argument("--timeout", type=positive(float), help="give up (status 1) after S s without the messages")
     p.add_argument("-l", "--truncate-length", type=int, default=DEFAULT_TRUNCATE_LENGTH,
                    help=f"cut strings and arrays after L elements (default {DEFAULT_TRUNCATE_LENGTH})")
     p.add_argument("-f", "--full-length", action="store_true", help="never cut")
@@ -316,17 +260,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("hz", help="message rate and period jitter")
     p.add_argument("topic")
-    p.add_argument("--window", type=_positive(int), default=10000, help="arrivals kept (default 10000)")
-    p.add_argument("--duration", type=_positive(float), help="measure for S s after the first message, then exit")
-    p.add_argument("--timeout", type=_positive(float), help="give up (status 1) after S s without a message")
-    p.add_argument("--report-period", type=_positive(float), default=1.0, help="s between reports (default 1)")
+    p.add_argument("--window", type=positive(int), default=10000, help="arrivals kept (default 10000)")
+    p.add_argument("--duration", type=positive(float), help="measure for S s after the first message, then exit")
+    p.add_argument("--timeout", type=positive(float), help="give up (status 1) after S s without a message")
+    p.add_argument("--report-period", type=positive(float), default=1.0, help="s between reports (default 1)")
     _add_qos(p, subscribe=True)
 
     p = sub.add_parser("info", help="type, publishers and subscriptions")
     p.add_argument("topic")
     p.add_argument("-v", "--verbose", action="store_true", help="each endpoint's node, GID and QoS")
-    p.add_argument("--timeout", type=_positive(float), default=5.0, help="wait S s for the topic (default 5)")
-    p.add_argument("--spin-time", type=_positive(float), default=0.5,
+    p.add_argument("--timeout", type=positive(float), default=5.0, help="wait S s for the topic (default 5)")
+    p.add_argument("--spin-time", type=positive(float), default=0.5,
                    help="discovery window after the topic appears (default 0.5 s)")
 
     p = sub.add_parser("pub", help="publish a message given as YAML")
@@ -334,37 +278,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("message_type", help="pkg/msg/Type")
     p.add_argument("values", nargs="?", help="field values as YAML, e.g. \"{data: hello}\"")
     p.add_argument("-1", "--once", action="store_true", help="publish once and exit")
-    p.add_argument("-t", "--times", type=_positive(int), help="publish N times and exit")
-    p.add_argument("-r", "--rate", type=_positive(float), default=1.0, help="Hz (default 1)")
+    p.add_argument("-t", "--times", type=positive(int), help="publish N times and exit")
+    p.add_argument("-r", "--rate", type=positive(float), default=1.0, help="Hz (default 1)")
     p.add_argument("-w", "--wait-matching-subscriptions", type=int,
                    help="wait for N matched subscriptions first (default 1 with --once/--times, else 0)")
-    p.add_argument("--timeout", type=_positive(float), help="give up waiting for subscriptions after S s")
+    p.add_argument("--timeout", type=positive(float), help="give up waiting for subscriptions after S s")
     p.add_argument("--keep-alive", type=float, default=0.5, help="s to stay after the last message (default 0.5)")
     _add_qos(p, subscribe=False)
-    return parser
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    rclpy.init()
-    tool = None
-    status = 0
-    try:
-        tool = TopicTool()
-        status = getattr(tool, f"cmd_{args.command}")(args)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        status = 0
-    except ToolError as exc:
-        print(f"pam_topic {args.command}: {exc}", file=sys.stderr)
-        status = 1
-    except BrokenPipeError:                             # `pam_topic echo ... | head`
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        status = 0
-    finally:
-        if tool is not None:
-            tool.close()
-        rclpy.try_shutdown()
-    return status
+    return run("pam_topic", TopicTool, args, f"pam_topic {args.command}")
 
 
 if __name__ == "__main__":
