@@ -3,15 +3,17 @@
 <package format="3">
   <name>pam_tools</name>
   <version>0.1.0</version>
-  <description>Tools for a running stack: pam_topic (list, echo, hz, info, pub), modelled on ros2 topic.</description>
+  <description>Tools for a running stack: pam_ros2 (the ros2 node/topic/service/param verbs) and pam_topic, modelled on ros2cli.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>sensor_msgs</test_depend>
   <test_depend>std_msgs</test_depend>
+  <test_depend>std_srvs</test_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>

@@ -14,9 +14,11 @@ setup(
     zip_safe=True,
     maintainer="pam_ws maintainers",
     maintainer_email="maintainers@pam-ws.invalid",
-    description="Tools for a running stack: pam_topic (list, echo, hz, info, pub), modelled on ros2 topic.",
+    description="Tools for a running stack: pam_ros2 (the ros2 node/topic/service/param verbs) and "
+                "pam_topic (the same topic verbs under their old name), modelled on ros2cli.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "pam_topic = pam_tools.topic:main",
+        "pam_ros2 = pam_tools.ros2:main",
     ]},
 )

@@ -1,0 +1,376 @@
+"""`pam_ros2`: the `ros2` verbs people use on a running stack, with ros2cli's names, arguments and
+output formats (ros2cli is not installable here; docs/tools.md lists what differs).
+
+    pam_ros2 node list [-a] [-c] [--spin-time S]
+    pam_ros2 node info NODE [--include-hidden] [--timeout S]
+    pam_ros2 topic list|echo|hz|info|pub ...          (the very code of `pam_topic`)
+    pam_ros2 service list [-t] [-c] [--include-hidden-services] [--spin-time S]
+    pam_ros2 service type SERVICE [--timeout S]
+    pam_ros2 service call SERVICE TYPE [YAML] [--timeout S] [-r HZ]
+    pam_ros2 param list [NODE] [--param-type] [--param-prefixes P ...] [--filter REGEX] [--timeout S]
+    pam_ros2 param get NODE NAME [--hide-type] [--timeout S]
+    pam_ros2 param set NODE NAME VALUE [--timeout S]
+    pam_ros2 param dump NODE [--timeout S]        (> file.yaml; the node takes it back with --params-file)
+    pam_ros2 param describe NODE NAME ... [--timeout S]
+
+Exit status 0; 1 with one line on stderr when the graph lacks or refuses something (node or
+service not found within the timeout, parameter refused: the node's reason); 2 for bad input
+(bad YAML, unknown type or field, usage).
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+
+import yaml
+from rcl_interfaces.msg import Parameter, ParameterType
+from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
+from rclpy.action.graph import get_action_client_names_and_types_by_node, get_action_server_names_and_types_by_node
+from rclpy.parameter import get_parameter_value, parameter_value_to_python
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+
+from pam_tools import topic
+from pam_tools.introspection import fill_message, import_service_type
+from pam_tools.tool import GraphTool, ToolError, UsageError, positive, run
+
+PROG = "pam_ros2"
+DEFAULT_TIMEOUT = 5.0     # s to wait for a node or service (ros2cli: 1 s; discovery here can take 2 s)
+
+# `ros2 param get`'s labels and `ros2 param describe`'s type names, by ParameterType
+GET_LABELS = {ParameterType.PARAMETER_BOOL: "Boolean value is:", ParameterType.PARAMETER_INTEGER: "Integer value is:",
+              ParameterType.PARAMETER_DOUBLE: "Double value is:", ParameterType.PARAMETER_STRING: "String value is:",
+              ParameterType.PARAMETER_BYTE_ARRAY: "Byte values are:",
+              ParameterType.PARAMETER_BOOL_ARRAY: "Boolean values are:",
+              ParameterType.PARAMETER_INTEGER_ARRAY: "Integer values are:",
+              ParameterType.PARAMETER_DOUBLE_ARRAY: "Double values are:",
+              ParameterType.PARAMETER_STRING_ARRAY: "String values are:"}
+TYPE_NAMES = {ParameterType.PARAMETER_BOOL: "boolean", ParameterType.PARAMETER_INTEGER: "integer",
+              ParameterType.PARAMETER_DOUBLE: "double", ParameterType.PARAMETER_STRING: "string",
+              ParameterType.PARAMETER_BYTE_ARRAY: "byte array", ParameterType.PARAMETER_BOOL_ARRAY: "boolean array",
+              ParameterType.PARAMETER_INTEGER_ARRAY: "integer array",
+              ParameterType.PARAMETER_DOUBLE_ARRAY: "double array",
+              ParameterType.PARAMETER_STRING_ARRAY: "string array", ParameterType.PARAMETER_NOT_SET: "not set"}
+
+
+def absolute(name: str) -> str:
+    return name if name.startswith("/") else "/" + name
+
+
+def is_hidden_node(full_name: str) -> bool:
+    return any(part.startswith("_") for part in full_name.split("/") if part)
+
+
+def split_node_name(full_name: str) -> tuple[str, str]:
+    """(namespace, name) of ``/ns/name``."""
+    ns, _, name = full_name.rpartition("/")
+    return ns or "/", name
+
+
+def insert_nested(tree: dict, dotted: str, value) -> None:
+    """``a.b.c = value`` as ``{a: {b: {c: value}}}`` (the layout of `ros2 param dump`)."""
+    head, dot, rest = dotted.partition(".")
+    if dot:
+        insert_nested(tree.setdefault(head, {}), rest, value)
+    else:
+        tree[dotted] = value
+
+
+class GraphVerbs(GraphTool):
+    """Node lookup and the parameter services of other nodes."""
+
+    def node_names(self, include_hidden: bool) -> list[str]:
+        return sorted(n for n in self.get_fully_qualified_node_names()
+                      if include_hidden or not is_hidden_node(n))
+
+    def wait_for_node(self, node: str, timeout: float) -> str:
+        name = absolute(node)
+        self.wait(lambda: name in self.get_fully_qualified_node_names(), timeout,
+                  f"node {name!r} not found within {timeout:g} s")
+        return name
+
+    def param_call(self, node: str, srv_type, suffix: str, request, timeout: float):
+        clients = self.__dict__.setdefault("_param_clients", {})
+        key = (node, suffix)
+        if key not in clients:
+            clients[key] = self.create_client(srv_type, f"{node}/{suffix}")
+        return self.call(clients[key], request, timeout, f"{node}/{suffix}")
+
+
+class NodeVerbs(GraphVerbs):
+    def cmd_list(self, args) -> int:
+        self.spin_for(args.spin_time)
+        names = self.node_names(args.all)
+        if args.count_nodes:
+            self.emit(f"{len(names)}\n")
+        elif names:
+            if len(set(names)) != len(names):
+                print("WARNING: Be aware that there are nodes in the graph that share an exact name, "
+                      "which can have unintended side effects.", file=sys.stderr)
+            self.emit("".join(f"{n}\n" for n in names))
+        return 0
+
+    def cmd_info(self, args) -> int:
+        name = self.wait_for_node(args.node_name, args.timeout)
+        self.spin_for(args.spin_time)                  # its endpoints arrive after the node itself
+        ns, base = split_node_name(name)
+
+        def section(title, names_and_types, hidden_filter=True):
+            shown = sorted((n, t) for n, t in names_and_types
+                           if args.include_hidden or not (hidden_filter and topic_or_service_is_hidden(n)))
+            return f"  {title}:\n" + "\n".join(f"    {n}: {', '.join(t)}" for n, t in shown) + "\n"
+
+        text = name + "\n"
+        text += section("Subscribers", self.get_subscriber_names_and_types_by_node(base, ns))
+        text += section("Publishers", self.get_publisher_names_and_types_by_node(base, ns))
+        text += section("Service Servers", self.get_service_names_and_types_by_node(base, ns))
+        text += section("Service Clients", self.get_client_names_and_types_by_node(base, ns))
+        text += section("Action Servers", get_action_server_names_and_types_by_node(self, base, ns))
+        text += section("Action Clients", get_action_client_names_and_types_by_node(self, base, ns))
+        self.emit(text)
+        return 0
+
+
+class ServiceVerbs(GraphVerbs):
+    def service_types(self, include_hidden: bool = True) -> dict:
+        return {n: t for n, t in self.get_service_names_and_types()
+                if include_hidden or not topic_or_service_is_hidden(n)}
+
+    def server_types(self, name: str) -> list[str]:
+        """The types ``name`` is served with by the other nodes (the graph's service names also
+        include clients' names, with the clients' types)."""
+        types = set()
+        for node in self.get_fully_qualified_node_names():
+            if node != self.get_fully_qualified_name():
+                ns, base = split_node_name(node)
+                types.update(t for n, ts in self.get_service_names_and_types_by_node(base, ns) if n == name for t in ts)
+        return sorted(types)
+
+    def cmd_list(self, args) -> int:
+        self.spin_for(args.spin_time)
+        services = sorted(self.service_types(args.include_hidden_services).items())
+        if args.count_services:
+            self.emit(f"{len(services)}\n")
+            return 0
+        self.emit("".join(f"{n} [{', '.join(t)}]\n" if args.show_types else f"{n}\n" for n, t in services))
+        return 0
+
+    def cmd_type(self, args) -> int:
+        name = self.full_name(args.service_name, "service")
+        self.wait(lambda: name in self.service_types(), args.timeout,
+                  f"service {name!r} not found within {args.timeout:g} s")
+        self.emit("".join(f"{t}\n" for t in self.service_types()[name]))
+        return 0
+
+    def cmd_call(self, args) -> int:
+        name = self.full_name(args.service_name, "service")
+        try:
+            srv = import_service_type(args.service_type)
+            request = fill_message(srv.Request, yaml.safe_load(args.values) if args.values else None)
+        except (ValueError, yaml.YAMLError) as exc:
+            raise UsageError(" ".join(str(exc).split())) from exc
+        client = self.create_client(srv, name)
+        if not client.service_is_ready():
+            self.emit("waiting for service to become available...\n")
+        try:
+            self.wait(client.service_is_ready, args.timeout, "")
+        except ToolError:
+            served = self.server_types(name)
+            if served and args.service_type.replace("/srv/", "/") not in [t.replace("/srv/", "/") for t in served]:
+                raise UsageError(f"service {name!r} has type {', '.join(served)}, not {args.service_type}") from None
+            raise ToolError(f"service {name!r} not available within {args.timeout:g} s") from None
+        period = 1.0 / args.rate if args.rate else None
+        while True:
+            self.emit(f"requester: making request: {request!r}\n\n")
+            started = time.monotonic()
+            response = self.call(client, request, args.timeout, name)
+            self.emit(f"response:\n{response!r}\n\n")
+            if period is None:
+                return 0
+            self.spin_for(max(0.0, started + period - time.monotonic()))
+
+
+class ParamVerbs(GraphVerbs):
+    def get_values(self, node: str, names: list[str], timeout: float) -> list:
+        return list(self.param_call(node, GetParameters, "get_parameters", GetParameters.Request(names=names),
+                                    timeout).values)
+
+    def list_names(self, node: str, prefixes, timeout: float) -> list[str]:
+        result = self.param_call(node, ListParameters, "list_parameters",
+                                 ListParameters.Request(prefixes=list(prefixes or [])), timeout).result
+        return sorted(result.names)
+
+    def describe(self, node: str, names: list[str], timeout: float) -> list:
+        return list(self.param_call(node, DescribeParameters, "describe_parameters",
+                                    DescribeParameters.Request(names=names), timeout).descriptors)
+
+    def cmd_list(self, args) -> int:
+        if args.node_name:
+            nodes = [self.wait_for_node(args.node_name, args.timeout)]
+        else:
+            self.spin_for(args.spin_time)
+            # nodes without parameter services (e.g. other tools) are left out, not waited for
+            services = dict(self.get_service_names_and_types())
+            nodes = [n for n in self.node_names(args.include_hidden_nodes) if f"{n}/list_parameters" in services]
+        regex = re.compile(args.filter) if args.filter else None
+        for node in nodes:
+            try:
+                names = [n for n in self.list_names(node, args.param_prefixes, args.timeout)
+                         if regex is None or regex.match(n)]
+            except ToolError as exc:
+                if args.node_name:
+                    raise
+                # as ros2cli: a node that does not answer (e.g. gone, still in the graph) is skipped
+                print(f"{PROG} param list: {node} skipped: {exc}", file=sys.stderr)
+                continue
+            if not args.node_name and names:
+                self.emit(f"{node}:\n")
+            types = {}
+            if args.param_type and names:
+                types = {d.name: TYPE_NAMES.get(d.type, str(d.type)) for d in self.describe(node, names, args.timeout)}
+            self.emit("".join(f"  {n} (type: {types[n]})\n" if args.param_type else f"  {n}\n" for n in names))
+        return 0
+
+    def cmd_get(self, args) -> int:
+        node = self.wait_for_node(args.node_name, args.timeout)
+        values = self.get_values(node, [args.parameter_name], args.timeout)
+        if not values or values[0].type == ParameterType.PARAMETER_NOT_SET:
+            raise ToolError(f"parameter {args.parameter_name!r} not set on {node}")
+        value = parameter_value_to_python(values[0])
+        if values[0].type in (ParameterType.PARAMETER_INTEGER_ARRAY, ParameterType.PARAMETER_DOUBLE_ARRAY):
+            value = list(value)
+        self.emit(f"{value}\n" if args.hide_type else f"{GET_LABELS[values[0].type]} {value}\n")
+        return 0
+
+    def cmd_set(self, args) -> int:
+        node = self.wait_for_node(args.node_name, args.timeout)
+        request = SetParameters.Request(parameters=[Parameter(name=args.parameter_name,
+                                                              value=get_parameter_value(args.value))])
+        result = self.param_call(node, SetParameters, "set_parameters", request, args.timeout).results[0]
+        if not result.successful:
+            raise ToolError("Setting parameter failed" + (f": {result.reason}" if result.reason else ""))
+        self.emit("Set parameter successful" + (f": {result.reason}" if result.reason else "") + "\n")
+        return 0
+
+    def cmd_dump(self, args) -> int:
+        node = self.wait_for_node(args.node_name, args.timeout)
+        names = self.list_names(node, None, args.timeout)
+        values = self.get_values(node, names, args.timeout)
+        params: dict = {}
+        for name, value in zip(names, values):
+            v = parameter_value_to_python(value)
+            insert_nested(params, name, v.tolist() if hasattr(v, "tolist") else list(v) if isinstance(v, tuple) else v)
+        self.emit(yaml.dump({node: {"ros__parameters": params}}, default_flow_style=False) + "\n")
+        return 0
+
+    def cmd_describe(self, args) -> int:
+        node = self.wait_for_node(args.node_name, args.timeout)
+        text = ""
+        for d in self.describe(node, args.parameter_names, args.timeout):
+            text += f"Parameter name: {d.name}\n  Type: {TYPE_NAMES.get(d.type, d.type)}\n"
+            if d.description:
+                text += f"  Description: {d.description}\n"
+            text += "  Constraints:\n"
+            if d.read_only:
+                text += "    Read only: true\n"
+            ranges = list(d.floating_point_range) + list(d.integer_range)
+            if ranges:
+                text += f"    Min value: {ranges[0].from_value}\n    Max value: {ranges[0].to_value}\n"
+                if ranges[0].step:
+                    text += f"    Step: {ranges[0].step}\n"
+            if d.additional_constraints:
+                text += f"    Additional constraints: {d.additional_constraints}\n"
+        self.emit(text)
+        return 0
+
+
+# -- command line ------------------------------------------------------------------------------
+
+def _timeout(p, default: float = DEFAULT_TIMEOUT, what: str = "the node") -> None:
+    p.add_argument("--timeout", type=positive(float), default=default,
+                   help=f"wait S s for {what} and for each answer (default {default:g})")
+
+
+def _spin_time(p) -> None:
+    p.add_argument("--spin-time", type=positive(float), default=1.0, help="discovery window in s (default 1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=PROG, description="The ros2 node/topic/service/param verbs on a "
+                                     "running ROS 2 graph (ros2cli's names and output formats).")
+    groups = parser.add_subparsers(dest="group", required=True, metavar="{node,topic,service,param}")
+
+    g = groups.add_parser("node", help="nodes of the graph")
+    g.set_defaults(tool=NodeVerbs)
+    sub = g.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("list", help="node names")
+    p.add_argument("-a", "--all", action="store_true", help="also hidden nodes")
+    p.add_argument("-c", "--count-nodes", action="store_true", help="only the number of nodes")
+    _spin_time(p)
+    p = sub.add_parser("info", help="a node's subscribers, publishers, services, actions")
+    p.add_argument("node_name", help="node name (/ns/name; a relative name is taken from /)")
+    p.add_argument("--include-hidden", action="store_true", help="also hidden topics, services, actions")
+    _timeout(p)
+    p.add_argument("--spin-time", type=positive(float), default=0.5,
+                   help="discovery window after the node appears (default 0.5 s)")
+
+    g = groups.add_parser("topic", help="topics (the pam_topic verbs)")
+    g.set_defaults(tool=topic.TopicTool)
+    topic.add_verbs(g.add_subparsers(dest="command", required=True))
+
+    g = groups.add_parser("service", help="services")
+    g.set_defaults(tool=ServiceVerbs)
+    sub = g.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("list", help="service names (and types)")
+    p.add_argument("-t", "--show-types", action="store_true", help="also show each service's type")
+    p.add_argument("-c", "--count-services", action="store_true", help="only the number of services")
+    p.add_argument("--include-hidden-services", action="store_true", help="also hidden services")
+    _spin_time(p)
+    p = sub.add_parser("type", help="a service's type")
+    p.add_argument("service_name")
+    _timeout(p, what="the service")
+    p = sub.add_parser("call", help="call a service with a request given as YAML")
+    p.add_argument("service_name")
+    p.add_argument("service_type", help="pkg/srv/Type, e.g. std_srvs/srv/Trigger")
+    p.add_argument("values", nargs="?", help="request fields as YAML, e.g. \"{data: true}\" (default: all default)")
+    p.add_argument("-r", "--rate", type=positive(float), help="repeat the call at HZ")
+    _timeout(p, default=10.0, what="the service")
+
+    g = groups.add_parser("param", help="parameters of a node")
+    g.set_defaults(tool=ParamVerbs)
+    sub = g.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("list", help="parameter names (of one node or of all)")
+    p.add_argument("node_name", nargs="?")
+    p.add_argument("--param-type", action="store_true", help="also each parameter's type")
+    p.add_argument("--param-prefixes", nargs="+", default=[], help="only parameters with these prefixes")
+    p.add_argument("--filter", help="only names matching this regular expression")
+    p.add_argument("--include-hidden-nodes", action="store_true", help="also hidden nodes")
+    _timeout(p)
+    _spin_time(p)
+    for verb, text in (("get", "a parameter's value"), ("set", "set a parameter (VALUE as YAML)"),
+                       ("describe", "parameters' type, description, constraints")):
+        p = sub.add_parser(verb, help=text)
+        p.add_argument("node_name")
+        if verb == "describe":
+            p.add_argument("parameter_names", nargs="+")
+        else:
+            p.add_argument("parameter_name")
+        if verb == "get":
+            p.add_argument("--hide-type", action="store_true", help="the value only")
+        if verb == "set":
+            p.add_argument("value", help="YAML: true, 3, 3.0, abc, [1.0, 2.0]")
+        _timeout(p)
+    p = sub.add_parser("dump", help="all parameters of a node as a params YAML file (to stdout)")
+    p.add_argument("node_name")
+    _timeout(p)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return run(PROG, args.tool, args, f"{PROG} {args.group} {args.command}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
