@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import signal
 import subprocess
 import time
 
@@ -16,6 +17,7 @@ import pytest
 import yaml
 from ament_index_python.packages import get_package_share_directory
 
+import cli_run
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, clean_shared_memory, executable, ros_args, stop_all
 from pam_contract import contract as C
@@ -67,19 +69,12 @@ def stack(tmp_path_factory):
         s.close()
 
 
-def pam_ros2(*args, timeout: float = 90.0) -> subprocess.CompletedProcess:
-    return subprocess.run([PAM_ROS2, *args], capture_output=True, text=True, timeout=timeout,
-                          stdin=subprocess.DEVNULL)
+def pam_ros2(*args) -> subprocess.CompletedProcess:
+    return cli_run.run(PAM_ROS2, *args)
 
 
-def run_until(args, ok, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    """Run pam_ros2 until its output satisfies ``ok`` (each run discovers the graph afresh within
-    its --spin-time window, which a loaded machine can overrun)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        out = pam_ros2(*args)
-        if (out.returncode == 0 and ok(out.stdout)) or time.monotonic() > deadline:
-            return out
+def run_until(args, ok) -> subprocess.CompletedProcess:
+    return cli_run.run_until(PAM_ROS2, args, ok)
 
 
 def one_line_error(out: subprocess.CompletedProcess, status: int, *words: str) -> None:
@@ -196,6 +191,33 @@ def test_one_shell_command_starts_a_trial_that_runs(stack):
     assert k == k0 + 1
     status = trial_status(k)
     assert status["k"] == k and status["phase"] == "running", status
+
+
+def test_service_call_fills_the_request_from_yaml_and_repeats_at_a_rate(stack):
+    out = pam_ros2("service", "call", "/ilc_node/get_parameters", "rcl_interfaces/srv/GetParameters",
+                   "{names: [controller, b_eps]}", "--timeout", "60")
+    assert out.returncode == 0, out.stderr
+    assert "requester: making request: rcl_interfaces.srv.GetParameters_Request(names=['controller', 'b_eps'])" \
+        in out.stdout
+    assert "string_value='barrier'" in out.stdout and "double_value=0.15" in out.stdout, out.stdout
+    proc = subprocess.Popen([PAM_ROS2, "service", "call", "/ilc_node/get_parameters", "rcl_interfaces/srv/GetParameters",
+                             "{names: [controller]}", "-r", "5", "--timeout", "60"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        seen = 0
+        for line in proc.stdout:
+            seen += line == "response:\n"
+            if seen == 3:
+                break
+        os.killpg(proc.pid, signal.SIGINT)
+        assert proc.wait(timeout=20) == 0 and seen == 3
+        assert "Traceback" not in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        proc.stdout.close()
+        proc.stderr.close()
 
 
 def test_service_call_errors_are_one_line(stack):

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
+import cli_run
 from pam_bringup.processes import clean_shared_memory, executable
 from pam_tools.introspection import (fill_message, import_message_type, message_to_dict, period_statistics,
                                      select_field, to_yaml)
@@ -131,8 +132,7 @@ def graph():
 
 
 def pam_topic(*args, timeout: float = 90.0) -> subprocess.CompletedProcess:
-    return subprocess.run([PAM_TOPIC, *args], capture_output=True, text=True, timeout=timeout,
-                          stdin=subprocess.DEVNULL)
+    return cli_run.run(PAM_TOPIC, *args, timeout=timeout)
 
 
 def documents(text: str) -> list:
@@ -143,15 +143,10 @@ def documents(text: str) -> list:
 
 # -- against the running publisher ---------------------------------------------------------------
 
-def run_until(args, ok, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    """Run pam_topic until its output satisfies ``ok`` (each run discovers the graph afresh
-    within its --spin-time window, which a loaded machine can overrun)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        out = pam_topic(*args)
-        assert out.returncode == 0, out.stderr
-        if ok(out.stdout) or time.monotonic() > deadline:
-            return out
+def run_until(args, ok) -> subprocess.CompletedProcess:
+    out = cli_run.run_until(PAM_TOPIC, args, ok)
+    assert out.returncode == 0, out.stderr
+    return out
 
 
 def test_list_shows_the_topics_with_their_types(graph):

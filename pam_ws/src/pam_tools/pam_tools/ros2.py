@@ -33,7 +33,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from pam_tools import topic
 from pam_tools.introspection import fill_message, import_service_type
-from pam_tools.tool import GraphTool, ToolError, UsageError, positive, run
+from pam_tools.tool import SPIN_TIME, GraphTool, ToolError, UsageError, add_list_arguments, positive, run
 
 PROG = "pam_ros2"
 DEFAULT_TIMEOUT = 5.0     # s to wait for a node or service (ros2cli: 1 s; discovery here can take 2 s)
@@ -80,6 +80,10 @@ def insert_nested(tree: dict, dotted: str, value) -> None:
 class GraphVerbs(GraphTool):
     """Node lookup and the parameter services of other nodes."""
 
+    def __init__(self, prog: str):
+        super().__init__(prog)
+        self.param_clients = {}
+
     def node_names(self, include_hidden: bool) -> list[str]:
         return sorted(n for n in self.get_fully_qualified_node_names()
                       if include_hidden or not is_hidden_node(n))
@@ -91,11 +95,10 @@ class GraphVerbs(GraphTool):
         return name
 
     def param_call(self, node: str, srv_type, suffix: str, request, timeout: float):
-        clients = self.__dict__.setdefault("_param_clients", {})
         key = (node, suffix)
-        if key not in clients:
-            clients[key] = self.create_client(srv_type, f"{node}/{suffix}")
-        return self.call(clients[key], request, timeout, f"{node}/{suffix}")
+        if key not in self.param_clients:
+            self.param_clients[key] = self.create_client(srv_type, f"{node}/{suffix}")
+        return self.call(self.param_clients[key], request, timeout, f"{node}/{suffix}")
 
 
 class NodeVerbs(GraphVerbs):
@@ -149,12 +152,7 @@ class ServiceVerbs(GraphVerbs):
 
     def cmd_list(self, args) -> int:
         self.spin_for(args.spin_time)
-        services = sorted(self.service_types(args.include_hidden_services).items())
-        if args.count_services:
-            self.emit(f"{len(services)}\n")
-            return 0
-        self.emit("".join(f"{n} [{', '.join(t)}]\n" if args.show_types else f"{n}\n" for n, t in services))
-        return 0
+        return self.emit_list(self.service_types(args.include_hidden_services), args.show_types, args.count_services)
 
     def cmd_type(self, args) -> int:
         name = self.full_name(args.service_name, "service")
@@ -293,7 +291,7 @@ def _timeout(p, default: float = DEFAULT_TIMEOUT, what: str = "the node") -> Non
 
 
 def _spin_time(p) -> None:
-    p.add_argument("--spin-time", type=positive(float), default=1.0, help="discovery window in s (default 1)")
+    p.add_argument("--spin-time", type=positive(float), default=SPIN_TIME, help=f"discovery window in s (default {SPIN_TIME:g})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -322,11 +320,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = groups.add_parser("service", help="services")
     g.set_defaults(tool=ServiceVerbs)
     sub = g.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("list", help="service names (and types)")
-    p.add_argument("-t", "--show-types", action="store_true", help="also show each service's type")
-    p.add_argument("-c", "--count-services", action="store_true", help="only the number of services")
-    p.add_argument("--include-hidden-services", action="store_true", help="also hidden services")
-    _spin_time(p)
+    add_list_arguments(sub.add_parser("list", help="service names (and types)"), "service")
     p = sub.add_parser("type", help="a service's type")
     p.add_argument("service_name")
     _timeout(p, what="the service")

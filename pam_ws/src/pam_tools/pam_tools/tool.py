@@ -17,6 +17,7 @@ from rclpy.expand_topic_name import expand_topic_name
 from rclpy.node import Node
 
 SPIN_SLICE = 0.05   # s: longest single wait of the executor, so signals and deadlines are seen
+SPIN_TIME = 1.0     # s: default discovery window of the list verbs
 
 
 class ToolError(Exception):
@@ -84,6 +85,16 @@ class GraphTool(Node):
             self.broken_pipe = True
             os.dup2(os.open(os.devnull, os.O_WRONLY), self.out.fileno())
 
+    def emit_list(self, names_and_types: dict, show_types: bool, count: bool) -> int:
+        """The output of `ros2 topic list` / `ros2 service list`: sorted names (with ``[types]``),
+        or only their number."""
+        items = sorted(names_and_types.items())
+        if count:
+            self.emit(f"{len(items)}\n")
+        else:
+            self.emit("".join(f"{n} [{', '.join(t)}]\n" if show_types else f"{n}\n" for n, t in items))
+        return 0
+
     def full_name(self, name: str, what: str = "topic") -> str:
         """A topic or service name made absolute (relative names are in this node's namespace)."""
         try:
@@ -128,3 +139,12 @@ def positive(kind):
             raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
         return value
     return parse
+
+
+def add_list_arguments(p, kind: str) -> None:
+    """ros2cli's options of `ros2 <kind> list` (kind: topic or service)."""
+    p.add_argument("-t", "--show-types", action="store_true", help=f"also show each {kind}'s type")
+    p.add_argument("-c", f"--count-{kind}s", action="store_true", help=f"only the number of {kind}s")
+    p.add_argument(f"--include-hidden-{kind}s", action="store_true", help=f"also {kind}s with a hidden name part")
+    p.add_argument("--spin-time", type=positive(float), default=SPIN_TIME,
+                   help=f"discovery window in s (default {SPIN_TIME:g})")

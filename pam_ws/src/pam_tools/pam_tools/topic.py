@@ -33,7 +33,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from pam_tools.introspection import (DEFAULT_TRUNCATE_LENGTH, fill_message, import_message_type, is_message,
                                      message_to_dict, period_statistics, select_field, to_plain, to_yaml)
 from pam_tools.qos import subscription_qos
-from pam_tools.tool import GraphTool, ToolError, UsageError, positive, run
+from pam_tools.tool import GraphTool, ToolError, UsageError, add_list_arguments, positive, run
 
 
 class TopicTool(GraphTool):
@@ -71,13 +71,7 @@ class TopicTool(GraphTool):
     # -- list -----------------------------------------------------------------------------------
     def cmd_list(self, args) -> int:
         self.spin_for(args.spin_time)                  # discovery window, as `ros2 topic list`
-        topics = sorted(self.topic_types(args.include_hidden_topics).items())
-        if args.count_topics:
-            self.emit(f"{len(topics)}\n")
-            return 0
-        for name, types in topics:
-            self.emit(f"{name} [{', '.join(types)}]\n" if args.show_types else f"{name}\n")
-        return 0
+        return self.emit_list(self.topic_types(args.include_hidden_topics), args.show_types, args.count_topics)
 
     # -- echo -----------------------------------------------------------------------------------
     def cmd_echo(self, args) -> int:
@@ -237,11 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
 def add_verbs(sub) -> None:
     """The verbs list, echo, hz, info, pub as sub-parsers of ``sub`` (also `pam_ros2 topic`'s)."""
 
-    p = sub.add_parser("list", help="topic names (and types)")
-    p.add_argument("-t", "--show-types", action="store_true", help="also show each topic's type")
-    p.add_argument("-c", "--count-topics", action="store_true", help="only the number of topics")
-    p.add_argument("--include-hidden-topics", action="store_true", help="also topics with a hidden name part")
-    p.add_argument("--spin-time", type=positive(float), default=1.0, help="discovery window in s (default 1)")
+    add_list_arguments(sub.add_parser("list", help="topic names (and types)"), "topic")
 
     p = sub.add_parser("echo", help="print messages as YAML")
     p.add_argument("topic")
