@@ -62,9 +62,10 @@ def is_message(value) -> bool:
 
 
 def type_name_of(msg_or_cls) -> str:
-    """``pkg/msg/Type`` of a message or message class."""
+    """``pkg/msg/Type`` of a message or message class (``pkg/srv/Type_Request`` of a request)."""
     cls = msg_or_cls if isinstance(msg_or_cls, type) else type(msg_or_cls)
-    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+    pkg, kind = (cls.__module__.split(".") + ["msg"])[:2]          # pkg.msg._x or pkg.srv._x
+    return f"{pkg}/{kind}/{cls.__name__}"
 
 
 def message_to_dict(msg, truncate_length: int | None = DEFAULT_TRUNCATE_LENGTH, no_arr: bool = False,
@@ -196,7 +197,7 @@ def fill_message(cls, values, where: str | None = None):
     fields = cls.get_fields_and_field_types()
     for name, value in values.items():
         if name not in fields:
-            raise ValueError(f"{where}: no field {name!r} (fields: {', '.join(fields)})")
+            raise ValueError(f"{where}: no field {name!r} (fields: {', '.join(fields) or 'none'})")
         kind, base = _split_type(fields[name])
         at = f"{where}.{name}"
         try:
