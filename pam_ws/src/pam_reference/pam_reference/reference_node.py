@@ -7,6 +7,13 @@ trial's sample 0, publishes the trial status ``running`` (latched).  The answer 
 reset says k at once; the trial starts when the status says so.  While a trial runs it
 publishes the setpoint of every joint-state sample it sees (same stamp) and marks the trial
 ``ended`` / ``aborted`` when the ILC node's summary of trial k arrives.
+
+Supervision (pam_core.trial_supervisor): a trial that outlives T by ``supervision_margin_s``
+without a summary (the controller is silent: killed, hung) is ended ``aborted`` with that reason,
+said in /diagnostics (ERROR); the next reset starts the next trial.  The reference node owns dt
+and T: a plant whose reset answer states another dt is refused (that trial aborted, every later
+reset answered success=False with the reason, until the plant's reset service goes away), and the
+plant's ``u_o`` and valve range, when its answer states them, go into the trial status.
 """
 from __future__ import annotations
 
@@ -20,6 +27,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_core.loop_stats import LoopStats
+from pam_core.trial_supervisor import TrialSupervisor, plant_facts
 from pam_contract import contract as C
 from pam_ros import diagnostics as D
 from pam_ros.params import Param, ParameterTable, run_node
@@ -32,6 +40,9 @@ REFERENCE_PARAMS = (
           read_only=True),
     Param("first_trial", 0, "trial index k of the first trial reset", 0, 10**9, read_only=True),
     Param("plant_reset_timeout_s", 5.0, "how long to wait for the plant reset answer (s)", 0.01, 600.0),
+    Param("supervision_margin_s", 5.0, "a trial still without a summary T + this long after its start is "
+          "aborted (controller silent); /clock time in lockstep (wall time while it stands still), wall time "
+          "in realtime", 0.1, 3600.0),
 )
 
 
@@ -55,6 +66,9 @@ class ReferenceNode(Node):
         self.last_i = -1
         self._pending = None            # (k, reference message, request time) while the plant resets
         self._closing = False
+        self.supervisor = TrialSupervisor(self.T, p["supervision_margin_s"])
+        self.supervised_aborts = 0
+        self.plant_refusal = None       # why the plant's last reset answer was refused (its dt), if it was
         self.loop_stats = LoopStats(self.dt, break_after_s=0.05)   # one tick per setpoint; trials are segments
         self.diagnostics = D.NodeDiagnostics(self, "trials", self._diagnostics, D.LOOP_THRESHOLDS)
         self.ref_pub = self.create_publisher(JointTrajectory, C.REFERENCE, C.LATCHED_QOS)
@@ -89,7 +103,12 @@ class ReferenceNode(Node):
             response.success = False
             response.message = f"plant reset service {self.plant_reset.srv_name} is not available"
             return response
+        if self.plant_refusal is not None:
+            response.success = False
+            response.message = f"trial refused: {self.plant_refusal}"
+            return response
         if self.status["phase"] == "running":
+            self.supervisor.stop()
             if self.last_i >= self.N:
                 self._set_status("ended", "trial reset after the last sample")
             else:
@@ -121,23 +140,47 @@ class ReferenceNode(Node):
                                           reference=ref.name)
             self._publish_status()
             return
+        facts, refusal = plant_facts(info, self.dt)
+        if refusal is not None:
+            self.plant_refusal = refusal
+            self.status = C.status_record(k, "aborted", f"trial refused: {refusal}", T=self.T, dt=self.dt,
+                                          reference=ref.name)
+            self._publish_status()
+            self.get_logger().error(f"trial {k} refused: {refusal}")
+            return
         self.ref = ref
         self.last_i = -1
         msg.header.stamp = C.to_time(start_ns)
         if not self._closing:
             C.publish(self, self.ref_pub, msg)
-        self.status = C.status_record(k, "running", start_ns=start_ns, T=self.T, dt=self.dt,
-                                      reference=ref.name, x1_0=x1_0)
+        self.status = {**C.status_record(k, "running", start_ns=start_ns, T=self.T, dt=self.dt,
+                                         reference=ref.name, x1_0=x1_0),
+                       **{name: v for name, v in facts.items() if name != "dt"}}   # the plant's u_o, valve range
+        self.supervisor.start(k, self.get_clock().now().nanoseconds, time.monotonic())
         self._publish_status()
         self.get_logger().info(f"trial {k} running: {ref.name}, x1(0) = {x1_0:.6f} rad")
 
     def _check_pending(self) -> None:
+        self._supervise()
+        if self.plant_refusal is not None and not self.plant_reset.service_is_ready():
+            self.plant_refusal = None   # that plant is gone; the next one's answer is judged afresh
         if self._pending is not None and time.monotonic() - self._pending[3] > self.params["plant_reset_timeout_s"]:
             k = self._pending[0]
             self._pending = None
             self.k = k
             self.status = C.status_record(k, "aborted", "plant reset timed out", T=self.T, dt=self.dt)
             self._publish_status()
+
+    def _supervise(self) -> None:
+        """End the running trial as aborted once it outlived T + margin without a summary."""
+        if self.status["phase"] != "running" or self.supervisor.k != self.status["k"]:
+            return
+        self.supervisor.margin_s = self.params["supervision_margin_s"]      # settable while running
+        reason = self.supervisor.check(self.get_clock().now().nanoseconds, time.monotonic())
+        if reason is not None:
+            self.supervised_aborts += 1
+            self.get_logger().error(f"trial {self.status['k']} aborted: {reason}")
+            self._set_status("aborted", reason)
 
     # -- per period -----------------------------------------------------------------------------
     def _on_controller_state(self, msg: JointState) -> None:
@@ -159,6 +202,7 @@ class ReferenceNode(Node):
             return
         if s.get("k") != self.k or self.status["phase"] != "running":
             return
+        self.supervisor.stop()
         if s.get("status") == "ok":
             self._set_status("ended")
         else:
@@ -174,7 +218,14 @@ class ReferenceNode(Node):
                   **D.loop_values(self.loop_stats.window(), 1.0 / self.dt if realtime else None)}
         refused, counters = D.refused_counts(getattr(self, "bad_messages", {}))
         values.update(refused)
-        problems = [(D.WARN, f"trial {s['k']} aborted: {s['reason']}")] if s["phase"] == "aborted" else []
+        values["supervised_aborts"] = self.supervised_aborts
+        values["trial_age_s"] = self.supervisor.age_s if self.supervisor.k is not None else None
+        problems = []
+        if self.plant_refusal is not None:
+            problems.append((D.ERROR, f"trials refused: {self.plant_refusal}"))
+        if s["phase"] == "aborted":
+            silent = s["reason"].startswith("controller silent")
+            problems.append((D.ERROR if silent else D.WARN, f"trial {s['k']} aborted: {s['reason']}"))
         return D.Report(values, counters, problems)
 
     def shutdown(self) -> None:
