@@ -6,6 +6,7 @@
   <description>The topic contract between the PAM nodes: names, message types, QoS, message &lt;-&gt; array conversion, declared parameters.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>pam_core</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>

@@ -22,6 +22,7 @@ import time
 
 from pam_bringup.experiment import interrupt_on_signals, run
 from pam_core.ilc.controllers import TrialSpec
+from pam_core.strict_json import number
 from pam_offline.config import load_config
 
 TARGET_ON_TIME = 0.999
@@ -40,7 +41,9 @@ def config(trials: int, T: float, rate: float, seed: int = 0):
 
 
 def loop_figures(summary: dict) -> dict:
-    loops = [t["loop"] for t in summary["trials"] if t.get("loop")]
+    # (strict JSON: a figure without samples, e.g. a percentile of no latencies, is null)
+    loops = [{k: (number(v) if v is None else v) for k, v in t["loop"].items()}
+             for t in summary["trials"] if t.get("loop")]
     samples = sum(lp["samples"] for lp in loops)
     return {
         "trials": len(loops),

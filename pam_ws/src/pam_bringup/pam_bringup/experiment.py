@@ -275,14 +275,16 @@ def interrupt_on_signals() -> None:
 
 
 def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict | None) -> str:
+    from pam_core.strict_json import number      # the records are strict JSON: a missing figure is null
+
     remaining = elapsed / k_done * (n - k_done)
     extra = ""
     if loop:
-        extra = (f"  on-time {loop['on_time'] * 100:6.2f}%  lat p99 {loop['latency_p99_ms']:.3f} ms"
+        extra = (f"  on-time {number(loop['on_time']) * 100:6.2f}%  lat p99 {number(loop['latency_p99_ms']):.3f} ms"
                  f"  overruns {loop['overruns']}")
     flag = "" if entry["status"] == "ok" else f"  [{entry['status']}: {entry['reason']}]"
-    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={entry['J'] * 1e3:8.3f} mrad  "
-            f"max|e1|[t_d,T]={entry['max_e1'] * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
+    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={number(entry['J']) * 1e3:8.3f} mrad  "
+            f"max|e1|[t_d,T]={number(entry['max_e1']) * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
             f"remaining {remaining:7.1f}s{flag}")
 
 
@@ -310,6 +312,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
     from pam_core.ilc.trial import make_trace
+    from pam_core.strict_json import number
     from pam_offline.runner import summary_header, write_summary, write_trace
 
     if mode not in MODES:
@@ -362,13 +365,15 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
-            trace = make_trace(cfg.spec, ref, entry["x1_0"], cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
+            trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
             write_trace(out_dir, k, trace)
             entry.pop("weights", None)
             loop = driver.loops.get(k) if mode == "realtime" else None
             if mode == "realtime":
-                entry["loop"] = ({key: loop[key] for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
-                                                              "overruns", "period_jitter_p99_ms", "samples")}
+                # "missed": periods the plant ran on the previous command (samples - on time)
+                entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
+                                                                  "latency_max_ms", "overruns", "missed",
+                                                                  "period_jitter_p99_ms", "samples")}
                                  if loop else None)
             summary["trials"].append(entry)
             if not quiet:

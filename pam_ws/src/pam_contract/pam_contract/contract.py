@@ -21,6 +21,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from pam_core import strict_json
+
 # -- names ---------------------------------------------------------------------------------
 JOINT_STATE = "pam/joint_state"          # sensor_msgs/JointState, plant -> ILC, reference
 VALVE_COMMAND = "pam/valve_command"      # sensor_msgs/JointState, ILC -> plant
@@ -231,12 +233,14 @@ def named_values_from(msg: JointState) -> dict:
 
 # -- JSON records (status, summary, loop figures, service answers) ---------------------------
 def json_msg(record: dict) -> String:
-    return String(data=json.dumps(record, allow_nan=True))
+    """Strict JSON (pam_core.strict_json): a missing or non-finite value is ``null``, never NaN."""
+    return String(data=strict_json.dumps(record))
 
 
 def json_from(msg_or_text) -> dict:
+    """The record of a JSON message or text; ValueError unless it is strict JSON (no NaN/Infinity)."""
     text = msg_or_text.data if hasattr(msg_or_text, "data") else msg_or_text
-    return json.loads(text)
+    return strict_json.loads(text)
 
 
 def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,

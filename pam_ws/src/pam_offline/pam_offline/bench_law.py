@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from pam_core import strict_json
 from pam_offline.cli import parse_sets
 from pam_offline.config import load_config
 from pam_offline.runner import run_batch, write_summary
@@ -153,8 +154,7 @@ def main(argv=None) -> int:
         doc = {"seeds": seeds, "law": args.law, "params": params, "paper": paper, "new": new_long or new,
                "checks": [{"target": t, "passed": ok, "figures": f} for t, ok, f in checks]}
         os.makedirs(args.out, exist_ok=True)
-        with open(os.path.join(args.out, "comparison.json"), "w") as fh:
-            json.dump(doc, fh, indent=1)
+        strict_json.write(os.path.join(args.out, "comparison.json"), doc)
         print(f"[pam_bench_law] wrote {os.path.join(args.out, 'comparison.json')}")
     return 0 if all(ok for _, ok, _ in checks) else 1
 

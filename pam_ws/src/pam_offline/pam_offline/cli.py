@@ -10,19 +10,21 @@ Writes DIR/summary.json (format in docs/offline.md) and DIR/traces/trial_KKK.npz
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
 
 import yaml
 
+from pam_core import strict_json
 from pam_core.ilc.controllers import controller_names
+from pam_core.strict_json import number
 from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
 
 
-def _fmt(v: float, scale: float = 1e3) -> str:
+def _fmt(v: float | None, scale: float = 1e3) -> str:
+    v = number(v)
     return "nan" if not math.isfinite(v) else f"{v * scale:8.3f}"
 
 
@@ -39,16 +41,17 @@ def progress_printer(label: str, stream=sys.stdout):
 
 def final_summary(summary: dict) -> dict:
     """Learning at a glance: constraint in every trial, best and last error over [t_delta, T]."""
-    trials = summary["trials"]
+    trials = summary["trials"]        # (read back from summary.json, a missing metric is null)
     ok = [t for t in trials if t["status"] == "ok"]
-    finite = [t for t in trials if math.isfinite(t["max_e1"])]
+    finite = [t for t in trials if math.isfinite(number(t["max_e1"]))]
     best = min(finite, key=lambda t: t["max_e1"]) if finite else None
     return {
         "controller": summary["controller"], "trials": len(trials), "completed": len(ok),
         "constraint_held_every_trial": all(t["constraint_ok"] for t in trials),
-        "J_max": max((t["J"] for t in trials), default=float("nan")),
+        "J_max": max((number(t["J"]) for t in trials), default=float("nan")),
         "best_max_e1": best["max_e1"] if best else float("nan"), "best_k": best["k"] if best else None,
-        "last_max_e1": trials[-1]["max_e1"], "last_rms_e1": trials[-1]["rms_e1"],
+        "last_max_e1": number(trials[-1]["max_e1"]) if trials else float("nan"),
+        "last_rms_e1": number(trials[-1]["rms_e1"]) if trials else float("nan"),
     }
 
 
@@ -106,8 +109,7 @@ def main(argv=None) -> int:
         print_final(glance, run_cfg.spec.b_eps)
     if args.out and args.compare:
         path = os.path.join(args.out, "comparison.json")
-        with open(path, "w") as fh:
-            json.dump(glances, fh, indent=1)
+        strict_json.write(path, glances)
     if args.out:
         print(f"summary: {os.path.join(args.out, 'summary.json')}")
     return 0

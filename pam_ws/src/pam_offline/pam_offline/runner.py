@@ -9,13 +9,13 @@ to the preload voltage, nothing of that trial is learned, and the next trial run
 """
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
+from pam_core import strict_json
 from pam_core.actuation import ValveStage
 from pam_core.ilc.controllers import make_controller
 from pam_core.ilc.trial import (TRACE_FIELDS, METRIC_FIELDS, learns_from, make_trace,  # noqa: F401 (re-exported)
@@ -142,12 +142,8 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | None = None, trace_form
 
 def write_summary(out_dir: str, summary: dict) -> str:
     os.makedirs(out_dir, exist_ok=True)
-    path = os.path.join(out_dir, "summary.json")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(summary, fh, indent=1, allow_nan=True)
-    os.replace(tmp, path)
-    return path
+    # strict JSON: a metric that is missing or not finite (an aborted trial's) is written as null
+    return strict_json.write(os.path.join(out_dir, "summary.json"), summary)
 
 
 # -- many seeds at once ---------------------------------------------------------------------

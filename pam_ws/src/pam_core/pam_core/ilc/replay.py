@@ -29,6 +29,7 @@ import numpy as np
 from pam_core.ilc.controllers import make_controller
 from pam_core.ilc.trial import learns_from
 from pam_core.reference.trajectories import ReferenceSamples
+from pam_core.strict_json import number
 
 
 @dataclass
@@ -58,7 +59,7 @@ def recorded_trial(summary: dict, columns: dict, spec) -> RecordedTrial:
         raise ReplayError(f"trial {summary['k']}: the trace lacks {missing}")
     ref = ReferenceSamples(spec.t[:n], np.asarray(columns["x1d"], dtype=float), np.asarray(columns["x2d"], dtype=float),
                            np.asarray(columns["dx2d"], dtype=float), summary.get("reference", ""))
-    return RecordedTrial(k=int(summary["k"]), status=str(summary["status"]), x1_0=float(summary["x1_0"]),
+    return RecordedTrial(k=int(summary["k"]), status=str(summary["status"]), x1_0=number(summary["x1_0"]),
                          x1=np.asarray(columns["x1"], dtype=float), x2=np.asarray(columns["x2"], dtype=float),
                          reference=ref, u=np.asarray(columns["u"], dtype=float) if "u" in columns else None)
 
