@@ -1,0 +1,123 @@
+"""Strict JSON on every topic and file (issue 13 item 3): what crosses a process boundary as JSON
+(trial status, summary, plant loop figures, the reset answers) and every JSON file pam_offline and
+pam_experiment write parse with a strict parser (``parse_constant`` raising on NaN/Infinity); a
+value that is missing or not finite (a trial aborted before t_delta has no error over
+[t_delta, T]) is ``null``, and the readers take it."""
+from __future__ import annotations
+
+import dataclasses
+import glob
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+from std_msgs.msg import String
+
+from pam_bringup.experiment import Driver, node_parameters, run, start_nodes, write_params_file
+from pam_bringup.processes import leftover_nodes, stop_all
+from pam_contract import contract as C
+from pam_core import strict_json
+from pam_core.ilc.controllers import TrialSpec
+from pam_offline import cli as offline_cli
+from pam_offline.config import load_config
+
+JSON_TOPICS = (C.TRIAL_STATUS, C.TRIAL_SUMMARY, C.PLANT_LOOP)
+
+
+def strict(text: str):
+    def refuse(name):
+        raise AssertionError(f"not strict JSON: {name} in {text[:200]}")
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_encoder_writes_null_for_missing_or_non_finite_values_and_the_parser_refuses_nan():
+    text = strict_json.dumps({"J": float("nan"), "u": [1.0, float("inf"), np.float64(-np.inf)],
+                              "k": np.int64(3), "ok": np.bool_(True), "a": np.array([0.5, np.nan])})
+    assert strict(text) == {"J": None, "u": [1.0, None, None], "k": 3, "ok": True, "a": [0.5, None]}
+    assert C.json_from(C.json_msg({"x1_0": float("nan")})) == {"x1_0": None}
+    for bad in ('{"J": NaN}', '{"J": Infinity}', '[-Infinity]'):
+        with pytest.raises(ValueError, match="not strict JSON"):
+            C.json_from(bad)
+    assert math.isnan(strict_json.number(None)) and strict_json.number(2) == 2.0
+
+
+def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_including_an_aborted_trial(
+        tmp_path, ros_domain_id):
+    cfg = load_config(None, trials=2, seed=2)
+    cfg.spec = TrialSpec(T=1.5, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    params["ilc_node"]["auto_advance"] = False
+    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=True)
+    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
+    driver, raw = None, {t: [] for t in JSON_TOPICS}
+    try:
+        driver = Driver("strict_json_test")
+        for topic in JSON_TOPICS:
+            qos = C.LATCHED_QOS if topic == C.TRIAL_STATUS else C.RECORD_QOS
+            driver.node.create_subscription(String, topic, lambda m, t=topic: raw[t].append(m.data), qos)
+        driver.wait_for_graph(60.0, procs)
+        answers = []
+        for k in (0, 1):
+            if k == 1:   # trial 1: the sensor freezes, the ILC aborts it after 0.25 s, before t_delta
+                assert all(r.successful for r in driver.set_parameters("/plant_node", {"fault_freeze_sensor": True},
+                                                                       procs))
+            fut = driver.trial_reset.call_async(driver.Trigger.Request())
+            assert driver.spin_until(fut.done, 10.0, procs) and fut.result().success, fut.result()
+            answers.append(fut.result().message)
+            assert driver.spin_until(lambda k=k: k in driver.summaries, 60.0, procs)
+        assert driver.spin_until(lambda: any('"aborted"' in t and '"k": 1' in t for t in raw[C.TRIAL_STATUS]),
+                                 10.0, procs)
+    finally:
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+    assert leftover_nodes(ros_domain_id) == []
+    assert driver.summaries[0]["status"] == "ok"
+    aborted = driver.summaries[1]
+    assert aborted["status"] == "aborted" and "frozen sensor" in aborted["reason"], aborted
+    summaries = [strict(t) for t in raw[C.TRIAL_SUMMARY]]
+    assert [s["k"] for s in summaries] == [0, 1]
+    assert summaries[1]["max_e1"] is None and summaries[1]["rms_e1"] is None      # no sample in [t_delta, T]
+    assert "NaN" not in raw[C.TRIAL_SUMMARY][1]
+    statuses = [strict(t) for t in raw[C.TRIAL_STATUS]]
+    assert {(s["k"], s["phase"]) for s in statuses} >= {(0, "running"), (0, "ended"), (1, "running"), (1, "aborted")}
+    for text in raw[C.PLANT_LOOP]:
+        assert strict(text)["k"] in (0, 1)
+    assert [strict(a)["k"] for a in answers] == [0, 1]
+
+
+def test_every_json_file_pam_offline_writes_is_strict_with_trials_stopped_before_t_delta(tmp_path, capsys):
+    out = tmp_path / "offline"
+    cfg_path = tmp_path / "cfg.yaml"
+    # a PD-ILC that leaves the angle limit early: its trials stop before t_delta (no error there: null)
+    cfg_path.write_text("trial: {T: 1.0, t_delta: 0.5}\nlimits: {angle: 0.9}\n")
+    assert offline_cli.main(["--config", str(cfg_path), "--trials", "2", "--seed", "1", "--out", str(out),
+                             "--compare", "--quiet"]) == 0
+    files = sorted(glob.glob(str(out / "**" / "*.json"), recursive=True))
+    assert {os.path.relpath(f, out) for f in files} >= {"summary.json", "comparison.json", "pid/summary.json",
+                                                        "pd_ilc/summary.json"}
+    nulls = 0
+    for f in files:
+        text = open(f).read()
+        strict(text)
+        nulls += text.count("null")
+    stopped = [t for f in files if f.endswith("summary.json") for t in strict(open(f).read())["trials"]
+               if t["status"] != "ok"]
+    assert any(t["max_e1"] is None for t in stopped), stopped
+    assert nulls > 0
+    assert "nan" in capsys.readouterr().out        # and the printed summary reads them back
+
+
+def test_the_summary_json_pam_experiment_writes_is_strict_with_a_trial_stopped_at_once(tmp_path):
+    cfg = load_config(None, trials=1, seed=0)
+    cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
+    cfg.limits = dataclasses.replace(cfg.limits, angle=0.5)           # below the start pose: the ILC stops the trial at its first samples
+    out = tmp_path / "exp"
+    summary = run(cfg, "lockstep", str(out), quiet=True)
+    entry = summary["trials"][0]
+    assert entry["status"] == "diverged", entry
+    on_disk = strict((out / "summary.json").read_text())
+    assert on_disk["trials"][0]["max_e1"] is None and on_disk["trials"][0]["status"] == "diverged"
+    assert offline_cli.final_summary(on_disk)["completed"] == 0     # the reader takes the nulls
