@@ -1,0 +1,174 @@
+"""pam_live: the contract topics of a running stack served on the Foxglove WebSocket protocol.
+
+    pam_live [--host 127.0.0.1] [--port 8765] [--decimate 10] [--b-eps B] [--ros-args ...]
+
+Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
+``share/pam_live/layouts/pam_live_layout.json`` (docs/observability.md).  Channels (JSON, with
+JSON schemas):
+
+- ``/pam/live/loop``: one sample in ``--decimate`` of the loop: k, i, t, x1, x1d, e1, eps1, the band
+  ±b_eps, u and the two valve voltages (pam_live.records);
+- ``/pam/trial/status``, ``/pam/trial/summary``, ``/pam/plant/loop``: the contract's JSON records as
+  they are (the names as resolved, so ``-r __ns:=/rig1`` moves them too);
+- ``/pam/live/health``: /diagnostics per node (loop rate, jitter, overruns, levels), about 1 Hz.
+
+It runs in a process of its own, subscribes best-effort to the loop topics and does nothing per
+sample but keep or drop it, so the loop never waits for it (measured: docs/observability.md).
+b_eps is asked from the ILC node's parameters unless given.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import foxglove
+from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.srv import GetParameters
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+from trajectory_msgs.msg import JointTrajectory
+
+from pam_contract import contract as C
+from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
+from pam_ros import diagnostics as D
+from pam_ros.params import Param, ParameterTable, run_node
+
+LIVE_PARAMS = (
+    Param("host", "127.0.0.1", "address the WebSocket server binds (0.0.0.0: every interface)", read_only=True),
+    Param("port", 8765, "WebSocket port (0: any free port, printed at start)", 0, 65535, read_only=True),
+    Param("decimate", 10, "forward one loop sample in this many", 1, 100000, read_only=True),
+    Param("b_eps", 0.0, "the constraint band b_eps (rad) drawn around eps1; 0: ask the ILC node", 0.0, 100.0,
+          read_only=True),
+    Param("ilc_node", "/ilc_node", "the ILC node whose b_eps parameter is read", read_only=True),
+)
+LOOP_CHANNEL = "/pam/live/loop"
+HEALTH_CHANNEL = "/pam/live/health"
+JSON_RECORDS = (C.TRIAL_STATUS, C.TRIAL_SUMMARY, C.PLANT_LOOP)
+OBJECT_SCHEMA = {"type": "object", "additionalProperties": True}
+LOOP_SCHEMA = {"type": "object", "properties": {f: {"type": ["number", "null"]} for f in LOOP_FIELDS}}
+# the loop topics, best effort as the loop's own readers, with a deeper queue: a burst (lockstep runs
+# at several kHz) waits here instead of being overwritten; the publishers never wait for this reader
+BRIDGE_LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE)
+RECORD_QOS = {C.TRIAL_STATUS: C.LATCHED_QOS, C.TRIAL_SUMMARY: C.RECORD_QOS, C.PLANT_LOOP: C.RECORD_QOS}
+
+
+class LiveBridge(Node):
+    def __init__(self):
+        super().__init__("pam_live")
+        self.params = ParameterTable(self, LIVE_PARAMS)
+        p = self.params
+        self.records = LoopRecords(p["decimate"], p["b_eps"] or None)
+        try:
+            self.server = foxglove.start_server(name="pam_live", host=p["host"], port=p["port"])
+        except Exception as exc:          # (port taken, address not here): one line, exit status 2
+            raise ValueError(f"cannot serve on {p['host']}:{p['port']}: {exc}") from exc
+        self.loop_channel = foxglove.Channel(LOOP_CHANNEL, schema=LOOP_SCHEMA)
+        self.health_channel = foxglove.Channel(HEALTH_CHANNEL, schema=OBJECT_SCHEMA)
+        self.record_channels = {}
+        for topic in JSON_RECORDS:
+            name = self.resolve_topic_name(topic)
+            self.record_channels[topic] = foxglove.Channel(name, schema=OBJECT_SCHEMA)
+            self.create_subscription(String, topic, lambda m, t=topic: self._on_record(t, m), RECORD_QOS[topic])
+        self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
+        self.create_subscription(JointState, C.JOINT_STATE, self._on_joint_state, BRIDGE_LOOP_QOS)
+        self.create_subscription(JointState, C.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
+        self.create_subscription(DiagnosticArray, D.DIAGNOSTICS, self._on_diagnostics, D.DIAGNOSTICS_QOS)
+        self._b_eps_client = None
+        if self.records.b_eps is None:
+            self._b_eps_client = self.create_client(GetParameters, f"{p['ilc_node']}/get_parameters")
+            self._b_eps_timer = self.create_timer(0.5, self._ask_b_eps)
+        print(f"pam_live: ws://{p['host']}:{self.server.port} (Foxglove WebSocket, subprotocol "
+              f"foxglove.websocket.v1); layout: {layout_path() or 'share/pam_live/layouts/pam_live_layout.json'}",
+              flush=True)
+
+    # -- the JSON records, as they are ------------------------------------------------------------
+    def _on_record(self, topic: str, msg: String) -> None:
+        try:
+            record = C.json_from(msg)
+        except ValueError:
+            return
+        if topic == C.TRIAL_STATUS:
+            self.records.on_status(record)
+        self.record_channels[topic].log(msg.data.encode(), log_time=time.time_ns())
+
+    def _on_reference(self, msg: JointTrajectory) -> None:
+        try:
+            r = C.reference_from(msg)
+        except C.BadMessage:
+            return
+        self.records.on_reference(r["k"], r["x1d"])
+
+    # -- the loop, decimated -------------------------------------------------------------------------
+    def _on_joint_state(self, msg: JointState) -> None:
+        if msg.position:
+            self.records.on_joint_state(C.from_time(msg.header.stamp), msg.position[0])
+
+    def _on_controller_state(self, msg: JointState) -> None:
+        rec = self.records.on_controller_state(C.from_time(msg.header.stamp), C.named_values_from(msg))
+        if rec is not None:
+            self.loop_channel.log(rec, log_time=time.time_ns())
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        health = health_record((st.name, st.level[0] if isinstance(st.level, bytes) else st.level, st.message,
+                                {kv.key: kv.value for kv in st.values}) for st in msg.status)
+        health["pam_live"] = {"samples_seen": self.records.seen, "samples_sent": self.records.sent,
+                              "decimate": self.records.decimate}
+        self.health_channel.log(C.json_msg(health).data.encode(), log_time=time.time_ns())
+
+    def _ask_b_eps(self) -> None:
+        if self.records.b_eps is not None:
+            self.destroy_timer(self._b_eps_timer)
+            return
+        if getattr(self, "_b_eps_future", None) is None and self._b_eps_client.service_is_ready():
+            self._b_eps_future = self._b_eps_client.call_async(GetParameters.Request(names=["b_eps"]))
+            self._b_eps_future.add_done_callback(self._on_b_eps)
+
+    def _on_b_eps(self, future) -> None:
+        self._b_eps_future = None
+        try:
+            value = future.result().values[0].double_value
+        except Exception:     # (no such parameter, or the node went away: asked again)
+            return
+        if value > 0.0:
+            self.records.b_eps = value
+            self.get_logger().info(f"b_eps = {value} rad (from {self.params['ilc_node']})")
+
+    def shutdown(self) -> None:
+        self.server.stop()
+
+
+def layout_path() -> str | None:
+    """The installed layout file (share/pam_live/layouts/pam_live_layout.json), if found."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        path = os.path.join(get_package_share_directory("pam_live"), "layouts", "pam_live_layout.json")
+    except Exception:
+        return None
+    return path if os.path.isfile(path) else None
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ros = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
+    own = argv[:len(argv) - len(ros)]
+    ap = argparse.ArgumentParser(prog="pam_live", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--host", default=None, help="address to bind (default 127.0.0.1)")
+    ap.add_argument("--port", type=int, default=None, help="WebSocket port (default 8765; 0: any free port)")
+    ap.add_argument("--decimate", type=int, default=None, help="forward one loop sample in this many (default 10)")
+    ap.add_argument("--b-eps", type=float, default=None, help="the band b_eps (rad; default: the ILC node's)")
+    args = ap.parse_args(own)
+    sets = [f"{name}:={value}" for name, value in (("host", args.host), ("port", args.port),
+                                                   ("decimate", args.decimate), ("b_eps", args.b_eps))
+            if value is not None]
+    ros_args = (ros or ["--ros-args"]) + [x for s in sets for x in ("-p", s)]
+    return run_node(LiveBridge, ["pam_live"] + ros_args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

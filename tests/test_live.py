@@ -1,0 +1,167 @@
+"""pam_live (issue 13 item 4): a real Foxglove WebSocket client (``websockets``; the protocol
+foxglove.websocket.v1, which foxglove-sdk 0.30 names foxglove.sdk.v1) connects to the bridge beside a running lockstep stack, gets the channels
+advertised, subscribes, and decodes the message-data frames: the decimated loop samples of the
+trial equal the ILC's own trace at those samples, eps1 lies inside the band ±b_eps (b_eps read
+from the ILC node), and the trial status and summary arrive as strict JSON.  The shipped layout
+plots only fields the bridge serves.  And pam_live's records, without processes."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import struct
+import threading
+
+import numpy as np
+import pytest
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect
+
+from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
+from pam_bringup.processes import NodeProcess, leftover_nodes, stop_all
+from pam_core.ilc.controllers import TrialSpec
+from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
+from pam_offline.config import load_config
+
+LAYOUT = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src", "pam_live", "share", "pam_live_layout.json")
+WANTED = ("/pam/live/loop", "/pam/trial/status", "/pam/trial/summary", "/pam/live/health", "/pam/plant/loop")
+
+
+def strict(data):
+    def refuse(name):
+        raise AssertionError(f"not strict JSON: {name}")
+    return json.loads(data, parse_constant=refuse)
+
+
+class FoxgloveClient(threading.Thread):
+    """Subscribes to every wanted channel as it is advertised; keeps the decoded messages."""
+
+    def __init__(self, url: str):
+        super().__init__(daemon=True)
+        # the wire format of foxglove.websocket.v1 under the name foxglove-sdk serves (docs/observability.md)
+        self.ws = connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=20).__enter__()
+        assert self.ws.subprotocol == "foxglove.sdk.v1"
+        self.server_info, self.channels, self.subs = None, {}, {}
+        self.messages = {t: [] for t in WANTED}
+        self.error = None
+
+    def run(self):
+        try:
+            for frame in self.ws:
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "serverInfo":
+                        self.server_info = msg
+                    elif msg["op"] == "advertise":
+                        new = []
+                        for ch in msg["channels"]:
+                            self.channels[ch["id"]] = ch
+                            if ch["topic"] in WANTED and ch["id"] not in self.subs.values():
+                                sub_id = len(self.subs) + 1
+                                self.subs[sub_id] = ch["id"]
+                                new.append({"id": sub_id, "channelId": ch["id"]})
+                        if new:
+                            self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                elif frame[0] == 0x01:           # message data: op, subscription id, log time, payload
+                    sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+                    topic = self.channels[self.subs[sub_id]]["topic"]
+                    self.messages[topic].append((log_time, strict(frame[13:])))
+        except Exception as exc:       # (closed at the end of the test)
+            self.error = exc
+
+    def close(self):
+        self.ws.__exit__(None, None, None)
+        self.join(5.0)
+
+
+def test_records_join_the_three_messages_of_a_sample_and_forward_one_in_decimate():
+    rec = LoopRecords(decimate=5, b_eps=0.15)
+    rec.on_status({"k": 2, "phase": "running", "start_ns": 1_000_000, "dt": 0.001})
+    rec.on_reference(2, np.linspace(0.0, 1.0, 11))
+    sent = []
+    for i in range(11):
+        stamp = 1_000_000 + i * 1_000_000
+        rec.on_joint_state(stamp, 0.1 * i)
+        r = rec.on_controller_state(stamp, {"i": float(i), "eps1": 0.01 * i, "u": 1.0, "valve_left": 3.0,
+                                            "valve_right": float("nan")})
+        if r is not None:
+            sent.append(r)
+    assert [r["i"] for r in sent] == [0, 5, 10] and rec.seen == 11 and rec.sent == 3
+    assert sent[1]["x1"] == pytest.approx(0.5) and sent[1]["x1d"] == pytest.approx(0.5) and sent[1]["e1"] == pytest.approx(0.0)
+    assert sent[2]["t"] == pytest.approx(0.01) and sent[2]["neg_b_eps"] == -0.15 and sent[2]["u_r"] is None
+    assert set(sent[0]) == set(LOOP_FIELDS)
+    with pytest.raises(ValueError, match="decimate=0"):
+        LoopRecords(decimate=0)
+    assert health_record([("plant_node: loop", 1, "slow", {"jitter_p99_ms": "0.2", "mode": "lockstep",
+                                                             "x": "nan"})]) == {
+        "plant_node": {"level": 1, "message": "slow", "jitter_p99_ms": 0.2, "mode": "lockstep", "x": None}}
+
+
+def test_the_layout_plots_x1_x1d_eps1_band_u_valves_and_loop_health_from_served_fields():
+    layout = json.load(open(LAYOUT))
+    paths = [p["value"] for cfg in layout["configById"].values() for p in cfg.get("paths", [])]
+    loop = {p.split(".", 1)[1] for p in paths if p.startswith("/pam/live/loop.")}
+    assert {"x1", "x1d", "eps1", "b_eps", "neg_b_eps", "u", "u_l", "u_r"} <= loop <= set(LOOP_FIELDS)
+    assert {p.split(".")[0] for p in paths} <= set(WANTED)
+    assert "/pam/plant/loop.on_time" in paths and "/pam/plant/loop.latency_p99_ms" in paths
+
+    def panels(node):
+        return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
+    assert sorted(panels(layout["layout"])) == sorted(layout["configById"])
+
+
+def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of_a_lockstep_trial(
+        tmp_path, ros_domain_id):
+    cfg = load_config(None, trials=1, seed=4)
+    cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    params["ilc_node"]["auto_advance"] = False
+    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=True)
+    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
+    driver, client = None, None
+    try:
+        live = NodeProcess("pam_live", "pam_live", ["--port", "0", "--decimate", "20"], env=dict(os.environ),
+                           log_path=str(tmp_path / "logs" / "pam_live.log"))
+        procs.append(live)
+        driver = Driver("live_test")
+        assert driver.spin_until(lambda: "ws://" in live.log_text(), 30.0, procs), live.log_text()
+        url = re.search(r"ws://\S+", live.log_text()).group(0)
+        driver.wait_for_graph(60.0, procs)
+        # the bridge has read b_eps from the ILC node and subscribed to the loop
+        assert driver.spin_until(lambda: "b_eps = 0.15" in live.log_text(), 30.0, procs), live.log_text()
+        assert driver.spin_until(lambda: driver.node.count_subscribers("pam/ilc/state") >= 2, 30.0, procs)
+        with pytest.raises(InvalidStatus, match="400"):       # the old name alone is refused by this server
+            connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=20)
+        client = FoxgloveClient(url)
+        client.start()
+        assert driver.spin_until(lambda: len(client.subs) >= 4, 20.0, procs), client.channels
+        assert client.server_info["name"] == "pam_live"
+        assert driver.request_trial()["k"] == 0
+        assert driver.spin_until(lambda: 0 in driver.summaries and 0 in driver.traces, 60.0, procs)
+        assert driver.spin_until(lambda: client.messages["/pam/trial/summary"]
+                                 and any(m["phase"] == "ended" for _, m in client.messages["/pam/trial/status"]),
+                                 20.0, procs), client.messages
+    finally:
+        if client is not None:
+            client.close()
+        if driver is not None:
+            driver.close()
+        stop_all(procs)
+    assert leftover_nodes(ros_domain_id) == []
+    assert live.proc.returncode == 0, live.log_text()
+    trace = driver.traces[0]
+    samples = [m for _, m in client.messages["/pam/live/loop"] if m["k"] == 0]
+    assert len(samples) >= 50, len(samples)         # of the 101 forwarded (best effort: a few may drop)
+    assert all(m["i"] % 20 == 0 for m in samples)
+    joined = [m for m in samples if m["x1"] is not None]     # (x1 of a joint state the bridge missed: null)
+    assert len(joined) >= 0.9 * len(samples), (len(joined), len(samples))
+    for m in samples:
+        i = m["i"]
+        assert m["x1"] in (None, trace["x1"][i]) and m["x1d"] == trace["x1d"][i] and m["u"] == trace["u"][i], m
+        # the voltages sent: the law's, and the preload at the last sample N (the trial is over there)
+        sent = (cfg.plant.u_o,) * 2 if i == len(trace["x1"]) - 1 else (trace["u_l"][i], trace["u_r"][i])
+        assert (m["u_l"], m["u_r"]) == sent, (m, sent)
+        assert m["b_eps"] == 0.15 and -0.15 < m["eps1"] < 0.15
+    summary = client.messages["/pam/trial/summary"][0][1]
+    assert summary["k"] == 0 and summary["status"] == "ok" and summary["J"] == driver.summaries[0]["J"]
+    assert [m["phase"] for _, m in client.messages["/pam/trial/status"]][-2:] == ["running", "ended"]
