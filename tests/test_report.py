@@ -172,3 +172,87 @@ def test_trial_selection_understands_lists_ranges_and_last_n():
         select_trials("30", ks)
     with pytest.raises(ValueError):
         select_trials("x", ks)
+
+
+# -- loop health (issue 13 item 5) -----------------------------------------------------------------
+
+def _loop_entry(k, on_time, p99, samples=1001, overruns=0, missed=None):
+    loop = {"on_time": on_time, "latency_p50_ms": p99 / 2 if p99 is not None else None, "latency_p99_ms": p99,
+            "overruns": overruns, "samples": samples}
+    if missed is not None:
+        loop["missed"] = missed
+    return {"k": k, "loop": loop}
+
+
+def test_loop_verdict_holds_only_at_999_per_mille_on_time_over_the_run_and_p99_below_1_ms_in_every_trial():
+    from pam_report.loop_health import trial_loop, verdict
+
+    held = verdict([_loop_entry(0, 1.0, 0.4), _loop_entry(1, 0.999, 0.9)])
+    assert held["held"] and held["on_time"] == pytest.approx(0.9995) and held["trials_below_on_time"] == []
+    # one trial at 99.8 % pulls the run (two equal trials) to 99.9 %: held, but the trial is named
+    edge = verdict([_loop_entry(0, 1.0, 0.4), _loop_entry(1, 0.998, 0.5)])
+    assert edge["held"] and edge["trials_below_on_time"] == [1]
+    late = verdict([_loop_entry(0, 0.999, 0.4), _loop_entry(1, 0.997, 0.5)])
+    assert not late["held"] and late["on_time"] == pytest.approx(0.998)
+    slow = verdict([_loop_entry(0, 1.0, 0.4), _loop_entry(1, 1.0, 1.2)])
+    assert not slow["held"] and slow["trials_p99_over"] == [1] and slow["latency_p99_ms_worst"] == 1.2
+    silent = verdict([_loop_entry(0, 1.0, None)])            # no latency at all (null): not held
+    assert not silent["held"] and silent["trials_p99_over"] == [0]
+    assert verdict([{"k": 0}, {"k": 1, "loop": None}]) is None          # lockstep / offline
+    assert trial_loop(_loop_entry(3, 0.998, 0.4, samples=1000))["missed"] == 2     # derived when not recorded
+    assert trial_loop(_loop_entry(3, 0.998, 0.4, missed=5))["missed"] == 5
+
+
+@pytest.fixture(scope="module")
+def realtime_report(tmp_path_factory):
+    """A short realtime run over the three nodes (loop figures from the plant), then pam_report."""
+    from pam_bringup.experiment import run as run_experiment
+    from pam_core.ilc.controllers import TrialSpec
+    from pam_offline.config import load_config
+
+    root = tmp_path_factory.mktemp("rt_report")
+    cfg = load_config(None, trials=2, seed=1)
+    cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
+    results = root / "results"
+    run_experiment(cfg, "realtime", str(results), quiet=True)
+    out = root / "report"
+    rep = subprocess.run([executable("pam_report", "pam_report"), str(results), "--trials", "last1", "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    text = (out / "index.html").read_text(encoding="utf-8")
+    parser = ReportParser()
+    parser.feed(text)
+    return {"summary": json.loads((results / "summary.json").read_text()), "html": parser, "text": text, "out": out}
+
+
+def test_realtime_report_has_loop_columns_equal_to_summary_json_and_a_loop_health_figure(realtime_report):
+    rows = realtime_report["html"].tables["trials"]
+    trials = realtime_report["summary"]["trials"]
+    assert len(rows) == len(trials) == 2
+    for row, trial in zip(rows, trials):
+        loop = trial["loop"]
+        assert loop is not None and loop["samples"] > 0
+        for f in ("on_time", "latency_p50_ms", "latency_p99_ms", "overruns", "missed"):
+            assert _same(row[f"loop.{f}"], loop[f]), (trial["k"], f, row[f"loop.{f}"], loop[f])
+        assert int(row["loop.missed"]) == loop["samples"] - round(loop["on_time"] * loop["samples"])
+    fig = [c for c in realtime_report["html"].captions if c.startswith("Loop health per trial")]
+    assert len(fig) == 1
+    src = [s for s in realtime_report["html"].images if s.endswith("_loop_health.png")]
+    assert len(src) == 1 and (realtime_report["out"] / src[0]).read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_realtime_report_says_whether_the_loop_held_its_target(realtime_report):
+    loops = [t["loop"] for t in realtime_report["summary"]["trials"]]
+    on_time = sum(lp["on_time"] * lp["samples"] for lp in loops) / sum(lp["samples"] for lp in loops)
+    held = on_time >= 0.999 and all(lp["latency_p99_ms"] is not None and lp["latency_p99_ms"] < 1.0 for lp in loops)
+    m = re.search(r'<span id="loop-verdict" data-held="(true|false)">(.*?)</span>', realtime_report["text"])
+    assert m, "no loop verdict in the learning summary"
+    assert (m.group(1) == "true") == held
+    assert ("held its target" if held else "did NOT hold its target") in m.group(2)
+    assert f"{on_time * 100:.3f} % on time over the run" in m.group(2)
+
+
+def test_offline_report_says_it_has_no_loop_figures(report):
+    text = (report["out"] / "index.html").read_text(encoding="utf-8")
+    assert "Loop: no realtime loop figures in this run" in text and "loop-verdict" not in text
+    assert not any(f.startswith("loop.") for row in report["html"].tables["trials"] for f in row)

@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 from matplotlib.figure import Figure
 
+from pam_report import loop_health
 from pam_report.results import Run
 
 DPI = 110
@@ -289,6 +290,33 @@ BASELINE_KINDS = {"pd_ilc": ("x1", "x2"),                           # Figs. 17-2
                   "pid": ("x1", "x2", "e1", "e2", "abs_e1")}         # Figs. 22-26
 
 
+def _loop_health(run: Run):
+    """On time per trial against 99.9 %, and latency p50/p99 per trial against 1 ms (realtime runs)."""
+    def draw(fig: Figure) -> None:
+        rows = [(t["k"], loop_health.trial_loop(t)) for t in run.trials if t.get("loop")]
+        ks = np.array([k for k, _ in rows])
+
+        def col(key):
+            return np.array([math.nan if lp[key] is None else float(lp[key]) for _, lp in rows])
+        top, bottom = fig.subplots(2, 1, sharex=True)
+        top.plot(ks, col("on_time") * 100.0, marker="o", ms=3, lw=1.2, color="tab:blue", label="on time")
+        top.axhline(loop_health.TARGET_ON_TIME * 100.0, color="tab:red", ls="--", lw=1.0,
+                    label=f"target {loop_health.TARGET_ON_TIME * 100:g} %")
+        top.set_ylabel("on time (%)")
+        top.set_title(f"Loop health per trial — {label(run.controller)}", fontsize=10)
+        bottom.plot(ks, col("latency_p50_ms"), marker="o", ms=3, lw=1.0, color="tab:green", label="latency p50")
+        bottom.plot(ks, col("latency_p99_ms"), marker="s", ms=3, lw=1.2, color="tab:orange", label="latency p99")
+        bottom.axhline(loop_health.TARGET_P99_MS, color="tab:red", ls="--", lw=1.0,
+                       label=f"p99 target {loop_health.TARGET_P99_MS:g} ms")
+        bottom.set_ylabel("state → command (ms)")
+        bottom.set_ylim(bottom=0.0)
+        bottom.set_xlabel("trial k")
+        for ax in (top, bottom):
+            ax.grid(True, lw=0.4, alpha=0.6)
+            _legend(ax)
+    return draw
+
+
 def trial_jobs(run: Run, k: int, ks: list, kinds=MAIN_KINDS) -> list:
     """The figures of trial k of one controller."""
     table = _kinds(run, k)
@@ -308,6 +336,10 @@ def plan(main: Run, baselines: dict, ks: list) -> list:
                   _paper(main.controller, "J_history"),
                   _history(main, "J", r"$J_k = \max_{[0,T]}|\varepsilon_1|$", r"History of $J_k$", "$J_k$ (rad)")),
     ]
+    if loop_health.verdict(main.trials) is not None:
+        jobs.append(FigureJob(f"{main.controller}_loop_health.png", "learning",
+                              "Loop health per trial: on time against 99.9 %, state → command latency p50/p99 "
+                              f"against 1 ms ({label(main.controller)}, realtime)", "", _loop_health(main)))
     for run in runs:
         if run.controller.startswith("pd_ilc"):
             jobs.append(FigureJob(f"{run.controller}_Je_history.png", "learning",

@@ -6,6 +6,7 @@ import datetime as _dt
 import html
 import math
 
+from pam_report import loop_health
 from pam_report.figures import label
 from pam_report.results import Run, finite
 
@@ -64,17 +65,35 @@ def _mrad(v) -> str:
     return f"{v * 1e3:.3f} mrad" if finite(v) else "nan"
 
 
+def _loop_columns(run: Run) -> tuple:
+    """The loop-health columns (``loop.<field>``) when the run has loop figures (realtime)."""
+    if not any(t.get("loop") for t in run.trials):
+        return ()
+    return tuple((f"loop.{key}", h, scale, u) for key, h, scale, u in loop_health.LOOP_COLUMNS)
+
+
+def _cell_value(t: dict, key: str):
+    if key.startswith("loop."):
+        lp = loop_health.trial_loop(t)
+        return None if lp is None else lp[key[5:]]
+    return t.get(key)
+
+
 def trials_table(run: Run, table_id: str) -> str:
-    head = "".join(f"<th>{html.escape(h)}{' (' + u + ')' if u else ''}</th>" for _, h, _, u in COLUMNS)
+    columns = COLUMNS + _loop_columns(run)
+    head = "".join(f"<th>{html.escape(h)}{' (' + u + ')' if u else ''}</th>" for _, h, _, u in columns)
     rows = []
     for t in run.trials:
         cells = []
-        for key, _, scale, _ in COLUMNS:
-            v = t.get(key)
+        for key, _, scale, _ in columns:
+            v = _cell_value(t, key)
             cls = []
             if isinstance(v, str):
                 cls.append("text")
             if key == "constraint_ok" and v is False:
+                cls.append("no")
+            if ((key == "loop.on_time" and v is not None and v < loop_health.TARGET_ON_TIME)
+                    or (key == "loop.latency_p99_ms" and v is not None and not v < loop_health.TARGET_P99_MS)):
                 cls.append("no")
             cells.append(f'<td data-field="{key}" data-value="{html.escape(_attr_value(v), quote=True)}"'
                          f'{" class=" + chr(34) + " ".join(cls) + chr(34) if cls else ""}>'
@@ -130,7 +149,30 @@ def glance_sentence(main: Run, baselines: dict) -> str:
                      f"({cmp}); constraint held in every trial: "
                      f"{'yes' if o['constraint_held_every_trial'] else 'no'}; "
                      f"{o['completed']}/{o['trials']} trials ok.")
+    parts.append(loop_sentence(main))
     return "<p class=glance>" + "<br>".join(parts) + "</p>"
+
+
+def loop_sentence(run: Run) -> str:
+    """Whether the loop held its target (99.9 % of the periods on time, latency p99 < 1 ms)."""
+    v = loop_health.verdict(run.trials)
+    if v is None:
+        return (f"Loop: no realtime loop figures in this run ({html.escape(str(run.summary.get('mode', 'offline')))}"
+                "; they come with <code>pam_experiment --mode realtime</code>).")
+    target = (f"{loop_health.TARGET_ON_TIME * 100:g} % of the periods on time, latency p99 &lt; "
+              f"{loop_health.TARGET_P99_MS:g} ms")
+    detail = []
+    if v["trials_below_on_time"]:
+        detail.append(f"trials below {loop_health.TARGET_ON_TIME * 100:g} % on time: {v['trials_below_on_time']}")
+    if v["trials_p99_over"]:
+        detail.append(f"trials with p99 &ge; {loop_health.TARGET_P99_MS:g} ms: {v['trials_p99_over']}")
+    return (f'<span id="loop-verdict" data-held="{_attr_value(v["held"])}">Loop ({v["trials"]} realtime trials): '
+            f"<b>{'held its target' if v['held'] else 'did NOT hold its target'}</b> ({target}): "
+            f"{_display(v['on_time'], 100.0)} % on time over the run (worst trial {_display(v['on_time_worst'], 100.0)} %), "
+            f"latency p99 {_display(v['latency_p99_ms_median'], 1.0)} ms median, "
+            f"{_display(v['latency_p99_ms_worst'], 1.0)} ms worst trial; {v['overruns']} overruns, "
+            f"{v['missed']} periods on the previous command"
+            + (f" ({'; '.join(detail)})" if detail else "") + ".</span>")
 
 
 def _figure(job) -> str:
