@@ -17,8 +17,9 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
-from pam_bringup.processes import NodeProcess, leftover_nodes, stop_all
+from kill_stack import LockstepStack
+from pam_bringup.experiment import node_parameters
+from pam_bringup.processes import NodeProcess, leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
 from pam_offline.config import load_config
@@ -116,17 +117,15 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=True)
-    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
-    driver, client = None, None
+    stack, client = LockstepStack(str(tmp_path), params), None
     try:
+        driver = stack.up()
         live = NodeProcess("pam_live", "pam_live", ["--port", "0", "--decimate", "20"], env=dict(os.environ),
-                           log_path=str(tmp_path / "logs" / "pam_live.log"))
-        procs.append(live)
-        driver = Driver("live_test")
+                           log_path=os.path.join(stack.logs, "pam_live.log"))
+        stack.procs.append(live)                 # (stopped by stack.close())
+        procs = stack.procs
         assert driver.spin_until(lambda: "ws://" in live.log_text(), 30.0, procs), live.log_text()
         url = re.search(r"ws://\S+", live.log_text()).group(0)
-        driver.wait_for_graph(60.0, procs)
         # the bridge has read b_eps from the ILC node and subscribed to the loop
         assert driver.spin_until(lambda: "b_eps = 0.15" in live.log_text(), 30.0, procs), live.log_text()
         assert driver.spin_until(lambda: driver.node.count_subscribers("pam/ilc/state") >= 2, 30.0, procs)
@@ -144,9 +143,7 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
     finally:
         if client is not None:
             client.close()
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     assert live.proc.returncode == 0, live.log_text()
     trace = driver.traces[0]

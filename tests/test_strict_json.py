@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 from std_msgs.msg import String
 
-from pam_bringup.experiment import Driver, node_parameters, run, start_nodes, write_params_file
-from pam_bringup.processes import leftover_nodes, stop_all
+from kill_stack import LockstepStack
+from pam_bringup.experiment import node_parameters, run
+from pam_bringup.processes import leftover_nodes
 from pam_contract import contract as C
 from pam_core import strict_json
 from pam_core.ilc.controllers import TrialSpec
@@ -49,15 +50,13 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
     cfg.spec = TrialSpec(T=1.5, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=True)
-    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
-    driver, raw = None, {t: [] for t in JSON_TOPICS}
+    stack, raw = LockstepStack(str(tmp_path), params), {t: [] for t in JSON_TOPICS}
     try:
-        driver = Driver("strict_json_test")
-        for topic in JSON_TOPICS:
+        driver = stack.up()
+        procs = stack.procs
+        for topic in JSON_TOPICS:      # (latched or kept for late joiners: nothing is missed)
             qos = C.LATCHED_QOS if topic == C.TRIAL_STATUS else C.RECORD_QOS
             driver.node.create_subscription(String, topic, lambda m, t=topic: raw[t].append(m.data), qos)
-        driver.wait_for_graph(60.0, procs)
         answers = []
         for k in (0, 1):
             if k == 1:   # trial 1: the sensor freezes, the ILC aborts it after 0.25 s, before t_delta
@@ -70,9 +69,7 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
         assert driver.spin_until(lambda: any('"aborted"' in t and '"k": 1' in t for t in raw[C.TRIAL_STATUS]),
                                  10.0, procs)
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     assert driver.summaries[0]["status"] == "ok"
     aborted = driver.summaries[1]

@@ -78,6 +78,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-trials", type=int, default=2)
     ap.add_argument("--sweep-T", type=float, default=2.0)
     ap.add_argument("--out", default=None, help="keep the experiments' folders here (default: a temp dir)")
+    ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                    help="with pam_live serving the stack (ws://127.0.0.1:PORT; a client may watch): its cost")
     args = ap.parse_args(argv)
     interrupt_on_signals()
     out = args.out or tempfile.mkdtemp(prefix="pam_loop_bench_")
@@ -86,7 +88,7 @@ def main(argv=None) -> int:
     if args.trials > 0:
         t0 = time.monotonic()
         s = run(config(args.trials, args.T, 1000.0), "realtime", os.path.join(out, "realtime_1kHz"),
-                quiet=False, priority=args.rt_priority)
+                quiet=False, priority=args.rt_priority, live=args.live)
         f = loop_figures(s)
         results["realtime"] = f
         print(f"[bench] realtime, {args.trials} trials of {args.T} s at 1 kHz, rt-priority {args.rt_priority}: "
@@ -94,7 +96,7 @@ def main(argv=None) -> int:
         show_loop("realtime 1 kHz", f)
     if args.lockstep_trials > 0:
         s = run(config(args.lockstep_trials, args.T, 1000.0), "lockstep", os.path.join(out, "lockstep"), quiet=True,
-                priority=args.rt_priority)
+                priority=args.rt_priority, live=args.live)
         cpu = ", ".join(f"{n} {c * 100:.0f}%" for n, c in s["cpu"].items())
         print(f"[lockstep] {args.lockstep_trials} trials of {args.T} s, rt-priority {args.rt_priority}: "
               f"{s['wall_s']:.2f} s wall = "
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
     first_below = None
     for rate in [float(r) for r in args.rates.split(",") if r.strip()]:
         s = run(config(args.sweep_trials, args.sweep_T, rate), "realtime", os.path.join(out, f"sweep_{rate:g}Hz"),
-                quiet=True, rate_hz=rate, priority=args.rt_priority)
+                quiet=True, rate_hz=rate, priority=args.rt_priority, live=args.live)
         f = loop_figures(s)
         show_loop(f"sweep {rate:g} Hz", f)
         if first_below is None and not f["on_time"] >= TARGET_ON_TIME:

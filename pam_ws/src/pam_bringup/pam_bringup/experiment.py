@@ -304,13 +304,21 @@ def start_recorder(bag_dir: str, env: dict, log_dir: str) -> NodeProcess:
                        log_path=os.path.join(log_dir, "pam_record.log"))
 
 
+def start_live(port: int, env: dict, log_dir: str) -> NodeProcess:
+    """pam_live on the experiment's domain: the stack in Foxglove at ws://127.0.0.1:PORT."""
+    os.makedirs(log_dir, exist_ok=True)
+    return NodeProcess("pam_live", "pam_live", ["--port", str(port)], env=env,
+                       log_path=os.path.join(log_dir, "pam_live.log"))
+
+
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
-        record: bool = False, plant: str = "sim") -> dict:
+        record: bool = False, plant: str = "sim", live: int | None = None) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
-    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
+    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
+    ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs."""
     from pam_core.ilc.trial import make_trace
     from pam_core.strict_json import number
     from pam_offline.runner import summary_header, write_summary, write_trace
@@ -339,13 +347,22 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     summary["mode"] = mode
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
-    procs, driver, recorder = [], None, None
+    procs, driver, recorder, bridge = [], None, None, None
     t_start = time.monotonic()
     try:
         procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"),
                             nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"])
+        if live is not None:
+            bridge = start_live(live, env, os.path.join(out_dir, "logs"))
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        if bridge is not None:
+            if not driver.spin_until(lambda: "ws://" in bridge.log_text(), graph_timeout, procs + [bridge]):
+                raise RuntimeError(f"pam_live did not start within {graph_timeout} s:\n{bridge.log_text()[-2000:]}")
+            summary["live"] = bridge.log_text().split("pam_live: ", 1)[1].split(" ", 1)[0]
+            if not quiet:
+                print(f"[pam_experiment] live view: {summary['live']} (Foxglove / Lichtblick, docs/observability.md)",
+                      file=stream, flush=True)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
             recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"))
@@ -388,7 +405,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     finally:
         if driver is not None:
             driver.close()
-        stop_all(procs)
+        stop_all(procs + ([bridge] if bridge is not None else []))
+        if bridge is not None:
+            procs = procs + [bridge]
         if recorder is not None:          # after the nodes: it records up to their last message, then closes the bag
             recorder.stop(timeouts=(60.0, 5.0, 2.0))
             procs = procs + [recorder]
@@ -429,6 +448,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plant", choices=PLANTS, default="sim",
                     help="sim: start plant_node (default); external: a rig's drivers already running on "
                          "this ROS_DOMAIN_ID are the plant (realtime only; docs/hardware-contract.md)")
+    ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                    help="serve the running stack to Foxglove/Lichtblick at ws://127.0.0.1:PORT (default 8765; pam_live)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
@@ -459,7 +480,7 @@ def main(argv=None) -> int:
     try:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
-                      plant=args.plant)
+                      plant=args.plant, live=args.live)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1
