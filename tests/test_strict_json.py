@@ -107,10 +107,11 @@ def test_every_json_file_pam_offline_writes_is_strict_with_trials_stopped_before
     assert "nan" in capsys.readouterr().out        # and the printed summary reads them back
 
 
-def test_the_summary_json_pam_experiment_writes_is_strict_with_a_trial_stopped_at_once(tmp_path):
+def test_the_summary_json_pam_experiment_writes_is_strict_with_a_trial_stopped_before_t_delta(tmp_path):
     cfg = load_config(None, trials=1, seed=0)
-    cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
-    cfg.limits = dataclasses.replace(cfg.limits, angle=0.5)           # below the start pose: the ILC stops the trial at its first samples
+    cfg.spec = TrialSpec(T=3.0, dt=1e-3, t_delta=2.5, b_eps=0.15)
+    # the joint soon moves faster than this: the ILC stops the trial at t = 0.625 s, before t_delta
+    cfg.limits = dataclasses.replace(cfg.limits, velocity=0.6)
     out = tmp_path / "exp"
     summary = run(cfg, "lockstep", str(out), quiet=True)
     entry = summary["trials"][0]
