@@ -14,7 +14,6 @@ Timings are wall-clock on a shared machine: rough.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
