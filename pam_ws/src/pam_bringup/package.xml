@@ -9,10 +9,13 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_live</exec_depend>
   <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_offline</exec_depend>
   <exec_depend>pam_ros</exec_depend>

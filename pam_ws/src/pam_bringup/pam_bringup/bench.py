@@ -32,6 +32,7 @@ from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
 from pam_bringup.floor import run_floor
 from pam_bringup.processes import PLACEMENTS
 from pam_core.ilc.controllers import TrialSpec
+from pam_core.strict_json import number
 from pam_offline.config import load_config
 
 TARGET_ON_TIME = 0.999
@@ -51,7 +52,9 @@ def config(trials: int, T: float, rate: float, seed: int = 0, controller: str = 
 
 
 def loop_figures(summary: dict) -> dict:
-    loops = [t["loop"] for t in summary["trials"] if t.get("loop")]
+    # (strict JSON: a figure without samples, e.g. a percentile of no latencies, is null)
+    loops = [{k: (number(v) if v is None else v) for k, v in t["loop"].items()}
+             for t in summary["trials"] if t.get("loop")]
     samples = sum(lp["samples"] for lp in loops)
     nan = float("nan")
     on_time = sum(lp["on_time"] * lp["samples"] for lp in loops) / samples if samples else nan
@@ -118,6 +121,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-T", type=float, default=7.0)
     ap.add_argument("--out", default=None, help="keep the experiments' folders here (default: a temp dir)")
     ap.add_argument("--log", default=None, help="results log (default docs/results-log.md of the checkout; - = none)")
+    ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                    help="with pam_live serving the stack (ws://127.0.0.1:PORT; a client may watch): its cost")
     args = ap.parse_args(argv)
     placements = [p.strip() for p in args.placements.split(",") if p.strip()]
     bad = [p for p in placements if p not in PLACEMENTS]
@@ -135,7 +140,7 @@ def main(argv=None) -> int:
             t0 = time.monotonic()
             s = run(config(args.trials, args.T, 1000.0, controller=args.controller), "realtime",
                     os.path.join(out, f"realtime_{placement}"), quiet=True, priority=args.rt_priority,
-                    record=record, placement=placement)
+                    record=record, placement=placement, live=args.live)
             f = loop_figures(s)
             say(f"[bench] realtime {args.controller}, {args.trials} trials of {args.T} s at 1 kHz, placement "
                 f"{placement}, rt-priority {args.rt_priority}, recording {'on' if record else 'off'}: "
@@ -145,7 +150,7 @@ def main(argv=None) -> int:
             say(f"[1 kHz {placement}] late max|e1| (mrad) trial 0 {late[0] * 1e3:.3f}, last {late[-1] * 1e3:.3f}", lines)
     if args.lockstep_trials > 0:
         s = run(config(args.lockstep_trials, args.T, 1000.0, controller=args.controller), "lockstep",
-                os.path.join(out, "lockstep"), quiet=True, priority=args.rt_priority, record=False)
+                os.path.join(out, "lockstep"), quiet=True, priority=args.rt_priority, record=False, live=args.live)
         sim = args.lockstep_trials * args.T
         with_setup = sim / (s["wall_s"] + s["setup_s"])
         say(f"[lockstep] {args.lockstep_trials} trials of {args.T} s: {s['wall_s']:.2f} s of trials + "
@@ -156,7 +161,7 @@ def main(argv=None) -> int:
         floor = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=os.path.join(out, f"floor_{rate:g}"))
         cfg = config(args.sweep_trials, args.sweep_T, rate, controller=args.controller)
         s = run(cfg, "realtime", os.path.join(out, f"sweep_{rate:g}Hz"), quiet=True, rate_hz=rate,
-                priority=args.rt_priority, record=record, placement=placement)
+                priority=args.rt_priority, record=record, placement=placement, live=args.live)
         f = loop_figures(s)
         say(compare_lines(f"{rate:g} Hz {placement}", floor, f, MISS_RATIO_2KHZ), lines)
         from pam_offline.runner import run_experiment

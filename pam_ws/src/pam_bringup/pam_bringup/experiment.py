@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import signal
 import sys
@@ -287,14 +286,16 @@ def interrupt_on_signals() -> None:
 
 
 def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict | None) -> str:
+    from pam_core.strict_json import number      # the records are strict JSON: a missing figure is null
+
     remaining = elapsed / k_done * (n - k_done)
     extra = ""
     if loop:
-        extra = (f"  on-time {loop['on_time'] * 100:6.2f}%  lat p99 {loop['latency_p99_ms']:.3f} ms"
+        extra = (f"  on-time {number(loop['on_time']) * 100:6.2f}%  lat p99 {number(loop['latency_p99_ms']):.3f} ms"
                  f"  overruns {loop['overruns']}")
     flag = "" if entry["status"] == "ok" else f"  [{entry['status']}: {entry['reason']}]"
-    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={entry['J'] * 1e3:8.3f} mrad  "
-            f"max|e1|[t_d,T]={entry['max_e1'] * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
+    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={number(entry['J']) * 1e3:8.3f} mrad  "
+            f"max|e1|[t_d,T]={number(entry['max_e1']) * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
             f"remaining {remaining:7.1f}s{flag}")
 
 
@@ -314,16 +315,25 @@ def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spre
                        log_path=os.path.join(log_dir, "pam_record.log"), cpus=placement_cpus(placement)["pam_record"])
 
 
+def start_live(port: int, env: dict, log_dir: str, placement: str = "spread") -> NodeProcess:
+    """pam_live on the experiment's domain: the stack in Foxglove at ws://127.0.0.1:PORT."""
+    os.makedirs(log_dir, exist_ok=True)
+    return NodeProcess("pam_live", "pam_live", ["--port", str(port)], env=env,
+                       log_path=os.path.join(log_dir, "pam_live.log"), cpus=placement_cpus(placement)["pam_live"])
+
+
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
-        archive_weights: bool = False) -> dict:
+        archive_weights: bool = False, live: int | None = None) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``placement``: where the processes sit
     (pam_bringup.processes.PLACEMENTS).  ``plant="external"``: no plant_node
-    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
+    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
+    ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs."""
     from pam_core.ilc.trial import make_trace
+    from pam_core.strict_json import number
     from pam_offline.runner import summary_header, write_summary, write_trace
 
     if mode not in MODES:
@@ -351,14 +361,23 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
     summary["placement"] = placement
-    procs, driver, recorder = [], None, None
+    procs, driver, recorder, bridge = [], None, None, None
     t_start = time.monotonic()
     try:
         procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"),
                             nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"],
                             placement=placement)
+        if live is not None:
+            bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        if bridge is not None:
+            if not driver.spin_until(lambda: "ws://" in bridge.log_text(), graph_timeout, procs + [bridge]):
+                raise RuntimeError(f"pam_live did not start within {graph_timeout} s:\n{bridge.log_text()[-2000:]}")
+            summary["live"] = bridge.log_text().split("pam_live: ", 1)[1].split(" ", 1)[0]
+            if not quiet:
+                print(f"[pam_experiment] live view: {summary['live']} (Foxglove / Lichtblick, docs/observability.md)",
+                      file=stream, flush=True)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
             recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"), placement)
@@ -378,13 +397,15 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
-            trace = make_trace(cfg.spec, ref, entry["x1_0"], cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
+            trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
             write_trace(out_dir, k, trace)
             entry.pop("weights", None)
             loop = driver.loops.get(k) if mode == "realtime" else None
             if mode == "realtime":
-                entry["loop"] = ({key: loop[key] for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
-                                                              "overruns", "period_jitter_p99_ms", "samples")}
+                # "missed": periods the plant ran on the previous command (samples - on time)
+                entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
+                                                                  "latency_max_ms", "overruns", "missed",
+                                                                  "period_jitter_p99_ms", "samples")}
                                  if loop else None)
             summary["trials"].append(entry)
             if not quiet:
@@ -399,7 +420,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     finally:
         if driver is not None:
             driver.close()
-        stop_all(procs)
+        stop_all(procs + ([bridge] if bridge is not None else []))
+        if bridge is not None:
+            procs = procs + [bridge]
         if recorder is not None:          # after the nodes: it records up to their last message, then closes the bag
             recorder.stop(timeouts=(60.0, 5.0, 2.0))
             procs = procs + [recorder]
@@ -443,6 +466,8 @@ def main(argv=None) -> int:
     ap.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
                     help="CPU placement: one-core (every process on one CPU), split (plant and ILC on one, the "
                          "rest on the other), spread (the kernel decides); default %(default)s, the measured best")
+    ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                    help="serve the running stack to Foxglove/Lichtblick at ws://127.0.0.1:PORT (default 8765; pam_live)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
@@ -478,7 +503,7 @@ def main(argv=None) -> int:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
                       plant=args.plant, placement=args.placement,
-                      archive_weights=args.force and not args.resume)
+                      archive_weights=args.force and not args.resume, live=args.live)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1

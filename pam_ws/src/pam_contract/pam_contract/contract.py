@@ -21,6 +21,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from pam_core import strict_json
+
 # -- names ---------------------------------------------------------------------------------
 JOINT_STATE = "pam/joint_state"          # sensor_msgs/JointState, plant -> ILC, reference
 VALVE_COMMAND = "pam/valve_command"      # sensor_msgs/JointState, ILC -> plant
@@ -265,16 +267,18 @@ def named_values_from(msg: JointState) -> dict:
 
 # -- JSON records (status, summary, loop figures, service answers) ---------------------------
 def json_msg(record: dict) -> String:
-    return String(data=json.dumps(record, allow_nan=True))
+    """Strict JSON (pam_core.strict_json): a missing or non-finite value is ``null``, never NaN."""
+    return String(data=strict_json.dumps(record))
 
 
 def json_from(msg_or_text) -> dict:
-    """The JSON object of a record; BadMessage (a ValueError) for anything else."""
+    """The JSON object of a record; BadMessage (a ValueError) unless it is strict JSON (no NaN or
+    Infinity) and an object."""
     text = msg_or_text.data if hasattr(msg_or_text, "data") else msg_or_text
     try:
-        record = json.loads(text)
+        record = strict_json.loads(text)
     except (ValueError, TypeError, RecursionError) as exc:
-        raise BadMessage("names", f"record is not JSON: {type(exc).__name__}") from None
+        raise BadMessage("names", f"record is not strict JSON: {type(exc).__name__}") from None
     if not isinstance(record, dict):
         raise BadMessage("names", f"record is a JSON {type(record).__name__}, not an object")
     return record
