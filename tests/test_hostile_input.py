@@ -141,6 +141,7 @@ def test_unwritable_or_odd_weights_dirs_are_refused_at_start(tmp_path):
     (["--params-file", "BADYAML"], ["Couldn't parse params file"]),
     (["--params-file", "UNKNOWN"], ["unknown parameter 'fresh_strat'", "did you mean 'fresh_start'"]),
     (["-p", "weights_dir:=WEIGHTS", "-p", "fresh_start:=true"], ["holds 1 weights file", "archive_weights"]),
+    (["-p", "T:=100000.0", "-p", "barrier.rbf_m:=1000"], ["100000001 samples", "GiB, over the budget"]),
 ])
 def test_ilc_node_refuses_bad_parameters_in_one_line_exit_2(tmp_path, args, needles):
     (tmp_path / "file").write_text("x")

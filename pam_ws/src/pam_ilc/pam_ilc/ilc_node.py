@@ -39,6 +39,7 @@ from pam_ros import diagnostics as D
 from pam_ros.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
 from pam_core.ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
 from pam_core.ilc.safety import SensorWatchdog, StateLimits, late_join_refusal, trial_facts_mismatch
+from pam_core.ilc.trial import trial_size_check
 from pam_core.ilc.trial_runner import TrialRunner
 from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes
 from pam_core.reference.trajectories import ReferenceSamples
@@ -196,6 +197,9 @@ class IlcNode(Node):
             raise ValueError(f"u_o={v['u_o']} outside the valve range [{v['valve_v_min']}, {v['valve_v_max']}]")
         if not 0.0 < v["t_delta"] < v["T"]:
             raise ValueError(f"t_delta={v['t_delta']} must lie in (0, T={v['T']})")
+        name = v["controller"]
+        trial_size_check(v["T"], 1.0 / v["rate_hz"], name,
+                         {k.split(".", 1)[1]: x for k, x in v.items() if k.startswith(name + ".")})
 
     # -- trial set-up ---------------------------------------------------------------------------
     def _refuse(self, what: str, kind: str, reason: str) -> None:

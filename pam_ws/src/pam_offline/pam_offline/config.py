@@ -27,12 +27,11 @@ from dataclasses import dataclass, field, fields, replace
 from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
+from pam_core.ilc.trial import MEMORY_BUDGET, trial_size_check
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
 
 # bytes one trial may take: samples x (trace fields + learned rows) x 8 (float64)
-MEMORY_BUDGET = 2 << 30
-TRACE_ROWS = 16            # the trace's fields and the reference's, rounded up
 MAX_TRIALS = 1_000_000
 MAX_SUBSTEPS = 1000
 MAX_SEED = 2 ** 63 - 1
@@ -92,26 +91,12 @@ def _overlay(cls, base, values: dict | None, section: str):
     return replace(base, **values) if values else base
 
 
-def trial_bytes(T: float, dt: float, rows: int) -> tuple[int, int]:
-    """(samples, bytes) of one trial of T s at dt with ``rows`` float64 profiles per sample."""
-    samples = int(round(T / dt)) + 1
-    return samples, samples * rows * 8
-
-
 def check_trial_size(T: float, dt: float, controller: str, params: dict, budget: int = MEMORY_BUDGET) -> None:
-    """Refuse a trial whose arrays (trace + learned profiles) would not fit ``budget``."""
-    from pam_core.ilc.controllers import REGISTRY
-
-    if not (T > 0.0 and dt > 0.0):
-        raise ConfigError(f"trial: need T > 0 and dt > 0, got T={T}, dt={dt}")
-    table = {s.name: s.default for s in getattr(REGISTRY.get(controller), "PARAMS", ())}
-    m = params.get("rbf_m", table.get("rbf_m", 0))
-    m = int(m) if isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) else 0
-    samples, need = trial_bytes(T, dt, TRACE_ROWS + m)
-    if need > budget:
-        raise ConfigError(f"trial: T={T} s at dt={dt} s is {samples} samples; with {m} RBF centres a trial needs "
-                          f"about {need / 2**30:.1f} GiB, over the budget of {budget / 2**30:.1f} GiB "
-                          f"(shorten T, raise dt or lower rbf_m)")
+    """Refuse a trial whose arrays (trace + learned profiles) would not fit ``budget`` (ConfigError)."""
+    try:
+        trial_size_check(T, dt, controller, params, budget)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
 
 
 @dataclass

@@ -56,3 +56,34 @@ def single_trial_metrics(spec, trace: dict, status, reached=None):
         if st == "aborted":
             m["constraint_ok"] = False
     return metrics
+
+
+# what one trial may allocate (trace, reference, learned profiles), checked before anything is
+MEMORY_BUDGET = 2 << 30
+TRACE_ROWS = 16            # the trace's fields and the reference's, rounded up
+
+
+def trial_bytes(T: float, dt: float, rows: int) -> tuple[int, int]:
+    """(samples, bytes) of one trial of T s at dt with ``rows`` float64 profiles per sample."""
+    samples = int(round(T / dt)) + 1
+    return samples, samples * rows * 8
+
+
+def trial_size_check(T: float, dt: float, controller: str, params: dict, budget: int = MEMORY_BUDGET) -> None:
+    """ValueError, with the figure, for a trial whose arrays (trace + learned profiles: one per RBF
+    centre and sample) would not fit ``budget``: refused before anything is allocated, by the
+    offline tools and the ILC node alike."""
+    import math
+
+    from pam_core.ilc.controllers import REGISTRY
+
+    if not (T > 0.0 and dt > 0.0):
+        raise ValueError(f"trial: need T > 0 and dt > 0, got T={T}, dt={dt}")
+    table = {s.name: s.default for s in getattr(REGISTRY.get(controller), "PARAMS", ())}
+    m = params.get("rbf_m", table.get("rbf_m", 0))
+    m = int(m) if isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) else 0
+    samples, need = trial_bytes(T, dt, TRACE_ROWS + m)
+    if need > budget:
+        raise ValueError(f"trial: T={T} s at dt={dt} s is {samples} samples; with {m} RBF centres a trial needs "
+                         f"about {need / 2**30:.1f} GiB, over the budget of {budget / 2**30:.1f} GiB "
+                         f"(shorten T, raise dt or lower rbf_m)")
