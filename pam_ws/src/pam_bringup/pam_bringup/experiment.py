@@ -477,7 +477,10 @@ def main(argv=None) -> int:
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if args.T is not None or args.rate_hz is not None:
             from pam_core.ilc.controllers import TrialSpec
+            from pam_core.ilc.trial import trial_size_check
             dt = 1.0 / args.rate_hz if args.rate_hz else cfg.spec.dt
+            # before the grid is built: a tiny dt must be refused, not allocated
+            trial_size_check(args.T if args.T is not None else cfg.spec.T, dt, cfg.controller, cfg.controller_params)
             cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
                                  t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
             cfg.validate()
