@@ -3,7 +3,7 @@
 <package format="3">
   <name>pam_hardware</name>
   <version>0.1.0</version>
-  <description>The plant's device side, ROS-free: the device backend interface, the serial line protocol and backend, the fake device on a pty.</description>
+  <description>The plant side, ROS-free: the device backend interface, the plant-side duties (PlantSide), the simulator, serial line and fault-injecting backends, the fake device on a pty.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>python3-numpy</exec_depend>

@@ -14,8 +14,9 @@ setup(
     zip_safe=True,
     maintainer="pam_ws maintainers",
     maintainer_email="maintainers@pam-ws.invalid",
-    description="The plant's device side, ROS-free: the device backend interface, the serial line protocol and backend, the fake device on a pty.",
+    description="The plant's device side, ROS-free: the device backend interface, the plant-side duties (PlantSide), the simulator, serial line and fault-injecting backends, the fake device on a pty.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
+        "pam_fake_device = pam_hardware.fake_device:main",
     ]},
 )

@@ -3,7 +3,7 @@
 <package format="3">
   <name>pam_plant</name>
   <version>0.1.0</version>
-  <description>PAM joint model (1)-(6), RK4/ZOH simulator and the plant-simulator node (stand-in for the angle sensor and the two valves).</description>
+  <description>The plant-side node plant_node over a device backend (pam_hardware): the simulator (lockstep capable), the serial line rig template, the fault injector.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>python3-numpy</exec_depend>
@@ -15,6 +15,7 @@
   <exec_depend>pam_contract</exec_depend>
   <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_ros</exec_depend>
+  <exec_depend>pam_hardware</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

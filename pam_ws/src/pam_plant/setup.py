@@ -17,7 +17,7 @@ setup(
     zip_safe=True,
     maintainer="pam_ws maintainers",
     maintainer_email="maintainers@pam-ws.invalid",
-    description="PAM joint model (1)-(6), RK4/ZOH simulator and the plant-simulator node (stand-in for the angle sensor and the two valves).",
+    description="The plant-side node plant_node over a device backend (pam_hardware): the simulator (lockstep capable), the serial line rig template, the fault injector.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "plant_node = pam_plant.plant_node:main",

@@ -39,7 +39,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
     """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
     s = cfg.spec
     plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "first_reset": first_trial, "substeps": cfg.substeps,
-             "x1_0_base": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
+             "start_pose_rad": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
              "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max, "realtime_priority": priority}
     plant.update(cfg.plant.as_dict())
     plant.update(dataclasses.asdict(cfg.disturbance))

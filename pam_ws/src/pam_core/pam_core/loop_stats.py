@@ -1,12 +1,22 @@
-"""Rate, period jitter and overruns of a periodic loop over a sliding window (no ROS).
+"""Loop figures of a periodic loop (no ROS): the one definition of period jitter, the sliding
+window a node's /diagnostics reads (:class:`LoopStats`), and the per-trial figures of the plant
+side (:class:`TrialLoop`).
+
+**Period jitter** (the one definition in pam_ws, :func:`period_jitter_ms`): the 99th percentile
+(nearest rank) of |interval - nominal interval| in ms, over the intervals between consecutive
+events of a loop (ticks of a timer, arrivals of states).  The nominal interval is the period dt,
+or k dt for an interval that spans k grid periods (a state skipped on a stamp grid); where no
+clock is held (lockstep) it is the mean interval.  It is what /diagnostics (``jitter_p99_ms``),
+the plant's per-trial figures (``period_jitter_p99_ms``) and pam_conformance's ``period_jitter``
+row report.
 
 The loop calls :meth:`LoopStats.tick` once per iteration (one deque append: cheap enough for a
 1 kHz callback); a slow reader (the 1 Hz diagnostics timer) calls :meth:`LoopStats.window`,
 which does the arithmetic over the iterations of the last ``window_s`` seconds:
 
 * ``rate_hz``: iterations per second over the window (periods / time they span);
-* ``jitter_p99_ms``: the 99th percentile (nearest rank) of |period - nominal period| (without
-  a nominal period, e.g. lockstep, of |period - mean period|);
+* ``jitter_p99_ms``: the period jitter (above) of the periods in the window (without a nominal
+  period, e.g. lockstep, against the mean period);
 * ``overruns``: periods longer than ``overrun_factor`` nominal periods (a tick at least half a
   period late with the default 1.5), in the window; ``overruns_total`` since the start;
 * ``age_ms``: time since the last iteration (a loop that stopped shows here, not in the rate).
@@ -27,6 +37,17 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+
+def period_jitter_ms(intervals_ns, nominal_ns=None) -> float:
+    """Period jitter (module docstring): p99 (nearest rank) of |interval - nominal| in ms.
+    ``nominal_ns``: a number (dt), an array (one nominal per interval, e.g. k dt), or None for
+    the mean interval.  nan without intervals."""
+    iv = np.asarray(intervals_ns, dtype=float)
+    if not iv.size:
+        return float("nan")
+    ref = float(np.mean(iv)) if nominal_ns is None else np.asarray(nominal_ns, dtype=float)
+    return p99(np.abs(iv - ref)) * 1e-6
 
 
 def p99(values: np.ndarray) -> float:
@@ -96,8 +117,7 @@ class LoopStats:
         if len(pw):
             span = float(np.sum(pw))
             rate = len(pw) / span * 1e9 if span > 0 else nan
-            ref = self.period_ns if self.period_ns is not None else float(np.mean(pw))
-            jitter = p99(np.abs(pw - ref)) * 1e-6
+            jitter = period_jitter_ms(pw, self.period_ns)
             overruns = int(np.count_nonzero(pw > limit)) if limit is not None else 0
             mean_ms, max_ms = float(np.mean(pw)) * 1e-6, float(np.max(pw)) * 1e-6
         else:
@@ -107,3 +127,76 @@ class LoopStats:
         return LoopWindow(iterations=int(len(tw)), rate_hz=rate, period_mean_ms=mean_ms, period_max_ms=max_ms,
                           jitter_p99_ms=jitter, overruns=overruns, overruns_total=self.overruns_total,
                           iterations_total=self.iterations_total, age_ms=age)
+
+
+def _percentile_ms(values_ns, q) -> float:
+    return float(np.percentile(np.asarray(values_ns, dtype=float), q) * 1e-6) if len(values_ns) else float("nan")
+
+
+class TrialLoop:
+    """The plant side's loop figures of one trial (realtime), from what it saw: when each period
+    ticked (its state went out) and when the command answering that state arrived.
+
+    ``tick(stamp, t, lateness)`` once a period, ``answer(stamp, t)`` when a command for ``stamp``
+    arrived (the first counts), ``overrun(periods)`` for grid periods a late tick skipped,
+    ``restart()`` at a reset; ``figures(k, start, n_last)`` then gives the record of samples
+    0 .. the last answered one (at most ``n_last``) of the trial whose sample 0 is ``start``:
+
+    * ``on_time``: share of samples whose command arrived before the next tick (``missed`` the
+      others: periods the valves ran on the previous command), ``missed_run_max`` the longest
+      run of consecutive missed samples;
+    * ``latency_p50/p99/max_ms``: tick -> command arrival;
+    * ``overruns``: grid periods skipped by late ticks since the reset;
+    * ``period_jitter_p99_ms``: period jitter (module docstring) of the tick intervals, nominal dt;
+    * ``tick_lateness_p99_ms``: p99 of |tick time - stamp| (the timer's lateness on the grid).
+    """
+
+    def __init__(self, dt_ns: int):
+        self.dt_ns = int(dt_ns)
+        self.restart()
+
+    def restart(self) -> None:
+        self._seg = {}          # stamp -> [tick_t, answer_t or None, lateness_ns]
+        self.overruns = 0
+
+    def tick(self, stamp: int, t_ns: int, lateness_ns: int = 0) -> None:
+        self._seg[stamp] = [t_ns, None, lateness_ns]
+
+    def answer(self, stamp: int, t_ns: int) -> None:
+        rec = self._seg.get(stamp)
+        if rec is not None and rec[1] is None:
+            rec[1] = t_ns
+
+    def overrun(self, periods: int) -> None:
+        self.overruns += periods
+
+    def figures(self, k: int, start: int, n_last: int) -> dict | None:
+        stamps = sorted(s for s in self._seg if s >= start)
+        idx = [int(round((s - start) / self.dt_ns)) for s in stamps]
+        answered = [i for i, s in zip(idx, stamps) if self._seg[s][1] is not None]
+        if not answered:
+            return None
+        last = min(max(answered), n_last)      # a trial that reached its end spans samples 0..N
+        on_time, run, run_max, latencies, lateness, ticks = 0, 0, 0, [], [], []
+        for j, (i, s) in enumerate(zip(idx, stamps)):
+            if i > last:
+                break
+            tick_t, ans_t, late_ns = self._seg[s]
+            nxt = self._seg[stamps[j + 1]][0] if j + 1 < len(stamps) else None
+            if ans_t is not None:
+                latencies.append(ans_t - tick_t)
+            if ans_t is not None and (nxt is None or ans_t < nxt):
+                on_time += 1
+                run = 0
+            else:
+                run += 1
+                run_max = max(run_max, run)
+            lateness.append(abs(late_ns))
+            ticks.append(tick_t)
+        samples = last + 1
+        return {"k": int(k), "samples": samples, "on_time": on_time / samples,
+                "latency_p50_ms": _percentile_ms(latencies, 50), "latency_p99_ms": _percentile_ms(latencies, 99),
+                "latency_max_ms": _percentile_ms(latencies, 100), "overruns": int(self.overruns),
+                "missed": samples - on_time, "missed_run_max": run_max,
+                "period_jitter_p99_ms": period_jitter_ms(np.diff(np.asarray(ticks, dtype=np.int64)), self.dt_ns),
+                "tick_lateness_p99_ms": _percentile_ms(lateness, 99)}

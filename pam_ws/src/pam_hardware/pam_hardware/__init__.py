@@ -1,2 +1,3 @@
-"""pam_hardware: the device side of the plant, ROS-free: the backend interface, the serial line
-protocol and its backend, the fake device on a pty."""
+"""pam_hardware: the plant side, ROS-free: the device backend interface (backend), every
+plant-side duty over a backend (plant_side.PlantSide), the backends (sim_backend, serial_line,
+faults), the line protocol and the fake device on a pty."""

@@ -6,7 +6,8 @@ plant_node:
     rate_hz: 1000.0
     seed: 0
     substeps: 1
-    x1_0_base: 0.7            # x1(0) = 0.7 + 0.1 rand
+    backend: sim
+    start_pose_rad: 0.7       # x1(0) = 0.7 + 0.1 rand
     x1_0_spread: 0.1
     units: paper
     delta_0: 0.09

@@ -1,0 +1,144 @@
+"""A fault-injecting backend around any backend (as ros2_control's mock hardware offers faults):
+the sensor and valve faults a rig can have, switched at runtime, so that every plant-side and
+controller-side safety duty can be tested against the simulator or the serial template alike.
+
+Faults (:class:`Faults`, each off at its default; plant_node exposes them as ``fault.<name>``):
+
+| name | what the plant side gets |
+|---|---|
+| ``stale_sensor`` | no state at all (read_state returns None: that period's state is skipped) |
+| ``freeze_sensor`` | the last reading again, bit for bit, every period (a driver that lost its encoder) |
+| ``sensor_offset`` | rad added to the measured angle |
+| ``drop_states`` | this fraction of the readings lost (None) |
+| ``delay_states`` | the reading of this many reads ago (a slow sensor; None until there is one) |
+| ``drop_commands`` | this fraction of the valve writes lost (the valves keep the previous voltages) |
+| ``delay_commands`` | each valve write applied this many reads (periods) later |
+| ``read_errors`` | this fraction of the reads raise DeviceError |
+| ``write_errors`` | this fraction of the valve writes raise DeviceError |
+
+The device behind keeps running under every fault (a simulator integrates, a rig moves): only what
+crosses the wrapper changes.  preload() and home() always pass at once (a delayed write queued
+before them is dropped): the faults model a sensor and a command path, not a broken safety output.
+Random draws come from ``seed`` only, and only while a rate is above 0.
+"""
+from __future__ import annotations
+
+import collections
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from pam_hardware.backend import DeviceBackend, DeviceError
+
+
+@dataclass
+class Faults:
+    stale_sensor: bool = False
+    freeze_sensor: bool = False
+    sensor_offset: float = 0.0
+    drop_states: float = 0.0
+    delay_states: int = 0
+    drop_commands: float = 0.0
+    delay_commands: int = 0
+    read_errors: float = 0.0
+    write_errors: float = 0.0
+
+    def active(self) -> dict:
+        """The faults not at their default: {name: value}."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) != f.default}
+
+
+FAULT_RANGES = {"sensor_offset": (-10.0, 10.0), "drop_states": (0.0, 1.0), "delay_states": (0, 10000),
+                "drop_commands": (0.0, 1.0), "delay_commands": (0, 10000), "read_errors": (0.0, 1.0),
+                "write_errors": (0.0, 1.0)}
+FAULT_MEANINGS = {
+    "stale_sensor": "no state at all (that period's state is skipped)",
+    "freeze_sensor": "the last reading again, bit for bit, every period",
+    "sensor_offset": "added to the measured angle (rad)",
+    "drop_states": "fraction of the readings lost",
+    "delay_states": "each reading delivered this many periods late",
+    "drop_commands": "fraction of the valve writes lost (the valves keep the previous voltages)",
+    "delay_commands": "each valve write applied this many periods late",
+    "read_errors": "fraction of the reads failing with a device error",
+    "write_errors": "fraction of the valve writes failing with a device error",
+}
+
+
+class FaultInjector(DeviceBackend):
+    def __init__(self, inner: DeviceBackend, faults: Faults | None = None, seed: int = 0):
+        self.inner = inner
+        self.capabilities = inner.capabilities
+        self.faults = faults or Faults()
+        self._rng = np.random.default_rng([seed, 0xFA17])
+        self._frozen = None
+        self._states = collections.deque()
+        self._writes = collections.deque()     # (read count at the write, u_l, u_r)
+        self._reads = 0
+        self.injected = dict.fromkeys(("states_lost", "commands_lost", "read_errors", "write_errors"), 0)
+
+    def set(self, **values) -> None:
+        """Change faults at runtime (names of :class:`Faults`)."""
+        for name, value in values.items():
+            setattr(self.faults, name, value)
+
+    def _hit(self, rate: float) -> bool:
+        return rate > 0.0 and self._rng.random() < rate
+
+    def open(self) -> None:
+        self.inner.open()
+
+    def read_state(self, periods: int = 1):
+        f = self.faults
+        self._reads += periods
+        while self._writes and self._reads - self._writes[0][0] > f.delay_commands:
+            self.inner.write_valves(*self._writes.popleft()[1:])
+        meas = self.inner.read_state(periods)
+        if self._hit(f.read_errors):
+            self.injected["read_errors"] += 1
+            raise DeviceError("injected read error (fault.read_errors)")
+        meas = (meas[0] + f.sensor_offset, meas[1])
+        if f.freeze_sensor:
+            self._frozen = self._frozen or meas
+            meas = self._frozen
+        else:
+            self._frozen = None
+        if f.delay_states:
+            self._states.append(meas)
+            if len(self._states) <= f.delay_states:
+                return None
+            meas = self._states.popleft()
+        else:
+            self._states.clear()
+        if f.stale_sensor or self._hit(f.drop_states):
+            self.injected["states_lost"] += 1
+            return None
+        return meas
+
+    def write_valves(self, u_l: float, u_r: float) -> None:
+        f = self.faults
+        if self._hit(f.write_errors):
+            self.injected["write_errors"] += 1
+            raise DeviceError("injected write error (fault.write_errors)")
+        if self._hit(f.drop_commands):
+            self.injected["commands_lost"] += 1
+            return
+        if f.delay_commands:
+            self._writes.append((self._reads, u_l, u_r))
+        else:
+            self._writes.clear()
+            self.inner.write_valves(u_l, u_r)
+
+    def preload(self) -> None:
+        self._writes.clear()
+        self.inner.preload()
+
+    def home(self, x1_target: float, timeout_s: float):
+        self._writes.clear()
+        self._states.clear()          # a frozen sensor stays frozen: homing does not mend it
+        return self.inner.home(x1_target, timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __getattr__(self, name):        # the wrapped backend's own attributes (identity, u_o, ...)
+        return getattr(self.inner, name)

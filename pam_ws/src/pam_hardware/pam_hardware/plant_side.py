@@ -1,0 +1,287 @@
+"""Every plant-side duty of docs/hardware-contract.md, written once, over any device backend (no ROS).
+
+plant_node (pam_plant) is the ROS shell around one :class:`PlantSide`: it decodes messages, calls
+the methods below, and publishes what they return.  The duties, the same for the simulator, the
+serial template and any rig backend:
+
+* **stamp grid** (realtime): state n is stamped ``origin + n dt``, whatever the moment it is read;
+  a late tick reads once for every grid period that passed (``read_state(periods)``) and counts
+  the skipped ones as overruns.  Lockstep (a backend with that capability): the stamp advances by
+  dt when the command answering the current stamp arrives, and only then.
+* **refusals**: a malformed command (the node passes the BadMessage kind of
+  pam_contract.contract.valve_command_from) or one whose stamp is older than the last accepted
+  command's is refused as a whole, counted by kind, logged at most once a second per kind.
+* **clamping** of each accepted voltage to [valve_v_min, valve_v_max].
+* **hold after a reset**: commands answering states before the reset's ``start_ns`` are not
+  written; the device holds the start pose until the trial's first command.
+* **stale-command watchdog** (realtime): once a command was written after the reset, no valid
+  command for ``command_timeout_s`` puts both valves at the preload voltage u_o (logged once per
+  episode, counted) until the next valid one.
+* **device errors**: a DeviceError from any backend call puts the valves at preload at once
+  (the period's state is skipped), is counted by operation and logged; the next valid command
+  writes again.
+* **reset**: home to ``start_pose_rad`` within ``reset_timeout_s``; the answer carries x1_0, x2_0,
+  start_ns, reset_index and the plant's facts dt, u_o, valve_v_min, valve_v_max.
+* **loop figures** per trial (realtime, pam_core.loop_stats.TrialLoop) and the sliding window
+  of /diagnostics (pam_core.loop_stats.LoopStats).
+* **shutdown**: valves to preload, then the device closed.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+from pam_core.loop_stats import LoopStats, TrialLoop
+from pam_hardware.backend import DeviceBackend, DeviceError
+
+LOOP_SETTLE = 20          # loop figures go out this many periods after a trial's sample N
+DEVICE_OPS = ("read", "write", "preload", "home", "close")
+
+
+@dataclass
+class PlantConfig:
+    dt: float
+    u_o: float
+    valve_v_min: float
+    valve_v_max: float
+    command_timeout_s: float = 0.1
+    start_pose_rad: float = 0.7
+    reset_timeout_s: float = 5.0
+    first_reset: int = 0
+    lockstep: bool = False
+
+    def check(self) -> None:
+        if not self.valve_v_min < self.valve_v_max:
+            raise ValueError(f"valve_v_min={self.valve_v_min} must be below valve_v_max={self.valve_v_max}")
+        if not self.valve_v_min <= self.u_o <= self.valve_v_max:
+            raise ValueError(f"u_o={self.u_o} (the preload voltage) outside [valve_v_min, valve_v_max] = "
+                             f"[{self.valve_v_min}, {self.valve_v_max}]")
+
+
+def _quiet(level: str, text: str) -> None:
+    pass
+
+
+class PlantSide:
+    """``log(level, text)`` with level "info" | "warning" | "error"; ``clock()`` monotonic ns (the
+    watchdog, latencies, log throttling); ``origin_ns``: the stamp grid's origin (wall clock ns)."""
+
+    def __init__(self, backend: DeviceBackend, config: PlantConfig, origin_ns: int = 0, log=_quiet,
+                 clock=time.perf_counter_ns, bad_kinds=()):
+        config.check()
+        if config.lockstep and not backend.capabilities.lockstep:
+            raise ValueError(f"mode=lockstep needs a backend with the lockstep capability; "
+                             f"{type(backend).__name__} has not (a real joint cannot wait)")
+        self.backend, self.config, self.log, self.clock = backend, config, log, clock
+        self.dt_ns = int(round(config.dt * 1e9))
+        self.origin = int(origin_ns)
+        self.stamp = 0 if config.lockstep else None    # stamp of the last state read
+        self._n = -1
+        self.start_ns = None            # start_ns of the last reset
+        self.reset_index = config.first_reset
+        self.first_answer = None        # stamp of the trial's first written command (its sample 0)
+        self.steps = 0                  # lockstep periods advanced
+        self.refused = dict.fromkeys(bad_kinds, 0)
+        self.device_errors = dict.fromkeys(DEVICE_OPS, 0)
+        self.stale_commands = 0
+        self._refusal_logged = {}
+        self._error_logged = -1e18
+        self._last_stamp = None         # stamp of the last accepted command (stamps never go back)
+        self._last_cmd_t = None         # clock of the last written command (None: none since the reset)
+        self._stale = False
+        self._u = (config.u_o, config.u_o)   # what the valves were last told
+        self._closed = False
+        self.loop = TrialLoop(self.dt_ns)
+        self.stats = LoopStats(None if config.lockstep else config.dt, clock=clock)
+        self._trial = None
+        self._emitted = set()
+
+    # -- the device, every call guarded --------------------------------------------------------
+    def _device_error(self, op: str, exc: Exception) -> None:
+        """Any DeviceError: valves at preload at once, counted by operation, logged (<= 1/s)."""
+        self.device_errors[op] += 1
+        if op not in ("preload", "close"):
+            self._preload()
+        now = self.clock()
+        if now - self._error_logged >= 1e9:
+            self._error_logged = now
+            self.log("error", f"device error on {op} ({self.device_errors[op]} so far): {exc}; valves at the "
+                              f"preload voltage {self.config.u_o} V")
+
+    def _preload(self) -> None:
+        self._u = (self.config.u_o, self.config.u_o)
+        try:
+            self.backend.preload()
+        except DeviceError as exc:
+            self._device_error("preload", exc)
+
+    def _read(self, periods: int):
+        """(stamp, x1, x2) of the current stamp, or None when no state was read."""
+        try:
+            meas = self.backend.read_state(periods)
+        except DeviceError as exc:
+            self._device_error("read", exc)
+            return None
+        return None if meas is None else (self.stamp, float(meas[0]), float(meas[1]))
+
+    # -- realtime --------------------------------------------------------------------------------
+    def tick(self, wall_ns: int):
+        """One realtime period at wall time ``wall_ns``: the watchdog, then the state of the grid
+        stamp it belongs to (None when none was read)."""
+        self._watch_command()
+        t = self.clock()
+        self.stats.tick(t)
+        n = max(int(round((wall_ns - self.origin) / self.dt_ns)), self._n + 1)
+        periods = n - self._n if self._n >= 0 else 1
+        if periods > 1:
+            self.loop.overrun(periods - 1)
+        self._n = n
+        self.stamp = self.origin + n * self.dt_ns
+        if self.start_ns is not None:
+            self.loop.tick(self.stamp, t, wall_ns - self.stamp)
+        return self._read(periods)
+
+    def _watch_command(self) -> None:
+        if self._stale or self._last_cmd_t is None or self.config.lockstep:
+            return
+        timeout = self.config.command_timeout_s
+        if (self.clock() - self._last_cmd_t) * 1e-9 > timeout:
+            self._stale = True
+            u_o = self.config.u_o
+            if self._u == (u_o, u_o):
+                return          # already at preload (a trial's last answer, a device error): nothing to do
+            self._preload()
+            self.stale_commands += 1
+            self.log("warning", f"stale command: no valid valve command for {timeout} s, valves at the "
+                                f"preload voltage {u_o} V (episode {self.stale_commands})")
+
+    # -- lockstep --------------------------------------------------------------------------------
+    def read_again(self):
+        """Lockstep: the current stamp's state once more (re-sent while waiting for its command)."""
+        return self._read(0)
+
+    # -- commands --------------------------------------------------------------------------------
+    def refuse(self, kind: str, reason: str) -> None:
+        """A refused valve command: counted by kind, logged at most once a second per kind."""
+        self.refused[kind] = self.refused.get(kind, 0) + 1
+        now = self.clock()
+        if now - self._refusal_logged.get(kind, -1e18) >= 1e9:
+            self._refusal_logged[kind] = now
+            self.log("warning", f"valve command refused [{kind}] ({self.refused[kind]} so far): {reason}")
+
+    def command(self, stamp: int, u_l: float, u_r: float):
+        """A decoded valve command.  Lockstep: the next state when it answered the current stamp
+        (the plant stepped), else None."""
+        if self._last_stamp is not None and stamp < self._last_stamp:
+            self.refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one "
+                                           f"{self._last_stamp} ns")
+            return None
+        self._last_stamp = stamp
+        if self.start_ns is not None and stamp >= self.start_ns and not self._closed:
+            t = self.clock()
+            self._last_cmd_t = t
+            if self._stale:
+                self._stale = False
+                self.log("info", "valve commands back: stale-command preload ended")
+            lo, hi = self.config.valve_v_min, self.config.valve_v_max
+            u = (min(max(u_l, lo), hi), min(max(u_r, lo), hi))
+            if self.first_answer is None:
+                self.first_answer = stamp
+            try:
+                self.backend.write_valves(*u)
+                self._u = u
+            except DeviceError as exc:
+                self._device_error("write", exc)
+            if not self.config.lockstep:
+                self.loop.answer(stamp, t)
+        if self.config.lockstep and stamp == self.stamp:
+            self.stamp += self.dt_ns
+            self.steps += 1
+            self.stats.tick()
+            return self._read(1)
+        return None
+
+    # -- reset -----------------------------------------------------------------------------------
+    def reset(self):
+        """Home to the start pose: (answer dict, state to publish now or None).  DeviceError when
+        the device is not there within reset_timeout_s (valves at preload, counted)."""
+        c = self.config
+        try:
+            x1, x2 = self.backend.home(c.start_pose_rad, c.reset_timeout_s)
+        except DeviceError as exc:
+            self._device_error("home", exc)
+            raise
+        index = self.reset_index
+        self.reset_index += 1
+        self._u = (c.u_o, c.u_o)        # home() leaves the valves at preload, holding the pose
+        self.first_answer = None
+        self._last_cmd_t, self._stale = None, False     # the watchdog re-arms at the trial's first command
+        state = None
+        if c.lockstep:
+            self.stamp += self.dt_ns
+            self.start_ns = self.stamp
+            state = self._read(0)
+        else:
+            self.loop.restart()
+            self.start_ns = self.origin + (self._n + 1) * self.dt_ns
+        answer = {"x1_0": float(x1), "x2_0": float(x2), "start_ns": int(self.start_ns), "reset_index": int(index),
+                  "dt": c.dt, "u_o": c.u_o, "valve_v_min": c.valve_v_min, "valve_v_max": c.valve_v_max}
+        return answer, state
+
+    # -- trial status, loop figures ----------------------------------------------------------------
+    def trial_status(self, status: dict) -> bool:
+        """The trial status the reference node latches; True when (lockstep) the state of the
+        trial's sample 0 should go out again now (the ILC arms on this status)."""
+        if status.get("phase") != "running":
+            return False
+        self._trial = status
+        return self.config.lockstep and status.get("start_ns") == self.stamp
+
+    def _trial_window(self):
+        s = self._trial
+        if (s is None or self.start_ns is None or s.get("start_ns") != self.start_ns or not s.get("dt", 0) > 0.0
+                or self.first_answer is None):
+            return None
+        return s["k"], self.first_answer, int(round(s["T"] / s["dt"]))
+
+    def loop_figures(self, final: bool = False):
+        """Realtime: the running trial's loop figures once they are due (LOOP_SETTLE periods after
+        its sample N, so that late answers count as late), or at once with ``final`` (a reset); each
+        trial's once.  None otherwise."""
+        w = None if self.config.lockstep else self._trial_window()
+        if w is None or w[0] in self._emitted:
+            return None
+        k, start, n = w
+        if not final and not self.stamp > start + (n + LOOP_SETTLE) * self.dt_ns:
+            return None
+        record = self.loop.figures(k, start, n)
+        if record is not None:
+            self._emitted.add(k)
+        return record
+
+    # -- diagnostics, shutdown ---------------------------------------------------------------------
+    @property
+    def holding(self) -> bool:
+        """After a reset, until the trial's first command: the start pose is held."""
+        return self.first_answer is None
+
+    def command_age_ms(self):
+        return None if self._last_cmd_t is None else (self.clock() - self._last_cmd_t) * 1e-6
+
+    def counters(self) -> dict:
+        return {"stale_commands": self.stale_commands, "device_errors": sum(self.device_errors.values()),
+                **{f"device_errors.{op}": n for op, n in self.device_errors.items()}}
+
+    def shutdown(self) -> None:
+        """Valves to preload, then the device closed (every exit); logged."""
+        if self._closed:
+            return
+        self._closed = True
+        self._preload()
+        try:
+            self.backend.close()
+        except DeviceError as exc:
+            self._device_error("close", exc)
+        errors = {op: n for op, n in self.device_errors.items() if n}
+        self.log("info", f"stopping: valves at the preload voltage {self.config.u_o} V; refused by kind "
+                         f"{ {k: n for k, n in self.refused.items() if n} }, device errors {errors}")

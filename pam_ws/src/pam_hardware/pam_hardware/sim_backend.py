@@ -1,0 +1,84 @@
+"""The simulator as a device backend: pam_core.plant.simulator.PlantSimulator, the very object
+pam_offline steps, behind the DeviceBackend interface (as ros2_control's mock components stand
+behind its hardware interface).
+
+* read_state(periods) integrates ``periods`` control periods with the voltages last written
+  (zero-order hold), then samples; a state beyond the model's range (3) is first put at the end
+  stop with zero velocity (a rig's hard stop).  After home() the joint holds its start pose (no
+  integration) until the first write, as a rig's homing loop holds it.
+* home(x1_target) draws the start state of reset n (x1(0) = x1_target + x1_0_spread rand,
+  x2(0) = 0, from SeedSequence([seed, n]); n counts from ``first_reset``).
+* Capability ``lockstep``: it advances exactly the periods it is asked to (it owns the clock).
+
+The same calls in the same order as pam_offline's runner give the same numbers bit for bit.
+"""
+from __future__ import annotations
+
+import math
+
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
+from pam_hardware.backend import Capabilities, DeviceBackend
+
+
+class SimBackend(DeviceBackend):
+    capabilities = Capabilities(lockstep=True)
+
+    def __init__(self, params: PamParameters | None = None, disturbance: Disturbance | None = None,
+                 dt: float = 1e-3, substeps: int = 1, seed: int = 0, x1_0_spread: float = 0.1,
+                 first_reset: int = 0):
+        self.settings = dict(params=params or PamParameters(), disturbance=disturbance or Disturbance(),
+                             dt=dt, substeps=substeps, seed=seed, x1_0_spread=x1_0_spread)
+        self._pending = None
+        self.sim = self._build(first_reset)
+        self.u = (self.sim.params.u_o, self.sim.params.u_o)
+        self.holding = True
+
+    def _build(self, resets: int) -> PlantSimulator:
+        sim = PlantSimulator(**self.settings)
+        sim.resets = resets
+        return sim
+
+    def configure(self, **settings) -> None:
+        """New simulator settings (the keyword arguments of __init__ but first_reset), applied at
+        the next home(); the reset counter carries on."""
+        self._pending = {**self.settings, **settings}
+        PlantSimulator(**self._pending)            # refuse a bad set now (ValueError)
+
+    @property
+    def u_o(self) -> float:
+        return self.sim.params.u_o
+
+    def open(self) -> None:
+        self.preload()
+
+    def read_state(self, periods: int = 1) -> tuple[float, float]:
+        sim = self.sim
+        if not self.holding:
+            stop = sim.params.angle_limit()
+            for _ in range(periods):
+                x1, x2 = sim.x1, sim.x2
+                if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
+                    sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
+                sim.step(*self.u)
+        return sim.x1, sim.x2
+
+    def write_valves(self, u_l: float, u_r: float) -> None:
+        self.u = (u_l, u_r)
+        self.holding = False
+
+    def preload(self) -> None:
+        self.u = (self.sim.params.u_o, self.sim.params.u_o)
+
+    def home(self, x1_target: float, timeout_s: float) -> tuple[float, float]:
+        if self._pending is not None:
+            self.settings, self._pending = self._pending, None
+            self.sim = self._build(self.sim.resets)
+        self.sim.x1_0_base = float(x1_target)
+        self.sim.reset()
+        self.preload()
+        self.holding = True
+        return self.sim.x1, self.sim.x2
+
+    def close(self) -> None:
+        self.preload()

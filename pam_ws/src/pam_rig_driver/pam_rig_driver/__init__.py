@@ -1,1 +1,0 @@
-"""Driver template for a real PAM rig (docs/hardware-contract.md)."""
