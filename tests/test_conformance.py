@@ -71,7 +71,7 @@ def test_plant_at_the_wrong_rate_fails_the_rate_rows_only(tmp_path, ros_domain_i
 
 
 def test_frozen_sensor_fails_the_reset_and_obeyed_rows(tmp_path, ros_domain_id):
-    code, rows, text = run_conformance(tmp_path, {"fault_freeze_sensor": True}, "--duration", "1")
+    code, rows, text = run_conformance(tmp_path, {"fault.freeze_sensor": True}, "--duration", "1")
     assert code == 1
     assert rows["names_units"][0] and rows["stamps_monotonic"][0], text   # the stream itself looks fine
     assert not rows["reset"][0] and "|x1 - x1_0|" in rows["reset"][1], text

@@ -1,6 +1,6 @@
 """/diagnostics of the three node processes: every node publishes a diagnostic_msgs/DiagnosticArray
 with its keys, level OK during normal lockstep trials; a fault injected at the plant
-(fault_drop_rate in realtime) raises the ILC's level.  Plus the ROS-free loop statistics and
+(fault.drop_states in realtime) raises the ILC's level.  Plus the ROS-free loop statistics and
 level rules they are built on, checked against numbers worked out by hand."""
 from __future__ import annotations
 
@@ -165,7 +165,7 @@ def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_th
         driver = Driver("diagnostics_fault_test")
         log = DiagnosticsLog(driver)
         driver.wait_for_graph(60.0, procs)
-        assert _set_double(driver, procs, "plant_node", "fault_drop_rate", 0.5).successful
+        assert _set_double(driver, procs, "plant_node", "fault.drop_states", 0.5).successful
         driver.request_trial()
 
         def judged(item):      # half the states lost: far more than the WARN bound of 10 per status
@@ -175,7 +175,7 @@ def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_th
         def raised():
             return any(judged(i) for i in log.of("ilc_node", "running"))
         assert driver.spin_until(raised, 30.0, procs), log.of("ilc_node")[-3:]
-        assert driver.spin_until(lambda: any(lv >= D.WARN and "fault injection active: fault_drop_rate=0.5" in m
+        assert driver.spin_until(lambda: any(lv >= D.WARN and "fault injection active: fault.drop_states=0.5" in m
                                              for _, lv, _, m in log.of("plant_node")), 10.0, procs), \
             log.of("plant_node")[-3:]
     finally:

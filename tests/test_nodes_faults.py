@@ -1,5 +1,5 @@
-"""Fault injection at the plant (as ros2_control's mock hardware offers) and what the ILC node
-does about it: a sensor that stops publishing, or one that repeats a single reading, aborts the
+"""Fault injection at the plant (the fault-injecting backend pam_hardware.faults behind plant_node,
+its ``fault.*`` parameters, as ros2_control's mock hardware offers) and what the ILC node does about it: a sensor that stops publishing, or one that repeats a single reading, aborts the
 running trial with the reason, nothing of it is learned, and the next trial runs normally."""
 from __future__ import annotations
 
@@ -59,7 +59,8 @@ def assert_trial_2_learned_from_trial_0_only(cfg, summaries):
 
 def test_dropped_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id):
     cfg, params, summaries, _, statuses = run_with_a_fault_in_trial_1(
-        tmp_path, ros_domain_id, {"sensor_timeout_s": 0.3}, {"fault_drop_rate": 1.0}, {"fault_drop_rate": 0.0})
+        tmp_path, ros_domain_id, {"sensor_timeout_s": 0.3}, {"fault.stale_sensor": True},
+        {"fault.stale_sensor": False})
     aborted = summaries[1]
     assert aborted["status"] == "aborted" and "stale sensor" in aborted["reason"]
     assert not aborted["constraint_ok"]
@@ -71,11 +72,11 @@ def test_dropped_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_p
 
 
 def test_frozen_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id):
-    # the plant keeps publishing one reading (fault_freeze_sensor) with new stamps: the ILC must not
+    # the plant keeps publishing one reading (fault.freeze_sensor) with new stamps: the ILC must not
     # take it for a joint that holds still; after frozen_sensor_s of identical states it aborts
     cfg, _, summaries, traces, _ = run_with_a_fault_in_trial_1(
-        tmp_path, ros_domain_id, {"frozen_sensor_s": 0.1}, {"fault_freeze_sensor": True},
-        {"fault_freeze_sensor": False})
+        tmp_path, ros_domain_id, {"frozen_sensor_s": 0.1}, {"fault.freeze_sensor": True},
+        {"fault.freeze_sensor": False})
     aborted = summaries[1]
     assert aborted["status"] == "aborted" and "frozen sensor" in aborted["reason"], aborted
     assert "for 100 samples" in aborted["reason"]                  # 0.1 s at 1 kHz

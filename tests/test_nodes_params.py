@@ -23,7 +23,7 @@ def refused_at_start(tmp_path, pkg, exe, params, remaps=()):
 
 @pytest.mark.parametrize("pkg, exe, params, reason", [
     ("pam_plant", "plant_node", {"rate_hz": 0.0}, "rate_hz"),
-    ("pam_plant", "plant_node", {"fault_drop_rate": 1.5}, "fault_drop_rate"),
+    ("pam_plant", "plant_node", {"fault.drop_states": 1.5}, "fault.drop_states"),
     ("pam_plant", "plant_node", {"valve_v_min": 30.0}, "valve_v_min=30.0 must be below valve_v_max=25.0"),
     ("pam_ilc", "ilc_node", {"barrier.c": -1.0}, "barrier.c"),
     ("pam_ilc", "ilc_node", {"barrier.rbf_layout": "spiral"}, "must be one of"),
@@ -55,11 +55,11 @@ def test_runtime_set_out_of_range_is_refused_in_range_accepted_read_only_refused
     def set_one(name, value):
         return driver.set_parameters("/rig_plant", {name: value}, [node], timeout=30.0)[0]   # remapped node name
 
-    bad = set_one("fault_drop_rate", 2.0)
-    assert not bad.successful and "fault_drop_rate" in bad.reason and "range" in bad.reason
-    wrong_type = set_one("fault_delay_periods", 0.5)
+    bad = set_one("fault.drop_states", 2.0)
+    assert not bad.successful and "fault.drop_states" in bad.reason and "range" in bad.reason
+    wrong_type = set_one("fault.delay_states", 0.5)
     assert not wrong_type.successful
-    ok = set_one("fault_drop_rate", 0.25)
+    ok = set_one("fault.drop_states", 0.25)
     assert ok.successful, ok.reason
     read_only = set_one("rate_hz", 500.0)
     assert not read_only.successful and "read-only" in read_only.reason.lower()
@@ -68,7 +68,7 @@ def test_runtime_set_out_of_range_is_refused_in_range_accepted_read_only_refused
     # descriptors carry the documented range
     desc = driver.node.create_client(DescribeParameters, "/rig_plant/describe_parameters")
     assert driver.spin_until(desc.service_is_ready, 10.0, [node])
-    fut = desc.call_async(DescribeParameters.Request(names=["fault_drop_rate", "rate_hz"]))
+    fut = desc.call_async(DescribeParameters.Request(names=["fault.drop_states", "rate_hz"]))
     assert driver.spin_until(fut.done, 10.0, [node])
     drop, rate = fut.result().descriptors
     assert (drop.floating_point_range[0].from_value, drop.floating_point_range[0].to_value) == (0.0, 1.0)

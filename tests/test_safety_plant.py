@@ -113,18 +113,18 @@ def test_stale_command_puts_the_valves_at_preload_once_and_a_command_resumes(pla
 
 
 def test_injected_command_loss_drops_every_valve_command_before_it_reaches_the_valves(tmp_path, ros_domain_id):
-    # fault_command_drop_rate = 1: the soak's "dropped commands" at its extreme; the pushes never
-    # arrive, so the joint stays held at its start pose as it does before a trial's first command
-    h = PlantHarness(tmp_path, command_timeout_s=0.05, fault_command_drop_rate=1.0)
+    # fault.drop_commands = 1: the soak's "dropped commands" at its extreme; the node hears the pushes
+    # but the valves never get them, so the joint stays held at its start pose as it does before a
+    # trial's first command
+    h = PlantHarness(tmp_path, command_timeout_s=0.05, **{"fault.drop_commands": 1.0})
     try:
         start = h.reset()
         stamp = h.states[-1][0]
         for _ in range(20):
             h.send(C.valve_command_msg(stamp, 10.0, 0.0))
         assert held(h.after(stamp, 300), start["x1_0"])
-        assert "stale command" not in h.proc.log_text()        # nothing arrived: no duty to arm
         # the same pushes with the loss off do arrive and move the joint
-        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault_command_drop_rate": 0.0}, h.procs)[0].successful
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.drop_commands": 0.0}, h.procs)[0].successful
         stamp = h.states[-1][0]
         for _ in range(3):
             h.send(C.valve_command_msg(stamp, 10.0, 0.0))

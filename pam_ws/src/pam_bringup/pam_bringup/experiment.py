@@ -357,7 +357,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 return k in driver.summaries and k in driver.traces
             if not driver.spin_until(have, per_trial, procs):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
-            if mode == "realtime" and sim_plant:      # a rig's driver publishes no loop figures
+            if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]

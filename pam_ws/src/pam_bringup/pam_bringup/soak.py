@@ -262,13 +262,13 @@ def realtime_phase(cfg, trials: int, out: str, env: dict, fault_rate: float, rng
             if fault is not None:
                 d.spin_until(lambda: False, rng.uniform(0.2, 0.8) * cfg.spec.T, stack.alive())   # mid-trial
                 if fault == "stale_sensor":
-                    stack.set_plant(fault_drop_rate=1.0)
+                    stack.set_plant(**{"fault.drop_states": 1.0})
                     d.spin_until(lambda: False, 1.0, stack.alive())
-                    stack.set_plant(fault_drop_rate=0.0)
+                    stack.set_plant(**{"fault.drop_states": 0.0})
                 elif fault == "dropped_states":
-                    stack.set_plant(fault_drop_rate=0.3)
+                    stack.set_plant(**{"fault.drop_states": 0.3})
                 elif fault == "dropped_commands":
-                    stack.set_plant(fault_command_drop_rate=0.3)
+                    stack.set_plant(**{"fault.drop_commands": 0.3})
                 else:                      # ilc_restart, plant_restart: SIGINT, then a new process
                     exe, pkg, banner = {"ilc_restart": ("ilc_node", "pam_ilc", "ilc up"),
                                         "plant_restart": ("plant_node", "pam_plant", "plant up")}[fault]
@@ -280,9 +280,9 @@ def realtime_phase(cfg, trials: int, out: str, env: dict, fault_rate: float, rng
             d.spin_until(lambda k=k: outcome(k, d)[0], cfg.spec.T * 3 + 10, stack.alive())
             d.spin_until(lambda k=k: k in d.summaries, 1.0, stack.alive())   # its own word, when it sent one
             if fault == "dropped_states":
-                stack.set_plant(fault_drop_rate=0.0)
+                stack.set_plant(**{"fault.drop_states": 0.0})
             elif fault == "dropped_commands":
-                stack.set_plant(fault_command_drop_rate=0.0)
+                stack.set_plant(**{"fault.drop_commands": 0.0})
             good, how = outcome(k, d)
             if how == "ok":       # its loop figures follow LOOP_SETTLE periods after its last sample
                 d.spin_until(lambda k=k: k in d.loops, 1.0, stack.alive())

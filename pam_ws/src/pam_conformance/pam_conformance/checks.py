@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pam_contract.contract import JOINT_NAME
+from pam_core.loop_stats import period_jitter_ms
 
 
 @dataclass
@@ -64,17 +65,19 @@ def monotonic_row(samples) -> Row:
 
 
 def jitter_row(samples, rate_hz: float, max_jitter_ms: float) -> Row:
-    """p99 of |arrival interval - dt| between consecutive periods (the publishing clock's jitter)."""
+    """Period jitter (pam_core.loop_stats.period_jitter_ms) of the arrivals: p99 of |arrival interval
+    - k dt| for consecutive states k grid periods apart (the publishing clock's jitter)."""
     if len(samples) < 10:
         return Row("period_jitter", False, f"only {len(samples)} states received")
     arr = np.array([s.arrival_ns for s in samples], dtype=np.int64)
     dt_ns = 1e9 / rate_hz
     stamps = np.array([s.stamp_ns for s in samples], dtype=np.int64)
-    periods = np.maximum(np.rint(np.diff(stamps) / dt_ns), 1.0)
-    dev = np.abs(np.diff(arr) - periods * dt_ns) * 1e-6
-    p99 = float(np.percentile(dev, 99))
-    return Row("period_jitter", p99 <= max_jitter_ms,
-               f"p99 {p99:.3f} ms, max {float(dev.max()):.3f} ms (limit p99 {max_jitter_ms:g} ms)")
+    nominal = np.maximum(np.rint(np.diff(stamps) / dt_ns), 1.0) * dt_ns
+    intervals = np.diff(arr)
+    jitter = period_jitter_ms(intervals, nominal)
+    worst = float(np.max(np.abs(intervals - nominal))) * 1e-6
+    return Row("period_jitter", jitter <= max_jitter_ms,
+               f"p99 {jitter:.3f} ms, max {worst:.3f} ms (limit p99 {max_jitter_ms:g} ms)")
 
 
 def names_units_row(samples, angle_limit: float, velocity_limit: float) -> Row:

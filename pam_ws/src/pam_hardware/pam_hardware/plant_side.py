@@ -6,7 +6,7 @@ serial template and any rig backend:
 
 * **stamp grid** (realtime): state n is stamped ``origin + n dt``, whatever the moment it is read;
   a late tick reads once for every grid period that passed (``read_state(periods)``) and counts
-  the skipped ones as overruns.  Lockstep (a backend with that capability): the stamp advances by
+  the skipped ones as overruns; the first state after a reset carries the answered start_ns.  Lockstep (a backend with that capability): the stamp advances by
   dt when the command answering the current stamp arrives, and only then.
 * **refusals**: a malformed command (the node passes the BadMessage kind of
   pam_contract.contract.valve_command_from) or one whose stamp is older than the last accepted
@@ -63,10 +63,11 @@ def _quiet(level: str, text: str) -> None:
 
 
 class PlantSide:
-    """``log(level, text)`` with level "info" | "warning" | "error"; ``clock()`` monotonic ns (the
-    watchdog, latencies, log throttling); ``origin_ns``: the stamp grid's origin (wall clock ns)."""
+    """``wall()``: the system clock in ns (the stamp grid, its origin is the time of construction);
+    ``clock()``: monotonic ns (the watchdog, latencies, log throttling); ``log(level, text)`` with
+    level "info" | "warning" | "error"; ``bad_kinds``: the refusal kinds counted from 0."""
 
-    def __init__(self, backend: DeviceBackend, config: PlantConfig, origin_ns: int = 0, log=_quiet,
+    def __init__(self, backend: DeviceBackend, config: PlantConfig, wall=time.time_ns, log=_quiet,
                  clock=time.perf_counter_ns, bad_kinds=()):
         config.check()
         if config.lockstep and not backend.capabilities.lockstep:
@@ -74,10 +75,12 @@ class PlantSide:
                              f"{type(backend).__name__} has not (a real joint cannot wait)")
         self.backend, self.config, self.log, self.clock = backend, config, log, clock
         self.dt_ns = int(round(config.dt * 1e9))
-        self.origin = int(origin_ns)
+        self.wall = wall
+        self.origin = int(wall())
         self.stamp = 0 if config.lockstep else None    # stamp of the last state read
         self._n = -1
         self.start_ns = None            # start_ns of the last reset
+        self._start_n = None            # realtime: grid index promised as start_ns, until that tick
         self.reset_index = config.first_reset
         self.first_answer = None        # stamp of the trial's first written command (its sample 0)
         self.steps = 0                  # lockstep periods advanced
@@ -132,6 +135,8 @@ class PlantSide:
         t = self.clock()
         self.stats.tick(t)
         n = max(int(round((wall_ns - self.origin) / self.dt_ns)), self._n + 1)
+        if self._start_n is not None:     # the first tick after a reset is stamped start_ns, as answered
+            n, self._start_n = max(self._start_n, self._n + 1), None
         periods = n - self._n if self._n >= 0 else 1
         if periods > 1:
             self.loop.overrun(periods - 1)
@@ -222,8 +227,10 @@ class PlantSide:
             self.start_ns = self.stamp
             state = self._read(0)
         else:
+            # the next grid period after the device is home (homing may take longer than a period)
             self.loop.restart()
-            self.start_ns = self.origin + (self._n + 1) * self.dt_ns
+            self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1)
+            self.start_ns = self.origin + self._start_n * self.dt_ns
         answer = {"x1_0": float(x1), "x2_0": float(x2), "start_ns": int(self.start_ns), "reset_index": int(index),
                   "dt": c.dt, "u_o": c.u_o, "valve_v_min": c.valve_v_min, "valve_v_max": c.valve_v_max}
         return answer, state

@@ -119,7 +119,7 @@ class PlantNode(Node):
         self.device = make_backend(p["backend"], **settings)
         self.faults = FaultInjector(self.device, Faults(**{f.name: p[f"fault.{f.name}"] for f in fields(Faults)}),
                                     seed=p["seed"])
-        self.side = PlantSide(self.faults, self._config(p.values), self.get_clock().now().nanoseconds,
+        self.side = PlantSide(self.faults, self._config(p.values), lambda: self.get_clock().now().nanoseconds,
                               log=self._log, bad_kinds=C.BAD_KINDS)     # ValueError: refused, exit 2
         try:
             self.faults.open()
@@ -168,7 +168,13 @@ class PlantNode(Node):
 
     # -- the loop ---------------------------------------------------------------------------
     def _log(self, level: str, text: str) -> None:
-        getattr(self.get_logger(), level)(text)
+        logger = self.get_logger()      # one call site per severity (rclpy refuses a site that changes it)
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
 
     def _publish(self, state, clock: bool = True) -> None:
         if self._closing:

@@ -1,7 +1,9 @@
-"""The rig driver template end to end over a real pseudo-terminal: the line protocol between the
-serial backend and the fake device (the core plant behind it), the driver node on its own, the
-conformance check on the driver, and a whole trial of reference_node + ilc_node + rig_driver_node
-through the serial path, compared with pam_offline's trial on the same reset draw."""
+"""plant_node over the serial line backend (the rig template) end to end over a real
+pseudo-terminal: the line protocol between the serial backend and the fake device (the core plant
+behind it), the node refusing to start without its device, the conformance check through the same
+node that runs the simulator, a whole trial of reference_node + ilc_node + plant_node through the
+serial path compared with pam_offline's trial on the same reset draw, and pam_experiment
+--plant external on it with the plant side's loop figures."""
 from __future__ import annotations
 
 import json
@@ -24,7 +26,7 @@ from pam_hardware.fake_device import FakeDevice
 from pam_hardware.serial_line import SerialLineBackend
 from test_conformance import SHARED_MACHINE, TIMING_ROWS, timing_only_failure   # the shared test machine's timing room
 
-RIG_EXECUTABLES = ("rig_driver_node", "pam_fake_device", "reference_node", "ilc_node", "pam_conformance")
+RIG_EXECUTABLES = ("plant_node", "pam_fake_device", "reference_node", "ilc_node", "pam_conformance")
 
 
 # -- the serial path, in one process ---------------------------------------------------------------
@@ -85,9 +87,10 @@ def test_device_errors_reach_the_backend_and_a_wrong_preload_is_refused(pty_devi
 
 # -- processes --------------------------------------------------------------------------------------
 def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file=None):
-    """pam_fake_device on a new pty + rig_driver_node on it; the processes (fake device first)."""
+    """pam_fake_device on a new pty + plant_node (backend serial_line) on it; the processes (fake
+    device first)."""
     link = str(tmp_path / "rig_tty")
-    procs = [NodeProcess("pam_rig_driver", "pam_fake_device",
+    procs = [NodeProcess("pam_hardware", "pam_fake_device",
                          ["--link", link, "--seed", str(seed), "--x1-0-spread", str(spread),
                           "--realtime-priority", "50"], env=env, log_path=str(tmp_path / "fake_device.log"))]
     try:
@@ -95,19 +98,19 @@ def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file
         while not os.path.islink(link):
             assert procs[0].alive() and time.monotonic() < deadline, procs[0].log_text()
             time.sleep(0.02)
-        params = {"port": link, "realtime_priority": 50, **(driver_params or {})}
+        params = {"backend": "serial_line", "port": link, "realtime_priority": 50, **(driver_params or {})}
         args = ros_args(params_file, params) if params_file is None else ros_args(params_file, {"port": link})
-        procs.append(NodeProcess("pam_rig_driver", "rig_driver_node", args, env=env,
-                                 log_path=str(tmp_path / "rig_driver.log")))
+        procs.append(NodeProcess("pam_plant", "plant_node", args, env=env, log_path=str(tmp_path / "plant_node.log")))
     except BaseException:
         stop_all(procs)
         raise
     return procs
 
 
-def test_driver_without_its_device_refuses_to_start(tmp_path):
-    proc = NodeProcess("pam_rig_driver", "rig_driver_node", ros_args(params={"port": str(tmp_path / "none")}),
-                       env=dict(os.environ), log_path=str(tmp_path / "driver.log"))
+def test_plant_node_without_its_device_refuses_to_start(tmp_path):
+    proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "serial_line",
+                                                                   "port": str(tmp_path / "none")}),
+                       env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
     try:
         assert proc.proc.wait(timeout=30) == 2
     finally:
@@ -115,8 +118,19 @@ def test_driver_without_its_device_refuses_to_start(tmp_path):
     assert "refused: device: cannot open" in proc.log_text()
 
 
+def test_lockstep_on_the_serial_backend_is_refused_at_start(tmp_path):
+    proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "serial_line", "mode": "lockstep",
+                                                                   "port": str(tmp_path / "none")}),
+                       env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
+    try:
+        assert proc.proc.wait(timeout=30) == 2
+    finally:
+        proc.stop()
+    assert "refused: mode=lockstep needs a backend with the lockstep capability" in proc.log_text()
+
+
 def conformance_on_rig(tmp_path, driver_params=None):
-    """pam_conformance on fake device + rig_driver_node: (exit code, rows, check, processes)."""
+    """pam_conformance on fake device + plant_node (serial_line): (exit code, rows, check, processes)."""
     tmp_path.mkdir(exist_ok=True)
     env = dict(os.environ)
     procs = start_rig(tmp_path, env, driver_params=driver_params)
@@ -132,7 +146,7 @@ def conformance_on_rig(tmp_path, driver_params=None):
     return code, json.loads(report.read_text())["rows"], check, procs
 
 
-def test_conformance_passes_on_the_rig_driver(tmp_path, ros_domain_id):
+def test_conformance_passes_on_the_serial_template_through_plant_node(tmp_path, ros_domain_id):
     code, rows, check, procs = conformance_on_rig(tmp_path / "first")
     if timing_only_failure({r["name"]: (r["ok"], r["detail"]) for r in rows}):
         print(f"timing rows failed on the shared machine, second run:\n{check.log_text()}")
@@ -143,11 +157,11 @@ def test_conformance_passes_on_the_rig_driver(tmp_path, ros_domain_id):
     assert "valve command refused" in driver_log and "valves at the preload voltage" in driver_log
     for kind in ("names", "length", "non_finite"):                          # pam_contract's BadMessage kinds
         assert f"'{kind}'" in driver_log.split("refused by kind", 1)[1], driver_log[-2000:]
-    assert "rig driver stopped" in driver_log                 # SIGINT: preload written, device closed
+    assert "stopping: valves at the preload voltage" in driver_log     # SIGINT: preload written, device closed
     assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
 
 
-def test_driver_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_path, ros_domain_id):
+def test_plant_side_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_path, ros_domain_id):
     code, rows, check, _ = conformance_on_rig(tmp_path, {"command_timeout_s": 5.0})
     verdict = {r["name"]: r["ok"] for r in rows}
     assert code == 1, check.log_text()
@@ -160,10 +174,9 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     cfg = load_config(None, controller="barrier", trials=1, seed=4)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
-    params.pop("plant_node")
-    params["rig_driver"] = {"rate_hz": 1000.0, "preload_v": cfg.plant.u_o, "valve_v_min": cfg.valves.v_min,
-                            "valve_v_max": cfg.valves.v_max, "start_pose_rad": cfg.x1_0_base,
-                            "realtime_priority": 50}
+    params["plant_node"] = {"backend": "serial_line", "rate_hz": 1000.0, "u_o": cfg.plant.u_o,
+                            "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max,
+                            "start_pose_rad": cfg.x1_0_base, "realtime_priority": 50}
     path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False)
     env = dict(os.environ)
     procs = start_rig(tmp_path, env, seed=cfg.seed, spread=cfg.x1_0_spread, params_file=path)
@@ -203,16 +216,17 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
           f"(offline {off['max_e1']:.4g}), filled samples {node.get('filled_samples')}")
 
 
-def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig(tmp_path, ros_domain_id):
-    # a rig already running (fake device + driver template); pam_experiment --plant external starts
-    # reference_node and ilc_node only, on this domain, and runs the experiment through the serial path
+def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_loop_figures(tmp_path, ros_domain_id):
+    # a rig already running (fake device + plant_node on the serial template); pam_experiment --plant
+    # external starts reference_node and ilc_node only, on this domain, and runs the experiment through
+    # the serial path; the plant side reports its loop figures as it does over the simulator
     import subprocess
 
     from pam_bringup.processes import executable
 
     cfg = load_config(None, controller="barrier", trials=2, seed=4)
     procs = start_rig(tmp_path, dict(os.environ), seed=cfg.seed, spread=cfg.x1_0_spread,
-                      driver_params={"preload_v": cfg.plant.u_o, "start_pose_rad": cfg.x1_0_base})
+                      driver_params={"u_o": cfg.plant.u_o, "start_pose_rad": cfg.x1_0_base})
     out = tmp_path / "exp"
     try:
         run = subprocess.run([executable("pam_bringup", "pam_experiment"), "--plant", "external", "--trials", "2",
@@ -227,7 +241,12 @@ def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig(tmp_pa
     assert summary["domain_id"] == ros_domain_id
     trials = summary["trials"]
     assert [t["k"] for t in trials] == [0, 1] and [t["status"] for t in trials] == ["ok", "ok"]
-    assert all(t["constraint_ok"] and t["loop"] is None for t in trials)     # a rig publishes no loop figures
+    assert all(t["constraint_ok"] for t in trials)
+    for t in trials:                                                         # the plant side's loop figures
+        loop = t["loop"]
+        assert loop is not None and loop["samples"] == 2001, t
+        assert 0.0 < loop["on_time"] <= 1.0 and loop["latency_p50_ms"] > 0.0 and loop["period_jitter_p99_ms"] >= 0.0
+    print("loop figures over the serial path:", [t["loop"] for t in trials])
     # the fake device spent its reset draw 0 at start-up: the trials ran on its draws 1 and 2
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     plant, _, _ = build(cfg)

@@ -1,0 +1,405 @@
+"""Every plant-side duty of pam_hardware.plant_side.PlantSide, once, against every backend: the
+simulator, the serial line template over a real pty (pam_hardware.fake_device in a thread, the
+core plant behind it), and the fault injector wrapping each (all faults off: a pass-through).
+No ROS, no processes: the time the duties see is a clock the test drives (the device's own time
+is real).  What the valves got is read at the device: the simulator's held voltages, the fake
+device's."""
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from pam_core.loop_stats import LoopStats, TrialLoop, period_jitter_ms
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
+from pam_hardware.backend import BACKEND_KINDS, DeviceError, make_backend
+from pam_hardware.fake_device import FakeDevice
+from pam_hardware.faults import FaultInjector, Faults
+from pam_hardware.plant_side import LOOP_SETTLE, PlantConfig, PlantSide
+from pam_hardware.serial_line import SerialLineBackend
+from pam_hardware.sim_backend import SimBackend
+
+U_O = PamParameters.u_o
+DT_NS = 1_000_000
+ORIGIN = 10_000_000_000
+KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid")
+
+
+class Clock:
+    """The monotonic clock the duties see (ns), moved by the test."""
+
+    def __init__(self):
+        self.t = 0
+
+    def __call__(self):
+        return self.t
+
+    def advance(self, s: float):
+        self.t += int(s * 1e9)
+
+
+class Rig:
+    """One backend under test, the PlantSide over it, and what reached the valves."""
+
+    def __init__(self, backend, applied, lockstep=False, **config):
+        self.backend, self._applied, self.clock, self.logs = backend, applied, Clock(), []
+        backend.open()
+        cfg = PlantConfig(dt=1e-3, u_o=U_O, valve_v_min=0.0, valve_v_max=10.0, command_timeout_s=0.1,
+                          lockstep=lockstep, **config)
+        self.n = 0
+        self.side = PlantSide(backend, cfg, wall=lambda: ORIGIN + self.n * DT_NS, log=lambda lv, text: self.logs.append((lv, text)),
+                              clock=self.clock, bad_kinds=KINDS)
+
+    def applied(self):
+        return self._applied()
+
+    def tick(self, late_s: float = 0.0, periods: int = 1):
+        """The next grid tick (``periods`` on, ``late_s`` late), 1 ms on the duties' clock."""
+        self.n += periods
+        self.clock.advance(1e-3 * periods)
+        return self.side.tick(ORIGIN + self.n * DT_NS + int(late_s * 1e9))
+
+    def log_text(self):
+        return "\n".join(t for _, t in self.logs)
+
+
+@pytest.fixture
+def fake_device():
+    master, slave = os.openpty()
+    device = FakeDevice(master, PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3), U_O)
+    stop = threading.Event()
+    thread = threading.Thread(target=device.serve, args=(stop.is_set,), daemon=True)
+    thread.start()
+
+    def halt():
+        stop.set()
+        thread.join(timeout=2.0)
+    try:
+        yield device, os.ttyname(slave), halt
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+        os.close(master)
+        os.close(slave)
+
+
+def _sim():
+    b = SimBackend(dt=1e-3, seed=3)
+    return b, lambda: b.u
+
+
+def _serial(fake):
+    device, path, _ = fake
+    b = SerialLineBackend(path, io_timeout_s=0.5, preload_v=U_O)
+
+    def applied():
+        b.read_state()          # a round trip: every line written before it has been handled
+        return device.u
+    return b, applied
+
+
+BACKENDS = ("sim", "serial_line", "faults(sim)", "faults(serial_line)")
+
+
+@pytest.fixture(params=BACKENDS)
+def rig(request):
+    name = request.param
+    inner = "serial_line" if "serial" in name else "sim"
+    fake = request.getfixturevalue("fake_device") if inner == "serial_line" else None
+    backend, applied = _serial(fake) if fake else _sim()
+    if name.startswith("faults"):
+        backend = FaultInjector(backend)
+    r = Rig(backend, applied)
+    r.name = name
+    yield r
+    r.side.shutdown()
+
+
+def started(rig):
+    """A reset, then the trial's first state (the held start pose): (answer, first state)."""
+    answer, _ = rig.side.reset()
+    state = rig.tick()
+    assert state[0] == answer["start_ns"]
+    return answer, state
+
+
+# -- the duties, each against every backend ------------------------------------------------------
+def test_states_are_stamped_on_the_fixed_grid_and_a_late_tick_reads_over_the_periods_it_skipped(rig):
+    stamps = [rig.tick(late_s=j * 1e-4)[0] for j in range(4)]          # up to 0.3 ms late: same grid
+    assert stamps == [ORIGIN + n * DT_NS for n in range(1, 5)]
+    late = rig.tick(periods=3)                                         # two grid periods skipped
+    assert late[0] == ORIGIN + 7 * DT_NS and rig.side.loop.overruns == 2
+    again = rig.side.tick(ORIGIN + 7 * DT_NS)                          # a second tick in the same period
+    assert again[0] == ORIGIN + 8 * DT_NS                              # never a repeated stamp
+    rig.n = 8
+    answer, _ = rig.side.reset()
+    rig.n += 3                                                         # homing took 3 periods
+    assert answer["start_ns"] == ORIGIN + 9 * DT_NS                    # the period after it was home...
+    assert rig.tick()[0] == answer["start_ns"]                         # ...and the first state after it
+
+
+def test_reset_answers_the_start_state_the_grid_stamp_and_the_plant_facts_and_holds_the_pose(rig):
+    rig.tick()
+    answer, state = started(rig)
+    assert set(answer) == {"x1_0", "x2_0", "start_ns", "reset_index", "dt", "u_o", "valve_v_min", "valve_v_max"}
+    assert (answer["dt"], answer["u_o"], answer["valve_v_min"], answer["valve_v_max"]) == (1e-3, U_O, 0.0, 10.0)
+    assert answer["reset_index"] == 0 and answer["start_ns"] == ORIGIN + 2 * DT_NS
+    assert abs(answer["x1_0"] - 0.7) <= 0.1 and answer["x2_0"] == 0.0
+    for _ in range(5):                                                 # no command yet: held exactly
+        assert rig.tick()[1:] == pytest.approx((answer["x1_0"], 0.0), abs=5e-9)
+    assert rig.side.reset()[0]["reset_index"] == 1
+
+
+def test_commands_are_clamped_to_the_valve_range_and_move_the_joint(rig):
+    answer, state = started(rig)
+    rig.side.command(state[0], 25.0, -3.0)
+    for _ in range(30):
+        x = rig.tick()
+    assert rig.applied() == (10.0, 0.0)
+    assert x[2] > 0.0 and x[1] > answer["x1_0"]
+
+
+def test_a_command_answering_a_state_before_the_reset_is_not_written(rig):
+    rig.tick()
+    old = rig.tick()[0]
+    answer, _ = rig.side.reset()
+    rig.side.command(old, 10.0, 0.0)                                   # a late answer from before the reset
+    states = [rig.tick() for _ in range(10)]
+    assert rig.applied() == (U_O, U_O) and all(s[2] == 0.0 for s in states)
+    assert rig.side.holding and sum(rig.side.refused.values()) == 0     # not refused either
+
+
+def test_refused_commands_are_counted_by_kind_logged_once_a_second_and_never_written(rig):
+    answer, state = started(rig)
+    for kind in ("names", "length", "non_finite", "non_finite"):
+        rig.side.refuse(kind, f"a {kind} command")
+    rig.side.command(state[0], U_O, U_O)                               # accepted: the newest stamp
+    rig.side.command(state[0] - DT_NS, 10.0, 0.0)                      # older than the accepted one
+    assert {k: n for k, n in rig.side.refused.items() if n} == {"names": 1, "length": 1, "non_finite": 2,
+                                                                 "stamp_backwards": 1}
+    assert rig.log_text().count("valve command refused [non_finite]") == 1      # throttled
+    assert "valve command refused [non_finite] (1 so far)" in rig.log_text()
+    for _ in range(5):
+        rig.tick()
+    assert rig.applied() == (U_O, U_O)                                 # the 10 V never reached a valve
+    rig.clock.advance(1.0)
+    rig.side.refuse("non_finite", "again")
+    assert "valve command refused [non_finite] (3 so far)" in rig.log_text()
+
+
+def test_stale_command_preloads_once_per_episode_and_the_next_command_resumes(rig):
+    answer, state = started(rig)
+    rig.side.command(state[0], 8.0, 1.0)
+    rig.tick()
+    assert rig.applied() == (8.0, 1.0)
+    for _ in range(98):                                                # 99 ms: not yet beyond the time-out
+        rig.tick()
+    assert rig.side.stale_commands == 0 and rig.applied() == (8.0, 1.0)
+    for _ in range(50):
+        rig.tick()
+    assert rig.applied() == (U_O, U_O) and rig.side.stale_commands == 1
+    assert rig.log_text().count("stale command") == 1 and "(episode 1)" in rig.log_text()
+    s = rig.tick()
+    rig.side.command(s[0], 8.0, 1.0)
+    rig.tick()
+    assert rig.applied() == (8.0, 1.0) and "valve commands back" in rig.log_text()
+    for _ in range(150):
+        rig.tick()
+    assert rig.side.stale_commands == 2 and rig.applied() == (U_O, U_O)
+
+
+def test_a_trials_last_answer_at_preload_is_no_stale_episode(rig):
+    answer, state = started(rig)
+    rig.side.command(state[0], U_O, U_O)
+    for _ in range(200):
+        rig.tick()
+    assert rig.side.stale_commands == 0 and "stale command" not in rig.log_text()
+
+
+def test_device_errors_put_the_valves_at_preload_at_once_and_are_counted(rig):
+    if not isinstance(rig.backend, FaultInjector):
+        rig.backend = rig.side.backend = FaultInjector(rig.backend)    # the errors come from the injector
+    answer, state = started(rig)
+    rig.side.command(state[0], 8.0, 1.0)
+    rig.tick()
+    assert rig.applied() == (8.0, 1.0)
+    rig.backend.set(read_errors=1.0)
+    assert rig.tick() is None                                          # that period's state is skipped
+    assert rig.applied() == (U_O, U_O) and rig.side.device_errors["read"] == 1
+    assert "device error on read (1 so far)" in rig.log_text()
+    rig.backend.set(read_errors=0.0, write_errors=1.0)
+    s = rig.tick()
+    rig.side.command(s[0], 8.0, 1.0)                                   # the write fails: preload stays
+    rig.tick()
+    assert rig.applied() == (U_O, U_O) and rig.side.device_errors["write"] == 1
+    rig.backend.set(write_errors=0.0)
+    s = rig.tick()
+    rig.side.command(s[0], 8.0, 1.0)                                   # the next valid command writes again
+    rig.tick()
+    assert rig.applied() == (8.0, 1.0)
+    assert rig.side.counters()["device_errors"] == 2 and rig.side.stale_commands == 0
+
+
+def test_shutdown_preloads_and_closes_the_device(rig):
+    answer, state = started(rig)
+    rig.side.command(state[0], 8.0, 1.0)
+    rig.tick()
+    applied_before = rig.applied()
+    rig.side.shutdown()
+    assert applied_before == (8.0, 1.0)
+    if "serial" in rig.name:
+        assert rig.backend.fd is None                                  # closed: after the P line went out
+    else:
+        assert rig.applied() == (U_O, U_O)
+    assert "stopping: valves at the preload voltage 2.5 V" in rig.log_text()
+    rig.side.command(state[0] + DT_NS, 8.0, 1.0)                       # after shutdown nothing is written
+    assert rig.side.counters()["device_errors"] == 0
+
+
+def test_loop_figures_of_a_trial_from_the_ticks_and_answers_the_plant_side_saw(rig):
+    answer, _ = rig.side.reset()
+    rig.side.trial_status({"phase": "running", "k": 4, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    records = []
+    for i in range(51 + LOOP_SETTLE + 2):
+        s = rig.tick()
+        if i < 51 and i not in (10, 11, 12, 30):                          # 4 samples answered only after the next tick
+            rig.clock.advance(2e-4)
+            rig.side.command(s[0], U_O, U_O)
+            rig.clock.advance(-2e-4)
+        records.append(rig.side.loop_figures())
+    due = [r for r in records if r is not None]
+    assert len(due) == 1 and records.index(due[0]) == 51 + LOOP_SETTLE
+    f = due[0]
+    assert f["k"] == 4 and f["samples"] == 51 and f["missed"] == 4 and f["missed_run_max"] == 3
+    assert f["on_time"] == pytest.approx(47 / 51)
+    assert f["latency_p50_ms"] == pytest.approx(0.2) and f["latency_max_ms"] == pytest.approx(0.2)
+    assert f["period_jitter_p99_ms"] == 0.0 and f["overruns"] == 0
+    assert rig.side.loop_figures(final=True) is None                   # each trial's once
+
+
+# -- what only one backend has ---------------------------------------------------------------------
+def test_lockstep_needs_a_backend_with_that_capability(fake_device):
+    _, path, _ = fake_device
+    serial = SerialLineBackend(path, io_timeout_s=0.5)
+    cfg = PlantConfig(dt=1e-3, u_o=U_O, valve_v_min=0.0, valve_v_max=10.0, lockstep=True)
+    with pytest.raises(ValueError, match="lockstep capability"):
+        PlantSide(serial, cfg)
+    with pytest.raises(ValueError, match="outside"):
+        PlantSide(SimBackend(), PlantConfig(dt=1e-3, u_o=12.0, valve_v_min=0.0, valve_v_max=10.0))
+    assert BACKEND_KINDS == ("sim", "serial_line") and isinstance(make_backend("sim"), SimBackend)
+    with pytest.raises(ValueError, match="unknown device backend"):
+        make_backend("canbus")
+
+
+def test_lockstep_steps_exactly_once_per_command_answering_the_current_stamp_as_the_simulator_does():
+    r = Rig(SimBackend(dt=1e-3, seed=5), None, lockstep=True)
+    answer, state = r.side.reset()
+    twin = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=5)
+    assert state == (answer["start_ns"], twin.reset(), 0.0)
+    for i in range(50):
+        u = (U_O + 0.01 * i, U_O - 0.01 * i)
+        assert r.side.command(state[0] - 2 * DT_NS, 9.0, 9.0) is None   # an old stamp: refused, no step
+        state_again = r.side.read_again()
+        assert state_again == state
+        state = r.side.command(state[0], *u)
+        twin.step(*u)
+        assert state == (answer["start_ns"] + (i + 1) * DT_NS, twin.x1, twin.x2)   # bit for bit
+    # the first old stamp was accepted (no command yet) but not written: it answered a state before the reset
+    assert r.side.refused["stamp_backwards"] == 49 and r.side.steps == 50
+
+
+def test_serial_device_that_stops_answering_is_a_device_error_and_the_valves_go_to_preload(fake_device):
+    device, path, halt = fake_device
+    r = Rig(SerialLineBackend(path, io_timeout_s=0.05, preload_v=U_O), lambda: device.u)
+    answer, state = started(r)
+    r.side.command(state[0], 8.0, 1.0)
+    r.tick()
+    assert device.u == (8.0, 1.0)
+    halt()                                                             # the device goes silent
+    assert r.tick() is None and r.side.device_errors["read"] == 1
+    assert "device error on read" in r.log_text() and "no S answer" in r.log_text()
+    r.side.shutdown()
+
+
+# -- the fault injector ---------------------------------------------------------------------------------
+def injector(**faults):
+    sim = SimBackend(dt=1e-3, seed=1)
+    f = FaultInjector(sim, Faults(**faults), seed=0)
+    f.home(0.7, 1.0)
+    f.write_valves(4.0, 1.0)
+    return f, sim
+
+
+def test_sensor_faults_stale_frozen_offset_dropped_and_delayed():
+    f, sim = injector(stale_sensor=True)
+    assert [f.read_state() for _ in range(3)] == [None] * 3 and sim.sim.x2 > 0.0     # the plant ran on
+    f, sim = injector(freeze_sensor=True)
+    first = f.read_state()
+    assert [f.read_state() for _ in range(3)] == [first] * 3 and sim.sim.x1 != first[0]
+    f, sim = injector(sensor_offset=0.25)
+    assert f.read_state() == (sim.sim.x1 + 0.25, sim.sim.x2)
+    f, sim = injector(delay_states=2)
+    got = [f.read_state() for _ in range(5)]
+    f2, sim2 = injector()
+    truth = [f2.read_state() for _ in range(5)]
+    assert got == [None, None] + truth[:3]
+    f, _ = injector(drop_states=0.3)
+    lost = sum(f.read_state() is None for _ in range(2000))
+    assert 500 <= lost <= 700 and f.injected["states_lost"] == lost
+
+
+def test_command_faults_dropped_and_delayed_and_device_errors():
+    f, sim = injector()
+    f.set(drop_commands=1.0)
+    f.write_valves(9.0, 0.0)
+    assert sim.u == (4.0, 1.0) and f.injected["commands_lost"] == 1     # the valves keep the previous ones
+    f, sim = injector()
+    f.set(delay_commands=2)
+    f.write_valves(9.0, 0.0)
+    f.read_state()
+    f.read_state()
+    assert sim.u == (4.0, 1.0)
+    f.read_state()
+    assert sim.u == (9.0, 0.0)                                          # applied 2 periods late
+    f.write_valves(7.0, 0.0)
+    f.preload()                                                         # preload passes at once, drops the queue
+    f.read_state(5)
+    assert sim.u == (U_O, U_O)
+    f, _ = injector()
+    f.set(read_errors=1.0, write_errors=1.0)
+    with pytest.raises(DeviceError, match="injected read error"):
+        f.read_state()
+    with pytest.raises(DeviceError, match="injected write error"):
+        f.write_valves(1.0, 1.0)
+    assert Faults(read_errors=1.0).active() == {"read_errors": 1.0} and Faults().active() == {}
+
+
+# -- the loop figures' arithmetic ----------------------------------------------------------------------
+def test_period_jitter_is_one_definition_the_p99_of_the_deviation_from_the_nominal_interval():
+    intervals = np.array([1.0e6] * 98 + [1.2e6, 3.0e6])
+    assert period_jitter_ms(intervals, 1e6) == pytest.approx(0.2)       # nearest rank: the 99th of 100
+    assert period_jitter_ms([1e6, 3e6, 1e6], [1e6, 3e6, 1e6]) == 0.0     # a skipped state spans 3 dt: no jitter
+    assert period_jitter_ms([2e6, 4e6], None) == pytest.approx(1.0)      # no clock held: against the mean
+    assert np.isnan(period_jitter_ms([], 1e6))
+    stats = LoopStats(1e-3, clock=lambda: 0)
+    for t in np.concatenate([[0], np.cumsum(intervals)]).astype(np.int64):
+        stats.tick(int(t))
+    assert stats.window(10.0, now_ns=int(np.sum(intervals))).jitter_p99_ms == pytest.approx(0.2)
+
+
+def test_trial_loop_counts_late_answers_their_longest_run_and_skipped_periods():
+    loop = TrialLoop(DT_NS)
+    for i in range(10):
+        t = i * DT_NS + (300_000 if i == 5 else 0)                   # tick 5 is 0.3 ms late
+        loop.tick(i * DT_NS, t, t - i * DT_NS)
+        if i not in (2, 3, 7):
+            loop.answer(i * DT_NS, t + 100_000)
+    loop.overrun(2)
+    f = loop.figures(0, 0, 9)
+    assert (f["samples"], f["missed"], f["missed_run_max"], f["overruns"]) == (10, 3, 2, 2)
+    assert f["latency_max_ms"] == pytest.approx(0.1) and f["period_jitter_p99_ms"] == pytest.approx(0.3)
+    assert f["tick_lateness_p99_ms"] == pytest.approx(np.percentile([0.0] * 9 + [0.3], 99))
+    assert loop.figures(0, 0, 4)["samples"] == 5 and TrialLoop(DT_NS).figures(0, 0, 9) is None
