@@ -107,26 +107,25 @@ def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file
     return procs
 
 
-def test_plant_node_without_its_device_refuses_to_start(tmp_path):
+def refused_at_start(tmp_path, **params) -> str:
+    """plant_node over serial_line with ``params``: it must exit 2 at start; its log."""
     proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "serial_line",
-                                                                   "port": str(tmp_path / "none")}),
+                                                                   "port": str(tmp_path / "none"), **params}),
                        env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
     try:
         assert proc.proc.wait(timeout=30) == 2
     finally:
         proc.stop()
-    assert "refused: device: cannot open" in proc.log_text()
+    return proc.log_text()
+
+
+def test_plant_node_without_its_device_refuses_to_start(tmp_path):
+    assert "refused: device: cannot open" in refused_at_start(tmp_path)
 
 
 def test_lockstep_on_the_serial_backend_is_refused_at_start(tmp_path):
-    proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "serial_line", "mode": "lockstep",
-                                                                   "port": str(tmp_path / "none")}),
-                       env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
-    try:
-        assert proc.proc.wait(timeout=30) == 2
-    finally:
-        proc.stop()
-    assert "refused: mode=lockstep needs a backend with the lockstep capability" in proc.log_text()
+    log = refused_at_start(tmp_path, mode="lockstep")
+    assert "refused: mode=lockstep needs a backend with the lockstep capability" in log
 
 
 def conformance_on_rig(tmp_path, driver_params=None):
