@@ -134,6 +134,30 @@ def test_injected_command_loss_drops_every_valve_command_before_it_reaches_the_v
     assert leftover_nodes(ros_domain_id) == []
 
 
+def test_a_device_error_puts_the_valves_at_preload_at_once_and_the_next_command_writes_again(tmp_path, ros_domain_id):
+    # the fault injector's write errors behind the real node: a failed write preloads (logged with its
+    # count; that the valves are at preload at once is checked at the device in tests/test_plant_side.py),
+    # and once the device works again a valid command reaches the valves
+    h = PlantHarness(tmp_path, command_timeout_s=0.05)
+    try:
+        start = h.reset()
+        stamp = h.states[-1][0]
+        h.send(C.valve_command_msg(stamp, 10.0, 0.0))
+        assert h.moves_after(stamp, start["x1_0"])
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.write_errors": 1.0}, h.procs)[0].successful
+        h.send(C.valve_command_msg(h.states[-1][0], 10.0, 0.0))
+        line = "device error on write (1 so far): injected write error (fault.write_errors); valves at the preload"
+        assert h.spin_until(lambda: line in h.proc.log_text()), h.proc.log_text()
+        start = h.reset()
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.write_errors": 0.0}, h.procs)[0].successful
+        stamp = h.states[-1][0]
+        h.send(C.valve_command_msg(stamp, 10.0, 0.0))
+        assert h.moves_after(stamp, start["x1_0"])
+    finally:
+        h.close()
+    assert leftover_nodes(ros_domain_id) == []
+
+
 BAD_COMMANDS = {
     "names": lambda s: _cmd(s, ["valve_left", "valve_up"], [10.0, 0.0]),
     "names_missing": lambda s: _cmd(s, ["valve_left"], [10.0]),
