@@ -141,4 +141,6 @@ class FaultInjector(DeviceBackend):
         self.inner.close()
 
     def __getattr__(self, name):        # the wrapped backend's own attributes (identity, u_o, ...)
+        if name == "inner":
+            raise AttributeError(name)
         return getattr(self.inner, name)
