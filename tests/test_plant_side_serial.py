@@ -141,6 +141,7 @@ def conformance_on_rig(tmp_path, driver_params=None):
         code = check.proc.wait(timeout=120)
         assert procs[1].alive(), procs[1].log_text()
     finally:
+        procs[1].stop()                 # plant_node before its device: it preloads and closes a live device
         stop_all(procs)
     return code, json.loads(report.read_text())["rows"], check, procs
 
@@ -161,8 +162,11 @@ def test_conformance_passes_on_the_serial_template_through_plant_node(tmp_path, 
 
 
 def test_plant_side_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_path, ros_domain_id):
-    code, rows, check, _ = conformance_on_rig(tmp_path, {"command_timeout_s": 5.0})
+    # io_timeout_s 0.5: a read answered late on this loaded machine must not count as a device error, which
+    # would preload the valves at once (the contract's rule) and hide the stale command this test holds
+    code, rows, check, procs = conformance_on_rig(tmp_path, {"command_timeout_s": 5.0, "io_timeout_s": 0.5})
     verdict = {r["name"]: r["ok"] for r in rows}
+    assert "device error on" not in procs[1].log_text(), procs[1].log_text()[-2000:]
     assert code == 1, check.log_text()
     failed = [name for name, ok in verdict.items() if not ok and name not in TIMING_ROWS]   # timing: the machine's
     assert failed == ["stale_command_preload"], check.log_text()
@@ -239,7 +243,8 @@ def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_l
     assert summary["plant"] == "external" and set(summary["processes"]) == {"reference_node", "ilc_node"}
     assert summary["domain_id"] == ros_domain_id
     trials = summary["trials"]
-    assert [t["k"] for t in trials] == [0, 1] and [t["status"] for t in trials] == ["ok", "ok"]
+    assert [t["k"] for t in trials] == [0, 1] and [t["status"] for t in trials] == ["ok", "ok"], [
+        (t["status"], t.get("reason"), t.get("loop")) for t in trials]
     assert all(t["constraint_ok"] for t in trials)
     for t in trials:                                                         # the plant side's loop figures
         loop = t["loop"]
