@@ -343,6 +343,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                             nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"])
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        if not sim_plant:       # the new ILC must hear the running plant_node (and it the ILC) before trial 0
+            driver.wait_for_peers(graph_timeout, procs)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
             recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"))
