@@ -31,8 +31,6 @@ def node_table(node: str, controller: str = "barrier") -> dict:
         from pam_plant.plant_node import PLANT_PARAMS as specs
     elif node == "reference_node":
         from pam_reference.reference_node import REFERENCE_PARAMS as specs
-    elif node == "rig_driver":
-        from pam_rig_driver.driver_node import DRIVER_PARAMS as specs
     else:
         raise KeyError(node)
     return {s.name: s for s in specs}

@@ -113,21 +113,45 @@ def test_stale_command_puts_the_valves_at_preload_once_and_a_command_resumes(pla
 
 
 def test_injected_command_loss_drops_every_valve_command_before_it_reaches_the_valves(tmp_path, ros_domain_id):
-    # fault_command_drop_rate = 1: the soak's "dropped commands" at its extreme; the pushes never
-    # arrive, so the joint stays held at its start pose as it does before a trial's first command
-    h = PlantHarness(tmp_path, command_timeout_s=0.05, fault_command_drop_rate=1.0)
+    # fault.drop_commands = 1: the soak's "dropped commands" at its extreme; the node hears the pushes
+    # but the valves never get them, so the joint stays held at its start pose as it does before a
+    # trial's first command
+    h = PlantHarness(tmp_path, command_timeout_s=0.05, **{"fault.drop_commands": 1.0})
     try:
         start = h.reset()
         stamp = h.states[-1][0]
         for _ in range(20):
             h.send(C.valve_command_msg(stamp, 10.0, 0.0))
         assert held(h.after(stamp, 300), start["x1_0"])
-        assert "stale command" not in h.proc.log_text()        # nothing arrived: no duty to arm
         # the same pushes with the loss off do arrive and move the joint
-        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault_command_drop_rate": 0.0}, h.procs)[0].successful
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.drop_commands": 0.0}, h.procs)[0].successful
         stamp = h.states[-1][0]
         for _ in range(3):
             h.send(C.valve_command_msg(stamp, 10.0, 0.0))
+        assert h.moves_after(stamp, start["x1_0"])
+    finally:
+        h.close()
+    assert leftover_nodes(ros_domain_id) == []
+
+
+def test_a_device_error_puts_the_valves_at_preload_at_once_and_the_next_command_writes_again(tmp_path, ros_domain_id):
+    # the fault injector's write errors behind the real node: a failed write preloads (logged with its
+    # count; that the valves are at preload at once is checked at the device in tests/test_plant_side.py),
+    # and once the device works again a valid command reaches the valves
+    h = PlantHarness(tmp_path, command_timeout_s=0.05)
+    try:
+        start = h.reset()
+        stamp = h.states[-1][0]
+        h.send(C.valve_command_msg(stamp, 10.0, 0.0))
+        assert h.moves_after(stamp, start["x1_0"])
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.write_errors": 1.0}, h.procs)[0].successful
+        h.send(C.valve_command_msg(h.states[-1][0], 10.0, 0.0))
+        line = "device error on write (1 so far): injected write error (fault.write_errors); valves at the preload"
+        assert h.spin_until(lambda: line in h.proc.log_text()), h.proc.log_text()
+        start = h.reset()
+        assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.write_errors": 0.0}, h.procs)[0].successful
+        stamp = h.states[-1][0]
+        h.send(C.valve_command_msg(stamp, 10.0, 0.0))
         assert h.moves_after(stamp, start["x1_0"])
     finally:
         h.close()

@@ -38,7 +38,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
     """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
     s = cfg.spec
     plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "first_reset": first_trial, "substeps": cfg.substeps,
-             "x1_0_base": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
+             "start_pose_rad": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
              "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max, "realtime_priority": priority}
     plant.update(cfg.plant.as_dict())
     plant.update(dataclasses.asdict(cfg.disturbance))
@@ -371,6 +371,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        if not sim_plant:       # the new ILC must hear the running plant_node (and it the ILC) before trial 0
+            driver.wait_for_peers(graph_timeout, procs)
         if bridge is not None:
             if not driver.spin_until(lambda: "ws://" in bridge.log_text(), graph_timeout, procs + [bridge]):
                 raise RuntimeError(f"pam_live did not start within {graph_timeout} s:\n{bridge.log_text()[-2000:]}")
@@ -392,7 +394,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 return k in driver.summaries and k in driver.traces
             if not driver.spin_until(have, per_trial, procs):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
-            if mode == "realtime" and sim_plant:      # a rig's driver publishes no loop figures
+            if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]
