@@ -2,7 +2,7 @@
 
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
-                   [--T SECONDS] [--rate-hz HZ] [--fresh | --resume] [--no-record] [--plant {sim,external}]
+                   [--T SECONDS] [--rate-hz HZ] [--resume | --force] [--no-record] [--plant {sim,external}]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import signal
 import sys
@@ -28,18 +27,18 @@ import time
 import yaml
 
 from pam_ros.isolation import claim_domain, isolated_env
-from pam_bringup.processes import NodeProcess, clean_shared_memory, ros_args, stop_all
+from pam_bringup.processes import PLACEMENTS, NodeProcess, clean_shared_memory, placement_cpus, ros_args, stop_all
 
 MODES = ("realtime", "lockstep")
 
 
 # -- node parameters from one ExperimentConfig (the offline runner's settings) ----------------------
 def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: int, fresh: bool,
-                    priority: int = 0) -> dict:
+                    priority: int = 0, archive_weights: bool = False) -> dict:
     """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
     s = cfg.spec
     plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "first_reset": first_trial, "substeps": cfg.substeps,
-             "x1_0_base": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
+             "start_pose_rad": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
              "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max, "realtime_priority": priority}
     plant.update(cfg.plant.as_dict())
     plant.update(dataclasses.asdict(cfg.disturbance))
@@ -57,6 +56,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
            "valve_v_max": cfg.valves.v_max, "valve_rate_limit": cfg.valves.rate_limit,
            "angle_limit": cfg.limits.angle, "velocity_limit": cfg.limits.velocity,
            "weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
+           "archive_weights": bool(archive_weights),   # --force: the weights already in OUT go aside
            "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
            "sensor_timeout_s": 2.0, "realtime_priority": priority}
     from pam_core.ilc.controllers import make_controller
@@ -83,13 +83,20 @@ NODES = (("pam_plant", "plant_node"), ("pam_reference", "reference_node"), ("pam
 PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers already on the graph
 
 
-def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES) -> list[NodeProcess]:
+# the placement the main job and pam_experiment use unless told otherwise: the one measured best
+# (README, "Loop headroom": pam_loop_bench --placements one-core,split,spread)
+DEFAULT_PLACEMENT = "one-core"
+
+
+def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES,
+                placement: str = "spread") -> list[NodeProcess]:
     os.makedirs(log_dir, exist_ok=True)
+    cpus = placement_cpus(placement)
     procs = []
     try:
         for pkg, exe in nodes:
             procs.append(NodeProcess(pkg, exe, ros_args(params_file) + list(extra_args), env=env,
-                                     log_path=os.path.join(log_dir, f"{exe}.log")))
+                                     log_path=os.path.join(log_dir, f"{exe}.log"), cpus=cpus[exe]))
     except BaseException:
         stop_all(procs)
         raise
@@ -244,6 +251,10 @@ class Driver:
 
     def request_trial(self, timeout: float = 10.0) -> dict:
         deadline = time.monotonic() + timeout
+        # a request sent before the client has discovered the service is lost (it would wait for
+        # an answer until the deadline): wait for the service first, within the same deadline
+        if not self.spin_until(self.trial_reset.service_is_ready, timeout):
+            raise RuntimeError(f"trial reset refused: {self.C.TRIAL_RESET} not available within {timeout:g} s")
         while True:
             fut = self.trial_reset.call_async(self.Trigger.Request())
             self.spin_until(fut.done, max(0.1, deadline - time.monotonic()))
@@ -275,14 +286,16 @@ def interrupt_on_signals() -> None:
 
 
 def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict | None) -> str:
+    from pam_core.strict_json import number      # the records are strict JSON: a missing figure is null
+
     remaining = elapsed / k_done * (n - k_done)
     extra = ""
     if loop:
-        extra = (f"  on-time {loop['on_time'] * 100:6.2f}%  lat p99 {loop['latency_p99_ms']:.3f} ms"
+        extra = (f"  on-time {number(loop['on_time']) * 100:6.2f}%  lat p99 {number(loop['latency_p99_ms']):.3f} ms"
                  f"  overruns {loop['overruns']}")
     flag = "" if entry["status"] == "ok" else f"  [{entry['status']}: {entry['reason']}]"
-    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={entry['J'] * 1e3:8.3f} mrad  "
-            f"max|e1|[t_d,T]={entry['max_e1'] * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
+    return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={number(entry['J']) * 1e3:8.3f} mrad  "
+            f"max|e1|[t_d,T]={number(entry['max_e1']) * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
             f"remaining {remaining:7.1f}s{flag}")
 
 
@@ -295,21 +308,32 @@ def bag_path(out_dir: str) -> str:
     return path
 
 
-def start_recorder(bag_dir: str, env: dict, log_dir: str) -> NodeProcess:
+def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spread") -> NodeProcess:
     """pam_record on the experiment's domain: every topic into the bag ``bag_dir``."""
     os.makedirs(log_dir, exist_ok=True)
     return NodeProcess("pam_report", "pam_record", ["-o", bag_dir, "--discovery-period", "0.1"], env=env,
-                       log_path=os.path.join(log_dir, "pam_record.log"))
+                       log_path=os.path.join(log_dir, "pam_record.log"), cpus=placement_cpus(placement)["pam_record"])
+
+
+def start_live(port: int, env: dict, log_dir: str, placement: str = "spread") -> NodeProcess:
+    """pam_live on the experiment's domain: the stack in Foxglove at ws://127.0.0.1:PORT."""
+    os.makedirs(log_dir, exist_ok=True)
+    return NodeProcess("pam_live", "pam_live", ["--port", str(port)], env=env,
+                       log_path=os.path.join(log_dir, "pam_live.log"), cpus=placement_cpus(placement)["pam_live"])
 
 
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
-        record: bool = False, plant: str = "sim") -> dict:
+        record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
+        archive_weights: bool = False, live: int | None = None) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
-    every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``plant="external"``: no plant_node
-    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only)."""
+    every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``placement``: where the processes sit
+    (pam_bringup.processes.PLACEMENTS).  ``plant="external"``: no plant_node
+    is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
+    ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs."""
     from pam_core.ilc.trial import make_trace
+    from pam_core.strict_json import number
     from pam_offline.runner import summary_header, write_summary, write_trace
 
     if mode not in MODES:
@@ -328,7 +352,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         claim = claim_domain()
         env = isolated_env(claim.domain_id, env)
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
-    params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority)
+    params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
     if not sim_plant:
         params.pop("plant_node")        # the rig's drivers have their own parameters
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
@@ -336,16 +360,29 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     summary["mode"] = mode
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
-    procs, driver, recorder = [], None, None
+    summary["placement"] = placement
+    procs, driver, recorder, bridge = [], None, None, None
     t_start = time.monotonic()
     try:
         procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"),
-                            nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"])
+                            nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"],
+                            placement=placement)
+        if live is not None:
+            bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        if not sim_plant:       # the new ILC must hear the running plant_node (and it the ILC) before trial 0
+            driver.wait_for_peers(graph_timeout, procs)
+        if bridge is not None:
+            if not driver.spin_until(lambda: "ws://" in bridge.log_text(), graph_timeout, procs + [bridge]):
+                raise RuntimeError(f"pam_live did not start within {graph_timeout} s:\n{bridge.log_text()[-2000:]}")
+            summary["live"] = bridge.log_text().split("pam_live: ", 1)[1].split(" ", 1)[0]
+            if not quiet:
+                print(f"[pam_experiment] live view: {summary['live']} (Foxglove / Lichtblick, docs/observability.md)",
+                      file=stream, flush=True)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
-            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"))
+            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"), placement)
             driver.wait_for_recorder(graph_timeout, procs + [recorder])
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
@@ -357,18 +394,20 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 return k in driver.summaries and k in driver.traces
             if not driver.spin_until(have, per_trial, procs):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
-            if mode == "realtime" and sim_plant:      # a rig's driver publishes no loop figures
+            if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
-            trace = make_trace(cfg.spec, ref, entry["x1_0"], cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
+            trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
             write_trace(out_dir, k, trace)
             entry.pop("weights", None)
             loop = driver.loops.get(k) if mode == "realtime" else None
             if mode == "realtime":
-                entry["loop"] = ({key: loop[key] for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
-                                                              "overruns", "period_jitter_p99_ms", "samples")}
+                # "missed": periods the plant ran on the previous command (samples - on time)
+                entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
+                                                                  "latency_max_ms", "overruns", "missed",
+                                                                  "period_jitter_p99_ms", "samples")}
                                  if loop else None)
             summary["trials"].append(entry)
             if not quiet:
@@ -383,7 +422,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     finally:
         if driver is not None:
             driver.close()
-        stop_all(procs)
+        stop_all(procs + ([bridge] if bridge is not None else []))
+        if bridge is not None:
+            procs = procs + [bridge]
         if recorder is not None:          # after the nodes: it records up to their last message, then closes the bag
             recorder.stop(timeouts=(60.0, 5.0, 2.0))
             procs = procs + [recorder]
@@ -399,7 +440,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
 
 
 def main(argv=None) -> int:
-    from pam_offline.cli import final_summary, parse_sets, print_final
+    from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
     from pam_offline.config import load_config
     from pam_core.ilc.controllers import controller_names
 
@@ -424,17 +465,29 @@ def main(argv=None) -> int:
     ap.add_argument("--plant", choices=PLANTS, default="sim",
                     help="sim: start plant_node (default); external: a rig's drivers already running on "
                          "this ROS_DOMAIN_ID are the plant (realtime only; docs/hardware-contract.md)")
+    ap.add_argument("--placement", choices=PLACEMENTS, default=DEFAULT_PLACEMENT,
+                    help="CPU placement: one-core (every process on one CPU), split (plant and ILC on one, the "
+                         "rest on the other), spread (the kernel decides); default %(default)s, the measured best")
+    ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                    help="serve the running stack to Foxglove/Lichtblick at ws://127.0.0.1:PORT (default 8765; pam_live)")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--force", action="store_true",
+                    help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
     args = ap.parse_args(argv)
     try:
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if args.T is not None or args.rate_hz is not None:
             from pam_core.ilc.controllers import TrialSpec
+            from pam_core.ilc.trial import trial_size_check
             dt = 1.0 / args.rate_hz if args.rate_hz else cfg.spec.dt
+            # before the grid is built: a tiny dt must be refused, not allocated
+            trial_size_check(args.T if args.T is not None else cfg.spec.T, dt, cfg.controller, cfg.controller_params)
             cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
                                  t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
             cfg.validate()
+        if not args.resume:             # learned weights are never deleted: the ILC node archives them
+            prepare_out(args.out, args.force, keep=("weights",))
     except (ValueError, OSError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2
@@ -454,7 +507,8 @@ def main(argv=None) -> int:
     try:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
-                      plant=args.plant)
+                      plant=args.plant, placement=args.placement,
+                      archive_weights=args.force and not args.resume, live=args.live)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1

@@ -21,6 +21,8 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from pam_core import strict_json
+
 # -- names ---------------------------------------------------------------------------------
 JOINT_STATE = "pam/joint_state"          # sensor_msgs/JointState, plant -> ILC, reference
 VALVE_COMMAND = "pam/valve_command"      # sensor_msgs/JointState, ILC -> plant
@@ -32,6 +34,7 @@ TRIAL_STATUS = "pam/trial/status"        # std_msgs/String (JSON), latched
 ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, per period, named fields
 TRIAL_SUMMARY = "pam/trial/summary"      # std_msgs/String (JSON), one per trial
 TRIAL_TRACE = "pam/ilc/trace"            # std_msgs/Float64MultiArray, one per trial
+ILC_SIGNALS = "pam/ilc/signals"          # std_msgs/Float64MultiArray, every sample's signals in blocks
 PLANT_LOOP = "pam/plant/loop"            # std_msgs/String (JSON), loop figures per trial
 CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (from the plant)
 
@@ -43,6 +46,7 @@ PHASES = ("idle", "running", "ended", "aborted")
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
          SETPOINT: JointState, TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
+         ILC_SIGNALS: Float64MultiArray,
          TRIAL_TRACE: Float64MultiArray, PLANT_LOOP: String, CLOCK: Clock}
 SERVICES = {PLANT_RESET: Trigger, TRIAL_RESET: Trigger}
 
@@ -95,6 +99,38 @@ def joint_state_msg(stamp_ns: int, x1: float, x2: float) -> JointState:
     return msg
 
 
+class PeriodMessage:
+    """One preallocated message of a per-period topic, filled again each period: building a
+    JointState costs several times more than filling one, and ``publish()`` serializes the message
+    at once, so the same object can be filled and published again right after.  The content is
+    what :func:`joint_state_msg` / :func:`valve_command_msg` build; only stamp and values change.
+
+        state = PeriodMessage.joint_state();   pub.publish(state.fill(stamp_ns, x1, x2))
+        cmd = PeriodMessage.valve_command();   pub.publish(cmd.fill(stamp_ns, u_l, u_r))
+    """
+
+    __slots__ = ("msg", "_stamp", "_a", "_b", "_ia", "_ib")
+
+    def __init__(self, msg: JointState, a: str, ia: int, b: str, ib: int):
+        self.msg, self._stamp = msg, msg.header.stamp
+        self._a, self._b, self._ia, self._ib = getattr(msg, a), getattr(msg, b), ia, ib
+
+    @classmethod
+    def joint_state(cls) -> "PeriodMessage":
+        return cls(joint_state_msg(0, 0.0, 0.0), "position", 0, "velocity", 0)
+
+    @classmethod
+    def valve_command(cls) -> "PeriodMessage":
+        return cls(valve_command_msg(0, 0.0, 0.0), "effort", 0, "effort", 1)
+
+    def fill(self, stamp_ns: int, a: float, b: float) -> JointState:
+        st = self._stamp
+        st.sec, st.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        self._a[self._ia] = a
+        self._b[self._ib] = b
+        return self.msg
+
+
 class BadMessage(ValueError):
     """A message refused by the contract; ``kind`` (one of BAD_KINDS) is what the nodes count."""
 
@@ -114,16 +150,16 @@ def _finite(*values) -> bool:
 def joint_state_from(msg: JointState):
     """(stamp_ns, x1, x2); BadMessage unless ``name`` is exactly the pam joint, position and
     velocity hold one value per name, and both are finite."""
-    names = list(msg.name)
-    if names != [JOINT_NAME]:
-        raise BadMessage("names", f"joint state names {names}, expected exactly {[JOINT_NAME]}")
-    if len(msg.position) != 1 or len(msg.velocity) != 1:
-        raise BadMessage("length", f"joint state has {len(msg.position)} positions and {len(msg.velocity)} "
-                                   "velocities for 1 name")
-    x1, x2 = float(msg.position[0]), float(msg.velocity[0])
-    if not _finite(x1, x2):
+    names, pos, vel = msg.name, msg.position, msg.velocity
+    if len(names) != 1 or names[0] != JOINT_NAME:
+        raise BadMessage("names", f"joint state names {list(names)}, expected exactly {[JOINT_NAME]}")
+    if len(pos) != 1 or len(vel) != 1:
+        raise BadMessage("length", f"joint state has {len(pos)} positions and {len(vel)} velocities for 1 name")
+    x1, x2 = float(pos[0]), float(vel[0])
+    if not (math.isfinite(x1) and math.isfinite(x2)):
         raise BadMessage("non_finite", f"joint state not finite: x1={x1}, x2={x2}")
-    return from_time(msg.header.stamp), x1, x2
+    st = msg.header.stamp
+    return st.sec * 1_000_000_000 + st.nanosec, x1, x2
 
 
 def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
@@ -179,7 +215,7 @@ def reference_from(msg: JointTrajectory) -> dict:
     try:
         info = json.loads(msg.header.frame_id)
         k, dt = int(info["k"]), float(info["dt"])
-    except (ValueError, KeyError, TypeError) as exc:
+    except (ValueError, KeyError, TypeError, OverflowError) as exc:
         raise BadMessage("names", f"reference header.frame_id is not {{\"k\", \"reference\", \"dt\"}}: {exc}") from exc
     if list(msg.joint_names) != [JOINT_NAME]:
         raise BadMessage("names", f"reference joint_names {list(msg.joint_names)}, expected exactly {[JOINT_NAME]}")
@@ -231,12 +267,21 @@ def named_values_from(msg: JointState) -> dict:
 
 # -- JSON records (status, summary, loop figures, service answers) ---------------------------
 def json_msg(record: dict) -> String:
-    return String(data=json.dumps(record, allow_nan=True))
+    """Strict JSON (pam_core.strict_json): a missing or non-finite value is ``null``, never NaN."""
+    return String(data=strict_json.dumps(record))
 
 
 def json_from(msg_or_text) -> dict:
+    """The JSON object of a record; BadMessage (a ValueError) unless it is strict JSON (no NaN or
+    Infinity) and an object."""
     text = msg_or_text.data if hasattr(msg_or_text, "data") else msg_or_text
-    return json.loads(text)
+    try:
+        record = strict_json.loads(text)
+    except (ValueError, TypeError, RecursionError) as exc:
+        raise BadMessage("names", f"record is not strict JSON: {type(exc).__name__}") from None
+    if not isinstance(record, dict):
+        raise BadMessage("names", f"record is a JSON {type(record).__name__}, not an object")
+    return record
 
 
 def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
@@ -267,11 +312,42 @@ def trace_msg(k: int, columns: dict) -> Float64MultiArray:
 
 def trace_from(msg: Float64MultiArray):
     """(k, {field: array}) from a trace message."""
-    d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
-    names = d0.label.split(":", 1)[1].split(",")
-    k = int(d1.label.split(":", 1)[1])
-    data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    try:
+        d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
+        names = d0.label.split(":", 1)[1].split(",")
+        k = int(d1.label.split(":", 1)[1])
+        data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    except (IndexError, ValueError) as exc:
+        raise BadMessage("length", f"trace layout does not describe its data: {exc}") from None
+    if len(names) != d0.size or len(set(names)) != len(names):
+        raise BadMessage("names", f"trace names {names} do not match its {d0.size} rows")
     return k, {name: data[j] for j, name in enumerate(names)}
+
+
+# -- the controller's signals of every sample, in blocks ------------------------------------------
+def signals_block_msg(k: int, names, rows) -> Float64MultiArray:
+    """Consecutive samples of trial k as the controller computed them: one row per sample, one
+    column per field (``names``: "i" first, then the controller's SIGNALS and the valve voltages).
+    Published every few dozen samples, after the commands went out: the complete per-sample record
+    leaves the per-period path (a live view reads the decimated pam/ilc/state).
+
+    layout.dim[0].label = "trial:<k>" (size: samples), layout.dim[1].label = "fields:i,..." ."""
+    names = list(names)
+    msg = Float64MultiArray()
+    n = len(rows)
+    msg.layout.dim = [MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n * len(names)),
+                      MultiArrayDimension(label="fields:" + ",".join(names), size=len(names), stride=len(names))]
+    msg.data = [float(v) for row in rows for v in row]
+    return msg
+
+
+def signals_block_from(msg: Float64MultiArray):
+    """(k, {field: array over the block's samples}) from a signals block."""
+    d0, d1 = msg.layout.dim[0], msg.layout.dim[1]
+    k = int(d0.label.split(":", 1)[1])
+    names = d1.label.split(":", 1)[1].split(",")
+    data = np.asarray(msg.data, dtype=float).reshape(d0.size, d1.size)
+    return k, {name: data[:, j] for j, name in enumerate(names)}
 
 
 # -- publishing while the process may be stopping ---------------------------------------------

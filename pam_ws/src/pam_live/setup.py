@@ -1,6 +1,6 @@
 from setuptools import find_packages, setup
 
-package_name = "pam_rig_driver"
+package_name = "pam_live"
 
 setup(
     name=package_name,
@@ -9,16 +9,15 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
-        ("share/" + package_name + "/config", ["config/rig_driver.yaml"]),
+        ("share/" + package_name + "/layouts", ["share/pam_live_layout.json"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="pam_ws maintainers",
     maintainer_email="maintainers@pam-ws.invalid",
-    description="Driver template for a real PAM rig over a pluggable device backend (serial line protocol).",
+    description="pam_live: the contract topics of a running stack on the Foxglove WebSocket protocol, and a layout.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
-        "rig_driver_node = pam_rig_driver.driver_node:main",
-        "pam_fake_device = pam_hardware.fake_device:main",
+        "pam_live = pam_live.bridge:main",
     ]},
 )
