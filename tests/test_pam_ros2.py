@@ -163,7 +163,9 @@ def test_node_info_of_an_unknown_node_is_one_line_and_status_1(stack):
 def test_topic_verbs_are_pam_topic_under_pam_ros2(stack):
     out = run_until(["topic", "list", "-t"], lambda text: "/pam/joint_state [sensor_msgs/msg/JointState]" in text)
     assert "/pam/trial/status [std_msgs/msg/String]" in out.stdout.splitlines(), out.stdout
-    info = pam_ros2("topic", "info", "/pam/valve_command", "--timeout", "60")
+    # (the tool's own discovery of the ILC's publisher can take longer than the topic's: wait for it)
+    info = run_until(["topic", "info", "/pam/valve_command", "--timeout", "60"],
+                     lambda text: "Publisher count: 1\n" in text)
     assert info.stdout.startswith("Type: sensor_msgs/msg/JointState\nPublisher count: 1\n"), info.stdout
     one_line_error(pam_ros2("topic", "pub", "/x", "std_msgs/msg/String", "{text: hi}", "--once"), 2, "no field 'text'")
 

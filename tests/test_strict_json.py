@@ -60,7 +60,7 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
         answers = []
         for k in (0, 1):
             if k == 1:   # trial 1: the sensor freezes, the ILC aborts it after 0.25 s, before t_delta
-                assert all(r.successful for r in driver.set_parameters("/plant_node", {"fault_freeze_sensor": True},
+                assert all(r.successful for r in driver.set_parameters("/plant_node", {"fault.freeze_sensor": True},
                                                                        procs))
             fut = driver.trial_reset.call_async(driver.Trigger.Request())
             assert driver.spin_until(fut.done, 10.0, procs) and fut.result().success, fut.result()

@@ -187,10 +187,16 @@ def test_shared_trial_facts_must_agree_or_the_trial_is_refused_with_the_reason()
 def test_controller_loop_figures_from_arrival_and_send_times():
     f = ControllerLoopFigures(1e-3)
     t = 0
+    i = 0
     for n, period in enumerate([1_000_000] * 198 + [3_000_000]):
-        f.record(t, t + 200_000 + (n == 50) * 800_000)
+        f.record(t, t + 200_000 + (n == 50) * 800_000, i)
         t += period
-    f.record(t, t + 200_000)
+        i += 1
+    f.record(t, t + 200_000, i)
+    g = ControllerLoopFigures(1e-3)        # a state that never arrived: 2 dt between two computed ones
+    for i, t in enumerate([0, 1_000_000, 3_000_000, 4_000_000]):
+        g.record(t, t + 100_000, i + (i >= 2))
+    assert g.figures()["ilc_state_period_jitter_p99_ms"] == pytest.approx(0.0)
     out = f.figures(missed=2, longest_gap=2)
     assert out["ilc_states"] == 200 and out["ilc_states_missed"] == 2 and out["ilc_longest_gap"] == 2
     assert out["ilc_state_period_max_ms"] == pytest.approx(3.0)

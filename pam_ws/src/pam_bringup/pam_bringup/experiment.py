@@ -294,9 +294,21 @@ def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict |
         extra = (f"  on-time {number(loop['on_time']) * 100:6.2f}%  lat p99 {number(loop['latency_p99_ms']):.3f} ms"
                  f"  overruns {loop['overruns']}")
     flag = "" if entry["status"] == "ok" else f"  [{entry['status']}: {entry['reason']}]"
+    if loop and loop.get("warning"):
+        flag += f"  [missed deadlines: {loop['missed_run_max']} periods in a row]"
     return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={number(entry['J']) * 1e3:8.3f} mrad  "
             f"max|e1|[t_d,T]={number(entry['max_e1']) * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
             f"remaining {remaining:7.1f}s{flag}")
+
+
+def e1_at_missed_run(trace: dict, loop: dict, after: int = 50) -> float | None:
+    """What the longest run of missed deadlines did to the trial: max |e1| over that run and the
+    ``after`` samples that follow it (None without a miss)."""
+    start, run = loop.get("missed_run_start"), loop.get("missed_run_max") or 0
+    if start is None or run <= 0:
+        return None
+    e1 = trace["e1"][start:start + run + after]
+    return float(max(abs(float(v)) for v in e1)) if len(e1) else None
 
 
 def bag_path(out_dir: str) -> str:
@@ -407,8 +419,11 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 # "missed": periods the plant ran on the previous command (samples - on time)
                 entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
                                                                   "latency_max_ms", "overruns", "missed",
-                                                                  "period_jitter_p99_ms", "samples")}
+                                                                  "missed_run_max", "missed_run_start",
+                                                                  "period_jitter_p99_ms", "samples", "warning")}
                                  if loop else None)
+                if loop:
+                    entry["loop"]["e1_at_missed_run"] = e1_at_missed_run(trace, loop)
             summary["trials"].append(entry)
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)

@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
-from pam_core.loop_stats import p99
+from pam_core.loop_stats import p99, period_jitter_ms
 
 
 def _figures(ticks: np.ndarray, answers: np.ndarray, dt_ns: float) -> dict:
@@ -38,7 +38,7 @@ def _figures(ticks: np.ndarray, answers: np.ndarray, dt_ns: float) -> dict:
             "missed": int(n - on_time.sum()),
             "latency_p50_ms": float(np.median(lat)) if len(lat) else float("nan"),
             "latency_p99_ms": p99(lat) if len(lat) else float("nan"),
-            "period_jitter_p99_ms": p99(np.abs(periods - dt_ns)) * 1e-6 if len(periods) else float("nan")}
+            "period_jitter_p99_ms": period_jitter_ms(periods, dt_ns)}
 
 
 def plant_main(args=None) -> int:

@@ -144,7 +144,7 @@ class TrialLoop:
 
     * ``on_time``: share of samples whose command arrived before the next tick (``missed`` the
       others: periods the valves ran on the previous command), ``missed_run_max`` the longest
-      run of consecutive missed samples;
+      run of consecutive missed samples and ``missed_run_start`` its first sample (None: no miss);
     * ``latency_p50/p99/max_ms``: tick -> command arrival;
     * ``overruns``: grid periods skipped by late ticks since the reset;
     * ``period_jitter_p99_ms``: period jitter (module docstring) of the tick intervals, nominal dt;
@@ -177,7 +177,7 @@ class TrialLoop:
         if not answered:
             return None
         last = min(max(answered), n_last)      # a trial that reached its end spans samples 0..N
-        on_time, run, run_max, latencies, lateness, ticks = 0, 0, 0, [], [], []
+        on_time, run, run_max, run_start, latencies, lateness, ticks = 0, 0, 0, None, [], [], []
         for j, (i, s) in enumerate(zip(idx, stamps)):
             if i > last:
                 break
@@ -190,13 +190,25 @@ class TrialLoop:
                 run = 0
             else:
                 run += 1
-                run_max = max(run_max, run)
+                if run > run_max:
+                    run_max, run_start = run, i - run + 1
             lateness.append(abs(late_ns))
             ticks.append(tick_t)
         samples = last + 1
         return {"k": int(k), "samples": samples, "on_time": on_time / samples,
                 "latency_p50_ms": _percentile_ms(latencies, 50), "latency_p99_ms": _percentile_ms(latencies, 99),
                 "latency_max_ms": _percentile_ms(latencies, 100), "overruns": int(self.overruns),
-                "missed": samples - on_time, "missed_run_max": run_max,
+                "missed": samples - on_time, "missed_run_max": run_max, "missed_run_start": run_start,
                 "period_jitter_p99_ms": period_jitter_ms(np.diff(np.asarray(ticks, dtype=np.int64)), self.dt_ns),
                 "tick_lateness_p99_ms": _percentile_ms(lateness, 99)}
+
+
+def miss_burst(record: dict, threshold: int) -> str | None:
+    """The warning for a trial whose valves ran on a stale command for ``threshold`` periods or more
+    in a row (a burst of missed deadlines, ``missed_run_max`` of :meth:`TrialLoop.figures`), or None.
+    ``threshold`` 0 turns the warning off."""
+    run = record.get("missed_run_max") or 0
+    if threshold <= 0 or run < threshold:
+        return None
+    return (f"trial {record.get('k')}: {run} periods in a row on the previous command from sample "
+            f"{record.get('missed_run_start')} ({record.get('missed')} missed in all; warning threshold {threshold})")

@@ -302,7 +302,7 @@ class IlcNode(Node):
         tr.last_stamp, tr.last_cmd = stamp, cmd
         if not self._closing:
             C.publish(self, self.cmd_pub, cmd)
-            self.loop_figures.record(arrived, time.perf_counter_ns())
+            self.loop_figures.record(arrived, time.perf_counter_ns(), runner.next_i - 1)
             # observability after the command, and off the per-period path: every sample's signals go
             # out in blocks (pam/ilc/signals), a decimated live view on pam/ilc/state
             sig = self.ctrl.last()

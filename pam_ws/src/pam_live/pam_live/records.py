@@ -24,12 +24,12 @@ def _num(v):
 class LoopRecords:
     """Joins and decimates the per-sample messages of the running trial."""
 
-    def __init__(self, decimate: int, b_eps: float | None = None, keep: int = 64):
+    def __init__(self, decimate: int, b_eps: float | None = None, keep: int = 512):
         if decimate < 1:
             raise ValueError(f"decimate={decimate}: must be >= 1")
         self.decimate, self.b_eps, self.keep = int(decimate), b_eps, keep
         self.k, self.start_ns, self.dt_ns, self.x1d = None, None, None, None
-        self._x1 = {}                    # stamp -> x1 of the recent decimated samples
+        self._x1 = {}                    # stamp -> x1 of the most recent states
         self.seen = self.sent = 0
 
     def on_status(self, status: dict) -> None:
@@ -46,11 +46,11 @@ class LoopRecords:
         return int(round((stamp_ns - self.start_ns) / self.dt_ns))
 
     def on_joint_state(self, stamp_ns: int, x1: float) -> None:
-        i = self._index(stamp_ns)
-        if i is not None and i % self.decimate == 0:
-            self._x1[stamp_ns] = x1
-            if len(self._x1) > self.keep:
-                self._x1.pop(next(iter(self._x1)))
+        # every recent state, by stamp: the controller's sample index counts from the first state at or
+        # after start_ns, which need not be start_ns itself, so the join is by stamp, not by index
+        self._x1[stamp_ns] = x1
+        if len(self._x1) > self.keep:
+            self._x1.pop(next(iter(self._x1)))
 
     def on_controller_state(self, stamp_ns: int, fields: dict) -> dict | None:
         """The record of this sample when it is one of the forwarded ones, else None."""

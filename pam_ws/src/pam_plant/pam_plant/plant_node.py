@@ -31,6 +31,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from pam_contract import contract as C
+from pam_core.loop_stats import miss_burst
 from pam_core.plant.model import UNIT_READINGS, Disturbance, PamParameters
 from pam_hardware.backend import BACKEND_KINDS, DeviceError, make_backend
 from pam_hardware.faults import FAULT_MEANINGS, FAULT_RANGES, FaultInjector, Faults
@@ -82,6 +83,9 @@ PLANT_PARAMS = MODEL_PARAMS + DISTURBANCE_PARAMS + FAULT_PARAMS + (
           "1 = every period", 1, 100000, read_only=True),
     Param("command_timeout_s", 0.1, "realtime: no valid valve command for this long after the first one of a "
           "trial -> both valves at the preload voltage u_o until the next valid one (s)", 1e-4, 600.0),
+    Param("miss_burst_warn", 10, "realtime: a trial whose valves ran this many periods in a row on the previous "
+          "command (missed deadlines) is reported with a warning (loop record, log, /diagnostics); 0 = never",
+          0, 10**6),
     REALTIME_PRIORITY,
 )
 PLANT_THRESHOLDS = D.LOOP_THRESHOLDS + (
@@ -128,6 +132,8 @@ class PlantNode(Node):
         self._closing = False
         self._status = None             # the last trial status received
         self.state_pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
+        self._state_msg = C.PeriodMessage.joint_state()       # filled again every period
+        self._last_burst = None         # the last trial's miss-burst warning (/diagnostics)
         self.loop_pub = self.create_publisher(String, C.PLANT_LOOP, C.RECORD_QOS)
         self._command_sub = self.create_subscription(JointState, C.VALVE_COMMAND, self._on_command, C.LOOP_QOS)
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
@@ -182,11 +188,17 @@ class PlantNode(Node):
         if self.lockstep and clock:
             C.publish(self, self.clock_pub, Clock(clock=C.to_time(self.side.stamp)))
         if state is not None:
-            C.publish(self, self.state_pub, C.joint_state_msg(*state))
+            C.publish(self, self.state_pub, self._state_msg.fill(*state))
 
     def _emit_loop(self, record) -> None:
-        if record is not None and not self._closing:
-            C.publish(self, self.loop_pub, C.json_msg(record))
+        if record is None or self._closing:
+            return
+        warning = miss_burst(record, self.params["miss_burst_warn"])
+        if warning is not None:
+            record["warning"] = warning
+            self._last_burst = warning
+            self.get_logger().warning(f"missed deadlines: {warning}")
+        C.publish(self, self.loop_pub, C.json_msg(record))
 
     def _tick(self) -> None:
         if self._closing:
@@ -252,6 +264,8 @@ class PlantNode(Node):
         counters.update(side.counters())
         counters.update({f"injected.{k}": n for k, n in self.faults.injected.items()})
         problems = [(D.WARN, "fault injection active: " + ", ".join(faults))] if faults else []
+        if self._last_burst is not None:
+            problems.append((D.WARN, f"missed deadlines: {self._last_burst}"))
         return D.Report(values, counters, problems)
 
     def shutdown(self) -> None:

@@ -16,6 +16,8 @@ LOOP_COLUMNS = (
     ("latency_p99_ms", "latency p99", 1.0, "ms"),
     ("overruns", "overruns", None, ""),
     ("missed", "periods on the previous command", None, ""),
+    ("missed_run_max", "longest run of them", None, ""),
+    ("e1_at_missed_run", "max|e1| there", 1e3, "mrad"),
 )
 
 
