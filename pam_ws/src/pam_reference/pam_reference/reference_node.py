@@ -69,7 +69,9 @@ class ReferenceNode(Node):
         self.supervisor = TrialSupervisor(self.T, p["supervision_margin_s"])
         self.supervised_aborts = 0
         self.plant_refusal = None       # why the plant's last reset answer was refused (its dt), if it was
-        self.loop_stats = LoopStats(self.dt, break_after_s=0.05)   # one tick per setpoint; trials are segments
+        # one tick per relayed setpoint: it follows the decimated pam/ilc/state (the ILC's state_every),
+        # off the per-period path, so its rate is reported but not judged against rate_hz
+        self.loop_stats = LoopStats(None, break_after_s=0.5)
         self.diagnostics = D.NodeDiagnostics(self, "trials", self._diagnostics, D.LOOP_THRESHOLDS)
         self.ref_pub = self.create_publisher(JointTrajectory, C.REFERENCE, C.LATCHED_QOS)
         self.status_pub = self.create_publisher(String, C.TRIAL_STATUS, C.LATCHED_QOS)
@@ -215,7 +217,7 @@ class ReferenceNode(Node):
         values = {"phase": s["phase"], "k": s["k"], "reason": s["reason"] or "none", "reference": s.get("reference") or "none",
                   "sample": self.last_i if s["phase"] == "running" else None, "N": self.N,
                   "plant_reset_pending": self._pending is not None,
-                  **D.loop_values(self.loop_stats.window(), 1.0 / self.dt if realtime else None)}
+                  **D.loop_values(self.loop_stats.window(), None)}
         refused, counters = D.refused_counts(getattr(self, "bad_messages", {}))
         values.update(refused)
         values["supervised_aborts"] = self.supervised_aborts
