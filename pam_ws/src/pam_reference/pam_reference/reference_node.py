@@ -213,7 +213,6 @@ class ReferenceNode(Node):
     def _diagnostics(self) -> D.Report:
         """/diagnostics (1 Hz, off the loop): trial phase and k, progress, setpoint loop, refusals."""
         s = self.status
-        realtime = not self.get_parameter("use_sim_time").value
         values = {"phase": s["phase"], "k": s["k"], "reason": s["reason"] or "none", "reference": s.get("reference") or "none",
                   "sample": self.last_i if s["phase"] == "running" else None, "N": self.N,
                   "plant_reset_pending": self._pending is not None,
