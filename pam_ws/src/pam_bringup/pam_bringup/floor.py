@@ -21,9 +21,13 @@ import os
 import time
 
 import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
 
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
+from pam_contract import contract as C
 from pam_core.loop_stats import p99, period_jitter_ms
+from pam_ros.params import apply_realtime_priority, run_node
 
 
 def _figures(ticks: np.ndarray, answers: np.ndarray, dt_ns: float) -> dict:
@@ -41,124 +45,86 @@ def _figures(ticks: np.ndarray, answers: np.ndarray, dt_ns: float) -> dict:
             "period_jitter_p99_ms": period_jitter_ms(periods, dt_ns)}
 
 
-def plant_main(args=None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
-    from rclpy.node import Node
-    from sensor_msgs.msg import JointState
+class FloorPlant(Node):
+    """A timer publishing the plant's state message on the tick grid; records tick and answer times."""
 
-    from pam_contract import contract as C
-    from pam_ros.params import apply_realtime_priority
+    def __init__(self):
+        super().__init__("pam_floor_plant")
+        self.rate = self.declare_parameter("rate_hz", 1000.0).value
+        self.duration = self.declare_parameter("duration_s", 10.0).value
+        self.out = self.declare_parameter("out", "").value
+        self.dt_ns = C.period_ns(1.0 / self.rate)
+        self.pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
+        self.state = C.PeriodMessage.joint_state()
+        self.create_subscription(JointState, C.VALVE_COMMAND, self.on_answer, C.LOOP_QOS)
+        n = int(self.duration * self.rate) + 1
+        self.ticks = np.zeros(n, dtype=np.int64)
+        self.answers = np.zeros(n, dtype=np.int64)
+        self.first = None           # index of the first tick counted (after the first answer)
+        self.n = -1
+        self.done = False           # run_node stops the spin once this is set
+        self.origin = self.get_clock().now().nanoseconds
+        self.create_timer(1.0 / self.rate, self.tick)
+        apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
 
-    rclpy.init(args=args)
-
-    class FloorPlant(Node):
-        def __init__(self):
-            super().__init__("pam_floor_plant")
-            self.rate = self.declare_parameter("rate_hz", 1000.0).value
-            self.duration = self.declare_parameter("duration_s", 10.0).value
-            self.out = self.declare_parameter("out", "").value
-            self.dt_ns = C.period_ns(1.0 / self.rate)
-            self.pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
-            self.state = C.PeriodMessage.joint_state()
-            self.create_subscription(JointState, C.VALVE_COMMAND, self.on_answer, C.LOOP_QOS)
-            n = int(self.duration * self.rate) + 1
-            self.ticks = np.zeros(n, dtype=np.int64)
-            self.answers = np.zeros(n, dtype=np.int64)
-            self.first = None           # index of the first answered tick
-            self.n = -1
-            self.done = False
-            self.origin = self.get_clock().now().nanoseconds
-            self.create_timer(1.0 / self.rate, self.tick)
-            apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
-
-        def tick(self):
-            now = self.get_clock().now().nanoseconds
-            t = time.perf_counter_ns()
-            n = max(C.sample_index(now, self.origin, self.dt_ns), self.n + 1)
-            self.n = n
-            if self.first is not None:
-                i = n - self.first
-                if i >= len(self.ticks):
-                    self.finish()
-                    return
-                self.ticks[i] = t
-            C.publish(self, self.pub, self.state.fill(self.origin + n * self.dt_ns, 0.7, 0.0))
-
-        def on_answer(self, msg):
-            t = time.perf_counter_ns()
-            stamp, _, _ = C.valve_command_from(msg)
-            n = C.sample_index(stamp, self.origin, self.dt_ns)
-            if self.first is None:
-                self.first = n + 1       # counted from the next tick on
-                self.cpu0 = time.process_time()
-                open(self.out + ".started", "w").close()
-                return
+    def tick(self):
+        now = self.get_clock().now().nanoseconds
+        t = time.perf_counter_ns()
+        n = max(C.sample_index(now, self.origin, self.dt_ns), self.n + 1)
+        self.n = n
+        if self.first is not None:
             i = n - self.first
-            if 0 <= i < len(self.answers) and self.answers[i] == 0:
-                self.answers[i] = t
-
-        def finish(self):
-            if self.done:
+            if i >= len(self.ticks):
+                self.finish()
                 return
-            self.done = True
-            fig = _figures(self.ticks, self.answers, self.dt_ns)
-            fig["rate_hz"] = self.rate
-            fig["plant_cpu_s"] = time.process_time() - self.cpu0
-            with open(self.out, "w") as fh:
-                fh.write(json.dumps(fig) + "\n")
+            self.ticks[i] = t
+        C.publish(self, self.pub, self.state.fill(self.origin + n * self.dt_ns, 0.7, 0.0))
 
-    node = FloorPlant()
-    executor = EventsExecutor()
-    executor.add_node(node)
-    try:
-        while rclpy.ok() and not node.done:
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    def on_answer(self, msg):
+        t = time.perf_counter_ns()
+        stamp, _, _ = C.valve_command_from(msg)
+        n = C.sample_index(stamp, self.origin, self.dt_ns)
+        if self.first is None:
+            self.first = n + 1       # counted from the next tick on
+            self.cpu0 = time.process_time()
+            open(self.out + ".started", "w").close()
+            return
+        i = n - self.first
+        if 0 <= i < len(self.answers) and self.answers[i] == 0:
+            self.answers[i] = t
+
+    def finish(self):
+        if self.done:
+            return
+        self.done = True
+        fig = _figures(self.ticks, self.answers, self.dt_ns)
+        fig["rate_hz"] = self.rate
+        fig["plant_cpu_s"] = time.process_time() - self.cpu0
+        with open(self.out, "w") as fh:
+            fh.write(json.dumps(fig) + "\n")
+
+
+class FloorController(Node):
+    """Answers each state with the ILC's command message (same stamp), nothing else."""
+
+    def __init__(self):
+        super().__init__("pam_floor_controller")
+        self.pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
+        self.cmd = C.PeriodMessage.valve_command()
+        self.create_subscription(JointState, C.JOINT_STATE, self.on_state, C.LOOP_QOS)
+        apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
+
+    def on_state(self, msg):
+        stamp, _, _ = C.joint_state_from(msg)
+        C.publish(self, self.pub, self.cmd.fill(stamp, 2.5, 2.5))
+
+
+def plant_main(args=None) -> int:
+    return run_node(FloorPlant, args)        # the nodes' own main(): the same executor and spin
 
 
 def controller_main(args=None) -> int:
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-    from rclpy.experimental import EventsExecutor
-    from rclpy.node import Node
-    from sensor_msgs.msg import JointState
-
-    from pam_contract import contract as C
-    from pam_ros.params import apply_realtime_priority
-
-    rclpy.init(args=args)
-
-    class FloorController(Node):
-        def __init__(self):
-            super().__init__("pam_floor_controller")
-            self.pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
-            self.cmd = C.PeriodMessage.valve_command()
-            self.create_subscription(JointState, C.JOINT_STATE, self.on_state, C.LOOP_QOS)
-            apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
-
-        def on_state(self, msg):
-            stamp, _, _ = C.joint_state_from(msg)
-            C.publish(self, self.pub, self.cmd.fill(stamp, 2.5, 2.5))
-
-    node = FloorController()
-    executor = EventsExecutor()
-    executor.add_node(node)
-    try:
-        while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(FloorController, args)
 
 
 def run_floor(rate_hz: float = 1000.0, duration_s: float = 10.0, priority: int = 0, placement: str = "spread",

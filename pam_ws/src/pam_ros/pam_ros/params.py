@@ -177,7 +177,7 @@ def run_node(node_cls, args=None) -> int:
         gc.freeze()        # what exists now is never scanned again: shorter collector pauses in the loop
         executor = EventsExecutor()
         executor.add_node(node)
-        while rclpy.ok() and not stop_requests:
+        while rclpy.ok() and not stop_requests and not getattr(node, "done", False):   # done: a node that ends by itself
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
