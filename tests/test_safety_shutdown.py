@@ -23,7 +23,8 @@ def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_tria
                                                                                            sig):
     cfg = load_config(None, trials=2, seed=3)
     cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
-    params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    # SCHED_FIFO as a rig runs the loop (where permitted): trial 0 must complete on a loaded host too
+    params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
     params["ilc_node"].update(auto_advance=False, sensor_timeout_s=5.0)
     path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False)
     procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
@@ -39,7 +40,7 @@ def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_tria
         assert driver.spin_until(lambda: driver.node.count_publishers(C.VALVE_COMMAND) >= 1, 10.0, procs)
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries, 30.0, procs)
-        assert driver.summaries[0]["status"] == "ok"
+        assert driver.summaries[0]["status"] == "ok", driver.summaries[0]
         assert driver.request_trial()["k"] == 1
         assert driver.spin_until(lambda: any(s["k"] == 1 and s["phase"] == "running" for s in driver.statuses),
                                  10.0, procs)
