@@ -143,8 +143,8 @@ def main(argv=None) -> int:
                     record=record, placement=placement, live=args.live)
             f = loop_figures(s)
             say(f"[bench] realtime {args.controller}, {args.trials} trials of {args.T} s at 1 kHz, placement "
-                f"{placement}, rt-priority {args.rt_priority}, recording {'on' if record else 'off'}: "
-                f"{time.monotonic() - t0:.0f} s; {load()}", lines)
+                f"{placement}, rt-priority {args.rt_priority} (granted: {s.get('scheduling')}), recording "
+                f"{'on' if record else 'off'}: {time.monotonic() - t0:.0f} s; {load()}", lines)
             say(compare_lines(f"1 kHz {placement}", floor, f, MISS_RATIO), lines)
             late = [t["max_e1"] for t in s["trials"]]
             say(f"[1 kHz {placement}] late max|e1| (mrad) trial 0 {late[0] * 1e3:.3f}, last {late[-1] * 1e3:.3f}", lines)

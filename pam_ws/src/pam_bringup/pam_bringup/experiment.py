@@ -27,7 +27,7 @@ import time
 import yaml
 
 from pam_ros.isolation import claim_domain, isolated_env
-from pam_bringup.processes import PLACEMENTS, NodeProcess, clean_shared_memory, placement_cpus, ros_args, stop_all
+from pam_bringup.processes import LOOP_PROCESSES, PLACEMENTS, NodeProcess, clean_shared_memory, placement_cpus, ros_args, stop_all
 
 MODES = ("realtime", "lockstep")
 
@@ -301,6 +301,19 @@ def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict |
             f"remaining {remaining:7.1f}s{flag}")
 
 
+def scheduling(procs) -> dict:
+    """{process name: "SCHED_FIFO <priority>" or "normal"}, read from the running processes (what the
+    kernel granted, not what was asked)."""
+    out = {}
+    for p in procs:
+        try:
+            fifo = os.sched_getscheduler(p.pid) == os.SCHED_FIFO
+            out[p.name] = f"SCHED_FIFO {os.sched_getparam(p.pid).sched_priority}" if fifo else "normal"
+        except OSError:
+            out[p.name] = "unknown"
+    return out
+
+
 def e1_at_missed_run(trace: dict, loop: dict, after: int = 50) -> float | None:
     """What the longest run of missed deadlines did to the trial: max |e1| over that run and the
     ``after`` samples that follow it (None without a miss)."""
@@ -383,6 +396,13 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
         driver = Driver()
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        summary["scheduling"] = scheduling(procs)
+        if priority > 0 and mode == "realtime":
+            missing = [n for n, how in summary["scheduling"].items() if n in LOOP_PROCESSES and how == "normal"]
+            if missing:
+                print(f"[pam_experiment] WARNING: SCHED_FIFO {priority} not granted to {', '.join(missing)} (needs root "
+                      "or CAP_SYS_NICE): the loop runs with normal scheduling, and its figures are those",
+                      file=stream, flush=True)
         if not sim_plant:       # the new ILC must hear the running plant_node (and it the ILC) before trial 0
             driver.wait_for_peers(graph_timeout, procs)
         if bridge is not None:
