@@ -98,6 +98,19 @@ def test_records_join_the_three_messages_of_a_sample_and_forward_one_in_decimate
         "plant_node": {"level": 1, "message": "slow", "jitter_p99_ms": 0.2, "mode": "lockstep", "x": None}}
 
 
+def test_records_that_arrive_before_their_trials_reference_are_held_and_sent_when_it_comes():
+    # (the reliable latched reference can reach the bridge after the first best-effort states; the
+    # ILC's record names its trial and state, so neither the status nor the joint state is needed)
+    rec = LoopRecords(decimate=2, b_eps=0.15)
+    fields = [{"i": float(i), "k": 3.0, "x1": 0.7 + 0.01 * i, "eps1": 0.0, "u": 0.5, "valve_left": 3.0,
+               "valve_right": 2.0} for i in range(6)]
+    assert all(rec.on_controller_state(1000 + i, f) is None for i, f in enumerate(fields))
+    out = rec.on_reference(3, np.linspace(1.0, 1.5, 6), np.arange(6) * 0.001)
+    assert [r["i"] for r in out] == [0, 2, 4] and [r["k"] for r in out] == [3, 3, 3]
+    assert out[1]["x1"] == pytest.approx(0.72) and out[1]["x1d"] == pytest.approx(1.2) and out[2]["t"] == pytest.approx(0.004)
+    assert rec.on_reference(4, np.zeros(3)) == []          # nothing held for trial 4
+
+
 def test_the_layout_plots_x1_x1d_eps1_band_u_valves_and_loop_health_from_served_fields():
     layout = json.load(open(LAYOUT))
     paths = [p["value"] for cfg in layout["configById"].values() for p in cfg.get("paths", [])]
@@ -128,7 +141,12 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
         url = re.search(r"ws://\S+", live.log_text()).group(0)
         # the bridge has read b_eps from the ILC node and subscribed to the loop
         assert driver.spin_until(lambda: "b_eps = 0.15" in live.log_text(), 30.0, procs), live.log_text()
-        assert driver.spin_until(lambda: driver.node.count_subscribers("pam/ilc/state") >= 2, 30.0, procs)
+        # the bridge's readers of the latched status and reference, and of the loop, are in the graph
+        # (a reader that joins after the trial started gets only the newest latched status)
+        def bridge_subscribed():
+            return all(any(i.node_name == "pam_live" for i in driver.node.get_subscriptions_info_by_topic(t))
+                       for t in ("/pam/trial/status", "/pam/reference", "/pam/ilc/state", "/pam/trial/summary"))
+        assert driver.spin_until(bridge_subscribed, 30.0, procs)
         with pytest.raises(InvalidStatus, match="400"):       # the old name alone is refused by this server
             connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=20)
         client = FoxgloveClient(url)
@@ -148,7 +166,8 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
     assert live.proc.returncode == 0, live.log_text()
     trace = driver.traces[0]
     samples = [m for _, m in client.messages["/pam/live/loop"] if m["k"] == 0]
-    assert len(samples) >= 50, len(samples)         # of the 101 forwarded (best effort: a few may drop)
+    health = [m.get("pam_live") for _, m in client.messages["/pam/live/health"]]
+    assert len(samples) >= 50, (len(samples), client.subs, {t: len(v) for t, v in client.messages.items()}, health[-3:])  # of the 101 forwarded (best effort: a few may drop)
     assert all(m["i"] % 20 == 0 for m in samples)
     joined = [m for m in samples if m["x1"] is not None]     # (x1 of a joint state the bridge missed: null)
     assert len(joined) >= 0.9 * len(samples), (len(joined), len(samples))

@@ -33,10 +33,18 @@ def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unle
                                         lambda m: samples.append(C.named_values_from(m)["i"]), C.LOOP_QOS)
         driver.wait_for_graph(60.0, procs)
         # two requests at once: one trial 0, the other refused while the first reset is in progress
-        futures = [driver.trial_reset.call_async(driver.Trigger.Request()) for _ in range(2)]
-        assert driver.spin_until(lambda: all(f.done() for f in futures), 10.0, procs)
-        answers = [f.result() for f in futures]
-        assert sorted(a.success for a in answers) == [False, True]
+        # (until the reference node itself has discovered the plant's reset service, both are refused
+        # with "not available": that pair is asked again)
+        deadline = time.monotonic() + 20.0
+        while True:
+            futures = [driver.trial_reset.call_async(driver.Trigger.Request()) for _ in range(2)]
+            assert driver.spin_until(lambda: all(f.done() for f in futures), 10.0, procs)
+            answers = [f.result() for f in futures]
+            if any(a.success for a in answers) or not all("not available" in a.message for a in answers):
+                break
+            assert time.monotonic() < deadline, [a.message for a in answers]
+            driver.spin_until(lambda: False, 0.2, procs)
+        assert sorted(a.success for a in answers) == [False, True], [a.message for a in answers]
         assert C.json_from([a for a in answers if a.success][0].message)["k"] == 0
         assert "still being reset" in [a for a in answers if not a.success][0].message
         # a reset while trial 0 runs (past sample 300 of 3000)

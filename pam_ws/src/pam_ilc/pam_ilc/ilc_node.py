@@ -182,7 +182,9 @@ class IlcNode(Node):
         self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
         self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
         self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        self.field_names = ("i",) + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
+        # "i" first (the reference node reads it there); k and the measured state make each record
+        # self-contained for a live view that may see it before the status or the joint state
+        self.field_names = ("i", "k", "x1", "x2") + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
         self._state_every, self._block_size = p["state_every"], p["signals_block"]
         apply_realtime_priority(self, p["realtime_priority"])
         how = (f"resumed from {self.resumed_from} (next trial {self.next_k})" if self.resumed_from else
@@ -309,7 +311,7 @@ class IlcNode(Node):
             if self._has_margin and sig["margin"] < tr.margin_min:
                 tr.margin_min = sig["margin"]          # read by the 1 Hz diagnostics
             i = runner.next_i - 1
-            row = [i] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
+            row = [i, tr.k, x1, x2] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
             block = self._block
             block.append(row)
             if len(block) >= self._block_size:

@@ -101,7 +101,8 @@ class LiveBridge(Node):
             r = C.reference_from(msg)
         except C.BadMessage:
             return
-        self.records.on_reference(r["k"], r["x1d"])
+        for rec in self.records.on_reference(r["k"], r["x1d"], r["t"]):
+            self.loop_channel.log(rec, log_time=time.time_ns())
 
     # -- the loop, decimated -------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:

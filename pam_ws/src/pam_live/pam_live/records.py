@@ -30,6 +30,7 @@ class LoopRecords:
         self.decimate, self.b_eps, self.keep = int(decimate), b_eps, keep
         self.k, self.start_ns, self.dt_ns, self.x1d = None, None, None, None
         self._x1 = {}                    # stamp -> x1 of the most recent states
+        self._held = []                  # (k, i, x1, fields) waiting for the reference of their trial
         self.seen = self.sent = 0
 
     def on_status(self, status: dict) -> None:
@@ -37,8 +38,12 @@ class LoopRecords:
             self.k, self.start_ns = int(status["k"]), int(status["start_ns"])
             self.dt_ns = int(round(float(status["dt"]) * 1e9))
 
-    def on_reference(self, k: int, x1d) -> None:
-        self.reference = (int(k), np.asarray(x1d, dtype=float))
+    def on_reference(self, k: int, x1d, t=None) -> list:
+        """The reference of trial k; returns the records of k held back until it arrived (a reliable
+        latched message can reach this process after the first best-effort states of its trial)."""
+        self.reference = (int(k), np.asarray(x1d, dtype=float), None if t is None else np.asarray(t, dtype=float))
+        held, self._held = [f for f in self._held if f[0] == int(k)], [f for f in self._held if f[0] > int(k)]
+        return [rec for rec in (self._complete(*h) for h in held) if rec is not None]
 
     def _index(self, stamp_ns: int):
         if self.start_ns is None or not self.dt_ns:
@@ -56,12 +61,31 @@ class LoopRecords:
         """The record of this sample when it is one of the forwarded ones, else None."""
         self.seen += 1
         i = int(fields.get("i", -1))
-        if i < 0 or i % self.decimate or self.k is None:
+        # the ILC's record names its trial and the state it was given; older ones lean on the status
+        # and on the joint state of the same stamp (which may arrive after it)
+        k = int(fields["k"]) if "k" in fields else self.k
+        if i < 0 or i % self.decimate or k is None:
             return None
         x1 = self._x1.pop(stamp_ns, None)
+        if "x1" in fields:
+            x1 = fields["x1"]
         ref = getattr(self, "reference", None)
-        x1d = float(ref[1][i]) if ref is not None and ref[0] == self.k and i < len(ref[1]) else None
-        rec = {"k": self.k, "i": i, "t": i * self.dt_ns * 1e-9, "x1": x1, "x1d": x1d,
+        if ref is None or ref[0] < k:
+            if len(self._held) < self.keep:
+                self._held.append((k, i, x1, fields))
+            return None
+        return self._complete(k, i, x1, fields)
+
+    def _complete(self, k: int, i: int, x1, fields: dict) -> dict | None:
+        ref = getattr(self, "reference", None)
+        if ref is None or ref[0] != k:
+            return None
+        x1d = float(ref[1][i]) if i < len(ref[1]) else None
+        if ref[2] is not None and i < len(ref[2]):
+            t = float(ref[2][i])
+        else:
+            t = i * self.dt_ns * 1e-9 if self.dt_ns else None
+        rec = {"k": k, "i": i, "t": t, "x1": x1, "x1d": x1d,
                "e1": x1 - x1d if x1 is not None and x1d is not None else None,
                "eps1": fields.get("eps1"), "b_eps": self.b_eps,
                "neg_b_eps": -self.b_eps if self.b_eps is not None else None,
