@@ -97,9 +97,7 @@ def test_params_files_in_the_package_shares_bring_the_nodes_up_with_their_values
             names = [n for n, v in values.items() if not isinstance(v, dict)]
             client = driver.node.create_client(GetParameters, f"/{proc.name}/get_parameters")
             assert driver.spin_until(client.service_is_ready, 30.0, procs), proc.log_text()
-            fut = client.call_async(GetParameters.Request(names=names))
-            assert driver.spin_until(fut.done, 10.0, procs)
-            got = fut.result().values
+            got = driver.call(client, GetParameters.Request(names=names), 30.0, procs).values
             for n, v in zip(names, got):
                 actual = {1: v.bool_value, 2: v.integer_value, 3: v.double_value, 4: v.string_value}[v.type]
                 assert actual == values[n], (proc.name, n)

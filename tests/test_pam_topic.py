@@ -279,7 +279,9 @@ def test_pam_topic_inspects_the_running_plant_node(tmp_path):
         echo = pam_topic("echo", state, "--once", "--field", "name", "--timeout", "60")
         assert echo.returncode == 0, echo.stderr + plant.log_text()
         assert documents(echo.stdout) == [[contract.JOINT_NAME]]
-        info = pam_topic("info", state, "-v", "--timeout", "60")
+        # (a publisher's node name reaches the tool after the publisher itself: until then ros2's own
+        # _NODE_NAME_UNKNOWN_, as `ros2 topic info -v` prints it too)
+        info = run_until(["info", state, "-v", "--timeout", "60"], lambda text: "Node name: plant_node" in text)
         assert "Type: sensor_msgs/msg/JointState" in info.stdout and "Publisher count: 1" in info.stdout
         assert "Node name: plant_node" in info.stdout and "Reliability: BEST_EFFORT" in info.stdout
         command = pam_topic("info", "/" + contract.VALVE_COMMAND, "--timeout", "60")

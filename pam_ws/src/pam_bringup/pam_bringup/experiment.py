@@ -202,11 +202,21 @@ class Driver:
                 return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=v)
             return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(v))
 
-        fut = client.call_async(SetParameters.Request(
-            parameters=[Parameter(name=k, value=value(v)) for k, v in values.items()]))
-        if not self.spin_until(fut.done, timeout, procs):
-            raise RuntimeError(f"{node}/set_parameters did not answer within {timeout} s")
-        return list(fut.result().results)
+        request = SetParameters.Request(parameters=[Parameter(name=k, value=value(v)) for k, v in values.items()])
+        return list(self.call(client, request, timeout, procs).results)
+
+    def call(self, client, request, timeout: float = 20.0, procs=(), attempt_s: float = 2.0):
+        """An idempotent service call; the response.  Sent again after ``attempt_s`` without an
+        answer: a request the server received before it had discovered this client is never
+        answered (Fast DDS), and waiting longer does not help."""
+        deadline = time.monotonic() + timeout
+        while True:
+            fut = client.call_async(request)
+            if self.spin_until(fut.done, max(0.1, min(attempt_s, deadline - time.monotonic())), procs):
+                return fut.result()
+            client.remove_pending_request(fut)
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{client.srv_name} did not answer within {timeout} s")
 
     def wait_for_peers(self, timeout: float, procs=()) -> None:
         """Until the ILC node hears a joint-state publisher and the plant a valve-command publisher,
@@ -249,21 +259,30 @@ class Driver:
         if not self.spin_until(ready, timeout, procs):
             raise RuntimeError(f"{recorder} did not subscribe to every topic within {timeout} s")
 
-    def request_trial(self, timeout: float = 10.0) -> dict:
+    def request_trial(self, timeout: float = 10.0, attempt_s: float = 2.0) -> dict:
+        """Trial reset; the answer ({"k", "reference"}).  A request sent before the service's server
+        has discovered this client is never answered (Fast DDS): so wait for the service first, then
+        give each request ``attempt_s``; an unanswered one is sent again, unless the latched status
+        shows that it was served (a new trial running: its answer was what got lost)."""
         deadline = time.monotonic() + timeout
-        # a request sent before the client has discovered the service is lost (it would wait for
-        # an answer until the deadline): wait for the service first, within the same deadline
         if not self.spin_until(self.trial_reset.service_is_ready, timeout):
             raise RuntimeError(f"trial reset refused: {self.C.TRIAL_RESET} not available within {timeout:g} s")
         while True:
+            seen = len(self.statuses)
+            before = max((st["k"] for st in self.statuses if st.get("phase") == "running"), default=-1)
             fut = self.trial_reset.call_async(self.Trigger.Request())
-            self.spin_until(fut.done, max(0.1, deadline - time.monotonic()))
+            self.spin_until(fut.done, max(0.1, min(attempt_s, deadline - time.monotonic())))
             if fut.done() and fut.result().success:
                 return self.C.json_from(fut.result().message)
+            if not fut.done():
+                started = [st for st in self.statuses[seen:] if st.get("phase") == "running" and st["k"] > before]
+                if started:
+                    return {"k": started[-1]["k"], "reference": started[-1].get("reference", "")}
             if time.monotonic() > deadline:
                 why = fut.result().message if fut.done() else "no answer"
                 raise RuntimeError(f"trial reset refused: {why}")
-            self.spin_until(lambda: False, 0.2)      # the reference may not see the plant yet
+            if fut.done():
+                self.spin_until(lambda: False, 0.2)      # the reference may not see the plant yet
 
     def close(self) -> None:
         try:
