@@ -10,6 +10,7 @@ import glob
 import json
 import math
 import os
+import time
 
 import numpy as np
 import pytest
@@ -62,8 +63,15 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
             if k == 1:   # trial 1: the sensor freezes, the ILC aborts it after 0.25 s, before t_delta
                 assert all(r.successful for r in driver.set_parameters("/plant_node", {"fault.freeze_sensor": True},
                                                                        procs))
-            fut = driver.trial_reset.call_async(driver.Trigger.Request())
-            assert driver.spin_until(fut.done, 10.0, procs) and fut.result().success, fut.result()
+            deadline = time.monotonic() + 20.0
+            while True:      # (asked again while the reference node has not yet discovered the plant's service)
+                fut = driver.trial_reset.call_async(driver.Trigger.Request())
+                assert driver.spin_until(fut.done, 10.0, procs), "no answer"
+                if fut.result().success or "not available" not in fut.result().message:
+                    break
+                assert time.monotonic() < deadline, fut.result()
+                driver.spin_until(lambda: False, 0.2, procs)
+            assert fut.result().success, fut.result()
             answers.append(fut.result().message)
             assert driver.spin_until(lambda k=k: k in driver.summaries, 60.0, procs)
         assert driver.spin_until(lambda: any('"aborted"' in t and '"k": 1' in t for t in raw[C.TRIAL_STATUS]),
