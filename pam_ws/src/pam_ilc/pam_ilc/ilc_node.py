@@ -304,13 +304,13 @@ class IlcNode(Node):
         tr.last_stamp, tr.last_cmd = stamp, cmd
         if not self._closing:
             C.publish(self, self.cmd_pub, cmd)
-            self.loop_figures.record(arrived, time.perf_counter_ns(), runner.next_i - 1)
+            i = runner.next_i - 1            # the sample just computed (the last of those filled)
+            self.loop_figures.record(arrived, time.perf_counter_ns(), i)
             # observability after the command, and off the per-period path: every sample's signals go
             # out in blocks (pam/ilc/signals), a decimated live view on pam/ilc/state
             sig = self.ctrl.last()
             if self._has_margin and sig["margin"] < tr.margin_min:
                 tr.margin_min = sig["margin"]          # read by the 1 Hz diagnostics
-            i = runner.next_i - 1
             row = [i, tr.k, x1, x2] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
             block = self._block
             block.append(row)

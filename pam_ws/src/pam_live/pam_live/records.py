@@ -28,14 +28,14 @@ class LoopRecords:
         if decimate < 1:
             raise ValueError(f"decimate={decimate}: must be >= 1")
         self.decimate, self.b_eps, self.keep = int(decimate), b_eps, keep
-        self.k, self.start_ns, self.dt_ns, self.x1d = None, None, None, None
+        self.k, self.dt_ns = None, None
         self._x1 = {}                    # stamp -> x1 of the most recent states
         self._held = []                  # (k, i, x1, fields) waiting for the reference of their trial
         self.seen = self.sent = 0
 
     def on_status(self, status: dict) -> None:
         if status.get("phase") == "running":
-            self.k, self.start_ns = int(status["k"]), int(status["start_ns"])
+            self.k = int(status["k"])
             self.dt_ns = int(round(float(status["dt"]) * 1e9))
 
     def on_reference(self, k: int, x1d, t=None) -> list:
@@ -44,11 +44,6 @@ class LoopRecords:
         self.reference = (int(k), np.asarray(x1d, dtype=float), None if t is None else np.asarray(t, dtype=float))
         held, self._held = [f for f in self._held if f[0] == int(k)], [f for f in self._held if f[0] > int(k)]
         return [rec for rec in (self._complete(*h) for h in held) if rec is not None]
-
-    def _index(self, stamp_ns: int):
-        if self.start_ns is None or not self.dt_ns:
-            return None
-        return int(round((stamp_ns - self.start_ns) / self.dt_ns))
 
     def on_joint_state(self, stamp_ns: int, x1: float) -> None:
         # every recent state, by stamp: the controller's sample index counts from the first state at or
