@@ -37,20 +37,57 @@ def states(n, x1_0=0.74):
     return x1_0 + 0.01 * np.sin(0.01 * i), 0.1 * np.cos(0.01 * i)
 
 
-def test_a_sample_that_never_arrived_is_computed_with_the_next_state_and_counted():
+def test_a_sample_that_never_arrived_is_computed_with_the_state_interpolated_and_counted():
     runner, ctrl, _ = make()
     x1, x2 = states(50)
     runner.begin(0, REF, x1[0])
     for i in (0, 1, 2, 6, 7, 10):            # 3-5 and 8-9 never arrived
         runner.sample(i, x1[i], x2[i])
     assert runner.filled == 5 and runner.longest_gap == 3 and runner.next_i == 11
-    # the same controller stepped by hand with the state each index was given
+    # the same controller stepped by hand: sample j of a gap between measured samples a and b gets
+    # the state a + (j - a) / (b - a) (b - a), in the runner's arithmetic
+    def between(a, b, j, x):
+        w = (j - a) / (b - a)
+        return x[a] + w * (x[b] - x[a])
+    given = [(x1[j], x2[j]) for j in (0, 1, 2)] + [(between(2, 6, j, x1), between(2, 6, j, x2)) for j in (3, 4, 5)] \
+        + [(x1[j], x2[j]) for j in (6, 7)] + [(between(7, 10, j, x1), between(7, 10, j, x2)) for j in (8, 9)] \
+        + [(x1[10], x2[10])]
     ref_ctrl = make_controller("barrier", {}, SPEC)
     ref_ctrl.begin_trial(0, REF, x1[0])
-    given = [0, 1, 2, 6, 6, 6, 6, 7, 10, 10, 10]
-    u = [ref_ctrl.step(j, x1[g], x2[g]) for j, g in enumerate(given)]
+    u = [ref_ctrl.step(j, a, b) for j, (a, b) in enumerate(given)]
     assert runner.U == u
-    assert runner.X1 == [x1[g] for g in given]
+    assert runner.X1 == [a for a, _ in given] and runner.X2 == [b for _, b in given]
+    # the interpolated angles are within O(dt^2) of the path's own; the held state would be off
+    # by about x2 dt per sample of the gap
+    assert max(abs(runner.X1[j] - x1[j]) for j in (3, 4, 5, 8, 9)) < 1e-5
+    assert abs(x1[6] - x1[3]) > 2e-4
+
+
+def test_a_gap_before_the_first_measured_state_takes_that_state():
+    runner, _, _ = make()
+    x1, x2 = states(10)
+    runner.begin(0, REF, x1[0])
+    runner.sample(3, x1[3], x2[3])          # samples 0-2 never arrived: nothing to interpolate from
+    assert runner.filled == 3 and runner.X1 == [x1[3]] * 4 and runner.X2 == [x2[3]] * 4
+
+
+def test_filling_keeps_a_gap_from_inventing_tracking_error():
+    """The error a gap leaves in the record: a 20-sample gap at the references' speed was 12 mrad
+    with the state held (the next state fed to the earlier indices), it is the path's curvature
+    only when interpolated."""
+    runner, _, _ = make()
+    i = np.arange(SPEC.samples)
+    x1 = REF.x1d + 1e-5 * np.sin(0.02 * i)          # a path 10 urad from the reference
+    x2 = REF.x2d
+    runner.begin(0, REF, x1[0])
+    measured = [j for j in range(SPEC.samples) if not 600 <= j < 620]
+    for j in measured:
+        runner.sample(j, x1[j], x2[j])
+    e1 = np.abs(np.array(runner.X1) - REF.x1d)
+    curvature = np.abs(REF.dx2d).max() * (20 * SPEC.dt) ** 2 / 8      # chord vs arc over the gap
+    assert runner.filled == 20 and e1.max() < 1e-5 + curvature < 1e-4, (e1.max(), curvature)
+    held = np.abs(x1[620] - REF.x1d[600:620]).max()
+    assert held > 5e-3, held                         # what the old rule would have recorded
 
 
 def test_frozen_sensor_aborts_without_computing_and_teaches_nothing():

@@ -8,7 +8,8 @@ measured state and the valve voltages, and the record of the trial:
     runner = TrialRunner(ctrl, valves, spec, limits, frozen_limit)
     runner.begin(k, reference, x1_0)             # or prepare() before sample 0 arrives, see below
     u_l, u_r = runner.sample(i, x1, x2)          # i >= next_i; the samples i0 .. i-1 never measured
-                                                 # are computed with this state (gap filling)
+                                                 # are computed with states interpolated linearly
+                                                 # from the last measured one (gap filling)
     ... until runner.outcome is not None          # ("ok", ""), ("diverged", why) or ("aborted", why)
     record = runner.finish()                      # or finish("aborted", why) for an outside reason
 
@@ -93,8 +94,10 @@ class TrialRunner:
     # -- one sample -------------------------------------------------------------------------------
     def sample(self, i: int, x1: float, x2: float):
         """Sample i with the measured state (x1, x2): the valve voltages (u_l, u_r) to hold until the
-        next sample.  Samples next_i .. i-1 that were never measured are computed first with the same
-        state (``filled``), so that the controller sees every index in order; i beyond N counts as N.
+        next sample.  Samples next_i .. i-1 that were never measured are computed first (``filled``),
+        with the state interpolated linearly between the last measured state and this one, so that
+        the controller sees every index in order and each with a state of its own time; i beyond N
+        counts as N.
         Once the trial is over (``outcome`` set) the answer is the preload voltage on both valves."""
         if self.outcome is not None:
             u_o = self.valves.u_o
@@ -113,8 +116,22 @@ class TrialRunner:
             self.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
                                        f"{self.frozen.run} samples (limit {self.frozen_limit} samples)")
         else:
+            # unmeasured samples start .. last-1: the state interpolated linearly between the last
+            # measured one (sample start-1) and this one; a gap at the very start has no anchor
+            # and takes this state.  (Feeding this state to the earlier indices instead would show
+            # the law an error x2 dt per sample of the gap -- 0.6 mrad/ms at the references' speed
+            # -- and teach it to the memory of those indices.)
+            X1, X2 = self.X1, self.X2
+            anchored = start > 0 and len(X1) == start
+            a1, a2 = (X1[-1], X2[-1]) if anchored else (x1, x2)
+            span = last - start + 1
             for j in range(start, last + 1):
-                if self._compute(j, x1, x2):
+                if j < last and anchored:
+                    w = (j - start + 1) / span
+                    s1, s2 = a1 + w * (x1 - a1), a2 + w * (x2 - a2)
+                else:
+                    s1, s2 = x1, x2
+                if self._compute(j, s1, s2):
                     break
         self.next_i = last + 1
         if self.outcome is not None:
