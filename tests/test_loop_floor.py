@@ -51,3 +51,35 @@ def test_placement_pins_the_process_and_the_threads_it_starts(tmp_path):
             assert os.sched_getaffinity(int(tid)) == {second}
     finally:
         node.stop()
+
+
+def test_bench_pools_the_floor_before_and_after_the_stack_by_periods():
+    from pam_bringup.bench import compare_lines, pooled_floor
+    before = {"samples": 1000, "missed": 2, "on_time": 0.998, "latency_p50_ms": 0.2, "latency_p99_ms": 0.6,
+              "cpu_s_per_sim_s": 0.4}
+    after = {"samples": 3000, "missed": 18, "on_time": 0.994, "latency_p50_ms": 0.4, "latency_p99_ms": 1.0,
+             "cpu_s_per_sim_s": 0.6}
+    floor = pooled_floor([before, after])
+    assert floor["samples"] == 4000 and floor["missed"] == 20 and floor["on_time"] == pytest.approx(0.995)
+    assert floor["cpu_s_per_sim_s"] == pytest.approx(0.5) and floor["latency_p99_ms"] == pytest.approx(0.8)
+    stack = {"missed_fraction": 0.0075, "on_time": 0.9925, "on_time_worst_trial": 0.99, "trials": 3,
+             "latency_p50_ms": 0.3, "latency_p99_ms_median": 0.9, "latency_p99_ms_worst": 1.1, "overruns": 9,
+             "cpu_s_per_sim_s": 0.8, "cpu": {"plant_node": 0.4, "ilc_node": 0.4}}
+    lines = compare_lines("1 kHz one-core", floor, stack, 1.5)
+    assert "before / after the stack" in lines[0] and "99.800% / 99.400%" in lines[0]
+    assert "misses 1.50x (target <= 1.5x: met), CPU 1.60x (target <= 1.5x: NOT met)" in lines[2]
+
+
+def test_bench_holds_the_chosen_trials_against_pam_offline():
+    from pam_bringup.bench import against_offline, compare_trials, config
+    from pam_offline.runner import run_experiment
+    assert compare_trials("", 40) == [9, 19, 29, 39] and compare_trials("", 30) == [9, 19, 29]
+    assert compare_trials("", 5) == [4] and compare_trials("29,39,2", 30) == [2, 29]
+    cfg = config(trials=2, T=2.0, rate=1000.0, controller="barrier")
+    offline, _, _ = run_experiment(cfg)
+    same = against_offline("t", cfg, offline, [0, 1], 0.10)[0]
+    assert "worst difference 0.00% (target <= 10%: met)" in same
+    worse = {"trials": [dict(t) for t in offline["trials"]]}
+    worse["trials"][1]["max_e1"] *= 1.2
+    line = against_offline("t", cfg, worse, [1], 0.10)[0]
+    assert "worst difference 20.00% (target <= 10%: NOT met)" in line and "trial 1 " in line

@@ -2,18 +2,22 @@
 
     pam_loop_bench [--trials 30] [--T 7] [--controller barrier] [--rt-priority 50]
                    [--placements one-core,split,spread] [--no-record] [--floor-s 30]
-                   [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
+                   [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
                    [--out DIR] [--log docs/results-log.md | -]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
-every phase first measures the floor (pam_bringup.floor: two bare rclpy processes, a timer
-publishing the plant's JointState and a node answering it with the ILC's command, same executor,
-QoS, priority and placement as the stack, no law, no recording) and prints the stack beside it:
+every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
+the plant's JointState and a node answering it with the ILC's command, same executor, QoS,
+priority and placement as the stack, no law, no recording) just before and just after the stack,
+and prints the stack beside the two floors pooled (a host whose speed drifted during the stack's
+run shows as two different floors):
 
 1. per placement, a realtime experiment at 1 kHz (``--trials``, recording on unless ``--no-record``):
    missed deadlines (periods whose command did not reach the plant before its next tick), latency
    p50/p99, CPU of plant + ILC + reference per simulated second; and their ratios to the floor
-   (targets: misses <= 1.5x the floor's, CPU <= 1.5x the floor's);
+   (targets: misses <= 1.5x the floor's, CPU <= 1.5x the floor's), and the late max|e1| of
+   the trials ``--compare-trials`` against pam_offline for the same configuration (target within
+   10 %: what the misses did to the result);
 2. a lockstep experiment: speed against real time including start-up (target >= 2x);
 3. a rate sweep (``--rates``): floor and stack at each rate, and the stack's results against
    pam_offline at the same dt (target at 2 kHz: misses <= 2x the floor's, late max|e1| within 5 %).
@@ -37,6 +41,7 @@ from pam_offline.config import load_config
 
 TARGET_ON_TIME = 0.999
 MISS_RATIO, CPU_RATIO, MISS_RATIO_2KHZ = 1.5, 1.5, 2.0
+OFFLINE_1KHZ, OFFLINE_SWEEP = 0.10, 0.05     # late max|e1| realtime vs pam_offline, relative
 
 
 def load() -> str:
@@ -76,6 +81,18 @@ def loop_figures(summary: dict) -> dict:
     }
 
 
+def pooled_floor(runs: list[dict]) -> dict:
+    """The floor runs of one phase (one before the stack and one after it, so that a host that
+    changed during the stack's run shows as two different floors) pooled: misses over all their
+    periods, CPU and latency the mean of the runs."""
+    samples = sum(r["samples"] for r in runs)
+    missed = sum(r["missed"] for r in runs)
+    mean = lambda key: statistics.fmean(r[key] for r in runs)  # noqa: E731
+    return {"runs": runs, "samples": samples, "missed": missed, "on_time": 1.0 - missed / samples,
+            "latency_p50_ms": mean("latency_p50_ms"), "latency_p99_ms": mean("latency_p99_ms"),
+            "cpu_s_per_sim_s": mean("cpu_s_per_sim_s")}
+
+
 def ratio(stack: float, floor: float) -> float:
     if floor > 0:
         return stack / floor
@@ -86,10 +103,14 @@ def compare_lines(label: str, floor: dict, f: dict, miss_target: float) -> list[
     cpu = ", ".join(f"{n} {c * 100:.0f}%" for n, c in f["cpu"].items())
     miss_r = ratio(f["missed_fraction"], 1.0 - floor["on_time"])
     cpu_r = ratio(f["cpu_s_per_sim_s"], floor["cpu_s_per_sim_s"])
+    runs = floor.get("runs", [floor])
+    runs_on_time = " / ".join(f"{r['on_time'] * 100:.3f}%" for r in runs)
+    runs_cpu = " / ".join(f"{r['cpu_s_per_sim_s']:.3f}" for r in runs)
+    which = "before / after the stack" if len(runs) == 2 else f"{len(runs)} run(s)"
     return [
-        f"[{label}] floor: on time {floor['on_time'] * 100:.3f}% ({floor['missed']} of {floor['samples']} missed), "
-        f"latency p50 {floor['latency_p50_ms']:.3f} ms p99 {floor['latency_p99_ms']:.3f} ms, "
-        f"CPU {floor['cpu_s_per_sim_s']:.3f} core-s per simulated s",
+        f"[{label}] floor ({which}): on time {runs_on_time}, pooled {floor['on_time'] * 100:.3f}% "
+        f"({floor['missed']} of {floor['samples']} missed), latency p50 {floor['latency_p50_ms']:.3f} ms "
+        f"p99 {floor['latency_p99_ms']:.3f} ms, CPU {runs_cpu} core-s per simulated s (mean {floor['cpu_s_per_sim_s']:.3f})",
         f"[{label}] stack: on time {f['on_time'] * 100:.3f}% (worst trial {f['on_time_worst_trial'] * 100:.2f}%, "
         f"{f['trials']} trials), latency p50 {f['latency_p50_ms']:.3f} ms p99 {f['latency_p99_ms_median']:.3f} ms "
         f"(worst trial {f['latency_p99_ms_worst']:.3f}), overruns {f['overruns']}, CPU {f['cpu_s_per_sim_s']:.3f} "
@@ -98,6 +119,32 @@ def compare_lines(label: str, floor: dict, f: dict, miss_target: float) -> list[
         f"{'met' if miss_r <= miss_target else 'NOT met'}), CPU {cpu_r:.2f}x (target <= {CPU_RATIO}x: "
         f"{'met' if cpu_r <= CPU_RATIO else 'NOT met'})",
     ]
+
+
+def compare_trials(spec: str, trials: int) -> list[int]:
+    """The trials whose late max|e1| is held against pam_offline: ``spec`` is a comma list of
+    indices (those past the run are dropped) or "" for every tenth (9, 19, ...) and the last."""
+    if spec.strip():
+        picked = [int(k) for k in spec.split(",") if k.strip()]
+    else:
+        picked = list(range(9, trials, 10)) + [trials - 1]
+    return sorted({k for k in picked if 0 <= k < trials})
+
+
+def against_offline(label: str, cfg, s: dict, trials, target: float) -> list[str]:
+    """The realtime run's late max|e1| beside pam_offline's for the same configuration (same
+    seed, dt and controller), at the given trials: what the loop's misses did to the result."""
+    from pam_offline.runner import run_experiment
+    offline, _, _ = run_experiment(cfg)
+    pairs = [(k, s["trials"][k]["max_e1"], offline["trials"][k]["max_e1"]) for k in trials
+             if k < len(s["trials"]) and s["trials"][k].get("max_e1") is not None]
+    if not pairs:
+        return [f"[{label}] late max|e1| realtime vs pam_offline: no trial to compare"]
+    worst = max(abs(rt - off) / off for _, rt, off in pairs)
+    return [f"[{label}] late max|e1| realtime / pam_offline at dt = {cfg.spec.dt * 1e3:g} ms, " + ", ".join(
+        f"trial {k} {rt * 1e3:.3f}/{off * 1e3:.3f}" for k, rt, off in pairs)
+        + f" mrad; worst difference {worst * 100:.2f}% (target <= {target * 100:g}%: "
+        f"{'met' if worst <= target else 'NOT met'})"]
 
 
 def say(lines, sink: list) -> None:
@@ -114,7 +161,10 @@ def main(argv=None) -> int:
     ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of plant and ILC (0: none)")
     ap.add_argument("--placements", default=DEFAULT_PLACEMENT, help=f"comma-separated, of {PLACEMENTS}")
     ap.add_argument("--no-record", action="store_true", help="run the stack without recording the topics")
-    ap.add_argument("--floor-s", type=float, default=30.0, help="length of each floor run (s)")
+    ap.add_argument("--floor-s", type=float, default=30.0,
+                    help="length of each floor run (s); one runs before and one after each stack run")
+    ap.add_argument("--compare-trials", default="",
+                    help="trials held against pam_offline at 1 kHz, e.g. 29,39 (default: 9, 19, ... and the last)")
     ap.add_argument("--lockstep-trials", type=int, default=3)
     ap.add_argument("--rates", default="", help="comma-separated rates of the sweep, e.g. 2000")
     ap.add_argument("--sweep-trials", type=int, default=3)
@@ -136,18 +186,20 @@ def main(argv=None) -> int:
     record = not args.no_record
     if args.trials > 0:
         for placement in placements:
-            floor = run_floor(1000.0, args.floor_s, args.rt_priority, placement, log_dir=os.path.join(out, f"floor_{placement}"))
+            floor_dir = os.path.join(out, f"floor_{placement}")
+            before = run_floor(1000.0, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_before")
             t0 = time.monotonic()
-            s = run(config(args.trials, args.T, 1000.0, controller=args.controller), "realtime",
-                    os.path.join(out, f"realtime_{placement}"), quiet=True, priority=args.rt_priority,
+            cfg = config(args.trials, args.T, 1000.0, controller=args.controller)
+            s = run(cfg, "realtime", os.path.join(out, f"realtime_{placement}"), quiet=True, priority=args.rt_priority,
                     record=record, placement=placement, live=args.live)
             f = loop_figures(s)
             say(f"[bench] realtime {args.controller}, {args.trials} trials of {args.T} s at 1 kHz, placement "
                 f"{placement}, rt-priority {args.rt_priority} (granted: {s.get('scheduling')}), recording "
                 f"{'on' if record else 'off'}: {time.monotonic() - t0:.0f} s; {load()}", lines)
-            say(compare_lines(f"1 kHz {placement}", floor, f, MISS_RATIO), lines)
-            late = [t["max_e1"] for t in s["trials"]]
-            say(f"[1 kHz {placement}] late max|e1| (mrad) trial 0 {late[0] * 1e3:.3f}, last {late[-1] * 1e3:.3f}", lines)
+            after = run_floor(1000.0, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_after")
+            say(compare_lines(f"1 kHz {placement}", pooled_floor([before, after]), f, MISS_RATIO), lines)
+            say(against_offline(f"1 kHz {placement}", cfg, s, compare_trials(args.compare_trials, args.trials),
+                                OFFLINE_1KHZ), lines)
     if args.lockstep_trials > 0:
         s = run(config(args.lockstep_trials, args.T, 1000.0, controller=args.controller), "lockstep",
                 os.path.join(out, "lockstep"), quiet=True, priority=args.rt_priority, record=False, live=args.live)
@@ -158,18 +210,15 @@ def main(argv=None) -> int:
             f"{s['speed_vs_realtime']:.2f}x without; {load()}", lines)
     for rate in [float(r) for r in args.rates.split(",") if r.strip()]:
         placement = placements[0]
-        floor = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=os.path.join(out, f"floor_{rate:g}"))
+        floor_dir = os.path.join(out, f"floor_{rate:g}")
+        before = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_before")
         cfg = config(args.sweep_trials, args.sweep_T, rate, controller=args.controller)
         s = run(cfg, "realtime", os.path.join(out, f"sweep_{rate:g}Hz"), quiet=True, rate_hz=rate,
                 priority=args.rt_priority, record=record, placement=placement, live=args.live)
+        after = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_after")
         f = loop_figures(s)
-        say(compare_lines(f"{rate:g} Hz {placement}", floor, f, MISS_RATIO_2KHZ), lines)
-        from pam_offline.runner import run_experiment
-        offline, _, _ = run_experiment(cfg)
-        worst = max(abs(a["max_e1"] - b["max_e1"]) / b["max_e1"] for a, b in zip(s["trials"], offline["trials"]))
-        say(f"[{rate:g} Hz {placement}] late max|e1| realtime vs pam_offline at dt = {1e3 / rate:g} ms: "
-            + ", ".join(f"{a['max_e1'] * 1e3:.3f}/{b['max_e1'] * 1e3:.3f}" for a, b in zip(s["trials"], offline["trials"]))
-            + f" mrad; worst difference {worst * 100:.2f}% (target <= 5%)", lines)
+        say(compare_lines(f"{rate:g} Hz {placement}", pooled_floor([before, after]), f, MISS_RATIO_2KHZ), lines)
+        say(against_offline(f"{rate:g} Hz {placement}", cfg, s, range(args.sweep_trials), OFFLINE_SWEEP), lines)
     written = results_log.append("pam_loop_bench", lines, args.log, start_load)
     if written:
         print(f"[bench] logged to {written}")
