@@ -8,8 +8,9 @@ start) / dt, applies the node-level rules of pam_core.ilc.safety (late join, sta
 trial's shared facts), publishes the command with the state's stamp, and at the trial's end stores
 the learned memory (pam_core.ilc.weights_store), then publishes the trace and the summary.
 
-A sample whose state never arrived (realtime: a dropped message, a late tick) is computed with the
-next state that does arrive, before it, so that the controller sees every index in order; the
+A sample whose state never arrived (realtime: a dropped message, a late tick) is computed when the
+next state arrives, before it, with the state interpolated between the last measured one and that
+one (TrialRunner.sample), so that the controller sees every index in order; the
 summary counts them (``filled_samples``) with the controller side's loop figures
 (pam_core.ilc.controller_loop).
 

@@ -9,8 +9,8 @@ trial's end (:meth:`ControllerLoopFigures.figures`):
   computed states being (their sample indices apart) x dt;
 * ``ilc_state_period_max_ms``: the longest time between two states;
 * ``ilc_compute_p50_ms`` / ``_p99_ms`` / ``_max_ms``: state arrival -> command sent;
-* ``ilc_states_missed``: samples whose state never arrived (computed with the next state, see
-  pam_core.ilc.trial_runner), ``ilc_longest_gap``: the most in a row.
+* ``ilc_states_missed``: samples whose state never arrived (computed with the state interpolated
+  across the gap, see pam_core.ilc.trial_runner), ``ilc_longest_gap``: the most in a row.
 """
 from __future__ import annotations
 

@@ -15,8 +15,8 @@ recorded.  Trials that do not teach (aborted, interrupted, never begun) are **no
 so a replay equal to the stored weights proves that they left the memory untouched.
 
 The ILC node records exactly these: its trace (pam/ilc/trace) has the x1, x2 of every sample it
-computed (a sample whose state never arrived is computed with the next state that did, and
-recorded so) and the reference samples it was given, its summary k, x1_0 and the status.
+computed (a sample whose state never arrived is computed with the state interpolated between
+the last measured one and the next, and recorded so) and the reference samples it was given, its summary k, x1_0 and the status.
 The offline runner's traces hold the same x1, x2 (pam_offline.runner.run_trial).
 """
 from __future__ import annotations
