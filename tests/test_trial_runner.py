@@ -249,3 +249,25 @@ def test_the_runner_applies_the_valve_stage_1_and_counts_clipped_voltages():
     stage = ValveStage(2.5, 1.0, ValveLimits(), SPEC.dt)
     assert (u_l, u_r) == stage.apply(runner.U[0], SCALAR)[:2]
     assert runner.saturated == 1
+
+
+def test_signal_rows_give_every_computed_sample_once_gaps_included():
+    runner, ctrl, _ = make()
+    x1, x2 = states(40)
+    runner.begin(3, REF, x1[0])
+    names = ("i", "k", "x1", "x2") + tuple(ctrl.SIGNALS) + ("valve_left", "valve_right")
+    for i in (0, 1, 2, 6, 7):                 # 3-5 never arrived
+        runner.sample(i, x1[i], x2[i])
+    end, first = runner.signal_rows(0, names)
+    for i in (8, 9, 12):                      # 10-11 never arrived
+        runner.sample(i, x1[i], x2[i])
+    end2, second = runner.signal_rows(end, names)
+    assert end == 8 and end2 == 13 and runner.signal_rows(end2, names)[1].shape == (0, len(names))
+    rows = np.vstack([first, second])
+    col = {n: rows[:, j] for j, n in enumerate(names)}
+    np.testing.assert_array_equal(col["i"], np.arange(13))
+    assert set(col["k"]) == {3.0}
+    np.testing.assert_array_equal(col["x1"], runner.X1)
+    np.testing.assert_array_equal(col["valve_left"], runner.UL)
+    for n in ctrl.SIGNALS:
+        np.testing.assert_array_equal(col[n], ctrl.signals()[n])

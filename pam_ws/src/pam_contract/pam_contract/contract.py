@@ -9,6 +9,7 @@ node clock (system time in realtime mode, ``/clock`` in lockstep mode).
 """
 from __future__ import annotations
 
+import array
 import json
 import math
 
@@ -334,10 +335,11 @@ def signals_block_msg(k: int, names, rows) -> Float64MultiArray:
     layout.dim[0].label = "trial:<k>" (size: samples), layout.dim[1].label = "fields:i,..." ."""
     names = list(names)
     msg = Float64MultiArray()
-    n = len(rows)
+    data = np.asarray(rows, dtype=np.float64).reshape(-1, len(names))
+    n = len(data)
     msg.layout.dim = [MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n * len(names)),
                       MultiArrayDimension(label="fields:" + ",".join(names), size=len(names), stride=len(names))]
-    msg.data = [float(v) for row in rows for v in row]
+    msg.data = array.array("d", data.tobytes())     # the message's own sequence type: no per-value check
     return msg
 
 

@@ -177,7 +177,7 @@ class IlcNode(Node):
         self.trace_pub = self.create_publisher(Float64MultiArray, C.TRIAL_TRACE, C.TRACE_QOS)
         self.signals_pub = self.create_publisher(Float64MultiArray, C.ILC_SIGNALS, C.RECORD_QOS)
         self._command = C.PeriodMessage.valve_command()    # filled again every period
-        self._block = []                # rows of the signals block being filled
+        self._signals_sent = 0          # samples of the running trial already out on pam/ilc/signals
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
         self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
@@ -187,6 +187,7 @@ class IlcNode(Node):
         # self-contained for a live view that may see it before the status or the joint state
         self.field_names = ("i", "k", "x1", "x2") + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
         self._state_every, self._block_size = p["state_every"], p["signals_block"]
+        self._margin_col = self.field_names.index("margin") if self._has_margin else None
         apply_realtime_priority(self, p["realtime_priority"])
         how = (f"resumed from {self.resumed_from} (next trial {self.next_k})" if self.resumed_from else
                "fresh start" + (" (explicit)" if p["fresh_start"] else ""))
@@ -262,6 +263,7 @@ class IlcNode(Node):
         self.trial = _LiveTrial(k, int(s["start_ns"]), p["sensor_timeout_s"], k == self._joined_late, x1_0)
         # with the x1(0) the plant reported, the controller's trial begins now: sample 0 is answered at once
         self.runner.prepare(k, ref, None if mismatch else x1_0)
+        self._signals_sent = 0
         self.loop_figures.begin()
         if mismatch:
             self._finish("aborted", mismatch)
@@ -307,17 +309,14 @@ class IlcNode(Node):
             C.publish(self, self.cmd_pub, cmd)
             i = runner.next_i - 1            # the sample just computed (the last of those filled)
             self.loop_figures.record(arrived, time.perf_counter_ns(), i)
-            # observability after the command, and off the per-period path: every sample's signals go
-            # out in blocks (pam/ilc/signals), a decimated live view on pam/ilc/state
-            sig = self.ctrl.last()
-            if self._has_margin and sig["margin"] < tr.margin_min:
-                tr.margin_min = sig["margin"]          # read by the 1 Hz diagnostics
-            row = [i, tr.k, x1, x2] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
-            block = self._block
-            block.append(row)
-            if len(block) >= self._block_size:
+            # observability after the command, and off the per-period path: every computed sample's
+            # signals go out in blocks (pam/ilc/signals) read from the record the runner keeps anyway;
+            # a decimated live view on pam/ilc/state
+            if runner.next_i - self._signals_sent >= self._block_size:
                 self._flush_signals(tr.k)
             if i % self._state_every == 0:
+                sig = self.ctrl.last()
+                row = [i, tr.k, x1, x2] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
                 C.publish(self, self.state_pub, C.named_values_msg(stamp, self.field_names, row))
         if runner.outcome is not None:
             self._finish(*runner.outcome)
@@ -331,7 +330,11 @@ class IlcNode(Node):
         sig = self.ctrl.last() if running and self._has_margin else {}
         if running:
             samples, saturated, filled = len(run.X1), run.saturated, run.filled
-            margin_min = tr.margin_min if self._has_margin and tr.margin_min < float("inf") else None
+            margin_min = None
+            if self._has_margin:     # the blocks sent so far, and the samples since (at most a block)
+                _, tail = run.signal_rows(self._signals_sent, ("margin",))
+                margin_min = min([tr.margin_min, *tail[:, 0].tolist()])
+                margin_min = margin_min if margin_min < float("inf") else None
         elif last is not None:
             samples, saturated, filled = last["samples"], last["saturated"], last["filled_samples"]
             margin_min = (self.spec.b_eps - last["J"] if self._has_margin and last["J"] is not None
@@ -365,9 +368,17 @@ class IlcNode(Node):
         return D.Report(values, counters, problems)
 
     def _flush_signals(self, k: int) -> None:
-        if self._block and not self._closing:
-            C.publish(self, self.signals_pub, C.signals_block_msg(k, self.field_names, self._block))
-        self._block = []
+        """The samples computed since the last block, as one pam/ilc/signals message; the running
+        trial's smallest barrier margin follows them (read by the 1 Hz diagnostics)."""
+        end, rows = self.runner.signal_rows(self._signals_sent, self.field_names)
+        self._signals_sent = end
+        if not len(rows):
+            return
+        tr = self.trial
+        if self._has_margin and tr is not None:
+            tr.margin_min = min(tr.margin_min, float(rows[:, self._margin_col].min()))
+        if not self._closing:
+            C.publish(self, self.signals_pub, C.signals_block_msg(k, self.field_names, rows))
 
     def _watchdog(self) -> None:
         tr = self.trial

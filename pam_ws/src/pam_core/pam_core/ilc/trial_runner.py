@@ -31,6 +31,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from pam_core.ilc.safety import FrozenSensor
 from pam_core.ilc.trial import learns_from, make_trace, single_trial_metrics
 from pam_core.mathops import SCALAR
@@ -162,6 +164,30 @@ class TrialRunner:
             self.outcome = ("ok", "")
             return True
         return False
+
+    # -- the per-sample record, for observers ---------------------------------------------------------
+    def signal_rows(self, start: int, names) -> tuple[int, np.ndarray]:
+        """The samples computed from ``start`` on, as (end, rows): one row per sample ``start`` ..
+        end-1, with the columns ``names`` (the ILC node's pam/ilc/signals fields): "i", "k", "x1",
+        "x2" (the state each sample was computed with), the controller's SIGNALS, "valve_left" and
+        "valve_right" (the voltages commanded for that sample: the preload u_o at the sample that
+        ended the trial, as :meth:`sample` answers).  Read from the record both the runner and the
+        controller keep anyway, so an observer costs nothing per sample."""
+        rec = self.ctrl._rec
+        cols = {"x1": self.X1, "x2": self.X2, "valve_left": self.UL, "valve_right": self.UR}
+        cols.update((n, rec[n]) for n in names if n in rec)
+        end = min(len(c) for c in cols.values())
+        if end <= start:
+            return start, np.empty((0, len(names)))
+        i = np.arange(start, end, dtype=float)
+        k = np.full(end - start, float(self.k))
+        rows = np.column_stack([i if n == "i" else k if n == "k" else np.asarray(cols[n][start:end], dtype=float)
+                                for n in names])
+        if self.outcome is not None and end == len(self.UL):
+            for j, n in enumerate(names):
+                if n in ("valve_left", "valve_right"):
+                    rows[-1, j] = self.valves.u_o
+        return end, rows
 
     # -- trial end ----------------------------------------------------------------------------------
     def finish(self, status: str | None = None, reason: str = "") -> TrialRecord:
