@@ -3,6 +3,7 @@ the builders build, and the signals blocks round-trip."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pam_contract import contract as C
 
@@ -20,6 +21,18 @@ def test_a_reused_period_message_equals_the_built_one_at_every_fill():
         assert fields(cmd.fill(stamp, a, b)) == fields(C.valve_command_msg(stamp, a, b))
         assert C.valve_command_from(cmd.msg) == (stamp, a, b)
     assert state.fill(1, 2.0, 3.0) is state.msg          # one object, filled again
+
+
+def test_a_named_values_record_filled_again_equals_a_new_one():
+    names = ("i", "k", "x1", "margin")
+    record = C.NamedValuesMessage(names)
+    for stamp, values in ((5, [0, 3, 0.7, 0.1]), (1_000_000_007, [10, 3, 0.71, 0.09])):
+        msg = record.fill(stamp, values)
+        assert msg is record.msg
+        assert fields(msg) == fields(C.named_values_msg(stamp, names, values))
+        assert C.named_values_from(msg) == dict(zip(names, map(float, values)))
+    with pytest.raises(ValueError):
+        record.fill(1, [1.0, 2.0])
 
 
 def test_signals_blocks_round_trip_rows_of_named_fields():

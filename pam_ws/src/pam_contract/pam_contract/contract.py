@@ -262,6 +262,25 @@ def named_values_msg(stamp_ns: int, names, values) -> JointState:
     return msg
 
 
+class NamedValuesMessage:
+    """One preallocated :func:`named_values_msg` of fixed field names, filled again each time it
+    goes out (the names, velocity and effort arrays are built once; only stamp and values change)."""
+
+    __slots__ = ("msg", "_stamp", "_n")
+
+    def __init__(self, names):
+        self.msg = named_values_msg(0, names, [0.0] * len(names))
+        self._stamp, self._n = self.msg.header.stamp, len(self.msg.name)
+
+    def fill(self, stamp_ns: int, values) -> JointState:
+        values = array.array("d", values)
+        if len(values) != self._n:
+            raise ValueError(f"{len(values)} values for {self._n} names")
+        self._stamp.sec, self._stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        self.msg.position = values
+        return self.msg
+
+
 def named_values_from(msg: JointState) -> dict:
     return dict(zip(msg.name, (float(v) for v in msg.position)))
 

@@ -188,6 +188,7 @@ class IlcNode(Node):
         self.field_names = ("i", "k", "x1", "x2") + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
         self._state_every, self._block_size = p["state_every"], p["signals_block"]
         self._margin_col = self.field_names.index("margin") if self._has_margin else None
+        self._state_record = C.NamedValuesMessage(self.field_names)     # pam/ilc/state, filled again
         apply_realtime_priority(self, p["realtime_priority"])
         how = (f"resumed from {self.resumed_from} (next trial {self.next_k})" if self.resumed_from else
                "fresh start" + (" (explicit)" if p["fresh_start"] else ""))
@@ -317,7 +318,7 @@ class IlcNode(Node):
             if i % self._state_every == 0:
                 sig = self.ctrl.last()
                 row = [i, tr.k, x1, x2] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
-                C.publish(self, self.state_pub, C.named_values_msg(stamp, self.field_names, row))
+                C.publish(self, self.state_pub, self._state_record.fill(stamp, row))
         if runner.outcome is not None:
             self._finish(*runner.outcome)
 

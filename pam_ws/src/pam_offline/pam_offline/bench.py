@@ -1,12 +1,17 @@
 """pam_bench: offline speed of the core (prints figures; the targets are checked by reading them).
 
-    pam_bench [--repeat 5] [--lanes 1000] [--trials 2] [--controller barrier]
+    pam_bench [--repeat 5] [--lanes 1000] [--trials 2] [--controller barrier] [--rounds 3]
 
 Figures: wall time of one 7 s trial at 1 kHz on one lane (target: under 70 ms, i.e. >= 100x real
 time), the aggregate trials per second of the batch runner vectorised over seeds (target:
 >= 500 trials/s), and of the compiled kernel (pam_offline.kernel) over the same seeds on the same
-processes, measured in the same run, with its ratio to the numpy batch (target: >= 4x).  The machine is shared: the best of --repeat runs is the figure, the median
-is printed beside it.
+processes, measured in the same run, with its ratio to the numpy batch (target: >= 4x).
+
+The machine is shared: the single-lane figure is the best of --repeat runs (the median beside
+it).  The batch and the kernel run in --rounds alternating pairs (numpy, kernel, numpy, kernel,
+...), so that a neighbour who takes a core for a while slows both sides of a pair rather than one
+of them; the figures are the best round of each, and the ratio is the median of the pairs'
+ratios, with every pair printed.
 """
 from __future__ import annotations
 
@@ -47,6 +52,7 @@ def main(argv=None) -> int:
     ap.add_argument("--lanes", type=int, default=1000)
     ap.add_argument("--trials", type=int, default=2)
     ap.add_argument("--workers", type=int, default=0, help="processes for the batch (0: one per core)")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating numpy / kernel batch pairs")
     args = ap.parse_args(argv)
     cfg = load_config(controller=args.controller, trials=1)
     T = cfg.spec.T
@@ -57,16 +63,27 @@ def main(argv=None) -> int:
           f"{'met' if T / best >= 100 else 'NOT met'})")
     import os
     workers = args.workers or os.cpu_count() or 1
-    rate, wall = batch_rate(args.controller, args.lanes, args.trials, workers)
-    print(f"batch vectorised over {args.lanes} seeds x {args.trials} trials on {workers} process(es): "
-          f"{rate:.0f} trials/s "
-          f"({wall:.1f} s wall; target >= 500: {'met' if rate >= 500 else 'NOT met'})")
-    if args.controller in KERNEL_CONTROLLERS:
-        compile_s = warm_up()
-        krate, kwall = batch_rate(args.controller, args.lanes, args.trials, workers, run_kernel_parallel)
-        print(f"kernel over the same {args.lanes} seeds x {args.trials} trials on {workers} process(es): "
-              f"{krate:.0f} trials/s ({kwall:.1f} s wall; kernel load/compile before it {compile_s:.2f} s); "
-              f"{krate / rate:.1f}x the numpy batch (target >= 4x: {'met' if krate >= 4 * rate else 'NOT met'})")
+    if args.controller not in KERNEL_CONTROLLERS:
+        rate, wall = batch_rate(args.controller, args.lanes, args.trials, workers)
+        print(f"batch vectorised over {args.lanes} seeds x {args.trials} trials on {workers} process(es): "
+              f"{rate:.0f} trials/s ({wall:.1f} s wall; target >= 500: {'met' if rate >= 500 else 'NOT met'})")
+        return 0
+    compile_s = warm_up()
+    pairs = []
+    for _ in range(max(1, args.rounds)):
+        rate, _ = batch_rate(args.controller, args.lanes, args.trials, workers)
+        krate, _ = batch_rate(args.controller, args.lanes, args.trials, workers, run_kernel_parallel)
+        pairs.append((rate, krate))
+    rate, krate = max(p[0] for p in pairs), max(p[1] for p in pairs)
+    ratios = [k / n for n, k in pairs]
+    gain = statistics.median(ratios)
+    print(f"batch vectorised over {args.lanes} seeds x {args.trials} trials on {workers} process(es): best "
+          f"{rate:.0f} trials/s of {len(pairs)} round(s) (target >= 500: {'met' if rate >= 500 else 'NOT met'})")
+    print(f"kernel over the same seeds and processes, alternating with the batch: best {krate:.0f} trials/s "
+          f"(kernel load/compile before the rounds {compile_s:.2f} s)")
+    print("rounds (numpy / kernel trials/s): " + ", ".join(f"{n:.0f}/{k:.0f} = {k / n:.1f}x" for n, k in pairs))
+    print(f"kernel / numpy batch: median of the rounds {gain:.1f}x (range {min(ratios):.1f}-{max(ratios):.1f}x; "
+          f"target >= 4x: {'met' if gain >= 4 else 'NOT met'})")
     return 0
 
 
