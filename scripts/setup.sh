@@ -6,6 +6,7 @@
 # of the source tree (every file's path, size and mtime, hashed) equals the one the last
 # successful build wrote to pam_ws/install/.src-stamp. So sourcing it again is cheap; a fresh
 # clone (no install/) or any edit, added or removed file builds. PAM_REBUILD=1 forces a build.
+# A build also compiles pam_offline's numba kernel into its on-disk cache.
 # Source it (`. scripts/setup.sh`) to get the environment: venv + install/setup.bash; the
 # calling shell's options are restored at the end (no `set -e` left in an interactive shell).
 case $- in *e*) _pam_shell_opts="set -e" ;; *) _pam_shell_opts="set +e" ;; esac
@@ -43,6 +44,11 @@ export PATH="$VENV/bin:$PATH"
     rm -f "$stamp_file"
     cd "$PAM_ROOT/pam_ws" && "$VENV/bin/colcon" --log-base log build --event-handlers console_cohesion- summary- \
       >"$PAM_ROOT/pam_ws/colcon-build.log" 2>&1 || exit 1
+    # compile pam_offline's kernel now (numba, cached on disk in NUMBA_CACHE_DIR), as a build
+    # compiles: a fresh install's first pam_offline / pam_study would otherwise pay it
+    ( set +u; source "$PAM_ROOT/pam_ws/install/setup.bash"
+      "$VENV/bin/python" -c 'from pam_offline.kernel import warm_up; print(f"[setup] pam_offline kernel compiled ({warm_up():.1f} s)")' ) \
+      || echo "[setup] warning: pam_offline's compiled kernel did not build (--engine exact still runs)"
     echo "$stamp" > "$stamp_file"
   fi ) 9>"$PAM_ROOT/pam_ws/.build.lock" \
   || { cat "$PAM_ROOT/pam_ws/colcon-build.log"; eval "$_pam_shell_opts"; return 1 2>/dev/null || exit 1; }
