@@ -144,10 +144,6 @@ class BadMessage(ValueError):
 BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid")
 
 
-def _finite(*values) -> bool:
-    return all(math.isfinite(v) for v in values)
-
-
 def joint_state_from(msg: JointState):
     """(stamp_ns, x1, x2); BadMessage unless ``name`` is exactly the pam joint, position and
     velocity hold one value per name, and both are finite."""
@@ -174,17 +170,24 @@ def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
     return msg
 
 
+_VALVE_ORDER = list(VALVE_NAMES)
+
+
 def valve_command_from(msg: JointState):
     """(stamp_ns, u_l, u_r), channels found by name.  Refused as a whole (BadMessage), never one
     channel applied, unless ``name`` holds each valve channel exactly once and nothing else,
     ``effort`` has one value per name and both values are finite (docs/hardware-contract.md)."""
-    names = list(msg.name)
-    if sorted(names) != sorted(VALVE_NAMES):
-        raise BadMessage("names", f"valve command names {names}, expected exactly {list(VALVE_NAMES)}")
-    if len(msg.effort) != len(names):
-        raise BadMessage("length", f"valve command has {len(msg.effort)} efforts for {len(names)} names")
-    u_l, u_r = float(msg.effort[names.index(VALVE_NAMES[0])]), float(msg.effort[names.index(VALVE_NAMES[1])])
-    if not _finite(u_l, u_r):
+    names, effort = msg.name, msg.effort
+    if names == _VALVE_ORDER and len(effort) == 2:        # the contract's own order (every period)
+        u_l, u_r = float(effort[0]), float(effort[1])
+    else:
+        names = list(names)
+        if sorted(names) != sorted(VALVE_NAMES):
+            raise BadMessage("names", f"valve command names {names}, expected exactly {list(VALVE_NAMES)}")
+        if len(effort) != len(names):
+            raise BadMessage("length", f"valve command has {len(effort)} efforts for {len(names)} names")
+        u_l, u_r = float(effort[names.index(VALVE_NAMES[0])]), float(effort[names.index(VALVE_NAMES[1])])
+    if not (math.isfinite(u_l) and math.isfinite(u_r)):
         raise BadMessage("non_finite", f"valve command not finite: {VALVE_NAMES[0]}={u_l}, {VALVE_NAMES[1]}={u_r}")
     return from_time(msg.header.stamp), u_l, u_r
 
