@@ -218,6 +218,10 @@ def test_frozen_sensor_rule_counts_identical_new_samples_and_resets_on_any_chang
     assert f.update(0.7, 0.0)                           # the 5th identical sample
     assert not f.update(0.7, 1e-12)                     # any change, even in the velocity, restarts the run
     assert f.run == 1
+    # a new value after a long gap (a stalled process, lost messages) is one reading, not a frozen run;
+    # the same value again after the gap counts for the whole gap
+    assert not f.update(0.71, 0.5, samples=341) and f.run == 1
+    assert f.update(0.71, 0.5, samples=4) and f.run == 5
     assert not FrozenSensor(0).update(0.7, 0.0, samples=10 ** 6)    # 0 disables it
     with pytest.raises(ValueError):
         FrozenSensor(-1)

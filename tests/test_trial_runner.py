@@ -120,6 +120,21 @@ def test_a_gap_counts_for_each_of_its_samples_in_the_frozen_sensor_run():
     assert runner.outcome[0] == "aborted"
 
 
+def test_a_long_gap_ending_in_a_new_state_is_not_a_frozen_sensor():
+    """A 341-sample gap (a process stalled for 0.34 s under load) once aborted a clean-clone CI trial
+    as 'frozen sensor': the gap was counted as repeats of the state that ended it."""
+    runner, _, _ = make(frozen_limit=250)
+    i = np.arange(400)
+    x1, x2 = REF.x1d[:400] + 1e-4 * np.sin(0.01 * i), REF.x2d[:400]    # a path near the reference
+    runner.begin(0, REF, x1[0])
+    runner.sample(0, x1[0], x2[0])
+    runner.sample(341, x1[341], x2[341])
+    assert runner.outcome is None and runner.filled == 340
+    for i in range(342, 400):
+        runner.sample(i, x1[i], x2[i])
+    assert runner.outcome is None
+
+
 def test_a_state_beyond_the_limits_stops_the_trial_diverged_unrecorded_but_sample_0_is_not_checked():
     runner, _, valves = make()
     runner.begin(0, REF, 3.0)

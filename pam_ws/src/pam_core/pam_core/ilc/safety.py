@@ -52,12 +52,15 @@ class FrozenSensor:
         self.run = 0            # new samples so far with self.value
 
     def update(self, x1: float, x2: float, samples: int = 1) -> bool:
-        """``samples`` new samples (a state that stands for several missed ones counts for each)
-        carrying (x1, x2); True when the run of identical values reaches the limit."""
+        """A reading (x1, x2) that ends ``samples`` samples (the samples of a gap before it, and its
+        own); True when the run of identical values reaches the limit.  Equal to the last reading, it
+        counts for every sample of the gap (the gap held that reading); a new value starts a run of 1,
+        however long the gap before it: samples that never arrived are no evidence of a sensor that
+        repeats itself (the stale-sensor watchdog answers for states that stop coming)."""
         if (x1, x2) == self.value:
             self.run += samples
         else:
-            self.value, self.run = (x1, x2), samples
+            self.value, self.run = (x1, x2), 1
         return self.limit > 0 and self.run >= self.limit
 
 
