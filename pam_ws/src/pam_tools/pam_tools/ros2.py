@@ -37,6 +37,7 @@ from pam_tools.tool import SPIN_TIME, GraphTool, ToolError, UsageError, add_list
 
 PROG = "pam_ros2"
 DEFAULT_TIMEOUT = 5.0     # s to wait for a node or service (ros2cli: 1 s; discovery here can take 2 s)
+PARAM_RESEND_S = 1.0      # s without an answer before a parameter request goes out again (tool.GraphTool.call)
 
 # `ros2 param get`'s labels and `ros2 param describe`'s type names, by ParameterType
 GET_LABELS = {ParameterType.PARAMETER_BOOL: "Boolean value is:", ParameterType.PARAMETER_INTEGER: "Integer value is:",
@@ -98,7 +99,8 @@ class GraphVerbs(GraphTool):
         key = (node, suffix)
         if key not in self.param_clients:
             self.param_clients[key] = self.create_client(srv_type, f"{node}/{suffix}")
-        return self.call(self.param_clients[key], request, timeout, f"{node}/{suffix}")
+        # every parameter request is idempotent (set_parameters sets the same values again)
+        return self.call(self.param_clients[key], request, timeout, f"{node}/{suffix}", resend_s=PARAM_RESEND_S)
 
 
 class NodeVerbs(GraphVerbs):

@@ -63,13 +63,26 @@ class GraphTool(Node):
                 raise KeyboardInterrupt
             raise ToolError(failure)
 
-    def call(self, client, request, timeout: float, what: str):
+    def call(self, client, request, timeout: float, what: str, resend_s: float | None = None):
         """``request`` on ``client``'s service: waits for the service and then for the answer,
-        each within ``timeout``; the response."""
+        each within ``timeout``; the response.  With ``resend_s`` (idempotent requests only: the
+        parameter services) the request goes out again after that long without an answer: a
+        request the server received before it had discovered this client is never answered
+        (Fast DDS), and waiting longer does not help (pam_bringup.experiment.Driver.call does the same)."""
         self.wait(client.service_is_ready, timeout,
                   f"service {client.srv_name!r} not available within {timeout:g} s")
-        future = client.call_async(request)
-        self.wait(future.done, timeout, f"{what}: no answer from {client.srv_name!r} within {timeout:g} s")
+        deadline = time.monotonic() + timeout
+        while True:
+            future = client.call_async(request)
+            left = deadline - time.monotonic()
+            attempt = left if resend_s is None else max(0.1, min(resend_s, left))
+            if self.spin_for(attempt, until=future.done) or not rclpy.ok(context=self.context):
+                break
+            client.remove_pending_request(future)
+            if time.monotonic() >= deadline:
+                raise ToolError(f"{what}: no answer from {client.srv_name!r} within {timeout:g} s")
+        if not future.done():
+            raise KeyboardInterrupt
         if future.exception() is not None:
             raise ToolError(f"{what}: {future.exception()}")
         return future.result()
