@@ -403,3 +403,32 @@ def test_trial_loop_counts_late_answers_their_longest_run_and_skipped_periods():
     assert f["latency_max_ms"] == pytest.approx(0.1) and f["period_jitter_p99_ms"] == pytest.approx(0.3)
     assert f["tick_lateness_p99_ms"] == pytest.approx(np.percentile([0.0] * 9 + [0.3], 99))
     assert loop.figures(0, 0, 4)["samples"] == 5 and TrialLoop(DT_NS).figures(0, 0, 9) is None
+
+
+def test_loop_figures_wait_for_the_answer_to_a_state_read_after_a_stall_past_the_trials_end(rig):
+    """A tick that came 60 periods late near the end of a trial (a serial read that stalled) jumped
+    past sample N + LOOP_SETTLE at once; the figures went out before the controller's answer to that
+    state and counted 1907 of 2001 samples in a clean-clone CI run.  They now wait LOOP_SETTLE ticks,
+    and the trial spans samples 0..N, the stalled periods counted missed."""
+    answer, _ = rig.side.reset()
+    rig.side.trial_status({"phase": "running", "k": 2, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    records = []
+    s = rig.tick()
+    for i in range(40):                                                # samples 0-39 answered on time
+        rig.clock.advance(2e-4)
+        rig.side.command(s[0], U_O, U_O)
+        rig.clock.advance(-2e-4)
+        records.append(rig.side.loop_figures())
+        s = rig.tick()
+    s = rig.tick(periods=60)                                           # the stall: sample 40 -> 100
+    assert rig.side.loop_figures() is None                             # not yet: its answer is on its way
+    rig.clock.advance(2e-4)
+    rig.side.command(s[0], U_O, U_O)                                   # the answer to the state after the stall
+    rig.clock.advance(-2e-4)
+    for _ in range(LOOP_SETTLE + 1):
+        records.append(rig.side.loop_figures())
+        rig.tick()
+    due = [r for r in records if r is not None]
+    assert len(due) == 1, due
+    f = due[0]
+    assert f["samples"] == 51 and f["missed"] == 11 and f["overruns"] >= 59, f     # samples 40-50 missed

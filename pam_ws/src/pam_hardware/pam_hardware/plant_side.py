@@ -34,7 +34,7 @@ from dataclasses import dataclass
 from pam_core.loop_stats import LoopStats, TrialLoop
 from pam_hardware.backend import DeviceBackend, DeviceError
 
-LOOP_SETTLE = 20          # loop figures go out this many periods after a trial's sample N
+LOOP_SETTLE = 20          # loop figures go out this many ticks after the first tick past a trial's sample N
 DEVICE_OPS = ("read", "write", "preload", "home", "close")
 
 
@@ -98,6 +98,7 @@ class PlantSide:
         self.stats = LoopStats(None if config.lockstep else config.dt, clock=clock)
         self._trial = None
         self._emitted = set()
+        self._settling, self._settled = None, 0     # the trial whose end is settling, ticks since
 
     # -- the device, every call guarded --------------------------------------------------------
     def _device_error(self, op: str, exc: Exception) -> None:
@@ -252,15 +253,22 @@ class PlantSide:
         return s["k"], self.first_answer, int(round(s["T"] / s["dt"]))
 
     def loop_figures(self, final: bool = False):
-        """Realtime: the running trial's loop figures once they are due (LOOP_SETTLE periods after
-        its sample N, so that late answers count as late), or at once with ``final`` (a reset); each
-        trial's once.  None otherwise."""
+        """Realtime, called once per tick: the running trial's loop figures once they are due
+        (LOOP_SETTLE ticks after the first tick past its sample N, so that late answers count as
+        late, and the answer to a state read after a stall that jumped past N arrives first), or at
+        once with ``final`` (a reset); each trial's once.  None otherwise."""
         w = None if self.config.lockstep else self._trial_window()
         if w is None or w[0] in self._emitted:
             return None
         k, start, n = w
-        if not final and not self.stamp > start + (n + LOOP_SETTLE) * self.dt_ns:
-            return None
+        if not final:
+            if not self.stamp > start + n * self.dt_ns:
+                return None
+            if self._settling != (k, start):
+                self._settling, self._settled = (k, start), 0
+            self._settled += 1
+            if self._settled <= LOOP_SETTLE:
+                return None
         record = self.loop.figures(k, start, n)
         if record is not None:
             self._emitted.add(k)
