@@ -432,3 +432,30 @@ def test_loop_figures_wait_for_the_answer_to_a_state_read_after_a_stall_past_the
     assert len(due) == 1, due
     f = due[0]
     assert f["samples"] == 51 and f["missed"] == 11 and f["overruns"] >= 59, f     # samples 40-50 missed
+
+
+def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_whole_trial(rig):
+    """The reset service and the command topic are served in either order: a reset taken after the
+    grid passed sample N, before the answer to sample N arrived, gave 2000 of 2001 samples in a
+    clean-clone CI run.  The trial ran to its end: its window is 0..N, sample N missed."""
+    answer, _ = rig.side.reset()
+    rig.side.trial_status({"phase": "running", "k": 3, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    s = rig.tick()
+    for i in range(50):                                               # samples 0-49 answered on time
+        rig.clock.advance(2e-4)
+        rig.side.command(s[0], U_O, U_O)
+        rig.clock.advance(-2e-4)
+        assert rig.side.loop_figures() is None
+        s = rig.tick()
+    rig.tick()                                                         # past sample 50 = N, unanswered
+    f = rig.side.loop_figures(final=True)                              # the next reset comes first
+    assert f["samples"] == 51 and f["missed"] == 1 and f["missed_run_start"] == 50, f
+    # a reset within a trial (aborted early: the grid has not reached N) keeps the answered span
+    answer, _ = rig.side.reset()
+    rig.side.trial_status({"phase": "running", "k": 4, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    s = rig.tick()
+    for i in range(10):
+        rig.side.command(s[0], U_O, U_O)
+        s = rig.tick()
+    f = rig.side.loop_figures(final=True)
+    assert f["k"] == 4 and f["samples"] == 10, f

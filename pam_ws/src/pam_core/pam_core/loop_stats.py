@@ -140,7 +140,8 @@ class TrialLoop:
     ``tick(stamp, t, lateness)`` once a period, ``answer(stamp, t)`` when a command for ``stamp``
     arrived (the first counts), ``overrun(periods)`` for grid periods a late tick skipped,
     ``restart()`` at a reset; ``figures(k, start, n_last)`` then gives the record of samples
-    0 .. the last answered one (at most ``n_last``) of the trial whose sample 0 is ``start``:
+    0 .. the last answered one (at most ``n_last``; with ``complete``, 0 .. ``n_last`` whatever was
+    answered) of the trial whose sample 0 is ``start``:
 
     * ``on_time``: share of samples whose command arrived before the next tick (``missed`` the
       others: periods the valves ran on the previous command), ``missed_run_max`` the longest
@@ -170,13 +171,14 @@ class TrialLoop:
     def overrun(self, periods: int) -> None:
         self.overruns += periods
 
-    def figures(self, k: int, start: int, n_last: int) -> dict | None:
+    def figures(self, k: int, start: int, n_last: int, complete: bool = False) -> dict | None:
         stamps = sorted(s for s in self._seg if s >= start)
         idx = [int(round((s - start) / self.dt_ns)) for s in stamps]
         answered = [i for i, s in zip(idx, stamps) if self._seg[s][1] is not None]
         if not answered:
             return None
-        last = min(max(answered), n_last)      # a trial that reached its end spans samples 0..N
+        # a trial that reached its end (or is known to be ``complete``) spans samples 0..N
+        last = n_last if complete else min(max(answered), n_last)
         on_time, run, run_max, run_start, latencies, lateness, ticks = 0, 0, 0, None, [], [], []
         for j, (i, s) in enumerate(zip(idx, stamps)):
             if i > last:
