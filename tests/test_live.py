@@ -11,6 +11,7 @@ import os
 import re
 import struct
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -45,6 +46,7 @@ class FoxgloveClient(threading.Thread):
         self.server_info, self.channels, self.subs = None, {}, {}
         self.messages = {t: [] for t in WANTED}
         self.error = None
+        self.last_subscribe_ns = None           # when the newest subscribe op went out
 
     def run(self):
         try:
@@ -62,6 +64,7 @@ class FoxgloveClient(threading.Thread):
                                 self.subs[sub_id] = ch["id"]
                                 new.append({"id": sub_id, "channelId": ch["id"]})
                         if new:
+                            self.last_subscribe_ns = time.time_ns()
                             self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
                 elif frame[0] == 0x01:           # message data: op, subscription id, log time, payload
                     sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
@@ -151,7 +154,13 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
             connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=20)
         client = FoxgloveClient(url)
         client.start()
-        assert driver.spin_until(lambda: len(client.subs) >= 4, 20.0, procs), client.channels
+        # every wanted channel subscribed, and the server has served the subscriptions: a health record
+        # (about 1 Hz) logged after the last subscribe op went out (the ops are served in order; a
+        # status logged before the status subscription was served never reaches this client)
+        def all_served():
+            return (len(client.subs) == len(WANTED) and client.last_subscribe_ns is not None
+                    and any(t > client.last_subscribe_ns for t, _ in list(client.messages["/pam/live/health"])))
+        assert driver.spin_until(all_served, 30.0, procs), (client.channels, client.subs)
         assert client.server_info["name"] == "pam_live"
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries and 0 in driver.traces, 60.0, procs)
