@@ -158,7 +158,13 @@ class Driver:
             for p in procs:
                 if not p.alive():
                     raise RuntimeError(f"{p.name} exited with status {p.proc.returncode}:\n{p.log_text()[-3000:]}")
-            self.executor.spin_once(timeout_sec=0.05)
+            _SPINNING[0] = True          # a signal now is raised after spin_once (interrupt_on_signals)
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            finally:
+                _SPINNING[0] = False
+            if _INTERRUPTED:
+                raise KeyboardInterrupt(_INTERRUPTED[0])
         return True
 
     def wait_for_graph(self, timeout: float, procs=(), sim_plant: bool = True) -> None:
@@ -292,14 +298,24 @@ class Driver:
 
 
 # -- the experiment --------------------------------------------------------------------------------
+_SPINNING = [False]      # the driver's executor is in spin_once (C++ calling Python callbacks)
+_INTERRUPTED = []        # the name of the signal that arrived
+
+
 def interrupt_on_signals() -> None:
     """SIGINT and SIGTERM raise KeyboardInterrupt here, so that ``run`` stops every node it started
     (its ``finally``), whether the signal comes from a terminal, a background job (where SIGINT
-    starts ignored) or a supervisor's SIGTERM."""
+    starts ignored) or a supervisor's SIGTERM.  While the driver spins, the exception is raised
+    right after spin_once returns: raised inside a callback that rclpy's C++ executor is calling,
+    it came out as a pybind11 conversion error ("Unable to convert call argument '0' to Python
+    object", exit 1 instead of 130; a clean-clone CI run)."""
     def interrupt(signum, frame):
         signal.signal(signal.SIGINT, signal.SIG_IGN)      # the clean-up runs to its end (bounded:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)     # SIGINT, SIGTERM, SIGKILL with timeouts)
-        raise KeyboardInterrupt(signal.Signals(signum).name)
+        name = signal.Signals(signum).name
+        _INTERRUPTED.append(name)
+        if not _SPINNING[0]:
+            raise KeyboardInterrupt(name)
     signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
 

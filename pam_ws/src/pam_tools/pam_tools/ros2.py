@@ -210,9 +210,18 @@ class ParamVerbs(GraphVerbs):
             nodes = [self.wait_for_node(args.node_name, args.timeout)]
         else:
             self.spin_for(args.spin_time)
-            # nodes without parameter services (e.g. other tools) are left out, not waited for
+            # a node's services are discovered after the node itself: each node found is given up to
+            # --timeout for its list_parameters service (a loaded machine dropped a node from the list
+            # otherwise); one that has none by then (a node without parameter services) is left out
+            me = self.get_fully_qualified_name()          # (this tool has no parameter services)
+            nodes = [n for n in self.node_names(args.include_hidden_nodes) if n != me]
+
+            def services_known():
+                known = dict(self.get_service_names_and_types())
+                return all(f"{n}/list_parameters" in known for n in nodes)
+            self.spin_for(args.timeout, until=services_known)
             services = dict(self.get_service_names_and_types())
-            nodes = [n for n in self.node_names(args.include_hidden_nodes) if f"{n}/list_parameters" in services]
+            nodes = [n for n in nodes if f"{n}/list_parameters" in services]
         regex = re.compile(args.filter) if args.filter else None
         for node in nodes:
             try:
