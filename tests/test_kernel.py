@@ -109,3 +109,43 @@ def test_pam_offline_engine_is_in_summary_json_and_kernel_refuses_pd_ilc(tmp_pat
     assert cli.main(["--controller", "pd_ilc", "--trials", "1", "--engine", "kernel"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "pd_ilc" in err[0]
+
+
+def test_kernel_equals_scalar_path_where_a_period_turns_the_joint_beyond_the_sine_series_range(tmp_path):
+    # 12.5 Hz with a stiff PID from x1(0) = 1.5 rad: half a period turns the joint by up to 0.16 rad,
+    # past SMALL_ANGLE, where the kernel's rotated sin gives way to libm's
+    from pam_offline import kernel_jit
+
+    changes = dict(limits=StateLimits(angle=2.5, velocity=200.0), controller_params={"lambda_p": 200.0},
+                   x1_0_base=1.5)
+    cfg = short("pid", trials=2, **changes)
+    cfg.spec = TrialSpec(T=2.0, dt=0.08, t_delta=1.0, b_eps=0.15)
+    exact, _, _ = run_experiment(cfg, out_dir=str(tmp_path))
+    kernel = run_kernel_experiment(cfg)
+    assert_same_trials(kernel["trials"], exact["trials"])
+    assert all(t["status"] == "ok" for t in exact["trials"])
+    x2 = load_trace(str(tmp_path / "traces" / "trial_000.npz"))["x2"]
+    assert 0.5 * cfg.spec.dt * max(abs(x2)) > kernel_jit.SMALL_ANGLE
+
+
+def test_kernel_two_exp_form_is_used_for_the_paper_layout_and_a_centre_grid_takes_one_exp_each():
+    from pam_offline.kernel import KernelLanes
+
+    assert KernelLanes(short("barrier"), [3]).rbf_step is not None
+    grid = dict(controller_params={"rbf_layout": "axis_x1x2", "rbf_m": 9})
+    assert KernelLanes(short("barrier", **grid), [3]).rbf_step is None
+    exact, _, _ = run_experiment(short("barrier", **grid))
+    kernel = run_kernel_experiment(short("barrier", **grid))
+    assert_same_trials(kernel["trials"], exact["trials"])
+
+
+@pytest.mark.skipif(__import__("platform").libc_ver()[0] != "glibc", reason="bit equality is glibc's")
+def test_kernel_tanh_is_glibc_tanh_to_the_bit():
+    import numpy as np
+    from pam_offline import kernel_jit
+
+    x = np.concatenate([np.random.default_rng(0).normal(0.0, s, 20000) for s in (1e-17, 1e-6, 0.3, 1.0, 3.0, 30.0)]
+                       + [np.array([0.0, -0.0, 1.0, -1.0, 22.0, -22.0, np.inf, -np.inf])])
+    got = np.array([kernel_jit._tanh(v) for v in x])
+    want = np.array([math.tanh(v) for v in x])
+    assert np.array_equal(got.view(np.int64), want.view(np.int64))

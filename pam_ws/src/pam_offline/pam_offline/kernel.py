@@ -1,8 +1,10 @@
 """A compiled kernel (numba) of whole trials: plant + valve stage + law, many lanes, one call per trial.
 
 It computes what :func:`pam_offline.runner.run_trial` computes with the core objects, in the same
-order of floating-point operations, so that it equals the scalar path to 1e-9 (tests/test_kernel.py;
-in practice to the last bit or a few ulps):
+order of floating-point operations except in three places, where it takes cheaper forms of libm's
+functions (:mod:`pam_offline.kernel_jit`): the plant's sin by rotation between its RK4 stages, (38)
+as two exp per sample for the paper's centre layout, glibc's tanh written out on expm1.  It equals
+the scalar path to 1e-9 (tests/test_kernel.py; in practice to a few ulps):
 
 - plant: :meth:`pam_core.plant.simulator.PlantSimulator.step`, RK4 with the voltages held (ZOH),
   ``substeps`` stages per period, the Section VI disturbance with rand_1 drawn once per period.
@@ -74,10 +76,9 @@ class KernelLanes:
                         if barrier else (np.zeros(1),) * 3)
         self.late = spec.t >= spec.t_delta - 1e-12
         self.fp = self._float_params(p)
+        self.rbf_step = self._progression() if barrier else None
         self.m, self.n, self.lanes = m, n, lanes
         self._memories: dict[str, dict] = {}
-        self.eta_new, self.varpi_new, self.epsN_new = np.zeros((m, n)), np.zeros(n), np.zeros(n)
-        self.theta_new = np.zeros((3, n))
         self.trials_done = 0
         self._refs = {} if references is None else references
 
@@ -92,15 +93,56 @@ class KernelLanes:
             cfg.limits.angle, cfg.limits.velocity,
             g("c"), g("lambda_s"), g("mu"), g("gamma_1"), g("gamma_2"), g("gamma_3"),
             g("eta_bar"), g("varpi_bar"), g("epsN_bar"), g("guard_margin"), g("gamma_4"), g("theta_bar"),
-            g("lambda_p"), g("lambda_i"), g("lambda_d")])
+            g("lambda_p"), g("lambda_i"), g("lambda_d"), 0.0, 0.0])
 
-    def _memory(self, name: str) -> dict:
+    def _progression(self):
+        """(db1, db2) when the centres' (a_j, b1_j, b2_j) step evenly in j with a the same for all
+        (the paper's diagonal layout with one width): the kernel's two-exp form of (38); else None."""
+        a, b1, b2 = self.rbf_abc
+        m = a.shape[0]
+        if m < 2:
+            return None
+        j = np.arange(m)
+        steps = []
+        for v in (b1, b2):
+            dv = (v[-1] - v[0]) / (m - 1)
+            if np.max(np.abs(v - (v[0] + j * dv))) > 1e-13 * (np.max(np.abs(v)) + 1e-300):
+                return None
+            steps.append(dv)
+        if np.max(np.abs(a - a[0])) > 1e-13 * abs(a[0]):
+            return None
+        self.fp[34], self.fp[35] = steps
+        return tuple(steps)
+
+    # the kernel's memories are sample-major with the lanes last (the lanes of a sample side by side)
+    _SHAPES = {"eta": lambda L, m, n: (n, m, L), "varpi": lambda L, m, n: (n, L),
+               "epsN": lambda L, m, n: (n, L), "theta": lambda L, m, n: (n, 3, L)}
+
+    def _memory(self, name: str) -> tuple[dict, dict]:
+        """The memories learned on this reference and the buffers the kernel writes a trial's into."""
         key = memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
         if key not in self._memories:
             L, m, n = self.lanes, self.m, self.n
-            self._memories[key] = {"eta": np.zeros((L, m, n)), "varpi": np.zeros((L, n)),
-                                   "epsN": np.zeros((L, n)), "theta": np.zeros((L, 3, n))}
+            self._memories[key] = tuple({f: np.zeros(shape(L, m, n)) for f, shape in self._SHAPES.items()}
+                                        for _ in range(2))
         return self._memories[key]
+
+    def _end_trial(self, key_name: str, keep: np.ndarray) -> None:
+        """end_trial of the lanes that ran whole: this trial's values become their memories, (43)-(45);
+        barrier_rim's theta is sat(theta_k') past t_delta, where this trial did not update it."""
+        if self.law == 2 or not keep.any():
+            return
+        key = memory_key(key_name) if self.law == 1 else ""
+        mem, new = self._memories[key]
+        if self.law == 1:
+            i0 = self.i_delta
+            bar = float(self.ctrl.params["theta_bar"])
+            new["theta"][i0:, :, keep] = np.clip(mem["theta"][i0:, :, keep], -bar, bar)
+        if keep.all():                                       # the common case: swap, no copy
+            self._memories[key] = (new, mem)
+        else:
+            for f in mem:
+                mem[f][..., keep] = new[f][..., keep]
 
     def trial(self, k: int, record: bool = False):
         """Trial k on every lane: (entries, record) with ``record`` the trace arrays of lane 0
@@ -111,26 +153,35 @@ class KernelLanes:
         if ref is None:
             ref = self._refs[key] = cfg.trajectories.samples(k, spec.T, spec.dt)
         x1_0 = np.array(self.plant.reset(), dtype=float)
-        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream
-        rand = np.stack([g.random(n - 1) for g in self.plant._rand_streams]) if n > 1 else np.zeros((L, 1))
-        mem = self._memory(ref.name)
-        K = (self.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d) if self.law != 2 else np.zeros((1, n)))
+        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream, (n - 1, lanes)
+        rand = (np.stack([g.random(n - 1) for g in self.plant._rand_streams], axis=1) if n > 1
+                else np.zeros((1, L)))
+        mem, new = self._memory(ref.name)
+        K, expK = self._exponents(ref) if self.law != 2 else (np.zeros((1, n)), np.zeros((1, 0)))
         out = np.empty((L, 9))
         status = np.empty(L, dtype=np.int64)
         saturated = np.empty(L, dtype=np.int64)
         ran = np.empty(L, dtype=np.int64)
         rec = np.empty((5, n if record else 0))
         a, b1, b2 = self.rbf_abc
-        load_kernel()(self.law, k, self.fp, x1_0, rand, ref.x1d, ref.x2d, self.late, np.ascontiguousarray(K),
+        load_kernel()(self.law, k, self.fp, x1_0, rand, ref.x1d, ref.x2d, self.late, K, expK,
                       self.h1, self.h2, self.h3, self.i_delta, a, b1, b2,
                       mem["eta"], mem["varpi"], mem["epsN"], mem["theta"],
-                      self.eta_new, self.varpi_new, self.epsN_new, self.theta_new,
-                      out, status, saturated, ran, rec)
+                      new["eta"], new["varpi"], new["epsN"], new["theta"], out, status, saturated, ran, rec)
+        self._end_trial(ref.name, status == 0)
         if self.law == 1:
-            self._rim_between_trials(mem, status == 0)
+            self._rim_between_trials(self._memory(ref.name)[0], status == 0)
         self.trials_done += 1
         return self._entries(k, ref, x1_0, out, status, saturated), \
             (rec[:, :ran[0]] if record else None)
+
+    def _exponents(self, ref):
+        """K_j(t) of the RBF layer for this reference and, for the two-exp form, exp(K) (shared by
+        the lanes; an empty array where that form does not apply or exp(K) could under/overflow)."""
+        K = np.ascontiguousarray(self.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d))
+        if self.rbf_step is None or not np.max(np.abs(K), initial=0.0) < 600.0:
+            return K, np.zeros((1, 0))
+        return K, np.exp(K)
 
     def _rim_between_trials(self, mem: dict, keep: np.ndarray) -> None:
         """barrier_rim's end_trial on the lanes that learned: theta's mean over [0, t_delta]
@@ -139,13 +190,13 @@ class KernelLanes:
             return
         ctrl = self.ctrl
         if ctrl.params["theta_mode"] == "constant":
-            th = mem["theta"][keep]
-            mem["theta"][keep] = np.broadcast_to(th[:, :, :self.i_delta].mean(axis=2, keepdims=True), th.shape)
+            th = mem["theta"][..., keep]
+            mem["theta"][..., keep] = np.broadcast_to(th[:self.i_delta].mean(axis=0, keepdims=True), th.shape)
         if ctrl._kernel is not None:
             for f in RIM_FIELDS:
                 if f == "theta" and ctrl.params["theta_mode"] == "constant":
                     continue
-                mem[f][keep] = zero_phase_filter(mem[f][keep], ctrl._kernel, -1)
+                mem[f][..., keep] = zero_phase_filter(mem[f][..., keep], ctrl._kernel, 0)
 
     def _entries(self, k, ref, x1_0, out, status, saturated) -> list[dict]:
         b_eps = self.cfg.spec.b_eps
@@ -235,11 +286,11 @@ def load_kernel():
         from pam_offline import kernel_jit
         L, n = 1, 2
         z = np.zeros
-        fp = z(34)
+        fp = z(36)
         fp[11] = 1.0                                # substeps
-        kernel_jit.trial_kernel(0, 0, fp, z(L), z((L, 1)), z(n), z(n), z(n, dtype=bool), z((1, n)), z(n), z(n),
-                                z(n), 0, z(1), z(1), z(1), z((L, 1, n)), z((L, n)), z((L, n)), z((L, 3, n)),
-                                z((1, n)), z(n), z(n), z((3, n)), z((L, 9)), z(L, dtype=np.int64),
+        kernel_jit.trial_kernel(0, 0, fp, z(L), z((1, L)), z(n), z(n), z(n, dtype=bool), z((1, n)), z((1, n)), z(n), z(n),
+                                z(n), 0, z(1), z(1), z(1), z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)),
+                                z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)), z((L, 9)), z(L, dtype=np.int64),
                                 z(L, dtype=np.int64), z(L, dtype=np.int64), z((5, 0)))
         if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
             del sys.modules[kernel_jit._BLAS]

@@ -1,7 +1,8 @@
 """The compiled part of :mod:`pam_offline.kernel` (numba, ``cache=True``): one trial of plant +
 valve stage + law on many lanes.  Imported only when a kernel runs (numba takes a while to load).
 Equation numbers as in pam_core; the operations are in the order of the core objects' code
-(PlantSimulator.step, ValveStage.apply, BarrierController.step, PidController.step, trial_metrics).
+(PlantSimulator.step, ValveStage.apply, BarrierController.step, PidController.step, trial_metrics),
+but for the three cheaper forms of libm's functions below.
 """
 import math
 import os
@@ -25,21 +26,113 @@ if _BLOCKED_BLAS:
 import numba  # noqa: E402
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _sign(v):
-    return (v > 0.0) - (v < 0.0)
+    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+
+
+# -- cheaper forms of the libm calls: 8-16 ns each here, and a loop that calls one is not vectorised --
+# (pip's llvmlite has no SVML).
+# The plant's sin(x1) at the four RK4 stages of a period: sin and cos of x1 are carried from stage to
+# stage by rotation, sin(x + d) = sin x cos d + cos x sin d, with sin d and cos d of the small stage
+# offsets from their Taylor series, and computed by libm afresh every SIN_REFRESH samples.  The
+# rotated values are those of the unrounded angle: they differ from libm's by a few ulps.
+SIN_REFRESH = 16
+SMALL_ANGLE = 0.1          # |d| up to which the series below are exact to 1e-18 (d^11 / 11!, d^12 / 12!)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _sin_cos_small(d):
+    d2 = d * d
+    sd = d * (1.0 - d2 * (1.0 / 6.0) * (1.0 - d2 * (1.0 / 20.0) * (1.0 - d2 * (1.0 / 42.0) * (1.0 - d2 * (1.0 / 72.0)))))
+    cd = 1.0 - d2 * 0.5 * (1.0 - d2 * (1.0 / 12.0) * (1.0 - d2 * (1.0 / 30.0) * (1.0 - d2 * (1.0 / 56.0)
+                                                                                 * (1.0 - d2 * (1.0 / 90.0)))))
+    return sd, cd
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _sin_at(t, sn, cs, d):
+    """sin(t) for t = x + d, given sn = sin x and cs = cos x."""
+    if abs(d) <= SMALL_ANGLE:          # false for NaN: libm's NaN
+        sd, cd = _sin_cos_small(d)
+        return sn * cd + cs * sd
+    return math.sin(t)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _tanh(x):
+    """glibc's tanh (sysdeps/ieee754/dbl-64/s_tanh.c) written out on expm1, without its call overhead:
+    equal to math.tanh to the bit under glibc (tests/test_kernel.py), to an ulp under another libm."""
+    a = abs(x)
+    if a < 22.0:
+        if a < 2.0 ** -55:
+            return x * (1.0 + x)
+        if a >= 1.0:
+            z = 1.0 - 2.0 / (math.expm1(2.0 * a) + 2.0)
+        else:
+            t = math.expm1(-2.0 * a)
+            z = -t / (t + 2.0)
+    elif a == a:
+        z = 1.0
+    else:
+        return x                       # NaN
+    return z if x >= 0.0 else -z
 
 
 
-@numba.njit(cache=True, nogil=True)
-def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, h1, h2, h3, i_delta, rbf_a, rbf_b1, rbf_b2,
-                  eta, varpi, epsN, theta, eta_new, varpi_new, epsN_new, theta_new,
-                  out, status, saturated, ran, rec):
-    """Trial k on every lane.  ``fp``: the float parameters (:func:`_float_params`); the memories
-    eta (lanes, m, n), varpi, epsN (lanes, n), theta (lanes, 3, n) are updated in place on the lanes
-    that ran whole; ``out`` (lanes, 9): J, max_e1, rms_e1, max_e2, max_u, tv_u, |eps1| at a fault,
-    x1 and x2 at the stop; ``rec`` (5, n), when it has n columns: x1, x2, u, u_l, u_r of lane 0."""
-    lanes = x1_0.shape[0]
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _plant_step(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, substeps):
+    """One period of the plant's RK4 (PlantSimulator.step) for one lane: (x1, x2, sin x1, cos x1)
+    after it; sin at each stage by rotation where the offset is small, by libm elsewhere."""
+    for _ in range(substeps):                                 # sn_, cs_: sin, cos of th_
+        a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
+        d = hh * om
+        t2 = th_ + d
+        o2 = om + hh * a1
+        a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * _sin_at(t2, sn_, cs_, d)) + a_sgn * _sign(t2 * o2)
+        d = hh * o2
+        t3 = th_ + d
+        o3 = om + hh * a2
+        a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * _sin_at(t3, sn_, cs_, d)) + a_sgn * _sign(t3 * o3)
+        d = h * o3
+        t4 = th_ + d
+        o4 = om + h * a3
+        a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * _sin_at(t4, sn_, cs_, d)) + a_sgn * _sign(t4 * o4)
+        d = h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
+        th_ = th_ + d
+        om = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        if abs(d) <= SMALL_ANGLE:
+            sd, cd = _sin_cos_small(d)
+            sn_, cs_ = sn_ * cd + cs_ * sd, cs_ * cd - sn_ * sd
+        else:
+            sn_ = math.sin(th_)
+            cs_ = math.cos(th_)
+    return th_, om, sn_, cs_
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _clip(v, bound):
+    return min(max(v, -bound), bound)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_delta, rbf_a, rbf_b1, rbf_b2,
+                 eta, varpi, epsN, theta, eta_new, varpi_new, epsN_new, theta_new,
+                 out, status, saturated, ran, rec):
+    """Trial k on every lane.  ``fp``: the float parameters (:func:`_float_params`).  The memories
+    are sample-major, lanes last: eta (n, m, lanes), varpi, epsN (n, lanes), theta (n, 3, lanes);
+    this trial's values go to eta_new, varpi_new, epsN_new, theta_new (the same shapes; theta_new
+    up to t_delta) on every sample a lane computed; which lanes keep them is the caller's (a trial
+    that ran whole, end_trial).  ``out`` (lanes, 9): J, max_e1, rms_e1, max_e2, max_u, tv_u,
+    |eps1| at a fault, x1 and x2 at the stop; ``rec`` (5, n), when it has n columns: x1, x2, u,
+    u_l, u_r of lane 0.  ``expK`` (m, n) = exp(K), when it has n columns: the centres' (a, b1, b2)
+    step evenly in j (steps fp[34], fp[35] of b1, b2; a the same for all), so (38) is
+    psi_j = exp(a q + b1_0 x1 + b2_0 x2) * exp(db1 x1 + db2 x2)^j * exp(K_j): two exp per sample.
+
+    The lanes advance together, sample by sample, each stage of a sample a loop over the lanes: a
+    lane's trial is one long chain of dependent operations, and the lanes' chains are independent,
+    so the core overlaps them (and vectorises the simple stages)."""
+    L = x1_0.shape[0]
     n = x1d.shape[0]
     m = rbf_a.shape[0]
     dt, t_delta, b, kF, q0, q1, q2, damp = fp[0], fp[1], fp[2], fp[3], fp[4], fp[5], fp[6], fp[7]
@@ -49,6 +142,9 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, h1, h2, h3, i_delta,
     c, lambda_s, mu, gamma_1, gamma_2, gamma_3 = fp[19], fp[20], fp[21], fp[22], fp[23], fp[24]
     eta_bar, varpi_bar, epsN_bar, guard, gamma_4, theta_bar = fp[25], fp[26], fp[27], fp[28], fp[29], fp[30]
     lambda_p, lambda_i, lambda_d = fp[31], fp[32], fp[33]
+    progression = expK.shape[1] == n
+    db1, db2 = (fp[34], fp[35]) if progression else (0.0, 0.0)
+    a_0, b1_0, b2_0 = rbf_a[0], rbf_b1[0], rbf_b2[0]
     record = rec.shape[1] == n
     h = dt / substeps
     hh = 0.5 * h
@@ -56,185 +152,293 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, h1, h2, h3, i_delta,
     ups = mu * (k + 1) * (k + 2)                                              # (42)
     limit = (1.0 - guard) * b
     b2 = b * b
-    for lane in range(lanes):
-        x1 = x1_0[lane]
-        x2 = 0.0
-        e1_0 = x1_0[lane] - x1d[0]                                            # e1(0), (28)
-        last_l = u_o
-        last_r = u_o
-        integral = 0.0
-        st = 0
-        sat_n = 0
-        fault_a = 0.0
-        # trial_metrics of the record, accumulated sample by sample (NaN flags: np.max propagates NaN)
-        J = -np.inf
-        max_e1 = -np.inf
-        max_e2 = -np.inf
-        max_u = -np.inf
-        sq = 0.0
-        n_late = 0
-        tv = 0.0
-        u_prev = 0.0
-        nan_J = False
-        nan_e1 = False
-        nan_e2 = False
-        nan_u = False
-        r = 0
-        for i in range(n):
-            u = 0.0
-            fault = False
-            if law == 2:                                                      # PID, (77)
-                e_p = x1d[i] - x1
-                u = lambda_p * e_p + lambda_i * integral + lambda_d * (x2d[i] - x2)
-                integral = integral + e_p * dt
-            else:                                                             # barrier (29)-(46)
-                if i < i_delta:
-                    e1s = e1_0 * h1[i]                                        # (29)
-                    e2s = e1_0 * h2[i]                                        # (30)
-                    eps1 = x1 - x1d[i] - e1s
-                    eps2 = x2 - x2d[i] - e2s
+    # the lanes' state between samples
+    x1 = x1_0.copy()
+    x2 = np.zeros(L)
+    e1_0 = np.empty(L)
+    for l in range(L):
+        e1_0[l] = x1_0[l] - x1d[0]                                            # e1(0), (28)
+    last_l = np.full(L, u_o)
+    last_r = np.full(L, u_o)
+    integral = np.zeros(L)
+    running = np.ones(L, dtype=np.bool_)
+    st = np.zeros(L, dtype=np.int64)
+    sat_n = np.zeros(L, dtype=np.int64)
+    fault_a = np.zeros(L)
+    ran_n = np.zeros(L, dtype=np.int64)
+    sn = np.zeros(L)                        # sin and cos of x1 (see SIN_REFRESH)
+    cs = np.ones(L)
+    # trial_metrics of the record, accumulated sample by sample (NaN flags: np.max propagates NaN)
+    J = np.full(L, -np.inf)
+    max_e1 = np.full(L, -np.inf)
+    max_e2 = np.full(L, -np.inf)
+    max_u = np.full(L, -np.inf)
+    sq = np.zeros(L)
+    n_late = np.zeros(L, dtype=np.int64)
+    tv = np.zeros(L)
+    u_prev = np.zeros(L)
+    nan_J = np.zeros(L, dtype=np.bool_)
+    nan_e1 = np.zeros(L, dtype=np.bool_)
+    nan_e2 = np.zeros(L, dtype=np.bool_)
+    nan_u = np.zeros(L, dtype=np.bool_)
+    # one sample's intermediate values
+    fault = np.zeros(L, dtype=np.bool_)
+    eps1_s = np.empty(L)
+    s_s = np.empty(L)
+    psi = np.empty((m, L))
+    eta_psi = np.empty(L)
+    u_i_s = np.empty(L)
+    vw_s = np.empty(L)
+    en_s = np.empty(L)
+    tanh_a = np.empty(L)
+    tanh_b = np.empty(L)
+    total = np.empty(L)
+    u = np.zeros(L)
+    u_left = np.empty(L)
+    u_right = np.empty(L)
+    A_s = np.empty(L)
+    B_s = np.empty(L)
+    C_s = np.empty(L)
+    Aq2_s = np.empty(L)
+    th_s = np.empty(L)
+    om_s = np.empty(L)
+    sn_s = np.empty(L)
+    cs_s = np.empty(L)
+    far = np.zeros(L, dtype=np.bool_)
+    for i in range(n):
+        x1di = x1d[i]
+        x2di = x2d[i]
+        h1i = h1[i]
+        h2i = h2[i]
+        ramp = i < i_delta
+        if i % SIN_REFRESH == 0:
+            for l in range(L):
+                sn[l] = math.sin(x1[l])
+                cs[l] = math.cos(x1[l])
+        if law == 2:                                                          # PID, (77)
+            for l in range(L):
+                e_p = x1di - x1[l]
+                u[l] = lambda_p * e_p + lambda_i * integral[l] + lambda_d * (x2di - x2[l])
+                integral[l] = integral[l] + e_p * dt
+        else:                                                                 # barrier (29)-(46)
+            for l in range(L):
+                if ramp:
+                    e1s = e1_0[l] * h1i                                       # (29)
+                    e2s = e1_0[l] * h2i                                       # (30)
+                    eps1 = x1[l] - x1di - e1s
+                    eps2 = x2[l] - x2di - e2s
                 else:                                                         # e1* = e2* = 0
-                    eps1 = x1 - x1d[i]
-                    eps2 = x2 - x2d[i]
-                s = c * eps1 + eps2                                           # (34)
-                if abs(eps1) >= limit:                                        # the guard: u = 0, abort
-                    fault = True
-                    fault_a = abs(eps1)
-                else:
-                    den = b2 - eps1 * eps1
-                    g1s = gamma_1 * s
-                    q = x1 * x1 + x2 * x2
-                    eta_psi = 0.0
-                    for j in range(m):
-                        psi = math.exp(rbf_a[j] * q + rbf_b1[j] * x1 + rbf_b2[j] * x2 + K[j, i])   # (38)
-                        e = min(max(eta[lane, j, i], -eta_bar), eta_bar) + g1s * psi          # (46) (43)
-                        eta_new[j, i] = e
-                        eta_psi += e * psi
-                    if law == 1 and i < i_delta:                              # barrier_rim: theta^T z
-                        g4s = gamma_4 * s
-                        total = 0.0
-                        for j in range(3):
-                            hz = h1[i] if j == 0 else (h2[i] if j == 1 else h3[i])
-                            z = hz * e1_0
-                            th = min(max(theta[lane, j, i], -theta_bar), theta_bar) + g4s * z
-                            theta_new[j, i] = th
-                            total = total + th * z
-                        eta_psi = eta_psi + total
-                    u_i = -b2 * eps1 / (den * den) - lambda_s * s - eta_psi                 # (41)
-                    w = x1 * x1 * u_i
-                    vp = min(max(varpi[lane, i], -varpi_bar), varpi_bar) + gamma_2 * s * w  # (44)
-                    en = min(max(epsN[lane, i], -epsN_bar), epsN_bar) + gamma_3 * abs(s)    # (45)
-                    varpi_new[i] = vp
-                    epsN_new[i] = en
-                    vw = vp * w
-                    s_ups = s * ups
-                    u_r = -vw * math.tanh(s_ups * vw) - en * math.tanh(s_ups * en)          # (42)
-                    u = u_i + u_r                                                           # (40)
-            if fault:
+                    eps1 = x1[l] - x1di
+                    eps2 = x2[l] - x2di
+                eps1_s[l] = eps1
+                s_s[l] = c * eps1 + eps2                                      # (34)
+                fault[l] = abs(eps1) >= limit                                 # the guard: u = 0, abort
+            for l in range(L):                                                # (38)
+                xa = x1[l]
+                xb = x2[l]
+                q = xa * xa + xb * xb
+                if progression:
+                    base = a_0 * q + b1_0 * xa + b2_0 * xb
+                    step = db1 * xa + db2 * xb
+                    if abs(base) + (m - 1) * abs(step) < 600.0:              # no factor under/overflows
+                        p = math.exp(base)
+                        ratio = math.exp(step)
+                        for j in range(m):
+                            psi[j, l] = p * expK[j, i]
+                            p = p * ratio
+                        continue
+                for j in range(m):
+                    psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
+            for l in range(L):
+                eta_psi[l] = 0.0
+                total[l] = gamma_1 * s_s[l]
+            for j in range(m):                                                # eta_k^T psi, (46) (43)
+                for l in range(L):
+                    e = _clip(eta[i, j, l], eta_bar) + total[l] * psi[j, l]
+                    eta_new[i, j, l] = e
+                    eta_psi[l] += e * psi[j, l]
+            if law == 1 and ramp:                                             # barrier_rim: theta^T z
+                for l in range(L):
+                    total[l] = 0.0
+                for j in range(3):
+                    hz = h1i if j == 0 else (h2i if j == 1 else h3[i])
+                    for l in range(L):
+                        z = hz * e1_0[l]
+                        g4s = gamma_4 * s_s[l]
+                        th = _clip(theta[i, j, l], theta_bar) + g4s * z
+                        theta_new[i, j, l] = th
+                        total[l] = total[l] + th * z
+                for l in range(L):
+                    eta_psi[l] = eta_psi[l] + total[l]
+            for l in range(L):
+                eps1 = eps1_s[l]
+                s = s_s[l]
+                den = b2 - eps1 * eps1
+                u_i = -b2 * eps1 / (den * den) - lambda_s * s - eta_psi[l]                  # (41)
+                w = x1[l] * x1[l] * u_i
+                vp = _clip(varpi[i, l], varpi_bar) + gamma_2 * s * w                         # (44)
+                en = _clip(epsN[i, l], epsN_bar) + gamma_3 * abs(s)                          # (45)
+                varpi_new[i, l] = vp
+                epsN_new[i, l] = en
+                vw = vp * w
+                s_ups = s * ups
+                u_i_s[l] = u_i
+                vw_s[l] = vw
+                en_s[l] = en
+                tanh_a[l] = s_ups * vw
+                tanh_b[l] = s_ups * en
+            for l in range(L):
+                tanh_a[l] = _tanh(tanh_a[l])
+                tanh_b[l] = _tanh(tanh_b[l])
+            for l in range(L):
+                u_r = -vw_s[l] * tanh_a[l] - en_s[l] * tanh_b[l]                           # (42)
+                u[l] = 0.0 if fault[l] else u_i_s[l] + u_r                                 # (40)
+        for l in range(L):
+            if not running[l]:
+                continue
+            xa = x1[l]
+            xb = x2[l]
+            ul_ = last_l[l]
+            ur_ = last_r[l]
+            if fault[l]:
+                fault_a[l] = abs(eps1_s[l])
                 ul = u_o
                 ur = u_o
-                st = 1
+                st[l] = 1
             else:                                                             # (1) with the valve limits
-                want_l = u_o + delta_u * u
-                want_r = u_o - delta_u * u
+                want_l = u_o + delta_u * u[l]
+                want_r = u_o - delta_u * u[l]
                 ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
                 ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
                 if max_step != 0.0:
-                    lo = last_l - max_step
-                    hi = last_l + max_step
+                    lo = ul_ - max_step
+                    hi = ul_ + max_step
                     ul = lo if ul < lo else (hi if ul > hi else ul)
-                    lo = last_r - max_step
-                    hi = last_r + max_step
+                    lo = ur_ - max_step
+                    hi = ur_ + max_step
                     ur = lo if ur < lo else (hi if ur > hi else ur)
                 if ul != want_l or ur != want_r:
-                    sat_n += 1
-                last_l = ul
-                last_r = ur
-            # -- the record of sample i, into the metrics --------------------------------------
-            e1 = x1 - x1d[i]
-            a = abs(e1 - e1_0 * h1[i])                                        # make_trace's eps1
+                    sat_n[l] += 1
+                last_l[l] = ul
+                last_r[l] = ur
+            # -- the record of sample i, into the metrics ----------------------------------------
+            ul_ = u[l]
+            e1 = xa - x1di
+            a = abs(e1 - e1_0[l] * h1i)                                       # make_trace's eps1
             if a != a:
-                nan_J = True
-            elif a > J:
-                J = a
+                nan_J[l] = True
+            elif a > J[l]:
+                J[l] = a
             if late[i]:
                 a = abs(e1)
                 if a != a:
-                    nan_e1 = True
-                elif a > max_e1:
-                    max_e1 = a
-                sq += e1 * e1
-                n_late += 1
-                a = abs(x2 - x2d[i])
+                    nan_e1[l] = True
+                elif a > max_e1[l]:
+                    max_e1[l] = a
+                sq[l] += e1 * e1
+                n_late[l] += 1
+                a = abs(xb - x2di)
                 if a != a:
-                    nan_e2 = True
-                elif a > max_e2:
-                    max_e2 = a
-            a = abs(u)
+                    nan_e2[l] = True
+                elif a > max_e2[l]:
+                    max_e2[l] = a
+            a = abs(ul_)
             if a != a:
-                nan_u = True
-            elif a > max_u:
-                max_u = a
+                nan_u[l] = True
+            elif a > max_u[l]:
+                max_u[l] = a
             if i > 0:
-                tv += abs(u - u_prev)
-            u_prev = u
-            if record and lane == 0:
-                rec[0, i] = x1
-                rec[1, i] = x2
-                rec[2, i] = u
+                tv[l] += abs(ul_ - u_prev[l])
+            u_prev[l] = ul_
+            if record and l == 0:
+                rec[0, i] = xa
+                rec[1, i] = xb
+                rec[2, i] = ul_
                 rec[3, i] = ul
                 rec[4, i] = ur
-            r = i + 1
-            if fault or i == n - 1:
-                break
-            # -- plant: RK4 over [t_i, t_i+1] with the voltages held (ZOH), PlantSimulator.step -----
-            A = kF * (ul - ur)
-            B = kF * (ul + ur) * q1
-            C = A * q0 + a_rand * rand[lane, i]
-            Aq2 = A * q2
-            th_ = x1
-            om = x2
-            for _ in range(substeps):
-                a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * math.sin(th_)) + a_sgn * _sign(th_ * om)
-                t2 = th_ + hh * om
+            ran_n[l] = i + 1
+            if fault[l] or i == n - 1:
+                running[l] = False
+                continue
+            u_left[l] = ul
+            u_right[l] = ur
+        if i == n - 1:
+            break
+        # -- plant: RK4 over [t_i, t_i+1] with the voltages held (ZOH), PlantSimulator.step ---------
+        # on every lane at once (straight-line code, vectorised); a lane whose stage offsets exceed
+        # SMALL_ANGLE is stepped again by _plant_step, which takes libm's sin there
+        for l in range(L):
+            A = kF * (u_left[l] - u_right[l])
+            A_s[l] = A
+            B_s[l] = kF * (u_left[l] + u_right[l]) * q1
+            C_s[l] = A * q0 + a_rand * rand[i, l]
+            Aq2_s[l] = A * q2
+            th_s[l] = x1[l]
+            om_s[l] = x2[l]
+            sn_s[l] = sn[l]
+            cs_s[l] = cs[l]
+            far[l] = False
+        for _ in range(substeps):
+            for l in range(L):
+                th_ = th_s[l]
+                om = om_s[l]
+                sn_ = sn_s[l]
+                cs_ = cs_s[l]
+                B = B_s[l]
+                C = C_s[l]
+                Aq2 = Aq2_s[l]
+                a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
+                d = hh * om
+                big = abs(d) > SMALL_ANGLE
+                sd, cd = _sin_cos_small(d)
+                t2 = th_ + d
                 o2 = om + hh * a1
-                a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * math.sin(t2)) + a_sgn * _sign(t2 * o2)
-                t3 = th_ + hh * o2
+                a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * (sn_ * cd + cs_ * sd)) + a_sgn * _sign(t2 * o2)
+                d = hh * o2
+                big = big | (abs(d) > SMALL_ANGLE)
+                sd, cd = _sin_cos_small(d)
+                t3 = th_ + d
                 o3 = om + hh * a2
-                a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * math.sin(t3)) + a_sgn * _sign(t3 * o3)
-                t4 = th_ + h * o3
+                a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * (sn_ * cd + cs_ * sd)) + a_sgn * _sign(t3 * o3)
+                d = h * o3
+                big = big | (abs(d) > SMALL_ANGLE)
+                sd, cd = _sin_cos_small(d)
+                t4 = th_ + d
                 o4 = om + h * a3
-                a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * math.sin(t4)) + a_sgn * _sign(t4 * o4)
-                th_ = th_ + h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
-                om = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-            x1 = th_
-            x2 = om
-            if not (-angle <= x1 <= angle and -velocity <= x2 <= velocity):   # false for NaN too
-                st = 2
-                break
-        out[lane, 0] = np.nan if nan_J else J
-        out[lane, 1] = np.nan if nan_e1 else max_e1
-        out[lane, 2] = math.sqrt(sq / n_late) if n_late > 0 else np.nan
-        out[lane, 3] = np.nan if nan_e2 else max_e2
-        out[lane, 4] = np.nan if nan_u else max_u
-        out[lane, 5] = tv
-        out[lane, 6] = fault_a
-        out[lane, 7] = x1
-        out[lane, 8] = x2
-        status[lane] = st
-        saturated[lane] = sat_n
-        ran[lane] = r
-        # only a trial that ran whole teaches barrier / barrier_rim (end_trial), (43)-(45)
-        if st == 0 and law != 2:
-            for i in range(n):
-                varpi[lane, i] = varpi_new[i]
-                epsN[lane, i] = epsN_new[i]
-                for j in range(m):
-                    eta[lane, j, i] = eta_new[j, i]
-            if law == 1:                 # theta: sat(theta_k') with this trial's update up to t_delta
-                for j in range(3):
-                    for i in range(n):
-                        if i < i_delta:
-                            theta[lane, j, i] = theta_new[j, i]
-                        else:
-                            theta[lane, j, i] = min(max(theta[lane, j, i], -theta_bar), theta_bar)
+                a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * (sn_ * cd + cs_ * sd)) + a_sgn * _sign(t4 * o4)
+                d = h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
+                big = big | (abs(d) > SMALL_ANGLE)
+                sd, cd = _sin_cos_small(d)
+                th_s[l] = th_ + d
+                om_s[l] = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+                sn_s[l] = sn_ * cd + cs_ * sd
+                cs_s[l] = cs_ * cd - sn_ * sd
+                far[l] = far[l] | big
+        for l in range(L):
+            if not running[l]:
+                continue
+            if far[l]:
+                th_, om, sn_, cs_ = _plant_step(x1[l], x2[l], sn[l], cs[l], B_s[l], C_s[l], Aq2_s[l],
+                                                damp, a_sin, a_sgn, h, hh, h6, substeps)
+            else:
+                th_, om, sn_, cs_ = th_s[l], om_s[l], sn_s[l], cs_s[l]
+            x1[l] = th_
+            x2[l] = om
+            sn[l] = sn_
+            cs[l] = cs_
+            if not (-angle <= th_ <= angle and -velocity <= om <= velocity):   # false for NaN too
+                st[l] = 2
+                running[l] = False
+    for l in range(L):
+        out[l, 0] = np.nan if nan_J[l] else J[l]
+        out[l, 1] = np.nan if nan_e1[l] else max_e1[l]
+        out[l, 2] = math.sqrt(sq[l] / n_late[l]) if n_late[l] > 0 else np.nan
+        out[l, 3] = np.nan if nan_e2[l] else max_e2[l]
+        out[l, 4] = np.nan if nan_u[l] else max_u[l]
+        out[l, 5] = tv[l]
+        out[l, 6] = fault_a[l]
+        out[l, 7] = x1[l]
+        out[l, 8] = x2[l]
+        status[l] = st[l]
+        saturated[l] = sat_n[l]
+        ran[l] = ran_n[l]
