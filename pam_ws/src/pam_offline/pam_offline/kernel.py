@@ -50,9 +50,11 @@ class KernelLanes:
     """An experiment on many lanes (one per seed) through the compiled kernel: ``trial(k)`` runs
     trial k on every lane and returns the per-lane summary entries of :func:`run_experiment`."""
 
-    def __init__(self, cfg, seeds, references: dict | None = None):
+    def __init__(self, cfg, seeds, references: dict | None = None, spare: dict | None = None):
         """``references``: a dict shared by runs of the same trajectory set (e.g. one run per seed
-        of a study with per-seed parameters), so that each reference is sampled once."""
+        of a study with per-seed parameters), so that each reference is sampled once.  ``spare``:
+        arrays a finished KernelLanes gave back (:meth:`give_back`), taken for the memories instead
+        of new ones (a new array's pages are faulted in on first write: a fifth of a short run)."""
         if cfg.controller not in KERNEL_CONTROLLERS:
             raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
         self.cfg = cfg
@@ -79,6 +81,7 @@ class KernelLanes:
         self.rbf_step = self._progression() if barrier else None
         self.m, self.n, self.lanes = m, n, lanes
         self._memories: dict[str, dict] = {}
+        self._spare = {} if spare is None else spare
         self.trials_done = 0
         self._refs = {} if references is None else references
 
@@ -123,9 +126,27 @@ class KernelLanes:
         key = memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
         if key not in self._memories:
             L, m, n = self.lanes, self.m, self.n
-            self._memories[key] = tuple({f: np.zeros(shape(L, m, n)) for f, shape in self._SHAPES.items()}
-                                        for _ in range(2))
+            mem = {f: self._array(shape(L, m, n), zero=True) for f, shape in self._SHAPES.items()}
+            new = {f: self._array(shape(L, m, n), zero=False) for f, shape in self._SHAPES.items()}
+            self._memories[key] = (mem, new)
         return self._memories[key]
+
+    def _array(self, shape: tuple, zero: bool) -> np.ndarray:
+        pool = self._spare.get(shape)
+        if not pool:
+            return np.zeros(shape)
+        a = pool.pop()
+        if zero:
+            a.fill(0.0)
+        return a
+
+    def give_back(self, spare: dict) -> None:
+        """Hand this run's arrays to ``spare`` for the next KernelLanes; this one is done with them."""
+        for pair in self._memories.values():
+            for arrays in pair:
+                for a in arrays.values():
+                    spare.setdefault(a.shape, []).append(a)
+        self._memories = {}
 
     def _end_trial(self, key_name: str, keep: np.ndarray) -> None:
         """end_trial of the lanes that ran whole: this trial's values become their memories, (43)-(45);
@@ -153,9 +174,11 @@ class KernelLanes:
         if ref is None:
             ref = self._refs[key] = cfg.trajectories.samples(k, spec.T, spec.dt)
         x1_0 = np.array(self.plant.reset(), dtype=float)
-        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream, (n - 1, lanes)
-        rand = (np.stack([g.random(n - 1) for g in self.plant._rand_streams], axis=1) if n > 1
-                else np.zeros((1, L)))
+        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream
+        rand = np.zeros((L, max(n - 1, 1)))
+        if n > 1:
+            for g, row in zip(self.plant._rand_streams, rand):
+                g.random(n - 1, out=row)
         mem, new = self._memory(ref.name)
         K, expK = self._exponents(ref) if self.law != 2 else (np.zeros((1, n)), np.zeros((1, 0)))
         out = np.empty((L, 9))
@@ -235,9 +258,10 @@ def run_kernel_batch(cfg, seeds, trials: int | None = None, references: dict | N
     trials = cfg.trials if trials is None else trials
     summaries = []
     references = {} if references is None else references
+    spare: dict = {}
     for lo in range(0, len(seeds), KERNEL_CHUNK):
         chunk = seeds[lo:lo + KERNEL_CHUNK]
-        lanes = KernelLanes(cfg, chunk, references)
+        lanes = KernelLanes(cfg, chunk, references, spare)
         heads = []
         for s in chunk:
             h = summary_header(cfg)
@@ -248,6 +272,7 @@ def run_kernel_batch(cfg, seeds, trials: int | None = None, references: dict | N
             entries, _ = lanes.trial(k)
             for h, e in zip(heads, entries):
                 h["trials"].append(e)
+        lanes.give_back(spare)
         summaries += heads
     return summaries
 
@@ -288,7 +313,7 @@ def load_kernel():
         z = np.zeros
         fp = z(36)
         fp[11] = 1.0                                # substeps
-        kernel_jit.trial_kernel(0, 0, fp, z(L), z((1, L)), z(n), z(n), z(n, dtype=bool), z((1, n)), z((1, n)), z(n), z(n),
+        kernel_jit.trial_kernel(0, 0, fp, z(L), z((L, 1)), z(n), z(n), z(n, dtype=bool), z((1, n)), z((1, n)), z(n), z(n),
                                 z(n), 0, z(1), z(1), z(1), z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)),
                                 z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)), z((L, 9)), z(L, dtype=np.int64),
                                 z(L, dtype=np.int64), z(L, dtype=np.int64), z((5, 0)))

@@ -59,6 +59,18 @@ def _sin_at(t, sn, cs, d):
     return math.sin(t)
 
 
+TANH_SERIES = 0.05         # |x| below which tanh's series to x^13 is exact to 1e-21 (x^15 term)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _tanh_small(x):
+    """tanh(x) by its series for |x| < TANH_SERIES (within an ulp of libm's), NaN elsewhere."""
+    x2 = x * x
+    t = x + x * x2 * (-1.0 / 3.0 + x2 * (2.0 / 15.0 + x2 * (-17.0 / 315.0 + x2 * (62.0 / 2835.0 + x2 * (
+        -1382.0 / 155925.0 + x2 * (21844.0 / 6081075.0))))))
+    return t if abs(x) < TANH_SERIES else np.nan
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _tanh(x):
     """glibc's tanh (sysdeps/ieee754/dbl-64/s_tanh.c) written out on expm1, without its call overhead:
@@ -190,6 +202,8 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
     u_i_s = np.empty(L)
     vw_s = np.empty(L)
     en_s = np.empty(L)
+    x_a = np.empty(L)
+    x_b = np.empty(L)
     tanh_a = np.empty(L)
     tanh_b = np.empty(L)
     total = np.empty(L)
@@ -285,83 +299,78 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
                 u_i_s[l] = u_i
                 vw_s[l] = vw
                 en_s[l] = en
-                tanh_a[l] = s_ups * vw
-                tanh_b[l] = s_ups * en
-            for l in range(L):
-                tanh_a[l] = _tanh(tanh_a[l])
-                tanh_b[l] = _tanh(tanh_b[l])
+                x_a[l] = s_ups * vw
+                x_b[l] = s_ups * en
+            for l in range(L):                                                # (42)'s tanh, small |x|
+                tanh_a[l] = _tanh_small(x_a[l])
+                tanh_b[l] = _tanh_small(x_b[l])
+            for l in range(L):                                                # the others: libm's way
+                if tanh_a[l] != tanh_a[l]:
+                    tanh_a[l] = _tanh(x_a[l])
+                if tanh_b[l] != tanh_b[l]:
+                    tanh_b[l] = _tanh(x_b[l])
             for l in range(L):
                 u_r = -vw_s[l] * tanh_a[l] - en_s[l] * tanh_b[l]                           # (42)
                 u[l] = 0.0 if fault[l] else u_i_s[l] + u_r                                 # (40)
+        # -- valves (1) and the record of sample i into the metrics: straight-line over the lanes, a
+        # lane that has stopped keeps its values (selects, not branches: the loop is vectorised)
+        late_i = late[i]
+        tail = i == n - 1
         for l in range(L):
-            if not running[l]:
-                continue
-            xa = x1[l]
-            xb = x2[l]
-            ul_ = last_l[l]
-            ur_ = last_r[l]
-            if fault[l]:
-                fault_a[l] = abs(eps1_s[l])
-                ul = u_o
-                ur = u_o
-                st[l] = 1
-            else:                                                             # (1) with the valve limits
-                want_l = u_o + delta_u * u[l]
-                want_r = u_o - delta_u * u[l]
-                ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
-                ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
-                if max_step != 0.0:
-                    lo = ul_ - max_step
-                    hi = ul_ + max_step
-                    ul = lo if ul < lo else (hi if ul > hi else ul)
-                    lo = ur_ - max_step
-                    hi = ur_ + max_step
-                    ur = lo if ur < lo else (hi if ur > hi else ur)
-                if ul != want_l or ur != want_r:
-                    sat_n[l] += 1
-                last_l[l] = ul
-                last_r[l] = ur
-            # -- the record of sample i, into the metrics ----------------------------------------
-            ul_ = u[l]
-            e1 = xa - x1di
-            a = abs(e1 - e1_0[l] * h1i)                                       # make_trace's eps1
-            if a != a:
-                nan_J[l] = True
-            elif a > J[l]:
-                J[l] = a
-            if late[i]:
-                a = abs(e1)
-                if a != a:
-                    nan_e1[l] = True
-                elif a > max_e1[l]:
-                    max_e1[l] = a
-                sq[l] += e1 * e1
-                n_late[l] += 1
-                a = abs(xb - x2di)
-                if a != a:
-                    nan_e2[l] = True
-                elif a > max_e2[l]:
-                    max_e2[l] = a
-            a = abs(ul_)
-            if a != a:
-                nan_u[l] = True
-            elif a > max_u[l]:
-                max_u[l] = a
-            if i > 0:
-                tv[l] += abs(ul_ - u_prev[l])
-            u_prev[l] = ul_
-            if record and l == 0:
-                rec[0, i] = xa
-                rec[1, i] = xb
-                rec[2, i] = ul_
-                rec[3, i] = ul
-                rec[4, i] = ur
-            ran_n[l] = i + 1
-            if fault[l] or i == n - 1:
-                running[l] = False
-                continue
+            r = running[l]
+            f = fault[l]
+            ul_prev = last_l[l]
+            ur_prev = last_r[l]
+            u_l = u[l]
+            want_l = u_o + delta_u * u_l
+            want_r = u_o - delta_u * u_l
+            ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
+            ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
+            if max_step != 0.0:
+                lo = ul_prev - max_step
+                hi = ul_prev + max_step
+                ul = lo if ul < lo else (hi if ul > hi else ul)
+                lo = ur_prev - max_step
+                hi = ur_prev + max_step
+                ur = lo if ur < lo else (hi if ur > hi else ur)
+            valves = r & (not f)                      # a fault holds both valves at u_o: u = 0, abort
+            sat_n[l] += 1 if valves & ((ul != want_l) | (ur != want_r)) else 0
+            ul = ul if valves else u_o
+            ur = ur if valves else u_o
+            last_l[l] = ul if valves else ul_prev
+            last_r[l] = ur if valves else ur_prev
             u_left[l] = ul
             u_right[l] = ur
+            st[l] = 1 if r & f else st[l]
+            fault_a[l] = abs(eps1_s[l]) if r & f else fault_a[l]
+            xa = x1[l]
+            e1 = xa - x1di
+            a = abs(e1 - e1_0[l] * h1i)                                       # make_trace's eps1
+            nan_J[l] = nan_J[l] | (r & (a != a))
+            J[l] = a if r & (a > J[l]) else J[l]
+            if late_i:
+                a = abs(e1)
+                nan_e1[l] = nan_e1[l] | (r & (a != a))
+                max_e1[l] = a if r & (a > max_e1[l]) else max_e1[l]
+                sq[l] += e1 * e1 if r else 0.0
+                n_late[l] += 1 if r else 0
+                a = abs(x2[l] - x2di)
+                nan_e2[l] = nan_e2[l] | (r & (a != a))
+                max_e2[l] = a if r & (a > max_e2[l]) else max_e2[l]
+            a = abs(u_l)
+            nan_u[l] = nan_u[l] | (r & (a != a))
+            max_u[l] = a if r & (a > max_u[l]) else max_u[l]
+            if i > 0:
+                tv[l] += abs(u_l - u_prev[l]) if r else 0.0
+            u_prev[l] = u_l if r else u_prev[l]
+            ran_n[l] = i + 1 if r else ran_n[l]
+            running[l] = r & (not f) & (not tail)
+        if record and ran_n[0] == i + 1:
+            rec[0, i] = x1[0]
+            rec[1, i] = x2[0]
+            rec[2, i] = u[0]
+            rec[3, i] = u_left[0]
+            rec[4, i] = u_right[0]
         if i == n - 1:
             break
         # -- plant: RK4 over [t_i, t_i+1] with the voltages held (ZOH), PlantSimulator.step ---------
@@ -371,7 +380,7 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
             A = kF * (u_left[l] - u_right[l])
             A_s[l] = A
             B_s[l] = kF * (u_left[l] + u_right[l]) * q1
-            C_s[l] = A * q0 + a_rand * rand[i, l]
+            C_s[l] = A * q0 + a_rand * rand[l, i]
             Aq2_s[l] = A * q2
             th_s[l] = x1[l]
             om_s[l] = x2[l]
