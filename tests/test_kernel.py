@@ -149,3 +149,15 @@ def test_kernel_tanh_is_glibc_tanh_to_the_bit():
     got = np.array([kernel_jit._tanh(v) for v in x])
     want = np.array([math.tanh(v) for v in x])
     assert np.array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_kernel_exp_is_within_an_ulp_of_libm_and_nan_stays_nan():
+    import numpy as np
+    from pam_offline import kernel_jit
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-700.0, 700.0, 50000), rng.normal(0.0, 3.0, 50000), [0.0, 1.0, -1.0, 699.0]])
+    got = np.array([kernel_jit._exp(v) for v in x])
+    want = np.array([math.exp(v) for v in x])
+    assert np.max(np.abs(got - want) / np.spacing(want)) <= 1.0
+    assert math.isnan(kernel_jit._exp(float("nan")))

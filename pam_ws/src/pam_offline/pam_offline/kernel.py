@@ -125,9 +125,12 @@ class KernelLanes:
         """The memories learned on this reference and the buffers the kernel writes a trial's into."""
         key = memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
         if key not in self._memories:
-            L, m, n = self.lanes, self.m, self.n
-            mem = {f: self._array(shape(L, m, n), zero=True) for f, shape in self._SHAPES.items()}
-            new = {f: self._array(shape(L, m, n), zero=False) for f, shape in self._SHAPES.items()}
+            L, m = self.lanes, self.m
+            used = {"eta", "varpi", "epsN", "theta"} if self.law == 1 else {"eta", "varpi", "epsN"} if self.law == 0 else set()
+            # a memory the law does not have: one sample's worth, never read
+            n = {f: self.n if f in used else 1 for f in self._SHAPES}
+            mem = {f: self._array(shape(L, m, n[f]), zero=True) for f, shape in self._SHAPES.items()}
+            new = {f: self._array(shape(L, m, n[f]), zero=False) for f, shape in self._SHAPES.items()}
             self._memories[key] = (mem, new)
         return self._memories[key]
 
@@ -252,7 +255,7 @@ KERNEL_CHUNK = 64
 def run_kernel_batch(cfg, seeds, trials: int | None = None, references: dict | None = None):
     """:func:`pam_offline.runner.run_batch` through the kernel: one summary per seed, the same
     per-trial entries as :func:`pam_offline.runner.run_experiment` on that seed."""
-    from pam_offline.runner import summary_header
+    from pam_offline.runner import summary_headers
 
     seeds = [int(s) for s in seeds]
     trials = cfg.trials if trials is None else trials
@@ -262,12 +265,7 @@ def run_kernel_batch(cfg, seeds, trials: int | None = None, references: dict | N
     for lo in range(0, len(seeds), KERNEL_CHUNK):
         chunk = seeds[lo:lo + KERNEL_CHUNK]
         lanes = KernelLanes(cfg, chunk, references, spare)
-        heads = []
-        for s in chunk:
-            h = summary_header(cfg)
-            h["seed"] = s
-            h["engine"] = "kernel"
-            heads.append(h)
+        heads = summary_headers(cfg, chunk, engine="kernel")
         for k in range(trials):
             entries, _ = lanes.trial(k)
             for h, e in zip(heads, entries):

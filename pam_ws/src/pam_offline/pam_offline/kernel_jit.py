@@ -59,6 +59,38 @@ def _sin_at(t, sn, cs, d):
     return math.sin(t)
 
 
+# exp for |x| < 700 without a call (vectorised): x = k ln2 + r, |r| <= ln2 / 2, exp(r) by its series
+# to r^13 (the r^14 term is below 1e-18), times 2^k from a table; within 2 ulps of libm's (a test).
+_LN2_HI = 6.93147180369123816490e-01        # fdlibm's split of ln 2: k * _LN2_HI is exact for |k| < 2^11
+_LN2_LO = 1.90821492927058770002e-10
+_POW2_BIAS = 1022
+_POW2 = np.array([math.ldexp(1.0, e) for e in range(-_POW2_BIAS, _POW2_BIAS + 1)])
+_EXP_COEF = tuple(1.0 / math.factorial(n) for n in range(14))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _exp(x):
+    kf = math.floor(x * 1.4426950408889634 + 0.5)
+    kf = kf if abs(kf) <= 1010.0 else 0.0      # outside |x| < 700 (NaN too): the table's bounds hold
+    r = (x - kf * _LN2_HI) - kf * _LN2_LO
+    c = _EXP_COEF
+    p = c[13]
+    p = c[12] + r * p
+    p = c[11] + r * p
+    p = c[10] + r * p
+    p = c[9] + r * p
+    p = c[8] + r * p
+    p = c[7] + r * p
+    p = c[6] + r * p
+    p = c[5] + r * p
+    p = c[4] + r * p
+    p = c[3] + r * p
+    p = c[2] + r * p
+    p = 1.0 + r * p
+    p = 1.0 + r * p
+    return p * _POW2[int(kf) + _POW2_BIAS]
+
+
 TANH_SERIES = 0.05         # |x| below which tanh's series to x^13 is exact to 1e-21 (x^15 term)
 
 
@@ -202,6 +234,9 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
     u_i_s = np.empty(L)
     vw_s = np.empty(L)
     en_s = np.empty(L)
+    generic = np.zeros(L, dtype=np.bool_)
+    p_s = np.empty(L)
+    ratio_s = np.empty(L)
     x_a = np.empty(L)
     x_b = np.empty(L)
     tanh_a = np.empty(L)
@@ -247,21 +282,28 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
                 eps1_s[l] = eps1
                 s_s[l] = c * eps1 + eps2                                      # (34)
                 fault[l] = abs(eps1) >= limit                                 # the guard: u = 0, abort
-            for l in range(L):                                                # (38)
+            if progression:                                                   # (38), two exp per lane
+                for l in range(L):
+                    xa = x1[l]
+                    xb = x2[l]
+                    q = xa * xa + xb * xb
+                    base = a_0 * q + b1_0 * xa + b2_0 * xb
+                    step = db1 * xa + db2 * xb
+                    ok = abs(base) + (m - 1) * abs(step) < 600.0              # no factor under/overflows
+                    generic[l] = not ok
+                    p_s[l] = _exp(base if ok else 0.0)
+                    ratio_s[l] = _exp(step if ok else 0.0)
+                for j in range(m):
+                    for l in range(L):
+                        psi[j, l] = p_s[l] * expK[j, i]
+                        p_s[l] = p_s[l] * ratio_s[l]
+            for l in range(L):
+                if progression and not generic[l]:
+                    continue
                 xa = x1[l]
                 xb = x2[l]
                 q = xa * xa + xb * xb
-                if progression:
-                    base = a_0 * q + b1_0 * xa + b2_0 * xb
-                    step = db1 * xa + db2 * xb
-                    if abs(base) + (m - 1) * abs(step) < 600.0:              # no factor under/overflows
-                        p = math.exp(base)
-                        ratio = math.exp(step)
-                        for j in range(m):
-                            psi[j, l] = p * expK[j, i]
-                            p = p * ratio
-                        continue
-                for j in range(m):
+                for j in range(m):                                            # (38), libm's exp
                     psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
             for l in range(L):
                 eta_psi[l] = 0.0

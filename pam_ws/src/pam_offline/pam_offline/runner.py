@@ -70,10 +70,24 @@ def run_trial(cfg: ExperimentConfig, plant, ctrl, valves, k: int) -> TrialResult
                        rec.entry["saturated"], rec.entry["reference"])
 
 
-def summary_header(cfg: ExperimentConfig) -> dict:
+def summary_header(cfg: ExperimentConfig, config: dict | None = None) -> dict:
     s = cfg.spec
     return {"controller": cfg.controller, "seed": cfg.seed, "dt": s.dt, "T": s.T, "t_delta": s.t_delta,
-            "b_eps": s.b_eps, "config": cfg.describe(), "trials": []}
+            "b_eps": s.b_eps, "config": cfg.describe() if config is None else config, "trials": []}
+
+
+def summary_headers(cfg: ExperimentConfig, seeds, **fields) -> list[dict]:
+    """One summary header per seed of a batch, with ``fields`` set; they share one (read-only)
+    description of the config, which is the same for every seed (a tenth of a kernel batch's time
+    went to describing it once per seed)."""
+    config = cfg.describe()
+    heads = []
+    for s in seeds:
+        h = summary_header(cfg, config)
+        h["seed"] = s
+        h.update(fields)
+        heads.append(h)
+    return heads
 
 
 def write_trace(out_dir: str, k: int, trace: dict, fmt: str = "npz") -> str:
@@ -147,11 +161,7 @@ def run_batch(cfg: ExperimentConfig, seeds, trials: int | None = None):
     spec = cfg.spec
     limits = cfg.limits
     xp = plant.xp
-    summaries = []
-    for s in seeds:
-        h = summary_header(cfg)
-        h["seed"] = s
-        summaries.append(h)
+    summaries = summary_headers(cfg, seeds)
     n = spec.samples
     X1, X2, U, UL, UR = (np.empty((n, lanes)) for _ in range(5))   # one row per sample, reused
     for k in range(trials):
