@@ -50,13 +50,49 @@ def _sin_cos_small(d):
     return sd, cd
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _sin_at(t, sn, cs, d):
-    """sin(t) for t = x + d, given sn = sin x and cs = cos x."""
-    if abs(d) <= SMALL_ANGLE:          # false for NaN: libm's NaN
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _sin_at(t, sn, cs, d, libm_far):
+    """sin(t) for t = x + d, given sn = sin x and cs = cos x, by rotation; with ``libm_far``, libm's
+    where |d| > SMALL_ANGLE (NaN too)."""
+    if libm_far and not abs(d) <= SMALL_ANGLE:
+        return math.sin(t)
+    sd, cd = _sin_cos_small(d)
+    return sn * cd + cs * sd
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _rk4_substep(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, libm_far):
+    """One RK4 substep of PlantSimulator.step with the voltages held (ZOH), sn_ and cs_ the sin and
+    cos of th_: (th, om, sin th, cos th) after it and whether a stage offset exceeded SMALL_ANGLE.
+    Without ``libm_far`` it is straight-line code (the lanes' loop is vectorised); with it, libm's
+    sin takes those stages."""
+    a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
+    d = hh * om
+    far = abs(d) > SMALL_ANGLE
+    t2 = th_ + d
+    o2 = om + hh * a1
+    a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * _sin_at(t2, sn_, cs_, d, libm_far)) + a_sgn * _sign(t2 * o2)
+    d = hh * o2
+    far = far | (abs(d) > SMALL_ANGLE)
+    t3 = th_ + d
+    o3 = om + hh * a2
+    a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * _sin_at(t3, sn_, cs_, d, libm_far)) + a_sgn * _sign(t3 * o3)
+    d = h * o3
+    far = far | (abs(d) > SMALL_ANGLE)
+    t4 = th_ + d
+    o4 = om + h * a3
+    a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * _sin_at(t4, sn_, cs_, d, libm_far)) + a_sgn * _sign(t4 * o4)
+    d = h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
+    far = far | (abs(d) > SMALL_ANGLE)
+    th_ = th_ + d
+    om = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+    if libm_far and far:
+        sn_ = math.sin(th_)
+        cs_ = math.cos(th_)
+    else:
         sd, cd = _sin_cos_small(d)
-        return sn * cd + cs * sd
-    return math.sin(t)
+        sn_, cs_ = sn_ * cd + cs_ * sd, cs_ * cd - sn_ * sd
+    return th_, om, sn_, cs_, far
 
 
 # exp for |x| < 700 without a call (vectorised): x = k ln2 + r, |r| <= ln2 / 2, exp(r) by its series
@@ -126,31 +162,10 @@ def _tanh(x):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _plant_step(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, substeps):
-    """One period of the plant's RK4 (PlantSimulator.step) for one lane: (x1, x2, sin x1, cos x1)
-    after it; sin at each stage by rotation where the offset is small, by libm elsewhere."""
-    for _ in range(substeps):                                 # sn_, cs_: sin, cos of th_
-        a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
-        d = hh * om
-        t2 = th_ + d
-        o2 = om + hh * a1
-        a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * _sin_at(t2, sn_, cs_, d)) + a_sgn * _sign(t2 * o2)
-        d = hh * o2
-        t3 = th_ + d
-        o3 = om + hh * a2
-        a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * _sin_at(t3, sn_, cs_, d)) + a_sgn * _sign(t3 * o3)
-        d = h * o3
-        t4 = th_ + d
-        o4 = om + h * a3
-        a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * _sin_at(t4, sn_, cs_, d)) + a_sgn * _sign(t4 * o4)
-        d = h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
-        th_ = th_ + d
-        om = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-        if abs(d) <= SMALL_ANGLE:
-            sd, cd = _sin_cos_small(d)
-            sn_, cs_ = sn_ * cd + cs_ * sd, cs_ * cd - sn_ * sd
-        else:
-            sn_ = math.sin(th_)
-            cs_ = math.cos(th_)
+    """One period of the plant for one lane whose stage offsets exceed SMALL_ANGLE somewhere: the
+    substeps with libm's sin at those stages."""
+    for _ in range(substeps):
+        th_, om, sn_, cs_, _far = _rk4_substep(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, True)
     return th_, om, sn_, cs_
 
 
@@ -431,39 +446,12 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
             far[l] = False
         for _ in range(substeps):
             for l in range(L):
-                th_ = th_s[l]
-                om = om_s[l]
-                sn_ = sn_s[l]
-                cs_ = cs_s[l]
-                B = B_s[l]
-                C = C_s[l]
-                Aq2 = Aq2_s[l]
-                a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
-                d = hh * om
-                big = abs(d) > SMALL_ANGLE
-                sd, cd = _sin_cos_small(d)
-                t2 = th_ + d
-                o2 = om + hh * a1
-                a2 = C + t2 * (B + Aq2 * t2) + o2 * (damp + a_sin * (sn_ * cd + cs_ * sd)) + a_sgn * _sign(t2 * o2)
-                d = hh * o2
-                big = big | (abs(d) > SMALL_ANGLE)
-                sd, cd = _sin_cos_small(d)
-                t3 = th_ + d
-                o3 = om + hh * a2
-                a3 = C + t3 * (B + Aq2 * t3) + o3 * (damp + a_sin * (sn_ * cd + cs_ * sd)) + a_sgn * _sign(t3 * o3)
-                d = h * o3
-                big = big | (abs(d) > SMALL_ANGLE)
-                sd, cd = _sin_cos_small(d)
-                t4 = th_ + d
-                o4 = om + h * a3
-                a4 = C + t4 * (B + Aq2 * t4) + o4 * (damp + a_sin * (sn_ * cd + cs_ * sd)) + a_sgn * _sign(t4 * o4)
-                d = h6 * (om + 2.0 * o2 + 2.0 * o3 + o4)
-                big = big | (abs(d) > SMALL_ANGLE)
-                sd, cd = _sin_cos_small(d)
-                th_s[l] = th_ + d
-                om_s[l] = om + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
-                sn_s[l] = sn_ * cd + cs_ * sd
-                cs_s[l] = cs_ * cd - sn_ * sd
+                th_, om, sn_, cs_, big = _rk4_substep(th_s[l], om_s[l], sn_s[l], cs_s[l], B_s[l], C_s[l], Aq2_s[l],
+                                                      damp, a_sin, a_sgn, h, hh, h6, False)
+                th_s[l] = th_
+                om_s[l] = om
+                sn_s[l] = sn_
+                cs_s[l] = cs_
                 far[l] = far[l] | big
         for l in range(L):
             if not running[l]:
