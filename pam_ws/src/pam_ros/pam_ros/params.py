@@ -150,6 +150,7 @@ def run_node(node_cls, args=None) -> int:
     from rclpy.exceptions import InvalidParameterValueException
     from rclpy.executors import ExternalShutdownException
     from rclpy.experimental import EventsExecutor
+    from rclpy.task import Future
 
     from rclpy.signals import SignalHandlerOptions
 
@@ -177,8 +178,12 @@ def run_node(node_cls, args=None) -> int:
         gc.freeze()        # what exists now is never scanned again: shorter collector pauses in the loop
         executor = EventsExecutor()
         executor.add_node(node)
+        # spin 0.1 s at a time in C++ (a future that never completes, with a timeout: the
+        # EventsExecutor runs no callbacks without one), not one event per Python iteration:
+        # 12-15 % less CPU for the floor's two processes here (docs/results-log.md, 2026-12-15 08:4x)
+        never = Future()
         while rclpy.ok() and not stop_requests and not getattr(node, "done", False):   # done: a node that ends by itself
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_until_future_complete(never, timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (InvalidParameterValueException, InvalidParameterTypeException, ValueError) as exc:
