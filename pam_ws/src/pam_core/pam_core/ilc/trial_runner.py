@@ -102,8 +102,7 @@ class TrialRunner:
         counts as N.
         Once the trial is over (``outcome`` set) the answer is the preload voltage on both valves."""
         if self.outcome is not None:
-            u_o = self.valves.u_o
-            return u_o, u_o
+            return self._preload()
         if not self.begun:
             self.x1_0 = x1
             if self._prepared != x1:
@@ -137,8 +136,7 @@ class TrialRunner:
                     break
         self.next_i = last + 1
         if self.outcome is not None:
-            u_o = self.valves.u_o
-            return u_o, u_o
+            return self._preload()
         return self.UL[-1], self.UR[-1]
 
     def _compute(self, i: int, x1: float, x2: float) -> bool:
@@ -173,7 +171,7 @@ class TrialRunner:
         "valve_right" (the voltages commanded for that sample: the preload u_o at the sample that
         ended the trial, as :meth:`sample` answers).  Read from the record both the runner and the
         controller keep anyway, so an observer costs nothing per sample."""
-        rec = self.ctrl._rec
+        rec = self.ctrl.recorded()
         cols = {"x1": self.X1, "x2": self.X2, "valve_left": self.UL, "valve_right": self.UR}
         cols.update((n, rec[n]) for n in names if n in rec)
         end = min(len(c) for c in cols.values())
@@ -184,10 +182,16 @@ class TrialRunner:
         rows = np.column_stack([i if n == "i" else k if n == "k" else np.asarray(cols[n][start:end], dtype=float)
                                 for n in names])
         if self.outcome is not None and end == len(self.UL):
+            u_l, u_r = self._preload()
             for j, n in enumerate(names):
                 if n in ("valve_left", "valve_right"):
-                    rows[-1, j] = self.valves.u_o
+                    rows[-1, j] = u_l if n == "valve_left" else u_r
         return end, rows
+
+    def _preload(self) -> tuple[float, float]:
+        """The answer once the trial is over, from the sample that ended it on: u_o on both valves."""
+        u_o = self.valves.u_o
+        return u_o, u_o
 
     # -- trial end ----------------------------------------------------------------------------------
     def finish(self, status: str | None = None, reason: str = "") -> TrialRecord:

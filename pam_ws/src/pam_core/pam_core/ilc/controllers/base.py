@@ -135,6 +135,12 @@ class Controller:
         """What the controller computed at each sample of the current trial, as arrays."""
         return {name: np.asarray(v) for name, v in self._rec.items()}
 
+    def recorded(self) -> dict:
+        """The per-sample record of the current trial as the controller keeps it (name -> list of
+        the values of samples 0, 1, ...), without a copy: read it, never change it (an observer that
+        reads a block at a time, such as the ILC node's signals, costs nothing per sample)."""
+        return self._rec
+
     def last(self) -> dict:
         return {name: (v[-1] if v else float("nan")) for name, v in self._rec.items()}
 
