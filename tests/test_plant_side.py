@@ -459,3 +459,21 @@ def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_who
         s = rig.tick()
     f = rig.side.loop_figures(final=True)
     assert f["k"] == 4 and f["samples"] == 10, f
+
+
+def test_a_reset_served_at_sample_n_before_its_answer_and_the_next_tick_still_gives_the_whole_trial(rig):
+    """The same race one period earlier: the ILC's summary of sample N reached the reference node,
+    and its reset reached the plant, before the command of sample N and before the next tick (2000
+    of 2001 samples, k = 1, in a clean-clone CI run over the serial path).  The state of sample N
+    was read: the trial ran to its end, window 0..N, sample N missed."""
+    answer, _ = rig.side.reset()
+    rig.side.trial_status({"phase": "running", "k": 1, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    s = rig.tick()
+    for i in range(50):                                               # samples 0-49 answered on time
+        rig.clock.advance(2e-4)
+        rig.side.command(s[0], U_O, U_O)
+        rig.clock.advance(-2e-4)
+        s = rig.tick()                                                 # the last: the state of sample 50 = N
+    assert s[0] == answer["start_ns"] + 50 * 1_000_000
+    f = rig.side.loop_figures(final=True)                              # the reset, before anything else
+    assert f["k"] == 1 and f["samples"] == 51 and f["missed"] == 1 and f["missed_run_start"] == 50, f

@@ -269,10 +269,11 @@ class PlantSide:
             self._settled += 1
             if self._settled <= LOOP_SETTLE:
                 return None
-        # a reset taken after the grid passed sample N ends a trial that ran to its end: its window is
-        # samples 0..N, even if the answer to the last ones is still in flight (the reset service and
-        # the command topic are served in either order; the unanswered ones count missed)
-        record = self.loop.figures(k, start, n, complete=final and self.stamp > start + n * self.dt_ns)
+        # a reset taken once the grid reached sample N (its state read) ends a trial that ran to its
+        # end: its window is samples 0..N, even if the answer to the last ones is still in flight (the
+        # reset service and the command topic are served in either order, and the reset can come
+        # before the next tick; the unanswered ones count missed)
+        record = self.loop.figures(k, start, n, complete=final and self.stamp >= start + n * self.dt_ns)
         if record is not None:
             self._emitted.add(k)
         return record
