@@ -251,7 +251,9 @@ def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_l
     assert all(t["constraint_ok"] for t in trials)
     for t in trials:                                                         # the plant side's loop figures
         loop = t["loop"]
-        assert loop is not None and loop["samples"] == 2001, t
+        # the plant's window starts at the first command it receives: a first command or two lost on the
+        # way (best effort, a depth-1 queue behind the reset) shift it (1999 of 2001 in a clean-clone run)
+        assert loop is not None and 2001 - 10 <= loop["samples"] <= 2001, t
         assert 0.0 < loop["on_time"] <= 1.0 and loop["latency_p50_ms"] > 0.0 and loop["period_jitter_p99_ms"] >= 0.0
     print("loop figures over the serial path:", [t["loop"] for t in trials])
     # the fake device spent its reset draw 0 at start-up: the trials ran on its draws 1 and 2
