@@ -434,19 +434,26 @@ def test_loop_figures_wait_for_the_answer_to_a_state_read_after_a_stall_past_the
     assert f["samples"] == 51 and f["missed"] == 11 and f["overruns"] >= 59, f     # samples 40-50 missed
 
 
-def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_whole_trial(rig):
-    """The reset service and the command topic are served in either order: a reset taken after the
-    grid passed sample N, before the answer to sample N arrived, gave 2000 of 2001 samples in a
-    clean-clone CI run.  The trial ran to its end: its window is 0..N, sample N missed."""
+def _answer_samples_0_to_49(rig, k):
+    """Trial k of T = 0.05 s (N = 50) with samples 0-49 answered on time; returns (reset answer, the
+    state just read: sample 50 = N, unanswered)."""
     answer, _ = rig.side.reset()
-    rig.side.trial_status({"phase": "running", "k": 3, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    rig.side.trial_status({"phase": "running", "k": k, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
     s = rig.tick()
-    for i in range(50):                                               # samples 0-49 answered on time
+    for i in range(50):
         rig.clock.advance(2e-4)
         rig.side.command(s[0], U_O, U_O)
         rig.clock.advance(-2e-4)
         assert rig.side.loop_figures() is None
         s = rig.tick()
+    return answer, s
+
+
+def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_whole_trial(rig):
+    """The reset service and the command topic are served in either order: a reset taken after the
+    grid passed sample N, before the answer to sample N arrived, gave 2000 of 2001 samples in a
+    clean-clone CI run.  The trial ran to its end: its window is 0..N, sample N missed."""
+    _answer_samples_0_to_49(rig, 3)
     rig.tick()                                                         # past sample 50 = N, unanswered
     f = rig.side.loop_figures(final=True)                              # the next reset comes first
     assert f["samples"] == 51 and f["missed"] == 1 and f["missed_run_start"] == 50, f
@@ -466,14 +473,7 @@ def test_a_reset_served_at_sample_n_before_its_answer_and_the_next_tick_still_gi
     and its reset reached the plant, before the command of sample N and before the next tick (2000
     of 2001 samples, k = 1, in a clean-clone CI run over the serial path).  The state of sample N
     was read: the trial ran to its end, window 0..N, sample N missed."""
-    answer, _ = rig.side.reset()
-    rig.side.trial_status({"phase": "running", "k": 1, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
-    s = rig.tick()
-    for i in range(50):                                               # samples 0-49 answered on time
-        rig.clock.advance(2e-4)
-        rig.side.command(s[0], U_O, U_O)
-        rig.clock.advance(-2e-4)
-        s = rig.tick()                                                 # the last: the state of sample 50 = N
-    assert s[0] == answer["start_ns"] + 50 * 1_000_000
+    answer, s = _answer_samples_0_to_49(rig, 1)
+    assert s[0] == answer["start_ns"] + 50 * 1_000_000                # the state of sample 50 = N was read
     f = rig.side.loop_figures(final=True)                              # the reset, before anything else
     assert f["k"] == 1 and f["samples"] == 51 and f["missed"] == 1 and f["missed_run_start"] == 50, f
