@@ -1,9 +1,10 @@
 """A compiled kernel (numba) of whole trials: plant + valve stage + law, many lanes, one call per trial.
 
 It computes what :func:`pam_offline.runner.run_trial` computes with the core objects, in the same
-order of floating-point operations except in three places, where it takes cheaper forms of libm's
-functions (:mod:`pam_offline.kernel_jit`): the plant's sin by rotation between its RK4 stages, (38)
-as two exp per sample for the paper's centre layout, glibc's tanh written out on expm1.  It equals
+order of floating-point operations except where it takes cheaper forms of libm's functions
+(:mod:`pam_offline.kernel_jit`): the plant's sin by rotation between its RK4 stages, (38) as two exp
+per sample for the paper's centre layout, computed without a call, and tanh by its series for small
+arguments and glibc's algorithm on expm1 elsewhere.  It equals
 the scalar path to 1e-9 (tests/test_kernel.py; in practice to a few ulps):
 
 - plant: :meth:`pam_core.plant.simulator.PlantSimulator.step`, RK4 with the voltages held (ZOH),
@@ -54,7 +55,7 @@ class KernelLanes:
         """``references``: a dict shared by runs of the same trajectory set (e.g. one run per seed
         of a study with per-seed parameters), so that each reference is sampled once.  ``spare``:
         arrays a finished KernelLanes gave back (:meth:`give_back`), taken for the memories instead
-        of new ones (a new array's pages are faulted in on first write: a fifth of a short run)."""
+        of new ones (a new array's pages are faulted in on first write: a tenth of a 2-trial batch here)."""
         if cfg.controller not in KERNEL_CONTROLLERS:
             raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
         self.cfg = cfg
@@ -123,7 +124,7 @@ class KernelLanes:
 
     def _memory(self, name: str) -> tuple[dict, dict]:
         """The memories learned on this reference and the buffers the kernel writes a trial's into."""
-        key = memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
+        key = self._key(name)
         if key not in self._memories:
             L, m = self.lanes, self.m
             used = {"eta", "varpi", "epsN", "theta"} if self.law == 1 else {"eta", "varpi", "epsN"} if self.law == 0 else set()
@@ -133,6 +134,9 @@ class KernelLanes:
             new = {f: self._array(shape(L, m, n[f]), zero=False) for f, shape in self._SHAPES.items()}
             self._memories[key] = (mem, new)
         return self._memories[key]
+
+    def _key(self, name: str) -> str:
+        return memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
 
     def _array(self, shape: tuple, zero: bool) -> np.ndarray:
         pool = self._spare.get(shape)
@@ -156,7 +160,7 @@ class KernelLanes:
         barrier_rim's theta is sat(theta_k') past t_delta, where this trial did not update it."""
         if self.law == 2 or not keep.any():
             return
-        key = memory_key(key_name) if self.law == 1 else ""
+        key = self._key(key_name)
         mem, new = self._memories[key]
         if self.law == 1:
             i0 = self.i_delta
