@@ -6,9 +6,10 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
+    package_data={package_name: ["profiles/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
-        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name, ["package.xml", "pam_ros/profiles/fastdds_loopback_udp.xml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

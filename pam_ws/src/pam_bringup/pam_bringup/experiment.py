@@ -26,7 +26,7 @@ import time
 
 import yaml
 
-from pam_ros.isolation import claim_domain, isolated_env
+from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
 from pam_bringup.processes import LOOP_PROCESSES, PLACEMENTS, NodeProcess, clean_shared_memory, placement_cpus, ros_args, stop_all
 
 MODES = ("realtime", "lockstep")
@@ -411,7 +411,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     if "ROS_DOMAIN_ID" not in env and sim_plant:     # a rig is found on the environment's domain
         claim = claim_domain()
         env = isolated_env(claim.domain_id, env)
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE") if k in env})
+    adopt(env)
     params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
     if not sim_plant:
         params.pop("plant_node")        # the rig's drivers have their own parameters
@@ -421,6 +421,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
     summary["placement"] = placement
+    summary["ros_env"] = join_line(env)
+    if not quiet:
+        print(f"[pam_experiment] ROS graph: {summary['ros_env']}", file=stream, flush=True)
     procs, driver, recorder, bridge = [], None, None, None
     t_start = time.monotonic()
     try:

@@ -40,7 +40,7 @@ import time
 
 from pam_bringup.experiment import Driver, interrupt_on_signals, node_parameters, write_params_file
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
-from pam_ros.isolation import claim_domain, isolated_env
+from pam_ros.isolation import adopt, claim_domain, isolated_env
 
 FAULTS = ("stale_sensor", "dropped_states", "dropped_commands", "ilc_restart", "plant_restart")
 
@@ -331,7 +331,7 @@ def main(argv=None) -> int:
     out = args.out or tempfile.mkdtemp(prefix="pam_soak_")
     claim = claim_domain()
     env = isolated_env(claim.domain_id, dict(os.environ))
-    os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE")})
+    adopt(env)
     interrupt_on_signals()
     print(f"[soak] out {out}, ROS domain {claim.domain_id}, load average {os.getloadavg()[0]:.1f}", flush=True)
     problems = []
