@@ -22,7 +22,9 @@ LOOP_KEYS = {"loop_rate_hz", "rate_error_pct", "jitter_p99_ms", "overruns", "ove
              "loop_iterations", "bad_messages_total", "bad_messages_window"}
 KEYS = {
     "plant_node": LOOP_KEYS | {"mode", "phase", "k", "command_age_ms", "faults", "resets", "stale_commands_total"},
-    "reference_node": LOOP_KEYS | {"phase", "k", "reason", "sample", "N", "plant_reset_pending"},
+    # off the per-period path: no loop figures; its sample is read off the clock
+    "reference_node": {"phase", "k", "reason", "sample", "N", "plant_reset_pending", "supervised_aborts",
+                       "trial_age_s"},
     "ilc_node": LOOP_KEYS | {"phase", "k", "sample", "margin", "margin_min", "saturated_pct", "saturated_window",
                              "state_age_ms", "filled_samples_window", "filled_samples_total", "last_status",
                              "samples_total", "trials_ok"},
@@ -144,7 +146,12 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
             assert KEYS[node] <= set(values), (node, KEYS[node] - set(values))
             assert level == D.OK, (node, message, values)
             assert message == "ok"
-            assert values["jitter_p99_ms"] == "n/a"          # lockstep: no wall-clock rate to hold
+            if node != "reference_node":
+                assert values["jitter_p99_ms"] == "n/a"      # lockstep: no wall-clock rate to hold
+            else:
+                assert not (LOOP_KEYS - {"bad_messages_total", "bad_messages_window"}) & set(values), values
+                if values["phase"] == "running":              # by the (simulated) clock, within the trial
+                    assert -1 <= int(values["sample"]) <= cfg.spec.samples - 1, values
         assert {v["k"] for _, _, v, _ in running} <= {"0", "1"}
     ilc = log.of("ilc_node", "running")
     margins = [float(v["margin_min"]) for _, _, v, _ in ilc if v["margin_min"] != "n/a"]

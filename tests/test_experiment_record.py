@@ -109,21 +109,16 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
         left = np.concatenate([p["valve_left"] for p in parts])      # the voltages commanded: at sample N,
         np.testing.assert_array_equal(left[:-1], by_k[k]["u_l"][:-1])  # the trial is over, the valves preload
         assert left[-1] == cfg.plant.u_o
-    # the setpoint is relayed by the reference node from the (decimated) ILC state: every recorded
-    # one is the reference of its trial at its sample index
-    starts = sorted((s["start_ns"], s["k"]) for s in (C.json_from(m) for _, m in bag["/pam/trial/status"])
-                    if s["phase"] == "running")
-    index = {C.from_time(m.header.stamp): int(m.position[0]) for _, m in bag["/pam/ilc/state"]}
+    # the setpoint rides in the ILC's state and blocks (the reference node relays nothing per
+    # sample): x1d, x2d of each recorded sample are the published reference of its trial there
     refs = {r["k"]: r for r in (C.reference_from(m) for _, m in bag["/pam/reference"])}
-    setpoints = [(C.from_time(m.header.stamp), m.position[0]) for _, m in bag["/pam/reference/setpoint"]]
-    assert len(setpoints) >= 0.5 * TRIALS * N1 / 10
-    checked = 0
-    for stamp, x1d in setpoints:
-        if stamp in index:
-            k = max(kk for start, kk in starts if start <= stamp)
-            assert x1d == refs[k]["x1d"][index[stamp]]
-            checked += 1
-    assert checked >= 0.45 * TRIALS * N1 / 10
+    for v in live:
+        ref = refs[int(v["k"])]
+        assert (v["x1d"], v["x2d"]) == (ref["x1d"][int(v["i"])], ref["x2d"][int(v["i"])]), v
+    for k, parts in blocks.items():
+        np.testing.assert_array_equal(np.concatenate([p["x1d"] for p in parts]), refs[k]["x1d"])
+        np.testing.assert_array_equal(np.concatenate([p["x2d"] for p in parts]), refs[k]["x2d"])
+    assert "/pam/reference/setpoint" not in bag
     for v in live[:N1 // 10]:
         assert v["u"] == by_k[0]["u"][int(v["i"])]
     js = [m for _, m in bag["/pam/joint_state"]]

@@ -18,7 +18,6 @@ EXPECTED_TOPICS = {
     "/pam/joint_state": "sensor_msgs/msg/JointState",
     "/pam/valve_command": "sensor_msgs/msg/JointState",
     "/pam/reference": "trajectory_msgs/msg/JointTrajectory",
-    "/pam/reference/setpoint": "sensor_msgs/msg/JointState",
     "/pam/trial/status": "std_msgs/msg/String",
     "/pam/ilc/state": "sensor_msgs/msg/JointState",
     "/pam/trial/summary": "std_msgs/msg/String",
@@ -71,6 +70,12 @@ def test_contract_topics_and_services_exist_with_their_types(stack):
         for info in infos:
             assert info.qos_profile.reliability.name == reliability, topic
             assert info.qos_profile.durability.name == durability, topic
+    # the reference node is off the per-period path: no per-sample topic in or out
+    per_period = ("/pam/joint_state", "/pam/valve_command", "/pam/ilc/state", "/pam/ilc/signals")
+    assert [i.node_name for i in node.get_publishers_info_by_topic("/pam/trial/status")] == ["reference_node"]
+    for topic in per_period:
+        for info in node.get_subscriptions_info_by_topic(topic) + node.get_publishers_info_by_topic(topic):
+            assert info.node_name != "reference_node", topic
 
 
 def test_idle_status_is_latched_before_any_trial(stack):

@@ -176,7 +176,7 @@ class Driver:
         def ready():
             return (self.trial_reset.service_is_ready() and n.count_publishers(C.JOINT_STATE) >= 1
                     and n.count_subscribers(C.JOINT_STATE) >= 1
-                    and n.count_subscribers(C.ILC_STATE) >= 1 and n.count_publishers(C.VALVE_COMMAND) >= 1
+                    and n.count_publishers(C.ILC_STATE) >= 1 and n.count_publishers(C.VALVE_COMMAND) >= 1
                     and n.count_subscribers(C.VALVE_COMMAND) >= 1 and n.count_publishers(C.TRIAL_SUMMARY) >= 1
                     and n.count_subscribers(C.TRIAL_STATUS) >= (3 if sim_plant else 2)
                     and n.count_subscribers(C.REFERENCE) >= 1

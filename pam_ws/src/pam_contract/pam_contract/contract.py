@@ -30,9 +30,8 @@ VALVE_COMMAND = "pam/valve_command"      # sensor_msgs/JointState, ILC -> plant
 PLANT_RESET = "pam/plant/reset"          # std_srvs/Trigger, on the plant
 TRIAL_RESET = "pam/trial/reset"          # std_srvs/Trigger, on the reference node
 REFERENCE = "pam/reference"              # trajectory_msgs/JointTrajectory, latched
-SETPOINT = "pam/reference/setpoint"      # sensor_msgs/JointState, per period
 TRIAL_STATUS = "pam/trial/status"        # std_msgs/String (JSON), latched
-ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, per period, named fields
+ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, decimated, named fields (x1d, x2d too)
 TRIAL_SUMMARY = "pam/trial/summary"      # std_msgs/String (JSON), one per trial
 TRIAL_TRACE = "pam/ilc/trace"            # std_msgs/Float64MultiArray, one per trial
 ILC_SIGNALS = "pam/ilc/signals"          # std_msgs/Float64MultiArray, every sample's signals in blocks
@@ -41,12 +40,11 @@ CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (f
 
 JOINT_NAME = "pam_joint"
 VALVE_NAMES = ("valve_left", "valve_right")
-SETPOINT_NAME = "pam_joint_desired"
 TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r", "x1d", "x2d", "dx2d")
 PHASES = ("idle", "running", "ended", "aborted")
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
-         SETPOINT: JointState, TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
+         TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
          ILC_SIGNALS: Float64MultiArray,
          TRIAL_TRACE: Float64MultiArray, PLANT_LOOP: String, CLOCK: Clock}
 SERVICES = {PLANT_RESET: Trigger, TRIAL_RESET: Trigger}
@@ -243,16 +241,6 @@ def reference_from(msg: JointTrajectory) -> dict:
     return {"k": k, "reference": info.get("reference", ""), "dt": dt, "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
 
 
-def setpoint_msg(stamp_ns: int, x1d: float, x2d: float, dx2d: float) -> JointState:
-    msg = JointState()
-    msg.header.stamp = to_time(stamp_ns)
-    msg.name = [SETPOINT_NAME]
-    msg.position = [float(x1d)]
-    msg.velocity = [float(x2d)]
-    msg.effort = [float(dx2d)]
-    return msg
-
-
 # -- named per-period values (controller state) ----------------------------------------------
 def named_values_msg(stamp_ns: int, names, values) -> JointState:
     """Self-describing record: name[j] is the field, position[j] its value."""
@@ -350,7 +338,8 @@ def trace_from(msg: Float64MultiArray):
 # -- the controller's signals of every sample, in blocks ------------------------------------------
 def signals_block_msg(k: int, names, rows) -> Float64MultiArray:
     """Consecutive samples of trial k as the controller computed them: one row per sample, one
-    column per field (``names``: "i" first, then the controller's SIGNALS and the valve voltages).
+    column per field (``names``: "i" first, then k, the state, the setpoint x1d/x2d, the
+    controller's SIGNALS and the valve voltages).
     Published every few dozen samples, after the commands went out: the complete per-sample record
     leaves the per-period path (a live view reads the decimated pam/ilc/state).
 

@@ -185,7 +185,10 @@ class IlcNode(Node):
         self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # "i" first (the reference node reads it there); k and the measured state make each record
         # self-contained for a live view that may see it before the status or the joint state
-        self.field_names = ("i", "k", "x1", "x2") + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right")
+        # the setpoint (x1d, x2d) of each sample rides with the state it was computed from: the
+        # reference node stays off the per-period path
+        self.field_names = (("i", "k", "x1", "x2", "x1d", "x2d") + tuple(self.ctrl.SIGNALS)
+                            + ("valve_left", "valve_right"))
         self._state_every, self._block_size = p["state_every"], p["signals_block"]
         self._margin_col = self.field_names.index("margin") if self._has_margin else None
         self._state_record = C.NamedValuesMessage(self.field_names)     # pam/ilc/state, filled again
@@ -316,8 +319,9 @@ class IlcNode(Node):
             if runner.next_i - self._signals_sent >= self._block_size:
                 self._flush_signals(tr.k)
             if i % self._state_every == 0:
-                sig = self.ctrl.last()
-                row = [i, tr.k, x1, x2] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
+                sig, ref = self.ctrl.last(), runner.reference
+                row = ([i, tr.k, x1, x2, ref.x1d[i], ref.x2d[i]] + [sig[n] for n in self.ctrl.SIGNALS]
+                       + [u_l, u_r])
                 C.publish(self, self.state_pub, self._state_record.fill(stamp, row))
         if runner.outcome is not None:
             self._finish(*runner.outcome)

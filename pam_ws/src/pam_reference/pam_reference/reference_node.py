@@ -4,9 +4,11 @@ On a trial reset (service pam/trial/reset) it ends the current trial, advances k
 reset starts trial ``first_trial``), publishes the whole reference of trial k (latched), resets
 the plant through pam/plant/reset and, once the plant answers with x1(0) and the stamp of the
 trial's sample 0, publishes the trial status ``running`` (latched).  The answer to the trial
-reset says k at once; the trial starts when the status says so.  While a trial runs it
-publishes the setpoint of every joint-state sample it sees (same stamp) and marks the trial
-``ended`` / ``aborted`` when the ILC node's summary of trial k arrives.
+reset says k at once; the trial starts when the status says so.  It marks the trial ``ended`` /
+``aborted`` when the ILC node's summary of trial k arrives.  It is off the per-period path: it
+neither reads nor publishes anything per sample (the setpoint of each computed sample travels in
+the ILC node's pam/ilc/state and pam/ilc/signals, fields x1d and x2d); the running trial's sample,
+for /diagnostics and a superseding reset, is read off the clock from the trial's start stamp.
 
 Supervision (pam_core.trial_supervisor): a trial that outlives T by ``supervision_margin_s``
 without a summary (the controller is silent: killed, hung) is ended ``aborted`` with that reason,
@@ -21,12 +23,10 @@ import time
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
-from pam_core.loop_stats import LoopStats
 from pam_core.trial_supervisor import TrialSupervisor, plant_facts
 from pam_contract import contract as C
 from pam_ros import diagnostics as D
@@ -63,20 +63,15 @@ class ReferenceNode(Node):
         self.k = p["first_trial"] - 1
         self.status = C.status_record(self.k, "idle", T=self.T, dt=self.dt)
         self.ref = None
-        self.last_i = -1
+        self.dt_ns = round(self.dt * 1e9)
         self._pending = None            # (k, reference message, request time) while the plant resets
         self._closing = False
         self.supervisor = TrialSupervisor(self.T, p["supervision_margin_s"])
         self.supervised_aborts = 0
         self.plant_refusal = None       # why the plant's last reset answer was refused (its dt), if it was
-        # one tick per relayed setpoint: it follows the decimated pam/ilc/state (the ILC's state_every),
-        # off the per-period path, so its rate is reported but not judged against rate_hz
-        self.loop_stats = LoopStats(None, break_after_s=0.5)
-        self.diagnostics = D.NodeDiagnostics(self, "trials", self._diagnostics, D.LOOP_THRESHOLDS)
+        self.diagnostics = D.NodeDiagnostics(self, "trials", self._diagnostics)     # no loop: no loop thresholds
         self.ref_pub = self.create_publisher(JointTrajectory, C.REFERENCE, C.LATCHED_QOS)
         self.status_pub = self.create_publisher(String, C.TRIAL_STATUS, C.LATCHED_QOS)
-        self.setpoint_pub = self.create_publisher(JointState, C.SETPOINT, C.LOOP_QOS)
-        self.create_subscription(JointState, C.ILC_STATE, self._on_controller_state, C.LOOP_QOS)
         self.create_subscription(String, C.TRIAL_SUMMARY, self._on_summary, C.RECORD_QOS)
         self.plant_reset = self.create_client(Trigger, C.PLANT_RESET)
         self.create_service(Trigger, C.TRIAL_RESET, self._on_trial_reset)
@@ -111,10 +106,12 @@ class ReferenceNode(Node):
             return response
         if self.status["phase"] == "running":
             self.supervisor.stop()
-            if self.last_i >= self.N:
-                self._set_status("ended", "trial reset after the last sample")
+            i = self._sample_now()
+            if i >= self.N:
+                self._set_status("aborted", "superseded by a trial reset after its last sample, before the "
+                                            "controller's summary")
             else:
-                self._set_status("aborted", f"superseded by a trial reset at sample {self.last_i}/{self.N}")
+                self._set_status("aborted", f"superseded by a trial reset at sample {i}/{self.N}")
         k = self.k + 1
         ref = self.trajectories.samples(k, self.T, self.dt)
         msg = C.reference_msg(k, ref.name, 0, self.dt, ref.x1d, ref.x2d, ref.dx2d)
@@ -151,7 +148,6 @@ class ReferenceNode(Node):
             self.get_logger().error(f"trial {k} refused: {refusal}")
             return
         self.ref = ref
-        self.last_i = -1
         msg.header.stamp = C.to_time(start_ns)
         if not self._closing:
             C.publish(self, self.ref_pub, msg)
@@ -184,18 +180,11 @@ class ReferenceNode(Node):
             self.get_logger().error(f"trial {self.status['k']} aborted: {reason}")
             self._set_status("aborted", reason)
 
-    # -- per period -----------------------------------------------------------------------------
-    def _on_controller_state(self, msg: JointState) -> None:
-        """The setpoint of the sample the controller just computed (field ``i``), same stamp."""
-        if self.status["phase"] != "running" or self.ref is None or not msg.position or msg.name[0] != "i":
-            return
-        i = int(msg.position[0])
-        if 0 <= i <= self.N:
-            self.loop_stats.tick()
-            self.last_i = max(self.last_i, i)
-            r = self.ref
-            C.publish(self, self.setpoint_pub, C.setpoint_msg(C.from_time(msg.header.stamp), r.x1d[i], r.x2d[i],
-                                                              r.dx2d[i]))
+    def _sample_now(self) -> int:
+        """The running trial's sample by this node's clock (the plant's time base: system time, or
+        /clock in lockstep): (now - start_ns) // dt, from -1 to N."""
+        elapsed = self.get_clock().now().nanoseconds - int(self.status["start_ns"])
+        return max(-1, min(self.N, elapsed // self.dt_ns))
 
     def _on_summary(self, msg: String) -> None:
         try:
@@ -211,12 +200,11 @@ class ReferenceNode(Node):
             self._set_status("aborted", f"{s.get('status')}: {s.get('reason', '')}")
 
     def _diagnostics(self) -> D.Report:
-        """/diagnostics (1 Hz, off the loop): trial phase and k, progress, setpoint loop, refusals."""
+        """/diagnostics (1 Hz): trial phase and k, progress (by the clock), refusals."""
         s = self.status
         values = {"phase": s["phase"], "k": s["k"], "reason": s["reason"] or "none", "reference": s.get("reference") or "none",
-                  "sample": self.last_i if s["phase"] == "running" else None, "N": self.N,
-                  "plant_reset_pending": self._pending is not None,
-                  **D.loop_values(self.loop_stats.window(), None)}
+                  "sample": self._sample_now() if s["phase"] == "running" else None, "N": self.N,
+                  "plant_reset_pending": self._pending is not None}
         refused, counters = D.refused_counts(getattr(self, "bad_messages", {}))
         values.update(refused)
         values["supervised_aborts"] = self.supervised_aborts

@@ -167,7 +167,8 @@ class TrialRunner:
     def signal_rows(self, start: int, names) -> tuple[int, np.ndarray]:
         """The samples computed from ``start`` on, as (end, rows): one row per sample ``start`` ..
         end-1, with the columns ``names`` (the ILC node's pam/ilc/signals fields): "i", "k", "x1",
-        "x2" (the state each sample was computed with), the controller's SIGNALS, "valve_left" and
+        "x2" (the state each sample was computed with), "x1d", "x2d" (the reference at the sample),
+        the controller's SIGNALS, "valve_left" and
         "valve_right" (the voltages commanded for that sample: the preload u_o at the sample that
         ended the trial, as :meth:`sample` answers).  Read from the record both the runner and the
         controller keep anyway, so an observer costs nothing per sample."""
@@ -175,6 +176,7 @@ class TrialRunner:
         cols = {"x1": self.X1, "x2": self.X2, "valve_left": self.UL, "valve_right": self.UR}
         cols.update((n, rec[n]) for n in names if n in rec)
         end = min(len(c) for c in cols.values())
+        cols["x1d"], cols["x2d"] = self.reference.x1d, self.reference.x2d      # N + 1 long: not a bound
         if end <= start:
             return start, np.empty((0, len(names)))
         i = np.arange(start, end, dtype=float)
