@@ -10,4 +10,7 @@ for a in "$@"; do case "$a" in tests/*|tests) targets=() ;; esac; done
 # them on for a local investigation (pytest-rerunfailures stays installed).
 reruns=(-p no:rerunfailures)
 [ -n "${PAM_RERUNS:-}" ] && reruns=(--reruns "$PAM_RERUNS" --reruns-delay 2)
+# pytest dumps its own threads' stacks on a native crash; this does it for every process a test
+# starts too (the nodes' logs), should rclpy, Fast DDS or numba crash one of them.
+export PYTHONFAULTHANDLER=1
 exec python -m pytest "${reruns[@]}" "${targets[@]}" "$@"
