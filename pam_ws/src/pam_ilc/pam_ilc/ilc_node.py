@@ -183,7 +183,7 @@ class IlcNode(Node):
         self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
         self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
         self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
-        # "i" first (the reference node reads it there); k and the measured state make each record
+        # "i" first (a reader finds the sample index there); k and the measured state make each record
         # self-contained for a live view that may see it before the status or the joint state
         # the setpoint (x1d, x2d) of each sample rides with the state it was computed from: the
         # reference node stays off the per-period path

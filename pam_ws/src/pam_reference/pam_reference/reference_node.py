@@ -62,7 +62,6 @@ class ReferenceNode(Node):
             raise ValueError(f"trajectories={p['trajectories']!r}: {exc}") from exc
         self.k = p["first_trial"] - 1
         self.status = C.status_record(self.k, "idle", T=self.T, dt=self.dt)
-        self.ref = None
         self.dt_ns = round(self.dt * 1e9)
         self._pending = None            # (k, reference message, request time) while the plant resets
         self._closing = False
@@ -147,7 +146,6 @@ class ReferenceNode(Node):
             self._publish_status()
             self.get_logger().error(f"trial {k} refused: {refusal}")
             return
-        self.ref = ref
         msg.header.stamp = C.to_time(start_ns)
         if not self._closing:
             C.publish(self, self.ref_pub, msg)
