@@ -28,6 +28,25 @@ def shared_memory_maps() -> list[str]:
         return sorted({line.split()[-1] for line in f if "/dev/shm/fastrtps" in line})
 
 
+def udp_receive_buffers() -> list[int]:
+    """SO_RCVBUF of every UDP socket this process holds (Linux reports twice the size set)."""
+    import socket
+    sizes = []
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            if not os.readlink(f"/proc/self/fd/{fd}").startswith("socket:["):
+                continue
+            s = socket.socket(fileno=os.dup(int(fd)))
+        except OSError:
+            continue
+        try:
+            if s.type == socket.SOCK_DGRAM:
+                sizes.append(s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+        finally:
+            s.close()
+    return sorted(sizes)
+
+
 def udp_local_addresses() -> list[str]:
     """The local IPv4 address of every UDP socket this process holds, dotted."""
     inodes = set()
@@ -66,8 +85,8 @@ def main(role: str) -> int:
                 rclpy.spin_once(node, timeout_sec=0.05)
             if not heard:
                 return 1
-            print(json.dumps({"sent": n, "shm_maps": shared_memory_maps(), "udp": udp_local_addresses()}),
-                  flush=True)
+            print(json.dumps({"sent": n, "shm_maps": shared_memory_maps(), "udp": udp_local_addresses(),
+                              "rcvbuf": udp_receive_buffers()}), flush=True)
             return 0
         got = []
         node.create_subscription(String, "probe/chat", got.append, QOS)

@@ -72,7 +72,12 @@ def test_contract_topics_and_services_exist_with_their_types(stack):
             assert info.qos_profile.durability.name == durability, topic
     # the reference node is off the per-period path: no per-sample topic in or out
     per_period = ("/pam/joint_state", "/pam/valve_command", "/pam/ilc/state", "/pam/ilc/signals")
-    assert [i.node_name for i in node.get_publishers_info_by_topic("/pam/trial/status")] == ["reference_node"]
+    # (an endpoint's node name arrives after the endpoint: _NODE_NAME_UNKNOWN_ until then)
+    assert driver.spin_until(lambda: [i.node_name for i in node.get_publishers_info_by_topic("/pam/trial/status")]
+                             == ["reference_node"], 20.0, procs), node.get_publishers_info_by_topic("/pam/trial/status")
+    assert driver.spin_until(lambda: all(i.node_name != "_NODE_NAME_UNKNOWN_" for t in per_period
+                                         for i in node.get_subscriptions_info_by_topic(t)
+                                         + node.get_publishers_info_by_topic(t)), 20.0, procs)
     for topic in per_period:
         for info in node.get_subscriptions_info_by_topic(topic) + node.get_publishers_info_by_topic(topic):
             assert info.node_name != "reference_node", topic

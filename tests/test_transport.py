@@ -78,6 +78,11 @@ def test_two_processes_talk_over_udp_on_loopback_with_no_shared_memory_port(ros_
     assert talker["sent"] >= 3 and listener["received"] >= 3          # messages crossed a process boundary
     assert talker["shm_maps"] == [] and listener["shm_maps"] == []     # no Fast DDS SHM segment in either
     assert talker["udp"] and set(talker["udp"]) == {"127.0.0.1"}       # every socket on the loopback interface
+    # the receiving sockets (metatraffic and user unicast at least) got the profile's 4 MiB, or what
+    # the kernel allows (Linux reports twice the size set); the OS default (208 KiB) overflowed
+    with open("/proc/sys/net/core/rmem_max") as f:
+        granted = 2 * min(4194304, int(f.read()))
+    assert sum(size >= granted for size in talker["rcvbuf"]) >= 2, talker["rcvbuf"]
 
 
 def test_a_shared_memory_participant_still_talks_to_the_loopback_stack(ros_domain_id, tmp_path):

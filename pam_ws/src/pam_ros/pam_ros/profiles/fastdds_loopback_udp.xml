@@ -26,6 +26,11 @@
         <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
         <!-- participants per host that unicast discovery reaches, as rmw_fastrtps sets for LOCALHOST -->
         <maxInitialPeersRange>32</maxInitialPeersRange>
+        <!-- 4 MiB of socket receive buffer (capped by net.core.rmem_max; Fast DDS keeps what the
+             kernel grants): with the OS default (208 KiB) the burst of small discovery datagrams a
+             joining participant gets overflowed it (Udp RcvbufErrors), and each loss cost a
+             reliable writer's heartbeat period to repair -->
+        <receiveBufferSize>4194304</receiveBufferSize>
       </transport_descriptor>
     </transport_descriptors>
     <participant profile_name="pam_udp_loopback" is_default_profile="true">
