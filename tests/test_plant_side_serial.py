@@ -198,6 +198,10 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
                                  and n.count_subscribers(C.VALVE_COMMAND) >= 1
                                  and n.count_publishers(C.TRIAL_SUMMARY) >= 1 and n.count_subscribers(C.REFERENCE) >= 1,
                                  60.0, procs), "the stack did not come up"
+        # as pam_experiment --plant external: the ILC and the plant hear each other, by their own
+        # count, before trial 0 (this process's view of the graph can be ahead of theirs; commands
+        # the plant never got shift its loop window and the trial's start)
+        driver.wait_for_peers(60.0, procs)
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries and 0 in driver.traces, 60.0, procs)
         node = driver.summaries[0]
@@ -216,7 +220,10 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     assert node["x1_0"] == pytest.approx(off["x1_0"], abs=5e-9)             # %.9g on the wire
     assert len(trace["x1"]) == cfg.spec.samples and np.all(np.isfinite(trace["u"]))
     assert node["constraint_ok"]
-    assert node["J"] == pytest.approx(off["J"], rel=0.05)
+    assert node["J"] == pytest.approx(off["J"], rel=0.05), (
+        {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_states_missed", "ilc_longest_gap",
+                                  "ilc_compute_max_ms", "max_e1", "saturated")},
+        {k: off.get(k) for k in ("max_e1", "saturated")}, procs[1].log_text()[-1500:])
     assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
     print(f"serial-path trial: J {node['J']:.6g} (offline {off['J']:.6g}), max_e1 {node['max_e1']:.4g} "
           f"(offline {off['max_e1']:.4g}), filled samples {node.get('filled_samples')}")
