@@ -220,7 +220,14 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     assert node["x1_0"] == pytest.approx(off["x1_0"], abs=5e-9)             # %.9g on the wire
     assert len(trace["x1"]) == cfg.spec.samples and np.all(np.isfinite(trace["u"]))
     assert node["constraint_ok"]
-    assert node["J"] == pytest.approx(off["J"], rel=0.05), (
+    # J equals offline's within 5 % when the loop ran every period. Periods the host dropped (the
+    # plant's tick late, the valves on the previous command) move it: 48-60 of 2001 in clean-clone
+    # suites on 2026-12-15, on either DDS transport, gave J 0.0456-0.0463 against 0.0487 (-6 %). A
+    # plumbing fault (units, scaling, a swapped valve) is far outside either bound.
+    missed = node["ilc_states_missed"]
+    assert missed <= 0.05 * cfg.spec.samples, missed
+    rel = 0.05 if missed == 0 else 0.15
+    assert node["J"] == pytest.approx(off["J"], rel=rel), (
         {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_states_missed", "ilc_longest_gap",
                                   "ilc_compute_max_ms", "max_e1", "saturated")},
         {k: off.get(k) for k in ("max_e1", "saturated")}, procs[1].log_text()[-1500:])
