@@ -28,35 +28,33 @@ def shared_memory_maps() -> list[str]:
         return sorted({line.split()[-1] for line in f if "/dev/shm/fastrtps" in line})
 
 
-def udp_receive_buffers() -> list[int]:
-    """SO_RCVBUF of every UDP socket this process holds (Linux reports twice the size set)."""
-    import socket
-    sizes = []
-    for fd in os.listdir("/proc/self/fd"):
-        try:
-            if not os.readlink(f"/proc/self/fd/{fd}").startswith("socket:["):
-                continue
-            s = socket.socket(fileno=os.dup(int(fd)))
-        except OSError:
-            continue
-        try:
-            if s.type == socket.SOCK_DGRAM:
-                sizes.append(s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
-        finally:
-            s.close()
-    return sorted(sizes)
-
-
-def udp_local_addresses() -> list[str]:
-    """The local IPv4 address of every UDP socket this process holds, dotted."""
-    inodes = set()
+def _socket_fds() -> dict[int, str]:
+    """{fd: socket inode} of this process."""
+    fds = {}
     for fd in os.listdir("/proc/self/fd"):
         try:
             target = os.readlink(f"/proc/self/fd/{fd}")
         except OSError:
             continue
         if target.startswith("socket:["):
-            inodes.add(target[8:-1])
+            fds[int(fd)] = target[8:-1]
+    return fds
+
+
+def udp_receive_buffers() -> list[int]:
+    """SO_RCVBUF of every UDP socket this process holds (Linux reports twice the size set)."""
+    import socket
+    sizes = []
+    for fd in _socket_fds():
+        with socket.socket(fileno=os.dup(fd)) as s:
+            if s.type == socket.SOCK_DGRAM:
+                sizes.append(s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    return sorted(sizes)
+
+
+def udp_local_addresses() -> list[str]:
+    """The local IPv4 address of every UDP socket this process holds, dotted."""
+    inodes = set(_socket_fds().values())
     addresses = []
     with open("/proc/self/net/udp") as f:
         next(f)

@@ -13,6 +13,8 @@ import platform
 import shlex
 import sys
 
+from pam_ros.isolation import DEFAULT_TRANSPORT
+
 
 def host() -> str:
     model = "unknown CPU"
@@ -49,7 +51,7 @@ def append(title: str, lines, path: str | None = None, load: str = "") -> str | 
         if load:
             fh.write(f"- {load}\n")
         # what shapes every realtime figure besides the host (pam_ros.isolation.isolated_env)
-        fh.write(f"- DDS transport: {os.environ.get('PAM_DDS_TRANSPORT') or 'udp'}\n")
+        fh.write(f"- DDS transport: {os.environ.get('PAM_DDS_TRANSPORT') or DEFAULT_TRANSPORT}\n")
         fh.write(f"- command: `{' '.join(shlex.quote(a) for a in [os.path.basename(sys.argv[0])] + sys.argv[1:])}`\n\n")
         fh.write("```\n" + "\n".join(lines) + "\n```\n")
     return path

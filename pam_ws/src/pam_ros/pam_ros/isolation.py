@@ -16,7 +16,7 @@ The transport (``PAM_DDS_TRANSPORT``, or the ``transport`` argument):
 - ``shm``: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, rmw_fastrtps's shared memory plus UDP.
   Fast DDS 2.14 checks a shared-memory port's health inside the first send to it and, against an
   idle listener, sleeps 333 ms holding the participant's send mutex: every publisher of the
-  process waits (docs/loop.md, "The transport").
+  process waits (README, "The DDS transport").
 """
 from __future__ import annotations
 
@@ -29,6 +29,7 @@ import tempfile
 DOMAIN_RANGE = (101, 232)
 
 TRANSPORTS = ("udp", "shm")
+DEFAULT_TRANSPORT = "udp"
 LOOPBACK_UDP_PROFILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "profiles",
                                     "fastdds_loopback_udp.xml")
 # What a process that starts ROS in-process takes over from an isolated environment.
@@ -78,7 +79,7 @@ def claim_domain(preferred: int | None = None, lock_dir: str | None = None) -> D
 
 def isolated_env(domain_id: int, base: dict | None = None, transport: str | None = None) -> dict:
     env = dict(os.environ if base is None else base)
-    transport = transport or env.get("PAM_DDS_TRANSPORT") or "udp"
+    transport = transport or env.get("PAM_DDS_TRANSPORT") or DEFAULT_TRANSPORT
     if transport not in TRANSPORTS:
         raise ValueError(f"PAM_DDS_TRANSPORT must be one of {TRANSPORTS}, not {transport!r}")
     env["ROS_DOMAIN_ID"] = str(int(domain_id))
