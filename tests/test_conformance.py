@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
 
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
 from pam_conformance import checks as K
+from pam_conformance.cli import MALFORMED
 
 ALL_ROWS = ("discovery", "state_rate", "stamp_period", "stamps_monotonic", "period_jitter", "names_units",
             "reset", "commands_obeyed", "stale_command_preload", "malformed_names", "malformed_length_short",
@@ -57,6 +59,11 @@ def test_simulator_passes_the_whole_contract(tmp_path, ros_domain_id):
     assert list(rows) == list(ALL_ROWS), text
     assert code == 0 and all(ok for ok, _ in rows.values()), text
     assert text.splitlines()[-1].endswith("PASS")                          # the printed verdict
+    # the replays from the held pose cancel the simulated joint's drift under preload: a refused command
+    # leaves the joint on the preload replay's path to well within the 40 % allowance (measured: <= 2 %)
+    for name in ("stale_command_preload", *(f"malformed_{k}" for k in MALFORMED)):
+        dev, effect = re.search(r"\|deviation\| ([0-9.]+), .* effect ([0-9.]+)\)", rows[name][1]).groups()
+        assert float(dev) <= 0.1 * float(effect), rows[name][1]
     assert leftover_nodes(ros_domain_id) == []
 
 

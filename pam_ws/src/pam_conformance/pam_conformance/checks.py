@@ -146,11 +146,12 @@ def obeyed_row(a_preload: float, a_push: float, min_effect: float) -> Row:
 def like_preload_row(name: str, a_preload: float, effect: float, a_seen: float, fraction: float,
                      what: str) -> Row:
     """The joint accelerates as under preload, not as under the test command: |a_seen - a_preload|
-    within ``fraction`` of the test command's effect (measured in commands_obeyed)."""
+    within ``fraction`` of the test command's effect (measured in commands_obeyed).  ``a_preload`` is
+    the acceleration of the replay that does what the contract asks, over the same stamp window."""
     dev = a_seen - a_preload
     ok = math.isfinite(dev) and math.isfinite(effect) and abs(effect) > 0 and abs(dev) <= fraction * abs(effect)
-    return Row(name, ok, f"{what}: acceleration {a_seen:+.3f} rad/s^2 against {a_preload:+.3f} at preload just "
-               f"before (|deviation| {abs(dev):.3f}, allowed {fraction:.0%} of the test command's effect "
+    return Row(name, ok, f"{what}: acceleration {a_seen:+.3f} rad/s^2 against {a_preload:+.3f} in the replay "
+               f"at preload (|deviation| {abs(dev):.3f}, allowed {fraction:.0%} of the test command's effect "
                f"{abs(effect):.3f})")
 
 

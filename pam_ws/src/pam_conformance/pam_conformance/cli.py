@@ -13,15 +13,22 @@ Sequence and rows (each row's criterion is in docs/hardware-contract.md, "Confor
   state_rate / stamp_period / stamps_monotonic / period_jitter / names_units
                      from ``duration`` s of the state stream (no command sent)
   reset              answered within its time-out; the states from start_ns hold (x1_0, 0)
-  commands_obeyed    after the reset: preload, then the test command changes the acceleration
+  commands_obeyed    the test command changes the acceleration, against preload
   stale_command_preload   the check stops commanding: after command_timeout the joint
                      accelerates as under preload, not as under the test command it last received
-  malformed_*        after a second reset, each malformed test command (wrong names, too few /
-                     too many efforts, inf, NaN) leaves the joint accelerating as under preload
+  malformed_*        each malformed test command (wrong names, too few / too many efforts, inf,
+                     NaN) leaves the joint accelerating as under preload
+
+Every command row compares two *replays*: runs that each start with a reset and answer the states
+by phases timed from start_ns (preload, test command, silence, ...), with accelerations fitted over
+the same stamp window of each.  Both runs start from the same held pose, so a preload dynamics that
+is itself unstable (the simulated joint drifts off under preload) shows the same in both and
+cancels: only what the commands changed remains.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -48,7 +55,6 @@ class Conformance:
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.samples = []
-        self.answered = []          # monotonic ns of every command this check sent
         self.answer = None          # stamp_ns -> JointState to publish in answer, or None
         self.cmd_pub = self.node.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
         self.node.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
@@ -66,8 +72,8 @@ class Conformance:
         self.samples.append(K.Sample(arrival, stamp, tuple(msg.name), len(msg.position), len(msg.velocity), x1, x2))
         if self.answer is not None:
             cmd = self.answer(stamp)
-            if cmd is not None and self.C.publish(self.node, self.cmd_pub, cmd):
-                self.answered.append(arrival)
+            if cmd is not None:
+                self.C.publish(self.node, self.cmd_pub, cmd)
 
     # -- spinning ---------------------------------------------------------------------------------
     def spin_until(self, predicate, timeout: float) -> bool:
@@ -81,27 +87,54 @@ class Conformance:
     def record(self, seconds: float, answer=None):
         """The states received during ``seconds`` while answering each with ``answer(stamp)``."""
         self.answer = answer
-        start, t0 = len(self.samples), time.monotonic_ns()
-        n0 = len(self.answered)
+        start = len(self.samples)
         self.spin_until(lambda: False, seconds)
         self.answer = None
-        times = [t0, *self.answered[n0:], time.monotonic_ns()]
-        self.command_gap_s = max(b - a for a, b in zip(times, times[1:])) * 1e-9   # this check's own stall
         return self.samples[start:]
 
-    def steady_push(self, seconds: float):
-        """(preload segment, test-command segment, longest gap between this check's commands in them),
-        repeated (up to 3 times) while this check itself stalled for half a command_timeout: then the
-        plant rightly went to preload mid-segment, or too few states arrived to measure."""
+    def replay(self, phases):
+        """Reset the plant, then answer its states phase by phase: ``phases`` = [(seconds, answer or
+        None for silence)], timed by the stamps from the reset's start_ns.  Returns (samples stamped
+        from start_ns, phase ends in ns after start_ns, the longest gap between this check's
+        commands in the commanded phases in s), or None when the reset failed.  Repeated (up to 3
+        times) while this check itself stalled for half a command_timeout in a commanded phase: the
+        plant then rightly went to preload mid-phase."""
+        ends, total = [], 0
+        for seconds, _ in phases:
+            total += int(round(seconds * 1e9))
+            ends.append(total)
+        commanded_until = max((end for end, (_, fn) in zip(ends, phases) if fn is not None), default=0)
         limit = 0.5 * self.args.command_timeout
         for _ in range(3):
-            pre = self.record(seconds, self.preload)
-            gap = self.command_gap_s
-            push = self.record(seconds, self.push)
-            gap = max(gap, self.command_gap_s)
-            if gap <= limit:
+            _, reply, _ = self.request_reset()
+            if reply is None:
+                return None
+            start_ns, sent = reply["start_ns"], []
+
+            def answer(stamp):
+                if stamp < start_ns:
+                    return None
+                elapsed = stamp - start_ns
+                for end, (_, fn) in zip(ends, phases):
+                    if elapsed < end:
+                        if fn is None:
+                            return None
+                        if elapsed < commanded_until:
+                            sent.append(time.monotonic_ns())
+                        return fn(stamp)
+                return None
+
+            first = len(self.samples)
+            self.answer = answer
+            self.spin_until(lambda: any(s.stamp_ns >= start_ns + total for s in self.samples[first:]),
+                            total * 1e-9 + 2.0)
+            self.answer = None
+            seg = sorted({s.stamp_ns: s for s in self.samples[first:] if s.stamp_ns >= start_ns}.values(),
+                         key=lambda s: s.stamp_ns)
+            gap = max((b - a for a, b in zip(sent, sent[1:])), default=0) * 1e-9
+            if sent and gap <= limit:
                 break
-        return pre, push, gap
+        return [dataclasses.replace(s, stamp_ns=s.stamp_ns - start_ns) for s in seg], ends, gap
 
     # -- commands ---------------------------------------------------------------------------------
     def preload(self, stamp):
@@ -146,27 +179,30 @@ class Conformance:
             return K.Row("discovery", False, detail + f"; another node publishes {C.VALVE_COMMAND}: stop it first")
         return K.Row("discovery", ok, detail)
 
+    def request_reset(self):
+        """Call the plant reset: (seconds to the answer, the reply {x1_0, start_ns} or None, what was
+        wrong with the answer or "")."""
+        fut = self.reset_client.call_async(self.Trigger.Request())
+        t0 = time.monotonic()
+        self.spin_until(fut.done, self.args.reset_timeout)
+        answer_s = time.monotonic() - t0
+        if not fut.done():
+            return answer_s, None, f"no answer within {self.args.reset_timeout} s"
+        res = fut.result()
+        if not res.success:
+            return answer_s, None, f"refused: {res.message}"
+        try:
+            reply = self.C.json_from(res.message)
+            return answer_s, {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"])}, ""
+        except (ValueError, KeyError, TypeError) as exc:
+            return answer_s, None, f"answer without JSON x1_0/start_ns: {res.message!r} ({exc})"
+
     def reset(self):
         """(row, reply): call the plant reset, then watch the held start without commanding."""
         a = self.args
-        fut = self.reset_client.call_async(self.Trigger.Request())
-        t0 = time.monotonic()
-        self.spin_until(fut.done, a.reset_timeout)
-        answer_s = time.monotonic() - t0
-        if not fut.done():
-            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol,
-                                    f"no answer within {a.reset_timeout} s"), None
-        res = fut.result()
-        try:
-            reply = self.C.json_from(res.message) if res.success else None
-            if reply is not None:
-                reply = {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"])}
-        except (ValueError, KeyError, TypeError) as exc:
-            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol,
-                                    f"answer without JSON x1_0/start_ns: {res.message!r} ({exc})"), None
+        answer_s, reply, error = self.request_reset()
         if reply is None:
-            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol,
-                                    f"refused: {res.message}"), None
+            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol, error), None
         start = len(self.samples)
         self.spin_until(lambda: any(s.stamp_ns >= reply["start_ns"] for s in self.samples[start:]), 2.0)
         held = [s for s in self.record(a.hold_s) + self.samples[start:] if s.stamp_ns >= reply["start_ns"]]
@@ -184,37 +220,49 @@ class Conformance:
         reset_row, reply = self.reset()
         rows[5] = K.names_units_row(self.samples, a.angle_limit, a.velocity_limit)   # before any push
         rows.append(reset_row)
-        win = a.window_s
+        P = a.settle_s + a.window_s                 # one phase: the transient, then the fit window
+        T = a.command_timeout
 
-        def accel(seg):          # the last ``win`` seconds of a segment (the earlier part: transients)
-            return K.acceleration(seg[-int(win * a.rate_hz):])
+        def accel(run, phase):          # the last window_s of a phase (its first settle_s: transients)
+            seg, ends, _ = run
+            hi = ends[phase]
+            lo = hi - int(round(a.window_s * 1e9))
+            return K.acceleration([s for s in seg if lo <= s.stamp_ns < hi])
 
+        command_rows = ("commands_obeyed", "stale_command_preload", *(f"malformed_{k}" for k in MALFORMED))
         if reply is None:
-            rows += [K.Row(n, False, "not run: the reset failed") for n in
-                     ("commands_obeyed", "stale_command_preload", *(f"malformed_{k}" for k in MALFORMED))]
+            rows += [K.Row(n, False, "not run: the reset failed") for n in command_rows]
         else:
-            pre, push, gap = self.steady_push(win + a.settle_s)
-            a_pre, a_push = accel(pre), accel(push)
+            # the preload baseline, the test command (then silence), the test command held to the
+            # timeout (then preload): three replays from the held pose
+            base = self.replay([(P, self.preload), (P, self.preload)])
+            pushed = self.replay([(P, self.preload), (P, self.push), (T + P, None)])
+            timed_out = self.replay([(P, self.preload), (P + T, self.push), (P, self.preload)])
+            if base is None or pushed is None or timed_out is None:
+                rows += [K.Row(n, False, "not run: a reset before a replay failed") for n in command_rows]
+                rows[3] = K.monotonic_row(self.samples)
+                return rows
+            a_pre, a_push = accel(base, 1), accel(pushed, 1)
+            gap = max(base[2], pushed[2])
             row = K.obeyed_row(a_pre, a_push, a.min_effect)
-            if gap > 0.5 * a.command_timeout:
+            if gap > 0.5 * T:
                 row = K.Row(row.name, False, f"inconclusive: this check stalled {gap * 1e3:.0f} ms between its "
                             f"commands (machine overloaded); {row.detail}")
             else:
-                row.detail += f"; longest gap between this check's commands {gap * 1e3:.1f} ms"
+                row.detail += (f"; the preload replays agree to {abs(accel(pushed, 0) - accel(base, 0)):.3f} before "
+                               f"it; longest gap between this check's commands {gap * 1e3:.1f} ms")
             rows.append(row)
-            a_stale = accel(self.record(a.command_timeout + a.settle_s + win))      # nothing sent
-            rows.append(K.like_preload_row("stale_command_preload", a_pre, a_push - a_pre, a_stale, a.fraction,
-                                           f"{a.command_timeout + a.settle_s:g} s after the last command"))
-            second_row, second = self.reset()
+            effect = a_push - a_pre
+            rows.append(K.like_preload_row("stale_command_preload", accel(timed_out, 2), effect, accel(pushed, 2),
+                                           a.fraction, f"{T + a.settle_s:g} s after the last command"))
             for kind in MALFORMED:
+                run = self.replay([(P, self.preload), (P, self.malformed(kind))])
                 name = f"malformed_{kind}"
-                if second is None:
-                    rows.append(K.Row(name, False, f"not run: second reset failed ({second_row.detail})"))
+                if run is None:
+                    rows.append(K.Row(name, False, "not run: the reset before its replay failed"))
                     continue
-                a_base = accel(self.record(win + a.settle_s, self.preload))
-                seg = self.record(win + a.settle_s, self.malformed(kind))
-                finite = all(math.isfinite(s.x1) and math.isfinite(s.x2) for s in seg)
-                row = K.like_preload_row(name, a_base, a_push - a_pre, accel(seg), a.fraction, "while refused")
+                finite = all(math.isfinite(s.x1) and math.isfinite(s.x2) for s in run[0])
+                row = K.like_preload_row(name, a_pre, effect, accel(run, 1), a.fraction, "while refused")
                 if not finite:
                     row = K.Row(name, False, "the plant reported a non-finite state: the command reached the valves")
                 rows.append(row)
