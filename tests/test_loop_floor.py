@@ -83,3 +83,40 @@ def test_bench_holds_the_chosen_trials_against_pam_offline():
     worse["trials"][1]["max_e1"] *= 1.2
     line = against_offline("t", cfg, worse, [1], 0.10)[0]
     assert "worst difference 20.00% (target <= 10%: NOT met)" in line and "trial 1 " in line
+
+
+def test_bench_reports_the_hosts_steal_beside_floor_and_stack():
+    from pam_bringup.bench import compare_lines, timed_steal
+    result, share = timed_steal(lambda: sum(range(200000)))
+    assert result == sum(range(200000)) and (0.0 <= share <= 1.0 or share != share)   # nan: no tick passed
+    runs = [{"samples": 1000, "missed": 2, "on_time": 0.998, "latency_p50_ms": 0.2, "latency_p99_ms": 0.6,
+             "cpu_s_per_sim_s": 0.4, "steal": 0.001}] * 2
+    floor = {"runs": runs, "samples": 2000, "missed": 4, "on_time": 0.998, "latency_p50_ms": 0.2,
+             "latency_p99_ms": 0.6, "cpu_s_per_sim_s": 0.4}
+    stack = {"missed_fraction": 0.003, "on_time": 0.997, "on_time_worst_trial": 0.99, "trials": 3,
+             "latency_p50_ms": 0.3, "latency_p99_ms_median": 0.9, "latency_p99_ms_worst": 1.1, "overruns": 9,
+             "cpu_s_per_sim_s": 0.5, "cpu": {"plant_node": 0.3, "ilc_node": 0.2}, "steal": 0.0125}
+    assert compare_lines("1 kHz one-core", floor, stack, 1.5)[-1].endswith("floor 0.10% / 0.10%, stack 1.25%")
+
+
+def test_bench_cpu_hogs_burn_cpu_at_normal_priority_and_are_stopped():
+    import os
+    import time
+
+    from pam_bringup.bench import start_cpu_hogs, stop_cpu_hogs
+    hogs = start_cpu_hogs(2)
+    try:
+        time.sleep(0.5)
+        for h in hogs:
+            assert h.poll() is None and os.sched_getscheduler(h.pid) == os.SCHED_OTHER
+            assert os.getpriority(os.PRIO_PROCESS, h.pid) == os.getpriority(os.PRIO_PROCESS, 0)   # not niced
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:          # each one busy: user time accumulates
+            ticks = [int(open(f"/proc/{h.pid}/stat").read().rsplit(")", 1)[1].split()[11]) for h in hogs]
+            if min(ticks) >= 10:
+                break
+            time.sleep(0.1)
+        assert min(ticks) >= 10, ticks
+    finally:
+        stop_cpu_hogs(hogs)
+    assert all(h.poll() is not None for h in hogs)

@@ -3,7 +3,7 @@
     pam_loop_bench [--trials 30] [--T 7] [--controller barrier] [--rt-priority 50]
                    [--placements one-core,split,spread] [--no-record] [--floor-s 30]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
-                   [--out DIR] [--log docs/results-log.md | -]
+                   [--cpu-hogs N] [--out DIR] [--log docs/results-log.md | -]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
 every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
@@ -22,12 +22,18 @@ run shows as two different floors):
 3. a rate sweep (``--rates``): floor and stack at each rate, and the stack's results against
    pam_offline at the same dt (target at 2 kHz: misses <= 2x the floor's, late max|e1| within 5 %).
 Every figure goes to the results log (docs/results-log.md) with the host, date and load.
+
+``--cpu-hogs N`` runs the whole bench (floors and stack alike) beside N busy-looping processes of
+normal priority, unpinned (N = the core count: a hog on every core): the loop under load, which its
+SCHED_FIFO priority is there to hold.
 """
 from __future__ import annotations
 
 import argparse
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -47,6 +53,38 @@ OFFLINE_1KHZ, OFFLINE_SWEEP = 0.10, 0.05     # late max|e1| realtime vs pam_offl
 def load() -> str:
     a, b, c = os.getloadavg()
     return f"load average {a:.2f} {b:.2f} {c:.2f} on {os.cpu_count()} cores"
+
+
+def start_cpu_hogs(n: int) -> list:
+    """``n`` processes that busy-loop at normal priority on whatever core the kernel gives them."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+            for _ in range(n)]
+
+
+def stop_cpu_hogs(hogs: list) -> None:
+    for h in hogs:
+        h.kill()
+    for h in hogs:
+        h.wait()
+
+
+def cpu_jiffies() -> tuple:
+    """(steal, total) jiffies of all CPUs since boot (/proc/stat; (0, 0) where unreadable)."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = [int(x) for x in fh.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return 0, 0
+    return (fields[7] if len(fields) > 7 else 0), sum(fields)
+
+
+def timed_steal(fn, *args, **kwargs):
+    """(fn's result, the share of the CPUs' time the hypervisor gave to something else meanwhile):
+    the host's stalls, which no code on this guest can avoid, measured beside each run."""
+    s0, t0 = cpu_jiffies()
+    result = fn(*args, **kwargs)
+    s1, t1 = cpu_jiffies()
+    return result, ((s1 - s0) / (t1 - t0) if t1 > t0 else float("nan"))
 
 
 def config(trials: int, T: float, rate: float, seed: int = 0, controller: str = "barrier"):
@@ -118,7 +156,9 @@ def compare_lines(label: str, floor: dict, f: dict, miss_target: float) -> list[
         f"[{label}] stack / floor: misses {miss_r:.2f}x (target <= {miss_target}x: "
         f"{'met' if miss_r <= miss_target else 'NOT met'}), CPU {cpu_r:.2f}x (target <= {CPU_RATIO}x: "
         f"{'met' if cpu_r <= CPU_RATIO else 'NOT met'})",
-    ]
+    ] + ([f"[{label}] host steal (CPU time the hypervisor gave to others): floor "
+          f"{' / '.join('%.2f%%' % (r['steal'] * 100) for r in runs)}, stack {f['steal'] * 100:.2f}%"]
+         if "steal" in f else [])
 
 
 def compare_trials(spec: str, trials: int) -> list[int]:
@@ -169,6 +209,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", default="", help="comma-separated rates of the sweep, e.g. 2000")
     ap.add_argument("--sweep-trials", type=int, default=3)
     ap.add_argument("--sweep-T", type=float, default=7.0)
+    ap.add_argument("--cpu-hogs", type=int, default=0, metavar="N",
+                    help="run everything beside N busy-looping processes of normal priority (the loop under load)")
     ap.add_argument("--out", default=None, help="keep the experiments' folders here (default: a temp dir)")
     ap.add_argument("--log", default=None, help="results log (default docs/results-log.md of the checkout; - = none)")
     ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
@@ -183,20 +225,41 @@ def main(argv=None) -> int:
     lines: list[str] = []
     start_load = load()
     say(f"[bench] {start_load}; host {results_log.host()}; outputs in {out}", lines)
+    hogs = start_cpu_hogs(args.cpu_hogs)
+    if hogs:
+        say(f"[bench] under load: {len(hogs)} CPU hogs of normal priority (busy loops, unpinned) beside every "
+            f"floor and stack run", lines)
+    try:
+        bench(args, placements, out, lines)
+    finally:
+        stop_cpu_hogs(hogs)
+    written = results_log.append("pam_loop_bench", lines, args.log, start_load)
+    if written:
+        print(f"[bench] logged to {written}")
+    return 0
+
+
+def floor(rate: float, args, placement: str, log_dir: str) -> dict:
+    """One floor run with the host's steal during it."""
+    fig, steal = timed_steal(run_floor, rate, args.floor_s, args.rt_priority, placement, log_dir=log_dir)
+    return dict(fig, steal=steal)
+
+
+def bench(args, placements: list, out: str, lines: list) -> None:
     record = not args.no_record
     if args.trials > 0:
         for placement in placements:
             floor_dir = os.path.join(out, f"floor_{placement}")
-            before = run_floor(1000.0, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_before")
+            before = floor(1000.0, args, placement, floor_dir + "_before")
             t0 = time.monotonic()
             cfg = config(args.trials, args.T, 1000.0, controller=args.controller)
-            s = run(cfg, "realtime", os.path.join(out, f"realtime_{placement}"), quiet=True, priority=args.rt_priority,
-                    record=record, placement=placement, live=args.live)
-            f = loop_figures(s)
+            s, steal = timed_steal(run, cfg, "realtime", os.path.join(out, f"realtime_{placement}"), quiet=True,
+                                   priority=args.rt_priority, record=record, placement=placement, live=args.live)
+            f = dict(loop_figures(s), steal=steal)
             say(f"[bench] realtime {args.controller}, {args.trials} trials of {args.T} s at 1 kHz, placement "
                 f"{placement}, rt-priority {args.rt_priority} (granted: {s.get('scheduling')}), recording "
                 f"{'on' if record else 'off'}: {time.monotonic() - t0:.0f} s; {load()}", lines)
-            after = run_floor(1000.0, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_after")
+            after = floor(1000.0, args, placement, floor_dir + "_after")
             say(compare_lines(f"1 kHz {placement}", pooled_floor([before, after]), f, MISS_RATIO), lines)
             say(against_offline(f"1 kHz {placement}", cfg, s, compare_trials(args.compare_trials, args.trials),
                                 OFFLINE_1KHZ), lines)
@@ -211,18 +274,14 @@ def main(argv=None) -> int:
     for rate in [float(r) for r in args.rates.split(",") if r.strip()]:
         placement = placements[0]
         floor_dir = os.path.join(out, f"floor_{rate:g}")
-        before = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_before")
+        before = floor(rate, args, placement, floor_dir + "_before")
         cfg = config(args.sweep_trials, args.sweep_T, rate, controller=args.controller)
-        s = run(cfg, "realtime", os.path.join(out, f"sweep_{rate:g}Hz"), quiet=True, rate_hz=rate,
-                priority=args.rt_priority, record=record, placement=placement, live=args.live)
-        after = run_floor(rate, args.floor_s, args.rt_priority, placement, log_dir=floor_dir + "_after")
-        f = loop_figures(s)
+        s, steal = timed_steal(run, cfg, "realtime", os.path.join(out, f"sweep_{rate:g}Hz"), quiet=True, rate_hz=rate,
+                               priority=args.rt_priority, record=record, placement=placement, live=args.live)
+        after = floor(rate, args, placement, floor_dir + "_after")
+        f = dict(loop_figures(s), steal=steal)
         say(compare_lines(f"{rate:g} Hz {placement}", pooled_floor([before, after]), f, MISS_RATIO_2KHZ), lines)
         say(against_offline(f"{rate:g} Hz {placement}", cfg, s, range(args.sweep_trials), OFFLINE_SWEEP), lines)
-    written = results_log.append("pam_loop_bench", lines, args.log, start_load)
-    if written:
-        print(f"[bench] logged to {written}")
-    return 0
 
 
 if __name__ == "__main__":
