@@ -11,8 +11,10 @@ TRIALS="${PAM_TRIALS:-30}"
 SEED="${PAM_SEED:-0}"
 rm -rf "$OUT"
 echo "== 1/3 three-node experiment (pam_experiment) -> $OUT"
-# SCHED_FIFO for the plant and ILC loops, as a rig runs them (applied where permitted, else a warning)
-pam_experiment --trials "$TRIALS" --controller barrier --mode realtime --seed "$SEED" --rt-priority 50 \
+# SCHED_FIFO for the plant and ILC loops, as a rig runs them, and idle CPUs that poll instead of halting
+# (a CPU wake-up latency request of 0 us, held while the run lasts); each applied where permitted, else
+# a warning (README "Loop headroom")
+pam_experiment --trials "$TRIALS" --controller barrier --mode realtime --seed "$SEED" --rt-priority 50 --cpu-latency-us 0 \
   --out "$OUT" "$@"
 echo "== 2/3 Section VI baselines, same seed and references (offline runner: the same core code)"
 pam_offline --controller pid --trials "$TRIALS" --seed "$SEED" --out "$OUT/pid" --quiet

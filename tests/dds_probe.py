@@ -69,8 +69,22 @@ def udp_local_addresses() -> list[str]:
 def main(role: str) -> int:
     rclpy.init()
     node = rclpy.create_node(f"pam_probe_{role}")
-    deadline = time.monotonic() + TIMEOUT_S
+    created = time.monotonic()
+    deadline = created + TIMEOUT_S
     try:
+        if role == "beacon":                  # publishes until it is stopped (or the time-out)
+            pub = node.create_publisher(String, "probe/beacon", QOS)
+            node.create_timer(0.02, lambda: pub.publish(String(data="beacon")))
+            while time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            return 0
+        if role == "joiner":                  # a participant that joins: how long until it hears the beacon
+            got = []
+            node.create_subscription(String, "probe/beacon", lambda m: got.append(time.monotonic()), QOS)
+            while not got and time.monotonic() < deadline:
+                rclpy.spin_once(node, timeout_sec=0.01)
+            print(json.dumps({"first_s": got[0] - created if got else None}), flush=True)
+            return 0 if got else 1
         if role == "talker":
             heard = []
             pub = node.create_publisher(String, "probe/chat", QOS)

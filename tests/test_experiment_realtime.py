@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 
 import pytest
 
@@ -22,9 +23,22 @@ def config():
     return cfg
 
 
+def _cpu_latency_target():
+    """The kernel's CPU wake-up latency target now (reading /dev/cpu_dma_latency), None if unreadable."""
+    try:
+        with open("/dev/cpu_dma_latency", "rb") as fh:
+            return struct.unpack("i", fh.read(4))[0]
+    except OSError:
+        return None
+
+
 def test_realtime_trial_is_close_to_offline_and_reports_its_loop(tmp_path):
-    # SCHED_FIFO for plant and ILC as a rig runs them (where permitted; else normal scheduling)
-    summary = run(config(), "realtime", str(tmp_path), quiet=True, priority=50)
+    # as the main job runs it: SCHED_FIFO for plant and ILC, idle CPUs polling (where permitted)
+    before = _cpu_latency_target()
+    summary = run(config(), "realtime", str(tmp_path), quiet=True, priority=50, cpu_latency_us=0)
+    granted = summary["cpu_latency"].startswith("0 us (held on")
+    assert granted or "not granted" in summary["cpu_latency"], summary["cpu_latency"]
+    assert _cpu_latency_target() == before            # the request ended with the run
     offline, _, _ = run_experiment(config())
     node, off = summary["trials"][0], offline["trials"][0]
     assert node["status"] == "ok", node          # e.g. a barrier-margin abort after a long stall

@@ -120,3 +120,20 @@ def test_bench_cpu_hogs_burn_cpu_at_normal_priority_and_are_stopped():
     finally:
         stop_cpu_hogs(hogs)
     assert all(h.poll() is not None for h in hogs)
+
+
+def test_cpu_latency_request_writes_the_microseconds_and_is_dropped_when_closed(tmp_path):
+    import struct
+
+    from pam_bringup.processes import CpuLatencyRequest
+    device = tmp_path / "cpu_dma_latency"          # the kernel's file takes one native int32
+    device.write_bytes(b"")
+    with CpuLatencyRequest(0, device=str(device)) as req:
+        assert req.granted and "0 us" in req.note and req.fd is not None
+    assert not req.granted and req.fd is None
+    assert struct.unpack("i", device.read_bytes()) == (0,)
+    refused = CpuLatencyRequest(5, device=str(tmp_path / "absent" / "cpu_dma_latency"))
+    assert not refused.granted and "not granted" in refused.note
+    assert not CpuLatencyRequest(None).granted
+    with pytest.raises(ValueError):
+        CpuLatencyRequest(-1)

@@ -94,3 +94,23 @@ def test_a_shared_memory_participant_still_talks_to_the_loopback_stack(ros_domai
     assert listener["received"] >= 3 and talker["shm_maps"] == []
     talker, listener = _pair(shm, udp, tmp_path)
     assert listener["received"] >= 3 and listener["shm_maps"] == []
+
+
+def test_a_joining_participant_hears_a_running_publisher_within_a_second(ros_domain_id, tmp_path):
+    """A node that joins learns of the others at their next announcement: the profile's 0.5 s
+    (Fast DDS's default 3 s let a restarted ILC node go 2 s without a state and abort its trial as
+    a stale sensor).  Measured: at most 0.39 s over 20 joins; 2.6 s with the default."""
+    env = isolated_env(ros_domain_id, transport="udp")
+    beacon = subprocess.Popen([sys.executable, PROBE, "beacon"], env=env, stdout=subprocess.DEVNULL,
+                              stderr=open(tmp_path / "beacon.log", "w"))
+    try:
+        first = []
+        for _ in range(6):
+            joiner = subprocess.run([sys.executable, PROBE, "joiner"], env=env, capture_output=True, text=True,
+                                    timeout=60)
+            assert joiner.returncode == 0, joiner.stderr[-2000:]
+            first.append(json.loads(joiner.stdout.strip().splitlines()[-1])["first_s"])
+        assert max(first) < 1.2, first
+    finally:
+        beacon.kill()
+        beacon.wait()

@@ -40,7 +40,7 @@ import time
 from pam_bringup import results_log
 from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
 from pam_bringup.floor import run_floor
-from pam_bringup.processes import PLACEMENTS
+from pam_bringup.processes import PLACEMENTS, CpuLatencyRequest
 from pam_core.ilc.controllers import TrialSpec
 from pam_core.strict_json import number
 from pam_offline.config import load_config
@@ -209,6 +209,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", default="", help="comma-separated rates of the sweep, e.g. 2000")
     ap.add_argument("--sweep-trials", type=int, default=3)
     ap.add_argument("--sweep-T", type=float, default=7.0)
+    ap.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                    help="hold a CPU wake-up latency request of US microseconds (/dev/cpu_dma_latency; 0: idle "
+                         "CPUs poll) through the whole bench, floors and stack alike")
     ap.add_argument("--cpu-hogs", type=int, default=0, metavar="N",
                     help="run everything beside N busy-looping processes of normal priority (the loop under load)")
     ap.add_argument("--out", default=None, help="keep the experiments' folders here (default: a temp dir)")
@@ -225,6 +228,9 @@ def main(argv=None) -> int:
     lines: list[str] = []
     start_load = load()
     say(f"[bench] {start_load}; host {results_log.host()}; outputs in {out}", lines)
+    latency = CpuLatencyRequest(args.cpu_latency_us)
+    if args.cpu_latency_us is not None:
+        say(f"[bench] CPU wake-up latency request: {latency.note}, floors and stack alike", lines)
     hogs = start_cpu_hogs(args.cpu_hogs)
     if hogs:
         say(f"[bench] under load: {len(hogs)} CPU hogs of normal priority (busy loops, unpinned) beside every "
@@ -233,6 +239,7 @@ def main(argv=None) -> int:
         bench(args, placements, out, lines)
     finally:
         stop_cpu_hogs(hogs)
+        latency.close()
     written = results_log.append("pam_loop_bench", lines, args.log, start_load)
     if written:
         print(f"[bench] logged to {written}")

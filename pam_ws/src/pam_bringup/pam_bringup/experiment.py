@@ -27,7 +27,8 @@ import time
 import yaml
 
 from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
-from pam_bringup.processes import LOOP_PROCESSES, PLACEMENTS, NodeProcess, clean_shared_memory, placement_cpus, ros_args, stop_all
+from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, clean_shared_memory,
+                                   placement_cpus, ros_args, stop_all)
 
 MODES = ("realtime", "lockstep")
 
@@ -385,13 +386,15 @@ def start_live(port: int, env: dict, log_dir: str, placement: str = "spread") ->
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
-        archive_weights: bool = False, live: int | None = None) -> dict:
+        archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``placement``: where the processes sit
     (pam_bringup.processes.PLACEMENTS).  ``plant="external"``: no plant_node
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
-    ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs."""
+    ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs.
+    ``cpu_latency_us``: a CPU wake-up latency request held while the run lasts (0: idle CPUs poll
+    instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses."""
     from pam_core.ilc.trial import make_trace
     from pam_core.strict_json import number
     from pam_offline.runner import summary_header, write_summary, write_trace
@@ -426,6 +429,11 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         print(f"[pam_experiment] ROS graph: {summary['ros_env']}", file=stream, flush=True)
     procs, driver, recorder, bridge = [], None, None, None
     t_start = time.monotonic()
+    latency = CpuLatencyRequest(cpu_latency_us)
+    summary["cpu_latency"] = latency.note
+    if cpu_latency_us is not None and not latency.granted:
+        print(f"[pam_experiment] WARNING: CPU wake-up latency request {latency.note} (needs root): idle CPUs "
+              "may halt between periods, and the loop's figures are those", file=stream, flush=True)
     try:
         procs = start_nodes(params_file, env, os.path.join(out_dir, "logs"),
                             nodes=NODES if sim_plant else [n for n in NODES if n[1] != "plant_node"],
@@ -503,6 +511,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             procs = procs + [recorder]
             if recorder.killed:
                 clean_shared_memory()
+        latency.close()
         if claim is not None:
             claim.release()
         summary["processes"] = {p.name: {"exit": p.proc.returncode, "stopped_by": p.stopped_by} for p in procs}
@@ -543,6 +552,10 @@ def main(argv=None) -> int:
                          "rest on the other), spread (the kernel decides); default %(default)s, the measured best")
     ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                     help="serve the running stack to Foxglove/Lichtblick at ws://127.0.0.1:PORT (default 8765; pam_live)")
+    ap.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
+                    help="hold a CPU wake-up latency request of US microseconds while the run lasts "
+                         "(/dev/cpu_dma_latency, needs root; 0: idle CPUs poll instead of halting, what the main "
+                         "job passes; README 'Loop headroom')")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
@@ -581,7 +594,8 @@ def main(argv=None) -> int:
         summary = run(cfg, args.mode, args.out, rate_hz=rate, first_trial=first,
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
                       plant=args.plant, placement=args.placement,
-                      archive_weights=args.force and not args.resume, live=args.live)
+                      archive_weights=args.force and not args.resume, live=args.live,
+                      cpu_latency_us=args.cpu_latency_us)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1

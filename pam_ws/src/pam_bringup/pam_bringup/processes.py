@@ -136,6 +136,50 @@ class _Placement(dict):
         return self.other
 
 
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+
+
+class CpuLatencyRequest:
+    """A PM QoS request on the CPUs' wake-up latency, held while the object is open: idle CPUs then
+    use only idle states whose exit latency is at most ``us`` microseconds (0: they poll instead of
+    halting), the knob cyclictest and realtime set-ups use.  The kernel drops the request when the
+    file closes (close(), the end of a ``with`` block, or the process's exit): nothing of the host
+    stays changed.  ``granted``: whether the request is in force; ``note``: what happened, for the
+    summary.  The price: a polling CPU is busy for the host (a VM's vCPU never yields its core),
+    although the guest books that time as idle, not to any process."""
+
+    def __init__(self, us: int | None, device: str = CPU_LATENCY_DEVICE):
+        import struct
+
+        self.us, self.fd, self.granted = us, None, False
+        if us is None:
+            self.note = "not requested"
+            return
+        if us < 0:
+            raise ValueError(f"a CPU wake-up latency request must be >= 0 us, not {us}")
+        try:
+            self.fd = os.open(device, os.O_WRONLY)
+            os.write(self.fd, struct.pack("i", int(us)))
+        except OSError as exc:
+            self.close()
+            self.note = f"{us} us requested, not granted ({device}: {exc.strerror})"
+            return
+        self.granted = True
+        self.note = f"{us} us (held on {device} while the run lasts)"
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        self.granted = False
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
 def stop_all(processes) -> None:
     """Stop every process (SIGINT to all first, so they shut down in parallel)."""
     for p in processes:

@@ -38,6 +38,13 @@
         <userTransports><transport_id>pam_udp_loopback</transport_id></userTransports>
         <useBuiltinTransports>false</useBuiltinTransports>
         <builtin>
+          <discovery_config>
+            <!-- a participant that joins learns of the others at their next announcement: with
+                 Fast DDS's 3 s a node took up to 2.6 s to hear a publisher (20 joins, restarts
+                 after kill -9 among them; 3.2 s with rmw's LOCALHOST set-up), which let a restarted
+                 ILC node abort its trial for a stale sensor; with 0.5 s at most 0.39 s -->
+            <leaseAnnouncement><sec>0</sec><nanosec>500000000</nanosec></leaseAnnouncement>
+          </discovery_config>
           <!-- a unicast metatraffic locator: no multicast discovery -->
           <metatrafficUnicastLocatorList><locator/></metatrafficUnicastLocatorList>
           <initialPeersList>
