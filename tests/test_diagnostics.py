@@ -122,6 +122,7 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
         driver = Driver("diagnostics_test")
         log = DiagnosticsLog(driver)
         driver.wait_for_graph(60.0, procs)
+        driver.wait_for_peers(60.0, procs)       # as pam_experiment does before trial 0
         assert driver.spin_until(lambda: driver.node.count_publishers(D.DIAGNOSTICS) >= 3, 20.0, procs)
         # thresholds are parameters, checked at runtime: an ERROR bound on the wrong side of WARN is refused
         refused = _set_double(driver, procs, "ilc_node", "diagnostics.threshold.margin_min.error", 0.05)

@@ -252,6 +252,14 @@ def test_pam_experiment_refuses_an_out_holding_results_without_resume_or_force(t
     assert os.listdir(out / "weights") == [file_name(0)]
 
 
+def test_pam_experiment_and_the_bench_refuse_a_negative_cpu_latency_request(tmp_path):
+    code, err = run_cli(["pam_experiment", "--out", str(tmp_path / "exp"), "--cpu-latency-us", "-1"])
+    assert_one_line_refusal(code, err, "--cpu-latency-us must be >= 0", "-1")
+    assert not (tmp_path / "exp").exists()
+    code, err = run_cli(["pam_loop_bench", "--cpu-latency-us", "-1", "--log", "-"])
+    assert code == 2 and "--cpu-latency-us must be >= 0" in err
+
+
 def test_pam_experiment_force_archives_the_weights_and_replaces_the_rest(tmp_path):
     out = tmp_path / "exp"
     old = WeightStore(out / "weights")

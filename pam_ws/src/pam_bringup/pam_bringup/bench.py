@@ -3,7 +3,7 @@
     pam_loop_bench [--trials 30] [--T 7] [--controller barrier] [--rt-priority 50]
                    [--placements one-core,split,spread] [--no-record] [--floor-s 30]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
-                   [--cpu-hogs N] [--out DIR] [--log docs/results-log.md | -]
+                   [--cpu-hogs N] [--cpu-latency-us US] [--out DIR] [--log docs/results-log.md | -]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
 every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
@@ -25,7 +25,8 @@ Every figure goes to the results log (docs/results-log.md) with the host, date a
 
 ``--cpu-hogs N`` runs the whole bench (floors and stack alike) beside N busy-looping processes of
 normal priority, unpinned (N = the core count: a hog on every core): the loop under load, which its
-SCHED_FIFO priority is there to hold.
+SCHED_FIFO priority is there to hold.  ``--cpu-latency-us US`` holds a CPU wake-up latency request
+(pam_bringup.processes.CpuLatencyRequest; 0: idle CPUs poll) through the whole bench alike.
 """
 from __future__ import annotations
 
@@ -223,6 +224,10 @@ def main(argv=None) -> int:
     bad = [p for p in placements if p not in PLACEMENTS]
     if bad:
         ap.error(f"--placements: {bad} not of {PLACEMENTS}")
+    if args.cpu_latency_us is not None and args.cpu_latency_us < 0:
+        ap.error(f"--cpu-latency-us must be >= 0, not {args.cpu_latency_us}")
+    if args.cpu_hogs < 0:
+        ap.error(f"--cpu-hogs must be >= 0, not {args.cpu_hogs}")
     interrupt_on_signals()
     out = args.out or tempfile.mkdtemp(prefix="pam_loop_bench_")
     lines: list[str] = []

@@ -405,6 +405,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         raise ValueError(f"rate_hz={rate_hz} does not match the trial period dt={cfg.spec.dt}")
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}")
+    if cpu_latency_us is not None and cpu_latency_us < 0:
+        raise ValueError(f"cpu_latency_us={cpu_latency_us} must be >= 0")
     sim_plant = plant == "sim"
     if not sim_plant and mode != "realtime":
         raise ValueError("an external plant (a rig) runs in realtime only: lockstep needs plant_node's clock")
@@ -449,8 +451,10 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 print(f"[pam_experiment] WARNING: SCHED_FIFO {priority} not granted to {', '.join(missing)} (needs root "
                       "or CAP_SYS_NICE): the loop runs with normal scheduling, and its figures are those",
                       file=stream, flush=True)
-        if not sim_plant:       # the new ILC must hear the running plant_node (and it the ILC) before trial 0
-            driver.wait_for_peers(graph_timeout, procs)
+        # the ILC must hear the plant and the plant the ILC before trial 0 (this process's view of the graph
+        # can be ahead of theirs: a status of a lockstep suite showed the plant without the ILC mid-trial 0,
+        # and in realtime the trial's first samples would go unanswered); a rig's ILC likewise
+        driver.wait_for_peers(graph_timeout, procs)
         if bridge is not None:
             if not driver.spin_until(lambda: "ws://" in bridge.log_text(), graph_timeout, procs + [bridge]):
                 raise RuntimeError(f"pam_live did not start within {graph_timeout} s:\n{bridge.log_text()[-2000:]}")
@@ -561,6 +565,8 @@ def main(argv=None) -> int:
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
     args = ap.parse_args(argv)
     try:
+        if args.cpu_latency_us is not None and args.cpu_latency_us < 0:
+            raise ValueError(f"--cpu-latency-us must be >= 0, not {args.cpu_latency_us}")
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if args.T is not None or args.rate_hz is not None:
