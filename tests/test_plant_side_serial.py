@@ -223,8 +223,7 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     # J equals offline's within 5 % when the loop ran every period. Periods the host dropped (the
     # plant's tick late, the valves on the previous command) move it: 48 and 56 of 2001 in two
     # clean-clone suites on 2026-12-15 (one per DDS transport) gave J 0.0456 and 0.0459 against
-    # 0.0487 (-6 %). A
-    # plumbing fault (units, scaling, a swapped valve) is far outside either bound.
+    # 0.0487 (-6 %). A plumbing fault (units, scaling, a swapped valve) is far outside either bound.
     missed = node["ilc_states_missed"]
     assert missed <= 0.05 * cfg.spec.samples, missed
     rel = 0.05 if missed == 0 else 0.15

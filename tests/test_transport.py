@@ -96,7 +96,7 @@ def test_a_shared_memory_participant_still_talks_to_the_loopback_stack(ros_domai
     assert listener["received"] >= 3 and listener["shm_maps"] == []
 
 
-def test_a_joining_participant_hears_a_running_publisher_within_a_second(ros_domain_id, tmp_path):
+def test_a_joining_participant_hears_a_running_publisher_within_1_2_seconds(ros_domain_id, tmp_path):
     """A node that joins learns of the others at their next announcement: the profile's 0.5 s
     (Fast DDS's default 3 s let a restarted ILC node go 2 s without a state and abort its trial as
     a stale sensor).  Measured: at most 0.39 s over 20 joins; 2.6 s with the default."""

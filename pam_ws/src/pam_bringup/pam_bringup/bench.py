@@ -41,7 +41,7 @@ import time
 from pam_bringup import results_log
 from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
 from pam_bringup.floor import run_floor
-from pam_bringup.processes import PLACEMENTS, CpuLatencyRequest
+from pam_bringup.processes import PLACEMENTS, CpuLatencyRequest, check_cpu_latency_us
 from pam_core.ilc.controllers import TrialSpec
 from pam_core.strict_json import number
 from pam_offline.config import load_config
@@ -224,8 +224,10 @@ def main(argv=None) -> int:
     bad = [p for p in placements if p not in PLACEMENTS]
     if bad:
         ap.error(f"--placements: {bad} not of {PLACEMENTS}")
-    if args.cpu_latency_us is not None and args.cpu_latency_us < 0:
-        ap.error(f"--cpu-latency-us must be >= 0, not {args.cpu_latency_us}")
+    try:
+        check_cpu_latency_us(args.cpu_latency_us)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.cpu_hogs < 0:
         ap.error(f"--cpu-hogs must be >= 0, not {args.cpu_hogs}")
     interrupt_on_signals()

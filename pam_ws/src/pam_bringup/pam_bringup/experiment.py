@@ -27,8 +27,8 @@ import time
 import yaml
 
 from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
-from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, clean_shared_memory,
-                                   placement_cpus, ros_args, stop_all)
+from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, check_cpu_latency_us,
+                                   clean_shared_memory, placement_cpus, ros_args, stop_all)
 
 MODES = ("realtime", "lockstep")
 
@@ -405,8 +405,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         raise ValueError(f"rate_hz={rate_hz} does not match the trial period dt={cfg.spec.dt}")
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}")
-    if cpu_latency_us is not None and cpu_latency_us < 0:
-        raise ValueError(f"cpu_latency_us={cpu_latency_us} must be >= 0")
+    check_cpu_latency_us(cpu_latency_us)        # before the domain claim: nothing to release yet
     sim_plant = plant == "sim"
     if not sim_plant and mode != "realtime":
         raise ValueError("an external plant (a rig) runs in realtime only: lockstep needs plant_node's clock")
@@ -565,8 +564,7 @@ def main(argv=None) -> int:
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
     args = ap.parse_args(argv)
     try:
-        if args.cpu_latency_us is not None and args.cpu_latency_us < 0:
-            raise ValueError(f"--cpu-latency-us must be >= 0, not {args.cpu_latency_us}")
+        check_cpu_latency_us(args.cpu_latency_us)
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if args.T is not None or args.rate_hz is not None:

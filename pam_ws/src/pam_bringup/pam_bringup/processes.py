@@ -139,6 +139,12 @@ class _Placement(dict):
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
 
 
+def check_cpu_latency_us(us: int | None) -> None:
+    """A CPU wake-up latency request is None (none) or a number of microseconds >= 0."""
+    if us is not None and us < 0:
+        raise ValueError(f"--cpu-latency-us must be >= 0, not {us}")
+
+
 class CpuLatencyRequest:
     """A PM QoS request on the CPUs' wake-up latency, held while the object is open: idle CPUs then
     use only idle states whose exit latency is at most ``us`` microseconds (0: they poll instead of
@@ -155,8 +161,7 @@ class CpuLatencyRequest:
         if us is None:
             self.note = "not requested"
             return
-        if us < 0:
-            raise ValueError(f"a CPU wake-up latency request must be >= 0 us, not {us}")
+        check_cpu_latency_us(us)
         try:
             self.fd = os.open(device, os.O_WRONLY)
             os.write(self.fd, struct.pack("i", int(us)))
