@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 
 import pytest
 
@@ -161,3 +162,21 @@ def test_kernel_exp_is_within_an_ulp_of_libm_and_nan_stays_nan():
     want = np.array([math.exp(v) for v in x])
     assert np.max(np.abs(got - want) / np.spacing(want)) <= 1.0
     assert math.isnan(kernel_jit._exp(float("nan")))
+    # outside |x| < 700 the value is not exp's, but the table is read within its bounds (NaN and these
+    # once indexed at INT64_MIN: a CI segfault); the bounds-checked run below holds them to that
+    for v in (math.inf, -math.inf, 1e300, -1e300, 1e20):
+        kernel_jit._exp(v)
+
+
+def test_every_kernel_test_passes_again_with_numbas_bounds_checks_on(tmp_path):
+    # numba indexes without bounds checks: an index out of range reads or writes memory it does not
+    # own, which crashes (or not) depending on the layout. The same tests, compiled afresh with checks
+    # on, turn any such index into an IndexError.
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_BOUNDSCHECK="1", NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:rerunfailures",
+                          __file__, "-k", "not bounds_checks"], env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
+    assert re.search(r"^12 passed\b", run.stdout, re.M), run.stdout[-2000:]

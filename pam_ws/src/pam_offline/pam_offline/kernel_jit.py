@@ -106,7 +106,9 @@ _EXP_COEF = tuple(1.0 / math.factorial(n) for n in range(14))
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _exp(x):
-    kf = math.floor(x * 1.4426950408889634 + 0.5)
+    # np.floor keeps a float: numba's math.floor returns an int64, and NaN or a huge x would turn into
+    # INT64_MIN, which passes the bound below (abs(INT64_MIN) < 0) and indexes far outside the table
+    kf = np.floor(x * 1.4426950408889634 + 0.5)
     kf = kf if abs(kf) <= 1010.0 else 0.0      # outside |x| < 700 (NaN too): the table's bounds hold
     r = (x - kf * _LN2_HI) - kf * _LN2_LO
     c = _EXP_COEF
