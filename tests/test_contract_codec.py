@@ -1,11 +1,12 @@
-"""The contract's message codec without processes: a reused per-period message carries exactly what
-the builders build, and the signals blocks round-trip."""
+"""The contract's message codec without processes: a reused per-period message, as an object or as
+the bytes the loop nodes publish (pam_contract.cdr), carries exactly what the builders build, and
+the signals blocks round-trip."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pam_contract import contract as C
+from pam_contract import cdr, contract as C
 
 
 def fields(msg):
@@ -23,12 +24,48 @@ def test_a_reused_period_message_equals_the_built_one_at_every_fill():
     assert state.fill(1, 2.0, 3.0) is state.msg          # one object, filled again
 
 
-def test_a_named_values_record_filled_again_equals_a_new_one():
+def test_the_serialized_period_messages_are_what_rclpy_reads_as_the_built_ones_at_every_fill():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+
+    state, cmd = C.PeriodCdr.joint_state(), C.PeriodCdr.valve_command()
+    for stamp, a, b in [(0, 0.0, 0.0), (1_700_000_000_999_999_999, 0.731, -2.5), (5, -1e-300, 1e300)]:
+        for period, built in ((state, C.joint_state_msg), (cmd, C.valve_command_msg)):
+            data = period.fill(stamp, a, b)
+            assert fields(deserialize_message(data, JointState)) == fields(built(stamp, a, b))
+            # rclpy's serializer writes the same bytes, but for its padding (not zeroed there)
+            want = serialize_message(built(stamp, a, b))
+            assert len(data) == len(want) and cdr.read_joint_state(data) == cdr.read_joint_state(want)
+        assert C.joint_state_from_cdr(state.fill(stamp, a, b)) == (stamp, a, b)
+        assert C.valve_command_from_cdr(cmd.fill(stamp, a, b)) == (stamp, a, b)
+
+
+def test_the_cdr_reader_takes_what_rclpy_writes_and_hands_other_encodings_back():
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    msg = JointState(name=["é", "", "abcd", "abcde"], position=[1.5], velocity=[], effort=[-0.0, 2.0, 3.0])
+    msg.header.frame_id = "base_link"
+    msg.header.stamp.sec, msg.header.stamp.nanosec = -3, 999_999_999
+    assert cdr.read_joint_state(serialize_message(msg)) == (-3, 999_999_999, ["é", "", "abcd", "abcde"], (1.5,), (),
+                                                            (-0.0, 2.0, 3.0))
+    data = serialize_message(C.joint_state_msg(12, 0.25, 0.5))
+    for other in (b"\x00\x00" + data[2:], data[:-1], b""):        # big-endian, truncated, empty
+        with pytest.raises(cdr.NotThisEncoding):
+            cdr.read_joint_state(other)
+    with pytest.raises(C.BadMessage) as exc:
+        C.joint_state_from_cdr(data[:-3])          # neither reader takes it: refused, counted
+    assert exc.value.kind == "encoding"
+
+
+def test_a_named_values_record_filled_again_is_what_rclpy_reads_as_a_new_one():
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
     names = ("i", "k", "x1", "margin")
-    record = C.NamedValuesMessage(names)
+    record = C.NamedValuesCdr(names)
     for stamp, values in ((5, [0, 3, 0.7, 0.1]), (1_000_000_007, [10, 3, 0.71, 0.09])):
-        msg = record.fill(stamp, values)
-        assert msg is record.msg
+        msg = deserialize_message(record.fill(stamp, values), JointState)
         assert fields(msg) == fields(C.named_values_msg(stamp, names, values))
         assert C.named_values_from(msg) == dict(zip(names, map(float, values)))
     with pytest.raises(ValueError):

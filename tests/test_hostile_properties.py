@@ -54,6 +54,43 @@ def test_joint_state_and_valve_command_decoders_accept_or_raise_bad_message(nm, 
             assert all(np.isfinite(out[1:]))
 
 
+def outcome(decode, arg):
+    try:
+        return decode(arg)
+    except C.BadMessage as exc:
+        return exc.kind
+
+
+@FAST
+@given(st.text(max_size=12), st.lists(names, max_size=3), st.lists(floats, max_size=3), st.lists(floats, max_size=3),
+       st.lists(floats, max_size=3), st.integers(0, 2**31 * 10**9 - 1))
+def test_the_serialized_path_decodes_every_joint_state_as_the_message_path(frame_id, nm, pos, vel, eff, ns):
+    # the loop nodes take the bytes (raw subscriptions, pam_contract.cdr): whatever a publisher
+    # sends, they accept or refuse it (and by the same kind) exactly as from the message object
+    from rclpy.serialization import serialize_message
+
+    msg = JointState(name=nm, position=pos, velocity=vel, effort=eff)
+    msg.header.stamp = stamp(ns)
+    msg.header.frame_id = frame_id
+    data = serialize_message(msg)
+    for by_message, by_bytes in ((C.joint_state_from, C.joint_state_from_cdr),
+                                 (C.valve_command_from, C.valve_command_from_cdr)):
+        want, got = outcome(by_message, msg), outcome(by_bytes, data)
+        assert str(got) == str(want)         # NaN-free tuples compare equal; str() also covers kinds
+
+
+@FAST
+@given(st.binary(max_size=120), st.integers(0, 119))
+def test_any_bytes_on_a_loop_topic_are_decoded_or_refused_with_a_bad_message_kind(data, cut):
+    from rclpy.serialization import serialize_message
+
+    good = serialize_message(C.joint_state_msg(7, 0.5, -0.5))
+    for blob in (data, good[:cut], good[:4] + data):    # garbage, truncated, a valid header on garbage
+        for decode in (C.joint_state_from_cdr, C.valve_command_from_cdr):
+            out = outcome(decode, blob)
+            assert out in C.BAD_KINDS or all(np.isfinite(out[1:])), out
+
+
 @FAST
 @given(st.one_of(st.text(max_size=40), json_values.map(json.dumps)), st.lists(names, max_size=2),
        st.lists(st.tuples(st.lists(floats, max_size=2), st.lists(floats, max_size=2), st.lists(floats, max_size=2),

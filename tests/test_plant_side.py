@@ -25,7 +25,7 @@ from pam_hardware.sim_backend import SimBackend
 U_O = PamParameters.u_o
 DT_NS = 1_000_000
 ORIGIN = 10_000_000_000
-KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid")
+KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid", "encoding")
 
 
 class Clock:

@@ -1,16 +1,18 @@
 """pam_loop_bench: the loop figures of the three-process stack beside the floor of this host.
 
     pam_loop_bench [--trials 30] [--T 7] [--controller barrier] [--rt-priority 50]
-                   [--placements one-core,split,spread] [--no-record] [--floor-s 30]
+                   [--placements one-core,split,spread] [--no-record] [--floor-s 30] [--no-message-floor]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
                    [--cpu-hogs N] [--cpu-latency-us US] [--out DIR] [--log docs/results-log.md | -]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
 every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
 the plant's JointState and a node answering it with the ILC's command, same executor, QoS,
-priority and placement as the stack, no law, no recording) just before and just after the stack,
-and prints the stack beside the two floors pooled (a host whose speed drifted during the stack's
-run shows as two different floors):
+priority, placement and message path as the stack (serialized, pam_contract.cdr), no law, no
+recording) just before and just after the stack, and prints the stack beside the two floors pooled
+(a host whose speed drifted during the stack's run shows as two different floors).  Two more floor
+runs at 1 kHz, one on each side of those, take rclpy's default path (JointState objects); they are
+printed beside them for what the serialized path saves (``--no-message-floor`` skips them):
 
 1. per placement, a realtime experiment at 1 kHz (``--trials``, recording on unless ``--no-record``):
    missed deadlines (periods whose command did not reach the plant before its next tick), latency
@@ -204,6 +206,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-record", action="store_true", help="run the stack without recording the topics")
     ap.add_argument("--floor-s", type=float, default=30.0,
                     help="length of each floor run (s); one runs before and one after each stack run")
+    ap.add_argument("--no-message-floor", dest="message_floor", action="store_false",
+                    help="skip the two 1 kHz floor runs on message objects (rclpy's default path), printed for comparison: "
+                         "the floors the stack is held against take the stack's own serialized path")
     ap.add_argument("--compare-trials", default="",
                     help="trials held against pam_offline at 1 kHz, e.g. 29,39 (default: 9, 19, ... and the last)")
     ap.add_argument("--lockstep-trials", type=int, default=3)
@@ -253,10 +258,22 @@ def main(argv=None) -> int:
     return 0
 
 
-def floor(rate: float, args, placement: str, log_dir: str) -> dict:
-    """One floor run with the host's steal during it."""
-    fig, steal = timed_steal(run_floor, rate, args.floor_s, args.rt_priority, placement, log_dir=log_dir)
+def floor(rate: float, args, placement: str, log_dir: str, codec: str = "cdr") -> dict:
+    """One floor run with the host's steal during it; ``codec`` "cdr" is the stack's message path."""
+    fig, steal = timed_steal(run_floor, rate, args.floor_s, args.rt_priority, placement, log_dir=log_dir, codec=codec)
     return dict(fig, steal=steal)
+
+
+def message_floor_line(label: str, objects: dict, floor: dict) -> str:
+    """The floor on rclpy's default path (JointState objects taken and published; one run before
+    and one after, outside the two on the stack's path) beside the pooled floor on the stack's
+    serialized path: what pam_contract.cdr saves on this host."""
+    runs_cpu = " / ".join(f"{r['cpu_s_per_sim_s']:.3f}" for r in objects["runs"])
+    return (f"[{label}] floor on message objects (rclpy's default path; before / after): pooled on time "
+            f"{objects['on_time'] * 100:.3f}%, latency p50 {objects['latency_p50_ms']:.3f} ms p99 "
+            f"{objects['latency_p99_ms']:.3f} ms, CPU {runs_cpu} (mean {objects['cpu_s_per_sim_s']:.3f}); the "
+            f"serialized path takes {ratio(floor['cpu_s_per_sim_s'], objects['cpu_s_per_sim_s']) * 100:.0f}% of "
+            f"that CPU at {ratio(floor['latency_p50_ms'], objects['latency_p50_ms']) * 100:.0f}% of its median latency")
 
 
 def bench(args, placements: list, out: str, lines: list) -> None:
@@ -264,6 +281,9 @@ def bench(args, placements: list, out: str, lines: list) -> None:
     if args.trials > 0:
         for placement in placements:
             floor_dir = os.path.join(out, f"floor_{placement}")
+            # in time order: message objects, serialized, the stack, serialized, message objects (a host
+            # that drifts through the run shifts both pairs alike)
+            objects = [floor(1000.0, args, placement, floor_dir + "_message_before", "message")] if args.message_floor else []
             before = floor(1000.0, args, placement, floor_dir + "_before")
             t0 = time.monotonic()
             cfg = config(args.trials, args.T, 1000.0, controller=args.controller)
@@ -274,7 +294,12 @@ def bench(args, placements: list, out: str, lines: list) -> None:
                 f"{placement}, rt-priority {args.rt_priority} (granted: {s.get('scheduling')}), recording "
                 f"{'on' if record else 'off'}: {time.monotonic() - t0:.0f} s; {load()}", lines)
             after = floor(1000.0, args, placement, floor_dir + "_after")
-            say(compare_lines(f"1 kHz {placement}", pooled_floor([before, after]), f, MISS_RATIO), lines)
+            if objects:
+                objects.append(floor(1000.0, args, placement, floor_dir + "_message_after", "message"))
+            pooled = pooled_floor([before, after])
+            say(compare_lines(f"1 kHz {placement}", pooled, f, MISS_RATIO), lines)
+            if objects:
+                say(message_floor_line(f"1 kHz {placement}", pooled_floor(objects), pooled), lines)
             say(against_offline(f"1 kHz {placement}", cfg, s, compare_trials(args.compare_trials, args.trials),
                                 OFFLINE_1KHZ), lines)
     if args.lockstep_trials > 0:

@@ -5,14 +5,17 @@ plant publishes (pam_contract.contract.joint_state_msg, stamped on the nominal t
 wall-clock timer at ``rate_hz``; ``pam_floor_controller`` answers each state with the same
 valve-command message the ILC sends (valve_command_msg with the state's stamp).  Same executor
 (EventsExecutor, spin with a timeout), same QoS (pam_contract.contract.LOOP_QOS), same SCHED_FIFO
-priority (pam_ros.params.apply_realtime_priority) and the CPU placement the caller gives
-(pam_bringup.processes.NodeProcess ``cpus``).  No law, no recording, no diagnostics.
+priority (pam_ros.params.apply_realtime_priority), the CPU placement the caller gives
+(pam_bringup.processes.NodeProcess ``cpus``) and, with ``codec="cdr"`` (the default), the same
+message path as the loop nodes: raw subscriptions and serialized publishing (pam_contract.cdr);
+``codec="message"`` takes and publishes JointState objects, rclpy's default path.  No law, no
+recording, no diagnostics.
 
 The floor plant counts a period on time when its answer arrived before the next tick, and the
 latency tick -> answer: the definitions of the plant's own loop figures.  It writes its figures as
 one JSON line to ``out`` when it has run ``duration_s`` after the first answer.
 
-    run_floor(rate_hz=1000.0, duration_s=10.0, priority=50, placement="one-core") -> dict
+    run_floor(rate_hz=1000.0, duration_s=10.0, priority=50, placement="one-core", codec="cdr") -> dict
 """
 from __future__ import annotations
 
@@ -28,6 +31,16 @@ from pam_bringup.processes import NodeProcess, ros_args, stop_all
 from pam_contract import contract as C
 from pam_core.loop_stats import p99, period_jitter_ms
 from pam_ros.params import apply_realtime_priority, run_node
+
+CODECS = ("cdr", "message")
+
+
+def _codec(node: Node) -> bool:
+    """True for the loop nodes' serialized path (``codec`` "cdr"), False for message objects."""
+    codec = node.declare_parameter("codec", "cdr").value
+    if codec not in CODECS:
+        raise ValueError(f"codec {codec!r}: one of {CODECS}")
+    return codec == "cdr"
 
 
 def _figures(ticks: np.ndarray, answers: np.ndarray, dt_ns: float) -> dict:
@@ -55,8 +68,10 @@ class FloorPlant(Node):
         self.out = self.declare_parameter("out", "").value
         self.dt_ns = C.period_ns(1.0 / self.rate)
         self.pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
-        self.state = C.PeriodMessage.joint_state()
-        self.create_subscription(JointState, C.VALVE_COMMAND, self.on_answer, C.LOOP_QOS)
+        raw = _codec(self)
+        self.state = C.PeriodCdr.joint_state() if raw else C.PeriodMessage.joint_state()
+        self.decode = C.valve_command_from_cdr if raw else C.valve_command_from
+        self.create_subscription(JointState, C.VALVE_COMMAND, self.on_answer, C.LOOP_QOS, raw=raw)
         n = int(self.duration * self.rate) + 1
         self.ticks = np.zeros(n, dtype=np.int64)
         self.answers = np.zeros(n, dtype=np.int64)
@@ -82,7 +97,7 @@ class FloorPlant(Node):
 
     def on_answer(self, msg):
         t = time.perf_counter_ns()
-        stamp, _, _ = C.valve_command_from(msg)
+        stamp, _, _ = self.decode(msg)
         n = C.sample_index(stamp, self.origin, self.dt_ns)
         if self.first is None:
             self.first = n + 1       # counted from the next tick on
@@ -110,12 +125,14 @@ class FloorController(Node):
     def __init__(self):
         super().__init__("pam_floor_controller")
         self.pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
-        self.cmd = C.PeriodMessage.valve_command()
-        self.create_subscription(JointState, C.JOINT_STATE, self.on_state, C.LOOP_QOS)
+        raw = _codec(self)
+        self.cmd = C.PeriodCdr.valve_command() if raw else C.PeriodMessage.valve_command()
+        self.decode = C.joint_state_from_cdr if raw else C.joint_state_from
+        self.create_subscription(JointState, C.JOINT_STATE, self.on_state, C.LOOP_QOS, raw=raw)
         apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
 
     def on_state(self, msg):
-        stamp, _, _ = C.joint_state_from(msg)
+        stamp, _, _ = self.decode(msg)
         C.publish(self, self.pub, self.cmd.fill(stamp, 2.5, 2.5))
 
 
@@ -128,7 +145,8 @@ def controller_main(args=None) -> int:
 
 
 def run_floor(rate_hz: float = 1000.0, duration_s: float = 10.0, priority: int = 0, placement: str = "spread",
-              env: dict | None = None, log_dir: str | None = None, timeout_s: float | None = None) -> dict:
+              env: dict | None = None, log_dir: str | None = None, timeout_s: float | None = None,
+              codec: str = "cdr") -> dict:
     """Both floor processes on a ROS domain of their own; their figures plus the CPU of each
     (fraction of a core over the run) and in all per simulated second."""
     import tempfile
@@ -146,12 +164,12 @@ def run_floor(rate_hz: float = 1000.0, duration_s: float = 10.0, priority: int =
     cpus = placement_cpus(placement)
     procs = []
     try:
-        ctrl = NodeProcess("pam_bringup", "pam_floor_controller", ros_args(params={"realtime_priority": priority}),
+        ctrl = NodeProcess("pam_bringup", "pam_floor_controller", ros_args(params={"realtime_priority": priority, "codec": codec}),
                            env=env, log_path=os.path.join(log_dir, "floor_controller.log"), cpus=cpus["ilc_node"])
         procs.append(ctrl)
         plant = NodeProcess("pam_bringup", "pam_floor_plant",
                             ros_args(params={"rate_hz": float(rate_hz), "duration_s": float(duration_s), "out": out,
-                                             "realtime_priority": priority}),
+                                             "realtime_priority": priority, "codec": codec}),
                             env=env, log_path=os.path.join(log_dir, "floor_plant.log"), cpus=cpus["plant_node"])
         procs.append(plant)
         deadline = time.monotonic() + (timeout_s or duration_s * 3 + 60.0)

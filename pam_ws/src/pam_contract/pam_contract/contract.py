@@ -12,6 +12,7 @@ from __future__ import annotations
 import array
 import json
 import math
+import struct
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
@@ -22,6 +23,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
+from pam_contract import cdr
 from pam_core import strict_json
 
 # -- names ---------------------------------------------------------------------------------
@@ -98,7 +100,22 @@ def joint_state_msg(stamp_ns: int, x1: float, x2: float) -> JointState:
     return msg
 
 
-class PeriodMessage:
+class _PeriodSlots:
+    """The two per-period messages and where their two values go: the joint state's position[0]
+    and velocity[0] (x1, x2), the valve command's effort[0] and effort[1] (u_l, u_r)."""
+
+    __slots__ = ()
+
+    @classmethod
+    def joint_state(cls):
+        return cls(joint_state_msg(0, 0.0, 0.0), "position", 0, "velocity", 0)
+
+    @classmethod
+    def valve_command(cls):
+        return cls(valve_command_msg(0, 0.0, 0.0), "effort", 0, "effort", 1)
+
+
+class PeriodMessage(_PeriodSlots):
     """One preallocated message of a per-period topic, filled again each period: building a
     JointState costs several times more than filling one, and ``publish()`` serializes the message
     at once, so the same object can be filled and published again right after.  The content is
@@ -114,20 +131,52 @@ class PeriodMessage:
         self.msg, self._stamp = msg, msg.header.stamp
         self._a, self._b, self._ia, self._ib = getattr(msg, a), getattr(msg, b), ia, ib
 
-    @classmethod
-    def joint_state(cls) -> "PeriodMessage":
-        return cls(joint_state_msg(0, 0.0, 0.0), "position", 0, "velocity", 0)
-
-    @classmethod
-    def valve_command(cls) -> "PeriodMessage":
-        return cls(valve_command_msg(0, 0.0, 0.0), "effort", 0, "effort", 1)
-
     def fill(self, stamp_ns: int, a: float, b: float) -> JointState:
         st = self._stamp
         st.sec, st.nanosec = divmod(int(stamp_ns), 1_000_000_000)
         self._a[self._ia] = a
         self._b[self._ib] = b
         return self.msg
+
+
+class _SerializedJointState:
+    """A JointState serialized once (pam_contract.cdr), whose stamp and float64 values are then
+    written in place: what goes out each time is ``bytes`` for ``publish()`` (no message object
+    converted, nothing serialized)."""
+
+    __slots__ = ("_buf", "_offsets")
+
+    def __init__(self, msg: JointState):
+        st = msg.header.stamp
+        self._buf, self._offsets = cdr.write_joint_state(st.sec, st.nanosec, msg.header.frame_id, msg.name,
+                                                         msg.position, msg.velocity, msg.effort)
+
+    def _stamped(self, stamp_ns: int) -> bytearray:
+        buf = self._buf
+        cdr.STAMP.pack_into(buf, cdr.STAMP_OFFSET, *divmod(int(stamp_ns), 1_000_000_000))
+        return buf
+
+
+class PeriodCdr(_SerializedJointState, _PeriodSlots):
+    """:class:`PeriodMessage` as the bytes on the wire: the content of :func:`joint_state_msg` /
+    :func:`valve_command_msg`, stamp and two values written in place each period.
+
+        state = PeriodCdr.joint_state();   pub.publish(state.fill(stamp_ns, x1, x2))
+        cmd = PeriodCdr.valve_command();   pub.publish(cmd.fill(stamp_ns, u_l, u_r))
+    """
+
+    __slots__ = ("_ia", "_ib")
+    _F64 = struct.Struct("<d")
+
+    def __init__(self, msg: JointState, a: str, ia: int, b: str, ib: int):
+        super().__init__(msg)
+        self._ia, self._ib = self._offsets[a] + 8 * ia, self._offsets[b] + 8 * ib
+
+    def fill(self, stamp_ns: int, a: float, b: float) -> bytes:
+        buf = self._stamped(stamp_ns)
+        self._F64.pack_into(buf, self._ia, a)
+        self._F64.pack_into(buf, self._ib, b)
+        return bytes(buf)
 
 
 class BadMessage(ValueError):
@@ -139,13 +188,26 @@ class BadMessage(ValueError):
 
 
 # why a message is refused (docs/interfaces.md, "Faults and safe behaviour")
-BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid")
+BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid", "encoding")
 
 
 def joint_state_from(msg: JointState):
     """(stamp_ns, x1, x2); BadMessage unless ``name`` is exactly the pam joint, position and
     velocity hold one value per name, and both are finite."""
-    names, pos, vel = msg.name, msg.position, msg.velocity
+    st = msg.header.stamp
+    return _joint_state_values(st.sec, st.nanosec, msg.name, msg.position, msg.velocity)
+
+
+def joint_state_from_cdr(data: bytes):
+    """:func:`joint_state_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
+    try:
+        sec, nanosec, names, pos, vel, _ = cdr.read_joint_state(data)
+    except cdr.NotThisEncoding:
+        return joint_state_from(_deserialized(data))
+    return _joint_state_values(sec, nanosec, names, pos, vel)
+
+
+def _joint_state_values(sec, nanosec, names, pos, vel):
     if len(names) != 1 or names[0] != JOINT_NAME:
         raise BadMessage("names", f"joint state names {list(names)}, expected exactly {[JOINT_NAME]}")
     if len(pos) != 1 or len(vel) != 1:
@@ -153,8 +215,18 @@ def joint_state_from(msg: JointState):
     x1, x2 = float(pos[0]), float(vel[0])
     if not (math.isfinite(x1) and math.isfinite(x2)):
         raise BadMessage("non_finite", f"joint state not finite: x1={x1}, x2={x2}")
-    st = msg.header.stamp
-    return st.sec * 1_000_000_000 + st.nanosec, x1, x2
+    return sec * 1_000_000_000 + nanosec, x1, x2
+
+
+def _deserialized(data: bytes) -> JointState:
+    """Bytes :mod:`pam_contract.cdr` does not read (another encapsulation): rclpy's deserializer;
+    BadMessage("encoding") when that cannot read them either."""
+    from rclpy.serialization import deserialize_message
+
+    try:
+        return deserialize_message(bytes(data), JointState)
+    except Exception as exc:    # the rmw's error for bytes that are no JointState
+        raise BadMessage("encoding", f"{len(data)} bytes that are not a JointState: {exc}") from exc
 
 
 def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
@@ -175,7 +247,20 @@ def valve_command_from(msg: JointState):
     """(stamp_ns, u_l, u_r), channels found by name.  Refused as a whole (BadMessage), never one
     channel applied, unless ``name`` holds each valve channel exactly once and nothing else,
     ``effort`` has one value per name and both values are finite (docs/hardware-contract.md)."""
-    names, effort = msg.name, msg.effort
+    st = msg.header.stamp
+    return _valve_command_values(st.sec, st.nanosec, msg.name, msg.effort)
+
+
+def valve_command_from_cdr(data: bytes):
+    """:func:`valve_command_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
+    try:
+        sec, nanosec, names, _, _, effort = cdr.read_joint_state(data)
+    except cdr.NotThisEncoding:
+        return valve_command_from(_deserialized(data))
+    return _valve_command_values(sec, nanosec, names, effort)
+
+
+def _valve_command_values(sec, nanosec, names, effort):
     if names == _VALVE_ORDER and len(effort) == 2:        # the contract's own order (every period)
         u_l, u_r = float(effort[0]), float(effort[1])
     else:
@@ -187,7 +272,7 @@ def valve_command_from(msg: JointState):
         u_l, u_r = float(effort[names.index(VALVE_NAMES[0])]), float(effort[names.index(VALVE_NAMES[1])])
     if not (math.isfinite(u_l) and math.isfinite(u_r)):
         raise BadMessage("non_finite", f"valve command not finite: {VALVE_NAMES[0]}={u_l}, {VALVE_NAMES[1]}={u_r}")
-    return from_time(msg.header.stamp), u_l, u_r
+    return sec * 1_000_000_000 + nanosec, u_l, u_r
 
 
 # -- reference -----------------------------------------------------------------------------
@@ -253,23 +338,23 @@ def named_values_msg(stamp_ns: int, names, values) -> JointState:
     return msg
 
 
-class NamedValuesMessage:
-    """One preallocated :func:`named_values_msg` of fixed field names, filled again each time it
-    goes out (the names, velocity and effort arrays are built once; only stamp and values change)."""
+class NamedValuesCdr(_SerializedJointState):
+    """:func:`named_values_msg` of fixed field names as the bytes on the wire, stamp and values
+    written in place each time it goes out (pam/ilc/state)."""
 
-    __slots__ = ("msg", "_stamp", "_n")
+    __slots__ = ("_values",)
 
     def __init__(self, names):
-        self.msg = named_values_msg(0, names, [0.0] * len(names))
-        self._stamp, self._n = self.msg.header.stamp, len(self.msg.name)
+        super().__init__(named_values_msg(0, names, [0.0] * len(names)))
+        self._values = struct.Struct(f"<{len(names)}d")
 
-    def fill(self, stamp_ns: int, values) -> JointState:
-        values = array.array("d", values)
-        if len(values) != self._n:
-            raise ValueError(f"{len(values)} values for {self._n} names")
-        self._stamp.sec, self._stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-        self.msg.position = values
-        return self.msg
+    def fill(self, stamp_ns: int, values) -> bytes:
+        if len(values) != self._values.size // 8:
+            raise ValueError(f"{len(values)} values for {self._values.size // 8} names")
+        buf = self._stamped(stamp_ns)
+        if len(values):
+            self._values.pack_into(buf, self._offsets["position"], *values)
+        return bytes(buf)
 
 
 def named_values_from(msg: JointState) -> dict:

@@ -176,11 +176,12 @@ class IlcNode(Node):
         self.summary_pub = self.create_publisher(String, C.TRIAL_SUMMARY, C.RECORD_QOS)
         self.trace_pub = self.create_publisher(Float64MultiArray, C.TRIAL_TRACE, C.TRACE_QOS)
         self.signals_pub = self.create_publisher(Float64MultiArray, C.ILC_SIGNALS, C.RECORD_QOS)
-        self._command = C.PeriodMessage.valve_command()    # filled again every period
+        self._command = C.PeriodCdr.valve_command()    # the serialized command, filled again every period
         self._signals_sent = 0          # samples of the running trial already out on pam/ilc/signals
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
-        self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
+        # the serialized state (pam_contract.cdr): no message object per period
+        self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS, raw=True)
         self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
         self.create_timer(0.05, self._watchdog, clock=Clock(clock_type=ClockType.STEADY_TIME))
         # "i" first (a reader finds the sample index there); k and the measured state make each record
@@ -191,7 +192,7 @@ class IlcNode(Node):
                             + ("valve_left", "valve_right"))
         self._state_every, self._block_size = p["state_every"], p["signals_block"]
         self._margin_col = self.field_names.index("margin") if self._has_margin else None
-        self._state_record = C.NamedValuesMessage(self.field_names)     # pam/ilc/state, filled again
+        self._state_record = C.NamedValuesCdr(self.field_names)     # pam/ilc/state, filled again
         apply_realtime_priority(self, p["realtime_priority"])
         how = (f"resumed from {self.resumed_from} (next trial {self.next_k})" if self.resumed_from else
                "fresh start" + (" (explicit)" if p["fresh_start"] else ""))
@@ -275,10 +276,10 @@ class IlcNode(Node):
         gc.disable()       # no collector pause inside the trial; collected at its end
 
     # -- per period -------------------------------------------------------------------------------
-    def _on_state(self, msg: JointState) -> None:
+    def _on_state(self, data: bytes) -> None:
         arrived = time.perf_counter_ns()
         try:
-            stamp, x1, x2 = C.joint_state_from(msg)
+            stamp, x1, x2 = C.joint_state_from_cdr(data)
         except C.BadMessage as exc:
             self._refuse("joint state", exc.kind, str(exc))   # never reaches the law, nor the watchdog
             return

@@ -132,10 +132,12 @@ class PlantNode(Node):
         self._closing = False
         self._status = None             # the last trial status received
         self.state_pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
-        self._state_msg = C.PeriodMessage.joint_state()       # filled again every period
+        self._state_msg = C.PeriodCdr.joint_state()       # the serialized state, filled again every period
         self._last_burst = None         # the last trial's miss-burst warning (/diagnostics)
         self.loop_pub = self.create_publisher(String, C.PLANT_LOOP, C.RECORD_QOS)
-        self._command_sub = self.create_subscription(JointState, C.VALVE_COMMAND, self._on_command, C.LOOP_QOS)
+        # the serialized command (pam_contract.cdr): no message object per period
+        self._command_sub = self.create_subscription(JointState, C.VALVE_COMMAND, self._on_command, C.LOOP_QOS,
+                                                     raw=True)
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
         self.create_service(Trigger, C.PLANT_RESET, self._on_reset)
         self.diagnostics = D.NodeDiagnostics(self, "joint", self._diagnostics, PLANT_THRESHOLDS)
@@ -210,9 +212,9 @@ class PlantNode(Node):
         if time.monotonic() - self._last_progress >= self.params["lockstep_resend_s"]:
             self._publish(self.side.read_again())
 
-    def _on_command(self, msg: JointState) -> None:
+    def _on_command(self, data: bytes) -> None:
         try:
-            stamp, u_l, u_r = C.valve_command_from(msg)
+            stamp, u_l, u_r = C.valve_command_from_cdr(data)
         except C.BadMessage as exc:
             self.side.refuse(exc.kind, str(exc))
             return

@@ -1,0 +1,113 @@
+"""sensor_msgs/JointState as the bytes on the wire, read and written without rclpy's message objects.
+
+The two per-period topics (pam/joint_state, pam/valve_command) carry JointState. Taking one as a
+Python message object (rmw deserializes it, rclpy converts it into a JointState with its Header,
+Time, list of names and three arrays) and publishing one (the conversion back, then the
+serialization) is most of what a period costs a node: the floor loop of pam_loop_bench ran at about
+60 % of its CPU and half its latency once both ends took and published the bytes instead
+(docs/results-log.md). So the loop nodes subscribe with ``raw=True`` and publish ``bytes``; what goes
+over the wire is the same JointState, and any other node (a rig's driver, ``pam_ros2 topic echo``,
+a recorder) still sees a plain JointState.
+
+The encoding is the one every ROS 2 middleware uses for these types: a 4-byte encapsulation header,
+then classic CDR (XCDR1), little-endian: ``00 01 00 00``, and after it, each primitive aligned to its
+size counted from the end of the header; a string is a uint32 length (with its NUL), its bytes
+and the NUL; a sequence is a uint32 count and its elements. JointState is
+
+    header.stamp.sec int32, header.stamp.nanosec uint32, header.frame_id string,
+    name string[], position float64[], velocity float64[], effort float64[]
+
+:func:`read_joint_state` reads exactly that and raises :class:`NotThisEncoding` for anything else
+(big-endian, XCDR2, a truncated buffer, bad UTF-8), for the caller to hand the bytes to rclpy's own
+deserializer; :func:`write_joint_state` writes it, with the padding zeroed.
+"""
+from __future__ import annotations
+
+import struct
+
+ENCAPSULATION = b"\x00\x01\x00\x00"       # CDR_LE, no options
+_BASE = len(ENCAPSULATION)                # alignment counts from here
+_U32 = struct.Struct("<I")
+STAMP = struct.Struct("<iI")
+STAMP_OFFSET = _BASE                      # header.stamp (sec, nanosec) is the first thing after the header
+
+
+class NotThisEncoding(ValueError):
+    """Bytes that are not a complete little-endian XCDR1 JointState."""
+
+
+def _align(offset: int, size: int) -> int:
+    return _BASE + ((offset - _BASE + size - 1) & -size)
+
+
+def read_joint_state(data) -> tuple:
+    """(sec, nanosec, names, position, velocity, effort) of a serialized JointState; the arrays
+    as tuples of floats. NotThisEncoding for anything :func:`write_joint_state` would not write."""
+    if data[:2] != ENCAPSULATION[:2]:
+        raise NotThisEncoding(f"encapsulation {bytes(data[:2]).hex()}, not CDR_LE")
+    size = len(data)
+    try:
+        sec, nanosec = STAMP.unpack_from(data, _BASE)
+        o = _BASE + 8
+        (n,) = _U32.unpack_from(data, o)             # frame_id, not used by the contract
+        o += 4 + n
+        o = _align(o, 4)
+        (count,) = _U32.unpack_from(data, o)
+        o += 4
+        if count * 5 > size - o:                     # each string takes at least 5 bytes
+            raise NotThisEncoding(f"{count} names in {size} bytes")
+        names = []
+        for _ in range(count):
+            o = _align(o, 4)
+            (n,) = _U32.unpack_from(data, o)
+            o += 4
+            if n < 1 or o + n > size or data[o + n - 1] != 0:
+                raise NotThisEncoding(f"a string of {n} bytes at {o} in {size} bytes")
+            names.append(bytes(data[o:o + n - 1]).decode("utf-8"))
+            o += n
+        arrays = []
+        for _ in range(3):
+            o = _align(o, 4)
+            (count,) = _U32.unpack_from(data, o)
+            o += 4
+            if count:
+                o = _align(o, 8)
+            end = o + 8 * count
+            if end > size:
+                raise NotThisEncoding(f"{count} float64 at {o} in {size} bytes")
+            arrays.append(struct.unpack_from(f"<{count}d", data, o))
+            o = end
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise NotThisEncoding(str(exc)) from exc
+    return (sec, nanosec, names, *arrays)
+
+
+def write_joint_state(sec: int, nanosec: int, frame_id: str, names, position, velocity, effort):
+    """(bytearray, offsets): the serialized JointState and the byte offset of each array's first
+    element ({"position": .., "velocity": .., "effort": ..}; None for an empty one)."""
+    out = bytearray(ENCAPSULATION)
+
+    def pad(size):
+        out.extend(bytes(_align(len(out), size) - len(out)))
+
+    def string(s):
+        raw = s.encode("utf-8") + b"\x00"
+        pad(4)
+        out.extend(_U32.pack(len(raw)))
+        out.extend(raw)
+
+    out.extend(STAMP.pack(sec, nanosec))
+    string(frame_id)
+    pad(4)
+    out.extend(_U32.pack(len(names)))
+    for name in names:
+        string(name)
+    offsets = {}
+    for field, values in (("position", position), ("velocity", velocity), ("effort", effort)):
+        pad(4)
+        out.extend(_U32.pack(len(values)))
+        if len(values):
+            pad(8)
+        offsets[field] = len(out) if len(values) else None
+        out.extend(struct.pack(f"<{len(values)}d", *values))
+    return out, offsets
