@@ -12,8 +12,9 @@ from pam_bringup.floor import _figures, run_floor
 from pam_bringup.processes import PLACEMENTS, NodeProcess, placement_cpus
 
 
-def test_floor_loop_closes_and_its_figures_are_consistent(tmp_path):
-    fig = run_floor(rate_hz=500.0, duration_s=2.0, priority=0, placement="one-core", log_dir=str(tmp_path))
+@pytest.mark.parametrize("codec", ["cdr", "message"])
+def test_floor_loop_closes_and_its_figures_are_consistent_on_both_message_paths(tmp_path, codec):
+    fig = run_floor(rate_hz=500.0, duration_s=2.0, priority=0, placement="one-core", log_dir=str(tmp_path), codec=codec)
     assert fig["samples"] == 1001
     assert 0.5 < fig["on_time"] <= 1.0, fig          # the loop closed (any host of this kind holds most periods)
     assert fig["missed"] == round(fig["samples"] * (1 - fig["on_time"]))
