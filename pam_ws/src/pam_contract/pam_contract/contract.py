@@ -200,10 +200,7 @@ def joint_state_from(msg: JointState):
 
 def joint_state_from_cdr(data: bytes):
     """:func:`joint_state_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
-    try:
-        sec, nanosec, names, pos, vel, _ = cdr.read_joint_state(data)
-    except cdr.NotThisEncoding:
-        return joint_state_from(_deserialized(data))
+    sec, nanosec, names, pos, vel, _ = _serialized_fields(data)
     return _joint_state_values(sec, nanosec, names, pos, vel)
 
 
@@ -218,15 +215,22 @@ def _joint_state_values(sec, nanosec, names, pos, vel):
     return sec * 1_000_000_000 + nanosec, x1, x2
 
 
-def _deserialized(data: bytes) -> JointState:
-    """Bytes :mod:`pam_contract.cdr` does not read (another encapsulation): rclpy's deserializer;
-    BadMessage("encoding") when that cannot read them either."""
+def _serialized_fields(data: bytes) -> tuple:
+    """(sec, nanosec, names, position, velocity, effort) of a serialized JointState: read by
+    :mod:`pam_contract.cdr`, or, for bytes it does not read (another encapsulation), by rclpy's
+    deserializer; BadMessage("encoding") when that cannot read them either."""
+    try:
+        return cdr.read_joint_state(data)
+    except cdr.NotThisEncoding:
+        pass
     from rclpy.serialization import deserialize_message
 
     try:
-        return deserialize_message(bytes(data), JointState)
+        msg = deserialize_message(bytes(data), JointState)
     except Exception as exc:    # the rmw's error for bytes that are no JointState
         raise BadMessage("encoding", f"{len(data)} bytes that are not a JointState: {exc}") from exc
+    st = msg.header.stamp
+    return st.sec, st.nanosec, msg.name, msg.position, msg.velocity, msg.effort
 
 
 def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
@@ -253,10 +257,7 @@ def valve_command_from(msg: JointState):
 
 def valve_command_from_cdr(data: bytes):
     """:func:`valve_command_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
-    try:
-        sec, nanosec, names, _, _, effort = cdr.read_joint_state(data)
-    except cdr.NotThisEncoding:
-        return valve_command_from(_deserialized(data))
+    sec, nanosec, names, _, _, effort = _serialized_fields(data)
     return _valve_command_values(sec, nanosec, names, effort)
 
 
