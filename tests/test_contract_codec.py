@@ -78,3 +78,23 @@ def test_signals_blocks_round_trip_rows_of_named_fields():
     k, cols = C.signals_block_from(C.signals_block_msg(12, names, rows))
     assert k == 12 and list(cols) == list(names)
     np.testing.assert_array_equal(np.column_stack([cols[n] for n in names]), np.asarray(rows, dtype=float))
+
+
+def test_publish_sends_while_the_context_is_up_raises_its_errors_and_says_false_once_it_is_shut_down():
+    import rclpy
+    from rclpy.context import Context
+    from sensor_msgs.msg import JointState
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=0)
+    node = rclpy.create_node("codec_publish_test", context=ctx, start_parameter_services=False)
+    try:
+        pub = node.create_publisher(JointState, "codec_publish_test", C.LOOP_QOS)
+        data = C.PeriodCdr.joint_state().fill(1, 0.5, 0.0)
+        assert C.publish(node, pub, data) is True
+        with pytest.raises(TypeError):          # a caller's error is not hidden while the context is up
+            C.publish(node, pub, "not a message")
+        ctx.shutdown()                          # a signal's shutdown mid-callback: nothing sent, no error
+        assert C.publish(node, pub, data) is False
+    finally:
+        rclpy.try_shutdown(context=ctx)

@@ -79,6 +79,58 @@ def test_the_serialized_path_decodes_every_joint_state_as_the_message_path(frame
         assert str(got) == str(want)         # NaN-free tuples compare equal; str() also covers kinds
 
 
+def general_fields(data):
+    """What the general CDR reader makes of bytes, as the fast path reports it (None: it does not read them)."""
+    from pam_contract import cdr
+
+    try:
+        sec, nanosec, nm, pos, vel, eff = cdr.read_joint_state(data)
+    except cdr.NotThisEncoding:
+        return None
+    return nm, (sec, nanosec, pos, vel, eff)
+
+
+@FAST
+@given(st.sampled_from(["", "base"]), st.lists(st.sampled_from([C.JOINT_NAME, *C.VALVE_NAMES]), max_size=3),
+       st.tuples(*[st.lists(floats, max_size=3)] * 3), st.integers(0, 2**31 * 10**9 - 1),
+       st.lists(st.tuples(st.integers(0, 200), st.integers(0, 255)), max_size=3), st.booleans())
+def test_the_fast_layout_reads_only_what_the_general_reader_reads_the_same(frame_id, nm, arrays, ns, flips, by_rclpy):
+    # the per-period readers first try the loop nodes' own layouts (one unpack); for any bytes --
+    # near-misses of those layouts, flipped bytes, rclpy's own (unzeroed) padding -- the fast path
+    # either declines or gives exactly what the general reader gives
+    from rclpy.serialization import serialize_message
+
+    from pam_contract import cdr
+
+    msg = JointState(name=nm, position=arrays[0], velocity=arrays[1], effort=arrays[2])
+    msg.header.stamp = stamp(ns)
+    msg.header.frame_id = frame_id
+    if by_rclpy:
+        data = bytearray(serialize_message(msg))
+    else:
+        st_ = msg.header.stamp
+        data, _ = cdr.write_joint_state(st_.sec, st_.nanosec, frame_id, nm, *arrays)
+    for at, value in flips:
+        if at < len(data):
+            data[at] = value
+    data = bytes(data)
+    for layout in (C._JOINT_STATE_LAYOUT, C._VALVE_COMMAND_LAYOUT):
+        fast = layout.read(data)
+        if fast is not None:
+            assert str((layout.names, fast)) == str(general_fields(data))
+
+
+def test_the_loop_nodes_own_messages_take_the_fast_layout():
+    from rclpy.serialization import serialize_message
+
+    for period, layout, built in ((C.PeriodCdr.joint_state(), C._JOINT_STATE_LAYOUT, C.joint_state_msg),
+                                  (C.PeriodCdr.valve_command(), C._VALVE_COMMAND_LAYOUT, C.valve_command_msg)):
+        for data in (period.fill(1_700_000_000_123_456_789, 0.25, -3.5), serialize_message(built(5, 1.0, 2.0))):
+            assert layout.read(data) is not None
+            assert (layout.names, layout.read(data)) == general_fields(data)
+        assert layout.read(data[:-1]) is None and layout.read(b"\x00\x00" + data[2:]) is None
+
+
 @FAST
 @given(st.binary(max_size=120), st.integers(0, 119))
 def test_any_bytes_on_a_loop_topic_are_decoded_or_refused_with_a_bad_message_kind(data, cut):

@@ -82,32 +82,106 @@ def read_joint_state(data) -> tuple:
     return (sec, nanosec, names, *arrays)
 
 
-def write_joint_state(sec: int, nanosec: int, frame_id: str, names, position, velocity, effort):
-    """(bytearray, offsets): the serialized JointState and the byte offset of each array's first
-    element ({"position": .., "velocity": .., "effort": ..}; None for an empty one)."""
-    out = bytearray(ENCAPSULATION)
+def _segments(frame_id: str, names, counts):
+    """The serialized layout of a JointState with these header.frame_id, names and
+    (position, velocity, effort) lengths, in order: ("bytes", b) content that does not change,
+    ("pad", n) alignment bytes, ("stamp", 8) the header stamp, ("f64", field, count) an array's
+    values. What :func:`write_joint_state` writes and :class:`Layout` reads."""
+    segs, o = [("bytes", ENCAPSULATION), ("stamp", 8)], _BASE + 8
+
+    def fixed(b):
+        nonlocal o
+        if segs[-1][0] == "bytes":           # one run of content bytes, one comparison
+            segs[-1] = ("bytes", segs[-1][1] + b)
+        else:
+            segs.append(("bytes", b))
+        o += len(b)
 
     def pad(size):
-        out.extend(bytes(_align(len(out), size) - len(out)))
+        nonlocal o
+        n = _align(o, size) - o
+        if n:
+            segs.append(("pad", n))
+            o += n
 
     def string(s):
         raw = s.encode("utf-8") + b"\x00"
         pad(4)
-        out.extend(_U32.pack(len(raw)))
-        out.extend(raw)
+        fixed(_U32.pack(len(raw)) + raw)
 
-    out.extend(STAMP.pack(sec, nanosec))
     string(frame_id)
     pad(4)
-    out.extend(_U32.pack(len(names)))
+    fixed(_U32.pack(len(names)))
     for name in names:
         string(name)
-    offsets = {}
-    for field, values in (("position", position), ("velocity", velocity), ("effort", effort)):
+    for field, count in zip(("position", "velocity", "effort"), counts):
         pad(4)
-        out.extend(_U32.pack(len(values)))
-        if len(values):
+        fixed(_U32.pack(count))
+        if count:
             pad(8)
-        offsets[field] = len(out) if len(values) else None
-        out.extend(struct.pack(f"<{len(values)}d", *values))
+            segs.append(("f64", field, count))
+            o += 8 * count
+    return segs
+
+
+def write_joint_state(sec: int, nanosec: int, frame_id: str, names, position, velocity, effort):
+    """(bytearray, offsets): the serialized JointState and the byte offset of each array's first
+    element ({"position": .., "velocity": .., "effort": ..}; None for an empty one)."""
+    arrays = {"position": position, "velocity": velocity, "effort": effort}
+    out = bytearray()
+    offsets = dict.fromkeys(arrays)
+    for seg in _segments(frame_id, names, [len(v) for v in arrays.values()]):
+        if seg[0] == "bytes":
+            out.extend(seg[1])
+        elif seg[0] == "pad":
+            out.extend(bytes(seg[1]))
+        elif seg[0] == "stamp":
+            out.extend(STAMP.pack(sec, nanosec))
+        else:
+            offsets[seg[1]] = len(out)
+            out.extend(struct.pack(f"<{seg[2]}d", *arrays[seg[1]]))
     return out, offsets
+
+
+class Layout:
+    """One layout of a serialized JointState (header.frame_id, names, the three array lengths),
+    read in one struct unpack: :meth:`read` gives (sec, nanosec, position, velocity, effort) of
+    bytes of exactly this layout (padding bytes may hold anything, as rclpy's serializer leaves
+    them), None for any other bytes. What it gives is what :func:`read_joint_state` gives for the
+    same bytes; the per-period readers try it first (a few microseconds less per message here) and
+    hand anything else to :func:`read_joint_state`."""
+
+    __slots__ = ("names", "_struct", "_fixed_at", "_fixed", "_spans")
+
+    def __init__(self, frame_id: str, names, counts):
+        self.names = list(names)
+        fmt, fixed_at, fixed, spans, n = ["<"], [], [], {}, 0
+        for seg in _segments(frame_id, self.names, counts):
+            if seg[0] == "bytes":
+                fmt.append(f"{len(seg[1])}s")
+                fixed_at.append(n)
+                fixed.append(seg[1])
+                n += 1
+            elif seg[0] == "pad":
+                fmt.append(f"{seg[1]}x")
+            elif seg[0] == "stamp":
+                fmt.append("iI")
+                n += 2
+            else:
+                fmt.append(f"{seg[2]}d")
+                spans[seg[1]] = (n, n + seg[2])
+                n += seg[2]
+        self._struct = struct.Struct("".join(fmt))
+        self._fixed_at, self._fixed = tuple(fixed_at), tuple(fixed)
+        empty = (n, n)
+        self._spans = tuple(spans.get(f, empty) for f in ("position", "velocity", "effort"))
+
+    def read(self, data):
+        if len(data) != self._struct.size:
+            return None
+        v = self._struct.unpack(data)
+        for i, b in zip(self._fixed_at, self._fixed):
+            if v[i] != b:
+                return None
+        (p0, p1), (v0, v1), (e0, e1) = self._spans
+        return v[1], v[2], v[p0:p1], v[v0:v1], v[e0:e1]

@@ -200,7 +200,7 @@ def joint_state_from(msg: JointState):
 
 def joint_state_from_cdr(data: bytes):
     """:func:`joint_state_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
-    sec, nanosec, names, pos, vel, _ = _serialized_fields(data)
+    sec, nanosec, names, pos, vel, _ = _serialized_fields(data, _JOINT_STATE_LAYOUT)
     return _joint_state_values(sec, nanosec, names, pos, vel)
 
 
@@ -215,10 +215,19 @@ def _joint_state_values(sec, nanosec, names, pos, vel):
     return sec * 1_000_000_000 + nanosec, x1, x2
 
 
-def _serialized_fields(data: bytes) -> tuple:
+def _layout_of(msg: JointState) -> cdr.Layout:
+    return cdr.Layout(msg.header.frame_id, msg.name, (len(msg.position), len(msg.velocity), len(msg.effort)))
+
+
+def _serialized_fields(data: bytes, layout: cdr.Layout) -> tuple:
     """(sec, nanosec, names, position, velocity, effort) of a serialized JointState: read by
-    :mod:`pam_contract.cdr`, or, for bytes it does not read (another encapsulation), by rclpy's
-    deserializer; BadMessage("encoding") when that cannot read them either."""
+    :mod:`pam_contract.cdr`, first as the ``layout`` the loop nodes write (one unpack), else in
+    general, or, for bytes it does not read (another encapsulation), by rclpy's deserializer;
+    BadMessage("encoding") when that cannot read them either."""
+    fast = layout.read(data)
+    if fast is not None:
+        sec, nanosec, pos, vel, effort = fast
+        return sec, nanosec, layout.names, pos, vel, effort
     try:
         return cdr.read_joint_state(data)
     except cdr.NotThisEncoding:
@@ -245,6 +254,9 @@ def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
 
 
 _VALVE_ORDER = list(VALVE_NAMES)
+# the layouts of the two per-period messages as this package writes them (the fast path of the readers)
+_JOINT_STATE_LAYOUT = _layout_of(joint_state_msg(0, 0.0, 0.0))
+_VALVE_COMMAND_LAYOUT = _layout_of(valve_command_msg(0, 0.0, 0.0))
 
 
 def valve_command_from(msg: JointState):
@@ -257,7 +269,7 @@ def valve_command_from(msg: JointState):
 
 def valve_command_from_cdr(data: bytes):
     """:func:`valve_command_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
-    sec, nanosec, names, _, _, effort = _serialized_fields(data)
+    sec, nanosec, names, _, _, effort = _serialized_fields(data, _VALVE_COMMAND_LAYOUT)
     return _valve_command_values(sec, nanosec, names, effort)
 
 
@@ -403,7 +415,9 @@ def trace_msg(k: int, columns: dict) -> Float64MultiArray:
         MultiArrayDimension(label="fields:" + ",".join(TRACE_SIGNALS), size=len(rows), stride=len(rows) * n),
         MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n),
     ]
-    msg.data = np.concatenate(rows).tolist() if n else []
+    # the message's own sequence type (array.array of double): taken whole, where a list of floats
+    # is checked and converted value by value (about 20 ms of a 7-s trial's trace, at every trial's end)
+    msg.data = array.array("d", np.concatenate(rows).tobytes()) if n else []
     return msg
 
 
@@ -452,15 +466,12 @@ def signals_block_from(msg: Float64MultiArray):
 # -- publishing while the process may be stopping ---------------------------------------------
 def publish(node, publisher, msg) -> bool:
     """Publish unless the node's context is shutting down (a signal arrived mid-callback: the
-    platform notes' "publisher's context is invalid"); returns whether it was sent."""
-    import rclpy
-
-    if not rclpy.ok(context=node.context):
-        return False
+    platform notes' "publisher's context is invalid"); returns whether it was sent.  The context
+    is asked only when publishing failed (asking first cost every period a microsecond)."""
     try:
         publisher.publish(msg)
         return True
     except Exception:
-        if rclpy.ok(context=node.context):
+        if node.context.ok():
             raise
         return False
