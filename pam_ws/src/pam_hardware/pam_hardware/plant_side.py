@@ -99,6 +99,7 @@ class PlantSide:
         self._trial = None
         self._emitted = set()
         self._settling, self._settled = None, 0     # the trial whose end is settling, ticks since
+        self._quiet_until = None        # loop_figures: no record is due before the grid passes this stamp
 
     # -- the device, every call guarded --------------------------------------------------------
     def _device_error(self, op: str, exc: Exception) -> None:
@@ -193,6 +194,7 @@ class PlantSide:
             u = (min(max(u_l, lo), hi), min(max(u_r, lo), hi))
             if self.first_answer is None:
                 self.first_answer = stamp
+                self._quiet_until = None        # the trial's window is known from now on
             try:
                 self.backend.write_valves(*u)
                 self._u = u
@@ -221,6 +223,7 @@ class PlantSide:
         self.reset_index += 1
         self._u = (c.u_o, c.u_o)        # home() leaves the valves at preload, holding the pose
         self.first_answer = None
+        self._quiet_until = None
         self._last_cmd_t, self._stale = None, False     # the watchdog re-arms at the trial's first command
         state = None
         if c.lockstep:
@@ -243,6 +246,7 @@ class PlantSide:
         if status.get("phase") != "running":
             return False
         self._trial = status
+        self._quiet_until = None
         return self.config.lockstep and status.get("start_ns") == self.stamp
 
     def _trial_window(self):
@@ -257,12 +261,16 @@ class PlantSide:
         (LOOP_SETTLE ticks after the first tick past its sample N, so that late answers count as
         late, and the answer to a state read after a stall that jumped past N arrives first), or at
         once with ``final`` (a reset); each trial's once.  None otherwise."""
+        if not final and self._quiet_until is not None and self.stamp <= self._quiet_until:
+            return None             # the running trial's end not reached yet (every tick of a trial)
         w = None if self.config.lockstep else self._trial_window()
         if w is None or w[0] in self._emitted:
             return None
         k, start, n = w
         if not final:
-            if not self.stamp > start + n * self.dt_ns:
+            end = start + n * self.dt_ns
+            if not self.stamp > end:
+                self._quiet_until = end
                 return None
             if self._settling != (k, start):
                 self._settling, self._settled = (k, start), 0

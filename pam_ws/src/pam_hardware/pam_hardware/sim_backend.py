@@ -37,6 +37,7 @@ class SimBackend(DeviceBackend):
     def _build(self, resets: int) -> PlantSimulator:
         sim = PlantSimulator(**self.settings)
         sim.resets = resets
+        self._stop = sim.params.angle_limit()     # read_state's end stop, once per simulator
         return sim
 
     def configure(self, **settings) -> None:
@@ -55,7 +56,7 @@ class SimBackend(DeviceBackend):
     def read_state(self, periods: int = 1) -> tuple[float, float]:
         sim = self.sim
         if not self.holding:
-            stop = sim.params.angle_limit()
+            stop = self._stop
             for _ in range(periods):
                 x1, x2 = sim.x1, sim.x2
                 if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:

@@ -123,7 +123,11 @@ class PlantNode(Node):
         self.device = make_backend(p["backend"], **settings)
         self.faults = FaultInjector(self.device, Faults(**{f.name: p[f"fault.{f.name}"] for f in fields(Faults)}),
                                     seed=p["seed"])
-        self.side = PlantSide(self.faults, self._config(p.values), lambda: self.get_clock().now().nanoseconds,
+        # the ROS clock in ns: in realtime without sim time the system clock, read directly (rclpy's
+        # Clock.now() cost every tick a few microseconds), the same CLOCK_REALTIME
+        self._now_ns = (time.time_ns if not self.lockstep and not self.get_parameter("use_sim_time").value
+                        else lambda: self.get_clock().now().nanoseconds)
+        self.side = PlantSide(self.faults, self._config(p.values), self._now_ns,
                               log=self._log, bad_kinds=C.BAD_KINDS)     # ValueError: refused, exit 2
         try:
             self.faults.open()
@@ -205,7 +209,7 @@ class PlantNode(Node):
     def _tick(self) -> None:
         if self._closing:
             return
-        self._publish(self.side.tick(self.get_clock().now().nanoseconds))
+        self._publish(self.side.tick(self._now_ns()))
         self._emit_loop(self.side.loop_figures())
 
     def _resend(self) -> None:
