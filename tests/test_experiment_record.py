@@ -1,6 +1,8 @@
 """pam_experiment records every topic of the stack: a short lockstep experiment with recording,
 the bag read back (rosbags reader + rclpy deserialiser) and checked against what the experiment
-wrote itself (summary.json, the traces): topics, types, counts, and values."""
+wrote itself (summary.json, the traces): topics, types, counts, and values.  By default the two
+per-period topics are not recorded (every sample's state and command is in pam/ilc/signals); a
+second experiment with ``record_loop_topics`` records them too."""
 from __future__ import annotations
 
 import json
@@ -10,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pam_bringup.experiment import run
+from pam_bringup.experiment import LOOP_TOPICS, run
 from pam_bringup.processes import leftover_nodes
 from pam_contract import contract as C
 from pam_ros import diagnostics as D
@@ -32,18 +34,32 @@ STACK_TYPES = {**{("/" + t).replace("//", "/"): _type_name(cls) for t, cls in C.
 SILENT_IN_LOCKSTEP = {"/pam/plant/loop"}     # the plant's loop record is a realtime figure
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory):
-    out = str(tmp_path_factory.mktemp("recorded"))
+def _recorded(tmp_path_factory, name, **kwargs):
+    out = str(tmp_path_factory.mktemp(name))
     cfg = load_config(None, controller="barrier", trials=TRIALS, seed=6)
     cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
     cfg.validate()
-    summary = run(cfg, "lockstep", out, quiet=True, record=True)
+    summary = run(cfg, "lockstep", out, quiet=True, record=True, **kwargs)
     return out, cfg, summary, read_bag(summary["bag"])
 
 
-def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_its_type(recorded):
-    out, _, summary, bag = recorded
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    return _recorded(tmp_path_factory, "recorded")
+
+
+@pytest.fixture(scope="module")
+def recorded_with_loop_topics(tmp_path_factory):
+    return _recorded(tmp_path_factory, "recorded_loop", record_loop_topics=True)
+
+
+def test_the_loop_topics_named_are_the_contracts_per_period_topics():
+    assert LOOP_TOPICS == ("/" + C.JOINT_STATE, "/" + C.VALVE_COMMAND)
+
+
+@pytest.mark.parametrize("loop_topics", [False, True], ids=["default", "record_loop_topics"])
+def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_its_type(request, loop_topics):
+    out, _, summary, bag = request.getfixturevalue("recorded_with_loop_topics" if loop_topics else "recorded")
     assert summary["bag"] == os.path.join(out, "bag")
     assert summary["processes"]["pam_record"] == {"exit": 0, "stopped_by": "SIGINT"}
     assert leftover_nodes(summary["domain_id"]) == []
@@ -51,11 +67,15 @@ def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_it
     assert meta["storage_identifier"] == "mcap"
     info = bag_info(summary["bag"])
     for topic, type_name in STACK_TYPES.items():
+        if topic in LOOP_TOPICS and not loop_topics:
+            assert topic not in info["topics"] and topic not in bag, topic
+            continue
         assert info["topics"].get(topic, {}).get("type") == type_name, topic
         assert info["topics"][topic]["count"] >= (0 if topic in SILENT_IN_LOCKSTEP else 1), topic
         assert len(bag[topic]) == info["topics"][topic]["count"]
     with open(os.path.join(out, "summary.json")) as fh:
         assert json.load(fh)["bag"] == summary["bag"]
+    assert summary["bag_topics"] == ("all" if loop_topics else "all but /pam/joint_state, /pam/valve_command")
 
 
 def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded):
@@ -77,6 +97,20 @@ def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded)
         assert phases.index((k, "running")) < phases.index((k, "ended"))
 
 
+def test_the_per_period_topics_recorded_on_request_hold_about_every_sample(recorded_with_loop_topics):
+    _, cfg, _, bag = recorded_with_loop_topics
+    N1 = cfg.spec.samples
+    # lockstep: each sample's state once (plus re-sends while the plant waits), each answered once;
+    # best-effort topics, so "about": at least 95 % of the samples of every trial
+    for topic in LOOP_TOPICS:
+        stamps = {C.from_time(m.header.stamp) for _, m in bag[topic]}
+        assert 0.95 * TRIALS * N1 <= len(stamps) <= TRIALS * N1 + 10, (topic, len(stamps))
+    js = [m for _, m in bag["/pam/joint_state"]]
+    assert list(js[0].name) == [C.JOINT_NAME] and len(js[0].effort) == 1
+    cmd = [m for _, m in bag["/pam/valve_command"]]
+    assert list(cmd[0].name) == list(C.VALVE_NAMES) and len(cmd[0].effort) == 2
+
+
 def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
     out, cfg, _, bag = recorded
     N1 = cfg.spec.samples                                   # samples 0..N of a trial
@@ -86,11 +120,6 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
         on_disk = load_trace(os.path.join(out, "traces", f"trial_{k:03d}.npz"))
         np.testing.assert_array_equal(cols["x1"], on_disk["x1"])
         np.testing.assert_array_equal(cols["u"], on_disk["u"])
-    # lockstep: each sample's state once (plus re-sends while the plant waits), each answered once;
-    # best-effort topics, so "about": at least 95 % of the samples of every trial
-    for topic in ("/pam/joint_state", "/pam/valve_command"):
-        stamps = {C.from_time(m.header.stamp) for _, m in bag[topic]}
-        assert 0.95 * TRIALS * N1 <= len(stamps) <= TRIALS * N1 + 10, (topic, len(stamps))
     # the live view of the controller's signals is decimated (state_every = 10): every 10th sample
     live = [C.named_values_from(m) for _, m in bag["/pam/ilc/state"]]
     assert 0.95 * TRIALS * N1 / 10 <= len(live) <= TRIALS * (N1 // 10 + 1) + 10
@@ -106,9 +135,14 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
         i = np.concatenate([p["i"] for p in parts])
         np.testing.assert_array_equal(i, np.arange(N1))
         np.testing.assert_array_equal(np.concatenate([p["u"] for p in parts]), by_k[k]["u"])
-        left = np.concatenate([p["valve_left"] for p in parts])      # the voltages commanded: at sample N,
-        np.testing.assert_array_equal(left[:-1], by_k[k]["u_l"][:-1])  # the trial is over, the valves preload
-        assert left[-1] == cfg.plant.u_o
+        # what the per-period topics carried, sample by sample: the state the law was given ...
+        np.testing.assert_array_equal(np.concatenate([p["x1"] for p in parts]), by_k[k]["x1"])
+        np.testing.assert_array_equal(np.concatenate([p["x2"] for p in parts]), by_k[k]["x2"])
+        # ... and the voltages commanded: at sample N the trial is over, the valves preload
+        for name, col in (("valve_left", "u_l"), ("valve_right", "u_r")):
+            sent = np.concatenate([p[name] for p in parts])
+            np.testing.assert_array_equal(sent[:-1], by_k[k][col][:-1])
+            assert sent[-1] == cfg.plant.u_o
     # the setpoint rides in the ILC's state and blocks (the reference node relays nothing per
     # sample): x1d, x2d of each recorded sample are the published reference of its trial there
     refs = {r["k"]: r for r in (C.reference_from(m) for _, m in bag["/pam/reference"])}
@@ -121,8 +155,6 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
     assert "/pam/reference/setpoint" not in bag
     for v in live[:N1 // 10]:
         assert v["u"] == by_k[0]["u"][int(v["i"])]
-    js = [m for _, m in bag["/pam/joint_state"]]
-    assert list(js[0].name) == [C.JOINT_NAME] and len(js[0].effort) == 1
 
 
 def test_every_node_diagnostics_are_in_the_bag(recorded):

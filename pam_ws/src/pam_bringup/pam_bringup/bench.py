@@ -1,7 +1,8 @@
 """pam_loop_bench: the loop figures of the three-process stack beside the floor of this host.
 
     pam_loop_bench [--trials 30] [--T 7] [--controller barrier] [--rt-priority 50]
-                   [--placements one-core,split,spread] [--no-record] [--floor-s 30] [--no-message-floor]
+                   [--placements one-core,split,spread] [--no-record | --record-loop-topics] [--floor-s 30]
+                   [--no-message-floor]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
                    [--cpu-hogs N] [--cpu-latency-us US] [--out DIR] [--log docs/results-log.md | -]
 
@@ -14,7 +15,8 @@ recording) just before and just after the stack, and prints the stack beside the
 runs at 1 kHz, one on each side of those, take rclpy's default path (JointState objects); they are
 printed beside them for what the serialized path saves (``--no-message-floor`` skips them):
 
-1. per placement, a realtime experiment at 1 kHz (``--trials``, recording on unless ``--no-record``):
+1. per placement, a realtime experiment at 1 kHz (``--trials``, recording on unless ``--no-record``, as
+   pam_experiment records: the per-period topics only with ``--record-loop-topics``):
    missed deadlines (periods whose command did not reach the plant before its next tick), latency
    p50/p99, CPU of plant + ILC + reference per simulated second; and their ratios to the floor
    (targets: misses <= 1.5x the floor's, CPU <= 1.5x the floor's), and the late max|e1| of
@@ -203,7 +205,10 @@ def main(argv=None) -> int:
     ap.add_argument("--controller", default="barrier")
     ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of plant and ILC (0: none)")
     ap.add_argument("--placements", default=DEFAULT_PLACEMENT, help=f"comma-separated, of {PLACEMENTS}")
-    ap.add_argument("--no-record", action="store_true", help="run the stack without recording the topics")
+    rec = ap.add_mutually_exclusive_group()
+    rec.add_argument("--no-record", action="store_true", help="run the stack without recording the topics")
+    rec.add_argument("--record-loop-topics", action="store_true",
+                     help="record the per-period topics too (pam_experiment --record-loop-topics): their cost")
     ap.add_argument("--floor-s", type=float, default=30.0,
                     help="length of each floor run (s); one runs before and one after each stack run")
     ap.add_argument("--no-message-floor", dest="message_floor", action="store_false",
@@ -276,6 +281,12 @@ def message_floor_line(label: str, objects: dict, floor: dict) -> str:
             f"that CPU at {ratio(floor['latency_p50_ms'], objects['latency_p50_ms']) * 100:.0f}% of its median latency")
 
 
+def recording(args) -> str:
+    if args.no_record:
+        return "off"
+    return "on, every topic" if args.record_loop_topics else "on (the per-period topics not: pam/ilc/signals holds them)"
+
+
 def bench(args, placements: list, out: str, lines: list) -> None:
     record = not args.no_record
     if args.trials > 0:
@@ -288,11 +299,12 @@ def bench(args, placements: list, out: str, lines: list) -> None:
             t0 = time.monotonic()
             cfg = config(args.trials, args.T, 1000.0, controller=args.controller)
             s, steal = timed_steal(run, cfg, "realtime", os.path.join(out, f"realtime_{placement}"), quiet=True,
-                                   priority=args.rt_priority, record=record, placement=placement, live=args.live)
+                                   priority=args.rt_priority, record=record, placement=placement, live=args.live,
+                                   record_loop_topics=args.record_loop_topics)
             f = dict(loop_figures(s), steal=steal)
             say(f"[bench] realtime {args.controller}, {args.trials} trials of {args.T} s at 1 kHz, placement "
                 f"{placement}, rt-priority {args.rt_priority} (granted: {s.get('scheduling')}), recording "
-                f"{'on' if record else 'off'}: {time.monotonic() - t0:.0f} s; {load()}", lines)
+                f"{recording(args)}: {time.monotonic() - t0:.0f} s; {load()}", lines)
             after = floor(1000.0, args, placement, floor_dir + "_after")
             if objects:
                 objects.append(floor(1000.0, args, placement, floor_dir + "_message_after", "message"))
@@ -316,7 +328,8 @@ def bench(args, placements: list, out: str, lines: list) -> None:
         before = floor(rate, args, placement, floor_dir + "_before")
         cfg = config(args.sweep_trials, args.sweep_T, rate, controller=args.controller)
         s, steal = timed_steal(run, cfg, "realtime", os.path.join(out, f"sweep_{rate:g}Hz"), quiet=True, rate_hz=rate,
-                               priority=args.rt_priority, record=record, placement=placement, live=args.live)
+                               priority=args.rt_priority, record=record, placement=placement, live=args.live,
+                               record_loop_topics=args.record_loop_topics)
         after = floor(rate, args, placement, floor_dir + "_after")
         f = dict(loop_figures(s), steal=steal)
         say(compare_lines(f"{rate:g} Hz {placement}", pooled_floor([before, after]), f, MISS_RATIO_2KHZ), lines)

@@ -2,7 +2,8 @@
 
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
-                   [--T SECONDS] [--rate-hz HZ] [--resume | --force] [--no-record] [--plant {sim,external}]
+                   [--T SECONDS] [--rate-hz HZ] [--resume | --force] [--no-record | --record-loop-topics]
+                   [--plant {sim,external}]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
@@ -12,7 +13,10 @@ environment's domain, against a rig's drivers already running there: docs/hardwa
 figures), DIR/traces/trial_KKK.npz (pam_offline's trace writer) and the learned weights in
 DIR/weights (one file per trial, pam_core.ilc.weights_store).  Unless ``--no-record``, every topic of
 the stack goes to the rosbag2 (MCAP) bag DIR/bag (pam_record, started before the first trial and
-stopped after the nodes).  Every process is stopped at the end (SIGINT, then SIGTERM, then
+stopped after the nodes), but for the two per-period topics (``LOOP_TOPICS``): the bag holds every
+sample's state and command in the ILC's blocks (pam/ilc/signals), and the recorder would be one
+more reader of every period's two messages (docs/observability.md, "What the bag holds");
+``--record-loop-topics`` records them as well.  Every process is stopped at the end (SIGINT, then SIGTERM, then
 SIGKILL); their logs are in DIR/logs.
 """
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import re
 import signal
 import sys
 import time
@@ -31,6 +36,9 @@ from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest
                                    clean_shared_memory, placement_cpus, ros_args, stop_all)
 
 MODES = ("realtime", "lockstep")
+# the per-period topics (fully qualified): recorded only on request (start_recorder)
+LOOP_TOPICS = ("/pam/joint_state", "/pam/valve_command")
+LOOP_TOPICS_RE = "^(" + "|".join(map(re.escape, LOOP_TOPICS)) + ")$"
 
 
 # -- node parameters from one ExperimentConfig (the offline runner's settings) ----------------------
@@ -251,18 +259,21 @@ class Driver:
         finally:
             self.node.destroy_subscription(sub)
 
-    def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record") -> None:
+    def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record",
+                          loop_topics: bool = False) -> None:
         """Until ``recorder`` subscribes to every topic of the graph that has a publisher (other
-        than itself): from then on it records everything the stack publishes."""
+        than itself; the per-period LOOP_TOPICS only with ``loop_topics``): from then on it records
+        everything the stack publishes."""
         n = self.node
+        skip = () if loop_topics else LOOP_TOPICS
 
         def ready():
             for topic, _ in n.get_topic_names_and_types():
-                if not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
+                if topic in skip or not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
                     continue
                 if not any(i.node_name == recorder for i in n.get_subscriptions_info_by_topic(topic)):
                     return False
-            return n.count_subscribers(self.C.JOINT_STATE) >= 2
+            return not loop_topics or n.count_subscribers(self.C.JOINT_STATE) >= 2
         if not self.spin_until(ready, timeout, procs):
             raise RuntimeError(f"{recorder} did not subscribe to every topic within {timeout} s")
 
@@ -369,10 +380,13 @@ def bag_path(out_dir: str) -> str:
     return path
 
 
-def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spread") -> NodeProcess:
-    """pam_record on the experiment's domain: every topic into the bag ``bag_dir``."""
+def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spread",
+                   loop_topics: bool = False) -> NodeProcess:
+    """pam_record on the experiment's domain: every topic into the bag ``bag_dir``; the per-period
+    topics (LOOP_TOPICS) only with ``loop_topics``."""
     os.makedirs(log_dir, exist_ok=True)
-    return NodeProcess("pam_report", "pam_record", ["-o", bag_dir, "--discovery-period", "0.1"], env=env,
+    exclude = [] if loop_topics else ["--exclude", LOOP_TOPICS_RE]
+    return NodeProcess("pam_report", "pam_record", ["-o", bag_dir, "--discovery-period", "0.1", *exclude], env=env,
                        log_path=os.path.join(log_dir, "pam_record.log"), cpus=placement_cpus(placement)["pam_record"])
 
 
@@ -386,10 +400,12 @@ def start_live(port: int, env: dict, log_dir: str, placement: str = "spread") ->
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
-        archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None) -> dict:
+        archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None,
+        record_loop_topics: bool = False) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
-    every topic goes to the bag ``summary["bag"]`` (OUT/bag).  ``placement``: where the processes sit
+    every topic goes to the bag ``summary["bag"]`` (OUT/bag), the per-period LOOP_TOPICS only with
+    ``record_loop_topics`` (``summary["bag_topics"]`` says which).  ``placement``: where the processes sit
     (pam_bringup.processes.PLACEMENTS).  ``plant="external"``: no plant_node
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
     ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs.
@@ -463,8 +479,10 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                       file=stream, flush=True)
         if record:
             summary["bag"] = os.path.abspath(bag_path(out_dir))
-            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"), placement)
-            driver.wait_for_recorder(graph_timeout, procs + [recorder])
+            summary["bag_topics"] = "all" if record_loop_topics else "all but " + ", ".join(LOOP_TOPICS)
+            recorder = start_recorder(summary["bag"], env, os.path.join(out_dir, "logs"), placement,
+                                      loop_topics=record_loop_topics)
+            driver.wait_for_recorder(graph_timeout, procs + [recorder], loop_topics=record_loop_topics)
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
         driver.request_trial()
@@ -546,7 +564,11 @@ def main(argv=None) -> int:
                     help="k of the first trial (default 0; with --resume the trial after the newest weights)")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
                     help="SCHED_FIFO priority 1-98 for the plant and ILC nodes (0: normal scheduling)")
-    ap.add_argument("--no-record", action="store_true", help="do not record the topics to OUT/bag")
+    rec = ap.add_mutually_exclusive_group()
+    rec.add_argument("--no-record", action="store_true", help="do not record the topics to OUT/bag")
+    rec.add_argument("--record-loop-topics", action="store_true",
+                     help="record the per-period topics too (pam/joint_state, pam/valve_command: one more reader "
+                          "of every period's messages); without it the bag holds every sample in pam/ilc/signals")
     ap.add_argument("--plant", choices=PLANTS, default="sim",
                     help="sim: start plant_node (default); external: a rig's drivers already running on "
                          "this ROS_DOMAIN_ID are the plant (realtime only; docs/hardware-contract.md)")
@@ -599,7 +621,7 @@ def main(argv=None) -> int:
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
-                      cpu_latency_us=args.cpu_latency_us)
+                      cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1
