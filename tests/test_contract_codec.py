@@ -98,3 +98,43 @@ def test_publish_sends_while_the_context_is_up_raises_its_errors_and_says_false_
         assert C.publish(node, pub, data) is False
     finally:
         rclpy.try_shutdown(context=ctx)
+
+
+def test_the_serialized_reference_is_what_rclpy_reads_as_the_built_one_at_either_alignment_of_its_points():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from trajectory_msgs.msg import JointTrajectory
+
+    def fields(m):
+        return (m.header.stamp.sec, m.header.stamp.nanosec, m.header.frame_id, list(m.joint_names),
+                [(list(p.positions), list(p.velocities), list(p.accelerations), list(p.effort),
+                  p.time_from_start.sec, p.time_from_start.nanosec) for p in m.points])
+
+    rng = np.random.default_rng(3)
+    x1d, x2d, dx2d = rng.standard_normal((3, 2001))
+    phases = set()
+    for name in ("", "a", "ab", "abc", "abcd", "abcde", "abcdef", "abcdefg"):   # every header length mod 8
+        for start in (0, 1_700_000_000_123_456_789):
+            data = C.stamp_reference(C.reference_cdr(4, name, 0, 1e-3, x1d, x2d, dx2d), start)
+            built = C.reference_msg(4, name, start, 1e-3, x1d, x2d, dx2d)
+            assert fields(deserialize_message(data, JointTrajectory)) == fields(built)
+            want = C.reference_from(built)
+            for got in (C.reference_from_cdr(data), C.reference_from_cdr(serialize_message(built))):
+                assert got.keys() == want.keys()
+                for key, value in want.items():
+                    assert np.array_equal(got[key], value) if isinstance(value, np.ndarray) else got[key] == value
+        *_, o = cdr._header_and_names(data)
+        phases.add((o - 4 + 3) // 4 * 4 % 8)         # where the points' count sits: 0 or 4 past a boundary
+    assert phases == {0, 4}                     # both alignments of the first point were taken
+
+
+def test_a_reference_whose_period_is_absurd_is_refused_not_raised():
+    # 1e300 s in ns overflowed the grid check (OverflowError out of the ILC's callback): now refused
+    from rclpy.serialization import serialize_message
+
+    for dt in (1e300, 2e6):
+        msg = C.reference_msg(0, "p", 0, 1e-3, [0.1], [0.0], [0.0])
+        msg.header.frame_id = C._reference_frame_id(0, "p", dt)
+        for decode, arg in ((C.reference_from, msg), (C.reference_from_cdr, serialize_message(msg))):
+            with pytest.raises(C.BadMessage) as exc:
+                decode(arg)
+            assert exc.value.kind == "reference_grid"

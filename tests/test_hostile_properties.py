@@ -160,6 +160,55 @@ def test_reference_decoder_accepts_or_raises_bad_message(frame_id, joints, point
         assert len(r["t"]) == len(points) and np.isfinite(r["x1d"]).all()
 
 
+def record_or_kind(decode, arg):
+    """A decoded reference as plain lists (comparable, NaN printed alike), or the refusal's kind."""
+    out = outcome(decode, arg)
+    return out if isinstance(out, str) else {k: v.tolist() if hasattr(v, "tolist") else v for k, v in out.items()}
+
+
+reference_frames = st.one_of(
+    st.builds(lambda k, name, dt: json.dumps({"k": k, "reference": name, "dt": dt}), st.integers(-5, 10**6),
+              st.text(max_size=9), st.sampled_from([1e-3, 5e-4, 0.5, 1e6, 2e6, 1e300, 0.0, -1e-3, float("nan")])),
+    st.text(max_size=12))
+counts = st.integers(0, 2)
+
+
+@FAST
+@given(reference_frames, st.sampled_from([[C.JOINT_NAME], [], ["other"], [C.JOINT_NAME, C.JOINT_NAME]]),
+       st.lists(st.tuples(counts, counts, counts, counts, floats, st.booleans(), st.integers(0, 2**31 - 1),
+                          st.integers(0, 10**9 - 1)), max_size=6), st.integers(0, 2**31 * 10**9 - 1))
+def test_the_serialized_reference_is_decoded_or_refused_exactly_as_the_message(frame_id, joints, points, ns):
+    # the ILC takes the reference's bytes (pam_contract.contract.reference_from_cdr: the points read at
+    # once when each holds one position, velocity, acceleration and no effort): whatever a publisher
+    # sends, the same record or the same refusal as from the message object
+    from rclpy.serialization import serialize_message
+
+    msg = JointTrajectory(joint_names=joints)
+    msg.header.frame_id = frame_id
+    msg.header.stamp = stamp(ns)
+    try:
+        dt_ns = C.period_ns(json.loads(frame_id)["dt"])
+    except Exception:
+        dt_ns = 1_000_000
+    pts = []
+    for i, (n_p, n_v, n_a, n_e, value, on_grid, sec, nsec) in enumerate(points):
+        t = i * dt_ns if on_grid and i * dt_ns < 2**31 * 10**9 else sec * 10**9 + nsec
+        pts.append(JointTrajectoryPoint(positions=[value] * n_p, velocities=[value] * n_v,
+                                        accelerations=[-value] * n_a, effort=[1.0] * n_e,
+                                        time_from_start=Duration(sec=t // 10**9, nanosec=t % 10**9)))
+    msg.points = pts
+    assert str(record_or_kind(C.reference_from_cdr, serialize_message(msg))) == str(record_or_kind(C.reference_from, msg))
+
+
+@FAST
+@given(st.binary(max_size=200), st.integers(0, 400))
+def test_any_bytes_on_the_reference_topic_are_decoded_or_refused_with_a_bad_message_kind(data, cut):
+    good = bytes(C.reference_cdr(2, "paper", 0, 1e-3, [0.1, 0.2, 0.3], [0.0, 1.0, 2.0], [1.0, 1.0, 1.0]))
+    for blob in (data, good[:cut], good[:cut] + data, good[:4] + data):
+        out = outcome(C.reference_from_cdr, blob)
+        assert out in C.BAD_KINDS or np.isfinite(out["x1d"]).all(), out
+
+
 @FAST
 @given(st.one_of(st.text(max_size=30), json_values.map(json.dumps)))
 def test_json_decoder_gives_an_object_or_raises_bad_message(text):

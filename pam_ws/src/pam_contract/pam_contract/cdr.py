@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import struct
 
+import numpy as np
+
 ENCAPSULATION = b"\x00\x01\x00\x00"       # CDR_LE, no options
 _BASE = len(ENCAPSULATION)                # alignment counts from here
 _U32 = struct.Struct("<I")
@@ -40,31 +42,42 @@ def _align(offset: int, size: int) -> int:
     return _BASE + ((offset - _BASE + size - 1) & -size)
 
 
-def read_joint_state(data) -> tuple:
-    """(sec, nanosec, names, position, velocity, effort) of a serialized JointState; the arrays
-    as tuples of floats. NotThisEncoding for anything :func:`write_joint_state` would not write."""
+def _string(data, o: int, size: int):
+    """(the bytes of the string at offset o without its NUL, the offset after it)."""
+    o = _align(o, 4)
+    (n,) = _U32.unpack_from(data, o)
+    o += 4
+    if n < 1 or o + n > size or data[o + n - 1] != 0:
+        raise NotThisEncoding(f"a string of {n} bytes at {o} in {size} bytes")
+    return bytes(data[o:o + n - 1]), o + n
+
+
+def _header_and_names(data):
+    """(sec, nanosec, frame_id as bytes, names, offset after them) of a serialized message that
+    begins with a std_msgs/Header and a string[] (JointState, JointTrajectory)."""
     if data[:2] != ENCAPSULATION[:2]:
         raise NotThisEncoding(f"encapsulation {bytes(data[:2]).hex()}, not CDR_LE")
     size = len(data)
+    sec, nanosec = STAMP.unpack_from(data, _BASE)
+    frame_id, o = _string(data, _BASE + 8, size)
+    o = _align(o, 4)
+    (count,) = _U32.unpack_from(data, o)
+    o += 4
+    if count * 5 > size - o:                     # each string takes at least 5 bytes
+        raise NotThisEncoding(f"{count} names in {size} bytes")
+    names = []
+    for _ in range(count):
+        name, o = _string(data, o, size)
+        names.append(name.decode("utf-8"))
+    return sec, nanosec, frame_id, names, o
+
+
+def read_joint_state(data) -> tuple:
+    """(sec, nanosec, names, position, velocity, effort) of a serialized JointState; the arrays
+    as tuples of floats. NotThisEncoding for anything :func:`write_joint_state` would not write."""
+    size = len(data)
     try:
-        sec, nanosec = STAMP.unpack_from(data, _BASE)
-        o = _BASE + 8
-        (n,) = _U32.unpack_from(data, o)             # frame_id, not used by the contract
-        o += 4 + n
-        o = _align(o, 4)
-        (count,) = _U32.unpack_from(data, o)
-        o += 4
-        if count * 5 > size - o:                     # each string takes at least 5 bytes
-            raise NotThisEncoding(f"{count} names in {size} bytes")
-        names = []
-        for _ in range(count):
-            o = _align(o, 4)
-            (n,) = _U32.unpack_from(data, o)
-            o += 4
-            if n < 1 or o + n > size or data[o + n - 1] != 0:
-                raise NotThisEncoding(f"a string of {n} bytes at {o} in {size} bytes")
-            names.append(bytes(data[o:o + n - 1]).decode("utf-8"))
-            o += n
+        sec, nanosec, _, names, o = _header_and_names(data)     # frame_id: not used by the contract
         arrays = []
         for _ in range(3):
             o = _align(o, 4)
@@ -185,3 +198,89 @@ class Layout:
                 return None
         (p0, p1), (v0, v1), (e0, e1) = self._spans
         return v[1], v[2], v[p0:p1], v[v0:v1], v[e0:e1]
+
+
+# -- trajectory_msgs/JointTrajectory: the reference of a trial ---------------------------------
+# header (stamp, frame_id), joint_names string[], points JointTrajectoryPoint[]; a point is
+# positions, velocities, accelerations, effort float64[] and time_from_start (int32 sec, uint32
+# nanosec).  A reference's points hold one position, velocity and acceleration each and no effort:
+# such a point takes 56 bytes when it starts 4 bytes past an 8-byte boundary (and so does the next
+# one), 60 bytes when it starts on one (only the first can, depending on the header's length).
+_POINT_FIELDS = ("n_positions", "positions", "n_velocities", "velocities", "n_accelerations", "accelerations",
+                 "n_effort", "sec", "nanosec")
+_POINT_FORMATS = ("<u4", "<f8", "<u4", "<f8", "<u4", "<f8", "<u4", "<i4", "<u4")
+
+
+def _point_dtype(offsets, itemsize):
+    return np.dtype({"names": list(_POINT_FIELDS), "formats": list(_POINT_FORMATS), "offsets": list(offsets),
+                     "itemsize": itemsize})
+
+
+_POINT_ON_8 = _point_dtype((0, 8, 16, 24, 32, 40, 48, 52, 56), 60)       # starting on an 8-byte boundary
+_POINT_OFF_8 = _point_dtype((0, 4, 12, 20, 28, 36, 44, 48, 52), 56)      # starting 4 bytes past one
+_POINT_COUNTS = {"n_positions": 1, "n_velocities": 1, "n_accelerations": 1, "n_effort": 0}
+
+
+def write_trajectory(sec: int, nanosec: int, frame_id: str, joint_names, positions, velocities, accelerations,
+                     tfs_sec, tfs_nanosec) -> bytes:
+    """A serialized JointTrajectory whose point i holds positions[i], velocities[i],
+    accelerations[i] (one each), no effort, and time_from_start (tfs_sec[i], tfs_nanosec[i]);
+    built from the arrays at once (what rclpy makes of the same message, padding zeroed)."""
+    head = bytearray(ENCAPSULATION)
+    head += STAMP.pack(sec, nanosec)
+
+    def string(text):
+        raw = text.encode("utf-8") + b"\x00"
+        head.extend(bytes(_align(len(head), 4) - len(head)))
+        head.extend(_U32.pack(len(raw)) + raw)
+
+    string(frame_id)
+    head.extend(bytes(_align(len(head), 4) - len(head)))
+    head += _U32.pack(len(joint_names))
+    for name in joint_names:
+        string(name)
+    head.extend(bytes(_align(len(head), 4) - len(head)))
+    n = len(positions)
+    head += _U32.pack(n)
+    first = 1 if n and (len(head) - _BASE) % 8 == 0 else 0
+    parts = [bytes(head)]
+    for dtype, rows in ((_POINT_ON_8, slice(0, first)), (_POINT_OFF_8, slice(first, n))):
+        points = np.zeros(rows.stop - rows.start, dtype=dtype)        # padding zeroed
+        for field, values in (("positions", positions), ("velocities", velocities),
+                              ("accelerations", accelerations), ("sec", tfs_sec), ("nanosec", tfs_nanosec)):
+            points[field] = np.asarray(values)[rows]
+        for field, count in _POINT_COUNTS.items():
+            points[field] = count
+        parts.append(points.tobytes())
+    return b"".join(parts)
+
+
+def read_trajectory(data):
+    """(sec, nanosec, frame_id, joint_names, positions, velocities, accelerations, tfs_sec,
+    tfs_nanosec) of a serialized JointTrajectory whose every point holds one position, velocity
+    and acceleration and no effort (the arrays as numpy arrays, read at once); None when a point
+    holds anything else (for the caller to hand the bytes to rclpy's deserializer).
+    NotThisEncoding for bytes that are not a little-endian XCDR1 message of that shape."""
+    size = len(data)
+    try:
+        sec, nanosec, frame_id, names, o = _header_and_names(data)
+        frame_id = frame_id.decode("utf-8")
+        o = _align(o, 4)
+        (n,) = _U32.unpack_from(data, o)
+        o += 4
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise NotThisEncoding(str(exc)) from exc
+    first = 1 if n and (o - _BASE) % 8 == 0 else 0
+    if size < o + first * _POINT_ON_8.itemsize + (n - first) * _POINT_OFF_8.itemsize:
+        return None                 # points of other sizes: the general path decides
+    # (bytes after the last point are not read, as by rclpy's deserializer: its own serializer
+    # leaves some, about 8 per point of a reference)
+    blocks = [np.frombuffer(data, dtype=_POINT_ON_8, count=first, offset=o),
+              np.frombuffer(data, dtype=_POINT_OFF_8, count=n - first, offset=o + first * _POINT_ON_8.itemsize)]
+    for block in blocks:
+        for field, count in _POINT_COUNTS.items():
+            if len(block) and not (block[field] == count).all():
+                return None
+    columns = [np.concatenate([b[f] for b in blocks]) for f in ("positions", "velocities", "accelerations")]
+    times = [np.concatenate([b[f] for b in blocks]).astype(np.int64) for f in ("sec", "nanosec")]
+    return (sec, nanosec, frame_id, names, *columns, *times)

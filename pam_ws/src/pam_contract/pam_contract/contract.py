@@ -296,7 +296,7 @@ def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -
     the trial's sample 0 is due (0 while not known)."""
     msg = JointTrajectory()
     msg.header.stamp = to_time(start_ns)
-    msg.header.frame_id = json.dumps({"k": int(k), "reference": name, "dt": float(dt)})
+    msg.header.frame_id = _reference_frame_id(k, name, dt)
     msg.joint_names = [JOINT_NAME]
     dt_ns = period_ns(dt)
     points = []
@@ -310,17 +310,58 @@ def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -
     return msg
 
 
-def reference_from(msg: JointTrajectory) -> dict:
-    """{"k", "reference", "dt", "t", "x1d", "x2d", "dx2d"} (arrays) from a reference message."""
+def reference_cdr(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -> bytearray:
+    """:func:`reference_msg` as the bytes on the wire (pam_contract.cdr.write_trajectory, built
+    from the arrays at once: a 7-s reference at 1 kHz is 7001 points, which as message objects
+    took the reference node 35-90 ms to build and the ILC 50-80 ms to take, at every trial's
+    start).  A bytearray: :func:`stamp_reference` writes the stamp in place once it is known."""
+    x1d, x2d, dx2d = (np.asarray(v, dtype=float) for v in (x1d, x2d, dx2d))
+    ns = np.arange(len(x1d), dtype=np.int64) * period_ns(dt)
+    sec, nanosec = divmod(int(start_ns), 1_000_000_000)
+    return bytearray(cdr.write_trajectory(sec, nanosec, _reference_frame_id(k, name, dt), [JOINT_NAME],
+                                          x1d, x2d, dx2d, ns // 1_000_000_000, ns % 1_000_000_000))
+
+
+def stamp_reference(data: bytearray, start_ns: int) -> bytes:
+    """The serialized reference with header.stamp = ``start_ns`` (the time its sample 0 is due)."""
+    cdr.STAMP.pack_into(data, cdr.STAMP_OFFSET, *divmod(int(start_ns), 1_000_000_000))
+    return bytes(data)
+
+
+def _reference_frame_id(k: int, name: str, dt: float) -> str:
+    return json.dumps({"k": int(k), "reference": name, "dt": float(dt)})
+
+
+def _reference_head(frame_id: str, joint_names):
+    """(k, dt, the frame_id's JSON) of a reference, or BadMessage: its header and joint names."""
     try:
-        info = json.loads(msg.header.frame_id)
+        info = json.loads(frame_id)
         k, dt = int(info["k"]), float(info["dt"])
     except (ValueError, KeyError, TypeError, OverflowError) as exc:
         raise BadMessage("names", f"reference header.frame_id is not {{\"k\", \"reference\", \"dt\"}}: {exc}") from exc
-    if list(msg.joint_names) != [JOINT_NAME]:
-        raise BadMessage("names", f"reference joint_names {list(msg.joint_names)}, expected exactly {[JOINT_NAME]}")
-    if not (math.isfinite(dt) and dt > 0.0):
-        raise BadMessage("reference_grid", f"reference dt={dt} is not a positive period")
+    if list(joint_names) != [JOINT_NAME]:
+        raise BadMessage("names", f"reference joint_names {list(joint_names)}, expected exactly {[JOINT_NAME]}")
+    if not (math.isfinite(dt) and 0.0 < dt <= _DT_MAX):
+        raise BadMessage("reference_grid", f"reference dt={dt} is not a positive period of at most {_DT_MAX} s")
+    return k, dt, info
+
+
+_DT_MAX = 1e6     # s: a larger "period" is refused (in ns, 1e300 s overflowed the grid check: not a BadMessage)
+
+
+def _off_grid(i: int, ns: int, dt_ns: int) -> BadMessage:
+    return BadMessage("reference_grid", f"reference point {i} at {ns} ns, expected i dt = {i * dt_ns} ns")
+
+
+def _reference_record(k, dt, info, t, x1d, x2d, dx2d) -> dict:
+    if not (np.isfinite(x1d).all() and np.isfinite(x2d).all() and np.isfinite(dx2d).all()):
+        raise BadMessage("non_finite", "reference holds NaN or infinite values")
+    return {"k": k, "reference": info.get("reference", ""), "dt": dt, "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
+
+
+def reference_from(msg: JointTrajectory) -> dict:
+    """{"k", "reference", "dt", "t", "x1d", "x2d", "dx2d"} (arrays) from a reference message."""
+    k, dt, info = _reference_head(msg.header.frame_id, msg.joint_names)
     pts = msg.points
     n = len(pts)
     x1d, x2d, dx2d, t = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
@@ -332,11 +373,41 @@ def reference_from(msg: JointTrajectory) -> dict:
         x1d[i], x2d[i], dx2d[i] = p.positions[0], p.velocities[0], p.accelerations[0]
         ns = from_time(p.time_from_start)
         if ns != i * dt_ns:
-            raise BadMessage("reference_grid", f"reference point {i} at {ns} ns, expected i dt = {i * dt_ns} ns")
+            raise _off_grid(i, ns, dt_ns)
         t[i] = p.time_from_start.sec + p.time_from_start.nanosec * 1e-9
-    if not (np.isfinite(x1d).all() and np.isfinite(x2d).all() and np.isfinite(dx2d).all()):
-        raise BadMessage("non_finite", "reference holds NaN or infinite values")
-    return {"k": k, "reference": info.get("reference", ""), "dt": dt, "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
+    return _reference_record(k, dt, info, t, x1d, x2d, dx2d)
+
+
+def reference_from_cdr(data: bytes) -> dict:
+    """:func:`reference_from` of a serialized reference (a ``raw=True`` subscription's bytes): its
+    points read at once when each holds one position, velocity and acceleration and no effort
+    (pam_contract.cdr.read_trajectory), else by rclpy's deserializer and :func:`reference_from`;
+    BadMessage("encoding") for bytes neither reads.  The same record, or the same refusal."""
+    try:
+        fast = cdr.read_trajectory(data)
+    except cdr.NotThisEncoding:
+        fast = None
+    if fast is not None and len(fast[-1]) > 1:
+        dt_ns = _reference_head(fast[2], fast[3])[1] * 1e9
+        if (len(fast[-1]) - 1) * dt_ns >= 2.0 ** 62:
+            fast = None         # the grid beyond int64 ns: checked exactly, in Python, by reference_from
+    if fast is None:
+        from rclpy.serialization import deserialize_message
+
+        try:
+            msg = deserialize_message(bytes(data), JointTrajectory)
+        except Exception as exc:    # the rmw's error for bytes that are no JointTrajectory
+            raise BadMessage("encoding", f"{len(data)} bytes that are not a JointTrajectory: {exc}") from exc
+        return reference_from(msg)
+    _, _, frame_id, joint_names, x1d, x2d, dx2d, sec, nanosec = fast
+    k, dt, info = _reference_head(frame_id, joint_names)
+    dt_ns = period_ns(dt)
+    ns = sec * 1_000_000_000 + nanosec
+    off = np.flatnonzero(ns != np.arange(len(ns), dtype=np.int64) * dt_ns)
+    if len(off):
+        i = int(off[0])
+        raise _off_grid(i, int(ns[i]), dt_ns)
+    return _reference_record(k, dt, info, sec.astype(float) + nanosec.astype(float) * 1e-9, x1d, x2d, dx2d)
 
 
 # -- named per-period values (controller state) ----------------------------------------------

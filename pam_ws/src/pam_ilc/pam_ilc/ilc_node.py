@@ -179,7 +179,8 @@ class IlcNode(Node):
         self._command = C.PeriodCdr.valve_command()    # the serialized command, filled again every period
         self._signals_sent = 0          # samples of the running trial already out on pam/ilc/signals
         self.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
-        self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
+        # the serialized reference (7001 points at 1 kHz: read at once, pam_contract.contract.reference_from_cdr)
+        self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS, raw=True)
         # the serialized state (pam_contract.cdr): no message object per period
         self._state_sub = self.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS, raw=True)
         self.trial_reset = self.create_client(Trigger, C.TRIAL_RESET)
@@ -219,9 +220,9 @@ class IlcNode(Node):
             self._refusal_logged[kind] = now
             self.get_logger().warning(f"{what} refused [{kind}] ({self.bad_messages[kind]} so far): {reason}")
 
-    def _on_reference(self, msg: JointTrajectory) -> None:
+    def _on_reference(self, data: bytes) -> None:
         try:
-            r = C.reference_from(msg)
+            r = C.reference_from_cdr(data)
         except C.BadMessage as exc:
             self._refuse("reference", exc.kind, str(exc))
             return

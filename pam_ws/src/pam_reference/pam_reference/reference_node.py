@@ -113,7 +113,7 @@ class ReferenceNode(Node):
                 self._set_status("aborted", f"superseded by a trial reset at sample {i}/{self.N}")
         k = self.k + 1
         ref = self.trajectories.samples(k, self.T, self.dt)
-        msg = C.reference_msg(k, ref.name, 0, self.dt, ref.x1d, ref.x2d, ref.dx2d)
+        msg = C.reference_cdr(k, ref.name, 0, self.dt, ref.x1d, ref.x2d, ref.dx2d)     # stamped once started
         self._pending = (k, msg, ref, time.monotonic())
         future = self.plant_reset.call_async(Trigger.Request())
         future.add_done_callback(lambda fut, k=k: self._on_plant_reset(k, fut))
@@ -146,9 +146,8 @@ class ReferenceNode(Node):
             self._publish_status()
             self.get_logger().error(f"trial {k} refused: {refusal}")
             return
-        msg.header.stamp = C.to_time(start_ns)
         if not self._closing:
-            C.publish(self, self.ref_pub, msg)
+            C.publish(self, self.ref_pub, C.stamp_reference(msg, start_ns))
         self.status = {**C.status_record(k, "running", start_ns=start_ns, T=self.T, dt=self.dt,
                                          reference=ref.name, x1_0=x1_0),
                        **{name: v for name, v in facts.items() if name != "dt"}}   # the plant's u_o, valve range
