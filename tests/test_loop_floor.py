@@ -100,14 +100,17 @@ def test_bench_reports_the_hosts_steal_beside_floor_and_stack():
     assert compare_lines("1 kHz one-core", floor, stack, 1.5)[-1].endswith("floor 0.10% / 0.10%, stack 1.25%")
 
 
-def test_bench_cpu_hogs_burn_cpu_at_normal_priority_and_are_stopped():
+def test_bench_cpu_hogs_burn_cpu_at_normal_priority_one_on_each_cpu_and_are_stopped():
     import os
     import time
 
     from pam_bringup.bench import start_cpu_hogs, stop_cpu_hogs
+    cpus = sorted(os.sched_getaffinity(0))
     hogs = start_cpu_hogs(2)
     try:
         time.sleep(0.5)
+        # "a hog on both cores": pinned round robin (unpinned, the kernel may put both on one)
+        assert [os.sched_getaffinity(h.pid) for h in hogs] == [{cpus[i % len(cpus)]} for i in range(2)]
         for h in hogs:
             assert h.poll() is None and os.sched_getscheduler(h.pid) == os.SCHED_OTHER
             assert os.getpriority(os.PRIO_PROCESS, h.pid) == os.getpriority(os.PRIO_PROCESS, 0)   # not niced

@@ -28,7 +28,9 @@ printed beside them for what the serialized path saves (``--no-message-floor`` s
 Every figure goes to the results log (docs/results-log.md) with the host, date and load.
 
 ``--cpu-hogs N`` runs the whole bench (floors and stack alike) beside N busy-looping processes of
-normal priority, unpinned (N = the core count: a hog on every core): the loop under load, which its
+normal priority, hog i pinned to the i-th allowed CPU (N = the core count: a hog on every core; left
+unpinned, the kernel sometimes put both on the second core, the loop's core then idled between
+periods, and the floor's CPU per simulated second went from 0.22-0.24 to 0.38-0.42): the loop under load, which its
 SCHED_FIFO priority is there to hold.  ``--cpu-latency-us US`` holds a CPU wake-up latency request
 (pam_bringup.processes.CpuLatencyRequest; 0: idle CPUs poll) through the whole bench alike.
 """
@@ -61,9 +63,11 @@ def load() -> str:
 
 
 def start_cpu_hogs(n: int) -> list:
-    """``n`` processes that busy-loop at normal priority on whatever core the kernel gives them."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
-            for _ in range(n)]
+    """``n`` processes that busy-loop at normal priority, hog i on the i-th allowed CPU (round robin)."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+                             preexec_fn=lambda cpu=cpus[i % len(cpus)]: os.sched_setaffinity(0, {cpu}))
+            for i in range(n)]
 
 
 def stop_cpu_hogs(hogs: list) -> None:
@@ -250,7 +254,7 @@ def main(argv=None) -> int:
         say(f"[bench] CPU wake-up latency request: {latency.note}, floors and stack alike", lines)
     hogs = start_cpu_hogs(args.cpu_hogs)
     if hogs:
-        say(f"[bench] under load: {len(hogs)} CPU hogs of normal priority (busy loops, unpinned) beside every "
+        say(f"[bench] under load: {len(hogs)} CPU hogs of normal priority (busy loops, one per CPU, pinned) beside every "
             f"floor and stack run", lines)
     try:
         bench(args, placements, out, lines)
