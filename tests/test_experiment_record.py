@@ -39,7 +39,10 @@ def _recorded(tmp_path_factory, name, **kwargs):
     cfg = load_config(None, controller="barrier", trials=TRIALS, seed=6)
     cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
     cfg.validate()
-    summary = run(cfg, "lockstep", out, quiet=True, record=True, **kwargs)
+    # lockstep runs a 1.5-s trial in about a quarter of a second: /diagnostics every 0.1 s (not 1 s)
+    # so that every node's status lands in the bag however fast the host
+    fast_diagnostics = {node: {"diagnostics.period_s": 0.1} for node in ("plant_node", "reference_node", "ilc_node")}
+    summary = run(cfg, "lockstep", out, quiet=True, record=True, node_params=fast_diagnostics, **kwargs)
     return out, cfg, summary, read_bag(summary["bag"])
 
 

@@ -401,11 +401,12 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
         archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None,
-        record_loop_topics: bool = False) -> dict:
+        record_loop_topics: bool = False, node_params: dict | None = None) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag), the per-period LOOP_TOPICS only with
-    ``record_loop_topics`` (``summary["bag_topics"]`` says which).  ``placement``: where the processes sit
+    ``record_loop_topics`` (``summary["bag_topics"]`` says which).  ``node_params``: {node name:
+    {parameter: value}} set over the ones derived from ``cfg`` (e.g. ``diagnostics.period_s``).  ``placement``: where the processes sit
     (pam_bringup.processes.PLACEMENTS).  ``plant="external"``: no plant_node
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
     ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs.
@@ -433,6 +434,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         env = isolated_env(claim.domain_id, env)
     adopt(env)
     params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
+    for node, values in (node_params or {}).items():
+        params.setdefault(node, {}).update(values)
     if not sim_plant:
         params.pop("plant_node")        # the rig's drivers have their own parameters
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
