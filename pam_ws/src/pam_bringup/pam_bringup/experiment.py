@@ -15,7 +15,7 @@ DIR/weights (one file per trial, pam_core.ilc.weights_store).  Unless ``--no-rec
 the stack goes to the rosbag2 (MCAP) bag DIR/bag (pam_record, started before the first trial and
 stopped after the nodes), but for the two per-period topics (``LOOP_TOPICS``): the bag holds every
 sample's state and command in the ILC's blocks (pam/ilc/signals), and the recorder would be one
-more reader of every period's two messages (docs/observability.md, "What the bag holds");
+more reader of every period's two messages (docs/observability.md, "Every experiment records its bag");
 ``--record-loop-topics`` records them as well.  Every process is stopped at the end (SIGINT, then SIGTERM, then
 SIGKILL); their logs are in DIR/logs.
 """
