@@ -95,45 +95,69 @@ def read_joint_state(data) -> tuple:
     return (sec, nanosec, names, *arrays)
 
 
-def _segments(frame_id: str, names, counts):
-    """The serialized layout of a JointState with these header.frame_id, names and
-    (position, velocity, effort) lengths, in order: ("bytes", b) content that does not change,
-    ("pad", n) alignment bytes, ("stamp", 8) the header stamp, ("f64", field, count) an array's
-    values. What :func:`write_joint_state` writes and :class:`Layout` reads."""
-    segs, o = [("bytes", ENCAPSULATION), ("stamp", 8)], _BASE + 8
+class _Segments(list):
+    """A serialized message's layout as it is written, in order: ("bytes", b) content that does not
+    change, ("pad", n) alignment bytes, ("stamp", 8) the header stamp, ("f64", field, count) an
+    array's values; ``end`` is the offset after them."""
 
-    def fixed(b):
-        nonlocal o
-        if segs[-1][0] == "bytes":           # one run of content bytes, one comparison
-            segs[-1] = ("bytes", segs[-1][1] + b)
+    def __init__(self, frame_id: str, names):
+        """A std_msgs/Header and a string[] (JointState's name, JointTrajectory's joint_names)."""
+        super().__init__([("bytes", ENCAPSULATION), ("stamp", 8)])
+        self.end = _BASE + 8
+        self.string(frame_id)
+        self.pad(4)
+        self.fixed(_U32.pack(len(names)))
+        for name in names:
+            self.string(name)
+
+    def fixed(self, b: bytes) -> None:
+        if self[-1][0] == "bytes":           # one run of content bytes, one comparison
+            self[-1] = ("bytes", self[-1][1] + b)
         else:
-            segs.append(("bytes", b))
-        o += len(b)
+            self.append(("bytes", b))
+        self.end += len(b)
 
-    def pad(size):
-        nonlocal o
-        n = _align(o, size) - o
+    def pad(self, size: int) -> None:
+        n = _align(self.end, size) - self.end
         if n:
-            segs.append(("pad", n))
-            o += n
+            self.append(("pad", n))
+            self.end += n
 
-    def string(s):
-        raw = s.encode("utf-8") + b"\x00"
-        pad(4)
-        fixed(_U32.pack(len(raw)) + raw)
+    def string(self, text: str) -> None:
+        raw = text.encode("utf-8") + b"\x00"
+        self.pad(4)
+        self.fixed(_U32.pack(len(raw)) + raw)
 
-    string(frame_id)
-    pad(4)
-    fixed(_U32.pack(len(names)))
-    for name in names:
-        string(name)
+    def values(self, field: str, count: int) -> None:
+        self.append(("f64", field, count))
+        self.end += 8 * count
+
+    def render(self, sec: int, nanosec: int, arrays=None):
+        """(bytearray, {field: offset of its first value}): the bytes, with these values, padding zeroed."""
+        out, offsets = bytearray(), {}
+        for seg in self:
+            if seg[0] == "bytes":
+                out.extend(seg[1])
+            elif seg[0] == "pad":
+                out.extend(bytes(seg[1]))
+            elif seg[0] == "stamp":
+                out.extend(STAMP.pack(sec, nanosec))
+            else:
+                offsets[seg[1]] = len(out)
+                out.extend(struct.pack(f"<{seg[2]}d", *arrays[seg[1]]))
+        return out, offsets
+
+
+def _segments(frame_id: str, names, counts) -> _Segments:
+    """The layout of a JointState with these header.frame_id, names and (position, velocity,
+    effort) lengths: what :func:`write_joint_state` writes and :class:`Layout` reads."""
+    segs = _Segments(frame_id, names)
     for field, count in zip(("position", "velocity", "effort"), counts):
-        pad(4)
-        fixed(_U32.pack(count))
+        segs.pad(4)
+        segs.fixed(_U32.pack(count))
         if count:
-            pad(8)
-            segs.append(("f64", field, count))
-            o += 8 * count
+            segs.pad(8)
+            segs.values(field, count)
     return segs
 
 
@@ -141,19 +165,8 @@ def write_joint_state(sec: int, nanosec: int, frame_id: str, names, position, ve
     """(bytearray, offsets): the serialized JointState and the byte offset of each array's first
     element ({"position": .., "velocity": .., "effort": ..}; None for an empty one)."""
     arrays = {"position": position, "velocity": velocity, "effort": effort}
-    out = bytearray()
-    offsets = dict.fromkeys(arrays)
-    for seg in _segments(frame_id, names, [len(v) for v in arrays.values()]):
-        if seg[0] == "bytes":
-            out.extend(seg[1])
-        elif seg[0] == "pad":
-            out.extend(bytes(seg[1]))
-        elif seg[0] == "stamp":
-            out.extend(STAMP.pack(sec, nanosec))
-        else:
-            offsets[seg[1]] = len(out)
-            out.extend(struct.pack(f"<{seg[2]}d", *arrays[seg[1]]))
-    return out, offsets
+    out, offsets = _segments(frame_id, names, [len(v) for v in arrays.values()]).render(sec, nanosec, arrays)
+    return out, {field: offsets.get(field) for field in arrays}
 
 
 class Layout:
@@ -226,24 +239,12 @@ def write_trajectory(sec: int, nanosec: int, frame_id: str, joint_names, positio
     """A serialized JointTrajectory whose point i holds positions[i], velocities[i],
     accelerations[i] (one each), no effort, and time_from_start (tfs_sec[i], tfs_nanosec[i]);
     built from the arrays at once (what rclpy makes of the same message, padding zeroed)."""
-    head = bytearray(ENCAPSULATION)
-    head += STAMP.pack(sec, nanosec)
-
-    def string(text):
-        raw = text.encode("utf-8") + b"\x00"
-        head.extend(bytes(_align(len(head), 4) - len(head)))
-        head.extend(_U32.pack(len(raw)) + raw)
-
-    string(frame_id)
-    head.extend(bytes(_align(len(head), 4) - len(head)))
-    head += _U32.pack(len(joint_names))
-    for name in joint_names:
-        string(name)
-    head.extend(bytes(_align(len(head), 4) - len(head)))
     n = len(positions)
-    head += _U32.pack(n)
-    first = 1 if n and (len(head) - _BASE) % 8 == 0 else 0
-    parts = [bytes(head)]
+    head = _Segments(frame_id, joint_names)
+    head.pad(4)
+    head.fixed(_U32.pack(n))
+    first = 1 if n and (head.end - _BASE) % 8 == 0 else 0
+    parts = [bytes(head.render(sec, nanosec)[0])]
     for dtype, rows in ((_POINT_ON_8, slice(0, first)), (_POINT_OFF_8, slice(first, n))):
         points = np.zeros(rows.stop - rows.start, dtype=dtype)        # padding zeroed
         for field, values in (("positions", positions), ("velocities", velocities),

@@ -387,27 +387,24 @@ def reference_from_cdr(data: bytes) -> dict:
         fast = cdr.read_trajectory(data)
     except cdr.NotThisEncoding:
         fast = None
-    if fast is not None and len(fast[-1]) > 1:
-        dt_ns = _reference_head(fast[2], fast[3])[1] * 1e9
-        if (len(fast[-1]) - 1) * dt_ns >= 2.0 ** 62:
-            fast = None         # the grid beyond int64 ns: checked exactly, in Python, by reference_from
-    if fast is None:
-        from rclpy.serialization import deserialize_message
+    if fast is not None:
+        _, _, frame_id, joint_names, x1d, x2d, dx2d, sec, nanosec = fast
+        k, dt, info = _reference_head(frame_id, joint_names)
+        dt_ns = period_ns(dt)
+        if (len(sec) - 1) * dt_ns < 2 ** 62:      # the grid in int64 ns (else checked exactly by reference_from)
+            ns = sec * 1_000_000_000 + nanosec
+            off = np.flatnonzero(ns != np.arange(len(ns), dtype=np.int64) * dt_ns)
+            if len(off):
+                i = int(off[0])
+                raise _off_grid(i, int(ns[i]), dt_ns)
+            return _reference_record(k, dt, info, sec.astype(float) + nanosec.astype(float) * 1e-9, x1d, x2d, dx2d)
+    from rclpy.serialization import deserialize_message
 
-        try:
-            msg = deserialize_message(bytes(data), JointTrajectory)
-        except Exception as exc:    # the rmw's error for bytes that are no JointTrajectory
-            raise BadMessage("encoding", f"{len(data)} bytes that are not a JointTrajectory: {exc}") from exc
-        return reference_from(msg)
-    _, _, frame_id, joint_names, x1d, x2d, dx2d, sec, nanosec = fast
-    k, dt, info = _reference_head(frame_id, joint_names)
-    dt_ns = period_ns(dt)
-    ns = sec * 1_000_000_000 + nanosec
-    off = np.flatnonzero(ns != np.arange(len(ns), dtype=np.int64) * dt_ns)
-    if len(off):
-        i = int(off[0])
-        raise _off_grid(i, int(ns[i]), dt_ns)
-    return _reference_record(k, dt, info, sec.astype(float) + nanosec.astype(float) * 1e-9, x1d, x2d, dx2d)
+    try:
+        msg = deserialize_message(bytes(data), JointTrajectory)
+    except Exception as exc:    # the rmw's error for bytes that are no JointTrajectory
+        raise BadMessage("encoding", f"{len(data)} bytes that are not a JointTrajectory: {exc}") from exc
+    return reference_from(msg)
 
 
 # -- named per-period values (controller state) ----------------------------------------------
