@@ -188,7 +188,9 @@ class BadMessage(ValueError):
 
 
 # why a message is refused (docs/interfaces.md, "Faults and safe behaviour")
-BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid", "encoding")
+# "record": a JSON record (status, summary, loop figures, a reset answer) that is not strict JSON,
+# not an object, or lacks a field its reader needs
+BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid", "encoding", "record")
 
 
 def joint_state_from(msg: JointState):
@@ -455,9 +457,9 @@ def json_from(msg_or_text) -> dict:
     try:
         record = strict_json.loads(text)
     except (ValueError, TypeError, RecursionError) as exc:
-        raise BadMessage("names", f"record is not strict JSON: {type(exc).__name__}") from None
+        raise BadMessage("record", f"record is not strict JSON: {type(exc).__name__}") from None
     if not isinstance(record, dict):
-        raise BadMessage("names", f"record is a JSON {type(record).__name__}, not an object")
+        raise BadMessage("record", f"record is a JSON {type(record).__name__}, not an object")
     return record
 
 

@@ -32,6 +32,7 @@ import time
 from dataclasses import dataclass
 
 from pam_core.loop_stats import LoopStats, TrialLoop
+from pam_core.refusals import RefusalLog, quiet
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 LOOP_SETTLE = 20          # loop figures go out this many ticks after the first tick past a trial's sample N
@@ -58,16 +59,12 @@ class PlantConfig:
                              f"[{self.valve_v_min}, {self.valve_v_max}]")
 
 
-def _quiet(level: str, text: str) -> None:
-    pass
-
-
 class PlantSide:
     """``wall()``: the system clock in ns (the stamp grid, its origin is the time of construction);
     ``clock()``: monotonic ns (the watchdog, latencies, log throttling); ``log(level, text)`` with
     level "info" | "warning" | "error"; ``bad_kinds``: the refusal kinds counted from 0."""
 
-    def __init__(self, backend: DeviceBackend, config: PlantConfig, wall=time.time_ns, log=_quiet,
+    def __init__(self, backend: DeviceBackend, config: PlantConfig, wall=time.time_ns, log=quiet,
                  clock=time.perf_counter_ns, bad_kinds=()):
         config.check()
         if config.lockstep and not backend.capabilities.lockstep:
@@ -84,10 +81,9 @@ class PlantSide:
         self.reset_index = config.first_reset
         self.first_answer = None        # stamp of the trial's first written command (its sample 0)
         self.steps = 0                  # lockstep periods advanced
-        self.refused = dict.fromkeys(bad_kinds, 0)
+        self.refusals = RefusalLog(bad_kinds, log, clock)     # refused commands by kind (pam_core.refusals)
         self.device_errors = dict.fromkeys(DEVICE_OPS, 0)
         self.stale_commands = 0
-        self._refusal_logged = {}
         self._error_logged = -1e18
         self._last_stamp = None         # stamp of the last accepted command (stamps never go back)
         self._last_cmd_t = None         # clock of the last written command (None: none since the reset)
@@ -168,13 +164,15 @@ class PlantSide:
         return self._read(0)
 
     # -- commands --------------------------------------------------------------------------------
-    def refuse(self, kind: str, reason: str) -> None:
-        """A refused valve command: counted by kind, logged at most once a second per kind."""
-        self.refused[kind] = self.refused.get(kind, 0) + 1
-        now = self.clock()
-        if now - self._refusal_logged.get(kind, -1e18) >= 1e9:
-            self._refusal_logged[kind] = now
-            self.log("warning", f"valve command refused [{kind}] ({self.refused[kind]} so far): {reason}")
+    @property
+    def refused(self) -> dict:
+        """{kind: count} of the refused valve commands."""
+        return self.refusals.counts
+
+    def refuse(self, kind: str, reason: str, what: str = "valve command") -> None:
+        """A refused input (a valve command, unless ``what`` says otherwise): counted by kind,
+        logged at most once a second per kind."""
+        self.refusals.refuse(what, kind, reason)
 
     def command(self, stamp: int, u_l: float, u_r: float):
         """A decoded valve command.  Lockstep: the next state when it answered the current stamp
@@ -311,4 +309,4 @@ class PlantSide:
             self._device_error("close", exc)
         errors = {op: n for op, n in self.device_errors.items() if n}
         self.log("info", f"stopping: valves at the preload voltage {self.config.u_o} V; refused by kind "
-                         f"{ {k: n for k, n in self.refused.items() if n} }, device errors {errors}")
+                         f"{self.refusals.nonzero()}, device errors {errors}")

@@ -37,7 +37,8 @@ from pam_hardware.backend import BACKEND_KINDS, DeviceError, make_backend
 from pam_hardware.faults import FAULT_MEANINGS, FAULT_RANGES, FaultInjector, Faults
 from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_ros import diagnostics as D
-from pam_ros.params import REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_ros.params import (REALTIME_PRIORITY, VALVE_RANGE, Param, ParameterTable, apply_realtime_priority, node_log,
+                            run_node)
 
 _MODEL_RANGES = {"delta_0": (1e-9, 1e3), "lambda_1": (-1e3, 1e3), "lambda_2": (-1e3, 1e3),
                  "lambda_3": (-1e3, 1e3), "lambda_4": (-1e3, 1e3), "delta_u": (1e-9, 1e3),
@@ -128,7 +129,7 @@ class PlantNode(Node):
         self._now_ns = (time.time_ns if not self.lockstep and not self.get_parameter("use_sim_time").value
                         else lambda: self.get_clock().now().nanoseconds)
         self.side = PlantSide(self.faults, self._config(p.values), self._now_ns,
-                              log=self._log, bad_kinds=C.BAD_KINDS)     # ValueError: refused, exit 2
+                              log=node_log(self), bad_kinds=C.BAD_KINDS)     # ValueError: refused, exit 2
         try:
             self.faults.open()
         except DeviceError as exc:              # the node does not come up: exit 2 with the reason
@@ -179,15 +180,6 @@ class PlantNode(Node):
         self.faults.set(**{name[len("fault."):]: v for name, v in changed.items() if name.startswith("fault.")})
 
     # -- the loop ---------------------------------------------------------------------------
-    def _log(self, level: str, text: str) -> None:
-        logger = self.get_logger()      # one call site per severity (rclpy refuses a site that changes it)
-        if level == "error":
-            logger.error(text)
-        elif level == "warning":
-            logger.warning(text)
-        else:
-            logger.info(text)
-
     def _publish(self, state, clock: bool = True) -> None:
         if self._closing:
             return
@@ -246,7 +238,8 @@ class PlantNode(Node):
     def _on_status(self, msg: String) -> None:
         try:
             status = C.json_from(msg)
-        except ValueError:
+        except C.BadMessage as exc:
+            self.side.refuse(exc.kind, str(exc), what="trial status")
             return
         self._status = status
         if self.side.trial_status(status):

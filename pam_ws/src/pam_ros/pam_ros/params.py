@@ -213,6 +213,23 @@ VALVE_RANGE = (
 )
 
 
+def node_log(node):
+    """``log(level, text)`` over the node's logger, level "info" | "warning" | "error": the log of
+    the ROS-free objects (pam_core.refusals.RefusalLog, PlantSide, the controller side, the
+    trial lifecycle) in a node."""
+    logger = node.get_logger()
+
+    def log(level: str, text: str) -> None:
+        # one call site per severity: rclpy refuses a call site whose severity changes
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
+    return log
+
+
 def apply_realtime_priority(node, priority: int) -> bool:
     """Put every thread of this process (executor, DDS receive threads) under SCHED_FIFO."""
     import os
