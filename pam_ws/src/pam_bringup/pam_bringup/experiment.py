@@ -136,6 +136,9 @@ class Driver:
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.summaries, self.traces, self.loops, self.statuses = {}, {}, {}, []
+        from pam_core.refusals import RefusalLog
+        self.refusals = RefusalLog(C.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
+                                                                               file=sys.stderr, flush=True))
         self.node.create_subscription(String, C.TRIAL_SUMMARY, self._on_summary, C.RECORD_QOS)
         self.node.create_subscription(String, C.PLANT_LOOP, self._on_loop, C.RECORD_QOS)
         self.node.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
@@ -144,16 +147,32 @@ class Driver:
         self._param_clients = {}
         self.Trigger = Trigger
 
+    def _record(self, msg, what: str):
+        """The JSON record of ``msg`` with an integer trial index ``k``, or None: refused, counted by
+        kind and logged on stderr (pam_core.refusals.RefusalLog)."""
+        try:
+            record = self.C.json_from(msg)
+            if isinstance(record.get("k"), bool) or not isinstance(record.get("k"), int):
+                raise self.C.BadMessage("record", f"k={str(record.get('k'))[:40]!r} is not a trial index")
+        except self.C.BadMessage as exc:
+            self.refusals.refuse(what, exc.kind, str(exc))
+            return None
+        return record
+
     def _on_summary(self, msg):
-        s = self.C.json_from(msg)
-        self.summaries[s["k"]] = s
+        s = self._record(msg, "trial summary")
+        if s is not None:
+            self.summaries[s["k"]] = s
 
     def _on_loop(self, msg):
-        s = self.C.json_from(msg)
-        self.loops[s["k"]] = s
+        s = self._record(msg, "plant loop record")
+        if s is not None:
+            self.loops[s["k"]] = s
 
     def _on_status(self, msg):
-        self.statuses.append(self.C.json_from(msg))
+        s = self._record(msg, "trial status")
+        if s is not None:
+            self.statuses.append(s)
 
     def _on_trace(self, msg):
         k, cols = self.C.trace_from(msg)

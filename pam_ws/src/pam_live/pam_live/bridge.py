@@ -33,9 +33,10 @@ from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_contract import contract as C
+from pam_core.refusals import RefusalLog
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
 from pam_ros import diagnostics as D
-from pam_ros.params import Param, ParameterTable, run_node
+from pam_ros.params import Param, ParameterTable, node_log, run_node
 
 LIVE_PARAMS = (
     Param("host", "127.0.0.1", "address the WebSocket server binds (0.0.0.0: every interface)", read_only=True),
@@ -68,6 +69,7 @@ class LiveBridge(Node):
         self.params = ParameterTable(self, LIVE_PARAMS)
         p = self.params
         self.records = LoopRecords(p["decimate"], p["b_eps"] or None)
+        self.refusals = RefusalLog(C.BAD_KINDS, log=node_log(self))     # records refused, by kind
         try:
             self.server = foxglove.start_server(name="pam_live", host=p["host"], port=p["port"])
         except Exception as exc:          # (port taken, address not here): one line, exit status 2
@@ -95,7 +97,8 @@ class LiveBridge(Node):
     def _on_record(self, topic: str, msg: String) -> None:
         try:
             record = C.json_from(msg)
-        except ValueError:
+        except C.BadMessage as exc:
+            self.refusals.refuse(f"record on {topic}", exc.kind, str(exc))
             return
         if topic == C.TRIAL_STATUS:
             self.records.on_status(record)
@@ -123,7 +126,7 @@ class LiveBridge(Node):
         health = health_record((st.name, st.level[0] if isinstance(st.level, bytes) else st.level, st.message,
                                 {kv.key: kv.value for kv in st.values}) for st in msg.status)
         health["pam_live"] = {"samples_seen": self.records.seen, "samples_sent": self.records.sent,
-                              "decimate": self.records.decimate}
+                              "decimate": self.records.decimate, "records_refused": self.refusals.nonzero()}
         self.health_channel.log(C.json_msg(health).data.encode(), log_time=time.time_ns())
 
     def _ask_b_eps(self) -> None:
