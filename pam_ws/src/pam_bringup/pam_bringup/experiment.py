@@ -93,7 +93,7 @@ PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers alr
 
 
 # the placement the main job and pam_experiment use unless told otherwise: the one measured best
-# (README, "Loop headroom": pam_loop_bench --placements one-core,split,spread)
+# (docs/results-log.md: pam_loop_bench --placements one-core,split,spread)
 DEFAULT_PLACEMENT = "one-core"
 
 

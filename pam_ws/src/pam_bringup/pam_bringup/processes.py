@@ -105,7 +105,7 @@ class NodeProcess:
         return self.proc.returncode
 
 
-# Where the processes of a running stack sit (pam_experiment --placement; measured in the README):
+# Where the processes of a running stack sit (pam_experiment --placement; measured in docs/results-log.md):
 #   one-core  every process (plant, ILC, reference, recorder, live view) on the first allowed CPU
 #   split     the loop (plant, ILC) on the first CPU, everything else (reference, recorder, ...) on the second
 #   spread    no pinning: the kernel places them
