@@ -319,8 +319,8 @@ def interrupt_on_signals() -> None:
     (its ``finally``), whether the signal comes from a terminal, a background job (where SIGINT
     starts ignored) or a supervisor's SIGTERM.  While the driver spins, the exception is raised
     right after spin_once returns: raised inside a callback that rclpy's C++ executor is calling,
-    it came out as a pybind11 conversion error ("Unable to convert call argument '0' to Python
-    object", exit 1 instead of 130; a clean-clone CI run)."""
+    it would come out as a pybind11 conversion error ("Unable to convert call argument '0' to Python
+    object") and the command would exit 1, not 130."""
     def interrupt(signum, frame):
         signal.signal(signal.SIGINT, signal.SIG_IGN)      # the clean-up runs to its end (bounded:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)     # SIGINT, SIGTERM, SIGKILL with timeouts)
@@ -470,8 +470,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                       "or CAP_SYS_NICE): the loop runs with normal scheduling, and its figures are those",
                       file=stream, flush=True)
         # the ILC must hear the plant and the plant the ILC before trial 0 (this process's view of the graph
-        # can be ahead of theirs: a status of a lockstep suite showed the plant without the ILC mid-trial 0,
-        # and in realtime the trial's first samples would go unanswered); a rig's ILC likewise
+        # can be ahead of theirs: the plant may not yet hear the ILC in trial 0, and in realtime the
+        # trial's first samples would go unanswered); a rig's ILC likewise
         driver.wait_for_peers(graph_timeout, procs)
         if bridge is not None:
             if not driver.spin_until(lambda: "ws://" in bridge.log_text(), graph_timeout, procs + [bridge]):
@@ -583,7 +583,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu-latency-us", type=int, default=None, metavar="US",
                     help="hold a CPU wake-up latency request of US microseconds while the run lasts "
                          "(/dev/cpu_dma_latency, needs root; 0: idle CPUs poll instead of halting, what the main "
-                         "job passes; README 'Loop headroom')")
+                         "job passes; README 'Running the nodes by hand')")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")

@@ -3,9 +3,9 @@
 The two per-period topics (pam/joint_state, pam/valve_command) carry JointState. Taking one as a
 Python message object (rmw deserializes it, rclpy converts it into a JointState with its Header,
 Time, list of names and three arrays) and publishing one (the conversion back, then the
-serialization) is a large share of what a period costs a node: the floor loop of pam_loop_bench
-took 78-79 % of the CPU at 68 % of the median latency once both ends took and published the bytes
-instead (its "floor on message objects" line; docs/results-log.md, 2026-12-18). So the loop nodes subscribe with ``raw=True`` and publish ``bytes``; what goes
+serialization) is a large share of what a period costs a node (pam_loop_bench prints it beside
+its floor, in its "floor on message objects" line; docs/results-log.md). So the loop nodes
+subscribe with ``raw=True`` and publish ``bytes``; what goes
 over the wire is the same JointState, and any other node (a rig's driver, ``pam_ros2 topic echo``,
 a recorder) still sees a plain JointState.
 

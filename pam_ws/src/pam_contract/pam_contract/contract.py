@@ -313,10 +313,10 @@ def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -
 
 
 def reference_cdr(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -> bytearray:
-    """:func:`reference_msg` as the bytes on the wire (pam_contract.cdr.write_trajectory, built
-    from the arrays at once: a 7-s reference at 1 kHz is 7001 points, which as message objects
-    took the reference node 35-90 ms to build and the ILC 50-80 ms to take, at every trial's
-    start).  A bytearray: :func:`stamp_reference` writes the stamp in place once it is known."""
+    """:func:`reference_msg` as the bytes on the wire (pam_contract.cdr.write_trajectory), built
+    from the arrays at once rather than through 7001 message objects for a 7-s reference at 1 kHz
+    (what each way costs: docs/results-log.md).  A bytearray: :func:`stamp_reference` writes the
+    stamp in place once it is known."""
     x1d, x2d, dx2d = (np.asarray(v, dtype=float) for v in (x1d, x2d, dx2d))
     ns = np.arange(len(x1d), dtype=np.int64) * period_ns(dt)
     sec, nanosec = divmod(int(start_ns), 1_000_000_000)
@@ -348,7 +348,7 @@ def _reference_head(frame_id: str, joint_names):
     return k, dt, info
 
 
-_DT_MAX = 1e6     # s: a larger "period" is refused (in ns, 1e300 s overflowed the grid check: not a BadMessage)
+_DT_MAX = 1e6     # s: a larger "period" is refused as reference_grid (in ns it could overflow the grid check)
 
 
 def _off_grid(i: int, ns: int, dt_ns: int) -> BadMessage:
@@ -486,7 +486,7 @@ def trace_msg(k: int, columns: dict) -> Float64MultiArray:
         MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n),
     ]
     # the message's own sequence type (array.array of double): taken whole, where a list of floats
-    # is checked and converted value by value (about 20 ms of a 7-s trial's trace, at every trial's end)
+    # is checked and converted value by value (what each costs: docs/results-log.md)
     msg.data = array.array("d", np.concatenate(rows).tobytes()) if n else []
     return msg
 
@@ -537,7 +537,7 @@ def signals_block_from(msg: Float64MultiArray):
 def publish(node, publisher, msg) -> bool:
     """Publish unless the node's context is shutting down (a signal arrived mid-callback: the
     platform notes' "publisher's context is invalid"); returns whether it was sent.  The context
-    is asked only when publishing failed (asking first cost every period a microsecond)."""
+    is asked only when publishing failed, so that a period's publish does not pay for the question."""
     try:
         publisher.publish(msg)
         return True

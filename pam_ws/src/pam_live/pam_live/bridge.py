@@ -55,8 +55,8 @@ LOOP_SCHEMA = {"type": "object", "properties": {f: {"type": ["number", "null"]} 
 BRIDGE_LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE)
 # the status is latched (depth 1 at its writer); this reader keeps 20, so that a bridge that lags
-# behind the 1 kHz loop topics does not lose a phase ('running' overwritten by 'ended' in a
-# depth-1 queue before the callback took it: seen in clean-clone CI runs)
+# behind the 1 kHz loop topics does not lose a phase (in a depth-1 queue 'ended' can overwrite
+# 'running' before the callback takes it)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 RECORD_QOS = {C.TRIAL_STATUS: STATUS_QOS, C.TRIAL_SUMMARY: C.RECORD_QOS, C.PLANT_LOOP: C.RECORD_QOS}

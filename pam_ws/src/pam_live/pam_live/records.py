@@ -56,8 +56,8 @@ class LoopRecords:
         """The record of this sample when it is one of the forwarded ones, else None."""
         self.seen += 1
         i = int(fields.get("i", -1))
-        # the ILC's record names its trial and the state it was given; older ones lean on the status
-        # and on the joint state of the same stamp (which may arrive after it)
+        # the ILC's record names its trial and the state it was given; a record without "k" leans on
+        # the status and on the joint state of the same stamp (which may arrive after it)
         k = int(fields["k"]) if "k" in fields else self.k
         if i < 0 or i % self.decimate or k is None:
             return None

@@ -6,7 +6,9 @@
 Both laws run the same experiment (Section VI by default) on the same seeds, vectorised over
 seeds (:func:`pam_offline.runner.run_batch`).  Prints, per trial, the mean and the worst over
 seeds of max|e1| and RMS e1 over [t_delta, T], J = max|eps1|, the input's total variation and
-max|u|, then the target checks of issue 7.  The new law runs ``--long-trials`` trials (its first
+max|u|, then the target checks (:func:`check_targets`: the constraint in every trial, max|e1| and RMS e1
+at the checked trials, no more input variation or max|u| than the paper's law, no divergence).
+The new law runs ``--long-trials`` trials (its first
 ``--trials`` are the comparison: runs are deterministic per seed) to check it does not diverge.
 ``--out DIR`` writes DIR/comparison.json and each run's summary as DIR/<law>/seed_<S>/summary.json.
 Timings are wall-clock on a shared machine: rough.
@@ -56,7 +58,9 @@ def run_law(name: str, params: dict, trials: int, seeds, config: str | None = No
 
 def check_targets(paper: list[dict], new: list[dict], new_long: list[dict], b_eps: float,
                   check_trials=CHECK_TRIALS) -> list[tuple[str, bool, str]]:
-    """(target, passed, figures) for each target of issue 7."""
+    """(target, passed, figures) for each target the new law is held to: |eps1| < b_eps in every
+    trial, max|e1| and RMS e1 at ``check_trials``, total variation and max|u| per trial no higher
+    than the paper's law, and no divergence over the long run."""
     out = []
     bad = [r["k"] for r in new if r["status"] != ["ok"] or not r["constraint_ok"]]
     J = max(r["J"]["worst"] for r in new)

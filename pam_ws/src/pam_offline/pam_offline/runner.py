@@ -98,7 +98,8 @@ def write_trace(out_dir: str, k: int, trace: dict, fmt: str = "npz") -> str:
         np.savetxt(path, cols, delimiter=",", header=",".join(TRACE_FIELDS), comments="", fmt="%.10g")
     else:
         path = os.path.join(out_dir, "traces", f"trial_{k:03d}.npz")
-        # uncompressed: float64 traces shrink by a few % at 25x the cost of writing them (22 ms -> 0.8 ms)
+        # uncompressed: compressing float64 traces shrinks them by a few % and costs far more time to
+        # write (the timing: docs/results-log.md)
         np.savez(path, **{f: trace[f] for f in TRACE_FIELDS})
     return path
 

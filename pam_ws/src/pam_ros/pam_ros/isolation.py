@@ -16,7 +16,8 @@ The transport (``PAM_DDS_TRANSPORT``, or the ``transport`` argument):
 - ``shm``: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, rmw_fastrtps's shared memory plus UDP.
   Fast DDS 2.14 checks a shared-memory port's health inside the first send to it and, against an
   idle listener, sleeps 333 ms holding the participant's send mutex: every publisher of the
-  process waits (README, "The DDS transport").
+  process waits (eProsima/Fast-DDS issue 6535; why ``udp`` is the default, README "Running the
+  nodes by hand").
 """
 from __future__ import annotations
 
