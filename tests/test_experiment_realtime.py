@@ -89,9 +89,9 @@ def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(
             # samples 0 .. the last one answered before the reset (the answer to sample N may still be on its way)
             assert N - 10 <= driver.loops[k]["samples"] <= N, (k, driver.loops[k])
         else:
-            # a trial that ended early (in a clean-clone run the host held the ILC off for 337 ms: the
-            # plant's stale-command duty preloaded the valves and the barrier guard aborted the trial at
-            # sample 673): its window is the samples computed up to the end, each answered or missed
+            # a trial that ended early (a host that holds the ILC off for a few hundred ms: the plant's
+            # stale-command duty preloads the valves and the barrier guard aborts the trial): its window
+            # is the samples computed up to the end, each answered or missed
             computed = summary["ilc_states"] + summary["ilc_states_missed"]
             assert computed - 10 <= driver.loops[k]["samples"] <= computed, (k, summary["reason"], driver.loops[k])
         # consistent figures; how many periods were on time is the host's business (pam_loop_bench

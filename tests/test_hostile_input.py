@@ -1,4 +1,4 @@
-"""Issue 14, one test per finding: hostile or careless input is refused in one line with exit
+"""Hostile or careless input, one test per case: it is refused in one line with exit
 status 2 (no traceback), nothing learned is overwritten or mixed, nothing is written outside
 its folder, no reader hangs, and the verdict tells the truth about diverged trials."""
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 14, property-based: thousands of generated inputs to the message codec, the config and
+"""Property-based: thousands of generated inputs to the message codec, the config and
 trajectory loaders, the weights loader and the report's input.  Each is accepted or refused with
 the module's own error type (BadMessage, ConfigError/TrajectoryError, WeightsError,
 ReportError), never another exception, and nothing is written outside its folder."""

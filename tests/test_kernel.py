@@ -162,8 +162,9 @@ def test_kernel_exp_is_within_an_ulp_of_libm_and_nan_stays_nan():
     want = np.array([math.exp(v) for v in x])
     assert np.max(np.abs(got - want) / np.spacing(want)) <= 1.0
     assert math.isnan(kernel_jit._exp(float("nan")))
-    # outside |x| < 700 the value is not exp's, but the table is read within its bounds (NaN and these
-    # once indexed at INT64_MIN: a CI segfault); the bounds-checked run below holds them to that
+    # outside |x| < 700 the value is not exp's, but the table is read within its bounds (an exponent
+    # taken as an int64 would index NaN and these at INT64_MIN); the bounds-checked run below holds
+    # them to that
     for v in (math.inf, -math.inf, 1e300, -1e300, 1e20):
         kernel_jit._exp(v)
 

@@ -1,4 +1,4 @@
-"""barrier_rim (issue 7): reference-indexed memory, learned initial-error term, Q-filter.
+"""barrier_rim: reference-indexed memory, learned initial-error term, Q-filter.
 
 The closed-loop tests run the real plant (1)-(6) with the Section VI disturbance on a shorter
 horizon (T = 3 s) so that a dozen trials per law take seconds; the full 40/100-trial figures

@@ -1,4 +1,4 @@
-"""pam_live (issue 13 item 4): a real Foxglove WebSocket client (``websockets``; the protocol
+"""pam_live: a real Foxglove WebSocket client (``websockets``; the protocol
 foxglove.websocket.v1, which foxglove-sdk 0.30 names foxglove.sdk.v1) connects to the bridge beside a running lockstep stack, gets the channels
 advertised, subscribes, and decodes the message-data frames: the decimated loop samples of the
 trial equal the ILC's own trace at those samples, eps1 lies inside the band ±b_eps (b_eps read

@@ -1,9 +1,9 @@
 """`pam_ros2` (pam_tools) against the three real node processes on the test module's ROS domain,
-started from the paper's configs as the README's hand-run section does: every verb as a
-subprocess (output in ros2cli's layout, exit status, one-line errors), the params dump that a
+started from the paper's configs as the README's "Running the nodes by hand" does: every verb as
+a subprocess (output in ros2cli's layout, exit status, one-line errors), the params dump that a
 restarted node takes back with --params-file, and a trial started by one shell command.  First,
-on the freshly started nodes: Driver.request_trial, which used to fail with "no answer" because it
-called the trial reset service before the service was discovered (issue 13)."""
+on the freshly started nodes: Driver.request_trial gets its answer even when it is called before
+the trial reset service has been discovered."""
 from __future__ import annotations
 
 import json
@@ -94,11 +94,11 @@ def trial_status(k_at_least: int) -> dict:
 # -- first, on the nodes as they come up ----------------------------------------------------------
 
 def test_driver_request_trial_on_freshly_started_nodes_waits_for_the_service(stack):
-    """Issue 13: right after the three nodes start, Driver.request_trial gets trial 0 (it waits for
+    """Right after the three nodes start, Driver.request_trial gets trial 0 (it waits for
     the service, bounded, instead of sending a request nobody hears)."""
     driver = Driver("pam_ros2_test_driver")
     try:
-        assert not driver.trial_reset.service_is_ready()       # nothing discovered yet: the case of the bug
+        assert not driver.trial_reset.service_is_ready()       # nothing discovered yet: the case this test is for
         answer = driver.request_trial(timeout=60.0)
         assert answer["k"] == 0, answer
         assert driver.spin_until(lambda: any(s["k"] == 0 and s["phase"] == "running" for s in driver.statuses),

@@ -2,9 +2,9 @@
 (TrialSpec, PamParameters, Disturbance, ValveLimits, StateLimits, the controllers' PARAMS tables);
 the node parameter tables take them from there, and the shipped paper YAML files say the same.
 
-This failed before the tables were derived: the shipped ilc_paper.yaml said varpi_bar 1.0 while
-the law's default (and docs/paper-notes.md) is 10, so `ros2 run` with the shipped file ran a
-different law than pam_experiment and pam_offline."""
+So a hand-run stack (`ros2 run` with the shipped files) runs the law pam_experiment and
+pam_offline run: a shipped value that differs from the core's default (varpi_bar 1.0 against the
+law's 10 of docs/paper-notes.md, say) fails here."""
 from __future__ import annotations
 
 import glob

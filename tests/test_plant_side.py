@@ -406,10 +406,9 @@ def test_trial_loop_counts_late_answers_their_longest_run_and_skipped_periods():
 
 
 def test_loop_figures_wait_for_the_answer_to_a_state_read_after_a_stall_past_the_trials_end(rig):
-    """A tick that came 60 periods late near the end of a trial (a serial read that stalled) jumped
-    past sample N + LOOP_SETTLE at once; the figures went out before the controller's answer to that
-    state and counted 1907 of 2001 samples in a clean-clone CI run.  They now wait LOOP_SETTLE ticks,
-    and the trial spans samples 0..N, the stalled periods counted missed."""
+    """A tick that comes 60 periods late near the end of a trial (a serial read that stalled) jumps
+    past sample N + LOOP_SETTLE at once; the figures wait LOOP_SETTLE ticks for the controller's
+    answer to that state, and the trial spans samples 0..N, the stalled periods counted missed."""
     answer, _ = rig.side.reset()
     rig.side.trial_status({"phase": "running", "k": 2, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
     records = []
@@ -451,8 +450,8 @@ def _answer_samples_0_to_49(rig, k):
 
 def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_whole_trial(rig):
     """The reset service and the command topic are served in either order: a reset taken after the
-    grid passed sample N, before the answer to sample N arrived, gave 2000 of 2001 samples in a
-    clean-clone CI run.  The trial ran to its end: its window is 0..N, sample N missed."""
+    grid passed sample N, before the answer to sample N arrived, still ends a trial that ran to its
+    end: its window is 0..N, sample N missed."""
     _answer_samples_0_to_49(rig, 3)
     rig.tick()                                                         # past sample 50 = N, unanswered
     f = rig.side.loop_figures(final=True)                              # the next reset comes first
@@ -469,10 +468,9 @@ def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_who
 
 
 def test_a_reset_served_at_sample_n_before_its_answer_and_the_next_tick_still_gives_the_whole_trial(rig):
-    """The same race one period earlier: the ILC's summary of sample N reached the reference node,
-    and its reset reached the plant, before the command of sample N and before the next tick (2000
-    of 2001 samples, k = 1, in a clean-clone CI run over the serial path).  The state of sample N
-    was read: the trial ran to its end, window 0..N, sample N missed."""
+    """The same race one period earlier: the ILC's summary of sample N reaches the reference node,
+    and its reset reaches the plant, before the command of sample N and before the next tick.  The
+    state of sample N was read: the trial ran to its end, window 0..N, sample N missed."""
     answer, s = _answer_samples_0_to_49(rig, 1)
     assert s[0] == answer["start_ns"] + 50 * 1_000_000                # the state of sample 50 = N was read
     f = rig.side.loop_figures(final=True)                              # the reset, before anything else

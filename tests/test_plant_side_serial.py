@@ -221,11 +221,11 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     assert len(trace["x1"]) == cfg.spec.samples and np.all(np.isfinite(trace["u"]))
     assert node["constraint_ok"]
     # J equals offline's within 5 % when the loop ran every period. Periods the host dropped (the
-    # plant's tick late, the valves on the previous command) move it: 48 and 56 of 2001 in two
-    # clean-clone suites on 2026-12-15 (one per DDS transport) gave J 0.0456 and 0.0459 against
-    # 0.0487 (-6 %). A plumbing fault (units, scaling, a swapped valve) is far outside either bound.
+    # plant's tick late, the valves on the previous command) move it: a few % of the periods dropped
+    # move J by about 6 % (docs/results-log.md); the bounds grow with the share dropped. A plumbing
+    # fault (units, scaling, a swapped valve) is far outside every bound.
     missed = node["ilc_states_missed"]
-    # 2026-12-18, a slow hour of the host (the bare floor itself missed 2.7 % of its periods): 117 of 2001
+    # a slow host drops up to about 6 % of this trial's periods (docs/results-log.md); 10 % is a fault
     assert missed <= 0.10 * cfg.spec.samples, missed
     rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * cfg.spec.samples else 0.25
     assert node["J"] == pytest.approx(off["J"], rel=rel), (
@@ -267,7 +267,7 @@ def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_l
     for t in trials:                                                         # the plant side's loop figures
         loop = t["loop"]
         # the plant's window starts at the first command it receives: a first command or two lost on the
-        # way (best effort, a depth-1 queue behind the reset) shift it (1999 of 2001 in a clean-clone run)
+        # way (best effort, a depth-1 queue behind the reset) shift it by a sample or two
         assert loop is not None and 2001 - 10 <= loop["samples"] <= 2001, t
         assert 0.0 < loop["on_time"] <= 1.0 and loop["latency_p50_ms"] > 0.0 and loop["period_jitter_p99_ms"] >= 0.0
     print("loop figures over the serial path:", [t["loop"] for t in trials])

@@ -174,7 +174,7 @@ def test_trial_selection_understands_lists_ranges_and_last_n():
         select_trials("x", ks)
 
 
-# -- loop health (issue 13 item 5) -----------------------------------------------------------------
+# -- loop health ---------------------------------------------------------------------------------
 
 def _loop_entry(k, on_time, p99, samples=1001, overruns=0, missed=None):
     loop = {"on_time": on_time, "latency_p50_ms": p99 / 2 if p99 is not None else None, "latency_p99_ms": p99,

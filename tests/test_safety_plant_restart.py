@@ -37,8 +37,8 @@ def test_plant_killed_mid_trial_and_restarted_aborts_that_trial_and_the_next_one
         assert driver.spin_until(lambda: "plant up" in plant.log_text(), 30.0, procs)
         driver.wait_for_graph(60.0, procs)
         # and until the ILC hears the new plant by its own count: this process's graph can be ahead
-        # of the ILC's, and a trial started then aborts on a stale sensor before its first state (seen
-        # in a clean-clone CI run: trial 2 ran on the new plant and aborted, x1(0) never measured)
+        # of the ILC's, and a trial started then would abort on a stale sensor before its first state
+        # (x1(0) never measured)
         driver.wait_for_peers(60.0, procs)
         # the next trial: a first reset may still go to the dead plant's service (its entities stay in
         # the graph for a while); the reference node then times it out (aborted, reason) and the

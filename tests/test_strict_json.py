@@ -1,4 +1,4 @@
-"""Strict JSON on every topic and file (issue 13 item 3): what crosses a process boundary as JSON
+"""Strict JSON on every topic and file: what crosses a process boundary as JSON
 (trial status, summary, plant loop figures, the reset answers) and every JSON file pam_offline and
 pam_experiment write parse with a strict parser (``parse_constant`` raising on NaN/Infinity); a
 value that is missing or not finite (a trial aborted before t_delta has no error over

@@ -1,4 +1,4 @@
-"""Trial supervision (issue 13 item 2): the reference node ends a trial whose controller went silent.
+"""Trial supervision: the reference node ends a trial whose controller went silent.
 
 The rule (pam_core.trial_supervisor) without processes: a trial still without a summary T + margin
 after its start is aborted with the reason, its age running on the node's clock (/clock in

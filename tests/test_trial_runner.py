@@ -121,8 +121,8 @@ def test_a_gap_counts_for_each_of_its_samples_in_the_frozen_sensor_run():
 
 
 def test_a_long_gap_ending_in_a_new_state_is_not_a_frozen_sensor():
-    """A 341-sample gap (a process stalled for 0.34 s under load) once aborted a clean-clone CI trial
-    as 'frozen sensor': the gap was counted as repeats of the state that ended it."""
+    """A 341-sample gap (a process stalled for 0.34 s under load) ended by a new state is filled,
+    not counted as repeats of the state that ended it: no 'frozen sensor' abort."""
     runner, _, _ = make(frozen_limit=250)
     i = np.arange(400)
     x1, x2 = REF.x1d[:400] + 1e-4 * np.sin(0.01 * i), REF.x2d[:400]    # a path near the reference
