@@ -1,6 +1,6 @@
 """The stack's DDS transport: UDPv4 on 127.0.0.1 through pam_ros's Fast DDS profile, no shared
 memory (Fast DDS 2.14's SHM port health check stalls every publisher of a process for 333 ms when it
-opens a port to an idle listener; README "The DDS transport").
+opens a port to an idle listener: eProsima/Fast-DDS issue 6535, README "Running the nodes by hand").
 
 The two-process tests run tests/dds_probe.py in child processes on this module's ROS domain, with
 the environment pam_ros.isolation gives every experiment, bench and test."""
