@@ -25,6 +25,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from pam_contract import cdr
 from pam_core import strict_json
+from pam_core.trial_lifecycle import PHASES, status_record   # the trial status record: one builder, ROS-free
 
 # -- names ---------------------------------------------------------------------------------
 JOINT_STATE = "pam/joint_state"          # sensor_msgs/JointState, plant -> ILC, reference
@@ -43,7 +44,6 @@ CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (f
 JOINT_NAME = "pam_joint"
 VALVE_NAMES = ("valve_left", "valve_right")
 TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r", "x1d", "x2d", "dx2d")
-PHASES = ("idle", "running", "ended", "aborted")
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
          TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
@@ -461,14 +461,6 @@ def json_from(msg_or_text) -> dict:
     if not isinstance(record, dict):
         raise BadMessage("record", f"record is a JSON {type(record).__name__}, not an object")
     return record
-
-
-def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
-                  dt: float = 0.0, reference: str = "", x1_0: float | None = None) -> dict:
-    if phase not in PHASES:
-        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
-    return {"k": int(k), "phase": phase, "reason": reason, "start_ns": int(start_ns), "T": float(T),
-            "dt": float(dt), "reference": reference, "x1_0": x1_0}
 
 
 # -- the per-trial trace ---------------------------------------------------------------------

@@ -1,0 +1,316 @@
+"""The trial lifecycle of the reference node, ROS-free: reference_node is a shell around one
+:class:`TrialLifecycle` (it decodes, calls the plant reset, publishes what the object returns).
+
+The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
+
+* **phases**: ``idle`` before the first trial; a trial reset advances k (the first one starts trial
+  ``first_trial``) and asks the plant to reset (the reset is *pending*: :class:`PendingReset`);
+  the plant's answer (x1(0) and the stamp of sample 0) makes the trial ``running`` and its
+  reference is published stamped with that start_ns; the controller's summary of trial k ends it
+  ``ended`` (status ok) or ``aborted`` (any other status, with its reason).
+* **trial reset answers**: refused while a reset is pending, while the plant's reset service is not
+  there, and while a plant is refused; otherwise success with ``{"k", "reference"}`` at once.
+* **superseding reset**: a reset during a running trial aborts it, naming the trial's sample by
+  the clock, ``(now - start_ns) // dt`` from -1 to N.
+* **the plant's facts** (:func:`plant_facts`): a plant whose reset answer states another dt is
+  refused (that trial aborted, every later reset refused with the reason) until that plant's
+  reset service goes away; its u_o and valve range go into the trial status.
+* **plant reset failures**: an answer with success=False, a failed call, a record that is not
+  strict JSON or lacks start_ns or x1_0 aborts the trial ("plant reset failed: ..."); a bad record
+  is also counted as a refusal of kind ``record``; no answer within ``plant_reset_timeout_s``
+  (wall time) aborts it ("plant reset timed out").
+* **supervision** (:class:`TrialSupervisor`): a trial still without a summary T +
+  ``supervision_margin_s`` after its start is aborted ("controller silent: ...").
+* **refusals**: a summary that is not a JSON record is counted (pam_core.refusals.RefusalLog,
+  kind ``record``) and logged, never dropped silently.
+
+Every status the node publishes is built by :func:`status_record`.  The clocks are injected:
+``clock()`` is the node's clock in ns (the plant's time base: system time, or /clock in lockstep),
+``wall()`` monotonic seconds (the plant reset time-out, supervision while the clock stands still).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+from pam_core import strict_json
+from pam_core.refusals import RefusalLog, quiet
+
+PHASES = ("idle", "running", "ended", "aborted")             # of the trial status
+PLANT_FACTS = ("dt", "u_o", "valve_v_min", "valve_v_max")   # of the plant's reset answer, when present
+STATUS_FACTS = ("u_o", "valve_v_min", "valve_v_max")        # of those, what the trial status carries
+DT_TOLERANCE_S = 1e-12
+REFUSAL_KINDS = ("record",)
+
+
+def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
+                  dt: float = 0.0, reference: str = "", x1_0: float | None = None, facts=None) -> dict:
+    """The trial status (pam/trial/status): k, phase, reason, start_ns, T, dt, reference, x1_0,
+    then the plant's facts of STATUS_FACTS that ``facts`` holds."""
+    if phase not in PHASES:
+        raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
+    record = {"k": int(k), "phase": phase, "reason": reason, "start_ns": int(start_ns), "T": float(T),
+              "dt": float(dt), "reference": reference, "x1_0": x1_0}
+    record.update((name, facts[name]) for name in STATUS_FACTS if facts and name in facts)
+    return record
+
+
+def plant_facts(answer: dict, dt: float) -> tuple[dict, str | None]:
+    """(facts, refusal) from the plant's reset answer: ``facts`` holds those of PLANT_FACTS the
+    plant stated (a plant that states none is taken as it is); ``refusal`` is the reason to refuse
+    the trial when the plant's dt disagrees with the reference's ``dt``, else None."""
+    facts = {}
+    for name in PLANT_FACTS:
+        if answer.get(name) is not None:
+            try:
+                facts[name] = float(answer[name])
+            except (TypeError, ValueError):
+                return facts, f"the plant's reset answer has {name}={answer[name]!r}, not a number"
+            if not math.isfinite(facts[name]):
+                return facts, f"the plant's reset answer has {name}={answer[name]!r}, not finite"
+    if "dt" in facts and facts["dt"] <= 0.0:
+        return facts, f"the plant's reset answer has dt={facts['dt']:g} s, not a period"
+    if "dt" in facts and abs(facts["dt"] - dt) > DT_TOLERANCE_S:
+        return facts, (f"the plant runs dt={facts['dt']:g} s ({1.0 / facts['dt']:g} Hz) but the trials have "
+                       f"dt={dt:g} s ({1.0 / dt:g} Hz): start the plant with rate_hz={1.0 / dt:g}")
+    if "valve_v_min" in facts and "valve_v_max" in facts and not facts["valve_v_min"] < facts["valve_v_max"]:
+        return facts, f"the plant's valve range [{facts['valve_v_min']:g}, {facts['valve_v_max']:g}] V is empty"
+    return facts, None
+
+
+class TrialSupervisor:
+    """Watches one trial at a time: ``start`` it, ``check`` it periodically, ``stop`` it when the
+    controller's summary ends it.  ``check`` returns the reason once, when the trial has outlived
+    ``T + margin_s`` without being stopped.  The trial's age runs on the node's clock (/clock in
+    lockstep, wall time in realtime); while that clock stands still (in lockstep the plant steps
+    only on commands, so a dead controller stops /clock too) it runs on wall time, so a dead
+    controller is found in either mode."""
+
+    def __init__(self, T: float, margin_s: float):
+        if not (T > 0.0 and margin_s > 0.0):
+            raise ValueError(f"T={T} s and margin_s={margin_s} s must both be > 0")
+        self.T, self.margin_s = float(T), float(margin_s)
+        self.k = None
+        self.age_s = 0.0
+        self._last = None          # (clock_ns, wall_s) of the previous observation
+
+    @property
+    def limit_s(self) -> float:
+        return self.T + self.margin_s
+
+    def start(self, k: int, clock_ns: int, wall_s: float) -> None:
+        self.k, self.age_s, self._last = int(k), 0.0, (int(clock_ns), float(wall_s))
+
+    def stop(self) -> None:
+        self.k, self._last = None, None
+
+    def observe(self, clock_ns: int, wall_s: float) -> float:
+        """Advance the trial's age to now: by the clock when it moved forward, else by wall time."""
+        if self._last is not None:
+            d_clock = (int(clock_ns) - self._last[0]) * 1e-9
+            d_wall = float(wall_s) - self._last[1]
+            self.age_s += d_clock if d_clock > 0.0 else max(d_wall, 0.0)
+        self._last = (int(clock_ns), float(wall_s))
+        return self.age_s
+
+    def check(self, clock_ns: int, wall_s: float) -> str | None:
+        """None while the trial may still be running; the reason (once) when it outlived T + margin."""
+        if self.k is None:
+            return None
+        age = self.observe(clock_ns, wall_s)
+        if age <= self.limit_s:
+            return None
+        k = self.k
+        self.stop()
+        return (f"controller silent: no summary of trial {k} {age:.1f} s after its start "
+                f"(T = {self.T:g} s + supervision margin {self.margin_s:g} s)")
+
+
+@dataclass(frozen=True)
+class PendingReset:
+    """A trial reset waiting for the plant's answer: trial ``k``, its reference samples, the
+    shell's encoding of them (published once the trial starts) and the wall time of the request."""
+    k: int
+    reference: object               # pam_core.reference.trajectories.ReferenceSamples
+    message: object
+    requested_s: float
+
+
+@dataclass
+class Step:
+    """What the shell does after one event, in this order: publish ``reference`` (the encoded
+    reference) stamped with ``start_ns``, publish each of ``statuses``, call the plant reset for
+    trial ``reset_plant`` (its k), answer the trial reset with ``answer`` = (success, message)."""
+    statuses: list = field(default_factory=list)
+    reference: object = None
+    start_ns: int = 0
+    reset_plant: int | None = None
+    answer: tuple | None = None
+
+
+class TrialLifecycle:
+    """The trials of one reference node over ``trajectories`` (a pam_core.reference.trajectories
+    TrajectorySet; a set that cannot sample trial ``first_trial`` is refused here).
+    ``plant_service``: the plant reset service's name (for the answers);
+    ``encode_reference(k, samples)``: the shell's message of a trial's reference;
+    ``log(level, text)``, level "info" | "warning" | "error"."""
+
+    def __init__(self, trajectories, T: float, dt: float, first_trial: int, supervision_margin_s: float, *,
+                 plant_service: str, encode_reference=lambda k, samples: samples, clock=time.time_ns,
+                 wall=time.monotonic, log=quiet):
+        trajectories.samples(first_trial, T, dt)            # refuses a bad set now
+        self.trajectories, self.T, self.dt = trajectories, float(T), float(dt)
+        self.dt_ns = int(round(self.dt * 1e9))
+        self.N = int(round(self.T / self.dt))
+        self.plant_service, self.encode_reference = plant_service, encode_reference
+        self.clock, self.wall, self.log = clock, wall, log
+        self.k = int(first_trial) - 1
+        self.status = status_record(self.k, "idle", T=self.T, dt=self.dt)
+        self.pending: PendingReset | None = None
+        self.supervisor = TrialSupervisor(self.T, supervision_margin_s)
+        self.supervised_aborts = 0
+        self.plant_refusal = None       # why the plant's last reset answer was refused, if it was
+        self.refusals = RefusalLog(REFUSAL_KINDS, log, clock=lambda: int(self.wall() * 1e9))
+
+    @property
+    def phase(self) -> str:
+        """The status phase, or "resetting" while the plant reset is pending."""
+        return "resetting" if self.pending is not None else self.status["phase"]
+
+    def _status(self, k: int, phase: str, reason: str = "", **fields) -> dict:
+        self.status = status_record(k, phase, reason, T=self.T, dt=self.dt, **fields)
+        return self.status
+
+    def _end(self, phase: str, reason: str = "") -> dict:
+        """The current trial's status with a new phase and reason (the rest of it kept)."""
+        s = self.status
+        return self._status(s["k"], phase, reason, start_ns=s["start_ns"], reference=s["reference"],
+                            x1_0=s["x1_0"], facts=s)
+
+    def sample_now(self) -> int:
+        """The running trial's sample by the clock: (now - start_ns) // dt, from -1 to N."""
+        elapsed = int(self.clock()) - int(self.status["start_ns"])
+        return max(-1, min(self.N, elapsed // self.dt_ns))
+
+    # -- events ------------------------------------------------------------------------------
+    def trial_reset(self, plant_ready: bool) -> Step:
+        """A trial reset request; ``plant_ready``: the plant's reset service is there."""
+        if self.pending is not None:
+            return Step(answer=(False, f"trial {self.pending.k} is still being reset; try again"))
+        if not plant_ready:
+            return Step(answer=(False, f"plant reset service {self.plant_service} is not available"))
+        if self.plant_refusal is not None:
+            return Step(answer=(False, f"trial refused: {self.plant_refusal}"))
+        k = self.k + 1
+        step = Step(reset_plant=k)
+        if self.status["phase"] == "running":
+            self.supervisor.stop()
+            i = self.sample_now()
+            if i >= self.N:
+                reason = "superseded by a trial reset after its last sample, before the controller's summary"
+            else:
+                reason = f"superseded by a trial reset at sample {i}/{self.N}"
+            step.statuses.append(self._end("aborted", reason))
+        ref = self.trajectories.samples(k, self.T, self.dt)
+        self.pending = PendingReset(k, ref, self.encode_reference(k, ref), self.wall())
+        step.answer = (True, strict_json.dumps({"k": k, "reference": ref.name}))
+        return step
+
+    def plant_reset_answered(self, k: int, answer) -> Step:
+        """The plant's answer to the reset of trial k: its decoded record (a dict), or the
+        exception that stands for a failure (the call failed, success=False with its message as
+        the exception's text, or a record refused by its decoder, whose ``kind`` is counted)."""
+        if self.pending is None or self.pending.k != k:
+            return Step()           # timed out meanwhile
+        pending, self.pending = self.pending, None
+        self.k = k
+        name = pending.reference.name
+        start = self._start_of(answer)
+        if isinstance(start, Exception):    # the plant's answer is outside this process: report, don't crash
+            return Step([self._status(k, "aborted", f"plant reset failed: {start}", reference=name)])
+        facts, refusal = plant_facts(answer, self.dt)
+        if refusal is not None:
+            self.plant_refusal = refusal
+            self.log("error", f"trial {k} refused: {refusal}")
+            return Step([self._status(k, "aborted", f"trial refused: {refusal}", reference=name)])
+        start_ns, x1_0 = start
+        status = self._status(k, "running", start_ns=start_ns, reference=name, x1_0=x1_0, facts=facts)
+        self.supervisor.start(k, self.clock(), self.wall())
+        self.log("info", f"trial {k} running: {name}, x1(0) = {x1_0:.6f} rad")
+        return Step([status], reference=pending.message, start_ns=start_ns)
+
+    def _start_of(self, answer):
+        """(start_ns, x1_0) of the plant's answer, or the exception that says why there are none
+        (a record refused by its decoder or without both fields is counted as refused)."""
+        if isinstance(answer, Exception):
+            if getattr(answer, "kind", None) is not None:
+                self.refusals.refuse("plant reset answer", answer.kind, str(answer))
+            return answer
+        try:
+            return int(answer["start_ns"]), float(answer["x1_0"])
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
+            self.refusals.refuse("plant reset answer", "record", f"{type(exc).__name__}: {exc}")
+            return exc
+
+    def summary(self, record: dict) -> Step:
+        """The controller's summary: of the running trial k, it ends the trial."""
+        if record.get("k") != self.k or self.status["phase"] != "running":
+            return Step()
+        self.supervisor.stop()
+        if record.get("status") == "ok":
+            return Step([self._end("ended")])
+        return Step([self._end("aborted", f"{record.get('status')}: {record.get('reason', '')}")])
+
+    def refuse(self, what: str, kind: str, reason: str) -> None:
+        """An input the shell's decoder refused (e.g. a summary that is not a JSON record)."""
+        self.refusals.refuse(what, kind, reason)
+
+    def tick(self, plant_ready: bool, plant_reset_timeout_s: float, supervision_margin_s: float) -> Step:
+        """The periodic check (wall time): supervision of the running trial, a refused plant
+        forgotten once its reset service is gone, the plant reset time-out."""
+        step = Step()
+        reason = self._supervise(supervision_margin_s)
+        if reason is not None:
+            step.statuses.append(self._end("aborted", reason))
+        if self.plant_refusal is not None and not plant_ready:
+            self.plant_refusal = None   # that plant is gone; the next one's answer is judged afresh
+        if self.pending is not None and self.wall() - self.pending.requested_s > plant_reset_timeout_s:
+            self.k, self.pending = self.pending.k, None
+            step.statuses.append(self._status(self.k, "aborted", "plant reset timed out"))
+        return step
+
+    def _supervise(self, margin_s: float) -> str | None:
+        """The reason to abort the running trial once it outlived T + margin without a summary."""
+        if self.status["phase"] != "running" or self.supervisor.k != self.status["k"]:
+            return None
+        self.supervisor.margin_s = float(margin_s)      # settable while running
+        reason = self.supervisor.check(self.clock(), self.wall())
+        if reason is not None:
+            self.supervised_aborts += 1
+            self.log("error", f"trial {self.status['k']} aborted: {reason}")
+        return reason
+
+    # -- /diagnostics ------------------------------------------------------------------------
+    def diagnostic_values(self) -> dict:
+        """Trial phase and k, progress (by the clock), supervision (the refusals: ``refusals``)."""
+        s = self.status
+        values = {"phase": s["phase"], "k": s["k"], "reason": s["reason"] or "none",
+                  "reference": s.get("reference") or "none",
+                  "sample": self.sample_now() if s["phase"] == "running" else None, "N": self.N,
+                  "plant_reset_pending": self.pending is not None}
+        values["supervised_aborts"] = self.supervised_aborts
+        values["trial_age_s"] = self.supervisor.age_s if self.supervisor.k is not None else None
+        return values
+
+    def problems(self) -> list:
+        """(level, text), level "error" | "warning": a refused plant, an aborted trial (a silent
+        controller is an error)."""
+        problems = []
+        if self.plant_refusal is not None:
+            problems.append(("error", f"trials refused: {self.plant_refusal}"))
+        s = self.status
+        if s["phase"] == "aborted":
+            silent = s["reason"].startswith("controller silent")
+            problems.append(("error" if silent else "warning", f"trial {s['k']} aborted: {s['reason']}"))
+        return problems
