@@ -92,7 +92,7 @@ def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(
             # a trial that ended early (in a clean-clone run the host held the ILC off for 337 ms: the
             # plant's stale-command duty preloaded the valves and the barrier guard aborted the trial at
             # sample 673): its window is the samples computed up to the end, each answered or missed
-            computed = summary["ilc_states"] + summary["ilc_states_missed"]
+            computed = summary["ilc_states"] + summary["filled_samples"]
             assert computed - 10 <= driver.loops[k]["samples"] <= computed, (k, summary["reason"], driver.loops[k])
         # consistent figures; how many periods were on time is the host's business (pam_loop_bench
         # measures that against the floor of the same host): here only that the loop closed

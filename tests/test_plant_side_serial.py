@@ -224,12 +224,12 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     # plant's tick late, the valves on the previous command) move it: 48 and 56 of 2001 in two
     # clean-clone suites on 2026-12-15 (one per DDS transport) gave J 0.0456 and 0.0459 against
     # 0.0487 (-6 %). A plumbing fault (units, scaling, a swapped valve) is far outside either bound.
-    missed = node["ilc_states_missed"]
+    missed = node["filled_samples"]
     # 2026-12-18, a slow hour of the host (the bare floor itself missed 2.7 % of its periods): 117 of 2001
     assert missed <= 0.10 * cfg.spec.samples, missed
     rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * cfg.spec.samples else 0.25
     assert node["J"] == pytest.approx(off["J"], rel=rel), (
-        {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_states_missed", "ilc_longest_gap",
+        {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_longest_gap",
                                   "ilc_compute_max_ms", "max_e1", "saturated")},
         {k: off.get(k) for k in ("max_e1", "saturated")}, procs[1].log_text()[-1500:])
     assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)

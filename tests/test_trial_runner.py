@@ -249,8 +249,8 @@ def test_controller_loop_figures_from_arrival_and_send_times():
     for i, t in enumerate([0, 1_000_000, 3_000_000, 4_000_000]):
         g.record(t, t + 100_000, i + (i >= 2))
     assert g.figures()["ilc_state_period_jitter_p99_ms"] == pytest.approx(0.0)
-    out = f.figures(missed=2, longest_gap=2)
-    assert out["ilc_states"] == 200 and out["ilc_states_missed"] == 2 and out["ilc_longest_gap"] == 2
+    out = f.figures(longest_gap=2)
+    assert out["ilc_states"] == 200 and out["ilc_longest_gap"] == 2 and "ilc_states_missed" not in out
     assert out["ilc_state_period_max_ms"] == pytest.approx(3.0)
     assert out["ilc_state_period_jitter_p99_ms"] == pytest.approx(0.0)      # 1 of 199 periods is late: p99 = 0
     assert out["ilc_compute_p50_ms"] == pytest.approx(0.2) and out["ilc_compute_max_ms"] == pytest.approx(1.0)

@@ -9,8 +9,9 @@ trial's end (:meth:`ControllerLoopFigures.figures`):
   computed states being (their sample indices apart) x dt;
 * ``ilc_state_period_max_ms``: the longest time between two states;
 * ``ilc_compute_p50_ms`` / ``_p99_ms`` / ``_max_ms``: state arrival -> command sent;
-* ``ilc_states_missed``: samples whose state never arrived (computed with the state interpolated
-  across the gap, see pam_core.ilc.trial_runner), ``ilc_longest_gap``: the most in a row.
+* ``ilc_longest_gap``: the most samples in a row whose state never arrived (computed with the
+  state interpolated across the gap, see pam_core.ilc.trial_runner; the summary entry counts them
+  all as ``filled_samples``).
 """
 from __future__ import annotations
 
@@ -33,12 +34,12 @@ class ControllerLoopFigures:
         self._sent.append(sent_ns)
         self._index.append(i)
 
-    def figures(self, missed: int = 0, longest_gap: int = 0) -> dict:
+    def figures(self, longest_gap: int = 0) -> dict:
         nan = float("nan")
         a = np.asarray(self._arrived, dtype=float)
         compute = (np.asarray(self._sent, dtype=float) - a) * 1e-6
         periods = np.diff(a)
-        out = {"ilc_states": int(len(a)), "ilc_states_missed": int(missed), "ilc_longest_gap": int(longest_gap),
+        out = {"ilc_states": int(len(a)), "ilc_longest_gap": int(longest_gap),
                "ilc_state_period_jitter_p99_ms": period_jitter_ms(periods, np.diff(self._index) * self.dt_ns),
                "ilc_state_period_max_ms": float(periods.max()) * 1e-6 if len(periods) else nan,
                "ilc_compute_p50_ms": float(np.median(compute)) if len(compute) else nan,
