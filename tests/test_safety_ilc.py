@@ -1,8 +1,9 @@
 """Bad messages at the ILC node (its own process, real DDS), refused, counted by kind and never
-reaching the learning law or the valves: joint states with wrong/missing names, wrong lengths,
-NaN/inf values or stamps going back, and references that are malformed or do not match the
-controller's grid.  The test process plays plant and reference node: it publishes the trial
-status and reference (latched) and the joint states, and reads the valve commands.
+reaching the learning law or the valves: joint states with wrong/missing names, wrong lengths or
+NaN/inf values, and references that are malformed.  The test process plays plant and reference
+node: it publishes the trial status and reference (latched) and the joint states, and reads the
+valve commands.  (The controller side's own rules -- stamps going back, a reference that does not
+match the controller's grid -- are tested without processes in tests/test_controller_side.py.)
 
 Proof that nothing reached the law: after the bad messages, each good sample's command equals
 the command an offline controller (same class, same gains, same ValveStage) computes for the good
@@ -149,18 +150,14 @@ def test_bad_joint_states_are_refused_counted_and_never_reach_the_law_or_the_val
                               or f"refused [{kind}]" in ilc.proc.log_text()), (kind, ilc.proc.log_text())
     assert not [c for c in ilc.commands if c[0] == stamp1]          # no valve command answered them
     got.append(ilc.answer(stamp1, *good[1][1:]))
-    # a state older than the last sample: refused as stamp_backwards (not answered, not computed)
-    ilc.state_pub.publish(C.joint_state_msg(START, 0.9, 5.0))
-    assert ilc.spin_until(lambda: ilc.refused("joint state", "stamp_backwards") == 1), ilc.proc.log_text()
     got.append(ilc.answer(START + 2 * DT_NS, *good[2][1:]))
     for (gl, gr), (el, er) in zip(got, expected):
         assert gl == pytest.approx(el, abs=1e-12) and gr == pytest.approx(er, abs=1e-12)
     assert ilc.proc.log_text().count("refused [names]") >= 1 and ilc.refused("joint state", "length") == 1
 
 
-def test_bad_references_are_refused_and_a_grid_mismatch_aborts_the_trial_unlearned(ilc):
+def test_bad_references_are_refused_by_kind_before_anything_uses_them(ilc):
     ref = paper_pair().samples(0, T, DT)
-    summaries = ilc.summaries               # k -> the ILC's summary of trial k
     # a NaN in the reference, and a reference for another joint: refused before anything uses them
     msg = C.reference_msg(0, ref.name, START, DT, ref.x1d, ref.x2d, ref.dx2d)
     msg.points[10].positions = [float("nan")]
@@ -170,21 +167,11 @@ def test_bad_references_are_refused_and_a_grid_mismatch_aborts_the_trial_unlearn
     msg.joint_names = ["elbow"]
     ilc.ref_pub.publish(msg)
     assert ilc.spin_until(lambda: ilc.refused("reference", "names") == 1), ilc.proc.log_text()
-    # a reference one sample short of the trial: the trial is aborted with the reason, never begun
-    ilc.start_trial(0, ref, X1_0, points=len(ref) - 1)
-    assert ilc.spin_until(lambda: 0 in summaries), ilc.proc.log_text()
-    s0 = summaries[0]
-    assert s0["status"] == "aborted" and f"{len(ref) - 1} samples" in s0["reason"]
-    assert ilc.refused("reference", "reference_grid") == 1
-    # and another dt: aborted likewise
-    ilc.start_trial(1, ref, X1_0, dt=2e-3)
-    assert ilc.spin_until(lambda: 1 in summaries), ilc.proc.log_text()
-    s1 = summaries[1]
-    assert s1["status"] == "aborted" and "dt=0.002" in s1["reason"]
-    # nothing was learned from either: a good trial 2 answers as a controller that never learned
-    ilc.start_trial(2, ref, X1_0)
+    # neither armed a trial: a good trial 0 then answers as a controller that never learned
+    ilc.start_trial(0, ref, X1_0)
     got = ilc.answer(START, X1_0, 0.0)
     assert got == pytest.approx(offline_commands(ref, [(0, X1_0, 0.0)])[0], abs=1e-12)
+    assert not ilc.summaries
 
 
 def test_learning_parameters_cannot_change_during_a_trial_and_the_refusal_names_them(ilc):
