@@ -347,8 +347,10 @@ def test_a_trial_to_its_end_gives_the_runners_summary_entry_with_loop_figures_co
     assert sum(len(o.signals) for o in out if o.signals is not None) + len(done.signals) == N + 1
     assert s.gc.calls == ["disable", "enable", "collect"]
     values, counters, problems = s.side.diagnostics(1, {"rate_hz": 1.0})
-    assert (values["trials_ok"], values["last_trial"], values["last_status"], values["phase"]) == (1, 0, "ok", "running")
-    assert counters == {"samples": N + 1, "saturated": done.entry["saturated"], "filled_samples": 0}
+    assert (values["trials_ok"], values["last_trial"], values["last_status"]) == (1, 0, "ok")
+    assert values["phase"] == "running"                   # the latched status's phase, between trials
+    saturated = done.entry["saturated"]
+    assert counters == {"samples": N + 1, "saturated": saturated, "filled_samples": 0}
     assert problems == [] and values["rate_hz"] == 1.0 and values["next_k"] == 1
     # trial 1 is the last_trial: its end asks for no further trial; a gap is counted
     s.start(1)
@@ -357,8 +359,9 @@ def test_a_trial_to_its_end_gives_the_runners_summary_entry_with_loop_figures_co
     done = s.finished(s.side.trial_status({"k": 1, "phase": "aborted", "reason": "reset"}))
     assert not done.request_next and done.entry["filled_samples"] == 3 and done.entry["ilc_longest_gap"] == 3
     values, counters, problems = s.side.diagnostics(0, {})
-    assert counters == {"samples": N + 1 + 5, "saturated": counters["saturated"], "filled_samples": 3}
-    assert values["trials_aborted"] == 1 and values["filled_samples_trial"] == 3 and values["joint_state_publishers"] == 0
+    assert counters == {"samples": N + 1 + 5, "saturated": saturated + done.entry["saturated"], "filled_samples": 3}
+    assert values["trials_aborted"] == 1 and values["filled_samples_trial"] == 3
+    assert values["joint_state_publishers"] == 0
     assert problems == ["trial 1 aborted: trial reset during the trial: reset"]
 
 
