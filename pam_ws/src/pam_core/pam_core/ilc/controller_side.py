@@ -38,7 +38,8 @@ duties around it:
 
 ``settings`` is a mapping read when a value is used (the node's parameters that may change at
 runtime: ``sensor_timeout_s``, ``auto_advance``, ``last_trial``); ``clock()`` is monotonic s (the
-watchdog), ``perf()`` perf-counter ns (the loop figures, the loop window).
+watchdog, the loop window of /diagnostics, log throttling), ``perf()`` perf-counter ns (the loop
+figures of each trial).
 """
 from __future__ import annotations
 
@@ -77,12 +78,12 @@ class ControllerConfig:
     delta_u: float
     valve_limits: ValveLimits
     state_limits: StateLimits
-    frozen_sensor_s: float = 0.25
-    weights_dir: str = ""
-    fresh_start: bool = False
-    archive_weights: bool = False
-    state_every: int = 10
-    signals_block: int = 100
+    frozen_sensor_s: float
+    weights_dir: str
+    fresh_start: bool
+    archive_weights: bool
+    state_every: int
+    signals_block: int
 
     @classmethod
     def from_values(cls, v) -> ControllerConfig:
@@ -172,7 +173,8 @@ class ControllerSide:
         self.closing = False
         self.joined_late = None         # k of a trial already running when this object came up
         self.loop_figures = ControllerLoopFigures(self.dt)
-        self.loop_stats = LoopStats(self.dt, break_after_s=0.05, clock=perf)   # one tick per computed sample
+        # one tick per computed sample, on the monotonic clock
+        self.loop_stats = LoopStats(self.dt, break_after_s=0.05, clock=lambda: round(self.clock() * 1e9))
         self.trial_counts = collections.Counter()         # finished trials by status
         self.sample_counts = collections.Counter()        # samples, saturated, filled of the finished trials
         self.last_summary = None
