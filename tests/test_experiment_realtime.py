@@ -92,7 +92,7 @@ def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(
             # a trial that ended early (a host that holds the ILC off for a few hundred ms: the plant's
             # stale-command duty preloads the valves and the barrier guard aborts the trial): its window
             # is the samples computed up to the end, each answered or missed
-            computed = summary["ilc_states"] + summary["ilc_states_missed"]
+            computed = summary["ilc_states"] + summary["filled_samples"]
             assert computed - 10 <= driver.loops[k]["samples"] <= computed, (k, summary["reason"], driver.loops[k])
         # consistent figures; how many periods were on time is the host's business (pam_loop_bench
         # measures that against the floor of the same host): here only that the loop closed

@@ -224,12 +224,12 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     # plant's tick late, the valves on the previous command) move it: a few % of the periods dropped
     # move J by about 6 % (docs/results-log.md); the bounds grow with the share dropped. A plumbing
     # fault (units, scaling, a swapped valve) is far outside every bound.
-    missed = node["ilc_states_missed"]
+    missed = node["filled_samples"]
     # a slow host drops up to about 6 % of this trial's periods (docs/results-log.md); 10 % is a fault
     assert missed <= 0.10 * cfg.spec.samples, missed
     rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * cfg.spec.samples else 0.25
     assert node["J"] == pytest.approx(off["J"], rel=rel), (
-        {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_states_missed", "ilc_longest_gap",
+        {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_longest_gap",
                                   "ilc_compute_max_ms", "max_e1", "saturated")},
         {k: off.get(k) for k in ("max_e1", "saturated")}, procs[1].log_text()[-1500:])
     assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
