@@ -183,7 +183,7 @@ def test_ilc_node_takes_an_integer_for_a_float_parameter_and_archives_on_request
 @pytest.mark.parametrize("extra, config, needles", [
     (["--seed", "-1"], "", ["seed=-1", "[0,"]),
     (["--set", "c=[1,2"], "", ["--set", "not valid YAML"]),
-    ([], "trial: {T: 7.0, dt: 1.0e-9}\n", ["7000000001 samples", "GiB, over the budget"]),
+    ([], "trial: {T: 7.0, rate_hz: 1.0e+9}\n", ["7000000001 samples", "GiB, over the budget"]),
     ([], "trial: {T: 1.0e+5}\ncontroller: {params: {rbf_m: 1000}}\n", ["1000 RBF centres", "757.0 GiB"]),
     ([], "disturbance: {a_rand: .inf}\n", ["disturbance.a_rand=inf", "finite"]),
     ([], "simulation: {substeps: 1.0e+9}\n", ["substeps=1000000000"]),
@@ -206,7 +206,7 @@ def test_pam_offline_refuses_bad_input_in_one_line_before_trial_0(tmp_path, caps
 
 
 def test_yaml_1_1_floats_are_read_as_floats(tmp_path, capsys):
-    cfg = quick_config(tmp_path, "").replace("T: 1.0", "T: 1.0, dt: 1e-3")
+    cfg = quick_config(tmp_path, "").replace("T: 1.0", "T: 1.0, rate_hz: 1e3")
     assert offline_main(["--config", cfg, "--quiet"]) == 0
     assert "1/1 trials completed" in capsys.readouterr().out
 
@@ -278,7 +278,7 @@ def test_pam_experiment_force_archives_the_weights_and_replaces_the_rest(tmp_pat
 
 # -- verdicts ------------------------------------------------------------------------------------
 def test_every_trial_diverged_is_never_a_constraint_held(tmp_path, capsys):
-    cfg = quick_config(tmp_path, "simulation: {x1_0_base: 1.0e+10}\ntrials: 2\n")    # the later key wins
+    cfg = quick_config(tmp_path, "simulation: {start_pose_rad: 1.0e+10}\ntrials: 2\n")    # the later key wins
     assert offline_main(["--config", cfg, "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "0/2 trials completed" in out and "held in every trial: NO (2 diverged of 2 trials)" in out

@@ -232,9 +232,10 @@ def test_trace_decoder_accepts_or_raises_bad_message(label0, size0, label1, size
 
 
 # -- the config and trajectory loaders ---------------------------------------------------------
-SECTION_KEYS = {"trial": ["T", "dt", "t_delta", "b_eps"], "simulation": ["substeps", "x1_0_base", "x1_0_spread"],
-                "disturbance": ["a_sin", "a_rand", "use_rand", "a_sgn"], "valves": ["v_min", "v_max", "rate_limit"],
-                "limits": ["angle", "velocity"], "plant": ["r", "units"], "controller": ["name", "params"]}
+SECTION_KEYS = {"trial": ["T", "rate_hz", "t_delta", "b_eps"],
+                "simulation": ["substeps", "start_pose_rad", "x1_0_spread"],
+                "disturbance": ["a_sin", "a_rand", "use_rand", "a_sgn"],
+                "valves": ["valve_v_min", "valve_v_max", "valve_rate_limit"], "limits": ["angle_limit", "velocity_limit"], "plant": ["r", "units"], "controller": ["name", "params"]}
 values = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12), floats,
                    st.sampled_from(["1e-3", "abc", "7", ".inf", "paper", "barrier", "pid", ""]),
                    st.lists(st.integers(0, 3), max_size=3), st.dictionaries(st.sampled_from(["c", "rbf_m", "x"]),

@@ -118,7 +118,7 @@ def test_kernel_equals_scalar_path_where_a_period_turns_the_joint_beyond_the_sin
     from pam_offline import kernel_jit
 
     changes = dict(limits=StateLimits(angle=2.5, velocity=200.0), controller_params={"lambda_p": 200.0},
-                   x1_0_base=1.5)
+                   start_pose_rad=1.5)
     cfg = short("pid", trials=2, **changes)
     cfg.spec = TrialSpec(T=2.0, dt=0.08, t_delta=1.0, b_eps=0.15)
     exact, _, _ = run_experiment(cfg, out_dir=str(tmp_path))

@@ -14,7 +14,7 @@ def test_yaml_overlays_defaults_and_builds_the_user_trajectory_set(tmp_path):
         "trial: {T: 2.0}\n"
         "plant: {units: paper, b_v: 3.0}\n"
         "disturbance: {use_rand: false}\n"
-        "valves: {v_min: 0.0, v_max: 10.0}\n"
+        "valves: {valve_v_min: 0.0, valve_v_max: 10.0}\n"
         "controller: {name: pid, params: {lambda_p: 10.0}}\n"
         "trajectories:\n"
         "  trajectories:\n"
@@ -31,7 +31,7 @@ def test_yaml_overlays_defaults_and_builds_the_user_trajectory_set(tmp_path):
     assert proc.returncode == 0, proc.stderr
     s = json.loads((out / "summary.json").read_text())
     assert [t["reference"] for t in s["trials"]] == ["s1", "tab", "s1"]
-    assert s["T"] == 2.0 and s["config"]["valves"]["v_max"] == 10.0
+    assert s["T"] == 2.0 and s["config"]["valves"]["valve_v_max"] == 10.0
 
 
 @pytest.mark.parametrize("text, message", [

@@ -179,7 +179,7 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
     params["plant_node"] = {"backend": "serial_line", "rate_hz": 1000.0, "u_o": cfg.plant.u_o,
                             "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max,
-                            "start_pose_rad": cfg.x1_0_base, "realtime_priority": 50,
+                            "start_pose_rad": cfg.start_pose_rad, "realtime_priority": 50,
                             # a read answered late on this shared machine is no device fault here (a device
                             # error preloads at once, tests/test_plant_side.py): 50 ms instead of the rig's 5
                             "io_timeout_s": 0.05}
@@ -247,7 +247,7 @@ def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_l
 
     cfg = load_config(None, controller="barrier", trials=2, seed=4)
     procs = start_rig(tmp_path, dict(os.environ), seed=cfg.seed, spread=cfg.x1_0_spread,
-                      driver_params={"u_o": cfg.plant.u_o, "start_pose_rad": cfg.x1_0_base, "io_timeout_s": 0.05})
+                      driver_params={"u_o": cfg.plant.u_o, "start_pose_rad": cfg.start_pose_rad, "io_timeout_s": 0.05})
     out = tmp_path / "exp"
     try:
         run = subprocess.run([executable("pam_bringup", "pam_experiment"), "--plant", "external", "--trials", "2",

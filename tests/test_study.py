@@ -23,7 +23,7 @@ from pam_study.spec import configure, load_study
 
 STUDY = """
 name: tiny
-base: {trial: {T: 1.0, dt: 0.001, t_delta: 0.5, b_eps: 0.15}}
+base: {trial: {T: 1.0, rate_hz: 1000.0, t_delta: 0.5, b_eps: 0.15}}
 controllers: [barrier, pid]
 trials: 3
 seeds: {start: 4, count: 6}

@@ -34,10 +34,11 @@ from trajectory_msgs.msg import JointTrajectory
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controller_loop import ControllerLoopFigures
 from pam_core.loop_stats import LoopStats
-from pam_core.plant.model import PamParameters
+from pam_core import sections
+from pam_core.params import ParamSpec
 from pam_contract import contract as C
 from pam_ros import diagnostics as D
-from pam_ros.params import REALTIME_PRIORITY, Param, ParameterTable, apply_realtime_priority, run_node
+from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_priority, run_node
 from pam_core.ilc.controllers import REGISTRY, TrialSpec, controller_names, make_controller
 from pam_core.ilc.safety import SensorWatchdog, StateLimits, late_join_refusal, trial_facts_mismatch
 from pam_core.ilc.trial import trial_size_check
@@ -45,39 +46,27 @@ from pam_core.ilc.trial_runner import TrialRunner
 from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes
 from pam_core.reference.trajectories import ReferenceSamples
 
-# defaults, ranges and meanings of the trial, plant and valve facts come from the core objects that
-# own them (TrialSpec, PamParameters, ValveLimits, StateLimits): one source for every parameter
-_SPEC = TrialSpec()
+# the trial, plant and valve facts are the entries of the configuration sections (pam_core.sections:
+# the same entries the plant and reference nodes and pam_offline's YAML use), read-only here
 NODE_PARAMS = (
-    Param("controller", "barrier", "control law", choices=tuple(controller_names()), read_only=True),
-    Param("rate_hz", 1.0 / _SPEC.dt, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
-    Param("T", _SPEC.T, "trial length (s)", 1e-3, 1e5, read_only=True),
-    Param("t_delta", _SPEC.t_delta, "(29)-(30) time by which e1* reaches 0 (s)", 1e-6, 1e5, read_only=True),
-    Param("b_eps", _SPEC.b_eps, "(35) bound of |eps1| (rad)", 1e-9, 10.0, read_only=True),
-    Param("u_o", PamParameters.u_o, "(1) preload voltage (V)", -1e3, 1e3, read_only=True),
-    Param("delta_u", PamParameters.delta_u, "(1) voltage distribution", 1e-9, 1e3, read_only=True),
-    Param("valve_v_min", ValveLimits.v_min, "lowest valve voltage commanded (V)", -1e3, 1e3, read_only=True),
-    Param("valve_v_max", ValveLimits.v_max, "highest valve voltage commanded (V)", -1e3, 1e3, read_only=True),
-    Param("valve_rate_limit", ValveLimits.rate_limit, "valve slew limit (V/s); 0 disables it", 0.0, 1e9, read_only=True),
-    Param("angle_limit", StateLimits.angle, "trial stops (diverged) beyond this |x1| (rad)", 1e-6, 1e3,
-          read_only=True),
-    Param("velocity_limit", StateLimits.velocity, "trial stops (diverged) beyond this |x2| (rad/s)", 1e-6, 1e6,
-          read_only=True),
-    Param("weights_dir", "", "directory of the learned weights ('' = not persisted)", read_only=True),
-    Param("fresh_start", False, "start learning from zero; refused when weights_dir holds weights, "
-          "unless archive_weights", read_only=True),
-    Param("archive_weights", False, "with fresh_start: first move the weights files in weights_dir to "
-          "weights_dir/archive-<run>/ (never deleted)", read_only=True),
-    Param("state_every", 10, "publish pam/ilc/state (the controller's signals, for a live view) every this many "
-          "samples; 1 = every sample (costs loop time)", 1, 100000, read_only=True),
-    Param("signals_block", 100, "samples per pam/ilc/signals message: every sample's signals, sent in blocks "
-          "after the commands (the complete record, off the per-period path)", 1, 100000, read_only=True),
-    Param("auto_advance", False, "request the next trial at the end of each trial"),
-    Param("last_trial", -1, "with auto_advance: no request after this trial (-1: never stop)", -1, 10**9),
-    Param("sensor_timeout_s", 0.5, "abort a running trial after this long without a joint state (s)",
-          1e-3, 600.0),
-    Param("frozen_sensor_s", 0.25, "abort a running trial when the joint state (angle and velocity) stays "
-          "exactly the same for this long (s); 0 disables the check", 0.0, 600.0),
+    ParamSpec("controller", "barrier", "control law", choices=tuple(controller_names()), read_only=True),
+    *sections.read_only(sections.TRIAL + sections.pick(sections.PLANT, "u_o", "delta_u") + sections.VALVES
+                        + sections.LIMITS),
+    ParamSpec("weights_dir", "", "directory of the learned weights ('' = not persisted)", read_only=True),
+    ParamSpec("fresh_start", False, "start learning from zero; refused when weights_dir holds weights, "
+              "unless archive_weights", read_only=True),
+    ParamSpec("archive_weights", False, "with fresh_start: first move the weights files in weights_dir to "
+              "weights_dir/archive-<run>/ (never deleted)", read_only=True),
+    ParamSpec("state_every", 10, "publish pam/ilc/state (the controller's signals, for a live view) every this many "
+              "samples; 1 = every sample (costs loop time)", 1, 100000, read_only=True),
+    ParamSpec("signals_block", 100, "samples per pam/ilc/signals message: every sample's signals, sent in blocks "
+              "after the commands (the complete record, off the per-period path)", 1, 100000, read_only=True),
+    ParamSpec("auto_advance", False, "request the next trial at the end of each trial"),
+    ParamSpec("last_trial", -1, "with auto_advance: no request after this trial (-1: never stop)", -1, 10**9),
+    ParamSpec("sensor_timeout_s", 0.5, "abort a running trial after this long without a joint state (s)",
+              1e-3, 600.0),
+    ParamSpec("frozen_sensor_s", 0.25, "abort a running trial when the joint state (angle and velocity) stays "
+              "exactly the same for this long (s); 0 disables the check", 0.0, 600.0),
     REALTIME_PRIORITY,
 )
 

@@ -35,15 +35,16 @@ from trajectory_msgs.msg import JointTrajectory
 from pam_contract import contract as C
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
 from pam_ros import diagnostics as D
-from pam_ros.params import Param, ParameterTable, run_node
+from pam_core.params import ParamSpec
+from pam_ros.params import ParameterTable, run_node
 
 LIVE_PARAMS = (
-    Param("host", "127.0.0.1", "address the WebSocket server binds (0.0.0.0: every interface)", read_only=True),
-    Param("port", 8765, "WebSocket port (0: any free port, printed at start)", 0, 65535, read_only=True),
-    Param("decimate", 10, "forward one loop sample in this many", 1, 100000, read_only=True),
-    Param("b_eps", 0.0, "the constraint band b_eps (rad) drawn around eps1; 0: ask the ILC node", 0.0, 100.0,
-          read_only=True),
-    Param("ilc_node", "/ilc_node", "the ILC node whose b_eps parameter is read", read_only=True),
+    ParamSpec("host", "127.0.0.1", "address the WebSocket server binds (0.0.0.0: every interface)", read_only=True),
+    ParamSpec("port", 8765, "WebSocket port (0: any free port, printed at start)", 0, 65535, read_only=True),
+    ParamSpec("decimate", 10, "forward one loop sample in this many", 1, 100000, read_only=True),
+    ParamSpec("b_eps", 0.0, "the constraint band b_eps (rad) drawn around eps1; 0: ask the ILC node", 0.0, 100.0,
+              read_only=True),
+    ParamSpec("ilc_node", "/ilc_node", "the ILC node whose b_eps parameter is read", read_only=True),
 )
 LOOP_CHANNEL = "/pam/live/loop"
 HEALTH_CHANNEL = "/pam/live/health"

@@ -1,29 +1,31 @@
 """One experiment's settings, from defaults (the paper's Section VI) overlaid with a YAML file.
 
-YAML layout (every key optional)::
+YAML layout (every key optional; the names of pam_core.sections, which the node parameters use too)::
 
-    trial:        {T: 7.0, dt: 0.001, t_delta: 1.0, b_eps: 0.15}
-    plant:        {units: paper, r: 4.0, ...}          # pam_core.plant.model.PamParameters
-    disturbance:  {use_rand: true, a_sin: 0.5, ...}    # pam_core.plant.model.Disturbance
-    simulation:   {substeps: 1, x1_0_base: 0.7, x1_0_spread: 0.1}
-    valves:       {v_min: 0.0, v_max: 10.0, rate_limit: 0.0}
-    limits:       {angle: 2.5, velocity: 20.0}
+    trial:        {rate_hz: 1000.0, T: 7.0, t_delta: 1.0, b_eps: 0.15}    # TrialSpec, dt = 1 / rate_hz
+    plant:        {units: paper, r: 4.0, u_o: 2.5, ...}                     # pam_core.plant.model.PamParameters
+    disturbance:  {use_rand: true, a_sin: 0.5, ...}                         # pam_core.plant.model.Disturbance
+    simulation:   {substeps: 1, start_pose_rad: 0.7, x1_0_spread: 0.1}
+    valves:       {valve_v_min: -20.0, valve_v_max: 25.0, valve_rate_limit: 0.0}
+    limits:       {angle_limit: 2.5, velocity_limit: 20.0}
     controller:   {name: barrier, params: {c: 5.0, ...}}
     trajectories: paper                                # or a spec, see pam_core.reference.trajectories
 
 Every value is checked against the kind of its default before anything is built (a number,
 finite; true/false; a string); floats written ``1e-3`` (a string to YAML 1.1) are read as
-floats.  A trial's size is bounded: T / dt samples times the learned profiles (RBF centres)
-must fit :data:`MEMORY_BUDGET`, and every trajectory of the set is sampled once at load time,
-so that a table too short for T or an inconsistent reference is refused before trial 0.
-Errors are :class:`ConfigError` (a ValueError), one line each.
+floats.  A key of the former vocabulary (``trial.dt``, ``simulation.x1_0_base``, ``valves.v_min``,
+...) is refused with the name that replaced it.  A trial's size is bounded: T / dt samples times
+the learned profiles (RBF centres) must fit :data:`MEMORY_BUDGET`, and every trajectory of the
+set is sampled once at load time, so that a table too short for T or an inconsistent reference is
+refused before trial 0.  Errors are :class:`ConfigError` (a ValueError), one line each.
 """
 from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field
 
+from pam_core import sections
 from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
@@ -31,10 +33,11 @@ from pam_core.ilc.trial import MEMORY_BUDGET, trial_size_check
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
 
-# bytes one trial may take: samples x (trace fields + learned rows) x 8 (float64)
+# bytes one trial may take: samples x (trace fields + learned rows) x 8 (float64): MEMORY_BUDGET
 MAX_TRIALS = 1_000_000
 MAX_SUBSTEPS = 1000
 MAX_SEED = 2 ** 63 - 1
+TOP_LEVEL = set(sections.SECTIONS) | {"controller", "trajectories", "trials", "seed"}
 
 
 class ConfigError(ValueError):
@@ -81,22 +84,21 @@ def _section(data: dict, name: str) -> dict:
     return dict(value)
 
 
-def _overlay(cls, base, values: dict | None, section: str):
-    values = dict(values or {})
-    known = {f.name: f for f in fields(cls) if f.init}
-    unknown = set(values) - set(known)
+def section_values(data: dict, name: str) -> dict:
+    """The values of section ``name`` (pam_core.sections) in ``data``: the defaults overlaid with the
+    given keys, each typed against its default; an unknown key or one of the former vocabulary is
+    refused (ConfigError)."""
+    given = _section(data, name)
+    table = sections.SECTIONS[name]
+    values = sections.defaults(table)
+    for key in given:
+        if f"{name}.{key}" in sections.RENAMED:
+            raise ConfigError(f"{name}.{key}: renamed {sections.RENAMED[f'{name}.{key}']}")
+    unknown = set(given) - set(values)
     if unknown:
-        raise ConfigError(f"section {section!r}: unknown key(s) {sorted(unknown)}; known: {sorted(known)}")
-    values = {k: typed(f"{section}.{k}", v, getattr(base, k)) for k, v in values.items()}
-    return replace(base, **values) if values else base
-
-
-def check_trial_size(T: float, dt: float, controller: str, params: dict, budget: int = MEMORY_BUDGET) -> None:
-    """Refuse a trial whose arrays (trace + learned profiles) would not fit ``budget`` (ConfigError)."""
-    try:
-        trial_size_check(T, dt, controller, params, budget)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
+        raise ConfigError(f"section {name!r}: unknown key(s) {sorted(unknown)}; known: {sorted(values)}")
+    values.update({k: typed(f"{name}.{k}", v, values[k]) for k, v in given.items()})
+    return values
 
 
 @dataclass
@@ -109,8 +111,8 @@ class ExperimentConfig:
     plant: PamParameters = field(default_factory=PamParameters)
     disturbance: Disturbance = field(default_factory=Disturbance)
     substeps: int = 1
-    x1_0_base: float = 0.7
-    x1_0_spread: float = 0.1
+    start_pose_rad: float = sections.defaults(sections.SIMULATION)["start_pose_rad"]
+    x1_0_spread: float = sections.defaults(sections.SIMULATION)["x1_0_spread"]
     valves: ValveLimits = field(default_factory=ValveLimits)
     limits: StateLimits = field(default_factory=StateLimits)
     trajectories: TrajectorySet = field(default_factory=paper_pair)
@@ -128,11 +130,14 @@ class ExperimentConfig:
                                        ("substeps", self.substeps, 1, MAX_SUBSTEPS)):
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
                 raise ConfigError(f"{name}={value!r}: must be an integer in [{low}, {high}]")
-        for name in ("x1_0_base", "x1_0_spread"):
+        for name in ("start_pose_rad", "x1_0_spread"):
             typed(f"simulation.{name}", getattr(self, name), 0.0)
         if not isinstance(self.controller_params, dict):
             raise ConfigError(f"controller.params: must be a mapping, got {type(self.controller_params).__name__}")
-        check_trial_size(self.spec.T, self.spec.dt, self.controller, self.controller_params)
+        try:
+            trial_size_check(self.spec.T, self.spec.dt, self.controller, self.controller_params)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
         try:
             make_controller(self.controller, self.controller_params, self.spec)  # refuses bad params
         except (TypeError, KeyError) as exc:
@@ -145,14 +150,27 @@ class ExperimentConfig:
             except ValueError as exc:
                 raise ConfigError(f"trajectory {i} ({traj.name!r}): {exc}") from None
 
-    def describe(self) -> dict:
-        from dataclasses import asdict
-        return {"controller": self.controller, "controller_params": dict(self.controller_params),
-                "trials": self.trials, "seed": self.seed, "trial": self.spec.as_dict(),
-                "plant": self.plant.as_dict(), "disturbance": asdict(self.disturbance),
-                "simulation": {"substeps": self.substeps, "x1_0_base": self.x1_0_base,
+    def section_values(self) -> dict:
+        """{section: {name: value}} under the names of pam_core.sections (the node parameters' names)."""
+        return {"trial": sections.trial_values(self.spec), "plant": self.plant.as_dict(),
+                "disturbance": asdict(self.disturbance),
+                "simulation": {"substeps": self.substeps, "start_pose_rad": self.start_pose_rad,
                                "x1_0_spread": self.x1_0_spread},
-                "valves": asdict(self.valves), "limits": asdict(self.limits),
+                "valves": sections.valve_values(self.valves), "limits": sections.limit_values(self.limits)}
+
+    def parameter_values(self) -> dict:
+        """{name: value}: every section's values, ``controller``, the law's gains as ``<controller>.<gain>``
+        (its defaults filled in), ``seed`` and ``trajectories`` (the name or path the file gave; an
+        inline spec as given): what a node parameter of the same name is set to."""
+        values = {name: v for section in self.section_values().values() for name, v in section.items()}
+        gains = make_controller(self.controller, self.controller_params, self.spec).params
+        values.update({f"{self.controller}.{k}": v for k, v in gains.items()})
+        values.update(controller=self.controller, seed=self.seed, trajectories=self.trajectory_spec)
+        return values
+
+    def describe(self) -> dict:
+        return {"controller": self.controller, "controller_params": dict(self.controller_params),
+                "trials": self.trials, "seed": self.seed, **self.section_values(),
                 "trajectories": self.trajectories.describe()}
 
 
@@ -178,16 +196,13 @@ def _load_config(path, **overrides) -> ExperimentConfig:
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: must hold a mapping of sections, got {type(data).__name__}")
         base_dir = os.path.dirname(os.path.abspath(path))
-        unknown = set(data) - {"trial", "plant", "disturbance", "simulation", "valves", "limits",
-                               "controller", "trajectories", "trials", "seed"}
+        unknown = set(data) - TOP_LEVEL
         if unknown:
             raise ConfigError(f"{path}: unknown section(s) {sorted(unknown, key=str)}")
     cfg = ExperimentConfig()
-    trial = _section(data, "trial")
-    unknown = set(trial) - {"T", "dt", "t_delta", "b_eps"}
-    if unknown:
-        raise ConfigError(f"section 'trial': unknown key(s) {sorted(unknown)}")
-    trial = {**cfg.spec.as_dict(), **{k: typed(f"trial.{k}", v, 0.0) for k, v in trial.items()}}
+    trial = section_values(data, "trial")
+    if not (trial["rate_hz"] > 0.0 and math.isfinite(1.0 / trial["rate_hz"])):
+        raise ConfigError(f"trial.rate_hz={trial['rate_hz']!r}: must be > 0 (Hz)")
     ctrl = _section(data, "controller")
     unknown = set(ctrl) - {"name", "params"}
     if unknown:
@@ -196,23 +211,21 @@ def _load_config(path, **overrides) -> ExperimentConfig:
     cfg.controller_params = _section(ctrl, "params")
     if overrides.get("controller") is not None:
         cfg.controller = overrides["controller"]
-    check_trial_size(trial["T"], trial["dt"], cfg.controller,
-                     {**cfg.controller_params, **(overrides.get("controller_params") or {})})
+    try:        # before the grid is built: a tiny dt is refused, not allocated
+        trial_size_check(trial["T"], 1.0 / trial["rate_hz"], cfg.controller,
+                         {**cfg.controller_params, **(overrides.get("controller_params") or {})})
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     try:
-        cfg.spec = TrialSpec(**trial)
+        cfg.spec = sections.trial_spec(trial)
     except ValueError as exc:
         raise ConfigError(f"section 'trial': {exc}") from None
-    cfg.plant = _overlay(PamParameters, cfg.plant, _section(data, "plant"), "plant")
-    cfg.disturbance = _overlay(Disturbance, cfg.disturbance, _section(data, "disturbance"), "disturbance")
-    cfg.valves = _overlay(ValveLimits, cfg.valves, _section(data, "valves"), "valves")
-    cfg.limits = _overlay(StateLimits, cfg.limits, _section(data, "limits"), "limits")
-    sim = _section(data, "simulation")
-    unknown = set(sim) - {"substeps", "x1_0_base", "x1_0_spread"}
-    if unknown:
-        raise ConfigError(f"section 'simulation': unknown key(s) {sorted(unknown)}")
-    cfg.substeps = typed("simulation.substeps", sim.get("substeps", cfg.substeps), 1)
-    cfg.x1_0_base = typed("simulation.x1_0_base", sim.get("x1_0_base", cfg.x1_0_base), 0.0)
-    cfg.x1_0_spread = typed("simulation.x1_0_spread", sim.get("x1_0_spread", cfg.x1_0_spread), 0.0)
+    cfg.plant = PamParameters(**section_values(data, "plant"))
+    cfg.disturbance = sections.disturbance(section_values(data, "disturbance"))
+    cfg.valves = sections.valve_limits(section_values(data, "valves"))
+    cfg.limits = sections.state_limits(section_values(data, "limits"))
+    sim = section_values(data, "simulation")
+    cfg.substeps, cfg.start_pose_rad, cfg.x1_0_spread = sim["substeps"], sim["start_pose_rad"], sim["x1_0_spread"]
     if "trajectories" in data:
         cfg.trajectory_spec = data["trajectories"]
         cfg.trajectories = from_spec(data["trajectories"], base_dir=base_dir)

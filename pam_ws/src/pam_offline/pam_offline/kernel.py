@@ -66,7 +66,7 @@ class KernelLanes:
         # the core objects give every constant: parameters, RBF, (29)-(30) shapes, plant, valves
         self.ctrl = make_controller(cfg.controller, cfg.controller_params, spec)
         self.plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=spec.dt, substeps=cfg.substeps,
-                                    seeds=self.seeds, x1_0_base=cfg.x1_0_base, x1_0_spread=cfg.x1_0_spread)
+                                    seeds=self.seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread)
         self.valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt)
         self.law = _LAW[cfg.controller]
         p = self.ctrl.params

@@ -30,19 +30,20 @@ from trajectory_msgs.msg import JointTrajectory
 from pam_core.trial_supervisor import TrialSupervisor, plant_facts
 from pam_contract import contract as C
 from pam_ros import diagnostics as D
-from pam_ros.params import Param, ParameterTable, run_node
+from pam_core import sections
+from pam_core.params import ParamSpec
+from pam_ros.params import ParameterTable, run_node
 from pam_core.reference.trajectories import load_set
 
 REFERENCE_PARAMS = (
-    Param("rate_hz", 1000.0, "control rate; the period dt = 1 / rate_hz", 1.0, 20000.0, read_only=True),
-    Param("T", 7.0, "trial length (s); a whole number of periods", 1e-3, 1e5, read_only=True),
-    Param("trajectories", "paper", "'paper' for (74)-(75), or the path of a trajectory-set YAML file",
-          read_only=True),
-    Param("first_trial", 0, "trial index k of the first trial reset", 0, 10**9, read_only=True),
-    Param("plant_reset_timeout_s", 5.0, "how long to wait for the plant reset answer (s)", 0.01, 600.0),
-    Param("supervision_margin_s", 5.0, "a trial still without a summary T + this long after its start is "
-          "aborted (controller silent); /clock time in lockstep (wall time while it stands still), wall time "
-          "in realtime", 0.1, 3600.0),
+    *sections.read_only(sections.pick(sections.TRIAL, "rate_hz", "T")),     # the entries the other nodes declare
+    ParamSpec("trajectories", "paper", "'paper' for (74)-(75), or the path of a trajectory-set YAML file",
+              read_only=True),
+    ParamSpec("first_trial", 0, "trial index k of the first trial reset", 0, 10**9, read_only=True),
+    ParamSpec("plant_reset_timeout_s", 5.0, "how long to wait for the plant reset answer (s)", 0.01, 600.0),
+    ParamSpec("supervision_margin_s", 5.0, "a trial still without a summary T + this long after its start is "
+              "aborted (controller silent); /clock time in lockstep (wall time while it stands still), wall time "
+              "in realtime", 0.1, 3600.0),
 )
 
 

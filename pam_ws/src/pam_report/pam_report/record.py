@@ -22,19 +22,20 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
-from pam_ros.params import Param, ParameterTable, run_node
+from pam_core.params import ParamSpec
+from pam_ros.params import ParameterTable, run_node
 from pam_report.bag import BagWriter
 from pam_tools.introspection import import_message_type
 from pam_tools.qos import subscription_qos
 
 RECORD_PARAMS = (
-    Param("output", "", "bag directory to create (must not exist); empty: bags/pam_<UTC time>", read_only=True),
-    Param("topics", "", "topics to record, separated by commas or spaces; empty: every topic of the graph",
-          read_only=True),
-    Param("exclude", "", "regular expression: topics matching it are not recorded (empty: none)",
-          read_only=True),
-    Param("discovery_period", 0.5, "how often the graph is searched for new topics (s)", 0.05, 60.0),
-    Param("depth", 1000, "subscription queue depth (KEEP_LAST)", 1, 100000, read_only=True),
+    ParamSpec("output", "", "bag directory to create (must not exist); empty: bags/pam_<UTC time>", read_only=True),
+    ParamSpec("topics", "", "topics to record, separated by commas or spaces; empty: every topic of the graph",
+              read_only=True),
+    ParamSpec("exclude", "", "regular expression: topics matching it are not recorded (empty: none)",
+              read_only=True),
+    ParamSpec("discovery_period", 0.5, "how often the graph is searched for new topics (s)", 0.05, 60.0),
+    ParamSpec("depth", 1000, "subscription queue depth (KEEP_LAST)", 1, 100000, read_only=True),
 )
 
 

@@ -27,7 +27,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from pam_contract import contract as C
-from pam_ros.params import Param, ParameterTable
+from pam_core.params import ParamSpec
+from pam_ros.params import ParameterTable
 
 DIAGNOSTICS = "/diagnostics"       # the standard, absolute topic (diagnostic_aggregator, rqt_robot_monitor)
 DIAGNOSTICS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -56,10 +57,10 @@ class Threshold:
     def params(self):
         w, e = self.param_names()
         side = "at or below" if self.below else "at or above"
-        return (Param(w, float(self.warn), f"/diagnostics WARN when {self.key} ({self.description}) is {side} this",
-                      self.low, self.high),
-                Param(e, float(self.error), f"/diagnostics ERROR when {self.key} ({self.description}) is {side} this",
-                      self.low, self.high))
+        return (ParamSpec(w, float(self.warn), f"/diagnostics WARN when {self.key} ({self.description}) is {side} this",
+                          self.low, self.high),
+                ParamSpec(e, float(self.error), f"/diagnostics ERROR when {self.key} ({self.description}) is {side} this",
+                          self.low, self.high))
 
 
 def level_of(value, warn: float, error: float, below: bool = False) -> int:
@@ -162,7 +163,7 @@ class NodeDiagnostics:
         self.node, self.collect, self.hardware_id = node, collect, hardware_id
         self.name = f"{node.get_name()}: {task}"
         self.thresholds = {t.key: t for t in thresholds}
-        specs = [Param("diagnostics.period_s", float(period_s), "period of the /diagnostics status (s)", 0.05, 60.0)]
+        specs = [ParamSpec("diagnostics.period_s", float(period_s), "period of the /diagnostics status (s)", 0.05, 60.0)]
         for t in self.thresholds.values():
             specs += t.params()
         self.params = ParameterTable(node, specs, on_change=self._on_change, cross_check=self._cross_check)

@@ -1,7 +1,7 @@
 """Declared, validated ROS parameters for the PAM nodes, and the nodes' common main().
 
-A node describes its parameters as a table of :class:`Param` (= pam_core.params.ParamSpec,
-the entry the controllers' tables use).  :class:`ParameterTable`
+A node describes its parameters as a table of :class:`pam_core.params.ParamSpec` (the entry the
+controllers' tables and the configuration sections of pam_core.sections use).  :class:`ParameterTable`
 declares each with a descriptor (description, range, read-only), validates every value at
 start and at runtime in an on-set callback, and refuses a bad one with a reason: at start
 the node does not come up (the process exits with status 2 and the reason), at runtime the
@@ -19,11 +19,7 @@ import sys
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
-from pam_core.actuation import ValveLimits
 from pam_core.params import ParamSpec
-
-
-Param = ParamSpec   # the same table entry the controllers use; read_only marks a fixed ROS parameter
 
 
 def descriptor(spec, read_only: bool = False) -> ParameterDescriptor:
@@ -198,19 +194,10 @@ def run_node(node_cls, args=None) -> int:
     return code
 
 
-REALTIME_PRIORITY = Param("realtime_priority", 0,
-                          "SCHED_FIFO priority of every thread of this process (1-98), 0 = normal scheduling; "
-                          "what a rig uses to keep the 1 kHz loop on a loaded machine (needs CAP_SYS_NICE)",
-                          0, 98, read_only=True)
-
-
-# the valve range of the hardware contract, declared the same by every node that drives valves
-VALVE_RANGE = (
-    Param("valve_v_min", ValveLimits.v_min, "lowest voltage a valve is given (V); commands are clipped",
-          -1e3, 1e3),
-    Param("valve_v_max", ValveLimits.v_max, "highest voltage a valve is given (V); commands are clipped",
-          -1e3, 1e3),
-)
+REALTIME_PRIORITY = ParamSpec("realtime_priority", 0,
+                              "SCHED_FIFO priority of every thread of this process (1-98), 0 = normal scheduling; "
+                              "what a rig uses to keep the 1 kHz loop on a loaded machine (needs CAP_SYS_NICE)",
+                              0, 98, read_only=True)
 
 
 def node_log(node):

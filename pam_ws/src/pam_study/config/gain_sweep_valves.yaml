@@ -6,12 +6,12 @@
 # or v_max = 7.5 with v_min = -20, held the constraint in every trial of 100 seeds.)
 # (With the paper's unlimited valves, gain_sweep_c_lambda.yaml holds the constraint at every c, lambda_s.)
 name: gain_sweep_valves
-base: {simulation: {x1_0_base: 0.7, x1_0_spread: 0.3}, valves: {v_min: 0.0, v_max: 25.0}}   # Section VI otherwise
+base: {simulation: {start_pose_rad: 0.7, x1_0_spread: 0.3}, valves: {valve_v_min: 0.0, valve_v_max: 25.0}}   # Section VI otherwise
 controllers: [barrier]
 trials: 10
 seeds: 100
 grid:
-  valves.v_max: [25.0, 15.0, 12.5, 10.0]
+  valves.valve_v_max: [25.0, 15.0, 12.5, 10.0]
   controller.lambda_s: [0.2, 1.0, 5.0, 20.0]
 spread:
   disturbance.a_rand: 0.5

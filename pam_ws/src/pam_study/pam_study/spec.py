@@ -20,8 +20,10 @@
     best: {metric: max_e1, statistic: p95, constraint_fraction: 1.0}
 
 A parameter is ``section.key``: ``controller.<param of a law>`` (applies to the controllers that
-have it; it must exist in at least one), ``plant.*``, ``disturbance.*``, ``simulation.*``
-(substeps, x1_0_base, x1_0_spread), ``valves.*``, ``limits.*``, ``trial.*`` (T, dt, t_delta, b_eps).
+have it; it must exist in at least one), or a name of a section of pam_core.sections: ``plant.*``,
+``disturbance.*``, ``simulation.*`` (substeps, start_pose_rad, x1_0_spread), ``valves.*``
+(valve_v_min, valve_v_max, valve_rate_limit), ``limits.*`` (angle_limit, velocity_limit),
+``trial.*`` (rate_hz, T, t_delta, b_eps).
 Every point's configuration is built and validated (ranges of pam_core's parameter tables) here.
 """
 from __future__ import annotations
@@ -35,17 +37,12 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import yaml
 
-from pam_core.actuation import ValveLimits
-from pam_core.ilc.controllers import REGISTRY, TrialSpec, controller_names
-from pam_core.ilc.safety import StateLimits
-from pam_core.plant.model import Disturbance, PamParameters
+from pam_core import sections
+from pam_core.ilc.controllers import REGISTRY, controller_names
 from pam_offline.config import ExperimentConfig, load_config
 
 KEYS = {"name", "base", "controllers", "trials", "seeds", "grid", "random", "spread", "spread_seed",
         "budget", "chunk", "best"}
-SECTIONS = {"plant": PamParameters, "disturbance": Disturbance, "valves": ValveLimits, "limits": StateLimits}
-SIMULATION = {"substeps", "x1_0_base", "x1_0_spread"}
-TRIAL = {"T", "dt", "t_delta", "b_eps"}
 STATISTICS = ("median", "p95", "mean", "max")
 METRICS = ("J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u")
 # the per-lane memory of a kernel chunk: eta (m = 5 centres), varpi, epsN, theta (3), draws, in doubles
@@ -91,27 +88,22 @@ def _fail(path, msg):
 
 def _check_name(path, name: str, controllers) -> None:
     section, sep, key = name.partition(".")
+    allowed = ", ".join(["controller", *sections.SECTIONS])
     if not sep:
-        _fail(path, f"parameter {name!r} must be section.key (sections: controller, plant, disturbance, "
-                    f"simulation, valves, limits, trial)")
+        _fail(path, f"parameter {name!r} must be section.key (sections: {allowed})")
     if section == "controller":
         known = sorted({s.name for c in controllers for s in REGISTRY[c].PARAMS})
         if key not in known:
             _fail(path, f"unknown parameter {name!r} for controllers {controllers}; known: "
                         f"{', '.join('controller.' + k for k in known)}")
-    elif section in SECTIONS:
-        known = sorted(f.name for f in fields(SECTIONS[section]) if f.init)
+    elif section in sections.SECTIONS:
+        if name in sections.RENAMED:
+            _fail(path, f"{name}: renamed {sections.RENAMED[name]}")
+        known = sorted(s.name for s in sections.SECTIONS[section])
         if key not in known:
             _fail(path, f"unknown parameter {name!r}; known in {section}: {known}")
-    elif section == "simulation":
-        if key not in SIMULATION:
-            _fail(path, f"unknown parameter {name!r}; known in simulation: {sorted(SIMULATION)}")
-    elif section == "trial":
-        if key not in TRIAL:
-            _fail(path, f"unknown parameter {name!r}; known in trial: {sorted(TRIAL)}")
     else:
-        _fail(path, f"unknown parameter section in {name!r}; allowed: controller, plant, disturbance, "
-                    f"simulation, valves, limits, trial")
+        _fail(path, f"unknown parameter section in {name!r}; allowed: {allowed}")
 
 
 def configure(base: ExperimentConfig, controller: str, values: dict) -> ExperimentConfig:
@@ -119,22 +111,29 @@ def configure(base: ExperimentConfig, controller: str, values: dict) -> Experime
     cfg = replace(base, controller=controller, controller_params=dict(base.controller_params)
                   if controller == base.controller else {})
     own = {s.name for s in REGISTRY[controller].PARAMS}
-    sections: dict = {}
+    varied: dict = {}
     for name, value in values.items():
         section, _, key = name.partition(".")
         if section == "controller":
             if key in own:
                 cfg.controller_params[key] = value
         else:
-            sections.setdefault(section, {})[key] = value
-    for section, kv in sections.items():
-        if section in SECTIONS:
+            varied.setdefault(section, {})[key] = value
+    for section, kv in varied.items():
+        if section in ("plant", "disturbance"):
             setattr(cfg, section, replace(getattr(cfg, section), **kv))
+        elif section == "valves":
+            cfg.valves = sections.valve_limits({**sections.valve_values(cfg.valves), **kv})
+        elif section == "limits":
+            cfg.limits = sections.state_limits({**sections.limit_values(cfg.limits), **kv})
         elif section == "simulation":
             for key, value in kv.items():
                 setattr(cfg, key, int(value) if key == "substeps" else float(value))
         elif section == "trial":
-            cfg.spec = TrialSpec(**{**cfg.spec.as_dict(), **{k: float(v) for k, v in kv.items()}})
+            kv = {k: float(v) for k, v in kv.items()}
+            if "rate_hz" in kv:
+                kv["dt"] = 1.0 / kv.pop("rate_hz")
+            cfg.spec = replace(cfg.spec, **kv)
     cfg.validate()
     return cfg
 
@@ -157,11 +156,7 @@ def current_value(cfg: ExperimentConfig, name: str) -> float:
     if section == "controller":
         from pam_core.ilc.controllers import resolve_params
         return float(resolve_params(REGISTRY[cfg.controller].PARAMS, cfg.controller_params, cfg.controller).get(key, 0.0))
-    if section == "simulation":
-        return float(getattr(cfg, key))
-    if section == "trial":
-        return float(getattr(cfg.spec, key))
-    return float(getattr(getattr(cfg, section), key))
+    return float(cfg.section_values()[section][key])
 
 
 def _seeds(path, v) -> list:
