@@ -1,34 +1,40 @@
 """One source for every parameter: defaults live once, in the core objects that own them
 (TrialSpec, PamParameters, Disturbance, ValveLimits, StateLimits, the controllers' PARAMS tables);
-the node parameter tables take them from there, and the shipped paper YAML files say the same.
+the configuration sections of pam_core.sections declare each as one entry, the node parameter
+tables are projections of those sections (the same entry for a fact two nodes declare), the
+pam_offline YAML sections use the same names, and the shipped paper YAML files say the same values.
 
-This failed before the tables were derived: the shipped ilc_paper.yaml said varpi_bar 1.0 while
-the law's default (and docs/paper-notes.md) is 10, so `ros2 run` with the shipped file ran a
-different law than pam_experiment and pam_offline."""
+What this guards against: a shipped params file that says another value than the law's default
+(ilc_paper.yaml once said varpi_bar 1.0 where the law and docs/paper-notes.md say 10, so `ros2 run`
+with the shipped file ran a different law than pam_experiment and pam_offline)."""
 from __future__ import annotations
 
+import dataclasses
 import glob
 import os
 
 import pytest
 import yaml
 
+from pam_core import sections
 from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import REGISTRY, TrialSpec
 from pam_core.ilc.safety import StateLimits
 from pam_core.plant.model import Disturbance, PamParameters
-from pam_offline.config import load_config
+from pam_offline.config import ConfigError, load_config
 
 SRC = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src")
 
 
-def node_table(node: str, controller: str = "barrier") -> dict:
+def node_table(node: str, controller: str = "barrier", backend: str = "sim") -> dict:
     """name -> ParamSpec of a node's parameters, as the node declares them."""
     if node == "ilc_node":
         from pam_ilc.ilc_node import NODE_PARAMS, controller_param_table
         specs = NODE_PARAMS + controller_param_table(controller)
     elif node == "plant_node":
-        from pam_plant.plant_node import PLANT_PARAMS as specs
+        from pam_hardware.backends import backend_class, with_backend
+        from pam_plant.plant_node import COMMON_PARAMS
+        specs = with_backend(COMMON_PARAMS, backend_class(backend))
     elif node == "reference_node":
         from pam_reference.reference_node import REFERENCE_PARAMS as specs
     else:
@@ -67,7 +73,7 @@ def test_every_node_has_a_shipped_paper_params_file():
 
 @pytest.mark.parametrize("path, node, values", SHIPPED, ids=[f"{f}:{n}" for f, n, _ in SHIPPED])
 def test_every_key_of_a_shipped_params_file_is_a_declared_parameter_of_its_node(path, node, values):
-    table = node_table(node, values.get("controller", "barrier"))
+    table = node_table(node, values.get("controller", "barrier"), values.get("backend", "sim"))
     unknown = sorted(set(values) - set(table))
     assert not unknown, f"{path}: {node} declares no {unknown}"
 
@@ -118,3 +124,76 @@ def test_the_offline_defaults_are_the_same_experiment_as_the_nodes_defaults():
         ilc["u_o"].default, ilc["valve_v_min"].default, ilc["valve_v_max"].default)
     assert cfg.controller_params in ({}, None) or all(
         ilc[f"{cfg.controller}.{k}"].default == v for k, v in cfg.controller_params.items())
+
+
+def without_read_only(spec):
+    return dataclasses.replace(spec, read_only=False)
+
+
+@pytest.mark.parametrize("node", ["ilc_node", "plant_node", "reference_node"])
+def test_every_node_entry_named_as_a_section_entry_is_that_section_entry(node):
+    """The node tables are projections of pam_core.sections: an entry of the same name is the same
+    entry (default, range, meaning), read-only aside."""
+    entries = {s.name: s for table in sections.SECTIONS.values() for s in table}
+    shared = [s for s in node_table(node).values() if s.name in entries]
+    assert shared
+    for spec in shared:
+        assert without_read_only(spec) == without_read_only(entries[spec.name]), spec.name
+
+
+def test_a_fact_two_nodes_declare_is_one_entry_and_only_read_only_differs_where_it_did():
+    ilc, ref, plant = node_table("ilc_node"), node_table("reference_node"), node_table("plant_node")
+    for name in ("rate_hz", "T", "u_o", "valve_v_min", "valve_v_max"):
+        tables = [t for t in (ilc, ref, plant) if name in t]
+        assert len(tables) >= 2, name
+        assert len({without_read_only(t[name]) for t in tables}) == 1, name
+    # fixed where the learned memory or the clock depends on them, settable on the plant (a rig's range)
+    assert ilc["valve_v_min"].read_only and not plant["valve_v_min"].read_only and not plant["u_o"].read_only
+    assert ilc["rate_hz"].read_only and ref["rate_hz"].read_only and plant["rate_hz"].read_only
+    assert ref["T"].read_only and ilc["T"].read_only
+
+
+def test_the_shipped_study_base_and_the_offline_defaults_are_the_section_defaults():
+    cfg = load_config(None)
+    for name, table in sections.SECTIONS.items():
+        assert cfg.section_values()[name] == sections.defaults(table), name
+    base = load_config(os.path.join(SRC, "pam_study", "config", "section6.yaml"))
+    assert {k: base.section_values()[k] for k in ("trial", "simulation")} == {
+        "trial": sections.defaults(sections.TRIAL), "simulation": sections.defaults(sections.SIMULATION)}
+
+
+PAPER = [s for s in SHIPPED if s[0].endswith("_paper.yaml")]
+
+
+@pytest.mark.parametrize("path, node, values", PAPER, ids=[f"{f}:{n}" for f, n, _ in PAPER])
+def test_the_shipped_paper_params_files_give_each_section_entry_its_section_default(path, node, values):
+    entries = {s.name: s.default for table in sections.SECTIONS.values() for s in table}
+    named = {k: v for k, v in values.items() if k in entries}
+    assert named and named == {k: entries[k] for k in named}, path
+
+
+@pytest.mark.parametrize("text, hint", [
+    ("trial: {dt: 0.001}\n", "trial.dt: renamed rate_hz (Hz)"),
+    ("simulation: {x1_0_base: 0.7}\n", "simulation.x1_0_base: renamed start_pose_rad"),
+    ("valves: {v_max: 10.0}\n", "valves.v_max: renamed valve_v_max"),
+    ("valves: {rate_limit: 1.0}\n", "valves.rate_limit: renamed valve_rate_limit"),
+    ("limits: {angle: 2.0}\n", "limits.angle: renamed angle_limit"),
+])
+def test_a_key_of_the_former_vocabulary_is_refused_with_the_name_that_replaced_it(tmp_path, text, hint):
+    path = tmp_path / "old.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as refused:
+        load_config(str(path))
+    assert str(refused.value) == hint
+
+
+def test_the_offline_yaml_reads_the_section_names_and_the_period_is_one_over_rate_hz(tmp_path):
+    path = tmp_path / "new.yaml"
+    path.write_text("trial: {rate_hz: 500.0, T: 2.0}\nsimulation: {start_pose_rad: 0.5}\n"
+                    "valves: {valve_v_min: 0.0, valve_v_max: 10.0, valve_rate_limit: 100.0}\n"
+                    "limits: {angle_limit: 2.0, velocity_limit: 15.0}\n")
+    cfg = load_config(str(path))
+    assert (cfg.spec.dt, cfg.spec.T, cfg.start_pose_rad) == (0.002, 2.0, 0.5)
+    assert (cfg.valves, cfg.limits) == (ValveLimits(0.0, 10.0, 100.0), StateLimits(2.0, 15.0))
+    assert cfg.section_values()["trial"]["rate_hz"] == 500.0
+    assert cfg.section_values()["valves"] == {"valve_v_min": 0.0, "valve_v_max": 10.0, "valve_rate_limit": 100.0}

@@ -17,7 +17,11 @@
   <exec_depend>pam_contract</exec_depend>
   <exec_depend>pam_live</exec_depend>
   <exec_depend>pam_core</exec_depend>
+  <exec_depend>pam_hardware</exec_depend>
+  <exec_depend>pam_ilc</exec_depend>
   <exec_depend>pam_offline</exec_depend>
+  <exec_depend>pam_plant</exec_depend>
+  <exec_depend>pam_reference</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>

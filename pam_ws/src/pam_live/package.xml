@@ -17,6 +17,7 @@
   <exec_depend>python3-foxglove-sdk-pip</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>

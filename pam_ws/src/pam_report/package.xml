@@ -11,6 +11,7 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_offline</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <exec_depend>pam_tools</exec_depend>

@@ -22,7 +22,6 @@ SIGKILL); their logs are in DIR/logs.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import re
 import signal
@@ -42,15 +41,36 @@ LOOP_TOPICS_RE = "^(" + "|".join(map(re.escape, LOOP_TOPICS)) + ")$"
 
 
 # -- node parameters from one ExperimentConfig (the offline runner's settings) ----------------------
+# the ILC node's sensor_timeout_s in a run of this command (s): a lockstep run on a loaded machine
+# may hand over no state for longer than the node's own default (0.5 s) without any fault
+SENSOR_TIMEOUT_S = 2.0
+
+
+def check_rate(cfg, rate_hz: float) -> None:
+    """ValueError unless ``rate_hz`` is the config's control rate (1 / dt)."""
+    if abs(1.0 / rate_hz - cfg.spec.dt) > 1e-15:
+        raise ValueError(f"rate_hz={rate_hz} does not match the trial period dt={cfg.spec.dt}")
+
+
+def node_tables(controller: str) -> dict:
+    """{node name: the ParamSpec entries it declares}: the three nodes, the plant over the simulator."""
+    from pam_hardware.backends import backend_class, with_backend
+    from pam_ilc.ilc_node import NODE_PARAMS, controller_param_table
+    from pam_plant.plant_node import COMMON_PARAMS
+    from pam_reference.reference_node import REFERENCE_PARAMS
+
+    return {"plant_node": with_backend(COMMON_PARAMS, backend_class("sim")), "reference_node": REFERENCE_PARAMS,
+            "ilc_node": NODE_PARAMS + controller_param_table(controller)}
+
+
 def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: int, fresh: bool,
-                    priority: int = 0, archive_weights: bool = False) -> dict:
-    """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does."""
-    s = cfg.spec
-    plant = {"mode": mode, "rate_hz": rate_hz, "seed": cfg.seed, "first_reset": first_trial, "substeps": cfg.substeps,
-             "start_pose_rad": cfg.x1_0_base, "x1_0_spread": cfg.x1_0_spread,
-             "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max, "realtime_priority": priority}
-    plant.update(cfg.plant.as_dict())
-    plant.update(dataclasses.asdict(cfg.disturbance))
+                    priority: int = 0, archive_weights: bool = False,
+                    sensor_timeout_s: float = SENSOR_TIMEOUT_S) -> dict:
+    """{node name: {parameter: value}} that make the three nodes run ``cfg`` as pam_offline does: for
+    each node the config's value (ExperimentConfig.parameter_values) of every name it declares, then
+    the run's own settings (mode, first trial, weights, priority; ``rate_hz`` must be the config's)."""
+    check_rate(cfg, rate_hz)
+    values = cfg.parameter_values()
     traj = cfg.trajectory_spec
     if not isinstance(traj, str):            # an inline spec from the config: hand it over as a file
         path = os.path.join(out_dir, "trajectories.yaml")
@@ -59,19 +79,15 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
         traj = path
     elif traj != "paper":
         traj = os.path.abspath(traj)
-    reference = {"rate_hz": rate_hz, "T": s.T, "trajectories": traj, "first_trial": first_trial}
-    ilc = {"controller": cfg.controller, "rate_hz": rate_hz, "T": s.T, "t_delta": s.t_delta, "b_eps": s.b_eps,
-           "u_o": cfg.plant.u_o, "delta_u": cfg.plant.delta_u, "valve_v_min": cfg.valves.v_min,
-           "valve_v_max": cfg.valves.v_max, "valve_rate_limit": cfg.valves.rate_limit,
-           "angle_limit": cfg.limits.angle, "velocity_limit": cfg.limits.velocity,
-           "weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
-           "archive_weights": bool(archive_weights),   # --force: the weights already in OUT go aside
-           "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
-           "sensor_timeout_s": 2.0, "realtime_priority": priority}
-    from pam_core.ilc.controllers import make_controller
-    gains = make_controller(cfg.controller, cfg.controller_params, cfg.spec).params
-    ilc[cfg.controller] = dict(gains)
-    return {"plant_node": plant, "reference_node": reference, "ilc_node": ilc}
+    values["trajectories"] = traj
+    run = {"plant_node": {"mode": mode, "first_reset": first_trial, "realtime_priority": priority},
+           "reference_node": {"first_trial": first_trial},
+           "ilc_node": {"weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
+                        "archive_weights": bool(archive_weights),   # --force: the weights already in OUT go aside
+                        "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
+                        "sensor_timeout_s": sensor_timeout_s, "realtime_priority": priority}}
+    return {node: {**{s.name: values[s.name] for s in table if s.name in values}, **run[node]}
+            for node, table in node_tables(cfg.controller).items()}
 
 
 def write_params_file(path: str, params: dict, sim_time: bool) -> str:
@@ -418,8 +434,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
-    if abs(1.0 / rate_hz - cfg.spec.dt) > 1e-15:
-        raise ValueError(f"rate_hz={rate_hz} does not match the trial period dt={cfg.spec.dt}")
+    check_rate(cfg, rate_hz)
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}")
     check_cpu_latency_us(cpu_latency_us)        # before the domain claim: nothing to release yet

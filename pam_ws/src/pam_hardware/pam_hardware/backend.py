@@ -3,13 +3,16 @@
 
 plant_node (pam_plant) drives a :class:`pam_hardware.plant_side.PlantSide`, which owns every
 plant-side duty (stamp grid, stale-command watchdog, refusals, clamping, reset answer, preload on
-any error and at shutdown, loop figures) and calls one backend.  A rig owner with another device (a
-DAQ card library, EtherCAT, CAN) writes one subclass of :class:`DeviceBackend` and adds it to
-``BACKENDS`` below; nothing else changes (docs/hardware-contract.md shows the serial one whole).
+any error and at shutdown, loop figures) and calls one backend.  A backend describes itself: its
+``parameters`` (a table of pam_core.params.ParamSpec, which plant_node declares beside its own),
+:meth:`DeviceBackend.from_parameters` (it builds itself from their values) and its
+:class:`Capabilities`.  A rig owner with another device (a DAQ card library, EtherCAT, CAN) writes
+one subclass of :class:`DeviceBackend` and names it in ``pam_hardware.backends.BACKENDS``; nothing
+else changes (docs/hardware-contract.md shows the serial one whole).
 
-The backends here: ``sim`` (pam_hardware.sim_backend, the core plant; capability ``lockstep``),
-``serial_line`` (pam_hardware.serial_line, the rig template), and the fault injector wrapping
-either (pam_hardware.faults).
+The backends here: ``sim`` (pam_hardware.sim_backend, the core plant; capabilities ``lockstep``
+and ``reconfigure``), ``serial_line`` (pam_hardware.serial_line, the rig template), and the fault
+injector wrapping either (pam_hardware.faults).  This module imports none of them.
 """
 from __future__ import annotations
 
@@ -24,8 +27,11 @@ class DeviceError(RuntimeError):
 class Capabilities:
     """What a backend can do beyond the interface.  ``lockstep``: the backend owns the clock and
     advances exactly the periods it is asked to in read_state (a simulator); a real joint cannot
-    wait, so a rig backend has it False and runs in realtime only."""
+    wait, so a rig backend has it False and runs in realtime only.  ``reconfigure``: its parameters
+    may be set while it is open (:meth:`DeviceBackend.reconfigure`); without it they are fixed once
+    the device is open (a rig's port, its preload)."""
     lockstep: bool = False
+    reconfigure: bool = False
 
 
 class DeviceBackend:
@@ -36,6 +42,17 @@ class DeviceBackend:
     puts the valves at preload at once after any DeviceError and counts it."""
 
     capabilities = Capabilities()
+    parameters: tuple = ()      # pam_core.params.ParamSpec entries: what from_parameters reads
+
+    @classmethod
+    def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "DeviceBackend":
+        """A new backend from ``values`` (name -> value, at least every name of ``parameters``), the
+        control period ``dt`` (s), the seed of any draws and the index of the first reset."""
+        raise NotImplementedError
+
+    def reconfigure(self, values: dict) -> None:
+        """New values of ``parameters`` while open (capability ``reconfigure``); ValueError refuses them."""
+        raise ValueError(f"{type(self).__name__}: its parameters are fixed while the device is open")
 
     def open(self) -> None:
         """Connect, check the device is the expected one, valves to preload."""
@@ -62,24 +79,3 @@ class DeviceBackend:
 
     def close(self) -> None:
         raise NotImplementedError
-
-
-def _sim(**settings):
-    from pam_hardware.sim_backend import SimBackend
-    return SimBackend(**settings)
-
-
-def _serial_line(**settings):
-    from pam_hardware.serial_line import SerialLineBackend
-    return SerialLineBackend(**settings)
-
-
-BACKENDS = {"sim": _sim, "serial_line": _serial_line}
-BACKEND_KINDS = tuple(BACKENDS)
-
-
-def make_backend(kind: str, **settings) -> DeviceBackend:
-    """A new backend of ``kind`` (one of BACKEND_KINDS) with its settings (keyword arguments)."""
-    if kind not in BACKENDS:
-        raise ValueError(f"unknown device backend {kind!r}; known: {sorted(BACKENDS)}")
-    return BACKENDS[kind](**settings)

@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from pam_core.params import ParamSpec
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 
@@ -62,6 +63,18 @@ FAULT_MEANINGS = {
     "read_errors": "fraction of the reads failing with a device error",
     "write_errors": "fraction of the valve writes failing with a device error",
 }
+
+
+# the faults as parameters ``fault.<name>`` (plant_node declares them, settable at runtime)
+FAULT_PARAMS = tuple(
+    ParamSpec(f"fault.{f.name}", f.default, f"fault injection: {FAULT_MEANINGS[f.name]}",
+              *FAULT_RANGES.get(f.name, (None, None)))
+    for f in fields(Faults))
+
+
+def fault_values(values: dict) -> dict:
+    """{fault name: value} of the ``fault.<name>`` entries in ``values`` (the others left out)."""
+    return {name[len("fault."):]: v for name, v in values.items() if name.startswith("fault.")}
 
 
 class FaultInjector(DeviceBackend):

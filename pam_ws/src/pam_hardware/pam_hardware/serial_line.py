@@ -9,6 +9,8 @@ import termios
 import time
 import tty
 
+from pam_core import sections
+from pam_core.params import ParamSpec
 from pam_hardware import line_protocol as L
 from pam_hardware.backend import DeviceBackend, DeviceError
 
@@ -26,6 +28,19 @@ def configure_raw(fd: int, baud: int) -> None:
 
 
 class SerialLineBackend(DeviceBackend):
+    parameters = (
+        ParamSpec("port", "/dev/ttyACM0", "serial_line: the device's tty", read_only=True),
+        ParamSpec("baud", 1000000, "serial_line: baud rate (8N1, raw)", 50, 4000000, read_only=True),
+        ParamSpec("io_timeout_s", 0.005, "serial_line: longest wait for a device answer to a read (s); a late "
+                  "answer is a device error (valves at preload, that period's state skipped)", 1e-4, 1.0,
+                  read_only=True),
+        *sections.pick(sections.PLANT, "u_o"),        # the preload voltage: must equal the device's (checked at open)
+    )
+
+    @classmethod
+    def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "SerialLineBackend":
+        return cls(values["port"], values["baud"], values["io_timeout_s"], preload_v=values["u_o"])
+
     def __init__(self, port: str, baud: int = 1000000, io_timeout_s: float = 0.005, preload_v: float | None = None):
         self.port, self.baud, self.io_timeout_s, self.preload_v = port, int(baud), float(io_timeout_s), preload_v
         self.fd, self.identity, self.errors = None, None, []    # errors: the device's E lines (last 100)

@@ -9,6 +9,9 @@ behind its hardware interface).
 * home(x1_target) draws the start state of reset n (x1(0) = x1_target + x1_0_spread rand,
   x2(0) = 0, from SeedSequence([seed, n]); n counts from ``first_reset``).
 * Capability ``lockstep``: it advances exactly the periods it is asked to (it owns the clock).
+* Capability ``reconfigure``: new model, disturbance or draw settings (its ``parameters``: the
+  plant and disturbance sections of pam_core.sections, substeps and x1_0_spread) are applied at
+  the next home(); the reset counter carries on.
 
 The same calls in the same order as pam_offline's runner give the same numbers bit for bit.
 """
@@ -16,13 +19,21 @@ from __future__ import annotations
 
 import math
 
+from pam_core import sections
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
 from pam_hardware.backend import Capabilities, DeviceBackend
 
 
+def simulator_settings(values: dict) -> dict:
+    """The keyword arguments of PlantSimulator that SimBackend's ``parameters`` give (ValueError: refused)."""
+    return {"params": sections.plant_parameters(values), "disturbance": sections.disturbance(values),
+            "substeps": values["substeps"], "x1_0_spread": values["x1_0_spread"]}
+
+
 class SimBackend(DeviceBackend):
-    capabilities = Capabilities(lockstep=True)
+    capabilities = Capabilities(lockstep=True, reconfigure=True)
+    parameters = sections.PLANT + sections.DISTURBANCE + sections.pick(sections.SIMULATION, "substeps", "x1_0_spread")
 
     def __init__(self, params: PamParameters | None = None, disturbance: Disturbance | None = None,
                  dt: float = 1e-3, substeps: int = 1, seed: int = 0, x1_0_spread: float = 0.1,
@@ -40,11 +51,15 @@ class SimBackend(DeviceBackend):
         self._stop = sim.params.angle_limit()     # read_state's end stop, once per simulator
         return sim
 
-    def configure(self, **settings) -> None:
-        """New simulator settings (the keyword arguments of __init__ but first_reset), applied at
-        the next home(); the reset counter carries on."""
-        self._pending = {**self.settings, **settings}
-        PlantSimulator(**self._pending)            # refuse a bad set now (ValueError)
+    @classmethod
+    def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "SimBackend":
+        return cls(dt=dt, seed=seed, first_reset=first_reset, **simulator_settings(values))
+
+    def reconfigure(self, values: dict) -> None:
+        """New values of ``parameters``, applied at the next home(); the reset counter carries on."""
+        pending = {**self.settings, **simulator_settings(values)}
+        PlantSimulator(**pending)                  # refuse a bad set now (ValueError)
+        self._pending = pending
 
     @property
     def u_o(self) -> float:
