@@ -197,3 +197,28 @@ def test_the_offline_yaml_reads_the_section_names_and_the_period_is_one_over_rat
     assert (cfg.valves, cfg.limits) == (ValveLimits(0.0, 10.0, 100.0), StateLimits(2.0, 15.0))
     assert cfg.section_values()["trial"]["rate_hz"] == 500.0
     assert cfg.section_values()["valves"] == {"valve_v_min": 0.0, "valve_v_max": 10.0, "valve_rate_limit": 100.0}
+
+
+def test_node_parameters_give_each_node_the_config_values_of_exactly_the_names_it_declares(tmp_path):
+    from pam_bringup.experiment import SENSOR_TIMEOUT_S, node_parameters
+
+    path = tmp_path / "exp.yaml"
+    path.write_text("trial: {T: 2.0}\nvalves: {valve_v_min: -5.0, valve_rate_limit: 50.0}\n"
+                    "simulation: {start_pose_rad: 0.6}\nlimits: {angle_limit: 2.0}\nplant: {b_v: 3.0}\n"
+                    "controller: {name: pid, params: {lambda_p: 12.0}}\ntrials: 4\nseed: 3\n")
+    cfg = load_config(str(path))
+    params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=2, fresh=True)
+    values = cfg.parameter_values()
+    for node, given in params.items():
+        table = node_table(node, "pid")
+        assert set(given) <= set(table), (node, sorted(set(given) - set(table)))
+        from_config = {n for n in table if n in values and n != "trajectories"}
+        assert {n: given[n] for n in from_config} == {n: values[n] for n in from_config}, node
+    assert (params["plant_node"]["valve_v_min"], params["plant_node"]["start_pose_rad"], params["plant_node"]["b_v"],
+            params["plant_node"]["seed"], params["plant_node"]["first_reset"]) == (-5.0, 0.6, 3.0, 3, 2)
+    assert (params["ilc_node"]["valve_rate_limit"], params["ilc_node"]["angle_limit"], params["ilc_node"]["T"],
+            params["ilc_node"]["pid.lambda_p"], params["ilc_node"]["last_trial"]) == (50.0, 2.0, 2.0, 12.0, 5)
+    assert params["ilc_node"]["sensor_timeout_s"] == SENSOR_TIMEOUT_S
+    assert params["reference_node"] == {"rate_hz": 1000.0, "T": 2.0, "trajectories": "paper", "first_trial": 2}
+    with pytest.raises(ValueError, match="does not match"):
+        node_parameters(cfg, "lockstep", 500.0, str(tmp_path), first_trial=0, fresh=True)

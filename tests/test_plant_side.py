@@ -15,7 +15,8 @@ import pytest
 from pam_core.loop_stats import LoopStats, TrialLoop, period_jitter_ms
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
-from pam_hardware.backend import BACKEND_KINDS, DeviceError, make_backend
+from pam_hardware.backend import DeviceError
+from pam_hardware.backends import BACKEND_KINDS, backend_class, make_backend
 from pam_hardware.fake_device import FakeDevice
 from pam_hardware.faults import FaultInjector, Faults
 from pam_hardware.plant_side import LOOP_SETTLE, PlantConfig, PlantSide
@@ -290,8 +291,40 @@ def test_lockstep_needs_a_backend_with_that_capability(fake_device):
     with pytest.raises(ValueError, match="outside"):
         PlantSide(SimBackend(), PlantConfig(dt=1e-3, u_o=12.0, valve_v_min=0.0, valve_v_max=10.0))
     assert BACKEND_KINDS == ("sim", "serial_line") and isinstance(make_backend("sim"), SimBackend)
-    with pytest.raises(ValueError, match="unknown device backend"):
+    with pytest.raises(ValueError, match="unknown device backend 'canbus'; known: sim, serial_line"):
         make_backend("canbus")
+
+
+def test_each_backend_builds_itself_from_its_parameter_table():
+    path = "/dev/null"          # not opened here
+    values = {"a_rand": 0.0, "J": 12.0, "substeps": 2, "x1_0_spread": 0.0, "u_o": 3.0}
+    sim = make_backend("sim", values, dt=2e-3, seed=7, first_reset=4)
+    assert isinstance(sim, SimBackend) and (sim.sim.dt, sim.sim.substeps, sim.sim.seeds, sim.sim.resets) == (
+        2e-3, 2, [7], 4)
+    assert (sim.sim.params.J, sim.sim.params.u_o, sim.sim.disturbance.a_rand, sim.u_o) == (12.0, 3.0, 0.0, 3.0)
+    serial = make_backend("serial_line", {"port": path, "io_timeout_s": 0.5, "baud": 115200, "u_o": U_O})
+    assert isinstance(serial, SerialLineBackend)
+    assert (serial.port, serial.baud, serial.io_timeout_s, serial.preload_v) == (path, 115200, 0.5, U_O)
+    for kind in BACKEND_KINDS:      # every name a backend reads is in its table
+        assert {s.name for s in backend_class(kind).parameters} >= ({"port", "baud", "io_timeout_s", "u_o"}
+                                                                     if kind == "serial_line" else set(values))
+
+
+def test_reconfiguration_follows_the_capability():
+    sim = SimBackend(dt=1e-3, seed=2)
+    assert sim.capabilities.reconfigure
+    before = sim.sim
+    sim.reconfigure({**{s.name: s.default for s in SimBackend.parameters}, "b_v": 3.0})
+    assert sim.sim is before and sim.sim.params.b_v == 2.0          # applied at the next reset, not now
+    with pytest.raises(ValueError):                                   # a bad set refused, the good one kept
+        sim.reconfigure({**{s.name: s.default for s in SimBackend.parameters}, "eps_0": 1.5})
+    sim.home(0.7, 1.0)
+    assert sim.sim is not before and sim.sim.params.b_v == 3.0 and sim.sim.resets == 1
+    serial = SerialLineBackend("/dev/null")
+    assert not serial.capabilities.reconfigure
+    with pytest.raises(ValueError, match="fixed while the device is open"):
+        serial.reconfigure({"u_o": 3.0})
+    assert FaultInjector(sim).capabilities.reconfigure and not FaultInjector(serial).capabilities.reconfigure
 
 
 def test_lockstep_steps_exactly_once_per_command_answering_the_current_stamp_as_the_simulator_does():

@@ -97,7 +97,7 @@ def test_every_json_file_pam_offline_writes_is_strict_with_trials_stopped_before
     out = tmp_path / "offline"
     cfg_path = tmp_path / "cfg.yaml"
     # a PD-ILC that leaves the angle limit early: its trials stop before t_delta (no error there: null)
-    cfg_path.write_text("trial: {T: 1.0, t_delta: 0.5}\nlimits: {angle: 0.9}\n")
+    cfg_path.write_text("trial: {T: 1.0, t_delta: 0.5}\nlimits: {angle_limit: 0.9}\n")
     assert offline_cli.main(["--config", str(cfg_path), "--trials", "2", "--seed", "1", "--out", str(out),
                              "--compare", "--quiet"]) == 0
     files = sorted(glob.glob(str(out / "**" / "*.json"), recursive=True))

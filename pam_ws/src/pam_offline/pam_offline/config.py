@@ -14,10 +14,11 @@ YAML layout (every key optional; the names of pam_core.sections, which the node 
 Every value is checked against the kind of its default before anything is built (a number,
 finite; true/false; a string); floats written ``1e-3`` (a string to YAML 1.1) are read as
 floats.  A key of the former vocabulary (``trial.dt``, ``simulation.x1_0_base``, ``valves.v_min``,
-...) is refused with the name that replaced it.  A trial's size is bounded: T / dt samples times
-the learned profiles (RBF centres) must fit :data:`MEMORY_BUDGET`, and every trajectory of the
-set is sampled once at load time, so that a table too short for T or an inconsistent reference is
-refused before trial 0.  Errors are :class:`ConfigError` (a ValueError), one line each.
+...) is refused with the name that replaced it.  A trial's size is bounded: T / dt samples
+times the learned profiles (RBF centres) must fit pam_core.ilc.trial.MEMORY_BUDGET, and every
+trajectory of the set is sampled once at load time, so that a table too short for T or an
+inconsistent reference is refused before trial 0.  Errors are :class:`ConfigError` (a
+ValueError), one line each.
 """
 from __future__ import annotations
 
@@ -29,11 +30,10 @@ from pam_core import sections
 from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
-from pam_core.ilc.trial import MEMORY_BUDGET, trial_size_check
+from pam_core.ilc.trial import trial_size_check
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
 
-# bytes one trial may take: samples x (trace fields + learned rows) x 8 (float64): MEMORY_BUDGET
 MAX_TRIALS = 1_000_000
 MAX_SUBSTEPS = 1000
 MAX_SEED = 2 ** 63 - 1

@@ -32,7 +32,7 @@ import hashlib
 import itertools
 import json
 import os
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import yaml
