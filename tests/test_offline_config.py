@@ -40,6 +40,12 @@ def test_yaml_overlays_defaults_and_builds_the_user_trajectory_set(tmp_path):
     ("gains: {}\n", "unknown section"),
     ("plant: {units: imperial}\n", "units must be one of"),
     ("controller: {name: barrier, params: {b_eps: 0.1}}\n", "unknown parameter"),
+    # a key of the former vocabulary: the whole line is the name that replaced it
+    ("trial: {dt: 0.001}\n", "^trial.dt: renamed rate_hz \\(Hz\\)$"),
+    ("simulation: {x1_0_base: 0.7}\n", "^simulation.x1_0_base: renamed start_pose_rad$"),
+    ("valves: {v_max: 10.0}\n", "^valves.v_max: renamed valve_v_max$"),
+    ("valves: {rate_limit: 1.0}\n", "^valves.rate_limit: renamed valve_rate_limit$"),
+    ("limits: {angle: 2.0}\n", "^limits.angle: renamed angle_limit$"),
 ])
 def test_bad_yaml_is_refused_with_a_reason(tmp_path, text, message):
     f = tmp_path / "bad.yaml"

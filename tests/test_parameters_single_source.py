@@ -21,7 +21,7 @@ from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import REGISTRY, TrialSpec
 from pam_core.ilc.safety import StateLimits
 from pam_core.plant.model import Disturbance, PamParameters
-from pam_offline.config import ConfigError, load_config
+from pam_offline.config import load_config
 
 SRC = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src")
 
@@ -172,27 +172,16 @@ def test_the_shipped_paper_params_files_give_each_section_entry_its_section_defa
     assert named and named == {k: entries[k] for k in named}, path
 
 
-@pytest.mark.parametrize("text, hint", [
-    ("trial: {dt: 0.001}\n", "trial.dt: renamed rate_hz (Hz)"),
-    ("simulation: {x1_0_base: 0.7}\n", "simulation.x1_0_base: renamed start_pose_rad"),
-    ("valves: {v_max: 10.0}\n", "valves.v_max: renamed valve_v_max"),
-    ("valves: {rate_limit: 1.0}\n", "valves.rate_limit: renamed valve_rate_limit"),
-    ("limits: {angle: 2.0}\n", "limits.angle: renamed angle_limit"),
-])
-def test_a_key_of_the_former_vocabulary_is_refused_with_the_name_that_replaced_it(tmp_path, text, hint):
-    path = tmp_path / "old.yaml"
+def config_from(tmp_path, text: str):
+    path = tmp_path / "experiment.yaml"
     path.write_text(text)
-    with pytest.raises(ConfigError) as refused:
-        load_config(str(path))
-    assert str(refused.value) == hint
+    return load_config(str(path))
 
 
 def test_the_offline_yaml_reads_the_section_names_and_the_period_is_one_over_rate_hz(tmp_path):
-    path = tmp_path / "new.yaml"
-    path.write_text("trial: {rate_hz: 500.0, T: 2.0}\nsimulation: {start_pose_rad: 0.5}\n"
-                    "valves: {valve_v_min: 0.0, valve_v_max: 10.0, valve_rate_limit: 100.0}\n"
-                    "limits: {angle_limit: 2.0, velocity_limit: 15.0}\n")
-    cfg = load_config(str(path))
+    cfg = config_from(tmp_path, "trial: {rate_hz: 500.0, T: 2.0}\nsimulation: {start_pose_rad: 0.5}\n"
+                                "valves: {valve_v_min: 0.0, valve_v_max: 10.0, valve_rate_limit: 100.0}\n"
+                                "limits: {angle_limit: 2.0, velocity_limit: 15.0}\n")
     assert (cfg.spec.dt, cfg.spec.T, cfg.start_pose_rad) == (0.002, 2.0, 0.5)
     assert (cfg.valves, cfg.limits) == (ValveLimits(0.0, 10.0, 100.0), StateLimits(2.0, 15.0))
     assert cfg.section_values()["trial"]["rate_hz"] == 500.0
@@ -202,11 +191,9 @@ def test_the_offline_yaml_reads_the_section_names_and_the_period_is_one_over_rat
 def test_node_parameters_give_each_node_the_config_values_of_exactly_the_names_it_declares(tmp_path):
     from pam_bringup.experiment import SENSOR_TIMEOUT_S, node_parameters
 
-    path = tmp_path / "exp.yaml"
-    path.write_text("trial: {T: 2.0}\nvalves: {valve_v_min: -5.0, valve_rate_limit: 50.0}\n"
-                    "simulation: {start_pose_rad: 0.6}\nlimits: {angle_limit: 2.0}\nplant: {b_v: 3.0}\n"
-                    "controller: {name: pid, params: {lambda_p: 12.0}}\ntrials: 4\nseed: 3\n")
-    cfg = load_config(str(path))
+    cfg = config_from(tmp_path, "trial: {T: 2.0}\nvalves: {valve_v_min: -5.0, valve_rate_limit: 50.0}\n"
+                                "simulation: {start_pose_rad: 0.6}\nlimits: {angle_limit: 2.0}\nplant: {b_v: 3.0}\n"
+                                "controller: {name: pid, params: {lambda_p: 12.0}}\ntrials: 4\nseed: 3\n")
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=2, fresh=True)
     values = cfg.parameter_values()
     for node, given in params.items():

@@ -165,6 +165,8 @@ def test_dask_scheduler_and_two_worker_processes_give_the_same_table(tmp_path, r
     (("chunk: 2", "chunk: 2\nbudget: {max_trials: 100}"), "exceeds budget max_trials = 100"),
     (("chunk: 2", "chunk: 2\nbudget: {max_hours: 0.00001}"), "over budget max_hours"),
     (("  controller.c: [2.0, 5.0]", "  controller.c: [2.0, -5.0]"), "point"),
+    (("  disturbance.a_rand: [0.2, 0.4]", "  valves.v_max: [10.0, 25.0]"), "valves.v_max: renamed valve_v_max"),
+    (("rate_hz: 1000.0", "dt: 0.001"), "trial.dt: renamed rate_hz (Hz)"),
 ])
 def test_bad_study_is_one_line_and_exit_2_before_anything_runs(tmp_path, change, words):
     path = write(tmp_path, STUDY.replace(*change))
