@@ -1,6 +1,6 @@
-"""One tunable value and its check: what the controllers list in their tables and what the nodes
-declare as ROS parameters (with the same range).  No rclpy here (pam_ros.params turns a
-table into declared, validated ROS parameters)."""
+"""One tunable value and its check: what the controllers list in their tables, the configuration
+sections declare (pam_core.sections) and the nodes declare as ROS parameters (with the same
+range).  No rclpy here (pam_ros.params turns a table into declared, validated ROS parameters)."""
 from __future__ import annotations
 
 import math
