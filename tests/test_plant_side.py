@@ -12,6 +12,7 @@ import threading
 import numpy as np
 import pytest
 
+from pam_core import sections
 from pam_core.loop_stats import LoopStats, TrialLoop, period_jitter_ms
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
@@ -314,10 +315,10 @@ def test_reconfiguration_follows_the_capability():
     sim = SimBackend(dt=1e-3, seed=2)
     assert sim.capabilities.reconfigure
     before = sim.sim
-    sim.reconfigure({**{s.name: s.default for s in SimBackend.parameters}, "b_v": 3.0})
+    sim.reconfigure({**sections.defaults(SimBackend.parameters), "b_v": 3.0})
     assert sim.sim is before and sim.sim.params.b_v == 2.0          # applied at the next reset, not now
     with pytest.raises(ValueError):                                   # a bad set refused, the good one kept
-        sim.reconfigure({**{s.name: s.default for s in SimBackend.parameters}, "eps_0": 1.5})
+        sim.reconfigure({**sections.defaults(SimBackend.parameters), "eps_0": 1.5})
     sim.home(0.7, 1.0)
     assert sim.sim is not before and sim.sim.params.b_v == 3.0 and sim.sim.resets == 1
     serial = SerialLineBackend("/dev/null")
@@ -325,6 +326,9 @@ def test_reconfiguration_follows_the_capability():
     with pytest.raises(ValueError, match="fixed while the device is open"):
         serial.reconfigure({"u_o": 3.0})
     assert FaultInjector(sim).capabilities.reconfigure and not FaultInjector(serial).capabilities.reconfigure
+    FaultInjector(sim).reconfigure({**sections.defaults(SimBackend.parameters), "b_v": 4.0})
+    sim.home(0.7, 1.0)
+    assert sim.sim.params.b_v == 4.0                                  # through the wrapper to the simulator
 
 
 def test_lockstep_steps_exactly_once_per_command_answering_the_current_stamp_as_the_simulator_does():

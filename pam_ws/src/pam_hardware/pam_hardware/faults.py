@@ -89,6 +89,10 @@ class FaultInjector(DeviceBackend):
         self._reads = 0
         self.injected = dict.fromkeys(("states_lost", "commands_lost", "read_errors", "write_errors"), 0)
 
+    def reconfigure(self, values: dict) -> None:
+        """The wrapped backend's (its capabilities are the wrapped backend's)."""
+        self.inner.reconfigure(values)
+
     def set(self, **values) -> None:
         """Change faults at runtime (names of :class:`Faults`)."""
         for name, value in values.items():
