@@ -18,6 +18,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>

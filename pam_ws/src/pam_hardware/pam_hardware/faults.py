@@ -28,6 +28,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from pam_core.params import ParamSpec
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 
@@ -64,6 +65,18 @@ FAULT_MEANINGS = {
 }
 
 
+# the faults as parameters ``fault.<name>`` (plant_node declares them, settable at runtime)
+FAULT_PARAMS = tuple(
+    ParamSpec(f"fault.{f.name}", f.default, f"fault injection: {FAULT_MEANINGS[f.name]}",
+              *FAULT_RANGES.get(f.name, (None, None)))
+    for f in fields(Faults))
+
+
+def fault_values(values: dict) -> dict:
+    """{fault name: value} of the ``fault.<name>`` entries in ``values`` (the others left out)."""
+    return {name[len("fault."):]: v for name, v in values.items() if name.startswith("fault.")}
+
+
 class FaultInjector(DeviceBackend):
     def __init__(self, inner: DeviceBackend, faults: Faults | None = None, seed: int = 0):
         self.inner = inner
@@ -75,6 +88,10 @@ class FaultInjector(DeviceBackend):
         self._writes = collections.deque()     # (read count at the write, u_l, u_r)
         self._reads = 0
         self.injected = dict.fromkeys(("states_lost", "commands_lost", "read_errors", "write_errors"), 0)
+
+    def reconfigure(self, values: dict) -> None:
+        """The wrapped backend's (its capabilities are the wrapped backend's)."""
+        self.inner.reconfigure(values)
 
     def set(self, **values) -> None:
         """Change faults at runtime (names of :class:`Faults`)."""
