@@ -138,9 +138,9 @@ class Driver:
         from std_msgs.msg import Float64MultiArray, String
         from std_srvs.srv import Trigger
 
-        from pam_contract import contract as C
+        from pam_contract import contract
 
-        self.C = C
+        self.contract = contract
         self.rclpy = rclpy
         from rclpy.signals import SignalHandlerOptions
 
@@ -153,13 +153,13 @@ class Driver:
         self.executor.add_node(self.node)
         self.summaries, self.traces, self.loops, self.statuses = {}, {}, {}, []
         from pam_core.refusals import RefusalLog
-        self.refusals = RefusalLog(C.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
+        self.refusals = RefusalLog(contract.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
                                                                                file=sys.stderr, flush=True))
-        self.node.create_subscription(String, C.TRIAL_SUMMARY, self._on_summary, C.RECORD_QOS)
-        self.node.create_subscription(String, C.PLANT_LOOP, self._on_loop, C.RECORD_QOS)
-        self.node.create_subscription(String, C.TRIAL_STATUS, self._on_status, C.LATCHED_QOS)
-        self.node.create_subscription(Float64MultiArray, C.TRIAL_TRACE, self._on_trace, C.TRACE_QOS)
-        self.trial_reset = self.node.create_client(Trigger, C.TRIAL_RESET)
+        self.node.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
+        self.node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)
+        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
+        self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
+        self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
         self.Trigger = Trigger
 
@@ -167,10 +167,10 @@ class Driver:
         """The JSON record of ``msg`` with an integer trial index ``k``, or None: refused, counted by
         kind and logged on stderr (pam_core.refusals.RefusalLog)."""
         try:
-            record = self.C.json_from(msg)
+            record = self.contract.json_from(msg)
             if isinstance(record.get("k"), bool) or not isinstance(record.get("k"), int):
-                raise self.C.BadMessage("record", f"k={str(record.get('k'))[:40]!r} is not a trial index")
-        except self.C.BadMessage as exc:
+                raise self.contract.BadMessage("record", f"k={str(record.get('k'))[:40]!r} is not a trial index")
+        except self.contract.BadMessage as exc:
             self.refusals.refuse(what, exc.kind, str(exc))
             return None
         return record
@@ -191,7 +191,7 @@ class Driver:
             self.statuses.append(s)
 
     def _on_trace(self, msg):
-        k, cols = self.C.trace_from(msg)
+        k, cols = self.contract.trace_from(msg)
         self.traces[k] = cols
 
     def spin_until(self, predicate, timeout: float, procs=()) -> bool:
@@ -215,16 +215,17 @@ class Driver:
         """Every node up and matched: trial reset service, the loop topics' both ends, records.
         ``sim_plant=False``: the plant side is a rig's driver, which need not publish the plant's
         loop figures nor follow the trial status."""
-        C, n = self.C, self.node
+        contract, n = self.contract, self.node
 
         def ready():
-            return (self.trial_reset.service_is_ready() and n.count_publishers(C.JOINT_STATE) >= 1
-                    and n.count_subscribers(C.JOINT_STATE) >= 1
-                    and n.count_publishers(C.ILC_STATE) >= 1 and n.count_publishers(C.VALVE_COMMAND) >= 1
-                    and n.count_subscribers(C.VALVE_COMMAND) >= 1 and n.count_publishers(C.TRIAL_SUMMARY) >= 1
-                    and n.count_subscribers(C.TRIAL_STATUS) >= (3 if sim_plant else 2)
-                    and n.count_subscribers(C.REFERENCE) >= 1
-                    and (n.count_publishers(C.PLANT_LOOP) >= 1 or not sim_plant))
+            return (self.trial_reset.service_is_ready() and n.count_publishers(contract.JOINT_STATE) >= 1
+                    and n.count_subscribers(contract.JOINT_STATE) >= 1
+                    and n.count_publishers(contract.ILC_STATE) >= 1 and n.count_publishers(contract.VALVE_COMMAND) >= 1
+                    and n.count_subscribers(contract.VALVE_COMMAND) >= 1
+                    and n.count_publishers(contract.TRIAL_SUMMARY) >= 1
+                    and n.count_subscribers(contract.TRIAL_STATUS) >= (3 if sim_plant else 2)
+                    and n.count_subscribers(contract.REFERENCE) >= 1
+                    and (n.count_publishers(contract.PLANT_LOOP) >= 1 or not sim_plant))
         if not self.spin_until(ready, timeout, procs):
             raise RuntimeError("the three nodes did not come up and match within "
                                f"{timeout} s (see the logs)")
@@ -275,7 +276,7 @@ class Driver:
         on a stale sensor."""
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from pam_ros import diagnostics as D
+        from pam_ros import diagnostics
 
         heard = {}
 
@@ -284,9 +285,10 @@ class Driver:
                 values = {kv.key: kv.value for kv in st.values}
                 for node, key in (("ilc_node", "joint_state_publishers"), ("plant_node", "valve_command_publishers")):
                     if st.name.startswith(f"{node}:") and key in values:
-                        heard[node] = values[key] not in ("0", D.NOT_APPLICABLE)
+                        heard[node] = values[key] not in ("0", diagnostics.NOT_APPLICABLE)
 
-        sub = self.node.create_subscription(DiagnosticArray, D.DIAGNOSTICS, on_diagnostics, D.DIAGNOSTICS_QOS)
+        sub = self.node.create_subscription(DiagnosticArray, diagnostics.DIAGNOSTICS, on_diagnostics,
+                                            diagnostics.DIAGNOSTICS_QOS)
         try:
             if not self.spin_until(lambda: heard.get("ilc_node") and heard.get("plant_node"), timeout, procs):
                 raise RuntimeError(f"the ILC and plant nodes did not hear each other within {timeout} s "
@@ -308,7 +310,7 @@ class Driver:
                     continue
                 if not any(i.node_name == recorder for i in n.get_subscriptions_info_by_topic(topic)):
                     return False
-            return not loop_topics or n.count_subscribers(self.C.JOINT_STATE) >= 2
+            return not loop_topics or n.count_subscribers(self.contract.JOINT_STATE) >= 2
         if not self.spin_until(ready, timeout, procs):
             raise RuntimeError(f"{recorder} did not subscribe to every topic within {timeout} s")
 
@@ -319,14 +321,14 @@ class Driver:
         shows that it was served (a new trial running: its answer was what got lost)."""
         deadline = time.monotonic() + timeout
         if not self.spin_until(self.trial_reset.service_is_ready, timeout):
-            raise RuntimeError(f"trial reset refused: {self.C.TRIAL_RESET} not available within {timeout:g} s")
+            raise RuntimeError(f"trial reset refused: {self.contract.TRIAL_RESET} not available within {timeout:g} s")
         while True:
             seen = len(self.statuses)
             before = max((st["k"] for st in self.statuses if st.get("phase") == "running"), default=-1)
             fut = self.trial_reset.call_async(self.Trigger.Request())
             self.spin_until(fut.done, max(0.1, min(attempt_s, deadline - time.monotonic())))
             if fut.done() and fut.result().success:
-                return self.C.json_from(fut.result().message)
+                return self.contract.json_from(fut.result().message)
             if not fut.done():
                 started = [st for st in self.statuses[seen:] if st.get("phase") == "running" and st["k"] > before]
                 if started:

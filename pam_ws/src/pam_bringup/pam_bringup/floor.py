@@ -28,7 +28,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.loop_stats import p99, period_jitter_ms
 from pam_ros.params import apply_realtime_priority, run_node
 
@@ -66,12 +66,12 @@ class FloorPlant(Node):
         self.rate = self.declare_parameter("rate_hz", 1000.0).value
         self.duration = self.declare_parameter("duration_s", 10.0).value
         self.out = self.declare_parameter("out", "").value
-        self.dt_ns = C.period_ns(1.0 / self.rate)
-        self.pub = self.create_publisher(JointState, C.JOINT_STATE, C.LOOP_QOS)
+        self.dt_ns = contract.period_ns(1.0 / self.rate)
+        self.pub = self.create_publisher(JointState, contract.JOINT_STATE, contract.LOOP_QOS)
         raw = _codec(self)
-        self.state = C.PeriodCdr.joint_state() if raw else C.PeriodMessage.joint_state()
-        self.decode = C.valve_command_from_cdr if raw else C.valve_command_from
-        self.create_subscription(JointState, C.VALVE_COMMAND, self.on_answer, C.LOOP_QOS, raw=raw)
+        self.state = contract.PeriodCdr.joint_state() if raw else contract.PeriodMessage.joint_state()
+        self.decode = contract.valve_command_from_cdr if raw else contract.valve_command_from
+        self.create_subscription(JointState, contract.VALVE_COMMAND, self.on_answer, contract.LOOP_QOS, raw=raw)
         n = int(self.duration * self.rate) + 1
         self.ticks = np.zeros(n, dtype=np.int64)
         self.answers = np.zeros(n, dtype=np.int64)
@@ -85,7 +85,7 @@ class FloorPlant(Node):
     def tick(self):
         now = self.get_clock().now().nanoseconds
         t = time.perf_counter_ns()
-        n = max(C.sample_index(now, self.origin, self.dt_ns), self.n + 1)
+        n = max(contract.sample_index(now, self.origin, self.dt_ns), self.n + 1)
         self.n = n
         if self.first is not None:
             i = n - self.first
@@ -93,12 +93,12 @@ class FloorPlant(Node):
                 self.finish()
                 return
             self.ticks[i] = t
-        C.publish(self, self.pub, self.state.fill(self.origin + n * self.dt_ns, 0.7, 0.0))
+        contract.publish(self, self.pub, self.state.fill(self.origin + n * self.dt_ns, 0.7, 0.0))
 
     def on_answer(self, msg):
         t = time.perf_counter_ns()
         stamp, _, _ = self.decode(msg)
-        n = C.sample_index(stamp, self.origin, self.dt_ns)
+        n = contract.sample_index(stamp, self.origin, self.dt_ns)
         if self.first is None:
             self.first = n + 1       # counted from the next tick on
             self.cpu0 = time.process_time()
@@ -124,16 +124,16 @@ class FloorController(Node):
 
     def __init__(self):
         super().__init__("pam_floor_controller")
-        self.pub = self.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
+        self.pub = self.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
         raw = _codec(self)
-        self.cmd = C.PeriodCdr.valve_command() if raw else C.PeriodMessage.valve_command()
-        self.decode = C.joint_state_from_cdr if raw else C.joint_state_from
-        self.create_subscription(JointState, C.JOINT_STATE, self.on_state, C.LOOP_QOS, raw=raw)
+        self.cmd = contract.PeriodCdr.valve_command() if raw else contract.PeriodMessage.valve_command()
+        self.decode = contract.joint_state_from_cdr if raw else contract.joint_state_from
+        self.create_subscription(JointState, contract.JOINT_STATE, self.on_state, contract.LOOP_QOS, raw=raw)
         apply_realtime_priority(self, self.declare_parameter("realtime_priority", 0).value)
 
     def on_state(self, msg):
         stamp, _, _ = self.decode(msg)
-        C.publish(self, self.pub, self.cmd.fill(stamp, 2.5, 2.5))
+        contract.publish(self, self.pub, self.cmd.fill(stamp, 2.5, 2.5))
 
 
 def plant_main(args=None) -> int:

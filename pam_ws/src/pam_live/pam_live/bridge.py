@@ -32,10 +32,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.refusals import RefusalLog
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
-from pam_ros import diagnostics as D
+from pam_ros import diagnostics
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable, node_log, run_node
 
@@ -49,7 +49,7 @@ LIVE_PARAMS = (
 )
 LOOP_CHANNEL = "/pam/live/loop"
 HEALTH_CHANNEL = "/pam/live/health"
-JSON_RECORDS = (C.TRIAL_STATUS, C.TRIAL_SUMMARY, C.PLANT_LOOP)
+JSON_RECORDS = (contract.TRIAL_STATUS, contract.TRIAL_SUMMARY, contract.PLANT_LOOP)
 OBJECT_SCHEMA = {"type": "object", "additionalProperties": True}
 LOOP_SCHEMA = {"type": "object", "properties": {f: {"type": ["number", "null"]} for f in LOOP_FIELDS}}
 # the loop topics, best effort as the loop's own readers, with a deeper queue: a burst (lockstep runs
@@ -61,7 +61,8 @@ BRIDGE_LOOP_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliabi
 # 'running' before the callback takes it)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=20, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
-RECORD_QOS = {C.TRIAL_STATUS: STATUS_QOS, C.TRIAL_SUMMARY: C.RECORD_QOS, C.PLANT_LOOP: C.RECORD_QOS}
+RECORD_QOS = {contract.TRIAL_STATUS: STATUS_QOS, contract.TRIAL_SUMMARY: contract.RECORD_QOS,
+              contract.PLANT_LOOP: contract.RECORD_QOS}
 
 
 class LiveBridge(Node):
@@ -70,7 +71,7 @@ class LiveBridge(Node):
         self.params = ParameterTable(self, LIVE_PARAMS)
         p = self.params
         self.records = LoopRecords(p["decimate"], p["b_eps"] or None)
-        self.refusals = RefusalLog(C.BAD_KINDS, log=node_log(self))     # records refused, by kind
+        self.refusals = RefusalLog(contract.BAD_KINDS, log=node_log(self))     # records refused, by kind
         try:
             self.server = foxglove.start_server(name="pam_live", host=p["host"], port=p["port"])
         except Exception as exc:          # (port taken, address not here): one line, exit status 2
@@ -82,10 +83,11 @@ class LiveBridge(Node):
             name = self.resolve_topic_name(topic)
             self.record_channels[topic] = foxglove.Channel(name, schema=OBJECT_SCHEMA)
             self.create_subscription(String, topic, lambda m, t=topic: self._on_record(t, m), RECORD_QOS[topic])
-        self.create_subscription(JointTrajectory, C.REFERENCE, self._on_reference, C.LATCHED_QOS)
-        self.create_subscription(JointState, C.JOINT_STATE, self._on_joint_state, BRIDGE_LOOP_QOS)
-        self.create_subscription(JointState, C.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
-        self.create_subscription(DiagnosticArray, D.DIAGNOSTICS, self._on_diagnostics, D.DIAGNOSTICS_QOS)
+        self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference, contract.LATCHED_QOS)
+        self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state, BRIDGE_LOOP_QOS)
+        self.create_subscription(JointState, contract.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
+        self.create_subscription(DiagnosticArray, diagnostics.DIAGNOSTICS, self._on_diagnostics,
+                                 diagnostics.DIAGNOSTICS_QOS)
         self._b_eps_client = None
         if self.records.b_eps is None:
             self._b_eps_client = self.create_client(GetParameters, f"{p['ilc_node']}/get_parameters")
@@ -97,18 +99,18 @@ class LiveBridge(Node):
     # -- the JSON records, as they are ------------------------------------------------------------
     def _on_record(self, topic: str, msg: String) -> None:
         try:
-            record = C.json_from(msg)
-        except C.BadMessage as exc:
+            record = contract.json_from(msg)
+        except contract.BadMessage as exc:
             self.refusals.refuse(f"record on {topic}", exc.kind, str(exc))
             return
-        if topic == C.TRIAL_STATUS:
+        if topic == contract.TRIAL_STATUS:
             self.records.on_status(record)
         self.record_channels[topic].log(msg.data.encode(), log_time=time.time_ns())
 
     def _on_reference(self, msg: JointTrajectory) -> None:
         try:
-            r = C.reference_from(msg)
-        except C.BadMessage:
+            r = contract.reference_from(msg)
+        except contract.BadMessage:
             return
         for rec in self.records.on_reference(r["k"], r["x1d"], r["t"]):
             self.loop_channel.log(rec, log_time=time.time_ns())
@@ -116,10 +118,10 @@ class LiveBridge(Node):
     # -- the loop, decimated -------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
         if msg.position:
-            self.records.on_joint_state(C.from_time(msg.header.stamp), msg.position[0])
+            self.records.on_joint_state(contract.from_time(msg.header.stamp), msg.position[0])
 
     def _on_controller_state(self, msg: JointState) -> None:
-        rec = self.records.on_controller_state(C.from_time(msg.header.stamp), C.named_values_from(msg))
+        rec = self.records.on_controller_state(contract.from_time(msg.header.stamp), contract.named_values_from(msg))
         if rec is not None:
             self.loop_channel.log(rec, log_time=time.time_ns())
 
@@ -128,7 +130,7 @@ class LiveBridge(Node):
                                 {kv.key: kv.value for kv in st.values}) for st in msg.status)
         health["pam_live"] = {"samples_seen": self.records.seen, "samples_sent": self.records.sent,
                               "decimate": self.records.decimate, "records_refused": self.refusals.nonzero()}
-        self.health_channel.log(C.json_msg(health).data.encode(), log_time=time.time_ns())
+        self.health_channel.log(contract.json_msg(health).data.encode(), log_time=time.time_ns())
 
     def _ask_b_eps(self) -> None:
         if self.records.b_eps is not None:

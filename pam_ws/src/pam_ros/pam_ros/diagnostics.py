@@ -26,7 +26,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable
 
@@ -108,7 +108,7 @@ def status_msg(name: str, hardware_id: str, level: int, message: str, values: di
 
 def array_msg(stamp_ns: int, statuses) -> DiagnosticArray:
     msg = DiagnosticArray(status=list(statuses))
-    msg.header.stamp = C.to_time(stamp_ns)
+    msg.header.stamp = contract.to_time(stamp_ns)
     return msg
 
 
@@ -158,7 +158,7 @@ class NodeDiagnostics:
     """Publishes ``collect()`` as one DiagnosticStatus named ``"<node>: <task>"`` every
     ``diagnostics.period_s`` (steady clock), levels by ``thresholds`` (node parameters)."""
 
-    def __init__(self, node, task: str, collect, thresholds=(), hardware_id: str = C.JOINT_NAME,
+    def __init__(self, node, task: str, collect, thresholds=(), hardware_id: str = contract.JOINT_NAME,
                  period_s: float = 1.0):
         self.node, self.collect, self.hardware_id = node, collect, hardware_id
         self.name = f"{node.get_name()}: {task}"
@@ -208,7 +208,7 @@ class NodeDiagnostics:
 
     def publish(self) -> None:
         self.last = self.status()
-        if C.publish(self.node, self.pub, array_msg(self.node.get_clock().now().nanoseconds, [self.last])):
+        if contract.publish(self.node, self.pub, array_msg(self.node.get_clock().now().nanoseconds, [self.last])):
             self.published += 1
 
 
