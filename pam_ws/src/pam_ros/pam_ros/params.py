@@ -175,8 +175,8 @@ def run_node(node_cls, args=None) -> int:
         executor = EventsExecutor()
         executor.add_node(node)
         # spin 0.1 s at a time in C++ (a future that never completes, with a timeout: the
-        # EventsExecutor runs no callbacks without one), not one event per Python iteration:
-        # 12-15 % less CPU for the floor's two processes here (docs/results-log.md, 2026-12-15 08:4x)
+        # EventsExecutor runs no callbacks without one), not one event per Python iteration, which
+        # costs more CPU per period (measured: docs/results-log.md)
         never = Future()
         while rclpy.ok() and not stop_requests and not getattr(node, "done", False):   # done: a node that ends by itself
             executor.spin_until_future_complete(never, timeout_sec=0.1)
