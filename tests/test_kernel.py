@@ -168,6 +168,23 @@ def test_kernel_exp_is_within_an_ulp_of_libm_and_nan_stays_nan():
         kernel_jit._exp(v)
 
 
+def test_every_laws_trial_calls_the_one_signature_the_warm_up_compiles():
+    # scripts/setup.sh warms the on-disk cache with load_kernel's call: a trial whose records had
+    # other field types (an int for a float, a bool for an int) would compile the kernel again
+    from pam_offline.kernel import load_kernel
+
+    for controller in KERNEL_CONTROLLERS:
+        run_kernel_experiment(short(controller, trials=1))
+    assert len(load_kernel().signatures) == 1
+
+
+def test_kernel_status_codes_name_the_statuses_of_the_summary():
+    from pam_offline import kernel_jit
+    from pam_offline.kernel import STATUS
+
+    assert [STATUS[c] for c in (kernel_jit.OK, kernel_jit.ABORTED, kernel_jit.DIVERGED)] == ["ok", "aborted", "diverged"]
+
+
 def test_every_kernel_test_passes_again_with_numbas_bounds_checks_on(tmp_path):
     # numba indexes without bounds checks: an index out of range reads or writes memory it does not
     # own, which crashes (or not) depending on the layout. The same tests, compiled afresh with checks
@@ -179,4 +196,4 @@ def test_every_kernel_test_passes_again_with_numbas_bounds_checks_on(tmp_path):
     run = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:rerunfailures",
                           __file__, "-k", "not bounds_checks"], env=env, capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stdout[-4000:] + run.stderr[-2000:]
-    assert re.search(r"^12 passed\b", run.stdout, re.M), run.stdout[-2000:]
+    assert re.search(r"^14 passed\b", run.stdout, re.M), run.stdout[-2000:]

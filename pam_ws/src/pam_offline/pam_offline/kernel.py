@@ -28,6 +28,8 @@ from __future__ import annotations
 import math
 import os
 import time
+import typing
+from typing import NamedTuple
 
 import numpy as np
 
@@ -39,7 +41,117 @@ from pam_core.plant.simulator import PlantSimulator
 
 KERNEL_CONTROLLERS = ("barrier", "barrier_rim", "pid")
 _LAW = {"barrier": 0, "barrier_rim": 1, "pid": 2}
-STATUS = ("ok", "aborted", "diverged")
+STATUS = ("ok", "aborted", "diverged")      # a lane's status in the kernel: OK, ABORTED, DIVERGED of kernel_jit
+
+
+# -- the kernel's inputs and outputs, by name: namedtuples, which numba passes by value.  A field's
+# type is part of the compiled signature (the on-disk cache holds the one load_kernel compiles), so
+# the records are built with these types.
+class KernelParams(NamedTuple):
+    """The scalar parameters of a trial, from the core objects (:meth:`KernelLanes._params`)."""
+    pid: bool               # the law: PID (77); else the barrier law (29)-(46)
+    rim: bool               # barrier_rim: the barrier law plus the initial-error term theta^T z
+    # the plant, PlantSimulator.step: theta'' = kF [u_l f(theta) - u_r f(-theta)] + damp omega + d_s,
+    # (2)-(4), f(theta) = q0 + q1 theta + q2 theta^2
+    dt: float
+    substeps: int           # RK4 steps per period
+    kF: float
+    q0: float
+    q1: float
+    q2: float
+    damp: float             # -b_v / J
+    a_sin: float            # Section VI: d_s = a_sin sin(x1) x2 + a_sgn sgn(x1 x2) + a_rand rand_1
+    a_sgn: float
+    a_rand: float
+    angle: float            # StateLimits: |x1| <= angle and |x2| <= velocity, or the trial diverged
+    velocity: float
+    # the valves, ValveStage: u_l,r = u_o +- delta_u u (1), clipped to [v_min, v_max], slew max_step
+    u_o: float
+    delta_u: float
+    v_min: float
+    v_max: float
+    max_step: float         # V per period; 0: no slew limit
+    # the barrier law, BarrierController
+    b_eps: float            # the barrier b of (41) on |eps1|
+    guard_margin: float     # u = 0 and abort where |eps1| >= (1 - guard_margin) b
+    i_delta: int            # the samples with t <= t_delta: (29)-(30) and theta^T z act there
+    c: float                # (34)
+    lambda_s: float         # (41)
+    mu: float               # upsilon = mu (k+1)(k+2), (42)
+    gamma_1: float          # (43)
+    gamma_2: float          # (44)
+    gamma_3: float          # (45)
+    eta_bar: float          # the bounds of sat(), (46)
+    varpi_bar: float
+    epsN_bar: float
+    gamma_4: float          # barrier_rim's theta_k = sat(theta_k') + gamma_4 s z
+    theta_bar: float
+    # the PID, PidController (77)
+    lambda_p: float
+    lambda_i: float
+    lambda_d: float
+
+    @classmethod
+    def of(cls, **values) -> "KernelParams":
+        """The record with each value converted to its field's type (a Python int or a numpy float
+        where a float belongs would compile the kernel again)."""
+        kinds = typing.get_type_hints(cls)
+        return cls(**{f: kinds[f](values[f]) for f in cls._fields})
+
+
+class SampleTables(NamedTuple):
+    """What sample i reads, one entry per sample (n)."""
+    x1d: np.ndarray         # the reference
+    x2d: np.ndarray
+    late: np.ndarray        # bool: t >= t_delta, the samples of max_e1, rms_e1 and max_e2
+    h1: np.ndarray          # (29)-(30): e1* = e1(0) h1, e2* = e1(0) h2; barrier_rim's z = e1(0) (h1, h2, h3)
+    h2: np.ndarray
+    h3: np.ndarray
+
+
+class RbfLayer(NamedTuple):
+    """(38): psi_j = exp(a_j q + b1_j x1 + b2_j x2 + K_j), q = x1^2 + x2^2, K_j of the reference.
+    When the centres' (a, b1, b2) step evenly in j (a the same for all: the paper's diagonal layout),
+    psi_j = exp(a q + b1_0 x1 + b2_0 x2) * exp(b1_step x1 + b2_step x2)^j * exp(K_j): two exp per
+    sample; ``expK`` = exp(K) then, else it has no columns."""
+    a: np.ndarray           # (m,)
+    b1: np.ndarray
+    b2: np.ndarray
+    b1_step: float
+    b2_step: float
+    K: np.ndarray           # (m, n)
+    expK: np.ndarray        # (m, n), or (1, 0) where the two-exp form does not apply
+
+
+class Memories(NamedTuple):
+    """The law's memories, sample-major with the lanes last: (43)-(46) and barrier_rim's theta."""
+    eta: np.ndarray         # (n, m, lanes)
+    varpi: np.ndarray       # (n, lanes)
+    epsN: np.ndarray        # (n, lanes)
+    theta: np.ndarray       # (n, 3, lanes)
+
+
+class LaneResults(NamedTuple):
+    """What a trial gives per lane: trial_metrics of its record, how it ended, and lane 0's trace."""
+    J: np.ndarray
+    max_e1: np.ndarray
+    rms_e1: np.ndarray
+    max_e2: np.ndarray
+    max_u: np.ndarray
+    tv_u: np.ndarray
+    fault_eps1: np.ndarray  # |eps1| where the guard aborted
+    x1_end: np.ndarray      # the state at the stop
+    x2_end: np.ndarray
+    status: np.ndarray      # an index in STATUS
+    saturated: np.ndarray   # periods in which (1) was clipped
+    ran: np.ndarray         # samples run
+    trace: np.ndarray       # (5, n) when recorded, else (5, 0): x1, x2, u, u_l, u_r of lane 0
+
+    @classmethod
+    def empty(cls, lanes: int, trace_samples: int) -> "LaneResults":
+        ints = {"status", "saturated", "ran"}
+        return cls(**{f: np.empty(lanes, dtype=np.int64 if f in ints else float) for f in cls._fields[:-1]},
+                   trace=np.empty((5, trace_samples)))
 
 
 def _finite(v: float) -> float:
@@ -78,26 +190,28 @@ class KernelLanes:
         self.rbf_abc = (tuple(np.array(v, dtype=float) for v in (self.ctrl.rbf.a, self.ctrl.rbf.b1, self.ctrl.rbf.b2))
                         if barrier else (np.zeros(1),) * 3)
         self.late = spec.t >= spec.t_delta - 1e-12
-        self.fp = self._float_params(p)
         self.rbf_step = self._progression() if barrier else None
+        self.params = self._params(p)
         self.m, self.n, self.lanes = m, n, lanes
         self._memories: dict[str, dict] = {}
         self._spare = {} if spare is None else spare
         self.trials_done = 0
         self._refs = {} if references is None else references
 
-    def _float_params(self, p) -> np.ndarray:
-        cfg, pl = self.cfg, self.plant
+    def _params(self, p) -> KernelParams:
+        """The kernel's parameters from the controller's ``p`` (a law's absent gains are 0) and the
+        plant, valves, disturbance and limits of the core objects."""
+        cfg, pl, valves = self.cfg, self.plant, self.valves
         a_sin, a_sgn, a_rand = cfg.disturbance.coefficients()
-        g = lambda name, d=0.0: float(p.get(name, d))  # noqa: E731
-        return np.array([
-            cfg.spec.dt, cfg.spec.t_delta, cfg.spec.b_eps, pl._kF, pl._q0, pl._q1, pl._q2, pl._damp,
-            a_sin, a_sgn, a_rand, float(cfg.substeps),
-            self.valves.u_o, self.valves.delta_u, cfg.valves.v_min, cfg.valves.v_max, self.valves.max_step,
-            cfg.limits.angle, cfg.limits.velocity,
-            g("c"), g("lambda_s"), g("mu"), g("gamma_1"), g("gamma_2"), g("gamma_3"),
-            g("eta_bar"), g("varpi_bar"), g("epsN_bar"), g("guard_margin"), g("gamma_4"), g("theta_bar"),
-            g("lambda_p"), g("lambda_i"), g("lambda_d"), 0.0, 0.0])
+        gains = ("c", "lambda_s", "mu", "gamma_1", "gamma_2", "gamma_3", "eta_bar", "varpi_bar", "epsN_bar",
+                 "guard_margin", "gamma_4", "theta_bar", "lambda_p", "lambda_i", "lambda_d")
+        return KernelParams.of(
+            pid=cfg.controller == "pid", rim=cfg.controller == "barrier_rim",
+            dt=cfg.spec.dt, substeps=cfg.substeps, kF=pl._kF, q0=pl._q0, q1=pl._q1, q2=pl._q2, damp=pl._damp,
+            a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, angle=cfg.limits.angle, velocity=cfg.limits.velocity,
+            u_o=valves.u_o, delta_u=valves.delta_u, v_min=cfg.valves.v_min, v_max=cfg.valves.v_max,
+            max_step=valves.max_step, b_eps=cfg.spec.b_eps, i_delta=self.i_delta,
+            **{g: p.get(g, 0.0) for g in gains})
 
     def _progression(self):
         """(db1, db2) when the centres' (a_j, b1_j, b2_j) step evenly in j with a the same for all
@@ -115,7 +229,6 @@ class KernelLanes:
             steps.append(dv)
         if np.max(np.abs(a - a[0])) > 1e-13 * abs(a[0]):
             return None
-        self.fp[34], self.fp[35] = steps
         return tuple(steps)
 
     # the kernel's memories are sample-major with the lanes last (the lanes of a sample side by side)
@@ -188,22 +301,17 @@ class KernelLanes:
                 g.random(n - 1, out=row)
         mem, new = self._memory(ref.name)
         K, expK = self._exponents(ref) if self.law != 2 else (np.zeros((1, n)), np.zeros((1, 0)))
-        out = np.empty((L, 9))
-        status = np.empty(L, dtype=np.int64)
-        saturated = np.empty(L, dtype=np.int64)
-        ran = np.empty(L, dtype=np.int64)
-        rec = np.empty((5, n if record else 0))
-        a, b1, b2 = self.rbf_abc
-        load_kernel()(self.law, k, self.fp, x1_0, rand, ref.x1d, ref.x2d, self.late, K, expK,
-                      self.h1, self.h2, self.h3, self.i_delta, a, b1, b2,
-                      mem["eta"], mem["varpi"], mem["epsN"], mem["theta"],
-                      new["eta"], new["varpi"], new["epsN"], new["theta"], out, status, saturated, ran, rec)
-        self._end_trial(ref.name, status == 0)
+        b1_step, b2_step = self.rbf_step or (0.0, 0.0)
+        rbf = RbfLayer(*self.rbf_abc, float(b1_step), float(b2_step), K, expK)
+        tables = SampleTables(ref.x1d, ref.x2d, self.late, self.h1, self.h2, self.h3)
+        res = LaneResults.empty(L, n if record else 0)
+        load_kernel()(k, self.params, x1_0, rand, tables, rbf, Memories(**mem), Memories(**new), res)
+        ran_whole = res.status == STATUS.index("ok")
+        self._end_trial(ref.name, ran_whole)
         if self.law == 1:
-            self._rim_between_trials(self._memory(ref.name)[0], status == 0)
+            self._rim_between_trials(self._memory(ref.name)[0], ran_whole)
         self.trials_done += 1
-        return self._entries(k, ref, x1_0, out, status, saturated), \
-            (rec[:, :ran[0]] if record else None)
+        return self._entries(k, ref, x1_0, res), (res.trace[:, :res.ran[0]] if record else None)
 
     def _exponents(self, ref):
         """K_j(t) of the RBF layer for this reference and, for the two-exp form, exp(K) (shared by
@@ -228,26 +336,26 @@ class KernelLanes:
                     continue
                 mem[f][..., keep] = zero_phase_filter(mem[f][..., keep], ctrl._kernel, 0)
 
-    def _entries(self, k, ref, x1_0, out, status, saturated) -> list[dict]:
+    def _entries(self, k, ref, x1_0, res: LaneResults) -> list[dict]:
         b_eps = self.cfg.spec.b_eps
         limit = (1.0 - self.ctrl.params.get("guard_margin", 0.0)) * b_eps
         name = self.cfg.trajectories.for_trial(k).name
         entries = []
         for lane in range(self.lanes):
-            o = out[lane]
-            st = STATUS[status[lane]]
-            J = _finite(o[0])
+            st = STATUS[res.status[lane]]
+            J = _finite(res.J[lane])
             if st == "aborted":
-                reason = (f"barrier margin: |eps1|={o[6]:.4f} >= {limit:.4f} = (1 - guard_margin) b_eps")
+                reason = (f"barrier margin: |eps1|={res.fault_eps1[lane]:.4f} >= {limit:.4f} = (1 - guard_margin) b_eps")
             elif st == "diverged":
-                reason = self.cfg.limits.violation(float(o[7]), float(o[8])) or "state beyond its limits"
+                reason = (self.cfg.limits.violation(float(res.x1_end[lane]), float(res.x2_end[lane]))
+                          or "state beyond its limits")
             else:
                 reason = ""
-            entries.append({"k": k, "x1_0": float(x1_0[lane]), "J": J, "max_e1": _finite(o[1]),
-                            "rms_e1": _finite(o[2]), "max_e2": _finite(o[3]), "max_u": _finite(o[4]),
-                            "tv_u": _finite(o[5]),
+            entries.append({"k": k, "x1_0": float(x1_0[lane]), "J": J, "max_e1": _finite(res.max_e1[lane]),
+                            "rms_e1": _finite(res.rms_e1[lane]), "max_e2": _finite(res.max_e2[lane]),
+                            "max_u": _finite(res.max_u[lane]), "tv_u": _finite(res.tv_u[lane]),
                             "constraint_ok": bool(st != "aborted" and math.isfinite(J) and J < b_eps),
-                            "status": st, "reason": reason, "saturated": int(saturated[lane]),
+                            "status": st, "reason": reason, "saturated": int(res.saturated[lane]),
                             "reference": name})
         return entries
 
@@ -313,12 +421,12 @@ def load_kernel():
         from pam_offline import kernel_jit
         L, n = 1, 2
         z = np.zeros
-        fp = z(36)
-        fp[11] = 1.0                                # substeps
-        kernel_jit.trial_kernel(0, 0, fp, z(L), z((L, 1)), z(n), z(n), z(n, dtype=bool), z((1, n)), z((1, n)), z(n), z(n),
-                                z(n), 0, z(1), z(1), z(1), z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)),
-                                z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)), z((L, 9)), z(L, dtype=np.int64),
-                                z(L, dtype=np.int64), z(L, dtype=np.int64), z((5, 0)))
+        # a two-sample trial on one lane, of the very types KernelLanes.trial passes
+        params = KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})
+        memories = lambda: Memories(z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)))  # noqa: E731
+        kernel_jit.trial_kernel(0, params, z(L), z((L, 1)), SampleTables(z(n), z(n), z(n, dtype=bool), z(n), z(n), z(n)),
+                                RbfLayer(z(1), z(1), z(1), 0.0, 0.0, z((1, n)), z((1, n))), memories(), memories(),
+                                LaneResults.empty(L, 0))
         if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
             del sys.modules[kernel_jit._BLAS]
         _KERNEL = kernel_jit.trial_kernel

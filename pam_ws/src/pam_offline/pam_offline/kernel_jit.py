@@ -2,7 +2,9 @@
 valve stage + law on many lanes.  Imported only when a kernel runs (numba takes a while to load).
 Equation numbers as in pam_core; the operations are in the order of the core objects' code
 (PlantSimulator.step, ValveStage.apply, BarrierController.step, PidController.step, trial_metrics),
-but for the three cheaper forms of libm's functions below.
+but for the three cheaper forms of libm's functions below.  The kernel's inputs are the records of
+:mod:`pam_offline.kernel` (KernelParams, SampleTables, RbfLayer, Memories, LaneResults: namedtuples,
+read by field name).
 """
 import math
 import os
@@ -61,11 +63,14 @@ def _sin_at(t, sn, cs, d, libm_far):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _rk4_substep(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, libm_far):
+def _rk4_substep(p, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6, libm_far):
     """One RK4 substep of PlantSimulator.step with the voltages held (ZOH), sn_ and cs_ the sin and
     cos of th_: (th, om, sin th, cos th) after it and whether a stage offset exceeded SMALL_ANGLE.
-    Without ``libm_far`` it is straight-line code (the lanes' loop is vectorised); with it, libm's
-    sin takes those stages."""
+    theta'' = A (q0 + q2 th^2) + B th + (damp + a_sin sin th) om + a_sgn sgn(th om) + a_rand rand_1,
+    (2)-(4) with the Section VI disturbance, where C = A q0 + a_rand rand_1 and Aq2 = A q2 are held
+    over the period.  Without ``libm_far`` it is straight-line code (the lanes' loop is vectorised);
+    with it, libm's sin takes those stages."""
+    damp, a_sin, a_sgn = p.damp, p.a_sin, p.a_sgn
     a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
     d = hh * om
     far = abs(d) > SMALL_ANGLE
@@ -161,228 +166,255 @@ def _tanh(x):
     return z if x >= 0.0 else -z
 
 
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _plant_step(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, substeps):
-    """One period of the plant for one lane whose stage offsets exceed SMALL_ANGLE somewhere: the
-    substeps with libm's sin at those stages."""
-    for _ in range(substeps):
-        th_, om, sn_, cs_, _far = _rk4_substep(th_, om, sn_, cs_, B, C, Aq2, damp, a_sin, a_sgn, h, hh, h6, True)
-    return th_, om, sn_, cs_
-
-
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _clip(v, bound):
     return min(max(v, -bound), bound)
 
 
+OK, ABORTED, DIVERGED = 0, 1, 2           # a lane's status: its index in pam_offline.kernel.STATUS
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_delta, rbf_a, rbf_b1, rbf_b2,
-                 eta, varpi, epsN, theta, eta_new, varpi_new, epsN_new, theta_new,
-                 out, status, saturated, ran, rec):
-    """Trial k on every lane.  ``fp``: the float parameters (:func:`_float_params`).  The memories
-    are sample-major, lanes last: eta (n, m, lanes), varpi, epsN (n, lanes), theta (n, 3, lanes);
-    this trial's values go to eta_new, varpi_new, epsN_new, theta_new (the same shapes; theta_new
-    up to t_delta) on every sample a lane computed; which lanes keep them is the caller's (a trial
-    that ran whole, end_trial).  ``out`` (lanes, 9): J, max_e1, rms_e1, max_e2, max_u, tv_u,
-    |eps1| at a fault, x1 and x2 at the stop; ``rec`` (5, n), when it has n columns: x1, x2, u,
-    u_l, u_r of lane 0.  ``expK`` (m, n) = exp(K), when it has n columns: the centres' (a, b1, b2)
-    step evenly in j (steps fp[34], fp[35] of b1, b2; a the same for all), so (38) is
-    psi_j = exp(a q + b1_0 x1 + b2_0 x2) * exp(db1 x1 + db2 x2)^j * exp(K_j): two exp per sample.
+def _plant_step(p, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6):
+    """One period of the plant for one lane whose stage offsets exceed SMALL_ANGLE somewhere: the
+    substeps with libm's sin at those stages."""
+    for _ in range(p.substeps):
+        th_, om, sn_, cs_, _far = _rk4_substep(p, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6, True)
+    return th_, om, sn_, cs_
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
+    """Trial k on every lane: ``p`` the parameters (KernelParams), ``x1_0`` the lanes' x1(0),
+    ``rand`` (lanes, n - 1) their rand_1 draws, ``tables`` what each sample reads (SampleTables),
+    ``rbf`` the RBF layer (RbfLayer), ``learned`` the memories (Memories), ``res`` (LaneResults)
+    what the trial gives.  This trial's memories go to ``new`` (the same shapes; theta up to
+    t_delta) on every sample a lane computed; which lanes keep them is the caller's (a trial that
+    ran whole, end_trial).  ``res.trace``, when it has n columns, gets x1, x2, u, u_l, u_r of lane 0.
 
     The lanes advance together, sample by sample, each stage of a sample a loop over the lanes: a
     lane's trial is one long chain of dependent operations, and the lanes' chains are independent,
-    so the core overlaps them (and vectorises the simple stages)."""
+    so the core overlaps them (and vectorises the simple stages).  The stages are the inner
+    functions below, on this function's arrays (numba inlines them).  They are not functions of the
+    module taking records of arrays: each would take every array out of its record once per sample,
+    and numba counts a reference each time, an atomic operation and an opaque call in the sample
+    loop, which slows it measurably."""
     L = x1_0.shape[0]
-    n = x1d.shape[0]
-    m = rbf_a.shape[0]
-    dt, t_delta, b, kF, q0, q1, q2, damp = fp[0], fp[1], fp[2], fp[3], fp[4], fp[5], fp[6], fp[7]
-    a_sin, a_sgn, a_rand, substeps = fp[8], fp[9], fp[10], int(fp[11])
-    u_o, delta_u, v_min, v_max, max_step = fp[12], fp[13], fp[14], fp[15], fp[16]
-    angle, velocity = fp[17], fp[18]
-    c, lambda_s, mu, gamma_1, gamma_2, gamma_3 = fp[19], fp[20], fp[21], fp[22], fp[23], fp[24]
-    eta_bar, varpi_bar, epsN_bar, guard, gamma_4, theta_bar = fp[25], fp[26], fp[27], fp[28], fp[29], fp[30]
-    lambda_p, lambda_i, lambda_d = fp[31], fp[32], fp[33]
-    progression = expK.shape[1] == n
-    db1, db2 = (fp[34], fp[35]) if progression else (0.0, 0.0)
-    a_0, b1_0, b2_0 = rbf_a[0], rbf_b1[0], rbf_b2[0]
-    record = rec.shape[1] == n
-    h = dt / substeps
+    n = tables.x1d.shape[0]
+    m = rbf.a.shape[0]
+    x1d, x2d, late, h1, h2, h3 = tables.x1d, tables.x2d, tables.late, tables.h1, tables.h2, tables.h3
+    rbf_a, rbf_b1, rbf_b2, K, expK = rbf.a, rbf.b1, rbf.b2, rbf.K, rbf.expK
+    eta, varpi, epsN, theta = learned.eta, learned.varpi, learned.epsN, learned.theta
+    eta_new, varpi_new, epsN_new, theta_new = new.eta, new.varpi, new.epsN, new.theta
+    trace = res.trace
+    record = trace.shape[1] == n
+    two_exp = expK.shape[1] == n                      # the two-exp form of (38) (RbfLayer)
+    ups = p.mu * (k + 1) * (k + 2)                                            # upsilon, (42)
+    limit = (1.0 - p.guard_margin) * p.b_eps                                  # the guard's
+    b2 = p.b_eps * p.b_eps
+    h = p.dt / p.substeps
     hh = 0.5 * h
     h6 = h / 6.0
-    ups = mu * (k + 1) * (k + 2)                                              # (42)
-    limit = (1.0 - guard) * b
-    b2 = b * b
-    # the lanes' state between samples
+    # -- the lanes' state from sample to sample
     x1 = x1_0.copy()
     x2 = np.zeros(L)
+    sin_x1 = np.zeros(L)                    # sin and cos of x1, carried by rotation (see SIN_REFRESH)
+    cos_x1 = np.ones(L)
     e1_0 = np.empty(L)
     for l in range(L):
         e1_0[l] = x1_0[l] - x1d[0]                                            # e1(0), (28)
-    last_l = np.full(L, u_o)
-    last_r = np.full(L, u_o)
-    integral = np.zeros(L)
+    last_l = np.full(L, p.u_o)              # the valves' voltages of the last period that drove them
+    last_r = np.full(L, p.u_o)
+    integral = np.zeros(L)                  # the PID's integral of e_p, (77)
     running = np.ones(L, dtype=np.bool_)
-    st = np.zeros(L, dtype=np.int64)
-    sat_n = np.zeros(L, dtype=np.int64)
-    fault_a = np.zeros(L)
-    ran_n = np.zeros(L, dtype=np.int64)
-    sn = np.zeros(L)                        # sin and cos of x1 (see SIN_REFRESH)
-    cs = np.ones(L)
-    # trial_metrics of the record, accumulated sample by sample (NaN flags: np.max propagates NaN)
+    status = np.full(L, OK, dtype=np.int64)  # OK, ABORTED (the guard) or DIVERGED (the state limits)
+    saturated = np.zeros(L, dtype=np.int64)
+    fault_eps1 = np.zeros(L)                # |eps1| at the sample the guard aborted
+    ran = np.zeros(L, dtype=np.int64)
+    # trial_metrics of the lanes' records, accumulated sample by sample (NaN flags: np.max propagates NaN)
     J = np.full(L, -np.inf)
     max_e1 = np.full(L, -np.inf)
     max_e2 = np.full(L, -np.inf)
     max_u = np.full(L, -np.inf)
-    sq = np.zeros(L)
+    sum_e1_sq = np.zeros(L)
     n_late = np.zeros(L, dtype=np.int64)
-    tv = np.zeros(L)
+    tv_u = np.zeros(L)
     u_prev = np.zeros(L)
     nan_J = np.zeros(L, dtype=np.bool_)
     nan_e1 = np.zeros(L, dtype=np.bool_)
     nan_e2 = np.zeros(L, dtype=np.bool_)
     nan_u = np.zeros(L, dtype=np.bool_)
-    # one sample's intermediate values
-    fault = np.zeros(L, dtype=np.bool_)
-    eps1_s = np.empty(L)
-    s_s = np.empty(L)
+    # -- one sample's values, from stage to stage
+    fault = np.zeros(L, dtype=np.bool_)     # |eps1| >= the guard's limit: u = 0, abort
+    eps1_l = np.empty(L)
+    s_l = np.empty(L)
     psi = np.empty((m, L))
-    eta_psi = np.empty(L)
-    u_i_s = np.empty(L)
-    vw_s = np.empty(L)
-    en_s = np.empty(L)
-    generic = np.zeros(L, dtype=np.bool_)
-    p_s = np.empty(L)
-    ratio_s = np.empty(L)
-    x_a = np.empty(L)
+    psi_0 = np.empty(L)                     # the two-exp form: psi_0, then psi_j, stepped by psi_ratio
+    psi_ratio = np.empty(L)
+    libm_psi = np.zeros(L, dtype=np.bool_)  # (38) by libm's exp on this lane
+    gamma_1_s = np.empty(L)
+    eta_psi = np.empty(L)                   # eta_k^T psi (+ barrier_rim's theta^T z)
+    theta_z = np.empty(L)
+    u_i_l = np.empty(L)
+    varpi_w = np.empty(L)
+    epsN_l = np.empty(L)
+    x_a = np.empty(L)                       # the arguments of (42)'s two tanh
     x_b = np.empty(L)
     tanh_a = np.empty(L)
     tanh_b = np.empty(L)
-    total = np.empty(L)
     u = np.zeros(L)
     u_left = np.empty(L)
     u_right = np.empty(L)
-    A_s = np.empty(L)
-    B_s = np.empty(L)
-    C_s = np.empty(L)
-    Aq2_s = np.empty(L)
-    th_s = np.empty(L)
-    om_s = np.empty(L)
-    sn_s = np.empty(L)
-    cs_s = np.empty(L)
-    far = np.zeros(L, dtype=np.bool_)
-    for i in range(n):
+    # -- a control period of the plant
+    B_l = np.empty(L)
+    C_l = np.empty(L)
+    Aq2_l = np.empty(L)
+    th_l = np.empty(L)
+    om_l = np.empty(L)
+    sn_l = np.empty(L)
+    cs_l = np.empty(L)
+    far = np.zeros(L, dtype=np.bool_)       # a stage offset exceeded SMALL_ANGLE
+
+    def refresh_sin_cos():
+        for l in range(L):
+            sin_x1[l] = math.sin(x1[l])
+            cos_x1[l] = math.cos(x1[l])
+
+    def pid_input(i):
+        """u of the PID law, (77)."""
+        x1di = x1d[i]
+        x2di = x2d[i]
+        for l in range(L):
+            e_p = x1di - x1[l]
+            u[l] = p.lambda_p * e_p + p.lambda_i * integral[l] + p.lambda_d * (x2di - x2[l])
+            integral[l] = integral[l] + e_p * p.dt
+
+    def tracking_errors(i):
+        """eps1, s and the guard: (29)-(30) up to t_delta, e1* = e2* = 0 after it, (34)."""
         x1di = x1d[i]
         x2di = x2d[i]
         h1i = h1[i]
         h2i = h2[i]
-        ramp = i < i_delta
-        if i % SIN_REFRESH == 0:
+        ramp = i < p.i_delta
+        for l in range(L):
+            if ramp:
+                e1s = e1_0[l] * h1i                                           # (29)
+                e2s = e1_0[l] * h2i                                           # (30)
+                eps1 = x1[l] - x1di - e1s
+                eps2 = x2[l] - x2di - e2s
+            else:                                                             # e1* = e2* = 0
+                eps1 = x1[l] - x1di
+                eps2 = x2[l] - x2di
+            eps1_l[l] = eps1
+            s_l[l] = p.c * eps1 + eps2                                        # (34)
+            fault[l] = abs(eps1) >= limit                                     # the guard: u = 0, abort
+
+    def rbf_outputs(i):
+        """psi_j, (38): two exp per lane in the two-exp form, libm's exp per centre on a lane where a
+        factor of that form could under/overflow and wherever the form does not apply."""
+        if two_exp:
+            a_0, b1_0, b2_0 = rbf_a[0], rbf_b1[0], rbf_b2[0]
             for l in range(L):
-                sn[l] = math.sin(x1[l])
-                cs[l] = math.cos(x1[l])
-        if law == 2:                                                          # PID, (77)
-            for l in range(L):
-                e_p = x1di - x1[l]
-                u[l] = lambda_p * e_p + lambda_i * integral[l] + lambda_d * (x2di - x2[l])
-                integral[l] = integral[l] + e_p * dt
-        else:                                                                 # barrier (29)-(46)
-            for l in range(L):
-                if ramp:
-                    e1s = e1_0[l] * h1i                                       # (29)
-                    e2s = e1_0[l] * h2i                                       # (30)
-                    eps1 = x1[l] - x1di - e1s
-                    eps2 = x2[l] - x2di - e2s
-                else:                                                         # e1* = e2* = 0
-                    eps1 = x1[l] - x1di
-                    eps2 = x2[l] - x2di
-                eps1_s[l] = eps1
-                s_s[l] = c * eps1 + eps2                                      # (34)
-                fault[l] = abs(eps1) >= limit                                 # the guard: u = 0, abort
-            if progression:                                                   # (38), two exp per lane
-                for l in range(L):
-                    xa = x1[l]
-                    xb = x2[l]
-                    q = xa * xa + xb * xb
-                    base = a_0 * q + b1_0 * xa + b2_0 * xb
-                    step = db1 * xa + db2 * xb
-                    ok = abs(base) + (m - 1) * abs(step) < 600.0              # no factor under/overflows
-                    generic[l] = not ok
-                    p_s[l] = _exp(base if ok else 0.0)
-                    ratio_s[l] = _exp(step if ok else 0.0)
-                for j in range(m):
-                    for l in range(L):
-                        psi[j, l] = p_s[l] * expK[j, i]
-                        p_s[l] = p_s[l] * ratio_s[l]
-            for l in range(L):
-                if progression and not generic[l]:
-                    continue
                 xa = x1[l]
                 xb = x2[l]
                 q = xa * xa + xb * xb
-                for j in range(m):                                            # (38), libm's exp
-                    psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
-            for l in range(L):
-                eta_psi[l] = 0.0
-                total[l] = gamma_1 * s_s[l]
-            for j in range(m):                                                # eta_k^T psi, (46) (43)
+                base = a_0 * q + b1_0 * xa + b2_0 * xb
+                step = rbf.b1_step * xa + rbf.b2_step * xb
+                ok = abs(base) + (m - 1) * abs(step) < 600.0                  # no factor under/overflows
+                libm_psi[l] = not ok
+                psi_0[l] = _exp(base if ok else 0.0)
+                psi_ratio[l] = _exp(step if ok else 0.0)
+            for j in range(m):
                 for l in range(L):
-                    e = _clip(eta[i, j, l], eta_bar) + total[l] * psi[j, l]
-                    eta_new[i, j, l] = e
-                    eta_psi[l] += e * psi[j, l]
-            if law == 1 and ramp:                                             # barrier_rim: theta^T z
-                for l in range(L):
-                    total[l] = 0.0
-                for j in range(3):
-                    hz = h1i if j == 0 else (h2i if j == 1 else h3[i])
-                    for l in range(L):
-                        z = hz * e1_0[l]
-                        g4s = gamma_4 * s_s[l]
-                        th = _clip(theta[i, j, l], theta_bar) + g4s * z
-                        theta_new[i, j, l] = th
-                        total[l] = total[l] + th * z
-                for l in range(L):
-                    eta_psi[l] = eta_psi[l] + total[l]
+                    psi[j, l] = psi_0[l] * expK[j, i]
+                    psi_0[l] = psi_0[l] * psi_ratio[l]
+        for l in range(L):
+            if two_exp and not libm_psi[l]:
+                continue
+            xa = x1[l]
+            xb = x2[l]
+            q = xa * xa + xb * xb
+            for j in range(m):                                                # (38), libm's exp
+                psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
+
+    def learn_eta(i):
+        """eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi."""
+        for l in range(L):
+            eta_psi[l] = 0.0
+            gamma_1_s[l] = p.gamma_1 * s_l[l]
+        for j in range(m):
             for l in range(L):
-                eps1 = eps1_s[l]
-                s = s_s[l]
-                den = b2 - eps1 * eps1
-                u_i = -b2 * eps1 / (den * den) - lambda_s * s - eta_psi[l]                  # (41)
-                w = x1[l] * x1[l] * u_i
-                vp = _clip(varpi[i, l], varpi_bar) + gamma_2 * s * w                         # (44)
-                en = _clip(epsN[i, l], epsN_bar) + gamma_3 * abs(s)                          # (45)
-                varpi_new[i, l] = vp
-                epsN_new[i, l] = en
-                vw = vp * w
-                s_ups = s * ups
-                u_i_s[l] = u_i
-                vw_s[l] = vw
-                en_s[l] = en
-                x_a[l] = s_ups * vw
-                x_b[l] = s_ups * en
-            for l in range(L):                                                # (42)'s tanh, small |x|
-                tanh_a[l] = _tanh_small(x_a[l])
-                tanh_b[l] = _tanh_small(x_b[l])
-            for l in range(L):                                                # the others: libm's way
-                if tanh_a[l] != tanh_a[l]:
-                    tanh_a[l] = _tanh(x_a[l])
-                if tanh_b[l] != tanh_b[l]:
-                    tanh_b[l] = _tanh(x_b[l])
+                e = _clip(eta[i, j, l], p.eta_bar) + gamma_1_s[l] * psi[j, l]
+                eta_new[i, j, l] = e
+                eta_psi[l] += e * psi[j, l]
+
+    def learn_theta(i):
+        """barrier_rim's initial-error term (up to t_delta): theta_k = sat(theta_k') + gamma_4 s z,
+        z = (h1, h2, h3) e1(0), into theta_new; theta_k^T z is added to eta_k^T psi."""
+        for l in range(L):
+            theta_z[l] = 0.0
+        for j in range(3):
+            hz = h1[i] if j == 0 else (h2[i] if j == 1 else h3[i])
             for l in range(L):
-                u_r = -vw_s[l] * tanh_a[l] - en_s[l] * tanh_b[l]                           # (42)
-                u[l] = 0.0 if fault[l] else u_i_s[l] + u_r                                 # (40)
-        # -- valves (1) and the record of sample i into the metrics: straight-line over the lanes, a
-        # lane that has stopped keeps its values (selects, not branches: the loop is vectorised)
+                z = hz * e1_0[l]
+                g4s = p.gamma_4 * s_l[l]
+                th = _clip(theta[i, j, l], p.theta_bar) + g4s * z
+                theta_new[i, j, l] = th
+                theta_z[l] = theta_z[l] + th * z
+        for l in range(L):
+            eta_psi[l] = eta_psi[l] + theta_z[l]
+
+    def barrier_u(i):
+        """u from eps1, s and eta_k^T psi: (41), varpi_k (44) and epsN_k (45) into varpi_new and
+        epsN_new, the robust term (42), u = u_i + u_r (40), u = 0 where the guard aborts."""
+        for l in range(L):
+            eps1 = eps1_l[l]
+            s = s_l[l]
+            den = b2 - eps1 * eps1
+            u_i = -b2 * eps1 / (den * den) - p.lambda_s * s - eta_psi[l]                  # (41)
+            w = x1[l] * x1[l] * u_i
+            vp = _clip(varpi[i, l], p.varpi_bar) + p.gamma_2 * s * w                      # (44)
+            en = _clip(epsN[i, l], p.epsN_bar) + p.gamma_3 * abs(s)                       # (45)
+            varpi_new[i, l] = vp
+            epsN_new[i, l] = en
+            vw = vp * w
+            s_ups = s * ups
+            u_i_l[l] = u_i
+            varpi_w[l] = vw
+            epsN_l[l] = en
+            x_a[l] = s_ups * vw
+            x_b[l] = s_ups * en
+        for l in range(L):                                                    # (42)'s tanh, small |x|
+            tanh_a[l] = _tanh_small(x_a[l])
+            tanh_b[l] = _tanh_small(x_b[l])
+        for l in range(L):                                                    # the others: libm's way
+            if tanh_a[l] != tanh_a[l]:
+                tanh_a[l] = _tanh(x_a[l])
+            if tanh_b[l] != tanh_b[l]:
+                tanh_b[l] = _tanh(x_b[l])
+        for l in range(L):
+            u_r = -varpi_w[l] * tanh_a[l] - epsN_l[l] * tanh_b[l]                         # (42)
+            u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                    # (40)
+
+    def valves_and_record(i):
+        """ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
+        clipped, a fault holds both valves at u_o (u = 0, abort); then sample i into the metrics
+        (trial_metrics), and a lane stops at a fault or at the last sample.  Straight-line over the
+        lanes, a lane that has stopped keeps its values (selects, not branches: vectorised)."""
+        x1di = x1d[i]
+        x2di = x2d[i]
+        h1i = h1[i]
         late_i = late[i]
         tail = i == n - 1
+        u_o, v_min, v_max, max_step = p.u_o, p.v_min, p.v_max, p.max_step
         for l in range(L):
             r = running[l]
             f = fault[l]
             ul_prev = last_l[l]
             ur_prev = last_r[l]
             u_l = u[l]
-            want_l = u_o + delta_u * u_l
-            want_r = u_o - delta_u * u_l
+            want_l = u_o + p.delta_u * u_l                                    # (1)
+            want_r = u_o - p.delta_u * u_l
             ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
             ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
             if max_step != 0.0:
@@ -392,16 +424,17 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
                 lo = ur_prev - max_step
                 hi = ur_prev + max_step
                 ur = lo if ur < lo else (hi if ur > hi else ur)
-            valves = r & (not f)                      # a fault holds both valves at u_o: u = 0, abort
-            sat_n[l] += 1 if valves & ((ul != want_l) | (ur != want_r)) else 0
+            valves = r & (not f)
+            saturated[l] += 1 if valves & ((ul != want_l) | (ur != want_r)) else 0
             ul = ul if valves else u_o
             ur = ur if valves else u_o
             last_l[l] = ul if valves else ul_prev
             last_r[l] = ur if valves else ur_prev
             u_left[l] = ul
             u_right[l] = ur
-            st[l] = 1 if r & f else st[l]
-            fault_a[l] = abs(eps1_s[l]) if r & f else fault_a[l]
+            status[l] = ABORTED if r & f else status[l]
+            fault_eps1[l] = abs(eps1_l[l]) if r & f else fault_eps1[l]
+            # the record of sample i into the metrics
             xa = x1[l]
             e1 = xa - x1di
             a = abs(e1 - e1_0[l] * h1i)                                       # make_trace's eps1
@@ -411,7 +444,7 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
                 a = abs(e1)
                 nan_e1[l] = nan_e1[l] | (r & (a != a))
                 max_e1[l] = a if r & (a > max_e1[l]) else max_e1[l]
-                sq[l] += e1 * e1 if r else 0.0
+                sum_e1_sq[l] += e1 * e1 if r else 0.0
                 n_late[l] += 1 if r else 0
                 a = abs(x2[l] - x2di)
                 nan_e2[l] = nan_e2[l] | (r & (a != a))
@@ -420,66 +453,83 @@ def trial_kernel(law, k, fp, x1_0, rand, x1d, x2d, late, K, expK, h1, h2, h3, i_
             nan_u[l] = nan_u[l] | (r & (a != a))
             max_u[l] = a if r & (a > max_u[l]) else max_u[l]
             if i > 0:
-                tv[l] += abs(u_l - u_prev[l]) if r else 0.0
+                tv_u[l] += abs(u_l - u_prev[l]) if r else 0.0
             u_prev[l] = u_l if r else u_prev[l]
-            ran_n[l] = i + 1 if r else ran_n[l]
+            ran[l] = i + 1 if r else ran[l]
             running[l] = r & (not f) & (not tail)
-        if record and ran_n[0] == i + 1:
-            rec[0, i] = x1[0]
-            rec[1, i] = x2[0]
-            rec[2, i] = u[0]
-            rec[3, i] = u_left[0]
-            rec[4, i] = u_right[0]
-        if i == n - 1:
-            break
-        # -- plant: RK4 over [t_i, t_i+1] with the voltages held (ZOH), PlantSimulator.step ---------
-        # on every lane at once (straight-line code, vectorised); a lane whose stage offsets exceed
-        # SMALL_ANGLE is stepped again by _plant_step, which takes libm's sin there
+
+    def plant_period(i):
+        """PlantSimulator.step over [t_i, t_i+1] with the voltages held (ZOH): RK4 on every lane at
+        once (straight-line code, vectorised); a lane whose stage offsets exceed SMALL_ANGLE is
+        stepped again by _plant_step, which takes libm's sin there.  A lane beyond the state limits
+        (or NaN) diverged."""
         for l in range(L):
-            A = kF * (u_left[l] - u_right[l])
-            A_s[l] = A
-            B_s[l] = kF * (u_left[l] + u_right[l]) * q1
-            C_s[l] = A * q0 + a_rand * rand[l, i]
-            Aq2_s[l] = A * q2
-            th_s[l] = x1[l]
-            om_s[l] = x2[l]
-            sn_s[l] = sn[l]
-            cs_s[l] = cs[l]
+            A = p.kF * (u_left[l] - u_right[l])
+            B_l[l] = p.kF * (u_left[l] + u_right[l]) * p.q1
+            C_l[l] = A * p.q0 + p.a_rand * rand[l, i]
+            Aq2_l[l] = A * p.q2
+            th_l[l] = x1[l]
+            om_l[l] = x2[l]
+            sn_l[l] = sin_x1[l]
+            cs_l[l] = cos_x1[l]
             far[l] = False
-        for _ in range(substeps):
+        for _ in range(p.substeps):
             for l in range(L):
-                th_, om, sn_, cs_, big = _rk4_substep(th_s[l], om_s[l], sn_s[l], cs_s[l], B_s[l], C_s[l], Aq2_s[l],
-                                                      damp, a_sin, a_sgn, h, hh, h6, False)
-                th_s[l] = th_
-                om_s[l] = om
-                sn_s[l] = sn_
-                cs_s[l] = cs_
+                th_, om, sn_, cs_, big = _rk4_substep(p, th_l[l], om_l[l], sn_l[l], cs_l[l], B_l[l], C_l[l],
+                                                      Aq2_l[l], h, hh, h6, False)
+                th_l[l] = th_
+                om_l[l] = om
+                sn_l[l] = sn_
+                cs_l[l] = cs_
                 far[l] = far[l] | big
         for l in range(L):
             if not running[l]:
                 continue
             if far[l]:
-                th_, om, sn_, cs_ = _plant_step(x1[l], x2[l], sn[l], cs[l], B_s[l], C_s[l], Aq2_s[l],
-                                                damp, a_sin, a_sgn, h, hh, h6, substeps)
+                th_, om, sn_, cs_ = _plant_step(p, x1[l], x2[l], sin_x1[l], cos_x1[l], B_l[l], C_l[l], Aq2_l[l],
+                                                h, hh, h6)
             else:
-                th_, om, sn_, cs_ = th_s[l], om_s[l], sn_s[l], cs_s[l]
+                th_, om, sn_, cs_ = th_l[l], om_l[l], sn_l[l], cs_l[l]
             x1[l] = th_
             x2[l] = om
-            sn[l] = sn_
-            cs[l] = cs_
-            if not (-angle <= th_ <= angle and -velocity <= om <= velocity):   # false for NaN too
-                st[l] = 2
+            sin_x1[l] = sn_
+            cos_x1[l] = cs_
+            if not (-p.angle <= th_ <= p.angle and -p.velocity <= om <= p.velocity):   # false for NaN too
+                status[l] = DIVERGED
                 running[l] = False
+
+    for i in range(n):
+        if i % SIN_REFRESH == 0:
+            refresh_sin_cos()
+        if p.pid:
+            pid_input(i)
+        else:                                                                 # the barrier law (29)-(46)
+            tracking_errors(i)
+            rbf_outputs(i)
+            learn_eta(i)
+            if p.rim and i < p.i_delta:
+                learn_theta(i)
+            barrier_u(i)
+        valves_and_record(i)
+        if record and ran[0] == i + 1:
+            trace[0, i] = x1[0]
+            trace[1, i] = x2[0]
+            trace[2, i] = u[0]
+            trace[3, i] = u_left[0]
+            trace[4, i] = u_right[0]
+        if i == n - 1:
+            break
+        plant_period(i)
     for l in range(L):
-        out[l, 0] = np.nan if nan_J[l] else J[l]
-        out[l, 1] = np.nan if nan_e1[l] else max_e1[l]
-        out[l, 2] = math.sqrt(sq[l] / n_late[l]) if n_late[l] > 0 else np.nan
-        out[l, 3] = np.nan if nan_e2[l] else max_e2[l]
-        out[l, 4] = np.nan if nan_u[l] else max_u[l]
-        out[l, 5] = tv[l]
-        out[l, 6] = fault_a[l]
-        out[l, 7] = x1[l]
-        out[l, 8] = x2[l]
-        status[l] = st[l]
-        saturated[l] = sat_n[l]
-        ran[l] = ran_n[l]
+        res.J[l] = np.nan if nan_J[l] else J[l]
+        res.max_e1[l] = np.nan if nan_e1[l] else max_e1[l]
+        res.rms_e1[l] = math.sqrt(sum_e1_sq[l] / n_late[l]) if n_late[l] > 0 else np.nan
+        res.max_e2[l] = np.nan if nan_e2[l] else max_e2[l]
+        res.max_u[l] = np.nan if nan_u[l] else max_u[l]
+        res.tv_u[l] = tv_u[l]
+        res.fault_eps1[l] = fault_eps1[l]
+        res.x1_end[l] = x1[l]
+        res.x2_end[l] = x2[l]
+        res.status[l] = status[l]
+        res.saturated[l] = saturated[l]
+        res.ran[l] = ran[l]
