@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
-from pam_conformance import checks as K
+from pam_conformance import checks
 from pam_conformance.cli import MALFORMED
 
 ALL_ROWS = ("discovery", "state_rate", "stamp_period", "stamps_monotonic", "period_jitter", "names_units",
@@ -89,29 +89,29 @@ def test_frozen_sensor_fails_the_reset_and_obeyed_rows(tmp_path, ros_domain_id):
 # -- the verdicts on known numbers (no processes) ----------------------------------------------------
 def samples(t, x1, x2, names=("pam_joint",), arrival=None):
     arrival = t if arrival is None else arrival
-    return [K.Sample(int(a * 1e9), int(s * 1e9), names, 1, 1, float(p), float(v))
+    return [checks.Sample(int(a * 1e9), int(s * 1e9), names, 1, 1, float(p), float(v))
             for a, s, p, v in zip(arrival, t, x1, x2)]
 
 
 def test_acceleration_is_the_slope_of_the_reported_velocity():
     t = np.arange(200) * 1e-3
-    assert K.acceleration(samples(t, 0.5 * 0.7 * t ** 2, 0.3 + 0.7 * t)) == pytest.approx(0.7, rel=1e-9)
-    assert np.isnan(K.acceleration(samples(t, t, np.where(t > 0.1, np.nan, t))))
+    assert checks.acceleration(samples(t, 0.5 * 0.7 * t ** 2, 0.3 + 0.7 * t)) == pytest.approx(0.7, rel=1e-9)
+    assert np.isnan(checks.acceleration(samples(t, t, np.where(t > 0.1, np.nan, t))))
 
 
 def test_stream_rows_flag_lost_periods_backward_stamps_and_wrong_names():
     t = np.arange(1000) * 1e-3
     good = samples(t, np.full_like(t, 0.7), np.zeros_like(t))
-    assert K.stamp_period_row(good, 1000.0, 0.02).ok and K.rate_row(good, 1000.0, 0.05).ok
+    assert checks.stamp_period_row(good, 1000.0, 0.02).ok and checks.rate_row(good, 1000.0, 0.05).ok
     lossy = good[::2]                                                      # every other period lost
-    assert not K.stamp_period_row(lossy, 1000.0, 0.02).ok and not K.rate_row(lossy, 1000.0, 0.05).ok
+    assert not checks.stamp_period_row(lossy, 1000.0, 0.02).ok and not checks.rate_row(lossy, 1000.0, 0.05).ok
     swapped = good[:10] + [good[11], good[10]] + good[12:]
-    assert not K.monotonic_row(swapped).ok and "1 of" in K.monotonic_row(swapped).detail
-    assert not K.names_units_row(samples(t, t, t, names=("joint1",)), 2.5, 20.0).ok
-    assert not K.names_units_row(samples(t, 3.0 + t, t), 2.5, 20.0).ok     # beyond the angle limit
+    assert not checks.monotonic_row(swapped).ok and "1 of" in checks.monotonic_row(swapped).detail
+    assert not checks.names_units_row(samples(t, t, t, names=("joint1",)), 2.5, 20.0).ok
+    assert not checks.names_units_row(samples(t, 3.0 + t, t), 2.5, 20.0).ok     # beyond the angle limit
 
 
 def test_like_preload_row_is_relative_to_the_test_commands_effect():
-    assert K.like_preload_row("r", 0.3, 0.8, 0.5, 0.4, "x").ok             # 0.2 <= 0.32
-    assert not K.like_preload_row("r", 0.3, 0.8, 1.1, 0.4, "x").ok         # still pushed
-    assert not K.like_preload_row("r", 0.3, 0.0, 0.3, 0.4, "x").ok         # no effect: nothing shown
+    assert checks.like_preload_row("r", 0.3, 0.8, 0.5, 0.4, "x").ok             # 0.2 <= 0.32
+    assert not checks.like_preload_row("r", 0.3, 0.8, 1.1, 0.4, "x").ok         # still pushed
+    assert not checks.like_preload_row("r", 0.3, 0.0, 0.3, 0.4, "x").ok         # no effect: nothing shown

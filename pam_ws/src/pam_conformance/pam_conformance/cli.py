@@ -34,7 +34,7 @@ import math
 import sys
 import time
 
-from pam_conformance import checks as K
+from pam_conformance import checks
 
 MALFORMED = ("names", "length_short", "length_long", "inf", "nan")
 
@@ -69,7 +69,8 @@ class Conformance:
         stamp = self.C.from_time(msg.header.stamp)
         x1 = float(msg.position[0]) if len(msg.position) else float("nan")
         x2 = float(msg.velocity[0]) if len(msg.velocity) else float("nan")
-        self.samples.append(K.Sample(arrival, stamp, tuple(msg.name), len(msg.position), len(msg.velocity), x1, x2))
+        self.samples.append(checks.Sample(arrival, stamp, tuple(msg.name), len(msg.position), len(msg.velocity),
+                                          x1, x2))
         if self.answer is not None:
             cmd = self.answer(stamp)
             if cmd is not None:
@@ -166,7 +167,7 @@ class Conformance:
         return build
 
     # -- steps ------------------------------------------------------------------------------------
-    def discovery(self) -> K.Row:
+    def discovery(self) -> checks.Row:
         n, C = self.node, self.C
         ok = self.spin_until(lambda: n.count_publishers(C.JOINT_STATE) >= 1 and n.count_subscribers(C.VALVE_COMMAND)
                              >= 1 and self.reset_client.service_is_ready() and len(self.samples) > 0,
@@ -176,8 +177,8 @@ class Conformance:
                   f"{'ready' if self.reset_client.service_is_ready() else 'absent'}, states received: "
                   f"{len(self.samples)}")
         if ok and n.count_publishers(C.VALVE_COMMAND) > 1:
-            return K.Row("discovery", False, detail + f"; another node publishes {C.VALVE_COMMAND}: stop it first")
-        return K.Row("discovery", ok, detail)
+            return checks.Row("discovery", False, detail + f"; another node publishes {C.VALVE_COMMAND}: stop it first")
+        return checks.Row("discovery", ok, detail)
 
     def request_reset(self):
         """Call the plant reset: (seconds to the answer, the reply {x1_0, start_ns} or None, what was
@@ -202,12 +203,12 @@ class Conformance:
         a = self.args
         answer_s, reply, error = self.request_reset()
         if reply is None:
-            return K.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol, error), None
+            return checks.held_start_row(answer_s, a.reset_timeout, None, [], a.pose_tol, a.velocity_tol, error), None
         start = len(self.samples)
         self.spin_until(lambda: any(s.stamp_ns >= reply["start_ns"] for s in self.samples[start:]), 2.0)
         held = [s for s in self.record(a.hold_s) + self.samples[start:] if s.stamp_ns >= reply["start_ns"]]
         held = sorted({s.stamp_ns: s for s in held}.values(), key=lambda s: s.stamp_ns)
-        return K.held_start_row(answer_s, a.reset_timeout, reply, held, a.pose_tol, a.velocity_tol), reply
+        return checks.held_start_row(answer_s, a.reset_timeout, reply, held, a.pose_tol, a.velocity_tol), reply
 
     def run(self) -> list:
         a = self.args
@@ -215,10 +216,11 @@ class Conformance:
         if not rows[0].ok:
             return rows
         stream = self.record(a.duration)
-        rows += [K.rate_row(stream, a.rate_hz, a.rate_tolerance), K.stamp_period_row(stream, a.rate_hz, a.max_lost),
-                 None, K.jitter_row(stream, a.rate_hz, a.max_jitter_ms), None]
+        rows += [checks.rate_row(stream, a.rate_hz, a.rate_tolerance),
+                 checks.stamp_period_row(stream, a.rate_hz, a.max_lost),
+                 None, checks.jitter_row(stream, a.rate_hz, a.max_jitter_ms), None]
         reset_row, reply = self.reset()
-        rows[5] = K.names_units_row(self.samples, a.angle_limit, a.velocity_limit)   # before any push
+        rows[5] = checks.names_units_row(self.samples, a.angle_limit, a.velocity_limit)   # before any push
         rows.append(reset_row)
         P = a.settle_s + a.window_s                 # one phase: the transient, then the fit window
         T = a.command_timeout
@@ -227,11 +229,11 @@ class Conformance:
             seg, ends, _ = run
             hi = ends[phase]
             lo = hi - int(round(a.window_s * 1e9))
-            return K.acceleration([s for s in seg if lo <= s.stamp_ns < hi])
+            return checks.acceleration([s for s in seg if lo <= s.stamp_ns < hi])
 
         command_rows = ("commands_obeyed", "stale_command_preload", *(f"malformed_{k}" for k in MALFORMED))
         if reply is None:
-            rows += [K.Row(n, False, "not run: the reset failed") for n in command_rows]
+            rows += [checks.Row(n, False, "not run: the reset failed") for n in command_rows]
         else:
             # the preload baseline, the test command (then silence), the test command held to the
             # timeout (then preload): three replays from the held pose
@@ -239,35 +241,36 @@ class Conformance:
             pushed = self.replay([(P, self.preload), (P, self.push), (T + P, None)])
             timed_out = self.replay([(P, self.preload), (P + T, self.push), (P, self.preload)])
             if base is None or pushed is None or timed_out is None:
-                rows += [K.Row(n, False, "not run: a reset before a replay failed") for n in command_rows]
-                rows[3] = K.monotonic_row(self.samples)
+                rows += [checks.Row(n, False, "not run: a reset before a replay failed") for n in command_rows]
+                rows[3] = checks.monotonic_row(self.samples)
                 return rows
             a_pre, a_push = accel(base, 1), accel(pushed, 1)
             gap = max(base[2], pushed[2])
-            row = K.obeyed_row(a_pre, a_push, a.min_effect)
+            row = checks.obeyed_row(a_pre, a_push, a.min_effect)
             if gap > 0.5 * T:
-                row = K.Row(row.name, False, f"inconclusive: this check stalled {gap * 1e3:.0f} ms between its "
+                row = checks.Row(row.name, False, f"inconclusive: this check stalled {gap * 1e3:.0f} ms between its "
                             f"commands (machine overloaded); {row.detail}")
             else:
                 row.detail += (f"; the preload replays agree to {abs(accel(pushed, 0) - accel(base, 0)):.3f} before "
                                f"it; longest gap between this check's commands {gap * 1e3:.1f} ms")
             rows.append(row)
             effect = a_push - a_pre
-            rows.append(K.like_preload_row("stale_command_preload", accel(timed_out, 2), effect, accel(pushed, 2),
+            rows.append(checks.like_preload_row("stale_command_preload", accel(timed_out, 2), effect, accel(pushed, 2),
                                            a.fraction, f"{T + a.settle_s:g} s after the last command"))
             for kind in MALFORMED:
                 run = self.replay([(P, self.preload), (P, self.malformed(kind))])
                 name = f"malformed_{kind}"
                 if run is None:
-                    rows.append(K.Row(name, False, "not run: the reset before its replay failed"))
+                    rows.append(checks.Row(name, False, "not run: the reset before its replay failed"))
                     continue
                 finite = all(math.isfinite(s.x1) and math.isfinite(s.x2) for s in run[0])
-                row = K.like_preload_row(name, a_pre, effect, accel(run, 1), a.fraction, "while refused")
+                row = checks.like_preload_row(name, a_pre, effect, accel(run, 1), a.fraction, "while refused")
                 if not finite:
-                    row = K.Row(name, False, "the plant reported a non-finite state: the command reached the valves")
+                    row = checks.Row(name, False,
+                                     "the plant reported a non-finite state: the command reached the valves")
                 rows.append(row)
             self.record(0.1, self.preload)          # leave the valves at preload
-        rows[3] = K.monotonic_row(self.samples)          # over everything received, resets included
+        rows[3] = checks.monotonic_row(self.samples)          # over everything received, resets included
         return rows
 
     def close(self) -> None:
@@ -330,7 +333,7 @@ def main(argv=None) -> int:
         return 130
     finally:
         check.close()
-    print(K.table(rows), flush=True)
+    print(checks.table(rows), flush=True)
     failed = [r.name for r in rows if not r.ok]
     print(f"pam_conformance: {'FAIL (' + ', '.join(failed) + ')' if failed else 'PASS'}", flush=True)
     if args.json:

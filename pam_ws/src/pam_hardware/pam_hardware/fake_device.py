@@ -25,7 +25,7 @@ import tty
 
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
-from pam_hardware import line_protocol as L
+from pam_hardware import line_protocol
 
 NAME = "pam_fake_device"
 MAX_CATCH_UP = 1000          # periods integrated at most per request (a stalled host)
@@ -36,7 +36,7 @@ class FakeDevice:
 
     def __init__(self, fd: int, sim: PlantSimulator, preload_v: float, clock=time.monotonic):
         self.fd, self.sim, self.preload_v, self.clock = fd, sim, float(preload_v), clock
-        self.lines = L.LineBuffer()
+        self.lines = line_protocol.LineBuffer()
         self.u = (self.preload_v, self.preload_v)
         self.holding = True
         self.last_read = None
@@ -58,30 +58,30 @@ class FakeDevice:
 
     def handle(self, raw: bytes) -> None:
         try:
-            kind, fields = L.decode(raw)
+            kind, fields = line_protocol.decode(raw)
         except ValueError as exc:
             return self._error(str(exc))
         try:
             if kind == "?":
-                self._send(L.encode("I", NAME, L.PROTOCOL_VERSION, self.preload_v))
+                self._send(line_protocol.encode("I", NAME, line_protocol.PROTOCOL_VERSION, self.preload_v))
             elif kind == "R":
                 if len(fields) != 1:
                     raise ValueError("R takes a sequence number")
                 self._integrate()
-                self._send(L.encode("S", fields[0], float(self.sim.x1), float(self.sim.x2)))
+                self._send(line_protocol.encode("S", fields[0], float(self.sim.x1), float(self.sim.x2)))
             elif kind == "U":
-                u_l, u_r = L.finite_floats(fields, 2, "U")
+                u_l, u_r = line_protocol.finite_floats(fields, 2, "U")
                 self.u = (u_l, u_r)
                 self.holding = False
             elif kind == "P":
                 self.u = (self.preload_v, self.preload_v)
             elif kind == "H":
-                (target,) = L.finite_floats(fields, 1, "H")
+                (target,) = line_protocol.finite_floats(fields, 1, "H")
                 self.sim.x1_0_base = target
                 self.sim.reset()
                 self.u = (self.preload_v, self.preload_v)
                 self.holding = True
-                self._send(L.encode("H", float(self.sim.x1), float(self.sim.x2)))
+                self._send(line_protocol.encode("H", float(self.sim.x1), float(self.sim.x2)))
             else:
                 raise ValueError(f"unknown request {kind!r}")
             self.counts[kind] += 1
@@ -90,7 +90,7 @@ class FakeDevice:
 
     def _error(self, reason: str) -> None:
         self.counts["E"] += 1
-        self._send(L.encode("E", reason.replace("\n", " ")))
+        self._send(line_protocol.encode("E", reason.replace("\n", " ")))
 
     def serve(self, stop) -> None:
         while not stop():

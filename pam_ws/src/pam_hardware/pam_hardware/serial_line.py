@@ -9,7 +9,7 @@ import termios
 import time
 import tty
 
-from pam_hardware import line_protocol as L
+from pam_hardware import line_protocol
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 
@@ -29,7 +29,7 @@ class SerialLineBackend(DeviceBackend):
     def __init__(self, port: str, baud: int = 1000000, io_timeout_s: float = 0.005, preload_v: float | None = None):
         self.port, self.baud, self.io_timeout_s, self.preload_v = port, int(baud), float(io_timeout_s), preload_v
         self.fd, self.identity, self.errors = None, None, []    # errors: the device's E lines (last 100)
-        self._lines, self._pending, self._seq = L.LineBuffer(), [], 0
+        self._lines, self._pending, self._seq = line_protocol.LineBuffer(), [], 0
 
     def open(self) -> None:
         try:
@@ -39,9 +39,9 @@ class SerialLineBackend(DeviceBackend):
         except OSError as exc:
             self.close()
             raise DeviceError(f"cannot open {self.port}: {exc}") from exc
-        _, f = self._request(L.encode("?"), "I", max(self.io_timeout_s, 1.0))
-        if len(f) < 3 or f[1] != str(L.PROTOCOL_VERSION):
-            raise DeviceError(f"{self.port}: device speaks {' '.join(f)}, expected protocol {L.PROTOCOL_VERSION}")
+        _, f = self._request(line_protocol.encode("?"), "I", max(self.io_timeout_s, 1.0))
+        if len(f) < 3 or f[1] != str(line_protocol.PROTOCOL_VERSION):
+            raise DeviceError(f"{self.port}: device speaks {' '.join(f)}, expected protocol {line_protocol.PROTOCOL_VERSION}")
         self.identity = {"name": f[0], "version": int(f[1]), "preload_v": float(f[2])}
         if self.preload_v is not None and abs(self.identity["preload_v"] - self.preload_v) > 1e-6:
             raise DeviceError(f"{self.port}: device preload {f[2]} V, plant side configured for {self.preload_v} V")
@@ -50,17 +50,17 @@ class SerialLineBackend(DeviceBackend):
     def read_state(self, periods: int = 1) -> tuple[float, float]:       # the device samples now
         self._seq = (self._seq + 1) % 1_000_000_000
         seq = str(self._seq)
-        _, f = self._request(L.encode("R", self._seq), "S", self.io_timeout_s, check=lambda f: f[:1] == [seq])
+        _, f = self._request(line_protocol.encode("R", self._seq), "S", self.io_timeout_s, check=lambda f: f[:1] == [seq])
         return self._numbers(f[1:], "state")
 
     def write_valves(self, u_l: float, u_r: float) -> None:
-        self._write(L.encode("U", u_l, u_r))
+        self._write(line_protocol.encode("U", u_l, u_r))
 
     def preload(self) -> None:
-        self._write(L.encode("P"))
+        self._write(line_protocol.encode("P"))
 
     def home(self, x1_target: float, timeout_s: float) -> tuple[float, float]:
-        return self._numbers(self._request(L.encode("H", x1_target), "H", timeout_s)[1], "home answer")
+        return self._numbers(self._request(line_protocol.encode("H", x1_target), "H", timeout_s)[1], "home answer")
 
     def close(self) -> None:
         fd, self.fd = self.fd, None
@@ -70,7 +70,7 @@ class SerialLineBackend(DeviceBackend):
     # -- bytes and lines -------------------------------------------------------------------------
     def _numbers(self, fields, what):
         try:
-            return tuple(L.finite_floats(fields, 2, what))
+            return tuple(line_protocol.finite_floats(fields, 2, what))
         except ValueError as exc:
             raise DeviceError(f"{self.port}: {exc}") from exc
 
@@ -108,7 +108,7 @@ class SerialLineBackend(DeviceBackend):
                     raise DeviceError(f"{self.port}: device hung up")
                 self._pending.extend(self._lines.feed(data))
             try:
-                kind, fields = L.decode(self._pending.pop(0))
+                kind, fields = line_protocol.decode(self._pending.pop(0))
             except ValueError:
                 continue
             if kind == "E":
