@@ -215,65 +215,38 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
     h = p.dt / p.substeps
     hh = 0.5 * h
     h6 = h / 6.0
-    # -- the lanes' state from sample to sample
-    x1 = x1_0.copy()
-    x2 = np.zeros(L)
-    sin_x1 = np.zeros(L)                    # sin and cos of x1, carried by rotation (see SIN_REFRESH)
-    cos_x1 = np.ones(L)
+    # -- the lanes' state from sample to sample (arrays over the lanes; a name ending in _l is the
+    # array of a quantity whose one lane's value the stages call by the bare name)
+    x1, x2 = x1_0.copy(), np.zeros(L)
+    sin_x1, cos_x1 = np.zeros(L), np.ones(L)          # sin and cos of x1, carried by rotation (SIN_REFRESH)
     e1_0 = np.empty(L)
     for l in range(L):
         e1_0[l] = x1_0[l] - x1d[0]                                            # e1(0), (28)
-    last_l = np.full(L, p.u_o)              # the valves' voltages of the last period that drove them
-    last_r = np.full(L, p.u_o)
-    integral = np.zeros(L)                  # the PID's integral of e_p, (77)
+    last_l, last_r = np.full(L, p.u_o), np.full(L, p.u_o)    # the valves' voltages of the last period that drove them
+    integral = np.zeros(L)                            # the PID's integral of e_p, (77)
     running = np.ones(L, dtype=np.bool_)
-    status = np.full(L, OK, dtype=np.int64)  # OK, ABORTED (the guard) or DIVERGED (the state limits)
-    saturated = np.zeros(L, dtype=np.int64)
-    fault_eps1 = np.zeros(L)                # |eps1| at the sample the guard aborted
-    ran = np.zeros(L, dtype=np.int64)
+    status = np.full(L, OK, dtype=np.int64)           # OK, ABORTED (the guard) or DIVERGED (the state limits)
+    saturated, ran = np.zeros(L, dtype=np.int64), np.zeros(L, dtype=np.int64)
+    fault_eps1 = np.zeros(L)                          # |eps1| at the sample the guard aborted
     # trial_metrics of the lanes' records, accumulated sample by sample (NaN flags: np.max propagates NaN)
-    J = np.full(L, -np.inf)
-    max_e1 = np.full(L, -np.inf)
-    max_e2 = np.full(L, -np.inf)
-    max_u = np.full(L, -np.inf)
-    sum_e1_sq = np.zeros(L)
-    n_late = np.zeros(L, dtype=np.int64)
-    tv_u = np.zeros(L)
-    u_prev = np.zeros(L)
-    nan_J = np.zeros(L, dtype=np.bool_)
-    nan_e1 = np.zeros(L, dtype=np.bool_)
-    nan_e2 = np.zeros(L, dtype=np.bool_)
-    nan_u = np.zeros(L, dtype=np.bool_)
+    J, max_e1, max_e2, max_u = np.full(L, -np.inf), np.full(L, -np.inf), np.full(L, -np.inf), np.full(L, -np.inf)
+    sum_e1_sq, n_late, tv_u, u_prev = np.zeros(L), np.zeros(L, dtype=np.int64), np.zeros(L), np.zeros(L)
+    nan_J, nan_e1 = np.zeros(L, dtype=np.bool_), np.zeros(L, dtype=np.bool_)
+    nan_e2, nan_u = np.zeros(L, dtype=np.bool_), np.zeros(L, dtype=np.bool_)
     # -- one sample's values, from stage to stage
-    fault = np.zeros(L, dtype=np.bool_)     # |eps1| >= the guard's limit: u = 0, abort
-    eps1_l = np.empty(L)
-    s_l = np.empty(L)
-    psi = np.empty((m, L))
-    psi_0 = np.empty(L)                     # the two-exp form: psi_0, then psi_j, stepped by psi_ratio
-    psi_ratio = np.empty(L)
-    libm_psi = np.zeros(L, dtype=np.bool_)  # (38) by libm's exp on this lane
-    gamma_1_s = np.empty(L)
-    eta_psi = np.empty(L)                   # eta_k^T psi (+ barrier_rim's theta^T z)
-    theta_z = np.empty(L)
-    u_i_l = np.empty(L)
-    varpi_w = np.empty(L)
-    epsN_l = np.empty(L)
-    x_a = np.empty(L)                       # the arguments of (42)'s two tanh
-    x_b = np.empty(L)
-    tanh_a = np.empty(L)
-    tanh_b = np.empty(L)
-    u = np.zeros(L)
-    u_left = np.empty(L)
-    u_right = np.empty(L)
-    # -- a control period of the plant
-    B_l = np.empty(L)
-    C_l = np.empty(L)
-    Aq2_l = np.empty(L)
-    th_l = np.empty(L)
-    om_l = np.empty(L)
-    sn_l = np.empty(L)
-    cs_l = np.empty(L)
-    far = np.zeros(L, dtype=np.bool_)       # a stage offset exceeded SMALL_ANGLE
+    fault = np.zeros(L, dtype=np.bool_)               # |eps1| >= the guard's limit: u = 0, abort
+    eps1_l, s_l = np.empty(L), np.empty(L)                                    # (29), (34)
+    psi = np.empty((m, L))                                                    # (38)
+    psi_0, psi_ratio = np.empty(L), np.empty(L)       # the two-exp form: psi_0, then psi_j, by psi_ratio
+    libm_psi = np.zeros(L, dtype=np.bool_)            # (38) by libm's exp on this lane
+    gamma_1_s, eta_psi, theta_z = np.empty(L), np.empty(L), np.empty(L)       # eta_k^T psi (+ theta^T z)
+    u_i_l, varpi_w, epsN_l = np.empty(L), np.empty(L), np.empty(L)            # (41), (42), (45)
+    x_a, x_b, tanh_a, tanh_b = np.empty(L), np.empty(L), np.empty(L), np.empty(L)    # (42)'s two tanh
+    u, u_left, u_right = np.zeros(L), np.empty(L), np.empty(L)                # (40) or (77); (1)
+    # -- a control period of the plant: RK4's constants over it and the state it steps
+    B_l, C_l, Aq2_l = np.empty(L), np.empty(L), np.empty(L)
+    th_l, om_l, sn_l, cs_l = np.empty(L), np.empty(L), np.empty(L), np.empty(L)
+    far = np.zeros(L, dtype=np.bool_)                 # a stage offset exceeded SMALL_ANGLE
 
     def refresh_sin_cos():
         for l in range(L):
