@@ -194,11 +194,11 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
 
     The lanes advance together, sample by sample, each stage of a sample a loop over the lanes: a
     lane's trial is one long chain of dependent operations, and the lanes' chains are independent,
-    so the core overlaps them (and vectorises the simple stages).  The stages are the inner
-    functions below, on this function's arrays (numba inlines them).  They are not functions of the
-    module taking records of arrays: each would take every array out of its record once per sample,
-    and numba counts a reference each time, an atomic operation and an opaque call in the sample
-    loop, which slows it measurably."""
+    so the core overlaps them (and vectorises the simple stages).  The stages stand in the sample
+    loop, each under a comment "-- ..." with its equations, on arrays that are this function's own
+    variables: a stage that were a function of its own (of records of arrays, or a closure) would
+    take its arrays out of a record or a cell on every sample, and numba counts a reference for each
+    (an atomic operation and an opaque call in the loop), which slows the kernel measurably."""
     L = x1_0.shape[0]
     n = tables.x1d.shape[0]
     m = rbf.a.shape[0]
@@ -248,132 +248,123 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
     th_l, om_l, sn_l, cs_l = np.empty(L), np.empty(L), np.empty(L), np.empty(L)
     far = np.zeros(L, dtype=np.bool_)                 # a stage offset exceeded SMALL_ANGLE
 
-    def refresh_sin_cos():
-        for l in range(L):
-            sin_x1[l] = math.sin(x1[l])
-            cos_x1[l] = math.cos(x1[l])
-
-    def pid_input(i):
-        """u of the PID law, (77)."""
-        x1di = x1d[i]
-        x2di = x2d[i]
-        for l in range(L):
-            e_p = x1di - x1[l]
-            u[l] = p.lambda_p * e_p + p.lambda_i * integral[l] + p.lambda_d * (x2di - x2[l])
-            integral[l] = integral[l] + e_p * p.dt
-
-    def tracking_errors(i):
-        """eps1, s and the guard: (29)-(30) up to t_delta, e1* = e2* = 0 after it, (34)."""
-        x1di = x1d[i]
-        x2di = x2d[i]
-        h1i = h1[i]
-        h2i = h2[i]
-        ramp = i < p.i_delta
-        for l in range(L):
-            if ramp:
-                e1s = e1_0[l] * h1i                                           # (29)
-                e2s = e1_0[l] * h2i                                           # (30)
-                eps1 = x1[l] - x1di - e1s
-                eps2 = x2[l] - x2di - e2s
-            else:                                                             # e1* = e2* = 0
-                eps1 = x1[l] - x1di
-                eps2 = x2[l] - x2di
-            eps1_l[l] = eps1
-            s_l[l] = p.c * eps1 + eps2                                        # (34)
-            fault[l] = abs(eps1) >= limit                                     # the guard: u = 0, abort
-
-    def rbf_outputs(i):
-        """psi_j, (38): two exp per lane in the two-exp form, libm's exp per centre on a lane where a
-        factor of that form could under/overflow and wherever the form does not apply."""
-        if two_exp:
-            a_0, b1_0, b2_0 = rbf_a[0], rbf_b1[0], rbf_b2[0]
+    for i in range(n):
+        if i % SIN_REFRESH == 0:
             for l in range(L):
+                sin_x1[l] = math.sin(x1[l])
+                cos_x1[l] = math.cos(x1[l])
+        if p.pid:
+            # -- u of the PID law, (77).
+            x1di = x1d[i]
+            x2di = x2d[i]
+            for l in range(L):
+                e_p = x1di - x1[l]
+                u[l] = p.lambda_p * e_p + p.lambda_i * integral[l] + p.lambda_d * (x2di - x2[l])
+                integral[l] = integral[l] + e_p * p.dt
+        else:
+            # -- the barrier law (29)-(46); eps1, s and the guard: (29)-(30) up to t_delta, e1* = e2* = 0
+            # after it, (34).
+            x1di = x1d[i]
+            x2di = x2d[i]
+            h1i = h1[i]
+            h2i = h2[i]
+            ramp = i < p.i_delta
+            for l in range(L):
+                if ramp:
+                    e1s = e1_0[l] * h1i                                           # (29)
+                    e2s = e1_0[l] * h2i                                           # (30)
+                    eps1 = x1[l] - x1di - e1s
+                    eps2 = x2[l] - x2di - e2s
+                else:                                                             # e1* = e2* = 0
+                    eps1 = x1[l] - x1di
+                    eps2 = x2[l] - x2di
+                eps1_l[l] = eps1
+                s_l[l] = p.c * eps1 + eps2                                        # (34)
+                fault[l] = abs(eps1) >= limit                                     # the guard: u = 0, abort
+            # -- psi_j, (38): two exp per lane in the two-exp form, libm's exp per centre on a lane where a
+            # factor of that form could under/overflow and wherever the form does not apply.
+            if two_exp:
+                a_0, b1_0, b2_0 = rbf_a[0], rbf_b1[0], rbf_b2[0]
+                for l in range(L):
+                    xa = x1[l]
+                    xb = x2[l]
+                    q = xa * xa + xb * xb
+                    base = a_0 * q + b1_0 * xa + b2_0 * xb
+                    step = rbf.b1_step * xa + rbf.b2_step * xb
+                    ok = abs(base) + (m - 1) * abs(step) < 600.0                  # no factor under/overflows
+                    libm_psi[l] = not ok
+                    psi_0[l] = _exp(base if ok else 0.0)
+                    psi_ratio[l] = _exp(step if ok else 0.0)
+                for j in range(m):
+                    for l in range(L):
+                        psi[j, l] = psi_0[l] * expK[j, i]
+                        psi_0[l] = psi_0[l] * psi_ratio[l]
+            for l in range(L):
+                if two_exp and not libm_psi[l]:
+                    continue
                 xa = x1[l]
                 xb = x2[l]
                 q = xa * xa + xb * xb
-                base = a_0 * q + b1_0 * xa + b2_0 * xb
-                step = rbf.b1_step * xa + rbf.b2_step * xb
-                ok = abs(base) + (m - 1) * abs(step) < 600.0                  # no factor under/overflows
-                libm_psi[l] = not ok
-                psi_0[l] = _exp(base if ok else 0.0)
-                psi_ratio[l] = _exp(step if ok else 0.0)
+                for j in range(m):                                                # (38), libm's exp
+                    psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
+            # -- eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi.
+            for l in range(L):
+                eta_psi[l] = 0.0
+                gamma_1_s[l] = p.gamma_1 * s_l[l]
             for j in range(m):
                 for l in range(L):
-                    psi[j, l] = psi_0[l] * expK[j, i]
-                    psi_0[l] = psi_0[l] * psi_ratio[l]
-        for l in range(L):
-            if two_exp and not libm_psi[l]:
-                continue
-            xa = x1[l]
-            xb = x2[l]
-            q = xa * xa + xb * xb
-            for j in range(m):                                                # (38), libm's exp
-                psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
-
-    def learn_eta(i):
-        """eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi."""
-        for l in range(L):
-            eta_psi[l] = 0.0
-            gamma_1_s[l] = p.gamma_1 * s_l[l]
-        for j in range(m):
+                    e = _clip(eta[i, j, l], p.eta_bar) + gamma_1_s[l] * psi[j, l]
+                    eta_new[i, j, l] = e
+                    eta_psi[l] += e * psi[j, l]
+            if p.rim and i < p.i_delta:
+                # -- barrier_rim's initial-error term (up to t_delta): theta_k = sat(theta_k') + gamma_4 s z,
+                # z = (h1, h2, h3) e1(0), into theta_new; theta_k^T z is added to eta_k^T psi.
+                for l in range(L):
+                    theta_z[l] = 0.0
+                for j in range(3):
+                    hz = h1[i] if j == 0 else (h2[i] if j == 1 else h3[i])
+                    for l in range(L):
+                        z = hz * e1_0[l]
+                        g4s = p.gamma_4 * s_l[l]
+                        th = _clip(theta[i, j, l], p.theta_bar) + g4s * z
+                        theta_new[i, j, l] = th
+                        theta_z[l] = theta_z[l] + th * z
+                for l in range(L):
+                    eta_psi[l] = eta_psi[l] + theta_z[l]
+            # -- u from eps1, s and eta_k^T psi: (41), varpi_k (44) and epsN_k (45) into varpi_new and
+            # epsN_new, the robust term (42), u = u_i + u_r (40), u = 0 where the guard aborts.
             for l in range(L):
-                e = _clip(eta[i, j, l], p.eta_bar) + gamma_1_s[l] * psi[j, l]
-                eta_new[i, j, l] = e
-                eta_psi[l] += e * psi[j, l]
-
-    def learn_theta(i):
-        """barrier_rim's initial-error term (up to t_delta): theta_k = sat(theta_k') + gamma_4 s z,
-        z = (h1, h2, h3) e1(0), into theta_new; theta_k^T z is added to eta_k^T psi."""
-        for l in range(L):
-            theta_z[l] = 0.0
-        for j in range(3):
-            hz = h1[i] if j == 0 else (h2[i] if j == 1 else h3[i])
+                eps1 = eps1_l[l]
+                s = s_l[l]
+                den = b2 - eps1 * eps1
+                u_i = -b2 * eps1 / (den * den) - p.lambda_s * s - eta_psi[l]                  # (41)
+                w = x1[l] * x1[l] * u_i
+                vp = _clip(varpi[i, l], p.varpi_bar) + p.gamma_2 * s * w                      # (44)
+                en = _clip(epsN[i, l], p.epsN_bar) + p.gamma_3 * abs(s)                       # (45)
+                varpi_new[i, l] = vp
+                epsN_new[i, l] = en
+                vw = vp * w
+                s_ups = s * ups
+                u_i_l[l] = u_i
+                varpi_w[l] = vw
+                epsN_l[l] = en
+                x_a[l] = s_ups * vw
+                x_b[l] = s_ups * en
+            for l in range(L):                                                    # (42)'s tanh, small |x|
+                tanh_a[l] = _tanh_small(x_a[l])
+                tanh_b[l] = _tanh_small(x_b[l])
+            for l in range(L):                                                    # the others: libm's way
+                if tanh_a[l] != tanh_a[l]:
+                    tanh_a[l] = _tanh(x_a[l])
+                if tanh_b[l] != tanh_b[l]:
+                    tanh_b[l] = _tanh(x_b[l])
             for l in range(L):
-                z = hz * e1_0[l]
-                g4s = p.gamma_4 * s_l[l]
-                th = _clip(theta[i, j, l], p.theta_bar) + g4s * z
-                theta_new[i, j, l] = th
-                theta_z[l] = theta_z[l] + th * z
-        for l in range(L):
-            eta_psi[l] = eta_psi[l] + theta_z[l]
-
-    def barrier_u(i):
-        """u from eps1, s and eta_k^T psi: (41), varpi_k (44) and epsN_k (45) into varpi_new and
-        epsN_new, the robust term (42), u = u_i + u_r (40), u = 0 where the guard aborts."""
-        for l in range(L):
-            eps1 = eps1_l[l]
-            s = s_l[l]
-            den = b2 - eps1 * eps1
-            u_i = -b2 * eps1 / (den * den) - p.lambda_s * s - eta_psi[l]                  # (41)
-            w = x1[l] * x1[l] * u_i
-            vp = _clip(varpi[i, l], p.varpi_bar) + p.gamma_2 * s * w                      # (44)
-            en = _clip(epsN[i, l], p.epsN_bar) + p.gamma_3 * abs(s)                       # (45)
-            varpi_new[i, l] = vp
-            epsN_new[i, l] = en
-            vw = vp * w
-            s_ups = s * ups
-            u_i_l[l] = u_i
-            varpi_w[l] = vw
-            epsN_l[l] = en
-            x_a[l] = s_ups * vw
-            x_b[l] = s_ups * en
-        for l in range(L):                                                    # (42)'s tanh, small |x|
-            tanh_a[l] = _tanh_small(x_a[l])
-            tanh_b[l] = _tanh_small(x_b[l])
-        for l in range(L):                                                    # the others: libm's way
-            if tanh_a[l] != tanh_a[l]:
-                tanh_a[l] = _tanh(x_a[l])
-            if tanh_b[l] != tanh_b[l]:
-                tanh_b[l] = _tanh(x_b[l])
-        for l in range(L):
-            u_r = -varpi_w[l] * tanh_a[l] - epsN_l[l] * tanh_b[l]                         # (42)
-            u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                    # (40)
-
-    def valves_and_record(i):
-        """ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
-        clipped, a fault holds both valves at u_o (u = 0, abort); then sample i into the metrics
-        (trial_metrics), and a lane stops at a fault or at the last sample.  Straight-line over the
-        lanes, a lane that has stopped keeps its values (selects, not branches: vectorised)."""
+                u_r = -varpi_w[l] * tanh_a[l] - epsN_l[l] * tanh_b[l]                         # (42)
+                u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                    # (40)
+        # -- ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
+        # clipped, a fault holds both valves at u_o (u = 0, abort); then sample i into the metrics
+        # (trial_metrics), and a lane stops at a fault or at the last sample.  Straight-line over the lanes, a
+        # lane that has stopped keeps its values (selects, not branches: vectorised).
         x1di = x1d[i]
         x2di = x2d[i]
         h1i = h1[i]
@@ -430,12 +421,17 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
             u_prev[l] = u_l if r else u_prev[l]
             ran[l] = i + 1 if r else ran[l]
             running[l] = r & (not f) & (not tail)
-
-    def plant_period(i):
-        """PlantSimulator.step over [t_i, t_i+1] with the voltages held (ZOH): RK4 on every lane at
-        once (straight-line code, vectorised); a lane whose stage offsets exceed SMALL_ANGLE is
-        stepped again by _plant_step, which takes libm's sin there.  A lane beyond the state limits
-        (or NaN) diverged."""
+        if record and ran[0] == i + 1:
+            trace[0, i] = x1[0]
+            trace[1, i] = x2[0]
+            trace[2, i] = u[0]
+            trace[3, i] = u_left[0]
+            trace[4, i] = u_right[0]
+        if i == n - 1:
+            break
+        # -- PlantSimulator.step over [t_i, t_i+1] with the voltages held (ZOH): RK4 on every lane at once
+        # (straight-line code, vectorised); a lane whose stage offsets exceed SMALL_ANGLE is stepped again by
+        # _plant_step, which takes libm's sin there.  A lane beyond the state limits (or NaN) diverged.
         for l in range(L):
             A = p.kF * (u_left[l] - u_right[l])
             B_l[l] = p.kF * (u_left[l] + u_right[l]) * p.q1
@@ -470,29 +466,6 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
             if not (-p.angle <= th_ <= p.angle and -p.velocity <= om <= p.velocity):   # false for NaN too
                 status[l] = DIVERGED
                 running[l] = False
-
-    for i in range(n):
-        if i % SIN_REFRESH == 0:
-            refresh_sin_cos()
-        if p.pid:
-            pid_input(i)
-        else:                                                                 # the barrier law (29)-(46)
-            tracking_errors(i)
-            rbf_outputs(i)
-            learn_eta(i)
-            if p.rim and i < p.i_delta:
-                learn_theta(i)
-            barrier_u(i)
-        valves_and_record(i)
-        if record and ran[0] == i + 1:
-            trace[0, i] = x1[0]
-            trace[1, i] = x2[0]
-            trace[2, i] = u[0]
-            trace[3, i] = u_left[0]
-            trace[4, i] = u_right[0]
-        if i == n - 1:
-            break
-        plant_period(i)
     for l in range(L):
         res.J[l] = np.nan if nan_J[l] else J[l]
         res.max_e1[l] = np.nan if nan_e1[l] else max_e1[l]
