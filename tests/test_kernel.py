@@ -182,7 +182,8 @@ def test_kernel_status_codes_name_the_statuses_of_the_summary():
     from pam_offline import kernel_jit
     from pam_offline.kernel import STATUS
 
-    assert [STATUS[c] for c in (kernel_jit.OK, kernel_jit.ABORTED, kernel_jit.DIVERGED)] == ["ok", "aborted", "diverged"]
+    codes = (kernel_jit.OK, kernel_jit.ABORTED, kernel_jit.DIVERGED)
+    assert [STATUS[c] for c in codes] == ["ok", "aborted", "diverged"]
 
 
 def test_every_kernel_test_passes_again_with_numbas_bounds_checks_on(tmp_path):

@@ -92,7 +92,8 @@ def test_the_layer_table_names_each_package_once_and_only_packages_of_the_worksp
     named = [pkg for _, pkgs in LAYERS for pkg in pkgs]
     assert len(named) == len(set(named))
     assert set(named) <= set(PACKAGES), f"not in pam_ws/src: {sorted(set(named) - set(PACKAGES))}"
-    assert {"pam_core", "pam_hardware", "pam_contract", "pam_ros", "pam_plant", "pam_reference", "pam_ilc"} <= set(named)
+    assert {"pam_core", "pam_hardware", "pam_contract", "pam_ros", "pam_plant", "pam_reference",
+            "pam_ilc"} <= set(named)
     assert DEFAULT_LAYER == LAYERS[-1][0] and NODE_SHELLS in LEVEL and set(ROS_FREE) <= set(named)
     assert LEVEL[layer_of("pam_core")] == 0 and LEVEL[layer_of("pam_hardware")] == 1
 

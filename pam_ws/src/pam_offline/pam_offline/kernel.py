@@ -345,7 +345,8 @@ class KernelLanes:
             st = STATUS[res.status[lane]]
             J = _finite(res.J[lane])
             if st == "aborted":
-                reason = (f"barrier margin: |eps1|={res.fault_eps1[lane]:.4f} >= {limit:.4f} = (1 - guard_margin) b_eps")
+                reason = (f"barrier margin: |eps1|={res.fault_eps1[lane]:.4f} >= {limit:.4f}"
+                          " = (1 - guard_margin) b_eps")
             elif st == "diverged":
                 reason = (self.cfg.limits.violation(float(res.x1_end[lane]), float(res.x2_end[lane]))
                           or "state beyond its limits")
@@ -424,9 +425,9 @@ def load_kernel():
         # a two-sample trial on one lane, of the very types KernelLanes.trial passes
         params = KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})
         memories = lambda: Memories(z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)))  # noqa: E731
-        kernel_jit.trial_kernel(0, params, z(L), z((L, 1)), SampleTables(z(n), z(n), z(n, dtype=bool), z(n), z(n), z(n)),
-                                RbfLayer(z(1), z(1), z(1), 0.0, 0.0, z((1, n)), z((1, n))), memories(), memories(),
-                                LaneResults.empty(L, 0))
+        tables = SampleTables(z(n), z(n), z(n, dtype=bool), z(n), z(n), z(n))
+        rbf = RbfLayer(z(1), z(1), z(1), 0.0, 0.0, z((1, n)), z((1, n)))
+        kernel_jit.trial_kernel(0, params, z(L), z((L, 1)), tables, rbf, memories(), memories(), LaneResults.empty(L, 0))
         if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
             del sys.modules[kernel_jit._BLAS]
         _KERNEL = kernel_jit.trial_kernel

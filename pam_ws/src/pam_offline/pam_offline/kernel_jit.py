@@ -215,14 +215,14 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
     h = p.dt / p.substeps
     hh = 0.5 * h
     h6 = h / 6.0
-    # -- the lanes' state from sample to sample (arrays over the lanes; a name ending in _l is the
-    # array of a quantity whose one lane's value the stages call by the bare name)
+    # -- the lanes' state from sample to sample (arrays over the lanes; eps1_l, s_l, u_i_l, epsN_l and
+    # B_l ... cs_l hold, lane by lane, what the stages call eps1, s, u_i, en and B ... cs on one lane)
     x1, x2 = x1_0.copy(), np.zeros(L)
     sin_x1, cos_x1 = np.zeros(L), np.ones(L)          # sin and cos of x1, carried by rotation (SIN_REFRESH)
     e1_0 = np.empty(L)
     for l in range(L):
         e1_0[l] = x1_0[l] - x1d[0]                                            # e1(0), (28)
-    last_l, last_r = np.full(L, p.u_o), np.full(L, p.u_o)    # the valves' voltages of the last period that drove them
+    last_l, last_r = np.full(L, p.u_o), np.full(L, p.u_o)    # the voltages of the last period the valves ran
     integral = np.zeros(L)                            # the PID's integral of e_p, (77)
     running = np.ones(L, dtype=np.bool_)
     status = np.full(L, OK, dtype=np.int64)           # OK, ABORTED (the guard) or DIVERGED (the state limits)
