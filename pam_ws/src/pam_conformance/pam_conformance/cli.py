@@ -46,9 +46,9 @@ class Conformance:
         from sensor_msgs.msg import JointState
         from std_srvs.srv import Trigger
 
-        from pam_contract import contract as C
+        from pam_contract import contract
 
-        self.C, self.rclpy, self.args, self.JointState, self.Trigger = C, rclpy, args, JointState, Trigger
+        self.contract, self.rclpy, self.args, self.JointState, self.Trigger = contract, rclpy, args, JointState, Trigger
         self.context = rclpy.Context()
         rclpy.init(context=self.context, args=["pam_conformance", *args.ros_args])
         self.node = rclpy.create_node("pam_conformance", context=self.context)
@@ -56,9 +56,9 @@ class Conformance:
         self.executor.add_node(self.node)
         self.samples = []
         self.answer = None          # stamp_ns -> JointState to publish in answer, or None
-        self.cmd_pub = self.node.create_publisher(JointState, C.VALVE_COMMAND, C.LOOP_QOS)
-        self.node.create_subscription(JointState, C.JOINT_STATE, self._on_state, C.LOOP_QOS)
-        self.reset_client = self.node.create_client(Trigger, C.PLANT_RESET)
+        self.cmd_pub = self.node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
+        self.node.create_subscription(JointState, contract.JOINT_STATE, self._on_state, contract.LOOP_QOS)
+        self.reset_client = self.node.create_client(Trigger, contract.PLANT_RESET)
         if args.realtime_priority:
             from pam_ros.params import apply_realtime_priority
 
@@ -66,7 +66,7 @@ class Conformance:
 
     def _on_state(self, msg) -> None:
         arrival = time.monotonic_ns()
-        stamp = self.C.from_time(msg.header.stamp)
+        stamp = self.contract.from_time(msg.header.stamp)
         x1 = float(msg.position[0]) if len(msg.position) else float("nan")
         x2 = float(msg.velocity[0]) if len(msg.velocity) else float("nan")
         self.samples.append(checks.Sample(arrival, stamp, tuple(msg.name), len(msg.position), len(msg.velocity),
@@ -74,7 +74,7 @@ class Conformance:
         if self.answer is not None:
             cmd = self.answer(stamp)
             if cmd is not None:
-                self.C.publish(self.node, self.cmd_pub, cmd)
+                self.contract.publish(self.node, self.cmd_pub, cmd)
 
     # -- spinning ---------------------------------------------------------------------------------
     def spin_until(self, predicate, timeout: float) -> bool:
@@ -140,19 +140,19 @@ class Conformance:
     # -- commands ---------------------------------------------------------------------------------
     def preload(self, stamp):
         u_o = self.args.preload_v
-        return self.C.valve_command_msg(stamp, u_o, u_o)
+        return self.contract.valve_command_msg(stamp, u_o, u_o)
 
     def push(self, stamp):
         u_o, du = self.args.preload_v, self.args.push_v
-        return self.C.valve_command_msg(stamp, u_o + du, u_o - du)
+        return self.contract.valve_command_msg(stamp, u_o + du, u_o - du)
 
     def malformed(self, kind):
         """The test command made malformed in one way; obeyed, it would push like ``push``."""
-        C = self.C
+        contract = self.contract
         u_l, u_r = self.args.preload_v + self.args.push_v, self.args.preload_v - self.args.push_v
 
         def build(stamp):
-            msg = C.valve_command_msg(stamp, u_l, u_r)
+            msg = contract.valve_command_msg(stamp, u_l, u_r)
             if kind == "names":
                 msg.name = ["left", "right"]
             elif kind == "length_short":
@@ -168,16 +168,18 @@ class Conformance:
 
     # -- steps ------------------------------------------------------------------------------------
     def discovery(self) -> checks.Row:
-        n, C = self.node, self.C
-        ok = self.spin_until(lambda: n.count_publishers(C.JOINT_STATE) >= 1 and n.count_subscribers(C.VALVE_COMMAND)
-                             >= 1 and self.reset_client.service_is_ready() and len(self.samples) > 0,
+        n, contract = self.node, self.contract
+        ok = self.spin_until(lambda: n.count_publishers(contract.JOINT_STATE) >= 1
+                             and n.count_subscribers(contract.VALVE_COMMAND) >= 1
+                             and self.reset_client.service_is_ready() and len(self.samples) > 0,
                              self.args.discovery_timeout)
-        detail = (f"publishers on {C.JOINT_STATE}: {n.count_publishers(C.JOINT_STATE)}, subscribers on "
-                  f"{C.VALVE_COMMAND}: {n.count_subscribers(C.VALVE_COMMAND)}, reset service "
+        detail = (f"publishers on {contract.JOINT_STATE}: {n.count_publishers(contract.JOINT_STATE)}, subscribers on "
+                  f"{contract.VALVE_COMMAND}: {n.count_subscribers(contract.VALVE_COMMAND)}, reset service "
                   f"{'ready' if self.reset_client.service_is_ready() else 'absent'}, states received: "
                   f"{len(self.samples)}")
-        if ok and n.count_publishers(C.VALVE_COMMAND) > 1:
-            return checks.Row("discovery", False, detail + f"; another node publishes {C.VALVE_COMMAND}: stop it first")
+        if ok and n.count_publishers(contract.VALVE_COMMAND) > 1:
+            return checks.Row("discovery", False,
+                              detail + f"; another node publishes {contract.VALVE_COMMAND}: stop it first")
         return checks.Row("discovery", ok, detail)
 
     def request_reset(self):
@@ -193,7 +195,7 @@ class Conformance:
         if not res.success:
             return answer_s, None, f"refused: {res.message}"
         try:
-            reply = self.C.json_from(res.message)
+            reply = self.contract.json_from(res.message)
             return answer_s, {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"])}, ""
         except (ValueError, KeyError, TypeError) as exc:
             return answer_s, None, f"answer without JSON x1_0/start_ns: {res.message!r} ({exc})"
