@@ -1,77 +1,19 @@
-"""Helpers of the node-process tests (the ``kill -9`` tests tests/test_safety_kill*.py, and the
-offline run with cut-off trials for the fault tests): the three node processes in
-lockstep, restartable one by one; a trial request that survives an answer lost to a peer's kill;
-the offline run the restarted stack must equal; a watch on a directory (inotify) to kill a node at
-the moment it creates a file."""
+"""Helpers of the node-process tests that kill nodes (the ``kill -9`` tests tests/test_safety_kill*.py,
+and the offline run with cut-off trials for the fault tests; the stack itself, restartable node by
+node: tests/stack.py): a trial request that survives an answer lost to a peer's kill; the offline
+run the restarted stack must equal; a watch on a directory (inotify) to kill a node at the moment
+it creates a file."""
 from __future__ import annotations
 
 import ctypes
 import os
 import select
-import signal
 import struct
 import time
 
-from sensor_msgs.msg import JointState
-
-from pam_bringup.experiment import Driver, write_params_file
-from pam_bringup.processes import NodeProcess, clean_shared_memory, ros_args, stop_all
-from pam_contract import contract as C
 from pam_offline.runner import build, run_trial
 
 METRICS = ("x1_0", "J", "max_e1", "rms_e1", "max_u", "tv_u")
-
-
-class LockstepStack:
-    """The three node processes (lockstep, restartable one by one) and a driver that also follows
-    the sample index the ILC node computes (pam/ilc/state)."""
-
-    def __init__(self, out: str, params: dict):
-        self.path = write_params_file(os.path.join(out, "params.yaml"), params, sim_time=True)
-        self.logs = os.path.join(out, "logs")
-        os.makedirs(self.logs)
-        self.runs, self.procs, self.driver, self.samples = 0, [], None, []
-
-    def start(self, pkg: str, exe: str) -> NodeProcess:
-        self.runs += 1
-        p = NodeProcess(pkg, exe, ros_args(self.path), env=dict(os.environ),
-                        log_path=os.path.join(self.logs, f"{exe}_{self.runs}.log"))
-        self.procs.append(p)
-        return p
-
-    def up(self, order=("plant_node", "reference_node", "ilc_node")) -> Driver:
-        pkgs = {"plant_node": "pam_plant", "reference_node": "pam_reference", "ilc_node": "pam_ilc"}
-        for exe in order:
-            self.start(pkgs[exe], exe)
-        self.driver = Driver("safety_restart_test")
-        self.driver.node.create_subscription(JointState, C.ILC_STATE,
-                                             lambda m: self.samples.append(C.named_values_from(m)["i"]), C.LOOP_QOS)
-        self.driver.wait_for_graph(60.0, self.procs)
-        return self.driver
-
-    def node(self, exe: str) -> NodeProcess:
-        return [p for p in self.procs if p.name == exe][-1]
-
-    def kill9(self, exe: str) -> NodeProcess:
-        """SIGKILL to the node's process group (first thing: no delay), then reap it."""
-        proc = self.node(exe)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.proc.wait(timeout=10)
-        proc.stop()
-        self.procs.remove(proc)
-        return proc
-
-    def trial_until_sample(self, k: int, i: int) -> None:
-        """Request trial k and wait until the ILC has computed its sample i."""
-        assert self.driver.request_trial()["k"] == k
-        self.samples.clear()
-        assert self.driver.spin_until(lambda: self.samples and self.samples[-1] >= i, 30.0, self.procs)
-
-    def close(self) -> None:
-        if self.driver is not None:
-            self.driver.close()
-        stop_all(self.procs)
-        clean_shared_memory()
 
 
 def request_after_kill(driver, k: int, procs) -> None:

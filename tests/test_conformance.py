@@ -51,6 +51,7 @@ def run_conformance(tmp_path, plant_params: dict, *extra, tag="run"):
     return code, rows, check.log_text()
 
 
+@pytest.mark.ros
 def test_simulator_passes_the_whole_contract(tmp_path, ros_domain_id):
     code, rows, text = run_conformance(tmp_path, {"realtime_priority": 50})
     if timing_only_failure(rows):
@@ -67,6 +68,7 @@ def test_simulator_passes_the_whole_contract(tmp_path, ros_domain_id):
     assert leftover_nodes(ros_domain_id) == []
 
 
+@pytest.mark.ros
 def test_plant_at_the_wrong_rate_fails_the_rate_rows_only(tmp_path, ros_domain_id):
     code, rows, text = run_conformance(tmp_path, {"rate_hz": 500.0}, "--rate-hz", "1000", "--duration", "1")
     assert code == 1
@@ -77,6 +79,7 @@ def test_plant_at_the_wrong_rate_fails_the_rate_rows_only(tmp_path, ros_domain_i
     assert leftover_nodes(ros_domain_id) == []
 
 
+@pytest.mark.ros
 def test_frozen_sensor_fails_the_reset_and_obeyed_rows(tmp_path, ros_domain_id):
     code, rows, text = run_conformance(tmp_path, {"fault.freeze_sensor": True}, "--duration", "1")
     assert code == 1

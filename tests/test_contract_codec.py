@@ -80,6 +80,7 @@ def test_signals_blocks_round_trip_rows_of_named_fields():
     np.testing.assert_array_equal(np.column_stack([cols[n] for n in names]), np.asarray(rows, dtype=float))
 
 
+@pytest.mark.ros
 def test_publish_sends_while_the_context_is_up_raises_its_errors_and_says_false_once_it_is_shut_down():
     import rclpy
     from rclpy.context import Context

@@ -5,13 +5,12 @@ level rules they are built on, checked against numbers worked out by hand."""
 from __future__ import annotations
 
 import math
-import os
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 
-from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
-from pam_bringup.processes import leftover_nodes, stop_all
+from pam_bringup.experiment import node_parameters
+from pam_bringup.processes import leftover_nodes
 from pam_core.loop_stats import LoopStats
 from pam_ros import diagnostics as D
 from pam_core.ilc.controllers import TrialSpec
@@ -85,14 +84,16 @@ def test_levels_follow_the_thresholds_above_and_below():
 
 
 # -- the running stack --------------------------------------------------------------------------------
-def _stack(tmp_path, mode: str, trials: int, T: float, period: float = 0.2):
+def _stack(ros_stack, tmp_path, mode: str, trials: int, T: float, period: float = 0.2):
+    """The three nodes started (not yet matched) with /diagnostics every ``period`` s."""
     cfg = load_config(None, trials=trials, seed=4)
     cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, mode, 1000.0, str(tmp_path), first_trial=0, fresh=True)
     for node in NODES:
         params[node]["diagnostics.period_s"] = period
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=mode == "lockstep")
-    return cfg, start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
+    stack = ros_stack(params, mode)
+    stack.launch()
+    return cfg, stack
 
 
 def _set_double(driver, procs, node: str, name: str, value: float):
@@ -115,14 +116,15 @@ class DiagnosticsLog:
         return [i for i in self.items if i[0] == node and (phase is None or i[2].get("phase") == phase)]
 
 
-def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep_trials(tmp_path, ros_domain_id):
-    cfg, procs = _stack(tmp_path, "lockstep", trials=2, T=3.0)
-    driver = None
+@pytest.mark.ros
+def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep_trials(tmp_path, ros_domain_id,
+                                                                                          ros_stack):
+    cfg, stack = _stack(ros_stack, tmp_path, "lockstep", trials=2, T=3.0)
+    procs = stack.procs
     try:
-        driver = Driver("diagnostics_test")
+        driver = stack.connect("diagnostics_test")
         log = DiagnosticsLog(driver)
-        driver.wait_for_graph(60.0, procs)
-        driver.wait_for_peers(60.0, procs)       # as pam_experiment does before trial 0
+        stack.wait_for_graph(peers=True)         # as pam_experiment does before trial 0
         assert driver.spin_until(lambda: driver.node.count_publishers(D.DIAGNOSTICS) >= 3, 20.0, procs)
         # thresholds are parameters, checked at runtime: an ERROR bound on the wrong side of WARN is refused
         refused = _set_double(driver, procs, "ilc_node", "diagnostics.threshold.margin_min.error", 0.05)
@@ -136,9 +138,7 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
                                                                      log.items[n_before:] if i[0] == n)
                                              for n in NODES), 10.0, procs)
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     for node in NODES:
         running = log.of(node, "running")
@@ -166,13 +166,15 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
     assert {v["valve_command_publishers"] for _, _, v, _ in log.of("plant_node", "running")} == {"1"}
 
 
-def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_the_fault(tmp_path, ros_domain_id):
-    _, procs = _stack(tmp_path, "realtime", trials=1, T=4.0)
-    driver = None
+@pytest.mark.ros
+def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_the_fault(tmp_path, ros_domain_id,
+                                                                                         ros_stack):
+    _, stack = _stack(ros_stack, tmp_path, "realtime", trials=1, T=4.0)
+    procs = stack.procs
     try:
-        driver = Driver("diagnostics_fault_test")
+        driver = stack.connect("diagnostics_fault_test")
         log = DiagnosticsLog(driver)
-        driver.wait_for_graph(60.0, procs)
+        stack.wait_for_graph()
         assert _set_double(driver, procs, "plant_node", "fault.drop_states", 0.5).successful
         driver.request_trial()
 
@@ -187,9 +189,7 @@ def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_th
                                              for _, lv, _, m in log.of("plant_node")), 10.0, procs), \
             log.of("plant_node")[-3:]
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     hit = next(i for i in log.of("ilc_node", "running") if judged(i))
     assert int(hit[2]["filled_samples_total"]) >= int(hit[2]["filled_samples_window"])

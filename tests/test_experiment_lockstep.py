@@ -15,6 +15,8 @@ from pam_core.ilc.weights_store import WeightStore
 from pam_offline.config import load_config
 from pam_offline.runner import load_trace, run_experiment
 
+pytestmark = pytest.mark.ros
+
 METRICS = ("x1_0", "J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u")
 
 

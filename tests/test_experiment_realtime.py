@@ -10,11 +10,13 @@ import struct
 
 import pytest
 
-from pam_bringup.experiment import Driver, node_parameters, run, start_nodes, write_params_file
-from pam_bringup.processes import leftover_nodes, stop_all
+from pam_bringup.experiment import node_parameters, run
+from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
+
+pytestmark = pytest.mark.ros
 
 
 def config():
@@ -60,27 +62,23 @@ def test_realtime_trial_is_close_to_offline_and_reports_its_loop(tmp_path):
     assert leftover_nodes(summary["domain_id"]) == []
 
 
-def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(tmp_path, ros_domain_id):
+def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(tmp_path, ros_domain_id, ros_stack):
     # the figures of a trial go out LOOP_SETTLE periods after its last sample, or at the next reset
     # when that comes first (a driver asking for the next trial as soon as the summary arrives)
     cfg = config()
     cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
     params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    procs = start_nodes(write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False), dict(os.environ),
-                        str(tmp_path / "logs"))
-    driver = None
+    stack = ros_stack(params, "realtime")
+    procs = stack.procs
     try:
-        driver = Driver("loop_figures_test")
-        driver.wait_for_graph(60.0, procs)
+        driver = stack.up("loop_figures_test")
         for k in range(3):
             assert driver.request_trial()["k"] == k
             assert driver.spin_until(lambda k=k: k in driver.summaries, 30.0, procs)
         assert driver.spin_until(lambda: all(k in driver.loops for k in range(3)), 5.0, procs), sorted(driver.loops)
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     N = cfg.spec.samples
     for k in range(3):

@@ -60,6 +60,7 @@ def test_the_loop_topics_named_are_the_contracts_per_period_topics():
     assert LOOP_TOPICS == ("/" + C.JOINT_STATE, "/" + C.VALVE_COMMAND)
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("loop_topics", [False, True], ids=["default", "record_loop_topics"])
 def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_its_type(request, loop_topics):
     out, _, summary, bag = request.getfixturevalue("recorded_with_loop_topics" if loop_topics else "recorded")
@@ -81,6 +82,7 @@ def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_it
     assert summary["bag_topics"] == ("all" if loop_topics else "all but /pam/joint_state, /pam/valve_command")
 
 
+@pytest.mark.ros
 def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded):
     _, cfg, summary, bag = recorded
     refs = [C.reference_from(m) for _, m in bag["/pam/reference"]]
@@ -100,6 +102,7 @@ def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded)
         assert phases.index((k, "running")) < phases.index((k, "ended"))
 
 
+@pytest.mark.ros
 def test_the_per_period_topics_recorded_on_request_hold_about_every_sample(recorded_with_loop_topics):
     _, cfg, _, bag = recorded_with_loop_topics
     N1 = cfg.spec.samples
@@ -114,6 +117,7 @@ def test_the_per_period_topics_recorded_on_request_hold_about_every_sample(recor
     assert list(cmd[0].name) == list(C.VALVE_NAMES) and len(cmd[0].effort) == 2
 
 
+@pytest.mark.ros
 def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
     out, cfg, _, bag = recorded
     N1 = cfg.spec.samples                                   # samples 0..N of a trial
@@ -160,6 +164,7 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
         assert v["u"] == by_k[0]["u"][int(v["i"])]
 
 
+@pytest.mark.ros
 def test_every_node_diagnostics_are_in_the_bag(recorded):
     _, _, _, bag = recorded
     names = {s.name.split(":")[0] for _, m in bag["/diagnostics"] for s in m.status}

@@ -9,11 +9,13 @@ import subprocess
 
 import pytest
 
-from pam_bringup.experiment import Driver, node_parameters, write_params_file
-from pam_bringup.processes import NodeProcess, executable, leftover_nodes, ros_args, stop_all
+from pam_bringup.experiment import node_parameters, write_params_file
+from pam_bringup.processes import NodeProcess, executable, leftover_nodes, ros_args
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_experiment, run_trial
+
+pytestmark = pytest.mark.ros
 
 METRICS = ("x1_0", "J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u")
 
@@ -24,26 +26,16 @@ def config():
     return cfg
 
 
-def test_ilc_restart_resumes_from_stored_weights_and_trial_k_plus_1_equals_no_restart(tmp_path, ros_domain_id):
+def test_ilc_restart_resumes_from_stored_weights_and_trial_k_plus_1_equals_no_restart(tmp_path, ros_domain_id,
+                                                                                        ros_stack):
     out = str(tmp_path)
     cfg = config()
     params = node_parameters(cfg, "lockstep", 1000.0, out, first_trial=0, fresh=False)
     params["ilc_node"]["auto_advance"] = False
-    path = write_params_file(os.path.join(out, "params.yaml"), params, sim_time=True)
-    env = dict(os.environ)
-    logs = os.path.join(out, "logs")
-    os.makedirs(logs)
-
-    def start(pkg, exe, tag=""):
-        return NodeProcess(pkg, exe, ros_args(path), env=env, log_path=os.path.join(logs, f"{exe}{tag}.log"))
-
-    procs = []
-    driver = None
+    stack = ros_stack(params)
+    procs = stack.procs
     try:
-        procs = [start("pam_plant", "plant_node"), start("pam_reference", "reference_node"),
-                 start("pam_ilc", "ilc_node")]
-        driver = Driver("restart_test")
-        driver.wait_for_graph(60.0, procs)
+        driver = stack.up("restart_test")
         for k in (0, 1):
             assert driver.request_trial()["k"] == k
             assert driver.spin_until(lambda k=k: k in driver.summaries and k in driver.traces, 60.0, procs)
@@ -51,17 +43,14 @@ def test_ilc_restart_resumes_from_stored_weights_and_trial_k_plus_1_equals_no_re
         assert weights == ["trial_000000.weights.npz", "trial_000001.weights.npz"]
         ilc = procs.pop()
         assert ilc.stop() == 0 and ilc.stopped_by == "SIGINT"
-        ilc2 = start("pam_ilc", "ilc_node", "_restarted")
-        procs.append(ilc2)
+        ilc2 = stack.start("ilc_node")
         driver.wait_for_graph(60.0, procs)
         assert driver.request_trial()["k"] == 2
         assert driver.spin_until(lambda: 2 in driver.summaries, 60.0, procs)
         assert "resumed from" in ilc2.log_text() and "trial_000001.weights.npz" in ilc2.log_text()
         resumed = driver.summaries[2]
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
 
     offline, _, _ = run_experiment(config())

@@ -12,6 +12,8 @@ import pytest
 
 from pam_bringup.processes import executable, leftover_nodes
 
+pytestmark = pytest.mark.ros
+
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_to_pam_experiment_stops_every_node_and_keeps_completed_trials(tmp_path, ros_domain_id, sig):

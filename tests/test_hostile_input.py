@@ -122,6 +122,7 @@ def test_a_zip_bomb_of_2_gb_is_refused_from_its_directory_without_reading_it(tmp
         store.load(path)
 
 
+@pytest.mark.ros
 def test_unwritable_or_odd_weights_dirs_are_refused_at_start(tmp_path):
     (tmp_path / "a_file").write_text("x")
     for bad, why in ((tmp_path / "a_file", "not a directory"), ("/proc", "not writable")):
@@ -133,6 +134,7 @@ def test_unwritable_or_odd_weights_dirs_are_refused_at_start(tmp_path):
 
 
 # -- the ILC node's start ---------------------------------------------------------------------
+@pytest.mark.ros
 @pytest.mark.parametrize("args, needles", [
     (["-p", "wieghts_dir:=/x"], ["unknown parameter 'wieghts_dir'", "did you mean 'weights_dir'"]),
     (["-p", "controller:=5"], ["controller"]),
@@ -155,6 +157,7 @@ def test_ilc_node_refuses_bad_parameters_in_one_line_exit_2(tmp_path, args, need
     assert os.listdir(tmp_path / "w") == [file_name(0)]    # nothing moved without archive_weights
 
 
+@pytest.mark.ros
 def test_ilc_node_takes_an_integer_for_a_float_parameter_and_archives_on_request(tmp_path):
     """rate_hz:=1000 (an integer) is the float 1000.0; with fresh_start and archive_weights the
     earlier run's file is moved aside, then the node comes up (stopped by SIGINT)."""
@@ -244,6 +247,7 @@ def test_out_holding_results_is_refused_and_force_replaces_it_whole(tmp_path, ca
     assert (tmp_path / "home" / "thesis.tex").read_text() == "years"
 
 
+@pytest.mark.ros
 def test_pam_experiment_refuses_an_out_holding_results_without_resume_or_force(tmp_path):
     out = tmp_path / "exp"
     WeightStore(out / "weights").save(0, "barrier", {}, {})
@@ -252,6 +256,7 @@ def test_pam_experiment_refuses_an_out_holding_results_without_resume_or_force(t
     assert os.listdir(out / "weights") == [file_name(0)]
 
 
+@pytest.mark.ros
 def test_pam_experiment_and_the_bench_refuse_a_negative_cpu_latency_request(tmp_path):
     code, err = run_cli(["pam_experiment", "--out", str(tmp_path / "exp"), "--cpu-latency-us", "-1"])
     assert_one_line_refusal(code, err, "--cpu-latency-us must be >= 0", "-1")
@@ -260,6 +265,7 @@ def test_pam_experiment_and_the_bench_refuse_a_negative_cpu_latency_request(tmp_
     assert code == 2 and "--cpu-latency-us must be >= 0" in err
 
 
+@pytest.mark.ros
 def test_pam_experiment_force_archives_the_weights_and_replaces_the_rest(tmp_path):
     out = tmp_path / "exp"
     old = WeightStore(out / "weights")
@@ -302,6 +308,7 @@ def results(tmp_path_factory):
     return out
 
 
+@pytest.mark.ros
 def test_report_confines_figure_names_and_escapes_every_value(tmp_path, results):
     res = tmp_path / "res"
     shutil.copytree(results, res)
@@ -317,6 +324,7 @@ def test_report_confines_figure_names_and_escapes_every_value(tmp_path, results)
     assert "<script>" not in page and "&lt;script&gt;alert(1)&lt;/script&gt;" in page
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("spoil, needle", [
     (lambda res: (res / "summary.json").write_text('{"controller": "b", "b_eps": 0.1, "t_delta": 1, "trials": 3}'),
      "trials must be a list"),

@@ -168,6 +168,7 @@ def test_kernel_exp_is_within_an_ulp_of_libm_and_nan_stays_nan():
         kernel_jit._exp(v)
 
 
+@pytest.mark.ros
 def test_every_kernel_test_passes_again_with_numbas_bounds_checks_on(tmp_path):
     # numba indexes without bounds checks: an index out of range reads or writes memory it does not
     # own, which crashes (or not) depending on the layout. The same tests, compiled afresh with checks

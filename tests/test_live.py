@@ -18,7 +18,6 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
-from kill_stack import LockstepStack
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import NodeProcess, leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
@@ -127,15 +126,16 @@ def test_the_layout_plots_x1_x1d_eps1_band_u_valves_and_loop_health_from_served_
     assert sorted(panels(layout["layout"])) == sorted(layout["configById"])
 
 
+@pytest.mark.ros
 def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of_a_lockstep_trial(
-        tmp_path, ros_domain_id):
+        tmp_path, ros_domain_id, ros_stack):
     cfg = load_config(None, trials=1, seed=4)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    stack, client = LockstepStack(str(tmp_path), params), None
+    stack, client = ros_stack(params), None
     try:
-        driver = stack.up()
+        driver = stack.up("live_test")
         live = NodeProcess("pam_live", "pam_live", ["--port", "0", "--decimate", "20"], env=dict(os.environ),
                            log_path=os.path.join(stack.logs, "pam_live.log"))
         stack.procs.append(live)                 # (stopped by stack.close())

@@ -12,6 +12,7 @@ from pam_bringup.floor import _figures, run_floor
 from pam_bringup.processes import PLACEMENTS, NodeProcess, placement_cpus
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("codec", ["cdr", "message"])
 def test_floor_loop_closes_and_its_figures_are_consistent_on_both_message_paths(tmp_path, codec):
     fig = run_floor(rate_hz=500.0, duration_s=2.0, priority=0, placement="one-core", log_dir=str(tmp_path), codec=codec)
@@ -32,6 +33,7 @@ def test_floor_figures_count_an_answer_after_the_next_tick_as_missed():
     assert fig["missed"] == 1                          # answered after the next tick
 
 
+@pytest.mark.ros
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to tell the placements apart")
 def test_placement_pins_the_process_and_the_threads_it_starts(tmp_path):
     cpus = placement_cpus("split")
@@ -100,6 +102,7 @@ def test_bench_reports_the_hosts_steal_beside_floor_and_stack():
     assert compare_lines("1 kHz one-core", floor, stack, 1.5)[-1].endswith("floor 0.10% / 0.10%, stack 1.25%")
 
 
+@pytest.mark.ros
 def test_bench_cpu_hogs_burn_cpu_at_normal_priority_one_on_each_cpu_and_are_stopped():
     import os
     import time

@@ -3,16 +3,16 @@ service exists with its type and QoS, and a trial reset goes round (reference ->
 -> ILC -> summary) with the answers the contract promises."""
 from __future__ import annotations
 
-import os
-
 import pytest
 
-from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
-from pam_bringup.processes import leftover_nodes, stop_all
+from pam_bringup.experiment import node_parameters
+from pam_bringup.processes import leftover_nodes
 from pam_contract import contract as C
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
+
+pytestmark = pytest.mark.ros
 
 EXPECTED_TOPICS = {
     "/pam/joint_state": "sensor_msgs/msg/JointState",
@@ -30,23 +30,18 @@ EXPECTED_SERVICES = {"/pam/plant/reset": "std_srvs/srv/Trigger", "/pam/trial/res
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory, ros_domain_id):
+def stack(tmp_path_factory, ros_domain_id, module_ros_stack):
     out = str(tmp_path_factory.mktemp("contract"))
     cfg = load_config(None, trials=1, seed=7)
     cfg.spec = TrialSpec(T=1.5, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, out, first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    path = write_params_file(os.path.join(out, "params.yaml"), params, sim_time=True)
-    procs = start_nodes(path, dict(os.environ), os.path.join(out, "logs"))
-    driver = None
+    nodes = module_ros_stack(params, out=out)
     try:
-        driver = Driver("contract_test")
-        driver.wait_for_graph(60.0, procs)
-        yield driver, procs, cfg
+        driver = nodes.up("contract_test")
+        yield driver, nodes.procs, cfg
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        nodes.close()
         assert leftover_nodes(ros_domain_id) == []
 
 

@@ -8,14 +8,16 @@ import os
 import pytest
 
 from kill_stack import METRICS, offline_without
-from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
-from pam_bringup.processes import leftover_nodes, stop_all
+from pam_bringup.experiment import node_parameters
+from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_core.ilc.weights_store import WeightStore
 from pam_offline.config import load_config
 
+pytestmark = pytest.mark.ros
 
-def run_with_a_fault_in_trial_1(tmp_path, ros_domain_id, ilc: dict, fault: dict, cleared: dict):
+
+def run_with_a_fault_in_trial_1(tmp_path, ros_domain_id, ros_stack, ilc: dict, fault: dict, cleared: dict):
     """Three lockstep trials: 0 normal, 1 with the plant's fault parameters ``fault`` set, 2 with
     them back at ``cleared``.  Returns the config, node parameters, and the driver's summaries,
     traces and statuses (every process stopped, none left over)."""
@@ -23,12 +25,10 @@ def run_with_a_fault_in_trial_1(tmp_path, ros_domain_id, ilc: dict, fault: dict,
     cfg.spec = TrialSpec(T=1.5, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"].update(auto_advance=False, **ilc)
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=True)
-    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
-    driver = None
+    stack = ros_stack(params)
+    procs = stack.procs
     try:
-        driver = Driver("faults_test")
-        driver.wait_for_graph(60.0, procs)
+        driver = stack.up("faults_test")
 
         def set_plant(values):
             assert all(r.successful for r in driver.set_parameters("/plant_node", values, procs))
@@ -41,9 +41,7 @@ def run_with_a_fault_in_trial_1(tmp_path, ros_domain_id, ilc: dict, fault: dict,
         assert driver.spin_until(lambda: any(s["k"] == 1 and s["phase"] == "aborted" for s in driver.statuses),
                                  10.0, procs)
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     return cfg, params, driver.summaries, driver.traces, driver.statuses
 
@@ -57,9 +55,9 @@ def assert_trial_2_learned_from_trial_0_only(cfg, summaries):
         assert summaries[2][m] == pytest.approx(expected[2][m], rel=1e-9), m
 
 
-def test_dropped_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id):
+def test_dropped_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id, ros_stack):
     cfg, params, summaries, _, statuses = run_with_a_fault_in_trial_1(
-        tmp_path, ros_domain_id, {"sensor_timeout_s": 0.3}, {"fault.stale_sensor": True},
+        tmp_path, ros_domain_id, ros_stack, {"sensor_timeout_s": 0.3}, {"fault.stale_sensor": True},
         {"fault.stale_sensor": False})
     aborted = summaries[1]
     assert aborted["status"] == "aborted" and "stale sensor" in aborted["reason"]
@@ -71,11 +69,11 @@ def test_dropped_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_p
     assert_trial_2_learned_from_trial_0_only(cfg, summaries)
 
 
-def test_frozen_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id):
+def test_frozen_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id, ros_stack):
     # the plant keeps publishing one reading (fault.freeze_sensor) with new stamps: the ILC must not
     # take it for a joint that holds still; after frozen_sensor_s of identical states it aborts
     cfg, _, summaries, traces, _ = run_with_a_fault_in_trial_1(
-        tmp_path, ros_domain_id, {"frozen_sensor_s": 0.1}, {"fault.freeze_sensor": True},
+        tmp_path, ros_domain_id, ros_stack, {"frozen_sensor_s": 0.1}, {"fault.freeze_sensor": True},
         {"fault.freeze_sensor": False})
     aborted = summaries[1]
     assert aborted["status"] == "aborted" and "frozen sensor" in aborted["reason"], aborted

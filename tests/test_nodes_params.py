@@ -11,6 +11,8 @@ from rcl_interfaces.srv import DescribeParameters
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args
 
+pytestmark = pytest.mark.ros
+
 
 def refused_at_start(tmp_path, pkg, exe, params, remaps=()):
     node = NodeProcess(pkg, exe, ros_args(params=params, remaps=remaps), log_path=str(tmp_path / f"{exe}.log"))

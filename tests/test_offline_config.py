@@ -7,6 +7,7 @@ import pytest
 from pam_offline.config import load_config
 
 
+@pytest.mark.ros
 def test_yaml_overlays_defaults_and_builds_the_user_trajectory_set(tmp_path):
     (tmp_path / "ref.csv").write_text("t,x1d\n" + "\n".join(f"{i * 0.1:.1f},{0.2 * (i * 0.1) ** 0.5:.6f}" for i in range(0, 31)))
     cfg_file = tmp_path / "exp.yaml"

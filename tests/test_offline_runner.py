@@ -51,6 +51,7 @@ def test_as_printed_pd_ilc_diverges_and_the_runner_carries_on():
     assert all(math.isfinite(t["max_u"]) for t in trials)
 
 
+@pytest.mark.ros
 def test_offline_cli_writes_summary_and_traces_in_the_documented_format(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(["pam_offline", "--controller", "barrier", "--trials", "2", "--seed", "3",
@@ -74,6 +75,7 @@ def test_offline_cli_writes_summary_and_traces_in_the_documented_format(tmp_path
     assert tr["u_l"] - tr["u_r"] == pytest.approx(2 * tr["u"])           # (1) unclipped
 
 
+@pytest.mark.ros
 def test_offline_cli_refuses_a_bad_parameter_with_its_reason():
     proc = subprocess.run(["pam_offline", "--trials", "1", "--set", "gamma_1=-5"], capture_output=True, text=True)
     assert proc.returncode == 2

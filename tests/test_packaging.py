@@ -61,6 +61,7 @@ def test_setup_cfg_installs_scripts_under_lib_pkg_and_the_ament_marker_is_there(
     assert os.path.isfile(os.path.join(INSTALL, pkg, "share", "ament_index", "resource_index", "packages", pkg))
 
 
+@pytest.mark.ros
 def test_importing_every_module_of_the_ros_free_core_loads_no_rclpy():
     """pam_core and pam_hardware are the ROS-free floors: importing all of their modules, in a
     fresh interpreter, leaves rclpy (and every rcl* module) unloaded."""

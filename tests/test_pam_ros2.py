@@ -22,6 +22,8 @@ from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, clean_shared_memory, executable, ros_args, stop_all
 from pam_contract import contract as C
 
+pytestmark = pytest.mark.ros
+
 PAM_ROS2 = executable("pam_tools", "pam_ros2")
 NODES = (("pam_plant", "plant_node", "plant_paper.yaml"), ("pam_reference", "reference_node", "reference_paper.yaml"),
          ("pam_ilc", "ilc_node", "ilc_paper.yaml"))

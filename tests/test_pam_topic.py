@@ -149,6 +149,7 @@ def run_until(args, ok) -> subprocess.CompletedProcess:
     return out
 
 
+@pytest.mark.ros
 def test_list_shows_the_topics_with_their_types(graph):
     expected = [f"{graph.ns}/fast [sensor_msgs/msg/JointState]", f"{graph.ns}/joint_states [sensor_msgs/msg/JointState]",
                 f"{graph.ns}/status [std_msgs/msg/String]", f"{graph.ns}/command [std_msgs/msg/String]"]
@@ -164,6 +165,7 @@ def test_list_shows_the_topics_with_their_types(graph):
     assert int(count.stdout) == len(lines)          # the same graph, counted
 
 
+@pytest.mark.ros
 def test_echo_once_prints_the_published_joint_state_as_yaml(graph):
     out = pam_topic("echo", f"{graph.ns}/joint_states", "--once", "--timeout", "60")
     assert out.returncode == 0, out.stderr
@@ -176,6 +178,7 @@ def test_echo_once_prints_the_published_joint_state_as_yaml(graph):
     assert abs(msg["header"]["stamp"]["sec"] - time.time()) < 120
 
 
+@pytest.mark.ros
 def test_echo_receives_the_latched_message_of_a_transient_local_publisher(graph):
     # published once at start-up: only a transient-local subscription (chosen from the
     # publisher's QoS) can still get it
@@ -184,6 +187,7 @@ def test_echo_receives_the_latched_message_of_a_transient_local_publisher(graph)
     assert out.stdout == "data: latched hello\n---\n"
 
 
+@pytest.mark.ros
 def test_echo_matches_a_best_effort_publisher(graph):
     out = pam_topic("echo", f"{graph.ns}/fast", "--count", "3", "--timeout", "60")
     assert out.returncode == 0, out.stderr
@@ -193,6 +197,7 @@ def test_echo_matches_a_best_effort_publisher(graph):
     assert counters == sorted(counters) and len(set(counters)) == 3
 
 
+@pytest.mark.ros
 def test_echo_field_filter_prints_only_that_field(graph):
     frame = pam_topic("echo", f"{graph.ns}/joint_states", "--once", "--field", "header.frame_id", "--timeout", "60")
     assert frame.returncode == 0 and frame.stdout == "base\n---\n", frame.stderr
@@ -205,6 +210,7 @@ def test_echo_field_filter_prints_only_that_field(graph):
     assert "'nope'" in bad.stderr and "fields: stamp, frame_id" in bad.stderr
 
 
+@pytest.mark.ros
 def test_hz_reports_about_200_hz(graph):
     out = pam_topic("hz", f"{graph.ns}/joint_states", "--duration", "3", "--timeout", "60")
     assert out.returncode == 0, out.stderr
@@ -218,6 +224,7 @@ def test_hz_reports_about_200_hz(graph):
     assert int(last[4]) > 300
 
 
+@pytest.mark.ros
 def test_info_counts_publishers_and_subscriptions(graph):
     status = pam_topic("info", f"{graph.ns}/status", "--timeout", "60")
     assert status.returncode == 0, status.stderr
@@ -232,6 +239,7 @@ def test_info_counts_publishers_and_subscriptions(graph):
     assert unknown.returncode == 1 and "not known to the graph" in unknown.stderr
 
 
+@pytest.mark.ros
 def test_pub_once_reaches_a_subscriber_in_another_process(graph):
     out = pam_topic("pub", f"{graph.ns}/command", "std_msgs/msg/String", "{data: hello from pam_topic}",
                     "--once", "--timeout", "60")
@@ -240,11 +248,13 @@ def test_pub_once_reaches_a_subscriber_in_another_process(graph):
     assert graph.wait_line("command ") == "command hello from pam_topic"
 
 
+@pytest.mark.ros
 def test_pub_refuses_an_unknown_field(graph):
     out = pam_topic("pub", f"{graph.ns}/command", "std_msgs/msg/String", "{text: hi}", "--once")
     assert out.returncode == 2 and "no field 'text'" in out.stderr
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_running_echo_ends_cleanly_on_a_signal(graph, sig):
     proc = subprocess.Popen([PAM_TOPIC, "echo", f"{graph.ns}/fast", "--field", "effort"], stdout=subprocess.PIPE,
@@ -268,6 +278,7 @@ def test_a_running_echo_ends_cleanly_on_a_signal(graph, sig):
         proc.stderr.close()
 
 
+@pytest.mark.ros
 def test_pam_topic_inspects_the_running_plant_node(tmp_path):
     """The real plant node of the stack: its 1 kHz best-effort joint state and its command input."""
     from pam_bringup.processes import NodeProcess

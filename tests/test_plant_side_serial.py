@@ -119,10 +119,12 @@ def refused_at_start(tmp_path, **params) -> str:
     return proc.log_text()
 
 
+@pytest.mark.ros
 def test_plant_node_without_its_device_refuses_to_start(tmp_path):
     assert "refused: device: cannot open" in refused_at_start(tmp_path)
 
 
+@pytest.mark.ros
 def test_lockstep_on_the_serial_backend_is_refused_at_start(tmp_path):
     log = refused_at_start(tmp_path, mode="lockstep")
     assert "refused: mode=lockstep needs a backend with the lockstep capability" in log
@@ -146,6 +148,7 @@ def conformance_on_rig(tmp_path, driver_params=None):
     return code, json.loads(report.read_text())["rows"], check, procs
 
 
+@pytest.mark.ros
 def test_conformance_passes_on_the_serial_template_through_plant_node(tmp_path, ros_domain_id):
     code, rows, check, procs = conformance_on_rig(tmp_path / "first")
     if timing_only_failure({r["name"]: (r["ok"], r["detail"]) for r in rows}):
@@ -161,6 +164,7 @@ def test_conformance_passes_on_the_serial_template_through_plant_node(tmp_path, 
     assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
 
 
+@pytest.mark.ros
 def test_plant_side_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_path, ros_domain_id):
     # io_timeout_s 0.5: a read answered late on this loaded machine must not count as a device error, which
     # would preload the valves at once (the contract's rule) and hide the stale command this test holds
@@ -173,6 +177,7 @@ def test_plant_side_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_
     assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
 
 
+@pytest.mark.ros
 def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id):
     cfg = load_config(None, controller="barrier", trials=1, seed=4)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
@@ -237,6 +242,7 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
           f"(offline {off['max_e1']:.4g}), filled samples {node.get('filled_samples')}")
 
 
+@pytest.mark.ros
 def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_loop_figures(tmp_path, ros_domain_id):
     # a rig already running (fake device + plant_node on the serial template); pam_experiment --plant
     # external starts reference_node and ilc_node only, on this domain, and runs the experiment through

@@ -131,6 +131,7 @@ def _record(bag_dir, publisher_script, extra=(), recorded=ALL, stop=signal.SIGIN
         _stop(pub)
 
 
+@pytest.mark.ros
 def test_recorder_writes_every_acknowledged_message_with_types_and_values(tmp_path, publisher_script):
     bag_dir = tmp_path / "bag"
     code, out = _record(bag_dir, publisher_script)
@@ -175,6 +176,7 @@ def test_recorder_writes_every_acknowledged_message_with_types_and_values(tmp_pa
     assert all(s in {f"fast {i}" for i in range(N)} for s in fast)
 
 
+@pytest.mark.ros
 def test_recorder_records_only_listed_topics_minus_the_excluded_ones_and_closes_on_sigterm(
         tmp_path, publisher_script):
     bag_dir = tmp_path / "bag"
@@ -188,6 +190,7 @@ def test_recorder_records_only_listed_topics_minus_the_excluded_ones_and_closes_
     assert [m.header.frame_id for _, m in bag["/bag_test/joint_states"]] == [f"frame_{i}" for i in range(N)]
 
 
+@pytest.mark.ros
 def test_recorder_refuses_a_bad_exclude_regex_and_an_existing_bag_at_start(tmp_path):
     rec = subprocess.run([executable("pam_report", "pam_record"), "-o", str(tmp_path / "bag"),
                           "--exclude", "(unclosed"], capture_output=True, text=True, timeout=30)

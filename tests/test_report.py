@@ -87,6 +87,7 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return struct.unpack(">II", data[16:24])
 
 
+@pytest.mark.ros
 def test_every_figure_referenced_by_the_report_is_a_nonempty_valid_png(report):
     images = report["html"].images
     assert len(images) == len(set(images)) >= 30
@@ -99,6 +100,7 @@ def test_every_figure_referenced_by_the_report_is_a_nonempty_valid_png(report):
         assert data.endswith(b"IEND\xaeB`\x82"), f"{src}: truncated PNG"
 
 
+@pytest.mark.ros
 def test_report_holds_every_paper_figure_2_to_26_for_the_two_chosen_trials(report):
     captions = " ".join(report["html"].captions)
     cited = {int(n) for n in re.findall(r"paper Fig\. (\d+)", captions)}
@@ -124,6 +126,7 @@ def _same(cell: str, value) -> bool:
     return cell == ("" if value is None else str(value))
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("table", ["trials", "trials-pid", "trials-pd_ilc"])
 def test_trial_table_rows_equal_summary_json_values(report, table):
     rows = report["html"].tables[table]
@@ -136,6 +139,7 @@ def test_trial_table_rows_equal_summary_json_values(report, table):
             assert _same(row[f], trial[f]), (table, trial["k"], f, row[f], trial[f])
 
 
+@pytest.mark.ros
 def test_learning_at_a_glance_equals_the_runners_final_summary(report):
     rows = {r["_key"]: r for r in report["html"].tables["glance"]}
     assert set(rows) == {"barrier", "pid", "pd_ilc"}
@@ -146,6 +150,7 @@ def test_learning_at_a_glance_equals_the_runners_final_summary(report):
             assert _same(row[f], glance[f]), (name, f)
 
 
+@pytest.mark.ros
 def test_report_prints_one_progress_line_per_figure(report):
     n = len(report["html"].images)
     lines = [ln for ln in report["stdout"].splitlines() if "figure " in ln and f"/{n}" in ln]
@@ -153,6 +158,7 @@ def test_report_prints_one_progress_line_per_figure(report):
     assert "constraint held in every trial" in report["stdout"].splitlines()[-2]
 
 
+@pytest.mark.ros
 def test_report_refuses_a_trial_that_is_not_in_the_results(report, tmp_path):
     rep = subprocess.run([executable("pam_report", "pam_report"), str(report["results"]), "--trials", "99",
                           "--out", str(tmp_path / "r")], capture_output=True, text=True, timeout=120)
@@ -225,6 +231,7 @@ def realtime_report(tmp_path_factory):
     return {"summary": json.loads((results / "summary.json").read_text()), "html": parser, "text": text, "out": out}
 
 
+@pytest.mark.ros
 def test_realtime_report_has_loop_columns_equal_to_summary_json_and_a_loop_health_figure(realtime_report):
     rows = realtime_report["html"].tables["trials"]
     trials = realtime_report["summary"]["trials"]
@@ -241,6 +248,7 @@ def test_realtime_report_has_loop_columns_equal_to_summary_json_and_a_loop_healt
     assert len(src) == 1 and (realtime_report["out"] / src[0]).read_bytes()[:8] == PNG_SIGNATURE
 
 
+@pytest.mark.ros
 def test_realtime_report_says_whether_the_loop_held_its_target(realtime_report):
     loops = [t["loop"] for t in realtime_report["summary"]["trials"]]
     on_time = sum(lp["on_time"] * lp["samples"] for lp in loops) / sum(lp["samples"] for lp in loops)
@@ -252,6 +260,7 @@ def test_realtime_report_says_whether_the_loop_held_its_target(realtime_report):
     assert f"{on_time * 100:.3f} % on time over the run" in m.group(2)
 
 
+@pytest.mark.ros
 def test_offline_report_says_it_has_no_loop_figures(report):
     text = (report["out"] / "index.html").read_text(encoding="utf-8")
     assert "Loop: no realtime loop figures in this run" in text and "loop-verdict" not in text

@@ -25,6 +25,8 @@ from pam_contract import contract as C
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.reference.trajectories import paper_pair
 
+pytestmark = pytest.mark.ros
+
 T, DT, T_DELTA, B_EPS = 1.0, 1e-3, 0.5, 0.15
 DT_NS = C.period_ns(DT)
 START = 5_000_000_000

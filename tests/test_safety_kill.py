@@ -11,22 +11,24 @@ import os
 
 import pytest
 
-from kill_stack import METRICS, LockstepStack, offline_without, request_after_kill
+from kill_stack import METRICS, offline_without, request_after_kill
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
+pytestmark = pytest.mark.ros
 
-def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_path, ros_domain_id):
+
+def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_path, ros_domain_id, ros_stack):
     cfg = load_config(None, controller="barrier", trials=4, seed=13)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=False)
     params["ilc_node"]["auto_advance"] = False
     wdir = params["ilc_node"]["weights_dir"]
-    stack = LockstepStack(str(tmp_path), params)
+    stack = ros_stack(params)
     try:
-        driver = stack.up()
+        driver = stack.up("safety_kill_test", follow_samples=True)
         procs = stack.procs
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries, 60.0, procs)
@@ -34,7 +36,7 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
         stack.trial_until_sample(1, 300)
         stack.kill9("ilc_node")
         assert sorted(os.listdir(wdir)) == ["trial_000000.weights.npz"]
-        ilc = stack.start("pam_ilc", "ilc_node")
+        ilc = stack.start("ilc_node")
         driver.wait_for_graph(60.0, procs)
         # the restarted node resumes after trial 0 and reports the cut-off trial 1 aborted, unlearned
         assert driver.spin_until(lambda: 1 in driver.summaries, 30.0, procs), ilc.log_text()
@@ -44,7 +46,7 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
         assert driver.spin_until(lambda: 2 in driver.summaries, 60.0, procs)
         # kill -9 right after trial 2 ended (its summary is published after its weights are stored)
         stack.kill9("ilc_node")
-        ilc = stack.start("pam_ilc", "ilc_node")
+        ilc = stack.start("ilc_node")
         # (a killed node's entities stay in the graph for a while: wait for the new node's own word)
         assert driver.spin_until(lambda: "trial_000002.weights.npz (next trial 3)" in ilc.log_text(),
                                  30.0, procs), ilc.log_text()

@@ -25,7 +25,7 @@ import shutil
 import numpy as np
 import pytest
 
-from kill_stack import METRICS, DirectoryWatch, LockstepStack, offline_without, request_after_kill
+from kill_stack import METRICS, DirectoryWatch, offline_without, request_after_kill
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
@@ -33,6 +33,8 @@ from pam_core.ilc.replay import recorded_trial, replay_memory
 from pam_core.ilc.weights_store import FILE_RE, TEMP_RE, WeightsError, WeightStore, expected_shapes, file_name
 from pam_offline.config import load_config
 from pam_offline.runner import build
+
+pytestmark = pytest.mark.ros
 
 RBF_M = 1000                   # the largest the barrier law accepts: 16 MB of eta per file at T = 2 s
 TRIAL_TIMEOUT = 120.0          # lockstep, 2001 samples of 1000 centres each
@@ -44,7 +46,8 @@ def assert_same_memory(got: dict, want: dict) -> None:
         np.testing.assert_array_equal(got[name], want[name], err_msg=name)
 
 
-def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_complete_file(tmp_path, ros_domain_id):
+def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_complete_file(tmp_path, ros_domain_id,
+                                                                                          ros_stack):
     cfg = load_config(None, controller="barrier", trials=3, seed=13, controller_params={"rbf_m": RBF_M})
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=False)
@@ -53,7 +56,7 @@ def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_comp
     final0, final1 = (os.path.join(wdir, file_name(k)) for k in (0, 1))
     _, ctrl, _ = build(cfg)
     learning, shapes = ctrl.learning_params(), expected_shapes(ctrl)
-    stack = LockstepStack(str(tmp_path), params)
+    stack = ros_stack(params)
 
     def begun(name: str) -> bool:
         """The temporary file holds its first bytes (it is written in a few large writes)."""
@@ -63,7 +66,7 @@ def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_comp
             return True         # renamed already: kill anyway, the checks below say it came too late
 
     try:
-        driver = stack.up()
+        driver = stack.up("kill_during_write_test")
         procs = stack.procs
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries, TRIAL_TIMEOUT, procs)
@@ -90,7 +93,7 @@ def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_comp
         assert reader.list() == [final0]
         assert reader.load_latest(controller="barrier", params=learning, shapes=shapes).k == 0
         # the restart: the dead writer's temporary file goes, trial 0's file is loaded
-        ilc = stack.start("pam_ilc", "ilc_node")
+        ilc = stack.start("ilc_node")
         assert driver.spin_until(lambda: f"resumed from {final0} (next trial 1)" in ilc.log_text(),
                                  60.0, procs), ilc.log_text()
         assert sorted(os.listdir(wdir)) == [file_name(0)]

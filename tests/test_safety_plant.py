@@ -19,6 +19,8 @@ from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
 from pam_contract import contract as C
 
+pytestmark = pytest.mark.ros
+
 U_O = 2.5
 
 

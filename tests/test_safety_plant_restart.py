@@ -6,7 +6,7 @@ new plant: it equals the offline trial of a controller that learned from the com
 from __future__ import annotations
 
 import pytest
-from test_safety_kill import METRICS, LockstepStack
+from kill_stack import METRICS
 
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
@@ -14,23 +14,25 @@ from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
 
+pytestmark = pytest.mark.ros
+
 
 def test_plant_killed_mid_trial_and_restarted_aborts_that_trial_and_the_next_one_is_normal(tmp_path,
-                                                                                          ros_domain_id):
+                                                                                          ros_domain_id, ros_stack):
     cfg = load_config(None, controller="barrier", trials=3, seed=17)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"].update(auto_advance=False, sensor_timeout_s=0.5)
     params["reference_node"]["plant_reset_timeout_s"] = 2.0
-    stack = LockstepStack(str(tmp_path), params)
+    stack = ros_stack(params)
     try:
-        driver = stack.up(order=("reference_node", "ilc_node", "plant_node"))
+        driver = stack.up("plant_restart_test", order=("reference_node", "ilc_node", "plant_node"), follow_samples=True)
         procs = stack.procs
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries, 60.0, procs)
         stack.trial_until_sample(1, 300)
         stack.kill9("plant_node")
-        plant = stack.start("pam_plant", "plant_node")
+        plant = stack.start("plant_node")
         # the trial the plant died in: aborted with a reason, by the ILC's stale-sensor watchdog
         assert driver.spin_until(lambda: 1 in driver.summaries, 30.0, procs)
         assert driver.summaries[1]["status"] == "aborted" and "stale sensor" in driver.summaries[1]["reason"]

@@ -10,33 +10,34 @@ import signal
 import pytest
 from sensor_msgs.msg import JointState
 
-from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
-from pam_bringup.processes import leftover_nodes, stop_all
+from pam_bringup.experiment import node_parameters
+from pam_bringup.processes import leftover_nodes
 from pam_contract import contract as C
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.weights_store import WeightStore, expected_shapes
 from pam_offline.config import load_config
 
+pytestmark = pytest.mark.ros
+
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_trials_only(tmp_path, ros_domain_id,
-                                                                                           sig):
+                                                                                           ros_stack, sig):
     cfg = load_config(None, trials=2, seed=3)
     cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
     # SCHED_FIFO as a rig runs the loop (where permitted): trial 0 must complete on a loaded host too
     params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
     params["ilc_node"].update(auto_advance=False, sensor_timeout_s=5.0)
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False)
-    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
+    stack = ros_stack(params, "realtime")
+    procs = stack.launch()
     plant, _, ilc = procs
     u_o = cfg.plant.u_o
-    driver = None
     try:
-        driver = Driver("shutdown_test")
+        driver = stack.connect("shutdown_test")
         commands = []
         driver.node.create_subscription(JointState, C.VALVE_COMMAND,
                                         lambda m: commands.append(C.valve_command_from(m)), C.LOOP_QOS)
-        driver.wait_for_graph(60.0, procs)
+        stack.wait_for_graph()
         assert driver.spin_until(lambda: driver.node.count_publishers(C.VALVE_COMMAND) >= 1, 10.0, procs)
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries, 30.0, procs)
@@ -59,9 +60,7 @@ def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_tria
         assert plant.proc.wait(timeout=10) == 0, plant.log_text()
         assert f"stopping: valves at the preload voltage {u_o} V" in plant.log_text()
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     store = WeightStore(params["ilc_node"]["weights_dir"])
     assert [os.path.basename(p) for p in store.list()] == ["trial_000000.weights.npz"]

@@ -10,28 +10,30 @@ import time
 import pytest
 from sensor_msgs.msg import JointState
 
-from pam_bringup.experiment import Driver, node_parameters, start_nodes, write_params_file
+from pam_bringup.experiment import Driver, node_parameters
 from pam_bringup.processes import leftover_nodes, stop_all
 from pam_contract import contract as C
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
 
+pytestmark = pytest.mark.ros
 
-def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unlearned(tmp_path, ros_domain_id):
+
+def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unlearned(tmp_path, ros_domain_id,
+                                                                                       ros_stack):
     cfg = load_config(None, trials=2, seed=5)
     cfg.spec = TrialSpec(T=3.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=True)
-    procs = start_nodes(path, dict(os.environ), str(tmp_path / "logs"))
-    driver = None
+    stack = ros_stack(params)
+    procs = stack.launch()
     try:
-        driver = Driver("trial_protocol_test")
+        driver = stack.connect("trial_protocol_test")
         samples = []
         driver.node.create_subscription(JointState, C.ILC_STATE,
                                         lambda m: samples.append(C.named_values_from(m)["i"]), C.LOOP_QOS)
-        driver.wait_for_graph(60.0, procs)
+        stack.wait_for_graph()
         # two requests at once: one trial 0, the other refused while the first reset is in progress
         # (until the reference node itself has discovered the plant's reset service, both are refused
         # with "not available": that pair is asked again)
@@ -57,9 +59,7 @@ def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unle
         assert [s["k"] for s in driver.statuses if s["phase"] == "running"] == [0, 1]   # never a third
         assert any(s["k"] == 0 and s["phase"] == "aborted" and "superseded" in s["reason"] for s in driver.statuses)
     finally:
-        if driver is not None:
-            driver.close()
-        stop_all(procs)
+        stack.close()
     assert leftover_nodes(ros_domain_id) == []
     # trial 1 = the offline trial 1 of a controller that learned nothing (the plant spent draw 0)
     plant, ctrl, valves = build(cfg)

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 from std_msgs.msg import String
 
-from kill_stack import LockstepStack
 from pam_bringup.experiment import node_parameters, run
 from pam_bringup.processes import leftover_nodes
 from pam_contract import contract as C
@@ -45,15 +44,16 @@ def test_encoder_writes_null_for_missing_or_non_finite_values_and_the_parser_ref
     assert math.isnan(strict_json.number(None)) and strict_json.number(2) == 2.0
 
 
+@pytest.mark.ros
 def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_including_an_aborted_trial(
-        tmp_path, ros_domain_id):
+        tmp_path, ros_domain_id, ros_stack):
     cfg = load_config(None, trials=2, seed=2)
     cfg.spec = TrialSpec(T=1.5, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    stack, raw = LockstepStack(str(tmp_path), params), {t: [] for t in JSON_TOPICS}
+    stack, raw = ros_stack(params), {t: [] for t in JSON_TOPICS}
     try:
-        driver = stack.up()
+        driver = stack.up("strict_json_test")
         procs = stack.procs
         for topic in JSON_TOPICS:      # (latched or kept for late joiners: nothing is missed)
             qos = C.LATCHED_QOS if topic == C.TRIAL_STATUS else C.RECORD_QOS
@@ -115,6 +115,7 @@ def test_every_json_file_pam_offline_writes_is_strict_with_trials_stopped_before
     assert "nan" in capsys.readouterr().out        # and the printed summary reads them back
 
 
+@pytest.mark.ros
 def test_the_summary_json_pam_experiment_writes_is_strict_with_a_trial_stopped_before_t_delta(tmp_path):
     cfg = load_config(None, trials=1, seed=0)
     cfg.spec = TrialSpec(T=3.0, dt=1e-3, t_delta=2.5, b_eps=0.15)

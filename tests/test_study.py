@@ -81,6 +81,7 @@ def test_a_row_equals_pam_offline_on_that_seed_with_the_points_and_spread_values
         assert r["status"] == t["status"] and int(r["saturated"]) == t["saturated"]
 
 
+@pytest.mark.ros
 def test_study_killed_with_kill_9_resumes_without_redoing_chunks_and_gives_the_same_table(tmp_path, reference_table):
     _, _, want = reference_table
     path = write(tmp_path, STUDY)
@@ -104,6 +105,7 @@ def test_study_killed_with_kill_9_resumes_without_redoing_chunks_and_gives_the_s
     assert (out / "results.csv").read_text() == want
 
 
+@pytest.mark.ros
 def test_dask_local_cluster_gives_the_same_table(tmp_path, reference_table):
     from distributed import Client, LocalCluster
     _, _, want = reference_table
@@ -120,6 +122,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.ros
 def test_dask_scheduler_and_two_worker_processes_give_the_same_table(tmp_path, reference_table):
     from distributed import Client
     _, _, want = reference_table
@@ -159,6 +162,7 @@ def test_dask_scheduler_and_two_worker_processes_give_the_same_table(tmp_path, r
                 p.wait()
 
 
+@pytest.mark.ros
 @pytest.mark.parametrize("change, words", [
     (("  controller.c: [2.0, 5.0]", "  controller.nonsense: [2.0, 5.0]"), "unknown parameter 'controller.nonsense'"),
     (("  disturbance.a_rand: [0.2, 0.4]", "  disturbance.a_rand: []"), "empty range for 'disturbance.a_rand'"),
@@ -177,6 +181,7 @@ def test_bad_study_is_one_line_and_exit_2_before_anything_runs(tmp_path, change,
     assert not out.exists()
 
 
+@pytest.mark.ros
 def test_unreachable_scheduler_is_one_line_and_exit_2_before_anything_runs(tmp_path):
     path = write(tmp_path, STUDY)
     out = tmp_path / "out"
@@ -189,6 +194,7 @@ def test_unreachable_scheduler_is_one_line_and_exit_2_before_anything_runs(tmp_p
     assert not out.exists()
 
 
+@pytest.mark.ros
 def test_resuming_into_a_folder_of_another_study_is_refused(tmp_path, reference_table):
     _, out, _ = reference_table
     path = write(tmp_path, STUDY.replace("trials: 3", "trials: 2"))

@@ -12,7 +12,6 @@ import time
 
 import pytest
 
-from kill_stack import LockstepStack
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
@@ -74,17 +73,18 @@ def test_plant_facts_refuse_another_dt_and_copy_the_others():
     assert "not a period" in plant_facts({"dt": 0.0}, 0.001)[1]
 
 
+@pytest.mark.ros
 def test_kill_9_of_the_ilc_mid_trial_aborts_the_trial_as_controller_silent_and_the_next_reset_works(
-        tmp_path, ros_domain_id):
+        tmp_path, ros_domain_id, ros_stack):
     T, margin = 2.0, 1.5
     cfg = load_config(None, controller="barrier", trials=2, seed=3)
     cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=False)
     params["ilc_node"]["auto_advance"] = False
     params["reference_node"]["supervision_margin_s"] = margin
-    stack = LockstepStack(str(tmp_path), params)
+    stack = ros_stack(params)
     try:
-        driver = stack.up()
+        driver = stack.up("supervision_test", follow_samples=True)
         procs = stack.procs
         stack.trial_until_sample(0, 300)
         stack.kill9("ilc_node")
@@ -102,7 +102,7 @@ def test_kill_9_of_the_ilc_mid_trial_aborts_the_trial_as_controller_silent_and_t
         ref = stack.node("reference_node")
         assert "aborted: controller silent" in ref.log_text()
         # the next reset starts the next trial, which a restarted ILC node runs to its end
-        ilc = stack.start("pam_ilc", "ilc_node")
+        ilc = stack.start("ilc_node")
         # (the killed node's entities stay in the graph for a while: wait for the new node's own word)
         assert driver.spin_until(lambda: "ilc up" in ilc.log_text(), 30.0, procs), ilc.log_text()
         driver.wait_for_graph(60.0, procs)

@@ -72,6 +72,7 @@ def _pair(talker_env: dict, listener_env: dict, tmp_path) -> tuple[dict, dict]:
     return json.loads(talker.stdout.strip().splitlines()[-1]), json.loads(out.strip().splitlines()[-1])
 
 
+@pytest.mark.ros
 def test_two_processes_talk_over_udp_on_loopback_with_no_shared_memory_port(ros_domain_id, tmp_path):
     env = isolated_env(ros_domain_id, transport="udp")
     talker, listener = _pair(env, env, tmp_path)
@@ -85,6 +86,7 @@ def test_two_processes_talk_over_udp_on_loopback_with_no_shared_memory_port(ros_
     assert sum(size >= granted for size in talker["rcvbuf"]) >= 2, talker["rcvbuf"]
 
 
+@pytest.mark.ros
 def test_a_shared_memory_participant_still_talks_to_the_loopback_stack(ros_domain_id, tmp_path):
     """A tool started by hand with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (SHM + UDP) hears the
     stack and is heard by it: the two meet on UDP."""
@@ -96,6 +98,7 @@ def test_a_shared_memory_participant_still_talks_to_the_loopback_stack(ros_domai
     assert listener["received"] >= 3 and listener["shm_maps"] == []
 
 
+@pytest.mark.ros
 def test_a_joining_participant_hears_a_running_publisher_within_1_2_seconds(ros_domain_id, tmp_path):
     """A node that joins learns of the others at their next announcement: the profile's 0.5 s
     (Fast DDS's default 3 s let a restarted ILC node go 2 s without a state and abort its trial as

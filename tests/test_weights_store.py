@@ -152,6 +152,7 @@ def wait_for_temporary_file(directory, proc, timeout=20.0):
         assert proc.poll() is None and time.monotonic() < deadline, "the writer never started a write"
 
 
+@pytest.mark.ros
 def test_sigkill_of_a_writer_in_the_middle_of_saves_leaves_the_last_complete_trial(tmp_path):
     params = {"gamma_1": 5.0, "T": 7.0}
     shapes = {"eta": (5, 100001), "varpi": (100001,)}
