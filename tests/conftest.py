@@ -15,9 +15,10 @@ error) is on every test that starts a process or a DDS participant:
 - a DDS participant: an rclpy context initialised in this process (``rclpy.init``, the experiment's
   ``Driver``), which takes seconds to discover its peers and to go.
 
-In a test without the marker the guard below fails the test at the first such start, with the
-command it refused, so the fast lane never starts one.  A whole module of process tests says so
-with ``pytestmark = pytest.mark.ros``; a module that mixes both marks its process tests one by one.
+In a test without the marker (its set-up, call and teardown) the guard of tests/process_guard.py,
+armed here, fails the test at the first such start and names what was started, so the fast lane
+never starts one.  A whole module of process tests says so with ``pytestmark = pytest.mark.ros``;
+a module that mixes both marks its process tests one by one.
 
 Every process a test starts inherits this environment, so concurrent runs (another checkout,
 a CI job, an experiment) never see each other's topics, and a module never sees the ghosts of
