@@ -122,7 +122,6 @@ def test_a_zip_bomb_of_2_gb_is_refused_from_its_directory_without_reading_it(tmp
         store.load(path)
 
 
-@pytest.mark.ros
 def test_unwritable_or_odd_weights_dirs_are_refused_at_start(tmp_path):
     (tmp_path / "a_file").write_text("x")
     for bad, why in ((tmp_path / "a_file", "not a directory"), ("/proc", "not writable")):
