@@ -187,6 +187,7 @@ def test_kernel_status_codes_name_the_statuses_of_the_summary():
     assert [STATUS[c] for c in codes] == ["ok", "aborted", "diverged"]
 
 
+@pytest.mark.ros
 def test_every_kernel_test_passes_again_with_numbas_bounds_checks_on(tmp_path):
     # numba indexes without bounds checks: an index out of range reads or writes memory it does not
     # own, which crashes (or not) depending on the layout. The same tests, compiled afresh with checks
