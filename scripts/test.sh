@@ -10,7 +10,15 @@ for a in "$@"; do case "$a" in tests/*|tests) targets=() ;; esac; done
 # them on for a local investigation (pytest-rerunfailures stays installed).
 reruns=(-p no:rerunfailures)
 [ -n "${PAM_RERUNS:-}" ] && reruns=(--reruns "$PAM_RERUNS" --reruns-delay 2)
+# The fast lane (-m "not ros": no test in it starts a process or a DDS participant, tests/conftest.py)
+# runs on every core (pytest-xdist); the whole suite runs in one process, as its process tests
+# measure the loop on these cores.
+parallel=()
+args=("$@")
+for ((i = 0; i + 1 < ${#args[@]}; i++)); do
+  [ "${args[i]}" = "-m" ] && [ "${args[i+1]}" = "not ros" ] && parallel=(-n auto)
+done
 # pytest dumps its own threads' stacks on a native crash; this does it for every process a test
 # starts too (the nodes' logs), should rclpy, Fast DDS or numba crash one of them.
 export PYTHONFAULTHANDLER=1
-exec python -m pytest "${reruns[@]}" "${targets[@]}" "$@"
+exec python -m pytest "${reruns[@]}" "${parallel[@]}" "${targets[@]}" "$@"

@@ -2,7 +2,9 @@
 the ``ros`` marker splits the suite into two lanes; the stack fixtures start and stop node processes.
 
     bash scripts/test.sh                 # the whole suite (both lanes)
-    bash scripts/test.sh -m "not ros"    # the fast lane: no process, no DDS participant
+    bash scripts/test.sh -m "not ros"    # the fast lane: no process, no DDS participant; on every
+                                         # core, each property test with a fifth of its examples
+                                         # (tests/lanes.py)
 
 The ``ros`` marker (registered in pytest.ini, where ``strict_markers`` makes a misspelt marker an
 error) is on every test that starts a process or a DDS participant:
@@ -36,6 +38,7 @@ import os
 
 import pytest
 
+import lanes
 from pam_ros.isolation import claim_domain, isolated_env
 from process_guard import ProcessGuard
 from stack import Stacks
@@ -47,7 +50,14 @@ _guard = ProcessGuard()
 
 
 def pytest_configure(config):
+    lanes.fast_lane = config.option.markexpr.strip() == lanes.FAST_LANE_MARKEXPR
     _guard.install()
+
+
+def pytest_report_header(config):
+    if lanes.fast_lane:
+        return (f"fast lane: property tests with 1/{lanes.FAST_LANE_SHARE} of their examples "
+                f"(at least {lanes.FAST_LANE_MIN_EXAMPLES}); the whole suite runs them all")
 
 
 def pytest_unconfigure(config):

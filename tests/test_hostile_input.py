@@ -112,10 +112,11 @@ def test_a_zip_bomb_of_2_gb_is_refused_from_its_directory_without_reading_it(tmp
     path = str(tmp_path / file_name(0))
     store = WeightStore(tmp_path)
     store.save(0, "pid", {}, {"eta": np.zeros(4)})
-    with zipfile.ZipFile(path, "a", zipfile.ZIP_DEFLATED) as z:
+    # deflate level 1: 2 GiB of zeros in about 9 MB, compressed in a quarter of level 6's time
+    with zipfile.ZipFile(path, "a", zipfile.ZIP_DEFLATED, compresslevel=1) as z:
         with z.open("memory.bomb.npy", "w", force_zip64=True) as f:
             block = bytes(1 << 24)
-            for _ in range(128):                          # 2 GiB of zeros, about 2 MB on disk
+            for _ in range(128):                          # 2 GiB of zeros
                 f.write(block)
     assert os.path.getsize(path) < 10 << 20
     with pytest.raises(WeightsError, match="unpacks to 2147.* bytes, more than the budget"):

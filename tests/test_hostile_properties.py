@@ -23,8 +23,11 @@ from pam_core.reference.trajectories import TrajectoryError, from_spec, load_set
 from pam_offline.config import ConfigError, load_config
 from pam_report.results import ReportError, load_run
 
-FAST = settings(max_examples=1500, deadline=None, suppress_health_check=list(HealthCheck))
-SLOW = settings(max_examples=300, deadline=None, suppress_health_check=list(HealthCheck))
+from lanes import examples
+
+# example counts of the whole suite; the fast lane runs a fifth of them (tests/lanes.py)
+FAST = settings(max_examples=examples(1500), deadline=None, suppress_health_check=list(HealthCheck))
+SLOW = settings(max_examples=examples(300), deadline=None, suppress_health_check=list(HealthCheck))
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 names = st.one_of(st.sampled_from([C.JOINT_NAME, *C.VALVE_NAMES, ""]), st.text(max_size=8))
