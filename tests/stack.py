@@ -18,7 +18,7 @@ from sensor_msgs.msg import JointState
 
 from pam_bringup.experiment import Driver, write_params_file
 from pam_bringup.processes import NodeProcess, clean_shared_memory, ros_args, stop_all
-from pam_contract import contract as C
+from pam_contract import contract
 
 PACKAGES = {"plant_node": "pam_plant", "reference_node": "pam_reference", "ilc_node": "pam_ilc"}
 THREE_NODES = ("plant_node", "reference_node", "ilc_node")
@@ -67,7 +67,7 @@ class Stack:
         self.driver = Driver(name)
         if follow_samples:
             self.driver.node.create_subscription(
-                JointState, C.ILC_STATE, lambda m: self.samples.append(C.named_values_from(m)["i"]), C.LOOP_QOS)
+                JointState, contract.ILC_STATE, lambda m: self.samples.append(contract.named_values_from(m)["i"]), contract.LOOP_QOS)
         return self.driver
 
     def wait_for_graph(self, peers: bool = False, timeout: float = GRAPH_TIMEOUT_S) -> Driver:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pam_contract import cdr, contract as C
+from pam_contract import cdr, contract
 
 
 def fields(msg):
@@ -15,12 +15,12 @@ def fields(msg):
 
 
 def test_a_reused_period_message_equals_the_built_one_at_every_fill():
-    state, cmd = C.PeriodMessage.joint_state(), C.PeriodMessage.valve_command()
+    state, cmd = contract.PeriodMessage.joint_state(), contract.PeriodMessage.valve_command()
     for stamp, a, b in [(0, 0.0, 0.0), (1_700_000_000_999_999_999, 0.731, -2.5), (5, -1e-300, 1e300)]:
-        assert fields(state.fill(stamp, a, b)) == fields(C.joint_state_msg(stamp, a, b))
-        assert C.joint_state_from(state.msg) == (stamp, a, b)
-        assert fields(cmd.fill(stamp, a, b)) == fields(C.valve_command_msg(stamp, a, b))
-        assert C.valve_command_from(cmd.msg) == (stamp, a, b)
+        assert fields(state.fill(stamp, a, b)) == fields(contract.joint_state_msg(stamp, a, b))
+        assert contract.joint_state_from(state.msg) == (stamp, a, b)
+        assert fields(cmd.fill(stamp, a, b)) == fields(contract.valve_command_msg(stamp, a, b))
+        assert contract.valve_command_from(cmd.msg) == (stamp, a, b)
     assert state.fill(1, 2.0, 3.0) is state.msg          # one object, filled again
 
 
@@ -28,16 +28,16 @@ def test_the_serialized_period_messages_are_what_rclpy_reads_as_the_built_ones_a
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
 
-    state, cmd = C.PeriodCdr.joint_state(), C.PeriodCdr.valve_command()
+    state, cmd = contract.PeriodCdr.joint_state(), contract.PeriodCdr.valve_command()
     for stamp, a, b in [(0, 0.0, 0.0), (1_700_000_000_999_999_999, 0.731, -2.5), (5, -1e-300, 1e300)]:
-        for period, built in ((state, C.joint_state_msg), (cmd, C.valve_command_msg)):
+        for period, built in ((state, contract.joint_state_msg), (cmd, contract.valve_command_msg)):
             data = period.fill(stamp, a, b)
             assert fields(deserialize_message(data, JointState)) == fields(built(stamp, a, b))
             # rclpy's serializer writes the same bytes, but for its padding (not zeroed there)
             want = serialize_message(built(stamp, a, b))
             assert len(data) == len(want) and cdr.read_joint_state(data) == cdr.read_joint_state(want)
-        assert C.joint_state_from_cdr(state.fill(stamp, a, b)) == (stamp, a, b)
-        assert C.valve_command_from_cdr(cmd.fill(stamp, a, b)) == (stamp, a, b)
+        assert contract.joint_state_from_cdr(state.fill(stamp, a, b)) == (stamp, a, b)
+        assert contract.valve_command_from_cdr(cmd.fill(stamp, a, b)) == (stamp, a, b)
 
 
 def test_the_cdr_reader_takes_what_rclpy_writes_and_hands_other_encodings_back():
@@ -49,12 +49,12 @@ def test_the_cdr_reader_takes_what_rclpy_writes_and_hands_other_encodings_back()
     msg.header.stamp.sec, msg.header.stamp.nanosec = -3, 999_999_999
     assert cdr.read_joint_state(serialize_message(msg)) == (-3, 999_999_999, ["é", "", "abcd", "abcde"], (1.5,), (),
                                                             (-0.0, 2.0, 3.0))
-    data = serialize_message(C.joint_state_msg(12, 0.25, 0.5))
+    data = serialize_message(contract.joint_state_msg(12, 0.25, 0.5))
     for other in (b"\x00\x00" + data[2:], data[:-1], b""):        # big-endian, truncated, empty
         with pytest.raises(cdr.NotThisEncoding):
             cdr.read_joint_state(other)
-    with pytest.raises(C.BadMessage) as exc:
-        C.joint_state_from_cdr(data[:-3])          # neither reader takes it: refused, counted
+    with pytest.raises(contract.BadMessage) as exc:
+        contract.joint_state_from_cdr(data[:-3])          # neither reader takes it: refused, counted
     assert exc.value.kind == "encoding"
 
 
@@ -63,11 +63,11 @@ def test_a_named_values_record_filled_again_is_what_rclpy_reads_as_a_new_one():
     from sensor_msgs.msg import JointState
 
     names = ("i", "k", "x1", "margin")
-    record = C.NamedValuesCdr(names)
+    record = contract.NamedValuesCdr(names)
     for stamp, values in ((5, [0, 3, 0.7, 0.1]), (1_000_000_007, [10, 3, 0.71, 0.09])):
         msg = deserialize_message(record.fill(stamp, values), JointState)
-        assert fields(msg) == fields(C.named_values_msg(stamp, names, values))
-        assert C.named_values_from(msg) == dict(zip(names, map(float, values)))
+        assert fields(msg) == fields(contract.named_values_msg(stamp, names, values))
+        assert contract.named_values_from(msg) == dict(zip(names, map(float, values)))
     with pytest.raises(ValueError):
         record.fill(1, [1.0, 2.0])
 
@@ -75,7 +75,7 @@ def test_a_named_values_record_filled_again_is_what_rclpy_reads_as_a_new_one():
 def test_signals_blocks_round_trip_rows_of_named_fields():
     names = ("i", "eps1", "u", "valve_left", "valve_right")
     rows = [[i, 0.01 * i, -0.5 * i, 2.5, 2.5 - i] for i in range(37)]
-    k, cols = C.signals_block_from(C.signals_block_msg(12, names, rows))
+    k, cols = contract.signals_block_from(contract.signals_block_msg(12, names, rows))
     assert k == 12 and list(cols) == list(names)
     np.testing.assert_array_equal(np.column_stack([cols[n] for n in names]), np.asarray(rows, dtype=float))
 
@@ -90,13 +90,13 @@ def test_publish_sends_while_the_context_is_up_raises_its_errors_and_says_false_
     rclpy.init(context=ctx, domain_id=0)
     node = rclpy.create_node("codec_publish_test", context=ctx, start_parameter_services=False)
     try:
-        pub = node.create_publisher(JointState, "codec_publish_test", C.LOOP_QOS)
-        data = C.PeriodCdr.joint_state().fill(1, 0.5, 0.0)
-        assert C.publish(node, pub, data) is True
+        pub = node.create_publisher(JointState, "codec_publish_test", contract.LOOP_QOS)
+        data = contract.PeriodCdr.joint_state().fill(1, 0.5, 0.0)
+        assert contract.publish(node, pub, data) is True
         with pytest.raises(TypeError):          # a caller's error is not hidden while the context is up
-            C.publish(node, pub, "not a message")
+            contract.publish(node, pub, "not a message")
         ctx.shutdown()                          # a signal's shutdown mid-callback: nothing sent, no error
-        assert C.publish(node, pub, data) is False
+        assert contract.publish(node, pub, data) is False
     finally:
         rclpy.try_shutdown(context=ctx)
 
@@ -115,11 +115,11 @@ def test_the_serialized_reference_is_what_rclpy_reads_as_the_built_one_at_either
     phases = set()
     for name in ("", "a", "ab", "abc", "abcd", "abcde", "abcdef", "abcdefg"):   # every header length mod 8
         for start in (0, 1_700_000_000_123_456_789):
-            data = C.stamp_reference(C.reference_cdr(4, name, 0, 1e-3, x1d, x2d, dx2d), start)
-            built = C.reference_msg(4, name, start, 1e-3, x1d, x2d, dx2d)
+            data = contract.stamp_reference(contract.reference_cdr(4, name, 0, 1e-3, x1d, x2d, dx2d), start)
+            built = contract.reference_msg(4, name, start, 1e-3, x1d, x2d, dx2d)
             assert fields(deserialize_message(data, JointTrajectory)) == fields(built)
-            want = C.reference_from(built)
-            for got in (C.reference_from_cdr(data), C.reference_from_cdr(serialize_message(built))):
+            want = contract.reference_from(built)
+            for got in (contract.reference_from_cdr(data), contract.reference_from_cdr(serialize_message(built))):
                 assert got.keys() == want.keys()
                 for key, value in want.items():
                     assert np.array_equal(got[key], value) if isinstance(value, np.ndarray) else got[key] == value
@@ -133,9 +133,9 @@ def test_a_reference_whose_period_is_absurd_is_refused_not_raised():
     from rclpy.serialization import serialize_message
 
     for dt in (1e300, 2e6):
-        msg = C.reference_msg(0, "p", 0, 1e-3, [0.1], [0.0], [0.0])
-        msg.header.frame_id = C._reference_frame_id(0, "p", dt)
-        for decode, arg in ((C.reference_from, msg), (C.reference_from_cdr, serialize_message(msg))):
-            with pytest.raises(C.BadMessage) as exc:
+        msg = contract.reference_msg(0, "p", 0, 1e-3, [0.1], [0.0], [0.0])
+        msg.header.frame_id = contract._reference_frame_id(0, "p", dt)
+        for decode, arg in ((contract.reference_from, msg), (contract.reference_from_cdr, serialize_message(msg))):
+            with pytest.raises(contract.BadMessage) as exc:
                 decode(arg)
             assert exc.value.kind == "reference_grid"

@@ -12,7 +12,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.loop_stats import LoopStats
-from pam_ros import diagnostics as D
+from pam_ros import diagnostics
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
@@ -69,18 +69,18 @@ def test_loop_stats_pause_between_segments_is_no_period_and_jitter_is_the_p99_of
 
 
 def test_levels_follow_the_thresholds_above_and_below():
-    assert D.level_of(4.9, 5, 50) == D.OK and D.level_of(5, 5, 50) == D.WARN and D.level_of(60, 5, 50) == D.ERROR
-    assert D.level_of(0.05, 0.03, 0.0, below=True) == D.OK
-    assert D.level_of(0.02, 0.03, 0.0, below=True) == D.WARN
-    assert D.level_of(-0.01, 0.03, 0.0, below=True) == D.ERROR
-    assert D.level_of(None, 1, 2) == D.OK and D.level_of(math.nan, 1, 2) == D.OK
-    level, why = D.judge({"a": 7, "b": 0.01, "c": None}, {"a": (5, 50, False), "b": (0.03, 0.0, True),
-                                                          "c": (1, 2, False)}, [(D.WARN, "trial 3 diverged")])
-    assert level == D.WARN
+    assert diagnostics.level_of(4.9, 5, 50) == diagnostics.OK and diagnostics.level_of(5, 5, 50) == diagnostics.WARN and diagnostics.level_of(60, 5, 50) == diagnostics.ERROR
+    assert diagnostics.level_of(0.05, 0.03, 0.0, below=True) == diagnostics.OK
+    assert diagnostics.level_of(0.02, 0.03, 0.0, below=True) == diagnostics.WARN
+    assert diagnostics.level_of(-0.01, 0.03, 0.0, below=True) == diagnostics.ERROR
+    assert diagnostics.level_of(None, 1, 2) == diagnostics.OK and diagnostics.level_of(math.nan, 1, 2) == diagnostics.OK
+    level, why = diagnostics.judge({"a": 7, "b": 0.01, "c": None}, {"a": (5, 50, False), "b": (0.03, 0.0, True),
+                                                          "c": (1, 2, False)}, [(diagnostics.WARN, "trial 3 diverged")])
+    assert level == diagnostics.WARN
     assert why == "a=7 >= 5 (WARN); b=0.01 <= 0.03 (WARN); trial 3 diverged (WARN)"
-    status = D.status_msg("x: y", "pam_joint", D.ERROR, "m", {"n": None, "f": 0.25, "b": True})
-    assert D.level_value(status) == D.ERROR
-    assert D.status_values(status) == {"n": "n/a", "f": "0.25", "b": "true"}
+    status = diagnostics.status_msg("x: y", "pam_joint", diagnostics.ERROR, "m", {"n": None, "f": 0.25, "b": True})
+    assert diagnostics.level_value(status) == diagnostics.ERROR
+    assert diagnostics.status_values(status) == {"n": "n/a", "f": "0.25", "b": "true"}
 
 
 # -- the running stack --------------------------------------------------------------------------------
@@ -106,11 +106,11 @@ class DiagnosticsLog:
 
     def __init__(self, driver):
         self.items = []
-        driver.node.create_subscription(DiagnosticArray, D.DIAGNOSTICS, self._on, D.DIAGNOSTICS_QOS)
+        driver.node.create_subscription(DiagnosticArray, diagnostics.DIAGNOSTICS, self._on, diagnostics.DIAGNOSTICS_QOS)
 
     def _on(self, msg):
         for s in msg.status:
-            self.items.append((s.name.split(":")[0], D.level_value(s), D.status_values(s), s.message))
+            self.items.append((s.name.split(":")[0], diagnostics.level_value(s), diagnostics.status_values(s), s.message))
 
     def of(self, node, phase=None):
         return [i for i in self.items if i[0] == node and (phase is None or i[2].get("phase") == phase)]
@@ -125,7 +125,7 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
         driver = stack.connect("diagnostics_test")
         log = DiagnosticsLog(driver)
         stack.wait_for_graph(peers=True)         # as pam_experiment does before trial 0
-        assert driver.spin_until(lambda: driver.node.count_publishers(D.DIAGNOSTICS) >= 3, 20.0, procs)
+        assert driver.spin_until(lambda: driver.node.count_publishers(diagnostics.DIAGNOSTICS) >= 3, 20.0, procs)
         # thresholds are parameters, checked at runtime: an ERROR bound on the wrong side of WARN is refused
         refused = _set_double(driver, procs, "ilc_node", "diagnostics.threshold.margin_min.error", 0.05)
         assert not refused.successful and "must be at or below" in refused.reason
@@ -145,7 +145,7 @@ def test_every_node_publishes_its_diagnostics_at_level_ok_during_normal_lockstep
         assert running, f"{node}: no status while a trial ran ({len(log.of(node))} statuses)"
         for _, level, values, message in log.of(node):
             assert KEYS[node] <= set(values), (node, KEYS[node] - set(values))
-            assert level == D.OK, (node, message, values)
+            assert level == diagnostics.OK, (node, message, values)
             assert message == "ok"
             if node != "reference_node":
                 assert values["jitter_p99_ms"] == "n/a"      # lockstep: no wall-clock rate to hold
@@ -180,12 +180,12 @@ def test_dropped_states_in_realtime_raise_the_ilc_level_and_the_plant_reports_th
 
         def judged(item):      # half the states lost: far more than the WARN bound of 10 per status
             _, level, v, message = item
-            return level >= D.WARN and int(v["filled_samples_window"]) >= 10 and "filled_samples_window=" in message
+            return level >= diagnostics.WARN and int(v["filled_samples_window"]) >= 10 and "filled_samples_window=" in message
 
         def raised():
             return any(judged(i) for i in log.of("ilc_node", "running"))
         assert driver.spin_until(raised, 30.0, procs), log.of("ilc_node")[-3:]
-        assert driver.spin_until(lambda: any(lv >= D.WARN and "fault injection active: fault.drop_states=0.5" in m
+        assert driver.spin_until(lambda: any(lv >= diagnostics.WARN and "fault injection active: fault.drop_states=0.5" in m
                                              for _, lv, _, m in log.of("plant_node")), 10.0, procs), \
             log.of("plant_node")[-3:]
     finally:

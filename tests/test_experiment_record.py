@@ -14,8 +14,8 @@ import yaml
 
 from pam_bringup.experiment import LOOP_TOPICS, run
 from pam_bringup.processes import leftover_nodes
-from pam_contract import contract as C
-from pam_ros import diagnostics as D
+from pam_contract import contract
+from pam_ros import diagnostics
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import load_trace
@@ -29,7 +29,7 @@ def _type_name(cls) -> str:
 
 
 # every contract topic (pam_contract.contract.TYPES), plus what every node publishes besides
-STACK_TYPES = {**{("/" + t).replace("//", "/"): _type_name(cls) for t, cls in C.TYPES.items()},
+STACK_TYPES = {**{("/" + t).replace("//", "/"): _type_name(cls) for t, cls in contract.TYPES.items()},
                "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray", "/rosout": "rcl_interfaces/msg/Log"}
 SILENT_IN_LOCKSTEP = {"/pam/plant/loop"}     # the plant's loop record is a realtime figure
 
@@ -57,7 +57,7 @@ def recorded_with_loop_topics(tmp_path_factory):
 
 
 def test_the_loop_topics_named_are_the_contracts_per_period_topics():
-    assert LOOP_TOPICS == ("/" + C.JOINT_STATE, "/" + C.VALVE_COMMAND)
+    assert LOOP_TOPICS == ("/" + contract.JOINT_STATE, "/" + contract.VALVE_COMMAND)
 
 
 @pytest.mark.ros
@@ -85,18 +85,18 @@ def test_the_bag_is_closed_in_out_bag_and_holds_every_topic_of_the_stack_with_it
 @pytest.mark.ros
 def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded):
     _, cfg, summary, bag = recorded
-    refs = [C.reference_from(m) for _, m in bag["/pam/reference"]]
+    refs = [contract.reference_from(m) for _, m in bag["/pam/reference"]]
     assert [r["k"] for r in refs] == list(range(TRIALS))
     for r in refs:
         want = cfg.trajectories.samples(r["k"], T, 1e-3)
         assert r["reference"] == want.name and len(r["x1d"]) == cfg.spec.samples
         np.testing.assert_allclose(r["x1d"], want.x1d, rtol=0, atol=1e-15)
-    summaries = [C.json_from(m) for _, m in bag["/pam/trial/summary"]]
+    summaries = [contract.json_from(m) for _, m in bag["/pam/trial/summary"]]
     assert [s["k"] for s in summaries] == list(range(TRIALS))
     for got, entry in zip(summaries, summary["trials"]):
         for key in ("x1_0", "J", "max_e1", "rms_e1", "status", "saturated"):
             assert got[key] == entry[key], key
-    phases = [(s["k"], s["phase"]) for s in map(C.json_from, (m for _, m in bag["/pam/trial/status"]))]
+    phases = [(s["k"], s["phase"]) for s in map(contract.json_from, (m for _, m in bag["/pam/trial/status"]))]
     for k in range(TRIALS):
         assert (k, "running") in phases and (k, "ended") in phases
         assert phases.index((k, "running")) < phases.index((k, "ended"))
@@ -109,33 +109,33 @@ def test_the_per_period_topics_recorded_on_request_hold_about_every_sample(recor
     # lockstep: each sample's state once (plus re-sends while the plant waits), each answered once;
     # best-effort topics, so "about": at least 95 % of the samples of every trial
     for topic in LOOP_TOPICS:
-        stamps = {C.from_time(m.header.stamp) for _, m in bag[topic]}
+        stamps = {contract.from_time(m.header.stamp) for _, m in bag[topic]}
         assert 0.95 * TRIALS * N1 <= len(stamps) <= TRIALS * N1 + 10, (topic, len(stamps))
     js = [m for _, m in bag["/pam/joint_state"]]
-    assert list(js[0].name) == [C.JOINT_NAME] and len(js[0].effort) == 1
+    assert list(js[0].name) == [contract.JOINT_NAME] and len(js[0].effort) == 1
     cmd = [m for _, m in bag["/pam/valve_command"]]
-    assert list(cmd[0].name) == list(C.VALVE_NAMES) and len(cmd[0].effort) == 2
+    assert list(cmd[0].name) == list(contract.VALVE_NAMES) and len(cmd[0].effort) == 2
 
 
 @pytest.mark.ros
 def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
     out, cfg, _, bag = recorded
     N1 = cfg.spec.samples                                   # samples 0..N of a trial
-    traces = [C.trace_from(m) for _, m in bag["/pam/ilc/trace"]]
+    traces = [contract.trace_from(m) for _, m in bag["/pam/ilc/trace"]]
     assert [k for k, _ in traces] == list(range(TRIALS))
     for k, cols in traces:
         on_disk = load_trace(os.path.join(out, "traces", f"trial_{k:03d}.npz"))
         np.testing.assert_array_equal(cols["x1"], on_disk["x1"])
         np.testing.assert_array_equal(cols["u"], on_disk["u"])
     # the live view of the controller's signals is decimated (state_every = 10): every 10th sample
-    live = [C.named_values_from(m) for _, m in bag["/pam/ilc/state"]]
+    live = [contract.named_values_from(m) for _, m in bag["/pam/ilc/state"]]
     assert 0.95 * TRIALS * N1 / 10 <= len(live) <= TRIALS * (N1 // 10 + 1) + 10
     assert all(int(v["i"]) % 10 == 0 for v in live)
     # the complete record: every sample's signals in reliable blocks, equal to the trace
     by_k = dict(traces)
     blocks = {}
     for _, m in bag["/pam/ilc/signals"]:
-        k, cols = C.signals_block_from(m)
+        k, cols = contract.signals_block_from(m)
         blocks.setdefault(k, []).append(cols)
     assert sorted(blocks) == list(range(TRIALS))
     for k, parts in blocks.items():
@@ -152,7 +152,7 @@ def test_traces_and_per_sample_topics_match_the_experiment_traces(recorded):
             assert sent[-1] == cfg.plant.u_o
     # the setpoint rides in the ILC's state and blocks (the reference node relays nothing per
     # sample): x1d, x2d of each recorded sample are the published reference of its trial there
-    refs = {r["k"]: r for r in (C.reference_from(m) for _, m in bag["/pam/reference"])}
+    refs = {r["k"]: r for r in (contract.reference_from(m) for _, m in bag["/pam/reference"])}
     for v in live:
         ref = refs[int(v["k"])]
         assert (v["x1d"], v["x2d"]) == (ref["x1d"][int(v["i"])], ref["x2d"][int(v["i"])]), v
@@ -169,5 +169,5 @@ def test_every_node_diagnostics_are_in_the_bag(recorded):
     _, _, _, bag = recorded
     names = {s.name.split(":")[0] for _, m in bag["/diagnostics"] for s in m.status}
     assert {"plant_node", "reference_node", "ilc_node"} <= names
-    levels = {D.level_value(s) for _, m in bag["/diagnostics"] for s in m.status}
-    assert levels <= {D.OK, D.WARN, D.ERROR}
+    levels = {diagnostics.level_value(s) for _, m in bag["/diagnostics"] for s in m.status}
+    assert levels <= {diagnostics.OK, diagnostics.WARN, diagnostics.ERROR}

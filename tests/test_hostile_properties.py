@@ -17,7 +17,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.ilc.weights_store import WeightsError, WeightStore, file_name
 from pam_core.reference.trajectories import TrajectoryError, from_spec, load_set
 from pam_offline.config import ConfigError, load_config
@@ -30,7 +30,7 @@ FAST = settings(max_examples=examples(1500), deadline=None, suppress_health_chec
 SLOW = settings(max_examples=examples(300), deadline=None, suppress_health_check=list(HealthCheck))
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
-names = st.one_of(st.sampled_from([C.JOINT_NAME, *C.VALVE_NAMES, ""]), st.text(max_size=8))
+names = st.one_of(st.sampled_from([contract.JOINT_NAME, *contract.VALVE_NAMES, ""]), st.text(max_size=8))
 json_scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**20, 10**20), floats, st.text(max_size=10))
 json_values = st.recursive(json_scalars, lambda inner: st.one_of(st.lists(inner, max_size=4),
                                                                  st.dictionaries(st.text(max_size=8), inner, max_size=4)),
@@ -48,11 +48,11 @@ def stamp(draw_ns):
 def test_joint_state_and_valve_command_decoders_accept_or_raise_bad_message(nm, pos, vel, eff, ns):
     msg = JointState(name=nm, position=pos, velocity=vel, effort=eff)
     msg.header.stamp = stamp(ns)
-    for decode in (C.joint_state_from, C.valve_command_from):
+    for decode in (contract.joint_state_from, contract.valve_command_from):
         try:
             out = decode(msg)
-        except C.BadMessage as exc:
-            assert exc.kind in C.BAD_KINDS
+        except contract.BadMessage as exc:
+            assert exc.kind in contract.BAD_KINDS
         else:
             assert all(np.isfinite(out[1:]))
 
@@ -60,7 +60,7 @@ def test_joint_state_and_valve_command_decoders_accept_or_raise_bad_message(nm, 
 def outcome(decode, arg):
     try:
         return decode(arg)
-    except C.BadMessage as exc:
+    except contract.BadMessage as exc:
         return exc.kind
 
 
@@ -76,8 +76,8 @@ def test_the_serialized_path_decodes_every_joint_state_as_the_message_path(frame
     msg.header.stamp = stamp(ns)
     msg.header.frame_id = frame_id
     data = serialize_message(msg)
-    for by_message, by_bytes in ((C.joint_state_from, C.joint_state_from_cdr),
-                                 (C.valve_command_from, C.valve_command_from_cdr)):
+    for by_message, by_bytes in ((contract.joint_state_from, contract.joint_state_from_cdr),
+                                 (contract.valve_command_from, contract.valve_command_from_cdr)):
         want, got = outcome(by_message, msg), outcome(by_bytes, data)
         assert str(got) == str(want)         # NaN-free tuples compare equal; str() also covers kinds
 
@@ -94,7 +94,7 @@ def general_fields(data):
 
 
 @FAST
-@given(st.sampled_from(["", "base"]), st.lists(st.sampled_from([C.JOINT_NAME, *C.VALVE_NAMES]), max_size=3),
+@given(st.sampled_from(["", "base"]), st.lists(st.sampled_from([contract.JOINT_NAME, *contract.VALVE_NAMES]), max_size=3),
        st.tuples(*[st.lists(floats, max_size=3)] * 3), st.integers(0, 2**31 * 10**9 - 1),
        st.lists(st.tuples(st.integers(0, 200), st.integers(0, 255)), max_size=3), st.booleans())
 def test_the_fast_layout_reads_only_what_the_general_reader_reads_the_same(frame_id, nm, arrays, ns, flips, by_rclpy):
@@ -117,7 +117,7 @@ def test_the_fast_layout_reads_only_what_the_general_reader_reads_the_same(frame
         if at < len(data):
             data[at] = value
     data = bytes(data)
-    for layout in (C._JOINT_STATE_LAYOUT, C._VALVE_COMMAND_LAYOUT):
+    for layout in (contract._JOINT_STATE_LAYOUT, contract._VALVE_COMMAND_LAYOUT):
         fast = layout.read(data)
         if fast is not None:
             assert str((layout.names, fast)) == str(general_fields(data))
@@ -126,8 +126,8 @@ def test_the_fast_layout_reads_only_what_the_general_reader_reads_the_same(frame
 def test_the_loop_nodes_own_messages_take_the_fast_layout():
     from rclpy.serialization import serialize_message
 
-    for period, layout, built in ((C.PeriodCdr.joint_state(), C._JOINT_STATE_LAYOUT, C.joint_state_msg),
-                                  (C.PeriodCdr.valve_command(), C._VALVE_COMMAND_LAYOUT, C.valve_command_msg)):
+    for period, layout, built in ((contract.PeriodCdr.joint_state(), contract._JOINT_STATE_LAYOUT, contract.joint_state_msg),
+                                  (contract.PeriodCdr.valve_command(), contract._VALVE_COMMAND_LAYOUT, contract.valve_command_msg)):
         for data in (period.fill(1_700_000_000_123_456_789, 0.25, -3.5), serialize_message(built(5, 1.0, 2.0))):
             assert layout.read(data) is not None
             assert (layout.names, layout.read(data)) == general_fields(data)
@@ -139,11 +139,11 @@ def test_the_loop_nodes_own_messages_take_the_fast_layout():
 def test_any_bytes_on_a_loop_topic_are_decoded_or_refused_with_a_bad_message_kind(data, cut):
     from rclpy.serialization import serialize_message
 
-    good = serialize_message(C.joint_state_msg(7, 0.5, -0.5))
+    good = serialize_message(contract.joint_state_msg(7, 0.5, -0.5))
     for blob in (data, good[:cut], good[:4] + data):    # garbage, truncated, a valid header on garbage
-        for decode in (C.joint_state_from_cdr, C.valve_command_from_cdr):
+        for decode in (contract.joint_state_from_cdr, contract.valve_command_from_cdr):
             out = outcome(decode, blob)
-            assert out in C.BAD_KINDS or all(np.isfinite(out[1:])), out
+            assert out in contract.BAD_KINDS or all(np.isfinite(out[1:])), out
 
 
 @FAST
@@ -156,9 +156,9 @@ def test_reference_decoder_accepts_or_raises_bad_message(frame_id, joints, point
     msg.points = [JointTrajectoryPoint(positions=p, velocities=v, accelerations=a,
                                        time_from_start=Duration(sec=s, nanosec=n)) for p, v, a, s, n in points]
     try:
-        r = C.reference_from(msg)
-    except C.BadMessage as exc:
-        assert exc.kind in C.BAD_KINDS
+        r = contract.reference_from(msg)
+    except contract.BadMessage as exc:
+        assert exc.kind in contract.BAD_KINDS
     else:
         assert len(r["t"]) == len(points) and np.isfinite(r["x1d"]).all()
 
@@ -177,7 +177,7 @@ counts = st.integers(0, 2)
 
 
 @FAST
-@given(reference_frames, st.sampled_from([[C.JOINT_NAME], [], ["other"], [C.JOINT_NAME, C.JOINT_NAME]]),
+@given(reference_frames, st.sampled_from([[contract.JOINT_NAME], [], ["other"], [contract.JOINT_NAME, contract.JOINT_NAME]]),
        st.lists(st.tuples(counts, counts, counts, counts, floats, st.booleans(), st.integers(0, 2**31 - 1),
                           st.integers(0, 10**9 - 1)), max_size=6), st.integers(0, 2**31 * 10**9 - 1))
 def test_the_serialized_reference_is_decoded_or_refused_exactly_as_the_message(frame_id, joints, points, ns):
@@ -190,7 +190,7 @@ def test_the_serialized_reference_is_decoded_or_refused_exactly_as_the_message(f
     msg.header.frame_id = frame_id
     msg.header.stamp = stamp(ns)
     try:
-        dt_ns = C.period_ns(json.loads(frame_id)["dt"])
+        dt_ns = contract.period_ns(json.loads(frame_id)["dt"])
     except Exception:
         dt_ns = 1_000_000
     pts = []
@@ -200,24 +200,24 @@ def test_the_serialized_reference_is_decoded_or_refused_exactly_as_the_message(f
                                         accelerations=[-value] * n_a, effort=[1.0] * n_e,
                                         time_from_start=Duration(sec=t // 10**9, nanosec=t % 10**9)))
     msg.points = pts
-    assert str(record_or_kind(C.reference_from_cdr, serialize_message(msg))) == str(record_or_kind(C.reference_from, msg))
+    assert str(record_or_kind(contract.reference_from_cdr, serialize_message(msg))) == str(record_or_kind(contract.reference_from, msg))
 
 
 @FAST
 @given(st.binary(max_size=200), st.integers(0, 400))
 def test_any_bytes_on_the_reference_topic_are_decoded_or_refused_with_a_bad_message_kind(data, cut):
-    good = bytes(C.reference_cdr(2, "paper", 0, 1e-3, [0.1, 0.2, 0.3], [0.0, 1.0, 2.0], [1.0, 1.0, 1.0]))
+    good = bytes(contract.reference_cdr(2, "paper", 0, 1e-3, [0.1, 0.2, 0.3], [0.0, 1.0, 2.0], [1.0, 1.0, 1.0]))
     for blob in (data, good[:cut], good[:cut] + data, good[:4] + data):
-        out = outcome(C.reference_from_cdr, blob)
-        assert out in C.BAD_KINDS or np.isfinite(out["x1d"]).all(), out
+        out = outcome(contract.reference_from_cdr, blob)
+        assert out in contract.BAD_KINDS or np.isfinite(out["x1d"]).all(), out
 
 
 @FAST
 @given(st.one_of(st.text(max_size=30), json_values.map(json.dumps)))
 def test_json_decoder_gives_an_object_or_raises_bad_message(text):
     try:
-        assert isinstance(C.json_from(text), dict)
-    except C.BadMessage:
+        assert isinstance(contract.json_from(text), dict)
+    except contract.BadMessage:
         pass
 
 
@@ -228,8 +228,8 @@ def test_trace_decoder_accepts_or_raises_bad_message(label0, size0, label1, size
     msg = Float64MultiArray(data=data)
     msg.layout.dim = [MultiArrayDimension(label=label0, size=size0), MultiArrayDimension(label=label1, size=size1)]
     try:
-        k, cols = C.trace_from(msg)
-    except C.BadMessage:
+        k, cols = contract.trace_from(msg)
+    except contract.BadMessage:
         return
     assert len(cols) == size0 and all(len(v) == size1 for v in cols.values())
 

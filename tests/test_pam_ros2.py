@@ -20,14 +20,14 @@ from ament_index_python.packages import get_package_share_directory
 import cli_run
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, clean_shared_memory, executable, ros_args, stop_all
-from pam_contract import contract as C
+from pam_contract import contract
 
 pytestmark = pytest.mark.ros
 
 PAM_ROS2 = executable("pam_tools", "pam_ros2")
 NODES = (("pam_plant", "plant_node", "plant_paper.yaml"), ("pam_reference", "reference_node", "reference_paper.yaml"),
          ("pam_ilc", "ilc_node", "ilc_paper.yaml"))
-TRIAL_RESET, TRIAL_STATUS = "/" + C.TRIAL_RESET, "/" + C.TRIAL_STATUS
+TRIAL_RESET, TRIAL_STATUS = "/" + contract.TRIAL_RESET, "/" + contract.TRIAL_STATUS
 
 
 def config(pkg: str, name: str) -> str:

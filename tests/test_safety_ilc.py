@@ -22,14 +22,14 @@ from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.mathops import SCALAR
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.reference.trajectories import paper_pair
 
 pytestmark = pytest.mark.ros
 
 T, DT, T_DELTA, B_EPS = 1.0, 1e-3, 0.5, 0.15
-DT_NS = C.period_ns(DT)
+DT_NS = contract.period_ns(DT)
 START = 5_000_000_000
 X1_0 = 0.74
 
@@ -52,30 +52,30 @@ class IlcHarness:
         n = d.node
         self.commands = []
         self.summaries = {}
-        n.create_subscription(JointState, f"{ns}/{C.VALVE_COMMAND}",
-                              lambda m: self.commands.append(C.valve_command_from(m)), C.LOOP_QOS)
-        n.create_subscription(String, f"{ns}/{C.TRIAL_SUMMARY}", self._on_summary, C.RECORD_QOS)
-        self.state_pub = n.create_publisher(JointState, f"{ns}/{C.JOINT_STATE}", C.LOOP_QOS)
-        self.status_pub = n.create_publisher(String, f"{ns}/{C.TRIAL_STATUS}", C.LATCHED_QOS)
-        self.ref_pub = n.create_publisher(JointTrajectory, f"{ns}/{C.REFERENCE}", C.LATCHED_QOS)
+        n.create_subscription(JointState, f"{ns}/{contract.VALVE_COMMAND}",
+                              lambda m: self.commands.append(contract.valve_command_from(m)), contract.LOOP_QOS)
+        n.create_subscription(String, f"{ns}/{contract.TRIAL_SUMMARY}", self._on_summary, contract.RECORD_QOS)
+        self.state_pub = n.create_publisher(JointState, f"{ns}/{contract.JOINT_STATE}", contract.LOOP_QOS)
+        self.status_pub = n.create_publisher(String, f"{ns}/{contract.TRIAL_STATUS}", contract.LATCHED_QOS)
+        self.ref_pub = n.create_publisher(JointTrajectory, f"{ns}/{contract.REFERENCE}", contract.LATCHED_QOS)
         assert d.spin_until(lambda: all(p.get_subscription_count() >= 1
                                         for p in (self.state_pub, self.status_pub, self.ref_pub))
-                            and n.count_publishers(f"{ns}/{C.VALVE_COMMAND}") >= 1
-                            and n.count_publishers(f"{ns}/{C.TRIAL_SUMMARY}") >= 1, 60.0, self.procs)
+                            and n.count_publishers(f"{ns}/{contract.VALVE_COMMAND}") >= 1
+                            and n.count_publishers(f"{ns}/{contract.TRIAL_SUMMARY}") >= 1, 60.0, self.procs)
 
     def _on_summary(self, msg):
-        s = C.json_from(msg)
+        s = contract.json_from(msg)
         self.summaries[s["k"]] = s
 
     def spin_until(self, predicate, timeout=10.0):
         return self.driver.spin_until(predicate, timeout, self.procs)
 
     def start_trial(self, k, ref, x1_0, start_ns=START, dt=DT, points=None):
-        msg = C.reference_msg(k, ref.name, start_ns, dt, ref.x1d, ref.x2d, ref.dx2d)
+        msg = contract.reference_msg(k, ref.name, start_ns, dt, ref.x1d, ref.x2d, ref.dx2d)
         if points is not None:
             msg.points = msg.points[:points]
         self.ref_pub.publish(msg)
-        self.status_pub.publish(C.json_msg(C.status_record(k, "running", start_ns=start_ns, T=T, dt=dt,
+        self.status_pub.publish(contract.json_msg(contract.status_record(k, "running", start_ns=start_ns, T=T, dt=dt,
                                                            reference=ref.name, x1_0=x1_0)))
 
     def answer(self, stamp, x1, x2, timeout=10.0):
@@ -83,7 +83,7 @@ class IlcHarness:
         def answered():
             return [c for c in self.commands if c[0] == stamp]
         while not answered():
-            self.state_pub.publish(C.joint_state_msg(stamp, x1, x2))
+            self.state_pub.publish(contract.joint_state_msg(stamp, x1, x2))
             assert self.spin_until(lambda: bool(answered()), 0.05) or timeout > 0, "no answer"
             timeout -= 0.05
             assert timeout > -0.05, f"no answer to the state at {stamp}:\n{self.proc.log_text()}"
@@ -123,7 +123,7 @@ def offline_commands(ref, samples):
 
 def bad_state(stamp, names, position, velocity):
     msg = JointState()
-    msg.header.stamp = C.to_time(stamp)
+    msg.header.stamp = contract.to_time(stamp)
     msg.name, msg.position, msg.velocity, msg.effort = names, position, velocity, [0.0] * len(names)
     return msg
 
@@ -161,11 +161,11 @@ def test_bad_joint_states_are_refused_counted_and_never_reach_the_law_or_the_val
 def test_bad_references_are_refused_by_kind_before_anything_uses_them(ilc):
     ref = paper_pair().samples(0, T, DT)
     # a NaN in the reference, and a reference for another joint: refused before anything uses them
-    msg = C.reference_msg(0, ref.name, START, DT, ref.x1d, ref.x2d, ref.dx2d)
+    msg = contract.reference_msg(0, ref.name, START, DT, ref.x1d, ref.x2d, ref.dx2d)
     msg.points[10].positions = [float("nan")]
     ilc.ref_pub.publish(msg)
     assert ilc.spin_until(lambda: ilc.refused("reference", "non_finite") == 1), ilc.proc.log_text()
-    msg = C.reference_msg(0, ref.name, START, DT, ref.x1d, ref.x2d, ref.dx2d)
+    msg = contract.reference_msg(0, ref.name, START, DT, ref.x1d, ref.x2d, ref.dx2d)
     msg.joint_names = ["elbow"]
     ilc.ref_pub.publish(msg)
     assert ilc.spin_until(lambda: ilc.refused("reference", "names") == 1), ilc.proc.log_text()

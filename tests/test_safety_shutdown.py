@@ -12,7 +12,7 @@ from sensor_msgs.msg import JointState
 
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.weights_store import WeightStore, expected_shapes
 from pam_offline.config import load_config
@@ -35,10 +35,10 @@ def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_tria
     try:
         driver = stack.connect("shutdown_test")
         commands = []
-        driver.node.create_subscription(JointState, C.VALVE_COMMAND,
-                                        lambda m: commands.append(C.valve_command_from(m)), C.LOOP_QOS)
+        driver.node.create_subscription(JointState, contract.VALVE_COMMAND,
+                                        lambda m: commands.append(contract.valve_command_from(m)), contract.LOOP_QOS)
         stack.wait_for_graph()
-        assert driver.spin_until(lambda: driver.node.count_publishers(C.VALVE_COMMAND) >= 1, 10.0, procs)
+        assert driver.spin_until(lambda: driver.node.count_publishers(contract.VALVE_COMMAND) >= 1, 10.0, procs)
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries, 30.0, procs)
         # trial 0 completed (on a loaded host a realtime trial may end aborted, e.g. by the barrier guard:

@@ -13,7 +13,7 @@ from sensor_msgs.msg import JointState
 
 from pam_bringup.experiment import Driver, node_parameters
 from pam_bringup.processes import leftover_nodes, stop_all
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
@@ -32,8 +32,8 @@ def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unle
     try:
         driver = stack.connect("trial_protocol_test")
         samples = []
-        driver.node.create_subscription(JointState, C.ILC_STATE,
-                                        lambda m: samples.append(C.named_values_from(m)["i"]), C.LOOP_QOS)
+        driver.node.create_subscription(JointState, contract.ILC_STATE,
+                                        lambda m: samples.append(contract.named_values_from(m)["i"]), contract.LOOP_QOS)
         stack.wait_for_graph()
         # two requests at once: one trial 0, the other refused while the first reset is in progress
         # (until the reference node itself has discovered the plant's reset service, both are refused
@@ -48,7 +48,7 @@ def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unle
             assert time.monotonic() < deadline, [a.message for a in answers]
             driver.spin_until(lambda: False, 0.2, procs)
         assert sorted(a.success for a in answers) == [False, True], [a.message for a in answers]
-        assert C.json_from([a for a in answers if a.success][0].message)["k"] == 0
+        assert contract.json_from([a for a in answers if a.success][0].message)["k"] == 0
         assert "still being reset" in [a for a in answers if not a.success][0].message
         # a reset while trial 0 runs (past sample 300 of 3000)
         assert driver.spin_until(lambda: samples and samples[-1] >= 300, 30.0, procs)

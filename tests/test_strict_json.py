@@ -18,13 +18,13 @@ from std_msgs.msg import String
 
 from pam_bringup.experiment import node_parameters, run
 from pam_bringup.processes import leftover_nodes
-from pam_contract import contract as C
+from pam_contract import contract
 from pam_core import strict_json
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline import cli as offline_cli
 from pam_offline.config import load_config
 
-JSON_TOPICS = (C.TRIAL_STATUS, C.TRIAL_SUMMARY, C.PLANT_LOOP)
+JSON_TOPICS = (contract.TRIAL_STATUS, contract.TRIAL_SUMMARY, contract.PLANT_LOOP)
 
 
 def strict(text: str):
@@ -37,10 +37,10 @@ def test_encoder_writes_null_for_missing_or_non_finite_values_and_the_parser_ref
     text = strict_json.dumps({"J": float("nan"), "u": [1.0, float("inf"), np.float64(-np.inf)],
                               "k": np.int64(3), "ok": np.bool_(True), "a": np.array([0.5, np.nan])})
     assert strict(text) == {"J": None, "u": [1.0, None, None], "k": 3, "ok": True, "a": [0.5, None]}
-    assert C.json_from(C.json_msg({"x1_0": float("nan")})) == {"x1_0": None}
+    assert contract.json_from(contract.json_msg({"x1_0": float("nan")})) == {"x1_0": None}
     for bad in ('{"J": NaN}', '{"J": Infinity}', '[-Infinity]'):
         with pytest.raises(ValueError, match="not strict JSON"):
-            C.json_from(bad)
+            contract.json_from(bad)
     assert math.isnan(strict_json.number(None)) and strict_json.number(2) == 2.0
 
 
@@ -56,7 +56,7 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
         driver = stack.up("strict_json_test")
         procs = stack.procs
         for topic in JSON_TOPICS:      # (latched or kept for late joiners: nothing is missed)
-            qos = C.LATCHED_QOS if topic == C.TRIAL_STATUS else C.RECORD_QOS
+            qos = contract.LATCHED_QOS if topic == contract.TRIAL_STATUS else contract.RECORD_QOS
             driver.node.create_subscription(String, topic, lambda m, t=topic: raw[t].append(m.data), qos)
         answers = []
         for k in (0, 1):
@@ -74,7 +74,7 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
             assert fut.result().success, fut.result()
             answers.append(fut.result().message)
             assert driver.spin_until(lambda k=k: k in driver.summaries, 60.0, procs)
-        assert driver.spin_until(lambda: any('"aborted"' in t and '"k": 1' in t for t in raw[C.TRIAL_STATUS]),
+        assert driver.spin_until(lambda: any('"aborted"' in t and '"k": 1' in t for t in raw[contract.TRIAL_STATUS]),
                                  10.0, procs)
     finally:
         stack.close()
@@ -82,13 +82,13 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
     assert driver.summaries[0]["status"] == "ok"
     aborted = driver.summaries[1]
     assert aborted["status"] == "aborted" and "frozen sensor" in aborted["reason"], aborted
-    summaries = [strict(t) for t in raw[C.TRIAL_SUMMARY]]
+    summaries = [strict(t) for t in raw[contract.TRIAL_SUMMARY]]
     assert [s["k"] for s in summaries] == [0, 1]
     assert summaries[1]["max_e1"] is None and summaries[1]["rms_e1"] is None      # no sample in [t_delta, T]
-    assert "NaN" not in raw[C.TRIAL_SUMMARY][1]
-    statuses = [strict(t) for t in raw[C.TRIAL_STATUS]]
+    assert "NaN" not in raw[contract.TRIAL_SUMMARY][1]
+    statuses = [strict(t) for t in raw[contract.TRIAL_STATUS]]
     assert {(s["k"], s["phase"]) for s in statuses} >= {(0, "running"), (0, "ended"), (1, "running"), (1, "aborted")}
-    for text in raw[C.PLANT_LOOP]:
+    for text in raw[contract.PLANT_LOOP]:
         assert strict(text)["k"] in (0, 1)
     assert [strict(a)["k"] for a in answers] == [0, 1]
 
