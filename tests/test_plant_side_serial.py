@@ -196,12 +196,14 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
         for pkg, exe in (("pam_reference", "reference_node"), ("pam_ilc", "ilc_node")):
             procs.append(NodeProcess(pkg, exe, ros_args(path), env=env, log_path=str(tmp_path / f"{exe}.log")))
         driver = Driver("rig_test")
-        C, n = driver.C, driver.node
+        contract, n = driver.contract, driver.node
         assert driver.spin_until(lambda: driver.trial_reset.service_is_ready()
-                                 and n.count_publishers(C.JOINT_STATE) >= 1 and n.count_subscribers(C.JOINT_STATE) >= 1
-                                 and n.count_publishers(C.VALVE_COMMAND) >= 1
-                                 and n.count_subscribers(C.VALVE_COMMAND) >= 1
-                                 and n.count_publishers(C.TRIAL_SUMMARY) >= 1 and n.count_subscribers(C.REFERENCE) >= 1,
+                                 and n.count_publishers(contract.JOINT_STATE) >= 1
+                                 and n.count_subscribers(contract.JOINT_STATE) >= 1
+                                 and n.count_publishers(contract.VALVE_COMMAND) >= 1
+                                 and n.count_subscribers(contract.VALVE_COMMAND) >= 1
+                                 and n.count_publishers(contract.TRIAL_SUMMARY) >= 1
+                                 and n.count_subscribers(contract.REFERENCE) >= 1,
                                  60.0, procs), "the stack did not come up"
         # as pam_experiment --plant external: the ILC and the plant hear each other, by their own
         # count, before trial 0 (this process's view of the graph can be ahead of theirs; commands
