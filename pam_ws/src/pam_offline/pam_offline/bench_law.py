@@ -142,7 +142,7 @@ def main(argv=None) -> int:
                   f"TV {r['tv_u']['mean']:.1f}/{r['tv_u']['worst']:.1f}  max|u| "
                   f"{r['max_u']['mean']:.2f}/{r['max_u']['worst']:.2f}  {r['status']}")
     checks = check_targets(paper, new, new_long, b_eps)
-    print("\ntargets (issue 7):")
+    print("\ntargets (docs/learning-law.md):")
     skipped = [k for k in CHECK_TRIALS if k >= args.trials]
     if skipped:
         print(f"  (accuracy at trials {skipped} not checked: only {args.trials} trials ran)")
