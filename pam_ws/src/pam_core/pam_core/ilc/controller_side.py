@@ -50,6 +50,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pam_core import sections
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controller_loop import ControllerLoopFigures
 from pam_core.ilc.controllers import REGISTRY, TrialSpec, make_controller
@@ -99,10 +100,8 @@ class ControllerConfig:
         dt = 1.0 / v["rate_hz"]
         gains = {s.name: v[f"{name}.{s.name}"] for s in REGISTRY[name].PARAMS if f"{name}.{s.name}" in v}
         trial_size_check(v["T"], dt, name, gains)      # before the spec allocates the trial's time grid
-        spec = TrialSpec(T=v["T"], dt=dt, t_delta=v["t_delta"], b_eps=v["b_eps"])
-        return cls(name, gains, spec, v["u_o"], v["delta_u"],
-                   ValveLimits(v["valve_v_min"], v["valve_v_max"], v["valve_rate_limit"]),
-                   StateLimits(v["angle_limit"], v["velocity_limit"]), v["frozen_sensor_s"],
+        return cls(name, gains, sections.trial_spec(v), v["u_o"], v["delta_u"], sections.valve_limits(v),
+                   sections.state_limits(v), v["frozen_sensor_s"],
                    v["weights_dir"], v["fresh_start"], v["archive_weights"], v["state_every"], v["signals_block"])
 
 
