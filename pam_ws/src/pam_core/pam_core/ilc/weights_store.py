@@ -20,7 +20,13 @@ other gains) teaches nonsense.  So:
 * paths are resolved and confined to the directory; memory and controller names are limited
   to ``[A-Za-z0-9_.-]``;
 * temporary files left by a crashed writer are ignored by readers and removed by the next store
-  opened on the directory.  One writing process per directory is expected (the ILC node);
+  opened on the directory;
+* one owner per directory: a long-lived writer (the ILC node) takes the directory's lock with
+  :meth:`WeightStore.acquire` (an exclusive ``flock`` on the directory itself, held until
+  :meth:`WeightStore.close` or the process ends, so a killed owner leaves nothing that blocks);
+  a second owner is refused at once with :class:`WeightsInUse` naming the holder's pid, command,
+  host and start time, read from the kernel's lock table (``/proc/locks``).  The lock puts no
+  file in the directory.  Readers (a check, an inspection) need no lock;
 * every file records the run it belongs to (``run``: a learning history, from a fresh start on
   through every resume).  ``load_latest`` never crosses runs (a directory holding files of two
   runs is refused), ``save`` never writes into another run's directory, and a fresh start on a
@@ -34,14 +40,17 @@ other gains) teaches nonsense.  So:
 """
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
 import re
 import secrets
+import socket
 import stat
 import struct
 import time
+import weakref
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -68,6 +77,10 @@ _IN_FLIGHT: set[str] = set()
 
 class WeightsError(Exception):
     """A weights file cannot be used: unreadable, corrupt, or not for this controller."""
+
+
+class WeightsInUse(WeightsError):
+    """The weights directory has an owner already (another process, or another store here)."""
 
 
 @dataclass
@@ -151,12 +164,51 @@ def probe_writable(directory: str) -> None:
     _fsync_dir(directory)
 
 
+def _process_start(pid: int) -> str:
+    """When process ``pid`` started (UTC), from /proc (boot time + its start in clock ticks)."""
+    with open(f"/proc/{pid}/stat") as fh:
+        ticks = int(fh.read().rsplit(")", 1)[1].split()[19])       # field 22: starttime
+    with open("/proc/stat") as fh:
+        boot = next(int(line.split()[1]) for line in fh if line.startswith("btime "))
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(boot + ticks / os.sysconf("SC_CLK_TCK")))
+
+
+def lock_holder(directory: str) -> str:
+    """Who holds the owner's lock of ``directory``: "pid P (command) on host H since T", read from
+    the kernel's lock table (a flock conflict is local: the holder runs on this host)."""
+    try:
+        st = os.stat(directory)
+        want = (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino)
+        with open("/proc/locks") as fh:
+            rows = [line.split() for line in fh if "->" not in line]     # "->": a waiter, not a holder
+    except OSError as exc:
+        return f"another process (the directory or the lock table cannot be read: {exc.strerror or exc})"
+    for row in rows:
+        if len(row) < 6 or row[1] != "FLOCK":
+            continue
+        major, minor, inode = row[5].split(":")
+        if (int(major, 16), int(minor, 16), int(inode)) != want:
+            continue
+        pid = int(row[4])
+        try:
+            with open(f"/proc/{pid}/comm") as fh:
+                command = fh.read().strip()
+            since = _process_start(pid)
+        except (OSError, ValueError, IndexError, StopIteration):
+            command, since = "?", "an unknown time"
+        mine = ", this process" if pid == os.getpid() else ""
+        return f"pid {pid} ({command}{mine}) on host {socket.gethostname()} since {since}"
+    return "another process (gone from the lock table as it was read: try again)"
+
+
 class WeightStore:
     """The weights files of one directory (see the module doc for format and guarantees).
 
     ``run``: the run this store writes; set by :meth:`load_latest` (the run of the file it
     resumes from) or :meth:`start_fresh`, else a new one at the first save into an empty
-    directory.  ``writable=False`` opens a directory only to read it (no probe, no cleaning)."""
+    directory.  ``writable=False`` opens a directory only to read it (no probe, no cleaning).
+    A long-lived writer becomes the directory's one owner with :meth:`acquire` (or ``with``),
+    until :meth:`close`."""
 
     def __init__(self, directory: str, keep: int | None = None, max_bytes: int = MAX_BYTES,
                  writable: bool = True):
@@ -165,6 +217,7 @@ class WeightStore:
         self.keep = None if keep is None else int(keep)
         self.max_bytes = int(max_bytes)
         self.run = None
+        self._lock = None               # the owner's lock: a finalizer closing the locked descriptor
         try:
             if os.path.lexists(directory) and not os.path.isdir(directory):
                 raise WeightsError(f"{directory}: exists and is not a directory; refused as the weights directory")
@@ -187,6 +240,48 @@ class WeightStore:
         except OSError as exc:
             raise WeightsError(f"{self.directory}: not writable ({exc.strerror or exc}); "
                                f"the learned weights could not be stored") from None
+
+    # -- the owner's lock -------------------------------------------------------------------
+    def acquire(self) -> WeightStore:
+        """Become the directory's one owner (returns the store): an exclusive, non-blocking
+        ``flock`` on the directory, held until :meth:`close`, the store's collection or the end
+        of the process (a kill -9 included: the kernel releases it).  :class:`WeightsInUse`
+        names the holder when another process, or another store in this one, owns it."""
+        if self._lock is not None:
+            return self
+        try:
+            fd = os.open(self.directory, os.O_RDONLY | os.O_DIRECTORY)
+        except OSError as exc:
+            raise WeightsError(f"{self.directory}: cannot be opened to lock it ({exc.strerror or exc})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise WeightsInUse(f"{self.directory}: in use by {lock_holder(self.directory)}; one owner per "
+                               f"weights directory: stop that one, or choose another weights directory") from None
+        except OSError as exc:
+            os.close(fd)
+            raise WeightsError(f"{self.directory}: cannot be locked ({exc.strerror or exc}); without the "
+                               f"lock a second owner could not be kept out") from None
+        self._lock = weakref.finalize(self, os.close, fd)
+        return self
+
+    @property
+    def owned(self) -> bool:
+        """Whether this store holds the directory's lock."""
+        return self._lock is not None and self._lock.alive
+
+    def close(self) -> None:
+        """Release the directory's lock (nothing when not held); the store stays usable, unowned."""
+        if self._lock is not None:
+            self._lock()
+            self._lock = None
+
+    def __enter__(self) -> WeightStore:
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # -- paths ------------------------------------------------------------------------------
     def resolve(self, path: str) -> str:
