@@ -3,14 +3,16 @@ and which trial, the done set, stamp -> sample index, the state rules (stamps go
 at the first state at or after the start, a re-sent state answered again, late join), the status
 rules (superseded, reset during the trial), the shared facts, the stale-sensor watchdog, the
 running smallest barrier margin, the trial's end (summary entry, counters, the next trial), the
-weights policy (resume, fresh start, archive, a failed save) and the refusals it counts.
+weights policy (one owner, resume, fresh start, archive, a failed save) and the refusals it counts.
 
 Every test drives a real barrier controller on the paper's references; the commands are checked
 against a TrialRunner (the object pam_offline drives) fed the same states."""
 from __future__ import annotations
 
 import os
+import re
 import shutil
+import socket
 
 import numpy as np
 import pytest
@@ -376,13 +378,16 @@ def test_shutdown_drops_the_running_trial_unlearned_and_arms_nothing_after():
 
 
 # -- the weights store ----------------------------------------------------------------------------
-def learn(weights_dir, trials, **over):
-    """A side on ``weights_dir`` that runs ``trials`` trials to their end."""
+def learn(weights_dir, trials, close=True, **over):
+    """A side on ``weights_dir`` that runs ``trials`` trials to their end; with ``close`` it then
+    releases the directory, as a node that stopped (another side may own it)."""
     s = Side(weights_dir=str(weights_dir), **over)
     for k in trials:
         s.start(k)
         done = s.finished(run_to_end(s, k))
         assert done.status == "ok" and done.entry["weights"].endswith(f"trial_{k:06d}.weights.npz")
+    if close:
+        s.side.close()
     return s
 
 
@@ -411,6 +416,19 @@ def test_a_fresh_start_on_weights_is_refused_unless_archived_and_the_archive_mov
     assert os.listdir(s.side.archived_to) == ["trial_000000.weights.npz"]
     assert [n for n in os.listdir(weights) if n.endswith(".npz")] == []
     assert s.logged(f"fresh start: the earlier weights moved to {s.side.archived_to}")
+
+
+def test_a_second_side_on_the_weights_of_a_running_one_is_refused_naming_the_holder_and_moves_nothing(tmp_path):
+    weights = tmp_path / "weights"
+    first = learn(weights, (0,), close=False)
+    holder = f"in use by pid {os.getpid()} \\(.*\\) on host {re.escape(socket.gethostname())} since "
+    with pytest.raises(ValueError, match=f"^weights_dir={re.escape(repr(str(weights)))}: .*{holder}") as refused:
+        Side(weights_dir=str(weights), fresh_start=True, archive_weights=True)
+    assert "archive_weights:=true moves them aside" not in str(refused.value)
+    assert os.listdir(weights) == ["trial_000000.weights.npz"]     # refused before anything was archived
+    first.side.shutdown()                                         # the node's stop releases the directory
+    again = Side(weights_dir=str(weights))
+    assert again.side.next_k == 1 and again.side.store.owned
 
 
 def test_weights_of_another_controller_stop_the_start_naming_the_difference(tmp_path):

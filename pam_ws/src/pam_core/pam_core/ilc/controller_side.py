@@ -6,8 +6,11 @@ parameters, decodes the messages, calls the methods below, and publishes what th
 pam_core.ilc.trial_runner.TrialRunner, the very object pam_offline.runner.run_trial drives; the
 duties around it:
 
-* **the store of what was learned** (pam_core.ilc.weights_store): on start the newest weights in
-  ``weights_dir`` are loaded and learning resumes at the next trial; ``fresh_start`` begins a new
+* **the store of what was learned** (pam_core.ilc.weights_store): on start the side becomes the
+  one owner of ``weights_dir`` (its lock, released by :meth:`ControllerSide.close`, which
+  :meth:`ControllerSide.shutdown` calls, or by the process's end; a directory another owner holds
+  stops the start, naming the holder), then the newest weights in it are loaded and learning
+  resumes at the next trial; ``fresh_start`` begins a new
   run, refused on a directory holding weights unless ``archive_weights`` moves them aside; a
   corrupt or mismatched file stops the start (ValueError).  At each trial's end the memory is saved;
   a failed save is logged, the trial's summary goes out without ``weights``.
@@ -57,7 +60,7 @@ from pam_core.ilc.controllers import REGISTRY, TrialSpec, make_controller
 from pam_core.ilc.safety import SensorWatchdog, StateLimits, late_join_refusal, trial_facts_mismatch
 from pam_core.ilc.trial import trial_size_check
 from pam_core.ilc.trial_runner import TrialRunner
-from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes
+from pam_core.ilc.weights_store import WeightsError, WeightsInUse, WeightStore, expected_shapes
 from pam_core.loop_stats import LoopStats
 from pam_core.refusals import RefusalLog, quiet
 
@@ -188,13 +191,15 @@ class ControllerSide:
 
     # -- the store of what was learned ------------------------------------------------------------
     def _open_store(self):
-        """The weights policy: resume from the newest weights, or a fresh start (archiving the
-        earlier weights when asked); ValueError names the directory and what stops the start."""
+        """The weights policy: own the directory, then resume from the newest weights, or a fresh
+        start (archiving the earlier weights when asked); ValueError names the directory and what
+        stops the start (the lock is released then)."""
         c = self.config
         if not c.weights_dir:
             return None
-        try:                            # a folder that takes no file, or holds another run, stops the start
-            store = WeightStore(c.weights_dir)
+        store = None
+        try:                            # a folder that takes no file, is owned, or holds another run stops the start
+            store = WeightStore(c.weights_dir).acquire()     # before anything in it is read or moved
             if c.fresh_start:
                 self.archived_to = store.start_fresh(archive=c.archive_weights)
                 if self.archived_to:
@@ -203,7 +208,10 @@ class ControllerSide:
             rec = store.load_latest(controller=self.name, params=self.ctrl.learning_params(),
                                     shapes=expected_shapes(self.ctrl))
         except WeightsError as exc:
-            hint = " (fresh_start with archive_weights:=true moves them aside)" if c.fresh_start else ""
+            if store is not None:
+                store.close()
+            fresh = c.fresh_start and not isinstance(exc, WeightsInUse)
+            hint = " (fresh_start with archive_weights:=true moves them aside)" if fresh else ""
             raise ValueError(f"weights_dir={c.weights_dir!r}: {exc}{hint}") from exc
         if rec is not None:
             self.ctrl.load_memory(rec.memory, rec.k)
@@ -390,11 +398,18 @@ class ControllerSide:
         return (Output(k=k, finished=Finished(k, status, reason, rec.metrics["J"], rec.columns, entry, signals,
                                               request_next)),)
 
+    def close(self) -> None:
+        """Release the weights directory (its lock): another controller may own it from now."""
+        if self.store is not None:
+            self.store.close()
+
     def shutdown(self):
-        """Stop: a running trial is dropped unlearned and unstored (a restart runs it again), and
-        nothing is armed from now on.  (k, stamp of the newest sample or the trial's start, sample
-        index reached) of the dropped trial, or None; the node sends the preload u_o for it."""
+        """Stop: a running trial is dropped unlearned and unstored (a restart runs it again),
+        nothing is armed from now on and the weights directory is released (:meth:`close`).
+        (k, stamp of the newest sample or the trial's start, sample index reached) of the dropped
+        trial, or None; the node sends the preload u_o for it."""
         self.closing = True
+        self.close()
         tr, self.trial = self.trial, None
         if tr is None:
             return None
