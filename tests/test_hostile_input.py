@@ -3,9 +3,11 @@ status 2 (no traceback), nothing learned is overwritten or mixed, nothing is wri
 its folder, no reader hangs, and the verdict tells the truth about diverged trials."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import zipfile
@@ -157,13 +159,11 @@ def test_ilc_node_refuses_bad_parameters_in_one_line_exit_2(tmp_path, args, need
     assert os.listdir(tmp_path / "w") == [file_name(0)]    # nothing moved without archive_weights
 
 
-@pytest.mark.ros
-def test_ilc_node_takes_an_integer_for_a_float_parameter_and_archives_on_request(tmp_path):
-    """rate_hz:=1000 (an integer) is the float 1000.0; with fresh_start and archive_weights the
-    earlier run's file is moved aside, then the node comes up (stopped by SIGINT)."""
-    WeightStore(tmp_path / "w").save(0, "barrier", {}, {})
-    proc = subprocess.Popen(["ilc_node", "--ros-args", "-p", "rate_hz:=1000", "-p", f"weights_dir:={tmp_path / 'w'}",
-                             "-p", "fresh_start:=true", "-p", "archive_weights:=true"],
+@contextlib.contextmanager
+def ilc_node_up(*params):
+    """An ilc_node with ``params`` (``name:=value``), once it said "ilc up": (the process, the lines
+    it printed until then); stopped by SIGINT on the way out."""
+    proc = subprocess.Popen(["ilc_node", "--ros-args", *[a for p in params for a in ("-p", p)]],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines = []
@@ -171,15 +171,36 @@ def test_ilc_node_takes_an_integer_for_a_float_parameter_and_archives_on_request
             lines.append(line)
             if "ilc up" in line:
                 break
-        assert any("dt=0.001 s; fresh start (explicit)" in ln for ln in lines), lines
-        assert any("earlier weights moved to" in ln for ln in lines), lines
+        yield proc, lines
     finally:
         proc.send_signal(2)
         proc.wait(timeout=30)
         proc.stdout.close()
+
+
+@pytest.mark.ros
+def test_ilc_node_takes_an_integer_for_a_float_parameter_and_archives_on_request(tmp_path):
+    """rate_hz:=1000 (an integer) is the float 1000.0; with fresh_start and archive_weights the
+    earlier run's file is moved aside, then the node comes up (stopped by SIGINT)."""
+    WeightStore(tmp_path / "w").save(0, "barrier", {}, {})
+    with ilc_node_up("rate_hz:=1000", f"weights_dir:={tmp_path / 'w'}", "fresh_start:=true",
+                     "archive_weights:=true") as (_, lines):
+        assert any("dt=0.001 s; fresh start (explicit)" in ln for ln in lines), lines
+        assert any("earlier weights moved to" in ln for ln in lines), lines
     entries = os.listdir(tmp_path / "w")
     assert len(entries) == 1 and entries[0].startswith("archive-")
     assert os.listdir(tmp_path / "w" / entries[0]) == [file_name(0)]
+
+
+@pytest.mark.ros
+def test_a_second_ilc_node_on_the_weights_folder_of_a_running_one_exits_2_naming_the_holder(tmp_path):
+    weights = f"weights_dir:={tmp_path / 'w'}"
+    with ilc_node_up(weights) as (first, lines):
+        code, err = run_cli(["ilc_node", "--ros-args", "-p", weights], timeout=60)
+        assert first.poll() is None, lines             # the owner runs on
+    assert_one_line_refusal(code, err, f"weights_dir='{tmp_path / 'w'}'",
+                            f"in use by pid {first.pid} (ilc_node) on host {socket.gethostname()} since ")
+    assert first.returncode == 0
 
 
 # -- pam_offline: one line, exit 2, before any trial -------------------------------------------
