@@ -81,7 +81,10 @@ def trial_size_check(T: float, dt: float, controller: str, params: dict, budget:
         raise ValueError(f"trial: need T > 0 and dt > 0, got T={T}, dt={dt}")
     table = {s.name: s.default for s in getattr(REGISTRY.get(controller), "PARAMS", ())}
     m = params.get("rbf_m", table.get("rbf_m", 0))
-    m = int(m) if isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) else 0
+    try:
+        m = int(m) if isinstance(m, (int, float)) and not isinstance(m, bool) and math.isfinite(m) else 0
+    except OverflowError:       # an int beyond the floats: the parameter's own check refuses it
+        m = 0
     samples, need = trial_bytes(T, dt, TRACE_ROWS + m)
     if need > budget:
         raise ValueError(f"trial: T={T} s at dt={dt} s is {samples} samples; with {m} RBF centres a trial needs "

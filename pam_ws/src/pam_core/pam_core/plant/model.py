@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 
 from pam_core.mathops import SCALAR
+from pam_core.params import quote
 
 UNIT_READINGS = ("paper", "si")
 
@@ -45,7 +46,7 @@ class PamParameters:
 
     def validate(self) -> None:
         if self.units not in UNIT_READINGS:
-            raise ValueError(f"units must be one of {UNIT_READINGS}, got {self.units!r}")
+            raise ValueError(f"units must be one of {UNIT_READINGS}, got {quote(self.units)}")
         for name in ("delta_0", "delta_u", "r", "l0", "J"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")

@@ -6,6 +6,7 @@ from pam_core.ilc.controllers.barrier_rim import ReferenceIndexedBarrierControll
 from pam_core.ilc.controllers.base import Controller, ParamSpec, TrialSpec, resolve_params
 from pam_core.ilc.controllers.pd_ilc import PdIlcController, PdIlcFeedbackController
 from pam_core.ilc.controllers.pid import PidController
+from pam_core.params import quote
 
 REGISTRY = {cls.name: cls for cls in (BarrierController, ReferenceIndexedBarrierController, PdIlcController,
                                       PdIlcFeedbackController, PidController)}
@@ -19,7 +20,7 @@ def make_controller(name: str, params: dict | None = None, spec: TrialSpec | Non
                     lanes: int | None = None) -> Controller:
     """The controller called ``name`` with ``params`` over the trial ``spec``."""
     if name not in REGISTRY:
-        raise ValueError(f"unknown controller {name!r}; known: {controller_names()}")
+        raise ValueError(f"unknown controller {quote(name)}; known: {controller_names()}")
     return REGISTRY[name](params, spec or TrialSpec(), lanes)
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pam_core.mathops import SCALAR, VECTOR
-from pam_core.params import ParamSpec  # noqa: F401 (the controllers' tables are written in it)
+from pam_core.params import ParamSpec, quote  # noqa: F401 (the controllers' tables are written in it)
 
 
 def resolve_params(specs, given: dict | None, owner: str) -> dict:
@@ -26,7 +26,7 @@ def resolve_params(specs, given: dict | None, owner: str) -> dict:
     table = {s.name: s for s in specs}
     unknown = set(given) - set(table)
     if unknown:
-        raise ValueError(f"{owner}: unknown parameter(s) {sorted(unknown)}; known: {sorted(table)}")
+        raise ValueError(f"{owner}: unknown parameter(s) {quote(sorted(unknown, key=str))}; known: {sorted(table)}")
     return {name: spec.check(given.get(name, spec.default)) for name, spec in table.items()}
 
 
