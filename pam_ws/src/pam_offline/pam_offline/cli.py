@@ -22,6 +22,7 @@ import sys
 from pam_core import strict_json
 from pam_core.ilc.controllers import controller_names
 from pam_core.ilc.weights_store import probe_writable
+from pam_core.params import quote
 from pam_core.reference.trajectories import yaml_load
 from pam_core.strict_json import number
 from pam_offline.config import ConfigError, load_config
@@ -92,9 +93,9 @@ def parse_sets(items) -> dict:
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise ConfigError(f"--set expects NAME=VALUE, got {item!r}")
+            raise ConfigError(f"--set expects NAME=VALUE, got {quote(item)}")
         name, value = item.split("=", 1)
-        out[name.strip()] = yaml_load(value, where=f"--set {item!r}")
+        out[name.strip()] = yaml_load(value, where=f"--set {quote(item)}")
     return out
 
 

@@ -18,7 +18,9 @@ floats.  A key of the former vocabulary (``trial.dt``, ``simulation.x1_0_base``,
 times the learned profiles (RBF centres) must fit pam_core.ilc.trial.MEMORY_BUDGET, and every
 trajectory of the set is sampled once at load time, so that a table too short for T or an
 inconsistent reference is refused before trial 0.  Errors are :class:`ConfigError` (a
-ValueError), one line each.
+ValueError), one line each, quoting a value by its first characters (pam_core.params.quote).  The
+file is read by pam_core.yaml_input: an alias, a document too deep or too large is refused with
+the line (a TrajectoryError, as for a trajectory file).
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ from pam_core.actuation import ValveLimits
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
 from pam_core.ilc.trial import trial_size_check
+from pam_core.params import quote
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
 
@@ -46,28 +49,32 @@ class ConfigError(ValueError):
 
 def typed(where: str, value, default):
     """``value`` of the kind of ``default``: bool, int, float (finite; a YAML 1.1 string such as
-    '1e-3' read as the float) or str; ConfigError otherwise."""
+    '1e-3' read as the float) or str; ConfigError otherwise (the value quoted by its prefix)."""
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{where}={value!r}: must be true or false")
+            raise ConfigError(f"{where}={quote(value)}: must be true or false")
         return value
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{where}={value!r}: must be a string")
+            raise ConfigError(f"{where}={quote(value)}: must be a string")
         return value
     if isinstance(default, (int, float)):
         if isinstance(value, str):
             try:
                 value = float(value.strip())
             except ValueError:
-                raise ConfigError(f"{where}={value!r}: must be a number") from None
+                raise ConfigError(f"{where}={quote(value)}: must be a number") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}={value!r}: must be a number")
-        if not math.isfinite(value):
-            raise ConfigError(f"{where}={value!r}: must be finite")
+            raise ConfigError(f"{where}={quote(value)}: must be a number")
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:           # an int beyond the floats
+            finite = False
+        if not finite:
+            raise ConfigError(f"{where}={quote(value)}: must be finite")
         if isinstance(default, int):
             if float(value) != int(value):
-                raise ConfigError(f"{where}={value!r}: must be an integer")
+                raise ConfigError(f"{where}={quote(value)}: must be an integer")
             return int(value)
         return float(value)
     return value
@@ -96,7 +103,7 @@ def section_values(data: dict, name: str) -> dict:
             raise ConfigError(f"{name}.{key}: renamed {sections.RENAMED[f'{name}.{key}']}")
     unknown = set(given) - set(values)
     if unknown:
-        raise ConfigError(f"section {name!r}: unknown key(s) {sorted(unknown)}; known: {sorted(values)}")
+        raise ConfigError(f"section {name!r}: unknown key(s) {quote(sorted(unknown))}; known: {sorted(values)}")
     values.update({k: typed(f"{name}.{k}", v, values[k]) for k, v in given.items()})
     return values
 
@@ -129,7 +136,7 @@ class ExperimentConfig:
         for name, value, low, high in (("trials", self.trials, 1, MAX_TRIALS), ("seed", self.seed, 0, MAX_SEED),
                                        ("substeps", self.substeps, 1, MAX_SUBSTEPS)):
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-                raise ConfigError(f"{name}={value!r}: must be an integer in [{low}, {high}]")
+                raise ConfigError(f"{name}={quote(value)}: must be an integer in [{low}, {high}]")
         for name in ("start_pose_rad", "x1_0_spread"):
             typed(f"simulation.{name}", getattr(self, name), 0.0)
         if not isinstance(self.controller_params, dict):
@@ -141,7 +148,7 @@ class ExperimentConfig:
         try:
             make_controller(self.controller, self.controller_params, self.spec)  # refuses bad params
         except (TypeError, KeyError) as exc:
-            raise ConfigError(f"controller {self.controller!r}: {exc}") from None
+            raise ConfigError(f"controller {quote(self.controller)}: {exc}") from None
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         for i, traj in enumerate(self.trajectories.trajectories):   # a table too short for T, now
@@ -198,7 +205,7 @@ def _load_config(path, **overrides) -> ExperimentConfig:
         base_dir = os.path.dirname(os.path.abspath(path))
         unknown = set(data) - TOP_LEVEL
         if unknown:
-            raise ConfigError(f"{path}: unknown section(s) {sorted(unknown, key=str)}")
+            raise ConfigError(f"{path}: unknown section(s) {quote(sorted(unknown, key=str))}")
     cfg = ExperimentConfig()
     trial = section_values(data, "trial")
     if not (trial["rate_hz"] > 0.0 and math.isfinite(1.0 / trial["rate_hz"])):
@@ -206,7 +213,7 @@ def _load_config(path, **overrides) -> ExperimentConfig:
     ctrl = _section(data, "controller")
     unknown = set(ctrl) - {"name", "params"}
     if unknown:
-        raise ConfigError(f"section 'controller': unknown key(s) {sorted(unknown)}")
+        raise ConfigError(f"section 'controller': unknown key(s) {quote(sorted(unknown, key=str))}")
     cfg.controller = typed("controller.name", ctrl.get("name", cfg.controller), "")
     cfg.controller_params = _section(ctrl, "params")
     if overrides.get("controller") is not None:

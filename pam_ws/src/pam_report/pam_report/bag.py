@@ -13,11 +13,10 @@ import os
 import re
 from pathlib import Path
 
-import yaml
-
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from pam_core import yaml_input
 from pam_tools.introspection import import_message_type
 
 BAG_VERSION = 9
@@ -107,7 +106,13 @@ class BagWriter:
 def bag_info(path: str) -> dict:
     """What `ros2 bag info` shows: duration, start, and per topic its type and message count."""
     meta_path = Path(path) / "metadata.yaml"
-    meta = yaml.safe_load(meta_path.read_text())["rosbag2_bagfile_information"] if meta_path.is_file() else {}
+    meta = {}
+    if meta_path.is_file():
+        with open(meta_path, encoding="utf-8", errors="replace") as fh:
+            doc = yaml_input.load(fh, where=str(meta_path))
+        meta = doc.get("rosbag2_bagfile_information") if isinstance(doc, dict) else None
+        if not isinstance(meta, dict):
+            raise yaml_input.YamlInputError(f"{meta_path}: no rosbag2_bagfile_information mapping")
     with Reader(path) as reader:
         topics = {}
         for c in reader.connections:

@@ -31,6 +31,7 @@ from rclpy.action.graph import get_action_client_names_and_types_by_node, get_ac
 from rclpy.parameter import get_parameter_value, parameter_value_to_python
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
+from pam_core import yaml_input
 from pam_tools import topic
 from pam_tools.introspection import fill_message, import_service_type
 from pam_tools.tool import SPIN_TIME, GraphTool, ToolError, UsageError, add_list_arguments, positive, run
@@ -167,8 +168,8 @@ class ServiceVerbs(GraphVerbs):
         name = self.full_name(args.service_name, "service")
         try:
             srv = import_service_type(args.service_type)
-            request = fill_message(srv.Request, yaml.safe_load(args.values) if args.values else None)
-        except (ValueError, yaml.YAMLError) as exc:
+            request = fill_message(srv.Request, yaml_input.load(args.values, where="values") if args.values else None)
+        except ValueError as exc:
             raise UsageError(" ".join(str(exc).split())) from exc
         client = self.create_client(srv, name)
         if not client.service_is_ready():

@@ -26,10 +26,10 @@ import sys
 import time
 
 import rclpy
-import yaml
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
+from pam_core import yaml_input
 from pam_tools.introspection import (DEFAULT_TRUNCATE_LENGTH, fill_message, import_message_type, is_message,
                                      message_to_dict, period_statistics, select_field, to_plain, to_yaml)
 from pam_tools.qos import subscription_qos
@@ -162,9 +162,9 @@ class TopicTool(GraphTool):
         name = self.full_name(args.topic)
         try:
             msg_type = import_message_type(args.message_type)
-            values = yaml.safe_load(args.values) if args.values else None
+            values = yaml_input.load(args.values, where="values") if args.values else None
             msg = fill_message(msg_type, values)
-        except (ValueError, yaml.YAMLError) as exc:
+        except ValueError as exc:
             raise UsageError(str(exc)) from exc
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.qos_depth or 10,
                          reliability=ReliabilityPolicy[(args.qos_reliability or "reliable").upper()],

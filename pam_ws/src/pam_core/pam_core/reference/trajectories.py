@@ -10,45 +10,27 @@ from __future__ import annotations
 import csv
 import math
 import os
-import re
 import stat
 from dataclasses import dataclass
 
 import numpy as np
 
+from pam_core import yaml_input
+from pam_core.params import quote
+
 MAX_TABLE_ROWS = 1_000_000          # rows of one CSV table
 MAX_FILE_BYTES = 64 << 20           # bytes of one trajectory file (YAML or CSV)
+MAX_NAME_CHARS = 128                # characters of a trajectory's name
 
 
 class TrajectoryError(ValueError):
     """A trajectory file or spec that cannot be used: what, where, the allowed values."""
 
 
-# YAML 1.1 (PyYAML) reads 1e-3 (no dot) as a string; the loader below reads it as a float
-def _loader():
-    import yaml
-
-    class Loader(yaml.SafeLoader):
-        pass
-
-    Loader.add_implicit_resolver("tag:yaml.org,2002:float", re.compile(
-        r"^[-+]?(?:[0-9][0-9_]*)\.?[0-9_]*[eE][-+]?[0-9]+$"), list("-+0123456789"))
-    return Loader
-
-
 def yaml_load(stream, where: str = "YAML"):
-    """Safe YAML (no tags, no objects) with ``1e-3`` read as a float; TrajectoryError (a
-    ValueError) naming ``where`` and the line for a syntax error."""
-    import yaml
-
-    try:
-        return yaml.load(stream, Loader=_loader())   # noqa: S506 (a SafeLoader subclass)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" line {mark.line + 1}" if mark is not None else ""
-        raise TrajectoryError(f"{where}:{at} not valid YAML ({getattr(exc, 'problem', None) or exc})") from None
-    except (UnicodeDecodeError, RecursionError) as exc:
-        raise TrajectoryError(f"{where}: not readable as YAML ({type(exc).__name__})") from None
+    """pam_core.yaml_input.load (safe YAML, ``1e-3`` a float, no aliases, bounded depth and size)
+    raising TrajectoryError (a ValueError) naming ``where`` and the line."""
+    return yaml_input.load(stream, where, error=TrajectoryError)
 
 
 def open_input(path: str, max_bytes: int = MAX_FILE_BYTES):
@@ -68,7 +50,7 @@ def open_input(path: str, max_bytes: int = MAX_FILE_BYTES):
 
 def _number(where: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise TrajectoryError(f"{where}={value!r}: must be a finite number")
+        raise TrajectoryError(f"{where}={quote(value)}: must be a finite number")
     return float(value)
 
 
@@ -220,7 +202,7 @@ class Table(Trajectory):
                         try:
                             cols[c].append(float(row[i]))
                         except ValueError:
-                            raise TrajectoryError(f"{path} line {line}: {c}={row[i]!r} is not a number") from None
+                            raise TrajectoryError(f"{path} line {line}: {c}={quote(row[i])} is not a number") from None
             except csv.Error as exc:
                 raise TrajectoryError(f"{path}: not a CSV table ({exc})") from None
         try:
@@ -260,10 +242,10 @@ class TrajectorySet:
             raise ValueError("a trajectory set needs at least one trajectory")
         names = [t.name for t in self.trajectories]
         if len(set(names)) != len(names):
-            raise ValueError(f"trajectory names must be unique within a set (they key learned memory): {names}")
+            raise ValueError(f"trajectory names must be unique within a set (they key learned memory): {quote(names)}")
         self.schedule = list(range(len(self.trajectories))) if schedule is None else [int(i) for i in schedule]
         if not self.schedule or any(not 0 <= i < len(self.trajectories) for i in self.schedule):
-            raise ValueError(f"schedule {self.schedule} must index the {len(self.trajectories)} trajectories")
+            raise ValueError(f"schedule {quote(self.schedule)} must index the {len(self.trajectories)} trajectories")
 
     def index_for_trial(self, k: int) -> int:
         """Which trajectory of the set trial k runs (also the key of per-reference learning memory)."""
@@ -312,15 +294,18 @@ def from_spec(spec: dict, base_dir: str = ".") -> TrajectorySet:
         raise TrajectoryError("a trajectory spec is 'paper' or a mapping with a 'trajectories' list")
     unknown = set(spec) - {"trajectories", "schedule", "type"}
     if unknown:
-        raise TrajectoryError(f"trajectory spec: unknown key(s) {sorted(map(str, unknown))}")
+        raise TrajectoryError(f"trajectory spec: unknown key(s) {quote(sorted(map(str, unknown)))}")
     out = []
     for i, item in enumerate(spec["trajectories"]):
         if not isinstance(item, dict):
             raise TrajectoryError(f"trajectory {i}: must be a mapping with a type (sinusoids, table)")
         kind = item.get("type")
+        if kind not in ("sinusoids", "table"):
+            raise TrajectoryError(f"trajectory {i}: unknown type {quote(kind)} (sinusoids, table, paper)")
         name = item.get("name", f"{kind}_{i}")
-        if not isinstance(name, str) or not name:
-            raise TrajectoryError(f"trajectory {i}: name={name!r} must be a non-empty string")
+        if not isinstance(name, str) or not name or len(name) > MAX_NAME_CHARS:
+            raise TrajectoryError(f"trajectory {i}: name={quote(name)} must be a non-empty string of at most "
+                                  f"{MAX_NAME_CHARS} characters")
         if kind == "sinusoids":
             terms = []
             if not isinstance(item.get("terms", []), list):
@@ -338,19 +323,17 @@ def from_spec(spec: dict, base_dir: str = ".") -> TrajectorySet:
                 out.append(Sinusoids(terms, offset=_number(f"{name}.offset", item.get("offset", 0.0)), name=name))
             except ValueError as exc:
                 raise TrajectoryError(f"trajectory {name!r}: {exc}") from None
-        elif kind == "table":
+        else:
             path = item.get("file")
-            if not isinstance(path, str) or not path:
-                raise TrajectoryError(f"trajectory {name!r}: a table needs file: <path of a CSV>")
+            if not isinstance(path, str) or not path or len(path) > os.pathconf("/", "PC_PATH_MAX"):
+                raise TrajectoryError(f"trajectory {name!r}: a table needs file: <path of a CSV>, got {quote(path)}")
             if not os.path.isabs(path):
                 path = os.path.join(base_dir, path)
             out.append(Table.from_csv(path, name=item.get("name")))
-        else:
-            raise TrajectoryError(f"trajectory {i}: unknown type {kind!r} (sinusoids, table, paper)")
     schedule = spec.get("schedule")
     if schedule is not None and (not isinstance(schedule, list)
                                  or any(isinstance(j, bool) or not isinstance(j, int) for j in schedule)):
-        raise TrajectoryError(f"schedule {schedule!r}: must be a list of trajectory indices")
+        raise TrajectoryError(f"schedule {quote(schedule)}: must be a list of trajectory indices")
     try:
         return TrajectorySet(out, schedule)
     except ValueError as exc:
