@@ -25,21 +25,27 @@ have it; it must exist in at least one), or a name of a section of pam_core.sect
 (valve_v_min, valve_v_max, valve_rate_limit), ``limits.*`` (angle_limit, velocity_limit),
 ``trial.*`` (rate_hz, T, t_delta, b_eps).
 Every point's configuration is built and validated (ranges of pam_core's parameter tables) here.
+The file is read by pam_core.yaml_input (no aliases, bounded depth and size); the sizes (seeds,
+points, units of work, the budget) are checked from the counts before the seed list, the grid or the
+random draws are built.
 """
 from __future__ import annotations
 
 import hashlib
 import itertools
 import json
+import math
 import os
+import sys
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 import yaml
 
-from pam_core import sections
+from pam_core import sections, yaml_input
 from pam_core.ilc.controllers import REGISTRY, controller_names
-from pam_offline.config import ExperimentConfig, load_config
+from pam_core.params import quote
+from pam_offline.config import MAX_TRIALS, ExperimentConfig, load_config
 
 KEYS = {"name", "base", "controllers", "trials", "seeds", "grid", "random", "spread", "spread_seed",
         "budget", "chunk", "best"}
@@ -47,6 +53,11 @@ STATISTICS = ("median", "p95", "mean", "max")
 METRICS = ("J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u")
 # the per-lane memory of a kernel chunk: eta (m = 5 centres), varpi, epsN, theta (3), draws, in doubles
 _LANE_DOUBLES_PER_SAMPLE = 5 + 2 + 3 + 1
+# what one study may hold, checked from the counts before the lists are built (the budget, if
+# given, is checked from the same counts)
+MAX_SEEDS = 1_000_000
+MAX_POINTS = 10_000
+MAX_UNITS = 200_000               # units of work: controllers x points x chunks of seeds
 
 
 class StudyError(ValueError):
@@ -86,24 +97,31 @@ def _fail(path, msg):
     raise StudyError(f"{path}: {msg}")
 
 
+def _real(v) -> bool:
+    """A number (not a bool) within the range of the floats: nan, inf and a huge int are not."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= sys.float_info.max
+
+
 def _check_name(path, name: str, controllers) -> None:
-    section, sep, key = name.partition(".")
     allowed = ", ".join(["controller", *sections.SECTIONS])
+    if not isinstance(name, str):
+        _fail(path, f"parameter {quote(name)} must be section.key (sections: {allowed})")
+    section, sep, key = name.partition(".")
     if not sep:
-        _fail(path, f"parameter {name!r} must be section.key (sections: {allowed})")
+        _fail(path, f"parameter {quote(name)} must be section.key (sections: {allowed})")
     if section == "controller":
         known = sorted({s.name for c in controllers for s in REGISTRY[c].PARAMS})
         if key not in known:
-            _fail(path, f"unknown parameter {name!r} for controllers {controllers}; known: "
+            _fail(path, f"unknown parameter {quote(name)} for controllers {controllers}; known: "
                         f"{', '.join('controller.' + k for k in known)}")
     elif section in sections.SECTIONS:
         if name in sections.RENAMED:
             _fail(path, f"{name}: renamed {sections.RENAMED[name]}")
         known = sorted(s.name for s in sections.SECTIONS[section])
         if key not in known:
-            _fail(path, f"unknown parameter {name!r}; known in {section}: {known}")
+            _fail(path, f"unknown parameter {quote(name)}; known in {section}: {known}")
     else:
-        _fail(path, f"unknown parameter section in {name!r}; allowed: {allowed}")
+        _fail(path, f"unknown parameter section in {quote(name)}; allowed: {allowed}")
 
 
 def configure(base: ExperimentConfig, controller: str, values: dict) -> ExperimentConfig:
@@ -159,7 +177,9 @@ def current_value(cfg: ExperimentConfig, name: str) -> float:
     return float(cfg.section_values()[section][key])
 
 
-def _seeds(path, v) -> list:
+def _seeds(path, v) -> tuple:
+    """(how many, the seeds): a range for a count or {start, count} (nothing built), or the list
+    the file gave."""
     if isinstance(v, bool):
         _fail(path, "seeds: a count, {start, count} or a list")
     if isinstance(v, int):
@@ -167,33 +187,67 @@ def _seeds(path, v) -> list:
     if isinstance(v, dict):
         unknown = set(v) - {"start", "count"}
         if unknown:
-            _fail(path, f"seeds: unknown key(s) {sorted(unknown)}; allowed: start, count")
-        count = v.get("count")
-        if not isinstance(count, int) or count < 1:
-            _fail(path, f"seeds: count must be an integer >= 1, got {count!r}")
-        start = int(v.get("start", 0))
-        return list(range(start, start + count))
+            _fail(path, f"seeds: unknown key(s) {quote(sorted(unknown, key=str))}; allowed: start, count")
+        count, start = v.get("count"), v.get("start", 0)
+        if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+            _fail(path, f"seeds: count must be an integer >= 1, got {quote(count)}")
+        if not isinstance(start, int) or isinstance(start, bool) or start < 0:
+            _fail(path, f"seeds: start must be an integer >= 0, got {quote(start)}")
+        return count, range(start, start + count)
     if isinstance(v, list) and v and all(isinstance(s, int) and not isinstance(s, bool) for s in v):
         if len(set(v)) != len(v):
             _fail(path, "seeds: the list repeats a seed")
-        return list(v)
-    _fail(path, f"seeds: a count >= 1, {{start, count}} or a non-empty list of integers, got {v!r}")
+        return len(v), list(v)
+    _fail(path, f"seeds: a count >= 1, {{start, count}} or a non-empty list of integers, got {quote(v)}")
+
+
+def _grid_axes(path, grid, controllers) -> list:
+    """The grid's parameter names, each with a non-empty list of values (nothing expanded)."""
+    if not isinstance(grid, dict) or not grid:
+        _fail(path, "grid: a mapping of parameter -> list of values")
+    for name, values in grid.items():
+        _check_name(path, name, controllers)
+        if not isinstance(values, list) or not values:
+            _fail(path, f"grid: empty range for {quote(name)} (give a non-empty list of values)")
+    return list(grid)
+
+
+def _random_ranges(path, r, controllers) -> tuple:
+    """(samples, the parameter names) of a random: section, checked (nothing drawn)."""
+    if not isinstance(r, dict) or set(r) - {"samples", "seed", "ranges"}:
+        _fail(path, "random: {samples: N, seed: S, ranges: {parameter: [low, high]}}")
+    samples = r.get("samples")
+    if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
+        _fail(path, f"random: samples must be an integer >= 1, got {quote(samples)}")
+    ranges = r.get("ranges") or {}
+    if not isinstance(ranges, dict) or not ranges:
+        _fail(path, "random: no ranges given")
+    for name, lohi in ranges.items():
+        _check_name(path, name, controllers)
+        if not isinstance(lohi, list) or len(lohi) != 2 or not all(_real(v) for v in lohi):
+            _fail(path, f"random: range of {quote(name)} must be [low, high], got {quote(lohi)}")
+        if not lohi[0] < lohi[1]:
+            _fail(path, f"random: empty range for {quote(name)}: [{lohi[0]}, {lohi[1]}] (need low < high)")
+    seed = r.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        _fail(path, f"random: seed must be an integer >= 0, got {quote(seed)}")
+    return samples, list(ranges)
 
 
 def load_study(path: str) -> Study:
-    """Read and check a study file; every error is a :class:`StudyError` (one line)."""
+    """Read and check a study file; every error is a :class:`StudyError` (one line).  The sizes
+    (seeds, points, units of work, the budget) are checked from the counts, before the seed list,
+    the grid or the random draws are built."""
     try:
-        with open(path) as fh:
-            raw = yaml.safe_load(fh) or {}
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            raw = yaml_input.load(fh, where=path, error=StudyError) or {}
     except OSError as exc:
         raise StudyError(f"{path}: cannot read ({exc.strerror})") from None
-    except yaml.YAMLError as exc:
-        raise StudyError(f"{path}: not YAML ({str(exc).splitlines()[0]})") from None
     if not isinstance(raw, dict):
         _fail(path, "a study is a mapping")
     unknown = set(raw) - KEYS
     if unknown:
-        _fail(path, f"unknown key(s) {sorted(unknown)}; allowed: {sorted(KEYS)}")
+        _fail(path, f"unknown key(s) {quote(sorted(unknown, key=str), 200)}; allowed: {sorted(KEYS)}")
     base_dir = os.path.dirname(os.path.abspath(path))
     base_spec = raw.get("base")
     try:
@@ -219,110 +273,124 @@ def load_study(path: str) -> Study:
     if not controllers or not isinstance(controllers, list):
         _fail(path, "controllers: a non-empty list")
     for c in controllers:
-        if c not in REGISTRY:
-            _fail(path, f"unknown controller {c!r}; known: {controller_names()}")
+        if not isinstance(c, str) or c not in REGISTRY:
+            _fail(path, f"unknown controller {quote(c)}; known: {controller_names()}")
     if len(set(controllers)) != len(controllers):
         _fail(path, "controllers: a controller is named twice")
     trials = raw.get("trials", base.trials)
     if not isinstance(trials, int) or isinstance(trials, bool) or trials < 1:
-        _fail(path, f"trials must be an integer >= 1, got {trials!r}")
-    seeds = _seeds(path, raw.get("seeds", 10))
+        _fail(path, f"trials must be an integer >= 1, got {quote(trials)}")
+    if trials > MAX_TRIALS:
+        _fail(path, f"trials: {trials} per run, over the limit of {MAX_TRIALS}")
+    n_seeds, seeds = _seeds(path, raw.get("seeds", 10))
     if "grid" in raw and "random" in raw:
         _fail(path, "give grid or random, not both")
-    params, points = [], [{}]
+    params, n_points = [], 1
     if "grid" in raw:
-        grid = raw["grid"]
-        if not isinstance(grid, dict) or not grid:
-            _fail(path, "grid: a mapping of parameter -> list of values")
-        for name, values in grid.items():
-            _check_name(path, name, controllers)
-            if not isinstance(values, list) or not values:
-                _fail(path, f"grid: empty range for {name!r} (give a non-empty list of values)")
-        params = list(grid)
-        points = [dict(zip(params, combo)) for combo in itertools.product(*(grid[n] for n in params))]
+        params = _grid_axes(path, raw["grid"], controllers)
+        n_points = math.prod(len(raw["grid"][n]) for n in params)
     elif "random" in raw:
-        r = raw["random"]
-        if not isinstance(r, dict) or set(r) - {"samples", "seed", "ranges"}:
-            _fail(path, "random: {samples: N, seed: S, ranges: {parameter: [low, high]}}")
-        samples = r.get("samples")
-        if not isinstance(samples, int) or samples < 1:
-            _fail(path, f"random: samples must be an integer >= 1, got {samples!r}")
-        ranges = r.get("ranges") or {}
-        if not ranges:
-            _fail(path, "random: no ranges given")
-        for name, lohi in ranges.items():
-            _check_name(path, name, controllers)
-            if (not isinstance(lohi, list) or len(lohi) != 2
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in lohi)):
-                _fail(path, f"random: range of {name!r} must be [low, high], got {lohi!r}")
-            if not lohi[0] < lohi[1]:
-                _fail(path, f"random: empty range for {name!r}: [{lohi[0]}, {lohi[1]}] (need low < high)")
-        params = list(ranges)
-        rng = np.random.Generator(np.random.PCG64(int(r.get("seed", 0))))
-        draws = rng.uniform(size=(samples, len(params)))
-        points = [{n: float(ranges[n][0] + d * (ranges[n][1] - ranges[n][0])) for n, d in zip(params, row)}
-                  for row in draws]
+        n_points, params = _random_ranges(path, raw["random"], controllers)
     spread = raw.get("spread") or {}
     if not isinstance(spread, dict):
         _fail(path, "spread: a mapping parameter -> relative spread")
     for name, s in spread.items():
         _check_name(path, name, controllers)
-        if not isinstance(s, (int, float)) or isinstance(s, bool) or not 0.0 < s <= 1.0:
-            _fail(path, f"spread of {name!r} must be a relative spread in (0, 1], got {s!r}")
+        if not _real(s) or not 0.0 < s <= 1.0:
+            _fail(path, f"spread of {quote(name)} must be a relative spread in (0, 1], got {quote(s)}")
         if name in params:
             _fail(path, f"{name!r} is both varied and spread")
         if name.startswith("trial.") or name in ("simulation.substeps", "controller.rbf_m"):
             _fail(path, f"{name!r} cannot be spread (it is not a continuous amount); vary it in grid or random")
     chunk = raw.get("chunk", 50)
-    if not isinstance(chunk, int) or chunk < 1:
-        _fail(path, f"chunk must be an integer >= 1, got {chunk!r}")
+    if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
+        _fail(path, f"chunk must be an integer >= 1, got {quote(chunk)}")
     budget = raw.get("budget") or {}
     allowed = {"max_trials", "max_hours", "max_memory_mb", "trials_per_second"}
     if not isinstance(budget, dict) or set(budget) - allowed:
         _fail(path, f"budget: a mapping with keys among {sorted(allowed)}")
-    best = {"metric": "max_e1", "statistic": "p95", "constraint_fraction": 1.0, **(raw.get("best") or {})}
+    for key, value in budget.items():
+        if not _real(value) or not value > 0:
+            _fail(path, f"budget: {key} must be a number > 0, got {quote(value)}")
+    spread_seed = raw.get("spread_seed", 0)
+    if not isinstance(spread_seed, int) or isinstance(spread_seed, bool) or spread_seed < 0:
+        _fail(path, f"spread_seed must be an integer >= 0, got {quote(spread_seed)}")
+    best = raw.get("best") or {}
+    if not isinstance(best, dict):
+        _fail(path, "best: a mapping {metric, statistic, constraint_fraction}")
+    best = {"metric": "max_e1", "statistic": "p95", "constraint_fraction": 1.0, **best}
     if set(best) - {"metric", "statistic", "constraint_fraction"} or best["metric"] not in METRICS \
             or best["statistic"] not in STATISTICS:
         _fail(path, f"best: {{metric: one of {list(METRICS)}, statistic: one of {list(STATISTICS)}, "
                     f"constraint_fraction: 0..1}}")
+    sizes = {"controllers": len(controllers), "points": n_points, "seeds": n_seeds, "trials": trials}
+    _check_sizes(path, sizes, chunk)
+    _check_budget(path, budget, sizes, base, chunk)
+    # the counts hold: now the lists
+    seeds = list(seeds)
+    if "grid" in raw:
+        points = [dict(zip(params, combo)) for combo in itertools.product(*(raw["grid"][n] for n in params))]
+    elif "random" in raw:
+        ranges = raw["random"]["ranges"]
+        rng = np.random.Generator(np.random.PCG64(raw["random"].get("seed", 0)))
+        draws = rng.uniform(size=(n_points, len(params)))
+        points = [{n: float(ranges[n][0] + d * (ranges[n][1] - ranges[n][0])) for n, d in zip(params, row)}
+                  for row in draws]
+    else:
+        points = [{}]
     study = Study(path=path, name=str(raw.get("name", os.path.splitext(os.path.basename(path))[0])),
                   base=base, base_spec=base_spec, controllers=controllers, trials=trials, seeds=seeds,
                   params=params, points=points, spread={k: float(v) for k, v in spread.items()},
-                  spread_seed=int(raw.get("spread_seed", 0)), chunk=chunk, budget=budget, best=best, raw=raw)
+                  spread_seed=spread_seed, chunk=chunk, budget=budget, best=best, raw=raw)
     # every point's configuration, for every controller, is valid (ranges of the parameter tables)
     for p_i, point in enumerate(points):
         for c in controllers:
             try:
                 configure(base, c, point)
-            except (ValueError, TypeError) as exc:
-                _fail(path, f"point {p_i} {point} with {c}: {exc}")
-    _check_budget(study)
+            except (ValueError, TypeError, OverflowError) as exc:
+                _fail(path, f"point {p_i} {quote(point, 200)} with {c}: {exc}")
     return study
 
 
 def estimated_memory_mb(study: Study, workers: int) -> float:
     """Peak memory estimate: per worker, one chunk's lanes (memories and draws) plus an interpreter."""
-    n = study.base.spec.samples
-    lanes = min(study.chunk, 64)
+    return _memory_mb(study.base, study.chunk, workers)
+
+
+def _memory_mb(base: ExperimentConfig, chunk: int, workers: int) -> float:
+    n = base.spec.samples
+    lanes = min(chunk, 64)
     per_worker = lanes * n * _LANE_DOUBLES_PER_SAMPLE * 8 / 2 ** 20 + 150.0
     return workers * per_worker + 200.0
 
 
-def _check_budget(study: Study) -> None:
-    b = study.budget
-    total = study.total_trials
+def _check_sizes(path, sizes: dict, chunk: int) -> None:
+    """The study's own limits (MAX_SEEDS, MAX_POINTS, MAX_UNITS), from the counts."""
+    if sizes["seeds"] > MAX_SEEDS:
+        _fail(path, f"seeds: {quote(sizes['seeds'])} seeds, over the limit of {MAX_SEEDS}")
+    if sizes["points"] > MAX_POINTS:
+        _fail(path, f"{quote(sizes['points'])} points (grid combinations or random samples), over the limit of "
+                    f"{MAX_POINTS}")
+    units = sizes["controllers"] * sizes["points"] * -(-sizes["seeds"] // chunk)
+    if units > MAX_UNITS:
+        _fail(path, f"{sizes['controllers']} controllers x {sizes['points']} points x chunks of {chunk} of "
+                    f"{sizes['seeds']} seeds = {units} units of work, over the limit of {MAX_UNITS} (raise chunk)")
+
+
+def _check_budget(path, b: dict, sizes: dict, base: ExperimentConfig, chunk: int) -> None:
+    total = sizes["controllers"] * sizes["points"] * sizes["seeds"] * sizes["trials"]     # Study.total_trials
     if "max_trials" in b and total > b["max_trials"]:
-        _fail(study.path, f"{len(study.controllers)} controllers x {len(study.points)} points x "
-                          f"{len(study.seeds)} seeds x {study.trials} trials = {total} trials exceeds "
-                          f"budget max_trials = {b['max_trials']}")
+        _fail(path, f"{sizes['controllers']} controllers x {quote(sizes['points'])} points x "
+                    f"{quote(sizes['seeds'])} seeds x {sizes['trials']} trials = {quote(total)} trials exceeds "
+                    f"budget max_trials = {b['max_trials']}")
     if "max_hours" in b:
         rate = float(b.get("trials_per_second", 500.0))
-        hours = total * study.base.spec.T / 7.0 / rate / 3600.0
+        hours = total * base.spec.T / 7.0 / rate / 3600.0
         if hours > b["max_hours"]:
-            _fail(study.path, f"{total} trials at {rate:g} trials/s take about {hours:.2f} h, over budget "
-                              f"max_hours = {b['max_hours']}")
+            _fail(path, f"{quote(total)} trials at {rate:g} trials/s take about {hours:.2f} h, over budget "
+                        f"max_hours = {b['max_hours']}")
     if "max_memory_mb" in b:
-        mb = estimated_memory_mb(study, os.cpu_count() or 1)
+        mb = _memory_mb(base, chunk, os.cpu_count() or 1)
         if mb > b["max_memory_mb"]:
-            _fail(study.path, f"chunk of {study.chunk} seeds needs about {mb:.0f} MB, over budget "
-                              f"max_memory_mb = {b['max_memory_mb']} (lower chunk)")
+            _fail(path, f"chunk of {chunk} seeds needs about {mb:.0f} MB, over budget "
+                        f"max_memory_mb = {b['max_memory_mb']} (lower chunk)")
