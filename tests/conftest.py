@@ -3,7 +3,7 @@ the ``ros`` marker splits the suite into two lanes; the stack fixtures start and
 
     bash scripts/test.sh                 # the whole suite (both lanes)
     bash scripts/test.sh -m "not ros"    # the fast lane: no process, no DDS participant; on every
-                                         # core, each property test with a fifth of its examples
+                                         # core, each property test with a tenth of its examples
                                          # (tests/lanes.py)
 
 The ``ros`` marker (registered in pytest.ini, where ``strict_markers`` makes a misspelt marker an

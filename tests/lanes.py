@@ -2,14 +2,14 @@
 imported).
 
 The fast lane (``bash scripts/test.sh -m "not ros"``) is the quick check while working: it runs every
-property test with a fifth of its examples (at least 60).  The whole suite (``bash scripts/test.sh``,
+property test with a tenth of its examples (at least 30).  The whole suite (``bash scripts/test.sh``,
 what CI runs) runs every example count as written.
 """
 from __future__ import annotations
 
 FAST_LANE_MARKEXPR = "not ros"
-FAST_LANE_SHARE = 5
-FAST_LANE_MIN_EXAMPLES = 60
+FAST_LANE_SHARE = 10
+FAST_LANE_MIN_EXAMPLES = 30
 
 fast_lane = False
 

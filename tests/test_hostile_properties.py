@@ -25,7 +25,7 @@ from pam_report.results import ReportError, load_run
 
 from lanes import examples
 
-# example counts of the whole suite; the fast lane runs a fifth of them (tests/lanes.py)
+# example counts of the whole suite; the fast lane runs a tenth of them (tests/lanes.py)
 FAST = settings(max_examples=examples(1500), deadline=None, suppress_health_check=list(HealthCheck))
 SLOW = settings(max_examples=examples(300), deadline=None, suppress_health_check=list(HealthCheck))
 
