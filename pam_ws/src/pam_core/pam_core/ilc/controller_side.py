@@ -340,10 +340,14 @@ class ControllerSide:
         self.loop_figures.record(arrived, self.perf(), i)
         # observability after the command, and off the per-period path: every computed sample's
         # signals go out in blocks read from the record the runner keeps anyway; a decimated live view
+        block_due = runner.next_i - self._signals_sent >= self.config.signals_block
+        state_due = i % self.config.state_every == 0
+        if not (block_due or state_due or runner.outcome is not None):
+            return ()                    # most periods: nothing more to publish, nothing built
         out = Output(k=tr.k)
-        if runner.next_i - self._signals_sent >= self.config.signals_block:
+        if block_due:
             out.signals = self._signal_block()
-        if i % self.config.state_every == 0:
+        if state_due:
             sig, ref = self.ctrl.last(), runner.reference
             out.state = (stamp, [i, tr.k, x1, x2, ref.x1d[i], ref.x2d[i]] + [sig[n] for n in self.ctrl.SIGNALS]
                          + [u_l, u_r])
