@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import json
 import math
-import os
 
 import numpy as np
+
+from pam_core import durable
 
 
 def clean(value):
@@ -51,13 +52,8 @@ def loads(text: str | bytes):
 
 def write(path: str, record, indent: int | None = 1) -> str:
     """Write ``record`` to ``path`` as strict JSON, atomically (a reader sees the old file or the
-    new one, never half of one)."""
-    text = dumps(record, indent=indent)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-    return path
+    new one, never half of one; :class:`pam_core.durable.WriteFailed` when it cannot be written)."""
+    return durable.write_atomic(path, dumps(record, indent=indent))
 
 
 def read(path: str):
