@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Union
 
 FAULTS_ENV = "PAM_WRITE_FAULTS"
+EXIT_WRITE_FAILED = 4     # the exit status of every pam_ws command that stopped because a write failed
 WRITE_LOG_ENV = "PAM_WRITE_LOG"
 
 Payload = Union[bytes, str, Callable]
