@@ -359,3 +359,30 @@ def test_a_study_value_that_is_not_what_it_should_be_is_one_bounded_line(tmp_pat
     with pytest.raises(StudyError) as info:
         load_study(str(path))
     assert needle in str(info.value) and one_bounded_line(str(info.value)), str(info.value)[:500]
+
+
+def test_param_set_values_are_typed_as_ros2_param_set_does_and_an_alias_is_refused():
+    from rcl_interfaces.msg import ParameterType
+    from pam_tools.ros2 import parameter_value
+    from pam_tools.tool import UsageError
+
+    assert parameter_value("true").bool_value is True
+    assert parameter_value("3").integer_value == 3
+    assert parameter_value("1e-3").double_value == 0.001
+    assert list(parameter_value("[1.0, 2.5]").double_array_value) == [1.0, 2.5]
+    assert parameter_value("[1, 2.5]").type == ParameterType.PARAMETER_STRING   # not homogeneous
+    assert parameter_value("[1, 2").string_value == "[1, 2"                      # not YAML: the text
+    with pytest.raises(UsageError, match="aliases are refused"):
+        parameter_value("[&a [1, 2], *a, *a]")
+
+
+def test_a_message_value_in_an_error_is_quoted_as_a_short_prefix():
+    from pam_tools.introspection import fill_message, import_message_type
+
+    huge = "x" * 1_000_000
+    with pytest.raises(ValueError) as info:
+        fill_message(import_message_type("std_msgs/msg/Float64"), {"data": huge})
+    assert len(str(info.value)) < 300 and "1000000 characters" in str(info.value)
+    with pytest.raises(ValueError) as info:
+        fill_message(import_message_type("std_msgs/msg/Int32"), {"data": {"k": huge}})
+    assert len(str(info.value)) < 300

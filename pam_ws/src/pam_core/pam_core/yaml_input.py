@@ -30,6 +30,10 @@ class YamlInputError(ValueError):
     """A YAML input that cannot be read: where, the line, why (one line)."""
 
 
+class YamlRefused(YamlInputError):
+    """A YAML input refused for what it would cost (an alias, its depth, its size), not its syntax."""
+
+
 @functools.cache
 def _loader_class(libyaml: bool):
     """(the Loader class, its refusal error): events from libyaml's parser or PyYAML's own."""
@@ -138,7 +142,7 @@ def load(source, where: str = "YAML", error: type = YamlInputError, *, max_depth
         if len(problem) > PROBLEM_CHARS:
             problem = problem[:PROBLEM_CHARS] + "..."
         if isinstance(exc, refused):
-            raise error(f"{where}:{at} {problem}") from None
+            raise (YamlRefused if error is YamlInputError else error)(f"{where}:{at} {problem}") from None
         raise error(f"{where}:{at} not valid YAML ({' '.join(problem.split())})") from None
     except (UnicodeError, RecursionError) as exc:
         raise error(f"{where}: not readable as YAML ({type(exc).__name__})") from None

@@ -19,6 +19,8 @@ import re
 import numpy as np
 import yaml
 
+from pam_core.params import quote
+
 TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(?:(msg|srv)/)?([A-Z][A-Za-z0-9_]*)$")
 FLOAT_TYPES = {"float", "double", "long double", "float32", "float64"}
 INT_TYPES = {"char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
@@ -166,23 +168,23 @@ def _convert(base: str, value, where: str):
     if "/" in base:
         pkg, name = base.split("/")[0], base.split("/")[-1]
         return fill_message(import_message_type(f"{pkg}/msg/{name}"), value, where)
+    if base in INT_TYPES and isinstance(value, float) and not value.is_integer():
+        raise ValueError(f"{where}: {quote(value)} is not an integer (field type {base})")
+    if base == "boolean" and not isinstance(value, bool):
+        raise ValueError(f"{where}: {quote(value)} is not true/false (field type {base})")
     try:
         if base in FLOAT_TYPES:
             return float(value)
         if base in INT_TYPES:
-            if isinstance(value, float) and not value.is_integer():
-                raise ValueError(f"{value} is not an integer")
             return int(value)
         if base == "boolean":
-            if not isinstance(value, bool):
-                raise ValueError(f"{value!r} is not true/false")
             return value
         if base in ("string", "wstring"):
             return str(value)
         if base == "octet":
             return bytes([int(value)])
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{where}: {exc} (field type {base})") from exc
+    except (TypeError, ValueError, OverflowError) as exc:       # its text may hold the whole value
+        raise ValueError(f"{where}: {quote(value)} is not a {base} ({type(exc).__name__})") from None
     raise ValueError(f"{where}: unsupported field type {base!r}")
 
 
@@ -193,11 +195,11 @@ def fill_message(cls, values, where: str | None = None):
     if values is None:
         return msg
     if not isinstance(values, dict):
-        raise ValueError(f"{where}: expected a mapping of fields, got {values!r}")
+        raise ValueError(f"{where}: expected a mapping of fields, got {quote(values)}")
     fields = cls.get_fields_and_field_types()
     for name, value in values.items():
         if name not in fields:
-            raise ValueError(f"{where}: no field {name!r} (fields: {', '.join(fields) or 'none'})")
+            raise ValueError(f"{where}: no field {quote(name)} (fields: {', '.join(fields) or 'none'})")
         kind, base = _split_type(fields[name])
         at = f"{where}.{name}"
         try:
@@ -205,10 +207,10 @@ def fill_message(cls, values, where: str | None = None):
                 setattr(msg, name, _convert(base, value, at))
             else:
                 if not isinstance(value, (list, tuple)):
-                    raise ValueError(f"{at}: expected a list, got {value!r}")
+                    raise ValueError(f"{at}: expected a list, got {quote(value)}")
                 setattr(msg, name, [_convert(base, v, f"{at}[{i}]") for i, v in enumerate(value)])
         except (AssertionError, TypeError) as exc:
-            raise ValueError(f"{at}: {value!r} refused ({exc})") from exc
+            raise ValueError(f"{at}: {quote(value)} refused ({quote(str(exc))})") from None
     return msg
 
 

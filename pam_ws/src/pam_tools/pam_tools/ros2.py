@@ -25,10 +25,10 @@ import sys
 import time
 
 import yaml
-from rcl_interfaces.msg import Parameter, ParameterType
+from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import DescribeParameters, GetParameters, ListParameters, SetParameters
 from rclpy.action.graph import get_action_client_names_and_types_by_node, get_action_server_names_and_types_by_node
-from rclpy.parameter import get_parameter_value, parameter_value_to_python
+from rclpy.parameter import parameter_value_to_python
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from pam_core import yaml_input
@@ -54,6 +54,36 @@ TYPE_NAMES = {ParameterType.PARAMETER_BOOL: "boolean", ParameterType.PARAMETER_I
               ParameterType.PARAMETER_INTEGER_ARRAY: "integer array",
               ParameterType.PARAMETER_DOUBLE_ARRAY: "double array",
               ParameterType.PARAMETER_STRING_ARRAY: "string array", ParameterType.PARAMETER_NOT_SET: "not set"}
+
+
+ARRAY_FIELDS = ((bool, ParameterType.PARAMETER_BOOL_ARRAY, "bool_array_value"),
+                (int, ParameterType.PARAMETER_INTEGER_ARRAY, "integer_array_value"),
+                (float, ParameterType.PARAMETER_DOUBLE_ARRAY, "double_array_value"),
+                (str, ParameterType.PARAMETER_STRING_ARRAY, "string_array_value"))
+
+
+def parameter_value(text: str) -> ParameterValue:
+    """VALUE of ``param set`` typed as ``ros2 param set`` types it (YAML: a bool, an int, a float, a
+    homogeneous list; anything else the text as a string), read by the project's one YAML loader: an
+    alias or an input that would expand is refused (UsageError), text that is not YAML is a string."""
+    try:
+        value = yaml_input.load(text, where="VALUE")
+    except yaml_input.YamlRefused as exc:
+        raise UsageError(str(exc)) from None
+    except yaml_input.YamlInputError:
+        value = text
+    if isinstance(value, bool):
+        return ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=value)
+    if isinstance(value, int):
+        return ParameterValue(type=ParameterType.PARAMETER_INTEGER, integer_value=value)
+    if isinstance(value, float):
+        return ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=value)
+    if isinstance(value, list):
+        for kind, code, field in ARRAY_FIELDS:
+            if all(type(v) is kind for v in value):
+                return ParameterValue(type=code, **{field: value})
+    shown = value if isinstance(value, str) else text
+    return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=shown)
 
 
 def absolute(name: str) -> str:
@@ -256,7 +286,7 @@ class ParamVerbs(GraphVerbs):
     def cmd_set(self, args) -> int:
         node = self.wait_for_node(args.node_name, args.timeout)
         request = SetParameters.Request(parameters=[Parameter(name=args.parameter_name,
-                                                              value=get_parameter_value(args.value))])
+                                                              value=parameter_value(args.value))])
         result = self.param_call(node, SetParameters, "set_parameters", request, args.timeout).results[0]
         if not result.successful:
             raise ToolError("Setting parameter failed" + (f": {result.reason}" if result.reason else ""))
