@@ -30,6 +30,7 @@ import time
 
 import yaml
 
+from pam_core import durable
 from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
 from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, check_cpu_latency_us,
                                    clean_shared_memory, placement_cpus, ros_args, stop_all)
@@ -73,10 +74,7 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
     values = cfg.parameter_values()
     traj = cfg.trajectory_spec
     if not isinstance(traj, str):            # an inline spec from the config: hand it over as a file
-        path = os.path.join(out_dir, "trajectories.yaml")
-        with open(path, "w") as fh:
-            yaml.safe_dump(traj, fh)
-        traj = path
+        traj = durable.write_atomic(os.path.join(out_dir, "trajectories.yaml"), yaml.safe_dump(traj))
     elif traj != "paper":
         traj = os.path.abspath(traj)
     values["trajectories"] = traj
@@ -97,9 +95,7 @@ def write_params_file(path: str, params: dict, sim_time: bool) -> str:
         if sim_time and node != "plant_node":
             values["use_sim_time"] = True
         doc[node] = {"ros__parameters": values}
-    with open(path, "w") as fh:
-        yaml.safe_dump(doc, fh, sort_keys=False)
-    return path
+    return durable.write_atomic(path, yaml.safe_dump(doc, sort_keys=False))
 
 
 NODES = (("pam_plant", "plant_node"), ("pam_reference", "reference_node"), ("pam_ilc", "ilc_node"))
@@ -115,7 +111,7 @@ DEFAULT_PLACEMENT = "one-core"
 
 def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES,
                 placement: str = "spread") -> list[NodeProcess]:
-    os.makedirs(log_dir, exist_ok=True)
+    durable.make_folder(log_dir)
     cpus = placement_cpus(placement)
     procs = []
     try:
@@ -201,7 +197,8 @@ class Driver:
                 return False
             for p in procs:
                 if not p.alive():
-                    raise RuntimeError(f"{p.name} exited with status {p.proc.returncode}:\n{p.log_text()[-3000:]}")
+                    raise p.write_failure() or RuntimeError(f"{p.name} exited with status {p.proc.returncode}:\n"
+                                                            f"{p.log_text()[-3000:]}")
             _SPINNING[0] = True          # a signal now is raised after spin_once (interrupt_on_signals)
             try:
                 self.executor.spin_once(timeout_sec=0.05)
@@ -421,7 +418,7 @@ def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spre
                    loop_topics: bool = False) -> NodeProcess:
     """pam_record on the experiment's domain: every topic into the bag ``bag_dir``; the per-period
     topics (LOOP_TOPICS) only with ``loop_topics``."""
-    os.makedirs(log_dir, exist_ok=True)
+    durable.make_folder(log_dir)
     exclude = [] if loop_topics else ["--exclude", LOOP_TOPICS_RE]
     return NodeProcess("pam_report", "pam_record", ["-o", bag_dir, "--discovery-period", "0.1", *exclude], env=env,
                        log_path=os.path.join(log_dir, "pam_record.log"), cpus=placement_cpus(placement)["pam_record"])
@@ -429,9 +426,22 @@ def start_recorder(bag_dir: str, env: dict, log_dir: str, placement: str = "spre
 
 def start_live(port: int, env: dict, log_dir: str, placement: str = "spread") -> NodeProcess:
     """pam_live on the experiment's domain: the stack in Foxglove at ws://127.0.0.1:PORT."""
-    os.makedirs(log_dir, exist_ok=True)
+    durable.make_folder(log_dir)
     return NodeProcess("pam_live", "pam_live", ["--port", str(port)], env=env,
                        log_path=os.path.join(log_dir, "pam_live.log"), cpus=placement_cpus(placement)["pam_live"])
+
+
+def write_last_summary(out_dir: str, summary: dict) -> None:
+    """summary.json with the run's closing figures.  When the run is already stopping
+    (``stopped_early``), a failure to write it is not the news: the summary.json of the trials
+    so far stays on disk and the first failure goes on up."""
+    from pam_offline.runner import write_summary
+
+    try:
+        write_summary(out_dir, summary)
+    except durable.WriteFailed:
+        if "stopped_early" not in summary:
+            raise
 
 
 def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int = 0, fresh: bool = True,
@@ -451,7 +461,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses."""
     from pam_core.ilc.trial import make_trace
     from pam_core.strict_json import number
-    from pam_offline.runner import summary_header, write_summary, write_trace
+    from pam_offline.runner import add_trial, summary_header, write_trace
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
@@ -462,7 +472,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     sim_plant = plant == "sim"
     if not sim_plant and mode != "realtime":
         raise ValueError("an external plant (a rig) runs in realtime only: lockstep needs plant_node's clock")
-    os.makedirs(out_dir, exist_ok=True)
+    durable.make_folder(out_dir)
     claim = None
     env = dict(os.environ)
     if "ROS_DOMAIN_ID" not in env and sim_plant:     # a rig is found on the environment's domain
@@ -524,16 +534,17 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             driver.wait_for_recorder(graph_timeout, procs + [recorder], loop_topics=record_loop_topics)
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
+        watched = procs + [recorder] if recorder is not None else procs  # a recorder that cannot write ends the run
         driver.request_trial()
         ks = list(range(first_trial, first_trial + cfg.trials))
         per_trial = cfg.spec.T * (1.5 if mode == "realtime" else 20.0) + 30.0
         for done, k in enumerate(ks, start=1):
             def have(k=k):
                 return k in driver.summaries and k in driver.traces
-            if not driver.spin_until(have, per_trial, procs):
+            if not driver.spin_until(have, per_trial, watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
-                driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
+                driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
             entry = dict(driver.summaries[k])
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
@@ -550,7 +561,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                                  if loop else None)
                 if loop:
                     entry["loop"]["e1_at_missed_run"] = e1_at_missed_run(trace, loop)
-            summary["trials"].append(entry)
+            add_trial(out_dir, summary, entry)      # summary.json after every trial, whole
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)
         wall = time.monotonic() - t0
@@ -576,7 +587,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             claim.release()
         summary["processes"] = {p.name: {"exit": p.proc.returncode, "stopped_by": p.stopped_by} for p in procs}
         summary["weights_dir"] = params["ilc_node"]["weights_dir"]
-        write_summary(out_dir, summary)
+        write_last_summary(out_dir, summary)
     summary["setup_s"] = t0 - t_start
     return summary
 
@@ -661,6 +672,9 @@ def main(argv=None) -> int:
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
                       cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
+    except durable.WriteFailed as exc:      # every node stopped (run's finally); what was written is whole
+        print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1

@@ -29,6 +29,7 @@ from sensor_msgs.msg import JointState
 
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
 from pam_contract import contract
+from pam_core import durable
 from pam_core.loop_stats import p99, period_jitter_ms
 from pam_ros.params import apply_realtime_priority, run_node
 
@@ -102,7 +103,7 @@ class FloorPlant(Node):
         if self.first is None:
             self.first = n + 1       # counted from the next tick on
             self.cpu0 = time.process_time()
-            open(self.out + ".started", "w").close()
+            durable.write_atomic(self.out + ".started", "started\n")
             return
         i = n - self.first
         if 0 <= i < len(self.answers) and self.answers[i] == 0:
@@ -115,8 +116,7 @@ class FloorPlant(Node):
         fig = _figures(self.ticks, self.answers, self.dt_ns)
         fig["rate_hz"] = self.rate
         fig["plant_cpu_s"] = time.process_time() - self.cpu0
-        with open(self.out, "w") as fh:
-            fh.write(json.dumps(fig) + "\n")
+        durable.write_atomic(self.out, json.dumps(fig) + "\n")
 
 
 class FloorController(Node):

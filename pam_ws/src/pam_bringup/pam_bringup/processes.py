@@ -2,14 +2,25 @@
 process group of its own, stopped by SIGINT, then SIGTERM, then SIGKILL, so nothing is orphaned.
 
 No rclpy import: tests and the experiment use this before (or without) a ROS context.
+
+A node's log (``log_path``) is opened through the write layer (pam_core.durable.open_stream): a log
+that cannot be created stops the start with :class:`~pam_core.durable.WriteFailed` naming it, and
+PAM_WRITE_FAULTS can fail it.  What the node writes to it afterwards goes through the file
+descriptor it inherited, not through this process: a full disk loses those lines (the node's own
+output, not a result), and the node goes on.  A node that stops itself because one of *its* writes
+failed exits with status ``durable.EXIT_WRITE_FAILED`` after one line ``... cannot write <path>:
+<cause>``; :meth:`NodeProcess.write_failure` reads that back.
 """
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import signal
 import subprocess
 import time
+
+from pam_core import durable
 
 
 def executable(package: str, name: str) -> str:
@@ -47,7 +58,7 @@ class NodeProcess:
         self.package, self.name = package, name
         self.cmd = [executable(package, name), *args]
         self.log_path = log_path
-        self._log = open(log_path, "w") if log_path else subprocess.DEVNULL
+        self._log = durable.open_stream(log_path) if log_path else subprocess.DEVNULL
         self.started = time.monotonic()
         self.cpus = None if cpus is None else sorted(cpus)
         pin = None if cpus is None else (lambda: os.sched_setaffinity(0, self.cpus))   # in the child, before exec
@@ -68,6 +79,19 @@ class NodeProcess:
             return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
         except (OSError, IndexError, ValueError):
             return float("nan")
+
+    def write_failure(self) -> durable.WriteFailed | None:
+        """The write that stopped this process, when it exited with ``durable.EXIT_WRITE_FAILED``:
+        from the last ``cannot write <path>: <cause>`` line of its log; None otherwise."""
+        if self.proc.poll() != durable.EXIT_WRITE_FAILED:
+            return None
+        said = [line for line in self.log_text().splitlines() if "cannot write " in line]
+        if not said:
+            return durable.WriteFailed(self.log_path or self.name,
+                                       OSError(errno.EIO, f"{self.name} exited with status {durable.EXIT_WRITE_FAILED}"))
+        path, _, cause = said[-1].split("cannot write ", 1)[1].rpartition(": ")
+        code = next((n for n in errno.errorcode if os.strerror(n) == cause), errno.EIO)
+        return durable.WriteFailed(path, OSError(code, cause))
 
     def log_text(self) -> str:
         if not self.log_path:

@@ -13,6 +13,7 @@ import platform
 import shlex
 import sys
 
+from pam_core import durable
 from pam_ros.isolation import DEFAULT_TRANSPORT
 
 
@@ -40,18 +41,20 @@ def append(title: str, lines, path: str | None = None, load: str = "") -> str | 
     if not path or path == "-":
         return None
     new = not os.path.exists(path)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "a") as fh:
-        if new:
-            fh.write("# Results log\n\nWritten by the benchmark commands (newest last); each entry names its host, "
+    durable.make_folder(os.path.dirname(os.path.abspath(path)))
+    parts = []
+    if new:
+        parts.append("# Results log\n\nWritten by the benchmark commands (newest last); each entry names its host, "
                      "the load at its start and the command that gave it. The README quotes from here.\n")
-        stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-        fh.write(f"\n## {stamp}: {title}\n\n")
-        fh.write(f"- host: {host()}\n")
-        if load:
-            fh.write(f"- {load}\n")
-        # what shapes every realtime figure besides the host (pam_ros.isolation.isolated_env)
-        fh.write(f"- DDS transport: {os.environ.get('PAM_DDS_TRANSPORT') or DEFAULT_TRANSPORT}\n")
-        fh.write(f"- command: `{' '.join(shlex.quote(a) for a in [os.path.basename(sys.argv[0])] + sys.argv[1:])}`\n\n")
-        fh.write("```\n" + "\n".join(lines) + "\n```\n")
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    parts.append(f"\n## {stamp}: {title}\n\n")
+    parts.append(f"- host: {host()}\n")
+    if load:
+        parts.append(f"- {load}\n")
+    # what shapes every realtime figure besides the host (pam_ros.isolation.isolated_env)
+    parts.append(f"- DDS transport: {os.environ.get('PAM_DDS_TRANSPORT') or DEFAULT_TRANSPORT}\n")
+    parts.append(f"- command: `{' '.join(shlex.quote(a) for a in [os.path.basename(sys.argv[0])] + sys.argv[1:])}`\n\n")
+    parts.append("```\n" + "\n".join(lines) + "\n```\n")
+    with durable.open_stream(path, append=True) as fh:      # the entry in one write, after the ones before
+        fh.write("".join(parts))
     return path

@@ -1,5 +1,6 @@
 """pam_conformance: attach to whatever implements the plant side (plant_node, a rig's drivers) and
-check it against docs/hardware-contract.md; print a pass/fail table, exit 1 on any failure.
+check it against docs/hardware-contract.md; print a pass/fail table, exit 1 on any failure (4 when
+``--json FILE`` cannot be written: one line naming it; the table is printed first).
 
     pam_conformance [--rate-hz 1000] [--duration 2] [--command-timeout 0.1] [--push-v 2]
                     [--json FILE] [--ros-args -r __ns:=/rig1 ...]
@@ -35,6 +36,7 @@ import sys
 import time
 
 from pam_conformance import checks
+from pam_core import durable
 
 MALFORMED = ("names", "length_short", "length_long", "inf", "nan")
 
@@ -339,9 +341,12 @@ def main(argv=None) -> int:
     failed = [r.name for r in rows if not r.ok]
     print(f"pam_conformance: {'FAIL (' + ', '.join(failed) + ')' if failed else 'PASS'}", flush=True)
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"ok": not failed, "rows": [{"name": r.name, "ok": r.ok, "detail": r.detail} for r in rows]},
-                      fh, indent=1)
+        try:
+            durable.write_atomic(args.json, json.dumps(
+                {"ok": not failed, "rows": [{"name": r.name, "ok": r.ok, "detail": r.detail} for r in rows]}, indent=1))
+        except durable.WriteFailed as exc:
+            print(f"[pam_conformance] stopped: {exc}", file=sys.stderr, flush=True)
+            return durable.EXIT_WRITE_FAILED
     return 1 if failed else 0
 
 

@@ -211,3 +211,13 @@ class Stream:
 def open_stream(path: str, append: bool = False) -> Stream:
     """A :class:`Stream` on ``path`` (truncated, or appended to)."""
     return Stream(path, append)
+
+
+def make_folder(path: str) -> str:
+    """``path`` made (with its parents) if need be; an ``OSError`` comes out as
+    :class:`WriteFailed` naming it, as every failed write does."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as exc:
+        raise WriteFailed(os.fspath(path), exc) from exc
+    return path

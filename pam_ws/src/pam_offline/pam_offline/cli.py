@@ -8,7 +8,8 @@ Writes DIR/summary.json (format in docs/offline.md) and DIR/traces/trial_KKK.npz
 ``--compare`` also the PID and PD-ILC baselines (each with its own default gains) on the same
 seed, in DIR/<controller>/.  A DIR that already holds results is refused unless ``--force``,
 which replaces it whole.  Every bad input is one line on stderr and exit status 2, before
-trial 0.
+trial 0; a write that fails (a full disk) stops the run with one line naming the file and exit
+status 4 (pam_core.durable.EXIT_WRITE_FAILED), every file written before it whole.
 """
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ import os
 import shutil
 import sys
 
-from pam_core import strict_json
+from pam_core import durable, strict_json
 from pam_core.ilc.controllers import controller_names
 from pam_core.ilc.weights_store import probe_writable
 from pam_core.params import quote
@@ -179,15 +180,18 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as exc:
         print(f"pam_offline: {exc}", file=sys.stderr)
         return 2
-    glances = {}
-    for name, run_cfg, out in runs:
-        summary = _run(run_cfg, out, args, progress=None if args.quiet else progress_printer(name))
-        glance = final_summary(summary)
-        glances[name] = glance
-        print_final(glance, run_cfg.spec.b_eps)
-    if args.out and args.compare:
-        path = os.path.join(args.out, "comparison.json")
-        strict_json.write(path, glances)
+    try:
+        glances = {}
+        for name, run_cfg, out in runs:
+            summary = _run(run_cfg, out, args, progress=None if args.quiet else progress_printer(name))
+            glance = final_summary(summary)
+            glances[name] = glance
+            print_final(glance, run_cfg.spec.b_eps)
+        if args.out and args.compare:
+            strict_json.write(os.path.join(args.out, "comparison.json"), glances)
+    except durable.WriteFailed as exc:      # the files written before it are whole (pam_core.durable)
+        print(f"[pam_offline] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     if args.out:
         print(f"summary: {os.path.join(args.out, 'summary.json')}")
     return 0

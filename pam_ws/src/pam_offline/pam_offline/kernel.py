@@ -445,7 +445,7 @@ def run_kernel_experiment(cfg, out_dir: str | None = None, trace_format: str = "
     """:func:`pam_offline.runner.run_experiment` (one lane, seed ``cfg.seed``) through the kernel:
     the same summary.json (with ``"engine": "kernel"``) and traces."""
     from pam_core.ilc.trial import make_trace
-    from pam_offline.runner import TrialResult, summary_header, write_summary, write_trace
+    from pam_offline.runner import TrialResult, stop_on_write_failure, summary_header, write_summary, write_trace
 
     lanes = KernelLanes(cfg, [cfg.seed])
     summary = summary_header(cfg)
@@ -454,12 +454,13 @@ def run_kernel_experiment(cfg, out_dir: str | None = None, trace_format: str = "
     t0 = time.perf_counter()
     for k in range(cfg.trials):
         (entry,), rec = lanes.trial(k, record=out_dir is not None)
-        summary["trials"].append(entry)
         trace = None
         if out_dir:
             ref = cfg.trajectories.samples(k, spec.T, spec.dt)
             trace = make_trace(spec, ref, entry["x1_0"], *rec)
-            write_trace(out_dir, k, trace, trace_format)
+            with stop_on_write_failure(out_dir, summary):
+                write_trace(out_dir, k, trace, trace_format)
+        summary["trials"].append(entry)
         if progress:
             metrics = {f: entry[f] for f in ("J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u", "constraint_ok")}
             progress(k, cfg.trials, TrialResult(k, entry["x1_0"], entry["status"], entry["reason"], metrics,

@@ -9,13 +9,14 @@ to the preload voltage, nothing of that trial is learned, and the next trial run
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from pam_core import strict_json
+from pam_core import durable, strict_json
 from pam_core.actuation import ValveStage
 from pam_core.ilc.controllers import make_controller
 from pam_core.ilc.trial import (TRACE_FIELDS, METRIC_FIELDS, learns_from, make_trace,  # noqa: F401 (re-exported)
@@ -91,17 +92,18 @@ def summary_headers(cfg: ExperimentConfig, seeds, **fields) -> list[dict]:
 
 
 def write_trace(out_dir: str, k: int, trace: dict, fmt: str = "npz") -> str:
-    os.makedirs(os.path.join(out_dir, "traces"), exist_ok=True)
+    """OUT/traces/trial_KKK.npz (or .csv), whole or not at all (pam_core.durable.write_atomic;
+    :class:`~pam_core.durable.WriteFailed` naming the path when it cannot be written)."""
+    folder = durable.make_folder(os.path.join(out_dir, "traces"))
     if fmt == "csv":
-        path = os.path.join(out_dir, "traces", f"trial_{k:03d}.csv")
+        path = os.path.join(folder, f"trial_{k:03d}.csv")
         cols = np.column_stack([trace[f] for f in TRACE_FIELDS])
-        np.savetxt(path, cols, delimiter=",", header=",".join(TRACE_FIELDS), comments="", fmt="%.10g")
-    else:
-        path = os.path.join(out_dir, "traces", f"trial_{k:03d}.npz")
-        # uncompressed: compressing float64 traces shrinks them by a few % and costs far more time to
-        # write (the timing: docs/results-log.md)
-        np.savez(path, **{f: trace[f] for f in TRACE_FIELDS})
-    return path
+        return durable.write_atomic(path, lambda fh: np.savetxt(fh, cols, delimiter=",", header=",".join(TRACE_FIELDS),
+                                                                comments="", fmt="%.10g"))
+    path = os.path.join(folder, f"trial_{k:03d}.npz")
+    # uncompressed: compressing float64 traces shrinks them by a few % and costs far more time to
+    # write (the timing: docs/results-log.md)
+    return durable.write_atomic(path, lambda fh: np.savez(fh, **{f: trace[f] for f in TRACE_FIELDS}))
 
 
 def load_trace(path: str) -> dict:
@@ -122,9 +124,10 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | None = None, trace_form
     t0 = time.perf_counter()
     for k in range(cfg.trials):
         res = run_trial(cfg, plant, ctrl, valves, k)
-        summary["trials"].append(res.summary_entry())
         if out_dir:
-            write_trace(out_dir, k, res.trace, trace_format)
+            with stop_on_write_failure(out_dir, summary):
+                write_trace(out_dir, k, res.trace, trace_format)
+        summary["trials"].append(res.summary_entry())
         if progress:
             progress(k, cfg.trials, res, time.perf_counter() - t0)
         if not keep_traces:
@@ -137,9 +140,34 @@ def run_experiment(cfg: ExperimentConfig, out_dir: str | None = None, trace_form
 
 
 def write_summary(out_dir: str, summary: dict) -> str:
-    os.makedirs(out_dir, exist_ok=True)
+    """OUT/summary.json, atomically: the old file stays whole when this one cannot be written
+    (:class:`~pam_core.durable.WriteFailed`)."""
+    durable.make_folder(out_dir)
     # strict JSON: a metric that is missing or not finite (an aborted trial's) is written as null
     return strict_json.write(os.path.join(out_dir, "summary.json"), summary)
+
+
+def add_trial(out_dir: str, summary: dict, entry: dict) -> str:
+    """Append ``entry`` to ``summary`` and write summary.json with it; when that write fails
+    (:class:`~pam_core.durable.WriteFailed`), ``summary`` and the file on disk keep the trials
+    before it."""
+    path = write_summary(out_dir, {**summary, "trials": summary["trials"] + [entry]})
+    summary["trials"].append(entry)
+    return path
+
+
+@contextlib.contextmanager
+def stop_on_write_failure(out_dir: str, summary: dict):
+    """A block whose failed write (:class:`~pam_core.durable.WriteFailed`) ends the run: summary.json
+    is written with the trials so far and ``stopped_early`` naming the write, then the failure goes
+    on up.  Should summary.json itself not be writable, the one on disk stays as it was."""
+    try:
+        yield
+    except durable.WriteFailed as exc:
+        summary["stopped_early"] = f"{type(exc).__name__}: {exc}"
+        with contextlib.suppress(durable.WriteFailed):
+            write_summary(out_dir, summary)
+        raise
 
 
 # -- many seeds at once ---------------------------------------------------------------------

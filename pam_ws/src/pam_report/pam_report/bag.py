@@ -9,6 +9,7 @@ written by hand: the recorder stores the CDR bytes as they came off the wire, an
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from pam_core import yaml_input
+from pam_core import durable, yaml_input
 from pam_tools.introspection import import_message_type
 
 BAG_VERSION = 9
@@ -70,15 +71,33 @@ class BagWriter:
     """A rosbag2 (MCAP) directory being written: topics added as they are found, then messages.
 
     ``add_topic(topic, type_name, qos)`` takes rosbags ``Qos`` tuples (the publishers' offered
-    QoS, stored in metadata.yaml so that `ros2 bag play` can offer the same)."""
+    QoS, stored in metadata.yaml so that `ros2 bag play` can offer the same).  The rosbags writer
+    writes its own files; every ``OSError`` of it (a full disk) comes out as
+    :class:`~pam_core.durable.WriteFailed` naming the file (``<bag>/<name>.mcap`` for the messages,
+    ``<bag>/metadata.yaml`` at close), and PAM_WRITE_FAULTS can fail each message and the close."""
 
     def __init__(self, path: str, typestore=None):
         self.path = str(path)
+        self.mcap_path = os.path.join(self.path, os.path.basename(os.path.normpath(self.path)) + ".mcap")
         self.typestore = typestore or get_typestore(Stores.ROS2_JAZZY)
         self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
         self._connections = {}
         self.counts = {}
-        self._writer.open()
+        with self._writes(self.mcap_path):
+            self._writer.open()
+
+    @staticmethod
+    @contextlib.contextmanager
+    def _writes(path: str):
+        """A block of the rosbags writer writing ``path``: fault injection, then its OSError as
+        WriteFailed (the file the error names, else ``path``)."""
+        try:
+            durable.check(path)
+            yield
+        except durable.WriteFailed:
+            raise
+        except OSError as exc:
+            raise durable.WriteFailed(exc.filename or path, exc) from exc
 
     @property
     def topics(self) -> dict:
@@ -88,19 +107,22 @@ class BagWriter:
         if topic in self._connections:
             return
         ensure_type(self.typestore, type_name)
-        self._connections[topic] = self._writer.add_connection(topic, type_name, typestore=self.typestore,
-                                                               offered_qos_profiles=list(qos))
+        with self._writes(self.mcap_path):
+            self._connections[topic] = self._writer.add_connection(topic, type_name, typestore=self.typestore,
+                                                                   offered_qos_profiles=list(qos))
         self.counts[topic] = 0
 
     def write(self, topic: str, t_ns: int, data: bytes) -> None:
-        self._writer.write(self._connections[topic], int(t_ns), bytes(data))
+        with self._writes(self.mcap_path):
+            self._writer.write(self._connections[topic], int(t_ns), bytes(data))
         self.counts[topic] += 1
 
     def close(self) -> None:
         """Finish the .mcap (summary, index) and write metadata.yaml.  Idempotent."""
         if self._writer is not None:
             writer, self._writer = self._writer, None
-            writer.close()
+            with self._writes(os.path.join(self.path, "metadata.yaml")):
+                writer.close()
 
 
 def bag_info(path: str) -> dict:

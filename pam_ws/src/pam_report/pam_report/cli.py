@@ -4,7 +4,8 @@
 
 RESULTS_DIR holds summary.json and traces/ (pam_offline, the three-node experiment) and, when run
 with ``pam_offline --compare``, the PID and PD-ILC baselines in pid/ and pd_ilc/.  Writes
-DIR/index.html and DIR/*.png (DIR defaults to RESULTS_DIR/report).
+DIR/index.html and DIR/*.png (DIR defaults to RESULTS_DIR/report), each whole or not at all;
+a write that fails (a full disk) stops the report with one line naming the file, exit status 4.
 """
 from __future__ import annotations
 
@@ -13,10 +14,28 @@ import os
 import sys
 import time
 
+from pam_core import durable
 from pam_offline.cli import verdict
 from pam_report.figures import inside, plan
 from pam_report.html_report import render_index
 from pam_report.results import load_results, select_trials
+
+
+def write_report(main_run, baselines, ks, jobs, out: str, args, t0: float) -> str:
+    """Every figure, then index.html (its path), each through pam_core.durable."""
+    current = None
+    for i, job in enumerate(jobs):
+        if not args.quiet and job.section != current:
+            current = job.section
+            print(f"[report] {current}", flush=True)
+        job.render(out)
+        if not args.quiet:
+            elapsed = time.perf_counter() - t0
+            remaining = elapsed / (i + 1) * (len(jobs) - i - 1)
+            print(f"[report]   figure {i + 1:3d}/{len(jobs)}  {job.filename:<40s} {job.paper:<16s}"
+                  f" elapsed {elapsed:5.1f}s  remaining {remaining:5.1f}s", flush=True)
+    return durable.write_atomic(os.path.join(out, "index.html"),
+                                render_index(main_run, baselines, ks, jobs, os.path.abspath(args.results_dir)))
 
 
 def main(argv=None) -> int:
@@ -50,22 +69,11 @@ def main(argv=None) -> int:
     base = ", ".join(baselines) if baselines else "none"
     print(f"[report] {main_run.controller}: {len(main_run.trials)} trials, chosen {ks}, baselines: {base}; "
           f"{len(jobs)} figures -> {out}", flush=True)
-    current = None
-    for i, job in enumerate(jobs):
-        if not args.quiet and job.section != current:
-            current = job.section
-            print(f"[report] {current}", flush=True)
-        job.render(out)
-        if not args.quiet:
-            elapsed = time.perf_counter() - t0
-            remaining = elapsed / (i + 1) * (len(jobs) - i - 1)
-            print(f"[report]   figure {i + 1:3d}/{len(jobs)}  {job.filename:<40s} {job.paper:<16s}"
-                  f" elapsed {elapsed:5.1f}s  remaining {remaining:5.1f}s", flush=True)
-    index = os.path.join(out, "index.html")
-    tmp = index + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(render_index(main_run, baselines, ks, jobs, os.path.abspath(args.results_dir)))
-    os.replace(tmp, index)
+    try:
+        index = write_report(main_run, baselines, ks, jobs, out, args, t0)
+    except durable.WriteFailed as exc:
+        print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     g = main_run.glance()
     print(f"== report: {len(jobs)} figures, trials {ks}; constraint held in every trial: "
           f"{verdict(g)}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "

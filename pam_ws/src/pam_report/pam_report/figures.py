@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 from matplotlib.figure import Figure
 
+from pam_core import durable
 from pam_report import loop_health
 from pam_report.results import Run
 
@@ -49,8 +50,7 @@ class FigureJob:
         path = inside(out_dir, self.filename)
         fig = Figure(figsize=SIZE, dpi=DPI, layout="constrained")
         self.draw(fig)
-        fig.savefig(path, format="png")
-        return path
+        return durable.write_atomic(path, lambda fh: fig.savefig(fh, format="png"))    # whole or none
 
 
 def safe_name(name: str) -> str:

@@ -7,7 +7,10 @@ The command line is sugar for the node's parameters (below).  Topics are (re)dis
 ``discovery_period`` seconds; each is subscribed with ``raw=True`` (the CDR bytes, stored as
 received) and a QoS compatible with its publishers (best effort if any publisher is, transient
 local if all are).  The message time stamp is the receive time.  SIGINT or SIGTERM closes the bag
-(metadata.yaml and the .mcap summary are written) and prints what was recorded.
+(metadata.yaml and the .mcap summary are written) and prints what was recorded.  A write to the bag
+that fails (a full disk) stops the recorder: one line ``[pam_record] stopped: cannot write <path>:
+<cause>`` on stderr, the bag closed as far as it can be, exit status 4
+(pam_core.durable.EXIT_WRITE_FAILED), which pam_experiment notices.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
+from pam_core import durable
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable, run_node
 from pam_report.bag import BagWriter
@@ -84,16 +88,28 @@ class Recorder(Node):
         self.output = self.params["output"] or default_output()
         if os.path.exists(self.output):
             raise ValueError(f"output={self.output!r}: exists already; a bag is never overwritten")
-        parent = os.path.dirname(os.path.abspath(self.output))
-        os.makedirs(parent, exist_ok=True)
-        self.bag = BagWriter(self.output)
         self._subs = {}
         self._skipped = {}
         self._closed = False
+        self.done, self.exit_code = False, 0        # (run_node: a node that ends by itself, its status)
+        self.bag = None
+        try:
+            durable.make_folder(os.path.dirname(os.path.abspath(self.output)))
+            self.bag = BagWriter(self.output)
+        except durable.WriteFailed as exc:
+            self._stop_on(exc)
+            return
         self.get_logger().info(f"recording to {self.output} "
                                f"({'topics ' + ', '.join(self.wanted) if self.wanted else 'every topic'})")
         self._discover()
         self._timer = self.create_timer(self.params["discovery_period"], self._discover)
+
+    def _stop_on(self, failure: durable.WriteFailed) -> None:
+        """A write to the bag failed: record nothing more, say so in one line, end with
+        EXIT_WRITE_FAILED (the bag is closed by :meth:`shutdown`)."""
+        if not self.done:
+            print(f"[pam_record] stopped: {failure}", file=sys.stderr, flush=True)
+        self.done, self.exit_code = True, durable.EXIT_WRITE_FAILED
 
     def _on_change(self, changed: dict) -> None:
         if "discovery_period" in changed:
@@ -110,7 +126,7 @@ class Recorder(Node):
             self.get_logger().warning(f"not recording {topic}: {why}")
 
     def _discover(self) -> None:
-        if self._closed:
+        if self._closed or self.done:
             return
         for topic, types in self.get_topic_names_and_types():
             if topic in self._subs or not self._selected(topic):
@@ -128,6 +144,9 @@ class Recorder(Node):
             except (ImportError, ValueError, KeyError) as exc:
                 self._skip(topic, str(exc))
                 continue
+            except durable.WriteFailed as exc:
+                self._stop_on(exc)
+                return
             qos = subscription_qos(offered, self.params["depth"])
             self._subs[topic] = self.create_subscription(
                 msg_cls, topic, lambda data, t=topic: self._on_message(t, data), qos, raw=True)
@@ -136,8 +155,11 @@ class Recorder(Node):
                                    f"{'reliable' if qos.reliability == ReliabilityPolicy.RELIABLE else 'best effort'})")
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        if not self._closed:
-            self.bag.write(topic, self.get_clock().now().nanoseconds, data)
+        if not self._closed and not self.done:
+            try:
+                self.bag.write(topic, self.get_clock().now().nanoseconds, data)
+            except durable.WriteFailed as exc:
+                self._stop_on(exc)
 
     def _drain(self) -> int:
         """Write what is still queued in the subscriptions (received, not yet handed to a
@@ -161,11 +183,15 @@ class Recorder(Node):
     def shutdown(self) -> None:
         """Drain the queues and close the bag (run_node calls it on SIGINT/SIGTERM, before the
         node is destroyed)."""
-        if self._closed:
+        if self._closed or self.bag is None:
             return
         self._closed = True
-        drained = self._drain()
-        self.bag.close()
+        try:
+            drained = 0 if self.done else self._drain()
+            self.bag.close()
+        except durable.WriteFailed as exc:
+            self._stop_on(exc)
+            return
         if drained:
             print(f"[pam_record] {drained} queued messages written at stop", flush=True)
         total = sum(self.bag.counts.values())

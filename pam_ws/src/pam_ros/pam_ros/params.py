@@ -141,7 +141,8 @@ class ParameterTable:
 def run_node(node_cls, args=None) -> int:
     """main() of every PAM node: build, spin on the EventsExecutor (always with a timeout,
     platform notes), stop on Ctrl-C or SIGTERM, destroy, shut down.  A node whose parameters
-    are refused at start exits with status 2 and the reason on stderr."""
+    are refused at start exits with status 2 and the reason on stderr; a node that ends by itself
+    (``node.done``) exits with its ``exit_code`` (0 when it has none)."""
     import rclpy
     from rclpy.exceptions import InvalidParameterValueException
     from rclpy.executors import ExternalShutdownException
@@ -189,6 +190,7 @@ def run_node(node_cls, args=None) -> int:
         if node is not None:
             if hasattr(node, "shutdown"):
                 node.shutdown()
+            code = code or getattr(node, "exit_code", 0)     # a node that ended itself says with what
             node.destroy_node()
         rclpy.try_shutdown()
     return code

@@ -15,6 +15,8 @@ import subprocess
 import sys
 import tempfile
 
+from pam_core import durable
+
 _ONE = """
 import json, resource, sys, time
 from pam_study.run import run_study
@@ -44,9 +46,8 @@ def main(argv=None) -> int:
     for seeds in args.seeds:
         with tempfile.TemporaryDirectory() as d:
             study = os.path.join(d, "study.yaml")
-            with open(study, "w") as fh:
-                fh.write(f"controllers: [{args.controller}]\ntrials: {args.trials}\nseeds: {seeds}\n"
-                         f"chunk: {args.chunk}\n")
+            durable.write_atomic(study, f"controllers: [{args.controller}]\ntrials: {args.trials}\nseeds: {seeds}\n"
+                                        f"chunk: {args.chunk}\n")
             out = subprocess.run([sys.executable, "-c", _ONE, study, os.path.join(d, "out"), str(args.workers)],
                                  capture_output=True, text=True)
             if out.returncode:

@@ -4,12 +4,15 @@
 
 Writes DIR/results.csv (one row per controller, point, seed, trial), DIR/index.html with its
 figures, DIR/aggregate.json; DIR/chunks/ holds the finished chunks: the same command again resumes.
+Exit status 0; 2 for a bad study or option (one line, nothing run); 4 when a write fails (a full
+disk: one line naming the file; every chunk written before it is whole and counts on a resume).
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
+from pam_core import durable
 from pam_study.spec import StudyError, load_study
 
 
@@ -32,13 +35,16 @@ def main(argv=None) -> int:
         from pam_study.report import write_report
         from pam_study.run import run_study
         table = run_study(study, args.out, workers=args.workers or None, client=client, quiet=args.quiet)
+        index = write_report(study, args.out, table)
     except StudyError as exc:
         print(f"pam_study: {exc}", file=sys.stderr)
         return 2
+    except durable.WriteFailed as exc:
+        print(f"[pam_study] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     finally:
         if client is not None:
             client.close()
-    index = write_report(study, args.out, table)
     print(f"table: {table}\nreport: {index}")
     return 0
 

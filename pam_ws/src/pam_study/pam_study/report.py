@@ -15,6 +15,8 @@ import os
 
 import numpy as np
 
+from pam_core import durable
+
 STAT = {"median": np.median, "mean": np.mean, "max": np.max, "p95": lambda v: np.percentile(v, 95)}
 
 
@@ -102,7 +104,7 @@ def write_report(study, out: str, table: str) -> str:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         name = f"box_{metric}.png"
-        fig.savefig(os.path.join(out, name), dpi=90)
+        save_png(fig, os.path.join(out, name))
         plt.close(fig)
         figs.append((name, title))
     fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(shown) + 2), 3.8))
@@ -111,7 +113,7 @@ def write_report(study, out: str, table: str) -> str:
     ax.set_ylim(0, 1.05)
     ax.set_title("fraction of seeds with J < b_eps in every trial")
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "constraint.png"), dpi=90)
+    save_png(fig, os.path.join(out, "constraint.png"))
     plt.close(fig)
     figs.append(("constraint.png", "constraint held in every trial"))
     fig, ax = plt.subplots(figsize=(7, 4.2))
@@ -129,7 +131,7 @@ def write_report(study, out: str, table: str) -> str:
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(os.path.join(out, "learning.png"), dpi=90)
+    save_png(fig, os.path.join(out, "learning.png"))
     plt.close(fig)
     figs.append(("learning.png", "learning curves"))
     grid = study.raw.get("grid") or {}
@@ -155,12 +157,13 @@ def write_report(study, out: str, table: str) -> str:
                 ax.set_title(f"{c}: {fmt}")
                 fig.tight_layout()
                 name = f"heat_{c}_{what}.png"
-                fig.savefig(os.path.join(out, name), dpi=90)
+                save_png(fig, os.path.join(out, name))
                 plt.close(fig)
                 figs.append((name, f"{c}: {fmt}"))
     best = best_points(rows, study.best)
-    with open(os.path.join(out, "aggregate.json"), "w") as fh:
-        json.dump({"study": study.name, "criterion": study.best, "groups": rows, "best": best}, fh, indent=1)
+    durable.write_atomic(os.path.join(out, "aggregate.json"),
+                         json.dumps({"study": study.name, "criterion": study.best, "groups": rows, "best": best},
+                                    indent=1))
     crit = (f"lowest {study.best['statistic']} over seeds of the last trial's {study.best['metric']}, among points "
             f"whose fraction of seeds holding the constraint in every trial is >= {study.best['constraint_fraction']}")
     cols = ["controller", "point", *study.params, "seeds", "constraint_fraction", "max_e1_median", "max_e1_p95",
@@ -177,10 +180,12 @@ def write_report(study, out: str, table: str) -> str:
              "<h2>Every point</h2>", _table(rows, cols)]
     for name, title in figs:
         parts.append(f"<h3>{html.escape(title)}</h3><img src='{name}' alt='{html.escape(title)}'>")
-    path = os.path.join(out, "index.html")
-    with open(path, "w") as fh:
-        fh.write("\n".join(parts))
-    return path
+    return durable.write_atomic(os.path.join(out, "index.html"), "\n".join(parts))
+
+
+def save_png(fig, path: str) -> str:
+    """``fig`` as a PNG at ``path``, whole or not at all (pam_core.durable.write_atomic)."""
+    return durable.write_atomic(path, lambda fh: fig.savefig(fh, format="png", dpi=90))
 
 
 def _short(v) -> str:

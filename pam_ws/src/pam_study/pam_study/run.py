@@ -1,6 +1,8 @@
 """Running a study: chunks of (controller, point, seeds) on the batch/kernel path, on local processes
 (one per core) or a Dask distributed cluster; each finished chunk written atomically, so that a
 restarted study skips what is done; the tidy table assembled from the chunks in a fixed order.
+Every file goes through pam_core.durable: a write that fails raises
+:class:`~pam_core.durable.WriteFailed` naming it, and the chunks written before it stay whole.
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import os
 import sys
 import time
 
+from pam_core import durable
 from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_batch, warm_up
 from pam_offline.runner import run_batch
 from pam_study.spec import METRICS, Study, StudyError, configure, spread_values
@@ -73,15 +76,6 @@ def _job(study: Study, task) -> dict:
             "spread_seed": study.spread_seed}
 
 
-def _write_atomic(path: str, text: str) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 class Progress:
     """A progress bar with the estimated time left, on stderr."""
 
@@ -132,7 +126,7 @@ def connect(address: str):
 
 def run_study(study: Study, out: str, workers: int | None = None, client=None, quiet: bool = False) -> str:
     """Run (or resume) ``study`` into ``out``; returns the path of the tidy table (results.csv)."""
-    os.makedirs(os.path.join(out, "chunks"), exist_ok=True)
+    durable.make_folder(os.path.join(out, "chunks"))
     meta_path = os.path.join(out, "study.json")
     digest = study.digest()
     if os.path.exists(meta_path):
@@ -140,10 +134,10 @@ def run_study(study: Study, out: str, workers: int | None = None, client=None, q
             if json.load(fh).get("digest") != digest:
                 raise StudyError(f"{out} holds the results of another study (digest differs); use another --out")
     else:
-        _write_atomic(meta_path, json.dumps({"digest": digest, "study": os.path.abspath(study.path),
-                                             "columns": columns(study)}, indent=1))
+        durable.write_atomic(meta_path, json.dumps({"digest": digest, "study": os.path.abspath(study.path),
+                                                    "columns": columns(study)}, indent=1))
     for name in os.listdir(os.path.join(out, "chunks")):    # half-written chunks of a killed run
-        if ".csv.tmp" in name:
+        if ".csv.tmp" in name:          # (pam_core.durable.temp_path: .<name>.tmp-<pid>-<random>)
             os.remove(os.path.join(out, "chunks", name))
     all_tasks = tasks(study)
     chunk_path = {t[0]: os.path.join(out, "chunks", t[0] + ".csv") for t in all_tasks}
@@ -152,7 +146,7 @@ def run_study(study: Study, out: str, workers: int | None = None, client=None, q
                         else sys.stderr)
 
     def done(tid: str, text: str, n_seeds: int) -> None:
-        _write_atomic(chunk_path[tid], text)
+        durable.write_atomic(chunk_path[tid], text)
         progress.update(n_seeds * study.trials)
 
     jobs = [_job(study, t) for t in todo]
@@ -214,12 +208,9 @@ def _run_dask(client, jobs, done) -> None:
 
 def assemble(study: Study, out: str, all_tasks, chunk_path) -> str:
     """results.csv: header, then every chunk in task order (streamed: memory stays one chunk)."""
-    path = os.path.join(out, "results.csv")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write(",".join(columns(study)) + "\n")
+    def write(fh) -> None:
+        fh.write((",".join(columns(study)) + "\n").encode())
         for t in all_tasks:
-            with open(chunk_path[t[0]]) as part:
+            with open(chunk_path[t[0]], "rb") as part:
                 fh.write(part.read())
-    os.replace(tmp, path)
-    return path
+    return durable.write_atomic(os.path.join(out, "results.csv"), write)
