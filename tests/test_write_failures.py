@@ -321,6 +321,31 @@ def test_pam_experiment_stops_when_its_recorder_cannot_write_the_bag(tmp_path, r
     assert leftover_nodes(ros_domain_id) == []
 
 
+# -- pam_conformance --json -----------------------------------------------------------------------
+@pytest.mark.ros
+def test_pam_conformance_whose_json_cannot_be_written_prints_the_table_then_exits_4(tmp_path, ros_domain_id):
+    from pam_bringup.processes import NodeProcess, ros_args, stop_all
+
+    report = tmp_path / "conformance.json"
+    procs = [NodeProcess("pam_plant", "plant_node", ros_args(), env=dict(os.environ),
+                         log_path=str(tmp_path / "plant_node.log"))]
+    try:
+        check = NodeProcess("pam_conformance", "pam_conformance", ["--json", str(report), "--duration", "1"],
+                            env={**os.environ, durable.FAULTS_ENV: "*/conformance.json=EIO"},
+                            log_path=str(tmp_path / "conformance.log"))
+        procs.append(check)
+        code = check.proc.wait(timeout=120)
+    finally:
+        stop_all(procs)
+    text = check.log_text()
+    assert code == 4, text
+    assert "pam_conformance: " in text                         # the table and its verdict came first
+    assert stopped_lines(text, "pam_conformance") == [
+        f"[pam_conformance] stopped: cannot write {report}: Input/output error"]
+    assert not report.exists()
+    assert leftovers(tmp_path) == []
+
+
 # -- a real full filesystem ----------------------------------------------------------------------
 @pytest.fixture
 def small_tmpfs(tmp_path):

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from pam_core import strict_json
+from pam_core import durable, strict_json
 from pam_offline.cli import parse_sets
 from pam_offline.config import load_config
 from pam_offline.runner import run_batch, write_summary
@@ -151,13 +151,16 @@ def main(argv=None) -> int:
     print(f"\nwall time: paper's law {t_paper:.1f} s ({args.trials} trials), {args.law} {t_new:.1f} s "
           f"({n_new} trials), {len(seeds)} seeds vectorised; shared machine, rough figures", flush=True)
     if args.out:
-        for name, runs in (("barrier", paper_runs), (args.law, new_runs)):
-            for s in runs:
-                write_summary(os.path.join(args.out, name, f"seed_{s['seed']}"), s)
         doc = {"seeds": seeds, "law": args.law, "params": params, "paper": paper, "new": new_long or new,
                "checks": [{"target": t, "passed": ok, "figures": f} for t, ok, f in checks]}
-        os.makedirs(args.out, exist_ok=True)
-        strict_json.write(os.path.join(args.out, "comparison.json"), doc)
+        try:
+            for name, runs in (("barrier", paper_runs), (args.law, new_runs)):
+                for s in runs:
+                    write_summary(os.path.join(args.out, name, f"seed_{s['seed']}"), s)
+            strict_json.write(os.path.join(durable.make_folder(args.out), "comparison.json"), doc)
+        except durable.WriteFailed as exc:
+            print(f"[pam_bench_law] stopped: {exc}", file=sys.stderr, flush=True)
+            return durable.EXIT_WRITE_FAILED
         print(f"[pam_bench_law] wrote {os.path.join(args.out, 'comparison.json')}")
     return 0 if all(ok for _, ok, _ in checks) else 1
 
