@@ -349,24 +349,31 @@ def test_pam_conformance_whose_json_cannot_be_written_prints_the_table_then_exit
 # -- a real full filesystem ----------------------------------------------------------------------
 @pytest.fixture
 def small_tmpfs(tmp_path):
-    """A 1 MiB tmpfs mounted in tmp_path (root only; skipped where mount is refused)."""
-    mnt = tmp_path / "small"
-    mnt.mkdir()
+    """``small_tmpfs(size)``: a tmpfs of ``size`` (mount's syntax, e.g. ``1m``) mounted in tmp_path
+    (root only; skipped where mount is refused); unmounted at teardown."""
     if os.geteuid() != 0 or not shutil.which("mount"):
         pytest.skip("a tmpfs needs root (mount -t tmpfs)")
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", f"pam_write_{uuid.uuid4().hex[:8]}", str(mnt)],
-                          capture_output=True, text=True)
-    if done.returncode != 0:
-        pytest.skip(f"mount -t tmpfs refused here: {done.stderr.strip()[:200]}")
-    yield mnt
-    subprocess.run(["umount", "-l", str(mnt)], check=False)
+    mounted = []
+
+    def mount(size: str):
+        mnt = tmp_path / f"small_{len(mounted)}"
+        mnt.mkdir()
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", f"pam_write_{uuid.uuid4().hex[:8]}",
+                               str(mnt)], capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"mount -t tmpfs refused here: {done.stderr.strip()[:200]}")
+        mounted.append(mnt)
+        return mnt
+    yield mount
+    for mnt in mounted:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
 @pytest.mark.ros        # (starts one process: pam_offline, no ROS)
 def test_pam_offline_on_a_tmpfs_that_fills_exits_4_and_leaves_only_whole_files(tmp_path, small_tmpfs):
     from pam_bringup.processes import executable
 
-    out = small_tmpfs / "out"
+    out = small_tmpfs("1m") / "out"
     # 1 s trials: about 115 kB of trace each, so the 1 MiB filesystem fills within the 20 trials
     done = subprocess.run([executable("pam_offline", "pam_offline"), "--config", short_config(tmp_path),
                            "--trials", "20", "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
@@ -382,3 +389,27 @@ def test_pam_offline_on_a_tmpfs_that_fills_exits_4_and_leaves_only_whole_files(t
         summary = json.loads((out / "summary.json").read_text())
         assert [t["k"] for t in summary["trials"]] == list(range(len(traces)))
         assert summary["stopped_early"].startswith("WriteFailed: cannot write ")
+
+
+@pytest.mark.ros
+def test_pam_experiment_on_a_tmpfs_that_fills_exits_4_with_whole_files_and_the_trials_before(
+        tmp_path, small_tmpfs, ros_domain_id):
+    from pam_bringup.processes import leftover_nodes
+
+    # per 1.5 s trial: a trace of 42 pages (171 kB) after the ILC's weights of 21 pages (86 kB); at
+    # 948 kB (237 pages) the 4th trace is the first write that does not fit, 21 pages from either edge
+    out = small_tmpfs("948k") / "run"
+    done = run_experiment_command(tmp_path, out, "", "--no-record", trials=8)
+    assert done.returncode == 4, done.stdout + done.stderr
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"[pam_experiment] stopped: cannot write {out}/"), lines
+    assert lines[0].endswith(": No space left on device")
+    assert leftovers(out) == []
+    traces = sorted(os.listdir(out / "traces"))
+    for name in traces:
+        assert len(load_trace(str(out / "traces" / name))["t"]) == 1501
+    summary = json.loads((out / "summary.json").read_text())
+    assert [t["k"] for t in summary["trials"]] == list(range(len(traces))) and 1 <= len(traces) < 8
+    assert summary["stopped_early"].startswith("WriteFailed: cannot write ")
+    assert all(p == {"exit": 0, "stopped_by": "SIGINT"} for p in summary["processes"].values())
+    assert leftover_nodes(ros_domain_id) == []
