@@ -101,6 +101,18 @@ def test_add_trial_keeps_the_summary_and_the_file_of_the_trials_before_when_its_
     assert leftovers(tmp_path) == []
 
 
+def test_an_interrupt_inside_a_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    path = tmp_path / "summary.json"
+    durable.write_atomic(str(path), "old")
+
+    def interrupted(fh):          # pam_experiment's SIGINT handler raises between two writes
+        fh.write(b"half")
+        raise KeyboardInterrupt("SIGINT")
+    with pytest.raises(KeyboardInterrupt):
+        durable.write_atomic(str(path), interrupted)
+    assert os.listdir(tmp_path) == ["summary.json"] and path.read_text() == "old"
+
+
 # -- pam_experiment's files, without processes ----------------------------------------------------
 def test_a_params_file_that_cannot_be_written_leaves_the_old_one_whole(tmp_path):
     from pam_bringup.experiment import write_params_file

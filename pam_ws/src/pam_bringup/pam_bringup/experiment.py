@@ -10,14 +10,17 @@ ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node onl
 environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), requests the first trial (the ILC node advances the others,
 ``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
-figures), DIR/traces/trial_KKK.npz (pam_offline's trace writer) and the learned weights in
+figures; written again, whole, after every trial), DIR/traces/trial_KKK.npz (pam_offline's trace
+writer, as each trial ends) and the learned weights in
 DIR/weights (one file per trial, pam_core.ilc.weights_store).  Unless ``--no-record``, every topic of
 the stack goes to the rosbag2 (MCAP) bag DIR/bag (pam_record, started before the first trial and
 stopped after the nodes), but for the two per-period topics (``LOOP_TOPICS``): the bag holds every
 sample's state and command in the ILC's blocks (pam/ilc/signals), and the recorder would be one
 more reader of every period's two messages (docs/observability.md, "Every experiment records its bag");
 ``--record-loop-topics`` records them as well.  Every process is stopped at the end (SIGINT, then SIGTERM, then
-SIGKILL); their logs are in DIR/logs.
+SIGKILL); their logs are in DIR/logs.  A write that fails (its own or the recorder's) stops the run
+the same way: one line ``[pam_experiment] stopped: cannot write <path>: <cause>``, exit status 4
+(pam_core.durable.EXIT_WRITE_FAILED), summary.json holding the trials before it (docs/tools.md).
 """
 from __future__ import annotations
 

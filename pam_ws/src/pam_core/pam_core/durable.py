@@ -162,6 +162,10 @@ def write_atomic(path: str, payload: Payload, mode: int = 0o644) -> str:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise exc if isinstance(exc, WriteFailed) else WriteFailed(path, exc) from exc
+    except BaseException:           # (a KeyboardInterrupt from a signal handler): no temporary file left
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
     _fsync_folder(os.path.dirname(path))
     return path
 
