@@ -162,6 +162,10 @@ def write_atomic(path: str, payload: Payload, mode: int = 0o644) -> str:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise exc if isinstance(exc, WriteFailed) else WriteFailed(path, exc) from exc
+    except BaseException:           # (a KeyboardInterrupt from a signal handler): no temporary file left
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
     _fsync_folder(os.path.dirname(path))
     return path
 
@@ -211,3 +215,13 @@ class Stream:
 def open_stream(path: str, append: bool = False) -> Stream:
     """A :class:`Stream` on ``path`` (truncated, or appended to)."""
     return Stream(path, append)
+
+
+def make_folder(path: str) -> str:
+    """``path`` made (with its parents) if need be; an ``OSError`` comes out as
+    :class:`WriteFailed` naming it, as every failed write does."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as exc:
+        raise WriteFailed(os.fspath(path), exc) from exc
+    return path
