@@ -1,6 +1,6 @@
 """The weight store (pam_core.ilc.weights_store): round trip of real learned memory, atomicity under
 crashes (simulated and SIGKILL of a real writer), refusal of truncated / corrupt / mismatched /
-escaping / pickled files."""
+escaping / pickled files, a write that fails (the write layer's fault injection)."""
 from __future__ import annotations
 
 import os
@@ -14,8 +14,10 @@ import zipfile
 import numpy as np
 import pytest
 
+from pam_core import durable
+from pam_core.ilc import weights_store
 from pam_core.ilc.controllers import TrialSpec, make_controller
-from pam_core.ilc.weights_store import WeightsError, WeightStore, expected_shapes, file_name
+from pam_core.ilc.weights_store import TEMP_RE, WeightsError, WeightStore, expected_shapes, file_name
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
 
@@ -114,11 +116,13 @@ def test_temp_file_written_but_never_renamed_is_ignored_and_cleaned(tmp_path, ba
     store = WeightStore(tmp_path)
     save_trial(store, ctrl, 0)
     p1 = save_trial(store, ctrl, 1)
-    # the crash: trial 2 written completely to its temporary file, the rename never happens
-    tmp = store._temp_name(os.path.join(store.directory, file_name(2)))
+    # the crash: trial 2 written completely to its temporary file (the write layer's name), the rename
+    # never happens
+    tmp = durable.temp_path(os.path.join(store.directory, file_name(2)))
     other = {n: a + 1.0 for n, a in ctrl.memory().items()}
-    store._write_temp(tmp, 2, "barrier", ctrl.learning_params(), other, {})
-    assert os.path.exists(tmp)
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **store._entries(2, "barrier", ctrl.learning_params(), other, {}))
+    assert TEMP_RE.match(os.path.basename(tmp)) and os.path.exists(tmp)
     assert store.list()[-1] == p1                        # readers never see the temporary file
 
     reopened = WeightStore(tmp_path)                      # what a restarted node does
@@ -127,6 +131,50 @@ def test_temp_file_written_but_never_renamed_is_ignored_and_cleaned(tmp_path, ba
     assert rec.k == 1
     np.testing.assert_array_equal(rec.memory["eta"], ctrl.memory()["eta"])
 
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EIO"])
+def test_a_save_that_cannot_be_written_raises_write_failed_naming_the_file_and_leaves_the_directory_as_it_was(
+        tmp_path, barrier_after_one_trial, code):
+    import errno
+
+    _, ctrl, _ = barrier_after_one_trial
+    store = WeightStore(tmp_path)
+    p0 = save_trial(store, ctrl, 0)
+    before = {e: (tmp_path / e).read_bytes() for e in os.listdir(tmp_path)}
+    with durable.inject("*/trial_000001.weights.npz", getattr(errno, code)):
+        with pytest.raises(durable.WriteFailed) as failed:
+            save_trial(store, ctrl, 1)
+    final = os.path.join(store.directory, file_name(1))
+    assert failed.value.path == final and failed.value.errno == getattr(errno, code)
+    assert str(failed.value) == f"cannot write {final}: {os.strerror(getattr(errno, code))}"
+    # no temporary file, no half file: the directory holds exactly what it held
+    assert {e: (tmp_path / e).read_bytes() for e in os.listdir(tmp_path)} == before
+    assert store.list() == [p0]
+    assert save_trial(store, ctrl, 1) == final          # the disk has room again: the same store writes on
+
+
+def test_a_temporary_file_of_a_save_under_way_in_this_process_is_never_cleaned(tmp_path, barrier_after_one_trial):
+    _, ctrl, _ = barrier_after_one_trial
+    store = WeightStore(tmp_path)
+    seen = []
+
+    def reopen_inside_the_write(fh):
+        # a second store opened on the directory while this process's save is between its
+        # temporary file and the rename: that temporary file stays
+        temps = [e for e in os.listdir(tmp_path) if TEMP_RE.match(e)]
+        seen.append((temps, WeightStore(tmp_path).removed_temps))
+        np.savez(fh, **store._entries(0, "barrier", ctrl.learning_params(), ctrl.memory(), {}))
+
+    final = os.path.join(store.directory, file_name(0))
+    weights_store._IN_FLIGHT.add(final)
+    try:
+        durable.write_atomic(final, reopen_inside_the_write)
+    finally:
+        weights_store._IN_FLIGHT.discard(final)
+    (temps, removed), = seen
+    assert len(temps) == 1 and temps[0].startswith(f".{file_name(0)}.tmp-{os.getpid()}-") and removed == []
+    assert store.load(final).k == 0
 
 WRITER = textwrap.dedent("""
     import sys

@@ -6,9 +6,13 @@ other gains) teaches nonsense.  So:
 
 * one file per completed trial, ``trial_<k:06d>.weights.npz`` in one directory; older files are
   kept (``keep`` prunes the oldest when given);
-* a file is written to a temporary file in the same directory, fsync'ed, renamed over its final
-  name (atomic on POSIX), then the directory is fsync'ed: after a crash at any moment a reader
-  sees the previous state or the new one, never half a file;
+* a file is written through the write layer (pam_core.durable.write_atomic): to a temporary
+  file in the same directory (``durable.temp_path``: ``.<name>.tmp-<pid>-<random>``), fsync'ed,
+  renamed over its final name (atomic on POSIX), then the directory is fsync'ed: after a crash at
+  any moment a reader sees the previous state or the new one, never half a file.  A write that
+  fails (a full disk, an I/O error, a fault injected by ``PAM_WRITE_FAULTS``) raises
+  ``durable.WriteFailed`` (an ``OSError``: ``cannot write <path>: <cause>``), its temporary file
+  removed and the files before it untouched;
 * the format is a plain ``.npz`` (zip of ``.npy``) read with ``np.load(allow_pickle=False)``:
   a JSON header (entry ``header``, UTF-8 bytes as uint8) and one entry ``memory.<name>`` per
   array.  The header holds the format name and version, k, the controller, the learning
@@ -19,8 +23,9 @@ other gains) teaches nonsense.  So:
   raises and names the newest older file that would load, so the operator decides;
 * paths are resolved and confined to the directory; memory and controller names are limited
   to ``[A-Za-z0-9_.-]``;
-* temporary files left by a crashed writer are ignored by readers and removed by the next store
-  opened on the directory;
+* temporary files left by a crashed writer (``TEMP_RE``: durable.temp_path's names of weights
+  files, and probe files) are ignored by readers and removed by the next store opened on the
+  directory, but for those of this process's saves under way;
 * one owner per directory: a long-lived writer (the ILC node) takes the directory's lock with
   :meth:`WeightStore.acquire` (an exclusive ``flock`` on the directory itself, held until
   :meth:`WeightStore.close` or the process ends, so a killed owner leaves nothing that blocks);
@@ -57,6 +62,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pam_core import durable
+
 FORMAT = "pam_ilc.weights"
 VERSION = 2                   # 2: the header records the run; version 1 files (no run) still load
 READ_VERSIONS = (1, 2)
@@ -64,14 +71,16 @@ HEADER_KEY = "header"
 ARRAY_PREFIX = "memory."
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 FILE_RE = re.compile(r"^trial_(\d{6,})\.weights\.npz$")
-TEMP_RE = re.compile(r"^\.(?:trial_\d{6,}\.weights\.npz\.tmp|probe)-(\d+)-[0-9a-f]+$")
+# a temporary file: durable.temp_path of a weights file (".<name>.tmp-<pid>-<hex>"), or a probe file
+TEMP_RE = re.compile(r"^\.(?:(?P<target>trial_\d{6,}\.weights\.npz)\.tmp|probe)-(\d+)-[0-9a-f]+$")
 RUN_RE = re.compile(r"^[0-9A-Za-z_.-]{1,64}$")
 MAX_BYTES = 1 << 30           # default budget of one file: on disk and unpacked (1 GiB)
 MAX_HEADER_BYTES = 1 << 24    # the JSON header entry (16 MiB)
 MAX_ENTRIES = 1001            # header + up to 1000 arrays
 ARRAY_KINDS = "fiub"          # float, signed/unsigned integer, bool: nothing needing pickle
 
-# temporary files this process is writing right now (never cleaned from under a running save)
+# the weights files this process is saving right now: their temporary files are never cleaned
+# from under the save
 _IN_FLIGHT: set[str] = set()
 
 
@@ -311,9 +320,10 @@ class WeightStore:
             if not m:
                 continue
             path = os.path.join(self.directory, entry)
-            pid = int(m.group(1))
+            pid = int(m.group(2))
+            target = m.group("target") and os.path.join(self.directory, m.group("target"))
             mine = pid == os.getpid()
-            if (mine and path not in _IN_FLIGHT) or (not mine and not _pid_alive(pid)):
+            if (mine and target not in _IN_FLIGHT) or (not mine and not _pid_alive(pid)):
                 try:
                     os.unlink(path)
                     removed.append(path)
@@ -352,11 +362,15 @@ class WeightStore:
             while os.path.lexists(target):
                 n += 1
                 target = f"{base}.{n}"
-            os.mkdir(target)
-            for path in paths:
-                os.rename(path, os.path.join(target, os.path.basename(path)))
-            _fsync_dir(target)
-            _fsync_dir(self.directory)
+            try:
+                os.mkdir(target)
+                for path in paths:
+                    os.rename(path, os.path.join(target, os.path.basename(path)))
+                _fsync_dir(target)
+                _fsync_dir(self.directory)
+            except OSError as exc:          # what was moved stays in the archive; nothing is deleted
+                raise WeightsError(f"{self.directory}: the earlier weights could not be archived to {target} "
+                                   f"({exc.strerror or exc})") from None
         else:
             target = None
         self.run = new_run_id()
@@ -364,37 +378,28 @@ class WeightStore:
 
     # -- writing ----------------------------------------------------------------------------
     def save(self, k: int, controller: str, params: dict, memory: dict, meta: dict | None = None) -> str:
-        """Store what was learned in trial ``k``; returns the file's path."""
+        """Store what was learned in trial ``k``; returns the file's path.  ``WeightsError`` for
+        what is not storable (names, dtypes, non-finite values, another run's directory), checked
+        before anything is written; ``durable.WriteFailed`` naming the file when the write fails
+        (the directory then holds what it held before)."""
         final = os.path.join(self.directory, file_name(self._check_k(k)))
         if self.run is None:
             if self.runs():
                 raise WeightsError(f"{self.directory}: holds weights of an earlier run; resume from them "
                                    f"(load_latest) or start a new run (start_fresh) before saving")
             self.run = new_run_id()
-        tmp = self._temp_name(final)
-        _IN_FLIGHT.add(tmp)
+        entries = self._entries(k, controller, params, memory, meta)
+        _IN_FLIGHT.add(final)
         try:
-            self._write_temp(tmp, k, controller, params, memory, meta)
-            os.replace(tmp, final)
-            _fsync_dir(self.directory)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
+            durable.write_atomic(final, lambda fh: np.savez(fh, **entries))
         finally:
-            _IN_FLIGHT.discard(tmp)
+            _IN_FLIGHT.discard(final)
         self._prune()
         return final
 
-    def _temp_name(self, final: str) -> str:
-        base = os.path.basename(final)
-        return os.path.join(self.directory, f".{base}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
-
-    def _write_temp(self, tmp: str, k: int, controller: str, params: dict, memory: dict,
-                    meta: dict | None) -> None:
-        """Write the complete file to ``tmp`` and fsync it (the step before the rename)."""
+    def _entries(self, k: int, controller: str, params: dict, memory: dict, meta: dict | None) -> dict:
+        """The file's ``.npz`` entries (the JSON header and a copy of every array), or
+        ``WeightsError`` for what cannot be stored."""
         if not isinstance(controller, str) or not NAME_RE.match(controller):
             raise WeightsError(f"controller name {controller!r}: only [A-Za-z0-9_.-] allowed")
         arrays = {}
@@ -422,11 +427,7 @@ class WeightStore:
             raise WeightsError(f"trial {k}: params/meta not JSON serialisable ({exc})") from exc
         entries = {HEADER_KEY: np.frombuffer(blob, dtype=np.uint8)}
         entries.update({ARRAY_PREFIX + n: a for n, a in arrays.items()})
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **entries)
-            fh.flush()
-            os.fsync(fh.fileno())
+        return entries
 
     def _prune(self) -> None:
         if self.keep is None:
