@@ -3,7 +3,8 @@ and which trial, the done set, stamp -> sample index, the state rules (stamps go
 at the first state at or after the start, a re-sent state answered again, late join), the status
 rules (superseded, reset during the trial), the shared facts, the stale-sensor watchdog, the
 running smallest barrier margin, the trial's end (summary entry, counters, the next trial), the
-weights policy (one owner, resume, fresh start, archive, a failed save) and the refusals it counts.
+weights policy (one owner, resume, fresh start, archive, a trial whose learning could not be stored:
+not ok, no next trial, the memory back to the stored one) and the refusals it counts.
 
 Every test drives a real barrier controller on the paper's references; the commands are checked
 against a TrialRunner (the object pam_offline drives) fed the same states."""
@@ -17,12 +18,14 @@ import socket
 import numpy as np
 import pytest
 
+from pam_core import durable
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controller_side import ControllerConfig, ControllerSide
 from pam_core.ilc.controllers import REGISTRY, TrialSpec, make_controller
 from pam_core.ilc.error_tracking import shapes
 from pam_core.ilc.safety import StateLimits
 from pam_core.ilc.trial_runner import TrialRunner
+from pam_core.ilc.weights_store import WeightStore, file_name
 from pam_core.plant.model import PamParameters
 from pam_core.reference.trajectories import paper_pair
 
@@ -438,15 +441,69 @@ def test_weights_of_another_controller_stop_the_start_naming_the_difference(tmp_
         Side(weights_dir=str(weights))
 
 
-def test_a_failed_save_is_logged_and_the_summary_goes_out_without_weights(tmp_path):
+def test_a_save_into_a_directory_gone_under_the_side_is_not_stored_and_the_summary_goes_out_without_weights(
+        tmp_path):
     weights = tmp_path / "weights"
     s = Side(weights_dir=str(weights))
     shutil.rmtree(weights)                                # the directory is gone under the running side
     s.start(0)
     done = s.finished(run_to_end(s))
-    assert done.status == "ok" and "weights" not in done.entry
-    assert [lv for lv, t in s.logs if "trial 0: weights not stored" in t] == ["error"]
-    assert s.side.next_k == 1
+    final = os.path.join(str(weights), file_name(0))
+    assert done.status == "not_stored" and "weights" not in done.entry
+    assert done.reason == f"weights not stored: cannot write {final}: No such file or directory"
+    assert (done.entry["status"], done.entry["reason"]) == (done.status, done.reason)
+    assert s.side.next_k == 0                             # nothing stored: a restart starts at trial 0
+    level, line = s.side.end_line(done)
+    assert level == "error" and line.startswith(f"trial 0 not_stored: {done.reason}; J = ")
+    assert line.endswith("the learning is back to no stored weights (a fresh memory), and a restart resumes at trial 0")
+
+
+def learned_then_not_stored(weights):
+    """A side (auto_advance) that stored trial 0 and whose store of trial 1 fails with ENOSPC."""
+    s = Side(settings={"auto_advance": True}, weights_dir=str(weights))
+    s.start(0)
+    assert s.finished(run_to_end(s, 0)).request_next
+    with durable.inject("*/weights/trial_000001.weights.npz") as fault:
+        s.start(1)
+        done = s.finished(run_to_end(s, 1))
+    assert fault.seen == 1
+    return s, done
+
+
+def test_a_trial_whose_weights_cannot_be_written_is_not_stored_asks_for_no_next_trial_and_diagnostics_show_it(
+        tmp_path):
+    weights = tmp_path / "weights"
+    s, done = learned_then_not_stored(weights)
+    final = os.path.join(str(weights), file_name(1))
+    reason = f"weights not stored: cannot write {final}: No space left on device"
+    assert (done.status, done.reason, done.request_next) == ("not_stored", reason, False)
+    assert "weights" not in done.entry and done.entry["status"] == "not_stored" and done.entry["reason"] == reason
+    assert done.entry["constraint_ok"] and len(done.columns["x1"]) == N + 1     # the trial itself ran whole
+    assert sorted(os.listdir(weights)) == [file_name(0)]                       # no temporary file, nothing half
+    values, _, problems = s.side.diagnostics(1, {})
+    assert (values["last_status"], values["trials_ok"], values["trials_not_stored"]) == ("not_stored", 1, 1)
+    assert values["next_k"] == 1 and problems == [f"trial 1 not_stored: {reason}"]
+    assert s.side.end_line(done) == ("error", f"trial 1 not_stored: {reason}; J = {done.J:.6f} rad; no next trial "
+                                     f"requested: the learning is back to trial 0's stored weights, and a restart "
+                                     f"resumes at trial 1")
+    assert s.logs == []                                   # the node logs that one line (end_line), nothing else
+
+
+def test_after_a_trial_not_stored_the_side_teaches_on_from_the_stored_memory_as_a_restart_does(tmp_path):
+    weights = tmp_path / "weights"
+    s, _ = learned_then_not_stored(weights)
+    stored0 = make_controller("barrier", {}, SPEC)
+    stored0.load_memory(WeightStore(str(weights), writable=False).load(file_name(0)).memory, 0)
+    samples = [(0, X1_0, 0.0), (1, X1_0 + 1e-5, 0.01)]
+    want, _ = offline(samples, k=2, controller=stored0)
+    s.start(2)                                           # asked for by hand: the memory of trial 0, not of 1
+    for i, x1, x2 in samples:
+        s.state(START + i * DT_NS, x1, x2)
+    assert [(u_l, u_r) for _, u_l, u_r in s.sent[-2:]] == want          # (trials 0 and 1 had these stamps too)
+    assert want != offline(samples, k=2)[0]                                 # and a fresh memory would differ
+    s.side.shutdown()
+    again = Side(weights_dir=str(weights))                # the restart: from the last stored trial, trial 1 again
+    assert again.side.next_k == 1 and again.side.resumed_from.endswith(file_name(0))
 
 
 # -- refusals -----------------------------------------------------------------------------------

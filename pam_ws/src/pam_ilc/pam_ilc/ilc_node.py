@@ -157,11 +157,12 @@ class IlcNode(Node):
             contract.publish(self, self.signals_pub, contract.signals_block_msg(k, self.side.field_names, rows))
 
     def _publish_finished(self, f) -> None:
-        """A trial's end: its last signals, trace and summary; with auto_advance the next trial."""
+        """A trial's end: its last signals, trace and summary, its log line; with auto_advance the
+        next trial (never after a trial whose learning could not be stored)."""
         self._publish_signals(f.k, f.signals)
         contract.publish(self, self.trace_pub, contract.trace_msg(f.k, f.columns))
         contract.publish(self, self.summary_pub, contract.json_msg(f.entry))
-        self.get_logger().info(f"trial {f.k} {f.status}{': ' + f.reason if f.reason else ''}; J = {f.J:.6f} rad")
+        self.side.log(*self.side.end_line(f))      # an error for a trial whose learning could not be stored
         if f.request_next:
             if self.trial_reset.service_is_ready():
                 self.trial_reset.call_async(Trigger.Request())

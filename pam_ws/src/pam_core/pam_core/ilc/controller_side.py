@@ -12,8 +12,12 @@ duties around it:
   stops the start, naming the holder), then the newest weights in it are loaded and learning
   resumes at the next trial; ``fresh_start`` begins a new
   run, refused on a directory holding weights unless ``archive_weights`` moves them aside; a
-  corrupt or mismatched file stops the start (ValueError).  At each trial's end the memory is saved;
-  a failed save is logged, the trial's summary goes out without ``weights``.
+  corrupt or mismatched file stops the start (ValueError).  At each trial's end the memory is saved.
+  A trial whose learning could not be stored (``durable.WriteFailed`` naming the file: a full disk, an
+  I/O error; or a ``WeightsError``) is not ok: its status is ``not_stored``, its reason ``weights not
+  stored: <why>``, its summary goes out without ``weights``, no next trial is requested, and the
+  controller goes back to the memory the store holds (the last trial stored, or none): what a
+  restart loads, so the lost trial is run again and nothing unrecorded ever teaches a later one.
 * **arming**: a trial runs once its status says ``running`` and its reference is here; a trial
   finished here (the done set) or already learned (k below the next trial, a restart while its
   status is latched) is never armed again.  The trial's shared facts (dt, T, samples, u_o, valve
@@ -36,8 +40,9 @@ duties around it:
   decimated live record every ``state_every`` samples, the running smallest barrier margin over
   the blocks sent and the samples since, the loop figures of pam_core.ilc.controller_loop.
 * **the trial's end**: the summary entry (TrialRunner's, with the loop figures), counters by
-  status, the collector paused for the trial (``gc``: disabled at arming, enabled and run at the
-  end), and whether to request the next trial (``auto_advance`` up to ``last_trial``).
+  status (``SUMMARY_STATUSES``), the collector paused for the trial (``gc``: disabled at arming,
+  enabled and run at the end), and whether to request the next trial (``auto_advance`` up to
+  ``last_trial``, never after a ``not_stored`` trial).
 
 ``settings`` is a mapping read when a value is used (the node's parameters that may change at
 runtime: ``sensor_timeout_s``, ``auto_advance``, ``last_trial``); ``clock()`` is monotonic s (the
@@ -64,6 +69,8 @@ from pam_core.ilc.weights_store import WeightsError, WeightsInUse, WeightStore, 
 from pam_core.loop_stats import LoopStats
 from pam_core.refusals import RefusalLog, quiet
 
+NOT_STORED = "not_stored"                   # the status of a trial whose learning could not be stored
+SUMMARY_STATUSES = ("ok", "aborted", "diverged", NOT_STORED)     # a trial summary's status, every one
 STATUS_FIELDS = ("k", "phase")              # what a trial status needs to be read at all
 RUNNING_FIELDS = ("start_ns", "T", "dt")     # and a running one, to be armed
 
@@ -167,6 +174,7 @@ class ControllerSide:
         self.refusals = RefusalLog(bad_kinds, log, clock=lambda: round(self.clock() * 1e9))
         self.next_k = 0
         self.resumed_from = self.archived_to = None
+        self.stored = None              # (k, memory) of the newest trial in the store: what a restart loads
         self.store = self._open_store()
         self.status = None
         self.references = {}            # k -> ReferenceSamples (the newest only)
@@ -217,6 +225,7 @@ class ControllerSide:
             self.ctrl.load_memory(rec.memory, rec.k)
             self.next_k = rec.k + 1
             self.resumed_from = rec.path
+            self.stored = (rec.k, rec.memory)
         return store
 
     def describe_start(self) -> str:
@@ -225,17 +234,29 @@ class ControllerSide:
                "fresh start" + (" (explicit)" if self.config.fresh_start else ""))
         return f"{self.name}, T={self.spec.T} s, dt={self.dt} s; {how}"
 
-    def _store(self, k: int, status: str, J: float) -> str | None:
-        """Save what trial k taught (its path), or log why it could not be stored (None)."""
+    def _store(self, k: int, status: str, J: float) -> tuple:
+        """Save what trial k taught: (its path, None); (None, None) for a controller that learns
+        nothing; (None, why) when it could not be stored (``why``: "cannot write <path>: <cause>")."""
         memory = self.ctrl.memory()
         if not memory:
-            return None
+            return None, None
         try:
-            return self.store.save(k=k, controller=self.name, params=self.ctrl.learning_params(),
+            path = self.store.save(k=k, controller=self.name, params=self.ctrl.learning_params(),
                                    memory=memory, meta={"status": status, "J": J})
         except (WeightsError, OSError) as exc:
-            self.log("error", f"trial {k}: weights not stored: {exc}")
-            return None
+            return None, str(exc)
+        self.stored = (k, memory)
+        return path, None
+
+    def _back_to_stored(self) -> int:
+        """The controller back to the memory the store holds (the newest trial stored, or a fresh
+        memory), as a restart would load it; the k of the next trial to learn."""
+        self.ctrl = self.runner.ctrl = make_controller(self.name, self.config.gains, self.spec)
+        if self.stored is None:
+            return 0
+        k, memory = self.stored
+        self.ctrl.load_memory(memory, k)
+        return k + 1
 
     # -- inputs: refusals, reference, status ------------------------------------------------------
     def refuse(self, what: str, kind: str, reason: str) -> None:
@@ -387,20 +408,37 @@ class ControllerSide:
         status, reason = rec.status, rec.reason
         run = self.runner
         entry = {**rec.entry, **self.loop_figures.figures(run.longest_gap)}
+        path = why = None
+        if self.store is not None and rec.begun:
+            path, why = self._store(k, status, rec.metrics["J"])
+        if path is not None:
+            entry["weights"] = path
+        self.next_k = k + 1
+        if why is not None:             # not stored: not ok, and never taught on from
+            reason = f"weights not stored: {why}" + (f" (the trial itself: {status}{': ' + reason if reason else ''})"
+                                                     if status != "ok" else "")
+            status = entry["status"] = NOT_STORED
+            entry["reason"] = reason
+            self.next_k = self._back_to_stored()
         self.trial_counts[status] += 1
         self.sample_counts.update(samples=rec.samples, saturated=run.saturated, filled=run.filled)
         self.last_summary = {**entry, "samples": rec.samples}
-        if self.store is not None and rec.begun:
-            path = self._store(k, status, rec.metrics["J"])
-            if path is not None:
-                entry["weights"] = path
-        self.next_k = k + 1
         self.collector.enable()
         self.collector.collect()
         last = self.settings["last_trial"]
-        request_next = bool(self.settings["auto_advance"]) and (last < 0 or k < last)
+        request_next = bool(self.settings["auto_advance"]) and (last < 0 or k < last) and status != NOT_STORED
         return (Output(k=k, finished=Finished(k, status, reason, rec.metrics["J"], rec.columns, entry, signals,
                                               request_next)),)
+
+    def end_line(self, f: Finished) -> tuple:
+        """(level, text): the one log line of a trial's end; an error for a trial not stored,
+        saying where the learning stands."""
+        text = f"trial {f.k} {f.status}{': ' + f.reason if f.reason else ''}; J = {f.J:.6f} rad"
+        if f.status != NOT_STORED:
+            return "info", text
+        back = f"trial {self.stored[0]}'s stored weights" if self.stored else "no stored weights (a fresh memory)"
+        return "error", (f"{text}; no next trial requested: the learning is back to {back}, and a restart "
+                         f"resumes at trial {self.next_k}")
 
     def close(self) -> None:
         """Release the weights directory (its lock): another controller may own it from now."""
@@ -458,7 +496,7 @@ class ControllerSide:
                   "joint_state_publishers": joint_state_publishers,
                   "last_trial": last["k"] if last else None, "last_status": last["status"] if last else None,
                   "last_J": last["J"] if last else None,
-                  **{f"trials_{s}": self.trial_counts[s] for s in ("ok", "aborted", "diverged")},
+                  **{f"trials_{s}": self.trial_counts[s] for s in SUMMARY_STATUSES},
                   **loop_values}
         current = (len(run.X1), run.saturated, run.filled) if tr is not None else (0, 0, 0)
         counters = {key: self.sample_counts[key.replace("_samples", "")] + now

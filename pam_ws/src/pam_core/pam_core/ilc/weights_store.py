@@ -384,7 +384,11 @@ class WeightStore:
         (the directory then holds what it held before)."""
         final = os.path.join(self.directory, file_name(self._check_k(k)))
         if self.run is None:
-            if self.runs():
+            try:
+                held = self.runs()
+            except OSError as exc:           # the directory is gone or unreadable: the file cannot be written
+                raise durable.WriteFailed(final, exc) from exc
+            if held:
                 raise WeightsError(f"{self.directory}: holds weights of an earlier run; resume from them "
                                    f"(load_latest) or start a new run (start_fresh) before saving")
             self.run = new_run_id()
