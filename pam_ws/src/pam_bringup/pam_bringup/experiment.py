@@ -113,6 +113,21 @@ PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers alr
 DEFAULT_PLACEMENT = "one-core"
 
 
+class TrialNotStored(RuntimeError):
+    """A trial whose learning the ILC node could not store: the run stops after it."""
+
+
+def not_stored_stop(entry: dict) -> str | None:
+    """The one line that stops the run after this trial summary entry, for a trial whose learning
+    the ILC node could not store (status ``not_stored``), or None."""
+    from pam_core.ilc.controller_side import NOT_STORED
+
+    if entry.get("status") != NOT_STORED:
+        return None
+    return (f"trial {entry['k']}: {entry.get('reason', 'weights not stored')}; the run stops here "
+            f"(--resume runs trial {entry['k']} again from the weights stored)")
+
+
 def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES,
                 placement: str = "spread") -> list[NodeProcess]:
     os.makedirs(log_dir, exist_ok=True)
@@ -553,6 +568,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             summary["trials"].append(entry)
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)
+            if not_stored_stop(entry):
+                raise TrialNotStored(not_stored_stop(entry))
         wall = time.monotonic() - t0
         summary["wall_s"] = wall
         summary["speed_vs_realtime"] = cfg.trials * cfg.spec.T / wall
@@ -661,6 +678,11 @@ def main(argv=None) -> int:
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
                       cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
+    except TrialNotStored as exc:
+        from pam_core.durable import EXIT_WRITE_FAILED
+
+        print(f"pam_experiment: {exc}", file=sys.stderr)
+        return EXIT_WRITE_FAILED
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1
