@@ -49,9 +49,9 @@ def test_weights_folder_failing_from_trial_2_stops_the_run_with_exit_4_and_a_res
     assert first.returncode == durable.EXIT_WRITE_FAILED, first.stderr[-3000:]
     final2 = os.path.realpath(os.path.join(wdir, file_name(2)))
     reason = f"weights not stored: cannot write {final2}: No space left on device"
-    errors = [line for line in first.stderr.splitlines() if line.startswith("pam_experiment:")]
-    assert errors == [f"pam_experiment: trial 2: {reason}; the run stops here (--resume runs trial 2 again from "
-                      f"the weights stored)"], first.stderr[-3000:]
+    errors = [line for line in first.stderr.splitlines() if "pam_experiment" in line]
+    assert errors == [f"[pam_experiment] stopped: trial 2: {reason}; the run stops here (--resume runs trial 2 "
+                      f"again from the weights stored)"], first.stderr[-3000:]
     trials = trials_of(out)
     assert [(t["k"], t["status"]) for t in trials] == [(0, "ok"), (1, "ok"), (2, "not_stored")]
     assert trials[2]["reason"] == reason and "weights" not in trials[2]

@@ -678,10 +678,10 @@ def main(argv=None) -> int:
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
                       cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
-    except TrialNotStored as exc:
+    except TrialNotStored as exc:       # every node stopped (run's finally); summary.json holds that trial
         from pam_core.durable import EXIT_WRITE_FAILED
 
-        print(f"pam_experiment: {exc}", file=sys.stderr)
+        print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return EXIT_WRITE_FAILED
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
