@@ -122,7 +122,7 @@ def test_temp_file_written_but_never_renamed_is_ignored_and_cleaned(tmp_path, ba
     other = {n: a + 1.0 for n, a in ctrl.memory().items()}
     with open(tmp, "wb") as fh:
         np.savez(fh, **store._entries(2, "barrier", ctrl.learning_params(), other, {}))
-    assert TEMP_RE.match(os.path.basename(tmp)) and os.path.exists(tmp)
+    assert int(TEMP_RE.match(os.path.basename(tmp)).group(1)) == os.getpid() and os.path.exists(tmp)
     assert store.list()[-1] == p1                        # readers never see the temporary file
 
     reopened = WeightStore(tmp_path)                      # what a restarted node does

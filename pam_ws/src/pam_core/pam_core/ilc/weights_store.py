@@ -72,7 +72,7 @@ ARRAY_PREFIX = "memory."
 NAME_RE = re.compile(r"^[A-Za-z0-9_.-]{1,100}$")
 FILE_RE = re.compile(r"^trial_(\d{6,})\.weights\.npz$")
 # a temporary file: durable.temp_path of a weights file (".<name>.tmp-<pid>-<hex>"), or a probe file
-TEMP_RE = re.compile(r"^\.(?:(?P<target>trial_\d{6,}\.weights\.npz)\.tmp|probe)-(\d+)-[0-9a-f]+$")
+TEMP_RE = re.compile(r"^\.(?:trial_\d{6,}\.weights\.npz\.tmp|probe)-(\d+)-[0-9a-f]+$")     # group 1: the pid
 RUN_RE = re.compile(r"^[0-9A-Za-z_.-]{1,64}$")
 MAX_BYTES = 1 << 30           # default budget of one file: on disk and unpacked (1 GiB)
 MAX_HEADER_BYTES = 1 << 24    # the JSON header entry (16 MiB)
@@ -320,8 +320,8 @@ class WeightStore:
             if not m:
                 continue
             path = os.path.join(self.directory, entry)
-            pid = int(m.group(2))
-            target = m.group("target") and os.path.join(self.directory, m.group("target"))
+            pid = int(m.group(1))
+            target = os.path.join(self.directory, entry[1:].rsplit(".tmp-", 1)[0])    # (a probe's: no save)
             mine = pid == os.getpid()
             if (mine and target not in _IN_FLIGHT) or (not mine and not _pid_alive(pid)):
                 try:
