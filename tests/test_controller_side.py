@@ -343,6 +343,7 @@ def test_a_trial_to_its_end_gives_the_runners_summary_entry_with_loop_figures_co
     _, runner = offline([(i, float(x1[i]), float(x2[i])) for i in range(N + 1)])
     expected = runner.finish().entry
     assert done.status == "ok" and done.request_next and done.J == expected["J"]
+    assert s.side.end_line(done) == ("info", f"trial 0 ok; J = {done.J:.6f} rad")
     assert {k: done.entry[k] for k in expected} == expected                  # the TrialRunner's entry, bit for bit
     assert done.entry["filled_samples"] == 0 and done.entry["ilc_states"] == N + 1
     assert done.entry["ilc_longest_gap"] == 0 and "ilc_states_missed" not in done.entry
