@@ -40,10 +40,9 @@ from hypothesis import Phase, given, settings, strategies as st
 
 from pam_bringup.processes import executable, leftover_nodes
 from pam_core import durable
-from pam_core.ilc.controllers import TrialSpec
+from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.replay import recorded_trial, replay
 from pam_core.ilc.trial import learns_from
-from pam_core.ilc.controllers import make_controller
 from pam_core.ilc.weights_store import FILE_RE, WeightStore, file_name
 from pam_offline.config import load_config
 from pam_offline.runner import load_trace
@@ -54,8 +53,9 @@ TRIALS, T, SEED = 2, 1.5, 23
 EXAMPLES = 12           # a whole run each; the sites of this run number about a dozen once every tool
                         # writes through the write layer, and hypothesis stops when it has tried them all
 TEMP_RE = re.compile(r"^\..+\.tmp-\d+-[0-9a-f]+$|^\.probe-\d+-[0-9a-f]+$")
-SUMMARY, WEIGHTS_RE, TRACE_RE = "summary.json", re.compile(r"^weights/trial_(\d+)\.weights\.npz$"), \
-    re.compile(r"^traces/trial_(\d+)\.npz$")
+SUMMARY = "summary.json"
+WEIGHTS_RE = re.compile(r"^weights/trial_(\d+)\.weights\.npz$")
+TRACE_RE = re.compile(r"^traces/trial_(\d+)\.npz$")
 
 
 def config():
@@ -224,7 +224,8 @@ def test_enospc_at_any_write_of_a_lockstep_experiment_leaves_whole_files_the_rec
         assert [tr.status for tr in trials] == ["ok"] * (m - 1) + ["not_stored"], rule
     else:
         assert all(tr.status == "ok" for tr in trials), rule
-    traces = {int(TRACE_RE.match(os.path.relpath(os.path.join(f, n), out)).group(1))
-              for f, _, names in os.walk(out) for n in names if TRACE_RE.match(os.path.relpath(os.path.join(f, n), out))}
+    folder = os.path.join(out, "traces")
+    traces = {int(m.group(1)) for m in (TRACE_RE.match(f"traces/{n}") for n in
+                                        (os.listdir(folder) if os.path.isdir(folder) else [])) if m}
     assert set(ks) <= traces and traces - set(ks) <= extra, (rule, ks, sorted(traces))
     check_weights_equal_replay(out, cfg, trials, extra)
