@@ -112,6 +112,21 @@ PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers alr
 DEFAULT_PLACEMENT = "one-core"
 
 
+class TrialNotStored(RuntimeError):
+    """A trial whose learning the ILC node could not store: the run stops after it."""
+
+
+def not_stored_stop(entry: dict) -> str | None:
+    """The one line that stops the run after this trial summary entry, for a trial whose learning
+    the ILC node could not store (status ``not_stored``), or None."""
+    from pam_core.ilc.controller_side import NOT_STORED
+
+    if entry.get("status") != NOT_STORED:
+        return None
+    return (f"trial {entry['k']}: {entry.get('reason', 'weights not stored')}; the run stops here "
+            f"(--resume runs trial {entry['k']} again from the weights stored)")
+
+
 def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=NODES,
                 placement: str = "spread") -> list[NodeProcess]:
     durable.make_folder(log_dir)
@@ -567,6 +582,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             add_trial(out_dir, summary, entry)      # summary.json after every trial, whole
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)
+            stop = not_stored_stop(entry)
+            if stop:
+                raise TrialNotStored(stop)
         wall = time.monotonic() - t0
         summary["wall_s"] = wall
         summary["speed_vs_realtime"] = cfg.trials * cfg.spec.T / wall
@@ -675,7 +693,7 @@ def main(argv=None) -> int:
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
                       cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
-    except durable.WriteFailed as exc:      # every node stopped (run's finally); what was written is whole
+    except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED
     except (RuntimeError, ValueError) as exc:
