@@ -308,7 +308,7 @@ def test_every_trial_diverged_is_never_a_constraint_held(tmp_path, capsys):
     cfg = quick_config(tmp_path, "simulation: {start_pose_rad: 1.0e+10}\ntrials: 2\n")    # the later key wins
     assert offline_main(["--config", cfg, "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "0/2 trials completed" in out and "held in every trial: NO (2 diverged of 2 trials)" in out
+    assert "no trial completed (0/2 trials)" in out and "held in every trial: NO (2 diverged of 2 trials)" in out
     aborted = {"controller": "x", "trials": [{"k": 0, "status": "aborted", "constraint_ok": True, "J": 0.0,
                                               "max_e1": 0.1, "rms_e1": 0.1}]}
     assert final_summary(aborted)["constraint_held_every_trial"] is False

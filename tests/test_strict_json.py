@@ -96,8 +96,9 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
 def test_every_json_file_pam_offline_writes_is_strict_with_trials_stopped_before_t_delta(tmp_path, capsys):
     out = tmp_path / "offline"
     cfg_path = tmp_path / "cfg.yaml"
-    # a PD-ILC that leaves the angle limit early: its trials stop before t_delta (no error there: null)
-    cfg_path.write_text("trial: {T: 1.0, t_delta: 0.5}\nlimits: {angle_limit: 0.9}\n")
+    # a joint that soon moves faster than 0.65 rad/s (the references stay below 0.63 rad/s, inside the
+    # reach): the barrier law's trials stop before t_delta (no error there: null)
+    cfg_path.write_text("trial: {T: 1.0, t_delta: 0.5}\nlimits: {velocity_limit: 0.65}\n")
     assert offline_cli.main(["--config", str(cfg_path), "--trials", "2", "--seed", "1", "--out", str(out),
                              "--compare", "--quiet"]) == 0
     files = sorted(glob.glob(str(out / "**" / "*.json"), recursive=True))
@@ -112,15 +113,17 @@ def test_every_json_file_pam_offline_writes_is_strict_with_trials_stopped_before
                if t["status"] != "ok"]
     assert any(t["max_e1"] is None for t in stopped), stopped
     assert nulls > 0
-    assert "nan" in capsys.readouterr().out        # and the printed summary reads them back
+    printed = capsys.readouterr().out               # and the printed summary reads them back: no NaN shown
+    assert "== barrier: no trial completed (0/2 trials)" in printed and "nan" not in printed, printed
 
 
 @pytest.mark.ros
 def test_the_summary_json_pam_experiment_writes_is_strict_with_a_trial_stopped_before_t_delta(tmp_path):
     cfg = load_config(None, trials=1, seed=0)
     cfg.spec = TrialSpec(T=3.0, dt=1e-3, t_delta=2.5, b_eps=0.15)
-    # the joint soon moves faster than this: the ILC stops the trial at t = 0.625 s, before t_delta
-    cfg.limits = dataclasses.replace(cfg.limits, velocity=0.6)
+    # the joint soon moves faster than this (the reference peaks at 0.63 rad/s, inside the reach): the
+    # ILC stops the trial before t_delta
+    cfg.limits = dataclasses.replace(cfg.limits, velocity=0.65)
     out = tmp_path / "exp"
     summary = run(cfg, "lockstep", str(out), quiet=True)
     entry = summary["trials"][0]

@@ -456,6 +456,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
     check_rate(cfg, rate_hz)
+    cfg.check_reach(first_trial)        # every trial's reference, before any node starts
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}")
     check_cpu_latency_us(cpu_latency_us)        # before the domain claim: nothing to release yet
@@ -581,6 +582,19 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     return summary
 
 
+def first_trial_of(args) -> int:
+    """k of the run's first trial: --first-trial, else 0, or with --resume the trial after the newest
+    weights in OUT/weights."""
+    if args.first_trial is not None:
+        return args.first_trial
+    if not args.resume:
+        return 0
+    from pam_core.ilc.weights_store import FILE_RE
+    wdir = os.path.join(args.out, "weights")
+    ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(wdir) if os.path.isdir(wdir) else []) if m]
+    return max(ks) + 1 if ks else 0
+
+
 def main(argv=None) -> int:
     from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
     from pam_offline.config import load_config
@@ -637,20 +651,13 @@ def main(argv=None) -> int:
             cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
                                  t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
             cfg.validate()
+        first = first_trial_of(args)
+        cfg.check_reach(first)          # the references of this run's trials, before OUT is touched
         if not args.resume:             # learned weights are never deleted: the ILC node archives them
             prepare_out(args.out, args.force, keep=("weights",))
     except (ValueError, OSError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2
-    first = args.first_trial
-    if first is None:
-        first = 0
-        if args.resume:
-            from pam_core.ilc.weights_store import FILE_RE
-            wdir = os.path.join(args.out, "weights")
-            ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(wdir) if os.path.isdir(wdir) else [])
-                  if m]
-            first = max(ks) + 1 if ks else 0
     rate = 1.0 / cfg.spec.dt
     interrupt_on_signals()
     print(f"[pam_experiment] {cfg.controller}, {cfg.trials} trials of T={cfg.spec.T} s at {rate:g} Hz, "

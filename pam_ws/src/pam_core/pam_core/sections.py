@@ -11,7 +11,10 @@ The names are the nodes' parameter names, and the YAML sections of pam_offline.c
 | ``disturbance`` | a_sin, a_sgn, a_rand, use_sin, use_sgn, use_rand | Disturbance |
 | ``simulation`` | substeps, start_pose_rad, x1_0_spread | PlantSimulator (x1(0) = start_pose_rad + x1_0_spread rand) |
 | ``valves`` | valve_v_min, valve_v_max, valve_rate_limit | ValveLimits (v_min, v_max, rate_limit) |
-| ``limits`` | angle_limit, velocity_limit | StateLimits (angle, velocity) |
+| ``limits`` | angle_limit, velocity_limit, reach_margin, acceleration_limit | StateLimits (angle, velocity); Reach (all four) |
+
+The ``limits`` section is :data:`LIMITS` (the state limits, which the ILC node declares) and
+:data:`REACH` (what only the reference's check of pam_core.reference.reach uses).
 
 A node's parameter table is a projection of these (:func:`pick`, then its own parameters), so a
 fact two nodes declare is the same entry; only read-only may differ from node to node
@@ -26,6 +29,7 @@ from pam_core.ilc.controllers.base import TrialSpec
 from pam_core.ilc.safety import StateLimits
 from pam_core.params import ParamSpec
 from pam_core.plant.model import UNIT_READINGS, Disturbance, PamParameters
+from pam_core.reference.reach import Reach
 
 _SPEC = TrialSpec()
 TRIAL = (
@@ -72,8 +76,14 @@ LIMITS = (
     ParamSpec("velocity_limit", StateLimits.velocity, "trial stops (diverged) beyond this |x2| (rad/s)",
               1e-6, 1e6),
 )
+REACH = (
+    ParamSpec("reach_margin", Reach.margin, "a reference's |x1d| must stay within angle_limit - reach_margin "
+              "(rad); refused before its trial otherwise", 0.0, 1e3),
+    ParamSpec("acceleration_limit", Reach.acceleration_limit, "a reference's |dx2d/dt| must stay within this "
+              "(rad/s^2), and its |x2d| within velocity_limit; refused before its trial otherwise", 1e-6, 1e9),
+)
 SECTIONS = {"trial": TRIAL, "plant": PLANT, "disturbance": DISTURBANCE, "simulation": SIMULATION,
-            "valves": VALVES, "limits": LIMITS}
+            "valves": VALVES, "limits": LIMITS + REACH}
 
 # the keys of the former vocabulary, refused with the name that replaced them
 RENAMED = {
@@ -124,6 +134,11 @@ def state_limits(values: dict) -> StateLimits:
     return StateLimits(values["angle_limit"], values["velocity_limit"])
 
 
+def reach(values: dict) -> Reach:
+    """The reach of a reference (pam_core.reference.reach) from the limits section's values."""
+    return Reach(values["angle_limit"], values["velocity_limit"], values["reach_margin"], values["acceleration_limit"])
+
+
 def trial_values(spec: TrialSpec) -> dict:
     return {"rate_hz": 1.0 / spec.dt, "T": spec.T, "t_delta": spec.t_delta, "b_eps": spec.b_eps}
 
@@ -132,5 +147,7 @@ def valve_values(valves: ValveLimits) -> dict:
     return {"valve_v_min": valves.v_min, "valve_v_max": valves.v_max, "valve_rate_limit": valves.rate_limit}
 
 
-def limit_values(limits: StateLimits) -> dict:
-    return {"angle_limit": limits.angle, "velocity_limit": limits.velocity}
+def reach_values(reach: Reach) -> dict:
+    """The limits section's values of a Reach (all four)."""
+    return {"angle_limit": reach.angle_limit, "velocity_limit": reach.velocity_limit,
+            "reach_margin": reach.margin, "acceleration_limit": reach.acceleration_limit}

@@ -9,7 +9,10 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   reference is published stamped with that start_ns; the controller's summary of trial k ends it
   ``ended`` (status ok) or ``aborted`` (any other status, with its reason).
 * **trial reset answers**: refused while a reset is pending, while the plant's reset service is not
-  there, and while a plant is refused; otherwise success with ``{"k", "reference"}`` at once.
+  there, while a plant is refused, and when the next trial's reference leaves the joint's reach
+  (``reach``, pam_core.reference.reach: the line names the sample, the quantity, the value and the
+  limit; nothing changes, a running trial runs on); otherwise success with ``{"k", "reference"}``
+  at once.  A reference of trial ``first_trial`` outside the reach is refused at construction.
 * **superseding reset**: a reset during a running trial aborts it, naming the trial's sample by
   the clock, ``(now - start_ns) // dt`` from -1 to N.
 * **the plant's facts** (:func:`plant_facts`): a plant whose reset answer states another dt is
@@ -35,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 
 from pam_core import strict_json
+from pam_core.reference.reach import named_trial
 from pam_core.refusals import RefusalLog, quiet
 
 PHASES = ("idle", "running", "ended", "aborted")             # of the trial status
@@ -154,12 +158,19 @@ class TrialLifecycle:
     TrajectorySet; a set that cannot sample trial ``first_trial`` is refused here).
     ``plant_service``: the plant reset service's name (for the answers);
     ``encode_reference(k, samples)``: the shell's message of a trial's reference;
+    ``reach``: a pam_core.reference.reach.Reach every trial's reference must stay inside (None: unchecked);
     ``log(level, text)``, level "info" | "warning" | "error"."""
 
     def __init__(self, trajectories, T: float, dt: float, first_trial: int, supervision_margin_s: float, *,
                  plant_service: str, encode_reference=lambda k, samples: samples, clock=time.time_ns,
-                 wall=time.monotonic, log=quiet):
-        trajectories.samples(first_trial, T, dt)            # refuses a bad set now
+                 wall=time.monotonic, log=quiet, reach=None):
+        first = trajectories.samples(first_trial, T, dt)    # refuses a bad set now
+        if reach is not None:
+            reach.validate()
+            why = reach.refusal(first, named_trial(trajectories, first_trial))
+            if why is not None:
+                raise ValueError(why)
+        self.reach = reach
         self.trajectories, self.T, self.dt = trajectories, float(T), float(dt)
         self.dt_ns = int(round(self.dt * 1e9))
         self.N = int(round(self.T / self.dt))
@@ -203,6 +214,10 @@ class TrialLifecycle:
         if self.plant_refusal is not None:
             return Step(answer=(False, f"trial refused: {self.plant_refusal}"))
         k = self.k + 1
+        ref = self.trajectories.samples(k, self.T, self.dt)
+        if self.reach is not None and (why := self.reach.refusal(ref, named_trial(self.trajectories, k))):
+            self.log("error", f"trial {k} refused: {why}")
+            return Step(answer=(False, f"trial refused: {why}"))
         step = Step(reset_plant=k)
         if self.status["phase"] == "running":
             self.supervisor.stop()
@@ -212,7 +227,6 @@ class TrialLifecycle:
             else:
                 reason = f"superseded by a trial reset at sample {i}/{self.N}"
             step.statuses.append(self._end("aborted", reason))
-        ref = self.trajectories.samples(k, self.T, self.dt)
         self.pending = PendingReset(k, ref, self.encode_reference(k, ref), self.wall())
         step.answer = (True, strict_json.dumps({"k": k, "reference": ref.name}))
         return step

@@ -31,6 +31,7 @@ from pam_offline.runner import run_experiment, write_summary
 
 # what marks a folder as results a command wrote (only such a folder is replaced by --force)
 RESULT_MARKS = ("summary.json", "traces", "weights", "node_params.yaml", "comparison.json")
+REASON_CHARS = 300       # of a stopped trial's reason in the final line
 
 
 def _fmt(v: float | None, scale: float = 1e3) -> str:
@@ -61,11 +62,13 @@ def final_summary(summary: dict) -> dict:
     for t in trials:
         if t["status"] != "ok":
             stopped[t["status"]] = stopped.get(t["status"], 0) + 1
+    first_stop = next(({"k": t["k"], "status": t["status"], "reason": t.get("reason", "")}
+                       for t in trials if t["status"] != "ok"), None)
     return {
         "controller": summary["controller"], "trials": len(trials), "completed": len(ok),
         "constraint_held_every_trial": bool(trials) and len(ok) == len(trials)
         and all(t["constraint_ok"] for t in trials),
-        "stopped": stopped,
+        "stopped": stopped, "first_stop": first_stop,
         "J_max": max((number(t["J"]) for t in trials), default=float("nan")),
         "best_max_e1": best["max_e1"] if best else float("nan"), "best_k": best["k"] if best else None,
         "last_max_e1": number(trials[-1]["max_e1"]) if trials else float("nan"),
@@ -81,7 +84,25 @@ def verdict(glance: dict) -> str:
     return f"NO ({stopped} of {glance['trials']} trials)" if stopped else "NO"
 
 
+def no_trial_completed(glance: dict) -> str | None:
+    """The final line of a run in which no trial completed, with the reason (the first stop), or
+    None when some trial did: such a run has no best or last error to print."""
+    if glance["completed"]:
+        return None
+    if not glance["trials"]:
+        return f"== {glance['controller']}: no trial completed: no trial ran"
+    stop = glance.get("first_stop") or {}
+    reason = str(stop.get("reason") or "no reason given")
+    reason = reason if len(reason) <= REASON_CHARS else reason[:REASON_CHARS] + "..."
+    return (f"== {glance['controller']}: no trial completed (0/{glance['trials']} trials); constraint held in "
+            f"every trial: {verdict(glance)}; trial {stop.get('k')} {stop.get('status')}: {reason}")
+
+
 def print_final(glance: dict, b_eps: float) -> None:
+    line = no_trial_completed(glance)
+    if line is not None:
+        print(line, flush=True)
+        return
     print(f"== {glance['controller']}: {glance['completed']}/{glance['trials']} trials completed; "
           f"constraint |eps1| < b_eps = {b_eps} held in every trial: "
           f"{verdict(glance)} (max J = {glance['J_max']:.4f} rad); "
@@ -161,6 +182,7 @@ def main(argv=None) -> int:
     try:
         cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                           controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        cfg.check_reach()       # every trial's reference (the baselines run the same ones)
         # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant
         # of it; each with its own default gains (the config's controller.params are the main law's)
         baselines = (("barrier", "pid", "pd_ilc") if cfg.controller != "barrier" and cfg.controller.startswith("barrier")

@@ -7,7 +7,7 @@ YAML layout (every key optional; the names of pam_core.sections, which the node 
     disturbance:  {use_rand: true, a_sin: 0.5, ...}                         # pam_core.plant.model.Disturbance
     simulation:   {substeps: 1, start_pose_rad: 0.7, x1_0_spread: 0.1}
     valves:       {valve_v_min: -20.0, valve_v_max: 25.0, valve_rate_limit: 0.0}
-    limits:       {angle_limit: 2.5, velocity_limit: 20.0}
+    limits:       {angle_limit: 2.5, velocity_limit: 20.0, reach_margin: 0.05, acceleration_limit: 20.0}
     controller:   {name: barrier, params: {c: 5.0, ...}}
     trajectories: paper                                # or a spec, see pam_core.reference.trajectories
 
@@ -17,7 +17,9 @@ floats.  A key of the former vocabulary (``trial.dt``, ``simulation.x1_0_base``,
 ...) is refused with the name that replaced it.  A trial's size is bounded: T / dt samples
 times the learned profiles (RBF centres) must fit pam_core.ilc.trial.MEMORY_BUDGET, and every
 trajectory of the set is sampled once at load time, so that a table too short for T or an
-inconsistent reference is refused before trial 0.  Errors are :class:`ConfigError` (a
+inconsistent reference is refused before trial 0.  :meth:`ExperimentConfig.check_reach` refuses
+the references of a run's trials that leave the joint's reach (pam_core.reference.reach; the
+entry points call it once they know which trials run).  Errors are :class:`ConfigError` (a
 ValueError), one line each, quoting a value by its first characters (pam_core.params.quote).  The
 file is read by pam_core.yaml_input: an alias, a document too deep or too large is refused with
 the line (a TrajectoryError, as for a trajectory file).
@@ -35,6 +37,7 @@ from pam_core.ilc.safety import StateLimits
 from pam_core.ilc.trial import trial_size_check
 from pam_core.params import quote
 from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.reference.reach import Reach, first_refusal, trial_references
 from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
 
 MAX_TRIALS = 1_000_000
@@ -122,6 +125,8 @@ class ExperimentConfig:
     x1_0_spread: float = sections.defaults(sections.SIMULATION)["x1_0_spread"]
     valves: ValveLimits = field(default_factory=ValveLimits)
     limits: StateLimits = field(default_factory=StateLimits)
+    reach_margin: float = Reach.margin
+    acceleration_limit: float = Reach.acceleration_limit
     trajectories: TrajectorySet = field(default_factory=paper_pair)
     trajectory_spec: object = "paper"
 
@@ -131,6 +136,7 @@ class ExperimentConfig:
             self.plant.validate()
             self.valves.validate()
             self.limits.validate()
+            self.reach.validate()
         except (TypeError, ValueError) as exc:
             raise ConfigError(str(exc)) from None
         for name, value, low, high in (("trials", self.trials, 1, MAX_TRIALS), ("seed", self.seed, 0, MAX_SEED),
@@ -157,13 +163,37 @@ class ExperimentConfig:
             except ValueError as exc:
                 raise ConfigError(f"trajectory {i} ({traj.name!r}): {exc}") from None
 
+    @property
+    def reach(self) -> Reach:
+        """The reach of a reference: the state limits, reach_margin and acceleration_limit."""
+        return Reach(self.limits.angle, self.limits.velocity, self.reach_margin, self.acceleration_limit)
+
+    def set_limits(self, values: dict) -> None:
+        """The limits section's values (pam_core.sections LIMITS + REACH, all four)."""
+        self.limits = sections.state_limits(values)
+        self.reach_margin, self.acceleration_limit = values["reach_margin"], values["acceleration_limit"]
+
+    def references(self, first_trial: int = 0, trials: int | None = None) -> list:
+        """[(k, samples)] of the trials first_trial .. first_trial + trials - 1 (default: this
+        config's trials), each trajectory once (pam_core.reference.reach.trial_references)."""
+        return trial_references(self.trajectories, self.spec.T, self.spec.dt, first_trial,
+                                self.trials if trials is None else trials)
+
+    def check_reach(self, first_trial: int = 0, trials: int | None = None) -> None:
+        """ConfigError (one line: the trial, sample, quantity, value and limit) when the reference of
+        one of the trials first_trial .. first_trial + trials - 1 (default: this config's trials)
+        leaves the joint's reach; nothing is simulated."""
+        why = first_refusal(self.references(first_trial, trials), self.reach)
+        if why is not None:
+            raise ConfigError(why)
+
     def section_values(self) -> dict:
         """{section: {name: value}} under the names of pam_core.sections (the node parameters' names)."""
         return {"trial": sections.trial_values(self.spec), "plant": self.plant.as_dict(),
                 "disturbance": asdict(self.disturbance),
                 "simulation": {"substeps": self.substeps, "start_pose_rad": self.start_pose_rad,
                                "x1_0_spread": self.x1_0_spread},
-                "valves": sections.valve_values(self.valves), "limits": sections.limit_values(self.limits)}
+                "valves": sections.valve_values(self.valves), "limits": sections.reach_values(self.reach)}
 
     def parameter_values(self) -> dict:
         """{name: value}: every section's values, ``controller``, the law's gains as ``<controller>.<gain>``
@@ -230,7 +260,7 @@ def _load_config(path, **overrides) -> ExperimentConfig:
     cfg.plant = PamParameters(**section_values(data, "plant"))
     cfg.disturbance = sections.disturbance(section_values(data, "disturbance"))
     cfg.valves = sections.valve_limits(section_values(data, "valves"))
-    cfg.limits = sections.state_limits(section_values(data, "limits"))
+    cfg.set_limits(section_values(data, "limits"))
     sim = section_values(data, "simulation")
     cfg.substeps, cfg.start_pose_rad, cfg.x1_0_spread = sim["substeps"], sim["start_pose_rad"], sim["x1_0_spread"]
     if "trajectories" in data:

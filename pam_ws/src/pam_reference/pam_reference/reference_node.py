@@ -11,7 +11,8 @@ sample travels in the ILC node's pam/ilc/state and pam/ilc/signals, fields x1d a
 running trial's sample, for /diagnostics and a superseding reset, is read off the clock.
 
 The lifecycle's rules (supervision of a silent controller, the plant's facts and the refusal of a
-plant with another dt, the plant reset time-out, refused records) are in pam_core.trial_lifecycle;
+plant with another dt, the plant reset time-out, refused records, a reference outside the joint's
+reach: the first trial's refused at start, each later one at its reset) are in pam_core.trial_lifecycle;
 this node decodes, calls the plant reset, publishes what the lifecycle returns, runs its timer
 and declares the parameters.
 """
@@ -35,6 +36,7 @@ from pam_ros.params import ParameterTable, node_log, run_node
 
 REFERENCE_PARAMS = (
     *sections.read_only(sections.pick(sections.TRIAL, "rate_hz", "T")),     # the entries the other nodes declare
+    *sections.read_only(sections.SECTIONS["limits"]),       # the reach every trial's reference must stay in
     ParamSpec("trajectories", "paper", "'paper' for (74)-(75), or the path of a trajectory-set YAML file",
               read_only=True),
     ParamSpec("first_trial", 0, "trial index k of the first trial reset", 0, 10**9, read_only=True),
@@ -59,7 +61,8 @@ class ReferenceNode(Node):
             self.lifecycle = TrialLifecycle(
                 load_set(p["trajectories"]), p["T"], dt, p["first_trial"], p["supervision_margin_s"],
                 plant_service=self.plant_reset.srv_name, encode_reference=self._encode_reference,
-                clock=lambda: self.get_clock().now().nanoseconds, wall=time.monotonic, log=node_log(self))
+                clock=lambda: self.get_clock().now().nanoseconds, wall=time.monotonic, log=node_log(self),
+                reach=sections.reach(p))
         except (OSError, KeyError, TypeError) as exc:
             raise ValueError(f"trajectories={p['trajectories']!r}: {exc}") from exc
         self._closing = False

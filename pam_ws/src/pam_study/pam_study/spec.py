@@ -22,9 +22,11 @@
 A parameter is ``section.key``: ``controller.<param of a law>`` (applies to the controllers that
 have it; it must exist in at least one), or a name of a section of pam_core.sections: ``plant.*``,
 ``disturbance.*``, ``simulation.*`` (substeps, start_pose_rad, x1_0_spread), ``valves.*``
-(valve_v_min, valve_v_max, valve_rate_limit), ``limits.*`` (angle_limit, velocity_limit),
-``trial.*`` (rate_hz, T, t_delta, b_eps).
-Every point's configuration is built and validated (ranges of pam_core's parameter tables) here.
+(valve_v_min, valve_v_max, valve_rate_limit), ``limits.*`` (angle_limit, velocity_limit, reach_margin,
+acceleration_limit), ``trial.*`` (rate_hz, T, t_delta, b_eps).
+Every point's configuration is built and validated (ranges of pam_core's parameter tables) here,
+and every trial's reference checked inside the joint's reach (pam_core.reference.reach; per seed
+when the limits are spread).
 The file is read by pam_core.yaml_input (no aliases, bounded depth and size); the sizes (seeds,
 points, units of work, the budget) are checked from the counts before the seed list, the grid or the
 random draws are built.
@@ -143,7 +145,7 @@ def configure(base: ExperimentConfig, controller: str, values: dict) -> Experime
         elif section == "valves":
             cfg.valves = sections.valve_limits({**sections.valve_values(cfg.valves), **kv})
         elif section == "limits":
-            cfg.limits = sections.state_limits({**sections.limit_values(cfg.limits), **kv})
+            cfg.set_limits({**cfg.section_values()["limits"], **kv})
         elif section == "simulation":
             for key, value in kv.items():
                 setattr(cfg, key, int(value) if key == "substeps" else float(value))
@@ -346,10 +348,28 @@ def load_study(path: str) -> Study:
     for p_i, point in enumerate(points):
         for c in controllers:
             try:
-                configure(base, c, point)
+                cfg = configure(base, c, point)
             except (ValueError, TypeError, OverflowError) as exc:
                 _fail(path, f"point {p_i} {quote(point, 200)} with {c}: {exc}")
+        _check_reach(study, p_i, point, cfg)
     return study
+
+
+def _check_reach(study: Study, p_i: int, point: dict, cfg: ExperimentConfig) -> None:
+    """Every trial's reference of the point inside the joint's reach (the same for every controller),
+    for every seed's limits when the limits are spread (the references sampled once)."""
+    from pam_core.reference.reach import first_refusal
+    refs = cfg.references(trials=study.trials)
+    seeds = study.seeds if any(n.startswith("limits.") for n in study.spread) else [None]
+    for seed in seeds:
+        limits = cfg.section_values()["limits"]
+        if seed is not None:
+            values = spread_values(study.spread, study.spread_seed, cfg, seed)
+            limits.update((n.partition(".")[2], v) for n, v in values.items() if n.startswith("limits."))
+        why = first_refusal(refs, sections.reach(limits))
+        if why is not None:
+            seed_text = "" if seed is None else f" seed {seed}"
+            _fail(study.path, f"point {p_i} {quote(point, 200)}{seed_text}: {why}")
 
 
 def estimated_memory_mb(study: Study, workers: int) -> float:
