@@ -11,13 +11,15 @@ import re
 
 import numpy as np
 import pytest
+import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from lanes import examples
 
 from pam_core import sections
 from pam_core.reference.reach import Reach, first_refusal, trial_references
-from pam_core.reference.trajectories import ReferenceSamples, Sinusoids, TrajectorySet, paper_pair, time_grid
+from pam_core.reference.trajectories import (ReferenceSamples, Sinusoids, TrajectorySet, load_set, paper_pair,
+                                             time_grid)
 from pam_core.trial_lifecycle import TrialLifecycle
 from pam_offline.cli import final_summary, main as offline_main, print_final
 from pam_offline.config import ConfigError, load_config
@@ -140,6 +142,14 @@ def test_the_papers_references_and_every_shipped_configuration_pass_with_room():
         if name != "section6.yaml":
             load_study(os.path.join(studies, name))             # refuses a point outside the reach
     load_config(os.path.join(studies, "section6.yaml")).check_reach()
+    # the reference node's shipped parameters over its table's defaults: its first two trials pass
+    from pam_reference.reference_node import REFERENCE_PARAMS
+    with open(os.path.join(SRC, "pam_reference", "config", "reference_paper.yaml")) as fh:
+        given = yaml.safe_load(fh)["reference_node"]["ros__parameters"]
+    values = {**{p.name: p.default for p in REFERENCE_PARAMS}, **given}
+    life = TrialLifecycle(load_set(values["trajectories"]), values["T"], 1.0 / values["rate_hz"], values["first_trial"],
+                          1.0, plant_service="/pam/plant/reset", reach=sections.reach(values))
+    assert life.trial_reset(True).answer[0]
 
 
 # -- property: passed references stay inside, refused ones name a sample outside ---------------
