@@ -75,7 +75,8 @@ def test_the_margin_is_taken_off_the_angle_limit():
     ts = one("near", 2.48, 0.5)
     assert refusal(ts, Reach(margin=0.0)) is None
     assert "position 2.48 rad beyond the reach 2.45 rad (angle_limit 2.5 - margin 0.05)" in refusal(ts)
-    assert "beyond the reach 2.3 rad (angle_limit 2.5 - margin 0.2)" in refusal(one("slow", 2.4, 0.5), Reach(margin=0.2))
+    why = refusal(one("slow", 2.4, 0.5), Reach(margin=0.2))
+    assert "beyond the reach 2.3 rad (angle_limit 2.5 - margin 0.2)" in why
 
 
 @pytest.mark.parametrize("column, limit_of", [("x1d", lambda r: r.angle), ("x2d", lambda r: r.velocity_limit),
@@ -268,7 +269,8 @@ def test_pam_study_refuses_a_point_and_a_seeds_spread_limits_outside_the_reach_b
     assert study_main([str(grid), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"pam_study: {grid}: point 1 {{'limits.angle_limit': 0.9}}: reference "
-                          "'paper_odd_cos(0.2pi t)' trial 1 at sample 0 (t=0 s): position 1 rad beyond the reach 0.85 rad")
+                          "'paper_odd_cos(0.2pi t)' trial 1 at sample 0 (t=0 s): position 1 rad beyond the reach "
+                          "0.85 rad")
     assert err.count("\n") == 1 and not out.exists()
     # the velocity limit spread per seed: 0.7 (1 + 0.2 U(-1, 1)) drops below the references' peak for some seeds
     spread = tmp_path / "spread.yaml"
