@@ -291,8 +291,9 @@ def test_lockstep_needs_a_backend_with_that_capability(fake_device):
         PlantSide(serial, cfg)
     with pytest.raises(ValueError, match="outside"):
         PlantSide(SimBackend(), PlantConfig(dt=1e-3, u_o=12.0, valve_v_min=0.0, valve_v_max=10.0))
-    assert BACKEND_KINDS == ("sim", "serial_line") and isinstance(make_backend("sim"), SimBackend)
-    with pytest.raises(ValueError, match="unknown device backend 'canbus'; known: sim, serial_line"):
+    assert {"sim", "serial_line"} <= set(BACKEND_KINDS) and isinstance(make_backend("sim"), SimBackend)
+    with pytest.raises(ValueError, match=r"unknown device backend 'canbus': must be one of the installed "
+                                         r"\(pam_ws.backends\): .*serial_line, sim"):
         make_backend("canbus")
 
 
@@ -306,7 +307,7 @@ def test_each_backend_builds_itself_from_its_parameter_table():
     serial = make_backend("serial_line", {"port": path, "io_timeout_s": 0.5, "baud": 115200, "u_o": U_O})
     assert isinstance(serial, SerialLineBackend)
     assert (serial.port, serial.baud, serial.io_timeout_s, serial.preload_v) == (path, 115200, 0.5, U_O)
-    for kind in BACKEND_KINDS:      # every name a backend reads is in its table
+    for kind in ("sim", "serial_line"):      # every name a backend reads is in its table
         assert {s.name for s in backend_class(kind).parameters} >= ({"port", "baud", "io_timeout_s", "u_o"}
                                                                      if kind == "serial_line" else set(values))
 

@@ -16,7 +16,14 @@ setup(
     maintainer_email="maintainers@pam-ws.invalid",
     description="The plant's device side, ROS-free: the device backend interface, the plant-side duties (PlantSide), the simulator, serial line and fault-injecting backends, the fake device on a pty.",
     license="Apache-2.0",
-    entry_points={"console_scripts": [
-        "pam_fake_device = pam_hardware.fake_device:main",
-    ]},
+    entry_points={
+        "console_scripts": [
+            "pam_fake_device = pam_hardware.fake_device:main",
+        ],
+        # the built-in device backends, found by name as any other package's (pam_core.plugins)
+        "pam_ws.backends": [
+            "sim = pam_hardware.sim_backend:SimBackend",
+            "serial_line = pam_hardware.serial_line:SerialLineBackend",
+        ],
+    },
 )

@@ -7,8 +7,9 @@ any error and at shutdown, loop figures) and calls one backend.  A backend descr
 ``parameters`` (a table of pam_core.params.ParamSpec, which plant_node declares beside its own),
 :meth:`DeviceBackend.from_parameters` (it builds itself from their values) and its
 :class:`Capabilities`.  A rig owner with another device (a DAQ card library, EtherCAT, CAN) writes
-one subclass of :class:`DeviceBackend` and names it in ``pam_hardware.backends.BACKENDS``; nothing
-else changes (docs/hardware-contract.md shows the serial one whole).
+one subclass of :class:`DeviceBackend` in a package of their own and registers it by entry point
+(group ``pam_ws.backends``: pam_hardware.backends); nothing else changes (docs/extending.md shows
+a whole one, docs/hardware-contract.md the serial one).
 
 The backends here: ``sim`` (pam_hardware.sim_backend, the core plant; capabilities ``lockstep``
 and ``reconfigure``), ``serial_line`` (pam_hardware.serial_line, the rig template), and the fault
@@ -43,6 +44,9 @@ class DeviceBackend:
 
     capabilities = Capabilities()
     parameters: tuple = ()      # pam_core.params.ParamSpec entries: what from_parameters reads
+    # plant_node declares each entry of ``parameters`` as <parameter_prefix><name> (one the node has
+    # too, such as u_o, under its own name); from_parameters gets the values under the plain names
+    parameter_prefix = "backend."
 
     @classmethod
     def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "DeviceBackend":

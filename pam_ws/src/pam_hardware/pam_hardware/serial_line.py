@@ -28,6 +28,7 @@ def configure_raw(fd: int, baud: int) -> None:
 
 
 class SerialLineBackend(DeviceBackend):
+    parameter_prefix = ""       # plant_node's port, baud, io_timeout_s (the rig files' names)
     parameters = (
         ParamSpec("port", "/dev/ttyACM0", "serial_line: the device's tty", read_only=True),
         ParamSpec("baud", 1000000, "serial_line: baud rate (8N1, raw)", 50, 4000000, read_only=True),

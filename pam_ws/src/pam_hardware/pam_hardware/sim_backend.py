@@ -34,6 +34,7 @@ def simulator_settings(values: dict) -> dict:
 class SimBackend(DeviceBackend):
     capabilities = Capabilities(lockstep=True, reconfigure=True)
     parameters = sections.PLANT + sections.DISTURBANCE + sections.pick(sections.SIMULATION, "substeps", "x1_0_spread")
+    parameter_prefix = ""       # plant_node's names of these are the configuration sections' own
 
     def __init__(self, params: PamParameters | None = None, disturbance: Disturbance | None = None,
                  dt: float = 1e-3, substeps: int = 1, seed: int = 0, x1_0_spread: float = 0.1,

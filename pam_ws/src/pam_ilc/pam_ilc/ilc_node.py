@@ -23,6 +23,7 @@ from trajectory_msgs.msg import JointTrajectory
 from pam_core import sections
 from pam_core.ilc.controller_side import ControllerConfig, ControllerSide
 from pam_core.ilc.controllers import REGISTRY, controller_names
+from pam_core.plugins import PluginError
 from pam_core.params import ParamSpec
 from pam_core.reference.trajectories import ReferenceSamples
 from pam_contract import contract
@@ -32,7 +33,8 @@ from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_pri
 # the trial, plant and valve facts are the entries of the configuration sections (pam_core.sections:
 # the same entries the plant and reference nodes and pam_offline's YAML use), read-only here
 NODE_PARAMS = (
-    ParamSpec("controller", "barrier", "control law", choices=tuple(controller_names()), read_only=True),
+    ParamSpec("controller", "barrier", "control law (entry points pam_ws.controllers)",
+              choices=tuple(controller_names()), read_only=True),
     *sections.read_only(sections.TRIAL + sections.pick(sections.PLANT, "u_o", "delta_u") + sections.VALVES
                         + sections.LIMITS),
     ParamSpec("weights_dir", "", "directory of the learned weights ('' = not persisted)", read_only=True),
@@ -77,8 +79,10 @@ class IlcNode(Node):
     def __init__(self):
         super().__init__("ilc_node")
         choice = self.declare_parameter("controller", "barrier").value
-        if choice not in REGISTRY:
-            raise ValueError(f"controller={choice!r}: must be one of {controller_names()}")
+        try:
+            REGISTRY[choice]          # not installed, installed twice, fails to import: refused, one line
+        except PluginError as exc:
+            raise ValueError(f"controller={choice!r}: {exc.detail}") from exc
         self.undeclare_parameter("controller")
         table = NODE_PARAMS + controller_param_table(choice)
         self.params = p = ParameterTable(self, table, cross_check=ControllerConfig.from_values)

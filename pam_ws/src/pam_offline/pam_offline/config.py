@@ -35,6 +35,7 @@ from pam_core.ilc.safety import StateLimits
 from pam_core.ilc.trial import trial_size_check
 from pam_core.params import quote
 from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plugins import PluginError
 from pam_core.reference.trajectories import TrajectoryError, TrajectorySet, from_spec, paper_pair, yaml_load
 
 MAX_TRIALS = 1_000_000
@@ -147,6 +148,8 @@ class ExperimentConfig:
             raise ConfigError(str(exc)) from None
         try:
             make_controller(self.controller, self.controller_params, self.spec)  # refuses bad params
+        except PluginError as exc:           # not installed, installed twice, fails to import
+            raise ConfigError(str(exc)) from None
         except (TypeError, KeyError) as exc:
             raise ConfigError(f"controller {quote(self.controller)}: {exc}") from None
         except ValueError as exc:

@@ -2,17 +2,16 @@
 
 The ROS shell around pam_hardware.plant_side.PlantSide (every plant-side duty: stamp grid,
 stale-command watchdog, refusals, clamping, the reset answer, preload on device errors and at
-shutdown, loop figures), which calls one backend (parameter ``backend``, pam_hardware.backends):
+shutdown, loop figures), which calls one backend (parameter ``backend``: an entry point of group
+``pam_ws.backends``, pam_hardware.backends; docs/extending.md), the built-in ones:
+* ``sim``: the simulated joint, pam_offline's PlantSimulator, with pam_core.sections' parameters;
+* ``serial_line``: pam_hardware.line_protocol on ``port`` (the rig template; pam_fake_device: a pty).
 
-* ``sim``: the simulated PAM joint, pam_core.plant.simulator.PlantSimulator (the object
-  pam_offline steps), with the model, disturbance and simulation parameters of pam_core.sections;
-* ``serial_line``: a device speaking pam_hardware.line_protocol on ``port`` (the rig template;
-  ``pam_fake_device`` serves it on a pty without hardware).
-
-The node declares COMMON_PARAMS and the chosen backend's own table (its ``parameters``), builds the
-backend from their values and passes a runtime change of them on only to a backend with the
-capability ``reconfigure``.  The fault injector (pam_hardware.faults) wraps every backend, switched
-by the runtime parameters ``fault.*`` (as ros2_control's mock hardware offers faults).
+The node declares COMMON_PARAMS and the chosen backend's own table (its ``parameters``, as
+``backend.<key>``; the built-in ones' under their plain names), builds the backend from their
+values and passes a runtime change of them on only to a backend with the capability ``reconfigure``.
+The fault injector (pam_hardware.faults) wraps every backend, switched by the runtime parameters
+``fault.*`` (as ros2_control's mock hardware offers faults).
 
 Time modes (parameter ``mode``):
 * ``realtime``: a wall-clock timer at ``rate_hz``; states stamped on a fixed grid, late ticks
@@ -35,13 +34,13 @@ from pam_core import sections
 from pam_core.loop_stats import miss_burst
 from pam_core.params import ParamSpec
 from pam_hardware.backend import DeviceError
-from pam_hardware.backends import BACKEND_KINDS, backend_class, with_backend
+from pam_hardware.backends import BACKEND_KINDS, backend_class, backend_values, node_names, with_backend
 from pam_hardware.faults import FAULT_PARAMS, FaultInjector, Faults, fault_values
 from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_ros import diagnostics
 from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_priority, node_log, run_node
 
-BACKEND = ParamSpec("backend", "sim", f"device backend (pam_hardware.backends): {' or '.join(BACKEND_KINDS)}",
+BACKEND = ParamSpec("backend", "sim", f"device backend (entry points pam_ws.backends): {', '.join(BACKEND_KINDS)}",
                     choices=BACKEND_KINDS, read_only=True)
 # the plant-side parameters of every backend; the backend's own table is declared beside them
 COMMON_PARAMS = FAULT_PARAMS + (
@@ -81,15 +80,16 @@ class PlantNode(Node):
     def __init__(self):
         super().__init__("plant_node")
         kind = self.declare_parameter(BACKEND.name, BACKEND.default).value   # the table depends on it
-        backend_cls = backend_class(kind)                     # ValueError: an unknown one, with the known
+        backend_cls = self.backend_cls = backend_class(kind)   # ValueError: not installed, broken: one line
         self.undeclare_parameter(BACKEND.name)
         self.params = ParameterTable(self, with_backend(COMMON_PARAMS, backend_cls), on_change=self._on_change,
                                      cross_check=lambda values: self._config(values).check())
         p = self.params
         self.lockstep = p["mode"] == "lockstep"
         self.dt = 1.0 / p["rate_hz"]
-        self._backend_names = {s.name for s in backend_cls.parameters}
-        self.device = backend_cls.from_parameters(p.values, self.dt, p["seed"], p["first_reset"])
+        self._backend_names = set(node_names(COMMON_PARAMS, backend_cls))
+        own = backend_values(COMMON_PARAMS, backend_cls, p.values)
+        self.device = backend_cls.from_parameters(own, self.dt, p["seed"], p["first_reset"])
         self.faults = FaultInjector(self.device, Faults(**fault_values(p.values)), seed=p["seed"])
         # the ROS clock in ns: in realtime without sim time the system clock, read directly (rclpy's
         # Clock.now() cost every tick a few microseconds), the same CLOCK_REALTIME
@@ -106,7 +106,7 @@ class PlantNode(Node):
         self._wire()
         apply_realtime_priority(self, p["realtime_priority"])
         ident = getattr(self.device, "identity", None)
-        where = f" on {p['port']} ({ident})" if ident else ""
+        where = (f" on {own['port']}" if "port" in own else "") + (f" ({ident})" if ident else "")
         self.get_logger().info(f"plant up: backend={kind}{where} mode={p['mode']} rate={p['rate_hz']} Hz "
                                f"seed={p['seed']}, command_timeout {p['command_timeout_s']} s")
 
@@ -142,7 +142,7 @@ class PlantNode(Node):
             if not self.device.capabilities.reconfigure:
                 raise ValueError(f"{', '.join(mine)}: fixed while the {type(self.device).__name__} device is open "
                                  "(it has not the reconfigure capability)")
-            self.device.reconfigure(values)        # the sim: a new simulator at the next reset
+            self.device.reconfigure(backend_values(COMMON_PARAMS, self.backend_cls, values))   # sim: at the next reset
         for k in _CONFIG_KEYS:
             setattr(self.side.config, k, values[k])
         self.faults.set(**fault_values(changed))

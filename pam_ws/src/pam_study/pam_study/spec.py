@@ -43,8 +43,9 @@ import numpy as np
 import yaml
 
 from pam_core import sections, yaml_input
-from pam_core.ilc.controllers import REGISTRY, controller_names
+from pam_core.ilc.controllers import REGISTRY
 from pam_core.params import quote
+from pam_core.plugins import PluginError
 from pam_offline.config import MAX_TRIALS, ExperimentConfig, load_config
 
 KEYS = {"name", "base", "controllers", "trials", "seeds", "grid", "random", "spread", "spread_seed",
@@ -273,8 +274,10 @@ def load_study(path: str) -> Study:
     if not controllers or not isinstance(controllers, list):
         _fail(path, "controllers: a non-empty list")
     for c in controllers:
-        if not isinstance(c, str) or c not in REGISTRY:
-            _fail(path, f"unknown controller {quote(c)}; known: {controller_names()}")
+        try:
+            REGISTRY[c]             # not installed, installed twice, fails to import: refused here
+        except PluginError as exc:
+            _fail(path, str(exc))
     if len(set(controllers)) != len(controllers):
         _fail(path, "controllers: a controller is named twice")
     trials = raw.get("trials", base.trials)

@@ -71,12 +71,26 @@ def split_node_name(full_name: str) -> tuple[str, str]:
 
 
 def insert_nested(tree: dict, dotted: str, value) -> None:
-    """``a.b.c = value`` as ``{a: {b: {c: value}}}`` (the layout of `ros2 param dump`)."""
+    """``a.b.c = value`` as ``{a: {b: {c: value}}}`` (the layout of `ros2 param dump`).  Under a name
+    that is a value itself (plant_node's ``backend`` and ``backend.port``) the names stay dotted
+    keys at that level, in either order (rcl reads both layouts)."""
     head, dot, rest = dotted.partition(".")
-    if dot:
+    if dot and not (head in tree and not isinstance(tree[head], dict)):
         insert_nested(tree.setdefault(head, {}), rest, value)
-    else:
-        tree[dotted] = value
+        return
+    if isinstance(tree.get(dotted), dict):          # names under this one came first: flat now
+        for name, inner in flat_items(tree.pop(dotted), dotted + "."):
+            tree[name] = inner
+    tree[dotted] = value
+
+
+def flat_items(tree: dict, prefix: str):
+    """(dotted name, value) of every leaf of a nested ``tree``."""
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            yield from flat_items(value, f"{prefix}{key}.")
+        else:
+            yield prefix + key, value
 
 
 class GraphVerbs(GraphTool):
