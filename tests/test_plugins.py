@@ -11,6 +11,7 @@ import textwrap
 import time
 from importlib import metadata
 
+import numpy as np
 import pytest
 import yaml
 
@@ -259,3 +260,108 @@ def test_a_plugin_backends_parameters_are_listed_validated_dumped_and_taken_back
         assert yaml.safe_load(again.stdout) == yaml.safe_load(first.stdout), again.stderr + node.log_text()
     finally:
         node.stop()
+
+
+# -- the Arimoto law: a plugin in its own package of the workspace (pam_law_arimoto) -----------------
+ARIMOTO_YAML = """
+controller: {name: arimoto}
+trial: {T: 2.0, rate_hz: 1000.0, t_delta: 1.0, b_eps: 0.15}
+trajectories:
+  trajectories:
+    - {type: sinusoids, name: slow, terms: [{amplitude: 0.5, frequency_hz: 0.2, phase: 0.0}]}
+"""
+
+
+def test_the_arimoto_law_is_an_entry_point_of_its_own_package_and_pam_core_does_not_name_it():
+    entry = next(e for e in metadata.entry_points(group=CONTROLLERS_GROUP) if e.name == "arimoto")
+    assert (entry.value, entry.dist.name.replace("-", "_")) == ("pam_law_arimoto.law:ArimotoController",
+                                                              "pam_law_arimoto")
+    core = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src", "pam_core")
+    for folder, _, files in os.walk(core):
+        for name in files:
+            if name.endswith((".py", ".txt", ".cfg", ".xml")):
+                with open(os.path.join(folder, name)) as fh:
+                    assert "arimoto" not in fh.read().lower(), os.path.join(folder, name)
+
+
+def test_arimoto_through_pam_offline_learns_what_its_law_says(tmp_path):
+    from pam_offline.cli import main
+    from pam_offline.runner import load_trace
+
+    (tmp_path / "arimoto.yaml").write_text(ARIMOTO_YAML)
+    out = tmp_path / "out"
+    assert main(["--config", str(tmp_path / "arimoto.yaml"), "--trials", "4", "--out", str(out), "--quiet"]) == 0
+    summary = yaml.safe_load((out / "summary.json").read_text())
+    assert summary["controller"] == "arimoto" and [t["status"] for t in summary["trials"]] == ["ok"] * 4
+    J = [t["J"] for t in summary["trials"]]
+    assert J[3] < 0.5 * J[0] and J[1] < J[0], J                # it learns (0.139 -> 0.023 rad here)
+    # the law as written: v_{k+1}(t) = (1 - gamma) v_k(t) + phi e_k(t + dt), over the traces
+    phi, gamma = 5.0, 0.2
+    t0, t1 = (load_trace(str(out / "traces" / f"trial_{k:03d}.npz")) for k in (0, 1))
+    u_fb = lambda t: 18.2 * (t["x1d"] - t["x1"]) + 10.0 * (t["x2d"] - t["x2"])     # noqa: E731
+    v0, v1 = t0["u"] - u_fb(t0), t1["u"] - u_fb(t1)
+    assert np.abs(v0).max() < 1e-12
+    np.testing.assert_allclose(v1[:-1], (1 - gamma) * v0[:-1] + phi * (t0["x1d"] - t0["x1"])[1:], atol=1e-9)
+
+
+def short_arimoto(trials=3, seed=3):
+    from pam_offline.config import load_config
+
+    cfg = load_config(None, controller="arimoto", trials=trials, seed=seed)
+    cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    cfg.validate()
+    return cfg
+
+
+@pytest.mark.ros
+def test_arimoto_in_lockstep_over_the_nodes_equals_pam_offline_bit_for_bit(tmp_path):
+    from pam_bringup.experiment import run
+    from pam_core.ilc.weights_store import WeightStore
+    from pam_offline.runner import load_trace, run_experiment
+
+    summary = run(short_arimoto(), "lockstep", str(tmp_path), quiet=True)
+    offline, _, ctrl = run_experiment(short_arimoto(), out_dir=str(tmp_path / "offline"))
+    assert [t["k"] for t in summary["trials"]] == [0, 1, 2]
+    for node_trial, off_trial in zip(summary["trials"], offline["trials"]):
+        assert node_trial["status"] == off_trial["status"] == "ok" and node_trial["filled_samples"] == 0
+        for m in ("x1_0", "J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u", "saturated", "reference"):
+            assert node_trial[m] == off_trial[m], (node_trial["k"], m)
+    for k in range(3):
+        node = load_trace(str(tmp_path / "traces" / f"trial_{k:03d}.npz"))
+        off = load_trace(str(tmp_path / "offline" / "traces" / f"trial_{k:03d}.npz"))
+        assert set(node) == set(off) and all(np.array_equal(node[f], off[f]) for f in off), k
+    rec = WeightStore(str(tmp_path / "weights")).load_latest(
+        controller="arimoto", params=ctrl.learning_params(), shapes={n: a.shape for n, a in ctrl.memory().items()})
+    assert rec.k == 2 and np.array_equal(rec.memory["v"], ctrl.memory()["v"])
+    assert len({t["J"] for t in summary["trials"]}) == 3         # it learned: three different trials
+
+
+# two controllers x two points x three seeds x three trials; pid has no phi and runs each point alike
+ARIMOTO_STUDY = yaml.safe_dump({"name": "arimoto_tiny", "controllers": ["arimoto", "pid"], "trials": 3, "chunk": 3,
+                                "base": {"trial": {"T": 1.0, "rate_hz": 1000.0, "t_delta": 0.5, "b_eps": 0.15}},
+                                "seeds": {"start": 4, "count": 3}, "grid": {"controller.phi": [2.0, 5.0]}})
+
+
+def test_arimoto_in_a_study_gives_pam_offlines_rows(tmp_path):
+    import csv
+
+    from pam_offline.runner import run_experiment
+    from pam_study.cli import main
+    from pam_study.spec import configure, load_study
+
+    path = tmp_path / "study.yaml"
+    path.write_text(ARIMOTO_STUDY)
+    assert main([str(path), "--out", str(tmp_path / "out"), "--workers", "1", "--quiet"]) == 0
+    rows = list(csv.DictReader((tmp_path / "out" / "results.csv").read_text().splitlines()))
+    assert len(rows) == 2 * 2 * 3 * 3
+    study = load_study(str(path))
+    for point in (0, 1):
+        mine = [r for r in rows if r["controller"] == "arimoto" and r["point"] == str(point) and r["seed"] == "5"]
+        cfg = configure(study.base, "arimoto", study.points[point])
+        cfg.seed, cfg.trials = 5, 3
+        exact, _, _ = run_experiment(cfg)
+        assert cfg.controller_params == {"phi": [2.0, 5.0][point]}
+        for r, t in zip(mine, exact["trials"]):
+            for m in ("x1_0", "J", "max_e1", "rms_e1", "max_u", "tv_u"):    # as tests/test_study.py compares
+                assert float(r[m]) == pytest.approx(t[m], rel=1e-9), (point, m)
+            assert r["status"] == t["status"]
