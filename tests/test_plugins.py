@@ -163,21 +163,27 @@ def refusal(call) -> str:
     return text
 
 
+def installed(text: str, group: str) -> set:
+    """The names a refusal lists as installed in ``group`` (it ends with them)."""
+    return set(text.split(f"installed ({group}): ", 1)[1].split(", "))
+
+
 def test_a_plugin_that_fails_to_import_is_refused_with_the_import_error_and_the_installed_names(plugins):
     text = refusal(lambda: make_controller("broken_law"))
     assert text.startswith("controller 'broken_law': broken_mod:Law (from broken_plugins 0.1) cannot be imported: "
                            "RuntimeError: the vendor driver library is not installed; installed (pam_ws.controllers): ")
-    assert "barrier, barrier_rim, broken_law," in text
+    assert set(BUILT_IN_LAWS) | {"broken_law", "twin_pid", "twice", "not_a_law"} <= installed(text, CONTROLLERS_GROUP)
     text = refusal(lambda: make_backend("broken_rig"))
     assert "cannot be imported: RuntimeError: the vendor driver library" in text
-    assert "installed (pam_ws.backends): broken_rig, scaled_sim, serial_line, sim" in text
+    assert set(BUILT_IN_BACKENDS) | {"broken_rig", "scaled_sim"} <= installed(text, BACKENDS_GROUP)
     # the others still load: only the broken one is refused
     assert make_controller("barrier", None, TrialSpec(T=0.5, t_delta=0.25)).name == "barrier"
 
 
 def test_a_name_that_is_not_installed_is_refused_with_the_installed_names(plugins):
     text = refusal(lambda: make_controller("mpc"))
-    assert text.startswith("unknown controller 'mpc': must be one of the installed (pam_ws.controllers): barrier")
+    assert text.startswith("unknown controller 'mpc': must be one of the installed (pam_ws.controllers): ")
+    assert set(BUILT_IN_LAWS) | {"twin_pid", "arimoto"} <= installed(text, CONTROLLERS_GROUP)
     assert REGISTRY.get("mpc") is None and "mpc" not in REGISTRY
     assert "unknown device backend 'canbus'" in refusal(lambda: backend_class("canbus"))
     assert "unknown device backend 42" in refusal(lambda: backend_class(42))
@@ -208,7 +214,7 @@ def test_a_class_that_is_not_a_law_is_refused(plugins):
 @pytest.mark.parametrize("pkg, exe, params, reason", [
     ("pam_plant", "plant_node", {"backend": "broken_rig"},
      "refused: device backend 'broken_rig': broken_mod:Rig (from broken_plugins 0.1) cannot be imported: "
-     "RuntimeError: the vendor driver library is not installed; installed (pam_ws.backends): broken_rig, "),
+     "RuntimeError: the vendor driver library is not installed; installed (pam_ws.backends): "),
     ("pam_ilc", "ilc_node", {"controller": "twice"}, "refused: controller='twice': registered twice, by "),
     ("pam_plant", "plant_node", {"backend": "scaled_sim", "backend.gain": 3.0},
      "refused: backend.gain=3.0: above the allowed range [0.5, 2.0]"),
