@@ -5,6 +5,7 @@ name; a plugin that fails to import, a name that is not installed and a name two
 register are refused in one line naming the installed ones (in process and at a node's start)."""
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import textwrap
@@ -91,11 +92,10 @@ def plugin_folder(root) -> None:
                       {"broken_mod": BROKEN})
 
 
-@pytest.fixture
-def plugins(tmp_path):
-    """The test distributions on sys.path for this test (the groups read again before and after)."""
-    root = tmp_path / "site"
-    plugin_folder(root)
+@contextlib.contextmanager
+def on_sys_path(root, modules):
+    """The distributions in ``root`` installed for a while: on sys.path, the groups read again
+    before and after, their ``modules`` forgotten after."""
     sys.path.insert(0, str(root))
     REGISTRY.refresh()
     BACKENDS.refresh()
@@ -103,10 +103,18 @@ def plugins(tmp_path):
         yield root
     finally:
         sys.path.remove(str(root))
-        for module in ("twin_law_mod", "scaled_backend_mod", "broken_mod"):
+        for module in modules:
             sys.modules.pop(module, None)
         REGISTRY.refresh()
         BACKENDS.refresh()
+
+
+@pytest.fixture
+def plugins(tmp_path):
+    """The test distributions, installed for this test."""
+    plugin_folder(tmp_path / "site")
+    with on_sys_path(tmp_path / "site", ("twin_law_mod", "scaled_backend_mod", "broken_mod")) as root:
+        yield root
 
 
 def test_the_built_in_laws_and_backends_are_entry_points_of_their_packages():
@@ -371,3 +379,97 @@ def test_arimoto_in_a_study_gives_pam_offlines_rows(tmp_path):
             for m in ("x1_0", "J", "max_e1", "rms_e1", "max_u", "tv_u"):    # as tests/test_study.py compares
                 assert float(r[m]) == pytest.approx(t[m], rel=1e-9), (point, m)
             assert r["status"] == t["status"]
+
+
+# -- docs/extending.md: its two classes are the real ones ----------------------------------------------
+DOCS = os.path.join(os.path.dirname(__file__), "..", "docs", "extending.md")
+
+
+def docs_python_blocks() -> list[str]:
+    """The ```python blocks of docs/extending.md, in order."""
+    with open(DOCS) as fh:
+        text = fh.read()
+    return [part.split("\n```", 1)[0] + "\n" for part in text.split("```python\n")[1:]]
+
+
+def encoder_rig_folder(root) -> None:
+    """docs/extending.md's backend, installed as the distribution ``my_rig``."""
+    code = next(b for b in docs_python_blocks() if "class EncoderRig(DeviceBackend)" in b)
+    make_distribution(root, "my_rig", {BACKENDS_GROUP: {"encoder_rig": "my_rig_encoder:EncoderRig"}},
+                      {"my_rig_encoder": code})
+
+
+def test_the_docs_law_is_the_arimoto_package_whole_and_under_100_lines():
+    import pam_law_arimoto.law
+
+    block = next(b for b in docs_python_blocks() if "class ArimotoController(Controller)" in b)
+    with open(pam_law_arimoto.law.__file__) as fh:
+        assert block == fh.read()
+    assert len(block.splitlines()) < 100
+
+
+@pytest.fixture
+def encoder_rig(tmp_path):
+    """docs/extending.md's backend, installed for this test."""
+    encoder_rig_folder(tmp_path / "site")
+    with on_sys_path(tmp_path / "site", ("my_rig_encoder",)) as root:
+        yield root
+
+
+def test_the_docs_backend_is_a_backend_under_100_lines_that_keeps_the_contract(encoder_rig):
+    from pam_hardware.backend import DeviceError
+    from pam_hardware.plant_side import PlantConfig, PlantSide
+
+    block = next(b for b in docs_python_blocks() if "class EncoderRig(DeviceBackend)" in b)
+    assert len(block.splitlines()) < 100
+    cls = backend_class("encoder_rig")
+    names = {s.name for s in with_backend(COMMON_PARAMS, cls)}
+    assert {"backend.counts_per_rev", "backend.home_tolerance_rad", "u_o"} <= names and "backend.u_o" not in names
+    rig = make_backend("encoder_rig", {"counts_per_rev": 4096, "u_o": 2.5})
+    with pytest.raises(DeviceError, match="not open"):
+        rig.read_state()
+    with pytest.raises(ValueError, match="lockstep capability"):
+        PlantSide(rig, PlantConfig(dt=1e-3, u_o=2.5, valve_v_min=0.0, valve_v_max=10.0, lockstep=True))
+    rig.open()
+    x1, x2 = rig.home(0.0, 1.0)
+    assert (x1, x2) == (0.0, 0.0)
+    rig.write_valves(4.5, 0.5)
+    for _ in range(50):
+        x1, x2 = rig.read_state()
+    step = 2 * np.pi / 4096
+    assert x1 != 0.0 and abs(x1 / step - round(x1 / step)) < 1e-9      # whole counts
+    rig.close()
+    with pytest.raises(DeviceError, match="device preload 2.5 V, plant side configured for 3.0 V"):
+        make_backend("encoder_rig", {"u_o": 3.0}).open()
+
+
+@pytest.mark.ros
+def test_the_docs_backend_passes_pam_conformance_through_plant_node(tmp_path, ros_domain_id):
+    import json
+
+    from pam_bringup.processes import stop_all
+    from test_conformance import ALL_ROWS, SHARED_MACHINE, timing_only_failure
+
+    encoder_rig_folder(tmp_path / "site")
+
+    def conformance(tag):
+        plant = node_with_plugins(tmp_path, "pam_plant", "plant_node", ros_args(params={
+            "backend": "encoder_rig", "backend.counts_per_rev": 65536, "realtime_priority": 50}), tag)
+        report = tmp_path / f"conformance{tag}.json"
+        check = NodeProcess("pam_conformance", "pam_conformance", ["--json", str(report), *SHARED_MACHINE],
+                            env=dict(os.environ), log_path=str(tmp_path / f"conformance{tag}.log"))
+        try:
+            check.proc.wait(timeout=120)
+            assert plant.alive(), plant.log_text()
+        finally:
+            stop_all([check, plant])
+        assert report.exists(), check.log_text() + plant.log_text()
+        assert "plant up: backend=encoder_rig" in plant.log_text()
+        rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
+        return check.proc.returncode, rows, check.log_text()
+
+    code, rows, text = conformance("1")
+    if timing_only_failure(rows):       # the shared machine stalled: the timing rows, once more
+        print(f"timing rows failed on the shared machine, second run:\n{text}")
+        code, rows, text = conformance("2")
+    assert list(rows) == list(ALL_ROWS) and code == 0, text

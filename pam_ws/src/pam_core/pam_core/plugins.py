@@ -10,9 +10,9 @@ Two entry-point groups, each entry ``name = module:Class``:
   ``--controller``, pam_study's and pam_conformance's controllers name it.
 
 The built-in ones are entries of their own packages (pam_core, pam_hardware: setup.py) like any
-other.  A group reads the installed names once per process (one pass over the distributions'
-entry-point files: tens of milliseconds) and imports a class the first time its name is asked for,
-then keeps it.  Refused with a :class:`PluginError` (a ValueError), in one line naming the
+other.  The installed entry points are read once per process, for both groups (one pass over the
+distributions' entry-point files: tens of milliseconds), and a class is imported the first time its
+name is asked for, then kept.  Refused with a :class:`PluginError` (a ValueError), in one line naming the
 installed ones: a name that is not installed (:class:`UnknownPlugin`, also a KeyError, so that
 ``get`` answers None), a name two distributions register (naming both), a class that fails to
 import (with the import error) or is not what its group holds.
@@ -26,6 +26,18 @@ from pam_core.params import quote
 
 BACKENDS_GROUP = "pam_ws.backends"
 CONTROLLERS_GROUP = "pam_ws.controllers"
+
+
+_installed = None       # every installed entry point, read at the first lookup of either group
+
+
+def installed_entry_points():
+    """Every entry point of the installed distributions (each distribution once: the first on
+    sys.path, the one an import would find), read once per process."""
+    global _installed
+    if _installed is None:
+        _installed = metadata.entry_points()
+    return _installed
 
 
 def one_line(text) -> str:
@@ -69,7 +81,7 @@ class PluginGroup(Mapping):
         """name -> the distinct entries registering it (more than one: installed twice)."""
         if self._entries is None:
             found = {}
-            for entry in metadata.entry_points(group=self.group):
+            for entry in installed_entry_points().select(group=self.group):
                 same = found.setdefault(entry.name, [])
                 if all(e.value != entry.value for e in same):   # one module:Class found twice is one plugin
                     same.append(entry)
@@ -77,8 +89,10 @@ class PluginGroup(Mapping):
         return self._entries
 
     def refresh(self) -> None:
-        """Read the installed names again at the next lookup (after sys.path changed)."""
-        self._entries, self._loaded = None, {}
+        """Read the installed entry points again at this group's next lookup (after sys.path changed;
+        another group reads them again at its own refresh)."""
+        global _installed
+        _installed, self._entries, self._loaded = None, None, {}
 
     def names(self) -> tuple:
         return tuple(sorted(self.entries()))
