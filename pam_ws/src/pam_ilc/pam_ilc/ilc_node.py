@@ -23,8 +23,8 @@ from trajectory_msgs.msg import JointTrajectory
 from pam_core import sections
 from pam_core.ilc.controller_side import ControllerConfig, ControllerSide
 from pam_core.ilc.controllers import REGISTRY, controller_names
-from pam_core.plugins import PluginError
 from pam_core.params import ParamSpec
+from pam_core.plugins import PluginError
 from pam_core.reference.trajectories import ReferenceSamples
 from pam_contract import contract
 from pam_ros import diagnostics

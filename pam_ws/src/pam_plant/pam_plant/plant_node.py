@@ -4,7 +4,7 @@ The ROS shell around pam_hardware.plant_side.PlantSide (every plant-side duty: s
 stale-command watchdog, refusals, clamping, the reset answer, preload on device errors and at
 shutdown, loop figures), which calls one backend (parameter ``backend``: an entry point of group
 ``pam_ws.backends``, pam_hardware.backends; docs/extending.md), the built-in ones:
-* ``sim``: the simulated joint, pam_offline's PlantSimulator, with pam_core.sections' parameters;
+* ``sim``: the simulated joint, PlantSimulator (pam_offline's), with pam_core.sections' parameters;
 * ``serial_line``: pam_hardware.line_protocol on ``port`` (the rig template; pam_fake_device: a pty).
 
 The node declares COMMON_PARAMS and the chosen backend's own table (its ``parameters``, as
