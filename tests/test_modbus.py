@@ -1,0 +1,192 @@
+"""The Modbus TCP backend (pam_modbus) against pymodbus's own server with the simulated joint behind
+the register map (pam_modbus.sim_server): real Modbus TCP frames on 127.0.0.1.
+
+In this process (the server in a thread: no process, no DDS participant): the register layouts of
+every byte and word order, the backend reading the core plant stepped as a twin is, refusals at
+open (another map, another byte order, another preload, a wrong address), and PlantSide over the
+backend putting the valves at preload at once on each device fault (an exception response, a
+register out of range, a device error code, answers lost, the server gone), read back at the device.
+The process tests (marked ros) run plant_node with ``backend:=modbus_tcp`` against pam_modbus_sim."""
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
+from pam_hardware.backend import DeviceError
+from pam_modbus import register_map as rm
+from pam_modbus.backend import ModbusTcpBackend
+from pam_modbus.sim_server import ServerThread, SimulatedJoint
+from test_plant_side import U_O, Rig, started
+
+ORDERS = [(b, w) for b in rm.ORDERS for w in rm.ORDERS]
+
+
+def joint(seed=3, scaling=None):
+    sim = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=seed)
+    sim.reset()                                  # the device's start-up state: reset draw 0 spent
+    return SimulatedJoint(sim, scaling or rm.Scaling(), U_O)
+
+
+@pytest.fixture
+def served():
+    """(joint, server) on a free port of 127.0.0.1, stopped after the test."""
+    j = joint()
+    server = ServerThread(j).start()
+    try:
+        yield j, server
+    finally:
+        server.stop()
+
+
+def backend(server, **kw):
+    return ModbusTcpBackend("127.0.0.1", server.port, **{"timeout_s": 0.5, "preload_v": U_O, **kw})
+
+
+# -- the register map --------------------------------------------------------------------------------
+def test_register_layouts_of_each_byte_and_word_order():
+    value = 0x12345678
+    layouts = {("big", "big"): [0x1234, 0x5678], ("big", "little"): [0x5678, 0x1234],
+               ("little", "big"): [0x3412, 0x7856], ("little", "little"): [0x7856, 0x3412]}
+    for (b, w), regs in layouts.items():
+        s = rm.Scaling(byte_order=b, word_order=w)
+        assert s.int32_registers(value) == regs and s.int32(regs) == value
+        assert s.int32(s.int32_registers(-123456789)) == -123456789
+        assert s.int16(s.int16_registers(-2500)) == -2500 and s.uint16(s.uint16_registers(0xBEEF)) == 0xBEEF
+    s = rm.Scaling()
+    assert s.angle(s.angle_registers(0.7123456)) == 0.712346 and s.valve_counts(2.5) == 2500
+    with pytest.raises(ValueError, match="beyond int16"):
+        s.valve_counts(40.0)
+    with pytest.raises(ValueError, match="byte_order='middle'"):
+        rm.Scaling(byte_order="middle")
+
+
+# -- the backend against the server ------------------------------------------------------------------
+def test_backend_reads_the_simulated_plant_through_modbus_tcp(served):
+    j, server = served
+    b = backend(server)
+    b.open()
+    try:
+        assert b.identity == {"map_version": 1, "preload_v": U_O}
+        x1_0, x2_0 = b.home(0.7, timeout_s=2.0)
+        twin = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+        twin.reset()
+        assert x1_0 == pytest.approx(twin.reset(), abs=5e-7) and x2_0 == 0.0     # draw 1, to an angle count
+        assert b.read_state() == pytest.approx((x1_0, 0.0), abs=5e-7)           # held until a command
+        assert j.holding and j.counts == (2500, 2500)
+        b.write_valves(4.5, 0.5)
+        assert j.counts == (4500, 500) and not j.holding
+        for _ in range(20):
+            x1, x2 = b.read_state()
+        for _ in range(j.steps):                                                # the same steps, same ZOH
+            twin.step(4.5, 0.5)
+        assert (x1, x2) == pytest.approx((twin.x1, twin.x2), abs=1e-5) and x2 > 0.0
+        b.preload()
+        assert j.counts == (2500, 2500)
+    finally:
+        b.close()
+
+
+@pytest.mark.parametrize("byte_order,word_order", ORDERS)
+def test_backend_and_device_agree_in_every_byte_and_word_order(byte_order, word_order):
+    s = rm.Scaling(byte_order=byte_order, word_order=word_order)
+    j = joint(scaling=s)
+    server = ServerThread(j).start()
+    try:
+        b = backend(server, scaling=s)
+        b.open()
+        x1, x2 = b.home(-0.4, 2.0)
+        assert x1 == pytest.approx(j.sim.x1, abs=5e-7) and x1 < 0.0             # a negative int32 too
+        b.write_valves(-1.25, 7.0)
+        assert j.u == (-1.25, 7.0)
+        b.close()
+        if byte_order != "big":                                                 # the default order: refused
+            with pytest.raises(DeviceError, match="MAP_ID"):
+                backend(server).open()
+        elif word_order != "big":                                               # its angles beyond any range
+            wrong = backend(server)
+            wrong.open()
+            with pytest.raises(DeviceError, match="register out of range: angle"):
+                wrong.home(0.7, 2.0)
+            wrong.close()
+    finally:
+        server.stop()
+
+
+def test_open_refuses_another_preload_a_wrong_address_and_no_server(served):
+    j, server = served
+    with pytest.raises(DeviceError, match="device preload 2.5 V .* configured for 3.0 V"):
+        backend(server, preload_v=3.0).open()
+    with pytest.raises(DeviceError, match=r"identify: Modbus exception response 2 \(ILLEGAL_ADDRESS\)"):
+        backend(server, input_address=100).open()
+    port = server.port
+    server.stop()
+    with pytest.raises(DeviceError, match=f"modbus://127.0.0.1:{port}/1: cannot connect"):
+        ModbusTcpBackend("127.0.0.1", port, timeout_s=0.5).open()
+    with pytest.raises(ValueError, match="beyond int16"):
+        ModbusTcpBackend("127.0.0.1", port, preload_v=50.0)                     # refused before any I/O
+
+
+# -- PlantSide over the backend: each device fault -> valves at preload at once -----------------------
+FAULT_ROWS = [("exception", 4, r"read: Modbus exception response 4 \(DEVICE_FAILURE\)"),
+              ("exception", 6, r"read: Modbus exception response 6 \(DEVICE_BUSY\)"),
+              ("out_of_range", 0, "register out of range: angle 2147.48 rad"),
+              ("device_error", 1, r"device reports error 1 \(valve supply pressure lost\)"),
+              ("silent", 0, "(read|preload): no answer within 0.05 s")]
+
+
+@pytest.mark.parametrize("fault,arg,reason", FAULT_ROWS, ids=[f"{f}-{a}" for f, a, _ in FAULT_ROWS])
+def test_a_device_fault_puts_the_valves_at_preload_at_once_and_the_next_command_writes_again(served, fault, arg,
+                                                                                           reason):
+    j, server = served
+    r = Rig(backend(server, timeout_s=0.05), lambda: j.u)
+    answer, state = started(r)
+    r.side.command(state[0], 8.0, 1.0)
+    s = r.tick()
+    assert j.u == (8.0, 1.0) and s is not None
+    j.set_fault(fault, arg)
+    assert r.tick() is None                                        # that period's state is skipped
+    assert j.u == (U_O, U_O) and j.counts == (2500, 2500)          # the preload reached the valves at once
+    assert r.side.device_errors["read"] == 1 and r.side.device_errors["preload"] == (fault == "silent")
+    # one line a second: silent, the preload's own time-out (inside the read's handling) is the one logged
+    assert re.search(r"device error on (read|preload) \(1 so far\)", r.log_text())
+    assert re.search(reason, r.log_text()), r.log_text()
+    j.set_fault("none")
+    s = r.tick()
+    assert s is not None                                           # the device answers again (reconnected)
+    r.side.command(s[0], 8.0, 1.0)
+    assert j.u == (8.0, 1.0)
+    r.side.shutdown()
+    assert j.u == (U_O, U_O)
+
+
+def test_the_server_gone_is_a_device_error_every_period_without_a_connect_storm(served):
+    j, server = served
+    r = Rig(backend(server, timeout_s=0.05, reconnect_s=0.5), lambda: j.u)
+    answer, state = started(r)
+    r.side.command(state[0], 8.0, 1.0)
+    r.tick()
+    server.stop()
+    assert [r.tick() for _ in range(5)] == [None] * 5
+    assert r.side.device_errors["read"] == 5 and r.side.device_errors["preload"] >= 1
+    assert "cannot connect" in r.log_text() or "Connection unexpectedly closed" in r.log_text(), r.log_text()
+    with pytest.raises(DeviceError, match="not connected .next attempt in"):
+        r.backend.read_state()                                     # within reconnect_s: no new connect
+    r.side.shutdown()
+
+
+def test_a_set_point_beyond_the_register_is_a_write_error_and_the_valves_go_to_preload(served):
+    j, server = served
+    r = Rig(backend(server), lambda: j.u)
+    r.side.config.valve_v_max = 40.0                               # a plant side wider than the register
+    answer, state = started(r)
+    r.side.command(state[0], 30.0, 1.0)
+    r.tick()
+    assert j.u == (30.0, 1.0)
+    s = r.tick()
+    r.side.command(s[0], 35.0, 1.0)                                # 35000 counts: beyond int16
+    assert j.u == (U_O, U_O) and r.side.device_errors["write"] == 1
+    assert "set-point 35.0 V is 35000 counts, beyond int16" in r.log_text()
+    r.side.shutdown()
