@@ -9,6 +9,10 @@
   <exec_depend>python3-pymodbus</exec_depend>
   <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_hardware</exec_depend>
+  <exec_depend>pam_bringup</exec_depend>
+  <exec_depend>pam_offline</exec_depend>
+  <exec_depend>pam_ros</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

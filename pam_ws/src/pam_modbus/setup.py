@@ -16,8 +16,14 @@ setup(
     maintainer_email="maintainers@pam-ws.invalid",
     description="A Modbus TCP device backend (pymodbus) as a plugin, its register map, and the simulated joint served behind that map.",
     license="Apache-2.0",
-    entry_points={"console_scripts": [
-        "pam_modbus_sim = pam_modbus.sim_server:main",
-        "pam_modbus_bench = pam_modbus.bench:main",
-    ]},
+    entry_points={
+        "console_scripts": [
+            "pam_modbus_sim = pam_modbus.sim_server:main",
+            "pam_modbus_bench = pam_modbus.bench:main",
+        ],
+        # plant_node -p backend:=modbus_tcp (pam_hardware.backends finds it by this entry point)
+        "pam_ws.backends": [
+            "modbus_tcp = pam_modbus.backend:ModbusTcpBackend",
+        ],
+    },
 )

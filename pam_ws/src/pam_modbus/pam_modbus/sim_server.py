@@ -9,7 +9,8 @@ Behind the registers is the core plant, pam_core.plant.simulator.PlantSimulator 
 plant_node and pam_offline step).  The device samples when the host reads the state block (ANGLE
 included): each such read first integrates every period dt that passed since the previous one
 (rounded, at least one, at most MAX_CATCH_UP) with the set-points last written (zero-order hold),
-as pam_fake_device does; a host reading once a period steps the plant once a period.  A new
+as pam_fake_device does; a host reading once a period steps the plant once a period.  A state beyond
+the model's range (3) is first put at the end stop with zero velocity, as the simulator backend does.  A new
 HOME_REQUEST re-draws the start state (x1(0) = HOME_TARGET + spread rand, x2(0) = 0, reset n from
 SeedSequence([seed, n])), puts the valves at preload and holds the pose until the next valve write.
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import os
 import signal
 import sys
@@ -59,6 +61,7 @@ class SimulatedJoint:
 
     def __init__(self, sim: PlantSimulator, scaling: rm.Scaling, preload_v: float, clock=time.monotonic):
         self.sim, self.scaling, self.clock = sim, scaling, clock
+        self.stop = sim.params.angle_limit()        # the joint's end stop, as pam_hardware.sim_backend's
         self.preload_counts = scaling.valve_counts(preload_v)
         self.counts = (self.preload_counts, self.preload_counts)
         self.u = (scaling.volts(self.preload_counts),) * 2
@@ -73,6 +76,9 @@ class SimulatedJoint:
         if self.last_read is not None and not self.holding:
             periods = min(max(int(round((now - self.last_read) / self.sim.dt)), 1), MAX_CATCH_UP)
             for _ in range(periods):
+                x1, x2 = self.sim.x1, self.sim.x2
+                if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > self.stop:
+                    self.sim.set_state(math.copysign(self.stop, x1) if math.isfinite(x1) else self.stop, 0.0)
                 self.sim.step(*self.u)
             self.steps += periods
         self.last_read = now
