@@ -9,16 +9,23 @@ register out of range, a device error code, answers lost, the server gone), read
 The process tests (marked ros) run plant_node with ``backend:=modbus_tcp`` against pam_modbus_sim."""
 from __future__ import annotations
 
+import json
+import os
 import re
+import socket
+import time
 
 import pytest
 
+from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
 from pam_hardware.backend import DeviceError
 from pam_modbus import register_map as rm
 from pam_modbus.backend import ModbusTcpBackend
-from pam_modbus.sim_server import ServerThread, SimulatedJoint
+from pam_modbus.bench import start_sim, trial_over_modbus
+from pam_modbus.sim_server import CONTROL_UNIT, FAULT_CODES, ServerThread, SimulatedJoint
+from test_conformance import ALL_ROWS, SHARED_MACHINE, timing_only_failure
 from test_plant_side import U_O, Rig, started
 
 ORDERS = [(b, w) for b in rm.ORDERS for w in rm.ORDERS]
@@ -190,3 +197,170 @@ def test_a_set_point_beyond_the_register_is_a_write_error_and_the_valves_go_to_p
     assert j.u == (U_O, U_O) and r.side.device_errors["write"] == 1
     assert "set-point 35.0 V is 35000 counts, beyond int16" in r.log_text()
     r.side.shutdown()
+
+
+# -- processes: plant_node over pam_modbus_sim ----------------------------------------------------------
+MODBUS_EXECUTABLES = ("plant_node", "pam_modbus_sim", "reference_node", "ilc_node", "pam_conformance")
+# the rate these tests run the Modbus path at: the highest it sustains on the shared test machine with room
+# (docs/modbus.md has the measured figures)
+MODBUS_RATE_HZ = 500.0
+
+
+def modbus_rig(tmp_path, plant_params=None, sim_args=()):
+    """pam_modbus_sim (a free port) + plant_node (backend modbus_tcp on it); the processes, the port."""
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    sim, port = start_sim(str(tmp_path / "modbus_sim.log"), "--realtime-priority", "50", *sim_args, env=env)
+    procs = [sim]
+    try:
+        params = {"backend": "modbus_tcp", "backend.port": port, "backend.timeout_s": 0.05,
+                  "rate_hz": MODBUS_RATE_HZ, "realtime_priority": 50, **(plant_params or {})}
+        procs.append(NodeProcess("pam_plant", "plant_node", ros_args(params=params), env=env,
+                                 log_path=str(tmp_path / "plant_node.log")))
+    except BaseException:
+        stop_all(procs)
+        raise
+    return procs, port
+
+
+def conformance_over_modbus(tmp_path, plant_params=None):
+    """pam_conformance on pam_modbus_sim + plant_node (modbus_tcp): (exit code, {row: (ok, detail)}, its log,
+    plant_node's log)."""
+    procs, _ = modbus_rig(tmp_path, plant_params)
+    report = tmp_path / "conformance.json"
+    try:
+        check = NodeProcess("pam_conformance", "pam_conformance",
+                            ["--json", str(report), "--rate-hz", str(MODBUS_RATE_HZ), *SHARED_MACHINE],
+                            env=dict(os.environ), log_path=str(tmp_path / "conformance.log"))
+        procs.append(check)
+        code = check.proc.wait(timeout=150)
+        assert procs[1].alive(), procs[1].log_text()[-2000:]
+    finally:
+        procs[1].stop()                 # plant_node before its device: it preloads and closes a live device
+        stop_all(procs)
+    assert report.exists(), check.log_text()
+    rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
+    return code, rows, check.log_text(), procs[1].log_text()
+
+
+@pytest.mark.ros
+def test_conformance_passes_through_plant_node_over_modbus_tcp(tmp_path, ros_domain_id):
+    code, rows, text, plant_log = conformance_over_modbus(tmp_path / "first")
+    if timing_only_failure(rows):
+        print(f"timing rows failed on the shared machine, second run:\n{text}")
+        code, rows, text, plant_log = conformance_over_modbus(tmp_path / "second")
+    assert list(rows) == list(ALL_ROWS), text
+    assert code == 0 and all(ok for ok, _ in rows.values()), text
+    assert "plant up: backend=modbus_tcp" in plant_log
+    assert "stopping: valves at the preload voltage" in plant_log      # SIGINT: preload written, device closed
+    assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []
+
+
+@pytest.mark.ros
+def test_plant_node_refuses_to_start_without_its_modbus_device(tmp_path):
+    free = socket.socket()
+    free.bind(("127.0.0.1", 0))
+    port = free.getsockname()[1]
+    free.close()                                                       # nothing listens there now
+    proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "modbus_tcp", "backend.port": port}),
+                       env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
+    try:
+        assert proc.proc.wait(timeout=30) == 2
+    finally:
+        proc.stop()
+    assert f"refused: device: modbus://127.0.0.1:{port}/1: cannot connect" in proc.log_text()
+
+
+class ControlUnit:
+    """The simulator's control unit over Modbus TCP, from the test: faults in, applied valve counts out."""
+
+    def __init__(self, port):
+        from pymodbus.client import ModbusTcpClient
+        self.client = ModbusTcpClient("127.0.0.1", port=port, timeout=2.0)
+        assert self.client.connect()
+
+    def fault(self, name: str, arg: int = 0) -> None:
+        assert not self.client.write_registers(0, [FAULT_CODES[name], arg], device_id=CONTROL_UNIT).isError()
+
+    def valves(self) -> tuple:
+        regs = self.client.read_input_registers(0, count=2, device_id=CONTROL_UNIT).registers
+        return tuple(r - 0x10000 if r & 0x8000 else r for r in regs)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+@pytest.mark.ros
+def test_each_modbus_fault_puts_the_valves_at_preload_at_once_and_shows_in_diagnostics(tmp_path, ros_domain_id):
+    from pam_bringup.experiment import Driver
+    from pam_contract import contract
+    from pam_ros import diagnostics
+    from sensor_msgs.msg import JointState
+    from test_diagnostics import DiagnosticsLog
+
+    # a long command time-out: only the device-error path can put the valves at preload within the test's bound
+    procs, port = modbus_rig(tmp_path, {"command_timeout_s": 5.0, "diagnostics.period_s": 0.2})
+    control, driver = ControlUnit(port), None
+    try:
+        driver = Driver("modbus_fault_test")
+        n = driver.node
+        log = DiagnosticsLog(driver)
+        pub = n.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
+        start = {}
+
+        def answer(msg):                   # every state after the reset answered with 4 V / 1 V
+            stamp, _, _ = contract.joint_state_from(msg)
+            if "ns" in start and stamp >= start["ns"]:
+                pub.publish(contract.valve_command_msg(stamp, 4.0, 1.0))
+        n.create_subscription(JointState, contract.JOINT_STATE, answer, contract.LOOP_QOS)
+        reset = n.create_client(driver.Trigger, contract.PLANT_RESET)
+        assert driver.spin_until(lambda: reset.service_is_ready() and pub.get_subscription_count() >= 1
+                                 and n.count_publishers(diagnostics.DIAGNOSTICS) >= 1, 60.0, procs)
+        start["ns"] = json.loads(driver.call(reset, driver.Trigger.Request(), procs=procs).message)["start_ns"]
+        for fault, arg in (("exception", 4), ("out_of_range", 0), ("device_error", 1), ("silent", 0)):
+            assert driver.spin_until(lambda: control.valves() == (4000, 1000), 20.0, procs), (fault, control.valves())
+            seen = len(log.of("plant_node"))
+            control.fault(fault, arg)
+            t0 = time.monotonic()
+            assert driver.spin_until(lambda: control.valves() == (2500, 2500), 2.0, procs), fault
+            took = time.monotonic() - t0
+            assert took < 1.0, (fault, took)       # at once: the next read's error (the watchdog would take 5 s)
+            assert driver.spin_until(lambda: any(lv >= diagnostics.WARN and "device_errors_window" in m
+                                                 for _, lv, _, m in log.of("plant_node")[seen:]), 10.0, procs), \
+                (fault, log.of("plant_node")[-2:])
+            control.fault("none")
+        errors_before = int(log.of("plant_node")[-1][2].get("device_errors.read_total", 0))
+        procs[0].stop()                                                # the server gone
+        seen = len(log.of("plant_node"))
+        assert driver.spin_until(lambda: any(int(v.get("device_errors.read_total", 0)) > errors_before + 10
+                                             for _, _, v, _ in log.of("plant_node")[seen:]), 10.0, procs[1:])
+        assert procs[1].alive(), procs[1].log_text()[-2000:]
+    finally:
+        control.close()
+        if driver is not None:
+            driver.close()
+        stop_all(procs[::-1])
+    plant_log = procs[1].log_text()
+    for reason in ("Modbus exception response 4 (DEVICE_FAILURE)", "register out of range: angle",
+                   "device reports error 1 (valve supply pressure lost)", "no answer within 0.05 s"):
+        assert reason in plant_log, (reason, plant_log[-3000:])
+    assert "cannot connect" in plant_log or "Connection unexpectedly closed" in plant_log
+    assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []
+
+
+@pytest.mark.ros
+def test_a_realtime_trial_through_the_modbus_path_lands_on_pam_offline(tmp_path, ros_domain_id):
+    t = trial_over_modbus(str(tmp_path), MODBUS_RATE_HZ, T=2.0, seed=4, priority=50, timeout_s=0.05)
+    assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []
+    assert t["status"] == "ok", t
+    assert t["x1_0"] == pytest.approx(t["x1_0_offline"], abs=5e-7)     # the device's draw 1, to an angle count
+    loop, missed = t["loop"], t["filled_samples"]
+    assert loop is not None and loop["samples"] >= t["samples"] - 10, t
+    # as over the serial path (tests/test_plant_side_serial.py): J within 5 % of offline when every period ran,
+    # wider bounds with the share of periods the loaded host dropped; a plumbing fault is far outside all of them
+    assert missed <= 0.10 * t["samples"], t
+    rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * t["samples"] else 0.25
+    assert t["J"] == pytest.approx(t["J_offline"], rel=rel), t
+    print(f"modbus-path trial at {MODBUS_RATE_HZ:g} Hz: J {t['J']:.6g} (offline {t['J_offline']:.6g}), filled "
+          f"samples {missed}, loop on time {loop['on_time']:.4f}, latency p50 {loop['latency_p50_ms']:.3f} ms, "
+          f"p99 {loop['latency_p99_ms']:.3f} ms")
