@@ -329,6 +329,7 @@ def test_each_modbus_fault_puts_the_valves_at_preload_at_once_and_shows_in_diagn
                                                  for _, lv, _, m in log.of("plant_node")[seen:]), 10.0, procs), \
                 (fault, log.of("plant_node")[-2:])
             control.fault("none")
+            driver.spin_until(lambda: False, 1.1, procs)   # the plant side logs device errors once a second
         errors_before = int(log.of("plant_node")[-1][2].get("device_errors.read_total", 0))
         procs[0].stop()                                                # the server gone
         seen = len(log.of("plant_node"))
