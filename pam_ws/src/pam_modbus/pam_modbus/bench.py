@@ -1,6 +1,6 @@
 """pam_modbus_bench: the loop rate the Modbus TCP path sustains on this host, beside the floor.
 
-    pam_modbus_bench [--rates 250,500,1000,2000] [--duration-s 10] [--floor-s 10] [--rt-priority 50]
+    pam_modbus_bench [--rates 250,500,750,1000,2000] [--duration-s 10] [--floor-s 10] [--rt-priority 50]
                      [--timeout-s 0.005] [--on-time 0.99] [--trial-T 2] [--no-floor] [--no-trial]
 
 1. **The Modbus path** at each rate: pam_modbus_sim in a process of its own (the simulated joint
@@ -12,9 +12,11 @@
    Sustained: the highest rate whose on-time share is at least ``--on-time``.
 2. **The floor** at each rate (pam_bringup.floor: two bare rclpy processes, no device; its on-time
    share and latency tick -> answer), in the same run: what the host gives any loop.
-3. **A realtime trial at the sustained rate**: pam_modbus_sim + plant_node (``backend:=modbus_tcp``)
-   + reference_node + ilc_node by ``pam_experiment --plant external``, its J and the plant's loop
-   figures against pam_offline's trial on the same reset draw and dt.
+3. **Realtime trials**, from the highest rate the path alone sustains down, until one runs with at
+   least ``--on-time`` of its periods on time (the plant's loop figures): pam_modbus_sim + plant_node
+   (``backend:=modbus_tcp``) + reference_node + ilc_node by ``pam_experiment --plant external``, its J
+   and loop figures against pam_offline's trial on the same reset draw and dt.  That rate is the one
+   the Modbus path sustains through plant_node (whose period also holds the node's own work).
 
 The figures are the host's: on a machine shared with other work read them as such.
 """
@@ -167,7 +169,7 @@ def _floor(rate_hz: float, duration_s: float, priority: int) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pam_modbus_bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--rates", default="250,500,1000,2000", help="loop rates to measure (Hz), comma-separated")
+    ap.add_argument("--rates", default="250,500,750,1000,2000", help="loop rates to measure (Hz), comma-separated")
     ap.add_argument("--duration-s", type=float, default=10.0, help="Modbus loop time per rate (s)")
     ap.add_argument("--floor-s", type=float, default=10.0, help="floor loop time per rate (s)")
     ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of every loop (0: none)")
@@ -191,28 +193,33 @@ def main(argv=None) -> int:
               f"{fig['rt_max_ms']:9.3f} {fig['device_errors']:6d} | "
               + (f"{fl['on_time'] * 100:12.2f}% {fl['latency_p50_ms']:10.3f} {fl['latency_p99_ms']:10.3f}"
                  if "on_time" in fl else fl.get("error", "-")), flush=True)
-    sustained = [f["rate_hz"] for f in loops if f["on_time"] >= args.on_time]
+    sustained = sorted((f["rate_hz"] for f in loops if f["on_time"] >= args.on_time), reverse=True)
     if not sustained:
-        print(f"no rate sustained (on time >= {args.on_time:.0%})")
+        print(f"no rate sustained by the Modbus path alone (on time >= {args.on_time:.0%})")
         return 1
-    rate = max(sustained)
-    print(f"sustained: {rate:g} Hz (on time >= {args.on_time:.0%})", flush=True)
-    if not args.no_trial:
-        from pam_ros.isolation import claim_domain, isolated_env
+    print(f"the Modbus path alone sustains {sustained[0]:g} Hz (on time >= {args.on_time:.0%})", flush=True)
+    if args.no_trial:
+        return 0
+    from pam_ros.isolation import claim_domain, isolated_env
+    for rate in sustained:              # through plant_node the period also holds the node's own work
         claim = claim_domain()
         try:
-            t = trial_over_modbus(os.path.join(log_dir, "trial"), rate, args.trial_T, priority=args.rt_priority or 50,
-                                  env=isolated_env(claim.domain_id, dict(os.environ)))
+            t = trial_over_modbus(os.path.join(log_dir, f"trial_{rate:g}"), rate, args.trial_T,
+                                  priority=args.rt_priority or 50, env=isolated_env(claim.domain_id, dict(os.environ)))
         finally:
             claim.release()
         loop = t["loop"] or {}
         print(f"realtime trial at {rate:g} Hz, T {args.trial_T} s: status {t['status']}, J {t['J']:.6g} against "
-              f"pam_offline {t['J_offline']:.6g} ({(t['J'] / t['J_offline'] - 1) * 100:+.2f} %), max_e1 "
+              f"pam_offline {t['J_offline']:.6g} ({(t['J'] / t['J_offline'] - 1) * 100:+.3f} %), max_e1 "
               f"{t['max_e1']:.4g} ({t['max_e1_offline']:.4g}), filled samples {t['filled_samples']} of {t['samples']}; "
               f"plant loop: on time {loop.get('on_time', float('nan')) * 100:.2f} %, latency p50 "
               f"{loop.get('latency_p50_ms', float('nan')):.3f} ms, p99 {loop.get('latency_p99_ms', float('nan')):.3f} ms",
               flush=True)
-    return 0
+        if loop.get("on_time", 0.0) >= args.on_time:
+            print(f"sustained through plant_node: {rate:g} Hz", flush=True)
+            return 0
+    print(f"no rate sustained through plant_node (on time >= {args.on_time:.0%})")
+    return 1
 
 
 if __name__ == "__main__":
