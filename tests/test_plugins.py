@@ -169,7 +169,7 @@ def test_a_plugin_that_fails_to_import_is_refused_with_the_import_error_and_the_
     assert "barrier, barrier_rim, broken_law," in text
     text = refusal(lambda: make_backend("broken_rig"))
     assert "cannot be imported: RuntimeError: the vendor driver library" in text
-    assert "installed (pam_ws.backends): broken_rig, scaled_sim, serial_line, sim" in text
+    assert "installed (pam_ws.backends): broken_rig, modbus_tcp, scaled_sim, serial_line, sim" in text
     # the others still load: only the broken one is refused
     assert make_controller("barrier", None, TrialSpec(T=0.5, t_delta=0.25)).name == "barrier"
 
