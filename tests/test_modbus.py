@@ -256,19 +256,29 @@ def test_conformance_passes_through_plant_node_over_modbus_tcp(tmp_path, ros_dom
     assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []
 
 
+def refused_at_start(tmp_path, tag, **params) -> str:
+    """plant_node over modbus_tcp with ``params``: it must exit 2 at start; its log."""
+    proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "modbus_tcp", **params}),
+                       env=dict(os.environ), log_path=str(tmp_path / f"plant_node_{tag}.log"))
+    try:
+        assert proc.proc.wait(timeout=30) == 2, proc.log_text()
+    finally:
+        proc.stop()
+    return proc.log_text()
+
+
 @pytest.mark.ros
-def test_plant_node_refuses_to_start_without_its_modbus_device(tmp_path):
+def test_plant_node_refuses_to_start_without_its_modbus_device_or_with_a_bad_backend_parameter(tmp_path):
     free = socket.socket()
     free.bind(("127.0.0.1", 0))
     port = free.getsockname()[1]
     free.close()                                                       # nothing listens there now
-    proc = NodeProcess("pam_plant", "plant_node", ros_args(params={"backend": "modbus_tcp", "backend.port": port}),
-                       env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
-    try:
-        assert proc.proc.wait(timeout=30) == 2
-    finally:
-        proc.stop()
-    assert f"refused: device: modbus://127.0.0.1:{port}/1: cannot connect" in proc.log_text()
+    log = refused_at_start(tmp_path, "no_device", **{"backend.port": port})
+    assert f"refused: device: modbus://127.0.0.1:{port}/1: cannot connect" in log
+    log = refused_at_start(tmp_path, "byte_order", **{"backend.byte_order": "middle"})
+    assert "backend.byte_order='middle': must be one of ['big', 'little']" in log, log[-1000:]
+    log = refused_at_start(tmp_path, "mode", mode="lockstep")         # a device cannot wait
+    assert "refused: mode=lockstep needs a backend with the lockstep capability" in log
 
 
 class ControlUnit:

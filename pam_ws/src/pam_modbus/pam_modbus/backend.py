@@ -91,7 +91,8 @@ class ModbusTcpBackend(DeviceBackend):
     # -- the interface ---------------------------------------------------------------------------
     def open(self) -> None:
         regs = self._read(rm.MAP_ID, rm.PRELOAD + 1 - rm.MAP_ID, "identify", timeout_s=max(self.timeout_s, 1.0))
-        map_id, version, preload = self.scaling.uint16(regs), self.scaling.uint16(regs[1:]), self.scaling.int16(regs[2:])
+        s = self.scaling
+        map_id, version, preload = s.uint16(regs), s.uint16(regs[1:]), s.int16(regs[2:])
         if (map_id, version) != (rm.MAP_ID_VALUE, rm.MAP_VERSION_VALUE):
             raise DeviceError(f"{self.where}: MAP_ID, MAP_VERSION = {map_id:#06x}, {version}; expected "
                               f"{rm.MAP_ID_VALUE:#06x}, {rm.MAP_VERSION_VALUE} (not this register map, or another "

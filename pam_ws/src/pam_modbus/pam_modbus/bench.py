@@ -213,7 +213,8 @@ def main(argv=None) -> int:
               f"pam_offline {t['J_offline']:.6g} ({(t['J'] / t['J_offline'] - 1) * 100:+.3f} %), max_e1 "
               f"{t['max_e1']:.4g} ({t['max_e1_offline']:.4g}), filled samples {t['filled_samples']} of {t['samples']}; "
               f"plant loop: on time {loop.get('on_time', float('nan')) * 100:.2f} %, latency p50 "
-              f"{loop.get('latency_p50_ms', float('nan')):.3f} ms, p99 {loop.get('latency_p99_ms', float('nan')):.3f} ms",
+              f"{loop.get('latency_p50_ms', float('nan')):.3f} ms, "
+              f"p99 {loop.get('latency_p99_ms', float('nan')):.3f} ms",
               flush=True)
         if loop.get("on_time", 0.0) >= args.on_time:
             print(f"sustained through plant_node: {rate:g} Hz", flush=True)

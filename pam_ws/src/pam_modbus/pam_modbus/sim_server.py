@@ -126,7 +126,8 @@ class SimulatedJoint:
     def control_registers(self) -> list[int]:
         def u32(n):
             return [(n >> 16) & 0xFFFF, n & 0xFFFF]
-        return [*(c & 0xFFFF for c in self.counts), int(self.holding), *u32(self.reads & 0xFFFFFFFF), *u32(self.writes & 0xFFFFFFFF)]
+        return [*(c & 0xFFFF for c in self.counts), int(self.holding), *u32(self.reads & 0xFFFFFFFF),
+                *u32(self.writes & 0xFFFFFFFF)]
 
     def set_fault(self, fault: str, arg: int = 0) -> None:
         if fault not in FAULT_CODES:
