@@ -48,6 +48,16 @@ def served():
         server.stop()
 
 
+def eventually(predicate, timeout_s: float) -> bool:
+    """``predicate()`` now, or within ``timeout_s`` (polled)."""
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
 def backend(server, **kw):
     return ModbusTcpBackend("127.0.0.1", server.port, **{"timeout_s": 0.5, "preload_v": U_O, **kw})
 
@@ -155,7 +165,9 @@ def test_a_device_fault_puts_the_valves_at_preload_at_once_and_the_next_command_
     assert j.u == (8.0, 1.0) and s is not None
     j.set_fault(fault, arg)
     assert r.tick() is None                                        # that period's state is skipped
-    assert j.u == (U_O, U_O) and j.counts == (2500, 2500)          # the preload reached the valves at once
+    # the preload went out at once; answered, it was applied before the answer; unanswered (silent), the device
+    # applies it when its server thread gets to it
+    assert eventually(lambda: j.u == (U_O, U_O) and j.counts == (2500, 2500), 1.0 if fault == "silent" else 0.0)
     assert r.side.device_errors["read"] == 1 and r.side.device_errors["preload"] == (fault == "silent")
     # one line a second: silent, the preload's own time-out (inside the read's handling) is the one logged
     assert re.search(r"device error on (read|preload) \(1 so far\)", r.log_text())
@@ -169,7 +181,7 @@ def test_a_device_fault_puts_the_valves_at_preload_at_once_and_the_next_command_
     assert j.u == (U_O, U_O)
 
 
-def test_the_server_gone_is_a_device_error_every_period_without_a_connect_storm(served):
+def test_the_server_gone_is_a_device_error_every_period_without_a_connect_storm_until_it_is_back(served):
     j, server = served
     r = Rig(backend(server, timeout_s=0.05, reconnect_s=0.5), lambda: j.u)
     answer, state = started(r)
@@ -181,7 +193,30 @@ def test_the_server_gone_is_a_device_error_every_period_without_a_connect_storm(
     assert "cannot connect" in r.log_text() or "Connection unexpectedly closed" in r.log_text(), r.log_text()
     with pytest.raises(DeviceError, match="not connected .next attempt in"):
         r.backend.read_state()                                     # within reconnect_s: no new connect
-    r.side.shutdown()
+    back = ServerThread(j, port=server.port).start()               # the device back on its port
+    try:
+        deadline = time.monotonic() + 5.0
+        while (s := r.tick()) is None:                             # connected again after reconnect_s
+            assert time.monotonic() < deadline, r.log_text()
+            time.sleep(0.05)
+        r.side.command(s[0], 8.0, 1.0)
+        assert j.u == (8.0, 1.0)                                   # and the next valid command writes again
+        r.side.shutdown()
+    finally:
+        back.stop()
+
+
+def test_a_sample_the_device_sent_before_is_no_new_state(served):
+    j, server = served
+    b = backend(server)
+    b.open()
+    b.home(0.7, 2.0)
+    b.write_valves(4.5, 0.5)
+    assert b.read_state() is not None
+    j.sample -= 1                          # the next answer carries the SAMPLE number already read
+    assert b.read_state() is None          # the period's state is skipped, never the old one again
+    assert b.read_state() is not None
+    b.close()
 
 
 def test_a_set_point_beyond_the_register_is_a_write_error_and_the_valves_go_to_preload(served):
