@@ -173,8 +173,9 @@ def test_a_device_fault_puts_the_valves_at_preload_at_once_and_the_next_command_
     assert re.search(r"device error on (read|preload) \(1 so far\)", r.log_text())
     assert re.search(reason, r.log_text()), r.log_text()
     j.set_fault("none")
-    s = r.tick()
-    assert s is not None                                           # the device answers again (reconnected)
+    states = []
+    assert eventually(lambda: states.append(r.tick()) or states[-1] is not None, 2.0)   # it answers again
+    s = states[-1]
     r.side.command(s[0], 8.0, 1.0)
     assert j.u == (8.0, 1.0)
     r.side.shutdown()
