@@ -371,7 +371,8 @@ def test_diagnostic_values_say_the_phase_the_sample_by_the_clock_and_the_trials_
     t = Trials()
     values = t.life.diagnostic_values()
     assert values == {"phase": "idle", "k": -1, "reason": "none", "reference": "none", "sample": None, "N": N,
-                      "plant_reset_pending": False, "supervised_aborts": 0, "trial_age_s": None}
+                      "plant_reset_pending": False, "supervised_aborts": 0, "late_summaries": 0,
+                      "trial_age_s": None}
     t.life.trial_reset(True)
     assert t.life.diagnostic_values()["plant_reset_pending"] is True
     t.life.plant_reset_answered(0, t.answer())

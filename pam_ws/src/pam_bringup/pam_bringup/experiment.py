@@ -157,7 +157,9 @@ class Driver:
                                                                                file=sys.stderr, flush=True))
         self.node.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
         self.node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)
-        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
+        # every status heard is kept (a reader history of RECORD_QOS's depth): the end of trial k and the
+        # start of k+1 come milliseconds apart, and a one-deep reader would lose the end while busy
+        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.RECORD_QOS)
         self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
@@ -534,7 +536,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, procs)
-            entry = dict(driver.summaries[k])
+            entry = trial_entry(driver, k, per_trial, procs)
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
             trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
@@ -579,6 +581,19 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         write_summary(out_dir, summary)
     summary["setup_s"] = t0 - t_start
     return summary
+
+
+def trial_entry(driver, k: int, timeout: float, procs=()) -> dict:
+    """The summary.json entry of trial k: the controller's summary with the one verdict of
+    pam_core.trial_lifecycle.trial_verdict over it and the lifecycle's end of k (waited for up to
+    ``timeout`` s; not heard when a later trial's status came first or the time ran out)."""
+    from pam_core.trial_lifecycle import NOT_HEARD, end_of, trial_verdict
+
+    driver.spin_until(lambda: end_of(driver.statuses, k) is not None, timeout, procs)
+    end = end_of(driver.statuses, k)
+    entry = dict(driver.summaries[k])
+    entry.update(trial_verdict(entry, None if end in (None, NOT_HEARD) else end))
+    return entry
 
 
 def main(argv=None) -> int:

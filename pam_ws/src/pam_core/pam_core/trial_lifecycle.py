@@ -23,6 +23,14 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   ``supervision_margin_s`` after its start is aborted ("controller silent: ...").
 * **refusals**: a summary that is not a JSON record is counted (pam_core.refusals.RefusalLog,
   kind ``record``) and logged, never dropped silently.
+* **one truth per trial** (:func:`trial_verdict`): a trial is ``ok`` only when the controller's
+  summary says ok and the lifecycle ended it ``ended``; where they disagree the stricter verdict
+  holds and the record keeps both (``controller_status``/``lifecycle_status`` with their reasons).
+  pam_experiment builds each summary.json entry with it (:func:`end_of` finds the lifecycle's end
+  among the statuses heard); the lifecycle keeps the same record of its recent trials
+  (``verdicts``).  Supervision does not wait for a summary: a summary of a trial the lifecycle
+  already aborted (it came after T + margin, or after a trial reset) is logged and recorded
+  (``late_summaries``) and leaves the trial aborted.
 
 Every status the node publishes is built by :func:`status_record`.  The clocks are injected:
 ``clock()`` is the node's clock in ns (the plant's time base: system time, or /clock in lockstep),
@@ -30,6 +38,7 @@ Every status the node publishes is built by :func:`status_record`.  The clocks a
 """
 from __future__ import annotations
 
+import collections
 import math
 import time
 from dataclasses import dataclass, field
@@ -42,6 +51,61 @@ PLANT_FACTS = ("dt", "u_o", "valve_v_min", "valve_v_max")   # of the plant's res
 STATUS_FACTS = ("u_o", "valve_v_min", "valve_v_max")        # of those, what the trial status carries
 DT_TOLERANCE_S = 1e-12
 REFUSAL_KINDS = ("record",)
+# the statuses of the controller's trial summary (pam/trial/summary, summary.json's "status"): ok, its
+# own ends (diverged, aborted) and a trial whose learning could not be stored (not_stored)
+SUMMARY_STATUSES = ("ok", "aborted", "diverged", "not_stored")
+END_PHASES = ("ended", "aborted")                            # the phases that end a trial
+VERDICTS_KEPT = 100                                          # the lifecycle's record of its recent trials
+NOT_HEARD = "not heard"                                      # end_of: a later trial came, this one's end did not
+
+
+def _word(v) -> str | None:
+    """A status word of a record, as a short string (None stays None)."""
+    return None if v is None else str(v)[:40]
+
+
+def trial_verdict(summary: dict | None, end: dict | None) -> dict:
+    """The one verdict on a trial from the controller's ``summary`` (its record: ``status``,
+    ``reason``; None when none came) and the lifecycle's ``end`` (the trial status that ended it:
+    ``phase`` ended or aborted, ``reason``; None when it was not heard).  The rule: ``ok`` only when
+    the summary says ok and the lifecycle ``ended`` the trial; a summary that is not ok holds as it
+    is (its own status and reason: the lifecycle's abort then follows from it); an ok summary of a
+    trial the lifecycle aborted, or whose end was not heard, is ``aborted`` with the lifecycle's
+    reason; with no summary the trial is ``aborted``.  Returns ``status``, ``reason`` and both
+    sides: ``controller_status``, ``controller_reason``, ``lifecycle_status``, ``lifecycle_reason``
+    (None where that side said nothing)."""
+    c_status = _word(summary.get("status")) if summary is not None else None
+    c_reason = str(summary.get("reason") or "") if summary is not None else "no summary of this trial"
+    l_status = _word(end.get("phase")) if end is not None else None
+    l_reason = str(end.get("reason") or "") if end is not None else "no end of this trial heard"
+    if c_status is not None and c_status != "ok":
+        status, reason = c_status, c_reason
+    elif c_status is None:
+        status, reason = "aborted", f"controller: no summary of this trial; lifecycle: {l_status}: {l_reason}"
+    elif l_status == "ended":
+        status, reason = "ok", c_reason
+    elif l_status is None or l_status == "aborted":
+        status, reason = "aborted", f"lifecycle: {l_reason}"
+    else:
+        status, reason = "aborted", f"lifecycle: phase {l_status!r} is not the end of a trial"
+    return {"status": status, "reason": reason, "controller_status": c_status, "controller_reason": c_reason,
+            "lifecycle_status": l_status, "lifecycle_reason": l_reason}
+
+
+def end_of(statuses, k: int):
+    """The lifecycle's end of trial k among the trial statuses heard, in order: the last status of
+    k whose phase ends a trial (END_PHASES); NOT_HEARD when a status of a later trial came without
+    one; None while neither (the end may still come)."""
+    end, later = None, False
+    for s in statuses:
+        sk = s.get("k")
+        if sk == k and s.get("phase") in END_PHASES:
+            end = s
+        elif isinstance(sk, int) and not isinstance(sk, bool) and sk > k:
+            later = True
+    if end is not None:
+        return end
+    return NOT_HEARD if later else None
 
 
 def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
@@ -171,6 +235,8 @@ class TrialLifecycle:
         self.supervisor = TrialSupervisor(self.T, supervision_margin_s)
         self.supervised_aborts = 0
         self.plant_refusal = None       # why the plant's last reset answer was refused, if it was
+        self.verdicts = collections.OrderedDict()     # k -> trial_verdict of its end, the recent trials
+        self.late_summaries = 0         # summaries of trials already aborted for want of one
         self.refusals = RefusalLog(REFUSAL_KINDS, log, clock=lambda: int(self.wall() * 1e9))
 
     @property
@@ -180,7 +246,16 @@ class TrialLifecycle:
 
     def _status(self, k: int, phase: str, reason: str = "", **fields) -> dict:
         self.status = status_record(k, phase, reason, T=self.T, dt=self.dt, **fields)
+        if phase in END_PHASES:
+            self._record_verdict(k, None, self.status)
         return self.status
+
+    def _record_verdict(self, k: int, summary: dict | None, end: dict) -> None:
+        """Trial k's verdict (trial_verdict) into the record of the recent trials."""
+        self.verdicts[k] = trial_verdict(summary, end)
+        self.verdicts.move_to_end(k)
+        while len(self.verdicts) > VERDICTS_KEPT:
+            self.verdicts.popitem(last=False)
 
     def _end(self, phase: str, reason: str = "") -> dict:
         """The current trial's status with a new phase and reason (the rest of it kept)."""
@@ -254,13 +329,30 @@ class TrialLifecycle:
             return exc
 
     def summary(self, record: dict) -> Step:
-        """The controller's summary: of the running trial k, it ends the trial."""
+        """The controller's summary: of the running trial k, it ends the trial; of a trial already
+        aborted for want of one, it is recorded beside that end (the trial stays aborted)."""
         if record.get("k") != self.k or self.status["phase"] != "running":
+            self._late_summary(record)
             return Step()
         self.supervisor.stop()
         if record.get("status") == "ok":
-            return Step([self._end("ended")])
-        return Step([self._end("aborted", f"{record.get('status')}: {record.get('reason', '')}")])
+            step = Step([self._end("ended")])
+        else:
+            step = Step([self._end("aborted", f"{record.get('status')}: {record.get('reason', '')}")])
+        self._record_verdict(self.status["k"], record, self.status)
+        return step
+
+    def _late_summary(self, record: dict) -> None:
+        """A summary of a trial this lifecycle ended without one: its verdict with both sides."""
+        verdict = self.verdicts.get(record.get("k"))
+        if verdict is None or verdict["controller_status"] is not None:
+            return                                  # not a trial of this lifecycle, or settled already
+        k = record["k"]
+        end = {"phase": verdict["lifecycle_status"], "reason": verdict["lifecycle_reason"]}
+        self._record_verdict(k, record, end)
+        self.late_summaries += 1
+        self.log("warning", f"trial {k}: the controller's summary ({_word(record.get('status'))}) came after the "
+                            f"trial was {end['phase']} ({end['reason']}): it stays {self.verdicts[k]['status']}")
 
     def refuse(self, what: str, kind: str, reason: str) -> None:
         """An input the shell's decoder refused (e.g. a summary that is not a JSON record)."""
@@ -300,6 +392,7 @@ class TrialLifecycle:
                   "sample": self.sample_now() if s["phase"] == "running" else None, "N": self.N,
                   "plant_reset_pending": self.pending is not None}
         values["supervised_aborts"] = self.supervised_aborts
+        values["late_summaries"] = self.late_summaries
         values["trial_age_s"] = self.supervisor.age_s if self.supervisor.k is not None else None
         return values
 
