@@ -150,15 +150,14 @@ def test_a_reference_node_paused_across_a_trials_end_leaves_an_entry_that_agrees
         tmp_path, ros_domain_id, ros_stack):
     from pam_bringup.experiment import node_parameters, trial_entry
     from pam_bringup.processes import leftover_nodes
-    from pam_core.ilc.controllers import TrialSpec
     from pam_offline.config import load_config
     from pam_offline.runner import summary_header, write_summary
 
-    T, margin = 1.0, 0.5
-    cfg = load_config(None, controller="barrier", trials=2, seed=5)
-    cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=0.5, b_eps=0.15)
-    params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=False)
-    params["reference_node"]["supervision_margin_s"] = margin
+    T, margin = 1.0, 0.5            # two short realtime trials; the reference node gives up T + margin after a start
+    (tmp_path / "cfg.yaml").write_text(f"trials: 2\nseed: 5\ntrial: {{T: {T}, t_delta: 0.5}}\n")
+    cfg = load_config(str(tmp_path / "cfg.yaml"))
+    params = node_parameters(cfg, "realtime", 1.0 / cfg.spec.dt, str(tmp_path), first_trial=0, fresh=False)
+    params["reference_node"].update(supervision_margin_s=margin)
     stack = ros_stack(params, mode="realtime")
     try:
         driver = stack.up("one_truth_test", peers=True, follow_samples=True)

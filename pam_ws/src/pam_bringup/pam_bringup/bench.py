@@ -48,6 +48,7 @@ from pam_bringup import results_log
 from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
 from pam_bringup.floor import run_floor
 from pam_bringup.processes import PLACEMENTS, CpuLatencyRequest, check_cpu_latency_us
+from pam_core import results_folder
 from pam_core.ilc.controllers import TrialSpec
 from pam_core.strict_json import number
 from pam_offline.config import load_config
@@ -244,6 +245,10 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if args.cpu_hogs < 0:
         ap.error(f"--cpu-hogs must be >= 0, not {args.cpu_hogs}")
+    why = results_folder.refusal(args.out, "pam_loop_bench") if args.out else None
+    if why is not None:
+        print(f"pam_loop_bench: {why}", file=sys.stderr)
+        return 2
     interrupt_on_signals()
     out = args.out or tempfile.mkdtemp(prefix="pam_loop_bench_")
     lines: list[str] = []

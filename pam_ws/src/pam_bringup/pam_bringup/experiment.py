@@ -597,6 +597,7 @@ def trial_entry(driver, k: int, timeout: float, procs=()) -> dict:
 
 
 def main(argv=None) -> int:
+    from pam_core import results_folder
     from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
     from pam_offline.config import load_config
     from pam_core.ilc.controllers import controller_names
@@ -653,7 +654,9 @@ def main(argv=None) -> int:
                                  t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
             cfg.validate()
         if not args.resume:             # learned weights are never deleted: the ILC node archives them
-            prepare_out(args.out, args.force, keep=("weights",))
+            prepare_out(args.out, args.force, keep=("weights",), tool="pam_experiment")
+        else:                           # resumed where this command wrote before, never in another tool's folder
+            results_folder.claim(args.out, "pam_experiment")
     except (ValueError, OSError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2

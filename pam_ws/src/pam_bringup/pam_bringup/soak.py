@@ -40,6 +40,7 @@ import time
 
 from pam_bringup.experiment import Driver, interrupt_on_signals, node_parameters, write_params_file
 from pam_bringup.processes import NodeProcess, ros_args, stop_all
+from pam_core import results_folder
 from pam_ros.isolation import adopt, claim_domain, isolated_env
 
 FAULTS = ("stale_sensor", "dropped_states", "dropped_commands", "ilc_restart", "plant_restart")
@@ -326,6 +327,10 @@ def main(argv=None) -> int:
                          "(0: normal scheduling)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
+    why = results_folder.refusal(args.out, "pam_soak") if args.out else None
+    if why is not None:
+        print(f"pam_soak: {why}", file=sys.stderr)
+        return 2
     cfg = load_config(None, trials=max(args.lockstep_trials, args.realtime_trials), seed=args.seed)
     cfg.spec = TrialSpec(T=args.T, dt=cfg.spec.dt, t_delta=min(cfg.spec.t_delta, args.T / 2), b_eps=cfg.spec.b_eps)
     out = args.out or tempfile.mkdtemp(prefix="pam_soak_")

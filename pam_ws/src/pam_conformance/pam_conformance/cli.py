@@ -31,10 +31,12 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 
 from pam_conformance import checks
+from pam_core import results_folder
 
 MALFORMED = ("names", "length_short", "length_long", "inf", "nan")
 
@@ -328,6 +330,11 @@ def parse(argv):
 
 def main(argv=None) -> int:
     args = parse(argv)
+    folder = os.path.dirname(os.path.abspath(args.json)) if args.json else None
+    why = results_folder.refusal(folder, "pam_conformance", "--json", claim_it=False) if folder else None
+    if why is not None:                 # its rows file never lands in another tool's results folder
+        print(f"pam_conformance: {why}", file=sys.stderr)
+        return 2
     check = Conformance(args)
     try:
         rows = check.run()

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from pam_core import strict_json
+from pam_core import results_folder, strict_json
 from pam_offline.cli import parse_sets
 from pam_offline.config import load_config
 from pam_offline.runner import run_batch, write_summary
@@ -123,6 +123,10 @@ def main(argv=None) -> int:
                     help="a parameter of the new law (repeatable)")
     ap.add_argument("--out", default=None, help="folder for comparison.json and the run summaries")
     args = ap.parse_args(argv)
+    why = results_folder.refusal(args.out, "pam_bench_law") if args.out else None
+    if why is not None:             # before the runs: never into another tool's results folder
+        print(f"pam_bench_law: {why}", file=sys.stderr)
+        return 2
     params = parse_sets(args.sets)
     seeds = args.seeds
     n_new = max(args.trials, args.long_trials)

@@ -19,7 +19,7 @@ import os
 import shutil
 import sys
 
-from pam_core import strict_json
+from pam_core import results_folder, strict_json
 from pam_core.ilc.controllers import controller_names
 from pam_core.ilc.weights_store import probe_writable
 from pam_core.params import quote
@@ -30,7 +30,7 @@ from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_experiment
 from pam_offline.runner import run_experiment, write_summary
 
 # what marks a folder as results a command wrote (only such a folder is replaced by --force)
-RESULT_MARKS = ("summary.json", "traces", "weights", "node_params.yaml", "comparison.json")
+RESULT_MARKS = ("summary.json", "traces", "weights", "node_params.yaml", "comparison.json", results_folder.MARKER)
 
 
 def _fmt(v: float | None, scale: float = 1e3) -> str:
@@ -111,13 +111,16 @@ def _run(cfg, out, args, progress) -> dict:
     return summary
 
 
-def prepare_out(path: str, force: bool, keep=(), option: str = "--out") -> None:
-    """Make ``path`` a writable, empty results folder before any work (ConfigError otherwise).
-    A folder that already holds entries is refused, unless ``force``: then a folder holding
-    results (see RESULT_MARKS) is emptied whole, except the entries named in ``keep``; any
-    other non-empty folder is never emptied.  Writability is probed (write, fsync, remove)."""
+def prepare_out(path: str, force: bool, keep=(), option: str = "--out", tool: str = "pam_offline") -> None:
+    """Make ``path`` a writable, empty results folder of ``tool`` before any work (ConfigError
+    otherwise).  A folder of another tool's results is refused, ``force`` or not
+    (pam_core.results_folder: ForeignResults, a ValueError).  A folder that already holds entries
+    is refused, unless ``force``: then a folder holding results (see RESULT_MARKS) is emptied
+    whole, except the entries named in ``keep``; any other non-empty folder is never emptied.
+    Writability is probed (write, fsync, remove); the folder is then marked as ``tool``'s."""
     if os.path.lexists(path) and not os.path.isdir(path):
         raise ConfigError(f"{option} {path}: exists and is not a folder")
+    results_folder.check(path, tool, option)
     if os.path.isdir(path):
         entries = sorted(os.listdir(path))
         if entries and not force:
@@ -136,6 +139,7 @@ def prepare_out(path: str, force: bool, keep=(), option: str = "--out") -> None:
     try:
         os.makedirs(path, exist_ok=True)
         probe_writable(path)
+        results_folder.mark(path, tool)
     except OSError as exc:
         raise ConfigError(f"{option} {path}: not writable ({exc.strerror or exc})") from None
 

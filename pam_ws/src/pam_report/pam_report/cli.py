@@ -13,6 +13,7 @@ import os
 import sys
 import time
 
+from pam_core import results_folder
 from pam_offline.cli import verdict
 from pam_report.figures import inside, plan
 from pam_report.html_report import render_index
@@ -39,7 +40,7 @@ def main(argv=None) -> int:
         jobs = plan(main_run, baselines, ks)
         for job in jobs:
             inside(out, job.filename)                   # names from the results stay in the report folder
-        os.makedirs(out, exist_ok=True)
+        results_folder.claim(out, "pam_report")     # never into another tool's results folder
     except (OSError, ValueError, KeyError) as exc:
         print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

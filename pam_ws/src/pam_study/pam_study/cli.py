@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from pam_core import results_folder
 from pam_study.spec import StudyError, load_study
 
 
@@ -26,6 +27,9 @@ def main(argv=None) -> int:
         if args.workers < 0:
             raise StudyError(f"--workers must be >= 0, got {args.workers}")
         study = load_study(args.study)
+        why = results_folder.refusal(args.out, "pam_study")
+        if why is not None:
+            raise StudyError(why)
         if args.scheduler:
             from pam_study.run import connect
             client = connect(args.scheduler)
