@@ -265,3 +265,74 @@ def test_offline_report_says_it_has_no_loop_figures(report):
     text = (report["out"] / "index.html").read_text(encoding="utf-8")
     assert "Loop: no realtime loop figures in this run" in text and "loop-verdict" not in text
     assert not any(f.startswith("loop.") for row in report["html"].tables["trials"] for f in row)
+
+
+# -- statuses the stack does not write, strings of any length -------------------------------------------
+def _offline_results(tmp_path, **entry_changes):
+    """A pam_offline folder of one short trial whose summary.json entry is changed as given."""
+    from pam_offline.cli import main as offline_main
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("trials: 1\ntrial: {T: 1.0, t_delta: 0.5}\n")
+    out = tmp_path / "res"
+    assert offline_main(["--config", str(cfg), "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    summary["trials"][0].update(entry_changes)
+    (out / "summary.json").write_text(json.dumps(summary))
+    return out
+
+
+def _index(results) -> str:
+    """index.html of ``results`` as pam_report builds it (every figure planned, none drawn)."""
+    from pam_report.figures import plan
+    from pam_report.html_report import render_index
+    from pam_report.results import load_results
+    main, baselines = load_results(str(results))
+    return render_index(main, baselines, main.ks, plan(main, baselines, main.ks), str(results))
+
+
+def test_shown_cuts_a_long_string_with_an_ellipsis_and_its_length():
+    from pam_report.results import MAX_SHOWN_CHARS, shown
+    assert shown("abc") == "abc" and shown(12.5) == "12.5" and shown("x" * MAX_SHOWN_CHARS) == "x" * MAX_SHOWN_CHARS
+    assert shown("y" * (10 << 20)) == "y" * MAX_SHOWN_CHARS + f"… ({10 << 20} characters)"
+
+
+def test_a_10_mb_string_in_summary_json_is_shown_cut_once_per_place_and_the_page_stays_small(tmp_path):
+    from pam_report.results import MAX_SHOWN_CHARS
+    results = _offline_results(tmp_path, reason="<" * (10 << 20), reference="r" * (10 << 20))
+    summary = json.loads((results / "summary.json").read_text())
+    summary["controller"] = "c" * (10 << 20)
+    summary["seed"] = "s" * (10 << 20)
+    (results / "summary.json").write_text(json.dumps(summary))
+    page = _index(results)
+    assert len(page) < 64 << 10, len(page)                   # 40 MB of strings in, a page of kilobytes out
+    assert f"… ({10 << 20} characters)" in page
+    assert "&lt;" * MAX_SHOWN_CHARS + f"… ({10 << 20} characters)" in page    # cut, then escaped
+    assert "<" * 2 not in page.replace("<" + "/", "")        # never raw
+
+
+def test_a_status_the_stack_does_not_write_is_flagged_and_not_stored_is_one_it_writes(tmp_path):
+    from pam_report.results import load_run
+    weird = _offline_results(tmp_path / "a", status="weird", lifecycle_status="finished", controller_status="ok")
+    page = _index(weird)
+    assert load_run(str(weird)).unknown_statuses() == [(0, "status", "weird"), (0, "lifecycle_status", "finished")]
+    assert 'id="unknown-statuses"' in page and "k=0 status=weird" in page and "lifecycle_status=finished" in page
+    assert re.search(r'<td data-field="status" data-value="weird" class="text unknown">', page), page[:3000]
+    assert re.search(r'<td data-field="lifecycle_status" data-value="finished" class="text unknown">', page)
+    stored = _offline_results(tmp_path / "b", status="not_stored", controller_status="not_stored",
+                              lifecycle_status="aborted", lifecycle_reason="not_stored: weights not stored")
+    page = _index(stored)
+    assert load_run(str(stored)).unknown_statuses() == [] and 'id="unknown-statuses"' not in page
+    assert '<td data-field="lifecycle_reason" data-value="not_stored: weights not stored" class="text">' in page
+
+
+def test_pam_report_flags_an_unknown_status_on_stderr_and_exits_1_with_the_report_written(tmp_path, capsys):
+    from pam_report.cli import main
+    results = _offline_results(tmp_path, status="z" * 100_000)
+    code = main([str(results), "--trials", "0", "--quiet"])
+    cap = capsys.readouterr()
+    assert code == 1, cap.err
+    [line] = [ln for ln in cap.err.splitlines() if "does not write" in ln]
+    assert "1 trial statuses the stack does not write (k=0 status='zzz" in line and "(100000 characters)" in line
+    assert len(line) < 1000 and len(cap.out) < 5000
+    assert (results / "report" / "index.html").stat().st_size < 64 << 10

@@ -4,7 +4,10 @@
 
 RESULTS_DIR holds summary.json and traces/ (pam_offline, the three-node experiment) and, when run
 with ``pam_offline --compare``, the PID and PD-ILC baselines in pid/ and pd_ilc/.  Writes
-DIR/index.html and DIR/*.png (DIR defaults to RESULTS_DIR/report).
+DIR/index.html and DIR/*.png (DIR defaults to RESULTS_DIR/report; a folder of another tool's
+results is refused, pam_core.results_folder).  Exit status 0; 1 when a chosen trial has no trace
+or a trial's status is not one the stack writes (flagged in the report and on stderr); 2 for
+results that cannot be read or a bad option.
 """
 from __future__ import annotations
 
@@ -17,7 +20,7 @@ from pam_core import results_folder
 from pam_offline.cli import verdict
 from pam_report.figures import inside, plan
 from pam_report.html_report import render_index
-from pam_report.results import load_results, select_trials
+from pam_report.results import load_results, select_trials, shown
 
 
 def main(argv=None) -> int:
@@ -44,12 +47,17 @@ def main(argv=None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+    flagged = [(run, found) for run in [main_run, *baselines.values()] if (found := run.unknown_statuses())]
+    for run, found in flagged:
+        listed = ", ".join(f"k={k} {name}={shown(v)!r}" for k, name, v in found[:5]) + (", ..." if len(found) > 5 else "")
+        print(f"[report] {shown(run.path)}: {len(found)} trial statuses the stack does not write ({listed}); "
+              "flagged in the report", file=sys.stderr)
     missing = [k for k in ks if main_run.trace(k) is None]
     for k in missing:
         print(f"[report] trial k={k}: no trace in {os.path.join(args.results_dir, 'traces')}, skipped",
               file=sys.stderr)
     base = ", ".join(baselines) if baselines else "none"
-    print(f"[report] {main_run.controller}: {len(main_run.trials)} trials, chosen {ks}, baselines: {base}; "
+    print(f"[report] {shown(main_run.controller)}: {len(main_run.trials)} trials, chosen {ks}, baselines: {base}; "
           f"{len(jobs)} figures -> {out}", flush=True)
     current = None
     for i, job in enumerate(jobs):
@@ -69,10 +77,10 @@ def main(argv=None) -> int:
     os.replace(tmp, index)
     g = main_run.glance()
     print(f"== report: {len(jobs)} figures, trials {ks}; constraint held in every trial: "
-          f"{verdict(g)}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
+          f"{shown(verdict(g))}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
           f"(k={g['best_k']}), last = {g['last_max_e1'] * 1e3:.3f} mrad; "
           f"{time.perf_counter() - t0:.1f}s\nindex: {index}", flush=True)
-    return 0 if not missing else 1
+    return 0 if not (missing or flagged) else 1
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from pam_report import loop_health
-from pam_report.results import Run
+from pam_report.results import FIGURE_TEXT_CHARS, Run, shown
 
 DPI = 110
 SIZE = (7.0, 3.6)
@@ -34,7 +34,9 @@ COLOR = {"barrier": "tab:blue", "pd_ilc": "tab:orange", "pd_ilc_fb": "tab:brown"
 
 
 def label(controller: str) -> str:
-    return LABEL.get(controller, controller)
+    """The controller's name as figures and the report show it (its label, or the name cut to
+    pam_report.results.FIGURE_TEXT_CHARS)."""
+    return LABEL.get(controller) or shown(controller, FIGURE_TEXT_CHARS)
 
 
 @dataclass
@@ -72,7 +74,7 @@ def inside(folder: str, filename: str) -> str:
 
 def _trial_title(run: Run, k: int) -> str:
     e = run.entry(k) or {}
-    status = e.get("status", "?")
+    status = shown(e.get("status", "?"), FIGURE_TEXT_CHARS)
     tail = "" if status == "ok" else f"  [{status}]"
     return f"{label(run.controller)}, trial k={k} (iteration {k + 1}){tail}"
 
@@ -104,7 +106,8 @@ def _mark_stop(ax, run: Run, k: int) -> None:
     if T:
         ax.set_xlim(0.0, T)
     if e.get("status", "ok") != "ok" and len(tr["t"]):
-        ax.axvline(tr["t"][-1], color="tab:red", lw=1.2, label=f"{e['status']} at t={tr['t'][-1]:.2f} s")
+        ax.axvline(tr["t"][-1], color="tab:red", lw=1.2,
+                   label=f"{shown(e['status'], FIGURE_TEXT_CHARS)} at t={tr['t'][-1]:.2f} s")
 
 
 def _pair(run: Run, k: int, a: str, b: str | None, ylabel: str, names: tuple, what: str,

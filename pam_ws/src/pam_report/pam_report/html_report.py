@@ -1,5 +1,8 @@
 """index.html of a report: learning at a glance, the per-trial tables (the summary.json values,
-exactly, in ``data-value`` attributes; shown in mrad), and every figure, referenced relatively."""
+exactly, in ``data-value`` attributes; shown in mrad), and every figure, referenced relatively.
+Every string from the results is shown cut to pam_report.results.MAX_SHOWN_CHARS (``shown``: the
+cells' ``data-value`` too), and a trial status the stack does not write is flagged (its cell of
+class ``unknown``, a line below the glance)."""
 from __future__ import annotations
 
 import datetime as _dt
@@ -8,7 +11,7 @@ import math
 
 from pam_report import loop_health
 from pam_report.figures import label
-from pam_report.results import Run, finite
+from pam_report.results import STATUS_WORDS, Run, finite, shown
 
 # (summary.json field, column heading, display scale, unit)
 COLUMNS = (
@@ -34,6 +37,7 @@ th { background: #eee; }
 td.text { text-align: left; }
 tr.notok td { background: #fde0e0; }
 td.no { color: #b00; font-weight: bold; }
+td.unknown { color: #b00; font-weight: bold; outline: 2px solid #b00; }
 .figs { display: flex; flex-wrap: wrap; gap: 10px; }
 figure { margin: 0; width: 640px; }
 figure img { width: 100%; border: 1px solid #ddd; }
@@ -42,13 +46,19 @@ figcaption { font-size: 0.8em; }
 """
 
 
+def _text(v) -> str:
+    """A value from the results as HTML text: ``shown`` (cut to its length), escaped."""
+    return html.escape(shown(v))
+
+
 def _attr_value(v) -> str:
-    """The exact value for the data-value attribute: repr of floats (round-trips), JSON booleans."""
+    """The exact value for the data-value attribute: repr of floats (round-trips), JSON booleans;
+    a string as ``shown``."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
         return repr(v)
-    return "" if v is None else str(v)
+    return "" if v is None else shown(v)
 
 
 def _display(v, scale) -> str:
@@ -58,11 +68,25 @@ def _display(v, scale) -> str:
         if not math.isfinite(v):
             return "nan"
         return f"{v * (scale or 1.0):.3f}"
-    return "" if v is None else str(v)
+    return "" if v is None else shown(v)
 
 
 def _mrad(v) -> str:
     return f"{v * 1e3:.3f} mrad" if finite(v) else "nan"
+
+
+# the two judges of a trial (pam_experiment's entries: docs/safety.md, "One truth per trial")
+SIDE_COLUMNS = (
+    ("controller_status", "controller's status", None, ""),
+    ("controller_reason", "controller's reason", None, ""),
+    ("lifecycle_status", "lifecycle's end", None, ""),
+    ("lifecycle_reason", "lifecycle's reason", None, ""),
+)
+
+
+def _side_columns(run: Run) -> tuple:
+    """The columns of both sides' verdicts when the run's entries carry them."""
+    return SIDE_COLUMNS if any("lifecycle_status" in t for t in run.trials) else ()
 
 
 def _loop_columns(run: Run) -> tuple:
@@ -80,7 +104,7 @@ def _cell_value(t: dict, key: str):
 
 
 def trials_table(run: Run, table_id: str) -> str:
-    columns = COLUMNS + _loop_columns(run)
+    columns = COLUMNS + _side_columns(run) + _loop_columns(run)
     head = "".join(f"<th>{html.escape(h)}{' (' + u + ')' if u else ''}</th>" for _, h, _, u in columns)
     rows = []
     for t in run.trials:
@@ -92,6 +116,8 @@ def trials_table(run: Run, table_id: str) -> str:
                 cls.append("text")
             if key == "constraint_ok" and v is False:
                 cls.append("no")
+            if key in STATUS_WORDS and key in t and v not in STATUS_WORDS[key]:
+                cls.append("unknown")
             if ((key == "loop.on_time" and v is not None and v < loop_health.TARGET_ON_TIME)
                     or (key == "loop.latency_p99_ms" and v is not None and not v < loop_health.TARGET_P99_MS)):
                 cls.append("no")
@@ -100,7 +126,7 @@ def trials_table(run: Run, table_id: str) -> str:
                          f"{html.escape(_display(v, scale))}</td>")
         cls = "" if t.get("status") == "ok" else ' class="notok"'
         rows.append(f'<tr data-k="{t["k"]}"{cls}>' + "".join(cells) + "</tr>")
-    return (f'<table id="{table_id}" data-controller="{html.escape(run.controller)}">'
+    return (f'<table id="{table_id}" data-controller="{_text(run.controller)}">'
             f"<thead><tr>{head}</tr></thead><tbody>" + "\n".join(rows) + "</tbody></table>")
 
 
@@ -115,7 +141,7 @@ def glance_table(main: Run, baselines: dict) -> str:
                  and g_main["last_max_e1"] > 0 else None)
         held = g["constraint_held_every_trial"]
         rows.append(
-            f'<tr data-controller="{html.escape(run.controller)}">'
+            f'<tr data-controller="{_text(run.controller)}">'
             f'<td class="text">{html.escape(label(run.controller))}</td>'
             f'<td data-field="completed">{g["completed"]}/{g["trials"]}</td>'
             f'<td data-field="constraint_held_every_trial" data-value="{_attr_value(held)}"'
@@ -150,14 +176,26 @@ def glance_sentence(main: Run, baselines: dict) -> str:
                      f"{'yes' if o['constraint_held_every_trial'] else 'no'}; "
                      f"{o['completed']}/{o['trials']} trials ok.")
     parts.append(loop_sentence(main))
-    return "<p class=glance>" + "<br>".join(parts) + "</p>"
+    return "<p class=glance>" + "<br>".join(parts) + "</p>" + unknown_sentence([main, *baselines.values()])
+
+
+def unknown_sentence(runs: list) -> str:
+    """The trials whose status is not a word the stack writes, or nothing when there are none."""
+    found = [(run, k, name, v) for run in runs for k, name, v in run.unknown_statuses()]
+    if not found:
+        return ""
+    listed = "; ".join(f"{_text(label(run.controller))} k={k} {name}={_text(v)}" for run, k, name, v in found[:20])
+    more = f"; and {len(found) - 20} more" if len(found) > 20 else ""
+    return (f'<p id="unknown-statuses" class=glance><strong>Statuses the stack does not write</strong> (status: '
+            f'{", ".join(STATUS_WORDS["status"])}; lifecycle: {", ".join(w for w in STATUS_WORDS["lifecycle_status"] if w)})'
+            f", flagged in the tables: {listed}{more}.</p>")
 
 
 def loop_sentence(run: Run) -> str:
     """Whether the loop held its target (99.9 % of the periods on time, latency p99 < 1 ms)."""
     v = loop_health.verdict(run.trials)
     if v is None:
-        return (f"Loop: no realtime loop figures in this run ({html.escape(str(run.summary.get('mode', 'offline')))}"
+        return (f"Loop: no realtime loop figures in this run ({_text(run.summary.get('mode', 'offline'))}"
                 "; they come with <code>pam_experiment --mode realtime</code>).")
     target = (f"{loop_health.TARGET_ON_TIME * 100:g} % of the periods on time, latency p99 &lt; "
               f"{loop_health.TARGET_P99_MS:g} ms")
@@ -178,8 +216,8 @@ def loop_sentence(run: Run) -> str:
 def _figure(job) -> str:
     paper = f" — paper {html.escape(job.paper)}" if job.paper else ""
     return (f'<figure><a href="{html.escape(job.filename)}"><img src="{html.escape(job.filename)}" '
-            f'alt="{html.escape(job.caption)}" loading="lazy"></a>'
-            f"<figcaption>{html.escape(job.caption)}{paper}</figcaption></figure>")
+            f'alt="{_text(job.caption)}" loading="lazy"></a>'
+            f"<figcaption>{_text(job.caption)}{paper}</figcaption></figure>")
 
 
 def render_index(main: Run, baselines: dict, ks: list, jobs: list, results_dir: str) -> str:
@@ -191,11 +229,11 @@ def render_index(main: Run, baselines: dict, ks: list, jobs: list, results_dir: 
     out = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>pam_ws report — {html.escape(label(main.controller))}, seed {html.escape(str(s.get('seed')))}</title>",
+        f"<title>pam_ws report — {html.escape(label(main.controller))}, seed {_text(s.get('seed'))}</title>",
         f"<style>{CSS}</style></head><body>",
-        f"<h1>{html.escape(label(main.controller))} — {len(main.trials)} trials, seed {html.escape(str(s.get('seed')))}</h1>",
-        f"<p>Results: <code>{html.escape(results_dir)}</code>; dt = {html.escape(str(s.get('dt')))} s, T = {html.escape(str(s.get('T')))} s, "
-        f"t_δ = {html.escape(str(s['t_delta']))} s, b_ε = {html.escape(str(s['b_eps']))} rad; report made {now}. "
+        f"<h1>{html.escape(label(main.controller))} — {len(main.trials)} trials, seed {_text(s.get('seed'))}</h1>",
+        f"<p>Results: <code>{_text(results_dir)}</code>; dt = {_text(s.get('dt'))} s, T = {_text(s.get('T'))} s, "
+        f"t_δ = {_text(s['t_delta'])} s, b_ε = {_text(s['b_eps'])} rad; report made {now}. "
         f"Trial k counts from 0 (the paper's 29th and 30th iterations are k = 28 and 29).</p>",
         "<h2>Learning at a glance</h2>",
         glance_sentence(main, baselines),

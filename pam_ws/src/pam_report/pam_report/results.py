@@ -4,6 +4,8 @@ with ``summary.json`` and ``traces/trial_KKK.npz`` (or ``.csv``), optionally wit
 
 A summary.json of another schema and a trace that is not a pam trace raise :class:`ReportError`
 (a ValueError, one line) when read; ``pam_report`` reads everything before it writes a file.
+A trial status that is not one the stack writes (:func:`unknown_statuses`) is flagged, and every
+string of the results a report shows is cut to MAX_SHOWN_CHARS (:func:`shown`).
 """
 from __future__ import annotations
 
@@ -13,12 +15,34 @@ import os
 import re
 from dataclasses import dataclass, field
 
+from pam_core.trial_lifecycle import END_PHASES, SUMMARY_STATUSES
 from pam_offline.cli import final_summary
 from pam_offline.runner import TRACE_FIELDS, load_trace
 
 BASELINES = ("barrier", "pd_ilc", "pid")   # barrier: the paper's law beside an improved one
 MAX_SUMMARY_BYTES = 256 << 20
 MAX_TRIALS = 1_000_000
+MAX_SHOWN_CHARS = 200       # of any one string from the results, in the report and on the console
+FIGURE_TEXT_CHARS = 40      # of one in a figure's title or legend (matplotlib lays a long one out for minutes)
+# the words each status field of a trial may hold (the stack's vocabulary; null: that side said nothing)
+STATUS_WORDS = {"status": SUMMARY_STATUSES, "controller_status": SUMMARY_STATUSES + (None,),
+                "lifecycle_status": END_PHASES + (None,)}
+
+
+def shown(v, limit: int = MAX_SHOWN_CHARS) -> str:
+    """``str(v)`` as a report shows it: at most ``limit`` characters, a longer one cut there with
+    an ellipsis and its length (``abc… (10485760 characters)``)."""
+    text = v if isinstance(v, str) else str(v)
+    if len(text) <= limit:
+        return text
+    return f"{text[:limit]}… ({len(text)} characters)"
+
+
+def unknown_statuses(trials: list) -> list:
+    """(k, field, value) of every status field of ``trials`` holding a word the stack does not write
+    (STATUS_WORDS; a field a trial lacks is not counted)."""
+    return [(t["k"], name, t[name]) for t in trials for name, words in STATUS_WORDS.items()
+            if name in t and t[name] not in words]
 
 
 class ReportError(ValueError):
@@ -118,6 +142,10 @@ class Run:
                     raise ReportError(f"{p}: trace fields are not 1-D numbers of one length")
             self._traces[k] = tr
         return self._traces[k]
+
+    def unknown_statuses(self) -> list:
+        """(k, field, value) of the statuses not of the stack's vocabulary (:func:`unknown_statuses`)."""
+        return unknown_statuses(self.trials)
 
     def glance(self) -> dict:
         """Learning at a glance (the offline runner's own final summary)."""
