@@ -31,7 +31,8 @@ def summary_of(status):
 
 
 def end_by(phase):
-    return None if phase is None else {"k": 3, "phase": phase, "reason": "" if phase == "ended" else "controller silent: x"}
+    reason = "" if phase == "ended" else "controller silent: x"
+    return None if phase is None else {"k": 3, "phase": phase, "reason": reason}
 
 
 # -- the rule, every pair -------------------------------------------------------------------------

@@ -49,7 +49,8 @@ def main(argv=None) -> int:
         return 2
     flagged = [(run, found) for run in [main_run, *baselines.values()] if (found := run.unknown_statuses())]
     for run, found in flagged:
-        listed = ", ".join(f"k={k} {name}={shown(v)!r}" for k, name, v in found[:5]) + (", ..." if len(found) > 5 else "")
+        listed = ", ".join(f"k={k} {name}={shown(v)!r}" for k, name, v in found[:5])
+        listed += ", ..." if len(found) > 5 else ""
         print(f"[report] {shown(run.path)}: {len(found)} trial statuses the stack does not write ({listed}); "
               "flagged in the report", file=sys.stderr)
     missing = [k for k in ks if main_run.trace(k) is None]

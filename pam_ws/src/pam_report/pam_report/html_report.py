@@ -187,7 +187,8 @@ def unknown_sentence(runs: list) -> str:
     listed = "; ".join(f"{_text(label(run.controller))} k={k} {name}={_text(v)}" for run, k, name, v in found[:20])
     more = f"; and {len(found) - 20} more" if len(found) > 20 else ""
     return (f'<p id="unknown-statuses" class=glance><strong>Statuses the stack does not write</strong> (status: '
-            f'{", ".join(STATUS_WORDS["status"])}; lifecycle: {", ".join(w for w in STATUS_WORDS["lifecycle_status"] if w)})'
+            f'{", ".join(STATUS_WORDS["status"])}; lifecycle: '
+            f'{", ".join(w for w in STATUS_WORDS["lifecycle_status"] if w)})'
             f", flagged in the tables: {listed}{more}.</p>")
 
 
