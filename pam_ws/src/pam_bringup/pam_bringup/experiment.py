@@ -119,7 +119,7 @@ class TrialNotStored(RuntimeError):
 def not_stored_stop(entry: dict) -> str | None:
     """The one line that stops the run after this trial summary entry, for a trial whose learning
     the ILC node could not store (status ``not_stored``), or None."""
-    from pam_core.ilc.controller_side import NOT_STORED
+    from pam_core.trial_lifecycle import NOT_STORED
 
     if entry.get("status") != NOT_STORED:
         return None
@@ -171,7 +171,9 @@ class Driver:
                                                                                file=sys.stderr, flush=True))
         self.node.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
         self.node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)
-        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
+        # every status heard is kept (a reader history of RECORD_QOS's depth): the end of trial k and the
+        # start of k+1 come milliseconds apart, and a one-deep reader would lose the end while busy
+        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.RECORD_QOS)
         self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
@@ -564,7 +566,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
-            entry = dict(driver.summaries[k])
+            entry = trial_entry(driver, k, per_trial, watched)
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
             trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
@@ -627,7 +629,21 @@ def first_trial_of(args) -> int:
     return max(ks) + 1 if ks else 0
 
 
+def trial_entry(driver, k: int, timeout: float, procs=()) -> dict:
+    """The summary.json entry of trial k: the controller's summary with the one verdict of
+    pam_core.trial_lifecycle.trial_verdict over it and the lifecycle's end of k (waited for up to
+    ``timeout`` s; not heard when a later trial's status came first or the time ran out)."""
+    from pam_core.trial_lifecycle import NOT_HEARD, end_of, trial_verdict
+
+    driver.spin_until(lambda: end_of(driver.statuses, k) is not None, timeout, procs)
+    end = end_of(driver.statuses, k)
+    entry = dict(driver.summaries[k])
+    entry.update(trial_verdict(entry, None if end in (None, NOT_HEARD) else end))
+    return entry
+
+
 def main(argv=None) -> int:
+    from pam_core import results_folder
     from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
     from pam_offline.config import load_config
     from pam_core.ilc.controllers import controller_names
@@ -686,7 +702,9 @@ def main(argv=None) -> int:
         first = first_trial_of(args)
         cfg.check_reach(first)          # the references of this run's trials, before OUT is touched
         if not args.resume:             # learned weights are never deleted: the ILC node archives them
-            prepare_out(args.out, args.force, keep=("weights",))
+            prepare_out(args.out, args.force, keep=("weights",), tool="pam_experiment")
+        else:                           # resumed where this command wrote before, never in another tool's folder
+            results_folder.claim(args.out, "pam_experiment")
     except (ValueError, OSError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2

@@ -68,9 +68,8 @@ from pam_core.ilc.trial_runner import TrialRunner
 from pam_core.ilc.weights_store import WeightsError, WeightsInUse, WeightStore, expected_shapes
 from pam_core.loop_stats import LoopStats
 from pam_core.refusals import RefusalLog, quiet
+from pam_core.trial_lifecycle import NOT_STORED, SUMMARY_STATUSES   # the one vocabulary of a summary's status
 
-NOT_STORED = "not_stored"                   # the status of a trial whose learning could not be stored
-SUMMARY_STATUSES = ("ok", "aborted", "diverged", NOT_STORED)     # a trial summary's status, every one
 STATUS_FIELDS = ("k", "phase")              # what a trial status needs to be read at all
 RUNNING_FIELDS = ("start_ns", "T", "dt")     # and a running one, to be armed
 
