@@ -15,6 +15,7 @@ import zipfile
 import numpy as np
 import pytest
 
+from pam_core import durable
 from pam_core.ilc.weights_store import WeightsError, WeightStore, file_name
 from pam_core.reference.trajectories import TrajectoryError, load_set
 from pam_offline.cli import final_summary, main as offline_main
@@ -243,13 +244,17 @@ def test_compare_with_controller_params_runs_the_baselines_on_their_own_gains(tm
     assert json.load(open(out / "summary.json"))["config"]["controller_params"] == {"c": 6.0}
 
 
-def test_out_at_a_file_or_unwritable_folder_is_refused_before_trial_0(tmp_path, capsys):
+def test_out_at_a_file_is_refused_and_an_unwritable_folder_stops_as_a_failed_write_before_trial_0(tmp_path, capsys):
     (tmp_path / "f").write_text("x")
-    for out, why in ((tmp_path / "f", "exists and is not a folder"), ("/proc/pam_out", "not writable")):
-        code = offline_main(["--config", quick_config(tmp_path), "--out", str(out), "--quiet"])
-        cap = capsys.readouterr()
-        assert_one_line_refusal(code, cap.err, why)
-        assert "trial" not in cap.out
+    code = offline_main(["--config", quick_config(tmp_path), "--out", str(tmp_path / "f"), "--quiet"])
+    cap = capsys.readouterr()
+    assert_one_line_refusal(code, cap.err, "exists and is not a folder")
+    assert "trial" not in cap.out
+    code = offline_main(["--config", quick_config(tmp_path), "--out", "/proc/pam_out", "--quiet"])
+    cap = capsys.readouterr()
+    assert code == durable.EXIT_WRITE_FAILED and "Traceback" not in cap.err, cap.err
+    assert cap.err.strip().splitlines() == [cap.err.strip()] and "cannot write /proc/pam_out: " in cap.err
+    assert "trial" not in cap.out
 
 
 def test_out_holding_results_is_refused_and_force_replaces_it_whole(tmp_path, capsys):

@@ -245,10 +245,9 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if args.cpu_hogs < 0:
         ap.error(f"--cpu-hogs must be >= 0, not {args.cpu_hogs}")
-    why = results_folder.refusal(args.out, "pam_loop_bench") if args.out else None
-    if why is not None:
-        print(f"pam_loop_bench: {why}", file=sys.stderr)
-        return 2
+    code = results_folder.start(args.out, "pam_loop_bench") if args.out else None
+    if code is not None:            # before the runs: never into another tool's results folder
+        return code
     interrupt_on_signals()
     out = args.out or tempfile.mkdtemp(prefix="pam_loop_bench_")
     lines: list[str] = []

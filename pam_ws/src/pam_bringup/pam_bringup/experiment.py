@@ -705,6 +705,9 @@ def main(argv=None) -> int:
             prepare_out(args.out, args.force, keep=("weights",), tool="pam_experiment")
         else:                           # resumed where this command wrote before, never in another tool's folder
             results_folder.claim(args.out, "pam_experiment")
+    except durable.WriteFailed as exc:
+        print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     except (ValueError, OSError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2

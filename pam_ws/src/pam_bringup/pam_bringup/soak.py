@@ -327,10 +327,9 @@ def main(argv=None) -> int:
                          "(0: normal scheduling)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
-    why = results_folder.refusal(args.out, "pam_soak") if args.out else None
-    if why is not None:
-        print(f"pam_soak: {why}", file=sys.stderr)
-        return 2
+    code = results_folder.start(args.out, "pam_soak") if args.out else None
+    if code is not None:            # before the runs: never into another tool's results folder
+        return code
     cfg = load_config(None, trials=max(args.lockstep_trials, args.realtime_trials), seed=args.seed)
     cfg.spec = TrialSpec(T=args.T, dt=cfg.spec.dt, t_delta=min(cfg.spec.t_delta, args.T / 2), b_eps=cfg.spec.b_eps)
     out = args.out or tempfile.mkdtemp(prefix="pam_soak_")

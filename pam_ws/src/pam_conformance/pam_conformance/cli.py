@@ -38,6 +38,7 @@ import time
 
 from pam_conformance import checks
 from pam_core import durable, results_folder
+from pam_core.params import quote
 
 MALFORMED = ("names", "length_short", "length_long", "inf", "nan")
 
@@ -196,12 +197,12 @@ class Conformance:
             return answer_s, None, f"no answer within {self.args.reset_timeout} s"
         res = fut.result()
         if not res.success:
-            return answer_s, None, f"refused: {res.message}"
+            return answer_s, None, f"refused: {quote(res.message, 200)}"
         try:
             reply = self.contract.json_from(res.message)
             return answer_s, {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"])}, ""
         except (ValueError, KeyError, TypeError) as exc:
-            return answer_s, None, f"answer without JSON x1_0/start_ns: {res.message!r} ({exc})"
+            return answer_s, None, f"answer without JSON x1_0/start_ns: {quote(res.message)} ({quote(str(exc))})"
 
     def reset(self):
         """(row, reply): call the plant reset, then watch the held start without commanding."""

@@ -34,6 +34,7 @@ SIGNATURES = (
     ("pam_study", "study.json", lambda p: _has(p, "study.json") or _has(p, "chunks")),
     ("pam_soak", "lockstep/params.yaml", lambda p: _has(p, "lockstep/params.yaml") or _has(p, "realtime/params.yaml")),
     ("pam_loop_bench", "floor_* folders", lambda p: any(e.startswith("floor_") for e in os.listdir(p))),
+    ("pam_experiment", "weights/", lambda p: _has(p, "weights")),         # only the ILC node learns into OUT
     ("pam_offline", "summary.json", lambda p: _has(p, "summary.json")),
     ("pam_bench_law", "comparison.json without summary.json", lambda p: _has(p, "comparison.json")),
     ("pam_report", "index.html without summary.json", lambda p: _has(p, "index.html")),
@@ -108,11 +109,33 @@ def claim(path: str, tool: str, option: str = "--out") -> None:
 
 def refusal(path: str, tool: str, option: str = "--out", claim_it: bool = True) -> str | None:
     """For a tool's main(): None once folder ``path`` is ``tool``'s (claimed, or with ``claim_it``
-    False only checked), else the one line saying why not (the tool prints it and exits 2)."""
+    False only checked), else the one line saying why not (the tool prints it and exits 2); a
+    folder or marker that cannot be written raises durable.WriteFailed (the tool exits 4)."""
     try:
         (claim if claim_it else check)(path, tool, option)
     except ForeignResults as exc:
         return str(exc)
+    except durable.WriteFailed:
+        raise                                   # the tool stops as at any write: exit 4
     except OSError as exc:
-        return f"{option} {path}: not writable ({exc.strerror or exc})"
+        if claim_it:
+            raise durable.WriteFailed(path, exc) from exc
+        return f"{option} {path}: cannot be read ({exc.strerror or exc})"
+    return None
+
+
+def start(path: str, tool: str, option: str = "--out") -> int | None:
+    """For a tool's main() before it runs: None once folder ``path`` is ``tool``'s, else the exit
+    status after one line on stderr: 2 for another tool's folder, durable.EXIT_WRITE_FAILED for a
+    folder or marker that cannot be written."""
+    import sys
+
+    try:
+        why = refusal(path, tool, option)
+    except durable.WriteFailed as exc:
+        print(f"[{tool}] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
+    if why is not None:
+        print(f"{tool}: {why}", file=sys.stderr)
+        return 2
     return None

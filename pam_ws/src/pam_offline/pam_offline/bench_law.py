@@ -123,10 +123,9 @@ def main(argv=None) -> int:
                     help="a parameter of the new law (repeatable)")
     ap.add_argument("--out", default=None, help="folder for comparison.json and the run summaries")
     args = ap.parse_args(argv)
-    why = results_folder.refusal(args.out, "pam_bench_law") if args.out else None
-    if why is not None:             # before the runs: never into another tool's results folder
-        print(f"pam_bench_law: {why}", file=sys.stderr)
-        return 2
+    code = results_folder.start(args.out, "pam_bench_law") if args.out else None
+    if code is not None:            # before the runs: never into another tool's results folder
+        return code
     params = parse_sets(args.sets)
     seeds = args.seeds
     n_new = max(args.trials, args.long_trials)

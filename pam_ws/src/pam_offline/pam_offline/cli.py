@@ -139,7 +139,8 @@ def prepare_out(path: str, force: bool, keep=(), option: str = "--out", tool: st
     (pam_core.results_folder: ForeignResults, a ValueError).  A folder that already holds entries
     is refused, unless ``force``: then a folder holding results (see RESULT_MARKS) is emptied
     whole, except the entries named in ``keep``; any other non-empty folder is never emptied.
-    Writability is probed (write, fsync, remove); the folder is then marked as ``tool``'s."""
+    Writability is probed (write, fsync, remove); the folder is then marked as ``tool``'s.  A folder
+    that cannot be made, probed or marked raises durable.WriteFailed naming it."""
     if os.path.lexists(path) and not os.path.isdir(path):
         raise ConfigError(f"{option} {path}: exists and is not a folder")
     results_folder.check(path, tool, option)
@@ -162,8 +163,10 @@ def prepare_out(path: str, force: bool, keep=(), option: str = "--out", tool: st
         os.makedirs(path, exist_ok=True)
         probe_writable(path)
         results_folder.mark(path, tool)
-    except OSError as exc:
-        raise ConfigError(f"{option} {path}: not writable ({exc.strerror or exc})") from None
+    except durable.WriteFailed:
+        raise
+    except OSError as exc:                      # a write like any other: the tool stops with exit 4
+        raise durable.WriteFailed(path, exc) from None
 
 
 def main(argv=None) -> int:
@@ -203,6 +206,9 @@ def main(argv=None) -> int:
                               f"(use --engine exact or auto)")
         if args.out:
             prepare_out(args.out, args.force)
+    except durable.WriteFailed as exc:
+        print(f"[pam_offline] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     except (ValueError, OSError) as exc:
         print(f"pam_offline: {exc}", file=sys.stderr)
         return 2

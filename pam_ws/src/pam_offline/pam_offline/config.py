@@ -242,7 +242,7 @@ def _load_config(path, **overrides) -> ExperimentConfig:
     cfg = ExperimentConfig()
     trial = section_values(data, "trial")
     if not (trial["rate_hz"] > 0.0 and math.isfinite(1.0 / trial["rate_hz"])):
-        raise ConfigError(f"trial.rate_hz={trial['rate_hz']!r}: must be > 0 (Hz)")
+        raise ConfigError(f"trial.rate_hz={quote(trial['rate_hz'])}: must be > 0 (Hz)")
     ctrl = _section(data, "controller")
     unknown = set(ctrl) - {"name", "params"}
     if unknown:

@@ -62,6 +62,9 @@ def main(argv=None) -> int:
         for job in jobs:
             inside(out, job.filename)                   # names from the results stay in the report folder
         results_folder.claim(out, "pam_report")     # never into another tool's results folder
+    except durable.WriteFailed as exc:
+        print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
+        return durable.EXIT_WRITE_FAILED
     except (OSError, ValueError, KeyError) as exc:
         print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

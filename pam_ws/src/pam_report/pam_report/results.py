@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pam_core.trial_lifecycle import END_PHASES, SUMMARY_STATUSES
 from pam_offline.cli import final_summary
 from pam_offline.runner import TRACE_FIELDS, load_trace
+from pam_core.params import quote
 
 BASELINES = ("barrier", "pd_ilc", "pid")   # barrier: the paper's law beside an improved one
 MAX_SUMMARY_BYTES = 256 << 20
@@ -64,7 +65,7 @@ def check_summary(p: str, summary) -> dict:
         raise ReportError(f"{p}: controller must be a non-empty string")
     for key in ("b_eps", "t_delta"):
         if not _is_number(summary[key]) or not math.isfinite(summary[key]) or summary[key] <= 0:
-            raise ReportError(f"{p}: {key}={summary[key]!r} must be a positive number")
+            raise ReportError(f"{p}: {key}={quote(summary[key])} must be a positive number")
     trials = summary["trials"]
     if not isinstance(trials, list) or len(trials) > MAX_TRIALS:
         raise ReportError(f"{p}: trials must be a list (at most {MAX_TRIALS})")
@@ -74,13 +75,13 @@ def check_summary(p: str, summary) -> dict:
             raise ReportError(f"{p}: trials[{i}] is not an object")
         k = t.get("k")
         if isinstance(k, bool) or not isinstance(k, int) or k < 0 or k in seen:
-            raise ReportError(f"{p}: trials[{i}].k={k!r} must be a new integer >= 0")
+            raise ReportError(f"{p}: trials[{i}].k={quote(k)} must be a new integer >= 0")
         seen.add(k)
         if not isinstance(t.get("status"), str):
             raise ReportError(f"{p}: trials[{i}].status must be a string")
         for key in ("J", "max_e1", "rms_e1"):
             if not _is_number(t.get(key)):
-                raise ReportError(f"{p}: trials[{i}].{key}={t.get(key)!r} must be a number")
+                raise ReportError(f"{p}: trials[{i}].{key}={quote(t.get(key))} must be a number")
         if not isinstance(t.get("constraint_ok"), bool):
             raise ReportError(f"{p}: trials[{i}].constraint_ok must be true or false")
     return summary
@@ -202,7 +203,7 @@ def select_trials(spec: str, available: list) -> list:
         elif re.fullmatch(r"\d+", part):
             out.append(int(part))
         else:
-            raise ValueError(f"--trials: cannot read {part!r} (use e.g. 28,29 or 0-4 or last2 or all)")
+            raise ValueError(f"--trials: cannot read {quote(part)} (use e.g. 28,29 or 0-4 or last2 or all)")
     missing = [k for k in out if k not in avail]
     if missing:
         raise ValueError(f"--trials: no trial {missing} in the results (trials {avail[0]}..{avail[-1]})"

@@ -29,12 +29,13 @@ def main(argv=None) -> int:
         if args.workers < 0:
             raise StudyError(f"--workers must be >= 0, got {args.workers}")
         study = load_study(args.study)
-        why = results_folder.refusal(args.out, "pam_study")
-        if why is not None:
-            raise StudyError(why)
-        if args.scheduler:
-            from pam_study.run import connect
-            client = connect(args.scheduler)
+        for claim_it in (False, True):      # checked, then (the scheduler reached) claimed: nothing written before
+            why = results_folder.refusal(args.out, "pam_study", claim_it=claim_it)
+            if why is not None:
+                raise StudyError(why)
+            if args.scheduler and client is None:
+                from pam_study.run import connect
+                client = connect(args.scheduler)
         from pam_study.report import write_report
         from pam_study.run import run_study
         table = run_study(study, args.out, workers=args.workers or None, client=client, quiet=args.quiet)

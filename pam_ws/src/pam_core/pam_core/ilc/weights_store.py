@@ -63,6 +63,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pam_core import durable
+from pam_core.params import quote
 
 FORMAT = "pam_ilc.weights"
 VERSION = 2                   # 2: the header records the run; version 1 files (no run) still load
@@ -446,7 +447,7 @@ class WeightStore:
     @staticmethod
     def _check_k(k) -> int:
         if isinstance(k, bool) or int(k) != k or k < 0:
-            raise WeightsError(f"trial index k must be an integer >= 0, got {k!r}")
+            raise WeightsError(f"trial index k must be an integer >= 0, got {quote(k)}")
         return int(k)
 
     # -- reading ----------------------------------------------------------------------------
@@ -518,7 +519,7 @@ class WeightStore:
             if not isinstance(header, dict) or header.get("format") != FORMAT:
                 raise WeightsError(f"{full}: not a {FORMAT} file")
             if header.get("version") not in READ_VERSIONS:
-                raise WeightsError(f"{full}: format version {header.get('version')!r}, this store reads "
+                raise WeightsError(f"{full}: format version {quote(header.get('version'))}, this store reads "
                                    f"{list(READ_VERSIONS)}")
             try:
                 k = header["k"]
@@ -528,12 +529,12 @@ class WeightStore:
             except (KeyError, TypeError) as exc:
                 raise WeightsError(f"{full}: header lacks {exc}") from None
             if isinstance(k, bool) or not isinstance(k, int):
-                raise WeightsError(f"{full}: header's k is {k!r}, not an integer")
+                raise WeightsError(f"{full}: header's k is {quote(k)}, not an integer")
             if not isinstance(header["controller"], str) or not isinstance(header["params"], dict):
                 raise WeightsError(f"{full}: header's controller or params of the wrong type")
             run = header.get("run")
             if header["version"] >= 2 and not (isinstance(run, str) and RUN_RE.match(run)):
-                raise WeightsError(f"{full}: header's run {run!r} is not a run name")
+                raise WeightsError(f"{full}: header's run {quote(run)} is not a run name")
             expected_k = int(FILE_RE.match(os.path.basename(full)).group(1))
             if k != expected_k:
                 raise WeightsError(f"{full}: header says trial {k}, the file name says {expected_k}")
@@ -542,7 +543,7 @@ class WeightStore:
             arrays = {}
             for entry, info in by_name.items():
                 if not entry.startswith(ARRAY_PREFIX):
-                    raise WeightsError(f"{full}: unexpected entry {entry!r}")
+                    raise WeightsError(f"{full}: unexpected entry {quote(entry)}")
                 arrays[entry[len(ARRAY_PREFIX):]] = info
             if set(arrays) != set(declared):
                 raise WeightsError(f"{full}: arrays {sorted(arrays)} do not match the header's {sorted(declared)}")
@@ -629,7 +630,7 @@ class WeightStore:
         for name in sorted(set(params) | set(rec.params)):
             a, b = rec.params.get(name, "<absent>"), params.get(name, "<absent>")
             if a != b:
-                diffs.append(f"{name}: file {a!r}, now {b!r}")
+                diffs.append(f"{name}: file {quote(a)}, now {quote(b)}")
         if diffs:
             return "learned with other parameters (" + "; ".join(diffs) + ")"
         return None
