@@ -198,8 +198,15 @@ class Driver:
 
     def _on_loop(self, msg):
         s = self._record(msg, "plant loop record")
-        if s is not None:
-            self.loops[s["k"]] = s
+        if s is None:
+            return
+        # a plant that outlives the experiment (a rig's) keeps the latched figures of an earlier run's
+        # trial k: only figures of a trial this driver has seen running are this run's
+        if not any(st.get("phase") == "running" and st["k"] == s["k"] for st in self.statuses):
+            self.refusals.refuse("plant loop record", "record", f"trial {s['k']} has not run in this experiment "
+                                 "(figures of an earlier run)")
+            return
+        self.loops[s["k"]] = s
 
     def _on_status(self, msg):
         s = self._record(msg, "trial status")
