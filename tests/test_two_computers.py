@@ -30,10 +30,9 @@ from pam_core.ilc.controllers import TrialSpec
 from pam_core.ilc.weights_store import FILE_RE
 from pam_core.trial_lifecycle import SUMMARY_STATUSES
 from pam_offline.config import load_config
-from pam_offline.runner import load_trace, run_experiment
-from pam_core.ilc.replay import recorded_trial
+from pam_offline.runner import run_experiment
 from pam_ros.isolation import LOOPBACK_UDP_PROFILE, LabHosts, isolated_env, lab_profile_xml, main as isolation_main
-from test_write_properties import check_weights_equal_replay
+from test_write_properties import check_weights_equal_replay, records_of
 from two_hosts import TwoComputers, child_pids, shm_segments_mapped
 
 SEED, T, RATE_HZ, PRIORITY = 11, 2.0, 1000.0, 50
@@ -58,7 +57,8 @@ def test_the_default_environment_keeps_discovery_on_this_machine():
 
 
 def test_a_lab_host_discovers_only_the_lab_hosts_over_udp_on_its_lab_address(tmp_path):
-    env = isolated_env(150, {"ROS_STATIC_PEERS": "192.0.2.9"}, "udp", LabHosts("10.9.0.2", ("10.9.0.1",)), str(tmp_path))
+    hosts = LabHosts("10.9.0.2", ("10.9.0.1",))
+    env = isolated_env(150, {"ROS_STATIC_PEERS": "192.0.2.9"}, "udp", hosts, str(tmp_path))
     assert env["ROS_DOMAIN_ID"] == "150" and env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "SUBNET"
     assert env["ROS_STATIC_PEERS"] == "10.9.0.1"
     with open(env["FASTRTPS_DEFAULT_PROFILES_FILE"]) as fh:
@@ -237,17 +237,6 @@ def test_a_realtime_trial_across_two_computers_lands_within_one_percent_of_offli
         assert node["loop"]["samples"] >= samples - 10 and 0.0 < node["loop"]["on_time"] <= 1.0
 
 
-def _records(out: str, entries: list, cfg) -> list:
-    trials = []
-    for entry in entries:
-        trace = load_trace(os.path.join(out, "traces", f"trial_{entry['k']:03d}.npz"))
-        n = len(trace["x1"])
-        ref = cfg.trajectories.samples(entry["k"], cfg.spec.T, cfg.spec.dt)
-        columns = {**{f: trace[f] for f in ("x1", "x2", "u", "x1d", "x2d")}, "dx2d": ref.dx2d[:n]}
-        trials.append(recorded_trial(entry, columns, cfg.spec))
-    return trials
-
-
 def _stored(out: str) -> dict:
     wdir = os.path.join(out, "weights")
     return {int(m.group(1)): os.path.getmtime(os.path.join(wdir, n)) for n in os.listdir(wdir)
@@ -299,4 +288,4 @@ def test_with_the_link_degraded_trials_end_with_their_reason_and_a_restart_resum
     # the records of what ran, in order (a trial the restart ran again is the restart's)
     ran = [t for t in entries if t["k"] < resumed[0]["k"]] + resumed
     cfg = config(len(ran))
-    check_weights_equal_replay(out, cfg, _records(out, ran, cfg), set())
+    check_weights_equal_replay(out, cfg, records_of(out, ran, cfg), set())

@@ -132,7 +132,12 @@ def recorded_trials(out: str, cfg) -> list:
     if not os.path.exists(path):
         return []
     with open(path) as fh:
-        entries = json.load(fh)["trials"]
+        return records_of(out, json.load(fh)["trials"], cfg)
+
+
+def records_of(out: str, entries: list, cfg) -> list:
+    """The summary entries ``entries`` and their traces in ``out`` (with the reference the run used),
+    ready to replay."""
     trials = []
     for entry in entries:
         trace = load_trace(os.path.join(out, "traces", f"trial_{entry['k']:03d}.npz"))
