@@ -13,7 +13,11 @@ plant and controller crosses the link.
   and delaying valve writes), every trial completes or ends with its reason, the loop figures show
   the degradation, the weights on disk are exactly what the trials marked as teaching taught
   (a replay of the records, pam_core.ilc.replay), and a restart on the repaired link resumes at
-  the trial after the newest stored weights.
+  the trial after the newest stored weights;
+* the experiment's driver takes a trial's loop figures only once it has seen that trial running:
+  a plant that outlives a run keeps the figures of the earlier run's trials latched.
+
+The lab-host environment itself (profile, refusals, the export line) is checked without processes.
 """
 from __future__ import annotations
 
@@ -108,6 +112,37 @@ def test_the_shared_memory_check_sees_a_node_that_uses_shared_memory(tmp_path, r
     finally:
         node.stop()
     assert seen and all(s.startswith("/dev/shm/fastrtps_") for s in seen), node.log_text()[-2000:]
+
+
+@pytest.mark.ros
+def test_the_driver_takes_loop_figures_only_of_a_trial_it_has_seen_running(ros_domain_id, capfd):
+    # a rig's plant outlives an experiment: its latched figures of an earlier run's trial k are refused
+    import rclpy
+    from std_msgs.msg import String
+
+    from pam_bringup.experiment import Driver
+    from pam_contract import contract
+
+    driver = Driver("loop_gate_test")
+    try:
+        plant = rclpy.create_node("earlier_plant", context=driver.context)
+        loop = plant.create_publisher(String, contract.PLANT_LOOP, contract.RECORD_QOS)
+        status = plant.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
+        assert driver.spin_until(lambda: loop.get_subscription_count() >= 1 and status.get_subscription_count() >= 1,
+                                 20.0)
+        loop.publish(contract.json_msg({"k": 3, "on_time": 0.5}))
+        assert driver.spin_until(lambda: driver.refusals.counts["record"] == 1, 20.0)
+        assert driver.loops == {}
+        status.publish(contract.json_msg({"k": 3, "phase": "running"}))
+        assert driver.spin_until(lambda: driver.statuses, 20.0)
+        loop.publish(contract.json_msg({"k": 3, "on_time": 0.9}))
+        assert driver.spin_until(lambda: 3 in driver.loops, 20.0)
+        assert driver.loops[3]["on_time"] == 0.9 and driver.refusals.counts["record"] == 1
+        plant.destroy_node()
+    finally:
+        driver.close()
+    err = capfd.readouterr().err
+    assert "plant loop record refused [record] (1 so far): trial 3 has not run in this experiment" in err, err
 
 
 # -- the two computers -------------------------------------------------------------------------------
