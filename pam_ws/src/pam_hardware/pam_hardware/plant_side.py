@@ -22,6 +22,11 @@ serial template and any rig backend:
   writes again.
 * **reset**: home to ``start_pose_rad`` within ``reset_timeout_s``; the answer carries x1_0, x2_0,
   start_ns, reset_index and the plant's facts dt, u_o, valve_v_min, valve_v_max.
+* **one owner of the lifecycle**: while a trial runs (:meth:`PlantSide.running_trial`: the trial
+  status the reference node latched as ``running`` for this plant's last reset, its end not heard,
+  the plant's clock before its sample N) a reset is refused (:class:`ResetRefused`: nothing moves,
+  no reset index is spent) and so is a change of the parameters the trial is made of
+  (:meth:`PlantSide.parameter_refusal`, ``TRIAL_FIXED``).
 * **loop figures** per trial (realtime, pam_core.loop_stats.TrialLoop) and the sliding window
   of /diagnostics (pam_core.loop_stats.LoopStats).
 * **shutdown**: valves to preload, then the device closed.
@@ -31,12 +36,25 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+from pam_core import sections
 from pam_core.loop_stats import LoopStats, TrialLoop
 from pam_core.refusals import RefusalLog, quiet
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 LOOP_SETTLE = 20          # loop figures go out this many ticks after the first tick past a trial's sample N
 DEVICE_OPS = ("read", "write", "preload", "home", "close")
+END_PHASES = ("ended", "aborted")   # the trial status phases that end a trial (pam_core.trial_lifecycle's)
+# the plant parameters a running trial is made of: its physics (the plant and disturbance sections,
+# the simulator's substeps and draw), the valve limits, the state limits and the stale-command
+# watchdog; read-only while a trial runs (PlantSide.parameter_refusal), settable between trials
+TRIAL_FIXED = frozenset(s.name for s in sections.PLANT + sections.DISTURBANCE + sections.VALVES + sections.LIMITS) | {
+    "substeps", "x1_0_spread", "command_timeout_s"}
+# the PlantConfig fields plant_node's parameters set (at start, and at runtime)
+CONFIG_KEYS = ("valve_v_min", "valve_v_max", "command_timeout_s", "start_pose_rad", "reset_timeout_s", "u_o")
+
+
+class ResetRefused(Exception):
+    """A plant reset refused before anything moved (a trial runs): the text is the reason."""
 
 
 @dataclass
@@ -57,6 +75,12 @@ class PlantConfig:
         if not self.valve_v_min <= self.u_o <= self.valve_v_max:
             raise ValueError(f"u_o={self.u_o} (the preload voltage) outside [valve_v_min, valve_v_max] = "
                              f"[{self.valve_v_min}, {self.valve_v_max}]")
+
+    @classmethod
+    def from_values(cls, values) -> PlantConfig:
+        """The config of plant_node's parameter values (rate_hz, mode, first_reset, CONFIG_KEYS)."""
+        return cls(dt=1.0 / values["rate_hz"], lockstep=values["mode"] == "lockstep",
+                   first_reset=values["first_reset"], **{k: values[k] for k in CONFIG_KEYS})
 
 
 class PlantSide:
@@ -93,6 +117,7 @@ class PlantSide:
         self.loop = TrialLoop(self.dt_ns)
         self.stats = LoopStats(None if config.lockstep else config.dt, clock=clock)
         self._trial = None
+        self._trial_end = None          # stamp of the running trial's sample N (None: none runs, or its end heard)
         self._emitted = set()
         self._settling, self._settled = None, 0     # the trial whose end is settling, ticks since
         self._quiet_until = None        # loop_figures: no record is due before the grid passes this stamp
@@ -209,9 +234,16 @@ class PlantSide:
 
     # -- reset -----------------------------------------------------------------------------------
     def reset(self):
-        """Home to the start pose: (answer dict, state to publish now or None).  DeviceError when
-        the device is not there within reset_timeout_s (valves at preload, counted)."""
+        """Home to the start pose: (answer dict, state to publish now or None).  ResetRefused while
+        a trial runs (nothing moved, the reset index not spent: later draws do not shift); DeviceError
+        when the device is not there within reset_timeout_s (valves at preload, counted)."""
         c = self.config
+        k = self.running_trial()
+        if k is not None:
+            why = (f"trial {k} is running (its end not heard from the reference node): a plant reset comes "
+                   f"from the reference node, which ends the trial first (pam/trial/reset)")
+            self.refuse("trial_running", why, what="plant reset")
+            raise ResetRefused(f"plant reset refused: {why}")
         try:
             x1, x2 = self.backend.home(c.start_pose_rad, c.reset_timeout_s)
         except DeviceError as exc:
@@ -237,15 +269,60 @@ class PlantSide:
                   "dt": c.dt, "u_o": c.u_o, "valve_v_min": c.valve_v_min, "valve_v_max": c.valve_v_max}
         return answer, state
 
+    def configure(self, values) -> None:
+        """New values of the config fields settable at runtime (CONFIG_KEYS), from ``values``."""
+        for key in CONFIG_KEYS:
+            setattr(self.config, key, values[key])
+
     # -- trial status, loop figures ----------------------------------------------------------------
     def trial_status(self, status: dict) -> bool:
         """The trial status the reference node latches; True when (lockstep) the state of the
         trial's sample 0 should go out again now (the ILC arms on this status)."""
-        if status.get("phase") != "running":
+        phase = status.get("phase")
+        ends = phase in END_PHASES and self._trial is not None and status.get("k") == self._trial.get("k")
+        if ends or phase == "idle":     # its end heard (idle: a reference node that started afresh)
+            self._trial_end = None
+        if phase != "running":
             return False
         self._trial = status
+        self._trial_end = self._window_end(status)
         self._quiet_until = None
         return self.config.lockstep and status.get("start_ns") == self.stamp
+
+    def _window_end(self, status: dict):
+        """The stamp of a running status's sample N (start_ns + round(T / dt) periods), None when
+        its fields do not give one."""
+        try:
+            T, dt, start = float(status["T"]), float(status["dt"]), int(status["start_ns"])
+            return start + int(round(T / dt)) * self.dt_ns if T > 0.0 and dt > 0.0 else None
+        except (KeyError, TypeError, ValueError, OverflowError, ZeroDivisionError):
+            return None
+
+    # -- the lifecycle's owner: a running trial is left alone -------------------------------------
+    def running_trial(self):
+        """k of the trial that runs on this plant, else None.  A trial runs from the running status
+        the reference node latched for this plant's last reset (its start_ns) until the first of:
+        its end heard (an ended or aborted status of that k, or an idle status: a reference node
+        that started afresh runs no trial), or the plant's clock at its sample N (every state of
+        the trial read: nothing a reset or a parameter does after that changes them; in realtime
+        at most T after its start, whoever is gone)."""
+        s, end = self._trial, self._trial_end
+        if s is None or end is None or self.start_ns is None or s.get("start_ns") != self.start_ns:
+            return None
+        if self.stamp is not None and self.stamp >= end:
+            return None
+        return s.get("k")
+
+    def parameter_refusal(self, names, fixed=TRIAL_FIXED):
+        """Why setting the parameters ``names`` is refused now, or None: any of ``fixed`` (the
+        trial's physics, valve and state limits, watchdog; plant_node adds the backend's own table)
+        while a trial runs.  Settable between trials (after its end, or once it no longer runs)."""
+        frozen = sorted(set(names) & set(fixed))
+        k = self.running_trial() if frozen else None
+        if k is None:
+            return None
+        return (f"{', '.join(frozen)}: read-only while trial {k} runs (the trial's physics, valve and state "
+                f"limits stay as it started); refused, nothing changed: set it between trials")
 
     def _trial_window(self):
         s = self._trial

@@ -10,8 +10,10 @@ shutdown, loop figures), which calls one backend (parameter ``backend``: an entr
 The node declares COMMON_PARAMS and the chosen backend's own table (its ``parameters``, as
 ``backend.<key>``; the built-in ones' under their plain names), builds the backend from their
 values and passes a runtime change of them on only to a backend with the capability ``reconfigure``.
-The fault injector (pam_hardware.faults) wraps every backend, switched by the runtime parameters
-``fault.*`` (as ros2_control's mock hardware offers faults).
+While a trial runs, a reset and a set of what the trial is made of (TRIAL_FIXED and the backend's
+own table) are refused with the reason (PlantSide.running_trial).  The fault injector
+(pam_hardware.faults) wraps every backend, switched by the runtime parameters ``fault.*`` (as
+ros2_control's mock hardware offers faults), settable at any time.
 
 Time modes (parameter ``mode``):
 * ``realtime``: a wall-clock timer at ``rate_hz``; states stamped on a fixed grid, late ticks
@@ -36,7 +38,7 @@ from pam_core.params import ParamSpec
 from pam_hardware.backend import DeviceError
 from pam_hardware.backends import BACKEND_KINDS, backend_class, backend_values, node_names, with_backend
 from pam_hardware.faults import FAULT_PARAMS, FaultInjector, Faults, fault_values
-from pam_hardware.plant_side import PlantConfig, PlantSide
+from pam_hardware.plant_side import TRIAL_FIXED, PlantConfig, PlantSide, ResetRefused
 from pam_ros import diagnostics
 from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_priority, node_log, run_node
 
@@ -73,7 +75,6 @@ PLANT_THRESHOLDS = diagnostics.LOOP_THRESHOLDS + (
     diagnostics.Threshold("stale_commands_window", 1, 10, "stale-command preload episodes in the window"),
     diagnostics.Threshold("device_errors_window", 1, 10, "device errors (read, write, preload, home) in the window"),
 )
-_CONFIG_KEYS = ("valve_v_min", "valve_v_max", "command_timeout_s", "start_pose_rad", "reset_timeout_s", "u_o")
 
 
 class PlantNode(Node):
@@ -83,7 +84,7 @@ class PlantNode(Node):
         backend_cls = self.backend_cls = backend_class(kind)   # ValueError: not installed, broken: one line
         self.undeclare_parameter(BACKEND.name)
         self.params = ParameterTable(self, with_backend(COMMON_PARAMS, backend_cls), on_change=self._on_change,
-                                     cross_check=lambda values: self._config(values).check())
+                                     cross_check=lambda values: PlantConfig.from_values(values).check())
         p = self.params
         self.lockstep = p["mode"] == "lockstep"
         self.dt = 1.0 / p["rate_hz"]
@@ -95,7 +96,7 @@ class PlantNode(Node):
         # Clock.now() cost every tick a few microseconds), the same CLOCK_REALTIME
         self._now_ns = (time.time_ns if not self.lockstep and not self.get_parameter("use_sim_time").value
                         else lambda: self.get_clock().now().nanoseconds)
-        self.side = PlantSide(self.faults, self._config(p.values), self._now_ns,
+        self.side = PlantSide(self.faults, PlantConfig.from_values(p.values), self._now_ns,
                               log=node_log(self), bad_kinds=contract.BAD_KINDS)     # ValueError: refused, exit 2
         try:
             self.faults.open()
@@ -130,12 +131,11 @@ class PlantNode(Node):
             self.create_timer(self.dt, self._tick)
 
     # -- parameters -------------------------------------------------------------------------
-    @staticmethod
-    def _config(values) -> PlantConfig:
-        return PlantConfig(dt=1.0 / values["rate_hz"], lockstep=values["mode"] == "lockstep",
-                           first_reset=values["first_reset"], **{k: values[k] for k in _CONFIG_KEYS})
-
     def _on_change(self, changed):
+        """A runtime set; while a trial runs, what it is made of is refused (PlantSide.parameter_refusal)."""
+        refusal = self.side.parameter_refusal(changed, TRIAL_FIXED | self._backend_names)
+        if refusal is not None:
+            raise ValueError(refusal)
         values = {**self.params.values, **changed}
         mine = sorted(set(changed) & self._backend_names)
         if mine:
@@ -143,8 +143,7 @@ class PlantNode(Node):
                 raise ValueError(f"{', '.join(mine)}: fixed while the {type(self.device).__name__} device is open "
                                  "(it has not the reconfigure capability)")
             self.device.reconfigure(backend_values(COMMON_PARAMS, self.backend_cls, values))   # sim: at the next reset
-        for k in _CONFIG_KEYS:
-            setattr(self.side.config, k, values[k])
+        self.side.configure(values)
         self.faults.set(**fault_values(changed))
 
     # -- the loop ---------------------------------------------------------------------------
@@ -189,18 +188,18 @@ class PlantNode(Node):
             self._publish(state, clock=self.side.steps % self.params["clock_every"] == 0)
 
     def _on_reset(self, request, response):
-        self._emit_loop(self.side.loop_figures(final=True))   # the trial that ran, if not out yet
+        if self.side.running_trial() is None:      # a reset refused now leaves the running trial's figures due
+            self._emit_loop(self.side.loop_figures(final=True))   # the trial that ran, if not out yet
         try:
             answer, state = self.side.reset()
-        except DeviceError as exc:
-            response.success = False
-            response.message = f"not at the start pose: {exc}"
+        except (DeviceError, ResetRefused) as exc:
+            refused = isinstance(exc, ResetRefused)
+            response.success, response.message = False, str(exc) if refused else f"not at the start pose: {exc}"
             return response
         if self.lockstep:
             self._last_progress = time.monotonic()
             self._publish(state)
-        response.success = True
-        response.message = contract.json_msg(answer).data
+        response.success, response.message = True, contract.json_msg(answer).data
         return response
 
     def _on_status(self, msg: String) -> None:
