@@ -1,7 +1,8 @@
 """reference_node: the ROS shell of the trial lifecycle (pam_core.trial_lifecycle.TrialLifecycle).
 
 On a trial reset (service pam/trial/reset) the lifecycle ends the current trial, advances k (the
-first reset starts trial ``first_trial``) and this node resets the plant through pam/plant/reset;
+first reset starts trial ``first_trial``) and this node resets the plant through pam/plant/reset,
+once the status readers have acknowledged that end (the plant refuses a reset during a trial);
 once the plant answers with x1(0) and the stamp of the trial's sample 0, the node publishes the
 whole reference of trial k (latched, stamped with that start_ns) and the trial status ``running``
 (latched).  The answer to the trial reset says k at once; the trial starts when the status says
@@ -21,6 +22,7 @@ from __future__ import annotations
 import time
 
 from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
@@ -48,6 +50,7 @@ REFERENCE_PARAMS = (
 
 
 LEVELS = {"error": diagnostics.ERROR, "warning": diagnostics.WARN}
+STATUS_ACK_TIMEOUT = Duration(seconds=0.5)
 
 
 class ReferenceNode(Node):
@@ -93,6 +96,11 @@ class ReferenceNode(Node):
         for status in step.statuses:
             self._publish_status(status)
         if step.reset_plant is not None:
+            # the plant refuses a reset until it has heard the end of its running trial: the statuses
+            # published so far are acknowledged by their readers first (bounded: a reader that never
+            # acknowledges delays the reset by at most this much), then the reset goes out
+            if not self._closing:
+                self.status_pub.wait_for_all_acked(STATUS_ACK_TIMEOUT)
             k = step.reset_plant
             future = self.plant_reset.call_async(Trigger.Request())
             future.add_done_callback(lambda fut, k=k: self._on_plant_reset(k, fut))
