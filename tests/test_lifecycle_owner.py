@@ -11,8 +11,11 @@ import os
 import signal
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import cli_run
+from lanes import examples
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import executable, leftover_nodes
 from pam_contract import contract
@@ -168,6 +171,48 @@ def test_the_reference_node_ends_a_trial_before_it_resets_the_plant_on_every_pat
         side.reset()
     play(step)                                                            # then the end: accepted
     assert side.reset_index == 6
+
+
+EVENTS = st.one_of(st.tuples(st.just("commands"), st.integers(1, 30)), st.tuples(st.just("reset"), st.just(0)),
+                   st.tuples(st.just("running"), st.integers(0, 3)), st.tuples(st.just("end"), st.integers(0, 3)),
+                   st.tuples(st.just("idle"), st.just(0)))
+
+
+@settings(max_examples=examples(300), deadline=None)
+@given(st.lists(EVENTS, max_size=40))
+def test_any_interleaving_refuses_a_reset_exactly_while_a_trial_runs_and_a_refused_one_spends_no_draw(events):
+    """Commands, hand resets and the reference node's statuses in any order: a reset is refused
+    exactly while the trial of the last reset's running status is neither ended (its k, or idle)
+    nor past its sample N, and so is a set of valve_v_max; a refused reset leaves the stamp, the
+    joint and the reset index as they were, and the accepted ones draw the seeded starts 0, 1, 2, ...
+    in order, as if the refused ones had never been called."""
+    side, draws = lockstep_side(), SimBackend(dt=DT, seed=3)
+    answer, runs, since = None, None, 0         # the last accepted reset; the k running on it; commands since
+    for kind, arg in events:
+        if kind == "commands":
+            push(side, arg)
+            since += arg
+        elif kind == "running" and answer is not None:
+            side.trial_status(running(arg, answer))
+            runs = arg
+        elif kind == "end":
+            side.trial_status({"k": arg, "phase": "ended" if arg % 2 else "aborted"})
+            runs = None if arg == runs else runs
+        elif kind == "idle":
+            side.trial_status({"k": -1, "phase": "idle"})
+            runs = None
+        elif kind == "reset":
+            open_now = runs is not None and since < N
+            assert (side.parameter_refusal({"valve_v_max": 1.0}) is not None) == open_now
+            before = (side.stamp, joint(side), side.reset_index)
+            if open_now:
+                with pytest.raises(ResetRefused, match=f"trial {runs} is running"):
+                    side.reset()
+                assert (side.stamp, joint(side), side.reset_index) == before
+            else:
+                answer = side.reset()[0]
+                assert (answer["x1_0"], answer["x2_0"]) == draws.home(0.7, 1.0)    # the next seeded draw
+                runs, since = None, 0
 
 
 # -- the parameters, ROS-free -------------------------------------------------------------------
