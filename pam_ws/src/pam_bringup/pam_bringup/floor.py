@@ -98,7 +98,7 @@ class FloorPlant(Node):
 
     def on_answer(self, msg):
         t = time.perf_counter_ns()
-        stamp, _, _ = self.decode(msg)
+        stamp = self.decode(msg)[0]
         n = contract.sample_index(stamp, self.origin, self.dt_ns)
         if self.first is None:
             self.first = n + 1       # counted from the next tick on

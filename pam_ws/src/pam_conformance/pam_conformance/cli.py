@@ -62,6 +62,7 @@ class Conformance:
         self.cmd_pub = self.node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
         self.node.create_subscription(JointState, contract.JOINT_STATE, self._on_state, contract.LOOP_QOS)
         self.reset_client = self.node.create_client(Trigger, contract.PLANT_RESET)
+        self.trial_id = contract.NO_TRIAL   # the last reset's (request_reset): what the commands carry
         if args.realtime_priority:
             from pam_ros.params import apply_realtime_priority
 
@@ -143,11 +144,11 @@ class Conformance:
     # -- commands ---------------------------------------------------------------------------------
     def preload(self, stamp):
         u_o = self.args.preload_v
-        return self.contract.valve_command_msg(stamp, u_o, u_o)
+        return self.contract.valve_command_msg(stamp, u_o, u_o, self.trial_id)
 
     def push(self, stamp):
         u_o, du = self.args.preload_v, self.args.push_v
-        return self.contract.valve_command_msg(stamp, u_o + du, u_o - du)
+        return self.contract.valve_command_msg(stamp, u_o + du, u_o - du, self.trial_id)
 
     def malformed(self, kind):
         """The test command made malformed in one way; obeyed, it would push like ``push``."""
@@ -155,7 +156,7 @@ class Conformance:
         u_l, u_r = self.args.preload_v + self.args.push_v, self.args.preload_v - self.args.push_v
 
         def build(stamp):
-            msg = contract.valve_command_msg(stamp, u_l, u_r)
+            msg = contract.valve_command_msg(stamp, u_l, u_r, self.trial_id)
             if kind == "names":
                 msg.name = ["left", "right"]
             elif kind == "length_short":
@@ -186,8 +187,8 @@ class Conformance:
         return checks.Row("discovery", ok, detail)
 
     def request_reset(self):
-        """Call the plant reset: (seconds to the answer, the reply {x1_0, start_ns} or None, what was
-        wrong with the answer or "")."""
+        """Call the plant reset: (seconds to the answer, the reply {x1_0, start_ns, trial_id} or None,
+        what was wrong with the answer or ""); the commands from now on carry that trial id."""
         fut = self.reset_client.call_async(self.Trigger.Request())
         t0 = time.monotonic()
         self.spin_until(fut.done, self.args.reset_timeout)
@@ -199,9 +200,13 @@ class Conformance:
             return answer_s, None, f"refused: {res.message}"
         try:
             reply = self.contract.json_from(res.message)
-            return answer_s, {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"])}, ""
+            if not self.contract.is_trial_id(reply.get("trial_id")):
+                raise ValueError(f"trial_id {reply.get('trial_id')!r} is not a trial id")
+            self.trial_id = reply["trial_id"]
+            return answer_s, {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"]),
+                              "trial_id": self.trial_id}, ""
         except (ValueError, KeyError, TypeError) as exc:
-            return answer_s, None, f"answer without JSON x1_0/start_ns: {res.message!r} ({exc})"
+            return answer_s, None, f"answer without JSON x1_0/start_ns/trial_id: {res.message!r} ({exc})"
 
     def reset(self):
         """(row, reply): call the plant reset, then watch the held start without commanding."""

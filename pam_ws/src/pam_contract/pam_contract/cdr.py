@@ -75,9 +75,16 @@ def _header_and_names(data):
 def read_joint_state(data) -> tuple:
     """(sec, nanosec, names, position, velocity, effort) of a serialized JointState; the arrays
     as tuples of floats. NotThisEncoding for anything :func:`write_joint_state` would not write."""
+    sec, nanosec, _, names, *arrays = read_joint_state_framed(data)
+    return (sec, nanosec, names, *arrays)
+
+
+def read_joint_state_framed(data) -> tuple:
+    """(sec, nanosec, header.frame_id as bytes, names, position, velocity, effort): what
+    :func:`read_joint_state` reads, and the frame_id (the valve command's trial id)."""
     size = len(data)
     try:
-        sec, nanosec, _, names, o = _header_and_names(data)     # frame_id: not used by the contract
+        sec, nanosec, frame_id, names, o = _header_and_names(data)
         arrays = []
         for _ in range(3):
             o = _align(o, 4)
@@ -92,7 +99,7 @@ def read_joint_state(data) -> tuple:
             o = end
     except (struct.error, UnicodeDecodeError) as exc:
         raise NotThisEncoding(str(exc)) from exc
-    return (sec, nanosec, names, *arrays)
+    return (sec, nanosec, frame_id, names, *arrays)
 
 
 class _Segments(list):
@@ -100,11 +107,21 @@ class _Segments(list):
     change, ("pad", n) alignment bytes, ("stamp", 8) the header stamp, ("f64", field, count) an
     array's values; ``end`` is the offset after them."""
 
-    def __init__(self, frame_id: str, names):
-        """A std_msgs/Header and a string[] (JointState's name, JointTrajectory's joint_names)."""
+    def __init__(self, frame_id: str, names, free_frame: bool = False):
+        """A std_msgs/Header and a string[] (JointState's name, JointTrajectory's joint_names);
+        with ``free_frame`` the header.frame_id is a ("frame", n) segment: n bytes of content
+        that change (the valve command's trial id), of the length of ``frame_id``."""
         super().__init__([("bytes", ENCAPSULATION), ("stamp", 8)])
         self.end = _BASE + 8
-        self.string(frame_id)
+        if free_frame:
+            raw = frame_id.encode("utf-8")
+            self.pad(4)
+            self.fixed(_U32.pack(len(raw) + 1))
+            self.append(("frame", raw))
+            self.end += len(raw)
+            self.fixed(b"\x00")
+        else:
+            self.string(frame_id)
         self.pad(4)
         self.fixed(_U32.pack(len(names)))
         for name in names:
@@ -142,16 +159,20 @@ class _Segments(list):
                 out.extend(bytes(seg[1]))
             elif seg[0] == "stamp":
                 out.extend(STAMP.pack(sec, nanosec))
+            elif seg[0] == "frame":
+                offsets["frame_id"] = len(out)
+                out.extend(seg[1])
             else:
                 offsets[seg[1]] = len(out)
                 out.extend(struct.pack(f"<{seg[2]}d", *arrays[seg[1]]))
         return out, offsets
 
 
-def _segments(frame_id: str, names, counts) -> _Segments:
-    """The layout of a JointState with these header.frame_id, names and (position, velocity,
-    effort) lengths: what :func:`write_joint_state` writes and :class:`Layout` reads."""
-    segs = _Segments(frame_id, names)
+def _segments(frame_id: str, names, counts, free_frame: bool = False) -> _Segments:
+    """The layout of a JointState with these header.frame_id (of its length, any content, with
+    ``free_frame``), names and (position, velocity, effort) lengths: what
+    :func:`write_joint_state` writes and :class:`Layout` reads."""
+    segs = _Segments(frame_id, names, free_frame)
     for field, count in zip(("position", "velocity", "effort"), counts):
         segs.pad(4)
         segs.fixed(_U32.pack(count))
@@ -161,12 +182,17 @@ def _segments(frame_id: str, names, counts) -> _Segments:
     return segs
 
 
-def write_joint_state(sec: int, nanosec: int, frame_id: str, names, position, velocity, effort):
+def write_joint_state(sec: int, nanosec: int, frame_id: str, names, position, velocity, effort,
+                      free_frame: bool = False):
     """(bytearray, offsets): the serialized JointState and the byte offset of each array's first
-    element ({"position": .., "velocity": .., "effort": ..}; None for an empty one)."""
+    element ({"position": .., "velocity": .., "effort": ..}; None for an empty one); with
+    ``free_frame`` also that of header.frame_id's first byte ("frame_id"), for content of the
+    same length to be written there in place."""
     arrays = {"position": position, "velocity": velocity, "effort": effort}
-    out, offsets = _segments(frame_id, names, [len(v) for v in arrays.values()]).render(sec, nanosec, arrays)
-    return out, {field: offsets.get(field) for field in arrays}
+    segs = _segments(frame_id, names, [len(v) for v in arrays.values()], free_frame)
+    out, offsets = segs.render(sec, nanosec, arrays)
+    fields = (*arrays, "frame_id") if free_frame else arrays
+    return out, {field: offsets.get(field) for field in fields}
 
 
 class Layout:
@@ -175,15 +201,21 @@ class Layout:
     bytes of exactly this layout (padding bytes may hold anything, as rclpy's serializer leaves
     them), None for any other bytes. What it gives is what :func:`read_joint_state` gives for the
     same bytes; the per-period readers try it first (a few microseconds less per message here) and
-    hand anything else to :func:`read_joint_state`."""
+    hand anything else to :func:`read_joint_state`.  With ``free_frame`` the header.frame_id
+    is any content of the length of ``frame_id``: :meth:`read_framed` gives it too, as bytes."""
 
-    __slots__ = ("names", "_struct", "_fixed_at", "_fixed", "_spans")
+    __slots__ = ("names", "_struct", "_fixed_at", "_fixed", "_spans", "_frame_at")
 
-    def __init__(self, frame_id: str, names, counts):
+    def __init__(self, frame_id: str, names, counts, free_frame: bool = False):
         self.names = list(names)
         fmt, fixed_at, fixed, spans, n = ["<"], [], [], {}, 0
-        for seg in _segments(frame_id, self.names, counts):
-            if seg[0] == "bytes":
+        self._frame_at = None
+        for seg in _segments(frame_id, self.names, counts, free_frame):
+            if seg[0] == "frame":
+                fmt.append(f"{len(seg[1])}s")
+                self._frame_at = n
+                n += 1
+            elif seg[0] == "bytes":
                 fmt.append(f"{len(seg[1])}s")
                 fixed_at.append(n)
                 fixed.append(seg[1])
@@ -202,15 +234,30 @@ class Layout:
         empty = (n, n)
         self._spans = tuple(spans.get(f, empty) for f in ("position", "velocity", "effort"))
 
-    def read(self, data):
+    def _unpack(self, data):
         if len(data) != self._struct.size:
             return None
         v = self._struct.unpack(data)
         for i, b in zip(self._fixed_at, self._fixed):
             if v[i] != b:
                 return None
+        return v
+
+    def read(self, data):
+        v = self._unpack(data)
+        if v is None:
+            return None
         (p0, p1), (v0, v1), (e0, e1) = self._spans
         return v[1], v[2], v[p0:p1], v[v0:v1], v[e0:e1]
+
+    def read_framed(self, data):
+        """(sec, nanosec, frame_id bytes, position, velocity, effort) of bytes of this layout (a
+        ``free_frame`` one), None for any other bytes."""
+        v = self._unpack(data)
+        if v is None:
+            return None
+        (p0, p1), (v0, v1), (e0, e1) = self._spans
+        return v[1], v[2], v[self._frame_at], v[p0:p1], v[v0:v1], v[e0:e1]
 
 
 # -- trajectory_msgs/JointTrajectory: the reference of a trial ---------------------------------

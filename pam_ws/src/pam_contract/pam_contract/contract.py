@@ -26,6 +26,7 @@ from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 from pam_contract import cdr
 from pam_core import strict_json
 from pam_core.trial_lifecycle import PHASES, status_record   # the trial status record: one builder, ROS-free
+from pam_core.trial_lifecycle import NO_TRIAL, TRIAL_ID_LEN, is_trial_id, new_trial_id   # noqa: F401 (the contract's)
 
 # -- names ---------------------------------------------------------------------------------
 JOINT_STATE = "pam/joint_state"          # sensor_msgs/JointState, plant -> ILC, reference
@@ -112,7 +113,7 @@ class _PeriodSlots:
 
     @classmethod
     def valve_command(cls):
-        return cls(valve_command_msg(0, 0.0, 0.0), "effort", 0, "effort", 1)
+        return cls(valve_command_msg(0, 0.0, 0.0, NO_TRIAL), "effort", 0, "effort", 1)
 
 
 class PeriodMessage(_PeriodSlots):
@@ -138,6 +139,10 @@ class PeriodMessage(_PeriodSlots):
         self._b[self._ib] = b
         return self.msg
 
+    def trial(self, trial_id: str) -> None:
+        """The valve command's trial id (header.frame_id), from now on."""
+        self.msg.header.frame_id = _checked_trial_id(trial_id)
+
 
 class _SerializedJointState:
     """A JointState serialized once (pam_contract.cdr), whose stamp and float64 values are then
@@ -146,10 +151,10 @@ class _SerializedJointState:
 
     __slots__ = ("_buf", "_offsets")
 
-    def __init__(self, msg: JointState):
+    def __init__(self, msg: JointState, free_frame: bool = False):
         st = msg.header.stamp
         self._buf, self._offsets = cdr.write_joint_state(st.sec, st.nanosec, msg.header.frame_id, msg.name,
-                                                         msg.position, msg.velocity, msg.effort)
+                                                         msg.position, msg.velocity, msg.effort, free_frame)
 
     def _stamped(self, stamp_ns: int) -> bytearray:
         buf = self._buf
@@ -169,8 +174,13 @@ class PeriodCdr(_SerializedJointState, _PeriodSlots):
     _F64 = struct.Struct("<d")
 
     def __init__(self, msg: JointState, a: str, ia: int, b: str, ib: int):
-        super().__init__(msg)
+        super().__init__(msg, free_frame=msg.name == _VALVE_ORDER)    # the valve command's trial id
         self._ia, self._ib = self._offsets[a] + 8 * ia, self._offsets[b] + 8 * ib
+
+    def trial(self, trial_id: str) -> None:
+        """The valve command's trial id (header.frame_id), written in place, from now on."""
+        at = self._offsets["frame_id"]
+        self._buf[at:at + TRIAL_ID_LEN] = _checked_trial_id(trial_id).encode("ascii")
 
     def fill(self, stamp_ns: int, a: float, b: float) -> bytes:
         buf = self._stamped(stamp_ns)
@@ -189,8 +199,21 @@ class BadMessage(ValueError):
 
 # why a message is refused (docs/interfaces.md, "Faults and safe behaviour")
 # "record": a JSON record (status, summary, loop figures, a reset answer) that is not strict JSON,
-# not an object, or lacks a field its reader needs
-BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid", "encoding", "record")
+# not an object, or lacks a field its reader needs; the trial identity (docs/hardware-contract.md):
+# "foreign_trial" a command, status or reference of a trial that is not the current one (another
+# id, none, or a source other than the stack's reference node: "foreign_source"),
+# "previous_trial" a late command of the trial just ended, "outside_window" a command stamped
+# outside the current trial's window, "ahead_of_clock" one stamped more than a period ahead of
+# the plant's clock
+BAD_KINDS = ("names", "length", "non_finite", "stamp_backwards", "reference_grid", "encoding", "record",
+             "foreign_trial", "foreign_source", "previous_trial", "outside_window", "ahead_of_clock")
+
+
+def _checked_trial_id(trial_id: str) -> str:
+    """``trial_id`` when it is a trial id or NO_TRIAL (the wire layout's length), else ValueError."""
+    if trial_id != NO_TRIAL and not is_trial_id(trial_id):
+        raise ValueError(f"trial id {trial_id!r} is not {TRIAL_ID_LEN} lowercase hex characters")
+    return trial_id
 
 
 def joint_state_from(msg: JointState):
@@ -230,8 +253,15 @@ def _serialized_fields(data: bytes, layout: cdr.Layout) -> tuple:
     if fast is not None:
         sec, nanosec, pos, vel, effort = fast
         return sec, nanosec, layout.names, pos, vel, effort
+    f = _serialized_framed(data)
+    return f[:2] + f[3:]
+
+
+def _serialized_framed(data: bytes) -> tuple:
+    """(sec, nanosec, frame_id bytes, names, position, velocity, effort) of a serialized
+    JointState by the general reader, else by rclpy's deserializer; BadMessage("encoding")."""
     try:
-        return cdr.read_joint_state(data)
+        return cdr.read_joint_state_framed(data)
     except cdr.NotThisEncoding:
         pass
     from rclpy.serialization import deserialize_message
@@ -241,13 +271,15 @@ def _serialized_fields(data: bytes, layout: cdr.Layout) -> tuple:
     except Exception as exc:    # the rmw's error for bytes that are no JointState
         raise BadMessage("encoding", f"{len(data)} bytes that are not a JointState: {exc}") from exc
     st = msg.header.stamp
-    return st.sec, st.nanosec, msg.name, msg.position, msg.velocity, msg.effort
+    return st.sec, st.nanosec, msg.header.frame_id.encode("utf-8"), msg.name, msg.position, msg.velocity, msg.effort
 
 
-def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
-    """The valve voltages of (1), volts, in effort; stamped with the state sample it answers."""
+def valve_command_msg(stamp_ns: int, u_l: float, u_r: float, trial_id: str) -> JointState:
+    """The valve voltages of (1), volts, in effort; stamped with the state sample it answers and,
+    in header.frame_id, the id of the trial it belongs to (the plant applies no other trial's)."""
     msg = JointState()
     msg.header.stamp = to_time(stamp_ns)
+    msg.header.frame_id = _checked_trial_id(trial_id)
     msg.name = list(VALVE_NAMES)
     msg.position = [0.0, 0.0]
     msg.velocity = [0.0, 0.0]
@@ -258,24 +290,31 @@ def valve_command_msg(stamp_ns: int, u_l: float, u_r: float) -> JointState:
 _VALVE_ORDER = list(VALVE_NAMES)
 # the layouts of the two per-period messages as this package writes them (the fast path of the readers)
 _JOINT_STATE_LAYOUT = _layout_of(joint_state_msg(0, 0.0, 0.0))
-_VALVE_COMMAND_LAYOUT = _layout_of(valve_command_msg(0, 0.0, 0.0))
+_VALVE_COMMAND_LAYOUT = cdr.Layout(NO_TRIAL, VALVE_NAMES, (2, 2, 2), free_frame=True)   # any trial id
 
 
 def valve_command_from(msg: JointState):
-    """(stamp_ns, u_l, u_r), channels found by name.  Refused as a whole (BadMessage), never one
-    channel applied, unless ``name`` holds each valve channel exactly once and nothing else,
-    ``effort`` has one value per name and both values are finite (docs/hardware-contract.md)."""
+    """(stamp_ns, u_l, u_r, trial), channels found by name, ``trial`` the header.frame_id as
+    bytes (the trial id's ASCII characters, compared by the plant as they are).  Refused as a
+    whole (BadMessage), never one channel applied, unless ``name`` holds each valve channel exactly
+    once and nothing else, ``effort`` has one value per name and both values are finite
+    (docs/hardware-contract.md); which trial it belongs to is the plant's rule (PlantSide.command)."""
     st = msg.header.stamp
-    return _valve_command_values(st.sec, st.nanosec, msg.name, msg.effort)
+    return _valve_command_values(st.sec, st.nanosec, msg.name, msg.effort, msg.header.frame_id.encode("utf-8"))
 
 
 def valve_command_from_cdr(data: bytes):
     """:func:`valve_command_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
-    sec, nanosec, names, _, _, effort = _serialized_fields(data, _VALVE_COMMAND_LAYOUT)
-    return _valve_command_values(sec, nanosec, names, effort)
+    fast = _VALVE_COMMAND_LAYOUT.read_framed(data)
+    if fast is not None:
+        sec, nanosec, trial, _, _, effort = fast
+        names = _VALVE_ORDER
+    else:
+        sec, nanosec, trial, names, _, _, effort = _serialized_framed(data)
+    return _valve_command_values(sec, nanosec, names, effort, trial)
 
 
-def _valve_command_values(sec, nanosec, names, effort):
+def _valve_command_values(sec, nanosec, names, effort, trial):
     if names == _VALVE_ORDER and len(effort) == 2:        # the contract's own order (every period)
         u_l, u_r = float(effort[0]), float(effort[1])
     else:
@@ -287,18 +326,20 @@ def _valve_command_values(sec, nanosec, names, effort):
         u_l, u_r = float(effort[names.index(VALVE_NAMES[0])]), float(effort[names.index(VALVE_NAMES[1])])
     if not (math.isfinite(u_l) and math.isfinite(u_r)):
         raise BadMessage("non_finite", f"valve command not finite: {VALVE_NAMES[0]}={u_l}, {VALVE_NAMES[1]}={u_r}")
-    return sec * 1_000_000_000 + nanosec, u_l, u_r
+    return sec * 1_000_000_000 + nanosec, u_l, u_r, trial
 
 
 # -- reference -----------------------------------------------------------------------------
-def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -> JointTrajectory:
+def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d,
+                  trial_id: str = NO_TRIAL) -> JointTrajectory:
     """The whole reference of trial k: x1d, x2d, dx2d of every sample i at time_from_start = i dt.
 
-    header.frame_id carries JSON {"k": k, "reference": name, "dt": dt}; header.stamp is the time
-    the trial's sample 0 is due (0 while not known)."""
+    header.frame_id carries JSON {"k": k, "reference": name, "dt": dt, "trial_id": trial_id};
+    header.stamp is the time the trial's sample 0 is due (0 while not known), trial_id the id the
+    plant issued at the trial's reset (NO_TRIAL while not known)."""
     msg = JointTrajectory()
     msg.header.stamp = to_time(start_ns)
-    msg.header.frame_id = _reference_frame_id(k, name, dt)
+    msg.header.frame_id = _reference_frame_id(k, name, dt, trial_id)
     msg.joint_names = [JOINT_NAME]
     dt_ns = period_ns(dt)
     points = []
@@ -316,7 +357,7 @@ def reference_cdr(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -
     """:func:`reference_msg` as the bytes on the wire (pam_contract.cdr.write_trajectory), built
     from the arrays at once rather than through 7001 message objects for a 7-s reference at 1 kHz
     (what each way costs: docs/results-log.md).  A bytearray: :func:`stamp_reference` writes the
-    stamp in place once it is known."""
+    stamp and the trial id in place once they are known."""
     x1d, x2d, dx2d = (np.asarray(v, dtype=float) for v in (x1d, x2d, dx2d))
     ns = np.arange(len(x1d), dtype=np.int64) * period_ns(dt)
     sec, nanosec = divmod(int(start_ns), 1_000_000_000)
@@ -324,14 +365,19 @@ def reference_cdr(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d) -
                                           x1d, x2d, dx2d, ns // 1_000_000_000, ns % 1_000_000_000))
 
 
-def stamp_reference(data: bytearray, start_ns: int) -> bytes:
-    """The serialized reference with header.stamp = ``start_ns`` (the time its sample 0 is due)."""
+def stamp_reference(data: bytearray, start_ns: int, trial_id: str) -> bytes:
+    """The serialized reference with header.stamp = ``start_ns`` (the time its sample 0 is due)
+    and the trial id of its frame_id = ``trial_id`` (the last field of that JSON, of fixed length)."""
     cdr.STAMP.pack_into(data, cdr.STAMP_OFFSET, *divmod(int(start_ns), 1_000_000_000))
+    (length,) = struct.unpack_from("<I", data, cdr.STAMP_OFFSET + 8)     # frame_id's, with its NUL
+    at = cdr.STAMP_OFFSET + 12 + length - 1 - len('"}') - TRIAL_ID_LEN
+    data[at:at + TRIAL_ID_LEN] = _checked_trial_id(trial_id).encode("ascii")
     return bytes(data)
 
 
-def _reference_frame_id(k: int, name: str, dt: float) -> str:
-    return json.dumps({"k": int(k), "reference": name, "dt": float(dt)})
+def _reference_frame_id(k: int, name: str, dt: float, trial_id: str = NO_TRIAL) -> str:
+    # trial_id last: stamp_reference finds it at the end of the JSON
+    return json.dumps({"k": int(k), "reference": name, "dt": float(dt), "trial_id": _checked_trial_id(trial_id)})
 
 
 def _reference_head(frame_id: str, joint_names):
@@ -340,7 +386,8 @@ def _reference_head(frame_id: str, joint_names):
         info = json.loads(frame_id)
         k, dt = int(info["k"]), float(info["dt"])
     except (ValueError, KeyError, TypeError, OverflowError) as exc:
-        raise BadMessage("names", f"reference header.frame_id is not {{\"k\", \"reference\", \"dt\"}}: {exc}") from exc
+        raise BadMessage("names", f"reference header.frame_id is not {{\"k\", \"reference\", \"dt\", \"trial_id\"}}: "
+                                  f"{exc}") from exc
     if list(joint_names) != [JOINT_NAME]:
         raise BadMessage("names", f"reference joint_names {list(joint_names)}, expected exactly {[JOINT_NAME]}")
     if not (math.isfinite(dt) and 0.0 < dt <= _DT_MAX):
@@ -358,7 +405,9 @@ def _off_grid(i: int, ns: int, dt_ns: int) -> BadMessage:
 def _reference_record(k, dt, info, t, x1d, x2d, dx2d) -> dict:
     if not (np.isfinite(x1d).all() and np.isfinite(x2d).all() and np.isfinite(dx2d).all()):
         raise BadMessage("non_finite", "reference holds NaN or infinite values")
-    return {"k": k, "reference": info.get("reference", ""), "dt": dt, "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
+    trial_id = info.get("trial_id", "")
+    return {"k": k, "reference": info.get("reference", ""), "dt": dt, "trial_id": trial_id if isinstance(trial_id, str) else "",
+            "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
 
 
 def reference_from(msg: JointTrajectory) -> dict:

@@ -5,8 +5,9 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
 
 * **phases**: ``idle`` before the first trial; a trial reset advances k (the first one starts trial
   ``first_trial``) and asks the plant to reset (the reset is *pending*: :class:`PendingReset`);
-  the plant's answer (x1(0) and the stamp of sample 0) makes the trial ``running`` and its
-  reference is published stamped with that start_ns; the controller's summary of trial k ends it
+  the plant's answer (x1(0), the stamp of sample 0 and the trial id the plant issued) makes the
+  trial ``running`` and its reference is published stamped with that start_ns and trial id; the
+  status carries the id too (``trial_id``); the controller's summary of trial k ends it
   ``ended`` (status ok) or ``aborted`` (any other status, with its reason).
 * **trial reset answers**: refused while a reset is pending, while the plant's reset service is not
   there, while a plant is refused, and when the next trial's reference leaves the joint's reach
@@ -19,7 +20,7 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   refused (that trial aborted, every later reset refused with the reason) until that plant's
   reset service goes away; its u_o and valve range go into the trial status.
 * **plant reset failures**: an answer with success=False, a failed call, a record that is not
-  strict JSON or lacks start_ns or x1_0 aborts the trial ("plant reset failed: ..."); a bad record
+  strict JSON or lacks start_ns, x1_0 or a trial_id aborts the trial ("plant reset failed: ..."); a bad record
   is also counted as a refusal of kind ``record``; no answer within ``plant_reset_timeout_s``
   (wall time) aborts it ("plant reset timed out").
 * **supervision** (:class:`TrialSupervisor`): a trial still without a summary T +
@@ -43,6 +44,8 @@ from __future__ import annotations
 
 import collections
 import math
+import re
+import secrets
 import time
 from dataclasses import dataclass, field
 
@@ -62,6 +65,27 @@ SUMMARY_STATUSES = ("ok", "aborted", "diverged", NOT_STORED)
 END_PHASES = ("ended", "aborted")                            # the phases that end a trial
 VERDICTS_KEPT = 100                                          # the lifecycle's record of its recent trials
 NOT_HEARD = "not heard"                                      # end_of: a later trial came, this one's end did not
+
+# -- trial identity: every trial has an identifier the plant issues at its reset (PlantSide.reset),
+# TRIAL_ID_LEN lowercase hex characters, carried by the reset answer, the trial status and the
+# reference ("trial_id") and by every valve command (its header.frame_id, the same characters; of
+# one length, so that the valve command's wire layout is the same for every trial)
+TRIAL_ID_LEN = 16
+NO_TRIAL = "0" * TRIAL_ID_LEN           # never issued: what a message built before any trial carries
+_TRIAL_ID = re.compile(f"[0-9a-f]{{{TRIAL_ID_LEN}}}")
+
+
+def new_trial_id() -> str:
+    """A fresh trial identifier (TRIAL_ID_LEN hex characters from ``secrets``), never NO_TRIAL."""
+    while True:
+        trial_id = secrets.token_hex(TRIAL_ID_LEN // 2)
+        if trial_id != NO_TRIAL:
+            return trial_id
+
+
+def is_trial_id(value) -> bool:
+    """Whether ``value`` is a trial identifier as the plant issues them (NO_TRIAL is not)."""
+    return isinstance(value, str) and value != NO_TRIAL and _TRIAL_ID.fullmatch(value) is not None
 
 
 def _word(v) -> str | None:
@@ -114,13 +138,15 @@ def end_of(statuses, k: int):
 
 
 def status_record(k: int, phase: str, reason: str = "", start_ns: int = 0, T: float = 0.0,
-                  dt: float = 0.0, reference: str = "", x1_0: float | None = None, facts=None) -> dict:
+                  dt: float = 0.0, reference: str = "", x1_0: float | None = None, facts=None,
+                  trial_id: str = "") -> dict:
     """The trial status (pam/trial/status): k, phase, reason, start_ns, T, dt, reference, x1_0,
-    then the plant's facts of STATUS_FACTS that ``facts`` holds."""
+    trial_id (the plant's, "" before the plant answered), then the plant's facts of STATUS_FACTS
+    that ``facts`` holds."""
     if phase not in PHASES:
         raise ValueError(f"phase must be one of {PHASES}, got {phase!r}")
     record = {"k": int(k), "phase": phase, "reason": reason, "start_ns": int(start_ns), "T": float(T),
-              "dt": float(dt), "reference": reference, "x1_0": x1_0}
+              "dt": float(dt), "reference": reference, "x1_0": x1_0, "trial_id": trial_id}
     record.update((name, facts[name]) for name in STATUS_FACTS if facts and name in facts)
     return record
 
@@ -209,11 +235,12 @@ class PendingReset:
 @dataclass
 class Step:
     """What the shell does after one event, in this order: publish ``reference`` (the encoded
-    reference) stamped with ``start_ns``, publish each of ``statuses``, call the plant reset for
+    reference) stamped with ``start_ns`` and ``trial_id``, publish each of ``statuses``, call the plant reset for
     trial ``reset_plant`` (its k), answer the trial reset with ``answer`` = (success, message)."""
     statuses: list = field(default_factory=list)
     reference: object = None
     start_ns: int = 0
+    trial_id: str = ""
     reset_plant: int | None = None
     answer: tuple | None = None
 
@@ -273,7 +300,7 @@ class TrialLifecycle:
         """The current trial's status with a new phase and reason (the rest of it kept)."""
         s = self.status
         return self._status(s["k"], phase, reason, start_ns=s["start_ns"], reference=s["reference"],
-                            x1_0=s["x1_0"], facts=s)
+                            x1_0=s["x1_0"], facts=s, trial_id=s["trial_id"])
 
     def sample_now(self) -> int:
         """The running trial's sample by the clock: (now - start_ns) // dt, from -1 to N."""
@@ -324,21 +351,25 @@ class TrialLifecycle:
             self.plant_refusal = refusal
             self.log("error", f"trial {k} refused: {refusal}")
             return Step([self._status(k, "aborted", f"trial refused: {refusal}", reference=name)])
-        start_ns, x1_0 = start
-        status = self._status(k, "running", start_ns=start_ns, reference=name, x1_0=x1_0, facts=facts)
+        start_ns, x1_0, trial_id = start
+        status = self._status(k, "running", start_ns=start_ns, reference=name, x1_0=x1_0, facts=facts,
+                              trial_id=trial_id)
         self.supervisor.start(k, self.clock(), self.wall())
-        self.log("info", f"trial {k} running: {name}, x1(0) = {x1_0:.6f} rad")
-        return Step([status], reference=pending.message, start_ns=start_ns)
+        self.log("info", f"trial {k} running: {name}, x1(0) = {x1_0:.6f} rad, trial id {trial_id}")
+        return Step([status], reference=pending.message, start_ns=start_ns, trial_id=trial_id)
 
     def _start_of(self, answer):
-        """(start_ns, x1_0) of the plant's answer, or the exception that says why there are none
-        (a record refused by its decoder or without both fields is counted as refused)."""
+        """(start_ns, x1_0, trial_id) of the plant's answer, or the exception that says why there
+        are none (a record refused by its decoder or without those fields is counted as refused)."""
         if isinstance(answer, Exception):
             if getattr(answer, "kind", None) is not None:
                 self.refusals.refuse("plant reset answer", answer.kind, str(answer))
             return answer
         try:
-            return int(answer["start_ns"]), float(answer["x1_0"])
+            trial_id = answer["trial_id"]
+            if not is_trial_id(trial_id):
+                raise ValueError(f"trial_id {trial_id!r} is not {TRIAL_ID_LEN} lowercase hex characters")
+            return int(answer["start_ns"]), float(answer["x1_0"]), trial_id
         except (KeyError, TypeError, ValueError, OverflowError) as exc:
             self.refusals.refuse("plant reset answer", "record", f"{type(exc).__name__}: {exc}")
             return exc

@@ -8,12 +8,20 @@ serial template and any rig backend:
   a late tick reads once for every grid period that passed (``read_state(periods)``) and counts
   the skipped ones as overruns; the first state after a reset carries the answered start_ns.  Lockstep (a backend with that capability): the stamp advances by
   dt when the command answering the current stamp arrives, and only then.
+* **trial identity**: each reset issues a new trial id (pam_core.trial_lifecycle.new_trial_id,
+  in the answer as ``trial_id``); a command is applied only when it carries the current trial's
+  id (``foreign_trial``; the trial just ended: ``previous_trial``), is stamped inside the current
+  trial's window, from its start_ns to its sample N (N = T / dt of the running trial status with
+  this id, counted from the trial's first command; ``outside_window``), not older than the last
+  accepted command of this trial (``stamp_backwards``: the rule starts afresh at each reset) and not
+  ahead of the plant's clock by more than a period (``ahead_of_clock``).
 * **refusals**: a malformed command (the node passes the BadMessage kind of
-  pam_contract.contract.valve_command_from) or one whose stamp is older than the last accepted
-  command's is refused as a whole, counted by kind, logged at most once a second per kind.
+  pam_contract.contract.valve_command_from) or one the identity rules refuse is refused as a
+  whole, counted by kind, logged at most once a second per kind with the count.
 * **clamping** of each accepted voltage to [valve_v_min, valve_v_max].
 * **hold after a reset**: commands answering states before the reset's ``start_ns`` are not
-  written; the device holds the start pose until the trial's first command.
+  written (refused: ``previous_trial`` or ``outside_window``); the device holds the start pose
+  until the trial's first command.
 * **stale-command watchdog** (realtime): once a command was written after the reset, no valid
   command for ``command_timeout_s`` puts both valves at the preload voltage u_o (logged once per
   episode, counted) until the next valid one.
@@ -21,7 +29,7 @@ serial template and any rig backend:
   (the period's state is skipped), is counted by operation and logged; the next valid command
   writes again.
 * **reset**: home to ``start_pose_rad`` within ``reset_timeout_s``; the answer carries x1_0, x2_0,
-  start_ns, reset_index and the plant's facts dt, u_o, valve_v_min, valve_v_max.
+  start_ns, reset_index, trial_id and the plant's facts dt, u_o, valve_v_min, valve_v_max.
 * **loop figures** per trial (realtime, pam_core.loop_stats.TrialLoop) and the sliding window
   of /diagnostics (pam_core.loop_stats.LoopStats).
 * **shutdown**: valves to preload, then the device closed.
@@ -33,9 +41,11 @@ from dataclasses import dataclass
 
 from pam_core.loop_stats import LoopStats, TrialLoop
 from pam_core.refusals import RefusalLog, quiet
+from pam_core.trial_lifecycle import new_trial_id
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 LOOP_SETTLE = 20          # loop figures go out this many ticks after the first tick past a trial's sample N
+_NO_END = 2 ** 63         # the window's end while the trial's N is not known (the clock rule bounds it)
 DEVICE_OPS = ("read", "write", "preload", "home", "close")
 
 
@@ -85,7 +95,12 @@ class PlantSide:
         self.device_errors = dict.fromkeys(DEVICE_OPS, 0)
         self.stale_commands = 0
         self._error_logged = -1e18
-        self._last_stamp = None         # stamp of the last accepted command (stamps never go back)
+        # the trial identity (command): the current trial's id as str and as a command carries it
+        # (bytes), the previous trial's, and the window of stamps a command may carry: from the
+        # trial's start (then the last accepted stamp: stamps never go back) to its sample N, and
+        # at most a period past the current state's stamp (_ahead)
+        self.trial_id, self._trial_key, self._previous_key = None, None, None
+        self._lo, self._hi, self._ahead, self._window_n = _NO_END, -1, -1, None
         self._last_cmd_t = None         # clock of the last written command (None: none since the reset)
         self._stale = False
         self._u = (config.u_o, config.u_o)   # what the valves were last told
@@ -140,6 +155,7 @@ class PlantSide:
             self.loop.overrun(periods - 1)
         self._n = n
         self.stamp = self.origin + n * self.dt_ns
+        self._ahead = self.stamp + self.dt_ns
         if self.start_ns is not None:
             self.loop.tick(self.stamp, t, wall_ns - self.stamp)
         return self._read(periods)
@@ -174,15 +190,15 @@ class PlantSide:
         logged at most once a second per kind."""
         self.refusals.refuse(what, kind, reason)
 
-    def command(self, stamp: int, u_l: float, u_r: float):
-        """A decoded valve command.  Lockstep: the next state when it answered the current stamp
-        (the plant stepped), else None."""
-        if self._last_stamp is not None and stamp < self._last_stamp:
-            self.refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one "
-                                           f"{self._last_stamp} ns")
+    def command(self, stamp: int, u_l: float, u_r: float, trial: bytes):
+        """A decoded valve command of trial ``trial`` (its header.frame_id as bytes): applied only
+        under the identity rules (module docstring), else refused by kind.  Lockstep: the next
+        state when it answered the current stamp (the plant stepped), else None."""
+        if trial != self._trial_key or not self._lo <= stamp <= self._hi or stamp > self._ahead:
+            self._refuse_command(stamp, trial)
             return None
-        self._last_stamp = stamp
-        if self.start_ns is not None and stamp >= self.start_ns and not self._closed:
+        self._lo = stamp
+        if not self._closed:
             t = self.clock()
             self._last_cmd_t = t
             if self._stale:
@@ -193,6 +209,7 @@ class PlantSide:
             if self.first_answer is None:
                 self.first_answer = stamp
                 self._quiet_until = None        # the trial's window is known from now on
+                self._window_end()
             try:
                 self.backend.write_valves(*u)
                 self._u = u
@@ -202,10 +219,37 @@ class PlantSide:
                 self.loop.answer(stamp, t)
         if self.config.lockstep and stamp == self.stamp:
             self.stamp += self.dt_ns
+            self._ahead = self.stamp + self.dt_ns
             self.steps += 1
             self.stats.tick()
             return self._read(1)
         return None
+
+    def _refuse_command(self, stamp: int, trial) -> None:
+        """Why a command is refused (off the per-period path): counted by kind, logged."""
+        if trial != self._trial_key or self._trial_key is None:
+            if trial == self._previous_key and trial is not None:
+                self.refuse("previous_trial", f"a late command of the trial before the current one {self.trial_id}")
+            else:
+                now = "no trial: the plant was not reset" if self.trial_id is None else f"the current is {self.trial_id}"
+                self.refuse("foreign_trial", f"valve command of trial {bytes(trial[:40])!r}; {now}")
+        elif stamp < self.start_ns:
+            self.refuse("outside_window", f"valve command stamp {stamp} ns is before the trial's start {self.start_ns} ns")
+        elif stamp < self._lo:
+            self.refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one {self._lo} ns")
+        elif stamp > self._hi:
+            self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's last sample "
+                                          f"{self._hi} ns")
+        else:
+            self.refuse("ahead_of_clock", f"valve command stamp {stamp} ns is more than a period ahead of the "
+                                          f"plant's state {self._ahead - self.dt_ns} ns")
+
+    def _window_end(self) -> None:
+        """The current trial's last sample: N (of its running status) periods after its first
+        command, or after start_ns before that command; no end while N is not known."""
+        if self._window_n is not None:
+            first = self.first_answer if self.first_answer is not None else self.start_ns
+            self._hi = first + self._window_n * self.dt_ns
 
     # -- reset -----------------------------------------------------------------------------------
     def reset(self):
@@ -226,6 +270,7 @@ class PlantSide:
         state = None
         if c.lockstep:
             self.stamp += self.dt_ns
+            self._ahead = self.stamp + self.dt_ns
             self.start_ns = self.stamp
             state = self._read(0)
         else:
@@ -233,16 +278,35 @@ class PlantSide:
             self.loop.restart()
             self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1)
             self.start_ns = self.origin + self._start_n * self.dt_ns
+        self._new_trial()
         answer = {"x1_0": float(x1), "x2_0": float(x2), "start_ns": int(self.start_ns), "reset_index": int(index),
+                  "trial_id": self.trial_id,
                   "dt": c.dt, "u_o": c.u_o, "valve_v_min": c.valve_v_min, "valve_v_max": c.valve_v_max}
         return answer, state
+
+    def _new_trial(self) -> None:
+        """A new trial id; its window opens at start_ns, with no end until its status says N."""
+        self._previous_key = self._trial_key
+        self.trial_id = new_trial_id()
+        self._trial_key = self.trial_id.encode("ascii")
+        self._lo, self._hi, self._window_n = self.start_ns, _NO_END, None
 
     # -- trial status, loop figures ----------------------------------------------------------------
     def trial_status(self, status: dict) -> bool:
         """The trial status the reference node latches; True when (lockstep) the state of the
-        trial's sample 0 should go out again now (the ILC arms on this status)."""
-        if status.get("phase") != "running":
+        trial's sample 0 should go out again now (the ILC arms on this status).  Only the running
+        status of the current trial (its id and start_ns) is taken: it gives the window's end."""
+        if status.get("phase") != "running" or status.get("trial_id") != self.trial_id or self.trial_id is None:
             return False
+        if status.get("start_ns") != self.start_ns:
+            return False
+        try:
+            n = int(round(float(status["T"]) / float(status["dt"])))
+        except (KeyError, TypeError, ValueError, OverflowError, ZeroDivisionError):
+            n = None
+        if n is not None and n >= 0 and self._window_n is None:
+            self._window_n = n
+            self._window_end()
         self._trial = status
         self._quiet_until = None
         return self.config.lockstep and status.get("start_ns") == self.stamp

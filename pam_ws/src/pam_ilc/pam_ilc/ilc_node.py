@@ -21,7 +21,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_core import sections
-from pam_core.ilc.controller_side import ControllerConfig, ControllerSide
+from pam_core.ilc.controller_side import ControllerConfig, ControllerSide, source_refusal
 from pam_core.ilc.controllers import REGISTRY, controller_names
 from pam_core.params import ParamSpec
 from pam_core.plugins import PluginError
@@ -97,6 +97,7 @@ class IlcNode(Node):
         self.trace_pub = self.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS)
         self.signals_pub = self.create_publisher(Float64MultiArray, contract.ILC_SIGNALS, contract.RECORD_QOS)
         self._command = contract.PeriodCdr.valve_command()    # the serialized command, filled again every period
+        self._command_trial = None                            # the trial id it carries
         self._state_record = contract.NamedValuesCdr(side.field_names)     # pam/ilc/state, filled again
         self.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
         # the serialized reference (7001 points at 1 kHz: read at once, pam_contract.contract.reference_from_cdr)
@@ -117,8 +118,10 @@ class IlcNode(Node):
         except contract.BadMessage as exc:
             self.side.refuse("reference", exc.kind, str(exc))
             return
+        if self._foreign("reference", contract.REFERENCE):
+            return
         ref = ReferenceSamples(r["t"], r["x1d"], r["x2d"], r["dx2d"], r["reference"])
-        self._publish(self.side.reference(r["k"], ref))
+        self._publish(self.side.reference(r["k"], ref, r["trial_id"]))
 
     def _on_status(self, msg: String) -> None:
         try:
@@ -126,7 +129,17 @@ class IlcNode(Node):
         except contract.BadMessage as exc:
             self.side.refuse("trial status", exc.kind, str(exc))
             return
-        self._publish(self.side.trial_status(status))
+        if not self._foreign("trial status", contract.TRIAL_STATUS):
+            self._publish(self.side.trial_status(status))
+
+    def _foreign(self, what: str, topic: str) -> bool:
+        """Whether the graph says a message on ``topic`` cannot be the stack's reference node's
+        (refused, foreign_source); rclpy's message info names no publisher, so the topic's are asked."""
+        found = [(p.node_name, p.node_namespace) for p in self.get_publishers_info_by_topic(topic)]
+        why = source_refusal(found, self.get_namespace())
+        if why is not None:
+            self.side.refuse(what, "foreign_source", why)
+        return why is not None
 
     def _on_state(self, data: bytes) -> None:
         arrived = time.perf_counter_ns()
@@ -139,6 +152,10 @@ class IlcNode(Node):
 
     def _send(self, stamp: int, u_l: float, u_r: float) -> None:
         if not self._closing:
+            trial_id = self.side.trial.trial_id
+            if trial_id is not self._command_trial:        # a new trial: its id on every command from now
+                self._command.trial(trial_id)
+                self._command_trial = trial_id
             contract.publish(self, self.cmd_pub, self._command.fill(stamp, u_l, u_r))
 
     def _watchdog(self) -> None:
@@ -193,7 +210,7 @@ class IlcNode(Node):
             return
         k, stamp, sample = dropped
         u_o = self.side.valves.u_o
-        msg = contract.valve_command_msg(stamp, u_o, u_o)
+        msg = self._command.fill(stamp, u_o, u_o)          # of the dropped trial's id (its last command's)
         # best effort, and this process is about to go: the preload command is sent a few times over
         # SHUTDOWN_RESEND_S, so that one lost message, or a reader that takes it only after this
         # process (and its shared-memory segment) is gone, does not leave the valves pushed until

@@ -178,12 +178,12 @@ class PlantNode(Node):
 
     def _on_command(self, data: bytes) -> None:
         try:
-            stamp, u_l, u_r = contract.valve_command_from_cdr(data)
+            stamp, u_l, u_r, trial = contract.valve_command_from_cdr(data)
         except contract.BadMessage as exc:
             self.side.refuse(exc.kind, str(exc))
             return
         before = self.side.steps
-        state = self.side.command(stamp, u_l, u_r)
+        state = self.side.command(stamp, u_l, u_r, trial)
         if self.side.steps != before:          # lockstep: the plant stepped
             self._last_progress = time.monotonic()
             self._publish(state, clock=self.side.steps % self.params["clock_every"] == 0)

@@ -89,7 +89,7 @@ class ReferenceNode(Node):
     def _do(self, step: Step) -> None:
         """What the lifecycle returned: the reference, the statuses, the plant reset call."""
         if step.reference is not None and not self._closing:
-            contract.publish(self, self.ref_pub, contract.stamp_reference(step.reference, step.start_ns))
+            contract.publish(self, self.ref_pub, contract.stamp_reference(step.reference, step.start_ns, step.trial_id))
         for status in step.statuses:
             self._publish_status(status)
         if step.reset_plant is not None:

@@ -30,9 +30,15 @@ duties around it:
 * **late join**: a controller that comes up while a trial runs (its status latched before this
   object existed) takes it over only at the held start pose (pam_core.ilc.safety.late_join_refusal),
   else the trial ends aborted.
+* **the trial identity**: a trial is armed only when its running status and its reference carry
+  the same ``trial_id`` (the plant's, issued at the trial's reset); the armed trial's id is the one
+  its valve commands carry (:attr:`ControllerSide.trial_id`).  A status or reference of the running
+  trial's k with another id is refused (``foreign_trial``) and changes nothing.  The node takes them only from the stack's
+  reference node (:func:`source_refusal`, ``foreign_source``).
 * **the status rules**: a running status of another trial supersedes the running one (aborted,
-  "superseded by trial k"); an ended or aborted status of the running trial (a trial reset during
-  it) ends it now, before the plant's reset pose is taken for a sample of it.
+  "superseded by trial k") once that trial's reference of the same id is here (a status alone, a
+  stray's, ends nothing); an ended or aborted status of the running trial (its k and id: a trial
+  reset during it) ends it now, before the plant's reset pose is taken for a sample of it.
 * **the stale-sensor watchdog** (pam_core.ilc.safety.SensorWatchdog) on a monotonic clock.
 * **refusals**: one pam_core.refusals.RefusalLog for the object's own refusals and the node's
   decode refusals (joint states, references, trial statuses that are not a JSON record).
@@ -72,6 +78,22 @@ from pam_core.trial_lifecycle import NOT_STORED, SUMMARY_STATUSES   # the one vo
 
 STATUS_FIELDS = ("k", "phase")              # what a trial status needs to be read at all
 RUNNING_FIELDS = ("start_ns", "T", "dt")     # and a running one, to be armed
+REFERENCE_NODE = "reference_node"            # the node whose statuses and references the controller takes
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"         # rmw's name of an endpoint whose node is not discovered yet
+
+
+def source_refusal(publishers, namespace: str):
+    """Why a status or reference cannot come from the stack's reference node (``namespace`` +
+    REFERENCE_NODE), given the (node_name, node_namespace) of the topic's publishers; None when it
+    may (the reference node is among them, or the graph does not tell yet: none listed, or one
+    whose node is not discovered yet, is taken by the trial rules alone)."""
+    publishers = list(publishers)
+    if not publishers or any(name == UNKNOWN_NODE for name, _ in publishers):
+        return None
+    if (REFERENCE_NODE, namespace) in publishers:
+        return None
+    found = ", ".join(f"{ns.rstrip('/')}/{name}" for name, ns in publishers)
+    return f"not from the stack's reference node {namespace.rstrip('/')}/{REFERENCE_NODE} (publishers: {found})"
 
 
 @dataclass(frozen=True)
@@ -145,10 +167,11 @@ class Output:
 class _LiveTrial:
     """What the controller side keeps of the running trial (the rest is the TrialRunner's)."""
 
-    __slots__ = ("k", "start", "last_stamp", "last_cmd", "watchdog", "margin_min", "joined_late", "x1_0_announced")
+    __slots__ = ("k", "trial_id", "start", "last_stamp", "last_cmd", "watchdog", "margin_min", "joined_late",
+                 "x1_0_announced")
 
-    def __init__(self, k, start, watchdog, joined_late, x1_0_announced):
-        self.k, self.start, self.watchdog = k, start, watchdog
+    def __init__(self, k, trial_id, start, watchdog, joined_late, x1_0_announced):
+        self.k, self.trial_id, self.start, self.watchdog = k, trial_id, start, watchdog
         self.last_stamp = self.last_cmd = None
         self.margin_min = float("inf")
         self.joined_late, self.x1_0_announced = joined_late, x1_0_announced
@@ -176,7 +199,7 @@ class ControllerSide:
         self.stored = None              # (k, memory) of the newest trial in the store: what a restart loads
         self.store = self._open_store()
         self.status = None
-        self.references = {}            # k -> ReferenceSamples (the newest only)
+        self.references = {}            # k -> (trial id, ReferenceSamples) (the newest only)
         self.trial = None               # the running trial (_LiveTrial), see _maybe_arm
         self.done = set()               # trials already finished here
         self.closing = False
@@ -263,12 +286,23 @@ class ControllerSide:
         logged at most once a second per kind."""
         self.refusals.refuse(what, kind, reason)
 
-    def reference(self, k: int, samples) -> tuple:
-        """Trial k's reference (pam_core.reference.trajectories.ReferenceSamples) arrived."""
+    @property
+    def trial_id(self):
+        """The running trial's id (what its valve commands carry), None between trials."""
+        return None if self.trial is None else self.trial.trial_id
+
+    def reference(self, k: int, samples, trial_id: str = "") -> tuple:
+        """Trial k's reference (pam_core.reference.trajectories.ReferenceSamples) of trial id
+        ``trial_id`` arrived."""
         if self.closing:
             return ()
-        self.references = {k: samples}
-        return self._maybe_arm()
+        tr = self.trial
+        if tr is not None and tr.k == k and tr.trial_id != trial_id:
+            self.refuse("reference", "foreign_trial", f"reference of trial {k} with trial id {trial_id!r}; "
+                                                      f"trial {k} runs with {tr.trial_id!r}")
+            return ()
+        self.references = {k: (trial_id, samples)}
+        return self._supersede() + self._maybe_arm()
 
     def trial_status(self, status: dict) -> tuple:
         """A decoded trial status: the status rules, then arming."""
@@ -276,6 +310,11 @@ class ControllerSide:
         missing = [f for f in need if f not in status]
         if missing:
             self.refuse("trial status", "record", f"trial status lacks {missing}")
+            return ()
+        tr = self.trial
+        if tr is not None and status["k"] == tr.k and status.get("trial_id", "") != tr.trial_id:
+            self.refuse("trial status", "foreign_trial", f"status of trial {tr.k} with trial id "
+                                                         f"{status.get('trial_id')!r}; it runs with {tr.trial_id!r}")
             return ()
         first = self.status is None
         self.status = status
@@ -285,25 +324,39 @@ class ControllerSide:
             # latched from before this object existed (a restart, e.g. after kill -9): joined only if
             # the plant still holds the start pose (nobody answered yet), see state()
             self.joined_late = status["k"]
-        tr, out = self.trial, ()
-        if tr is not None and status["k"] != tr.k and status["phase"] == "running":
-            out = self._finish("aborted", f"superseded by trial {status['k']}")
-        elif tr is not None and status["k"] == tr.k and status["phase"] in ("ended", "aborted"):
+        out = ()
+        if tr is not None and status["k"] == tr.k and status["phase"] in ("ended", "aborted"):
             # the reference node ended this trial before it finished here (a trial reset during it):
             # stop answering now, before the plant's reset pose is taken for a sample of this trial
             out = self._finish("aborted", f"trial reset during the trial: {status.get('reason', '')}")
-        return out + self._maybe_arm()
+        return out + self._supersede() + self._maybe_arm()
 
-    def _maybe_arm(self) -> tuple:
+    def _ready(self):
+        """The running status and reference of one trial (same k, same trial id), or None."""
         s = self.status
         if s is None or s["phase"] != "running" or s["k"] not in self.references:
+            return None
+        if self.references[s["k"]][0] != s.get("trial_id", ""):
+            return None
+        return s
+
+    def _supersede(self) -> tuple:
+        """A running trial ends once another trial's status and reference are both here."""
+        tr, s = self.trial, self._ready()
+        if tr is None or s is None or s["k"] == tr.k:
+            return ()
+        return self._finish("aborted", f"superseded by trial {s['k']}")
+
+    def _maybe_arm(self) -> tuple:
+        s = self._ready()
+        if s is None:
             return ()
         if self.trial is not None and self.trial.k == s["k"]:
             return ()
         if self.trial is None and (s["k"] in self.done or s["k"] < self.next_k):
             return ()     # finished here, or already learned (a restart while its status is latched)
         k = s["k"]
-        ref = self.references[k]
+        trial_id, ref = self.references[k]
         c = self.config
         mismatch = trial_facts_mismatch(s, self.dt, self.spec.T, self.spec.samples, len(ref), c.u_o,
                                         c.valve_limits.v_min, c.valve_limits.v_max)
@@ -314,7 +367,7 @@ class ControllerSide:
         x1_0 = None if s.get("x1_0") is None else float(s["x1_0"])
         watchdog = SensorWatchdog(self.settings["sensor_timeout_s"])
         watchdog.seen(self.clock())
-        self.trial = _LiveTrial(k, int(s["start_ns"]), watchdog, k == self.joined_late, x1_0)
+        self.trial = _LiveTrial(k, trial_id, int(s["start_ns"]), watchdog, k == self.joined_late, x1_0)
         # with the x1(0) the plant reported, the controller's trial begins now: sample 0 is answered at once
         self.runner.prepare(k, ref, None if mismatch else x1_0)
         self._signals_sent = 0
