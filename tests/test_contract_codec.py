@@ -8,6 +8,12 @@ import pytest
 
 from pam_contract import cdr, contract
 
+TRIAL = "0123456789abcdef"
+
+
+def valve_command(stamp, a, b):
+    return contract.valve_command_msg(stamp, a, b, TRIAL)
+
 
 def fields(msg):
     return (msg.header.stamp.sec, msg.header.stamp.nanosec, list(msg.name), list(msg.position),
@@ -16,11 +22,13 @@ def fields(msg):
 
 def test_a_reused_period_message_equals_the_built_one_at_every_fill():
     state, cmd = contract.PeriodMessage.joint_state(), contract.PeriodMessage.valve_command()
+    cmd.trial(TRIAL)
     for stamp, a, b in [(0, 0.0, 0.0), (1_700_000_000_999_999_999, 0.731, -2.5), (5, -1e-300, 1e300)]:
         assert fields(state.fill(stamp, a, b)) == fields(contract.joint_state_msg(stamp, a, b))
         assert contract.joint_state_from(state.msg) == (stamp, a, b)
-        assert fields(cmd.fill(stamp, a, b)) == fields(contract.valve_command_msg(stamp, a, b))
-        assert contract.valve_command_from(cmd.msg) == (stamp, a, b)
+        assert fields(cmd.fill(stamp, a, b)) == fields(valve_command(stamp, a, b))
+        assert cmd.msg.header.frame_id == TRIAL
+        assert contract.valve_command_from(cmd.msg) == (stamp, a, b, TRIAL.encode())
     assert state.fill(1, 2.0, 3.0) is state.msg          # one object, filled again
 
 
@@ -29,15 +37,17 @@ def test_the_serialized_period_messages_are_what_rclpy_reads_as_the_built_ones_a
     from sensor_msgs.msg import JointState
 
     state, cmd = contract.PeriodCdr.joint_state(), contract.PeriodCdr.valve_command()
+    cmd.trial(TRIAL)                            # the trial id written in place: the same bytes as built
     for stamp, a, b in [(0, 0.0, 0.0), (1_700_000_000_999_999_999, 0.731, -2.5), (5, -1e-300, 1e300)]:
-        for period, built in ((state, contract.joint_state_msg), (cmd, contract.valve_command_msg)):
+        for period, built in ((state, contract.joint_state_msg), (cmd, valve_command)):
             data = period.fill(stamp, a, b)
             assert fields(deserialize_message(data, JointState)) == fields(built(stamp, a, b))
             # rclpy's serializer writes the same bytes, but for its padding (not zeroed there)
             want = serialize_message(built(stamp, a, b))
             assert len(data) == len(want) and cdr.read_joint_state(data) == cdr.read_joint_state(want)
         assert contract.joint_state_from_cdr(state.fill(stamp, a, b)) == (stamp, a, b)
-        assert contract.valve_command_from_cdr(cmd.fill(stamp, a, b)) == (stamp, a, b)
+        assert contract.valve_command_from_cdr(cmd.fill(stamp, a, b)) == (stamp, a, b, TRIAL.encode())
+        assert deserialize_message(cmd.fill(stamp, a, b), JointState).header.frame_id == TRIAL
 
 
 def test_the_cdr_reader_takes_what_rclpy_writes_and_hands_other_encodings_back():
@@ -115,8 +125,8 @@ def test_the_serialized_reference_is_what_rclpy_reads_as_the_built_one_at_either
     phases = set()
     for name in ("", "a", "ab", "abc", "abcd", "abcde", "abcdef", "abcdefg"):   # every header length mod 8
         for start in (0, 1_700_000_000_123_456_789):
-            data = contract.stamp_reference(contract.reference_cdr(4, name, 0, 1e-3, x1d, x2d, dx2d), start)
-            built = contract.reference_msg(4, name, start, 1e-3, x1d, x2d, dx2d)
+            data = contract.stamp_reference(contract.reference_cdr(4, name, 0, 1e-3, x1d, x2d, dx2d), start, TRIAL)
+            built = contract.reference_msg(4, name, start, 1e-3, x1d, x2d, dx2d, TRIAL)
             assert fields(deserialize_message(data, JointTrajectory)) == fields(built)
             want = contract.reference_from(built)
             for got in (contract.reference_from_cdr(data), contract.reference_from_cdr(serialize_message(built))):

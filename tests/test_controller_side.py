@@ -247,15 +247,14 @@ def test_a_late_join_is_accepted_at_the_held_start_pose_and_refused_once_the_tri
 
 
 # -- the status rules, the shared facts, the watchdog ------------------------------------------
-def test_a_running_status_of_another_trial_supersedes_the_running_one_which_ends_aborted_unlearned():
+def test_a_running_status_of_another_trial_supersedes_the_running_one_once_its_reference_is_here():
     s = Side()
     s.start(0)
     s.state(START, X1_0, 0.0)
-    out = s.side.trial_status(running(1, START + 10**9))
-    done = s.finished(out)
+    assert s.side.trial_status(running(1, START + 10**9)) == ()
+    assert s.side.trial.k == 0                            # a status alone (a stray's) ends nothing
+    done = s.finished(s.side.reference(1, ref(1)))
     assert (done.k, done.status, done.reason) == (0, "aborted", "superseded by trial 1")
-    assert s.side.trial is None                           # trial 1's reference is not here yet
-    s.side.reference(1, ref(1))
     assert s.side.trial.k == 1
     s.state(START + 10**9, X1_0, 0.0)
     expected, _ = offline([(0, X1_0, 0.0)], k=1)          # nothing learned from the aborted trial 0

@@ -127,7 +127,8 @@ def test_the_loop_nodes_own_messages_take_the_fast_layout():
     from rclpy.serialization import serialize_message
 
     for period, layout, built in ((contract.PeriodCdr.joint_state(), contract._JOINT_STATE_LAYOUT, contract.joint_state_msg),
-                                  (contract.PeriodCdr.valve_command(), contract._VALVE_COMMAND_LAYOUT, contract.valve_command_msg)):
+                                  (contract.PeriodCdr.valve_command(), contract._VALVE_COMMAND_LAYOUT,
+                                   lambda *v: contract.valve_command_msg(*v, "0123456789abcdef"))):
         for data in (period.fill(1_700_000_000_123_456_789, 0.25, -3.5), serialize_message(built(5, 1.0, 2.0))):
             assert layout.read(data) is not None
             assert (layout.names, layout.read(data)) == general_fields(data)
@@ -143,7 +144,7 @@ def test_any_bytes_on_a_loop_topic_are_decoded_or_refused_with_a_bad_message_kin
     for blob in (data, good[:cut], good[:4] + data):    # garbage, truncated, a valid header on garbage
         for decode in (contract.joint_state_from_cdr, contract.valve_command_from_cdr):
             out = outcome(decode, blob)
-            assert out in contract.BAD_KINDS or all(np.isfinite(out[1:])), out
+            assert out in contract.BAD_KINDS or all(np.isfinite(out[1:3])), out
 
 
 @FAST

@@ -160,7 +160,7 @@ def test_a_device_fault_puts_the_valves_at_preload_at_once_and_the_next_command_
     j, server = served
     r = Rig(backend(server, timeout_s=0.05), lambda: j.u)
     answer, state = started(r)
-    r.side.command(state[0], 8.0, 1.0)
+    r.side.command(state[0], 8.0, 1.0, r.side.command_trial)
     s = r.tick()
     assert j.u == (8.0, 1.0) and s is not None
     j.set_fault(fault, arg)
@@ -176,7 +176,7 @@ def test_a_device_fault_puts_the_valves_at_preload_at_once_and_the_next_command_
     states = []
     assert eventually(lambda: states.append(r.tick()) or states[-1] is not None, 2.0)   # it answers again
     s = states[-1]
-    r.side.command(s[0], 8.0, 1.0)
+    r.side.command(s[0], 8.0, 1.0, r.side.command_trial)
     assert j.u == (8.0, 1.0)
     r.side.shutdown()
     assert j.u == (U_O, U_O)
@@ -186,7 +186,7 @@ def test_the_server_gone_is_a_device_error_every_period_without_a_connect_storm_
     j, server = served
     r = Rig(backend(server, timeout_s=0.05, reconnect_s=0.5), lambda: j.u)
     answer, state = started(r)
-    r.side.command(state[0], 8.0, 1.0)
+    r.side.command(state[0], 8.0, 1.0, r.side.command_trial)
     r.tick()
     server.stop()
     assert [r.tick() for _ in range(5)] == [None] * 5
@@ -200,7 +200,7 @@ def test_the_server_gone_is_a_device_error_every_period_without_a_connect_storm_
         while (s := r.tick()) is None:                             # connected again after reconnect_s
             assert time.monotonic() < deadline, r.log_text()
             time.sleep(0.05)
-        r.side.command(s[0], 8.0, 1.0)
+        r.side.command(s[0], 8.0, 1.0, r.side.command_trial)
         assert j.u == (8.0, 1.0)                                   # and the next valid command writes again
         r.side.shutdown()
     finally:
@@ -225,11 +225,11 @@ def test_a_set_point_beyond_the_register_is_a_write_error_and_the_valves_go_to_p
     r = Rig(backend(server), lambda: j.u)
     r.side.config.valve_v_max = 40.0                               # a plant side wider than the register
     answer, state = started(r)
-    r.side.command(state[0], 30.0, 1.0)
+    r.side.command(state[0], 30.0, 1.0, r.side.command_trial)
     r.tick()
     assert j.u == (30.0, 1.0)
     s = r.tick()
-    r.side.command(s[0], 35.0, 1.0)                                # 35000 counts: beyond int16
+    r.side.command(s[0], 35.0, 1.0, r.side.command_trial)          # 35000 counts: beyond int16
     assert j.u == (U_O, U_O) and r.side.device_errors["write"] == 1
     assert "set-point 35.0 V is 35000 counts, beyond int16" in r.log_text()
     r.side.shutdown()
@@ -357,12 +357,14 @@ def test_each_modbus_fault_puts_the_valves_at_preload_at_once_and_shows_in_diagn
         def answer(msg):                   # every state after the reset answered with 4 V / 1 V
             stamp, _, _ = contract.joint_state_from(msg)
             if "ns" in start and stamp >= start["ns"]:
-                pub.publish(contract.valve_command_msg(stamp, 4.0, 1.0))
+                pub.publish(contract.valve_command_msg(stamp, 4.0, 1.0, start["trial_id"]))
         n.create_subscription(JointState, contract.JOINT_STATE, answer, contract.LOOP_QOS)
         reset = n.create_client(driver.Trigger, contract.PLANT_RESET)
         assert driver.spin_until(lambda: reset.service_is_ready() and pub.get_subscription_count() >= 1
                                  and n.count_publishers(diagnostics.DIAGNOSTICS) >= 1, 60.0, procs)
-        start["ns"] = json.loads(driver.call(reset, driver.Trigger.Request(), procs=procs).message)["start_ns"]
+        answer_of_reset = json.loads(driver.call(reset, driver.Trigger.Request(), procs=procs).message)
+        start["trial_id"] = answer_of_reset["trial_id"]
+        start["ns"] = answer_of_reset["start_ns"]
         for fault, arg in (("exception", 4), ("out_of_range", 0), ("device_error", 1), ("silent", 0)):
             assert driver.spin_until(lambda: control.valves() == (4000, 1000), 20.0, procs), (fault, control.valves())
             seen = len(log.of("plant_node"))

@@ -90,7 +90,8 @@ class Lifecycle:
 
     def start(self):
         step = self.life.trial_reset(True)
-        self.life.plant_reset_answered(step.reset_plant, {"x1_0": 0.7, "start_ns": self.clock_ns + 5 * MS})
+        self.life.plant_reset_answered(step.reset_plant, {"x1_0": 0.7, "start_ns": self.clock_ns + 5 * MS,
+                                                               "trial_id": "0123456789abcdef"})
 
     def advance(self, s: float):
         self.clock_ns += int(s * S)

@@ -157,7 +157,7 @@ def test_reset_answers_the_start_state_the_grid_stamp_and_the_plant_facts_and_ho
 
 def test_commands_are_clamped_to_the_valve_range_and_move_the_joint(rig):
     answer, state = started(rig)
-    rig.side.command(state[0], 25.0, -3.0)
+    rig.side.command(state[0], 25.0, -3.0, rig.side.command_trial)
     for _ in range(30):
         x = rig.tick()
     assert rig.applied() == (10.0, 0.0)
@@ -168,18 +168,18 @@ def test_a_command_answering_a_state_before_the_reset_is_not_written(rig):
     rig.tick()
     old = rig.tick()[0]
     answer, _ = rig.side.reset()
-    rig.side.command(old, 10.0, 0.0)                                   # a late answer from before the reset
+    rig.side.command(old, 10.0, 0.0, rig.side.command_trial)           # stamped before the trial's window
     states = [rig.tick() for _ in range(10)]
     assert rig.applied() == (U_O, U_O) and all(s[2] == 0.0 for s in states)
-    assert rig.side.holding and sum(rig.side.refused.values()) == 0     # not refused either
+    assert rig.side.holding and rig.side.refusals.nonzero() == {"outside_window": 1}
 
 
 def test_refused_commands_are_counted_by_kind_logged_once_a_second_and_never_written(rig):
     answer, state = started(rig)
     for kind in ("names", "length", "non_finite", "non_finite"):
         rig.side.refuse(kind, f"a {kind} command")
-    rig.side.command(state[0], U_O, U_O)                               # accepted: the newest stamp
-    rig.side.command(state[0] - DT_NS, 10.0, 0.0)                      # older than the accepted one
+    rig.side.command(state[0], U_O, U_O, rig.side.command_trial)       # accepted: the newest stamp
+    rig.side.command(state[0] - DT_NS, 10.0, 0.0, rig.side.command_trial)   # older than the accepted one
     assert {k: n for k, n in rig.side.refused.items() if n} == {"names": 1, "length": 1, "non_finite": 2,
                                                                  "stamp_backwards": 1}
     assert rig.log_text().count("valve command refused [non_finite]") == 1      # throttled
@@ -194,7 +194,7 @@ def test_refused_commands_are_counted_by_kind_logged_once_a_second_and_never_wri
 
 def test_stale_command_preloads_once_per_episode_and_the_next_command_resumes(rig):
     answer, state = started(rig)
-    rig.side.command(state[0], 8.0, 1.0)
+    rig.side.command(state[0], 8.0, 1.0, rig.side.command_trial)
     rig.tick()
     assert rig.applied() == (8.0, 1.0)
     for _ in range(98):                                                # 99 ms: not yet beyond the time-out
@@ -205,7 +205,7 @@ def test_stale_command_preloads_once_per_episode_and_the_next_command_resumes(ri
     assert rig.applied() == (U_O, U_O) and rig.side.stale_commands == 1
     assert rig.log_text().count("stale command") == 1 and "(episode 1)" in rig.log_text()
     s = rig.tick()
-    rig.side.command(s[0], 8.0, 1.0)
+    rig.side.command(s[0], 8.0, 1.0, rig.side.command_trial)
     rig.tick()
     assert rig.applied() == (8.0, 1.0) and "valve commands back" in rig.log_text()
     for _ in range(150):
@@ -215,7 +215,7 @@ def test_stale_command_preloads_once_per_episode_and_the_next_command_resumes(ri
 
 def test_a_trials_last_answer_at_preload_is_no_stale_episode(rig):
     answer, state = started(rig)
-    rig.side.command(state[0], U_O, U_O)
+    rig.side.command(state[0], U_O, U_O, rig.side.command_trial)
     for _ in range(200):
         rig.tick()
     assert rig.side.stale_commands == 0 and "stale command" not in rig.log_text()
@@ -225,7 +225,7 @@ def test_device_errors_put_the_valves_at_preload_at_once_and_are_counted(rig):
     if not isinstance(rig.backend, FaultInjector):
         rig.backend = rig.side.backend = FaultInjector(rig.backend)    # the errors come from the injector
     answer, state = started(rig)
-    rig.side.command(state[0], 8.0, 1.0)
+    rig.side.command(state[0], 8.0, 1.0, rig.side.command_trial)
     rig.tick()
     assert rig.applied() == (8.0, 1.0)
     rig.backend.set(read_errors=1.0)
@@ -234,12 +234,12 @@ def test_device_errors_put_the_valves_at_preload_at_once_and_are_counted(rig):
     assert "device error on read (1 so far)" in rig.log_text()
     rig.backend.set(read_errors=0.0, write_errors=1.0)
     s = rig.tick()
-    rig.side.command(s[0], 8.0, 1.0)                                   # the write fails: preload stays
+    rig.side.command(s[0], 8.0, 1.0, rig.side.command_trial)           # the write fails: preload stays
     rig.tick()
     assert rig.applied() == (U_O, U_O) and rig.side.device_errors["write"] == 1
     rig.backend.set(write_errors=0.0)
     s = rig.tick()
-    rig.side.command(s[0], 8.0, 1.0)                                   # the next valid command writes again
+    rig.side.command(s[0], 8.0, 1.0, rig.side.command_trial)           # the next valid command writes again
     rig.tick()
     assert rig.applied() == (8.0, 1.0)
     assert rig.side.counters()["device_errors"] == 2 and rig.side.stale_commands == 0
@@ -247,7 +247,7 @@ def test_device_errors_put_the_valves_at_preload_at_once_and_are_counted(rig):
 
 def test_shutdown_preloads_and_closes_the_device(rig):
     answer, state = started(rig)
-    rig.side.command(state[0], 8.0, 1.0)
+    rig.side.command(state[0], 8.0, 1.0, rig.side.command_trial)
     rig.tick()
     applied_before = rig.applied()
     rig.side.shutdown()
@@ -257,19 +257,20 @@ def test_shutdown_preloads_and_closes_the_device(rig):
     else:
         assert rig.applied() == (U_O, U_O)
     assert "stopping: valves at the preload voltage 2.5 V" in rig.log_text()
-    rig.side.command(state[0] + DT_NS, 8.0, 1.0)                       # after shutdown nothing is written
+    rig.side.command(state[0] + DT_NS, 8.0, 1.0, rig.side.command_trial)   # after shutdown nothing is written
     assert rig.side.counters()["device_errors"] == 0
 
 
 def test_loop_figures_of_a_trial_from_the_ticks_and_answers_the_plant_side_saw(rig):
     answer, _ = rig.side.reset()
-    rig.side.trial_status({"phase": "running", "k": 4, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    rig.side.trial_status({"phase": "running", "trial_id": rig.side.trial_id,
+                           "k": 4, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
     records = []
     for i in range(51 + LOOP_SETTLE + 2):
         s = rig.tick()
         if i < 51 and i not in (10, 11, 12, 30):                          # 4 samples answered only after the next tick
             rig.clock.advance(2e-4)
-            rig.side.command(s[0], U_O, U_O)
+            rig.side.command(s[0], U_O, U_O, rig.side.command_trial)
             rig.clock.advance(-2e-4)
         records.append(rig.side.loop_figures())
     due = [r for r in records if r is not None]
@@ -339,21 +340,21 @@ def test_lockstep_steps_exactly_once_per_command_answering_the_current_stamp_as_
     assert state == (answer["start_ns"], twin.reset(), 0.0)
     for i in range(50):
         u = (U_O + 0.01 * i, U_O - 0.01 * i)
-        assert r.side.command(state[0] - 2 * DT_NS, 9.0, 9.0) is None   # an old stamp: refused, no step
+        assert r.side.command(state[0] - 2 * DT_NS, 9.0, 9.0, r.side.command_trial) is None   # an old stamp: refused, no step
         state_again = r.side.read_again()
         assert state_again == state
-        state = r.side.command(state[0], *u)
+        state = r.side.command(state[0], *u, r.side.command_trial)
         twin.step(*u)
         assert state == (answer["start_ns"] + (i + 1) * DT_NS, twin.x1, twin.x2)   # bit for bit
-    # the first old stamp was accepted (no command yet) but not written: it answered a state before the reset
-    assert r.side.refused["stamp_backwards"] == 49 and r.side.steps == 50
+    # the first two old stamps are before the trial's start, the others older than the last accepted
+    assert r.side.refused["outside_window"] == 2 and r.side.refused["stamp_backwards"] == 48 and r.side.steps == 50
 
 
 def test_serial_device_that_stops_answering_is_a_device_error_and_the_valves_go_to_preload(fake_device):
     device, path, halt = fake_device
     r = Rig(SerialLineBackend(path, io_timeout_s=0.05, preload_v=U_O), lambda: device.u)
     answer, state = started(r)
-    r.side.command(state[0], 8.0, 1.0)
+    r.side.command(state[0], 8.0, 1.0, r.side.command_trial)
     r.tick()
     assert device.u == (8.0, 1.0)
     halt()                                                             # the device goes silent
@@ -448,19 +449,20 @@ def test_loop_figures_wait_for_the_answer_to_a_state_read_after_a_stall_past_the
     past sample N + LOOP_SETTLE at once; the figures wait LOOP_SETTLE ticks for the controller's
     answer to that state, and the trial spans samples 0..N, the stalled periods counted missed."""
     answer, _ = rig.side.reset()
-    rig.side.trial_status({"phase": "running", "k": 2, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    rig.side.trial_status({"phase": "running", "trial_id": rig.side.trial_id,
+                           "k": 2, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
     records = []
     s = rig.tick()
     for i in range(40):                                                # samples 0-39 answered on time
         rig.clock.advance(2e-4)
-        rig.side.command(s[0], U_O, U_O)
+        rig.side.command(s[0], U_O, U_O, rig.side.command_trial)
         rig.clock.advance(-2e-4)
         records.append(rig.side.loop_figures())
         s = rig.tick()
     s = rig.tick(periods=60)                                           # the stall: sample 40 -> 100
     assert rig.side.loop_figures() is None                             # not yet: its answer is on its way
     rig.clock.advance(2e-4)
-    rig.side.command(s[0], U_O, U_O)                                   # the answer to the state after the stall
+    rig.side.command(s[0], U_O, U_O, rig.side.command_trial)           # the answer to the state after the stall
     rig.clock.advance(-2e-4)
     for _ in range(LOOP_SETTLE + 1):
         records.append(rig.side.loop_figures())
@@ -475,11 +477,12 @@ def _answer_samples_0_to_49(rig, k):
     """Trial k of T = 0.05 s (N = 50) with samples 0-49 answered on time; returns (reset answer, the
     state just read: sample 50 = N, unanswered)."""
     answer, _ = rig.side.reset()
-    rig.side.trial_status({"phase": "running", "k": k, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    rig.side.trial_status({"phase": "running", "trial_id": rig.side.trial_id,
+                           "k": k, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
     s = rig.tick()
     for i in range(50):
         rig.clock.advance(2e-4)
-        rig.side.command(s[0], U_O, U_O)
+        rig.side.command(s[0], U_O, U_O, rig.side.command_trial)
         rig.clock.advance(-2e-4)
         assert rig.side.loop_figures() is None
         s = rig.tick()
@@ -496,10 +499,11 @@ def test_a_reset_served_before_the_answer_to_the_last_sample_still_gives_the_who
     assert f["samples"] == 51 and f["missed"] == 1 and f["missed_run_start"] == 50, f
     # a reset within a trial (aborted early: the grid has not reached N) keeps the answered span
     answer, _ = rig.side.reset()
-    rig.side.trial_status({"phase": "running", "k": 4, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
+    rig.side.trial_status({"phase": "running", "trial_id": rig.side.trial_id,
+                           "k": 4, "start_ns": answer["start_ns"], "T": 0.05, "dt": 1e-3})
     s = rig.tick()
     for i in range(10):
-        rig.side.command(s[0], U_O, U_O)
+        rig.side.command(s[0], U_O, U_O, rig.side.command_trial)
         s = rig.tick()
     f = rig.side.loop_figures(final=True)
     assert f["k"] == 4 and f["samples"] == 10, f

@@ -200,7 +200,7 @@ def test_the_lifecycle_refuses_the_reset_of_the_trial_that_leaves_and_changes_no
     life = lifecycle(ts, logs=logs)
     step = life.trial_reset(True)
     assert step.answer[0] and step.reset_plant == 0
-    life.plant_reset_answered(0, {"start_ns": 0, "x1_0": 0.7})
+    life.plant_reset_answered(0, {"start_ns": 0, "x1_0": 0.7, "trial_id": "0123456789abcdef"})
     running = dict(life.status)
     step = life.trial_reset(True)                     # trial 1 runs 'wide'
     line = refusal(ts, first_trial=1)

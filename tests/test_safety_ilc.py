@@ -14,6 +14,7 @@ import os
 import re
 
 import pytest
+import rclpy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -56,8 +57,11 @@ class IlcHarness:
                               lambda m: self.commands.append(contract.valve_command_from(m)), contract.LOOP_QOS)
         n.create_subscription(String, f"{ns}/{contract.TRIAL_SUMMARY}", self._on_summary, contract.RECORD_QOS)
         self.state_pub = n.create_publisher(JointState, f"{ns}/{contract.JOINT_STATE}", contract.LOOP_QOS)
-        self.status_pub = n.create_publisher(String, f"{ns}/{contract.TRIAL_STATUS}", contract.LATCHED_QOS)
-        self.ref_pub = n.create_publisher(JointTrajectory, f"{ns}/{contract.REFERENCE}", contract.LATCHED_QOS)
+        # the status and the reference come from a node named as the stack's reference node, in the
+        # ILC's namespace: the ILC takes them from no other
+        self.ref_node = rclpy.create_node("reference_node", namespace=ns, context=n.context)
+        self.status_pub = self.ref_node.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
+        self.ref_pub = self.ref_node.create_publisher(JointTrajectory, contract.REFERENCE, contract.LATCHED_QOS)
         assert d.spin_until(lambda: all(p.get_subscription_count() >= 1
                                         for p in (self.state_pub, self.status_pub, self.ref_pub))
                             and n.count_publishers(f"{ns}/{contract.VALVE_COMMAND}") >= 1
@@ -87,13 +91,14 @@ class IlcHarness:
             assert self.spin_until(lambda: bool(answered()), 0.05) or timeout > 0, "no answer"
             timeout -= 0.05
             assert timeout > -0.05, f"no answer to the state at {stamp}:\n{self.proc.log_text()}"
-        return answered()[0][1:]
+        return answered()[0][1:3]
 
     def refused(self, what, kind) -> int:
         found = re.findall(rf"{what} refused \[{kind}\] \((\d+) so far\)", self.proc.log_text())
         return max(map(int, found)) if found else 0
 
     def close(self):
+        self.ref_node.destroy_node()
         self.driver.close()
         stop_all(self.procs)
 

@@ -55,8 +55,13 @@ class PlantHarness:
         fut = self.reset_client.call_async(Trigger.Request())
         assert self.spin_until(fut.done)
         answer = contract.json_from(fut.result().message)
+        self.trial_id = answer["trial_id"]          # what this trial's commands carry
         assert self.spin_until(lambda: self.states and self.states[-1][0] >= answer["start_ns"])
         return answer
+
+    def command(self, stamp, u_l, u_r):
+        """A valve command of the current trial (the last reset's trial id)."""
+        return contract.valve_command_msg(stamp, u_l, u_r, self.trial_id)
 
     def moves_after(self, stamp, x1_0, timeout=10.0) -> bool:
         """Whether a state after ``stamp`` leaves the held start pose within ``timeout``."""
@@ -100,7 +105,7 @@ def test_stale_command_puts_the_valves_at_preload_once_and_a_command_resumes(pla
     stamp = plant.states[-1][0]
     # a strong push on the left valve: the joint moves away from the held start pose
     for _ in range(3):
-        plant.send(contract.valve_command_msg(stamp, 10.0, 0.0))
+        plant.send(plant.command(stamp, 10.0, 0.0))
     assert plant.moves_after(stamp, start["x1_0"])
     # then silence: after command_timeout_s the plant logs the stale episode (once) and preloads
     assert plant.spin_until(lambda: "stale command" in plant.proc.log_text(), 10.0), plant.proc.log_text()
@@ -109,7 +114,7 @@ def test_stale_command_puts_the_valves_at_preload_once_and_a_command_resumes(pla
     plant.after(mark, 200)     # 0.2 s more of silence: still one episode, logged once
     assert plant.proc.log_text().count("stale command") == 1
     # a valid command again: resumed (logged), and a new silence is a second episode
-    plant.send(contract.valve_command_msg(plant.states[-1][0], 10.0, 0.0))
+    plant.send(plant.command(plant.states[-1][0], 10.0, 0.0))
     assert plant.spin_until(lambda: "valve commands back" in plant.proc.log_text())
     assert plant.spin_until(lambda: plant.log_count(r"episode (\d+)\)") == 2)
 
@@ -123,13 +128,13 @@ def test_injected_command_loss_drops_every_valve_command_before_it_reaches_the_v
         start = h.reset()
         stamp = h.states[-1][0]
         for _ in range(20):
-            h.send(contract.valve_command_msg(stamp, 10.0, 0.0))
+            h.send(h.command(stamp, 10.0, 0.0))
         assert held(h.after(stamp, 300), start["x1_0"])
         # the same pushes with the loss off do arrive and move the joint
         assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.drop_commands": 0.0}, h.procs)[0].successful
         stamp = h.states[-1][0]
         for _ in range(3):
-            h.send(contract.valve_command_msg(stamp, 10.0, 0.0))
+            h.send(h.command(stamp, 10.0, 0.0))
         assert h.moves_after(stamp, start["x1_0"])
     finally:
         h.close()
@@ -144,16 +149,16 @@ def test_a_device_error_puts_the_valves_at_preload_at_once_and_the_next_command_
     try:
         start = h.reset()
         stamp = h.states[-1][0]
-        h.send(contract.valve_command_msg(stamp, 10.0, 0.0))
+        h.send(h.command(stamp, 10.0, 0.0))
         assert h.moves_after(stamp, start["x1_0"])
         assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.write_errors": 1.0}, h.procs)[0].successful
-        h.send(contract.valve_command_msg(h.states[-1][0], 10.0, 0.0))
+        h.send(h.command(h.states[-1][0], 10.0, 0.0))
         line = "device error on write (1 so far): injected write error (fault.write_errors); valves at the preload"
         assert h.spin_until(lambda: line in h.proc.log_text()), h.proc.log_text()
         start = h.reset()
         assert h.driver.set_parameters(f"{h.ns}/plant_node", {"fault.write_errors": 0.0}, h.procs)[0].successful
         stamp = h.states[-1][0]
-        h.send(contract.valve_command_msg(stamp, 10.0, 0.0))
+        h.send(h.command(stamp, 10.0, 0.0))
         assert h.moves_after(stamp, start["x1_0"])
     finally:
         h.close()
@@ -198,17 +203,20 @@ def test_malformed_valve_commands_are_refused_counted_and_never_move_the_joint(p
         assert held(plant.after(stamp, 20), start["x1_0"]), case     # the start pose is still held
     # a valid command releases the hold: the same plant obeys a well-formed command
     stamp = plant.states[-1][0]
-    plant.send(contract.valve_command_msg(stamp, 10.0, 0.0))
+    plant.send(plant.command(stamp, 10.0, 0.0))
     assert plant.moves_after(stamp, start["x1_0"])
 
 
 def test_valve_command_with_a_stamp_going_back_is_refused(plant):
-    plant.reset()
-    stamp = plant.states[-1][0]
-    plant.send(contract.valve_command_msg(stamp, U_O, U_O))          # accepted: the newest stamp is now `stamp`
+    start = plant.reset()
+    stamp = plant.after(start["start_ns"], 3)[-1][0]
+    plant.send(plant.command(stamp, U_O, U_O))                 # accepted: the trial's newest stamp is now `stamp`
     plant.after(stamp, 5)
-    start = plant.reset()                                      # held again
-    plant.send(contract.valve_command_msg(stamp - 5_000_000, 10.0, 0.0))   # older than the accepted one
+    plant.send(plant.command(stamp - 1_000_000, 10.0, 0.0))     # older than the accepted one, same trial
     pattern = r"valve command refused \[stamp_backwards\] \((\d+) so far\)"
+    assert plant.spin_until(lambda: plant.log_count(pattern) == 1), plant.proc.log_text()
+    start = plant.reset()                                      # held again: the next trial's window
+    plant.send(plant.command(stamp - 5_000_000, 10.0, 0.0))     # before its start
+    pattern = r"valve command refused \[outside_window\] \((\d+) so far\)"
     assert plant.spin_until(lambda: plant.log_count(pattern) == 1), plant.proc.log_text()
     assert held(plant.after(plant.states[-1][0], 20), start["x1_0"])

@@ -50,10 +50,10 @@ def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_tria
         start = [s for s in driver.statuses if s["k"] == 1 and s["phase"] == "running"][-1]["start_ns"]
         # mid-trial: 300 samples answered, the pushes are not the preload
         assert driver.spin_until(lambda: sum(c[0] >= start for c in commands) >= 300, 10.0, procs)
-        assert any((ul, ur) != (u_o, u_o) for stamp, ul, ur in commands if stamp >= start)
+        assert any((ul, ur) != (u_o, u_o) for stamp, ul, ur, _ in commands if stamp >= start)
         ilc._signal_group(sig)
         assert ilc.proc.wait(timeout=10) == 0, ilc.log_text()
-        assert driver.spin_until(lambda: commands[-1][1:] == (u_o, u_o), 5.0)
+        assert driver.spin_until(lambda: commands[-1][1:3] == (u_o, u_o), 5.0)
         assert "stopping during trial 1" in ilc.log_text() and "sent the preload command" in ilc.log_text()
         assert 1 not in driver.summaries
         plant._signal_group(sig)

@@ -19,6 +19,7 @@ T, DT, MARGIN, TIMEOUT = 2.0, 1e-3, 1.0, 5.0
 N = 2000
 SERVICE = "/pam/plant/reset"
 FACTS = {"dt": 0.001, "u_o": 2.5, "valve_v_min": 0.5, "valve_v_max": 9.5}
+TRIAL = "0123456789abcdef"          # the trial id the plant issued
 
 
 class Trials:
@@ -41,7 +42,8 @@ class Trials:
 
     def answer(self, **changes) -> dict:
         """The plant's reset answer: sample 0 due 5 ms from now, and the plant's facts."""
-        return {"x1_0": 0.7, "x2_0": 0.0, "start_ns": self.clock_ns + 5 * MS, "reset_index": 1, **FACTS, **changes}
+        return {"x1_0": 0.7, "x2_0": 0.0, "start_ns": self.clock_ns + 5 * MS, "reset_index": 1, "trial_id": TRIAL,
+                **FACTS, **changes}
 
     def tick(self, plant_ready: bool = True, margin_s: float = MARGIN):
         return self.life.tick(plant_ready, TIMEOUT, margin_s)
@@ -66,13 +68,14 @@ def test_the_first_reset_starts_first_trial_and_the_plant_answer_makes_it_runnin
     step = t.life.plant_reset_answered(3, answer)
     # the reference of trial 3 (odd: cos(0.2 pi t)), published stamped with the plant's start_ns
     np.testing.assert_array_equal(step.reference.x1d, odd.x1d)
-    assert step.start_ns == answer["start_ns"] and step.reset_plant is None and step.answer is None
+    assert step.start_ns == answer["start_ns"] and step.trial_id == TRIAL and step.reset_plant is None
+    assert step.answer is None
     assert step.statuses == [t.life.status]
     assert t.life.status == {"k": 3, "phase": "running", "reason": "", "start_ns": answer["start_ns"], "T": T,
-                             "dt": DT, "reference": odd.name, "x1_0": 0.7, "u_o": 2.5, "valve_v_min": 0.5,
-                             "valve_v_max": 9.5}
+                             "dt": DT, "reference": odd.name, "x1_0": 0.7, "trial_id": TRIAL, "u_o": 2.5,
+                             "valve_v_min": 0.5, "valve_v_max": 9.5}
     assert t.life.phase == "running" and t.life.pending is None and t.life.supervisor.k == 3
-    assert ("info", f"trial 3 running: {odd.name}, x1(0) = 0.700000 rad") in t.logs
+    assert ("info", f"trial 3 running: {odd.name}, x1(0) = 0.700000 rad, trial id {TRIAL}") in t.logs
 
 
 def test_the_reference_is_the_shells_encoding_of_the_trials_samples():
@@ -129,7 +132,7 @@ def test_a_plant_with_another_dt_is_refused_until_its_reset_service_goes_away():
 def test_a_plant_that_states_no_facts_is_taken_as_it_is():
     t = Trials()
     t.life.trial_reset(True)
-    [status] = t.life.plant_reset_answered(0, {"x1_0": 0.69, "start_ns": 12 * S}).statuses
+    [status] = t.life.plant_reset_answered(0, {"x1_0": 0.69, "start_ns": 12 * S, "trial_id": TRIAL}).statuses
     assert status["phase"] == "running" and status["x1_0"] == 0.69 and status["start_ns"] == 12 * S
     assert not {"u_o", "valve_v_min", "valve_v_max"} & set(status)
 
@@ -172,8 +175,11 @@ def test_a_plant_answer_that_is_not_json_aborts_the_trial_and_is_counted_as_a_re
 
 @pytest.mark.parametrize("answer, why", [({"x1_0": 0.7}, "'start_ns'"), ({"start_ns": 5}, "'x1_0'"),
                                          ({"x1_0": "home", "start_ns": 5}, "could not convert string to float"),
-                                         ({"x1_0": 0.7, "start_ns": None}, "int() argument must be")])
-def test_a_plant_answer_without_start_ns_or_x1_0_aborts_the_trial_and_is_counted_as_a_record_refusal(answer, why):
+                                         ({"x1_0": 0.7, "start_ns": None}, "int() argument must be"),
+                                         ({"x1_0": 0.7, "start_ns": 5}, "'trial_id'"),
+                                         ({"x1_0": 0.7, "start_ns": 5, "trial_id": "0" * 16}, "trial_id '0000"),
+                                         ({"x1_0": 0.7, "start_ns": 5, "trial_id": 7}, "trial_id 7 is not")])
+def test_a_plant_answer_without_start_ns_x1_0_or_a_trial_id_aborts_the_trial_and_is_a_record_refusal(answer, why):
     t = Trials()
     t.life.trial_reset(True)
     [status] = t.life.plant_reset_answered(0, answer).statuses
@@ -361,7 +367,7 @@ def test_the_status_record_is_built_by_one_builder_with_the_plants_stated_facts(
     assert contract.status_record is status_record and contract.PHASES == PHASES
     assert status_record(4, "running", start_ns=7, T=T, dt=DT, reference="r", x1_0=0.7, facts=FACTS) == {
         "k": 4, "phase": "running", "reason": "", "start_ns": 7, "T": T, "dt": DT, "reference": "r", "x1_0": 0.7,
-        "u_o": 2.5, "valve_v_min": 0.5, "valve_v_max": 9.5}          # the plant's dt is not the status's
+        "trial_id": "", "u_o": 2.5, "valve_v_min": 0.5, "valve_v_max": 9.5}          # the plant's dt is not the status's
     assert "u_o" not in status_record(4, "aborted", "why", facts={"dt": 0.001})
     with pytest.raises(ValueError, match="phase must be one of"):
         status_record(0, "resetting")

@@ -366,10 +366,10 @@ class TrialLifecycle:
                 self.refusals.refuse("plant reset answer", answer.kind, str(answer))
             return answer
         try:
-            trial_id = answer["trial_id"]
+            start_ns, x1_0, trial_id = int(answer["start_ns"]), float(answer["x1_0"]), answer["trial_id"]
             if not is_trial_id(trial_id):
                 raise ValueError(f"trial_id {trial_id!r} is not {TRIAL_ID_LEN} lowercase hex characters")
-            return int(answer["start_ns"]), float(answer["x1_0"]), trial_id
+            return start_ns, x1_0, trial_id
         except (KeyError, TypeError, ValueError, OverflowError) as exc:
             self.refusals.refuse("plant reset answer", "record", f"{type(exc).__name__}: {exc}")
             return exc

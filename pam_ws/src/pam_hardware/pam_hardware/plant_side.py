@@ -95,11 +95,11 @@ class PlantSide:
         self.device_errors = dict.fromkeys(DEVICE_OPS, 0)
         self.stale_commands = 0
         self._error_logged = -1e18
-        # the trial identity (command): the current trial's id as str and as a command carries it
-        # (bytes), the previous trial's, and the window of stamps a command may carry: from the
-        # trial's start (then the last accepted stamp: stamps never go back) to its sample N, and
-        # at most a period past the current state's stamp (_ahead)
-        self.trial_id, self._trial_key, self._previous_key = None, None, None
+        # the trial identity (command): the current trial's id (trial_id) and the bytes a valve
+        # command's header.frame_id must hold (command_trial), the previous trial's, and the window
+        # of stamps a command may carry: from the trial's start (then the last accepted stamp: stamps
+        # never go back) to its sample N, and at most a period past the current state's (_ahead)
+        self.trial_id, self.command_trial, self._previous_trial = None, None, None
         self._lo, self._hi, self._ahead, self._window_n = _NO_END, -1, -1, None
         self._last_cmd_t = None         # clock of the last written command (None: none since the reset)
         self._stale = False
@@ -194,7 +194,7 @@ class PlantSide:
         """A decoded valve command of trial ``trial`` (its header.frame_id as bytes): applied only
         under the identity rules (module docstring), else refused by kind.  Lockstep: the next
         state when it answered the current stamp (the plant stepped), else None."""
-        if trial != self._trial_key or not self._lo <= stamp <= self._hi or stamp > self._ahead:
+        if trial != self.command_trial or not self._lo <= stamp <= self._hi or stamp > self._ahead:
             self._refuse_command(stamp, trial)
             return None
         self._lo = stamp
@@ -227,8 +227,8 @@ class PlantSide:
 
     def _refuse_command(self, stamp: int, trial) -> None:
         """Why a command is refused (off the per-period path): counted by kind, logged."""
-        if trial != self._trial_key or self._trial_key is None:
-            if trial == self._previous_key and trial is not None:
+        if trial != self.command_trial or self.command_trial is None:
+            if trial == self._previous_trial and trial is not None:
                 self.refuse("previous_trial", f"a late command of the trial before the current one {self.trial_id}")
             else:
                 now = "no trial: the plant was not reset" if self.trial_id is None else f"the current is {self.trial_id}"
@@ -286,9 +286,9 @@ class PlantSide:
 
     def _new_trial(self) -> None:
         """A new trial id; its window opens at start_ns, with no end until its status says N."""
-        self._previous_key = self._trial_key
+        self._previous_trial = self.command_trial
         self.trial_id = new_trial_id()
-        self._trial_key = self.trial_id.encode("ascii")
+        self.command_trial = self.trial_id.encode("ascii")
         self._lo, self._hi, self._window_n = self.start_ns, _NO_END, None
 
     # -- trial status, loop figures ----------------------------------------------------------------

@@ -154,7 +154,7 @@ class IlcNode(Node):
         if not self._closing:
             trial_id = self.side.trial.trial_id
             if trial_id is not self._command_trial:        # a new trial: its id on every command from now
-                self._command.trial(trial_id)
+                self._command.trial(trial_id or contract.NO_TRIAL)
                 self._command_trial = trial_id
             contract.publish(self, self.cmd_pub, self._command.fill(stamp, u_l, u_r))
 

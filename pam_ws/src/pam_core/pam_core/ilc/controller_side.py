@@ -75,6 +75,7 @@ from pam_core.ilc.weights_store import WeightsError, WeightsInUse, WeightStore, 
 from pam_core.loop_stats import LoopStats
 from pam_core.refusals import RefusalLog, quiet
 from pam_core.trial_lifecycle import NOT_STORED, SUMMARY_STATUSES   # the one vocabulary of a summary's status
+from pam_core.trial_lifecycle import is_trial_id
 
 STATUS_FIELDS = ("k", "phase")              # what a trial status needs to be read at all
 RUNNING_FIELDS = ("start_ns", "T", "dt")     # and a running one, to be armed
@@ -293,10 +294,14 @@ class ControllerSide:
 
     def reference(self, k: int, samples, trial_id: str = "") -> tuple:
         """Trial k's reference (pam_core.reference.trajectories.ReferenceSamples) of trial id
-        ``trial_id`` arrived."""
+        ``trial_id`` arrived ("": of a stack without trial ids, armed only with a status without one)."""
         if self.closing:
             return ()
         tr = self.trial
+        if trial_id and not is_trial_id(trial_id):
+            self.refuse("reference", "foreign_trial", f"reference of trial {k} with trial id {trial_id!r}, "
+                                                      f"which the plant never issues")
+            return ()
         if tr is not None and tr.k == k and tr.trial_id != trial_id:
             self.refuse("reference", "foreign_trial", f"reference of trial {k} with trial id {trial_id!r}; "
                                                       f"trial {k} runs with {tr.trial_id!r}")
