@@ -146,7 +146,7 @@ def test_states_are_stamped_on_the_fixed_grid_and_a_late_tick_reads_over_the_per
 def test_reset_answers_the_start_state_the_grid_stamp_and_the_plant_facts_and_holds_the_pose(rig):
     rig.tick()
     answer, state = started(rig)
-    assert set(answer) == {"x1_0", "x2_0", "start_ns", "reset_index", "dt", "u_o", "valve_v_min", "valve_v_max"}
+    assert set(answer) == {"x1_0", "x2_0", "start_ns", "reset_index", "trial_id", "dt", "u_o", "valve_v_min", "valve_v_max"}
     assert (answer["dt"], answer["u_o"], answer["valve_v_min"], answer["valve_v_max"]) == (1e-3, U_O, 0.0, 10.0)
     assert answer["reset_index"] == 0 and answer["start_ns"] == ORIGIN + 2 * DT_NS
     assert abs(answer["x1_0"] - 0.7) <= 0.1 and answer["x2_0"] == 0.0
@@ -178,6 +178,7 @@ def test_refused_commands_are_counted_by_kind_logged_once_a_second_and_never_wri
     answer, state = started(rig)
     for kind in ("names", "length", "non_finite", "non_finite"):
         rig.side.refuse(kind, f"a {kind} command")
+    state = rig.tick()
     rig.side.command(state[0], U_O, U_O, rig.side.command_trial)       # accepted: the newest stamp
     rig.side.command(state[0] - DT_NS, 10.0, 0.0, rig.side.command_trial)   # older than the accepted one
     assert {k: n for k, n in rig.side.refused.items() if n} == {"names": 1, "length": 1, "non_finite": 2,

@@ -70,7 +70,7 @@ def test_a_command_of_another_trial_is_refused_as_foreign_and_one_of_the_trial_j
     assert rig.applied() == (7.0, 2.0)
 
 
-def test_a_command_stamped_after_the_trials_last_sample_is_refused_as_outside_window():
+def test_a_command_stamped_after_the_trials_last_sample_is_refused_and_the_valves_go_to_preload():
     rig = sim_rig(lockstep=True)
     answer, state = rig.side.reset()
     rig.side.trial_status(status_of(rig, answer, T=0.005))               # N = 5 samples after the first command
@@ -78,7 +78,7 @@ def test_a_command_stamped_after_the_trials_last_sample_is_refused_as_outside_wi
         state = rig.side.command(state[0], 6.0, 3.0, rig.side.command_trial)
     assert rig.side.steps == 6 and rig.applied() == (6.0, 3.0)
     assert rig.side.command(state[0], 9.0, 9.0, rig.side.command_trial) is None     # sample 6: past the window
-    assert rig.side.steps == 6 and rig.applied() == (6.0, 3.0)
+    assert rig.side.steps == 6 and rig.applied() == (U_O, U_O)           # the trial is over
     assert rig.side.refusals.nonzero() == {"outside_window": 1}
 
 

@@ -406,8 +406,8 @@ def _reference_record(k, dt, info, t, x1d, x2d, dx2d) -> dict:
     if not (np.isfinite(x1d).all() and np.isfinite(x2d).all() and np.isfinite(dx2d).all()):
         raise BadMessage("non_finite", "reference holds NaN or infinite values")
     trial_id = info.get("trial_id", "")
-    return {"k": k, "reference": info.get("reference", ""), "dt": dt, "trial_id": trial_id if isinstance(trial_id, str) else "",
-            "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
+    return {"k": k, "reference": info.get("reference", ""), "dt": dt,
+            "trial_id": trial_id if isinstance(trial_id, str) else "", "t": t, "x1d": x1d, "x2d": x2d, "dx2d": dx2d}
 
 
 def reference_from(msg: JointTrajectory) -> dict:

@@ -12,7 +12,8 @@ serial template and any rig backend:
   in the answer as ``trial_id``); a command is applied only when it carries the current trial's
   id (``foreign_trial``; the trial just ended: ``previous_trial``), is stamped inside the current
   trial's window, from its start_ns to its sample N (N = T / dt of the running trial status with
-  this id, counted from the trial's first command; ``outside_window``), not older than the last
+  this id, counted from the trial's first command; ``outside_window``, and a command of the trial
+  after its last sample puts the valves at preload), not older than the last
   accepted command of this trial (``stamp_backwards``: the rule starts afresh at each reset) and not
   ahead of the plant's clock by more than a period (``ahead_of_clock``).
 * **refusals**: a malformed command (the node passes the BadMessage kind of
@@ -231,18 +232,30 @@ class PlantSide:
             if trial == self._previous_trial and trial is not None:
                 self.refuse("previous_trial", f"a late command of the trial before the current one {self.trial_id}")
             else:
-                now = "no trial: the plant was not reset" if self.trial_id is None else f"the current is {self.trial_id}"
+                now = "no trial: the plant was not reset" if self.trial_id is None else \
+                    f"the current is {self.trial_id}"
                 self.refuse("foreign_trial", f"valve command of trial {bytes(trial[:40])!r}; {now}")
         elif stamp < self.start_ns:
-            self.refuse("outside_window", f"valve command stamp {stamp} ns is before the trial's start {self.start_ns} ns")
+            self.refuse("outside_window", f"valve command stamp {stamp} ns is before the trial's start "
+                                          f"{self.start_ns} ns")
         elif stamp < self._lo:
             self.refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one {self._lo} ns")
-        elif stamp > self._hi:
-            self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's last sample "
-                                          f"{self._hi} ns")
-        else:
+        elif stamp > self._ahead:
             self.refuse("ahead_of_clock", f"valve command stamp {stamp} ns is more than a period ahead of the "
                                           f"plant's state {self._ahead - self.dt_ns} ns")
+        else:
+            self._after_end(stamp)
+
+    def _after_end(self, stamp: int) -> None:
+        """A command of the current trial answering a state after its last sample (a read that
+        stalled past it): refused, and the trial is over: valves at preload, as its last answer
+        puts them; its arrival still counts in the loop figures (realtime)."""
+        self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's last sample "
+                                      f"{self._hi} ns; valves at the preload voltage {self.config.u_o} V")
+        if not self.config.lockstep:
+            self.loop.answer(stamp, self.clock())
+        if self._u != (self.config.u_o, self.config.u_o) and not self._closed:
+            self._preload()
 
     def _window_end(self) -> None:
         """The current trial's last sample: N (of its running status) periods after its first

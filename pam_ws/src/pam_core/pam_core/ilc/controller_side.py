@@ -33,8 +33,8 @@ duties around it:
 * **the trial identity**: a trial is armed only when its running status and its reference carry
   the same ``trial_id`` (the plant's, issued at the trial's reset); the armed trial's id is the one
   its valve commands carry (:attr:`ControllerSide.trial_id`).  A status or reference of the running
-  trial's k with another id is refused (``foreign_trial``) and changes nothing.  The node takes them only from the stack's
-  reference node (:func:`source_refusal`, ``foreign_source``).
+  trial's k with another id is refused (``foreign_trial``) and changes nothing.  The node takes
+  them only from the stack's reference node (:func:`source_refusal`, ``foreign_source``).
 * **the status rules**: a running status of another trial supersedes the running one (aborted,
   "superseded by trial k") once that trial's reference of the same id is here (a status alone, a
   stray's, ends nothing); an ended or aborted status of the running trial (its k and id: a trial
