@@ -75,12 +75,14 @@ class IlcHarness:
         return self.driver.spin_until(predicate, timeout, self.procs)
 
     def start_trial(self, k, ref, x1_0, start_ns=START, dt=DT, points=None):
-        msg = contract.reference_msg(k, ref.name, start_ns, dt, ref.x1d, ref.x2d, ref.dx2d)
+        trial_id = contract.new_trial_id()          # as the plant issues one at the trial's reset
+        msg = contract.reference_msg(k, ref.name, start_ns, dt, ref.x1d, ref.x2d, ref.dx2d, trial_id)
         if points is not None:
             msg.points = msg.points[:points]
         self.ref_pub.publish(msg)
         self.status_pub.publish(contract.json_msg(contract.status_record(k, "running", start_ns=start_ns, T=T, dt=dt,
-                                                           reference=ref.name, x1_0=x1_0)))
+                                                           reference=ref.name, x1_0=x1_0, trial_id=trial_id)))
+        return trial_id
 
     def answer(self, stamp, x1, x2, timeout=10.0):
         """Publish the state until the command answering it arrives; that command's (u_l, u_r)."""
@@ -175,9 +177,10 @@ def test_bad_references_are_refused_by_kind_before_anything_uses_them(ilc):
     ilc.ref_pub.publish(msg)
     assert ilc.spin_until(lambda: ilc.refused("reference", "names") == 1), ilc.proc.log_text()
     # neither armed a trial: a good trial 0 then answers as a controller that never learned
-    ilc.start_trial(0, ref, X1_0)
+    trial_id = ilc.start_trial(0, ref, X1_0)
     got = ilc.answer(START, X1_0, 0.0)
     assert got == pytest.approx(offline_commands(ref, [(0, X1_0, 0.0)])[0], abs=1e-12)
+    assert {c[3] for c in ilc.commands} == {trial_id.encode()}       # every command carries the trial's id
     assert not ilc.summaries
 
 

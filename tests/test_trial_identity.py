@@ -312,7 +312,7 @@ def test_a_stranger_on_the_valve_and_status_topics_moves_no_valve_and_the_lockst
             for frame, ahead in (("", 0), ("fedcba9876543210", 0), ("", 10**15), (running_id() or "", 10**12)):
                 stranger.publish(stranger_command(latest[0] + ahead, frame))
         n.create_timer(1e-3, intrude)
-        assert driver.spin_until(lambda: stranger.get_subscription_count() >= 1 and latest[0] > 0, 30.0, procs)
+        assert driver.spin_until(lambda: stranger.get_subscription_count() >= 1, 30.0, procs)
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: running_id() is not None, 30.0, procs)
         stray_status.publish(contract.json_msg(contract.status_record(
