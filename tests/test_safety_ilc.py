@@ -14,6 +14,7 @@ import os
 import re
 
 import pytest
+import rclpy
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
@@ -56,8 +57,11 @@ class IlcHarness:
                               lambda m: self.commands.append(contract.valve_command_from(m)), contract.LOOP_QOS)
         n.create_subscription(String, f"{ns}/{contract.TRIAL_SUMMARY}", self._on_summary, contract.RECORD_QOS)
         self.state_pub = n.create_publisher(JointState, f"{ns}/{contract.JOINT_STATE}", contract.LOOP_QOS)
-        self.status_pub = n.create_publisher(String, f"{ns}/{contract.TRIAL_STATUS}", contract.LATCHED_QOS)
-        self.ref_pub = n.create_publisher(JointTrajectory, f"{ns}/{contract.REFERENCE}", contract.LATCHED_QOS)
+        # the status and the reference come from a node named as the stack's reference node, in the
+        # ILC's namespace: the ILC takes them from no other
+        self.ref_node = rclpy.create_node("reference_node", namespace=ns, context=n.context)
+        self.status_pub = self.ref_node.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
+        self.ref_pub = self.ref_node.create_publisher(JointTrajectory, contract.REFERENCE, contract.LATCHED_QOS)
         assert d.spin_until(lambda: all(p.get_subscription_count() >= 1
                                         for p in (self.state_pub, self.status_pub, self.ref_pub))
                             and n.count_publishers(f"{ns}/{contract.VALVE_COMMAND}") >= 1
@@ -71,12 +75,14 @@ class IlcHarness:
         return self.driver.spin_until(predicate, timeout, self.procs)
 
     def start_trial(self, k, ref, x1_0, start_ns=START, dt=DT, points=None):
-        msg = contract.reference_msg(k, ref.name, start_ns, dt, ref.x1d, ref.x2d, ref.dx2d)
+        trial_id = contract.new_trial_id()          # as the plant issues one at the trial's reset
+        msg = contract.reference_msg(k, ref.name, start_ns, dt, ref.x1d, ref.x2d, ref.dx2d, trial_id)
         if points is not None:
             msg.points = msg.points[:points]
         self.ref_pub.publish(msg)
         self.status_pub.publish(contract.json_msg(contract.status_record(k, "running", start_ns=start_ns, T=T, dt=dt,
-                                                           reference=ref.name, x1_0=x1_0)))
+                                                           reference=ref.name, x1_0=x1_0, trial_id=trial_id)))
+        return trial_id
 
     def answer(self, stamp, x1, x2, timeout=10.0):
         """Publish the state until the command answering it arrives; that command's (u_l, u_r)."""
@@ -87,13 +93,14 @@ class IlcHarness:
             assert self.spin_until(lambda: bool(answered()), 0.05) or timeout > 0, "no answer"
             timeout -= 0.05
             assert timeout > -0.05, f"no answer to the state at {stamp}:\n{self.proc.log_text()}"
-        return answered()[0][1:]
+        return answered()[0][1:3]
 
     def refused(self, what, kind) -> int:
         found = re.findall(rf"{what} refused \[{kind}\] \((\d+) so far\)", self.proc.log_text())
         return max(map(int, found)) if found else 0
 
     def close(self):
+        self.ref_node.destroy_node()
         self.driver.close()
         stop_all(self.procs)
 
@@ -170,9 +177,10 @@ def test_bad_references_are_refused_by_kind_before_anything_uses_them(ilc):
     ilc.ref_pub.publish(msg)
     assert ilc.spin_until(lambda: ilc.refused("reference", "names") == 1), ilc.proc.log_text()
     # neither armed a trial: a good trial 0 then answers as a controller that never learned
-    ilc.start_trial(0, ref, X1_0)
+    trial_id = ilc.start_trial(0, ref, X1_0)
     got = ilc.answer(START, X1_0, 0.0)
     assert got == pytest.approx(offline_commands(ref, [(0, X1_0, 0.0)])[0], abs=1e-12)
+    assert {c[3] for c in ilc.commands} == {trial_id.encode()}       # every command carries the trial's id
     assert not ilc.summaries
 
 

@@ -8,12 +8,21 @@ serial template and any rig backend:
   a late tick reads once for every grid period that passed (``read_state(periods)``) and counts
   the skipped ones as overruns; the first state after a reset carries the answered start_ns.  Lockstep (a backend with that capability): the stamp advances by
   dt when the command answering the current stamp arrives, and only then.
+* **trial identity**: each reset issues a new trial id (pam_core.trial_lifecycle.new_trial_id,
+  in the answer as ``trial_id``); a command is applied only when it carries the current trial's
+  id (``foreign_trial``; the trial just ended: ``previous_trial``), is stamped inside the current
+  trial's window, from its start_ns to its sample N (N = T / dt of the running trial status with
+  this id, counted from the trial's first command; ``outside_window``, and a command of the trial
+  after its last sample puts the valves at preload), not older than the last
+  accepted command of this trial (``stamp_backwards``: the rule starts afresh at each reset) and not
+  ahead of the plant's clock by more than a period (``ahead_of_clock``).
 * **refusals**: a malformed command (the node passes the BadMessage kind of
-  pam_contract.contract.valve_command_from) or one whose stamp is older than the last accepted
-  command's is refused as a whole, counted by kind, logged at most once a second per kind.
+  pam_contract.contract.valve_command_from) or one the identity rules refuse is refused as a
+  whole, counted by kind, logged at most once a second per kind with the count.
 * **clamping** of each accepted voltage to [valve_v_min, valve_v_max].
 * **hold after a reset**: commands answering states before the reset's ``start_ns`` are not
-  written; the device holds the start pose until the trial's first command.
+  written (refused: ``previous_trial`` or ``outside_window``); the device holds the start pose
+  until the trial's first command.
 * **stale-command watchdog** (realtime): once a command was written after the reset, no valid
   command for ``command_timeout_s`` puts both valves at the preload voltage u_o (logged once per
   episode, counted) until the next valid one.
@@ -21,7 +30,7 @@ serial template and any rig backend:
   (the period's state is skipped), is counted by operation and logged; the next valid command
   writes again.
 * **reset**: home to ``start_pose_rad`` within ``reset_timeout_s``; the answer carries x1_0, x2_0,
-  start_ns, reset_index and the plant's facts dt, u_o, valve_v_min, valve_v_max.
+  start_ns, reset_index, trial_id and the plant's facts dt, u_o, valve_v_min, valve_v_max.
 * **one owner of the lifecycle**: while a trial runs (:meth:`PlantSide.running_trial`: the trial
   status the reference node latched as ``running`` for this plant's last reset, its end not heard,
   the plant's clock before its sample N) a reset is refused (:class:`ResetRefused`: nothing moves,
@@ -39,11 +48,12 @@ from dataclasses import dataclass
 from pam_core import sections
 from pam_core.loop_stats import LoopStats, TrialLoop
 from pam_core.refusals import RefusalLog, quiet
+from pam_core.trial_lifecycle import END_PHASES, new_trial_id
 from pam_hardware.backend import DeviceBackend, DeviceError
 
 LOOP_SETTLE = 20          # loop figures go out this many ticks after the first tick past a trial's sample N
+_NO_END = 2 ** 63         # the window's end while the trial's N is not known (the clock rule bounds it)
 DEVICE_OPS = ("read", "write", "preload", "home", "close")
-END_PHASES = ("ended", "aborted")   # the trial status phases that end a trial (pam_core.trial_lifecycle's)
 # the plant parameters a running trial is made of: its physics (the plant and disturbance sections,
 # the simulator's substeps and draw), the valve limits, the state limits and the stale-command
 # watchdog; read-only while a trial runs (PlantSide.parameter_refusal), settable between trials
@@ -109,7 +119,12 @@ class PlantSide:
         self.device_errors = dict.fromkeys(DEVICE_OPS, 0)
         self.stale_commands = 0
         self._error_logged = -1e18
-        self._last_stamp = None         # stamp of the last accepted command (stamps never go back)
+        # the trial identity (command): the current trial's id (trial_id) and the bytes a valve
+        # command's header.frame_id must hold (command_trial), the previous trial's, and the window
+        # of stamps a command may carry: from the trial's start (then the last accepted stamp: stamps
+        # never go back) to its sample N, and at most a period past the current state's (_ahead)
+        self.trial_id, self.command_trial, self._previous_trial = None, None, None
+        self._lo, self._hi, self._ahead, self._window_n = _NO_END, -1, -1, None
         self._last_cmd_t = None         # clock of the last written command (None: none since the reset)
         self._stale = False
         self._u = (config.u_o, config.u_o)   # what the valves were last told
@@ -165,6 +180,7 @@ class PlantSide:
             self.loop.overrun(periods - 1)
         self._n = n
         self.stamp = self.origin + n * self.dt_ns
+        self._ahead = self.stamp + self.dt_ns
         if self.start_ns is not None:
             self.loop.tick(self.stamp, t, wall_ns - self.stamp)
         return self._read(periods)
@@ -199,15 +215,15 @@ class PlantSide:
         logged at most once a second per kind."""
         self.refusals.refuse(what, kind, reason)
 
-    def command(self, stamp: int, u_l: float, u_r: float):
-        """A decoded valve command.  Lockstep: the next state when it answered the current stamp
-        (the plant stepped), else None."""
-        if self._last_stamp is not None and stamp < self._last_stamp:
-            self.refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one "
-                                           f"{self._last_stamp} ns")
+    def command(self, stamp: int, u_l: float, u_r: float, trial: bytes):
+        """A decoded valve command of trial ``trial`` (its header.frame_id as bytes): applied only
+        under the identity rules (module docstring), else refused by kind.  Lockstep: the next
+        state when it answered the current stamp (the plant stepped), else None."""
+        if trial != self.command_trial or not self._lo <= stamp <= self._hi or stamp > self._ahead:
+            self._refuse_command(stamp, trial)
             return None
-        self._last_stamp = stamp
-        if self.start_ns is not None and stamp >= self.start_ns and not self._closed:
+        self._lo = stamp
+        if not self._closed:
             t = self.clock()
             self._last_cmd_t = t
             if self._stale:
@@ -218,6 +234,7 @@ class PlantSide:
             if self.first_answer is None:
                 self.first_answer = stamp
                 self._quiet_until = None        # the trial's window is known from now on
+                self._close_command_window()
             try:
                 self.backend.write_valves(*u)
                 self._u = u
@@ -227,10 +244,49 @@ class PlantSide:
                 self.loop.answer(stamp, t)
         if self.config.lockstep and stamp == self.stamp:
             self.stamp += self.dt_ns
+            self._ahead = self.stamp + self.dt_ns
             self.steps += 1
             self.stats.tick()
             return self._read(1)
         return None
+
+    def _refuse_command(self, stamp: int, trial) -> None:
+        """Why a command is refused (off the per-period path): counted by kind, logged."""
+        if trial != self.command_trial or self.command_trial is None:
+            if trial == self._previous_trial and trial is not None:
+                self.refuse("previous_trial", f"a late command of the trial before the current one {self.trial_id}")
+            else:
+                now = "no trial: the plant was not reset" if self.trial_id is None else \
+                    f"the current is {self.trial_id}"
+                self.refuse("foreign_trial", f"valve command of trial {bytes(trial[:40])!r}; {now}")
+        elif stamp < self.start_ns:
+            self.refuse("outside_window", f"valve command stamp {stamp} ns is before the trial's start "
+                                          f"{self.start_ns} ns")
+        elif stamp < self._lo:
+            self.refuse("stamp_backwards", f"valve command stamp {stamp} ns is older than the last one {self._lo} ns")
+        elif stamp > self._ahead:
+            self.refuse("ahead_of_clock", f"valve command stamp {stamp} ns is more than a period ahead of the "
+                                          f"plant's state {self._ahead - self.dt_ns} ns")
+        else:
+            self._after_end(stamp)
+
+    def _after_end(self, stamp: int) -> None:
+        """A command of the current trial answering a state after its last sample (a read that
+        stalled past it): refused, and the trial is over: valves at preload, as its last answer
+        puts them; its arrival still counts in the loop figures (realtime)."""
+        self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's last sample "
+                                      f"{self._hi} ns; valves at the preload voltage {self.config.u_o} V")
+        if not self.config.lockstep:
+            self.loop.answer(stamp, self.clock())
+        if self._u != (self.config.u_o, self.config.u_o) and not self._closed:
+            self._preload()
+
+    def _close_command_window(self) -> None:
+        """The current trial's last sample: N (of its running status) periods after its first
+        command, or after start_ns before that command; no end while N is not known."""
+        if self._window_n is not None:
+            first = self.first_answer if self.first_answer is not None else self.start_ns
+            self._hi = first + self._window_n * self.dt_ns
 
     # -- reset -----------------------------------------------------------------------------------
     def reset(self):
@@ -258,6 +314,7 @@ class PlantSide:
         state = None
         if c.lockstep:
             self.stamp += self.dt_ns
+            self._ahead = self.stamp + self.dt_ns
             self.start_ns = self.stamp
             state = self._read(0)
         else:
@@ -265,7 +322,9 @@ class PlantSide:
             self.loop.restart()
             self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1)
             self.start_ns = self.origin + self._start_n * self.dt_ns
+        self._new_trial()
         answer = {"x1_0": float(x1), "x2_0": float(x2), "start_ns": int(self.start_ns), "reset_index": int(index),
+                  "trial_id": self.trial_id,
                   "dt": c.dt, "u_o": c.u_o, "valve_v_min": c.valve_v_min, "valve_v_max": c.valve_v_max}
         return answer, state
 
@@ -274,16 +333,36 @@ class PlantSide:
         for key in CONFIG_KEYS:
             setattr(self.config, key, values[key])
 
+    def _new_trial(self) -> None:
+        """A new trial id; its window opens at start_ns, with no end until its status says N."""
+        self._previous_trial = self.command_trial
+        self.trial_id = new_trial_id()
+        self.command_trial = self.trial_id.encode("ascii")
+        self._lo, self._hi, self._window_n = self.start_ns, _NO_END, None
+
     # -- trial status, loop figures ----------------------------------------------------------------
     def trial_status(self, status: dict) -> bool:
         """The trial status the reference node latches; True when (lockstep) the state of the
-        trial's sample 0 should go out again now (the ILC arms on this status)."""
+        trial's sample 0 should go out again now (the ILC arms on this status).  Only a status of
+        the current trial (its id) is taken: the running one (of this reset's start_ns) gives the
+        command window's end and opens the lifecycle's hold; its end (ended/aborted) releases it."""
         phase = status.get("phase")
-        ends = phase in END_PHASES and self._trial is not None and status.get("k") == self._trial.get("k")
+        current = self.trial_id is not None and status.get("trial_id") == self.trial_id
+        ends = (phase in END_PHASES and current and self._trial is not None
+                and status.get("k") == self._trial.get("k"))
         if ends or phase == "idle":     # its end heard (idle: a reference node that started afresh)
             self._trial_end = None
-        if phase != "running":
+        if phase != "running" or not current:
             return False
+        if status.get("start_ns") != self.start_ns:
+            return False
+        try:
+            n = int(round(float(status["T"]) / float(status["dt"])))
+        except (KeyError, TypeError, ValueError, OverflowError, ZeroDivisionError):
+            n = None
+        if n is not None and n >= 0 and self._window_n is None:
+            self._window_n = n
+            self._close_command_window()
         self._trial = status
         self._trial_end = self._window_end(status)
         self._quiet_until = None
