@@ -45,7 +45,8 @@ def lockstep_side(logs=None):
 
 
 def running(k, answer, T=T, dt=DT):
-    return {"k": k, "phase": "running", "start_ns": answer["start_ns"], "T": T, "dt": dt}
+    return {"k": k, "phase": "running", "start_ns": answer["start_ns"], "T": T, "dt": dt,
+            "trial_id": answer["trial_id"]}
 
 
 def start_trial(side, k):
@@ -57,7 +58,7 @@ def start_trial(side, k):
 
 def push(side, samples):
     """``samples`` commands, each answering the current stamp (a push on the left valve); the states."""
-    return [side.command(side.stamp, U_O + 1.0, U_O - 1.0) for _ in range(samples)]
+    return [side.command(side.stamp, U_O + 1.0, U_O - 1.0, side.command_trial) for _ in range(samples)]
 
 
 def joint(side):
@@ -82,7 +83,8 @@ def test_a_reset_while_a_trial_runs_is_refused_with_the_reason_moves_nothing_and
     assert states == push(twin, N)                                                  # bit for bit
     assert side.running_trial() is None                                             # sample N was read
     # the next reset draws what it draws without the refused call: reset index 1 on both
-    assert side.reset()[0] == twin.reset()[0]
+    mine, twins = side.reset()[0], twin.reset()[0]
+    assert {**mine, "trial_id": None} == {**twins, "trial_id": None} and mine["trial_id"] != twins["trial_id"]
 
 
 def test_a_trial_stops_running_at_its_end_an_idle_status_or_its_sample_n_and_only_for_this_plants_reset():
@@ -102,8 +104,12 @@ def test_a_trial_stops_running_at_its_end_an_idle_status_or_its_sample_n_and_onl
     answer = side.reset()[0]
     side.trial_status(running(5, answer))
     answer_5 = answer
-    side.trial_status({**running(6, answer), "start_ns": answer["start_ns"] - DT_NS})   # another plant's reset
-    assert side.running_trial() is None
+    side.trial_status({**running(6, answer), "start_ns": answer["start_ns"] - DT_NS})   # not this reset's
+    assert side.running_trial() == 5
+    side.trial_status({**running(6, answer), "trial_id": "0" * 16})                     # another plant's trial
+    assert side.running_trial() == 5
+    side.trial_status({**running(5, answer), "phase": "aborted", "trial_id": "0" * 16})  # not its end either
+    assert side.running_trial() == 5
     side.trial_status(running(5, answer_5, T="soon"))                                  # no window: never locks
     assert side.running_trial() is None
     side.trial_status(running(5, answer_5))

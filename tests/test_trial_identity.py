@@ -163,7 +163,8 @@ def test_no_interleaving_of_foreign_stale_ahead_and_outside_commands_moves_the_v
             for _ in range(op[1]):
                 s = rig.tick() or s
             continue
-        if op[0] == "reset":
+        if op[0] == "reset":           # as the reference node does it: the trial's end, then the reset
+            rig.side.trial_status(status_of(rig, answer, T=0.05, phase="ended"))
             previous = rig.side.command_trial
             answer, s = started(rig)
             rig.side.trial_status(status_of(rig, answer, T=0.05))

@@ -258,7 +258,8 @@ class PlantSide:
             else:
                 now = "no trial: the plant was not reset" if self.trial_id is None else \
                     f"the current is {self.trial_id}"
-                self.refuse("foreign_trial", f"valve command of trial {bytes(trial[:40])!r}; {now}")
+                shown = "none" if trial is None else repr(bytes(trial[:40]))
+                self.refuse("foreign_trial", f"valve command of trial {shown}; {now}")
         elif stamp < self.start_ns:
             self.refuse("outside_window", f"valve command stamp {stamp} ns is before the trial's start "
                                           f"{self.start_ns} ns")
