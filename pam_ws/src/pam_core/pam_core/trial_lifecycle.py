@@ -13,6 +13,10 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   (``reach``, pam_core.reference.reach: the line names the sample, the quantity, the value and the
   limit; nothing changes, a running trial runs on); otherwise success with ``{"k", "reference"}``
   at once.  A reference of trial ``first_trial`` outside the reach is refused at construction.
+* **the graph guard** (``guard``, pam_core.graph_guard): a trial reset is refused while the
+  graph the shell saw is not the stack's (the guard's line names the topics and nodes); while a
+  trial runs, a publisher on a loop topic that was not there at its reset aborts it at once
+  (:meth:`TrialLifecycle.graph_check`, the reason names it).
 * **superseding reset**: a reset during a running trial aborts it, naming the trial's sample by
   the clock, ``(now - start_ns) // dt`` from -1 to N.
 * **the plant's facts** (:func:`plant_facts`): a plant whose reset answer states another dt is
@@ -46,7 +50,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from pam_core import strict_json
+from pam_core import graph_guard, strict_json
 from pam_core.reference.reach import named_trial
 from pam_core.refusals import RefusalLog, quiet
 
@@ -224,11 +228,12 @@ class TrialLifecycle:
     ``plant_service``: the plant reset service's name (for the answers);
     ``encode_reference(k, samples)``: the shell's message of a trial's reference;
     ``reach``: a pam_core.reference.reach.Reach every trial's reference must stay inside (None: unchecked);
+    ``guard``: the pam_core.graph_guard.Expected graph a trial starts in (None: unchecked);
     ``log(level, text)``, level "info" | "warning" | "error"."""
 
     def __init__(self, trajectories, T: float, dt: float, first_trial: int, supervision_margin_s: float, *,
                  plant_service: str, encode_reference=lambda k, samples: samples, clock=time.time_ns,
-                 wall=time.monotonic, log=quiet, reach=None):
+                 wall=time.monotonic, log=quiet, reach=None, guard=None):
         first = trajectories.samples(first_trial, T, dt)    # refuses a bad set now
         if reach is not None:
             reach.validate()
@@ -250,6 +255,10 @@ class TrialLifecycle:
         self.verdicts = collections.OrderedDict()     # k -> trial_verdict of its end, the recent trials
         self.late_summaries = 0         # summaries of trials already aborted for want of one
         self.refusals = RefusalLog(REFUSAL_KINDS, log, clock=lambda: int(self.wall() * 1e9))
+        self.guard = guard
+        self.graph_at_reset = None      # the GraphView the running trial was reset in
+        self.graph_problem = None       # the guard's last line (a refused reset, an aborted trial), or None
+        self.graph_refusals = self.graph_aborts = 0
 
     @property
     def phase(self) -> str:
@@ -281,14 +290,17 @@ class TrialLifecycle:
         return max(-1, min(self.N, elapsed // self.dt_ns))
 
     # -- events ------------------------------------------------------------------------------
-    def trial_reset(self, plant_ready: bool) -> Step:
-        """A trial reset request; ``plant_ready``: the plant's reset service is there."""
+    def trial_reset(self, plant_ready: bool, graph=None) -> Step:
+        """A trial reset request; ``plant_ready``: the plant's reset service is there; ``graph``:
+        the pam_core.graph_guard.GraphView the shell reads now (judged when there is a ``guard``)."""
         if self.pending is not None:
             return Step(answer=(False, f"trial {self.pending.k} is still being reset; try again"))
         if not plant_ready:
             return Step(answer=(False, f"plant reset service {self.plant_service} is not available"))
         if self.plant_refusal is not None:
             return Step(answer=(False, f"trial refused: {self.plant_refusal}"))
+        if self.guard is not None and (why := self._graph_refusal(graph)):
+            return Step(answer=(False, f"trial refused: {why}"))
         k = self.k + 1
         ref = self.trajectories.samples(k, self.T, self.dt)
         if self.reach is not None and (why := self.reach.refusal(ref, named_trial(self.trajectories, k))):
@@ -304,8 +316,32 @@ class TrialLifecycle:
                 reason = f"superseded by a trial reset at sample {i}/{self.N}"
             step.statuses.append(self._end("aborted", reason))
         self.pending = PendingReset(k, ref, self.encode_reference(k, ref), self.wall())
+        self.graph_at_reset = graph
         step.answer = (True, strict_json.dumps({"k": k, "reference": ref.name}))
         return step
+
+    def _graph_refusal(self, graph) -> str | None:
+        """The guard's line on the graph at a reset (None: it is the stack's); a refusal is logged."""
+        why = graph_guard.refusal(graph, self.guard) if graph is not None else "graph not read"
+        self.graph_problem = why
+        if why is not None:
+            self.graph_refusals += 1
+            self.log("error", f"trial {self.k + 1} refused: {why}")
+        return why
+
+    def graph_check(self, graph) -> Step:
+        """The shell's periodic look at the graph while a trial runs: a publisher on a loop topic
+        that was not there at the trial's reset aborts it at once, the reason naming it."""
+        if self.guard is None or self.status["phase"] != "running" or self.graph_at_reset is None:
+            return Step()
+        why = graph_guard.appeared(self.graph_at_reset, graph)
+        if why is None:
+            return Step()
+        self.supervisor.stop()
+        self.graph_problem = why
+        self.graph_aborts += 1
+        self.log("error", f"trial {self.status['k']} aborted: {why}")
+        return Step([self._end("aborted", why)])
 
     def plant_reset_answered(self, k: int, answer) -> Step:
         """The plant's answer to the reset of trial k: its decoded record (a dict), or the
@@ -409,16 +445,21 @@ class TrialLifecycle:
         values["supervised_aborts"] = self.supervised_aborts
         values["late_summaries"] = self.late_summaries
         values["trial_age_s"] = self.supervisor.age_s if self.supervisor.k is not None else None
+        if self.guard is not None:
+            values.update(graph=self.graph_problem or "as expected", graph_refusals=self.graph_refusals,
+                          graph_aborts=self.graph_aborts)
         return values
 
     def problems(self) -> list:
-        """(level, text), level "error" | "warning": a refused plant, an aborted trial (a silent
-        controller is an error)."""
+        """(level, text), level "error" | "warning": a refused plant, a graph the guard refused, an
+        aborted trial (a silent controller and a new publisher are errors)."""
         problems = []
         if self.plant_refusal is not None:
             problems.append(("error", f"trials refused: {self.plant_refusal}"))
         s = self.status
+        if self.graph_problem is not None and self.graph_problem != s["reason"]:
+            problems.append(("error", f"trial reset refused: {self.graph_problem}"))
         if s["phase"] == "aborted":
-            silent = s["reason"].startswith("controller silent")
-            problems.append(("error" if silent else "warning", f"trial {s['k']} aborted: {s['reason']}"))
+            severe = s["reason"].startswith(("controller silent", graph_guard.APPEARED))
+            problems.append(("error" if severe else "warning", f"trial {s['k']} aborted: {s['reason']}"))
         return problems
