@@ -15,6 +15,14 @@ plant with another dt, the plant reset time-out, refused records, a reference ou
 reach: the first trial's refused at start, each later one at its reset) are in pam_core.trial_lifecycle;
 this node decodes, calls the plant reset, publishes what the lifecycle returns, runs its timer
 and declares the parameters.
+
+The graph guard (pam_core.graph_guard; docs/safety.md, "The graph guard"): at each trial reset the
+node reads the graph (pam_ros.graph.view) and the lifecycle refuses the reset unless each loop
+topic has exactly its one publisher and each trial service its one server, from the expected
+nodes: ``expected_plant_node`` (pam/joint_state, pam/plant/reset), ``expected_ilc_node``
+(pam/valve_command) and this node itself (pam/reference, pam/trial/status, pam/trial/reset).
+While a trial runs the same 10 Hz timer reads the graph again; a publisher that appeared on a
+loop topic aborts the trial (the plant puts the valves at preload on the aborted status).
 """
 from __future__ import annotations
 
@@ -27,11 +35,11 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_contract import contract
-from pam_core import sections
+from pam_core import graph_guard, sections
 from pam_core.params import ParamSpec
 from pam_core.reference.trajectories import load_set
 from pam_core.trial_lifecycle import Step, TrialLifecycle
-from pam_ros import diagnostics
+from pam_ros import diagnostics, graph
 from pam_ros.params import ParameterTable, node_log, run_node
 
 REFERENCE_PARAMS = (
@@ -41,6 +49,11 @@ REFERENCE_PARAMS = (
               read_only=True),
     ParamSpec("first_trial", 0, "trial index k of the first trial reset", 0, 10**9, read_only=True),
     ParamSpec("plant_reset_timeout_s", 5.0, "how long to wait for the plant reset answer (s)", 0.01, 600.0),
+    ParamSpec("expected_plant_node", "/plant_node", "the node that must be the one publisher of pam/joint_state and "
+              "server of pam/plant/reset at a trial reset (a rig's driver may have another name; no leading '/': "
+              "the root namespace)", read_only=True),
+    ParamSpec("expected_ilc_node", "/ilc_node", "the node that must be the one publisher of pam/valve_command at a "
+              "trial reset", read_only=True),
     ParamSpec("supervision_margin_s", 5.0, "a trial still without a summary T + this long after its start is "
               "aborted (controller silent); /clock time in lockstep (wall time while it stands still), wall time "
               "in realtime", 0.1, 3600.0),
@@ -62,7 +75,7 @@ class ReferenceNode(Node):
                 load_set(p["trajectories"]), p["T"], dt, p["first_trial"], p["supervision_margin_s"],
                 plant_service=self.plant_reset.srv_name, encode_reference=self._encode_reference,
                 clock=lambda: self.get_clock().now().nanoseconds, wall=time.monotonic, log=node_log(self),
-                reach=sections.reach(p))
+                reach=sections.reach(p), guard=self._expected_graph())
         except (OSError, KeyError, TypeError) as exc:
             raise ValueError(f"trajectories={p['trajectories']!r}: {exc}") from exc
         self._closing = False
@@ -77,6 +90,14 @@ class ReferenceNode(Node):
         self._publish_status(self.lifecycle.status)
         self.get_logger().info(f"reference up: {p['trajectories']} T={self.lifecycle.T} s dt={dt} s, "
                                f"first trial {p['first_trial']}")
+
+    def _expected_graph(self):
+        """The stack's graph: the expected plant and ILC nodes (full names), this node itself."""
+        def full(name: str) -> str:
+            return name if name.startswith("/") else "/" + name
+        p = self.params
+        return graph_guard.expected(full(p["expected_plant_node"]), full(p["expected_ilc_node"]),
+                                    self.get_fully_qualified_name())
 
     def _encode_reference(self, k: int, ref) -> bytearray:
         """The reference of trial k as the bytes on the wire, stamped once the trial starts."""
@@ -99,7 +120,7 @@ class ReferenceNode(Node):
 
     # -- callbacks ------------------------------------------------------------------------------
     def _on_trial_reset(self, request, response):
-        step = self.lifecycle.trial_reset(self.plant_reset.service_is_ready())
+        step = self.lifecycle.trial_reset(self.plant_reset.service_is_ready(), graph.view(self))
         self._do(step)
         response.success, response.message = step.answer
         return response
@@ -124,6 +145,8 @@ class ReferenceNode(Node):
 
     def _check(self) -> None:
         p = self.params
+        if self.lifecycle.phase == "running":         # the graph guard, 10 Hz (off the loop's processes)
+            self._do(self.lifecycle.graph_check(graph.view(self)))
         self._do(self.lifecycle.tick(self.plant_reset.service_is_ready(), p["plant_reset_timeout_s"],
                                      p["supervision_margin_s"]))
 
