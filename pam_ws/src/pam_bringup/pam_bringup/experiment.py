@@ -7,7 +7,9 @@
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
-environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), requests the first trial (the ILC node advances the others,
+environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), after
+refusing (exit 2) a domain that already holds a pam stack (``check_domain``; docs/safety.md, "The
+graph guard"), requests the first trial (the ILC node advances the others,
 ``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures; written again, whole, after every trial), DIR/traces/trial_KKK.npz (pam_offline's trace
@@ -110,6 +112,32 @@ PLANTS = ("sim", "external")   # plant_node started here, or a rig's drivers alr
 # the placement the main job and pam_experiment use unless told otherwise: the one measured best
 # (docs/results-log.md: pam_loop_bench --placements one-core,split,spread)
 DEFAULT_PLACEMENT = "one-core"
+
+
+class DomainHeld(ValueError):
+    """The ROS domain already holds a pam stack: the run does not start (exit 2)."""
+
+
+def check_domain(env: dict, sim_plant: bool = True, wait_s: float | None = None) -> str | None:
+    """Refuse (DomainHeld, one line naming what was found and how to choose another domain) a
+    domain that already holds a pam stack: any node publishing or serving a pam/ name, or named as
+    one of the stack's nodes (pam_core.graph_guard.stack_found).  With a rig (``sim_plant``
+    False) its driver is expected there: returns the full name of the one node publishing
+    pam/joint_state (None when there is none yet), the plant the reference node's guard expects."""
+    from pam_core.graph_guard import JOINT_STATE, stack_found
+    from pam_ros.graph import SURVEY_S, survey_domain
+    from pam_ros.isolation import DOMAIN_RANGE
+
+    nodes, publishers, servers = survey_domain(SURVEY_S if wait_s is None else wait_s, "pam_experiment_survey")
+    found = stack_found(nodes, publishers, servers, plant_side=not sim_plant)
+    domain = env.get("ROS_DOMAIN_ID", "0")
+    if found is not None:
+        how = ("start the rig's drivers and pam_experiment with another ROS_DOMAIN_ID" if not sim_plant else
+               "set ROS_DOMAIN_ID to a domain of its own (0-232), or unset it: pam_experiment then claims a "
+               f"free one of {DOMAIN_RANGE[0]}-{DOMAIN_RANGE[1]} on this machine")
+        raise DomainHeld(f"ROS domain {domain} already holds a pam stack: {found}; {how}")
+    rig = publishers.get("/" + JOINT_STATE, [])
+    return rig[0] if rig else None
 
 
 class TrialNotStored(RuntimeError):
@@ -500,7 +528,15 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         claim = claim_domain()
         env = isolated_env(claim.domain_id, env)
     adopt(env)
+    try:
+        rig = check_domain(env, sim_plant)          # before any node starts
+    except BaseException:
+        if claim is not None:
+            claim.release()
+        raise
     params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
+    if rig is not None:                 # the rig's driver is the plant the reference node's guard expects
+        params["reference_node"]["expected_plant_node"] = rig
     for node, values in (node_params or {}).items():
         params.setdefault(node, {}).update(values)
     if not sim_plant:
@@ -721,6 +757,9 @@ def main(argv=None) -> int:
     except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED
+    except DomainHeld as exc:                                 # nothing started
+        print(f"pam_experiment: {exc}", file=sys.stderr)
+        return 2
     except (RuntimeError, ValueError) as exc:
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 1
