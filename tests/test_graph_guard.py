@@ -1,0 +1,272 @@
+"""The graph guard: a trial starts only in the stack's own graph, and a publisher that joins a loop
+topic during a trial ends it.  The rule (pam_core.graph_guard) and the lifecycle's use of it
+(pam_core.trial_lifecycle: the reset decision, the abort) without processes; then through real
+node processes (lockstep): a second publisher on pam/valve_command refuses the reset naming it, one
+that appears during a trial aborts it with the reason and shows in the reference node's
+/diagnostics, and pam_experiment refuses a domain that already holds a plant_node (exit 2)."""
+from __future__ import annotations
+
+import os
+import subprocess
+
+import pytest
+
+from pam_bringup.processes import executable
+from pam_contract import contract
+from pam_core import graph_guard
+from pam_core.graph_guard import GraphView, Publisher, appeared, expected, refusal, shown, stack_found
+from pam_core.reference.trajectories import load_set
+from pam_core.trial_lifecycle import TrialLifecycle
+
+S = 1_000_000_000
+STACK = {graph_guard.JOINT_STATE: (Publisher("/plant_node", "g1"),),
+         graph_guard.VALVE_COMMAND: (Publisher("/ilc_node", "g2"),),
+         graph_guard.REFERENCE: (Publisher("/reference_node", "g3"),),
+         graph_guard.TRIAL_STATUS: (Publisher("/reference_node", "g4"),)}
+SERVERS = {graph_guard.PLANT_RESET: ("/plant_node",), graph_guard.TRIAL_RESET: ("/reference_node",)}
+
+
+def graph(extra: dict | None = None, servers: dict | None = None) -> GraphView:
+    """The stack's graph, with ``extra`` publishers added to their topics and ``servers`` replacing."""
+    pubs = {t: tuple(p) for t, p in STACK.items()}
+    for topic, more in (extra or {}).items():
+        pubs[topic] = pubs.get(topic, ()) + tuple(more)
+    return GraphView(pubs, {**SERVERS, **(servers or {})})
+
+
+# -- the rule ----------------------------------------------------------------------------------------
+def test_the_guards_names_are_the_contracts():
+    assert (graph_guard.JOINT_STATE, graph_guard.VALVE_COMMAND, graph_guard.REFERENCE, graph_guard.TRIAL_STATUS,
+            graph_guard.PLANT_RESET, graph_guard.TRIAL_RESET, graph_guard.PLANT_LOOP) == (
+        contract.JOINT_STATE, contract.VALVE_COMMAND, contract.REFERENCE, contract.TRIAL_STATUS,
+        contract.PLANT_RESET, contract.TRIAL_RESET, contract.PLANT_LOOP)
+
+
+def test_the_stacks_own_graph_passes_and_a_rig_under_its_own_name_passes_when_expected():
+    assert refusal(graph(), expected()) is None
+    rig = GraphView({**STACK, graph_guard.JOINT_STATE: (Publisher("/rig/driver", "r"),)},
+                    {**SERVERS, graph_guard.PLANT_RESET: ("/rig/driver",)})
+    assert refusal(rig, expected(plant="/rig/driver")) is None
+    assert refusal(rig, expected()) == (
+        "graph not as expected: pam/joint_state has 1 publisher (/rig/driver), expected one from /plant_node; "
+        "pam/plant/reset has 1 server (/rig/driver), expected one from /plant_node")
+
+
+def test_a_second_valve_command_publisher_is_refused_naming_both_nodes():
+    why = refusal(graph({graph_guard.VALVE_COMMAND: [Publisher("/stray", "x")]}), expected())
+    assert why == ("graph not as expected: pam/valve_command has 2 publishers (/ilc_node, /stray), "
+                   "expected one from /ilc_node")
+
+
+def test_a_second_node_of_the_same_name_a_missing_publisher_and_two_servers_are_each_named():
+    g = graph({graph_guard.JOINT_STATE: [Publisher("/plant_node", "other gid")]},
+              {graph_guard.TRIAL_RESET: ("/reference_node", "/reference_node"), graph_guard.PLANT_RESET: ()})
+    g.publishers[graph_guard.VALVE_COMMAND] = ()
+    assert refusal(g, expected()) == (
+        "graph not as expected: pam/joint_state has 2 publishers (/plant_node, /plant_node), expected one from "
+        "/plant_node; pam/valve_command has no publisher, expected one from /ilc_node; pam/plant/reset has no "
+        "server, expected one from /plant_node; pam/trial/reset has 2 servers (/reference_node, /reference_node), "
+        "expected one from /reference_node")
+
+
+def test_a_publisher_is_news_during_a_trial_only_by_a_gid_the_reset_did_not_see():
+    start = graph()
+    assert appeared(start, graph()) is None
+    gone = GraphView({**STACK, graph_guard.JOINT_STATE: ()}, SERVERS)
+    assert appeared(start, gone) is None                    # a plant that went away: its own watchdogs
+    assert appeared(gone, start) == ("a new publisher during the trial: pam/joint_state from /plant_node "
+                                     "(publishers now: /plant_node)")   # back with a new gid (a restart)
+    assert appeared(start, graph({graph_guard.VALVE_COMMAND: [Publisher("/intruder", "x")]})) == (
+        "a new publisher during the trial: pam/valve_command from /intruder (publishers now: /ilc_node, /intruder)")
+    assert appeared(start, graph({"pam/ilc/state": [Publisher("/intruder", "x")]})) is None   # not a loop topic
+
+
+def test_names_from_the_graph_are_shown_printable_and_short():
+    assert shown("/plant_node") == "/plant_node"
+    assert shown("/a\nb\x1b[2J") == "/a?b?[2J"
+    long = shown("/" + "n" * 500)
+    assert len(long) == graph_guard.NAME_CHARS and long.endswith("...")
+    why = refusal(graph({graph_guard.VALVE_COMMAND: [Publisher("/x\n" + "y" * 300, "x")]}), expected())
+    assert "\n" not in why and len(why) < 300
+
+
+def test_a_domain_holds_a_stack_when_a_node_publishes_or_serves_a_pam_name_or_has_a_stack_nodes_name():
+    assert stack_found(["/pam_live", "/viewer"], {"/rosout": ["/viewer"], "/parameter_events": ["/viewer"]},
+                       {"/viewer/get_parameters": ["/viewer"]}) is None
+    assert stack_found(["/plant_node"], {"/pam/joint_state": ["/plant_node"], "/rosout": ["/plant_node"]},
+                       {"/pam/plant/reset": ["/plant_node"]}) == (
+        "/plant_node (publishes /pam/joint_state, serves /pam/plant/reset, a node name of the stack)")
+    assert stack_found(["/script"], {"/pam/valve_command": ["/script"]}, {}) == "/script (publishes /pam/valve_command)"
+    assert stack_found(["/ns/ilc_node"], {}, {}) == "/ns/ilc_node (a node name of the stack)"
+
+
+def test_with_a_rig_its_drivers_topics_and_service_are_expected_and_anything_else_is_a_stack():
+    rig = {"/pam/joint_state": ["/plant_node"], "/pam/plant/loop": ["/plant_node"]}
+    assert stack_found(["/plant_node"], rig, {"/pam/plant/reset": ["/plant_node"]}, plant_side=True) is None
+    assert stack_found(["/plant_node", "/reference_node"], {**rig, "/pam/trial/status": ["/reference_node"]},
+                       {}, plant_side=True) == "/reference_node (publishes /pam/trial/status, a node name of the stack)"
+    two = {"/pam/joint_state": ["/driver_a", "/driver_b"]}
+    assert stack_found(["/driver_a", "/driver_b"], two, {}, plant_side=True) == (
+        "/driver_a (publishes /pam/joint_state); /driver_b (publishes /pam/joint_state)")
+
+
+# -- the lifecycle's use of it ----------------------------------------------------------------------
+class Guarded:
+    """A TrialLifecycle with the guard, its clocks and its log."""
+
+    def __init__(self):
+        self.clock_ns, self.wall_s, self.logs = 10 * S, 100.0, []
+        self.life = TrialLifecycle(load_set("paper"), 2.0, 1e-3, 0, 1.0, plant_service="/pam/plant/reset",
+                                   clock=lambda: self.clock_ns, wall=lambda: self.wall_s,
+                                   log=lambda level, text: self.logs.append((level, text)), guard=expected())
+
+    def run_trial(self, g: GraphView):
+        step = self.life.trial_reset(True, g)
+        assert step.answer[0], step.answer
+        return self.life.plant_reset_answered(step.reset_plant, {"x1_0": 0.1, "start_ns": self.clock_ns})
+
+
+def test_a_reset_in_a_graph_not_the_stacks_is_refused_with_the_line_and_nothing_changes():
+    t = Guarded()
+    stray = graph({graph_guard.VALVE_COMMAND: [Publisher("/stray", "x")]})
+    step = t.life.trial_reset(True, stray)
+    assert step.answer == (False, "trial refused: " + refusal(stray, expected()))
+    assert step.reset_plant is None and step.statuses == []
+    assert t.life.phase == "idle" and t.life.k == -1 and t.life.pending is None
+    assert ("error", "trial 0 refused: " + refusal(stray, expected())) in t.logs
+    values = t.life.diagnostic_values()
+    assert values["graph"] == refusal(stray, expected()) and values["graph_refusals"] == 1
+    assert ("error", "trial reset refused: " + refusal(stray, expected())) in t.life.problems()
+    assert t.life.trial_reset(True, None).answer == (False, "trial refused: graph not read")
+    # the stray gone: the next reset starts trial 0, and the problem is gone with it
+    assert t.life.trial_reset(True, graph()).answer[0] and t.life.pending.k == 0
+    assert t.life.diagnostic_values()["graph"] == "as expected" and t.life.problems() == []
+
+
+def test_a_publisher_that_appears_during_a_trial_aborts_it_at_once_with_the_reason():
+    t = Guarded()
+    t.run_trial(graph())
+    assert t.life.phase == "running"
+    assert t.life.graph_check(graph()).statuses == []        # the same graph: nothing
+    intruder = graph({graph_guard.VALVE_COMMAND: [Publisher("/intruder", "x")]})
+    step = t.life.graph_check(intruder)
+    why = appeared(graph(), intruder)
+    assert [(s["k"], s["phase"], s["reason"]) for s in step.statuses] == [(0, "aborted", why)]
+    assert t.life.supervisor.k is None and t.life.graph_aborts == 1
+    assert t.life.diagnostic_values()["graph"] == why and t.life.problems() == [("error", f"trial 0 aborted: {why}")]
+    assert t.life.graph_check(intruder).statuses == []       # once: the trial is over
+    assert t.life.verdicts[0]["lifecycle_reason"] == why
+
+
+def test_without_a_guard_the_lifecycle_does_not_read_the_graph():
+    life = TrialLifecycle(load_set("paper"), 2.0, 1e-3, 0, 1.0, plant_service="/pam/plant/reset")
+    assert life.trial_reset(True).answer[0]
+    assert "graph" not in life.diagnostic_values()
+
+
+# -- through the processes ---------------------------------------------------------------------------
+def _params(tmp_path, trials: int = 1, T: float = 2.0) -> dict:
+    from pam_bringup.experiment import node_parameters
+    from pam_core.ilc.controllers import TrialSpec
+    from pam_offline.config import load_config
+
+    cfg = load_config(None, controller="barrier", trials=trials, seed=5)
+    cfg.spec = TrialSpec(T=T, dt=1e-3, t_delta=1.0, b_eps=0.15)
+    params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    params["ilc_node"]["auto_advance"] = False
+    params["reference_node"]["diagnostics.period_s"] = 0.2
+    return params
+
+
+def _stray(driver, name: str):
+    """A node in the driver's process with an idle publisher on pam/valve_command, and one on
+    pam/trial/summary: once the reference node has matched the second (it subscribes there), it
+    has heard of the first (one participant's publications are announced in order)."""
+    import rclpy
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
+
+    node = rclpy.create_node(name, context=driver.context)
+    node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
+    marker = node.create_publisher(String, contract.TRIAL_SUMMARY, contract.RECORD_QOS)
+    # the driver's own subscription and the reference node's
+    assert driver.spin_until(lambda: marker.get_subscription_count() >= 2, 30.0)
+    return node
+
+
+@pytest.mark.ros
+def test_a_second_valve_command_publisher_refuses_the_reset_naming_it_and_its_going_lets_trials_start(
+        tmp_path, ros_domain_id, ros_stack):
+    stack = ros_stack(_params(tmp_path))
+    try:
+        driver = stack.up("guard_reset_test", peers=True)
+        stray = _stray(driver, "stray_ilc")
+        answer = driver.call(driver.trial_reset, driver.Trigger.Request(), procs=stack.procs)
+        assert not answer.success
+        assert answer.message == ("trial refused: graph not as expected: pam/valve_command has 2 publishers "
+                                  "(/ilc_node, /stray_ilc), expected one from /ilc_node"), answer.message
+        assert "refused: graph not as expected" in stack.node("reference_node").log_text()
+        assert not any(s.get("phase") == "running" for s in driver.statuses)
+        stray.destroy_node()
+        assert driver.request_trial()["k"] == 0         # retried while the reference still sees it
+        assert driver.spin_until(lambda: any(s["k"] == 0 and s["phase"] == "running" for s in driver.statuses),
+                                 20.0, stack.procs)
+    finally:
+        stack.close()
+
+
+@pytest.mark.ros
+def test_a_publisher_appearing_during_a_trial_aborts_it_with_the_reason_shown_in_diagnostics(
+        tmp_path, ros_domain_id, ros_stack):
+    from test_diagnostics import DiagnosticsLog
+
+    from pam_ros import diagnostics
+
+    stack = ros_stack(_params(tmp_path, T=3.0))
+    try:
+        driver = stack.up("guard_trial_test", peers=True, follow_samples=True)
+        log = DiagnosticsLog(driver)
+        stack.trial_until_sample(0, 200)
+        _stray(driver, "intruder")
+
+        def aborted():
+            return [s for s in driver.statuses if s["k"] == 0 and s["phase"] == "aborted"]
+        assert driver.spin_until(aborted, 20.0, stack.procs)
+        reason = aborted()[0]["reason"]
+        assert reason == ("a new publisher during the trial: pam/valve_command from /intruder "
+                          "(publishers now: /ilc_node, /intruder)"), reason
+        # the controller stops the trial there (its summary says why) and learns nothing from it
+        assert driver.spin_until(lambda: 0 in driver.summaries, 20.0, stack.procs)
+        assert driver.summaries[0]["status"] == "aborted" and reason in driver.summaries[0]["reason"]
+        assert max(stack.samples) < 3000                  # N = T / dt: the trial never reached its end
+
+        def shown_in_diagnostics():
+            return [i for i in log.of("reference_node") if i[2].get("graph") == reason]
+        assert driver.spin_until(shown_in_diagnostics, 10.0, stack.procs)
+        _, level, values, message = shown_in_diagnostics()[-1]
+        assert level == diagnostics.ERROR and f"trial 0 aborted: {reason}" in message
+        assert values["graph_aborts"] == "1"
+    finally:
+        stack.close()
+
+
+@pytest.mark.ros
+def test_pam_experiment_refuses_a_domain_with_a_plant_node_already_running_with_exit_2(
+        tmp_path, ros_domain_id, ros_stack):
+    stack = ros_stack(_params(tmp_path))
+    try:
+        plant = stack.start("plant_node")
+        driver = stack.connect("guard_domain_test")
+        assert driver.spin_until(lambda: driver.node.count_publishers(contract.JOINT_STATE) >= 1, 30.0, stack.procs)
+        out = tmp_path / "run"
+        done = subprocess.run([executable("pam_bringup", "pam_experiment"), "--trials", "1", "--mode", "lockstep",
+                               "--T", "1.0", "--out", str(out), "--no-record", "--quiet"],
+                              capture_output=True, text=True, timeout=120, env=dict(os.environ), stdin=subprocess.DEVNULL)
+        assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
+        line = done.stderr.strip().splitlines()[-1]
+        assert line.startswith(f"pam_experiment: ROS domain {ros_domain_id} already holds a pam stack: /plant_node ("), line
+        assert "publishes /pam/joint_state" in line and "serves /pam/plant/reset" in line and "ROS_DOMAIN_ID" in line
+        assert not (out / "logs").exists()              # no node was started
+        assert plant.alive()
+    finally:
+        stack.close()
