@@ -64,8 +64,8 @@ def test_a_second_node_of_the_same_name_a_missing_publisher_and_two_servers_are_
     g.publishers[graph_guard.VALVE_COMMAND] = ()
     assert refusal(g, expected()) == (
         "graph not as expected: pam/joint_state has 2 publishers (/plant_node, /plant_node), expected one from "
-        "/plant_node; pam/valve_command has no publisher, expected one from /ilc_node; pam/plant/reset has no "
-        "server, expected one from /plant_node; pam/trial/reset has 2 servers (/reference_node, /reference_node), "
+        "/plant_node; pam/valve_command has no publisher: /ilc_node is not available; pam/plant/reset has no "
+        "server: /plant_node is not available; pam/trial/reset has 2 servers (/reference_node, /reference_node), "
         "expected one from /reference_node")
 
 

@@ -35,7 +35,7 @@ import time
 
 import yaml
 
-from pam_core import durable
+from pam_core import durable, graph_guard
 from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
 from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, check_cpu_latency_us,
                                    clean_shared_memory, placement_cpus, ros_args, stop_all)
@@ -124,19 +124,18 @@ def check_domain(env: dict, sim_plant: bool = True, wait_s: float | None = None)
     one of the stack's nodes (pam_core.graph_guard.stack_found).  With a rig (``sim_plant``
     False) its driver is expected there: returns the full name of the one node publishing
     pam/joint_state (None when there is none yet), the plant the reference node's guard expects."""
-    from pam_core.graph_guard import JOINT_STATE, stack_found
     from pam_ros.graph import SURVEY_S, survey_domain
     from pam_ros.isolation import DOMAIN_RANGE
 
     nodes, publishers, servers = survey_domain(SURVEY_S if wait_s is None else wait_s, "pam_experiment_survey")
-    found = stack_found(nodes, publishers, servers, plant_side=not sim_plant)
+    found = graph_guard.stack_found(nodes, publishers, servers, plant_side=not sim_plant)
     domain = env.get("ROS_DOMAIN_ID", "0")
     if found is not None:
         how = ("start the rig's drivers and pam_experiment with another ROS_DOMAIN_ID" if not sim_plant else
                "set ROS_DOMAIN_ID to a domain of its own (0-232), or unset it: pam_experiment then claims a "
                f"free one of {DOMAIN_RANGE[0]}-{DOMAIN_RANGE[1]} on this machine")
         raise DomainHeld(f"ROS domain {domain} already holds a pam stack: {found}; {how}")
-    rig = publishers.get("/" + JOINT_STATE, [])
+    rig = publishers.get("/" + graph_guard.JOINT_STATE, [])
     return rig[0] if rig else None
 
 
@@ -171,6 +170,9 @@ def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=
 
 
 # -- the driver (a small rclpy node inside this process) --------------------------------------------
+# how long a trial reset the graph guard refuses is asked again (s): longer than Fast DDS's default
+# participant lease (20 s), the time a node killed with kill -9 stays in the graph
+GRAPH_SETTLE_S = 30.0
 class Driver:
     """Watches the contract topics of one experiment and asks for trials."""
 
@@ -363,8 +365,11 @@ class Driver:
         """Trial reset; the answer ({"k", "reference"}).  A request sent before the service's server
         has discovered this client is never answered (Fast DDS): so wait for the service first, then
         give each request ``attempt_s``; an unanswered one is sent again, unless the latched status
-        shows that it was served (a new trial running: its answer was what got lost)."""
-        deadline = time.monotonic() + timeout
+        shows that it was served (a new trial running: its answer was what got lost).  A refusal by the
+        graph guard is asked again for up to GRAPH_SETTLE_S in all: a node killed with kill -9 stays
+        in the graph until its DDS lease runs out, and so does the reset refusal its restart brings."""
+        start = time.monotonic()
+        deadline = start + timeout
         if not self.spin_until(self.trial_reset.service_is_ready, timeout):
             raise RuntimeError(f"trial reset refused: {self.contract.TRIAL_RESET} not available within {timeout:g} s")
         while True:
@@ -378,6 +383,8 @@ class Driver:
                 started = [st for st in self.statuses[seen:] if st.get("phase") == "running" and st["k"] > before]
                 if started:
                     return {"k": started[-1]["k"], "reference": started[-1].get("reference", "")}
+            if fut.done() and graph_guard.REFUSED in fut.result().message:
+                deadline = max(deadline, start + GRAPH_SETTLE_S)
             if time.monotonic() > deadline:
                 why = fut.result().message if fut.done() else "no answer"
                 raise RuntimeError(f"trial reset refused: {why}")

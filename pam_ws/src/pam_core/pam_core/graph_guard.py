@@ -43,6 +43,7 @@ PLANT_SIDE_TOPICS = ("/" + JOINT_STATE, "/" + PLANT_LOOP)
 PLANT_SIDE_SERVICES = ("/" + PLANT_RESET,)
 NAME_CHARS = 80
 APPEARED = "a new publisher during the trial"      # how appeared()'s line begins
+REFUSED = "graph not as expected"                  # how refusal()'s line begins
 
 
 def full_name(namespace: str, name: str) -> str:
@@ -98,10 +99,10 @@ def _what_is_wrong(kind: str, found: list, node: str) -> str | None:
     found = sorted(found)
     if found == [node]:
         return None
-    if not found:
-        return f"no {kind}"
+    if not found:                   # (as a service not there yet: a caller waiting for discovery asks again)
+        return f"no {kind}: {shown(node)} is not available"
     plural = "" if len(found) == 1 else "s"
-    return f"{len(found)} {kind}{plural} ({_nodes(found)})"
+    return f"{len(found)} {kind}{plural} ({_nodes(found)}), expected one from {shown(node)}"
 
 
 def refusal(view: GraphView, want: Expected) -> str | None:
@@ -111,12 +112,12 @@ def refusal(view: GraphView, want: Expected) -> str | None:
     for topic, node in want.publishers.items():
         wrong = _what_is_wrong("publisher", [p.node for p in view.publishers.get(topic, ())], node)
         if wrong is not None:
-            problems.append(f"{topic} has {wrong}, expected one from {shown(node)}")
+            problems.append(f"{topic} has {wrong}")
     for service, node in want.servers.items():
         wrong = _what_is_wrong("server", list(view.servers.get(service, ())), node)
         if wrong is not None:
-            problems.append(f"{service} has {wrong}, expected one from {shown(node)}")
-    return "graph not as expected: " + "; ".join(problems) if problems else None
+            problems.append(f"{service} has {wrong}")
+    return f"{REFUSED}: " + "; ".join(problems) if problems else None
 
 
 def appeared(start: GraphView, now: GraphView, topics=LOOP_TOPICS) -> str | None:
@@ -140,8 +141,8 @@ def stack_found(nodes, publishers: dict, servers: dict, plant_side: bool = False
     (``PLANT_SIDE_TOPICS``, ``PLANT_SIDE_SERVICES``, one publisher of the joint state) and any
     node name but reference_node's and ilc_node's are allowed."""
     found = {}
-    for name, what, allowed in ((publishers, "publishes", PLANT_SIDE_TOPICS), (servers, "serves", PLANT_SIDE_SERVICES)):
-        for topic, by in sorted(name.items()):
+    for table, what, allowed in ((publishers, "publishes", PLANT_SIDE_TOPICS), (servers, "serves", PLANT_SIDE_SERVICES)):
+        for topic, by in sorted(table.items()):
             if not topic.startswith(PAM_PREFIX):
                 continue
             if plant_side and topic in allowed and (topic != "/" + JOINT_STATE or len(by) <= 1):
