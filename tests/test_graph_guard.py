@@ -179,18 +179,12 @@ def _params(tmp_path, trials: int = 1, T: float = 2.0) -> dict:
 
 
 def _stray(driver, name: str):
-    """A node in the driver's process with an idle publisher on pam/valve_command, and one on
-    pam/trial/summary: once the reference node has matched the second (it subscribes there), it
-    has heard of the first (one participant's publications are announced in order)."""
+    """A node in the driver's process with an idle publisher on pam/valve_command."""
     import rclpy
     from sensor_msgs.msg import JointState
-    from std_msgs.msg import String
 
     node = rclpy.create_node(name, context=driver.context)
     node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
-    marker = node.create_publisher(String, contract.TRIAL_SUMMARY, contract.RECORD_QOS)
-    # the driver's own subscription and the reference node's
-    assert driver.spin_until(lambda: marker.get_subscription_count() >= 2, 30.0)
     return node
 
 
@@ -199,13 +193,22 @@ def test_a_second_valve_command_publisher_refuses_the_reset_naming_it_and_its_go
         tmp_path, ros_domain_id, ros_stack):
     stack = ros_stack(_params(tmp_path))
     try:
-        driver = stack.up("guard_reset_test", peers=True)
+        # the stray first: the reference node learns of it with the rest of the graph when it starts
+        driver = stack.connect("guard_reset_test")
         stray = _stray(driver, "stray_ilc")
-        answer = driver.call(driver.trial_reset, driver.Trigger.Request(), procs=stack.procs)
-        assert not answer.success
-        assert answer.message == ("trial refused: graph not as expected: pam/valve_command has 2 publishers "
-                                  "(/ilc_node, /stray_ilc), expected one from /ilc_node"), answer.message
-        assert "refused: graph not as expected" in stack.node("reference_node").log_text()
+        stack.launch()
+        stack.wait_for_graph(peers=True)
+        line = ("trial refused: graph not as expected: pam/valve_command has 2 publishers (/ilc_node, /stray_ilc), "
+                "expected one from /ilc_node")
+        answers = []
+        while line not in answers:       # (refused as "not available" while the reference misses a node)
+            answer = driver.call(driver.trial_reset, driver.Trigger.Request(), procs=stack.procs)
+            assert not answer.success, answer.message
+            answers.append(answer.message)
+            assert len(answers) < 100, answers[-3:]
+            driver.spin_until(lambda: False, 0.1, stack.procs)
+        assert "trial 0 refused: graph not as expected: pam/valve_command has 2 publishers" in \
+            stack.node("reference_node").log_text()
         assert not any(s.get("phase") == "running" for s in driver.statuses)
         stray.destroy_node()
         assert driver.request_trial()["k"] == 0         # retried while the reference still sees it
@@ -227,7 +230,7 @@ def test_a_publisher_appearing_during_a_trial_aborts_it_with_the_reason_shown_in
         driver = stack.up("guard_trial_test", peers=True, follow_samples=True)
         log = DiagnosticsLog(driver)
         stack.trial_until_sample(0, 200)
-        _stray(driver, "intruder")
+        intruder = _stray(driver, "intruder")
 
         def aborted():
             return [s for s in driver.statuses if s["k"] == 0 and s["phase"] == "aborted"]
@@ -246,6 +249,7 @@ def test_a_publisher_appearing_during_a_trial_aborts_it_with_the_reason_shown_in
         _, level, values, message = shown_in_diagnostics()[-1]
         assert level == diagnostics.ERROR and f"trial 0 aborted: {reason}" in message
         assert values["graph_aborts"] == "1"
+        intruder.destroy_node()
     finally:
         stack.close()
 
@@ -260,7 +264,7 @@ def test_pam_experiment_refuses_a_domain_with_a_plant_node_already_running_with_
         assert driver.spin_until(lambda: driver.node.count_publishers(contract.JOINT_STATE) >= 1, 30.0, stack.procs)
         out = tmp_path / "run"
         done = subprocess.run([executable("pam_bringup", "pam_experiment"), "--trials", "1", "--mode", "lockstep",
-                               "--T", "1.0", "--out", str(out), "--no-record", "--quiet"],
+                               "--T", "2.0", "--out", str(out), "--no-record", "--quiet"],
                               capture_output=True, text=True, timeout=120, env=dict(os.environ), stdin=subprocess.DEVNULL)
         assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
         line = done.stderr.strip().splitlines()[-1]
