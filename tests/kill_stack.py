@@ -1,5 +1,5 @@
 """Helpers of the node-process tests that kill nodes (the ``kill -9`` tests tests/test_safety_kill*.py,
-and the offline run with cut-off trials for the fault tests; the stack itself, restartable node by
+the end of a trial a kill cut off, and the offline run with cut-off trials for the fault tests; the stack itself, restartable node by
 node: tests/stack.py): a trial request that survives an answer lost to a peer's kill; the offline
 run the restarted stack must equal; a watch on a directory (inotify) to kill a node at the moment
 it creates a file."""
@@ -24,6 +24,44 @@ def request_after_kill(driver, k: int, procs) -> None:
     except RuntimeError:
         assert driver.spin_until(lambda: any(s["k"] == k and s["phase"] == "running" for s in driver.statuses),
                                  10.0, procs)
+
+
+def publisher_gids(driver, topic: str) -> set:
+    """The endpoint gids of ``topic``'s publishers in the driver's graph."""
+    return {bytes(i.endpoint_gid) for i in driver.node.get_publishers_info_by_topic("/" + topic)}
+
+
+def wait_for_new_publisher(driver, topic: str, before: set, procs, timeout: float = 30.0) -> None:
+    """Until the driver's graph holds a named publisher of ``topic`` whose gid was not in ``before``
+    (a restarted node's).  The killed node's publisher stays in the graph until its DDS lease runs
+    out; a trial reset while the reference node sees only that one is taken (the graph looks like
+    the stack's) and the trial is then aborted when the restarted node's publisher shows up (the
+    graph guard).  The reference node hears of the new publisher about when this process does, and
+    refuses resets from then until the old one is gone (pam_experiment's driver asks again)."""
+    from pam_core.graph_guard import UNNAMED, full_name
+
+    def new():
+        return [i for i in driver.node.get_publishers_info_by_topic("/" + topic)
+                if bytes(i.endpoint_gid) not in before and full_name(i.node_namespace, i.node_name) != UNNAMED]
+    assert driver.spin_until(new, timeout, procs), f"no new publisher of {topic} within {timeout} s"
+
+
+def cut_off_by_the_restart(driver, k: int, procs) -> None:
+    """Trial k, cut off by a ``kill -9`` of the ILC node, ends aborted and unlearned once the node is
+    back: the reference node's graph guard sees the restarted node's publisher on pam/valve_command
+    (a new publisher during the trial) and aborts it; should the restarted node's own report come
+    first, it says the trial was already under way."""
+    from pam_core.graph_guard import APPEARED
+
+    def aborted():
+        return [s for s in driver.statuses if s["k"] == k and s["phase"] == "aborted"]
+    assert driver.spin_until(lambda: k in driver.summaries or aborted(), 60.0, procs)
+    if k in driver.summaries:
+        reason = driver.summaries[k]["reason"]
+        assert driver.summaries[k]["status"] == "aborted" and ("already under way" in reason or APPEARED in reason)
+    else:
+        # (named /ilc_node, or unnamed when the guard saw the endpoint before the node's name)
+        assert aborted()[0]["reason"].startswith(f"{APPEARED}: pam/valve_command from "), aborted()
 
 
 def offline_without(cfg, trials: int, cut_off=()):

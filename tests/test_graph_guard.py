@@ -81,6 +81,18 @@ def test_a_publisher_is_news_during_a_trial_only_by_a_gid_the_reset_did_not_see(
     assert appeared(start, graph({"pam/ilc/state": [Publisher("/intruder", "x")]})) is None   # not a loop topic
 
 
+def test_an_endpoint_whose_node_the_graph_does_not_know_is_unnamed_and_still_counts():
+    assert graph_guard.full_name("/", "plant_node") == "/plant_node"
+    assert graph_guard.full_name("/rig/", "driver") == "/rig/driver"
+    unnamed = graph_guard.full_name("_NODE_NAMESPACE_UNKNOWN_", "_NODE_NAME_UNKNOWN_")
+    assert unnamed == graph_guard.UNNAMED
+    start = graph()
+    now = graph({graph_guard.VALVE_COMMAND: [Publisher(unnamed, "x")]})
+    assert appeared(start, now) == (f"a new publisher during the trial: pam/valve_command from {unnamed} "
+                                    f"(publishers now: /ilc_node, {unnamed})")
+    assert "pam/valve_command has 2 publishers" in refusal(now, expected())
+
+
 def test_names_from_the_graph_are_shown_printable_and_short():
     assert shown("/plant_node") == "/plant_node"
     assert shown("/a\nb\x1b[2J") == "/a?b?[2J"

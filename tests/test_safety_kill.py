@@ -11,9 +11,11 @@ import os
 
 import pytest
 
-from kill_stack import METRICS, offline_without, request_after_kill
+from kill_stack import (METRICS, cut_off_by_the_restart, offline_without, publisher_gids, request_after_kill,
+                        wait_for_new_publisher)
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
+from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
@@ -38,19 +40,21 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
         assert sorted(os.listdir(wdir)) == ["trial_000000.weights.npz"]
         ilc = stack.start("ilc_node")
         driver.wait_for_graph(60.0, procs)
-        # the restarted node resumes after trial 0 and reports the cut-off trial 1 aborted, unlearned
-        assert driver.spin_until(lambda: 1 in driver.summaries, 30.0, procs), ilc.log_text()
-        assert driver.summaries[1]["status"] == "aborted" and "already under way" in driver.summaries[1]["reason"]
-        assert "resumed from" in ilc.log_text() and "trial_000000.weights.npz" in ilc.log_text()
+        # the restarted node resumes after trial 0; the cut-off trial 1 ends aborted, unlearned
+        cut_off_by_the_restart(driver, 1, procs)
+        assert driver.spin_until(lambda: "resumed from" in ilc.log_text(), 30.0, procs), ilc.log_text()
+        assert "trial_000000.weights.npz" in ilc.log_text()
         request_after_kill(driver, 2, procs)
         assert driver.spin_until(lambda: 2 in driver.summaries, 60.0, procs)
         # kill -9 right after trial 2 ended (its summary is published after its weights are stored)
+        before = publisher_gids(driver, contract.VALVE_COMMAND)
         stack.kill9("ilc_node")
         ilc = stack.start("ilc_node")
         # (a killed node's entities stay in the graph for a while: wait for the new node's own word)
         assert driver.spin_until(lambda: "trial_000002.weights.npz (next trial 3)" in ilc.log_text(),
                                  30.0, procs), ilc.log_text()
         driver.wait_for_graph(60.0, procs)
+        wait_for_new_publisher(driver, contract.VALVE_COMMAND, before, procs)
         request_after_kill(driver, 3, procs)
         assert driver.spin_until(lambda: 3 in driver.summaries, 60.0, procs)
     finally:

@@ -25,7 +25,7 @@ import shutil
 import numpy as np
 import pytest
 
-from kill_stack import METRICS, DirectoryWatch, offline_without, request_after_kill
+from kill_stack import METRICS, DirectoryWatch, cut_off_by_the_restart, offline_without, request_after_kill
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
@@ -98,9 +98,8 @@ def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_comp
                                  60.0, procs), ilc.log_text()
         assert sorted(os.listdir(wdir)) == [file_name(0)]
         driver.wait_for_graph(60.0, procs)
-        # trial 1 was under way (its samples all run, its learning not stored): reported aborted, not learned
-        assert driver.spin_until(lambda: 1 in driver.summaries, 60.0, procs), ilc.log_text()
-        assert driver.summaries[1]["status"] == "aborted" and "already under way" in driver.summaries[1]["reason"]
+        # trial 1 was under way (its samples all run, its learning not stored): it ends aborted, not learned
+        cut_off_by_the_restart(driver, 1, procs)
         request_after_kill(driver, 2, procs)
         assert driver.spin_until(lambda: 2 in driver.summaries and 2 in driver.traces, TRIAL_TIMEOUT, procs)
         assert driver.spin_until(lambda: 0 in driver.traces, 10.0, procs)

@@ -9,7 +9,8 @@ The rule (docs/safety.md, "The graph guard"):
   pam/trial/status), and each trial service (``SERVICES``) exactly one server, from its node;
   otherwise the one line names every topic or service that is not so and the nodes found on it.
 * **during a trial** (:func:`appeared`): a publisher on a loop topic whose endpoint gid was not in
-  the graph at the trial's reset is named (the trial is then aborted by its lifecycle).  A
+  the graph at the trial's reset is named (the trial is then aborted by its lifecycle), as UNNAMED
+  while the graph knows its endpoint and not yet its node (the abort does not wait for the name).  A
   publisher that goes away is not news here (a dead plant or controller ends the trial by its own
   watchdogs), and one that drops out of discovery and comes back has the gid it had.
 * **before an experiment starts** (:func:`stack_found`): any node publishing or serving a pam/
@@ -44,10 +45,17 @@ PLANT_SIDE_SERVICES = ("/" + PLANT_RESET,)
 NAME_CHARS = 80
 APPEARED = "a new publisher during the trial"      # how appeared()'s line begins
 REFUSED = "graph not as expected"                  # how refusal()'s line begins
+# an endpoint discovered before its node's name (rmw announces names apart, a few ms later), or one of a
+# DDS participant that is no ROS node: rmw's markers, and how the guard names it
+RMW_UNKNOWN_NAME, RMW_UNKNOWN_NAMESPACE = "_NODE_NAME_UNKNOWN_", "_NODE_NAMESPACE_UNKNOWN_"
+UNNAMED = "<a participant without a node name>"
 
 
 def full_name(namespace: str, name: str) -> str:
-    """The fully qualified node name: ``/plant_node`` in the root namespace, ``/ns/plant_node``."""
+    """The fully qualified node name: ``/plant_node`` in the root namespace, ``/ns/plant_node``;
+    UNNAMED for an endpoint whose node the graph does not know (yet)."""
+    if name == RMW_UNKNOWN_NAME or namespace == RMW_UNKNOWN_NAMESPACE:
+        return UNNAMED
     ns = (namespace or "/").rstrip("/")
     return f"{ns}/{name}"
 
