@@ -149,6 +149,8 @@ def test_a_reset_in_a_graph_not_the_stacks_is_refused_with_the_line_and_nothing_
     values = t.life.diagnostic_values()
     assert values["graph"] == refusal(stray, expected()) and values["graph_refusals"] == 1
     assert ("error", "trial reset refused: " + refusal(stray, expected())) in t.life.problems()
+    assert t.life.trial_reset(True, stray).answer == step.answer            # asked again: counted, not logged again
+    assert len(t.logs) == 1 and t.life.graph_refusals == 2
     assert t.life.trial_reset(True, None).answer == (False, "trial refused: graph not read")
     # the stray gone: the next reset starts trial 0, and the problem is gone with it
     assert t.life.trial_reset(True, graph()).answer[0] and t.life.pending.k == 0

@@ -321,12 +321,14 @@ class TrialLifecycle:
         return step
 
     def _graph_refusal(self, graph) -> str | None:
-        """The guard's line on the graph at a reset (None: it is the stack's); a refusal is logged."""
+        """The guard's line on the graph at a reset (None: it is the stack's); a refusal is counted,
+        and logged unless it repeats the previous one (a caller asking again while a node is gone)."""
         why = graph_guard.refusal(graph, self.guard) if graph is not None else "graph not read"
-        self.graph_problem = why
+        previous, self.graph_problem = self.graph_problem, why
         if why is not None:
             self.graph_refusals += 1
-            self.log("error", f"trial {self.k + 1} refused: {why}")
+            if why != previous:
+                self.log("error", f"trial {self.k + 1} refused: {why}")
         return why
 
     def graph_check(self, graph) -> Step:
