@@ -271,20 +271,17 @@ def test_a_publisher_appearing_during_a_trial_aborts_it_with_the_reason_shown_in
 @pytest.mark.ros
 def test_pam_experiment_refuses_a_domain_with_a_plant_node_already_running_with_exit_2(
         tmp_path, ros_domain_id, ros_stack):
-    stack = ros_stack(_params(tmp_path))
-    try:
-        plant = stack.start("plant_node")
-        driver = stack.connect("guard_domain_test")
-        assert driver.spin_until(lambda: driver.node.count_publishers(contract.JOINT_STATE) >= 1, 30.0, stack.procs)
-        out = tmp_path / "run"
-        done = subprocess.run([executable("pam_bringup", "pam_experiment"), "--trials", "1", "--mode", "lockstep",
-                               "--T", "2.0", "--out", str(out), "--no-record", "--quiet"],
-                              capture_output=True, text=True, timeout=120, env=dict(os.environ), stdin=subprocess.DEVNULL)
-        assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
-        line = done.stderr.strip().splitlines()[-1]
-        assert line.startswith(f"pam_experiment: ROS domain {ros_domain_id} already holds a pam stack: /plant_node ("), line
-        assert "publishes /pam/joint_state" in line and "serves /pam/plant/reset" in line and "ROS_DOMAIN_ID" in line
-        assert not (out / "logs").exists()              # no node was started
-        assert plant.alive()
-    finally:
-        stack.close()
+    stack = ros_stack(_params(tmp_path))         # stopped by the fixture at the test's end
+    plant = stack.start("plant_node")
+    n = stack.connect("guard_domain_test").node
+    assert stack.driver.spin_until(lambda: n.count_publishers(contract.JOINT_STATE) >= 1, 30.0, stack.procs)
+    out = tmp_path / "run"
+    done = subprocess.run([executable("pam_bringup", "pam_experiment"), "--trials", "1", "--mode", "lockstep",
+                           "--T", "2.0", "--out", str(out), "--no-record", "--quiet"],
+                          capture_output=True, text=True, timeout=120, env=dict(os.environ), stdin=subprocess.DEVNULL)
+    assert done.returncode == 2, (done.returncode, done.stderr[-2000:])
+    line = done.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"pam_experiment: ROS domain {ros_domain_id} already holds a pam stack: /plant_node ("), line
+    assert "publishes /pam/joint_state" in line and "serves /pam/plant/reset" in line and "ROS_DOMAIN_ID" in line
+    assert not (out / "logs").exists()              # no node was started
+    assert plant.alive()
