@@ -22,7 +22,8 @@ topic has exactly its one publisher and each trial service its one server, from 
 nodes: ``expected_plant_node`` (pam/joint_state, pam/plant/reset), ``expected_ilc_node``
 (pam/valve_command) and this node itself (pam/reference, pam/trial/status, pam/trial/reset).
 While a trial runs the same 10 Hz timer reads the graph again; a publisher that appeared on a
-loop topic aborts the trial (the plant puts the valves at preload on the aborted status).
+loop topic aborts the trial (the ILC stops answering it; the plant's stale-command duty then puts
+the valves at preload).
 """
 from __future__ import annotations
 
