@@ -18,7 +18,7 @@ from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from pam_contract import contract
-from pam_core.ilc.weights_store import WeightsError, WeightStore, file_name
+from pam_core.ilc.weights_store import WeightsError, WeightStore
 from pam_core.reference.trajectories import TrajectoryError, from_spec, load_set
 from pam_offline.config import ConfigError, load_config
 from pam_report.results import ReportError, load_run

@@ -12,11 +12,10 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from pam_core.ilc.controller_side import REFERENCE_NODE, UNKNOWN_NODE, source_refusal
 from pam_core.trial_lifecycle import NO_TRIAL, TRIAL_ID_LEN, is_trial_id, new_trial_id
-from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_hardware.sim_backend import SimBackend
 from test_controller_side import DT_NS as CTRL_DT_NS
 from test_controller_side import START, X1_0, Side, ref, running
-from test_plant_side import DT_NS, ORIGIN, U_O, Rig, started
+from test_plant_side import DT_NS, U_O, Rig, started
 
 V_MIN, V_MAX = 0.0, 10.0
 
