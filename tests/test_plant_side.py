@@ -284,6 +284,35 @@ def test_loop_figures_of_a_trial_from_the_ticks_and_answers_the_plant_side_saw(r
     assert rig.side.loop_figures(final=True) is None                   # each trial's once
 
 
+def test_loop_figures_carry_the_devices_own_time_per_period_its_read_and_the_answers_write():
+    """A backend whose read takes 0.3 ms and whose write takes 0.1 ms on the duties' clock (a
+    fieldbus's two round trips): device_io is 0.4 ms a period; a second answer adds nothing."""
+    class SlowBus(SimBackend):
+        def read_state(self, periods):
+            rig.clock.advance(3e-4)
+            return super().read_state(periods)
+
+        def write_valves(self, u_l, u_r):
+            rig.clock.advance(1e-4)
+            super().write_valves(u_l, u_r)
+    bus = SlowBus(dt=1e-3, seed=3)
+    rig = Rig(bus, lambda: bus.u)
+    rig.tick()
+    answer, _ = rig.side.reset()
+    rig.side.trial_status({"phase": "running", "trial_id": rig.side.trial_id,
+                           "k": 0, "start_ns": answer["start_ns"], "T": 0.02, "dt": 1e-3})
+    due = []
+    for _ in range(21 + LOOP_SETTLE + 2):
+        s = rig.tick()
+        if s is not None and s[0] <= answer["start_ns"] + 20 * DT_NS:
+            rig.side.command(s[0], U_O, U_O, rig.side.command_trial)
+            rig.side.command(s[0], U_O, U_O, rig.side.command_trial)          # the same answer again
+        due += [f for f in [rig.side.loop_figures()] if f is not None]
+    f = due[0]
+    assert f["samples"] == 21
+    assert f["device_io_p50_ms"] == pytest.approx(0.4) and f["device_io_max_ms"] == pytest.approx(0.4)
+
+
 # -- what only one backend has ---------------------------------------------------------------------
 def test_lockstep_needs_a_backend_with_that_capability(fake_device):
     _, path, _ = fake_device

@@ -137,8 +137,9 @@ class TrialLoop:
     """The plant side's loop figures of one trial (realtime), from what it saw: when each period
     ticked (its state went out) and when the command answering that state arrived.
 
-    ``tick(stamp, t, lateness)`` once a period, ``answer(stamp, t)`` when a command for ``stamp``
-    arrived (the first counts), ``overrun(periods)`` for grid periods a late tick skipped,
+    ``tick(stamp, t, lateness)`` once a period, ``device(stamp, ns)`` for the time the device's
+    read of that period took, ``answer(stamp, t, write_ns)`` when a command for ``stamp`` arrived
+    (the first counts, with the time its write to the device took), ``overrun(periods)`` for grid periods a late tick skipped,
     ``restart()`` at a reset; ``figures(k, start, n_last)`` then gives the record of samples
     0 .. the last answered one (at most ``n_last``; with ``complete``, 0 .. ``n_last`` whatever was
     answered) of the trial whose sample 0 is ``start``:
@@ -149,7 +150,9 @@ class TrialLoop:
     * ``latency_p50/p99/max_ms``: tick -> command arrival;
     * ``overruns``: grid periods skipped by late ticks since the reset;
     * ``period_jitter_p99_ms``: period jitter (module docstring) of the tick intervals, nominal dt;
-    * ``tick_lateness_p99_ms``: p99 of |tick time - stamp| (the timer's lateness on the grid).
+    * ``tick_lateness_p99_ms``: p99 of |tick time - stamp| (the timer's lateness on the grid);
+    * ``device_io_p50/p99/max_ms``: the device's own time per period, its read of the state plus
+      the write of the answering command (a fieldbus's round trips; about zero for the simulator).
     """
 
     def __init__(self, dt_ns: int):
@@ -157,16 +160,22 @@ class TrialLoop:
         self.restart()
 
     def restart(self) -> None:
-        self._seg = {}          # stamp -> [tick_t, answer_t or None, lateness_ns]
+        self._seg = {}          # stamp -> [tick_t, answer_t or None, lateness_ns, device_ns]
         self.overruns = 0
 
     def tick(self, stamp: int, t_ns: int, lateness_ns: int = 0) -> None:
-        self._seg[stamp] = [t_ns, None, lateness_ns]
+        self._seg[stamp] = [t_ns, None, lateness_ns, 0]
 
-    def answer(self, stamp: int, t_ns: int) -> None:
+    def device(self, stamp: int, ns: int) -> None:
+        rec = self._seg.get(stamp)
+        if rec is not None:
+            rec[3] += ns
+
+    def answer(self, stamp: int, t_ns: int, write_ns: int = 0) -> None:
         rec = self._seg.get(stamp)
         if rec is not None and rec[1] is None:
             rec[1] = t_ns
+            rec[3] += write_ns
 
     def overrun(self, periods: int) -> None:
         self.overruns += periods
@@ -179,11 +188,11 @@ class TrialLoop:
             return None
         # a trial that reached its end (or is known to be ``complete``) spans samples 0..N
         last = n_last if complete else min(max(answered), n_last)
-        on_time, run, run_max, run_start, latencies, lateness, ticks = 0, 0, 0, None, [], [], []
+        on_time, run, run_max, run_start, latencies, lateness, ticks, io = 0, 0, 0, None, [], [], [], []
         for j, (i, s) in enumerate(zip(idx, stamps)):
             if i > last:
                 break
-            tick_t, ans_t, late_ns = self._seg[s]
+            tick_t, ans_t, late_ns, io_ns = self._seg[s]
             nxt = self._seg[stamps[j + 1]][0] if j + 1 < len(stamps) else None
             if ans_t is not None:
                 latencies.append(ans_t - tick_t)
@@ -196,13 +205,16 @@ class TrialLoop:
                     run_max, run_start = run, i - run + 1
             lateness.append(abs(late_ns))
             ticks.append(tick_t)
+            io.append(io_ns)
         samples = last + 1
         return {"k": int(k), "samples": samples, "on_time": on_time / samples,
                 "latency_p50_ms": _percentile_ms(latencies, 50), "latency_p99_ms": _percentile_ms(latencies, 99),
                 "latency_max_ms": _percentile_ms(latencies, 100), "overruns": int(self.overruns),
                 "missed": samples - on_time, "missed_run_max": run_max, "missed_run_start": run_start,
                 "period_jitter_p99_ms": period_jitter_ms(np.diff(np.asarray(ticks, dtype=np.int64)), self.dt_ns),
-                "tick_lateness_p99_ms": _percentile_ms(lateness, 99)}
+                "tick_lateness_p99_ms": _percentile_ms(lateness, 99),
+                "device_io_p50_ms": _percentile_ms(io, 50), "device_io_p99_ms": _percentile_ms(io, 99),
+                "device_io_max_ms": _percentile_ms(io, 100)}
 
 
 def miss_burst(record: dict, threshold: int) -> str | None:

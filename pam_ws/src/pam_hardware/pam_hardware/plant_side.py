@@ -181,9 +181,13 @@ class PlantSide:
         self._n = n
         self.stamp = self.origin + n * self.dt_ns
         self._ahead = self.stamp + self.dt_ns
-        if self.start_ns is not None:
-            self.loop.tick(self.stamp, t, wall_ns - self.stamp)
-        return self._read(periods)
+        if self.start_ns is None:
+            return self._read(periods)
+        self.loop.tick(self.stamp, t, wall_ns - self.stamp)
+        t = self.clock()
+        state = self._read(periods)
+        self.loop.device(self.stamp, self.clock() - t)      # the device's read of this period
+        return state
 
     def _watch_command(self) -> None:
         if self._stale or self._last_cmd_t is None or self.config.lockstep:
@@ -241,7 +245,7 @@ class PlantSide:
             except DeviceError as exc:
                 self._device_error("write", exc)
             if not self.config.lockstep:
-                self.loop.answer(stamp, t)
+                self.loop.answer(stamp, t, self.clock() - t)
         if self.config.lockstep and stamp == self.stamp:
             self.stamp += self.dt_ns
             self._ahead = self.stamp + self.dt_ns
