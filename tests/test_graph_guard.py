@@ -16,7 +16,7 @@ from pam_contract import contract
 from pam_core import graph_guard
 from pam_core.graph_guard import GraphView, Publisher, appeared, expected, refusal, shown, stack_found
 from pam_core.reference.trajectories import load_set
-from pam_core.trial_lifecycle import TrialLifecycle
+from pam_core.trial_lifecycle import TrialLifecycle, new_trial_id
 
 S = 1_000_000_000
 STACK = {graph_guard.JOINT_STATE: (Publisher("/plant_node", "g1"),),
@@ -135,7 +135,8 @@ class Guarded:
     def run_trial(self, g: GraphView):
         step = self.life.trial_reset(True, g)
         assert step.answer[0], step.answer
-        return self.life.plant_reset_answered(step.reset_plant, {"x1_0": 0.1, "start_ns": self.clock_ns})
+        return self.life.plant_reset_answered(step.reset_plant, {"x1_0": 0.1, "start_ns": self.clock_ns,
+                                                                 "trial_id": new_trial_id()})
 
 
 def test_a_reset_in_a_graph_not_the_stacks_is_refused_with_the_line_and_nothing_changes():

@@ -54,7 +54,7 @@ def test_joint_state_and_valve_command_decoders_accept_or_raise_bad_message(nm, 
         except contract.BadMessage as exc:
             assert exc.kind in contract.BAD_KINDS
         else:
-            assert all(np.isfinite(out[1:]))
+            assert all(np.isfinite(out[1:3]))          # (stamp, two numbers[, the trial id])
 
 
 def outcome(decode, arg):

@@ -398,9 +398,18 @@ def test_each_modbus_fault_puts_the_valves_at_preload_at_once_and_shows_in_diagn
 
 
 @pytest.mark.ros
-def test_a_realtime_trial_through_the_modbus_path_lands_on_pam_offline(tmp_path, ros_domain_id):
-    t = trial_over_modbus(str(tmp_path), MODBUS_RATE_HZ, T=2.0, seed=4, priority=50, timeout_s=0.05)
-    assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []
+def test_a_realtime_trial_through_the_modbus_path_lands_on_pam_offline(tmp_path):
+    # a domain of its own: pam_experiment refuses a domain where the module's earlier tests' nodes
+    # may still be in the graph (the graph guard's start check)
+    from pam_ros.isolation import claim_domain
+
+    claim = claim_domain()
+    try:
+        env = {**os.environ, "ROS_DOMAIN_ID": str(claim.domain_id)}
+        t = trial_over_modbus(str(tmp_path), MODBUS_RATE_HZ, T=2.0, seed=4, priority=50, timeout_s=0.05, env=env)
+        assert leftover_nodes(claim.domain_id, MODBUS_EXECUTABLES) == []
+    finally:
+        claim.release()
     assert t["status"] == "ok", t
     assert t["x1_0"] == pytest.approx(t["x1_0_offline"], abs=5e-7)     # the device's draw 1, to an angle count
     loop, missed = t["loop"], t["filled_samples"]

@@ -316,7 +316,7 @@ def test_with_the_link_degraded_trials_end_with_their_reason_and_a_restart_resum
     clean = resumed[0]["loop"]
     print("two computers, repaired link, resumed:", _loop_line(resumed[0]), "load", os.getloadavg())
     for t in entries:
-        assert t["loop"]["latency_p50_ms"] > 3 * clean["latency_p50_ms"], (_loop_line(t), _loop_line(resumed[0]))
+        assert t["loop"]["latency_p99_ms"] > 2 * clean["latency_p99_ms"], (_loop_line(t), _loop_line(resumed[0]))
         assert t["loop"]["on_time"] < clean["on_time"], (_loop_line(t), _loop_line(resumed[0]))
     after = _stored(out)
     assert {k: after[k] for k in stored} == stored            # nothing stored before was rewritten

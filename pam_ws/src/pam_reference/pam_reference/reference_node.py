@@ -57,6 +57,9 @@ REFERENCE_PARAMS = (
               "the root namespace)", read_only=True),
     ParamSpec("expected_ilc_node", "/ilc_node", "the node that must be the one publisher of pam/valve_command at a "
               "trial reset", read_only=True),
+    ParamSpec("graph_guard", True, "refuse a trial reset unless the graph is the stack's, abort a trial when a "
+              "publisher appears on a loop topic (false: the plant's trial identity and the ILC's source rules "
+              "alone keep strays out)", read_only=True),
     ParamSpec("supervision_margin_s", 5.0, "a trial still without a summary T + this long after its start is "
               "aborted (controller silent); /clock time in lockstep (wall time while it stands still), wall time "
               "in realtime", 0.1, 3600.0),
@@ -79,7 +82,7 @@ class ReferenceNode(Node):
                 load_set(p["trajectories"]), p["T"], dt, p["first_trial"], p["supervision_margin_s"],
                 plant_service=self.plant_reset.srv_name, encode_reference=self._encode_reference,
                 clock=lambda: self.get_clock().now().nanoseconds, wall=time.monotonic, log=node_log(self),
-                reach=sections.reach(p), guard=self._expected_graph())
+                reach=sections.reach(p), guard=self._expected_graph() if p["graph_guard"] else None)
         except (OSError, KeyError, TypeError) as exc:
             raise ValueError(f"trajectories={p['trajectories']!r}: {exc}") from exc
         self._closing = False
@@ -129,7 +132,8 @@ class ReferenceNode(Node):
 
     # -- callbacks ------------------------------------------------------------------------------
     def _on_trial_reset(self, request, response):
-        step = self.lifecycle.trial_reset(self.plant_reset.service_is_ready(), graph.view(self))
+        guarded = self.lifecycle.guard is not None
+        step = self.lifecycle.trial_reset(self.plant_reset.service_is_ready(), graph.view(self) if guarded else None)
         self._do(step)
         response.success, response.message = step.answer
         return response
@@ -154,7 +158,7 @@ class ReferenceNode(Node):
 
     def _check(self) -> None:
         p = self.params
-        if self.lifecycle.phase == "running":         # the graph guard, 10 Hz (off the loop's processes)
+        if self.lifecycle.phase == "running" and self.lifecycle.guard is not None:   # the guard, 10 Hz, off the loop
             self._do(self.lifecycle.graph_check(graph.view(self)))
         self._do(self.lifecycle.tick(self.plant_reset.service_is_ready(), p["plant_reset_timeout_s"],
                                      p["supervision_margin_s"]))

@@ -97,6 +97,9 @@ def source_refusal(publishers, namespace: str):
     return f"not from the stack's reference node {namespace.rstrip('/')}/{REFERENCE_NODE} (publishers: {found})"
 
 
+RUNNING_KEPT = 8           # trials whose running status is kept while their reference may still come
+
+
 @dataclass(frozen=True)
 class ControllerConfig:
     """The fixed facts of a controller side, read from the ILC node's parameter values (the same
@@ -200,6 +203,7 @@ class ControllerSide:
         self.stored = None              # (k, memory) of the newest trial in the store: what a restart loads
         self.store = self._open_store()
         self.status = None
+        self.running = {}               # k -> its newest running status (RUNNING_KEPT trials: a stray's hides none)
         self.references = {}            # k -> (trial id, ReferenceSamples) (the newest only)
         self.trial = None               # the running trial (_LiveTrial), see _maybe_arm
         self.done = set()               # trials already finished here
@@ -323,6 +327,7 @@ class ControllerSide:
             return ()
         first = self.status is None
         self.status = status
+        self._keep_running(status)
         if self.closing:
             return ()
         if first and status["phase"] == "running":
@@ -336,12 +341,25 @@ class ControllerSide:
             out = self._finish("aborted", f"trial reset during the trial: {status.get('reason', '')}")
         return out + self._supersede() + self._maybe_arm()
 
+    def _keep_running(self, status: dict) -> None:
+        """The running statuses heard, by trial: a later status of another trial (a stray's latched
+        one) does not hide the one of the trial whose reference is here; its end (same id) drops it."""
+        k = status["k"]
+        if status["phase"] == "running":
+            self.running.pop(k, None)
+            self.running[k] = status
+            while len(self.running) > RUNNING_KEPT:
+                self.running.pop(next(iter(self.running)))
+        elif k in self.running and self.running[k].get("trial_id") == status.get("trial_id"):
+            del self.running[k]
+
     def _ready(self):
         """The running status and reference of one trial (same k, same trial id), or None."""
-        s = self.status
-        if s is None or s["phase"] != "running" or s["k"] not in self.references:
+        if not self.references:
             return None
-        if self.references[s["k"]][0] != s.get("trial_id", ""):
+        k, (trial_id, _) = next(iter(self.references.items()))
+        s = self.running.get(k)
+        if s is None or s.get("trial_id", "") != trial_id:
             return None
         return s
 
