@@ -181,7 +181,7 @@ def test_the_reference_node_ends_a_trial_before_it_resets_the_plant_on_every_pat
 
 EVENTS = st.one_of(st.tuples(st.just("commands"), st.integers(1, 30)), st.tuples(st.just("reset"), st.just(0)),
                    st.tuples(st.just("running"), st.integers(0, 3)), st.tuples(st.just("end"), st.integers(0, 3)),
-                   st.tuples(st.just("idle"), st.just(0)))
+                   st.tuples(st.just("idle"), st.just(0)), st.tuples(st.just("stray_end"), st.integers(0, 3)))
 
 
 @settings(max_examples=examples(300), deadline=None)
@@ -201,9 +201,12 @@ def test_any_interleaving_refuses_a_reset_exactly_while_a_trial_runs_and_a_refus
         elif kind == "running" and answer is not None:
             side.trial_status(running(arg, answer))
             runs = arg
-        elif kind == "end":
-            side.trial_status({"k": arg, "phase": "ended" if arg % 2 else "aborted"})
+        elif kind == "end":             # the reference node's end of trial k (this reset's trial id)
+            side.trial_status({"k": arg, "phase": "ended" if arg % 2 else "aborted",
+                               "trial_id": answer["trial_id"] if answer else None})
             runs = None if arg == runs else runs
+        elif kind == "stray_end":       # an end of another trial id (a stray): releases nothing
+            side.trial_status({"k": arg, "phase": "aborted", "trial_id": "f" * 16})
         elif kind == "idle":
             side.trial_status({"k": -1, "phase": "idle"})
             runs = None

@@ -237,9 +237,9 @@ def test_a_set_point_beyond_the_register_is_a_write_error_and_the_valves_go_to_p
 
 # -- processes: plant_node over pam_modbus_sim ----------------------------------------------------------
 MODBUS_EXECUTABLES = ("plant_node", "pam_modbus_sim", "reference_node", "ilc_node", "pam_conformance")
-# the rate these tests run the Modbus path at: the highest it sustains on the shared test machine with room
-# (docs/modbus.md has the measured figures)
-MODBUS_RATE_HZ = 500.0
+# the rate these tests run the Modbus path at: inside the whole suite the path sustained about 290 Hz on
+# this machine (500 Hz alone); 200 Hz leaves room (docs/modbus.md has the measured figures)
+MODBUS_RATE_HZ = 200.0
 
 
 def modbus_rig(tmp_path, plant_params=None, sim_args=()):
