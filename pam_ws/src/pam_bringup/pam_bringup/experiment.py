@@ -628,7 +628,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
                                                                   "latency_max_ms", "overruns", "missed",
                                                                   "missed_run_max", "missed_run_start",
-                                                                  "period_jitter_p99_ms", "samples", "warning")}
+                                                                  "period_jitter_p99_ms", "samples", "warning",
+                                                                  "device_io_p50_ms", "device_io_p99_ms",
+                                                                  "device_io_max_ms")}
                                  if loop else None)
                 if loop:
                     entry["loop"]["e1_at_missed_run"] = e1_at_missed_run(trace, loop)
