@@ -361,15 +361,12 @@ class PlantSide:
             return False
         if status.get("start_ns") != self.start_ns:
             return False
-        try:
-            n = int(round(float(status["T"]) / float(status["dt"])))
-        except (KeyError, TypeError, ValueError, OverflowError, ZeroDivisionError):
-            n = None
-        if n is not None and n >= 0 and self._window_n is None:
-            self._window_n = n
+        end = self._window_end(status)
+        if end is not None and self._window_n is None:
+            self._window_n = (end - self.start_ns) // self.dt_ns
             self._close_command_window()
         self._trial = status
-        self._trial_end = self._window_end(status)
+        self._trial_end = end
         self._quiet_until = None
         return self.config.lockstep and status.get("start_ns") == self.stamp
 
