@@ -257,6 +257,11 @@ def test_a_publisher_appearing_during_a_trial_aborts_it_with_the_reason_shown_in
         assert driver.spin_until(lambda: 0 in driver.summaries, 20.0, stack.procs)
         assert driver.summaries[0]["status"] == "aborted" and reason in driver.summaries[0]["reason"]
         assert max(stack.samples) < 3000                  # N = T / dt: the trial never reached its end
+        # the plant heard the abort: valves at preload at once (not after the stale-command watchdog)
+        plant = stack.node("plant_node")
+        assert driver.spin_until(lambda: "trial 0 aborted by the reference node" in plant.log_text(), 10.0,
+                                 stack.procs), plant.log_text()[-1500:]
+        assert "valves at the preload voltage" in plant.log_text().split("trial 0 aborted by the reference node")[1]
 
         def shown_in_diagnostics():
             return [i for i in log.of("reference_node") if i[2].get("graph") == reason]

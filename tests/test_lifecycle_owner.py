@@ -118,6 +118,50 @@ def test_a_trial_stops_running_at_its_end_an_idle_status_or_its_sample_n_and_onl
     assert side.running_trial() is None and side.reset()[0]["reset_index"] == 3
 
 
+def test_an_idle_status_ends_the_hold_only_from_the_status_topics_one_publisher():
+    logs = []
+    side = lockstep_side(logs)
+    start_trial(side, 3)
+    push(side, 5)
+    side.trial_status({"k": -1, "phase": "idle"}, sole_source=False)     # a stray's, beside the reference node
+    assert side.running_trial() == 3 and side.refused["foreign_source"] == 1
+    assert "an idle status while trial 3 runs" in logs[-1]
+    with pytest.raises(ResetRefused):
+        side.reset()
+    side.trial_status({"k": -1, "phase": "idle"}, sole_source=True)      # the one publisher started afresh
+    assert side.running_trial() is None
+
+
+def test_the_running_trials_abort_puts_the_valves_at_preload_at_once_and_refuses_its_later_commands():
+    logs = []
+    side = lockstep_side(logs)
+    answer = start_trial(side, 3)
+    push(side, 5)
+    assert side.backend.u != (U_O, U_O)                                  # the trial's push is on the valves
+    stamp, steps = side.stamp, side.steps
+    side.trial_status({**running(3, answer), "phase": "aborted", "reason": "a new publisher during the trial"})
+    assert side.backend.u == (U_O, U_O) and side.running_trial() is None  # at once: no watchdog time-out
+    assert "trial 3 aborted by the reference node ('a new publisher during the trial')" in logs[-1]
+    for _ in range(3):                                # the controller's commands still in flight: none written
+        assert side.command(side.stamp, U_O + 2.0, U_O - 2.0, side.command_trial) is None
+    assert side.backend.u == (U_O, U_O) and (side.stamp, side.steps) == (stamp, steps)
+    assert side.refused["outside_window"] == 3
+    answer = side.reset()[0]                                             # the next trial runs as any
+    side.trial_status(running(4, answer))
+    push(side, 2)
+    assert side.backend.u == (U_O + 1.0, U_O - 1.0) and side.running_trial() == 4
+
+
+def test_an_abort_of_another_trial_or_after_the_end_moves_no_valve():
+    side = lockstep_side()
+    answer = start_trial(side, 3)
+    push(side, 5)
+    u = side.backend.u
+    side.trial_status({**running(3, answer), "phase": "aborted", "trial_id": "0" * 16})   # another plant's trial
+    side.trial_status({**running(2, answer), "phase": "aborted"})                         # another k
+    assert side.backend.u == u and side.running_trial() == 3
+
+
 def test_realtime_a_trial_stops_running_by_the_plants_own_clock_whoever_is_gone():
     """Realtime: the grid runs on without any command, so a trial whose reference node and controller
     are gone stops running T after its start (the stale-command duty has put the valves at preload)."""

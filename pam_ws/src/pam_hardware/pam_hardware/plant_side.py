@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 from pam_core import sections
 from pam_core.loop_stats import LoopStats, TrialLoop
+from pam_core.params import quote
 from pam_core.refusals import RefusalLog, quiet
 from pam_core.trial_lifecycle import END_PHASES, new_trial_id
 from pam_hardware.backend import DeviceBackend, DeviceError
@@ -279,8 +280,8 @@ class PlantSide:
         """A command of the current trial answering a state after its last sample (a read that
         stalled past it): refused, and the trial is over: valves at preload, as its last answer
         puts them; its arrival still counts in the loop figures (realtime)."""
-        self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's last sample "
-                                      f"{self._hi} ns; valves at the preload voltage {self.config.u_o} V")
+        self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's end (its last sample "
+                                      f"or its abort) {self._hi} ns; valves at the preload voltage {self.config.u_o} V")
         if not self.config.lockstep:
             self.loop.answer(stamp, self.clock())
         if self._u != (self.config.u_o, self.config.u_o) and not self._closed:
@@ -346,17 +347,31 @@ class PlantSide:
         self._lo, self._hi, self._window_n = self.start_ns, _NO_END, None
 
     # -- trial status, loop figures ----------------------------------------------------------------
-    def trial_status(self, status: dict) -> bool:
+    def trial_status(self, status: dict, sole_source: bool = True) -> bool:
         """The trial status the reference node latches; True when (lockstep) the state of the
         trial's sample 0 should go out again now (the ILC arms on this status).  Only a status of
         the current trial (its id) is taken: the running one (of this reset's start_ns) gives the
-        command window's end and opens the lifecycle's hold; its end (ended/aborted) releases it."""
+        command window's end and opens the lifecycle's hold; its end (ended/aborted) releases it.
+        An aborted status while the trial runs closes its command window and puts the valves at
+        preload at once (the reference node's abort: the graph guard, a cancel), not after the
+        stale-command watchdog's time-out.  An idle status (a reference node that started afresh
+        runs no trial) releases the hold only when ``sole_source``: the status topic has that one
+        publisher (plant_node counts them), so that a stray's idle status ends nothing."""
         phase = status.get("phase")
         current = self.trial_id is not None and status.get("trial_id") == self.trial_id
         ends = (phase in END_PHASES and current and self._trial is not None
                 and status.get("k") == self._trial.get("k"))
-        if ends or phase == "idle":     # its end heard (idle: a reference node that started afresh)
+        if ends:
+            if phase == "aborted" and self.running_trial() is not None:
+                self._aborted(status)
             self._trial_end = None
+        elif phase == "idle" and self._trial_end is not None:
+            if sole_source:
+                self._trial_end = None
+            else:
+                self.refuse("foreign_source", f"an idle status while trial {self._trial.get('k')} runs, with more "
+                                              f"than one publisher on the status topic: ignored (the trial's end "
+                                              f"comes from its own reference node)", what="trial status")
         if phase != "running" or not current:
             return False
         if status.get("start_ns") != self.start_ns:
@@ -369,6 +384,18 @@ class PlantSide:
         self._trial_end = end
         self._quiet_until = None
         return self.config.lockstep and status.get("start_ns") == self.stamp
+
+    def _aborted(self, status: dict) -> None:
+        """The running trial aborted by its reference node: no later command of it is written (the
+        window ends at the last accepted one: outside_window), the valves at preload now, logged."""
+        self._hi = (self._lo if self.first_answer is not None else self.start_ns) - 1    # an empty window
+        self._trial_end = None
+        if not self._closed:
+            if self._u != (self.config.u_o, self.config.u_o):
+                self._preload()
+            self.log("warning", f"trial {status.get('k')} aborted by the reference node "
+                                f"({quote(status.get('reason'))}): valves at the preload voltage "
+                                f"{self.config.u_o} V, its later commands refused")
 
     def _window_end(self, status: dict):
         """The stamp of a running status's sample N (start_ns + round(T / dt) periods), None when
