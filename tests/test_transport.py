@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -117,3 +118,40 @@ def test_a_joining_participant_hears_a_running_publisher_within_1_2_seconds(ros_
     finally:
         beacon.kill()
         beacon.wait()
+
+
+@pytest.mark.ros
+def test_a_closed_driver_that_had_spun_leaves_the_graph_of_its_domain(ros_domain_id):
+    """A Driver (pam_experiment's node, and every process test's) closed in a process that lives on
+    is gone from the graph: no node of its name, none of its endpoints, for whatever later claims the
+    domain (a graph guard reading it would otherwise see a stray publisher)."""
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    from pam_bringup.experiment import Driver
+    from pam_contract import contract
+
+    peek_context = rclpy.Context()
+    rclpy.init(context=peek_context)
+    peek = rclpy.create_node("graph_peek", context=peek_context)
+    driver = None
+    try:
+        driver = Driver("closed_driver_test")
+        driver.node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
+        driver.node.create_subscription(JointState, contract.JOINT_STATE, lambda msg: None, contract.LOOP_QOS)
+
+        def seen():
+            return "closed_driver_test" in [n for n, _ in peek.get_node_names_and_namespaces()]
+        assert driver.spin_until(seen, 20.0, [])            # discovered, and the driver's executor has spun
+        driver.close()
+        driver = None
+        deadline = time.monotonic() + 10.0
+        while seen() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not seen(), peek.get_node_names_and_namespaces()
+        assert peek.get_publishers_info_by_topic("/" + contract.VALVE_COMMAND) == []
+    finally:
+        if driver is not None:
+            driver.close()
+        peek.destroy_node()
+        rclpy.try_shutdown(context=peek_context)

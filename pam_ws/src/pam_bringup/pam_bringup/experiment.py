@@ -399,10 +399,8 @@ class Driver:
                 self.spin_until(lambda: False, 0.2)      # the reference may not see the plant yet
 
     def close(self) -> None:
-        try:
-            self.node.destroy_node()
-        finally:
-            self.rclpy.try_shutdown(context=self.context)
+        from pam_ros import graph
+        graph.leave(self.executor, self.node, self.rclpy, self.context)
 
 
 # -- the experiment --------------------------------------------------------------------------------

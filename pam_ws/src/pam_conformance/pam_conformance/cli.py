@@ -285,10 +285,8 @@ class Conformance:
         return rows
 
     def close(self) -> None:
-        try:
-            self.node.destroy_node()
-        finally:
-            self.rclpy.try_shutdown(context=self.context)
+        from pam_ros import graph
+        graph.leave(self.executor, self.node, self.rclpy, self.context)
 
 
 def parse(argv):

@@ -119,8 +119,7 @@ class PlantNode(Node):
         # the serialized command (pam_contract.cdr): no message object per period
         self._command_sub = self.create_subscription(JointState, contract.VALVE_COMMAND, self._on_command,
                                                      contract.LOOP_QOS, raw=True)
-        self._status_sub = self.create_subscription(String, contract.TRIAL_STATUS, self._on_status,
-                                                    contract.LATCHED_QOS)
+        self._status_sub = self.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
         self.create_service(Trigger, contract.PLANT_RESET, self._on_reset)
         self.diagnostics = diagnostics.NodeDiagnostics(self, "joint", self._diagnostics, PLANT_THRESHOLDS)
         if self.lockstep:
@@ -210,8 +209,7 @@ class PlantNode(Node):
             self.side.refuse(exc.kind, str(exc), what="trial status")
             return
         self._status = status
-        # an idle status ends a running trial's hold only from the topic's one publisher (PlantSide)
-        sole = status.get("phase") != "idle" or self._status_sub.get_publisher_count() <= 1
+        sole = status.get("phase") != "idle" or self._status_sub.get_publisher_count() <= 1   # PlantSide: idle
         if self.side.trial_status(status, sole_source=sole):
             self._publish(self.side.read_again())      # the ILC arms on this status: sample 0 again now
 

@@ -85,3 +85,18 @@ def survey_domain(wait_s: float = SURVEY_S, node_name: str = "pam_domain_survey"
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def leave(executor, node, rclpy, context) -> None:
+    """``node`` and its DDS participant gone from the graph, in a process that lives on (a test
+    run, a tool driving an experiment): the executor lets go of the node first (an EventsExecutor
+    that has spun keeps a node it holds alive through destroy_node: still in the graph, with its
+    publishers and subscriptions, of whatever later claims this domain), then the node, then the
+    context."""
+    try:
+        try:
+            executor.shutdown(timeout_sec=1.0)
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
