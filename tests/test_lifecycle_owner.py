@@ -232,22 +232,25 @@ EVENTS = st.one_of(st.tuples(st.just("commands"), st.integers(1, 30)), st.tuples
 @given(st.lists(EVENTS, max_size=40))
 def test_any_interleaving_refuses_a_reset_exactly_while_a_trial_runs_and_a_refused_one_spends_no_draw(events):
     """Commands, hand resets and the reference node's statuses in any order: a reset is refused
-    exactly while the trial of the last reset's running status is neither ended (its k, or idle)
-    nor past its sample N, and so is a set of valve_v_max; a refused reset leaves the stamp, the
+    exactly while the trial of the last reset's running status is neither ended (its k, or idle;
+    a running status heard after its end arms nothing) nor past its sample N, and so is a set of valve_v_max; a refused reset leaves the stamp, the
     joint and the reset index as they were, and the accepted ones draw the seeded starts 0, 1, 2, ...
     in order, as if the refused ones had never been called."""
     side, draws = lockstep_side(), SimBackend(dt=DT, seed=3)
-    answer, runs, since = None, None, 0         # the last accepted reset; the k running on it; commands since
+    # the last accepted reset; the k running on it; commands since; the k of the last running status
+    # taken on it (an idle status releases the hold but not that); that trial's end heard (for good)
+    answer, runs, since, armed, ended = None, None, 0, None, False
     for kind, arg in events:
         if kind == "commands":
             push(side, arg)
             since += arg
         elif kind == "running" and answer is not None:
             side.trial_status(running(arg, answer))
-            runs = arg
+            runs, armed = (runs, armed) if ended else (arg, arg)
         elif kind == "end":             # the reference node's end of trial k (this reset's trial id)
             side.trial_status({"k": arg, "phase": "ended" if arg % 2 else "aborted",
                                "trial_id": answer["trial_id"] if answer else None})
+            ended = ended or arg == armed
             runs = None if arg == runs else runs
         elif kind == "stray_end":       # an end of another trial id (a stray): releases nothing
             side.trial_status({"k": arg, "phase": "aborted", "trial_id": "f" * 16})
@@ -265,7 +268,7 @@ def test_any_interleaving_refuses_a_reset_exactly_while_a_trial_runs_and_a_refus
             else:
                 answer = side.reset()[0]
                 assert (answer["x1_0"], answer["x2_0"]) == draws.home(0.7, 1.0)    # the next seeded draw
-                runs, since = None, 0
+                runs, since, armed, ended = None, 0, None, False
 
 
 # -- the parameters, ROS-free -------------------------------------------------------------------

@@ -24,7 +24,8 @@ pytestmark = pytest.mark.ros
 def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_trials_only(tmp_path, ros_domain_id,
                                                                                            ros_stack, sig):
     cfg = load_config(None, trials=2, seed=3)
-    cfg.spec = TrialSpec(T=1.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
+    # 3 s: the signal lands mid-trial even when this process reads the commands late on a loaded host
+    cfg.spec = TrialSpec(T=3.0, dt=1e-3, t_delta=0.5, b_eps=0.15)
     # SCHED_FIFO as a rig runs the loop (where permitted): trial 0 must complete on a loaded host too
     params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
     params["ilc_node"].update(auto_advance=False, sensor_timeout_s=5.0)

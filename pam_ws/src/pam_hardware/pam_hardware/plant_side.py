@@ -134,6 +134,7 @@ class PlantSide:
         self.stats = LoopStats(None if config.lockstep else config.dt, clock=clock)
         self._trial = None
         self._trial_end = None          # stamp of the running trial's sample N (None: none runs, or its end heard)
+        self._ended = None              # the trial id whose end was heard (its running status is taken no more)
         self._emitted = set()
         self._settling, self._settled = None, 0     # the trial whose end is settling, ticks since
         self._quiet_until = None        # loop_figures: no record is due before the grid passes this stamp
@@ -351,8 +352,8 @@ class PlantSide:
         """The trial status the reference node latches; True when (lockstep) the state of the
         trial's sample 0 should go out again now (the ILC arms on this status).  Only a status of
         the current trial (its id) is taken: the running one (of this reset's start_ns) gives the
-        command window's end and opens the lifecycle's hold; its end (ended/aborted) releases it.
-        An aborted status while the trial runs closes its command window and puts the valves at
+        command window's end and opens the lifecycle's hold; its end (ended/aborted) releases it for
+        good (a running status of that trial heard after its end, a replay, arms nothing).  An aborted status while the trial runs closes its command window and puts the valves at
         preload at once (the reference node's abort: the graph guard, a cancel), not after the
         stale-command watchdog's time-out.  An idle status (a reference node that started afresh
         runs no trial) releases the hold only when ``sole_source``: the status topic has that one
@@ -362,6 +363,8 @@ class PlantSide:
         ends = (phase in END_PHASES and current and self._trial is not None
                 and status.get("k") == self._trial.get("k"))
         if ends:
+            if self._trial.get("start_ns") == self.start_ns:
+                self._ended = self.trial_id     # its end heard: no running status of it arms the hold again
             if phase == "aborted" and self.running_trial() is not None:
                 self._aborted(status)
             self._trial_end = None
@@ -372,7 +375,7 @@ class PlantSide:
                 self.refuse("foreign_source", f"an idle status while trial {self._trial.get('k')} runs, with more "
                                               f"than one publisher on the status topic: ignored (the trial's end "
                                               f"comes from its own reference node)", what="trial status")
-        if phase != "running" or not current:
+        if phase != "running" or not current or self.trial_id == self._ended:
             return False
         if status.get("start_ns") != self.start_ns:
             return False
