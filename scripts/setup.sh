@@ -30,6 +30,9 @@ else
   echo "[setup] requirements already installed in $VENV"
 fi
 export PATH="$VENV/bin:$PATH"
+# the venv is the prefix of the ROS wheels: ament_index and the rosidl build of pam_interfaces look
+# for packages in AMENT_PREFIX_PATH, and colcon build needs it there before it starts
+case ":${AMENT_PREFIX_PATH:-}:" in *":$VENV:"*) ;; *) export AMENT_PREFIX_PATH="${AMENT_PREFIX_PATH:+$AMENT_PREFIX_PATH:}$VENV" ;; esac
 # one build at a time in this checkout (two shells sourcing this at once must not interleave);
 # the stamp is taken before building, so a file edited during a build makes the next source build
 ( flock 9
@@ -55,7 +58,7 @@ export PATH="$VENV/bin:$PATH"
 set +u
 # shellcheck disable=SC1091
 source "$PAM_ROOT/pam_ws/install/setup.bash"
-export AMENT_PREFIX_PATH="$AMENT_PREFIX_PATH:$VENV"
+case ":$AMENT_PREFIX_PATH:" in *":$VENV:"*) ;; *) export AMENT_PREFIX_PATH="$AMENT_PREFIX_PATH:$VENV" ;; esac
 export PAM_ROOT
 # `ros2 run PKG EXE` is not installable here: put every package's lib/PKG on PATH instead, so
 # `EXE` runs the very file `ros2 run PKG EXE` would (see scripts/ros2run for the same by name).
