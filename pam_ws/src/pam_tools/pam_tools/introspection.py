@@ -1,7 +1,7 @@
 """Messages as data, without ROS: the pieces `pam_topic` is made of.
 
 * :func:`import_message_type` turns ``pkg/msg/Type`` (what the graph reports) into the class,
-  :func:`import_service_type` ``pkg/srv/Type``;
+  :func:`import_service_type` ``pkg/srv/Type``, :func:`import_action_type` ``pkg/action/Type``;
 * :func:`message_to_dict` walks any generated message through ``get_fields_and_field_types()``
   (fields in .msg order) into plain Python values, which :func:`to_yaml` prints the way
   ``ros2 topic echo`` does; :func:`select_field` is ``--field a.b``;
@@ -21,7 +21,7 @@ import yaml
 
 from pam_core.params import quote
 
-TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(?:(msg|srv)/)?([A-Z][A-Za-z0-9_]*)$")
+TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(?:(msg|srv|action)/)?([A-Z][A-Za-z0-9_]*)$")
 FLOAT_TYPES = {"float", "double", "long double", "float32", "float64"}
 INT_TYPES = {"char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64",
              "short", "unsigned short", "long", "unsigned long", "long long", "unsigned long long"}
@@ -38,8 +38,13 @@ def import_service_type(type_name: str):
     return _import_interface(type_name, "srv")
 
 
+def import_action_type(type_name: str):
+    """The action class of ``pkg/action/Type`` (or ``pkg/Type``): ``.Goal``, ``.Result``, ``.Feedback``."""
+    return _import_interface(type_name, "action")
+
+
 def _import_interface(type_name: str, kind: str):
-    what = {"msg": "message", "srv": "service"}[kind]
+    what = {"msg": "message", "srv": "service", "action": "action"}[kind]
     m = TYPE_RE.match(type_name.strip())
     if not m or m.group(2) not in (None, kind):
         raise ValueError(f"{type_name!r} is not a {what} type (expected pkg/{kind}/Type)")
@@ -49,7 +54,8 @@ def _import_interface(type_name: str, kind: str):
     except ImportError as exc:
         raise ValueError(f"{what} package {pkg!r} is not installed ({exc})") from exc
     cls = getattr(module, name, None)
-    ok = is_message_class(cls) if kind == "msg" else is_message_class(getattr(cls, "Request", None))
+    part = {"msg": None, "srv": "Request", "action": "Goal"}[kind]
+    ok = is_message_class(cls if part is None else getattr(cls, part, None))
     if cls is None or not ok:
         raise ValueError(f"{pkg}/{kind} has no {what} {name!r}")
     return cls

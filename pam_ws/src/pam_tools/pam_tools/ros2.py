@@ -12,6 +12,11 @@ output formats (ros2cli is not installable here; docs/tools.md lists what differ
     pam_ros2 param set NODE NAME VALUE [--timeout S]
     pam_ros2 param dump NODE [--timeout S]        (> file.yaml; the node takes it back with --params-file)
     pam_ros2 param describe NODE NAME ... [--timeout S]
+    pam_ros2 action list|info|type|send_goal ...        (pam_tools.action)
+    pam_ros2 interface list [-m] [-s] [-a]
+    pam_ros2 interface show TYPE [--all-comments | --no-comments]     (TYPE "-": read from stdin)
+    pam_ros2 interface packages [-m] [-s] [-a]
+    pam_ros2 interface package PACKAGE
 
 Exit status 0; 1 with one line on stderr when the graph lacks or refuses something (node or
 service not found within the timeout, parameter refused: the node's reason); 2 for bad input
@@ -20,6 +25,7 @@ service not found within the timeout, parameter refused: the node's reason); 2 f
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import sys
 import time
@@ -32,7 +38,7 @@ from rclpy.parameter import parameter_value_to_python
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from pam_core import yaml_input
-from pam_tools import topic
+from pam_tools import action, interfaces, topic
 from pam_tools.introspection import fill_message, import_service_type
 from pam_tools.tool import SPIN_TIME, GraphTool, ToolError, UsageError, add_list_arguments, positive, run
 
@@ -339,6 +345,79 @@ class ParamVerbs(GraphVerbs):
         return 0
 
 
+class InterfaceVerbs:
+    """`ros2 interface`: the installed definitions (pam_tools.interfaces); no node, no graph."""
+
+    KIND_TITLES = (("msg", "Messages"), ("srv", "Services"), ("action", "Actions"))
+
+    def __init__(self, prog: str):
+        self.out = sys.stdout
+
+    @classmethod
+    def kinds(cls, args) -> list:
+        """The kinds -m / -s / -a select (all three without them)."""
+        chosen = [k for k, on in (("msg", args.only_msgs), ("srv", args.only_srvs), ("action", args.only_actions))
+                  if on]
+        return chosen or [k for k, _ in cls.KIND_TITLES]
+
+    def cmd_list(self, args) -> int:
+        wanted = self.kinds(args)
+        text = ""
+        for kind, title in self.KIND_TITLES:
+            if kind in wanted:
+                text += f"{title}:\n" + "".join(f"    {pkg}/{name}\n" for pkg, names in interfaces.interfaces((kind,)).items()
+                                                for name in names)
+        self.out.write(text)
+        return 0
+
+    def cmd_packages(self, args) -> int:
+        self.out.write("".join(f"{pkg}\n" for pkg in interfaces.interfaces(tuple(self.kinds(args)))))
+        return 0
+
+    def cmd_package(self, args) -> int:
+        found = self.lookup(lambda: interfaces.interfaces(packages=[args.package_name]))
+        self.out.write("".join(f"{pkg}/{name}\n" for pkg, names in found.items() for name in names))
+        return 0
+
+    def cmd_show(self, args) -> int:
+        name = sys.stdin.readline().strip() if args.type == "-" else args.type
+        if not name:
+            raise UsageError("the passed value is empty")
+        lines = self.lookup(lambda: interfaces.show_lines(name, comments=not args.no_comments,
+                                                          nested_comments=args.all_comments))
+        self.out.write("".join(f"{line}\n" for line in lines))
+        return 0
+
+    @staticmethod
+    def lookup(find):
+        try:
+            return find()
+        except interfaces.InterfaceLookupError as exc:
+            raise ToolError(str(exc)) from None
+
+    def close(self) -> None:
+        pass
+
+
+def run_without_graph(verbs_cls, args, verb: str) -> int:
+    """``verbs_cls(PROG).cmd_<args.command>(args)`` without rclpy (the interface verbs): a
+    ToolError is one line on stderr and its status, a closed stdout ends it with 0."""
+    try:
+        return getattr(verbs_cls(PROG), f"cmd_{args.command}")(args) or 0
+    except ToolError as exc:
+        print(f"{verb}: {exc}", file=sys.stderr)
+        return exc.status
+    except BrokenPipeError:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _add_kind_filters(p) -> None:
+    p.add_argument("-m", "--only-msgs", action="store_true", help="only message types")
+    p.add_argument("-s", "--only-srvs", action="store_true", help="only service types")
+    p.add_argument("-a", "--only-actions", action="store_true", help="only action types")
+
+
 # -- command line ------------------------------------------------------------------------------
 
 def _timeout(p, default: float = DEFAULT_TIMEOUT, what: str = "the node") -> None:
@@ -353,7 +432,8 @@ def _spin_time(p) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="The ros2 node/topic/service/param verbs on a "
                                      "running ROS 2 graph (ros2cli's names and output formats).")
-    groups = parser.add_subparsers(dest="group", required=True, metavar="{node,topic,service,param}")
+    groups = parser.add_subparsers(dest="group", required=True,
+                                   metavar="{node,topic,service,param,action,interface}")
 
     g = groups.add_parser("node", help="nodes of the graph")
     g.set_defaults(tool=NodeVerbs)
@@ -414,12 +494,32 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("dump", help="all parameters of a node as a params YAML file (to stdout)")
     p.add_argument("node_name")
     _timeout(p)
+
+    g = groups.add_parser("action", help="actions")
+    g.set_defaults(tool=action.ActionVerbs)
+    action.add_verbs(g.add_subparsers(dest="command", required=True))
+
+    g = groups.add_parser("interface", help="the installed message, service and action types")
+    g.set_defaults(tool=InterfaceVerbs)
+    sub = g.add_subparsers(dest="command", required=True)
+    _add_kind_filters(sub.add_parser("list", help="every installed interface type"))
+    p = sub.add_parser("show", help="a type's definition (nested types expanded)")
+    p.add_argument("type", help="pkg/msg/Type, pkg/srv/Type or pkg/action/Type; - reads it from stdin")
+    comments = p.add_mutually_exclusive_group()
+    comments.add_argument("--all-comments", action="store_true", help="also the nested definitions' comments")
+    comments.add_argument("--no-comments", action="store_true", help="no comments and no blank lines")
+    _add_kind_filters(sub.add_parser("packages", help="packages with interface types"))
+    p = sub.add_parser("package", help="the interface types of one package")
+    p.add_argument("package_name")
     return parser
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    return run(PROG, args.tool, args, f"{PROG} {args.group} {args.command}")
+    verb = f"{PROG} {args.group} {args.command}"
+    if args.tool is InterfaceVerbs:
+        return run_without_graph(InterfaceVerbs, args, verb)
+    return run(PROG, args.tool, args, verb)
 
 
 if __name__ == "__main__":
