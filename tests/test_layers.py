@@ -23,6 +23,7 @@ SRC = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src")
 LAYERS = (                                         # bottom up
     ("core", ("pam_core",)),
     ("hardware", ("pam_hardware",)),
+    ("interfaces", ("pam_interfaces",)),
     ("contract", ("pam_contract",)),
     ("ROS helpers", ("pam_ros",)),
     ("node shells", ("pam_plant", "pam_reference", "pam_ilc")),

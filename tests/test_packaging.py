@@ -1,5 +1,6 @@
 """Every ament_python package is real: it declares what it imports, installs its scripts where
-`ros2 run` looks for them, and carries its ament index marker."""
+`ros2 run` looks for them, and carries its ament index marker; the interface package builds with
+rosidl as a member of rosidl_interface_packages."""
 import ast
 import configparser
 import os
@@ -9,7 +10,9 @@ import pytest
 
 SRC = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src")
 INSTALL = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "install")
-PACKAGES = sorted(d for d in os.listdir(SRC) if os.path.isfile(os.path.join(SRC, d, "package.xml")))
+WORKSPACE = sorted(d for d in os.listdir(SRC) if os.path.isfile(os.path.join(SRC, d, "package.xml")))
+PACKAGES = [d for d in WORKSPACE if os.path.isfile(os.path.join(SRC, d, "setup.py"))]      # ament_python
+INTERFACES = "pam_interfaces"
 ROS_MODULES = {"rclpy", "rcl_interfaces", "builtin_interfaces", "ament_index_python"}
 PYTHON_KEYS = {"numpy": "python3-numpy", "scipy": "python3-scipy", "yaml": "python3-yaml",
                "matplotlib": "python3-matplotlib"}
@@ -31,13 +34,30 @@ def imported_top_levels(pkg: str) -> set:
 
 def rosdep_key(module: str):
     """The package.xml key a module needs, or None for the standard library and the package itself."""
-    if module in PACKAGES or module in ROS_MODULES or module.endswith(("_msgs", "_srvs")):
+    if module in WORKSPACE or module in ROS_MODULES or module.endswith(("_msgs", "_srvs", "_interfaces")):
         return module
     return PYTHON_KEYS.get(module)
 
 
-def test_the_workspace_has_the_three_required_packages():
+def test_the_workspace_has_the_three_required_packages_and_the_interface_package():
     assert {"pam_plant", "pam_reference", "pam_ilc"} <= set(PACKAGES)
+    assert set(WORKSPACE) - set(PACKAGES) == {INTERFACES}
+
+
+def test_the_interface_package_is_an_ament_cmake_rosidl_package_whose_types_are_installed():
+    xml = ET.parse(os.path.join(SRC, INTERFACES, "package.xml")).getroot()
+    assert xml.get("format") == "3" and xml.findtext("name") == INTERFACES
+    assert xml.find("export/build_type").text == "ament_cmake"
+    assert xml.findtext("member_of_group") == "rosidl_interface_packages"
+    assert {"ament_cmake", "rosidl_default_generators"} <= {e.text for e in xml.findall("buildtool_depend")}
+    cmake = open(os.path.join(SRC, INTERFACES, "CMakeLists.txt")).read()
+    listed = sorted(line.strip().strip('"') for line in cmake.splitlines() if line.strip().startswith('"'))
+    files = sorted(f"{kind}/{f}" for kind in ("msg", "srv", "action")
+                   if os.path.isdir(os.path.join(SRC, INTERFACES, kind))
+                   for f in os.listdir(os.path.join(SRC, INTERFACES, kind)))
+    assert listed == files                       # every definition is generated, and only those
+    for f in files:                              # and the colcon build the tests run against installed it
+        assert os.path.isfile(os.path.join(INSTALL, INTERFACES, "share", INTERFACES, f))
 
 
 @pytest.mark.parametrize("pkg", PACKAGES)

@@ -4,7 +4,7 @@
   <name>pam_interfaces</name>
   <version>0.1.0</version>
   <description>The typed messages and the action of the pam trial protocol: the trial status, the trial summary with the loop figures of both ends, the plant's loop figures, and a run of trials (docs/interfaces.md).</description>
-  <maintainer email="dev@pam.invalid">pam-dev</maintainer>
+  <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>

@@ -24,4 +24,4 @@ ControllerLoop[<=1] controller_loop   # the controller's loop figures (empty: no
 Verdict[<=1] verdict                  # both sides of the verdict (empty on the topic: the verdict is the experiment's)
 bool plant_loop_due                   # the plant's loop figures belong to this trial (a realtime trial of pam_experiment)
 PlantLoop[<=1] plant_loop             # the plant's loop figures (empty while due: they were not heard)
-float64 e1_at_missed_run              # rad: |e1| at the start of the longest missed run; NaN when none (summary.json: loop.e1_at_missed_run)
+float64 e1_at_missed_run              # rad: max |e1| over the longest missed run and the 50 samples after it; NaN when none missed (summary.json: loop.e1_at_missed_run)
