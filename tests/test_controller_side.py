@@ -507,13 +507,15 @@ def test_after_a_trial_not_stored_the_side_teaches_on_from_the_stored_memory_as_
 
 
 # -- refusals -----------------------------------------------------------------------------------
-def test_a_trial_status_that_is_not_a_json_record_is_counted_as_record():
-    from pam_contract import contract
+def test_a_trial_status_that_is_no_record_is_counted_as_record():
+    from pam_contract import contract, records
 
     s = Side(late=True)
-    for text in ("{not json", "[1, 2]", '{"k": 0, "phase": NaN}'):
+    for field, value in (("phase", 4), ("phase", 255), ("reference", "x" * (records.TEXT_MAX + 1))):
+        msg = records.status_msg(running(0))
+        setattr(msg, field, value)
         with pytest.raises(contract.BadMessage) as bad:
-            contract.json_from(text)                        # the node's decoding
+            records.status_from(msg)                        # the node's decoding
         s.side.refuse("trial status", bad.value.kind, str(bad.value))
     s.side.trial_status({"k": 0})                           # JSON, but not a status: the side's own rule
     s.side.trial_status({"k": 0, "phase": "running"})       # running without start_ns, T, dt

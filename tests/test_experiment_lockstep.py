@@ -66,6 +66,21 @@ def test_lockstep_summary_json_and_traces_are_in_the_offline_format(lockstep_and
             np.testing.assert_allclose(node[f], off[f], rtol=1e-12, atol=1e-15, err_msg=f"trial {k} field {f}")
 
 
+def test_every_trial_entry_of_summary_json_is_one_trial_summary_message_and_back(lockstep_and_offline):
+    """No field of summary.json's entry is missing from the typed message (pam_contract.records)."""
+    from pam_contract import records
+    from pam_core import strict_json
+
+    out, _, _, _ = lockstep_and_offline
+    with open(os.path.join(out, "summary.json")) as fh:
+        entries = json.load(fh)["trials"]
+    for entry in entries:
+        msg = records.summary_msg(entry)
+        assert msg.verdict[0].lifecycle_status == "ended" and msg.controller_loop[0].states == entry["ilc_states"]
+        assert not msg.plant_loop_due and "loop" not in entry              # lockstep: no plant loop figures
+        assert strict_json.dumps(records.summary_from(msg)) == strict_json.dumps(entry)
+
+
 def test_lockstep_writes_the_weights_the_offline_controller_learned(lockstep_and_offline):
     out, _, _, ctrl = lockstep_and_offline
     store = WeightStore(os.path.join(out, "weights"))

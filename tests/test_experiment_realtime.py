@@ -12,6 +12,8 @@ import pytest
 
 from pam_bringup.experiment import node_parameters, run
 from pam_bringup.processes import leftover_nodes
+from pam_contract import records
+from pam_core import strict_json
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
@@ -57,7 +59,11 @@ def test_realtime_trial_is_close_to_offline_and_reports_its_loop(tmp_path):
     assert 0.0 < loop["latency_p50_ms"] <= loop["latency_p99_ms"]
     assert loop["overruns"] >= 0
     with open(os.path.join(tmp_path, "summary.json")) as fh:
-        assert json.load(fh)["trials"][0]["loop"] == loop
+        entry = json.load(fh)["trials"][0]
+    assert entry["loop"] == loop
+    msg = records.summary_msg(entry)           # the file entry is one typed message, field for field
+    assert msg.plant_loop_due and msg.plant_loop[0].on_time == loop["on_time"]
+    assert strict_json.dumps(records.summary_from(msg)) == strict_json.dumps(entry)
     assert summary["mode"] == "realtime"
     assert leftover_nodes(summary["domain_id"]) == []
 

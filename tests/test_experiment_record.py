@@ -14,7 +14,7 @@ import yaml
 
 from pam_bringup.experiment import LOOP_TOPICS, run
 from pam_bringup.processes import leftover_nodes
-from pam_contract import contract
+from pam_contract import contract, records
 from pam_ros import diagnostics
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
@@ -91,12 +91,12 @@ def test_one_reference_and_one_summary_per_trial_equal_to_summary_json(recorded)
         want = cfg.trajectories.samples(r["k"], T, 1e-3)
         assert r["reference"] == want.name and len(r["x1d"]) == cfg.spec.samples
         np.testing.assert_allclose(r["x1d"], want.x1d, rtol=0, atol=1e-15)
-    summaries = [contract.json_from(m) for _, m in bag["/pam/trial/summary"]]
+    summaries = [records.summary_from(m) for _, m in bag["/pam/trial/summary"]]
     assert [s["k"] for s in summaries] == list(range(TRIALS))
     for got, entry in zip(summaries, summary["trials"]):
         for key in ("x1_0", "J", "max_e1", "rms_e1", "status", "saturated"):
             assert got[key] == entry[key], key
-    phases = [(s["k"], s["phase"]) for s in map(contract.json_from, (m for _, m in bag["/pam/trial/status"]))]
+    phases = [(s["k"], s["phase"]) for s in map(records.status_from, (m for _, m in bag["/pam/trial/status"]))]
     for k in range(TRIALS):
         assert (k, "running") in phases and (k, "ended") in phases
         assert phases.index((k, "running")) < phases.index((k, "ended"))

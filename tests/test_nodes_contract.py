@@ -18,12 +18,12 @@ EXPECTED_TOPICS = {
     "/pam/joint_state": "sensor_msgs/msg/JointState",
     "/pam/valve_command": "sensor_msgs/msg/JointState",
     "/pam/reference": "trajectory_msgs/msg/JointTrajectory",
-    "/pam/trial/status": "std_msgs/msg/String",
+    "/pam/trial/status": "pam_interfaces/msg/TrialStatus",
     "/pam/ilc/state": "sensor_msgs/msg/JointState",
-    "/pam/trial/summary": "std_msgs/msg/String",
+    "/pam/trial/summary": "pam_interfaces/msg/TrialSummary",
     "/pam/ilc/trace": "std_msgs/msg/Float64MultiArray",
     "/pam/ilc/signals": "std_msgs/msg/Float64MultiArray",
-    "/pam/plant/loop": "std_msgs/msg/String",
+    "/pam/plant/loop": "pam_interfaces/msg/PlantLoop",
     "/clock": "rosgraph_msgs/msg/Clock",
 }
 EXPECTED_SERVICES = {"/pam/plant/reset": "std_srvs/srv/Trigger", "/pam/trial/reset": "std_srvs/srv/Trigger"}

@@ -21,6 +21,7 @@ import cli_run
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, clean_shared_memory, executable, ros_args, stop_all
 from pam_contract import contract
+from pam_interfaces.msg import TrialStatus
 
 pytestmark = pytest.mark.ros
 
@@ -86,11 +87,12 @@ def one_line_error(out: subprocess.CompletedProcess, status: int, *words: str) -
 
 
 def trial_status(k_at_least: int) -> dict:
-    """The latched trial status once it is about trial ``k_at_least`` or later."""
-    out = run_until(["topic", "echo", TRIAL_STATUS, "--once", "--field", "data", "--full-length", "--timeout", "60"],
-                    lambda text: json.loads(yaml.safe_load(text.split("---\n")[0]))["k"] >= k_at_least)
+    """The latched trial status (its fields as topic echo prints them) once it is about trial
+    ``k_at_least`` or later."""
+    out = run_until(["topic", "echo", TRIAL_STATUS, "--once", "--full-length", "--timeout", "60"],
+                    lambda text: yaml.safe_load(text.split("---\n")[0])["k"] >= k_at_least)
     assert out.returncode == 0, out.stderr
-    return json.loads(yaml.safe_load(out.stdout.split("---\n")[0]))
+    return yaml.safe_load(out.stdout.split("---\n")[0])
 
 
 # -- first, on the nodes as they come up ----------------------------------------------------------
@@ -164,7 +166,7 @@ def test_node_info_of_an_unknown_node_is_one_line_and_status_1(stack):
 
 def test_topic_verbs_are_pam_topic_under_pam_ros2(stack):
     out = run_until(["topic", "list", "-t"], lambda text: "/pam/joint_state [sensor_msgs/msg/JointState]" in text)
-    assert "/pam/trial/status [std_msgs/msg/String]" in out.stdout.splitlines(), out.stdout
+    assert "/pam/trial/status [pam_interfaces/msg/TrialStatus]" in out.stdout.splitlines(), out.stdout
     # (the tool's own discovery of the ILC's publisher can take longer than the topic's: wait for it)
     info = run_until(["topic", "info", "/pam/valve_command", "--timeout", "60"],
                      lambda text: "Publisher count: 1\n" in text)
@@ -194,7 +196,7 @@ def test_one_shell_command_starts_a_trial_that_runs(stack):
     k = json.loads(m.group(1))["k"]
     assert k == k0 + 1
     status = trial_status(k)
-    assert status["k"] == k and status["phase"] == "running", status
+    assert status["k"] == k and status["phase"] == TrialStatus.RUNNING and len(status["trial_id"]) == 16, status
 
 
 def test_service_call_fills_the_request_from_yaml_and_repeats_at_a_rate(stack):

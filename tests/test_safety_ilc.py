@@ -16,14 +16,13 @@ import re
 import pytest
 import rclpy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_bringup.experiment import Driver
 from pam_bringup.processes import NodeProcess, leftover_nodes, ros_args, stop_all
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.mathops import SCALAR
-from pam_contract import contract
+from pam_contract import contract, records
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.reference.trajectories import paper_pair
 
@@ -55,12 +54,14 @@ class IlcHarness:
         self.summaries = {}
         n.create_subscription(JointState, f"{ns}/{contract.VALVE_COMMAND}",
                               lambda m: self.commands.append(contract.valve_command_from(m)), contract.LOOP_QOS)
-        n.create_subscription(String, f"{ns}/{contract.TRIAL_SUMMARY}", self._on_summary, contract.RECORD_QOS)
+        n.create_subscription(contract.TYPES[contract.TRIAL_SUMMARY], f"{ns}/{contract.TRIAL_SUMMARY}", self._on_summary,
+                              contract.RECORD_QOS)
         self.state_pub = n.create_publisher(JointState, f"{ns}/{contract.JOINT_STATE}", contract.LOOP_QOS)
         # the status and the reference come from a node named as the stack's reference node, in the
         # ILC's namespace: the ILC takes them from no other
         self.ref_node = rclpy.create_node("reference_node", namespace=ns, context=n.context)
-        self.status_pub = self.ref_node.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
+        self.status_pub = self.ref_node.create_publisher(contract.TYPES[contract.TRIAL_STATUS], contract.TRIAL_STATUS,
+                                                        contract.LATCHED_QOS)
         self.ref_pub = self.ref_node.create_publisher(JointTrajectory, contract.REFERENCE, contract.LATCHED_QOS)
         assert d.spin_until(lambda: all(p.get_subscription_count() >= 1
                                         for p in (self.state_pub, self.status_pub, self.ref_pub))
@@ -68,7 +69,7 @@ class IlcHarness:
                             and n.count_publishers(f"{ns}/{contract.TRIAL_SUMMARY}") >= 1, 60.0, self.procs)
 
     def _on_summary(self, msg):
-        s = contract.json_from(msg)
+        s = records.summary_from(msg)
         self.summaries[s["k"]] = s
 
     def spin_until(self, predicate, timeout=10.0):
@@ -80,8 +81,9 @@ class IlcHarness:
         if points is not None:
             msg.points = msg.points[:points]
         self.ref_pub.publish(msg)
-        self.status_pub.publish(contract.json_msg(contract.status_record(k, "running", start_ns=start_ns, T=T, dt=dt,
-                                                           reference=ref.name, x1_0=x1_0, trial_id=trial_id)))
+        self.status_pub.publish(records.status_msg(contract.status_record(k, "running", start_ns=start_ns, T=T, dt=dt,
+                                                                          reference=ref.name, x1_0=x1_0,
+                                                                          trial_id=trial_id)))
         return trial_id
 
     def answer(self, stamp, x1, x2, timeout=10.0):

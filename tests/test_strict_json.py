@@ -1,8 +1,9 @@
-"""Strict JSON on every topic and file: what crosses a process boundary as JSON
-(trial status, summary, plant loop figures, the reset answers) and every JSON file pam_offline and
-pam_experiment write parse with a strict parser (``parse_constant`` raising on NaN/Infinity); a
-value that is missing or not finite (a trial aborted before t_delta has no error over
-[t_delta, T]) is ``null``, and the readers take it."""
+"""Strict JSON on every topic and file: what crosses a process boundary as JSON (the reset
+answers), the JSON form of the typed records (trial status, summary, plant loop figures: what
+pam_contract.records reads from them, as summary.json and pam_live write it) and every JSON file
+pam_offline and pam_experiment write parse with a strict parser (``parse_constant`` raising on
+NaN/Infinity); a value that is missing or not finite (a trial aborted before t_delta has no error
+over [t_delta, T]: NaN on the typed summary) is ``null``, and the readers take it."""
 from __future__ import annotations
 
 import dataclasses
@@ -14,17 +15,18 @@ import time
 
 import numpy as np
 import pytest
-from std_msgs.msg import String
 
 from pam_bringup.experiment import node_parameters, run
 from pam_bringup.processes import leftover_nodes
-from pam_contract import contract
+from pam_contract import contract, records
 from pam_core import strict_json
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline import cli as offline_cli
 from pam_offline.config import load_config
 
 JSON_TOPICS = (contract.TRIAL_STATUS, contract.TRIAL_SUMMARY, contract.PLANT_LOOP)
+READERS = {contract.TRIAL_STATUS: records.status_from, contract.TRIAL_SUMMARY: records.summary_from,
+           contract.PLANT_LOOP: records.plant_loop_from}
 
 
 def strict(text: str):
@@ -45,19 +47,20 @@ def test_encoder_writes_null_for_missing_or_non_finite_values_and_the_parser_ref
 
 
 @pytest.mark.ros
-def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_including_an_aborted_trial(
+def test_every_typed_record_and_reset_answer_of_a_lockstep_stack_is_strict_json_including_an_aborted_trial(
         tmp_path, ros_domain_id, ros_stack):
     cfg = load_config(None, trials=2, seed=2)
     cfg.spec = TrialSpec(T=1.5, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    stack, raw = ros_stack(params), {t: [] for t in JSON_TOPICS}
+    stack, raw, typed = ros_stack(params), {t: [] for t in JSON_TOPICS}, {t: [] for t in JSON_TOPICS}
     try:
         driver = stack.up("strict_json_test")
         procs = stack.procs
         for topic in JSON_TOPICS:      # (latched or kept for late joiners: nothing is missed)
             qos = contract.LATCHED_QOS if topic == contract.TRIAL_STATUS else contract.RECORD_QOS
-            driver.node.create_subscription(String, topic, lambda m, t=topic: raw[t].append(m.data), qos)
+            driver.node.create_subscription(contract.TYPES[topic], topic, lambda m, t=topic: (
+                typed[t].append(m), raw[t].append(contract.json_msg(READERS[t](m)).data)), qos)
         answers = []
         for k in (0, 1):
             if k == 1:   # trial 1: the sensor freezes, the ILC aborts it after 0.25 s, before t_delta
@@ -85,7 +88,7 @@ def test_every_json_topic_and_reset_answer_of_a_lockstep_stack_is_strict_includi
     summaries = [strict(t) for t in raw[contract.TRIAL_SUMMARY]]
     assert [s["k"] for s in summaries] == [0, 1]
     assert summaries[1]["max_e1"] is None and summaries[1]["rms_e1"] is None      # no sample in [t_delta, T]
-    assert "NaN" not in raw[contract.TRIAL_SUMMARY][1]
+    assert "NaN" not in raw[contract.TRIAL_SUMMARY][1] and math.isnan(typed[contract.TRIAL_SUMMARY][1].max_e1)
     statuses = [strict(t) for t in raw[contract.TRIAL_STATUS]]
     assert {(s["k"], s["phase"]) for s in statuses} >= {(0, "running"), (0, "ended"), (1, "running"), (1, "aborted")}
     for text in raw[contract.PLANT_LOOP]:

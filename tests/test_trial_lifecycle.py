@@ -9,7 +9,8 @@ import json
 import numpy as np
 import pytest
 
-from pam_contract import contract
+from pam_contract import contract, records
+from pam_interfaces.msg import TrialSummary
 from pam_core.reference.trajectories import load_set
 from pam_core.trial_lifecycle import PHASES, TrialLifecycle, TrialSupervisor, plant_facts, status_record
 
@@ -239,19 +240,21 @@ def test_a_summary_of_another_trial_or_of_no_running_trial_is_ignored():
     assert t.life.status["phase"] == "ended"
 
 
-def test_a_summary_that_is_not_a_json_record_is_counted_and_logged_once_a_second():
+def test_a_summary_that_is_no_record_is_counted_and_logged_once_a_second():
     t = Trials()
     t.start()
-    for text in ("{not json", "[1, 2]"):
+    for field in ("reason", "reference"):
+        msg = TrialSummary(k=0, status="ok", reference="paper")
+        setattr(msg, field, "x" * (records.TEXT_MAX + 1))
         with pytest.raises(contract.BadMessage) as bad:
-            contract.json_from(text)                    # what the shell's decoder says of the summary
+            records.summary_from(msg)                   # what the shell's decoder says of the summary
         t.life.refuse("trial summary", bad.value.kind, str(bad.value))
     assert t.life.refusals.counts == {"record": 2} and t.life.status["phase"] == "running"
-    assert t.logs == [t.logs[0], ("warning", "trial summary refused [record] (1 so far): record is not strict "
-                                             "JSON: JSONDecodeError")]
+    assert t.logs == [t.logs[0], ("warning", f"trial summary refused [record] (1 so far): trial summary reason holds "
+                                             f"{records.TEXT_MAX + 1} characters, more than {records.TEXT_MAX}")]
     t.advance(wall_s=1.0)
-    t.life.refuse("trial summary", "record", "record is a JSON list, not an object")
-    assert t.logs[-1] == ("warning", "trial summary refused [record] (3 so far): record is a JSON list, not an object")
+    t.life.refuse("trial summary", "record", "trial summary lacks ['k']")
+    assert t.logs[-1] == ("warning", "trial summary refused [record] (3 so far): trial summary lacks ['k']")
 
 
 # -- a superseding trial reset ----------------------------------------------------------------------

@@ -118,7 +118,7 @@ def test_the_shared_memory_check_sees_a_node_that_uses_shared_memory(tmp_path, r
 def test_the_driver_takes_loop_figures_only_of_a_trial_it_has_seen_running(ros_domain_id, capfd):
     # a rig's plant outlives an experiment: its latched figures of an earlier run's trial k are refused
     import rclpy
-    from std_msgs.msg import String
+    from pam_interfaces.msg import PlantLoop, TrialStatus
 
     from pam_bringup.experiment import Driver
     from pam_contract import contract
@@ -126,16 +126,16 @@ def test_the_driver_takes_loop_figures_only_of_a_trial_it_has_seen_running(ros_d
     driver = Driver("loop_gate_test")
     try:
         plant = rclpy.create_node("earlier_plant", context=driver.context)
-        loop = plant.create_publisher(String, contract.PLANT_LOOP, contract.RECORD_QOS)
-        status = plant.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
+        loop = plant.create_publisher(PlantLoop, contract.PLANT_LOOP, contract.RECORD_QOS)
+        status = plant.create_publisher(TrialStatus, contract.TRIAL_STATUS, contract.LATCHED_QOS)
         assert driver.spin_until(lambda: loop.get_subscription_count() >= 1 and status.get_subscription_count() >= 1,
                                  20.0)
-        loop.publish(contract.json_msg({"k": 3, "on_time": 0.5}))
+        loop.publish(PlantLoop(k=3, on_time=0.5))
         assert driver.spin_until(lambda: driver.refusals.counts["record"] == 1, 20.0)
         assert driver.loops == {}
-        status.publish(contract.json_msg({"k": 3, "phase": "running"}))
+        status.publish(TrialStatus(k=3, phase=TrialStatus.RUNNING, duration=1.0, dt=1e-3))
         assert driver.spin_until(lambda: driver.statuses, 20.0)
-        loop.publish(contract.json_msg({"k": 3, "on_time": 0.9}))
+        loop.publish(PlantLoop(k=3, on_time=0.9))
         assert driver.spin_until(lambda: 3 in driver.loops, 20.0)
         assert driver.loops[3]["on_time"] == 0.9 and driver.refusals.counts["record"] == 1
         plant.destroy_node()

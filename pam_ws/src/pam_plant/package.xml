@@ -13,6 +13,7 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>pam_contract</exec_depend>
+  <exec_depend>pam_interfaces</exec_depend>
   <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <exec_depend>pam_hardware</exec_depend>

@@ -179,12 +179,12 @@ class Driver:
     def __init__(self, node_name: str = "pam_experiment"):
         import rclpy
         from rclpy.experimental import EventsExecutor
-        from std_msgs.msg import Float64MultiArray, String
+        from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import Trigger
 
-        from pam_contract import contract
+        from pam_contract import contract, records
 
-        self.contract = contract
+        self.contract, self.records = contract, records
         self.rclpy = rclpy
         from rclpy.signals import SignalHandlerOptions
 
@@ -199,35 +199,35 @@ class Driver:
         from pam_core.refusals import RefusalLog
         self.refusals = RefusalLog(contract.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
                                                                                file=sys.stderr, flush=True))
-        self.node.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
-        self.node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)
+        self.node.create_subscription(contract.TYPES[contract.TRIAL_SUMMARY], contract.TRIAL_SUMMARY, self._on_summary,
+                                      contract.RECORD_QOS)
+        self.node.create_subscription(contract.TYPES[contract.PLANT_LOOP], contract.PLANT_LOOP, self._on_loop,
+                                      contract.RECORD_QOS)
         # every status heard is kept (a reader history of RECORD_QOS's depth): the end of trial k and the
         # start of k+1 come milliseconds apart, and a one-deep reader would lose the end while busy
-        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.RECORD_QOS)
+        self.node.create_subscription(contract.TYPES[contract.TRIAL_STATUS], contract.TRIAL_STATUS, self._on_status,
+                                      contract.RECORD_QOS)
         self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
         self.Trigger = Trigger
 
-    def _record(self, msg, what: str):
-        """The JSON record of ``msg`` with an integer trial index ``k``, or None: refused, counted by
-        kind and logged on stderr (pam_core.refusals.RefusalLog)."""
+    def _record(self, decode, msg, what: str):
+        """The record ``decode`` (pam_contract.records) reads from ``msg``, or None: refused, counted
+        by kind and logged on stderr (pam_core.refusals.RefusalLog)."""
         try:
-            record = self.contract.json_from(msg)
-            if isinstance(record.get("k"), bool) or not isinstance(record.get("k"), int):
-                raise self.contract.BadMessage("record", f"k={str(record.get('k'))[:40]!r} is not a trial index")
+            return decode(msg)
         except self.contract.BadMessage as exc:
             self.refusals.refuse(what, exc.kind, str(exc))
             return None
-        return record
 
     def _on_summary(self, msg):
-        s = self._record(msg, "trial summary")
+        s = self._record(self.records.summary_from, msg, "trial summary")
         if s is not None:
             self.summaries[s["k"]] = s
 
     def _on_loop(self, msg):
-        s = self._record(msg, "plant loop record")
+        s = self._record(self.records.plant_loop_from, msg, "plant loop record")
         if s is None:
             return
         # a plant that outlives the experiment (a rig's) keeps the latched figures of an earlier run's
@@ -239,7 +239,7 @@ class Driver:
         self.loops[s["k"]] = s
 
     def _on_status(self, msg):
-        s = self._record(msg, "trial status")
+        s = self._record(self.records.status_from, msg, "trial status")
         if s is not None:
             self.statuses.append(s)
 
@@ -522,6 +522,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     ``cpu_latency_us``: a CPU wake-up latency request held while the run lasts (0: idle CPUs poll
     instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses."""
     from pam_core.ilc.trial import make_trace
+    from pam_contract.records import summary_loop
     from pam_core.strict_json import number
     from pam_offline.runner import add_trial, summary_header, write_trace
 
@@ -625,15 +626,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             loop = driver.loops.get(k) if mode == "realtime" else None
             if mode == "realtime":
                 # "missed": periods the plant ran on the previous command (samples - on time)
-                entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
-                                                                  "latency_max_ms", "overruns", "missed",
-                                                                  "missed_run_max", "missed_run_start",
-                                                                  "period_jitter_p99_ms", "samples", "warning",
-                                                                  "device_io_p50_ms", "device_io_p99_ms",
-                                                                  "device_io_max_ms")}
-                                 if loop else None)
-                if loop:
-                    entry["loop"]["e1_at_missed_run"] = e1_at_missed_run(trace, loop)
+                entry["loop"] = summary_loop(loop, e1_at_missed_run(trace, loop)) if loop else None
             add_trial(out_dir, summary, entry)      # summary.json after every trial, whole
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)

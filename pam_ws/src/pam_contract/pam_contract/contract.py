@@ -22,6 +22,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+from pam_interfaces.msg import PlantLoop, TrialStatus, TrialSummary
 
 from pam_contract import cdr
 from pam_core import strict_json
@@ -34,12 +35,12 @@ VALVE_COMMAND = "pam/valve_command"      # sensor_msgs/JointState, ILC -> plant
 PLANT_RESET = "pam/plant/reset"          # std_srvs/Trigger, on the plant
 TRIAL_RESET = "pam/trial/reset"          # std_srvs/Trigger, on the reference node
 REFERENCE = "pam/reference"              # trajectory_msgs/JointTrajectory, latched
-TRIAL_STATUS = "pam/trial/status"        # std_msgs/String (JSON), latched
+TRIAL_STATUS = "pam/trial/status"        # pam_interfaces/TrialStatus, latched (pam_contract.records)
 ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, decimated, named fields (x1d, x2d too)
-TRIAL_SUMMARY = "pam/trial/summary"      # std_msgs/String (JSON), one per trial
+TRIAL_SUMMARY = "pam/trial/summary"      # pam_interfaces/TrialSummary, one per trial
 TRIAL_TRACE = "pam/ilc/trace"            # std_msgs/Float64MultiArray, one per trial
 ILC_SIGNALS = "pam/ilc/signals"          # std_msgs/Float64MultiArray, every sample's signals in blocks
-PLANT_LOOP = "pam/plant/loop"            # std_msgs/String (JSON), loop figures per trial
+PLANT_LOOP = "pam/plant/loop"            # pam_interfaces/PlantLoop, loop figures per trial
 CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (from the plant)
 
 JOINT_NAME = "pam_joint"
@@ -47,9 +48,9 @@ VALVE_NAMES = ("valve_left", "valve_right")
 TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r", "x1d", "x2d", "dx2d")
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
-         TRIAL_STATUS: String, ILC_STATE: JointState, TRIAL_SUMMARY: String,
+         TRIAL_STATUS: TrialStatus, ILC_STATE: JointState, TRIAL_SUMMARY: TrialSummary,
          ILC_SIGNALS: Float64MultiArray,
-         TRIAL_TRACE: Float64MultiArray, PLANT_LOOP: String, CLOCK: Clock}
+         TRIAL_TRACE: Float64MultiArray, PLANT_LOOP: PlantLoop, CLOCK: Clock}
 SERVICES = {PLANT_RESET: Trigger, TRIAL_RESET: Trigger}
 
 # -- QoS -----------------------------------------------------------------------------------
@@ -198,8 +199,9 @@ class BadMessage(ValueError):
 
 
 # why a message is refused (docs/interfaces.md, "Faults and safe behaviour")
-# "record": a JSON record (status, summary, loop figures, a reset answer) that is not strict JSON,
-# not an object, or lacks a field its reader needs; the trial identity (docs/hardware-contract.md):
+# "record": a record that is not one: a reset answer that is not a strict JSON object, a field its
+# reader needs missing, a typed record (status, summary, loop figures: pam_contract.records) with a
+# phase outside its constants or an oversize text; the trial identity (docs/hardware-contract.md):
 # "foreign_trial" a command, status or reference of a trial that is not the current one (another
 # id, none, or a source other than the stack's reference node: "foreign_source"),
 # "previous_trial" a late command of the trial just ended, "outside_window" a command stamped
@@ -493,7 +495,7 @@ def named_values_from(msg: JointState) -> dict:
     return dict(zip(msg.name, (float(v) for v in msg.position)))
 
 
-# -- JSON records (status, summary, loop figures, service answers) ---------------------------
+# -- JSON records (the plant's reset answer, pam_live's health) ----------------------------------
 def json_msg(record: dict) -> String:
     """Strict JSON (pam_core.strict_json): a missing or non-finite value is ``null``, never NaN."""
     return String(data=strict_json.dumps(record))

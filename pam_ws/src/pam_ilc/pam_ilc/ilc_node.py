@@ -16,9 +16,10 @@ from dataclasses import replace
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
+from pam_interfaces.msg import TrialStatus, TrialSummary
 
 from pam_core import sections
 from pam_core.ilc.controller_side import ControllerConfig, ControllerSide, source_refusal
@@ -26,7 +27,7 @@ from pam_core.ilc.controllers import REGISTRY, controller_names
 from pam_core.params import ParamSpec
 from pam_core.plugins import PluginError
 from pam_core.reference.trajectories import ReferenceSamples
-from pam_contract import contract
+from pam_contract import contract, records
 from pam_ros import diagnostics
 from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_priority, node_log, run_node
 
@@ -93,13 +94,13 @@ class IlcNode(Node):
         self.diagnostics = diagnostics.NodeDiagnostics(self, "controller", self._diagnostics, ILC_THRESHOLDS)
         self.cmd_pub = self.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, contract.ILC_STATE, contract.LOOP_QOS)
-        self.summary_pub = self.create_publisher(String, contract.TRIAL_SUMMARY, contract.RECORD_QOS)
+        self.summary_pub = self.create_publisher(TrialSummary, contract.TRIAL_SUMMARY, contract.RECORD_QOS)
         self.trace_pub = self.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS)
         self.signals_pub = self.create_publisher(Float64MultiArray, contract.ILC_SIGNALS, contract.RECORD_QOS)
         self._command = contract.PeriodCdr.valve_command()    # the serialized command, filled again every period
         self._command_trial = None                            # the trial id it carries
         self._state_record = contract.NamedValuesCdr(side.field_names)     # pam/ilc/state, filled again
-        self.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
+        self.create_subscription(TrialStatus, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
         # the serialized reference (7001 points at 1 kHz: read at once, pam_contract.contract.reference_from_cdr)
         self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference, contract.LATCHED_QOS,
                                  raw=True)
@@ -123,9 +124,9 @@ class IlcNode(Node):
         ref = ReferenceSamples(r["t"], r["x1d"], r["x2d"], r["dx2d"], r["reference"])
         self._publish(self.side.reference(r["k"], ref, r["trial_id"]))
 
-    def _on_status(self, msg: String) -> None:
+    def _on_status(self, msg: TrialStatus) -> None:
         try:
-            status = contract.json_from(msg)
+            status = records.status_from(msg)
         except contract.BadMessage as exc:
             self.side.refuse("trial status", exc.kind, str(exc))
             return
@@ -182,7 +183,7 @@ class IlcNode(Node):
         next trial (never after a trial whose learning could not be stored)."""
         self._publish_signals(f.k, f.signals)
         contract.publish(self, self.trace_pub, contract.trace_msg(f.k, f.columns))
-        contract.publish(self, self.summary_pub, contract.json_msg(f.entry))
+        contract.publish(self, self.summary_pub, records.summary_msg(f.entry))
         self.side.log(*self.side.end_line(f))      # an error for a trial whose learning could not be stored
         if f.request_next:
             if self.trial_reset.service_is_ready():

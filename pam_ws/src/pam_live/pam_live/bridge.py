@@ -8,8 +8,9 @@ JSON schemas):
 
 - ``/pam/live/loop``: one sample in ``--decimate`` of the loop: k, i, t, x1, x1d, e1, eps1, the band
   ±b_eps, u and the two valve voltages (pam_live.records);
-- ``/pam/trial/status``, ``/pam/trial/summary``, ``/pam/plant/loop``: the contract's JSON records as
-  they are (the names as resolved, so ``-r __ns:=/rig1`` moves them too);
+- ``/pam/trial/status``, ``/pam/trial/summary``, ``/pam/plant/loop``: the contract's typed records as
+  their JSON (pam_contract.records: the keys of summary.json; the names as resolved, so
+  ``-r __ns:=/rig1`` moves them too);
 - ``/pam/live/health``: /diagnostics per node (loop rate, jitter, overruns, levels), about 1 Hz.
 
 It runs in a process of its own, subscribes best-effort to the loop topics and does nothing per
@@ -29,10 +30,9 @@ from rcl_interfaces.srv import GetParameters
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
-from pam_contract import contract
+from pam_contract import contract, records as typed_records
 from pam_core.refusals import RefusalLog
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
 from pam_ros import diagnostics
@@ -50,6 +50,8 @@ LIVE_PARAMS = (
 LOOP_CHANNEL = "/pam/live/loop"
 HEALTH_CHANNEL = "/pam/live/health"
 JSON_RECORDS = (contract.TRIAL_STATUS, contract.TRIAL_SUMMARY, contract.PLANT_LOOP)
+DECODERS = {contract.TRIAL_STATUS: typed_records.status_from, contract.TRIAL_SUMMARY: typed_records.summary_from,
+            contract.PLANT_LOOP: typed_records.plant_loop_from}
 OBJECT_SCHEMA = {"type": "object", "additionalProperties": True}
 LOOP_SCHEMA = {"type": "object", "properties": {f: {"type": ["number", "null"]} for f in LOOP_FIELDS}}
 # the loop topics, best effort as the loop's own readers, with a deeper queue: a burst (lockstep runs
@@ -82,7 +84,8 @@ class LiveBridge(Node):
         for topic in JSON_RECORDS:
             name = self.resolve_topic_name(topic)
             self.record_channels[topic] = foxglove.Channel(name, schema=OBJECT_SCHEMA)
-            self.create_subscription(String, topic, lambda m, t=topic: self._on_record(t, m), RECORD_QOS[topic])
+            self.create_subscription(contract.TYPES[topic], topic, lambda m, t=topic: self._on_record(t, m),
+                                     RECORD_QOS[topic])
         self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference, contract.LATCHED_QOS)
         self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state, BRIDGE_LOOP_QOS)
         self.create_subscription(JointState, contract.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
@@ -96,16 +99,16 @@ class LiveBridge(Node):
               f"foxglove.websocket.v1); layout: {layout_path() or 'share/pam_live/layouts/pam_live_layout.json'}",
               flush=True)
 
-    # -- the JSON records, as they are ------------------------------------------------------------
-    def _on_record(self, topic: str, msg: String) -> None:
+    # -- the typed records, as their JSON ------------------------------------------------------------
+    def _on_record(self, topic: str, msg) -> None:
         try:
-            record = contract.json_from(msg)
+            record = DECODERS[topic](msg)
         except contract.BadMessage as exc:
             self.refusals.refuse(f"record on {topic}", exc.kind, str(exc))
             return
         if topic == contract.TRIAL_STATUS:
             self.records.on_status(record)
-        self.record_channels[topic].log(msg.data.encode(), log_time=time.time_ns())
+        self.record_channels[topic].log(contract.json_msg(record).data.encode(), log_time=time.time_ns())
 
     def _on_reference(self, msg: JointTrajectory) -> None:
         try:

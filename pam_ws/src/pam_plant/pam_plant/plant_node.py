@@ -28,10 +28,9 @@ import time
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
-from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-from pam_contract import contract
+from pam_contract import contract, records
 from pam_core import sections
 from pam_core.loop_stats import miss_burst
 from pam_core.params import ParamSpec
@@ -102,8 +101,7 @@ class PlantNode(Node):
             self.faults.open()
         except DeviceError as exc:              # the node does not come up: exit 2 with the reason
             raise ValueError(f"device: {exc}") from exc
-        self._closing = False
-        self._status, self._last_burst = None, None     # the last trial status, the last miss-burst warning
+        self._closing, self._status, self._last_burst = False, None, None   # the last trial status, miss-burst warning
         self._wire()
         apply_realtime_priority(self, p["realtime_priority"])
         ident = getattr(self.device, "identity", None)
@@ -115,12 +113,12 @@ class PlantNode(Node):
         """Publishers, subscriptions, the reset service, /diagnostics and the timer of the time mode."""
         self.state_pub = self.create_publisher(JointState, contract.JOINT_STATE, contract.LOOP_QOS)
         self._state_msg = contract.PeriodCdr.joint_state()       # the serialized state, filled again every period
-        self.loop_pub = self.create_publisher(String, contract.PLANT_LOOP, contract.RECORD_QOS)
-        # the serialized command (pam_contract.cdr): no message object per period
+        self.loop_pub = self.create_publisher(contract.TYPES[contract.PLANT_LOOP], contract.PLANT_LOOP,
+                                              contract.RECORD_QOS)
         self._command_sub = self.create_subscription(JointState, contract.VALVE_COMMAND, self._on_command,
-                                                     contract.LOOP_QOS, raw=True)
-        self._status_sub = self.create_subscription(String, contract.TRIAL_STATUS, self._on_status,
-                                                    contract.LATCHED_QOS)
+                                                     contract.LOOP_QOS, raw=True)   # bytes: pam_contract.cdr
+        self._status_sub = self.create_subscription(contract.TYPES[contract.TRIAL_STATUS], contract.TRIAL_STATUS,
+                                                    self._on_status, contract.LATCHED_QOS)
         self.create_service(Trigger, contract.PLANT_RESET, self._on_reset)
         self.diagnostics = diagnostics.NodeDiagnostics(self, "joint", self._diagnostics, PLANT_THRESHOLDS)
         if self.lockstep:
@@ -164,7 +162,7 @@ class PlantNode(Node):
             record["warning"] = warning
             self._last_burst = warning
             self.get_logger().warning(f"missed deadlines: {warning}")
-        contract.publish(self, self.loop_pub, contract.json_msg(record))
+        contract.publish(self, self.loop_pub, records.plant_loop_msg(record))
 
     def _tick(self) -> None:
         if self._closing:
@@ -203,9 +201,9 @@ class PlantNode(Node):
         response.success, response.message = True, contract.json_msg(answer).data
         return response
 
-    def _on_status(self, msg: String) -> None:
+    def _on_status(self, msg) -> None:
         try:
-            status = contract.json_from(msg)
+            status = records.status_from(msg)
         except contract.BadMessage as exc:
             self.side.refuse(exc.kind, str(exc), what="trial status")
             return

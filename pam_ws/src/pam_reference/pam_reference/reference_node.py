@@ -33,11 +33,11 @@ import time
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.node import Node
-from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
+from pam_interfaces.msg import TrialStatus, TrialSummary
 
-from pam_contract import contract
+from pam_contract import contract, records
 from pam_core import graph_guard, sections
 from pam_core.params import ParamSpec
 from pam_core.reference.trajectories import load_set
@@ -88,8 +88,8 @@ class ReferenceNode(Node):
         self._closing = False
         self.diagnostics = diagnostics.NodeDiagnostics(self, "trials", self._diagnostics)   # no loop thresholds
         self.ref_pub = self.create_publisher(JointTrajectory, contract.REFERENCE, contract.LATCHED_QOS)
-        self.status_pub = self.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
-        self.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
+        self.status_pub = self.create_publisher(TrialStatus, contract.TRIAL_STATUS, contract.LATCHED_QOS)
+        self.create_subscription(TrialSummary, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
         self.create_service(Trigger, contract.TRIAL_RESET, self._on_trial_reset)
         # steady time: in lockstep a restarted plant's /clock starts again at 0 (or stops), and a
         # sim-time timer would never fire to time out a reset sent to the plant that died
@@ -112,7 +112,7 @@ class ReferenceNode(Node):
 
     def _publish_status(self, status: dict) -> None:
         if not self._closing:
-            contract.publish(self, self.status_pub, contract.json_msg(status))
+            contract.publish(self, self.status_pub, records.status_msg(status))
 
     def _do(self, step: Step) -> None:
         """What the lifecycle returned: the reference, the statuses, the plant reset call."""
@@ -148,9 +148,9 @@ class ReferenceNode(Node):
             record = exc
         self._do(self.lifecycle.plant_reset_answered(k, record))
 
-    def _on_summary(self, msg: String) -> None:
+    def _on_summary(self, msg: TrialSummary) -> None:
         try:
-            record = contract.json_from(msg)
+            record = records.summary_from(msg)
         except contract.BadMessage as exc:
             self.lifecycle.refuse("trial summary", exc.kind, str(exc))
             return
