@@ -18,7 +18,7 @@ from rclpy.serialization import serialize_message
 from pam_interfaces.action import RunTrials
 from pam_interfaces.msg import ControllerLoop, PlantLoop, TrialStatus, TrialSummary, Verdict
 from pam_tools import ros2
-from pam_tools.interfaces import SCHEMA_DELIMITER, message_definition
+from pam_tools.interfaces import SCHEMA_DELIMITER, message_definition, schema_name
 
 SHARE = get_package_share_directory("pam_interfaces")
 
@@ -163,6 +163,27 @@ def test_the_ros2msg_definition_lets_an_independent_reader_decode_every_field(ms
     assert text.startswith("\n".join(definition_file("msg", type(msg).__name__)))
     decode = DecoderFactory().decoder_for("cdr", Schema(id=1, name=type_name, encoding="ros2msg", data=text.encode()))
     same(decode(serialize_message(msg)), msg)
+
+
+def test_the_action_s_feedback_message_and_result_decode_from_their_definition_named_without_underscores():
+    feedback = RunTrials.Impl.FeedbackMessage()
+    feedback.goal_id.uuid = list(range(16))
+    feedback.feedback = RunTrials.Feedback(k=2, phase=TrialStatus.RUNNING, sample=700, samples=2000, j=0.03,
+                                           margin=0.12, on_time=float("nan"), trials_done=1)
+    result = RunTrials.Result(summaries=[sample_summary(), TrialSummary(k=4, j=0.5)], reason="cancelled")
+    for type_name, msg in (("pam_interfaces/action/RunTrials_FeedbackMessage", feedback),
+                           ("pam_interfaces/action/RunTrials_Result", result),
+                           ("pam_interfaces/action/RunTrials_Goal", RunTrials.Goal(trials=3, first_k=-1))):
+        name = schema_name(type_name)
+        assert "_" not in name.rsplit("/", 1)[1]
+        text = message_definition(type_name)
+        decode = DecoderFactory().decoder_for("cdr", Schema(id=1, name=name, encoding="ros2msg", data=text.encode()))
+        decoded = decode(serialize_message(msg))
+        if type_name.endswith("FeedbackMessage"):
+            assert bytes(decoded.goal_id.uuid) == bytes(range(16))
+            same(decoded.feedback, msg.feedback)
+        else:
+            same(decoded, msg)
 
 
 def test_the_definition_names_each_nested_type_once_after_the_delimiter():

@@ -2,7 +2,9 @@
 foxglove.websocket.v1, which foxglove-sdk 0.30 names foxglove.sdk.v1) connects to the bridge beside a running lockstep stack, gets the channels
 advertised, subscribes, and decodes the message-data frames: the decimated loop samples of the
 trial equal the ILC's own trace at those samples, eps1 lies inside the band ±b_eps (b_eps read
-from the ILC node), and the trial status and summary arrive as strict JSON.  The shipped layout
+from the ILC node), and the trial status, summary and plant loop channels are ROS 2 channels (their
+ros2msg definition as the schema, CDR messages) that an independent decoder (mcap-ros2-support)
+reads the typed fields of.  The shipped layout
 plots only fields the bridge serves.  And pam_live's records, without processes."""
 from __future__ import annotations
 
@@ -15,6 +17,8 @@ import time
 
 import numpy as np
 import pytest
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
@@ -22,10 +26,17 @@ from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import NodeProcess, leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
+from pam_interfaces.action import RunTrials
+from pam_interfaces.msg import PlantLoop, TrialStatus, TrialSummary
 from pam_offline.config import load_config
+from pam_tools.interfaces import message_definition, schema_name
 
 LAYOUT = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src", "pam_live", "share", "pam_live_layout.json")
 WANTED = ("/pam/live/loop", "/pam/trial/status", "/pam/trial/summary", "/pam/live/health", "/pam/plant/loop")
+TYPED = {"/pam/trial/status": "pam_interfaces/msg/TrialStatus", "/pam/trial/summary": "pam_interfaces/msg/TrialSummary",
+         "/pam/plant/loop": "pam_interfaces/msg/PlantLoop",
+         "/pam/run_trials/_action/feedback": "pam_interfaces/action/RunTrials_FeedbackMessage"}
+WANTED += ("/pam/run_trials/_action/feedback",)
 
 
 def strict(data):
@@ -46,6 +57,7 @@ class FoxgloveClient(threading.Thread):
         self.messages = {t: [] for t in WANTED}
         self.error = None
         self.last_subscribe_ns = None           # when the newest subscribe op went out
+        self.decoders = {}                      # channel id -> the CDR decoder built from its advertised schema
 
     def run(self):
         try:
@@ -58,6 +70,10 @@ class FoxgloveClient(threading.Thread):
                         new = []
                         for ch in msg["channels"]:
                             self.channels[ch["id"]] = ch
+                            if ch["encoding"] == "cdr":
+                                schema = Schema(id=ch["id"], name=ch["schemaName"], encoding=ch["schemaEncoding"],
+                                                data=ch["schema"].encode())
+                                self.decoders[ch["id"]] = DecoderFactory().decoder_for("cdr", schema)
                             if ch["topic"] in WANTED and ch["id"] not in self.subs.values():
                                 sub_id = len(self.subs) + 1
                                 self.subs[sub_id] = ch["id"]
@@ -67,8 +83,9 @@ class FoxgloveClient(threading.Thread):
                             self.ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
                 elif frame[0] == 0x01:           # message data: op, subscription id, log time, payload
                     sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
-                    topic = self.channels[self.subs[sub_id]]["topic"]
-                    self.messages[topic].append((log_time, strict(frame[13:])))
+                    channel = self.subs[sub_id]
+                    decode = self.decoders.get(channel, strict)
+                    self.messages[self.channels[channel]["topic"]].append((log_time, decode(bytes(frame[13:]))))
         except Exception as exc:       # (closed at the end of the test)
             self.error = exc
 
@@ -120,6 +137,18 @@ def test_the_layout_plots_x1_x1d_eps1_band_u_valves_and_loop_health_from_served_
     assert {"x1", "x1d", "eps1", "b_eps", "neg_b_eps", "u", "u_l", "u_r"} <= loop <= set(LOOP_FIELDS)
     assert {p.split(".")[0] for p in paths} <= set(WANTED)
     assert "/pam/plant/loop.on_time" in paths and "/pam/plant/loop.latency_p99_ms" in paths
+    # the trial's J, margin and on-time from the typed channels, each path a field of the channel's type
+    feedback = "/pam/run_trials/_action/feedback.feedback."
+    assert {"/pam/trial/summary.j", feedback + "j", feedback + "margin", feedback + "on_time"} <= set(paths)
+    types = {"/pam/trial/summary": TrialSummary, "/pam/plant/loop": PlantLoop, "/pam/trial/status": TrialStatus,
+             "/pam/run_trials/_action/feedback": RunTrials.Impl.FeedbackMessage}
+    for p in paths:
+        topic, _, fields = p.partition(".")
+        if topic in types:
+            cls = types[topic]
+            for name in fields.split("."):
+                assert name in cls.get_fields_and_field_types(), p
+                cls = getattr(cls(), name).__class__
 
     def panels(node):
         return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
@@ -165,7 +194,7 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
         assert driver.request_trial()["k"] == 0
         assert driver.spin_until(lambda: 0 in driver.summaries and 0 in driver.traces, 60.0, procs)
         assert driver.spin_until(lambda: client.messages["/pam/trial/summary"]
-                                 and any(m["phase"] == "ended" for _, m in client.messages["/pam/trial/status"]),
+                                 and any(m.phase == TrialStatus.ENDED for _, m in client.messages["/pam/trial/status"]),
                                  20.0, procs), client.messages
     finally:
         if client is not None:
@@ -187,6 +216,13 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
         sent = (cfg.plant.u_o,) * 2 if i == len(trace["x1"]) - 1 else (trace["u_l"][i], trace["u_r"][i])
         assert (m["u_l"], m["u_r"]) == sent, (m, sent)
         assert m["b_eps"] == 0.15 and -0.15 < m["eps1"] < 0.15
+    for topic, type_name in TYPED.items():      # ROS 2 channels: the definition text as the schema
+        channel = next(ch for ch in client.channels.values() if ch["topic"] == topic)
+        assert (channel["encoding"], channel["schemaEncoding"], channel["schemaName"]) == ("cdr", "ros2msg", schema_name(type_name))
+        assert channel["schema"] == message_definition(type_name)
     summary = client.messages["/pam/trial/summary"][0][1]
-    assert summary["k"] == 0 and summary["status"] == "ok" and summary["J"] == driver.summaries[0]["J"]
-    assert [m["phase"] for _, m in client.messages["/pam/trial/status"]][-2:] == ["running", "ended"]
+    assert summary.k == 0 and summary.status == "ok" and summary.j == driver.summaries[0]["J"]
+    assert summary.max_e1 == driver.summaries[0]["max_e1"] and summary.reference == driver.summaries[0]["reference"]
+    assert len(summary.controller_loop) == 1 and summary.controller_loop[0].states > 0
+    assert [m.phase for _, m in client.messages["/pam/trial/status"]][-2:] == [TrialStatus.RUNNING, TrialStatus.ENDED]
+    assert client.messages["/pam/trial/status"][-1][1].k == 0

@@ -3,15 +3,16 @@
     pam_live [--host 127.0.0.1] [--port 8765] [--decimate 10] [--b-eps B] [--ros-args ...]
 
 Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
-``share/pam_live/layouts/pam_live_layout.json`` (docs/observability.md).  Channels (JSON, with
-JSON schemas):
+``share/pam_live/layouts/pam_live_layout.json`` (docs/observability.md).  Channels:
 
-- ``/pam/live/loop``: one sample in ``--decimate`` of the loop: k, i, t, x1, x1d, e1, eps1, the band
-  ±b_eps, u and the two valve voltages (pam_live.records);
-- ``/pam/trial/status``, ``/pam/trial/summary``, ``/pam/plant/loop``: the contract's typed records as
-  their JSON (pam_contract.records: the keys of summary.json; the names as resolved, so
-  ``-r __ns:=/rig1`` moves them too);
-- ``/pam/live/health``: /diagnostics per node (loop rate, jitter, overruns, levels), about 1 Hz.
+- ``/pam/live/loop`` (JSON, JSON schema): one sample in ``--decimate`` of the loop: k, i, t, x1, x1d,
+  e1, eps1, the band ±b_eps, u and the two valve voltages (pam_live.records);
+- ``/pam/trial/status``, ``/pam/trial/summary``, ``/pam/plant/loop`` and the run_trials action's
+  feedback (``/pam/run_trials/_action/feedback``: the running J, margin and on-time of a goal's
+  trial): the typed messages as ROS 2 channels (schema encoding ros2msg with the definition text of
+  pam_interfaces, message encoding cdr), so Foxglove shows their fields; a record the contract's reader
+  refuses is not forwarded (the names as resolved, so ``-r __ns:=/rig1`` moves them too);
+- ``/pam/live/health`` (JSON): /diagnostics per node (loop rate, jitter, overruns, levels), about 1 Hz.
 
 It runs in a process of its own, subscribes best-effort to the loop topics and does nothing per
 sample but keep or drop it, so the loop never waits for it (measured: docs/observability.md).
@@ -29,15 +30,19 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.srv import GetParameters
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_contract import contract, records as typed_records
+from pam_interfaces.action import RunTrials
 from pam_core.refusals import RefusalLog
 from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
 from pam_ros import diagnostics
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable, node_log, run_node
+from pam_tools.interfaces import message_definition, schema_name
+from pam_tools.introspection import type_name_of
 
 LIVE_PARAMS = (
     ParamSpec("host", "127.0.0.1", "address the WebSocket server binds (0.0.0.0: every interface)", read_only=True),
@@ -49,7 +54,11 @@ LIVE_PARAMS = (
 )
 LOOP_CHANNEL = "/pam/live/loop"
 HEALTH_CHANNEL = "/pam/live/health"
-JSON_RECORDS = (contract.TRIAL_STATUS, contract.TRIAL_SUMMARY, contract.PLANT_LOOP)
+RUN_TRIALS = "pam/run_trials"                  # the reference node's action; its feedback topic is served
+FEEDBACK_TOPIC = RUN_TRIALS + "/_action/feedback"
+FEEDBACK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)        # (rclpy's action feedback QoS)
+TYPED_RECORDS = (contract.TRIAL_STATUS, contract.TRIAL_SUMMARY, contract.PLANT_LOOP)
 DECODERS = {contract.TRIAL_STATUS: typed_records.status_from, contract.TRIAL_SUMMARY: typed_records.summary_from,
             contract.PLANT_LOOP: typed_records.plant_loop_from}
 OBJECT_SCHEMA = {"type": "object", "additionalProperties": True}
@@ -81,11 +90,13 @@ class LiveBridge(Node):
         self.loop_channel = foxglove.Channel(LOOP_CHANNEL, schema=LOOP_SCHEMA)
         self.health_channel = foxglove.Channel(HEALTH_CHANNEL, schema=OBJECT_SCHEMA)
         self.record_channels = {}
-        for topic in JSON_RECORDS:
-            name = self.resolve_topic_name(topic)
-            self.record_channels[topic] = foxglove.Channel(name, schema=OBJECT_SCHEMA)
+        for topic in TYPED_RECORDS:
+            self.record_channels[topic] = ros2_channel(self.resolve_topic_name(topic), contract.TYPES[topic])
             self.create_subscription(contract.TYPES[topic], topic, lambda m, t=topic: self._on_record(t, m),
                                      RECORD_QOS[topic])
+        feedback = ros2_channel(self.resolve_topic_name(FEEDBACK_TOPIC), RunTrials.Impl.FeedbackMessage)
+        self.create_subscription(RunTrials.Impl.FeedbackMessage, FEEDBACK_TOPIC,
+                                 lambda m: feedback.log(serialize_message(m), log_time=time.time_ns()), FEEDBACK_QOS)
         self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference, contract.LATCHED_QOS)
         self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state, BRIDGE_LOOP_QOS)
         self.create_subscription(JointState, contract.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
@@ -99,7 +110,7 @@ class LiveBridge(Node):
               f"foxglove.websocket.v1); layout: {layout_path() or 'share/pam_live/layouts/pam_live_layout.json'}",
               flush=True)
 
-    # -- the typed records, as their JSON ------------------------------------------------------------
+    # -- the typed records, as they came (CDR) ------------------------------------------------------
     def _on_record(self, topic: str, msg) -> None:
         try:
             record = DECODERS[topic](msg)
@@ -108,7 +119,7 @@ class LiveBridge(Node):
             return
         if topic == contract.TRIAL_STATUS:
             self.records.on_status(record)
-        self.record_channels[topic].log(contract.json_msg(record).data.encode(), log_time=time.time_ns())
+        self.record_channels[topic].log(serialize_message(msg), log_time=time.time_ns())
 
     def _on_reference(self, msg: JointTrajectory) -> None:
         try:
@@ -155,6 +166,15 @@ class LiveBridge(Node):
 
     def shutdown(self) -> None:
         self.server.stop()
+
+
+def ros2_channel(topic: str, msg_type) -> foxglove.Channel:
+    """A Foxglove channel of a ROS 2 message type: its ros2msg definition text as the schema, CDR
+    messages (what Foxglove decodes a ROS 2 topic of a bag or a bridge from)."""
+    type_name = type_name_of(msg_type)
+    schema = foxglove.Schema(name=schema_name(type_name), encoding="ros2msg",
+                             data=message_definition(type_name).encode())
+    return foxglove.Channel(topic, schema=schema, message_encoding="cdr")
 
 
 def layout_path() -> str | None:

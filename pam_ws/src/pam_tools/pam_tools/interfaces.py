@@ -167,10 +167,61 @@ def show_lines(name: str, comments: bool = True, nested_comments: bool = False, 
     return out
 
 
+ACTION_PARTS = ("Goal", "Result", "Feedback")         # the sections of an .action file, in order
+
+
+def _action_part(name: str) -> tuple[str, list]:
+    """(text, nested types) of ``pkg/action/Name_Goal|Result|Feedback|FeedbackMessage``, the
+    message types rosidl makes of an action (only the .action file is installed for them): a
+    section of the file, or, for the feedback topic's FeedbackMessage, its two fields."""
+    pkg, _, short = name.split("/")
+    base, _, part = short.rpartition("_")
+    if part == "FeedbackMessage":
+        feedback = f"{pkg}/action/{base}_Feedback"
+        return (f"unique_identifier_msgs/UUID goal_id\n{schema_name(feedback).replace('/action/', '/')} feedback",
+                ["unique_identifier_msgs/msg/UUID", feedback])
+    if part not in ACTION_PARTS:
+        raise InterfaceLookupError(f"'{name}' is not a message type of an action")
+    sections = [[]]
+    for line in definition_lines(f"{pkg}/action/{base}"):
+        if line.text == SEPARATOR:
+            sections.append([])
+        else:
+            sections[-1].append(line)
+    if len(sections) != 3:
+        raise InterfaceLookupError(f"'{pkg}/action/{base}' has {len(sections)} sections, not 3")
+    section = sections[ACTION_PARTS.index(part)]
+    return "\n".join(line.text for line in section), [line.nested_type for line in section if line.nested_type]
+
+
+def _message_part(name: str) -> tuple[str, list]:
+    """(text, nested types) of the message type ``name`` (pkg/msg/Name, or one of an action's)."""
+    if name.split("/")[1:2] == ["action"]:
+        return _action_part(name)
+    lines = definition_lines(name)
+    if not interface_path(name).endswith(".msg"):
+        raise InterfaceLookupError(f"'{name}' has no .msg file")
+    return "\n".join(line.text for line in lines), [line.nested_type for line in lines if line.nested_type]
+
+
+def schema_name(type_name: str) -> str:
+    """The name a schema gives ``type_name``: itself, but an action's message types without the
+    ``_`` rosidl puts before Goal/Result/Feedback/FeedbackMessage (``RunTrials_Feedback`` ->
+    ``RunTrialsFeedback``): the parsers of ros2msg text (rosidl_adapter's, in mcap-ros2-support)
+    refuse a message name with ``_``."""
+    pkg, kind, short = type_name.split("/")
+    base, _, part = short.rpartition("_")
+    if kind == "action" and part in ACTION_PARTS + ("FeedbackMessage",):
+        short = base + part
+    return f"{pkg}/{kind}/{short}"
+
+
 def message_definition(type_name: str) -> str:
-    """The ros2msg text of message ``pkg/msg/Name``: its ``.msg`` file, then for each message type
-    it uses (directly or through another, each once, in order of first use) a line of 80 ``=``, a
-    line ``MSG: pkg/Name`` and that type's ``.msg`` file (the layout rosbag2 stores and Foxglove reads)."""
+    """The ros2msg text of the message type ``type_name`` (``pkg/msg/Name``, or an action's
+    ``pkg/action/Name_Feedback``, ``_FeedbackMessage``, ``_Goal``, ``_Result``, named as
+    :func:`schema_name` names them): its definition, then for each message type it uses (directly
+    or through another, each once, in order of first use) a line of 80 ``=``, a line ``MSG:
+    pkg/Name`` and that type's definition (the layout rosbag2 stores and Foxglove reads)."""
     order, texts = [], {}
 
     def visit(name: str, depth: int) -> None:
@@ -178,18 +229,14 @@ def message_definition(type_name: str) -> str:
             return
         if depth > 32:
             raise InterfaceLookupError(f"'{type_name}': nesting deeper than 32 levels")
-        lines = definition_lines(name)
-        if not interface_path(name).endswith(".msg"):
-            raise InterfaceLookupError(f"'{name}' has no .msg file")
-        texts[name] = "\n".join(line.text for line in lines)
+        texts[name], nested = _message_part(name)
         order.append(name)
-        for line in lines:
-            if line.nested_type:
-                visit(line.nested_type, depth + 1)
+        for inner in nested:
+            visit(inner, depth + 1)
 
     visit(type_name, 0)
     parts = [texts[type_name]]
     for name in order[1:]:
-        pkg, _, short = name.split("/")
+        pkg, _, short = schema_name(name).split("/")
         parts.append(f"{SCHEMA_DELIMITER}\nMSG: {pkg}/{short}\n{texts[name]}")
     return "\n".join(parts) + "\n"
