@@ -2,7 +2,9 @@
 the bag read back (rosbags reader + rclpy deserialiser) and checked against what the experiment
 wrote itself (summary.json, the traces): topics, types, counts, and values.  By default the two
 per-period topics are not recorded (every sample's state and command is in pam/ilc/signals); a
-second experiment with ``record_loop_topics`` records them too."""
+second experiment with ``record_loop_topics`` records them too.  An independent MCAP reader
+(mcap-ros2-support) decodes every message of the bag, the typed records included, from the
+message definitions stored in the file."""
 from __future__ import annotations
 
 import json
@@ -171,3 +173,52 @@ def test_every_node_diagnostics_are_in_the_bag(recorded):
     assert {"plant_node", "reference_node", "ilc_node"} <= names
     levels = {diagnostics.level_value(s) for _, m in bag["/diagnostics"] for s in m.status}
     assert levels <= {diagnostics.OK, diagnostics.WARN, diagnostics.ERROR}
+
+
+def _fields_equal(decoded, msg, where: str) -> None:
+    """Every field of the rclpy message ``msg`` equals the independently decoded one's (NaN = NaN)."""
+    for name in type(msg).get_fields_and_field_types():
+        want, got = getattr(msg, name), getattr(decoded, name)
+        if hasattr(type(want), "get_fields_and_field_types"):
+            _fields_equal(got, want, f"{where}.{name}")
+        elif isinstance(want, list) and want and hasattr(type(want[0]), "get_fields_and_field_types"):
+            assert len(got) == len(want), f"{where}.{name}"
+            for i, (g, w) in enumerate(zip(got, want)):
+                _fields_equal(g, w, f"{where}.{name}[{i}]")
+        else:
+            if isinstance(want, bytes):          # a byte field: rclpy's bytes, the reader's int(s)
+                want = list(want) if isinstance(got, (list, bytes, bytearray)) else want[0]
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=f"{where}.{name}")
+
+
+@pytest.mark.ros
+def test_an_independent_mcap_reader_decodes_every_message_of_the_bag_from_the_schemas_stored_in_it(recorded):
+    # mcap-ros2-support knows no ROS type: it reads each channel's ros2msg schema from the file
+    from mcap.reader import make_reader
+    from mcap_ros2.reader import read_ros2_messages
+
+    _, _, summary, bag = recorded
+    path = os.path.join(summary["bag"], os.path.basename(summary["bag"]) + ".mcap")
+    with open(path, "rb") as fh:
+        schemas = {s.name: s for s in make_reader(fh).get_summary().schemas.values()}
+    for type_name in ("pam_interfaces/msg/TrialStatus", "pam_interfaces/msg/TrialSummary"):
+        assert schemas[type_name].encoding == "ros2msg"
+    assert "MSG: pam_interfaces/ControllerLoop" in schemas["pam_interfaces/msg/TrialSummary"].data.decode()
+    decoded = {}
+    for m in read_ros2_messages(path):
+        decoded.setdefault(m.channel.topic, []).append((m.log_time_ns, m.ros_msg))
+    assert {t: len(v) for t, v in decoded.items()} == {t: len(v) for t, v in bag.items() if v}
+    for topic, messages in bag.items():          # each message as rclpy's own deserialiser reads it
+        if not messages:
+            continue
+        for i, ((t_ns, msg), (t_dec, dec)) in enumerate(zip(messages, decoded[topic])):
+            assert t_dec == t_ns
+            _fields_equal(dec, msg, f"{topic}[{i}]")
+    entries = summary["trials"]
+    summaries = [m for _, m in decoded["/pam/trial/summary"]]
+    assert [s.k for s in summaries] == [e["k"] for e in entries] == list(range(TRIALS))
+    for s, e in zip(summaries, entries):
+        assert (s.j, s.max_e1, s.status) == (e["J"], e["max_e1"], e["status"])
+        assert len(s.controller_loop) == 1 and s.controller_loop[0].states > 0
+    phases = [(m.k, m.phase) for _, m in decoded["/pam/trial/status"]]
+    assert (TRIALS - 1, 2) in phases                  # TrialStatus.ENDED of the last trial
