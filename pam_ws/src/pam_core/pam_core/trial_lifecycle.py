@@ -20,6 +20,9 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   (:meth:`TrialLifecycle.graph_check`, the reason names it).
 * **superseding reset**: a reset during a running trial aborts it, naming the trial's sample by
   the clock, ``(now - start_ns) // dt`` from -1 to N.
+* **a run of trials** (pam_core.trial_run, the action pam/run_trials): :meth:`TrialLifecycle.advance_to`
+  makes a run's first trial the next; :meth:`TrialLifecycle.cancel` ends the trial under way
+  ``aborted`` with the run's reason (a pending reset dropped).
 * **the plant's facts** (:func:`plant_facts`): a plant whose reset answer states another dt is
   refused (that trial aborted, every later reset refused with the reason) until that plant's
   reset service goes away; its u_o and valve range go into the trial status.
@@ -346,6 +349,27 @@ class TrialLifecycle:
         self.graph_at_reset = graph
         step.answer = (True, strict_json.dumps({"k": k, "reference": ref.name}))
         return step
+
+    def advance_to(self, k: int) -> None:
+        """The next trial reset starts trial ``k`` (a run's first trial: pam_core.trial_run);
+        ValueError unless it is after every trial of this lifecycle and none is running or pending."""
+        if self.pending is not None or self.status["phase"] == "running" or not int(k) > self.k:
+            raise ValueError(f"trial {k} cannot be next: the lifecycle is at trial {self.k} ({self.phase})")
+        self.k = int(k) - 1
+
+    def cancel(self, reason: str) -> Step:
+        """End the trial under way with ``reason`` (a cancelled run): a running trial ends
+        ``aborted``; a pending reset is dropped and its trial ends ``aborted`` (the plant's answer,
+        when it comes, is ignored); between trials nothing changes."""
+        if self.pending is not None:
+            self.k, self.pending = self.pending.k, None
+            self.log("info", f"trial {self.k} aborted while being reset: {reason}")
+            return Step([self._status(self.k, "aborted", reason)])
+        if self.status["phase"] != "running":
+            return Step()
+        self.supervisor.stop()
+        self.log("info", f"trial {self.status['k']} aborted at sample {self.sample_now()}/{self.N}: {reason}")
+        return Step([self._end("aborted", reason)])
 
     def _graph_refusal(self, graph) -> str | None:
         """The guard's line on the graph at a reset (None: it is the stack's); a refusal is counted,
