@@ -17,6 +17,12 @@ reach: the first trial's refused at start, each later one at its reset) are in p
 this node decodes, calls the plant reset, publishes what the lifecycle returns, runs its timer
 and declares the parameters.
 
+A run of trials (the action pam/run_trials, pam_reference.run_trials over pam_core.trial_run):
+a goal runs its trials one after another through the same trial reset; while it lasts a
+pam/trial/reset call is refused with the reason, and a second goal is rejected.  Its feedback
+reads the controller's pam/ilc/signals blocks and the plant's pam/plant/loop while a run is under
+way (never a per-period topic).
+
 The graph guard (pam_core.graph_guard; docs/safety.md, "The graph guard"): at each trial reset the
 node reads the graph (pam_ros.graph.view) and the lifecycle refuses the reset unless each loop
 topic has exactly its one publisher and each trial service its one server, from the expected
@@ -44,9 +50,11 @@ from pam_core.reference.trajectories import load_set
 from pam_core.trial_lifecycle import Step, TrialLifecycle
 from pam_ros import diagnostics, graph
 from pam_ros.params import ParameterTable, node_log, run_node
+from pam_reference.run_trials import RunTrialsServer
 
 REFERENCE_PARAMS = (
-    *sections.read_only(sections.pick(sections.TRIAL, "rate_hz", "T")),     # the entries the other nodes declare
+    # the entries the other nodes declare (t_delta: the running J of a run's feedback, (29))
+    *sections.read_only(sections.pick(sections.TRIAL, "rate_hz", "T", "t_delta")),
     *sections.read_only(sections.SECTIONS["limits"]),       # the reach every trial's reference must stay in
     ParamSpec("trajectories", "paper", "'paper' for (74)-(75), or the path of a trajectory-set YAML file",
               read_only=True),
@@ -91,6 +99,7 @@ class ReferenceNode(Node):
         self.status_pub = self.create_publisher(String, contract.TRIAL_STATUS, contract.LATCHED_QOS)
         self.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
         self.create_service(Trigger, contract.TRIAL_RESET, self._on_trial_reset)
+        self.runs = RunTrialsServer(self, self.lifecycle, self._reset_step, self._do, p["t_delta"])
         # steady time: in lockstep a restarted plant's /clock starts again at 0 (or stops), and a
         # sim-time timer would never fire to time out a reset sent to the plant that died
         self.create_timer(0.1, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -120,6 +129,7 @@ class ReferenceNode(Node):
             contract.publish(self, self.ref_pub, contract.stamp_reference(step.reference, step.start_ns, step.trial_id))
         for status in step.statuses:
             self._publish_status(status)
+            self.runs.status(status)
         if step.reset_plant is not None:
             # the plant refuses a reset until it has heard the end of its running trial: the statuses
             # published so far are acknowledged by their readers first (bounded: a reader that never
@@ -131,11 +141,20 @@ class ReferenceNode(Node):
             future.add_done_callback(lambda fut, k=k: self._on_plant_reset(k, fut))
 
     # -- callbacks ------------------------------------------------------------------------------
-    def _on_trial_reset(self, request, response):
+    def _reset_step(self) -> Step:
+        """A trial reset (the service's, or a run's), done: the lifecycle's Step."""
         guarded = self.lifecycle.guard is not None
         step = self.lifecycle.trial_reset(self.plant_reset.service_is_ready(), graph.view(self) if guarded else None)
         self._do(step)
-        response.success, response.message = step.answer
+        return step
+
+    def _on_trial_reset(self, request, response):
+        refusal = self.runs.reset_refusal()          # a run of trials owns the resets while it lasts
+        if refusal is not None:
+            self.get_logger().warning(f"trial reset {refusal}")
+            response.success, response.message = False, refusal
+            return response
+        response.success, response.message = self._reset_step().answer
         return response
 
     def _on_plant_reset(self, k: int, future) -> None:
@@ -155,6 +174,7 @@ class ReferenceNode(Node):
             self.lifecycle.refuse("trial summary", exc.kind, str(exc))
             return
         self._do(self.lifecycle.summary(record))
+        self.runs.summary(record)
 
     def _check(self) -> None:
         p = self.params
@@ -162,12 +182,14 @@ class ReferenceNode(Node):
             self._do(self.lifecycle.graph_check(graph.view(self)))
         self._do(self.lifecycle.tick(self.plant_reset.service_is_ready(), p["plant_reset_timeout_s"],
                                      p["supervision_margin_s"]))
+        self.runs.advance()
 
     def _diagnostics(self) -> diagnostics.Report:
         """/diagnostics (1 Hz): trial phase and k, progress (by the clock), refusals."""
         values = self.lifecycle.diagnostic_values()
         refused, counters = diagnostics.refused_counts(self.lifecycle.refusals.counts)
         values.update(refused)
+        values.update(self.runs.diagnostic_values())
         problems = [(LEVELS[level], text) for level, text in self.lifecycle.problems()]
         return diagnostics.Report(values, counters, problems)
 
