@@ -204,7 +204,9 @@ def test_in_realtime_a_trial_waits_for_the_plants_loop_figures_and_on_time_is_we
     b.run.loop({"k": 0, "on_time": 1.0, "samples": 1000, "overruns": 0})
     assert b.step() == RESET and b.run.entries[0]["loop"]["on_time"] == 1.0
     k = b.plant_answers()
+    b.run.feedback(b.wall_s)
     b.run.loop({"k": k, "on_time": 0.5, "samples": 3000})
+    assert b.run.feedback_due(b.wall_s)                                # the loop figures are news
     assert b.run.feedback(b.wall_s)["on_time"] == pytest.approx((1000 + 1500) / 4000)
 
 

@@ -23,6 +23,7 @@
   <exec_depend>pam_plant</exec_depend>
   <exec_depend>pam_reference</exec_depend>
   <exec_depend>pam_ros</exec_depend>
+  <exec_depend>pam_interfaces</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>
     <build_type>ament_python</build_type>

@@ -3,14 +3,15 @@
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
                    [--T SECONDS] [--rate-hz HZ] [--resume | --force] [--no-record | --record-loop-topics]
-                   [--plant {sim,external}]
+                   [--plant {sim,external}] [--via-action]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
 environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), after
 refusing (exit 2) a domain that already holds a pam stack (``check_domain``; docs/safety.md, "The
 graph guard"), requests the first trial (the ILC node advances the others,
-``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
+``auto_advance``; with ``--via-action`` every trial is one goal of the reference node's action
+pam/run_trials instead, its feedback printed as it comes), shows progress per trial, and writes DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures; written again, whole, after every trial), DIR/traces/trial_KKK.npz (pam_offline's trace
 writer, as each trial ends) and the learned weights in
@@ -398,6 +399,38 @@ class Driver:
             if fut.done():
                 self.spin_until(lambda: False, 0.2)      # the reference may not see the plant yet
 
+    def run_trials(self, trials: int, first_k: int, on_feedback=None, timeout: float = 30.0, procs=()):
+        """A goal of the reference node's action pam/run_trials (``trials`` from ``first_k``); its
+        goal handle once accepted, RuntimeError when rejected (the reason is in the reference
+        node's log and /diagnostics ``run_rejected``).  ``on_feedback(feedback)`` for each feedback."""
+        from rclpy.action import ActionClient
+
+        from pam_interfaces.action import RunTrials
+
+        if getattr(self, "_run_client", None) is None:
+            self._run_client = ActionClient(self.node, RunTrials, "pam/run_trials")
+        if not self.spin_until(self._run_client.server_is_ready, timeout, procs):
+            raise RuntimeError(f"pam/run_trials is not there after {timeout:g} s")
+        fut = self._run_client.send_goal_async(RunTrials.Goal(trials=trials, first_k=first_k),
+                                               feedback_callback=lambda m: on_feedback and on_feedback(m.feedback))
+        if not self.spin_until(fut.done, timeout, procs):
+            raise RuntimeError(f"pam/run_trials did not answer the goal within {timeout:g} s")
+        if not fut.result().accepted:
+            raise RuntimeError("pam/run_trials rejected the goal (the reason: the reference node's log)")
+        return fut.result()
+
+    def run_result(self, handle, timeout: float, procs=()):
+        """The result of a pam/run_trials goal (RuntimeError unless it succeeded in ``timeout`` s)."""
+        from action_msgs.msg import GoalStatus
+
+        fut = handle.get_result_async()
+        if not self.spin_until(fut.done, timeout, procs):
+            raise RuntimeError(f"pam/run_trials gave no result within {timeout:g} s")
+        answer = fut.result()
+        if answer.status != GoalStatus.STATUS_SUCCEEDED:
+            raise RuntimeError(f"pam/run_trials ended with status {answer.status}: {answer.result.reason}")
+        return answer.result
+
     def close(self) -> None:
         try:
             self.node.destroy_node()
@@ -442,6 +475,16 @@ def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict |
     return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={number(entry['J']) * 1e3:8.3f} mrad  "
             f"max|e1|[t_d,T]={number(entry['max_e1']) * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
             f"remaining {remaining:7.1f}s{flag}")
+
+
+def feedback_line(fb) -> str:
+    """One line of a pam/run_trials feedback (pam_interfaces/action/RunTrials)."""
+    from pam_core.trial_lifecycle import PHASES
+
+    phase = PHASES[fb.phase] if fb.phase < len(PHASES) else str(fb.phase)
+    on_time = "" if fb.on_time != fb.on_time else f"  on-time {fb.on_time * 100:6.2f}%"
+    return (f"[pam_experiment] feedback: trial k={fb.k} {phase} sample {fb.sample}/{fb.samples}  "
+            f"J={fb.j * 1e3:8.3f} mrad  margin={fb.margin * 1e3:8.3f} mrad{on_time}  ({fb.trials_done} done)")
 
 
 def scheduling(procs) -> dict:
@@ -510,7 +553,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
         archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None,
-        record_loop_topics: bool = False, node_params: dict | None = None) -> dict:
+        record_loop_topics: bool = False, node_params: dict | None = None, via_action: bool = False) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag), the per-period LOOP_TOPICS only with
@@ -520,7 +563,10 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
     ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs.
     ``cpu_latency_us``: a CPU wake-up latency request held while the run lasts (0: idle CPUs poll
-    instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses."""
+    instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses.
+    ``via_action``: the trials run as one goal of the reference node's action pam/run_trials (the
+    ILC node does not advance them), its feedback printed as it comes; summary.json is built from
+    the same topics either way."""
     from pam_core.ilc.trial import make_trace
     from pam_core.strict_json import number
     from pam_offline.runner import add_trial, summary_header, write_trace
@@ -549,6 +595,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             claim.release()
         raise
     params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
+    if via_action:                      # the goal asks for every trial
+        params["ilc_node"]["auto_advance"] = False
     if rig is not None:                 # the rig's driver is the plant the reference node's guard expects
         params["reference_node"]["expected_plant_node"] = rig
     for node, values in (node_params or {}).items():
@@ -606,9 +654,16 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
         watched = procs + [recorder] if recorder is not None else procs  # a recorder that cannot write ends the run
-        driver.request_trial()
         ks = list(range(first_trial, first_trial + cfg.trials))
         per_trial = cfg.spec.T * (1.5 if mode == "realtime" else 20.0) + 30.0
+        goal = None
+        if via_action:
+            def told(fb):
+                if not quiet:
+                    print(feedback_line(fb), file=stream, flush=True)
+            goal = driver.run_trials(cfg.trials, first_trial, told, graph_timeout, watched)
+        else:
+            driver.request_trial()
         for done, k in enumerate(ks, start=1):
             def have(k=k):
                 return k in driver.summaries and k in driver.traces
@@ -640,6 +695,10 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             stop = not_stored_stop(entry)
             if stop:
                 raise TrialNotStored(stop)
+        if goal is not None:
+            result = driver.run_result(goal, per_trial, watched)
+            if [s.k for s in result.summaries] != ks:
+                raise RuntimeError(f"pam/run_trials ran trials {[s.k for s in result.summaries]}, not {ks}")
         wall = time.monotonic() - t0
         summary["wall_s"] = wall
         summary["speed_vs_realtime"] = cfg.trials * cfg.spec.T / wall
@@ -734,6 +793,9 @@ def main(argv=None) -> int:
                     help="hold a CPU wake-up latency request of US microseconds while the run lasts "
                          "(/dev/cpu_dma_latency, needs root; 0: idle CPUs poll instead of halting, what the main "
                          "job passes; README 'Running the nodes by hand')")
+    ap.add_argument("--via-action", action="store_true",
+                    help="run the trials as one goal of the reference node's action pam/run_trials and print its "
+                         "feedback (default: the trial reset service, the ILC node advancing the trials)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
@@ -772,7 +834,8 @@ def main(argv=None) -> int:
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
-                      cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
+                      cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics,
+                      via_action=args.via_action)
     except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED

@@ -25,8 +25,8 @@ rules (docs/tools.md, "A run of trials as an action"):
 * **feedback** (:meth:`TrialRun.feedback`): k, phase (pam_interfaces/TrialStatus codes), the
   latest sample the controller answered, N, the trial's running J and smallest barrier margin
   (from the controller's pam/ilc/signals blocks: :class:`TrialFigures`), the plant's on-time of
-  the run's trials so far (pam/plant/loop), the trials done.  Due at every change of phase, and at
-  a new signals block at most every FEEDBACK_EVERY_S.
+  the run's trials so far (pam/plant/loop), the trials done.  Due at every change of phase and at
+  the plant's loop figures of a trial, and at a new signals block at most every FEEDBACK_EVERY_S.
 
 ``wall`` is monotonic seconds (the waits); nothing here reads a clock of its own.
 """
@@ -141,6 +141,7 @@ class TrialRun:
         self._loops = []                # (on_time, samples) of the run's trials' loop figures
         self._phase_told = None         # (k, phase) of the last feedback
         self._block_s = self._feedback_s = None
+        self._loop_news = False         # loop figures came since the last feedback
 
     def describe(self) -> str:
         k = self.trial.k if self.trial is not None else None
@@ -237,6 +238,7 @@ class TrialRun:
             on_time, samples = number(record.get("on_time")), number(record.get("samples"))
             if math.isfinite(on_time) and math.isfinite(samples) and samples > 0:
                 self._loops.append((on_time, samples))
+                self._loop_news = True
 
     def cancel(self) -> None:
         """The goal's cancel: the trial under way ends aborted CANCELLED, no trial after it."""
@@ -248,7 +250,7 @@ class TrialRun:
         tr = self.trial
         if tr is None or self.finished:
             return False
-        if (tr.k, tr.phase) != self._phase_told or self._feedback_s is None:
+        if (tr.k, tr.phase) != self._phase_told or self._feedback_s is None or self._loop_news:
             return True
         return (self._block_s is not None and self._block_s > self._feedback_s
                 and now_s - self._feedback_s >= FEEDBACK_EVERY_S)
@@ -256,7 +258,7 @@ class TrialRun:
     def feedback(self, now_s: float) -> dict:
         """The RunTrials feedback's fields now (marks it told)."""
         tr = self.trial
-        self._phase_told, self._feedback_s = (tr.k, tr.phase), now_s
+        self._phase_told, self._feedback_s, self._loop_news = (tr.k, tr.phase), now_s, False
         j = tr.figures.j
         if tr.summary is not None:
             j = number(tr.summary.get("J"))         # the trial's own figure once its summary came
