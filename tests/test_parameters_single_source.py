@@ -206,8 +206,8 @@ def test_node_parameters_give_each_node_the_config_values_of_exactly_the_names_i
     assert (params["ilc_node"]["valve_rate_limit"], params["ilc_node"]["angle_limit"], params["ilc_node"]["T"],
             params["ilc_node"]["pid.lambda_p"], params["ilc_node"]["last_trial"]) == (50.0, 2.0, 2.0, 12.0, 5)
     assert params["ilc_node"]["sensor_timeout_s"] == SENSOR_TIMEOUT_S
-    assert params["reference_node"] == {"rate_hz": 1000.0, "T": 2.0, "trajectories": "paper", "first_trial": 2,
-                                        "angle_limit": 2.0, "velocity_limit": 20.0, "reach_margin": 0.05,
-                                        "acceleration_limit": 20.0}
+    assert params["reference_node"] == {"rate_hz": 1000.0, "T": 2.0, "t_delta": 1.0, "trajectories": "paper",
+                                        "first_trial": 2, "angle_limit": 2.0, "velocity_limit": 20.0,
+                                        "reach_margin": 0.05, "acceleration_limit": 20.0}
     with pytest.raises(ValueError, match="does not match"):
         node_parameters(cfg, "lockstep", 500.0, str(tmp_path), first_trial=0, fresh=True)

@@ -95,7 +95,8 @@ def test_a_goal_is_rejected_while_a_run_is_under_way_and_a_reset_call_is_refused
     b = Bench(trials=3)
     b.trial()
     why = goal_refusal(1, -1, b.life, b.run)
-    assert why.startswith("a run of trials is under way (trial 0, 0 of 3 trials done from k=0)") and "one goal at a time" in why
+    assert why.startswith("a run of trials is under way (trial 0, 0 of 3 trials done from k=0)")
+    assert "one goal at a time" in why
     assert reset_refusal(b.run).startswith("refused: a run of trials (pam/run_trials) is under way")
     b.trial(), b.trial()
     b.run.next(b.wall_s)
@@ -157,7 +158,8 @@ def test_cancel_while_the_plant_resets_drops_the_reset_and_the_late_plant_answer
     b.run.next(b.wall_s)
     assert b.run.finished and b.run.reason == CANCELLED
     entry = b.run.entries[0]
-    assert entry["status"] == "aborted" and entry["controller_status"] is None and entry["lifecycle_reason"] == CANCELLED
+    assert entry["status"] == "aborted" and entry["controller_status"] is None
+    assert entry["lifecycle_reason"] == CANCELLED
 
 
 def test_cancel_between_trials_ends_the_run_without_another_reset():

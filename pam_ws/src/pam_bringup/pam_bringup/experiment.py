@@ -11,7 +11,8 @@ environment's domain, against a rig's drivers already running there: docs/hardwa
 refusing (exit 2) a domain that already holds a pam stack (``check_domain``; docs/safety.md, "The
 graph guard"), requests the first trial (the ILC node advances the others,
 ``auto_advance``; with ``--via-action`` every trial is one goal of the reference node's action
-pam/run_trials instead, its feedback printed as it comes), shows progress per trial, and writes DIR/summary.json in the offline format
+pam/run_trials instead, its feedback printed as it comes), shows progress per trial, and writes
+DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures; written again, whole, after every trial), DIR/traces/trial_KKK.npz (pam_offline's trace
 writer, as each trial ends) and the learned weights in
