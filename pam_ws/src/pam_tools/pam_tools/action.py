@@ -25,7 +25,7 @@ from rclpy.action.graph import (get_action_client_names_and_types_by_node, get_a
 
 from pam_core import yaml_input
 from pam_tools.introspection import fill_message, import_action_type, message_to_dict, to_yaml
-from pam_tools.tool import SPIN_TIME, GraphTool, ToolError, UsageError, positive
+from pam_tools.tool import SPIN_TIME, GraphTool, ToolError, UsageError, add_discovery_arguments, positive
 
 STATUS_NAMES = {GoalStatus.STATUS_ACCEPTED: "ACCEPTED", GoalStatus.STATUS_EXECUTING: "EXECUTING",
                 GoalStatus.STATUS_CANCELING: "CANCELING", GoalStatus.STATUS_SUCCEEDED: "SUCCEEDED",
@@ -77,11 +77,7 @@ class ActionVerbs(GraphTool):
         return 0
 
     def cmd_type(self, args) -> int:
-        name = self.full_name(args.action_name, "action")
-        self.wait(lambda: name in self.actions(), args.timeout,
-                  f"action {name!r} not found within {args.timeout:g} s")
-        self.emit("".join(f"{t}\n" for t in self.actions()[name]))
-        return 0
+        return self.emit_types(self.full_name(args.action_name, "action"), self.actions, "action", args.timeout)
 
     def cmd_send_goal(self, args) -> int:
         try:
@@ -152,9 +148,7 @@ def add_verbs(sub) -> None:
     p.add_argument("action_name")
     p.add_argument("-t", "--show-types", action="store_true", help="also show the action's type")
     p.add_argument("-c", "--count", action="store_true", help="only the number of clients and servers")
-    p.add_argument("--timeout", type=positive(float), default=5.0, help="wait S s for the action (default 5)")
-    p.add_argument("--spin-time", type=positive(float), default=0.5,
-                   help="discovery window after the action appears (default 0.5 s)")
+    add_discovery_arguments(p, "action")
     p = sub.add_parser("type", help="an action's type")
     p.add_argument("action_name")
     p.add_argument("--timeout", type=positive(float), default=5.0, help="wait S s for the action (default 5)")

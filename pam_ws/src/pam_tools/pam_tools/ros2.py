@@ -208,11 +208,8 @@ class ServiceVerbs(GraphVerbs):
         return self.emit_list(self.service_types(args.include_hidden_services), args.show_types, args.count_services)
 
     def cmd_type(self, args) -> int:
-        name = self.full_name(args.service_name, "service")
-        self.wait(lambda: name in self.service_types(), args.timeout,
-                  f"service {name!r} not found within {args.timeout:g} s")
-        self.emit("".join(f"{t}\n" for t in self.service_types()[name]))
-        return 0
+        return self.emit_types(self.full_name(args.service_name, "service"), self.service_types, "service",
+                               args.timeout)
 
     def cmd_call(self, args) -> int:
         name = self.full_name(args.service_name, "service")
@@ -429,15 +426,20 @@ def _spin_time(p) -> None:
     p.add_argument("--spin-time", type=positive(float), default=SPIN_TIME, help=f"discovery window in s (default {SPIN_TIME:g})")
 
 
+def _group(groups, name: str, text: str, tool):
+    """The sub-parsers of the verbs of group ``name`` (`pam_ros2 <name> <verb>`), run by ``tool``."""
+    g = groups.add_parser(name, help=text)
+    g.set_defaults(tool=tool)
+    return g.add_subparsers(dest="command", required=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=PROG, description="The ros2 node/topic/service/param verbs on a "
                                      "running ROS 2 graph (ros2cli's names and output formats).")
     groups = parser.add_subparsers(dest="group", required=True,
                                    metavar="{node,topic,service,param,action,interface}")
 
-    g = groups.add_parser("node", help="nodes of the graph")
-    g.set_defaults(tool=NodeVerbs)
-    sub = g.add_subparsers(dest="command", required=True)
+    sub = _group(groups, "node", "nodes of the graph", NodeVerbs)
     p = sub.add_parser("list", help="node names")
     p.add_argument("-a", "--all", action="store_true", help="also hidden nodes")
     p.add_argument("-c", "--count-nodes", action="store_true", help="only the number of nodes")
@@ -449,13 +451,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-time", type=positive(float), default=0.5,
                    help="discovery window after the node appears (default 0.5 s)")
 
-    g = groups.add_parser("topic", help="topics (the pam_topic verbs)")
-    g.set_defaults(tool=topic.TopicTool)
-    topic.add_verbs(g.add_subparsers(dest="command", required=True))
+    topic.add_verbs(_group(groups, "topic", "topics (the pam_topic verbs)", topic.TopicTool))
 
-    g = groups.add_parser("service", help="services")
-    g.set_defaults(tool=ServiceVerbs)
-    sub = g.add_subparsers(dest="command", required=True)
+    sub = _group(groups, "service", "services", ServiceVerbs)
     add_list_arguments(sub.add_parser("list", help="service names (and types)"), "service")
     p = sub.add_parser("type", help="a service's type")
     p.add_argument("service_name")
@@ -467,9 +465,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-r", "--rate", type=positive(float), help="repeat the call at HZ")
     _timeout(p, default=10.0, what="the service")
 
-    g = groups.add_parser("param", help="parameters of a node")
-    g.set_defaults(tool=ParamVerbs)
-    sub = g.add_subparsers(dest="command", required=True)
+    sub = _group(groups, "param", "parameters of a node", ParamVerbs)
     p = sub.add_parser("list", help="parameter names (of one node or of all)")
     p.add_argument("node_name", nargs="?")
     p.add_argument("--param-type", action="store_true", help="also each parameter's type")
@@ -495,13 +491,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("node_name")
     _timeout(p)
 
-    g = groups.add_parser("action", help="actions")
-    g.set_defaults(tool=action.ActionVerbs)
-    action.add_verbs(g.add_subparsers(dest="command", required=True))
+    action.add_verbs(_group(groups, "action", "actions", action.ActionVerbs))
 
-    g = groups.add_parser("interface", help="the installed message, service and action types")
-    g.set_defaults(tool=InterfaceVerbs)
-    sub = g.add_subparsers(dest="command", required=True)
+    sub = _group(groups, "interface", "the installed message, service and action types", InterfaceVerbs)
     _add_kind_filters(sub.add_parser("list", help="every installed interface type"))
     p = sub.add_parser("show", help="a type's definition (nested types expanded)")
     p.add_argument("type", help="pkg/msg/Type, pkg/srv/Type or pkg/action/Type; - reads it from stdin")

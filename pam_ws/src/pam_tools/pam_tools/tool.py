@@ -108,6 +108,13 @@ class GraphTool(Node):
             self.emit("".join(f"{n} [{', '.join(t)}]\n" if show_types else f"{n}\n" for n, t in items))
         return 0
 
+    def emit_types(self, name: str, types_of, what: str, timeout: float) -> int:
+        """`ros2 <what> type NAME`: the types of ``name`` in ``types_of()`` ({name: [types]}), one a
+        line, once the graph shows it (ToolError after ``timeout``)."""
+        self.wait(lambda: name in types_of(), timeout, f"{what} {name!r} not found within {timeout:g} s")
+        self.emit("".join(f"{t}\n" for t in types_of()[name]))
+        return 0
+
     def full_name(self, name: str, what: str = "topic") -> str:
         """A topic or service name made absolute (relative names are in this node's namespace)."""
         try:
@@ -152,6 +159,14 @@ def positive(kind):
             raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
         return value
     return parse
+
+
+def add_discovery_arguments(p, what: str) -> None:
+    """``--timeout`` to wait for ``what`` to appear and ``--spin-time`` to discover its endpoints
+    after it did (the info verbs)."""
+    p.add_argument("--timeout", type=positive(float), default=5.0, help=f"wait S s for the {what} (default 5)")
+    p.add_argument("--spin-time", type=positive(float), default=0.5,
+                   help=f"discovery window after the {what} appears (default 0.5 s)")
 
 
 def add_list_arguments(p, kind: str) -> None:

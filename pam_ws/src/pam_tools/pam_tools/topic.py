@@ -33,7 +33,7 @@ from pam_core import yaml_input
 from pam_tools.introspection import (DEFAULT_TRUNCATE_LENGTH, fill_message, import_message_type, is_message,
                                      message_to_dict, period_statistics, select_field, to_plain, to_yaml)
 from pam_tools.qos import subscription_qos
-from pam_tools.tool import GraphTool, ToolError, UsageError, add_list_arguments, positive, run
+from pam_tools.tool import GraphTool, ToolError, UsageError, add_discovery_arguments, add_list_arguments, positive, run
 
 
 class TopicTool(GraphTool):
@@ -259,9 +259,7 @@ def add_verbs(sub) -> None:
     p = sub.add_parser("info", help="type, publishers and subscriptions")
     p.add_argument("topic")
     p.add_argument("-v", "--verbose", action="store_true", help="each endpoint's node, GID and QoS")
-    p.add_argument("--timeout", type=positive(float), default=5.0, help="wait S s for the topic (default 5)")
-    p.add_argument("--spin-time", type=positive(float), default=0.5,
-                   help="discovery window after the topic appears (default 0.5 s)")
+    add_discovery_arguments(p, "topic")
 
     p = sub.add_parser("pub", help="publish a message given as YAML")
     p.add_argument("topic")
