@@ -4,7 +4,7 @@ advertised, subscribes, and decodes the message-data frames: the decimated loop 
 trial equal the ILC's own trace at those samples, eps1 lies inside the band ±b_eps (b_eps read
 from the ILC node), and the trial status, summary and plant loop channels are ROS 2 channels (their
 ros2msg definition as the schema, CDR messages) that an independent decoder (mcap-ros2-support)
-reads the typed fields of.  The shipped layout
+reads the typed fields of, the run_trials action's feedback (the trial runs as its goal) too.  The shipped layout
 plots only fields the bridge serves.  And pam_live's records, without processes."""
 from __future__ import annotations
 
@@ -191,7 +191,15 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
                     and any(t > client.last_subscribe_ns for t, _ in list(client.messages["/pam/live/health"])))
         assert driver.spin_until(all_served, 30.0, procs), (client.channels, client.subs)
         assert client.server_info["name"] == "pam_live"
-        assert driver.request_trial()["k"] == 0
+        # the trial as a goal of the reference node's pam/run_trials: its feedback is served too
+        from rclpy.action import ActionClient
+        goals = ActionClient(driver.node, RunTrials, "pam/run_trials")
+        assert driver.spin_until(goals.server_is_ready, 30.0, procs)
+        sent = goals.send_goal_async(RunTrials.Goal(trials=1, first_k=0))
+        assert driver.spin_until(sent.done, 30.0, procs) and sent.result().accepted
+        answer = sent.result().get_result_async()
+        assert driver.spin_until(answer.done, 60.0, procs)
+        assert [s.k for s in answer.result().result.summaries] == [0]
         assert driver.spin_until(lambda: 0 in driver.summaries and 0 in driver.traces, 60.0, procs)
         assert driver.spin_until(lambda: client.messages["/pam/trial/summary"]
                                  and any(m.phase == TrialStatus.ENDED for _, m in client.messages["/pam/trial/status"]),
@@ -226,3 +234,7 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
     assert len(summary.controller_loop) == 1 and summary.controller_loop[0].states > 0
     assert [m.phase for _, m in client.messages["/pam/trial/status"]][-2:] == [TrialStatus.RUNNING, TrialStatus.ENDED]
     assert client.messages["/pam/trial/status"][-1][1].k == 0
+    feedback = [m.feedback for _, m in client.messages["/pam/run_trials/_action/feedback"]]
+    running = [f for f in feedback if f.k == 0 and f.phase == TrialStatus.RUNNING and f.sample >= 0]
+    assert running, feedback                         # the running J and margin of trial 0, decoded
+    assert all(0.0 <= f.j <= summary.j + 1e-12 and f.margin > 0.0 for f in running), running

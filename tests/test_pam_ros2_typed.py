@@ -106,12 +106,14 @@ def test_topic_echo_prints_the_typed_fields_and_field_reaches_into_nested_messag
     assert "/pam/trial/status [pam_interfaces/msg/TrialStatus]" in lines
     assert "/pam/trial/summary [pam_interfaces/msg/TrialSummary]" in lines
     assert pam_ros2("topic", "info", "/pam/trial/summary").stdout.startswith("Type: pam_interfaces/msg/TrialSummary\n")
-    # the summaries are kept for late joiners: the first one heard is trial 0's
+    # the summaries are kept for late joiners: echo hears one of the trials run so far
+    _, driver = stack
     out = pam_ros2("topic", "echo", "/pam/trial/summary", "--once", "--timeout", "20")
     assert out.returncode == 0, out.stderr
     doc = yaml.safe_load(out.stdout.split("---\n")[0])
     assert list(doc) == list(TrialSummary.get_fields_and_field_types())
-    assert doc["k"] == 0 and doc["verdict"] == [] and doc["plant_loop"] == [] and math.isfinite(doc["j"])
+    assert doc["j"] == driver.summaries[doc["k"]]["J"] and math.isfinite(doc["j"])
+    assert doc["verdict"] == [] and doc["plant_loop"] == [] and doc["plant_loop_due"] is False
     assert list(doc["controller_loop"][0]) == ["states", "longest_gap", "period_jitter_p99_ms", "period_max_ms",
                                                "compute_p50_ms", "compute_p99_ms", "compute_max_ms"]
     out = pam_ros2("topic", "echo", "/pam/trial/summary", "--once", "--timeout", "20",
