@@ -3,7 +3,7 @@
 Every refused message, record or call is counted by kind and logged, at most once per interval per
 kind, with the count so far: the plant side (valve commands), the controller side (states,
 references, trial statuses), the trial lifecycle (summaries, the plant's reset answers) and every
-decoder of a JSON record use this one object, so that nothing refused is dropped silently and the
+decoder of a record (typed or JSON) use this one object, so that nothing refused is dropped silently and the
 counts reach ``/diagnostics`` the same way (``bad_messages.<kind>``).
 
 ``log(level, text)`` takes level "info" | "warning" | "error" (pam_ros.params.node_log gives one

@@ -29,7 +29,7 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   (wall time) aborts it ("plant reset timed out").
 * **supervision** (:class:`TrialSupervisor`): a trial still without a summary T +
   ``supervision_margin_s`` after its start is aborted ("controller silent: ...").
-* **refusals**: a summary that is not a JSON record is counted (pam_core.refusals.RefusalLog,
+* **refusals**: a summary the shell's decoder refused is counted (pam_core.refusals.RefusalLog,
   kind ``record``) and logged, never dropped silently.
 * **one truth per trial** (:func:`trial_verdict`): a trial is ``ok`` only when the controller's
   summary says ok and the lifecycle ended it ``ended``; where they disagree the stricter verdict
@@ -439,7 +439,7 @@ class TrialLifecycle:
                             f"trial was {end['phase']} ({end['reason']}): it stays {self.verdicts[k]['status']}")
 
     def refuse(self, what: str, kind: str, reason: str) -> None:
-        """An input the shell's decoder refused (e.g. a summary that is not a JSON record)."""
+        """An input the shell's decoder refused (e.g. a summary with an oversize text)."""
         self.refusals.refuse(what, kind, reason)
 
     def tick(self, plant_ready: bool, plant_reset_timeout_s: float, supervision_margin_s: float) -> Step:

@@ -41,7 +41,7 @@ duties around it:
   reset during it) ends it now, before the plant's reset pose is taken for a sample of it.
 * **the stale-sensor watchdog** (pam_core.ilc.safety.SensorWatchdog) on a monotonic clock.
 * **refusals**: one pam_core.refusals.RefusalLog for the object's own refusals and the node's
-  decode refusals (joint states, references, trial statuses that are not a JSON record).
+  decode refusals (joint states, references, trial statuses its decoder refused).
 * **observability**: every computed sample's signals in blocks of ``signals_block`` samples, a
   decimated live record every ``state_every`` samples, the running smallest barrier margin over
   the blocks sent and the samples since, the loop figures of pam_core.ilc.controller_loop.
