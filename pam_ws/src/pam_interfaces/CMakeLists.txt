@@ -4,6 +4,9 @@ project(pam_interfaces)
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 
+# rclpy uses the C type supports only: the C++ generators are left out (no C++ code generated nor
+# compiled: the clean build takes about two thirds of the time, the install 2.8 MB instead of 4.5)
+list(FILTER AMENT_EXTENSIONS_rosidl_generate_idl_interfaces EXCLUDE REGEX "^rosidl_(generator|typesupport)(_[a-z]+)?_cpp:")
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TrialStatus.msg"
   "msg/ControllerLoop.msg"
