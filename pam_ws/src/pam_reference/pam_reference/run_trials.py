@@ -4,11 +4,12 @@ shell of pam_core.trial_run (the run's rules, its feedback figures and cancel ar
 The node hands this object every trial status it publishes (:meth:`RunTrialsServer.status`)
 and every controller summary it hears (:meth:`RunTrialsServer.summary`), asks it whether a
 pam/trial/reset call is refused (:meth:`RunTrialsServer.reset_refusal`) and calls
-:meth:`RunTrialsServer.advance` from its 10 Hz timer.  The object itself reads, while a run is
-under way, the controller's pam/ilc/signals blocks (the running J, sample and barrier margin of
-the feedback) and the plant's pam/plant/loop figures (its on-time); it does the run's trial resets
-through the node's own reset (``reset()``, the same path as the service: the graph guard, the
-reach) and publishes what that returns (``do(step)``).
+:meth:`RunTrialsServer.advance` from its 10 Hz timer.  The object itself reads the controller's
+pam/ilc/signals blocks (the running J, sample and barrier margin of the feedback) and the plant's
+pam/plant/loop figures (its on-time) only while a run is under way: the subscriptions are made at
+the goal's start and dropped at its end, so the node stays off the controller's per-sample records
+otherwise.  It does the run's trial resets through the node's own reset (``reset()``, the same
+path as the service: the graph guard, the reach) and publishes what that returns (``do(step)``).
 
 A goal that cannot start (pam_core.trial_run.goal_refusal) is rejected: an action's goal
 response carries no text, so the reason goes to the node's log (/rosout, warning) and to its
@@ -91,11 +92,22 @@ class RunTrialsServer:
         self.run = None                 # the TrialRun of the goal under way (or the last one)
         self.rejected, self.last_rejection = 0, None
         self._goal = self._wake = None
+        self._readers = []              # the run's subscriptions, only while a goal runs
         self._server = ActionServer(node, RunTrials, RUN_TRIALS, execute_callback=self._execute,
                                     goal_callback=self._on_goal, cancel_callback=self._on_cancel)
-        node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, self._on_signals, contract.RECORD_QOS,
-                                 raw=True)
-        node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)
+
+    def _read_run_topics(self, reading: bool) -> None:
+        """Subscribe to the controller's signals and the plant's loop figures for a run (their
+        history of earlier trials is told apart by k), or drop those subscriptions after it."""
+        node = self.node
+        if reading and not self._readers:
+            self._readers = [node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, self._on_signals,
+                                                      contract.RECORD_QOS, raw=True),
+                             node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)]
+        elif not reading:
+            for sub in self._readers:
+                node.destroy_subscription(sub)
+            self._readers = []
 
     @property
     def active(self) -> bool:
@@ -130,10 +142,12 @@ class RunTrialsServer:
 
     async def _execute(self, goal_handle):
         run, self._goal = self.run, goal_handle
+        self._read_run_topics(True)
         self.advance()
         while not run.finished:
             self._wake = Future()
             await self._wake
+        self._read_run_topics(False)
         result = RunTrials.Result(summaries=[summary_msg(e) for e in run.entries], reason=run.reason)
         if run.reason == CANCELLED and goal_handle.is_cancel_requested:
             goal_handle.canceled()
