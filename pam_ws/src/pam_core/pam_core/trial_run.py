@@ -53,6 +53,10 @@ LOOP_KEYS = ("on_time", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "o
              "missed_run_max", "missed_run_start", "period_jitter_p99_ms", "samples", "warning",
              "device_io_p50_ms", "device_io_p99_ms", "device_io_max_ms")
 
+# the figures of a trial whose controller said nothing (it never armed it): none, nothing computed
+NO_SUMMARY = {"x1_0": None, "J": None, "max_e1": None, "rms_e1": None, "max_e2": None, "max_u": None, "tv_u": None,
+              "constraint_ok": False, "status": "aborted", "reason": "", "saturated": 0, "filled_samples": 0}
+
 RESET = "reset"                 # TrialRun.next: call the lifecycle's trial reset
 ABORT = "abort"                 # TrialRun.next: end the running trial (TrialLifecycle.cancel)
 
@@ -181,7 +185,7 @@ class TrialRun:
         """The entry of a trial that is over: the summary (or what the status says of the trial)
         with the one verdict over it and its end, the plant's loop figures when due."""
         entry = dict(tr.summary) if tr.summary is not None else {
-            "k": tr.k, "x1_0": tr.end.get("x1_0"), "reference": tr.end.get("reference", "")}
+            "k": tr.k, **NO_SUMMARY, "x1_0": tr.end.get("x1_0"), "reference": tr.end.get("reference", "")}
         entry.update(trial_verdict(tr.summary, tr.end))
         if self.loop_due:
             entry["loop"] = {key: tr.loop.get(key) for key in LOOP_KEYS} if tr.loop is not None else None

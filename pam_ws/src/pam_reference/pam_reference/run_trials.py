@@ -20,67 +20,19 @@ above); the EventsExecutor runs it like any other task.
 from __future__ import annotations
 
 import json
-import math
 import time
 
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.serialization import deserialize_message
 from rclpy.task import Future
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray
 
-from pam_contract import contract
-from pam_core.strict_json import number
+from pam_contract import contract, records
 from pam_core.trial_run import ABORT, CANCELLED, RESET, TrialRun, goal_refusal, reset_refusal
 from pam_interfaces.action import RunTrials
-from pam_interfaces.msg import ControllerLoop, PlantLoop, TrialSummary, Verdict
+from pam_interfaces.msg import PlantLoop
 
 RUN_TRIALS = "pam/run_trials"
-CONTROLLER_LOOP = {"states": "ilc_states", "longest_gap": "ilc_longest_gap",
-                   "period_jitter_p99_ms": "ilc_state_period_jitter_p99_ms",
-                   "period_max_ms": "ilc_state_period_max_ms", "compute_p50_ms": "ilc_compute_p50_ms",
-                   "compute_p99_ms": "ilc_compute_p99_ms", "compute_max_ms": "ilc_compute_max_ms"}
-SUMMARY_FLOATS = {"x1_0": "x1_0", "j": "J", "max_e1": "max_e1", "rms_e1": "rms_e1", "max_e2": "max_e2",
-                  "max_u": "max_u", "tv_u": "tv_u"}
-
-
-def _fill(msg, values: dict, names) -> None:
-    """Set each field of ``names`` on ``msg`` from ``values`` (a missing or null float: NaN)."""
-    for name in names:
-        kind = type(getattr(msg, name))
-        value = values.get(name)
-        if kind is float:
-            setattr(msg, name, number(value))
-        elif kind is int:
-            setattr(msg, name, int(value) if isinstance(value, int) and not isinstance(value, bool) else -1)
-        elif kind is str:
-            setattr(msg, name, "" if value is None else str(value))
-
-
-def summary_msg(entry: dict) -> TrialSummary:
-    """The TrialSummary of one trial's entry (the controller's summary with the verdict; the
-    plant's ``loop`` when due).  A minimal builder of this module's own, until
-    pam_contract.records holds the one definition both the message and summary.json come from."""
-    msg = TrialSummary(k=int(entry["k"]), status=str(entry.get("status", "")), reason=str(entry.get("reason", "")),
-                       reference=str(entry.get("reference", "")), weights=str(entry.get("weights") or ""),
-                       constraint_ok=bool(entry.get("constraint_ok", False)),
-                       saturated=int(entry.get("saturated", 0)), filled_samples=int(entry.get("filled_samples", 0)),
-                       e1_at_missed_run=math.nan)
-    for field, key in SUMMARY_FLOATS.items():
-        setattr(msg, field, number(entry.get(key)))
-    if "ilc_states" in entry:
-        loop = ControllerLoop()
-        _fill(loop, {field: entry.get(key) for field, key in CONTROLLER_LOOP.items()}, CONTROLLER_LOOP)
-        msg.controller_loop = [loop]
-    if "lifecycle_status" in entry:
-        verdict = Verdict()
-        _fill(verdict, entry, ("controller_status", "controller_reason", "lifecycle_status", "lifecycle_reason"))
-        msg.verdict = [verdict]
-    msg.plant_loop_due = "loop" in entry
-    if entry.get("loop"):
-        plant = PlantLoop(k=msg.k)
-        _fill(plant, entry["loop"], [n for n in PlantLoop.get_fields_and_field_types() if n != "k"])
-        msg.plant_loop = [plant]
-    return msg
 
 
 class RunTrialsServer:
@@ -103,7 +55,8 @@ class RunTrialsServer:
         if reading and not self._readers:
             self._readers = [node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, self._on_signals,
                                                       contract.RECORD_QOS, raw=True),
-                             node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)]
+                             node.create_subscription(PlantLoop, contract.PLANT_LOOP, self._on_loop,
+                                                      contract.RECORD_QOS)]
         elif not reading:
             for sub in self._readers:
                 node.destroy_subscription(sub)
@@ -148,7 +101,7 @@ class RunTrialsServer:
             self._wake = Future()
             await self._wake
         self._read_run_topics(False)
-        result = RunTrials.Result(summaries=[summary_msg(e) for e in run.entries], reason=run.reason)
+        result = RunTrials.Result(summaries=[records.summary_msg(e) for e in run.entries], reason=run.reason)
         if run.reason == CANCELLED and goal_handle.is_cancel_requested:
             goal_handle.canceled()
         elif run.reason:
@@ -208,11 +161,11 @@ class RunTrialsServer:
         self.run.signals(k, cols, time.monotonic())
         self.advance()
 
-    def _on_loop(self, msg: String) -> None:
+    def _on_loop(self, msg: PlantLoop) -> None:
         if not self.active:
             return
         try:
-            record = contract.json_from(msg)
+            record = records.plant_loop_from(msg)
         except contract.BadMessage as exc:
             self.lifecycle.refuse("plant loop record", exc.kind, str(exc))
             return
