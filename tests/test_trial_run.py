@@ -104,7 +104,8 @@ def test_a_goal_is_rejected_while_a_run_is_under_way_and_a_reset_call_is_refused
 
 
 @pytest.mark.parametrize("trials, first_k, words", [(0, -1, "trials=0"), (True, -1, "trials=True"),
-                                                    (2, -2, "first_k=-2"), (1, 0, "trial 0 ran already here")])
+                                                    (2, -2, "first_k=-2"), (1, 0, "trial 0 ran already here"),
+                                                    (1, 2 ** 63 - 1, "k <= 1000000000"), (10 ** 6, -1, "1 to 100000")])
 def test_a_goal_with_bad_numbers_or_a_trial_that_ran_is_rejected_with_the_reason(trials, first_k, words):
     b = Bench(trials=1)
     b.trial()

@@ -212,6 +212,7 @@ class Driver:
         self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
+        self._run_client = self._run_result = None      # pam/run_trials: the client, the last goal's result
         self.Trigger = Trigger
 
     def _record(self, decode, msg, what: str):
@@ -408,7 +409,7 @@ class Driver:
 
         from pam_interfaces.action import RunTrials
 
-        if getattr(self, "_run_client", None) is None:
+        if self._run_client is None:
             self._run_client = ActionClient(self.node, RunTrials, "pam/run_trials")
         if not self.spin_until(self._run_client.server_is_ready, timeout, procs):
             raise RuntimeError(f"pam/run_trials is not there after {timeout:g} s")
@@ -418,13 +419,23 @@ class Driver:
             raise RuntimeError(f"pam/run_trials did not answer the goal within {timeout:g} s")
         if not fut.result().accepted:
             raise RuntimeError("pam/run_trials rejected the goal (the reason: the reference node's log)")
+        self._run_result = fut.result().get_result_async()
         return fut.result()
 
-    def run_result(self, handle, timeout: float, procs=()):
+    def run_ended_without(self, k: int) -> str | None:
+        """Why the pam/run_trials goal sent last ended without trial k (its result came, and holds no
+        summary of k), or None (no result yet, or k among its summaries)."""
+        fut = self._run_result
+        if fut is None or not fut.done() or k in [s.k for s in fut.result().result.summaries]:
+            return None
+        answer = fut.result()
+        return f"pam/run_trials ended (status {answer.status}) before trial {k}: {answer.result.reason or 'no reason'}"
+
+    def run_result(self, timeout: float, procs=()):
         """The result of a pam/run_trials goal (RuntimeError unless it succeeded in ``timeout`` s)."""
         from action_msgs.msg import GoalStatus
 
-        fut = handle.get_result_async()
+        fut = self._run_result
         if not self.spin_until(fut.done, timeout, procs):
             raise RuntimeError(f"pam/run_trials gave no result within {timeout:g} s")
         answer = fut.result()
@@ -669,8 +680,11 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         for done, k in enumerate(ks, start=1):
             def have(k=k):
                 return k in driver.summaries and k in driver.traces
-            if not driver.spin_until(have, per_trial, watched):
+            if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k)), per_trial,
+                                     watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
+            if not have():              # the goal ended before this trial: its result says why
+                raise RuntimeError(driver.run_ended_without(k))
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
             entry = trial_entry(driver, k, per_trial, watched)
@@ -690,7 +704,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             if stop:
                 raise TrialNotStored(stop)
         if goal is not None:
-            result = driver.run_result(goal, per_trial, watched)
+            result = driver.run_result(per_trial, watched)
             if [s.k for s in result.summaries] != ks:
                 raise RuntimeError(f"pam/run_trials ran trials {[s.k for s in result.summaries]}, not {ks}")
         wall = time.monotonic() - t0

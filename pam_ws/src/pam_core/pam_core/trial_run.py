@@ -6,7 +6,7 @@ rules (docs/tools.md, "A run of trials as an action"):
 
 * **one goal at a time** (:func:`goal_refusal`): a goal is rejected, with the reason, while a run
   is under way, while a trial runs or is being reset outside a run (a pam/trial/reset call), when
-  ``trials`` < 1 or > MAX_TRIALS, and when ``first_k`` names a trial this lifecycle ran already
+  ``trials`` < 1 or > MAX_TRIALS, ``first_k`` beyond MAX_K, and when it names a trial this lifecycle ran already
   (the controller never arms a trial it finished or learned: it would sit out the supervision).
 * **a pam/trial/reset call during a run is refused** (:func:`reset_refusal`), naming the run.
 * **the run** (:class:`TrialRun`): one trial after another, each by the lifecycle's own trial
@@ -42,6 +42,7 @@ from pam_core.trial_lifecycle import END_PHASES, NOT_STORED, PHASES, trial_verdi
 
 CANCELLED = "cancelled"         # the reason of a cancelled run's trial, and of the run's end
 MAX_TRIALS = 100000
+MAX_K = 10 ** 9                 # the largest first_k (the reference node's first_trial has the same bound)
 FEEDBACK_EVERY_S = 0.1          # block-driven feedback at most this often (a change of phase always)
 SUMMARY_WAIT_S = 2.0            # after a trial's end: how long its summary and loop figures are waited for
 RESET_RETRY_S = 10.0            # a refused trial reset of the run is asked again for this long
@@ -68,8 +69,8 @@ def goal_refusal(trials, first_k, lifecycle, run) -> str | None:
         return f"a run of trials is under way ({run.describe()}): one goal at a time; cancel it first"
     if isinstance(trials, bool) or not isinstance(trials, int) or not 1 <= trials <= MAX_TRIALS:
         return f"trials={trials!r}: a run has 1 to {MAX_TRIALS} trials"
-    if isinstance(first_k, bool) or not isinstance(first_k, int) or first_k < -1:
-        return f"first_k={first_k!r}: -1 (the next trial) or a trial index k >= 0"
+    if isinstance(first_k, bool) or not isinstance(first_k, int) or not -1 <= first_k <= MAX_K:
+        return f"first_k={first_k!r}: -1 (the next trial) or a trial index 0 <= k <= {MAX_K}"
     if lifecycle.pending is not None:
         return f"trial {lifecycle.pending.k} is being reset (a pam/trial/reset call): a run starts between trials"
     if lifecycle.status["phase"] == "running":
