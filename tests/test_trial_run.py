@@ -163,6 +163,20 @@ def test_cancel_while_the_plant_resets_drops_the_reset_and_the_late_plant_answer
     assert entry["lifecycle_reason"] == CANCELLED
 
 
+def test_the_entry_of_a_trial_the_controller_never_armed_builds_its_typed_summary_with_no_figures():
+    from pam_contract import records
+
+    b = Bench(trials=1)
+    b.step()
+    b.run.cancel()
+    b.step()
+    b.wall_s += SUMMARY_WAIT_S
+    b.run.next(b.wall_s)
+    msg = records.summary_msg(b.run.entries[0])
+    assert (msg.k, msg.status, msg.saturated, msg.constraint_ok) == (0, "aborted", 0, False)
+    assert math.isnan(msg.j) and msg.verdict[0].lifecycle_reason == CANCELLED and not msg.controller_loop
+
+
 def test_cancel_between_trials_ends_the_run_without_another_reset():
     b = Bench(trials=3)
     b.trial()

@@ -55,8 +55,9 @@ LOOP_KEYS = ("on_time", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "o
              "device_io_p50_ms", "device_io_p99_ms", "device_io_max_ms")
 
 # the figures of a trial whose controller said nothing (it never armed it): none, nothing computed
+# (its status and reason are the verdict's)
 NO_SUMMARY = {"x1_0": None, "J": None, "max_e1": None, "rms_e1": None, "max_e2": None, "max_u": None, "tv_u": None,
-              "constraint_ok": False, "status": "aborted", "reason": "", "saturated": 0, "filled_samples": 0}
+              "constraint_ok": False, "saturated": 0, "filled_samples": 0}
 
 RESET = "reset"                 # TrialRun.next: call the lifecycle's trial reset
 ABORT = "abort"                 # TrialRun.next: end the running trial (TrialLifecycle.cancel)
