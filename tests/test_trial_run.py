@@ -104,7 +104,8 @@ def test_a_goal_is_rejected_while_a_run_is_under_way_and_a_reset_call_is_refused
 
 
 @pytest.mark.parametrize("trials, first_k, words", [(0, -1, "trials=0"), (True, -1, "trials=True"),
-                                                    (2, -2, "first_k=-2"), (1, 0, "trial 0 ran already here")])
+                                                    (2, -2, "first_k=-2"), (1, 0, "trial 0 ran already here"),
+                                                    (1, 2 ** 63 - 1, "k <= 1000000000"), (10 ** 6, -1, "1 to 100000")])
 def test_a_goal_with_bad_numbers_or_a_trial_that_ran_is_rejected_with_the_reason(trials, first_k, words):
     b = Bench(trials=1)
     b.trial()
@@ -160,6 +161,20 @@ def test_cancel_while_the_plant_resets_drops_the_reset_and_the_late_plant_answer
     entry = b.run.entries[0]
     assert entry["status"] == "aborted" and entry["controller_status"] is None
     assert entry["lifecycle_reason"] == CANCELLED
+
+
+def test_the_entry_of_a_trial_the_controller_never_armed_builds_its_typed_summary_with_no_figures():
+    from pam_contract import records
+
+    b = Bench(trials=1)
+    b.step()
+    b.run.cancel()
+    b.step()
+    b.wall_s += SUMMARY_WAIT_S
+    b.run.next(b.wall_s)
+    msg = records.summary_msg(b.run.entries[0])
+    assert (msg.k, msg.status, msg.saturated, msg.constraint_ok) == (0, "aborted", 0, False)
+    assert math.isnan(msg.j) and msg.verdict[0].lifecycle_reason == CANCELLED and not msg.controller_loop
 
 
 def test_cancel_between_trials_ends_the_run_without_another_reset():
