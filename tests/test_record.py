@@ -38,7 +38,8 @@ PUBLISHER = textwrap.dedent('''
     chatter = node.create_publisher(String, "/bag_test/chatter", reliable)
     fast = node.create_publisher(String, "/bag_test/best_effort",
                                  QoSProfile(depth=N + 10, reliability=ReliabilityPolicy.BEST_EFFORT))
-    need = [p for p in (joints, chatter, fast) if p.topic_name in sys.argv[2].split(",")]
+    hidden = node.create_publisher(String, "/bag_test/_hidden/chatter", reliable)     # (as an action's topics)
+    need = [p for p in (joints, chatter, fast, hidden) if p.topic_name in sys.argv[2].split(",")]
     deadline = time.monotonic() + 30.0
     while not all(p.get_subscription_count() >= 1 for p in need):
         if time.monotonic() > deadline:
@@ -57,7 +58,8 @@ PUBLISHER = textwrap.dedent('''
         joints.publish(js)
         chatter.publish(String(data=f"message {i}"))
         fast.publish(String(data=f"fast {i}"))
-    acked = all(p.wait_for_all_acked(Duration(seconds=20)) for p in (joints, chatter))
+        hidden.publish(String(data=f"hidden {i}"))
+    acked = all(p.wait_for_all_acked(Duration(seconds=20)) for p in (joints, chatter, hidden) if p in need)
     print("ACKED" if acked else "NOT ACKED", flush=True)
     try:
         while rclpy.ok():           # rclpy's SIGINT/SIGTERM handler shuts the context down
@@ -146,6 +148,7 @@ def test_recorder_writes_every_acknowledged_message_with_types_and_values(tmp_pa
     assert topics["/bag_test/chatter"]["topic_metadata"]["type"] == "std_msgs/msg/String"
     assert topics["/bag_test/joint_states"]["message_count"] == N
     assert topics["/bag_test/chatter"]["message_count"] == N
+    assert "/bag_test/_hidden/chatter" not in topics          # every topic but the hidden ones
     offered = topics["/bag_test/best_effort"]["topic_metadata"]["offered_qos_profiles"]
     assert [q["reliability"] for q in offered] == ["best_effort"]
 
@@ -188,6 +191,16 @@ def test_recorder_records_only_listed_topics_minus_the_excluded_ones_and_closes_
     bag = read_bag(str(bag_dir))
     assert set(bag) == {"/bag_test/joint_states"}
     assert [m.header.frame_id for _, m in bag["/bag_test/joint_states"]] == [f"frame_{i}" for i in range(N)]
+
+
+@pytest.mark.ros
+def test_recorder_records_a_hidden_topic_when_it_is_listed(tmp_path, publisher_script):
+    bag_dir = tmp_path / "bag"
+    code, out = _record(bag_dir, publisher_script, ["/bag_test/_hidden/chatter"], recorded=("/bag_test/_hidden/chatter",))
+    assert code == 0, out
+    bag = read_bag(str(bag_dir))
+    assert set(bag) == {"/bag_test/_hidden/chatter"}
+    assert [m.data for _, m in bag["/bag_test/_hidden/chatter"]] == [f"hidden {i}" for i in range(N)]
 
 
 @pytest.mark.ros

@@ -356,14 +356,17 @@ class Driver:
     def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record",
                           loop_topics: bool = False) -> None:
         """Until ``recorder`` subscribes to every topic of the graph that has a publisher (other
-        than itself; the per-period LOOP_TOPICS only with ``loop_topics``): from then on it records
-        everything the stack publishes."""
+        than itself; the per-period LOOP_TOPICS only with ``loop_topics``; not the hidden ones, e.g.
+        an action's ``_action/`` topics, which it leaves out as `ros2 bag record` does): from then on
+        it records everything the stack publishes."""
+        from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+
         n = self.node
         skip = () if loop_topics else LOOP_TOPICS
 
         def ready():
             for topic, _ in n.get_topic_names_and_types():
-                if topic in skip or not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
+                if topic in skip or topic_or_service_is_hidden(topic) or not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
                     continue
                 if not any(i.node_name == recorder for i in n.get_subscriptions_info_by_topic(topic)):
                     return False

@@ -1,6 +1,6 @@
 """pam_record: record topics of the running graph to a rosbag2 (MCAP) bag, like `ros2 bag record`.
 
-    pam_record [-o BAG_DIR] [--exclude REGEX] [TOPIC ...]        (no TOPIC: every topic)
+    pam_record [-o BAG_DIR] [--exclude REGEX] [TOPIC ...]        (no TOPIC: every topic but the hidden)
     pam_record --ros-args -p output:=BAG_DIR -p topics:=/a,/b -p discovery_period:=0.5
 
 The command line is sugar for the node's parameters (below).  Topics are (re)discovered every
@@ -23,6 +23,7 @@ import time
 
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
 from pam_core import durable
@@ -34,7 +35,7 @@ from pam_tools.qos import subscription_qos
 
 RECORD_PARAMS = (
     ParamSpec("output", "", "bag directory to create (must not exist); empty: bags/pam_<UTC time>", read_only=True),
-    ParamSpec("topics", "", "topics to record, separated by commas or spaces; empty: every topic of the graph",
+    ParamSpec("topics", "", "topics to record, separated by commas or spaces; empty: every topic of the graph but the hidden ones",
               read_only=True),
     ParamSpec("exclude", "", "regular expression: topics matching it are not recorded (empty: none)",
               read_only=True),
@@ -116,7 +117,12 @@ class Recorder(Node):
             self._timer.timer_period_ns = int(changed["discovery_period"] * 1e9)
 
     def _selected(self, topic: str) -> bool:
+        """A listed topic, or without a list every topic but the hidden ones (a name part starting
+        with ``_``: an action's ``_action/`` topics), as `ros2 bag record --all` does; minus the
+        excluded."""
         if self.wanted and topic not in self.wanted:
+            return False
+        if not self.wanted and topic_or_service_is_hidden(topic):
             return False
         return not (self.exclude and self.exclude.search(topic))
 
