@@ -3,7 +3,7 @@
 <package format="3">
   <name>pam_tools</name>
   <version>0.1.0</version>
-  <description>Tools for a running stack: pam_ros2 (the ros2 node/topic/service/param verbs) and pam_topic, modelled on ros2cli.</description>
+  <description>Tools for a running stack: pam_ros2 (the ros2 node/topic/service/param/action/interface verbs) and pam_topic, modelled on ros2cli.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>rclpy</exec_depend>

@@ -14,7 +14,7 @@ setup(
     zip_safe=True,
     maintainer="pam_ws maintainers",
     maintainer_email="maintainers@pam-ws.invalid",
-    description="Tools for a running stack: pam_ros2 (the ros2 node/topic/service/param verbs) and "
+    description="Tools for a running stack: pam_ros2 (the ros2 node/topic/service/param/action/interface verbs) and "
                 "pam_topic (the same topic verbs under their old name), modelled on ros2cli.",
     license="Apache-2.0",
     entry_points={"console_scripts": [

@@ -20,7 +20,8 @@ output formats (ros2cli is not installable here; docs/tools.md lists what differ
 
 Exit status 0; 1 with one line on stderr when the graph lacks or refuses something (node or
 service not found within the timeout, parameter refused: the node's reason); 2 for bad input
-(bad YAML, unknown type or field, usage).
+(bad YAML, unknown type or field, usage); 1 for an interface or package not installed.
+`action send_goal` ends as ros2cli's does (pam_tools.action).
 """
 from __future__ import annotations
 
@@ -434,8 +435,8 @@ def _group(groups, name: str, text: str, tool):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=PROG, description="The ros2 node/topic/service/param verbs on a "
-                                     "running ROS 2 graph (ros2cli's names and output formats).")
+    parser = argparse.ArgumentParser(prog=PROG, description="The ros2 node/topic/service/param/action/interface verbs "
+                                     "on a running ROS 2 graph (ros2cli's names and output formats).")
     groups = parser.add_subparsers(dest="group", required=True,
                                    metavar="{node,topic,service,param,action,interface}")
 
