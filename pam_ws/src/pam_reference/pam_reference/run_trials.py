@@ -15,7 +15,10 @@ A goal that cannot start (pam_core.trial_run.goal_refusal) is rejected: an actio
 response carries no text, so the reason goes to the node's log (/rosout, warning) and to its
 /diagnostics (``run_rejected``, with the count ``run_goals_rejected``).  The goal's execution is a
 coroutine the executor resumes whenever the run may move on (an rclpy Future set by the events
-above); the EventsExecutor runs it like any other task.
+above): rclpy 7.1.6's EventsExecutor runs an action server's coroutines as tasks (goal, cancel,
+feedback and result across processes, spun with a timeout as every node here is), while it awaits
+no coroutine callback of a subscription or a service, so every callback here but the goal's
+execution is a plain function.
 """
 from __future__ import annotations
 
