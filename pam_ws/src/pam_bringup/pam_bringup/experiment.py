@@ -3,14 +3,16 @@
     pam_experiment --trials N --controller NAME --mode {realtime,lockstep} --seed S --out DIR
                    [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
                    [--T SECONDS] [--rate-hz HZ] [--resume | --force] [--no-record | --record-loop-topics]
-                   [--plant {sim,external}]
+                   [--plant {sim,external}] [--via-action]
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
 environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), after
 refusing (exit 2) a domain that already holds a pam stack (``check_domain``; docs/safety.md, "The
 graph guard"), requests the first trial (the ILC node advances the others,
-``auto_advance``), shows progress per trial, and writes DIR/summary.json in the offline format
+``auto_advance``; with ``--via-action`` every trial is one goal of the reference node's action
+pam/run_trials instead, its feedback printed as it comes), shows progress per trial, and writes
+DIR/summary.json in the offline format
 (pam_offline.runner's header, entries and writer; realtime entries also carry the loop
 figures; written again, whole, after every trial), DIR/traces/trial_KKK.npz (pam_offline's trace
 writer, as each trial ends) and the learned weights in
@@ -179,12 +181,12 @@ class Driver:
     def __init__(self, node_name: str = "pam_experiment"):
         import rclpy
         from rclpy.experimental import EventsExecutor
-        from std_msgs.msg import Float64MultiArray, String
+        from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import Trigger
 
-        from pam_contract import contract
+        from pam_contract import contract, records
 
-        self.contract = contract
+        self.contract, self.records = contract, records
         self.rclpy = rclpy
         from rclpy.signals import SignalHandlerOptions
 
@@ -199,35 +201,36 @@ class Driver:
         from pam_core.refusals import RefusalLog
         self.refusals = RefusalLog(contract.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
                                                                                file=sys.stderr, flush=True))
-        self.node.create_subscription(String, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
-        self.node.create_subscription(String, contract.PLANT_LOOP, self._on_loop, contract.RECORD_QOS)
+        self.node.create_subscription(contract.TYPES[contract.TRIAL_SUMMARY], contract.TRIAL_SUMMARY, self._on_summary,
+                                      contract.RECORD_QOS)
+        self.node.create_subscription(contract.TYPES[contract.PLANT_LOOP], contract.PLANT_LOOP, self._on_loop,
+                                      contract.RECORD_QOS)
         # every status heard is kept (a reader history of RECORD_QOS's depth): the end of trial k and the
         # start of k+1 come milliseconds apart, and a one-deep reader would lose the end while busy
-        self.node.create_subscription(String, contract.TRIAL_STATUS, self._on_status, contract.RECORD_QOS)
+        self.node.create_subscription(contract.TYPES[contract.TRIAL_STATUS], contract.TRIAL_STATUS, self._on_status,
+                                      contract.RECORD_QOS)
         self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
+        self._run_client = self._run_result = None      # pam/run_trials: the client, the last goal's result
         self.Trigger = Trigger
 
-    def _record(self, msg, what: str):
-        """The JSON record of ``msg`` with an integer trial index ``k``, or None: refused, counted by
-        kind and logged on stderr (pam_core.refusals.RefusalLog)."""
+    def _record(self, decode, msg, what: str):
+        """The record ``decode`` (pam_contract.records) reads from ``msg``, or None: refused, counted
+        by kind and logged on stderr (pam_core.refusals.RefusalLog)."""
         try:
-            record = self.contract.json_from(msg)
-            if isinstance(record.get("k"), bool) or not isinstance(record.get("k"), int):
-                raise self.contract.BadMessage("record", f"k={str(record.get('k'))[:40]!r} is not a trial index")
+            return decode(msg)
         except self.contract.BadMessage as exc:
             self.refusals.refuse(what, exc.kind, str(exc))
             return None
-        return record
 
     def _on_summary(self, msg):
-        s = self._record(msg, "trial summary")
+        s = self._record(self.records.summary_from, msg, "trial summary")
         if s is not None:
             self.summaries[s["k"]] = s
 
     def _on_loop(self, msg):
-        s = self._record(msg, "plant loop record")
+        s = self._record(self.records.plant_loop_from, msg, "plant loop record")
         if s is None:
             return
         # a plant that outlives the experiment (a rig's) keeps the latched figures of an earlier run's
@@ -239,7 +242,7 @@ class Driver:
         self.loops[s["k"]] = s
 
     def _on_status(self, msg):
-        s = self._record(msg, "trial status")
+        s = self._record(self.records.status_from, msg, "trial status")
         if s is not None:
             self.statuses.append(s)
 
@@ -353,14 +356,17 @@ class Driver:
     def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record",
                           loop_topics: bool = False) -> None:
         """Until ``recorder`` subscribes to every topic of the graph that has a publisher (other
-        than itself; the per-period LOOP_TOPICS only with ``loop_topics``): from then on it records
-        everything the stack publishes."""
+        than itself; the per-period LOOP_TOPICS only with ``loop_topics``; not the hidden ones, e.g.
+        an action's ``_action/`` topics, which it leaves out as `ros2 bag record` does): from then on
+        it records everything the stack publishes."""
+        from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+
         n = self.node
         skip = () if loop_topics else LOOP_TOPICS
 
         def ready():
             for topic, _ in n.get_topic_names_and_types():
-                if topic in skip or not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
+                if topic in skip or topic_or_service_is_hidden(topic) or not any(i.node_name != recorder for i in n.get_publishers_info_by_topic(topic)):
                     continue
                 if not any(i.node_name == recorder for i in n.get_subscriptions_info_by_topic(topic)):
                     return False
@@ -397,6 +403,48 @@ class Driver:
                 raise RuntimeError(f"trial reset refused: {why}")
             if fut.done():
                 self.spin_until(lambda: False, 0.2)      # the reference may not see the plant yet
+
+    def run_trials(self, trials: int, first_k: int, on_feedback=None, timeout: float = 30.0, procs=()):
+        """A goal of the reference node's action pam/run_trials (``trials`` from ``first_k``); its
+        goal handle once accepted, RuntimeError when rejected (the reason is in the reference
+        node's log and /diagnostics ``run_rejected``).  ``on_feedback(feedback)`` for each feedback."""
+        from rclpy.action import ActionClient
+
+        from pam_interfaces.action import RunTrials
+
+        if self._run_client is None:
+            self._run_client = ActionClient(self.node, RunTrials, "pam/run_trials")
+        if not self.spin_until(self._run_client.server_is_ready, timeout, procs):
+            raise RuntimeError(f"pam/run_trials is not there after {timeout:g} s")
+        fut = self._run_client.send_goal_async(RunTrials.Goal(trials=trials, first_k=first_k),
+                                               feedback_callback=lambda m: on_feedback and on_feedback(m.feedback))
+        if not self.spin_until(fut.done, timeout, procs):
+            raise RuntimeError(f"pam/run_trials did not answer the goal within {timeout:g} s")
+        if not fut.result().accepted:
+            raise RuntimeError("pam/run_trials rejected the goal (the reason: the reference node's log)")
+        self._run_result = fut.result().get_result_async()
+        return fut.result()
+
+    def run_ended_without(self, k: int) -> str | None:
+        """Why the pam/run_trials goal sent last ended without trial k (its result came, and holds no
+        summary of k), or None (no result yet, or k among its summaries)."""
+        fut = self._run_result
+        if fut is None or not fut.done() or k in [s.k for s in fut.result().result.summaries]:
+            return None
+        answer = fut.result()
+        return f"pam/run_trials ended (status {answer.status}) before trial {k}: {answer.result.reason or 'no reason'}"
+
+    def run_result(self, timeout: float, procs=()):
+        """The result of a pam/run_trials goal (RuntimeError unless it succeeded in ``timeout`` s)."""
+        from action_msgs.msg import GoalStatus
+
+        fut = self._run_result
+        if not self.spin_until(fut.done, timeout, procs):
+            raise RuntimeError(f"pam/run_trials gave no result within {timeout:g} s")
+        answer = fut.result()
+        if answer.status != GoalStatus.STATUS_SUCCEEDED:
+            raise RuntimeError(f"pam/run_trials ended with status {answer.status}: {answer.result.reason}")
+        return answer.result
 
     def close(self) -> None:
         from pam_ros import graph
@@ -440,6 +488,16 @@ def progress_line(k_done: int, n: int, entry: dict, elapsed: float, loop: dict |
     return (f"[pam_experiment] trial {k_done:3d}/{n} (k={entry['k']})  J={number(entry['J']) * 1e3:8.3f} mrad  "
             f"max|e1|[t_d,T]={number(entry['max_e1']) * 1e3:8.3f} mrad{extra}  elapsed {elapsed:7.1f}s  "
             f"remaining {remaining:7.1f}s{flag}")
+
+
+def feedback_line(fb) -> str:
+    """One line of a pam/run_trials feedback (pam_interfaces/action/RunTrials)."""
+    from pam_core.trial_lifecycle import PHASES
+
+    phase = PHASES[fb.phase] if fb.phase < len(PHASES) else str(fb.phase)
+    on_time = "" if fb.on_time != fb.on_time else f"  on-time {fb.on_time * 100:6.2f}%"
+    return (f"[pam_experiment] feedback: trial k={fb.k} {phase} sample {fb.sample}/{fb.samples}  "
+            f"J={fb.j * 1e3:8.3f} mrad  margin={fb.margin * 1e3:8.3f} mrad{on_time}  ({fb.trials_done} done)")
 
 
 def scheduling(procs) -> dict:
@@ -508,7 +566,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
         archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None,
-        record_loop_topics: bool = False, node_params: dict | None = None) -> dict:
+        record_loop_topics: bool = False, node_params: dict | None = None, via_action: bool = False) -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag), the per-period LOOP_TOPICS only with
@@ -518,8 +576,12 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     is started; the rig's drivers on the environment's ROS domain are the plant (realtime only).
     ``live``: a port; pam_live serves the stack to Foxglove there (ws://127.0.0.1:PORT) while it runs.
     ``cpu_latency_us``: a CPU wake-up latency request held while the run lasts (0: idle CPUs poll
-    instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses."""
+    instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses.
+    ``via_action``: the trials run as one goal of the reference node's action pam/run_trials (the
+    ILC node does not advance them), its feedback printed as it comes; summary.json is built from
+    the same topics either way."""
     from pam_core.ilc.trial import make_trace
+    from pam_contract.records import summary_loop
     from pam_core.strict_json import number
     from pam_offline.runner import add_trial, summary_header, write_trace
 
@@ -547,6 +609,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             claim.release()
         raise
     params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
+    if via_action:                      # the goal asks for every trial
+        params["ilc_node"]["auto_advance"] = False
     if rig is not None:                 # the rig's driver is the plant the reference node's guard expects
         params["reference_node"]["expected_plant_node"] = rig
     for node, values in (node_params or {}).items():
@@ -604,14 +668,24 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         t0 = time.monotonic()
         cpu0 = {p.name: p.cpu_seconds() for p in procs}
         watched = procs + [recorder] if recorder is not None else procs  # a recorder that cannot write ends the run
-        driver.request_trial()
         ks = list(range(first_trial, first_trial + cfg.trials))
         per_trial = cfg.spec.T * (1.5 if mode == "realtime" else 20.0) + 30.0
+        goal = None
+        if via_action:
+            def told(fb):
+                if not quiet:
+                    print(feedback_line(fb), file=stream, flush=True)
+            goal = driver.run_trials(cfg.trials, first_trial, told, graph_timeout, watched)
+        else:
+            driver.request_trial()
         for done, k in enumerate(ks, start=1):
             def have(k=k):
                 return k in driver.summaries and k in driver.traces
-            if not driver.spin_until(have, per_trial, watched):
+            if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k)), per_trial,
+                                     watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
+            if not have():              # the goal ended before this trial: its result says why
+                raise RuntimeError(driver.run_ended_without(k))
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
             entry = trial_entry(driver, k, per_trial, watched)
@@ -623,21 +697,17 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             loop = driver.loops.get(k) if mode == "realtime" else None
             if mode == "realtime":
                 # "missed": periods the plant ran on the previous command (samples - on time)
-                entry["loop"] = ({key: loop.get(key) for key in ("on_time", "latency_p50_ms", "latency_p99_ms",
-                                                                  "latency_max_ms", "overruns", "missed",
-                                                                  "missed_run_max", "missed_run_start",
-                                                                  "period_jitter_p99_ms", "samples", "warning",
-                                                                  "device_io_p50_ms", "device_io_p99_ms",
-                                                                  "device_io_max_ms")}
-                                 if loop else None)
-                if loop:
-                    entry["loop"]["e1_at_missed_run"] = e1_at_missed_run(trace, loop)
+                entry["loop"] = summary_loop(loop, e1_at_missed_run(trace, loop)) if loop else None
             add_trial(out_dir, summary, entry)      # summary.json after every trial, whole
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)
             stop = not_stored_stop(entry)
             if stop:
                 raise TrialNotStored(stop)
+        if goal is not None:
+            result = driver.run_result(per_trial, watched)
+            if [s.k for s in result.summaries] != ks:
+                raise RuntimeError(f"pam/run_trials ran trials {[s.k for s in result.summaries]}, not {ks}")
         wall = time.monotonic() - t0
         summary["wall_s"] = wall
         summary["speed_vs_realtime"] = cfg.trials * cfg.spec.T / wall
@@ -732,6 +802,9 @@ def main(argv=None) -> int:
                     help="hold a CPU wake-up latency request of US microseconds while the run lasts "
                          "(/dev/cpu_dma_latency, needs root; 0: idle CPUs poll instead of halting, what the main "
                          "job passes; README 'Running the nodes by hand')")
+    ap.add_argument("--via-action", action="store_true",
+                    help="run the trials as one goal of the reference node's action pam/run_trials and print its "
+                         "feedback (default: the trial reset service, the ILC node advancing the trials)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
@@ -770,7 +843,8 @@ def main(argv=None) -> int:
                       fresh=not args.resume, priority=args.rt_priority, record=not args.no_record,
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
-                      cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics)
+                      cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics,
+                      via_action=args.via_action)
     except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED

@@ -20,6 +20,9 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   (:meth:`TrialLifecycle.graph_check`, the reason names it).
 * **superseding reset**: a reset during a running trial aborts it, naming the trial's sample by
   the clock, ``(now - start_ns) // dt`` from -1 to N.
+* **a run of trials** (pam_core.trial_run, the action pam/run_trials): :meth:`TrialLifecycle.advance_to`
+  makes a run's first trial the next; :meth:`TrialLifecycle.cancel` ends the trial under way
+  ``aborted`` with the run's reason (a pending reset dropped).
 * **the plant's facts** (:func:`plant_facts`): a plant whose reset answer states another dt is
   refused (that trial aborted, every later reset refused with the reason) until that plant's
   reset service goes away; its u_o and valve range go into the trial status.
@@ -29,7 +32,7 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
   (wall time) aborts it ("plant reset timed out").
 * **supervision** (:class:`TrialSupervisor`): a trial still without a summary T +
   ``supervision_margin_s`` after its start is aborted ("controller silent: ...").
-* **refusals**: a summary that is not a JSON record is counted (pam_core.refusals.RefusalLog,
+* **refusals**: a summary the shell's decoder refused is counted (pam_core.refusals.RefusalLog,
   kind ``record``) and logged, never dropped silently.
 * **one truth per trial** (:func:`trial_verdict`): a trial is ``ok`` only when the controller's
   summary says ok and the lifecycle ended it ``ended``; where they disagree the stricter verdict
@@ -347,6 +350,27 @@ class TrialLifecycle:
         step.answer = (True, strict_json.dumps({"k": k, "reference": ref.name}))
         return step
 
+    def advance_to(self, k: int) -> None:
+        """The next trial reset starts trial ``k`` (a run's first trial: pam_core.trial_run);
+        ValueError unless it is after every trial of this lifecycle and none is running or pending."""
+        if self.pending is not None or self.status["phase"] == "running" or not int(k) > self.k:
+            raise ValueError(f"trial {k} cannot be next: the lifecycle is at trial {self.k} ({self.phase})")
+        self.k = int(k) - 1
+
+    def cancel(self, reason: str) -> Step:
+        """End the trial under way with ``reason`` (a cancelled run): a running trial ends
+        ``aborted``; a pending reset is dropped and its trial ends ``aborted`` (the plant's answer,
+        when it comes, is ignored); between trials nothing changes."""
+        if self.pending is not None:
+            self.k, self.pending = self.pending.k, None
+            self.log("info", f"trial {self.k} aborted while being reset: {reason}")
+            return Step([self._status(self.k, "aborted", reason)])
+        if self.status["phase"] != "running":
+            return Step()
+        self.supervisor.stop()
+        self.log("info", f"trial {self.status['k']} aborted at sample {self.sample_now()}/{self.N}: {reason}")
+        return Step([self._end("aborted", reason)])
+
     def _graph_refusal(self, graph) -> str | None:
         """The guard's line on the graph at a reset (None: it is the stack's); a refusal is counted,
         and logged unless it repeats the previous one (a caller asking again while a node is gone)."""
@@ -439,7 +463,7 @@ class TrialLifecycle:
                             f"trial was {end['phase']} ({end['reason']}): it stays {self.verdicts[k]['status']}")
 
     def refuse(self, what: str, kind: str, reason: str) -> None:
-        """An input the shell's decoder refused (e.g. a summary that is not a JSON record)."""
+        """An input the shell's decoder refused (e.g. a summary with an oversize text)."""
         self.refusals.refuse(what, kind, reason)
 
     def tick(self, plant_ready: bool, plant_reset_timeout_s: float, supervision_margin_s: float) -> Step:
