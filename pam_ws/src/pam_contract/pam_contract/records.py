@@ -83,6 +83,8 @@ E1_AT_MISSED_RUN = ("e1_at_missed_run", "e1_at_missed_run", "figure")
 
 # -- one value, both ways ----------------------------------------------------------------------------
 def _to_field(kind: str, key: str, record: dict):
+    """The message's value of the record's ``key`` (a text cut to TEXT_MAX); ValueError for a value
+    the core never gives (an integer or a finite float missing, a phase none of PHASES)."""
     value = record.get(key)
     if kind in _FLOATS:
         if value is None:
