@@ -6,6 +6,7 @@
   <description>Bring-up without launch: start/stop of the three PAM nodes, the pam_experiment command (realtime and lockstep), and the loop benchmark.</description>
   <maintainer email="maintainers@pam-ws.invalid">pam_ws maintainers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>action_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>rclpy</exec_depend>
