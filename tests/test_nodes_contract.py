@@ -7,7 +7,6 @@ import pytest
 
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
-from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
