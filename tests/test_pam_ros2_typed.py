@@ -64,7 +64,8 @@ def blocks(out: str, title: str) -> list:
 def test_action_list_type_and_info_show_the_reference_nodes_server_as_ros2cli(stack):
     out = cli_run.run_until(PAM_ROS2, ["action", "list", "-t"], lambda o: ACTION in o)
     assert out.returncode == 0 and f"{ACTION} [{ACTION_TYPE}]" in out.stdout.splitlines()
-    out = pam_ros2("action", "list")
+    # a list is what one discovery window found (no daemon): asked again until the window held the server
+    out = cli_run.run_until(PAM_ROS2, ["action", "list"], lambda o: ACTION in o.splitlines())
     assert ACTION in out.stdout.splitlines() and "[" not in out.stdout
     assert pam_ros2("action", "type", ACTION).stdout == f"{ACTION_TYPE}\n"
     out = cli_run.run_until(PAM_ROS2, ["action", "info", ACTION], lambda o: "Action servers: 1" in o)

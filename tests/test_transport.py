@@ -122,8 +122,8 @@ def test_a_joining_participant_hears_a_running_publisher_within_1_2_seconds(ros_
 
 @pytest.mark.ros
 def test_a_closed_driver_that_had_spun_leaves_the_graph_of_its_domain(ros_domain_id):
-    """A Driver (pam_experiment's node, and every process test's) closed in a process that lives on
-    is gone from the graph: no node of its name, none of its endpoints, for whatever later claims the
+    """A Driver (pam_experiment's node, and every process test's) closed in a process that lives on,
+    its executor spun and its pam/run_trials action client made, is gone from the graph: no node of its name, none of its endpoints, for whatever later claims the
     domain (a graph guard reading it would otherwise see a stray publisher)."""
     import rclpy
     from sensor_msgs.msg import JointState
@@ -143,6 +143,11 @@ def test_a_closed_driver_that_had_spun_leaves_the_graph_of_its_domain(ros_domain
         def seen():
             return "closed_driver_test" in [n for n, _ in peek.get_node_names_and_namespaces()]
         assert driver.spin_until(seen, 20.0, [])            # discovered, and the driver's executor has spun
+        with pytest.raises(RuntimeError, match="pam/run_trials is not there"):
+            driver.run_trials(1, -1, timeout=0.5)          # its action client made (no server on this domain)
+        from rclpy.action import ActionClient
+        from pam_interfaces.action import RunTrials
+        ActionClient(driver.node, RunTrials, "pam/other_goals")   # one a test makes on the driver's node
         driver.close()
         driver = None
         deadline = time.monotonic() + 10.0

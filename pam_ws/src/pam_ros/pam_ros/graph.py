@@ -92,11 +92,16 @@ def leave(executor, node, rclpy, context) -> None:
     run, a tool driving an experiment): the executor lets go of the node first (an EventsExecutor
     that has spun keeps a node it holds alive through destroy_node: still in the graph, with its
     publishers and subscriptions, of whatever later claims this domain), then the node, then the
-    context."""
+    context.  The node's waitables (an rclpy action client or server) are not destroyed with it and
+    keep it there too: they are destroyed first."""
     try:
         try:
             executor.shutdown(timeout_sec=1.0)
         finally:
+            for waitable in list(node.waitables):
+                destroy = getattr(waitable, "destroy", None)
+                if destroy is not None:
+                    destroy()
             node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
