@@ -20,6 +20,7 @@ import math
 from pam_interfaces.msg import ControllerLoop, PlantLoop, TrialStatus, TrialSummary, Verdict
 
 from pam_contract.contract import BadMessage
+from pam_core.loop_stats import SUMMARY_LOOP_KEYS      # summary.json's loop keys: one list, in the core
 from pam_core.trial_lifecycle import PHASES
 
 TEXT_MAX = 4096          # characters of any text field a reader takes (a reason, a name, a path)
@@ -74,10 +75,6 @@ WEIGHTS_FIELD = (("weights", "weights", "note"),)
 VERDICT_FIELDS = (("controller_status", "controller_status", "word"),
                   ("controller_reason", "controller_reason", "text"),
                   ("lifecycle_status", "lifecycle_status", "word"), ("lifecycle_reason", "lifecycle_reason", "text"))
-# summary.json's "loop" of a realtime trial: these of the plant's loop figures, then e1_at_missed_run
-SUMMARY_LOOP_KEYS = ("on_time", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "overruns", "missed",
-                     "missed_run_max", "missed_run_start", "period_jitter_p99_ms", "samples", "warning",
-                     "device_io_p50_ms", "device_io_p99_ms", "device_io_max_ms")
 E1_AT_MISSED_RUN = ("e1_at_missed_run", "e1_at_missed_run", "figure")
 
 

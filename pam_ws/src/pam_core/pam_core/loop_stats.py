@@ -38,6 +38,12 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+# summary.json's "loop" of a realtime trial: these of the plant's loop figures (TrialLoop.figures and
+# the plant node's warning), then e1_at_missed_run; pam_experiment's entries and pam/run_trials' result
+SUMMARY_LOOP_KEYS = ("on_time", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "overruns", "missed",
+                     "missed_run_max", "missed_run_start", "period_jitter_p99_ms", "samples", "warning",
+                     "device_io_p50_ms", "device_io_p99_ms", "device_io_max_ms")
+
 
 def period_jitter_ms(intervals_ns, nominal_ns=None) -> float:
     """Period jitter (module docstring): p99 (nearest rank) of |interval - nominal| in ms.

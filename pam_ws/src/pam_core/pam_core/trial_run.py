@@ -37,6 +37,7 @@ import math
 import numpy as np
 
 from pam_core.ilc.error_tracking import shapes
+from pam_core.loop_stats import SUMMARY_LOOP_KEYS
 from pam_core.strict_json import number
 from pam_core.trial_lifecycle import END_PHASES, NOT_STORED, PHASES, trial_verdict
 
@@ -49,10 +50,6 @@ RESET_RETRY_S = 10.0            # a refused trial reset of the run is asked agai
 RESET_RETRY_EVERY_S = 0.5
 PHASE_CODE = {phase: code for code, phase in enumerate(PHASES)}    # TrialStatus.IDLE .. ABORTED
 NAN = math.nan
-# the plant's loop figures an entry carries (summary.json's "loop", pam_experiment's choice)
-LOOP_KEYS = ("on_time", "latency_p50_ms", "latency_p99_ms", "latency_max_ms", "overruns", "missed",
-             "missed_run_max", "missed_run_start", "period_jitter_p99_ms", "samples", "warning",
-             "device_io_p50_ms", "device_io_p99_ms", "device_io_max_ms")
 
 # the figures of a trial whose controller said nothing (it never armed it): none, nothing computed
 # (its status and reason are the verdict's)
@@ -190,7 +187,7 @@ class TrialRun:
             "k": tr.k, **NO_SUMMARY, "x1_0": tr.end.get("x1_0"), "reference": tr.end.get("reference", "")}
         entry.update(trial_verdict(tr.summary, tr.end))
         if self.loop_due:
-            entry["loop"] = {key: tr.loop.get(key) for key in LOOP_KEYS} if tr.loop is not None else None
+            entry["loop"] = {key: tr.loop.get(key) for key in SUMMARY_LOOP_KEYS} if tr.loop is not None else None
         self.entries.append(entry)
         self.trial = None
         if entry["status"] == NOT_STORED:
