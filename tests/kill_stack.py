@@ -31,19 +31,24 @@ def publisher_gids(driver, topic: str) -> set:
     return {bytes(i.endpoint_gid) for i in driver.node.get_publishers_info_by_topic("/" + topic)}
 
 
-def wait_for_new_publisher(driver, topic: str, before: set, procs, timeout: float = 30.0) -> None:
-    """Until the driver's graph holds a named publisher of ``topic`` whose gid was not in ``before``
-    (a restarted node's).  The killed node's publisher stays in the graph until its DDS lease runs
-    out; a trial reset while the reference node sees only that one is taken (the graph looks like
-    the stack's) and the trial is then aborted when the restarted node's publisher shows up (the
-    graph guard).  The reference node hears of the new publisher about when this process does, and
-    refuses resets from then until the old one is gone (pam_experiment's driver asks again)."""
+def wait_for_replaced_publisher(driver, topic: str, before: set, procs, timeout: float = 60.0) -> None:
+    """Until the driver's graph holds exactly one publisher of ``topic``: a named one whose gid was
+    not in ``before`` (a restarted node's), the killed node's gone.  The killed node's publisher stays
+    in the graph until its DDS lease runs out (about 20 s, measured).  Asking for a trial before then
+    races the reference node's own view: while it still sees only the dead publisher, it takes the
+    reset (the graph looks like the stack's) and then aborts the trial when the restarted node's
+    publisher shows up (the graph guard), a correct abort that a test must not provoke by chance.
+    Once the dead publisher is gone here, the reference node has seen the new one long before
+    (discovery takes milliseconds, the lease seconds); should it still see the dead one, it refuses
+    the reset and pam_experiment's driver asks again."""
     from pam_core.graph_guard import UNNAMED, full_name
 
-    def new():
-        return [i for i in driver.node.get_publishers_info_by_topic("/" + topic)
-                if bytes(i.endpoint_gid) not in before and full_name(i.node_namespace, i.node_name) != UNNAMED]
-    assert driver.spin_until(new, timeout, procs), f"no new publisher of {topic} within {timeout} s"
+    def replaced():
+        infos = driver.node.get_publishers_info_by_topic("/" + topic)
+        return len(infos) == 1 and bytes(infos[0].endpoint_gid) not in before and \
+            full_name(infos[0].node_namespace, infos[0].node_name) != UNNAMED
+    assert driver.spin_until(replaced, timeout, procs), \
+        f"{topic}: the killed node's publisher not replaced by one new one within {timeout} s"
 
 
 def cut_off_by_the_restart(driver, k: int, procs) -> None:

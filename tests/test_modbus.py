@@ -25,7 +25,7 @@ from pam_modbus import register_map as rm
 from pam_modbus.backend import ModbusTcpBackend
 from pam_modbus.bench import start_sim, trial_over_modbus
 from pam_modbus.sim_server import CONTROL_UNIT, FAULT_CODES, ServerThread, SimulatedJoint
-from test_conformance import ALL_ROWS, SHARED_MACHINE, timing_only_failure
+from test_conformance import SHARED_MACHINE, assert_passes_the_contract
 from test_plant_side import U_O, Rig, started
 
 ORDERS = [(b, w) for b in rm.ORDERS for w in rm.ORDERS]
@@ -283,11 +283,7 @@ def conformance_over_modbus(tmp_path, plant_params=None):
 @pytest.mark.ros
 def test_conformance_passes_through_plant_node_over_modbus_tcp(tmp_path, ros_domain_id):
     code, rows, text, plant_log = conformance_over_modbus(tmp_path / "first")
-    if timing_only_failure(rows):
-        print(f"timing rows failed on the shared machine, second run:\n{text}")
-        code, rows, text, plant_log = conformance_over_modbus(tmp_path / "second")
-    assert list(rows) == list(ALL_ROWS), text
-    assert code == 0 and all(ok for ok, _ in rows.values()), text
+    assert_passes_the_contract(code, rows, text, MODBUS_RATE_HZ)
     assert "plant up: backend=modbus_tcp" in plant_log
     assert "stopping: valves at the preload voltage" in plant_log      # SIGINT: preload written, device closed
     assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []

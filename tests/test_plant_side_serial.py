@@ -24,7 +24,7 @@ from pam_core.plant.simulator import PlantSimulator
 from pam_hardware.backend import DeviceError
 from pam_hardware.fake_device import FakeDevice
 from pam_hardware.serial_line import SerialLineBackend
-from test_conformance import SHARED_MACHINE, TIMING_ROWS, timing_only_failure   # the shared test machine's timing room
+from test_conformance import SHARED_MACHINE, TIMING_ROWS, assert_passes_the_contract   # the shared test machine's timing room
 
 RIG_EXECUTABLES = ("plant_node", "pam_fake_device", "reference_node", "ilc_node", "pam_conformance")
 
@@ -151,11 +151,7 @@ def conformance_on_rig(tmp_path, driver_params=None):
 @pytest.mark.ros
 def test_conformance_passes_on_the_serial_template_through_plant_node(tmp_path, ros_domain_id):
     code, rows, check, procs = conformance_on_rig(tmp_path / "first")
-    if timing_only_failure({r["name"]: (r["ok"], r["detail"]) for r in rows}):
-        print(f"timing rows failed on the shared machine, second run:\n{check.log_text()}")
-        code, rows, check, procs = conformance_on_rig(tmp_path / "second")
-    assert code == 0, check.log_text()
-    assert [r["name"] for r in rows if r["ok"]] == [r["name"] for r in rows] and len(rows) == 14
+    assert_passes_the_contract(code, {r["name"]: (r["ok"], r["detail"]) for r in rows}, check.log_text())
     driver_log = procs[1].log_text()
     assert "valve command refused" in driver_log and "valves at the preload voltage" in driver_log
     for kind in ("names", "length", "non_finite"):                          # pam_contract's BadMessage kinds

@@ -448,7 +448,7 @@ def test_the_docs_backend_passes_pam_conformance_through_plant_node(tmp_path, ro
     import json
 
     from pam_bringup.processes import stop_all
-    from test_conformance import ALL_ROWS, SHARED_MACHINE, timing_only_failure
+    from test_conformance import SHARED_MACHINE, assert_passes_the_contract
 
     encoder_rig_folder(tmp_path / "site")
 
@@ -469,7 +469,4 @@ def test_the_docs_backend_passes_pam_conformance_through_plant_node(tmp_path, ro
         return check.proc.returncode, rows, check.log_text()
 
     code, rows, text = conformance("1")
-    if timing_only_failure(rows):       # the shared machine stalled: the timing rows, once more
-        print(f"timing rows failed on the shared machine, second run:\n{text}")
-        code, rows, text = conformance("2")
-    assert list(rows) == list(ALL_ROWS) and code == 0, text
+    assert_passes_the_contract(code, rows, text)

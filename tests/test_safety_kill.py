@@ -12,7 +12,7 @@ import os
 import pytest
 
 from kill_stack import (METRICS, cut_off_by_the_restart, offline_without, publisher_gids, request_after_kill,
-                        wait_for_new_publisher)
+                        wait_for_replaced_publisher)
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_contract import contract
@@ -36,6 +36,7 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
         assert driver.spin_until(lambda: 0 in driver.summaries, 60.0, procs)
         # kill -9 in the middle of trial 1
         stack.trial_until_sample(1, 300)
+        before = publisher_gids(driver, contract.VALVE_COMMAND)
         stack.kill9("ilc_node")
         assert sorted(os.listdir(wdir)) == ["trial_000000.weights.npz"]
         ilc = stack.start("ilc_node")
@@ -44,6 +45,7 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
         cut_off_by_the_restart(driver, 1, procs)
         assert driver.spin_until(lambda: "resumed from" in ilc.log_text(), 30.0, procs), ilc.log_text()
         assert "trial_000000.weights.npz" in ilc.log_text()
+        wait_for_replaced_publisher(driver, contract.VALVE_COMMAND, before, procs)
         request_after_kill(driver, 2, procs)
         assert driver.spin_until(lambda: 2 in driver.summaries, 60.0, procs)
         # kill -9 right after trial 2 ended (its summary is published after its weights are stored)
@@ -54,7 +56,7 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
         assert driver.spin_until(lambda: "trial_000002.weights.npz (next trial 3)" in ilc.log_text(),
                                  30.0, procs), ilc.log_text()
         driver.wait_for_graph(60.0, procs)
-        wait_for_new_publisher(driver, contract.VALVE_COMMAND, before, procs)
+        wait_for_replaced_publisher(driver, contract.VALVE_COMMAND, before, procs)
         request_after_kill(driver, 3, procs)
         assert driver.spin_until(lambda: 3 in driver.summaries, 60.0, procs)
     finally:
@@ -64,6 +66,6 @@ def test_kill_9_mid_trial_and_after_a_trial_end_then_restart_loses_nothing(tmp_p
     # offline: learn from trials 0 and 2; the plant spent its reset draw 1 on the cut-off trial
     expected, _ = offline_without(cfg, 4, cut_off={1})
     for k in (0, 2, 3):
-        assert driver.summaries[k]["status"] == "ok"
+        assert driver.summaries[k]["status"] == "ok", (k, driver.summaries[k].get("reason"))
         for m in METRICS:
             assert driver.summaries[k][m] == pytest.approx(expected[k][m], rel=1e-9, abs=1e-12), (k, m)

@@ -25,9 +25,11 @@ import shutil
 import numpy as np
 import pytest
 
-from kill_stack import METRICS, DirectoryWatch, cut_off_by_the_restart, offline_without, request_after_kill
+from kill_stack import (METRICS, DirectoryWatch, cut_off_by_the_restart, offline_without, publisher_gids,
+                        request_after_kill, wait_for_replaced_publisher)
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
+from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec
 from pam_core.ilc.replay import recorded_trial, replay_memory
 from pam_core.ilc.weights_store import FILE_RE, TEMP_RE, WeightsError, WeightStore, expected_shapes, file_name
@@ -72,6 +74,7 @@ def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_comp
         assert driver.spin_until(lambda: 0 in driver.summaries, TRIAL_TIMEOUT, procs)
         reader = WeightStore(wdir)          # another reader of the directory (opened with nothing to clean)
         writer = stack.node("ilc_node")
+        before = publisher_gids(driver, contract.VALVE_COMMAND)
         with DirectoryWatch(wdir) as watch:
             assert driver.request_trial()["k"] == 1
             temp = watch.wait_for(lambda name: name.startswith(f".{file_name(1)}.tmp-") and begun(name),
@@ -100,6 +103,7 @@ def test_kill_9_during_the_weights_write_then_restart_resumes_from_the_last_comp
         driver.wait_for_graph(60.0, procs)
         # trial 1 was under way (its samples all run, its learning not stored): it ends aborted, not learned
         cut_off_by_the_restart(driver, 1, procs)
+        wait_for_replaced_publisher(driver, contract.VALVE_COMMAND, before, procs)
         request_after_kill(driver, 2, procs)
         assert driver.spin_until(lambda: 2 in driver.summaries and 2 in driver.traces, TRIAL_TIMEOUT, procs)
         assert driver.spin_until(lambda: 0 in driver.traces, 10.0, procs)

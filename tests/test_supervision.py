@@ -9,8 +9,10 @@ import time
 
 import pytest
 
+from kill_stack import publisher_gids, wait_for_replaced_publisher
 from pam_bringup.experiment import node_parameters
 from pam_bringup.processes import leftover_nodes
+from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
 
@@ -29,6 +31,7 @@ def test_kill_9_of_the_ilc_mid_trial_aborts_the_trial_as_controller_silent_and_t
         driver = stack.up("supervision_test", follow_samples=True)
         procs = stack.procs
         stack.trial_until_sample(0, 300)
+        before = publisher_gids(driver, contract.VALVE_COMMAND)
         stack.kill9("ilc_node")
         t_kill = time.monotonic()
 
@@ -49,6 +52,7 @@ def test_kill_9_of_the_ilc_mid_trial_aborts_the_trial_as_controller_silent_and_t
         assert driver.spin_until(lambda: "ilc up" in ilc.log_text(), 30.0, procs), ilc.log_text()
         driver.wait_for_graph(60.0, procs)
         driver.wait_for_peers(30.0, procs)
+        wait_for_replaced_publisher(driver, contract.VALVE_COMMAND, before, procs)
         assert driver.request_trial()["k"] == 1
         assert driver.spin_until(lambda: 1 in driver.summaries, 60.0, procs)
         assert driver.summaries[1]["status"] == "ok", driver.summaries[1]

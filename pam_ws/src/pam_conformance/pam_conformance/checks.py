@@ -53,8 +53,9 @@ def stamp_period_row(samples, rate_hz: float, max_lost: float) -> Row:
     periods = np.rint(steps / dt_ns)
     lost = float(np.sum(np.maximum(periods - 1, 0))) / max(float(np.sum(np.maximum(periods, 1))), 1.0)
     ok = abs(median / dt_ns - 1.0) <= 0.01 and lost <= max_lost
-    return Row("stamp_period", ok, f"median stamp step {median * 1e-6:.4f} ms (dt {dt_ns * 1e-6:.4f} ms), "
-               f"{lost:.2%} of periods without a state (max {max_lost:.0%})")
+    # the smallest step is the publishing grid itself, whatever share of periods a loaded host lost
+    return Row("stamp_period", ok, f"median stamp step {median * 1e-6:.4f} ms, smallest {steps.min() * 1e-6:.4f} ms "
+               f"(dt {dt_ns * 1e-6:.4f} ms), {lost:.2%} of periods without a state (max {max_lost:.0%})")
 
 
 def monotonic_row(samples) -> Row:
