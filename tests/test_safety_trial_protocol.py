@@ -5,14 +5,13 @@ a controller that never learned from it.  The reference node's rules alone (the 
 plant refused by its dt, supervision, time-outs) are unit-tested in tests/test_trial_lifecycle.py."""
 from __future__ import annotations
 
-import os
 import time
 
 import pytest
 from sensor_msgs.msg import JointState
 
-from pam_bringup.experiment import Driver, node_parameters
-from pam_bringup.processes import leftover_nodes, stop_all
+from pam_bringup.experiment import node_parameters
+from pam_bringup.processes import leftover_nodes
 from pam_contract import contract
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config

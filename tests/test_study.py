@@ -14,10 +14,8 @@ import time
 
 import pytest
 
-from pam_offline.config import load_config
 from pam_offline.runner import run_experiment
 from pam_study.cli import main
-from pam_study.report import write_report
 from pam_study.run import run_study
 from pam_study.spec import configure, load_study
 
