@@ -4,7 +4,8 @@
                 [--config YAML] [--trajectories paper|FILE.yaml] [--set NAME=VALUE ...]
                 [--compare] [--trace-format npz|csv] [--force] [--engine auto|kernel|exact]
 
-Writes DIR/summary.json (format in docs/offline.md) and DIR/traces/trial_KKK.npz; with
+Writes DIR/summary.json (format in docs/offline.md) and DIR/traces/trial_KKK.npz (an arm, a config
+with ``joints:``: docs/arm.md, traces per joint in DIR/traces/<joint>/); with
 ``--compare`` also the PID and PD-ILC baselines (each with its own default gains) on the same
 seed, in DIR/<controller>/.  A DIR that already holds results is refused unless ``--force``,
 which replaces it whole.  Every bad input is one line on stderr and exit status 2, before
@@ -26,7 +27,9 @@ from pam_core.ilc.weights_store import probe_writable
 from pam_core.params import quote
 from pam_core.reference.trajectories import yaml_load
 from pam_core.strict_json import number
-from pam_offline.config import ConfigError, load_config
+from pam_offline.arm_config import ArmConfig, load_arm_config
+from pam_offline.arm_runner import run_arm_experiment
+from pam_offline.config import ConfigError
 from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_experiment
 from pam_offline.runner import run_experiment, write_summary
 
@@ -111,6 +114,17 @@ def print_final(glance: dict, b_eps: float) -> None:
           f"last = {_fmt(glance['last_max_e1']).strip()} mrad", flush=True)
 
 
+def arm_progress_printer(label: str, names, stream=sys.stdout):
+    """The progress line of an arm's trial (its aggregate figures) and J of each joint."""
+    show_line = progress_printer(label, stream)
+
+    def show(k, n, res, elapsed):
+        show_line(k, n, res, elapsed)
+        per_joint = "  ".join(f"{e['joint']} {_fmt(e['J']).strip()}" for e in res.metrics["joints"])
+        print(f"[{label}]     J per joint (mrad): {per_joint}", file=stream, flush=True)
+    return show
+
+
 def parse_sets(items) -> dict:
     out = {}
     for item in items or []:
@@ -123,7 +137,9 @@ def parse_sets(items) -> dict:
 
 def _run(cfg, out, args, progress) -> dict:
     """One run on the engine asked for (auto: the kernel where it covers the controller); the
-    summary says which one ran ("engine")."""
+    summary says which one ran ("engine").  An arm runs on the exact path."""
+    if isinstance(cfg, ArmConfig):
+        return run_arm_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)[0]
     if args.engine != "exact" and cfg.controller in KERNEL_CONTROLLERS:
         return run_kernel_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)
     summary, _, _ = run_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)
@@ -188,8 +204,12 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="replace an --out folder that holds results, whole")
     args = ap.parse_args(argv)
     try:
-        cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
-                          controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        cfg = load_arm_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
+                              controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        arm = isinstance(cfg, ArmConfig)
+        if arm and (args.compare or args.engine == "kernel"):
+            raise ConfigError(f"{'--compare' if args.compare else '--engine kernel'}: not for an arm of "
+                              f"{len(cfg.names)} joints (it runs on the exact path; docs/arm.md)")
         cfg.check_reach()       # every trial's reference (the baselines run the same ones)
         # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant
         # of it; each with its own default gains (the config's controller.params are the main law's)
@@ -215,7 +235,8 @@ def main(argv=None) -> int:
     try:
         glances = {}
         for name, run_cfg, out in runs:
-            summary = _run(run_cfg, out, args, progress=None if args.quiet else progress_printer(name))
+            show = (arm_progress_printer(name, cfg.names) if arm else progress_printer(name))
+            summary = _run(run_cfg, out, args, progress=None if args.quiet else show)
             glance = final_summary(summary)
             glances[name] = glance
             print_final(glance, run_cfg.spec.b_eps)

@@ -45,6 +45,7 @@ MAX_TRIALS = 1_000_000
 MAX_SUBSTEPS = 1000
 MAX_SEED = 2 ** 63 - 1
 TOP_LEVEL = set(sections.SECTIONS) | {"controller", "trajectories", "trials", "seed"}
+ARM_SECTIONS = {"joints", "arm"}      # an arm's (pam_offline.arm_config; docs/arm.md)
 
 
 class ConfigError(ValueError):
@@ -225,7 +226,9 @@ def load_config(path: str | None = None, **overrides) -> ExperimentConfig:
         raise ConfigError(f"{exc.filename or path}: {exc.strerror or exc}") from None
 
 
-def _load_config(path, **overrides) -> ExperimentConfig:
+def read_config_file(path: str | None) -> tuple[dict, str]:
+    """(the sections of the YAML file at ``path``, the folder its relative paths start from); no
+    file: ({}, "."); an unknown section is refused (ConfigError)."""
     data = {}
     base_dir = "."
     if path:
@@ -236,9 +239,23 @@ def _load_config(path, **overrides) -> ExperimentConfig:
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: must hold a mapping of sections, got {type(data).__name__}")
         base_dir = os.path.dirname(os.path.abspath(path))
-        unknown = set(data) - TOP_LEVEL
+        unknown = set(data) - TOP_LEVEL - ARM_SECTIONS
         if unknown:
             raise ConfigError(f"{path}: unknown section(s) {quote(sorted(unknown, key=str))}")
+    return data, base_dir
+
+
+def _load_config(path, **overrides) -> ExperimentConfig:
+    data, base_dir = read_config_file(path)
+    if ARM_SECTIONS & set(data):
+        from pam_offline.arm_config import one_joint_data
+        data = one_joint_data(data, path)
+    return config_from_data(data, base_dir, **overrides)
+
+
+def config_from_data(data: dict, base_dir: str = ".", **overrides) -> ExperimentConfig:
+    """The experiment of the sections ``data`` (read_config_file's; relative paths from ``base_dir``),
+    then the keyword overrides, validated (ConfigError, one line)."""
     cfg = ExperimentConfig()
     trial = section_values(data, "trial")
     if not (trial["rate_hz"] > 0.0 and math.isfinite(1.0 / trial["rate_hz"])):

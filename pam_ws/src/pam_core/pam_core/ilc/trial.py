@@ -69,10 +69,9 @@ def trial_bytes(T: float, dt: float, rows: int) -> tuple[int, int]:
     return samples, samples * rows * 8
 
 
-def trial_size_check(T: float, dt: float, controller: str, params: dict, budget: int = MEMORY_BUDGET) -> None:
-    """ValueError, with the figure, for a trial whose arrays (trace + learned profiles: one per RBF
-    centre and sample) would not fit ``budget``: refused before anything is allocated, by the
-    offline tools and the ILC node alike."""
+def trial_need(T: float, dt: float, controller: str, params: dict) -> tuple[int, int, int]:
+    """(samples, RBF centres, bytes) of one trial's arrays (trace + learned profiles: one per RBF
+    centre and sample); ValueError for a T or dt that is not > 0."""
     import math
 
     from pam_core.ilc.controllers import REGISTRY
@@ -86,6 +85,14 @@ def trial_size_check(T: float, dt: float, controller: str, params: dict, budget:
     except OverflowError:       # an int beyond the floats: the parameter's own check refuses it
         m = 0
     samples, need = trial_bytes(T, dt, TRACE_ROWS + m)
+    return samples, m, need
+
+
+def trial_size_check(T: float, dt: float, controller: str, params: dict, budget: int = MEMORY_BUDGET) -> None:
+    """ValueError, with the figure, for a trial whose arrays (trace + learned profiles: one per RBF
+    centre and sample) would not fit ``budget``: refused before anything is allocated, by the
+    offline tools and the ILC node alike."""
+    samples, m, need = trial_need(T, dt, controller, params)
     if need > budget:
         raise ValueError(f"trial: T={T} s at dt={dt} s is {samples} samples; with {m} RBF centres a trial needs "
                          f"about {need / 2**30:.1f} GiB, over the budget of {budget / 2**30:.1f} GiB "

@@ -196,6 +196,14 @@ class TrialRunner:
         return u_o, u_o
 
     # -- trial end ----------------------------------------------------------------------------------
+    def stop(self, status: str, reason: str) -> None:
+        """End the trial from outside at the sample it has reached (an arm whose other joint
+        stopped the trial there): ``status``/``reason`` replace no outcome, or an ``ok`` reached at
+        that same sample, so that nothing of the trial is taught; a stop of its own stays.  From
+        here the answer is the preload voltage on both valves; :meth:`finish` ends the record."""
+        if self.outcome is None or self.outcome[0] == "ok":
+            self.outcome = (status, reason)
+
     def finish(self, status: str | None = None, reason: str = "") -> TrialRecord:
         """End the trial: with its own outcome, or with ``status``/``reason`` from outside (a stale
         sensor, a superseded trial, a shutdown) when it has none yet."""

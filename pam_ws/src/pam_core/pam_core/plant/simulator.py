@@ -5,7 +5,9 @@ lanes (numpy arrays: seeds advanced together by the batch runner), through
 :mod:`pam_core.mathops`.  Randomness depends only on ``(seed, reset index)``: reset ``n``
 draws x1(0) = x1_0_base + x1_0_spread rand_2 and the rand_1 sequence of the disturbance from
 ``SeedSequence([seed, n])``, so the offline runner and the plant node, stepping the same
-number of times per trial, see the same numbers.
+number of times per trial, see the same numbers.  Joint ``stream`` >= 1 of an arm
+(pam_core.arm) draws from ``SeedSequence([seed, n, stream])`` instead: a stream of its own,
+while stream 0 (a lone joint, joint 0 of an arm) draws exactly the numbers above.
 """
 from __future__ import annotations
 
@@ -30,8 +32,9 @@ def rk4_step(f, t: float, x: np.ndarray, u, h: float) -> np.ndarray:
 class PlantSimulator:
     def __init__(self, params: PamParameters | None = None, disturbance: Disturbance | None = None,
                  dt: float = 1e-3, substeps: int = 1, seed: int = 0, seeds=None,
-                 x1_0_base: float = 0.7, x1_0_spread: float = 0.1):
-        """``seeds`` (a sequence) makes a many-lane simulator, one lane per seed."""
+                 x1_0_base: float = 0.7, x1_0_spread: float = 0.1, stream: int = 0):
+        """``seeds`` (a sequence) makes a many-lane simulator, one lane per seed; ``stream`` is the
+        joint's index in an arm (its draws, see the module docstring)."""
         self.params = params or PamParameters()
         self.params.validate()
         self.disturbance = disturbance or Disturbance()
@@ -46,6 +49,9 @@ class PlantSimulator:
         self.xp = VECTOR if self.vector else SCALAR
         self.x1_0_base = float(x1_0_base)
         self.x1_0_spread = float(x1_0_spread)
+        if isinstance(stream, bool) or not isinstance(stream, int) or stream < 0:
+            raise ValueError(f"stream must be an integer >= 0, got {stream!r}")
+        self.stream = stream
         self.resets = 0
         p = self.params
         r, l0, J = p.in_model_units()
@@ -71,8 +77,9 @@ class PlantSimulator:
         n = self.resets
         self.resets += 1
         x1_0, streams = [], []
+        joint = [self.stream] if self.stream else []
         for s in self.seeds:
-            init_ss, dist_ss = np.random.SeedSequence([s, n]).spawn(2)
+            init_ss, dist_ss = np.random.SeedSequence([s, n, *joint]).spawn(2)
             x1_0.append(self.x1_0_base + self.x1_0_spread * np.random.Generator(np.random.PCG64(init_ss)).random())
             streams.append(np.random.Generator(np.random.PCG64(dist_ss)))
         self._rand_streams = streams
@@ -102,8 +109,10 @@ class PlantSimulator:
         return v
 
     # -- one control period -----------------------------------------------------------------
-    def step(self, u_l, u_r):
-        """Advance one control period dt with the voltages held (ZOH); returns (x1, x2)."""
+    def step(self, u_l, u_r, held_acceleration=None):
+        """Advance one control period dt with the voltages held (ZOH); returns (x1, x2).
+        ``held_acceleration`` (rad/s^2, None: none) is added to theta'' and held over the period
+        like rand_1: an arm's coupling between neighbouring joints (pam_core.arm)."""
         xp = self.xp
         sin, sign = xp.sin, xp.sign
         a_sin, a_sgn, a_rand = self._dist_coeffs
@@ -117,6 +126,8 @@ class PlantSimulator:
         A = kF * (u_l - u_r)
         B = kF * (u_l + u_r) * q1
         C = A * q0 + a_rand * rand_1              # the parts of theta'' that are constant over dt
+        if held_acceleration is not None:
+            C = C + held_acceleration
         Aq2 = A * q2
         h = self.dt / self.substeps
         h2 = 0.5 * h
