@@ -113,10 +113,10 @@ def check_joints(names) -> None:
     seen = set()
     for j, name in enumerate(names):
         if not isinstance(name, str) or not JOINT_NAME.match(name):
-            raise ValueError(f"joints[{j}].name={quote(name)}: must be a letter then up to 31 letters, "
+            raise ValueError(f"joint {j}: name={quote(name)}: must be a letter then up to 31 letters, "
                              "digits or _")
         if name in seen:
-            raise ValueError(f"joints[{j}].name={quote(name)}: names a joint already (names are unique)")
+            raise ValueError(f"joint {j}: name={quote(name)}: names a joint already (names are unique)")
         seen.add(name)
 
 

@@ -13,7 +13,7 @@ controller and trajectories; a section it gives is merged key by key over the to
 ``controller.params`` over the top-level params when it names the same law, alone when it names
 another); ``trajectories`` replaces the top-level set whole.  ``trial``, ``trials`` and ``seed``
 are the arm's, never a joint's.  Every joint is then built and validated as a lone experiment
-(pam_offline.config.config_from_data), its refusals prefixed with the joint (``joints[2] (elbow):
+(pam_offline.config.config_from_data), its refusals prefixed with the joint (``joint 2 (elbow):
 plant.J=...``).  The arm is bounded: at most pam_core.arm.MAX_JOINTS joints, and the arrays of all
 of them together within pam_core.ilc.trial.MEMORY_BUDGET.
 
@@ -30,7 +30,8 @@ from pam_core.arm import MAX_JOINTS, Arm, Coupling, Joint, check_joints, joint_l
 from pam_core.ilc.trial import MEMORY_BUDGET, trial_need
 from pam_core.params import quote
 from pam_core.reference.trajectories import TrajectoryError
-from pam_offline.config import ARM_SECTIONS, ConfigError, ExperimentConfig, config_from_data, read_config_file, typed
+from pam_offline.config import (ARM_SECTIONS, ConfigError, ExperimentConfig, config_from_data, read_config_file,
+                                section_values, typed)
 
 JOINT_SECTIONS = ("plant", "disturbance", "simulation", "valves", "limits", "controller", "trajectories")
 JOINT_KEYS = ("name",) + JOINT_SECTIONS
@@ -51,10 +52,10 @@ def _joint_items(data: dict, where: str) -> list:
         raise ConfigError(f"{where}joints: {len(items)} joints; an arm has 1 to {MAX_JOINTS}")
     for j, item in enumerate(items):
         if not isinstance(item, dict):
-            raise ConfigError(f"{where}joints[{j}]: must be a mapping with a name, got {type(item).__name__}")
+            raise ConfigError(f"{where}joint {j}: must be a mapping with a name, got {type(item).__name__}")
         if "name" not in item:
-            raise ConfigError(f"{where}joints[{j}]: needs a name")
-        label = f"joints[{j}] ({item['name']})" if isinstance(item["name"], str) else f"joints[{j}]"
+            raise ConfigError(f"{where}joint {j}: needs a name")
+        label = joint_label(j, item["name"]) if isinstance(item["name"], str) else f"joint {j}"
         for key in item:
             if key in SHARED:
                 raise ConfigError(f"{where}{label}.{key}: shared by every joint (one trial); set it at the top level")
@@ -167,13 +168,26 @@ class ArmConfig:
                 "trials": self.trials, "seed": self.seed, "trial": sections.trial_values(self.spec)}
 
 
-def check_budget(names, joints, budget: int = MEMORY_BUDGET) -> None:
-    """ConfigError when the arrays of every joint's trial together exceed ``budget``."""
-    needs = [trial_need(c.spec.T, c.spec.dt, c.controller, c.controller_params)[2] for c in joints]
+def _need(data: dict, overrides: dict) -> int:
+    """The bytes of one joint's trial from its sections as given (pam_core.ilc.trial.trial_need),
+    before anything is built; 0 when they cannot tell (its build then refuses them)."""
+    try:
+        trial = section_values(data, "trial")
+        ctrl = data.get("controller") if isinstance(data.get("controller"), dict) else {}
+        name = overrides.get("controller") or ctrl.get("name", ExperimentConfig.controller)
+        params = {**(ctrl.get("params") if isinstance(ctrl.get("params"), dict) else {}),
+                  **(overrides.get("controller_params") or {})}
+        return trial_need(trial["T"], 1.0 / trial["rate_hz"], name, params)[2]
+    except (ValueError, TypeError, ZeroDivisionError, OverflowError):
+        return 0
+
+
+def check_budget(names, needs, budget: int = MEMORY_BUDGET) -> None:
+    """ConfigError when the arrays of every joint's trial (``needs``, bytes) together exceed ``budget``."""
     total = sum(needs)
     if total > budget:
         big = max(range(len(needs)), key=needs.__getitem__)
-        raise ConfigError(f"joints: {len(joints)} joints need about {total / 2**30:.1f} GiB together (the largest, "
+        raise ConfigError(f"joints: {len(needs)} joints need about {total / 2**30:.1f} GiB together (the largest, "
                           f"{joint_label(big, names[big])}, {needs[big] / 2**30:.1f} GiB), over the budget of "
                           f"{budget / 2**30:.1f} GiB (fewer joints, shorten T, raise dt or lower rbf_m)")
 
@@ -196,14 +210,18 @@ def load_arm_config(path: str | None = None, budget: int = MEMORY_BUDGET, **over
     items = _joint_items(data, where)
     coupling = coupling_of(data, where)
     names = [item["name"] for item in items]
+    merged = [_merged(data, item) for item in items]
+    try:
+        check_budget(names, [_need(m, overrides) for m in merged], budget)      # before any joint is built
+    except ConfigError as exc:
+        raise ConfigError(f"{where}{exc}") from None
     joints = []
-    for j, item in enumerate(items):
+    for j, item in enumerate(merged):
         label = f"{where}{joint_label(j, names[j])}"
         try:
-            joints.append(config_from_data(_merged(data, item), base_dir, **overrides))
+            joints.append(config_from_data(item, base_dir, **overrides))
         except (ConfigError, TrajectoryError) as exc:
             raise type(exc)(f"{label}: {exc}") from None
         except OSError as exc:
             raise ConfigError(f"{label}: {exc.filename}: {exc.strerror or exc}") from None
-    check_budget(names, joints, budget)
     return ArmConfig(names, joints, coupling)

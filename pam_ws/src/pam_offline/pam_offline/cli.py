@@ -114,8 +114,10 @@ def print_final(glance: dict, b_eps: float) -> None:
           f"last = {_fmt(glance['last_max_e1']).strip()} mrad", flush=True)
 
 
-def arm_progress_printer(label: str, names, stream=sys.stdout):
-    """The progress line of an arm's trial (its aggregate figures) and J of each joint."""
+def arm_progress_printer(label: str, stream=None):
+    """The progress line of an arm's trial (its aggregate figures) and J of each joint (on ``stream``,
+    default: sys.stdout when made)."""
+    stream = stream or sys.stdout
     show_line = progress_printer(label, stream)
 
     def show(k, n, res, elapsed):
@@ -235,7 +237,7 @@ def main(argv=None) -> int:
     try:
         glances = {}
         for name, run_cfg, out in runs:
-            show = (arm_progress_printer(name, cfg.names) if arm else progress_printer(name))
+            show = (arm_progress_printer(name) if arm else progress_printer(name))
             summary = _run(run_cfg, out, args, progress=None if args.quiet else show)
             glance = final_summary(summary)
             glances[name] = glance

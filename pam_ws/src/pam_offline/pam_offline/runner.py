@@ -42,10 +42,12 @@ class TrialResult:
                 "reason": self.reason, "saturated": self.saturated, "reference": self.reference}
 
 
-def build(cfg: ExperimentConfig, seeds=None):
-    """The plant, controller and valve stage of an experiment (many lanes when ``seeds``)."""
+def build(cfg: ExperimentConfig, seeds=None, stream: int = 0):
+    """The plant, controller and valve stage of an experiment (many lanes when ``seeds``); ``stream``:
+    the plant draws of joint ``stream`` of an arm (pam_core.plant.simulator)."""
     plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=cfg.spec.dt, substeps=cfg.substeps,
-                           seed=cfg.seed, seeds=seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread)
+                           seed=cfg.seed, seeds=seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread,
+                           stream=stream)
     ctrl = make_controller(cfg.controller, cfg.controller_params, cfg.spec,
                            lanes=None if seeds is None else len(seeds))
     valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, cfg.spec.dt)
