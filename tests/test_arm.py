@@ -187,6 +187,25 @@ def test_a_joint_beyond_its_limits_ends_the_trial_for_all_as_diverged_naming_it(
     assert not any(rec.taught) and rec.commands == [(2.5, 2.5)] * 3
 
 
+def test_a_stop_from_outside_overrules_an_ok_reached_at_the_same_sample_and_teaches_nothing():
+    spec = TrialSpec(T=0.3, t_delta=0.1)
+    arm = Arm([Joint("a", controller="pid"), Joint("b", controller="pid")], spec)
+    runner, plant = arm.runners[0], arm.plant.sims[0]
+    x1 = plant.reset()
+    runner.begin(0, Joint("a").trajectories.samples(0, spec.T, spec.dt), x1)
+    x2 = 0.0
+    for i in range(spec.samples):
+        u_l, u_r = runner.sample(i, x1, x2)
+        if runner.outcome is not None:
+            break
+        x1, x2 = plant.step(u_l, u_r)
+    assert runner.outcome == ("ok", "")
+    runner.stop("aborted", "joint 1 (b): its guard")
+    record = runner.finish()
+    assert (record.status, record.reason, record.taught) == ("aborted", "joint 1 (b): its guard", False)
+    assert runner.sample(spec.samples - 1, x1, x2) == (2.5, 2.5)
+
+
 # -- refusals: one line naming the joint and the key -------------------------------------------------
 @pytest.mark.parametrize("text, needle", [
     ("joints: [{name: a}, {name: b, plnat: {J: 3.0}}]", "joint 1 (b): unknown key 'plnat' (did you mean 'plant'?)"),
@@ -199,6 +218,7 @@ def test_a_joint_beyond_its_limits_ends_the_trial_for_all_as_diverged_naming_it(
     ("joints: [{name: a}, {plant: {}}]", "joint 1: needs a name"),
     ("joints: [{name: a}, 3]", "joint 1: must be a mapping"),
     ("joints: []", "joints: 0 joints; an arm has 1 to 16"),
+    ("controller: 3\njoints: [{name: a}, {name: b, controller: {name: pid}}]", "section 'controller': must be a mapping"),
     ("joints: {name: a}", "joints: must be a list"),
     ("joints: [" + ", ".join(f"{{name: j{i}}}" for i in range(MAX_JOINTS + 1)) + "]", "17 joints; an arm has 1 to 16"),
     ("arm: {coupling_stifness: 1.0}\njoints: [{name: a}, {name: b}]",

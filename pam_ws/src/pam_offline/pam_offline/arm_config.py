@@ -79,7 +79,9 @@ def _merged(data: dict, item: dict) -> dict:
         if key == "trajectories":
             out[key] = item[key]
             continue
-        top = out.get(key) if isinstance(out.get(key), dict) else {}
+        top = out.get(key) if out.get(key) is not None else {}
+        if not isinstance(top, dict):
+            raise ConfigError(f"section {key!r}: must be a mapping, got {type(top).__name__}")
         mine = dict(item[key])
         if key == "controller" and "params" in mine and isinstance(top.get("params"), dict):
             if mine.get("name", top.get("name")) == top.get("name") and isinstance(mine["params"], dict):

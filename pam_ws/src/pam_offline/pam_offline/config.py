@@ -11,6 +11,10 @@ YAML layout (every key optional; the names of pam_core.sections, which the node 
     controller:   {name: barrier, params: {c: 5.0, ...}}
     trajectories: paper                                # or a spec, see pam_core.reference.trajectories
 
+A ``joints:`` list and an ``arm:`` section make a multi-joint arm (pam_offline.arm_config,
+docs/arm.md); :func:`load_config` reads a file of one joint as the flat file of its values and
+refuses an arm of more (the tools that call it run one joint).
+
 Every value is checked against the kind of its default before anything is built (a number,
 finite; true/false; a string); floats written ``1e-3`` (a string to YAML 1.1) are read as
 floats.  A key of the former vocabulary (``trial.dt``, ``simulation.x1_0_base``, ``valves.v_min``,
