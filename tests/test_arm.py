@@ -6,6 +6,7 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 
 from pam_core.arm import MAX_JOINTS, Arm, ArmPlant, Coupling, Joint
@@ -86,14 +87,19 @@ def test_stream_0_draws_todays_numbers_and_each_other_stream_its_own():
 def test_an_uncoupled_arm_equals_each_joint_run_alone_on_its_stream_bit_for_bit(tmp_path):
     cfg = load_arm_config(_write(tmp_path, "arm.yaml", THREE_JOINTS))
     assert isinstance(cfg, ArmConfig) and not cfg.coupling.active
-    summary, _, _ = run_arm_experiment(cfg)
+    summary, _, _ = run_arm_experiment(cfg, out_dir=str(tmp_path / "arm"))
     for j, joint_cfg in enumerate(cfg.joints):
         plant, ctrl, valves = build(joint_cfg, stream=j)
-        alone = [run_trial(joint_cfg, plant, ctrl, valves, k).summary_entry() for k in range(cfg.trials)]
-        assert [_without(t["joints"][j], "joint") for t in summary["trials"]] == alone, cfg.names[j]
-    # joint 0 of the arm is the lone experiment of its own config, seed and all
-    today, _, _ = run_experiment(cfg.joints[0])
-    assert [_without(t["joints"][0], "joint") for t in summary["trials"]] == today["trials"]
+        alone = [run_trial(joint_cfg, plant, ctrl, valves, k) for k in range(cfg.trials)]
+        assert [_without(t["joints"][j], "joint") for t in summary["trials"]] == [r.summary_entry() for r in alone]
+        for k, res in enumerate(alone):
+            trace = load_trace(str(tmp_path / "arm" / "joints" / cfg.names[j] / "traces" / f"trial_{k:03d}.npz"))
+            assert all(np.array_equal(trace[f], res.trace[f]) for f in trace), (cfg.names[j], k)
+    # joint 0's folder is the lone experiment of its own config, seed and all, as run_experiment writes it
+    run_experiment(cfg.joints[0], out_dir=str(tmp_path / "alone"))
+    alone = json.loads((tmp_path / "alone" / "summary.json").read_text())
+    joint0 = json.loads((tmp_path / "arm" / "joints" / "shoulder" / "summary.json").read_text())
+    assert _without(joint0, "wall_s", "engine", "joint") == _without(alone, "wall_s")
 
 
 def test_a_joint_inherits_the_top_level_sections_and_overrides_only_what_it_gives(tmp_path):
@@ -266,9 +272,11 @@ def test_pam_offline_runs_the_installed_arm4_and_writes_each_joints_entry_and_tr
         assert t["J"] == max(e["J"] for e in t["joints"])
         assert t["rms_e1"] == pytest.approx(math.sqrt(sum(e["rms_e1"] ** 2 for e in t["joints"]) / 4), rel=1e-15)
         assert t["status"] == "ok" and t["constraint_ok"] == all(e["constraint_ok"] for e in t["joints"])
-    for name in summary["joints"]:
-        trace = load_trace(str(out / "traces" / name / "trial_001.npz"))
+    for j, name in enumerate(summary["joints"]):
+        trace = load_trace(str(out / "joints" / name / "traces" / "trial_001.npz"))
         assert len(trace["x1"]) == 7001
+        joint = json.loads((out / "joints" / name / "summary.json").read_text())
+        assert joint["joint"] == name and joint["trials"] == [_without(t["joints"][j], "joint") for t in summary["trials"]]
     assert summary["config"]["arm"] == {"coupling_stiffness": 0.5, "coupling_damping": 0.05}
 
 

@@ -1,19 +1,23 @@
 """An arm's trials, no ROS: pam_core.arm.Arm (one TrialRunner per joint, in lockstep, over the
-joints' simulators) trial after trial, and its summary.json (docs/arm.md).
+joints' simulators) trial after trial, and its results folder (docs/arm.md):
 
-The summary is a lone joint's (pam_offline.runner.summary_header) with ``joints`` (the names) and
-``engine`` ("exact": the arm runs on the core objects), and per trial the arm's entry
-(pam_core.arm.ArmTrialRecord.entry: k, the aggregate figures over the joints, the trial's status
-and reason, ``joints``: each joint's entry as a lone joint's, with its name); traces go to
-OUT/traces/<joint>/trial_KKK.npz.
+    OUT/summary.json                      the arm's: a lone joint's header with ``joints`` (the names)
+                                          and ``engine`` ("exact"), per trial the arm's entry
+                                          (pam_core.arm.ArmTrialRecord.entry)
+    OUT/joints/<joint>/summary.json       that joint's, in a lone joint's layout (its own config,
+                                          its entries), so that pam_report reads it as one
+    OUT/joints/<joint>/traces/trial_KKK.npz
 """
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass
 
 from pam_offline.arm_config import ArmConfig
-from pam_offline.runner import stop_on_write_failure, write_summary, write_trace
+from pam_offline.runner import stop_on_write_failure, summary_header, write_summary, write_trace
+
+JOINTS_FOLDER = "joints"
 
 
 @dataclass
@@ -32,10 +36,26 @@ def arm_summary_header(cfg: ArmConfig) -> dict:
             "b_eps": s.b_eps, "joints": list(cfg.names), "engine": "exact", "config": cfg.describe(), "trials": []}
 
 
+def joint_folder(out_dir: str, name: str) -> str:
+    return os.path.join(out_dir, JOINTS_FOLDER, name)
+
+
+def joint_summaries(cfg: ArmConfig, summary: dict) -> list[dict]:
+    """Each joint's summary in a lone joint's layout: its header (its own config), ``joint`` (its
+    name), the arm's ``engine`` and ``wall_s``, its entries without their ``joint`` key."""
+    out = []
+    for j, (name, joint_cfg) in enumerate(zip(cfg.names, cfg.joints)):
+        head = summary_header(joint_cfg)
+        head.update(joint=name, engine=summary["engine"], wall_s=summary.get("wall_s"))
+        head["trials"] = [{k: v for k, v in t["joints"][j].items() if k != "joint"} for t in summary["trials"]]
+        out.append(head)
+    return out
+
+
 def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format: str = "npz", progress=None,
                        keep_records: bool = False):
-    """cfg.trials trials of the arm.  Writes ``out_dir/summary.json`` and each joint's traces when
-    ``out_dir``.  Returns (summary, the Arm, its trial records when ``keep_records``)."""
+    """cfg.trials trials of the arm.  Writes the results folder of the module docstring when
+    ``out_dir``.  Returns (the arm's summary, the Arm, its trial records when ``keep_records``)."""
     arm = cfg.arm()
     summary = arm_summary_header(cfg)
     records = []
@@ -45,7 +65,7 @@ def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format:
         if out_dir:
             with stop_on_write_failure(out_dir, summary):
                 for name, joint in zip(cfg.names, rec.joints):
-                    write_trace(out_dir, k, joint.trace, trace_format, joint=name)
+                    write_trace(joint_folder(out_dir, name), k, joint.trace, trace_format)
         entry = rec.entry()
         summary["trials"].append(entry)
         if progress:
@@ -57,6 +77,8 @@ def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format:
                 joint.trace = joint.columns = None
     summary["wall_s"] = time.perf_counter() - t0
     if out_dir:
+        with stop_on_write_failure(out_dir, summary):
+            for name, joint_summary in zip(cfg.names, joint_summaries(cfg, summary)):
+                write_summary(joint_folder(out_dir, name), joint_summary)
         write_summary(out_dir, summary)
     return summary, arm, records
-

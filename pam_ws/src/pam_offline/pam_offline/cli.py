@@ -5,7 +5,7 @@
                 [--compare] [--trace-format npz|csv] [--force] [--engine auto|kernel|exact]
 
 Writes DIR/summary.json (format in docs/offline.md) and DIR/traces/trial_KKK.npz (an arm, a config
-with ``joints:``: docs/arm.md, traces per joint in DIR/traces/<joint>/); with
+with ``joints:``: docs/arm.md, each joint's summary and traces in DIR/joints/<joint>/); with
 ``--compare`` also the PID and PD-ILC baselines (each with its own default gains) on the same
 seed, in DIR/<controller>/.  A DIR that already holds results is refused unless ``--force``,
 which replaces it whole.  Every bad input is one line on stderr and exit status 2, before

@@ -93,11 +93,10 @@ def summary_headers(cfg: ExperimentConfig, seeds, **fields) -> list[dict]:
     return heads
 
 
-def write_trace(out_dir: str, k: int, trace: dict, fmt: str = "npz", joint: str | None = None) -> str:
-    """OUT/traces/trial_KKK.npz (or .csv; an arm's joint: OUT/traces/<joint>/trial_KKK.npz), whole or
-    not at all (pam_core.durable.write_atomic; :class:`~pam_core.durable.WriteFailed` naming the path
-    when it cannot be written)."""
-    folder = durable.make_folder(os.path.join(out_dir, "traces", *([joint] if joint else [])))
+def write_trace(out_dir: str, k: int, trace: dict, fmt: str = "npz") -> str:
+    """OUT/traces/trial_KKK.npz (or .csv), whole or not at all (pam_core.durable.write_atomic;
+    :class:`~pam_core.durable.WriteFailed` naming the path when it cannot be written)."""
+    folder = durable.make_folder(os.path.join(out_dir, "traces"))
     if fmt == "csv":
         path = os.path.join(folder, f"trial_{k:03d}.csv")
         cols = np.column_stack([trace[f] for f in TRACE_FIELDS])
