@@ -112,6 +112,11 @@ def test_a_joint_inherits_the_top_level_sections_and_overrides_only_what_it_give
     assert all(c.controller_params == {"c": 4.0} for c in cfg.joints)
     assert [t.name for t in elbow.trajectories.trajectories] == ["calm", "slow"]
     assert shoulder.trajectories.for_trial(1).name == "paper_odd_cos(0.2pi t)"
+    # the command line's controller and gains apply to every joint, its trials and seed to the arm
+    cli_cfg = load_arm_config(_write(tmp_path, "arm2.yaml", THREE_JOINTS), controller="pid",
+                              controller_params={"lambda_p": 50.0}, trials=2, seed=9)
+    got = [(c.controller, c.controller_params, c.trials, c.seed) for c in cli_cfg.joints]
+    assert got == [("pid", {"lambda_p": 50.0}, 2, 9)] * 3
 
 
 # -- the coupling ----------------------------------------------------------------------------------
@@ -224,7 +229,8 @@ def test_a_stop_from_outside_overrules_an_ok_reached_at_the_same_sample_and_teac
     ("joints: [{name: a}, {plant: {}}]", "joint 1: needs a name"),
     ("joints: [{name: a}, 3]", "joint 1: must be a mapping"),
     ("joints: []", "joints: 0 joints; an arm has 1 to 16"),
-    ("controller: 3\njoints: [{name: a}, {name: b, controller: {name: pid}}]", "section 'controller': must be a mapping"),
+    ("controller: 3\njoints: [{name: a}, {name: b, controller: {name: pid}}]",
+     "section 'controller': must be a mapping"),
     ("joints: {name: a}", "joints: must be a list"),
     ("joints: [" + ", ".join(f"{{name: j{i}}}" for i in range(MAX_JOINTS + 1)) + "]", "17 joints; an arm has 1 to 16"),
     ("arm: {coupling_stifness: 1.0}\njoints: [{name: a}, {name: b}]",
@@ -276,7 +282,8 @@ def test_pam_offline_runs_the_installed_arm4_and_writes_each_joints_entry_and_tr
         trace = load_trace(str(out / "joints" / name / "traces" / "trial_001.npz"))
         assert len(trace["x1"]) == 7001
         joint = json.loads((out / "joints" / name / "summary.json").read_text())
-        assert joint["joint"] == name and joint["trials"] == [_without(t["joints"][j], "joint") for t in summary["trials"]]
+        assert joint["joint"] == name
+        assert joint["trials"] == [_without(t["joints"][j], "joint") for t in summary["trials"]]
     assert summary["config"]["arm"] == {"coupling_stiffness": 0.5, "coupling_damping": 0.05}
 
 

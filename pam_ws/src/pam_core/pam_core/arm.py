@@ -228,7 +228,7 @@ class Arm:
         if stops:
             status = stops[0][1][0]
             reason = "; ".join(f"{joint_label(j, self.names[j])}: {why}" for j, (_, why) in stops)
-            for j, r in enumerate(runners):
+            for r in runners:
                 r.stop("aborted", f"the trial ended at sample {i}: {reason}")
         records: list[TrialRecord] = [r.finish() for r in runners]
         commands = [r.sample(i, a, b) for r, a, b in zip(runners, x1, x2)]   # over: the preload voltage

@@ -203,13 +203,13 @@ def load_arm_config(path: str | None = None, budget: int = MEMORY_BUDGET, **over
     except OSError as exc:
         raise ConfigError(f"{exc.filename or path}: {exc.strerror or exc}") from None
     where = f"{path}: " if path else ""
-    if "joints" not in data or len(_joint_items(data, where)) == 1:
+    items = _joint_items(data, where) if "joints" in data else None
+    if items is None or len(items) == 1:
         try:
             return config_from_data(one_joint_data(data, path) if ARM_SECTIONS & set(data) else data, base_dir,
                                     **overrides)
         except OSError as exc:
             raise ConfigError(f"{exc.filename or path}: {exc.strerror or exc}") from None
-    items = _joint_items(data, where)
     coupling = coupling_of(data, where)
     names = [item["name"] for item in items]
     merged = [_merged(data, item) for item in items]
