@@ -12,6 +12,8 @@ measured state and the valve voltages, and the record of the trial:
                                                  # from the last measured one (gap filling)
     ... until runner.outcome is not None          # ("ok", ""), ("diverged", why) or ("aborted", why)
     record = runner.finish()                      # or finish("aborted", why) for an outside reason
+                                                  # (stop(status, why) first: ends it at this sample
+                                                  # even when this sample ended it ok, pam_core.arm)
 
 Rules it applies, in this order, at each sample (the same for one lane offline and for the node):
 1. the state limits (from sample 1): beyond them, or not finite -> ``diverged`` (the state is not
