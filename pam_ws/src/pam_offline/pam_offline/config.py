@@ -11,6 +11,10 @@ YAML layout (every key optional; the names of pam_core.sections, which the node 
     controller:   {name: barrier, params: {c: 5.0, ...}}
     trajectories: paper                                # or a spec, see pam_core.reference.trajectories
 
+A ``joints:`` list and an ``arm:`` section make a multi-joint arm (pam_offline.arm_config,
+docs/arm.md); :func:`load_config` reads a file of one joint as the flat file of its values and
+refuses an arm of more (the tools that call it run one joint).
+
 Every value is checked against the kind of its default before anything is built (a number,
 finite; true/false; a string); floats written ``1e-3`` (a string to YAML 1.1) are read as
 floats.  A key of the former vocabulary (``trial.dt``, ``simulation.x1_0_base``, ``valves.v_min``,
@@ -45,6 +49,7 @@ MAX_TRIALS = 1_000_000
 MAX_SUBSTEPS = 1000
 MAX_SEED = 2 ** 63 - 1
 TOP_LEVEL = set(sections.SECTIONS) | {"controller", "trajectories", "trials", "seed"}
+ARM_SECTIONS = {"joints", "arm"}      # an arm's (pam_offline.arm_config; docs/arm.md)
 
 
 class ConfigError(ValueError):
@@ -225,7 +230,9 @@ def load_config(path: str | None = None, **overrides) -> ExperimentConfig:
         raise ConfigError(f"{exc.filename or path}: {exc.strerror or exc}") from None
 
 
-def _load_config(path, **overrides) -> ExperimentConfig:
+def read_config_file(path: str | None) -> tuple[dict, str]:
+    """(the sections of the YAML file at ``path``, the folder its relative paths start from); no
+    file: ({}, "."); an unknown section is refused (ConfigError)."""
     data = {}
     base_dir = "."
     if path:
@@ -236,9 +243,23 @@ def _load_config(path, **overrides) -> ExperimentConfig:
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: must hold a mapping of sections, got {type(data).__name__}")
         base_dir = os.path.dirname(os.path.abspath(path))
-        unknown = set(data) - TOP_LEVEL
+        unknown = set(data) - TOP_LEVEL - ARM_SECTIONS
         if unknown:
             raise ConfigError(f"{path}: unknown section(s) {quote(sorted(unknown, key=str))}")
+    return data, base_dir
+
+
+def _load_config(path, **overrides) -> ExperimentConfig:
+    data, base_dir = read_config_file(path)
+    if ARM_SECTIONS & set(data):
+        from pam_offline.arm_config import one_joint_data
+        data = one_joint_data(data, path)
+    return config_from_data(data, base_dir, **overrides)
+
+
+def config_from_data(data: dict, base_dir: str = ".", **overrides) -> ExperimentConfig:
+    """The experiment of the sections ``data`` (read_config_file's; relative paths from ``base_dir``),
+    then the keyword overrides, validated (ConfigError, one line)."""
     cfg = ExperimentConfig()
     trial = section_values(data, "trial")
     if not (trial["rate_hz"] > 0.0 and math.isfinite(1.0 / trial["rate_hz"])):

@@ -12,6 +12,8 @@ measured state and the valve voltages, and the record of the trial:
                                                  # from the last measured one (gap filling)
     ... until runner.outcome is not None          # ("ok", ""), ("diverged", why) or ("aborted", why)
     record = runner.finish()                      # or finish("aborted", why) for an outside reason
+                                                  # (stop(status, why) first: ends it at this sample
+                                                  # even when this sample ended it ok, pam_core.arm)
 
 Rules it applies, in this order, at each sample (the same for one lane offline and for the node):
 1. the state limits (from sample 1): beyond them, or not finite -> ``diverged`` (the state is not
@@ -196,6 +198,14 @@ class TrialRunner:
         return u_o, u_o
 
     # -- trial end ----------------------------------------------------------------------------------
+    def stop(self, status: str, reason: str) -> None:
+        """End the trial from outside at the sample it has reached (an arm whose other joint
+        stopped the trial there): ``status``/``reason`` replace no outcome, or an ``ok`` reached at
+        that same sample, so that nothing of the trial is taught; a stop of its own stays.  From
+        here the answer is the preload voltage on both valves; :meth:`finish` ends the record."""
+        if self.outcome is None or self.outcome[0] == "ok":
+            self.outcome = (status, reason)
+
     def finish(self, status: str | None = None, reason: str = "") -> TrialRecord:
         """End the trial: with its own outcome, or with ``status``/``reason`` from outside (a stale
         sensor, a superseded trial, a shutdown) when it has none yet."""
