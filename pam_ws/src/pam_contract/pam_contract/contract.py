@@ -331,6 +331,141 @@ def _valve_command_values(sec, nanosec, names, effort, trial):
     return sec * 1_000_000_000 + nanosec, u_l, u_r, trial
 
 
+# -- an arm: N named joints, 2N named valves ---------------------------------------------------
+def arm_valve_names(joints) -> tuple:
+    """The valve channels of the joints ``joints`` (in order): ``<joint>_left``, ``<joint>_right``
+    per joint; the one pam joint's are today's VALVE_NAMES."""
+    joints = tuple(joints)
+    if joints == (JOINT_NAME,):
+        return VALVE_NAMES
+    return tuple(f"{j}_{side}" for j in joints for side in ("left", "right"))
+
+
+class ArmCdr(_SerializedJointState):
+    """A per-period message of an arm as the bytes on the wire, stamp and 2N values written in
+    place: the joint state (x1_j in position[j], x2_j in velocity[j]) or the valve command (u_l_j
+    in effort[2j], u_r_j in effort[2j+1], the trial id in header.frame_id).  For the one pam joint
+    its bytes are :class:`PeriodCdr`'s."""
+
+    __slots__ = ("_a", "_b")
+
+    def __init__(self, msg: JointState, a: str, b: str, stride: int):
+        super().__init__(msg, free_frame=b == "effort")
+        n = len(msg.name)                   # a value per name in ``a`` (and in ``b`` when it is another array)
+        self._a = (struct.Struct(f"<{n}d"), self._offsets[a])
+        self._b = (struct.Struct(f"<{n}d"), self._offsets[b]) if stride == 1 else None
+
+    def trial(self, trial_id: str) -> None:
+        """The valve command's trial id (header.frame_id), written in place, from now on."""
+        at = self._offsets["frame_id"]
+        self._buf[at:at + TRIAL_ID_LEN] = _checked_trial_id(trial_id).encode("ascii")
+
+    def fill(self, stamp_ns: int, a, b) -> bytes:
+        buf = self._stamped(stamp_ns)
+        packer, at = self._a
+        if self._b is None:             # the command: left and right interleaved per joint
+            packer.pack_into(buf, at, *(v for pair in zip(a, b) for v in pair))
+        else:
+            packer.pack_into(buf, at, *a)
+            self._b[0].pack_into(buf, self._b[1], *b)
+        return bytes(buf)
+
+
+class ArmContract:
+    """The joint state and valve command of the joints ``joints`` (names, in order): what the
+    plant and every node of an arm build and read.  ``pam/joint_state`` names every joint once, in
+    this order, position and velocity one value per joint; ``pam/valve_command`` names every valve
+    of :func:`arm_valve_names` once, in any order (found by name), effort one value per name.
+    A message whose names or lengths are not these is refused whole (BadMessage: ``names``,
+    ``length``, ``non_finite``, ``encoding``), never one joint applied.  For ``[JOINT_NAME]``
+    every message is byte for byte the one-joint contract's."""
+
+    def __init__(self, joints):
+        self.joints = tuple(joints)
+        self.valves = arm_valve_names(self.joints)
+        n = len(self.joints)
+        self._state_layout = _layout_of(self.state_msg(0, [0.0] * n, [0.0] * n))
+        self._command_layout = cdr.Layout(NO_TRIAL, self.valves, (2 * n,) * 3, free_frame=True)
+
+    def state_msg(self, stamp_ns: int, x1, x2) -> JointState:
+        msg = JointState()
+        msg.header.stamp = to_time(stamp_ns)
+        msg.name = list(self.joints)
+        msg.position = [float(v) for v in x1]
+        msg.velocity = [float(v) for v in x2]
+        msg.effort = [0.0] * len(self.joints)
+        return msg
+
+    def command_msg(self, stamp_ns: int, u_l, u_r, trial_id: str) -> JointState:
+        msg = JointState()
+        msg.header.stamp = to_time(stamp_ns)
+        msg.header.frame_id = _checked_trial_id(trial_id)
+        msg.name = list(self.valves)
+        msg.position = [0.0] * len(self.valves)
+        msg.velocity = [0.0] * len(self.valves)
+        msg.effort = [float(v) for pair in zip(u_l, u_r) for v in pair]
+        return msg
+
+    def state_cdr(self) -> ArmCdr:
+        n = len(self.joints)
+        return ArmCdr(self.state_msg(0, [0.0] * n, [0.0] * n), "position", "velocity", 1)
+
+    def command_cdr(self) -> ArmCdr:
+        n = len(self.joints)
+        return ArmCdr(self.command_msg(0, [0.0] * n, [0.0] * n, NO_TRIAL), "effort", "effort", 2)
+
+    def state_from(self, msg: JointState):
+        st = msg.header.stamp
+        return self._state_values(st.sec, st.nanosec, msg.name, msg.position, msg.velocity)
+
+    def state_from_cdr(self, data: bytes):
+        """(stamp_ns, x1 per joint, x2 per joint) of a serialized joint state; BadMessage."""
+        sec, nanosec, names, pos, vel, _ = _serialized_fields(data, self._state_layout)
+        return self._state_values(sec, nanosec, names, pos, vel)
+
+    def _state_values(self, sec, nanosec, names, pos, vel):
+        n = len(self.joints)
+        if tuple(names) != self.joints:
+            raise BadMessage("names", f"joint state names {list(names)}, expected exactly {list(self.joints)}")
+        if len(pos) != n or len(vel) != n:
+            raise BadMessage("length", f"joint state has {len(pos)} positions and {len(vel)} velocities for "
+                                       f"{n} names")
+        x1, x2 = tuple(float(v) for v in pos), tuple(float(v) for v in vel)
+        if not all(math.isfinite(v) for v in x1 + x2):
+            raise BadMessage("non_finite", f"joint state not finite: x1={list(x1)}, x2={list(x2)}")
+        return sec * 1_000_000_000 + nanosec, x1, x2
+
+    def command_from(self, msg: JointState):
+        st = msg.header.stamp
+        return self._command_values(st.sec, st.nanosec, msg.name, msg.effort, msg.header.frame_id.encode("utf-8"))
+
+    def command_from_cdr(self, data: bytes):
+        """(stamp_ns, u_l per joint, u_r per joint, trial bytes) of a serialized valve command; BadMessage."""
+        fast = self._command_layout.read_framed(data)
+        if fast is not None:
+            sec, nanosec, trial, _, _, effort = fast
+            return self._command_values(sec, nanosec, self.valves, effort, trial)
+        sec, nanosec, trial, names, _, _, effort = _serialized_framed(data)
+        return self._command_values(sec, nanosec, names, effort, trial)
+
+    def _command_values(self, sec, nanosec, names, effort, trial):
+        names = tuple(names)
+        if names != self.valves:
+            if sorted(names) != sorted(self.valves):
+                raise BadMessage("names", f"valve command names {list(names)}, expected exactly {list(self.valves)}")
+            if len(effort) != len(names):
+                raise BadMessage("length", f"valve command has {len(effort)} efforts for {len(names)} names")
+            at = {name: i for i, name in enumerate(names)}
+            effort = [effort[at[v]] for v in self.valves]
+        elif len(effort) != len(names):
+            raise BadMessage("length", f"valve command has {len(effort)} efforts for {len(names)} names")
+        u = [float(v) for v in effort]
+        if not all(math.isfinite(v) for v in u):
+            bad = [name for name, v in zip(self.valves, u) if not math.isfinite(v)]
+            raise BadMessage("non_finite", f"valve command not finite: {', '.join(bad)}")
+        return sec * 1_000_000_000 + nanosec, tuple(u[0::2]), tuple(u[1::2]), trial
+
+
 # -- reference -----------------------------------------------------------------------------
 def reference_msg(k: int, name: str, start_ns: int, dt: float, x1d, x2d, dx2d,
                   trial_id: str = NO_TRIAL) -> JointTrajectory:

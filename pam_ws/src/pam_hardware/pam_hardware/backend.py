@@ -30,9 +30,12 @@ class Capabilities:
     advances exactly the periods it is asked to in read_state (a simulator); a real joint cannot
     wait, so a rig backend has it False and runs in realtime only.  ``reconfigure``: its parameters
     may be set while it is open (:meth:`DeviceBackend.reconfigure`); without it they are fixed once
-    the device is open (a rig's port, its preload)."""
+    the device is open (a rig's port, its preload).  ``joints``: how many joints this backend drives
+    (1: the one-joint interface; more: an arm, through the array form read_joints / write_joints /
+    home_joints, every joint in one call)."""
     lockstep: bool = False
     reconfigure: bool = False
+    joints: int = 1
 
 
 class DeviceBackend:
@@ -83,3 +86,28 @@ class DeviceBackend:
 
     def close(self) -> None:
         raise NotImplementedError
+
+    # -- an arm: every joint in one call (capability ``joints`` > 1) -------------------------------
+    @classmethod
+    def for_arm(cls, joints, coupling, values: dict, dt: float, seed: int = 0,
+                first_reset: int = 0) -> "DeviceBackend":
+        """A new backend driving the arm ``joints`` (pam_core.arm.Joint, in order) with ``coupling``
+        (pam_core.arm.Coupling), ``values`` its own parameters as in from_parameters.  A backend that
+        drives one joint refuses an arm (ValueError, one line)."""
+        raise ValueError(f"{cls.__name__} drives one joint: an arm of {len(joints)} joints needs a backend with "
+                         f"the joints capability (sim)")
+
+    def read_joints(self, periods: int = 1):
+        """([x1_j], [x2_j]) of every joint, sampled together now, or None (read_state's rules); the
+        one-joint form: read_state as lists."""
+        meas = self.read_state(periods)
+        return None if meas is None else ([meas[0]], [meas[1]])
+
+    def write_joints(self, u_l, u_r) -> None:
+        """Every joint's valve voltages ([u_l_j], [u_r_j]) applied together; the one-joint form: write_valves."""
+        self.write_valves(u_l[0], u_r[0])
+
+    def home_joints(self, x1_targets, timeout_s: float):
+        """Every joint to its start pose x1_targets[j] (one homing for all): ([x1_j], [x2_j]) when there."""
+        x1, x2 = self.home(x1_targets[0], timeout_s)
+        return [x1], [x2]

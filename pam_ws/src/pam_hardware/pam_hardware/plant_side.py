@@ -39,6 +39,14 @@ serial template and any rig backend:
 * **loop figures** per trial (realtime, pam_core.loop_stats.TrialLoop) and the sliding window
   of /diagnostics (pam_core.loop_stats.LoopStats).
 * **shutdown**: valves to preload, then the device closed.
+
+**An arm** (PlantConfig.joints: a :class:`JointSettings` per joint, a backend with the capability
+``joints`` = N): every duty above is the same, written once, over the array form of the backend
+(read_joints, write_joints, home_joints: every joint in one call).  A state is (stamp, x1 per
+joint, x2 per joint), a command gives u_l and u_r per joint (each clamped to its joint's valve
+range), the preload puts every valve at its joint's u_o, one reset homes every joint to its start
+pose and answers x1_0 and x2_0 per joint with the one start_ns and trial id.  One joint (no
+``joints``) is the scalar form above, unchanged.
 """
 from __future__ import annotations
 
@@ -64,6 +72,24 @@ TRIAL_FIXED = frozenset(s.name for s in sections.PLANT + sections.DISTURBANCE + 
 CONFIG_KEYS = ("valve_v_min", "valve_v_max", "command_timeout_s", "start_pose_rad", "reset_timeout_s", "u_o")
 
 
+@dataclass(frozen=True)
+class JointSettings:
+    """One joint of an arm on the plant side: its name, preload voltage, valve range and start pose."""
+    name: str
+    u_o: float
+    valve_v_min: float
+    valve_v_max: float
+    start_pose_rad: float
+
+    def check(self) -> None:
+        if not self.valve_v_min < self.valve_v_max:
+            raise ValueError(f"joint {self.name}: valve_v_min={self.valve_v_min} must be below "
+                             f"valve_v_max={self.valve_v_max}")
+        if not self.valve_v_min <= self.u_o <= self.valve_v_max:
+            raise ValueError(f"joint {self.name}: u_o={self.u_o} (the preload voltage) outside [valve_v_min, "
+                             f"valve_v_max] = [{self.valve_v_min}, {self.valve_v_max}]")
+
+
 class ResetRefused(Exception):
     """A plant reset refused before anything moved (a trial runs): the text is the reason."""
 
@@ -79,8 +105,11 @@ class PlantConfig:
     reset_timeout_s: float = 5.0
     first_reset: int = 0
     lockstep: bool = False
+    joints: tuple = ()          # an arm: JointSettings per joint (empty: one joint, the fields above)
 
     def check(self) -> None:
+        for joint in self.joints:
+            joint.check()
         if not self.valve_v_min < self.valve_v_max:
             raise ValueError(f"valve_v_min={self.valve_v_min} must be below valve_v_max={self.valve_v_max}")
         if not self.valve_v_min <= self.u_o <= self.valve_v_max:
@@ -105,6 +134,11 @@ class PlantSide:
         if config.lockstep and not backend.capabilities.lockstep:
             raise ValueError(f"mode=lockstep needs a backend with the lockstep capability; "
                              f"{type(backend).__name__} has not (a real joint cannot wait)")
+        joints = len(config.joints) or 1
+        if backend.capabilities.joints != joints:
+            raise ValueError(f"{type(backend).__name__} drives {backend.capabilities.joints} joint(s), the plant "
+                             f"side is configured for {joints}")
+        self.arm = bool(config.joints)
         self.backend, self.config, self.log, self.clock = backend, config, log, clock
         self.dt_ns = int(round(config.dt * 1e9))
         self.wall = wall
@@ -128,7 +162,7 @@ class PlantSide:
         self._lo, self._hi, self._ahead, self._window_n = _NO_END, -1, -1, None
         self._last_cmd_t = None         # clock of the last written command (None: none since the reset)
         self._stale = False
-        self._u = (config.u_o, config.u_o)   # what the valves were last told
+        self._u = self._preload_voltages()   # what the valves were last told
         self._closed = False
         self.loop = TrialLoop(self.dt_ns)
         self.stats = LoopStats(None if config.lockstep else config.dt, clock=clock)
@@ -149,10 +183,24 @@ class PlantSide:
         if now - self._error_logged >= 1e9:
             self._error_logged = now
             self.log("error", f"device error on {op} ({self.device_errors[op]} so far): {exc}; valves at the "
-                              f"preload voltage {self.config.u_o} V")
+                              f"preload voltage {self._u_o_text()}")
+
+    def _preload_voltages(self) -> tuple:
+        """(u_l, u_r) at preload: (u_o, u_o), or per joint ((u_o_j), (u_o_j)) for an arm."""
+        c = self.config
+        if self.arm:
+            u_o = tuple(j.u_o for j in c.joints)
+            return (u_o, u_o)
+        return (c.u_o, c.u_o)
+
+    def _u_o_text(self) -> str:
+        """The preload voltage as the logs give it: ``2.5 V``, or an arm's per joint."""
+        if self.arm:
+            return "(" + ", ".join(f"{j.name} {j.u_o} V" for j in self.config.joints) + ")"
+        return f"{self.config.u_o} V"
 
     def _preload(self) -> None:
-        self._u = (self.config.u_o, self.config.u_o)
+        self._u = self._preload_voltages()
         try:
             self.backend.preload()
         except DeviceError as exc:
@@ -161,6 +209,9 @@ class PlantSide:
     def _read(self, periods: int):
         """(stamp, x1, x2) of the current stamp, or None when no state was read."""
         try:
+            if self.arm:
+                meas = self.backend.read_joints(periods)
+                return None if meas is None else (self.stamp, tuple(map(float, meas[0])), tuple(map(float, meas[1])))
             meas = self.backend.read_state(periods)
         except DeviceError as exc:
             self._device_error("read", exc)
@@ -197,13 +248,12 @@ class PlantSide:
         timeout = self.config.command_timeout_s
         if (self.clock() - self._last_cmd_t) * 1e-9 > timeout:
             self._stale = True
-            u_o = self.config.u_o
-            if self._u == (u_o, u_o):
+            if self._u == self._preload_voltages():
                 return          # already at preload (a trial's last answer, a device error): nothing to do
             self._preload()
             self.stale_commands += 1
             self.log("warning", f"stale command: no valid valve command for {timeout} s, valves at the "
-                                f"preload voltage {u_o} V (episode {self.stale_commands})")
+                                f"preload voltage {self._u_o_text()} (episode {self.stale_commands})")
 
     # -- lockstep --------------------------------------------------------------------------------
     def read_again(self):
@@ -221,10 +271,11 @@ class PlantSide:
         logged at most once a second per kind."""
         self.refusals.refuse(what, kind, reason)
 
-    def command(self, stamp: int, u_l: float, u_r: float, trial: bytes):
+    def command(self, stamp: int, u_l, u_r, trial: bytes):
         """A decoded valve command of trial ``trial`` (its header.frame_id as bytes): applied only
         under the identity rules (module docstring), else refused by kind.  Lockstep: the next
-        state when it answered the current stamp (the plant stepped), else None."""
+        state when it answered the current stamp (the plant stepped), else None.  An arm's u_l and
+        u_r hold a voltage per joint (pam_contract.contract.ArmContract.command_from_cdr)."""
         if trial != self.command_trial or not self._lo <= stamp <= self._hi or stamp > self._ahead:
             self._refuse_command(stamp, trial)
             return None
@@ -235,14 +286,20 @@ class PlantSide:
             if self._stale:
                 self._stale = False
                 self.log("info", "valve commands back: stale-command preload ended")
-            lo, hi = self.config.valve_v_min, self.config.valve_v_max
-            u = (min(max(u_l, lo), hi), min(max(u_r, lo), hi))
+            if self.arm:
+                u = self._clamped(u_l, u_r)
+            else:
+                lo, hi = self.config.valve_v_min, self.config.valve_v_max
+                u = (min(max(u_l, lo), hi), min(max(u_r, lo), hi))
             if self.first_answer is None:
                 self.first_answer = stamp
                 self._quiet_until = None        # the trial's window is known from now on
                 self._close_command_window()
             try:
-                self.backend.write_valves(*u)
+                if self.arm:
+                    self.backend.write_joints(*u)
+                else:
+                    self.backend.write_valves(*u)
                 self._u = u
             except DeviceError as exc:
                 self._device_error("write", exc)
@@ -255,6 +312,12 @@ class PlantSide:
             self.stats.tick()
             return self._read(1)
         return None
+
+    def _clamped(self, u_l, u_r) -> tuple:
+        """An arm's voltages, each clamped to its joint's valve range."""
+        joints = self.config.joints
+        return (tuple(min(max(u, j.valve_v_min), j.valve_v_max) for u, j in zip(u_l, joints)),
+                tuple(min(max(u, j.valve_v_min), j.valve_v_max) for u, j in zip(u_r, joints)))
 
     def _refuse_command(self, stamp: int, trial) -> None:
         """Why a command is refused (off the per-period path): counted by kind, logged."""
@@ -282,10 +345,10 @@ class PlantSide:
         stalled past it): refused, and the trial is over: valves at preload, as its last answer
         puts them; its arrival still counts in the loop figures (realtime)."""
         self.refuse("outside_window", f"valve command stamp {stamp} ns is after the trial's end (its last sample "
-                                      f"or its abort) {self._hi} ns; valves at the preload voltage {self.config.u_o} V")
+                                      f"or its abort) {self._hi} ns; valves at the preload voltage {self._u_o_text()}")
         if not self.config.lockstep:
             self.loop.answer(stamp, self.clock())
-        if self._u != (self.config.u_o, self.config.u_o) and not self._closed:
+        if self._u != self._preload_voltages() and not self._closed:
             self._preload()
 
     def _close_command_window(self) -> None:
@@ -308,13 +371,16 @@ class PlantSide:
             self.refuse("trial_running", why, what="plant reset")
             raise ResetRefused(f"plant reset refused: {why}")
         try:
-            x1, x2 = self.backend.home(c.start_pose_rad, c.reset_timeout_s)
+            if self.arm:
+                x1, x2 = self.backend.home_joints([j.start_pose_rad for j in c.joints], c.reset_timeout_s)
+            else:
+                x1, x2 = self.backend.home(c.start_pose_rad, c.reset_timeout_s)
         except DeviceError as exc:
             self._device_error("home", exc)
             raise
         index = self.reset_index
         self.reset_index += 1
-        self._u = (c.u_o, c.u_o)        # home() leaves the valves at preload, holding the pose
+        self._u = self._preload_voltages()      # home() leaves the valves at preload, holding the pose
         self.first_answer = None
         self._quiet_until = None
         self._last_cmd_t, self._stale = None, False     # the watchdog re-arms at the trial's first command
@@ -330,10 +396,20 @@ class PlantSide:
             self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1)
             self.start_ns = self.origin + self._start_n * self.dt_ns
         self._new_trial()
+        if self.arm:
+            return self._arm_answer(x1, x2, index), state
         answer = {"x1_0": float(x1), "x2_0": float(x2), "start_ns": int(self.start_ns), "reset_index": int(index),
                   "trial_id": self.trial_id,
                   "dt": c.dt, "u_o": c.u_o, "valve_v_min": c.valve_v_min, "valve_v_max": c.valve_v_max}
         return answer, state
+
+    def _arm_answer(self, x1, x2, index: int) -> dict:
+        """An arm's reset answer: the one answer's fields, x1_0, x2_0 and the plant's facts per joint."""
+        joints = self.config.joints
+        return {"joints": [j.name for j in joints], "x1_0": [float(v) for v in x1], "x2_0": [float(v) for v in x2],
+                "start_ns": int(self.start_ns), "reset_index": int(index), "trial_id": self.trial_id,
+                "dt": self.config.dt, "u_o": [j.u_o for j in joints], "valve_v_min": [j.valve_v_min for j in joints],
+                "valve_v_max": [j.valve_v_max for j in joints]}
 
     def configure(self, values) -> None:
         """New values of the config fields settable at runtime (CONFIG_KEYS), from ``values``."""
@@ -394,11 +470,11 @@ class PlantSide:
         self._hi = (self._lo if self.first_answer is not None else self.start_ns) - 1    # an empty window
         self._trial_end = None
         if not self._closed:
-            if self._u != (self.config.u_o, self.config.u_o):
+            if self._u != self._preload_voltages():
                 self._preload()
             self.log("warning", f"trial {status.get('k')} aborted by the reference node "
                                 f"({quote(status.get('reason'))}): valves at the preload voltage "
-                                f"{self.config.u_o} V, its later commands refused")
+                                f"{self._u_o_text()}, its later commands refused")
 
     def _window_end(self, status: dict):
         """The stamp of a running status's sample N (start_ns + round(T / dt) periods), None when
@@ -496,5 +572,5 @@ class PlantSide:
         except DeviceError as exc:
             self._device_error("close", exc)
         errors = {op: n for op, n in self.device_errors.items() if n}
-        self.log("info", f"stopping: valves at the preload voltage {self.config.u_o} V; refused by kind "
+        self.log("info", f"stopping: valves at the preload voltage {self._u_o_text()}; refused by kind "
                          f"{self.refusals.nonzero()}, device errors {errors}")

@@ -56,6 +56,12 @@ class SimBackend(DeviceBackend):
     def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "SimBackend":
         return cls(dt=dt, seed=seed, first_reset=first_reset, **simulator_settings(values))
 
+    @classmethod
+    def for_arm(cls, joints, coupling, values: dict, dt: float, seed: int = 0,
+                first_reset: int = 0) -> "ArmSimBackend":
+        """The simulated arm of ``joints`` (their own plant settings; ``values`` are not read)."""
+        return ArmSimBackend(joints, coupling, dt, seed, first_reset)
+
     def reconfigure(self, values: dict) -> None:
         """New values of ``parameters``, applied at the next home(); the reset counter carries on."""
         pending = {**self.settings, **simulator_settings(values)}
@@ -96,6 +102,64 @@ class SimBackend(DeviceBackend):
         self.preload()
         self.holding = True
         return self.sim.x1, self.sim.x2
+
+    def close(self) -> None:
+        self.preload()
+
+
+class ArmSimBackend(DeviceBackend):
+    """The simulated arm: pam_core.arm.ArmPlant (pam_offline's, the same draws and coupling) behind
+    the array form of the interface, every joint read, written and homed in one call.  The rules
+    are SimBackend's per joint: read_joints(periods) steps the arm ``periods`` periods on the
+    voltages last written (each joint's state beyond its range first put at its end stop), the
+    arm holds its start poses after home_joints until the first write; reset n homes joint j with
+    the draws of stream j (pam_core.arm).  Capabilities: lockstep, ``joints`` = N; its settings
+    are the arm's file (no reconfigure)."""
+
+    def __init__(self, joints, coupling, dt: float = 1e-3, seed: int = 0, first_reset: int = 0):
+        from pam_core.arm import ArmPlant          # the arm only where one runs
+
+        self.capabilities = Capabilities(lockstep=True, joints=len(joints))
+        self.plant = ArmPlant(joints, coupling, dt, seed)
+        for sim in self.plant.sims:
+            sim.resets = first_reset
+        self._stops = [sim.params.angle_limit() for sim in self.plant.sims]
+        self.u_o_per_joint = tuple(sim.params.u_o for sim in self.plant.sims)
+        self.u = (self.u_o_per_joint, self.u_o_per_joint)
+        self.holding = True
+
+    @property
+    def u_o(self) -> float:
+        return self.u_o_per_joint[0]
+
+    def open(self) -> None:
+        self.preload()
+
+    def read_joints(self, periods: int = 1):
+        sims = self.plant.sims
+        if not self.holding:
+            for _ in range(periods):
+                for sim, stop in zip(sims, self._stops):
+                    x1, x2 = sim.x1, sim.x2
+                    if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
+                        sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
+                self.plant.step(*self.u)
+        return [s.x1 for s in sims], [s.x2 for s in sims]
+
+    def write_joints(self, u_l, u_r) -> None:
+        self.u = (tuple(u_l), tuple(u_r))
+        self.holding = False
+
+    def preload(self) -> None:
+        self.u = (self.u_o_per_joint, self.u_o_per_joint)
+
+    def home_joints(self, x1_targets, timeout_s: float):
+        for sim, x in zip(self.plant.sims, x1_targets):
+            sim.x1_0_base = float(x)
+        self.plant.reset()
+        self.preload()
+        self.holding = True
+        return [s.x1 for s in self.plant.sims], [s.x2 for s in self.plant.sims]
 
     def close(self) -> None:
         self.preload()
