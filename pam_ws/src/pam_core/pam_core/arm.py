@@ -35,6 +35,7 @@ import math
 import re
 from dataclasses import dataclass, field
 
+from pam_core import sections
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
@@ -47,6 +48,11 @@ from pam_core.reference.trajectories import TrajectorySet, paper_pair
 MAX_JOINTS = 16
 JOINT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,31}\Z")      # a file name too (traces/<name>/)
 MAX_COUPLING = 1e6
+
+# what a plant of the arm takes per joint (the plant node's joints.<name>.<key>, pam_hardware.arm_side):
+# the plant and disturbance sections, the simulation section and the valve range
+PLANT_SIDE_KEYS = sections.PLANT + sections.DISTURBANCE + sections.SIMULATION + sections.pick(
+    sections.VALVES, "valve_v_min", "valve_v_max")
 
 # the aggregate of the arm's trial entry over its joints' entries (docs/arm.md)
 WORST = ("J", "max_e1", "max_e2", "max_u")          # the largest over the joints

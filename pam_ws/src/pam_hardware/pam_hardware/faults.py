@@ -129,8 +129,8 @@ class FaultInjector(DeviceBackend):
     def __init__(self, inner: DeviceBackend, faults: Faults | None = None, seed: int = 0):
         self.inner = inner
         self.capabilities = inner.capabilities
-        self.faults = Faults()
-        self.set(**vars(faults or Faults()))
+        self.faults = faults or Faults()
+        self.set(joint=self.faults.joint)        # a joint the backend drives
         self._rng = np.random.default_rng([seed, 0xFA17])
         self._frozen = None
         self._states = collections.deque()

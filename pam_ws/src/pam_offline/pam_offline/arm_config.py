@@ -26,7 +26,7 @@ import difflib
 from dataclasses import dataclass
 
 from pam_core import sections
-from pam_core.arm import MAX_JOINTS, Arm, Coupling, Joint, check_joints, joint_label
+from pam_core.arm import MAX_JOINTS, PLANT_SIDE_KEYS, Arm, Coupling, Joint, check_joints, joint_label
 from pam_core.ilc.trial import MEMORY_BUDGET, trial_need
 from pam_core.params import quote
 from pam_core.reference.trajectories import TrajectoryError
@@ -155,6 +155,16 @@ class ArmConfig:
                         dict(c.controller_params), c.start_pose_rad, c.x1_0_spread, c.substeps)
                   for name, c in zip(self.names, self.joints)]
         return Arm(joints, self.spec, self.coupling, self.seed)
+
+    def plant_parameter_values(self) -> dict:
+        """The plant node's parameters of this arm (pam_hardware.arm_side): ``joints``, each joint's
+        ``joints.<name>.<key>`` (pam_core.arm.PLANT_SIDE_KEYS) and the coupling, from every joint's settings."""
+        values = {"joints": ",".join(self.names), "arm.coupling_stiffness": self.coupling.stiffness,
+                  "arm.coupling_damping": self.coupling.damping}
+        for name, cfg in zip(self.names, self.joints):
+            mine = {k: v for section in cfg.section_values().values() for k, v in section.items()}
+            values.update({f"joints.{name}.{s.name}": mine[s.name] for s in PLANT_SIDE_KEYS})
+        return values
 
     def check_reach(self, first_trial: int = 0, trials: int | None = None) -> None:
         """Every joint's references of the run within that joint's reach (ConfigError naming the joint)."""
