@@ -15,6 +15,12 @@ own table) are refused with the reason (PlantSide.running_trial).  The fault inj
 (pam_hardware.faults) wraps every backend, switched by the runtime parameters ``fault.*`` (as
 ros2_control's mock hardware offers faults), settable at any time.
 
+An arm (parameter ``joints``: its names; pam_hardware.arm_side): each joint's plant, valve range
+and start pose from ``joints.<name>.*`` (pam_offline.arm_config's YAML gives them), the backend's
+array form (``for_arm``: the ``sim`` backend runs pam_core.arm's ArmPlant; a one-joint backend
+refuses an arm at start), the messages of pam_contract.contract.ArmContract.  One joint (``joints``
+empty) is exactly the node without an arm.
+
 Time modes (parameter ``mode``):
 * ``realtime``: a wall-clock timer at ``rate_hz``; states stamped on a fixed grid, late ticks
   read over every period that passed and counted; loop figures per trial on pam/plant/loop.
@@ -31,71 +37,45 @@ from sensor_msgs.msg import JointState
 from std_srvs.srv import Trigger
 
 from pam_contract import contract, records
-from pam_core import sections
 from pam_core.loop_stats import miss_burst
-from pam_core.params import ParamSpec
+from pam_hardware import arm_side
 from pam_hardware.backend import DeviceError
-from pam_hardware.backends import BACKEND_KINDS, backend_class, backend_values, node_names, with_backend
-from pam_hardware.faults import FAULT_PARAMS, FaultInjector, Faults, fault_values
+from pam_hardware.backends import backend_class, backend_values, node_names, with_backend
+from pam_hardware.faults import FaultInjector, Faults, fault_values
 from pam_hardware.plant_side import TRIAL_FIXED, PlantConfig, PlantSide, ResetRefused
+from pam_plant.params import BACKEND, COMMON_PARAMS, JOINTS, PLANT_THRESHOLDS
 from pam_ros import diagnostics
-from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_priority, node_log, run_node
-
-BACKEND = ParamSpec("backend", "sim", f"device backend (entry points pam_ws.backends): {', '.join(BACKEND_KINDS)}",
-                    choices=BACKEND_KINDS, read_only=True)
-# the plant-side parameters of every backend; the backend's own table is declared beside them
-COMMON_PARAMS = FAULT_PARAMS + (
-    BACKEND,
-    ParamSpec("mode", "realtime", "time mode: realtime (wall-clock timer) or lockstep (/clock from here; a "
-              "backend with the lockstep capability)", choices=("realtime", "lockstep"), read_only=True),
-    *sections.read_only(sections.pick(sections.TRIAL, "rate_hz")),
-    ParamSpec("seed", 0, "seed of the backend's draws (the sim: x1(0) and the disturbance, reset n uses "
-              "SeedSequence([seed, n])) and of the fault injector's", 0, 2**31 - 1, read_only=True),
-    ParamSpec("first_reset", 0, "index n of the first reset (its reset_index; the sim draws SeedSequence([seed, "
-              "n])): a resumed experiment starts at its first trial's draws", 0, 2**31 - 1, read_only=True),
-    *sections.pick(sections.PLANT, "u_o"),
-    *sections.pick(sections.SIMULATION, "start_pose_rad"),
-    ParamSpec("reset_timeout_s", 5.0, "pam/plant/reset fails when the device is not at the start pose within "
-              "this (s)", 0.01, 600.0),
-    *sections.pick(sections.VALVES, "valve_v_min", "valve_v_max"),
-    ParamSpec("lockstep_resend_s", 0.02, "lockstep: re-publish the state after this long without a command (s)",
-              1e-3, 10.0),
-    ParamSpec("clock_every", 10, "lockstep: publish /clock every this many periods (and at every reset); "
-              "1 = every period", 1, 100000, read_only=True),
-    ParamSpec("command_timeout_s", 0.1, "realtime: no valid valve command for this long after the first one of "
-              "a trial -> both valves at the preload voltage u_o until the next valid one (s)", 1e-4, 600.0),
-    ParamSpec("miss_burst_warn", 10, "realtime: a trial whose valves ran this many periods in a row on the "
-              "previous command (missed deadlines) is reported with a warning (loop record, log, /diagnostics); "
-              "0 = never", 0, 10**6),
-    REALTIME_PRIORITY,
-)
-PLANT_THRESHOLDS = diagnostics.LOOP_THRESHOLDS + (
-    diagnostics.Threshold("command_age_ms", 100.0, 1000.0, "time since the last valid valve command in a trial, ms"),
-    diagnostics.Threshold("stale_commands_window", 1, 10, "stale-command preload episodes in the window"),
-    diagnostics.Threshold("device_errors_window", 1, 10, "device errors (read, write, preload, home) in the window"),
-)
+from pam_ros.params import ParameterTable, apply_realtime_priority, node_log, run_node
 
 
 class PlantNode(Node):
     def __init__(self):
         super().__init__("plant_node")
-        kind = self.declare_parameter(BACKEND.name, BACKEND.default).value   # the table depends on it
+        kind, names = (self.declare_parameter(s.name, s.default).value for s in (BACKEND, JOINTS))   # the table's
         backend_cls = self.backend_cls = backend_class(kind)   # ValueError: not installed, broken: one line
+        self.joints = arm_side.joint_names(names)               # () one joint; ValueError: one line
         self.undeclare_parameter(BACKEND.name)
-        self.params = ParameterTable(self, with_backend(COMMON_PARAMS, backend_cls), on_change=self._on_change,
+        self.undeclare_parameter(JOINTS.name)
+        table = with_backend(COMMON_PARAMS, backend_cls) + (arm_side.arm_params(self.joints) if self.joints else ())
+        self.params = ParameterTable(self, table, on_change=self._on_change,
                                      cross_check=lambda values: PlantConfig.from_values(values).check())
         p = self.params
         self.lockstep = p["mode"] == "lockstep"
         self.dt = 1.0 / p["rate_hz"]
         self._backend_names = set(node_names(COMMON_PARAMS, backend_cls))
         own = backend_values(COMMON_PARAMS, backend_cls, p.values)
-        self.device = backend_cls.from_parameters(own, self.dt, p["seed"], p["first_reset"])
+        config = PlantConfig.from_values(p.values)
+        if self.joints:           # an arm: its joints from joints.<name>.*, every joint in one backend call
+            arm, coupling, config.joints = arm_side.arm_of(self.joints, p.values)
+            self.device = backend_cls.for_arm(arm, coupling, own, self.dt, p["seed"], p["first_reset"])
+        else:
+            self.device = backend_cls.from_parameters(own, self.dt, p["seed"], p["first_reset"])
         self.faults = FaultInjector(self.device, Faults(**fault_values(p.values)), seed=p["seed"])
         # the ROS clock in ns: in realtime without sim time the system clock, read directly (rclpy's
         # Clock.now() cost every tick a few microseconds), the same CLOCK_REALTIME
         self._now_ns = (time.time_ns if not self.lockstep and not self.get_parameter("use_sim_time").value
                         else lambda: self.get_clock().now().nanoseconds)
-        self.side = PlantSide(self.faults, PlantConfig.from_values(p.values), self._now_ns,
+        self.side = PlantSide(self.faults, config, self._now_ns,
                               log=node_log(self), bad_kinds=contract.BAD_KINDS)     # ValueError: refused, exit 2
         try:
             self.faults.open()
@@ -106,13 +86,16 @@ class PlantNode(Node):
         apply_realtime_priority(self, p["realtime_priority"])
         ident = getattr(self.device, "identity", None)
         where = (f" on {own['port']}" if "port" in own else "") + (f" ({ident})" if ident else "")
+        where += f", joints {','.join(self.joints)}" if self.joints else ""
         self.get_logger().info(f"plant up: backend={kind}{where} mode={p['mode']} rate={p['rate_hz']} Hz "
                                f"seed={p['seed']}, command_timeout {p['command_timeout_s']} s")
 
     def _wire(self) -> None:
         """Publishers, subscriptions, the reset service, /diagnostics and the timer of the time mode."""
         self.state_pub = self.create_publisher(JointState, contract.JOINT_STATE, contract.LOOP_QOS)
-        self._state_msg = contract.PeriodCdr.joint_state()       # the serialized state, filled again every period
+        arm = contract.ArmContract(self.joints) if self.joints else None    # one joint: today's messages
+        self._state_msg = arm.state_cdr() if arm else contract.PeriodCdr.joint_state()   # filled again every period
+        self._decode = arm.command_from_cdr if arm else contract.valve_command_from_cdr
         self.loop_pub = self.create_publisher(contract.TYPES[contract.PLANT_LOOP], contract.PLANT_LOOP,
                                               contract.RECORD_QOS)
         self._command_sub = self.create_subscription(JointState, contract.VALVE_COMMAND, self._on_command,
@@ -176,7 +159,7 @@ class PlantNode(Node):
 
     def _on_command(self, data: bytes) -> None:
         try:
-            stamp, u_l, u_r, trial = contract.valve_command_from_cdr(data)
+            stamp, u_l, u_r, trial = self._decode(data)
         except contract.BadMessage as exc:
             self.side.refuse(exc.kind, str(exc))
             return
