@@ -24,7 +24,8 @@ SHARED_MACHINE = ("--rate-tolerance", "0.2", "--max-lost", "0.2", "--max-jitter-
 TIMING_ROWS = {"state_rate", "stamp_period", "period_jitter"}
 
 
-def assert_passes_the_contract(code: int, rows: dict, text: str, rate_hz: float = 1000.0) -> None:
+def assert_passes_the_contract(code: int, rows: dict, text: str, rate_hz: float = 1000.0,
+                               expected_rows=ALL_ROWS) -> None:
     """A healthy plant side's conformance run: every row but the timing rows passes, and of the
     timing rows what the plant side decides holds: its stamps step by dt (the smallest step; a plant
     at another rate fails this by a whole period) and no more states arrive than the contract rate
@@ -32,7 +33,7 @@ def assert_passes_the_contract(code: int, rows: dict, text: str, rate_hz: float 
     shared CI host the simulator at 1 kHz received 454-516 Hz in two runs (54 % and 48 % of periods
     without a state, p99 jitter 6-7 ms) while every other row passed.  Those figures are printed here
     and measured by scripts/conformance_bench.sh, not asserted; the verdict must name only them."""
-    assert list(rows) == list(ALL_ROWS), text
+    assert list(rows) == list(expected_rows), text
     failed = [name for name, (ok, _) in rows.items() if not ok]
     assert set(failed) <= TIMING_ROWS, text
     dt_ms = 1e3 / rate_hz
@@ -48,11 +49,12 @@ def assert_passes_the_contract(code: int, rows: dict, text: str, rate_hz: float 
         assert code == 0 and verdict.endswith("PASS"), text
 
 
-def run_conformance(tmp_path, plant_params: dict, *extra, tag="run"):
-    """Start plant_node with ``plant_params``, run pam_conformance on it; (exit code, {row: (ok, detail)})."""
+def run_conformance(tmp_path, plant_params: dict, *extra, tag="run", params_file=None):
+    """Start plant_node with ``plant_params`` (and ``params_file``), run pam_conformance on it; (exit code,
+    {row: (ok, detail)})."""
     log_dir = tmp_path / tag
     log_dir.mkdir()
-    procs = [NodeProcess("pam_plant", "plant_node", ros_args(params=plant_params), env=dict(os.environ),
+    procs = [NodeProcess("pam_plant", "plant_node", ros_args(params_file, params=plant_params), env=dict(os.environ),
                          log_path=str(log_dir / "plant_node.log"))]
     report = log_dir / "conformance.json"
     try:

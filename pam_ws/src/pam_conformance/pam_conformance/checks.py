@@ -1,7 +1,9 @@
 """The verdicts of pam_conformance, from recorded samples: plain numpy, no rclpy.
 
 A sample is what crossed the process boundary on pam/joint_state: (arrival_ns of the local
-monotonic clock, stamp_ns, names, n_position, n_velocity, x1, x2).
+monotonic clock, stamp_ns, names, n_position, n_velocity, x1, x2 of the first joint, and every
+joint's x1 and x2).  An arm's joint j is checked on :func:`joint_samples` (its x1 and x2 as the
+sample's), with the same rows as one joint.
 """
 from __future__ import annotations
 
@@ -30,6 +32,14 @@ class Sample:
     n_velocity: int
     x1: float
     x2: float
+    x1s: tuple = ()
+    x2s: tuple = ()
+
+
+def joint_samples(samples, j: int) -> list:
+    """The samples as joint j's (x1, x2 its own); those without a joint j are left out."""
+    return [Sample(s.arrival_ns, s.stamp_ns, s.names, s.n_position, s.n_velocity, s.x1s[j], s.x2s[j])
+            for s in samples if len(s.x1s) > j and len(s.x2s) > j]
 
 
 def rate_row(samples, rate_hz: float, tolerance: float) -> Row:
@@ -81,28 +91,32 @@ def jitter_row(samples, rate_hz: float, max_jitter_ms: float) -> Row:
                f"p99 {jitter:.3f} ms, max {worst:.3f} ms (limit p99 {max_jitter_ms:g} ms)")
 
 
-def names_units_row(samples, angle_limit: float, velocity_limit: float) -> Row:
-    """name == [pam_joint], one position and one velocity, finite, within the state limits."""
-    problems = []
-    bad_names = [s.names for s in samples if s.names != (JOINT_NAME,)]
+def names_units_row(samples, angle_limit: float, velocity_limit: float, joints=(JOINT_NAME,)) -> Row:
+    """name == the joints (one joint: [pam_joint]), one position and one velocity per joint, finite,
+    each joint within the state limits."""
+    problems, n = [], len(joints)
+    bad_names = [s.names for s in samples if s.names != tuple(joints)]
     if bad_names:
-        problems.append(f"{len(bad_names)} states named {bad_names[0]} (contract: {[JOINT_NAME]})")
-    bad_len = [s for s in samples if s.n_position != 1 or s.n_velocity != 1]
+        problems.append(f"{len(bad_names)} states named {bad_names[0]} (contract: {list(joints)})")
+    bad_len = [s for s in samples if s.n_position != n or s.n_velocity != n]
     if bad_len:
         problems.append(f"{len(bad_len)} states with {bad_len[0].n_position} positions/"
-                        f"{bad_len[0].n_velocity} velocities (contract: 1/1)")
-    x1 = np.array([s.x1 for s in samples], dtype=float)
-    x2 = np.array([s.x2 for s in samples], dtype=float)
-    if not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
+                        f"{bad_len[0].n_velocity} velocities (contract: {n}/{n})")
+    per_joint = [joint_samples(samples, j) if n > 1 else samples for j in range(n)]
+    x1 = [np.array([s.x1 for s in js], dtype=float) for js in per_joint]
+    x2 = [np.array([s.x2 for s in js], dtype=float) for js in per_joint]
+    if not all(np.all(np.isfinite(a)) and np.all(np.isfinite(b)) for a, b in zip(x1, x2)):
         problems.append("non-finite angle or velocity")
-    elif len(x1) and (np.max(np.abs(x1)) > angle_limit or np.max(np.abs(x2)) > velocity_limit):
-        problems.append(f"|x1| up to {np.max(np.abs(x1)):.3f} rad (limit {angle_limit}), |x2| up to "
-                        f"{np.max(np.abs(x2)):.3f} rad/s (limit {velocity_limit})")
+    else:
+        for name, a, b in zip(joints, x1, x2):
+            if len(a) and (np.max(np.abs(a)) > angle_limit or np.max(np.abs(b)) > velocity_limit):
+                problems.append(f"{name + ': ' if n > 1 else ''}|x1| up to {np.max(np.abs(a)):.3f} rad (limit "
+                                f"{angle_limit}), |x2| up to {np.max(np.abs(b)):.3f} rad/s (limit {velocity_limit})")
     if not samples:
         problems.append("no states")
-    detail = "; ".join(problems) if problems else (
-        f"{len(samples)} states named {[JOINT_NAME]}, x1 in [{x1.min():.4f}, {x1.max():.4f}] rad, "
-        f"|x2| <= {np.max(np.abs(x2)):.4f} rad/s")
+    detail = "; ".join(problems) if problems else f"{len(samples)} states named {list(joints)}, " + "; ".join(
+        f"{name + ' ' if n > 1 else ''}x1 in [{a.min():.4f}, {a.max():.4f}] rad, |x2| <= {np.max(np.abs(b)):.4f} rad/s"
+        for name, a, b in zip(joints, x1, x2))
     return Row("names_units", not problems, detail)
 
 

@@ -20,6 +20,12 @@ Sequence and rows (each row's criterion is in docs/hardware-contract.md, "Confor
   malformed_*        each malformed test command (wrong names, too few / too many efforts, inf,
                      NaN) leaves the joint accelerating as under preload
 
+An arm (the first state names several joints, or ``--joints a,b,...``) is checked in the same table
+with its messages (pam_contract.contract.ArmContract): names_units and reset over every joint, and
+the command rows once per joint, ``commands_obeyed.<joint>`` and so on, each pushing that joint
+alone (every other joint's valves at ``--preload-v``) and fitting that joint's acceleration; a
+malformed command is made so on that joint's valves.  One joint's table is unchanged.
+
 Every command row compares two *replays*: runs that each start with a reset and answer the states
 by phases timed from start_ns (preload, test command, silence, ...), with accelerations fitted over
 the same stamp window of each.  Both runs start from the same held pose, so a preload dynamics that
@@ -64,6 +70,7 @@ class Conformance:
         self.node.create_subscription(JointState, contract.JOINT_STATE, self._on_state, contract.LOOP_QOS)
         self.reset_client = self.node.create_client(Trigger, contract.PLANT_RESET)
         self.trial_id = contract.NO_TRIAL   # the last reset's (request_reset): what the commands carry
+        self.joints, self.arm = (contract.JOINT_NAME,), None     # an arm's: set_joints
         if args.realtime_priority:
             from pam_ros.params import apply_realtime_priority
 
@@ -75,7 +82,7 @@ class Conformance:
         x1 = float(msg.position[0]) if len(msg.position) else float("nan")
         x2 = float(msg.velocity[0]) if len(msg.velocity) else float("nan")
         self.samples.append(checks.Sample(arrival, stamp, tuple(msg.name), len(msg.position), len(msg.velocity),
-                                          x1, x2))
+                                          x1, x2, tuple(msg.position), tuple(msg.velocity)))
         if self.answer is not None:
             cmd = self.answer(stamp)
             if cmd is not None:
@@ -145,29 +152,54 @@ class Conformance:
     # -- commands ---------------------------------------------------------------------------------
     def preload(self, stamp):
         u_o = self.args.preload_v
+        if self.arm is not None:
+            n = len(self.joints)
+            return self.arm.command_msg(stamp, [u_o] * n, [u_o] * n, self.trial_id)
         return self.contract.valve_command_msg(stamp, u_o, u_o, self.trial_id)
 
-    def push(self, stamp):
+    def _pushed(self, j):
+        """(u_l, u_r) of the test command: joint j (an arm's; None: the one joint) pushed, every other at preload."""
         u_o, du = self.args.preload_v, self.args.push_v
-        return self.contract.valve_command_msg(stamp, u_o + du, u_o - du, self.trial_id)
+        if j is None:
+            return u_o + du, u_o - du
+        u_l, u_r = [u_o] * len(self.joints), [u_o] * len(self.joints)
+        u_l[j], u_r[j] = u_o + du, u_o - du
+        return u_l, u_r
 
-    def malformed(self, kind):
-        """The test command made malformed in one way; obeyed, it would push like ``push``."""
+    def push(self, j=None):
+        def build(stamp):
+            if j is None:
+                return self.contract.valve_command_msg(stamp, *self._pushed(None), self.trial_id)
+            return self.arm.command_msg(stamp, *self._pushed(j), self.trial_id)
+        return build
+
+    def malformed(self, kind, j=None):
+        """The test command made malformed in one way; obeyed, it would push like ``push`` (an arm:
+        joint j's valves are the ones made malformed)."""
         contract = self.contract
-        u_l, u_r = self.args.preload_v + self.args.push_v, self.args.preload_v - self.args.push_v
+        u_l, u_r = self._pushed(j)
+        left = 0 if j is None else 2 * j          # joint j's left valve among the names and efforts
 
         def build(stamp):
-            msg = contract.valve_command_msg(stamp, u_l, u_r, self.trial_id)
+            if j is None:
+                msg = contract.valve_command_msg(stamp, u_l, u_r, self.trial_id)
+            else:
+                msg = self.arm.command_msg(stamp, u_l, u_r, self.trial_id)
+            effort = list(msg.effort)
             if kind == "names":
-                msg.name = ["left", "right"]
+                names = list(msg.name)
+                names[left:left + 2] = ["left", "right"]
+                msg.name = names
             elif kind == "length_short":
-                msg.effort = [u_l]
+                msg.effort = effort[:-1]
             elif kind == "length_long":
-                msg.effort = [u_l, u_r, u_l]
+                msg.effort = effort + [effort[left]]
             elif kind == "inf":
-                msg.effort = [math.inf, u_r]
+                effort[left] = math.inf
+                msg.effort = effort
             elif kind == "nan":
-                msg.effort = [u_l, math.nan]
+                effort[left + 1] = math.nan
+                msg.effort = effort
             return msg
         return build
 
@@ -204,8 +236,8 @@ class Conformance:
             if not self.contract.is_trial_id(reply.get("trial_id")):
                 raise ValueError(f"trial_id {reply.get('trial_id')!r} is not a trial id")
             self.trial_id = reply["trial_id"]
-            return answer_s, {"x1_0": float(reply["x1_0"]), "start_ns": int(reply["start_ns"]),
-                              "trial_id": self.trial_id}, ""
+            x1_0 = [float(v) for v in reply["x1_0"]] if self.arm is not None else float(reply["x1_0"])
+            return answer_s, {"x1_0": x1_0, "start_ns": int(reply["start_ns"]), "trial_id": self.trial_id}, ""
         except (ValueError, KeyError, TypeError) as exc:
             return answer_s, None, f"answer without JSON x1_0/start_ns/trial_id: {quote(res.message)} ({quote(str(exc))})"
 
@@ -219,69 +251,102 @@ class Conformance:
         self.spin_until(lambda: any(s.stamp_ns >= reply["start_ns"] for s in self.samples[start:]), 2.0)
         held = [s for s in self.record(a.hold_s) + self.samples[start:] if s.stamp_ns >= reply["start_ns"]]
         held = sorted({s.stamp_ns: s for s in held}.values(), key=lambda s: s.stamp_ns)
-        return checks.held_start_row(answer_s, a.reset_timeout, reply, held, a.pose_tol, a.velocity_tol), reply
+        if self.arm is None:
+            return checks.held_start_row(answer_s, a.reset_timeout, reply, held, a.pose_tol, a.velocity_tol), reply
+        rows = [checks.held_start_row(answer_s, a.reset_timeout, {**reply, "x1_0": reply["x1_0"][j]},
+                                      checks.joint_samples(held, j), a.pose_tol, a.velocity_tol)
+                for j in range(len(self.joints))]
+        return checks.Row("reset", all(r.ok for r in rows), "; ".join(
+            f"{name}: {r.detail}" for name, r in zip(self.joints, rows))), reply
+
+    def set_joints(self) -> None:
+        """The joints checked: ``--joints``, else the names of the first state received; more than one
+        is an arm (pam_contract.contract.ArmContract: its messages, a command row per joint)."""
+        given = self.args.joints
+        names = tuple(n.strip() for n in given.split(",")) if given else (self.samples[0].names if self.samples else ())
+        if len(names) > 1:
+            self.joints, self.arm = names, self.contract.ArmContract(names)
 
     def run(self) -> list:
         a = self.args
         rows = [self.discovery()]
         if not rows[0].ok:
             return rows
+        self.set_joints()
         stream = self.record(a.duration)
         rows += [checks.rate_row(stream, a.rate_hz, a.rate_tolerance),
                  checks.stamp_period_row(stream, a.rate_hz, a.max_lost),
                  None, checks.jitter_row(stream, a.rate_hz, a.max_jitter_ms), None]
         reset_row, reply = self.reset()
-        rows[5] = checks.names_units_row(self.samples, a.angle_limit, a.velocity_limit)   # before any push
+        rows[5] = checks.names_units_row(self.samples, a.angle_limit, a.velocity_limit, self.joints)   # before any push
         rows.append(reset_row)
+        joints = [None] if self.arm is None else list(range(len(self.joints)))
+        if reply is None:
+            rows += [checks.Row(n, False, "not run: the reset failed") for j in joints for n in self.row_names(j)]
+        else:
+            P = a.settle_s + a.window_s
+            base = self.replay([(P, self.preload), (P, self.preload)])      # the preload baseline, every joint
+            for j in joints:
+                more = self.joint_rows(base, j)
+                rows += more
+                if base is None or any(r.detail == "not run: a reset before a replay failed" for r in more):
+                    rows[3] = checks.monotonic_row(self.samples)
+                    return rows
+            self.record(0.1, self.preload)          # leave the valves at preload
+        rows[3] = checks.monotonic_row(self.samples)          # over everything received, resets included
+        return rows
+
+    def row_names(self, j) -> list:
+        """The command rows of joint j (None: the one joint's, unsuffixed; an arm's: ``<row>.<joint>``)."""
+        names = ("commands_obeyed", "stale_command_preload", *(f"malformed_{k}" for k in MALFORMED))
+        return list(names) if j is None else [f"{n}.{self.joints[j]}" for n in names]
+
+    def joint_rows(self, base, j) -> list:
+        """The command rows of joint j: the test command on it (every other joint at preload), then
+        silence, then held to the timeout, then each malformed test command: replays from the held pose."""
+        a, T = self.args, self.args.command_timeout
         P = a.settle_s + a.window_s                 # one phase: the transient, then the fit window
-        T = a.command_timeout
+        names = self.row_names(j)
 
         def accel(run, phase):          # the last window_s of a phase (its first settle_s: transients)
             seg, ends, _ = run
             hi = ends[phase]
             lo = hi - int(round(a.window_s * 1e9))
-            return checks.acceleration([s for s in seg if lo <= s.stamp_ns < hi])
+            return checks.acceleration([s for s in (seg if j is None else checks.joint_samples(seg, j))
+                                        if lo <= s.stamp_ns < hi])
 
-        command_rows = ("commands_obeyed", "stale_command_preload", *(f"malformed_{k}" for k in MALFORMED))
-        if reply is None:
-            rows += [checks.Row(n, False, "not run: the reset failed") for n in command_rows]
+        # the test command (then silence), the test command held to the timeout (then preload)
+        pushed = self.replay([(P, self.preload), (P, self.push(j)), (T + P, None)])
+        timed_out = self.replay([(P, self.preload), (P + T, self.push(j)), (P, self.preload)])
+        if base is None or pushed is None or timed_out is None:
+            return [checks.Row(n, False, "not run: a reset before a replay failed") for n in names]
+        a_pre, a_push = accel(base, 1), accel(pushed, 1)
+        gap = max(base[2], pushed[2])
+        row = checks.obeyed_row(a_pre, a_push, a.min_effect)
+        if gap > 0.5 * T:
+            row = checks.Row(row.name, False, f"inconclusive: this check stalled {gap * 1e3:.0f} ms between its "
+                                              f"commands (machine overloaded); {row.detail}")
         else:
-            # the preload baseline, the test command (then silence), the test command held to the
-            # timeout (then preload): three replays from the held pose
-            base = self.replay([(P, self.preload), (P, self.preload)])
-            pushed = self.replay([(P, self.preload), (P, self.push), (T + P, None)])
-            timed_out = self.replay([(P, self.preload), (P + T, self.push), (P, self.preload)])
-            if base is None or pushed is None or timed_out is None:
-                rows += [checks.Row(n, False, "not run: a reset before a replay failed") for n in command_rows]
-                rows[3] = checks.monotonic_row(self.samples)
-                return rows
-            a_pre, a_push = accel(base, 1), accel(pushed, 1)
-            gap = max(base[2], pushed[2])
-            row = checks.obeyed_row(a_pre, a_push, a.min_effect)
-            if gap > 0.5 * T:
-                row = checks.Row(row.name, False, f"inconclusive: this check stalled {gap * 1e3:.0f} ms between its "
-                            f"commands (machine overloaded); {row.detail}")
-            else:
-                row.detail += (f"; the preload replays agree to {abs(accel(pushed, 0) - accel(base, 0)):.3f} before "
-                               f"it; longest gap between this check's commands {gap * 1e3:.1f} ms")
+            row.detail += (f"; the preload replays agree to {abs(accel(pushed, 0) - accel(base, 0)):.3f} before "
+                           f"it; longest gap between this check's commands {gap * 1e3:.1f} ms")
+        rows = [row]
+        effect = a_push - a_pre
+        rows.append(checks.like_preload_row("stale_command_preload", accel(timed_out, 2), effect, accel(pushed, 2),
+                                            a.fraction, f"{T + a.settle_s:g} s after the last command"))
+        for kind in MALFORMED:
+            run = self.replay([(P, self.preload), (P, self.malformed(kind, j))])
+            name = f"malformed_{kind}"
+            if run is None:
+                rows.append(checks.Row(name, False, "not run: the reset before its replay failed"))
+                continue
+            finite = all(math.isfinite(s.x1) and math.isfinite(s.x2) and all(map(math.isfinite, s.x1s + s.x2s))
+                         for s in run[0])
+            row = checks.like_preload_row(name, a_pre, effect, accel(run, 1), a.fraction, "while refused")
+            if not finite:
+                row = checks.Row(name, False, "the plant reported a non-finite state: the command reached the valves")
             rows.append(row)
-            effect = a_push - a_pre
-            rows.append(checks.like_preload_row("stale_command_preload", accel(timed_out, 2), effect, accel(pushed, 2),
-                                           a.fraction, f"{T + a.settle_s:g} s after the last command"))
-            for kind in MALFORMED:
-                run = self.replay([(P, self.preload), (P, self.malformed(kind))])
-                name = f"malformed_{kind}"
-                if run is None:
-                    rows.append(checks.Row(name, False, "not run: the reset before its replay failed"))
-                    continue
-                finite = all(math.isfinite(s.x1) and math.isfinite(s.x2) for s in run[0])
-                row = checks.like_preload_row(name, a_pre, effect, accel(run, 1), a.fraction, "while refused")
-                if not finite:
-                    row = checks.Row(name, False,
-                                     "the plant reported a non-finite state: the command reached the valves")
-                rows.append(row)
-            self.record(0.1, self.preload)          # leave the valves at preload
-        rows[3] = checks.monotonic_row(self.samples)          # over everything received, resets included
+        for row, name in zip(rows, names):
+            row.name = name
         return rows
 
     def close(self) -> None:
@@ -327,6 +392,9 @@ def parse(argv):
     ap.add_argument("--realtime-priority", type=int, default=0,
                     help="SCHED_FIFO priority of this check's threads (as the ILC node runs on a rig); "
                          "without it a loaded machine drops states at this end, not the plant's")
+    ap.add_argument("--joints", default="",
+                    help="the joints' names, comma-separated, in order (an arm: a command row per joint); "
+                         "default: the names of the first state received")
     ap.add_argument("--json", help="also write the rows to this file")
     args = ap.parse_args(argv)
     args.ros_args = ros_args
