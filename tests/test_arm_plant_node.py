@@ -37,17 +37,26 @@ class ArmHarness:
                                 env=dict(os.environ), log_path=str(tmp_path / "plant_node.log"))
         self.procs = [self.proc]
         self.arm = contract.ArmContract(NAMES)
-        self.driver = Driver("arm_plant_test")
-        n = self.driver.node
-        self.states = {}
-        n.create_subscription(JointState, f"{ns}/{contract.JOINT_STATE}", self._on_state, contract.LOOP_QOS)
-        self.cmd_pub = n.create_publisher(JointState, f"{ns}/{contract.VALVE_COMMAND}", contract.LOOP_QOS)
-        self.reset_client = n.create_client(Trigger, f"{ns}/{contract.PLANT_RESET}")
-        assert self.spin_until(lambda: self.reset_client.service_is_ready()
-                               and self.cmd_pub.get_subscription_count() >= 1 and self.states, 60.0)
+        self.driver = None
+        try:
+            self.driver = Driver("arm_plant_test")
+            n = self.driver.node
+            self.states, self.foreign = {}, []
+            n.create_subscription(JointState, f"{ns}/{contract.JOINT_STATE}", self._on_state, contract.LOOP_QOS)
+            self.cmd_pub = n.create_publisher(JointState, f"{ns}/{contract.VALVE_COMMAND}", contract.LOOP_QOS)
+            self.reset_client = n.create_client(Trigger, f"{ns}/{contract.PLANT_RESET}")
+            assert self.spin_until(lambda: self.reset_client.service_is_ready()
+                                   and self.cmd_pub.get_subscription_count() >= 1 and self.states, 60.0), self.foreign[:1]
+        except BaseException:
+            self.close()              # the plant process stops with the harness that could not start
+            raise
 
     def _on_state(self, msg) -> None:
-        stamp, x1, x2 = self.arm.state_from(msg)
+        try:
+            stamp, x1, x2 = self.arm.state_from(msg)
+        except contract.BadMessage as exc:        # not the arm's state: the waits for the arm's time out
+            self.foreign.append(str(exc))
+            return
         self.states[stamp] = (x1, x2)
 
     def spin_until(self, predicate, timeout=20.0):
@@ -68,7 +77,8 @@ class ArmHarness:
         return self.states[stamp + dt_ns]
 
     def close(self):
-        self.driver.close()
+        if self.driver is not None:
+            self.driver.close()
         stop_all(self.procs)
 
 
@@ -111,3 +121,18 @@ def test_a_four_joint_plant_node_in_lockstep_equals_the_arm_plant_bit_for_bit_an
     assert stamp + dt_ns not in h.states
     state = h.step(stamp, [3.0] * 4, [2.0] * 4, trial, dt_ns)
     assert state == tuple(tuple(v) for v in twin.step([3.0] * 4, [2.0] * 4))
+
+
+def test_pam_conformance_checks_every_joint_of_a_four_joint_plant_node_in_one_table(tmp_path, ros_domain_id):
+    from pam_offline.arm_config import load_arm_config
+    from test_conformance import ALL_ROWS, assert_passes_the_contract, run_conformance
+
+    params = {**load_arm_config(ARM4).plant_parameter_values(), "realtime_priority": 50}
+    path = write_params_file(str(tmp_path / "params.yaml"), {"plant_node": params}, sim_time=False)
+    code, rows, text = run_conformance(tmp_path, {}, params_file=path)
+    per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
+    expected = ALL_ROWS[:ALL_ROWS.index("commands_obeyed")] + tuple(f"{r}.{j}" for j in NAMES for r in per_joint)
+    assert_passes_the_contract(code, rows, text, expected_rows=expected)
+    assert str(list(NAMES)) in rows["names_units"][1], rows["names_units"][1]
+    assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
+    assert leftover_nodes(ros_domain_id) == []
