@@ -224,10 +224,10 @@ def test_the_fault_injector_hits_one_joint_of_the_arm():
 def test_a_backend_that_drives_one_joint_keeps_its_interface_and_refuses_an_arm_in_one_line():
     cfg, names, values = arm4_values()
     joints, coupling, settings = arm_side.arm_of(names, values)
-    for kind in ("serial_line",):
+    for kind in ("serial_line", "modbus_tcp"):
         cls = backend_class(kind)
         assert cls.capabilities.joints == 1
-        with pytest.raises(ValueError, match=r"^SerialLineBackend drives one joint: an arm of 4 joints needs a "
+        with pytest.raises(ValueError, match=rf"^{cls.__name__} drives one joint: an arm of 4 joints needs a "
                                              r"backend with the joints capability \(sim\)$"):
             cls.for_arm(joints, coupling, {}, 1e-3)
     one = SimBackend(seed=2)                                    # the one-joint form of the array calls
