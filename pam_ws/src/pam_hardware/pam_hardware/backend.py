@@ -12,8 +12,12 @@ one subclass of :class:`DeviceBackend` in a package of their own and registers i
 a whole one, docs/hardware-contract.md the serial one).
 
 The backends here: ``sim`` (pam_hardware.sim_backend, the core plant; capabilities ``lockstep``
-and ``reconfigure``), ``serial_line`` (pam_hardware.serial_line, the rig template), and the fault
-injector wrapping either (pam_hardware.faults).  This module imports none of them.
+and ``reconfigure``; an arm through ``for_arm``: ArmSimBackend, pam_core.arm's plant, capabilities
+``lockstep`` and ``joints`` = N), ``serial_line`` (pam_hardware.serial_line, the rig template; one
+joint), and the fault injector wrapping either (pam_hardware.faults).  This module imports none of
+them.  An arm's backend implements the array form (read_joints, write_joints, home_joints: every
+joint in one call); a one-joint backend inherits it over read_state, write_valves and home, and
+refuses an arm in :meth:`DeviceBackend.for_arm`.
 """
 from __future__ import annotations
 

@@ -134,7 +134,7 @@ class FaultInjector(DeviceBackend):
         self._rng = np.random.default_rng([seed, 0xFA17])
         self._frozen = None
         self._states = collections.deque()
-        self._writes = collections.deque()     # (read count at the write, u_l, u_r)
+        self._writes = collections.deque()     # (read count at the write, the write call, u_l, u_r)
         self._reads = 0
         self._last = None                     # an arm's last voltages written (drop_commands keeps joint ``joint``'s)
         self.injected = dict.fromkeys(("states_lost", "commands_lost", "read_errors", "write_errors"), 0)
