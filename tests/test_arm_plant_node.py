@@ -136,3 +136,18 @@ def test_pam_conformance_checks_every_joint_of_a_four_joint_plant_node_in_one_ta
     assert str(list(NAMES)) in rows["names_units"][1], rows["names_units"][1]
     assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
     assert leftover_nodes(ros_domain_id) == []
+
+
+def test_plant_node_refuses_an_arm_over_a_backend_that_drives_one_joint_at_start_in_one_line(tmp_path, ros_domain_id):
+    from pam_offline.arm_config import load_arm_config
+
+    params = {**load_arm_config(ARM4).plant_parameter_values(), "backend": "serial_line", "port": "/dev/null"}
+    path = write_params_file(str(tmp_path / "params.yaml"), {"plant_node": params}, sim_time=False)
+    proc = NodeProcess("pam_plant", "plant_node", ros_args(path), env=dict(os.environ),
+                       log_path=str(tmp_path / "plant_node.log"))
+    try:
+        assert proc.proc.wait(timeout=60) == 2, proc.log_text()
+    finally:
+        stop_all([proc])
+    assert ("PlantNode: refused: SerialLineBackend drives one joint: an arm of 4 joints needs a backend with the "
+            "joints capability (sim)") in proc.log_text()
