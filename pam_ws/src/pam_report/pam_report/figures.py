@@ -47,10 +47,11 @@ class FigureJob:
     caption: str
     paper: str                     # the paper figure(s) it stands for, "" when none
     draw: Callable[[Figure], None]
+    size: tuple = SIZE             # inches
 
     def render(self, out_dir: str) -> str:
         path = inside(out_dir, self.filename)
-        fig = Figure(figsize=SIZE, dpi=DPI, layout="constrained")
+        fig = Figure(figsize=self.size, dpi=DPI, layout="constrained")
         self.draw(fig)
         return durable.write_atomic(path, lambda fh: fig.savefig(fh, format="png"))    # whole or none
 

@@ -103,8 +103,8 @@ def _cell_value(t: dict, key: str):
     return t.get(key)
 
 
-def trials_table(run: Run, table_id: str) -> str:
-    columns = COLUMNS + _side_columns(run) + _loop_columns(run)
+def trials_table(run: Run, table_id: str, columns: tuple = COLUMNS) -> str:
+    columns = columns + _side_columns(run) + _loop_columns(run)
     head = "".join(f"<th>{html.escape(h)}{' (' + u + ')' if u else ''}</th>" for _, h, _, u in columns)
     rows = []
     for t in run.trials:
