@@ -3,7 +3,9 @@
 Per (controller, point), over the seeds: the last trial's max|e1| and RMS over [t_delta, T]
 (box plots: the error the learning ends at), the fraction of seeds whose every trial held the
 constraint J < b_eps, learning curves (median and 5-95 % band of max|e1| per trial), a heat map
-for a two-parameter grid, and the best points by the study's criterion.
+for a two-parameter grid, and the best points by the study's criterion.  An arm's study shows those
+of the arm (its aggregate rows) and, per joint, the table of every point, box plots and learning
+curves (a panel per joint).
 """
 from __future__ import annotations
 
@@ -16,16 +18,20 @@ import os
 import numpy as np
 
 from pam_core import durable
+from pam_study import arm_study
 
 STAT = {"median": np.median, "mean": np.mean, "max": np.max, "p95": lambda v: np.percentile(v, 95)}
 
 
-def load_groups(path: str, params: list, trials: int):
+def load_groups(path: str, params: list, trials: int, joint: str | None = None):
     """(controller, point) -> per-seed arrays: max_e1 and rms_e1 per trial (seeds x trials), and the
-    constraint held in every trial (per seed); plus the point's parameter values."""
+    constraint held in every trial (per seed); plus the point's parameter values.  ``joint``: an
+    arm's rows of that joint only (its name, or pam_study.arm_study.ARM_ROW for the arm's)."""
     groups = {}
     with open(path) as fh:
         for row in csv.DictReader(fh):
+            if joint is not None and row["joint"] != joint:
+                continue
             key = (row["controller"], int(row["point"]))
             g = groups.setdefault(key, {"values": {p: row[p] for p in params}, "seeds": {}})
             s = g["seeds"].setdefault(int(row["seed"]), [np.full(trials, np.nan), np.full(trials, np.nan), True])
@@ -75,7 +81,8 @@ def write_report(study, out: str, table: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = load_groups(table, study.params, study.trials)
+    arm = arm_study.is_arm(study.base)
+    groups = load_groups(table, study.params, study.trials, arm_study.ARM_ROW if arm else None)
     rows = aggregate(groups)
     # the criterion's statistic for metrics other than max_e1/rms_e1 is computed on demand
     stat_key = f"{study.best['metric']}_{study.best['statistic']}"
@@ -117,14 +124,7 @@ def write_report(study, out: str, table: str) -> str:
     plt.close(fig)
     figs.append(("constraint.png", "constraint held in every trial"))
     fig, ax = plt.subplots(figsize=(7, 4.2))
-    k_axis = np.arange(study.trials)
-    for key in keys[:8]:
-        v = 1e3 * groups[key]["max_e1"]
-        med = np.nanmedian(v, axis=0)
-        lo, hi = np.nanpercentile(v, 5, axis=0), np.nanpercentile(v, 95, axis=0)
-        line, = ax.plot(k_axis, med, label=label(*key).replace("\n", " "))
-        ax.fill_between(k_axis, lo, hi, color=line.get_color(), alpha=0.15)
-    ax.set_yscale("log")
+    _learning_curves(ax, groups, keys[:8], study.trials, label)
     ax.set_xlabel("trial k")
     ax.set_ylabel("max|e1| over [t_delta, T], mrad")
     ax.set_title("learning curves: median, 5-95 % band over seeds" + (" (first 8 groups)" if len(keys) > 8 else ""))
@@ -160,10 +160,16 @@ def write_report(study, out: str, table: str) -> str:
                 save_png(fig, os.path.join(out, name))
                 plt.close(fig)
                 figs.append((name, f"{c}: {fmt}"))
+    joint_rows = {}
+    if arm:
+        per_joint = {name: load_groups(table, study.params, study.trials, name) for name in study.base.names}
+        joint_rows = {name: [{"joint": name, **r} for r in aggregate(g)] for name, g in per_joint.items()}
+        figs += _joint_figures(plt, out, study, per_joint, label)
     best = best_points(rows, study.best)
-    durable.write_atomic(os.path.join(out, "aggregate.json"),
-                         json.dumps({"study": study.name, "criterion": study.best, "groups": rows, "best": best},
-                                    indent=1))
+    found = {"study": study.name, "criterion": study.best, "groups": rows, "best": best}
+    if arm:
+        found["joints"] = joint_rows
+    durable.write_atomic(os.path.join(out, "aggregate.json"), json.dumps(found, indent=1))
     crit = (f"lowest {study.best['statistic']} over seeds of the last trial's {study.best['metric']}, among points "
             f"whose fraction of seeds holding the constraint in every trial is >= {study.best['constraint_fraction']}")
     cols = ["controller", "point", *study.params, "seeds", "constraint_fraction", "max_e1_median", "max_e1_p95",
@@ -178,9 +184,66 @@ def write_report(study, out: str, table: str) -> str:
              f"<a href=results.csv>results.csv</a>; errors in mrad are of the last trial over [t_delta, T].</p>",
              f"<h2>Best points</h2><p>Criterion: {html.escape(crit)}.</p>", _table(best, cols),
              "<h2>Every point</h2>", _table(rows, cols)]
+    if arm:
+        parts[4:4] = [f"<p>An arm of {len(study.base.names)} joints ({html.escape(', '.join(study.base.names))}), "
+                      "each run on the exact path: the tables and figures without a joint are the arm's (per trial the "
+                      "worst joint's J and max|e1|, the RMS over the joints of their RMS e1, the constraint held on "
+                      "every joint); the joints' own follow (docs/arm.md).</p>"]
+        parts += ["<h2>Every point, per joint</h2>",
+                  _table([r for name in study.base.names for r in joint_rows[name]], ["joint", *cols])]
     for name, title in figs:
         parts.append(f"<h3>{html.escape(title)}</h3><img src='{name}' alt='{html.escape(title)}'>")
     return durable.write_atomic(os.path.join(out, "index.html"), "\n".join(parts))
+
+
+def _learning_curves(ax, groups: dict, keys: list, trials: int, label) -> None:
+    """Per group, the median and 5-95 % band over seeds of max|e1| (mrad) per trial."""
+    k_axis = np.arange(trials)
+    for key in keys:
+        v = 1e3 * groups[key]["max_e1"]
+        med = np.nanmedian(v, axis=0)
+        lo, hi = np.nanpercentile(v, 5, axis=0), np.nanpercentile(v, 95, axis=0)
+        line, = ax.plot(k_axis, med, label=label(*key).replace("\n", " "))
+        ax.fill_between(k_axis, lo, hi, color=line.get_color(), alpha=0.15)
+
+
+def _joint_figures(plt, out: str, study, per_joint: dict, label) -> list:
+    """An arm's per-joint figures: a panel per joint of the last trial's max|e1| per group (box
+    plots) and of the learning curves; [(file name, title)]."""
+    names = list(per_joint)
+    keys = sorted(per_joint[names[0]])
+    shown = keys[:40]
+    figs = []
+    fig, axes = plt.subplots(len(names), 1, figsize=(max(6, 0.6 * len(shown) + 2), 1.0 + 2.6 * len(names)),
+                             squeeze=False, sharex=True)
+    for ax, name in zip(axes[:, 0], names):
+        groups = per_joint[name]
+        ax.boxplot([1e3 * groups[k]["max_e1"][:, -1][np.isfinite(groups[k]["max_e1"][:, -1])] for k in shown],
+                   showfliers=True, flierprops={"markersize": 2})
+        ax.set_yscale("log")
+        ax.set_title(f"{name}: late max|e1| (last trial), mrad", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[-1, 0].set_xticks(range(1, len(shown) + 1), [label(*k) for k in shown], rotation=60, fontsize=7, ha="right")
+    fig.tight_layout()
+    save_png(fig, os.path.join(out, "box_joints_max_e1.png"))
+    plt.close(fig)
+    figs.append(("box_joints_max_e1.png", "per joint: late max|e1| (last trial), mrad"
+                 + (f" (first {len(shown)} of {len(keys)} groups)" if len(keys) > len(shown) else "")))
+    fig, axes = plt.subplots(len(names), 1, figsize=(7, 1.0 + 2.6 * len(names)), squeeze=False, sharex=True)
+    for ax, name in zip(axes[:, 0], names):
+        _learning_curves(ax, per_joint[name], keys[:8], study.trials, label)
+        ax.set_yscale("log")
+        ax.set_ylabel("max|e1|, mrad")
+        ax.set_title(f"{name}: median, 5-95 % band over seeds", fontsize=9)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    axes[-1, 0].set_xlabel("trial k")
+    fig.tight_layout()
+    save_png(fig, os.path.join(out, "learning_joints.png"))
+    plt.close(fig)
+    figs.append(("learning_joints.png", "per joint: learning curves (max|e1| over [t_delta, T])"
+                 + (" (first 8 groups)" if len(keys) > 8 else "")))
+    return figs
 
 
 def save_png(fig, path: str) -> str:

@@ -1,4 +1,5 @@
-"""Running a study: chunks of (controller, point, seeds) on the batch/kernel path, on local processes
+"""Running a study: chunks of (controller, point, seeds) on the batch/kernel path (an arm's on the
+exact path: pam_study.arm_study), on local processes
 (one per core) or a Dask distributed cluster; each finished chunk written atomically, so that a
 restarted study skips what is done; the tidy table assembled from the chunks in a fixed order.
 Every file goes through pam_core.durable: a write that fails raises
@@ -16,13 +17,16 @@ import time
 from pam_core import durable
 from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_batch, warm_up
 from pam_offline.runner import run_batch
+from pam_study import arm_study
 from pam_study.spec import METRICS, Study, StudyError, configure, spread_values
 
 ENTRY_COLUMNS = ("seed", "k", "x1_0") + METRICS + ("constraint_ok", "status", "saturated", "reference", "reason")
 
 
 def columns(study: Study) -> list:
-    return ["controller", "point", *study.params, *sorted(study.spread), *ENTRY_COLUMNS]
+    """results.csv's header; an arm's has ``joint`` before the entry (pam_study.arm_study)."""
+    joint = ["joint"] if arm_study.is_arm(study.base) else []
+    return ["controller", "point", *study.params, *sorted(study.spread), *joint, *ENTRY_COLUMNS]
 
 
 def tasks(study: Study) -> list:
@@ -45,7 +49,12 @@ def _fmt(v) -> str:
 
 def run_chunk(job: dict) -> str:
     """One chunk: its rows as CSV text (no header).  ``job`` carries everything (a cluster's
-    workers need no study file): base config, controller, point, seeds, trials, spread."""
+    workers need no study file): base config, controller, point, seeds, trials, spread.  An arm's
+    runs on the exact path, a row per joint and one for the arm (pam_study.arm_study.run_rows)."""
+    if arm_study.is_arm(job["base"]):
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(arm_study.run_rows(job, ENTRY_COLUMNS, _fmt))
+        return buf.getvalue()
     cfg = configure(job["base"], job["controller"], job["point"])
     run = run_kernel_batch if job["controller"] in KERNEL_CONTROLLERS else run_batch
     summaries = []

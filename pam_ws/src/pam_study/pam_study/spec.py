@@ -48,7 +48,9 @@ from pam_core import sections, yaml_input
 from pam_core.ilc.controllers import REGISTRY
 from pam_core.params import quote
 from pam_core.plugins import PluginError
-from pam_offline.config import MAX_TRIALS, ExperimentConfig, load_config
+from pam_offline.arm_config import load_arm_config
+from pam_offline.config import MAX_TRIALS, ExperimentConfig
+from pam_study import arm_study
 
 KEYS = {"name", "base", "controllers", "trials", "seeds", "grid", "random", "spread", "spread_seed",
         "budget", "chunk", "best"}
@@ -127,6 +129,22 @@ def _check_name(path, name: str, controllers) -> None:
         _fail(path, f"unknown parameter section in {quote(name)}; allowed: {allowed}")
 
 
+def _check_param(path, name, controllers, base) -> None:
+    """A varied or spread parameter's name: a lone joint's (:func:`_check_name`) or an arm's
+    (pam_study.arm_study.check_name)."""
+    if arm_study.is_arm(base):
+        arm_study.check_name(path, name, base, controllers, _check_name)
+    else:
+        _check_name(path, name, controllers)
+
+
+def configure_point(base, controller: str, values: dict):
+    """:func:`configure` for a lone joint's base, pam_study.arm_study.configure_arm for an arm's."""
+    if arm_study.is_arm(base):
+        return arm_study.configure_arm(base, controller, values)
+    return configure(base, controller, values)
+
+
 def configure(base: ExperimentConfig, controller: str, values: dict) -> ExperimentConfig:
     """The base experiment with ``controller`` and the point's (or a seed's) parameter values."""
     cfg = replace(base, controller=controller, controller_params=dict(base.controller_params)
@@ -173,6 +191,8 @@ def spread_values(spread: dict, spread_seed: int, cfg_for_point: ExperimentConfi
 
 
 def current_value(cfg: ExperimentConfig, name: str) -> float:
+    if arm_study.is_arm(cfg):
+        return arm_study.current_value(cfg, name)
     section, _, key = name.partition(".")
     if section == "controller":
         from pam_core.ilc.controllers import resolve_params
@@ -204,18 +224,18 @@ def _seeds(path, v) -> tuple:
     _fail(path, f"seeds: a count >= 1, {{start, count}} or a non-empty list of integers, got {quote(v)}")
 
 
-def _grid_axes(path, grid, controllers) -> list:
+def _grid_axes(path, grid, controllers, base) -> list:
     """The grid's parameter names, each with a non-empty list of values (nothing expanded)."""
     if not isinstance(grid, dict) or not grid:
         _fail(path, "grid: a mapping of parameter -> list of values")
     for name, values in grid.items():
-        _check_name(path, name, controllers)
+        _check_param(path, name, controllers, base)
         if not isinstance(values, list) or not values:
             _fail(path, f"grid: empty range for {quote(name)} (give a non-empty list of values)")
     return list(grid)
 
 
-def _random_ranges(path, r, controllers) -> tuple:
+def _random_ranges(path, r, controllers, base) -> tuple:
     """(samples, the parameter names) of a random: section, checked (nothing drawn)."""
     if not isinstance(r, dict) or set(r) - {"samples", "seed", "ranges"}:
         _fail(path, "random: {samples: N, seed: S, ranges: {parameter: [low, high]}}")
@@ -226,7 +246,7 @@ def _random_ranges(path, r, controllers) -> tuple:
     if not isinstance(ranges, dict) or not ranges:
         _fail(path, "random: no ranges given")
     for name, lohi in ranges.items():
-        _check_name(path, name, controllers)
+        _check_param(path, name, controllers, base)
         if not isinstance(lohi, list) or len(lohi) != 2 or not all(_real(v) for v in lohi):
             _fail(path, f"random: range of {quote(name)} must be [low, high], got {quote(lohi)}")
         if not lohi[0] < lohi[1]:
@@ -255,15 +275,15 @@ def load_study(path: str) -> Study:
     base_spec = raw.get("base")
     try:
         if base_spec is None:
-            base = load_config(None)
+            base = load_arm_config(None)
         elif isinstance(base_spec, str):
-            base = load_config(os.path.join(base_dir, base_spec))
+            base = load_arm_config(os.path.join(base_dir, base_spec))
         elif isinstance(base_spec, dict):
             import tempfile
             with tempfile.NamedTemporaryFile("w", suffix=".yaml", delete=True) as tmp:   # paths in it: from the cwd
                 yaml.safe_dump(base_spec, tmp)
                 tmp.flush()
-                base = load_config(tmp.name)
+                base = load_arm_config(tmp.name)
         else:
             _fail(path, "base: a pam_offline experiment YAML path or mapping")
     except StudyError:
@@ -276,6 +296,8 @@ def load_study(path: str) -> Study:
     if not controllers or not isinstance(controllers, list):
         _fail(path, "controllers: a non-empty list")
     for c in controllers:
+        if arm_study.is_arm(base) and c == base.controller:
+            continue                # the arm's own label: each joint its own law
         try:
             REGISTRY[c]             # not installed, installed twice, fails to import: refused here
         except PluginError as exc:
@@ -292,20 +314,23 @@ def load_study(path: str) -> Study:
         _fail(path, "give grid or random, not both")
     params, n_points = [], 1
     if "grid" in raw:
-        params = _grid_axes(path, raw["grid"], controllers)
+        params = _grid_axes(path, raw["grid"], controllers, base)
         n_points = math.prod(len(raw["grid"][n]) for n in params)
     elif "random" in raw:
-        n_points, params = _random_ranges(path, raw["random"], controllers)
+        n_points, params = _random_ranges(path, raw["random"], controllers, base)
     spread = raw.get("spread") or {}
     if not isinstance(spread, dict):
         _fail(path, "spread: a mapping parameter -> relative spread")
     for name, s in spread.items():
-        _check_name(path, name, controllers)
+        _check_param(path, name, controllers, base)
         if not _real(s) or not 0.0 < s <= 1.0:
             _fail(path, f"spread of {quote(name)} must be a relative spread in (0, 1], got {quote(s)}")
         if name in params:
             _fail(path, f"{name!r} is both varied and spread")
-        if name.startswith("trial.") or name in ("simulation.substeps", "controller.rbf_m"):
+        if arm_study.is_arm(base):
+            if arm_study.spread_refusal(name):
+                _fail(path, arm_study.spread_refusal(name))
+        elif name.startswith("trial.") or name in ("simulation.substeps", "controller.rbf_m"):
             _fail(path, f"{name!r} cannot be spread (it is not a continuous amount); vary it in grid or random")
     chunk = raw.get("chunk", 50)
     if not isinstance(chunk, int) or isinstance(chunk, bool) or chunk < 1:
@@ -351,7 +376,7 @@ def load_study(path: str) -> Study:
     for p_i, point in enumerate(points):
         for c in controllers:
             try:
-                cfg = configure(base, c, point)
+                cfg = configure_point(base, c, point)
             except (ValueError, TypeError, OverflowError) as exc:
                 _fail(path, f"point {p_i} {quote(point, 200)} with {c}: {exc}")
         _check_reach(study, p_i, point, cfg)
@@ -361,6 +386,8 @@ def load_study(path: str) -> Study:
 def _check_reach(study: Study, p_i: int, point: dict, cfg: ExperimentConfig) -> None:
     """Every trial's reference of the point inside the joint's reach (the same for every controller),
     for every seed's limits when the limits are spread (the references sampled once)."""
+    if arm_study.is_arm(cfg):
+        return arm_study.check_reach(study, p_i, point, cfg)
     from pam_core.reference.reach import first_refusal
     refs = cfg.references(trials=study.trials)
     seeds = study.seeds if any(n.startswith("limits.") for n in study.spread) else [None]
@@ -381,6 +408,8 @@ def estimated_memory_mb(study: Study, workers: int) -> float:
 
 
 def _memory_mb(base: ExperimentConfig, chunk: int, workers: int) -> float:
+    if arm_study.is_arm(base):
+        return arm_study.memory_mb(base, workers)
     n = base.spec.samples
     lanes = min(chunk, 64)
     per_worker = lanes * n * _LANE_DOUBLES_PER_SAMPLE * 8 / 2 ** 20 + 150.0
@@ -406,7 +435,13 @@ def _check_budget(path, b: dict, sizes: dict, base: ExperimentConfig, chunk: int
         _fail(path, f"{sizes['controllers']} controllers x {quote(sizes['points'])} points x "
                     f"{quote(sizes['seeds'])} seeds x {sizes['trials']} trials = {quote(total)} trials exceeds "
                     f"budget max_trials = {b['max_trials']}")
-    if "max_hours" in b:
+    if "max_hours" in b and arm_study.is_arm(base):
+        rate = float(b.get("trials_per_second", arm_study.ARM_TRIALS_PER_SECOND))
+        hours = total * len(base.names) * base.spec.T / 7.0 / rate / 3600.0
+        if hours > b["max_hours"]:
+            _fail(path, f"{quote(total)} trials of {len(base.names)} joints at {rate:g} joint-trials/s (the exact "
+                        f"path) take about {hours:.2f} h, over budget max_hours = {b['max_hours']}")
+    elif "max_hours" in b:
         rate = float(b.get("trials_per_second", 500.0))
         hours = total * base.spec.T / 7.0 / rate / 3600.0
         if hours > b["max_hours"]:
