@@ -25,10 +25,11 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from pam_core.arm import check_joints, joint_label
+from pam_core.params import quote
 from pam_offline.cli import final_summary
 from pam_report.figures import FigureJob, _legend, label
 from pam_report.html_report import CSS, _attr_value, _mrad, _text, trials_table
-from pam_report.results import ReportError, Run, check_summary, load_run, shown
+from pam_report.results import ReportError, Run, check_summary, load_run
 
 JOINTS_FOLDER = "joints"
 # the arm's trials table: the aggregate's columns, the trial's verdict and who ended it
@@ -71,7 +72,7 @@ def check_arm(p: str, summary: dict) -> list:
             if not isinstance(e, dict) or e.get("joint") != names[j]:
                 raise ReportError(f"{p}: trials[{i}].joints[{j}] must be the entry of {joint_label(j, names[j])}")
             if e.get("k") != t["k"]:
-                raise ReportError(f"{p}: trials[{i}].joints[{j}].k={shown(e.get('k'), 40)!r} is not the trial's "
+                raise ReportError(f"{p}: trials[{i}].joints[{j}].k={quote(e.get('k'))} is not the trial's "
                                   f"k={t['k']}")
     for j, name in enumerate(names):            # each joint's entries: a lone joint's
         check_summary(f"{p}: {joint_label(j, name)}", {**summary, "trials": joint_entries(summary, j)})
@@ -136,7 +137,7 @@ def load_arm(results_dir: str, run: Run) -> ArmResults:
         _confined(os.path.join(results_dir, JOINTS_FOLDER), name)
         own = load_run(folder)
         if own.summary.get("joint") != name:
-            raise ReportError(f"{os.path.join(folder, 'summary.json')}: joint={shown(own.summary.get('joint'), 40)!r}, "
+            raise ReportError(f"{os.path.join(folder, 'summary.json')}: joint={quote(own.summary.get('joint'))}, "
                               f"not {name!r} ({joint_label(j, name)}'s folder)")
         folders.append(own)
     return ArmResults(results_dir, run, names, folders)
