@@ -125,6 +125,7 @@ def write_report(study, out: str, table: str) -> str:
     figs.append(("constraint.png", "constraint held in every trial"))
     fig, ax = plt.subplots(figsize=(7, 4.2))
     _learning_curves(ax, groups, keys[:8], study.trials, label)
+    ax.set_yscale("log")
     ax.set_xlabel("trial k")
     ax.set_ylabel("max|e1| over [t_delta, T], mrad")
     ax.set_title("learning curves: median, 5-95 % band over seeds" + (" (first 8 groups)" if len(keys) > 8 else ""))
