@@ -16,16 +16,9 @@ from pam_offline.arm_config import load_arm_config
 from pam_study.arm_study import ARM_ROW, configure_arm
 from pam_study.cli import main as study_main
 from pam_study.spec import load_study
+from test_arm_report import TWO_JOINTS
 
-ARM = """
-trial: {rate_hz: 1000.0, T: 1.0, t_delta: 0.5, b_eps: 0.15}
-trials: 3
-seed: 0
-arm: {coupling_stiffness: 0.5, coupling_damping: 0.05}
-joints:
-  - {name: shoulder, plant: {J: 14.0}}
-  - {name: elbow, plant: {J: ELBOW_J, delta_0: 0.1}, controller: {params: {c: 4.0}}}
-"""
+ARM = TWO_JOINTS.replace("J: 9.0", "J: ELBOW_J")         # the elbow's J varies
 STUDY = """
 name: arm2
 base: arm.yaml

@@ -28,24 +28,19 @@ from pam_core.arm import check_joints, joint_label
 from pam_core.params import quote
 from pam_offline.cli import final_summary
 from pam_report.figures import FigureJob, _legend, label
-from pam_report.html_report import CSS, _attr_value, _mrad, _text, trials_table
+from pam_report.html_report import COLUMNS, CSS, _figure, _mrad, _text, learning_cells, trials_table
 from pam_report.results import ReportError, Run, check_summary, load_run
 
 JOINTS_FOLDER = "joints"
-# the arm's trials table: the aggregate's columns, the trial's verdict and who ended it
-ARM_COLUMNS = (
-    ("k", "k", None, ""),
-    ("J", "J = max|ε1| [0,T], worst joint", 1e3, "mrad"),
-    ("max_e1", "max|e1| [t_δ,T], worst joint", 1e3, "mrad"),
-    ("rms_e1", "RMS e1 [t_δ,T] over the joints", 1e3, "mrad"),
-    ("max_e2", "max|e2| [t_δ,T], worst joint", 1e3, "mrad/s"),
-    ("max_u", "max|u|, worst joint", 1.0, "V"),
-    ("saturated", "saturated samples, all joints", None, ""),
-    ("constraint_ok", "J < b_ε on every joint", None, ""),
-    ("status", "status", None, ""),
-    ("ended_by", "ended by", None, ""),
-    ("reason", "reason", None, ""),
-)
+# the arm's trials table: a lone joint's columns (pam_report.html_report.COLUMNS) but x1(0) and the
+# reference (each joint has its own), headed as the aggregate they hold, and who ended the trial
+ARM_HEADINGS = {"J": "J = max|ε1| [0,T], worst joint", "max_e1": "max|e1| [t_δ,T], worst joint",
+                "rms_e1": "RMS e1 [t_δ,T] over the joints", "max_e2": "max|e2| [t_δ,T], worst joint",
+                "max_u": "max|u|, worst joint", "saturated": "saturated samples, all joints",
+                "constraint_ok": "J < b_ε on every joint"}
+ARM_COLUMNS = tuple(c for field, heading, scale, unit in COLUMNS if field not in ("x1_0", "reference")
+                    for c in ([("ended_by", "ended by", None, "")] if field == "reason" else [])
+                    + [(field, ARM_HEADINGS.get(field, heading), scale, unit)])
 PANEL_HEIGHT = 2.2          # inches per joint's panel
 
 
@@ -242,27 +237,16 @@ def joints_table(arm: ArmResults, reports: dict) -> str:
     rows = []
     for j, name in enumerate(arm.names):
         g = final_summary(arm.joint_run(j).summary)
-        held = g["constraint_held_every_trial"]
         link = (f'<a href="{html.escape(reports[name])}">its report</a>' if name in reports
                 else "no folder DIR/joints/&lt;joint&gt;/")
         rows.append(
             f'<tr data-joint="{html.escape(name)}"><td class="text">{html.escape(joint_label(j, name))}</td>'
             f'<td data-field="completed" data-value="{g["completed"]}">{g["completed"]}/{g["trials"]}</td>'
-            f'<td data-field="constraint_held_every_trial" data-value="{_attr_value(held)}"'
-            f'{"" if held else " class=no"}>{"yes" if held else "NO"}</td>'
-            f'<td data-field="J_max" data-value="{_attr_value(g["J_max"])}">{_mrad(g["J_max"])}</td>'
-            f'<td data-field="best_max_e1" data-value="{_attr_value(g["best_max_e1"])}">'
-            f'{_mrad(g["best_max_e1"])} (k={g["best_k"]})</td>'
-            f'<td data-field="last_max_e1" data-value="{_attr_value(g["last_max_e1"])}">{_mrad(g["last_max_e1"])}</td>'
+            + learning_cells(g) +
             f'<td class="text">{link}</td></tr>')
     head = ("<tr><th>joint</th><th>trials ok</th><th>|ε1| &lt; b_ε in every trial</th><th>max J</th>"
             "<th>best max|e1| [t_δ,T]</th><th>last max|e1| [t_δ,T]</th><th>report</th></tr>")
     return f'<table id="joints"><thead>{head}</thead><tbody>' + "\n".join(rows) + "</tbody></table>"
-
-
-def _figure(job) -> str:
-    return (f'<figure><a href="{html.escape(job.filename)}"><img src="{html.escape(job.filename)}" '
-            f'alt="{_text(job.caption)}" loading="lazy"></a><figcaption>{_text(job.caption)}</figcaption></figure>')
 
 
 def render_arm_index(arm: ArmResults, jobs: list, reports: dict, results_dir: str, made: str) -> str:

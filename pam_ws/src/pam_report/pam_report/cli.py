@@ -47,6 +47,33 @@ def write_report(main_run, baselines, ks, jobs, out: str, args, t0: float, resul
                                              os.path.abspath(results_dir or args.results_dir)))
 
 
+def _stopped(exc) -> int:
+    print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
+    return durable.EXIT_WRITE_FAILED
+
+
+def _refused(exc) -> int:
+    print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
+    return 2
+
+
+def flag_statuses(runs) -> list:
+    """(run, its unknown statuses) of the runs that have any, each said on stderr in one line."""
+    flagged = [(run, found) for run in runs if (found := run.unknown_statuses())]
+    for run, found in flagged:
+        listed = ", ".join(f"k={k} {name}={shown(v)!r}" for k, name, v in found[:5])
+        listed += ", ..." if len(found) > 5 else ""
+        print(f"[report] {shown(run.path)}: {len(found)} trial statuses the stack does not write ({listed}); "
+              "flagged in the report", file=sys.stderr)
+    return flagged
+
+
+def learning_line(g: dict) -> str:
+    """The final line's learning (the runner's glance): constraint held, best and last max|e1|."""
+    return (f"constraint held in every trial: {shown(verdict(g))}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
+            f"(k={g['best_k']}), last = {g['last_max_e1'] * 1e3:.3f} mrad")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="pam_report", description=__doc__.split("\n\n")[0])
     ap.add_argument("results_dir", help="folder with summary.json and traces/")
@@ -71,17 +98,10 @@ def main(argv=None) -> int:
             inside(out, job.filename)                   # names from the results stay in the report folder
         results_folder.claim(out, "pam_report")     # never into another tool's results folder
     except durable.WriteFailed as exc:
-        print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
-        return durable.EXIT_WRITE_FAILED
+        return _stopped(exc)
     except (OSError, ValueError, KeyError) as exc:
-        print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-    flagged = [(run, found) for run in [main_run, *baselines.values()] if (found := run.unknown_statuses())]
-    for run, found in flagged:
-        listed = ", ".join(f"k={k} {name}={shown(v)!r}" for k, name, v in found[:5])
-        listed += ", ..." if len(found) > 5 else ""
-        print(f"[report] {shown(run.path)}: {len(found)} trial statuses the stack does not write ({listed}); "
-              "flagged in the report", file=sys.stderr)
+        return _refused(exc)
+    flagged = flag_statuses([main_run, *baselines.values()])
     missing = [k for k in ks if main_run.trace(k) is None]
     for k in missing:
         print(f"[report] trial k={k}: no trace in {os.path.join(args.results_dir, 'traces')}, skipped",
@@ -92,12 +112,8 @@ def main(argv=None) -> int:
     try:
         index = write_report(main_run, baselines, ks, jobs, out, args, t0)
     except durable.WriteFailed as exc:
-        print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
-        return durable.EXIT_WRITE_FAILED
-    g = main_run.glance()
-    print(f"== report: {len(jobs)} figures, trials {ks}; constraint held in every trial: "
-          f"{shown(verdict(g))}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad "
-          f"(k={g['best_k']}), last = {g['last_max_e1'] * 1e3:.3f} mrad; "
+        return _stopped(exc)
+    print(f"== report: {len(jobs)} figures, trials {ks}; {learning_line(main_run.glance())}; "
           f"{time.perf_counter() - t0:.1f}s\nindex: {index}", flush=True)
     return 0 if not (missing or flagged) else 1
 
@@ -133,18 +149,11 @@ def report_arm(args, main_run, t0: float) -> int:
     try:
         arm, ks, out, jobs, plans = _prepare_arm(args, main_run)
     except durable.WriteFailed as exc:
-        print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
-        return durable.EXIT_WRITE_FAILED
+        return _stopped(exc)
     except (OSError, ValueError, KeyError) as exc:
-        print(f"pam_report: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
+        return _refused(exc)
     runs = {name: run for name, run in zip(arm.names, arm.folders) if run is not None}
-    flagged = [(arm.run, main_run.unknown_statuses())] + [(run, run.unknown_statuses()) for run in runs.values()]
-    for run, found in flagged:
-        if found:
-            listed = ", ".join(f"k={k} {name}={shown(v)!r}" for k, name, v in found[:5])
-            print(f"[report] {shown(run.path)}: {len(found)} trial statuses the stack does not write ({listed}"
-                  f"{', ...' if len(found) > 5 else ''}); flagged in the report", file=sys.stderr)
+    flagged = flag_statuses([main_run, *runs.values()])
     absent = [name for name in arm.names if name not in runs]
     for name in absent:
         print(f"[report] {os.path.join(args.results_dir, 'joints', name)}: no such folder; that joint has no "
@@ -167,14 +176,11 @@ def report_arm(args, main_run, t0: float) -> int:
             arm, jobs, reports, os.path.abspath(args.results_dir),
             _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")))
     except durable.WriteFailed as exc:
-        print(f"[pam_report] stopped: {exc}", file=sys.stderr, flush=True)
-        return durable.EXIT_WRITE_FAILED
-    g = main_run.glance()
-    print(f"== arm report: {len(arm.names)} joints, {figures} figures, trials {ks}; constraint held in every "
-          f"trial: {shown(verdict(g))}; best max|e1| = {g['best_max_e1'] * 1e3:.3f} mrad (k={g['best_k']}), "
-          f"last = {g['last_max_e1'] * 1e3:.3f} mrad (the worst joint's); {time.perf_counter() - t0:.1f}s\n"
+        return _stopped(exc)
+    print(f"== arm report: {len(arm.names)} joints, {figures} figures, trials {ks}; "
+          f"{learning_line(main_run.glance())} (the worst joint's); {time.perf_counter() - t0:.1f}s\n"
           f"index: {index}", flush=True)
-    return 0 if not (absent or no_trace or any(found for _, found in flagged)) else 1
+    return 0 if not (absent or no_trace or flagged) else 1
 
 
 if __name__ == "__main__":

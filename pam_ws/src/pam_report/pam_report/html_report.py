@@ -130,6 +130,17 @@ def trials_table(run: Run, table_id: str, columns: tuple = COLUMNS) -> str:
             f"<thead><tr>{head}</tr></thead><tbody>" + "\n".join(rows) + "</tbody></table>")
 
 
+def learning_cells(g: dict) -> str:
+    """A glance's cells (final_summary): the constraint held in every trial, max J, best and last max|e1|."""
+    held = g["constraint_held_every_trial"]
+    return (f'<td data-field="constraint_held_every_trial" data-value="{_attr_value(held)}"'
+            f'{"" if held else " class=no"}>{"yes" if held else "NO"}</td>'
+            f'<td data-field="J_max" data-value="{_attr_value(g["J_max"])}">{_mrad(g["J_max"])}</td>'
+            f'<td data-field="best_max_e1" data-value="{_attr_value(g["best_max_e1"])}">'
+            f'{_mrad(g["best_max_e1"])} (k={g["best_k"]})</td>'
+            f'<td data-field="last_max_e1" data-value="{_attr_value(g["last_max_e1"])}">{_mrad(g["last_max_e1"])}</td>')
+
+
 def glance_table(main: Run, baselines: dict) -> str:
     runs = [main] + list(baselines.values())
     g_main = main.glance()
@@ -139,17 +150,11 @@ def glance_table(main: Run, baselines: dict) -> str:
         ratio = (g["last_max_e1"] / g_main["last_max_e1"]
                  if run is not main and finite(g["last_max_e1"]) and finite(g_main["last_max_e1"])
                  and g_main["last_max_e1"] > 0 else None)
-        held = g["constraint_held_every_trial"]
         rows.append(
             f'<tr data-controller="{_text(run.controller)}">'
             f'<td class="text">{html.escape(label(run.controller))}</td>'
             f'<td data-field="completed">{g["completed"]}/{g["trials"]}</td>'
-            f'<td data-field="constraint_held_every_trial" data-value="{_attr_value(held)}"'
-            f'{"" if held else " class=no"}>{"yes" if held else "NO"}</td>'
-            f'<td data-field="J_max" data-value="{_attr_value(g["J_max"])}">{_mrad(g["J_max"])}</td>'
-            f'<td data-field="best_max_e1" data-value="{_attr_value(g["best_max_e1"])}">'
-            f'{_mrad(g["best_max_e1"])} (k={g["best_k"]})</td>'
-            f'<td data-field="last_max_e1" data-value="{_attr_value(g["last_max_e1"])}">{_mrad(g["last_max_e1"])}</td>'
+            + learning_cells(g) +
             f'<td data-field="last_rms_e1" data-value="{_attr_value(g["last_rms_e1"])}">{_mrad(g["last_rms_e1"])}</td>'
             f'<td>{"—" if ratio is None else f"{ratio:.1f}×"}</td></tr>')
     head = ("<tr><th>controller</th><th>trials ok</th><th>|ε1| &lt; b_ε in every trial</th><th>max J</th>"
