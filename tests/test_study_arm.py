@@ -84,6 +84,30 @@ def test_an_arm_studys_rows_per_joint_and_for_the_arm_equal_pam_offline_bit_for_
                     _same(r, entry)
 
 
+def test_a_spread_of_one_joints_and_the_arms_value_runs_the_arm_its_yaml_gives_bit_for_bit(tmp_path, capsys):
+    _write(tmp_path / "arm.yaml", ARM.replace("ELBOW_J", "9.0"))
+    study = ("base: arm.yaml\ntrials: 2\nseeds: [3]\nchunk: 1\n"
+             "spread: {joints.elbow.disturbance.a_sin: 0.3, arm.coupling_stiffness: 0.5}\n")
+    out = tmp_path / "out"
+    assert study_main([_write(tmp_path / "study.yaml", study), "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    with open(out / "results.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    a_sin, k_c = float(rows[0]["joints.elbow.disturbance.a_sin"]), float(rows[0]["arm.coupling_stiffness"])
+    assert k_c != 0.5 and {(r["joints.elbow.disturbance.a_sin"], r["arm.coupling_stiffness"]) for r in rows} == \
+        {(repr(a_sin), repr(k_c))}
+    edited = ARM.replace("ELBOW_J", "9.0").replace("coupling_stiffness: 0.5", f"coupling_stiffness: {k_c!r}") \
+        .replace("controller: {params: {c: 4.0}}}", f"controller: {{params: {{c: 4.0}}}}, disturbance: {{a_sin: {a_sin!r}}}}}")
+    config = _write(tmp_path / "edited.yaml", edited)
+    assert offline_cli.main(["--config", config, "--seed", "3", "--trials", "2", "--out", str(tmp_path / "off"),
+                             "--quiet"]) == 0
+    capsys.readouterr()
+    summary = json.loads((tmp_path / "off" / "summary.json").read_text())
+    assert summary["config"]["joints"][1]["disturbance"]["a_sin"] == a_sin
+    for t in summary["trials"]:
+        for r, entry in zip([r for r in rows if r["k"] == str(t["k"])], [*t["joints"], t]):
+            _same(r, entry)
+
+
 def test_a_point_of_an_arm_study_is_the_arm_its_yaml_gives(tmp_path):
     base = load_arm_config(_write(tmp_path / "arm.yaml", ARM.replace("ELBOW_J", "9.0")))
     point = {"joints.elbow.plant.J": 11.0, "joints.shoulder.controller.c": 3.0, "arm.coupling_stiffness": 0.2,

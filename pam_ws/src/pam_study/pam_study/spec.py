@@ -23,7 +23,9 @@ A parameter is ``section.key``: ``controller.<param of a law>`` (applies to the 
 have it; it must exist in at least one), or a name of a section of pam_core.sections: ``plant.*``,
 ``disturbance.*``, ``simulation.*`` (substeps, start_pose_rad, x1_0_spread), ``valves.*``
 (valve_v_min, valve_v_max, valve_rate_limit), ``limits.*`` (angle_limit, velocity_limit, reach_margin,
-acceleration_limit), ``trial.*`` (rate_hz, T, t_delta, b_eps).
+acceleration_limit), ``trial.*`` (rate_hz, T, t_delta, b_eps).  A base that is an arm (a ``joints:``
+experiment of two joints or more) also has ``joints.<joint>.<section>.<key>`` and ``arm.<key>``
+(pam_study.arm_study).
 Every point's configuration is built and validated (ranges of pam_core's parameter tables) here,
 and every trial's reference checked inside the joint's reach (pam_core.reference.reach; per seed
 when the limits are spread).
@@ -73,7 +75,7 @@ class StudyError(ValueError):
 class Study:
     path: str
     name: str
-    base: ExperimentConfig
+    base: ExperimentConfig            # or an arm's pam_offline.arm_config.ArmConfig
     base_spec: object                 # what the file said (path or mapping), for the record
     controllers: list
     trials: int
