@@ -32,8 +32,9 @@ from pam_offline.config import ConfigError, typed
 ARM_ROW = "(arm)"                 # the joint column of the arm's aggregate rows
 JOINT_PREFIX = "joints."
 ARM_PREFIX = "arm."
-# exact-path joint-trials of T = 7 s per second and core, the default of budget.trials_per_second for
-# an arm (the shipped arm4: 4 joints x 30 trials in about 22 s on the project's 2-core host)
+# exact-path joint-trials of T = 7 s per second, the default of budget.trials_per_second for an arm
+# (on the project's 2-core host: pam_offline's arm4, 4 joints x 30 trials, in about 22 s; a study of
+# arm4 on 2 workers, 80 joint-trials, in about 13 s)
 ARM_TRIALS_PER_SECOND = 5.0
 
 
