@@ -165,14 +165,19 @@ def test_an_aborted_trial_shows_the_arms_verdict_and_the_joint_that_ended_it(tmp
 
 
 # -- hostile input ------------------------------------------------------------------------------------
-def _edited(arm_report, tmp_path, edit):
-    """A copy of the arm's summary.json (and its joint folders) with ``edit(summary)`` applied."""
+def _edited(arm_report, tmp_path, edit, joints_too=False):
+    """A copy of the arm's results with ``edit(summary)`` applied to its summary.json (and, with
+    ``joints_too``, each joint's summary.json given the edited entries of that joint)."""
     import shutil
     results = tmp_path / "results"
     shutil.copytree(arm_report["results"], results, ignore=shutil.ignore_patterns("report"))
     summary = json.loads((results / "summary.json").read_text())
     edit(summary)
     (results / "summary.json").write_text(json.dumps(summary))
+    for j, name in enumerate(NAMES if joints_too else []):
+        path = results / "joints" / name / "summary.json"
+        entries = [{k: v for k, v in t["joints"][j].items() if k != "joint"} for t in summary["trials"]]
+        path.write_text(json.dumps({**json.loads(path.read_text()), "trials": entries}))
     return results
 
 
@@ -193,7 +198,7 @@ def test_an_arm_summary_json_not_as_pam_offline_writes_it_is_refused_in_one_line
     assert not (results / "report").exists()
 
 
-def test_a_joint_folder_linked_out_of_the_results_or_naming_another_joint_is_refused(arm_report, tmp_path, capsys):
+def test_a_joint_folder_linked_out_or_naming_another_joint_or_holding_other_trials_is_refused(arm_report, tmp_path, capsys):
     results = _edited(arm_report, tmp_path / "a", lambda s: None)
     import shutil
     elsewhere = tmp_path / "elsewhere"
@@ -206,6 +211,9 @@ def test_a_joint_folder_linked_out_of_the_results_or_naming_another_joint_is_ref
     (other / "joints" / "elbow" / "summary.json").write_text(json.dumps({**joint, "joint": "shoulder"}))
     assert report_main([str(other), "--quiet"]) == 2
     assert "joint='shoulder', not 'elbow'" in capsys.readouterr().err
+    (other / "joints" / "elbow" / "summary.json").write_text(json.dumps({**joint, "trials": joint["trials"][:2]}))
+    assert report_main([str(other), "--quiet"]) == 2
+    assert "its trials are not the entries of joint 1 (elbow)" in capsys.readouterr().err
     out = tmp_path / "report"
     (out / "joints").mkdir(parents=True)
     os.symlink(tmp_path / "elsewhere", out / "joints" / "shoulder")       # a report folder linked out
@@ -229,8 +237,8 @@ def test_every_string_of_an_arms_summary_is_escaped(arm_report, tmp_path, capsys
         s["trials"][0]["reason"] = "<script>alert(1)</script>"
         s["seed"] = "<b>seed</b>"
         s["trials"][0]["joints"][1]["reason"] = "<img src=x onerror=alert(2)>"
-    results = _edited(arm_report, tmp_path, edit)
-    report_main([str(results), "--trials", "last1", "--quiet"])
+    results = _edited(arm_report, tmp_path, edit, joints_too=True)
+    assert report_main([str(results), "--trials", "last1", "--quiet"]) == 0
     page = (results / "report" / "index.html").read_text()
     assert "<script>" not in page and "<img src=x" not in page and "<b>seed" not in page
     assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page and "&lt;img src=x onerror=alert(2)&gt;" in page

@@ -11,7 +11,8 @@ An arm's summary.json is checked as pam_offline writes it (:func:`check_arm`): t
 are joint names (pam_core.arm.JOINT_NAME: they name folders), every trial has one entry per
 joint in the order of the names, each entry a lone joint's; anything else is a ReportError (one
 line).  A joint's folder that is not DIR/joints/<name> itself (a link out of it), or whose
-summary.json names another joint, is refused too.
+summary.json names another joint or holds other trials than the arm's entries of that joint, is
+refused too.
 """
 from __future__ import annotations
 
@@ -129,11 +130,16 @@ def load_arm(results_dir: str, run: Run) -> ArmResults:
         if not os.path.isdir(folder):
             folders.append(None)
             continue
+        _confined(results_dir, JOINTS_FOLDER)
         _confined(os.path.join(results_dir, JOINTS_FOLDER), name)
         own = load_run(folder)
+        where = os.path.join(folder, "summary.json")
         if own.summary.get("joint") != name:
-            raise ReportError(f"{os.path.join(folder, 'summary.json')}: joint={quote(own.summary.get('joint'))}, "
-                              f"not {name!r} ({joint_label(j, name)}'s folder)")
+            raise ReportError(f"{where}: joint={quote(own.summary.get('joint'))}, not {name!r} "
+                              f"({joint_label(j, name)}'s folder)")
+        if own.trials != joint_entries(run.summary, j):
+            raise ReportError(f"{where}: its trials are not the entries of {joint_label(j, name)} in {p} "
+                              "(not one run's results)")
         folders.append(own)
     return ArmResults(results_dir, run, names, folders)
 
