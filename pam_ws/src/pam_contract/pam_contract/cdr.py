@@ -281,23 +281,53 @@ _POINT_OFF_8 = _point_dtype((0, 4, 12, 20, 28, 36, 44, 48, 52), 56)      # start
 _POINT_COUNTS = {"n_positions": 1, "n_velocities": 1, "n_accelerations": 1, "n_effort": 0}
 
 
+def _point_dtypes(n: int):
+    """(on 8, off 8) point layouts of ``n`` joints: n positions, velocities and accelerations each
+    (an arm's reference); for one joint today's :data:`_POINT_ON_8`, :data:`_POINT_OFF_8`.  A
+    point ends 4 bytes past an 8-byte boundary whatever n, so every point after the first is
+    "off 8"."""
+    if n == 1:
+        return _POINT_ON_8, _POINT_OFF_8
+    sub = f"({n},)<f8"
+    formats = ("<u4", sub, "<u4", sub, "<u4", sub, "<u4", "<i4", "<u4")
+
+    def dtype(start: int):
+        at, offsets = 0, []
+        for field in _POINT_FIELDS:
+            size = 8 * n if field in ("positions", "velocities", "accelerations") else 4
+            align = 8 if size > 4 else 4
+            at += -(start + at) % align
+            offsets.append(at)
+            at += size
+        return np.dtype({"names": list(_POINT_FIELDS), "formats": list(formats), "offsets": offsets,
+                         "itemsize": at})
+    return dtype(0), dtype(4)
+
+
+def _point_counts(n: int) -> dict:
+    return {"n_positions": n, "n_velocities": n, "n_accelerations": n, "n_effort": 0}
+
+
 def write_trajectory(sec: int, nanosec: int, frame_id: str, joint_names, positions, velocities, accelerations,
                      tfs_sec, tfs_nanosec) -> bytes:
     """A serialized JointTrajectory whose point i holds positions[i], velocities[i],
-    accelerations[i] (one each), no effort, and time_from_start (tfs_sec[i], tfs_nanosec[i]);
-    built from the arrays at once (what rclpy makes of the same message, padding zeroed)."""
+    accelerations[i] (one each for one joint name; a row of one value per joint for several: an
+    arm's), no effort, and time_from_start (tfs_sec[i], tfs_nanosec[i]); built from the arrays at
+    once (what rclpy makes of the same message, padding zeroed)."""
     n = len(positions)
     head = _Segments(frame_id, joint_names)
     head.pad(4)
     head.fixed(_U32.pack(n))
     first = 1 if n and (head.end - _BASE) % 8 == 0 else 0
     parts = [bytes(head.render(sec, nanosec)[0])]
-    for dtype, rows in ((_POINT_ON_8, slice(0, first)), (_POINT_OFF_8, slice(first, n))):
+    on_8, off_8 = _point_dtypes(len(joint_names))
+    counts = _point_counts(len(joint_names))
+    for dtype, rows in ((on_8, slice(0, first)), (off_8, slice(first, n))):
         points = np.zeros(rows.stop - rows.start, dtype=dtype)        # padding zeroed
         for field, values in (("positions", positions), ("velocities", velocities),
                               ("accelerations", accelerations), ("sec", tfs_sec), ("nanosec", tfs_nanosec)):
             points[field] = np.asarray(values)[rows]
-        for field, count in _POINT_COUNTS.items():
+        for field, count in counts.items():
             points[field] = count
         parts.append(points.tobytes())
     return b"".join(parts)
@@ -306,8 +336,9 @@ def write_trajectory(sec: int, nanosec: int, frame_id: str, joint_names, positio
 def read_trajectory(data):
     """(sec, nanosec, frame_id, joint_names, positions, velocities, accelerations, tfs_sec,
     tfs_nanosec) of a serialized JointTrajectory whose every point holds one position, velocity
-    and acceleration and no effort (the arrays as numpy arrays, read at once); None when a point
-    holds anything else (for the caller to hand the bytes to rclpy's deserializer).
+    and acceleration per joint name and no effort (the arrays as numpy arrays, read at once: of
+    shape (points,) for one joint name, (points, joints) for several); None when a point holds
+    anything else (for the caller to hand the bytes to rclpy's deserializer).
     NotThisEncoding for bytes that are not a little-endian XCDR1 message of that shape."""
     size = len(data)
     try:
@@ -319,14 +350,17 @@ def read_trajectory(data):
     except (struct.error, UnicodeDecodeError) as exc:
         raise NotThisEncoding(str(exc)) from exc
     first = 1 if n and (o - _BASE) % 8 == 0 else 0
-    if size < o + first * _POINT_ON_8.itemsize + (n - first) * _POINT_OFF_8.itemsize:
+    if not names:
+        return None                 # no joint: the general path decides
+    on_8, off_8 = _point_dtypes(len(names))
+    if size < o + first * on_8.itemsize + (n - first) * off_8.itemsize:
         return None                 # points of other sizes: the general path decides
     # (bytes after the last point are not read, as by rclpy's deserializer: its own serializer
     # leaves some, about 8 per point of a reference)
-    blocks = [np.frombuffer(data, dtype=_POINT_ON_8, count=first, offset=o),
-              np.frombuffer(data, dtype=_POINT_OFF_8, count=n - first, offset=o + first * _POINT_ON_8.itemsize)]
+    blocks = [np.frombuffer(data, dtype=on_8, count=first, offset=o),
+              np.frombuffer(data, dtype=off_8, count=n - first, offset=o + first * on_8.itemsize)]
     for block in blocks:
-        for field, count in _POINT_COUNTS.items():
+        for field, count in _point_counts(len(names)).items():
             if len(block) and not (block[field] == count).all():
                 return None
     columns = [np.concatenate([b[f] for b in blocks]) for f in ("positions", "velocities", "accelerations")]

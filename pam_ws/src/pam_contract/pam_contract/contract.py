@@ -26,7 +26,7 @@ from pam_interfaces.msg import PlantLoop, TrialStatus, TrialSummary
 
 from pam_contract import cdr
 from pam_core import strict_json
-from pam_core.trial_lifecycle import PHASES, status_record   # the trial status record: one builder, ROS-free
+from pam_core.trial_lifecycle import ARM_FACTS, PHASES, status_record   # the trial status record: one builder, ROS-free
 from pam_core.trial_lifecycle import NO_TRIAL, TRIAL_ID_LEN, is_trial_id, new_trial_id   # noqa: F401 (the contract's)
 
 # -- names ---------------------------------------------------------------------------------
@@ -46,6 +46,7 @@ CLOCK = "/clock"                         # rosgraph_msgs/Clock, lockstep only (f
 JOINT_NAME = "pam_joint"
 VALVE_NAMES = ("valve_left", "valve_right")
 TRACE_SIGNALS = ("x1", "x2", "u", "u_l", "u_r", "x1d", "x2d", "dx2d")
+ARM_REFERENCE_FACTS = ARM_FACTS       # per joint, in an arm's reference (the reset answer's)
 
 TYPES = {JOINT_STATE: JointState, VALVE_COMMAND: JointState, REFERENCE: JointTrajectory,
          TRIAL_STATUS: TrialStatus, ILC_STATE: JointState, TRIAL_SUMMARY: TrialSummary,
@@ -464,6 +465,79 @@ class ArmContract:
             bad = [name for name, v in zip(self.valves, u) if not math.isfinite(v)]
             raise BadMessage("non_finite", f"valve command not finite: {', '.join(bad)}")
         return sec * 1_000_000_000 + nanosec, tuple(u[0::2]), tuple(u[1::2]), trial
+
+    # the arm's reference: one JointTrajectory, joint_names = the joints, every point one position,
+    # velocity and acceleration per joint; its header.frame_id carries per joint the name of the
+    # reference and the plant's facts of the trial (ARM_REFERENCE_FACTS), which the typed trial
+    # status carries for one joint only (an arm's status has NaN there)
+    def reference_cdr(self, k: int, names, start_ns: int, dt: float, x1d, x2d, dx2d, trial_id: str,
+                      facts: dict) -> bytes:
+        """The reference of trial k of the arm as the bytes on the wire: ``names`` the reference of
+        each joint, x1d, x2d, dx2d of shape (samples, joints), ``facts`` {name: [per joint]} of
+        ARM_REFERENCE_FACTS, stamped with ``start_ns`` (sample 0 due) and the plant's ``trial_id``."""
+        x1d, x2d, dx2d = (np.asarray(v, dtype=float) for v in (x1d, x2d, dx2d))
+        if x1d.ndim != 2 or x1d.shape[1] != len(self.joints) or len(names) != len(self.joints):
+            raise ValueError(f"an arm's reference has a column per joint ({len(self.joints)}), got {x1d.shape}")
+        info = {"k": int(k), "reference": [str(n) for n in names], "dt": float(dt),
+                **{f: [float(v) for v in facts[f]] for f in ARM_REFERENCE_FACTS},
+                "trial_id": _checked_trial_id(trial_id)}
+        ns = np.arange(len(x1d), dtype=np.int64) * period_ns(dt)
+        sec, nanosec = divmod(int(start_ns), 1_000_000_000)
+        return cdr.write_trajectory(sec, nanosec, json.dumps(info), list(self.joints), x1d, x2d, dx2d,
+                                    ns // 1_000_000_000, ns % 1_000_000_000)
+
+    def reference_from_cdr(self, data: bytes) -> dict:
+        """{"k", "reference" (a name per joint), "dt", "trial_id", "t", "x1d", "x2d", "dx2d" (of
+        shape (samples, joints)), "facts" ({name: [per joint]})} of a serialized arm reference;
+        BadMessage (``names`` for other joints or a header that is not the arm's, ``length``,
+        ``reference_grid``, ``non_finite``, ``encoding``), never one joint taken."""
+        try:
+            fast = cdr.read_trajectory(data)
+        except cdr.NotThisEncoding as exc:
+            raise BadMessage("encoding", f"{len(data)} bytes that are not a JointTrajectory: {exc}") from exc
+        if fast is None:
+            from rclpy.serialization import deserialize_message
+            try:
+                msg = deserialize_message(bytes(data), JointTrajectory)
+            except Exception as exc:    # the rmw's error for bytes that are no JointTrajectory
+                raise BadMessage("encoding", f"{len(data)} bytes that are not a JointTrajectory: {exc}") from exc
+            n = len(self.joints)
+            for i, p in enumerate(msg.points):
+                if not len(p.positions) == len(p.velocities) == len(p.accelerations) == n:
+                    raise BadMessage("length", f"reference point {i} has {len(p.positions)}/{len(p.velocities)}/"
+                                               f"{len(p.accelerations)} positions/velocities/accelerations, "
+                                               f"expected {n} each")
+            raise BadMessage("names", f"reference joint_names {list(msg.joint_names)}, expected exactly "
+                                      f"{list(self.joints)}")
+        _, _, frame_id, joint_names, x1d, x2d, dx2d, sec, nanosec = fast
+        if list(joint_names) != list(self.joints):
+            raise BadMessage("names", f"reference joint_names {list(joint_names)}, expected exactly {list(self.joints)}")
+        k, dt, info = _reference_head(frame_id, [JOINT_NAME])
+        facts = self._reference_facts(info)
+        dt_ns = period_ns(dt)
+        ns = sec * 1_000_000_000 + nanosec
+        off = np.flatnonzero(ns != np.arange(len(ns), dtype=np.int64) * dt_ns)
+        if len(off):
+            raise _off_grid(int(off[0]), int(ns[off[0]]), dt_ns)
+        record = _reference_record(k, dt, info, sec.astype(float) + nanosec.astype(float) * 1e-9, x1d, x2d, dx2d)
+        record["facts"] = facts
+        return record
+
+    def _reference_facts(self, info: dict) -> dict:
+        n = len(self.joints)
+        names = info.get("reference")
+        if not (isinstance(names, list) and len(names) == n and all(isinstance(v, str) for v in names)):
+            raise BadMessage("names", f"an arm's reference names a reference per joint ({n}), got {names!r}")
+        facts = {}
+        for f in ARM_REFERENCE_FACTS:
+            values = info.get(f)
+            if not (isinstance(values, list) and len(values) == n
+                    and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)):
+                raise BadMessage("record", f"an arm's reference has {f}={values!r}, not a number per joint ({n})")
+            if not all(math.isfinite(v) for v in values):
+                raise BadMessage("non_finite", f"an arm's reference has {f}={values!r}")
+            facts[f] = [float(v) for v in values]
+        return facts
 
 
 # -- reference -----------------------------------------------------------------------------

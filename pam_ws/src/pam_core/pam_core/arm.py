@@ -126,6 +126,25 @@ def check_joints(names) -> None:
         seen.add(name)
 
 
+def joint_names(text: str, whose: str = "the node's") -> tuple:
+    """The joints of a node's ``joints`` parameter (comma-separated names, in order): () for one
+    joint (empty), else 2 or more names (ValueError, one line, for a bad, repeated or single name;
+    ``whose`` names the node in the refusal of a single name)."""
+    if not isinstance(text, str):
+        raise ValueError(f"joints={quote(text)}: must be a string of comma-separated names")
+    if not text.strip():
+        return ()
+    names = tuple(n.strip() for n in text.split(","))
+    try:
+        check_joints(names)
+    except ValueError as exc:
+        raise ValueError(f"joints={quote(text)}: {exc}") from None
+    if len(names) == 1:
+        raise ValueError(f"joints={quote(text)}: one joint is {whose} own parameters (leave joints empty); "
+                         "an arm has 2 joints or more")
+    return names
+
+
 class ArmPlant:
     """The joints' simulators stepped together, with the coupling's torque held over each period."""
 

@@ -181,6 +181,34 @@ def plant_facts(answer: dict, dt: float) -> tuple[dict, str | None]:
     return facts, None
 
 
+ARM_FACTS = ("x1_0", "u_o", "valve_v_min", "valve_v_max")     # per joint, in an arm's reset answer
+
+
+def arm_plant_facts(answer: dict, dt: float, joints) -> tuple[dict, str | None]:
+    """(facts, refusal) from an arm's reset answer (pam_hardware.plant_side's: ``joints``, and per
+    joint ``x1_0`` and the plant's facts): ``facts`` {name: [a number per joint]} of ARM_FACTS;
+    ``refusal`` the reason to refuse the trial (its joints are not ``joints``, a fact missing, not
+    a number per joint or not finite, a joint's valve range empty, the arm's dt not the trials'),
+    naming the joint, else None."""
+    joints = list(joints)
+    if answer.get("joints") != joints:
+        return {}, f"the plant's reset answer has joints={answer.get('joints')!r}; the trials run {joints}"
+    facts = {}
+    for name in ARM_FACTS:
+        values = answer.get(name)
+        if not isinstance(values, list) or len(values) != len(joints):
+            return facts, f"the plant's reset answer has {name}={values!r}, not a number per joint ({len(joints)})"
+        for j, v in enumerate(values):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                return facts, f"the plant's reset answer has {name}={v!r} for joint {j} ({joints[j]}), not a finite number"
+        facts[name] = [float(v) for v in values]
+    for j, (lo, hi) in enumerate(zip(facts["valve_v_min"], facts["valve_v_max"])):
+        if not lo < hi:
+            return facts, f"the plant's reset answer has joint {j} ({joints[j]})'s valve range [{lo:g}, {hi:g}] V empty"
+    _, refusal = plant_facts({"dt": answer.get("dt")}, dt)
+    return facts, refusal
+
+
 class TrialSupervisor:
     """Watches one trial at a time: ``start`` it, ``check`` it periodically, ``stop`` it when the
     controller's summary ends it.  ``check`` returns the reason once, when the trial has outlived
@@ -250,6 +278,7 @@ class Step:
     trial_id: str = ""
     reset_plant: int | None = None
     answer: tuple | None = None
+    facts: dict | None = None       # an arm's: the plant's facts per joint (arm_plant_facts), for its reference
 
 
 class TrialLifecycle:
@@ -259,11 +288,16 @@ class TrialLifecycle:
     ``encode_reference(k, samples)``: the shell's message of a trial's reference;
     ``reach``: a pam_core.reference.reach.Reach every trial's reference must stay inside (None: unchecked);
     ``guard``: the pam_core.graph_guard.Expected graph a trial starts in (None: unchecked);
-    ``log(level, text)``, level "info" | "warning" | "error"."""
+    ``log(level, text)``, level "info" | "warning" | "error";
+    ``joints``: an arm's joint names (``trajectories`` and ``reach`` then pam_core.reference.arm_references'
+    ArmReferences and ArmReach): the plant's reset answer is an arm's, its facts checked per joint
+    (arm_plant_facts) and handed to the shell in the Step that starts the trial (``facts``, for the
+    arm's reference); the status then carries no x1_0 nor plant facts (one value each).  () is one joint."""
 
     def __init__(self, trajectories, T: float, dt: float, first_trial: int, supervision_margin_s: float, *,
                  plant_service: str, encode_reference=lambda k, samples: samples, clock=time.time_ns,
-                 wall=time.monotonic, log=quiet, reach=None, guard=None):
+                 wall=time.monotonic, log=quiet, reach=None, guard=None, joints=()):
+        self.joints = tuple(joints)
         first = trajectories.samples(first_trial, T, dt)    # refuses a bad set now
         if reach is not None:
             reach.validate()
@@ -408,17 +442,23 @@ class TrialLifecycle:
         start = self._start_of(answer)
         if isinstance(start, Exception):    # the plant's answer is outside this process: report, don't crash
             return Step([self._status(k, "aborted", f"plant reset failed: {start}", reference=name)])
-        facts, refusal = plant_facts(answer, self.dt)
+        if self.joints:
+            facts, refusal = arm_plant_facts(answer, self.dt, self.joints)
+        else:
+            facts, refusal = plant_facts(answer, self.dt)
         if refusal is not None:
             self.plant_refusal = refusal
             self.log("error", f"trial {k} refused: {refusal}")
             return Step([self._status(k, "aborted", f"trial refused: {refusal}", reference=name)])
         start_ns, x1_0, trial_id = start
-        status = self._status(k, "running", start_ns=start_ns, reference=name, x1_0=x1_0, facts=facts,
-                              trial_id=trial_id)
+        arm = bool(self.joints)
+        status = self._status(k, "running", start_ns=start_ns, reference=name, x1_0=None if arm else x1_0,
+                              facts=None if arm else facts, trial_id=trial_id)
         self.supervisor.start(k, self.clock(), self.wall())
-        self.log("info", f"trial {k} running: {name}, x1(0) = {x1_0:.6f} rad, trial id {trial_id}")
-        return Step([status], reference=pending.message, start_ns=start_ns, trial_id=trial_id)
+        at = ", ".join(f"{v:.6f}" for v in x1_0) if arm else f"{x1_0:.6f}"
+        self.log("info", f"trial {k} running: {name}, x1(0) = {at} rad, trial id {trial_id}")
+        return Step([status], reference=pending.message, start_ns=start_ns, trial_id=trial_id,
+                    facts=facts if arm else None)
 
     def _start_of(self, answer):
         """(start_ns, x1_0, trial_id) of the plant's answer, or the exception that says why there
@@ -428,7 +468,9 @@ class TrialLifecycle:
                 self.refusals.refuse("plant reset answer", answer.kind, str(answer))
             return answer
         try:
-            start_ns, x1_0, trial_id = int(answer["start_ns"]), float(answer["x1_0"]), answer["trial_id"]
+            start_ns = int(answer["start_ns"])
+            x1_0 = [float(v) for v in answer["x1_0"]] if self.joints else float(answer["x1_0"])
+            trial_id = answer["trial_id"]
             if not is_trial_id(trial_id):
                 raise ValueError(f"trial_id {trial_id!r} is not {TRIAL_ID_LEN} lowercase hex characters")
             return start_ns, x1_0, trial_id

@@ -19,8 +19,9 @@ from __future__ import annotations
 from dataclasses import replace
 
 from pam_core import sections
-from pam_core.arm import MAX_COUPLING, PLANT_SIDE_KEYS, Coupling, Joint, check_joints
-from pam_core.params import ParamSpec, quote
+from pam_core import arm as core_arm
+from pam_core.arm import MAX_COUPLING, PLANT_SIDE_KEYS, Coupling, Joint
+from pam_core.params import ParamSpec
 from pam_hardware.plant_side import JointSettings
 
 JOINTS = ParamSpec("joints", "", "an arm: its joints' names, comma-separated, in order (docs/arm.md); empty: one "
@@ -35,21 +36,8 @@ COUPLING = (
 
 
 def joint_names(text: str) -> tuple:
-    """The joints of the ``joints`` parameter: () for one joint (empty), else 2 or more names
-    (ValueError, one line, for a bad, repeated or single name)."""
-    if not isinstance(text, str):
-        raise ValueError(f"joints={quote(text)}: must be a string of comma-separated names")
-    if not text.strip():
-        return ()
-    names = tuple(n.strip() for n in text.split(","))
-    try:
-        check_joints(names)
-    except ValueError as exc:
-        raise ValueError(f"joints={quote(text)}: {exc}") from None
-    if len(names) == 1:
-        raise ValueError(f"joints={quote(text)}: one joint is the plant's own parameters (leave joints empty); "
-                         "an arm has 2 joints or more")
-    return names
+    """The joints of the ``joints`` parameter (pam_core.arm.joint_names): () for one joint."""
+    return core_arm.joint_names(text, "the plant's")
 
 
 def arm_params(names) -> tuple:

@@ -23,6 +23,7 @@ gives the :class:`~pam_offline.config.ExperimentConfig` a flat file with the sam
 from __future__ import annotations
 
 import difflib
+import os
 from dataclasses import dataclass
 
 from pam_core import sections
@@ -164,6 +165,22 @@ class ArmConfig:
         for name, cfg in zip(self.names, self.joints):
             mine = {k: v for section in cfg.section_values().values() for k, v in section.items()}
             values.update({f"joints.{name}.{s.name}": mine[s.name] for s in PLANT_SIDE_KEYS})
+        return values
+
+    def reference_parameter_values(self, spec_file) -> dict:
+        """The reference node's parameters of this arm (pam_core.reference.arm_references): ``joints``,
+        each joint's ``joints.<name>.trajectories`` ('paper', a path made absolute, or
+        ``spec_file(name, spec)``'s path of a file it wrote holding an inline spec) and its
+        ``joints.<name>.<key>`` of the limits section."""
+        values = {"joints": ",".join(self.names)}
+        for name, cfg in zip(self.names, self.joints):
+            traj = cfg.trajectory_spec
+            if not isinstance(traj, str):
+                traj = spec_file(name, traj)
+            elif traj != "paper":
+                traj = os.path.abspath(traj)
+            values[f"joints.{name}.trajectories"] = traj
+            values.update({f"joints.{name}.{k}": v for k, v in cfg.section_values()["limits"].items()})
         return values
 
     def check_reach(self, first_trial: int = 0, trials: int | None = None) -> None:

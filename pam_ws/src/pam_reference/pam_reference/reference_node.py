@@ -31,6 +31,13 @@ nodes: ``expected_plant_node`` (pam/joint_state, pam/plant/reset), ``expected_il
 While a trial runs the same 10 Hz timer reads the graph again; a publisher that appeared on a
 loop topic aborts the trial (the ILC stops answering it; the plant's stale-command duty then puts
 the valves at preload).
+
+An arm (parameter ``joints``: its names; pam_core.reference.arm_references): each joint's references
+and reach from ``joints.<name>.trajectories`` and ``joints.<name>.<limits key>``, one lifecycle for
+all joints (one trial reset, one status and trial id, the plant's one reset of every joint, its
+facts checked per joint), the reference of trial k of every joint in one pam/reference message
+(pam_contract.contract.ArmContract.reference_cdr: the plant's facts per joint in its header).
+``joints`` empty is exactly the node without an arm.
 """
 from __future__ import annotations
 
@@ -45,7 +52,9 @@ from pam_interfaces.msg import TrialStatus, TrialSummary
 
 from pam_contract import contract, records
 from pam_core import graph_guard, sections
+from pam_core.arm import joint_names
 from pam_core.params import ParamSpec
+from pam_core.reference.arm_references import arm_reference_params, arm_references_of
 from pam_core.reference.trajectories import load_set
 from pam_core.trial_lifecycle import Step, TrialLifecycle
 from pam_ros import diagnostics, graph
@@ -68,6 +77,8 @@ REFERENCE_PARAMS = (
     ParamSpec("graph_guard", True, "refuse a trial reset unless the graph is the stack's, abort a trial when a "
               "publisher appears on a loop topic (false: the plant's trial identity and the ILC's source rules "
               "alone keep strays out)", read_only=True),
+    ParamSpec("joints", "", "an arm: its joints' names, comma-separated, in order (docs/arm.md), each joint's "
+              "references and reach then joints.<name>.*; empty: one joint", read_only=True),
     ParamSpec("supervision_margin_s", 5.0, "a trial still without a summary T + this long after its start is "
               "aborted (controller silent); /clock time in lockstep (wall time while it stands still), wall time "
               "in realtime", 0.1, 3600.0),
@@ -81,16 +92,21 @@ STATUS_ACK_TIMEOUT = Duration(seconds=0.5)
 class ReferenceNode(Node):
     def __init__(self):
         super().__init__("reference_node")
-        self.params = ParameterTable(self, REFERENCE_PARAMS)
+        joints = self.joints = joint_names(self.declare_parameter("joints", "").value, "the reference node's")
+        self.undeclare_parameter("joints")
+        self.params = ParameterTable(self, REFERENCE_PARAMS + arm_reference_params(joints))
         p = self.params
         dt = 1.0 / p["rate_hz"]
         self.plant_reset = self.create_client(Trigger, contract.PLANT_RESET)
+        self.arm = contract.ArmContract(joints) if joints else None     # one joint: today's reference
         try:
+            references, reach = (arm_references_of(joints, p.values) if joints
+                                 else (load_set(p["trajectories"]), sections.reach(p)))
             self.lifecycle = TrialLifecycle(
-                load_set(p["trajectories"]), p["T"], dt, p["first_trial"], p["supervision_margin_s"],
+                references, p["T"], dt, p["first_trial"], p["supervision_margin_s"],
                 plant_service=self.plant_reset.srv_name, encode_reference=self._encode_reference,
                 clock=lambda: self.get_clock().now().nanoseconds, wall=time.monotonic, log=node_log(self),
-                reach=sections.reach(p), guard=self._expected_graph() if p["graph_guard"] else None)
+                reach=reach, guard=self._expected_graph() if p["graph_guard"] else None, joints=joints)
         except (OSError, KeyError, TypeError) as exc:
             raise ValueError(f"trajectories={p['trajectories']!r}: {exc}") from exc
         self._closing = False
@@ -104,8 +120,8 @@ class ReferenceNode(Node):
         # sim-time timer would never fire to time out a reset sent to the plant that died
         self.create_timer(0.1, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._publish_status(self.lifecycle.status)
-        self.get_logger().info(f"reference up: {p['trajectories']} T={self.lifecycle.T} s dt={dt} s, "
-                               f"first trial {p['first_trial']}")
+        refs = f"joints {','.join(joints)}" if joints else p["trajectories"]
+        self.get_logger().info(f"reference up: {refs} T={self.lifecycle.T} s dt={dt} s, first trial {p['first_trial']}")
 
     def _expected_graph(self):
         """The stack's graph: the expected plant and ILC nodes (full names), this node itself."""
@@ -115,9 +131,19 @@ class ReferenceNode(Node):
         return graph_guard.expected(full(p["expected_plant_node"]), full(p["expected_ilc_node"]),
                                     self.get_fully_qualified_name())
 
-    def _encode_reference(self, k: int, ref) -> bytearray:
-        """The reference of trial k as the bytes on the wire, stamped once the trial starts."""
-        return contract.reference_cdr(k, ref.name, 0, self.lifecycle.dt, ref.x1d, ref.x2d, ref.dx2d)
+    def _encode_reference(self, k: int, ref):
+        """The reference of trial k as the bytes on the wire, stamped once the trial starts; an
+        arm's, ``(start_ns, trial_id, facts) -> bytes``: encoded once the plant's facts are known."""
+        dt = self.lifecycle.dt
+        if self.arm is None:
+            return contract.reference_cdr(k, ref.name, 0, dt, ref.x1d, ref.x2d, ref.dx2d)
+        return lambda start_ns, trial_id, facts: self.arm.reference_cdr(
+            k, ref.reference_names, start_ns, dt, *ref.columns(), trial_id, facts)
+
+    def _stamped_reference(self, step: Step) -> bytes:
+        if self.arm is None:
+            return contract.stamp_reference(step.reference, step.start_ns, step.trial_id)
+        return step.reference(step.start_ns, step.trial_id, step.facts)
 
     def _publish_status(self, status: dict) -> None:
         if not self._closing:
@@ -126,7 +152,7 @@ class ReferenceNode(Node):
     def _do(self, step: Step) -> None:
         """What the lifecycle returned: the reference, the statuses, the plant reset call."""
         if step.reference is not None and not self._closing:
-            contract.publish(self, self.ref_pub, contract.stamp_reference(step.reference, step.start_ns, step.trial_id))
+            contract.publish(self, self.ref_pub, self._stamped_reference(step))
         for status in step.statuses:
             self._publish_status(status)
             self.runs.status(status)
