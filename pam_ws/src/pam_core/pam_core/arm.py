@@ -213,6 +213,79 @@ class ArmTrialRecord:
         return agg
 
 
+class ArmTrialRunner:
+    """One trial of every joint, sample by sample: a TrialRunner per joint and the module
+    docstring's one end (the object pam_core.arm.Arm and the controller side of an arm drive).
+
+    ``sample(i, x1, x2)`` gives every joint its state of sample i and returns the voltages per
+    joint ([u_l_j], [u_r_j]); once any joint has ended the trial there (or every joint reached
+    sample N), ``outcome`` is the trial's one verdict and every other joint has been stopped
+    (``aborted``, the reason naming the joint that ended it).  ``finish`` ends the record."""
+
+    def __init__(self, names, runners):
+        self.names, self.runners = list(names), list(runners)
+        self.N = self.runners[0].N
+        self.outcome = None
+        self.k = None
+
+    def prepare(self, k: int, references, x1_0_hints=None) -> None:
+        """Trial k of every joint (``references``: a ReferenceSamples per joint; ``x1_0_hints`` the
+        plant's x1(0) per joint, or None: see TrialRunner.prepare)."""
+        self.k, self.outcome, self.references = int(k), None, list(references)
+        hints = x1_0_hints if x1_0_hints is not None else [None] * len(self.runners)
+        for runner, ref, hint in zip(self.runners, self.references, hints):
+            runner.prepare(k, ref, hint)
+
+    def begin(self, k: int, references, x1_0) -> None:
+        self.prepare(k, references, x1_0)
+
+    def sample(self, i: int, x1, x2) -> tuple[list, list]:
+        """Sample i of every joint with its measured state: ([u_l_j], [u_r_j]); the preload voltages
+        once the trial is over."""
+        commands = [r.sample(i, a, b) for r, a, b in zip(self.runners, x1, x2)]
+        if self.outcome is None and any(r.outcome is not None for r in self.runners):
+            self._one_end(min(i, self.N))
+        return [c[0] for c in commands], [c[1] for c in commands]
+
+    def _one_end(self, i: int) -> None:
+        """The trial's verdict once a joint ended it at sample i: ok when every joint reached N ok."""
+        runners = self.runners
+        stops = [(j, r.outcome) for j, r in enumerate(runners) if r.outcome is not None and r.outcome[0] != "ok"]
+        if not stops and all(r.outcome is not None for r in runners):
+            self.outcome = ("ok", "")
+        elif stops:
+            reason = "; ".join(f"{joint_label(j, self.names[j])}: {why}" for j, (_, why) in stops)
+            for r in runners:
+                r.stop("aborted", f"the trial ended at sample {i}: {reason}")
+            self.outcome = (stops[0][1][0], reason)
+
+    def stop(self, status: str, reason: str) -> None:
+        """End the trial from outside at the sample it has reached (e.g. a stale sensor)."""
+        if self.outcome is None:
+            for r in self.runners:
+                r.stop(status, reason)
+            self.outcome = (status, reason)
+
+    def finish(self, status: str | None = None, reason: str = "") -> ArmTrialRecord:
+        """End every joint's record: with the trial's outcome, or ``status``/``reason`` from outside."""
+        if self.outcome is None:
+            if status is None:
+                raise ValueError(f"trial {self.k} is not over: finish it with a status and a reason")
+            self.stop(status, reason)
+        records = [r.finish() for r in self.runners]
+        u_o = [r.valves.u_o for r in self.runners]
+        return ArmTrialRecord(self.k, self.outcome[0], self.outcome[1], list(self.names), records,
+                              [(u, u) for u in u_o])
+
+    @property
+    def begun(self) -> bool:
+        return any(r.begun for r in self.runners)
+
+    @property
+    def next_i(self) -> int:
+        return self.runners[0].next_i
+
+
 class Arm:
     """The joints, their coupling and the one trial spec: per joint a controller, a valve stage and
     a TrialRunner, over one :class:`ArmPlant`; :meth:`run_trial` runs trial k of every joint."""
@@ -230,31 +303,18 @@ class Arm:
         self.valves = [ValveStage(j.plant.u_o, j.plant.delta_u, j.valves, spec.dt) for j in self.joints]
         self.runners = [TrialRunner(c, v, spec, j.limits, frozen_limit)
                         for c, v, j in zip(self.ctrls, self.valves, self.joints)]
+        self.trial = ArmTrialRunner(self.names, self.runners)
 
     def run_trial(self, k: int) -> ArmTrialRecord:
         """Trial k of every joint, in lockstep sample by sample (the module docstring's rules)."""
-        spec, runners = self.spec, self.runners
+        spec, trial = self.spec, self.trial
         x1 = self.plant.reset()
-        x2 = [0.0] * len(runners)
-        for runner, joint, x in zip(runners, self.joints, x1):
-            runner.begin(k, joint.trajectories.samples(k, spec.T, spec.dt), x)
+        x2 = [0.0] * len(self.runners)
+        trial.begin(k, [j.trajectories.samples(k, spec.T, spec.dt) for j in self.joints], x1)
         last, step = spec.samples - 1, self.plant.step
         for i in range(spec.samples):
-            commands = [r.sample(i, a, b) for r, a, b in zip(runners, x1, x2)]
-            if i == last or any(r.outcome is not None for r in runners):
+            u_l, u_r = trial.sample(i, x1, x2)
+            if i == last or trial.outcome is not None:
                 break
-            x1, x2 = step([c[0] for c in commands], [c[1] for c in commands])
-        return self._finish(k, i, x1, x2)
-
-    def _finish(self, k: int, i: int, x1, x2) -> ArmTrialRecord:
-        runners = self.runners
-        stops = [(j, r.outcome) for j, r in enumerate(runners) if r.outcome is not None and r.outcome[0] != "ok"]
-        status, reason = "ok", ""
-        if stops:
-            status = stops[0][1][0]
-            reason = "; ".join(f"{joint_label(j, self.names[j])}: {why}" for j, (_, why) in stops)
-            for r in runners:
-                r.stop("aborted", f"the trial ended at sample {i}: {reason}")
-        records: list[TrialRecord] = [r.finish() for r in runners]
-        commands = [r.sample(i, a, b) for r, a, b in zip(runners, x1, x2)]   # over: the preload voltage
-        return ArmTrialRecord(k, status, reason, list(self.names), records, commands)
+            x1, x2 = step(u_l, u_r)
+        return trial.finish()
