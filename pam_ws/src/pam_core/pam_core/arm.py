@@ -35,6 +35,8 @@ import math
 import re
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from pam_core import sections
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controllers import TrialSpec, make_controller
@@ -189,6 +191,20 @@ class ArmTrialRecord:
     def taught(self) -> list:
         return [r.taught for r in self.joints]
 
+    @property
+    def begun(self) -> bool:
+        return any(r.begun for r in self.joints)
+
+    @property
+    def samples(self) -> int:
+        """The samples computed (the most of any joint's: a joint that diverged at sample i has i)."""
+        return max(r.samples for r in self.joints)
+
+    @property
+    def columns(self) -> dict:
+        """{joint name: that joint's trace columns} (TrialRecord.columns)."""
+        return {name: r.columns for name, r in zip(self.names, self.joints)}
+
     def joint_entry(self, j: int) -> dict:
         """Joint j's entry: a lone joint's summary entry (pam_offline.runner.TrialResult) and its name."""
         e = self.joints[j].entry
@@ -229,9 +245,11 @@ class ArmTrialRunner:
         self.k = None
 
     def prepare(self, k: int, references, x1_0_hints=None) -> None:
-        """Trial k of every joint (``references``: a ReferenceSamples per joint; ``x1_0_hints`` the
-        plant's x1(0) per joint, or None: see TrialRunner.prepare)."""
-        self.k, self.outcome, self.references = int(k), None, list(references)
+        """Trial k of every joint (``references``: a ReferenceSamples per joint, or an
+        ArmSamples holding them; ``x1_0_hints`` the plant's x1(0) per joint, or None: see
+        TrialRunner.prepare)."""
+        self.k, self.outcome = int(k), None
+        self.references = list(getattr(references, "joints", references))
         hints = x1_0_hints if x1_0_hints is not None else [None] * len(self.runners)
         for runner, ref, hint in zip(self.runners, self.references, hints):
             runner.prepare(k, ref, hint)
@@ -240,11 +258,14 @@ class ArmTrialRunner:
         self.prepare(k, references, x1_0)
 
     def sample(self, i: int, x1, x2) -> tuple[list, list]:
-        """Sample i of every joint with its measured state: ([u_l_j], [u_r_j]); the preload voltages
-        once the trial is over."""
+        """Sample i of every joint with its measured state: ([u_l_j], [u_r_j]); every joint's
+        preload voltage from the sample that ended the trial on (a joint's own end or another's)."""
         commands = [r.sample(i, a, b) for r, a, b in zip(self.runners, x1, x2)]
         if self.outcome is None and any(r.outcome is not None for r in self.runners):
             self._one_end(min(i, self.N))
+        if self.outcome is not None:
+            u_o = [r.valves.u_o for r in self.runners]
+            return u_o, list(u_o)
         return [c[0] for c in commands], [c[1] for c in commands]
 
     def _one_end(self, i: int) -> None:
@@ -284,6 +305,38 @@ class ArmTrialRunner:
     @property
     def next_i(self) -> int:
         return self.runners[0].next_i
+
+    @property
+    def saturated(self) -> int:
+        return sum(r.saturated for r in self.runners)
+
+    @property
+    def filled(self) -> int:
+        """Samples filled (every joint is filled alike: joint 0's count)."""
+        return self.runners[0].filled
+
+    @property
+    def longest_gap(self) -> int:
+        return self.runners[0].longest_gap
+
+    @property
+    def X1(self) -> list:
+        return self.runners[0].X1
+
+    def signal_rows(self, start: int, names) -> tuple:
+        """The samples every joint computed from ``start`` on, as (end, rows): ``names`` are "i",
+        "k" and ``<joint>.<field>`` of TrialRunner.signal_rows' fields, in any order."""
+        per = []
+        for name, r in zip(self.names, self.runners):
+            mine = [n.split(".", 1)[1] for n in names if n.startswith(name + ".")]
+            per.append((name, mine, r.signal_rows(start, mine)))
+        end = min(e for _, _, (e, _) in per)
+        cols = {"i": np.arange(start, end, dtype=float), "k": np.full(max(end - start, 0), float(self.k))}
+        for name, mine, (_, rows) in per:
+            cols.update((f"{name}.{f}", rows[:end - start, c]) for c, f in enumerate(mine))
+        if end <= start:
+            return start, np.empty((0, len(names)))
+        return end, np.column_stack([cols[n] for n in names])
 
 
 class Arm:

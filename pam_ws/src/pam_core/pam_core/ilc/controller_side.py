@@ -193,10 +193,7 @@ class ControllerSide:
         self.dt = self.spec.dt
         self.dt_ns = int(round(self.dt * 1e9))
         self.N = self.spec.samples - 1
-        self.ctrl = make_controller(self.name, config.gains, self.spec)
-        self.valves = ValveStage(config.u_o, config.delta_u, config.valve_limits, self.dt)
-        self.runner = TrialRunner(self.ctrl, self.valves, self.spec, config.state_limits,
-                                  frozen_limit=round(config.frozen_sensor_s / self.dt))
+        self.ctrl, self.valves, self.runner = self._build_runner()
         self.refusals = RefusalLog(bad_kinds, log, clock=lambda: round(self.clock() * 1e9))
         self.next_k = 0
         self.resumed_from = self.archived_to = None
@@ -215,14 +212,51 @@ class ControllerSide:
         self.trial_counts = collections.Counter()         # finished trials by status
         self.sample_counts = collections.Counter()        # samples, saturated, filled of the finished trials
         self.last_summary = None
-        self.has_margin = "margin" in self.ctrl.SIGNALS
+        self.has_margin = self._has_margin()
         # "i" first (a reader finds the sample index there); k and the measured state make each record
         # self-contained for a live view; the setpoint (x1d, x2d) rides with the state it was computed
         # from, so that the reference node stays off the per-period path
-        self.field_names = (("i", "k", "x1", "x2", "x1d", "x2d") + tuple(self.ctrl.SIGNALS)
-                            + ("valve_left", "valve_right"))
+        self.field_names = self._field_names()
         self._margin_col = self.field_names.index("margin") if self.has_margin else None
         self._signals_sent = 0          # samples of the running trial already given out as signals
+
+    # -- what one trial is made of (an arm's side builds its joints instead: arm_controller_side) --
+    def _build_runner(self) -> tuple:
+        """(controller, valve stage, TrialRunner) of the config."""
+        c = self.config
+        ctrl = make_controller(self.name, c.gains, self.spec)
+        valves = ValveStage(c.u_o, c.delta_u, c.valve_limits, self.dt)
+        return ctrl, valves, TrialRunner(ctrl, valves, self.spec, c.state_limits,
+                                         frozen_limit=round(c.frozen_sensor_s / self.dt))
+
+    def _has_margin(self) -> bool:
+        return "margin" in self.ctrl.SIGNALS
+
+    def _field_names(self) -> tuple:
+        return (("i", "k", "x1", "x2", "x1d", "x2d") + tuple(self.ctrl.SIGNALS) + ("valve_left", "valve_right"))
+
+    def _facts_mismatch(self, status: dict, ref) -> str | None:
+        """The trial's shared facts against this controller's (pam_core.ilc.safety.trial_facts_mismatch)."""
+        c = self.config
+        return trial_facts_mismatch(status, self.dt, self.spec.T, self.spec.samples, len(ref), c.u_o,
+                                    c.valve_limits.v_min, c.valve_limits.v_max)
+
+    def _x1_0_of(self, status: dict, ref):
+        """The plant's x1(0) of the trial (the status's), or None."""
+        return None if status.get("x1_0") is None else float(status["x1_0"])
+
+    def _late_join_refusal(self, x1, x2, announced) -> str | None:
+        return late_join_refusal(x1, x2, announced)
+
+    def _state_row(self, i: int, k: int, x1, x2, u_l, u_r) -> list:
+        """The live record of sample i (``field_names``)."""
+        sig, ref = self.ctrl.last(), self.runner.reference
+        return [i, k, x1, x2, ref.x1d[i], ref.x2d[i]] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
+
+    @staticmethod
+    def _record_figures(rec) -> tuple:
+        """(entry, J) of a finished trial's record."""
+        return rec.entry, rec.metrics["J"]
 
     # -- the store of what was learned ------------------------------------------------------------
     def _open_store(self):
@@ -380,14 +414,12 @@ class ControllerSide:
             return ()     # finished here, or already learned (a restart while its status is latched)
         k = s["k"]
         trial_id, ref = self.references[k]
-        c = self.config
-        mismatch = trial_facts_mismatch(s, self.dt, self.spec.T, self.spec.samples, len(ref), c.u_o,
-                                        c.valve_limits.v_min, c.valve_limits.v_max)
+        mismatch = self._facts_mismatch(s, ref)
         if mismatch:
             self.refuse("reference", "reference_grid", mismatch)
         if k != self.next_k:
             self.log("warning", f"trial {k} starts; the learned memory expects trial {self.next_k}")
-        x1_0 = None if s.get("x1_0") is None else float(s["x1_0"])
+        x1_0 = self._x1_0_of(s, ref)
         watchdog = SensorWatchdog(self.settings["sensor_timeout_s"])
         watchdog.seen(self.clock())
         self.trial = _LiveTrial(k, trial_id, int(s["start_ns"]), watchdog, k == self.joined_late, x1_0)
@@ -426,7 +458,7 @@ class ControllerSide:
             return ()
         self.loop_stats.tick()
         if not runner.begun and tr.joined_late:
-            refusal = late_join_refusal(x1, x2, tr.x1_0_announced)
+            refusal = self._late_join_refusal(x1, x2, tr.x1_0_announced)
             if refusal is not None:       # the trial ran before this object came up: sample 0 is gone
                 return self._finish("aborted", f"trial {tr.k} was {refusal}")
         u_l, u_r = runner.sample(i, x1, x2)
@@ -444,9 +476,7 @@ class ControllerSide:
         if block_due:
             out.signals = self._signal_block()
         if state_due:
-            sig, ref = self.ctrl.last(), runner.reference
-            out.state = (stamp, [i, tr.k, x1, x2, ref.x1d[i], ref.x2d[i]] + [sig[n] for n in self.ctrl.SIGNALS]
-                         + [u_l, u_r])
+            out.state = (stamp, self._state_row(i, tr.k, x1, x2, u_l, u_r))
         if runner.outcome is not None:
             out.finished = self._finish(*runner.outcome)[0].finished
         return (out,)
@@ -482,10 +512,11 @@ class ControllerSide:
         rec = self.runner.finish(status, reason)
         status, reason = rec.status, rec.reason
         run = self.runner
-        entry = {**rec.entry, **self.loop_figures.figures(run.longest_gap)}
+        figures, J = self._record_figures(rec)
+        entry = {**figures, **self.loop_figures.figures(run.longest_gap)}
         path = why = None
         if self.store is not None and rec.begun:
-            path, why = self._store(k, status, rec.metrics["J"])
+            path, why = self._store(k, status, J)
         if path is not None:
             entry["weights"] = path
         self.next_k = k + 1
@@ -502,8 +533,7 @@ class ControllerSide:
         self.collector.collect()
         last = self.settings["last_trial"]
         request_next = bool(self.settings["auto_advance"]) and (last < 0 or k < last) and status != NOT_STORED
-        return (Output(k=k, finished=Finished(k, status, reason, rec.metrics["J"], rec.columns, entry, signals,
-                                              request_next)),)
+        return (Output(k=k, finished=Finished(k, status, reason, J, rec.columns, entry, signals, request_next)),)
 
     def end_line(self, f: Finished) -> tuple:
         """(level, text): the one log line of a trial's end; an error for a trial not stored,

@@ -33,10 +33,12 @@ JOINT_KEYS = (TRAJECTORIES,) + sections.SECTIONS["limits"]        # per joint: j
 
 @dataclass(frozen=True)
 class ArmSamples:
-    """Trial k's reference of every joint (``joints``: ReferenceSamples, in the order of ``names``)."""
+    """Trial k's reference of every joint (``joints``: ReferenceSamples, in the order of ``names``)
+    and, once the plant answered, its facts per joint (pam_core.trial_lifecycle.ARM_FACTS)."""
 
     names: tuple
     joints: tuple
+    facts: dict | None = None      # the plant's facts of the trial per joint (the arm's pam/reference), when known
 
     @property
     def name(self) -> str:
