@@ -7,6 +7,7 @@ TrialRunner that pam_offline.runner.run_trial drives too.  This node declares th
 decodes the contract's messages, hands them to the controller side, publishes what it returns
 (the command with the state's stamp, the signals blocks, the live state record, the trace and
 the summary), runs the stale-sensor timer and, with auto_advance, requests the next trial.
+An arm (parameter ``joints``): pam_ilc.arm_wire's messages and controller side, per joint.
 """
 from __future__ import annotations
 
@@ -16,18 +17,19 @@ from dataclasses import replace
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray
+from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from pam_interfaces.msg import TrialStatus, TrialSummary
 
 from pam_core import sections
+from pam_core.arm import joint_names
 from pam_core.ilc.controller_side import ControllerConfig, ControllerSide, source_refusal
 from pam_core.ilc.controllers import REGISTRY, controller_names
 from pam_core.params import ParamSpec
 from pam_core.plugins import PluginError
-from pam_core.reference.trajectories import ReferenceSamples
 from pam_contract import contract, records
+from pam_ilc import arm_wire
 from pam_ros import diagnostics
 from pam_ros.params import REALTIME_PRIORITY, ParameterTable, apply_realtime_priority, node_log, run_node
 
@@ -54,6 +56,8 @@ NODE_PARAMS = (
     ParamSpec("frozen_sensor_s", 0.25, "abort a running trial when the joint state (angle and velocity) stays "
               "exactly the same for this long (s); 0 disables the check", 0.0, 600.0),
     REALTIME_PRIORITY,
+    ParamSpec("joints", "", "an arm: its joints' names, comma-separated, in order (docs/arm.md), each joint's "
+              "valves, limits and gains then joints.<name>.*; empty: one joint", read_only=True),
 )
 
 ILC_THRESHOLDS = diagnostics.LOOP_THRESHOLDS + (
@@ -84,20 +88,27 @@ class IlcNode(Node):
             REGISTRY[choice]          # not installed, installed twice, fails to import: refused, one line
         except PluginError as exc:
             raise ValueError(f"controller={choice!r}: {exc.detail}") from exc
+        names = joint_names(self.declare_parameter("joints", "").value, "the ILC node's")
         self.undeclare_parameter("controller")
-        table = NODE_PARAMS + controller_param_table(choice)
+        self.undeclare_parameter("joints")
+        table = NODE_PARAMS + controller_param_table(choice) + arm_wire.arm_params(names, choice)
         self.params = p = ParameterTable(self, table, cross_check=ControllerConfig.from_values)
-        config = ControllerConfig.from_values({s.name: p[s.name] for s in table})
+        values, kw = {s.name: p[s.name] for s in table}, {"log": node_log(self), "bad_kinds": contract.BAD_KINDS}
         # ValueError (weights that stop the start): refused, exit 2
-        self.side = side = ControllerSide(config, p, log=node_log(self), bad_kinds=contract.BAD_KINDS)
+        self.side = side = (arm_wire.arm_side(names, values, p, **kw) if names
+                            else ControllerSide(ControllerConfig.from_values(values), p, **kw))
+        self.wire = arm_wire.ArmWire(names) if names else arm_wire.JointWire()
         self._closing = False
         self.diagnostics = diagnostics.NodeDiagnostics(self, "controller", self._diagnostics, ILC_THRESHOLDS)
         self.cmd_pub = self.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, contract.ILC_STATE, contract.LOOP_QOS)
-        self.summary_pub = self.create_publisher(TrialSummary, contract.TRIAL_SUMMARY, contract.RECORD_QOS)
-        self.trace_pub = self.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS)
+        self.record_pubs = {contract.TRIAL_SUMMARY: self.create_publisher(TrialSummary, contract.TRIAL_SUMMARY,
+                                                                          contract.RECORD_QOS)}
+        self.record_pubs[arm_wire.ARM_SUMMARY if names else contract.TRIAL_TRACE] = (
+            self.create_publisher(String, arm_wire.ARM_SUMMARY, contract.RECORD_QOS) if names else
+            self.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS))
         self.signals_pub = self.create_publisher(Float64MultiArray, contract.ILC_SIGNALS, contract.RECORD_QOS)
-        self._command = contract.PeriodCdr.valve_command()    # the serialized command, filled again every period
+        self._command = self.wire.command                     # the serialized command, filled again every period
         self._command_trial = None                            # the trial id it carries
         self._state_record = contract.NamedValuesCdr(side.field_names)     # pam/ilc/state, filled again
         self.create_subscription(TrialStatus, contract.TRIAL_STATUS, self._on_status, contract.LATCHED_QOS)
@@ -115,14 +126,12 @@ class IlcNode(Node):
     # -- inputs: decoded here, handed to the controller side --------------------------------------
     def _on_reference(self, data: bytes) -> None:
         try:
-            r = contract.reference_from_cdr(data)
+            k, ref, trial_id = self.wire.reference(data)
         except contract.BadMessage as exc:
             self.side.refuse("reference", exc.kind, str(exc))
             return
-        if self._foreign("reference", contract.REFERENCE):
-            return
-        ref = ReferenceSamples(r["t"], r["x1d"], r["x2d"], r["dx2d"], r["reference"])
-        self._publish(self.side.reference(r["k"], ref, r["trial_id"]))
+        if not self._foreign("reference", contract.REFERENCE):
+            self._publish(self.side.reference(k, ref, trial_id))
 
     def _on_status(self, msg: TrialStatus) -> None:
         try:
@@ -145,7 +154,7 @@ class IlcNode(Node):
     def _on_state(self, data: bytes) -> None:
         arrived = time.perf_counter_ns()
         try:
-            stamp, x1, x2 = contract.joint_state_from_cdr(data)
+            stamp, x1, x2 = self.wire.state(data)
         except contract.BadMessage as exc:
             self.side.refuse("joint state", exc.kind, str(exc))   # never reaches the law, nor the watchdog
             return
@@ -182,8 +191,8 @@ class IlcNode(Node):
         """A trial's end: its last signals, trace and summary, its log line; with auto_advance the
         next trial (never after a trial whose learning could not be stored)."""
         self._publish_signals(f.k, f.signals)
-        contract.publish(self, self.trace_pub, contract.trace_msg(f.k, f.columns))
-        contract.publish(self, self.summary_pub, records.summary_msg(f.entry))
+        for topic, msg in self.wire.finished(f):         # the trace (one joint) and the summary
+            contract.publish(self, self.record_pubs[topic], msg)
         self.side.log(*self.side.end_line(f))      # an error for a trial whose learning could not be stored
         if f.request_next:
             if self.trial_reset.service_is_ready():
@@ -210,8 +219,8 @@ class IlcNode(Node):
         if dropped is None:
             return
         k, stamp, sample = dropped
-        u_o = self.side.valves.u_o
-        msg = self._command.fill(stamp, u_o, u_o)          # of the dropped trial's id (its last command's)
+        u_l, u_r = self.wire.preload(self.side)
+        msg = self._command.fill(stamp, u_l, u_r)          # of the dropped trial's id (its last command's)
         # best effort, and this process is about to go: the preload command is sent a few times over
         # SHUTDOWN_RESEND_S, so that one lost message, or a reader that takes it only after this
         # process (and its shared-memory segment) is gone, does not leave the valves pushed until
@@ -223,7 +232,7 @@ class IlcNode(Node):
             sent = contract.publish(self, self.cmd_pub, msg) or sent
         self.get_logger().warning(f"stopping during trial {k} (sample {sample}): aborted, nothing "
                                   f"learned or stored; {'sent' if sent else 'could not send'} the preload command "
-                                  f"{u_o} V ({SHUTDOWN_RESENDS} times over {SHUTDOWN_RESEND_S * 1e3:.0f} ms)")
+                                  f"{u_l} V ({SHUTDOWN_RESENDS} times over {SHUTDOWN_RESEND_S * 1e3:.0f} ms)")
 
 
 def main(args=None):

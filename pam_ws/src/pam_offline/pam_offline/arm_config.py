@@ -183,6 +183,19 @@ class ArmConfig:
             values.update({f"joints.{name}.{k}": v for k, v in cfg.section_values()["limits"].items()})
         return values
 
+    def ilc_parameter_values(self, keys, per_joint) -> dict:
+        """The ILC node's parameters of this arm (pam_ilc.arm_wire): ``keys`` (the names the node
+        declares) from joint 0's settings, ``joints``, and each joint's ``joints.<name>.<key>`` for
+        the names ``per_joint`` (its valves, limits, gains) from its own."""
+        mine = [c.parameter_values() for c in self.joints]
+        if len({c.controller for c in self.joints}) != 1:
+            raise ConfigError(f"joints run {self.controller}: the ILC node of an arm runs one law on every joint")
+        values = {k: mine[0][k] for k in keys if k in mine[0]}
+        values["joints"] = ",".join(self.names)
+        for name, v in zip(self.names, mine):
+            values.update({f"joints.{name}.{k}": v[k] for k in per_joint})
+        return values
+
     def check_reach(self, first_trial: int = 0, trials: int | None = None) -> None:
         """Every joint's references of the run within that joint's reach (ConfigError naming the joint)."""
         for j, cfg in enumerate(self.joints):

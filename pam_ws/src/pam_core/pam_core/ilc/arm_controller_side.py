@@ -112,6 +112,7 @@ class ArmControllerSide(ControllerSide):
     @staticmethod
     def _record_figures(rec) -> tuple:
         entry = rec.entry()
+        entry["filled_samples"] = max(r.entry["filled_samples"] for r in rec.joints)   # the most of any joint's
         return entry, entry["J"]
 
     # -- the stores, one per joint ---------------------------------------------------------------------
