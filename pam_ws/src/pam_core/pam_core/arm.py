@@ -41,7 +41,7 @@ from pam_core import sections
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
-from pam_core.ilc.trial_runner import TrialRecord, TrialRunner
+from pam_core.ilc.trial_runner import TrialRunner
 from pam_core.params import quote
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
