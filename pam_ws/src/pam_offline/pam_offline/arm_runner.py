@@ -52,6 +52,12 @@ def joint_summaries(cfg: ArmConfig, summary: dict) -> list[dict]:
     return out
 
 
+def write_joint_summaries(out_dir: str, cfg: ArmConfig, summary: dict) -> None:
+    """OUT/joints/<joint>/summary.json of every joint (joint_summaries) for the arm's ``summary``."""
+    for name, joint_summary in zip(cfg.names, joint_summaries(cfg, summary)):
+        write_summary(joint_folder(out_dir, name), joint_summary)
+
+
 def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format: str = "npz", progress=None,
                        keep_records: bool = False):
     """cfg.trials trials of the arm.  Writes the results folder of the module docstring when
@@ -78,7 +84,6 @@ def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format:
     summary["wall_s"] = time.perf_counter() - t0
     if out_dir:
         with stop_on_write_failure(out_dir, summary):
-            for name, joint_summary in zip(cfg.names, joint_summaries(cfg, summary)):
-                write_summary(joint_folder(out_dir, name), joint_summary)
+            write_joint_summaries(out_dir, cfg, summary)
         write_summary(out_dir, summary)
     return summary, arm, records
