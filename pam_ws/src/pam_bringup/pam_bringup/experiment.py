@@ -178,7 +178,7 @@ GRAPH_SETTLE_S = 30.0
 class Driver:
     """Watches the contract topics of one experiment and asks for trials."""
 
-    def __init__(self, node_name: str = "pam_experiment"):
+    def __init__(self, node_name: str = "pam_experiment", arm: bool = False):
         import rclpy
         from rclpy.experimental import EventsExecutor
         from std_msgs.msg import Float64MultiArray
@@ -198,6 +198,7 @@ class Driver:
         self.executor = EventsExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.summaries, self.traces, self.loops, self.statuses = {}, {}, {}, []
+        self.arm_summaries = {}         # an arm's entries (pam/trial/arm_summary), by k
         from pam_core.refusals import RefusalLog
         self.refusals = RefusalLog(contract.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
                                                                                file=sys.stderr, flush=True))
@@ -210,6 +211,11 @@ class Driver:
         self.node.create_subscription(contract.TYPES[contract.TRIAL_STATUS], contract.TRIAL_STATUS, self._on_status,
                                       contract.RECORD_QOS)
         self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
+        if arm:                         # an arm's ILC node: the whole entry, per joint (no trace)
+            from std_msgs.msg import String
+
+            from pam_ilc.arm_wire import ARM_SUMMARY
+            self.node.create_subscription(String, ARM_SUMMARY, self._on_arm_summary, contract.RECORD_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
         self._run_client = self._run_result = None      # pam/run_trials: the client, the last goal's result
@@ -228,6 +234,15 @@ class Driver:
         s = self._record(self.records.summary_from, msg, "trial summary")
         if s is not None:
             self.summaries[s["k"]] = s
+
+    def _on_arm_summary(self, msg):
+        s = self._record(self.contract.json_from, msg, "arm trial summary")
+        if s is None:
+            return
+        if not isinstance(s.get("k"), int) or not isinstance(s.get("joints"), list):
+            self.refusals.refuse("arm trial summary", "record", "an arm's entry needs an integer k and joints")
+            return
+        self.arm_summaries[s["k"]] = s
 
     def _on_loop(self, msg):
         s = self._record(self.records.plant_loop_from, msg, "plant loop record")
@@ -584,9 +599,13 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     from pam_contract.records import summary_loop
     from pam_core.strict_json import number
     from pam_offline.runner import add_trial, summary_header, write_trace
+    from pam_bringup import arm_experiment
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
+    arm = arm_experiment.is_arm(cfg)     # an arm: pam_offline's arm layout, no traces (pam_bringup.arm_experiment)
+    if arm:
+        arm_experiment.check_arm_run(mode, plant, via_action)
     check_rate(cfg, rate_hz)
     cfg.check_reach(first_trial)        # every trial's reference, before any node starts
     if plant not in PLANTS:
@@ -608,7 +627,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         if claim is not None:
             claim.release()
         raise
-    params = node_parameters(cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
+    params = (arm_experiment.arm_node_parameters if arm else node_parameters)(
+        cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
     if via_action:                      # the goal asks for every trial
         params["ilc_node"]["auto_advance"] = False
     if rig is not None:                 # the rig's driver is the plant the reference node's guard expects
@@ -618,7 +638,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     if not sim_plant:
         params.pop("plant_node")        # the rig's drivers have their own parameters
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
-    summary = summary_header(cfg)
+    summary = arm_experiment.arm_header(cfg) if arm else summary_header(cfg)
     summary["mode"] = mode
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
@@ -639,7 +659,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                             placement=placement)
         if live is not None:
             bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
-        driver = Driver()
+        driver = Driver(arm=arm)
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
         summary["scheduling"] = scheduling(procs)
         if priority > 0 and mode == "realtime":
@@ -680,7 +700,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             driver.request_trial()
         for done, k in enumerate(ks, start=1):
             def have(k=k):
-                return k in driver.summaries and k in driver.traces
+                return k in driver.summaries and k in (driver.arm_summaries if arm else driver.traces)
             if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k)), per_trial,
                                      watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
@@ -688,7 +708,16 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                 raise RuntimeError(driver.run_ended_without(k))
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
-            entry = trial_entry(driver, k, per_trial, watched)
+            entry = trial_entry(driver, k, per_trial, watched, driver.arm_summaries if arm else None)
+            if arm:
+                entry.pop("weights", None)
+                arm_experiment.add_arm_trial(out_dir, cfg, summary, entry)     # summary.json after every trial, whole
+                if not quiet:
+                    print(progress_line(done, len(ks), entry, time.monotonic() - t0, None), file=stream, flush=True)
+                stop = not_stored_stop(entry)
+                if stop:
+                    raise TrialNotStored(stop)
+                continue
             cols = driver.traces[k]
             ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
             trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
@@ -712,6 +741,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         summary["wall_s"] = wall
         summary["speed_vs_realtime"] = cfg.trials * cfg.spec.T / wall
         summary["cpu"] = {p.name: (p.cpu_seconds() - cpu0[p.name]) / wall for p in procs}
+        if arm:                         # every joint's summary.json with the run's wall time, as pam_offline's
+            from pam_offline.arm_runner import write_joint_summaries
+            write_joint_summaries(out_dir, cfg, summary)
     except BaseException as exc:
         summary["stopped_early"] = f"{type(exc).__name__}: {exc}"    # the trials so far are kept
         raise
@@ -749,15 +781,16 @@ def first_trial_of(args) -> int:
     return max(ks) + 1 if ks else 0
 
 
-def trial_entry(driver, k: int, timeout: float, procs=()) -> dict:
-    """The summary.json entry of trial k: the controller's summary with the one verdict of
+def trial_entry(driver, k: int, timeout: float, procs=(), entries: dict | None = None) -> dict:
+    """The summary.json entry of trial k: the controller's summary (``entries[k]`` when given: an
+    arm's entry, its aggregate's status the verdict's) with the one verdict of
     pam_core.trial_lifecycle.trial_verdict over it and the lifecycle's end of k (waited for up to
     ``timeout`` s; not heard when a later trial's status came first or the time ran out)."""
     from pam_core.trial_lifecycle import NOT_HEARD, end_of, trial_verdict
 
     driver.spin_until(lambda: end_of(driver.statuses, k) is not None, timeout, procs)
     end = end_of(driver.statuses, k)
-    entry = dict(driver.summaries[k])
+    entry = dict((driver.summaries if entries is None else entries)[k])
     entry.update(trial_verdict(entry, None if end in (None, NOT_HEARD) else end))
     return entry
 
@@ -765,8 +798,9 @@ def trial_entry(driver, k: int, timeout: float, procs=()) -> dict:
 def main(argv=None) -> int:
     from pam_core import results_folder
     from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
-    from pam_offline.config import load_config
+    from pam_offline.arm_config import load_arm_config
     from pam_core.ilc.controllers import controller_names
+    from pam_bringup.arm_experiment import check_arm_run, is_arm
 
     ap = argparse.ArgumentParser(prog="pam_experiment", description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=None)
@@ -774,7 +808,8 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", choices=MODES, default="realtime")
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--out", required=True, help="output folder (summary.json, traces/, weights/, logs/)")
-    ap.add_argument("--config", default=None, help="experiment YAML (the pam_offline format)")
+    ap.add_argument("--config", default=None, help="experiment YAML (the pam_offline format; an arm's "
+                    "joints: list runs in lockstep, docs/arm.md)")
     ap.add_argument("--trajectories", default=None, help="'paper' or a trajectory-set YAML")
     ap.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter")
     ap.add_argument("--T", type=float, default=None, help="trial length (s), overrides the config")
@@ -811,17 +846,21 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         check_cpu_latency_us(args.cpu_latency_us)
-        cfg = load_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
-                          controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        cfg = load_arm_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
+                              controller_params=parse_sets(args.set), trajectories=args.trajectories)
+        if is_arm(cfg):
+            check_arm_run(args.mode, args.plant, args.via_action, args.resume or args.first_trial is not None)
         if args.T is not None or args.rate_hz is not None:
             from pam_core.ilc.controllers import TrialSpec
             from pam_core.ilc.trial import trial_size_check
             dt = 1.0 / args.rate_hz if args.rate_hz else cfg.spec.dt
-            # before the grid is built: a tiny dt must be refused, not allocated
-            trial_size_check(args.T if args.T is not None else cfg.spec.T, dt, cfg.controller, cfg.controller_params)
-            cfg.spec = TrialSpec(T=args.T if args.T is not None else cfg.spec.T, dt=dt,
-                                 t_delta=cfg.spec.t_delta, b_eps=cfg.spec.b_eps)
-            cfg.validate()
+            for joint in cfg.joints if is_arm(cfg) else [cfg]:      # an arm: one trial, every joint's
+                # before the grid is built: a tiny dt must be refused, not allocated
+                trial_size_check(args.T if args.T is not None else joint.spec.T, dt, joint.controller,
+                                 joint.controller_params)
+                joint.spec = TrialSpec(T=args.T if args.T is not None else joint.spec.T, dt=dt,
+                                       t_delta=joint.spec.t_delta, b_eps=joint.spec.b_eps)
+                joint.validate()
         first = first_trial_of(args)
         cfg.check_reach(first)          # the references of this run's trials, before OUT is touched
         if not args.resume:             # learned weights are never deleted: the ILC node archives them
