@@ -8,7 +8,8 @@ RESULTS_DIR (pam_offline on a ``joints:`` config: docs/arm.md) gives the arm's r
 joint's own report in DIR/joints/<joint>/ (pam_report.arm_report).  Writes
 DIR/index.html and DIR/*.png (DIR defaults to RESULTS_DIR/report; a folder of another tool's
 results is refused, pam_core.results_folder), each whole or not at all.  Exit status 0; 1 when a
-chosen trial has no trace or a trial's status is not one the stack writes (flagged in the report and
+chosen trial has no trace (unless summary.json's ``traces`` says the run wrote none: an arm's
+pam_experiment) or a trial's status is not one the stack writes (flagged in the report and
 on stderr); 2 for results that cannot be read or a bad option; 4 when a write fails (a full disk:
 one line naming the file).
 """
@@ -159,6 +160,11 @@ def report_arm(args, main_run, t0: float) -> int:
         print(f"[report] {os.path.join(args.results_dir, 'joints', name)}: no such folder; that joint has no "
               "report of its own", file=sys.stderr)
     no_trace = [(name, k) for name, run in runs.items() for k in ks if run.trace(k) is None]
+    traceless = main_run.summary.get("traces")      # a run that writes no traces says so (pam_experiment on an arm)
+    if isinstance(traceless, str) and no_trace:
+        print(f"[report] no traces ({traceless}): each joint's report has its learning figures only",
+              file=sys.stderr)
+        no_trace = []
     for name, k in no_trace:
         print(f"[report] {name} trial k={k}: no trace in {os.path.join(joint_folder(args.results_dir, name), 'traces')}"
               ", skipped", file=sys.stderr)
