@@ -25,6 +25,10 @@ more reader of every period's two messages (docs/observability.md, "Every experi
 SIGKILL); their logs are in DIR/logs.  A write that fails (its own or the recorder's) stops the run
 the same way: one line ``[pam_experiment] stopped: cannot write <path>: <cause>``, exit status 4
 (pam_core.durable.EXIT_WRITE_FAILED), summary.json holding the trials before it (docs/tools.md).
+
+An arm's YAML (a ``joints:`` list, pam_offline.arm_config) runs in lockstep only, each trial's record
+the arm's entry on pam/trial/arm_summary, in pam_offline's arm layout without traces
+(pam_bringup.arm_experiment, docs/arm.md).
 """
 from __future__ import annotations
 
