@@ -92,3 +92,20 @@ def test_what_pam_experiment_does_not_run_on_an_arm_is_refused_in_one_line(tmp_p
     done = run("pam_experiment", "--config", three_joint_arm(tmp_path), *extra, "--out", str(out), timeout=60.0)
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert "an arm" in done.stderr and not out.exists()
+
+
+def test_a_joints_summary_that_cannot_be_written_stops_the_arm_with_every_summary_at_the_trials_before(tmp_path):
+    import subprocess
+
+    out = tmp_path / "out"
+    env = {**os.environ, "PAM_WRITE_FAULTS": f"{out}/joints/{JOINTS[1]}/summary.json#2+=ENOSPC"}
+    done = subprocess.run(["pam_experiment", "--config", three_joint_arm(tmp_path), "--mode", "lockstep",
+                           "--out", str(out), "--no-record", "--quiet"], capture_output=True, text=True,
+                          timeout=240.0, stdin=subprocess.DEVNULL, env=env)
+    assert done.returncode == 4, done.stderr[-2000:]
+    assert done.stderr.strip().splitlines()[-1] == (f"[pam_experiment] stopped: cannot write {out}/joints/{JOINTS[1]}"
+                                                    "/summary.json: No space left on device")
+    arm = load(str(out), "summary.json")
+    assert [t["k"] for t in arm["trials"]] == [0] and arm["stopped_early"].startswith("WriteFailed")
+    for name in JOINTS:         # the joint written before the failing one went back to trial 0 too
+        assert [t["k"] for t in load(str(out), "joints", name, "summary.json")["trials"]] == [0], name

@@ -75,9 +75,18 @@ def arm_header(cfg) -> dict:
 
 def add_arm_trial(out_dir: str, cfg, summary: dict, entry: dict) -> None:
     """The arm's trial ``entry`` into ``summary``: every joint's summary.json, then the arm's (each
-    written whole; the arm's holds the trials before this one when a write fails)."""
+    written whole).  When a write fails (WriteFailed, raised on), ``summary`` keeps the trials before
+    this one and every joint's summary.json is written back to them, as far as the disk lets it: the
+    folder does not hold a trial in some joints that the arm's summary.json lacks."""
     from pam_offline.arm_runner import write_joint_summaries
     from pam_offline.runner import add_trial
 
-    write_joint_summaries(out_dir, cfg, {**summary, "trials": summary["trials"] + [entry]})
-    add_trial(out_dir, summary, entry)
+    try:
+        write_joint_summaries(out_dir, cfg, {**summary, "trials": summary["trials"] + [entry]})
+        add_trial(out_dir, summary, entry)
+    except durable.WriteFailed:
+        try:
+            write_joint_summaries(out_dir, cfg, summary)
+        except durable.WriteFailed:
+            pass            # the first failure is the news; the joint that failed kept its trials before
+        raise
