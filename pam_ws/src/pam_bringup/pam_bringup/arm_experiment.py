@@ -1,8 +1,8 @@
 """pam_experiment on an arm (an arm YAML of pam_offline.arm_config, docs/arm.md): the three nodes'
-parameters of the arm, what the run accepts of an arm, and its results folder, which is
-pam_offline's arm layout (pam_offline.arm_runner: summary.json with ``joints`` and per trial the
-arm's entry, OUT/joints/<joint>/summary.json a lone joint's) without traces: an arm's ILC node
-publishes none (its entry on pam/trial/arm_summary is what the run records)."""
+parameters of the arm, what the run accepts of an arm, where a resumed arm's run starts, and its
+results folder, which is pam_offline's arm layout (pam_offline.arm_runner: summary.json with
+``joints`` and per trial the arm's entry, OUT/joints/<joint>/summary.json a lone joint's,
+OUT/joints/<joint>/traces/trial_KKK.npz from the ILC node's trace of each joint on pam/ilc/trace)."""
 from __future__ import annotations
 
 import os
@@ -11,9 +11,6 @@ import yaml
 
 from pam_core import durable
 
-# summary.json's word on the traces an arm's run does not write
-NO_TRACES = "none: an arm's ILC node publishes no trace (pam/ilc/trace is one joint's columns)"
-
 
 def is_arm(cfg) -> bool:
     from pam_offline.arm_config import ArmConfig
@@ -21,16 +18,21 @@ def is_arm(cfg) -> bool:
     return isinstance(cfg, ArmConfig)
 
 
-def check_arm_run(mode: str, plant: str = "sim", via_action: bool = False, resume: bool = False) -> None:
-    """ValueError (one line) for what pam_experiment does not run on an arm: realtime (and so a
-    rig's plant), the pam/run_trials action, a resumed run or one from another first trial."""
-    if mode != "lockstep" or plant != "sim":
-        raise ValueError("an arm runs in lockstep only (--mode lockstep, the simulated plant): the realtime "
-                         "figures of an arm are not measured (docs/arm.md)")
+def check_arm_run(mode: str, plant: str = "sim", via_action: bool = False) -> None:
+    """ValueError (one line) for what pam_experiment does not run on an arm: a rig's plant (the
+    serial and Modbus backends drive one joint) and the pam/run_trials action."""
+    if plant != "sim":
+        raise ValueError("an arm runs on the simulated plant only (--plant sim): a rig's drivers of an arm are "
+                         "not part of this stack (docs/arm.md)")
     if via_action:
-        raise ValueError("an arm's trials run through the trial reset service, not --via-action")
-    if resume:
-        raise ValueError("an arm's run starts fresh from trial 0: --resume and --first-trial run one joint")
+        raise ValueError("an arm's trials run through the trial reset service, not --via-action: the action's "
+                         "feedback reads one joint's signals (docs/arm.md)")
+
+
+def traces_note(cfg) -> dict:
+    """summary.json's ``traces`` of an arm's run: what the folder holds and where it came from."""
+    return {"path": "joints/<joint>/traces/trial_KKK.npz", "joints": list(cfg.names),
+            "source": "pam/ilc/trace, one message per joint and trial (its rows <joint>.<field>)"}
 
 
 def ilc_keys(controller: str) -> tuple[list, list]:
@@ -65,22 +67,110 @@ def arm_node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_tria
 
 def arm_header(cfg) -> dict:
     """summary.json's header of an arm's run: pam_offline's (arm_runner.arm_summary_header), the
-    nodes' law on the exact path, and ``traces`` (NO_TRACES)."""
+    nodes' law on the exact path, and ``traces`` (traces_note)."""
     from pam_offline.arm_runner import arm_summary_header
 
     head = arm_summary_header(cfg)
-    head["traces"] = NO_TRACES
+    head["traces"] = traces_note(cfg)
     return head
 
 
-def add_arm_trial(out_dir: str, cfg, summary: dict, entry: dict) -> None:
-    """The arm's trial ``entry`` into ``summary``: every joint's summary.json, then the arm's (each
-    written whole).  When a write fails (WriteFailed, raised on), ``summary`` keeps the trials before
-    this one and every joint's summary.json is written back to them, as far as the disk lets it: the
-    folder does not hold a trial in some joints that the arm's summary.json lacks."""
-    from pam_offline.arm_runner import write_joint_summaries
-    from pam_offline.runner import add_trial
+# -- a resumed arm: from the trial every joint stored, with the trials summary.json holds ----------
+def resume_first_trial(out_dir: str, names) -> int:
+    """The trial after the newest every joint stored in OUT/weights/<joint>/ (0 when none has
+    any); ValueError (one line, naming each joint's) when the joints' newest trials differ, as the
+    ILC node's ArmControllerSide refuses them."""
+    from pam_core.arm import joint_label
+    from pam_core.ilc.weights_store import FILE_RE
 
+    newest = []
+    for name in names:
+        folder = os.path.join(out_dir, "weights", name)
+        ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(folder) if os.path.isdir(folder) else []) if m]
+        newest.append(max(ks) if ks else None)
+    if len(set(newest)) != 1:
+        held = ", ".join(f"{joint_label(j, n)}: {'none' if k is None else f'trial {k}'}"
+                         for j, (n, k) in enumerate(zip(names, newest)))
+        raise ValueError(f"--resume: the joints' newest stored trials in {os.path.join(out_dir, 'weights')} differ "
+                         f"({held}); an arm resumes from a trial every joint stored")
+    return 0 if newest[0] is None else newest[0] + 1
+
+
+def _run_settings(config: dict) -> dict:
+    """An arm's config (ArmConfig.describe, as summary.json holds it) without its trial counts."""
+    from pam_core import strict_json
+
+    out = strict_json.loads(strict_json.dumps(config))
+    out.pop("trials", None)
+    for joint in out.get("joints") or []:
+        joint.pop("trials", None)
+    return out
+
+
+def earlier_trials(out_dir: str, cfg, first_trial: int) -> list:
+    """The entries of OUT/summary.json before ``first_trial``, that a resumed arm's summary.json
+    carries on (none without a summary.json); ValueError (one line) when that file is not readable
+    or is another arm's run (other joints or settings)."""
+    from pam_core import strict_json
+
+    path = os.path.join(out_dir, "summary.json")
+    if not os.path.exists(path):
+        return []
+    try:
+        with open(path, encoding="utf-8") as fh:
+            old = strict_json.loads(fh.read())
+        trials = [t for t in old["trials"] if isinstance(t, dict) and int(t["k"]) < first_trial]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"--resume: {path} is not an arm's summary.json ({type(exc).__name__}: {exc})") from None
+    if old.get("joints") != list(cfg.names) or _run_settings(old.get("config") or {}) != _run_settings(cfg.describe()):
+        raise ValueError(f"--resume: {path} is another run's (its joints or settings differ from this arm's); "
+                         "resume with the settings it ran")
+    return trials
+
+
+# -- a trial's record: every joint's trace, the loop figures, the summaries ------------------------
+def joint_traces(cfg, entry: dict, columns: dict) -> dict:
+    """{joint: its offline trace of the trial} from the ILC node's trace columns of each joint
+    (pam/ilc/trace): pam_core.ilc.trial.make_trace over the joint's own reference of trial k and
+    its x1(0), as pam_offline's arm runner writes it."""
+    from pam_core.ilc.trial import make_trace
+    from pam_core.strict_json import number
+
+    k, out = entry["k"], {}
+    for name, joint_cfg, joint_entry in zip(cfg.names, cfg.joints, entry["joints"]):
+        cols, spec = columns[name], joint_cfg.spec
+        ref = joint_cfg.trajectories.samples(k, spec.T, spec.dt)
+        out[name] = make_trace(spec, ref, number(joint_entry["x1_0"]), cols["x1"], cols["x2"], cols["u"],
+                               cols["u_l"], cols["u_r"])
+    return out
+
+
+def e1_at_missed_run(traces: dict, loop: dict):
+    """The worst joint's max |e1| over the trial's longest run of missed deadlines and after it
+    (pam_bringup.experiment.e1_at_missed_run of each joint's trace), None without a miss."""
+    from pam_bringup.experiment import e1_at_missed_run as of_joint
+
+    values = [v for v in (of_joint(t, loop) for t in traces.values()) if v is not None]
+    return max(values) if values else None
+
+
+def add_arm_trial(out_dir: str, cfg, summary: dict, entry: dict, columns: dict, loop=None,
+                  realtime: bool = False) -> None:
+    """The arm's trial ``entry`` into the folder: every joint's trace (``columns`` by joint), with
+    ``realtime`` the plant's loop figures as ``loop`` (as a lone joint's entry has them), every
+    joint's summary.json, then the arm's (each written whole).  When a write fails (WriteFailed,
+    raised on), ``summary`` keeps the trials before this one and every joint's summary.json is
+    written back to them, as far as the disk lets it: the folder does not hold a trial in some
+    joints that the arm's summary.json lacks."""
+    from pam_contract.records import summary_loop
+    from pam_offline.arm_runner import joint_folder, write_joint_summaries
+    from pam_offline.runner import add_trial, write_trace
+
+    traces = joint_traces(cfg, entry, columns)
+    if realtime:
+        entry["loop"] = summary_loop(loop, e1_at_missed_run(traces, loop)) if loop else None
+    for name, trace in traces.items():
+        write_trace(joint_folder(out_dir, name), entry["k"], trace)
     try:
         write_joint_summaries(out_dir, cfg, {**summary, "trials": summary["trials"] + [entry]})
         add_trial(out_dir, summary, entry)
@@ -90,3 +180,8 @@ def add_arm_trial(out_dir: str, cfg, summary: dict, entry: dict) -> None:
         except durable.WriteFailed:
             pass            # the first failure is the news; the joint that failed kept its trials before
         raise
+
+
+def has_trial(driver, cfg, k: int) -> bool:
+    """Whether the driver has heard all of trial k of the arm: its entry and every joint's trace."""
+    return k in driver.arm_summaries and set(driver.joint_traces.get(k, ())) == set(cfg.names)

@@ -26,8 +26,8 @@ SIGKILL); their logs are in DIR/logs.  A write that fails (its own or the record
 the same way: one line ``[pam_experiment] stopped: cannot write <path>: <cause>``, exit status 4
 (pam_core.durable.EXIT_WRITE_FAILED), summary.json holding the trials before it (docs/tools.md).
 
-An arm's YAML (a ``joints:`` list, pam_offline.arm_config) runs in lockstep only, each trial's record
-the arm's entry on pam/trial/arm_summary, in pam_offline's arm layout without traces
+An arm's YAML (a ``joints:`` list, pam_offline.arm_config) runs on the simulated plant, each trial's
+record the arm's entry on pam/trial/arm_summary and every joint's trace, in pam_offline's arm layout
 (pam_bringup.arm_experiment, docs/arm.md).
 """
 from __future__ import annotations
@@ -180,9 +180,10 @@ def start_nodes(params_file: str, env: dict, log_dir: str, extra_args=(), nodes=
 # participant lease (20 s), the time a node killed with kill -9 stays in the graph
 GRAPH_SETTLE_S = 30.0
 class Driver:
-    """Watches the contract topics of one experiment and asks for trials."""
+    """Watches the contract topics of one experiment and asks for trials (``arm``: an arm's joint
+    names; its entries and every joint's traces are kept too)."""
 
-    def __init__(self, node_name: str = "pam_experiment", arm: bool = False):
+    def __init__(self, node_name: str = "pam_experiment", arm=()):
         import rclpy
         from rclpy.experimental import EventsExecutor
         from std_msgs.msg import Float64MultiArray
@@ -203,6 +204,7 @@ class Driver:
         self.executor.add_node(self.node)
         self.summaries, self.traces, self.loops, self.statuses = {}, {}, {}, []
         self.arm_summaries = {}         # an arm's entries (pam/trial/arm_summary), by k
+        self.arm, self.joint_traces = tuple(arm), {}        # an arm's traces: {k: {joint: columns}}
         from pam_core.refusals import RefusalLog
         self.refusals = RefusalLog(contract.BAD_KINDS, log=lambda level, text: print(f"[{node_name}] {text}",
                                                                                file=sys.stderr, flush=True))
@@ -214,8 +216,9 @@ class Driver:
         # start of k+1 come milliseconds apart, and a one-deep reader would lose the end while busy
         self.node.create_subscription(contract.TYPES[contract.TRIAL_STATUS], contract.TRIAL_STATUS, self._on_status,
                                       contract.RECORD_QOS)
-        self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace, contract.TRACE_QOS)
-        if arm:                         # an arm's ILC node: the whole entry, per joint (no trace)
+        self.node.create_subscription(Float64MultiArray, contract.TRIAL_TRACE, self._on_trace,
+                                      contract.trace_qos(len(self.arm) or 1))
+        if arm:                         # an arm's ILC node: the whole entry, per joint
             from std_msgs.msg import String
 
             from pam_ilc.arm_wire import ARM_SUMMARY
@@ -266,8 +269,16 @@ class Driver:
             self.statuses.append(s)
 
     def _on_trace(self, msg):
-        k, cols = self.contract.trace_from(msg)
-        self.traces[k] = cols
+        got = self._record(self.contract.joint_trace_from, msg, "trace")
+        if got is None:
+            return
+        k, joint, cols = got
+        if joint is None:
+            self.traces[k] = cols
+        elif joint in self.arm:         # a joint of this arm: one message per joint
+            self.joint_traces.setdefault(k, {})[joint] = cols
+        else:
+            self.refusals.refuse("trace", "names", f"a trace of joint {joint!r}, not of this stack's joints")
 
     def spin_until(self, predicate, timeout: float, procs=()) -> bool:
         deadline = time.monotonic() + timeout
@@ -607,11 +618,13 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
-    arm = arm_experiment.is_arm(cfg)     # an arm: pam_offline's arm layout, no traces (pam_bringup.arm_experiment)
+    arm = arm_experiment.is_arm(cfg)     # an arm: pam_offline's arm layout (pam_bringup.arm_experiment)
     if arm:
         arm_experiment.check_arm_run(mode, plant, via_action)
     check_rate(cfg, rate_hz)
     cfg.check_reach(first_trial)        # every trial's reference, before any node starts
+    # a resumed arm's summary.json carries on the trials it holds (one joint's starts afresh)
+    earlier = arm_experiment.earlier_trials(out_dir, cfg, first_trial) if arm and not fresh else []
     if plant not in PLANTS:
         raise ValueError(f"plant must be one of {PLANTS}")
     check_cpu_latency_us(cpu_latency_us)        # before the domain claim: nothing to release yet
@@ -643,6 +656,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         params.pop("plant_node")        # the rig's drivers have their own parameters
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
     summary = arm_experiment.arm_header(cfg) if arm else summary_header(cfg)
+    summary["trials"] += earlier
     summary["mode"] = mode
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
@@ -663,7 +677,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
                             placement=placement)
         if live is not None:
             bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
-        driver = Driver(arm=arm)
+        driver = Driver(arm=cfg.names if arm else ())
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
         summary["scheduling"] = scheduling(procs)
         if priority > 0 and mode == "realtime":
@@ -704,7 +718,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             driver.request_trial()
         for done, k in enumerate(ks, start=1):
             def have(k=k):
-                return k in driver.summaries and k in (driver.arm_summaries if arm else driver.traces)
+                return k in driver.summaries and (arm_experiment.has_trial(driver, cfg, k) if arm else k in driver.traces)
             if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k)), per_trial,
                                      watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
@@ -713,25 +727,21 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
             entry = trial_entry(driver, k, per_trial, watched, driver.arm_summaries if arm else None)
-            if arm:
-                entry.pop("weights", None)
-                arm_experiment.add_arm_trial(out_dir, cfg, summary, entry)     # summary.json after every trial, whole
-                if not quiet:
-                    print(progress_line(done, len(ks), entry, time.monotonic() - t0, None), file=stream, flush=True)
-                stop = not_stored_stop(entry)
-                if stop:
-                    raise TrialNotStored(stop)
-                continue
-            cols = driver.traces[k]
-            ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
-            trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"], cols["u_l"], cols["u_r"])
-            write_trace(out_dir, k, trace)
             entry.pop("weights", None)
             loop = driver.loops.get(k) if mode == "realtime" else None
-            if mode == "realtime":
-                # "missed": periods the plant ran on the previous command (samples - on time)
-                entry["loop"] = summary_loop(loop, e1_at_missed_run(trace, loop)) if loop else None
-            add_trial(out_dir, summary, entry)      # summary.json after every trial, whole
+            if arm:                     # every joint's trace and summary.json, then the arm's
+                arm_experiment.add_arm_trial(out_dir, cfg, summary, entry, driver.joint_traces.pop(k), loop,
+                                             mode == "realtime")
+            else:
+                cols = driver.traces[k]
+                ref = cfg.trajectories.samples(k, cfg.spec.T, cfg.spec.dt)
+                trace = make_trace(cfg.spec, ref, number(entry["x1_0"]), cols["x1"], cols["x2"], cols["u"],
+                                   cols["u_l"], cols["u_r"])
+                write_trace(out_dir, k, trace)
+                if mode == "realtime":
+                    # "missed": periods the plant ran on the previous command (samples - on time)
+                    entry["loop"] = summary_loop(loop, e1_at_missed_run(trace, loop)) if loop else None
+                add_trial(out_dir, summary, entry)      # summary.json after every trial, whole
             if not quiet:
                 print(progress_line(done, len(ks), entry, time.monotonic() - t0, loop), file=stream, flush=True)
             stop = not_stored_stop(entry)
@@ -772,13 +782,17 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     return summary
 
 
-def first_trial_of(args) -> int:
+def first_trial_of(args, arm=None) -> int:
     """k of the run's first trial: --first-trial, else 0, or with --resume the trial after the newest
-    weights in OUT/weights."""
+    weights in OUT/weights (an arm, ``arm`` its joint names: the newest every joint stored in
+    OUT/weights/<joint>/, pam_bringup.arm_experiment.resume_first_trial)."""
     if args.first_trial is not None:
         return args.first_trial
     if not args.resume:
         return 0
+    if arm is not None:
+        from pam_bringup.arm_experiment import resume_first_trial
+        return resume_first_trial(args.out, arm)
     from pam_core.ilc.weights_store import FILE_RE
     wdir = os.path.join(args.out, "weights")
     ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(wdir) if os.path.isdir(wdir) else []) if m]
@@ -804,6 +818,7 @@ def main(argv=None) -> int:
     from pam_offline.cli import final_summary, parse_sets, prepare_out, print_final
     from pam_offline.arm_config import load_arm_config
     from pam_core.ilc.controllers import controller_names
+    from pam_bringup import arm_experiment
     from pam_bringup.arm_experiment import check_arm_run, is_arm
 
     ap = argparse.ArgumentParser(prog="pam_experiment", description=__doc__.split("\n\n")[0])
@@ -813,7 +828,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--out", required=True, help="output folder (summary.json, traces/, weights/, logs/)")
     ap.add_argument("--config", default=None, help="experiment YAML (the pam_offline format; an arm's "
-                    "joints: list runs in lockstep, docs/arm.md)")
+                    "joints: list, docs/arm.md)")
     ap.add_argument("--trajectories", default=None, help="'paper' or a trajectory-set YAML")
     ap.add_argument("--set", action="append", metavar="NAME=VALUE", help="controller parameter")
     ap.add_argument("--T", type=float, default=None, help="trial length (s), overrides the config")
@@ -853,7 +868,7 @@ def main(argv=None) -> int:
         cfg = load_arm_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                               controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if is_arm(cfg):
-            check_arm_run(args.mode, args.plant, args.via_action, args.resume or args.first_trial is not None)
+            check_arm_run(args.mode, args.plant, args.via_action)
         if args.T is not None or args.rate_hz is not None:
             from pam_core.ilc.controllers import TrialSpec
             from pam_core.ilc.trial import trial_size_check
@@ -865,8 +880,10 @@ def main(argv=None) -> int:
                 joint.spec = TrialSpec(T=args.T if args.T is not None else joint.spec.T, dt=dt,
                                        t_delta=joint.spec.t_delta, b_eps=joint.spec.b_eps)
                 joint.validate()
-        first = first_trial_of(args)
+        first = first_trial_of(args, cfg.names if is_arm(cfg) else None)
         cfg.check_reach(first)          # the references of this run's trials, before OUT is touched
+        if is_arm(cfg) and args.resume:     # summary.json must be this arm's run
+            arm_experiment.earlier_trials(args.out, cfg, first)
         if not args.resume:             # learned weights are never deleted: the ILC node archives them
             prepare_out(args.out, args.force, keep=("weights",), tool="pam_experiment")
         else:                           # resumed where this command wrote before, never in another tool's folder

@@ -67,6 +67,16 @@ RECORD_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=
 # Per-trial traces (hundreds of kB each): reliable, not kept.
 TRACE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
+
+
+def trace_qos(joints: int = 1) -> QoSProfile:
+    """The trace topic's QoS for a stack of ``joints`` joints: TRACE_QOS, its depth at least two
+    trials' traces (an arm publishes one per joint at each trial's end: none may be pushed out of a
+    writer's or reader's history before it was taken)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=max(TRACE_QOS.depth, 2 * int(joints)),
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
@@ -724,17 +734,20 @@ def json_from(msg_or_text) -> dict:
 
 
 # -- the per-trial trace ---------------------------------------------------------------------
-def trace_msg(k: int, columns: dict) -> Float64MultiArray:
+def trace_msg(k: int, columns: dict, joint: str | None = None) -> Float64MultiArray:
     """The samples of trial k as the controller computed them: rows TRACE_SIGNALS, one column per
     sample: the measured x1, x2 it was given, its u and valve voltages, and the reference x1d, x2d,
     dx2d of those samples (with the summary's x1_0, all a replay needs: pam_core.ilc.replay).
 
-    layout.dim[0].label = "fields:x1,x2,u,u_l,u_r,x1d,x2d,dx2d", layout.dim[1].label = "trial:<k>"."""
+    layout.dim[0].label = "fields:x1,x2,u,u_l,u_r,x1d,x2d,dx2d", layout.dim[1].label = "trial:<k>".
+    An arm's joint (``joint``, its name): one message per joint, its rows named as the signals name
+    them, "fields:<joint>.x1,<joint>.x2,...,<joint>.dx2d" (joint_trace_from)."""
     rows = [np.asarray(columns[f], dtype=float) for f in TRACE_SIGNALS]
     n = len(rows[0])
+    names = TRACE_SIGNALS if joint is None else [f"{joint}.{f}" for f in TRACE_SIGNALS]
     msg = Float64MultiArray()
     msg.layout.dim = [
-        MultiArrayDimension(label="fields:" + ",".join(TRACE_SIGNALS), size=len(rows), stride=len(rows) * n),
+        MultiArrayDimension(label="fields:" + ",".join(names), size=len(rows), stride=len(rows) * n),
         MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n),
     ]
     # the message's own sequence type (array.array of double): taken whole, where a list of floats
@@ -755,6 +768,19 @@ def trace_from(msg: Float64MultiArray):
     if len(names) != d0.size or len(set(names)) != len(names):
         raise BadMessage("names", f"trace names {names} do not match its {d0.size} rows")
     return k, {name: data[j] for j, name in enumerate(names)}
+
+
+def joint_trace_from(msg: Float64MultiArray):
+    """(k, joint, {field: array}) from a trace message: ``joint`` None for one joint's (fields
+    TRACE_SIGNALS), an arm's joint's name for one whose rows are all "<joint>.<field>" of one
+    joint (trace_msg's ``joint``), its fields without the prefix; BadMessage otherwise."""
+    k, cols = trace_from(msg)
+    joints = {name.rpartition(".")[0] for name in cols}
+    fields = {name.rpartition(".")[2] for name in cols}
+    if len(joints) != 1 or fields != set(TRACE_SIGNALS) or len(cols) != len(TRACE_SIGNALS):
+        raise BadMessage("names", f"trace fields {sorted(cols)} are not {','.join(TRACE_SIGNALS)} of one joint")
+    joint = joints.pop()
+    return k, joint or None, {name.rpartition(".")[2]: v for name, v in cols.items()}
 
 
 # -- the controller's signals of every sample, in blocks ------------------------------------------

@@ -10,11 +10,15 @@ and slew limit, state limits and the node's controller's gains; every joint runs
 arm's aggregate entry (one joint's fields: x1_0 NaN, ``reference`` the joints' names comma-separated,
 ``filled_samples`` the most of any joint's), and :data:`ARM_SUMMARY` (std_msgs/String, strict JSON)
 with the whole entry: ``joints``, a lone joint's entry per joint, and ``weights``, a path per joint.
-An arm publishes no pam/ilc/trace (a trace is one joint's columns).
+An arm's trace goes out on pam/ilc/trace as one message per joint before the summaries, its rows
+named ``<joint>.<field>`` (pam_contract.contract.trace_msg's ``joint``), as its signals name them.
 """
 from __future__ import annotations
 
 from dataclasses import replace
+
+from std_msgs.msg import Float64MultiArray, String
+from pam_interfaces.msg import TrialSummary
 
 from pam_contract import contract, records
 from pam_core import sections
@@ -68,6 +72,12 @@ class JointWire:
         return side.valves.u_o, side.valves.u_o
 
     @staticmethod
+    def publishers(node) -> dict:
+        """{topic: publisher} of a trial's end (finished's topics)."""
+        return {contract.TRIAL_SUMMARY: node.create_publisher(TrialSummary, contract.TRIAL_SUMMARY, contract.RECORD_QOS),
+                contract.TRIAL_TRACE: node.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS)}
+
+    @staticmethod
     def finished(f) -> list:
         """[(topic, message)] of a trial's end: its trace and summary."""
         return [(contract.TRIAL_TRACE, contract.trace_msg(f.k, f.columns)),
@@ -97,9 +107,18 @@ class ArmWire:
     def preload(side) -> tuple:
         return side.preload, side.preload
 
-    @staticmethod
-    def finished(f) -> list:
+    def publishers(self, node) -> dict:
+        """{topic: publisher} of a trial's end: the trace's depth holds two trials of every joint."""
+        return {contract.TRIAL_SUMMARY: node.create_publisher(TrialSummary, contract.TRIAL_SUMMARY, contract.RECORD_QOS),
+                contract.TRIAL_TRACE: node.create_publisher(Float64MultiArray, contract.TRIAL_TRACE,
+                                                            contract.trace_qos(len(self.names))),
+                ARM_SUMMARY: node.create_publisher(String, ARM_SUMMARY, contract.RECORD_QOS)}
+
+    def finished(self, f) -> list:
+        """[(topic, message)] of a trial's end: every joint's trace (``f.columns`` by joint), the
+        typed aggregate and the whole entry."""
         joints = f.entry["joints"]
         typed = {k: v for k, v in f.entry.items() if k not in ("joints", "weights")}
         typed.update(x1_0=None, reference=",".join(e["reference"] for e in joints))
-        return [(contract.TRIAL_SUMMARY, records.summary_msg(typed)), (ARM_SUMMARY, contract.json_msg(f.entry))]
+        traces = [(contract.TRIAL_TRACE, contract.trace_msg(f.k, f.columns[name], joint=name)) for name in self.names]
+        return traces + [(contract.TRIAL_SUMMARY, records.summary_msg(typed)), (ARM_SUMMARY, contract.json_msg(f.entry))]

@@ -17,10 +17,10 @@ from dataclasses import replace
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64MultiArray, String
+from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
-from pam_interfaces.msg import TrialStatus, TrialSummary
+from pam_interfaces.msg import TrialStatus
 
 from pam_core import sections
 from pam_core.arm import joint_names
@@ -102,11 +102,7 @@ class IlcNode(Node):
         self.diagnostics = diagnostics.NodeDiagnostics(self, "controller", self._diagnostics, ILC_THRESHOLDS)
         self.cmd_pub = self.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, contract.ILC_STATE, contract.LOOP_QOS)
-        self.record_pubs = {contract.TRIAL_SUMMARY: self.create_publisher(TrialSummary, contract.TRIAL_SUMMARY,
-                                                                          contract.RECORD_QOS)}
-        self.record_pubs[arm_wire.ARM_SUMMARY if names else contract.TRIAL_TRACE] = (
-            self.create_publisher(String, arm_wire.ARM_SUMMARY, contract.RECORD_QOS) if names else
-            self.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS))
+        self.record_pubs = self.wire.publishers(self)        # the trial's end: trace(s) and summary
         self.signals_pub = self.create_publisher(Float64MultiArray, contract.ILC_SIGNALS, contract.RECORD_QOS)
         self._command = self.wire.command                     # the serialized command, filled again every period
         self._command_trial = None                            # the trial id it carries
@@ -191,7 +187,7 @@ class IlcNode(Node):
         """A trial's end: its last signals, trace and summary, its log line; with auto_advance the
         next trial (never after a trial whose learning could not be stored)."""
         self._publish_signals(f.k, f.signals)
-        for topic, msg in self.wire.finished(f):         # the trace (one joint) and the summary
+        for topic, msg in self.wire.finished(f):         # the trace (per joint of an arm) and the summary
             contract.publish(self, self.record_pubs[topic], msg)
         self.side.log(*self.side.end_line(f))      # an error for a trial whose learning could not be stored
         if f.request_next:
