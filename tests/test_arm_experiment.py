@@ -182,7 +182,7 @@ def test_a_short_realtime_run_of_two_joints_completes_with_the_whole_folder(tmp_
 
     joints = JOINTS[:2]
     out = tmp_path / "rt"
-    done = run("pam_experiment", "--config", three_joint_arm(tmp_path, joints, T=1.0), "--mode", "realtime",
+    done = run("pam_experiment", "--config", three_joint_arm(tmp_path, joints, T=1.5), "--mode", "realtime",
                "--out", str(out), "--no-record", "--quiet", timeout=240.0)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
     arm = load(str(out), "summary.json")
@@ -195,4 +195,4 @@ def test_a_short_realtime_run_of_two_joints_completes_with_the_whole_folder(tmp_
         assert own["joint"] == name and [t["k"] for t in own["trials"]] == [0, 1]
         for k in (0, 1):
             trace = load_trace(str(out / "joints" / name / "traces" / f"trial_{k:03d}.npz"))
-            assert len(trace["x1"]) == 1001 and np.all(np.isfinite(trace["x1"]))
+            assert len(trace["x1"]) == 1501 and np.all(np.isfinite(trace["x1"]))
