@@ -150,11 +150,28 @@ def test_an_arms_resume_on_another_arms_folder_is_refused_in_one_line(experiment
     assert "another run's" in done.stderr and load(out, "summary.json") == load(node_out, "summary.json")
 
 
-@pytest.mark.parametrize("extra", [["--mode", "realtime", "--plant", "external"],
-                                   ["--mode", "lockstep", "--via-action"]])
-def test_what_pam_experiment_does_not_run_on_an_arm_is_refused_in_one_line(tmp_path, extra):
+def test_an_arm_via_the_run_trials_action_equals_the_reset_services_run_bit_for_bit(experiment_and_offline,
+                                                                                   tmp_path):
+    node_out, _ = experiment_and_offline
+    out = str(tmp_path / "action")
+    done = run("pam_experiment", "--config", three_joint_arm(tmp_path), "--mode", "lockstep", "--via-action",
+               "--out", out, "--no-record", timeout=240.0)
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
+    feedback = [line for line in done.stdout.splitlines() if "feedback: trial" in line]
+    moving = [line for line in feedback if " running sample " in line and " sample -1/" not in line]
+    assert moving and all("nan" not in line for line in moving), feedback[:5]     # J and margin: the worst joint's
+    got, want = load(out, "summary.json"), load(node_out, "summary.json")
+    keep = ("k", "J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u", "constraint_ok", "status", "saturated", "joints")
+    assert [{key: t[key] for key in keep} for t in got["trials"]] == [{key: t[key] for key in keep}
+                                                                     for t in want["trials"]]
+    assert_traces_equal(out, node_out)
+    assert "signals block refused" not in open(os.path.join(out, "logs", "reference_node.log")).read()
+
+
+def test_a_rigs_plant_is_refused_for_an_arm_in_one_line(tmp_path):
     out = tmp_path / "out"
-    done = run("pam_experiment", "--config", three_joint_arm(tmp_path), *extra, "--out", str(out), timeout=60.0)
+    done = run("pam_experiment", "--config", three_joint_arm(tmp_path), "--mode", "realtime", "--plant", "external",
+               "--out", str(out), timeout=60.0)
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert "an arm" in done.stderr and not out.exists()
 

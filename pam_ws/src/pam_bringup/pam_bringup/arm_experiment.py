@@ -18,15 +18,12 @@ def is_arm(cfg) -> bool:
     return isinstance(cfg, ArmConfig)
 
 
-def check_arm_run(mode: str, plant: str = "sim", via_action: bool = False) -> None:
+def check_arm_run(plant: str) -> None:
     """ValueError (one line) for what pam_experiment does not run on an arm: a rig's plant (the
-    serial and Modbus backends drive one joint) and the pam/run_trials action."""
+    serial and Modbus backends drive one joint)."""
     if plant != "sim":
         raise ValueError("an arm runs on the simulated plant only (--plant sim): a rig's drivers of an arm are "
                          "not part of this stack (docs/arm.md)")
-    if via_action:
-        raise ValueError("an arm's trials run through the trial reset service, not --via-action: the action's "
-                         "feedback reads one joint's signals (docs/arm.md)")
 
 
 def traces_note(cfg) -> dict:

@@ -620,7 +620,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         raise ValueError(f"mode must be one of {MODES}")
     arm = arm_experiment.is_arm(cfg)     # an arm: pam_offline's arm layout (pam_bringup.arm_experiment)
     if arm:
-        arm_experiment.check_arm_run(mode, plant, via_action)
+        arm_experiment.check_arm_run(plant)
     check_rate(cfg, rate_hz)
     cfg.check_reach(first_trial)        # every trial's reference, before any node starts
     # a resumed arm's summary.json carries on the trials it holds (one joint's starts afresh)
@@ -868,7 +868,7 @@ def main(argv=None) -> int:
         cfg = load_arm_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                               controller_params=parse_sets(args.set), trajectories=args.trajectories)
         if is_arm(cfg):
-            check_arm_run(args.mode, args.plant, args.via_action)
+            check_arm_run(args.plant)
         if args.T is not None or args.rate_hz is not None:
             from pam_core.ilc.controllers import TrialSpec
             from pam_core.ilc.trial import trial_size_check

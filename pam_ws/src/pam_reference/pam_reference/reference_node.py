@@ -115,7 +115,7 @@ class ReferenceNode(Node):
         self.status_pub = self.create_publisher(TrialStatus, contract.TRIAL_STATUS, contract.LATCHED_QOS)
         self.create_subscription(TrialSummary, contract.TRIAL_SUMMARY, self._on_summary, contract.RECORD_QOS)
         self.create_service(Trigger, contract.TRIAL_RESET, self._on_trial_reset)
-        self.runs = RunTrialsServer(self, self.lifecycle, self._reset_step, self._do, p["t_delta"])
+        self.runs = RunTrialsServer(self, self.lifecycle, self._reset_step, self._do, p["t_delta"], joints)
         # steady time: in lockstep a restarted plant's /clock starts again at 0 (or stops), and a
         # sim-time timer would never fire to time out a reset sent to the plant that died
         self.create_timer(0.1, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))

@@ -8,7 +8,8 @@ pam/trial/reset call is refused (:meth:`RunTrialsServer.reset_refusal`) and call
 pam/ilc/signals blocks (the running J, sample and barrier margin of the feedback) and the plant's
 pam/plant/loop figures (its on-time) only while a run is under way: the subscriptions are made at
 the goal's start and dropped at its end, so the node stays off the controller's per-sample records
-otherwise.  It does the run's trial resets through the node's own reset (``reset()``, the same
+otherwise (an arm's blocks name every joint's columns ``<joint>.<field>``: the feedback's J and
+margin are then the worst joint's, :class:`ArmFigures`).  It does the run's trial resets through the node's own reset (``reset()``, the same
 path as the service: the graph guard, the reach) and publishes what that returns (``do(step)``).
 
 A goal that cannot start (pam_core.trial_run.goal_refusal) is rejected: an action's goal
@@ -31,19 +32,52 @@ from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
 
 from pam_contract import contract, records
-from pam_core.trial_run import ABORT, CANCELLED, RESET, TrialRun, goal_refusal, reset_refusal
+from pam_core.trial_run import ABORT, CANCELLED, RESET, TrialFigures, TrialRun, goal_refusal, reset_refusal
 from pam_interfaces.action import RunTrials
 from pam_interfaces.msg import PlantLoop
 
 RUN_TRIALS = "pam/run_trials"
 
 
+class ArmFigures:
+    """The running figures of an arm's trial: pam_core.trial_run.TrialFigures per joint, fed the
+    joint's columns of each block; J the largest of the joints', the margin the smallest, the
+    sample the one every joint has reached (the arm's J is the worst joint's, as its summary's)."""
+
+    def __init__(self, joints, k: int, dt: float, t_delta: float):
+        self.joints = {name: TrialFigures(k, dt, t_delta) for name in joints}
+
+    def block(self, cols: dict) -> None:
+        for name, figures in self.joints.items():
+            prefix = name + "."
+            figures.block({"i": cols["i"], **{f[len(prefix):]: v for f, v in cols.items() if f.startswith(prefix)}})
+
+    def _each(self, what: str) -> list:
+        return [getattr(f, what) for f in self.joints.values()]
+
+    @property
+    def j(self) -> float:
+        values = self._each("j")
+        return float("nan") if any(v != v for v in values) else max(values)
+
+    @property
+    def margin(self) -> float:
+        values = [v for v in self._each("margin") if v == v]
+        return min(values) if values else float("nan")
+
+    @property
+    def sample(self) -> int:
+        return min(self._each("sample"))
+
+
 class RunTrialsServer:
     """The action server of ``node`` over its ``lifecycle``; ``reset()`` does the node's trial
-    reset and returns its Step, ``do(step)`` publishes a Step; ``t_delta`` of (29)."""
+    reset and returns its Step, ``do(step)`` publishes a Step; ``t_delta`` of (29); ``joints``
+    an arm's names (its signals blocks' columns are ``<joint>.<field>``)."""
 
-    def __init__(self, node, lifecycle, reset, do, t_delta: float):
+    def __init__(self, node, lifecycle, reset, do, t_delta: float, joints=()):
         self.node, self.lifecycle, self.reset, self.do, self.t_delta = node, lifecycle, reset, do, float(t_delta)
+        self.joints = tuple(joints)     # an arm's joint names (empty: one joint)
         self.run = None                 # the TrialRun of the goal under way (or the last one)
         self.rejected, self.last_rejection = 0, None
         self._goal = self._wake = None
@@ -156,11 +190,15 @@ class RunTrialsServer:
             return                      # decoded only while a run's trial is under way
         try:
             k, cols = contract.signals_block_from(deserialize_message(data, Float64MultiArray))
-            if not {"i", "x1", "x1d"} <= set(cols):
-                raise ValueError(f"fields {sorted(cols)} lack i, x1 or x1d")
+            need = {"i"} | ({f"{n}.{f}" for n in self.joints for f in ("x1", "x1d")} if self.joints else {"x1", "x1d"})
+            if not need <= set(cols):
+                raise ValueError(f"fields {sorted(cols)} lack {', '.join(sorted(need - set(cols)))}")
         except (ValueError, IndexError, TypeError) as exc:
             self.lifecycle.refuse("signals block", "record", f"{type(exc).__name__}: {exc}")
             return
+        tr = self.run.trial
+        if self.joints and not isinstance(tr.figures, ArmFigures):     # an arm's trial: figures per joint
+            tr.figures = ArmFigures(self.joints, tr.k, self.run.dt, self.run.t_delta)
         self.run.signals(k, cols, time.monotonic())
         self.advance()
 
