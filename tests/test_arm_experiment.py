@@ -86,12 +86,14 @@ def test_an_arms_results_folder_has_pam_offlines_layout_with_every_joints_traces
     assert set(offline) - {"wall_s"} <= set(nodes)
     assert nodes["joints"] == offline["joints"] == list(JOINTS) and nodes["config"] == offline["config"]
     assert nodes["engine"] == offline["engine"] == "exact"
-    assert nodes["traces"]["path"] == "joints/<joint>/traces/trial_KKK.npz" and nodes["traces"]["joints"] == list(JOINTS)
+    assert nodes["traces"]["path"] == "joints/<joint>/traces/trial_KKK.npz"
+    assert nodes["traces"]["joints"] == list(JOINTS)
     for name in JOINTS:
         got, want = load(node_out, "joints", name, "summary.json"), load(offline_out, "joints", name, "summary.json")
         assert set(want) <= set(got) and got["joint"] == name and got["config"] == want["config"]
         assert [{key: g[key] for key in w} for g, w in zip(got["trials"], want["trials"])] == want["trials"]
-        assert sorted(os.listdir(os.path.join(node_out, "joints", name, "traces"))) == ["trial_000.npz", "trial_001.npz"]
+        traces = sorted(os.listdir(os.path.join(node_out, "joints", name, "traces")))
+        assert traces == ["trial_000.npz", "trial_001.npz"], name
     assert_traces_equal(node_out, offline_out)
 
 

@@ -718,7 +718,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             driver.request_trial()
         for done, k in enumerate(ks, start=1):
             def have(k=k):
-                return k in driver.summaries and (arm_experiment.has_trial(driver, cfg, k) if arm else k in driver.traces)
+                heard = arm_experiment.has_trial(driver, cfg, k) if arm else k in driver.traces
+                return k in driver.summaries and heard
             if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k)), per_trial,
                                      watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")

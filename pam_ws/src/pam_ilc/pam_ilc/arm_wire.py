@@ -49,6 +49,14 @@ def arm_side(names, values: dict, settings, **kwargs) -> ArmControllerSide:
     return ArmControllerSide(names, configs, settings, **kwargs)
 
 
+def record_publishers(node, joints: int) -> dict:
+    """The summary's and the trace's publishers of ``node`` (the trace's depth: contract.trace_qos)."""
+    return {contract.TRIAL_SUMMARY: node.create_publisher(TrialSummary, contract.TRIAL_SUMMARY,
+                                                          contract.RECORD_QOS),
+            contract.TRIAL_TRACE: node.create_publisher(Float64MultiArray, contract.TRIAL_TRACE,
+                                                        contract.trace_qos(joints))}
+
+
 class JointWire:
     """One joint's messages."""
 
@@ -74,8 +82,7 @@ class JointWire:
     @staticmethod
     def publishers(node) -> dict:
         """{topic: publisher} of a trial's end (finished's topics)."""
-        return {contract.TRIAL_SUMMARY: node.create_publisher(TrialSummary, contract.TRIAL_SUMMARY, contract.RECORD_QOS),
-                contract.TRIAL_TRACE: node.create_publisher(Float64MultiArray, contract.TRIAL_TRACE, contract.TRACE_QOS)}
+        return record_publishers(node, 1)
 
     @staticmethod
     def finished(f) -> list:
@@ -108,10 +115,8 @@ class ArmWire:
         return side.preload, side.preload
 
     def publishers(self, node) -> dict:
-        """{topic: publisher} of a trial's end: the trace's depth holds two trials of every joint."""
-        return {contract.TRIAL_SUMMARY: node.create_publisher(TrialSummary, contract.TRIAL_SUMMARY, contract.RECORD_QOS),
-                contract.TRIAL_TRACE: node.create_publisher(Float64MultiArray, contract.TRIAL_TRACE,
-                                                            contract.trace_qos(len(self.names))),
+        """{topic: publisher} of a trial's end (finished's topics)."""
+        return {**record_publishers(node, len(self.names)),
                 ARM_SUMMARY: node.create_publisher(String, ARM_SUMMARY, contract.RECORD_QOS)}
 
     def finished(self, f) -> list:
@@ -120,5 +125,6 @@ class ArmWire:
         joints = f.entry["joints"]
         typed = {k: v for k, v in f.entry.items() if k not in ("joints", "weights")}
         typed.update(x1_0=None, reference=",".join(e["reference"] for e in joints))
-        traces = [(contract.TRIAL_TRACE, contract.trace_msg(f.k, f.columns[name], joint=name)) for name in self.names]
-        return traces + [(contract.TRIAL_SUMMARY, records.summary_msg(typed)), (ARM_SUMMARY, contract.json_msg(f.entry))]
+        traces = [(contract.TRIAL_TRACE, contract.trace_msg(f.k, f.columns[n], joint=n)) for n in self.names]
+        return traces + [(contract.TRIAL_SUMMARY, records.summary_msg(typed)),
+                         (ARM_SUMMARY, contract.json_msg(f.entry))]

@@ -9,8 +9,9 @@ pam/ilc/signals blocks (the running J, sample and barrier margin of the feedback
 pam/plant/loop figures (its on-time) only while a run is under way: the subscriptions are made at
 the goal's start and dropped at its end, so the node stays off the controller's per-sample records
 otherwise (an arm's blocks name every joint's columns ``<joint>.<field>``: the feedback's J and
-margin are then the worst joint's, :class:`ArmFigures`).  It does the run's trial resets through the node's own reset (``reset()``, the same
-path as the service: the graph guard, the reach) and publishes what that returns (``do(step)``).
+margin are then the worst joint's, :class:`ArmFigures`).  It does the run's trial resets through
+the node's own reset (``reset()``, the same path as the service: the graph guard, the reach) and
+publishes what that returns (``do(step)``).
 
 A goal that cannot start (pam_core.trial_run.goal_refusal) is rejected: an action's goal
 response carries no text, so the reason goes to the node's log (/rosout, warning) and to its
