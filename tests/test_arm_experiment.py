@@ -215,3 +215,18 @@ def test_a_short_realtime_run_of_two_joints_completes_with_the_whole_folder(tmp_
         for k in (0, 1):
             trace = load_trace(str(out / "joints" / name / "traces" / f"trial_{k:03d}.npz"))
             assert len(trace["x1"]) == 1501 and np.all(np.isfinite(trace["x1"]))
+
+
+def test_an_arm_from_first_trial_1_gets_trial_1s_draws_and_references_with_fresh_weights(experiment_and_offline,
+                                                                                         tmp_path):
+    _, offline_out = experiment_and_offline
+    out = str(tmp_path / "from1")
+    done = run("pam_experiment", "--config", three_joint_arm(tmp_path), "--mode", "lockstep", "--first-trial", "1",
+               "--trials", "1", "--out", out, "--no-record", "--quiet", timeout=240.0)
+    assert done.returncode == 0, done.stderr[-2000:]
+    got, unbroken = load(out, "summary.json")["trials"], load(offline_out, "summary.json")["trials"]
+    assert [t["k"] for t in got] == [1] and got[0]["status"] == "ok"
+    for g, w, first in zip(got[0]["joints"], unbroken[1]["joints"], unbroken[0]["joints"]):
+        assert (g["x1_0"], g["reference"]) == (w["x1_0"], w["reference"]), g["joint"]   # reset 1's draws, trial 1's
+        assert g["J"] != w["J"] and g["J"] != first["J"], g["joint"]        # nothing learned before it
+    assert sorted(os.listdir(os.path.join(out, "joints", JOINTS[0], "traces"))) == ["trial_001.npz"]
