@@ -13,6 +13,23 @@ voltages in V.  The host speaks first; the device answers only the requests that
                                                           U), or  E <reason>  when it cannot get there
     anything else             E <reason>
 
+**An arm of N joints** speaks the same requests, every joint in one line (a rig reads its encoders
+and writes its valves together), the joints in the plant node's order:
+
+    ?                         I <name> <version> <preload_0>,<preload_1>,...   one preload per joint:
+                                                          their number is the device's joint count
+    R <seq>                   S <seq> <x1_0> <x2_0> <x1_1> <x2_1> ...          2N numbers
+    U <u_l_0> <u_r_0> <u_l_1> <u_r_1> ...                 2N voltages, all applied together
+    P                                                     every valve to its joint's preload
+    H <x1_0> <x1_1> ...       H <x1_0> <x2_0> <x1_1> <x2_1> ...               N targets, 2N numbers
+
+A one-joint device is N = 1: exactly the lines above (its identity has one preload, no comma).
+An arm's numbers go in full precision (:func:`exact`: the shortest form that reads back as the
+same double), so that the fake device's arm is pam_core.arm's ArmPlant bit for bit through the
+line; one joint keeps ``%.9g``.  A line of the wrong count (a short or long frame, a frame of
+another joint count) or with a non-finite number is refused whole (the device answers ``E``,
+applies nothing; the host raises a DeviceError naming it).
+
 No rclpy here: the fake device (pam_hardware.fake_device) and the serial backend share it.
 """
 from __future__ import annotations
@@ -26,9 +43,38 @@ def _num(x: float) -> str:
     return f"{float(x):.9g}"
 
 
-def encode(kind: str, *fields) -> bytes:
-    parts = [kind] + [f if isinstance(f, str) else (str(f) if isinstance(f, int) else _num(f)) for f in fields]
+def exact(x: float) -> str:
+    """``x`` in full precision: the shortest decimal that float() reads back as the same double."""
+    return repr(float(x))
+
+
+def encode(kind: str, *fields, full: bool = False) -> bytes:
+    """One line; numbers as ``%.9g``, or with ``full`` (an arm's frames) as :func:`exact`."""
+    num = exact if full else _num
+    parts = [kind] + [f if isinstance(f, str) else (str(f) if isinstance(f, int) else num(f)) for f in fields]
     return (" ".join(parts) + "\n").encode("ascii")
+
+
+def pairs(u_a, u_b) -> list:
+    """Per-joint values as a frame's fields: a_0 b_0 a_1 b_1 ... (an S, U or H answer)."""
+    return [v for ab in zip(u_a, u_b) for v in ab]
+
+
+def unpair(fields, joints: int, what: str) -> tuple[list, list]:
+    """The 2N finite numbers of a frame as ([a_j], [b_j]); ValueError naming ``what`` otherwise."""
+    values = finite_floats(fields, 2 * joints, what)
+    return values[0::2], values[1::2]
+
+
+def preloads_field(preloads) -> str:
+    """The identity's preload field: one voltage per joint, comma-separated (one joint: today's)."""
+    return ",".join(_num(v) for v in preloads)
+
+
+def preloads_of(field: str) -> list:
+    """The preload voltages of an identity's preload field (their number: the joint count);
+    ValueError for an empty or non-finite one."""
+    return finite_floats(field.split(","), len(field.split(",")), "identity preload")
 
 
 def decode(line: bytes | str):

@@ -1,6 +1,10 @@
 """The serial backend, the rig template: pam_hardware.line_protocol over a tty (raw 8N1 via
 termios, no pyserial).  docs/hardware-contract.md shows this class whole: it is all a rig owner
-writes; plant_node's PlantSide does every duty around it."""
+writes; plant_node's PlantSide does every duty around it.
+
+One joint (from_parameters) or an arm of N joints (for_arm: capability ``joints`` = N), every joint
+in one line each way; the device announces its joints in its identity (one preload per joint), and a
+device of another joint count, or a preload other than the plant side's, is refused at open."""
 from __future__ import annotations
 
 import os
@@ -11,8 +15,8 @@ import tty
 
 from pam_core import sections
 from pam_core.params import ParamSpec
-from pam_hardware import line_protocol
-from pam_hardware.backend import DeviceBackend, DeviceError
+from pam_hardware import line_protocol as L
+from pam_hardware.backend import Capabilities, DeviceBackend, DeviceError
 
 
 def configure_raw(fd: int, baud: int) -> None:
@@ -42,10 +46,22 @@ class SerialLineBackend(DeviceBackend):
     def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "SerialLineBackend":
         return cls(values["port"], values["baud"], values["io_timeout_s"], preload_v=values["u_o"])
 
-    def __init__(self, port: str, baud: int = 1000000, io_timeout_s: float = 0.005, preload_v: float | None = None):
+    @classmethod
+    def for_arm(cls, joints, coupling, values: dict, dt: float, seed: int = 0,
+                first_reset: int = 0) -> "SerialLineBackend":
+        """The device of the arm ``joints``: each joint's preload its plant's u_o (checked at open)."""
+        return cls(values["port"], values["baud"], values["io_timeout_s"],
+                   preload_v=tuple(j.plant.u_o for j in joints))
+
+    def __init__(self, port: str, baud: int = 1000000, io_timeout_s: float = 0.005, preload_v=None):
+        """``preload_v``: the plant side's preload voltage (one joint), or a tuple of one per joint (an arm)."""
         self.port, self.baud, self.io_timeout_s, self.preload_v = port, int(baud), float(io_timeout_s), preload_v
+        self.joints = len(preload_v) if isinstance(preload_v, tuple) else 1
+        if isinstance(preload_v, tuple):
+            self.capabilities = Capabilities(joints=self.joints)
+        self.full = self.joints > 1              # an arm's frames carry full-precision numbers
         self.fd, self.identity, self.errors = None, None, []    # errors: the device's E lines (last 100)
-        self._lines, self._pending, self._seq = line_protocol.LineBuffer(), [], 0
+        self._lines, self._pending, self._seq = L.LineBuffer(), [], 0
 
     def open(self) -> None:
         try:
@@ -55,30 +71,48 @@ class SerialLineBackend(DeviceBackend):
         except OSError as exc:
             self.close()
             raise DeviceError(f"cannot open {self.port}: {exc}") from exc
-        _, f = self._request(line_protocol.encode("?"), "I", max(self.io_timeout_s, 1.0))
-        if len(f) < 3 or f[1] != str(line_protocol.PROTOCOL_VERSION):
-            raise DeviceError(f"{self.port}: device speaks {' '.join(f)}, expected protocol "
-                              f"{line_protocol.PROTOCOL_VERSION}")
-        self.identity = {"name": f[0], "version": int(f[1]), "preload_v": float(f[2])}
-        if self.preload_v is not None and abs(self.identity["preload_v"] - self.preload_v) > 1e-6:
-            raise DeviceError(f"{self.port}: device preload {f[2]} V, plant side configured for {self.preload_v} V")
+        _, f = self._request(L.encode("?"), "I", max(self.io_timeout_s, 1.0))
+        if len(f) < 3 or f[1] != str(L.PROTOCOL_VERSION):
+            raise DeviceError(f"{self.port}: device speaks {' '.join(f)}, expected protocol {L.PROTOCOL_VERSION}")
+        try:
+            preloads = L.preloads_of(f[2])
+        except ValueError as exc:
+            raise DeviceError(f"{self.port}: device identity {' '.join(f)}: {exc}") from None
+        if len(preloads) != self.joints:
+            raise DeviceError(f"{self.port}: the device drives {len(preloads)} joint(s), the plant node is "
+                              f"configured for {self.joints} (its parameter joints)")
+        self.identity = {"name": f[0], "version": int(f[1]),
+                         "preload_v": preloads[0] if self.joints == 1 else tuple(preloads)}
+        mine = self.preload_v if self.joints > 1 else (self.preload_v,)
+        for j, (theirs, ours) in enumerate(zip(preloads, mine)):
+            if ours is not None and abs(theirs - ours) > 1e-6:
+                which = f"joint {j}'s " if self.joints > 1 else ""
+                raise DeviceError(f"{self.port}: device {which}preload {L.preloads_field([theirs])} V, plant side "
+                                  f"configured for {ours} V")
         self.preload()
 
     def read_state(self, periods: int = 1) -> tuple[float, float]:       # the device samples now
-        self._seq = (self._seq + 1) % 1_000_000_000
-        seq = str(self._seq)
-        _, f = self._request(line_protocol.encode("R", self._seq), "S", self.io_timeout_s,
-                             check=lambda f: f[:1] == [seq])
-        return self._numbers(f[1:], "state")
+        return self._numbers(self._sample(), "state")
 
     def write_valves(self, u_l: float, u_r: float) -> None:
-        self._write(line_protocol.encode("U", u_l, u_r))
+        self._write(L.encode("U", u_l, u_r))
 
     def preload(self) -> None:
-        self._write(line_protocol.encode("P"))
+        self._write(L.encode("P"))
 
     def home(self, x1_target: float, timeout_s: float) -> tuple[float, float]:
-        return self._numbers(self._request(line_protocol.encode("H", x1_target), "H", timeout_s)[1], "home answer")
+        return self._numbers(self._request(L.encode("H", x1_target), "H", timeout_s)[1], "home answer")
+
+    # -- every joint in one line (an arm; one joint: the same lines as above) ---------------------
+    def read_joints(self, periods: int = 1):
+        return self._per_joint(self._sample(), "state")
+
+    def write_joints(self, u_l, u_r) -> None:
+        self._write(L.encode("U", *L.pairs(u_l, u_r), full=self.full))
+
+    def home_joints(self, x1_targets, timeout_s: float):
+        line = L.encode("H", *x1_targets, full=self.full)
+        return self._per_joint(self._request(line, "H", timeout_s)[1], "home answer")
 
     def close(self) -> None:
         fd, self.fd = self.fd, None
@@ -86,9 +120,21 @@ class SerialLineBackend(DeviceBackend):
             os.close(fd)
 
     # -- bytes and lines -------------------------------------------------------------------------
+    def _sample(self) -> list:
+        """The numbers of the S answer to a new R (after its sequence number)."""
+        self._seq = (self._seq + 1) % 1_000_000_000
+        seq = str(self._seq)
+        return self._request(L.encode("R", self._seq), "S", self.io_timeout_s, check=lambda f: f[:1] == [seq])[1][1:]
+
     def _numbers(self, fields, what):
         try:
-            return tuple(line_protocol.finite_floats(fields, 2, what))
+            return tuple(L.finite_floats(fields, 2, what))
+        except ValueError as exc:
+            raise DeviceError(f"{self.port}: {exc}") from exc
+
+    def _per_joint(self, fields, what):
+        try:
+            return L.unpair(fields, self.joints, what)
         except ValueError as exc:
             raise DeviceError(f"{self.port}: {exc}") from exc
 
@@ -126,7 +172,7 @@ class SerialLineBackend(DeviceBackend):
                     raise DeviceError(f"{self.port}: device hung up")
                 self._pending.extend(self._lines.feed(data))
             try:
-                kind, fields = line_protocol.decode(self._pending.pop(0))
+                kind, fields = L.decode(self._pending.pop(0))
             except ValueError:
                 continue
             if kind == "E":
