@@ -1,6 +1,6 @@
 """The plant side of an arm, ROS-free: the N-joint contract (pam_contract.contract.ArmContract: a
 one-joint stack's bytes are today's, an N-joint message not of the configured joints is refused
-by kind), the backend's array form (a one-joint backend refuses an arm at start), the simulated
+by kind), the backend's array form (a one-joint backend refuses an arm at start; serial_line and modbus_tcp drive an arm), the simulated
 arm through PlantSide equal to pam_core.arm's ArmPlant bit for bit for the same commands, every
 valve at preload from the watchdog, the fault injector hitting one joint, and the joints read from
 the same YAML as pam_offline's (pam_offline.arm_config -> pam_hardware.arm_side)."""
@@ -224,12 +224,17 @@ def test_the_fault_injector_hits_one_joint_of_the_arm():
 def test_a_backend_that_drives_one_joint_keeps_its_interface_and_refuses_an_arm_in_one_line():
     cfg, names, values = arm4_values()
     joints, coupling, settings = arm_side.arm_of(names, values)
-    for kind in ("serial_line", "modbus_tcp"):
+
+    class OneJoint(DeviceBackend):                              # a rig owner's backend of one joint
+        pass
+
+    with pytest.raises(ValueError, match=r"^OneJoint drives one joint: an arm of 4 joints needs a backend with "
+                                         r"the joints capability \(sim, serial_line, modbus_tcp\)$"):
+        OneJoint.for_arm(joints, coupling, {}, 1e-3)
+    for kind in ("serial_line", "modbus_tcp"):                  # the rig backends drive an arm too
         cls = backend_class(kind)
-        assert cls.capabilities.joints == 1
-        with pytest.raises(ValueError, match=rf"^{cls.__name__} drives one joint: an arm of 4 joints needs a "
-                                             r"backend with the joints capability \(sim\)$"):
-            cls.for_arm(joints, coupling, {}, 1e-3)
+        own = {**sections.defaults(cls.parameters), "port": 5020 if kind == "modbus_tcp" else "/dev/null"}
+        assert cls.capabilities.joints == 1 and cls.for_arm(joints, coupling, own, 1e-3).capabilities.joints == 4
     one = SimBackend(seed=2)                                    # the one-joint form of the array calls
     assert one.capabilities.joints == 1 and DeviceBackend.read_joints is SimBackend.read_joints
     x1, x2 = one.home_joints([0.7], 1.0)

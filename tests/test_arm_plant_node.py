@@ -2,7 +2,8 @@
 YAML: pam_hardware.arm_side) in its own process, in lockstep, stepped by this test as the
 controller: its states over DDS are pam_core.arm's ArmPlant bit for bit for the same commands, one
 reset homes every joint with one answer, and a malformed N-joint command of each kind is refused
-(counted by kind in the node's log) and never steps the arm."""
+(counted by kind in the node's log) and never steps the arm; over the serial arm without its device it
+refuses to start."""
 from __future__ import annotations
 
 import os
@@ -138,10 +139,11 @@ def test_pam_conformance_checks_every_joint_of_a_four_joint_plant_node_in_one_ta
     assert leftover_nodes(ros_domain_id) == []
 
 
-def test_plant_node_refuses_an_arm_over_a_backend_that_drives_one_joint_at_start_in_one_line(tmp_path, ros_domain_id):
+def test_plant_node_over_the_serial_arm_without_its_device_refuses_to_start_in_one_line(tmp_path, ros_domain_id):
     from pam_offline.arm_config import load_arm_config
 
-    params = {**load_arm_config(ARM4).plant_parameter_values(), "backend": "serial_line", "port": "/dev/null"}
+    params = {**load_arm_config(ARM4).plant_parameter_values(), "backend": "serial_line",
+              "port": str(tmp_path / "none")}
     path = write_params_file(str(tmp_path / "params.yaml"), {"plant_node": params}, sim_time=False)
     proc = NodeProcess("pam_plant", "plant_node", ros_args(path), env=dict(os.environ),
                        log_path=str(tmp_path / "plant_node.log"))
@@ -149,5 +151,4 @@ def test_plant_node_refuses_an_arm_over_a_backend_that_drives_one_joint_at_start
         assert proc.proc.wait(timeout=60) == 2, proc.log_text()
     finally:
         stop_all([proc])
-    assert ("PlantNode: refused: SerialLineBackend drives one joint: an arm of 4 joints needs a backend with the "
-            "joints capability (sim)") in proc.log_text()
+    assert f"PlantNode: refused: device: cannot open {tmp_path / 'none'}" in proc.log_text(), proc.log_text()

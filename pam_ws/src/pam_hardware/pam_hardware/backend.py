@@ -13,8 +13,8 @@ a whole one, docs/hardware-contract.md the serial one).
 
 The backends here: ``sim`` (pam_hardware.sim_backend, the core plant; capabilities ``lockstep``
 and ``reconfigure``; an arm through ``for_arm``: ArmSimBackend, pam_core.arm's plant, capabilities
-``lockstep`` and ``joints`` = N), ``serial_line`` (pam_hardware.serial_line, the rig template; one
-joint), and the fault injector wrapping either (pam_hardware.faults).  This module imports none of
+``lockstep`` and ``joints`` = N), ``serial_line`` (pam_hardware.serial_line, the rig template; an arm
+through ``for_arm`` too, ``joints`` = N), and the fault injector wrapping either (pam_hardware.faults).  This module imports none of
 them.  An arm's backend implements the array form (read_joints, write_joints, home_joints: every
 joint in one call); a one-joint backend inherits it over read_state, write_valves and home, and
 refuses an arm in :meth:`DeviceBackend.for_arm`.
@@ -99,7 +99,7 @@ class DeviceBackend:
         (pam_core.arm.Coupling), ``values`` its own parameters as in from_parameters.  A backend that
         drives one joint refuses an arm (ValueError, one line)."""
         raise ValueError(f"{cls.__name__} drives one joint: an arm of {len(joints)} joints needs a backend with "
-                         f"the joints capability (sim)")
+                         f"the joints capability (sim, serial_line, modbus_tcp)")
 
     def read_joints(self, periods: int = 1):
         """([x1_j], [x2_j]) of every joint, sampled together now, or None (read_state's rules); the

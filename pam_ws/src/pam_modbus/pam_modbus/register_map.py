@@ -24,6 +24,19 @@ Holding registers (the host -> the device)
     2-3   HOME_TARGET   start pose x1, int32 angle counts
     4     HOME_REQUEST  a new number here starts homing to HOME_TARGET; HOME_DONE shows it when there
 
+An arm of N joints (2 to MAX_ARM_JOINTS; MAP_VERSION 2) keeps the input registers above (ANGLE,
+VELOCITY and PRELOAD are joint 0's; STATUS, ERROR, SAMPLE and HOME_DONE the device's, for every
+joint) and adds, every joint read in one read of :func:`arm_input_count` registers from ANGLE:
+
+    11    JOINTS        N, the joints the device drives
+    12 + 5 (j - 1)      joint j >= 1: ANGLE (2), VELOCITY (2), PRELOAD (1), as joint 0's
+
+Its holding registers are its own (every valve in one write, the homing in another):
+
+    2 j, 2 j + 1          joint j's VALVE_LEFT, VALVE_RIGHT (joint 0's at the one-joint map's offsets)
+    32 + 2 j              joint j's HOME_TARGET, int32 angle counts
+    64    ARM_HOME_REQUEST  a new number homes every joint to its HOME_TARGET; HOME_DONE shows it
+
 No I/O here: the encoding of values into registers and back, and the constants.
 """
 from __future__ import annotations
@@ -38,6 +51,27 @@ INPUT_COUNT = 11
 # holding registers
 VALVE_LEFT, VALVE_RIGHT, HOME_TARGET, HOME_REQUEST = 0, 1, 2, 4
 HOLDING_COUNT = 5
+
+# an arm (MAP_VERSION 2)
+ARM_MAP_VERSION, MAX_ARM_JOINTS = 2, 16
+JOINTS = 11                               # input: the joint count
+ARM_JOINT_BASE, ARM_JOINT_STRIDE = 12, 5  # input: joint j >= 1's ANGLE, VELOCITY, PRELOAD at 12 + 5 (j - 1)
+ARM_HOME_TARGETS, ARM_HOME_REQUEST = 32, 64   # holding: joint j's valves at 2 j, its HOME_TARGET at 32 + 2 j
+ARM_HOLDING_COUNT = ARM_HOME_REQUEST + 1
+
+
+def arm_input_count(joints: int) -> int:
+    """The input registers of an arm of ``joints`` joints (ANGLE .. the last joint's PRELOAD): one read."""
+    return ARM_JOINT_BASE + ARM_JOINT_STRIDE * (joints - 1)
+
+
+def joint_offsets(j: int) -> tuple[int, int, int]:
+    """(ANGLE, VELOCITY, PRELOAD) input offsets of joint j of an arm (joint 0's: the one-joint map's)."""
+    if j == 0:
+        return ANGLE, VELOCITY, PRELOAD
+    base = ARM_JOINT_BASE + ARM_JOINT_STRIDE * (j - 1)
+    return base, base + 2, base + 4
+
 
 READY, HOLDING, FAULT = 1, 2, 4
 MAP_ID_VALUE, MAP_VERSION_VALUE = 0x504D, 1

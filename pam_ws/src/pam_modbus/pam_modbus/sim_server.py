@@ -4,6 +4,7 @@ pymodbus's own Modbus TCP server, for tests and demos without hardware.
     pam_modbus_sim [--host 127.0.0.1] [--port 5020] [--unit-id 1] [--seed S] [--rate-hz HZ]
                    [--x1-0-spread RAD] [--preload-v V] [--byte-order big|little] [--word-order big|little]
                    [--input-address A] [--holding-address A] [--realtime-priority P] [...scalings]
+                   [--joints a,b,... [--params-file PLANT.yaml]]
 
 Behind the registers is the core plant, pam_core.plant.simulator.PlantSimulator (the object
 plant_node and pam_offline step).  The device samples when the host reads the state block (ANGLE
@@ -27,7 +28,11 @@ unit: 0-1 the valve set-points the joint applies (int16 counts), 2 holding (1/0)
 | 4 ``device_error`` | state reads with STATUS FAULT and ERROR = the argument (default 1) |
 
 Writes are applied under every fault: the backend's preload after an error reaches the valves, which
-the control unit shows.  No rclpy.
+the control unit shows.
+
+An arm (``--joints``, ``--params-file``: as pam_fake_device's, the plant node's ``joints.<name>.*``
+and ``arm.*`` parameters): :class:`SimulatedArm`, pam_core.arm's ArmPlant behind the arm's map
+(MAP_VERSION 2, pam_modbus.register_map).  No rclpy.
 """
 from __future__ import annotations
 
@@ -46,6 +51,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
+from pam_hardware.fake_device import plant_parameters_of, simulated_arm
 from pam_modbus import register_map as rm
 
 NAME = "pam_modbus_sim"
@@ -59,6 +65,8 @@ FC_READ_INPUT = 4
 class SimulatedJoint:
     """The device: the plant behind the register map (no I/O; the server calls it)."""
 
+    input_count, holding_count, control_count = rm.INPUT_COUNT, rm.HOLDING_COUNT, 7
+
     def __init__(self, sim: PlantSimulator, scaling: rm.Scaling, preload_v: float, clock=time.monotonic):
         self.sim, self.scaling, self.clock = sim, scaling, clock
         self.stop = sim.params.angle_limit()        # the joint's end stop, as pam_hardware.sim_backend's
@@ -66,7 +74,7 @@ class SimulatedJoint:
         self.counts = (self.preload_counts, self.preload_counts)
         self.u = (scaling.volts(self.preload_counts),) * 2
         self.holding, self.sample, self.home_done, self.last_read = True, 0, 0, None
-        self.holding_regs = [0] * rm.HOLDING_COUNT
+        self.holding_regs = [0] * self.holding_count
         self.steps, self.reads, self.writes = 0, 0, 0
         self.fault, self.fault_arg = "none", 0
 
@@ -135,6 +143,85 @@ class SimulatedJoint:
         self.fault, self.fault_arg = fault, int(arg)
 
 
+class SimulatedArm(SimulatedJoint):
+    """The device of an arm: pam_core.arm.ArmPlant behind the arm's map (MAP_VERSION 2).  Each state
+    read integrates the periods since the previous one on every joint's set-points (each joint's
+    state beyond its range first put at its end stop), ARM_HOME_REQUEST homes every joint (reset n:
+    joint j's draws of stream j) and holds them until the next valve write.  ``counts`` and ``u``
+    hold a (left, right) pair per joint; the control unit's input registers 7 + 2 (j - 1) show joint
+    j >= 1's set-points."""
+
+    def __init__(self, plant, scaling: rm.Scaling, preload_v, clock=time.monotonic):
+        self.plant, self.joints = plant, len(plant.sims)
+        if len(preload_v) != self.joints:
+            raise ValueError(f"{len(preload_v)} preload voltages for an arm of {self.joints} joints")
+        self.input_count, self.holding_count = rm.arm_input_count(self.joints), rm.ARM_HOLDING_COUNT
+        self.control_count = 7 + 2 * (self.joints - 1)
+        self.joint_preload_counts = tuple(scaling.valve_counts(v) for v in preload_v)
+        super().__init__(plant.sims[0], scaling, preload_v[0], clock)
+        self.stops = [sim.params.angle_limit() for sim in plant.sims]
+        self._preloaded()
+
+    def _preloaded(self) -> None:
+        self.counts = tuple((c, c) for c in self.joint_preload_counts)
+        self.u = tuple((self.scaling.volts(c),) * 2 for c in self.joint_preload_counts)
+
+    def _integrate(self) -> None:
+        now = self.clock()
+        if self.last_read is not None and not self.holding:
+            periods = min(max(int(round((now - self.last_read) / self.sim.dt)), 1), MAX_CATCH_UP)
+            u_l, u_r = [u[0] for u in self.u], [u[1] for u in self.u]
+            for _ in range(periods):
+                for sim, stop in zip(self.plant.sims, self.stops):
+                    x1, x2 = sim.x1, sim.x2
+                    if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
+                        sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
+                self.plant.step(u_l, u_r)
+            self.steps += periods
+        self.last_read = now
+
+    def input_registers(self, sample: bool) -> list[int]:
+        regs = super().input_registers(sample) + self.scaling.uint16_registers(self.joints)
+        s = self.scaling
+        for sim, preload in zip(self.plant.sims[1:], self.joint_preload_counts[1:]):
+            angle = s.int32_registers(rm.INT32_MAX) if sample and self.fault == "out_of_range" else \
+                s.angle_registers(sim.x1)
+            regs += angle + s.velocity_registers(sim.x2) + s.int16_registers(preload)
+        regs[rm.MAP_VERSION] = s.uint16_registers(rm.ARM_MAP_VERSION)[0]
+        return regs
+
+    def write(self, offset: int, values: list[int]) -> None:
+        before = list(self.holding_regs)
+        self.holding_regs[offset:offset + len(values)] = values
+        touched = range(offset, offset + len(values))
+        s = self.scaling
+        if any(r in touched for r in range(2 * self.joints)):
+            self.counts = tuple((s.int16(self.holding_regs[2 * j:]), s.int16(self.holding_regs[2 * j + 1:]))
+                                for j in range(self.joints))
+            self.u = tuple((s.volts(a), s.volts(b)) for a, b in self.counts)
+            self.holding = False
+            self.writes += 1
+        request = s.uint16(self.holding_regs[rm.ARM_HOME_REQUEST:])
+        if rm.ARM_HOME_REQUEST in touched and request != s.uint16(before[rm.ARM_HOME_REQUEST:]):
+            targets = [s.angle(self.holding_regs[rm.ARM_HOME_TARGETS + 2 * j:]) for j in range(self.joints)]
+            self.home(targets, request)
+
+    def home(self, targets, request: int) -> None:
+        for sim, target in zip(self.plant.sims, targets):
+            sim.x1_0_base = float(target)
+        self.plant.reset()
+        self._preloaded()
+        self.holding, self.home_done, self.last_read = True, request, None
+
+    def control_registers(self) -> list[int]:
+        counts, self.counts = self.counts, self.counts[0]        # joint 0's in the one-joint layout
+        try:
+            regs = super().control_registers()
+        finally:
+            self.counts = counts
+        return regs + [c & 0xFFFF for pair in counts[1:] for c in pair]
+
+
 def _block(address: int, count: int) -> list:
     return [SimData(address, count=count, values=0, datatype=DataType.REGISTERS)]
 
@@ -158,9 +245,9 @@ def devices(joint: SimulatedJoint, unit_id: int, input_address: int = 0, holding
         if state_read and joint.fault == "exception":
             return ExcCodes(joint.fault_arg or ExcCodes.DEVICE_FAILURE)
         if fc == FC_READ_INPUT:
-            registers[base - start:base - start + rm.INPUT_COUNT] = joint.input_registers(state_read)
+            registers[base - start:base - start + joint.input_count] = joint.input_registers(state_read)
         else:
-            registers[base - start:base - start + rm.HOLDING_COUNT] = joint.holding_regs
+            registers[base - start:base - start + joint.holding_count] = joint.holding_regs
         return None
 
     async def control_action(fc, start, address, count, registers, values):
@@ -172,12 +259,13 @@ def devices(joint: SimulatedJoint, unit_id: int, input_address: int = 0, holding
                 return ExcCodes.ILLEGAL_VALUE
             joint.set_fault(fault, regs[1])
         elif fc == FC_READ_INPUT:
-            registers[:7] = joint.control_registers()
+            registers[:joint.control_count] = joint.control_registers()
         return None
 
-    joint_dev = SimDevice(unit_id, simdata=(_bits(), _bits(), _block(holding_address, rm.HOLDING_COUNT),
-                                            _block(input_address, rm.INPUT_COUNT)), action=joint_action)
-    control = SimDevice(CONTROL_UNIT, simdata=(_bits(), _bits(), _block(0, 2), _block(0, 7)), action=control_action)
+    joint_dev = SimDevice(unit_id, simdata=(_bits(), _bits(), _block(holding_address, joint.holding_count),
+                                            _block(input_address, joint.input_count)), action=joint_action)
+    control = SimDevice(CONTROL_UNIT, simdata=(_bits(), _bits(), _block(0, 2), _block(0, joint.control_count)),
+                        action=control_action)
     return [joint_dev, control]
 
 
@@ -240,9 +328,19 @@ def main(argv=None) -> int:
     ap.add_argument("--valve-counts-per-volt", type=float, default=rm.Scaling.valve_counts_per_volt)
     ap.add_argument("--angle-counts-per-rad", type=float, default=rm.Scaling.angle_counts_per_rad)
     ap.add_argument("--velocity-counts-per-rad-s", type=float, default=rm.Scaling.velocity_counts_per_rad_s)
+    ap.add_argument("--joints", help="an arm: its joints' names, comma-separated, in the plant node's order "
+                                     "(default: the params file's joints; none: one joint)")
+    ap.add_argument("--params-file", help="an arm: plant_node's parameters (joints.<name>.*, arm.*) for its joints")
     ap.add_argument("--realtime-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the device process (a device does not wait for a loaded host)")
     args = ap.parse_args(argv)
+    try:
+        values = plant_parameters_of(args.params_file) if args.params_file else {}
+        names = args.joints if args.joints is not None else values.get("joints", "")
+        arm = simulated_arm(names, values, 1.0 / args.rate_hz, args.seed) if names else None
+    except ValueError as exc:
+        print(f"{NAME}: refused: {exc}", file=sys.stderr, flush=True)
+        return 2
     if args.realtime_priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(args.realtime_priority))
@@ -250,10 +348,15 @@ def main(argv=None) -> int:
             print(f"{NAME}: realtime priority not applied: {exc}", flush=True)
     scaling = rm.Scaling(args.valve_counts_per_volt, args.angle_counts_per_rad, args.velocity_counts_per_rad_s,
                          args.byte_order, args.word_order)
-    sim = PlantSimulator(PamParameters(u_o=args.preload_v), Disturbance(), dt=1.0 / args.rate_hz,
-                         substeps=args.substeps, seed=args.seed, x1_0_spread=args.x1_0_spread)
-    sim.reset()
-    joint = SimulatedJoint(sim, scaling, args.preload_v)
+    if arm is None:
+        sim = PlantSimulator(PamParameters(u_o=args.preload_v), Disturbance(), dt=1.0 / args.rate_hz,
+                             substeps=args.substeps, seed=args.seed, x1_0_spread=args.x1_0_spread)
+        sim.reset()
+        joint = SimulatedJoint(sim, scaling, args.preload_v)
+    else:
+        plant, preloads = arm
+        plant.reset()              # reset draw 0 spent at start-up, every joint's
+        joint = SimulatedArm(plant, scaling, preloads)
     server = ServerThread(joint, args.unit_id, args.host, args.port, input_address=args.input_address,
                           holding_address=args.holding_address)
     stopping = threading.Event()
@@ -265,7 +368,7 @@ def main(argv=None) -> int:
         print(exc, file=sys.stderr, flush=True)
         return 2
     print(f"{NAME}: serving the register map on {args.host}:{server.port} unit {args.unit_id} "
-          f"(control unit {CONTROL_UNIT})", flush=True)
+          f"(control unit {CONTROL_UNIT})" + (f", {joint.joints} joints" if arm else ""), flush=True)
     while not stopping.wait(0.2):
         pass
     server.stop()

@@ -1,0 +1,174 @@
+"""The Modbus TCP backend for an arm (pam_modbus.register_map's arm map, MAP_VERSION 2) against
+pymodbus's own server with pam_core.arm's ArmPlant behind it (pam_modbus.sim_server.SimulatedArm):
+the one-joint map is unchanged; every joint's state in one read and every valve in one write; the
+device's arm through PlantSide equal to ArmPlant bit for bit for the same set-points, the host's
+readings to half a count; a device of another joint count, or another joint's preload, refused
+at open naming both; a device fault preloads every valve.  The process test (marked ros) runs
+pam_conformance on plant_node over ``modbus_tcp`` on ``pam_modbus_sim --joints``: every row per joint."""
+from __future__ import annotations
+
+import pytest
+
+from pam_core import sections
+from pam_core.arm import ArmPlant
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
+from pam_hardware import arm_side
+from pam_hardware.backend import DeviceError
+from pam_hardware.backends import backend_class
+from pam_hardware.fake_device import simulated_arm
+from pam_hardware.plant_side import PlantConfig, PlantSide
+from pam_modbus import register_map as rm
+from pam_modbus.sim_server import ServerThread, SimulatedArm, SimulatedJoint
+from test_serial_arm import ARM, CONFORMANCE_ARM, NAMES, ORIGIN, SEED, DT_NS, arm_values, eventually
+
+SCALING = rm.Scaling()
+
+
+def served_arm(extra=ARM):
+    plant, preloads = simulated_arm(",".join(NAMES), extra, 1e-3, SEED)
+    plant.reset()                                   # the start-up draw, as pam_modbus_sim spends it
+    device = SimulatedArm(plant, SCALING, preloads, clock=lambda: 0.0)     # one period stepped per read
+    return device, ServerThread(device).start()
+
+
+def arm_backend(server, extra=ARM):
+    joints, coupling, settings = arm_side.arm_of(NAMES, arm_values(NAMES, extra))
+    cls = backend_class("modbus_tcp")
+    values = {**sections.defaults(cls.parameters), "port": server.port, "timeout_s": 0.5}
+    return cls.for_arm(joints, coupling, values, 1e-3), joints, coupling, settings
+
+
+def test_the_one_joint_map_is_unchanged_and_the_arm_map_extends_it():
+    assert (rm.ANGLE, rm.VELOCITY, rm.STATUS, rm.ERROR, rm.SAMPLE, rm.HOME_DONE, rm.MAP_ID, rm.MAP_VERSION,
+            rm.PRELOAD, rm.STATE_BLOCK, rm.INPUT_COUNT) == (0, 2, 4, 5, 6, 7, 8, 9, 10, 7, 11)
+    assert (rm.VALVE_LEFT, rm.VALVE_RIGHT, rm.HOME_TARGET, rm.HOME_REQUEST, rm.HOLDING_COUNT) == (0, 1, 2, 4, 5)
+    assert rm.MAP_VERSION_VALUE == 1 and rm.ARM_MAP_VERSION == 2
+    assert rm.joint_offsets(0) == (rm.ANGLE, rm.VELOCITY, rm.PRELOAD) and rm.joint_offsets(1) == (12, 14, 16)
+    assert rm.joint_offsets(3) == (22, 24, 26) and rm.arm_input_count(4) == 27
+    assert rm.arm_input_count(rm.MAX_ARM_JOINTS) <= 125            # one Modbus read (at most 125 registers)
+    assert rm.ARM_HOME_TARGETS == 2 * rm.MAX_ARM_JOINTS and rm.ARM_HOLDING_COUNT - rm.ARM_HOME_TARGETS <= 123
+
+
+def test_the_modbus_arm_through_the_plant_side_equals_the_arm_plant(monkeypatch):
+    device, server = served_arm()
+    backend, joints, coupling, settings = arm_backend(server)
+    requests = []
+    for name in ("read_input_registers", "write_registers"):          # every call's Modbus requests
+        real = getattr(backend.client, name)
+        monkeypatch.setattr(backend.client, name,
+                            lambda *a, _real=real, _name=name, **kw: requests.append((_name, a[0], kw.get("count")
+                                                                                      or len(a[1]))) or _real(*a, **kw))
+    config = PlantConfig(dt=1e-3, u_o=2.5, valve_v_min=0.0, valve_v_max=10.0, command_timeout_s=10.0, joints=settings)
+    ticks = [0]
+    side = PlantSide(backend, config, wall=lambda: ORIGIN + ticks[0] * DT_NS, clock=lambda: 0)
+    try:
+        backend.open()
+        assert backend.capabilities.joints == 2 and backend_class("modbus_tcp").capabilities.joints == 1
+        assert backend.identity == {"map_version": 2, "joints": 2, "preload_v": (2.5, 2.75)}
+        twin = ArmPlant(joints, coupling, 1e-3, seed=SEED)
+        twin.reset()
+        half = (0.5 / SCALING.angle_counts_per_rad, 0.5 / SCALING.velocity_counts_per_rad_s)
+        for reset in range(2):
+            answer, _ = side.reset()
+            x1 = twin.reset()
+            assert answer["x1_0"] == pytest.approx(x1, abs=half[0]) and answer["joints"] == list(NAMES)
+            ticks[0] = (answer["start_ns"] - ORIGIN) // DT_NS
+            state = side.tick(answer["start_ns"])
+            for i in range(60):
+                u_l, u_r = [3.0 + 0.001 * i, 1.5], [1.0, 2.0 + 0.002 * i]     # whole millivolts: exact counts
+                requests.clear()
+                side.command(state[0], u_l, u_r, side.command_trial)
+                ticks[0] += 1
+                state = side.tick(ORIGIN + ticks[0] * DT_NS)
+                assert requests == [("write_registers", rm.VALVE_LEFT, 4),
+                                    ("read_input_registers", rm.ANGLE, rm.arm_input_count(2))]    # one each
+                x1, x2 = twin.step(u_l, u_r)
+                assert [s.x1 for s in device.plant.sims] == x1 and [s.x2 for s in device.plant.sims] == x2   # bit for bit
+                assert state[1] == pytest.approx(x1, abs=half[0]) and state[2] == pytest.approx(x2, abs=half[1])
+        side.shutdown()
+        assert device.counts == ((2500, 2500), (2750, 2750))       # every valve at its joint's preload
+    finally:
+        backend.close()
+        server.stop()
+
+
+def test_a_device_of_another_joint_count_or_preload_is_refused_at_open_naming_both():
+    sim = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+    server = ServerThread(SimulatedJoint(sim, SCALING, 2.5)).start()
+    try:
+        with pytest.raises(DeviceError, match=r"the device drives 1 joint\(s\), the plant node is configured for 2"):
+            arm_backend(server)[0].open()
+    finally:
+        server.stop()
+    device, server = served_arm()
+    try:
+        cls = backend_class("modbus_tcp")
+        one = cls.from_parameters({**sections.defaults(cls.parameters), "port": server.port, "timeout_s": 0.5}, 1e-3)
+        with pytest.raises(DeviceError, match=r"the device drives 2 joint\(s\), the plant node is configured for 1"):
+            one.open()
+        with pytest.raises(DeviceError, match=r"device joint 1's preload 2.75 V \(2750 counts\), plant side "
+                                              r"configured for 3.0 V \(3000 counts\)"):
+            arm_backend(server, {**ARM, "joints.elbow.u_o": 3.0})[0].open()
+    finally:
+        server.stop()
+
+
+@pytest.mark.parametrize("fault,why", [("out_of_range", "register out of range: joint 0: angle"),
+                                       ("device_error", "device reports error 1"),
+                                       ("exception", "Modbus exception response 4")])
+def test_a_device_fault_preloads_every_valve_at_once(fault, why):
+    device, server = served_arm()
+    backend, _, _, settings = arm_backend(server)
+    logs = []
+    config = PlantConfig(dt=1e-3, u_o=2.5, valve_v_min=0.0, valve_v_max=10.0, command_timeout_s=10.0, joints=settings)
+    ticks = [0]
+    side = PlantSide(backend, config, wall=lambda: ORIGIN + ticks[0] * DT_NS, clock=lambda: 0,
+                     log=lambda level, text: logs.append(text))
+    try:
+        backend.open()
+        answer, _ = side.reset()
+        ticks[0] = (answer["start_ns"] - ORIGIN) // DT_NS
+        state = side.tick(answer["start_ns"])
+        side.command(state[0], [4.0, 4.0], [1.0, 1.0], side.command_trial)
+        assert device.counts == ((4000, 1000), (4000, 1000))
+        device.set_fault(fault)
+        ticks[0] += 1
+        assert side.tick(ORIGIN + ticks[0] * DT_NS) is None                # the period's state skipped
+        assert eventually(lambda: device.counts == ((2500, 2500), (2750, 2750)))
+        assert side.device_errors["read"] == 1 and any(why in line for line in logs), logs
+    finally:
+        backend.close()
+        server.stop()
+
+
+@pytest.mark.ros
+def test_conformance_passes_every_row_per_joint_on_a_two_joint_modbus_arm(tmp_path, ros_domain_id):
+    import json
+    import os
+
+    from pam_bringup.experiment import write_params_file
+    from pam_bringup.processes import NodeProcess, leftover_nodes, stop_all
+    from test_conformance import ALL_ROWS, SHARED_MACHINE, assert_passes_the_contract
+    from test_modbus import MODBUS_EXECUTABLES, MODBUS_RATE_HZ, modbus_rig
+
+    params_file = write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": CONFORMANCE_ARM}, sim_time=False)
+    procs, _ = modbus_rig(tmp_path / "rig", CONFORMANCE_ARM, ("--params-file", params_file, "--seed", str(SEED)))
+    report = tmp_path / "conformance.json"
+    try:
+        check = NodeProcess("pam_conformance", "pam_conformance",
+                            ["--json", str(report), "--rate-hz", str(MODBUS_RATE_HZ), *SHARED_MACHINE],
+                            env=dict(os.environ), log_path=str(tmp_path / "conformance.log"))
+        procs.append(check)
+        code = check.proc.wait(timeout=240)
+        assert procs[1].alive(), procs[1].log_text()[-2000:]
+    finally:
+        procs[1].stop()                 # plant_node before its device: it preloads and closes a live device
+        stop_all(procs)
+    rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
+    per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
+    expected = ALL_ROWS[:ALL_ROWS.index("commands_obeyed")] + tuple(f"{r}.{j}" for j in NAMES for r in per_joint)
+    assert_passes_the_contract(code, rows, check.log_text(), MODBUS_RATE_HZ, expected_rows=expected)
+    assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
+    assert "joints shoulder,elbow" in procs[1].log_text() and "2 joints" in procs[0].log_text()
+    assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []

@@ -1,0 +1,320 @@
+"""The serial line backend and the fake device for an arm (pam_hardware.line_protocol's arm frames):
+the frames round trip and a one-joint device's lines are today's bytes; over a real pty a 2-joint
+serial arm through PlantSide equals pam_core.arm's ArmPlant bit for bit for the same commands; a
+short, long, non-numeric or non-finite frame is refused whole in one line (by the device and by the
+host); a device of another joint count, or another joint's preload, is refused at open naming both.
+The process tests (marked ros) run plant_node over ``serial_line`` on ``pam_fake_device --joints``:
+pam_conformance passes every row per joint, and a device of another joint count stops the node at
+start in one line."""
+from __future__ import annotations
+
+import os
+import select
+import threading
+
+import pytest
+
+from pam_contract import contract
+from pam_core import sections
+from pam_core.arm import ArmPlant
+from pam_core.plant.model import Disturbance, PamParameters
+from pam_core.plant.simulator import PlantSimulator
+from pam_hardware import arm_side
+from pam_hardware import line_protocol as L
+from pam_hardware.backend import DeviceError
+from pam_hardware.backends import backend_class
+from pam_hardware.fake_device import FakeDevice, main as fake_device_main, simulated_arm
+from pam_hardware.plant_side import PlantConfig, PlantSide
+from pam_hardware.serial_line import SerialLineBackend, configure_raw
+
+NAMES = ("shoulder", "elbow")
+ARM = {"joints": ",".join(NAMES), "joints.elbow.J": 9.0, "joints.elbow.delta_0": 0.1, "joints.elbow.u_o": 2.75,
+       "joints.elbow.start_pose_rad": 0.5, "arm.coupling_stiffness": 0.5, "arm.coupling_damping": 0.05}
+DT_NS, ORIGIN, SEED = 1_000_000, 10_000_000_000, 5
+# pam_conformance holds the joints it does not push at one --preload-v: the conformance arm keeps u_o 2.5
+CONFORMANCE_ARM = {k: v for k, v in ARM.items() if k != "joints.elbow.u_o"}
+
+
+def eventually(predicate, timeout_s: float = 2.0) -> bool:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def arm_values(names=NAMES, extra=ARM):
+    table = arm_side.arm_params(names)
+    return {**sections.defaults(table), **{k: v for k, v in extra.items() if k != "joints"}}
+
+
+def serve(device):
+    """``device`` answering on its pty master in a thread; stop() ends it."""
+    stop = threading.Event()
+    thread = threading.Thread(target=device.serve, args=(stop.is_set,), daemon=True)
+    thread.start()
+
+    def end():
+        stop.set()
+        thread.join(timeout=2.0)
+    return end
+
+
+@pytest.fixture
+def pty():
+    master, slave = os.openpty()
+    yield master, os.ttyname(slave)
+    os.close(master)
+    os.close(slave)
+
+
+def fake_arm(master, names=NAMES, extra=ARM, clock=lambda: 0.0):
+    """The fake device of the arm on ``master``; a constant clock: one period stepped per read."""
+    plant, preloads = simulated_arm(",".join(names), extra, 1e-3, SEED)
+    plant.reset()                                         # the start-up draw, as pam_fake_device spends it
+    return FakeDevice(master, plant, preloads, clock=clock)
+
+
+def arm_backend(path, names=NAMES, extra=ARM):
+    joints, coupling, settings = arm_side.arm_of(names, arm_values(names, extra))
+    values = {"port": path, "baud": 1000000, "io_timeout_s": 0.5, "u_o": 2.5}
+    return backend_class("serial_line").for_arm(joints, coupling, values, 1e-3), joints, coupling, settings
+
+
+# -- the frames ---------------------------------------------------------------------------------------
+def test_arm_frames_round_trip_and_a_one_joint_devices_lines_are_todays_bytes():
+    x1, x2 = [0.1 + 1e-12, -0.7123456789012345], [1 / 3, 2e-300]
+    line = L.encode("S", 7, *L.pairs(x1, x2), full=True)
+    kind, fields = L.decode(line)
+    assert kind == "S" and fields[0] == "7" and L.unpair(fields[1:], 2, "state") == (x1, x2)    # exact
+    assert L.preloads_of(L.preloads_field([2.5, 2.75, 3.0])) == [2.5, 2.75, 3.0]
+    # one joint: the protocol's lines as they were (%.9g, one preload without a comma)
+    assert L.encode("S", 7, *L.pairs([0.1 + 1e-12], [1 / 3])) == b"S 7 0.1 0.333333333\n"
+    assert L.encode("I", "pam_fake_device", L.PROTOCOL_VERSION, L.preloads_field([2.5])) == b"I pam_fake_device 1 2.5\n"
+    r, w = os.pipe()
+    try:
+        sim = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+        device = FakeDevice(w, sim, 2.5, clock=lambda: 0.0)
+        for request in (b"?", b"H 0.7", b"U 4.5 0.5", b"U 1 2 3 4", b"R 1"):
+            device.handle(request)
+        sent = os.read(r, 4096).decode().splitlines()
+    finally:
+        os.close(r)
+        os.close(w)
+    assert sent[0] == "I pam_fake_device 1 2.5" and sent[1] == f"H {sim.x1:.9g} 0"
+    assert sent[2] == "E U: expected 2 numbers, got 4" and sent[3] == f"S 1 {sim.x1:.9g} 0"
+
+
+def test_a_frame_of_the_wrong_count_or_a_bad_number_is_refused_whole():
+    for fields, why in ((["1", "2", "3"], "expected 4 numbers, got 3"), (["1", "2", "3", "4", "5"], "got 5"),
+                        (["1", "nan", "3", "4"], "non-finite"), (["1", "x", "3", "4"], "could not convert")):
+        with pytest.raises(ValueError, match=why):
+            L.unpair(fields, 2, "state")
+    for field in ("", "2.5,", "2.5,inf", "2.5;2.5"):
+        with pytest.raises(ValueError):
+            L.preloads_of(field)
+
+
+# -- the serial arm over a pty ---------------------------------------------------------------------
+def test_serial_arm_through_the_plant_side_equals_the_arm_plant_bit_for_bit(pty):
+    master, path = pty
+    device = fake_arm(master)
+    stop = serve(device)
+    backend, joints, coupling, settings = arm_backend(path)
+    assert backend.capabilities.joints == 2 and SerialLineBackend.capabilities.joints == 1
+    config = PlantConfig(dt=1e-3, u_o=2.5, valve_v_min=0.0, valve_v_max=10.0, command_timeout_s=10.0,
+                         joints=settings)
+    ticks = [0]
+    side = PlantSide(backend, config, wall=lambda: ORIGIN + ticks[0] * DT_NS, clock=lambda: 0)
+    try:
+        backend.open()
+        assert backend.identity == {"name": "pam_fake_device", "version": 1, "preload_v": (2.5, 2.75)}
+        twin = ArmPlant(joints, coupling, 1e-3, seed=SEED)
+        twin.reset()
+        voltages = [([3.0 + 0.001 * i, 1.5], [1.0, 2.0 + 0.002 * i]) for i in range(150)]
+        for reset in range(2):                                     # each reset its own draw per joint
+            answer, _ = side.reset()
+            assert answer["x1_0"] == twin.reset() and answer["joints"] == list(NAMES)
+            ticks[0] = (answer["start_ns"] - ORIGIN) // DT_NS
+            state = side.tick(answer["start_ns"])
+            assert state == (answer["start_ns"], tuple(answer["x1_0"]), (0.0, 0.0))     # held at the start pose
+            for i, (u_l, u_r) in enumerate(voltages):
+                side.command(state[0], u_l, u_r, side.command_trial)
+                ticks[0] += 1
+                state = side.tick(ORIGIN + ticks[0] * DT_NS)
+                x1, x2 = twin.step(u_l, u_r)
+                assert state[1:] == (tuple(x1), tuple(x2)), f"reset {reset}, period {i}"       # bit for bit
+        assert max(abs(v) for v in x2) > 0.05 and device.counts["E"] == 0
+        side.shutdown()
+        assert eventually(lambda: device.u == ((2.5, 2.75), (2.5, 2.75)))   # every valve at its joint's preload
+    finally:
+        backend.close()
+        stop()
+
+
+def test_the_fake_arm_refuses_a_valve_frame_of_another_count_and_applies_nothing(pty):
+    master, path = pty
+    device = fake_arm(master)
+    stop = serve(device)
+    backend = arm_backend(path)[0]
+    try:
+        backend.open()
+        backend.write_joints([4.0, 4.0], [1.0, 1.0])
+        for bad in (b"U 3 1\n", b"U 3 1 3 1 3 1\n", b"U 3 1 3 inf\n", b"H 0.7\n"):
+            backend._write(bad)
+        backend.read_joints()
+        assert backend.errors == ["U: expected 4 numbers, got 2", "U: expected 4 numbers, got 6",
+                                  "U: non-finite value in ['3', '1', '3', 'inf']", "H: expected 2 numbers, got 1"]
+        assert device.u == ((4.0, 4.0), (1.0, 1.0))                # nothing of them applied
+    finally:
+        backend.close()
+        stop()
+
+
+def scripted_device(master, answer):
+    """A device on ``master`` that answers ``?`` as a 2-joint device and every ``R <seq>`` with
+    ``S <seq> <answer>``; the stop function."""
+    stop = threading.Event()
+
+    def run():
+        lines = L.LineBuffer()
+        while not stop.is_set():
+            if not select.select([master], [], [], 0.05)[0]:
+                continue
+            for line in lines.feed(os.read(master, 4096)):
+                kind, fields = L.decode(line)
+                if kind == "?":
+                    os.write(master, b"I scripted 1 2.5,2.75\n")
+                elif kind == "R":
+                    os.write(master, f"S {fields[0]} {answer}\n".encode())
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return lambda: (stop.set(), thread.join(2.0))
+
+
+@pytest.mark.parametrize("answer,why", [("0.7 0", "state: expected 4 numbers, got 2"),
+                                        ("0.7 0 0.5 0 0.1 0", "state: expected 4 numbers, got 6"),
+                                        ("0.7 0 nan 0", "state: non-finite"),
+                                        ("0.7 0 0.5 zero", "could not convert")])
+def test_the_host_refuses_a_short_long_or_bad_state_frame_in_one_line(pty, answer, why):
+    master, path = pty
+    stop = scripted_device(master, answer)
+    backend = arm_backend(path)[0]
+    try:
+        backend.open()
+        with pytest.raises(DeviceError, match=why) as err:
+            backend.read_joints()
+        assert "\n" not in str(err.value) and str(err.value).startswith(path)
+    finally:
+        backend.close()
+        stop()
+
+
+def test_a_device_of_another_joint_count_or_preload_is_refused_at_open_naming_both(pty):
+    master, path = pty
+    sim = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+    stop = serve(FakeDevice(master, sim, 2.5))
+    try:
+        arm = arm_backend(path)[0]
+        with pytest.raises(DeviceError, match=r"the device drives 1 joint\(s\), the plant node is configured for 2"):
+            arm.open()
+        arm.close()
+    finally:
+        stop()
+    device = fake_arm(master)
+    stop = serve(device)
+    try:
+        one = SerialLineBackend(path, io_timeout_s=0.5, preload_v=2.5)
+        with pytest.raises(DeviceError, match=r"the device drives 2 joint\(s\), the plant node is configured for 1"):
+            one.open()
+        one.close()
+        other = arm_backend(path, extra={**ARM, "joints.elbow.u_o": 3.0})[0]
+        with pytest.raises(DeviceError, match=r"device joint 1's preload 2.75 V, plant side configured for 3.0 V"):
+            other.open()
+        other.close()
+    finally:
+        stop()
+
+
+def test_pam_fake_device_refuses_a_bad_arm_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "plant.yaml"
+    bad.write_text("plant_node:\n  ros__parameters:\n    joints: a,b\n    joints.b.J: -1.0\n")
+    assert fake_device_main(["--params-file", str(bad)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pam_fake_device: refused: joint 1 (b): ") and "J" in err[0], err
+    assert fake_device_main(["--joints", "solo"]) == 2
+    assert "one joint is" in capsys.readouterr().err
+
+
+# -- processes ---------------------------------------------------------------------------------------
+def start_serial_arm(tmp_path, env, device_args, plant_params):
+    """pam_fake_device with ``device_args`` on a new pty and plant_node (serial_line) on it."""
+    import time
+
+    from pam_bringup.processes import NodeProcess, ros_args, stop_all
+
+    link = str(tmp_path / "rig_tty")
+    procs = [NodeProcess("pam_hardware", "pam_fake_device", ["--link", link, "--realtime-priority", "50", *device_args],
+                         env=env, log_path=str(tmp_path / "fake_device.log"))]
+    try:
+        deadline = time.monotonic() + 30.0
+        while not os.path.islink(link):
+            assert procs[0].alive() and time.monotonic() < deadline, procs[0].log_text()
+            time.sleep(0.02)
+        params = {"backend": "serial_line", "port": link, "realtime_priority": 50, "io_timeout_s": 0.05,
+                  **plant_params}
+        procs.append(NodeProcess("pam_plant", "plant_node", ros_args(params=params), env=env,
+                                 log_path=str(tmp_path / "plant_node.log")))
+    except BaseException:
+        stop_all(procs)
+        raise
+    return procs
+
+
+@pytest.mark.ros
+def test_conformance_passes_every_row_per_joint_on_a_two_joint_serial_arm(tmp_path, ros_domain_id):
+    import json
+
+    from pam_bringup.processes import NodeProcess, leftover_nodes, stop_all
+    from test_conformance import ALL_ROWS, SHARED_MACHINE, assert_passes_the_contract
+
+    from pam_bringup.experiment import write_params_file
+
+    params_file = write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": CONFORMANCE_ARM}, sim_time=False)
+    env = dict(os.environ)
+    procs = start_serial_arm(tmp_path, env, ["--params-file", params_file, "--seed", str(SEED)], CONFORMANCE_ARM)
+    report = tmp_path / "conformance.json"
+    try:
+        check = NodeProcess("pam_conformance", "pam_conformance", ["--json", str(report), *SHARED_MACHINE], env=env,
+                            log_path=str(tmp_path / "conformance.log"))
+        procs.append(check)
+        code = check.proc.wait(timeout=180)
+        assert procs[1].alive(), procs[1].log_text()
+    finally:
+        procs[1].stop()                 # plant_node before its device: it preloads and closes a live device
+        stop_all(procs)
+    rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
+    per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
+    expected = ALL_ROWS[:ALL_ROWS.index("commands_obeyed")] + tuple(f"{r}.{j}" for j in NAMES for r in per_joint)
+    assert_passes_the_contract(code, rows, check.log_text(), expected_rows=expected)
+    assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
+    assert "joints shoulder,elbow" in procs[1].log_text() and "2 joints" in procs[0].log_text()
+    assert leftover_nodes(ros_domain_id, ("plant_node", "pam_fake_device", "pam_conformance")) == []
+
+
+@pytest.mark.ros
+def test_plant_node_refuses_a_device_of_another_joint_count_at_start_in_one_line(tmp_path, ros_domain_id):
+    from pam_bringup.processes import leftover_nodes, stop_all
+
+    procs = start_serial_arm(tmp_path, dict(os.environ), ["--joints", "a,b,c"], ARM)
+    try:
+        assert procs[1].proc.wait(timeout=60) == 2, procs[1].log_text()
+    finally:
+        stop_all(procs)
+    lines = [line for line in procs[1].log_text().splitlines() if "refused" in line]
+    assert len(lines) == 1 and lines[0].endswith("the device drives 3 joint(s), the plant node is configured for 2 "
+                                                 "(its parameter joints)"), procs[1].log_text()
+    assert leftover_nodes(ros_domain_id, ("plant_node", "pam_fake_device")) == []
