@@ -260,10 +260,10 @@ def modbus_rig(tmp_path, plant_params=None, sim_args=()):
     return procs, port
 
 
-def conformance_over_modbus(tmp_path, plant_params=None):
-    """pam_conformance on pam_modbus_sim + plant_node (modbus_tcp): (exit code, {row: (ok, detail)}, its log,
-    plant_node's log)."""
-    procs, _ = modbus_rig(tmp_path, plant_params)
+def conformance_over_modbus(tmp_path, plant_params=None, sim_args=()):
+    """pam_conformance on pam_modbus_sim (with ``sim_args``) + plant_node (modbus_tcp): (exit code,
+    {row: (ok, detail)}, its log, plant_node's log)."""
+    procs, _ = modbus_rig(tmp_path, plant_params, sim_args)
     report = tmp_path / "conformance.json"
     try:
         check = NodeProcess("pam_conformance", "pam_conformance",

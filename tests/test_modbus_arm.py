@@ -20,7 +20,8 @@ from pam_hardware.fake_device import simulated_arm
 from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_modbus import register_map as rm
 from pam_modbus.sim_server import ServerThread, SimulatedArm, SimulatedJoint
-from test_serial_arm import ARM, CONFORMANCE_ARM, NAMES, ORIGIN, SEED, DT_NS, arm_values, eventually
+from test_modbus import eventually
+from test_serial_arm import ARM, CONFORMANCE_ARM, DT_NS, NAMES, ORIGIN, SEED, arm_values
 
 SCALING = rm.Scaling()
 
@@ -135,7 +136,7 @@ def test_a_device_fault_preloads_every_valve_at_once(fault, why):
         device.set_fault(fault)
         ticks[0] += 1
         assert side.tick(ORIGIN + ticks[0] * DT_NS) is None                # the period's state skipped
-        assert eventually(lambda: device.counts == ((2500, 2500), (2750, 2750)))
+        assert eventually(lambda: device.counts == ((2500, 2500), (2750, 2750)), 2.0)
         assert side.device_errors["read"] == 1 and any(why in line for line in logs), logs
     finally:
         backend.close()
@@ -144,31 +145,12 @@ def test_a_device_fault_preloads_every_valve_at_once(fault, why):
 
 @pytest.mark.ros
 def test_conformance_passes_every_row_per_joint_on_a_two_joint_modbus_arm(tmp_path, ros_domain_id):
-    import json
-    import os
+    from pam_bringup.processes import leftover_nodes
+    from test_modbus import MODBUS_EXECUTABLES, MODBUS_RATE_HZ, conformance_over_modbus
+    from test_serial_arm import arm_params_file, assert_every_row_passes_per_joint
 
-    from pam_bringup.experiment import write_params_file
-    from pam_bringup.processes import NodeProcess, leftover_nodes, stop_all
-    from test_conformance import ALL_ROWS, SHARED_MACHINE, assert_passes_the_contract
-    from test_modbus import MODBUS_EXECUTABLES, MODBUS_RATE_HZ, modbus_rig
-
-    params_file = write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": CONFORMANCE_ARM}, sim_time=False)
-    procs, _ = modbus_rig(tmp_path / "rig", CONFORMANCE_ARM, ("--params-file", params_file, "--seed", str(SEED)))
-    report = tmp_path / "conformance.json"
-    try:
-        check = NodeProcess("pam_conformance", "pam_conformance",
-                            ["--json", str(report), "--rate-hz", str(MODBUS_RATE_HZ), *SHARED_MACHINE],
-                            env=dict(os.environ), log_path=str(tmp_path / "conformance.log"))
-        procs.append(check)
-        code = check.proc.wait(timeout=240)
-        assert procs[1].alive(), procs[1].log_text()[-2000:]
-    finally:
-        procs[1].stop()                 # plant_node before its device: it preloads and closes a live device
-        stop_all(procs)
-    rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
-    per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
-    expected = ALL_ROWS[:ALL_ROWS.index("commands_obeyed")] + tuple(f"{r}.{j}" for j in NAMES for r in per_joint)
-    assert_passes_the_contract(code, rows, check.log_text(), MODBUS_RATE_HZ, expected_rows=expected)
-    assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
-    assert "joints shoulder,elbow" in procs[1].log_text() and "2 joints" in procs[0].log_text()
+    sim_args = ("--params-file", arm_params_file(tmp_path), "--seed", str(SEED))
+    code, rows, text, plant_log = conformance_over_modbus(tmp_path / "rig", CONFORMANCE_ARM, sim_args)
+    assert_every_row_passes_per_joint(code, rows, text, MODBUS_RATE_HZ)
+    assert "plant up: backend=modbus_tcp" in plant_log and "joints shoulder,elbow" in plant_log
     assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []

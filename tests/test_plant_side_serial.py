@@ -86,13 +86,14 @@ def test_device_errors_reach_the_backend_and_a_wrong_preload_is_refused(pty_devi
 
 
 # -- processes --------------------------------------------------------------------------------------
-def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file=None):
-    """pam_fake_device on a new pty + plant_node (backend serial_line) on it; the processes (fake
-    device first)."""
+def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file=None, device_args=()):
+    """pam_fake_device (with ``device_args``) on a new pty + plant_node (backend serial_line) on it;
+    the processes (fake device first)."""
     link = str(tmp_path / "rig_tty")
     procs = [NodeProcess("pam_hardware", "pam_fake_device",
                          ["--link", link, "--seed", str(seed), "--x1-0-spread", str(spread),
-                          "--realtime-priority", "50"], env=env, log_path=str(tmp_path / "fake_device.log"))]
+                          "--realtime-priority", "50", *device_args], env=env,
+                         log_path=str(tmp_path / "fake_device.log"))]
     try:
         deadline = time.monotonic() + 30.0
         while not os.path.islink(link):
@@ -130,11 +131,11 @@ def test_lockstep_on_the_serial_backend_is_refused_at_start(tmp_path):
     assert "refused: mode=lockstep needs a backend with the lockstep capability" in log
 
 
-def conformance_on_rig(tmp_path, driver_params=None):
+def conformance_on_rig(tmp_path, driver_params=None, device_args=()):
     """pam_conformance on fake device + plant_node (serial_line): (exit code, rows, check, processes)."""
     tmp_path.mkdir(exist_ok=True)
     env = dict(os.environ)
-    procs = start_rig(tmp_path, env, driver_params=driver_params)
+    procs = start_rig(tmp_path, env, driver_params=driver_params, device_args=device_args)
     report = tmp_path / "conformance.json"
     try:
         check = NodeProcess("pam_conformance", "pam_conformance", ["--json", str(report), *SHARED_MACHINE], env=env,

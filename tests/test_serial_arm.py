@@ -14,7 +14,6 @@ import threading
 
 import pytest
 
-from pam_contract import contract
 from pam_core import sections
 from pam_core.arm import ArmPlant
 from pam_core.plant.model import Disturbance, PamParameters
@@ -25,7 +24,8 @@ from pam_hardware.backend import DeviceError
 from pam_hardware.backends import backend_class
 from pam_hardware.fake_device import FakeDevice, main as fake_device_main, simulated_arm
 from pam_hardware.plant_side import PlantConfig, PlantSide
-from pam_hardware.serial_line import SerialLineBackend, configure_raw
+from pam_hardware.serial_line import SerialLineBackend
+from test_modbus import eventually
 
 NAMES = ("shoulder", "elbow")
 ARM = {"joints": ",".join(NAMES), "joints.elbow.J": 9.0, "joints.elbow.delta_0": 0.1, "joints.elbow.u_o": 2.75,
@@ -33,17 +33,6 @@ ARM = {"joints": ",".join(NAMES), "joints.elbow.J": 9.0, "joints.elbow.delta_0":
 DT_NS, ORIGIN, SEED = 1_000_000, 10_000_000_000, 5
 # pam_conformance holds the joints it does not push at one --preload-v: the conformance arm keeps u_o 2.5
 CONFORMANCE_ARM = {k: v for k, v in ARM.items() if k != "joints.elbow.u_o"}
-
-
-def eventually(predicate, timeout_s: float = 2.0) -> bool:
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            return False
-        time.sleep(0.005)
-    return True
 
 
 def arm_values(names=NAMES, extra=ARM):
@@ -149,7 +138,7 @@ def test_serial_arm_through_the_plant_side_equals_the_arm_plant_bit_for_bit(pty)
                 assert state[1:] == (tuple(x1), tuple(x2)), f"reset {reset}, period {i}"       # bit for bit
         assert max(abs(v) for v in x2) > 0.05 and device.counts["E"] == 0
         side.shutdown()
-        assert eventually(lambda: device.u == ((2.5, 2.75), (2.5, 2.75)))   # every valve at its joint's preload
+        assert eventually(lambda: device.u == ((2.5, 2.75), (2.5, 2.75)), 2.0)   # every valve at its joint's preload
     finally:
         backend.close()
         stop()
@@ -250,66 +239,42 @@ def test_pam_fake_device_refuses_a_bad_arm_in_one_line(tmp_path, capsys):
 
 
 # -- processes ---------------------------------------------------------------------------------------
-def start_serial_arm(tmp_path, env, device_args, plant_params):
-    """pam_fake_device with ``device_args`` on a new pty and plant_node (serial_line) on it."""
-    import time
+def assert_every_row_passes_per_joint(code, rows: dict, text: str, rate_hz: float = 1000.0) -> None:
+    """pam_conformance on the 2-joint arm: the rows of tests/test_conformance.py, the command rows once
+    per joint, every one passing but the host's timing rows; the reset row answered by each joint."""
+    from test_conformance import ALL_ROWS, assert_passes_the_contract
 
-    from pam_bringup.processes import NodeProcess, ros_args, stop_all
+    per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
+    expected = ALL_ROWS[:ALL_ROWS.index("commands_obeyed")] + tuple(f"{r}.{j}" for j in NAMES for r in per_joint)
+    assert_passes_the_contract(code, rows, text, rate_hz, expected_rows=expected)
+    assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
 
-    link = str(tmp_path / "rig_tty")
-    procs = [NodeProcess("pam_hardware", "pam_fake_device", ["--link", link, "--realtime-priority", "50", *device_args],
-                         env=env, log_path=str(tmp_path / "fake_device.log"))]
-    try:
-        deadline = time.monotonic() + 30.0
-        while not os.path.islink(link):
-            assert procs[0].alive() and time.monotonic() < deadline, procs[0].log_text()
-            time.sleep(0.02)
-        params = {"backend": "serial_line", "port": link, "realtime_priority": 50, "io_timeout_s": 0.05,
-                  **plant_params}
-        procs.append(NodeProcess("pam_plant", "plant_node", ros_args(params=params), env=env,
-                                 log_path=str(tmp_path / "plant_node.log")))
-    except BaseException:
-        stop_all(procs)
-        raise
-    return procs
+
+def arm_params_file(tmp_path) -> str:
+    from pam_bringup.experiment import write_params_file
+
+    return write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": CONFORMANCE_ARM}, sim_time=False)
 
 
 @pytest.mark.ros
 def test_conformance_passes_every_row_per_joint_on_a_two_joint_serial_arm(tmp_path, ros_domain_id):
-    import json
+    from pam_bringup.processes import leftover_nodes
+    from test_plant_side_serial import RIG_EXECUTABLES, conformance_on_rig
 
-    from pam_bringup.processes import NodeProcess, leftover_nodes, stop_all
-    from test_conformance import ALL_ROWS, SHARED_MACHINE, assert_passes_the_contract
-
-    from pam_bringup.experiment import write_params_file
-
-    params_file = write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": CONFORMANCE_ARM}, sim_time=False)
-    env = dict(os.environ)
-    procs = start_serial_arm(tmp_path, env, ["--params-file", params_file, "--seed", str(SEED)], CONFORMANCE_ARM)
-    report = tmp_path / "conformance.json"
-    try:
-        check = NodeProcess("pam_conformance", "pam_conformance", ["--json", str(report), *SHARED_MACHINE], env=env,
-                            log_path=str(tmp_path / "conformance.log"))
-        procs.append(check)
-        code = check.proc.wait(timeout=180)
-        assert procs[1].alive(), procs[1].log_text()
-    finally:
-        procs[1].stop()                 # plant_node before its device: it preloads and closes a live device
-        stop_all(procs)
-    rows = {r["name"]: (r["ok"], r["detail"]) for r in json.loads(report.read_text())["rows"]}
-    per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
-    expected = ALL_ROWS[:ALL_ROWS.index("commands_obeyed")] + tuple(f"{r}.{j}" for j in NAMES for r in per_joint)
-    assert_passes_the_contract(code, rows, check.log_text(), expected_rows=expected)
-    assert all(f"{j}: answered" in rows["reset"][1] for j in NAMES), rows["reset"][1]
+    device_args = ("--params-file", arm_params_file(tmp_path), "--seed", str(SEED))
+    code, rows, check, procs = conformance_on_rig(tmp_path / "rig", {**CONFORMANCE_ARM, "io_timeout_s": 0.05},
+                                                  device_args)
+    assert_every_row_passes_per_joint(code, {r["name"]: (r["ok"], r["detail"]) for r in rows}, check.log_text())
     assert "joints shoulder,elbow" in procs[1].log_text() and "2 joints" in procs[0].log_text()
-    assert leftover_nodes(ros_domain_id, ("plant_node", "pam_fake_device", "pam_conformance")) == []
+    assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
 
 
 @pytest.mark.ros
 def test_plant_node_refuses_a_device_of_another_joint_count_at_start_in_one_line(tmp_path, ros_domain_id):
     from pam_bringup.processes import leftover_nodes, stop_all
+    from test_plant_side_serial import RIG_EXECUTABLES, start_rig
 
-    procs = start_serial_arm(tmp_path, dict(os.environ), ["--joints", "a,b,c"], ARM)
+    procs = start_rig(tmp_path, dict(os.environ), driver_params=ARM, device_args=("--joints", "a,b,c"))
     try:
         assert procs[1].proc.wait(timeout=60) == 2, procs[1].log_text()
     finally:
@@ -317,4 +282,4 @@ def test_plant_node_refuses_a_device_of_another_joint_count_at_start_in_one_line
     lines = [line for line in procs[1].log_text().splitlines() if "refused" in line]
     assert len(lines) == 1 and lines[0].endswith("the device drives 3 joint(s), the plant node is configured for 2 "
                                                  "(its parameter joints)"), procs[1].log_text()
-    assert leftover_nodes(ros_domain_id, ("plant_node", "pam_fake_device")) == []
+    assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []

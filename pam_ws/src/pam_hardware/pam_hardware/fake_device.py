@@ -174,6 +174,21 @@ def simulated_arm(names: str, values: dict, dt: float, seed: int = 0):
     return ArmPlant(arm, coupling, dt, seed), tuple(s.u_o for s in settings)
 
 
+def add_arm_arguments(ap) -> None:
+    """``--joints`` and ``--params-file``: a simulated device's arm (read by :func:`arm_of_arguments`)."""
+    ap.add_argument("--joints", help="an arm: its joints' names, comma-separated, in the plant node's order "
+                                     "(default: the params file's joints; none: one joint)")
+    ap.add_argument("--params-file", help="an arm: plant_node's parameters (joints.<name>.*, arm.*) for its joints")
+
+
+def arm_of_arguments(args):
+    """(ArmPlant, preload per joint) of ``--joints`` / ``--params-file``, or None for one joint;
+    ValueError (one line) for an arm the plant node would refuse."""
+    values = plant_parameters_of(args.params_file) if args.params_file else {}
+    names = args.joints if args.joints is not None else values.get("joints", "")
+    return simulated_arm(names, values, 1.0 / args.rate_hz, args.seed) if names else None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog=NAME, description=__doc__.split("\n\n")[0])
     ap.add_argument("--link", help="make this path a symlink to the device (replaced if it exists)")
@@ -182,17 +197,13 @@ def main(argv=None) -> int:
     ap.add_argument("--substeps", type=int, default=1)
     ap.add_argument("--x1-0-spread", type=float, default=0.1, help="start pose lands within this of the target")
     ap.add_argument("--preload-v", type=float, default=PamParameters.u_o)
-    ap.add_argument("--joints", help="an arm: its joints' names, comma-separated, in the plant node's order "
-                                     "(default: the params file's joints; none: one joint)")
-    ap.add_argument("--params-file", help="an arm: plant_node's parameters (joints.<name>.*, arm.*) for its joints")
+    add_arm_arguments(ap)
     ap.add_argument("--realtime-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the device process (a microcontroller does not wait for a "
                          "loaded host); 0 = normal scheduling")
     args = ap.parse_args(argv)
     try:
-        values = plant_parameters_of(args.params_file) if args.params_file else {}
-        names = args.joints if args.joints is not None else values.get("joints", "")
-        arm = simulated_arm(names, values, 1.0 / args.rate_hz, args.seed) if names else None
+        arm = arm_of_arguments(args)
     except ValueError as exc:
         print(f"{NAME}: refused: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -51,7 +51,7 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
-from pam_hardware.fake_device import plant_parameters_of, simulated_arm
+from pam_hardware.fake_device import add_arm_arguments, arm_of_arguments
 from pam_modbus import register_map as rm
 
 NAME = "pam_modbus_sim"
@@ -328,16 +328,12 @@ def main(argv=None) -> int:
     ap.add_argument("--valve-counts-per-volt", type=float, default=rm.Scaling.valve_counts_per_volt)
     ap.add_argument("--angle-counts-per-rad", type=float, default=rm.Scaling.angle_counts_per_rad)
     ap.add_argument("--velocity-counts-per-rad-s", type=float, default=rm.Scaling.velocity_counts_per_rad_s)
-    ap.add_argument("--joints", help="an arm: its joints' names, comma-separated, in the plant node's order "
-                                     "(default: the params file's joints; none: one joint)")
-    ap.add_argument("--params-file", help="an arm: plant_node's parameters (joints.<name>.*, arm.*) for its joints")
+    add_arm_arguments(ap)
     ap.add_argument("--realtime-priority", type=int, default=0,
                     help="SCHED_FIFO priority of the device process (a device does not wait for a loaded host)")
     args = ap.parse_args(argv)
     try:
-        values = plant_parameters_of(args.params_file) if args.params_file else {}
-        names = args.joints if args.joints is not None else values.get("joints", "")
-        arm = simulated_arm(names, values, 1.0 / args.rate_hz, args.seed) if names else None
+        arm = arm_of_arguments(args)
     except ValueError as exc:
         print(f"{NAME}: refused: {exc}", file=sys.stderr, flush=True)
         return 2
