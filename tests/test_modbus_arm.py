@@ -77,7 +77,7 @@ def test_the_modbus_arm_through_the_plant_side_equals_the_arm_plant(monkeypatch)
             ticks[0] = (answer["start_ns"] - ORIGIN) // DT_NS
             state = side.tick(answer["start_ns"])
             for i in range(60):
-                u_l, u_r = [3.0 + 0.001 * i, 1.5], [1.0, 2.0 + 0.002 * i]     # whole millivolts: exact counts
+                u_l, u_r = [round(3.0 + 0.001 * i, 3), 1.5], [1.0, round(2.0 + 0.002 * i, 3)]   # whole mV: exact counts
                 requests.clear()
                 side.command(state[0], u_l, u_r, side.command_trial)
                 ticks[0] += 1

@@ -123,7 +123,8 @@ def test_serial_arm_through_the_plant_side_equals_the_arm_plant_bit_for_bit(pty)
         assert backend.identity == {"name": "pam_fake_device", "version": 1, "preload_v": (2.5, 2.75)}
         twin = ArmPlant(joints, coupling, 1e-3, seed=SEED)
         twin.reset()
-        voltages = [([3.0 + 0.001 * i, 1.5], [1.0, 2.0 + 0.002 * i]) for i in range(150)]
+        # voltages of a few digits: the host's %.9g carries them exactly (ArmPlant steps on what the line carries)
+        voltages = [([round(3.0 + 0.001 * i, 3), 1.5], [1.0, round(2.0 + 0.002 * i, 3)]) for i in range(150)]
         for reset in range(2):                                     # each reset its own draw per joint
             answer, _ = side.reset()
             assert answer["x1_0"] == twin.reset() and answer["joints"] == list(NAMES)

@@ -19,7 +19,8 @@ preload and draw settings the plant node's ``joints.<name>.*`` and ``arm.couplin
 (pam_hardware.arm_side) from ``--params-file`` (a params file of plant_node, or a flat mapping of
 those parameters; the sections' defaults otherwise).  The same reads, writes and homings step it
 as ArmPlant steps (reset n homes joint j with the draws of stream j), bit for bit: the arm's
-numbers go in full precision.
+states go in full precision (the host's voltages are ``%.9g``: ArmPlant stepped on the voltages the
+line carries).
 No rclpy.
 """
 from __future__ import annotations

@@ -24,11 +24,12 @@ and writes its valves together), the joints in the plant node's order:
     H <x1_0> <x1_1> ...       H <x1_0> <x2_0> <x1_1> <x2_1> ...               N targets, 2N numbers
 
 A one-joint device is N = 1: exactly the lines above (its identity has one preload, no comma).
-An arm's numbers go in full precision (:func:`exact`: the shortest form that reads back as the
-same double), so that the fake device's arm is pam_core.arm's ArmPlant bit for bit through the
-line; one joint keeps ``%.9g``.  A line of the wrong count (a short or long frame, a frame of
-another joint count) or with a non-finite number is refused whole (the device answers ``E``,
-applies nothing; the host raises a DeviceError naming it).
+The host writes ``%.9g`` whatever N (an arm's lines grow with N; a rig's link carries them every
+period); a device answers in the precision it measures, and the fake device's arm in full precision
+(:func:`exact`: the shortest form that reads back as the same double), so that its states are
+pam_core.arm's ArmPlant's bit for bit through the line.  A line of the wrong count (a short or long
+frame, a frame of another joint count) or with a non-finite number is refused whole (the device
+answers ``E``, applies nothing; the host raises a DeviceError naming it).
 
 No rclpy here: the fake device (pam_hardware.fake_device) and the serial backend share it.
 """
@@ -49,7 +50,7 @@ def exact(x: float) -> str:
 
 
 def encode(kind: str, *fields, full: bool = False) -> bytes:
-    """One line; numbers as ``%.9g``, or with ``full`` (an arm's frames) as :func:`exact`."""
+    """One line; numbers as ``%.9g``, or with ``full`` (the fake device's arm) as :func:`exact`."""
     num = exact if full else _num
     parts = [kind] + [f if isinstance(f, str) else (str(f) if isinstance(f, int) else num(f)) for f in fields]
     return (" ".join(parts) + "\n").encode("ascii")

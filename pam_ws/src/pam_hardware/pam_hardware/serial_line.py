@@ -59,7 +59,6 @@ class SerialLineBackend(DeviceBackend):
         self.joints = len(preload_v) if isinstance(preload_v, tuple) else 1
         if isinstance(preload_v, tuple):
             self.capabilities = Capabilities(joints=self.joints)
-        self.full = self.joints > 1              # an arm's frames carry full-precision numbers
         self.fd, self.identity, self.errors = None, None, []    # errors: the device's E lines (last 100)
         self._lines, self._pending, self._seq = L.LineBuffer(), [], 0
 
@@ -108,11 +107,10 @@ class SerialLineBackend(DeviceBackend):
         return self._per_joint(self._sample(), "state")
 
     def write_joints(self, u_l, u_r) -> None:
-        self._write(L.encode("U", *L.pairs(u_l, u_r), full=self.full))
+        self._write(L.encode("U", *L.pairs(u_l, u_r)))
 
     def home_joints(self, x1_targets, timeout_s: float):
-        line = L.encode("H", *x1_targets, full=self.full)
-        return self._per_joint(self._request(line, "H", timeout_s)[1], "home answer")
+        return self._per_joint(self._request(L.encode("H", *x1_targets), "H", timeout_s)[1], "home answer")
 
     def close(self) -> None:
         fd, self.fd = self.fd, None
