@@ -21,7 +21,7 @@ from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_modbus import register_map as rm
 from pam_modbus.sim_server import ServerThread, SimulatedArm, SimulatedJoint
 from test_modbus import eventually
-from test_serial_arm import ARM, CONFORMANCE_ARM, DT_NS, NAMES, ORIGIN, SEED, arm_values
+from test_serial_arm import ARM, DT_NS, NAMES, ORIGIN, SEED, arm_values
 
 SCALING = rm.Scaling()
 
@@ -150,7 +150,7 @@ def test_conformance_passes_every_row_per_joint_on_a_two_joint_modbus_arm(tmp_pa
     from test_serial_arm import arm_params_file, assert_every_row_passes_per_joint
 
     sim_args = ("--params-file", arm_params_file(tmp_path), "--seed", str(SEED))
-    code, rows, text, plant_log = conformance_over_modbus(tmp_path / "rig", CONFORMANCE_ARM, sim_args)
+    code, rows, text, plant_log = conformance_over_modbus(tmp_path / "rig", ARM, sim_args)
     assert_every_row_passes_per_joint(code, rows, text, MODBUS_RATE_HZ)
     assert "plant up: backend=modbus_tcp" in plant_log and "joints shoulder,elbow" in plant_log
     assert leftover_nodes(ros_domain_id, MODBUS_EXECUTABLES) == []

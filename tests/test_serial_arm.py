@@ -31,8 +31,6 @@ NAMES = ("shoulder", "elbow")
 ARM = {"joints": ",".join(NAMES), "joints.elbow.J": 9.0, "joints.elbow.delta_0": 0.1, "joints.elbow.u_o": 2.75,
        "joints.elbow.start_pose_rad": 0.5, "arm.coupling_stiffness": 0.5, "arm.coupling_damping": 0.05}
 DT_NS, ORIGIN, SEED = 1_000_000, 10_000_000_000, 5
-# pam_conformance holds the joints it does not push at one --preload-v: the conformance arm keeps u_o 2.5
-CONFORMANCE_ARM = {k: v for k, v in ARM.items() if k != "joints.elbow.u_o"}
 
 
 def arm_values(names=NAMES, extra=ARM):
@@ -241,8 +239,9 @@ def test_pam_fake_device_refuses_a_bad_arm_in_one_line(tmp_path, capsys):
 
 # -- processes ---------------------------------------------------------------------------------------
 def assert_every_row_passes_per_joint(code, rows: dict, text: str, rate_hz: float = 1000.0) -> None:
-    """pam_conformance on the 2-joint arm: the rows of tests/test_conformance.py, the command rows once
-    per joint, every one passing but the host's timing rows; the reset row answered by each joint."""
+    """pam_conformance on the 2-joint arm (its joints' preloads 2.5 V and 2.75 V): the rows of
+    tests/test_conformance.py, the command rows once per joint, every one passing but the host's timing
+    rows; the reset row answered by each joint."""
     from test_conformance import ALL_ROWS, assert_passes_the_contract
 
     per_joint = ALL_ROWS[ALL_ROWS.index("commands_obeyed"):]
@@ -254,7 +253,7 @@ def assert_every_row_passes_per_joint(code, rows: dict, text: str, rate_hz: floa
 def arm_params_file(tmp_path) -> str:
     from pam_bringup.experiment import write_params_file
 
-    return write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": CONFORMANCE_ARM}, sim_time=False)
+    return write_params_file(str(tmp_path / "arm.yaml"), {"plant_node": ARM}, sim_time=False)
 
 
 @pytest.mark.ros
@@ -263,7 +262,7 @@ def test_conformance_passes_every_row_per_joint_on_a_two_joint_serial_arm(tmp_pa
     from test_plant_side_serial import RIG_EXECUTABLES, conformance_on_rig
 
     device_args = ("--params-file", arm_params_file(tmp_path), "--seed", str(SEED))
-    code, rows, check, procs = conformance_on_rig(tmp_path / "rig", {**CONFORMANCE_ARM, "io_timeout_s": 0.05},
+    code, rows, check, procs = conformance_on_rig(tmp_path / "rig", {**ARM, "io_timeout_s": 0.05},
                                                   device_args)
     assert_every_row_passes_per_joint(code, {r["name"]: (r["ok"], r["detail"]) for r in rows}, check.log_text())
     assert "joints shoulder,elbow" in procs[1].log_text() and "2 joints" in procs[0].log_text()

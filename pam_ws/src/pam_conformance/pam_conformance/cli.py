@@ -23,7 +23,8 @@ Sequence and rows (each row's criterion is in docs/hardware-contract.md, "Confor
 An arm (the first state names several joints, or ``--joints a,b,...``) is checked in the same table
 with its messages (pam_contract.contract.ArmContract): names_units and reset over every joint, and
 the command rows once per joint, ``commands_obeyed.<joint>`` and so on, each pushing that joint
-alone (every other joint's valves at ``--preload-v``) and fitting that joint's acceleration; a
+alone (every other joint's valves at its preload: ``--preload-v``, else the joint's u_o from the
+plant's reset answer) and fitting that joint's acceleration; a
 malformed command is made so on that joint's valves.  One joint's table is unchanged.
 
 Every command row compares two *replays*: runs that each start with a reset and answer the states
@@ -71,6 +72,10 @@ class Conformance:
         self.reset_client = self.node.create_client(Trigger, contract.PLANT_RESET)
         self.trial_id = contract.NO_TRIAL   # the last reset's (request_reset): what the commands carry
         self.joints, self.arm = (contract.JOINT_NAME,), None     # an arm's: set_joints
+        self.arm_u_o = None             # an arm's u_o per joint, from the reset answer (preloads)
+        from pam_core.plant.model import PamParameters
+
+        self.u_o = PamParameters.u_o if args.preload_v is None else args.preload_v     # one joint's preload
         if args.realtime_priority:
             from pam_ros.params import apply_realtime_priority
 
@@ -150,20 +155,26 @@ class Conformance:
         return [dataclasses.replace(s, stamp_ns=s.stamp_ns - start_ns) for s in seg], ends, gap
 
     # -- commands ---------------------------------------------------------------------------------
+    def preloads(self) -> list:
+        """An arm's preload voltage per joint: ``--preload-v`` for every joint when given, else the
+        plant's u_o per joint from its reset answer (PamParameters.u_o before one)."""
+        if self.args.preload_v is not None or self.arm_u_o is None:
+            return [self.u_o] * len(self.joints)
+        return list(self.arm_u_o)
+
     def preload(self, stamp):
-        u_o = self.args.preload_v
         if self.arm is not None:
-            n = len(self.joints)
-            return self.arm.command_msg(stamp, [u_o] * n, [u_o] * n, self.trial_id)
-        return self.contract.valve_command_msg(stamp, u_o, u_o, self.trial_id)
+            u_o = self.preloads()
+            return self.arm.command_msg(stamp, u_o, u_o, self.trial_id)
+        return self.contract.valve_command_msg(stamp, self.u_o, self.u_o, self.trial_id)
 
     def _pushed(self, j):
         """(u_l, u_r) of the test command: joint j (an arm's; None: the one joint) pushed, every other at preload."""
-        u_o, du = self.args.preload_v, self.args.push_v
+        du = self.args.push_v
         if j is None:
-            return u_o + du, u_o - du
-        u_l, u_r = [u_o] * len(self.joints), [u_o] * len(self.joints)
-        u_l[j], u_r[j] = u_o + du, u_o - du
+            return self.u_o + du, self.u_o - du
+        u_l, u_r = self.preloads(), self.preloads()
+        u_l[j], u_r[j] = u_l[j] + du, u_r[j] - du
         return u_l, u_r
 
     def push(self, j=None):
@@ -237,6 +248,9 @@ class Conformance:
                 raise ValueError(f"trial_id {reply.get('trial_id')!r} is not a trial id")
             self.trial_id = reply["trial_id"]
             x1_0 = [float(v) for v in reply["x1_0"]] if self.arm is not None else float(reply["x1_0"])
+            u_o = reply.get("u_o") if self.arm is not None else None      # an arm's preload per joint
+            if isinstance(u_o, list) and len(u_o) == len(self.joints):
+                self.arm_u_o = [float(v) for v in u_o]
             return answer_s, {"x1_0": x1_0, "start_ns": int(reply["start_ns"]), "trial_id": self.trial_id}, ""
         except (ValueError, KeyError, TypeError) as exc:
             return answer_s, None, f"answer without JSON x1_0/start_ns/trial_id: {quote(res.message)} ({quote(str(exc))})"
@@ -377,7 +391,9 @@ def parse(argv):
     ap.add_argument("--hold-s", type=float, default=0.1, help="reset: watch the held start this long (s)")
     ap.add_argument("--pose-tol", type=float, default=1e-3, help="reset: |x1 - x1_0| allowed (rad)")
     ap.add_argument("--velocity-tol", type=float, default=0.05, help="reset: |x2| allowed (rad/s)")
-    ap.add_argument("--preload-v", type=float, default=PamParameters.u_o, help="the preload voltage u_o (V)")
+    ap.add_argument("--preload-v", type=float, default=None,
+                    help=f"the preload voltage u_o (V); default: {PamParameters.u_o} for one joint, an arm's u_o per "
+                         "joint from the plant's reset answer")
     ap.add_argument("--push-v", type=float, default=2.0,
                     help="test command: u_l = u_o + push_v, u_r = u_o - push_v (V); keep it safe for the rig")
     ap.add_argument("--command-timeout", type=float, default=0.1, help="the plant's command_timeout (s)")
