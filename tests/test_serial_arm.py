@@ -43,11 +43,7 @@ def serve(device):
     stop = threading.Event()
     thread = threading.Thread(target=device.serve, args=(stop.is_set,), daemon=True)
     thread.start()
-
-    def end():
-        stop.set()
-        thread.join(timeout=2.0)
-    return end
+    return lambda: (stop.set(), thread.join(timeout=2.0))
 
 
 @pytest.fixture
