@@ -1,12 +1,16 @@
 """pam_live: the contract topics of a running stack served on the Foxglove WebSocket protocol.
 
-    pam_live [--host 127.0.0.1] [--port 8765] [--decimate 10] [--b-eps B] [--ros-args ...]
+    pam_live [--host 127.0.0.1] [--port 8765] [--decimate 10] [--b-eps B] [--joints A,B,...]
+             [--layout-out FILE] [--ros-args ...]
+    pam_live --write-layout FILE [--joints A,B,...]      # the layout of one joint or an arm, and exit
 
 Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
 ``share/pam_live/layouts/pam_live_layout.json`` (docs/observability.md).  Channels:
 
 - ``/pam/live/loop`` (JSON, JSON schema): one sample in ``--decimate`` of the loop: k, i, t, x1, x1d,
-  e1, eps1, the band ±b_eps, u and the two valve voltages (pam_live.records);
+  e1, eps1, the band ±b_eps, u and the two valve voltages (pam_live.records); on an arm
+  ``/pam/live/loop/<joint>`` instead, the same record per joint (the joints are the ILC node's
+  ``joints`` parameter unless given; a state of other joints is refused, not forwarded);
 - ``/pam/trial/status``, ``/pam/trial/summary``, ``/pam/plant/loop`` and the run_trials action's
   feedback (``/pam/run_trials/_action/feedback``: the running J, margin and on-time of a goal's
   trial): the typed messages as ROS 2 channels (schema encoding ros2msg with the definition text of
@@ -16,17 +20,17 @@ Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
 
 It runs in a process of its own, subscribes best-effort to the loop topics and does nothing per
 sample but keep or drop it, so the loop never waits for it (measured: docs/observability.md).
-b_eps is asked from the ILC node's parameters unless given.
+b_eps and the joints are asked from the ILC node's parameters unless given.
 """
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 
 import foxglove
 from diagnostic_msgs.msg import DiagnosticArray
+from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -36,8 +40,11 @@ from trajectory_msgs.msg import JointTrajectory
 
 from pam_contract import contract, records as typed_records
 from pam_interfaces.action import RunTrials
+from pam_core import durable
+from pam_core.arm import joint_names
 from pam_core.refusals import RefusalLog
-from pam_live.records import LOOP_FIELDS, LoopRecords, health_record
+from pam_live.layout import layout_for, layout_path, layout_text, load_template
+from pam_live.records import LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, health_record
 from pam_ros import diagnostics
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable, node_log, run_node
@@ -50,9 +57,11 @@ LIVE_PARAMS = (
     ParamSpec("decimate", 10, "forward one loop sample in this many", 1, 100000, read_only=True),
     ParamSpec("b_eps", 0.0, "the constraint band b_eps (rad) drawn around eps1; 0: ask the ILC node", 0.0, 100.0,
               read_only=True),
-    ParamSpec("ilc_node", "/ilc_node", "the ILC node whose b_eps parameter is read", read_only=True),
+    ParamSpec("ilc_node", "/ilc_node", "the ILC node whose b_eps and joints parameters are read", read_only=True),
+    ParamSpec("joints", "", "the stack's joints, comma-separated (an arm); empty: the ILC node's", read_only=True),
+    ParamSpec("layout_out", "", "write the layout of the stack's joints to this file once they are known",
+              read_only=True),
 )
-LOOP_CHANNEL = "/pam/live/loop"
 HEALTH_CHANNEL = "/pam/live/health"
 RUN_TRIALS = "pam/run_trials"                  # the reference node's action; its feedback topic is served
 FEEDBACK_TOPIC = RUN_TRIALS + "/_action/feedback"
@@ -81,13 +90,15 @@ class LiveBridge(Node):
         super().__init__("pam_live")
         self.params = ParameterTable(self, LIVE_PARAMS)
         p = self.params
-        self.records = LoopRecords(p["decimate"], p["b_eps"] or None)
         self.refusals = RefusalLog(contract.BAD_KINDS, log=node_log(self))     # records refused, by kind
+        given = joint_names(p["joints"], "pam_live's") if p["joints"].strip() else None
+        self.loop = LiveLoop(p["decimate"], p["b_eps"] or None, refuse=self.refusals.refuse)
+        self.records = self.loop.lone
         try:
             self.server = foxglove.start_server(name="pam_live", host=p["host"], port=p["port"])
         except Exception as exc:          # (port taken, address not here): one line, exit status 2
             raise ValueError(f"cannot serve on {p['host']}:{p['port']}: {exc}") from exc
-        self.loop_channel = foxglove.Channel(LOOP_CHANNEL, schema=LOOP_SCHEMA)
+        self.loop_channels = {LOOP_CHANNEL: foxglove.Channel(LOOP_CHANNEL, schema=LOOP_SCHEMA)}
         self.health_channel = foxglove.Channel(HEALTH_CHANNEL, schema=OBJECT_SCHEMA)
         self.record_channels = {}
         for topic in TYPED_RECORDS:
@@ -98,14 +109,17 @@ class LiveBridge(Node):
         self.create_subscription(RunTrials.Impl.FeedbackMessage, FEEDBACK_TOPIC,
                                  lambda m: feedback.log(serialize_message(m), log_time=time.time_ns()), FEEDBACK_QOS)
         self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference, contract.LATCHED_QOS)
-        self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state, BRIDGE_LOOP_QOS)
+        self._joint_state_sub = self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state,
+                                                         BRIDGE_LOOP_QOS)
         self.create_subscription(JointState, contract.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
         self.create_subscription(DiagnosticArray, diagnostics.DIAGNOSTICS, self._on_diagnostics,
                                  diagnostics.DIAGNOSTICS_QOS)
-        self._b_eps_client = None
-        if self.records.b_eps is None:
-            self._b_eps_client = self.create_client(GetParameters, f"{p['ilc_node']}/get_parameters")
-            self._b_eps_timer = self.create_timer(0.5, self._ask_b_eps)
+        self._params_client = None
+        if given is not None:
+            self._learn(given, "given")
+        if self.records.b_eps is None or self.loop.joints is None:
+            self._params_client = self.create_client(GetParameters, f"{p['ilc_node']}/get_parameters")
+            self._params_timer = self.create_timer(0.5, self._ask_params)
         print(f"pam_live: ws://{p['host']}:{self.server.port} (Foxglove WebSocket, subprotocol "
               f"foxglove.websocket.v1); layout: {layout_path() or 'share/pam_live/layouts/pam_live_layout.json'}",
               flush=True)
@@ -126,8 +140,7 @@ class LiveBridge(Node):
             r = contract.reference_from(msg)
         except contract.BadMessage:
             return
-        for rec in self.records.on_reference(r["k"], r["x1d"], r["t"]):
-            self.loop_channel.log(rec, log_time=time.time_ns())
+        self._forward(self.loop.on_reference(r["k"], r["x1d"], r["t"]))
 
     # -- the loop, decimated -------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
@@ -135,34 +148,70 @@ class LiveBridge(Node):
             self.records.on_joint_state(contract.from_time(msg.header.stamp), msg.position[0])
 
     def _on_controller_state(self, msg: JointState) -> None:
-        rec = self.records.on_controller_state(contract.from_time(msg.header.stamp), contract.named_values_from(msg))
-        if rec is not None:
-            self.loop_channel.log(rec, log_time=time.time_ns())
+        self._forward(self.loop.on_controller_state(contract.from_time(msg.header.stamp),
+                                                    contract.named_values_from(msg)))
+
+    def _forward(self, records) -> None:
+        for channel, rec in records:
+            self.loop_channels[channel].log(rec, log_time=time.time_ns())
+
+    def _learn(self, joints, source: str) -> None:
+        """The stack's joints: an arm's loop channels (one per joint), its layout when asked for."""
+        if self.loop.joints is not None:
+            return
+        if joints:
+            self.loop_channels.pop(LOOP_CHANNEL).close()
+            for channel in (f"{LOOP_CHANNEL}/{j}" for j in joints):
+                self.loop_channels[channel] = foxglove.Channel(channel, schema=LOOP_SCHEMA)
+            self.destroy_subscription(self._joint_state_sub)     # an arm's ILC state carries each joint's x1
+            self.get_logger().info(f"an arm of {len(joints)} joints ({source}): {', '.join(joints)}; channels "
+                                   f"{LOOP_CHANNEL}/<joint>; its layout: pam_live --write-layout FILE "
+                                   f"--joints {','.join(joints)}")
+        self._forward(self.loop.learn(joints))
+        if self.params["layout_out"]:
+            try:
+                path = durable.write_atomic(self.params["layout_out"], layout_text(layout_for(load_template(), joints)))
+                self.get_logger().info(f"layout of {'the arm' if joints else 'one joint'}: {path}")
+            except (OSError, ValueError) as exc:
+                self.get_logger().error(f"layout not written: {exc}")
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         health = health_record((st.name, st.level[0] if isinstance(st.level, bytes) else st.level, st.message,
                                 {kv.key: kv.value for kv in st.values}) for st in msg.status)
         health["pam_live"] = {"samples_seen": self.records.seen, "samples_sent": self.records.sent,
                               "decimate": self.records.decimate, "records_refused": self.refusals.nonzero()}
+        if self.loop.joints:
+            health["pam_live"]["joints"] = list(self.loop.joints)
         self.health_channel.log(contract.json_msg(health).data.encode(), log_time=time.time_ns())
 
-    def _ask_b_eps(self) -> None:
-        if self.records.b_eps is not None:
-            self.destroy_timer(self._b_eps_timer)
+    def _ask_params(self) -> None:
+        unknown = [n for n, v in (("b_eps", self.records.b_eps), ("joints", self.loop.joints)) if v is None]
+        if not unknown:
+            self.destroy_timer(self._params_timer)
             return
-        if getattr(self, "_b_eps_future", None) is None and self._b_eps_client.service_is_ready():
-            self._b_eps_future = self._b_eps_client.call_async(GetParameters.Request(names=["b_eps"]))
-            self._b_eps_future.add_done_callback(self._on_b_eps)
+        if getattr(self, "_params_future", None) is None and self._params_client.service_is_ready():
+            self._params_future = self._params_client.call_async(GetParameters.Request(names=unknown))
+            self._params_future.add_done_callback(lambda f: self._on_params(unknown, f))
 
-    def _on_b_eps(self, future) -> None:
-        self._b_eps_future = None
+    def _on_params(self, names, future) -> None:
+        self._params_future = None
         try:
-            value = future.result().values[0].double_value
-        except Exception:     # (no such parameter, or the node went away: asked again)
+            values = dict(zip(names, future.result().values))
+        except Exception:     # (the node went away: asked again)
             return
-        if value > 0.0:
-            self.records.b_eps = value
-            self.get_logger().info(f"b_eps = {value} rad (from {self.params['ilc_node']})")
+        if not values and "joints" in names:      # (one name it lacks empties the answer) a lone joint's ILC node
+            values = {"joints": ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="")}
+        b_eps, joints = values.get("b_eps"), values.get("joints")
+        if b_eps is not None and b_eps.type == ParameterType.PARAMETER_DOUBLE and b_eps.double_value > 0.0:
+            self.records.b_eps = b_eps.double_value
+            self.get_logger().info(f"b_eps = {b_eps.double_value} rad (from {self.params['ilc_node']})")
+        if joints is not None:
+            try:
+                names = joint_names(joints.string_value if joints.type == ParameterType.PARAMETER_STRING else "")
+            except ValueError as exc:
+                self.refusals.refuse(f"joints of {self.params['ilc_node']}", "record", str(exc))
+                return
+            self._learn(names, f"from {self.params['ilc_node']}")
 
     def shutdown(self) -> None:
         self.server.stop()
@@ -177,17 +226,6 @@ def ros2_channel(topic: str, msg_type) -> foxglove.Channel:
     return foxglove.Channel(topic, schema=schema, message_encoding="cdr")
 
 
-def layout_path() -> str | None:
-    """The installed layout file (share/pam_live/layouts/pam_live_layout.json), if found."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        path = os.path.join(get_package_share_directory("pam_live"), "layouts", "pam_live_layout.json")
-    except Exception:
-        return None
-    return path if os.path.isfile(path) else None
-
-
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     ros = argv[argv.index("--ros-args"):] if "--ros-args" in argv else []
@@ -197,12 +235,36 @@ def main(argv=None) -> int:
     ap.add_argument("--port", type=int, default=None, help="WebSocket port (default 8765; 0: any free port)")
     ap.add_argument("--decimate", type=int, default=None, help="forward one loop sample in this many (default 10)")
     ap.add_argument("--b-eps", type=float, default=None, help="the band b_eps (rad; default: the ILC node's)")
+    ap.add_argument("--joints", default=None, help="the arm's joints, comma-separated (default: the ILC node's)")
+    ap.add_argument("--layout-out", default=None, metavar="FILE",
+                    help="write the layout of the stack's joints to FILE once they are known")
+    ap.add_argument("--write-layout", default=None, metavar="FILE",
+                    help="write the layout of --joints (none: one joint, the shipped file) to FILE and exit")
     args = ap.parse_args(own)
+    if args.write_layout is not None:
+        return write_layout(args.write_layout, args.joints or "")
     sets = [f"{name}:={value}" for name, value in (("host", args.host), ("port", args.port),
-                                                   ("decimate", args.decimate), ("b_eps", args.b_eps))
+                                                   ("decimate", args.decimate), ("b_eps", args.b_eps),
+                                                   ("joints", args.joints), ("layout_out", args.layout_out))
             if value is not None]
     ros_args = (ros or ["--ros-args"]) + [x for s in sets for x in ("-p", s)]
     return run_node(LiveBridge, ["pam_live"] + ros_args)
+
+
+def write_layout(path: str, joints: str) -> int:
+    """``pam_live --write-layout``: exit status 0, 2 (bad joints, no layout installed) or 4 (not written)."""
+    try:
+        layout = layout_for(load_template(), joint_names(joints, "pam_live's"))
+    except ValueError as exc:
+        print(f"pam_live: {exc}", file=sys.stderr)
+        return 2
+    try:
+        durable.write_atomic(path, layout_text(layout))
+    except durable.WriteFailed as exc:
+        print(f"pam_live: {exc}", file=sys.stderr)
+        return durable.EXIT_WRITE_FAILED
+    print(f"pam_live: layout written to {path}")
+    return 0
 
 
 if __name__ == "__main__":

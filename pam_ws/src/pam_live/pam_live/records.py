@@ -6,6 +6,13 @@ eps1, u and the valve voltages, pam/ilc/state), the measured angle x1 of the sam
 (pam/joint_state) and the reference x1d(i) of the running trial (pam/reference).  One sample in
 ``decimate`` is forwarded (100 Hz of a 1 kHz loop by default): a plot needs no more, and the
 bridge must never load the machine that runs the loop.
+
+An arm's ILC state names every joint's fields (``i``, ``k``, ``<joint>.x1``, ``<joint>.x1d``,
+``<joint>.eps1``, ..., ``<joint>.valve_left``: pam_core.ilc.arm_controller_side), so each
+forwarded sample gives a record per joint, of a lone joint's fields, from that one message
+(:class:`ArmLoopRecords`).  :class:`LiveLoop` serves either: one joint's records on
+``/pam/live/loop``, an arm's on ``/pam/live/loop/<joint>`` (:func:`loop_channel`), once it knows
+the stack's joints, and refuses a record of other joints or of missing fields whole.
 """
 from __future__ import annotations
 
@@ -14,6 +21,22 @@ import math
 import numpy as np
 
 LOOP_FIELDS = ("k", "i", "t", "x1", "x1d", "e1", "eps1", "b_eps", "neg_b_eps", "u", "u_l", "u_r")
+LOOP_CHANNEL = "/pam/live/loop"
+ARM_NEEDS = ("x1", "x1d", "valve_left", "valve_right")     # what an arm's record must carry of every joint
+ARM_FIELDS = ARM_NEEDS + ("eps1", "u")                      # what a joint's record is built from
+
+
+def loop_channel(joint: str | None) -> str:
+    """The channel of a joint's loop records: ``/pam/live/loop`` for one joint (None)."""
+    return LOOP_CHANNEL if joint is None else f"{LOOP_CHANNEL}/{joint}"
+
+
+class NotALoopRecord(ValueError):
+    """An ILC state that does not fit the stack's joints; ``kind`` as pam_contract's refusals."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(reason)
+        self.kind = kind
 
 
 def _num(v):
@@ -80,13 +103,118 @@ class LoopRecords:
             t = float(ref[2][i])
         else:
             t = i * self.dt_ns * 1e-9 if self.dt_ns else None
-        rec = {"k": k, "i": i, "t": t, "x1": x1, "x1d": x1d,
-               "e1": x1 - x1d if x1 is not None and x1d is not None else None,
-               "eps1": fields.get("eps1"), "b_eps": self.b_eps,
-               "neg_b_eps": -self.b_eps if self.b_eps is not None else None,
-               "u": fields.get("u"), "u_l": fields.get("valve_left"), "u_r": fields.get("valve_right")}
         self.sent += 1
-        return {key: (_num(v) if isinstance(v, float) else v) for key, v in rec.items()}
+        return loop_record(k, i, t, x1, x1d, fields.get("eps1"), self.b_eps, fields.get("u"),
+                           fields.get("valve_left"), fields.get("valve_right"))
+
+
+def loop_record(k, i, t, x1, x1d, eps1, b_eps, u, u_l, u_r) -> dict:
+    """The record of LOOP_FIELDS: e1 = x1 - x1d, the band ±b_eps; a float that is not finite is None."""
+    rec = {"k": k, "i": i, "t": t, "x1": x1, "x1d": x1d,
+           "e1": x1 - x1d if x1 is not None and x1d is not None else None,
+           "eps1": eps1, "b_eps": b_eps, "neg_b_eps": -b_eps if b_eps is not None else None,
+           "u": u, "u_l": u_l, "u_r": u_r}
+    return {key: (_num(v) if isinstance(v, float) else v) for key, v in rec.items()}
+
+
+def _count(fields: dict, name: str) -> int:
+    """The field ``name`` (a sample index or trial) as an int >= 0; NotALoopRecord otherwise."""
+    v = fields.get(name)
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or v != int(v):
+        raise NotALoopRecord("record", f"{name}={v!r}: not a count")
+    return int(v)
+
+
+class ArmLoopRecords:
+    """The records per joint of an arm's ILC states: ``joints`` the stack's, in order; the trial's
+    period, b_eps, the decimation and the counts are ``lone``'s (a :class:`LoopRecords`)."""
+
+    def __init__(self, joints, lone: LoopRecords):
+        self.joints, self.lone = tuple(joints), lone
+        self._names = {j: {f: f"{j}.{f}" for f in ARM_FIELDS} for j in self.joints}
+
+    def records(self, fields: dict) -> list:
+        """[(joint, record)] of this sample when it is one of the forwarded ones, else [];
+        NotALoopRecord for a state that is not one of these joints' (nothing of it forwarded)."""
+        lone = self.lone
+        lone.seen += 1
+        i = _count(fields, "i")
+        if i % lone.decimate:
+            return []
+        self._check(fields)
+        k = _count(fields, "k")
+        t = i * lone.dt_ns * 1e-9 if lone.dt_ns else None
+        out = []
+        for joint in self.joints:
+            n = self._names[joint]
+            out.append((joint, loop_record(k, i, t, fields[n["x1"]], fields[n["x1d"]], fields.get(n["eps1"]),
+                                           lone.b_eps, fields.get(n["u"]), fields[n["valve_left"]],
+                                           fields[n["valve_right"]])))
+        lone.sent += len(out)
+        return out
+
+    def _check(self, fields: dict) -> None:
+        named = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
+        if named != list(self.joints):
+            raise NotALoopRecord("names", f"an ILC state of the joints {named}, the stack's are {list(self.joints)}")
+        for joint in self.joints:
+            missing = [f for f in ARM_NEEDS if self._names[joint][f] not in fields]
+            if missing:
+                raise NotALoopRecord("names", f"an ILC state without {', '.join(f'{joint}.{f}' for f in missing)}")
+
+
+class LiveLoop:
+    """The loop records of a stack of one joint or an arm, as ``[(channel, record)]``.  ``joints``:
+    the stack's (``()`` one joint), or None until :meth:`learn` gives them; one joint's records go
+    through :class:`LoopRecords` meanwhile, an arm's wait (up to ``keep``).  A record that does not
+    fit the joints is refused through ``refuse(what, kind, reason)`` and not forwarded."""
+
+    WHAT = "record on pam/ilc/state"
+
+    def __init__(self, decimate: int, b_eps: float | None = None, joints=None, refuse=None, keep: int = 512):
+        self.lone = LoopRecords(decimate, b_eps, keep)
+        self.refuse = refuse or (lambda what, kind, reason: None)
+        self.joints, self.arm, self._waiting = None, None, []
+        if joints is not None:
+            self.learn(joints)
+
+    def learn(self, joints) -> list:
+        """The stack's joints (``()``: one joint); returns the records of the arm's states that waited."""
+        if self.joints is not None:
+            return []
+        self.joints = tuple(joints)
+        self.arm = ArmLoopRecords(self.joints, self.lone) if self.joints else None
+        waiting, self._waiting = self._waiting, []
+        return [out for stamp, fields in waiting for out in self.on_controller_state(stamp, fields)]
+
+    def channels(self) -> list:
+        """The loop channels of the stack's joints (the one-joint channel while they are not known)."""
+        return [loop_channel(j) for j in self.joints] if self.joints else [LOOP_CHANNEL]
+
+    def on_controller_state(self, stamp_ns: int, fields: dict) -> list:
+        per_joint = any("." in key for key in fields)
+        if self.joints is None and per_joint:
+            if len(self._waiting) < self.lone.keep:
+                self._waiting.append((stamp_ns, fields))
+            return []
+        if self.arm is None:
+            if per_joint:
+                names = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
+                self.refuse(self.WHAT, "names", f"an ILC state of the joints {names}, the stack has one joint")
+                return []
+            rec = self.lone.on_controller_state(stamp_ns, fields)
+            return [] if rec is None else [(LOOP_CHANNEL, rec)]
+        if not per_joint:
+            self.refuse(self.WHAT, "names", f"a lone joint's ILC state, the stack's joints are {list(self.joints)}")
+            return []
+        try:
+            return [(loop_channel(j), rec) for j, rec in self.arm.records(fields)]
+        except NotALoopRecord as exc:
+            self.refuse(self.WHAT, exc.kind, str(exc))
+            return []
+
+    def on_reference(self, k: int, x1d, t=None) -> list:
+        return [(LOOP_CHANNEL, rec) for rec in self.lone.on_reference(k, x1d, t)]
 
 
 def _value(text: str):

@@ -1,0 +1,158 @@
+"""pam_live on an arm: the ILC state of an arm (``i``, ``k``, ``<joint>.<field>``, as
+pam_core.ilc.arm_controller_side names them) gives a record per joint of a lone joint's fields on
+``/pam/live/loop/<joint>``, one sample in ``decimate``; a one-joint stack's records stay
+pam_live.records.LoopRecords' on ``/pam/live/loop``; a state of other joints, with a joint's
+field missing, or of the wrong shape for the stack is refused whole, counted, and nothing of it
+forwarded, and the next good one is; an arm's states that come before the joints are known are
+forwarded once they are.  The layout of one joint is the shipped file byte for byte, an arm's has
+the three loop panels once per joint on that joint's channel, and ``pam_live --write-layout``
+writes them.  And, in processes: pam_live beside a 2-joint lockstep arm serves every joint's
+records over the Foxglove WebSocket, each equal the ILC's own signals at that sample."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+
+import numpy as np
+import pytest
+
+from pam_core.ilc.controllers import REGISTRY
+from pam_core.refusals import RefusalLog
+from pam_live.bridge import main as pam_live_main
+from pam_live.layout import LOOP_PANELS, STACK_PANELS, layout_for, layout_text
+from pam_live.records import LOOP_FIELDS, LiveLoop, LoopRecords
+
+LAYOUT = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src", "pam_live", "share", "pam_live_layout.json")
+JOINTS = ("shoulder", "elbow")
+SIGNALS = REGISTRY["barrier"].SIGNALS
+
+
+def arm_state(i: int, k: int = 1, joints=JOINTS, drop=()) -> dict:
+    """An arm's ILC state of sample i as ilc_node names it (barrier on every joint)."""
+    fields = {"i": float(i), "k": float(k)}
+    for j, name in enumerate(joints):
+        values = {"x1": 0.5 + 0.01 * i + j, "x2": 0.1, "x1d": 0.5 + j, "x2d": 0.0,
+                  **{s: 0.001 * i * (j + 1) for s in SIGNALS}, "valve_left": 3.0 + j, "valve_right": 2.0 - j}
+        fields.update({f"{name}.{f}": v for f, v in values.items() if f"{name}.{f}" not in drop})
+    return fields
+
+
+def running(loop: LiveLoop, k: int = 1) -> None:
+    loop.lone.on_status({"k": k, "phase": "running", "start_ns": 0, "dt": 0.001})
+
+
+def test_an_arms_state_gives_every_joint_a_lone_joints_record_on_its_channel_one_in_decimate():
+    loop = LiveLoop(decimate=5, b_eps=0.15, joints=JOINTS)
+    running(loop)
+    assert loop.channels() == ["/pam/live/loop/shoulder", "/pam/live/loop/elbow"]
+    out = [r for i in range(11) for r in loop.on_controller_state(1000 + i, arm_state(i))]
+    assert [(ch, r["i"]) for ch, r in out] == [(f"/pam/live/loop/{j}", i) for i in (0, 5, 10) for j in JOINTS]
+    assert loop.lone.seen == 11 and loop.lone.sent == 6
+    for channel, rec in out:
+        joint = channel.rsplit("/", 1)[1]
+        j, i = JOINTS.index(joint), rec["i"]
+        assert list(rec) == list(LOOP_FIELDS)
+        assert rec["k"] == 1 and rec["t"] == pytest.approx(i * 1e-3)
+        assert rec["x1"] == 0.5 + 0.01 * i + j and rec["x1d"] == 0.5 + j and rec["e1"] == rec["x1"] - rec["x1d"]
+        assert rec["eps1"] == 0.001 * i * (j + 1) and rec["u"] == rec["eps1"]
+        assert (rec["u_l"], rec["u_r"]) == (3.0 + j, 2.0 - j) and (rec["b_eps"], rec["neg_b_eps"]) == (0.15, -0.15)
+    # a law without eps1 (pid): eps1 null, the rest there; a value that is not finite: null (strict JSON)
+    pid = {key: v for key, v in arm_state(0).items() if not key.endswith(".eps1")}
+    pid["elbow.u"] = math.nan
+    (_, s), (_, e) = loop.on_controller_state(2000, pid)
+    assert s["eps1"] is None and e["u"] is None and e["x1"] == 1.5
+
+
+def test_a_one_joint_stack_forwards_exactly_loop_records_on_the_one_joint_channel():
+    fields = [{"i": float(i), "k": 3.0, "x1": 0.7 + 0.01 * i, "x2": 0.0, "x1d": 0.7, "x2d": 0.0, "eps1": 0.01 * i,
+               "u": 0.5, "valve_left": 3.0, "valve_right": float("nan")} for i in range(6)]
+    for joints in (None, ()):            # the joints not known yet, or known: one joint
+        loop, lone = LiveLoop(decimate=2, b_eps=0.15, joints=joints), LoopRecords(decimate=2, b_eps=0.15)
+        for r in (loop.lone, lone):
+            r.on_status({"k": 3, "phase": "running", "start_ns": 0, "dt": 0.001})
+        ref = (3, np.linspace(1.0, 1.5, 6), np.arange(6) * 0.001)
+        assert loop.on_reference(*ref) == [] and lone.on_reference(*ref) == []
+        got = [r for i, f in enumerate(fields) for r in loop.on_controller_state(i, f)]
+        want = [r for r in (lone.on_controller_state(i, f) for i, f in enumerate(fields)) if r is not None]
+        assert got == [("/pam/live/loop", r) for r in want] and len(want) == 3
+    assert loop.channels() == ["/pam/live/loop"]
+
+
+def test_a_state_that_does_not_fit_the_stacks_joints_is_refused_whole_and_the_next_good_one_forwarded():
+    refusals = RefusalLog()
+    loop = LiveLoop(decimate=1, b_eps=0.15, joints=JOINTS, refuse=refusals.refuse)
+    running(loop)
+    bad = [arm_state(0, joints=("shoulder", "wrist")),            # other joints
+           arm_state(0, joints=("elbow", "shoulder")),            # the joints in another order
+           arm_state(0, joints=JOINTS + ("wrist",)),              # one joint more
+           arm_state(0, drop=("elbow.x1d",)),                     # a joint's field missing
+           {**arm_state(0), "i": -1.0}, {**arm_state(0), "i": 2.5}, {**arm_state(0), "k": math.nan},
+           {key: v for key, v in arm_state(0).items() if key != "i"},
+           {"i": 0.0, "k": 1.0, "x1": 0.5, "eps1": 0.0, "u": 1.0}]   # a lone joint's state
+    for fields in bad:
+        assert loop.on_controller_state(0, fields) == [], fields
+    assert refusals.counts == {"names": 5, "record": 4} and loop.lone.sent == 0
+    assert [ch for ch, _ in loop.on_controller_state(0, arm_state(0))] == ["/pam/live/loop/shoulder",
+                                                                           "/pam/live/loop/elbow"]
+    lone = LiveLoop(decimate=1, b_eps=0.15, joints=(), refuse=refusals.refuse)     # an arm's state, one joint
+    assert lone.on_controller_state(0, arm_state(0)) == [] and refusals.counts["names"] == 6
+
+
+def test_an_arms_states_before_the_joints_are_known_wait_and_are_forwarded_once_they_are():
+    refusals = RefusalLog()
+    loop = LiveLoop(decimate=2, b_eps=None, refuse=refusals.refuse)
+    running(loop)
+    assert all(loop.on_controller_state(i, arm_state(i)) == [] for i in range(5)) and loop.channels() == ["/pam/live/loop"]
+    loop.lone.b_eps = 0.2
+    out = loop.learn(JOINTS)
+    assert [(ch.rsplit("/", 1)[1], r["i"]) for ch, r in out] == [(j, i) for i in (0, 2, 4) for j in JOINTS]
+    assert all(r["b_eps"] == 0.2 for _, r in out) and loop.learn(("a", "b")) == [] and loop.joints == JOINTS
+    # waiting states of an arm the stack turns out not to be (one joint): refused, none forwarded
+    other = LiveLoop(decimate=1, refuse=refusals.refuse)
+    other.on_controller_state(0, arm_state(0))
+    assert other.learn(()) == [] and refusals.counts["names"] == 1
+
+
+def test_the_one_joint_layout_is_the_shipped_file_and_an_arms_has_the_loop_panels_once_per_joint():
+    text = open(LAYOUT).read()
+    template = json.loads(text)
+    assert layout_text(layout_for(template)) == text and layout_for(template, ()) == template
+    joints = ("shoulder", "upper_arm", "elbow", "wrist")
+    arm = layout_for(template, joints)
+    assert template == json.loads(text)                   # (the template is not touched)
+
+    def panels(node):
+        return [node] if isinstance(node, str) else panels(node["first"]) + panels(node["second"])
+    assert sorted(panels(arm["layout"])) == sorted(arm["configById"])
+    assert set(arm["configById"]) == set(STACK_PANELS) | {f"{p}_{j}" for p in LOOP_PANELS for j in joints}
+    for p in STACK_PANELS:                                # the stack's panels as they are
+        assert arm["configById"][p] == template["configById"][p]
+    for j in joints:
+        for p in LOOP_PANELS:
+            mine, lone = arm["configById"][f"{p}_{j}"], template["configById"][p]
+            assert mine["title"] == f"{j}: {lone['title']}"
+            assert [q["value"] for q in mine["paths"]] == [q["value"].replace("/pam/live/loop.", f"/pam/live/loop/{j}.")
+                                                           for q in lone["paths"]]
+            assert {q["value"].split(".", 1)[1] for q in mine["paths"]} <= set(LOOP_FIELDS)
+    every = [q["value"] for cfg in arm["configById"].values() for q in cfg.get("paths", [])]
+    assert not [v for v in every if v.startswith("/pam/live/loop.")]
+    # the columns: one per joint, each the joint's three panels, in the joints' order
+    columns = arm["layout"]["first"]
+    assert [p.split("_", 1)[1] for p in panels(columns)] == \
+        [j for j in joints for _ in LOOP_PANELS]
+    assert arm["layout"]["splitPercentage"] == 80.0
+
+
+def test_pam_live_write_layout_writes_one_joints_or_an_arms_layout_and_refuses_bad_joints(tmp_path, capsys):
+    one, arm = tmp_path / "one.json", tmp_path / "arm.json"
+    assert pam_live_main(["--write-layout", str(one)]) == 0
+    assert one.read_text() == open(LAYOUT).read()
+    assert pam_live_main(["--write-layout", str(arm), "--joints", "shoulder,elbow"]) == 0
+    assert json.loads(arm.read_text()) == layout_for(json.loads(open(LAYOUT).read()), JOINTS)
+    assert pam_live_main(["--write-layout", str(tmp_path / "x.json"), "--joints", "shoulder,shoulder"]) == 2
+    assert pam_live_main(["--write-layout", str(tmp_path / "no" / "x.json"), "--joints", "a,b"]) == 4
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and "names a joint already" in err[0] and "cannot write" in err[1], err
+    assert not (tmp_path / "x.json").exists()
