@@ -46,15 +46,16 @@ def strict(data):
 
 
 class FoxgloveClient(threading.Thread):
-    """Subscribes to every wanted channel as it is advertised; keeps the decoded messages."""
+    """Subscribes to every channel of ``wanted`` as it is advertised; keeps the decoded messages."""
 
-    def __init__(self, url: str):
+    def __init__(self, url: str, wanted=WANTED):
         super().__init__(daemon=True)
+        self.wanted = tuple(wanted)
         # the wire format of foxglove.websocket.v1 under the name foxglove-sdk serves (docs/observability.md)
         self.ws = connect(url, subprotocols=["foxglove.sdk.v1", "foxglove.websocket.v1"], open_timeout=20).__enter__()
         assert self.ws.subprotocol == "foxglove.sdk.v1"
         self.server_info, self.channels, self.subs = None, {}, {}
-        self.messages = {t: [] for t in WANTED}
+        self.messages = {t: [] for t in self.wanted}
         self.error = None
         self.last_subscribe_ns = None           # when the newest subscribe op went out
         self.decoders = {}                      # channel id -> the CDR decoder built from its advertised schema
@@ -74,7 +75,7 @@ class FoxgloveClient(threading.Thread):
                                 schema = Schema(id=ch["id"], name=ch["schemaName"], encoding=ch["schemaEncoding"],
                                                 data=ch["schema"].encode())
                                 self.decoders[ch["id"]] = DecoderFactory().decoder_for("cdr", schema)
-                            if ch["topic"] in WANTED and ch["id"] not in self.subs.values():
+                            if ch["topic"] in self.wanted and ch["id"] not in self.subs.values():
                                 sub_id = len(self.subs) + 1
                                 self.subs[sub_id] = ch["id"]
                                 new.append({"id": sub_id, "channelId": ch["id"]})

@@ -156,3 +156,88 @@ def test_pam_live_write_layout_writes_one_joints_or_an_arms_layout_and_refuses_b
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2 and "names a joint already" in err[0] and "cannot write" in err[1], err
     assert not (tmp_path / "x.json").exists()
+
+
+def two_joint_arm(tmp_path) -> str:
+    import yaml
+
+    from test_arm_reference import ARM4
+
+    data = yaml.safe_load(open(ARM4))
+    data["joints"] = [j for j in data["joints"] if j["name"] in JOINTS]
+    for j in data["joints"]:          # a set named relative to arm4 made absolute
+        if isinstance(j.get("trajectories"), str) and j["trajectories"] != "paper":
+            j["trajectories"] = os.path.join(os.path.dirname(ARM4), j["trajectories"])
+    data["trial"].update(T=1.0, t_delta=0.5)
+    data.update(trials=2, seed=3)
+    path = tmp_path / "arm2.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return str(path)
+
+
+@pytest.mark.ros
+def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the_ilcs_signals(
+        tmp_path, ros_domain_id, ros_stack):
+    from std_msgs.msg import Float64MultiArray
+
+    from pam_bringup.arm_experiment import arm_node_parameters
+    from pam_bringup.processes import NodeProcess, leftover_nodes
+    from pam_contract import contract
+    from pam_offline.arm_config import load_arm_config
+    from test_live import FoxgloveClient
+
+    cfg = load_arm_config(two_joint_arm(tmp_path))
+    assert list(cfg.names) == list(JOINTS)
+    params = arm_node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
+    channels = [f"/pam/live/loop/{j}" for j in JOINTS]
+    stack, client, signals = ros_stack(params), None, {}
+
+    def on_signals(msg):
+        k, block = contract.signals_block_from(msg)
+        for row in range(len(block["i"])):
+            signals.setdefault(k, {})[int(block["i"][row])] = {name: v[row] for name, v in block.items()}
+    try:
+        stack.launch()
+        driver = stack.connect("live_arm_test")
+        driver.node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, on_signals, contract.RECORD_QOS)
+        stack.wait_for_graph()
+        live = NodeProcess("pam_live", "pam_live", ["--port", "0", "--decimate", "20"], env=dict(os.environ),
+                           log_path=os.path.join(stack.logs, "pam_live.log"))
+        stack.procs.append(live)                 # (stopped by stack.close())
+        procs = stack.procs
+        # the bridge has asked the ILC node its b_eps and joints, and serves a channel per joint
+        assert driver.spin_until(lambda: "an arm of 2 joints" in live.log_text() and "b_eps = 0.15" in live.log_text(),
+                                 30.0, procs), live.log_text()
+        assert "--joints shoulder,elbow" in live.log_text()
+        assert driver.spin_until(lambda: any(i.node_name == "pam_live" for i in
+                                             driver.node.get_subscriptions_info_by_topic("/pam/ilc/state")), 30.0, procs)
+        client = FoxgloveClient(re.search(r"ws://\S+", live.log_text()).group(0), wanted=channels + ["/pam/live/health"])
+        client.start()
+        assert driver.spin_until(lambda: len(client.subs) == 3 and client.last_subscribe_ns is not None and any(
+            t > client.last_subscribe_ns for t, _ in list(client.messages["/pam/live/health"])), 30.0, procs)
+        assert "/pam/live/loop" not in {ch["topic"] for ch in client.channels.values()}   # (one joint's: closed)
+        assert driver.request_trial(timeout=30.0)["k"] == 0
+        assert driver.spin_until(lambda: set(driver.summaries) == {0, 1}, 120.0, procs), driver.summaries.keys()
+        n = int(round(cfg.spec.T / cfg.spec.dt))
+        assert driver.spin_until(lambda: all(len(signals.get(k, ())) == n + 1 for k in (0, 1)), 20.0, procs)
+        assert driver.spin_until(lambda: all(any(m["k"] == 1 and m["i"] == n for _, m in client.messages[c])
+                                             for c in channels), 20.0, procs)
+    finally:
+        if client is not None:
+            client.close()
+        stack.close()
+    assert leftover_nodes(ros_domain_id) == []
+    assert live.proc.returncode == 0, live.log_text()
+    health = [m["pam_live"] for _, m in client.messages["/pam/live/health"]]
+    assert health[-1]["joints"] == list(JOINTS) and health[-1]["records_refused"] == {}, health[-1]
+    for joint, channel in zip(JOINTS, channels):
+        for k in (0, 1):
+            got = [m for _, m in client.messages[channel] if m["k"] == k]
+            assert len(got) >= 0.9 * (n // 20 + 1) and all(m["i"] % 20 == 0 for m in got), (joint, k, len(got))
+            for m in got:
+                row = signals[k][m["i"]]
+                assert (m["x1"], m["x1d"], m["eps1"], m["u"]) == tuple(row[f"{joint}.{f}"] for f in ("x1", "x1d", "eps1", "u"))
+                assert m["e1"] == m["x1"] - m["x1d"] and m["t"] == pytest.approx(m["i"] * cfg.spec.dt, abs=1e-12)
+                assert m["b_eps"] == 0.15 and -0.15 < m["eps1"] < 0.15
+                if m["i"] < n:           # (at sample N every valve is at its preload)
+                    assert (m["u_l"], m["u_r"]) == (row[f"{joint}.valve_left"], row[f"{joint}.valve_right"]), m
