@@ -1,7 +1,8 @@
 """pam_live on an arm: the ILC state of an arm (``i``, ``k``, ``<joint>.<field>``, as
 pam_core.ilc.arm_controller_side names them) gives a record per joint of a lone joint's fields on
 ``/pam/live/loop/<joint>``, one sample in ``decimate``; a one-joint stack's records stay
-pam_live.records.LoopRecords' on ``/pam/live/loop``; a state of other joints, with a joint's
+pam_live.records.LoopRecords' on ``/pam/live/loop`` (the plant's joint state read only for an ILC
+state without x1); a state of other joints, with a joint's
 field missing, or of the wrong shape for the stack is refused whole, counted, and nothing of it
 forwarded, and the next good one is; an arm's states that come before the joints are known are
 forwarded once they are.  The layout of one joint is the shipped file byte for byte, an arm's has
@@ -77,7 +78,11 @@ def test_a_one_joint_stack_forwards_exactly_loop_records_on_the_one_joint_channe
         got = [r for i, f in enumerate(fields) for r in loop.on_controller_state(i, f)]
         want = [r for r in (lone.on_controller_state(i, f) for i, f in enumerate(fields)) if r is not None]
         assert got == [("/pam/live/loop", r) for r in want] and len(want) == 3
-    assert loop.channels() == ["/pam/live/loop"]
+    assert loop.channels() == ["/pam/live/loop"] and not loop.wants_joint_state     # (x1 is the ILC state's)
+    # an ILC state without x1: the plant's joint state is wanted, x1 joined by stamp
+    loop.on_joint_state(10, 0.42)
+    assert not loop.wants_joint_state and loop.on_controller_state(10, {"i": 0.0, "k": 3.0, "eps1": 0.0})[0][1]["x1"] == 0.42
+    assert loop.wants_joint_state
 
 
 def test_a_state_that_does_not_fit_the_stacks_joints_is_refused_whole_and_the_next_good_one_forwarded():

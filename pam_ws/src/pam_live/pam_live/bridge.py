@@ -19,7 +19,10 @@ Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
 - ``/pam/live/health`` (JSON): /diagnostics per node (loop rate, jitter, overruns, levels), about 1 Hz.
 
 It runs in a process of its own, subscribes best-effort to the loop topics and does nothing per
-sample but keep or drop it, so the loop never waits for it (measured: docs/observability.md).
+sample but keep or drop it, so the loop never waits for it (measured: docs/observability.md).  x1
+is the ILC state's (the state the ILC was given); pam/joint_state is read only for an ILC state
+without it.  On an arm it reads the ILC state alone (every joint's x1 and x1d are in it): once it
+knows the joints, not the reference either.
 b_eps and the joints are asked from the ILC node's parameters unless given.
 """
 from __future__ import annotations
@@ -34,7 +37,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
@@ -44,7 +47,7 @@ from pam_core import durable
 from pam_core.arm import joint_names
 from pam_core.refusals import RefusalLog
 from pam_live.layout import layout_for, layout_path, layout_text, load_template
-from pam_live.records import LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, health_record
+from pam_live.records import LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, NamedValuesReader, health_record
 from pam_ros import diagnostics
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable, node_log, run_node
@@ -108,10 +111,12 @@ class LiveBridge(Node):
         feedback = ros2_channel(self.resolve_topic_name(FEEDBACK_TOPIC), RunTrials.Impl.FeedbackMessage)
         self.create_subscription(RunTrials.Impl.FeedbackMessage, FEEDBACK_TOPIC,
                                  lambda m: feedback.log(serialize_message(m), log_time=time.time_ns()), FEEDBACK_QOS)
-        self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference, contract.LATCHED_QOS)
-        self._joint_state_sub = self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state,
-                                                         BRIDGE_LOOP_QOS)
-        self.create_subscription(JointState, contract.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS)
+        # the serialized reference, read at once (a 7-s reference at 1 kHz is 7001 points)
+        self._reference_sub = self.create_subscription(JointTrajectory, contract.REFERENCE, self._on_reference,
+                                                       contract.LATCHED_QOS, raw=True)
+        self._joint_state_sub = None        # read only for an ILC whose state lacks x1 (LiveLoop.wants_joint_state)
+        self._state_reader = NamedValuesReader()          # the ILC's serialized state, read without a message object
+        self.create_subscription(JointState, contract.ILC_STATE, self._on_controller_state, BRIDGE_LOOP_QOS, raw=True)
         self.create_subscription(DiagnosticArray, diagnostics.DIAGNOSTICS, self._on_diagnostics,
                                  diagnostics.DIAGNOSTICS_QOS)
         self._params_client = None
@@ -135,9 +140,9 @@ class LiveBridge(Node):
             self.records.on_status(record)
         self.record_channels[topic].log(serialize_message(msg), log_time=time.time_ns())
 
-    def _on_reference(self, msg: JointTrajectory) -> None:
+    def _on_reference(self, data: bytes) -> None:
         try:
-            r = contract.reference_from(msg)
+            r = contract.reference_from_cdr(data)
         except contract.BadMessage:
             return
         self._forward(self.loop.on_reference(r["k"], r["x1d"], r["t"]))
@@ -145,11 +150,21 @@ class LiveBridge(Node):
     # -- the loop, decimated -------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
         if msg.position:
-            self.records.on_joint_state(contract.from_time(msg.header.stamp), msg.position[0])
+            self.loop.on_joint_state(contract.from_time(msg.header.stamp), msg.position[0])
 
-    def _on_controller_state(self, msg: JointState) -> None:
-        self._forward(self.loop.on_controller_state(contract.from_time(msg.header.stamp),
-                                                    contract.named_values_from(msg)))
+    def _on_controller_state(self, data: bytes) -> None:
+        read = self._state_reader.read(data)
+        if read is None:            # (another encoding than the usual: rclpy's deserializer reads it)
+            try:
+                msg = deserialize_message(data, JointState)
+            except Exception as exc:      # the rmw's error for bytes that are no JointState
+                self.refusals.refuse(LiveLoop.WHAT, "encoding", f"{len(data)} bytes that are not a JointState: {exc}")
+                return
+            read = contract.from_time(msg.header.stamp), contract.named_values_from(msg)
+        self._forward(self.loop.on_controller_state(*read))
+        if self.loop.wants_joint_state and self._joint_state_sub is None:
+            self._joint_state_sub = self.create_subscription(JointState, contract.JOINT_STATE, self._on_joint_state,
+                                                             BRIDGE_LOOP_QOS)
 
     def _forward(self, records) -> None:
         for channel, rec in records:
@@ -163,7 +178,8 @@ class LiveBridge(Node):
             self.loop_channels.pop(LOOP_CHANNEL).close()
             for channel in (f"{LOOP_CHANNEL}/{j}" for j in joints):
                 self.loop_channels[channel] = foxglove.Channel(channel, schema=LOOP_SCHEMA)
-            self.destroy_subscription(self._joint_state_sub)     # an arm's ILC state carries each joint's x1
+            # an arm's ILC state carries each joint's x1 and x1d: the reference is not read
+            self.destroy_subscription(self._reference_sub)
             self.get_logger().info(f"an arm of {len(joints)} joints ({source}): {', '.join(joints)}; channels "
                                    f"{LOOP_CHANNEL}/<joint>; its layout: pam_live --write-layout FILE "
                                    f"--joints {','.join(joints)}")

@@ -1,9 +1,10 @@
 """What pam_live forwards, ROS-free: the decimated per-sample record of the loop and the loop
 health drawn from /diagnostics (the bridge node is a shell over these).
 
-The loop record of sample i joins what three messages say about it: the ILC's state (``i``,
-eps1, u and the valve voltages, pam/ilc/state), the measured angle x1 of the same stamp
-(pam/joint_state) and the reference x1d(i) of the running trial (pam/reference).  One sample in
+The loop record of sample i joins what two messages say about it: the ILC's state (``i``, the
+measured angle x1 it was given, eps1, u and the valve voltages, pam/ilc/state) and the reference
+x1d(i) of the running trial (pam/reference); for an ILC state without x1, the measured angle of
+the same stamp (pam/joint_state: :attr:`LiveLoop.wants_joint_state`).  One sample in
 ``decimate`` is forwarded (100 Hz of a 1 kHz loop by default): a plot needs no more, and the
 bridge must never load the machine that runs the loop.
 
@@ -19,6 +20,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from pam_contract import cdr
 
 LOOP_FIELDS = ("k", "i", "t", "x1", "x1d", "e1", "eps1", "b_eps", "neg_b_eps", "u", "u_l", "u_r")
 LOOP_CHANNEL = "/pam/live/loop"
@@ -132,6 +135,7 @@ class ArmLoopRecords:
     def __init__(self, joints, lone: LoopRecords):
         self.joints, self.lone = tuple(joints), lone
         self._names = {j: {f: f"{j}.{f}" for f in ARM_FIELDS} for j in self.joints}
+        self._fits = None                   # the field names of the last state that fitted
 
     def records(self, fields: dict) -> list:
         """[(joint, record)] of this sample when it is one of the forwarded ones, else [];
@@ -154,13 +158,19 @@ class ArmLoopRecords:
         return out
 
     def _check(self, fields: dict) -> None:
-        named = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
+        keys = tuple(fields)
+        if keys == self._fits:              # (the stack's states name the same fields every time)
+            return
+        named = list(dict.fromkeys(key.split(".", 1)[0] for key in keys if "." in key))
+        if not named:
+            raise NotALoopRecord("names", f"a lone joint's ILC state, the stack's joints are {list(self.joints)}")
         if named != list(self.joints):
             raise NotALoopRecord("names", f"an ILC state of the joints {named}, the stack's are {list(self.joints)}")
         for joint in self.joints:
             missing = [f for f in ARM_NEEDS if self._names[joint][f] not in fields]
             if missing:
                 raise NotALoopRecord("names", f"an ILC state without {', '.join(f'{joint}.{f}' for f in missing)}")
+        self._fits = keys
 
 
 class LiveLoop:
@@ -175,6 +185,7 @@ class LiveLoop:
         self.lone = LoopRecords(decimate, b_eps, keep)
         self.refuse = refuse or (lambda what, kind, reason: None)
         self.joints, self.arm, self._waiting = None, None, []
+        self.wants_joint_state = False      # a lone joint's ILC state without x1 came: x1 by stamp from the plant's
         if joints is not None:
             self.learn(joints)
 
@@ -184,6 +195,7 @@ class LiveLoop:
             return []
         self.joints = tuple(joints)
         self.arm = ArmLoopRecords(self.joints, self.lone) if self.joints else None
+        self._channels = {j: loop_channel(j) for j in self.joints}
         waiting, self._waiting = self._waiting, []
         return [out for stamp, fields in waiting for out in self.on_controller_state(stamp, fields)]
 
@@ -192,29 +204,31 @@ class LiveLoop:
         return [loop_channel(j) for j in self.joints] if self.joints else [LOOP_CHANNEL]
 
     def on_controller_state(self, stamp_ns: int, fields: dict) -> list:
+        if self.arm is not None:
+            try:
+                return [(self._channels[j], rec) for j, rec in self.arm.records(fields)]
+            except NotALoopRecord as exc:
+                self.refuse(self.WHAT, exc.kind, str(exc))
+                return []
         per_joint = any("." in key for key in fields)
         if self.joints is None and per_joint:
             if len(self._waiting) < self.lone.keep:
                 self._waiting.append((stamp_ns, fields))
             return []
-        if self.arm is None:
-            if per_joint:
-                names = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
-                self.refuse(self.WHAT, "names", f"an ILC state of the joints {names}, the stack has one joint")
-                return []
-            rec = self.lone.on_controller_state(stamp_ns, fields)
-            return [] if rec is None else [(LOOP_CHANNEL, rec)]
-        if not per_joint:
-            self.refuse(self.WHAT, "names", f"a lone joint's ILC state, the stack's joints are {list(self.joints)}")
+        if per_joint:
+            names = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
+            self.refuse(self.WHAT, "names", f"an ILC state of the joints {names}, the stack has one joint")
             return []
-        try:
-            return [(loop_channel(j), rec) for j, rec in self.arm.records(fields)]
-        except NotALoopRecord as exc:
-            self.refuse(self.WHAT, exc.kind, str(exc))
-            return []
+        if "x1" not in fields:
+            self.wants_joint_state = True
+        rec = self.lone.on_controller_state(stamp_ns, fields)
+        return [] if rec is None else [(LOOP_CHANNEL, rec)]
 
     def on_reference(self, k: int, x1d, t=None) -> list:
         return [(LOOP_CHANNEL, rec) for rec in self.lone.on_reference(k, x1d, t)]
+
+    def on_joint_state(self, stamp_ns: int, x1: float) -> None:
+        self.lone.on_joint_state(stamp_ns, x1)
 
 
 def _value(text: str):
@@ -233,3 +247,29 @@ def health_record(statuses) -> dict:
         node = name.split(":", 1)[0].strip() or name
         out[node] = {"level": int(level), "message": message, **{k: _value(v) for k, v in values.items()}}
     return out
+
+
+class NamedValuesReader:
+    """(stamp_ns, {name: value}) of a serialized named-values JointState (pam/ilc/state: name[j]
+    the field, position[j] its value), read in one unpack while the names stay those of the last
+    state (pam_contract.cdr.Layout), else read whole (pam_contract.cdr.read_joint_state); None for
+    bytes that encoding does not read (the caller's rclpy deserializer then)."""
+
+    def __init__(self):
+        self._layout, self._names = None, ()
+
+    def read(self, data):
+        fast = self._layout.read(data) if self._layout is not None else None
+        if fast is not None:
+            sec, nanosec, position = fast[0], fast[1], fast[2]
+            names = self._names
+        else:
+            try:
+                sec, nanosec, names, position, velocity, effort = cdr.read_joint_state(data)
+            except cdr.NotThisEncoding:
+                return None
+            if len(position) != len(names):
+                return None
+            self._names = tuple(names)
+            self._layout = cdr.Layout("", self._names, (len(position), len(velocity), len(effort)))
+        return sec * 1_000_000_000 + nanosec, dict(zip(names, position))
