@@ -8,6 +8,7 @@ reads the typed fields of, the run_trials action's feedback (the trial runs as i
 plots only fields the bridge serves.  And pam_live's records, without processes."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -95,6 +96,25 @@ class FoxgloveClient(threading.Thread):
         self.join(5.0)
 
 
+@contextlib.contextmanager
+def live_beside(stack, ros_domain_id: int, args=("--port", "0", "--decimate", "20")):
+    """pam_live started beside ``stack`` (one of its processes); yields (its process, a list for the
+    test's clients).  On leaving: the clients closed and the stack stopped; then, unless the body
+    failed, no node of the domain is left and the bridge exited 0."""
+    live = NodeProcess("pam_live", "pam_live", list(args), env=dict(os.environ),
+                       log_path=os.path.join(stack.logs, "pam_live.log"))
+    stack.procs.append(live)                 # (stopped by stack.close())
+    clients = []
+    try:
+        yield live, clients
+    finally:
+        for client in clients:
+            client.close()
+        stack.close()
+    assert leftover_nodes(ros_domain_id) == []
+    assert live.proc.returncode == 0, live.log_text()
+
+
 def test_records_join_the_three_messages_of_a_sample_and_forward_one_in_decimate():
     rec = LoopRecords(decimate=5, b_eps=0.15)
     rec.on_status({"k": 2, "phase": "running", "start_ns": 1_000_000, "dt": 0.001})
@@ -163,12 +183,9 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     params["ilc_node"]["auto_advance"] = False
-    stack, client = ros_stack(params), None
-    try:
-        driver = stack.up("live_test")
-        live = NodeProcess("pam_live", "pam_live", ["--port", "0", "--decimate", "20"], env=dict(os.environ),
-                           log_path=os.path.join(stack.logs, "pam_live.log"))
-        stack.procs.append(live)                 # (stopped by stack.close())
+    stack = ros_stack(params)
+    driver = stack.up("live_test")
+    with live_beside(stack, ros_domain_id) as (live, clients):
         procs = stack.procs
         assert driver.spin_until(lambda: "ws://" in live.log_text(), 30.0, procs), live.log_text()
         url = re.search(r"ws://\S+", live.log_text()).group(0)
@@ -183,6 +200,7 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
         with pytest.raises(InvalidStatus, match="400"):       # the old name alone is refused by this server
             connect(url, subprotocols=["foxglove.websocket.v1"], open_timeout=20)
         client = FoxgloveClient(url)
+        clients.append(client)
         client.start()
         # every wanted channel subscribed, and the server has served the subscriptions: a health record
         # (about 1 Hz) logged after the last subscribe op went out (the ops are served in order; a
@@ -205,12 +223,6 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
         assert driver.spin_until(lambda: client.messages["/pam/trial/summary"]
                                  and any(m.phase == TrialStatus.ENDED for _, m in client.messages["/pam/trial/status"]),
                                  20.0, procs), client.messages
-    finally:
-        if client is not None:
-            client.close()
-        stack.close()
-    assert leftover_nodes(ros_domain_id) == []
-    assert live.proc.returncode == 0, live.log_text()
     trace = driver.traces[0]
     samples = [m for _, m in client.messages["/pam/live/loop"] if m["k"] == 0]
     health = [m.get("pam_live") for _, m in client.messages["/pam/live/health"]]

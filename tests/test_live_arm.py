@@ -7,8 +7,10 @@ field missing, or of the wrong shape for the stack is refused whole, counted, an
 forwarded, and the next good one is; an arm's states that come before the joints are known are
 forwarded once they are.  The layout of one joint is the shipped file byte for byte, an arm's has
 the three loop panels once per joint on that joint's channel, and ``pam_live --write-layout``
-writes them.  And, in processes: pam_live beside a 2-joint lockstep arm serves every joint's
-records over the Foxglove WebSocket, each equal the ILC's own signals at that sample."""
+writes them.  And, in processes: pam_live beside a 2-joint lockstep arm learns the joints from the
+ILC node, reads neither the plant's joint state nor the reference, refuses a foreign ILC state of
+other joints in one line, and serves every joint's records over the Foxglove WebSocket, each equal
+the ILC's own signals at that sample."""
 from __future__ import annotations
 
 import json
@@ -183,32 +185,29 @@ def two_joint_arm(tmp_path) -> str:
 @pytest.mark.ros
 def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the_ilcs_signals(
         tmp_path, ros_domain_id, ros_stack):
+    from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64MultiArray
 
     from pam_bringup.arm_experiment import arm_node_parameters
-    from pam_bringup.processes import NodeProcess, leftover_nodes
     from pam_contract import contract
     from pam_offline.arm_config import load_arm_config
-    from test_live import FoxgloveClient
+    from test_live import FoxgloveClient, live_beside
 
     cfg = load_arm_config(two_joint_arm(tmp_path))
     assert list(cfg.names) == list(JOINTS)
     params = arm_node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
     channels = [f"/pam/live/loop/{j}" for j in JOINTS]
-    stack, client, signals = ros_stack(params), None, {}
+    stack, signals = ros_stack(params), {}
 
     def on_signals(msg):
         k, block = contract.signals_block_from(msg)
         for row in range(len(block["i"])):
             signals.setdefault(k, {})[int(block["i"][row])] = {name: v[row] for name, v in block.items()}
-    try:
-        stack.launch()
-        driver = stack.connect("live_arm_test")
-        driver.node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, on_signals, contract.RECORD_QOS)
-        stack.wait_for_graph()
-        live = NodeProcess("pam_live", "pam_live", ["--port", "0", "--decimate", "20"], env=dict(os.environ),
-                           log_path=os.path.join(stack.logs, "pam_live.log"))
-        stack.procs.append(live)                 # (stopped by stack.close())
+    stack.launch()
+    driver = stack.connect("live_arm_test")
+    driver.node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, on_signals, contract.RECORD_QOS)
+    stack.wait_for_graph()
+    with live_beside(stack, ros_domain_id) as (live, clients):
         procs = stack.procs
         # the bridge has asked the ILC node its b_eps and joints, and serves a channel per joint
         assert driver.spin_until(lambda: "an arm of 2 joints" in live.log_text() and "b_eps = 0.15" in live.log_text(),
@@ -216,25 +215,31 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
         assert "--joints shoulder,elbow" in live.log_text()
         assert driver.spin_until(lambda: any(i.node_name == "pam_live" for i in
                                              driver.node.get_subscriptions_info_by_topic("/pam/ilc/state")), 30.0, procs)
+        # an arm's bridge reads neither the plant's joint state nor the reference (the ILC state has both joints')
+        assert driver.spin_until(lambda: not any(i.node_name == "pam_live" for t in ("/pam/joint_state", "/pam/reference")
+                                                 for i in driver.node.get_subscriptions_info_by_topic(t)), 30.0, procs)
         client = FoxgloveClient(re.search(r"ws://\S+", live.log_text()).group(0), wanted=channels + ["/pam/live/health"])
+        clients.append(client)
         client.start()
         assert driver.spin_until(lambda: len(client.subs) == 3 and client.last_subscribe_ns is not None and any(
             t > client.last_subscribe_ns for t, _ in list(client.messages["/pam/live/health"])), 30.0, procs)
         assert "/pam/live/loop" not in {ch["topic"] for ch in client.channels.values()}   # (one joint's: closed)
+        # a foreign ILC state (other joints): refused, counted, nothing of it forwarded, nothing stopped
+        foreign = driver.node.create_publisher(JointState, contract.ILC_STATE, contract.LOOP_QOS)
+        bad = arm_state(0, k=0, joints=("wrist", "elbow"))
+        assert driver.spin_until(lambda: foreign.get_subscription_count() >= 1, 30.0, procs)
+        foreign.publish(contract.named_values_msg(1, list(bad), list(bad.values())))
+        assert driver.spin_until(lambda: any(m["pam_live"]["records_refused"] for _, m in client.messages["/pam/live/health"]),
+                                 30.0, procs), live.log_text()
         assert driver.request_trial(timeout=30.0)["k"] == 0
         assert driver.spin_until(lambda: set(driver.summaries) == {0, 1}, 120.0, procs), driver.summaries.keys()
         n = int(round(cfg.spec.T / cfg.spec.dt))
         assert driver.spin_until(lambda: all(len(signals.get(k, ())) == n + 1 for k in (0, 1)), 20.0, procs)
         assert driver.spin_until(lambda: all(any(m["k"] == 1 and m["i"] == n for _, m in client.messages[c])
                                              for c in channels), 20.0, procs)
-    finally:
-        if client is not None:
-            client.close()
-        stack.close()
-    assert leftover_nodes(ros_domain_id) == []
-    assert live.proc.returncode == 0, live.log_text()
     health = [m["pam_live"] for _, m in client.messages["/pam/live/health"]]
-    assert health[-1]["joints"] == list(JOINTS) and health[-1]["records_refused"] == {}, health[-1]
+    assert health[-1]["joints"] == list(JOINTS) and health[-1]["records_refused"] == {"names": 1}, health[-1]
+    assert "record on pam/ilc/state refused [names] (1 so far): an ILC state of the joints ['wrist', 'elbow']" in live.log_text()
     for joint, channel in zip(JOINTS, channels):
         for k in (0, 1):
             got = [m for _, m in client.messages[channel] if m["k"] == k]
