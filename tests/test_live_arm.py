@@ -7,10 +7,11 @@ field missing, or of the wrong shape for the stack is refused whole, counted, an
 forwarded, and the next good one is; an arm's states that come before the joints are known are
 forwarded once they are.  The layout of one joint is the shipped file byte for byte, an arm's has
 the three loop panels once per joint on that joint's channel, and ``pam_live --write-layout``
-writes them.  And, in processes: pam_live beside a 2-joint lockstep arm learns the joints from the
-ILC node, reads neither the plant's joint state nor the reference, refuses a foreign ILC state of
-other joints in one line, and serves every joint's records over the Foxglove WebSocket, each equal
-the ILC's own signals at that sample."""
+writes them; an arm's trial summary is checked against the joints.  And, in processes: pam_live
+beside a 2-joint lockstep arm learns the joints from the ILC node, writes their layout
+(``--layout-out``), reads neither the plant's joint state nor the reference, refuses a foreign ILC
+state of other joints in one line, and serves every joint's records over the Foxglove WebSocket,
+each equal the ILC's own signals at that sample, and the arm's trial summaries (every joint's J)."""
 from __future__ import annotations
 
 import json
@@ -25,7 +26,7 @@ from pam_core.ilc.controllers import REGISTRY
 from pam_core.refusals import RefusalLog
 from pam_live.bridge import main as pam_live_main
 from pam_live.layout import LOOP_PANELS, STACK_PANELS, layout_for, layout_text
-from pam_live.records import LOOP_FIELDS, LiveLoop, LoopRecords
+from pam_live.records import LOOP_FIELDS, LiveLoop, LoopRecords, NotALoopRecord, check_arm_summary
 
 LAYOUT = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src", "pam_live", "share", "pam_live_layout.json")
 JOINTS = ("shoulder", "elbow")
@@ -85,6 +86,12 @@ def test_a_one_joint_stack_forwards_exactly_loop_records_on_the_one_joint_channe
     loop.on_joint_state(10, 0.42)
     assert not loop.wants_joint_state and loop.on_controller_state(10, {"i": 0.0, "k": 3.0, "eps1": 0.0})[0][1]["x1"] == 0.42
     assert loop.wants_joint_state
+    # a lone joint's state whose i or k is not a count: refused (no int() of a NaN in the callback), the next one forwarded
+    refusals = RefusalLog()
+    loop.refuse = refusals.refuse
+    for bad in ({**fields[0], "i": math.nan}, {**fields[0], "k": math.inf}, {**fields[0], "i": -2.0}):
+        assert loop.on_controller_state(0, bad) == []
+    assert refusals.counts == {"record": 3} and loop.on_controller_state(0, fields[0])[0][1]["i"] == 0
 
 
 def test_a_state_that_does_not_fit_the_stacks_joints_is_refused_whole_and_the_next_good_one_forwarded():
@@ -122,6 +129,17 @@ def test_an_arms_states_before_the_joints_are_known_wait_and_are_forwarded_once_
     assert other.learn(()) == [] and refusals.counts["names"] == 1
 
 
+def test_an_arm_summary_is_checked_against_the_stacks_joints():
+    entry = {"k": 2, "J": 0.05, "joints": [{"joint": "shoulder", "J": 0.05}, {"joint": "elbow", "J": None}]}
+    check_arm_summary(entry, JOINTS)
+    for bad, kind in (({**entry, "k": -1}, "record"), ({**entry, "joints": entry["joints"][::-1]}, "names"),
+                      ({**entry, "joints": entry["joints"][:1]}, "names"), ({**entry, "joints": "shoulder"}, "names"),
+                      ({**entry, "joints": [entry["joints"][0], {"joint": "elbow", "J": "big"}]}, "record")):
+        with pytest.raises(NotALoopRecord) as err:
+            check_arm_summary(bad, JOINTS)
+        assert err.value.kind == kind, bad
+
+
 def test_the_one_joint_layout_is_the_shipped_file_and_an_arms_has_the_loop_panels_once_per_joint():
     text = open(LAYOUT).read()
     template = json.loads(text)
@@ -140,9 +158,11 @@ def test_the_one_joint_layout_is_the_shipped_file_and_an_arms_has_the_loop_panel
         for p in LOOP_PANELS:
             mine, lone = arm["configById"][f"{p}_{j}"], template["configById"][p]
             assert mine["title"] == f"{j}: {lone['title']}"
-            assert [q["value"] for q in mine["paths"]] == [q["value"].replace("/pam/live/loop.", f"/pam/live/loop/{j}.")
-                                                           for q in lone["paths"]]
-            assert {q["value"].split(".", 1)[1] for q in mine["paths"]} <= set(LOOP_FIELDS)
+            own = [q["value"].replace("/pam/live/loop.", f"/pam/live/loop/{j}.") for q in lone["paths"]]
+            if p == "Plot!pameps1":      # the joint's J per trial beside its band
+                own.append(f"/pam/trial/arm_summary.joints[{joints.index(j)}].J")
+            assert [q["value"] for q in mine["paths"]] == own
+            assert {q["value"].split(".", 1)[1] for q in mine["paths"] if q["value"].startswith("/pam/live/")} <= set(LOOP_FIELDS)
     every = [q["value"] for cfg in arm["configById"].values() for q in cfg.get("paths", [])]
     assert not [v for v in every if v.startswith("/pam/live/loop.")]
     # the columns: one per joint, each the joint's three panels, in the joints' order
@@ -207,21 +227,25 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
     driver = stack.connect("live_arm_test")
     driver.node.create_subscription(Float64MultiArray, contract.ILC_SIGNALS, on_signals, contract.RECORD_QOS)
     stack.wait_for_graph()
-    with live_beside(stack, ros_domain_id) as (live, clients):
+    layout_out = tmp_path / "live_layout.json"
+    with live_beside(stack, ros_domain_id, ("--port", "0", "--decimate", "20", "--layout-out", str(layout_out))) as (
+            live, clients):
         procs = stack.procs
         # the bridge has asked the ILC node its b_eps and joints, and serves a channel per joint
         assert driver.spin_until(lambda: "an arm of 2 joints" in live.log_text() and "b_eps = 0.15" in live.log_text(),
                                  30.0, procs), live.log_text()
         assert "--joints shoulder,elbow" in live.log_text()
+        assert driver.spin_until(lambda: f"layout of the arm: {layout_out}" in live.log_text(), 10.0, procs)
+        assert layout_out.read_text() == layout_text(layout_for(json.loads(open(LAYOUT).read()), JOINTS))
         assert driver.spin_until(lambda: any(i.node_name == "pam_live" for i in
                                              driver.node.get_subscriptions_info_by_topic("/pam/ilc/state")), 30.0, procs)
         # an arm's bridge reads neither the plant's joint state nor the reference (the ILC state has both joints')
         assert driver.spin_until(lambda: not any(i.node_name == "pam_live" for t in ("/pam/joint_state", "/pam/reference")
                                                  for i in driver.node.get_subscriptions_info_by_topic(t)), 30.0, procs)
-        client = FoxgloveClient(re.search(r"ws://\S+", live.log_text()).group(0), wanted=channels + ["/pam/live/health"])
+        client = FoxgloveClient(re.search(r"ws://\S+", live.log_text()).group(0), wanted=channels + ["/pam/live/health", "/pam/trial/arm_summary"])
         clients.append(client)
         client.start()
-        assert driver.spin_until(lambda: len(client.subs) == 3 and client.last_subscribe_ns is not None and any(
+        assert driver.spin_until(lambda: len(client.subs) == 4 and client.last_subscribe_ns is not None and any(
             t > client.last_subscribe_ns for t, _ in list(client.messages["/pam/live/health"])), 30.0, procs)
         assert "/pam/live/loop" not in {ch["topic"] for ch in client.channels.values()}   # (one joint's: closed)
         # a foreign ILC state (other joints): refused, counted, nothing of it forwarded, nothing stopped
@@ -237,9 +261,13 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
         assert driver.spin_until(lambda: all(len(signals.get(k, ())) == n + 1 for k in (0, 1)), 20.0, procs)
         assert driver.spin_until(lambda: all(any(m["k"] == 1 and m["i"] == n for _, m in client.messages[c])
                                              for c in channels), 20.0, procs)
+        assert driver.spin_until(lambda: len(client.messages["/pam/trial/arm_summary"]) == 2, 20.0, procs)
     health = [m["pam_live"] for _, m in client.messages["/pam/live/health"]]
     assert health[-1]["joints"] == list(JOINTS) and health[-1]["records_refused"] == {"names": 1}, health[-1]
     assert "record on pam/ilc/state refused [names] (1 so far): an ILC state of the joints ['wrist', 'elbow']" in live.log_text()
+    for k, (_, entry) in enumerate(client.messages["/pam/trial/arm_summary"]):   # every joint's J per trial
+        assert entry["k"] == k and [e["joint"] for e in entry["joints"]] == list(JOINTS)
+        assert max(e["J"] for e in entry["joints"]) == entry["J"] == driver.summaries[k]["J"]
     for joint, channel in zip(JOINTS, channels):
         for k in (0, 1):
             got = [m for _, m in client.messages[channel] if m["k"] == k]

@@ -18,7 +18,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>pam_core</exec_depend>
   <exec_depend>pam_contract</exec_depend>
-  <exec_depend>pam_core</exec_depend>
+  <exec_depend>pam_ilc</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <exec_depend>pam_tools</exec_depend>
   <exec_depend>pam_interfaces</exec_depend>

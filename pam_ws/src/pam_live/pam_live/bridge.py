@@ -16,6 +16,7 @@ Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
   trial): the typed messages as ROS 2 channels (schema encoding ros2msg with the definition text of
   pam_interfaces, message encoding cdr), so Foxglove shows their fields; a record the contract's reader
   refuses is not forwarded (the names as resolved, so ``-r __ns:=/rig1`` moves them too);
+- on an arm, ``/pam/trial/arm_summary`` (JSON): the arm's trial summary, every joint's entry;
 - ``/pam/live/health`` (JSON): /diagnostics per node (loop rate, jitter, overruns, levels), about 1 Hz.
 
 It runs in a process of its own, subscribes best-effort to the loop topics and does nothing per
@@ -39,6 +40,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
+from std_msgs.msg import String
 from trajectory_msgs.msg import JointTrajectory
 
 from pam_contract import contract, records as typed_records
@@ -47,7 +49,9 @@ from pam_core import durable
 from pam_core.arm import joint_names
 from pam_core.refusals import RefusalLog
 from pam_live.layout import layout_for, layout_path, layout_text, load_template
-from pam_live.records import LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, NamedValuesReader, health_record
+from pam_ilc.arm_wire import ARM_SUMMARY
+from pam_live.records import (LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, NamedValuesReader, NotALoopRecord,
+                              check_arm_summary, health_record)
 from pam_ros import diagnostics
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable, node_log, run_node
@@ -140,6 +144,15 @@ class LiveBridge(Node):
             self.records.on_status(record)
         self.record_channels[topic].log(serialize_message(msg), log_time=time.time_ns())
 
+    def _on_arm_summary(self, msg: String) -> None:
+        """An arm's trial summary (every joint's entry), forwarded as it came once it fits the joints."""
+        try:
+            check_arm_summary(contract.json_from(msg), self.loop.joints)
+        except (contract.BadMessage, NotALoopRecord) as exc:
+            self.refusals.refuse(f"record on {ARM_SUMMARY}", exc.kind, str(exc))
+            return
+        self.arm_summary_channel.log(msg.data.encode(), log_time=time.time_ns())
+
     def _on_reference(self, data: bytes) -> None:
         try:
             r = contract.reference_from_cdr(data)
@@ -180,6 +193,8 @@ class LiveBridge(Node):
                 self.loop_channels[channel] = foxglove.Channel(channel, schema=LOOP_SCHEMA)
             # an arm's ILC state carries each joint's x1 and x1d: the reference is not read
             self.destroy_subscription(self._reference_sub)
+            self.arm_summary_channel = foxglove.Channel(self.resolve_topic_name(ARM_SUMMARY), schema=OBJECT_SCHEMA)
+            self.create_subscription(String, ARM_SUMMARY, self._on_arm_summary, contract.RECORD_QOS)
             self.get_logger().info(f"an arm of {len(joints)} joints ({source}): {', '.join(joints)}; channels "
                                    f"{LOOP_CHANNEL}/<joint>; its layout: pam_live --write-layout FILE "
                                    f"--joints {','.join(joints)}")

@@ -5,8 +5,9 @@ The shipped file (share/pam_live/layouts/pam_live_layout.json) plots one joint's
 ``/pam/live/loop``, in three panels (x1 against x1d, eps1 inside ±b_eps, u and the valve
 voltages) beside the panels of the whole stack (loop health, the trial's J and feedback, the raw
 status and summary).  :func:`layout_for` gives it unchanged for one joint; for an arm it gives
-those three panels once per joint, on ``/pam/live/loop/<joint>`` and titled with the joint, side
-by side in a column per joint, and the stack's panels in a column on the right.
+those three panels once per joint, on ``/pam/live/loop/<joint>`` and titled with the joint (the
+band panel with the joint's J per trial from ``/pam/trial/arm_summary``), side by side in a
+column per joint, and the stack's panels in a column on the right.
 """
 from __future__ import annotations
 
@@ -19,6 +20,8 @@ from pam_live.records import LOOP_CHANNEL, loop_channel
 LAYOUT_FILE = "pam_live_layout.json"
 LOOP_PANELS = ("Plot!pamx1", "Plot!pameps1", "Plot!pamu")      # the template's panels of one joint's loop
 STACK_PANELS = ("Plot!pamhealth", "Plot!pamtrial", "RawMessages!pamstatus", "RawMessages!pamsummary")
+BAND_PANEL = "Plot!pameps1"
+ARM_SUMMARY_CHANNEL = "/pam/trial/arm_summary"          # an arm's trial summary, every joint's entry (JSON)
 
 
 def layout_path() -> str | None:
@@ -56,7 +59,7 @@ def layout_for(template: dict, joints=()) -> dict:
     panels = out["configById"]
     loop = {p: panels.pop(p) for p in LOOP_PANELS}
     columns = []
-    for joint in joints:
+    for j, joint in enumerate(joints):
         ids = []
         for p, cfg in loop.items():
             mine = copy.deepcopy(cfg)
@@ -64,6 +67,9 @@ def layout_for(template: dict, joints=()) -> dict:
             for path in mine["paths"]:
                 if path["value"].startswith(LOOP_CHANNEL + "."):
                     path["value"] = loop_channel(joint) + path["value"][len(LOOP_CHANNEL):]
+            if p == BAND_PANEL:        # the joint's J per trial against its band
+                mine["paths"].append({**mine["paths"][0], "value": f"{ARM_SUMMARY_CHANNEL}.joints[{j}].J",
+                                      "label": "J (per trial)", "color": "#1f77b4"})
             ids.append(f"{p}_{joint}")
             panels[ids[-1]] = mine
         columns.append(_split("column", ids))

@@ -219,6 +219,14 @@ class LiveLoop:
             names = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
             self.refuse(self.WHAT, "names", f"an ILC state of the joints {names}, the stack has one joint")
             return []
+        if "i" in fields:                    # (a state without one is not a sample: dropped, as it always was)
+            try:
+                _count(fields, "i")
+                if "k" in fields:
+                    _count(fields, "k")
+            except NotALoopRecord as exc:
+                self.refuse(self.WHAT, exc.kind, str(exc))
+                return []
         if "x1" not in fields:
             self.wants_joint_state = True
         rec = self.lone.on_controller_state(stamp_ns, fields)
@@ -247,6 +255,20 @@ def health_record(statuses) -> dict:
         node = name.split(":", 1)[0].strip() or name
         out[node] = {"level": int(level), "message": message, **{k: _value(v) for k, v in values.items()}}
     return out
+
+
+def check_arm_summary(entry: dict, joints) -> None:
+    """NotALoopRecord unless ``entry`` (pam/trial/arm_summary's JSON object) is a trial of ``joints``:
+    ``k`` a count and ``joints`` an entry per joint, in their order, each naming its joint and
+    giving its J as a number or null (a trial that stopped before t_delta)."""
+    _count(entry, "k")
+    per_joint = entry.get("joints")
+    named = [e.get("joint") if isinstance(e, dict) else None for e in per_joint] if isinstance(per_joint, list) else None
+    if named != list(joints):
+        raise NotALoopRecord("names", f"an arm summary of the joints {named}, the stack's are {list(joints)}")
+    for e in per_joint:
+        if not (e.get("J") is None or (isinstance(e["J"], (int, float)) and not isinstance(e["J"], bool))):
+            raise NotALoopRecord("record", f"an arm summary with joint {e['joint']}'s J={e['J']!r}, not a number")
 
 
 class NamedValuesReader:
