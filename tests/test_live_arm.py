@@ -84,9 +84,11 @@ def test_a_one_joint_stack_forwards_exactly_loop_records_on_the_one_joint_channe
     assert loop.channels() == ["/pam/live/loop"] and not loop.wants_joint_state     # (x1 is the ILC state's)
     # an ILC state without x1: the plant's joint state is wanted, x1 joined by stamp
     loop.on_joint_state(10, 0.42)
-    assert not loop.wants_joint_state and loop.on_controller_state(10, {"i": 0.0, "k": 3.0, "eps1": 0.0})[0][1]["x1"] == 0.42
+    assert not loop.wants_joint_state
+    assert loop.on_controller_state(10, {"i": 0.0, "k": 3.0, "eps1": 0.0})[0][1]["x1"] == 0.42
     assert loop.wants_joint_state
-    # a lone joint's state whose i or k is not a count: refused (no int() of a NaN in the callback), the next one forwarded
+    # a lone joint's state whose i or k is not a count: refused (no int() of a NaN in the callback),
+    # the next one forwarded
     refusals = RefusalLog()
     loop.refuse = refusals.refuse
     for bad in ({**fields[0], "i": math.nan}, {**fields[0], "k": math.inf}, {**fields[0], "i": -2.0}):
@@ -118,7 +120,8 @@ def test_an_arms_states_before_the_joints_are_known_wait_and_are_forwarded_once_
     refusals = RefusalLog()
     loop = LiveLoop(decimate=2, b_eps=None, refuse=refusals.refuse)
     running(loop)
-    assert all(loop.on_controller_state(i, arm_state(i)) == [] for i in range(5)) and loop.channels() == ["/pam/live/loop"]
+    assert all(loop.on_controller_state(i, arm_state(i)) == [] for i in range(5))
+    assert loop.channels() == ["/pam/live/loop"]
     loop.lone.b_eps = 0.2
     out = loop.learn(JOINTS)
     assert [(ch.rsplit("/", 1)[1], r["i"]) for ch, r in out] == [(j, i) for i in (0, 2, 4) for j in JOINTS]
@@ -162,7 +165,8 @@ def test_the_one_joint_layout_is_the_shipped_file_and_an_arms_has_the_loop_panel
             if p == "Plot!pameps1":      # the joint's J per trial beside its band
                 own.append(f"/pam/trial/arm_summary.joints[{joints.index(j)}].J")
             assert [q["value"] for q in mine["paths"]] == own
-            assert {q["value"].split(".", 1)[1] for q in mine["paths"] if q["value"].startswith("/pam/live/")} <= set(LOOP_FIELDS)
+            served = {q["value"].split(".", 1)[1] for q in mine["paths"] if q["value"].startswith("/pam/live/")}
+            assert served <= set(LOOP_FIELDS)
     every = [q["value"] for cfg in arm["configById"].values() for q in cfg.get("paths", [])]
     assert not [v for v in every if v.startswith("/pam/live/loop.")]
     # the columns: one per joint, each the joint's three panels, in the joints' order
@@ -242,7 +246,8 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
         # an arm's bridge reads neither the plant's joint state nor the reference (the ILC state has both joints')
         assert driver.spin_until(lambda: not any(i.node_name == "pam_live" for t in ("/pam/joint_state", "/pam/reference")
                                                  for i in driver.node.get_subscriptions_info_by_topic(t)), 30.0, procs)
-        client = FoxgloveClient(re.search(r"ws://\S+", live.log_text()).group(0), wanted=channels + ["/pam/live/health", "/pam/trial/arm_summary"])
+        client = FoxgloveClient(re.search(r"ws://\S+", live.log_text()).group(0),
+                                wanted=channels + ["/pam/live/health", "/pam/trial/arm_summary"])
         clients.append(client)
         client.start()
         assert driver.spin_until(lambda: len(client.subs) == 4 and client.last_subscribe_ns is not None and any(
@@ -253,8 +258,8 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
         bad = arm_state(0, k=0, joints=("wrist", "elbow"))
         assert driver.spin_until(lambda: foreign.get_subscription_count() >= 1, 30.0, procs)
         foreign.publish(contract.named_values_msg(1, list(bad), list(bad.values())))
-        assert driver.spin_until(lambda: any(m["pam_live"]["records_refused"] for _, m in client.messages["/pam/live/health"]),
-                                 30.0, procs), live.log_text()
+        assert driver.spin_until(lambda: any(m["pam_live"]["records_refused"]
+                                             for _, m in client.messages["/pam/live/health"]), 30.0, procs), live.log_text()
         assert driver.request_trial(timeout=30.0)["k"] == 0
         assert driver.spin_until(lambda: set(driver.summaries) == {0, 1}, 120.0, procs), driver.summaries.keys()
         n = int(round(cfg.spec.T / cfg.spec.dt))
@@ -264,7 +269,8 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
         assert driver.spin_until(lambda: len(client.messages["/pam/trial/arm_summary"]) == 2, 20.0, procs)
     health = [m["pam_live"] for _, m in client.messages["/pam/live/health"]]
     assert health[-1]["joints"] == list(JOINTS) and health[-1]["records_refused"] == {"names": 1}, health[-1]
-    assert "record on pam/ilc/state refused [names] (1 so far): an ILC state of the joints ['wrist', 'elbow']" in live.log_text()
+    assert ("record on pam/ilc/state refused [names] (1 so far): an ILC state of the joints ['wrist', 'elbow']"
+            in live.log_text())
     for k, (_, entry) in enumerate(client.messages["/pam/trial/arm_summary"]):   # every joint's J per trial
         assert entry["k"] == k and [e["joint"] for e in entry["joints"]] == list(JOINTS)
         assert max(e["J"] for e in entry["joints"]) == entry["J"] == driver.summaries[k]["J"]
@@ -274,7 +280,8 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
             assert len(got) >= 0.9 * (n // 20 + 1) and all(m["i"] % 20 == 0 for m in got), (joint, k, len(got))
             for m in got:
                 row = signals[k][m["i"]]
-                assert (m["x1"], m["x1d"], m["eps1"], m["u"]) == tuple(row[f"{joint}.{f}"] for f in ("x1", "x1d", "eps1", "u"))
+                fields = ("x1", "x1d", "eps1", "u")
+                assert tuple(m[f] for f in fields) == tuple(row[f"{joint}.{f}"] for f in fields), (m, row)
                 assert m["e1"] == m["x1"] - m["x1d"] and m["t"] == pytest.approx(m["i"] * cfg.spec.dt, abs=1e-12)
                 assert m["b_eps"] == 0.15 and -0.15 < m["eps1"] < 0.15
                 if m["i"] < n:           # (at sample N every valve is at its preload)

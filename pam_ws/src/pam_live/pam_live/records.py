@@ -263,7 +263,9 @@ def check_arm_summary(entry: dict, joints) -> None:
     giving its J as a number or null (a trial that stopped before t_delta)."""
     _count(entry, "k")
     per_joint = entry.get("joints")
-    named = [e.get("joint") if isinstance(e, dict) else None for e in per_joint] if isinstance(per_joint, list) else None
+    named = None
+    if isinstance(per_joint, list):
+        named = [e.get("joint") if isinstance(e, dict) else None for e in per_joint]
     if named != list(joints):
         raise NotALoopRecord("names", f"an arm summary of the joints {named}, the stack's are {list(joints)}")
     for e in per_joint:
