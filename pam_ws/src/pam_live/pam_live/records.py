@@ -219,7 +219,7 @@ class LiveLoop:
             names = list(dict.fromkeys(key.split(".", 1)[0] for key in fields if "." in key))
             self.refuse(self.WHAT, "names", f"an ILC state of the joints {names}, the stack has one joint")
             return []
-        if "i" in fields:                    # (a state without one is not a sample: dropped, as it always was)
+        if "i" in fields:                    # (LoopRecords drops a state without one: not a sample)
             try:
                 _count(fields, "i")
                 if "k" in fields:
