@@ -3,9 +3,8 @@ lockstep: its summary.json and each joint's equal pam_offline's on the same YAML
 figure of every joint's entry and the aggregates, the same layout: header with ``joints``,
 OUT/joints/<joint>/summary.json, every joint's traces OUT/joints/<joint>/traces/trial_KKK.npz,
 summary.json's ``traces`` saying so); pam_report makes every joint's figures from the folder; a
-run stopped after trial 0 and resumed equals the unbroken run bit for bit; a rig's plant and
---via-action are refused in one line before anything starts; a short realtime run of two joints
-completes with the whole folder."""
+run stopped after trial 0 and resumed equals the unbroken run bit for bit; a short realtime run
+of two joints completes with the whole folder (a rig's arm: tests/test_arm_external_plant.py)."""
 from __future__ import annotations
 
 import json
@@ -168,14 +167,6 @@ def test_an_arm_via_the_run_trials_action_equals_the_reset_services_run_bit_for_
                                                                      for t in want["trials"]]
     assert_traces_equal(out, node_out)
     assert "signals block refused" not in open(os.path.join(out, "logs", "reference_node.log")).read()
-
-
-def test_a_rigs_plant_is_refused_for_an_arm_in_one_line(tmp_path):
-    out = tmp_path / "out"
-    done = run("pam_experiment", "--config", three_joint_arm(tmp_path), "--mode", "realtime", "--plant", "external",
-               "--out", str(out), timeout=60.0)
-    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
-    assert "an arm" in done.stderr and not out.exists()
 
 
 def test_a_joints_summary_that_cannot_be_written_stops_the_arm_with_every_summary_at_the_trials_before(tmp_path):

@@ -1,8 +1,9 @@
 """pam_experiment on an arm (an arm YAML of pam_offline.arm_config, docs/arm.md): the three nodes'
-parameters of the arm, what the run accepts of an arm, where a resumed arm's run starts, and its
-results folder, which is pam_offline's arm layout (pam_offline.arm_runner: summary.json with
-``joints`` and per trial the arm's entry, OUT/joints/<joint>/summary.json a lone joint's,
-OUT/joints/<joint>/traces/trial_KKK.npz from the ILC node's trace of each joint on pam/ilc/trace)."""
+parameters of the arm, the joints a rig's plant must drive (``--plant external``, checked before
+trial 0 for one joint and an arm), where a resumed arm's run starts, and its results folder, which
+is pam_offline's arm layout (pam_offline.arm_runner: summary.json with ``joints`` and per trial the
+arm's entry, OUT/joints/<joint>/summary.json a lone joint's, OUT/joints/<joint>/traces/trial_KKK.npz
+from the ILC node's trace of each joint on pam/ilc/trace)."""
 from __future__ import annotations
 
 import os
@@ -18,12 +19,51 @@ def is_arm(cfg) -> bool:
     return isinstance(cfg, ArmConfig)
 
 
-def check_arm_run(plant: str) -> None:
-    """ValueError (one line) for what pam_experiment does not run on an arm: a rig's plant (the
-    serial and Modbus backends drive one joint)."""
-    if plant != "sim":
-        raise ValueError("an arm runs on the simulated plant only (--plant sim): a rig's drivers of an arm are "
-                         "not part of this stack (docs/arm.md)")
+class PlantRefused(ValueError):
+    """A rig's plant that drives other joints than the run's: the run stops before trial 0 (exit 2)."""
+
+
+def run_joints(cfg) -> list:
+    """The joint names a plant of the run ``cfg`` publishes in pam/joint_state, in order: an arm's
+    joints, or one joint's pam_contract.contract.JOINT_NAME."""
+    from pam_contract.contract import JOINT_NAME
+
+    return list(cfg.names) if is_arm(cfg) else [JOINT_NAME]
+
+
+def plant_joints_refusal(heard, names, plant=None) -> str | None:
+    """The one line that refuses a plant whose pam/joint_state names ``heard`` are not the run's
+    ``names`` (the same names in the same order), or None. ``plant``: its node's name, if known."""
+    heard, names = [str(n) for n in heard], list(names)
+    if heard == names:
+        return None
+
+    def joints(ns):             # a foreign plant's names are escaped (one line) and the first 16 shown
+        shown = ",".join(n.encode("unicode_escape").decode("ascii") for n in ns[:16]) + (",..." if len(ns) > 16 else "")
+        return f"one joint ({shown})" if len(ns) == 1 else f"{len(ns)} joints ({shown})"
+    who = f"the plant {plant}" if plant else "the plant on pam/joint_state"
+    return (f"{who} drives {joints(heard)}; this run's are {joints(names)}, the same names in the same order: "
+            "give the rig's plant node these joints, or run the YAML of the rig's joints")
+
+
+def check_plant_joints(driver, names, timeout: float, procs=(), plant=None) -> None:
+    """Before trial 0 with a rig's plant (``--plant external``): the names of the first
+    pam/joint_state heard must be ``names`` (run_joints), else PlantRefused (plant_joints_refusal),
+    so that a rig of other joints is never reset; RuntimeError when no state comes in ``timeout`` s.
+    ``driver``: pam_bringup.experiment.Driver; its reader of the state is gone when this returns."""
+    from sensor_msgs.msg import JointState
+
+    contract, heard = driver.contract, []
+    sub = driver.node.create_subscription(JointState, contract.JOINT_STATE, lambda msg: heard.append(list(msg.name)),
+                                          contract.LOOP_QOS)
+    try:
+        if not driver.spin_until(lambda: heard, timeout, procs):
+            raise RuntimeError(f"no {contract.JOINT_STATE} from the plant within {timeout:g} s")
+    finally:
+        driver.node.destroy_subscription(sub)
+    why = plant_joints_refusal(heard[0], names, plant)
+    if why is not None:
+        raise PlantRefused(why)
 
 
 def traces_note(cfg) -> dict:

@@ -7,7 +7,8 @@
 
 Starts plant_node, reference_node and ilc_node (on a ROS domain of their own unless
 ROS_DOMAIN_ID is set; with ``--plant external``, reference_node and ilc_node only, on the
-environment's domain, against a rig's drivers already running there: docs/hardware-contract.md), after
+environment's domain, against a rig's drivers already running there, whose pam/joint_state must name
+the run's joints, else the run stops before trial 0, exit 2: docs/hardware-contract.md), after
 refusing (exit 2) a domain that already holds a pam stack (``check_domain``; docs/safety.md, "The
 graph guard"), requests the first trial (the ILC node advances the others,
 ``auto_advance``; with ``--via-action`` every trial is one goal of the reference node's action
@@ -26,7 +27,7 @@ SIGKILL); their logs are in DIR/logs.  A write that fails (its own or the record
 the same way: one line ``[pam_experiment] stopped: cannot write <path>: <cause>``, exit status 4
 (pam_core.durable.EXIT_WRITE_FAILED), summary.json holding the trials before it (docs/tools.md).
 
-An arm's YAML (a ``joints:`` list, pam_offline.arm_config) runs on the simulated plant, each trial's
+An arm's YAML (a ``joints:`` list, pam_offline.arm_config) runs on the simulated plant or a rig's, each trial's
 record the arm's entry on pam/trial/arm_summary and every joint's trace, in pam_offline's arm layout
 (pam_bringup.arm_experiment, docs/arm.md).
 """
@@ -619,8 +620,6 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}")
     arm = arm_experiment.is_arm(cfg)     # an arm: pam_offline's arm layout (pam_bringup.arm_experiment)
-    if arm:
-        arm_experiment.check_arm_run(plant)
     check_rate(cfg, rate_hz)
     cfg.check_reach(first_trial)        # every trial's reference, before any node starts
     # a resumed arm's summary.json carries on the trials it holds (one joint's starts afresh)
@@ -679,6 +678,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             bridge = start_live(live, env, os.path.join(out_dir, "logs"), placement)
         driver = Driver(arm=cfg.names if arm else ())
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
+        if not sim_plant:               # a rig of other joints is refused before its first reset
+            arm_experiment.check_plant_joints(driver, arm_experiment.run_joints(cfg), graph_timeout, procs, rig)
         summary["scheduling"] = scheduling(procs)
         if priority > 0 and mode == "realtime":
             missing = [n for n, how in summary["scheduling"].items() if n in LOOP_PROCESSES and how == "normal"]
@@ -820,7 +821,7 @@ def main(argv=None) -> int:
     from pam_offline.arm_config import load_arm_config
     from pam_core.ilc.controllers import controller_names
     from pam_bringup import arm_experiment
-    from pam_bringup.arm_experiment import check_arm_run, is_arm
+    from pam_bringup.arm_experiment import PlantRefused, is_arm
 
     ap = argparse.ArgumentParser(prog="pam_experiment", description=__doc__.split("\n\n")[0])
     ap.add_argument("--trials", type=int, default=None)
@@ -868,8 +869,6 @@ def main(argv=None) -> int:
         check_cpu_latency_us(args.cpu_latency_us)
         cfg = load_arm_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                               controller_params=parse_sets(args.set), trajectories=args.trajectories)
-        if is_arm(cfg):
-            check_arm_run(args.plant)
         if args.T is not None or args.rate_hz is not None:
             from pam_core.ilc.controllers import TrialSpec
             from pam_core.ilc.trial import trial_size_check
@@ -909,7 +908,7 @@ def main(argv=None) -> int:
     except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED
-    except DomainHeld as exc:                                 # nothing started
+    except (DomainHeld, PlantRefused) as exc:                 # no trial started
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2
     except (RuntimeError, ValueError) as exc:
