@@ -17,9 +17,9 @@ ros2_control's mock hardware offers faults), settable at any time.
 
 An arm (parameter ``joints``: its names; pam_hardware.arm_side): each joint's plant, valve range
 and start pose from ``joints.<name>.*`` (pam_offline.arm_config's YAML gives them), the backend's
-array form (``for_arm``: the ``sim`` backend runs pam_core.arm's ArmPlant; a one-joint backend
-refuses an arm at start), the messages of pam_contract.contract.ArmContract.  One joint (``joints``
-empty) is exactly the node without an arm.
+array form (``for_arm``: ``sim`` runs pam_core.arm's ArmPlant, ``serial_line`` and ``modbus_tcp`` a
+device's arm; a one-joint backend refuses an arm at start), the messages of
+pam_contract.contract.ArmContract.  One joint (``joints`` empty) is exactly the node without an arm.
 
 Time modes (parameter ``mode``):
 * ``realtime``: a wall-clock timer at ``rate_hz``; states stamped on a fixed grid, late ticks
