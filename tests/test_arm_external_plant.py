@@ -3,9 +3,9 @@
 parameters) runs the arm's trials with reference_node and ilc_node only, in realtime: both trials ok
 on the device's own reset draws per joint, every joint's summary.json and traces written, the
 plant's loop figures in each entry.  A plant of the arm's joints in another order (plant_node on the
-simulated arm) is refused in one line, exit status 2, before trial 0, and so are a one-joint plant for an arm and an arm's plant for
-one joint (the line, pam_bringup.arm_experiment.plant_joints_refusal).  No host timing figure is
-asserted."""
+simulated arm) is refused in one line, exit status 2, before trial 0, and so are a one-joint plant
+for an arm and an arm's plant for one joint (the line: pam_bringup.arm_experiment's
+plant_joints_refusal).  No host timing figure is asserted."""
 from __future__ import annotations
 
 import json
