@@ -1,0 +1,499 @@
+"""The compiled step: a trial's per-sample work for every joint in one compiled call per period
+(:mod:`pam_offline.compiled_step_jit`), behind the trial runners' interfaces, for the ILC node's
+``engine=compiled`` and the simulated plant's (docs/arm.md, "The compiled step").
+
+* :class:`CompiledArmRunner` has pam_core.arm.ArmTrialRunner's interface (prepare/begin,
+  ``sample(i, x1, x2)`` with a value per joint, stop, finish -> ArmTrialRecord, signal_rows) and
+  :class:`CompiledJointRunner` pam_core.ilc.trial_runner.TrialRunner's (one joint: finish ->
+  TrialRecord).  Their rules are TrialRunner's and the arm's one end: the state limits from sample 1,
+  the frozen sensor, gap filling (the samples never measured computed first, on states interpolated
+  from the last measured one), a guard fault -> every valve at its preload, the end at sample N, an
+  outside stop, and learning only from a trial that teaches (pam_core.ilc.trial.learns_from).  The
+  arithmetic of a sample is the compiled kernel's (pam_offline.kernel): the law, the valve stage and
+  the trial's metrics accumulated sample by sample as the kernel accumulates them, so that a node on
+  this step gives ``pam_offline --engine kernel``'s summary entries bit for bit, and the exact path's
+  to the kernel's tolerance (tests/test_compiled_step.py).
+* The controllers stay the memory's owners: at a trial's start their learned eta, varpi and epsN
+  (memory()) are read into the step's arrays, and at the end of a trial that teaches what it learned
+  goes back into them (load_memory), so that the weight store, a resume and every duty of the
+  controller side work as on the exact path.
+* :class:`CompiledPlant` steps simulated joints (pam_core.plant.simulator.PlantSimulator's
+  constants and draws: x1(0) and rand_1 stay the simulator's) with the kernel's plant period and
+  an arm's coupling, for pam_hardware.sim_backend's ``engine=compiled``.
+
+Laws: :data:`COMPILED_CONTROLLERS` (those of the kernel's per-sample arithmetic); any other is
+refused in one line (:func:`check_laws`).
+"""
+from __future__ import annotations
+
+import math
+import types
+
+import numpy as np
+
+from pam_core.arm import ArmTrialRecord, joint_label
+from pam_core.ilc.error_tracking import shapes
+from pam_core.ilc.safety import FrozenSensor
+from pam_core.ilc.trial import learns_from, make_trace
+from pam_core.ilc.trial_runner import TrialRecord
+
+COMPILED_CONTROLLERS = ("barrier", "pid")
+ENGINES = ("exact", "compiled")
+_JIT = None
+
+
+def jit():
+    """The compiled module (numba loads, and the functions compile or come from the cache, on first use)."""
+    global _JIT
+    if _JIT is None:
+        from pam_offline import compiled_step_jit
+        _JIT = compiled_step_jit
+    return _JIT
+
+
+def check_laws(laws, names=None) -> None:
+    """ValueError (one line) unless every law is one the compiled step runs."""
+    for j, law in enumerate(laws):
+        if law not in COMPILED_CONTROLLERS:
+            who = f"{joint_label(j, names[j])}: " if names else ""
+            raise ValueError(f"engine=compiled: {who}controller {law!r} is not compiled (it runs "
+                             f"{list(COMPILED_CONTROLLERS)}); engine=exact runs every law")
+
+
+def _finite(v: float) -> float:
+    v = float(v)
+    return v if math.isfinite(v) else float("nan")
+
+
+class _Joint:
+    """One joint of a compiled trial, as an arm's controller side sees a TrialRunner: its controller
+    (replaced when the learning goes back to the store), valve stage and record so far."""
+
+    def __init__(self, trial, g, ctrl, valves, limits):
+        self.trial, self.g, self.ctrl, self.valves, self.limits = trial, g, ctrl, valves, limits
+        self.outcome = None
+        self.frozen = None
+        self.x1_0 = None
+
+    def last_signals(self) -> dict:
+        return self.trial.last_signals(self.g)
+
+
+class CompiledArmRunner:
+    """One trial of the joints ``names`` (a controller, valve stage and StateLimits each), sample by
+    sample, one compiled call per period: see the module docstring."""
+
+    def __init__(self, names, ctrls, valves, spec, limits, frozen_limit: int = 0):
+        self.names = list(names)
+        check_laws([c.name for c in ctrls], self.names if len(self.names) > 1 else None)
+        self.spec, self.frozen_limit = spec, int(frozen_limit)
+        self.N = spec.samples - 1
+        self.runners = [_Joint(self, g, c, v, lim) for g, (c, v, lim) in enumerate(zip(ctrls, valves, limits))]
+        barrier = [c for c in ctrls if c.name == "barrier"]
+        ms = {c.rbf.m for c in barrier}
+        if len(ms) > 1:
+            raise ValueError(f"engine=compiled: the joints' laws have different numbers of RBF centres {sorted(ms)}")
+        self.m = ms.pop() if ms else 1
+        self.n = n = spec.samples
+        j = jit()
+        J = len(ctrls)
+        self.shape = (J, self.m, n)
+        self.buf = np.zeros(j.layout(*self.shape)[-1])
+        self.X, self.P, self.S, self.TAB, self.MEM, self.REC, _ = (
+            np.ndarray(v.shape, buffer=self.buf, offset=o * 8)
+            for v, o in zip(j.views(self.buf, *self.shape), j.layout(*self.shape)))
+        h1, h2, _ = shapes(spec.t, spec.t_delta)
+        self.TAB[:, j.H1], self.TAB[:, j.H2] = h1, h2
+        self.TAB[:, j.LATE] = spec.t >= spec.t_delta - 1e-12
+        self.rbf_step = [None] * J
+        for g, (c, v, lim) in enumerate(zip(ctrls, valves, limits)):
+            self._fixed(g, c, v, lim)
+        self._period = j.law_period
+        self.k = None
+        self.outcome = None
+        self.begun = False
+        self.next_i = 0
+        self.filled = self.longest_gap = 0
+        self.references = []
+
+    def _fixed(self, g: int, ctrl, valves, limits) -> None:
+        """Joint g's row of P: pam_offline.kernel.KernelLanes' parameters, from the same core objects."""
+        from pam_offline.kernel import KernelLanes
+
+        j, p = jit(), ctrl.params
+        row = self.P[g]
+        row[j.PID] = ctrl.name == "pid"
+        row[j.U_O], row[j.DELTA_U], row[j.MAX_STEP] = valves.u_o, valves.delta_u, valves.max_step
+        row[j.V_MIN], row[j.V_MAX] = valves.limits.v_min, valves.limits.v_max
+        row[j.B_EPS], row[j.DT], row[j.ANGLE], row[j.VELOCITY] = self.spec.b_eps, self.spec.dt, limits.angle, limits.velocity
+        for col, name in ((j.GUARD, "guard_margin"), (j.C, "c"), (j.LAMBDA_S, "lambda_s"), (j.GAMMA_1, "gamma_1"),
+                          (j.GAMMA_2, "gamma_2"), (j.GAMMA_3, "gamma_3"), (j.ETA_BAR, "eta_bar"),
+                          (j.VARPI_BAR, "varpi_bar"), (j.EPSN_BAR, "epsN_bar"), (j.LAMBDA_P, "lambda_p"),
+                          (j.LAMBDA_I, "lambda_i"), (j.LAMBDA_D, "lambda_d")):
+            row[col] = p.get(name, 0.0)
+        if ctrl.name != "barrier":
+            return
+        row[j.I_DELTA], row[j.M] = ctrl._i_delta, ctrl.rbf.m
+        abc = tuple(np.array(v, dtype=float) for v in (ctrl.rbf.a, ctrl.rbf.b1, ctrl.rbf.b2))
+        row[j.P_COLUMNS:] = np.column_stack(abc).ravel()
+        self.rbf_step[g] = KernelLanes._progression(types.SimpleNamespace(rbf_abc=abc))
+        row[j.B1_STEP], row[j.B2_STEP] = self.rbf_step[g] or (0.0, 0.0)
+
+    # -- trial start ------------------------------------------------------------------------------
+    def prepare(self, k: int, references, x1_0_hints=None) -> None:
+        """Trial k of every joint (``references``: a ReferenceSamples per joint, or an ArmSamples);
+        the x1(0) hints are not needed: e1(0) is the measured x1 of sample 0."""
+        j = jit()
+        self.k, self.outcome, self.begun = int(k), None, False
+        self.references = list(getattr(references, "joints", references))
+        self.next_i = self.filled = self.longest_gap = 0
+        S, m = self.S, self.m
+        S[:] = 0.0
+        S[:, [j.J, j.MAX_E1, j.MAX_E2, j.MAX_U]] = -np.inf
+        for g, (r, ref) in enumerate(zip(self.runners, self.references)):
+            if len(ref) != self.n:
+                raise ValueError(f"reference has {len(ref)} samples, the trial has {self.n}")
+            r.outcome, r.x1_0, r.frozen = None, None, FrozenSensor(self.frozen_limit)
+            S[g, j.LAST_L] = S[g, j.LAST_R] = r.valves.u_o
+            S[g, j.UPS] = r.ctrl.params.get("mu", 0.0) * (k + 1) * (k + 2)                # (42)
+            self.TAB[g, j.X1D], self.TAB[g, j.X2D] = ref.x1d, ref.x2d
+            if r.ctrl.name == "barrier":
+                K = r.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d)            # (38)
+                self.TAB[g, j.TAB_ROWS:j.TAB_ROWS + m] = K
+                two_exp = self.rbf_step[g] is not None and np.max(np.abs(K), initial=0.0) < 600.0
+                S[g, j.TWO_EXP] = two_exp
+                if two_exp:
+                    self.TAB[g, j.TAB_ROWS + m:] = np.exp(K)
+                mem = r.ctrl.memory()
+                self.MEM[0, g, :, :m] = mem["eta"].T
+                self.MEM[0, g, :, m], self.MEM[0, g, :, m + 1] = mem["varpi"], mem["epsN"]
+
+    def begin(self, k: int, references, x1_0) -> None:
+        self.prepare(k, references, x1_0)
+
+    # -- one period -------------------------------------------------------------------------------
+    def sample(self, i: int, x1, x2) -> tuple[list, list]:
+        """Sample i of every joint with its measured state: ([u_l_j], [u_r_j]); every joint's
+        preload voltage from the sample that ended the trial on."""
+        if self.outcome is not None:
+            return self._preload()
+        j, runners, S = jit(), self.runners, self.S
+        if not self.begun:
+            for g, r in enumerate(runners):
+                r.x1_0 = x1[g]
+                S[g, j.E1_0] = x1[g] - self.TAB[g, j.X1D, 0]                               # e1(0), (28)
+            self.begun = True
+        last = i if i < self.N else self.N
+        start = self.next_i
+        if last > start:
+            self.filled += last - start
+            self.longest_gap = max(self.longest_gap, last - start)
+        if self.frozen_limit:
+            self._frozen(x1, x2, last + 1 - start)
+        if last == start:
+            if len(x1) > 1:
+                self.X[1:, 0], self.X[1:, 1] = x1[1:], x2[1:]
+            stopped, u_l, u_r = self._period(last, x1[0], x2[0], self.buf, *self.shape)
+        else:
+            stopped, u_l, u_r = self._gap(start, last, x1, x2)
+        self.next_i = last + 1
+        if stopped:
+            self._own_ends()
+            self._one_end(min(i, self.N))
+            if self.outcome is not None:
+                return self._preload()
+        if len(x1) == 1:
+            return [u_l], [u_r]
+        rec = self.REC[:, last]
+        return rec[:, j.R_UL].tolist(), rec[:, j.R_UR].tolist()
+
+    def _frozen(self, x1, x2, samples: int) -> None:
+        """The frozen-sensor rule per joint: a joint whose reading repeats is aborted, never computed."""
+        j = jit()
+        for g, r in enumerate(self.runners):
+            if self.S[g, j.OUTCOME] == j.RUNNING and r.frozen.update(x1[g], x2[g], samples):
+                self.S[g, j.OUTCOME] = -1.0            # frozen: the step skips it; its outcome is set here
+                r.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1[g]!r}, x2={x2[g]!r} for "
+                                        f"{r.frozen.run} samples (limit {self.frozen_limit} samples)")
+
+    def _gap(self, start: int, last: int, x1, x2) -> None:
+        """Samples start .. last: the unmeasured ones on states interpolated linearly between the last
+        measured one and this one (a gap at the very start has no anchor: this state)."""
+        j, X, S = jit(), self.X, self.S
+        anchored = start > 0
+        a1 = self.REC[:, start - 1, j.R_X1].copy() if anchored else np.asarray(x1, dtype=float)
+        a2 = self.REC[:, start - 1, j.R_X2].copy() if anchored else np.asarray(x2, dtype=float)
+        span = last - start + 1
+        for i in range(start, last + 1):
+            for g in range(len(self.runners)):
+                if i < last and anchored and S[g, j.RAN] == start:
+                    w = (i - start + 1) / span
+                    X[g, 0], X[g, 1] = a1[g] + w * (x1[g] - a1[g]), a2[g] + w * (x2[g] - a2[g])
+                else:
+                    X[g, 0], X[g, 1] = x1[g], x2[g]
+            out = self._period(i, X[0, 0], X[0, 1], self.buf, *self.shape)
+            if out[0]:
+                self._own_ends()         # while X holds the state a joint diverged on
+        return out
+
+    def _own_ends(self) -> None:
+        """Each joint's own end (its outcome from the compiled step), as TrialRunner words it."""
+        j = jit()
+        for g, r in enumerate(self.runners):
+            code = self.S[g, j.OUTCOME]
+            if r.outcome is not None or code == j.RUNNING:
+                continue
+            if code == j.DONE:
+                r.outcome = ("ok", "")
+            elif code == j.ABORTED:
+                limit = (1.0 - r.ctrl.params.get("guard_margin", 0.0)) * self.spec.b_eps
+                r.outcome = ("aborted", f"barrier margin: |eps1|={self.S[g, j.FAULT_EPS1]:.4f} >= {limit:.4f} "
+                                        "= (1 - guard_margin) b_eps")
+            else:
+                x1, x2 = self.X[g]
+                r.outcome = ("diverged", r.limits.violation(float(x1), float(x2)) or "state beyond its limits")
+
+    def _one_end(self, i: int) -> None:
+        """pam_core.arm.ArmTrialRunner's rule: ok when every joint reached N ok; else the joints that
+        stopped it name the reason and every other joint is stopped aborted."""
+        runners = self.runners
+        stops = [(g, r.outcome) for g, r in enumerate(runners) if r.outcome is not None and r.outcome[0] != "ok"]
+        if not stops and all(r.outcome is not None for r in runners):
+            self.outcome = ("ok", "")
+        elif stops:
+            reason = (stops[0][1][1] if len(runners) == 1 else
+                      "; ".join(f"{joint_label(g, self.names[g])}: {why}" for g, (_, why) in stops))
+            for r in runners:
+                self._stop_joint(r, "aborted", f"the trial ended at sample {i}: {reason}")
+            self.outcome = (stops[0][1][0], reason)
+
+    def _stop_joint(self, r, status: str, reason: str) -> None:
+        """TrialRunner.stop: replaces no outcome, or an ok, so that nothing of the trial is taught."""
+        if r.outcome is None or r.outcome[0] == "ok":
+            r.outcome = (status, reason)
+
+    def _preload(self) -> tuple[list, list]:
+        u_o = [r.valves.u_o for r in self.runners]
+        return u_o, list(u_o)
+
+    # -- the record, for observers ------------------------------------------------------------------
+    def last_signals(self, g: int) -> dict:
+        """Joint g's law's signals at its last computed sample (NaN before one)."""
+        ran = int(self.S[g, jit().RAN])
+        cols = self._signal_columns(self.runners[g].ctrl)
+        if ran == 0:
+            return {n: float("nan") for n in cols}
+        return {n: float(self.REC[g, ran - 1, c]) for n, c in cols.items()}
+
+    @staticmethod
+    def _signal_columns(ctrl) -> dict:
+        j = jit()
+        if ctrl.name == "pid":
+            return {"u": j.R_U}
+        return {"eps1": j.R_EPS1, "eps2": j.R_EPS2, "e1s": j.R_E1S, "e2s": j.R_E2S, "s": j.R_S, "u_i": j.R_UI,
+                "u_r": j.R_URB, "u": j.R_U, "margin": j.R_MARGIN}
+
+    def _joint_rows(self, g: int, start: int, end: int, names) -> np.ndarray:
+        """Joint g's samples start .. end-1 with the columns ``names`` (TrialRunner.signal_rows')."""
+        j, ref = jit(), self.references[g]
+        cols = {"x1": j.R_X1, "x2": j.R_X2, "valve_left": j.R_UL, "valve_right": j.R_UR,
+                **self._signal_columns(self.runners[g].ctrl)}
+        rec = self.REC[g, start:end]
+        out = []
+        for name in names:
+            if name == "i":
+                out.append(np.arange(start, end, dtype=float))
+            elif name == "k":
+                out.append(np.full(end - start, float(self.k)))
+            elif name in ("x1d", "x2d"):
+                out.append(np.asarray(getattr(ref, name)[start:end], dtype=float))
+            else:
+                out.append(rec[:, cols[name]].copy())
+        rows = np.column_stack(out) if out else np.empty((end - start, 0))
+        if self.runners[g].outcome is not None and end == int(self.S[g, j.RAN]) and end > start:
+            u_o = self.runners[g].valves.u_o                  # the sample that ended it: the preload
+            for c, name in enumerate(names):
+                if name in ("valve_left", "valve_right"):
+                    rows[-1, c] = u_o
+        return rows
+
+    def signal_rows(self, start: int, names) -> tuple:
+        """The samples every joint computed from ``start`` on, as (end, rows): ``names`` "i", "k" and
+        ``<joint>.<field>`` (pam_core.arm.ArmTrialRunner.signal_rows)."""
+        end = int(self.S[:, jit().RAN].min())
+        if end <= start:
+            return start, np.empty((0, len(names)))
+        cols = {"i": np.arange(start, end, dtype=float), "k": np.full(end - start, float(self.k))}
+        for g, name in enumerate(self.names):
+            mine = [n.split(".", 1)[1] for n in names if n.startswith(name + ".")]
+            rows = self._joint_rows(g, start, end, mine)
+            cols.update((f"{name}.{f}", rows[:, c]) for c, f in enumerate(mine))
+        return end, np.column_stack([cols[n] for n in names])
+
+    # -- trial end ----------------------------------------------------------------------------------
+    def stop(self, status: str, reason: str) -> None:
+        """End the trial from outside at the sample it has reached (e.g. a stale sensor)."""
+        if self.outcome is None:
+            for r in self.runners:
+                self._stop_joint(r, status, reason)
+            self.outcome = (status, reason)
+
+    def finish(self, status: str | None = None, reason: str = "") -> ArmTrialRecord:
+        """End every joint's record: with the trial's outcome, or ``status``/``reason`` from outside."""
+        if self.outcome is None:
+            if status is None:
+                raise ValueError(f"trial {self.k} is not over: finish it with a status and a reason")
+            self.stop(status, reason)
+        records = [self._record(g) for g in range(len(self.runners))]
+        return ArmTrialRecord(self.k, self.outcome[0], self.outcome[1], list(self.names), records,
+                              [(r.valves.u_o, r.valves.u_o) for r in self.runners])
+
+    def _record(self, g: int) -> TrialRecord:
+        """Joint g's TrialRecord: its metrics as the kernel gives them, and its learning into its controller."""
+        j, r, S = jit(), self.runners[g], self.S[g]
+        status, reason = r.outcome
+        taught = False
+        if self.begun:
+            taught = bool(learns_from(r.ctrl, status))
+            if taught and r.ctrl.name == "barrier":
+                m, new = self.m, self.MEM[1, g]
+                r.ctrl.load_memory({"eta": new[:, :m].T, "varpi": new[:, m], "epsN": new[:, m + 1]}, self.k)
+            r.ctrl.trials_learned += 1 if taught else 0
+        n = int(S[j.RAN])
+        rec, ref = self.REC[g, :n], self.references[g]
+        J = _finite(np.nan if S[j.NAN_J] else S[j.J])
+        metrics = {"J": J, "max_e1": _finite(np.nan if S[j.NAN_E1] else S[j.MAX_E1]),
+                   "rms_e1": _finite(math.sqrt(S[j.SUM_E1_SQ] / S[j.N_LATE]) if S[j.N_LATE] > 0 else np.nan),
+                   "max_e2": _finite(np.nan if S[j.NAN_E2] else S[j.MAX_E2]),
+                   "max_u": _finite(np.nan if S[j.NAN_U] else S[j.MAX_U]),
+                   "tv_u": _finite(S[j.TV_U]) if n else float("nan"),
+                   "constraint_ok": bool(status != "aborted" and math.isfinite(J) and J < self.spec.b_eps)}
+        x1_0 = r.x1_0 if r.x1_0 is not None else float("nan")
+        cols = [rec[:, c].copy() for c in (j.R_X1, j.R_X2, j.R_U, j.R_UL, j.R_UR)]
+        trace = make_trace(self.spec, ref, x1_0, *cols)
+        entry = {"k": self.k, "x1_0": float(x1_0), **metrics, "status": status, "reason": reason,
+                 "saturated": int(S[j.SATURATED]), "reference": ref.name, "filled_samples": int(self.filled)}
+        columns = dict(zip(("x1", "x2", "u", "u_l", "u_r"), cols),
+                       x1d=ref.x1d[:n], x2d=ref.x2d[:n], dx2d=ref.dx2d[:n])
+        return TrialRecord(self.k, status, reason, entry, metrics, trace, columns, self.begun, taught, n)
+
+    # -- what the controller side reads --------------------------------------------------------------
+    @property
+    def saturated(self) -> int:
+        return int(self.S[:, jit().SATURATED].sum())
+
+    @property
+    def X1(self) -> np.ndarray:
+        """Joint 0's computed x1 (its length: the samples computed)."""
+        return self.REC[0, :int(self.S[0, jit().RAN]), jit().R_X1]
+
+
+class CompiledJointRunner(CompiledArmRunner):
+    """One joint's compiled trial with TrialRunner's interface (scalars in and out, finish ->
+    TrialRecord), the object ControllerSide drives with ``engine=compiled``."""
+
+    def __init__(self, ctrl, valves, spec, limits, frozen_limit: int = 0):
+        super().__init__(["joint"], [ctrl], [valves], spec, [limits], frozen_limit)
+        self._x1, self._x2 = [0.0], [0.0]
+
+    @property
+    def ctrl(self):
+        return self.runners[0].ctrl
+
+    @ctrl.setter
+    def ctrl(self, ctrl) -> None:
+        self.runners[0].ctrl = ctrl
+
+    @property
+    def valves(self):
+        return self.runners[0].valves
+
+    @property
+    def reference(self):
+        return self.references[0]
+
+    def prepare(self, k: int, reference, x1_0_hint=None) -> None:
+        super().prepare(k, [reference])
+
+    def begin(self, k: int, reference, x1_0) -> None:
+        self.prepare(k, reference, x1_0)
+
+    def sample(self, i: int, x1: float, x2: float):
+        self._x1[0], self._x2[0] = x1, x2
+        u_l, u_r = super().sample(i, self._x1, self._x2)
+        return u_l[0], u_r[0]
+
+    def last_signals(self, g: int = 0) -> dict:
+        return super().last_signals(g)
+
+    def signal_rows(self, start: int, names) -> tuple:
+        end = int(self.S[0, jit().RAN])
+        if end <= start:
+            return start, np.empty((0, len(names)))
+        return end, self._joint_rows(0, start, end, names)
+
+    def finish(self, status: str | None = None, reason: str = "") -> TrialRecord:
+        return super().finish(status, reason).joints[0]
+
+
+def lone_runner(ctrl, valves, spec, limits, frozen_limit: int = 0) -> CompiledJointRunner:
+    """The compiled runner of one joint (what ControllerSide builds with engine=compiled)."""
+    return CompiledJointRunner(ctrl, valves, spec, limits, frozen_limit)
+
+
+def arm_runner(names, ctrls, valves, spec, limits, frozen_limit: int = 0) -> CompiledArmRunner:
+    """The compiled runner of an arm's joints (what ArmControllerSide builds with engine=compiled)."""
+    return CompiledArmRunner(names, ctrls, valves, spec, limits, frozen_limit)
+
+
+class CompiledPlant:
+    """Simulated joints (their PlantSimulators: constants, draws, the state they are homed to)
+    stepped by the kernel's plant period, one compiled call per read, with the coupling (k_c, d_c)
+    of neighbouring joints and each joint's end stop (SimBackend's rule)."""
+
+    def __init__(self, sims, coupling=None):
+        self.sims = list(sims)
+        self.k_c = float(coupling.stiffness) if coupling is not None else 0.0
+        self.d_c = float(coupling.damping) if coupling is not None else 0.0
+        self.inertias = [s.params.in_model_units()[2] for s in self.sims]
+        self.stops = [s.params.angle_limit() for s in self.sims]
+        self.i = 0
+        self._room(1)
+
+    def _room(self, periods: int) -> None:
+        """A buffer for ``periods`` periods' draws (the state and constants carried over)."""
+        j, J = jit(), len(self.sims)
+        old = getattr(self, "buf", None)
+        self.buf = np.zeros(J * (4 + j.PP_COLUMNS + 3) + periods * J)
+        if old is not None:
+            self.buf[:J * (4 + j.PP_COLUMNS)] = old[:J * (4 + j.PP_COLUMNS)]
+        self.periods = periods
+        self.X, self.PP, self.ul, self.ur, _, self.rand = (
+            np.ndarray(v.shape, buffer=self.buf, offset=(v.ctypes.data - self.buf.ctypes.data))
+            for v in j.plant_views(self.buf, J, periods))
+
+    def homed(self) -> None:
+        """After every simulator's reset: its constants (a changed disturbance applies from a reset),
+        its state, and the period count from which the kernel refreshes sin and cos."""
+        for g, (s, J, stop) in enumerate(zip(self.sims, self.inertias, self.stops)):
+            a_sin, a_sgn, a_rand = s._dist_coeffs
+            self.PP[g] = (s._kF, s._q0, s._q1, s._q2, s._damp, a_sin, a_sgn, a_rand, s.substeps, stop, J)
+            self.X[g] = (s.x1, s.x2, 0.0, 1.0)
+        self.i = 0
+
+    def step(self, u_l, u_r, periods: int = 1) -> None:
+        """``periods`` control periods with the voltages (u_l_j, u_r_j) held; the simulators' x1, x2 follow."""
+        if periods <= 0:
+            return
+        if periods > self.periods:
+            self._room(periods)
+        rand = self.rand
+        for g, s in enumerate(self.sims):
+            for p in range(periods):
+                rand[p, g] = s._next_rand()
+        self.ul[:], self.ur[:] = u_l, u_r
+        jit().plant_period(self.buf, len(self.sims), periods, self.i, self.sims[0].dt, self.k_c, self.d_c)
+        self.i += periods
+        for s, (x1, x2) in zip(self.sims, self.X[:, :2].tolist()):
+            s.x1, s.x2 = x1, x2
+            s.t += s.dt * periods

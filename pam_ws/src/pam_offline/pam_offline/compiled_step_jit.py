@@ -1,0 +1,315 @@
+"""The compiled part of :mod:`pam_offline.compiled_step` (numba, ``cache=True``): one control period
+of every joint of a trial in one call, the controller side's (:func:`law_period`) and the plant's
+(:func:`plant_period`).  Imported only where ``engine=compiled`` runs.
+
+A joint here is a lane of :func:`pam_offline.kernel_jit.trial_kernel`: the same floating-point
+operations in the same order, taken from the kernel's own functions where it has them (its RK4
+substep with sin and cos carried by rotation and libm's sin where a stage's offset exceeds
+SMALL_ANGLE, its exp without a call, its tanh, its clip), so that a node that runs this step and a
+plant that runs this plant give pam_offline's kernel's numbers bit for bit.  What the kernel does
+over lanes in one trial (sample after sample), these functions do for one sample, given the
+measured state: the trial's rules around them (gap filling, the frozen sensor, the arm's one end,
+the record) are :mod:`pam_offline.compiled_step`'s.
+
+The arrays (columns by the constants below; J joints, n samples, m RBF centres):
+``X`` (J, 2) the joints' states of the sample; ``P`` (J, P_COLUMNS + 3 m) each joint's fixed parameters and RBF centres (a_j, b1_j, b2_j);
+``S`` (J, S_COLUMNS) each joint's state within the trial (its e1(0), the valves' last voltages,
+the PID integral, the metrics accumulated as the kernel accumulates them, its outcome);
+``TAB`` (J, TAB_ROWS + 2 m, n): x1d, x2d, h1, h2, late, then K_j and exp(K_j) of (38);
+``MEM`` (2, J, n, m + 2): the learned eta (m), varpi, epsN of (43)-(45), [0] what the trial reads,
+[1] what it writes; ``REC`` (J, n, REC_COLUMNS): the record of each computed sample; ``psi`` (m)
+scratch.  They are views of one buffer (:func:`layout`, :func:`views`).
+"""
+import math
+from typing import NamedTuple
+
+from pam_offline import kernel_jit  # noqa: F401  (sets NUMBA_CACHE_DIR and numba's start-up before numba loads)
+from pam_offline.kernel_jit import SIN_REFRESH, _clip, _exp, _plant_step, _tanh, _tanh_small
+
+import numba  # noqa: E402
+
+# P: a joint's fixed parameters (pam_offline.kernel.KernelParams' names), then 3 m RBF centres
+(PID, U_O, DELTA_U, V_MIN, V_MAX, MAX_STEP, B_EPS, GUARD, I_DELTA, C, LAMBDA_S, GAMMA_1, GAMMA_2, GAMMA_3,
+ ETA_BAR, VARPI_BAR, EPSN_BAR, LAMBDA_P, LAMBDA_I, LAMBDA_D, DT, ANGLE, VELOCITY, B1_STEP, B2_STEP, M,
+ P_COLUMNS) = range(27)
+# S: a joint's state within the trial
+(E1_0, UPS, TWO_EXP, LAST_L, LAST_R, INTEGRAL, SATURATED, J, MAX_E1, SUM_E1_SQ, N_LATE, MAX_E2, MAX_U, TV_U,
+ U_PREV, NAN_J, NAN_E1, NAN_E2, NAN_U, FAULT_EPS1, OUTCOME, RAN, S_COLUMNS) = range(23)
+# OUTCOME: running, or how the joint's trial ended at its last computed sample
+RUNNING, ABORTED, DIVERGED, DONE = 0.0, 1.0, 2.0, 3.0
+# TAB rows (then K_j, m rows, and exp(K_j), m rows)
+X1D, X2D, H1, H2, LATE, TAB_ROWS = range(6)
+# REC: a computed sample's record (the barrier law's signals after the trace's fields)
+(R_X1, R_X2, R_U, R_UL, R_UR, R_EPS1, R_EPS2, R_E1S, R_E2S, R_S, R_UI, R_URB, R_MARGIN, REC_COLUMNS) = range(14)
+# plant_period's PP columns: PlantSimulator's constants of a joint, its end stop and its inertia
+PP_KF, PP_Q0, PP_Q1, PP_Q2, PP_DAMP, PP_A_SIN, PP_A_SGN, PP_A_RAND, PP_SUBSTEPS, PP_STOP, PP_INERTIA, PP_COLUMNS = range(12)
+# plant_period's X columns: the state and the sin and cos of x1 the kernel carries
+X_X1, X_X2, X_SIN, X_COS = range(4)
+
+
+class PlantLane(NamedTuple):
+    """What kernel_jit's RK4 substep reads of its parameters (KernelParams' fields of the plant)."""
+    substeps: int
+    damp: float
+    a_sin: float
+    a_sgn: float
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _psi(P, S, TAB, g, i, x1, x2, m, psi):
+    """(38) at sample i of joint g into psi: the kernel's two-exp form where it applies and no factor
+    could under/overflow, libm's exp per centre elsewhere."""
+    q = x1 * x1 + x2 * x2
+    ok = False
+    if S[g, TWO_EXP] != 0.0:
+        base = P[g, P_COLUMNS] * q + P[g, P_COLUMNS + 1] * x1 + P[g, P_COLUMNS + 2] * x2
+        step = P[g, B1_STEP] * x1 + P[g, B2_STEP] * x2
+        ok = abs(base) + (m - 1) * abs(step) < 600.0
+        psi_0 = _exp(base if ok else 0.0)
+        ratio = _exp(step if ok else 0.0)
+        for j in range(m):
+            psi[j] = psi_0 * TAB[g, TAB_ROWS + m + j, i]
+            psi_0 = psi_0 * ratio
+    if not ok:
+        for j in range(m):
+            c = P_COLUMNS + 3 * j
+            psi[j] = math.exp(P[g, c] * q + P[g, c + 1] * x1 + P[g, c + 2] * x2 + TAB[g, TAB_ROWS + j, i])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _barrier(P, S, TAB, MEM, REC, g, i, x1, x2, psi):
+    """The barrier law (29)-(46) at sample i of joint g: (u, fault, |eps1|), its signals into REC and
+    this trial's eta, varpi, epsN into MEM[1]."""
+    b = P[g, B_EPS]
+    limit = (1.0 - P[g, GUARD]) * b
+    b2 = b * b
+    if i < P[g, I_DELTA]:
+        e1s = S[g, E1_0] * TAB[g, H1, i]                                          # (29)
+        e2s = S[g, E1_0] * TAB[g, H2, i]                                          # (30)
+        eps1 = x1 - TAB[g, X1D, i] - e1s
+        eps2 = x2 - TAB[g, X2D, i] - e2s
+    else:                                                                         # e1* = e2* = 0
+        e1s = e2s = 0.0
+        eps1 = x1 - TAB[g, X1D, i]
+        eps2 = x2 - TAB[g, X2D, i]
+    s = P[g, C] * eps1 + eps2                                                     # (34)
+    a = abs(eps1)
+    fault = a >= limit
+    m = int(P[g, M])
+    _psi(P, S, TAB, g, i, x1, x2, m, psi)
+    learned, new = MEM[0, g, i], MEM[1, g, i]
+    eta_psi = 0.0
+    g1s = P[g, GAMMA_1] * s
+    for j in range(m):                                                            # (46) (43)
+        e = _clip(learned[j], P[g, ETA_BAR]) + g1s * psi[j]
+        new[j] = e
+        eta_psi += e * psi[j]
+    den = b2 - eps1 * eps1
+    u_i = -b2 * eps1 / (den * den) - P[g, LAMBDA_S] * s - eta_psi                # (41)
+    w = x1 * x1 * u_i
+    vp = _clip(learned[m], P[g, VARPI_BAR]) + P[g, GAMMA_2] * s * w              # (44)
+    en = _clip(learned[m + 1], P[g, EPSN_BAR]) + P[g, GAMMA_3] * abs(s)          # (45)
+    new[m] = vp
+    new[m + 1] = en
+    vw = vp * w
+    s_ups = s * S[g, UPS]
+    x_a = s_ups * vw
+    x_b = s_ups * en
+    tanh_a = _tanh_small(x_a)
+    tanh_b = _tanh_small(x_b)
+    if tanh_a != tanh_a:
+        tanh_a = _tanh(x_a)
+    if tanh_b != tanh_b:
+        tanh_b = _tanh(x_b)
+    u_r = -vw * tanh_a - en * tanh_b                                              # (42)
+    if fault:                                      # the guard: u = 0, as BarrierController records it
+        u_i = u_r = 0.0
+    u = 0.0 if fault else u_i + u_r                                               # (40)
+    rec = REC[g, i]
+    rec[R_EPS1], rec[R_EPS2], rec[R_E1S], rec[R_E2S], rec[R_S] = eps1, eps2, e1s, e2s, s
+    rec[R_UI], rec[R_URB], rec[R_MARGIN] = u_i, u_r, b - a
+    return u, fault, a
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pid(P, S, TAB, g, i, x1, x2):
+    """u of the PID law (77) at sample i of joint g."""
+    e_p = TAB[g, X1D, i] - x1
+    u = P[g, LAMBDA_P] * e_p + P[g, LAMBDA_I] * S[g, INTEGRAL] + P[g, LAMBDA_D] * (TAB[g, X2D, i] - x2)
+    S[g, INTEGRAL] = S[g, INTEGRAL] + e_p * P[g, DT]
+    return u
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _valves_and_metrics(P, S, TAB, REC, g, i, x1, x2, u, fault, a, last):
+    """ValveStage.apply (1) with the kernel's clip, slew and count, a fault's preload, and sample i
+    into the joint's metrics as the kernel accumulates them (trial_metrics)."""
+    u_o = P[g, U_O]
+    want_l = u_o + P[g, DELTA_U] * u                                              # (1)
+    want_r = u_o - P[g, DELTA_U] * u
+    v_min, v_max, max_step = P[g, V_MIN], P[g, V_MAX], P[g, MAX_STEP]
+    ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
+    ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
+    if max_step != 0.0:
+        lo = S[g, LAST_L] - max_step
+        hi = S[g, LAST_L] + max_step
+        ul = lo if ul < lo else (hi if ul > hi else ul)
+        lo = S[g, LAST_R] - max_step
+        hi = S[g, LAST_R] + max_step
+        ur = lo if ur < lo else (hi if ur > hi else ur)
+    if fault:
+        ul = ur = u_o
+        S[g, OUTCOME] = ABORTED
+        S[g, FAULT_EPS1] = a
+    else:
+        if ul != want_l or ur != want_r:
+            S[g, SATURATED] += 1.0
+        S[g, LAST_L] = ul
+        S[g, LAST_R] = ur
+    rec = REC[g, i]
+    rec[R_X1], rec[R_X2], rec[R_U], rec[R_UL], rec[R_UR] = x1, x2, u, ul, ur
+    e1 = x1 - TAB[g, X1D, i]
+    a = abs(e1 - S[g, E1_0] * TAB[g, H1, i])                                     # make_trace's eps1
+    if a != a:
+        S[g, NAN_J] = 1.0
+    if a > S[g, J]:
+        S[g, J] = a
+    if TAB[g, LATE, i] != 0.0:
+        a = abs(e1)
+        if a != a:
+            S[g, NAN_E1] = 1.0
+        if a > S[g, MAX_E1]:
+            S[g, MAX_E1] = a
+        S[g, SUM_E1_SQ] += e1 * e1
+        S[g, N_LATE] += 1.0
+        a = abs(x2 - TAB[g, X2D, i])
+        if a != a:
+            S[g, NAN_E2] = 1.0
+        if a > S[g, MAX_E2]:
+            S[g, MAX_E2] = a
+    a = abs(u)
+    if a != a:
+        S[g, NAN_U] = 1.0
+    if a > S[g, MAX_U]:
+        S[g, MAX_U] = a
+    if i > 0:
+        S[g, TV_U] += abs(u - S[g, U_PREV])
+    S[g, U_PREV] = u
+    S[g, RAN] = i + 1.0
+    if i == last and not fault:
+        S[g, OUTCOME] = DONE
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def layout(J, m, n):
+    """The offsets of X (J, 2), P, S, TAB, MEM, REC and psi (m) in the one buffer of a trial of J
+    joints, m centres and n samples, and its length: one array per call (numba's dispatch takes
+    about a microsecond per array argument, the step itself less)."""
+    o_x = 0
+    o_p = o_x + J * 2
+    o_s = o_p + J * (P_COLUMNS + 3 * m)
+    o_tab = o_s + J * S_COLUMNS
+    o_mem = o_tab + J * (TAB_ROWS + 2 * m) * n
+    o_rec = o_mem + 2 * J * n * (m + 2)
+    o_psi = o_rec + J * n * REC_COLUMNS
+    return o_x, o_p, o_s, o_tab, o_mem, o_rec, o_psi, o_psi + m
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def views(buf, J, m, n):
+    """(X, P, S, TAB, MEM, REC, psi) of the buffer (the module docstring's arrays)."""
+    o_x, o_p, o_s, o_tab, o_mem, o_rec, o_psi, end = layout(J, m, n)
+    return (buf[o_x:o_p].reshape((J, 2)), buf[o_p:o_s].reshape((J, P_COLUMNS + 3 * m)),
+            buf[o_s:o_tab].reshape((J, S_COLUMNS)), buf[o_tab:o_mem].reshape((J, TAB_ROWS + 2 * m, n)),
+            buf[o_mem:o_rec].reshape((2, J, n, m + 2)), buf[o_rec:o_psi].reshape((J, n, REC_COLUMNS)),
+            buf[o_psi:end])
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def law_period(i, x1, x2, buf, J, m, n):
+    """Sample i of every joint still running, joint 0's state (x1, x2) and the others' X[g]: the
+    state limits (from sample 1: beyond them, or not finite, the joint has DIVERGED and nothing is
+    computed), the law, the valve stage and the metrics.  Each joint's valve voltages are REC[g, i,
+    R_UL], R_UR and its outcome S[g, OUTCOME]; returns (the joints not running, joint 0's u_l, u_r)."""
+    X, P, S, TAB, MEM, REC, psi = views(buf, J, m, n)
+    X[0, 0] = x1
+    X[0, 1] = x2
+    last = n - 1
+    stopped = 0
+    for g in range(J):
+        if S[g, OUTCOME] != RUNNING:
+            stopped += 1
+            continue
+        x1 = X[g, 0]
+        x2 = X[g, 1]
+        if i > 0 and not (-P[g, ANGLE] <= x1 <= P[g, ANGLE] and -P[g, VELOCITY] <= x2 <= P[g, VELOCITY]):
+            S[g, OUTCOME] = DIVERGED                                              # false for NaN too
+            stopped += 1
+            continue
+        if P[g, PID] != 0.0:
+            u = _pid(P, S, TAB, g, i, x1, x2)
+            fault, a = False, 0.0
+        else:
+            u, fault, a = _barrier(P, S, TAB, MEM, REC, g, i, x1, x2, psi)
+        _valves_and_metrics(P, S, TAB, REC, g, i, x1, x2, u, fault, a, last)
+        stopped += 1 if S[g, OUTCOME] != RUNNING else 0
+    return stopped, REC[0, i, R_UL], REC[0, i, R_UR]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def plant_views(buf, J, periods):
+    """(X (J, 4), PP (J, PP_COLUMNS), u_l (J), u_r (J), held (J), rand (periods, J)) of a plant's buffer."""
+    o_pp = J * 4
+    o_ul = o_pp + J * PP_COLUMNS
+    o_rand = o_ul + 3 * J
+    return (buf[:o_pp].reshape((J, 4)), buf[o_pp:o_ul].reshape((J, PP_COLUMNS)), buf[o_ul:o_ul + J],
+            buf[o_ul + J:o_ul + 2 * J], buf[o_ul + 2 * J:o_rand], buf[o_rand:o_rand + periods * J].reshape((periods, J)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def plant_period(buf, J, periods, i, dt, k_c, d_c):
+    """``periods`` control periods of every joint from sample i on, the voltages (u_l, u_r) held:
+    kernel_jit's plant period (RK4 with sin x1 and cos x1 carried by rotation, from libm every
+    SIN_REFRESH samples), ``rand[p, g]`` joint g's rand_1 of period p, and the coupling's torque of
+    neighbouring joints (k_c, d_c: pam_core.arm.Coupling) at the sampled state held over the period.
+    A state beyond a joint's range (3), or not finite, is first put at its end stop at rest."""
+    X, PP, u_l, u_r, held, rand = plant_views(buf, J, periods)
+    n_j = J
+    coupled = k_c != 0.0 or d_c != 0.0
+    for p in range(periods):
+        for g in range(n_j):
+            x1 = X[g, X_X1]
+            stop = PP[g, PP_STOP]
+            if not (math.isfinite(x1) and math.isfinite(X[g, X_X2])) or abs(x1) > stop:
+                X[g, X_X1] = math.copysign(stop, x1) if math.isfinite(x1) else stop
+                X[g, X_X2] = 0.0
+                X[g, X_SIN] = math.sin(X[g, X_X1])
+                X[g, X_COS] = math.cos(X[g, X_X1])
+            if (i + p) % SIN_REFRESH == 0:
+                X[g, X_SIN] = math.sin(X[g, X_X1])
+                X[g, X_COS] = math.cos(X[g, X_X1])
+        if coupled:
+            for g in range(n_j):
+                tau = 0.0
+                for nb in (g - 1, g + 1):
+                    if 0 <= nb < n_j:
+                        tau -= k_c * (X[g, X_X1] - X[nb, X_X1]) + d_c * (X[g, X_X2] - X[nb, X_X2])
+                held[g] = tau / PP[g, PP_INERTIA]
+        for g in range(n_j):
+            kF = PP[g, PP_KF]
+            A = kF * (u_l[g] - u_r[g])
+            B = kF * (u_l[g] + u_r[g]) * PP[g, PP_Q1]
+            C = A * PP[g, PP_Q0] + PP[g, PP_A_RAND] * rand[p, g]
+            if coupled:
+                C = C + held[g]
+            Aq2 = A * PP[g, PP_Q2]
+            substeps = int(PP[g, PP_SUBSTEPS])
+            h = dt / substeps
+            lane = PlantLane(substeps, PP[g, PP_DAMP], PP[g, PP_A_SIN], PP[g, PP_A_SGN])
+            th, om, sn, cs = _plant_step(lane, X[g, X_X1], X[g, X_X2], X[g, X_SIN], X[g, X_COS], B, C, Aq2,
+                                         h, 0.5 * h, h / 6.0)
+            X[g, X_X1] = th
+            X[g, X_X2] = om
+            X[g, X_SIN] = sn
+            X[g, X_COS] = cs
+
