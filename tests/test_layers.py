@@ -33,6 +33,11 @@ NODE_SHELLS = "node shells"
 DEFAULT_LAYER = "tools"
 ROS_FREE = ("pam_core", "pam_hardware", "pam_offline")
 
+# the compiled engine (engine=compiled of the ILC node and of the simulated plant: the compiled kernel's
+# arithmetic, one call per period) is the one module of a tool a lower layer may import, inside the
+# function that builds that engine; engine=exact (the default) imports nothing of pam_offline
+COMPILED_ENGINE = "pam_offline.compiled_step"
+
 LEVEL = {layer: i for i, (layer, _) in enumerate(LAYERS)}
 LAYER_OF = {pkg: layer for layer, pkgs in LAYERS for pkg in pkgs}
 PACKAGES = sorted(d for d in os.listdir(SRC) if os.path.isfile(os.path.join(SRC, d, "package.xml")))
@@ -120,7 +125,7 @@ def test_the_import_finder_sees_imports_in_functions_and_by_name_and_skips_relat
 def test_no_package_imports_from_a_layer_above_its_own(pkg):
     mine = LEVEL[layer_of(pkg)]
     upward = [f"{f}:{line}: import {module} ({layer_of(dep)} above {layer_of(pkg)})"
-              for f, line, module, dep in pam_imports(pkg) if LEVEL[layer_of(dep)] > mine]
+              for f, line, module, dep in pam_imports(pkg) if LEVEL[layer_of(dep)] > mine and module != COMPILED_ENGINE]
     assert not upward, "\n".join(upward)
 
 

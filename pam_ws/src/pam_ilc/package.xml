@@ -15,6 +15,7 @@
   <exec_depend>pam_contract</exec_depend>
   <exec_depend>pam_interfaces</exec_depend>
   <exec_depend>pam_core</exec_depend>
+  <exec_depend>pam_offline</exec_depend>
   <exec_depend>pam_ros</exec_depend>
   <test_depend>python3-pytest</test_depend>
   <export>

@@ -14,15 +14,38 @@ behind its hardware interface).
   the next home(); the reset counter carries on.
 
 The same calls in the same order as pam_offline's runner give the same numbers bit for bit.
+
+Parameter ``engine`` (read-only): ``exact`` steps PlantSimulator itself; ``compiled`` steps its
+joints with pam_offline's compiled kernel's plant period (pam_offline.compiled_step.CompiledPlant:
+RK4 with sin x1 carried by rotation, an arm's coupling; the draws x1(0) and rand_1 are still the
+simulator's), so that plant_node on it gives ``pam_offline --engine kernel``'s states bit for bit
+(and the exact path's to the kernel's tolerance).
 """
 from __future__ import annotations
 
 import math
 
 from pam_core import sections
+from pam_core.params import ParamSpec
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
 from pam_hardware.backend import Capabilities, DeviceBackend
+
+
+ENGINES = ("exact", "compiled")
+ENGINE = ParamSpec("engine", "exact", "the plant's step: exact (PlantSimulator) or compiled (the kernel's plant "
+                   "period: pam_offline --engine kernel's numbers)", choices=ENGINES, read_only=True)
+
+
+def compiled_plant(engine: str, sims, coupling=None):
+    """The compiled stepper of ``sims`` for engine ``compiled`` (None for ``exact``); ValueError otherwise."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r}: must be one of {list(ENGINES)}")
+    if engine == "exact":
+        return None
+    from pam_offline.compiled_step import CompiledPlant
+
+    return CompiledPlant(sims, coupling)
 
 
 def simulator_settings(values: dict) -> dict:
@@ -33,15 +56,17 @@ def simulator_settings(values: dict) -> dict:
 
 class SimBackend(DeviceBackend):
     capabilities = Capabilities(lockstep=True, reconfigure=True)
-    parameters = sections.PLANT + sections.DISTURBANCE + sections.pick(sections.SIMULATION, "substeps", "x1_0_spread")
+    parameters = (sections.PLANT + sections.DISTURBANCE + sections.pick(sections.SIMULATION, "substeps", "x1_0_spread")
+                  + (ENGINE,))
     parameter_prefix = ""       # plant_node's names of these are the configuration sections' own
 
     def __init__(self, params: PamParameters | None = None, disturbance: Disturbance | None = None,
                  dt: float = 1e-3, substeps: int = 1, seed: int = 0, x1_0_spread: float = 0.1,
-                 first_reset: int = 0):
+                 first_reset: int = 0, engine: str = "exact"):
         self.settings = dict(params=params or PamParameters(), disturbance=disturbance or Disturbance(),
                              dt=dt, substeps=substeps, seed=seed, x1_0_spread=x1_0_spread)
         self._pending = None
+        self.engine = engine
         self.sim = self._build(first_reset)
         self.u = (self.sim.params.u_o, self.sim.params.u_o)
         self.holding = True
@@ -50,17 +75,19 @@ class SimBackend(DeviceBackend):
         sim = PlantSimulator(**self.settings)
         sim.resets = resets
         self._stop = sim.params.angle_limit()     # read_state's end stop, once per simulator
+        self.compiled = compiled_plant(self.engine, [sim])
         return sim
 
     @classmethod
     def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "SimBackend":
-        return cls(dt=dt, seed=seed, first_reset=first_reset, **simulator_settings(values))
+        return cls(dt=dt, seed=seed, first_reset=first_reset, engine=values.get("engine", "exact"),
+                   **simulator_settings(values))
 
     @classmethod
     def for_arm(cls, joints, coupling, values: dict, dt: float, seed: int = 0,
                 first_reset: int = 0) -> "ArmSimBackend":
-        """The simulated arm of ``joints`` (their own plant settings; ``values`` are not read)."""
-        return ArmSimBackend(joints, coupling, dt, seed, first_reset)
+        """The simulated arm of ``joints`` (their own plant settings; of ``values`` only ``engine``)."""
+        return ArmSimBackend(joints, coupling, dt, seed, first_reset, engine=values.get("engine", "exact"))
 
     def reconfigure(self, values: dict) -> None:
         """New values of ``parameters``, applied at the next home(); the reset counter carries on."""
@@ -77,7 +104,9 @@ class SimBackend(DeviceBackend):
 
     def read_state(self, periods: int = 1) -> tuple[float, float]:
         sim = self.sim
-        if not self.holding:
+        if self.compiled is not None and not self.holding:
+            self.compiled.step(self.u[:1], self.u[1:], periods)        # the end stop is its rule too
+        elif not self.holding:
             stop = self._stop
             for _ in range(periods):
                 x1, x2 = sim.x1, sim.x2
@@ -99,6 +128,8 @@ class SimBackend(DeviceBackend):
             self.sim = self._build(self.sim.resets)
         self.sim.x1_0_base = float(x1_target)
         self.sim.reset()
+        if self.compiled is not None:
+            self.compiled.homed()
         self.preload()
         self.holding = True
         return self.sim.x1, self.sim.x2
@@ -114,13 +145,15 @@ class ArmSimBackend(DeviceBackend):
     voltages last written (each joint's state beyond its range first put at its end stop), the
     arm holds its start poses after home_joints until the first write; reset n homes joint j with
     the draws of stream j (pam_core.arm).  Capabilities: lockstep, ``joints`` = N; its settings
-    are the arm's file (no reconfigure)."""
+    are the arm's file (no reconfigure); ``engine`` SimBackend's."""
 
-    def __init__(self, joints, coupling, dt: float = 1e-3, seed: int = 0, first_reset: int = 0):
+    def __init__(self, joints, coupling, dt: float = 1e-3, seed: int = 0, first_reset: int = 0,
+                 engine: str = "exact"):
         from pam_core.arm import ArmPlant          # the arm only where one runs
 
         self.capabilities = Capabilities(lockstep=True, joints=len(joints))
         self.plant = ArmPlant(joints, coupling, dt, seed)
+        self.compiled = compiled_plant(engine, self.plant.sims, coupling)
         for sim in self.plant.sims:
             sim.resets = first_reset
         self._stops = [sim.params.angle_limit() for sim in self.plant.sims]
@@ -137,7 +170,9 @@ class ArmSimBackend(DeviceBackend):
 
     def read_joints(self, periods: int = 1):
         sims = self.plant.sims
-        if not self.holding:
+        if self.compiled is not None and not self.holding:
+            self.compiled.step(*self.u, periods)        # each joint's end stop is its rule too
+        elif not self.holding:
             for _ in range(periods):
                 for sim, stop in zip(sims, self._stops):
                     x1, x2 = sim.x1, sim.x2
@@ -157,6 +192,8 @@ class ArmSimBackend(DeviceBackend):
         for sim, x in zip(self.plant.sims, x1_targets):
             sim.x1_0_base = float(x)
         self.plant.reset()
+        if self.compiled is not None:
+            self.compiled.homed()
         self.preload()
         self.holding = True
         return [s.x1 for s in self.plant.sims], [s.x2 for s in self.plant.sims]

@@ -6,7 +6,9 @@ joint's reference in one pam/reference).  An arm's controller side is
 pam_core.ilc.arm_controller_side.ArmControllerSide, one ControllerConfig per joint from the node's
 values and ``joints.<name>.<key>`` (:func:`arm_params`: each joint's u_o, delta_u, valve range
 and slew limit, state limits and the node's controller's gains; every joint runs the node's
-``controller``).  An arm's trial summary goes out twice: the typed pam/trial/summary with the
+``controller``).  The node's ``engine`` (:data:`ENGINE`) picks the trial runner of either:
+``exact`` (pam_core's TrialRunner) or ``compiled`` (pam_offline.compiled_step).
+An arm's trial summary goes out twice: the typed pam/trial/summary with the
 arm's aggregate entry (one joint's fields: x1_0 NaN, ``reference`` the joints' names comma-separated,
 ``filled_samples`` the most of any joint's), and :data:`ARM_SUMMARY` (std_msgs/String, strict JSON)
 with the whole entry: ``joints``, a lone joint's entry per joint, and ``weights``, a path per joint.
@@ -19,13 +21,31 @@ from dataclasses import replace
 from pam_contract import contract, records
 from pam_core import sections
 from pam_core.ilc.arm_controller_side import ArmControllerSide
-from pam_core.ilc.controller_side import ControllerConfig
+from pam_core.ilc.controller_side import ControllerConfig, ControllerSide
 from pam_core.ilc.controllers import REGISTRY
+from pam_core.params import ParamSpec
 from pam_core.reference.arm_references import ArmSamples
 from pam_core.reference.trajectories import ReferenceSamples
 
 ARM_SUMMARY = "pam/trial/arm_summary"
 JOINT_KEYS = sections.pick(sections.PLANT, "u_o", "delta_u") + sections.VALVES + sections.LIMITS
+ENGINE = ParamSpec("engine", "exact", "the per-period step: exact (each law's own code; every law) or compiled "
+                   "(pam_offline.compiled_step: one compiled call per period for every joint; barrier and pid)",
+                   choices=("exact", "compiled"), read_only=True)
+
+
+def controller_side(names, values: dict, settings, **kwargs) -> ControllerSide:
+    """The node's controller side: an arm's (``names``) or one joint's, on the engine ``values["engine"]``
+    (compiled: loaded now, before the first trial; a law it does not run is refused, ValueError)."""
+    engine = None
+    if values["engine"] == "compiled":
+        import pam_offline.compiled_step as compiled_step
+
+        compiled_step.warm_up()
+        engine = compiled_step
+    if names:
+        return arm_side(names, values, settings, engine=engine, **kwargs)
+    return ControllerSide(ControllerConfig.from_values(values), settings, engine=engine, **kwargs)
 
 
 def arm_params(names, controller: str) -> tuple:

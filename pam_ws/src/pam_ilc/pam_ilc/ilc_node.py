@@ -24,7 +24,7 @@ from pam_interfaces.msg import TrialStatus, TrialSummary
 
 from pam_core import sections
 from pam_core.arm import joint_names
-from pam_core.ilc.controller_side import ControllerConfig, ControllerSide, source_refusal
+from pam_core.ilc.controller_side import ControllerConfig, source_refusal
 from pam_core.ilc.controllers import REGISTRY, controller_names
 from pam_core.params import ParamSpec
 from pam_core.plugins import PluginError
@@ -55,7 +55,7 @@ NODE_PARAMS = (
               1e-3, 600.0),
     ParamSpec("frozen_sensor_s", 0.25, "abort a running trial when the joint state (angle and velocity) stays "
               "exactly the same for this long (s); 0 disables the check", 0.0, 600.0),
-    REALTIME_PRIORITY,
+    REALTIME_PRIORITY, arm_wire.ENGINE,
     ParamSpec("joints", "", "an arm: its joints' names, comma-separated, in order (docs/arm.md), each joint's "
               "valves, limits and gains then joints.<name>.*; empty: one joint", read_only=True),
 )
@@ -94,9 +94,8 @@ class IlcNode(Node):
         table = NODE_PARAMS + controller_param_table(choice) + arm_wire.arm_params(names, choice)
         self.params = p = ParameterTable(self, table, cross_check=ControllerConfig.from_values)
         values, kw = {s.name: p[s.name] for s in table}, {"log": node_log(self), "bad_kinds": contract.BAD_KINDS}
-        # ValueError (weights that stop the start): refused, exit 2
-        self.side = side = (arm_wire.arm_side(names, values, p, **kw) if names
-                            else ControllerSide(ControllerConfig.from_values(values), p, **kw))
+        # ValueError (weights that stop the start, a law the engine does not run): refused, exit 2
+        self.side = side = arm_wire.controller_side(names, values, p, **kw)
         self.wire = arm_wire.ArmWire(names) if names else arm_wire.JointWire()
         self._closing = False
         self.diagnostics = diagnostics.NodeDiagnostics(self, "controller", self._diagnostics, ILC_THRESHOLDS)

@@ -43,12 +43,22 @@ _JIT = None
 
 
 def jit():
-    """The compiled module (numba loads, and the functions compile or come from the cache, on first use)."""
+    """The compiled module: numba loads, and its functions compile (or come from the on-disk cache)
+    on first use, called here once on a trial of two samples so that no period of a real trial pays
+    for it (every call passes the same types: the one signature of each function)."""
     global _JIT
     if _JIT is None:
-        from pam_offline import compiled_step_jit
-        _JIT = compiled_step_jit
+        from pam_offline import compiled_step_jit as j
+        buf = np.zeros(j.layout(1, 1, 2)[-1])
+        j.law_period(0, 0.0, 0.0, buf, 1, 1, 2)
+        j.plant_period(np.zeros(1 * (4 + j.PP_COLUMNS + 3) + 1), 1, 1, 0, 1e-3, 0.0, 0.0)
+        _JIT = j
     return _JIT
+
+
+def warm_up() -> None:
+    """Load (or compile) the compiled step now: before a node's first trial."""
+    jit()
 
 
 def check_laws(laws, names=None) -> None:
@@ -193,7 +203,7 @@ class CompiledArmRunner:
         if last == start:
             if len(x1) > 1:
                 self.X[1:, 0], self.X[1:, 1] = x1[1:], x2[1:]
-            stopped, u_l, u_r = self._period(last, x1[0], x2[0], self.buf, *self.shape)
+            stopped, u_l, u_r = self._period(last, float(x1[0]), float(x2[0]), self.buf, *self.shape)
         else:
             stopped, u_l, u_r = self._gap(start, last, x1, x2)
         self.next_i = last + 1
@@ -220,18 +230,18 @@ class CompiledArmRunner:
         """Samples start .. last: the unmeasured ones on states interpolated linearly between the last
         measured one and this one (a gap at the very start has no anchor: this state)."""
         j, X, S = jit(), self.X, self.S
-        anchored = start > 0
-        a1 = self.REC[:, start - 1, j.R_X1].copy() if anchored else np.asarray(x1, dtype=float)
-        a2 = self.REC[:, start - 1, j.R_X2].copy() if anchored else np.asarray(x2, dtype=float)
+        anchored = [start > 0 and S[g, j.RAN] == start for g in range(len(self.runners))]
+        a1 = self.REC[:, start - 1, j.R_X1].copy() if start > 0 else np.asarray(x1, dtype=float)
+        a2 = self.REC[:, start - 1, j.R_X2].copy() if start > 0 else np.asarray(x2, dtype=float)
         span = last - start + 1
         for i in range(start, last + 1):
             for g in range(len(self.runners)):
-                if i < last and anchored and S[g, j.RAN] == start:
+                if i < last and anchored[g]:
                     w = (i - start + 1) / span
                     X[g, 0], X[g, 1] = a1[g] + w * (x1[g] - a1[g]), a2[g] + w * (x2[g] - a2[g])
                 else:
                     X[g, 0], X[g, 1] = x1[g], x2[g]
-            out = self._period(i, X[0, 0], X[0, 1], self.buf, *self.shape)
+            out = self._period(i, float(X[0, 0]), float(X[0, 1]), self.buf, *self.shape)
             if out[0]:
                 self._own_ends()         # while X holds the state a joint diverged on
         return out
@@ -492,7 +502,7 @@ class CompiledPlant:
             for p in range(periods):
                 rand[p, g] = s._next_rand()
         self.ul[:], self.ur[:] = u_l, u_r
-        jit().plant_period(self.buf, len(self.sims), periods, self.i, self.sims[0].dt, self.k_c, self.d_c)
+        jit().plant_period(self.buf, len(self.sims), int(periods), self.i, float(self.sims[0].dt), self.k_c, self.d_c)
         self.i += periods
         for s, (x1, x2) in zip(self.sims, self.X[:, :2].tolist()):
             s.x1, s.x2 = x1, x2

@@ -63,15 +63,14 @@ class ArmControllerSide(ControllerSide):
 
     # -- the joints ----------------------------------------------------------------------------------
     def _build_runner(self) -> tuple:
-        ctrls, valves, runners = [], [], []
-        for c in self.configs:
-            ctrl = make_controller(c.controller, c.gains, self.spec)
-            stage = ValveStage(c.u_o, c.delta_u, c.valve_limits, self.dt)
-            ctrls.append(ctrl)
-            valves.append(stage)
-            runners.append(TrialRunner(ctrl, stage, self.spec, c.state_limits,
-                                       frozen_limit=round(c.frozen_sensor_s / self.dt)))
-        return ctrls, valves, ArmTrialRunner(self.names, runners)
+        ctrls = [make_controller(c.controller, c.gains, self.spec) for c in self.configs]
+        valves = [ValveStage(c.u_o, c.delta_u, c.valve_limits, self.dt) for c in self.configs]
+        frozen = round(self.config.frozen_sensor_s / self.dt)
+        limits = [c.state_limits for c in self.configs]
+        if self.engine is not None:         # e.g. the compiled step: every joint in one call per period
+            return ctrls, valves, self.engine.arm_runner(self.names, ctrls, valves, self.spec, limits, frozen)
+        return ctrls, valves, ArmTrialRunner(self.names, [TrialRunner(c, v, self.spec, lim, frozen_limit=frozen)
+                                                          for c, v, lim in zip(ctrls, valves, limits)])
 
     def _has_margin(self) -> bool:
         return False
@@ -105,7 +104,7 @@ class ArmControllerSide(ControllerSide):
     def _state_row(self, i: int, k: int, x1, x2, u_l, u_r) -> list:
         row = [i, k]
         for j, (ctrl, ref) in enumerate(zip(self.ctrl, self.runner.references)):
-            sig = ctrl.last()
+            sig = self.runner.runners[j].last_signals()
             row += [x1[j], x2[j], ref.x1d[i], ref.x2d[i]] + [sig[n] for n in ctrl.SIGNALS] + [u_l[j], u_r[j]]
         return row
 

@@ -50,6 +50,12 @@ duties around it:
   enabled and run at the end), and whether to request the next trial (``auto_advance`` up to
   ``last_trial``, never after a ``not_stored`` trial).
 
+``engine`` picks the object a trial runs on: None, TrialRunner (the exact path, each law's own
+code); or a module-like object whose ``lone_runner(ctrl, valves, spec, limits, frozen_limit)`` (and,
+for an arm, ``arm_runner(names, ctrls, valves, spec, limits, frozen_limit)``) builds a runner of the
+same interface, e.g. pam_offline.compiled_step (the ILC node's ``engine=compiled``: one compiled
+call per period for every joint); it refuses a law it does not run (ValueError, one line).
+
 ``settings`` is a mapping read when a value is used (the node's parameters that may change at
 runtime: ``sensor_timeout_s``, ``auto_advance``, ``last_trial``); ``clock()`` is monotonic s (the
 watchdog, the loop window of /diagnostics, log throttling), ``perf()`` perf-counter ns (the loop
@@ -186,9 +192,9 @@ class ControllerSide:
     from 0; ``collector``: what pauses the garbage collector (``disable``, ``enable``, ``collect``)."""
 
     def __init__(self, config: ControllerConfig, settings, log=quiet, clock=time.monotonic,
-                 perf=time.perf_counter_ns, bad_kinds=(), collector=_gc):
+                 perf=time.perf_counter_ns, bad_kinds=(), collector=_gc, engine=None):
         self.config, self.settings, self.log, self.clock, self.perf = config, settings, log, clock, perf
-        self.collector = collector
+        self.collector, self.engine = collector, engine
         self.name, self.spec = config.controller, config.spec
         self.dt = self.spec.dt
         self.dt_ns = int(round(self.dt * 1e9))
@@ -226,8 +232,8 @@ class ControllerSide:
         c = self.config
         ctrl = make_controller(self.name, c.gains, self.spec)
         valves = ValveStage(c.u_o, c.delta_u, c.valve_limits, self.dt)
-        return ctrl, valves, TrialRunner(ctrl, valves, self.spec, c.state_limits,
-                                         frozen_limit=round(c.frozen_sensor_s / self.dt))
+        make = TrialRunner if self.engine is None else self.engine.lone_runner
+        return ctrl, valves, make(ctrl, valves, self.spec, c.state_limits, frozen_limit=round(c.frozen_sensor_s / self.dt))
 
     def _has_margin(self) -> bool:
         return "margin" in self.ctrl.SIGNALS
@@ -250,7 +256,7 @@ class ControllerSide:
 
     def _state_row(self, i: int, k: int, x1, x2, u_l, u_r) -> list:
         """The live record of sample i (``field_names``)."""
-        sig, ref = self.ctrl.last(), self.runner.reference
+        sig, ref = self.runner.last_signals(), self.runner.reference
         return [i, k, x1, x2, ref.x1d[i], ref.x2d[i]] + [sig[n] for n in self.ctrl.SIGNALS] + [u_l, u_r]
 
     @staticmethod
@@ -582,7 +588,7 @@ class ControllerSide:
         input, the finished trials; ``problems`` the texts of warnings."""
         tr, st, last, run = self.trial, self.status or {}, self.last_summary, self.runner
         running = tr is not None and run.begun
-        sig = self.ctrl.last() if running and self.has_margin else {}
+        sig = self.runner.last_signals() if running and self.has_margin else {}
         if running:
             samples, saturated, filled = len(run.X1), run.saturated, run.filled
         elif last is not None:

@@ -166,6 +166,10 @@ class TrialRunner:
         return False
 
     # -- the per-sample record, for observers ---------------------------------------------------------
+    def last_signals(self) -> dict:
+        """The controller's signals at the last computed sample (NaN before one)."""
+        return self.ctrl.last()
+
     def signal_rows(self, start: int, names) -> tuple[int, np.ndarray]:
         """The samples computed from ``start`` on, as (end, rows): one row per sample ``start`` ..
         end-1, with the columns ``names`` (the ILC node's pam/ilc/signals fields): "i", "k", "x1",
