@@ -99,6 +99,20 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
             for node, table in node_tables(cfg.controller).items()}
 
 
+ENGINES = ("exact", "compiled")
+
+
+def check_engine(cfg, engine: str) -> None:
+    """ValueError (one line) for an engine that is not one, or ``compiled`` with a law it does not run."""
+    from pam_offline.compiled_step import check_laws
+
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r}: must be one of {list(ENGINES)}")
+    if engine == "compiled":
+        joints = getattr(cfg, "joints", None) or [cfg]
+        check_laws([j.controller for j in joints], getattr(cfg, "names", None))
+
+
 def write_params_file(path: str, params: dict, sim_time: bool) -> str:
     doc = {}
     for node, values in params.items():
@@ -585,7 +599,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         quiet: bool = False, stream=sys.stdout, graph_timeout: float = 60.0, priority: int = 0,
         record: bool = False, plant: str = "sim", placement: str = DEFAULT_PLACEMENT,
         archive_weights: bool = False, live: int | None = None, cpu_latency_us: int | None = None,
-        record_loop_topics: bool = False, node_params: dict | None = None, via_action: bool = False) -> dict:
+        record_loop_topics: bool = False, node_params: dict | None = None, via_action: bool = False,
+        engine: str = "exact") -> dict:
     """Run ``cfg.trials`` trials over the three nodes; returns the summary (also written to out_dir).
     With ``record`` (the command's default; off here so that benchmarks measure the loop alone),
     every topic goes to the bag ``summary["bag"]`` (OUT/bag), the per-period LOOP_TOPICS only with
@@ -598,7 +613,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     instead of halting; pam_bringup.processes.CpuLatencyRequest), what the main job uses.
     ``via_action``: the trials run as one goal of the reference node's action pam/run_trials (the
     ILC node does not advance them), its feedback printed as it comes; summary.json is built from
-    the same topics either way."""
+    the same topics either way.  ``engine``: the ILC node's and the simulated plant's per-period step
+    (``exact``, or ``compiled``: pam_offline.compiled_step, whose lockstep run equals ``pam_offline
+    --engine kernel``); summary.json's ``engine`` says which ran."""
     from pam_core.ilc.trial import make_trace
     from pam_contract.records import summary_loop
     from pam_core.strict_json import number
@@ -633,6 +650,9 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         raise
     params = (arm_experiment.arm_node_parameters if arm else node_parameters)(
         cfg, mode, rate_hz, out_dir, first_trial, fresh, priority, archive_weights)
+    check_engine(cfg, engine)
+    for node in ("ilc_node", "plant_node"):
+        params[node]["engine"] = engine
     if via_action:                      # the goal asks for every trial
         params["ilc_node"]["auto_advance"] = False
     if rig is not None:                 # the rig's driver is the plant the reference node's guard expects
@@ -644,6 +664,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
     params_file = write_params_file(os.path.join(out_dir, "node_params.yaml"), params, mode == "lockstep")
     summary = arm_experiment.arm_header(cfg) if arm else summary_header(cfg)
     summary["mode"] = mode
+    summary["engine"] = engine
     summary["domain_id"] = int(env.get("ROS_DOMAIN_ID", 0))
     summary["plant"] = plant
     summary["placement"] = placement
@@ -844,6 +865,10 @@ def main(argv=None) -> int:
     ap.add_argument("--via-action", action="store_true",
                     help="run the trials as one goal of the reference node's action pam/run_trials and print its "
                          "feedback (default: the trial reset service, the ILC node advancing the trials)")
+    ap.add_argument("--engine", choices=ENGINES, default="exact",
+                    help="the ILC node's and the simulated plant's per-period step: exact (every law) or compiled "
+                         "(one compiled call per period for every joint; barrier, pid: lockstep equals pam_offline "
+                         "--engine kernel)")
     ap.add_argument("--quiet", action="store_true")
     ap.add_argument("--force", action="store_true",
                     help="without --resume: replace an OUT that holds results (its weights/ moved to an archive)")
@@ -865,6 +890,7 @@ def main(argv=None) -> int:
                 joint.spec = TrialSpec(T=args.T if args.T is not None else joint.spec.T, dt=dt,
                                        t_delta=joint.spec.t_delta, b_eps=joint.spec.b_eps)
                 joint.validate()
+        check_engine(cfg, args.engine)
         first = first_trial_of(args)
         cfg.check_reach(first)          # the references of this run's trials, before OUT is touched
         if not args.resume:             # learned weights are never deleted: the ILC node archives them
@@ -887,7 +913,7 @@ def main(argv=None) -> int:
                       plant=args.plant, placement=args.placement,
                       archive_weights=args.force and not args.resume, live=args.live,
                       cpu_latency_us=args.cpu_latency_us, record_loop_topics=args.record_loop_topics,
-                      via_action=args.via_action)
+                      via_action=args.via_action, engine=args.engine)
     except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED
