@@ -2,7 +2,7 @@
 lockstep: its summary.json and each joint's equal pam_offline's on the same YAML bit for bit (every
 figure of every joint's entry and the aggregates, the same layout: header with ``joints``,
 OUT/joints/<joint>/summary.json), with no traces and summary.json saying so; pam_report reads the
-folder; realtime with an arm is refused in one line before anything starts."""
+folder; a rig's arm, --resume and --via-action are refused in one line before anything starts."""
 from __future__ import annotations
 
 import json
@@ -85,7 +85,7 @@ def test_pam_report_reads_an_arms_folder_without_traces(experiment_and_offline, 
     assert all(os.path.isfile(tmp_path / "report" / "joints" / name / "index.html") for name in JOINTS)
 
 
-@pytest.mark.parametrize("extra", [["--mode", "realtime"], ["--mode", "lockstep", "--resume"],
+@pytest.mark.parametrize("extra", [["--plant", "external"], ["--mode", "lockstep", "--resume"],
                                    ["--mode", "lockstep", "--via-action"]])
 def test_what_pam_experiment_does_not_run_on_an_arm_is_refused_in_one_line(tmp_path, extra):
     out = tmp_path / "out"

@@ -22,11 +22,11 @@ def is_arm(cfg) -> bool:
 
 
 def check_arm_run(mode: str, plant: str = "sim", via_action: bool = False, resume: bool = False) -> None:
-    """ValueError (one line) for what pam_experiment does not run on an arm: realtime (and so a
-    rig's plant), the pam/run_trials action, a resumed run or one from another first trial."""
-    if mode != "lockstep" or plant != "sim":
-        raise ValueError("an arm runs in lockstep only (--mode lockstep, the simulated plant): the realtime "
-                         "figures of an arm are not measured (docs/arm.md)")
+    """ValueError (one line) for what pam_experiment does not run on an arm: a rig's plant, the
+    pam/run_trials action, a resumed run or one from another first trial."""
+    if plant != "sim":
+        raise ValueError("an arm runs on the simulated plant only (--plant sim): a rig's arm is not measured "
+                         "(docs/arm.md)")
     if via_action:
         raise ValueError("an arm's trials run through the trial reset service, not --via-action")
     if resume:

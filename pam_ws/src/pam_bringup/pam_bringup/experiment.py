@@ -736,6 +736,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             entry = trial_entry(driver, k, per_trial, watched, driver.arm_summaries if arm else None)
             if arm:
                 entry.pop("weights", None)
+                if mode == "realtime":      # the plant's loop figures of the trial (every joint's period)
+                    entry["loop"] = summary_loop(driver.loops[k], None) if k in driver.loops else None
                 arm_experiment.add_arm_trial(out_dir, cfg, summary, entry)     # summary.json after every trial, whole
                 if not quiet:
                     print(progress_line(done, len(ks), entry, time.monotonic() - t0, None), file=stream, flush=True)
