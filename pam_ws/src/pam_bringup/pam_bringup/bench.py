@@ -5,6 +5,7 @@
                    [--no-message-floor]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
                    [--cpu-hogs N] [--cpu-latency-us US] [--out DIR] [--log docs/results-log.md | -]
+                   [--engine-target ARM.yaml]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
 every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
@@ -25,6 +26,12 @@ printed beside them for what the serialized path saves (``--no-message-floor`` s
 2. a lockstep experiment: speed against real time including start-up (target >= 2x);
 3. a rate sweep (``--rates``): floor and stack at each rate, and the stack's results against
    pam_offline at the same dt (target at 2 kHz: misses <= 2x the floor's, late max|e1| within 5 %).
+4. with ``--engine-target ARM.yaml`` (instead of 1): the compiled step's target (docs/arm.md, "The
+   compiled step"), in one run on the first placement: the floor, then realtime at 1 kHz (``--trials`` of ``--T`` s
+   each) one joint on ``engine=exact``, one joint on ``engine=compiled`` and the arm of ARM.yaml (e.g.
+   the shipped arm4.yaml) on ``engine=compiled``, then the floor again; for each the loop CPU per
+   node per simulated second and the misses beside the floor's, and the targets: the arm's loop CPU
+   <= 1.3x one joint's on exact, its misses <= 1.5x the floor's, one joint on compiled below exact.
 Every figure goes to the results log (docs/results-log.md) with the host, date and load.
 
 ``--cpu-hogs N`` runs the whole bench (floors and stack alike) beside N busy-looping processes of
@@ -55,6 +62,7 @@ from pam_offline.config import load_config
 
 TARGET_ON_TIME = 0.999
 MISS_RATIO, CPU_RATIO, MISS_RATIO_2KHZ = 1.5, 1.5, 2.0
+ARM_CPU_RATIO = 1.3          # --engine-target: the arm on compiled against one joint on exact
 OFFLINE_1KHZ, OFFLINE_SWEEP = 0.10, 0.05     # late max|e1| realtime vs pam_offline, relative
 
 
@@ -232,6 +240,9 @@ def main(argv=None) -> int:
                     help="run everything beside N busy-looping processes of normal priority (the loop under load)")
     ap.add_argument("--out", default=None, help="keep the experiments' folders here (default: a temp dir)")
     ap.add_argument("--log", default=None, help="results log (default docs/results-log.md of the checkout; - = none)")
+    ap.add_argument("--engine-target", default=None, metavar="ARM.yaml",
+                    help="measure the compiled step's target: one joint on exact and on compiled and this arm on "
+                         "compiled, realtime at 1 kHz beside the floor (--trials trials of --T s each)")
     ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                     help="with pam_live serving the stack (ws://127.0.0.1:PORT; a client may watch): its cost")
     args = ap.parse_args(argv)
@@ -295,9 +306,57 @@ def recording(args) -> str:
     return "on, every topic" if args.record_loop_topics else "on (the per-period topics not: pam/ilc/signals holds them)"
 
 
+def arm_config(path: str, trials: int, T: float):
+    """The arm of ``path`` with ``trials`` trials of ``T`` s (every joint's trial)."""
+    from pam_offline.arm_config import load_arm_config
+
+    cfg = load_arm_config(path, trials=trials, seed=0)
+    for joint in getattr(cfg, "joints", [cfg]):
+        joint.spec = TrialSpec(T=T, dt=joint.spec.dt, t_delta=joint.spec.t_delta, b_eps=joint.spec.b_eps)
+        joint.validate()
+    return cfg
+
+
+def cpu_per_node(s: dict) -> str:
+    """Each process's CPU seconds per simulated second of the run."""
+    sim = len(s["trials"]) * s["T"]
+    return ", ".join(f"{n} {c * s['wall_s'] / sim:.3f}" for n, c in s["cpu"].items()) if sim else "no trials"
+
+
+def engine_target(args, placement: str, out: str, lines: list) -> None:
+    """Section 4 of the module docstring."""
+    arm = arm_config(args.engine_target, args.trials, args.T)
+    joints = len(getattr(arm, "joints", [arm]))
+    floors = [floor(1000.0, args, placement, os.path.join(out, "floor_engines_before"))]
+    runs = []
+    for label, cfg, engine in (("1 joint exact", config(args.trials, args.T, 1000.0, controller=args.controller), "exact"),
+                               ("1 joint compiled", config(args.trials, args.T, 1000.0, controller=args.controller),
+                                "compiled"), (f"{joints} joints compiled", arm, "compiled")):
+        s, steal = timed_steal(run, cfg, "realtime", os.path.join(out, "engine_" + label.replace(" ", "_")), quiet=True,
+                               priority=args.rt_priority, record=not args.no_record, placement=placement,
+                               engine=engine)
+        runs.append((label, dict(loop_figures(s), steal=steal)))
+        say(f"[engines] {label}: {args.trials} trials of {args.T} s at 1 kHz realtime, placement {placement}, "
+            f"loop CPU per node (core-s per simulated s) {cpu_per_node(s)}; {load()}", lines)
+    floors.append(floor(1000.0, args, placement, os.path.join(out, "floor_engines_after")))
+    pooled = pooled_floor(floors)
+    for label, f in runs:
+        say(compare_lines(f"engines {label}", pooled, f, MISS_RATIO), lines)
+    (_, exact), (_, lone), (_, many) = runs
+    cpu_r = ratio(many["cpu_s_per_sim_s"], exact["cpu_s_per_sim_s"])
+    miss_r = ratio(many["missed_fraction"], 1.0 - pooled["on_time"])
+    say(f"[engines] target: {joints} joints compiled / 1 joint exact loop CPU {cpu_r:.2f}x (target <= {ARM_CPU_RATIO}x: "
+        f"{'met' if cpu_r <= ARM_CPU_RATIO else 'NOT met'}), its misses / the floor's {miss_r:.2f}x (target <= "
+        f"{MISS_RATIO}x: {'met' if miss_r <= MISS_RATIO else 'NOT met'}); 1 joint compiled / exact loop CPU "
+        f"{ratio(lone['cpu_s_per_sim_s'], exact['cpu_s_per_sim_s']):.2f}x (target < 1: "
+        f"{'met' if lone['cpu_s_per_sim_s'] < exact['cpu_s_per_sim_s'] else 'NOT met'})", lines)
+
+
 def bench(args, placements: list, out: str, lines: list) -> None:
+    if args.engine_target:
+        engine_target(args, placements[0], out, lines)
     record = not args.no_record
-    if args.trials > 0:
+    if args.trials > 0 and not args.engine_target:
         for placement in placements:
             floor_dir = os.path.join(out, f"floor_{placement}")
             # in time order: message objects, serialized, the stack, serialized, message objects (a host

@@ -467,6 +467,7 @@ class CompiledPlant:
         self.d_c = float(coupling.damping) if coupling is not None else 0.0
         self.inertias = [s.params.in_model_units()[2] for s in self.sims]
         self.stops = [s.params.angle_limit() for s in self.sims]
+        self.dt = float(self.sims[0].dt)
         self.i = 0
         self._room(1)
 
@@ -497,13 +498,14 @@ class CompiledPlant:
             return
         if periods > self.periods:
             self._room(periods)
-        rand = self.rand
+        rand, ul, ur = self.rand, self.ul, self.ur
         for g, s in enumerate(self.sims):
             for p in range(periods):
                 rand[p, g] = s._next_rand()
-        self.ul[:], self.ur[:] = u_l, u_r
-        jit().plant_period(self.buf, len(self.sims), int(periods), self.i, float(self.sims[0].dt), self.k_c, self.d_c)
+            ul[g] = u_l[g]              # element by element: cheaper than a slice from a list at N <= 16
+            ur[g] = u_r[g]
+        jit().plant_period(self.buf, len(self.sims), int(periods), self.i, self.dt, self.k_c, self.d_c)
         self.i += periods
-        for s, (x1, x2) in zip(self.sims, self.X[:, :2].tolist()):
+        for s, (x1, x2, _, _) in zip(self.sims, self.X.tolist()):
             s.x1, s.x2 = x1, x2
             s.t += s.dt * periods
