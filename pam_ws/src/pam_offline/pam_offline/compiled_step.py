@@ -31,11 +31,11 @@ import types
 
 import numpy as np
 
-from pam_core.arm import ArmTrialRecord, joint_label
+from pam_core.arm import ArmTrialRunner, joint_label
 from pam_core.ilc.error_tracking import shapes
 from pam_core.ilc.safety import FrozenSensor
 from pam_core.ilc.trial import learns_from, make_trace
-from pam_core.ilc.trial_runner import TrialRecord
+from pam_core.ilc.trial_runner import TrialRecord, arrival_span
 
 COMPILED_CONTROLLERS = ("barrier", "pid")
 ENGINES = ("exact", "compiled")
@@ -76,8 +76,9 @@ def _finite(v: float) -> float:
 
 
 class _Joint:
-    """One joint of a compiled trial, as an arm's controller side sees a TrialRunner: its controller
-    (replaced when the learning goes back to the store), valve stage and record so far."""
+    """One joint of a compiled trial with the part of TrialRunner's interface pam_core.arm.ArmTrialRunner
+    and an arm's controller side use: its controller (replaced when the learning goes back to the
+    store), valve stage, outcome, stop, finish and record."""
 
     def __init__(self, trial, g, ctrl, valves, limits):
         self.trial, self.g, self.ctrl, self.valves, self.limits = trial, g, ctrl, valves, limits
@@ -85,20 +86,67 @@ class _Joint:
         self.frozen = None
         self.x1_0 = None
 
+    @property
+    def N(self) -> int:
+        return self.trial.N
+
+    def stop(self, status: str, reason: str) -> None:
+        """TrialRunner.stop: replaces no outcome, or an ok, so that nothing of the trial is taught."""
+        if self.outcome is None or self.outcome[0] == "ok":
+            self.outcome = (status, reason)
+
+    def finish(self) -> TrialRecord:
+        return self.trial._record(self.g)
+
     def last_signals(self) -> dict:
         return self.trial.last_signals(self.g)
 
+    def signal_rows(self, start: int, names) -> tuple:
+        end = int(self.trial.S[self.g, jit().RAN])
+        if end <= start:
+            return start, np.empty((0, len(names)))
+        return end, self.trial._joint_rows(self.g, start, end, names)
 
-class CompiledArmRunner:
+    @property
+    def begun(self) -> bool:
+        return self.trial.begun
+
+    @property
+    def next_i(self) -> int:
+        return self.trial.next_i
+
+    @property
+    def saturated(self) -> int:
+        return int(self.trial.S[self.g, jit().SATURATED])
+
+    @property
+    def filled(self) -> int:
+        return self.trial.filled
+
+    @property
+    def longest_gap(self) -> int:
+        return self.trial.longest_gap
+
+    @property
+    def X1(self) -> np.ndarray:
+        """The x1 of the samples computed (their number: len)."""
+        j = jit()
+        return self.trial.REC[self.g, :int(self.trial.S[self.g, j.RAN]), j.R_X1]
+
+
+class CompiledArmRunner(ArmTrialRunner):
     """One trial of the joints ``names`` (a controller, valve stage and StateLimits each), sample by
-    sample, one compiled call per period: see the module docstring."""
+    sample, one compiled call per period: see the module docstring.  The one end, an outside stop,
+    finish and the signal rows are ArmTrialRunner's, over the joints' :class:`_Joint` views."""
+
+    # the trial's own state here (ArmTrialRunner reads these off its joints' runners)
+    begun, next_i, filled, longest_gap = False, 0, 0, 0
 
     def __init__(self, names, ctrls, valves, spec, limits, frozen_limit: int = 0):
-        self.names = list(names)
-        check_laws([c.name for c in ctrls], self.names if len(self.names) > 1 else None)
+        check_laws([c.name for c in ctrls], list(names) if len(names) > 1 else None)
         self.spec, self.frozen_limit = spec, int(frozen_limit)
         self.N = spec.samples - 1
-        self.runners = [_Joint(self, g, c, v, lim) for g, (c, v, lim) in enumerate(zip(ctrls, valves, limits))]
+        super().__init__(names, [_Joint(self, g, c, v, lim) for g, (c, v, lim) in enumerate(zip(ctrls, valves, limits))])
         barrier = [c for c in ctrls if c.name == "barrier"]
         ms = {c.rbf.m for c in barrier}
         if len(ms) > 1:
@@ -193,11 +241,7 @@ class CompiledArmRunner:
                 r.x1_0 = x1[g]
                 S[g, j.E1_0] = x1[g] - self.TAB[g, j.X1D, 0]                               # e1(0), (28)
             self.begun = True
-        last = i if i < self.N else self.N
-        start = self.next_i
-        if last > start:
-            self.filled += last - start
-            self.longest_gap = max(self.longest_gap, last - start)
+        last, start = arrival_span(self, i)
         if self.frozen_limit:
             self._frozen(x1, x2, last + 1 - start)
         if last == start:
@@ -263,25 +307,6 @@ class CompiledArmRunner:
                 x1, x2 = self.X[g]
                 r.outcome = ("diverged", r.limits.violation(float(x1), float(x2)) or "state beyond its limits")
 
-    def _one_end(self, i: int) -> None:
-        """pam_core.arm.ArmTrialRunner's rule: ok when every joint reached N ok; else the joints that
-        stopped it name the reason and every other joint is stopped aborted."""
-        runners = self.runners
-        stops = [(g, r.outcome) for g, r in enumerate(runners) if r.outcome is not None and r.outcome[0] != "ok"]
-        if not stops and all(r.outcome is not None for r in runners):
-            self.outcome = ("ok", "")
-        elif stops:
-            reason = (stops[0][1][1] if len(runners) == 1 else
-                      "; ".join(f"{joint_label(g, self.names[g])}: {why}" for g, (_, why) in stops))
-            for r in runners:
-                self._stop_joint(r, "aborted", f"the trial ended at sample {i}: {reason}")
-            self.outcome = (stops[0][1][0], reason)
-
-    def _stop_joint(self, r, status: str, reason: str) -> None:
-        """TrialRunner.stop: replaces no outcome, or an ok, so that nothing of the trial is taught."""
-        if r.outcome is None or r.outcome[0] == "ok":
-            r.outcome = (status, reason)
-
     def _preload(self) -> tuple[list, list]:
         u_o = [r.valves.u_o for r in self.runners]
         return u_o, list(u_o)
@@ -327,37 +352,7 @@ class CompiledArmRunner:
                     rows[-1, c] = u_o
         return rows
 
-    def signal_rows(self, start: int, names) -> tuple:
-        """The samples every joint computed from ``start`` on, as (end, rows): ``names`` "i", "k" and
-        ``<joint>.<field>`` (pam_core.arm.ArmTrialRunner.signal_rows)."""
-        end = int(self.S[:, jit().RAN].min())
-        if end <= start:
-            return start, np.empty((0, len(names)))
-        cols = {"i": np.arange(start, end, dtype=float), "k": np.full(end - start, float(self.k))}
-        for g, name in enumerate(self.names):
-            mine = [n.split(".", 1)[1] for n in names if n.startswith(name + ".")]
-            rows = self._joint_rows(g, start, end, mine)
-            cols.update((f"{name}.{f}", rows[:, c]) for c, f in enumerate(mine))
-        return end, np.column_stack([cols[n] for n in names])
-
     # -- trial end ----------------------------------------------------------------------------------
-    def stop(self, status: str, reason: str) -> None:
-        """End the trial from outside at the sample it has reached (e.g. a stale sensor)."""
-        if self.outcome is None:
-            for r in self.runners:
-                self._stop_joint(r, status, reason)
-            self.outcome = (status, reason)
-
-    def finish(self, status: str | None = None, reason: str = "") -> ArmTrialRecord:
-        """End every joint's record: with the trial's outcome, or ``status``/``reason`` from outside."""
-        if self.outcome is None:
-            if status is None:
-                raise ValueError(f"trial {self.k} is not over: finish it with a status and a reason")
-            self.stop(status, reason)
-        records = [self._record(g) for g in range(len(self.runners))]
-        return ArmTrialRecord(self.k, self.outcome[0], self.outcome[1], list(self.names), records,
-                              [(r.valves.u_o, r.valves.u_o) for r in self.runners])
-
     def _record(self, g: int) -> TrialRecord:
         """Joint g's TrialRecord: its metrics as the kernel gives them, and its learning into its controller."""
         j, r, S = jit(), self.runners[g], self.S[g]
@@ -386,17 +381,6 @@ class CompiledArmRunner:
         columns = dict(zip(("x1", "x2", "u", "u_l", "u_r"), cols),
                        x1d=ref.x1d[:n], x2d=ref.x2d[:n], dx2d=ref.dx2d[:n])
         return TrialRecord(self.k, status, reason, entry, metrics, trace, columns, self.begun, taught, n)
-
-    # -- what the controller side reads --------------------------------------------------------------
-    @property
-    def saturated(self) -> int:
-        return int(self.S[:, jit().SATURATED].sum())
-
-    @property
-    def X1(self) -> np.ndarray:
-        """Joint 0's computed x1 (its length: the samples computed)."""
-        return self.REC[0, :int(self.S[0, jit().RAN]), jit().R_X1]
-
 
 class CompiledJointRunner(CompiledArmRunner):
     """One joint's compiled trial with TrialRunner's interface (scalars in and out, finish ->
@@ -435,6 +419,10 @@ class CompiledJointRunner(CompiledArmRunner):
 
     def last_signals(self, g: int = 0) -> dict:
         return super().last_signals(g)
+
+    def _one_end(self, i: int) -> None:
+        """One joint: its own outcome is the trial's (TrialRunner's words, no joint named)."""
+        self.outcome = self.runners[0].outcome
 
     def signal_rows(self, start: int, names) -> tuple:
         end = int(self.S[0, jit().RAN])

@@ -59,6 +59,18 @@ class TrialRecord:
     samples: int         # computed samples
 
 
+def arrival_span(runner, i: int) -> tuple[int, int]:
+    """(last, start): the samples start .. last a state arriving as sample i makes ``runner`` compute
+    (i beyond N counts as N), its gap (the samples never measured) counted in ``filled`` and
+    ``longest_gap``.  The rule of every runner of TrialRunner's interface (pam_offline.compiled_step)."""
+    last = i if i < runner.N else runner.N
+    start = runner.next_i
+    if last > start:
+        runner.filled += last - start
+        runner.longest_gap = max(runner.longest_gap, last - start)
+    return last, start
+
+
 class TrialRunner:
     """One lane's trial: limits, frozen-sensor rule, controller, guard faults, valve stage, record."""
 
@@ -110,11 +122,7 @@ class TrialRunner:
             if self._prepared != x1:
                 self.ctrl.begin_trial(self.k, self.reference, x1)
             self.begun = True
-        last = i if i < self.N else self.N
-        start = self.next_i
-        if last > start:
-            self.filled += last - start
-            self.longest_gap = max(self.longest_gap, last - start)
+        last, start = arrival_span(self, i)
         if self.frozen_limit and self.frozen.update(x1, x2, last + 1 - start):
             self.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
                                        f"{self.frozen.run} samples (limit {self.frozen_limit} samples)")
