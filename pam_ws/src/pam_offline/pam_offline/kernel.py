@@ -29,6 +29,7 @@ import math
 import os
 import time
 import typing
+from collections import namedtuple
 from typing import NamedTuple
 
 import numpy as np
@@ -41,14 +42,15 @@ from pam_core.plant.simulator import PlantSimulator
 
 KERNEL_CONTROLLERS = ("barrier", "barrier_rim", "pid")
 _LAW = {"barrier": 0, "barrier_rim": 1, "pid": 2}
-STATUS = ("ok", "aborted", "diverged")      # a lane's status in the kernel: OK, ABORTED, DIVERGED of kernel_jit
+STATUS = ("ok", "aborted", "diverged", "stopped")   # a lane's status in the kernel: OK, ABORTED, DIVERGED, STOPPED of kernel_jit
 
 
 # -- the kernel's inputs and outputs, by name: namedtuples, which numba passes by value.  A field's
 # type is part of the compiled signature (the on-disk cache holds the one load_kernel compiles), so
 # the records are built with these types.
 class KernelParams(NamedTuple):
-    """The scalar parameters of a trial, from the core objects (:meth:`KernelLanes._params`)."""
+    """One joint's scalar parameters, from its core objects (:func:`kernel_joint`); the kernel reads
+    them as one array over the fields and joints (:func:`joint_params`)."""
     pid: bool               # the law: PID (77); else the barrier law (29)-(46)
     rim: bool               # barrier_rim: the barrier law plus the initial-error term theta^T z
     # the plant, PlantSimulator.step: theta'' = kF [u_l f(theta) - u_r f(-theta)] + damp omega + d_s,
@@ -63,6 +65,7 @@ class KernelParams(NamedTuple):
     a_sin: float            # Section VI: d_s = a_sin sin(x1) x2 + a_sgn sgn(x1 x2) + a_rand rand_1
     a_sgn: float
     a_rand: float
+    inertia: float          # J in the units (4) uses: an arm's coupling adds tau / J to theta''
     angle: float            # StateLimits: |x1| <= angle and |x2| <= velocity, or the trial diverged
     velocity: float
     # the valves, ValveStage: u_l,r = u_o +- delta_u u (1), clipped to [v_min, v_max], slew max_step
@@ -93,14 +96,36 @@ class KernelParams(NamedTuple):
 
     @classmethod
     def of(cls, **values) -> "KernelParams":
-        """The record with each value converted to its field's type (a Python int or a numpy float
-        where a float belongs would compile the kernel again)."""
+        """The record with each value converted to its field's type."""
         kinds = typing.get_type_hints(cls)
         return cls(**{f: kinds[f](values[f]) for f in cls._fields})
 
 
+def joint_params(params) -> np.ndarray:
+    """The kernel's parameters of the joints: a float64 array (fields, joints) of a list of
+    KernelParams (one per joint, in the lanes' joint order), a row per field in KernelParams' order
+    (kernel_jit.PARAM_FIELDS; bools as 0/1).  One array, so that the compiled loop reads a joint's
+    parameter as ``P[field, joint]`` without taking an array out of a record."""
+    return np.array([[float(getattr(p, f)) for p in params] for f in KernelParams._fields], dtype=np.float64)
+
+
+class LaneLayout(NamedTuple):
+    """How the lanes are laid out: lane l is joint l // per_joint of seed l % per_joint (joint-major),
+    and an arm's coupling between neighbouring joints of one seed (pam_core.arm.Coupling)."""
+    per_joint: int          # S: lanes (seeds) per joint; one joint: every lane
+    k_c: float              # coupling_stiffness
+    d_c: float              # coupling_damping
+    coupled: bool           # k_c or d_c != 0: the held torque enters theta'' (else nothing is added)
+
+    @classmethod
+    def of(cls, per_joint: int, coupling=None) -> "LaneLayout":
+        k_c = float(coupling.stiffness) if coupling is not None else 0.0
+        d_c = float(coupling.damping) if coupling is not None else 0.0
+        return cls(int(per_joint), k_c, d_c, bool(coupling is not None and coupling.active))
+
+
 class SampleTables(NamedTuple):
-    """What sample i reads, one entry per sample (n)."""
+    """What sample i reads, per joint: (joints, n)."""
     x1d: np.ndarray         # the reference
     x2d: np.ndarray
     late: np.ndarray        # bool: t >= t_delta, the samples of max_e1, rms_e1 and max_e2
@@ -110,17 +135,19 @@ class SampleTables(NamedTuple):
 
 
 class RbfLayer(NamedTuple):
-    """(38): psi_j = exp(a_j q + b1_j x1 + b2_j x2 + K_j), q = x1^2 + x2^2, K_j of the reference.
-    When the centres' (a, b1, b2) step evenly in j (a the same for all: the paper's diagonal layout),
-    psi_j = exp(a q + b1_0 x1 + b2_0 x2) * exp(b1_step x1 + b2_step x2)^j * exp(K_j): two exp per
-    sample; ``expK`` = exp(K) then, else it has no columns."""
-    a: np.ndarray           # (m,)
+    """(38) per joint g: psi_j = exp(a_j q + b1_j x1 + b2_j x2 + K_j), q = x1^2 + x2^2, K_j of the
+    reference.  When the centres' (a, b1, b2) step evenly in j (a the same for all: the paper's
+    diagonal layout), psi_j = exp(a q + b1_0 x1 + b2_0 x2) * exp(b1_step x1 + b2_step x2)^j * exp(K_j):
+    two exp per sample (``two_exp``), ``expK`` = exp(K) then.  Every joint has the same m (a PID
+    joint's rows are never read)."""
+    a: np.ndarray           # (joints, m)
     b1: np.ndarray
     b2: np.ndarray
-    b1_step: float
-    b2_step: float
-    K: np.ndarray           # (m, n)
-    expK: np.ndarray        # (m, n), or (1, 0) where the two-exp form does not apply
+    b1_step: np.ndarray     # (joints,)
+    b2_step: np.ndarray
+    two_exp: np.ndarray     # (joints,) bool
+    K: np.ndarray           # (joints, m, n)
+    expK: np.ndarray        # (joints, m, n), or (joints, 1, 1) where no joint takes the two-exp form
 
 
 class Memories(NamedTuple):
@@ -131,8 +158,81 @@ class Memories(NamedTuple):
     theta: np.ndarray       # (n, 3, lanes)
 
 
+class LaneState(NamedTuple):
+    """The lanes' state from sample to sample (arrays over the lanes; ``psi`` (m, lanes)): what
+    kernel_jit.begin_lanes starts, sample_stage and plant_stage carry and finish_lanes ends into
+    LaneResults.  A caller that runs one sample at a time allocates it once (:meth:`empty`) and holds
+    it between the calls; after sample_stage(i), ``u_left``, ``u_right`` are the valves of sample i
+    and ``running``, ``status`` (an index in STATUS), ``ran`` (samples computed) say where each lane is."""
+    # the plant's state (plant_stage), sin and cos of x1 carried by rotation (kernel_jit.SIN_REFRESH)
+    x1: np.ndarray
+    x2: np.ndarray
+    sin_x1: np.ndarray
+    cos_x1: np.ndarray
+    # the trial
+    e1_0: np.ndarray        # e1(0), (28)
+    last_l: np.ndarray      # the voltages of the last period the valves ran
+    last_r: np.ndarray
+    integral: np.ndarray    # the PID's integral of e_p, (77)
+    running: np.ndarray     # bool
+    status: np.ndarray      # OK, ABORTED (the guard), DIVERGED (the state limits), STOPPED (an arm's one end)
+    saturated: np.ndarray   # int64: periods in which (1) was clipped
+    ran: np.ndarray         # int64: samples computed
+    fault_eps1: np.ndarray  # |eps1| at the sample the guard aborted
+    # trial_metrics of the record, accumulated sample by sample (NaN flags: np.max propagates NaN)
+    J: np.ndarray
+    max_e1: np.ndarray
+    max_e2: np.ndarray
+    max_u: np.ndarray
+    sum_e1_sq: np.ndarray
+    n_late: np.ndarray      # int64
+    tv_u: np.ndarray
+    u_prev: np.ndarray
+    nan_J: np.ndarray       # bool
+    nan_e1: np.ndarray
+    nan_e2: np.ndarray
+    nan_u: np.ndarray
+    # sample i: the law's output and the valves'
+    u: np.ndarray           # (40) or (77)
+    u_left: np.ndarray      # (1), what the valves hold over [t_i, t_i+1]
+    u_right: np.ndarray
+    fault: np.ndarray       # bool: |eps1| >= the guard's limit: u = 0, abort
+    # the stages' scratch (one sample's values from loop to loop)
+    eps1: np.ndarray        # (29)
+    s: np.ndarray           # (34)
+    psi: np.ndarray         # (m, lanes), (38)
+    psi_0: np.ndarray       # the two-exp form: psi_0, then psi_j by psi_ratio
+    psi_ratio: np.ndarray
+    libm_psi: np.ndarray    # bool: (38) by libm's exp on this lane
+    gamma_1_s: np.ndarray
+    eta_psi: np.ndarray     # eta_k^T psi (+ theta^T z)
+    theta_z: np.ndarray
+    u_i: np.ndarray         # (41)
+    varpi_w: np.ndarray     # (42)
+    epsN_l: np.ndarray      # (45)
+    x_a: np.ndarray         # (42)'s two tanh arguments and values
+    x_b: np.ndarray
+    tanh_a: np.ndarray
+    tanh_b: np.ndarray
+    B: np.ndarray           # a control period's RK4 constants and the state it steps
+    C: np.ndarray
+    Aq2: np.ndarray
+    th: np.ndarray
+    om: np.ndarray
+    sn: np.ndarray
+    cs: np.ndarray
+    far: np.ndarray         # bool: a stage offset exceeded SMALL_ANGLE
+
+    @classmethod
+    def empty(cls, lanes: int, m: int) -> "LaneState":
+        kinds = {f: np.bool_ for f in ("running", "nan_J", "nan_e1", "nan_e2", "nan_u", "fault", "libm_psi", "far")}
+        kinds.update((f, np.int64) for f in ("status", "saturated", "ran", "n_late"))
+        return cls(**{f: np.zeros((m, lanes) if f == "psi" else lanes, dtype=kinds.get(f, np.float64))
+                      for f in cls._fields})
+
+
 class LaneResults(NamedTuple):
-    """What a trial gives per lane: trial_metrics of its record, how it ended, and lane 0's trace."""
+    """What a trial gives per lane: trial_metrics of its record, how it ended, and traces."""
     J: np.ndarray
     max_e1: np.ndarray
     rms_e1: np.ndarray
@@ -145,13 +245,14 @@ class LaneResults(NamedTuple):
     status: np.ndarray      # an index in STATUS
     saturated: np.ndarray   # periods in which (1) was clipped
     ran: np.ndarray         # samples run
-    trace: np.ndarray       # (5, n) when recorded, else (5, 0): x1, x2, u, u_l, u_r of lane 0
+    trace: np.ndarray       # (joints traced, 5, n) when recorded, else (joints, 5, 0): x1, x2, u, u_l, u_r
+                            # of seed 0's lane of each joint traced
 
     @classmethod
-    def empty(cls, lanes: int, trace_samples: int) -> "LaneResults":
+    def empty(cls, lanes: int, trace_samples: int, traced: int = 1) -> "LaneResults":
         ints = {"status", "saturated", "ran"}
         return cls(**{f: np.empty(lanes, dtype=np.int64 if f in ints else float) for f in cls._fields[:-1]},
-                   trace=np.empty((5, trace_samples)))
+                   trace=np.empty((traced, 5, trace_samples)))
 
 
 def _finite(v: float) -> float:
@@ -159,97 +260,209 @@ def _finite(v: float) -> float:
     return v if math.isfinite(v) else float("nan")
 
 
-class KernelLanes:
-    """An experiment on many lanes (one per seed) through the compiled kernel: ``trial(k)`` runs
-    trial k on every lane and returns the per-lane summary entries of :func:`run_experiment`."""
+def _progression(rbf_abc):
+    """(db1, db2) when the centres' (a_j, b1_j, b2_j) step evenly in j with a the same for all
+    (the paper's diagonal layout with one width): the kernel's two-exp form of (38); else None."""
+    a, b1, b2 = rbf_abc
+    m = a.shape[0]
+    if m < 2:
+        return None
+    j = np.arange(m)
+    steps = []
+    for v in (b1, b2):
+        dv = (v[-1] - v[0]) / (m - 1)
+        if np.max(np.abs(v - (v[0] + j * dv))) > 1e-13 * (np.max(np.abs(v)) + 1e-300):
+            return None
+        steps.append(dv)
+    if np.max(np.abs(a - a[0])) > 1e-13 * abs(a[0]):
+        return None
+    return tuple(steps)
 
-    def __init__(self, cfg, seeds, references: dict | None = None, spare: dict | None = None):
-        """``references``: a dict shared by runs of the same trajectory set (e.g. one run per seed
-        of a study with per-seed parameters), so that each reference is sampled once.  ``spare``:
-        arrays a finished KernelLanes gave back (:meth:`give_back`), taken for the memories instead
-        of new ones (a new array's pages are faulted in on first write: a tenth of a 2-trial batch here)."""
-        if cfg.controller not in KERNEL_CONTROLLERS:
-            raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
-        self.cfg = cfg
-        self.seeds = [int(s) for s in seeds]
-        lanes = len(self.seeds)
-        spec = cfg.spec
-        n = spec.samples
-        # the core objects give every constant: parameters, RBF, (29)-(30) shapes, plant, valves
-        self.ctrl = make_controller(cfg.controller, cfg.controller_params, spec)
-        self.plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=spec.dt, substeps=cfg.substeps,
-                                    seeds=self.seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread)
-        self.valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt)
-        self.law = _LAW[cfg.controller]
-        p = self.ctrl.params
+
+class KernelJoint:
+    """One joint's constants for the kernel, from its core objects: its law ``controller`` (a name of
+    KERNEL_CONTROLLERS) with the controller ``ctrl``, its ValveStage ``valves``, its PlantSimulator
+    ``plant`` (its draws, for offline lanes; its coefficients, for the parameters), its StateLimits
+    ``limits``, the TrialSpec ``spec`` and its TrajectorySet ``trajectories``."""
+
+    def __init__(self, controller: str, ctrl, valves, plant, limits, spec, trajectories=None):
+        if controller not in KERNEL_CONTROLLERS:
+            raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {controller!r}")
+        self.controller, self.ctrl, self.valves, self.plant = controller, ctrl, valves, plant
+        self.limits, self.spec, self.trajectories = limits, spec, trajectories
+        self.law = _LAW[controller]
         barrier = self.law != 2
-        m = self.ctrl.rbf.m if barrier else 1
+        self.m = ctrl.rbf.m if barrier else 1
         # (29)-(30) shapes: the law's e1*, e2* (and barrier_rim's z), and make_trace's eps1 for J
         self.h1, self.h2, self.h3 = (np.ascontiguousarray(h) for h in shapes(spec.t, spec.t_delta))
-        self.i_delta = self.ctrl._i_delta if barrier else 0
-        self.rbf_abc = (tuple(np.array(v, dtype=float) for v in (self.ctrl.rbf.a, self.ctrl.rbf.b1, self.ctrl.rbf.b2))
+        self.i_delta = ctrl._i_delta if barrier else 0
+        self.rbf_abc = (tuple(np.array(v, dtype=float) for v in (ctrl.rbf.a, ctrl.rbf.b1, ctrl.rbf.b2))
                         if barrier else (np.zeros(1),) * 3)
         self.late = spec.t >= spec.t_delta - 1e-12
-        self.rbf_step = self._progression() if barrier else None
-        self.params = self._params(p)
-        self.m, self.n, self.lanes = m, n, lanes
-        self._memories: dict[str, dict] = {}
-        self._spare = {} if spare is None else spare
-        self.trials_done = 0
-        self._refs = {} if references is None else references
+        self.rbf_step = _progression(self.rbf_abc) if barrier else None
+        self.params = self._params(ctrl.params)
 
     def _params(self, p) -> KernelParams:
         """The kernel's parameters from the controller's ``p`` (a law's absent gains are 0) and the
         plant, valves, disturbance and limits of the core objects."""
-        cfg, pl, valves = self.cfg, self.plant, self.valves
-        a_sin, a_sgn, a_rand = cfg.disturbance.coefficients()
+        pl, valves, spec = self.plant, self.valves, self.spec
+        a_sin, a_sgn, a_rand = pl.disturbance.coefficients()
         gains = ("c", "lambda_s", "mu", "gamma_1", "gamma_2", "gamma_3", "eta_bar", "varpi_bar", "epsN_bar",
                  "guard_margin", "gamma_4", "theta_bar", "lambda_p", "lambda_i", "lambda_d")
         return KernelParams.of(
-            pid=cfg.controller == "pid", rim=cfg.controller == "barrier_rim",
-            dt=cfg.spec.dt, substeps=cfg.substeps, kF=pl._kF, q0=pl._q0, q1=pl._q1, q2=pl._q2, damp=pl._damp,
-            a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, angle=cfg.limits.angle, velocity=cfg.limits.velocity,
-            u_o=valves.u_o, delta_u=valves.delta_u, v_min=cfg.valves.v_min, v_max=cfg.valves.v_max,
-            max_step=valves.max_step, b_eps=cfg.spec.b_eps, i_delta=self.i_delta,
+            pid=self.law == 2, rim=self.law == 1,
+            dt=spec.dt, substeps=pl.substeps, kF=pl._kF, q0=pl._q0, q1=pl._q1, q2=pl._q2, damp=pl._damp,
+            a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, inertia=pl.params.in_model_units()[2],
+            angle=self.limits.angle, velocity=self.limits.velocity,
+            u_o=valves.u_o, delta_u=valves.delta_u, v_min=valves.limits.v_min, v_max=valves.limits.v_max,
+            max_step=valves.max_step, b_eps=spec.b_eps, i_delta=self.i_delta,
             **{g: p.get(g, 0.0) for g in gains})
 
-    def _progression(self):
-        """(db1, db2) when the centres' (a_j, b1_j, b2_j) step evenly in j with a the same for all
-        (the paper's diagonal layout with one width): the kernel's two-exp form of (38); else None."""
-        a, b1, b2 = self.rbf_abc
-        m = a.shape[0]
-        if m < 2:
-            return None
-        j = np.arange(m)
-        steps = []
-        for v in (b1, b2):
-            dv = (v[-1] - v[0]) / (m - 1)
-            if np.max(np.abs(v - (v[0] + j * dv))) > 1e-13 * (np.max(np.abs(v)) + 1e-300):
-                return None
-            steps.append(dv)
-        if np.max(np.abs(a - a[0])) > 1e-13 * abs(a[0]):
-            return None
-        return tuple(steps)
+    def exponents(self, ref):
+        """K_j(t) of the RBF layer for this reference and, for the two-exp form, exp(K) (None where
+        that form does not apply or exp(K) could under/overflow)."""
+        if self.law == 2:
+            return np.zeros((1, self.spec.samples)), None
+        K = np.ascontiguousarray(self.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d))
+        if self.rbf_step is None or not np.max(np.abs(K), initial=0.0) < 600.0:
+            return K, None
+        return K, np.exp(K)
+
+    def memory_key(self, name: str) -> str:
+        return memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
+
+
+def kernel_joint(controller: str, controller_params: dict, spec, plant, valves, limits, trajectories=None,
+                 lanes: int | None = None) -> KernelJoint:
+    """A KernelJoint from a joint's settings (its law and gains, the PlantSimulator, ValveStage and
+    StateLimits): the controller made as pam_core makes it."""
+    return KernelJoint(controller, make_controller(controller, controller_params, spec), valves, plant, limits,
+                       spec, trajectories)
+
+
+def joint_records(joints, K=None, expK=None):
+    """(the joints' parameters (joint_params), m, RbfLayer without the reference's terms, SampleTables' constant rows) of a list of
+    KernelJoints; refused in one line when their m differ."""
+    ms = {j.m for j in joints if j.law != 2}
+    if len(ms) > 1:
+        raise ValueError(f"the kernel runs joints of one RBF size; these have rbf_m {sorted(ms)}")
+    m = ms.pop() if ms else 1
+    params = joint_params([j.params for j in joints])
+    rows = [(j.rbf_abc if j.law != 2 else (np.zeros(m),) * 3) for j in joints]
+    a, b1, b2 = (np.ascontiguousarray(np.stack([r[c] for r in rows])) for c in range(3))
+    steps = [j.rbf_step or (0.0, 0.0) for j in joints]
+    return params, m, (a, b1, b2, np.array([s[0] for s in steps], dtype=float),
+                       np.array([s[1] for s in steps], dtype=float))
+
+
+def lane_state(lanes: int, m: int) -> LaneState:
+    """A LaneState for ``lanes`` lanes of joints with ``m`` RBF centres (kernel_jit.begin_lanes starts it)."""
+    return LaneState.empty(lanes, m)
+
+
+def memories_of_controller(memory: dict, law: str, n: int, m: int) -> dict:
+    """One lane's Memories arrays ((n, m, 1), (n, 1), ...) from a controller's ``memory()`` of one lane
+    (BarrierController: eta (m, n), varpi, epsN (n,); barrier_rim: ``<field>.<key>`` of one reference
+    key, give it with the prefix stripped); PID: none."""
+    z = np.zeros
+    if law == "pid":
+        return {"eta": z((1, m, 1)), "varpi": z((1, 1)), "epsN": z((1, 1)), "theta": z((1, 3, 1))}
+    out = {"eta": np.ascontiguousarray(np.asarray(memory["eta"], dtype=float).T[:, :, None]),
+           "varpi": np.ascontiguousarray(np.asarray(memory["varpi"], dtype=float)[:, None]),
+           "epsN": np.ascontiguousarray(np.asarray(memory["epsN"], dtype=float)[:, None])}
+    out["theta"] = (np.ascontiguousarray(np.asarray(memory["theta"], dtype=float).T[:, :, None])
+                    if "theta" in memory else z((1, 3, 1)))
+    return out
+
+
+def controller_memory_of(mem: dict, lane: int, law: str) -> dict:
+    """A controller's ``memory()`` layout of one lane of the kernel's Memories arrays (the inverse
+    of memories_of_controller): eta (m, n), varpi, epsN (n,), and barrier_rim's theta (3, n)."""
+    if law == "pid":
+        return {}
+    out = {"eta": mem["eta"][:, :, lane].T.copy(), "varpi": mem["varpi"][:, lane].copy(),
+           "epsN": mem["epsN"][:, lane].copy()}
+    if law == "barrier_rim":
+        out["theta"] = mem["theta"][:, :, lane].T.copy()
+    return out
+
+
+class KernelArm:
+    """Trials of G joints on S seeds each through the compiled kernel: lanes = joints x seeds,
+    joint-major (lane j S + s: joint j of seed s), each joint its own parameters, references, RBF
+    layer and memories, the seeds' joints in one trial with the arm's coupling and one end
+    (pam_core.arm).  One joint (G = 1) is KernelLanes.  ``joints``: a KernelJoint per joint, whose
+    ``plant`` is a PlantSimulator over the S seeds (stream j for joint j of an arm)."""
+
+    def __init__(self, joints, coupling=None, references: dict | None = None, spare: dict | None = None,
+                 names=None):
+        self.joints = list(joints)
+        self.G = len(self.joints)
+        self.S = len(self.joints[0].plant.seeds)
+        self.lanes = self.G * self.S
+        self.names = list(names) if names is not None else [f"j{g}" for g in range(self.G)]
+        self.spec = self.joints[0].spec
+        self.n = self.spec.samples
+        self.params, self.m, self._rbf_abc = joint_records(self.joints)
+        self.layout = LaneLayout.of(self.S, coupling)
+        self.lane_joint = np.repeat(np.arange(self.G), self.S)
+        self.state = LaneState.empty(self.lanes, self.m)
+        j0 = self.joints[0]
+        self._const = tuple(np.ascontiguousarray(np.stack(v)) for v in
+                            zip(*((j.late, j.h1, j.h2, j.h3) for j in self.joints)))
+        self._memories: dict = {}
+        self._split = self.G > 1 and any(j.law == 1 for j in self.joints)   # a reference key per joint
+        self._joint_store: list[dict] = [{} for _ in self.joints]
+        self._spare = {} if spare is None else spare
+        self._refs = {} if references is None else references
+        self.trials_done = 0
+        self.i_delta = j0.i_delta
 
     # the kernel's memories are sample-major with the lanes last (the lanes of a sample side by side)
     _SHAPES = {"eta": lambda L, m, n: (n, m, L), "varpi": lambda L, m, n: (n, L),
                "epsN": lambda L, m, n: (n, L), "theta": lambda L, m, n: (n, 3, L)}
 
-    def _memory(self, name: str) -> tuple[dict, dict]:
-        """The memories learned on this reference and the buffers the kernel writes a trial's into."""
-        key = self._key(name)
-        if key not in self._memories:
-            L, m = self.lanes, self.m
-            used = {"eta", "varpi", "epsN", "theta"} if self.law == 1 else {"eta", "varpi", "epsN"} if self.law == 0 else set()
-            # a memory the law does not have: one sample's worth, never read
-            n = {f: self.n if f in used else 1 for f in self._SHAPES}
-            mem = {f: self._array(shape(L, m, n[f]), zero=True) for f, shape in self._SHAPES.items()}
-            new = {f: self._array(shape(L, m, n[f]), zero=False) for f, shape in self._SHAPES.items()}
-            self._memories[key] = (mem, new)
-        return self._memories[key]
+    def _used(self) -> set:
+        laws = {j.law for j in self.joints}
+        return ({"eta", "varpi", "epsN", "theta"} if 1 in laws else {"eta", "varpi", "epsN"} if 0 in laws
+                else set())
 
-    def _key(self, name: str) -> str:
-        return memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
+    def _pair(self, L: int) -> tuple:
+        used = self._used()
+        # a memory no law has: one sample's worth, never read
+        n = {f: self.n if f in used else 1 for f in self._SHAPES}
+        mem = {f: self._array(shape(L, self.m, n[f]), zero=True) for f, shape in self._SHAPES.items()}
+        new = {f: self._array(shape(L, self.m, n[f]), zero=False) for f, shape in self._SHAPES.items()}
+        return mem, new
+
+    def _memory(self, keys: tuple) -> tuple[dict, dict]:
+        """The memories learned on these references (a key per joint) and the buffers the kernel
+        writes a trial's into.  Joints of barrier_rim in an arm keep theirs per joint and reference,
+        copied into the lanes' arrays for the trial (:meth:`_store_back`)."""
+        if not self._split:
+            key = keys[0] if self.G == 1 else keys
+            if key not in self._memories:
+                self._memories[key] = self._pair(self.lanes)
+            return self._memories[key]
+        if "all" not in self._memories:
+            self._memories["all"] = self._pair(self.lanes)
+        mem, _ = self._memories["all"]
+        for g, key in enumerate(keys):
+            store = self._joint_store[g]
+            if key not in store:
+                store[key] = {f: np.zeros(a.shape[:-1] + (self.S,)) for f, a in mem.items()}
+            block = slice(g * self.S, (g + 1) * self.S)
+            for f, a in store[key].items():
+                mem[f][..., block] = a
+        return self._memories["all"]
+
+    def _store_back(self, keys: tuple) -> None:
+        if self._split:
+            mem, _ = self._memories["all"]
+            for g, key in enumerate(keys):
+                block = slice(g * self.S, (g + 1) * self.S)
+                for f, a in self._joint_store[g][key].items():
+                    a[...] = mem[f][..., block]
 
     def _array(self, shape: tuple, zero: bool) -> np.ndarray:
         pool = self._spare.get(shape)
@@ -268,97 +481,179 @@ class KernelLanes:
                     spare.setdefault(a.shape, []).append(a)
         self._memories = {}
 
-    def _end_trial(self, key_name: str, keep: np.ndarray) -> None:
+    def _end_trial(self, mem_key, keep: np.ndarray) -> None:
         """end_trial of the lanes that ran whole: this trial's values become their memories, (43)-(45);
         barrier_rim's theta is sat(theta_k') past t_delta, where this trial did not update it."""
-        if self.law == 2 or not keep.any():
+        if all(j.law == 2 for j in self.joints) or not keep.any():
             return
-        key = self._key(key_name)
-        mem, new = self._memories[key]
-        if self.law == 1:
-            i0 = self.i_delta
-            bar = float(self.ctrl.params["theta_bar"])
-            new["theta"][i0:, :, keep] = np.clip(mem["theta"][i0:, :, keep], -bar, bar)
+        mem, new = self._memories[mem_key]
+        for g, joint in enumerate(self.joints):
+            if joint.law == 1:
+                i0 = joint.i_delta
+                bar = float(joint.ctrl.params["theta_bar"])
+                lanes = keep if self.G == 1 else keep & (self.lane_joint == g)
+                new["theta"][i0:, :, lanes] = np.clip(mem["theta"][i0:, :, lanes], -bar, bar)
         if keep.all():                                       # the common case: swap, no copy
-            self._memories[key] = (new, mem)
+            self._memories[mem_key] = (new, mem)
         else:
             for f in mem:
                 mem[f][..., keep] = new[f][..., keep]
 
-    def trial(self, k: int, record: bool = False):
-        """Trial k on every lane: (entries, record) with ``record`` the trace arrays of lane 0
-        (x1, x2, u, u_l, u_r, cut to the samples it ran) when asked."""
-        cfg, spec, n, L = self.cfg, self.cfg.spec, self.n, self.lanes
-        key = (cfg.trajectories.for_trial(k).name, spec.T, spec.dt)
-        ref = self._refs.get(key)
-        if ref is None:
-            ref = self._refs[key] = cfg.trajectories.samples(k, spec.T, spec.dt)
-        x1_0 = np.array(self.plant.reset(), dtype=float)
-        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream
-        rand = np.zeros((L, max(n - 1, 1)))
-        if n > 1:
-            for g, row in zip(self.plant._rand_streams, rand):
-                g.random(n - 1, out=row)
-        mem, new = self._memory(ref.name)
-        K, expK = self._exponents(ref) if self.law != 2 else (np.zeros((1, n)), np.zeros((1, 0)))
-        b1_step, b2_step = self.rbf_step or (0.0, 0.0)
-        rbf = RbfLayer(*self.rbf_abc, float(b1_step), float(b2_step), K, expK)
-        tables = SampleTables(ref.x1d, ref.x2d, self.late, self.h1, self.h2, self.h3)
-        res = LaneResults.empty(L, n if record else 0)
-        load_kernel()(k, self.params, x1_0, rand, tables, rbf, Memories(**mem), Memories(**new), res)
-        ran_whole = res.status == STATUS.index("ok")
-        self._end_trial(ref.name, ran_whole)
-        if self.law == 1:
-            self._rim_between_trials(self._memory(ref.name)[0], ran_whole)
-        self.trials_done += 1
-        return self._entries(k, ref, x1_0, res), (res.trace[:, :res.ran[0]] if record else None)
-
-    def _exponents(self, ref):
-        """K_j(t) of the RBF layer for this reference and, for the two-exp form, exp(K) (shared by
-        the lanes; an empty array where that form does not apply or exp(K) could under/overflow)."""
-        K = np.ascontiguousarray(self.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d))
-        if self.rbf_step is None or not np.max(np.abs(K), initial=0.0) < 600.0:
-            return K, np.zeros((1, 0))
-        return K, np.exp(K)
-
     def _rim_between_trials(self, mem: dict, keep: np.ndarray) -> None:
         """barrier_rim's end_trial on the lanes that learned: theta's mean over [0, t_delta]
         (``constant``) and the zero-phase Q-filter of the stored profiles."""
-        if not keep.any():
-            return
-        ctrl = self.ctrl
-        if ctrl.params["theta_mode"] == "constant":
-            th = mem["theta"][..., keep]
-            mem["theta"][..., keep] = np.broadcast_to(th[:self.i_delta].mean(axis=0, keepdims=True), th.shape)
-        if ctrl._kernel is not None:
-            for f in RIM_FIELDS:
-                if f == "theta" and ctrl.params["theta_mode"] == "constant":
-                    continue
-                mem[f][..., keep] = zero_phase_filter(mem[f][..., keep], ctrl._kernel, 0)
+        for g, joint in enumerate(self.joints):
+            lanes = keep if self.G == 1 else keep & (self.lane_joint == g)
+            if joint.law != 1 or not lanes.any():
+                continue
+            ctrl = joint.ctrl
+            if ctrl.params["theta_mode"] == "constant":
+                th = mem["theta"][..., lanes]
+                mem["theta"][..., lanes] = np.broadcast_to(th[:joint.i_delta].mean(axis=0, keepdims=True), th.shape)
+            if ctrl._kernel is not None:
+                for f in RIM_FIELDS:
+                    if f == "theta" and ctrl.params["theta_mode"] == "constant":
+                        continue
+                    mem[f][..., lanes] = zero_phase_filter(mem[f][..., lanes], ctrl._kernel, 0)
 
-    def _entries(self, k, ref, x1_0, res: LaneResults) -> list[dict]:
-        b_eps = self.cfg.spec.b_eps
-        limit = (1.0 - self.ctrl.params.get("guard_margin", 0.0)) * b_eps
-        name = self.cfg.trajectories.for_trial(k).name
+    def references(self, k: int) -> list:
+        """Each joint's ReferenceSamples of trial k (sampled once per name, T and dt)."""
+        spec, out = self.spec, []
+        for g, joint in enumerate(self.joints):
+            name = joint.trajectories.for_trial(k).name
+            key = (name, spec.T, spec.dt) if self.G == 1 else (g, name, spec.T, spec.dt)
+            ref = self._refs.get(key)
+            if ref is None:
+                ref = self._refs[key] = joint.trajectories.samples(k, spec.T, spec.dt)
+            out.append(ref)
+        return out
+
+    def tables(self, refs) -> tuple:
+        """(SampleTables, RbfLayer) of these references, one per joint."""
+        late, h1, h2, h3 = self._const
+        if self.G == 1:
+            x1d, x2d = refs[0].x1d[None], refs[0].x2d[None]
+        else:
+            x1d, x2d = np.stack([r.x1d for r in refs]), np.stack([r.x2d for r in refs])
+        tables = SampleTables(x1d, x2d, late, h1, h2, h3)
+        exps = [j.exponents(r) for j, r in zip(self.joints, refs)]
+        m, n = self.m, self.n
+        if self.G == 1:
+            K = exps[0][0][None]
+        else:
+            K = np.stack([e[0] if e[0].shape[0] == m else np.zeros((m, n)) for e in exps])
+        two = np.array([e[1] is not None for e in exps])
+        if not two.any():
+            expK = np.zeros((self.G, 1, 1))
+        elif self.G == 1:
+            expK = exps[0][1][None]
+        else:
+            expK = np.stack([e[1] if e[1] is not None else np.zeros((m, n)) for e in exps])
+        a, b1, b2, s1, s2 = self._rbf_abc
+        return tables, RbfLayer(a, b1, b2, s1, s2, two, K, expK)
+
+    def trial(self, k: int, record: bool = False):
+        """Trial k on every lane: (LaneResults, x1(0) of every lane, the joints' references); with
+        ``record``, ``trace`` holds seed 0's trace of every joint."""
+        n, L = self.n, self.lanes
+        refs = self.references(k)
+        x1_0 = np.concatenate([np.asarray(j.plant.reset(), dtype=float) for j in self.joints])
+        # the rand_1 draws of PlantSimulator.step: consecutive doubles of each lane's stream
+        rand = np.zeros((L, max(n - 1, 1)))
+        if n > 1:
+            streams = [g for j in self.joints for g in j.plant._rand_streams]
+            for g, row in zip(streams, rand):
+                g.random(n - 1, out=row)
+        keys = tuple(j.memory_key(r.name) for j, r in zip(self.joints, refs))
+        mem, new = self._memory(keys)
+        mem_key = "all" if self._split else (keys[0] if self.G == 1 else keys)
+        tables, rbf = self.tables(refs)
+        res = LaneResults.empty(L, n if record else 0, self.G)
+        load_kernel()(k, self.params, self.layout, x1_0, rand, tables, rbf, Memories(**mem), Memories(**new),
+                      self.state, res)
+        ran_whole = res.status == STATUS.index("ok")
+        self._end_trial(mem_key, ran_whole)
+        if any(j.law == 1 for j in self.joints):
+            self._rim_between_trials(self._memories[mem_key][0], ran_whole)
+        self._store_back(keys)
+        self.trials_done += 1
+        return res, x1_0, refs
+
+    def entries(self, k: int, refs, x1_0, res: LaneResults) -> list[dict]:
+        """A lone joint's summary entry per lane (joint-major), as run_experiment's; a lane another
+        joint of its seed stopped is ``aborted`` with pam_core.arm's reason."""
         entries = []
         for lane in range(self.lanes):
+            g = lane // self.S
+            joint = self.joints[g]
+            b_eps = self.spec.b_eps
+            limit = (1.0 - joint.ctrl.params.get("guard_margin", 0.0)) * b_eps
             st = STATUS[res.status[lane]]
             J = _finite(res.J[lane])
             if st == "aborted":
                 reason = (f"barrier margin: |eps1|={res.fault_eps1[lane]:.4f} >= {limit:.4f}"
                           " = (1 - guard_margin) b_eps")
             elif st == "diverged":
-                reason = (self.cfg.limits.violation(float(res.x1_end[lane]), float(res.x2_end[lane]))
+                reason = (joint.limits.violation(float(res.x1_end[lane]), float(res.x2_end[lane]))
                           or "state beyond its limits")
             else:
                 reason = ""
             entries.append({"k": k, "x1_0": float(x1_0[lane]), "J": J, "max_e1": _finite(res.max_e1[lane]),
                             "rms_e1": _finite(res.rms_e1[lane]), "max_e2": _finite(res.max_e2[lane]),
                             "max_u": _finite(res.max_u[lane]), "tv_u": _finite(res.tv_u[lane]),
-                            "constraint_ok": bool(st != "aborted" and math.isfinite(J) and J < b_eps),
+                            "constraint_ok": bool(st not in ("aborted", "stopped") and math.isfinite(J) and J < b_eps),
                             "status": st, "reason": reason, "saturated": int(res.saturated[lane]),
-                            "reference": name})
+                            "reference": joint.trajectories.for_trial(k).name})
+        if self.G > 1:
+            self._one_end(entries, res)
         return entries
+
+    def _one_end(self, entries: list, res: LaneResults) -> None:
+        """pam_core.arm's one end in the entries: the lanes a joint of their seed stopped are aborted,
+        their reason naming the joints that ended the trial and the sample it ended at."""
+        from pam_core.arm import joint_label
+
+        for s in range(self.S):
+            lanes = [g * self.S + s for g in range(self.G)]
+            stops = [(g, entries[l]["reason"]) for g, l in enumerate(lanes)
+                     if entries[l]["status"] in ("aborted", "diverged")]
+            if not stops:
+                continue
+            reason = "; ".join(f"{joint_label(g, self.names[g])}: {why}" for g, why in stops)
+            for l in lanes:
+                if entries[l]["status"] == "stopped":
+                    entries[l]["status"] = "aborted"
+                    entries[l]["reason"] = f"the trial ended at sample {int(res.ran[l]) - 1}: {reason}"
+
+
+class KernelLanes(KernelArm):
+    """An experiment on many lanes (one per seed) through the compiled kernel: ``trial(k)`` runs
+    trial k on every lane and returns the per-lane summary entries of :func:`run_experiment`."""
+
+    def __init__(self, cfg, seeds, references: dict | None = None, spare: dict | None = None):
+        """``references``: a dict shared by runs of the same trajectory set (e.g. one run per seed
+        of a study with per-seed parameters), so that each reference is sampled once.  ``spare``:
+        arrays a finished KernelLanes gave back (:meth:`give_back`), taken for the memories instead
+        of new ones (a new array's pages are faulted in on first write: a tenth of a 2-trial batch here)."""
+        if cfg.controller not in KERNEL_CONTROLLERS:
+            raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
+        self.cfg = cfg
+        self.seeds = [int(s) for s in seeds]
+        spec = cfg.spec
+        # the core objects give every constant: parameters, RBF, (29)-(30) shapes, plant, valves
+        plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=spec.dt, substeps=cfg.substeps,
+                               seeds=self.seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread)
+        valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt)
+        joint = kernel_joint(cfg.controller, cfg.controller_params, spec, plant, valves, cfg.limits, cfg.trajectories)
+        super().__init__([joint], references=references, spare=spare)
+        self.ctrl, self.plant, self.valves = joint.ctrl, plant, valves
+        self.rbf_step = joint.rbf_step
+
+    def trial(self, k: int, record: bool = False):
+        """Trial k on every lane: (entries, record) with ``record`` the trace arrays of lane 0
+        (x1, x2, u, u_l, u_r, cut to the samples it ran) when asked."""
+        res, x1_0, refs = super().trial(k, record)
+        return self.entries(k, refs, x1_0, res), (res.trace[0][:, :res.ran[0]] if record else None)
 
 
 # lanes per kernel call: the per-trial draws (lanes x N doubles) and memories stay a few MB
@@ -422,12 +717,15 @@ def load_kernel():
         from pam_offline import kernel_jit
         L, n = 1, 2
         z = np.zeros
-        # a two-sample trial on one lane, of the very types KernelLanes.trial passes
-        params = KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})
+        # a two-sample trial on one lane, of the very types KernelArm.trial passes
+        params = joint_params([KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})])
         memories = lambda: Memories(z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)))  # noqa: E731
-        tables = SampleTables(z(n), z(n), z(n, dtype=bool), z(n), z(n), z(n))
-        rbf = RbfLayer(z(1), z(1), z(1), 0.0, 0.0, z((1, n)), z((1, n)))
-        kernel_jit.trial_kernel(0, params, z(L), z((L, 1)), tables, rbf, memories(), memories(), LaneResults.empty(L, 0))
+        tables = SampleTables(z((1, n)), z((1, n)), z((1, n), dtype=bool), z((1, n)), z((1, n)), z((1, n)))
+        rbf = RbfLayer(z((1, 1)), z((1, 1)), z((1, 1)), z(1), z(1), z(1, dtype=bool), z((1, 1, n)), z((1, 1, n)))
+        kernel_jit.trial_kernel(0, params, LaneLayout.of(1), z(L), z((L, 1)), tables, rbf, memories(), memories(),
+                                LaneState.empty(L, 1), LaneResults.empty(L, 0))
+        if kernel_jit.PARAM_FIELDS != KernelParams._fields:
+            raise RuntimeError("kernel_jit.PARAM_FIELDS and KernelParams differ")
         if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
             del sys.modules[kernel_jit._BLAS]
         _KERNEL = kernel_jit.trial_kernel

@@ -63,14 +63,13 @@ def _sin_at(t, sn, cs, d, libm_far):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _rk4_substep(p, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6, libm_far):
+def _rk4_substep(damp, a_sin, a_sgn, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6, libm_far):
     """One RK4 substep of PlantSimulator.step with the voltages held (ZOH), sn_ and cs_ the sin and
     cos of th_: (th, om, sin th, cos th) after it and whether a stage offset exceeded SMALL_ANGLE.
     theta'' = A (q0 + q2 th^2) + B th + (damp + a_sin sin th) om + a_sgn sgn(th om) + a_rand rand_1,
     (2)-(4) with the Section VI disturbance, where C = A q0 + a_rand rand_1 and Aq2 = A q2 are held
     over the period.  Without ``libm_far`` it is straight-line code (the lanes' loop is vectorised);
     with it, libm's sin takes those stages."""
-    damp, a_sin, a_sgn = p.damp, p.a_sin, p.a_sgn
     a1 = C + th_ * (B + Aq2 * th_) + om * (damp + a_sin * sn_) + a_sgn * _sign(th_ * om)
     d = hh * om
     far = abs(d) > SMALL_ANGLE
@@ -171,302 +170,419 @@ def _clip(v, bound):
     return min(max(v, -bound), bound)
 
 
-OK, ABORTED, DIVERGED = 0, 1, 2           # a lane's status: its index in pam_offline.kernel.STATUS
+# a lane's status: its index in pam_offline.kernel.STATUS.  STOPPED: a lane of an arm whose trial another
+# joint of the same seed ended (an aborted trial: pam_core.arm's one end)
+OK, ABORTED, DIVERGED, STOPPED = 0, 1, 2, 3
+
+# the joints' parameters: one float64 array P (fields, joints), a row per field of
+# pam_offline.kernel.KernelParams in this order (bool and int fields as 0/1 and whole numbers)
+PARAM_FIELDS = ("pid", "rim", "dt", "substeps", "kF", "q0", "q1", "q2", "damp", "a_sin", "a_sgn", "a_rand",
+                "inertia", "angle", "velocity", "u_o", "delta_u", "v_min", "v_max", "max_step", "b_eps",
+                "guard_margin", "i_delta", "c", "lambda_s", "mu", "gamma_1", "gamma_2", "gamma_3", "eta_bar",
+                "varpi_bar", "epsN_bar", "gamma_4", "theta_bar", "lambda_p", "lambda_i", "lambda_d")
+(_PID, _RIM, _DT, _SUBSTEPS, _KF, _Q0, _Q1, _Q2, _DAMP, _A_SIN, _A_SGN, _A_RAND, _INERTIA, _ANGLE, _VELOCITY,
+ _U_O, _DELTA_U, _V_MIN, _V_MAX, _MAX_STEP, _B_EPS, _GUARD_MARGIN, _I_DELTA, _C, _LAMBDA_S, _MU, _GAMMA_1,
+ _GAMMA_2, _GAMMA_3, _ETA_BAR, _VARPI_BAR, _EPSN_BAR, _GAMMA_4, _THETA_BAR, _LAMBDA_P, _LAMBDA_I,
+ _LAMBDA_D) = range(len(PARAM_FIELDS))
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _plant_step(p, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6):
+def _plant_step(damp, a_sin, a_sgn, substeps, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6):
     """One period of the plant for one lane whose stage offsets exceed SMALL_ANGLE somewhere: the
     substeps with libm's sin at those stages."""
-    for _ in range(p.substeps):
-        th_, om, sn_, cs_, _far = _rk4_substep(p, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6, True)
+    for _ in range(substeps):
+        th_, om, sn_, cs_, _far = _rk4_substep(damp, a_sin, a_sgn, th_, om, sn_, cs_, B, C, Aq2, h, hh, h6, True)
     return th_, om, sn_, cs_
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
-    """Trial k on every lane: ``p`` the parameters (KernelParams), ``x1_0`` the lanes' x1(0),
-    ``rand`` (lanes, n - 1) their rand_1 draws, ``tables`` what each sample reads (SampleTables),
-    ``rbf`` the RBF layer (RbfLayer), ``learned`` the memories (Memories), ``res`` (LaneResults)
-    what the trial gives.  This trial's memories go to ``new`` (the same shapes; theta up to
-    t_delta) on every sample a lane computed; which lanes keep them is the caller's (a trial that
-    ran whole, end_trial).  ``res.trace``, when it has n columns, gets x1, x2, u, u_l, u_r of lane 0.
+# -- The lanes: lane l is joint l // S of seed l % S (S lanes per joint, joint-major), so that the lanes of
+# a joint are one block, over which each stage's loop runs with that joint's parameters held in scalars.
+# One joint (G = 1) is one block of every lane.
+# The stages below take their arrays as arguments and are inlined (numba IR) into their callers: the
+# trial kernel, whose arrays are its own variables, and the record-taking wrappers a caller that runs one
+# sample at a time calls (sample_stage, plant_stage).  A stage that took records and read their fields on
+# every sample would take each array out of its record there, and numba counts a reference for each (an
+# atomic operation and an opaque call in the loop): the whole kernel ran 3x slower so.
 
-    The lanes advance together, sample by sample, each stage of a sample a loop over the lanes: a
-    lane's trial is one long chain of dependent operations, and the lanes' chains are independent,
-    so the core overlaps them (and vectorises the simple stages).  The stages stand in the sample
-    loop, each under a comment "-- ..." with its equations, on arrays that are this function's own
-    variables: a stage that were a function of its own (of records of arrays, or a closure) would
-    take its arrays out of a record or a cell on every sample, and numba counts a reference for each
-    (an atomic operation and an opaque call in the loop), which slows the kernel measurably."""
-    L = x1_0.shape[0]
-    n = tables.x1d.shape[0]
-    m = rbf.a.shape[0]
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _begin(P, S, x1d, x1_0, x1, x2, sin_x1, cos_x1, e1_0, last_l, last_r, integral, running, status, saturated,
+           ran, fault_eps1, fault, u):
+    for l in range(x1_0.shape[0]):
+        g = l // S
+        x1[l] = x1_0[l]
+        x2[l] = 0.0
+        sin_x1[l] = 0.0
+        cos_x1[l] = 1.0
+        e1_0[l] = x1_0[l] - x1d[g, 0]                                             # e1(0), (28)
+        last_l[l] = P[_U_O, g]
+        last_r[l] = P[_U_O, g]
+        integral[l] = 0.0
+        running[l] = True
+        status[l] = OK
+        saturated[l] = 0
+        ran[l] = 0
+        fault_eps1[l] = 0.0
+        fault[l] = False
+        u[l] = 0.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _begin_metrics(J, max_e1, max_e2, max_u, sum_e1_sq, n_late, tv_u, u_prev, nan_J, nan_e1, nan_e2, nan_u):
+    for l in range(J.shape[0]):
+        J[l] = -np.inf
+        max_e1[l] = -np.inf
+        max_e2[l] = -np.inf
+        max_u[l] = -np.inf
+        sum_e1_sq[l] = 0.0
+        n_late[l] = 0
+        tv_u[l] = 0.0
+        u_prev[l] = 0.0
+        nan_J[l] = False
+        nan_e1[l] = False
+        nan_e2[l] = False
+        nan_u[l] = False
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand, trace):
+    """Samples i0 .. i1 - 1 of trial k on every lane: with ``law``, the stages of sample_stage at each
+    sample (from the state in ``st.x1``, ``st.x2``), with ``plant``, then plant_stage's period (but
+    after the last sample).  ``trace`` (joints traced, 5, n or 0) gets seed 0's lane of each joint
+    traced.  One function, its arrays taken out of the records once per call: numba counts a reference
+    for every array a function takes from a record or is handed by an inlined call, and per sample
+    that (an atomic operation per array) made the kernel 3x slower."""
+    S = lay.per_joint
+    n = tables.x1d.shape[1]
     x1d, x2d, late, h1, h2, h3 = tables.x1d, tables.x2d, tables.late, tables.h1, tables.h2, tables.h3
-    rbf_a, rbf_b1, rbf_b2, K, expK = rbf.a, rbf.b1, rbf.b2, rbf.K, rbf.expK
+    rbf_a, rbf_b1, rbf_b2, b1_step, b2_step, two_exp, K, expK = (rbf.a, rbf.b1, rbf.b2, rbf.b1_step, rbf.b2_step,
+                                                                 rbf.two_exp, rbf.K, rbf.expK)
     eta, varpi, epsN, theta = learned.eta, learned.varpi, learned.epsN, learned.theta
     eta_new, varpi_new, epsN_new, theta_new = new.eta, new.varpi, new.epsN, new.theta
-    trace = res.trace
-    record = trace.shape[1] == n
-    two_exp = expK.shape[1] == n                      # the two-exp form of (38) (RbfLayer)
-    ups = p.mu * (k + 1) * (k + 2)                                            # upsilon, (42)
-    limit = (1.0 - p.guard_margin) * p.b_eps                                  # the guard's
-    b2 = p.b_eps * p.b_eps
-    h = p.dt / p.substeps
-    hh = 0.5 * h
-    h6 = h / 6.0
-    # -- the lanes' state from sample to sample (arrays over the lanes; eps1_l, s_l, u_i_l, epsN_l and
-    # B_l ... cs_l hold, lane by lane, what the stages call eps1, s, u_i, en and B ... cs on one lane)
-    x1, x2 = x1_0.copy(), np.zeros(L)
-    sin_x1, cos_x1 = np.zeros(L), np.ones(L)          # sin and cos of x1, carried by rotation (SIN_REFRESH)
-    e1_0 = np.empty(L)
-    for l in range(L):
-        e1_0[l] = x1_0[l] - x1d[0]                                            # e1(0), (28)
-    last_l, last_r = np.full(L, p.u_o), np.full(L, p.u_o)    # the voltages of the last period the valves ran
-    integral = np.zeros(L)                            # the PID's integral of e_p, (77)
-    running = np.ones(L, dtype=np.bool_)
-    status = np.full(L, OK, dtype=np.int64)           # OK, ABORTED (the guard) or DIVERGED (the state limits)
-    saturated, ran = np.zeros(L, dtype=np.int64), np.zeros(L, dtype=np.int64)
-    fault_eps1 = np.zeros(L)                          # |eps1| at the sample the guard aborted
-    # trial_metrics of the lanes' records, accumulated sample by sample (NaN flags: np.max propagates NaN)
-    J, max_e1, max_e2, max_u = np.full(L, -np.inf), np.full(L, -np.inf), np.full(L, -np.inf), np.full(L, -np.inf)
-    sum_e1_sq, n_late, tv_u, u_prev = np.zeros(L), np.zeros(L, dtype=np.int64), np.zeros(L), np.zeros(L)
-    nan_J, nan_e1 = np.zeros(L, dtype=np.bool_), np.zeros(L, dtype=np.bool_)
-    nan_e2, nan_u = np.zeros(L, dtype=np.bool_), np.zeros(L, dtype=np.bool_)
-    # -- one sample's values, from stage to stage
-    fault = np.zeros(L, dtype=np.bool_)               # |eps1| >= the guard's limit: u = 0, abort
-    eps1_l, s_l = np.empty(L), np.empty(L)                                    # (29), (34)
-    psi = np.empty((m, L))                                                    # (38)
-    psi_0, psi_ratio = np.empty(L), np.empty(L)       # the two-exp form: psi_0, then psi_j, by psi_ratio
-    libm_psi = np.zeros(L, dtype=np.bool_)            # (38) by libm's exp on this lane
-    gamma_1_s, eta_psi, theta_z = np.empty(L), np.empty(L), np.empty(L)       # eta_k^T psi (+ theta^T z)
-    u_i_l, varpi_w, epsN_l = np.empty(L), np.empty(L), np.empty(L)            # (41), (42), (45)
-    x_a, x_b, tanh_a, tanh_b = np.empty(L), np.empty(L), np.empty(L), np.empty(L)    # (42)'s two tanh
-    u, u_left, u_right = np.zeros(L), np.empty(L), np.empty(L)                # (40) or (77); (1)
-    # -- a control period of the plant: RK4's constants over it and the state it steps
-    B_l, C_l, Aq2_l = np.empty(L), np.empty(L), np.empty(L)
-    th_l, om_l, sn_l, cs_l = np.empty(L), np.empty(L), np.empty(L), np.empty(L)
-    far = np.zeros(L, dtype=np.bool_)                 # a stage offset exceeded SMALL_ANGLE
-
-    for i in range(n):
-        if i % SIN_REFRESH == 0:
-            for l in range(L):
-                sin_x1[l] = math.sin(x1[l])
-                cos_x1[l] = math.cos(x1[l])
-        if p.pid:
-            # -- u of the PID law, (77).
-            x1di = x1d[i]
-            x2di = x2d[i]
-            for l in range(L):
-                e_p = x1di - x1[l]
-                u[l] = p.lambda_p * e_p + p.lambda_i * integral[l] + p.lambda_d * (x2di - x2[l])
-                integral[l] = integral[l] + e_p * p.dt
-        else:
-            # -- the barrier law (29)-(46); eps1, s and the guard: (29)-(30) up to t_delta, e1* = e2* = 0
-            # after it, (34).
-            x1di = x1d[i]
-            x2di = x2d[i]
-            h1i = h1[i]
-            h2i = h2[i]
-            ramp = i < p.i_delta
-            for l in range(L):
-                if ramp:
-                    e1s = e1_0[l] * h1i                                           # (29)
-                    e2s = e1_0[l] * h2i                                           # (30)
-                    eps1 = x1[l] - x1di - e1s
-                    eps2 = x2[l] - x2di - e2s
-                else:                                                             # e1* = e2* = 0
-                    eps1 = x1[l] - x1di
-                    eps2 = x2[l] - x2di
-                eps1_l[l] = eps1
-                s_l[l] = p.c * eps1 + eps2                                        # (34)
-                fault[l] = abs(eps1) >= limit                                     # the guard: u = 0, abort
-            # -- psi_j, (38): two exp per lane in the two-exp form, libm's exp per centre on a lane where a
-            # factor of that form could under/overflow and wherever the form does not apply.
-            if two_exp:
-                a_0, b1_0, b2_0 = rbf_a[0], rbf_b1[0], rbf_b2[0]
-                for l in range(L):
+    k_c, d_c, coupled = lay.k_c, lay.d_c, lay.coupled
+    traced = trace.shape[0] if trace.shape[2] == n else 0
+    x1, x2, sin_x1, cos_x1 = st.x1, st.x2, st.sin_x1, st.cos_x1
+    e1_0, last_l, last_r, integral, running, status = st.e1_0, st.last_l, st.last_r, st.integral, st.running, st.status
+    saturated, ran, fault_eps1 = st.saturated, st.ran, st.fault_eps1
+    J, max_e1, max_e2, max_u, sum_e1_sq, n_late = st.J, st.max_e1, st.max_e2, st.max_u, st.sum_e1_sq, st.n_late
+    tv_u, u_prev, nan_J, nan_e1, nan_e2, nan_u = st.tv_u, st.u_prev, st.nan_J, st.nan_e1, st.nan_e2, st.nan_u
+    u, u_left, u_right, fault = st.u, st.u_left, st.u_right, st.fault
+    eps1_l, s_l, psi, psi_0, psi_ratio, libm_psi = st.eps1, st.s, st.psi, st.psi_0, st.psi_ratio, st.libm_psi
+    gamma_1_s, eta_psi, theta_z, u_i_l, varpi_w, epsN_l = st.gamma_1_s, st.eta_psi, st.theta_z, st.u_i, st.varpi_w, st.epsN_l
+    x_a, x_b, tanh_a, tanh_b = st.x_a, st.x_b, st.tanh_a, st.tanh_b
+    B_l, C_l, Aq2_l, th_l, om_l, sn_l, cs_l, far = st.B, st.C, st.Aq2, st.th, st.om, st.sn, st.cs, st.far
+    for i in range(i0, i1):
+        if law:
+            # == the law: u of the PID (77); the barrier law's eps1, s, the guard's fault and psi (29)-(38)
+            L = x1.shape[0]
+            G = L // S
+            m = rbf_a.shape[1]
+            for g in range(G):
+                lo = g * S
+                hi = lo + S
+                if P[_PID, g] != 0.0:
+                    # -- u of the PID law, (77).
+                    x1di = x1d[g, i]
+                    x2di = x2d[g, i]
+                    lambda_p, lambda_i, lambda_d, dt = P[_LAMBDA_P, g], P[_LAMBDA_I, g], P[_LAMBDA_D, g], P[_DT, g]
+                    for l in range(lo, hi):
+                        e_p = x1di - x1[l]
+                        u[l] = lambda_p * e_p + lambda_i * integral[l] + lambda_d * (x2di - x2[l])
+                        integral[l] = integral[l] + e_p * dt
+                        fault[l] = False
+                    continue
+                # -- the barrier law (29)-(46); eps1, s and the guard: (29)-(30) up to t_delta, e1* = e2* = 0
+                # after it, (34).
+                limit = (1.0 - P[_GUARD_MARGIN, g]) * P[_B_EPS, g]                        # the guard's
+                c = P[_C, g]
+                i_delta = int(P[_I_DELTA, g])
+                x1di = x1d[g, i]
+                x2di = x2d[g, i]
+                h1i = h1[g, i]
+                h2i = h2[g, i]
+                ramp = i < i_delta
+                for l in range(lo, hi):
+                    if ramp:
+                        e1s = e1_0[l] * h1i                                               # (29)
+                        e2s = e1_0[l] * h2i                                               # (30)
+                        eps1 = x1[l] - x1di - e1s
+                        eps2 = x2[l] - x2di - e2s
+                    else:                                                                 # e1* = e2* = 0
+                        eps1 = x1[l] - x1di
+                        eps2 = x2[l] - x2di
+                    eps1_l[l] = eps1
+                    s_l[l] = c * eps1 + eps2                                              # (34)
+                    fault[l] = abs(eps1) >= limit                                         # the guard: u = 0, abort
+                # -- psi_j, (38): two exp per lane in the two-exp form, libm's exp per centre on a lane where a
+                # factor of that form could under/overflow and wherever the form does not apply.
+                two = two_exp[g]
+                if two:
+                    a_0, b1_0, b2_0 = rbf_a[g, 0], rbf_b1[g, 0], rbf_b2[g, 0]
+                    s1, s2 = b1_step[g], b2_step[g]
+                    for l in range(lo, hi):
+                        xa = x1[l]
+                        xb = x2[l]
+                        q = xa * xa + xb * xb
+                        base = a_0 * q + b1_0 * xa + b2_0 * xb
+                        step = s1 * xa + s2 * xb
+                        ok = abs(base) + (m - 1) * abs(step) < 600.0                      # no factor under/overflows
+                        libm_psi[l] = not ok
+                        psi_0[l] = _exp(base if ok else 0.0)
+                        psi_ratio[l] = _exp(step if ok else 0.0)
+                    for j in range(m):
+                        ek = expK[g, j, i]
+                        for l in range(lo, hi):
+                            psi[j, l] = psi_0[l] * ek
+                            psi_0[l] = psi_0[l] * psi_ratio[l]
+                for l in range(lo, hi):
+                    if two and not libm_psi[l]:
+                        continue
                     xa = x1[l]
                     xb = x2[l]
                     q = xa * xa + xb * xb
-                    base = a_0 * q + b1_0 * xa + b2_0 * xb
-                    step = rbf.b1_step * xa + rbf.b2_step * xb
-                    ok = abs(base) + (m - 1) * abs(step) < 600.0                  # no factor under/overflows
-                    libm_psi[l] = not ok
-                    psi_0[l] = _exp(base if ok else 0.0)
-                    psi_ratio[l] = _exp(step if ok else 0.0)
-                for j in range(m):
-                    for l in range(L):
-                        psi[j, l] = psi_0[l] * expK[j, i]
-                        psi_0[l] = psi_0[l] * psi_ratio[l]
-            for l in range(L):
-                if two_exp and not libm_psi[l]:
+                    for j in range(m):                                                    # (38), libm's exp
+                        psi[j, l] = math.exp(rbf_a[g, j] * q + rbf_b1[g, j] * xa + rbf_b2[g, j] * xb + K[g, j, i])
+            # == eta (43) (46) and barrier_rim's theta into the *_new memories; eta_k^T psi (+ theta_k^T z)
+            L = e1_0.shape[0]
+            G = L // S
+            for g in range(G):
+                if P[_PID, g] != 0.0:
                     continue
-                xa = x1[l]
-                xb = x2[l]
-                q = xa * xa + xb * xb
-                for j in range(m):                                                # (38), libm's exp
-                    psi[j, l] = math.exp(rbf_a[j] * q + rbf_b1[j] * xa + rbf_b2[j] * xb + K[j, i])
-            # -- eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi.
-            for l in range(L):
-                eta_psi[l] = 0.0
-                gamma_1_s[l] = p.gamma_1 * s_l[l]
-            for j in range(m):
+                lo = g * S
+                hi = lo + S
+                m = psi.shape[0]
+                i_delta = int(P[_I_DELTA, g])
+                # -- eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi.
+                gamma_1, eta_bar = P[_GAMMA_1, g], P[_ETA_BAR, g]
+                for l in range(lo, hi):
+                    eta_psi[l] = 0.0
+                    gamma_1_s[l] = gamma_1 * s_l[l]
+                for j in range(m):
+                    for l in range(lo, hi):
+                        e = _clip(eta[i, j, l], eta_bar) + gamma_1_s[l] * psi[j, l]
+                        eta_new[i, j, l] = e
+                        eta_psi[l] += e * psi[j, l]
+                if P[_RIM, g] != 0.0 and i < i_delta:
+                    # -- barrier_rim's initial-error term (up to t_delta): theta_k = sat(theta_k') + gamma_4 s z,
+                    # z = (h1, h2, h3) e1(0), into theta_new; theta_k^T z is added to eta_k^T psi.
+                    gamma_4, theta_bar = P[_GAMMA_4, g], P[_THETA_BAR, g]
+                    for l in range(lo, hi):
+                        theta_z[l] = 0.0
+                    for j in range(3):
+                        hz = h1[g, i] if j == 0 else (h2[g, i] if j == 1 else h3[g, i])
+                        for l in range(lo, hi):
+                            z = hz * e1_0[l]
+                            g4s = gamma_4 * s_l[l]
+                            th = _clip(theta[i, j, l], theta_bar) + g4s * z
+                            theta_new[i, j, l] = th
+                            theta_z[l] = theta_z[l] + th * z
+                    for l in range(lo, hi):
+                        eta_psi[l] = eta_psi[l] + theta_z[l]
+            # == u (40)-(42), varpi (44) and epsN (45) into the *_new memories
+            L = x1.shape[0]
+            G = L // S
+            for g in range(G):
+                if P[_PID, g] != 0.0:
+                    continue
+                lo = g * S
+                hi = lo + S
+                b_eps = P[_B_EPS, g]
+                ups = P[_MU, g] * (k + 1) * (k + 2)                                       # upsilon, (42)
+                b2 = b_eps * b_eps
+                # -- u from eps1, s and eta_k^T psi: (41), varpi_k (44) and epsN_k (45) into varpi_new and
+                # epsN_new, the robust term (42), u = u_i + u_r (40), u = 0 where the guard aborts.
+                lambda_s, gamma_2, gamma_3 = P[_LAMBDA_S, g], P[_GAMMA_2, g], P[_GAMMA_3, g]
+                varpi_bar, epsN_bar = P[_VARPI_BAR, g], P[_EPSN_BAR, g]
+                for l in range(lo, hi):
+                    eps1 = eps1_l[l]
+                    s = s_l[l]
+                    den = b2 - eps1 * eps1
+                    u_i = -b2 * eps1 / (den * den) - lambda_s * s - eta_psi[l]                     # (41)
+                    w = x1[l] * x1[l] * u_i
+                    vp = _clip(varpi[i, l], varpi_bar) + gamma_2 * s * w                           # (44)
+                    en = _clip(epsN[i, l], epsN_bar) + gamma_3 * abs(s)                            # (45)
+                    varpi_new[i, l] = vp
+                    epsN_new[i, l] = en
+                    vw = vp * w
+                    s_ups = s * ups
+                    u_i_l[l] = u_i
+                    varpi_w[l] = vw
+                    epsN_l[l] = en
+                    x_a[l] = s_ups * vw
+                    x_b[l] = s_ups * en
+                for l in range(lo, hi):                                                   # (42)'s tanh, small |x|
+                    tanh_a[l] = _tanh_small(x_a[l])
+                    tanh_b[l] = _tanh_small(x_b[l])
+                for l in range(lo, hi):                                                   # the others: libm's way
+                    if tanh_a[l] != tanh_a[l]:
+                        tanh_a[l] = _tanh(x_a[l])
+                    if tanh_b[l] != tanh_b[l]:
+                        tanh_b[l] = _tanh(x_b[l])
+                for l in range(lo, hi):
+                    u_r = -varpi_w[l] * tanh_a[l] - epsN_l[l] * tanh_b[l]                          # (42)
+                    u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                     # (40)
+            # == ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
+            # clipped, a fault holds both valves at u_o (u = 0, abort).  Straight-line over the lanes, a lane
+            # that has stopped keeps its values (selects, not branches: vectorised).
+            L = u.shape[0]
+            G = L // S
+            for g in range(G):
+                lo = g * S
+                hi = lo + S
+                u_o, v_min, v_max, max_step, delta_u = P[_U_O, g], P[_V_MIN, g], P[_V_MAX, g], P[_MAX_STEP, g], P[_DELTA_U, g]
+                for l in range(lo, hi):
+                    r = running[l]
+                    f = fault[l]
+                    ul_prev = last_l[l]
+                    ur_prev = last_r[l]
+                    u_l = u[l]
+                    want_l = u_o + delta_u * u_l                                          # (1)
+                    want_r = u_o - delta_u * u_l
+                    ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
+                    ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
+                    if max_step != 0.0:
+                        lo_ = ul_prev - max_step
+                        hi_ = ul_prev + max_step
+                        ul = lo_ if ul < lo_ else (hi_ if ul > hi_ else ul)
+                        lo_ = ur_prev - max_step
+                        hi_ = ur_prev + max_step
+                        ur = lo_ if ur < lo_ else (hi_ if ur > hi_ else ur)
+                    valves = r & (not f)
+                    saturated[l] += 1 if valves & ((ul != want_l) | (ur != want_r)) else 0
+                    ul = ul if valves else u_o
+                    ur = ur if valves else u_o
+                    last_l[l] = ul if valves else ul_prev
+                    last_r[l] = ur if valves else ur_prev
+                    u_left[l] = ul
+                    u_right[l] = ur
+                    status[l] = ABORTED if r & f else status[l]
+                    fault_eps1[l] = abs(eps1_l[l]) if r & f else fault_eps1[l]
+            # == sample i into the metrics (trial_metrics of the record, selects over the lanes); a lane
+            # stops at a fault or at the last sample.  Then an arm's one end: a seed whose joint ended its
+            # trial (aborted here, or diverged at the period before) stops all its other joints here, STOPPED.
+            L = x1.shape[0]
+            G = L // S
+            tail = i == x1d.shape[1] - 1
+            for g in range(G):
+                lo = g * S
+                hi = lo + S
+                x1di = x1d[g, i]
+                x2di = x2d[g, i]
+                h1i = h1[g, i]
+                late_i = late[g, i]
+                for l in range(lo, hi):
+                    r = running[l]
+                    f = fault[l]
+                    u_l = u[l]
+                    xa = x1[l]
+                    e1 = xa - x1di
+                    a = abs(e1 - e1_0[l] * h1i)                                           # make_trace's eps1
+                    nan_J[l] = nan_J[l] | (r & (a != a))
+                    J[l] = a if r & (a > J[l]) else J[l]
+                    if late_i:
+                        a = abs(e1)
+                        nan_e1[l] = nan_e1[l] | (r & (a != a))
+                        max_e1[l] = a if r & (a > max_e1[l]) else max_e1[l]
+                        sum_e1_sq[l] += e1 * e1 if r else 0.0
+                        n_late[l] += 1 if r else 0
+                        a = abs(x2[l] - x2di)
+                        nan_e2[l] = nan_e2[l] | (r & (a != a))
+                        max_e2[l] = a if r & (a > max_e2[l]) else max_e2[l]
+                    a = abs(u_l)
+                    nan_u[l] = nan_u[l] | (r & (a != a))
+                    max_u[l] = a if r & (a > max_u[l]) else max_u[l]
+                    if i > 0:
+                        tv_u[l] += abs(u_l - u_prev[l]) if r else 0.0
+                    u_prev[l] = u_l if r else u_prev[l]
+                    ran[l] = i + 1 if r else ran[l]
+                    running[l] = r & (not f) & (not tail)
+            if G > 1:
+                for s in range(S):
+                    ended = False
+                    for g in range(G):
+                        c = status[g * S + s]
+                        ended = ended | (c == ABORTED) | (c == DIVERGED)
+                    if ended:
+                        for g in range(G):
+                            l = g * S + s
+                            status[l] = STOPPED if status[l] == OK else status[l]
+                            running[l] = False
+            for t in range(traced):
+                l = t * S
+                if ran[l] == i + 1:
+                    trace[t, 0, i] = x1[l]
+                    trace[t, 1, i] = x2[l]
+                    trace[t, 2, i] = u[l]
+                    trace[t, 3, i] = u_left[l]
+                    trace[t, 4, i] = u_right[l]
+        if plant and i < n - 1:
+            # == PlantSimulator.step over [t_i, t_i+1] (plant_stage's docstring)
+            L = x1.shape[0]
+            G = L // S
+            if i % SIN_REFRESH == 0:
                 for l in range(L):
-                    e = _clip(eta[i, j, l], p.eta_bar) + gamma_1_s[l] * psi[j, l]
-                    eta_new[i, j, l] = e
-                    eta_psi[l] += e * psi[j, l]
-            if p.rim and i < p.i_delta:
-                # -- barrier_rim's initial-error term (up to t_delta): theta_k = sat(theta_k') + gamma_4 s z,
-                # z = (h1, h2, h3) e1(0), into theta_new; theta_k^T z is added to eta_k^T psi.
-                for l in range(L):
-                    theta_z[l] = 0.0
-                for j in range(3):
-                    hz = h1[i] if j == 0 else (h2[i] if j == 1 else h3[i])
-                    for l in range(L):
-                        z = hz * e1_0[l]
-                        g4s = p.gamma_4 * s_l[l]
-                        th = _clip(theta[i, j, l], p.theta_bar) + g4s * z
-                        theta_new[i, j, l] = th
-                        theta_z[l] = theta_z[l] + th * z
-                for l in range(L):
-                    eta_psi[l] = eta_psi[l] + theta_z[l]
-            # -- u from eps1, s and eta_k^T psi: (41), varpi_k (44) and epsN_k (45) into varpi_new and
-            # epsN_new, the robust term (42), u = u_i + u_r (40), u = 0 where the guard aborts.
-            for l in range(L):
-                eps1 = eps1_l[l]
-                s = s_l[l]
-                den = b2 - eps1 * eps1
-                u_i = -b2 * eps1 / (den * den) - p.lambda_s * s - eta_psi[l]                  # (41)
-                w = x1[l] * x1[l] * u_i
-                vp = _clip(varpi[i, l], p.varpi_bar) + p.gamma_2 * s * w                      # (44)
-                en = _clip(epsN[i, l], p.epsN_bar) + p.gamma_3 * abs(s)                       # (45)
-                varpi_new[i, l] = vp
-                epsN_new[i, l] = en
-                vw = vp * w
-                s_ups = s * ups
-                u_i_l[l] = u_i
-                varpi_w[l] = vw
-                epsN_l[l] = en
-                x_a[l] = s_ups * vw
-                x_b[l] = s_ups * en
-            for l in range(L):                                                    # (42)'s tanh, small |x|
-                tanh_a[l] = _tanh_small(x_a[l])
-                tanh_b[l] = _tanh_small(x_b[l])
-            for l in range(L):                                                    # the others: libm's way
-                if tanh_a[l] != tanh_a[l]:
-                    tanh_a[l] = _tanh(x_a[l])
-                if tanh_b[l] != tanh_b[l]:
-                    tanh_b[l] = _tanh(x_b[l])
-            for l in range(L):
-                u_r = -varpi_w[l] * tanh_a[l] - epsN_l[l] * tanh_b[l]                         # (42)
-                u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                    # (40)
-        # -- ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
-        # clipped, a fault holds both valves at u_o (u = 0, abort); then sample i into the metrics
-        # (trial_metrics), and a lane stops at a fault or at the last sample.  Straight-line over the lanes, a
-        # lane that has stopped keeps its values (selects, not branches: vectorised).
-        x1di = x1d[i]
-        x2di = x2d[i]
-        h1i = h1[i]
-        late_i = late[i]
-        tail = i == n - 1
-        u_o, v_min, v_max, max_step = p.u_o, p.v_min, p.v_max, p.max_step
-        for l in range(L):
-            r = running[l]
-            f = fault[l]
-            ul_prev = last_l[l]
-            ur_prev = last_r[l]
-            u_l = u[l]
-            want_l = u_o + p.delta_u * u_l                                    # (1)
-            want_r = u_o - p.delta_u * u_l
-            ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
-            ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
-            if max_step != 0.0:
-                lo = ul_prev - max_step
-                hi = ul_prev + max_step
-                ul = lo if ul < lo else (hi if ul > hi else ul)
-                lo = ur_prev - max_step
-                hi = ur_prev + max_step
-                ur = lo if ur < lo else (hi if ur > hi else ur)
-            valves = r & (not f)
-            saturated[l] += 1 if valves & ((ul != want_l) | (ur != want_r)) else 0
-            ul = ul if valves else u_o
-            ur = ur if valves else u_o
-            last_l[l] = ul if valves else ul_prev
-            last_r[l] = ur if valves else ur_prev
-            u_left[l] = ul
-            u_right[l] = ur
-            status[l] = ABORTED if r & f else status[l]
-            fault_eps1[l] = abs(eps1_l[l]) if r & f else fault_eps1[l]
-            # the record of sample i into the metrics
-            xa = x1[l]
-            e1 = xa - x1di
-            a = abs(e1 - e1_0[l] * h1i)                                       # make_trace's eps1
-            nan_J[l] = nan_J[l] | (r & (a != a))
-            J[l] = a if r & (a > J[l]) else J[l]
-            if late_i:
-                a = abs(e1)
-                nan_e1[l] = nan_e1[l] | (r & (a != a))
-                max_e1[l] = a if r & (a > max_e1[l]) else max_e1[l]
-                sum_e1_sq[l] += e1 * e1 if r else 0.0
-                n_late[l] += 1 if r else 0
-                a = abs(x2[l] - x2di)
-                nan_e2[l] = nan_e2[l] | (r & (a != a))
-                max_e2[l] = a if r & (a > max_e2[l]) else max_e2[l]
-            a = abs(u_l)
-            nan_u[l] = nan_u[l] | (r & (a != a))
-            max_u[l] = a if r & (a > max_u[l]) else max_u[l]
-            if i > 0:
-                tv_u[l] += abs(u_l - u_prev[l]) if r else 0.0
-            u_prev[l] = u_l if r else u_prev[l]
-            ran[l] = i + 1 if r else ran[l]
-            running[l] = r & (not f) & (not tail)
-        if record and ran[0] == i + 1:
-            trace[0, i] = x1[0]
-            trace[1, i] = x2[0]
-            trace[2, i] = u[0]
-            trace[3, i] = u_left[0]
-            trace[4, i] = u_right[0]
-        if i == n - 1:
-            break
-        # -- PlantSimulator.step over [t_i, t_i+1] with the voltages held (ZOH): RK4 on every lane at once
-        # (straight-line code, vectorised); a lane whose stage offsets exceed SMALL_ANGLE is stepped again by
-        # _plant_step, which takes libm's sin there.  A lane beyond the state limits (or NaN) diverged.
-        for l in range(L):
-            A = p.kF * (u_left[l] - u_right[l])
-            B_l[l] = p.kF * (u_left[l] + u_right[l]) * p.q1
-            C_l[l] = A * p.q0 + p.a_rand * rand[l, i]
-            Aq2_l[l] = A * p.q2
-            th_l[l] = x1[l]
-            om_l[l] = x2[l]
-            sn_l[l] = sin_x1[l]
-            cs_l[l] = cos_x1[l]
-            far[l] = False
-        for _ in range(p.substeps):
-            for l in range(L):
-                th_, om, sn_, cs_, big = _rk4_substep(p, th_l[l], om_l[l], sn_l[l], cs_l[l], B_l[l], C_l[l],
-                                                      Aq2_l[l], h, hh, h6, False)
-                th_l[l] = th_
-                om_l[l] = om
-                sn_l[l] = sn_
-                cs_l[l] = cs_
-                far[l] = far[l] | big
-        for l in range(L):
-            if not running[l]:
-                continue
-            if far[l]:
-                th_, om, sn_, cs_ = _plant_step(p, x1[l], x2[l], sin_x1[l], cos_x1[l], B_l[l], C_l[l], Aq2_l[l],
-                                                h, hh, h6)
-            else:
-                th_, om, sn_, cs_ = th_l[l], om_l[l], sn_l[l], cs_l[l]
-            x1[l] = th_
-            x2[l] = om
-            sin_x1[l] = sn_
-            cos_x1[l] = cs_
-            if not (-p.angle <= th_ <= p.angle and -p.velocity <= om <= p.velocity):   # false for NaN too
-                status[l] = DIVERGED
-                running[l] = False
-    for l in range(L):
+                    sin_x1[l] = math.sin(x1[l])
+                    cos_x1[l] = math.cos(x1[l])
+            for g in range(G):
+                lo = g * S
+                hi = lo + S
+                kF, q0, q1, q2, a_rand = P[_KF, g], P[_Q0, g], P[_Q1, g], P[_Q2, g], P[_A_RAND, g]
+                damp, a_sin, a_sgn, substeps = P[_DAMP, g], P[_A_SIN, g], P[_A_SGN, g], int(P[_SUBSTEPS, g])
+                h = P[_DT, g] / substeps
+                hh = 0.5 * h
+                h6 = h / 6.0
+                for l in range(lo, hi):
+                    A = kF * (u_left[l] - u_right[l])
+                    B_l[l] = kF * (u_left[l] + u_right[l]) * q1
+                    C_l[l] = A * q0 + a_rand * rand[l, i]
+                    Aq2_l[l] = A * q2
+                    th_l[l] = x1[l]
+                    om_l[l] = x2[l]
+                    sn_l[l] = sin_x1[l]
+                    cs_l[l] = cos_x1[l]
+                    far[l] = False
+                if coupled:
+                    # the held coupling, pam_core.arm: tau = - sum over the neighbours n of
+                    # [k_c (x1 - x1_n) + d_c (x2 - x2_n)], theta'' gains tau / J
+                    inertia = P[_INERTIA, g]
+                    for l in range(lo, hi):
+                        tau = 0.0
+                        if g > 0:
+                            tau -= k_c * (x1[l] - x1[l - S]) + d_c * (x2[l] - x2[l - S])
+                        if g < G - 1:
+                            tau -= k_c * (x1[l] - x1[l + S]) + d_c * (x2[l] - x2[l + S])
+                        C_l[l] = C_l[l] + tau / inertia
+                for _ in range(substeps):
+                    for l in range(lo, hi):
+                        th_, om, sn_, cs_, big = _rk4_substep(damp, a_sin, a_sgn, th_l[l], om_l[l], sn_l[l], cs_l[l],
+                                                              B_l[l], C_l[l], Aq2_l[l], h, hh, h6, False)
+                        th_l[l] = th_
+                        om_l[l] = om
+                        sn_l[l] = sn_
+                        cs_l[l] = cs_
+                        far[l] = far[l] | big
+                angle, velocity = P[_ANGLE, g], P[_VELOCITY, g]
+                for l in range(lo, hi):
+                    if not running[l]:
+                        continue
+                    if far[l]:
+                        th_, om, sn_, cs_ = _plant_step(damp, a_sin, a_sgn, substeps, x1[l], x2[l], sin_x1[l], cos_x1[l],
+                                                        B_l[l], C_l[l], Aq2_l[l], h, hh, h6)
+                    else:
+                        th_, om, sn_, cs_ = th_l[l], om_l[l], sn_l[l], cs_l[l]
+                    x1[l] = th_
+                    x2[l] = om
+                    sin_x1[l] = sn_
+                    cos_x1[l] = cs_
+                    if not (-angle <= th_ <= angle and -velocity <= om <= velocity):         # false for NaN too
+                        status[l] = DIVERGED
+                        running[l] = False
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _finish(res, x1, x2, status, saturated, ran, fault_eps1, J, max_e1, max_e2, max_u, sum_e1_sq, n_late, tv_u,
+            nan_J, nan_e1, nan_e2, nan_u):
+    for l in range(x1.shape[0]):
         res.J[l] = np.nan if nan_J[l] else J[l]
         res.max_e1[l] = np.nan if nan_e1[l] else max_e1[l]
         res.rms_e1[l] = math.sqrt(sum_e1_sq[l] / n_late[l]) if n_late[l] > 0 else np.nan
@@ -479,3 +595,73 @@ def trial_kernel(k, p, x1_0, rand, tables, rbf, learned, new, res):
         res.status[l] = status[l]
         res.saturated[l] = saturated[l]
         res.ran[l] = ran[l]
+
+
+# -- the record-taking entries: a caller that runs one sample at a time (the ILC node) holds a LaneState
+# and calls begin_lanes at the trial's start, sample_stage at every sample (and plant_stage, to simulate),
+# finish_lanes at its end.
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def begin_lanes(P, lay, tables, x1_0, st):
+    """The lanes' state ``st`` (LaneState) at the start of a trial from x1(0) of every lane: x2 = 0,
+    e1(0) (28), the valves at u_o, the PID's integral 0, every lane running, the metrics empty."""
+    _begin(P, lay.per_joint, tables.x1d, x1_0, st.x1, st.x2, st.sin_x1, st.cos_x1, st.e1_0, st.last_l, st.last_r,
+           st.integral, st.running, st.status, st.saturated, st.ran, st.fault_eps1, st.fault, st.u)
+    _begin_metrics(st.J, st.max_e1, st.max_e2, st.max_u, st.sum_e1_sq, st.n_late, st.tv_u, st.u_prev, st.nan_J,
+                   st.nan_e1, st.nan_e2, st.nan_u)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def sample_stage(k, i, P, lay, tables, rbf, learned, new, st, x1, x2):
+    """Sample i of trial k on every lane, given the measured state (x1, x2) of each (arrays over the
+    lanes, copied into ``st.x1``, ``st.x2``): the law ((77), or (29)-(46) with barrier_rim's theta),
+    this sample's memories into ``new``, ValveStage.apply (1) into ``st.u_left``, ``st.u_right`` (u in
+    ``st.u``), sample i into the metrics (trial_metrics) and the lanes' state ``st``: a lane stops at a
+    guard fault (u = 0, valves at u_o) or at the last sample; in an arm, a seed whose joint ended its
+    trial stops its other joints (STOPPED).  A lane that has stopped keeps its values: its valves at u_o."""
+    for l in range(x1.shape[0]):
+        st.x1[l] = x1[l]
+        st.x2[l] = x2[l]
+    _samples(k, i, i + 1, True, False, P, lay, tables, rbf, learned, new, st, np.zeros((1, 1)),
+             np.zeros((1, 5, 0)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def plant_stage(i, P, lay, tables, rbf, learned, new, st, rand):
+    """PlantSimulator.step over [t_i, t_i+1] on every running lane of ``st`` (its x1, x2, sin and cos of
+    x1), the voltages ``st.u_left``, ``st.u_right`` held (ZOH), ``rand`` (lanes, n - 1) the rand_1 draws;
+    an arm's coupling torque (``lay``: k_c, d_c between joints g -+ 1 of the same seed) at the sampled
+    state of t_i, held over the period as PlantSimulator.step's ``held_acceleration``.  RK4 on every
+    lane at once (straight-line code, vectorised); a lane whose stage offsets exceed SMALL_ANGLE is
+    stepped again by _plant_step, which takes libm's sin there; sin and cos of x1 from libm every
+    SIN_REFRESH samples.  A lane beyond the state limits (or NaN) diverged: it stops.  (``tables``,
+    ``rbf``, ``learned``, ``new`` are sample_stage's: the plant reads none of them.)"""
+    _samples(0, i, i + 1, False, True, P, lay, tables, rbf, learned, new, st, rand, np.zeros((1, 5, 0)))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def finish_lanes(st, res):
+    """The lanes' state at the end of a trial into ``res`` (LaneResults; its trace is the caller's)."""
+    _finish(res, st.x1, st.x2, st.status, st.saturated, st.ran, st.fault_eps1, st.J, st.max_e1, st.max_e2,
+            st.max_u, st.sum_e1_sq, st.n_late, st.tv_u, st.nan_J, st.nan_e1, st.nan_e2, st.nan_u)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def trial_kernel(k, P, lay, x1_0, rand, tables, rbf, learned, new, st, res):
+    """Trial k on every lane: ``P`` the joints' parameters ((fields, joints), PARAM_FIELDS), ``lay`` the
+    lanes' layout (LaneLayout: lane l is joint l // lay.per_joint), ``x1_0`` the lanes' x1(0), ``rand``
+    (lanes, n - 1) their rand_1 draws, ``tables`` what each sample reads per joint (SampleTables),
+    ``rbf`` the joints' RBF layers (RbfLayer), ``learned`` the memories (Memories), ``st`` the lanes'
+    state (LaneState, begun here), ``res`` (LaneResults) what the trial gives.  This trial's memories
+    go to ``new`` (the same shapes; theta up to t_delta) on every sample a lane computed; which lanes
+    keep them is the caller's (a trial that ran whole, end_trial).  ``res.trace`` (joints traced, 5, n
+    or 0) gets x1, x2, u, u_l, u_r of seed 0's lane of each of the first joints when it has n columns.
+
+    The lanes advance together, sample by sample: sample_stage's stages (the law, the valves and the
+    metrics of sample i on every lane), then plant_stage's (one control period of every lane's
+    plant).  A lane's trial is one long chain of dependent operations and the lanes' chains are
+    independent, so the core overlaps them (and vectorises the simple stages)."""
+    begin_lanes(P, lay, tables, x1_0, st)
+    _samples(k, 0, tables.x1d.shape[1], True, True, P, lay, tables, rbf, learned, new, st, rand, res.trace)
+    finish_lanes(st, res)
