@@ -260,6 +260,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
     eta, varpi, epsN, theta = learned.eta, learned.varpi, learned.epsN, learned.theta
     eta_new, varpi_new, epsN_new, theta_new = new.eta, new.varpi, new.epsN, new.theta
     k_c, d_c, coupled = lay.k_c, lay.d_c, lay.coupled
+    held = np.zeros(st.x1.shape[0] if coupled and plant else 0)       # the coupling's tau / J of every lane
     traced = trace.shape[0] if trace.shape[2] == n else 0
     x1, x2, sin_x1, cos_x1 = st.x1, st.x2, st.sin_x1, st.cos_x1
     e1_0, last_l, last_r, integral, running, status = st.e1_0, st.last_l, st.last_r, st.integral, st.running, st.status
@@ -523,6 +524,19 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                 for l in range(L):
                     sin_x1[l] = math.sin(x1[l])
                     cos_x1[l] = math.cos(x1[l])
+            if coupled:
+                # the held coupling, pam_core.arm: every joint's torque at the sampled state of t_i, before
+                # any joint steps: tau = - sum over the neighbours n of [k_c (x1 - x1_n) + d_c (x2 - x2_n)],
+                # theta'' gains tau / J
+                for g in range(G):
+                    inertia = P[_INERTIA, g]
+                    for l in range(g * S, g * S + S):
+                        tau = 0.0
+                        if g > 0:
+                            tau -= k_c * (x1[l] - x1[l - S]) + d_c * (x2[l] - x2[l - S])
+                        if g < G - 1:
+                            tau -= k_c * (x1[l] - x1[l + S]) + d_c * (x2[l] - x2[l + S])
+                        held[l] = tau / inertia
             for g in range(G):
                 lo = g * S
                 hi = lo + S
@@ -542,16 +556,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     cs_l[l] = cos_x1[l]
                     far[l] = False
                 if coupled:
-                    # the held coupling, pam_core.arm: tau = - sum over the neighbours n of
-                    # [k_c (x1 - x1_n) + d_c (x2 - x2_n)], theta'' gains tau / J
-                    inertia = P[_INERTIA, g]
                     for l in range(lo, hi):
-                        tau = 0.0
-                        if g > 0:
-                            tau -= k_c * (x1[l] - x1[l - S]) + d_c * (x2[l] - x2[l - S])
-                        if g < G - 1:
-                            tau -= k_c * (x1[l] - x1[l + S]) + d_c * (x2[l] - x2[l + S])
-                        C_l[l] = C_l[l] + tau / inertia
+                        C_l[l] = C_l[l] + held[l]
                 for _ in range(substeps):
                     for l in range(lo, hi):
                         th_, om, sn_, cs_, big = _rk4_substep(damp, a_sin, a_sgn, th_l[l], om_l[l], sn_l[l], cs_l[l],
