@@ -27,7 +27,6 @@ refused in one line (:func:`check_laws`).
 from __future__ import annotations
 
 import math
-import types
 
 import numpy as np
 
@@ -176,7 +175,7 @@ class CompiledArmRunner(ArmTrialRunner):
 
     def _fixed(self, g: int, ctrl, valves, limits) -> None:
         """Joint g's row of P: pam_offline.kernel.KernelLanes' parameters, from the same core objects."""
-        from pam_offline.kernel import KernelLanes
+        from pam_offline.kernel import _progression
 
         j, p = jit(), ctrl.params
         row = self.P[g]
@@ -194,7 +193,7 @@ class CompiledArmRunner(ArmTrialRunner):
         row[j.I_DELTA], row[j.M] = ctrl._i_delta, ctrl.rbf.m
         abc = tuple(np.array(v, dtype=float) for v in (ctrl.rbf.a, ctrl.rbf.b1, ctrl.rbf.b2))
         row[j.P_COLUMNS:] = np.column_stack(abc).ravel()
-        self.rbf_step[g] = KernelLanes._progression(types.SimpleNamespace(rbf_abc=abc))
+        self.rbf_step[g] = _progression(abc)
         row[j.B1_STEP], row[j.B2_STEP] = self.rbf_step[g] or (0.0, 0.0)
 
     # -- trial start ------------------------------------------------------------------------------

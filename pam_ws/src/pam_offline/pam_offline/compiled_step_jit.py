@@ -21,7 +21,6 @@ the PID integral, the metrics accumulated as the kernel accumulates them, its ou
 scratch.  They are views of one buffer (:func:`layout`, :func:`views`).
 """
 import math
-from typing import NamedTuple
 
 from pam_offline import kernel_jit  # noqa: F401  (sets NUMBA_CACHE_DIR and numba's start-up before numba loads)
 from pam_offline.kernel_jit import SIN_REFRESH, _clip, _exp, _plant_step, _tanh, _tanh_small
@@ -45,14 +44,6 @@ X1D, X2D, H1, H2, LATE, TAB_ROWS = range(6)
 PP_KF, PP_Q0, PP_Q1, PP_Q2, PP_DAMP, PP_A_SIN, PP_A_SGN, PP_A_RAND, PP_SUBSTEPS, PP_STOP, PP_INERTIA, PP_COLUMNS = range(12)
 # plant_period's X columns: the state and the sin and cos of x1 the kernel carries
 X_X1, X_X2, X_SIN, X_COS = range(4)
-
-
-class PlantLane(NamedTuple):
-    """What kernel_jit's RK4 substep reads of its parameters (KernelParams' fields of the plant)."""
-    substeps: int
-    damp: float
-    a_sin: float
-    a_sgn: float
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -305,9 +296,8 @@ def plant_period(buf, J, periods, i, dt, k_c, d_c):
             Aq2 = A * PP[g, PP_Q2]
             substeps = int(PP[g, PP_SUBSTEPS])
             h = dt / substeps
-            lane = PlantLane(substeps, PP[g, PP_DAMP], PP[g, PP_A_SIN], PP[g, PP_A_SGN])
-            th, om, sn, cs = _plant_step(lane, X[g, X_X1], X[g, X_X2], X[g, X_SIN], X[g, X_COS], B, C, Aq2,
-                                         h, 0.5 * h, h / 6.0)
+            th, om, sn, cs = _plant_step(PP[g, PP_DAMP], PP[g, PP_A_SIN], PP[g, PP_A_SGN], substeps, X[g, X_X1],
+                                         X[g, X_X2], X[g, X_SIN], X[g, X_COS], B, C, Aq2, h, 0.5 * h, h / 6.0)
             X[g, X_X1] = th
             X[g, X_X2] = om
             X[g, X_SIN] = sn
