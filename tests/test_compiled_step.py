@@ -24,7 +24,7 @@ from pam_core.plant.simulator import PlantSimulator
 from pam_core.reference.arm_references import ArmSamples
 from pam_core.trial_lifecycle import status_record
 from pam_offline.compiled_step import COMPILED_CONTROLLERS, CompiledJointRunner, CompiledPlant
-from pam_offline.kernel import run_kernel_experiment
+from pam_offline.kernel import KernelArm, kernel_joint, run_kernel_experiment
 from pam_offline.runner import run_experiment
 from test_arm_controller_side import NODE, LockstepArm, short_arm
 from test_kernel import assert_same_trials, short
@@ -201,6 +201,34 @@ def test_the_arm_on_the_compiled_step_and_plant_equals_the_exact_arm_to_1e9(tmp_
     for a, b in zip(side.ctrl, offline.ctrls):
         assert all(np.allclose(a.memory()[n], b.memory()[n], rtol=1e-9, atol=1e-12) for n in b.memory())
     assert len({round(e["J"], 9) for e in got["joints"]}) == 4
+
+
+def kernel_arm_entries(cfg, trials=None) -> list:
+    """Each trial's lone-joint entries of the arm ``cfg`` on pam_offline's compiled kernel (KernelArm: one
+    seed, a lane per joint, the arm's coupling and one end)."""
+    arm, spec = cfg.arm(), cfg.spec
+    joints = [kernel_joint(j.controller, j.controller_params, spec,
+                           PlantSimulator(j.plant, j.disturbance, dt=spec.dt, substeps=j.substeps, seeds=[cfg.seed],
+                                          x1_0_base=j.start_pose_rad, x1_0_spread=j.x1_0_spread, stream=g),
+                           ValveStage(j.plant.u_o, j.plant.delta_u, j.valves, spec.dt), j.limits, j.trajectories)
+              for g, j in enumerate(arm.joints)]
+    kernel = KernelArm(joints, arm.coupling, names=arm.names)
+    out = []
+    for k in range(cfg.trials if trials is None else trials):
+        res, x1_0, refs = kernel.trial(k)
+        out.append(kernel.entries(k, refs, x1_0, res))
+    return out
+
+
+def test_the_arm_on_the_compiled_step_and_plant_equals_the_kernels_arm_bit_for_bit(tmp_path):
+    cfg = short_arm(tmp_path)
+    side = arm_side(cfg, compiled_step)
+    run = CompiledLockstepArm(cfg, side)
+    got = [run.trial(k).entry for k in range(3)]
+    for k, want in enumerate(kernel_arm_entries(cfg, 3)):
+        assert got[k]["status"] == "ok"
+        for mine, theirs in zip(got[k]["joints"], want):
+            assert same({key: mine[key] for key in theirs}, theirs), (k, mine["joint"])
 
 
 def test_a_joint_beyond_its_limits_ends_the_compiled_arm_trial_as_it_ends_the_exact_one(tmp_path):

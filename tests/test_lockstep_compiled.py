@@ -1,8 +1,8 @@
 """The three nodes on ``engine=compiled`` (the ILC node's compiled step, the simulated plant's
 compiled plant period) in lockstep give pam_offline's compiled kernel's numbers bit for bit: one
 joint (barrier, pid: every figure of every trial's entry), and the 4-joint arm4 (every figure of
-every joint and the aggregates, against the compiled step and plant driven offline, and the exact
-path's to 1e-9); summary.json says which engine ran."""
+every joint: the kernel's arm, pam_offline.kernel.KernelArm; the aggregates: the compiled step and
+plant driven offline; the exact path's to 1e-9); summary.json says which engine ran."""
 from __future__ import annotations
 
 import json
@@ -19,6 +19,7 @@ from pam_offline.arm_config import load_arm_config
 from pam_offline.compiled_step import CompiledArmRunner, CompiledPlant
 from pam_offline.kernel import run_kernel_experiment
 from test_arm_reference import ARM4, NAMES
+from test_compiled_step import kernel_arm_entries
 from test_kernel import short
 
 pytestmark = pytest.mark.ros
@@ -74,19 +75,21 @@ def compiled_arm_offline(cfg) -> list:
     return entries
 
 
-def test_the_arm4_in_lockstep_on_the_compiled_engine_equals_the_compiled_step_offline_bit_for_bit(tmp_path):
+def test_the_arm4_in_lockstep_on_the_compiled_engine_equals_the_kernels_arm_bit_for_bit(tmp_path):
     config = short_arm4(tmp_path)
     cfg = load_arm_config(config)
     summary = run(cfg, "lockstep", str(tmp_path / "nodes"), quiet=True, record=False, engine="compiled")
     want = compiled_arm_offline(load_arm_config(config))
+    kernel = kernel_arm_entries(load_arm_config(config))
     exact = [load_arm_config(config).arm()]
     exact = [exact[0].run_trial(k).entry() for k in range(2)]
     assert summary["engine"] == "compiled" and [t["k"] for t in summary["trials"]] == [0, 1]
-    for got, w, e in zip(summary["trials"], want, exact):
+    for got, w, e, kj in zip(summary["trials"], want, exact, kernel):
         assert got["status"] == w["status"] == "ok" and [j["joint"] for j in got["joints"]] == list(NAMES)
         assert same({key: got[key] for key in w if key != "joints"}, {k: v for k, v in w.items() if k != "joints"})
-        for g, wj, ej in zip(got["joints"], w["joints"], e["joints"]):
+        for g, wj, ej, kernel_j in zip(got["joints"], w["joints"], e["joints"], kj):
             assert same({key: g[key] for key in wj}, wj), (got["k"], wj["joint"])
+            assert same({key: g[key] for key in kernel_j}, kernel_j), (got["k"], wj["joint"])
             for key, v in ej.items():            # and the exact path's, to the kernel's tolerance
                 if isinstance(v, float) and math.isfinite(v):
                     assert g[key] == pytest.approx(v, rel=1e-9, abs=1e-12), (got["k"], wj["joint"], key)
