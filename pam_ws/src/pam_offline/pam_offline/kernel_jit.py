@@ -27,6 +27,8 @@ if _BLOCKED_BLAS:
     sys.modules[_BLAS] = None
 import numba  # noqa: E402
 
+from pam_offline.kernel import LaneState  # noqa: E402
+
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _sign(v):
@@ -195,6 +197,14 @@ def _plant_step(damp, a_sin, a_sgn, substeps, th_, om, sn_, cs_, B, C, Aq2, h, h
     return th_, om, sn_, cs_
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _block(g, S):
+    """The lanes of joint g, [lo, hi), as unsigned integers: a lane loop over a range of signed bounds
+    indexes with a wraparound check for negative indices (the compiler cannot prove lo >= 0), which
+    keeps the loop from being vectorised."""
+    return np.uint64(g * S), np.uint64(g * S + S)
+
+
 # -- The lanes: lane l is joint l // S of seed l % S (S lanes per joint, joint-major), so that the lanes of
 # a joint are one block, over which each stage's loop runs with that joint's parameters held in scalars.
 # One joint (G = 1) is one block of every lane.
@@ -244,7 +254,7 @@ def _begin_metrics(J, max_e1, max_e2, max_u, sum_e1_sq, n_late, tv_u, u_prev, na
         nan_u[l] = False
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand, trace):
     """Samples i0 .. i1 - 1 of trial k on every lane: with ``law``, the stages of sample_stage at each
     sample (from the state in ``st.x1``, ``st.x2``), with ``plant``, then plant_stage's period (but
@@ -278,8 +288,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             G = L // S
             m = rbf_a.shape[1]
             for g in range(G):
-                lo = g * S
-                hi = lo + S
+                lo, hi = _block(g, S)
                 if P[_PID, g] != 0.0:
                     # -- u of the PID law, (77).
                     x1di = x1d[g, i]
@@ -348,8 +357,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             for g in range(G):
                 if P[_PID, g] != 0.0:
                     continue
-                lo = g * S
-                hi = lo + S
+                lo, hi = _block(g, S)
                 m = psi.shape[0]
                 i_delta = int(P[_I_DELTA, g])
                 # -- eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi.
@@ -384,8 +392,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             for g in range(G):
                 if P[_PID, g] != 0.0:
                     continue
-                lo = g * S
-                hi = lo + S
+                lo, hi = _block(g, S)
                 b_eps = P[_B_EPS, g]
                 ups = P[_MU, g] * (k + 1) * (k + 2)                                       # upsilon, (42)
                 b2 = b_eps * b_eps
@@ -427,8 +434,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             L = u.shape[0]
             G = L // S
             for g in range(G):
-                lo = g * S
-                hi = lo + S
+                lo, hi = _block(g, S)
                 u_o, v_min, v_max, max_step, delta_u = P[_U_O, g], P[_V_MIN, g], P[_V_MAX, g], P[_MAX_STEP, g], P[_DELTA_U, g]
                 for l in range(lo, hi):
                     r = running[l]
@@ -464,8 +470,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             G = L // S
             tail = i == x1d.shape[1] - 1
             for g in range(G):
-                lo = g * S
-                hi = lo + S
+                lo, hi = _block(g, S)
                 x1di = x1d[g, i]
                 x2di = x2d[g, i]
                 h1i = h1[g, i]
@@ -524,8 +529,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     sin_x1[l] = math.sin(x1[l])
                     cos_x1[l] = math.cos(x1[l])
             for g in range(G):
-                lo = g * S
-                hi = lo + S
+                lo, hi = _block(g, S)
                 kF, q0, q1, q2, a_rand = P[_KF, g], P[_Q0, g], P[_Q1, g], P[_Q2, g], P[_A_RAND, g]
                 damp, a_sin, a_sgn, substeps = P[_DAMP, g], P[_A_SIN, g], P[_A_SGN, g], int(P[_SUBSTEPS, g])
                 h = P[_DT, g] / substeps
@@ -545,7 +549,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     # the held coupling, pam_core.arm: tau = - sum over the neighbours n of
                     # [k_c (x1 - x1_n) + d_c (x2 - x2_n)], theta'' gains tau / J
                     inertia = P[_INERTIA, g]
-                    for l in range(lo, hi):
+                    for s in range(S):
+                        l = g * S + s
                         tau = 0.0
                         if g > 0:
                             tau -= k_c * (x1[l] - x1[l - S]) + d_c * (x2[l] - x2[l - S])
@@ -662,6 +667,18 @@ def trial_kernel(k, P, lay, x1_0, rand, tables, rbf, learned, new, st, res):
     metrics of sample i on every lane), then plant_stage's (one control period of every lane's
     plant).  A lane's trial is one long chain of dependent operations and the lanes' chains are
     independent, so the core overlaps them (and vectorises the simple stages)."""
-    begin_lanes(P, lay, tables, x1_0, st)
-    _samples(k, 0, tables.x1d.shape[1], True, True, P, lay, tables, rbf, learned, new, st, rand, res.trace)
-    finish_lanes(st, res)
+    L = x1_0.shape[0]
+    m = rbf.a.shape[1]
+    f, b, c = np.float64, np.bool_, np.int64
+    own = LaneState(np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L),
+                    np.empty(L), np.empty(L, b), np.empty(L, c), np.empty(L, c), np.empty(L, c), np.empty(L),
+                    np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L, c), np.empty(L),
+                    np.empty(L), np.empty(L, b), np.empty(L, b), np.empty(L, b), np.empty(L, b),
+                    np.empty(L), np.empty(L), np.empty(L), np.empty(L, b),
+                    np.empty(L), np.empty(L), np.empty((m, L)), np.empty(L), np.empty(L), np.zeros(L, b),
+                    np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L),
+                    np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L),
+                    np.empty(L), np.empty(L), np.empty(L), np.zeros(L, b))
+    begin_lanes(P, lay, tables, x1_0, own)
+    _samples(k, 0, tables.x1d.shape[1], True, True, P, lay, tables, rbf, learned, new, own, rand, res.trace)
+    finish_lanes(own, res)
