@@ -258,11 +258,13 @@ def test_the_one_joint_tools_refuse_an_arm_of_several_joints(tmp_path):
         load_config(path)
 
 
-def test_pam_offline_refuses_compare_and_the_kernel_for_an_arm(tmp_path, capsys):
+def test_pam_offline_refuses_compare_for_an_arm_and_the_kernel_for_a_joint_law_it_does_not_cover(tmp_path, capsys):
     path = _write(tmp_path, "arm.yaml", THREE_JOINTS)
-    for extra in (["--compare"], ["--engine", "kernel"]):
-        assert cli.main(["--config", path, "--quiet", *extra]) == 2
-        assert "not for an arm of 3 joints" in capsys.readouterr().err
+    assert cli.main(["--config", path, "--quiet", "--compare"]) == 2
+    assert "not for an arm of 3 joints" in capsys.readouterr().err
+    pd = _write(tmp_path, "pd.yaml", THREE_JOINTS.replace("{name: upper_arm,", "{name: upper_arm, controller: {name: pd_ilc},"))
+    assert cli.main(["--config", pd, "--quiet", "--engine", "kernel"]) == 2
+    assert "an arm of 3 joints" in capsys.readouterr().err
 
 
 # -- the shipped 4-joint arm ------------------------------------------------------------------------
@@ -272,7 +274,7 @@ def test_pam_offline_runs_the_installed_arm4_and_writes_each_joints_entry_and_tr
     printed = capfd.readouterr().out
     assert "J per joint (mrad): shoulder" in printed and "== barrier: 2/2 trials completed" in printed
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["joints"] == ["shoulder", "upper_arm", "elbow", "wrist"] and summary["engine"] == "exact"
+    assert summary["joints"] == ["shoulder", "upper_arm", "elbow", "wrist"] and summary["engine"] == "kernel"
     for t in summary["trials"]:
         assert [e["joint"] for e in t["joints"]] == summary["joints"]
         assert t["J"] == max(e["J"] for e in t["joints"])

@@ -44,7 +44,7 @@ def experiment_and_offline(tmp_path_factory):
     done = run("pam_experiment", "--config", config, "--mode", "lockstep", "--out", node_out, "--no-record",
                timeout=240.0)
     assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-3000:]
-    off = run("pam_offline", "--config", config, "--out", offline_out, timeout=120.0)
+    off = run("pam_offline", "--config", config, "--engine", "exact", "--out", offline_out, timeout=120.0)
     assert off.returncode == 0, off.stderr[-2000:]
     return node_out, offline_out
 

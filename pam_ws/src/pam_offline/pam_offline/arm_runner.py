@@ -1,8 +1,9 @@
 """An arm's trials, no ROS: pam_core.arm.Arm (one TrialRunner per joint, in lockstep, over the
-joints' simulators) trial after trial, and its results folder (docs/arm.md):
+joints' simulators) trial after trial, or the compiled kernel's lanes of its joints
+(pam_offline.kernel.KernelArm, ``engine="kernel"``), and its results folder (docs/arm.md):
 
     OUT/summary.json                      the arm's: a lone joint's header with ``joints`` (the names)
-                                          and ``engine`` ("exact"), per trial the arm's entry
+                                          and ``engine`` ("exact" or "kernel"), per trial the arm's entry
                                           (pam_core.arm.ArmTrialRecord.entry)
     OUT/joints/<joint>/summary.json       that joint's, in a lone joint's layout (its own config,
                                           its entries), so that pam_report reads it as one
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from pam_offline.arm_config import ArmConfig
 from pam_offline.runner import stop_on_write_failure, summary_header, write_summary, write_trace
@@ -58,29 +59,66 @@ def write_joint_summaries(out_dir: str, cfg: ArmConfig, summary: dict) -> None:
         write_summary(joint_folder(out_dir, name), joint_summary)
 
 
-def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format: str = "npz", progress=None,
-                       keep_records: bool = False):
-    """cfg.trials trials of the arm.  Writes the results folder of the module docstring when
-    ``out_dir``.  Returns (the arm's summary, the Arm, its trial records when ``keep_records``)."""
+def with_run(cfg: ArmConfig, seed: int, trials: int) -> ArmConfig:
+    """The arm of one run: every joint on ``seed`` for ``trials`` trials (what pam_offline's
+    --seed and --trials set)."""
+    return ArmConfig(list(cfg.names), [replace(c, seed=int(seed), trials=int(trials)) for c in cfg.joints],
+                     cfg.coupling)
+
+
+def _exact_trials(cfg: ArmConfig, record: bool):
+    """Each trial of the arm on the exact path: (the arm's entry, each joint's trace, the record)."""
     arm = cfg.arm()
-    summary = arm_summary_header(cfg)
-    records = []
-    t0 = time.perf_counter()
+    yield arm
     for k in range(cfg.trials):
         rec = arm.run_trial(k)
+        yield rec.entry(), [joint.trace for joint in rec.joints], rec
+
+
+def _kernel_trials(cfg: ArmConfig, record: bool):
+    """Each trial of the arm on the kernel (one seed's lanes, a lane per joint): (the arm's entry,
+    each joint's trace when ``record``, None)."""
+    from pam_core.ilc.trial import make_trace
+    from pam_offline.kernel import kernel_arm
+
+    arm = kernel_arm(cfg)
+    yield None
+    spec = cfg.spec
+    for k in range(cfg.trials):
+        res, x1_0, refs = arm.trial(k, record)
+        entry = arm.arm_entries(k, arm.entries(k, refs, x1_0, res))[0]
+        traces = ([make_trace(spec, ref, float(x1_0[g]), *res.trace[g][:, :res.ran[g]]) for g, ref in enumerate(refs)]
+                  if record else None)
+        yield entry, traces, None
+
+
+def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format: str = "npz", progress=None,
+                       keep_records: bool = False, engine: str = "exact"):
+    """cfg.trials trials of the arm on ``engine`` ("exact": pam_core.arm; "kernel": the compiled
+    kernel, pam_offline.kernel.arm_refusal says when it cannot).  Writes the results folder of the
+    module docstring when ``out_dir``.  Returns (the arm's summary, the Arm (exact; None on the
+    kernel), its trial records when ``keep_records`` (exact))."""
+    trials = (_kernel_trials if engine == "kernel" else _exact_trials)(cfg, record=out_dir is not None)
+    arm = next(trials)
+    summary = arm_summary_header(cfg)
+    summary["engine"] = engine
+    records = []
+    t0 = time.perf_counter()
+    for k, (entry, traces, rec) in enumerate(trials):
         if out_dir:
             with stop_on_write_failure(out_dir, summary):
-                for name, joint in zip(cfg.names, rec.joints):
-                    write_trace(joint_folder(out_dir, name), k, joint.trace, trace_format)
-        entry = rec.entry()
+                for name, trace in zip(cfg.names, traces):
+                    write_trace(joint_folder(out_dir, name), k, trace, trace_format)
         summary["trials"].append(entry)
         if progress:
-            progress(k, cfg.trials, ArmTrialResult(k, rec.status, rec.reason, entry), time.perf_counter() - t0)
-        if keep_records:
-            records.append(rec)
-        else:
-            for joint in rec.joints:
-                joint.trace = joint.columns = None
+            progress(k, cfg.trials, ArmTrialResult(k, entry["status"], entry["reason"], entry),
+                     time.perf_counter() - t0)
+        if rec is not None:
+            if keep_records:
+                records.append(rec)
+            else:
+                for joint in rec.joints:
+                    joint.trace = joint.columns = None
     summary["wall_s"] = time.perf_counter() - t0
     if out_dir:
         with stop_on_write_failure(out_dir, summary):

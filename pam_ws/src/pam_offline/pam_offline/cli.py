@@ -30,7 +30,7 @@ from pam_core.strict_json import number
 from pam_offline.arm_config import ArmConfig, load_arm_config
 from pam_offline.arm_runner import run_arm_experiment
 from pam_offline.config import ConfigError
-from pam_offline.kernel import KERNEL_CONTROLLERS, run_kernel_experiment
+from pam_offline.kernel import KERNEL_CONTROLLERS, arm_refusal, run_kernel_experiment
 from pam_offline.runner import run_experiment, write_summary
 
 # what marks a folder as results a command wrote (only such a folder is replaced by --force)
@@ -138,10 +138,12 @@ def parse_sets(items) -> dict:
 
 
 def _run(cfg, out, args, progress) -> dict:
-    """One run on the engine asked for (auto: the kernel where it covers the controller); the
-    summary says which one ran ("engine").  An arm runs on the exact path."""
+    """One run on the engine asked for (auto: the kernel where it covers the controller, for an arm
+    every joint's law); the summary says which one ran ("engine")."""
     if isinstance(cfg, ArmConfig):
-        return run_arm_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)[0]
+        engine = "exact" if args.engine == "exact" or arm_refusal(cfg) is not None else "kernel"
+        return run_arm_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress,
+                                  engine=engine)[0]
     if args.engine != "exact" and cfg.controller in KERNEL_CONTROLLERS:
         return run_kernel_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)
     summary, _, _ = run_experiment(cfg, out_dir=out, trace_format=args.trace_format, progress=progress)
@@ -209,9 +211,11 @@ def main(argv=None) -> int:
         cfg = load_arm_config(args.config, controller=args.controller, trials=args.trials, seed=args.seed,
                               controller_params=parse_sets(args.set), trajectories=args.trajectories)
         arm = isinstance(cfg, ArmConfig)
-        if arm and (args.compare or args.engine == "kernel"):
-            raise ConfigError(f"{'--compare' if args.compare else '--engine kernel'}: not for an arm of "
-                              f"{len(cfg.names)} joints (it runs on the exact path; docs/arm.md)")
+        if arm and args.compare:
+            raise ConfigError(f"--compare: not for an arm of {len(cfg.names)} joints (docs/arm.md)")
+        if arm and args.engine == "kernel" and arm_refusal(cfg) is not None:
+            raise ConfigError(f"--engine kernel: {arm_refusal(cfg)} (an arm of {len(cfg.names)} joints; use "
+                              "--engine exact or auto)")
         cfg.check_reach()       # every trial's reference (the baselines run the same ones)
         # --compare: the paper's baselines on the same seed, and the paper's law itself beside a variant
         # of it; each with its own default gains (the config's controller.params are the main law's)
@@ -223,7 +227,7 @@ def main(argv=None) -> int:
                 other = dataclasses.replace(cfg, controller=name, controller_params={})
                 other.validate()
                 runs.append((name, other, os.path.join(args.out, name) if args.out else None))
-        if args.engine == "kernel" and cfg.controller not in KERNEL_CONTROLLERS:
+        if not arm and args.engine == "kernel" and cfg.controller not in KERNEL_CONTROLLERS:
             raise ConfigError(f"--engine kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r} "
                               f"(use --engine exact or auto)")
         if args.out:

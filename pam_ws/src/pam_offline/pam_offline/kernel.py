@@ -604,37 +604,115 @@ class KernelArm:
                             "constraint_ok": bool(st not in ("aborted", "stopped") and math.isfinite(J) and J < b_eps),
                             "status": st, "reason": reason, "saturated": int(res.saturated[lane]),
                             "reference": joint.trajectories.for_trial(k).name})
-        if self.G > 1:
-            self._one_end(entries, res)
+        self.outcomes = self._one_end(entries, res)
         return entries
 
-    def _one_end(self, entries: list, res: LaneResults) -> None:
+    def _one_end(self, entries: list, res: LaneResults) -> list:
         """pam_core.arm's one end in the entries: the lanes a joint of their seed stopped are aborted,
-        their reason naming the joints that ended the trial and the sample it ended at."""
+        their reason naming the joints that ended the trial and the sample it ended at.  Returns each
+        seed's trial verdict (status, reason), as pam_core.arm.ArmTrialRunner gives it."""
         from pam_core.arm import joint_label
 
+        outcomes = []
         for s in range(self.S):
             lanes = [g * self.S + s for g in range(self.G)]
-            stops = [(g, entries[l]["reason"]) for g, l in enumerate(lanes)
+            stops = [(g, entries[l]["status"], entries[l]["reason"]) for g, l in enumerate(lanes)
                      if entries[l]["status"] in ("aborted", "diverged")]
             if not stops:
+                outcomes.append(("ok", ""))
                 continue
-            reason = "; ".join(f"{joint_label(g, self.names[g])}: {why}" for g, why in stops)
+            reason = "; ".join(f"{joint_label(g, self.names[g])}: {why}" for g, _, why in stops)
+            outcomes.append((stops[0][1], reason))
             for l in lanes:
                 if entries[l]["status"] == "stopped":
                     entries[l]["status"] = "aborted"
                     entries[l]["reason"] = f"the trial ended at sample {int(res.ran[l]) - 1}: {reason}"
+        return outcomes
+
+    def arm_entries(self, k: int, entries: list) -> list[dict]:
+        """The arm's summary entry of every seed (pam_core.arm.ArmTrialRecord.entry: the aggregate,
+        the trial's verdict, a lone joint's entry per joint) from :meth:`entries` of this trial."""
+        from pam_core.arm import ArmTrialRecord
+
+        out = []
+        for s, (status, reason) in enumerate(self.outcomes):
+            joints = [_JointOutcome(e, {f: e[f] for f in _METRICS})
+                      for e in (entries[g * self.S + s] for g in range(self.G))]
+            out.append(ArmTrialRecord(k, status, reason, self.names, joints, []).entry())
+        return out
+
+
+# a joint's trial as pam_core.arm.ArmTrialRecord reads it (TrialRecord's entry and metrics)
+_METRICS = ("J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u", "constraint_ok")
+
+
+class _JointOutcome(NamedTuple):
+    entry: dict
+    metrics: dict
+
+
+def arm_refusal(cfg) -> str | None:
+    """Why the kernel cannot run the arm ``cfg`` (pam_offline.arm_config.ArmConfig), or None."""
+    laws = [c.controller for c in cfg.joints]
+    if any(law not in KERNEL_CONTROLLERS for law in laws):
+        return f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {[law for law in laws if law not in KERNEL_CONTROLLERS][0]!r}"
+    ms = {int(make_controller(c.controller, c.controller_params, c.spec).rbf.m)
+          for c in cfg.joints if c.controller != "pid"}
+    if len(ms) > 1:
+        return f"the kernel runs joints of one RBF size; these have rbf_m {sorted(ms)}"
+    return None
+
+
+def kernel_arm(cfg, seeds=None, references: dict | None = None, spare: dict | None = None) -> KernelArm:
+    """The KernelArm of an arm (pam_offline.arm_config.ArmConfig) on ``seeds`` (default: the arm's
+    seed): joint j's plant over the seeds on stream j, its law, valves, limits and references."""
+    seeds = [cfg.seed] if seeds is None else [int(s) for s in seeds]
+    joints = []
+    for j, c in enumerate(cfg.joints):
+        plant = PlantSimulator(c.plant, c.disturbance, dt=c.spec.dt, substeps=c.substeps, seeds=seeds,
+                               x1_0_base=c.start_pose_rad, x1_0_spread=c.x1_0_spread, stream=j)
+        valves = ValveStage(c.plant.u_o, c.plant.delta_u, c.valves, c.spec.dt)
+        joints.append(kernel_joint(c.controller, c.controller_params, c.spec, plant, valves, c.limits, c.trajectories))
+    return KernelArm(joints, cfg.coupling, references, spare, names=cfg.names)
+
+
+def run_kernel_arm_batch(cfg, seeds, trials: int | None = None) -> list[dict]:
+    """The arm ``cfg`` on the kernel for every seed (lanes = joints x seeds, KERNEL_CHUNK lanes per
+    call at most): per seed the arm's summary (pam_offline.arm_runner's header, ``engine`` kernel),
+    its trials' entries those ``pam_offline --engine kernel --seed S`` writes."""
+    from pam_offline.arm_runner import arm_summary_header, with_run
+
+    seeds = [int(s) for s in seeds]
+    trials = cfg.trials if trials is None else int(trials)
+    per_call = max(1, KERNEL_CHUNK // len(cfg.joints))
+    out, spare = [], {}
+    for lo in range(0, len(seeds), per_call):
+        chunk = seeds[lo:lo + per_call]
+        arm = kernel_arm(cfg, chunk, spare=spare)
+        heads = []
+        for seed in chunk:
+            head = arm_summary_header(with_run(cfg, seed, trials))
+            head["engine"] = "kernel"
+            heads.append(head)
+        for k in range(trials):
+            res, x1_0, refs = arm.trial(k)
+            for head, entry in zip(heads, arm.arm_entries(k, arm.entries(k, refs, x1_0, res))):
+                head["trials"].append(entry)
+        arm.give_back(spare)
+        out += heads
+    return out
 
 
 class KernelLanes(KernelArm):
     """An experiment on many lanes (one per seed) through the compiled kernel: ``trial(k)`` runs
     trial k on every lane and returns the per-lane summary entries of :func:`run_experiment`."""
 
-    def __init__(self, cfg, seeds, references: dict | None = None, spare: dict | None = None):
+    def __init__(self, cfg, seeds, references: dict | None = None, spare: dict | None = None, stream: int = 0):
         """``references``: a dict shared by runs of the same trajectory set (e.g. one run per seed
         of a study with per-seed parameters), so that each reference is sampled once.  ``spare``:
         arrays a finished KernelLanes gave back (:meth:`give_back`), taken for the memories instead
-        of new ones (a new array's pages are faulted in on first write: a tenth of a 2-trial batch here)."""
+        of new ones (a new array's pages are faulted in on first write: a tenth of a 2-trial batch here).
+        ``stream``: the plant's draws of joint ``stream`` of an arm (pam_core.plant.simulator)."""
         if cfg.controller not in KERNEL_CONTROLLERS:
             raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {cfg.controller!r}")
         self.cfg = cfg
@@ -642,7 +720,8 @@ class KernelLanes(KernelArm):
         spec = cfg.spec
         # the core objects give every constant: parameters, RBF, (29)-(30) shapes, plant, valves
         plant = PlantSimulator(cfg.plant, cfg.disturbance, dt=spec.dt, substeps=cfg.substeps,
-                               seeds=self.seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread)
+                               seeds=self.seeds, x1_0_base=cfg.start_pose_rad, x1_0_spread=cfg.x1_0_spread,
+                               stream=stream)
         valves = ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt)
         joint = kernel_joint(cfg.controller, cfg.controller_params, spec, plant, valves, cfg.limits, cfg.trajectories)
         super().__init__([joint], references=references, spare=spare)

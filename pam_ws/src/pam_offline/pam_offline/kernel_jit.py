@@ -531,10 +531,6 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             for g in range(G):
                 lo, hi = _block(g, S)
                 kF, q0, q1, q2, a_rand = P[_KF, g], P[_Q0, g], P[_Q1, g], P[_Q2, g], P[_A_RAND, g]
-                damp, a_sin, a_sgn, substeps = P[_DAMP, g], P[_A_SIN, g], P[_A_SGN, g], int(P[_SUBSTEPS, g])
-                h = P[_DT, g] / substeps
-                hh = 0.5 * h
-                h6 = h / 6.0
                 for l in range(lo, hi):
                     A = kF * (u_left[l] - u_right[l])
                     B_l[l] = kF * (u_left[l] + u_right[l]) * q1
@@ -547,7 +543,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     far[l] = False
                 if coupled:
                     # the held coupling, pam_core.arm: tau = - sum over the neighbours n of
-                    # [k_c (x1 - x1_n) + d_c (x2 - x2_n)], theta'' gains tau / J
+                    # [k_c (x1 - x1_n) + d_c (x2 - x2_n)] at the sampled states, theta'' gains tau / J
                     inertia = P[_INERTIA, g]
                     for s in range(S):
                         l = g * S + s
@@ -557,6 +553,12 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                         if g < G - 1:
                             tau -= k_c * (x1[l] - x1[l + S]) + d_c * (x2[l] - x2[l + S])
                         C_l[l] = C_l[l] + tau / inertia
+            for g in range(G):                  # every lane's held terms are set: now the states move
+                lo, hi = _block(g, S)
+                damp, a_sin, a_sgn, substeps = P[_DAMP, g], P[_A_SIN, g], P[_A_SGN, g], int(P[_SUBSTEPS, g])
+                h = P[_DT, g] / substeps
+                hh = 0.5 * h
+                h6 = h / 6.0
                 for _ in range(substeps):
                     for l in range(lo, hi):
                         th_, om, sn_, cs_, big = _rk4_substep(damp, a_sin, a_sgn, th_l[l], om_l[l], sn_l[l], cs_l[l],

@@ -11,22 +11,23 @@ A controller of the study's ``controllers`` runs on every joint; the arm's own l
 each joint's law.  A point's arm is each joint's configuration (pam_study.spec.configure) with the
 coupling, validated, and its arrays within the arm's memory budget (pam_offline.arm_config).
 
-An arm runs on the exact path (pam_core.arm through pam_offline.arm_runner, as ``pam_offline`` runs
-it: the compiled kernel runs one joint), one run per seed.  Its rows of results.csv carry a
+An arm runs as ``pam_offline`` runs it on its default engine: on the compiled kernel when it covers
+every joint's law (pam_offline.kernel.arm_refusal), a chunk's seeds at once (lanes = joints x
+seeds; one run per seed when the seeds' parameters are spread), else on the exact path (pam_core.arm
+through pam_offline.arm_runner), one run per seed.  Its rows of results.csv carry a
 ``joint`` column: one row per joint and trial (that joint's entry) and one for the arm's aggregate
 (joint ``(arm)``, a name no joint can have: pam_core.arm.JOINT_NAME).
 """
 from __future__ import annotations
 
 import difflib
-from dataclasses import replace
-
 from pam_core import sections
 from pam_core.arm import Coupling, joint_label
 from pam_core.ilc.controllers import REGISTRY
 from pam_core.ilc.trial import trial_need
 from pam_core.params import quote
 from pam_offline.arm_config import ARM_KEYS, ArmConfig, check_budget
+from pam_offline.arm_runner import with_run
 from pam_offline.config import ConfigError, typed
 
 ARM_ROW = "(arm)"                 # the joint column of the arm's aggregate rows
@@ -136,13 +137,6 @@ def coupling_values(coupling: Coupling) -> dict:
     return {"coupling_stiffness": coupling.stiffness, "coupling_damping": coupling.damping}
 
 
-def with_run(cfg: ArmConfig, seed: int, trials: int) -> ArmConfig:
-    """The arm of one run: every joint on ``seed`` for ``trials`` trials (what pam_offline's
-    --seed and --trials set)."""
-    return ArmConfig(list(cfg.names), [replace(c, seed=int(seed), trials=int(trials)) for c in cfg.joints],
-                     cfg.coupling)
-
-
 def current_value(cfg: ArmConfig, name: str) -> float:
     """The arm's value of a ``joints.<joint>.*`` or ``arm.*`` parameter."""
     from pam_study.spec import current_value as joint_value
@@ -179,17 +173,33 @@ def check_reach(study, p_i: int, point: dict, cfg: ArmConfig) -> None:
                                  f"{joint_label(j, name)}: {why}")
 
 
-def run_rows(job: dict, entry_columns: tuple, fmt) -> list:
-    """One chunk of an arm: per seed one run (pam_offline.arm_runner), per trial a row per joint and
-    one for the arm (the values before ``joint``: controller, point, its values, the spread values)."""
+def _summaries(job: dict, cfg: ArmConfig):
+    """(the seed's spread values, its arm summary) per seed of the chunk, as pam_offline runs it on its
+    default engine: the kernel's lanes of every seed at once (one run per seed with spread values), or
+    the exact path, one run per seed."""
     from pam_offline.arm_runner import run_arm_experiment
+    from pam_offline.kernel import arm_refusal, run_kernel_arm_batch
     from pam_study.spec import spread_values
-    cfg = configure_arm(job["base"], job["controller"], job["point"])
-    rows = []
+    if not job["spread"] and arm_refusal(cfg) is None:
+        return [({}, s) for s in run_kernel_arm_batch(cfg, job["seeds"], job["trials"])]
+    out = []
     for seed in job["seeds"]:
         values = spread_values(job["spread"], job["spread_seed"], cfg, seed) if job["spread"] else {}
         seed_cfg = configure_arm(job["base"], job["controller"], {**job["point"], **values}) if values else cfg
-        summary, _, _ = run_arm_experiment(with_run(seed_cfg, seed, job["trials"]))
+        if arm_refusal(seed_cfg) is None:
+            out.append((values, run_kernel_arm_batch(seed_cfg, [seed], job["trials"])[0]))
+        else:
+            out.append((values, run_arm_experiment(with_run(seed_cfg, seed, job["trials"]))[0]))
+    return out
+
+
+def run_rows(job: dict, entry_columns: tuple, fmt) -> list:
+    """One chunk of an arm (pam_offline's runs, _summaries): per trial a row per joint and one for
+    the arm (the values before ``joint``: controller, point, its values, the spread values)."""
+    cfg = configure_arm(job["base"], job["controller"], job["point"])
+    rows = []
+    for values, summary in _summaries(job, cfg):
+        seed = summary["seed"]
         head = [job["controller"], job["point_index"], *(job["point"][n] for n in job["params"]),
                 *(values[n] for n in sorted(job["spread"]))]
         for t in summary["trials"]:
