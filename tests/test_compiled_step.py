@@ -281,3 +281,17 @@ def test_a_law_the_compiled_step_does_not_run_is_refused_in_one_line():
         lone_side(cfg, compiled_step)
     assert str(err.value) == ("engine=compiled: controller 'pd_ilc' is not compiled (it runs ['barrier', 'pid']); "
                               "engine=exact runs every law")
+
+
+def test_a_reference_of_another_grid_ends_the_compiled_trial_unbegun_as_on_the_exact_path():
+    cfg = short("barrier", trials=1)
+    ref = cfg.trajectories.samples(0, 1.5, 1e-3)            # 1501 samples against the trial's 2001
+    ends = []
+    for engine in (None, compiled_step):
+        side = lone_side(cfg, engine)
+        side.trial_status(status_record(0, "running", start_ns=S, T=2.0, dt=1e-3, reference=ref.name, trial_id=TRIAL_ID))
+        out = side.reference(0, ref, TRIAL_ID)
+        ends.append([o.finished for o in out if o.finished is not None][0])
+    exact, mine = ends
+    assert mine.status == exact.status == "aborted" and mine.reason == exact.reason and mine.entry["x1_0"] != 0.0
+    assert same({k: v for k, v in mine.entry.items()}, {k: v for k, v in exact.entry.items()})

@@ -208,9 +208,9 @@ class CompiledArmRunner(ArmTrialRunner):
         S[:] = 0.0
         S[:, [j.J, j.MAX_E1, j.MAX_E2, j.MAX_U]] = -np.inf
         for g, (r, ref) in enumerate(zip(self.runners, self.references)):
-            if len(ref) != self.n:
-                raise ValueError(f"reference has {len(ref)} samples, the trial has {self.n}")
             r.outcome, r.x1_0, r.frozen = None, None, FrozenSensor(self.frozen_limit)
+            if len(ref) != self.n:          # a trial of other facts: the controller side ends it unbegun
+                continue
             S[g, j.LAST_L] = S[g, j.LAST_R] = r.valves.u_o
             S[g, j.UPS] = r.ctrl.params.get("mu", 0.0) * (k + 1) * (k + 2)                # (42)
             self.TAB[g, j.X1D], self.TAB[g, j.X2D] = ref.x1d, ref.x2d
