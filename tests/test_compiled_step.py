@@ -295,3 +295,28 @@ def test_a_reference_of_another_grid_ends_the_compiled_trial_unbegun_as_on_the_e
     exact, mine = ends
     assert mine.status == exact.status == "aborted" and mine.reason == exact.reason and mine.entry["x1_0"] != 0.0
     assert same({k: v for k, v in mine.entry.items()}, {k: v for k, v in exact.entry.items()})
+
+
+@pytest.mark.parametrize("end", ["diverged", "aborted"])
+def test_an_arm_trial_a_joint_ends_equals_the_kernels_arm_bit_for_bit(end, tmp_path):
+    """The kernel checks a state's limits after the plant period, the node when the state arrives: the
+    same samples, statuses and reasons (a joint beyond its angle limit from sample 1; a guard fault)."""
+    import yaml
+    from pam_offline.arm_config import load_arm_config
+    from test_arm_reference import ARM4
+
+    data = yaml.safe_load(open(ARM4))
+    data["trial"].update(T=2.0, t_delta=1.0)
+    if end == "diverged":
+        data["joints"][2]["limits"] = {"angle_limit": 0.62}
+    else:
+        data["joints"][1]["controller"] = {"params": {"guard_margin": 0.9}}
+    path = tmp_path / "arm.yaml"
+    path.write_text(yaml.safe_dump(data))
+    cfg = load_arm_config(str(path))
+    run = CompiledLockstepArm(cfg, arm_side(cfg, compiled_step))
+    for k, want in enumerate(kernel_arm_entries(cfg, 2)):
+        got = run.trial(k).entry
+        assert got["status"] == end and got["reason"].startswith("joint 2 (elbow)" if end == "diverged" else "joint 1")
+        for mine, theirs in zip(got["joints"], want):
+            assert same({key: mine[key] for key in theirs}, theirs), (k, mine["joint"])
