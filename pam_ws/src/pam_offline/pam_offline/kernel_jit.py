@@ -27,8 +27,6 @@ if _BLOCKED_BLAS:
     sys.modules[_BLAS] = None
 import numba  # noqa: E402
 
-from pam_offline.kernel import LaneState  # noqa: E402
-
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _sign(v):
@@ -669,18 +667,6 @@ def trial_kernel(k, P, lay, x1_0, rand, tables, rbf, learned, new, st, res):
     metrics of sample i on every lane), then plant_stage's (one control period of every lane's
     plant).  A lane's trial is one long chain of dependent operations and the lanes' chains are
     independent, so the core overlaps them (and vectorises the simple stages)."""
-    L = x1_0.shape[0]
-    m = rbf.a.shape[1]
-    f, b, c = np.float64, np.bool_, np.int64
-    own = LaneState(np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L),
-                    np.empty(L), np.empty(L, b), np.empty(L, c), np.empty(L, c), np.empty(L, c), np.empty(L),
-                    np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L, c), np.empty(L),
-                    np.empty(L), np.empty(L, b), np.empty(L, b), np.empty(L, b), np.empty(L, b),
-                    np.empty(L), np.empty(L), np.empty(L), np.empty(L, b),
-                    np.empty(L), np.empty(L), np.empty((m, L)), np.empty(L), np.empty(L), np.zeros(L, b),
-                    np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L),
-                    np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L), np.empty(L),
-                    np.empty(L), np.empty(L), np.empty(L), np.zeros(L, b))
-    begin_lanes(P, lay, tables, x1_0, own)
-    _samples(k, 0, tables.x1d.shape[1], True, True, P, lay, tables, rbf, learned, new, own, rand, res.trace)
-    finish_lanes(own, res)
+    begin_lanes(P, lay, tables, x1_0, st)
+    _samples(k, 0, tables.x1d.shape[1], True, True, P, lay, tables, rbf, learned, new, st, rand, res.trace)
+    finish_lanes(st, res)
