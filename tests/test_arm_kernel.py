@@ -158,7 +158,9 @@ def test_many_seeds_of_a_kernel_arm_at_once_equal_one_run_per_seed_bit_for_bit(t
 
 def test_the_stages_called_one_sample_at_a_time_equal_the_compiled_trial_bit_for_bit(tmp_path):
     # what the ILC node runs: begin_lanes, then sample_stage (and here plant_stage) per sample, finish_lanes
-    from pam_offline import kernel_jit
+    from pam_offline.kernel import load_stages
+
+    kernel_jit = load_stages()
 
     cfg = _arm(tmp_path, trials=2)
     whole, stepped = kernel_arm(cfg, [5, 6]), kernel_arm(cfg, [5, 6])
@@ -187,6 +189,9 @@ def test_the_stages_called_one_sample_at_a_time_equal_the_compiled_trial_bit_for
         stepped._end_trial(keys[0] if stepped.G == 1 else keys, res.status == 0)
     for f in Memories._fields:
         assert np.array_equal(stepped._memory(keys)[0][f], whole._memory(keys)[0][f]), f
+    # the node's calls are of the types the warm-up compiles (one signature each: nothing compiles again)
+    assert all(len(f.signatures) == 1 for f in (kernel_jit.begin_lanes, kernel_jit.sample_stage,
+                                                 kernel_jit.plant_stage, kernel_jit.finish_lanes))
 
 
 def test_pam_offline_runs_an_arm_on_the_engine_asked_and_refuses_the_kernel_for_a_law_it_does_not_cover(

@@ -786,6 +786,20 @@ def run_kernel_parallel(cfg, seeds, trials: int | None = None, workers: int | No
 
 
 _KERNEL = None
+_STAGES = None
+
+
+def _two_sample_records():
+    """A two-sample trial on one lane, of the very types KernelArm.trial passes:
+    (P, layout, x1_0, rand, tables, rbf, learned, new, state, results)."""
+    L, n = 1, 2
+    z = np.zeros
+    params = joint_params([KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})])
+    memories = lambda: Memories(z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)))  # noqa: E731
+    tables = SampleTables(z((1, n)), z((1, n)), z((1, n), dtype=bool), z((1, n)), z((1, n)), z((1, n)))
+    rbf = RbfLayer(z((1, 1)), z((1, 1)), z((1, 1)), z(1), z(1), z(1, dtype=bool), z((1, 1, n)), z((1, 1, n)))
+    return (params, LaneLayout.of(1), z(L), z((L, 1)), tables, rbf, memories(), memories(), LaneState.empty(L, 1),
+            LaneResults.empty(L, 0))
 
 
 def load_kernel():
@@ -794,21 +808,31 @@ def load_kernel():
     if _KERNEL is None:
         import sys
         from pam_offline import kernel_jit
-        L, n = 1, 2
-        z = np.zeros
-        # a two-sample trial on one lane, of the very types KernelArm.trial passes
-        params = joint_params([KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})])
-        memories = lambda: Memories(z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)))  # noqa: E731
-        tables = SampleTables(z((1, n)), z((1, n)), z((1, n), dtype=bool), z((1, n)), z((1, n)), z((1, n)))
-        rbf = RbfLayer(z((1, 1)), z((1, 1)), z((1, 1)), z(1), z(1), z(1, dtype=bool), z((1, 1, n)), z((1, 1, n)))
-        kernel_jit.trial_kernel(0, params, LaneLayout.of(1), z(L), z((L, 1)), tables, rbf, memories(), memories(),
-                                LaneState.empty(L, 1), LaneResults.empty(L, 0))
+        kernel_jit.trial_kernel(0, *_two_sample_records())
         if kernel_jit.PARAM_FIELDS != KernelParams._fields:
             raise RuntimeError("kernel_jit.PARAM_FIELDS and KernelParams differ")
         if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
             del sys.modules[kernel_jit._BLAS]
         _KERNEL = kernel_jit.trial_kernel
     return _KERNEL
+
+
+def load_stages():
+    """The compiled per-sample entries, for a caller that runs one sample at a time (compiled, or
+    loaded from the on-disk cache, on first use: a cold compile takes tens of seconds): the module
+    pam_offline.kernel_jit, whose begin_lanes, sample_stage, plant_stage and finish_lanes have then
+    been called once with the types KernelArm's records have."""
+    global _STAGES
+    if _STAGES is None:
+        load_kernel()
+        from pam_offline import kernel_jit
+        P, lay, x1_0, rand, tables, rbf, learned, new, st, res = _two_sample_records()
+        kernel_jit.begin_lanes(P, lay, tables, x1_0, st)
+        kernel_jit.sample_stage(0, 0, P, lay, tables, rbf, learned, new, st, st.x1.copy(), st.x2.copy())
+        kernel_jit.plant_stage(0, P, lay, tables, rbf, learned, new, st, rand)
+        kernel_jit.finish_lanes(st, res)
+        _STAGES = kernel_jit
+    return _STAGES
 
 
 def warm_up() -> float:
