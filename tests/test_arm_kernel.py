@@ -21,23 +21,14 @@ from pam_offline.config import load_config
 from pam_offline.kernel import (KernelLanes, LaneResults, LaneState, Memories, kernel_arm, run_kernel_arm_batch,
                                 run_kernel_experiment)
 from pam_offline.runner import load_trace
+from test_arm import THREE_JOINTS
 
-ARM = """
-trials: 3
-seed: 5
-trial: {rate_hz: 1000.0, T: 2.0, t_delta: 1.0, b_eps: 0.15}
-arm: {coupling_stiffness: 0.5, coupling_damping: 0.05}
-joints:
-  - {name: shoulder, plant: {J: 14.0, b_v: 2.5}}
-  - {name: upper_arm, plant: {J: 12.0}, simulation: {start_pose_rad: 0.6}}
-  - name: elbow
-    plant: {J: 8.0, delta_0: 0.1}
-    trajectories:
-      trajectories:
-        - {type: sinusoids, name: calm, terms: [{amplitude: 0.5, frequency_hz: 0.2}]}
-        - {type: sinusoids, name: slow, terms: [{amplitude: 0.8, frequency_hz: 0.1}]}
-        - {type: sinusoids, name: calm2, terms: [{amplitude: 0.5, frequency_hz: 0.2}]}
-"""
+# test_arm's three joints, in one trial of 2 s, coupled, the elbow's references of another period (3)
+ARM = THREE_JOINTS.replace("seed: 5\n", "seed: 5\ntrial: {rate_hz: 1000.0, T: 2.0, t_delta: 1.0, b_eps: 0.15}\n"
+                           "arm: {coupling_stiffness: 0.5, coupling_damping: 0.05}\n").replace(
+    "        - {type: sinusoids, name: slow, terms: [{amplitude: 0.8, frequency_hz: 0.1}]}\n",
+    "        - {type: sinusoids, name: slow, terms: [{amplitude: 0.8, frequency_hz: 0.1}]}\n"
+    "        - {type: sinusoids, name: calm2, terms: [{amplitude: 0.5, frequency_hz: 0.2}]}\n")
 
 
 def _arm(tmp_path, text=ARM, **kw):

@@ -262,6 +262,9 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
     that (an atomic operation per array) made the kernel 3x slower."""
     S = lay.per_joint
     n = tables.x1d.shape[1]
+    L = st.x1.shape[0]
+    G = L // S
+    m = rbf.a.shape[1]
     x1d, x2d, late, h1, h2, h3 = tables.x1d, tables.x2d, tables.late, tables.h1, tables.h2, tables.h3
     rbf_a, rbf_b1, rbf_b2, b1_step, b2_step, two_exp, K, expK = (rbf.a, rbf.b1, rbf.b2, rbf.b1_step, rbf.b2_step,
                                                                  rbf.two_exp, rbf.K, rbf.expK)
@@ -282,9 +285,6 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
     for i in range(i0, i1):
         if law:
             # == the law: u of the PID (77); the barrier law's eps1, s, the guard's fault and psi (29)-(38)
-            L = x1.shape[0]
-            G = L // S
-            m = rbf_a.shape[1]
             for g in range(G):
                 lo, hi = _block(g, S)
                 if P[_PID, g] != 0.0:
@@ -349,15 +349,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     q = xa * xa + xb * xb
                     for j in range(m):                                                    # (38), libm's exp
                         psi[j, l] = math.exp(rbf_a[g, j] * q + rbf_b1[g, j] * xa + rbf_b2[g, j] * xb + K[g, j, i])
-            # == eta (43) (46) and barrier_rim's theta into the *_new memories; eta_k^T psi (+ theta_k^T z)
-            L = e1_0.shape[0]
-            G = L // S
-            for g in range(G):
-                if P[_PID, g] != 0.0:
-                    continue
-                lo, hi = _block(g, S)
-                m = psi.shape[0]
-                i_delta = int(P[_I_DELTA, g])
+                # == eta (43) (46) and barrier_rim's theta into the *_new memories; eta_k^T psi (+ theta_k^T z)
                 # -- eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi.
                 gamma_1, eta_bar = P[_GAMMA_1, g], P[_ETA_BAR, g]
                 for l in range(lo, hi):
@@ -384,13 +376,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                             theta_z[l] = theta_z[l] + th * z
                     for l in range(lo, hi):
                         eta_psi[l] = eta_psi[l] + theta_z[l]
-            # == u (40)-(42), varpi (44) and epsN (45) into the *_new memories
-            L = x1.shape[0]
-            G = L // S
-            for g in range(G):
-                if P[_PID, g] != 0.0:
-                    continue
-                lo, hi = _block(g, S)
+                # == u (40)-(42), varpi (44) and epsN (45) into the *_new memories
                 b_eps = P[_B_EPS, g]
                 ups = P[_MU, g] * (k + 1) * (k + 2)                                       # upsilon, (42)
                 b2 = b_eps * b_eps
@@ -429,8 +415,6 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             # == ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
             # clipped, a fault holds both valves at u_o (u = 0, abort).  Straight-line over the lanes, a lane
             # that has stopped keeps its values (selects, not branches: vectorised).
-            L = u.shape[0]
-            G = L // S
             for g in range(G):
                 lo, hi = _block(g, S)
                 u_o, v_min, v_max, max_step, delta_u = P[_U_O, g], P[_V_MIN, g], P[_V_MAX, g], P[_MAX_STEP, g], P[_DELTA_U, g]
@@ -464,8 +448,6 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
             # == sample i into the metrics (trial_metrics of the record, selects over the lanes); a lane
             # stops at a fault or at the last sample.  Then an arm's one end: a seed whose joint ended its
             # trial (aborted here, or diverged at the period before) stops all its other joints here, STOPPED.
-            L = x1.shape[0]
-            G = L // S
             tail = i == x1d.shape[1] - 1
             for g in range(G):
                 lo, hi = _block(g, S)
@@ -520,8 +502,6 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     trace[t, 4, i] = u_right[l]
         if plant and i < n - 1:
             # == PlantSimulator.step over [t_i, t_i+1] (plant_stage's docstring)
-            L = x1.shape[0]
-            G = L // S
             if i % SIN_REFRESH == 0:
                 for l in range(L):
                     sin_x1[l] = math.sin(x1[l])
