@@ -414,10 +414,18 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                     # (40)
             # == ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
             # clipped, a fault holds both valves at u_o (u = 0, abort).  Straight-line over the lanes, a lane
-            # that has stopped keeps its values (selects, not branches: vectorised).
+            # that has stopped keeps its values (selects, not branches: vectorised).  Then sample i into the
+            # metrics (trial_metrics of the record), and a lane stops at a fault or at the last sample.
+            # Then an arm's one end: a seed whose joint ended its trial (aborted here, or diverged at the
+            # period before) stops all its other joints here, STOPPED.
+            tail = i == x1d.shape[1] - 1
             for g in range(G):
                 lo, hi = _block(g, S)
                 u_o, v_min, v_max, max_step, delta_u = P[_U_O, g], P[_V_MIN, g], P[_V_MAX, g], P[_MAX_STEP, g], P[_DELTA_U, g]
+                x1di = x1d[g, i]
+                x2di = x2d[g, i]
+                h1i = h1[g, i]
+                late_i = late[g, i]
                 for l in range(lo, hi):
                     r = running[l]
                     f = fault[l]
@@ -445,20 +453,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     u_right[l] = ur
                     status[l] = ABORTED if r & f else status[l]
                     fault_eps1[l] = abs(eps1_l[l]) if r & f else fault_eps1[l]
-            # == sample i into the metrics (trial_metrics of the record, selects over the lanes); a lane
-            # stops at a fault or at the last sample.  Then an arm's one end: a seed whose joint ended its
-            # trial (aborted here, or diverged at the period before) stops all its other joints here, STOPPED.
-            tail = i == x1d.shape[1] - 1
-            for g in range(G):
-                lo, hi = _block(g, S)
-                x1di = x1d[g, i]
-                x2di = x2d[g, i]
-                h1i = h1[g, i]
-                late_i = late[g, i]
-                for l in range(lo, hi):
-                    r = running[l]
-                    f = fault[l]
-                    u_l = u[l]
+                    # the record of sample i into the metrics
                     xa = x1[l]
                     e1 = xa - x1di
                     a = abs(e1 - e1_0[l] * h1i)                                           # make_trace's eps1
