@@ -1,5 +1,11 @@
 """A compiled kernel (numba) of whole trials: plant + valve stage + law, many lanes, one call per trial.
 
+The lanes are the seeds of one joint (KernelLanes) or the joints of an arm times the seeds
+(KernelArm: lane l is joint l // S of seed l % S, each joint its own parameters, references and RBF
+layer, the arm's held coupling and one end, pam_core.arm).  The per-sample work is callable one
+sample at a time (load_stages: begin_lanes, sample_stage, plant_stage, finish_lanes of
+:mod:`pam_offline.kernel_jit` over a LaneState), the very code the compiled trial runs.
+
 It computes what :func:`pam_offline.runner.run_trial` computes with the core objects, in the same
 order of floating-point operations except where it takes cheaper forms of libm's functions
 (:mod:`pam_offline.kernel_jit`): the plant's sin by rotation between its RK4 stages, (38) as two exp
