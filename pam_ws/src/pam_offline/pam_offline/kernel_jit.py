@@ -206,11 +206,8 @@ def _block(g, S):
 # -- The lanes: lane l is joint l // S of seed l % S (S lanes per joint, joint-major), so that the lanes of
 # a joint are one block, over which each stage's loop runs with that joint's parameters held in scalars.
 # One joint (G = 1) is one block of every lane.
-# The stages below take their arrays as arguments and are inlined (numba IR) into their callers: the
-# trial kernel, whose arrays are its own variables, and the record-taking wrappers a caller that runs one
-# sample at a time calls (sample_stage, plant_stage).  A stage that took records and read their fields on
-# every sample would take each array out of its record there, and numba counts a reference for each (an
-# atomic operation and an opaque call in the loop): the whole kernel ran 3x slower so.
+# The stages of a sample are the body of one function, _samples, which the trial kernel calls once per
+# trial and the record-taking entries (sample_stage, plant_stage) once per sample.
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -258,8 +255,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
     sample (from the state in ``st.x1``, ``st.x2``), with ``plant``, then plant_stage's period (but
     after the last sample).  ``trace`` (joints traced, 5, n or 0) gets seed 0's lane of each joint
     traced.  One function, its arrays taken out of the records once per call: numba counts a reference
-    for every array a function takes from a record or is handed by an inlined call, and per sample
-    that (an atomic operation per array) made the kernel 3x slower."""
+    (an atomic operation) for every array a function takes from a record or an inlined call is handed,
+    which per sample and array would cost more than a lane's whole sample."""
     S = lay.per_joint
     n = tables.x1d.shape[1]
     L = st.x1.shape[0]
