@@ -346,7 +346,7 @@ def kernel_joint(controller: str, controller_params: dict, spec, plant, valves, 
                        spec, trajectories)
 
 
-def joint_records(joints, K=None, expK=None):
+def joint_records(joints):
     """(the joints' parameters (joint_params), m, RbfLayer without the reference's terms, SampleTables' constant rows) of a list of
     KernelJoints; refused in one line when their m differ."""
     ms = {j.m for j in joints if j.law != 2}
