@@ -21,7 +21,6 @@ from pam_core.ilc.safety import StateLimits
 from pam_core.ilc.trial_runner import TrialRunner
 from pam_core.ilc.weights_store import file_name
 from pam_core.plant.simulator import PlantSimulator
-from pam_core.reference.arm_references import ArmSamples
 from pam_core.trial_lifecycle import status_record
 from pam_offline.compiled_step import COMPILED_CONTROLLERS, CompiledJointRunner, CompiledPlant
 from pam_offline.kernel import KernelArm, kernel_joint, run_kernel_experiment

@@ -35,7 +35,6 @@ import math
 import os
 import time
 import typing
-from collections import namedtuple
 from typing import NamedTuple
 
 import numpy as np
