@@ -1,13 +1,12 @@
 """The run_trials action's running figures of an arm's trial without processes
-(pam_reference.run_trials.ArmFigures): each joint's J and margin from its own columns of the arm's
+(pam_core.trial_run.ArmFigures): each joint's J and margin from its own columns of the arm's
 signals blocks, as pam_core.trial_run.TrialFigures computes a lone joint's; the feedback's J is
 the worst joint's, its margin the smallest, its sample the one every joint reached."""
 from __future__ import annotations
 
 import numpy as np
 
-from pam_core.trial_run import TrialFigures
-from pam_reference.run_trials import ArmFigures
+from pam_core.trial_run import ArmFigures, TrialFigures
 
 DT, T_DELTA = 1e-3, 0.05
 

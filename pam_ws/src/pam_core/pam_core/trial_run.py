@@ -117,6 +117,37 @@ class TrialFigures:
         self.sample = max(self.sample, int(i[-1]))
 
 
+class ArmFigures:
+    """The running figures of an arm's trial: TrialFigures per joint, fed the
+    joint's columns of each block; J the largest of the joints', the margin the smallest, the
+    sample the one every joint has reached (the arm's J is the worst joint's, as its summary's)."""
+
+    def __init__(self, joints, k: int, dt: float, t_delta: float):
+        self.joints = {name: TrialFigures(k, dt, t_delta) for name in joints}
+
+    def block(self, cols: dict) -> None:
+        for name, figures in self.joints.items():
+            prefix = name + "."
+            figures.block({"i": cols["i"], **{f[len(prefix):]: v for f, v in cols.items() if f.startswith(prefix)}})
+
+    def _each(self, what: str) -> list:
+        return [getattr(f, what) for f in self.joints.values()]
+
+    @property
+    def j(self) -> float:
+        values = self._each("j")
+        return float("nan") if any(v != v for v in values) else max(values)
+
+    @property
+    def margin(self) -> float:
+        values = [v for v in self._each("margin") if v == v]
+        return min(values) if values else float("nan")
+
+    @property
+    def sample(self) -> int:
+        return min(self._each("sample"))
+
+
 class _Trial:
     """One trial of a run: its k, what was heard of it and when its end came."""
 
@@ -130,12 +161,14 @@ class _Trial:
 class TrialRun:
     """The run of one goal: ``trials`` trials from ``first_k`` (resolved: a trial index), trials of
     N = ``samples`` samples every ``dt`` s (t_delta of (29)); ``loop_due``: the plant's loop figures
-    belong to each trial's entry (realtime, with a plant that publishes them)."""
+    belong to each trial's entry (realtime, with a plant that publishes them); ``joints``: an arm's
+    names, whose signals blocks name every joint's columns ``<joint>.<field>`` (ArmFigures)."""
 
     def __init__(self, trials: int, first_k: int, samples: int, dt: float, t_delta: float,
-                 loop_due: bool = False):
+                 loop_due: bool = False, joints=()):
         self.trials, self.first_k, self.N = int(trials), int(first_k), int(samples)
         self.dt, self.t_delta, self.loop_due = float(dt), float(t_delta), bool(loop_due)
+        self.joints = tuple(joints)
         self.entries = []               # the summary entries of the trials over, in order
         self.trial = None               # the trial under way (_Trial), None between trials
         self.cancel_requested = self.abort_sent = False
@@ -202,7 +235,9 @@ class TrialRun:
         """The lifecycle's answer to the run's trial reset (trial ``k`` when it succeeded)."""
         if success:
             self._retry_since = self._retry_at = None
-            self.trial = _Trial(int(k), TrialFigures(k, self.dt, self.t_delta))
+            figures = (ArmFigures(self.joints, k, self.dt, self.t_delta) if self.joints
+                       else TrialFigures(k, self.dt, self.t_delta))
+            self.trial = _Trial(int(k), figures)
             self.abort_sent = False
             return
         if self._retry_since is None:

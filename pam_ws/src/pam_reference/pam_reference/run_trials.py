@@ -9,7 +9,7 @@ pam/ilc/signals blocks (the running J, sample and barrier margin of the feedback
 pam/plant/loop figures (its on-time) only while a run is under way: the subscriptions are made at
 the goal's start and dropped at its end, so the node stays off the controller's per-sample records
 otherwise (an arm's blocks name every joint's columns ``<joint>.<field>``: the feedback's J and
-margin are then the worst joint's, :class:`ArmFigures`).  It does the run's trial resets through
+margin are then the worst joint's, pam_core.trial_run.ArmFigures).  It does the run's trial resets through
 the node's own reset (``reset()``, the same path as the service: the graph guard, the reach) and
 publishes what that returns (``do(step)``).
 
@@ -33,42 +33,11 @@ from rclpy.task import Future
 from std_msgs.msg import Float64MultiArray
 
 from pam_contract import contract, records
-from pam_core.trial_run import ABORT, CANCELLED, RESET, TrialFigures, TrialRun, goal_refusal, reset_refusal
+from pam_core.trial_run import ABORT, CANCELLED, RESET, TrialRun, goal_refusal, reset_refusal
 from pam_interfaces.action import RunTrials
 from pam_interfaces.msg import PlantLoop
 
 RUN_TRIALS = "pam/run_trials"
-
-
-class ArmFigures:
-    """The running figures of an arm's trial: pam_core.trial_run.TrialFigures per joint, fed the
-    joint's columns of each block; J the largest of the joints', the margin the smallest, the
-    sample the one every joint has reached (the arm's J is the worst joint's, as its summary's)."""
-
-    def __init__(self, joints, k: int, dt: float, t_delta: float):
-        self.joints = {name: TrialFigures(k, dt, t_delta) for name in joints}
-
-    def block(self, cols: dict) -> None:
-        for name, figures in self.joints.items():
-            prefix = name + "."
-            figures.block({"i": cols["i"], **{f[len(prefix):]: v for f, v in cols.items() if f.startswith(prefix)}})
-
-    def _each(self, what: str) -> list:
-        return [getattr(f, what) for f in self.joints.values()]
-
-    @property
-    def j(self) -> float:
-        values = self._each("j")
-        return float("nan") if any(v != v for v in values) else max(values)
-
-    @property
-    def margin(self) -> float:
-        values = [v for v in self._each("margin") if v == v]
-        return min(values) if values else float("nan")
-
-    @property
-    def sample(self) -> int:
-        return min(self._each("sample"))
 
 
 class RunTrialsServer:
@@ -119,7 +88,7 @@ class RunTrialsServer:
             life.advance_to(goal.first_k)
         realtime = not self.node.get_parameter("use_sim_time").value
         loop_due = realtime and self.node.count_publishers(contract.PLANT_LOOP) > 0
-        self.run = TrialRun(goal.trials, first, life.N, life.dt, self.t_delta, loop_due)
+        self.run = TrialRun(goal.trials, first, life.N, life.dt, self.t_delta, loop_due, self.joints)
         self.node.get_logger().info(f"{RUN_TRIALS}: goal accepted: {goal.trials} trials from k={first}")
         return GoalResponse.ACCEPT
 
@@ -197,9 +166,6 @@ class RunTrialsServer:
         except (ValueError, IndexError, TypeError) as exc:
             self.lifecycle.refuse("signals block", "record", f"{type(exc).__name__}: {exc}")
             return
-        tr = self.run.trial
-        if self.joints and not isinstance(tr.figures, ArmFigures):     # an arm's trial: figures per joint
-            tr.figures = ArmFigures(self.joints, tr.k, self.run.dt, self.run.t_delta)
         self.run.signals(k, cols, time.monotonic())
         self.advance()
 
