@@ -117,14 +117,10 @@ def resume_first_trial(out_dir: str, names) -> int:
     """The trial after the newest every joint stored in OUT/weights/<joint>/ (0 when none has
     any); ValueError (one line, naming each joint's) when the joints' newest trials differ, as the
     ILC node's ArmControllerSide refuses them."""
+    from pam_bringup.experiment import newest_stored
     from pam_core.arm import joint_label
-    from pam_core.ilc.weights_store import FILE_RE
 
-    newest = []
-    for name in names:
-        folder = os.path.join(out_dir, "weights", name)
-        ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(folder) if os.path.isdir(folder) else []) if m]
-        newest.append(max(ks) if ks else None)
+    newest = [newest_stored(os.path.join(out_dir, "weights", name)) for name in names]
     if len(set(newest)) != 1:
         held = ", ".join(f"{joint_label(j, n)}: {'none' if k is None else f'trial {k}'}"
                          for j, (n, k) in enumerate(zip(names, newest)))

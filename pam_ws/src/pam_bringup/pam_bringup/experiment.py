@@ -816,10 +816,15 @@ def first_trial_of(args, arm=None) -> int:
     if arm is not None:
         from pam_bringup.arm_experiment import resume_first_trial
         return resume_first_trial(args.out, arm)
+    newest = newest_stored(os.path.join(args.out, "weights"))
+    return 0 if newest is None else newest + 1
+
+
+def newest_stored(folder: str) -> int | None:
+    """k of the newest trial whose weights file ``folder`` holds (its file names), None when none."""
     from pam_core.ilc.weights_store import FILE_RE
-    wdir = os.path.join(args.out, "weights")
-    ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(wdir) if os.path.isdir(wdir) else []) if m]
-    return max(ks) + 1 if ks else 0
+    ks = [int(m.group(1)) for m in map(FILE_RE.match, os.listdir(folder) if os.path.isdir(folder) else []) if m]
+    return max(ks) if ks else None
 
 
 def trial_entry(driver, k: int, timeout: float, procs=(), entries: dict | None = None) -> dict:
