@@ -138,7 +138,8 @@ def test_the_controller_side_on_the_compiled_step_gives_the_kernels_entries_and_
     exact = lockstep_lone(cfg, exact_side, 3, compiled_plant=False)
     assert_same_trials([{key: e[key] for key in kernel[0]} for e in got], [{key: e[key] for key in kernel[0]} for e in exact])
     mine, theirs = side.ctrl.memory(), exact_side.ctrl.memory()       # the learning went back into the controller
-    assert mine.keys() == theirs.keys() and all(np.allclose(mine[n], theirs[n], rtol=1e-9, atol=1e-12) for n in mine)
+    assert mine.keys() == theirs.keys() and (bool(mine) or law == "pid")          # pid learns nothing
+    assert all(np.allclose(mine[n], theirs[n], rtol=1e-9, atol=1e-12) for n in mine)
     side.close()
     if law == "barrier":
         assert got[-1]["weights"].endswith(file_name(2)) and np.abs(mine["eta"]).max() > 0
@@ -174,17 +175,26 @@ def arm_side(cfg, engine):
                              engine=engine)
 
 
+def close_value(got, want, what) -> None:
+    """``got`` within 1e-9 of ``want``, or both absent (None) or both not finite alike."""
+    if want is None or not math.isfinite(want):
+        assert got is None if want is None else (got is not None and not math.isfinite(got)
+                                                 and (got != got) == (want != want)), (what, got, want)
+    else:
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-12), what
+
+
 def close_entries(a: dict, b: dict) -> None:
     assert a["status"] == b["status"] and a["reason"] == b["reason"]
     for key in ("J", "max_e1", "rms_e1", "max_e2", "max_u", "tv_u"):
-        if b[key] is not None and math.isfinite(b[key]):
-            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), key
+        close_value(a[key], b[key], key)
+    assert len(a["joints"]) == len(b["joints"])
     for ea, eb in zip(a["joints"], b["joints"]):
         assert {k: v for k, v in ea.items() if not isinstance(v, float)} == \
                {k: v for k, v in eb.items() if not isinstance(v, float)}
         for key, v in eb.items():
-            if isinstance(v, float) and math.isfinite(v):
-                assert ea[key] == pytest.approx(v, rel=1e-9, abs=1e-12), (eb["joint"], key)
+            if isinstance(v, float):
+                close_value(ea[key], v, (eb["joint"], key))
 
 
 def test_the_arm_on_the_compiled_step_and_plant_equals_the_exact_arm_to_1e9(tmp_path):
@@ -272,6 +282,19 @@ def test_gaps_and_a_frozen_sensor_follow_the_trial_runners_rules():
     names = ("i", "k", "x1", "x2", "x1d", "x2d", "eps1", "s", "u", "margin", "valve_left", "valve_right")
     (e0, rows0), (e1, rows1) = runners[0].signal_rows(0, names), runners[1].signal_rows(0, names)
     assert e0 == e1 and np.allclose(rows1, rows0, rtol=1e-9, atol=1e-12)
+
+
+def test_a_state_of_a_sample_already_computed_gets_that_samples_command_and_computes_nothing():
+    cfg = short("barrier", trials=1)
+    spec = cfg.spec
+    runner = CompiledJointRunner(make_controller("barrier", {}, spec),
+                                 ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt), spec, cfg.limits)
+    sim = PlantSimulator(cfg.plant, cfg.disturbance, dt=spec.dt, seed=3)
+    x1 = sim.reset()
+    runner.begin(0, cfg.trajectories.samples(0, spec.T, spec.dt), x1)
+    answers = [runner.sample(i, x1 + 1e-4 * i, 0.01 * i) for i in range(6)]
+    assert runner.sample(3, x1, 0.0) == answers[5] and runner.sample(5, 0.3, 0.2) == answers[5]
+    assert runner.next_i == 6 and len(runner.runners[0].X1) == 6 and runner.filled == 0
 
 
 def test_a_law_the_compiled_step_does_not_run_is_refused_in_one_line():

@@ -240,6 +240,8 @@ class CompiledArmRunner(ArmTrialRunner):
                 r.x1_0 = x1[g]
                 S[g, j.E1_0] = x1[g] - self.TAB[g, j.X1D, 0]                               # e1(0), (28)
             self.begun = True
+        if min(i, self.N) < self.next_i:        # a sample already computed (a late or repeated state)
+            return self._command(self.next_i - 1, len(x1))
         last, start = arrival_span(self, i)
         if self.frozen_limit:
             self._frozen(x1, x2, last + 1 - start)
@@ -257,7 +259,12 @@ class CompiledArmRunner(ArmTrialRunner):
                 return self._preload()
         if len(x1) == 1:
             return [u_l], [u_r]
-        rec = self.REC[:, last]
+        return self._command(last, len(x1))
+
+    def _command(self, i: int, joints: int) -> tuple[list, list]:
+        """([u_l_j], [u_r_j]) the trial commanded at computed sample i."""
+        j = jit()
+        rec = self.REC[:joints, i]
         return rec[:, j.R_UL].tolist(), rec[:, j.R_UR].tolist()
 
     def _frozen(self, x1, x2, samples: int) -> None:
@@ -269,7 +276,7 @@ class CompiledArmRunner(ArmTrialRunner):
                 r.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1[g]!r}, x2={x2[g]!r} for "
                                         f"{r.frozen.run} samples (limit {self.frozen_limit} samples)")
 
-    def _gap(self, start: int, last: int, x1, x2) -> None:
+    def _gap(self, start: int, last: int, x1, x2) -> tuple:
         """Samples start .. last: the unmeasured ones on states interpolated linearly between the last
         measured one and this one (a gap at the very start has no anchor: this state)."""
         j, X, S = jit(), self.X, self.S
