@@ -98,6 +98,8 @@ def run_arm_experiment(cfg: ArmConfig, out_dir: str | None = None, trace_format:
     kernel, pam_offline.kernel.arm_refusal says when it cannot).  Writes the results folder of the
     module docstring when ``out_dir``.  Returns (the arm's summary, the Arm (exact; None on the
     kernel), its trial records when ``keep_records`` (exact))."""
+    if engine not in ("exact", "kernel"):
+        raise ValueError(f"engine={engine!r}: an arm runs on 'exact' or 'kernel'")
     trials = (_kernel_trials if engine == "kernel" else _exact_trials)(cfg, record=out_dir is not None)
     arm = next(trials)
     summary = arm_summary_header(cfg)
