@@ -46,8 +46,10 @@ import time
 from pam_conformance import checks
 from pam_core import durable, results_folder
 from pam_core.params import quote
+from pam_core.trial_lifecycle import arm_plant_facts
 
 MALFORMED = ("names", "length_short", "length_long", "inf", "nan")
+
 
 
 class Conformance:
@@ -246,12 +248,19 @@ class Conformance:
             reply = self.contract.json_from(res.message)
             if not self.contract.is_trial_id(reply.get("trial_id")):
                 raise ValueError(f"trial_id {reply.get('trial_id')!r} is not a trial id")
+            if self.arm is None:
+                x1_0, u_o = float(reply["x1_0"]), None
+            else:                           # an arm: its joints, and x1(0), u_o, the valve range per joint
+                # the plant's own dt: its rate is what the timing rows check (stamp_period names it)
+                facts, refusal = arm_plant_facts(reply, float(reply.get("dt", 1.0 / self.args.rate_hz)), self.joints)
+                if refusal is not None:
+                    return answer_s, None, f"refused the answer: {quote(refusal, 300)}"
+                x1_0, u_o = facts["x1_0"], facts["u_o"]
+            start_ns = int(reply["start_ns"])
             self.trial_id = reply["trial_id"]
-            x1_0 = [float(v) for v in reply["x1_0"]] if self.arm is not None else float(reply["x1_0"])
-            u_o = reply.get("u_o") if self.arm is not None else None      # an arm's preload per joint
-            if isinstance(u_o, list) and len(u_o) == len(self.joints):
-                self.arm_u_o = [float(v) for v in u_o]
-            return answer_s, {"x1_0": x1_0, "start_ns": int(reply["start_ns"]), "trial_id": self.trial_id}, ""
+            if u_o is not None:
+                self.arm_u_o = u_o
+            return answer_s, {"x1_0": x1_0, "start_ns": start_ns, "trial_id": self.trial_id}, ""
         except (ValueError, KeyError, TypeError) as exc:
             return answer_s, None, f"answer without JSON x1_0/start_ns/trial_id: {quote(res.message)} ({quote(str(exc))})"
 
