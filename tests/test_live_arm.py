@@ -53,7 +53,7 @@ def test_an_arms_state_gives_every_joint_a_lone_joints_record_on_its_channel_one
     assert loop.channels() == ["/pam/live/loop/shoulder", "/pam/live/loop/elbow"]
     out = [r for i in range(11) for r in loop.on_controller_state(1000 + i, arm_state(i))]
     assert [(ch, r["i"]) for ch, r in out] == [(f"/pam/live/loop/{j}", i) for i in (0, 5, 10) for j in JOINTS]
-    assert loop.lone.seen == 11 and loop.lone.sent == 6
+    assert loop.lone.seen == 11 and loop.lone.sent == 3          # samples, as /pam/live/health counts them
     for channel, rec in out:
         joint = channel.rsplit("/", 1)[1]
         j, i = JOINTS.index(joint), rec["i"]

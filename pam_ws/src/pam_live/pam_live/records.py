@@ -154,7 +154,7 @@ class ArmLoopRecords:
             out.append((joint, loop_record(k, i, t, fields[n["x1"]], fields[n["x1d"]], fields.get(n["eps1"]),
                                            lone.b_eps, fields.get(n["u"]), fields[n["valve_left"]],
                                            fields[n["valve_right"]])))
-        lone.sent += len(out)
+        lone.sent += 1                      # a sample sent (a record on each joint's channel)
         return out
 
     def _check(self, fields: dict) -> None:

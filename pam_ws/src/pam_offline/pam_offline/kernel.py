@@ -337,8 +337,8 @@ class KernelJoint:
         return memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
 
 
-def kernel_joint(controller: str, controller_params: dict, spec, plant, valves, limits, trajectories=None,
-                 lanes: int | None = None) -> KernelJoint:
+def kernel_joint(controller: str, controller_params: dict, spec, plant, valves, limits,
+                 trajectories=None) -> KernelJoint:
     """A KernelJoint from a joint's settings (its law and gains, the PlantSimulator, ValveStage and
     StateLimits): the controller made as pam_core makes it."""
     return KernelJoint(controller, make_controller(controller, controller_params, spec), valves, plant, limits,
@@ -412,7 +412,6 @@ class KernelArm:
         self.layout = LaneLayout.of(self.S, coupling)
         self.lane_joint = np.repeat(np.arange(self.G), self.S)
         self.state = LaneState.empty(self.lanes, self.m)
-        j0 = self.joints[0]
         self._const = tuple(np.ascontiguousarray(np.stack(v)) for v in
                             zip(*((j.late, j.h1, j.h2, j.h3) for j in self.joints)))
         self._memories: dict = {}
@@ -420,8 +419,6 @@ class KernelArm:
         self._joint_store: list[dict] = [{} for _ in self.joints]
         self._spare = {} if spare is None else spare
         self._refs = {} if references is None else references
-        self.trials_done = 0
-        self.i_delta = j0.i_delta
 
     # the kernel's memories are sample-major with the lanes last (the lanes of a sample side by side)
     _SHAPES = {"eta": lambda L, m, n: (n, m, L), "varpi": lambda L, m, n: (n, L),
@@ -581,7 +578,6 @@ class KernelArm:
         if any(j.law == 1 for j in self.joints):
             self._rim_between_trials(self._memories[mem_key][0], ran_whole)
         self._store_back(keys)
-        self.trials_done += 1
         return res, x1_0, refs
 
     def entries(self, k: int, refs, x1_0, res: LaneResults) -> list[dict]:
