@@ -18,6 +18,7 @@ import json
 import math
 import os
 import re
+import time
 
 import numpy as np
 import pytest
@@ -257,9 +258,16 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
         foreign = driver.node.create_publisher(JointState, contract.ILC_STATE, contract.LOOP_QOS)
         bad = arm_state(0, k=0, joints=("wrist", "elbow"))
         assert driver.spin_until(lambda: foreign.get_subscription_count() >= 1, 30.0, procs)
-        foreign.publish(contract.named_values_msg(1, list(bad), list(bad.values())))
-        assert driver.spin_until(lambda: any(m["pam_live"]["records_refused"]
-                                             for _, m in client.messages["/pam/live/health"]), 30.0, procs), live.log_text()
+        # best effort, and the publisher may see the bridge before the bridge sees it: sent again every 0.25 s
+        # until the bridge's health counts a refusal (a lost copy is the transport's, not the bridge's)
+        sent = []
+
+        def refused_once_sent():
+            if not sent or time.monotonic() - sent[-1] > 0.25:
+                foreign.publish(contract.named_values_msg(1, list(bad), list(bad.values())))
+                sent.append(time.monotonic())
+            return any(m["pam_live"]["records_refused"] for _, m in client.messages["/pam/live/health"])
+        assert driver.spin_until(refused_once_sent, 30.0, procs), live.log_text()
         assert driver.request_trial(timeout=30.0)["k"] == 0
         assert driver.spin_until(lambda: set(driver.summaries) == {0, 1}, 120.0, procs), driver.summaries.keys()
         n = int(round(cfg.spec.T / cfg.spec.dt))
@@ -268,7 +276,9 @@ def test_a_foxglove_client_gets_every_joints_records_of_a_lockstep_arm_equal_the
                                              for c in channels), 20.0, procs)
         assert driver.spin_until(lambda: len(client.messages["/pam/trial/arm_summary"]) == 2, 20.0, procs)
     health = [m["pam_live"] for _, m in client.messages["/pam/live/health"]]
-    assert health[-1]["joints"] == list(JOINTS) and health[-1]["records_refused"] == {"names": 1}, health[-1]
+    refused = health[-1]["records_refused"]
+    assert health[-1]["joints"] == list(JOINTS) and set(refused) == {"names"} and 1 <= refused["names"] <= len(sent), (
+        health[-1], len(sent))
     assert ("record on pam/ilc/state refused [names] (1 so far): an ILC state of the joints ['wrist', 'elbow']"
             in live.log_text())
     for k, (_, entry) in enumerate(client.messages["/pam/trial/arm_summary"]):   # every joint's J per trial
