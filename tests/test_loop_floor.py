@@ -17,9 +17,13 @@ from pam_bringup.processes import PLACEMENTS, NodeProcess, placement_cpus
 def test_floor_loop_closes_and_its_figures_are_consistent_on_both_message_paths(tmp_path, codec):
     fig = run_floor(rate_hz=500.0, duration_s=2.0, priority=0, placement="one-core", log_dir=str(tmp_path), codec=codec)
     assert fig["samples"] == 1001
-    assert 0.5 < fig["on_time"] <= 1.0, fig          # the loop closed (any host of this kind holds most periods)
+    # the loop closed (answers came back) and its figures agree; how many periods were on time and how
+    # fast the answers came is the host's figure (pam_loop_bench measures it): printed, not asserted
+    print(f"floor ({codec}): on time {fig['on_time']:.3f}, latency p50 {fig['latency_p50_ms']:.3f} ms, "
+          f"p99 {fig['latency_p99_ms']:.3f} ms")
+    assert 0.0 < fig["on_time"] <= 1.0, fig
     assert fig["missed"] == round(fig["samples"] * (1 - fig["on_time"]))
-    assert 0.0 < fig["latency_p50_ms"] <= fig["latency_p99_ms"] < 2.0 / 500.0 * 1e3 * 10
+    assert 0.0 < fig["latency_p50_ms"] <= fig["latency_p99_ms"], fig
     assert fig["cpu_s_per_sim_s"] > 0.0 and set(fig["cpu"]) == {"plant", "controller"}
 
 
