@@ -196,7 +196,10 @@ def test_one_shell_command_starts_a_trial_that_runs(stack):
     k = json.loads(m.group(1))["k"]
     assert k == k0 + 1
     status = trial_status(k)
-    assert status["k"] == k and status["phase"] == TrialStatus.RUNNING and len(status["trial_id"]) == 16, status
+    # running, or already ran to its end: the paper's trial lasts 7 s, and the echo that reads the latched
+    # status is a process of its own, which a loaded host can take longer than that to start
+    assert status["k"] == k and status["phase"] in (TrialStatus.RUNNING, TrialStatus.ENDED), status
+    assert status["start_ns"] > 0 and len(status["trial_id"]) == 16, status
 
 
 def test_service_call_fills_the_request_from_yaml_and_repeats_at_a_rate(stack):
