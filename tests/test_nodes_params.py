@@ -70,9 +70,9 @@ def test_runtime_set_out_of_range_is_refused_in_range_accepted_read_only_refused
     # descriptors carry the documented range
     desc = driver.node.create_client(DescribeParameters, "/rig_plant/describe_parameters")
     assert driver.spin_until(desc.service_is_ready, 10.0, [node])
-    fut = desc.call_async(DescribeParameters.Request(names=["fault.drop_states", "rate_hz"]))
-    assert driver.spin_until(fut.done, 10.0, [node])
-    drop, rate = fut.result().descriptors
+    # (sent again while unanswered: the client was made just now, and the node may not have discovered it yet)
+    drop, rate = driver.call(desc, DescribeParameters.Request(names=["fault.drop_states", "rate_hz"]), 30.0,
+                             [node]).descriptors
     assert (drop.floating_point_range[0].from_value, drop.floating_point_range[0].to_value) == (0.0, 1.0)
     assert drop.description and rate.read_only
 
