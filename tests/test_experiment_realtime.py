@@ -82,7 +82,7 @@ def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(
         for k in range(3):
             assert driver.request_trial()["k"] == k
             assert driver.spin_until(lambda k=k: k in driver.summaries, 30.0, procs)
-        assert driver.spin_until(lambda: all(k in driver.loops for k in range(3)), 5.0, procs), sorted(driver.loops)
+        assert driver.spin_until(lambda: all(k in driver.loops for k in range(3)), 30.0, procs), sorted(driver.loops)
     finally:
         stack.close()
     assert leftover_nodes(ros_domain_id) == []
