@@ -40,10 +40,13 @@ class PlantHarness:
         self.driver = Driver("safety_plant_test")
         n = self.driver.node
         self.states = []
-        n.create_subscription(JointState, f"{ns}/{contract.JOINT_STATE}",
-                              lambda m: self.states.append(contract.joint_state_from(m)), contract.LOOP_QOS)
+        # made in this order, as a participant announces its endpoints in order: a state heard proves that
+        # the plant has discovered the reset client made before (its answer is not lost), and a reset
+        # answered that it has discovered the command publisher made before that (no command is lost)
         self.cmd_pub = n.create_publisher(JointState, f"{ns}/{contract.VALVE_COMMAND}", contract.LOOP_QOS)
         self.reset_client = n.create_client(Trigger, f"{ns}/{contract.PLANT_RESET}")
+        n.create_subscription(JointState, f"{ns}/{contract.JOINT_STATE}",
+                              lambda m: self.states.append(contract.joint_state_from(m)), contract.LOOP_QOS)
         assert self.driver.spin_until(lambda: self.reset_client.service_is_ready()
                                       and self.cmd_pub.get_subscription_count() >= 1
                                       and n.count_publishers(f"{ns}/{contract.JOINT_STATE}") >= 1 and self.states, 60.0, self.procs)
