@@ -1,4 +1,4 @@
-"""A plant restarted in the middle of a trial (lockstep, three real processes; the plant is
+"""A plant killed in the middle of a trial and restarted (lockstep, three real processes; the plant is
 killed with SIGKILL, as a crash or a power cut would): the running trial ends aborted with a
 reason and is not learned, the experiment does not hang, and the next trial runs normally on the
 new plant: it equals the offline trial of a controller that learned from the completed trial only
@@ -8,7 +8,7 @@ from __future__ import annotations
 import pytest
 from kill_stack import METRICS
 
-from pam_bringup.experiment import node_parameters
+from pam_bringup.experiment import SENSOR_TIMEOUT_S, node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_offline.config import load_config
@@ -22,7 +22,9 @@ def test_plant_killed_mid_trial_and_restarted_aborts_that_trial_and_the_next_one
     cfg = load_config(None, controller="barrier", trials=3, seed=17)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
     params = node_parameters(cfg, "lockstep", 1000.0, str(tmp_path), first_trial=0, fresh=True)
-    params["ilc_node"].update(auto_advance=False, sensor_timeout_s=0.5)
+    # (the stale-sensor bound pam_experiment runs with: a lockstep trial on a loaded host may go longer
+    # than the node's 0.5-s default without a state, and a trial aborted by chance would not be learned)
+    params["ilc_node"].update(auto_advance=False, sensor_timeout_s=SENSOR_TIMEOUT_S)
     params["reference_node"]["plant_reset_timeout_s"] = 2.0
     stack = ros_stack(params)
     try:
@@ -32,10 +34,11 @@ def test_plant_killed_mid_trial_and_restarted_aborts_that_trial_and_the_next_one
         assert driver.spin_until(lambda: 0 in driver.summaries, 60.0, procs)
         stack.trial_until_sample(1, 300)
         stack.kill9("plant_node")
-        plant = stack.start("plant_node")
-        # the trial the plant died in: aborted with a reason, by the ILC's stale-sensor watchdog
+        # the trial the plant died in: aborted with a reason, by the ILC's stale-sensor watchdog (the new
+        # plant started once it did: within the watchdog's bound it would be up and publishing)
         assert driver.spin_until(lambda: 1 in driver.summaries, 30.0, procs)
         assert driver.summaries[1]["status"] == "aborted" and "stale sensor" in driver.summaries[1]["reason"]
+        plant = stack.start("plant_node")
         assert driver.spin_until(lambda: "plant up" in plant.log_text(), 30.0, procs)
         driver.wait_for_graph(60.0, procs)
         # and until the ILC hears the new plant by its own count: this process's graph can be ahead
