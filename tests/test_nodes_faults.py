@@ -8,7 +8,7 @@ import os
 import pytest
 
 from kill_stack import METRICS, offline_without
-from pam_bringup.experiment import node_parameters
+from pam_bringup.experiment import SENSOR_TIMEOUT_S, node_parameters
 from pam_bringup.processes import leftover_nodes
 from pam_core.ilc.controllers import TrialSpec
 from pam_core.ilc.weights_store import WeightStore
@@ -56,8 +56,10 @@ def assert_trial_2_learned_from_trial_0_only(cfg, summaries):
 
 
 def test_dropped_sensor_aborts_the_trial_unlearned_and_the_next_trial_runs(tmp_path, ros_domain_id, ros_stack):
+    # (the stale-sensor bound pam_experiment runs with, for trials 0 and 2 too: a lockstep trial on a
+    # loaded host may go longer than a shorter bound without a state, and must still end ok)
     cfg, params, summaries, _, statuses = run_with_a_fault_in_trial_1(
-        tmp_path, ros_domain_id, ros_stack, {"sensor_timeout_s": 0.3}, {"fault.stale_sensor": True},
+        tmp_path, ros_domain_id, ros_stack, {"sensor_timeout_s": SENSOR_TIMEOUT_S}, {"fault.stale_sensor": True},
         {"fault.stale_sensor": False})
     aborted = summaries[1]
     assert aborted["status"] == "aborted" and "stale sensor" in aborted["reason"]
