@@ -5,6 +5,7 @@ ILC node runs to its end.  The rule itself (pam_core.trial_lifecycle.TrialSuperv
 the node's clock, on wall time while it stands still) is unit-tested in tests/test_trial_lifecycle.py."""
 from __future__ import annotations
 
+import re
 import time
 
 import pytest
@@ -41,8 +42,12 @@ def test_kill_9_of_the_ilc_mid_trial_aborts_the_trial_as_controller_silent_and_t
         waited = time.monotonic() - t_kill
         status = [s for s in driver.statuses if s["k"] == 0 and s["phase"] == "aborted"][0]
         assert status["reason"].startswith("controller silent: no summary of trial 0"), status
-        # not before the margin ran out, and within T + margin of the trial's start (0.3 s of it had run)
-        assert margin < waited < T + margin, waited
+        # not before T + margin of the trial's age ran out, and at the node's next check after it (every
+        # 0.1 s): the age the node counted (its clock while the plant stepped, then wall time), as its
+        # reason gives it; how long this process took to hear of it after the kill is the host's (printed)
+        age = float(re.search(r"no summary of trial 0 ([0-9.]+) s after its start", status["reason"]).group(1))
+        print(f"controller silent: aborted at the trial's age {age:.1f} s, heard {waited:.2f} s after the kill")
+        assert T + margin <= age < T + margin + 1.0, status
         assert 0 not in driver.summaries          # nobody else said so: the reference node did
         ref = stack.node("reference_node")
         assert "aborted: controller silent" in ref.log_text()
