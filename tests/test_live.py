@@ -31,6 +31,7 @@ from pam_interfaces.action import RunTrials
 from pam_interfaces.msg import PlantLoop, TrialStatus, TrialSummary
 from pam_offline.config import load_config
 from pam_tools.interfaces import message_definition, schema_name
+from stack import discovered_by
 
 LAYOUT = os.path.join(os.path.dirname(__file__), "..", "pam_ws", "src", "pam_live", "share", "pam_live_layout.json")
 WANTED = ("/pam/live/loop", "/pam/trial/status", "/pam/trial/summary", "/pam/live/health", "/pam/plant/loop")
@@ -214,6 +215,7 @@ def test_a_foxglove_client_subscribes_and_decodes_the_loop_status_and_summary_of
         from rclpy.action import ActionClient
         goals = ActionClient(driver.node, RunTrials, "pam/run_trials")
         assert driver.spin_until(goals.server_is_ready, 30.0, procs)
+        discovered_by(driver, "reference_node", procs)       # (made after the stack was up)
         sent = goals.send_goal_async(RunTrials.Goal(trials=1, first_k=0))
         assert driver.spin_until(sent.done, 30.0, procs) and sent.result().accepted
         answer = sent.result().get_result_async()

@@ -16,6 +16,7 @@ from pam_core.ilc.controllers import TrialSpec
 from pam_core.ilc.weights_store import WeightStore
 from pam_offline.config import load_config
 from pam_offline.runner import build, run_trial
+from stack import discovered_by
 
 pytestmark = pytest.mark.ros
 
@@ -56,6 +57,7 @@ class Goals:
         self.RunTrials, self.driver, self.procs = RunTrials, driver, procs
         self.client = ActionClient(driver.node, RunTrials, "pam/run_trials")
         assert driver.spin_until(self.client.server_is_ready, 30.0, procs)
+        discovered_by(driver, "reference_node", procs)       # (made after the stack was up)
         self.feedback = []
 
     def send(self, trials, first_k=-1):
