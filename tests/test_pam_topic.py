@@ -228,7 +228,7 @@ def test_echo_field_filter_prints_only_that_field(graph):
 
 
 @pytest.mark.ros
-def test_hz_reports_about_200_hz(graph):
+def test_hz_reports_the_rate_its_arrivals_span_and_at_most_the_publishers_200_hz(graph):
     out = pam_topic("hz", f"{graph.ns}/joint_states", "--duration", "3", "--timeout", "60")
     assert out.returncode == 0, out.stderr
     rate, _ = hz_report(out.stdout, 3.0)
