@@ -65,7 +65,7 @@ def test_an_arms_wire_sends_every_joints_trace_before_the_summaries_of_the_trial
     from types import SimpleNamespace
 
     from pam_contract.records import summary_from
-    from pam_ilc.arm_wire import ARM_SUMMARY, ArmWire
+    from pam_ilc.arm_wire import ArmWire
 
     names = ("shoulder", "elbow")
     joint = {"k": 3, "x1_0": 0.7, "J": 0.01, "max_e1": 0.01, "rms_e1": 0.005, "max_e2": 0.1, "max_u": 1.0,
@@ -74,7 +74,7 @@ def test_an_arms_wire_sends_every_joints_trace_before_the_summaries_of_the_trial
              "joints": [{"joint": n, **joint} for n in names]}
     cols = {n: {f: v + j for f, v in COLUMNS.items()} for j, n in enumerate(names)}
     out = ArmWire(names).finished(SimpleNamespace(k=3, columns=cols, entry=entry))
-    assert [topic for topic, _ in out] == [contract.TRIAL_TRACE] * 2 + [contract.TRIAL_SUMMARY, ARM_SUMMARY]
+    assert [topic for topic, _ in out] == [contract.TRIAL_TRACE] * 2 + [contract.TRIAL_SUMMARY, contract.ARM_SUMMARY]
     for (_, msg), name in zip(out, names):
         k, joint_name, got = contract.joint_trace_from(msg)
         assert (k, joint_name) == (3, name) and all(np.array_equal(got[f], cols[name][f]) for f in got)

@@ -10,6 +10,10 @@ pam_report, pam_study).  It is a tool over the core, the same core with no ROS (
 so; it is in ROS_FREE), and it stands with the tools so that no node shell, ROS helper or contract
 can come to depend on it: lockstep equals pam_offline because both drive pam_core's trial runner,
 not because one imports the other.  A package the table does not name is a tool.
+
+The observers (OBSERVERS: pam_live, pam_conformance) read a running stack over its topics: they import
+the contract and no node shell, so that what they read is the contract's and a node's code can change
+without them.
 """
 from __future__ import annotations
 
@@ -32,6 +36,7 @@ LAYERS = (                                         # bottom up
 NODE_SHELLS = "node shells"
 DEFAULT_LAYER = "tools"
 ROS_FREE = ("pam_core", "pam_hardware", "pam_offline")
+OBSERVERS = ("pam_live", "pam_conformance")       # tools that read a running stack over the contract only
 
 # the compiled engine (engine=compiled of the ILC node and of the simulated plant: the compiled kernel's
 # arithmetic, one call per period) is the one module of a tool a lower layer may import, inside the
@@ -134,6 +139,14 @@ def test_no_node_shell_imports_another_node_shell(pkg):
     shells = set(dict(LAYERS)[NODE_SHELLS])
     across = [f"{f}:{line}: import {module}" for f, line, module, dep in pam_imports(pkg) if dep in shells]
     assert not across, "\n".join(across)
+
+
+@pytest.mark.parametrize("pkg", OBSERVERS)
+def test_no_observer_of_the_stack_imports_a_node_shell(pkg):
+    shells = set(dict(LAYERS)[NODE_SHELLS])
+    assert set(OBSERVERS) <= set(PACKAGES) and not shells & set(OBSERVERS)
+    inward = [f"{f}:{line}: import {module}" for f, line, module, dep in pam_imports(pkg) if dep in shells]
+    assert not inward, "\n".join(inward)
 
 
 @pytest.mark.parametrize("pkg", ROS_FREE)

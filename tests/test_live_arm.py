@@ -190,6 +190,41 @@ def test_pam_live_write_layout_writes_one_joints_or_an_arms_layout_and_refuses_b
     assert not (tmp_path / "x.json").exists()
 
 
+def channels_of(layout: dict) -> list:
+    """Every channel a layout's panels read: the RawMessages' topicPath, the plots' path values."""
+    return [cfg["topicPath"] for cfg in layout["configById"].values() if "topicPath" in cfg] + \
+        [q["value"] for cfg in layout["configById"].values() for q in cfg.get("paths", [])]
+
+
+@pytest.mark.parametrize("joints", [(), JOINTS])
+def test_a_layout_in_a_namespace_reads_the_stacks_topics_there_and_pam_lives_own_channels_where_they_are(joints):
+    template = json.loads(open(LAYOUT).read())
+    root, rig = layout_for(template, joints), layout_for(template, joints, "/lab/rig1")
+    assert layout_for(template, joints, "/") == root
+    pairs = list(zip(channels_of(root), channels_of(rig)))
+    assert len(pairs) == len(channels_of(rig)) > 10
+    for here, there in pairs:
+        assert there == (here if here.startswith("/pam/live/") else "/lab/rig1" + here), (here, there)
+    topics = {there.split(".", 1)[0] for _, there in pairs if not there.startswith("/pam/live/")}
+    wanted = {"/lab/rig1/pam/trial/status", "/lab/rig1/pam/trial/summary", "/lab/rig1/pam/plant/loop",
+              "/lab/rig1/pam/run_trials/_action/feedback"}
+    assert topics == (wanted | {"/lab/rig1/pam/trial/arm_summary"} if joints else wanted)
+    for bad in ("rig1", "/rig1/", "/1rig", "/rig 1", ""):
+        with pytest.raises(ValueError, match="not an absolute ROS namespace"):
+            layout_for(template, joints, bad)
+
+
+def test_pam_live_write_layout_namespace_writes_the_layout_of_a_stack_in_that_namespace(tmp_path, capsys):
+    path = tmp_path / "rig.json"
+    assert pam_live_main(["--write-layout", str(path), "--joints", "shoulder,elbow", "--namespace", "/rig1"]) == 0
+    assert json.loads(path.read_text()) == layout_for(json.loads(open(LAYOUT).read()), JOINTS, "/rig1")
+    assert "/rig1/pam/trial/arm_summary.joints[1].J" in channels_of(json.loads(path.read_text()))
+    assert pam_live_main(["--write-layout", str(tmp_path / "x.json"), "--namespace", "rig1"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "namespace 'rig1': not an absolute ROS namespace" in err[0], err
+    assert not (tmp_path / "x.json").exists()
+
+
 def two_joint_arm(tmp_path) -> str:
     import yaml
 

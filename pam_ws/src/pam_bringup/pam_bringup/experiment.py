@@ -236,8 +236,7 @@ class Driver:
         if arm:                         # an arm's ILC node: the whole entry, per joint
             from std_msgs.msg import String
 
-            from pam_ilc.arm_wire import ARM_SUMMARY
-            self.node.create_subscription(String, ARM_SUMMARY, self._on_arm_summary, contract.RECORD_QOS)
+            self.node.create_subscription(String, contract.ARM_SUMMARY, self._on_arm_summary, contract.RECORD_QOS)
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
         self._run_client = self._run_result = None      # pam/run_trials: the client, the last goal's result

@@ -38,6 +38,7 @@ REFERENCE = "pam/reference"              # trajectory_msgs/JointTrajectory, latc
 TRIAL_STATUS = "pam/trial/status"        # pam_interfaces/TrialStatus, latched (pam_contract.records)
 ILC_STATE = "pam/ilc/state"              # sensor_msgs/JointState, decimated, named fields (x1d, x2d too)
 TRIAL_SUMMARY = "pam/trial/summary"      # pam_interfaces/TrialSummary, one per trial
+ARM_SUMMARY = "pam/trial/arm_summary"    # std_msgs/String, strict JSON: an arm's whole entry, one per trial (RECORD_QOS)
 TRIAL_TRACE = "pam/ilc/trace"            # std_msgs/Float64MultiArray, one per trial
 ILC_SIGNALS = "pam/ilc/signals"          # std_msgs/Float64MultiArray, every sample's signals in blocks
 PLANT_LOOP = "pam/plant/loop"            # pam_interfaces/PlantLoop, loop figures per trial

@@ -10,8 +10,8 @@ and slew limit, state limits and the node's controller's gains; every joint runs
 ``exact`` (pam_core's TrialRunner) or ``compiled`` (pam_offline.compiled_step).
 An arm's trial summary goes out twice: the typed pam/trial/summary with the
 arm's aggregate entry (one joint's fields: x1_0 NaN, ``reference`` the joints' names comma-separated,
-``filled_samples`` the most of any joint's), and :data:`ARM_SUMMARY` (std_msgs/String, strict JSON)
-with the whole entry: ``joints``, a lone joint's entry per joint, and ``weights``, a path per joint.
+``filled_samples`` the most of any joint's), and pam/trial/arm_summary
+(pam_contract.contract.ARM_SUMMARY: std_msgs/String, strict JSON) with the whole entry: ``joints``, a lone joint's entry per joint, and ``weights``, a path per joint.
 An arm's trace goes out on pam/ilc/trace as one message per joint before the summaries, its rows
 named ``<joint>.<field>`` (pam_contract.contract.trace_msg's ``joint``), as its signals name them.
 """
@@ -31,7 +31,6 @@ from pam_core.params import ParamSpec
 from pam_core.reference.arm_references import ArmSamples
 from pam_core.reference.trajectories import ReferenceSamples
 
-ARM_SUMMARY = "pam/trial/arm_summary"
 JOINT_KEYS = sections.pick(sections.PLANT, "u_o", "delta_u") + sections.VALVES + sections.LIMITS
 ENGINE = ParamSpec("engine", "exact", "the per-period step: exact (each law's own code; every law) or compiled "
                    "(pam_offline.compiled_step: one compiled call per period for every joint; barrier and pid)",
@@ -137,7 +136,7 @@ class ArmWire:
     def publishers(self, node) -> dict:
         """{topic: publisher} of a trial's end (finished's topics)."""
         return {**record_publishers(node, len(self.names)),
-                ARM_SUMMARY: node.create_publisher(String, ARM_SUMMARY, contract.RECORD_QOS)}
+                contract.ARM_SUMMARY: node.create_publisher(String, contract.ARM_SUMMARY, contract.RECORD_QOS)}
 
     def finished(self, f) -> list:
         """[(topic, message)] of a trial's end: every joint's trace (``f.columns`` by joint), the
@@ -147,4 +146,4 @@ class ArmWire:
         typed.update(x1_0=None, reference=",".join(e["reference"] for e in joints))
         traces = [(contract.TRIAL_TRACE, contract.trace_msg(f.k, f.columns[n], joint=n)) for n in self.names]
         return traces + [(contract.TRIAL_SUMMARY, records.summary_msg(typed)),
-                         (ARM_SUMMARY, contract.json_msg(f.entry))]
+                         (contract.ARM_SUMMARY, contract.json_msg(f.entry))]

@@ -1,8 +1,8 @@
 """pam_live: the contract topics of a running stack served on the Foxglove WebSocket protocol.
 
     pam_live [--host 127.0.0.1] [--port 8765] [--decimate 10] [--b-eps B] [--joints A,B,...]
-             [--layout-out FILE] [--ros-args ...]
-    pam_live --write-layout FILE [--joints A,B,...]      # the layout of one joint or an arm, and exit
+             [--namespace /NS] [--layout-out FILE] [--ros-args ...]
+    pam_live --write-layout FILE [--joints A,B,...] [--namespace /NS]   # a stack's layout, and exit
 
 Open ``ws://HOST:PORT`` in Foxglove or Lichtblick and import the layout
 ``share/pam_live/layouts/pam_live_layout.json`` (docs/observability.md).  Channels:
@@ -48,8 +48,7 @@ from pam_interfaces.action import RunTrials
 from pam_core import durable
 from pam_core.arm import joint_names
 from pam_core.refusals import RefusalLog
-from pam_live.layout import layout_for, layout_path, layout_text, load_template
-from pam_ilc.arm_wire import ARM_SUMMARY
+from pam_live.layout import ROOT, layout_for, layout_path, layout_text, load_template
 from pam_live.records import (LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, NamedValuesReader, NotALoopRecord,
                               check_arm_summary, health_record)
 from pam_ros import diagnostics
@@ -149,7 +148,7 @@ class LiveBridge(Node):
         try:
             check_arm_summary(contract.json_from(msg), self.loop.joints)
         except (contract.BadMessage, NotALoopRecord) as exc:
-            self.refusals.refuse(f"record on {ARM_SUMMARY}", exc.kind, str(exc))
+            self.refusals.refuse(f"record on {contract.ARM_SUMMARY}", exc.kind, str(exc))
             return
         self.arm_summary_channel.log(msg.data.encode(), log_time=time.time_ns())
 
@@ -193,15 +192,17 @@ class LiveBridge(Node):
                 self.loop_channels[channel] = foxglove.Channel(channel, schema=LOOP_SCHEMA)
             # an arm's ILC state carries each joint's x1 and x1d: the reference is not read
             self.destroy_subscription(self._reference_sub)
-            self.arm_summary_channel = foxglove.Channel(self.resolve_topic_name(ARM_SUMMARY), schema=OBJECT_SCHEMA)
-            self.create_subscription(String, ARM_SUMMARY, self._on_arm_summary, contract.RECORD_QOS)
+            self.arm_summary_channel = foxglove.Channel(self.resolve_topic_name(contract.ARM_SUMMARY),
+                                                        schema=OBJECT_SCHEMA)
+            self.create_subscription(String, contract.ARM_SUMMARY, self._on_arm_summary, contract.RECORD_QOS)
             self.get_logger().info(f"an arm of {len(joints)} joints ({source}): {', '.join(joints)}; channels "
                                    f"{LOOP_CHANNEL}/<joint>; its layout: pam_live --write-layout FILE "
                                    f"--joints {','.join(joints)}")
         self._forward(self.loop.learn(joints))
         if self.params["layout_out"]:
             try:
-                path = durable.write_atomic(self.params["layout_out"], layout_text(layout_for(load_template(), joints)))
+                layout = layout_for(load_template(), joints, self.get_namespace())
+                path = durable.write_atomic(self.params["layout_out"], layout_text(layout))
                 self.get_logger().info(f"layout of {'the arm' if joints else 'one joint'}: {path}")
             except (OSError, ValueError) as exc:
                 self.get_logger().error(f"layout not written: {exc}")
@@ -271,21 +272,26 @@ def main(argv=None) -> int:
                     help="write the layout of the stack's joints to FILE once they are known")
     ap.add_argument("--write-layout", default=None, metavar="FILE",
                     help="write the layout of --joints (none: one joint, the shipped file) to FILE and exit")
+    ap.add_argument("--namespace", default=None, metavar="/NS",
+                    help="the stack's namespace (default /): the bridge's (-r __ns:=/NS), and the layout's topics")
     args = ap.parse_args(own)
     if args.write_layout is not None:
-        return write_layout(args.write_layout, args.joints or "")
+        return write_layout(args.write_layout, args.joints or "", args.namespace or ROOT)
     sets = [f"{name}:={value}" for name, value in (("host", args.host), ("port", args.port),
                                                    ("decimate", args.decimate), ("b_eps", args.b_eps),
                                                    ("joints", args.joints), ("layout_out", args.layout_out))
             if value is not None]
     ros_args = (ros or ["--ros-args"]) + [x for s in sets for x in ("-p", s)]
+    if args.namespace is not None:
+        ros_args += ["-r", f"__ns:={args.namespace}"]
     return run_node(LiveBridge, ["pam_live"] + ros_args)
 
 
-def write_layout(path: str, joints: str) -> int:
-    """``pam_live --write-layout``: exit status 0, 2 (bad joints, no layout installed) or 4 (not written)."""
+def write_layout(path: str, joints: str, namespace: str = ROOT) -> int:
+    """``pam_live --write-layout``: exit status 0, 2 (bad joints or namespace, no layout installed) or 4
+    (not written)."""
     try:
-        layout = layout_for(load_template(), joint_names(joints, "pam_live's"))
+        layout = layout_for(load_template(), joint_names(joints, "pam_live's"), namespace)
     except ValueError as exc:
         print(f"pam_live: {exc}", file=sys.stderr)
         return 2

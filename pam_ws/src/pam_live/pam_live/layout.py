@@ -1,5 +1,5 @@
-"""pam_live's Foxglove layout, ROS-free: the shipped one-joint layout, and the layout of an arm
-made from it, one set of loop plots per joint.
+"""pam_live's Foxglove layout, no node: the shipped one-joint layout, and the layout of an arm made
+from it, one set of loop plots per joint.
 
 The shipped file (share/pam_live/layouts/pam_live_layout.json) plots one joint's loop,
 ``/pam/live/loop``, in three panels (x1 against x1d, eps1 inside ±b_eps, u and the valve
@@ -8,20 +8,30 @@ status and summary).  :func:`layout_for` gives it unchanged for one joint; for a
 those three panels once per joint, on ``/pam/live/loop/<joint>`` and titled with the joint (the
 band panel with the joint's J per trial from ``/pam/trial/arm_summary``), side by side in a
 column per joint, and the stack's panels in a column on the right.
+
+The layout names the channels as the bridge serves them: pam_live's own (``/pam/live/...``: the
+loop and the health) where they are, and the stack's topics (the typed records, the action's
+feedback, the arm's summary) resolved in the stack's namespace (``/rig1/pam/trial/summary`` for
+``-r __ns:=/rig1``), so that a layout of a stack moved to a namespace plots that stack.
 """
 from __future__ import annotations
 
 import copy
 import json
 import os
+import re
 
+from pam_contract.contract import ARM_SUMMARY
 from pam_live.records import LOOP_CHANNEL, loop_channel
 
 LAYOUT_FILE = "pam_live_layout.json"
 LOOP_PANELS = ("Plot!pamx1", "Plot!pameps1", "Plot!pamu")      # the template's panels of one joint's loop
 STACK_PANELS = ("Plot!pamhealth", "Plot!pamtrial", "RawMessages!pamstatus", "RawMessages!pamsummary")
 BAND_PANEL = "Plot!pameps1"
-ARM_SUMMARY_CHANNEL = "/pam/trial/arm_summary"          # an arm's trial summary, every joint's entry (JSON)
+ARM_SUMMARY_CHANNEL = "/" + ARM_SUMMARY          # an arm's trial summary, every joint's entry (JSON), in the root
+OWN_CHANNELS = "/pam/live/"                      # pam_live's own channels: not ROS topics, in no namespace
+ROOT = "/"
+_NAMESPACE = re.compile(r"(/[A-Za-z_][A-Za-z0-9_]*)+")       # an absolute ROS namespace other than the root
 
 
 def layout_path() -> str | None:
@@ -51,9 +61,32 @@ def load_template(path: str | None = None) -> dict:
     return layout
 
 
-def layout_for(template: dict, joints=()) -> dict:
-    """The layout of a stack of ``joints`` (``()``: one joint, the template itself, unchanged)."""
-    out = copy.deepcopy(template)
+def layout_for(template: dict, joints=(), namespace: str = ROOT) -> dict:
+    """The layout of a stack of ``joints`` (``()``: one joint) in ``namespace`` (an absolute ROS
+    namespace; ValueError, one line, otherwise); one joint in the root: the template itself, unchanged."""
+    if namespace != ROOT and not _NAMESPACE.fullmatch(namespace):
+        raise ValueError(f"namespace {namespace!r}: not an absolute ROS namespace (/ or /name[/name...], "
+                         "a name a letter or _ then letters, digits or _)")
+    return _in_namespace(_for_joints(copy.deepcopy(template), joints), namespace)
+
+
+def _in_namespace(layout: dict, namespace: str) -> dict:
+    """``layout`` with every channel of the stack's topics (not pam_live's own) in ``namespace``."""
+    if namespace == ROOT:
+        return layout
+
+    def moved(path: str) -> str:
+        return path if path.startswith(OWN_CHANNELS) or not path.startswith("/") else namespace + path
+    for cfg in layout["configById"].values():
+        if "topicPath" in cfg:
+            cfg["topicPath"] = moved(cfg["topicPath"])
+        for path in cfg.get("paths", []):
+            path["value"] = moved(path["value"])
+    return layout
+
+
+def _for_joints(out: dict, joints) -> dict:
+    """The one-joint layout ``out`` made an arm's of ``joints`` (none: ``out`` as it is)."""
     if not joints:
         return out
     panels = out["configById"]
