@@ -94,6 +94,20 @@ def test_the_modbus_arm_through_the_plant_side_equals_the_arm_plant(monkeypatch)
         server.stop()
 
 
+def test_pam_modbus_sim_refuses_a_params_file_without_a_plant_node_section_in_one_line(tmp_path, capsys):
+    from pam_hardware.fake_device import plant_parameters_of
+    from pam_modbus.sim_server import main as modbus_sim_main
+
+    others = tmp_path / "others.yaml"
+    others.write_text("ilc_node:\n  ros__parameters:\n    joints: a,b\n")
+    with pytest.raises(ValueError, match="no plant_node section"):    # (before main: which would serve on)
+        plant_parameters_of(str(others))
+    assert modbus_sim_main(["--params-file", str(others)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("pam_modbus_sim: refused: ") and \
+        f"{others}: no plant_node section" in err[0] and "its sections: ilc_node" in err[0], err
+
+
 def test_a_device_of_another_joint_count_or_preload_is_refused_at_open_naming_both():
     sim = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
     server = ServerThread(SimulatedJoint(sim, SCALING, 2.5)).start()

@@ -22,7 +22,7 @@ from pam_hardware import arm_side
 from pam_hardware import line_protocol as L
 from pam_hardware.backend import DeviceError
 from pam_hardware.backends import backend_class
-from pam_hardware.fake_device import FakeDevice, main as fake_device_main, simulated_arm
+from pam_hardware.fake_device import FakeDevice, main as fake_device_main, plant_parameters_of, simulated_arm
 from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_hardware.serial_line import SerialLineBackend
 from test_modbus import eventually
@@ -231,6 +231,26 @@ def test_pam_fake_device_refuses_a_bad_arm_in_one_line(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("pam_fake_device: refused: joint 1 (b): ") and "J" in err[0], err
     assert fake_device_main(["--joints", "solo"]) == 2
     assert "one joint is" in capsys.readouterr().err
+
+
+def test_pam_fake_device_refuses_a_params_file_without_a_plant_node_section_in_one_line(tmp_path, capsys):
+    others = tmp_path / "others.yaml"          # a params file of the other nodes only: the arm's values nowhere
+    others.write_text("ilc_node:\n  ros__parameters:\n    joints: a,b\n/rig1/reference_node:\n"
+                      "  ros__parameters:\n    joints: a,b\n")
+    with pytest.raises(ValueError, match="no plant_node section"):    # (before main: which would serve on)
+        plant_parameters_of(str(others))
+    assert fake_device_main(["--params-file", str(others)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"pam_fake_device: refused: {others}: no plant_node section (plant_node: ros__parameters: ..., "
+                   "under any namespace); its sections: ilc_node, /rig1/reference_node"], err
+    assert fake_device_main(["--params-file", str(others), "--joints", "a,b"]) == 2     # named joints or not
+    assert "no plant_node section" in capsys.readouterr().err
+    scalar = tmp_path / "scalar.yaml"
+    scalar.write_text("plant_node: 3\n")
+    with pytest.raises(ValueError, match="not a mapping"):
+        plant_parameters_of(str(scalar))
+    assert fake_device_main(["--params-file", str(scalar)]) == 2
+    assert "plant_node's ros__parameters are not a mapping" in capsys.readouterr().err
 
 
 # -- processes ---------------------------------------------------------------------------------------

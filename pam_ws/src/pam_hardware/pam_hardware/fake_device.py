@@ -138,7 +138,8 @@ class FakeDevice:
 
 def plant_parameters_of(path: str) -> dict:
     """The plant node's parameters in the YAML file ``path``: a params file's ``plant_node``
-    (``ros__parameters``, under any namespace), or a flat mapping; ValueError (one line) otherwise."""
+    (``ros__parameters``, under any namespace), or a flat mapping; ValueError (one line) otherwise,
+    a params file (a mapping of node sections) without a plant_node section included."""
     from pam_core import yaml_input
 
     try:
@@ -148,10 +149,13 @@ def plant_parameters_of(path: str) -> dict:
         raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{path}: not a mapping of plant_node's parameters")
-    for node, section in data.items():
-        if str(node).rsplit("/", 1)[-1] == "plant_node" and isinstance(section, dict):
-            data = section.get("ros__parameters", section)
-            break
+    plant = [section for node, section in data.items() if str(node).rsplit("/", 1)[-1] == "plant_node"]
+    sections = [str(node) for node, section in data.items() if isinstance(section, dict)]
+    if plant:
+        data = plant[0].get("ros__parameters", plant[0]) if isinstance(plant[0], dict) else plant[0]
+    elif sections:
+        raise ValueError(f"{path}: no plant_node section (plant_node: ros__parameters: ..., under any "
+                         f"namespace); its sections: {', '.join(sections)}")
     if not isinstance(data, dict):
         raise ValueError(f"{path}: plant_node's ros__parameters are not a mapping")
     return data
