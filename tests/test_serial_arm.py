@@ -91,6 +91,67 @@ def test_arm_frames_round_trip_and_a_one_joint_devices_lines_are_todays_bytes():
     assert sent[2] == "E U: expected 2 numbers, got 4" and sent[3] == f"S 1 {sim.x1:.9g} 0"
 
 
+def fake_device_states(device, r, requests) -> list:
+    """(the states on the wire, the device's own states) after each R or H ``requests`` (``device``
+    writes to the pipe end ``r`` reads)."""
+    wire, own = [], []
+    for request in requests:
+        device.handle(request)
+        if request.startswith((b"R", b"H")):
+            kind, fields = L.decode(os.read(r, 65536).strip())
+            wire.append(L.unpair(fields[kind == "S":], device.joints, "state"))
+            own.append(([s.x1 for s in device.sims], [s.x2 for s in device.sims]))
+    return wire, own
+
+
+def test_a_fake_devices_joints_driven_into_their_end_stops_step_as_the_simulated_arm_bit_for_bit():
+    from pam_hardware.sim_backend import ArmSimBackend, SimBackend
+    from pam_modbus.register_map import Scaling
+    from pam_modbus.sim_server import SimulatedArm
+
+    periods = 2200                 # full opposite voltages: both joints at their stops (2.5 rad) well before
+    reads = [f"R {i}".encode() for i in range(periods)]
+    r, w = os.pipe()
+    try:
+        wire, own = fake_device_states(fake_arm(w), r, [b"H 0 0.5", b"R 0", L.encode("U", *L.pairs([10.0, 0.0], [0.0, 10.0])).strip()] + reads)   # one period per read
+        lone = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=SEED)
+        lone.reset()                                           # the start-up draw
+        _, own_one = fake_device_states(FakeDevice(w, lone, 2.5, clock=lambda: 0.0), r, [b"H 0.3", b"R 0", b"U 10 0"] + reads)
+    finally:
+        os.close(r)
+        os.close(w)
+    # the simulated arm (plant_node's sim backend, exact) and pam_modbus_sim's arm on the same voltages
+    joints, coupling, _ = arm_side.arm_of(NAMES, arm_values())
+    backend = ArmSimBackend(joints, coupling, 1e-3, SEED)
+    backend.plant.reset()
+    plant, preloads = simulated_arm(",".join(NAMES), ARM, 1e-3, SEED)
+    plant.reset()
+    modbus = SimulatedArm(plant, Scaling(), preloads, clock=lambda: 0.0)
+    modbus.home([0.0, 0.5], 1)
+    want = [backend.home_joints([0.0, 0.5], 1.0)] * 2          # the homing's answer, a read while held
+    modbus.input_registers(True)
+    backend.write_joints([10.0, 0.0], [0.0, 10.0])
+    modbus.write(0, [10000, 0, 0, 10000])                      # 10 V and 0 V: exact in counts
+    for _ in range(periods):
+        want.append(backend.read_joints(1))
+        modbus.input_registers(True)
+        assert ([s.x1 for s in plant.sims], [s.x2 for s in plant.sims]) == want[-1]
+    assert [tuple(map(list, x)) for x in wire] == [tuple(map(list, x)) for x in want] == \
+        [tuple(map(list, x)) for x in own]
+    stops = backend._stops
+    assert wire[-1][0][0] >= stops[0] and wire[-1][0][1] <= -stops[1]           # each held at its stop
+    assert max(abs(x) for x1, _ in wire for x in x1) < stops[0] + 0.01    # beyond it by a period's travel at most
+    assert abs(wire[-1][1][0]) < 0.01 and abs(wire[-1][1][1]) < 0.01
+    # one joint: SimBackend's
+    sim = SimBackend(dt=1e-3, seed=SEED)
+    sim.sim.reset()
+    want_one = [sim.home(0.3, 1.0)] * 2
+    sim.write_valves(10.0, 0.0)
+    want_one += [sim.read_state(1) for _ in range(periods)]
+    assert [(x1[0], x2[0]) for x1, x2 in own_one] == want_one
+    assert own_one[-1][0][0] >= sim._stops[0]
+
+
 def test_a_frame_of_the_wrong_count_or_a_bad_number_is_refused_whole():
     for fields, why in ((["1", "2", "3"], "expected 4 numbers, got 3"), (["1", "2", "3", "4", "5"], "got 5"),
                         (["1", "nan", "3", "4"], "non-finite"), (["1", "x", "3", "4"], "could not convert")):

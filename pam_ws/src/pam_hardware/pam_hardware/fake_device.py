@@ -10,15 +10,19 @@ SIGINT/SIGTERM.  Behind the protocol is the core plant, pam_core.plant.simulator
 object plant_node and pam_offline step).  The device samples when the host reads (``R``), as a DAQ
 triggered by the host does: each read first integrates every period dt that passed since the
 previous read (rounded, at least one) with the voltages last written (zero-order hold), so a
-host reading once a period steps the plant once a period, as pam_offline does.  ``H x1`` re-draws the start state (x1(0) = x1 + spread rand, x2(0) = 0, reset n from
-SeedSequence([seed, n])) and holds it until the next ``U``, as a rig's homing loop would.
+host reading once a period steps the plant once a period, as pam_offline does.  A state beyond the
+model's range (3), or not finite, is first put at its end stop at rest, as the simulator backend
+does (pam_core.plant.simulator.step_within_end_stops).  ``H x1`` re-draws the start state
+(x1(0) = x1 + spread rand, x2(0) = 0, reset n from SeedSequence([seed, n])) and holds it until the
+next ``U``, as a rig's homing loop would.
 
 An arm (``--joints``, the names in the plant node's order): pam_core.arm's ArmPlant behind the
 arm's frames (every joint in one line; the joint count in the identity), each joint's plant,
 preload and draw settings the plant node's ``joints.<name>.*`` and ``arm.coupling_*`` parameters
 (pam_hardware.arm_side) from ``--params-file`` (a params file of plant_node, or a flat mapping of
 those parameters; the sections' defaults otherwise).  The same reads, writes and homings step it
-as ArmPlant steps (reset n homes joint j with the draws of stream j), bit for bit: the arm's
+as the simulated arm steps (ArmPlant, each joint at its end stop: reset n homes joint j with the
+draws of stream j), bit for bit: the arm's
 states go in full precision (the host's voltages are ``%.9g``: ArmPlant stepped on the voltages the
 line carries).
 No rclpy.
@@ -34,7 +38,7 @@ import time
 import tty
 
 from pam_core.plant.model import Disturbance, PamParameters
-from pam_core.plant.simulator import PlantSimulator
+from pam_core.plant.simulator import PlantSimulator, end_stops, step_within_end_stops
 from pam_hardware import line_protocol as L
 
 NAME = "pam_fake_device"
@@ -49,6 +53,7 @@ class FakeDevice:
         self.fd, self.sim, self.clock = fd, sim, clock
         self.arm = not isinstance(sim, PlantSimulator)
         self.sims = sim.sims if self.arm else [sim]
+        self.stops = end_stops(self.sims)
         self.preload_v = tuple(float(v) for v in preload_v) if self.arm else float(preload_v)
         if self.arm and len(self.preload_v) != len(self.sims):
             raise ValueError(f"{len(self.preload_v)} preload voltages for an arm of {len(self.sims)} joints")
@@ -68,12 +73,12 @@ class FakeDevice:
         return (self.preload_v, self.preload_v)
 
     def _integrate(self) -> None:
-        """The periods since the previous read, stepped with the held voltages (none while holding)."""
+        """The periods since the previous read, stepped with the held voltages (none while holding),
+        each joint's state beyond its range first put at its end stop (the simulator backend's rule)."""
         now = self.clock()
         if self.last_read is not None and not self.holding:
             periods = min(max(int(round((now - self.last_read) / self.sims[0].dt)), 1), MAX_CATCH_UP)
-            for _ in range(periods):
-                self.sim.step(*self.u)
+            step_within_end_stops(self.sim, self.sims, self.stops, *self.u, periods)
             self.steps += periods
         self.last_read = now
 

@@ -23,12 +23,10 @@ simulator's), so that plant_node on it gives ``pam_offline --engine kernel``'s s
 """
 from __future__ import annotations
 
-import math
-
 from pam_core import sections
 from pam_core.params import ParamSpec
 from pam_core.plant.model import Disturbance, PamParameters
-from pam_core.plant.simulator import PlantSimulator
+from pam_core.plant.simulator import PlantSimulator, end_stops, step_within_end_stops
 from pam_hardware.backend import Capabilities, DeviceBackend
 
 
@@ -74,7 +72,7 @@ class SimBackend(DeviceBackend):
     def _build(self, resets: int) -> PlantSimulator:
         sim = PlantSimulator(**self.settings)
         sim.resets = resets
-        self._stop = sim.params.angle_limit()     # read_state's end stop, once per simulator
+        self._stops = end_stops((sim,))           # read_state's end stop, once per simulator
         self.compiled = compiled_plant(self.engine, [sim])
         return sim
 
@@ -107,12 +105,7 @@ class SimBackend(DeviceBackend):
         if self.compiled is not None and not self.holding:
             self.compiled.step(self.u[:1], self.u[1:], periods)        # the end stop is its rule too
         elif not self.holding:
-            stop = self._stop
-            for _ in range(periods):
-                x1, x2 = sim.x1, sim.x2
-                if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
-                    sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
-                sim.step(*self.u)
+            step_within_end_stops(sim, (sim,), self._stops, *self.u, periods)
         return sim.x1, sim.x2
 
     def write_valves(self, u_l: float, u_r: float) -> None:
@@ -156,7 +149,7 @@ class ArmSimBackend(DeviceBackend):
         self.compiled = compiled_plant(engine, self.plant.sims, coupling)
         for sim in self.plant.sims:
             sim.resets = first_reset
-        self._stops = [sim.params.angle_limit() for sim in self.plant.sims]
+        self._stops = end_stops(self.plant.sims)
         self.u_o_per_joint = tuple(sim.params.u_o for sim in self.plant.sims)
         self.u = (self.u_o_per_joint, self.u_o_per_joint)
         self.holding = True
@@ -173,12 +166,7 @@ class ArmSimBackend(DeviceBackend):
         if self.compiled is not None and not self.holding:
             self.compiled.step(*self.u, periods)        # each joint's end stop is its rule too
         elif not self.holding:
-            for _ in range(periods):
-                for sim, stop in zip(sims, self._stops):
-                    x1, x2 = sim.x1, sim.x2
-                    if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
-                        sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
-                self.plant.step(*self.u)
+            step_within_end_stops(self.plant, sims, self._stops, *self.u, periods)
         return [s.x1 for s in sims], [s.x2 for s in sims]
 
     def write_joints(self, u_l, u_r) -> None:

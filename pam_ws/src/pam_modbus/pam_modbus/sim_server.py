@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import math
 import os
 import signal
 import sys
@@ -50,7 +49,7 @@ from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from pam_core.plant.model import Disturbance, PamParameters
-from pam_core.plant.simulator import PlantSimulator
+from pam_core.plant.simulator import PlantSimulator, end_stops, step_within_end_stops
 from pam_hardware.fake_device import add_arm_arguments, arm_of_arguments
 from pam_modbus import register_map as rm
 
@@ -69,7 +68,7 @@ class SimulatedJoint:
 
     def __init__(self, sim: PlantSimulator, scaling: rm.Scaling, preload_v: float, clock=time.monotonic):
         self.sim, self.scaling, self.clock = sim, scaling, clock
-        self.stop = sim.params.angle_limit()        # the joint's end stop, as pam_hardware.sim_backend's
+        self.stops = end_stops((sim,))              # the joint's end stop, as pam_hardware.sim_backend's
         self.preload_counts = scaling.valve_counts(preload_v)
         self.counts = (self.preload_counts, self.preload_counts)
         self.u = (scaling.volts(self.preload_counts),) * 2
@@ -83,11 +82,7 @@ class SimulatedJoint:
         now = self.clock()
         if self.last_read is not None and not self.holding:
             periods = min(max(int(round((now - self.last_read) / self.sim.dt)), 1), MAX_CATCH_UP)
-            for _ in range(periods):
-                x1, x2 = self.sim.x1, self.sim.x2
-                if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > self.stop:
-                    self.sim.set_state(math.copysign(self.stop, x1) if math.isfinite(x1) else self.stop, 0.0)
-                self.sim.step(*self.u)
+            step_within_end_stops(self.sim, (self.sim,), self.stops, *self.u, periods)
             self.steps += periods
         self.last_read = now
 
@@ -159,7 +154,7 @@ class SimulatedArm(SimulatedJoint):
         self.control_count = 7 + 2 * (self.joints - 1)
         self.joint_preload_counts = tuple(scaling.valve_counts(v) for v in preload_v)
         super().__init__(plant.sims[0], scaling, preload_v[0], clock)
-        self.stops = [sim.params.angle_limit() for sim in plant.sims]
+        self.stops = end_stops(plant.sims)
         self._preloaded()
 
     def _preloaded(self) -> None:
@@ -171,12 +166,7 @@ class SimulatedArm(SimulatedJoint):
         if self.last_read is not None and not self.holding:
             periods = min(max(int(round((now - self.last_read) / self.sim.dt)), 1), MAX_CATCH_UP)
             u_l, u_r = [u[0] for u in self.u], [u[1] for u in self.u]
-            for _ in range(periods):
-                for sim, stop in zip(self.plant.sims, self.stops):
-                    x1, x2 = sim.x1, sim.x2
-                    if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
-                        sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
-                self.plant.step(u_l, u_r)
+            step_within_end_stops(self.plant, self.plant.sims, self.stops, u_l, u_r, periods)
             self.steps += periods
         self.last_read = now
 

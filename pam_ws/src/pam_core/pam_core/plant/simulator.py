@@ -11,6 +11,8 @@ while stream 0 (a lone joint, joint 0 of an arm) draws exactly the numbers above
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from pam_core.mathops import SCALAR, VECTOR
@@ -148,3 +150,24 @@ class PlantSimulator:
         self.x1, self.x2 = th, om
         self.t += self.dt
         return th, om
+
+
+def end_stops(sims) -> tuple:
+    """Each joint's end stop: |theta| at the edge of its model's range (3), PamParameters.angle_limit()."""
+    return tuple(sim.params.angle_limit() for sim in sims)
+
+
+def step_within_end_stops(plant, sims, stops, u_l, u_r, periods: int = 1) -> None:
+    """``periods`` control periods of ``plant`` on the voltages (u_l, u_r) held: a simulated rig's
+    mechanical stops.  Before each period, a joint ``sims[j]`` whose state is beyond its end stop
+    ``stops[j]`` (:func:`end_stops`), or not finite, is put at that stop at rest (x1 = +-stop, or +stop
+    for a non-finite angle; x2 = 0); then ``plant.step(u_l, u_r)``.  ``plant`` is one joint's
+    PlantSimulator (``sims`` = (plant,), scalar voltages) or pam_core.arm.ArmPlant (``sims`` its
+    simulators, a voltage per joint).  The simulator backends (pam_hardware.sim_backend), pam_fake_device
+    and pam_modbus_sim step by it."""
+    for _ in range(periods):
+        for sim, stop in zip(sims, stops):
+            x1, x2 = sim.x1, sim.x2
+            if not (math.isfinite(x1) and math.isfinite(x2)) or abs(x1) > stop:
+                sim.set_state(math.copysign(stop, x1) if math.isfinite(x1) else stop, 0.0)
+        plant.step(u_l, u_r)
