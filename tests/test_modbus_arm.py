@@ -94,6 +94,31 @@ def test_the_modbus_arm_through_the_plant_side_equals_the_arm_plant(monkeypatch)
         server.stop()
 
 
+def test_the_modbus_arms_register_offsets_are_computed_once_when_the_backend_is_made_not_every_period(monkeypatch):
+    device, server = served_arm()
+    backend = arm_backend(server)[0]
+    counted = {"arm_input_count": 0, "joint_offsets": 0}
+    for name in counted:                      # from here on, each call of the map's functions counted
+        real = getattr(rm, name)
+        monkeypatch.setattr(rm, name, lambda *a, _real=real, _name=name: counted.__setitem__(_name, counted[_name] + 1)
+                            or _real(*a))
+    try:
+        backend.open()
+        backend.home_joints([0.0, 0.5], 1.0)
+        for i in range(20):
+            backend.write_joints([round(3.0 + 0.01 * i, 2), 1.5], [1.0, 2.0])
+            x1, x2 = backend.read_joints(1)
+            sims = device.plant.sims                                   # each joint read where the device has it
+            assert x1 == [SCALING.angle(SCALING.angle_registers(s.x1)) for s in sims]
+            assert x2 == [SCALING.velocity(SCALING.velocity_registers(s.x2)) for s in sims]
+            assert device.counts[0][0] == 3000 + 10 * i and device.counts[1] == (1500, 2000)
+        assert device.steps == 20
+        assert counted == {"arm_input_count": 0, "joint_offsets": 0}
+    finally:
+        backend.close()
+        server.stop()
+
+
 def test_pam_modbus_sim_refuses_a_params_file_without_a_plant_node_section_in_one_line(tmp_path, capsys):
     from pam_hardware.fake_device import plant_parameters_of
     from pam_modbus.sim_server import main as modbus_sim_main

@@ -112,6 +112,9 @@ class ModbusTcpBackend(DeviceBackend):
         self.client = ModbusTcpClient(host, port=self.port, timeout=self.timeout_s, retries=0)
         self.identity = None
         self._last_sample, self._home_request, self._next_connect = None, 0, 0.0
+        # an arm's map, computed once: its input block's length and each joint's input offsets
+        self._arm_count = rm.arm_input_count(self.joints)
+        self._arm_offsets = tuple(rm.joint_offsets(j) for j in range(self.joints))
 
     # -- the interface ---------------------------------------------------------------------------
     def open(self) -> None:
@@ -130,8 +133,8 @@ class ModbusTcpBackend(DeviceBackend):
             self._check_preload(0, preload, self.preload_counts, self.preload_v)
             self.identity = {"map_version": version, "preload_v": self.scaling.volts(preload)}
         else:
-            regs = self._read(rm.ANGLE, rm.arm_input_count(joints), "identify")
-            preloads = [s.int16(regs[rm.joint_offsets(j)[2]:]) for j in range(joints)]
+            regs = self._read(rm.ANGLE, self._arm_count, "identify")
+            preloads = [s.int16(regs[preload:]) for _, _, preload in self._arm_offsets]
             for j, (theirs, ours, volts) in enumerate(zip(preloads, self.joint_preload_counts, self.preload_v)):
                 self._check_preload(j, theirs, ours, volts)
             self.identity = {"map_version": version, "joints": joints,
@@ -189,7 +192,7 @@ class ModbusTcpBackend(DeviceBackend):
     def read_joints(self, periods: int = 1):
         if self.joints == 1:
             return super().read_joints(periods)
-        return self._arm_state(self._read(rm.ANGLE, rm.arm_input_count(self.joints), "read"))
+        return self._arm_state(self._read(rm.ANGLE, self._arm_count, "read"))
 
     def write_joints(self, u_l, u_r) -> None:
         if self.joints == 1:
@@ -213,7 +216,7 @@ class ModbusTcpBackend(DeviceBackend):
         unused = [0] * (rm.ARM_HOME_REQUEST - rm.ARM_HOME_TARGETS - len(targets))    # targets of joints it has not
         self._write(rm.ARM_HOME_TARGETS, targets + unused + s.uint16_registers(self._home_request), "home")
         self._await_home(timeout_s)
-        state = self._arm_state(self._read(rm.ANGLE, rm.arm_input_count(self.joints), "home"))
+        state = self._arm_state(self._read(rm.ANGLE, self._arm_count, "home"))
         if state is None:
             raise DeviceError(f"{self.where}: no sample after homing")
         return state
@@ -256,8 +259,7 @@ class ModbusTcpBackend(DeviceBackend):
         s = self.scaling
         sample = self._sample(regs)
         x1, x2 = [], []
-        for j in range(self.joints):
-            angle, velocity, _ = rm.joint_offsets(j)
+        for j, (angle, velocity, _) in enumerate(self._arm_offsets):
             x1.append(s.angle(regs[angle:]))
             x2.append(s.velocity(regs[velocity:]))
             self._in_range(x1[-1], x2[-1], f"joint {j}: ")
