@@ -55,6 +55,30 @@ def load(path) -> dict:
     return json.loads(path.read_text())
 
 
+def test_a_plant_of_other_joints_at_the_reset_gives_the_reference_nodes_reason_as_a_refusal_not_a_missing_summary():
+    """A plant swapped after check_plant_joints: the reference node's lifecycle refuses its reset answer
+    (trial 0 aborted, never running, so no summary comes); the status records the run hears, through the
+    contract's codec, give pam_experiment the reason as PlantRefused (exit status 2) naming the joints."""
+    from pam_bringup.arm_experiment import PlantRefused, refused_at_reset
+    from pam_contract.records import status_from, status_msg
+    from test_arm_reference import NAMES as ARM4, ArmTrials
+
+    trials = ArmTrials()
+    swapped = trials.start(joints=["wrist", "shoulder", "upper_arm", "elbow"])       # the plant's at the reset
+    heard = [status_from(status_msg(st)) for st in swapped.statuses]
+    assert [st["phase"] for st in heard] == ["aborted"]
+    refusal = refused_at_reset(heard, 0)
+    assert isinstance(refusal, PlantRefused)
+    line = str(refusal)
+    assert "\n" not in line and line.startswith("trial 0 not run: the reference node refused the plant's reset: ")
+    assert "joints=['wrist', 'shoulder', 'upper_arm', 'elbow']" in line and all(j in line for j in ARM4)
+    assert refused_at_reset(heard, 1) is None                  # another trial's
+    ran = ArmTrials()
+    ok = [status_from(status_msg(st)) for st in ran.start().statuses]
+    ended = ok + [dict(ok[0], phase="aborted", reason="trial refused: superseded")]   # refused after it ran: not this
+    assert ok[0]["phase"] == "running" and refused_at_reset(ok, 0) is None and refused_at_reset(ended, 0) is None
+
+
 @pytest.mark.ros
 def test_an_arm_runs_its_trials_on_a_rigs_serial_plant_with_every_joints_folder_and_loop_figures(tmp_path,
                                                                                                 ros_domain_id):

@@ -66,6 +66,26 @@ def check_plant_joints(driver, names, timeout: float, procs=(), plant=None) -> N
         raise PlantRefused(why)
 
 
+REFUSED_AT_RESET = "trial refused: "     # the reason of a trial the reference node refused at its plant's reset
+
+
+def refused_at_reset(statuses, k: int) -> PlantRefused | None:
+    """Why trial ``k`` ended at its reset without running, as PlantRefused (exit status 2), or None:
+    the reference node refused the plant's reset answer (``statuses``: the trial status records
+    heard, pam_contract.records.status_from's), e.g. a plant of other joints than the run's that
+    appeared after :func:`check_plant_joints` (``the plant's reset answer has joints=[...]; the
+    trials run [...]``).  Such a trial never runs, so no summary of it comes."""
+    mine = [st for st in statuses if st.get("k") == k]
+    if any(st.get("phase") == "running" for st in mine):
+        return None
+    for st in mine:
+        reason = st.get("reason") or ""
+        if st.get("phase") == "aborted" and reason.startswith(REFUSED_AT_RESET):
+            return PlantRefused(f"trial {k} not run: the reference node refused the plant's reset: "
+                                f"{reason[len(REFUSED_AT_RESET):]}")
+    return None
+
+
 def traces_note(cfg) -> dict:
     """summary.json's ``traces`` of an arm's run: what the folder holds and where it came from."""
     return {"path": "joints/<joint>/traces/trial_KKK.npz", "joints": list(cfg.names),

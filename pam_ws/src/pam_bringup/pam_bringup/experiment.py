@@ -741,11 +741,13 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             def have(k=k):
                 heard = arm_experiment.has_trial(driver, cfg, k) if arm else k in driver.traces
                 return k in driver.summaries and heard
-            if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k)), per_trial,
-                                     watched):
+            def refused(k=k):           # refused at its plant's reset (a plant of other joints): no summary comes
+                return arm_experiment.refused_at_reset(driver.statuses, k)
+            if not driver.spin_until(lambda: have() or (goal is not None and driver.run_ended_without(k))
+                                     or refused(), per_trial, watched):
                 raise RuntimeError(f"trial {k}: no summary within {per_trial:.0f} s")
-            if not have():              # the goal ended before this trial: its result says why
-                raise RuntimeError(driver.run_ended_without(k))
+            if not have():              # refused at its reset, or the goal ended before this trial: why
+                raise refused() or RuntimeError(driver.run_ended_without(k))
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
             entry = trial_entry(driver, k, per_trial, watched, driver.arm_summaries if arm else None)
@@ -938,7 +940,7 @@ def main(argv=None) -> int:
     except (durable.WriteFailed, TrialNotStored) as exc:     # every node stopped (run's finally); what was written is whole
         print(f"[pam_experiment] stopped: {exc}", file=sys.stderr, flush=True)
         return durable.EXIT_WRITE_FAILED
-    except (DomainHeld, PlantRefused) as exc:                 # no trial started
+    except (DomainHeld, PlantRefused) as exc:                 # no trial started, or one refused at its reset
         print(f"pam_experiment: {exc}", file=sys.stderr)
         return 2
     except (RuntimeError, ValueError) as exc:
