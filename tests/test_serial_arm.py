@@ -113,10 +113,12 @@ def test_a_fake_devices_joints_driven_into_their_end_stops_step_as_the_simulated
     reads = [f"R {i}".encode() for i in range(periods)]
     r, w = os.pipe()
     try:
-        wire, own = fake_device_states(fake_arm(w), r, [b"H 0 0.5", b"R 0", L.encode("U", *L.pairs([10.0, 0.0], [0.0, 10.0])).strip()] + reads)   # one period per read
+        full = L.encode("U", *L.pairs([10.0, 0.0], [0.0, 10.0])).strip()
+        wire, own = fake_device_states(fake_arm(w), r, [b"H 0 0.5", b"R 0", full] + reads)   # one period per read
         lone = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=SEED)
         lone.reset()                                           # the start-up draw
-        _, own_one = fake_device_states(FakeDevice(w, lone, 2.5, clock=lambda: 0.0), r, [b"H 0.3", b"R 0", b"U 10 0"] + reads)
+        one = FakeDevice(w, lone, 2.5, clock=lambda: 0.0)
+        _, own_one = fake_device_states(one, r, [b"H 0.3", b"R 0", b"U 10 0"] + reads)
     finally:
         os.close(r)
         os.close(w)

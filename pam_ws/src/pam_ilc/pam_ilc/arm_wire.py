@@ -11,7 +11,8 @@ and slew limit, state limits and the node's controller's gains; every joint runs
 An arm's trial summary goes out twice: the typed pam/trial/summary with the
 arm's aggregate entry (one joint's fields: x1_0 NaN, ``reference`` the joints' names comma-separated,
 ``filled_samples`` the most of any joint's), and pam/trial/arm_summary
-(pam_contract.contract.ARM_SUMMARY: std_msgs/String, strict JSON) with the whole entry: ``joints``, a lone joint's entry per joint, and ``weights``, a path per joint.
+(pam_contract.contract.ARM_SUMMARY: std_msgs/String, strict JSON) with the whole entry: ``joints``,
+a lone joint's entry per joint, and ``weights``, a path per joint.
 An arm's trace goes out on pam/ilc/trace as one message per joint before the summaries, its rows
 named ``<joint>.<field>`` (pam_contract.contract.trace_msg's ``joint``), as its signals name them.
 """
