@@ -223,6 +223,8 @@ def test_pam_live_write_layout_namespace_writes_the_layout_of_a_stack_in_that_na
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 1 and "namespace 'rig1': not an absolute ROS namespace" in err[0], err
     assert not (tmp_path / "x.json").exists()
+    assert pam_live_main(["--namespace", "rig 1"]) == 2            # the bridge refuses it too, before it starts
+    assert "namespace 'rig 1': not an absolute ROS namespace" in capsys.readouterr().err
 
 
 def two_joint_arm(tmp_path) -> str:

@@ -48,7 +48,7 @@ from pam_interfaces.action import RunTrials
 from pam_core import durable
 from pam_core.arm import joint_names
 from pam_core.refusals import RefusalLog
-from pam_live.layout import ROOT, layout_for, layout_path, layout_text, load_template
+from pam_live.layout import ROOT, checked_namespace, layout_for, layout_path, layout_text, load_template
 from pam_live.records import (LOOP_CHANNEL, LOOP_FIELDS, LiveLoop, NamedValuesReader, NotALoopRecord,
                               check_arm_summary, health_record)
 from pam_ros import diagnostics
@@ -283,7 +283,11 @@ def main(argv=None) -> int:
             if value is not None]
     ros_args = (ros or ["--ros-args"]) + [x for s in sets for x in ("-p", s)]
     if args.namespace is not None:
-        ros_args += ["-r", f"__ns:={args.namespace}"]
+        try:
+            ros_args += ["-r", f"__ns:={checked_namespace(args.namespace)}"]
+        except ValueError as exc:
+            print(f"pam_live: {exc}", file=sys.stderr)
+            return 2
     return run_node(LiveBridge, ["pam_live"] + ros_args)
 
 

@@ -64,10 +64,15 @@ def load_template(path: str | None = None) -> dict:
 def layout_for(template: dict, joints=(), namespace: str = ROOT) -> dict:
     """The layout of a stack of ``joints`` (``()``: one joint) in ``namespace`` (an absolute ROS
     namespace; ValueError, one line, otherwise); one joint in the root: the template itself, unchanged."""
+    return _in_namespace(_for_joints(copy.deepcopy(template), joints), checked_namespace(namespace))
+
+
+def checked_namespace(namespace: str) -> str:
+    """``namespace`` if it is an absolute ROS namespace, else ValueError (one line)."""
     if namespace != ROOT and not _NAMESPACE.fullmatch(namespace):
         raise ValueError(f"namespace {namespace!r}: not an absolute ROS namespace (/ or /name[/name...], "
                          "a name a letter or _ then letters, digits or _)")
-    return _in_namespace(_for_joints(copy.deepcopy(template), joints), namespace)
+    return namespace
 
 
 def _in_namespace(layout: dict, namespace: str) -> dict:
