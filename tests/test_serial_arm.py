@@ -22,7 +22,7 @@ from pam_hardware import arm_side
 from pam_hardware import line_protocol as L
 from pam_hardware.backend import DeviceError
 from pam_hardware.backends import backend_class
-from pam_hardware.fake_device import FakeDevice, main as fake_device_main, simulated_arm
+from pam_hardware.fake_device import FakeDevice, main as fake_device_main, plant_parameters_of, simulated_arm
 from pam_hardware.plant_side import PlantConfig, PlantSide
 from pam_hardware.serial_line import SerialLineBackend
 from test_modbus import eventually
@@ -89,6 +89,69 @@ def test_arm_frames_round_trip_and_a_one_joint_devices_lines_are_todays_bytes():
         os.close(w)
     assert sent[0] == "I pam_fake_device 1 2.5" and sent[1] == f"H {sim.x1:.9g} 0"
     assert sent[2] == "E U: expected 2 numbers, got 4" and sent[3] == f"S 1 {sim.x1:.9g} 0"
+
+
+def fake_device_states(device, r, requests) -> list:
+    """(the states on the wire, the device's own states) after each R or H ``requests`` (``device``
+    writes to the pipe end ``r`` reads)."""
+    wire, own = [], []
+    for request in requests:
+        device.handle(request)
+        if request.startswith((b"R", b"H")):
+            kind, fields = L.decode(os.read(r, 65536).strip())
+            wire.append(L.unpair(fields[kind == "S":], device.joints, "state"))
+            own.append(([s.x1 for s in device.sims], [s.x2 for s in device.sims]))
+    return wire, own
+
+
+def test_a_fake_devices_joints_driven_into_their_end_stops_step_as_the_simulated_arm_bit_for_bit():
+    from pam_hardware.sim_backend import ArmSimBackend, SimBackend
+    from pam_modbus.register_map import Scaling
+    from pam_modbus.sim_server import SimulatedArm
+
+    periods = 2200                 # full opposite voltages: both joints at their stops (2.5 rad) well before
+    reads = [f"R {i}".encode() for i in range(periods)]
+    r, w = os.pipe()
+    try:
+        full = L.encode("U", *L.pairs([10.0, 0.0], [0.0, 10.0])).strip()
+        wire, own = fake_device_states(fake_arm(w), r, [b"H 0 0.5", b"R 0", full] + reads)   # one period per read
+        lone = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=SEED)
+        lone.reset()                                           # the start-up draw
+        one = FakeDevice(w, lone, 2.5, clock=lambda: 0.0)
+        _, own_one = fake_device_states(one, r, [b"H 0.3", b"R 0", b"U 10 0"] + reads)
+    finally:
+        os.close(r)
+        os.close(w)
+    # the simulated arm (plant_node's sim backend, exact) and pam_modbus_sim's arm on the same voltages
+    joints, coupling, _ = arm_side.arm_of(NAMES, arm_values())
+    backend = ArmSimBackend(joints, coupling, 1e-3, SEED)
+    backend.plant.reset()
+    plant, preloads = simulated_arm(",".join(NAMES), ARM, 1e-3, SEED)
+    plant.reset()
+    modbus = SimulatedArm(plant, Scaling(), preloads, clock=lambda: 0.0)
+    modbus.home([0.0, 0.5], 1)
+    want = [backend.home_joints([0.0, 0.5], 1.0)] * 2          # the homing's answer, a read while held
+    modbus.input_registers(True)
+    backend.write_joints([10.0, 0.0], [0.0, 10.0])
+    modbus.write(0, [10000, 0, 0, 10000])                      # 10 V and 0 V: exact in counts
+    for _ in range(periods):
+        want.append(backend.read_joints(1))
+        modbus.input_registers(True)
+        assert ([s.x1 for s in plant.sims], [s.x2 for s in plant.sims]) == want[-1]
+    assert [tuple(map(list, x)) for x in wire] == [tuple(map(list, x)) for x in want] == \
+        [tuple(map(list, x)) for x in own]
+    stops = backend._stops
+    assert wire[-1][0][0] >= stops[0] and wire[-1][0][1] <= -stops[1]           # each held at its stop
+    assert max(abs(x) for x1, _ in wire for x in x1) < stops[0] + 0.01    # beyond it by a period's travel at most
+    assert abs(wire[-1][1][0]) < 0.01 and abs(wire[-1][1][1]) < 0.01
+    # one joint: SimBackend's
+    sim = SimBackend(dt=1e-3, seed=SEED)
+    sim.sim.reset()
+    want_one = [sim.home(0.3, 1.0)] * 2
+    sim.write_valves(10.0, 0.0)
+    want_one += [sim.read_state(1) for _ in range(periods)]
+    assert [(x1[0], x2[0]) for x1, x2 in own_one] == want_one
+    assert own_one[-1][0][0] >= sim._stops[0]
 
 
 def test_a_frame_of_the_wrong_count_or_a_bad_number_is_refused_whole():
@@ -231,6 +294,26 @@ def test_pam_fake_device_refuses_a_bad_arm_in_one_line(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("pam_fake_device: refused: joint 1 (b): ") and "J" in err[0], err
     assert fake_device_main(["--joints", "solo"]) == 2
     assert "one joint is" in capsys.readouterr().err
+
+
+def test_pam_fake_device_refuses_a_params_file_without_a_plant_node_section_in_one_line(tmp_path, capsys):
+    others = tmp_path / "others.yaml"          # a params file of the other nodes only: the arm's values nowhere
+    others.write_text("ilc_node:\n  ros__parameters:\n    joints: a,b\n/rig1/reference_node:\n"
+                      "  ros__parameters:\n    joints: a,b\n")
+    with pytest.raises(ValueError, match="no plant_node section"):    # (before main: which would serve on)
+        plant_parameters_of(str(others))
+    assert fake_device_main(["--params-file", str(others)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"pam_fake_device: refused: {others}: no plant_node section (plant_node: ros__parameters: ..., "
+                   "under any namespace); its sections: ilc_node, /rig1/reference_node"], err
+    assert fake_device_main(["--params-file", str(others), "--joints", "a,b"]) == 2     # named joints or not
+    assert "no plant_node section" in capsys.readouterr().err
+    scalar = tmp_path / "scalar.yaml"
+    scalar.write_text("plant_node: 3\n")
+    with pytest.raises(ValueError, match="not a mapping"):
+        plant_parameters_of(str(scalar))
+    assert fake_device_main(["--params-file", str(scalar)]) == 2
+    assert "plant_node's ros__parameters are not a mapping" in capsys.readouterr().err
 
 
 # -- processes ---------------------------------------------------------------------------------------
