@@ -243,6 +243,19 @@ class Layout:
                 return None
         return v
 
+    def unpack(self, data):
+        """Every value of bytes of exactly this layout, in the struct's order (sec and nanosec at
+        1 and 2, a field's first value at :meth:`at`), None for any other bytes: the per-period
+        readers' one call."""
+        return self._unpack(data)
+
+    def at(self, field: str) -> int:
+        """Where :meth:`unpack`'s values hold ``field``'s first value ("position", "velocity",
+        "effort"), or the frame_id bytes ("frame_id", a ``free_frame`` layout)."""
+        if field == "frame_id":
+            return self._frame_at
+        return self._spans[("position", "velocity", "effort").index(field)][0]
+
     def read(self, data):
         v = self._unpack(data)
         if v is None:

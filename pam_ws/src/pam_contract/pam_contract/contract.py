@@ -195,9 +195,11 @@ class PeriodCdr(_SerializedJointState, _PeriodSlots):
         self._buf[at:at + TRIAL_ID_LEN] = _checked_trial_id(trial_id).encode("ascii")
 
     def fill(self, stamp_ns: int, a: float, b: float) -> bytes:
-        buf = self._stamped(stamp_ns)
-        self._F64.pack_into(buf, self._ia, a)
-        self._F64.pack_into(buf, self._ib, b)
+        buf = self._buf                 # _stamped's write, here in line: every period's message
+        cdr.STAMP.pack_into(buf, cdr.STAMP_OFFSET, *divmod(int(stamp_ns), 1_000_000_000))
+        pack = self._F64.pack_into
+        pack(buf, self._ia, a)
+        pack(buf, self._ib, b)
         return bytes(buf)
 
 
@@ -237,7 +239,14 @@ def joint_state_from(msg: JointState):
 
 
 def joint_state_from_cdr(data: bytes):
-    """:func:`joint_state_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
+    """:func:`joint_state_from` of a serialized JointState (a ``raw=True`` subscription's bytes):
+    bytes of the layout the plant writes (the contract's name, one position and velocity) in one
+    unpack, any others (and a value that is not finite: its refusal) by the general reader."""
+    v = _JOINT_STATE_LAYOUT.unpack(data)
+    if v is not None:
+        x1, x2 = v[_X1_AT], v[_X2_AT]
+        if math.isfinite(x1) and math.isfinite(x2):
+            return v[1] * 1_000_000_000 + v[2], x1, x2
     sec, nanosec, names, pos, vel, _ = _serialized_fields(data, _JOINT_STATE_LAYOUT)
     return _joint_state_values(sec, nanosec, names, pos, vel)
 
@@ -304,6 +313,8 @@ _VALVE_ORDER = list(VALVE_NAMES)
 # the layouts of the two per-period messages as this package writes them (the fast path of the readers)
 _JOINT_STATE_LAYOUT = _layout_of(joint_state_msg(0, 0.0, 0.0))
 _VALVE_COMMAND_LAYOUT = cdr.Layout(NO_TRIAL, VALVE_NAMES, (2, 2, 2), free_frame=True)   # any trial id
+_X1_AT, _X2_AT = _JOINT_STATE_LAYOUT.at("position"), _JOINT_STATE_LAYOUT.at("velocity")
+_U_AT, _TRIAL_AT = _VALVE_COMMAND_LAYOUT.at("effort"), _VALVE_COMMAND_LAYOUT.at("frame_id")  # u_l, u_r in order
 
 
 def valve_command_from(msg: JointState):
@@ -317,7 +328,14 @@ def valve_command_from(msg: JointState):
 
 
 def valve_command_from_cdr(data: bytes):
-    """:func:`valve_command_from` of a serialized JointState (a ``raw=True`` subscription's bytes)."""
+    """:func:`valve_command_from` of a serialized JointState (a ``raw=True`` subscription's bytes):
+    bytes of the layout the ILC node writes (any trial id) in one unpack, any others (and a value
+    that is not finite: its refusal) by the general readers."""
+    v = _VALVE_COMMAND_LAYOUT.unpack(data)
+    if v is not None:
+        u_l, u_r = v[_U_AT], v[_U_AT + 1]
+        if math.isfinite(u_l) and math.isfinite(u_r):
+            return v[1] * 1_000_000_000 + v[2], u_l, u_r, v[_TRIAL_AT]
     fast = _VALVE_COMMAND_LAYOUT.read_framed(data)
     if fast is not None:
         sec, nanosec, trial, _, _, effort = fast

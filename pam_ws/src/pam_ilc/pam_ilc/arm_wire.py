@@ -85,9 +85,7 @@ class JointWire:
     def __init__(self):
         self.command = contract.PeriodCdr.valve_command()     # the serialized command, filled again every period
 
-    @staticmethod
-    def state(data: bytes):
-        return contract.joint_state_from_cdr(data)
+    state = staticmethod(contract.joint_state_from_cdr)     # (stamp_ns, x1, x2) of the serialized state
 
     @staticmethod
     def reference(data: bytes) -> tuple:
