@@ -150,6 +150,10 @@ class FaultInjector(DeviceBackend):
             raise ValueError(f"fault.joint={values['joint']}: the backend drives {joints} joint(s) (0 to {joints - 1})")
         for name, value in values.items():
             setattr(self.faults, name, value)
+        f = self.faults        # no sensor (valve) fault on: a read (a write) passes through, as the rules give
+        self._reads_pass = not (f.stale_sensor or f.freeze_sensor or f.drop_states > 0.0 or f.delay_states
+                                or f.read_errors > 0.0)
+        self._writes_pass = not (f.write_errors > 0.0 or f.drop_commands > 0.0 or f.delay_commands)
 
     def _hit(self, rate: float) -> bool:
         return rate > 0.0 and self._rng.random() < rate
@@ -166,6 +170,8 @@ class FaultInjector(DeviceBackend):
     def _read(self, read, periods: int, form):
         f = self.faults
         self._reads += periods
+        if self._reads_pass and self._frozen is None and not self._states and not self._writes:
+            return form.offset(read(periods), f.sensor_offset)      # what the rules below give then
         while self._writes and self._reads - self._writes[0][0] > f.delay_commands:
             _, write, u_l, u_r = self._writes.popleft()
             write(u_l, u_r)
@@ -198,6 +204,10 @@ class FaultInjector(DeviceBackend):
         self._write(self.inner.write_joints, u_l, u_r, self.faults.joint)
 
     def _write(self, write, u_l, u_r, joint) -> None:
+        if self._writes_pass and joint is None:
+            self._writes.clear()
+            write(u_l, u_r)
+            return
         f = self.faults
         if self._hit(f.write_errors):
             self.injected["write_errors"] += 1
