@@ -205,7 +205,7 @@ class ReferenceNode(Node):
     def _check(self) -> None:
         p = self.params
         if self.lifecycle.phase == "running" and self.lifecycle.guard is not None:   # the guard, 10 Hz, off the loop
-            self._do(self.lifecycle.graph_check(graph.view(self)))
+            self._do(self.lifecycle.graph_check(graph.view(self, services=())))   # it reads publishers
         self._do(self.lifecycle.tick(self.plant_reset.service_is_ready(), p["plant_reset_timeout_s"],
                                      p["supervision_margin_s"]))
         self.runs.advance()

@@ -35,7 +35,9 @@ def _services_by_node(node, nodes) -> list:
 
 def view(node, topics=graph_guard.LOOP_TOPICS, services=graph_guard.SERVICES) -> GraphView:
     """The publishers of ``topics`` and the servers of ``services`` (the stack's relative names,
-    resolved in ``node``'s namespace as the stack's own nodes resolve them)."""
+    resolved in ``node``'s namespace as the stack's own nodes resolve them).  ``services=()``:
+    the publishers alone, without asking every node of the graph for its services (what the
+    guard's check while a trial runs reads)."""
     publishers = {}
     for topic in topics:
         infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
@@ -43,7 +45,7 @@ def view(node, topics=graph_guard.LOOP_TOPICS, services=graph_guard.SERVICES) ->
                                   for i in infos)
     resolved = {node.resolve_service_name(s): s for s in services}
     servers = {s: [] for s in services}
-    for who, offered in _services_by_node(node, _nodes(node)):
+    for who, offered in _services_by_node(node, _nodes(node)) if services else ():
         for name in offered:
             if name in resolved:
                 servers[resolved[name]].append(who)
