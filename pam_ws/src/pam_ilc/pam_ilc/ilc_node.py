@@ -153,7 +153,9 @@ class IlcNode(Node):
         except contract.BadMessage as exc:
             self.side.refuse("joint state", exc.kind, str(exc))   # never reaches the law, nor the watchdog
             return
-        self._publish(self.side.state(stamp, x1, x2, self._send, arrived))
+        outputs = self.side.state(stamp, x1, x2, self._send, arrived)
+        if outputs:                        # most periods: nothing but the command, already sent
+            self._publish(outputs)
 
     def _send(self, stamp: int, u_l: float, u_r: float) -> None:
         if not self._closing:

@@ -150,7 +150,9 @@ class PlantNode(Node):
     def _tick(self) -> None:
         if self._closing:
             return
-        self._publish(self.side.tick(self._now_ns()))
+        state = self.side.tick(self._now_ns())
+        if state is not None:              # realtime: no /clock, the state alone
+            contract.publish(self, self.state_pub, self._state_msg.fill(*state))
         self._emit_loop(self.side.loop_figures())
 
     def _resend(self) -> None:

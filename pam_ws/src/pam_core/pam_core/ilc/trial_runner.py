@@ -126,6 +126,8 @@ class TrialRunner:
         if self.frozen_limit and self.frozen.update(x1, x2, last + 1 - start):
             self.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1!r}, x2={x2!r} for "
                                        f"{self.frozen.run} samples (limit {self.frozen_limit} samples)")
+        elif last == start:             # no gap (every period): this sample alone, on its state
+            self._compute(last, x1, x2)
         else:
             # unmeasured samples start .. last-1: the state interpolated linearly between the last
             # measured one (sample start-1) and this one; a gap at the very start has no anchor
