@@ -50,6 +50,22 @@ def test_the_serialized_period_messages_are_what_rclpy_reads_as_the_built_ones_a
         assert deserialize_message(cmd.fill(stamp, a, b), JointState).header.frame_id == TRIAL
 
 
+def test_the_nodes_own_period_bytes_with_a_value_not_finite_are_refused_as_the_message_path_refuses_them():
+    state, cmd = contract.PeriodCdr.joint_state(), contract.PeriodCdr.valve_command()
+    cmd.trial(TRIAL)
+    for a, b in [(float("nan"), 0.0), (0.5, float("inf")), (-float("inf"), float("nan"))]:
+        for read, period, read_msg, built in ((contract.joint_state_from_cdr, state, contract.joint_state_from,
+                                               contract.joint_state_msg),
+                                              (contract.valve_command_from_cdr, cmd, contract.valve_command_from,
+                                               valve_command)):
+            with pytest.raises(contract.BadMessage) as by_bytes:
+                read(period.fill(7, a, b))
+            with pytest.raises(contract.BadMessage) as by_message:
+                read_msg(built(7, a, b))
+            assert by_bytes.value.kind == by_message.value.kind == "non_finite"
+            assert str(by_bytes.value) == str(by_message.value)
+
+
 def test_the_cdr_reader_takes_what_rclpy_writes_and_hands_other_encodings_back():
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState

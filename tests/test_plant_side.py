@@ -547,3 +547,25 @@ def test_a_reset_served_at_sample_n_before_its_answer_and_the_next_tick_still_gi
     assert s[0] == answer["start_ns"] + 50 * 1_000_000                # the state of sample 50 = N was read
     f = rig.side.loop_figures(final=True)                              # the reset, before anything else
     assert f["k"] == 1 and f["samples"] == 51 and f["missed"] == 1 and f["missed_run_start"] == 50, f
+
+
+def test_faults_switched_off_at_runtime_pass_readings_and_writes_through_as_the_device_gives_them():
+    f, sim = injector()
+    f.set(freeze_sensor=True, delay_states=1, delay_commands=3)
+    bare = SimBackend(dt=1e-3, seed=1)                   # the same device, never wrapped
+    bare.home(0.7, 1.0)
+    bare.write_valves(4.0, 1.0)
+    f.read_state()
+    bare.read_state()
+    assert f.read_state() is not None
+    bare.read_state()
+    f.write_valves(9.0, 0.0)                            # queued: applied 3 reads later
+    f.set(freeze_sensor=False, delay_states=0, delay_commands=0)
+    bare.write_valves(9.0, 0.0)                         # the queued write is due at the next read now
+    assert f.read_state() == bare.read_state()           # and the reading is live again
+    assert sim.u == (9.0, 0.0)
+    f.write_valves(6.0, 2.0)                            # no delay now: this write at once
+    bare.write_valves(6.0, 2.0)
+    assert sim.u == (6.0, 2.0)
+    assert [f.read_state() for _ in range(5)] == [bare.read_state() for _ in range(5)]
+    assert f.injected == dict.fromkeys(f.injected, 0)
