@@ -23,7 +23,9 @@ scratch.  They are views of one buffer (:func:`layout`, :func:`views`).
 import math
 
 from pam_offline import kernel_jit  # noqa: F401  (sets NUMBA_CACHE_DIR and numba's start-up before numba loads)
-from pam_offline.kernel_jit import SIN_REFRESH, _clip, _exp, _plant_step, _tanh, _tanh_small
+from pam_offline.kernel_jit import (SIN_REFRESH, _plant_step, barrier_errors, barrier_input,
+                                    coupling_term, eta_centre, pid_input, psi_centre, psi_two_exp, robust_term,
+                                    sample_metrics, tanh_42, valve_voltages, within_limits)
 
 import numba  # noqa: E402
 
@@ -50,72 +52,46 @@ X_X1, X_X2, X_SIN, X_COS = range(4)
 def _psi(P, S, TAB, g, i, x1, x2, m, psi):
     """(38) at sample i of joint g into psi: the kernel's two-exp form where it applies and no factor
     could under/overflow, libm's exp per centre elsewhere."""
-    q = x1 * x1 + x2 * x2
     ok = False
     if S[g, TWO_EXP] != 0.0:
-        base = P[g, P_COLUMNS] * q + P[g, P_COLUMNS + 1] * x1 + P[g, P_COLUMNS + 2] * x2
-        step = P[g, B1_STEP] * x1 + P[g, B2_STEP] * x2
-        ok = abs(base) + (m - 1) * abs(step) < 600.0
-        psi_0 = _exp(base if ok else 0.0)
-        ratio = _exp(step if ok else 0.0)
+        ok, psi_0, ratio = psi_two_exp(x1, x2, P[g, P_COLUMNS], P[g, P_COLUMNS + 1], P[g, P_COLUMNS + 2],
+                                       P[g, B1_STEP], P[g, B2_STEP], m)
         for j in range(m):
             psi[j] = psi_0 * TAB[g, TAB_ROWS + m + j, i]
             psi_0 = psi_0 * ratio
     if not ok:
         for j in range(m):
             c = P_COLUMNS + 3 * j
-            psi[j] = math.exp(P[g, c] * q + P[g, c + 1] * x1 + P[g, c + 2] * x2 + TAB[g, TAB_ROWS + j, i])
+            psi[j] = psi_centre(P[g, c], P[g, c + 1], P[g, c + 2], TAB[g, TAB_ROWS + j, i], x1, x2)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _barrier(P, S, TAB, MEM, REC, g, i, x1, x2, psi):
-    """The barrier law (29)-(46) at sample i of joint g: (u, fault, |eps1|), its signals into REC and
-    this trial's eta, varpi, epsN into MEM[1]."""
+    """The barrier law (29)-(46) at sample i of joint g (kernel_jit's per-sample law): (u, fault,
+    |eps1|), its signals into REC and this trial's eta, varpi, epsN into MEM[1]."""
     b = P[g, B_EPS]
-    limit = (1.0 - P[g, GUARD]) * b
-    b2 = b * b
-    if i < P[g, I_DELTA]:
-        e1s = S[g, E1_0] * TAB[g, H1, i]                                          # (29)
-        e2s = S[g, E1_0] * TAB[g, H2, i]                                          # (30)
-        eps1 = x1 - TAB[g, X1D, i] - e1s
-        eps2 = x2 - TAB[g, X2D, i] - e2s
-    else:                                                                         # e1* = e2* = 0
-        e1s = e2s = 0.0
-        eps1 = x1 - TAB[g, X1D, i]
-        eps2 = x2 - TAB[g, X2D, i]
-    s = P[g, C] * eps1 + eps2                                                     # (34)
-    a = abs(eps1)
-    fault = a >= limit
+    eps1, eps2, e1s, e2s, s, fault = barrier_errors(x1, x2, TAB[g, X1D, i], TAB[g, X2D, i], S[g, E1_0],
+                                                    TAB[g, H1, i], TAB[g, H2, i], i < P[g, I_DELTA], P[g, C],
+                                                    (1.0 - P[g, GUARD]) * b)
     m = int(P[g, M])
     _psi(P, S, TAB, g, i, x1, x2, m, psi)
     learned, new = MEM[0, g, i], MEM[1, g, i]
     eta_psi = 0.0
     g1s = P[g, GAMMA_1] * s
     for j in range(m):                                                            # (46) (43)
-        e = _clip(learned[j], P[g, ETA_BAR]) + g1s * psi[j]
+        e = eta_centre(learned[j], P[g, ETA_BAR], g1s, psi[j])
         new[j] = e
         eta_psi += e * psi[j]
-    den = b2 - eps1 * eps1
-    u_i = -b2 * eps1 / (den * den) - P[g, LAMBDA_S] * s - eta_psi                # (41)
-    w = x1 * x1 * u_i
-    vp = _clip(learned[m], P[g, VARPI_BAR]) + P[g, GAMMA_2] * s * w              # (44)
-    en = _clip(learned[m + 1], P[g, EPSN_BAR]) + P[g, GAMMA_3] * abs(s)          # (45)
+    u_i, vp, en, vw, x_a, x_b = barrier_input(x1, eps1, s, eta_psi, learned[m], learned[m + 1], b * b,
+                                              P[g, LAMBDA_S], P[g, GAMMA_2], P[g, GAMMA_3], P[g, VARPI_BAR],
+                                              P[g, EPSN_BAR], S[g, UPS])
     new[m] = vp
     new[m + 1] = en
-    vw = vp * w
-    s_ups = s * S[g, UPS]
-    x_a = s_ups * vw
-    x_b = s_ups * en
-    tanh_a = _tanh_small(x_a)
-    tanh_b = _tanh_small(x_b)
-    if tanh_a != tanh_a:
-        tanh_a = _tanh(x_a)
-    if tanh_b != tanh_b:
-        tanh_b = _tanh(x_b)
-    u_r = -vw * tanh_a - en * tanh_b                                              # (42)
+    u_r = robust_term(vw, en, tanh_42(x_a), tanh_42(x_b))                       # (42)
     if fault:                                      # the guard: u = 0, as BarrierController records it
         u_i = u_r = 0.0
     u = 0.0 if fault else u_i + u_r                                               # (40)
+    a = abs(eps1)
     rec = REC[g, i]
     rec[R_EPS1], rec[R_EPS2], rec[R_E1S], rec[R_E2S], rec[R_S] = eps1, eps2, e1s, e2s, s
     rec[R_UI], rec[R_URB], rec[R_MARGIN] = u_i, u_r, b - a
@@ -125,9 +101,8 @@ def _barrier(P, S, TAB, MEM, REC, g, i, x1, x2, psi):
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _pid(P, S, TAB, g, i, x1, x2):
     """u of the PID law (77) at sample i of joint g."""
-    e_p = TAB[g, X1D, i] - x1
-    u = P[g, LAMBDA_P] * e_p + P[g, LAMBDA_I] * S[g, INTEGRAL] + P[g, LAMBDA_D] * (TAB[g, X2D, i] - x2)
-    S[g, INTEGRAL] = S[g, INTEGRAL] + e_p * P[g, DT]
+    u, S[g, INTEGRAL] = pid_input(x1, x2, TAB[g, X1D, i], TAB[g, X2D, i], S[g, INTEGRAL], P[g, LAMBDA_P],
+                                  P[g, LAMBDA_I], P[g, LAMBDA_D], P[g, DT])
     return u
 
 
@@ -136,56 +111,29 @@ def _valves_and_metrics(P, S, TAB, REC, g, i, x1, x2, u, fault, a, last):
     """ValveStage.apply (1) with the kernel's clip, slew and count, a fault's preload, and sample i
     into the joint's metrics as the kernel accumulates them (trial_metrics)."""
     u_o = P[g, U_O]
-    want_l = u_o + P[g, DELTA_U] * u                                              # (1)
-    want_r = u_o - P[g, DELTA_U] * u
-    v_min, v_max, max_step = P[g, V_MIN], P[g, V_MAX], P[g, MAX_STEP]
-    ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
-    ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
-    if max_step != 0.0:
-        lo = S[g, LAST_L] - max_step
-        hi = S[g, LAST_L] + max_step
-        ul = lo if ul < lo else (hi if ul > hi else ul)
-        lo = S[g, LAST_R] - max_step
-        hi = S[g, LAST_R] + max_step
-        ur = lo if ur < lo else (hi if ur > hi else ur)
+    ul, ur, clipped = valve_voltages(u, u_o, P[g, DELTA_U], P[g, V_MIN], P[g, V_MAX], P[g, MAX_STEP],
+                                     S[g, LAST_L], S[g, LAST_R])
     if fault:
         ul = ur = u_o
         S[g, OUTCOME] = ABORTED
         S[g, FAULT_EPS1] = a
     else:
-        if ul != want_l or ur != want_r:
+        if clipped:
             S[g, SATURATED] += 1.0
         S[g, LAST_L] = ul
         S[g, LAST_R] = ur
     rec = REC[g, i]
     rec[R_X1], rec[R_X2], rec[R_U], rec[R_UL], rec[R_UR] = x1, x2, u, ul, ur
-    e1 = x1 - TAB[g, X1D, i]
-    a = abs(e1 - S[g, E1_0] * TAB[g, H1, i])                                     # make_trace's eps1
-    if a != a:
-        S[g, NAN_J] = 1.0
-    if a > S[g, J]:
-        S[g, J] = a
-    if TAB[g, LATE, i] != 0.0:
-        a = abs(e1)
-        if a != a:
-            S[g, NAN_E1] = 1.0
-        if a > S[g, MAX_E1]:
-            S[g, MAX_E1] = a
-        S[g, SUM_E1_SQ] += e1 * e1
-        S[g, N_LATE] += 1.0
-        a = abs(x2 - TAB[g, X2D, i])
-        if a != a:
-            S[g, NAN_E2] = 1.0
-        if a > S[g, MAX_E2]:
-            S[g, MAX_E2] = a
-    a = abs(u)
-    if a != a:
-        S[g, NAN_U] = 1.0
-    if a > S[g, MAX_U]:
-        S[g, MAX_U] = a
-    if i > 0:
-        S[g, TV_U] += abs(u - S[g, U_PREV])
-    S[g, U_PREV] = u
+    st = S[g]
+    (st[J], nan_J, st[MAX_E1], nan_e1, st[SUM_E1_SQ], st[N_LATE], st[MAX_E2], nan_e2, st[MAX_U], nan_u, st[TV_U],
+     st[U_PREV]) = sample_metrics(True, i, TAB[g, LATE, i] != 0.0, x1, x2, TAB[g, X1D, i], TAB[g, X2D, i], st[E1_0],
+                                  TAB[g, H1, i], u, st[J], st[NAN_J] != 0.0, st[MAX_E1], st[NAN_E1] != 0.0,
+                                  st[SUM_E1_SQ], st[N_LATE], st[MAX_E2], st[NAN_E2] != 0.0, st[MAX_U],
+                                  st[NAN_U] != 0.0, st[TV_U], st[U_PREV])
+    st[NAN_J] = 1.0 if nan_J else 0.0
+    st[NAN_E1] = 1.0 if nan_e1 else 0.0
+    st[NAN_E2] = 1.0 if nan_e2 else 0.0
+    st[NAN_U] = 1.0 if nan_u else 0.0
     S[g, RAN] = i + 1.0
     if i == last and not fault:
         S[g, OUTCOME] = DONE
@@ -233,8 +181,8 @@ def law_period(i, x1, x2, buf, J, m, n):
             continue
         x1 = X[g, 0]
         x2 = X[g, 1]
-        if i > 0 and not (-P[g, ANGLE] <= x1 <= P[g, ANGLE] and -P[g, VELOCITY] <= x2 <= P[g, VELOCITY]):
-            S[g, OUTCOME] = DIVERGED                                              # false for NaN too
+        if i > 0 and not within_limits(x1, x2, P[g, ANGLE], P[g, VELOCITY]):
+            S[g, OUTCOME] = DIVERGED
             stopped += 1
             continue
         if P[g, PID] != 0.0:
@@ -284,7 +232,7 @@ def plant_period(buf, J, periods, i, dt, k_c, d_c):
                 tau = 0.0
                 for nb in (g - 1, g + 1):
                     if 0 <= nb < n_j:
-                        tau -= k_c * (X[g, X_X1] - X[nb, X_X1]) + d_c * (X[g, X_X2] - X[nb, X_X2])
+                        tau -= coupling_term(k_c, d_c, X[g, X_X1], X[g, X_X2], X[nb, X_X1], X[nb, X_X2])
                 held[g] = tau / PP[g, PP_INERTIA]
         for g in range(n_j):
             kF = PP[g, PP_KF]

@@ -165,6 +165,14 @@ def _tanh(x):
     return z if x >= 0.0 else -z
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def tanh_42(x):
+    """(42)'s tanh: the series for small |x|, glibc's way elsewhere (the kernel's lane loops take the
+    two in turn, so that the series' loop is vectorised)."""
+    t = _tanh_small(x)
+    return _tanh(x) if t != t else t
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _clip(v, bound):
     return min(max(v, -bound), bound)
@@ -184,6 +192,147 @@ PARAM_FIELDS = ("pid", "rim", "dt", "substeps", "kF", "q0", "q1", "q2", "damp", 
  _U_O, _DELTA_U, _V_MIN, _V_MAX, _MAX_STEP, _B_EPS, _GUARD_MARGIN, _I_DELTA, _C, _LAMBDA_S, _MU, _GAMMA_1,
  _GAMMA_2, _GAMMA_3, _ETA_BAR, _VARPI_BAR, _EPSN_BAR, _GAMMA_4, _THETA_BAR, _LAMBDA_P, _LAMBDA_I,
  _LAMBDA_D) = range(len(PARAM_FIELDS))
+
+
+# -- the per-sample law: one lane's arithmetic of one sample, scalars in and out, called by the kernel's lane
+# loops below and by pam_offline.compiled_step_jit's joint loop (the same operations in the same order
+# on both; inlined, so that a lane loop of them is still vectorised).
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def barrier_errors(x1, x2, x1d, x2d, e1_0, h1, h2, ramp, c, limit):
+    """The barrier law's errors at one sample: (eps1, eps2, e1*, e2*, s, the guard's fault).
+    (29)-(30) up to t_delta (``ramp``), e1* = e2* = 0 after it; s (34); fault where |eps1| >= limit."""
+    if ramp:
+        e1s = e1_0 * h1                                                           # (29)
+        e2s = e1_0 * h2                                                           # (30)
+        eps1 = x1 - x1d - e1s
+        eps2 = x2 - x2d - e2s
+    else:                                                                         # e1* = e2* = 0
+        e1s = e2s = 0.0
+        eps1 = x1 - x1d
+        eps2 = x2 - x2d
+    return eps1, eps2, e1s, e2s, c * eps1 + eps2, abs(eps1) >= limit              # (34), the guard
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def psi_two_exp(x1, x2, a_0, b1_0, b2_0, b1_step, b2_step, m):
+    """(38)'s two-exp form at one sample: (whether it holds, psi_0 without exp(K_0), the ratio), psi_j
+    = psi_0 ratio^j exp(K_j); it does not hold (the caller takes psi_centre) where a factor could
+    under/overflow."""
+    q = x1 * x1 + x2 * x2
+    base = a_0 * q + b1_0 * x1 + b2_0 * x2
+    step = b1_step * x1 + b2_step * x2
+    ok = abs(base) + (m - 1) * abs(step) < 600.0
+    return ok, _exp(base if ok else 0.0), _exp(step if ok else 0.0)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def psi_centre(a, b1, b2, K, x1, x2):
+    """psi_j of (38) by libm's exp."""
+    q = x1 * x1 + x2 * x2
+    return math.exp(a * q + b1 * x1 + b2 * x2 + K)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def eta_centre(eta_prev, eta_bar, gamma_1_s, psi_j):
+    """eta_k of one centre: sat(eta_k-1) + gamma_1 s psi_j, (46) (43)."""
+    return _clip(eta_prev, eta_bar) + gamma_1_s * psi_j
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def barrier_input(x1, eps1, s, eta_psi, varpi_prev, epsN_prev, b2, lambda_s, gamma_2, gamma_3, varpi_bar,
+                  epsN_bar, ups):
+    """u_i (41), varpi_k (44), epsN_k (45), varpi_k w and the two tanh arguments of (42)."""
+    den = b2 - eps1 * eps1
+    u_i = -b2 * eps1 / (den * den) - lambda_s * s - eta_psi                       # (41)
+    w = x1 * x1 * u_i
+    vp = _clip(varpi_prev, varpi_bar) + gamma_2 * s * w                           # (44)
+    en = _clip(epsN_prev, epsN_bar) + gamma_3 * abs(s)                            # (45)
+    vw = vp * w
+    s_ups = s * ups
+    return u_i, vp, en, vw, s_ups * vw, s_ups * en
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def robust_term(vw, en, tanh_a, tanh_b):
+    """u_r, (42), of varpi_k w, epsN_k and the two tanh."""
+    return -vw * tanh_a - en * tanh_b
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def pid_input(x1, x2, x1d, x2d, integral, lambda_p, lambda_i, lambda_d, dt):
+    """u of the PID law (77) and its integral of e_p after the sample."""
+    e_p = x1d - x1
+    return lambda_p * e_p + lambda_i * integral + lambda_d * (x2d - x2), integral + e_p * dt
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def valve_voltages(u, u_o, delta_u, v_min, v_max, max_step, last_l, last_r):
+    """ValveStage.apply: (u_l, u_r) of (1) clipped to [v_min, v_max], slew-limited to max_step from
+    the last voltages (max_step 0: no limit), and whether (1) was clipped."""
+    want_l = u_o + delta_u * u                                                    # (1)
+    want_r = u_o - delta_u * u
+    ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
+    ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
+    if max_step != 0.0:
+        lo_ = last_l - max_step
+        hi_ = last_l + max_step
+        ul = lo_ if ul < lo_ else (hi_ if ul > hi_ else ul)
+        lo_ = last_r - max_step
+        hi_ = last_r + max_step
+        ur = lo_ if ur < lo_ else (hi_ if ur > hi_ else ur)
+    return ul, ur, (ul != want_l) | (ur != want_r)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def sample_metrics(r, i, late, x1, x2, x1d, x2d, e1_0, h1, u, J, nan_J, max_e1, nan_e1, sum_e1_sq, n_late,
+                   max_e2, nan_e2, max_u, nan_u, tv_u, u_prev):
+    """Sample i into trial_metrics' accumulators (returned in the order given), where ``r`` (the lane
+    runs; selects, not branches): J of make_trace's eps1, max_e1, sum_e1^2, n_late and max_e2 over
+    the ``late`` samples, max_u, tv_u; a NaN sets its flag (np.max propagates NaN)."""
+    e1 = x1 - x1d
+    a = abs(e1 - e1_0 * h1)                                                       # make_trace's eps1
+    nan_J = nan_J | (r & (a != a))
+    J = a if r & (a > J) else J
+    if late:
+        a = abs(e1)
+        nan_e1 = nan_e1 | (r & (a != a))
+        max_e1 = a if r & (a > max_e1) else max_e1
+        sum_e1_sq += e1 * e1 if r else 0.0
+        n_late += 1 if r else 0
+        a = abs(x2 - x2d)
+        nan_e2 = nan_e2 | (r & (a != a))
+        max_e2 = a if r & (a > max_e2) else max_e2
+    a = abs(u)
+    nan_u = nan_u | (r & (a != a))
+    max_u = a if r & (a > max_u) else max_u
+    if i > 0:
+        tv_u += abs(u - u_prev) if r else 0.0
+    u_prev = u if r else u_prev
+    return J, nan_J, max_e1, nan_e1, sum_e1_sq, n_late, max_e2, nan_e2, max_u, nan_u, tv_u, u_prev
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def metric_values(J, nan_J, max_e1, nan_e1, sum_e1_sq, n_late, max_e2, nan_e2, max_u, nan_u):
+    """trial_metrics' (J, max_e1, rms_e1, max_e2, max_u) of the accumulators: NaN where a flag is set,
+    rms_e1 NaN without a late sample."""
+    return (np.nan if nan_J else J, np.nan if nan_e1 else max_e1,
+            math.sqrt(sum_e1_sq / n_late) if n_late > 0 else np.nan,
+            np.nan if nan_e2 else max_e2, np.nan if nan_u else max_u)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def within_limits(x1, x2, angle, velocity):
+    """StateLimits: |x1| <= angle and |x2| <= velocity (false for NaN too)."""
+    return -angle <= x1 <= angle and -velocity <= x2 <= velocity
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def coupling_term(k_c, d_c, x1, x2, x1_n, x2_n):
+    """A neighbour n's term of the arm's coupling torque tau = - sum over n of it (pam_core.arm):
+    k_c (x1 - x1_n) + d_c (x2 - x2_n)."""
+    return k_c * (x1 - x1_n) + d_c * (x2 - x2_n)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -290,9 +439,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     x2di = x2d[g, i]
                     lambda_p, lambda_i, lambda_d, dt = P[_LAMBDA_P, g], P[_LAMBDA_I, g], P[_LAMBDA_D, g], P[_DT, g]
                     for l in range(lo, hi):
-                        e_p = x1di - x1[l]
-                        u[l] = lambda_p * e_p + lambda_i * integral[l] + lambda_d * (x2di - x2[l])
-                        integral[l] = integral[l] + e_p * dt
+                        u[l], integral[l] = pid_input(x1[l], x2[l], x1di, x2di, integral[l], lambda_p, lambda_i,
+                                                      lambda_d, dt)
                         fault[l] = False
                     continue
                 # -- the barrier law (29)-(46); eps1, s and the guard: (29)-(30) up to t_delta, e1* = e2* = 0
@@ -306,17 +454,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                 h2i = h2[g, i]
                 ramp = i < i_delta
                 for l in range(lo, hi):
-                    if ramp:
-                        e1s = e1_0[l] * h1i                                               # (29)
-                        e2s = e1_0[l] * h2i                                               # (30)
-                        eps1 = x1[l] - x1di - e1s
-                        eps2 = x2[l] - x2di - e2s
-                    else:                                                                 # e1* = e2* = 0
-                        eps1 = x1[l] - x1di
-                        eps2 = x2[l] - x2di
-                    eps1_l[l] = eps1
-                    s_l[l] = c * eps1 + eps2                                              # (34)
-                    fault[l] = abs(eps1) >= limit                                         # the guard: u = 0, abort
+                    eps1_l[l], _eps2, _e1s, _e2s, s_l[l], fault[l] = barrier_errors(x1[l], x2[l], x1di, x2di, e1_0[l],
+                                                                                    h1i, h2i, ramp, c, limit)
                 # -- psi_j, (38): two exp per lane in the two-exp form, libm's exp per centre on a lane where a
                 # factor of that form could under/overflow and wherever the form does not apply.
                 two = two_exp[g]
@@ -324,15 +463,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     a_0, b1_0, b2_0 = rbf_a[g, 0], rbf_b1[g, 0], rbf_b2[g, 0]
                     s1, s2 = b1_step[g], b2_step[g]
                     for l in range(lo, hi):
-                        xa = x1[l]
-                        xb = x2[l]
-                        q = xa * xa + xb * xb
-                        base = a_0 * q + b1_0 * xa + b2_0 * xb
-                        step = s1 * xa + s2 * xb
-                        ok = abs(base) + (m - 1) * abs(step) < 600.0                      # no factor under/overflows
+                        ok, psi_0[l], psi_ratio[l] = psi_two_exp(x1[l], x2[l], a_0, b1_0, b2_0, s1, s2, m)
                         libm_psi[l] = not ok
-                        psi_0[l] = _exp(base if ok else 0.0)
-                        psi_ratio[l] = _exp(step if ok else 0.0)
                     for j in range(m):
                         ek = expK[g, j, i]
                         for l in range(lo, hi):
@@ -341,11 +473,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                 for l in range(lo, hi):
                     if two and not libm_psi[l]:
                         continue
-                    xa = x1[l]
-                    xb = x2[l]
-                    q = xa * xa + xb * xb
                     for j in range(m):                                                    # (38), libm's exp
-                        psi[j, l] = math.exp(rbf_a[g, j] * q + rbf_b1[g, j] * xa + rbf_b2[g, j] * xb + K[g, j, i])
+                        psi[j, l] = psi_centre(rbf_a[g, j], rbf_b1[g, j], rbf_b2[g, j], K[g, j, i], x1[l], x2[l])
                 # == eta (43) (46) and barrier_rim's theta into the *_new memories; eta_k^T psi (+ theta_k^T z)
                 # -- eta_k = sat(eta_k-1) + gamma_1 s psi into eta_new, (46) (43); eta_k^T psi.
                 gamma_1, eta_bar = P[_GAMMA_1, g], P[_ETA_BAR, g]
@@ -354,7 +483,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     gamma_1_s[l] = gamma_1 * s_l[l]
                 for j in range(m):
                     for l in range(lo, hi):
-                        e = _clip(eta[i, j, l], eta_bar) + gamma_1_s[l] * psi[j, l]
+                        e = eta_centre(eta[i, j, l], eta_bar, gamma_1_s[l], psi[j, l])
                         eta_new[i, j, l] = e
                         eta_psi[l] += e * psi[j, l]
                 if P[_RIM, g] != 0.0 and i < i_delta:
@@ -382,23 +511,15 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                 lambda_s, gamma_2, gamma_3 = P[_LAMBDA_S, g], P[_GAMMA_2, g], P[_GAMMA_3, g]
                 varpi_bar, epsN_bar = P[_VARPI_BAR, g], P[_EPSN_BAR, g]
                 for l in range(lo, hi):
-                    eps1 = eps1_l[l]
-                    s = s_l[l]
-                    den = b2 - eps1 * eps1
-                    u_i = -b2 * eps1 / (den * den) - lambda_s * s - eta_psi[l]                     # (41)
-                    w = x1[l] * x1[l] * u_i
-                    vp = _clip(varpi[i, l], varpi_bar) + gamma_2 * s * w                           # (44)
-                    en = _clip(epsN[i, l], epsN_bar) + gamma_3 * abs(s)                            # (45)
+                    u_i, vp, en, vw, x_a[l], x_b[l] = barrier_input(x1[l], eps1_l[l], s_l[l], eta_psi[l], varpi[i, l],
+                                                                    epsN[i, l], b2, lambda_s, gamma_2, gamma_3,
+                                                                    varpi_bar, epsN_bar, ups)
                     varpi_new[i, l] = vp
                     epsN_new[i, l] = en
-                    vw = vp * w
-                    s_ups = s * ups
                     u_i_l[l] = u_i
                     varpi_w[l] = vw
                     epsN_l[l] = en
-                    x_a[l] = s_ups * vw
-                    x_b[l] = s_ups * en
-                for l in range(lo, hi):                                                   # (42)'s tanh, small |x|
+                for l in range(lo, hi):                                                   # tanh_42: small |x|
                     tanh_a[l] = _tanh_small(x_a[l])
                     tanh_b[l] = _tanh_small(x_b[l])
                 for l in range(lo, hi):                                                   # the others: libm's way
@@ -407,7 +528,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     if tanh_b[l] != tanh_b[l]:
                         tanh_b[l] = _tanh(x_b[l])
                 for l in range(lo, hi):
-                    u_r = -varpi_w[l] * tanh_a[l] - epsN_l[l] * tanh_b[l]                          # (42)
+                    u_r = robust_term(varpi_w[l], epsN_l[l], tanh_a[l], tanh_b[l])                 # (42)
                     u[l] = 0.0 if fault[l] else u_i_l[l] + u_r                                     # (40)
             # == ValveStage.apply: (1), clipped to [v_min, v_max], slew-limited to max_step, counted where
             # clipped, a fault holds both valves at u_o (u = 0, abort).  Straight-line over the lanes, a lane
@@ -429,19 +550,9 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     ul_prev = last_l[l]
                     ur_prev = last_r[l]
                     u_l = u[l]
-                    want_l = u_o + delta_u * u_l                                          # (1)
-                    want_r = u_o - delta_u * u_l
-                    ul = v_min if want_l < v_min else (v_max if want_l > v_max else want_l)
-                    ur = v_min if want_r < v_min else (v_max if want_r > v_max else want_r)
-                    if max_step != 0.0:
-                        lo_ = ul_prev - max_step
-                        hi_ = ul_prev + max_step
-                        ul = lo_ if ul < lo_ else (hi_ if ul > hi_ else ul)
-                        lo_ = ur_prev - max_step
-                        hi_ = ur_prev + max_step
-                        ur = lo_ if ur < lo_ else (hi_ if ur > hi_ else ur)
+                    ul, ur, clipped = valve_voltages(u_l, u_o, delta_u, v_min, v_max, max_step, ul_prev, ur_prev)
                     valves = r & (not f)
-                    saturated[l] += 1 if valves & ((ul != want_l) | (ur != want_r)) else 0
+                    saturated[l] += 1 if valves & clipped else 0
                     ul = ul if valves else u_o
                     ur = ur if valves else u_o
                     last_l[l] = ul if valves else ul_prev
@@ -451,26 +562,11 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     status[l] = ABORTED if r & f else status[l]
                     fault_eps1[l] = abs(eps1_l[l]) if r & f else fault_eps1[l]
                     # the record of sample i into the metrics
-                    xa = x1[l]
-                    e1 = xa - x1di
-                    a = abs(e1 - e1_0[l] * h1i)                                           # make_trace's eps1
-                    nan_J[l] = nan_J[l] | (r & (a != a))
-                    J[l] = a if r & (a > J[l]) else J[l]
-                    if late_i:
-                        a = abs(e1)
-                        nan_e1[l] = nan_e1[l] | (r & (a != a))
-                        max_e1[l] = a if r & (a > max_e1[l]) else max_e1[l]
-                        sum_e1_sq[l] += e1 * e1 if r else 0.0
-                        n_late[l] += 1 if r else 0
-                        a = abs(x2[l] - x2di)
-                        nan_e2[l] = nan_e2[l] | (r & (a != a))
-                        max_e2[l] = a if r & (a > max_e2[l]) else max_e2[l]
-                    a = abs(u_l)
-                    nan_u[l] = nan_u[l] | (r & (a != a))
-                    max_u[l] = a if r & (a > max_u[l]) else max_u[l]
-                    if i > 0:
-                        tv_u[l] += abs(u_l - u_prev[l]) if r else 0.0
-                    u_prev[l] = u_l if r else u_prev[l]
+                    (J[l], nan_J[l], max_e1[l], nan_e1[l], sum_e1_sq[l], n_late[l], max_e2[l], nan_e2[l], max_u[l],
+                     nan_u[l], tv_u[l], u_prev[l]) = sample_metrics(
+                        r, i, late_i, x1[l], x2[l], x1di, x2di, e1_0[l], h1i, u_l, J[l], nan_J[l], max_e1[l],
+                        nan_e1[l], sum_e1_sq[l], n_late[l], max_e2[l], nan_e2[l], max_u[l], nan_u[l], tv_u[l],
+                        u_prev[l])
                     ran[l] = i + 1 if r else ran[l]
                     running[l] = r & (not f) & (not tail)
             if G > 1:
@@ -519,9 +615,9 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                         l = g * S + s
                         tau = 0.0
                         if g > 0:
-                            tau -= k_c * (x1[l] - x1[l - S]) + d_c * (x2[l] - x2[l - S])
+                            tau -= coupling_term(k_c, d_c, x1[l], x2[l], x1[l - S], x2[l - S])
                         if g < G - 1:
-                            tau -= k_c * (x1[l] - x1[l + S]) + d_c * (x2[l] - x2[l + S])
+                            tau -= coupling_term(k_c, d_c, x1[l], x2[l], x1[l + S], x2[l + S])
                         C_l[l] = C_l[l] + tau / inertia
             for g in range(G):                  # every lane's held terms are set: now the states move
                 lo, hi = _block(g, S)
@@ -551,7 +647,7 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
                     x2[l] = om
                     sin_x1[l] = sn_
                     cos_x1[l] = cs_
-                    if not (-angle <= th_ <= angle and -velocity <= om <= velocity):         # false for NaN too
+                    if not within_limits(th_, om, angle, velocity):
                         status[l] = DIVERGED
                         running[l] = False
 
@@ -560,11 +656,8 @@ def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand,
 def _finish(res, x1, x2, status, saturated, ran, fault_eps1, J, max_e1, max_e2, max_u, sum_e1_sq, n_late, tv_u,
             nan_J, nan_e1, nan_e2, nan_u):
     for l in range(x1.shape[0]):
-        res.J[l] = np.nan if nan_J[l] else J[l]
-        res.max_e1[l] = np.nan if nan_e1[l] else max_e1[l]
-        res.rms_e1[l] = math.sqrt(sum_e1_sq[l] / n_late[l]) if n_late[l] > 0 else np.nan
-        res.max_e2[l] = np.nan if nan_e2[l] else max_e2[l]
-        res.max_u[l] = np.nan if nan_u[l] else max_u[l]
+        res.J[l], res.max_e1[l], res.rms_e1[l], res.max_e2[l], res.max_u[l] = metric_values(
+            J[l], nan_J[l], max_e1[l], nan_e1[l], sum_e1_sq[l], n_late[l], max_e2[l], nan_e2[l], max_u[l], nan_u[l])
         res.tv_u[l] = tv_u[l]
         res.fault_eps1[l] = fault_eps1[l]
         res.x1_end[l] = x1[l]
