@@ -26,15 +26,13 @@ refused in one line (:func:`check_laws`).
 """
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from pam_core.arm import ArmTrialRunner, joint_label
-from pam_core.ilc.error_tracking import shapes
 from pam_core.ilc.safety import FrozenSensor
 from pam_core.ilc.trial import learns_from, make_trace
 from pam_core.ilc.trial_runner import TrialRecord, arrival_span
+from pam_offline.kernel import KernelLaw, LaneLayout, joint_params
 
 COMPILED_CONTROLLERS = ("barrier", "pid")
 ENGINES = ("exact", "compiled")
@@ -50,6 +48,7 @@ def jit():
         from pam_offline import compiled_step_jit as j
         buf = np.zeros(j.layout(1, 1, 2)[-1])
         j.law_period(0, 0.0, 0.0, buf, 1, 1, 2)
+        j.metric_values(0.0, False, 0.0, False, 0.0, 0, 0.0, False, 0.0, False)
         j.plant_period(np.zeros(1 * (4 + j.PP_COLUMNS + 3) + 1), 1, 1, 0, 1e-3, 0.0, 0.0)
         _JIT = j
     return _JIT
@@ -67,11 +66,6 @@ def check_laws(laws, names=None) -> None:
             who = f"{joint_label(j, names[j])}: " if names else ""
             raise ValueError(f"engine=compiled: {who}controller {law!r} is not compiled (it runs "
                              f"{list(COMPILED_CONTROLLERS)}); engine=exact runs every law")
-
-
-def _finite(v: float) -> float:
-    v = float(v)
-    return v if math.isfinite(v) else float("nan")
 
 
 class _Joint:
@@ -159,12 +153,17 @@ class CompiledArmRunner(ArmTrialRunner):
         self.X, self.P, self.S, self.TAB, self.MEM, self.REC, _ = (
             np.ndarray(v.shape, buffer=self.buf, offset=o * 8)
             for v, o in zip(j.views(self.buf, *self.shape), j.layout(*self.shape)))
-        h1, h2, _ = shapes(spec.t, spec.t_delta)
-        self.TAB[:, j.H1], self.TAB[:, j.H2] = h1, h2
-        self.TAB[:, j.LATE] = spec.t >= spec.t_delta - 1e-12
-        self.rbf_step = [None] * J
-        for g, (c, v, lim) in enumerate(zip(ctrls, valves, limits)):
-            self._fixed(g, c, v, lim)
+        m = self.m
+        # the memories in the kernel's layout (pam_offline.kernel.Memories, a lane per joint)
+        self.learned, self.learning = ({"eta": mem[:, :m], "varpi": mem[:, m], "epsN": mem[:, m + 1]} for mem in self.MEM)
+        self.laws = [KernelLaw(c.name, c, v, lim, spec) for c, v, lim in zip(ctrls, valves, limits)]
+        self.P[:j.B1_STEP] = joint_params([law.law_params for law in self.laws])
+        for g, law in enumerate(self.laws):
+            self.TAB[g, j.H1], self.TAB[g, j.H2], self.TAB[g, j.LATE] = law.h1, law.h2, law.late
+            if law.law != 2:
+                self.P[j.M, g] = m
+                self.P[j.B1_STEP, g], self.P[j.B2_STEP, g] = law.rbf_step or (0.0, 0.0)
+                self.P[j.CENTRES:, g] = np.column_stack(law.rbf_abc).ravel()
         self._period = j.law_period
         self.k = None
         self.outcome = None
@@ -172,29 +171,6 @@ class CompiledArmRunner(ArmTrialRunner):
         self.next_i = 0
         self.filled = self.longest_gap = 0
         self.references = []
-
-    def _fixed(self, g: int, ctrl, valves, limits) -> None:
-        """Joint g's row of P: pam_offline.kernel.KernelLanes' parameters, from the same core objects."""
-        from pam_offline.kernel import _progression
-
-        j, p = jit(), ctrl.params
-        row = self.P[g]
-        row[j.PID] = ctrl.name == "pid"
-        row[j.U_O], row[j.DELTA_U], row[j.MAX_STEP] = valves.u_o, valves.delta_u, valves.max_step
-        row[j.V_MIN], row[j.V_MAX] = valves.limits.v_min, valves.limits.v_max
-        row[j.B_EPS], row[j.DT], row[j.ANGLE], row[j.VELOCITY] = self.spec.b_eps, self.spec.dt, limits.angle, limits.velocity
-        for col, name in ((j.GUARD, "guard_margin"), (j.C, "c"), (j.LAMBDA_S, "lambda_s"), (j.GAMMA_1, "gamma_1"),
-                          (j.GAMMA_2, "gamma_2"), (j.GAMMA_3, "gamma_3"), (j.ETA_BAR, "eta_bar"),
-                          (j.VARPI_BAR, "varpi_bar"), (j.EPSN_BAR, "epsN_bar"), (j.LAMBDA_P, "lambda_p"),
-                          (j.LAMBDA_I, "lambda_i"), (j.LAMBDA_D, "lambda_d")):
-            row[col] = p.get(name, 0.0)
-        if ctrl.name != "barrier":
-            return
-        row[j.I_DELTA], row[j.M] = ctrl._i_delta, ctrl.rbf.m
-        abc = tuple(np.array(v, dtype=float) for v in (ctrl.rbf.a, ctrl.rbf.b1, ctrl.rbf.b2))
-        row[j.P_COLUMNS:] = np.column_stack(abc).ravel()
-        self.rbf_step[g] = _progression(abc)
-        row[j.B1_STEP], row[j.B2_STEP] = self.rbf_step[g] or (0.0, 0.0)
 
     # -- trial start ------------------------------------------------------------------------------
     def prepare(self, k: int, references, x1_0_hints=None) -> None:
@@ -214,16 +190,14 @@ class CompiledArmRunner(ArmTrialRunner):
             S[g, j.LAST_L] = S[g, j.LAST_R] = r.valves.u_o
             S[g, j.UPS] = r.ctrl.params.get("mu", 0.0) * (k + 1) * (k + 2)                # (42)
             self.TAB[g, j.X1D], self.TAB[g, j.X2D] = ref.x1d, ref.x2d
-            if r.ctrl.name == "barrier":
-                K = r.ctrl.rbf.exponent_offsets(ref.x1d, ref.x2d, ref.dx2d)            # (38)
+            law = self.laws[g]
+            if law.law != 2:
+                K, expK = law.exponents(ref)                                           # (38)
                 self.TAB[g, j.TAB_ROWS:j.TAB_ROWS + m] = K
-                two_exp = self.rbf_step[g] is not None and np.max(np.abs(K), initial=0.0) < 600.0
-                S[g, j.TWO_EXP] = two_exp
-                if two_exp:
-                    self.TAB[g, j.TAB_ROWS + m:] = np.exp(K)
-                mem = r.ctrl.memory()
-                self.MEM[0, g, :, :m] = mem["eta"].T
-                self.MEM[0, g, :, m], self.MEM[0, g, :, m + 1] = mem["varpi"], mem["epsN"]
+                S[g, j.TWO_EXP] = expK is not None
+                if expK is not None:
+                    self.TAB[g, j.TAB_ROWS + m:] = expK
+                law.memory_into(r.ctrl.memory(), self.learned, g)
 
     def begin(self, k: int, references, x1_0) -> None:
         self.prepare(k, references, x1_0)
@@ -305,13 +279,9 @@ class CompiledArmRunner(ArmTrialRunner):
                 continue
             if code == j.DONE:
                 r.outcome = ("ok", "")
-            elif code == j.ABORTED:
-                limit = (1.0 - r.ctrl.params.get("guard_margin", 0.0)) * self.spec.b_eps
-                r.outcome = ("aborted", f"barrier margin: |eps1|={self.S[g, j.FAULT_EPS1]:.4f} >= {limit:.4f} "
-                                        "= (1 - guard_margin) b_eps")
             else:
-                x1, x2 = self.X[g]
-                r.outcome = ("diverged", r.limits.violation(float(x1), float(x2)) or "state beyond its limits")
+                status = "aborted" if code == j.ABORTED else "diverged"
+                r.outcome = (status, self.laws[g].end_reason(status, self.S[g, j.FAULT_EPS1], *self.X[g]))
 
     def _preload(self) -> tuple[list, list]:
         u_o = [r.valves.u_o for r in self.runners]
@@ -367,18 +337,13 @@ class CompiledArmRunner(ArmTrialRunner):
         if self.begun:
             taught = bool(learns_from(r.ctrl, status))
             if taught and r.ctrl.name == "barrier":
-                m, new = self.m, self.MEM[1, g]
-                r.ctrl.load_memory({"eta": new[:, :m].T, "varpi": new[:, m], "epsN": new[:, m + 1]}, self.k)
+                r.ctrl.load_memory(self.laws[g].memory_of(self.learning, g), self.k)
             r.ctrl.trials_learned += 1 if taught else 0
         n = int(S[j.RAN])
         rec, ref = self.REC[g, :n], self.references[g]
-        J = _finite(np.nan if S[j.NAN_J] else S[j.J])
-        metrics = {"J": J, "max_e1": _finite(np.nan if S[j.NAN_E1] else S[j.MAX_E1]),
-                   "rms_e1": _finite(math.sqrt(S[j.SUM_E1_SQ] / S[j.N_LATE]) if S[j.N_LATE] > 0 else np.nan),
-                   "max_e2": _finite(np.nan if S[j.NAN_E2] else S[j.MAX_E2]),
-                   "max_u": _finite(np.nan if S[j.NAN_U] else S[j.MAX_U]),
-                   "tv_u": _finite(S[j.TV_U]) if n else float("nan"),
-                   "constraint_ok": bool(status != "aborted" and math.isfinite(J) and J < self.spec.b_eps)}
+        values = j.metric_values(S[j.J], S[j.NAN_J] != 0.0, S[j.MAX_E1], S[j.NAN_E1] != 0.0, S[j.SUM_E1_SQ],
+                               int(S[j.N_LATE]), S[j.MAX_E2], S[j.NAN_E2] != 0.0, S[j.MAX_U], S[j.NAN_U] != 0.0)
+        metrics = self.laws[g].metrics((*values, S[j.TV_U]), n, status)
         x1_0 = r.x1_0 if r.x1_0 is not None else float("nan")
         cols = [rec[:, c].copy() for c in (j.R_X1, j.R_X2, j.R_U, j.R_UL, j.R_UR)]
         trace = make_trace(self.spec, ref, x1_0, *cols)
@@ -457,8 +422,8 @@ class CompiledPlant:
 
     def __init__(self, sims, coupling=None):
         self.sims = list(sims)
-        self.k_c = float(coupling.stiffness) if coupling is not None else 0.0
-        self.d_c = float(coupling.damping) if coupling is not None else 0.0
+        layout = LaneLayout.of(1, coupling)            # the kernel's: k_c, d_c of neighbouring joints
+        self.k_c, self.d_c = layout.k_c, layout.d_c
         self.inertias = [s.params.in_model_units()[2] for s in self.sims]
         self.stops = [s.params.angle_limit() for s in self.sims]
         self.dt = float(self.sims[0].dt)

@@ -12,27 +12,32 @@ measured state: the trial's rules around them (gap filling, the frozen sensor, t
 the record) are :mod:`pam_offline.compiled_step`'s.
 
 The arrays (columns by the constants below; J joints, n samples, m RBF centres):
-``X`` (J, 2) the joints' states of the sample; ``P`` (J, P_COLUMNS + 3 m) each joint's fixed parameters and RBF centres (a_j, b1_j, b2_j);
-``S`` (J, S_COLUMNS) each joint's state within the trial (its e1(0), the valves' last voltages,
-the PID integral, the metrics accumulated as the kernel accumulates them, its outcome);
-``TAB`` (J, TAB_ROWS + 2 m, n): x1d, x2d, h1, h2, late, then K_j and exp(K_j) of (38);
-``MEM`` (2, J, n, m + 2): the learned eta (m), varpi, epsN of (43)-(45), [0] what the trial reads,
-[1] what it writes; ``REC`` (J, n, REC_COLUMNS): the record of each computed sample; ``psi`` (m)
-scratch.  They are views of one buffer (:func:`layout`, :func:`views`).
+``X`` (J, 2) the joints' states of the sample; ``P`` (CENTRES + 3 m, J) each joint's parameters:
+the kernel's rows of pam_offline.kernel.LawParams (kernel_jit.LAW_ROWS of them, read by kernel_jit's
+row constants), then the steps of (38)'s two-exp form, m, and the centres (a_j, b1_j, b2_j); ``S`` (J, S_COLUMNS) each joint's state within the trial (its e1(0), the
+valves' last voltages, the PID integral, the metrics accumulated as the kernel accumulates them,
+its outcome); ``TAB`` (J, TAB_ROWS + 2 m, n): x1d, x2d, h1, h2, late, then K_j and exp(K_j) of
+(38); ``MEM`` (2, n, m + 2, J): the memories in the kernel's layout (eta = MEM[., :, :m], varpi =
+MEM[., :, m], epsN = MEM[., :, m + 1]: pam_offline.kernel.Memories' (n, m, lanes) and (n, lanes),
+a lane per joint), [0] what the trial reads, [1] what it writes; ``REC`` (J, n, REC_COLUMNS): the
+record of each computed sample; ``psi`` (m) scratch.  They are views of one buffer
+(:func:`layout`, :func:`views`).
 """
 import math
 
 from pam_offline import kernel_jit  # noqa: F401  (sets NUMBA_CACHE_DIR and numba's start-up before numba loads)
-from pam_offline.kernel_jit import (SIN_REFRESH, _plant_step, barrier_errors, barrier_input,
-                                    coupling_term, eta_centre, pid_input, psi_centre, psi_two_exp, robust_term,
-                                    sample_metrics, tanh_42, valve_voltages, within_limits)
+from pam_offline.kernel_jit import (LAW_ROWS, SIN_REFRESH, _ANGLE, _B_EPS, _C, _DELTA_U, _DT, _EPSN_BAR, _ETA_BAR,
+                                    _GAMMA_1, _GAMMA_2, _GAMMA_3, _GUARD_MARGIN, _I_DELTA, _LAMBDA_D, _LAMBDA_I,
+                                    _LAMBDA_P, _LAMBDA_S, _MAX_STEP, _PID, _U_O, _V_MAX, _V_MIN, _VARPI_BAR, _VELOCITY,
+                                    _plant_step, barrier_errors, barrier_input, coupling_term, eta_centre,
+                                    pid_input, psi_centre, psi_two_exp, robust_term, sample_metrics, tanh_42,
+                                    valve_voltages, within_limits)
+from pam_offline.kernel_jit import metric_values  # noqa: F401  (pam_offline.compiled_step's, at a trial's end)
 
 import numba  # noqa: E402
 
-# P: a joint's fixed parameters (pam_offline.kernel.KernelParams' names), then 3 m RBF centres
-(PID, U_O, DELTA_U, V_MIN, V_MAX, MAX_STEP, B_EPS, GUARD, I_DELTA, C, LAMBDA_S, GAMMA_1, GAMMA_2, GAMMA_3,
- ETA_BAR, VARPI_BAR, EPSN_BAR, LAMBDA_P, LAMBDA_I, LAMBDA_D, DT, ANGLE, VELOCITY, B1_STEP, B2_STEP, M,
- P_COLUMNS) = range(27)
+# P's rows after the kernel's: (38)'s two-exp steps and m of a joint, then its 3 m centres
+B1_STEP, B2_STEP, M, CENTRES = range(LAW_ROWS, LAW_ROWS + 4)
 # S: a joint's state within the trial
 (E1_0, UPS, TWO_EXP, LAST_L, LAST_R, INTEGRAL, SATURATED, J, MAX_E1, SUM_E1_SQ, N_LATE, MAX_E2, MAX_U, TV_U,
  U_PREV, NAN_J, NAN_E1, NAN_E2, NAN_U, FAULT_EPS1, OUTCOME, RAN, S_COLUMNS) = range(23)
@@ -54,39 +59,39 @@ def _psi(P, S, TAB, g, i, x1, x2, m, psi):
     could under/overflow, libm's exp per centre elsewhere."""
     ok = False
     if S[g, TWO_EXP] != 0.0:
-        ok, psi_0, ratio = psi_two_exp(x1, x2, P[g, P_COLUMNS], P[g, P_COLUMNS + 1], P[g, P_COLUMNS + 2],
-                                       P[g, B1_STEP], P[g, B2_STEP], m)
+        ok, psi_0, ratio = psi_two_exp(x1, x2, P[CENTRES, g], P[CENTRES + 1, g], P[CENTRES + 2, g], P[B1_STEP, g],
+                                       P[B2_STEP, g], m)
         for j in range(m):
             psi[j] = psi_0 * TAB[g, TAB_ROWS + m + j, i]
             psi_0 = psi_0 * ratio
     if not ok:
         for j in range(m):
-            c = P_COLUMNS + 3 * j
-            psi[j] = psi_centre(P[g, c], P[g, c + 1], P[g, c + 2], TAB[g, TAB_ROWS + j, i], x1, x2)
+            c = CENTRES + 3 * j
+            psi[j] = psi_centre(P[c, g], P[c + 1, g], P[c + 2, g], TAB[g, TAB_ROWS + j, i], x1, x2)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _barrier(P, S, TAB, MEM, REC, g, i, x1, x2, psi):
     """The barrier law (29)-(46) at sample i of joint g (kernel_jit's per-sample law): (u, fault,
     |eps1|), its signals into REC and this trial's eta, varpi, epsN into MEM[1]."""
-    b = P[g, B_EPS]
+    b = P[_B_EPS, g]
     eps1, eps2, e1s, e2s, s, fault = barrier_errors(x1, x2, TAB[g, X1D, i], TAB[g, X2D, i], S[g, E1_0],
-                                                    TAB[g, H1, i], TAB[g, H2, i], i < P[g, I_DELTA], P[g, C],
-                                                    (1.0 - P[g, GUARD]) * b)
-    m = int(P[g, M])
+                                                    TAB[g, H1, i], TAB[g, H2, i], i < P[_I_DELTA, g], P[_C, g],
+                                                    (1.0 - P[_GUARD_MARGIN, g]) * b)
+    m = int(P[M, g])
     _psi(P, S, TAB, g, i, x1, x2, m, psi)
-    learned, new = MEM[0, g, i], MEM[1, g, i]
+    learned, new = MEM[0, i], MEM[1, i]
     eta_psi = 0.0
-    g1s = P[g, GAMMA_1] * s
+    g1s = P[_GAMMA_1, g] * s
     for j in range(m):                                                            # (46) (43)
-        e = eta_centre(learned[j], P[g, ETA_BAR], g1s, psi[j])
-        new[j] = e
+        e = eta_centre(learned[j, g], P[_ETA_BAR, g], g1s, psi[j])
+        new[j, g] = e
         eta_psi += e * psi[j]
-    u_i, vp, en, vw, x_a, x_b = barrier_input(x1, eps1, s, eta_psi, learned[m], learned[m + 1], b * b,
-                                              P[g, LAMBDA_S], P[g, GAMMA_2], P[g, GAMMA_3], P[g, VARPI_BAR],
-                                              P[g, EPSN_BAR], S[g, UPS])
-    new[m] = vp
-    new[m + 1] = en
+    u_i, vp, en, vw, x_a, x_b = barrier_input(x1, eps1, s, eta_psi, learned[m, g], learned[m + 1, g], b * b,
+                                              P[_LAMBDA_S, g], P[_GAMMA_2, g], P[_GAMMA_3, g], P[_VARPI_BAR, g],
+                                              P[_EPSN_BAR, g], S[g, UPS])
+    new[m, g] = vp
+    new[m + 1, g] = en
     u_r = robust_term(vw, en, tanh_42(x_a), tanh_42(x_b))                       # (42)
     if fault:                                      # the guard: u = 0, as BarrierController records it
         u_i = u_r = 0.0
@@ -101,8 +106,8 @@ def _barrier(P, S, TAB, MEM, REC, g, i, x1, x2, psi):
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _pid(P, S, TAB, g, i, x1, x2):
     """u of the PID law (77) at sample i of joint g."""
-    u, S[g, INTEGRAL] = pid_input(x1, x2, TAB[g, X1D, i], TAB[g, X2D, i], S[g, INTEGRAL], P[g, LAMBDA_P],
-                                  P[g, LAMBDA_I], P[g, LAMBDA_D], P[g, DT])
+    u, S[g, INTEGRAL] = pid_input(x1, x2, TAB[g, X1D, i], TAB[g, X2D, i], S[g, INTEGRAL], P[_LAMBDA_P, g],
+                                  P[_LAMBDA_I, g], P[_LAMBDA_D, g], P[_DT, g])
     return u
 
 
@@ -110,8 +115,8 @@ def _pid(P, S, TAB, g, i, x1, x2):
 def _valves_and_metrics(P, S, TAB, REC, g, i, x1, x2, u, fault, a, last):
     """ValveStage.apply (1) with the kernel's clip, slew and count, a fault's preload, and sample i
     into the joint's metrics as the kernel accumulates them (trial_metrics)."""
-    u_o = P[g, U_O]
-    ul, ur, clipped = valve_voltages(u, u_o, P[g, DELTA_U], P[g, V_MIN], P[g, V_MAX], P[g, MAX_STEP],
+    u_o = P[_U_O, g]
+    ul, ur, clipped = valve_voltages(u, u_o, P[_DELTA_U, g], P[_V_MIN, g], P[_V_MAX, g], P[_MAX_STEP, g],
                                      S[g, LAST_L], S[g, LAST_R])
     if fault:
         ul = ur = u_o
@@ -146,10 +151,10 @@ def layout(J, m, n):
     about a microsecond per array argument, the step itself less)."""
     o_x = 0
     o_p = o_x + J * 2
-    o_s = o_p + J * (P_COLUMNS + 3 * m)
+    o_s = o_p + (CENTRES + 3 * m) * J
     o_tab = o_s + J * S_COLUMNS
     o_mem = o_tab + J * (TAB_ROWS + 2 * m) * n
-    o_rec = o_mem + 2 * J * n * (m + 2)
+    o_rec = o_mem + 2 * n * (m + 2) * J
     o_psi = o_rec + J * n * REC_COLUMNS
     return o_x, o_p, o_s, o_tab, o_mem, o_rec, o_psi, o_psi + m
 
@@ -158,10 +163,10 @@ def layout(J, m, n):
 def views(buf, J, m, n):
     """(X, P, S, TAB, MEM, REC, psi) of the buffer (the module docstring's arrays)."""
     o_x, o_p, o_s, o_tab, o_mem, o_rec, o_psi, end = layout(J, m, n)
-    return (buf[o_x:o_p].reshape((J, 2)), buf[o_p:o_s].reshape((J, P_COLUMNS + 3 * m)),
-            buf[o_s:o_tab].reshape((J, S_COLUMNS)), buf[o_tab:o_mem].reshape((J, TAB_ROWS + 2 * m, n)),
-            buf[o_mem:o_rec].reshape((2, J, n, m + 2)), buf[o_rec:o_psi].reshape((J, n, REC_COLUMNS)),
-            buf[o_psi:end])
+    return (buf[o_x:o_p].reshape((J, 2)), buf[o_p:o_s].reshape((CENTRES + 3 * m, J)),
+            buf[o_s:o_tab].reshape((J, S_COLUMNS)),
+            buf[o_tab:o_mem].reshape((J, TAB_ROWS + 2 * m, n)), buf[o_mem:o_rec].reshape((2, n, m + 2, J)),
+            buf[o_rec:o_psi].reshape((J, n, REC_COLUMNS)), buf[o_psi:end])
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -181,11 +186,11 @@ def law_period(i, x1, x2, buf, J, m, n):
             continue
         x1 = X[g, 0]
         x2 = X[g, 1]
-        if i > 0 and not within_limits(x1, x2, P[g, ANGLE], P[g, VELOCITY]):
+        if i > 0 and not within_limits(x1, x2, P[_ANGLE, g], P[_VELOCITY, g]):
             S[g, OUTCOME] = DIVERGED
             stopped += 1
             continue
-        if P[g, PID] != 0.0:
+        if P[_PID, g] != 0.0:
             u = _pid(P, S, TAB, g, i, x1, x2)
             fault, a = False, 0.0
         else:

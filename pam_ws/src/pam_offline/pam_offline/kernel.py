@@ -53,24 +53,19 @@ STATUS = ("ok", "aborted", "diverged", "stopped")   # a lane's status in the ker
 # -- the kernel's inputs and outputs, by name: namedtuples, which numba passes by value.  A field's
 # type is part of the compiled signature (the on-disk cache holds the one load_kernel compiles), so
 # the records are built with these types.
-class KernelParams(NamedTuple):
-    """One joint's scalar parameters, from its core objects (:func:`kernel_joint`); the kernel reads
-    them as one array over the fields and joints (:func:`joint_params`)."""
+def _typed(cls, values: dict):
+    """The record ``cls`` of ``values`` with each converted to its field's type."""
+    kinds = typing.get_type_hints(cls)
+    return cls(**{f: kinds[f](values[f]) for f in cls._fields})
+
+
+class LawParams(NamedTuple):
+    """One joint's scalar parameters of the law side (its law, valves and state limits), from its core
+    objects (:class:`KernelLaw`): the first rows of the kernel's parameter array (:func:`joint_params`)
+    and the compiled step's (pam_offline.compiled_step_jit), read by kernel_jit's row constants."""
     pid: bool               # the law: PID (77); else the barrier law (29)-(46)
     rim: bool               # barrier_rim: the barrier law plus the initial-error term theta^T z
-    # the plant, PlantSimulator.step: theta'' = kF [u_l f(theta) - u_r f(-theta)] + damp omega + d_s,
-    # (2)-(4), f(theta) = q0 + q1 theta + q2 theta^2
-    dt: float
-    substeps: int           # RK4 steps per period
-    kF: float
-    q0: float
-    q1: float
-    q2: float
-    damp: float             # -b_v / J
-    a_sin: float            # Section VI: d_s = a_sin sin(x1) x2 + a_sgn sgn(x1 x2) + a_rand rand_1
-    a_sgn: float
-    a_rand: float
-    inertia: float          # J in the units (4) uses: an arm's coupling adds tau / J to theta''
+    dt: float               # the control period
     angle: float            # StateLimits: |x1| <= angle and |x2| <= velocity, or the trial diverged
     velocity: float
     # the valves, ValveStage: u_l,r = u_o +- delta_u u (1), clipped to [v_min, v_max], slew max_step
@@ -100,18 +95,40 @@ class KernelParams(NamedTuple):
     lambda_d: float
 
     @classmethod
-    def of(cls, **values) -> "KernelParams":
-        """The record with each value converted to its field's type."""
-        kinds = typing.get_type_hints(cls)
-        return cls(**{f: kinds[f](values[f]) for f in cls._fields})
+    def of(cls, **values):
+        return _typed(cls, values)
 
 
-def joint_params(params) -> np.ndarray:
-    """The kernel's parameters of the joints: a float64 array (fields, joints) of a list of
-    KernelParams (one per joint, in the lanes' joint order), a row per field in KernelParams' order
-    (kernel_jit.PARAM_FIELDS; bools as 0/1).  One array, so that the compiled loop reads a joint's
-    parameter as ``P[field, joint]`` without taking an array out of a record."""
-    return np.array([[float(getattr(p, f)) for p in params] for f in KernelParams._fields], dtype=np.float64)
+class PlantParams(NamedTuple):
+    """One joint's plant constants for the kernel, PlantSimulator.step: theta'' = kF [u_l f(theta) -
+    u_r f(-theta)] + damp omega + d_s, (2)-(4), f(theta) = q0 + q1 theta + q2 theta^2; the rows after
+    LawParams' in the kernel's parameter array."""
+    substeps: int           # RK4 steps per period
+    kF: float
+    q0: float
+    q1: float
+    q2: float
+    damp: float             # -b_v / J
+    a_sin: float            # Section VI: d_s = a_sin sin(x1) x2 + a_sgn sgn(x1 x2) + a_rand rand_1
+    a_sgn: float
+    a_rand: float
+    inertia: float          # J in the units (4) uses: an arm's coupling adds tau / J to theta''
+
+    @classmethod
+    def of(cls, **values):
+        return _typed(cls, values)
+
+
+def joint_params(laws, plants=None) -> np.ndarray:
+    """The parameters of the joints: a float64 array (fields, joints) of a list of LawParams (one per
+    joint, in the lanes' joint order) and, for the kernel, their PlantParams, a row per field
+    (kernel_jit.PARAM_FIELDS: LawParams' then PlantParams'; bools as 0/1).  One array, so that the
+    compiled loop reads a joint's parameter as ``P[field, joint]`` without taking an array out of a
+    record."""
+    rows = [[float(v) for v in values] for values in zip(*laws)]
+    if plants is not None:
+        rows += [[float(v) for v in values] for values in zip(*plants)]
+    return np.array(rows, dtype=np.float64)
 
 
 class LaneLayout(NamedTuple):
@@ -284,17 +301,18 @@ def _progression(rbf_abc):
     return tuple(steps)
 
 
-class KernelJoint:
-    """One joint's constants for the kernel, from its core objects: its law ``controller`` (a name of
-    KERNEL_CONTROLLERS) with the controller ``ctrl``, its ValveStage ``valves``, its PlantSimulator
-    ``plant`` (its draws, for offline lanes; its coefficients, for the parameters), its StateLimits
-    ``limits``, the TrialSpec ``spec`` and its TrajectorySet ``trajectories``."""
+class KernelLaw:
+    """One joint's law side for the compiled engines, from its core objects: its law ``controller`` (a
+    name of KERNEL_CONTROLLERS) with the controller ``ctrl``, its ValveStage ``valves``, its
+    StateLimits ``limits`` and the TrialSpec ``spec``: the parameters (LawParams), the RBF layer's
+    constants and exponents, the (29)-(30) shapes, the memories' layout and a lane's outcome in
+    words.  The kernel's joints (KernelJoint) and the compiled step's (pam_offline.compiled_step) are
+    one each."""
 
-    def __init__(self, controller: str, ctrl, valves, plant, limits, spec, trajectories=None):
+    def __init__(self, controller: str, ctrl, valves, limits, spec):
         if controller not in KERNEL_CONTROLLERS:
             raise ValueError(f"the kernel runs {list(KERNEL_CONTROLLERS)}, not {controller!r}")
-        self.controller, self.ctrl, self.valves, self.plant = controller, ctrl, valves, plant
-        self.limits, self.spec, self.trajectories = limits, spec, trajectories
+        self.controller, self.ctrl, self.valves, self.limits, self.spec = controller, ctrl, valves, limits, spec
         self.law = _LAW[controller]
         barrier = self.law != 2
         self.m = ctrl.rbf.m if barrier else 1
@@ -305,20 +323,16 @@ class KernelJoint:
                         if barrier else (np.zeros(1),) * 3)
         self.late = spec.t >= spec.t_delta - 1e-12
         self.rbf_step = _progression(self.rbf_abc) if barrier else None
-        self.params = self._params(ctrl.params)
+        self.law_params = self._law_params(ctrl.params)
 
-    def _params(self, p) -> KernelParams:
-        """The kernel's parameters from the controller's ``p`` (a law's absent gains are 0) and the
-        plant, valves, disturbance and limits of the core objects."""
-        pl, valves, spec = self.plant, self.valves, self.spec
-        a_sin, a_sgn, a_rand = pl.disturbance.coefficients()
+    def _law_params(self, p) -> LawParams:
+        """The law side's parameters from the controller's ``p`` (a law's absent gains are 0), the
+        valves, the limits and the spec."""
+        valves, spec = self.valves, self.spec
         gains = ("c", "lambda_s", "mu", "gamma_1", "gamma_2", "gamma_3", "eta_bar", "varpi_bar", "epsN_bar",
                  "guard_margin", "gamma_4", "theta_bar", "lambda_p", "lambda_i", "lambda_d")
-        return KernelParams.of(
-            pid=self.law == 2, rim=self.law == 1,
-            dt=spec.dt, substeps=pl.substeps, kF=pl._kF, q0=pl._q0, q1=pl._q1, q2=pl._q2, damp=pl._damp,
-            a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, inertia=pl.params.in_model_units()[2],
-            angle=self.limits.angle, velocity=self.limits.velocity,
+        return LawParams.of(
+            pid=self.law == 2, rim=self.law == 1, dt=spec.dt, angle=self.limits.angle, velocity=self.limits.velocity,
             u_o=valves.u_o, delta_u=valves.delta_u, v_min=valves.limits.v_min, v_max=valves.limits.v_max,
             max_step=valves.max_step, b_eps=spec.b_eps, i_delta=self.i_delta,
             **{g: p.get(g, 0.0) for g in gains})
@@ -336,6 +350,62 @@ class KernelJoint:
     def memory_key(self, name: str) -> str:
         return memory_key(name) if self.law == 1 else ""      # barrier_rim: one memory per reference
 
+    def memory_into(self, memory: dict, mem: dict, lane: int) -> None:
+        """A controller's ``memory()`` of one lane (eta (m, n), varpi, epsN (n,), barrier_rim's theta
+        (3, n)) into lane ``lane`` of memories in the kernel's layout (Memories: eta (n, m, lanes),
+        varpi and epsN (n, lanes), theta (n, 3, lanes); those given)."""
+        for f, a in mem.items():
+            v = np.asarray(memory[f], dtype=float)
+            a[..., lane] = v.T if v.ndim == 2 else v
+
+    def memory_of(self, mem: dict, lane: int) -> dict:
+        """A controller's ``memory()`` of lane ``lane`` of memories in the kernel's layout (the
+        inverse of :meth:`memory_into`); PID: none."""
+        if self.law == 2:
+            return {}
+        fields = ("eta", "varpi", "epsN", "theta") if self.law == 1 else ("eta", "varpi", "epsN")
+        return {f: (mem[f][:, :, lane].T if mem[f].ndim == 3 else mem[f][:, lane]).copy() for f in fields}
+
+    def guard_limit(self) -> float:
+        """The guard's limit on |eps1|: (1 - guard_margin) b_eps."""
+        return (1.0 - self.ctrl.params.get("guard_margin", 0.0)) * self.spec.b_eps
+
+    def end_reason(self, status: str, fault_eps1: float, x1: float, x2: float) -> str:
+        """A lane's reason for its status, as TrialRunner words it (the guard's, the limits'; "" else)."""
+        if status == "aborted":
+            return (f"barrier margin: |eps1|={fault_eps1:.4f} >= {self.guard_limit():.4f}"
+                    " = (1 - guard_margin) b_eps")
+        if status == "diverged":
+            return self.limits.violation(float(x1), float(x2)) or "state beyond its limits"
+        return ""
+
+    def metrics(self, values, ran: int, status: str) -> dict:
+        """trial_metrics' entry of a lane: ``values`` (J, max_e1, rms_e1, max_e2, max_u, tv_u) as the
+        compiled engines accumulate them (kernel_jit.metric_values), not finite as NaN (tv_u too
+        without a sample); constraint_ok where the lane was not ended and J < b_eps."""
+        J, max_e1, rms_e1, max_e2, max_u, tv_u = (_finite(v) for v in values)
+        return {"J": J, "max_e1": max_e1, "rms_e1": rms_e1, "max_e2": max_e2, "max_u": max_u,
+                "tv_u": tv_u if ran else float("nan"),
+                "constraint_ok": bool(status not in ("aborted", "stopped") and math.isfinite(J) and J < self.spec.b_eps)}
+
+
+class KernelJoint(KernelLaw):
+    """One joint's constants for the kernel: its law side (KernelLaw) and its PlantSimulator ``plant``
+    (its draws, for offline lanes; its coefficients, for the parameters) and TrajectorySet
+    ``trajectories``."""
+
+    def __init__(self, controller: str, ctrl, valves, plant, limits, spec, trajectories=None):
+        super().__init__(controller, ctrl, valves, limits, spec)
+        self.plant, self.trajectories = plant, trajectories
+        self.plant_params = self._plant_params()
+
+    def _plant_params(self) -> PlantParams:
+        """The plant's constants from the PlantSimulator: its coefficients, disturbance and inertia."""
+        pl = self.plant
+        a_sin, a_sgn, a_rand = pl.disturbance.coefficients()
+        return PlantParams.of(substeps=pl.substeps, kF=pl._kF, q0=pl._q0, q1=pl._q1, q2=pl._q2, damp=pl._damp,
+                              a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, inertia=pl.params.in_model_units()[2])
+
 
 def kernel_joint(controller: str, controller_params: dict, spec, plant, valves, limits,
                  trajectories=None) -> KernelJoint:
@@ -352,44 +422,12 @@ def joint_records(joints):
     if len(ms) > 1:
         raise ValueError(f"the kernel runs joints of one RBF size; these have rbf_m {sorted(ms)}")
     m = ms.pop() if ms else 1
-    params = joint_params([j.params for j in joints])
+    params = joint_params([j.law_params for j in joints], [j.plant_params for j in joints])
     rows = [(j.rbf_abc if j.law != 2 else (np.zeros(m),) * 3) for j in joints]
     a, b1, b2 = (np.ascontiguousarray(np.stack([r[c] for r in rows])) for c in range(3))
     steps = [j.rbf_step or (0.0, 0.0) for j in joints]
     return params, m, (a, b1, b2, np.array([s[0] for s in steps], dtype=float),
                        np.array([s[1] for s in steps], dtype=float))
-
-
-def lane_state(lanes: int, m: int) -> LaneState:
-    """A LaneState for ``lanes`` lanes of joints with ``m`` RBF centres (kernel_jit.begin_lanes starts it)."""
-    return LaneState.empty(lanes, m)
-
-
-def memories_of_controller(memory: dict, law: str, n: int, m: int) -> dict:
-    """One lane's Memories arrays ((n, m, 1), (n, 1), ...) from a controller's ``memory()`` of one lane
-    (BarrierController: eta (m, n), varpi, epsN (n,); barrier_rim: ``<field>.<key>`` of one reference
-    key, give it with the prefix stripped); PID: none."""
-    z = np.zeros
-    if law == "pid":
-        return {"eta": z((1, m, 1)), "varpi": z((1, 1)), "epsN": z((1, 1)), "theta": z((1, 3, 1))}
-    out = {"eta": np.ascontiguousarray(np.asarray(memory["eta"], dtype=float).T[:, :, None]),
-           "varpi": np.ascontiguousarray(np.asarray(memory["varpi"], dtype=float)[:, None]),
-           "epsN": np.ascontiguousarray(np.asarray(memory["epsN"], dtype=float)[:, None])}
-    out["theta"] = (np.ascontiguousarray(np.asarray(memory["theta"], dtype=float).T[:, :, None])
-                    if "theta" in memory else z((1, 3, 1)))
-    return out
-
-
-def controller_memory_of(mem: dict, lane: int, law: str) -> dict:
-    """A controller's ``memory()`` layout of one lane of the kernel's Memories arrays (the inverse
-    of memories_of_controller): eta (m, n), varpi, epsN (n,), and barrier_rim's theta (3, n)."""
-    if law == "pid":
-        return {}
-    out = {"eta": mem["eta"][:, :, lane].T.copy(), "varpi": mem["varpi"][:, lane].copy(),
-           "epsN": mem["epsN"][:, lane].copy()}
-    if law == "barrier_rim":
-        out["theta"] = mem["theta"][:, :, lane].T.copy()
-    return out
 
 
 class KernelArm:
@@ -587,22 +625,10 @@ class KernelArm:
         for lane in range(self.lanes):
             g = lane // self.S
             joint = self.joints[g]
-            b_eps = self.spec.b_eps
-            limit = (1.0 - joint.ctrl.params.get("guard_margin", 0.0)) * b_eps
             st = STATUS[res.status[lane]]
-            J = _finite(res.J[lane])
-            if st == "aborted":
-                reason = (f"barrier margin: |eps1|={res.fault_eps1[lane]:.4f} >= {limit:.4f}"
-                          " = (1 - guard_margin) b_eps")
-            elif st == "diverged":
-                reason = (joint.limits.violation(float(res.x1_end[lane]), float(res.x2_end[lane]))
-                          or "state beyond its limits")
-            else:
-                reason = ""
-            entries.append({"k": k, "x1_0": float(x1_0[lane]), "J": J, "max_e1": _finite(res.max_e1[lane]),
-                            "rms_e1": _finite(res.rms_e1[lane]), "max_e2": _finite(res.max_e2[lane]),
-                            "max_u": _finite(res.max_u[lane]), "tv_u": _finite(res.tv_u[lane]),
-                            "constraint_ok": bool(st not in ("aborted", "stopped") and math.isfinite(J) and J < b_eps),
+            reason = joint.end_reason(st, res.fault_eps1[lane], res.x1_end[lane], res.x2_end[lane])
+            metrics = joint.metrics([getattr(res, f)[lane] for f in _METRICS[:-1]], int(res.ran[lane]), st)
+            entries.append({"k": k, "x1_0": float(x1_0[lane]), **metrics,
                             "status": st, "reason": reason, "saturated": int(res.saturated[lane]),
                             "reference": joint.trajectories.for_trial(k).name})
         self.outcomes = self._one_end(entries, res)
@@ -795,7 +821,8 @@ def _two_sample_records():
     (P, layout, x1_0, rand, tables, rbf, learned, new, state, results)."""
     L, n = 1, 2
     z = np.zeros
-    params = joint_params([KernelParams.of(**{f: 1 if f == "substeps" else 0 for f in KernelParams._fields})])
+    params = joint_params([LawParams.of(**{f: 0 for f in LawParams._fields})],
+                          [PlantParams.of(**{f: 1 if f == "substeps" else 0 for f in PlantParams._fields})])
     memories = lambda: Memories(z((n, 1, L)), z((n, L)), z((n, L)), z((n, 3, L)))  # noqa: E731
     tables = SampleTables(z((1, n)), z((1, n)), z((1, n), dtype=bool), z((1, n)), z((1, n)), z((1, n)))
     rbf = RbfLayer(z((1, 1)), z((1, 1)), z((1, 1)), z(1), z(1), z(1, dtype=bool), z((1, 1, n)), z((1, 1, n)))
@@ -810,8 +837,8 @@ def load_kernel():
         import sys
         from pam_offline import kernel_jit
         kernel_jit.trial_kernel(0, *_two_sample_records())
-        if kernel_jit.PARAM_FIELDS != KernelParams._fields:
-            raise RuntimeError("kernel_jit.PARAM_FIELDS and KernelParams differ")
+        if kernel_jit.PARAM_FIELDS != LawParams._fields + PlantParams._fields:
+            raise RuntimeError("kernel_jit.PARAM_FIELDS and LawParams + PlantParams differ")
         if kernel_jit._BLOCKED_BLAS and sys.modules.get(kernel_jit._BLAS, 0) is None:
             del sys.modules[kernel_jit._BLAS]
         _KERNEL = kernel_jit.trial_kernel

@@ -2,9 +2,10 @@
 valve stage + law on many lanes.  Imported only when a kernel runs (numba takes a while to load).
 Equation numbers as in pam_core; the operations are in the order of the core objects' code
 (PlantSimulator.step, ValveStage.apply, BarrierController.step, PidController.step, trial_metrics),
-but for the three cheaper forms of libm's functions below.  The kernel's inputs are the records of
-:mod:`pam_offline.kernel` (KernelParams, SampleTables, RbfLayer, Memories, LaneResults: namedtuples,
-read by field name).
+but for the three cheaper forms of libm's functions below.  The kernel's inputs are the joints'
+parameters (one array, PARAM_FIELDS) and the records of :mod:`pam_offline.kernel` (SampleTables,
+RbfLayer, Memories, LaneResults: namedtuples, read by field name).  The per-sample law (one lane's
+arithmetic of one sample: barrier_errors .. metric_values) is also pam_offline.compiled_step_jit's.
 """
 import math
 import os
@@ -183,15 +184,18 @@ def _clip(v, bound):
 OK, ABORTED, DIVERGED, STOPPED = 0, 1, 2, 3
 
 # the joints' parameters: one float64 array P (fields, joints), a row per field of
-# pam_offline.kernel.KernelParams in this order (bool and int fields as 0/1 and whole numbers)
-PARAM_FIELDS = ("pid", "rim", "dt", "substeps", "kF", "q0", "q1", "q2", "damp", "a_sin", "a_sgn", "a_rand",
-                "inertia", "angle", "velocity", "u_o", "delta_u", "v_min", "v_max", "max_step", "b_eps",
-                "guard_margin", "i_delta", "c", "lambda_s", "mu", "gamma_1", "gamma_2", "gamma_3", "eta_bar",
-                "varpi_bar", "epsN_bar", "gamma_4", "theta_bar", "lambda_p", "lambda_i", "lambda_d")
-(_PID, _RIM, _DT, _SUBSTEPS, _KF, _Q0, _Q1, _Q2, _DAMP, _A_SIN, _A_SGN, _A_RAND, _INERTIA, _ANGLE, _VELOCITY,
- _U_O, _DELTA_U, _V_MIN, _V_MAX, _MAX_STEP, _B_EPS, _GUARD_MARGIN, _I_DELTA, _C, _LAMBDA_S, _MU, _GAMMA_1,
- _GAMMA_2, _GAMMA_3, _ETA_BAR, _VARPI_BAR, _EPSN_BAR, _GAMMA_4, _THETA_BAR, _LAMBDA_P, _LAMBDA_I,
- _LAMBDA_D) = range(len(PARAM_FIELDS))
+# pam_offline.kernel.LawParams and then of PlantParams, in this order (bool and int fields as 0/1 and
+# whole numbers); the compiled step's P is the LawParams rows alone (LAW_ROWS)
+LAW_FIELDS = ("pid", "rim", "dt", "angle", "velocity", "u_o", "delta_u", "v_min", "v_max", "max_step", "b_eps",
+              "guard_margin", "i_delta", "c", "lambda_s", "mu", "gamma_1", "gamma_2", "gamma_3", "eta_bar", "varpi_bar",
+              "epsN_bar", "gamma_4", "theta_bar", "lambda_p", "lambda_i", "lambda_d")
+PLANT_FIELDS = ("substeps", "kF", "q0", "q1", "q2", "damp", "a_sin", "a_sgn", "a_rand", "inertia")
+PARAM_FIELDS = LAW_FIELDS + PLANT_FIELDS
+LAW_ROWS = len(LAW_FIELDS)
+(_PID, _RIM, _DT, _ANGLE, _VELOCITY, _U_O, _DELTA_U, _V_MIN, _V_MAX, _MAX_STEP, _B_EPS, _GUARD_MARGIN, _I_DELTA, _C,
+ _LAMBDA_S, _MU, _GAMMA_1, _GAMMA_2, _GAMMA_3, _ETA_BAR, _VARPI_BAR, _EPSN_BAR, _GAMMA_4, _THETA_BAR, _LAMBDA_P,
+ _LAMBDA_I, _LAMBDA_D) = range(LAW_ROWS)
+(_SUBSTEPS, _KF, _Q0, _Q1, _Q2, _DAMP, _A_SIN, _A_SGN, _A_RAND, _INERTIA) = range(LAW_ROWS, len(PARAM_FIELDS))
 
 
 # -- the per-sample law: one lane's arithmetic of one sample, scalars in and out, called by the kernel's lane
