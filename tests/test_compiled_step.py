@@ -342,3 +342,20 @@ def test_an_arm_trial_a_joint_ends_equals_the_kernels_arm_bit_for_bit(end, tmp_p
         assert got["status"] == end and got["reason"].startswith("joint 2 (elbow)" if end == "diverged" else "joint 1")
         for mine, theirs in zip(got["joints"], want):
             assert same({key: mine[key] for key in theirs}, theirs), (k, mine["joint"])
+
+
+def test_a_controllers_memory_goes_into_its_lane_of_the_kernels_layout_and_back_unchanged():
+    from pam_offline.kernel import KernelLaw
+
+    cfg = short("barrier")
+    spec, n = cfg.spec, cfg.spec.samples
+    ctrl = make_controller("barrier", cfg.controller_params, spec)
+    law = KernelLaw("barrier", ctrl, ValveStage(cfg.plant.u_o, cfg.plant.delta_u, cfg.valves, spec.dt), cfg.limits, spec)
+    rng = np.random.default_rng(5)
+    memory = {"eta": rng.standard_normal((law.m, n)), "varpi": rng.standard_normal(n), "epsN": rng.standard_normal(n)}
+    lanes = {"eta": np.zeros((n, law.m, 3)), "varpi": np.zeros((n, 3)), "epsN": np.zeros((n, 3))}
+    law.memory_into(memory, lanes, 1)
+    back = law.memory_of(lanes, 1)
+    assert back.keys() == memory.keys() and all(np.array_equal(back[f], memory[f]) for f in memory)
+    assert np.array_equal(lanes["eta"][:, 3, 1], memory["eta"][3])          # sample-major, the lanes last
+    assert not any(lanes[f][..., [0, 2]].any() for f in lanes)              # the other lanes untouched

@@ -32,7 +32,7 @@ from pam_core.arm import ArmTrialRunner, joint_label
 from pam_core.ilc.safety import FrozenSensor
 from pam_core.ilc.trial import learns_from, make_trace
 from pam_core.ilc.trial_runner import TrialRecord, arrival_span
-from pam_offline.kernel import KernelLaw, LaneLayout, joint_params
+from pam_offline.kernel import KernelLaw, LaneLayout, joint_params, plant_params
 
 COMPILED_CONTROLLERS = ("barrier", "pid")
 ENGINES = ("exact", "compiled")
@@ -424,7 +424,6 @@ class CompiledPlant:
         self.sims = list(sims)
         layout = LaneLayout.of(1, coupling)            # the kernel's: k_c, d_c of neighbouring joints
         self.k_c, self.d_c = layout.k_c, layout.d_c
-        self.inertias = [s.params.in_model_units()[2] for s in self.sims]
         self.stops = [s.params.angle_limit() for s in self.sims]
         self.dt = float(self.sims[0].dt)
         self.i = 0
@@ -445,9 +444,8 @@ class CompiledPlant:
     def homed(self) -> None:
         """After every simulator's reset: its constants (a changed disturbance applies from a reset),
         its state, and the period count from which the kernel refreshes sin and cos."""
-        for g, (s, J, stop) in enumerate(zip(self.sims, self.inertias, self.stops)):
-            a_sin, a_sgn, a_rand = s._dist_coeffs
-            self.PP[g] = (s._kF, s._q0, s._q1, s._q2, s._damp, a_sin, a_sgn, a_rand, s.substeps, stop, J)
+        for g, (s, stop) in enumerate(zip(self.sims, self.stops)):
+            self.PP[g] = (*plant_params(s, s._dist_coeffs), stop)
             self.X[g] = (s.x1, s.x2, 0.0, 1.0)
         self.i = 0
 

@@ -47,8 +47,9 @@ RUNNING, ABORTED, DIVERGED, DONE = 0.0, 1.0, 2.0, 3.0
 X1D, X2D, H1, H2, LATE, TAB_ROWS = range(6)
 # REC: a computed sample's record (the barrier law's signals after the trace's fields)
 (R_X1, R_X2, R_U, R_UL, R_UR, R_EPS1, R_EPS2, R_E1S, R_E2S, R_S, R_UI, R_URB, R_MARGIN, REC_COLUMNS) = range(14)
-# plant_period's PP columns: PlantSimulator's constants of a joint, its end stop and its inertia
-PP_KF, PP_Q0, PP_Q1, PP_Q2, PP_DAMP, PP_A_SIN, PP_A_SGN, PP_A_RAND, PP_SUBSTEPS, PP_STOP, PP_INERTIA, PP_COLUMNS = range(12)
+# plant_period's PP columns: a joint's pam_offline.kernel.PlantParams (kernel_jit.PLANT_FIELDS' order), then
+# its end stop
+PP_SUBSTEPS, PP_KF, PP_Q0, PP_Q1, PP_Q2, PP_DAMP, PP_A_SIN, PP_A_SGN, PP_A_RAND, PP_INERTIA, PP_STOP, PP_COLUMNS = range(12)
 # plant_period's X columns: the state and the sin and cos of x1 the kernel carries
 X_X1, X_X2, X_SIN, X_COS = range(4)
 

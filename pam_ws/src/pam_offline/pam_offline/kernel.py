@@ -397,14 +397,15 @@ class KernelJoint(KernelLaw):
     def __init__(self, controller: str, ctrl, valves, plant, limits, spec, trajectories=None):
         super().__init__(controller, ctrl, valves, limits, spec)
         self.plant, self.trajectories = plant, trajectories
-        self.plant_params = self._plant_params()
+        self.plant_params = plant_params(plant)
 
-    def _plant_params(self) -> PlantParams:
-        """The plant's constants from the PlantSimulator: its coefficients, disturbance and inertia."""
-        pl = self.plant
-        a_sin, a_sgn, a_rand = pl.disturbance.coefficients()
-        return PlantParams.of(substeps=pl.substeps, kF=pl._kF, q0=pl._q0, q1=pl._q1, q2=pl._q2, damp=pl._damp,
-                              a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, inertia=pl.params.in_model_units()[2])
+
+def plant_params(sim, coefficients=None) -> PlantParams:
+    """A PlantSimulator's constants for the compiled plant (the kernel's and pam_offline.compiled_step's):
+    its coefficients, the disturbance's ``coefficients`` (default: its disturbance's now) and its inertia."""
+    a_sin, a_sgn, a_rand = sim.disturbance.coefficients() if coefficients is None else coefficients
+    return PlantParams.of(substeps=sim.substeps, kF=sim._kF, q0=sim._q0, q1=sim._q1, q2=sim._q2, damp=sim._damp,
+                          a_sin=a_sin, a_sgn=a_sgn, a_rand=a_rand, inertia=sim.params.in_model_units()[2])
 
 
 def kernel_joint(controller: str, controller_params: dict, spec, plant, valves, limits,
