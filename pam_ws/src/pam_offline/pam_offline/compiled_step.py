@@ -9,10 +9,11 @@
   the frozen sensor, gap filling (the samples never measured computed first, on states interpolated
   from the last measured one), a guard fault -> every valve at its preload, the end at sample N, an
   outside stop, and learning only from a trial that teaches (pam_core.ilc.trial.learns_from).  The
-  arithmetic of a sample is the compiled kernel's (pam_offline.kernel): the law, the valve stage and
-  the trial's metrics accumulated sample by sample as the kernel accumulates them, so that a node on
-  this step gives ``pam_offline --engine kernel``'s summary entries bit for bit, and the exact path's
-  to the kernel's tolerance (tests/test_compiled_step.py).
+  arithmetic of a sample is the compiled kernel's (pam_offline.kernel_jit's per-sample law: the law,
+  the valve stage and the trial's metrics accumulated sample by sample), and each joint's parameters,
+  exponents, shapes, memories' layout and metrics are its pam_offline.kernel.KernelLaw's, so that a
+  node on this step gives ``pam_offline --engine kernel``'s summary entries bit for bit, and the
+  exact path's to the kernel's tolerance (tests/test_compiled_step.py).
 * The controllers stay the memory's owners: at a trial's start their learned eta, varpi and epsN
   (memory()) are read into the step's arrays, and at the end of a trial that teaches what it learned
   goes back into them (load_memory), so that the weight store, a resume and every duty of the

@@ -3,9 +3,9 @@ of every joint of a trial in one call, the controller side's (:func:`law_period`
 (:func:`plant_period`).  Imported only where ``engine=compiled`` runs.
 
 A joint here is a lane of :func:`pam_offline.kernel_jit.trial_kernel`: the same floating-point
-operations in the same order, taken from the kernel's own functions where it has them (its RK4
-substep with sin and cos carried by rotation and libm's sin where a stage's offset exceeds
-SMALL_ANGLE, its exp without a call, its tanh, its clip), so that a node that runs this step and a
+operations in the same order, the kernel's own functions (its per-sample law, barrier_errors ..
+sample_metrics, which its lane loops call too; its RK4 substep with sin and cos carried by rotation
+and libm's sin where a stage's offset exceeds SMALL_ANGLE), so that a node that runs this step and a
 plant that runs this plant give pam_offline's kernel's numbers bit for bit.  What the kernel does
 over lanes in one trial (sample after sample), these functions do for one sample, given the
 measured state: the trial's rules around them (gap filling, the frozen sensor, the arm's one end,

@@ -26,6 +26,9 @@ the scalar path to 1e-9 (tests/test_kernel.py; in practice to a few ulps):
 
 Parameters, RBF constants, error-shape tables and the reference come from the very core objects
 (make_controller, PlantSimulator, ValveStage), so the kernel holds only the per-sample arithmetic.
+A joint's law side (:class:`KernelLaw`: LawParams, the RBF exponents, the (29)-(30) shapes, the
+memories' layout, the metrics and end reasons) and the per-sample law of :mod:`pam_offline.kernel_jit`
+are also those of the nodes' compiled step (:mod:`pam_offline.compiled_step`).
 Compiled functions are cached on disk (``cache=True``) in ``NUMBA_CACHE_DIR`` or, when unset,
 in ``~/.cache/pam_offline/numba`` (the install tree may be read-only).
 """
