@@ -404,13 +404,24 @@ def _begin_metrics(J, max_e1, max_e2, max_u, sum_e1_sq, n_late, tv_u, u_prev, na
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand, trace):
-    """Samples i0 .. i1 - 1 of trial k on every lane: with ``law``, the stages of sample_stage at each
-    sample (from the state in ``st.x1``, ``st.x2``), with ``plant``, then plant_stage's period (but
-    after the last sample).  ``trace`` (joints traced, 5, n or 0) gets seed 0's lane of each joint
-    traced.  One function, its arrays taken out of the records once per call: numba counts a reference
-    (an atomic operation) for every array a function takes from a record or an inlined call is handed,
-    which per sample and array would cost more than a lane's whole sample."""
-    S = lay.per_joint
+    """Samples i0 .. i1 - 1 of trial k on every lane (:func:`_lane_samples`), compiled twice: for one
+    lane per joint, with S = 1 a constant, so that no lane loop is vectorised (a vectorised loop of
+    one lane costs several times its scalar form: about 0.5 us per sample of one lane), and for S
+    lanes per joint."""
+    if lay.per_joint == 1:
+        _lane_samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand, trace, 1)
+    else:
+        _lane_samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand, trace, lay.per_joint)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _lane_samples(k, i0, i1, law, plant, P, lay, tables, rbf, learned, new, st, rand, trace, S):
+    """Samples i0 .. i1 - 1 of trial k on every lane, S lanes per joint: with ``law``, the stages of
+    sample_stage at each sample (from the state in ``st.x1``, ``st.x2``), with ``plant``, then
+    plant_stage's period (but after the last sample).  ``trace`` (joints traced, 5, n or 0) gets seed
+    0's lane of each joint traced.  One function, its arrays taken out of the records once per call:
+    numba counts a reference (an atomic operation) for every array a function takes from a record or
+    an inlined call is handed, which per sample and array would cost more than a lane's whole sample."""
     n = tables.x1d.shape[1]
     L = st.x1.shape[0]
     G = L // S
