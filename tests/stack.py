@@ -127,26 +127,13 @@ class Stack:
 
 
 def discovered_by(driver, node: str, procs=(), timeout: float = GRAPH_TIMEOUT_S) -> None:
-    """Until the running ``node`` (``reference_node``, ...) has discovered every reader the driver's
-    process made before this call.  A participant announces its readers in the order it makes them
-    (one reliable stream), and a subscription made here hears ``node``'s /diagnostics (about 1 Hz)
-    only once ``node`` has discovered it, so the earlier readers too.  For a client made after the
-    graph was up: this side matches the server at once (its endpoints are known), the server this
-    side's reply reader only when that announcement arrives, and an answer sent before then is lost."""
-    from diagnostic_msgs.msg import DiagnosticArray
-
-    from pam_ros import diagnostics
-
-    heard = []
-    sub = driver.node.create_subscription(
-        DiagnosticArray, diagnostics.DIAGNOSTICS,
-        lambda msg: heard.extend(st.name for st in msg.status if st.name.startswith(f"{node}:")),
-        diagnostics.DIAGNOSTICS_QOS)
+    """Until the running ``node`` has discovered every reader the driver's process made before this
+    call (``Driver.discovered_by``: the client a test made after the graph was up matches its server
+    at once on this side, the server matches its reply reader only later)."""
     try:
-        assert driver.spin_until(lambda: heard, timeout, procs), \
-            f"{node} did not discover this process's new readers within {timeout} s (no /diagnostics of it heard)"
-    finally:
-        driver.node.destroy_subscription(sub)
+        driver.discovered_by(node, timeout, procs)
+    except RuntimeError as exc:
+        raise AssertionError(str(exc)) from None
 
 
 class Stacks:

@@ -52,3 +52,15 @@ def test_the_driver_counts_every_unusable_record_by_kind_and_keeps_the_good_ones
     err = capfd.readouterr().err
     assert "[refusal_test] trial summary refused [record] (1 so far)" in err, err
     assert "[refusal_test] trial status refused [non_finite] (1 so far)" in err, err
+
+
+def test_discovered_by_refuses_in_one_line_when_the_node_is_never_heard(ros_domain_id):
+    """Driver.discovered_by (run_trials waits on it before its first goal) ends at its time-out with
+    the node named, when no /diagnostics of that node comes."""
+    driver = Driver("discovery_test")
+    try:
+        with pytest.raises(RuntimeError, match=r"^no_such_node did not discover this process's new readers "
+                                               r"within 0.5 s \(no /diagnostics of it heard\)$"):
+            driver.discovered_by("no_such_node", 0.5)
+    finally:
+        driver.close()

@@ -241,6 +241,7 @@ class Driver:
         self.trial_reset = self.node.create_client(Trigger, contract.TRIAL_RESET)
         self._param_clients = {}
         self._run_client = self._run_result = None      # pam/run_trials: the client, the last goal's result
+        self._run_heard = False         # its server has discovered this process's readers (discovered_by)
         self.Trigger = Trigger
 
     def _record(self, decode, msg, what: str):
@@ -398,6 +399,30 @@ class Driver:
         finally:
             self.node.destroy_subscription(sub)
 
+    def discovered_by(self, node: str, timeout: float, procs=()) -> None:
+        """Until the running ``node`` (``reference_node``, ...) has discovered every reader this
+        process made before this call.  A participant announces its readers in the order it makes
+        them (one reliable stream), and a subscription made here hears ``node``'s /diagnostics (about
+        1 Hz) only once ``node`` has discovered it, so the earlier readers too.  For a client made
+        after the graph was up: this side matches the server at once (its endpoints are known), the
+        server this side's reply reader only when that announcement arrives, and an answer sent
+        before then is lost (a goal accepted, its acceptance never heard)."""
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from pam_ros import diagnostics
+
+        heard = []
+        sub = self.node.create_subscription(
+            DiagnosticArray, diagnostics.DIAGNOSTICS,
+            lambda msg: heard.extend(st.name for st in msg.status if st.name.startswith(f"{node}:")),
+            diagnostics.DIAGNOSTICS_QOS)
+        try:
+            if not self.spin_until(lambda: heard, timeout, procs):
+                raise RuntimeError(f"{node} did not discover this process's new readers within {timeout:g} s "
+                                   "(no /diagnostics of it heard)")
+        finally:
+            self.node.destroy_subscription(sub)
+
     def wait_for_recorder(self, timeout: float, procs=(), recorder: str = "pam_record",
                           loop_topics: bool = False) -> None:
         """Until ``recorder`` subscribes to every topic of the graph that has a publisher (other
@@ -461,6 +486,10 @@ class Driver:
             self._run_client = ActionClient(self.node, RunTrials, "pam/run_trials")
         if not self.spin_until(self._run_client.server_is_ready, timeout, procs):
             raise RuntimeError(f"pam/run_trials is not there after {timeout:g} s")
+        if not self._run_heard:         # (a client made after the graph was up: see discovered_by)
+            server = self.node.get_publishers_info_by_topic("/pam/run_trials/_action/status")[0].node_name
+            self.discovered_by(server, timeout, procs)
+            self._run_heard = True
         fut = self._run_client.send_goal_async(RunTrials.Goal(trials=trials, first_k=first_k),
                                                feedback_callback=lambda m: on_feedback and on_feedback(m.feedback))
         if not self.spin_until(fut.done, timeout, procs):
