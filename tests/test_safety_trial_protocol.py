@@ -34,6 +34,7 @@ def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unle
         driver.node.create_subscription(JointState, contract.ILC_STATE,
                                         lambda m: samples.append(contract.named_values_from(m)["i"]), contract.LOOP_QOS)
         stack.wait_for_graph()
+        driver.discovered_by("reference_node", 60.0, procs)   # the answers to the first pair are not lost
         # two requests at once: one trial 0, the other refused while the first reset is in progress
         # (until the reference node itself has discovered the plant's reset service, both are refused
         # with "not available": that pair is asked again)

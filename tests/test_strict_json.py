@@ -61,6 +61,7 @@ def test_every_typed_record_and_reset_answer_of_a_lockstep_stack_is_strict_json_
             qos = contract.LATCHED_QOS if topic == contract.TRIAL_STATUS else contract.RECORD_QOS
             driver.node.create_subscription(contract.TYPES[topic], topic, lambda m, t=topic: (
                 typed[t].append(m), raw[t].append(contract.json_msg(READERS[t](m)).data)), qos)
+        driver.discovered_by("reference_node", 60.0, procs)   # its answer to the first request is not lost
         answers = []
         for k in (0, 1):
             if k == 1:   # trial 1: the sensor freezes, the ILC aborts it after 0.25 s, before t_delta
