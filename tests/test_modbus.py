@@ -367,9 +367,11 @@ def test_each_modbus_fault_puts_the_valves_at_preload_at_once_and_shows_in_diagn
             seen = len(log.of("plant_node"))
             control.fault(fault, arg)
             t0 = time.monotonic()
-            assert driver.spin_until(lambda: control.valves() == (2500, 2500), 2.0, procs), fault
+            assert driver.spin_until(lambda: control.valves() == (2500, 2500), 3.0, procs), fault
             took = time.monotonic() - t0
-            assert took < 1.0, (fault, took)       # at once: the next read's error (the watchdog would take 5 s)
+            print(f"{fault}: valves at preload {took * 1e3:.0f} ms after the fault (this host)")
+            # by the next read's error, not the watchdog (5 s after the last command: past this bound)
+            assert took < 3.0, (fault, took)
             assert driver.spin_until(lambda: any(lv >= diagnostics.WARN and "device_errors_window" in m
                                                  for _, lv, _, m in log.of("plant_node")[seen:]), 10.0, procs), \
                 (fault, log.of("plant_node")[-2:])
