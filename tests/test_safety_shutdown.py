@@ -49,8 +49,10 @@ def test_signal_mid_trial_leaves_valves_at_preload_and_weights_of_completed_tria
         assert driver.spin_until(lambda: any(s["k"] == 1 and s["phase"] == "running" for s in driver.statuses),
                                  10.0, procs)
         start = [s for s in driver.statuses if s["k"] == 1 and s["phase"] == "running"][-1]["start_ns"]
-        # mid-trial: 300 samples answered, the pushes are not the preload
-        assert driver.spin_until(lambda: sum(c[0] >= start for c in commands) >= 300, 10.0, procs)
+        # mid-trial: sample 300 answered (by its stamp: this process may read few of the best-effort commands
+        # on a loaded host), the pushes are not the preload
+        past = start + 300 * contract.period_ns(cfg.spec.dt)
+        assert driver.spin_until(lambda: any(c[0] >= past for c in commands), 10.0, procs)
         assert any((ul, ur) != (u_o, u_o) for stamp, ul, ur, _ in commands if stamp >= start)
         ilc._signal_group(sig)
         assert ilc.proc.wait(timeout=10) == 0, ilc.log_text()
