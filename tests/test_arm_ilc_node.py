@@ -8,6 +8,7 @@ from __future__ import annotations
 import pytest
 from std_msgs.msg import String
 
+from pam_bringup.experiment import SENSOR_TIMEOUT_S
 from pam_contract import contract
 from pam_core import strict_json
 from test_arm_reference import NAMES
@@ -24,7 +25,9 @@ def ilc_params(cfg):
     keys = [s.name for s in NODE_PARAMS + controller_param_table(cfg.controller)]
     per_joint = [s.name for s in arm_wire.arm_params(["j"], cfg.controller)]
     values = cfg.ilc_parameter_values(keys, [n[len("joints.j."):] for n in per_joint])
-    return {**values, "auto_advance": True, "last_trial": TRIALS - 1}
+    # pam_experiment's stale-sensor bound, not the node's 0.5 s: a lockstep trial on a loaded host can go
+    # 0.5 s without a state, and an abort would break the bit-for-bit equality
+    return {**values, "auto_advance": True, "last_trial": TRIALS - 1, "sensor_timeout_s": SENSOR_TIMEOUT_S}
 
 
 def test_three_nodes_on_a_four_joint_arm_in_lockstep_equal_pam_core_arm_bit_for_bit(ros_stack, tmp_path):
