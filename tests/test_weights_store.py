@@ -228,6 +228,9 @@ def test_sigkill_of_a_writer_in_the_middle_of_saves_leaves_the_last_complete_tri
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=30)
+            # the saves it reported before the kill, read after it too: a loaded host may read the lines
+            # several saves behind the writer
+            reported += [int(k) for what, k in map(str.split, proc.stdout) if what == "saved"]
             proc.stdout.close()
         assert proc.returncode == -signal.SIGKILL
         temps_left += sum(1 for e in os.listdir(tmp_path) if ".tmp-" in e)
