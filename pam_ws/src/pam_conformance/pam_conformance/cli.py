@@ -70,8 +70,10 @@ class Conformance:
         self.samples = []
         self.answer = None          # stamp_ns -> JointState to publish in answer, or None
         self.cmd_pub = self.node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
-        self.node.create_subscription(JointState, contract.JOINT_STATE, self._on_state, contract.LOOP_QOS)
+        # the reset client's reply reader before the state reader: a state received (discovery) proves the plant
+        # has discovered both (a participant announces its readers in order), and its reset answer is not lost
         self.reset_client = self.node.create_client(Trigger, contract.PLANT_RESET)
+        self.node.create_subscription(JointState, contract.JOINT_STATE, self._on_state, contract.LOOP_QOS)
         self.trial_id = contract.NO_TRIAL   # the last reset's (request_reset): what the commands carry
         self.joints, self.arm = (contract.JOINT_NAME,), None     # an arm's: set_joints
         self.arm_u_o = None             # an arm's u_o per joint, from the reset answer (preloads)
