@@ -127,18 +127,30 @@ def test_the_built_in_laws_and_backends_are_entry_points_of_their_packages():
     assert REGISTRY["pid"] is PidController and backend_class("sim") is SimBackend
 
 
-def test_the_names_are_read_once_and_a_loaded_class_is_kept():
+def test_the_names_are_read_once_and_a_loaded_class_is_kept(monkeypatch):
+    from pam_core import plugins
+
+    calls = {"scan": 0, "read": 0, "check": 0}  # distributions scanned; the group's names read; a class checked
+
+    def counted(what, real):
+        def call(*args, **kw):
+            calls[what] += 1
+            return real(*args, **kw)
+        return call
+    monkeypatch.setattr(plugins.metadata, "entry_points", counted("scan", metadata.entry_points))
+    monkeypatch.setattr(plugins, "installed_entry_points", counted("read", plugins.installed_entry_points))
+    monkeypatch.setattr(REGISTRY, "_check", counted("check", REGISTRY._check))
     REGISTRY.refresh()
     started = time.perf_counter()
     REGISTRY.names()
     scan_s = time.perf_counter() - started
-    REGISTRY["barrier"]
+    first = REGISTRY["barrier"]
     started = time.perf_counter()
     for _ in range(10000):
-        REGISTRY["barrier"]
-        "pid" in REGISTRY
+        assert REGISTRY["barrier"] is first and "pid" in REGISTRY
     repeat_s = time.perf_counter() - started
-    assert scan_s < 1.0 and repeat_s < 0.1, (scan_s, repeat_s)     # tens of ms once; then ~1 us a lookup
+    assert calls == {"scan": 1, "read": 1, "check": 1}, calls
+    print(f"entry points read in {scan_s * 1e3:.1f} ms, then 10000 lookups in {repeat_s * 1e3:.1f} ms (this host)")
 
 
 def test_a_law_in_another_distribution_runs_by_its_name(plugins):
