@@ -5,6 +5,8 @@ a controller that never learned from it.  The reference node's rules alone (the 
 plant refused by its dt, supervision, time-outs) are unit-tested in tests/test_trial_lifecycle.py."""
 from __future__ import annotations
 
+import os
+import signal
 import time
 
 import pytest
@@ -38,10 +40,17 @@ def test_two_resets_at_once_start_one_trial_and_a_reset_mid_trial_aborts_it_unle
         # two requests at once: one trial 0, the other refused while the first reset is in progress
         # (until the reference node itself has discovered the plant's reset service, both are refused
         # with "not available": that pair is asked again)
+        # (the plant held by SIGSTOP while the pair is asked: its reset answer cannot reach the reference node
+        # between the two requests, which a loaded host's scheduling allowed, and then both started a trial)
+        plant = stack.node("plant_node")
         deadline = time.monotonic() + 20.0
         while True:
-            futures = [driver.trial_reset.call_async(driver.Trigger.Request()) for _ in range(2)]
-            assert driver.spin_until(lambda: all(f.done() for f in futures), 10.0, procs)
+            os.killpg(plant.pid, signal.SIGSTOP)
+            try:
+                futures = [driver.trial_reset.call_async(driver.Trigger.Request()) for _ in range(2)]
+                assert driver.spin_until(lambda: all(f.done() for f in futures), 10.0, procs)
+            finally:
+                os.killpg(plant.pid, signal.SIGCONT)
             answers = [f.result() for f in futures]
             if any(a.success for a in answers) or not all("not available" in a.message for a in answers):
                 break
