@@ -45,6 +45,7 @@ def test_ilc_restart_resumes_from_stored_weights_and_trial_k_plus_1_equals_no_re
         assert ilc.stop() == 0 and ilc.stopped_by == "SIGINT"
         ilc2 = stack.start("ilc_node")
         driver.wait_for_graph(60.0, procs)
+        driver.wait_for_peers(60.0, procs)      # the new node and the plant hear each other, by their own count
         assert driver.request_trial()["k"] == 2
         assert driver.spin_until(lambda: 2 in driver.summaries, 60.0, procs)
         assert "resumed from" in ilc2.log_text() and "trial_000001.weights.npz" in ilc2.log_text()
