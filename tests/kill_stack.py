@@ -55,7 +55,8 @@ def cut_off_by_the_restart(driver, k: int, procs) -> None:
     """Trial k, cut off by a ``kill -9`` of the ILC node, ends aborted and unlearned once the node is
     back: the reference node's graph guard sees the restarted node's publisher on pam/valve_command
     (a new publisher during the trial) and aborts it; should the restarted node's own report come
-    first, it says the trial was already under way."""
+    first, it says the trial was already under way; should the restart take longer than the reference
+    node's supervision margin, the reference node aborts the trial as a silent controller's."""
     from pam_core.graph_guard import APPEARED
 
     def aborted():
@@ -65,8 +66,10 @@ def cut_off_by_the_restart(driver, k: int, procs) -> None:
         reason = driver.summaries[k]["reason"]
         assert driver.summaries[k]["status"] == "aborted" and ("already under way" in reason or APPEARED in reason)
     else:
-        # (named /ilc_node, or unnamed when the guard saw the endpoint before the node's name)
-        assert aborted()[0]["reason"].startswith(f"{APPEARED}: pam/valve_command from "), aborted()
+        # (named /ilc_node, or unnamed when the guard saw the endpoint before the node's name); a restart
+        # slower than the supervision margin (a loaded host: 2 CPU hogs here) meets the silent controller's abort
+        assert aborted()[0]["reason"].startswith((f"{APPEARED}: pam/valve_command from ",
+                                                  f"controller silent: no summary of trial {k} ")), aborted()
 
 
 def offline_without(cfg, trials: int, cut_off=()):
