@@ -42,7 +42,7 @@ import time
 
 import yaml
 
-from pam_core import durable, graph_guard
+from pam_core import durable, graph_guard, sections
 from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
 from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, check_cpu_latency_us,
                                    clean_shared_memory, placement_cpus, ros_args, stop_all)
@@ -100,16 +100,11 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
             for node, table in node_tables(cfg.controller).items()}
 
 
-ENGINES = ("exact", "compiled")
-
-
 def check_engine(cfg, engine: str) -> None:
     """ValueError (one line) for an engine that is not one, or ``compiled`` with a law it does not run."""
     from pam_offline.compiled_step import check_laws
 
-    if engine not in ENGINES:
-        raise ValueError(f"engine={engine!r}: must be one of {list(ENGINES)}")
-    if engine == "compiled":
+    if sections.check_engine(engine) == "compiled":
         joints = getattr(cfg, "joints", None) or [cfg]
         check_laws([j.controller for j in joints], getattr(cfg, "names", None))
 
@@ -917,7 +912,7 @@ def main(argv=None) -> int:
     ap.add_argument("--via-action", action="store_true",
                     help="run the trials as one goal of the reference node's action pam/run_trials and print its "
                          "feedback (default: the trial reset service, the ILC node advancing the trials)")
-    ap.add_argument("--engine", choices=ENGINES, default="exact",
+    ap.add_argument("--engine", choices=sections.ENGINES, default="exact",
                     help="the ILC node's and the simulated plant's per-period step: exact (every law) or compiled "
                          "(one compiled call per period for every joint; barrier, pid: lockstep equals pam_offline "
                          "--engine kernel)")

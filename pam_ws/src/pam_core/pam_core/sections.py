@@ -94,6 +94,18 @@ RENAMED = {
 }
 
 
+# the per-period step of the ILC node and the simulated plant (their read-only parameter ``engine``):
+# each law's own code, or pam_offline.compiled_step's one compiled call per period (docs/arm.md)
+ENGINES = ("exact", "compiled")
+
+
+def check_engine(engine: str) -> str:
+    """``engine`` if it is one of :data:`ENGINES`; ValueError (one line) otherwise."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine={engine!r}: must be one of {list(ENGINES)}")
+    return engine
+
+
 def pick(section, *names) -> tuple:
     """The entries of ``section`` named ``names`` (all of them when none is named), in the section's order."""
     unknown = set(names) - {s.name for s in section}

@@ -30,16 +30,13 @@ from pam_core.plant.simulator import PlantSimulator, end_stops, step_within_end_
 from pam_hardware.backend import Capabilities, DeviceBackend
 
 
-ENGINES = ("exact", "compiled")
 ENGINE = ParamSpec("engine", "exact", "the plant's step: exact (PlantSimulator) or compiled (the kernel's plant "
-                   "period: pam_offline --engine kernel's numbers)", choices=ENGINES, read_only=True)
+                   "period: pam_offline --engine kernel's numbers)", choices=sections.ENGINES, read_only=True)
 
 
 def compiled_plant(engine: str, sims, coupling=None):
     """The compiled stepper of ``sims`` for engine ``compiled`` (None for ``exact``); ValueError otherwise."""
-    if engine not in ENGINES:
-        raise ValueError(f"engine={engine!r}: must be one of {list(ENGINES)}")
-    if engine == "exact":
+    if sections.check_engine(engine) == "exact":
         return None
     from pam_offline.compiled_step import CompiledPlant
 

@@ -35,7 +35,7 @@ from pam_core.reference.trajectories import ReferenceSamples
 JOINT_KEYS = sections.pick(sections.PLANT, "u_o", "delta_u") + sections.VALVES + sections.LIMITS
 ENGINE = ParamSpec("engine", "exact", "the per-period step: exact (each law's own code; every law) or compiled "
                    "(pam_offline.compiled_step: one compiled call per period for every joint; barrier and pid)",
-                   choices=("exact", "compiled"), read_only=True)
+                   choices=sections.ENGINES, read_only=True)
 
 
 def controller_side(names, values: dict, settings, **kwargs) -> ControllerSide:

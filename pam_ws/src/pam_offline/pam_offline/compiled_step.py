@@ -36,7 +36,6 @@ from pam_core.ilc.trial_runner import TrialRecord, arrival_span
 from pam_offline.kernel import KernelLaw, LaneLayout, joint_params, plant_params
 
 COMPILED_CONTROLLERS = ("barrier", "pid")
-ENGINES = ("exact", "compiled")
 _JIT = None
 
 
