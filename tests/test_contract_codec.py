@@ -98,12 +98,26 @@ def test_a_named_values_record_filled_again_is_what_rclpy_reads_as_a_new_one():
         record.fill(1, [1.0, 2.0])
 
 
-def test_signals_blocks_round_trip_rows_of_named_fields():
-    names = ("i", "eps1", "u", "valve_left", "valve_right")
-    rows = [[i, 0.01 * i, -0.5 * i, 2.5, 2.5 - i] for i in range(37)]
-    k, cols = contract.signals_block_from(contract.signals_block_msg(12, names, rows))
-    assert k == 12 and list(cols) == list(names)
-    np.testing.assert_array_equal(np.column_stack([cols[n] for n in names]), np.asarray(rows, dtype=float))
+def test_a_signals_block_is_the_bytes_rclpy_writes_for_its_float64_multi_array_and_reads_back_as_its_rows():
+    import array
+
+    from rclpy.serialization import deserialize_message, serialize_message
+    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+    for names, n, k in ((("i", "eps1", "u", "valve_left", "valve_right"), 37, 12),   # odd labels: padding
+                        (("i", "é.x1"), 100, 0), (("i",), 1, 7), (("i", "u"), 0, 3)):
+        rows = np.arange(n * len(names), dtype=float).reshape(n, len(names)) * 0.37 - 2.0
+        want = Float64MultiArray()          # the record as contract.signals_block_cdr's docstring defines it
+        want.layout.dim = [MultiArrayDimension(label=f"trial:{k}", size=n, stride=n * len(names)),
+                           MultiArrayDimension(label="fields:" + ",".join(names), size=len(names), stride=len(names))]
+        want.data = array.array("d", rows.tobytes())
+        data, theirs = contract.signals_block_cdr(k, names, rows), bytes(serialize_message(want))
+        # rclpy's serializer writes the same bytes but for its padding (not zeroed there; zeros here)
+        assert len(data) == len(theirs) and all(a == b or a == 0 for a, b in zip(data, theirs))
+        assert deserialize_message(data, Float64MultiArray) == want
+        got_k, cols = contract.signals_block_from(deserialize_message(data, Float64MultiArray))
+        assert got_k == k and list(cols) == list(names)
+        np.testing.assert_array_equal(np.column_stack([cols[m] for m in names]).reshape(n, len(names)), rows)
 
 
 @pytest.mark.ros

@@ -30,6 +30,7 @@ import numpy as np
 ENCAPSULATION = b"\x00\x01\x00\x00"       # CDR_LE, no options
 _BASE = len(ENCAPSULATION)                # alignment counts from here
 _U32 = struct.Struct("<I")
+_SIZE_STRIDE = struct.Struct("<II")
 STAMP = struct.Struct("<iI")
 STAMP_OFFSET = _BASE                      # header.stamp (sec, nanosec) is the first thing after the header
 
@@ -344,6 +345,32 @@ def write_trajectory(sec: int, nanosec: int, frame_id: str, joint_names, positio
             points[field] = count
         parts.append(points.tobytes())
     return b"".join(parts)
+
+
+def write_float64_multi_array(dims, values) -> bytes:
+    """A serialized std_msgs/Float64MultiArray: layout.dim the (label, size, stride) of ``dims``,
+    layout.data_offset 0 and data the float64 ``values`` (flattened in C order), written at once:
+    what rclpy makes of the same message, padding zeroed (rclpy's own conversion takes each of the
+    data's values through Python, about 45 ns apiece)."""
+    out = bytearray(ENCAPSULATION)
+    out += _U32.pack(len(dims))
+
+    def pad(size: int) -> None:
+        out.extend(bytes(_align(len(out), size) - len(out)))
+
+    for label, size, stride in dims:
+        raw = label.encode("utf-8") + b"\x00"
+        pad(4)
+        out += _U32.pack(len(raw)) + raw
+        pad(4)
+        out += _SIZE_STRIDE.pack(size, stride)
+    data = np.ascontiguousarray(values, dtype="<f8").reshape(-1)
+    pad(4)
+    out += _SIZE_STRIDE.pack(0, len(data))              # data_offset, then the data's count
+    if len(data):
+        pad(8)
+        out += data.tobytes()
+    return bytes(out)
 
 
 def read_trajectory(data):

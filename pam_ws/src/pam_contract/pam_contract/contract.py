@@ -803,22 +803,21 @@ def joint_trace_from(msg: Float64MultiArray):
 
 
 # -- the controller's signals of every sample, in blocks ------------------------------------------
-def signals_block_msg(k: int, names, rows) -> Float64MultiArray:
+def signals_block_cdr(k: int, names, rows) -> bytes:
     """Consecutive samples of trial k as the controller computed them: one row per sample, one
     column per field (``names``: "i" first, then k, the state, the setpoint x1d/x2d, the
-    controller's SIGNALS and the valve voltages).
+    controller's SIGNALS and the valve voltages), as the serialized std_msgs/Float64MultiArray
+    (pam_contract.cdr: written at once, where rclpy's conversion of an arm's block of 100 samples
+    takes a third of a control period).
     Published every few dozen samples, after the commands went out: the complete per-sample record
     leaves the per-period path (a live view reads the decimated pam/ilc/state).
 
     layout.dim[0].label = "trial:<k>" (size: samples), layout.dim[1].label = "fields:i,..." ."""
     names = list(names)
-    msg = Float64MultiArray()
     data = np.asarray(rows, dtype=np.float64).reshape(-1, len(names))
     n = len(data)
-    msg.layout.dim = [MultiArrayDimension(label=f"trial:{int(k)}", size=n, stride=n * len(names)),
-                      MultiArrayDimension(label="fields:" + ",".join(names), size=len(names), stride=len(names))]
-    msg.data = array.array("d", data.tobytes())     # the message's own sequence type: no per-value check
-    return msg
+    return cdr.write_float64_multi_array(((f"trial:{int(k)}", n, n * len(names)),
+                                          ("fields:" + ",".join(names), len(names), len(names))), data)
 
 
 def signals_block_from(msg: Float64MultiArray):

@@ -182,7 +182,7 @@ class IlcNode(Node):
 
     def _publish_signals(self, k, rows) -> None:
         if rows is not None and len(rows):
-            contract.publish(self, self.signals_pub, contract.signals_block_msg(k, self.side.field_names, rows))
+            contract.publish(self, self.signals_pub, contract.signals_block_cdr(k, self.side.field_names, rows))
 
     def _publish_finished(self, f) -> None:
         """A trial's end: its last signals, trace and summary, its log line; with auto_advance the
