@@ -146,8 +146,8 @@ class CompiledArmRunner(ArmTrialRunner):
             raise ValueError(f"engine=compiled: the joints' laws have different numbers of RBF centres {sorted(ms)}")
         self.m = ms.pop() if ms else 1
         self.n = n = spec.samples
-        j = jit()
-        J = len(ctrls)
+        j = self._j = jit()
+        J = self.J = len(ctrls)
         self.shape = (J, self.m, n)
         self.buf = np.zeros(j.layout(*self.shape)[-1])
         self.X, self.P, self.S, self.TAB, self.MEM, self.REC, _ = (
@@ -208,21 +208,17 @@ class CompiledArmRunner(ArmTrialRunner):
         preload voltage from the sample that ended the trial on."""
         if self.outcome is not None:
             return self._preload()
-        j, runners, S = jit(), self.runners, self.S
         if not self.begun:
-            for g, r in enumerate(runners):
-                r.x1_0 = x1[g]
-                S[g, j.E1_0] = x1[g] - self.TAB[g, j.X1D, 0]                               # e1(0), (28)
-            self.begun = True
-        if min(i, self.N) < self.next_i:        # a sample already computed (a late or repeated state)
+            self._first(x1)
+        if (i if i < self.N else self.N) < self.next_i:     # a sample already computed (a late or repeated state)
             return self._command(self.next_i - 1, len(x1))
         last, start = arrival_span(self, i)
         if self.frozen_limit:
             self._frozen(x1, x2, last + 1 - start)
         if last == start:
-            if len(x1) > 1:
+            if self.J > 1:
                 self.X[1:, 0], self.X[1:, 1] = x1[1:], x2[1:]
-            stopped, u_l, u_r = self._period(last, float(x1[0]), float(x2[0]), self.buf, *self.shape)
+            stopped, u_l, u_r = self._period(last, float(x1[0]), float(x2[0]), self.buf, self.J, self.m, self.n)
         else:
             stopped, u_l, u_r = self._gap(start, last, x1, x2)
         self.next_i = last + 1
@@ -231,9 +227,17 @@ class CompiledArmRunner(ArmTrialRunner):
             self._one_end(min(i, self.N))
             if self.outcome is not None:
                 return self._preload()
-        if len(x1) == 1:
+        if self.J == 1:
             return [u_l], [u_r]
-        return self._command(last, len(x1))
+        return self._command(last, self.J)
+
+    def _first(self, x1) -> None:
+        """The trial's first state: every joint's measured x1(0) and e1(0), (28)."""
+        j = self._j
+        for g, r in enumerate(self.runners):
+            r.x1_0 = x1[g]
+            self.S[g, j.E1_0] = x1[g] - self.TAB[g, j.X1D, 0]
+        self.begun = True
 
     def _command(self, i: int, joints: int) -> tuple[list, list]:
         """([u_l_j], [u_r_j]) the trial commanded at computed sample i."""
@@ -242,11 +246,11 @@ class CompiledArmRunner(ArmTrialRunner):
         return rec[:, j.R_UL].tolist(), rec[:, j.R_UR].tolist()
 
     def _frozen(self, x1, x2, samples: int) -> None:
-        """The frozen-sensor rule per joint: a joint whose reading repeats is aborted, never computed."""
-        j = jit()
+        """The frozen-sensor rule per joint: a joint whose reading repeats is aborted, never computed
+        (a joint that ended before is not: its outcome stands)."""
         for g, r in enumerate(self.runners):
-            if self.S[g, j.OUTCOME] == j.RUNNING and r.frozen.update(x1[g], x2[g], samples):
-                self.S[g, j.OUTCOME] = -1.0            # frozen: the step skips it; its outcome is set here
+            if r.frozen.update(x1[g], x2[g], samples) and self.S[g, self._j.OUTCOME] == self._j.RUNNING:
+                self.S[g, self._j.OUTCOME] = -1.0            # frozen: the step skips it; its outcome is set here
                 r.outcome = ("aborted", f"frozen sensor: the same joint state x1={x1[g]!r}, x2={x2[g]!r} for "
                                         f"{r.frozen.run} samples (limit {self.frozen_limit} samples)")
 
@@ -360,6 +364,7 @@ class CompiledJointRunner(CompiledArmRunner):
     def __init__(self, ctrl, valves, spec, limits, frozen_limit: int = 0):
         super().__init__(["joint"], [ctrl], [valves], spec, [limits], frozen_limit)
         self._x1, self._x2 = [0.0], [0.0]
+        self._sample = CompiledArmRunner.sample.__get__(self)      # the arm's, bound once
 
     @property
     def ctrl(self):
@@ -385,7 +390,7 @@ class CompiledJointRunner(CompiledArmRunner):
 
     def sample(self, i: int, x1: float, x2: float):
         self._x1[0], self._x2[0] = x1, x2
-        u_l, u_r = super().sample(i, self._x1, self._x2)
+        u_l, u_r = self._sample(i, self._x1, self._x2)
         return u_l[0], u_r[0]
 
     def last_signals(self, g: int = 0) -> dict:
