@@ -1,7 +1,8 @@
 """The graph guard: a trial starts only in the stack's own graph, and a publisher that joins a loop
 topic during a trial ends it.  The rule (pam_core.graph_guard) and the lifecycle's use of it
-(pam_core.trial_lifecycle: the reset decision, the abort) without processes; then through real
-node processes (lockstep): a second publisher on pam/valve_command refuses the reset naming it, one
+(pam_core.trial_lifecycle: the reset decision, the abort, when the check while a trial runs reads
+the full view rather than the publisher counts) without processes; the counts and the full view
+off a real rclpy graph (pam_ros.graph.LoopGraph); then through real node processes (lockstep): a second publisher on pam/valve_command refuses the reset naming it, one
 that appears during a trial aborts it with the reason and shows in the reference node's
 /diagnostics, and pam_experiment refuses a domain that already holds a plant_node (exit 2)."""
 from __future__ import annotations
@@ -14,7 +15,8 @@ import pytest
 from pam_bringup.processes import executable
 from pam_contract import contract
 from pam_core import graph_guard
-from pam_core.graph_guard import GraphView, Publisher, appeared, expected, refusal, shown, stack_found
+from pam_core.graph_guard import (GraphView, Publisher, appeared, expected, publisher_counts, refusal, shown,
+                                  stack_found)
 from pam_core.reference.trajectories import load_set
 from pam_core.trial_lifecycle import TrialLifecycle, new_trial_id
 
@@ -173,6 +175,102 @@ def test_a_publisher_that_appears_during_a_trial_aborts_it_at_once_with_the_reas
     assert t.life.verdicts[0]["lifecycle_reason"] == why
 
 
+# -- how often the check while a trial runs reads the full view ---------------------------------------
+def test_a_count_that_differs_from_the_last_full_views_makes_the_full_view_due_at_once():
+    views = graph_guard.FullViewSchedule()
+    assert views.due(publisher_counts(graph()), 0.0)            # no full view yet
+    views.viewed(graph(), 50.0)
+    assert not views.due(publisher_counts(graph()), 50.1)
+    joined = publisher_counts(graph({graph_guard.VALVE_COMMAND: [Publisher("/intruder", "x")]}))
+    assert views.due(joined, 50.1)                              # one more publisher: now, not after the bound
+    assert views.due(publisher_counts(GraphView({**STACK, graph_guard.JOINT_STATE: ()})), 50.1)    # one fewer
+    assert views.due({graph_guard.JOINT_STATE: 1}, 50.1)       # counts of some topics only: not trusted
+    views.viewed(graph({graph_guard.VALVE_COMMAND: [Publisher("/intruder", "x")]}), 50.2)
+    assert not views.due(joined, 50.3)                          # the counts of the last full view
+
+
+def test_with_the_same_counts_the_full_view_is_due_only_on_the_check_nearest_the_bound():
+    views = graph_guard.FullViewSchedule()
+    assert (views.bound_s, views.period_s) == (graph_guard.GUARD_FULL_VIEW_S, graph_guard.CHECK_PERIOD_S) == (1.0, 0.1)
+    views.viewed(graph(), 50.0)
+    same = publisher_counts(graph())
+    checks = [50.0 + 0.1 * i for i in range(1, 12)]             # the 10 Hz checks after that full view
+    assert [t for t in checks if views.due(same, t)][0] == pytest.approx(51.0)
+    assert not views.due(same, 50.94) and views.due(same, 50.96) and views.due(same, 57.0)
+    assert views.due(same, 49.0)                                # a time before the last full view's
+    with pytest.raises(ValueError):
+        graph_guard.FullViewSchedule(bound_s=0.1, period_s=0.5)
+
+
+class Readers:
+    """The shell's two reads of the graph, off a GraphView the test sets, and how often each ran."""
+
+    def __init__(self, g: GraphView):
+        self.graph, self.counted, self.viewed = g, 0, 0
+
+    def counts(self) -> dict:
+        self.counted += 1
+        return publisher_counts(self.graph)
+
+    def view(self) -> GraphView:
+        self.viewed += 1
+        return self.graph
+
+
+def test_a_swap_with_equal_counts_is_caught_by_the_bounded_full_view_and_aborts_the_trial_naming_it():
+    t = Guarded()
+    t.run_trial(graph())                        # the reset's full view at wall 100.0
+    swapped = GraphView({**STACK, graph_guard.VALVE_COMMAND: (Publisher("/impostor", "y"),)}, SERVERS)
+    g = Readers(swapped)                         # the ILC's publisher gone, another in its place: same counts
+    for _ in range(9):
+        t.wall_s += 0.1
+        assert t.life.graph_tick(g.counts, g.view).statuses == []
+    assert (g.counted, g.viewed) == (9, 0) and t.life.phase == "running"
+    t.wall_s += 0.1                              # 1 s after the reset's full view
+    step = t.life.graph_tick(g.counts, g.view)
+    why = ("a new publisher during the trial: pam/valve_command from /impostor (publishers now: /impostor)")
+    assert appeared(graph(), swapped) == why
+    assert [(s["k"], s["phase"], s["reason"]) for s in step.statuses] == [(0, "aborted", why)]
+    assert g.viewed == 1 and t.life.graph_aborts == 1
+
+
+def test_a_new_publisher_is_read_in_full_on_the_check_that_counts_it_and_aborts_the_trial():
+    t = Guarded()
+    t.run_trial(graph())
+    g = Readers(graph())
+    t.wall_s += 0.1
+    assert t.life.graph_tick(g.counts, g.view).statuses == [] and g.viewed == 0
+    g.graph = graph({graph_guard.JOINT_STATE: [Publisher("/plant_node", "a restarted plant")]})
+    t.wall_s += 0.1
+    step = t.life.graph_tick(g.counts, g.view)
+    assert g.viewed == 1 and [s["reason"] for s in step.statuses] == [appeared(graph(), g.graph)]
+    assert t.life.graph_tick(g.counts, g.view).statuses == [] and g.counted == 2      # over: nothing read
+
+
+def test_a_publisher_gone_and_back_with_its_gid_is_read_in_full_each_time_and_no_news():
+    t = Guarded()
+    t.run_trial(graph())
+    g = Readers(GraphView({**STACK, graph_guard.JOINT_STATE: ()}, SERVERS))
+    for shown_graph in (g.graph, graph(), graph()):
+        g.graph = shown_graph
+        t.wall_s += 0.1
+        assert t.life.graph_tick(g.counts, g.view).statuses == []
+    assert (g.counted, g.viewed) == (3, 2) and t.life.phase == "running"
+
+
+def test_the_graph_is_not_read_while_no_trial_runs_under_the_guard():
+    def unread():
+        raise AssertionError("read the graph")
+    t = Guarded()
+    assert t.life.graph_tick(unread, unread).statuses == []     # idle
+    assert t.life.trial_reset(True, graph()).answer[0]
+    assert t.life.graph_tick(unread, unread).statuses == []     # the plant reset pending
+    life = TrialLifecycle(load_set("paper"), 2.0, 1e-3, 0, 1.0, plant_service="/pam/plant/reset")
+    step = life.trial_reset(True)
+    life.plant_reset_answered(step.reset_plant, {"x1_0": 0.1, "start_ns": 0, "trial_id": new_trial_id()})
+    assert life.phase == "running" and life.graph_tick(unread, unread).statuses == []    # no guard
+
+
 def test_without_a_guard_the_lifecycle_does_not_read_the_graph():
     life = TrialLifecycle(load_set("paper"), 2.0, 1e-3, 0, 1.0, plant_service="/pam/plant/reset")
     assert life.trial_reset(True).answer[0]
@@ -201,6 +299,44 @@ def _stray(driver, name: str):
     node = rclpy.create_node(name, context=driver.context)
     node.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
     return node
+
+
+@pytest.mark.ros
+def test_the_loop_graphs_counts_are_of_the_topics_its_full_view_reads_under_a_remapping(ros_domain_id):
+    import time
+
+    import rclpy
+    from sensor_msgs.msg import JointState
+
+    from pam_ros import graph as ros_graph
+
+    context = rclpy.Context()
+    rclpy.init(context=context, args=[], signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    try:
+        # the guard's node sees pam/valve_command as /rig/valves; one publisher there, one on /pam/valve_command
+        me = rclpy.create_node("loop_graph_test", context=context, cli_args=["--ros-args", "-r",
+                               "pam/valve_command:=/rig/valves"])
+        other = rclpy.create_node("loop_graph_publisher", context=context)
+        other.create_publisher(JointState, "/rig/valves", contract.LOOP_QOS)
+        other.create_publisher(JointState, "/pam/valve_command", contract.LOOP_QOS)
+        other.create_publisher(JointState, "/pam/valve_command", contract.LOOP_QOS)
+        other.create_publisher(JointState, "/pam/joint_state", contract.LOOP_QOS)
+        loop = ros_graph.LoopGraph(me)
+        assert loop.names[graph_guard.VALVE_COMMAND] == "/rig/valves"
+        want = {graph_guard.JOINT_STATE: 1, graph_guard.VALVE_COMMAND: 1, graph_guard.REFERENCE: 0,
+                graph_guard.TRIAL_STATUS: 0}
+        deadline = time.monotonic() + 10.0
+        while loop.counts() != want and time.monotonic() < deadline:     # discovery, in this process
+            time.sleep(0.02)
+        assert loop.counts() == want
+        full = loop.view()
+        assert publisher_counts(full) == want and full.servers == {}
+        assert [p.node for p in full.publishers[graph_guard.VALVE_COMMAND]] == ["/loop_graph_publisher"]
+        assert full == GraphView(ros_graph.view(me, services=()).publishers, {})     # the reset's reading, less services
+        other.destroy_node()
+        me.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
 
 
 @pytest.mark.ros

@@ -13,6 +13,11 @@ The rule (docs/safety.md, "The graph guard"):
   while the graph knows its endpoint and not yet its node (the abort does not wait for the name).  A
   publisher that goes away is not news here (a dead plant or controller ends the trial by its own
   watchdogs), and one that drops out of discovery and comes back has the gid it had.
+* **how often during a trial** (:class:`FullViewSchedule`): each check (``CHECK_PERIOD_S``, 10 Hz)
+  reads the publisher counts of the loop topics; the full view (gids, node names) is read at once
+  when a count differs from the last full view's, and otherwise at least every ``GUARD_FULL_VIEW_S``
+  (a publisher that left and another that appeared between two checks keep the count: the bounded
+  full view names the newcomer within that time).
 * **before an experiment starts** (:func:`stack_found`): any node publishing or serving a pam/
   name, or named as one of the stack's nodes, is a stack already on the domain.
 
@@ -49,6 +54,8 @@ REFUSED = "graph not as expected"                  # how refusal()'s line begins
 # DDS participant that is no ROS node: rmw's markers, and how the guard names it
 RMW_UNKNOWN_NAME, RMW_UNKNOWN_NAMESPACE = "_NODE_NAME_UNKNOWN_", "_NODE_NAMESPACE_UNKNOWN_"
 UNNAMED = "<a participant without a node name>"
+CHECK_PERIOD_S = 0.1        # the reference node's check of the graph while a trial runs (10 Hz)
+GUARD_FULL_VIEW_S = 1.0     # the longest the full view waits while the loop topics' counts stay the same
 
 
 def full_name(namespace: str, name: str) -> str:
@@ -82,6 +89,40 @@ class GraphView:
 
     def gids(self, topic: str) -> frozenset:
         return frozenset(p.gid for p in self.publishers.get(topic, ()))
+
+
+def publisher_counts(view: GraphView, topics=LOOP_TOPICS) -> dict:
+    """topic -> how many publishers ``view`` holds on it, for each of ``topics``."""
+    return {topic: len(view.publishers.get(topic, ())) for topic in topics}
+
+
+class FullViewSchedule:
+    """When the check while a trial runs reads the full view (:class:`GraphView`: gids and node
+    names) rather than the loop topics' publisher counts alone.  A publisher that appears raises its
+    topic's count unless another left between the same two checks, so the full view is due at once
+    when any count differs from the last full view's (a publisher gone, too: the next one to appear
+    then raises the count again), and otherwise on the check nearest ``bound_s`` after the last full
+    view (due from half a check period before it): a swap with equal counts is named within
+    ``bound_s`` on a timer that keeps its period.  Times are monotonic seconds; a time before the
+    last full view's makes it due; before any full view it is due."""
+
+    def __init__(self, bound_s: float = GUARD_FULL_VIEW_S, period_s: float = CHECK_PERIOD_S, topics=LOOP_TOPICS):
+        if not 0.0 < period_s <= bound_s:
+            raise ValueError(f"the check period {period_s} s must be > 0 and at most the bound {bound_s} s")
+        self.bound_s, self.period_s, self.topics = float(bound_s), float(period_s), tuple(topics)
+        self._counts = None         # publisher_counts of the last full view
+        self._at = None             # and its time
+
+    def viewed(self, view: GraphView, now_s: float) -> None:
+        """The full view ``view`` was read at ``now_s``."""
+        self._counts, self._at = publisher_counts(view, self.topics), float(now_s)
+
+    def due(self, counts: dict, now_s: float) -> bool:
+        """Whether the full view is due now, given the loop topics' publisher counts ``counts``
+        (topic -> count) read at ``now_s``."""
+        if self._at is None or {t: counts.get(t) for t in self.topics} != self._counts:
+            return True
+        return not 0.0 <= float(now_s) - self._at < self.bound_s - self.period_s / 2
 
 
 @dataclass(frozen=True)

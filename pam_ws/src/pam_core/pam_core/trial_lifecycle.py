@@ -17,7 +17,9 @@ The rules (docs/interfaces.md, "The trial protocol"; docs/safety.md):
 * **the graph guard** (``guard``, pam_core.graph_guard): a trial reset is refused while the
   graph the shell saw is not the stack's (the guard's line names the topics and nodes); while a
   trial runs, a publisher on a loop topic that was not there at its reset aborts it at once
-  (:meth:`TrialLifecycle.graph_check`, the reason names it).
+  (:meth:`TrialLifecycle.graph_check`, the reason names it); the shell's periodic look
+  (:meth:`TrialLifecycle.graph_tick`) reads the loop topics' publisher counts and the full view
+  when pam_core.graph_guard.FullViewSchedule says it is due (a count changed, or the bound).
 * **superseding reset**: a reset during a running trial aborts it, naming the trial's sample by
   the clock, ``(now - start_ns) // dt`` from -1 to N.
 * **a run of trials** (pam_core.trial_run, the action pam/run_trials): :meth:`TrialLifecycle.advance_to`
@@ -321,6 +323,7 @@ class TrialLifecycle:
         self.refusals = RefusalLog(REFUSAL_KINDS, log, clock=lambda: int(self.wall() * 1e9))
         self.guard = guard
         self.graph_at_reset = None      # the GraphView the running trial was reset in
+        self.graph_views = graph_guard.FullViewSchedule()     # when the check while it runs reads the full view
         self.graph_problem = None       # the guard's last line (a refused reset, an aborted trial), or None
         self.graph_refusals = self.graph_aborts = 0
 
@@ -381,6 +384,8 @@ class TrialLifecycle:
             step.statuses.append(self._end("aborted", reason))
         self.pending = PendingReset(k, ref, self.encode_reference(k, ref), self.wall())
         self.graph_at_reset = graph
+        if graph is not None:
+            self.graph_views.viewed(graph, self.wall())
         step.answer = (True, strict_json.dumps({"k": k, "reference": ref.name}))
         return step
 
@@ -416,11 +421,25 @@ class TrialLifecycle:
                 self.log("error", f"trial {self.k + 1} refused: {why}")
         return why
 
-    def graph_check(self, graph) -> Step:
-        """The shell's periodic look at the graph while a trial runs: a publisher on a loop topic
-        that was not there at the trial's reset aborts it at once, the reason naming it."""
-        if self.guard is None or self.status["phase"] != "running" or self.graph_at_reset is None:
+    def _guarding(self) -> bool:
+        """A trial runs under the guard (it was reset in a graph the guard read)."""
+        return self.guard is not None and self.status["phase"] == "running" and self.graph_at_reset is not None
+
+    def graph_tick(self, read_counts, read_view) -> Step:
+        """The shell's periodic look at the graph while a trial runs: ``read_counts()`` (the loop
+        topics' publisher counts, topic -> count) each time, ``read_view()`` (the full GraphView of
+        the loop topics' publishers) when ``graph_views`` says it is due, judged by
+        :meth:`graph_check`.  Nothing is read while no trial runs under the guard."""
+        if not self._guarding() or not self.graph_views.due(read_counts(), self.wall()):
             return Step()
+        return self.graph_check(read_view())
+
+    def graph_check(self, graph) -> Step:
+        """The full view of the graph while a trial runs: a publisher on a loop topic that was not
+        there at the trial's reset aborts it at once, the reason naming it."""
+        if not self._guarding():
+            return Step()
+        self.graph_views.viewed(graph, self.wall())
         why = graph_guard.appeared(self.graph_at_reset, graph)
         if why is None:
             return Step()

@@ -28,9 +28,10 @@ node reads the graph (pam_ros.graph.view) and the lifecycle refuses the reset un
 topic has exactly its one publisher and each trial service its one server, from the expected
 nodes: ``expected_plant_node`` (pam/joint_state, pam/plant/reset), ``expected_ilc_node``
 (pam/valve_command) and this node itself (pam/reference, pam/trial/status, pam/trial/reset).
-While a trial runs the same 10 Hz timer reads the graph again; a publisher that appeared on a
-loop topic aborts the trial (the ILC stops answering it; the plant's stale-command duty then puts
-the valves at preload).
+While a trial runs the same 10 Hz timer reads the loop topics' publisher counts
+(pam_ros.graph.LoopGraph), and their full view when a count changed or at least once a second (the
+lifecycle's graph_tick); a publisher that appeared on a loop topic aborts the trial (the ILC stops
+answering it; the plant's stale-command duty then puts the valves at preload).
 
 An arm (parameter ``joints``: its names; pam_core.reference.arm_references): each joint's references
 and reach from ``joints.<name>.trajectories`` and ``joints.<name>.<limits key>``, one lifecycle for
@@ -118,7 +119,8 @@ class ReferenceNode(Node):
         self.runs = RunTrialsServer(self, self.lifecycle, self._reset_step, self._do, p["t_delta"], joints)
         # steady time: in lockstep a restarted plant's /clock starts again at 0 (or stops), and a
         # sim-time timer would never fire to time out a reset sent to the plant that died
-        self.create_timer(0.1, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.loop_graph = graph.LoopGraph(self)
+        self.create_timer(graph_guard.CHECK_PERIOD_S, self._check, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._publish_status(self.lifecycle.status)
         refs = f"joints {','.join(joints)}" if joints else p["trajectories"]
         self.get_logger().info(f"reference up: {refs} T={self.lifecycle.T} s dt={dt} s, first trial {p['first_trial']}")
@@ -204,8 +206,7 @@ class ReferenceNode(Node):
 
     def _check(self) -> None:
         p = self.params
-        if self.lifecycle.phase == "running" and self.lifecycle.guard is not None:   # the guard, 10 Hz, off the loop
-            self._do(self.lifecycle.graph_check(graph.view(self, services=())))   # it reads publishers
+        self._do(self.lifecycle.graph_tick(self.loop_graph.counts, self.loop_graph.view))   # the guard, off the loop
         self._do(self.lifecycle.tick(self.plant_reset.service_is_ready(), p["plant_reset_timeout_s"],
                                      p["supervision_margin_s"]))
         self.runs.advance()

@@ -1,8 +1,10 @@
 """The ROS graph as the graph guard reads it (pam_core.graph_guard): rclpy's graph queries on
 one node, no spinning needed (the middleware's discovery fills the graph in its own thread).
 
-:func:`view` is what the reference node checks at a trial reset and, while a trial runs, on its
-10 Hz timer; :func:`survey` is what pam_experiment reads off a domain before it starts any node.
+:func:`view` is what the reference node checks at a trial reset; :class:`LoopGraph` what it reads
+while a trial runs, on its 10 Hz timer (the loop topics' publisher counts, and their full view when
+pam_core.graph_guard.FullViewSchedule says it is due); :func:`survey` is what pam_experiment reads
+off a domain before it starts any node.
 """
 from __future__ import annotations
 
@@ -33,16 +35,18 @@ def _services_by_node(node, nodes) -> list:
     return out
 
 
+def _publishers(node, names: dict) -> dict:
+    """topic -> the Publishers on it; ``names``: topic -> the resolved name rclpy is asked for."""
+    return {topic: tuple(Publisher(full_name(i.node_namespace, i.node_name), bytes(i.endpoint_gid).hex())
+                         for i in node.get_publishers_info_by_topic(name))
+            for topic, name in names.items()}
+
+
 def view(node, topics=graph_guard.LOOP_TOPICS, services=graph_guard.SERVICES) -> GraphView:
     """The publishers of ``topics`` and the servers of ``services`` (the stack's relative names,
     resolved in ``node``'s namespace as the stack's own nodes resolve them).  ``services=()``:
-    the publishers alone, without asking every node of the graph for its services (what the
-    guard's check while a trial runs reads)."""
-    publishers = {}
-    for topic in topics:
-        infos = node.get_publishers_info_by_topic(node.resolve_topic_name(topic))
-        publishers[topic] = tuple(Publisher(full_name(i.node_namespace, i.node_name), bytes(i.endpoint_gid).hex())
-                                  for i in infos)
+    the publishers alone, without asking every node of the graph for its services."""
+    publishers = _publishers(node, {topic: node.resolve_topic_name(topic) for topic in topics})
     resolved = {node.resolve_service_name(s): s for s in services}
     servers = {s: [] for s in services}
     for who, offered in _services_by_node(node, _nodes(node)) if services else ():
@@ -50,6 +54,28 @@ def view(node, topics=graph_guard.LOOP_TOPICS, services=graph_guard.SERVICES) ->
             if name in resolved:
                 servers[resolved[name]].append(who)
     return GraphView(publishers, {s: tuple(by) for s, by in servers.items()})
+
+
+class LoopGraph:
+    """The publishers of ``topics`` on ``node``'s graph, their names resolved once (a node's name,
+    namespace and remappings are fixed for its life): :meth:`counts` (rclpy's count_publishers: a
+    number a topic) and :meth:`view` (the full view without services, what :func:`view` reads with
+    ``services=()``: rclpy builds an endpoint and a QoS object per publisher)."""
+
+    def __init__(self, node, topics=graph_guard.LOOP_TOPICS):
+        self.node = node
+        self.names = {topic: node.resolve_topic_name(topic) for topic in topics}
+        # get_publishers_info_by_topic remaps the name it is given, count_publishers does not: the
+        # counts are asked under the name the full view reads
+        self.counted = {topic: node.resolve_topic_name(name) for topic, name in self.names.items()}
+
+    def counts(self) -> dict:
+        """topic -> how many publishers the graph holds on it now."""
+        return {topic: self.node.count_publishers(name) for topic, name in self.counted.items()}
+
+    def view(self) -> GraphView:
+        """The publishers of the topics now (gids, node names), no servers."""
+        return GraphView(_publishers(self.node, self.names), {})
 
 
 def survey(node, wait_s: float = SURVEY_S) -> tuple[list, dict, dict]:
