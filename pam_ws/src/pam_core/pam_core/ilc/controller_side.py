@@ -457,12 +457,13 @@ class ControllerSide:
         i = int(round((stamp - tr.start) / self.dt_ns))
         if i < 0:
             return ()
-        tr.watchdog.seen(self.clock())
+        now = self.clock()
+        tr.watchdog.seen(now)
         if i < runner.next_i:
             if stamp == tr.last_stamp and tr.last_cmd is not None:
                 send(stamp, *tr.last_cmd)           # a re-sent state: the same answer again
             return ()
-        self.loop_stats.tick()
+        self.loop_stats.tick(round(now * 1e9))      # its clock's reading (monotonic ns), read once
         if not runner.begun and tr.joined_late:
             refusal = self._late_join_refusal(x1, x2, tr.x1_0_announced)
             if refusal is not None:       # the trial ran before this object came up: sample 0 is gone
