@@ -148,3 +148,38 @@ def test_cpu_latency_request_writes_the_microseconds_and_is_dropped_when_closed(
     assert not CpuLatencyRequest(None).granted
     with pytest.raises(ValueError):
         CpuLatencyRequest(-1)
+
+
+def test_the_engine_targets_are_read_against_this_trees_one_joint_and_against_the_baseline_trees():
+    from pam_bringup.bench import target_line
+    pooled = {"on_time": 0.998}                      # the floor missed 0.2 % of its periods
+    runs = {"1 joint exact": {"cpu_s_per_sim_s": 0.40}, "1 joint compiled": {"cpu_s_per_sim_s": 0.38},
+            "4 joints compiled": {"cpu_s_per_sim_s": 0.50, "missed_fraction": 0.004}}
+    line = target_line(runs, 4, pooled)
+    assert ("4 joints compiled / 1 joint exact loop CPU 1.25x (target <= 1.3x: met), its misses / the floor's "
+            "2.00x (target <= 1.5x: NOT met); 1 joint compiled / exact loop CPU 0.95x (target < 1: met)") in line
+    assert "baseline" not in line
+    runs.update({"1 joint baseline before": {"cpu_s_per_sim_s": 0.36}, "1 joint baseline after": {"cpu_s_per_sim_s": 0.44}})
+    line = target_line(runs, 4, pooled)
+    assert line.endswith("against the baseline tree's one joint (0.400, the mean of its two runs): 4 joints compiled "
+                         "1.25x (target <= 1.3x: met), 1 joint exact 1.00x and compiled 0.95x (target < 1: NOT met, met)")
+
+
+@pytest.mark.ros
+def test_a_baseline_tree_runs_without_this_trees_paths_and_a_broken_one_is_refused_naming_its_step(tmp_path):
+    import sys
+
+    from pam_bringup.baseline import check_tree, command, run_baseline, tree_env
+    with pytest.raises(ValueError, match="no scripts/setup.sh there"):
+        check_tree(str(tmp_path))
+    env = tree_env({"PATH": os.pathsep.join([os.path.dirname(sys.executable), "/usr/bin"]), "PYTHONPATH": "/x",
+                    "AMENT_PREFIX_PATH": "/y", "ROS_DOMAIN_ID": "7", "HOME": "/h"})
+    assert env == {"PATH": "/usr/bin", "HOME": "/h"}
+    assert command(3, 50, "one-core", "/o", "barrier", 0) == [
+        "pam_experiment", "--mode", "realtime", "--trials", "3", "--controller", "barrier", "--rt-priority", "50",
+        "--placement", "one-core", "--no-record", "--out", "/o", "--quiet", "--cpu-latency-us", "0"]
+    (tmp_path / "scripts").mkdir()
+    (tmp_path / "scripts" / "setup.sh").write_text('echo "[setup] colcon build failed: see colcon-build.log"\nreturn 1\n')
+    tree = check_tree(str(tmp_path))
+    with pytest.raises(RuntimeError, match=r"ended with exit status 1: \[setup\] colcon build failed"):
+        run_baseline(tree, 1, 0, "one-core", str(tmp_path / "out"))

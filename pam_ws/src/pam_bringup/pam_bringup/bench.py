@@ -5,7 +5,7 @@
                    [--no-message-floor]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
                    [--cpu-hogs N] [--cpu-latency-us US] [--out DIR] [--log docs/results-log.md | -]
-                   [--engine-target ARM.yaml]
+                   [--engine-target ARM.yaml [--baseline-tree DIR]]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
 every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
@@ -32,6 +32,11 @@ printed beside them for what the serialized path saves (``--no-message-floor`` s
    the shipped arm4.yaml) on ``engine=compiled``, then the floor again; for each the loop CPU per
    node per simulated second and the misses beside the floor's, and the targets: the arm's loop CPU
    <= 1.3x one joint's on exact, its misses <= 1.5x the floor's, one joint on compiled below exact.
+   With ``--baseline-tree DIR`` (another checkout, e.g. of the code before a change), DIR's own
+   one-joint stack runs too, just after the first floor and just before the second
+   (pam_bringup.baseline: its setup.sh and its pam_experiment), and the targets are also read
+   against it: the arm's loop CPU <= 1.3x the baseline's one joint (the mean of its two runs), one
+   joint on exact and on compiled below it.
 Every figure goes to the results log (docs/results-log.md) with the host, date and load.
 
 ``--cpu-hogs N`` runs the whole bench (floors and stack alike) beside N busy-looping processes of
@@ -52,6 +57,7 @@ import tempfile
 import time
 
 from pam_bringup import results_log
+from pam_bringup.baseline import check_tree, run_baseline
 from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
 from pam_bringup.floor import run_floor
 from pam_bringup.processes import PLACEMENTS, CpuLatencyRequest, check_cpu_latency_us
@@ -243,6 +249,9 @@ def main(argv=None) -> int:
     ap.add_argument("--engine-target", default=None, metavar="ARM.yaml",
                     help="measure the compiled step's target: one joint on exact and on compiled and this arm on "
                          "compiled, realtime at 1 kHz beside the floor (--trials trials of --T s each)")
+    ap.add_argument("--baseline-tree", default=None, metavar="DIR",
+                    help="with --engine-target: another checkout of pam_ws (e.g. `git worktree add /tmp/today "
+                         "<commit>`) whose one joint runs before and after this tree's runs, in the same run")
     ap.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                     help="with pam_live serving the stack (ws://127.0.0.1:PORT; a client may watch): its cost")
     args = ap.parse_args(argv)
@@ -256,6 +265,13 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if args.cpu_hogs < 0:
         ap.error(f"--cpu-hogs must be >= 0, not {args.cpu_hogs}")
+    if args.baseline_tree is not None:
+        if not args.engine_target:
+            ap.error("--baseline-tree needs --engine-target")
+        try:
+            args.baseline_tree = check_tree(args.baseline_tree)
+        except ValueError as exc:
+            ap.error(str(exc))
     code = results_folder.start(args.out, "pam_loop_bench") if args.out else None
     if code is not None:            # before the runs: never into another tool's results folder
         return code
@@ -323,12 +339,29 @@ def cpu_per_node(s: dict) -> str:
     return ", ".join(f"{n} {c * s['wall_s'] / sim:.3f}" for n, c in s["cpu"].items()) if sim else "no trials"
 
 
+def baseline_runs(args, placement: str, out: str, lines: list, when: str) -> list:
+    """``--baseline-tree``'s one joint (pam_bringup.baseline), once: [(label, its loop figures)]."""
+    if not args.baseline_tree:
+        return []
+    label = f"1 joint baseline {when}"
+    s, steal = timed_steal(run_baseline, args.baseline_tree, args.trials, args.rt_priority, placement,
+                           os.path.join(out, "engine_" + label.replace(" ", "_")), args.controller, args.cpu_latency_us)
+    say(f"[engines] {label} ({args.baseline_tree} at {tree_commit(args.baseline_tree)}): {len(s['trials'])} trials of "
+        f"{s['T']} s at 1 kHz realtime, loop CPU per node (core-s per simulated s) {cpu_per_node(s)}; {load()}", lines)
+    return [(label, dict(loop_figures(s), steal=steal))]
+
+
+def tree_commit(tree: str) -> str:
+    done = subprocess.run(["git", "-C", tree, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return done.stdout.strip() or "an unknown commit"
+
+
 def engine_target(args, placement: str, out: str, lines: list) -> None:
     """Section 4 of the module docstring."""
     arm = arm_config(args.engine_target, args.trials, args.T)
     joints = len(getattr(arm, "joints", [arm]))
     floors = [floor(1000.0, args, placement, os.path.join(out, "floor_engines_before"))]
-    runs = []
+    runs = baseline_runs(args, placement, out, lines, "before")
     for label, cfg, engine in (("1 joint exact", config(args.trials, args.T, 1000.0, controller=args.controller), "exact"),
                                ("1 joint compiled", config(args.trials, args.T, 1000.0, controller=args.controller),
                                 "compiled"), (f"{joints} joints compiled", arm, "compiled")):
@@ -338,18 +371,35 @@ def engine_target(args, placement: str, out: str, lines: list) -> None:
         runs.append((label, dict(loop_figures(s), steal=steal)))
         say(f"[engines] {label}: {args.trials} trials of {args.T} s at 1 kHz realtime, placement {placement}, "
             f"loop CPU per node (core-s per simulated s) {cpu_per_node(s)}; {load()}", lines)
+    runs += baseline_runs(args, placement, out, lines, "after")
     floors.append(floor(1000.0, args, placement, os.path.join(out, "floor_engines_after")))
     pooled = pooled_floor(floors)
     for label, f in runs:
         say(compare_lines(f"engines {label}", pooled, f, MISS_RATIO), lines)
-    (_, exact), (_, lone), (_, many) = runs
-    cpu_r = ratio(many["cpu_s_per_sim_s"], exact["cpu_s_per_sim_s"])
-    miss_r = ratio(many["missed_fraction"], 1.0 - pooled["on_time"])
-    say(f"[engines] target: {joints} joints compiled / 1 joint exact loop CPU {cpu_r:.2f}x (target <= {ARM_CPU_RATIO}x: "
-        f"{'met' if cpu_r <= ARM_CPU_RATIO else 'NOT met'}), its misses / the floor's {miss_r:.2f}x (target <= "
-        f"{MISS_RATIO}x: {'met' if miss_r <= MISS_RATIO else 'NOT met'}); 1 joint compiled / exact loop CPU "
-        f"{ratio(lone['cpu_s_per_sim_s'], exact['cpu_s_per_sim_s']):.2f}x (target < 1: "
-        f"{'met' if lone['cpu_s_per_sim_s'] < exact['cpu_s_per_sim_s'] else 'NOT met'})", lines)
+    say(target_line(dict(runs), joints, pooled), lines)
+
+
+def target_line(runs: dict, joints: int, pooled: dict) -> str:
+    """The compiled step's targets of one run: against this tree's one joint on exact, and with
+    ``--baseline-tree`` against the baseline's one joint (the mean loop CPU of its two runs) too."""
+    cpu = {label: f["cpu_s_per_sim_s"] for label, f in runs.items()}
+    exact, lone, many = cpu["1 joint exact"], cpu["1 joint compiled"], cpu[f"{joints} joints compiled"]
+    miss_r = ratio(runs[f"{joints} joints compiled"]["missed_fraction"], 1.0 - pooled["on_time"])
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "NOT met"
+
+    text = (f"[engines] target: {joints} joints compiled / 1 joint exact loop CPU {ratio(many, exact):.2f}x (target <= "
+            f"{ARM_CPU_RATIO}x: {verdict(ratio(many, exact) <= ARM_CPU_RATIO)}), its misses / the floor's {miss_r:.2f}x "
+            f"(target <= {MISS_RATIO}x: {verdict(miss_r <= MISS_RATIO)}); 1 joint compiled / exact loop CPU "
+            f"{ratio(lone, exact):.2f}x (target < 1: {verdict(lone < exact)})")
+    if "1 joint baseline before" not in cpu:
+        return text
+    base = (cpu["1 joint baseline before"] + cpu["1 joint baseline after"]) / 2.0
+    return (text + f"; against the baseline tree's one joint ({base:.3f}, the mean of its two runs): {joints} joints "
+            f"compiled {ratio(many, base):.2f}x (target <= {ARM_CPU_RATIO}x: {verdict(ratio(many, base) <= ARM_CPU_RATIO)}),"
+            f" 1 joint exact {ratio(exact, base):.2f}x and compiled {ratio(lone, base):.2f}x (target < 1: "
+            f"{verdict(exact < base)}, {verdict(lone < base)})")
 
 
 def bench(args, placements: list, out: str, lines: list) -> None:
