@@ -169,11 +169,12 @@ def test_the_engine_targets_are_read_against_this_trees_one_joint_and_against_th
 def test_a_baseline_tree_runs_without_this_trees_paths_and_a_broken_one_is_refused_naming_its_step(tmp_path):
     import sys
 
-    from pam_bringup.baseline import check_tree, command, run_baseline, tree_env
+    from pam_bringup.baseline import BaselineFailed, check_tree, command, run_baseline, tree_env
     with pytest.raises(ValueError, match="no scripts/setup.sh there"):
         check_tree(str(tmp_path))
     env = tree_env({"PATH": os.pathsep.join([os.path.dirname(sys.executable), "/usr/bin"]), "PYTHONPATH": "/x",
-                    "AMENT_PREFIX_PATH": "/y", "ROS_DOMAIN_ID": "7", "HOME": "/h"})
+                    "AMENT_PREFIX_PATH": "/y", "ROS_DOMAIN_ID": "7", "HOME": "/h", "LD_LIBRARY_PATH": "/v/libs",
+                    "_ROS_WHEELS_BOOTSTRAP_COMPLETE": "1"})
     assert env == {"PATH": "/usr/bin", "HOME": "/h"}
     assert command(3, 50, "one-core", "/o", "barrier", 0) == [
         "pam_experiment", "--mode", "realtime", "--trials", "3", "--controller", "barrier", "--rt-priority", "50",
@@ -181,5 +182,5 @@ def test_a_baseline_tree_runs_without_this_trees_paths_and_a_broken_one_is_refus
     (tmp_path / "scripts").mkdir()
     (tmp_path / "scripts" / "setup.sh").write_text('echo "[setup] colcon build failed: see colcon-build.log"\nreturn 1\n')
     tree = check_tree(str(tmp_path))
-    with pytest.raises(RuntimeError, match=r"ended with exit status 1: \[setup\] colcon build failed"):
+    with pytest.raises(BaselineFailed, match=r"ended with exit status 1: \[setup\] colcon build failed"):
         run_baseline(tree, 1, 0, "one-core", str(tmp_path / "out"))

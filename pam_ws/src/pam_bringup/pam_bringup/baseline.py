@@ -19,9 +19,15 @@ import shlex
 import subprocess
 import sys
 
-# what points a shell at this tree's build and venv (the checkout's setup.sh sets its own)
+# what points a shell at this tree's build and venv (the checkout's setup.sh sets its own; the ROS
+# wheels' start-up sets LD_LIBRARY_PATH for the venv it runs from unless the marker says it did)
 _THIS_TREE_VARS = ("AMENT_PREFIX_PATH", "COLCON_PREFIX_PATH", "CMAKE_PREFIX_PATH", "PYTHONPATH", "VIRTUAL_ENV",
-                   "LD_LIBRARY_PATH", "ROS_DOMAIN_ID", "FASTRTPS_DEFAULT_PROFILES_FILE", "NUMBA_CACHE_DIR")
+                   "LD_LIBRARY_PATH", "_ROS_WHEELS_BOOTSTRAP_COMPLETE", "ROS_DOMAIN_ID",
+                   "FASTRTPS_DEFAULT_PROFILES_FILE", "NUMBA_CACHE_DIR")
+
+
+class BaselineFailed(RuntimeError):
+    """The baseline checkout did not set up or run; the text names the step and its last output."""
 
 
 def check_tree(tree: str) -> str:
@@ -55,7 +61,7 @@ def command(trials: int, priority: int, placement: str, out_dir: str, controller
 
 def run_baseline(tree: str, trials: int, priority: int, placement: str, out_dir: str, controller: str = "barrier",
                  cpu_latency_us: int | None = None, timeout_s: float = 900.0) -> dict:
-    """The checkout's summary.json after its run; RuntimeError naming the step that failed and
+    """The checkout's summary.json after its run; BaselineFailed naming the step that failed and
     the tail of its output."""
     experiment = " ".join(shlex.quote(c) for c in command(trials, priority, placement, out_dir, controller,
                                                           cpu_latency_us))
@@ -65,7 +71,7 @@ def run_baseline(tree: str, trials: int, priority: int, placement: str, out_dir:
     summary = os.path.join(out_dir, "summary.json")
     if done.returncode != 0 or not os.path.isfile(summary):
         tail = (done.stdout + done.stderr).strip().splitlines()[-5:]
-        raise RuntimeError(f"the baseline tree {tree}: `{experiment}` ended with exit status {done.returncode}: "
+        raise BaselineFailed(f"the baseline tree {tree}: `{experiment}` ended with exit status {done.returncode}: "
                            + " | ".join(tail))
     with open(summary) as fh:
         return json.load(fh)

@@ -57,7 +57,7 @@ import tempfile
 import time
 
 from pam_bringup import results_log
-from pam_bringup.baseline import check_tree, run_baseline
+from pam_bringup.baseline import BaselineFailed, check_tree, run_baseline
 from pam_bringup.experiment import DEFAULT_PLACEMENT, interrupt_on_signals, run
 from pam_bringup.floor import run_floor
 from pam_bringup.processes import PLACEMENTS, CpuLatencyRequest, check_cpu_latency_us
@@ -289,6 +289,9 @@ def main(argv=None) -> int:
             f"floor and stack run", lines)
     try:
         bench(args, placements, out, lines)
+    except BaselineFailed as exc:
+        print(f"pam_loop_bench: {exc}", file=sys.stderr)
+        return 1
     finally:
         stop_cpu_hogs(hogs)
         latency.close()
