@@ -20,9 +20,12 @@ and the NUL; a sequence is a uint32 count and its elements. JointState is
 :func:`read_joint_state` reads exactly that and raises :class:`NotThisEncoding` for anything else
 (big-endian, XCDR2, a truncated buffer, bad UTF-8), for the caller to hand the bytes to rclpy's own
 deserializer; :func:`write_joint_state` writes it, with the padding zeroed.
+:func:`write_diagnostic_array` writes a node's /diagnostics status (a
+diagnostic_msgs/DiagnosticArray) in the same encoding.
 """
 from __future__ import annotations
 
+import itertools
 import struct
 
 import numpy as np
@@ -379,3 +382,50 @@ def read_trajectory(data):
     columns = [np.concatenate([b[f] for b in blocks]) for f in ("positions", "velocities", "accelerations")]
     times = [np.concatenate([b[f] for b in blocks]).astype(np.int64) for f in ("sec", "nanosec")]
     return (sec, nanosec, frame_id, names, *columns, *times)
+
+
+# -- diagnostic_msgs/DiagnosticArray: a node's /diagnostics status ------------------------------
+# header (stamp, frame_id), status DiagnosticStatus[]; a status is level (a byte), name, message,
+# hardware_id (strings) and values KeyValue[] (key, value: strings).  Written as one struct format
+# (boundaries counted from the end of the encapsulation header, as every alignment here):
+# a string that starts on a 4-byte boundary is "I<n>s" (its length n with the NUL, its bytes,
+# struct adds the NUL), or "I<m>s" with m = n rounded up to 4 where a 4-byte field follows it (its
+# padding, zeroed, in the same field).
+_PAD_FORMATS = ("", "x", "2x", "3x")
+
+
+def _strings(texts, padded_last: bool):
+    """(format, values, bytes past a 4-byte boundary after them) of consecutive strings starting on
+    a 4-byte boundary; ``padded_last``: the last one padded too (a 4-byte field follows it).  A
+    string holds its text up to a first NUL, as rclpy's serializer takes it."""
+    texts = list(texts)
+    raws = "\0".join(texts).encode("utf-8").split(b"\0")      # one encoding for all of them
+    if len(raws) != len(texts):                                   # a NUL in one of them
+        raws = [t.encode("utf-8").partition(b"\0")[0] for t in texts]
+    sizes = [len(raw) + 1 for raw in raws]
+    counts = [(n + 3) & -4 for n in sizes]                       # each padded to 4 bytes
+    end = 0
+    if raws and not padded_last:
+        counts[-1] = sizes[-1]
+        end = sizes[-1] & 3
+    return ("I%ds" * len(counts)) % tuple(counts), itertools.chain.from_iterable(zip(sizes, raws)), end
+
+
+def write_diagnostic_array(sec: int, nanosec: int, frame_id: str, statuses) -> bytes:
+    """A serialized DiagnosticArray of ``statuses``, each (level, name, message, hardware_id,
+    values) with ``values`` (key, value) strings: what rclpy makes of the same message (padding
+    zeroed), the strings up to a first NUL as rclpy takes them. UnicodeEncodeError for text UTF-8
+    cannot hold (a lone surrogate: rclpy's serializer refuses it too), struct.error for a level
+    that is not a byte or a stamp that is not (int32, uint32) (which rclpy's would wrap round)."""
+    statuses = list(statuses)
+    frame_fmt, frame_values, _ = _strings((frame_id,), True)
+    formats, values = ["<4siI", frame_fmt, "I"], [ENCAPSULATION, sec, nanosec, *frame_values, len(statuses)]
+    at = 0                  # bytes past a 4-byte boundary where the next status starts
+    for level, name, message, hardware_id, pairs in statuses:
+        pairs = list(pairs)
+        head_fmt, head_values, _ = _strings((name, message, hardware_id), True)
+        pairs_fmt, pairs_values, end = _strings(itertools.chain.from_iterable(pairs), False)
+        formats += ["B", _PAD_FORMATS[-(at + 1) & 3], head_fmt, "I", pairs_fmt]
+        values += [level, *head_values, len(pairs), *pairs_values]
+        at = end if pairs else 0
+    return struct.pack("".join(formats), *values)
