@@ -32,6 +32,7 @@ default 2048 holds a 1 s window up to 2 kHz; at a higher rate the window is the 
 from __future__ import annotations
 
 import collections
+import itertools
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -95,15 +96,29 @@ class LoopStats:
         self.iterations_total = 0
         self.overruns_total = 0
         self._counted_until = None        # stamp of the last iteration whose period is in the totals
+        self._stamps = np.zeros(0, dtype=np.int64)     # the deque as window() last read it
+        self._stamped_total = 0                        # iterations_total then
 
     def tick(self, t_ns: int | None = None) -> None:
         """One loop iteration (at ``t_ns``, default now)."""
         self._append(self.clock() if t_ns is None else t_ns)
         self.iterations_total += 1
 
+    def _stamps_now(self) -> np.ndarray:
+        """The deque's stamps as an int64 array, of which only the ticks since the previous read
+        are converted (the deque holds Python ints: converting them is most of a window's cost)."""
+        n, fresh = len(self._t), self.iterations_total - self._stamped_total
+        kept = n - fresh if 0 <= fresh <= n else 0
+        if kept > len(self._stamps) or (kept and self._stamps[-1] != self._t[kept - 1]):
+            kept = 0                      # not what the previous read left: all of it again
+        new = np.fromiter(itertools.islice(self._t, kept, None), dtype=np.int64, count=n - kept)
+        self._stamps = np.concatenate((self._stamps[len(self._stamps) - kept:], new))
+        self._stamped_total = self.iterations_total
+        return self._stamps
+
     def window(self, window_s: float = 1.0, now_ns: int | None = None) -> LoopWindow:
         now = self.clock() if now_ns is None else now_ns
-        t = np.fromiter(self._t, dtype=np.int64, count=len(self._t))
+        t = self._stamps_now()
         periods = np.diff(t).astype(float)
         if self.break_ns is not None:
             keep = periods <= self.break_ns       # pauses between segments are not periods
@@ -116,23 +131,22 @@ class LoopStats:
             self.overruns_total += int(np.count_nonzero(fresh > limit))
         if len(t):
             self._counted_until = int(t[-1])
-        in_window = t >= now - int(window_s * 1e9)
-        tw = t[in_window]
-        pw = periods[t_end >= now - int(window_s * 1e9)]
+        since = now - int(window_s * 1e9)
+        pw = periods[t_end >= since]
         nan = float("nan")
         if len(pw):
-            span = float(np.sum(pw))
+            span = float(pw.sum())
             rate = len(pw) / span * 1e9 if span > 0 else nan
             jitter = period_jitter_ms(pw, self.period_ns)
             overruns = int(np.count_nonzero(pw > limit)) if limit is not None else 0
-            mean_ms, max_ms = float(np.mean(pw)) * 1e-6, float(np.max(pw)) * 1e-6
+            mean_ms, max_ms = span / len(pw) * 1e-6, float(pw.max()) * 1e-6        # np.mean: the same sum / n
         else:
             rate = jitter = mean_ms = max_ms = nan
             overruns = 0
         age = (now - int(t[-1])) * 1e-6 if len(t) else nan
-        return LoopWindow(iterations=int(len(tw)), rate_hz=rate, period_mean_ms=mean_ms, period_max_ms=max_ms,
-                          jitter_p99_ms=jitter, overruns=overruns, overruns_total=self.overruns_total,
-                          iterations_total=self.iterations_total, age_ms=age)
+        return LoopWindow(iterations=int(np.count_nonzero(t >= since)), rate_hz=rate, period_mean_ms=mean_ms,
+                          period_max_ms=max_ms, jitter_p99_ms=jitter, overruns=overruns,
+                          overruns_total=self.overruns_total, iterations_total=self.iterations_total, age_ms=age)
 
 
 def _percentile_ms(values_ns, q) -> float:
