@@ -14,7 +14,10 @@ What ``collect()`` returns (a :class:`Report`):
 * ``problems``: (level, text) the node judges itself (e.g. a trial that diverged).
 
 Adding a value is one entry in the node's ``collect()``; judging it is one :class:`Threshold`.
-Documented in docs/observability.md ("Diagnostics").
+The status goes out as the serialized DiagnosticArray (:func:`array_bytes`, written by
+pam_contract.cdr: the timer shares the loop's thread, and no rclpy message object is built or
+serialized for it); every reader sees the DiagnosticArray that :func:`array_msg` of
+:meth:`Status.msg` builds. Documented in docs/observability.md ("Diagnostics").
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from pam_contract import contract
+from pam_contract import cdr, contract
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable
 
@@ -112,6 +115,33 @@ def array_msg(stamp_ns: int, statuses) -> DiagnosticArray:
     return msg
 
 
+@dataclass(frozen=True)
+class Status:
+    """One status as it goes out: its level, name, message, hardware_id and values (key -> the
+    text published, in order)."""
+    level: int
+    name: str
+    message: str
+    hardware_id: str
+    values: dict
+
+    @classmethod
+    def of(cls, name: str, hardware_id: str, level: int, message: str, values: dict) -> Status:
+        """The status :func:`status_msg` builds of the same arguments."""
+        return cls(int(level), name, message, hardware_id, {k: _text(v) for k, v in values.items()})
+
+    def msg(self) -> DiagnosticStatus:
+        return status_msg(self.name, self.hardware_id, self.level, self.message, self.values)
+
+
+def array_bytes(stamp_ns: int, statuses) -> bytes:
+    """The serialized DiagnosticArray of ``statuses`` (:class:`Status`): what rclpy makes of
+    ``array_msg(stamp_ns, [s.msg() for s in statuses])``, without building it."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return cdr.write_diagnostic_array(sec, nanosec, "", [(s.level, s.name, s.message, s.hardware_id, s.values.items())
+                                                         for s in statuses])
+
+
 def level_value(status: DiagnosticStatus) -> int:
     """The level as an int (rclpy gives the byte field as bytes)."""
     lv = status.level
@@ -169,7 +199,7 @@ class NodeDiagnostics:
         self.params = ParameterTable(node, specs, on_change=self._on_change, cross_check=self._cross_check)
         self._previous = {}
         self.published = 0
-        self.last = None
+        self._last = None
         self.cost_ms = float("nan")
         self.pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
         self.timer = node.create_timer(self.params["diagnostics.period_s"], self.publish,
@@ -192,8 +222,12 @@ class NodeDiagnostics:
         v = self.params.values
         return {t.key: (v[t.param_names()[0]], v[t.param_names()[1]], t.below) for t in self.thresholds.values()}
 
-    def status(self) -> DiagnosticStatus:
-        t0 = time.perf_counter()
+    @property
+    def last(self) -> DiagnosticStatus | None:
+        """The status of the last :meth:`publish` (None before the first) as its readers get it."""
+        return None if self._last is None else self._last.msg()
+
+    def status(self) -> Status:
         report = self.collect()
         values = dict(report.values)
         for key, total in report.counters.items():
@@ -202,13 +236,15 @@ class NodeDiagnostics:
             self._previous[key] = int(total)
         level, message = judge(values, self.limits(), report.problems)
         values["diagnostics_ms"] = self.cost_ms       # what the previous status took (it shares the loop's thread)
-        msg = status_msg(self.name, self.hardware_id, level, message, values)
-        self.cost_ms = (time.perf_counter() - t0) * 1e3
-        return msg
+        return Status.of(self.name, self.hardware_id, level, message, values)
 
     def publish(self) -> None:
-        self.last = self.status()
-        if contract.publish(self.node, self.pub, array_msg(self.node.get_clock().now().nanoseconds, [self.last])):
+        t0 = time.perf_counter()
+        status = self.status()
+        data = array_bytes(self.node.get_clock().now().nanoseconds, [status])
+        self.cost_ms = (time.perf_counter() - t0) * 1e3
+        self._last = status
+        if contract.publish(self.node, self.pub, data):
             self.published += 1
 
 
