@@ -5,11 +5,15 @@ level rules they are built on, checked against numbers worked out by hand."""
 from __future__ import annotations
 
 import math
+import random
+import struct
+import time
 
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 
 from pam_bringup.experiment import node_parameters
+from pam_contract import contract
 from pam_bringup.processes import leftover_nodes
 from pam_core.loop_stats import LoopStats
 from pam_ros import diagnostics
@@ -81,6 +85,166 @@ def test_levels_follow_the_thresholds_above_and_below():
     status = diagnostics.status_msg("x: y", "pam_joint", diagnostics.ERROR, "m", {"n": None, "f": 0.25, "b": True})
     assert diagnostics.level_value(status) == diagnostics.ERROR
     assert diagnostics.status_values(status) == {"n": "n/a", "f": "0.25", "b": "true"}
+
+
+# every kind of value a status carries, and how each is published
+EVERY_KIND = {"int": 7, "negative": -3, "zero": 0, "float": 0.25, "small": 1.234567891e-9, "large": 6.02e23,
+              "minus_zero": -0.0, "nan": math.nan, "inf": math.inf, "minus_inf": -math.inf, "text": "barrier",
+              "empty_text": "", "unicode_text": "Δθ ≤ 0.1°", "θ_max": 1.5, "true": True, "false": False,
+              "none": None, "bad_messages.joint_state": 2}
+
+
+def _fields(array):
+    """Everything a reader of a DiagnosticArray sees, field by field."""
+    return ((array.header.stamp.sec, array.header.stamp.nanosec, array.header.frame_id),
+            [(diagnostics.level_value(s), s.name, s.message, s.hardware_id, [(kv.key, kv.value) for kv in s.values])
+             for s in array.status])
+
+
+def test_the_status_bytes_are_what_rclpy_reads_as_the_status_message_of_every_kind_of_value():
+    """The bytes /diagnostics publishes deserialize to exactly the DiagnosticArray array_msg and
+    status_msg build, and are as long as rclpy's own serialization of it (no byte more or less):
+    every kind of value, unicode in the message, an empty values list, and statuses one after the
+    other so that each begins at every offset past a 4-byte boundary."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    cases = [[("plant_node: joint", "pam_joint", diagnostics.WARN, "jitter_p99_ms=0.6 >= 0.5 (WARN); Δ ≥ ∞ 😀",
+               EVERY_KIND)],
+             [("ilc_node: controller", "pam_joint", diagnostics.OK, "ok", {})],
+             [(f"n{'x' * k}: t", "h" * k, k % 4, "m" * (3 * k), {f"k{j}": "v" * (j + k) for j in range(k % 3)})
+              for k in range(8)]]
+    for stamp_ns in (0, 1_766_300_000_123_456_789):
+        for statuses in cases:
+            built = diagnostics.array_msg(stamp_ns, [diagnostics.status_msg(*s) for s in statuses])
+            data = diagnostics.array_bytes(stamp_ns, [diagnostics.Status.of(*s) for s in statuses])
+            read = deserialize_message(data, DiagnosticArray)
+            assert _fields(read) == _fields(built)
+            assert read == built
+            assert len(data) == len(serialize_message(built))
+    status = diagnostics.Status.of("x: y", "pam_joint", diagnostics.ERROR, "m", EVERY_KIND)
+    assert status.values == diagnostics.status_values(diagnostics.status_msg("x: y", "pam_joint", diagnostics.ERROR,
+                                                                             "m", EVERY_KIND))
+    assert (status.values["nan"], status.values["inf"], status.values["minus_inf"], status.values["minus_zero"],
+            status.values["none"], status.values["true"], status.values["small"]) == \
+        ("nan", "inf", "-inf", "-0", "n/a", "true", "1.23457e-09")
+
+
+def test_status_bytes_refuse_what_rclpy_refuses_and_cut_a_text_at_a_nul_as_rclpy_does():
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    nul = ("a\0b: c", "pam_joint", diagnostics.OK, "first\0second", {"k\0ey": "v\0alue", "after": "x"})
+    built = diagnostics.array_msg(5, [diagnostics.status_msg(*nul)])
+    read = deserialize_message(diagnostics.array_bytes(5, [diagnostics.Status.of(*nul)]), DiagnosticArray)
+    assert _fields(read) == _fields(deserialize_message(serialize_message(built), DiagnosticArray))
+    assert _fields(read)[1][0][1:3] == ("a", "first") and _fields(read)[1][0][4] == [("k", "v"), ("after", "x")]
+    with pytest.raises(UnicodeEncodeError):                 # a lone surrogate: rclpy's serializer refuses it too
+        diagnostics.array_bytes(5, [diagnostics.Status.of("x: y", "pam_joint", 0, "\ud800", {})])
+    with pytest.raises(UnicodeEncodeError):
+        serialize_message(diagnostics.array_msg(5, [diagnostics.status_msg("x: y", "pam_joint", 0, "\ud800", {})]))
+    with pytest.raises(struct.error):                       # a level that is no byte
+        diagnostics.array_bytes(5, [diagnostics.Status(256, "x: y", "", "pam_joint", {})])
+    with pytest.raises(ValueError):
+        diagnostics.status_msg("x: y", "pam_joint", 256, "", {})
+    with pytest.raises(struct.error):       # a stamp past int32 seconds (which rclpy would wrap round)
+        diagnostics.array_bytes(2 ** 31 * 1_000_000_000, [])
+
+
+def _ticks(rng, n, t):
+    """n stamps after t: mostly about 1 ms apart, some late, a few pauses and steps back."""
+    out = []
+    for _ in range(n):
+        r = rng.random()
+        t += (rng.randrange(-2_000_000, 0) if r < 0.01 else rng.randrange(60_000_000, 2_000_000_000) if r < 0.03
+              else rng.randrange(800_000, 3_500_000))
+        out.append(t)
+    return out
+
+
+def test_a_loop_window_read_at_any_cadence_equals_one_read_of_the_same_stamps():
+    """window() converts only the stamps since its previous read; what it gives equals what a
+    LoopStats holding the same stamps gives at its first read (every stamp converted): reads after
+    no tick, a few, more than the capacity holds, with pauses and a clock that steps back."""
+    rng = random.Random(11)
+    for period_s, break_after_s, capacity in ((1e-3, None, 64), (1e-3, 0.05, 64), (None, 0.05, 2048),
+                                              (2e-3, None, 2048)):
+        stats = LoopStats(period_s, capacity=capacity, break_after_s=break_after_s, clock=lambda: 0)
+        held, t = [], 10 ** 12
+        for n in (0, 1, 2, 5, 63, 64, 65, 0, 200, 1000, 3000, 1, 1000, 7):
+            new = _ticks(rng, n, t)
+            for x in new:
+                stats.tick(x)
+            held = (held + new)[-capacity:]
+            t = held[-1] if held else t
+            once = LoopStats(period_s, capacity=capacity, break_after_s=break_after_s, clock=lambda: 0)
+            for x in held:
+                once.tick(x)
+            for window_s, late_ns in ((1.0, 0), (0.3, 2_000_000), (5.0, 700_000_000)):
+                a = stats.window(window_s, now_ns=t + late_ns).as_dict()
+                b = once.window(window_s, now_ns=t + late_ns).as_dict()
+                for key in ("overruns_total", "iterations_total"):    # these count since the start
+                    del a[key], b[key]
+                same = all(x == y or (x != x and y != y) for x, y in zip(a.values(), b.values()))   # nan: nan
+                assert a.keys() == b.keys() and same, (period_s, break_after_s, capacity, n, window_s, a, b)
+    # and the total counts every overrun once whatever the cadence (fewer ticks than the capacity between reads)
+    stats, t, overruns = LoopStats(1e-3, capacity=2048, break_after_s=0.05, clock=lambda: 0), 0, 0
+    for n in (3, 0, 700, 1, 2000, 50):
+        for _ in range(n):
+            step = rng.choice([1_000_000, 1_000_000, 1_600_000, 2_500_000, 100_000_000])
+            overruns += 1_500_000 < step <= 50_000_000 and t > 0
+            t += step
+            stats.tick(t)
+        assert stats.window(1.0, now_ns=t).overruns_total == overruns
+
+
+@pytest.mark.ros
+def test_a_node_publishes_its_status_as_bytes_every_reader_takes_for_the_status_last_holds():
+    """NodeDiagnostics.publish in a node of its own: a DiagnosticArray subscriber of the same
+    domain gets the status ``last`` gives, judged and counted, stamped by the node's clock."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = Context()
+    rclpy.init(context=ctx)                        # the module's own domain (conftest)
+    try:
+        node = rclpy.create_node("diagnostics_bytes_test", context=ctx)
+        reader = rclpy.create_node("diagnostics_bytes_reader", context=ctx)
+        heard = []
+        reader.create_subscription(DiagnosticArray, diagnostics.DIAGNOSTICS, heard.append, diagnostics.DIAGNOSTICS_QOS)
+        report = diagnostics.Report(dict(EVERY_KIND), {"bad_messages": 3}, [(diagnostics.WARN, "its own check")])
+        diag = diagnostics.NodeDiagnostics(node, "probe", lambda: report,
+                                           (diagnostics.Threshold("int", 5, 50, "a count"),), period_s=60.0)
+        executor = SingleThreadedExecutor(context=ctx)
+        for n in (node, reader):
+            executor.add_node(n)
+
+        def spin_until(done, timeout=10.0):
+            end = time.monotonic() + timeout
+            while not done() and time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+            return done()
+        assert diag.last is None
+        assert spin_until(lambda: diag.pub.get_subscription_count() >= 1)
+        for n in (1, 2):
+            before = node.get_clock().now().nanoseconds
+            diag.publish()
+            assert spin_until(lambda: len(heard) == n)
+            msg = heard[-1]
+            assert msg.status == [diag.last] and diag.published == n
+            assert before <= contract.from_time(msg.header.stamp) <= node.get_clock().now().nanoseconds
+        first, second = (diagnostics.status_values(m.status[0]) for m in heard)
+        status = heard[-1].status[0]
+        assert (status.name, status.hardware_id, diagnostics.level_value(status)) == \
+            ("diagnostics_bytes_test: probe", "pam_joint", diagnostics.WARN)
+        assert status.message == "int=7 >= 5 (WARN); its own check (WARN)"
+        assert {k: second[k] for k in EVERY_KIND} == diagnostics.Status.of("", "", 0, "", EVERY_KIND).values
+        assert (first["bad_messages_total"], first["bad_messages_window"], second["bad_messages_window"]) == \
+            ("3", "3", "0")
+        assert first["diagnostics_ms"] == "nan" and 0.0 < float(second["diagnostics_ms"]) < 1000.0
+    finally:
+        rclpy.try_shutdown(context=ctx)
 
 
 # -- the running stack --------------------------------------------------------------------------------
