@@ -136,10 +136,11 @@ class LoopStats:
         nan = float("nan")
         if len(pw):
             span = float(pw.sum())
+            mean = span / len(pw)                 # what np.mean gives: the same sum over n
             rate = len(pw) / span * 1e9 if span > 0 else nan
-            jitter = period_jitter_ms(pw, self.period_ns)
+            jitter = period_jitter_ms(pw, mean if self.period_ns is None else self.period_ns)
             overruns = int(np.count_nonzero(pw > limit)) if limit is not None else 0
-            mean_ms, max_ms = span / len(pw) * 1e-6, float(pw.max()) * 1e-6        # np.mean: the same sum / n
+            mean_ms, max_ms = mean * 1e-6, float(pw.max()) * 1e-6
         else:
             rate = jitter = mean_ms = max_ms = nan
             overruns = 0
