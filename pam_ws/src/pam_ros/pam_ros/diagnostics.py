@@ -193,6 +193,7 @@ class NodeDiagnostics:
         self.node, self.collect, self.hardware_id = node, collect, hardware_id
         self.name = f"{node.get_name()}: {task}"
         self.thresholds = {t.key: t for t in thresholds}
+        self._limit_names = {t.key: (*t.param_names(), t.below) for t in self.thresholds.values()}
         specs = [ParamSpec("diagnostics.period_s", float(period_s), "period of the /diagnostics status (s)", 0.05, 60.0)]
         for t in self.thresholds.values():
             specs += t.params()
@@ -220,7 +221,7 @@ class NodeDiagnostics:
 
     def limits(self) -> dict:
         v = self.params.values
-        return {t.key: (v[t.param_names()[0]], v[t.param_names()[1]], t.below) for t in self.thresholds.values()}
+        return {key: (v[warn], v[error], below) for key, (warn, error, below) in self._limit_names.items()}
 
     @property
     def last(self) -> DiagnosticStatus | None:
