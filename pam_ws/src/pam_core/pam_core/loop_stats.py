@@ -106,7 +106,8 @@ class LoopStats:
 
     def _stamps_now(self) -> np.ndarray:
         """The deque's stamps as an int64 array, of which only the ticks since the previous read
-        are converted (the deque holds Python ints: converting them is most of a window's cost)."""
+        are converted (the deque holds Python ints: converting them is the largest part of a
+        window's cost)."""
         n, fresh = len(self._t), self.iterations_total - self._stamped_total
         kept = n - fresh if 0 <= fresh <= n else 0
         if kept > len(self._stamps) or (kept and self._stamps[-1] != self._t[kept - 1]):
