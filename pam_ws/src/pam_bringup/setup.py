@@ -23,6 +23,7 @@ setup(
         "pam_loop_bench = pam_bringup.bench:main",
         "pam_soak = pam_bringup.soak:main",
         "pam_conformance_bench = pam_bringup.conformance_bench:main",
+        "pam_plant_period_bench = pam_bringup.plant_period_bench:main",
         "pam_floor_plant = pam_bringup.floor:plant_main",
         "pam_floor_controller = pam_bringup.floor:controller_main",
     ]},
