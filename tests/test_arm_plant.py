@@ -171,6 +171,66 @@ def test_each_joints_voltages_are_clamped_to_its_own_valve_range():
     assert backend.u == (tuple(s.valve_v_min for s in settings), tuple(s.valve_v_max for s in settings))
 
 
+EDGES = (-1.0, -0.0, 0.0, 0.5, 2.5, 5.0, 7.5, 10.0, 12.0, float("nan"), float("inf"), -float("inf"), 3, np.float64(4.0))
+
+
+def test_the_clamp_is_min_of_max_for_every_value_signed_zeros_ties_infinities_and_nan_included():
+    from pam_hardware.plant_side import _clamp
+
+    lows, highs = (0.0, -0.0, 0.5, 2.5, 3), (5.0, 7.5, 10.0, 3)
+    for u in EDGES:
+        for lo in lows:
+            for hi in highs:
+                assert _clamp(u, lo, hi) is min(max(u, lo), hi), (u, lo, hi)    # the very same object
+    cfg, side, backend, settings = arm4_side()
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        u_l, u_r = rng.choice(np.array(EDGES, dtype=object), (2, 4)).tolist()
+        mine = side._clamped(u_l, u_r)
+        theirs = tuple(tuple(min(max(u, s.valve_v_min), s.valve_v_max) for u, s in zip(us, settings))
+                       for us in (u_l, u_r))
+        assert all(a is b for m, t in zip(mine, theirs) for a, b in zip(m, t)) and len(mine[0]) == 4
+
+
+def test_an_arm_command_read_in_one_unpack_gives_the_general_readers_values_and_refuses_a_non_finite_one():
+    arm = ArmContract(NAMES)
+    rng = np.random.default_rng(9)
+    cdr = arm.command_cdr()
+    cdr.trial(TRIAL)
+    for i in range(20):
+        u_l, u_r = rng.uniform(-3.0, 13.0, 4).tolist(), rng.uniform(-3.0, 13.0, 4).tolist()
+        u_l[i % 4] = -0.0
+        msg = arm.command_msg(ORIGIN + i * DT_NS, u_l, u_r, TRIAL)
+        data = serialize_message(msg)
+        fast, general = arm.command_from_cdr(data), arm.command_from(msg)
+        assert fast == general == (ORIGIN + i * DT_NS, tuple(u_l), tuple(u_r), TRIAL.encode("ascii"))
+        assert arm.command_from_cdr(cdr.fill(ORIGIN + i * DT_NS, u_l, u_r)) == fast     # the ILC's bytes
+        assert [np.signbit(v) for v in fast[1]] == [np.signbit(v) for v in u_l]    # -0.0 stays -0.0
+        assert all(type(v) is tuple for v in fast[1:3])
+    for j, bad in enumerate((float("nan"), float("inf"), -float("inf"), float("nan"))):
+        u_r = [1.0] * 4
+        u_r[j] = bad
+        with pytest.raises(BadMessage, match=f"valve command not finite: {NAMES[j]}_right") as exc:
+            arm.command_from_cdr(cdr.fill(ORIGIN, [1.0] * 4, u_r))
+        assert exc.value.kind == "non_finite"
+
+
+def test_the_compiled_arm_reads_several_periods_as_period_by_period_and_its_simulators_follow():
+    cfg, names, values = arm4_values()
+    joints, coupling, _ = arm_side.arm_of(names, values)
+    late, steady = (ArmSimBackend(joints, coupling, seed=3, engine="compiled") for _ in range(2))
+    for b in (late, steady):
+        b.home_joints([j.start_pose_rad for j in joints], 1.0)
+        b.write_joints([4.0, 3.0, 2.0, 1.0], [1.0, 2.0, 3.0, 4.0])
+    for _ in range(4):
+        a = late.read_joints(3)
+        for _ in range(3):
+            b = steady.read_joints(1)
+        assert a == b and type(a[0]) is list
+        assert a == late.read_joints(0) == ([s.x1 for s in late.plant.sims], [s.x2 for s in late.plant.sims])
+    assert max(abs(v) for v in a[1]) > 0.0          # the arm moved
+
+
 def test_the_watchdog_puts_every_valve_of_the_arm_at_its_preload():
     t = [0]
     logs = []

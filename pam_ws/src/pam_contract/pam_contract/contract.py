@@ -13,6 +13,7 @@ import array
 import json
 import math
 import struct
+from itertools import chain
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
@@ -394,7 +395,7 @@ class ArmCdr(_SerializedJointState):
         buf = self._stamped(stamp_ns)
         packer, at = self._a
         if self._b is None:             # the command: left and right interleaved per joint
-            packer.pack_into(buf, at, *(v for pair in zip(a, b) for v in pair))
+            packer.pack_into(buf, at, *chain.from_iterable(zip(a, b)))
         else:
             packer.pack_into(buf, at, *a)
             self._b[0].pack_into(buf, self._b[1], *b)
@@ -416,6 +417,8 @@ class ArmContract:
         n = len(self.joints)
         self._state_layout = _layout_of(self.state_msg(0, [0.0] * n, [0.0] * n))
         self._command_layout = cdr.Layout(NO_TRIAL, self.valves, (2 * n,) * 3, free_frame=True)
+        at = self._command_layout.at("effort")         # the efforts and the trial id in its one unpack
+        self._effort, self._trial_at = slice(at, at + 2 * n), self._command_layout.at("frame_id")
 
     def state_msg(self, stamp_ns: int, x1, x2) -> JointState:
         msg = JointState()
@@ -470,11 +473,15 @@ class ArmContract:
         return self._command_values(st.sec, st.nanosec, msg.name, msg.effort, msg.header.frame_id.encode("utf-8"))
 
     def command_from_cdr(self, data: bytes):
-        """(stamp_ns, u_l per joint, u_r per joint, trial bytes) of a serialized valve command; BadMessage."""
-        fast = self._command_layout.read_framed(data)
-        if fast is not None:
-            sec, nanosec, trial, _, _, effort = fast
-            return self._command_values(sec, nanosec, self.valves, effort, trial)
+        """(stamp_ns, u_l per joint, u_r per joint, trial bytes) of a serialized valve command; BadMessage.
+        Bytes of the layout the ILC node writes (any trial id) with finite values in one unpack, any
+        others (and a value that is not finite: its refusal) by the general readers."""
+        v = self._command_layout.unpack(data)
+        if v is not None:
+            u = v[self._effort]
+            if all(map(math.isfinite, u)):
+                return v[1] * 1_000_000_000 + v[2], u[0::2], u[1::2], v[self._trial_at]
+            return self._command_values(v[1], v[2], self.valves, u, v[self._trial_at])
         sec, nanosec, trial, names, _, _, effort = _serialized_framed(data)
         return self._command_values(sec, nanosec, names, effort, trial)
 

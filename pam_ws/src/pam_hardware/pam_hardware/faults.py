@@ -154,6 +154,7 @@ class FaultInjector(DeviceBackend):
         self._reads_pass = not (f.stale_sensor or f.freeze_sensor or f.drop_states > 0.0 or f.delay_states
                                 or f.read_errors > 0.0)
         self._writes_pass = not (f.write_errors > 0.0 or f.drop_commands > 0.0 or f.delay_commands)
+        self._arm = _ArmForm(f.joint)           # an arm's reading as the sensor faults see it
 
     def _hit(self, rate: float) -> bool:
         return rate > 0.0 and self._rng.random() < rate
@@ -165,7 +166,7 @@ class FaultInjector(DeviceBackend):
         return self._read(self.inner.read_state, periods, _ONE)
 
     def read_joints(self, periods: int = 1):
-        return self._read(self.inner.read_joints, periods, _ArmForm(self.faults.joint))
+        return self._read(self.inner.read_joints, periods, self._arm)
 
     def _read(self, read, periods: int, form):
         f = self.faults
@@ -204,7 +205,9 @@ class FaultInjector(DeviceBackend):
         self._write(self.inner.write_joints, u_l, u_r, self.faults.joint)
 
     def _write(self, write, u_l, u_r, joint) -> None:
-        if self._writes_pass and joint is None:
+        if self._writes_pass:                   # what the rules below give then
+            if joint is not None:
+                self._last = (tuple(u_l), tuple(u_r))
             self._writes.clear()
             write(u_l, u_r)
             return

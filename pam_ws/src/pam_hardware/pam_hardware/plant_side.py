@@ -90,6 +90,13 @@ class JointSettings:
                              f"valve_v_max] = [{self.valve_v_min}, {self.valve_v_max}]")
 
 
+def _clamp(u, lo, hi):
+    """min(max(u, lo), hi) by the same comparisons (max keeps u unless lo > u, min keeps that unless
+    hi < it: the same result for every value, NaN included), without the builtins' call cost."""
+    m = lo if lo > u else u
+    return hi if hi < m else m
+
+
 class ResetRefused(Exception):
     """A plant reset refused before anything moved (a trial runs): the text is the reason."""
 
@@ -139,6 +146,9 @@ class PlantSide:
             raise ValueError(f"{type(backend).__name__} drives {backend.capabilities.joints} joint(s), the plant "
                              f"side is configured for {joints}")
         self.arm = bool(config.joints)
+        # an arm's valve ranges per joint, once (the joints are fixed for the plant side's life)
+        self._v_min = tuple(j.valve_v_min for j in config.joints)
+        self._v_max = tuple(j.valve_v_max for j in config.joints)
         self.backend, self.config, self.log, self.clock = backend, config, log, clock
         self.dt_ns = int(round(config.dt * 1e9))
         self.wall = wall
@@ -290,7 +300,7 @@ class PlantSide:
                 u = self._clamped(u_l, u_r)
             else:
                 lo, hi = self.config.valve_v_min, self.config.valve_v_max
-                u = (min(max(u_l, lo), hi), min(max(u_r, lo), hi))
+                u = (_clamp(u_l, lo, hi), _clamp(u_r, lo, hi))
             if self.first_answer is None:
                 self.first_answer = stamp
                 self._quiet_until = None        # the trial's window is known from now on
@@ -314,10 +324,10 @@ class PlantSide:
         return None
 
     def _clamped(self, u_l, u_r) -> tuple:
-        """An arm's voltages, each clamped to its joint's valve range."""
-        joints = self.config.joints
-        return (tuple(min(max(u, j.valve_v_min), j.valve_v_max) for u, j in zip(u_l, joints)),
-                tuple(min(max(u, j.valve_v_min), j.valve_v_max) for u, j in zip(u_r, joints)))
+        """An arm's voltages, each clamped to its joint's valve range (:func:`_clamp`, written in line)."""
+        lo, hi = self._v_min, self._v_max
+        return (tuple([h if h < (m := a if a > u else u) else m for u, a, h in zip(u_l, lo, hi)]),
+                tuple([h if h < (m := a if a > u else u) else m for u, a, h in zip(u_r, lo, hi)]))
 
     def _refuse_command(self, stamp: int, trial) -> None:
         """Why a command is refused (off the per-period path): counted by kind, logged."""
