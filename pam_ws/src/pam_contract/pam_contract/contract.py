@@ -392,7 +392,8 @@ class ArmCdr(_SerializedJointState):
         self._buf[at:at + TRIAL_ID_LEN] = _checked_trial_id(trial_id).encode("ascii")
 
     def fill(self, stamp_ns: int, a, b) -> bytes:
-        buf = self._stamped(stamp_ns)
+        buf = self._buf                 # _stamped's write, here in line: every period's message
+        cdr.STAMP.pack_into(buf, cdr.STAMP_OFFSET, *divmod(int(stamp_ns), 1_000_000_000))
         packer, at = self._a
         if self._b is None:             # the command: left and right interleaved per joint
             packer.pack_into(buf, at, *chain.from_iterable(zip(a, b)))

@@ -435,6 +435,7 @@ class CompiledPlant:
         self._voltages = struct.Struct(f"={2 * J}d")    # u_l then u_r: adjacent in the buffer
         self._draws = struct.Struct(f"={J}d")           # one period's rand_1 of every joint
         self._states = struct.Struct(f"={4 * J}d")      # X: (x1, x2, sin, cos) per joint
+        self._next_rands = [s._next_rand for s in self.sims]
         self._room(1)
 
     def _room(self, periods: int) -> None:
@@ -469,9 +470,9 @@ class CompiledPlant:
             self._room(periods)
         buf, sims = self.buf, self.sims
         self._voltages.pack_into(buf, self._at_u, *u_l, *u_r)
-        draws, at, row = self._draws.pack_into, self._at_rand, 8 * len(sims)
+        draws, at, row, nexts = self._draws.pack_into, self._at_rand, 8 * len(sims), self._next_rands
         for p in range(periods):                        # each joint's draws from its own stream
-            draws(buf, at + p * row, *[s._next_rand() for s in sims])
+            draws(buf, at + p * row, *[next_rand() for next_rand in nexts])
         self._period(buf, len(sims), int(periods), self.i, self.dt, self.k_c, self.d_c)
         self.i += periods
         X = self._states.unpack_from(buf)
