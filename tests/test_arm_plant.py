@@ -313,3 +313,20 @@ def test_the_joints_parameter_refuses_a_bad_list_in_one_line():
     cfg, names, values = arm4_values()
     with pytest.raises(ValueError, match=r"joint 1 \(upper_arm\): .*J"):
         arm_side.arm_of(names, {**values, "joints.upper_arm.J": -1.0})
+
+
+def test_the_plant_period_bench_runs_plant_nodes_period_on_the_arm4_every_command_applied_every_state_sent():
+    from pam_bringup.plant_period_bench import PeriodLoop
+
+    arm = ArmContract(NAMES)
+    for yaml, periods in ((ARM4, 300), (None, 100)):
+        loop = PeriodLoop(yaml, "compiled", periods)
+        assert loop.run(keep=True) >= 0.0
+        side = loop.side
+        assert len(loop.sent) == periods and side.refusals.nonzero() == {} and side.stale_commands == 0
+        assert side.first_answer == side.start_ns and side.stamp == side.start_ns + (periods - 1) * side.dt_ns
+        if yaml:
+            stamp, x1, x2 = arm.state_from_cdr(loop.sent[-1])
+            assert stamp == side.stamp and max(abs(v) for v in x2) > 0.0      # the arm moved on the commands
+        else:
+            assert contract.joint_state_from_cdr(loop.sent[-1])[0] == side.stamp

@@ -160,12 +160,9 @@ class ArmSimBackend(DeviceBackend):
 
     def read_joints(self, periods: int = 1):
         sims = self.plant.sims
-        if self.holding or periods <= 0:
-            pass
-        elif self.compiled is not None:
-            x1, x2 = self.compiled.step(*self.u, periods)       # each joint's end stop is its rule too
-            return list(x1), list(x2)
-        else:
+        if self.compiled is not None and not self.holding:
+            self.compiled.step(*self.u, periods)        # each joint's end stop is its rule too
+        elif not self.holding:
             step_within_end_stops(self.plant, sims, self._stops, *self.u, periods)
         return [s.x1 for s in sims], [s.x2 for s in sims]
 

@@ -420,9 +420,9 @@ def arm_runner(names, ctrls, valves, spec, limits, frozen_limit: int = 0) -> Com
 class CompiledPlant:
     """Simulated joints (their PlantSimulators: constants, draws, the state they are homed to)
     stepped by the kernel's plant period, one compiled call per read, with the coupling (k_c, d_c)
-    of neighbouring joints and each joint's end stop (SimBackend's rule).  Each period's inputs go
-    into the kernel's buffer and its state comes out in one struct call each (no numpy element
-    access per joint)."""
+    of neighbouring joints and each joint's end stop (SimBackend's rule).  A period's voltages go
+    into the kernel's buffer in one struct call, its draws and the state through a memoryview of
+    it (no numpy element access per joint)."""
 
     def __init__(self, sims, coupling=None):
         self.sims = list(sims)
@@ -431,10 +431,7 @@ class CompiledPlant:
         self.stops = [s.params.angle_limit() for s in self.sims]
         self.dt = float(self.sims[0].dt)
         self.i = 0
-        J = len(self.sims)
-        self._voltages = struct.Struct(f"={2 * J}d")    # u_l then u_r: adjacent in the buffer
-        self._draws = struct.Struct(f"={J}d")           # one period's rand_1 of every joint
-        self._states = struct.Struct(f"={4 * J}d")      # X: (x1, x2, sin, cos) per joint
+        self._voltages = struct.Struct(f"={2 * len(self.sims)}d")    # u_l then u_r: adjacent in the buffer
         self._next_rands = [s._next_rand for s in self.sims]
         self._room(1)
 
@@ -449,9 +446,10 @@ class CompiledPlant:
         self.X, self.PP, self.ul, self.ur, _, self.rand = (
             np.ndarray(v.shape, buffer=self.buf, offset=(v.ctypes.data - self.buf.ctypes.data))
             for v in j.plant_views(self.buf, J, periods))
-        self._at_u = self.ul.ctypes.data - self.buf.ctypes.data       # byte offsets of u_l and rand
-        self._at_rand = self.rand.ctypes.data - self.buf.ctypes.data
-        self._period = jit().plant_period
+        self._mem = memoryview(self.buf)                              # X[g] at 4 g, rand[p, g] at _at_rand + p J + g
+        self._at_u = self.ul.ctypes.data - self.buf.ctypes.data       # u_l's byte offset
+        self._at_rand = (self.rand.ctypes.data - self.buf.ctypes.data) // self.buf.itemsize
+        self._period = j.plant_period
 
     def homed(self) -> None:
         """After every simulator's reset: its constants (a changed disturbance applies from a reset),
@@ -461,23 +459,23 @@ class CompiledPlant:
             self.X[g] = (s.x1, s.x2, 0.0, 1.0)
         self.i = 0
 
-    def step(self, u_l, u_r, periods: int = 1):
-        """``periods`` control periods with the voltages (u_l_j, u_r_j) held; the simulators' x1, x2
-        follow.  Returns (x1 per joint, x2 per joint) as tuples (None for ``periods`` <= 0)."""
+    def step(self, u_l, u_r, periods: int = 1) -> None:
+        """``periods`` control periods with the voltages (u_l_j, u_r_j) held; the simulators' x1, x2 follow."""
         if periods <= 0:
-            return None
+            return
         if periods > self.periods:
             self._room(periods)
-        buf, sims = self.buf, self.sims
-        self._voltages.pack_into(buf, self._at_u, *u_l, *u_r)
-        draws, at, row, nexts = self._draws.pack_into, self._at_rand, 8 * len(sims), self._next_rands
-        for p in range(periods):                        # each joint's draws from its own stream
-            draws(buf, at + p * row, *[next_rand() for next_rand in nexts])
-        self._period(buf, len(sims), int(periods), self.i, self.dt, self.k_c, self.d_c)
+        mem, sims, J = self._mem, self.sims, len(self.sims)
+        self._voltages.pack_into(self.buf, self._at_u, *u_l, *u_r)
+        at = self._at_rand
+        for _ in range(periods):                        # each joint's draws from its own stream
+            for g, next_rand in enumerate(self._next_rands):
+                mem[at + g] = next_rand()
+            at += J
+        self._period(self.buf, J, int(periods), self.i, self.dt, self.k_c, self.d_c)
         self.i += periods
-        X = self._states.unpack_from(buf)
-        x1, x2 = X[0::4], X[1::4]
-        for s, a, b in zip(sims, x1, x2):
-            s.x1, s.x2 = a, b
+        x = 0
+        for s in sims:
+            s.x1, s.x2 = mem[x], mem[x + 1]
             s.t += s.dt * periods
-        return x1, x2
+            x += 4
