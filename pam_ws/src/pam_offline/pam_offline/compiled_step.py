@@ -27,6 +27,8 @@ refused in one line (:func:`check_laws`).
 """
 from __future__ import annotations
 
+import struct
+
 import numpy as np
 
 from pam_core.arm import ArmTrialRunner, joint_label
@@ -423,7 +425,9 @@ def arm_runner(names, ctrls, valves, spec, limits, frozen_limit: int = 0) -> Com
 class CompiledPlant:
     """Simulated joints (their PlantSimulators: constants, draws, the state they are homed to)
     stepped by the kernel's plant period, one compiled call per read, with the coupling (k_c, d_c)
-    of neighbouring joints and each joint's end stop (SimBackend's rule)."""
+    of neighbouring joints and each joint's end stop (SimBackend's rule).  A period's voltages go
+    into the kernel's buffer in one struct call, its draws and the state through a memoryview of
+    it (no numpy element access per joint)."""
 
     def __init__(self, sims, coupling=None):
         self.sims = list(sims)
@@ -432,6 +436,8 @@ class CompiledPlant:
         self.stops = [s.params.angle_limit() for s in self.sims]
         self.dt = float(self.sims[0].dt)
         self.i = 0
+        self._voltages = struct.Struct(f"={2 * len(self.sims)}d")    # u_l then u_r: adjacent in the buffer
+        self._next_rands = [s._next_rand for s in self.sims]
         self._room(1)
 
     def _room(self, periods: int) -> None:
@@ -445,6 +451,10 @@ class CompiledPlant:
         self.X, self.PP, self.ul, self.ur, _, self.rand = (
             np.ndarray(v.shape, buffer=self.buf, offset=(v.ctypes.data - self.buf.ctypes.data))
             for v in j.plant_views(self.buf, J, periods))
+        self._mem = memoryview(self.buf)                              # X[g] at 4 g, rand[p, g] at _at_rand + p J + g
+        self._at_u = self.ul.ctypes.data - self.buf.ctypes.data       # u_l's byte offset
+        self._at_rand = (self.rand.ctypes.data - self.buf.ctypes.data) // self.buf.itemsize
+        self._period = j.plant_period
 
     def homed(self) -> None:
         """After every simulator's reset: its constants (a changed disturbance applies from a reset),
@@ -460,14 +470,17 @@ class CompiledPlant:
             return
         if periods > self.periods:
             self._room(periods)
-        rand, ul, ur = self.rand, self.ul, self.ur
-        for g, s in enumerate(self.sims):
-            for p in range(periods):
-                rand[p, g] = s._next_rand()
-            ul[g] = u_l[g]              # element by element: cheaper than a slice from a list at N <= 16
-            ur[g] = u_r[g]
-        jit().plant_period(self.buf, len(self.sims), int(periods), self.i, self.dt, self.k_c, self.d_c)
+        mem, sims, J = self._mem, self.sims, len(self.sims)
+        self._voltages.pack_into(self.buf, self._at_u, *u_l, *u_r)
+        at = self._at_rand
+        for _ in range(periods):                        # each joint's draws from its own stream
+            for g, next_rand in enumerate(self._next_rands):
+                mem[at + g] = next_rand()
+            at += J
+        self._period(self.buf, J, int(periods), self.i, self.dt, self.k_c, self.d_c)
         self.i += periods
-        for s, (x1, x2, _, _) in zip(self.sims, self.X.tolist()):
-            s.x1, s.x2 = x1, x2
+        x = 0
+        for s in sims:
+            s.x1, s.x2 = mem[x], mem[x + 1]
             s.t += s.dt * periods
+            x += 4
