@@ -103,3 +103,30 @@ def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(
         lp = driver.loops[k]
         assert 0.0 < lp["on_time"] <= 1.0 and lp["missed"] == lp["samples"] - round(lp["on_time"] * lp["samples"])
         assert 0.0 < lp["latency_p50_ms"] <= lp["latency_p99_ms"] <= lp["latency_max_ms"]
+
+
+def test_the_scheduling_is_what_the_kernel_granted_when_read_and_a_loop_process_without_fifo_is_warned_of():
+    import io
+    import os
+    import subprocess
+    from types import SimpleNamespace
+
+    from pam_bringup.experiment import note_scheduling
+    child = subprocess.Popen(["sleep", "60"])
+    try:
+        procs = [SimpleNamespace(name="plant_node", pid=child.pid), SimpleNamespace(name="reference_node", pid=os.getpid())]
+        summary, out = {}, io.StringIO()
+        note_scheduling(summary, procs, 50, out)
+        assert summary["scheduling"] == {"plant_node": "normal", "reference_node": "normal"}
+        assert "SCHED_FIFO 50 not granted to plant_node (needs root" in out.getvalue()   # the reference node is no loop process
+        note_scheduling(summary, procs, 0, out := io.StringIO())                      # none asked: nothing to warn of
+        assert out.getvalue() == ""
+        try:
+            os.sched_setscheduler(child.pid, os.SCHED_FIFO, os.sched_param(10))
+        except PermissionError:
+            pytest.skip("SCHED_FIFO needs root or CAP_SYS_NICE here")
+        note_scheduling(summary, procs, 50, out := io.StringIO())       # read again: what it has now
+        assert summary["scheduling"]["plant_node"] == "SCHED_FIFO 10" and out.getvalue() == ""
+    finally:
+        child.kill()
+        child.wait()

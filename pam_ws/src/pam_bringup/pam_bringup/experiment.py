@@ -581,6 +581,19 @@ def scheduling(procs) -> dict:
     return out
 
 
+def note_scheduling(summary: dict, procs, priority: int, stream) -> None:
+    """summary["scheduling"] as the kernel granted it while trial 0 ran (a node asks for SCHED_FIFO
+    at the end of its start, after its topics are in the graph: a read before the first trial can
+    see a node that is about to get it), and a warning for a loop process without the ``priority``
+    asked for (0: none asked)."""
+    summary["scheduling"] = scheduling(procs)
+    missing = [n for n, how in summary["scheduling"].items() if n in LOOP_PROCESSES and how == "normal"]
+    if priority > 0 and missing:
+        print(f"[pam_experiment] WARNING: SCHED_FIFO {priority} not granted to {', '.join(missing)} (needs root "
+              "or CAP_SYS_NICE): the loop runs with normal scheduling, and its figures are those",
+              file=stream, flush=True)
+
+
 def e1_at_missed_run(trace: dict, loop: dict, after: int = 50) -> float | None:
     """What the longest run of missed deadlines did to the trial: max |e1| over that run and the
     ``after`` samples that follow it (None without a miss)."""
@@ -724,13 +737,7 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
         driver.wait_for_graph(graph_timeout, procs, sim_plant=sim_plant)
         if not sim_plant:               # a rig of other joints is refused before its first reset
             arm_experiment.check_plant_joints(driver, arm_experiment.run_joints(cfg), graph_timeout, procs, rig)
-        summary["scheduling"] = scheduling(procs)
-        if priority > 0 and mode == "realtime":
-            missing = [n for n, how in summary["scheduling"].items() if n in LOOP_PROCESSES and how == "normal"]
-            if missing:
-                print(f"[pam_experiment] WARNING: SCHED_FIFO {priority} not granted to {', '.join(missing)} (needs root "
-                      "or CAP_SYS_NICE): the loop runs with normal scheduling, and its figures are those",
-                      file=stream, flush=True)
+        summary["scheduling"] = scheduling(procs)    # read again once trial 0 ran (note_scheduling)
         # the ILC must hear the plant and the plant the ILC before trial 0 (this process's view of the graph
         # can be ahead of theirs: the plant may not yet hear the ILC in trial 0, and in realtime the
         # trial's first samples would go unanswered); a rig's ILC likewise
@@ -775,6 +782,8 @@ def run(cfg, mode: str, out_dir: str, rate_hz: float = 1000.0, first_trial: int 
             if mode == "realtime":      # plant_node's loop figures, with any backend (a foreign driver: none)
                 driver.spin_until(lambda k=k: k in driver.loops, 2.0, watched)
             entry = trial_entry(driver, k, per_trial, watched, driver.arm_summaries if arm else None)
+            if done == 1:
+                note_scheduling(summary, procs, priority if mode == "realtime" else 0, stream)
             entry.pop("weights", None)
             loop = driver.loops.get(k) if mode == "realtime" else None
             if arm:                     # every joint's trace and summary.json, then the arm's
