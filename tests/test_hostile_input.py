@@ -292,11 +292,14 @@ def test_pam_experiment_and_the_bench_refuse_a_negative_cpu_latency_request(tmp_
 
 
 @pytest.mark.ros
-def test_the_bench_refuses_a_baseline_tree_without_the_engine_target_or_that_is_no_checkout(tmp_path):
+def test_the_bench_refuses_a_baseline_tree_without_the_engine_target_or_that_is_no_checkout_and_rounds_below_one(tmp_path):
     code, err = run_cli(["pam_loop_bench", "--baseline-tree", str(tmp_path), "--log", "-"])
     assert code == 2 and "--baseline-tree needs --engine-target" in err
     code, err = run_cli(["pam_loop_bench", "--engine-target", "arm4.yaml", "--baseline-tree", str(tmp_path), "--log", "-"])
     assert code == 2 and f"--baseline-tree {tmp_path}: no scripts/setup.sh there" in err
+    for rounds, extra in (("0", ["--engine-target", "arm4.yaml"]), ("2", [])):
+        code, err = run_cli(["pam_loop_bench", "--rounds", rounds, *extra, "--log", "-"])
+        assert code == 2 and f"--rounds {rounds}: at least 1, and more only with --engine-target" in err
 
 
 @pytest.mark.ros

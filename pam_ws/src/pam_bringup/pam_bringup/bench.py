@@ -5,7 +5,7 @@
                    [--no-message-floor]
                    [--compare-trials 29,39] [--lockstep-trials 3] [--rates 2000] [--sweep-trials 3] [--sweep-T 7]
                    [--cpu-hogs N] [--cpu-latency-us US] [--out DIR] [--log docs/results-log.md | -]
-                   [--engine-target ARM.yaml [--baseline-tree DIR]]
+                   [--engine-target ARM.yaml [--baseline-tree DIR] [--rounds N]]
 
 Absolute loop figures are figures of the host (hosts of one machine kind differ up to about 2x), so
 every phase measures the floor (pam_bringup.floor: two bare rclpy processes, a timer publishing
@@ -36,7 +36,10 @@ printed beside them for what the serialized path saves (``--no-message-floor`` s
    one-joint stack runs too, just after the first floor and just before the second
    (pam_bringup.baseline: its setup.sh and its pam_experiment), and the targets are also read
    against it: the arm's loop CPU <= 1.3x the baseline's one joint (the mean of its two runs), one
-   joint on exact and on compiled below it.
+   joint on exact and on compiled below it.  ``--rounds N`` runs that whole sequence (floors
+   included) N times and then prints, per target, its median over the rounds and in how many it
+   was met: a round's figures move with the host (its steal, its neighbours) by more than a change
+   of a few percent moves them.
 Every figure goes to the results log (docs/results-log.md) with the host, date and load.
 
 ``--cpu-hogs N`` runs the whole bench (floors and stack alike) beside N busy-looping processes of
@@ -249,6 +252,9 @@ def main(argv=None) -> int:
     ap.add_argument("--engine-target", default=None, metavar="ARM.yaml",
                     help="measure the compiled step's target: one joint on exact and on compiled and this arm on "
                          "compiled, realtime at 1 kHz beside the floor (--trials trials of --T s each)")
+    ap.add_argument("--rounds", type=int, default=1, metavar="N",
+                    help="with --engine-target: the whole sequence N times, the targets of each round and how often "
+                         "each was met (one run's figures move with the host by more than a change moves them)")
     ap.add_argument("--baseline-tree", default=None, metavar="DIR",
                     help="with --engine-target: another checkout of pam_ws (e.g. `git worktree add /tmp/today "
                          "<commit>`) whose one joint runs before and after this tree's runs, in the same run")
@@ -265,6 +271,8 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     if args.cpu_hogs < 0:
         ap.error(f"--cpu-hogs must be >= 0, not {args.cpu_hogs}")
+    if args.rounds < 1 or (args.rounds > 1 and not args.engine_target):
+        ap.error(f"--rounds {args.rounds}: at least 1, and more only with --engine-target")
     if args.baseline_tree is not None:
         if not args.engine_target:
             ap.error("--baseline-tree needs --engine-target")
@@ -342,14 +350,14 @@ def cpu_per_node(s: dict) -> str:
     return ", ".join(f"{n} {c * s['wall_s'] / sim:.3f}" for n, c in s["cpu"].items()) if sim else "no trials"
 
 
-def baseline_runs(args, placement: str, out: str, lines: list, when: str) -> list:
+def baseline_runs(args, placement: str, out: str, lines: list, when: str, tag: str = "") -> list:
     """``--baseline-tree``'s one joint (pam_bringup.baseline), once: [(label, its loop figures)]."""
     if not args.baseline_tree:
         return []
     label = f"1 joint baseline {when}"
     s, steal = timed_steal(run_baseline, args.baseline_tree, args.trials, args.rt_priority, placement,
                            os.path.join(out, "engine_" + label.replace(" ", "_")), args.controller, args.cpu_latency_us)
-    say(f"[engines] {label} ({args.baseline_tree} at {tree_commit(args.baseline_tree)}): {len(s['trials'])} trials of "
+    say(f"[engines{tag}] {label} ({args.baseline_tree} at {tree_commit(args.baseline_tree)}): {len(s['trials'])} trials of "
         f"{s['T']} s at 1 kHz realtime, loop CPU per node (core-s per simulated s) {cpu_per_node(s)}; {load()}", lines)
     return [(label, dict(loop_figures(s), steal=steal))]
 
@@ -360,11 +368,29 @@ def tree_commit(tree: str) -> str:
 
 
 def engine_target(args, placement: str, out: str, lines: list) -> None:
-    """Section 4 of the module docstring."""
+    """Section 4 of the module docstring: ``--rounds`` rounds, each its floors, runs and targets,
+    then (more than one) how often each target was met and its median."""
     arm = arm_config(args.engine_target, args.trials, args.T)
     joints = len(getattr(arm, "joints", [arm]))
+    rounds = []
+    for r in range(1, args.rounds + 1):
+        tag = f" round {r}" if args.rounds > 1 else ""
+        rounds.append(engine_round(args, placement, os.path.join(out, f"round_{r}") if tag else out, lines, arm,
+                                   joints, tag))
+    if len(rounds) > 1:
+        for name in (n for n, (_, limit, _) in rounds[0].items() if limit):     # the targets (not the baseline's CPU)
+            values = [t[name][0] for t in rounds]
+            met = sum(t[name][2] for t in rounds)
+            say(f"[engines] over {len(rounds)} rounds: {name} median {statistics.median(values):.2f}x "
+                f"({', '.join(f'{v:.2f}' for v in values)}), target {rounds[0][name][1]} met in {met} of "
+                f"{len(rounds)}", lines)
+
+
+def engine_round(args, placement: str, out: str, lines: list, arm, joints: int, tag: str = "") -> dict:
+    """One round: the floor, (the baseline,) one joint on exact and on compiled, the arm on
+    compiled, (the baseline,) the floor; its lines and target_values."""
     floors = [floor(1000.0, args, placement, os.path.join(out, "floor_engines_before"))]
-    runs = baseline_runs(args, placement, out, lines, "before")
+    runs = baseline_runs(args, placement, out, lines, "before", tag)
     for label, cfg, engine in (("1 joint exact", config(args.trials, args.T, 1000.0, controller=args.controller), "exact"),
                                ("1 joint compiled", config(args.trials, args.T, 1000.0, controller=args.controller),
                                 "compiled"), (f"{joints} joints compiled", arm, "compiled")):
@@ -372,37 +398,56 @@ def engine_target(args, placement: str, out: str, lines: list) -> None:
                                priority=args.rt_priority, record=not args.no_record, placement=placement,
                                engine=engine)
         runs.append((label, dict(loop_figures(s), steal=steal)))
-        say(f"[engines] {label}: {args.trials} trials of {args.T} s at 1 kHz realtime, placement {placement}, "
+        say(f"[engines{tag}] {label}: {args.trials} trials of {args.T} s at 1 kHz realtime, placement {placement}, "
             f"loop CPU per node (core-s per simulated s) {cpu_per_node(s)}; {load()}", lines)
-    runs += baseline_runs(args, placement, out, lines, "after")
+    runs += baseline_runs(args, placement, out, lines, "after", tag)
     floors.append(floor(1000.0, args, placement, os.path.join(out, "floor_engines_after")))
     pooled = pooled_floor(floors)
     for label, f in runs:
-        say(compare_lines(f"engines {label}", pooled, f, MISS_RATIO), lines)
-    say(target_line(dict(runs), joints, pooled), lines)
+        say(compare_lines(f"engines{tag} {label}", pooled, f, MISS_RATIO), lines)
+    values = target_values(dict(runs), joints, pooled)
+    say(target_line(values, joints, tag), lines)
+    return values
 
 
-def target_line(runs: dict, joints: int, pooled: dict) -> str:
-    """The compiled step's targets of one run: against this tree's one joint on exact, and with
-    ``--baseline-tree`` against the baseline's one joint (the mean loop CPU of its two runs) too."""
+def target_values(runs: dict, joints: int, pooled: dict) -> dict:
+    """The compiled step's targets of one round, {name: (ratio, "<= limit" | "< limit", met)}: against
+    this tree's one joint on exact, and with ``--baseline-tree`` against the baseline's one joint (the
+    mean loop CPU of its two runs) too."""
     cpu = {label: f["cpu_s_per_sim_s"] for label, f in runs.items()}
     exact, lone, many = cpu["1 joint exact"], cpu["1 joint compiled"], cpu[f"{joints} joints compiled"]
     miss_r = ratio(runs[f"{joints} joints compiled"]["missed_fraction"], 1.0 - pooled["on_time"])
+    out = {"arm CPU / 1 joint exact": (ratio(many, exact), f"<= {ARM_CPU_RATIO}", ratio(many, exact) <= ARM_CPU_RATIO),
+           "arm misses / floor": (miss_r, f"<= {MISS_RATIO}", miss_r <= MISS_RATIO),
+           "1 joint compiled / exact": (ratio(lone, exact), "< 1", lone < exact)}
+    if "1 joint baseline before" in cpu:
+        base = (cpu["1 joint baseline before"] + cpu["1 joint baseline after"]) / 2.0
+        out.update({"arm CPU / baseline": (ratio(many, base), f"<= {ARM_CPU_RATIO}", ratio(many, base) <= ARM_CPU_RATIO),
+                    "1 joint exact / baseline": (ratio(exact, base), "< 1", exact < base),
+                    "1 joint compiled / baseline": (ratio(lone, base), "< 1", lone < base),
+                    "baseline": (base, "", True)})
+    return out
 
-    def verdict(ok: bool) -> str:
-        return "met" if ok else "NOT met"
 
-    text = (f"[engines] target: {joints} joints compiled / 1 joint exact loop CPU {ratio(many, exact):.2f}x (target <= "
-            f"{ARM_CPU_RATIO}x: {verdict(ratio(many, exact) <= ARM_CPU_RATIO)}), its misses / the floor's {miss_r:.2f}x "
-            f"(target <= {MISS_RATIO}x: {verdict(miss_r <= MISS_RATIO)}); 1 joint compiled / exact loop CPU "
-            f"{ratio(lone, exact):.2f}x (target < 1: {verdict(lone < exact)})")
-    if "1 joint baseline before" not in cpu:
+def target_line(values: dict, joints: int, tag: str = "") -> str:
+    """target_values as one line."""
+    def verdict(name: str) -> str:
+        return "met" if values[name][2] else "NOT met"
+
+    def x(name: str) -> str:
+        return f"{values[name][0]:.2f}x"
+
+    text = (f"[engines{tag}] target: {joints} joints compiled / 1 joint exact loop CPU {x('arm CPU / 1 joint exact')} "
+            f"(target <= {ARM_CPU_RATIO}x: {verdict('arm CPU / 1 joint exact')}), its misses / the floor's "
+            f"{x('arm misses / floor')} (target <= {MISS_RATIO}x: {verdict('arm misses / floor')}); 1 joint compiled "
+            f"/ exact loop CPU {x('1 joint compiled / exact')} (target < 1: {verdict('1 joint compiled / exact')})")
+    if "baseline" not in values:
         return text
-    base = (cpu["1 joint baseline before"] + cpu["1 joint baseline after"]) / 2.0
-    return (text + f"; against the baseline tree's one joint ({base:.3f}, the mean of its two runs): {joints} joints "
-            f"compiled {ratio(many, base):.2f}x (target <= {ARM_CPU_RATIO}x: {verdict(ratio(many, base) <= ARM_CPU_RATIO)}),"
-            f" 1 joint exact {ratio(exact, base):.2f}x and compiled {ratio(lone, base):.2f}x (target < 1: "
-            f"{verdict(exact < base)}, {verdict(lone < base)})")
+    return (text + f"; against the baseline tree's one joint ({values['baseline'][0]:.3f}, the mean of its two runs): "
+            f"{joints} joints compiled {x('arm CPU / baseline')} (target <= {ARM_CPU_RATIO}x: "
+            f"{verdict('arm CPU / baseline')}), 1 joint exact {x('1 joint exact / baseline')} and compiled "
+            f"{x('1 joint compiled / baseline')} (target < 1: {verdict('1 joint exact / baseline')}, "
+            f"{verdict('1 joint compiled / baseline')})")
 
 
 def bench(args, placements: list, out: str, lines: list) -> None:
