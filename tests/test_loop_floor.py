@@ -151,7 +151,7 @@ def test_cpu_latency_request_writes_the_microseconds_and_is_dropped_when_closed(
 
 
 def test_the_engine_targets_are_read_against_this_trees_one_joint_and_against_the_baseline_trees():
-    from pam_bringup.bench import target_line, target_values
+    from pam_bringup.bench import baseline_cpu, target_line, target_values
     pooled = {"on_time": 0.998}                      # the floor missed 0.2 % of its periods
     runs = {"1 joint exact": {"cpu_s_per_sim_s": 0.40}, "1 joint compiled": {"cpu_s_per_sim_s": 0.38},
             "4 joints compiled": {"cpu_s_per_sim_s": 0.50, "missed_fraction": 0.004}}
@@ -162,7 +162,9 @@ def test_the_engine_targets_are_read_against_this_trees_one_joint_and_against_th
             "2.00x (target <= 1.5x: NOT met); 1 joint compiled / exact loop CPU 0.95x (target < 1: met)") in line
     assert "baseline" not in line and line.startswith("[engines] target:")
     runs.update({"1 joint baseline before": {"cpu_s_per_sim_s": 0.36}, "1 joint baseline after": {"cpu_s_per_sim_s": 0.44}})
-    line = target_line(target_values(runs, 4, pooled), 4, " round 2")
+    values = target_values(runs, 4, pooled)
+    assert baseline_cpu(runs) == pytest.approx(0.40) and values["1 joint exact / baseline"][2] is False
+    line = target_line(values, 4, " round 2", baseline_cpu(runs))
     assert line.startswith("[engines round 2] target:")
     assert line.endswith("against the baseline tree's one joint (0.400, the mean of its two runs): 4 joints compiled "
                          "1.25x (target <= 1.3x: met), 1 joint exact 1.00x and compiled 0.95x (target < 1: NOT met, met)")

@@ -378,7 +378,7 @@ def engine_target(args, placement: str, out: str, lines: list) -> None:
         rounds.append(engine_round(args, placement, os.path.join(out, f"round_{r}") if tag else out, lines, arm,
                                    joints, tag))
     if len(rounds) > 1:
-        for name in (n for n, (_, limit, _) in rounds[0].items() if limit):     # the targets (not the baseline's CPU)
+        for name in rounds[0]:
             values = [t[name][0] for t in rounds]
             met = sum(t[name][2] for t in rounds)
             say(f"[engines] over {len(rounds)} rounds: {name} median {statistics.median(values):.2f}x "
@@ -406,8 +406,15 @@ def engine_round(args, placement: str, out: str, lines: list, arm, joints: int, 
     for label, f in runs:
         say(compare_lines(f"engines{tag} {label}", pooled, f, MISS_RATIO), lines)
     values = target_values(dict(runs), joints, pooled)
-    say(target_line(values, joints, tag), lines)
+    say(target_line(values, joints, tag, baseline_cpu(dict(runs))), lines)
     return values
+
+
+def baseline_cpu(runs: dict) -> float | None:
+    """The baseline's one joint: the mean loop CPU of its two runs (None without ``--baseline-tree``)."""
+    if "1 joint baseline before" not in runs:
+        return None
+    return (runs["1 joint baseline before"]["cpu_s_per_sim_s"] + runs["1 joint baseline after"]["cpu_s_per_sim_s"]) / 2.0
 
 
 def target_values(runs: dict, joints: int, pooled: dict) -> dict:
@@ -420,17 +427,16 @@ def target_values(runs: dict, joints: int, pooled: dict) -> dict:
     out = {"arm CPU / 1 joint exact": (ratio(many, exact), f"<= {ARM_CPU_RATIO}", ratio(many, exact) <= ARM_CPU_RATIO),
            "arm misses / floor": (miss_r, f"<= {MISS_RATIO}", miss_r <= MISS_RATIO),
            "1 joint compiled / exact": (ratio(lone, exact), "< 1", lone < exact)}
-    if "1 joint baseline before" in cpu:
-        base = (cpu["1 joint baseline before"] + cpu["1 joint baseline after"]) / 2.0
+    base = baseline_cpu(runs)
+    if base is not None:
         out.update({"arm CPU / baseline": (ratio(many, base), f"<= {ARM_CPU_RATIO}", ratio(many, base) <= ARM_CPU_RATIO),
                     "1 joint exact / baseline": (ratio(exact, base), "< 1", exact < base),
-                    "1 joint compiled / baseline": (ratio(lone, base), "< 1", lone < base),
-                    "baseline": (base, "", True)})
+                    "1 joint compiled / baseline": (ratio(lone, base), "< 1", lone < base)})
     return out
 
 
-def target_line(values: dict, joints: int, tag: str = "") -> str:
-    """target_values as one line."""
+def target_line(values: dict, joints: int, tag: str = "", base: float | None = None) -> str:
+    """target_values as one line (``base``: baseline_cpu, when the values have the baseline's)."""
     def verdict(name: str) -> str:
         return "met" if values[name][2] else "NOT met"
 
@@ -441,9 +447,9 @@ def target_line(values: dict, joints: int, tag: str = "") -> str:
             f"(target <= {ARM_CPU_RATIO}x: {verdict('arm CPU / 1 joint exact')}), its misses / the floor's "
             f"{x('arm misses / floor')} (target <= {MISS_RATIO}x: {verdict('arm misses / floor')}); 1 joint compiled "
             f"/ exact loop CPU {x('1 joint compiled / exact')} (target < 1: {verdict('1 joint compiled / exact')})")
-    if "baseline" not in values:
+    if base is None:
         return text
-    return (text + f"; against the baseline tree's one joint ({values['baseline'][0]:.3f}, the mean of its two runs): "
+    return (text + f"; against the baseline tree's one joint ({base:.3f}, the mean of its two runs): "
             f"{joints} joints compiled {x('arm CPU / baseline')} (target <= {ARM_CPU_RATIO}x: "
             f"{verdict('arm CPU / baseline')}), 1 joint exact {x('1 joint exact / baseline')} and compiled "
             f"{x('1 joint compiled / baseline')} (target < 1: {verdict('1 joint exact / baseline')}, "
