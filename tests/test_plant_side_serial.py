@@ -85,6 +85,49 @@ def test_device_errors_reach_the_backend_and_a_wrong_preload_is_refused(pty_devi
     wrong.close()
 
 
+def test_a_lockstep_device_steps_exactly_the_periods_the_host_counts_whatever_time_passed(pty_device):
+    device, path = pty_device
+    backend = SerialLineBackend(path, io_timeout_s=0.5, preload_v=PamParameters.u_o, lockstep_device=True)
+    assert backend.capabilities.lockstep
+    backend.open()
+    try:
+        x1_0, _ = backend.home(0.7, timeout_s=2.0)
+        twin = PlantSimulator(PamParameters(), Disturbance(), dt=1e-3, seed=3)
+        assert x1_0 == pytest.approx(twin.reset(), abs=5e-9)
+        backend.write_valves(4.5, 0.5)
+        time.sleep(0.05)                                                    # 50 periods of wall time: none count
+        assert backend.read_state(0) == pytest.approx((x1_0, 0.0), abs=5e-9)
+        for periods in (1, 3, 1):
+            state = backend.read_state(periods)
+            for _ in range(periods):
+                twin.step(4.5, 0.5)
+            assert state == pytest.approx((twin.x1, twin.x2), abs=1e-8)
+        assert device.steps == 5 and device.counts["T"] == 5                # the open's 0-period probe too
+        backend._write(b"T 9 -1\n")
+        backend._write(b"T 9 1.5\n")
+        backend.read_state(0)
+        assert [e for e in backend.errors if e.startswith("T:")] == [
+            "T: period count -1 outside 0..1000", "T: period count '1.5' is not an integer"], backend.errors
+        assert device.steps == 5
+    finally:
+        backend.close()
+
+
+def test_a_device_that_does_not_step_on_the_hosts_count_is_refused_as_a_lockstep_device(pty_device):
+    # a rig's firmware speaks R, not T (it samples in real time): lockstep over it is refused at open
+    device, path = pty_device
+    handle = device.handle
+    device.handle = lambda raw: device._error("unknown request 'T'") if raw.startswith(b"T") else handle(raw)
+    backend = SerialLineBackend(path, io_timeout_s=0.05, preload_v=PamParameters.u_o, lockstep_device=True)
+    with pytest.raises(DeviceError, match="does not step on the host's count .*unknown request 'T'"):
+        backend.open()
+    backend.close()
+    realtime = SerialLineBackend(path, io_timeout_s=0.5, preload_v=PamParameters.u_o)
+    assert not realtime.capabilities.lockstep
+    realtime.open()
+    realtime.close()
+
+
 # -- processes --------------------------------------------------------------------------------------
 def start_rig(tmp_path, env, seed=0, spread=0.1, driver_params=None, params_file=None, device_args=()):
     """pam_fake_device (with ``device_args``) on a new pty + plant_node (backend serial_line) on it;
@@ -174,18 +217,21 @@ def test_plant_side_that_holds_a_stale_command_too_long_fails_the_stale_row(tmp_
     assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
 
 
-@pytest.mark.ros
-def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id):
+def trial_through_the_serial_path(tmp_path, ros_domain_id: int, mode: str):
+    """reference_node + ilc_node + plant_node (serial_line, on the fake device) run trial 0 of the paper's
+    barrier controller (T 2 s, 1 kHz) in ``mode``; (the node's summary entry, its trace, pam_offline's
+    entry of the same trial on the same reset draw, the processes)."""
     cfg = load_config(None, controller="barrier", trials=1, seed=4)
     cfg.spec = TrialSpec(T=2.0, dt=1e-3, t_delta=1.0, b_eps=0.15)
-    params = node_parameters(cfg, "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
-    params["plant_node"] = {"backend": "serial_line", "rate_hz": 1000.0, "u_o": cfg.plant.u_o,
+    params = node_parameters(cfg, mode, 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
+    params["plant_node"] = {"backend": "serial_line", "mode": mode, "rate_hz": 1000.0, "u_o": cfg.plant.u_o,
                             "valve_v_min": cfg.valves.v_min, "valve_v_max": cfg.valves.v_max,
                             "start_pose_rad": cfg.start_pose_rad, "realtime_priority": 50,
+                            "lockstep_device": mode == "lockstep",
                             # a read answered late on this shared machine is no device fault here (a device
                             # error preloads at once, tests/test_plant_side.py): 50 ms instead of the rig's 5
                             "io_timeout_s": 0.05}
-    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=False)
+    path = write_params_file(str(tmp_path / "params.yaml"), params, sim_time=mode == "lockstep")
     env = dict(os.environ)
     procs = start_rig(tmp_path, env, seed=cfg.seed, spread=cfg.x1_0_spread, params_file=path)
     driver = None
@@ -224,23 +270,45 @@ def test_full_stack_runs_a_trial_through_the_serial_path(tmp_path, ros_domain_id
     assert node["x1_0"] == pytest.approx(off["x1_0"], abs=5e-9)             # %.9g on the wire
     assert len(trace["x1"]) == cfg.spec.samples and np.all(np.isfinite(trace["u"]))
     assert node["constraint_ok"]
-    # J equals offline's within 5 % when the loop ran every period. Periods the host dropped (the
-    # plant's tick late, the valves on the previous command) move it: a few % of the periods dropped
-    # move J by about 6 % (docs/results-log.md); the bounds grow with the share dropped. A plumbing
-    # fault (units, scaling, a swapped valve) is far outside every bound.
-    missed = node["filled_samples"]
-    # the share of periods dropped is the host's (a slow host dropped about 6 % of this trial's, docs/results-log.md;
-    # the external-plant run below missed 25 % of its plant periods here with 2 CPU hogs): bounded as over the
-    # Modbus path (tests/test_modbus.py), where a CI host dropped 14.5 % and J came 19 % under offline
-    assert missed <= 0.25 * cfg.spec.samples, missed
-    rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * cfg.spec.samples else 0.35
-    assert node["J"] == pytest.approx(off["J"], rel=rel), (
-        {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_longest_gap",
-                                  "ilc_compute_max_ms", "max_e1", "saturated")},
-        {k: off.get(k) for k in ("max_e1", "saturated")}, procs[1].log_text()[-1500:])
-    assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
-    print(f"serial-path trial: J {node['J']:.6g} (offline {off['J']:.6g}), max_e1 {node['max_e1']:.4g} "
-          f"(offline {off['max_e1']:.4g}), filled samples {node.get('filled_samples')}")
+    return node, trace, off, procs
+
+
+@pytest.mark.ros
+def test_a_lockstep_trial_through_the_serial_path_equals_pam_offline_to_the_lines_precision(tmp_path, ros_domain_id):
+    # the plant node in lockstep over the line (lockstep_device: the fake device steps on the host's T
+    # requests), so the trial is pam_offline's on any host: every state reached the ILC, and J and the
+    # largest error equal offline's but for the line's %.9g numbers (a plumbing fault, a unit or a swapped
+    # valve, is orders of magnitude off)
+    node, trace, off, procs = trial_through_the_serial_path(tmp_path, ros_domain_id, "lockstep")
+    assert node["filled_samples"] == 0 and node["saturated"] == off["saturated"]
+    assert node["J"] == pytest.approx(off["J"], rel=1e-7), (node["J"], off["J"])
+    assert node["max_e1"] == pytest.approx(off["max_e1"], rel=1e-7), (node["max_e1"], off["max_e1"])
+    print(f"lockstep serial-path trial: J {node['J']!r} (offline {off['J']!r}), max_e1 {node['max_e1']!r} "
+          f"(offline {off['max_e1']!r})")
+
+
+@pytest.mark.ros
+def test_a_realtime_trial_through_the_serial_path_keeps_the_barrier_and_lands_near_offline_as_far_as_the_host_kept_its_periods(
+        tmp_path, ros_domain_id):
+    # the realtime path (stamp grid, watchdog, device time-outs) on the host's clock: the trial ends ok on the
+    # device's draw, the barrier held (a swapped valve or a unit error breaks it), the trace is whole.  J equals
+    # offline's within 5 % when every period ran; the periods the host dropped (the plant's tick late, the valves
+    # on the previous command) move it, a few % of them by about 6 % (docs/results-log.md), so the bound grows
+    # with the share dropped, as over the Modbus path (tests/test_modbus.py).  Beyond a quarter of the periods
+    # dropped (a CI host once dropped 82 % of this trial's) J says nothing of the path: the lockstep trial above
+    # is the host-independent check of the numbers.
+    node, trace, off, procs = trial_through_the_serial_path(tmp_path, ros_domain_id, "realtime")
+    missed, samples = node["filled_samples"], len(trace["x1"])
+    if missed <= 0.25 * samples:
+        rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * samples else 0.35
+        assert node["J"] == pytest.approx(off["J"], rel=rel), (
+            {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_longest_gap",
+                                      "ilc_compute_max_ms", "max_e1", "saturated")},
+            {k: off.get(k) for k in ("max_e1", "saturated")}, procs[1].log_text()[-1500:])
+        assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
+    print(f"realtime serial-path trial: J {node['J']:.6g} (offline {off['J']:.6g}), max_e1 {node['max_e1']:.4g} "
+          f"(offline {off['max_e1']:.4g}), filled samples {missed} of {samples}"
+          + ("" if missed <= 0.25 * samples else ": more than a quarter dropped by the host, J not compared"))
 
 
 @pytest.mark.ros
@@ -285,3 +353,20 @@ def test_pam_experiment_with_an_external_plant_runs_its_trials_on_the_rig_with_l
     assert [t["x1_0"] for t in trials] == pytest.approx(draws[1:], abs=5e-9)
     assert sorted(os.listdir(out / "weights")) == ["trial_000000.weights.npz", "trial_000001.weights.npz"]
     assert leftover_nodes(ros_domain_id, RIG_EXECUTABLES) == []
+
+
+def test_the_hardware_contract_shows_the_serial_template_whole_as_the_module_has_it():
+    # docs/hardware-contract.md says "the serial template, whole": the class as it is, line for line
+    import re
+    from pathlib import Path
+
+    import pam_hardware.serial_line as module
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "hardware-contract.md").read_text()
+    source = Path(module.__file__).read_text()
+    cls = source[source.index("class SerialLineBackend"):]
+    heading = re.search(r"### The serial template, whole \(`pam_hardware/serial_line.py`, (\d+) lines\)", doc)
+    assert heading and int(heading.group(1)) == len(cls.splitlines())
+    start = doc.index("```python\n", heading.end()) + len("```python\n")
+    assert doc[start:doc.index("```", start)] == cls

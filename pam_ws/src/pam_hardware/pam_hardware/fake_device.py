@@ -10,7 +10,10 @@ SIGINT/SIGTERM.  Behind the protocol is the core plant, pam_core.plant.simulator
 object plant_node and pam_offline step).  The device samples when the host reads (``R``), as a DAQ
 triggered by the host does: each read first integrates every period dt that passed since the
 previous read (rounded, at least one) with the voltages last written (zero-order hold), so a
-host reading once a period steps the plant once a period, as pam_offline does.  A state beyond the
+host reading once a period steps the plant once a period, as pam_offline does.  A step request
+(``T seq n``, a simulator's own request: the serial backend's ``lockstep_device``) integrates exactly
+the n periods the host counts instead, whatever time passed, so a plant node in lockstep steps it as
+pam_offline steps its plant, on any host.  A state beyond the
 model's range (3), or not finite, is first put at its end stop at rest, as the simulator backend
 does (pam_core.plant.simulator.step_within_end_stops).  ``H x1`` re-draws the start state
 (x1(0) = x1 + spread rand, x2(0) = 0, reset n from SeedSequence([seed, n])) and holds it until the
@@ -62,7 +65,7 @@ class FakeDevice:
         self.holding = True
         self.last_read = None
         self.steps = 0
-        self.counts = {"?": 0, "R": 0, "U": 0, "P": 0, "H": 0, "E": 0}
+        self.counts = {"?": 0, "R": 0, "T": 0, "U": 0, "P": 0, "H": 0, "E": 0}
 
     @property
     def joints(self) -> int:
@@ -72,12 +75,14 @@ class FakeDevice:
         """The held voltages at preload: (u_o, u_o), or ((u_o_j), (u_o_j)) for an arm."""
         return (self.preload_v, self.preload_v)
 
-    def _integrate(self) -> None:
-        """The periods since the previous read, stepped with the held voltages (none while holding),
-        each joint's state beyond its range first put at its end stop (the simulator backend's rule)."""
+    def _integrate(self, periods=None) -> None:
+        """``periods`` (a step request's), or the periods since the previous read, stepped with the
+        held voltages (none while holding), each joint's state beyond its range first put at its end
+        stop (the simulator backend's rule)."""
         now = self.clock()
-        if self.last_read is not None and not self.holding:
+        if periods is None and self.last_read is not None:
             periods = min(max(int(round((now - self.last_read) / self.sims[0].dt)), 1), MAX_CATCH_UP)
+        if periods and not self.holding:
             step_within_end_stops(self.sim, self.sims, self.stops, *self.u, periods)
             self.steps += periods
         self.last_read = now
@@ -102,6 +107,9 @@ class FakeDevice:
                 if len(fields) != 1:
                     raise ValueError("R takes a sequence number")
                 self._integrate()
+                self._send(L.encode("S", fields[0], *self._state_fields(), full=full))
+            elif kind == "T":
+                self._integrate(L.step_periods(fields, MAX_CATCH_UP))
                 self._send(L.encode("S", fields[0], *self._state_fields(), full=full))
             elif kind == "U":
                 u_l, u_r = L.unpair(fields, n, "U")

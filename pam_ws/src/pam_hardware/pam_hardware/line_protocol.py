@@ -7,6 +7,9 @@ voltages in V.  The host speaks first; the device answers only the requests that
     host -> device            device -> host
     ? (identify)              I <name> <protocol version> <preload voltage>
     R <seq> (read)            S <seq> <x1> <x2>           the angle and velocity sampled now
+    T <seq> <n> (step)        S <seq> <x1> <x2>           a simulated device only (lockstep): the state
+                                                          after exactly n more control periods (n >= 0)
+                                                          on the held voltages; a rig answers E
     U <u_l> <u_r> (valves)    (no answer)                 both voltages, applied until the next U/P/H
     P (preload)               (no answer)                 both valves to the device's preload voltage
     H <x1> (home)             H <x1> <x2>                 at the start pose (holding it until the next
@@ -85,6 +88,20 @@ def decode(line: bytes | str):
     if not parts:
         raise ValueError("empty line")
     return parts[0], parts[1:]
+
+
+def step_periods(fields, most: int) -> int:
+    """The period count of a step request ``T <seq> <n>``: an integer 0 <= n <= ``most``;
+    ValueError otherwise."""
+    if len(fields) != 2:
+        raise ValueError("T takes a sequence number and a period count")
+    try:
+        n = int(fields[1])
+    except ValueError:
+        raise ValueError(f"T: period count {fields[1]!r} is not an integer") from None
+    if not 0 <= n <= most:
+        raise ValueError(f"T: period count {n} outside 0..{most}")
+    return n
 
 
 def finite_floats(fields, count: int, what: str):

@@ -4,7 +4,12 @@ writes; plant_node's PlantSide does every duty around it.
 
 One joint (from_parameters) or an arm of N joints (for_arm: capability ``joints`` = N), every joint
 in one line each way; the device announces its joints in its identity (one preload per joint), and a
-device of another joint count, or a preload other than the plant side's, is refused at open."""
+device of another joint count, or a preload other than the plant side's, is refused at open.
+
+``lockstep_device``: the device is a simulator that steps on the host's count (pam_fake_device: the
+protocol's T request), which gives the backend the ``lockstep`` capability (plant_node mode=lockstep
+over the line, the same trial on any host); a device that does not answer a step request, as a rig
+cannot, is refused at open."""
 from __future__ import annotations
 
 import os
@@ -39,26 +44,33 @@ class SerialLineBackend(DeviceBackend):
         ParamSpec("io_timeout_s", 0.005, "serial_line: longest wait for a device answer to a read (s); a late "
                   "answer is a device error (valves at preload, that period's state skipped)", 1e-4, 1.0,
                   read_only=True),
+        ParamSpec("lockstep_device", False, "serial_line: the device is a simulator stepped on the host's count "
+                  "(the T request: pam_fake_device), for plant_node mode=lockstep; a rig is refused at open",
+                  read_only=True),
         *sections.pick(sections.PLANT, "u_o"),        # the preload voltage: must equal the device's (checked at open)
     )
 
     @classmethod
     def from_parameters(cls, values: dict, dt: float, seed: int = 0, first_reset: int = 0) -> "SerialLineBackend":
-        return cls(values["port"], values["baud"], values["io_timeout_s"], preload_v=values["u_o"])
+        return cls(values["port"], values["baud"], values["io_timeout_s"], preload_v=values["u_o"],
+                   lockstep_device=values.get("lockstep_device", False))
 
     @classmethod
     def for_arm(cls, joints, coupling, values: dict, dt: float, seed: int = 0,
                 first_reset: int = 0) -> "SerialLineBackend":
         """The device of the arm ``joints``: each joint's preload its plant's u_o (checked at open)."""
-        return cls(values["port"], values["baud"], values["io_timeout_s"],
-                   preload_v=tuple(j.plant.u_o for j in joints))
+        return cls(values["port"], values["baud"], values["io_timeout_s"], preload_v=tuple(j.plant.u_o for j in joints),
+                   lockstep_device=values.get("lockstep_device", False))
 
-    def __init__(self, port: str, baud: int = 1000000, io_timeout_s: float = 0.005, preload_v=None):
-        """``preload_v``: the plant side's preload voltage (one joint), or a tuple of one per joint (an arm)."""
+    def __init__(self, port: str, baud: int = 1000000, io_timeout_s: float = 0.005, preload_v=None,
+                 lockstep_device: bool = False):
+        """``preload_v``: the plant side's preload voltage (one joint), or a tuple of one per joint (an arm);
+        ``lockstep_device``: the device steps on the host's count (module docstring)."""
         self.port, self.baud, self.io_timeout_s, self.preload_v = port, int(baud), float(io_timeout_s), preload_v
         self.joints = len(preload_v) if isinstance(preload_v, tuple) else 1
-        if isinstance(preload_v, tuple):
-            self.capabilities = Capabilities(joints=self.joints)
+        self.lockstep_device = bool(lockstep_device)
+        if isinstance(preload_v, tuple) or self.lockstep_device:
+            self.capabilities = Capabilities(lockstep=self.lockstep_device, joints=self.joints)
         self.fd, self.identity, self.errors = None, None, []    # errors: the device's E lines (last 100)
         self._lines, self._pending, self._seq = L.LineBuffer(), [], 0
 
@@ -88,10 +100,21 @@ class SerialLineBackend(DeviceBackend):
                 which = f"joint {j}'s " if self.joints > 1 else ""
                 raise DeviceError(f"{self.port}: device {which}preload {L.preloads_field([theirs])} V, plant side "
                                   f"configured for {ours} V")
+        if self.lockstep_device:
+            self._check_steps()
         self.preload()
 
+    def _check_steps(self) -> None:
+        """A lockstep device answers a step request of 0 periods (its state, nothing stepped)."""
+        try:
+            self._sample(0)
+        except DeviceError as exc:
+            last = f" (it answered E {self.errors[-1]})" if self.errors else ""
+            raise DeviceError(f"{self.port}: lockstep_device is set but the device does not step on the host's "
+                              f"count{last}: a rig runs in realtime (mode realtime, lockstep_device false)") from exc
+
     def read_state(self, periods: int = 1) -> tuple[float, float]:       # the device samples now
-        return self._numbers(self._sample(), "state")
+        return self._numbers(self._sample(periods), "state")
 
     def write_valves(self, u_l: float, u_r: float) -> None:
         self._write(L.encode("U", u_l, u_r))
@@ -104,7 +127,7 @@ class SerialLineBackend(DeviceBackend):
 
     # -- every joint in one line (an arm; one joint: the same lines as above) ---------------------
     def read_joints(self, periods: int = 1):
-        return self._per_joint(self._sample(), "state")
+        return self._per_joint(self._sample(periods), "state")
 
     def write_joints(self, u_l, u_r) -> None:
         self._write(L.encode("U", *L.pairs(u_l, u_r)))
@@ -118,11 +141,13 @@ class SerialLineBackend(DeviceBackend):
             os.close(fd)
 
     # -- bytes and lines -------------------------------------------------------------------------
-    def _sample(self) -> list:
-        """The numbers of the S answer to a new R (after its sequence number)."""
+    def _sample(self, periods: int = 1) -> list:
+        """The numbers of the S answer (after its sequence number) to a new R, or with lockstep_device
+        to a new T of ``periods`` (the plant side's count on its stamp grid)."""
         self._seq = (self._seq + 1) % 1_000_000_000
         seq = str(self._seq)
-        return self._request(L.encode("R", self._seq), "S", self.io_timeout_s, check=lambda f: f[:1] == [seq])[1][1:]
+        line = L.encode("T", self._seq, periods) if self.lockstep_device else L.encode("R", self._seq)
+        return self._request(line, "S", self.io_timeout_s, check=lambda f: f[:1] == [seq])[1][1:]
 
     def _numbers(self, fields, what):
         try:
