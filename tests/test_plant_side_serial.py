@@ -24,6 +24,7 @@ from pam_core.plant.simulator import PlantSimulator
 from pam_hardware.backend import DeviceError
 from pam_hardware.fake_device import FakeDevice
 from pam_hardware.serial_line import SerialLineBackend
+from host_bounds import j_tolerance
 from test_conformance import SHARED_MACHINE, TIMING_ROWS, assert_passes_the_contract   # the shared test machine's timing room
 
 RIG_EXECUTABLES = ("plant_node", "pam_fake_device", "reference_node", "ilc_node", "pam_conformance")
@@ -291,16 +292,13 @@ def test_a_lockstep_trial_through_the_serial_path_equals_pam_offline_to_the_line
 def test_a_realtime_trial_through_the_serial_path_keeps_the_barrier_and_lands_near_offline_as_far_as_the_host_kept_its_periods(
         tmp_path, ros_domain_id):
     # the realtime path (stamp grid, watchdog, device time-outs) on the host's clock: the trial ends ok on the
-    # device's draw, the barrier held (a swapped valve or a unit error breaks it), the trace is whole.  J equals
-    # offline's within 5 % when every period ran; the periods the host dropped (the plant's tick late, the valves
-    # on the previous command) move it, a few % of them by about 6 % (docs/results-log.md), so the bound grows
-    # with the share dropped, as over the Modbus path (tests/test_modbus.py).  Beyond a quarter of the periods
-    # dropped (a CI host once dropped 82 % of this trial's) J says nothing of the path: the lockstep trial above
-    # is the host-independent check of the numbers.
+    # device's draw, the barrier held (a swapped valve or a unit error breaks it), the trace is whole, and J
+    # lands on offline's as far as the host kept its periods (tests/host_bounds.py); the lockstep trial above
+    # is the host-independent check of the numbers
     node, trace, off, procs = trial_through_the_serial_path(tmp_path, ros_domain_id, "realtime")
     missed, samples = node["filled_samples"], len(trace["x1"])
-    if missed <= 0.25 * samples:
-        rel = 0.05 if missed == 0 else 0.15 if missed <= 0.05 * samples else 0.35
+    rel = j_tolerance(missed, samples)
+    if rel is not None:
         assert node["J"] == pytest.approx(off["J"], rel=rel), (
             {k: node.get(k) for k in ("filled_samples", "ilc_states", "ilc_longest_gap",
                                       "ilc_compute_max_ms", "max_e1", "saturated")},
@@ -308,7 +306,7 @@ def test_a_realtime_trial_through_the_serial_path_keeps_the_barrier_and_lands_ne
         assert node["max_e1"] == pytest.approx(off["max_e1"], rel=0.25, abs=2e-3)
     print(f"realtime serial-path trial: J {node['J']:.6g} (offline {off['J']:.6g}), max_e1 {node['max_e1']:.4g} "
           f"(offline {off['max_e1']:.4g}), filled samples {missed} of {samples}"
-          + ("" if missed <= 0.25 * samples else ": more than a quarter dropped by the host, J not compared"))
+          + ("" if rel is not None else ": over a quarter dropped by the host, J not compared"))
 
 
 @pytest.mark.ros
@@ -370,3 +368,17 @@ def test_the_hardware_contract_shows_the_serial_template_whole_as_the_module_has
     assert heading and int(heading.group(1)) == len(cls.splitlines())
     start = doc.index("```python\n", heading.end()) + len("```python\n")
     assert doc[start:doc.index("```", start)] == cls
+
+
+def test_the_line_floor_times_a_round_trip_over_a_pty_and_over_pipes_and_refuses_bad_arguments(capsys):
+    from pam_hardware import line_floor
+
+    for kind in ("pty", "pipe"):
+        trips = line_floor.round_trips(kind, 2000.0, 50)                   # the answering child is reaped
+        assert len(trips) == 50 and trips == sorted(trips) and trips[0] > 0.0
+        assert line_floor.line(kind, trips, 2000.0).startswith(f"[{kind}] 50 round trips at 2000 Hz: p50 ")
+    assert line_floor.main(["--n", "20", "--links", "pipe"]) == 0
+    assert capsys.readouterr().out.startswith("[pipe] 20 round trips at 1000 Hz")
+    assert line_floor.main(["--links", "tcp", "--n", "5"]) == 2
+    assert line_floor.main(["--rate-hz", "0"]) == 2
+    assert "refused" in capsys.readouterr().err

@@ -19,6 +19,7 @@ setup(
     entry_points={
         "console_scripts": [
             "pam_fake_device = pam_hardware.fake_device:main",
+            "pam_line_floor = pam_hardware.line_floor:main",
         ],
         # the built-in device backends, found by name as any other package's (pam_core.plugins)
         "pam_ws.backends": [
