@@ -99,6 +99,7 @@ class IlcNode(Node):
         self.wire = arm_wire.ArmWire(names) if names else arm_wire.JointWire()
         self._closing = False
         self.diagnostics = diagnostics.NodeDiagnostics(self, "controller", self._diagnostics, ILC_THRESHOLDS)
+        self._quiet_moment = self.diagnostics.loop_slot
         self.cmd_pub = self.create_publisher(JointState, contract.VALVE_COMMAND, contract.LOOP_QOS)
         self.state_pub = self.create_publisher(JointState, contract.ILC_STATE, contract.LOOP_QOS)
         self.record_pubs = self.wire.publishers(self)        # the trial's end: trace(s) and summary
@@ -156,6 +157,7 @@ class IlcNode(Node):
         outputs = self.side.state(stamp, x1, x2, self._send, arrived)
         if outputs:                        # most periods: nothing but the command, already sent
             self._publish(outputs)
+        self._quiet_moment()               # a due /diagnostics status, right after the command
 
     def _send(self, stamp: int, u_l: float, u_r: float) -> None:
         if not self._closing:

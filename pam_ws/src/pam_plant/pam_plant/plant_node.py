@@ -104,6 +104,7 @@ class PlantNode(Node):
                                                     self._on_status, contract.LATCHED_QOS)
         self.create_service(Trigger, contract.PLANT_RESET, self._on_reset)
         self.diagnostics = diagnostics.NodeDiagnostics(self, "joint", self._diagnostics, PLANT_THRESHOLDS)
+        self._quiet_moment = self.diagnostics.loop_slot
         if self.lockstep:
             self.clock_pub = self.create_publisher(Clock, contract.CLOCK, contract.CLOCK_QOS)
             self._last_progress = time.monotonic()
@@ -170,6 +171,7 @@ class PlantNode(Node):
         if self.side.steps != before:          # lockstep: the plant stepped
             self._last_progress = time.monotonic()
             self._publish(state, clock=self.side.steps % self.params["clock_every"] == 0)
+        self._quiet_moment()                   # a due /diagnostics status, right after the command
 
     def _on_reset(self, request, response):
         if self.side.running_trial() is None:      # a reset refused now leaves the running trial's figures due

@@ -3,8 +3,11 @@ thresholds that are node parameters (as ros2_control's controller manager names 
 ``diagnostics.threshold.<key>.warn`` / ``.error``).
 
 A node builds one :class:`NodeDiagnostics` with a ``collect()`` method returning what it
-already counts; a timer on the steady clock (wall time even under ``use_sim_time``) reads it,
-so nothing runs on the 1 kHz path but :meth:`pam_core.loop_stats.LoopStats.tick`.
+already counts; a timer on the steady clock (wall time even under ``use_sim_time``) says when a
+status is due, so nothing runs on the 1 kHz path but :meth:`pam_core.loop_stats.LoopStats.tick`.
+A loop node calls :attr:`NodeDiagnostics.loop_slot` right after each period's output, and a due
+status is built and published there, where the loop has the most time to spare
+(pam_core.loop_slot); a node that never calls it publishes from the timer.
 
 What ``collect()`` returns (a :class:`Report`):
 * ``values``: key -> number or text, published as they are; ``None`` = not applicable now
@@ -30,6 +33,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from pam_contract import cdr, contract
+from pam_core.loop_slot import LoopSlot
 from pam_core.params import ParamSpec
 from pam_ros.params import ParameterTable
 
@@ -203,7 +207,11 @@ class NodeDiagnostics:
         self._last = None
         self.cost_ms = float("nan")
         self.pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
-        self.timer = node.create_timer(self.params["diagnostics.period_s"], self.publish,
+        # due by the timer, run at the loop's quiet moment when the node has a loop that calls
+        # loop_slot() once a period (pam_core.loop_slot), at once otherwise
+        self._slot = LoopSlot(self.publish)
+        self.loop_slot = self._slot.slot
+        self.timer = node.create_timer(self.params["diagnostics.period_s"], self._slot.due,
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _cross_check(self, values: dict) -> None:
