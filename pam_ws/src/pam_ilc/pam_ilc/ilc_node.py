@@ -199,11 +199,13 @@ class IlcNode(Node):
             else:
                 self.get_logger().error("auto_advance: trial reset service not available")
 
-    def _diagnostics(self) -> diagnostics.Report:
-        """/diagnostics (1 Hz, off the loop): loop rate and jitter, trial phase and k, barrier margin,
-        saturation, stale input (state age, samples filled), refused messages."""
+    def _diagnostics(self):
+        """/diagnostics (1 Hz, in the loop's quiet moments): loop rate and jitter, trial phase and k,
+        barrier margin, saturation, stale input (state age, samples filled), refused messages; in two
+        steps (the loop window, then the rest: pam_ros.diagnostics), the Report its return value."""
         realtime = not self.get_parameter("use_sim_time").value
         loop = diagnostics.loop_values(self.side.loop_stats.window(), self.params["rate_hz"] if realtime else None)
+        yield
         values, counters, problems = self.side.diagnostics(self._state_sub.get_publisher_count(), loop)
         refused, bad = diagnostics.refused_counts(self.side.refusals.counts)
         values.update(refused)

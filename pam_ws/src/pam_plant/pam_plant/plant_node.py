@@ -199,10 +199,14 @@ class PlantNode(Node):
         if self.side.trial_status(status, sole_source=sole):
             self._publish(self.side.read_again())      # the ILC arms on this status: sample 0 again now
 
-    def _diagnostics(self) -> diagnostics.Report:
-        """/diagnostics (1 Hz, off the loop): loop rate and jitter, command age, faults, refusals by
-        kind, stale-command episodes, device errors by operation."""
-        v, st, side = self.params.values, self._status or {}, self.side
+    def _diagnostics(self):
+        """/diagnostics (1 Hz, in the loop's quiet moments): loop rate and jitter, command age, faults,
+        refusals by kind, stale-command episodes, device errors by operation; in two steps (the
+        loop window, then the rest: pam_ros.diagnostics), the Report its return value."""
+        v, side = self.params.values, self.side
+        loop = diagnostics.loop_values(side.stats.window(), None if self.lockstep else v["rate_hz"])
+        yield
+        st = self._status or {}
         in_trial = st.get("phase") == "running" and not side.holding
         age = side.command_age_ms() if in_trial and not self.lockstep else None
         faults = [f"fault.{n}={x}" for n, x in self.faults.faults.active().items()]
@@ -210,8 +214,7 @@ class PlantNode(Node):
                   "resets": side.reset_index, "holding_start_pose": side.holding, "command_age_ms": age,
                   "faults": ",".join(faults) or "none",
                   # matched valve-command publishers (the ILC node): 0 = no controller is heard
-                  "valve_command_publishers": self._command_sub.get_publisher_count(),
-                  **diagnostics.loop_values(side.stats.window(), None if self.lockstep else v["rate_hz"])}
+                  "valve_command_publishers": self._command_sub.get_publisher_count(), **loop}
         refused, counters = diagnostics.refused_counts(side.refused)
         values.update(refused)
         counters.update(side.counters())

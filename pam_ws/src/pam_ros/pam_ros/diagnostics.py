@@ -6,8 +6,9 @@ A node builds one :class:`NodeDiagnostics` with a ``collect()`` method returning
 already counts; a timer on the steady clock (wall time even under ``use_sim_time``) says when a
 status is due, so nothing runs on the 1 kHz path but :meth:`pam_core.loop_stats.LoopStats.tick`.
 A loop node calls :attr:`NodeDiagnostics.loop_slot` right after each period's output, and a due
-status is built and published there, where the loop has the most time to spare
-(pam_core.loop_slot); a node that never calls it publishes from the timer.
+status is built and published there, one step a period (its collect() may be a generator that
+yields between its own steps: the loop window first), where the loop has the most time to spare
+(pam_core.loop_slot); a node that never calls it publishes from the timer, whole.
 
 What ``collect()`` returns (a :class:`Report`):
 * ``values``: key -> number or text, published as they are; ``None`` = not applicable now
@@ -24,6 +25,7 @@ serialized for it); every reader sees the DiagnosticArray that :func:`array_msg`
 """
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass, field
@@ -209,7 +211,7 @@ class NodeDiagnostics:
         self.pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS, DIAGNOSTICS_QOS)
         # due by the timer, run at the loop's quiet moment when the node has a loop that calls
         # loop_slot() once a period (pam_core.loop_slot), at once otherwise
-        self._slot = LoopSlot(self.publish)
+        self._slot = LoopSlot(self.steps)
         self.loop_slot = self._slot.slot
         self.timer = node.create_timer(self.params["diagnostics.period_s"], self._slot.due,
                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -236,8 +238,21 @@ class NodeDiagnostics:
         """The status of the last :meth:`publish` (None before the first) as its readers get it."""
         return None if self._last is None else self._last.msg()
 
+    def _report(self):
+        """collect()'s Report, run whole (a collect given as steps included)."""
+        collected = self.collect()
+        if not inspect.isgenerator(collected):
+            return collected
+        while True:
+            try:
+                next(collected)
+            except StopIteration as done:
+                return done.value
+
     def status(self) -> Status:
-        report = self.collect()
+        return self._status_of(self._report())
+
+    def _status_of(self, report) -> Status:
         values = dict(report.values)
         for key, total in report.counters.items():
             values[f"{key}_total"] = int(total)
@@ -247,14 +262,38 @@ class NodeDiagnostics:
         values["diagnostics_ms"] = self.cost_ms       # what the previous status took (it shares the loop's thread)
         return Status.of(self.name, self.hardware_id, level, message, values)
 
-    def publish(self) -> None:
-        t0 = time.perf_counter()
-        status = self.status()
+    def steps(self):
+        """One status built and published in steps (a generator; the loop's slots run one each):
+        collect() (itself in steps when it is a generator: a loop node's window first), then the
+        status, then its bytes and the publish.  ``cost_ms``: the steps' own time, summed."""
+        spent, t = 0.0, time.perf_counter()
+        collected = self.collect()
+        if inspect.isgenerator(collected):
+            while True:
+                try:
+                    next(collected)
+                except StopIteration as done:
+                    report = done.value
+                    break
+                spent += time.perf_counter() - t
+                yield
+                t = time.perf_counter()
+        else:
+            report = collected
+        status = self._status_of(report)
+        spent += time.perf_counter() - t
+        yield
+        t = time.perf_counter()
         data = array_bytes(self.node.get_clock().now().nanoseconds, [status])
-        self.cost_ms = (time.perf_counter() - t0) * 1e3
+        self.cost_ms = (spent + time.perf_counter() - t) * 1e3
         self._last = status
         if contract.publish(self.node, self.pub, data):
             self.published += 1
+
+    def publish(self) -> None:
+        """One status now, whole."""
+        for _ in self.steps():
+            pass
 
 
 def refused_counts(by_kind: dict) -> tuple[dict, dict]:
