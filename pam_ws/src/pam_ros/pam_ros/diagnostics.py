@@ -238,21 +238,8 @@ class NodeDiagnostics:
         """The status of the last :meth:`publish` (None before the first) as its readers get it."""
         return None if self._last is None else self._last.msg()
 
-    def _report(self):
-        """collect()'s Report, run whole (a collect given as steps included)."""
-        collected = self.collect()
-        if not inspect.isgenerator(collected):
-            return collected
-        while True:
-            try:
-                next(collected)
-            except StopIteration as done:
-                return done.value
-
-    def status(self) -> Status:
-        return self._status_of(self._report())
-
     def _status_of(self, report) -> Status:
+        """The status of collect()'s Report: counters' windows, the judgement, the previous cost."""
         values = dict(report.values)
         for key, total in report.counters.items():
             values[f"{key}_total"] = int(total)
