@@ -65,7 +65,22 @@ def test_realtime_trial_is_close_to_offline_and_reports_its_loop(tmp_path):
     assert msg.plant_loop_due and msg.plant_loop[0].on_time == loop["on_time"]
     assert strict_json.dumps(records.summary_from(msg)) == strict_json.dumps(entry)
     assert summary["mode"] == "realtime"
+    # the plant side one above the controller, as the kernel granted it (where SCHED_FIFO is permitted)
+    if summary["scheduling"]["ilc_node"] != "normal":
+        assert summary["scheduling"] == {"plant_node": "SCHED_FIFO 51", "reference_node": "normal",
+                                         "ilc_node": "SCHED_FIFO 50"}, summary["scheduling"]
     assert leftover_nodes(summary["domain_id"]) == []
+
+
+def test_the_plant_side_runs_one_priority_above_the_controller_in_the_stack_and_the_floor():
+    from pam_bringup.processes import loop_priorities
+    assert loop_priorities(50) == {"plant_node": 51, "ilc_node": 50}
+    assert loop_priorities(1) == {"plant_node": 2, "ilc_node": 1}
+    assert loop_priorities(98) == {"plant_node": 98, "ilc_node": 98}      # the nodes' highest: no room above
+    assert loop_priorities(0) == {"plant_node": 0, "ilc_node": 0}         # normal scheduling for both
+    params = node_parameters(config(), "realtime", 1000.0, "/tmp/unused", first_trial=0, fresh=True, priority=50)
+    assert params["plant_node"]["realtime_priority"] == 51 and params["ilc_node"]["realtime_priority"] == 50
+    assert "realtime_priority" not in params["reference_node"]
 
 
 def test_every_trial_reports_its_loop_figures_when_the_next_reset_comes_at_once(tmp_path, ros_domain_id, ros_stack):
@@ -118,7 +133,7 @@ def test_the_scheduling_is_what_the_kernel_granted_when_read_and_a_loop_process_
         summary, out = {}, io.StringIO()
         note_scheduling(summary, procs, 50, out)
         assert summary["scheduling"] == {"plant_node": "normal", "reference_node": "normal"}
-        assert "SCHED_FIFO 50 not granted to plant_node (needs root" in out.getvalue()   # the reference node is no loop process
+        assert "SCHED_FIFO not granted to plant_node (asked 51): needs root" in out.getvalue()   # the reference node is no loop process
         note_scheduling(summary, procs, 0, out := io.StringIO())                      # none asked: nothing to warn of
         assert out.getvalue() == ""
         try:

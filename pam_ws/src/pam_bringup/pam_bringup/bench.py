@@ -225,7 +225,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--T", type=float, default=7.0)
     ap.add_argument("--controller", default="barrier")
-    ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of plant and ILC (0: none)")
+    ap.add_argument("--rt-priority", type=int, default=50, help="SCHED_FIFO priority of the ILC and the floor's controller, the plant and the floor's "
+                    "plant one above (pam_bringup.processes.loop_priorities; 0: none)")
     ap.add_argument("--placements", default=DEFAULT_PLACEMENT, help=f"comma-separated, of {PLACEMENTS}")
     rec = ap.add_mutually_exclusive_group()
     rec.add_argument("--no-record", action="store_true", help="run the stack without recording the topics")

@@ -45,7 +45,7 @@ import yaml
 from pam_core import durable, graph_guard, sections
 from pam_ros.isolation import adopt, claim_domain, isolated_env, join_line
 from pam_bringup.processes import (LOOP_PROCESSES, PLACEMENTS, CpuLatencyRequest, NodeProcess, check_cpu_latency_us,
-                                   clean_shared_memory, placement_cpus, ros_args, stop_all)
+                                   clean_shared_memory, loop_priorities, placement_cpus, ros_args, stop_all)
 
 MODES = ("realtime", "lockstep")
 # the per-period topics (fully qualified): recorded only on request (start_recorder)
@@ -90,12 +90,13 @@ def node_parameters(cfg, mode: str, rate_hz: float, out_dir: str, first_trial: i
     elif traj != "paper":
         traj = os.path.abspath(traj)
     values["trajectories"] = traj
-    run = {"plant_node": {"mode": mode, "first_reset": first_trial, "realtime_priority": priority},
+    rt = loop_priorities(priority)       # the plant side one above the controller
+    run = {"plant_node": {"mode": mode, "first_reset": first_trial, "realtime_priority": rt["plant_node"]},
            "reference_node": {"first_trial": first_trial},
            "ilc_node": {"weights_dir": os.path.abspath(os.path.join(out_dir, "weights")), "fresh_start": bool(fresh),
                         "archive_weights": bool(archive_weights),   # --force: the weights already in OUT go aside
                         "auto_advance": True, "last_trial": first_trial + cfg.trials - 1,
-                        "sensor_timeout_s": sensor_timeout_s, "realtime_priority": priority}}
+                        "sensor_timeout_s": sensor_timeout_s, "realtime_priority": rt["ilc_node"]}}
     return {node: {**{s.name: values[s.name] for s in table if s.name in values}, **run[node]}
             for node, table in node_tables(cfg.controller).items()}
 
@@ -589,9 +590,10 @@ def note_scheduling(summary: dict, procs, priority: int, stream) -> None:
     summary["scheduling"] = scheduling(procs)
     missing = [n for n, how in summary["scheduling"].items() if n in LOOP_PROCESSES and how == "normal"]
     if priority > 0 and missing:
-        print(f"[pam_experiment] WARNING: SCHED_FIFO {priority} not granted to {', '.join(missing)} (needs root "
-              "or CAP_SYS_NICE): the loop runs with normal scheduling, and its figures are those",
-              file=stream, flush=True)
+        asked = loop_priorities(priority)
+        print(f"[pam_experiment] WARNING: SCHED_FIFO not granted to "
+              f"{', '.join(f'{n} (asked {asked[n]})' for n in missing)}: needs root or CAP_SYS_NICE; the loop "
+              "runs with normal scheduling, and its figures are those", file=stream, flush=True)
 
 
 def e1_at_missed_run(trace: dict, loop: dict, after: int = 50) -> float | None:
@@ -900,7 +902,8 @@ def main(argv=None) -> int:
     ap.add_argument("--first-trial", type=int, default=None,
                     help="k of the first trial (default 0; with --resume the trial after the newest weights)")
     ap.add_argument("--rt-priority", type=int, default=0, metavar="P",
-                    help="SCHED_FIFO priority 1-98 for the plant and ILC nodes (0: normal scheduling)")
+                    help="SCHED_FIFO priority 1-98 for the ILC node, the plant node one above it (at most 98; "
+                         "pam_bringup.processes.loop_priorities); 0: normal scheduling")
     rec = ap.add_mutually_exclusive_group()
     rec.add_argument("--no-record", action="store_true", help="do not record the topics to OUT/bag")
     rec.add_argument("--record-loop-topics", action="store_true",

@@ -4,8 +4,9 @@ Two processes and nothing else: ``pam_floor_plant`` publishes the same JointStat
 plant publishes (pam_contract.contract.joint_state_msg, stamped on the nominal tick grid) from a
 wall-clock timer at ``rate_hz``; ``pam_floor_controller`` answers each state with the same
 valve-command message the ILC sends (valve_command_msg with the state's stamp).  Same executor
-(EventsExecutor, spin with a timeout), same QoS (pam_contract.contract.LOOP_QOS), same SCHED_FIFO
-priority (pam_ros.params.apply_realtime_priority), the CPU placement the caller gives
+(EventsExecutor, spin with a timeout), same QoS (pam_contract.contract.LOOP_QOS), the stack's SCHED_FIFO
+priorities (pam_ros.params.apply_realtime_priority; pam_bringup.processes.loop_priorities: the
+plant one above the controller), the CPU placement the caller gives
 (pam_bringup.processes.NodeProcess ``cpus``) and, with ``codec="cdr"`` (the default), the same
 message path as the loop nodes: raw subscriptions and serialized publishing (pam_contract.cdr);
 ``codec="message"`` takes and publishes JointState objects, rclpy's default path.  No law, no
@@ -151,7 +152,7 @@ def run_floor(rate_hz: float = 1000.0, duration_s: float = 10.0, priority: int =
     (fraction of a core over the run) and in all per simulated second."""
     import tempfile
 
-    from pam_bringup.processes import placement_cpus
+    from pam_bringup.processes import loop_priorities, placement_cpus
     from pam_ros.isolation import claim_domain, isolated_env
 
     log_dir = log_dir or tempfile.mkdtemp(prefix="pam_floor_")
@@ -164,12 +165,14 @@ def run_floor(rate_hz: float = 1000.0, duration_s: float = 10.0, priority: int =
     cpus = placement_cpus(placement)
     procs = []
     try:
-        ctrl = NodeProcess("pam_bringup", "pam_floor_controller", ros_args(params={"realtime_priority": priority, "codec": codec}),
+        rt = loop_priorities(priority)     # the stack's two priorities: the plant one above the controller
+        ctrl = NodeProcess("pam_bringup", "pam_floor_controller",
+                           ros_args(params={"realtime_priority": rt["ilc_node"], "codec": codec}),
                            env=env, log_path=os.path.join(log_dir, "floor_controller.log"), cpus=cpus["ilc_node"])
         procs.append(ctrl)
         plant = NodeProcess("pam_bringup", "pam_floor_plant",
                             ros_args(params={"rate_hz": float(rate_hz), "duration_s": float(duration_s), "out": out,
-                                             "realtime_priority": priority, "codec": codec}),
+                                             "realtime_priority": rt["plant_node"], "codec": codec}),
                             env=env, log_path=os.path.join(log_dir, "floor_plant.log"), cpus=cpus["plant_node"])
         procs.append(plant)
         deadline = time.monotonic() + (timeout_s or duration_s * 3 + 60.0)

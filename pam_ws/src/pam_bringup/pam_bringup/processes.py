@@ -135,6 +135,21 @@ class NodeProcess:
 #   spread    no pinning: the kernel places them
 PLACEMENTS = ("one-core", "split", "spread")
 LOOP_PROCESSES = ("plant_node", "ilc_node")
+# the highest priority a node's realtime_priority takes (pam_ros.params.REALTIME_PRIORITY)
+HIGHEST_NODE_PRIORITY = 98
+
+
+def loop_priorities(priority: int) -> dict:
+    """{process: SCHED_FIFO priority} of the loop's two processes for ``--rt-priority P`` (0: both
+    normal scheduling): the plant side at P + 1 (at most 98, the nodes' highest), the controller at
+    P.  On one core at equal priorities the plant took the command only once the controller had
+    finished its whole period (its bookkeeping, a signals block, a /diagnostics step after the
+    command) and blocked; one above, the plant preempts the controller the moment the command is
+    sent and writes it to the valves (measured: docs/results-log.md, 2026-12-21 afternoon).  The
+    floor's two processes take the same two priorities (pam_bringup.floor)."""
+    if priority <= 0:
+        return {"plant_node": 0, "ilc_node": 0}
+    return {"plant_node": min(priority + 1, HIGHEST_NODE_PRIORITY), "ilc_node": priority}
 
 
 def placement_cpus(placement: str) -> dict:
