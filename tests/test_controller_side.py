@@ -310,6 +310,19 @@ def test_the_stale_sensor_watchdog_ends_the_trial_after_the_timeout_read_at_armi
     assert done.status == "aborted" and done.reason == "stale sensor: no joint state for 2.0 s"
 
 
+def test_the_plants_hold_before_sample_0_keeps_the_sensor_watchdog_fed_and_computes_nothing():
+    s = Side(settings={"sensor_timeout_s": 0.02})
+    s.start(0)
+    sent = []
+    for n in range(50, 0, -1):                         # the hold: stamped before start_ns, 1 ms apart
+        s.clock.t += 1e-3
+        assert s.side.state(START - n * DT_NS, X1_0, 0.0, lambda *a: sent.append(a)) == ()
+        assert s.side.watchdog() == ()                 # 50 ms past arming, a 20 ms timeout: not stale
+    assert sent == [] and not s.side.runner.begun       # no sample computed, no command
+    s.state(START, X1_0, 0.0)
+    assert s.answers(START) == offline([(0, X1_0, 0.0)])[0]      # sample 0 is the state at start_ns
+
+
 # -- margins, the trial's end ----------------------------------------------------------------------
 def test_the_margin_min_is_the_smallest_barrier_margin_over_the_blocks_sent_and_the_tail():
     s = Side()

@@ -155,6 +155,27 @@ def test_reset_answers_the_start_state_the_grid_stamp_and_the_plant_facts_and_ho
     assert rig.side.reset()[0]["reset_index"] == 1
 
 
+def test_a_start_hold_keeps_the_pose_stamped_before_start_ns_and_the_trial_begins_at_it(rig):
+    rig.tick()
+    rig.side.configure({"start_hold_s": 0.05})          # as plant_node's parameter sets it at runtime
+    answer, _ = rig.side.reset()
+    assert answer["start_ns"] == ORIGIN + (2 + 50) * DT_NS      # the next period, then 50 more
+    held = [rig.tick() for _ in range(50)]               # the hold: the grid's own stamps, before start_ns
+    assert [s[0] for s in held] == [ORIGIN + n * DT_NS for n in range(2, 52)]
+    assert all(s[1:] == pytest.approx((answer["x1_0"], 0.0), abs=5e-9) for s in held)
+    rig.side.command(held[-1][0], 9.0, 1.0, rig.side.command_trial)    # answers a state of the hold
+    assert rig.side.refused.get("outside_window") == 1 and rig.applied() == (U_O, U_O)
+    first = rig.tick()
+    assert first[0] == answer["start_ns"] and first[1:] == pytest.approx((answer["x1_0"], 0.0), abs=5e-9)
+    rig.side.command(first[0], 9.0, 1.0, rig.side.command_trial)       # sample 0's answer: written
+    assert rig.applied() == (9.0, 1.0)
+    # a tick that jumps past the promised period still carries start_ns; the grid catches up after it
+    rig.n += 200
+    answer, _ = rig.side.reset()
+    late = rig.tick(periods=60)
+    assert late[0] == answer["start_ns"] and rig.tick()[0] == ORIGIN + rig.n * DT_NS
+
+
 def test_commands_are_clamped_to_the_valve_range_and_move_the_joint(rig):
     answer, state = started(rig)
     rig.side.command(state[0], 25.0, -3.0, rig.side.command_trial)

@@ -6,7 +6,9 @@ serial template and any rig backend:
 
 * **stamp grid** (realtime): state n is stamped ``origin + n dt``, whatever the moment it is read;
   a late tick reads once for every grid period that passed (``read_state(periods)``) and counts
-  the skipped ones as overruns; the first state after a reset carries the answered start_ns.  Lockstep (a backend with that capability): the stamp advances by
+  the skipped ones as overruns; the first state at the reset's answered start_ns carries it (with
+  ``start_hold_s`` > 0 start_ns is that long after the device is home, and the states of the hold
+  before it carry their own grid stamps, before start_ns).  Lockstep (a backend with that capability): the stamp advances by
   dt when the command answering the current stamp arrives, and only then.
 * **trial identity**: each reset issues a new trial id (pam_core.trial_lifecycle.new_trial_id,
   in the answer as ``trial_id``); a command is applied only when it carries the current trial's
@@ -50,6 +52,7 @@ pose and answers x1_0 and x2_0 per joint with the one start_ns and trial id.  On
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -68,8 +71,10 @@ DEVICE_OPS = ("read", "write", "preload", "home", "close")
 # watchdog; read-only while a trial runs (PlantSide.parameter_refusal), settable between trials
 TRIAL_FIXED = frozenset(s.name for s in sections.PLANT + sections.DISTURBANCE + sections.VALVES + sections.LIMITS) | {
     "substeps", "x1_0_spread", "command_timeout_s"}
-# the PlantConfig fields plant_node's parameters set (at start, and at runtime)
-CONFIG_KEYS = ("valve_v_min", "valve_v_max", "command_timeout_s", "start_pose_rad", "reset_timeout_s", "u_o")
+# the PlantConfig fields plant_node's parameters set (at start, and at runtime; a values dict without
+# one of them leaves the field's default)
+CONFIG_KEYS = ("valve_v_min", "valve_v_max", "command_timeout_s", "start_pose_rad", "reset_timeout_s", "u_o",
+               "start_hold_s")
 
 
 @dataclass(frozen=True)
@@ -112,6 +117,7 @@ class PlantConfig:
     reset_timeout_s: float = 5.0
     first_reset: int = 0
     lockstep: bool = False
+    start_hold_s: float = 0.0   # realtime: start_ns at least this long after the device is home (0: the next period)
     joints: tuple = ()          # an arm: JointSettings per joint (empty: one joint, the fields above)
 
     def check(self) -> None:
@@ -127,7 +133,7 @@ class PlantConfig:
     def from_values(cls, values) -> PlantConfig:
         """The config of plant_node's parameter values (rate_hz, mode, first_reset, CONFIG_KEYS)."""
         return cls(dt=1.0 / values["rate_hz"], lockstep=values["mode"] == "lockstep",
-                   first_reset=values["first_reset"], **{k: values[k] for k in CONFIG_KEYS})
+                   first_reset=values["first_reset"], **{k: values[k] for k in CONFIG_KEYS if k in values})
 
 
 class PlantSide:
@@ -236,8 +242,10 @@ class PlantSide:
         t = self.clock()
         self.stats.tick(t)
         n = max(int(round((wall_ns - self.origin) / self.dt_ns)), self._n + 1)
-        if self._start_n is not None:     # the first tick after a reset is stamped start_ns, as answered
-            n, self._start_n = max(self._start_n, self._n + 1), None
+        if self._start_n is not None and n >= self._start_n:
+            # the first tick at or past the grid period answered as start_ns is stamped start_ns; the
+            # ticks of the hold before it keep their own stamps, before start_ns
+            n, self._start_n = self._start_n, None
         periods = n - self._n if self._n >= 0 else 1
         if periods > 1:
             self.loop.overrun(periods - 1)
@@ -401,9 +409,12 @@ class PlantSide:
             self.start_ns = self.stamp
             state = self._read(0)
         else:
-            # the next grid period after the device is home (homing may take longer than a period)
+            # the next grid period after the device is home (homing may take longer than a period),
+            # or the first one start_hold_s after it: the hold, the pose held and the states stamped
+            # before start_ns, while the trial's status and reference reach the controller and it arms
             self.loop.restart()
-            self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1)
+            hold = int(math.ceil(c.start_hold_s / c.dt - 1e-9)) if c.start_hold_s > 0 else 0
+            self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1 + hold)
             self.start_ns = self.origin + self._start_n * self.dt_ns
         self._new_trial()
         if self.arm:
@@ -424,7 +435,8 @@ class PlantSide:
     def configure(self, values) -> None:
         """New values of the config fields settable at runtime (CONFIG_KEYS), from ``values``."""
         for key in CONFIG_KEYS:
-            setattr(self.config, key, values[key])
+            if key in values:
+                setattr(self.config, key, values[key])
 
     def _new_trial(self) -> None:
         """A new trial id; its window opens at start_ns, with no end until its status says N."""

@@ -14,4 +14,5 @@ plant_node:
     command_timeout_s: 0.1
     start_pose_rad: 0.7
     reset_timeout_s: 5.0
+    start_hold_s: 0.05        # the pose held this long after homing before the trial's sample 0
     realtime_priority: 0

@@ -26,6 +26,10 @@ COMMON_PARAMS = FAULT_PARAMS + (
     *sections.pick(sections.SIMULATION, "start_pose_rad"),
     ParamSpec("reset_timeout_s", 5.0, "pam/plant/reset fails when the device is not at the start pose within "
               "this (s)", 0.01, 600.0),
+    ParamSpec("start_hold_s", 0.05, "realtime: a reset's start_ns (the trial's sample 0) is the first period at "
+              "least this long after the device is home; until then the pose is held and its states go out "
+              "stamped before start_ns, while the trial's status and reference reach the controller and it "
+              "arms; 0 = the next period (s)", 0.0, 10.0),
     *sections.pick(sections.VALVES, "valve_v_min", "valve_v_max"),
     ParamSpec("lockstep_resend_s", 0.02, "lockstep: re-publish the state after this long without a command (s)",
               1e-3, 10.0),

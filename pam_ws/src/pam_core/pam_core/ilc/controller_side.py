@@ -455,10 +455,10 @@ class ControllerSide:
         if not runner.begun and stamp >= tr.start:
             tr.start = stamp      # sample 0: the first state at or after the reset (the plant holds it)
         i = int(round((stamp - tr.start) / self.dt_ns))
+        now = self.clock()
+        tr.watchdog.seen(now)            # the sensor is heard: the plant's hold before sample 0 included
         if i < 0:
             return ()
-        now = self.clock()
-        tr.watchdog.seen(now)
         if i < runner.next_i:
             if stamp == tr.last_stamp and tr.last_cmd is not None:
                 send(stamp, *tr.last_cmd)           # a re-sent state: the same answer again
