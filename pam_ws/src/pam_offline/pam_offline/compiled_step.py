@@ -152,6 +152,10 @@ class CompiledArmRunner(ArmTrialRunner):
         J = self.J = len(ctrls)
         self.shape = (J, self.m, n)
         self.buf = np.zeros(j.layout(*self.shape)[-1])
+        # every page written now, at the node's start: np.zeros maps them lazily (numpy asks for huge
+        # pages above 4 MB), and the first sample of the first trial took the page faults of the
+        # buffer it touched (a 4-joint arm's 9.4 MB: 2.6-5 ms for that one sample, measured)
+        self.buf.fill(0.0)
         self.X, self.P, self.S, self.TAB, self.MEM, self.REC, _ = (
             np.ndarray(v.shape, buffer=self.buf, offset=o * 8)
             for v, o in zip(j.views(self.buf, *self.shape), j.layout(*self.shape)))
