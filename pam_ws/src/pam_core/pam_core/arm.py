@@ -41,7 +41,7 @@ from pam_core import sections
 from pam_core.actuation import ValveLimits, ValveStage
 from pam_core.ilc.controllers import TrialSpec, make_controller
 from pam_core.ilc.safety import StateLimits
-from pam_core.ilc.trial_runner import TrialRunner
+from pam_core.ilc.trial_runner import TrialRunner, signal_columns
 from pam_core.params import quote
 from pam_core.plant.model import Disturbance, PamParameters
 from pam_core.plant.simulator import PlantSimulator
@@ -331,12 +331,12 @@ class ArmTrialRunner:
             mine = [n.split(".", 1)[1] for n in names if n.startswith(name + ".")]
             per.append((name, mine, r.signal_rows(start, mine)))
         end = min(e for _, _, (e, _) in per)
-        cols = {"i": np.arange(start, end, dtype=float), "k": np.full(max(end - start, 0), float(self.k))}
-        for name, mine, (_, rows) in per:
-            cols.update((f"{name}.{f}", rows[:end - start, c]) for c, f in enumerate(mine))
         if end <= start:
             return start, np.empty((0, len(names)))
-        return end, np.column_stack([cols[n] for n in names])
+        cols = {}
+        for name, mine, (_, rows) in per:
+            cols.update((f"{name}.{f}", rows[:end - start, c]) for c, f in enumerate(mine))
+        return end, signal_columns(start, end, self.k, names, cols.__getitem__)
 
 
 class Arm:

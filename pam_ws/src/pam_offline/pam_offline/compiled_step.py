@@ -34,7 +34,7 @@ import numpy as np
 from pam_core.arm import ArmTrialRunner, joint_label
 from pam_core.ilc.safety import FrozenSensor
 from pam_core.ilc.trial import learns_from, make_trace
-from pam_core.ilc.trial_runner import TrialRecord, arrival_span
+from pam_core.ilc.trial_runner import TrialRecord, arrival_span, signal_columns
 from pam_offline.kernel import KernelLaw, LaneLayout, joint_params, plant_params
 
 COMPILED_CONTROLLERS = ("barrier", "pid")
@@ -320,17 +320,8 @@ class CompiledArmRunner(ArmTrialRunner):
         cols = {"x1": j.R_X1, "x2": j.R_X2, "valve_left": j.R_UL, "valve_right": j.R_UR,
                 **self._signal_columns(self.runners[g].ctrl)}
         rec = self.REC[g, start:end]
-        out = []
-        for name in names:
-            if name == "i":
-                out.append(np.arange(start, end, dtype=float))
-            elif name == "k":
-                out.append(np.full(end - start, float(self.k)))
-            elif name in ("x1d", "x2d"):
-                out.append(np.asarray(getattr(ref, name)[start:end], dtype=float))
-            else:
-                out.append(rec[:, cols[name]].copy())
-        rows = np.column_stack(out) if out else np.empty((end - start, 0))
+        rows = signal_columns(start, end, self.k, names, lambda name: getattr(ref, name)[start:end]
+                              if name in ("x1d", "x2d") else rec[:, cols[name]])
         if self.runners[g].outcome is not None and end == int(self.S[g, j.RAN]) and end > start:
             u_o = self.runners[g].valves.u_o                  # the sample that ended it: the preload
             for c, name in enumerate(names):
