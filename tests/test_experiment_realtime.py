@@ -72,13 +72,13 @@ def test_realtime_trial_is_close_to_offline_and_reports_its_loop(tmp_path):
     assert leftover_nodes(summary["domain_id"]) == []
 
 
-def test_the_plant_side_runs_one_priority_above_the_controller_in_the_stack_and_the_floor():
+def test_the_plant_side_runs_one_priority_above_the_controller_in_the_stack_and_the_floor(tmp_path):
     from pam_bringup.processes import loop_priorities
     assert loop_priorities(50) == {"plant_node": 51, "ilc_node": 50}
     assert loop_priorities(1) == {"plant_node": 2, "ilc_node": 1}
     assert loop_priorities(98) == {"plant_node": 98, "ilc_node": 98}      # the nodes' highest: no room above
     assert loop_priorities(0) == {"plant_node": 0, "ilc_node": 0}         # normal scheduling for both
-    params = node_parameters(config(), "realtime", 1000.0, "/tmp/unused", first_trial=0, fresh=True, priority=50)
+    params = node_parameters(config(), "realtime", 1000.0, str(tmp_path), first_trial=0, fresh=True, priority=50)
     assert params["plant_node"]["realtime_priority"] == 51 and params["ilc_node"]["realtime_priority"] == 50
     assert "realtime_priority" not in params["reference_node"]
 

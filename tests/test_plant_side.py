@@ -157,7 +157,7 @@ def test_reset_answers_the_start_state_the_grid_stamp_and_the_plant_facts_and_ho
 
 def test_a_start_hold_keeps_the_pose_stamped_before_start_ns_and_the_trial_begins_at_it(rig):
     rig.tick()
-    rig.side.configure({"start_hold_s": 0.05})          # as plant_node's parameter sets it at runtime
+    rig.side.config.start_hold_s = 0.05                  # plant_node's parameter start_hold_s
     answer, _ = rig.side.reset()
     assert answer["start_ns"] == ORIGIN + (2 + 50) * DT_NS      # the next period, then 50 more
     held = [rig.tick() for _ in range(50)]               # the hold: the grid's own stamps, before start_ns

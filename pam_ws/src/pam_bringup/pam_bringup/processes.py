@@ -135,8 +135,6 @@ class NodeProcess:
 #   spread    no pinning: the kernel places them
 PLACEMENTS = ("one-core", "split", "spread")
 LOOP_PROCESSES = ("plant_node", "ilc_node")
-# the highest priority a node's realtime_priority takes (pam_ros.params.REALTIME_PRIORITY)
-HIGHEST_NODE_PRIORITY = 98
 
 
 def loop_priorities(priority: int) -> dict:
@@ -149,7 +147,9 @@ def loop_priorities(priority: int) -> dict:
     floor's two processes take the same two priorities (pam_bringup.floor)."""
     if priority <= 0:
         return {"plant_node": 0, "ilc_node": 0}
-    return {"plant_node": min(priority + 1, HIGHEST_NODE_PRIORITY), "ilc_node": priority}
+    from pam_ros.params import REALTIME_PRIORITY      # the nodes' range of realtime_priority
+
+    return {"plant_node": min(priority + 1, REALTIME_PRIORITY.high), "ilc_node": priority}
 
 
 def placement_cpus(placement: str) -> dict:

@@ -71,8 +71,7 @@ DEVICE_OPS = ("read", "write", "preload", "home", "close")
 # watchdog; read-only while a trial runs (PlantSide.parameter_refusal), settable between trials
 TRIAL_FIXED = frozenset(s.name for s in sections.PLANT + sections.DISTURBANCE + sections.VALVES + sections.LIMITS) | {
     "substeps", "x1_0_spread", "command_timeout_s"}
-# the PlantConfig fields plant_node's parameters set (at start, and at runtime; a values dict without
-# one of them leaves the field's default)
+# the PlantConfig fields plant_node's parameters set (at start, and at runtime)
 CONFIG_KEYS = ("valve_v_min", "valve_v_max", "command_timeout_s", "start_pose_rad", "reset_timeout_s", "u_o",
                "start_hold_s")
 
@@ -133,7 +132,7 @@ class PlantConfig:
     def from_values(cls, values) -> PlantConfig:
         """The config of plant_node's parameter values (rate_hz, mode, first_reset, CONFIG_KEYS)."""
         return cls(dt=1.0 / values["rate_hz"], lockstep=values["mode"] == "lockstep",
-                   first_reset=values["first_reset"], **{k: values[k] for k in CONFIG_KEYS if k in values})
+                   first_reset=values["first_reset"], **{k: values[k] for k in CONFIG_KEYS})
 
 
 class PlantSide:
@@ -413,7 +412,7 @@ class PlantSide:
             # or the first one start_hold_s after it: the hold, the pose held and the states stamped
             # before start_ns, while the trial's status and reference reach the controller and it arms
             self.loop.restart()
-            hold = int(math.ceil(c.start_hold_s / c.dt - 1e-9)) if c.start_hold_s > 0 else 0
+            hold = math.ceil(c.start_hold_s / c.dt - 1e-9)       # periods (1e-9: 0.05 / 1e-3 is 50, not 51)
             self._start_n = max(self._n + 1, (self.wall() - self.origin) // self.dt_ns + 1 + hold)
             self.start_ns = self.origin + self._start_n * self.dt_ns
         self._new_trial()
@@ -435,8 +434,7 @@ class PlantSide:
     def configure(self, values) -> None:
         """New values of the config fields settable at runtime (CONFIG_KEYS), from ``values``."""
         for key in CONFIG_KEYS:
-            if key in values:
-                setattr(self.config, key, values[key])
+            setattr(self.config, key, values[key])
 
     def _new_trial(self) -> None:
         """A new trial id; its window opens at start_ns, with no end until its status says N."""
